@@ -1,0 +1,317 @@
+"""The lane-changing process, Steps 1-5 of paper Sec. III-D, as a tick-driven state machine.
+
+At every sampling time t_k = t_0 + k Delta (the paper's "t_{k+1} = t_k + k Delta" is a slip
+for t_k + Delta) the SP, given the measured states:
+
+1. measures e_i(t_k) = ||x_i(t_k) - x_ref_i(t_k)|| against the reference it issued at
+   t_{k-1} (a reference re-solved from the state measured at t_k would give e = 0 by
+   construction); at t_0 there is no earlier reference and e_i = 0;
+2. advances the compliance loop (M_i, Mbar_i, P_i, C, c_i; :mod:`planner.compliance`);
+3. re-solves C's OCP and all candidate pairs (:mod:`planner.merging`);
+4. checks the longitudinal safety condition (eq. 20) for the chosen pair; when it holds,
+   t^l = t_k, C solves its lateral OCP (eq. 21) and gets ``lateral_go``;
+5. otherwise waits for t_{k+1}. When t_k passes t_0 + T without eq. 20 holding, the
+   maneuver has failed (infeasible; the paper's "Inf").
+
+After t^l the longitudinal loop stops; the lateral move runs open loop until t_f^l, and the
+maneuver time is t_f^l - t_0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from planner.compliance import (
+    Agent,
+    ComplianceController,
+    ComplianceParams,
+    ComplianceState,
+    ControllerMode,
+)
+from planner.merging import MergePlanner, PairOption, PlannerParams, PlanVehicle, TickPlan
+from planner.ocp import LateralOcp, LateralResult, LateralTrajectory
+from planner.vehicles import LongitudinalTrajectory, VehicleKind, VehicleState
+
+
+class Phase(StrEnum):
+    LONGITUDINAL = "longitudinal"
+    LATERAL = "lateral"
+    COMPLETED = "completed"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class ManeuverParams:
+    planner: PlannerParams
+    compliance: ComplianceParams
+    mode: ControllerMode
+    sampling_period_s: float
+    """Delta."""
+    lane_width_m: float
+    wheelbase_m: float
+    """L_w of eq. 9."""
+    alpha_phi: float
+    """Weight of steering energy in eq. 21."""
+    reselect_pair: bool = True
+    """Re-choose the pair at every t_k (Step 4); False keeps the pair chosen at t_0."""
+
+    def __post_init__(self) -> None:
+        if not self.sampling_period_s > 0:
+            raise ValueError("the sampling period must be positive")
+
+
+@dataclass(frozen=True)
+class VehicleInfo:
+    vehicle_id: str
+    kind: VehicleKind
+    desired_speed_mps: float
+    proclivity: float = 1.0
+
+
+@dataclass(frozen=True)
+class TickReport:
+    """What the SP decided at one sampling time."""
+
+    k: int
+    time_s: float
+    phase: Phase
+    pair: PairOption | None
+    """The pair in force (chosen at this tick, or the last one chosen)."""
+    numbering: dict[str, int]
+    """Paper numbering of S(t_0): front vehicle = 1."""
+    costs_in_force: tuple[float, dict[str, float]]
+    """(C(k), {i: c_i(k)}): the costs published at t_k, to which drivers react."""
+    compliance: ComplianceState | None
+    references: Mapping[str, LongitudinalTrajectory]
+    lateral_go: bool = False
+    lateral: LateralTrajectory | None = None
+    plan: TickPlan | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def pair_numbering(self) -> tuple[int, int] | None:
+        return None if self.pair is None else self.pair.numbering
+
+
+def state_error(
+    state: VehicleState, reference: LongitudinalTrajectory, lane_y_m: float, time_s: float
+) -> float:
+    """e_i(t_k) = ||x_i(t_k) - x_ref(t_k)|| over [x, y, theta, v] (eq. 17)."""
+    x_ref, v_ref, _ = reference.at(time_s)
+    expected = np.array([x_ref, lane_y_m, 0.0, v_ref])
+    return float(np.linalg.norm(state.as_array() - expected))
+
+
+def longitudinally_safe(
+    states: Mapping[str, VehicleState],
+    cav_id: str,
+    obstacle_id: str,
+    pair: PairOption,
+    safety_distance: object,
+) -> bool:
+    """Eq. 20 at one instant; the virtual vehicles 0 and M+1 are always far enough."""
+    d = safety_distance  # callable d(v)
+    assert callable(d)
+    c, u = states[cav_id], states[obstacle_id]
+    if u.x_m - c.x_m < d(c.speed_mps):
+        return False
+    if pair.front_id is not None and states[pair.front_id].x_m - c.x_m < d(c.speed_mps):
+        return False
+    if pair.rear_id is not None:
+        rear = states[pair.rear_id]
+        if c.x_m - rear.x_m < d(rear.speed_mps):
+            return False
+    return True
+
+
+class LaneChangeProcess:
+    """The SP's side of one lane change by CAV ``cav_id`` behind the slow vehicle."""
+
+    def __init__(
+        self,
+        params: ManeuverParams,
+        cav_id: str,
+        obstacle_id: str,
+        vehicles: Sequence[VehicleInfo],
+        start_s: float = 0.0,
+        planner: MergePlanner | None = None,
+        lateral_ocp: LateralOcp | None = None,
+        compliance_state: ComplianceState | None = None,
+    ) -> None:
+        self.params = params
+        self.cav_id, self.obstacle_id = cav_id, obstacle_id
+        self.info = {v.vehicle_id: v for v in vehicles}
+        for needed in (cav_id, obstacle_id):
+            if needed not in self.info:
+                raise ValueError(f"vehicle {needed!r} is not in the scenario")
+        self.start_s = start_s
+        self.planner = planner or MergePlanner(params.planner)
+        self.lateral_ocp = lateral_ocp or LateralOcp(
+            params.planner.limits, params.wheelbase_m, params.lane_width_m
+        )
+        agents = [
+            Agent(v.vehicle_id, v.kind is VehicleKind.HDV, v.proclivity)
+            for v in vehicles
+            if v.kind is not VehicleKind.OBSTACLE
+        ]
+        self.compliance = ComplianceController(
+            params.compliance, agents, params.mode, compliance_state
+        )
+        self.phase = Phase.LONGITUDINAL
+        self.k = 0
+        self.numbering: dict[str, int] = {}
+        self.pair: PairOption | None = None
+        self.locked_pair: tuple[str | None, str | None] | None = None
+        self.references: dict[str, LongitudinalTrajectory] = {}
+        self.lateral: LateralResult | None = None
+        self.lateral_start_s: float | None = None
+
+    # -- public --------------------------------------------------------------------------
+
+    @property
+    def maneuver_time_s(self) -> float:
+        """t_f^l - t_0, or +inf when the maneuver is not (yet) complete."""
+        if self.lateral is None or self.lateral.trajectory is None:
+            return math.inf
+        return self.lateral.trajectory.end_s - self.start_s
+
+    def tick(self, time_s: float, states: Mapping[str, VehicleState]) -> TickReport:
+        """Steps 3-5 at t_k = ``time_s`` given every vehicle's measured state."""
+        missing = set(self.info) - set(states)
+        if missing:
+            raise ValueError(f"no state reported for {sorted(missing)}")
+        if self.phase is not Phase.LONGITUDINAL:
+            return self._idle_report(time_s)
+        costs = (self.compliance.state.global_cost, dict(self.compliance.state.local_cost))
+        errors = self._errors(time_s, states)
+        compliance = self.compliance.step(errors)
+        plan = self._plan(time_s, states)
+        if not self.numbering:
+            self.numbering = {vid: n + 1 for n, vid in enumerate(plan.candidates)}
+        chosen = self._select(plan)
+        if chosen is not None:
+            self.pair = chosen
+        self.references = dict(plan.references)
+        report_notes = list(plan.notes)
+        lateral_go = False
+        d = self.params.planner.safety.distance_m
+        if self.pair is not None and longitudinally_safe(
+            states, self.cav_id, self.obstacle_id, self.pair, d
+        ):
+            lateral_go = self._start_lateral(time_s, states, report_notes)
+        elif time_s - self.start_s >= self.params.planner.maneuver_time_max_s - 1e-9:
+            self.phase = Phase.FAILED
+            report_notes.append("T reached before the merge was safe (eq. 20)")
+        report = TickReport(
+            k=self.k,
+            time_s=time_s,
+            phase=self.phase,
+            pair=self.pair,
+            numbering=dict(self.numbering),
+            costs_in_force=costs,
+            compliance=compliance,
+            references=self.references,
+            lateral_go=lateral_go,
+            lateral=self.lateral.trajectory if self.lateral else None,
+            plan=plan,
+            notes=report_notes,
+        )
+        self.k += 1
+        return report
+
+    # -- steps -------------------------------------------------------------------------
+
+    def _errors(self, time_s: float, states: Mapping[str, VehicleState]) -> dict[str, float]:
+        lane = self.params.lane_width_m
+        errors: dict[str, float] = {}
+        for vid in self.compliance.agents:
+            if vid == self.cav_id:
+                reference = self.references.get(vid)
+                lane_y = 0.0
+            else:
+                reference = self.references.get(vid)
+                lane_y = lane
+            errors[vid] = (
+                0.0 if reference is None else state_error(states[vid], reference, lane_y, time_s)
+            )
+        return errors
+
+    def _plan(self, time_s: float, states: Mapping[str, VehicleState]) -> TickPlan:
+        lane = self.params.lane_width_m
+
+        def plan_vehicle(vid: str) -> PlanVehicle:
+            info, state = self.info[vid], states[vid]
+            return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
+
+        fast_lane = [
+            plan_vehicle(vid)
+            for vid, info in self.info.items()
+            if info.kind is not VehicleKind.OBSTACLE
+            and vid != self.cav_id
+            and abs(states[vid].y_m - lane) < lane / 2
+        ]
+        return self.planner.plan(
+            time_s,
+            self.start_s,
+            plan_vehicle(self.cav_id),
+            plan_vehicle(self.obstacle_id),
+            fast_lane,
+            only_pair=None if self.params.reselect_pair else self.locked_pair,
+        )
+
+    def _select(self, plan: TickPlan) -> PairOption | None:
+        if plan.chosen is not None and self.locked_pair is None:
+            self.locked_pair = (plan.chosen.front_id, plan.chosen.rear_id)
+        return plan.chosen
+
+    def _start_lateral(
+        self, time_s: float, states: Mapping[str, VehicleState], notes: list[str]
+    ) -> bool:
+        c = states[self.cav_id]
+        result = self.lateral_ocp.solve(
+            time_s, c.x_m, c.speed_mps, self.params.alpha_phi, self.params.planner.alpha_t
+        )
+        if not result.feasible:
+            notes.append(f"lateral OCP {result.status}: waiting")
+            return False
+        assert result.trajectory is not None
+        if result.trajectory.end_s > self.start_s + self.params.planner.maneuver_time_max_s + 1e-9:
+            # eq. 13c bounds the whole maneuver, lateral move included; starting later
+            # cannot end it sooner
+            notes.append("the lateral move would end after t_0 + T")
+            self.phase = Phase.FAILED
+            return False
+        self.lateral = result
+        self.lateral_start_s = time_s
+        self.phase = Phase.LATERAL
+        return True
+
+    def _idle_report(self, time_s: float) -> TickReport:
+        if (
+            self.phase is Phase.LATERAL
+            and self.lateral is not None
+            and self.lateral.trajectory is not None
+            and time_s >= self.lateral.trajectory.end_s - 1e-9
+        ):
+            self.phase = Phase.COMPLETED
+        report = TickReport(
+            k=self.k,
+            time_s=time_s,
+            phase=self.phase,
+            pair=self.pair,
+            numbering=dict(self.numbering),
+            costs_in_force=(
+                self.compliance.state.global_cost,
+                dict(self.compliance.state.local_cost),
+            ),
+            compliance=None,
+            references=self.references,
+            lateral=self.lateral.trajectory if self.lateral else None,
+        )
+        self.k += 1
+        return report

@@ -1,0 +1,409 @@
+"""The merging pair: candidate set S(t) (eq. 12) and argmin J_i + J_{i+1} + J_C (eq. 16).
+
+One call of :meth:`MergePlanner.plan` is Steps 2/4 of the lane-changing process at one
+sampling time: C's free-end-time OCP gives t_f and C's terminal state; every fast-lane
+vehicle gets a lane-keeping reference (eq. 14 without 11c: min energy + speed disruption,
+safe to the planned predecessor, 11a); each candidate pair (i, i+1), i = 0..M, with the
+virtual vehicles 0 (x = +inf) and M+1 (x = -inf), solves eq. 14 for i and eq. 15 for i+1;
+the feasible pair of least J_i + J_{i+1} + J_C wins and the vehicles behind it re-plan
+their lane keeping behind the new reference of i+1.
+
+Ties (costs within ``TIE_RTOL``) go to the pair with fewer human drivers, whose
+cooperation is certain, then to the pair further ahead. When no pair is feasible the plan
+has no pair: C keeps its own OCP trajectory (or, when even that is infeasible, follows U
+at a safe distance) and every fast-lane vehicle keeps its lane; the process tries again at
+the next sampling time, until t_0 + T.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.ocp import (
+    INF,
+    FixedHorizonOcp,
+    FixedHorizonProblem,
+    MergingCavOcp,
+    OcpKind,
+    OcpResult,
+    SolverSettings,
+    SolveStatus,
+    hardest_braking,
+)
+from planner.vehicles import (
+    FloatArray,
+    LongitudinalTrajectory,
+    SafetyParams,
+    VehicleKind,
+    VehicleLimits,
+    cruise,
+)
+
+TIE_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Everything the SP's longitudinal planner needs besides the vehicles."""
+
+    limits: VehicleLimits
+    safety: SafetyParams
+    alpha_t: float
+    """Weight of time in eq. 13 (and eq. 21)."""
+    alpha_u: float
+    """Weight of energy in eqs. 13-15."""
+    alpha_v: float
+    """Weight of the terminal speed disruption in eqs. 14-15."""
+    speed_tolerance_mps: float
+    """delta_v of eq. 13b."""
+    maneuver_time_max_s: float
+    """T of eq. 13c: t_f - t_0 <= T."""
+    horizon_min_s: float
+    """Shortest horizon C's OCP may choose (keeps the QPs well posed near t_f)."""
+    sensor_rear_m: float
+    """L_r of eq. 12."""
+    sensor_front_m: float
+    """L_f of eq. 12."""
+    settings: SolverSettings = field(default_factory=SolverSettings)
+
+
+@dataclass(frozen=True)
+class PlanVehicle:
+    """What the planner knows of one vehicle at t_k."""
+
+    vehicle_id: str
+    kind: VehicleKind
+    x_m: float
+    speed_mps: float
+    desired_speed_mps: float
+
+
+@dataclass(frozen=True)
+class PairOption:
+    """One candidate pair (i, i+1) in the paper's numbering of S(t): 1 = front."""
+
+    index: int
+    front_id: str | None
+    rear_id: str | None
+    status: SolveStatus
+    cost: float
+    """J_i + J_{i+1} + J_C, +inf when infeasible."""
+    human_count: int
+    front: OcpResult | None = None
+    rear: OcpResult | None = None
+
+    @property
+    def feasible(self) -> bool:
+        return self.status is SolveStatus.OPTIMAL
+
+    @property
+    def numbering(self) -> tuple[int, int]:
+        return self.index, self.index + 1
+
+
+@dataclass
+class TickPlan:
+    """The SP's plan at one sampling time."""
+
+    time_s: float
+    candidates: list[str]
+    """S(t_k), front to back."""
+    cav: OcpResult
+    options: list[PairOption]
+    chosen: PairOption | None
+    references: dict[str, LongitudinalTrajectory]
+    solve_times_s: dict[str, list[float]]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def feasible(self) -> bool:
+        return self.chosen is not None
+
+    @property
+    def grid(self) -> tuple[float, float, int]:
+        """(start, step, N) shared by every reference of this tick."""
+        traj = self.cav.trajectory
+        if traj is None:
+            raise ValueError("no grid: C's OCP is infeasible at this tick")
+        return traj.start_s, traj.step_s, traj.intervals
+
+
+def candidate_set(
+    vehicles: Sequence[PlanVehicle],
+    cav_x_m: float,
+    obstacle_x_m: float,
+    rear_m: float,
+    front_m: float,
+) -> list[str]:
+    """Eq. 12: S(t) = {i | x_C - L_r <= x_i <= x_U + L_f}, ordered front to back."""
+    inside = [v for v in vehicles if cav_x_m - rear_m <= v.x_m <= obstacle_x_m + front_m]
+    inside.sort(key=lambda v: (-v.x_m, v.vehicle_id))
+    return [v.vehicle_id for v in inside]
+
+
+def positions_on_grid(
+    trajectory: LongitudinalTrajectory, start_s: float, step_s: float, intervals: int
+) -> FloatArray:
+    """x of a trajectory at the N + 1 nodes of another grid."""
+    return np.array(
+        [trajectory.at(start_s + j * step_s)[0] for j in range(intervals + 1)], dtype=float
+    )
+
+
+class MergePlanner:
+    """Builds the OCPs once; :meth:`plan` solves one sampling time."""
+
+    def __init__(self, params: PlannerParams) -> None:
+        self.params = params
+        self.cav_ocp = MergingCavOcp(params.limits, params.safety, params.settings)
+        self.vehicle_ocp = FixedHorizonOcp(params.limits, params.safety, params.settings)
+
+    def plan(
+        self,
+        time_s: float,
+        start_s: float,
+        cav: PlanVehicle,
+        obstacle: PlanVehicle,
+        fast_lane: Sequence[PlanVehicle],
+        only_pair: tuple[str | None, str | None] | None = None,
+    ) -> TickPlan:
+        """Plan at t_k = ``time_s`` for a maneuver that started at ``start_s`` (t_0).
+
+        ``only_pair`` = (front id, rear id) restricts the choice to that pair (None = virtual).
+        """
+        p = self.params
+        times: dict[str, list[float]] = defaultdict(list)
+        cav_result = self.cav_ocp.solve(
+            time_s,
+            cav.x_m,
+            cav.speed_mps,
+            cav.desired_speed_mps,
+            p.speed_tolerance_mps,
+            obstacle.x_m,
+            obstacle.speed_mps,
+            p.alpha_t,
+            p.alpha_u,
+            p.horizon_min_s,
+            start_s + p.maneuver_time_max_s - time_s,
+        )
+        times[OcpKind.MERGING_CAV].append(cav_result.solve_time_s)
+        candidates = candidate_set(
+            fast_lane, cav.x_m, obstacle.x_m, p.sensor_rear_m, p.sensor_front_m
+        )
+        by_id = {v.vehicle_id: v for v in fast_lane}
+        ordered = sorted(fast_lane, key=lambda v: (-v.x_m, v.vehicle_id))
+        if cav_result.trajectory is None:
+            return self._fallback(time_s, cav, obstacle, ordered, cav_result, candidates, times)
+
+        grid = (time_s, cav_result.trajectory.step_s, cav_result.trajectory.intervals)
+        _, x_c, v_c = cav_result.trajectory.nodes()
+        merge_x, merge_gap = float(x_c[-1]), float(p.safety.distance_m(v_c[-1]))
+
+        keep = self._keep_lane_chain(ordered, grid, times)
+        options = []
+        members = [by_id[i] for i in candidates]
+        for index in range(len(members) + 1):
+            front = members[index - 1] if index >= 1 else None
+            rear = members[index] if index < len(members) else None
+            options.append(
+                self._pair(
+                    index,
+                    front,
+                    rear,
+                    ordered,
+                    keep,
+                    grid,
+                    merge_x,
+                    merge_gap,
+                    cav_result.cost,
+                    times,
+                )
+            )
+        allowed = [o for o in options if only_pair is None or (o.front_id, o.rear_id) == only_pair]
+        chosen = _argmin(allowed)
+        references = {v.vehicle_id: keep[v.vehicle_id] for v in ordered}
+        references[cav.vehicle_id] = cav_result.trajectory
+        notes: list[str] = []
+        if chosen is None:
+            notes.append("no feasible merging pair")
+        else:
+            self._apply_pair(chosen, ordered, references, grid, times)
+        return TickPlan(
+            time_s, candidates, cav_result, options, chosen, references, dict(times), notes
+        )
+
+    # -- pieces -------------------------------------------------------------------------
+
+    def _problem(
+        self,
+        kind: OcpKind,
+        vehicle: PlanVehicle,
+        grid: tuple[float, float, int],
+        predecessor: LongitudinalTrajectory | None,
+        merge_x: float = 0.0,
+        merge_gap: float = 0.0,
+    ) -> FixedHorizonProblem:
+        start, step, n = grid
+        p = self.params
+        return FixedHorizonProblem(
+            kind=kind,
+            start_s=start,
+            horizon_s=step * n,
+            x0_m=vehicle.x_m,
+            v0_mps=vehicle.speed_mps,
+            desired_speed_mps=vehicle.desired_speed_mps,
+            weight_accel=0.5 * p.alpha_u,
+            weight_speed=p.alpha_v,
+            predecessor_x_m=None
+            if predecessor is None
+            else positions_on_grid(predecessor, start, step, n),
+            merge_x_m=merge_x,
+            merge_gap_m=merge_gap,
+        )
+
+    def _keep_lane_chain(
+        self,
+        ordered: Sequence[PlanVehicle],
+        grid: tuple[float, float, int],
+        times: dict[str, list[float]],
+        first_predecessor: LongitudinalTrajectory | None = None,
+    ) -> dict[str, LongitudinalTrajectory]:
+        """Lane-keeping references front to back, each behind its predecessor's plan."""
+        references: dict[str, LongitudinalTrajectory] = {}
+        predecessor = first_predecessor
+        for vehicle in ordered:
+            result = self.vehicle_ocp.solve(
+                self._problem(OcpKind.KEEP_LANE, vehicle, grid, predecessor)
+            )
+            times[OcpKind.KEEP_LANE].append(result.solve_time_s)
+            if result.trajectory is None:
+                # Already closer than d(v) to the predecessor and unable to recover on this
+                # horizon: brake as hard as allowed (the safest reference there is).
+                result = self._braking(vehicle, grid)
+            assert result.trajectory is not None
+            references[vehicle.vehicle_id] = result.trajectory
+            predecessor = result.trajectory
+        return references
+
+    def _braking(self, vehicle: PlanVehicle, grid: tuple[float, float, int]) -> OcpResult:
+        start, step, n = grid
+        traj = hardest_braking(
+            start, step * n, n, vehicle.x_m, vehicle.speed_mps, self.params.limits
+        )
+        return OcpResult(OcpKind.KEEP_LANE, SolveStatus.OPTIMAL, INF, traj, 0.0, "braking")
+
+    def _pair(
+        self,
+        index: int,
+        front: PlanVehicle | None,
+        rear: PlanVehicle | None,
+        ordered: Sequence[PlanVehicle],
+        keep: Mapping[str, LongitudinalTrajectory],
+        grid: tuple[float, float, int],
+        merge_x: float,
+        merge_gap: float,
+        cav_cost: float,
+        times: dict[str, list[float]],
+    ) -> PairOption:
+        humans = sum(1 for v in (front, rear) if v is not None and v.kind is VehicleKind.HDV)
+        cost = cav_cost
+        front_result = rear_result = None
+        rear_predecessor = _predecessor_plan(ordered, rear, keep) if rear is not None else None
+        if front is not None:
+            front_result = self.vehicle_ocp.solve(
+                self._problem(
+                    OcpKind.FRONT,
+                    front,
+                    grid,
+                    _predecessor_plan(ordered, front, keep),
+                    merge_x,
+                    merge_gap,
+                )
+            )
+            times[OcpKind.FRONT].append(front_result.solve_time_s)
+            cost += front_result.cost
+            rear_predecessor = front_result.trajectory
+        if rear is not None and math.isfinite(cost):
+            rear_result = self.vehicle_ocp.solve(
+                self._problem(OcpKind.REAR, rear, grid, rear_predecessor, merge_x)
+            )
+            times[OcpKind.REAR].append(rear_result.solve_time_s)
+            cost += rear_result.cost
+        status = SolveStatus.OPTIMAL if math.isfinite(cost) else SolveStatus.INFEASIBLE
+        front_id = front.vehicle_id if front else None
+        rear_id = rear.vehicle_id if rear else None
+        return PairOption(index, front_id, rear_id, status, cost, humans, front_result, rear_result)
+
+    def _apply_pair(
+        self,
+        chosen: PairOption,
+        ordered: Sequence[PlanVehicle],
+        references: dict[str, LongitudinalTrajectory],
+        grid: tuple[float, float, int],
+        times: dict[str, list[float]],
+    ) -> None:
+        last: LongitudinalTrajectory | None = None
+        last_id: str | None = None
+        for result, vid in ((chosen.front, chosen.front_id), (chosen.rear, chosen.rear_id)):
+            if result is not None and result.trajectory is not None and vid is not None:
+                references[vid] = result.trajectory
+                last, last_id = result.trajectory, vid
+        if last_id is None:
+            return
+        ids = [v.vehicle_id for v in ordered]
+        followers = ordered[ids.index(last_id) + 1 :]
+        references.update(self._keep_lane_chain(followers, grid, times, first_predecessor=last))
+
+    def _fallback(
+        self,
+        time_s: float,
+        cav: PlanVehicle,
+        obstacle: PlanVehicle,
+        ordered: Sequence[PlanVehicle],
+        cav_result: OcpResult,
+        candidates: list[str],
+        times: dict[str, list[float]],
+    ) -> TickPlan:
+        """C's OCP is infeasible: C follows U at a safe distance, everyone keeps its lane."""
+        p = self.params
+        horizon = max(p.horizon_min_s, 1.0)
+        grid = (time_s, horizon / p.settings.intervals, p.settings.intervals)
+        follow = PlanVehicle(cav.vehicle_id, cav.kind, cav.x_m, cav.speed_mps, obstacle.speed_mps)
+        references = self._keep_lane_chain(
+            [follow], grid, times, cruise(time_s, obstacle.x_m, obstacle.speed_mps)
+        )
+        references.update(self._keep_lane_chain(ordered, grid, times))
+        return TickPlan(
+            time_s,
+            candidates,
+            cav_result,
+            [],
+            None,
+            references,
+            dict(times),
+            ["C's OCP is infeasible: following U"],
+        )
+
+
+def _predecessor_plan(
+    ordered: Sequence[PlanVehicle],
+    vehicle: PlanVehicle,
+    keep: Mapping[str, LongitudinalTrajectory],
+) -> LongitudinalTrajectory | None:
+    ids = [v.vehicle_id for v in ordered]
+    position = ids.index(vehicle.vehicle_id)
+    return None if position == 0 else keep[ids[position - 1]]
+
+
+def _argmin(options: Sequence[PairOption]) -> PairOption | None:
+    feasible = [o for o in options if o.feasible]
+    if not feasible:
+        return None
+    best = min(o.cost for o in feasible)
+    tied = [o for o in feasible if o.cost <= best + TIE_RTOL * max(1.0, abs(best))]
+    return min(tied, key=lambda o: (o.human_count, o.index))

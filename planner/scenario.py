@@ -1,0 +1,279 @@
+"""Scenario files: TOML validated by pydantic, turned into the planner's typed parameters.
+
+A scenario has any number M >= 1 of fast-lane vehicles (any CAV/HDV mix), one merging CAV
+(``role = "merging"``) in the slow lane and one slow vehicle (``kind = "obstacle"``) ahead
+of it. ``meta.chosen`` lists the values the paper leaves open (checked to name real fields).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from planner.compliance import (
+    AgentAverage,
+    ComplianceMeasure,
+    ComplianceParams,
+    ControllerMode,
+)
+from planner.maneuver import ManeuverParams, VehicleInfo
+from planner.merging import PlannerParams
+from planner.ocp import SolverSettings
+from planner.vehicles import SafetyParams, VehicleKind, VehicleLimits, VehicleState
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PAPER_SCENARIO = REPO_ROOT / "scenarios" / "paper.toml"
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be read or does not validate."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Meta(_Strict):
+    name: str
+    description: str = ""
+    chosen: list[str] = Field(default_factory=list)
+
+
+class Road(_Strict):
+    lane_width_m: float = Field(gt=0)
+    wheelbase_m: float = Field(gt=0)
+
+
+class Limits(_Strict):
+    speed_min_mps: float = Field(gt=0)
+    speed_max_mps: float = Field(gt=0)
+    accel_min_mps2: float = Field(lt=0)
+    accel_max_mps2: float = Field(gt=0)
+    steer_max_rad: float = Field(gt=0, lt=math.pi / 2)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.speed_min_mps >= self.speed_max_mps:
+            raise ValueError("speed_min_mps must be below speed_max_mps")
+        return self
+
+
+class Safety(_Strict):
+    reaction_time_s: float = Field(ge=0)
+    standstill_gap_m: float = Field(ge=0)
+
+
+class Weights(_Strict):
+    alpha_t: float = Field(gt=0)
+    alpha_u: float = Field(gt=0)
+    alpha_v: float = Field(ge=0)
+    alpha_phi: float = Field(gt=0)
+
+
+class Maneuver(_Strict):
+    sampling_period_s: float = Field(gt=0, le=1.0)
+    maneuver_time_max_s: float = Field(gt=0, le=120.0)
+    speed_tolerance_mps: float = Field(gt=0)
+    horizon_min_s: float = Field(gt=0)
+    sensor_rear_m: float = Field(ge=0)
+    sensor_front_m: float = Field(ge=0)
+    intervals: int = Field(ge=2, le=200)
+    reselect_pair: bool = True
+
+
+class Compliance(_Strict):
+    alpha: float = Field(gt=0)
+    beta: float = Field(gt=0)
+    gamma: float = Field(gt=0, lt=1)
+    q_star: float = Field(ge=0, le=1)
+    w_q: float = Field(ge=0, le=1)
+    w_c: float = Field(ge=0, le=1)
+    w_i: float = Field(ge=0, le=1)
+    e_max: float = Field(gt=0)
+    global_cost_initial: float = 0.0
+    local_cost_initial: float = 0.0
+    mbar_initial: float = Field(default=1.0, ge=0, le=1)
+    average_over: AgentAverage = AgentAverage.ALL
+    measure: ComplianceMeasure = ComplianceMeasure.MICROSCOPIC
+
+
+class Vehicle(_Strict):
+    id: str = Field(min_length=1, max_length=64)
+    kind: Literal["CAV", "HDV", "obstacle"]
+    role: Literal["fast_lane", "merging"] = "fast_lane"
+    x_m: float
+    y_m: float
+    heading_rad: float = 0.0
+    speed_mps: float = Field(gt=0)
+    desired_speed_mps: float | None = Field(default=None, gt=0)
+    """Defaults to the initial speed (the paper's choice for HDVs)."""
+    proclivity: float = Field(default=1.0, ge=0, le=1)
+    """q_i; only human drivers use it."""
+
+    @property
+    def desired(self) -> float:
+        return self.speed_mps if self.desired_speed_mps is None else self.desired_speed_mps
+
+    def state(self) -> VehicleState:
+        return VehicleState(self.x_m, self.y_m, self.heading_rad, self.speed_mps)
+
+
+class Scenario(_Strict):
+    meta: Meta
+    road: Road
+    limits: Limits
+    safety: Safety
+    weights: Weights
+    maneuver: Maneuver
+    compliance: Compliance
+    vehicles: list[Vehicle] = Field(min_length=3)
+
+    @field_validator("vehicles")
+    @classmethod
+    def _unique_ids(cls, vehicles: list[Vehicle]) -> list[Vehicle]:
+        ids = [v.id for v in vehicles]
+        duplicates = sorted({i for i in ids if ids.count(i) > 1})
+        if duplicates:
+            raise ValueError(f"duplicate vehicle ids {duplicates}")
+        return vehicles
+
+    @model_validator(mode="after")
+    def _roles(self) -> Self:
+        merging = [v for v in self.vehicles if v.role == "merging"]
+        obstacles = [v for v in self.vehicles if v.kind == "obstacle"]
+        fast = self.fast_lane
+        if len(merging) != 1 or merging[0].kind != "CAV":
+            raise ValueError("exactly one vehicle must be the merging CAV (role = 'merging')")
+        if len(obstacles) != 1:
+            raise ValueError("exactly one vehicle must be the slow obstacle (kind = 'obstacle')")
+        if not fast:
+            raise ValueError("the fast lane needs at least one vehicle (M >= 1)")
+        lane = self.road.lane_width_m
+        c, u = merging[0], obstacles[0]
+        if abs(c.y_m) > lane / 2 or abs(u.y_m) > lane / 2:
+            raise ValueError("C and U start in the slow lane (|y| <= l/2)")
+        if u.x_m <= c.x_m:
+            raise ValueError("the obstacle U must be ahead of C")
+        for v in fast:
+            if abs(v.y_m - lane) > lane / 2:
+                raise ValueError(f"fast-lane vehicle {v.id} must start in the fast lane")
+        for v in self.vehicles:
+            if v.kind != "obstacle" and not (
+                self.limits.speed_min_mps <= v.speed_mps <= self.limits.speed_max_mps
+            ):
+                raise ValueError(f"vehicle {v.id}: initial speed outside [v_min, v_max]")
+        self._check_chosen()
+        return self
+
+    def _check_chosen(self) -> None:
+        for entry in self.meta.chosen:
+            section, _, name = entry.partition(".")
+            if section == "vehicles":
+                if name not in {v.id for v in self.vehicles}:
+                    raise ValueError(f"meta.chosen names unknown vehicle {name!r}")
+                continue
+            block = getattr(self, section, None)
+            if not isinstance(block, BaseModel) or name not in type(block).model_fields:
+                raise ValueError(f"meta.chosen names unknown field {entry!r}")
+
+    # -- views -------------------------------------------------------------------------
+
+    @property
+    def fast_lane(self) -> list[Vehicle]:
+        return [v for v in self.vehicles if v.role == "fast_lane" and v.kind != "obstacle"]
+
+    @property
+    def merging(self) -> Vehicle:
+        return next(v for v in self.vehicles if v.role == "merging")
+
+    @property
+    def obstacle(self) -> Vehicle:
+        return next(v for v in self.vehicles if v.kind == "obstacle")
+
+    def vehicle(self, vehicle_id: str) -> Vehicle:
+        for v in self.vehicles:
+            if v.id == vehicle_id:
+                return v
+        raise KeyError(vehicle_id)
+
+    def with_proclivity(self, vehicle_id: str, proclivity: float) -> Scenario:
+        vehicles = [
+            v.model_copy(update={"proclivity": proclivity}) if v.id == vehicle_id else v
+            for v in self.vehicles
+        ]
+        return self.model_copy(update={"vehicles": vehicles})
+
+    def limits_params(self) -> VehicleLimits:
+        lim = self.limits
+        return VehicleLimits(
+            lim.speed_min_mps,
+            lim.speed_max_mps,
+            lim.accel_min_mps2,
+            lim.accel_max_mps2,
+            lim.steer_max_rad,
+        )
+
+    def planner_params(self) -> PlannerParams:
+        m, w = self.maneuver, self.weights
+        return PlannerParams(
+            limits=self.limits_params(),
+            safety=SafetyParams(self.safety.reaction_time_s, self.safety.standstill_gap_m),
+            alpha_t=w.alpha_t,
+            alpha_u=w.alpha_u,
+            alpha_v=w.alpha_v,
+            speed_tolerance_mps=m.speed_tolerance_mps,
+            maneuver_time_max_s=m.maneuver_time_max_s,
+            horizon_min_s=m.horizon_min_s,
+            sensor_rear_m=m.sensor_rear_m,
+            sensor_front_m=m.sensor_front_m,
+            settings=SolverSettings(intervals=m.intervals),
+        )
+
+    def compliance_params(self) -> ComplianceParams:
+        return ComplianceParams(**self.compliance.model_dump())
+
+    def maneuver_params(self, mode: ControllerMode = ControllerMode.BOTH) -> ManeuverParams:
+        return ManeuverParams(
+            planner=self.planner_params(),
+            compliance=self.compliance_params(),
+            mode=mode,
+            sampling_period_s=self.maneuver.sampling_period_s,
+            lane_width_m=self.road.lane_width_m,
+            wheelbase_m=self.road.wheelbase_m,
+            alpha_phi=self.weights.alpha_phi,
+            reselect_pair=self.maneuver.reselect_pair,
+        )
+
+    def vehicle_infos(self) -> list[VehicleInfo]:
+        return [
+            VehicleInfo(v.id, VehicleKind(v.kind), v.desired, v.proclivity) for v in self.vehicles
+        ]
+
+
+def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}"
+            for err in exc.errors()
+        )
+        raise ScenarioError(f"{source}: {problems}") from None
+
+
+def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
+    """Read and validate a scenario file; errors name the file and the offending field."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
+    return parse_scenario(data, str(path))

@@ -1,0 +1,178 @@
+"""Vehicles: states, bounds, the kinematic bicycle (eq. 9) and its longitudinal part.
+
+Coordinates follow the paper: x along the road, y = 0 the centre line of the slow lane,
+y = l the centre line of the fast lane (l = lane width), heading theta = 0 along the road.
+With theta = 0 and no steering, eq. 9 reduces to the double integrator x' = v, v' = u that
+the longitudinal OCPs (eqs. 13-15, 19) use.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class VehicleKind(StrEnum):
+    CAV = "CAV"
+    HDV = "HDV"
+    OBSTACLE = "obstacle"  # the slow vehicle U: constant speed, not controlled by the SP
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The state [x, y, theta, v] of eq. 9."""
+
+    x_m: float
+    y_m: float
+    heading_rad: float
+    speed_mps: float
+
+    def as_array(self) -> FloatArray:
+        return np.array([self.x_m, self.y_m, self.heading_rad, self.speed_mps], dtype=float)
+
+    def is_finite(self) -> bool:
+        return all(math.isfinite(value) for value in self.as_array())
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """The bounds of eq. 10."""
+
+    speed_min_mps: float
+    speed_max_mps: float
+    accel_min_mps2: float
+    accel_max_mps2: float
+    steer_max_rad: float
+
+    def __post_init__(self) -> None:
+        if not 0 < self.speed_min_mps < self.speed_max_mps:
+            raise ValueError("need 0 < speed_min_mps < speed_max_mps (eq. 10: v_min > 0)")
+        if not self.accel_min_mps2 < 0 < self.accel_max_mps2:
+            raise ValueError("need accel_min_mps2 < 0 < accel_max_mps2")
+        if not self.steer_max_rad > 0:
+            raise ValueError("steer_max_rad must be positive")
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The speed-dependent safe distance d(v) = phi v + delta (eq. 11)."""
+
+    reaction_time_s: float
+    """phi."""
+    standstill_gap_m: float
+    """delta: the vehicle length plus margin."""
+
+    def distance_m(self, speed_mps: Any) -> Any:
+        """d(v); works on floats, numpy arrays and CasADi expressions alike."""
+        return self.reaction_time_s * speed_mps + self.standstill_gap_m
+
+
+def bicycle_rhs(state: Any, control: Any, wheelbase_m: float, cos: Any, sin: Any) -> list[Any]:
+    """Right-hand side f(x) + g(x) u of the control-affine kinematic bicycle, eq. 9.
+
+    ``cos``/``sin`` are passed in so that the same expression serves numpy and CasADi.
+    control = [u (acceleration), phi (steering)].
+    """
+    _, _, theta, v = state[0], state[1], state[2], state[3]
+    u, phi = control[0], control[1]
+    return [
+        v * cos(theta) - v * sin(theta) * phi,
+        v * sin(theta) + v * cos(theta) * phi,
+        v * phi / wheelbase_m,
+        u,
+    ]
+
+
+def bicycle_step(
+    state: FloatArray, control: FloatArray, step_s: float, wheelbase_m: float
+) -> FloatArray:
+    """One RK4 step of eq. 9 with the control held constant."""
+
+    def rhs(s: FloatArray) -> FloatArray:
+        return np.array(bicycle_rhs(s, control, wheelbase_m, np.cos, np.sin), dtype=float)
+
+    k1 = rhs(state)
+    k2 = rhs(state + 0.5 * step_s * k1)
+    k3 = rhs(state + 0.5 * step_s * k2)
+    k4 = rhs(state + step_s * k3)
+    return np.asarray(state + step_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), dtype=float)
+
+
+@dataclass(frozen=True)
+class LongitudinalTrajectory:
+    """A double-integrator trajectory with piecewise-constant acceleration on a uniform grid.
+
+    ``accel_mps2[j]`` acts on [start_s + j step_s, start_s + (j+1) step_s). Before the grid the
+    trajectory is undefined; after it the vehicle keeps its terminal speed (u = 0).
+    Evaluation is exact (no integration error), so a vehicle that applies these controls
+    reaches exactly the states this object reports.
+    """
+
+    start_s: float
+    step_s: float
+    x0_m: float
+    v0_mps: float
+    accel_mps2: FloatArray
+
+    @property
+    def intervals(self) -> int:
+        return int(self.accel_mps2.shape[0])
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.intervals * self.step_s
+
+    def nodes(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Times, positions and speeds at the grid nodes (N + 1 each)."""
+        h, u = self.step_s, self.accel_mps2
+        v = self.v0_mps + h * np.concatenate(([0.0], np.cumsum(u)))
+        x = self.x0_m + np.concatenate(([0.0], np.cumsum(h * v[:-1] + 0.5 * h * h * u)))
+        t = np.asarray(self.start_s + h * np.arange(self.intervals + 1), dtype=float)
+        return t, x, v
+
+    def at(self, time_s: float) -> tuple[float, float, float]:
+        """(x, v, u) at ``time_s`` (>= start_s)."""
+        if time_s < self.start_s - 1e-9:
+            raise ValueError(f"time {time_s} is before the trajectory starts ({self.start_s})")
+        _, x, v = self.nodes()
+        if self.intervals == 0 or self.step_s <= 0:
+            tau = max(time_s - self.start_s, 0.0)
+            return self.x0_m + self.v0_mps * tau, self.v0_mps, 0.0
+        offset = max(time_s - self.start_s, 0.0)
+        j = min(int(offset / self.step_s + 1e-9), self.intervals)
+        tau = offset - j * self.step_s
+        u = float(self.accel_mps2[j]) if j < self.intervals else 0.0
+        return float(x[j] + v[j] * tau + 0.5 * u * tau * tau), float(v[j] + u * tau), u
+
+    def accel_between(self, t0_s: float, t1_s: float) -> list[tuple[float, float]]:
+        """The piecewise-constant acceleration over [t0, t1] as (duration, u) pieces."""
+        pieces: list[tuple[float, float]] = []
+        t = t0_s
+        while t < t1_s - 1e-12:
+            _, _, u = self.at(t)
+            if self.intervals == 0 or t >= self.end_s - 1e-12:
+                nxt = t1_s
+            else:
+                j = int((t - self.start_s) / self.step_s + 1e-9)
+                nxt = min(self.start_s + (j + 1) * self.step_s, t1_s)
+                if nxt <= t + 1e-12:
+                    nxt = min(t + self.step_s, t1_s)
+            pieces.append((nxt - t, u))
+            t = nxt
+        return pieces
+
+    def energy(self, t0_s: float, t1_s: float) -> float:
+        """Integral of u^2 over [t0, t1]."""
+        return sum(d * u * u for d, u in self.accel_between(t0_s, t1_s))
+
+
+def cruise(start_s: float, x0_m: float, v0_mps: float) -> LongitudinalTrajectory:
+    """Constant speed from ``start_s`` on."""
+    return LongitudinalTrajectory(start_s, 0.0, x0_m, v0_mps, np.zeros(0))
