@@ -80,6 +80,17 @@ class RunResult:
         end = self.process.start_s + self.process.maneuver_time_s
         return sum(self.trace.energy(vid, end) for vid in self.triplet)
 
+    def pair_numbering(self) -> list[int] | None:
+        """The final pair in the paper's numbering of S(t_0): 1 = front, 0 and M+1 virtual."""
+        pair, numbering = self.process.pair, self.process.numbering
+        if pair is None:
+            return None
+        front = 0 if pair.front_id is None else numbering.get(pair.front_id)
+        rear = len(numbering) + 1 if pair.rear_id is None else numbering.get(pair.rear_id)
+        if front is None or rear is None:  # a vehicle that joined S after t_0
+            return list(pair.numbering)
+        return [front, rear]
+
     def solve_times_ms(self) -> dict[str, list[float]]:
         times: dict[str, list[float]] = {}
         for tick in self.ticks:
@@ -101,7 +112,7 @@ class RunResult:
         return {
             "scenario": self.scenario.meta.name,
             "mode": self.mode.value,
-            "merging_pair": None if pair is None else list(pair.numbering),
+            "merging_pair": self.pair_numbering(),
             "merging_pair_ids": None if pair is None else [pair.front_id, pair.rear_id],
             "numbering": numbering,
             "feasible": self.feasible,
@@ -112,7 +123,7 @@ class RunResult:
             "c_final": {} if last is None else {h: last.local_cost[h] for h in humans},
             "Mbar_final": {} if last is None else dict(last.mbar),
             "P_final": {} if last is None else {h: last.probability[h] for h in humans},
-            "ticks": len([t for t in self.ticks if t.plan is not None]),
+            "ticks": len([t for t in self.ticks if t.compliance is not None]),
             "solve_ms_median": {
                 kind: statistics.median(values)
                 for kind, values in sorted(self.solve_times_ms().items())

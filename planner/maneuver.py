@@ -10,11 +10,11 @@ for t_k + Delta) the SP, given the measured states:
 3. re-solves C's OCP and all candidate pairs (:mod:`planner.merging`);
 4. checks the longitudinal safety condition (eq. 20) for the chosen pair; when it holds,
    t^l = t_k, C solves its lateral OCP (eq. 21) and gets ``lateral_go``;
-5. otherwise waits for t_{k+1}. When t_k passes t_0 + T without eq. 20 holding, the
-   maneuver has failed (infeasible; the paper's "Inf").
+5. otherwise waits for t_{k+1}. T of eq. 13c bounds the longitudinal maneuver: when t_k
+   reaches t_0 + T without eq. 20 holding, the maneuver has failed (the paper's "Inf").
 
-After t^l the longitudinal loop stops; the lateral move runs open loop until t_f^l, and the
-maneuver time is t_f^l - t_0.
+From t^l to t_f^l the SP keeps measuring and updating the compliance loop, and plans lane
+keeping for the fast lane with C inserted ahead of i*+1. The maneuver time is t_f^l - t_0.
 """
 
 from __future__ import annotations
@@ -33,7 +33,14 @@ from planner.compliance import (
     ComplianceState,
     ControllerMode,
 )
-from planner.merging import MergePlanner, PairOption, PlannerParams, PlanVehicle, TickPlan
+from planner.merging import (
+    MergePlanner,
+    PairOption,
+    PlannerParams,
+    PlanVehicle,
+    TickPlan,
+    Trajectory,
+)
 from planner.ocp import LateralOcp, LateralResult, LateralTrajectory
 from planner.vehicles import LongitudinalTrajectory, VehicleKind, VehicleState
 
@@ -59,6 +66,8 @@ class ManeuverParams:
     """Weight of steering energy in eq. 21."""
     reselect_pair: bool = True
     """Re-choose the pair at every t_k (Step 4); False keeps the pair chosen at t_0."""
+    lateral_accel_max_mps2: float = 4.0
+    """Bound on C's lateral acceleration v^2 phi / L_w during the lateral move."""
 
     def __post_init__(self) -> None:
         if not self.sampling_period_s > 0:
@@ -92,6 +101,8 @@ class TickReport:
     lateral: LateralTrajectory | None = None
     plan: TickPlan | None = None
     notes: list[str] = field(default_factory=list)
+    fresh_references: bool = False
+    """True when ``references`` were planned at this tick (vehicles re-plan on them)."""
 
     @property
     def pair_numbering(self) -> tuple[int, int] | None:
@@ -185,11 +196,15 @@ class LaneChangeProcess:
         missing = set(self.info) - set(states)
         if missing:
             raise ValueError(f"no state reported for {sorted(missing)}")
-        if self.phase is not Phase.LONGITUDINAL:
+        if self.phase is Phase.LATERAL and self._lateral_done(time_s):
+            self.phase = Phase.COMPLETED
+        if self.phase in (Phase.COMPLETED, Phase.FAILED):
             return self._idle_report(time_s)
         costs = (self.compliance.state.global_cost, dict(self.compliance.state.local_cost))
         errors = self._errors(time_s, states)
         compliance = self.compliance.step(errors)
+        if self.phase is Phase.LATERAL:
+            return self._lateral_tick(time_s, states, costs, compliance)
         plan = self._plan(time_s, states)
         if not self.numbering:
             self.numbering = {vid: n + 1 for n, vid in enumerate(plan.candidates)}
@@ -204,7 +219,11 @@ class LaneChangeProcess:
             states, self.cav_id, self.obstacle_id, self.pair, d
         ):
             lateral_go = self._start_lateral(time_s, states, report_notes)
-        elif time_s - self.start_s >= self.params.planner.maneuver_time_max_s - 1e-9:
+        if (
+            not lateral_go
+            and time_s - self.start_s >= self.params.planner.maneuver_time_max_s - 1e-9
+        ):
+            # eq. 13c: the longitudinal maneuver must end (t^l) by t_0 + T
             self.phase = Phase.FAILED
             report_notes.append("T reached before the merge was safe (eq. 20)")
         report = TickReport(
@@ -220,6 +239,7 @@ class LaneChangeProcess:
             lateral=self.lateral.trajectory if self.lateral else None,
             plan=plan,
             notes=report_notes,
+            fresh_references=True,
         )
         self.k += 1
         return report
@@ -229,40 +249,77 @@ class LaneChangeProcess:
     def _errors(self, time_s: float, states: Mapping[str, VehicleState]) -> dict[str, float]:
         lane = self.params.lane_width_m
         errors: dict[str, float] = {}
+        lateral = self.lateral.trajectory if self.lateral else None
         for vid in self.compliance.agents:
-            if vid == self.cav_id:
-                reference = self.references.get(vid)
-                lane_y = 0.0
-            else:
-                reference = self.references.get(vid)
-                lane_y = lane
+            if vid == self.cav_id and lateral is not None:
+                x, y, theta = lateral.at(time_s)
+                expected = np.array([x, y, theta, lateral.speed_mps])
+                errors[vid] = float(np.linalg.norm(states[vid].as_array() - expected))
+                continue
+            reference = self.references.get(vid)
+            lane_y = 0.0 if vid == self.cav_id else lane
             errors[vid] = (
                 0.0 if reference is None else state_error(states[vid], reference, lane_y, time_s)
             )
         return errors
 
-    def _plan(self, time_s: float, states: Mapping[str, VehicleState]) -> TickPlan:
+    def _fast_lane(self, states: Mapping[str, VehicleState]) -> list[PlanVehicle]:
         lane = self.params.lane_width_m
-
-        def plan_vehicle(vid: str) -> PlanVehicle:
-            info, state = self.info[vid], states[vid]
-            return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
-
-        fast_lane = [
-            plan_vehicle(vid)
+        return [
+            self._plan_vehicle(vid, states)
             for vid, info in self.info.items()
             if info.kind is not VehicleKind.OBSTACLE
             and vid != self.cav_id
             and abs(states[vid].y_m - lane) < lane / 2
         ]
+
+    def _plan_vehicle(self, vid: str, states: Mapping[str, VehicleState]) -> PlanVehicle:
+        info, state = self.info[vid], states[vid]
+        return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
+
+    def _plan(self, time_s: float, states: Mapping[str, VehicleState]) -> TickPlan:
         return self.planner.plan(
             time_s,
             self.start_s,
-            plan_vehicle(self.cav_id),
-            plan_vehicle(self.obstacle_id),
-            fast_lane,
+            self._plan_vehicle(self.cav_id, states),
+            self._plan_vehicle(self.obstacle_id, states),
+            self._fast_lane(states),
             only_pair=None if self.params.reselect_pair else self.locked_pair,
         )
+
+    def _lateral_tick(
+        self,
+        time_s: float,
+        states: Mapping[str, VehicleState],
+        costs: tuple[float, dict[str, float]],
+        compliance: ComplianceState,
+    ) -> TickReport:
+        """During C's lateral move: keep measuring, and plan lane keeping with C entering
+        the lane ahead of i*+1."""
+        inserted: dict[str, Trajectory] = {}
+        if self.pair is not None and self.pair.rear_id is not None and self.lateral is not None:
+            assert self.lateral.trajectory is not None
+            inserted[self.pair.rear_id] = self.lateral.trajectory
+        references, _ = self.planner.plan_lane_keeping(time_s, self._fast_lane(states), inserted)
+        self.references = references
+        report = TickReport(
+            k=self.k,
+            time_s=time_s,
+            phase=self.phase,
+            pair=self.pair,
+            numbering=dict(self.numbering),
+            costs_in_force=costs,
+            compliance=compliance,
+            references=references,
+            lateral=self.lateral.trajectory if self.lateral else None,
+            fresh_references=True,
+        )
+        self.k += 1
+        return report
+
+    def _lateral_done(self, time_s: float) -> bool:
+        traj = self.lateral.trajectory if self.lateral else None
+        return traj is not None and time_s >= traj.end_s - 1e-9
 
     def _select(self, plan: TickPlan) -> PairOption | None:
         if plan.chosen is not None and self.locked_pair is None:
@@ -274,17 +331,15 @@ class LaneChangeProcess:
     ) -> bool:
         c = states[self.cav_id]
         result = self.lateral_ocp.solve(
-            time_s, c.x_m, c.speed_mps, self.params.alpha_phi, self.params.planner.alpha_t
+            time_s,
+            c.x_m,
+            c.speed_mps,
+            self.params.alpha_phi,
+            self.params.planner.alpha_t,
+            lateral_accel_max_mps2=self.params.lateral_accel_max_mps2,
         )
         if not result.feasible:
             notes.append(f"lateral OCP {result.status}: waiting")
-            return False
-        assert result.trajectory is not None
-        if result.trajectory.end_s > self.start_s + self.params.planner.maneuver_time_max_s + 1e-9:
-            # eq. 13c bounds the whole maneuver, lateral move included; starting later
-            # cannot end it sooner
-            notes.append("the lateral move would end after t_0 + T")
-            self.phase = Phase.FAILED
             return False
         self.lateral = result
         self.lateral_start_s = time_s
@@ -292,13 +347,6 @@ class LaneChangeProcess:
         return True
 
     def _idle_report(self, time_s: float) -> TickReport:
-        if (
-            self.phase is Phase.LATERAL
-            and self.lateral is not None
-            and self.lateral.trajectory is not None
-            and time_s >= self.lateral.trajectory.end_s - 1e-9
-        ):
-            self.phase = Phase.COMPLETED
         report = TickReport(
             k=self.k,
             time_s=time_s,

@@ -28,6 +28,7 @@ from planner.ocp import (
     INF,
     FixedHorizonOcp,
     FixedHorizonProblem,
+    LateralTrajectory,
     MergingCavOcp,
     OcpKind,
     OcpResult,
@@ -45,6 +46,9 @@ from planner.vehicles import (
 )
 
 TIE_RTOL = 1e-9
+
+Trajectory = LongitudinalTrajectory | LateralTrajectory
+"""Anything with ``at(t) -> (x, ...)``: what a follower keeps its distance to."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,9 @@ class PlannerParams:
     """L_r of eq. 12."""
     sensor_front_m: float
     """L_f of eq. 12."""
+    keep_lane_horizon_s: float = 3.0
+    """Horizon of lane keeping when there is no merge to plan for (C's lateral move, or C's
+    OCP infeasible)."""
     settings: SolverSettings = field(default_factory=SolverSettings)
 
 
@@ -126,7 +133,8 @@ class TickPlan:
 
     @property
     def grid(self) -> tuple[float, float, int]:
-        """(start, step, N) shared by every reference of this tick."""
+        """(start, step, N) of C's OCP: the grid of C's and the pair's references (lane
+        keeping runs on a grid of at least ``keep_lane_horizon_s``)."""
         traj = self.cav.trajectory
         if traj is None:
             raise ValueError("no grid: C's OCP is infeasible at this tick")
@@ -147,7 +155,7 @@ def candidate_set(
 
 
 def positions_on_grid(
-    trajectory: LongitudinalTrajectory, start_s: float, step_s: float, intervals: int
+    trajectory: Trajectory, start_s: float, step_s: float, intervals: int
 ) -> FloatArray:
     """x of a trajectory at the N + 1 nodes of another grid."""
     return np.array(
@@ -189,7 +197,9 @@ class MergePlanner:
             p.alpha_t,
             p.alpha_u,
             p.horizon_min_s,
-            start_s + p.maneuver_time_max_s - time_s,
+            # t_f <= t_0 + T (eq. 13c); in the last sampling periods before T the plan may
+            # overrun T by less than horizon_min_s rather than vanish
+            max(start_s + p.maneuver_time_max_s - time_s, p.horizon_min_s),
         )
         times[OcpKind.MERGING_CAV].append(cav_result.solve_time_s)
         candidates = candidate_set(
@@ -204,7 +214,7 @@ class MergePlanner:
         _, x_c, v_c = cav_result.trajectory.nodes()
         merge_x, merge_gap = float(x_c[-1]), float(p.safety.distance_m(v_c[-1]))
 
-        keep = self._keep_lane_chain(ordered, grid, times)
+        keep = self._keep_lane_chain(ordered, self._keep_grid(grid), times)
         options = []
         members = [by_id[i] for i in candidates]
         for index in range(len(members) + 1):
@@ -244,7 +254,7 @@ class MergePlanner:
         kind: OcpKind,
         vehicle: PlanVehicle,
         grid: tuple[float, float, int],
-        predecessor: LongitudinalTrajectory | None,
+        predecessor: Trajectory | None,
         merge_x: float = 0.0,
         merge_gap: float = 0.0,
     ) -> FixedHorizonProblem:
@@ -271,12 +281,19 @@ class MergePlanner:
         ordered: Sequence[PlanVehicle],
         grid: tuple[float, float, int],
         times: dict[str, list[float]],
-        first_predecessor: LongitudinalTrajectory | None = None,
+        first_predecessor: Trajectory | None = None,
+        inserted: Mapping[str, Trajectory] | None = None,
     ) -> dict[str, LongitudinalTrajectory]:
-        """Lane-keeping references front to back, each behind its predecessor's plan."""
+        """Lane-keeping references front to back, each behind its predecessor's plan.
+
+        ``inserted`` = {vehicle id: trajectory} puts another vehicle (C, entering the lane)
+        directly ahead of that vehicle.
+        """
         references: dict[str, LongitudinalTrajectory] = {}
-        predecessor = first_predecessor
+        predecessor: Trajectory | None = first_predecessor
         for vehicle in ordered:
+            if inserted and vehicle.vehicle_id in inserted:
+                predecessor = inserted[vehicle.vehicle_id]
             result = self.vehicle_ocp.solve(
                 self._problem(OcpKind.KEEP_LANE, vehicle, grid, predecessor)
             )
@@ -289,6 +306,29 @@ class MergePlanner:
             references[vehicle.vehicle_id] = result.trajectory
             predecessor = result.trajectory
         return references
+
+    def _keep_grid(self, grid: tuple[float, float, int]) -> tuple[float, float, int]:
+        """Lane keeping looks at least keep_lane_horizon_s ahead, even when C's t_f is near:
+        a horizon that shrinks to nothing lets the terminal-speed term drive a follower
+        right up to its predecessor."""
+        start, step, n = grid
+        horizon = max(step * n, self.params.keep_lane_horizon_s)
+        return start, horizon / n, n
+
+    def plan_lane_keeping(
+        self,
+        time_s: float,
+        fast_lane: Sequence[PlanVehicle],
+        inserted: Mapping[str, Trajectory] | None = None,
+    ) -> tuple[dict[str, LongitudinalTrajectory], dict[str, list[float]]]:
+        """Lane keeping for the whole fast lane (used while C moves laterally)."""
+        p = self.params
+        n = p.settings.intervals
+        grid = (time_s, p.keep_lane_horizon_s / n, n)
+        times: dict[str, list[float]] = defaultdict(list)
+        ordered = sorted(fast_lane, key=lambda v: (-v.x_m, v.vehicle_id))
+        references = self._keep_lane_chain(ordered, grid, times, inserted=inserted)
+        return references, dict(times)
 
     def _braking(self, vehicle: PlanVehicle, grid: tuple[float, float, int]) -> OcpResult:
         start, step, n = grid
@@ -357,7 +397,9 @@ class MergePlanner:
             return
         ids = [v.vehicle_id for v in ordered]
         followers = ordered[ids.index(last_id) + 1 :]
-        references.update(self._keep_lane_chain(followers, grid, times, first_predecessor=last))
+        references.update(
+            self._keep_lane_chain(followers, self._keep_grid(grid), times, first_predecessor=last)
+        )
 
     def _fallback(
         self,
@@ -371,8 +413,7 @@ class MergePlanner:
     ) -> TickPlan:
         """C's OCP is infeasible: C follows U at a safe distance, everyone keeps its lane."""
         p = self.params
-        horizon = max(p.horizon_min_s, 1.0)
-        grid = (time_s, horizon / p.settings.intervals, p.settings.intervals)
+        grid = (time_s, p.keep_lane_horizon_s / p.settings.intervals, p.settings.intervals)
         follow = PlanVehicle(cav.vehicle_id, cav.kind, cav.x_m, cav.speed_mps, obstacle.speed_mps)
         references = self._keep_lane_chain(
             [follow], grid, times, cruise(time_s, obstacle.x_m, obstacle.speed_mps)

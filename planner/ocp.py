@@ -43,6 +43,9 @@ from planner.vehicles import (
 INF = math.inf
 # Constraint violation (m, m/s) above which a returned point is not feasible.
 FEASIBILITY_TOL = 1e-5
+# Slack below which the exact pre-checks call a QP infeasible (IPOPT's constr_viol_tol).
+PRECHECK_TOL = 1e-8
+_INFEASIBLE_STATUSES = ("Infeasible_Problem_Detected", "Restoration_Failed")
 
 
 class SolveStatus(StrEnum):
@@ -119,12 +122,13 @@ def _violation(g: FloatArray, lbg: FloatArray, ubg: FloatArray) -> float:
 
 
 def _classify(stats: dict[str, Any], violation: float) -> SolveStatus:
+    """IPOPT's verdict: INFEASIBLE only when IPOPT says so; a limit hit is FAILED."""
     status = str(stats.get("return_status", ""))
-    if violation > FEASIBILITY_TOL:
-        return SolveStatus.INFEASIBLE
-    if stats.get("success") or status == "Solved_To_Acceptable_Level":
+    if violation <= FEASIBILITY_TOL and (
+        stats.get("success") or status == "Solved_To_Acceptable_Level"
+    ):
         return SolveStatus.OPTIMAL
-    if status in ("Infeasible_Problem_Detected", "Restoration_Failed"):
+    if status in _INFEASIBLE_STATUSES:
         return SolveStatus.INFEASIBLE
     return SolveStatus.FAILED
 
@@ -336,7 +340,9 @@ class FixedHorizonOcp:
         self._solver = ca.nlpsol("fixed_horizon", "ipopt", nlp, _ipopt_options(settings, True))
         self._n = n
 
-    def solve(self, problem: FixedHorizonProblem) -> OcpResult:
+    def solve(self, problem: FixedHorizonProblem, exact_feasibility: bool = True) -> OcpResult:
+        """Solve one QP. ``exact_feasibility`` runs the extreme-profile tests first: exact
+        for every kind but FRONT, and far cheaper than IPOPT's verdict."""
         n, lim = self._n, self.limits
         if problem.horizon_s <= 0:
             raise ValueError("a fixed-horizon OCP needs a positive horizon")
@@ -378,9 +384,9 @@ class FixedHorizonOcp:
         ubg = np.concatenate(([lim.speed_max_mps] * n, [INF] * (n + 2))).astype(float)
         started = time.perf_counter()
         if (
-            problem.kind is not OcpKind.FRONT
+            exact_feasibility
             and lim.speed_min_mps <= problem.v0_mps <= lim.speed_max_mps
-            and not self._braking_feasible(problem, x_pred, has_pred)
+            and self._decided_infeasible(problem, x_pred, has_pred)
         ):
             return OcpResult(
                 problem.kind,
@@ -388,7 +394,7 @@ class FixedHorizonOcp:
                 INF,
                 None,
                 time.perf_counter() - started,
-                "infeasible even under the hardest braking",
+                "infeasible by the extreme-profile test",
             )
         guess = np.clip(u_ref, lim.accel_min_mps2, lim.accel_max_mps2)
         sol = self._solver(
@@ -411,27 +417,68 @@ class FixedHorizonOcp:
         )
         return OcpResult(problem.kind, status, float(sol["f"]), traj, elapsed, message, iterations)
 
-    def _braking_feasible(
+    def _decided_infeasible(
         self, problem: FixedHorizonProblem, x_pred: FloatArray, has_pred: bool
     ) -> bool:
-        """Exact feasibility test for every kind but FRONT.
+        """Exact infeasibility tests, before any solver runs.
 
-        Their constraints are all of the form x_j + phi v_j <= b_j and v_j >= v_min (plus
-        v_j <= v_max, which braking from v0 <= v_max keeps). The hardest braking allowed,
-        u_j = max(u_min, (v_min - v_j) / h), minimises every v_j and x_j at once, so the QP is
-        feasible exactly when that profile satisfies the constraints.
+        Every constraint but FRONT's merge constraint (11c) has the form x_j + phi v_j <= b_j
+        or v_j >= v_min (and v_j <= v_max, which braking from v0 <= v_max keeps). The hardest
+        braking allowed, u_j = max(u_min, (v_min - v_j) / h), minimises every v_j and x_j
+        at once, so for KEEP_LANE, REAR and HUMAN_RESPONSE the QP is feasible exactly when
+        that profile satisfies the constraints. For FRONT both this test and its mirror
+        (full throttle, u_j = min(u_max, (v_max - v_j) / h), maximises x_N: if even it
+        cannot reach x_C(t_f) + d_C, nothing can) are necessary conditions; the rest is
+        left to the solver.
         """
-        traj = hardest_braking(
-            problem.start_s, problem.horizon_s, self._n, problem.x0_m, problem.v0_mps, self.limits
+        lim, n = self.limits, self._n
+        brake = extreme_profile(
+            problem.start_s, problem.horizon_s, n, problem.x0_m, problem.v0_mps, lim, brake=True
         )
-        _, x, v = traj.nodes()
+        _, x, v = brake.nodes()
         d = self.safety.distance_m(v)
-        tol = FEASIBILITY_TOL
-        if has_pred and np.any((x_pred - x - d)[1:] < -tol):
-            return False
-        if problem.kind is OcpKind.REAR and problem.merge_x_m - x[-1] - d[-1] < -tol:
-            return False
-        return True
+        if has_pred and np.any((x_pred - x - d)[1:] < -PRECHECK_TOL):
+            return True
+        if problem.kind is OcpKind.REAR and problem.merge_x_m - x[-1] - d[-1] < -PRECHECK_TOL:
+            return True
+        if problem.kind is OcpKind.FRONT:
+            throttle = extreme_profile(
+                problem.start_s,
+                problem.horizon_s,
+                n,
+                problem.x0_m,
+                problem.v0_mps,
+                lim,
+                brake=False,
+            )
+            _, x_max, _ = throttle.nodes()
+            gap = x_max[-1] - problem.merge_x_m - problem.merge_gap_m
+            if gap < -PRECHECK_TOL:
+                return True
+        return False
+
+
+def extreme_profile(
+    start_s: float,
+    horizon_s: float,
+    intervals: int,
+    x0_m: float,
+    v0_mps: float,
+    limits: VehicleLimits,
+    brake: bool,
+) -> LongitudinalTrajectory:
+    """Hardest braking to v_min (``brake``) or full throttle to v_max: pointwise the slowest
+    or the fastest trajectory the bounds of eq. 10 allow on this grid."""
+    step = horizon_s / intervals
+    u = np.zeros(intervals)
+    v = v0_mps
+    for j in range(intervals):
+        if brake:
+            u[j] = min(0.0, max(limits.accel_min_mps2, (limits.speed_min_mps - v) / step))
+        else:
+            u[j] = max(0.0, min(limits.accel_max_mps2, (limits.speed_max_mps - v) / step))
+        v += u[j] * step
+    return LongitudinalTrajectory(start_s, step, x0_m, v0_mps, u)
 
 
 def hardest_braking(
@@ -442,14 +489,8 @@ def hardest_braking(
     v0_mps: float,
     limits: VehicleLimits,
 ) -> LongitudinalTrajectory:
-    """Brake at u_min until v_min, then hold v_min (pointwise the slowest trajectory)."""
-    step = horizon_s / intervals
-    u = np.zeros(intervals)
-    v = v0_mps
-    for j in range(intervals):
-        u[j] = min(0.0, max(limits.accel_min_mps2, (limits.speed_min_mps - v) / step))
-        v += u[j] * step
-    return LongitudinalTrajectory(start_s, step, x0_m, v0_mps, u)
+    """Brake at u_min until v_min, then hold v_min."""
+    return extreme_profile(start_s, horizon_s, intervals, x0_m, v0_mps, limits, brake=True)
 
 
 @dataclass(frozen=True)
@@ -518,6 +559,7 @@ class LateralOcp:
     ) -> None:
         settings = settings or SolverSettings()
         self.limits, self.lane_width_m, self._n = limits, lane_width_m, intervals
+        self.wheelbase_m = wheelbase_m
         n = intervals
         states = ca.MX.sym("s", 3, n + 1)
         steer = ca.MX.sym("phi", n)
@@ -554,7 +596,14 @@ class LateralOcp:
         alpha_phi: float,
         alpha_t: float,
         horizon_max_s: float = 10.0,
+        lateral_accel_max_mps2: float | None = None,
     ) -> LateralResult:
+        """C's lateral move from [x0, 0, 0] at constant ``speed_mps``.
+
+        ``lateral_accel_max_mps2`` bounds the lateral acceleration v * theta' = v^2 phi / L_w
+        by tightening |phi| (eq. 10's steering bound alone lets the kinematic model change
+        lanes in half a second at tens of m/s^2).
+        """
         n, lane = self._n, self.lane_width_m
         y0, y_target = 0.0, lane
         guess_h = min(1.5, horizon_max_s)
@@ -566,6 +615,8 @@ class LateralOcp:
         lb_states = np.tile([-big, -lane / 2, -math.pi / 2], n + 1)
         ub_states = np.tile([big, 1.5 * lane, math.pi / 2], n + 1)
         phi = self.limits.steer_max_rad
+        if lateral_accel_max_mps2 is not None:
+            phi = min(phi, lateral_accel_max_mps2 * self.wheelbase_m / speed_mps**2)
         lbx = np.concatenate((lb_states, [-phi] * n, [0.05]))
         ubx = np.concatenate((ub_states, [phi] * n, [horizon_max_s]))
         zeros = np.zeros(self._n_g)

@@ -54,6 +54,7 @@ class Limits(_Strict):
     accel_min_mps2: float = Field(lt=0)
     accel_max_mps2: float = Field(gt=0)
     steer_max_rad: float = Field(gt=0, lt=math.pi / 2)
+    lateral_accel_max_mps2: float = Field(default=4.0, gt=0)
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -82,6 +83,7 @@ class Maneuver(_Strict):
     sensor_rear_m: float = Field(ge=0)
     sensor_front_m: float = Field(ge=0)
     intervals: int = Field(ge=2, le=200)
+    keep_lane_horizon_s: float = Field(default=3.0, gt=0, le=60.0)
     reselect_pair: bool = True
 
 
@@ -230,6 +232,7 @@ class Scenario(_Strict):
             horizon_min_s=m.horizon_min_s,
             sensor_rear_m=m.sensor_rear_m,
             sensor_front_m=m.sensor_front_m,
+            keep_lane_horizon_s=m.keep_lane_horizon_s,
             settings=SolverSettings(intervals=m.intervals),
         )
 
@@ -246,6 +249,7 @@ class Scenario(_Strict):
             wheelbase_m=self.road.wheelbase_m,
             alpha_phi=self.weights.alpha_phi,
             reselect_pair=self.maneuver.reselect_pair,
+            lateral_accel_max_mps2=self.limits.lateral_accel_max_mps2,
         )
 
     def vehicle_infos(self) -> list[VehicleInfo]:
@@ -277,3 +281,79 @@ def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
     return parse_scenario(data, str(path))
+
+
+def random_scenario(
+    seed: int,
+    fast_lane_count: int,
+    cav_share: float = 0.5,
+    base: Scenario | None = None,
+) -> Scenario:
+    """A reproducible random traffic draw on the paper's parameters.
+
+    ``fast_lane_count`` = M vehicles spaced at least d(v) + 5 m apart at 24-30 m/s, each a CAV
+    with probability ``cav_share`` (an HDV otherwise, proclivity uniform in [0, 1]); C starts
+    at 22-25 m/s somewhere beside the fast-lane platoon, U 40-60 m ahead of it at 20-23 m/s.
+    Not every draw is feasible: that is part of what it is for.
+    """
+    import numpy as np
+
+    if fast_lane_count < 1:
+        raise ValueError("M must be at least 1")
+    if not 0.0 <= cav_share <= 1.0:
+        raise ValueError("cav_share must lie in [0, 1]")
+    base = base or load_scenario()
+    rng = np.random.default_rng(seed)
+    lane = base.road.lane_width_m
+    phi, delta = base.safety.reaction_time_s, base.safety.standstill_gap_m
+    vehicles: list[dict[str, Any]] = []
+    x = 0.0
+    speeds = rng.uniform(24.0, 30.0, fast_lane_count)
+    for index in reversed(range(fast_lane_count)):
+        speed = float(speeds[index])
+        cav = bool(rng.random() < cav_share)
+        entry: dict[str, Any] = {
+            "id": str(index + 1),
+            "kind": "CAV" if cav else "HDV",
+            "x_m": round(x, 3),
+            "y_m": lane,
+            "speed_mps": round(speed, 3),
+        }
+        if cav:
+            entry["desired_speed_mps"] = 30.0
+        else:
+            entry["proclivity"] = round(float(rng.uniform(0.0, 1.0)), 3)
+        vehicles.append(entry)
+        x += phi * 30.0 + delta + float(rng.uniform(5.0, 30.0))
+    span = x
+    c_x = float(rng.uniform(0.0, max(span - 20.0, 1.0)))
+    vehicles.append(
+        {
+            "id": "C",
+            "kind": "CAV",
+            "role": "merging",
+            "x_m": round(c_x, 3),
+            "y_m": 0.0,
+            "speed_mps": round(float(rng.uniform(22.0, 25.0)), 3),
+            "desired_speed_mps": 30.0,
+        }
+    )
+    vehicles.append(
+        {
+            "id": "U",
+            "kind": "obstacle",
+            "x_m": round(c_x + float(rng.uniform(40.0, 60.0)), 3),
+            "y_m": 0.0,
+            "speed_mps": round(float(rng.uniform(20.0, 23.0)), 3),
+        }
+    )
+    data = base.model_dump(mode="json")
+    data["meta"] = {
+        "name": f"random-{seed}-M{fast_lane_count}",
+        "description": "random draw",
+        "chosen": [],
+    }
+    data["vehicles"] = vehicles
+    data["maneuver"]["sensor_rear_m"] = max(base.maneuver.sensor_rear_m, span + 100.0)
+    data["maneuver"]["sensor_front_m"] = max(base.maneuver.sensor_front_m, span + 100.0)
+    return parse_scenario(data, f"random scenario {seed}")

@@ -15,14 +15,14 @@ vehicle that follows its reference is exactly on it at t_{k+1}.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from planner.compliance import compliance_probability
 from planner.maneuver import TickReport
-from planner.merging import positions_on_grid
+from planner.merging import Trajectory, positions_on_grid
 from planner.ocp import FixedHorizonOcp, FixedHorizonProblem, OcpKind
 from planner.vehicles import LongitudinalTrajectory, VehicleKind, VehicleState, cruise
 
@@ -97,7 +97,7 @@ class KinematicWorld:
     def advance(self, report: TickReport, step_s: float) -> None:
         """Drive every vehicle from t_k to t_k + ``step_s`` given the SP's decisions."""
         t0, t1 = self.time_s, self.time_s + step_s
-        fresh = report.plan is not None
+        fresh = report.fresh_references
         global_cost, local_costs = report.costs_in_force
         for vehicle in self.vehicles.values():
             if vehicle.kind is VehicleKind.OBSTACLE:
@@ -131,7 +131,7 @@ class KinematicWorld:
         if reference.intervals == 0:
             return reference
         start, step, n = reference.start_s, reference.step_s, reference.intervals
-        predecessor = self._predecessor(vehicle, report.references)
+        predecessor = self._predecessor(vehicle, report)
         horizon = step * n
         problem = FixedHorizonProblem(
             kind=OcpKind.HUMAN_RESPONSE,
@@ -154,22 +154,25 @@ class KinematicWorld:
             return reference
         return result.trajectory
 
-    def _predecessor(
-        self, vehicle: SimVehicle, references: Mapping[str, LongitudinalTrajectory]
-    ) -> LongitudinalTrajectory | None:
+    def _predecessor(self, vehicle: SimVehicle, report: TickReport) -> Trajectory | None:
+        """What the driver keeps its distance to: the nearest vehicle ahead in its lane, on
+        the plan the SP published for it; C counts from the start of its lateral move."""
         lane = self.lane_width_m
+        merging = report.lateral is not None
         ahead = [
             v
             for v in self.vehicles.values()
-            if v.vehicle_id not in (vehicle.vehicle_id, self.cav_id)
+            if v.vehicle_id != vehicle.vehicle_id
             and v.kind is not VehicleKind.OBSTACLE
-            and abs(v.state.y_m - lane) < lane / 2
+            and (abs(v.state.y_m - lane) < lane / 2 or (merging and v.vehicle_id == self.cav_id))
             and v.state.x_m > vehicle.state.x_m
         ]
         if not ahead:
             return None
         nearest = min(ahead, key=lambda v: v.state.x_m)
-        return references.get(nearest.vehicle_id) or cruise(
+        if nearest.vehicle_id == self.cav_id and report.lateral is not None:
+            return report.lateral
+        return report.references.get(nearest.vehicle_id) or cruise(
             self.time_s, nearest.state.x_m, nearest.state.speed_mps
         )
 

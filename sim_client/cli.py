@@ -160,4 +160,10 @@ def _print_table1(rows: list[dict[str, Any]]) -> None:
 
 
 def main() -> None:
-    cli()
+    """Entry point. Usage errors exit with 1 (as all refused input does), not click's 2."""
+    try:
+        cli()
+    except SystemExit as exc:
+        if exc.code == 2:
+            raise SystemExit(1) from None
+        raise

@@ -1,0 +1,78 @@
+"""Vehicles: the bicycle model (eq. 9), its longitudinal reduction, safe distance (eq. 11)."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from planner.vehicles import (
+    LongitudinalTrajectory,
+    SafetyParams,
+    VehicleLimits,
+    bicycle_step,
+    cruise,
+)
+
+
+def test_safe_distance() -> None:
+    safety = SafetyParams(reaction_time_s=0.6, standstill_gap_m=1.5)
+    assert safety.distance_m(30.0) == pytest.approx(19.5)
+    assert np.allclose(safety.distance_m(np.array([0.0, 10.0])), [1.5, 7.5])
+
+
+def test_limits_are_validated() -> None:
+    with pytest.raises(ValueError):
+        VehicleLimits(0.0, 35.0, -7.0, 3.3, 0.2)
+    with pytest.raises(ValueError):
+        VehicleLimits(15.0, 35.0, 1.0, 3.3, 0.2)
+
+
+def test_bicycle_without_steering_is_a_double_integrator() -> None:
+    state = np.array([10.0, 4.0, 0.0, 25.0])
+    h, u = 0.05, 1.2
+    for _ in range(20):
+        state = bicycle_step(state, np.array([u, 0.0]), h, 2.7)
+    assert state[0] == pytest.approx(10.0 + 25.0 * 1.0 + 0.5 * u * 1.0)
+    assert state[1] == pytest.approx(4.0)
+    assert state[3] == pytest.approx(25.0 + u)
+
+
+def test_bicycle_steering_moves_laterally() -> None:
+    state = np.array([0.0, 0.0, 0.0, 20.0])
+    state = bicycle_step(state, np.array([0.0, 0.05]), 0.1, 2.7)
+    # y' = v (sin theta + phi cos theta) and theta' = v phi / L_w; small angles:
+    # y(t) = v phi t + v^2 phi t^2 / (2 L_w)
+    assert state[1] == pytest.approx(20 * 0.05 * 0.1 + 400 * 0.05 * 0.01 / 5.4, rel=1e-3)
+    assert state[2] == pytest.approx(20 * 0.05 / 2.7 * 0.1)
+
+
+@given(st.lists(st.floats(-7, 3.3), min_size=1, max_size=30), st.floats(0.01, 0.5))
+def test_trajectory_nodes_are_exact(accel: list[float], step: float) -> None:
+    traj = LongitudinalTrajectory(1.0, step, 5.0, 25.0, np.array(accel))
+    _, x, v = traj.nodes()
+    xs, vs = 5.0, 25.0
+    for j, u in enumerate(accel):
+        assert x[j] == pytest.approx(xs, abs=1e-9) and v[j] == pytest.approx(vs, abs=1e-9)
+        xs += vs * step + 0.5 * u * step * step
+        vs += u * step
+    assert x[-1] == pytest.approx(xs, abs=1e-9)
+    mid = traj.at(1.0 + 0.5 * step)
+    assert mid[0] == pytest.approx(5.0 + 25.0 * 0.5 * step + 0.5 * accel[0] * (0.5 * step) ** 2)
+
+
+def test_trajectory_cruises_after_its_end() -> None:
+    traj = LongitudinalTrajectory(0.0, 0.5, 0.0, 20.0, np.array([2.0, 2.0]))
+    x_end, v_end, _ = traj.at(1.0)
+    x, v, u = traj.at(3.0)
+    assert (v, u) == (v_end, 0.0)
+    assert x == pytest.approx(x_end + v_end * 2.0)
+    with pytest.raises(ValueError):
+        traj.at(-1.0)
+
+
+def test_energy_and_pieces() -> None:
+    traj = LongitudinalTrajectory(0.0, 0.5, 0.0, 20.0, np.array([2.0, -1.0]))
+    assert traj.energy(0.0, 1.0) == pytest.approx(0.5 * 4 + 0.5 * 1)
+    assert traj.energy(0.25, 0.75) == pytest.approx(0.25 * 4 + 0.25 * 1)
+    assert cruise(0.0, 1.0, 2.0).energy(0.0, 5.0) == 0.0
+    assert sum(d for d, _ in traj.accel_between(0.1, 2.0)) == pytest.approx(1.9)
