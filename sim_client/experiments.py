@@ -80,7 +80,6 @@ def experiment_paper(scenario: Scenario, out: Path, progress: Progress = _quiet)
 def paper_markdown(summary: dict[str, Any]) -> str:
     c = summary["c_final"]
     solve = summary["solve_ms_median"]
-    vehicle_ms = [solve[k] for k in ("front", "rear") if k in solve]
     rows = [
         ("merging pair", str(PAPER["merging_pair"]), str(summary["merging_pair"])),
         ("t^l [s]", _fmt(PAPER["t_lateral_s"], 1), _fmt(summary["t_lateral_s"], 1)),
@@ -89,12 +88,15 @@ def paper_markdown(summary: dict[str, Any]) -> str:
         ("c_4 final", _fmt(0.12, 3), _fmt(c.get("4"), 3)),
         ("maneuver time [s]", "-", _fmt(summary["maneuver_time_s"], 2)),
         ("triplet energy", "-", _fmt(summary["energy"], 2)),
-        ("C's OCP solve [ms]", "200", _fmt(solve.get("merging_cav"), 1)),
+        ("C's OCP, eq. 13, median solve [ms]", "200", _fmt(solve.get("merging_cav"), 1)),
+        ("vehicle i, eq. 14, median solve [ms]", "30", _fmt(solve.get("front"), 1)),
         (
-            "vehicle OCP solve [ms]",
+            "vehicle i+1, eq. 15, median solve [ms] (most decided by the exact test)",
             "30",
-            _fmt(sum(vehicle_ms) / len(vehicle_ms) if vehicle_ms else None, 1),
+            _fmt(solve.get("rear"), 2),
         ),
+        ("lane keeping, median solve [ms]", "-", _fmt(solve.get("keep_lane"), 1)),
+        ("lateral, eq. 21, solve [ms]", "-", _fmt(solve.get("lateral"), 1)),
     ]
     lines = ["| quantity | paper | ours |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c_} |" for a, b, c_ in rows]
@@ -241,19 +243,24 @@ def _label(result: RunResult, vid: str) -> str:
 
 
 def plot_positions(result: RunResult, path: Path) -> None:
-    """Fig. 3: longitudinal position of every vehicle over the maneuver."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    """Fig. 3: longitudinal position (and speed) of every vehicle over the maneuver."""
+    fig, (ax, ax_v) = plt.subplots(1, 2, figsize=(11, 4.2))
     times = result.trace.times_s
     for vid, states in result.trace.states.items():
         style = "--" if result.scenario.vehicle(vid).kind == "obstacle" else "-"
-        ax.plot(times, [s.x_m for s in states], style, label=_label(result, vid))
-    if result.t_lateral_s is not None:
-        ax.axvline(result.process.lateral_start_s or 0.0, color="grey", lw=0.8, ls=":")
-    ax.set_xlabel("t [s]")
+        label = _label(result, vid)
+        ax.plot(times, [s.x_m for s in states], style, label=label)
+        ax_v.plot(times, [s.speed_mps for s in states], style, label=label)
+    for axis in (ax, ax_v):
+        if result.process.lateral_start_s is not None:
+            axis.axvline(result.process.lateral_start_s, color="grey", lw=0.8, ls=":")
+        axis.set_xlabel("t [s]")
+        axis.grid(alpha=0.3)
     ax.set_ylabel("x [m]")
     ax.set_title("Longitudinal positions (t^l dotted)")
+    ax_v.set_ylabel("v [m/s]")
+    ax_v.set_title("Speeds")
     ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
