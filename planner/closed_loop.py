@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import math
 import statistics
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
 
 from planner.compliance import ControllerMode
 from planner.maneuver import LaneChangeProcess, Phase, TickReport
-from planner.merging import MergePlanner, PlannerParams
-from planner.ocp import FixedHorizonOcp, LateralOcp, OcpKind
+from planner.merging import MergePlanner, PlannerParams, build_solvers
+from planner.ocp import FixedHorizonSolver, LateralOcp, OcpKind
 from planner.scenario import Scenario
 from planner.vehicles import VehicleKind, VehicleLimits
 from planner.world import DriverModel, KinematicWorld, SimVehicle, Trace
@@ -37,8 +38,9 @@ def _lateral(limits: VehicleLimits, wheelbase_m: float, lane_width_m: float) -> 
 
 
 @cache
-def _human(params: PlannerParams) -> FixedHorizonOcp:
-    return FixedHorizonOcp(params.limits, params.safety, params.settings)
+def _human(params: PlannerParams) -> FixedHorizonSolver:
+    """The drivers' eq. 19, solved by the same kind of solver as the SP's OCPs."""
+    return build_solvers(params)[1]
 
 
 @dataclass
@@ -50,6 +52,8 @@ class RunResult:
     ticks: list[TickReport]
     trace: Trace
     process: LaneChangeProcess
+    tick_times_s: list[float] = field(default_factory=list)
+    """Wall time of every LaneChangeProcess.tick (the SP's work, not the world's)."""
 
     @property
     def feasible(self) -> bool:
@@ -164,10 +168,11 @@ def _finite(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else value
 
 
-def run_closed_loop(
+def build_closed_loop(
     scenario: Scenario, mode: ControllerMode = ControllerMode.BOTH, start_s: float = 0.0
-) -> RunResult:
-    """Play the scenario: SP ticks every Delta, the world answers, until done or failed."""
+) -> tuple[LaneChangeProcess, KinematicWorld]:
+    """The SP's lane-changing process and the simulated world of one scenario, unstarted
+    (solvers are shared between runs with the same parameters)."""
     params = scenario.maneuver_params(mode)
     planner = _planner(params.planner)
     lateral = _lateral(params.planner.limits, params.wheelbase_m, params.lane_width_m)
@@ -183,14 +188,27 @@ def run_closed_loop(
     world = KinematicWorld(
         vehicles, _human(params.planner), merging.id, scenario.road.lane_width_m, start_s
     )
+    return process, world
+
+
+def run_closed_loop(
+    scenario: Scenario, mode: ControllerMode = ControllerMode.BOTH, start_s: float = 0.0
+) -> RunResult:
+    """Play the scenario: SP ticks every Delta, the world answers, until done or failed."""
+    process, world = build_closed_loop(scenario, mode, start_s)
+    params = process.params
     delta = params.sampling_period_s
     limit = int(math.ceil(params.planner.maneuver_time_max_s / delta)) + _MAX_EXTRA_TICKS
     ticks: list[TickReport] = []
+    tick_times: list[float] = []
     for k in range(limit):
         time_s = start_s + k * delta
-        report = process.tick(time_s, world.states())
+        states = world.states()
+        started = time.perf_counter()
+        report = process.tick(time_s, states)
+        tick_times.append(time.perf_counter() - started)
         ticks.append(report)
         if report.phase in (Phase.COMPLETED, Phase.FAILED):
             break
         world.advance(report, delta)
-    return RunResult(scenario, mode, ticks, world.trace, process)
+    return RunResult(scenario, mode, ticks, world.trace, process, tick_times)

@@ -118,6 +118,12 @@ def state_error(
     return float(np.linalg.norm(state.as_array() - expected))
 
 
+# Eq. 20 holds up to this shortfall (m). A reference planned with the merge constraint
+# active ends exactly at d(v); solvers deliver it to their feasibility tolerance (IPOPT
+# relaxes bounds by 1e-8), so without it the verdict on an exact tie would be rounding.
+SAFE_GAP_TOL_M = 1e-6
+
+
 def longitudinally_safe(
     states: Mapping[str, VehicleState],
     cav_id: str,
@@ -129,13 +135,14 @@ def longitudinally_safe(
     d = safety_distance  # callable d(v)
     assert callable(d)
     c, u = states[cav_id], states[obstacle_id]
-    if u.x_m - c.x_m < d(c.speed_mps):
+    d_c = d(c.speed_mps) - SAFE_GAP_TOL_M
+    if u.x_m - c.x_m < d_c:
         return False
-    if pair.front_id is not None and states[pair.front_id].x_m - c.x_m < d(c.speed_mps):
+    if pair.front_id is not None and states[pair.front_id].x_m - c.x_m < d_c:
         return False
     if pair.rear_id is not None:
         rear = states[pair.rear_id]
-        if c.x_m - rear.x_m < d(rear.speed_mps):
+        if c.x_m - rear.x_m < d(rear.speed_mps) - SAFE_GAP_TOL_M:
             return False
     return True
 

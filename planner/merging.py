@@ -24,14 +24,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planner.fast import FastFixedHorizonOcp, FastMergingCavOcp
 from planner.ocp import (
     INF,
     FixedHorizonOcp,
     FixedHorizonProblem,
+    FixedHorizonSolver,
     LateralTrajectory,
     MergingCavOcp,
+    MergingCavSolver,
     OcpKind,
     OcpResult,
+    SolverKind,
     SolverSettings,
     SolveStatus,
     hardest_braking,
@@ -77,6 +81,21 @@ class PlannerParams:
     """Horizon of lane keeping when there is no merge to plan for (C's lateral move, or C's
     OCP infeasible)."""
     settings: SolverSettings = field(default_factory=SolverSettings)
+    solver: SolverKind = SolverKind.FAST
+    """Which solvers take the decisions: the IPOPT reference or planner.fast (same problems)."""
+
+
+def build_solvers(params: PlannerParams) -> tuple[MergingCavSolver, FixedHorizonSolver]:
+    """C's OCP and the fixed-horizon QP solver for ``params.solver``."""
+    if params.solver is SolverKind.FAST:
+        return (
+            FastMergingCavOcp(params.limits, params.safety, params.settings),
+            FastFixedHorizonOcp(params.limits, params.safety, params.settings),
+        )
+    return (
+        MergingCavOcp(params.limits, params.safety, params.settings),
+        FixedHorizonOcp(params.limits, params.safety, params.settings),
+    )
 
 
 @dataclass(frozen=True)
@@ -158,9 +177,10 @@ def positions_on_grid(
     trajectory: Trajectory, start_s: float, step_s: float, intervals: int
 ) -> FloatArray:
     """x of a trajectory at the N + 1 nodes of another grid."""
-    return np.array(
-        [trajectory.at(start_s + j * step_s)[0] for j in range(intervals + 1)], dtype=float
-    )
+    times: FloatArray = start_s + np.arange(intervals + 1, dtype=float) * step_s
+    if isinstance(trajectory, LongitudinalTrajectory):
+        return trajectory.positions(times)
+    return np.array([trajectory.at(float(t))[0] for t in times], dtype=float)
 
 
 class MergePlanner:
@@ -168,8 +188,7 @@ class MergePlanner:
 
     def __init__(self, params: PlannerParams) -> None:
         self.params = params
-        self.cav_ocp = MergingCavOcp(params.limits, params.safety, params.settings)
-        self.vehicle_ocp = FixedHorizonOcp(params.limits, params.safety, params.settings)
+        self.cav_ocp, self.vehicle_ocp = build_solvers(params)
 
     def plan(
         self,

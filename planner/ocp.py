@@ -27,7 +27,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
@@ -63,6 +63,13 @@ class OcpKind(StrEnum):
     LATERAL = "lateral"  # eq. 21
 
 
+class SolverKind(StrEnum):
+    """Which solvers take the planner's decisions."""
+
+    IPOPT = "ipopt"  # the reference: CasADi + IPOPT on every OCP
+    FAST = "fast"  # planner.fast: closed forms and a dense active-set QP (same problems)
+
+
 @dataclass(frozen=True)
 class OcpResult:
     """The outcome of one solve."""
@@ -90,6 +97,33 @@ class SolverSettings:
     max_iterations: int = 300
     max_cpu_time_s: float = 2.0
     tolerance: float = 1e-9
+
+
+class MergingCavSolver(Protocol):
+    """What the planner needs of a solver of C's OCP (eq. 13)."""
+
+    def solve(
+        self,
+        start_s: float,
+        x0_m: float,
+        v0_mps: float,
+        desired_speed_mps: float,
+        speed_tolerance_mps: float,
+        obstacle_x_m: float,
+        obstacle_speed_mps: float,
+        alpha_t: float,
+        alpha_u: float,
+        horizon_min_s: float,
+        horizon_max_s: float,
+    ) -> OcpResult: ...
+
+
+class FixedHorizonSolver(Protocol):
+    """What the planner and the world need of a solver of the fixed-horizon QPs."""
+
+    settings: SolverSettings
+
+    def solve(self, problem: FixedHorizonProblem, exact_feasibility: bool = True) -> OcpResult: ...
 
 
 def _ipopt_options(settings: SolverSettings, quadratic: bool) -> dict[str, Any]:
@@ -420,42 +454,54 @@ class FixedHorizonOcp:
     def _decided_infeasible(
         self, problem: FixedHorizonProblem, x_pred: FloatArray, has_pred: bool
     ) -> bool:
-        """Exact infeasibility tests, before any solver runs.
-
-        Every constraint but FRONT's merge constraint (11c) has the form x_j + phi v_j <= b_j
-        or v_j >= v_min (and v_j <= v_max, which braking from v0 <= v_max keeps). The hardest
-        braking allowed, u_j = max(u_min, (v_min - v_j) / h), minimises every v_j and x_j
-        at once, so for KEEP_LANE, REAR and HUMAN_RESPONSE the QP is feasible exactly when
-        that profile satisfies the constraints. For FRONT both this test and its mirror
-        (full throttle, u_j = min(u_max, (v_max - v_j) / h), maximises x_N: if even it
-        cannot reach x_C(t_f) + d_C, nothing can) are necessary conditions; the rest is
-        left to the solver.
-        """
-        lim, n = self.limits, self._n
-        brake = extreme_profile(
-            problem.start_s, problem.horizon_s, n, problem.x0_m, problem.v0_mps, lim, brake=True
+        return decided_infeasible(
+            problem, x_pred if has_pred else None, self.limits, self.safety, self._n
         )
-        _, x, v = brake.nodes()
-        d = self.safety.distance_m(v)
-        if has_pred and np.any((x_pred - x - d)[1:] < -PRECHECK_TOL):
+
+
+def decided_infeasible(
+    problem: FixedHorizonProblem,
+    predecessor_x_m: FloatArray | None,
+    limits: VehicleLimits,
+    safety: SafetyParams,
+    intervals: int,
+) -> bool:
+    """Exact infeasibility tests, before any solver runs (shared by every solver).
+
+    Every constraint but FRONT's merge constraint (11c) has the form x_j + phi v_j <= b_j
+    or v_j >= v_min (and v_j <= v_max, which braking from v0 <= v_max keeps). The hardest
+    braking allowed, u_j = max(u_min, (v_min - v_j) / h), minimises every v_j and x_j
+    at once, so for KEEP_LANE, REAR and HUMAN_RESPONSE the QP is feasible exactly when
+    that profile satisfies the constraints. For FRONT both this test and its mirror
+    (full throttle, u_j = min(u_max, (v_max - v_j) / h), maximises x_N: if even it
+    cannot reach x_C(t_f) + d_C, nothing can) are necessary conditions; the rest is
+    left to the solver.
+    """
+    lim, n = limits, intervals
+    brake = extreme_profile(
+        problem.start_s, problem.horizon_s, n, problem.x0_m, problem.v0_mps, lim, brake=True
+    )
+    _, x, v = brake.nodes()
+    d = safety.distance_m(v)
+    if predecessor_x_m is not None and np.any((predecessor_x_m - x - d)[1:] < -PRECHECK_TOL):
+        return True
+    if problem.kind is OcpKind.REAR and problem.merge_x_m - x[-1] - d[-1] < -PRECHECK_TOL:
+        return True
+    if problem.kind is OcpKind.FRONT:
+        throttle = extreme_profile(
+            problem.start_s,
+            problem.horizon_s,
+            n,
+            problem.x0_m,
+            problem.v0_mps,
+            lim,
+            brake=False,
+        )
+        _, x_max, _ = throttle.nodes()
+        gap = x_max[-1] - problem.merge_x_m - problem.merge_gap_m
+        if gap < -PRECHECK_TOL:
             return True
-        if problem.kind is OcpKind.REAR and problem.merge_x_m - x[-1] - d[-1] < -PRECHECK_TOL:
-            return True
-        if problem.kind is OcpKind.FRONT:
-            throttle = extreme_profile(
-                problem.start_s,
-                problem.horizon_s,
-                n,
-                problem.x0_m,
-                problem.v0_mps,
-                lim,
-                brake=False,
-            )
-            _, x_max, _ = throttle.nodes()
-            gap = x_max[-1] - problem.merge_x_m - problem.merge_gap_m
-            if gap < -PRECHECK_TOL:
-                return True
-        return False
+    return False
 
 
 def extreme_profile(

@@ -22,7 +22,7 @@ from planner.compliance import (
 )
 from planner.maneuver import ManeuverParams, VehicleInfo
 from planner.merging import PlannerParams
-from planner.ocp import SolverSettings
+from planner.ocp import SolverKind, SolverSettings
 from planner.vehicles import SafetyParams, VehicleKind, VehicleLimits, VehicleState
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -85,6 +85,8 @@ class Maneuver(_Strict):
     intervals: int = Field(ge=2, le=200)
     keep_lane_horizon_s: float = Field(default=3.0, gt=0, le=60.0)
     reselect_pair: bool = True
+    solver: SolverKind = SolverKind.FAST
+    """OCP solvers: "ipopt" (the reference) or "fast" (planner.fast, the same problems)."""
 
 
 class Compliance(_Strict):
@@ -209,6 +211,11 @@ class Scenario(_Strict):
         ]
         return self.model_copy(update={"vehicles": vehicles})
 
+    def with_solver(self, solver: SolverKind | str) -> Scenario:
+        """The same scenario solved by another solver (``"ipopt"`` or ``"fast"``)."""
+        maneuver = self.maneuver.model_copy(update={"solver": SolverKind(solver)})
+        return self.model_copy(update={"maneuver": maneuver})
+
     def limits_params(self) -> VehicleLimits:
         lim = self.limits
         return VehicleLimits(
@@ -234,6 +241,7 @@ class Scenario(_Strict):
             sensor_front_m=m.sensor_front_m,
             keep_lane_horizon_s=m.keep_lane_horizon_s,
             settings=SolverSettings(intervals=m.intervals),
+            solver=m.solver,
         )
 
     def compliance_params(self) -> ComplianceParams:

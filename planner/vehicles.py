@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -131,6 +132,11 @@ class LongitudinalTrajectory:
 
     def nodes(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Times, positions and speeds at the grid nodes (N + 1 each)."""
+        return self._nodes
+
+    @cached_property
+    def _nodes(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        # computed once: a trajectory is evaluated at many times (the controls never change)
         h, u = self.step_s, self.accel_mps2
         v = self.v0_mps + h * np.concatenate(([0.0], np.cumsum(u)))
         x = self.x0_m + np.concatenate(([0.0], np.cumsum(h * v[:-1] + 0.5 * h * h * u)))
@@ -150,6 +156,22 @@ class LongitudinalTrajectory:
         tau = offset - j * self.step_s
         u = float(self.accel_mps2[j]) if j < self.intervals else 0.0
         return float(x[j] + v[j] * tau + 0.5 * u * tau * tau), float(v[j] + u * tau), u
+
+    def positions(self, times_s: FloatArray) -> FloatArray:
+        """x at many times (>= start_s): :meth:`at` vectorised, with the same arithmetic."""
+        times = np.asarray(times_s, dtype=float)
+        if times.size and float(times.min()) < self.start_s - 1e-9:
+            raise ValueError(f"a time is before the trajectory starts ({self.start_s})")
+        offset = np.maximum(times - self.start_s, 0.0)
+        if self.intervals == 0 or self.step_s <= 0:
+            result: FloatArray = self.x0_m + self.v0_mps * offset
+            return result
+        _, x, v = self.nodes()
+        j = np.minimum((offset / self.step_s + 1e-9).astype(np.int64), self.intervals)
+        tau = offset - j * self.step_s
+        u = np.concatenate((self.accel_mps2, [0.0]))[j]
+        result = x[j] + v[j] * tau + 0.5 * u * tau * tau
+        return result
 
     def accel_between(self, t0_s: float, t1_s: float) -> list[tuple[float, float]]:
         """The piecewise-constant acceleration over [t0, t1] as (duration, u) pieces."""

@@ -23,7 +23,7 @@ import numpy as np
 from planner.compliance import compliance_probability
 from planner.maneuver import TickReport
 from planner.merging import Trajectory, positions_on_grid
-from planner.ocp import FixedHorizonOcp, FixedHorizonProblem, OcpKind
+from planner.ocp import FixedHorizonProblem, FixedHorizonSolver, OcpKind
 from planner.vehicles import LongitudinalTrajectory, VehicleKind, VehicleState, cruise
 
 
@@ -78,7 +78,7 @@ class KinematicWorld:
     def __init__(
         self,
         vehicles: Sequence[SimVehicle],
-        human_ocp: FixedHorizonOcp,
+        human_ocp: FixedHorizonSolver,
         cav_id: str,
         lane_width_m: float,
         start_s: float = 0.0,

@@ -2,7 +2,7 @@
 
 ccc experiment paper    --out results/paper
 ccc experiment ablation --out results/ablation
-ccc experiment table1   --out results/table1 [--scenario FILE] [--solver ipopt]
+ccc experiment table1   --out results/table1 [--scenario FILE] [--solver ipopt|fast]
 ccc demo --out results
 """
 
@@ -33,6 +33,7 @@ class ExperimentName(StrEnum):
 
 class SolverName(StrEnum):
     ipopt = "ipopt"
+    fast = "fast"
 
 
 ScenarioOption = Annotated[
@@ -66,10 +67,15 @@ def experiment(
     name: Annotated[ExperimentName, typer.Argument(help="paper, ablation or table1")],
     out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
     scenario: ScenarioOption = PAPER_SCENARIO,
-    solver: Annotated[SolverName, typer.Option(help="OCP solver.")] = SolverName.ipopt,
+    solver: Annotated[
+        SolverName | None,
+        typer.Option(help="OCP solvers: ipopt (the reference) or fast; default: the scenario's."),
+    ] = None,
 ) -> None:
     """Run one of the paper's experiments in-process and write its results into OUT."""
     loaded = _load(scenario)
+    if solver is not None:
+        loaded = loaded.with_solver(solver.value)
     started = time.perf_counter()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -81,7 +87,10 @@ def experiment(
         _print_ablation(experiments.experiment_ablation(loaded, out, _progress))
     else:
         _print_table1(experiments.experiment_table1(loaded, out, progress=_progress))
-    console.print(f"results in {out}/ ({time.perf_counter() - started:.0f} s, solver {solver})")
+    console.print(
+        f"results in {out}/ ({time.perf_counter() - started:.0f} s, "
+        f"solver {loaded.maneuver.solver.value})"
+    )
 
 
 @cli.command()

@@ -165,13 +165,15 @@ def assert_close(actual: object, expected: object, path: str = "") -> None:
         assert actual == expected, path
 
 
-def test_golden_paper_run() -> None:
-    """The paper run against the stored reference (rel/abs tolerance 1e-4).
+@pytest.mark.parametrize("solver", ["ipopt", "fast"])
+def test_golden_paper_run(solver: str) -> None:
+    """The paper run against the stored reference (rel/abs tolerance 1e-4), with the IPOPT
+    reference solvers and with the fast ones.
 
     Regenerate after an intended change with UPDATE_GOLDEN=1 and say why in the commit.
     """
-    view = json.loads(json.dumps(golden_view(run())))
-    if os.environ.get("UPDATE_GOLDEN") == "1":
+    view = json.loads(json.dumps(golden_view(run_closed_loop(load_scenario().with_solver(solver)))))
+    if os.environ.get("UPDATE_GOLDEN") == "1" and solver == "ipopt":
         GOLDEN.write_text(json.dumps(view, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     assert_close(view, json.loads(GOLDEN.read_text(encoding="utf-8")))
 
