@@ -1,0 +1,309 @@
+"""The SP's tick time with the IPOPT reference and with the fast solvers, side by side.
+
+    python bench/planner.py [--quick] --json FILE
+
+Runs, in one process and with both solvers: the paper scenario's closed loop, random
+closed loops (M = 1..10, any CAV/HDV mix), single ticks with M = 2, 5, 10, 20 candidate
+vehicles, and 1, 10, 100 independent maneuvers ticked together. Prints median and p99 per
+OCP kind and per whole SP tick (LaneChangeProcess.tick: the SP's work, not the world's
+human responses), the speedup reference/fast, and whether every decision agreed (merging
+pair, every feasibility verdict, costs to 1e-3, t^l). The machine is shared: compare the
+two columns of one run, and quote medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Run as `python bench/planner.py`, this file's folder comes first on the import path and
+# its name would shadow the planner package: drop that one entry (nothing else changes).
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    del sys.path[0]
+
+from planner.closed_loop import RunResult, build_closed_loop, run_closed_loop  # noqa: E402
+from planner.maneuver import Phase  # noqa: E402
+from planner.merging import MergePlanner, PlanVehicle, TickPlan  # noqa: E402
+from planner.scenario import Scenario, load_scenario, random_scenario  # noqa: E402
+from planner.vehicles import VehicleKind  # noqa: E402
+
+SOLVERS = ("ipopt", "fast")
+COST_RTOL = 1e-3
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def stats_ms(values_s: list[float]) -> dict[str, float]:
+    ms = [1000.0 * v for v in values_s]
+    return {"median": percentile(ms, 50), "p99": percentile(ms, 99), "count": len(ms)}
+
+
+def _close(a: float, b: float) -> bool:
+    if math.isinf(a) or math.isinf(b):
+        return a == b
+    return abs(a - b) <= COST_RTOL * max(1.0, abs(a), abs(b))
+
+
+def same_plan(a: TickPlan, b: TickPlan) -> bool:
+    if a.cav.feasible != b.cav.feasible or not _close(a.cav.cost, b.cav.cost):
+        return False
+    if len(a.options) != len(b.options):
+        return False
+    for x, y in zip(a.options, b.options, strict=True):
+        if (x.front_id, x.rear_id, x.feasible) != (y.front_id, y.rear_id, y.feasible):
+            return False
+        if not _close(x.cost, y.cost):
+            return False
+    pair_a = None if a.chosen is None else (a.chosen.front_id, a.chosen.rear_id)
+    pair_b = None if b.chosen is None else (b.chosen.front_id, b.chosen.rear_id)
+    return pair_a == pair_b
+
+
+def same_run(a: RunResult, b: RunResult) -> bool:
+    if (a.feasible, a.t_lateral_s, a.pair_numbering()) != (
+        b.feasible,
+        b.t_lateral_s,
+        b.pair_numbering(),
+    ):
+        return False
+    if len(a.ticks) != len(b.ticks):
+        return False
+    for x, y in zip(a.ticks, b.ticks, strict=True):
+        if x.phase != y.phase or x.pair_numbering != y.pair_numbering:
+            return False
+        if (x.plan is None) != (y.plan is None):
+            return False
+        if x.plan is not None and y.plan is not None and not same_plan(x.plan, y.plan):
+            return False
+    return True
+
+
+def kind_times(result: RunResult, into: dict[str, list[float]]) -> None:
+    for tick in result.ticks:
+        if tick.plan is not None:
+            for kind, values in tick.plan.solve_times_s.items():
+                into[str(kind)].extend(values)
+    lateral = result.process.lateral
+    if lateral is not None:
+        into["lateral"].append(lateral.solve_time_s)
+
+
+def closed_loops(
+    scenarios: list[Scenario], repeats: dict[str, int]
+) -> tuple[dict[str, list[float]], dict[str, dict[str, list[float]]], bool, list[dict[str, Any]]]:
+    """Tick times and per-kind solve times of every scenario with both solvers."""
+    ticks: dict[str, list[float]] = {s: [] for s in SOLVERS}
+    kinds: dict[str, dict[str, list[float]]] = {s: defaultdict(list) for s in SOLVERS}
+    identical = True
+    rows = []
+    for scenario in scenarios:
+        runs: dict[str, RunResult] = {}
+        for solver in SOLVERS:
+            for _ in range(repeats[solver]):
+                run = run_closed_loop(scenario.with_solver(solver))
+                ticks[solver].extend(run.tick_times_s)
+                kind_times(run, kinds[solver])
+                runs[solver] = run
+        agree = same_run(runs["ipopt"], runs["fast"])
+        identical &= agree
+        rows.append(
+            {
+                "scenario": scenario.meta.name,
+                "identical": agree,
+                "merging_pair": runs["fast"].pair_numbering(),
+                "feasible": runs["fast"].feasible,
+                "t_lateral_s": runs["fast"].t_lateral_s,
+            }
+        )
+    return ticks, kinds, identical, rows
+
+
+def plan_vehicles(scenario: Scenario) -> tuple[PlanVehicle, PlanVehicle, list[PlanVehicle]]:
+    def pv(vid: str) -> PlanVehicle:
+        v = scenario.vehicle(vid)
+        return PlanVehicle(v.id, VehicleKind(v.kind), v.x_m, v.speed_mps, v.desired)
+
+    return pv(scenario.merging.id), pv(scenario.obstacle.id), [pv(v.id) for v in scenario.fast_lane]
+
+
+def scaling_in_m(
+    paper: Scenario, sizes: tuple[int, ...], repeats: dict[str, int]
+) -> dict[str, Any]:
+    """One SP tick (MergePlanner.plan at t_0) with M candidates, median over seeds."""
+    out: dict[str, Any] = {}
+    for m in sizes:
+        times: dict[str, list[float]] = {s: [] for s in SOLVERS}
+        identical = True
+        for seed in range(3):
+            scenario = random_scenario(500 + seed, m, 0.5, paper)
+            cav, obstacle, lane = plan_vehicles(scenario)
+            plans = {}
+            for solver in SOLVERS:
+                planner = MergePlanner(scenario.with_solver(solver).planner_params())
+                for _ in range(repeats[solver]):
+                    started = time.perf_counter()
+                    plans[solver] = planner.plan(0.0, 0.0, cav, obstacle, lane)
+                    times[solver].append(time.perf_counter() - started)
+            identical &= same_plan(plans["ipopt"], plans["fast"])
+            assert len(plans["fast"].candidates) == m
+        out[str(m)] = {
+            "tick_ms_median": {s: stats_ms(times[s])["median"] for s in SOLVERS},
+            "identical": identical,
+        }
+    return out
+
+
+def scaling_in_maneuvers(
+    paper: Scenario, counts: tuple[int, ...], rounds: int, ipopt_max: int
+) -> dict[str, Any]:
+    """K independent maneuvers (random M = 5 scenarios) ticked one after the other each
+    sampling period in one process: SP time per round, and per maneuver tick."""
+    out: dict[str, Any] = {}
+    for count in counts:
+        entry: dict[str, Any] = {}
+        for solver in SOLVERS:
+            if solver == "ipopt" and count > ipopt_max:
+                continue
+            loops = [
+                build_closed_loop(random_scenario(900 + i, 5, 0.5, paper).with_solver(solver))
+                for i in range(count)
+            ]
+            delta = paper.maneuver.sampling_period_s
+            per_round = []
+            for k in range(rounds):
+                started = time.perf_counter()
+                reports = [process.tick(k * delta, world.states()) for process, world in loops]
+                per_round.append(time.perf_counter() - started)
+                for (_, world), report in zip(loops, reports, strict=True):
+                    if report.phase not in (Phase.COMPLETED, Phase.FAILED):
+                        world.advance(report, delta)
+            median_ms = 1000.0 * statistics.median(per_round)
+            entry[solver] = {"round_ms_median": median_ms, "per_maneuver_ms": median_ms / count}
+        out[str(count)] = entry
+    return out
+
+
+def print_table(title: str, rows: list[tuple[str, ...]]) -> None:
+    print(f"\n{title}")
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  " + "  ".join(cell.rjust(w) for cell, w in zip(r, widths, strict=True)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer scenarios (< 1 min)")
+    parser.add_argument("--json", type=Path, required=True, help="write the results here")
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    paper = load_scenario()
+    quick = args.quick
+    repeats = {"ipopt": 1, "fast": 3 if quick else 10}
+
+    ticks, kinds, paper_identical, _ = closed_loops([paper], repeats)
+    randoms = [
+        random_scenario(seed, 1 + seed % 10, (seed % 5) / 4.0, paper)
+        for seed in range(6 if quick else 30)
+    ]
+    r_ticks, r_kinds, random_identical, rows = closed_loops(randoms, {"ipopt": 1, "fast": 1})
+    m_sizes = (2, 5, 10, 20)
+    by_m = scaling_in_m(paper, m_sizes, {"ipopt": 1, "fast": 5 if quick else 20})
+    by_k = scaling_in_maneuvers(paper, (1, 10, 100), 5 if quick else 20, 10 if quick else 10)
+
+    tick = {s: stats_ms(ticks[s]) for s in SOLVERS}
+    speedup = tick["ipopt"]["median"] / tick["fast"]["median"]
+    identical = paper_identical and random_identical and all(v["identical"] for v in by_m.values())
+    per_kind = {s: {k: stats_ms(v) for k, v in sorted(kinds[s].items())} for s in SOLVERS}
+    result = {
+        "tick_ms_median": {"reference": tick["ipopt"]["median"], "fast": tick["fast"]["median"]},
+        "tick_ms_p99": {"reference": tick["ipopt"]["p99"], "fast": tick["fast"]["p99"]},
+        "tick_speedup": speedup,
+        "decisions_identical": identical,
+        "scenarios_checked": 1 + len(randoms) + 3 * len(m_sizes),
+        "paper_identical": paper_identical,
+        "random_closed_loops": rows,
+        "random_tick_ms": {s: stats_ms(r_ticks[s]) for s in SOLVERS},
+        "solve_ms_per_kind": {
+            "reference": per_kind["ipopt"],
+            "fast": per_kind["fast"],
+            "random_reference": {k: stats_ms(v) for k, v in sorted(r_kinds["ipopt"].items())},
+            "random_fast": {k: stats_ms(v) for k, v in sorted(r_kinds["fast"].items())},
+        },
+        "tick_ms_by_candidates": by_m,
+        "tick_ms_by_maneuvers": by_k,
+        "quick": quick,
+        "bench_s": time.perf_counter() - started,
+    }
+    report(result)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    return 0 if identical else 1
+
+
+def report(result: dict[str, Any]) -> None:
+    med, p99 = result["tick_ms_median"], result["tick_ms_p99"]
+    print_table(
+        "SP tick on the paper scenario (ms)",
+        [
+            ("solver", "median", "p99"),
+            ("ipopt", f"{med['reference']:.3f}", f"{p99['reference']:.3f}"),
+            ("fast", f"{med['fast']:.3f}", f"{p99['fast']:.3f}"),
+            ("speedup", f"{result['tick_speedup']:.1f}x", ""),
+        ],
+    )
+    kinds = result["solve_ms_per_kind"]
+    rows = [("OCP kind", "ipopt median", "ipopt p99", "fast median", "fast p99")]
+    for kind in sorted(set(kinds["reference"]) | set(kinds["random_reference"])):
+        ref = kinds["reference"].get(kind) or kinds["random_reference"][kind]
+        fast = kinds["fast"].get(kind) or kinds["random_fast"][kind]
+        rows.append(
+            (
+                kind,
+                f"{ref['median']:.3f}",
+                f"{ref['p99']:.3f}",
+                f"{fast['median']:.3f}",
+                f"{fast['p99']:.3f}",
+            )
+        )
+    print_table("Solve time per OCP kind, paper run (ms)", rows)
+    rt = result["random_tick_ms"]
+    print(
+        f"\nrandom closed loops: tick median {rt['ipopt']['median']:.2f} ms (ipopt), "
+        f"{rt['fast']['median']:.3f} ms (fast)"
+    )
+    rows = [("M", "ipopt ms", "fast ms", "identical")]
+    for m, v in result["tick_ms_by_candidates"].items():
+        t = v["tick_ms_median"]
+        rows.append((m, f"{t['ipopt']:.2f}", f"{t['fast']:.3f}", str(v["identical"])))
+    print_table("One SP tick by number of candidates M (median ms)", rows)
+    rows = [("maneuvers", "ipopt ms/round", "fast ms/round", "fast ms/maneuver")]
+    for k, v in result["tick_ms_by_maneuvers"].items():
+        ipopt = v.get("ipopt", {}).get("round_ms_median")
+        rows.append(
+            (
+                k,
+                "-" if ipopt is None else f"{ipopt:.1f}",
+                f"{v['fast']['round_ms_median']:.2f}",
+                f"{v['fast']['per_maneuver_ms']:.3f}",
+            )
+        )
+    print_table("Concurrent maneuvers, one tick each per round (median)", rows)
+    print(
+        f"\ndecisions identical: {result['decisions_identical']} "
+        f"({result['scenarios_checked']} scenarios); {result['bench_s']:.0f} s"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
