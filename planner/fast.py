@@ -31,6 +31,7 @@ import numpy as np
 
 from planner.ocp import (
     INF,
+    PRECHECK_TOL,
     FixedHorizonProblem,
     OcpKind,
     OcpResult,
@@ -39,7 +40,6 @@ from planner.ocp import (
     _condensed_matrices,
     _speed_change_needed,
     analytic_merging_time,
-    decided_infeasible,
 )
 from planner.qp import (
     hessian_root,
@@ -106,6 +106,12 @@ def _nodes(h: float, x0: float, v0: float, u: FloatArray) -> tuple[FloatArray, F
     return x, v
 
 
+def _trapezoid(x0: float, h: float, v: FloatArray) -> FloatArray:
+    """Node positions of a piecewise-constant-acceleration profile from its node speeds."""
+    x: FloatArray = x0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (v[:-1] + v[1:]))))
+    return x
+
+
 class FastFixedHorizonOcp:
     """Eqs. 14, 15, 19 and lane keeping: closed form, else the dual active-set QP."""
 
@@ -148,7 +154,7 @@ class FastFixedHorizonOcp:
             if (
                 exact_feasibility
                 and lim.speed_min_mps <= problem.v0_mps <= lim.speed_max_mps
-                and decided_infeasible(problem, x_pred, lim, self.safety, n)
+                and self._decided_infeasible(problem, h, x_pred)
             ):
                 return OcpResult(
                     problem.kind,
@@ -197,6 +203,26 @@ class FastFixedHorizonOcp:
         if problem.kind is OcpKind.REAR:
             return bool(problem.merge_x_m - x[-1] - d[-1] >= -tol)
         return True
+
+    def _decided_infeasible(
+        self, problem: FixedHorizonProblem, h: float, x_pred: FloatArray | None
+    ) -> bool:
+        """:func:`planner.ocp.decided_infeasible` with the extreme profiles in closed form:
+        braking at u_min until v_min (full throttle at u_max until v_max) on the nodes."""
+        lim, d = self.limits, self.safety.distance_m
+        steps = h * np.arange(self._n + 1)
+        v0 = problem.v0_mps
+        v_brake = np.maximum(v0 + lim.accel_min_mps2 * steps, min(lim.speed_min_mps, v0))
+        x_brake = _trapezoid(problem.x0_m, h, v_brake)
+        if x_pred is not None and np.min((x_pred - x_brake - d(v_brake))[1:]) < -PRECHECK_TOL:
+            return True
+        if problem.kind is OcpKind.REAR:
+            return bool(problem.merge_x_m - x_brake[-1] - d(v_brake[-1]) < -PRECHECK_TOL)
+        if problem.kind is OcpKind.FRONT:
+            v_full = np.minimum(v0 + lim.accel_max_mps2 * steps, max(lim.speed_max_mps, v0))
+            x_full = _trapezoid(problem.x0_m, h, v_full)
+            return bool(x_full[-1] - problem.merge_x_m - problem.merge_gap_m < -PRECHECK_TOL)
+        return False
 
     def _constraints(
         self, problem: FixedHorizonProblem, h: float, x_pred: FloatArray | None

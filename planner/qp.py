@@ -77,14 +77,17 @@ def solve_dual_active_set(
 
     ``root`` is S with S S = G^-1 (:func:`hessian_root`). In the variables y = S^-1 u the
     Hessian is the identity, and the active constraints' normals S c_i are kept as a QR
-    factorisation, recomputed at each change (q <= N columns of N rows): no normal
-    equations, so near-dependent active sets are detected, not squared into noise.
+    factorisation (q <= N columns of N rows): extended by Gram-Schmidt (twice) when a
+    constraint is added, recomputed when one is dropped. No normal equations, so
+    near-dependent active sets are detected, not squared into noise.
     ``rows`` must be normalised (unit 2-norm) so that PRIMAL_TOL is one tolerance for all.
     """
     u = start.copy()
     normals = rows @ root  # row i: (S c_i)'
     active: list[int] = []
     multipliers: list[float] = []
+    basis = np.zeros((start.shape[0], 0))  # Q: orthonormal basis of the active normals
+    upper = np.zeros((0, 0))  # R: active normals = Q R
     iterations = 0
     while True:
         slack = rows @ u - bounds
@@ -103,12 +106,15 @@ def solve_dual_active_set(
             if iterations > max_iterations:
                 return QpSolution(SolveStatus.FAILED, None, iterations)
             if active:
-                q, r_mat = np.linalg.qr(normals[active].T)
-                coords = q.T @ n_p
-                w = n_p - q @ coords
-                r = np.linalg.solve(r_mat, coords)
+                # Gram-Schmidt against the basis, twice (once more restores orthogonality)
+                coords = basis.T @ n_p
+                w = n_p - basis @ coords
+                again = basis.T @ w
+                w = w - basis @ again
+                coords = coords + again
+                r = np.linalg.solve(upper, coords)
             else:
-                w, r = n_p, np.zeros(0)
+                coords, w, r = np.zeros(0), n_p, np.zeros(0)
             # dual step: the first active multiplier driven to zero
             t_dual, drop = math.inf, -1
             for j, rj in enumerate(r):
@@ -131,6 +137,17 @@ def solve_dual_active_set(
             if step == t_primal:
                 active.append(p)
                 multipliers.append(lam_p)
+                q = len(active)
+                grown = np.zeros((q, q))
+                grown[: q - 1, : q - 1] = upper
+                grown[: q - 1, q - 1] = coords
+                grown[q - 1, q - 1] = w_norm
+                upper = grown
+                basis = np.column_stack((basis, w / w_norm))
                 break
             del active[drop]
             del multipliers[drop]
+            if active:
+                basis, upper = np.linalg.qr(normals[active].T)
+            else:
+                basis, upper = np.zeros((start.shape[0], 0)), np.zeros((0, 0))
