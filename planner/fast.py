@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from numba import njit
 
 from planner.ocp import (
     INF,
@@ -37,16 +38,17 @@ from planner.ocp import (
     OcpResult,
     SolverSettings,
     SolveStatus,
-    _condensed_matrices,
     _speed_change_needed,
     analytic_merging_time,
 )
-from planner.qp import (
-    hessian_root,
-    solve_dual_active_set,
-    unconstrained_minimiser,
+from planner.qp import FAILED, INFEASIBLE, MAX_ITERATIONS, OPTIMAL, _dual_active_set
+from planner.vehicles import (
+    FloatArray,
+    LongitudinalTrajectory,
+    SafetyParams,
+    VehicleLimits,
+    node_states,
 )
-from planner.vehicles import FloatArray, LongitudinalTrajectory, SafetyParams, VehicleLimits
 
 # Violation (m, m/s, m/s^2) a closed-form candidate may show and still be accepted: below
 # IPOPT's constr_viol_tol, so both paths call the same points feasible.
@@ -57,46 +59,33 @@ HORIZON_XTOL_S = 1e-8
 HORIZON_MAX_EVALUATIONS = 60
 
 
-class _Grid:
-    """The condensed double integrator on N intervals, with the rows every QP shares."""
-
-    def __init__(self, n: int) -> None:
-        a, b = _condensed_matrices(n)
-        self.n = n
-        self.a1, self.b1 = a[1:], b[1:]  # nodes 1..N
-        self.b_end = b[n]
-        self.nodes = np.arange(1, n + 1, dtype=float)
-        self.eye = np.eye(n)
-
-    def box_and_speed(
-        self, h: float, v0: float, lim: VehicleLimits
-    ) -> tuple[list[FloatArray], list[FloatArray]]:
-        ha = h * self.a1
-        rows = [self.eye, -self.eye, ha, -ha]
-        n = self.n
-        bounds = [
-            np.full(n, lim.accel_min_mps2),
-            np.full(n, -lim.accel_max_mps2),
-            np.full(n, lim.speed_min_mps - v0),
-            np.full(n, v0 - lim.speed_max_mps),
-        ]
-        return rows, bounds
-
-    def gap_rows(
-        self, h: float, x0: float, v0: float, ahead_x: FloatArray, safety: SafetyParams
-    ) -> tuple[FloatArray, FloatArray]:
-        """ahead_x_j - x_j - d(v_j) >= 0 at nodes 1..N as rows u >= bounds."""
-        phi, delta = safety.reaction_time_s, safety.standstill_gap_m
-        row = -(h * h * self.b1 + phi * h * self.a1)
-        bound = x0 + v0 * h * self.nodes + phi * v0 + delta - ahead_x
-        return row, bound
+_STATUS = {
+    OPTIMAL: SolveStatus.OPTIMAL,
+    INFEASIBLE: SolveStatus.INFEASIBLE,
+    FAILED: SolveStatus.FAILED,
+}
+_KIND_CODE = {OcpKind.FRONT: 1, OcpKind.REAR: 2}  # every other kind: no merge constraint
+CLOSED_FORM, ACTIVE_SET, PRECHECK = 0, 1, 2
+_MESSAGE = {
+    CLOSED_FORM: "closed form",
+    ACTIVE_SET: "active set",
+    PRECHECK: "infeasible by the extreme-profile test",
+}
 
 
-def _normalised(rows: list[FloatArray], bounds: list[FloatArray]) -> tuple[FloatArray, FloatArray]:
-    c = np.vstack(rows)
-    b = np.concatenate(bounds)
-    norms = np.sqrt(np.einsum("ij,ij->i", c, c))
-    return c / norms[:, None], b / norms
+def _constants(limits: VehicleLimits, safety: SafetyParams) -> FloatArray:
+    """(u_min, u_max, v_min, v_max, phi, delta): packed once, one kernel argument."""
+    return np.array(
+        (
+            limits.accel_min_mps2,
+            limits.accel_max_mps2,
+            limits.speed_min_mps,
+            limits.speed_max_mps,
+            safety.reaction_time_s,
+            safety.standstill_gap_m,
+        ),
+        dtype=float,
+    )
 
 
 def _nodes(h: float, x0: float, v0: float, u: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -104,12 +93,6 @@ def _nodes(h: float, x0: float, v0: float, u: FloatArray) -> tuple[FloatArray, F
     v = v0 + h * np.concatenate(([0.0], np.cumsum(u)))
     x = x0 + np.concatenate(([0.0], np.cumsum(h * v[:-1] + 0.5 * h * h * u)))
     return x, v
-
-
-def _trapezoid(x0: float, h: float, v: FloatArray) -> FloatArray:
-    """Node positions of a piecewise-constant-acceleration profile from its node speeds."""
-    x: FloatArray = x0 + np.concatenate(([0.0], np.cumsum(0.5 * h * (v[:-1] + v[1:]))))
-    return x
 
 
 class FastFixedHorizonOcp:
@@ -120,130 +103,273 @@ class FastFixedHorizonOcp:
     ) -> None:
         self.limits, self.safety, self.settings = limits, safety, settings
         self._n = settings.intervals
-        self._grid = _Grid(self._n)
+        self._no_pred = np.zeros(self._n + 1)
+        self._no_ref = np.zeros(self._n)
+        self._constants = _constants(limits, safety)
 
     def solve(self, problem: FixedHorizonProblem, exact_feasibility: bool = True) -> OcpResult:
-        """Solve one QP; the same contract as :meth:`planner.ocp.FixedHorizonOcp.solve`."""
+        """Solve one QP; the same contract as :meth:`planner.ocp.FixedHorizonOcp.solve`.
+
+        The unconstrained optimum is accepted when it satisfies every constraint; the exact
+        pre-checks (which can only prove infeasibility) run when it does not, then the
+        active-set method."""
         n, lim = self._n, self.limits
         if problem.horizon_s <= 0:
             raise ValueError("a fixed-horizon OCP needs a positive horizon")
-        x_pred = (
-            None
-            if problem.predecessor_x_m is None
-            else np.asarray(problem.predecessor_x_m, dtype=float)
-        )
+        has_pred = problem.predecessor_x_m is not None
+        x_pred = np.asarray(problem.predecessor_x_m, dtype=float) if has_pred else self._no_pred
         u_ref = (
-            np.zeros(n)
+            self._no_ref
             if problem.reference_accel_mps2 is None
             else np.asarray(problem.reference_accel_mps2, dtype=float)
         )
-        if (x_pred is not None and x_pred.shape != (n + 1,)) or u_ref.shape != (n,):
+        if x_pred.shape != (n + 1,) or u_ref.shape != (n,):
             raise ValueError("predecessor positions need N+1 nodes, reference controls N values")
+        if not problem.weight_accel + problem.weight_tracking > 0:
+            raise ValueError("the QP needs a positive-definite Hessian (w_u + w_r > 0)")
         started = time.perf_counter()
-        h = problem.horizon_s / n
-        w_u, w_r, w_v = problem.weight_accel, problem.weight_tracking, problem.weight_speed
-        alpha, beta = 2.0 * h * (w_u + w_r), 2.0 * w_v * h * h
-        linear = -2.0 * w_r * h * u_ref + 2.0 * w_v * h * (
-            problem.v0_mps - problem.desired_speed_mps
+        scalars = np.array(
+            (
+                problem.horizon_s / n,
+                problem.x0_m,
+                problem.v0_mps,
+                problem.desired_speed_mps,
+                problem.weight_accel,
+                problem.weight_tracking,
+                problem.weight_speed,
+                problem.merge_x_m,
+                problem.merge_gap_m,
+            ),
+            dtype=float,
         )
-        u = unconstrained_minimiser(alpha, beta, linear)
-        iterations, message = 0, "closed form"
-        # A feasible unconstrained optimum needs no feasibility test; the exact pre-checks
-        # only ever prove infeasibility, so they run when it is not.
-        if not self._holds(problem, u, h, x_pred):
-            if (
-                exact_feasibility
-                and lim.speed_min_mps <= problem.v0_mps <= lim.speed_max_mps
-                and self._decided_infeasible(problem, h, x_pred)
-            ):
-                return OcpResult(
-                    problem.kind,
-                    SolveStatus.INFEASIBLE,
-                    INF,
-                    None,
-                    time.perf_counter() - started,
-                    "infeasible by the extreme-profile test",
-                )
-            rows, bounds = self._constraints(problem, h, x_pred)
-            solution = solve_dual_active_set(hessian_root(alpha, beta, n), u, rows, bounds)
-            iterations = solution.iterations
-            if solution.u is None:
-                elapsed = time.perf_counter() - started
-                return OcpResult(
-                    problem.kind, solution.status, INF, None, elapsed, "active set", iterations
-                )
-            u, message = solution.u, "active set"
-        _, v = _nodes(h, problem.x0_m, problem.v0_mps, u)
-        cost = (
-            w_u * h * float(u @ u)
-            + w_r * h * float((u - u_ref) @ (u - u_ref))
-            + w_v * (float(v[-1]) - problem.desired_speed_mps) ** 2
+        precheck = exact_feasibility and lim.speed_min_mps <= problem.v0_mps <= lim.speed_max_mps
+        code, how, u, cost, iterations = _fixed_horizon_kernel(
+            scalars,
+            self._constants,
+            u_ref,
+            has_pred,
+            x_pred,
+            _KIND_CODE.get(problem.kind, 0),
+            bool(precheck),
         )
-        traj = LongitudinalTrajectory(problem.start_s, h, problem.x0_m, problem.v0_mps, u)
+        message = _MESSAGE[how]
+        if code != OPTIMAL:
+            elapsed = time.perf_counter() - started
+            return OcpResult(problem.kind, _STATUS[code], INF, None, elapsed, message, iterations)
+        traj = LongitudinalTrajectory(
+            problem.start_s, problem.horizon_s / n, problem.x0_m, problem.v0_mps, u
+        )
         elapsed = time.perf_counter() - started
         return OcpResult(
             problem.kind, SolveStatus.OPTIMAL, cost, traj, elapsed, message, iterations
         )
 
-    def _holds(
-        self, problem: FixedHorizonProblem, u: FloatArray, h: float, x_pred: FloatArray | None
-    ) -> bool:
-        """Every constraint of the QP at u, on the nodes, in physical units."""
-        lim, tol = self.limits, ACCEPT_TOL
-        if u.min() < lim.accel_min_mps2 - tol or u.max() > lim.accel_max_mps2 + tol:
-            return False
-        x, v = _nodes(h, problem.x0_m, problem.v0_mps, u)
-        if v[1:].min() < lim.speed_min_mps - tol or v[1:].max() > lim.speed_max_mps + tol:
-            return False
-        d = self.safety.distance_m(v)
-        if x_pred is not None and np.min((x_pred - x - d)[1:]) < -tol:
-            return False
-        if problem.kind is OcpKind.FRONT:
-            return bool(x[-1] - problem.merge_x_m - problem.merge_gap_m >= -tol)
-        if problem.kind is OcpKind.REAR:
-            return bool(problem.merge_x_m - x[-1] - d[-1] >= -tol)
-        return True
 
-    def _decided_infeasible(
-        self, problem: FixedHorizonProblem, h: float, x_pred: FloatArray | None
-    ) -> bool:
-        """:func:`planner.ocp.decided_infeasible` with the extreme profiles in closed form:
-        braking at u_min until v_min (full throttle at u_max until v_max) on the nodes."""
-        lim, d = self.limits, self.safety.distance_m
-        steps = h * np.arange(self._n + 1)
-        v0 = problem.v0_mps
-        v_brake = np.maximum(v0 + lim.accel_min_mps2 * steps, min(lim.speed_min_mps, v0))
-        x_brake = _trapezoid(problem.x0_m, h, v_brake)
-        if x_pred is not None and np.min((x_pred - x_brake - d(v_brake))[1:]) < -PRECHECK_TOL:
+@njit(cache=True)
+def _fixed_holds(  # compiled
+    u, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, umin, umax, vmin, vmax, phi, delta
+):
+    """Every constraint of the QP at u, on the nodes, in physical units."""
+    n = u.shape[0]
+    for j in range(n):
+        if u[j] < umin - ACCEPT_TOL or u[j] > umax + ACCEPT_TOL:
+            return False
+    x, v = np.empty(n + 1), np.empty(n + 1)
+    node_states(h, x0, v0, u, x, v)
+    for j in range(1, n + 1):
+        if v[j] < vmin - ACCEPT_TOL or v[j] > vmax + ACCEPT_TOL:
+            return False
+        if has_pred and x_pred[j] - x[j] - (phi * v[j] + delta) < -ACCEPT_TOL:
+            return False
+    if kind == 1:
+        return x[n] - merge_x - merge_gap >= -ACCEPT_TOL
+    if kind == 2:
+        return merge_x - x[n] - (phi * v[n] + delta) >= -ACCEPT_TOL
+    return True
+
+
+@njit(cache=True)
+def _fixed_infeasible(  # compiled
+    n, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, umin, umax, vmin, vmax, phi, delta
+):
+    """planner.ocp.decided_infeasible with the extreme profiles in closed form: braking at
+    u_min until v_min (full throttle at u_max until v_max) on the nodes."""
+    floor, ceiling = min(vmin, v0), max(vmax, v0)
+    position = x0
+    speed = v0
+    for j in range(1, n + 1):
+        nxt = max(v0 + umin * (h * j), floor)
+        position += 0.5 * h * (speed + nxt)
+        speed = nxt
+        if has_pred and x_pred[j] - position - (phi * speed + delta) < -PRECHECK_TOL:
             return True
-        if problem.kind is OcpKind.REAR:
-            return bool(problem.merge_x_m - x_brake[-1] - d(v_brake[-1]) < -PRECHECK_TOL)
-        if problem.kind is OcpKind.FRONT:
-            v_full = np.minimum(v0 + lim.accel_max_mps2 * steps, max(lim.speed_max_mps, v0))
-            x_full = _trapezoid(problem.x0_m, h, v_full)
-            return bool(x_full[-1] - problem.merge_x_m - problem.merge_gap_m < -PRECHECK_TOL)
-        return False
+    if kind == 2:
+        return merge_x - position - (phi * speed + delta) < -PRECHECK_TOL
+    if kind == 1:
+        position, speed = x0, v0
+        for j in range(1, n + 1):
+            nxt = min(v0 + umax * (h * j), ceiling)
+            position += 0.5 * h * (speed + nxt)
+            speed = nxt
+        return position - merge_x - merge_gap < -PRECHECK_TOL
+    return False
 
-    def _constraints(
-        self, problem: FixedHorizonProblem, h: float, x_pred: FloatArray | None
-    ) -> tuple[FloatArray, FloatArray]:
-        grid, safety = self._grid, self.safety
-        x0, v0, n = problem.x0_m, problem.v0_mps, self._n
-        rows, bounds = grid.box_and_speed(h, v0, self.limits)
-        if x_pred is not None:
-            row, bound = grid.gap_rows(h, x0, v0, x_pred[1:], safety)
-            rows.append(row)
-            bounds.append(bound)
-        if problem.kind is OcpKind.FRONT:
-            rows.append(h * h * grid.b_end[None, :])
-            bounds.append(np.array([problem.merge_x_m + problem.merge_gap_m - x0 - v0 * h * n]))
-        elif problem.kind is OcpKind.REAR:
-            row, bound = grid.gap_rows(
-                h, x0, v0, np.full(n, problem.merge_x_m), safety
-            )  # the merge constraint 11d is the gap row of the last node
-            rows.append(row[-1:])
-            bounds.append(bound[-1:])
-        return _normalised(rows, bounds)
+
+@njit(cache=True)
+def _box_and_speed_rows(rows, bounds, h, v0, umin, umax, vmin, vmax):  # compiled
+    """Rows 0..4N-1: u >= u_min, -u >= -u_max, v_j >= v_min, -v_j >= -v_max (j = 1..N)."""
+    n = rows.shape[1]
+    for i in range(n):
+        rows[i, i] = 1.0
+        bounds[i] = umin
+        rows[n + i, i] = -1.0
+        bounds[n + i] = -umax
+    for j in range(1, n + 1):
+        for m in range(j):
+            rows[2 * n + j - 1, m] = h
+            rows[3 * n + j - 1, m] = -h
+        bounds[2 * n + j - 1] = vmin - v0
+        bounds[3 * n + j - 1] = v0 - vmax
+
+
+@njit(cache=True)
+def _gap_row(rows, bounds, i, j, h, x0, v0, ahead, phi, delta):  # compiled
+    """ahead - x_j - d(v_j) >= 0 as row i: -(h^2 B_j + phi h A_j) u >= x0 + v0 h j + ..."""
+    for m in range(j):
+        rows[i, m] = -(h * h * (j - m - 0.5) + phi * h)
+    bounds[i] = x0 + v0 * h * j + phi * v0 + delta - ahead
+
+
+@njit(cache=True)
+def _normalise(rows, bounds):  # compiled
+    for i in range(rows.shape[0]):
+        norm = 0.0
+        for k in range(rows.shape[1]):
+            norm += rows[i, k] * rows[i, k]
+        norm = math.sqrt(norm)
+        for k in range(rows.shape[1]):
+            rows[i, k] /= norm
+        bounds[i] /= norm
+
+
+@njit(cache=True)
+def _fixed_horizon_kernel(  # compiled
+    scalars, constants, u_ref, has_pred, x_pred, kind, precheck
+):
+    """One fixed-horizon QP: (status, how, u, cost, iterations). Few arguments: numba's
+    dispatch costs per argument."""
+    h, x0, v0, vd, w_u, w_r, w_v, merge_x, merge_gap = scalars
+    umin, umax, vmin, vmax, phi, delta = constants
+    n = u_ref.shape[0]
+    max_iterations = MAX_ITERATIONS
+    alpha, beta = 2.0 * h * (w_u + w_r), 2.0 * w_v * h * h
+    linear = np.empty(n)
+    total = 0.0
+    for j in range(n):
+        linear[j] = -2.0 * w_r * h * u_ref[j] + 2.0 * w_v * h * (v0 - vd)
+        total += linear[j]
+    u = np.empty(n)
+    for j in range(n):
+        u[j] = -(linear[j] - beta * total / (alpha + n * beta)) / alpha
+    how = CLOSED_FORM
+    iterations = 0
+    if not _fixed_holds(
+        u, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, umin, umax, vmin, vmax, phi, delta
+    ):
+        if precheck and _fixed_infeasible(
+            n,
+            h,
+            x0,
+            v0,
+            has_pred,
+            x_pred,
+            kind,
+            merge_x,
+            merge_gap,
+            umin,
+            umax,
+            vmin,
+            vmax,
+            phi,
+            delta,
+        ):
+            return INFEASIBLE, PRECHECK, u, math.inf, 0
+        m = 4 * n + (n if has_pred else 0) + (1 if kind != 0 else 0)
+        rows = np.zeros((m, n))
+        bounds = np.zeros(m)
+        _box_and_speed_rows(rows, bounds, h, v0, umin, umax, vmin, vmax)
+        i = 4 * n
+        if has_pred:
+            for j in range(1, n + 1):
+                _gap_row(rows, bounds, i, j, h, x0, v0, x_pred[j], phi, delta)
+                i += 1
+        if kind == 1:
+            for k in range(n):
+                rows[i, k] = h * h * (n - k - 0.5)
+            bounds[i] = merge_x + merge_gap - x0 - v0 * h * n
+        elif kind == 2:
+            _gap_row(rows, bounds, i, n, h, x0, v0, merge_x, phi, delta)
+        _normalise(rows, bounds)
+        gamma = beta / (alpha + n * beta)
+        kappa = (1.0 - math.sqrt(1.0 - n * gamma)) / n
+        code, u, iterations, _ = _dual_active_set(alpha, kappa, u, rows, bounds, max_iterations)
+        how = ACTIVE_SET
+        if code != OPTIMAL:
+            return code, how, u, math.inf, iterations
+    speed_sum, energy, tracking = 0.0, 0.0, 0.0
+    for j in range(n):
+        speed_sum += u[j]
+        energy += u[j] * u[j]
+        tracking += (u[j] - u_ref[j]) * (u[j] - u_ref[j])
+    v_end = v0 + h * speed_sum
+    cost = w_u * h * energy + w_r * h * tracking + w_v * (v_end - vd) ** 2
+    return OPTIMAL, how, u, cost, iterations
+
+
+@njit(cache=True)
+def _cav_fixed_horizon_kernel(  # compiled
+    n,
+    horizon,
+    x0,
+    v0,
+    vd,
+    tol,
+    obstacle_x,
+    obstacle_v,
+    alpha_t,
+    alpha_u,
+    umin,
+    umax,
+    vmin,
+    vmax,
+    phi,
+    delta,
+    max_iterations,
+):
+    """J(H) = alpha_t H + min_u alpha_u/2 h |u|^2 at a fixed horizon: (ok, cost, u)."""
+    h = horizon / n
+    m = 5 * n + 2
+    rows = np.zeros((m, n))
+    bounds = np.zeros(m)
+    _box_and_speed_rows(rows, bounds, h, v0, umin, umax, vmin, vmax)
+    for j in range(1, n + 1):
+        _gap_row(
+            rows, bounds, 4 * n + j - 1, j, h, x0, v0, obstacle_x + obstacle_v * h * j, phi, delta
+        )
+    for k in range(n):
+        rows[5 * n, k] = h
+        rows[5 * n + 1, k] = -h
+    bounds[5 * n] = vd - tol - v0
+    bounds[5 * n + 1] = v0 - vd - tol
+    _normalise(rows, bounds)
+    alpha = alpha_u * h
+    code, u, _, _ = _dual_active_set(alpha, 0.0, np.zeros(n), rows, bounds, max_iterations)
+    if code != OPTIMAL:
+        return False, math.inf, u
+    energy = 0.0
+    for k in range(n):
+        energy += u[k] * u[k]
+    return True, alpha_t * horizon + 0.5 * alpha * energy, u
 
 
 class FastMergingCavOcp:
@@ -256,7 +382,7 @@ class FastMergingCavOcp:
     ) -> None:
         self.limits, self.safety, self.settings = limits, safety, settings
         self._n = settings.intervals
-        self._grid = _Grid(self._n)
+        self._constants = _constants(limits, safety)
 
     def solve(
         self,
@@ -281,19 +407,29 @@ class FastMergingCavOcp:
             v0_mps, desired_speed_mps, speed_tolerance_mps, alpha_t, alpha_u
         )
         horizon0 = min(max(tau, horizon_min_s), horizon_max_s)
+        lim, safety = self.limits, self.safety
 
         def value(horizon: float) -> tuple[float, FloatArray | None]:
-            return self._fixed_horizon(
+            ok, cost, u = _cav_fixed_horizon_kernel(
+                self._n,
                 horizon,
-                x0_m,
-                v0_mps,
-                desired_speed_mps,
-                speed_tolerance_mps,
-                obstacle_x_m,
-                obstacle_speed_mps,
-                alpha_t,
-                alpha_u,
+                float(x0_m),
+                float(v0_mps),
+                float(desired_speed_mps),
+                float(speed_tolerance_mps),
+                float(obstacle_x_m),
+                float(obstacle_speed_mps),
+                float(alpha_t),
+                float(alpha_u),
+                lim.accel_min_mps2,
+                lim.accel_max_mps2,
+                lim.speed_min_mps,
+                lim.speed_max_mps,
+                safety.reaction_time_s,
+                safety.standstill_gap_m,
+                MAX_ITERATIONS,
             )
+            return (cost, u) if ok else (INF, None)
 
         accel = delta_v / horizon0
         u = np.full(self._n, accel)
@@ -329,43 +465,37 @@ class FastMergingCavOcp:
         obstacle_x: float,
         obstacle_v: float,
     ) -> bool:
-        lim, tol = self.limits, ACCEPT_TOL
-        if u.min() < lim.accel_min_mps2 - tol or u.max() > lim.accel_max_mps2 + tol:
-            return False
-        h = horizon / self._n
-        x, v = _nodes(h, x0, v0, u)
-        if v[1:].min() < lim.speed_min_mps - tol or v[1:].max() > lim.speed_max_mps + tol:
-            return False
-        ahead = obstacle_x + obstacle_v * h * np.arange(self._n + 1)
-        return bool(np.min((ahead - x - self.safety.distance_m(v))[1:]) >= -tol)
+        """Every constraint of eq. 13 at (H, u) on the nodes (the speed band holds by
+        construction of the analytic control)."""
+        return bool(
+            _cav_holds(
+                float(horizon),
+                u,
+                float(x0),
+                float(v0),
+                float(obstacle_x),
+                float(obstacle_v),
+                self._constants,
+            )
+        )
 
-    def _fixed_horizon(
-        self,
-        horizon: float,
-        x0: float,
-        v0: float,
-        vd: float,
-        tol: float,
-        obstacle_x: float,
-        obstacle_v: float,
-        alpha_t: float,
-        alpha_u: float,
-    ) -> tuple[float, FloatArray | None]:
-        """J(H) = alpha_t H + min_u alpha_u/2 h |u|^2 at a fixed horizon (inf: infeasible)."""
-        n, grid = self._n, self._grid
-        h = horizon / n
-        rows, bounds = grid.box_and_speed(h, v0, self.limits)
-        ahead = obstacle_x + obstacle_v * h * grid.nodes
-        row, bound = grid.gap_rows(h, x0, v0, ahead, self.safety)
-        rows += [row, h * np.ones((1, n)), -h * np.ones((1, n))]
-        bounds += [bound, np.array([vd - tol - v0]), np.array([v0 - vd - tol])]
-        c, b = _normalised(rows, bounds)
-        alpha = alpha_u * h
-        solution = solve_dual_active_set(hessian_root(alpha, 0.0, n), np.zeros(n), c, b)
-        if solution.u is None:
-            return INF, None
-        u = solution.u
-        return alpha_t * horizon + 0.5 * alpha * float(u @ u), u
+
+@njit(cache=True)
+def _cav_holds(horizon, u, x0, v0, obstacle_x, obstacle_v, constants):  # compiled
+    umin, umax, vmin, vmax, phi, delta = constants
+    n = u.shape[0]
+    for j in range(n):
+        if u[j] < umin - ACCEPT_TOL or u[j] > umax + ACCEPT_TOL:
+            return False
+    h = horizon / n
+    x, v = np.empty(n + 1), np.empty(n + 1)
+    node_states(h, x0, v0, u, x, v)
+    for j in range(1, n + 1):
+        if v[j] < vmin - ACCEPT_TOL or v[j] > vmax + ACCEPT_TOL:
+            return False
+        if obstacle_x + obstacle_v * h * j - x[j] - (phi * v[j] + delta) < -ACCEPT_TOL:
+            return False
+    return True
 
 
 def _search_horizon(

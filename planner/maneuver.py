@@ -114,8 +114,9 @@ def state_error(
 ) -> float:
     """e_i(t_k) = ||x_i(t_k) - x_ref(t_k)|| over [x, y, theta, v] (eq. 17)."""
     x_ref, v_ref, _ = reference.at(time_s)
-    expected = np.array([x_ref, lane_y_m, 0.0, v_ref])
-    return float(np.linalg.norm(state.as_array() - expected))
+    dx, dy = state.x_m - x_ref, state.y_m - lane_y_m
+    dv = state.speed_mps - v_ref
+    return math.sqrt(dx * dx + dy * dy + state.heading_rad**2 + dv * dv)
 
 
 # Eq. 20 holds up to this shortfall (m). A reference planned with the merge constraint

@@ -1,18 +1,26 @@
-"""A dense dual active-set QP solver (Goldfarb-Idnani) for the small condensed QPs.
+"""A dense dual active-set QP solver (Goldfarb-Idnani) for the small condensed QPs, compiled.
 
     min 1/2 u' G u + a' u   s.t.   C u >= b
 
 with G = alpha I + beta 1 1' (alpha > 0, beta >= 0), the only Hessians the longitudinal
 OCPs have: w_u int u^2 + w_r int (u - u_ref)^2 gives alpha, the terminal-speed term
-w_v (v(t_f) - v_d)^2 with v(t_f) = v0 + h 1'u gives beta. G^-1 is then closed form
-(Sherman-Morrison), and so is the unconstrained minimiser -G^-1 a.
+w_v (v(t_f) - v_d)^2 with v(t_f) = v0 + h 1'u gives beta. G^-1 and its square root
+S = (I - kappa 1 1') / sqrt(alpha) are closed form (Sherman-Morrison), and so is the
+unconstrained minimiser -G^-1 a.
 
 The dual method starts from that minimiser and adds the most violated constraint at each
 step, dropping active constraints whose multipliers would turn negative, so every iterate
-is optimal for the constraints active so far. A constraint that cannot be satisfied by any
-primal step or freed multiplier proves the QP infeasible: an exact certificate, returned
-as a status, never an exception. At N = 20 variables one solve costs a few numpy calls per
-active constraint, far below a generic solver call.
+is optimal for the constraints active so far. A constraint that no primal step or freed
+multiplier can satisfy proves the QP infeasible: an exact certificate, returned as a status,
+never an exception. In the variables y = S^-1 u the Hessian is the identity; the active
+normals S c_i are kept as a QR factorisation, extended by Gram-Schmidt (twice) when a
+constraint is added and rebuilt when one is dropped. No normal equations, so parallel
+constraints (a speed bound and the terminal speed band on the last node) are detected as
+dependent instead of being squared into noise.
+
+The kernels are compiled with numba (explicit loops, no BLAS): at N = 20 a whole QP, rows
+included, costs microseconds, where a generic solver call costs tens of microseconds of call
+overhead alone.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from planner.ocp import SolveStatus
 from planner.vehicles import FloatArray
@@ -32,6 +41,15 @@ PRIMAL_TOL = 1e-9
 DEPENDENCE_TOL = 1e-9
 # Violation of any constraint at the final point above which the solve counts as failed.
 CHECK_TOL = 1e-7
+MAX_ITERATIONS = 400
+
+# kernel status codes
+OPTIMAL, INFEASIBLE, FAILED = 0, 1, 2
+_STATUS = {
+    OPTIMAL: SolveStatus.OPTIMAL,
+    INFEASIBLE: SolveStatus.INFEASIBLE,
+    FAILED: SolveStatus.FAILED,
+}
 
 
 @dataclass(frozen=True)
@@ -43,111 +61,167 @@ class QpSolution:
     active: tuple[int, ...] = ()
 
 
-def hessian_root(alpha: float, beta: float, n: int) -> FloatArray:
-    """S = S' with S S = G^-1 for G = alpha I + beta 1 1': S = (I - kappa 1 1') / sqrt(alpha).
-
-    G^-1 = (I - gamma 1 1') / alpha with gamma = beta / (alpha + n beta), and
-    (I - kappa 1 1')^2 = I - gamma 1 1' for kappa = (1 - sqrt(1 - n gamma)) / n.
-    """
+def root_kappa(alpha: float, beta: float, n: int) -> float:
+    """kappa with ((I - kappa 1 1') / sqrt(alpha))^2 = G^-1 = (I - gamma 1 1') / alpha,
+    gamma = beta / (alpha + n beta): kappa = (1 - sqrt(1 - n gamma)) / n."""
     if not alpha > 0:
         raise ValueError("the QP needs a positive-definite Hessian (w_u + w_r > 0)")
     gamma = beta / (alpha + n * beta)
-    kappa = (1.0 - math.sqrt(1.0 - n * gamma)) / n
-    root = np.full((n, n), -kappa / math.sqrt(alpha))
-    root[np.diag_indices(n)] += 1.0 / math.sqrt(alpha)
-    return root
-
-
-def unconstrained_minimiser(alpha: float, beta: float, linear: FloatArray) -> FloatArray:
-    """-G^-1 a for G = alpha I + beta 1 1', in O(n)."""
-    n = linear.shape[0]
-    total = float(np.sum(linear))
-    result: FloatArray = -(linear - beta * total / (alpha + n * beta)) / alpha
-    return result
+    return (1.0 - math.sqrt(1.0 - n * gamma)) / n
 
 
 def solve_dual_active_set(
-    root: FloatArray,
+    alpha: float,
+    beta: float,
     start: FloatArray,
     rows: FloatArray,
     bounds: FloatArray,
-    max_iterations: int = 400,
+    max_iterations: int = MAX_ITERATIONS,
 ) -> QpSolution:
-    """Goldfarb-Idnani on min 1/2 u'Gu + a'u s.t. rows u >= bounds, from start = -G^-1 a.
+    """Goldfarb-Idnani on min 1/2 u'Gu + a'u s.t. rows u >= bounds, from start = -G^-1 a,
+    G = alpha I + beta 1 1'. ``rows`` are normalised here (unit 2-norm)."""
+    kappa = root_kappa(alpha, beta, start.shape[0])
+    c = np.ascontiguousarray(rows, dtype=float)
+    norms = np.sqrt(np.einsum("ij,ij->i", c, c))
+    code, u, iterations, active = _dual_active_set(
+        alpha,
+        kappa,
+        np.array(start, dtype=float),
+        c / norms[:, None],
+        np.asarray(bounds, dtype=float) / norms,
+        max_iterations,
+    )
+    solution = u if code == OPTIMAL else None
+    return QpSolution(_STATUS[code], solution, iterations, tuple(int(i) for i in active))
 
-    ``root`` is S with S S = G^-1 (:func:`hessian_root`). In the variables y = S^-1 u the
-    Hessian is the identity, and the active constraints' normals S c_i are kept as a QR
-    factorisation (q <= N columns of N rows): extended by Gram-Schmidt (twice) when a
-    constraint is added, recomputed when one is dropped. No normal equations, so
-    near-dependent active sets are detected, not squared into noise.
-    ``rows`` must be normalised (unit 2-norm) so that PRIMAL_TOL is one tolerance for all.
-    """
-    u = start.copy()
-    normals = rows @ root  # row i: (S c_i)'
-    active: list[int] = []
-    multipliers: list[float] = []
-    basis = np.zeros((start.shape[0], 0))  # Q: orthonormal basis of the active normals
-    upper = np.zeros((0, 0))  # R: active normals = Q R
+
+@njit(cache=True)
+def _dot(a: FloatArray, b: FloatArray) -> float:
+    total = 0.0
+    for k in range(a.shape[0]):
+        total += a[k] * b[k]
+    return total
+
+
+@njit(cache=True)
+def _normal(rows: FloatArray, i: int, alpha: float, kappa: float, out: FloatArray) -> None:
+    """out = S c_i with S = (I - kappa 1 1') / sqrt(alpha)."""
+    n = rows.shape[1]
+    total = 0.0
+    for k in range(n):
+        total += rows[i, k]
+    scale = 1.0 / math.sqrt(alpha)
+    for k in range(n):
+        out[k] = (rows[i, k] - kappa * total) * scale
+
+
+@njit(cache=True)
+def _dual_active_set(  # compiled
+    alpha, kappa, u, rows, bounds, max_iterations
+):
+    m, n = rows.shape
+    basis = np.zeros((n, n))  # Q, columns 0..q-1
+    upper = np.zeros((n, n))  # R
+    active = np.zeros(n, dtype=np.int64)
+    multipliers = np.zeros(n)
+    is_active = np.zeros(m, dtype=np.bool_)
+    n_p = np.zeros(n)
+    w = np.zeros(n)
+    coords = np.zeros(n)
+    r = np.zeros(n)
+    scratch = np.zeros(n)
+    q = 0
     iterations = 0
+    scale = 1.0 / math.sqrt(alpha)
     while True:
-        slack = rows @ u - bounds
-        if active:
-            slack[active] = 0.0
-        p = int(np.argmin(slack))
-        if slack[p] >= -PRIMAL_TOL:
-            if float(np.min(rows @ u - bounds)) < -CHECK_TOL:
-                return QpSolution(SolveStatus.FAILED, None, iterations)
-            return QpSolution(SolveStatus.OPTIMAL, u, iterations, tuple(active))
-        n_p = normals[p]
-        norm_p = float(np.linalg.norm(n_p))
+        p = -1
+        worst = -PRIMAL_TOL
+        for i in range(m):
+            if not is_active[i]:
+                s = _dot(rows[i], u) - bounds[i]
+                if s < worst:
+                    worst, p = s, i
+        if p < 0:
+            for i in range(m):
+                if _dot(rows[i], u) - bounds[i] < -CHECK_TOL:
+                    return FAILED, u, iterations, active[:0].copy()
+            return OPTIMAL, u, iterations, active[:q].copy()
+        _normal(rows, p, alpha, kappa, n_p)
+        norm_p = math.sqrt(_dot(n_p, n_p))
         lam_p = 0.0
         while True:
             iterations += 1
             if iterations > max_iterations:
-                return QpSolution(SolveStatus.FAILED, None, iterations)
-            if active:
-                # Gram-Schmidt against the basis, twice (once more restores orthogonality)
-                coords = basis.T @ n_p
-                w = n_p - basis @ coords
-                again = basis.T @ w
-                w = w - basis @ again
-                coords = coords + again
-                r = np.linalg.solve(upper, coords)
-            else:
-                coords, w, r = np.zeros(0), n_p, np.zeros(0)
-            # dual step: the first active multiplier driven to zero
+                return FAILED, u, iterations, active[:0].copy()
+            for k in range(n):
+                w[k] = n_p[k]
+            for k in range(q):
+                coords[k] = 0.0
+            for _ in range(2):  # Gram-Schmidt, twice
+                for j in range(q):
+                    c = 0.0
+                    for k in range(n):
+                        c += basis[k, j] * w[k]
+                    coords[j] += c
+                    for k in range(n):
+                        w[k] -= c * basis[k, j]
+            for j in range(q - 1, -1, -1):  # R r = coords
+                s = coords[j]
+                for k in range(j + 1, q):
+                    s -= upper[j, k] * r[k]
+                r[j] = s / upper[j, j]
             t_dual, drop = math.inf, -1
-            for j, rj in enumerate(r):
-                if rj > 0:
-                    ratio = multipliers[j] / rj
+            for j in range(q):
+                if r[j] > 0.0:
+                    ratio = multipliers[j] / r[j]
                     if ratio < t_dual:
                         t_dual, drop = ratio, j
-            s_p = float(rows[p] @ u - bounds[p])
-            w_norm = float(np.linalg.norm(w))
+            s_p = _dot(rows[p], u) - bounds[p]
+            w_norm = math.sqrt(_dot(w, w))
             dependent = w_norm <= DEPENDENCE_TOL * norm_p
             t_primal = math.inf if dependent else -s_p / (w_norm * w_norm)
             step = min(t_dual, t_primal)
-            if not math.isfinite(step):
-                return QpSolution(SolveStatus.INFEASIBLE, None, iterations)
+            if not step < math.inf:
+                return INFEASIBLE, u, iterations, active[:0].copy()
             if not dependent:
-                u = u + step * (root @ w)
-            for j in range(len(multipliers)):
-                multipliers[j] -= step * float(r[j])
+                total = 0.0
+                for k in range(n):
+                    total += w[k]
+                for k in range(n):
+                    u[k] += step * (w[k] - kappa * total) * scale
+            for j in range(q):
+                multipliers[j] -= step * r[j]
             lam_p += step
             if step == t_primal:
-                active.append(p)
-                multipliers.append(lam_p)
-                q = len(active)
-                grown = np.zeros((q, q))
-                grown[: q - 1, : q - 1] = upper
-                grown[: q - 1, q - 1] = coords
-                grown[q - 1, q - 1] = w_norm
-                upper = grown
-                basis = np.column_stack((basis, w / w_norm))
+                for j in range(q):
+                    upper[j, q] = coords[j]
+                    upper[q, j] = 0.0
+                upper[q, q] = w_norm
+                for k in range(n):
+                    basis[k, q] = w[k] / w_norm
+                active[q] = p
+                multipliers[q] = lam_p
+                is_active[p] = True
+                q += 1
                 break
-            del active[drop]
-            del multipliers[drop]
-            if active:
-                basis, upper = np.linalg.qr(normals[active].T)
-            else:
-                basis, upper = np.zeros((start.shape[0], 0)), np.zeros((0, 0))
+            is_active[active[drop]] = False
+            for j in range(drop, q - 1):
+                active[j] = active[j + 1]
+                multipliers[j] = multipliers[j + 1]
+            q -= 1
+            for j in range(q):  # rebuild Q R of the remaining normals
+                _normal(rows, active[j], alpha, kappa, scratch)
+                for i in range(n):
+                    upper[i, j] = 0.0
+                for _ in range(2):
+                    for i in range(j):
+                        c = 0.0
+                        for k in range(n):
+                            c += basis[k, i] * scratch[k]
+                        upper[i, j] += c
+                        for k in range(n):
+                            scratch[k] -= c * basis[k, i]
+                norm = math.sqrt(_dot(scratch, scratch))
+                upper[j, j] = norm
+                for k in range(n):
+                    basis[k, j] = scratch[k] / norm

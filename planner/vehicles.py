@@ -15,6 +15,7 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -137,10 +138,11 @@ class LongitudinalTrajectory:
     @cached_property
     def _nodes(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         # computed once: a trajectory is evaluated at many times (the controls never change)
-        h, u = self.step_s, self.accel_mps2
-        v = self.v0_mps + h * np.concatenate(([0.0], np.cumsum(u)))
-        x = self.x0_m + np.concatenate(([0.0], np.cumsum(h * v[:-1] + 0.5 * h * h * u)))
-        t = np.asarray(self.start_s + h * np.arange(self.intervals + 1), dtype=float)
+        h, n = self.step_s, self.intervals
+        x, v = np.empty(n + 1), np.empty(n + 1)
+        u = np.ascontiguousarray(self.accel_mps2, dtype=float)
+        node_states(float(h), float(self.x0_m), float(self.v0_mps), u, x, v)
+        t = np.asarray(self.start_s + h * np.arange(n + 1), dtype=float)
         return t, x, v
 
     def at(self, time_s: float) -> tuple[float, float, float]:
@@ -166,11 +168,9 @@ class LongitudinalTrajectory:
         if self.intervals == 0 or self.step_s <= 0:
             result: FloatArray = self.x0_m + self.v0_mps * offset
             return result
-        _, x, v = self.nodes()
-        j = np.minimum((offset / self.step_s + 1e-9).astype(np.int64), self.intervals)
-        tau = offset - j * self.step_s
-        u = np.concatenate((self.accel_mps2, [0.0]))[j]
-        result = x[j] + v[j] * tau + 0.5 * u * tau * tau
+        result = np.empty(offset.shape[0])
+        u = np.ascontiguousarray(self.accel_mps2, dtype=float)
+        _positions(float(self.step_s), float(self.x0_m), float(self.v0_mps), u, offset, result)
         return result
 
     def accel_between(self, t0_s: float, t1_s: float) -> list[tuple[float, float]]:
@@ -193,6 +193,33 @@ class LongitudinalTrajectory:
     def energy(self, t0_s: float, t1_s: float) -> float:
         """Integral of u^2 over [t0, t1]."""
         return sum(d * u * u for d, u in self.accel_between(t0_s, t1_s))
+
+
+@njit(cache=True)
+def node_states(h, x0, v0, u, x, v):  # compiled
+    """x_j, v_j (j = 0..N) into x, v, summed in the order of LongitudinalTrajectory.nodes."""
+    n = u.shape[0]
+    v[0], x[0] = v0, x0
+    speed_sum, position_sum = 0.0, 0.0
+    for j in range(n):
+        speed_sum += u[j]
+        v[j + 1] = v0 + h * speed_sum
+    for j in range(n):
+        position_sum += h * v[j] + 0.5 * h * h * u[j]
+        x[j + 1] = x0 + position_sum
+
+
+@njit(cache=True)
+def _positions(step, x0, v0, u, offsets, out):  # compiled
+    """LongitudinalTrajectory.at(t)[0] for t = start + offsets, the same arithmetic."""
+    n = u.shape[0]
+    x, v = np.empty(n + 1), np.empty(n + 1)
+    node_states(step, x0, v0, u, x, v)
+    for i in range(offsets.shape[0]):
+        j = min(int(offsets[i] / step + 1e-9), n)
+        tau = offsets[i] - j * step
+        accel = u[j] if j < n else 0.0
+        out[i] = x[j] + v[j] * tau + 0.5 * accel * tau * tau
 
 
 def cruise(start_s: float, x0_m: float, v0_mps: float) -> LongitudinalTrajectory:

@@ -221,9 +221,9 @@ def test_fast_human_response_limits(fast_vehicle: FastFixedHorizonOcp) -> None:
 def test_dual_active_set_proves_infeasibility() -> None:
     """u >= 1 and u <= 0 in one variable: a certificate, not an exception."""
     rows = np.array([[1.0], [-1.0]])
-    result = solve_dual_active_set(np.eye(1), np.zeros(1), rows, np.array([1.0, 0.0]))
+    result = solve_dual_active_set(1.0, 0.0, np.zeros(1), rows, np.array([1.0, 0.0]))
     assert result.status is SolveStatus.INFEASIBLE and result.u is None
-    feasible = solve_dual_active_set(np.eye(1), np.zeros(1), rows, np.array([1.0, -2.0]))
+    feasible = solve_dual_active_set(1.0, 0.0, np.zeros(1), rows, np.array([1.0, -2.0]))
     assert feasible.status is SolveStatus.OPTIMAL and feasible.u is not None
     assert feasible.u[0] == pytest.approx(1.0) and feasible.active == (0,)
 
