@@ -161,16 +161,20 @@ class LongitudinalTrajectory:
 
     def positions(self, times_s: FloatArray) -> FloatArray:
         """x at many times (>= start_s): :meth:`at` vectorised, with the same arithmetic."""
-        times = np.asarray(times_s, dtype=float)
-        if times.size and float(times.min()) < self.start_s - 1e-9:
-            raise ValueError(f"a time is before the trajectory starts ({self.start_s})")
-        offset = np.maximum(times - self.start_s, 0.0)
-        if self.intervals == 0 or self.step_s <= 0:
-            result: FloatArray = self.x0_m + self.v0_mps * offset
-            return result
-        result = np.empty(offset.shape[0])
+        times = np.ascontiguousarray(times_s, dtype=float)
+        result = np.empty(times.shape[0])
         u = np.ascontiguousarray(self.accel_mps2, dtype=float)
-        _positions(float(self.step_s), float(self.x0_m), float(self.v0_mps), u, offset, result)
+        ok = _positions(
+            float(self.start_s),
+            float(self.step_s),
+            float(self.x0_m),
+            float(self.v0_mps),
+            u,
+            times,
+            result,
+        )
+        if not ok:
+            raise ValueError(f"a time is before the trajectory starts ({self.start_s})")
         return result
 
     def accel_between(self, t0_s: float, t1_s: float) -> list[tuple[float, float]]:
@@ -210,16 +214,24 @@ def node_states(h, x0, v0, u, x, v):  # compiled
 
 
 @njit(cache=True)
-def _positions(step, x0, v0, u, offsets, out):  # compiled
-    """LongitudinalTrajectory.at(t)[0] for t = start + offsets, the same arithmetic."""
+def _positions(start, step, x0, v0, u, times, out):  # compiled
+    """LongitudinalTrajectory.at(t)[0] for every t of times, the same arithmetic; False
+    when a time lies before the start."""
     n = u.shape[0]
     x, v = np.empty(n + 1), np.empty(n + 1)
     node_states(step, x0, v0, u, x, v)
-    for i in range(offsets.shape[0]):
-        j = min(int(offsets[i] / step + 1e-9), n)
-        tau = offsets[i] - j * step
+    for i in range(times.shape[0]):
+        if times[i] < start - 1e-9:
+            return False
+        offset = max(times[i] - start, 0.0)
+        if n == 0 or step <= 0:
+            out[i] = x0 + v0 * offset
+            continue
+        j = min(int(offset / step + 1e-9), n)
+        tau = offset - j * step
         accel = u[j] if j < n else 0.0
         out[i] = x[j] + v[j] * tau + 0.5 * accel * tau * tau
+    return True
 
 
 def cruise(start_s: float, x0_m: float, v0_mps: float) -> LongitudinalTrajectory:
