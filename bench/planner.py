@@ -104,6 +104,7 @@ def closed_loops(
 ) -> tuple[dict[str, list[float]], dict[str, dict[str, list[float]]], bool, list[dict[str, Any]]]:
     """Tick times and per-kind solve times of every scenario with both solvers."""
     ticks: dict[str, list[float]] = {s: [] for s in SOLVERS}
+    planning: dict[str, list[float]] = {s: [] for s in SOLVERS}
     kinds: dict[str, dict[str, list[float]]] = {s: defaultdict(list) for s in SOLVERS}
     identical = True
     rows = []
@@ -113,6 +114,9 @@ def closed_loops(
             for _ in range(repeats[solver]):
                 run = run_closed_loop(scenario.with_solver(solver))
                 ticks[solver].extend(run.tick_times_s)
+                planning[solver].extend(
+                    t for t, r in zip(run.tick_times_s, run.ticks, strict=True) if not r.lateral_go
+                )
                 kind_times(run, kinds[solver])
                 runs[solver] = run
         agree = same_run(runs["ipopt"], runs["fast"])
@@ -126,6 +130,8 @@ def closed_loops(
                 "t_lateral_s": runs["fast"].t_lateral_s,
             }
         )
+    ticks["planning_" + SOLVERS[0]] = planning[SOLVERS[0]]
+    ticks["planning_" + SOLVERS[1]] = planning[SOLVERS[1]]
     return ticks, kinds, identical, rows
 
 
@@ -211,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     quick = args.quick
     repeats = {"ipopt": 1, "fast": 3 if quick else 10}
 
+    for solver in SOLVERS:  # warm-up: build the solvers, load the compiled kernels
+        run_closed_loop(paper.with_solver(solver))
     ticks, kinds, paper_identical, _ = closed_loops([paper], repeats)
     randoms = [
         random_scenario(seed, 1 + seed % 10, (seed % 5) / 4.0, paper)
@@ -229,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
         "tick_ms_median": {"reference": tick["ipopt"]["median"], "fast": tick["fast"]["median"]},
         "tick_ms_p99": {"reference": tick["ipopt"]["p99"], "fast": tick["fast"]["p99"]},
         "tick_speedup": speedup,
+        "tick_ms_p99_without_lateral_start": {
+            "reference": stats_ms(ticks["planning_ipopt"])["p99"],
+            "fast": stats_ms(ticks["planning_fast"])["p99"],
+        },
         "decisions_identical": identical,
         "scenarios_checked": 1 + len(randoms) + 3 * len(m_sizes),
         "paper_identical": paper_identical,
@@ -261,6 +273,11 @@ def report(result: dict[str, Any]) -> None:
             ("fast", f"{med['fast']:.3f}", f"{p99['fast']:.3f}"),
             ("speedup", f"{result['tick_speedup']:.1f}x", ""),
         ],
+    )
+    q = result["tick_ms_p99_without_lateral_start"]
+    print(
+        f"  p99 without the tick that solves the lateral OCP (eq. 21, IPOPT on both paths): "
+        f"ipopt {q['reference']:.3f} ms, fast {q['fast']:.3f} ms"
     )
     kinds = result["solve_ms_per_kind"]
     rows = [("OCP kind", "ipopt median", "ipopt p99", "fast median", "fast p99")]
