@@ -88,13 +88,6 @@ def _constants(limits: VehicleLimits, safety: SafetyParams) -> FloatArray:
     )
 
 
-def _nodes(h: float, x0: float, v0: float, u: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """x and v at the N + 1 nodes, as LongitudinalTrajectory.nodes computes them."""
-    v = v0 + h * np.concatenate(([0.0], np.cumsum(u)))
-    x = x0 + np.concatenate(([0.0], np.cumsum(h * v[:-1] + 0.5 * h * h * u)))
-    return x, v
-
-
 class FastFixedHorizonOcp:
     """Eqs. 14, 15, 19 and lane keeping: closed form, else the dual active-set QP."""
 
@@ -117,11 +110,15 @@ class FastFixedHorizonOcp:
         if problem.horizon_s <= 0:
             raise ValueError("a fixed-horizon OCP needs a positive horizon")
         has_pred = problem.predecessor_x_m is not None
-        x_pred = np.asarray(problem.predecessor_x_m, dtype=float) if has_pred else self._no_pred
+        x_pred = (
+            np.ascontiguousarray(problem.predecessor_x_m, dtype=float)
+            if has_pred
+            else self._no_pred
+        )
         u_ref = (
             self._no_ref
             if problem.reference_accel_mps2 is None
-            else np.asarray(problem.reference_accel_mps2, dtype=float)
+            else np.ascontiguousarray(problem.reference_accel_mps2, dtype=float)
         )
         if x_pred.shape != (n + 1,) or u_ref.shape != (n,):
             raise ValueError("predecessor positions need N+1 nodes, reference controls N values")
