@@ -8,8 +8,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -19,6 +21,7 @@ from planner.maneuver import LaneChangeProcess, Phase, TickReport
 from planner.merging import MergePlanner, PlannerParams
 from planner.ocp import FixedHorizonOcp, LateralOcp, OcpKind
 from planner.scenario import Scenario
+from planner.snapshot import restore, snapshot
 from planner.vehicles import VehicleKind, VehicleLimits
 from planner.world import DriverModel, KinematicWorld, SimVehicle, Trace
 
@@ -165,9 +168,16 @@ def _finite(value: float | None) -> float | None:
 
 
 def run_closed_loop(
-    scenario: Scenario, mode: ControllerMode = ControllerMode.BOTH, start_s: float = 0.0
+    scenario: Scenario,
+    mode: ControllerMode = ControllerMode.BOTH,
+    start_s: float = 0.0,
+    restart_at: Sequence[int] = (),
 ) -> RunResult:
-    """Play the scenario: SP ticks every Delta, the world answers, until done or failed."""
+    """Play the scenario: SP ticks every Delta, the world answers, until done or failed.
+
+    ``restart_at`` lists ticks before which the SP's process is written to JSON and rebuilt
+    from it, as a restarted service would be (the world, the simulator, runs on).
+    """
     params = scenario.maneuver_params(mode)
     planner = _planner(params.planner)
     lateral = _lateral(params.planner.limits, params.wheelbase_m, params.lane_width_m)
@@ -188,6 +198,9 @@ def run_closed_loop(
     ticks: list[TickReport] = []
     for k in range(limit):
         time_s = start_s + k * delta
+        if k in restart_at:
+            data = json.loads(json.dumps(snapshot(process)))
+            process = restore(data, params, scenario.vehicle_infos(), planner, lateral)
         report = process.tick(time_s, world.states())
         ticks.append(report)
         if report.phase in (Phase.COMPLETED, Phase.FAILED):
