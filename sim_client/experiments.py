@@ -112,7 +112,8 @@ ABLATION_MODES = (ControllerMode.BOTH, ControllerMode.LOCAL, ControllerMode.GLOB
 def experiment_ablation(
     scenario: Scenario, out: Path, progress: Progress = _quiet
 ) -> dict[str, Any]:
-    """Fig. 5: P_i of the human drivers under both, local-only and global-only control."""
+    """Fig. 5: P_i of the human drivers under both, local-only and global-only control, and
+    Mbar_i, C and c_i under each."""
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for mode in ABLATION_MODES:
@@ -125,6 +126,8 @@ def experiment_ablation(
     for r in results:
         _write_series_csv(out / f"ablation_{r.mode.value}.csv", data_series[r.mode.value])
     plot_probability(results, out / "ablation_probability.png")
+    for r in results:
+        plot_compliance(r, out / f"ablation_compliance_{r.mode.value}.png")
     lines = [
         "| mode | P_1 final | P_4 final | c_4 final | C final | Mbar_4 final | feasible |",
         "|---|---|---|---|---|---|---|",

@@ -77,6 +77,9 @@ def test_ablation_json_has_every_mode(tmp_path: Path, paper: Scenario) -> None:
     assert set(stored) == {"both", "local", "global"} == set(data)
     assert stored["local"]["P_final"]["1"] == pytest.approx(0.0, abs=1e-6)
     assert (tmp_path / "ablation_probability.png").read_bytes().startswith(PNG)
+    for mode in ("both", "local", "global"):
+        assert (tmp_path / f"ablation_compliance_{mode}.png").read_bytes().startswith(PNG)
+        assert (tmp_path / f"ablation_{mode}.csv").read_text().startswith("t_s,C,")
 
 
 def test_table1_json_uses_null_for_inf(tmp_path: Path, paper: Scenario) -> None:
