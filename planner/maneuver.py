@@ -23,6 +23,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 import numpy as np
 
@@ -226,23 +227,15 @@ class LaneChangeProcess:
             # eq. 13c: the longitudinal maneuver must end (t^l) by t_0 + T
             self.phase = Phase.FAILED
             report_notes.append("T reached before the merge was safe (eq. 20)")
-        report = TickReport(
-            k=self.k,
-            time_s=time_s,
-            phase=self.phase,
-            pair=self.pair,
-            numbering=dict(self.numbering),
-            costs_in_force=costs,
-            compliance=compliance,
-            references=self.references,
+        return self._report(
+            time_s,
+            costs,
+            compliance,
             lateral_go=lateral_go,
-            lateral=self.lateral.trajectory if self.lateral else None,
             plan=plan,
             notes=report_notes,
             fresh_references=True,
         )
-        self.k += 1
-        return report
 
     # -- steps -------------------------------------------------------------------------
 
@@ -302,20 +295,7 @@ class LaneChangeProcess:
             inserted[self.pair.rear_id] = self.lateral.trajectory
         references, _ = self.planner.plan_lane_keeping(time_s, self._fast_lane(states), inserted)
         self.references = references
-        report = TickReport(
-            k=self.k,
-            time_s=time_s,
-            phase=self.phase,
-            pair=self.pair,
-            numbering=dict(self.numbering),
-            costs_in_force=costs,
-            compliance=compliance,
-            references=references,
-            lateral=self.lateral.trajectory if self.lateral else None,
-            fresh_references=True,
-        )
-        self.k += 1
-        return report
+        return self._report(time_s, costs, compliance, fresh_references=True)
 
     def _lateral_done(self, time_s: float) -> bool:
         traj = self.lateral.trajectory if self.lateral else None
@@ -347,19 +327,28 @@ class LaneChangeProcess:
         return True
 
     def _idle_report(self, time_s: float) -> TickReport:
+        state = self.compliance.state
+        return self._report(time_s, (state.global_cost, dict(state.local_cost)), None)
+
+    def _report(
+        self,
+        time_s: float,
+        costs: tuple[float, dict[str, float]],
+        compliance: ComplianceState | None,
+        **fields: Any,
+    ) -> TickReport:
+        """The report of this tick; counts the tick."""
         report = TickReport(
             k=self.k,
             time_s=time_s,
             phase=self.phase,
             pair=self.pair,
             numbering=dict(self.numbering),
-            costs_in_force=(
-                self.compliance.state.global_cost,
-                dict(self.compliance.state.local_cost),
-            ),
-            compliance=None,
+            costs_in_force=costs,
+            compliance=compliance,
             references=self.references,
             lateral=self.lateral.trajectory if self.lateral else None,
+            **fields,
         )
         self.k += 1
         return report
