@@ -8,9 +8,11 @@
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Any
@@ -20,6 +22,7 @@ from planner.maneuver import LaneChangeProcess, Phase, TickReport
 from planner.merging import MergePlanner, PlannerParams, build_solvers
 from planner.ocp import FixedHorizonSolver, LateralOcp, OcpKind
 from planner.scenario import Scenario
+from planner.snapshot import restore, snapshot
 from planner.vehicles import VehicleKind, VehicleLimits
 from planner.world import DriverModel, KinematicWorld, SimVehicle, Trace
 
@@ -192,9 +195,16 @@ def build_closed_loop(
 
 
 def run_closed_loop(
-    scenario: Scenario, mode: ControllerMode = ControllerMode.BOTH, start_s: float = 0.0
+    scenario: Scenario,
+    mode: ControllerMode = ControllerMode.BOTH,
+    start_s: float = 0.0,
+    restart_at: Sequence[int] = (),
 ) -> RunResult:
-    """Play the scenario: SP ticks every Delta, the world answers, until done or failed."""
+    """Play the scenario: SP ticks every Delta, the world answers, until done or failed.
+
+    ``restart_at`` lists ticks before which the SP's process is written to JSON and rebuilt
+    from it, as a restarted service would be (the world, the simulator, runs on).
+    """
     process, world = build_closed_loop(scenario, mode, start_s)
     params = process.params
     delta = params.sampling_period_s
@@ -203,6 +213,11 @@ def run_closed_loop(
     tick_times: list[float] = []
     for k in range(limit):
         time_s = start_s + k * delta
+        if k in restart_at:
+            data = json.loads(json.dumps(snapshot(process)))
+            process = restore(
+                data, params, scenario.vehicle_infos(), process.planner, process.lateral_ocp
+            )
         states = world.states()
         started = time.perf_counter()
         report = process.tick(time_s, states)
