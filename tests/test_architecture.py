@@ -8,8 +8,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 FORBIDDEN = {
-    "planner": {"fastapi", "starlette", "sqlalchemy", "httpx", "uvicorn", "alembic", "app",
-                "ledger", "sim_client"},
+    "planner": {
+        "fastapi",
+        "starlette",
+        "sqlalchemy",
+        "httpx",
+        "uvicorn",
+        "alembic",
+        "app",
+        "ledger",
+        "sim_client",
+    },
     "ledger": {"fastapi", "starlette", "app", "sim_client", "httpx", "uvicorn"},
     "sim_client": {"app", "ledger", "sqlalchemy", "alembic"},
 }
