@@ -1,0 +1,220 @@
+"""SQLAlchemy 2 models of the token ledger.
+
+Tables:
+
+- ``ledger_accounts``: wallets (one per vehicle), the toll escrow, the planner's
+  pool and the issuance account, each with four integer counters.
+- ``ledger_transfers``: immutable, append-only money moves; the primary key is
+  the client-chosen idempotency key.
+- ``ledger_periods`` / ``ledger_period_tolls``: driving periods and the toll
+  each participant committed.
+- ``ledger_assessments``: one row per driver per tick with C(k), c_i(k), M_i,
+  M̄_i, P_i, the error and the tokens charged for that tick.
+- ``ledger_chain_head``: the single row holding the journal's last sequence
+  number and hash; writers lock it, so the hash chain never forks.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    BigInteger,
+    Boolean,
+    CheckConstraint,
+    Double,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+ID_LENGTH = 64
+"""Longest vehicle id, period id or client transfer id."""
+
+TRANSFER_ID_LENGTH = 160
+"""Longest stored transfer id (derived ids are ``period:kind:vehicle``)."""
+
+HASH_LENGTH = 64
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class AccountKind:
+    WALLET = "wallet"
+    ESCROW = "escrow"
+    POOL = "pool"
+    ISSUANCE = "issuance"
+    ALL = (WALLET, ESCROW, POOL, ISSUANCE)
+
+
+class TransferKind:
+    SINGLE = "single"
+    PENDING = "pending"
+    POST = "post"
+    VOID = "void"
+    EXPIRE = "expire"
+    RESOLVING = (POST, VOID, EXPIRE)
+    ALL = (SINGLE, PENDING, POST, VOID, EXPIRE)
+
+
+class PeriodStatus:
+    OPEN = "open"
+    CLOSED = "closed"
+    EXPIRED = "expired"
+    ALL = (OPEN, CLOSED, EXPIRED)
+
+
+def _in(column: str, values: tuple[str, ...]) -> str:
+    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+
+
+class Account(Base):
+    """An account; balances are debits/credits x pending/posted (TigerBeetle style).
+
+    Every account except issuance may never spend what it does not have:
+    ``debits_pending + debits_posted <= credits_posted`` (a CHECK constraint).
+    """
+
+    __tablename__ = "ledger_accounts"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    code: Mapped[str] = mapped_column(String(80), unique=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    vehicle_id: Mapped[str | None] = mapped_column(String(ID_LENGTH))
+    is_human: Mapped[bool] = mapped_column(Boolean)
+    debits_pending_tokens: Mapped[int] = mapped_column(BigInteger)
+    debits_posted_tokens: Mapped[int] = mapped_column(BigInteger)
+    credits_pending_tokens: Mapped[int] = mapped_column(BigInteger)
+    credits_posted_tokens: Mapped[int] = mapped_column(BigInteger)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+
+    __table_args__ = (
+        CheckConstraint(_in("kind", AccountKind.ALL), name="kind"),
+        CheckConstraint(
+            "debits_pending_tokens >= 0 AND debits_posted_tokens >= 0"
+            " AND credits_pending_tokens >= 0 AND credits_posted_tokens >= 0",
+            name="counters_non_negative",
+        ),
+        CheckConstraint(
+            "kind = 'issuance'"
+            " OR debits_pending_tokens + debits_posted_tokens <= credits_posted_tokens",
+            name="no_overdraft",
+        ),
+    )
+
+
+class Transfer(Base):
+    """An immutable journal row moving ``amount_tokens`` from debit to credit."""
+
+    __tablename__ = "ledger_transfers"
+
+    id: Mapped[str] = mapped_column(String(TRANSFER_ID_LENGTH), primary_key=True)
+    seq: Mapped[int] = mapped_column(BigInteger, unique=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    debit_account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"), index=True)
+    credit_account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"), index=True)
+    amount_tokens: Mapped[int] = mapped_column(BigInteger)
+    pending_id: Mapped[str | None] = mapped_column(ForeignKey("ledger_transfers.id"), unique=True)
+    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+    prev_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+
+    __table_args__ = (
+        CheckConstraint(_in("kind", TransferKind.ALL), name="kind"),
+        CheckConstraint("amount_tokens > 0", name="amount_positive"),
+        CheckConstraint("debit_account_id <> credit_account_id", name="distinct_accounts"),
+        CheckConstraint(
+            f"({_in('kind', TransferKind.RESOLVING)}) = (pending_id IS NOT NULL)",
+            name="pending_reference",
+        ),
+    )
+
+
+class Period(Base):
+    """A driving period; the charge-rule parameters are frozen at open."""
+
+    __tablename__ = "ledger_periods"
+
+    id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    status: Mapped[str] = mapped_column(String(16))
+    opened_at_us: Mapped[int] = mapped_column(BigInteger)
+    expires_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
+    resolved_at_us: Mapped[int | None] = mapped_column(BigInteger)
+    last_k: Mapped[int | None] = mapped_column(Integer)
+    charge_fraction_per_tick: Mapped[float] = mapped_column(Double)
+    deviation_exponent: Mapped[float] = mapped_column(Double)
+    cost_weight: Mapped[float] = mapped_column(Double)
+    redistribute: Mapped[bool] = mapped_column(Boolean)
+
+    __table_args__ = (CheckConstraint(_in("status", PeriodStatus.ALL), name="status"),)
+
+
+class PeriodToll(Base):
+    """A participant of a period and the toll it committed (0 for a CAV)."""
+
+    __tablename__ = "ledger_period_tolls"
+
+    period_id: Mapped[str] = mapped_column(ForeignKey("ledger_periods.id"), primary_key=True)
+    vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"))
+    is_human: Mapped[bool] = mapped_column(Boolean)
+    toll_tokens: Mapped[int] = mapped_column(BigInteger)
+    charged_tokens: Mapped[int] = mapped_column(BigInteger)
+    pending_transfer_id: Mapped[str | None] = mapped_column(ForeignKey("ledger_transfers.id"))
+
+    __table_args__ = (
+        CheckConstraint("toll_tokens >= 0", name="toll_non_negative"),
+        CheckConstraint(
+            "charged_tokens >= 0 AND charged_tokens <= toll_tokens", name="charge_within_toll"
+        ),
+    )
+
+
+class Assessment(Base):
+    """One driver's compliance assessment at tick k, a journal row."""
+
+    __tablename__ = "ledger_assessments"
+
+    seq: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
+    period_id: Mapped[str] = mapped_column(ForeignKey("ledger_periods.id"))
+    vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
+    k: Mapped[int] = mapped_column(Integer)
+    global_cost: Mapped[float] = mapped_column(Double)
+    individual_cost: Mapped[float] = mapped_column(Double)
+    compliance: Mapped[float] = mapped_column(Double)
+    compliance_avg: Mapped[float] = mapped_column(Double)
+    compliance_probability: Mapped[float] = mapped_column(Double)
+    error: Mapped[float] = mapped_column(Double)
+    charge_tokens: Mapped[int] = mapped_column(BigInteger)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+    prev_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+
+    __table_args__ = (
+        UniqueConstraint("period_id", "vehicle_id", "k"),
+        Index("ix_ledger_assessments_period_k", "period_id", "k"),
+        CheckConstraint("charge_tokens >= 0", name="charge_non_negative"),
+    )
+
+
+class ChainHead(Base):
+    """The journal head: one row (id 1), locked by every writer."""
+
+    __tablename__ = "ledger_chain_head"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    seq: Mapped[int] = mapped_column(BigInteger)
+    hash: Mapped[str] = mapped_column(String(HASH_LENGTH))

@@ -1,0 +1,203 @@
+"""Read queries shared by the service and by ``verify``; each returns plain values."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import ColumnElement, Connection, Table, and_, bindparam, func, select, update
+
+from ledger.models import Account, Assessment, Period, PeriodStatus, PeriodToll, Transfer
+from ledger.schemas import (
+    AccountRead,
+    AssessmentRead,
+    ControllerState,
+    Page,
+    PeriodRead,
+    Settlement,
+    TickRead,
+    TollRead,
+    TransferRead,
+)
+
+ACCOUNT: Table = Account.__table__  # type: ignore[assignment]
+TRANSFER: Table = Transfer.__table__  # type: ignore[assignment]
+ASSESSMENT: Table = Assessment.__table__  # type: ignore[assignment]
+TOLL: Table = PeriodToll.__table__  # type: ignore[assignment]
+
+_ACCOUNT_FIELDS = tuple(AccountRead.__dataclass_fields__)
+_TRANSFER_FIELDS = tuple(TransferRead.__dataclass_fields__)
+_ASSESSMENT_FIELDS = tuple(AssessmentRead.__dataclass_fields__)
+
+
+def account_read(row: Any) -> AccountRead:
+    return AccountRead(**{name: row[name] for name in _ACCOUNT_FIELDS})
+
+
+def transfer_read(row: Any) -> TransferRead:
+    return TransferRead(**{name: row[name] for name in _TRANSFER_FIELDS})
+
+
+def assessment_read(row: Any) -> AssessmentRead:
+    return AssessmentRead(**{name: row[name] for name in _ASSESSMENT_FIELDS})
+
+
+def account_by_code(conn: Connection, code: str) -> AccountRead | None:
+    row = conn.execute(select(ACCOUNT).where(ACCOUNT.c.code == code)).mappings().first()
+    return None if row is None else account_read(row)
+
+
+def transfer_by_id(conn: Connection, transfer_id: str) -> TransferRead | None:
+    row = conn.execute(select(TRANSFER).where(TRANSFER.c.id == transfer_id)).mappings().first()
+    return None if row is None else transfer_read(row)
+
+
+def period_tolls(conn: Connection, period_id: str) -> dict[str, Any]:
+    rows = conn.execute(select(TOLL).where(TOLL.c.period_id == period_id)).all()
+    return {row.vehicle_id: row for row in rows}
+
+
+def period_read(conn: Connection, period_id: str) -> PeriodRead | None:
+    period = conn.execute(select(Period.__table__).where(Period.id == period_id)).first()
+    if period is None:
+        return None
+    tolls = sorted(period_tolls(conn, period_id).values(), key=lambda t: t.vehicle_id)
+    return PeriodRead(
+        id=period.id,
+        status=period.status,
+        opened_at_us=period.opened_at_us,
+        expires_at_us=period.expires_at_us,
+        resolved_at_us=period.resolved_at_us,
+        last_k=period.last_k,
+        redistribute=period.redistribute,
+        tolls=tuple(
+            TollRead(
+                t.vehicle_id, t.is_human, t.toll_tokens, t.charged_tokens, t.pending_transfer_id
+            )  # fmt: skip
+            for t in tolls
+        ),
+    )
+
+
+def update_charged(conn: Connection, period_id: str, params: list[dict[str, Any]]) -> None:
+    conn.execute(
+        update(TOLL)
+        .where(and_(TOLL.c.period_id == period_id, TOLL.c.vehicle_id == bindparam("b_vehicle_id")))
+        .values(charged_tokens=bindparam("b_charged")),
+        params,
+    )
+
+
+def tick_rows(conn: Connection, period_id: str, k: int) -> list[AssessmentRead]:
+    rows = conn.execute(
+        select(ASSESSMENT)
+        .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k == k)
+        .order_by(ASSESSMENT.c.seq)
+    ).mappings()
+    return [assessment_read(row) for row in rows]
+
+
+def settlement(conn: Connection, period_id: str) -> Settlement:
+    period = conn.execute(select(Period.status).where(Period.id == period_id)).scalar_one()
+    tolls = [t for t in period_tolls(conn, period_id).values() if t.pending_transfer_id]
+    shares = conn.execute(
+        select(TRANSFER.c.id, TRANSFER.c.amount_tokens).where(
+            TRANSFER.c.period_id == period_id, TRANSFER.c.id.like(f"{period_id}:share:%")
+        )
+    ).all()
+    if period == PeriodStatus.CLOSED:
+        charged = {t.vehicle_id: t.charged_tokens for t in tolls}
+        refunded = {t.vehicle_id: t.toll_tokens - t.charged_tokens for t in tolls}
+    elif period == PeriodStatus.EXPIRED:
+        charged = {t.vehicle_id: 0 for t in tolls}
+        refunded = {t.vehicle_id: t.toll_tokens for t in tolls}
+    else:
+        charged = {t.vehicle_id: t.charged_tokens for t in tolls}
+        refunded = {}
+    redistributed = {row.id.rsplit(":", 1)[1]: row.amount_tokens for row in shares}
+    return Settlement(period_id, period, charged, refunded, redistributed)
+
+
+def controller_state(conn: Connection, period_id: str | None) -> ControllerState | None:
+    if period_id is None:
+        period_id = conn.execute(
+            select(ASSESSMENT.c.period_id).order_by(ASSESSMENT.c.seq.desc()).limit(1)
+        ).scalar()
+        if period_id is None:
+            return None
+    last = (
+        select(ASSESSMENT.c.vehicle_id, func.max(ASSESSMENT.c.k).label("k"))
+        .where(ASSESSMENT.c.period_id == period_id)
+        .group_by(ASSESSMENT.c.vehicle_id)
+        .subquery()
+    )
+    rows = conn.execute(
+        select(ASSESSMENT)
+        .join(last, and_(ASSESSMENT.c.vehicle_id == last.c.vehicle_id, ASSESSMENT.c.k == last.c.k))
+        .where(ASSESSMENT.c.period_id == period_id)
+        .order_by(ASSESSMENT.c.seq)
+    ).all()
+    if not rows:
+        return None
+    latest = max(rows, key=lambda row: row.seq)
+    return ControllerState(
+        period_id=period_id,
+        k=latest.k,
+        global_cost=latest.global_cost,
+        individual_costs={row.vehicle_id: row.individual_cost for row in rows},
+        compliance_avgs={row.vehicle_id: row.compliance_avg for row in rows},
+        compliance_probabilities={row.vehicle_id: row.compliance_probability for row in rows},
+        last_k_by_vehicle={row.vehicle_id: row.k for row in rows},
+    )
+
+
+def controller_history(
+    conn: Connection, period_id: str, after_k: int, limit: int
+) -> Page[TickRead]:
+    rows = conn.execute(
+        select(ASSESSMENT.c.k, func.min(ASSESSMENT.c.global_cost).label("global_cost"))
+        .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k > after_k)
+        .group_by(ASSESSMENT.c.k)
+        .order_by(ASSESSMENT.c.k)
+        .limit(limit)
+    ).all()
+    items = [TickRead(row.k, row.global_cost) for row in rows]
+    return Page(items, items[-1].k if len(items) == limit else None)
+
+
+def transfers_page(
+    conn: Connection, where: ColumnElement[bool], after_seq: int, limit: int
+) -> Page[TransferRead]:
+    rows = conn.execute(
+        select(TRANSFER)
+        .where(where, TRANSFER.c.seq > after_seq)
+        .order_by(TRANSFER.c.seq)
+        .limit(limit)
+    ).mappings()
+    items = [transfer_read(row) for row in rows]
+    return Page(items, items[-1].seq if len(items) == limit else None)
+
+
+def assessments_page(
+    conn: Connection, period_id: str, after_seq: int, limit: int
+) -> Page[AssessmentRead]:
+    rows = conn.execute(
+        select(ASSESSMENT)
+        .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.seq > after_seq)
+        .order_by(ASSESSMENT.c.seq)
+        .limit(limit)
+    ).mappings()
+    items = [assessment_read(row) for row in rows]
+    return Page(items, items[-1].seq if len(items) == limit else None)
+
+
+def totals(conn: Connection) -> dict[str, int]:
+    names = (
+        "debits_pending_tokens",
+        "debits_posted_tokens",
+        "credits_pending_tokens",
+        "credits_posted_tokens",
+    )
+    row = conn.execute(
+        select(*(func.coalesce(func.sum(ACCOUNT.c[name]), 0).label(name) for name in names))
+    ).one()
+    return {name: int(row._mapping[name]) for name in names}

@@ -1,0 +1,187 @@
+"""Plain, immutable values that the ledger service returns or takes."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class AccountRead:
+    id: int
+    code: str
+    kind: str
+    vehicle_id: str | None
+    is_human: bool
+    debits_pending_tokens: int
+    debits_posted_tokens: int
+    credits_pending_tokens: int
+    credits_posted_tokens: int
+
+    @property
+    def available_tokens(self) -> int:
+        """What the account can still commit or spend."""
+        return self.credits_posted_tokens - self.debits_posted_tokens - self.debits_pending_tokens
+
+    @property
+    def posted_balance_tokens(self) -> int:
+        return self.credits_posted_tokens - self.debits_posted_tokens
+
+
+@dataclass(frozen=True)
+class TransferRead:
+    id: str
+    seq: int
+    kind: str
+    debit_account_id: int
+    credit_account_id: int
+    amount_tokens: int
+    pending_id: str | None
+    period_id: str | None
+    created_at_us: int
+    hash: str
+
+
+@dataclass(frozen=True)
+class AssessmentRow:
+    """One driver's values at a tick, as the planner computed them (paper Sec. II)."""
+
+    vehicle_id: str
+    individual_cost: float
+    """c_i(k)"""
+    compliance: float
+    """M_i(k) in [0, 1]"""
+    compliance_avg: float
+    """M̄_i(k) in [0, 1]"""
+    compliance_probability: float
+    """P_i(k) in [0, 1]"""
+    error: float
+    """e_i(t_k) >= 0, the state deviation from the reference"""
+
+    _PAPER_KEYS = {
+        "c_i": "individual_cost",
+        "M_i": "compliance",
+        "Mbar_i": "compliance_avg",
+        "P_i": "compliance_probability",
+        "e_i": "error",
+    }
+
+    @classmethod
+    def from_mapping(cls, row: Mapping[str, Any]) -> AssessmentRow:
+        """Accept the field names or the paper's symbols (c_i, M_i, Mbar_i, P_i)."""
+        from ledger.errors import InvalidInput
+
+        values = {cls._PAPER_KEYS.get(key, key): value for key, value in row.items()}
+        names = {"vehicle_id", *cls._PAPER_KEYS.values()}
+        if set(values) != names:
+            missing, extra = names - set(values), set(values) - names
+            raise InvalidInput(
+                f"assessment row keys: missing {sorted(missing)}, unexpected {sorted(extra)}"
+            )
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class AssessmentRead:
+    seq: int
+    period_id: str
+    vehicle_id: str
+    k: int
+    global_cost: float
+    individual_cost: float
+    compliance: float
+    compliance_avg: float
+    compliance_probability: float
+    error: float
+    charge_tokens: int
+    hash: str
+
+
+@dataclass(frozen=True)
+class TollRead:
+    vehicle_id: str
+    is_human: bool
+    toll_tokens: int
+    charged_tokens: int
+    pending_transfer_id: str | None
+
+
+@dataclass(frozen=True)
+class PeriodRead:
+    id: str
+    status: str
+    opened_at_us: int
+    expires_at_us: int
+    resolved_at_us: int | None
+    last_k: int | None
+    redistribute: bool
+    tolls: tuple[TollRead, ...]
+
+
+@dataclass(frozen=True)
+class TickResult:
+    """What one batched ``record_assessments`` call charged."""
+
+    period_id: str
+    k: int
+    charges_tokens: dict[str, int]
+
+    @property
+    def total_tokens(self) -> int:
+        return sum(self.charges_tokens.values())
+
+
+@dataclass(frozen=True)
+class Settlement:
+    """How a period was resolved: charges to the pool, the rest back to wallets."""
+
+    period_id: str
+    status: str
+    charged_tokens: dict[str, int]
+    refunded_tokens: dict[str, int]
+    redistributed_tokens: dict[str, int]
+
+    @property
+    def pool_tokens(self) -> int:
+        return sum(self.charged_tokens.values())
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """The feedback loop's state after the last recorded tick of a period."""
+
+    period_id: str
+    k: int
+    global_cost: float
+    individual_costs: dict[str, float]
+    compliance_avgs: dict[str, float]
+    compliance_probabilities: dict[str, float]
+    last_k_by_vehicle: dict[str, int]
+
+
+@dataclass(frozen=True)
+class TickRead:
+    k: int
+    global_cost: float
+
+
+@dataclass(frozen=True)
+class Page(Generic[T]):
+    """One page of an audit query; pass ``next_after`` back to get the next one."""
+
+    items: list[T]
+    next_after: int | None
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    clean: bool
+    journal_rows: int
+    transfers: int
+    assessments: int
+    head_hash: str
+    first_mismatch: str | None = None
+    mismatches: list[str] = field(default_factory=list)

@@ -1,0 +1,57 @@
+"""Input checks that turn bad arguments into ``InvalidInput``."""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+from ledger.errors import InvalidInput
+
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+"""Vehicle, period and client transfer ids. No ':' so that the ids the ledger
+derives (``period:commit:vehicle``) can never clash with a client's."""
+
+MAX_AMOUNT_TOKENS = 10**15
+MAX_PARTICIPANTS = 1_000
+MAX_PAGE_SIZE = 1_000
+MAX_TICK = 10**9
+
+
+def check_id(value: Any, what: str) -> str:
+    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
+        raise InvalidInput(
+            f"{what} must be 1-64 characters of letters, digits, '.', '_' or '-', got {value!r}"
+        )
+    return value
+
+
+def check_tokens(value: Any, what: str, *, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidInput(f"{what} must be an integer number of tokens, got {value!r}")
+    if not minimum <= value <= MAX_AMOUNT_TOKENS:
+        raise InvalidInput(f"{what} must be in [{minimum}, {MAX_AMOUNT_TOKENS}], got {value}")
+    return value
+
+
+def check_int(value: Any, what: str, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise InvalidInput(f"{what} must be an integer in [{low}, {high}], got {value!r}")
+    return value
+
+
+def check_float(
+    value: Any, what: str, *, low: float | None = None, high: float | None = None
+) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InvalidInput(f"{what} must be a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise InvalidInput(f"{what} must be finite, got {number}")
+    if (low is not None and number < low) or (high is not None and number > high):
+        raise InvalidInput(f"{what} must be in [{low}, {high}], got {number}")
+    return number
+
+
+def check_limit(value: Any) -> int:
+    return check_int(value, "limit", 1, MAX_PAGE_SIZE)
