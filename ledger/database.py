@@ -43,9 +43,8 @@ def make_engine(url: str, *, pool_size: int = 10) -> Engine:
         _configure_sqlite(engine)
         return engine
     if backend == "postgresql":
-        return create_engine(
-            parsed, pool_size=pool_size, max_overflow=pool_size, pool_pre_ping=True
-        )
+        # No pre-ping: a dropped connection fails the write, which is retried (idempotent).
+        return create_engine(parsed, pool_size=pool_size, max_overflow=pool_size)
     raise InvalidInput(f"unsupported database backend {backend!r} (use sqlite or postgresql)")
 
 

@@ -5,7 +5,8 @@ Charge rule (per driver, per tick)::
     deviation   = 1 - M_i                      (clamped to [0, 1])
     fraction    = charge_fraction_per_tick * deviation ** deviation_exponent
                   * (1 + cost_weight * max(c_i, 0))
-    charge      = min(floor(toll_tokens * fraction), toll_tokens - charged_so_far)
+    charge      = min(floor(toll_tokens * min(fraction, 1) + 1e-9),
+                      toll_tokens - charged_so_far)
 
 so a fully compliant tick (M_i = 1) costs nothing, the charge grows with the
 deviation (and, if ``cost_weight > 0``, with the individual cost c_i(k) of the
@@ -24,6 +25,9 @@ import math
 from dataclasses import dataclass
 
 from ledger.errors import InvalidInput
+
+ROUNDING_TOLERANCE = 1e-9
+"""Added before rounding a charge down to whole tokens."""
 
 
 @dataclass(frozen=True)
@@ -58,7 +62,8 @@ class ChargeRule:
             return 0
         fraction = self.charge_fraction_per_tick * deviation**self.deviation_exponent
         fraction *= 1.0 + self.cost_weight * max(individual_cost, 0.0)
-        raw_tokens = math.floor(toll_tokens * min(fraction, 1.0))
+        # The tolerance keeps round-off (1 - 0.9 = 0.0999...) from losing a whole token.
+        raw_tokens = math.floor(toll_tokens * min(fraction, 1.0) + ROUNDING_TOLERANCE)
         return max(0, min(raw_tokens, toll_tokens - charged_tokens))
 
 

@@ -192,7 +192,7 @@ def _check_periods(
         charges[(row["period_id"], row["vehicle_id"])] += row["charge_tokens"]
     resolutions = {t["pending_id"]: t for t in transfers if t["pending_id"] is not None}
     pool_moves = {t["id"]: t["amount_tokens"] for t in transfers if t["id"].endswith(":pool")}
-    statuses = dict(conn.execute(select(Period.id, Period.status)).tuples().all())
+    statuses = {row.id: row.status for row in conn.execute(select(Period.id, Period.status))}
     collected: dict[str, int] = defaultdict(int)
     for toll in conn.execute(select(TOLL).order_by(TOLL.c.period_id, TOLL.c.vehicle_id)):
         name = f"toll {toll.period_id}/{toll.vehicle_id}"
