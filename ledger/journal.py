@@ -45,7 +45,7 @@ ASSESSMENT_FIELDS = (
 
 def _canonical(value: Any) -> Any:
     if isinstance(value, float):
-        return value.hex()
+        return (value + 0.0).hex()  # -0.0 and 0.0 hash alike (SQLite keeps no sign of 0)
     return value
 
 

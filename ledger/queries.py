@@ -46,6 +46,11 @@ def account_by_code(conn: Connection, code: str) -> AccountRead | None:
     return None if row is None else account_read(row)
 
 
+def account_ids(conn: Connection, codes: list[str]) -> dict[str, int]:
+    rows = conn.execute(select(ACCOUNT.c.code, ACCOUNT.c.id).where(ACCOUNT.c.code.in_(codes)))
+    return {row.code: row.id for row in rows}
+
+
 def transfer_by_id(conn: Connection, transfer_id: str) -> TransferRead | None:
     row = conn.execute(select(TRANSFER).where(TRANSFER.c.id == transfer_id)).mappings().first()
     return None if row is None else transfer_read(row)

@@ -213,12 +213,15 @@ class Ledger:
             raise InvalidInput("debit and credit accounts must differ")
 
         def operation(tx: WriteTx) -> TransferRead:
+            existing = tx.find_transfers([transfer_id]).get(transfer_id)
+            if existing is not None:  # a replay: compare bodies, whatever the accounts are
+                ids = queries.account_ids(tx.conn, [debit_code, credit_code])
+                body = (kind, ids.get(debit_code), ids.get(credit_code), amount_tokens, None)
+                replay = _replay(tx, transfer_id, body)
+                assert replay is not None
+                return replay
             accounts = tx.lock_accounts([debit_code, credit_code])
             debit, credit = accounts[debit_code], accounts[credit_code]
-            body = (kind, debit.id, credit.id, amount_tokens, None)
-            replay = _replay(tx, transfer_id, body)
-            if replay is not None:
-                return replay
             row = tx.add(transfer_id, kind, debit, credit, amount_tokens)
             tx.flush()
             return queries.transfer_read(row)
@@ -245,7 +248,10 @@ class Ledger:
         self, transfer_id: str, kind: str, pending_id: str, amount_tokens: int | None
     ) -> TransferRead:
         def operation(tx: WriteTx) -> TransferRead:
-            pending = tx.find_transfers([pending_id]).get(pending_id)
+            found = tx.find_transfers([pending_id, transfer_id])
+            pending = found.get(pending_id)
+            if pending is None and transfer_id in found:
+                raise IdempotencyConflict(f"transfer {transfer_id} exists with another body")
             if pending is None:
                 raise NotFound(f"unknown pending transfer {pending_id}")
             amount = pending["amount_tokens"] if amount_tokens is None else amount_tokens
@@ -297,18 +303,22 @@ class Ledger:
         check_float(timeout, "timeout_s", low=0.0)
 
         def operation(tx: WriteTx) -> PeriodRead:
+            existing = queries.period_read(tx.conn, period_id)
+            if existing is not None:
+                stored = {toll.vehicle_id: toll for toll in existing.tolls}
+                same = set(stored) == set(tolls) and all(
+                    stored[v].toll_tokens == (toll if stored[v].is_human else 0)
+                    for v, toll in tolls.items()
+                )
+                if not same:
+                    raise IdempotencyConflict(f"period {period_id} was opened with other tolls")
+                return existing
             codes = [wallet_code(vehicle_id) for vehicle_id in sorted(tolls)]
             wallets = tx.lock_accounts(codes)
             committed = {
                 vehicle_id: (toll if wallets[wallet_code(vehicle_id)].is_human else 0)
                 for vehicle_id, toll in tolls.items()
             }
-            existing = queries.period_read(tx.conn, period_id)
-            if existing is not None:
-                stored = {toll.vehicle_id: toll.toll_tokens for toll in existing.tolls}
-                if stored != committed:
-                    raise IdempotencyConflict(f"period {period_id} was opened with other tolls")
-                return existing
             self._insert_period(tx, period_id, timeout)
             escrow = tx.lock_accounts([ESCROW])[ESCROW]
             toll_rows = []
@@ -731,7 +741,10 @@ def _toll_row(
 
 
 def _replay(tx: WriteTx, transfer_id: str, body: tuple[Any, ...]) -> TransferRead | None:
-    """The first result for a replayed id with the same body; conflict otherwise."""
+    """The first result for a replayed id with the same body; conflict otherwise.
+
+    None when the id is new.
+    """
     existing = tx.find_transfers([transfer_id]).get(transfer_id)
     if existing is None:
         return None

@@ -45,7 +45,8 @@ def check_float(
 ) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise InvalidInput(f"{what} must be a number, got {value!r}")
-    number = float(value)
+    # + 0.0 turns -0.0 into 0.0: SQLite stores both as 0, and hashes must recompute.
+    number = float(value) + 0.0
     if not math.isfinite(number):
         raise InvalidInput(f"{what} must be finite, got {number}")
     if (low is not None and number < low) or (high is not None and number > high):

@@ -143,6 +143,19 @@ def ledger(engine: Engine, clock: FakeClock) -> Ledger:
 
 
 @pytest.fixture
+def fresh_ledger(engine: Engine, clock: FakeClock):
+    """``fresh_ledger()`` empties the tables and returns a set-up ledger on them."""
+
+    def fresh_ledger() -> Ledger:
+        empty_tables(engine)
+        ledger = Ledger(engine, clock=clock)
+        ledger.setup()
+        return ledger
+
+    return fresh_ledger
+
+
+@pytest.fixture
 def fund(ledger: Ledger):
     """``fund({"h1": 100}, cavs=("c1",))``: wallets, topped up; CAV wallets stay empty."""
 

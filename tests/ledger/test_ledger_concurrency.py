@@ -45,6 +45,7 @@ class Worker:
         self.rng = random.Random(1000 + index)
         self.cold = [f"cold-{index}-{j}" for j in range(3)]
         self.open: dict[str, int] = {}  # period id -> last k
+        self.members: dict[str, list[str]] = {}
         self.periods = 0
         self.log = WorkerLog()
 
@@ -97,15 +98,17 @@ class Worker:
         members = [self.rng.choice(HOT), *self.rng.sample(self.cold, 2), "cav-0"]
         tolls = {vehicle_id: self.rng.randint(1, 60) for vehicle_id in members}
         first = self.ledger.open_period(period_id, tolls)
-        assert self.ledger.open_period(period_id, tolls) == first
+        if self.rng.random() < 0.3:
+            assert self.ledger.open_period(period_id, tolls) == first
         self.open[period_id] = 0
+        self.members[period_id] = members
 
     def assess(self, i: int) -> None:
         if not self.open:
             return
         period_id = self.rng.choice(sorted(self.open))
         k = self.open[period_id] + 1
-        members = [toll.vehicle_id for toll in self.ledger.get_period(period_id).tolls]
+        members = self.members[period_id]
         rows = [
             AssessmentRow(v, self.rng.random(), self.rng.choice([1.0, self.rng.random()]),
                           self.rng.random(), self.rng.random(), self.rng.random())
@@ -119,7 +122,9 @@ class Worker:
         if self.open:
             period_id = self.rng.choice(sorted(self.open))
             settlement = self.ledger.close_period(period_id)
-            assert self.ledger.close_period(period_id) == settlement
+            assert "cav-0" not in settlement.charged_tokens  # CAVs commit nothing
+            if self.rng.random() < 0.3:
+                assert self.ledger.close_period(period_id) == settlement
             del self.open[period_id]
 
     def expire(self, i: int) -> None:

@@ -353,3 +353,11 @@ def test_verify_finds_a_deleted_row(ledger: Ledger, engine, fund) -> None:
         conn.execute(text("DELETE FROM ledger_transfers WHERE id = 'x-1'"))
     report = ledger.verify()
     assert not report.clean and report.first_mismatch.startswith("journal gap")
+
+
+def test_negative_zero_floats_keep_the_chain_verifiable(ledger: Ledger, fund) -> None:
+    fund({"h1": 100})
+    ledger.open_period("p1", {"h1": 10})
+    ledger.record_assessments("p1", 1, -0.0, [AssessmentRow("h1", -0.0, 1.0, 1.0, 1.0, -0.0)])
+    assert ledger.verify().clean
+    assert ledger.controller_state().global_cost == 0.0
