@@ -1,1 +1,4 @@
-"""ledger package."""
+"""The token ledger behind the refundable toll (see docs/ledger.md).
+
+Start with ``ledger.service``: ``create_ledger(url)`` or ``Ledger(engine)``.
+"""

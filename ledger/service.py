@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from sqlalchemy import Connection, Engine, insert, or_, select, update
-from sqlalchemy.exc import DBAPIError, IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 
 from ledger import queries
 from ledger.database import READ_ONLY_OPTION, is_sqlite, make_engine
@@ -463,12 +463,11 @@ class Ledger:
 
     def _settle(self, tx: WriteTx, period: Any) -> None:
         tolls = queries.period_tolls(tx.conn, period.id)
-        pendings = tx.find_transfers(
-            t.pending_transfer_id for t in tolls.values() if t.pending_transfer_id
-        )
-        assert not tx.resolved_pending_ids(pendings), "a toll was resolved outside its period"
         tx.lock_account_ids([t.account_id for t in tolls.values()])
         escrow, pool = (tx.lock_accounts([ESCROW, POOL])[code] for code in (ESCROW, POOL))
+        # An open period's tolls are unresolved: only the period resolves them, and
+        # the UNIQUE pending_id would refuse a second resolution anyway.
+        pendings = _toll_pendings(tolls, escrow)
         collected_tokens = 0
         kept_tokens: dict[str, int] = {}
         for vehicle_id, toll in sorted(tolls.items()):
@@ -535,11 +534,9 @@ class Ledger:
 
     def _expire(self, tx: WriteTx, period_id: str) -> None:
         tolls = queries.period_tolls(tx.conn, period_id)
-        pendings = tx.find_transfers(
-            t.pending_transfer_id for t in tolls.values() if t.pending_transfer_id
-        )
         tx.lock_account_ids([t.account_id for t in tolls.values()])
         escrow = tx.lock_accounts([ESCROW])[ESCROW]
+        pendings = _toll_pendings(tolls, escrow)
         for vehicle_id, toll in sorted(tolls.items()):
             if toll.pending_transfer_id is None:
                 continue
@@ -643,12 +640,15 @@ class Ledger:
         return int(self._clock() * 1_000_000)
 
     def _read(self, operation: Callable[[Connection], R], *, snapshot: bool = False) -> R:
-        with self.engine.connect() as conn:
-            conn = conn.execution_options(**{READ_ONLY_OPTION: True})
-            if snapshot and not is_sqlite(self.engine):
-                conn = conn.execution_options(isolation_level="REPEATABLE READ")
-            with conn.begin():
-                return operation(conn)
+        try:
+            with self.engine.connect() as conn:
+                conn = conn.execution_options(**{READ_ONLY_OPTION: True})
+                if snapshot and not is_sqlite(self.engine):
+                    conn = conn.execution_options(isolation_level="REPEATABLE READ")
+                with conn.begin():
+                    return operation(conn)
+        except OperationalError as exc:
+            raise Unavailable(f"database unavailable: {exc.orig}") from exc
 
     def _write(self, operation: Callable[[WriteTx], R]) -> R:
         """Run ``operation`` in one transaction holding the chain head, with bounded retry."""
@@ -673,9 +673,9 @@ class Ledger:
                 return result
             except IntegrityError as exc:
                 raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
-            except DBAPIError as exc:
+            except OperationalError as exc:
                 if not _transient(exc):
-                    raise
+                    raise Unavailable(f"database unavailable: {exc.orig}") from exc
                 if attempt + 1 == MAX_WRITE_ATTEMPTS:
                     raise Unavailable(f"database busy after {attempt + 1} attempts") from exc
                 time.sleep(random.uniform(0.005, 0.02) * (2**attempt))
@@ -737,6 +737,21 @@ def _toll_row(
         "toll_tokens": toll_tokens,
         "charged_tokens": 0,
         "pending_transfer_id": pending_id,
+    }
+
+
+def _toll_pendings(tolls: Mapping[str, Any], escrow: LockedAccount) -> dict[str, dict[str, Any]]:
+    """The pending transfers of a period's tolls, rebuilt from the toll rows."""
+    return {
+        toll.pending_transfer_id: {
+            "id": toll.pending_transfer_id,
+            "kind": TransferKind.PENDING,
+            "debit_account_id": toll.account_id,
+            "credit_account_id": escrow.id,
+            "amount_tokens": toll.toll_tokens,
+        }
+        for toll in tolls.values()
+        if toll.pending_transfer_id is not None
     }
 
 

@@ -8,6 +8,7 @@ import pytest
 from sqlalchemy import text, update
 from sqlalchemy.exc import IntegrityError
 
+from ledger.database import make_engine
 from ledger.errors import (
     AlreadyResolved,
     IdempotencyConflict,
@@ -16,6 +17,7 @@ from ledger.errors import (
     NotFound,
     OutOfOrder,
     PeriodClosed,
+    Unavailable,
 )
 from ledger.models import Account, Transfer
 from ledger.rules import ChargeRule
@@ -361,3 +363,19 @@ def test_negative_zero_floats_keep_the_chain_verifiable(ledger: Ledger, fund) ->
     ledger.record_assessments("p1", 1, -0.0, [AssessmentRow("h1", -0.0, 1.0, 1.0, 1.0, -0.0)])
     assert ledger.verify().clean
     assert ledger.controller_state().global_cost == 0.0
+
+
+def test_an_unreachable_database_raises_unavailable(tmp_path) -> None:
+    ledger = Ledger(make_engine(f"sqlite:///{tmp_path / 'missing-folder' / 'x.sqlite3'}"))
+    with pytest.raises(Unavailable):
+        ledger.top_up("h1", 5, transfer_id="t-1")
+    with pytest.raises(Unavailable):
+        ledger.get_wallet("h1")
+    ledger.engine.dispose()
+
+
+def test_in_memory_sqlite_and_other_backends_are_refused() -> None:
+    with pytest.raises(InvalidInput):
+        make_engine("sqlite://")
+    with pytest.raises(InvalidInput):
+        make_engine("mysql://u@localhost/db")
