@@ -1,15 +1,14 @@
 """The hash chain over transfers and assessments.
 
 Each journal row's ``hash`` is SHA-256 over the previous row's hash and the
-row's own fields, as compact JSON (floats as ``float.hex`` so that the hash is
-exact and the same on every database). The first row's previous hash is
+row's own fields, joined by '|' (floats as ``float.hex`` so that the hash is
+exact and the same on every database; None as '~'). The first row's previous hash is
 ``GENESIS_HASH``. The chain head row stores the last sequence number and hash.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Mapping
 from typing import Any
 
@@ -43,15 +42,22 @@ ASSESSMENT_FIELDS = (
 )
 
 
-def _canonical(value: Any) -> Any:
+def _canonical(value: Any) -> str:
+    if value is None:
+        return "~"
     if isinstance(value, float):
         return (value + 0.0).hex()  # -0.0 and 0.0 hash alike (SQLite keeps no sign of 0)
-    return value
+    return str(value)
 
 
 def row_hash(prev_hash: str, tag: str, fields: tuple[str, ...], row: Mapping[str, Any]) -> str:
-    payload = [prev_hash, tag, *(_canonical(row[name]) for name in fields)]
-    text = json.dumps(payload, separators=(",", ":"), ensure_ascii=True)
+    """SHA-256 of ``prev_hash|tag|field|field|...``.
+
+    The separator '|' and the None marker '~' cannot occur in ids (see
+    ``ledger.validation.ID_PATTERN``), kinds, integers or hex floats, so the
+    text is unambiguous.
+    """
+    text = "|".join([prev_hash, tag, *[_canonical(row[name]) for name in fields]])
     return hashlib.sha256(text.encode("ascii")).hexdigest()
 
 

@@ -8,7 +8,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.migration import MigrationContext
-from sqlalchemy import inspect
+from sqlalchemy import CheckConstraint, inspect
 
 from ledger.database import make_engine
 from ledger.models import Base
@@ -33,6 +33,12 @@ def test_upgrade_head_from_nothing_matches_the_models(empty_url: str) -> None:
         with engine.connect() as conn:
             diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
         assert diff == []
+        # autogenerate does not compare CHECK constraints: compare their names here
+        inspector = inspect(engine)
+        for table in Base.metadata.sorted_tables:
+            expected = {c.name for c in table.constraints if isinstance(c, CheckConstraint)}
+            found = {c["name"] for c in inspector.get_check_constraints(table.name)}
+            assert found == expected, table.name
         ledger = Ledger(engine)
         ledger.setup()
         ledger.create_wallet("h1")
