@@ -52,3 +52,7 @@ class ConstraintViolation(LedgerError):
 
 class Unavailable(LedgerError):
     """The database stayed busy (lock contention) beyond the bounded retries."""
+
+
+class ConflictingUpdate(LedgerError):
+    """Another writer changed the record since it was read (optimistic concurrency)."""

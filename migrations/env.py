@@ -18,6 +18,7 @@ from logging.config import fileConfig
 from alembic import context
 from sqlalchemy import Connection
 
+import ledger.registry  # noqa: F401  (the registry's tables join the metadata)
 from ledger.database import make_engine
 from ledger.models import Base
 

@@ -1,0 +1,288 @@
+"""HTTP routes: each translates a request into a SocialPlanner or ledger call and back."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Header, Request
+
+from app.schemas import (
+    AdviceRead,
+    CredentialRead,
+    ManeuverCreate,
+    ManeuverRead,
+    PeriodCreate,
+    ReportAck,
+    ReportBatch,
+    ReportCreate,
+    TickCreate,
+    TickRead,
+    TopUpCreate,
+    VehicleCreate,
+    VehicleRead,
+)
+from app.security import same_secret
+from app.service import Forbidden, IssuedCredential, SocialPlanner
+from app.settings import Settings
+from ledger.registry import ManeuverRecord, StateReport, TickRecord, VehicleRecord
+
+
+class Unauthorized(Exception):
+    """No credential, a wrong one or an expired one."""
+
+
+def planner_of(request: Request) -> SocialPlanner:
+    sp: SocialPlanner = request.app.state.planner
+    return sp
+
+
+def settings_of(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
+SettingsDep = Annotated[Settings, Depends(settings_of)]
+
+
+def _bearer(authorization: str | None) -> str:
+    if not authorization or not authorization.startswith("Bearer "):
+        raise Unauthorized("a bearer credential is required")
+    return authorization.removeprefix("Bearer ").strip()
+
+
+def _role(token: str, settings: Settings) -> str | None:
+    if same_secret(token, settings.operator_token.get_secret_value()):
+        return "operator"
+    if same_secret(token, settings.auditor_token.get_secret_value()):
+        return "auditor"
+    return None
+
+
+def current_vehicle(
+    sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
+) -> VehicleRecord:
+    token = _bearer(authorization)
+    vehicle = sp.authenticate(token)
+    if vehicle is None:
+        if _role(token, settings) is not None:
+            raise Forbidden("this endpoint is for vehicles")
+        raise Unauthorized("unknown or expired vehicle credential")
+    return vehicle
+
+
+def _require(role: str, allowed: tuple[str, ...]) -> None:
+    if role not in allowed:
+        raise Forbidden(f"this endpoint needs scope {' or '.join(allowed)}")
+
+
+def _staff_role(sp: SocialPlanner, settings: Settings, authorization: str | None) -> str:
+    token = _bearer(authorization)
+    role = _role(token, settings)
+    if role is None:
+        if sp.authenticate(token) is not None:
+            return "vehicle"
+        raise Unauthorized("unknown credential")
+    return role
+
+
+def operator(
+    sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
+) -> str:
+    role = _staff_role(sp, settings, authorization)
+    _require(role, ("operator",))
+    return role
+
+
+def auditor(
+    sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
+) -> str:
+    role = _staff_role(sp, settings, authorization)
+    _require(role, ("operator", "auditor"))
+    return role
+
+
+CurrentVehicle = Annotated[VehicleRecord, Depends(current_vehicle)]
+Operator = Annotated[str, Depends(operator)]
+Auditor = Annotated[str, Depends(auditor)]
+
+router = APIRouter(prefix="/v1")
+
+
+def _credential(issued: IssuedCredential) -> CredentialRead:
+    v = issued.vehicle
+    return CredentialRead(
+        station_id=v.vehicle_id,
+        station_type=v.station_type,
+        credential=issued.token,
+        expires_at_us=v.credential_expires_at_us,
+    )
+
+
+def _maneuver(m: ManeuverRecord) -> ManeuverRead:
+    return ManeuverRead(
+        maneuver_id=m.maneuver_id,
+        cav_id=m.cav_id,
+        obstacle_id=m.obstacle_id,
+        period_id=m.period_id,
+        participants=m.participants,
+        phase=m.phase,
+        next_k=m.next_k,
+    )
+
+
+def _tick(t: TickRecord) -> TickRead:
+    return TickRead(
+        maneuver_id=t.maneuver_id,
+        k=t.k,
+        time_s=t.time_s,
+        phase=t.phase,
+        lateral_go=t.lateral_go,
+        record=t.record,
+    )
+
+
+# -- operators ------------------------------------------------------------------------------
+
+
+@router.post("/vehicles", status_code=201, response_model=CredentialRead, tags=["operator"])
+def register_vehicle(
+    body: VehicleCreate, sp: PlannerDep, settings: SettingsDep, _: Operator
+) -> CredentialRead:
+    """Register a vehicle and issue its credential (shown once, stored hashed)."""
+    issued = sp.register_vehicle(
+        body.station_id,
+        body.station_type,
+        body.desired_speed_mps,
+        body.proclivity,
+        settings.credential_lifetime_s,
+    )
+    return _credential(issued)
+
+
+@router.post(
+    "/vehicles/{station_id}/credentials",
+    status_code=201,
+    response_model=CredentialRead,
+    tags=["operator"],
+)
+def rotate_credential(
+    station_id: str, sp: PlannerDep, settings: SettingsDep, _: Operator
+) -> CredentialRead:
+    return _credential(sp.rotate_credential(station_id, settings.credential_lifetime_s))
+
+
+@router.post("/wallets/{station_id}/top-ups", status_code=201, tags=["operator"])
+def top_up(station_id: str, body: TopUpCreate, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+    return asdict(sp.ledger.top_up(station_id, body.amount_tokens, body.transfer_id))
+
+
+@router.post("/periods", status_code=201, tags=["operator"])
+def open_period(body: PeriodCreate, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+    return asdict(sp.ledger.open_period(body.period_id, body.tolls_tokens))
+
+
+@router.post("/periods/{period_id}/close", tags=["operator"])
+def close_period(period_id: str, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+    return asdict(sp.ledger.close_period(period_id))
+
+
+# -- vehicles -------------------------------------------------------------------------------
+
+
+def _state(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
+    return StateReport(
+        vehicle.vehicle_id,
+        report.generation_time_s,
+        report.position.x_m,
+        report.position.y_m,
+        report.heading_rad,
+        report.speed_mps,
+        report.acceleration_mps2,
+    )
+
+
+@router.post("/reports", response_model=ReportAck, tags=["vehicle"])
+def report_state(
+    body: ReportCreate | ReportBatch, sp: PlannerDep, settings: SettingsDep, vehicle: CurrentVehicle
+) -> ReportAck:
+    """One report or a batch (for one vehicle); older or equal generation times are ignored."""
+    reports = body.reports if isinstance(body, ReportBatch) else [body]
+    if len(reports) > settings.max_batch_reports:
+        raise ValueError(f"at most {settings.max_batch_reports} reports per batch")
+    stored = sp.registry.record_reports([_state(vehicle, r) for r in reports])
+    return ReportAck(stored=sum(stored), ignored=len(stored) - sum(stored))
+
+
+@router.post("/maneuvers", status_code=201, response_model=ManeuverRead, tags=["vehicle"])
+def request_lane_change(
+    body: ManeuverCreate, sp: PlannerDep, vehicle: CurrentVehicle
+) -> ManeuverRead:
+    """A CAV asks for a cooperative lane change (Step 1)."""
+    return _maneuver(
+        sp.request_lane_change(
+            vehicle.vehicle_id, body.maneuver_id, body.obstacle_id, body.period_id
+        )
+    )
+
+
+@router.post("/maneuvers/{maneuver_id}/ticks", response_model=TickRead, tags=["vehicle"])
+def tick(maneuver_id: str, body: TickCreate, sp: PlannerDep, vehicle: CurrentVehicle) -> TickRead:
+    """The maneuver's CAV runs Steps 3-5 at t_k once every participant has reported."""
+    return _tick(sp.tick(vehicle.vehicle_id, maneuver_id, body.time_s))
+
+
+@router.get("/maneuvers/{maneuver_id}/advice", response_model=AdviceRead, tags=["vehicle"])
+def advice(maneuver_id: str, sp: PlannerDep, vehicle: CurrentVehicle) -> AdviceRead:
+    """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
+    return AdviceRead(**sp.advice(vehicle.vehicle_id, maneuver_id))
+
+
+# -- auditors -------------------------------------------------------------------------------
+
+
+@router.get("/vehicles/{station_id}", response_model=VehicleRead, tags=["auditor"])
+def get_vehicle(station_id: str, sp: PlannerDep, _: Auditor) -> VehicleRead:
+    v = sp.registry.get_vehicle(station_id)
+    return VehicleRead(
+        station_id=v.vehicle_id,
+        station_type=v.station_type,
+        desired_speed_mps=v.desired_speed_mps,
+        proclivity=v.proclivity,
+    )
+
+
+@router.get("/wallets/{station_id}", tags=["auditor"])
+def get_wallet(station_id: str, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
+    wallet = sp.ledger.get_wallet(station_id)
+    return asdict(wallet) | {"available_tokens": wallet.available_tokens}
+
+
+@router.get("/periods/{period_id}", tags=["auditor"])
+def get_period(period_id: str, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
+    return asdict(sp.ledger.get_period(period_id))
+
+
+@router.get("/maneuvers/{maneuver_id}", response_model=ManeuverRead, tags=["auditor"])
+def get_maneuver(maneuver_id: str, sp: PlannerDep, _: Auditor) -> ManeuverRead:
+    return _maneuver(sp.registry.get_maneuver(maneuver_id))
+
+
+@router.get("/maneuvers/{maneuver_id}/ticks", response_model=list[TickRead], tags=["auditor"])
+def maneuver_ticks(
+    maneuver_id: str,
+    sp: PlannerDep,
+    settings: SettingsDep,
+    _: Auditor,
+    after_k: int = -1,
+    limit: int = 100,
+) -> list[TickRead]:
+    sp.registry.get_maneuver(maneuver_id)
+    limit = max(1, min(limit, settings.max_page_size))
+    return [_tick(t) for t in sp.registry.ticks(maneuver_id, after_k, limit)]
+
+
+@router.get("/ledger/verify", tags=["auditor"])
+def verify(sp: PlannerDep, _: Auditor) -> dict[str, Any]:
+    return asdict(sp.ledger.verify())

@@ -1,0 +1,324 @@
+"""The Social Planner: maneuvers driven by the vehicles' reports, on planner/ and ledger/.
+
+Holds no math and no SQL: the planner decides, the registry and the ledger remember. Every
+tick restores the lane-changing process from its stored snapshot and stores the new one,
+so any SP process, or one restarted mid-maneuver, continues the same maneuver.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+from app.security import digest, new_token
+from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, NotFound
+from ledger.registry import ManeuverRecord, Registry, StateReport, TickRecord, VehicleRecord
+from ledger.schemas import AssessmentRow
+from ledger.service import Ledger
+from planner.maneuver import (
+    LaneChangeProcess,
+    ManeuverParams,
+    Phase,
+    TickReport,
+    VehicleInfo,
+)
+from planner.merging import MergePlanner
+from planner.ocp import LateralOcp
+from planner.scenario import Scenario
+from planner.snapshot import restore, snapshot, trajectory_to_dict
+from planner.vehicles import VehicleKind, VehicleState
+
+
+class Forbidden(Exception):
+    """The caller may not act on this resource."""
+
+
+class Conflict(Exception):
+    """The request clashes with the current state (e.g. reports missing for a tick)."""
+
+
+@dataclass(frozen=True)
+class IssuedCredential:
+    vehicle: VehicleRecord
+    token: str
+
+
+class SocialPlanner:
+    def __init__(self, ledger: Ledger, registry: Registry, scenario: Scenario) -> None:
+        self.ledger, self.registry, self.scenario = ledger, registry, scenario
+        self.params: ManeuverParams = scenario.maneuver_params()
+
+    @cached_property
+    def planner(self) -> MergePlanner:
+        return MergePlanner(self.params.planner)
+
+    @cached_property
+    def lateral_ocp(self) -> LateralOcp:
+        return LateralOcp(
+            self.params.planner.limits, self.params.wheelbase_m, self.params.lane_width_m
+        )
+
+    # -- vehicles ------------------------------------------------------------------------
+
+    def register_vehicle(
+        self,
+        vehicle_id: str,
+        station_type: str,
+        desired_speed_mps: float | None,
+        proclivity: float,
+        lifetime_s: float,
+        wallet: bool = True,
+    ) -> IssuedCredential:
+        token = new_token()
+        expires = int((time.time() + lifetime_s) * 1_000_000)
+        record = self.registry.register_vehicle(
+            vehicle_id, station_type, digest(token), expires, desired_speed_mps, proclivity
+        )
+        if wallet and station_type != "obstacle":
+            try:
+                self.ledger.create_wallet(vehicle_id, is_human=station_type == "HDV")
+            except AlreadyExists:
+                pass
+        return IssuedCredential(record, token)
+
+    def rotate_credential(self, vehicle_id: str, lifetime_s: float) -> IssuedCredential:
+        record = self.registry.get_vehicle(vehicle_id)
+        token = new_token()
+        expires = int((time.time() + lifetime_s) * 1_000_000)
+        self.registry.set_credential(vehicle_id, digest(token), expires)
+        return IssuedCredential(record, token)
+
+    def authenticate(self, token: str) -> VehicleRecord | None:
+        record = self.registry.vehicle_by_credential(digest(token))
+        if record is None or record.credential_expires_at_us < time.time() * 1_000_000:
+            return None
+        return record
+
+    # -- maneuvers -----------------------------------------------------------------------
+
+    def request_lane_change(
+        self, cav_id: str, maneuver_id: str, obstacle_id: str, period_id: str | None
+    ) -> ManeuverRecord:
+        """Step 1: C asks; S(t_0) is taken from the latest reports."""
+        cav = self.registry.get_vehicle(cav_id)
+        if cav.station_type != "CAV":
+            raise Forbidden("only a CAV can request a cooperative lane change")
+        obstacle = self.registry.get_vehicle(obstacle_id)
+        if obstacle.station_type != "obstacle":
+            raise InvalidInput(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
+        if period_id is not None:
+            self.ledger.get_period(period_id)  # NotFound when unknown
+        reports = self.registry.all_reports()
+        for needed in (cav_id, obstacle_id):
+            if needed not in reports:
+                raise Conflict(f"no state report from {needed!r} yet")
+        c, u = reports[cav_id], reports[obstacle_id]
+        p = self.params.planner
+        lane = self.params.lane_width_m
+        participants = [cav_id, obstacle_id]
+        for vid, r in sorted(reports.items()):
+            if vid in participants or abs(r.y_m - lane) >= lane / 2:
+                continue
+            if c.x_m - p.sensor_rear_m <= r.x_m <= u.x_m + p.sensor_front_m:
+                participants.append(vid)
+        infos = self._infos(participants, reports)
+        process = LaneChangeProcess(
+            self.params,
+            cav_id,
+            obstacle_id,
+            infos,
+            c.generation_time_s,
+            self.planner,
+            self.lateral_ocp,
+        )
+        return self.registry.create_maneuver(
+            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process)
+        )
+
+    def _infos(self, participants: list[str], reports: dict[str, StateReport]) -> list[VehicleInfo]:
+        infos = []
+        for vid in participants:
+            record = self.registry.get_vehicle(vid)
+            kind = VehicleKind(record.station_type)
+            desired = record.desired_speed_mps or reports[vid].speed_mps
+            infos.append(VehicleInfo(vid, kind, desired, record.proclivity))
+        return infos
+
+    def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> TickRecord:
+        """Steps 3-5 at t_k, on the participants' latest reports. Idempotent per t_k."""
+        maneuver = self.registry.get_maneuver(maneuver_id)
+        if maneuver.cav_id != cav_id:
+            raise Forbidden("only the maneuver's CAV drives its ticks")
+        delta = self.params.sampling_period_s
+        start = float(maneuver.snapshot["start_s"])
+        k = round((time_s - start) / delta)
+        if not math.isclose(start + k * delta, time_s, abs_tol=delta / 100) or k < 0:
+            raise InvalidInput(f"t_k must be t_0 + k Delta = {start} + k {delta}")
+        if k < maneuver.next_k:
+            done = self.registry.ticks(maneuver_id, after_k=k - 1, limit=1)
+            if done and done[0].k == k:
+                return done[0]
+            raise Conflict(f"tick {k} is not recorded")
+        if k > maneuver.next_k:
+            raise Conflict(f"the next tick is k = {maneuver.next_k}, not {k}")
+        if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
+            raise Conflict(f"the maneuver has ended ({maneuver.phase})")
+        reports = self.registry.latest_reports(maneuver.participants)
+        late = sorted(
+            v
+            for v in maneuver.participants
+            if v not in reports or reports[v].generation_time_s < time_s - delta / 2
+        )
+        if late:
+            raise Conflict(f"waiting for state reports at t = {time_s} from {late}")
+        states = {
+            v: VehicleState(r.x_m, r.y_m, r.heading_rad, r.speed_mps) for v, r in reports.items()
+        }
+        process = restore(
+            maneuver.snapshot,
+            self.params,
+            self._infos(maneuver.participants, reports),
+            self.planner,
+            self.lateral_ocp,
+        )
+        report = process.tick(time_s, states)
+        record = tick_record(report, process)
+        if maneuver.period_id is not None and report.compliance is not None:
+            self._assess(maneuver, report)
+        tick = TickRecord(
+            maneuver_id, report.k, time_s, report.phase.value, report.lateral_go, record
+        )
+        try:
+            self.registry.save_tick(maneuver, snapshot(process), tick)
+        except ConflictingUpdate:
+            return self.tick(cav_id, maneuver_id, time_s)  # another process ticked: replay
+        return tick
+
+    def _assess(self, maneuver: ManeuverRecord, report: TickReport) -> None:
+        state = report.compliance
+        assert state is not None
+        humans = [
+            v for v in maneuver.participants if self.registry.get_vehicle(v).station_type == "HDV"
+        ]
+        rows = [
+            AssessmentRow(
+                v,
+                state.local_cost[v],
+                state.measured.get(v, 1.0),
+                state.mbar[v],
+                state.probability[v],
+                state.errors.get(v, 0.0),
+            )
+            for v in humans
+        ]
+        assert maneuver.period_id is not None
+        self.ledger.record_assessments(maneuver.period_id, report.k, state.global_cost, rows)
+
+    def latest_tick(self, maneuver_id: str) -> TickRecord | None:
+        maneuver = self.registry.get_maneuver(maneuver_id)
+        if maneuver.next_k == 0:
+            return None
+        ticks = self.registry.ticks(maneuver_id, after_k=maneuver.next_k - 2, limit=1)
+        return ticks[0] if ticks else None
+
+    def advice(self, vehicle_id: str, maneuver_id: str) -> dict[str, Any]:
+        """What the SP tells one vehicle after the latest tick."""
+        maneuver = self.registry.get_maneuver(maneuver_id)
+        if vehicle_id not in maneuver.participants:
+            raise Forbidden(f"{vehicle_id!r} takes no part in maneuver {maneuver_id!r}")
+        tick = self.latest_tick(maneuver_id)
+        if tick is None:
+            raise Conflict("no tick yet: the maneuver's CAV has not started it")
+        record = tick.record
+        compliance = record["compliance"] or {}
+        return {
+            "maneuver_id": maneuver_id,
+            "station_id": vehicle_id,
+            "k": tick.k,
+            "time_s": tick.time_s,
+            "phase": tick.phase,
+            "role": _role(vehicle_id, maneuver, record),
+            "advised_trajectory": record["references"].get(vehicle_id),
+            "global_cost": record["costs_in_force"]["global_cost"],
+            "individual_cost": record["costs_in_force"]["local_cost"].get(vehicle_id, 0.0),
+            "compliance_avg": compliance.get("mbar", {}).get(vehicle_id),
+            "lateral_go": tick.lateral_go if vehicle_id == maneuver.cav_id else None,
+            "lateral": record["lateral"],
+            "references": record["references"],
+        }
+
+
+def _role(vehicle_id: str, maneuver: ManeuverRecord, record: dict[str, Any]) -> str:
+    if vehicle_id == maneuver.cav_id:
+        return "merging"
+    if vehicle_id == maneuver.obstacle_id:
+        return "obstacle"
+    pair = record["pair"]
+    if pair and vehicle_id == pair["front_id"]:
+        return "front"
+    if pair and vehicle_id == pair["rear_id"]:
+        return "rear"
+    return "lane_keeping"
+
+
+def tick_record(report: TickReport, process: LaneChangeProcess) -> dict[str, Any]:
+    """The JSON view of one tick: what vehicles and auditors read back."""
+    pair = report.pair
+    state = report.compliance
+    lateral = report.lateral
+    return {
+        "k": report.k,
+        "time_s": report.time_s,
+        "phase": report.phase.value,
+        "pair": None
+        if pair is None
+        else {
+            "front_id": pair.front_id,
+            "rear_id": pair.rear_id,
+            "numbering": [
+                0 if pair.front_id is None else report.numbering.get(pair.front_id),
+                len(report.numbering) + 1
+                if pair.rear_id is None
+                else report.numbering.get(pair.rear_id),
+            ],
+        },
+        "lateral_go": report.lateral_go,
+        "t_lateral_s": None
+        if process.lateral_start_s is None
+        else process.lateral_start_s - process.start_s,
+        "maneuver_time_s": None
+        if not math.isfinite(process.maneuver_time_s)
+        else process.maneuver_time_s,
+        "costs_in_force": {
+            "global_cost": report.costs_in_force[0],
+            "local_cost": dict(report.costs_in_force[1]),
+        },
+        "compliance": None
+        if state is None
+        else {
+            "global_cost": state.global_cost,
+            "local_cost": dict(state.local_cost),
+            "mbar": dict(state.mbar),
+            "probability": dict(state.probability),
+            "measured": dict(state.measured),
+            "errors": dict(state.errors),
+        },
+        "fresh_references": report.fresh_references,
+        "references": {v: trajectory_to_dict(t) for v, t in report.references.items()},
+        "lateral": None
+        if lateral is None
+        else {
+            "start_s": lateral.start_s,
+            "step_s": lateral.step_s,
+            "speed_mps": lateral.speed_mps,
+            "states": lateral.states.tolist(),
+            "steer_rad": lateral.steer_rad.tolist(),
+        },
+        "notes": list(report.notes),
+    }
+
+
+__all__ = ["Conflict", "Forbidden", "IssuedCredential", "NotFound", "SocialPlanner", "tick_record"]

@@ -1,0 +1,509 @@
+"""The SP's registry: vehicles and their credentials, the latest state reports, and the
+maneuvers with their per-tick history and the process snapshot that lets any SP process
+(or a restarted one) continue a maneuver. No money moves here; tokens live in the ledger
+proper (``ledger.service``).
+
+Tables (in the ledger's metadata, so Alembic manages them too):
+
+- ``sp_vehicles``: one row per vehicle: station type, desired speed, the SP's prior of its
+  compliance (q_i), the SHA-256 of its credential and when the credential expires.
+- ``sp_reports``: each vehicle's latest state report (a newer generation time replaces it).
+- ``sp_maneuvers``: a lane change by one CAV: participants, phase, the process snapshot
+  and a version number for optimistic concurrency between SP processes.
+- ``sp_maneuver_ticks``: append-only, one row per tick: time, pair, lateral_go, references.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from sqlalchemy import (
+    BigInteger,
+    Boolean,
+    CheckConstraint,
+    Connection,
+    Double,
+    Engine,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    func,
+    insert,
+    select,
+    update,
+)
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.orm import Mapped, mapped_column
+
+from ledger.database import READ_ONLY_OPTION
+from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, NotFound, Unavailable
+from ledger.models import ID_LENGTH, Base
+from ledger.validation import MAX_PAGE_SIZE, check_id
+
+R = TypeVar("R")
+STATION_TYPES = ("CAV", "HDV", "obstacle")
+
+
+class VehicleRow(Base):
+    __tablename__ = "sp_vehicles"
+
+    vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    station_type: Mapped[str] = mapped_column(String(16))
+    desired_speed_mps: Mapped[float | None] = mapped_column(Double)
+    proclivity: Mapped[float] = mapped_column(Double)
+    credential_sha256: Mapped[str | None] = mapped_column(String(64), unique=True)
+    credential_expires_at_us: Mapped[int] = mapped_column(BigInteger)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+
+    __table_args__ = (
+        CheckConstraint("station_type IN ('CAV', 'HDV', 'obstacle')", name="station_type"),
+        CheckConstraint("proclivity >= 0 AND proclivity <= 1", name="proclivity"),
+    )
+
+
+class ReportRow(Base):
+    __tablename__ = "sp_reports"
+
+    vehicle_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"), primary_key=True
+    )
+    generation_time_s: Mapped[float] = mapped_column(Double)
+    x_m: Mapped[float] = mapped_column(Double)
+    y_m: Mapped[float] = mapped_column(Double)
+    heading_rad: Mapped[float] = mapped_column(Double)
+    speed_mps: Mapped[float] = mapped_column(Double)
+    accel_mps2: Mapped[float] = mapped_column(Double)
+    received_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+class ManeuverRow(Base):
+    __tablename__ = "sp_maneuvers"
+
+    maneuver_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    cav_id: Mapped[str] = mapped_column(String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"))
+    obstacle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
+    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH))
+    participants_json: Mapped[str] = mapped_column(Text)
+    phase: Mapped[str] = mapped_column(String(16))
+    next_k: Mapped[int] = mapped_column(Integer)
+    version: Mapped[int] = mapped_column(Integer)
+    snapshot_json: Mapped[str] = mapped_column(Text)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+    updated_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+class ManeuverTickRow(Base):
+    __tablename__ = "sp_maneuver_ticks"
+
+    maneuver_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_maneuvers.maneuver_id"), primary_key=True
+    )
+    k: Mapped[int] = mapped_column(Integer, primary_key=True)
+    time_s: Mapped[float] = mapped_column(Double)
+    phase: Mapped[str] = mapped_column(String(16))
+    lateral_go: Mapped[bool] = mapped_column(Boolean)
+    record_json: Mapped[str] = mapped_column(Text)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+@dataclass(frozen=True)
+class VehicleRecord:
+    vehicle_id: str
+    station_type: str
+    desired_speed_mps: float | None
+    proclivity: float
+    credential_expires_at_us: int
+
+
+@dataclass(frozen=True)
+class StateReport:
+    vehicle_id: str
+    generation_time_s: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    speed_mps: float
+    accel_mps2: float = 0.0
+
+
+@dataclass(frozen=True)
+class ManeuverRecord:
+    maneuver_id: str
+    cav_id: str
+    obstacle_id: str
+    period_id: str | None
+    participants: list[str]
+    phase: str
+    next_k: int
+    version: int
+    snapshot: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    maneuver_id: str
+    k: int
+    time_s: float
+    phase: str
+    lateral_go: bool
+    record: dict[str, Any]
+
+
+def _vehicle(row: Any) -> VehicleRecord:
+    return VehicleRecord(
+        row.vehicle_id,
+        row.station_type,
+        row.desired_speed_mps,
+        row.proclivity,
+        row.credential_expires_at_us,
+    )
+
+
+def _maneuver(row: Any) -> ManeuverRecord:
+    return ManeuverRecord(
+        row.maneuver_id,
+        row.cav_id,
+        row.obstacle_id,
+        row.period_id,
+        json.loads(row.participants_json),
+        row.phase,
+        row.next_k,
+        row.version,
+        json.loads(row.snapshot_json),
+    )
+
+
+class Registry:
+    """Vehicles, reports and maneuvers on the ledger's engine (SQLite or PostgreSQL)."""
+
+    def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
+        self.engine = engine
+        self._clock = clock
+
+    # -- vehicles ------------------------------------------------------------------------
+
+    def register_vehicle(
+        self,
+        vehicle_id: str,
+        station_type: str,
+        credential_sha256: str,
+        credential_expires_at_us: int,
+        desired_speed_mps: float | None = None,
+        proclivity: float = 1.0,
+    ) -> VehicleRecord:
+        check_id(vehicle_id, "vehicle id")
+        if station_type not in STATION_TYPES:
+            raise InvalidInput(f"station type must be one of {STATION_TYPES}")
+        if not (0.0 <= proclivity <= 1.0):
+            raise InvalidInput("proclivity must lie in [0, 1]")
+        if desired_speed_mps is not None and not (
+            math.isfinite(desired_speed_mps) and desired_speed_mps > 0
+        ):
+            raise InvalidInput("desired speed must be a positive finite number")
+
+        def write(conn: Connection) -> VehicleRecord:
+            exists = conn.execute(
+                select(VehicleRow.vehicle_id).where(VehicleRow.vehicle_id == vehicle_id)
+            ).first()
+            if exists is not None:
+                raise AlreadyExists(f"vehicle {vehicle_id!r} is registered already")
+            now = self._now_us()
+            conn.execute(
+                insert(VehicleRow).values(
+                    vehicle_id=vehicle_id,
+                    station_type=station_type,
+                    desired_speed_mps=desired_speed_mps,
+                    proclivity=proclivity,
+                    credential_sha256=credential_sha256,
+                    credential_expires_at_us=credential_expires_at_us,
+                    created_at_us=now,
+                )
+            )
+            return VehicleRecord(
+                vehicle_id, station_type, desired_speed_mps, proclivity, credential_expires_at_us
+            )
+
+        return self._write(write)
+
+    def set_credential(self, vehicle_id: str, credential_sha256: str, expires_at_us: int) -> None:
+        def write(conn: Connection) -> None:
+            done = conn.execute(
+                update(VehicleRow)
+                .where(VehicleRow.vehicle_id == vehicle_id)
+                .values(credential_sha256=credential_sha256, credential_expires_at_us=expires_at_us)
+            )
+            if done.rowcount == 0:
+                raise NotFound(f"unknown vehicle {vehicle_id!r}")
+
+        self._write(write)
+
+    def vehicle_by_credential(self, credential_sha256: str) -> VehicleRecord | None:
+        def read(conn: Connection) -> VehicleRecord | None:
+            row = conn.execute(
+                select(VehicleRow).where(VehicleRow.credential_sha256 == credential_sha256)
+            ).first()
+            return None if row is None else _vehicle(row)
+
+        return self._read(read)
+
+    def get_vehicle(self, vehicle_id: str) -> VehicleRecord:
+        def read(conn: Connection) -> VehicleRecord:
+            row = conn.execute(
+                select(VehicleRow).where(VehicleRow.vehicle_id == vehicle_id)
+            ).first()
+            if row is None:
+                raise NotFound(f"unknown vehicle {vehicle_id!r}")
+            return _vehicle(row)
+
+        return self._read(read)
+
+    def vehicles(self, after: str | None = None, limit: int = 100) -> list[VehicleRecord]:
+        limit = max(1, min(limit, MAX_PAGE_SIZE))
+
+        def read(conn: Connection) -> list[VehicleRecord]:
+            query = select(VehicleRow).order_by(VehicleRow.vehicle_id).limit(limit)
+            if after is not None:
+                query = query.where(VehicleRow.vehicle_id > after)
+            return [_vehicle(r) for r in conn.execute(query)]
+
+        return self._read(read)
+
+    # -- reports -------------------------------------------------------------------------
+
+    def record_reports(self, reports: Sequence[StateReport]) -> list[bool]:
+        """Store each report unless an equal or newer one is stored (then it is ignored:
+        late or duplicated messages never move a vehicle back in time). True = stored."""
+
+        def write(conn: Connection) -> list[bool]:
+            stored = []
+            now = self._now_us()
+            for report in reports:
+                row = conn.execute(
+                    select(ReportRow.generation_time_s).where(
+                        ReportRow.vehicle_id == report.vehicle_id
+                    )
+                ).first()
+                values = {
+                    "generation_time_s": report.generation_time_s,
+                    "x_m": report.x_m,
+                    "y_m": report.y_m,
+                    "heading_rad": report.heading_rad,
+                    "speed_mps": report.speed_mps,
+                    "accel_mps2": report.accel_mps2,
+                    "received_at_us": now,
+                }
+                if row is None:
+                    conn.execute(insert(ReportRow).values(vehicle_id=report.vehicle_id, **values))
+                    stored.append(True)
+                elif report.generation_time_s > row.generation_time_s:
+                    conn.execute(
+                        update(ReportRow)
+                        .where(ReportRow.vehicle_id == report.vehicle_id)
+                        .values(**values)
+                    )
+                    stored.append(True)
+                else:
+                    stored.append(False)
+            return stored
+
+        return self._write(write)
+
+    def latest_reports(self, vehicle_ids: Sequence[str]) -> dict[str, StateReport]:
+        def read(conn: Connection) -> dict[str, StateReport]:
+            rows = conn.execute(select(ReportRow).where(ReportRow.vehicle_id.in_(vehicle_ids)))
+            return {
+                r.vehicle_id: StateReport(
+                    r.vehicle_id,
+                    r.generation_time_s,
+                    r.x_m,
+                    r.y_m,
+                    r.heading_rad,
+                    r.speed_mps,
+                    r.accel_mps2,
+                )
+                for r in rows
+            }
+
+        return self._read(read)
+
+    def all_reports(self) -> dict[str, StateReport]:
+        def read(conn: Connection) -> dict[str, StateReport]:
+            return {
+                r.vehicle_id: StateReport(
+                    r.vehicle_id,
+                    r.generation_time_s,
+                    r.x_m,
+                    r.y_m,
+                    r.heading_rad,
+                    r.speed_mps,
+                    r.accel_mps2,
+                )
+                for r in conn.execute(select(ReportRow))
+            }
+
+        return self._read(read)
+
+    # -- maneuvers -----------------------------------------------------------------------
+
+    def create_maneuver(
+        self,
+        maneuver_id: str,
+        cav_id: str,
+        obstacle_id: str,
+        period_id: str | None,
+        participants: Sequence[str],
+        snapshot: dict[str, Any],
+    ) -> ManeuverRecord:
+        check_id(maneuver_id, "maneuver id")
+
+        def write(conn: Connection) -> ManeuverRecord:
+            if conn.execute(
+                select(ManeuverRow.maneuver_id).where(ManeuverRow.maneuver_id == maneuver_id)
+            ).first():
+                raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+            now = self._now_us()
+            conn.execute(
+                insert(ManeuverRow).values(
+                    maneuver_id=maneuver_id,
+                    cav_id=cav_id,
+                    obstacle_id=obstacle_id,
+                    period_id=period_id,
+                    participants_json=json.dumps(list(participants)),
+                    phase=snapshot["phase"],
+                    next_k=int(snapshot["k"]),
+                    version=0,
+                    snapshot_json=json.dumps(snapshot, allow_nan=False),
+                    created_at_us=now,
+                    updated_at_us=now,
+                )
+            )
+            return ManeuverRecord(
+                maneuver_id,
+                cav_id,
+                obstacle_id,
+                period_id,
+                list(participants),
+                snapshot["phase"],
+                int(snapshot["k"]),
+                0,
+                snapshot,
+            )
+
+        return self._write(write)
+
+    def get_maneuver(self, maneuver_id: str) -> ManeuverRecord:
+        def read(conn: Connection) -> ManeuverRecord:
+            row = conn.execute(
+                select(ManeuverRow).where(ManeuverRow.maneuver_id == maneuver_id)
+            ).first()
+            if row is None:
+                raise NotFound(f"unknown maneuver {maneuver_id!r}")
+            return _maneuver(row)
+
+        return self._read(read)
+
+    def save_tick(
+        self,
+        maneuver: ManeuverRecord,
+        snapshot: dict[str, Any],
+        tick: TickRecord,
+    ) -> ManeuverRecord:
+        """Append the tick and store the new snapshot, if nobody else ticked in between
+        (``ConflictingUpdate`` otherwise: reload and decide again)."""
+
+        def write(conn: Connection) -> ManeuverRecord:
+            now = self._now_us()
+            done = conn.execute(
+                update(ManeuverRow)
+                .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
+                .where(ManeuverRow.version == maneuver.version)
+                .values(
+                    phase=snapshot["phase"],
+                    next_k=int(snapshot["k"]),
+                    version=maneuver.version + 1,
+                    snapshot_json=json.dumps(snapshot, allow_nan=False),
+                    updated_at_us=now,
+                )
+            )
+            if done.rowcount == 0:
+                raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
+            conn.execute(
+                insert(ManeuverTickRow).values(
+                    maneuver_id=tick.maneuver_id,
+                    k=tick.k,
+                    time_s=tick.time_s,
+                    phase=tick.phase,
+                    lateral_go=tick.lateral_go,
+                    record_json=json.dumps(tick.record, allow_nan=False),
+                    created_at_us=now,
+                )
+            )
+            return ManeuverRecord(
+                maneuver.maneuver_id,
+                maneuver.cav_id,
+                maneuver.obstacle_id,
+                maneuver.period_id,
+                maneuver.participants,
+                snapshot["phase"],
+                int(snapshot["k"]),
+                maneuver.version + 1,
+                snapshot,
+            )
+
+        return self._write(write)
+
+    def ticks(self, maneuver_id: str, after_k: int = -1, limit: int = 100) -> list[TickRecord]:
+        limit = max(1, min(limit, MAX_PAGE_SIZE))
+
+        def read(conn: Connection) -> list[TickRecord]:
+            rows = conn.execute(
+                select(ManeuverTickRow)
+                .where(ManeuverTickRow.maneuver_id == maneuver_id)
+                .where(ManeuverTickRow.k > after_k)
+                .order_by(ManeuverTickRow.k)
+                .limit(limit)
+            )
+            return [
+                TickRecord(
+                    r.maneuver_id, r.k, r.time_s, r.phase, r.lateral_go, json.loads(r.record_json)
+                )
+                for r in rows
+            ]
+
+        return self._read(read)
+
+    def count_vehicles(self) -> int:
+        return self._read(
+            lambda conn: int(
+                conn.execute(select(func.count()).select_from(VehicleRow)).scalar_one()
+            )
+        )
+
+    # -- transactions --------------------------------------------------------------------
+
+    def _now_us(self) -> int:
+        return int(self._clock() * 1_000_000)
+
+    def _read(self, operation: Callable[[Connection], R]) -> R:
+        try:
+            with self.engine.connect() as conn:
+                conn = conn.execution_options(**{READ_ONLY_OPTION: True})
+                with conn.begin():
+                    return operation(conn)
+        except OperationalError as exc:
+            raise Unavailable(f"database unavailable: {exc.orig}") from exc
+
+    def _write(self, operation: Callable[[Connection], R]) -> R:
+        try:
+            with self.engine.begin() as conn:
+                return operation(conn)
+        except IntegrityError as exc:
+            raise AlreadyExists(f"the database refused the write: {exc.orig}") from exc
+        except OperationalError as exc:
+            raise Unavailable(f"database unavailable: {exc.orig}") from exc

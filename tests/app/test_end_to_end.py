@@ -1,0 +1,207 @@
+"""The paper's scenario driven through the API gives the closed loop's decisions, settles
+the ledger, and survives a restart of the service mid-maneuver."""
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from planner.closed_loop import run_closed_loop
+from planner.maneuver import Phase, TickReport
+from planner.ocp import LateralTrajectory
+from planner.scenario import Scenario, load_scenario
+from planner.snapshot import trajectory_from_dict
+from planner.vehicles import VehicleKind
+from planner.world import DriverModel, KinematicWorld, SimVehicle
+
+OPERATOR = {"Authorization": "Bearer operator-secret"}
+AUDITOR = {"Authorization": "Bearer auditor-secret"}
+
+
+def settings(db: Path) -> Settings:
+    return Settings(
+        environment="test",
+        database_url=f"sqlite:///{db}",
+        operator_token="operator-secret",
+        auditor_token="auditor-secret",
+    )
+
+
+def as_report(record: dict[str, Any]) -> TickReport:
+    lateral = record["lateral"]
+    return TickReport(
+        k=record["k"],
+        time_s=record["time_s"],
+        phase=Phase(record["phase"]),
+        pair=None,
+        numbering={},
+        compliance=None,
+        costs_in_force=(
+            record["costs_in_force"]["global_cost"],
+            record["costs_in_force"]["local_cost"],
+        ),
+        references={v: trajectory_from_dict(t) for v, t in record["references"].items()},
+        lateral=None
+        if lateral is None
+        else LateralTrajectory(
+            lateral["start_s"],
+            lateral["step_s"],
+            lateral["speed_mps"],
+            np.asarray(lateral["states"]),
+            np.asarray(lateral["steer_rad"]),
+        ),
+        fresh_references=record["fresh_references"],
+    )
+
+
+def world_of(paper: Scenario) -> KinematicWorld:
+    from planner.closed_loop import _human
+
+    c = paper.compliance
+    vehicles = [
+        SimVehicle(
+            v.id,
+            VehicleKind(v.kind),
+            v.state(),
+            v.desired,
+            DriverModel(v.proclivity, c.w_q, c.w_c, c.w_i) if v.kind == "HDV" else None,
+        )
+        for v in paper.vehicles
+    ]
+    return KinematicWorld(vehicles, _human(paper.planner_params()), "C", paper.road.lane_width_m)
+
+
+def report_all(client: TestClient, tokens: dict[str, str], world: KinematicWorld) -> None:
+    for vid, state in world.states().items():
+        body = {
+            "generation_time_s": world.time_s,
+            "position": {"x_m": state.x_m, "y_m": state.y_m},
+            "heading_rad": state.heading_rad,
+            "speed_mps": state.speed_mps,
+        }
+        r = client.post("/v1/reports", json=body, headers=tokens[vid])
+        assert r.status_code == 200, r.text
+
+
+def setup_paper(client: TestClient, paper: Scenario) -> dict[str, dict[str, str]]:
+    tokens = {}
+    for v in paper.vehicles:
+        body = {
+            "station_id": v.id,
+            "station_type": v.kind,
+            "proclivity": v.proclivity,
+            "desired_speed_mps": v.desired,
+        }
+        r = client.post("/v1/vehicles", json=body, headers=OPERATOR)
+        assert r.status_code == 201, r.text
+        tokens[v.id] = {"Authorization": f"Bearer {r.json()['credential']}"}
+    humans = [v.id for v in paper.fast_lane if v.kind == "HDV"]
+    for vid in humans:
+        r = client.post(
+            f"/v1/wallets/{vid}/top-ups",
+            json={"transfer_id": f"top-{vid}", "amount_tokens": 100},
+            headers=OPERATOR,
+        )
+        assert r.status_code == 201, r.text
+    r = client.post(
+        "/v1/periods",
+        json={"period_id": "p1", "tolls_tokens": {h: 20 for h in humans}},
+        headers=OPERATOR,
+    )
+    assert r.status_code == 201, r.text
+    return tokens
+
+
+def drive(
+    client: TestClient,
+    tokens: dict[str, dict[str, str]],
+    world: KinematicWorld,
+    delta: float,
+    until_k: int | None = None,
+) -> dict[str, Any] | None:
+    record = None
+    while True:
+        k = round(world.time_s / delta)
+        if until_k is not None and k >= until_k:
+            return record
+        r = client.post(
+            "/v1/maneuvers/m1/ticks", json={"time_s": world.time_s}, headers=tokens["C"]
+        )
+        assert r.status_code == 200, r.text
+        record = r.json()["record"]
+        if record["phase"] in ("completed", "failed"):
+            return record
+        world.advance(as_report(record), delta)
+        report_all(client, tokens, world)
+
+
+def test_paper_through_the_api_matches_the_closed_loop(tmp_path: Path) -> None:
+    paper = load_scenario()
+    expected = run_closed_loop(paper).summary()
+    world = world_of(paper)
+    delta = paper.maneuver.sampling_period_s
+    with TestClient(create_app(settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = setup_paper(client, paper)
+        report_all(client, tokens, world)
+        r = client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "period_id": "p1"},
+            headers=tokens["C"],
+        )
+        assert r.status_code == 201, r.text
+        assert sorted(r.json()["participants"]) == sorted(v.id for v in paper.vehicles)
+        last = drive(client, tokens, world, delta)
+        assert last is not None and last["phase"] == "completed"
+        ticks = client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()
+        final = [t for t in ticks if t["record"]["compliance"]][-1]["record"]
+        assert final["pair"]["numbering"] == expected["merging_pair"]
+        assert final["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
+        assert final["compliance"]["global_cost"] == pytest.approx(expected["C_final"], rel=1e-6)
+        for vid, value in expected["c_final"].items():
+            assert final["compliance"]["local_cost"][vid] == pytest.approx(value, abs=1e-9)
+        advice = client.get("/v1/maneuvers/m1/advice", headers=tokens["4"]).json()
+        assert advice["role"] == "rear" and advice["station_id"] == "4"
+        settled = client.post("/v1/periods/p1/close", headers=OPERATOR)
+        assert settled.status_code == 200, settled.text
+        verify = client.get("/v1/ledger/verify", headers=AUDITOR).json()
+        assert verify["clean"] is True
+        hdv1 = client.get("/v1/wallets/1", headers=AUDITOR).json()
+        assert hdv1["available_tokens"] == 100  # HDV 1 complied: full refund
+        hdv4 = client.get("/v1/wallets/4", headers=AUDITOR).json()
+        assert 80 <= hdv4["available_tokens"] < 100  # HDV 4 forfeited part of its toll
+
+
+def test_restart_mid_maneuver_continues_the_same_maneuver(tmp_path: Path) -> None:
+    paper = load_scenario()
+    expected = run_closed_loop(paper).summary()
+    world = world_of(paper)
+    delta = paper.maneuver.sampling_period_s
+    db = tmp_path / "sp.sqlite3"
+    with TestClient(create_app(settings(db))) as client:
+        tokens = setup_paper(client, paper)
+        report_all(client, tokens, world)
+        client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "period_id": "p1"},
+            headers=tokens["C"],
+        )
+        drive(client, tokens, world, delta, until_k=20)
+    with TestClient(create_app(settings(db))) as client:  # a new process, same database
+        last = drive(client, tokens, world, delta)
+        assert last is not None and last["phase"] == "completed"
+        assert last["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
+        final = [
+            t
+            for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()
+            if t["record"]["compliance"]
+        ]
+        assert final[-1]["record"]["compliance"]["global_cost"] == pytest.approx(
+            expected["C_final"], rel=1e-6
+        )
+        # a replayed tick returns the recorded one
+        again = client.post("/v1/maneuvers/m1/ticks", json={"time_s": 0.0}, headers=tokens["C"])
+        assert again.status_code == 200 and again.json()["k"] == 0
