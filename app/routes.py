@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, Header, Request
 
 from app.schemas import (
     AdviceRead,
+    ConfigUpdate,
     CredentialRead,
     ManeuverCreate,
     ManeuverRead,
@@ -180,7 +181,21 @@ def top_up(station_id: str, body: TopUpCreate, sp: PlannerDep, _: Operator) -> d
 
 @router.post("/periods", status_code=201, tags=["operator"])
 def open_period(body: PeriodCreate, sp: PlannerDep, _: Operator) -> dict[str, Any]:
-    return asdict(sp.ledger.open_period(body.period_id, body.tolls_tokens))
+    """Open a driving period: every human driver listed commits its toll."""
+    return asdict(sp.open_period(body.period_id, body.tolls_tokens))
+
+
+@router.put("/config", tags=["operator"])
+def set_config(body: ConfigUpdate, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+    """Controller, planner and charge-rule parameters for maneuvers and periods to come."""
+    values = body.model_dump(exclude_none=True)
+    return {"version": sp.set_config(values), "values": values}
+
+
+@router.get("/config", tags=["auditor"])
+def get_config(sp: PlannerDep, _: Auditor) -> dict[str, Any]:
+    version, values = sp.registry.get_config()
+    return {"version": version, "values": values}
 
 
 @router.post("/periods/{period_id}/close", tags=["operator"])
@@ -189,6 +204,12 @@ def close_period(period_id: str, sp: PlannerDep, _: Operator) -> dict[str, Any]:
 
 
 # -- vehicles -------------------------------------------------------------------------------
+
+
+def own(vehicle: VehicleRecord, station_id: str) -> None:
+    """The station id comes from the credential: a vehicle acts for itself only."""
+    if vehicle.vehicle_id != station_id:
+        raise Forbidden(f"this credential belongs to {vehicle.vehicle_id!r}, not {station_id!r}")
 
 
 def _state(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
@@ -203,16 +224,46 @@ def _state(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
     )
 
 
-@router.post("/reports", response_model=ReportAck, tags=["vehicle"])
-def report_state(
-    body: ReportCreate | ReportBatch, sp: PlannerDep, settings: SettingsDep, vehicle: CurrentVehicle
+def store_reports(
+    sp: SocialPlanner, settings: Settings, vehicle: VehicleRecord, body: ReportCreate | ReportBatch
 ) -> ReportAck:
-    """One report or a batch (for one vehicle); older or equal generation times are ignored."""
     reports = body.reports if isinstance(body, ReportBatch) else [body]
     if len(reports) > settings.max_batch_reports:
         raise ValueError(f"at most {settings.max_batch_reports} reports per batch")
     stored = sp.registry.record_reports([_state(vehicle, r) for r in reports])
     return ReportAck(stored=sum(stored), ignored=len(stored) - sum(stored))
+
+
+@router.post("/vehicles/{station_id}/reports", response_model=ReportAck, tags=["vehicle"])
+def report_state(
+    station_id: str,
+    body: ReportCreate | ReportBatch,
+    sp: PlannerDep,
+    settings: SettingsDep,
+    vehicle: CurrentVehicle,
+) -> ReportAck:
+    """One state report or a batch. A report not newer than the stored one (late or
+    duplicated) is ignored and counted as such, never an error."""
+    own(vehicle, station_id)
+    return store_reports(sp, settings, vehicle, body)
+
+
+@router.get(
+    "/vehicles/{station_id}/advice/{maneuver_id}", response_model=AdviceRead, tags=["vehicle"]
+)
+def advice(
+    station_id: str, maneuver_id: str, sp: PlannerDep, vehicle: CurrentVehicle
+) -> AdviceRead:
+    """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
+    own(vehicle, station_id)
+    return AdviceRead(**sp.advice(vehicle.vehicle_id, maneuver_id))
+
+
+@router.get("/vehicles/{station_id}/wallet", tags=["vehicle"])
+def own_wallet(station_id: str, sp: PlannerDep, vehicle: CurrentVehicle) -> dict[str, Any]:
+    own(vehicle, station_id)
+    wallet = sp.ledger.get_wallet(station_id)
+    return asdict(wallet) | {"available_tokens": wallet.available_tokens}
 
 
 @router.post("/maneuvers", status_code=201, response_model=ManeuverRead, tags=["vehicle"])
@@ -231,12 +282,6 @@ def request_lane_change(
 def tick(maneuver_id: str, body: TickCreate, sp: PlannerDep, vehicle: CurrentVehicle) -> TickRead:
     """The maneuver's CAV runs Steps 3-5 at t_k once every participant has reported."""
     return _tick(sp.tick(vehicle.vehicle_id, maneuver_id, body.time_s))
-
-
-@router.get("/maneuvers/{maneuver_id}/advice", response_model=AdviceRead, tags=["vehicle"])
-def advice(maneuver_id: str, sp: PlannerDep, vehicle: CurrentVehicle) -> AdviceRead:
-    """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
-    return AdviceRead(**sp.advice(vehicle.vehicle_id, maneuver_id))
 
 
 # -- auditors -------------------------------------------------------------------------------

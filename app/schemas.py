@@ -118,5 +118,42 @@ class AdviceRead(BaseModel):
     references: dict[str, Any]
 
 
+class ComplianceConfig(_In):
+    alpha: float | None = Field(default=None, gt=0.0, le=100.0)
+    beta: float | None = Field(default=None, gt=0.0, le=100.0)
+    gamma: float | None = Field(default=None, gt=0.0, lt=1.0)
+    q_star: float | None = Field(default=None, ge=0.0, le=1.0)
+    w_q: float | None = Field(default=None, ge=0.0, le=1.0)
+    w_c: float | None = Field(default=None, ge=0.0, le=1.0)
+    w_i: float | None = Field(default=None, ge=0.0, le=1.0)
+    e_max: float | None = Field(default=None, gt=0.0, le=1000.0)
+
+
+class ManeuverConfig(_In):
+    sampling_period_s: float | None = Field(default=None, gt=0.0, le=1.0)
+    maneuver_time_max_s: float | None = Field(default=None, gt=0.0, le=120.0)
+
+
+class WeightsConfig(_In):
+    alpha_t: float | None = Field(default=None, gt=0.0, le=1000.0)
+    alpha_u: float | None = Field(default=None, gt=0.0, le=1000.0)
+    alpha_v: float | None = Field(default=None, ge=0.0, le=1000.0)
+
+
+class ChargeRuleConfig(_In):
+    charge_fraction_per_tick: float | None = Field(default=None, ge=0.0, le=1.0)
+    deviation_exponent: float | None = Field(default=None, gt=0.0, le=10.0)
+    cost_weight: float | None = Field(default=None, ge=0.0, le=100.0)
+
+
+class ConfigUpdate(_In):
+    """Overrides of the scenario's parameters (unset fields keep the scenario's value)."""
+
+    compliance: ComplianceConfig | None = None
+    maneuver: ManeuverConfig | None = None
+    weights: WeightsConfig | None = None
+    charge_rule: ChargeRuleConfig | None = None
+
+
 class ErrorRead(BaseModel):
     detail: str

@@ -10,12 +10,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Any
 
 from app.security import digest, new_token
 from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, NotFound
 from ledger.registry import ManeuverRecord, Registry, StateReport, TickRecord, VehicleRecord
+from ledger.rules import ChargeRule
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
 from planner.maneuver import (
@@ -27,7 +27,7 @@ from planner.maneuver import (
 )
 from planner.merging import MergePlanner
 from planner.ocp import LateralOcp
-from planner.scenario import Scenario
+from planner.scenario import Scenario, parse_scenario
 from planner.snapshot import restore, snapshot, trajectory_to_dict
 from planner.vehicles import VehicleKind, VehicleState
 
@@ -49,17 +49,39 @@ class IssuedCredential:
 class SocialPlanner:
     def __init__(self, ledger: Ledger, registry: Registry, scenario: Scenario) -> None:
         self.ledger, self.registry, self.scenario = ledger, registry, scenario
-        self.params: ManeuverParams = scenario.maneuver_params()
+        self._solvers_by_params: dict[Any, tuple[MergePlanner, LateralOcp]] = {}
 
-    @cached_property
-    def planner(self) -> MergePlanner:
-        return MergePlanner(self.params.planner)
+    # -- parameters ----------------------------------------------------------------------
 
-    @cached_property
-    def lateral_ocp(self) -> LateralOcp:
-        return LateralOcp(
-            self.params.planner.limits, self.params.wheelbase_m, self.params.lane_width_m
-        )
+    def scenario_with(self, config: dict[str, Any]) -> Scenario:
+        """The base scenario with the operator's overrides, validated like a file."""
+        if not config:
+            return self.scenario
+        data = self.scenario.model_dump(mode="json")
+        for section in ("compliance", "maneuver", "weights"):
+            data[section].update(config.get(section, {}))
+        return parse_scenario(data, "configuration")
+
+    def set_config(self, config: dict[str, Any]) -> int:
+        """Replace the parameter overrides; maneuvers already running keep theirs."""
+        self.scenario_with(config)
+        ChargeRule(**config.get("charge_rule", {}))
+        return self.registry.set_config(config)
+
+    def _solvers(self, params: ManeuverParams) -> tuple[MergePlanner, LateralOcp]:
+        key = (params.planner, params.wheelbase_m, params.lane_width_m)
+        if key not in self._solvers_by_params:
+            self._solvers_by_params[key] = (
+                MergePlanner(params.planner),
+                LateralOcp(params.planner.limits, params.wheelbase_m, params.lane_width_m),
+            )
+        return self._solvers_by_params[key]
+
+    def open_period(self, period_id: str, tolls: dict[str, int]) -> Any:
+        """Open a period under the charge rule in force (the ledger freezes it)."""
+        _, config = self.registry.get_config()
+        self.ledger.charge_rule = ChargeRule(**config.get("charge_rule", {}))
+        return self.ledger.open_period(period_id, tolls)
 
     # -- vehicles ------------------------------------------------------------------------
 
@@ -116,26 +138,23 @@ class SocialPlanner:
             if needed not in reports:
                 raise Conflict(f"no state report from {needed!r} yet")
         c, u = reports[cav_id], reports[obstacle_id]
-        p = self.params.planner
-        lane = self.params.lane_width_m
+        _, config = self.registry.get_config()
+        scenario = self.scenario_with(config)
+        lane, m = scenario.road.lane_width_m, scenario.maneuver
         participants = [cav_id, obstacle_id]
         for vid, r in sorted(reports.items()):
             if vid in participants or abs(r.y_m - lane) >= lane / 2:
                 continue
-            if c.x_m - p.sensor_rear_m <= r.x_m <= u.x_m + p.sensor_front_m:
+            if c.x_m - m.sensor_rear_m <= r.x_m <= u.x_m + m.sensor_front_m:
                 participants.append(vid)
+        params = scenario.maneuver_params()
+        planner, lateral = self._solvers(params)
         infos = self._infos(participants, reports)
         process = LaneChangeProcess(
-            self.params,
-            cav_id,
-            obstacle_id,
-            infos,
-            c.generation_time_s,
-            self.planner,
-            self.lateral_ocp,
+            params, cav_id, obstacle_id, infos, c.generation_time_s, planner, lateral
         )
         return self.registry.create_maneuver(
-            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process)
+            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
         )
 
     def _infos(self, participants: list[str], reports: dict[str, StateReport]) -> list[VehicleInfo]:
@@ -152,7 +171,8 @@ class SocialPlanner:
         maneuver = self.registry.get_maneuver(maneuver_id)
         if maneuver.cav_id != cav_id:
             raise Forbidden("only the maneuver's CAV drives its ticks")
-        delta = self.params.sampling_period_s
+        scenario = self.scenario_with(maneuver.config)
+        delta = scenario.maneuver.sampling_period_s
         start = float(maneuver.snapshot["start_s"])
         k = round((time_s - start) / delta)
         if not math.isclose(start + k * delta, time_s, abs_tol=delta / 100) or k < 0:
@@ -177,13 +197,10 @@ class SocialPlanner:
         states = {
             v: VehicleState(r.x_m, r.y_m, r.heading_rad, r.speed_mps) for v, r in reports.items()
         }
-        process = restore(
-            maneuver.snapshot,
-            self.params,
-            self._infos(maneuver.participants, reports),
-            self.planner,
-            self.lateral_ocp,
-        )
+        params = scenario.maneuver_params()
+        planner, lateral = self._solvers(params)
+        infos = self._infos(maneuver.participants, reports)
+        process = restore(maneuver.snapshot, params, infos, planner, lateral)
         report = process.tick(time_s, states)
         record = tick_record(report, process)
         if maneuver.period_id is not None and report.compliance is not None:

@@ -90,6 +90,8 @@ class ManeuverRow(Base):
     obstacle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
     period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH))
     participants_json: Mapped[str] = mapped_column(Text)
+    config_json: Mapped[str] = mapped_column(Text)
+    """The parameters in force when the maneuver started; it keeps them to the end."""
     phase: Mapped[str] = mapped_column(String(16))
     next_k: Mapped[int] = mapped_column(Integer)
     version: Mapped[int] = mapped_column(Integer)
@@ -110,6 +112,15 @@ class ManeuverTickRow(Base):
     lateral_go: Mapped[bool] = mapped_column(Boolean)
     record_json: Mapped[str] = mapped_column(Text)
     created_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+class ConfigRow(Base):
+    __tablename__ = "sp_config"
+
+    name: Mapped[str] = mapped_column(String(32), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer)
+    values_json: Mapped[str] = mapped_column(Text)
+    updated_at_us: Mapped[int] = mapped_column(BigInteger)
 
 
 @dataclass(frozen=True)
@@ -143,6 +154,7 @@ class ManeuverRecord:
     next_k: int
     version: int
     snapshot: dict[str, Any]
+    config: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -176,6 +188,7 @@ def _maneuver(row: Any) -> ManeuverRecord:
         row.next_k,
         row.version,
         json.loads(row.snapshot_json),
+        json.loads(row.config_json),
     )
 
 
@@ -359,6 +372,7 @@ class Registry:
         period_id: str | None,
         participants: Sequence[str],
         snapshot: dict[str, Any],
+        config: dict[str, Any],
     ) -> ManeuverRecord:
         check_id(maneuver_id, "maneuver id")
 
@@ -375,6 +389,7 @@ class Registry:
                     obstacle_id=obstacle_id,
                     period_id=period_id,
                     participants_json=json.dumps(list(participants)),
+                    config_json=json.dumps(config, allow_nan=False),
                     phase=snapshot["phase"],
                     next_k=int(snapshot["k"]),
                     version=0,
@@ -393,6 +408,7 @@ class Registry:
                 int(snapshot["k"]),
                 0,
                 snapshot,
+                config,
             )
 
         return self._write(write)
@@ -454,6 +470,7 @@ class Registry:
                 int(snapshot["k"]),
                 maneuver.version + 1,
                 snapshot,
+                maneuver.config,
             )
 
         return self._write(write)
@@ -477,6 +494,38 @@ class Registry:
             ]
 
         return self._read(read)
+
+    def get_config(self) -> tuple[int, dict[str, Any]]:
+        """(version, values) of the operator's parameter overrides; (0, {}) when unset."""
+
+        def read(conn: Connection) -> tuple[int, dict[str, Any]]:
+            row = conn.execute(select(ConfigRow).where(ConfigRow.name == "current")).first()
+            return (0, {}) if row is None else (row.version, json.loads(row.values_json))
+
+        return self._read(read)
+
+    def set_config(self, values: dict[str, Any]) -> int:
+        """Replace the overrides; returns the new version."""
+
+        def write(conn: Connection) -> int:
+            row = conn.execute(select(ConfigRow.version).where(ConfigRow.name == "current")).first()
+            now = self._now_us()
+            text = json.dumps(values, allow_nan=False, sort_keys=True)
+            if row is None:
+                conn.execute(
+                    insert(ConfigRow).values(
+                        name="current", version=1, values_json=text, updated_at_us=now
+                    )
+                )
+                return 1
+            conn.execute(
+                update(ConfigRow)
+                .where(ConfigRow.name == "current")
+                .values(version=row.version + 1, values_json=text, updated_at_us=now)
+            )
+            return int(row.version) + 1
+
+        return self._write(write)
 
     def count_vehicles(self) -> int:
         return self._read(

@@ -83,7 +83,7 @@ def report_all(client: TestClient, tokens: dict[str, str], world: KinematicWorld
             "heading_rad": state.heading_rad,
             "speed_mps": state.speed_mps,
         }
-        r = client.post("/v1/reports", json=body, headers=tokens[vid])
+        r = client.post(f"/v1/vehicles/{vid}/reports", json=body, headers=tokens[vid])
         assert r.status_code == 200, r.text
 
 
@@ -163,7 +163,7 @@ def test_paper_through_the_api_matches_the_closed_loop(tmp_path: Path) -> None:
         assert final["compliance"]["global_cost"] == pytest.approx(expected["C_final"], rel=1e-6)
         for vid, value in expected["c_final"].items():
             assert final["compliance"]["local_cost"][vid] == pytest.approx(value, abs=1e-9)
-        advice = client.get("/v1/maneuvers/m1/advice", headers=tokens["4"]).json()
+        advice = client.get("/v1/vehicles/4/advice/m1", headers=tokens["4"]).json()
         assert advice["role"] == "rear" and advice["station_id"] == "4"
         settled = client.post("/v1/periods/p1/close", headers=OPERATOR)
         assert settled.status_code == 200, settled.text
