@@ -12,13 +12,14 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from sqlalchemy import text
 
+from app.migrate import current_revision, head_revision, upgrade_to_head
 from app.routes import Unauthorized, router
 from app.service import Conflict, Forbidden, SocialPlanner
 from app.settings import Settings, get_settings
 from ledger import errors as ledger_errors
 from ledger.registry import Registry
+from ledger.service import create_ledger
 from planner.scenario import ScenarioError, load_scenario
 
 log = logging.getLogger("app")
@@ -57,10 +58,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        from ledger.service import create_ledger
-
-        ledger = create_ledger(settings.database_url, create_schema=settings.create_schema)
+        if settings.migrate_on_start:
+            upgrade_to_head(settings.database_url)
+        ledger = create_ledger(settings.database_url, create_schema=False)
         app.state.planner = SocialPlanner(ledger, Registry(ledger.engine), scenario)
+        app.state.head_revision = head_revision(settings.database_url)
         yield
         ledger.engine.dispose()
 
@@ -90,16 +92,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/readyz", tags=["health"])
     def readyz(request: Request) -> Response:
+        """Ready when the database answers and its schema is at the newest migration."""
         sp: SocialPlanner | None = getattr(request.app.state, "planner", None)
         if sp is None:
             return JSONResponse({"status": "starting"}, status_code=503)
         try:
-            with sp.ledger.engine.connect() as conn:
-                conn.execute(text("SELECT 1"))
+            revision = current_revision(sp.ledger.engine)
         except Exception as exc:  # noqa: BLE001 - any database failure means not ready
             return JSONResponse(
                 {"status": "database unreachable", "detail": str(exc)}, status_code=503
             )
-        return JSONResponse({"status": "ready"})
+        head = request.app.state.head_revision
+        if revision != head:
+            return JSONResponse(
+                {"status": "migrations behind", "revision": revision, "head": head},
+                status_code=503,
+            )
+        return JSONResponse({"status": "ready", "revision": revision})
 
     return app

@@ -34,8 +34,8 @@ class Settings(BaseSettings):
     max_batch_reports: int = Field(default=2000, ge=1, le=100_000)
     max_page_size: int = Field(default=500, ge=1, le=1000)
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
-    create_schema: bool = True
-    """Create missing tables at start (development); production runs Alembic first."""
+    migrate_on_start: bool = True
+    """Upgrade the database to the newest migration at start."""
 
     @model_validator(mode="after")
     def _no_placeholders_in_production(self) -> Settings:
