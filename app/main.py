@@ -6,50 +6,27 @@ uvicorn --factory app.main:create_app
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
 
+from app.errors import STATUS, status_of
+from app.metrics import Metrics
 from app.migrate import current_revision, head_revision, upgrade_to_head
-from app.routes import Unauthorized, router
-from app.service import Conflict, Forbidden, SocialPlanner
+from app.routes import router
+from app.service import SocialPlanner
 from app.settings import Settings, get_settings
-from ledger import errors as ledger_errors
 from ledger.registry import Registry
 from ledger.service import create_ledger
-from planner.scenario import ScenarioError, load_scenario
+from planner.scenario import load_scenario
 
 log = logging.getLogger("app")
-
-# One place maps every expected failure to a status: no request ends in a 500.
-STATUS = [
-    (Unauthorized, 401),
-    (Forbidden, 403),
-    (ledger_errors.NotFound, 404),
-    (ledger_errors.AlreadyExists, 409),
-    (ledger_errors.IdempotencyConflict, 409),
-    (ledger_errors.AlreadyResolved, 409),
-    (ledger_errors.PeriodClosed, 409),
-    (ledger_errors.OutOfOrder, 409),
-    (ledger_errors.ConflictingUpdate, 409),
-    (ledger_errors.InsufficientFunds, 409),
-    (Conflict, 409),
-    (ledger_errors.InvalidInput, 422),
-    (ScenarioError, 422),
-    (ValueError, 422),
-    (ledger_errors.Unavailable, 503),
-    (ledger_errors.LedgerError, 409),
-]
-
-
-def _status_of(exc: Exception) -> int:
-    for kind, status in STATUS:
-        if isinstance(exc, kind):
-            return status
-    return 500
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -68,16 +45,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="Social Planner", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings
+    app.state.metrics = metrics = Metrics()
     app.include_router(router)
 
-    @app.exception_handler(Exception)
+    @app.middleware("http")
+    async def measure_and_bound(request: Request, call_next: Any) -> Response:
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > settings.max_body_bytes):
+            return JSONResponse(
+                {"detail": f"request body over {settings.max_body_bytes} bytes"},
+                status_code=413,
+            )
+        started = time.perf_counter()
+        response: Response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        metrics.requests.labels(request.method, path, str(response.status_code)).observe(
+            time.perf_counter() - started
+        )
+        return response
+
+    @app.get("/metrics", tags=["health"], response_class=PlainTextResponse)
+    def prometheus() -> PlainTextResponse:
+        return PlainTextResponse(metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
+
     async def domain_error(_: Request, exc: Exception) -> JSONResponse:
-        status = _status_of(exc)
+        status = status_of(exc)
         if status == 500:
             log.exception("unexpected error")
             return JSONResponse({"detail": "internal error"}, status_code=500)
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
         return JSONResponse({"detail": str(exc)}, status_code=status, headers=headers)
+
+    for kind in {kind for kind, _ in STATUS} | {Exception}:
+        app.add_exception_handler(kind, domain_error)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import logging
+import time
 from dataclasses import asdict
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, Request
+from fastapi import APIRouter, Depends, Header, Request, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
+from pydantic import ValidationError
 
+from app.errors import Forbidden, Unauthorized, status_of
+from app.metrics import Metrics
 from app.schemas import (
     AdviceRead,
     ConfigUpdate,
@@ -22,20 +28,23 @@ from app.schemas import (
     TopUpCreate,
     VehicleCreate,
     VehicleRead,
+    WsAdvice,
+    WsTick,
 )
 from app.security import same_secret
-from app.service import Forbidden, IssuedCredential, SocialPlanner
+from app.service import IssuedCredential, SocialPlanner
 from app.settings import Settings
 from ledger.registry import ManeuverRecord, StateReport, TickRecord, VehicleRecord
-
-
-class Unauthorized(Exception):
-    """No credential, a wrong one or an expired one."""
 
 
 def planner_of(request: Request) -> SocialPlanner:
     sp: SocialPlanner = request.app.state.planner
     return sp
+
+
+def metrics_of(request: Request) -> Metrics:
+    metrics: Metrics = request.app.state.metrics
+    return metrics
 
 
 def settings_of(request: Request) -> Settings:
@@ -45,6 +54,7 @@ def settings_of(request: Request) -> Settings:
 
 PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
 SettingsDep = Annotated[Settings, Depends(settings_of)]
+MetricsDep = Annotated[Metrics, Depends(metrics_of)]
 
 
 def _bearer(authorization: str | None) -> str:
@@ -108,6 +118,7 @@ CurrentVehicle = Annotated[VehicleRecord, Depends(current_vehicle)]
 Operator = Annotated[str, Depends(operator)]
 Auditor = Annotated[str, Depends(auditor)]
 
+log = logging.getLogger("app")
 router = APIRouter(prefix="/v1")
 
 
@@ -175,13 +186,19 @@ def rotate_credential(
 
 
 @router.post("/wallets/{station_id}/top-ups", status_code=201, tags=["operator"])
-def top_up(station_id: str, body: TopUpCreate, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+def top_up(
+    station_id: str, body: TopUpCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
+) -> dict[str, Any]:
+    metrics.ledger_operations.labels("top_up").inc()
     return asdict(sp.ledger.top_up(station_id, body.amount_tokens, body.transfer_id))
 
 
 @router.post("/periods", status_code=201, tags=["operator"])
-def open_period(body: PeriodCreate, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+def open_period(
+    body: PeriodCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
+) -> dict[str, Any]:
     """Open a driving period: every human driver listed commits its toll."""
+    metrics.ledger_operations.labels("open_period").inc()
     return asdict(sp.open_period(body.period_id, body.tolls_tokens))
 
 
@@ -199,7 +216,11 @@ def get_config(sp: PlannerDep, _: Auditor) -> dict[str, Any]:
 
 
 @router.post("/periods/{period_id}/close", tags=["operator"])
-def close_period(period_id: str, sp: PlannerDep, _: Operator) -> dict[str, Any]:
+def close_period(
+    period_id: str, sp: PlannerDep, metrics: MetricsDep, _: Operator
+) -> dict[str, Any]:
+    """Settle the period: charges to the pool, the rest of every toll back to its wallet."""
+    metrics.ledger_operations.labels("close_period").inc()
     return asdict(sp.ledger.close_period(period_id))
 
 
@@ -225,13 +246,20 @@ def _state(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
 
 
 def store_reports(
-    sp: SocialPlanner, settings: Settings, vehicle: VehicleRecord, body: ReportCreate | ReportBatch
+    sp: SocialPlanner,
+    settings: Settings,
+    metrics: Metrics,
+    vehicle: VehicleRecord,
+    body: ReportCreate | ReportBatch,
 ) -> ReportAck:
     reports = body.reports if isinstance(body, ReportBatch) else [body]
     if len(reports) > settings.max_batch_reports:
         raise ValueError(f"at most {settings.max_batch_reports} reports per batch")
     stored = sp.registry.record_reports([_state(vehicle, r) for r in reports])
-    return ReportAck(stored=sum(stored), ignored=len(stored) - sum(stored))
+    ack = ReportAck(stored=sum(stored), ignored=len(stored) - sum(stored))
+    metrics.reports.labels("stored").inc(ack.stored)
+    metrics.reports.labels("ignored").inc(ack.ignored)
+    return ack
 
 
 @router.post("/vehicles/{station_id}/reports", response_model=ReportAck, tags=["vehicle"])
@@ -240,12 +268,13 @@ def report_state(
     body: ReportCreate | ReportBatch,
     sp: PlannerDep,
     settings: SettingsDep,
+    metrics: MetricsDep,
     vehicle: CurrentVehicle,
 ) -> ReportAck:
     """One state report or a batch. A report not newer than the stored one (late or
     duplicated) is ignored and counted as such, never an error."""
     own(vehicle, station_id)
-    return store_reports(sp, settings, vehicle, body)
+    return store_reports(sp, settings, metrics, vehicle, body)
 
 
 @router.get(
@@ -279,9 +308,26 @@ def request_lane_change(
 
 
 @router.post("/maneuvers/{maneuver_id}/ticks", response_model=TickRead, tags=["vehicle"])
-def tick(maneuver_id: str, body: TickCreate, sp: PlannerDep, vehicle: CurrentVehicle) -> TickRead:
+def tick(
+    maneuver_id: str,
+    body: TickCreate,
+    sp: PlannerDep,
+    metrics: MetricsDep,
+    vehicle: CurrentVehicle,
+) -> TickRead:
     """The maneuver's CAV runs Steps 3-5 at t_k once every participant has reported."""
-    return _tick(sp.tick(vehicle.vehicle_id, maneuver_id, body.time_s))
+    return _tick(run_tick(sp, metrics, vehicle, maneuver_id, body.time_s))
+
+
+def run_tick(
+    sp: SocialPlanner, metrics: Metrics, vehicle: VehicleRecord, maneuver_id: str, time_s: float
+) -> TickRecord:
+    record = sp.tick(vehicle.vehicle_id, maneuver_id, time_s)
+    metrics.ticks.labels(record.phase).inc()
+    for kind, times_ms in record.record.get("solve_ms", {}).items():
+        for ms in times_ms:
+            metrics.solves.labels(kind).observe(ms / 1000)
+    return record
 
 
 # -- auditors -------------------------------------------------------------------------------
@@ -331,3 +377,101 @@ def maneuver_ticks(
 @router.get("/ledger/verify", tags=["auditor"])
 def verify(sp: PlannerDep, _: Auditor) -> dict[str, Any]:
     return asdict(sp.ledger.verify())
+
+
+# -- the 10 Hz stream ------------------------------------------------------------------------
+
+
+class TokenBucket:
+    """At most ``rate`` messages per second on average, bursts up to ``burst``."""
+
+    def __init__(self, rate: float, burst: float, clock: Any = time.monotonic) -> None:
+        self.rate, self.burst, self.clock = rate, burst, clock
+        self.tokens, self.last = burst, clock()
+
+    def take(self) -> bool:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
+def _ws_message(
+    sp: SocialPlanner,
+    settings: Settings,
+    metrics: Metrics,
+    vehicle: VehicleRecord,
+    message: Any,
+) -> dict[str, Any]:
+    """One stream message: {"type": "report" | "tick" | "advice", ...} -> the answer."""
+    if not isinstance(message, dict) or "type" not in message:
+        raise ValueError('a message is an object with a "type": report, tick or advice')
+    kind = message["type"]
+    if kind == "report":
+        body = ReportCreate.model_validate(message.get("report"))
+        return {"type": "ack", **store_reports(sp, settings, metrics, vehicle, body).model_dump()}
+    if kind == "tick":
+        body_tick = WsTick.model_validate(message)
+        record = run_tick(sp, metrics, vehicle, body_tick.maneuver_id, body_tick.time_s)
+        return {"type": "tick", **_tick(record).model_dump()}
+    if kind == "advice":
+        body_advice = WsAdvice.model_validate(message)
+        return {"type": "advice", **sp.advice(vehicle.vehicle_id, body_advice.maneuver_id)}
+    raise ValueError(f"unknown message type {kind!r}")
+
+
+@router.websocket("/vehicles/{station_id}/stream")
+async def stream(websocket: WebSocket, station_id: str) -> None:
+    """A vehicle's stream for the 10 Hz loop: reports in, acks, ticks and advice out.
+
+    Authenticate with ``Authorization: Bearer <credential>`` (or ``?credential=``). Close
+    codes: 4401 no or bad credential, 4403 another vehicle's stream. Messages over the
+    rate limit are answered with status 429 and dropped.
+    """
+    app = websocket.app
+    sp: SocialPlanner = app.state.planner
+    settings: Settings = app.state.settings
+    metrics: Metrics = app.state.metrics
+    header = websocket.headers.get("authorization", "")
+    token = header.removeprefix("Bearer ").strip() or websocket.query_params.get("credential")
+    await websocket.accept()
+    vehicle = await run_in_threadpool(sp.authenticate, token) if token else None
+    if vehicle is None:
+        await websocket.close(code=4401, reason="unknown or expired vehicle credential")
+        return
+    if vehicle.vehicle_id != station_id:
+        await websocket.close(code=4403, reason=f"this credential belongs to {vehicle.vehicle_id}")
+        return
+    bucket = TokenBucket(settings.ws_messages_per_s, settings.ws_burst)
+    while True:
+        try:
+            message = await websocket.receive_json()
+        except WebSocketDisconnect:
+            return
+        except (ValueError, KeyError):
+            await websocket.send_json({"type": "error", "status": 422, "detail": "not JSON"})
+            continue
+        if not bucket.take():
+            metrics.websocket_messages.labels("rate_limited").inc()
+            await websocket.send_json(
+                {"type": "error", "status": 429, "detail": "message rate over the limit"}
+            )
+            continue
+        try:
+            answer = await run_in_threadpool(_ws_message, sp, settings, metrics, vehicle, message)
+            metrics.websocket_messages.labels("ok").inc()
+        except ValidationError as exc:
+            answer = {"type": "error", "status": 422, "detail": str(exc.errors()[:3])}
+        except Exception as exc:  # noqa: BLE001 - mapped like HTTP errors, never a crash
+            status = status_of(exc)
+            if status == 500:
+                log.exception("unexpected error on a vehicle stream")
+            answer = {
+                "type": "error",
+                "status": status,
+                "detail": "internal error" if status == 500 else str(exc),
+            }
+        await websocket.send_json(answer)

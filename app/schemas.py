@@ -155,5 +155,16 @@ class ConfigUpdate(_In):
     charge_rule: ChargeRuleConfig | None = None
 
 
+class WsTick(_In):
+    type: Literal["tick"]
+    maneuver_id: str = ID
+    time_s: float = Field(ge=0.0, le=1e9)
+
+
+class WsAdvice(_In):
+    type: Literal["advice"]
+    maneuver_id: str = ID
+
+
 class ErrorRead(BaseModel):
     detail: str

@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from app.errors import Conflict, Forbidden
 from app.security import digest, new_token
 from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, NotFound
 from ledger.registry import ManeuverRecord, Registry, StateReport, TickRecord, VehicleRecord
@@ -30,14 +31,6 @@ from planner.ocp import LateralOcp
 from planner.scenario import Scenario, parse_scenario
 from planner.snapshot import restore, snapshot, trajectory_to_dict
 from planner.vehicles import VehicleKind, VehicleState
-
-
-class Forbidden(Exception):
-    """The caller may not act on this resource."""
-
-
-class Conflict(Exception):
-    """The request clashes with the current state (e.g. reports missing for a tick)."""
 
 
 @dataclass(frozen=True)
@@ -335,6 +328,12 @@ def tick_record(report: TickReport, process: LaneChangeProcess) -> dict[str, Any
             "steer_rad": lateral.steer_rad.tolist(),
         },
         "notes": list(report.notes),
+        "solve_ms": {}
+        if report.plan is None
+        else {
+            str(kind): [1000 * t for t in times]
+            for kind, times in report.plan.solve_times_s.items()
+        },
     }
 
 

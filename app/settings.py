@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     max_batch_reports: int = Field(default=2000, ge=1, le=100_000)
     max_page_size: int = Field(default=500, ge=1, le=1000)
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
+    ws_messages_per_s: float = Field(default=50.0, gt=0)
+    """Per vehicle stream: a 10 Hz vehicle sends a report, a tick and an advice request."""
+    ws_burst: float = Field(default=100.0, ge=1)
     migrate_on_start: bool = True
     """Upgrade the database to the newest migration at start."""
 

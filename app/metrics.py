@@ -1,0 +1,47 @@
+"""Prometheus metrics: request latency, ticks, OCP solve times, ledger operations, reports."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+
+
+class Metrics:
+    """One registry per application, so that several apps in one process do not clash."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Histogram(
+            "sp_request_seconds",
+            "HTTP request latency",
+            ["method", "route", "status"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.ticks = Counter("sp_ticks_total", "SP ticks run", ["phase"], registry=self.registry)
+        self.solves = Histogram(
+            "sp_ocp_solve_seconds",
+            "OCP solve time per kind",
+            ["kind"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.ledger_operations = Counter(
+            "sp_ledger_operations_total",
+            "ledger writes by the service",
+            ["operation"],
+            registry=self.registry,
+        )
+        self.reports = Counter(
+            "sp_reports_total", "state reports received", ["outcome"], registry=self.registry
+        )
+        self.websocket_messages = Counter(
+            "sp_websocket_messages_total",
+            "WebSocket messages",
+            ["outcome"],
+            registry=self.registry,
+        )
+
+    def exposition(self) -> bytes:
+        return generate_latest(self.registry)

@@ -1,0 +1,51 @@
+"""An application on a fresh SQLite file, with an operator, an auditor and a few vehicles."""
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+
+OPERATOR = {"Authorization": "Bearer operator-secret"}
+AUDITOR = {"Authorization": "Bearer auditor-secret"}
+
+
+def make_settings(db: Path, **changes: object) -> Settings:
+    values: dict[str, object] = dict(
+        environment="test",
+        database_url=f"sqlite:///{db}",
+        operator_token="operator-secret",
+        auditor_token="auditor-secret",
+    )
+    values.update(changes)
+    return Settings(**values)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as test_client:
+        yield test_client
+
+
+def register(
+    client: TestClient, station_id: str, station_type: str = "HDV", **fields: object
+) -> dict[str, str]:
+    r = client.post(
+        "/v1/vehicles",
+        json={"station_id": station_id, "station_type": station_type, **fields},
+        headers=OPERATOR,
+    )
+    assert r.status_code == 201, r.text
+    return {"Authorization": f"Bearer {r.json()['credential']}"}
+
+
+def report(t: float = 0.0, x: float = 0.0, y: float = 4.0, v: float = 25.0) -> dict[str, object]:
+    return {
+        "generation_time_s": t,
+        "position": {"x_m": x, "y_m": y},
+        "heading_rad": 0.0,
+        "speed_mps": v,
+    }

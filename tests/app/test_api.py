@@ -1,0 +1,158 @@
+"""The API's contract: health, bad input, stale reports, the stream, metrics, configuration."""
+
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from app.main import create_app
+from app.routes import TokenBucket
+from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
+
+
+def test_health_and_readiness(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["status"] == "ready"
+    assert ready.json()["revision"] == client.app.state.head_revision  # type: ignore[attr-defined]
+    assert "/v1/vehicles/{station_id}/reports" in client.get("/openapi.json").json()["paths"]
+
+
+def test_readiness_fails_when_migrations_are_behind(tmp_path: Path) -> None:
+    settings = make_settings(tmp_path / "sp.sqlite3")
+    with TestClient(create_app(settings)) as client:
+        client.app.state.head_revision = "9999"  # type: ignore[attr-defined]
+        r = client.get("/readyz")
+        assert r.status_code == 503 and r.json()["status"] == "migrations behind"
+
+
+def test_reports_validate_and_stale_ones_are_ignored(client: TestClient) -> None:
+    token = register(client, "h1")
+    assert client.post("/v1/vehicles/h1/reports", json=report(1.0), headers=token).json() == {
+        "stored": 1,
+        "ignored": 0,
+    }
+    # older and equal generation times are ignored, newer ones stored, batches allowed
+    batch = {"reports": [report(0.5), report(1.0), report(1.1)]}
+    assert client.post("/v1/vehicles/h1/reports", json=batch, headers=token).json() == {
+        "stored": 1,
+        "ignored": 2,
+    }
+    for bad in (
+        {**report(), "speed_mps": -1.0},
+        {**report(), "speed_mps": "fast"},
+        {**report(), "station_id": "h2"},  # unknown field: the id comes from the credential
+        {**report(), "position": {"x_m": 1e12, "y_m": 0.0}},
+        {"reports": []},
+    ):
+        r = client.post("/v1/vehicles/h1/reports", json=bad, headers=token)
+        assert r.status_code == 422, bad
+    r = client.post(
+        "/v1/vehicles/h1/reports",
+        content=b'{"generation_time_s": NaN}',
+        headers={**token, "Content-Type": "application/json"},
+    )
+    assert r.status_code == 422
+
+
+def test_oversized_bodies_are_refused(tmp_path: Path) -> None:
+    with TestClient(
+        create_app(make_settings(tmp_path / "sp.sqlite3", max_body_bytes=2048))
+    ) as client:
+        token = register(client, "h1")
+        batch = {"reports": [report(t / 10) for t in range(200)]}
+        r = client.post("/v1/vehicles/h1/reports", json=batch, headers=token)
+        assert r.status_code == 413
+
+
+def test_expired_credentials_are_refused(tmp_path: Path) -> None:
+    with TestClient(
+        create_app(make_settings(tmp_path / "sp.sqlite3", credential_lifetime_s=0.05))
+    ) as client:
+        token = register(client, "h1")
+        time.sleep(0.1)
+        r = client.post("/v1/vehicles/h1/reports", json=report(), headers=token)
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+
+
+def test_rotated_credential_replaces_the_old(client: TestClient) -> None:
+    old = register(client, "h1")
+    r = client.post("/v1/vehicles/h1/credentials", headers=OPERATOR)
+    new = {"Authorization": f"Bearer {r.json()['credential']}"}
+    assert client.post("/v1/vehicles/h1/reports", json=report(), headers=old).status_code == 401
+    assert client.post("/v1/vehicles/h1/reports", json=report(), headers=new).status_code == 200
+
+
+def test_registering_twice_is_a_conflict(client: TestClient) -> None:
+    register(client, "h1")
+    r = client.post(
+        "/v1/vehicles", json={"station_id": "h1", "station_type": "HDV"}, headers=OPERATOR
+    )
+    assert r.status_code == 409
+
+
+def test_configuration_is_validated_and_versioned(client: TestClient) -> None:
+    r = client.put(
+        "/v1/config",
+        json={
+            "compliance": {"e_max": 0.5, "alpha": 0.1},
+            "charge_rule": {"charge_fraction_per_tick": 0.05},
+        },
+        headers=OPERATOR,
+    )
+    assert r.status_code == 200 and r.json()["version"] == 1
+    assert client.get("/v1/config", headers=AUDITOR).json()["values"]["compliance"] == {
+        "e_max": 0.5,
+        "alpha": 0.1,
+    }
+    assert (
+        client.put("/v1/config", json={"compliance": {"gamma": 1.5}}, headers=OPERATOR).status_code
+        == 422
+    )
+    assert client.put("/v1/config", json={"tolls": 5}, headers=OPERATOR).status_code == 422
+    assert client.put("/v1/config", json={}, headers=AUDITOR).status_code == 403
+
+
+def test_stream_reports_and_rate_limit(tmp_path: Path) -> None:
+    settings = make_settings(tmp_path / "sp.sqlite3", ws_messages_per_s=1.0, ws_burst=3.0)
+    with TestClient(create_app(settings)) as client:
+        token = register(client, "h1")
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+            ws.send_json({"type": "report", "report": report(0.1)})
+            assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+            ws.send_json({"type": "report", "report": {"speed_mps": 1}})
+            assert ws.receive_json()["status"] == 422
+            ws.send_json({"type": "advice", "maneuver_id": "nope"})
+            assert ws.receive_json()["status"] == 404
+            ws.send_json({"type": "report", "report": report(0.2)})
+            answer = ws.receive_json()
+            assert answer["status"] == 429  # the fourth message within a second
+        metrics = client.get("/metrics").text
+        assert 'sp_websocket_messages_total{outcome="rate_limited"} 1.0' in metrics
+        assert 'sp_reports_total{outcome="stored"} 1.0' in metrics
+        assert "sp_request_seconds_bucket" in metrics
+
+
+@pytest.mark.parametrize(("credential", "code"), [(None, 4401), ("wrong", 4401), ("other", 4403)])
+def test_stream_refuses_strangers(client: TestClient, credential: str | None, code: int) -> None:
+    register(client, "h1")
+    other = register(client, "h2")
+    headers = (
+        {}
+        if credential is None
+        else (other if credential == "other" else {"Authorization": "Bearer wrong"})
+    )
+    with client.websocket_connect("/v1/vehicles/h1/stream", headers=headers) as ws:
+        with pytest.raises(WebSocketDisconnect) as closed:
+            ws.receive_json()
+        assert closed.value.code == code
+
+
+def test_token_bucket() -> None:
+    now = [0.0]
+    bucket = TokenBucket(rate=10.0, burst=2.0, clock=lambda: now[0])
+    assert bucket.take() and bucket.take() and not bucket.take()
+    now[0] += 0.1
+    assert bucket.take() and not bucket.take()
