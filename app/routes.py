@@ -7,16 +7,18 @@ import time
 from dataclasses import asdict
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Header, Path, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app.errors import Forbidden, Unauthorized, status_of
 from app.metrics import Metrics
 from app.schemas import (
+    ID_PATTERN,
     AdviceRead,
     ConfigUpdate,
     CredentialRead,
+    ErrorRead,
     ManeuverCreate,
     ManeuverRead,
     PeriodCreate,
@@ -119,7 +121,22 @@ Operator = Annotated[str, Depends(operator)]
 Auditor = Annotated[str, Depends(auditor)]
 
 log = logging.getLogger("app")
-router = APIRouter(prefix="/v1")
+StationId = Annotated[str, Path(pattern=ID_PATTERN, description="the vehicle's station id")]
+ManeuverId = Annotated[str, Path(pattern=ID_PATTERN)]
+PeriodId = Annotated[str, Path(pattern=ID_PATTERN)]
+ERRORS: dict[int | str, dict[str, Any]] = {
+    status: {"model": ErrorRead, "description": description}
+    for status, description in (
+        (401, "no credential, a wrong one or an expired one"),
+        (403, "not this caller's to read or change"),
+        (404, "unknown vehicle, wallet, period or maneuver"),
+        (409, "conflicts with the current state or an earlier request"),
+        (413, "request body too large"),
+        (422, "invalid input"),
+        (503, "database unavailable"),
+    )
+}
+router = APIRouter(prefix="/v1", responses=ERRORS)
 
 
 def _credential(issued: IssuedCredential) -> CredentialRead:
@@ -180,14 +197,14 @@ def register_vehicle(
     tags=["operator"],
 )
 def rotate_credential(
-    station_id: str, sp: PlannerDep, settings: SettingsDep, _: Operator
+    station_id: StationId, sp: PlannerDep, settings: SettingsDep, _: Operator
 ) -> CredentialRead:
     return _credential(sp.rotate_credential(station_id, settings.credential_lifetime_s))
 
 
 @router.post("/wallets/{station_id}/top-ups", status_code=201, tags=["operator"])
 def top_up(
-    station_id: str, body: TopUpCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
+    station_id: StationId, body: TopUpCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
 ) -> dict[str, Any]:
     metrics.ledger_operations.labels("top_up").inc()
     return asdict(sp.ledger.top_up(station_id, body.amount_tokens, body.transfer_id))
@@ -217,7 +234,7 @@ def get_config(sp: PlannerDep, _: Auditor) -> dict[str, Any]:
 
 @router.post("/periods/{period_id}/close", tags=["operator"])
 def close_period(
-    period_id: str, sp: PlannerDep, metrics: MetricsDep, _: Operator
+    period_id: PeriodId, sp: PlannerDep, metrics: MetricsDep, _: Operator
 ) -> dict[str, Any]:
     """Settle the period: charges to the pool, the rest of every toll back to its wallet."""
     metrics.ledger_operations.labels("close_period").inc()
@@ -264,7 +281,7 @@ def store_reports(
 
 @router.post("/vehicles/{station_id}/reports", response_model=ReportAck, tags=["vehicle"])
 def report_state(
-    station_id: str,
+    station_id: StationId,
     body: ReportCreate | ReportBatch,
     sp: PlannerDep,
     settings: SettingsDep,
@@ -281,7 +298,7 @@ def report_state(
     "/vehicles/{station_id}/advice/{maneuver_id}", response_model=AdviceRead, tags=["vehicle"]
 )
 def advice(
-    station_id: str, maneuver_id: str, sp: PlannerDep, vehicle: CurrentVehicle
+    station_id: StationId, maneuver_id: ManeuverId, sp: PlannerDep, vehicle: CurrentVehicle
 ) -> AdviceRead:
     """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
     own(vehicle, station_id)
@@ -289,7 +306,7 @@ def advice(
 
 
 @router.get("/vehicles/{station_id}/wallet", tags=["vehicle"])
-def own_wallet(station_id: str, sp: PlannerDep, vehicle: CurrentVehicle) -> dict[str, Any]:
+def own_wallet(station_id: StationId, sp: PlannerDep, vehicle: CurrentVehicle) -> dict[str, Any]:
     own(vehicle, station_id)
     wallet = sp.ledger.get_wallet(station_id)
     return asdict(wallet) | {"available_tokens": wallet.available_tokens}
@@ -309,7 +326,7 @@ def request_lane_change(
 
 @router.post("/maneuvers/{maneuver_id}/ticks", response_model=TickRead, tags=["vehicle"])
 def tick(
-    maneuver_id: str,
+    maneuver_id: ManeuverId,
     body: TickCreate,
     sp: PlannerDep,
     metrics: MetricsDep,
@@ -334,7 +351,7 @@ def run_tick(
 
 
 @router.get("/vehicles/{station_id}", response_model=VehicleRead, tags=["auditor"])
-def get_vehicle(station_id: str, sp: PlannerDep, _: Auditor) -> VehicleRead:
+def get_vehicle(station_id: StationId, sp: PlannerDep, _: Auditor) -> VehicleRead:
     v = sp.registry.get_vehicle(station_id)
     return VehicleRead(
         station_id=v.vehicle_id,
@@ -345,24 +362,24 @@ def get_vehicle(station_id: str, sp: PlannerDep, _: Auditor) -> VehicleRead:
 
 
 @router.get("/wallets/{station_id}", tags=["auditor"])
-def get_wallet(station_id: str, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
+def get_wallet(station_id: StationId, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
     wallet = sp.ledger.get_wallet(station_id)
     return asdict(wallet) | {"available_tokens": wallet.available_tokens}
 
 
 @router.get("/periods/{period_id}", tags=["auditor"])
-def get_period(period_id: str, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
+def get_period(period_id: PeriodId, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
     return asdict(sp.ledger.get_period(period_id))
 
 
 @router.get("/maneuvers/{maneuver_id}", response_model=ManeuverRead, tags=["auditor"])
-def get_maneuver(maneuver_id: str, sp: PlannerDep, _: Auditor) -> ManeuverRead:
+def get_maneuver(maneuver_id: ManeuverId, sp: PlannerDep, _: Auditor) -> ManeuverRead:
     return _maneuver(sp.registry.get_maneuver(maneuver_id))
 
 
 @router.get("/maneuvers/{maneuver_id}/ticks", response_model=list[TickRead], tags=["auditor"])
 def maneuver_ticks(
-    maneuver_id: str,
+    maneuver_id: ManeuverId,
     sp: PlannerDep,
     settings: SettingsDep,
     _: Auditor,

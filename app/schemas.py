@@ -5,11 +5,12 @@ last in the names. No token amount or penalty is ever client-settable by a vehic
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-ID = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+ID = Field(pattern=ID_PATTERN)
 
 
 class _In(BaseModel):
@@ -31,8 +32,11 @@ class ReportCreate(_In):
     acceleration_mps2: float = Field(default=0.0, ge=-20.0, le=20.0)
 
 
+MAX_BATCH_REPORTS = 2000
+
+
 class ReportBatch(_In):
-    reports: list[ReportCreate] = Field(min_length=1)
+    reports: list[ReportCreate] = Field(min_length=1, max_length=MAX_BATCH_REPORTS)
 
 
 class ReportAck(BaseModel):
@@ -68,15 +72,22 @@ class TopUpCreate(_In):
     amount_tokens: int = Field(ge=1, le=10**15)
 
 
+StationKey = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
+Tokens = Annotated[int, Field(ge=0, le=10**15)]
+
+
 class PeriodCreate(_In):
     period_id: str = ID
-    tolls_tokens: dict[str, int] = Field(min_length=1, max_length=1000)
+    tolls_tokens: dict[StationKey, Tokens] = Field(
+        min_length=1, max_length=1000, json_schema_extra={"additionalProperties": False}
+    )
+    """Each participating vehicle's toll; CAVs commit nothing whatever is given."""
 
 
 class ManeuverCreate(_In):
     maneuver_id: str = ID
     obstacle_id: str = ID
-    period_id: str | None = Field(default=None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+    period_id: str | None = Field(default=None, pattern=ID_PATTERN)
 
 
 class ManeuverRead(BaseModel):

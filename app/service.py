@@ -123,7 +123,7 @@ class SocialPlanner:
             raise Forbidden("only a CAV can request a cooperative lane change")
         obstacle = self.registry.get_vehicle(obstacle_id)
         if obstacle.station_type != "obstacle":
-            raise InvalidInput(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
+            raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
         if period_id is not None:
             self.ledger.get_period(period_id)  # NotFound when unknown
         reports = self.registry.all_reports()
