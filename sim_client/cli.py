@@ -85,6 +85,19 @@ def experiment(
 
 
 @cli.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port.", min=1, max=65535)] = 8000,
+    workers: Annotated[int, typer.Option(help="Worker processes.", min=1, max=64)] = 1,
+) -> None:
+    """Start the Social Planner service (settings from the environment: DATABASE_URL,
+    CCC_OPERATOR_TOKEN, CCC_AUDITOR_TOKEN, ...; an SQLite file by default)."""
+    import uvicorn
+
+    uvicorn.run("app.main:create_app", factory=True, host=host, port=port, workers=workers)
+
+
+@cli.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Folder for all results.")] = Path("results"),
     scenario: ScenarioOption = PAPER_SCENARIO,
