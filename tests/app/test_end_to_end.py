@@ -1,6 +1,7 @@
 """The paper's scenario driven through the API gives the closed loop's decisions, settles
 the ledger, and survives a restart of the service mid-maneuver."""
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,15 +18,23 @@ from planner.scenario import Scenario, load_scenario
 from planner.snapshot import trajectory_from_dict
 from planner.vehicles import VehicleKind
 from planner.world import DriverModel, KinematicWorld, SimVehicle
+from tests.ledger.conftest import BACKENDS, fresh_database
 
 OPERATOR = {"Authorization": "Bearer operator-secret"}
 AUDITOR = {"Authorization": "Bearer auditor-secret"}
 
 
-def settings(db: Path) -> Settings:
+@pytest.fixture(params=BACKENDS)
+def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """An empty database: an SQLite file, or a fresh PostgreSQL schema."""
+    with fresh_database(request.param, tmp_path) as url:
+        yield url
+
+
+def settings(url: str) -> Settings:
     return Settings(
         environment="test",
-        database_url=f"sqlite:///{db}",
+        database_url=url,
         operator_token="operator-secret",
         auditor_token="auditor-secret",
     )
@@ -139,12 +148,12 @@ def drive(
         report_all(client, tokens, world)
 
 
-def test_paper_through_the_api_matches_the_closed_loop(tmp_path: Path) -> None:
+def test_paper_through_the_api_matches_the_closed_loop(database_url: str) -> None:
     paper = load_scenario()
     expected = run_closed_loop(paper).summary()
     world = world_of(paper)
     delta = paper.maneuver.sampling_period_s
-    with TestClient(create_app(settings(tmp_path / "sp.sqlite3"))) as client:
+    with TestClient(create_app(settings(database_url))) as client:
         tokens = setup_paper(client, paper)
         report_all(client, tokens, world)
         r = client.post(
@@ -175,13 +184,12 @@ def test_paper_through_the_api_matches_the_closed_loop(tmp_path: Path) -> None:
         assert 80 <= hdv4["available_tokens"] < 100  # HDV 4 forfeited part of its toll
 
 
-def test_restart_mid_maneuver_continues_the_same_maneuver(tmp_path: Path) -> None:
+def test_restart_mid_maneuver_continues_the_same_maneuver(database_url: str) -> None:
     paper = load_scenario()
     expected = run_closed_loop(paper).summary()
     world = world_of(paper)
     delta = paper.maneuver.sampling_period_s
-    db = tmp_path / "sp.sqlite3"
-    with TestClient(create_app(settings(db))) as client:
+    with TestClient(create_app(settings(database_url))) as client:
         tokens = setup_paper(client, paper)
         report_all(client, tokens, world)
         client.post(
@@ -190,7 +198,7 @@ def test_restart_mid_maneuver_continues_the_same_maneuver(tmp_path: Path) -> Non
             headers=tokens["C"],
         )
         drive(client, tokens, world, delta, until_k=20)
-    with TestClient(create_app(settings(db))) as client:  # a new process, same database
+    with TestClient(create_app(settings(database_url))) as client:  # restarted, same database
         last = drive(client, tokens, world, delta)
         assert last is not None and last["phase"] == "completed"
         assert last["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
