@@ -19,6 +19,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from app.errors import STATUS, status_of
 from app.metrics import Metrics
 from app.migrate import current_revision, head_revision, upgrade_to_head
+from app.reports import ReportWriter
 from app.routes import router
 from app.service import SocialPlanner
 from app.settings import Settings, get_settings
@@ -38,9 +39,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.migrate_on_start:
             upgrade_to_head(settings.database_url)
         ledger = create_ledger(settings.database_url, create_schema=False)
-        app.state.planner = SocialPlanner(ledger, Registry(ledger.engine), scenario)
+        registry = Registry(ledger.engine)
+        app.state.planner = SocialPlanner(ledger, registry, scenario)
         app.state.head_revision = head_revision(settings.database_url)
+        app.state.report_writer = writer = ReportWriter(registry.record_reports)
+        writer.start()
         yield
+        await writer.stop()
         ledger.engine.dispose()
 
     app = FastAPI(title="Social Planner", version="0.1.0", lifespan=lifespan)

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from app.errors import Forbidden, Unauthorized, status_of
 from app.metrics import Metrics
+from app.reports import ReportWriter
 from app.schemas import (
     ID_PATTERN,
     AdviceRead,
@@ -57,6 +58,14 @@ def settings_of(request: Request) -> Settings:
 PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
 SettingsDep = Annotated[Settings, Depends(settings_of)]
 MetricsDep = Annotated[Metrics, Depends(metrics_of)]
+
+
+def writer_of(request: Request) -> ReportWriter:
+    writer: ReportWriter = request.app.state.report_writer
+    return writer
+
+
+WriterDep = Annotated[ReportWriter, Depends(writer_of)]
 
 
 def _bearer(authorization: str | None) -> str:
@@ -262,8 +271,8 @@ def _state(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
     )
 
 
-def store_reports(
-    sp: SocialPlanner,
+async def store_reports(
+    writer: ReportWriter,
     settings: Settings,
     metrics: Metrics,
     vehicle: VehicleRecord,
@@ -272,7 +281,7 @@ def store_reports(
     reports = body.reports if isinstance(body, ReportBatch) else [body]
     if len(reports) > settings.max_batch_reports:
         raise ValueError(f"at most {settings.max_batch_reports} reports per batch")
-    stored = sp.registry.record_reports([_state(vehicle, r) for r in reports])
+    stored = await writer.submit([_state(vehicle, r) for r in reports])
     ack = ReportAck(stored=sum(stored), ignored=len(stored) - sum(stored))
     metrics.reports.labels("stored").inc(ack.stored)
     metrics.reports.labels("ignored").inc(ack.ignored)
@@ -280,10 +289,10 @@ def store_reports(
 
 
 @router.post("/vehicles/{station_id}/reports", response_model=ReportAck, tags=["vehicle"])
-def report_state(
+async def report_state(
     station_id: StationId,
     body: ReportCreate | ReportBatch,
-    sp: PlannerDep,
+    writer: WriterDep,
     settings: SettingsDep,
     metrics: MetricsDep,
     vehicle: CurrentVehicle,
@@ -291,7 +300,7 @@ def report_state(
     """One state report or a batch. A report not newer than the stored one (late or
     duplicated) is ignored and counted as such, never an error."""
     own(vehicle, station_id)
-    return store_reports(sp, settings, metrics, vehicle, body)
+    return await store_reports(writer, settings, metrics, vehicle, body)
 
 
 @router.get(
@@ -423,13 +432,11 @@ def _ws_message(
     vehicle: VehicleRecord,
     message: Any,
 ) -> dict[str, Any]:
-    """One stream message: {"type": "report" | "tick" | "advice", ...} -> the answer."""
+    """One stream message: {"type": "tick" | "advice", ...} -> the answer (reports are
+    handled by the stream itself, batched with everyone's)."""
     if not isinstance(message, dict) or "type" not in message:
         raise ValueError('a message is an object with a "type": report, tick or advice')
     kind = message["type"]
-    if kind == "report":
-        body = ReportCreate.model_validate(message.get("report"))
-        return {"type": "ack", **store_reports(sp, settings, metrics, vehicle, body).model_dump()}
     if kind == "tick":
         body_tick = WsTick.model_validate(message)
         record = run_tick(sp, metrics, vehicle, body_tick.maneuver_id, body_tick.time_s)
@@ -452,6 +459,7 @@ async def stream(websocket: WebSocket, station_id: str) -> None:
     sp: SocialPlanner = app.state.planner
     settings: Settings = app.state.settings
     metrics: Metrics = app.state.metrics
+    writer: ReportWriter = app.state.report_writer
     header = websocket.headers.get("authorization", "")
     token = header.removeprefix("Bearer ").strip() or websocket.query_params.get("credential")
     await websocket.accept()
@@ -478,7 +486,14 @@ async def stream(websocket: WebSocket, station_id: str) -> None:
             )
             continue
         try:
-            answer = await run_in_threadpool(_ws_message, sp, settings, metrics, vehicle, message)
+            if isinstance(message, dict) and message.get("type") == "report":
+                body = ReportCreate.model_validate(message.get("report"))
+                ack = await store_reports(writer, settings, metrics, vehicle, body)
+                answer = {"type": "ack", **ack.model_dump()}
+            else:
+                answer = await run_in_threadpool(
+                    _ws_message, sp, settings, metrics, vehicle, message
+                )
             metrics.websocket_messages.labels("ok").inc()
         except ValidationError as exc:
             answer = {"type": "error", "status": 422, "detail": str(exc.errors()[:3])}

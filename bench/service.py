@@ -1,0 +1,255 @@
+"""Load on the Social Planner service: N simulated vehicles streaming state reports at 10 Hz.
+
+    python bench/service.py [--quick] [--database-url URL] --json FILE
+
+Starts the service (uvicorn, one worker) in a subprocess on 127.0.0.1 on a fresh SQLite
+file (or on --database-url), registers the vehicles, then this process plays them: each
+vehicle sends one report every 100 ms over its WebSocket stream (or over REST) and waits for
+the acknowledgement. Prints sustained reports/s, p50/p99 latency and the error count per
+load level; stops by itself (every level is bounded in time). Loopback only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import websockets
+
+OPERATOR_TOKEN = "bench-operator"
+RATE_HZ = 10.0
+
+
+def start_server(port: int, database_url: str) -> subprocess.Popen[bytes]:
+    env = dict(
+        os.environ,
+        DATABASE_URL=database_url,
+        CCC_ENVIRONMENT="test",
+        CCC_OPERATOR_TOKEN=OPERATOR_TOKEN,
+        CCC_AUDITOR_TOKEN="bench-auditor",
+        CCC_WS_MESSAGES_PER_S="1000",
+        CCC_WS_BURST="1000",
+    )
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--factory",
+            "app.main:create_app",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+            "--no-access-log",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+
+def wait_ready(base: str, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise SystemExit(f"the service exited: {server.stderr.read().decode()[-2000:]}")  # type: ignore[union-attr]
+        try:
+            if httpx.get(f"{base}/readyz", timeout=1.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("the service did not become ready")
+
+
+async def register(base: str, count: int, prefix: str) -> dict[str, str]:
+    tokens: dict[str, str] = {}
+    headers = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
+        for i in range(count):
+            vid = f"{prefix}{i}"
+            r = await client.post("/v1/vehicles", json={"station_id": vid, "station_type": "HDV"})
+            r.raise_for_status()
+            tokens[vid] = r.json()["credential"]
+    return tokens
+
+
+def report(t: float, i: int) -> dict[str, Any]:
+    return {
+        "generation_time_s": t,
+        "position": {"x_m": 10.0 * i, "y_m": 4.0},
+        "heading_rad": 0.0,
+        "speed_mps": 25.0,
+    }
+
+
+async def ws_vehicle(
+    url: str, token: str, index: int, duration_s: float, latencies: list[float], errors: list[str]
+) -> None:
+    try:
+        async with websockets.connect(
+            url, additional_headers={"Authorization": f"Bearer {token}"}, open_timeout=30
+        ) as ws:
+            start = time.monotonic()
+            k = 0
+            while (now := time.monotonic()) - start < duration_s:
+                sent = time.perf_counter()
+                await ws.send(json.dumps({"type": "report", "report": report(k / RATE_HZ, index)}))
+                answer = json.loads(await asyncio.wait_for(ws.recv(), timeout=10.0))
+                if answer.get("type") == "ack":
+                    latencies.append(time.perf_counter() - sent)
+                else:
+                    errors.append(str(answer)[:200])
+                k += 1
+                await asyncio.sleep(max(0.0, start + k / RATE_HZ - time.monotonic()))
+                del now
+    except Exception as exc:  # noqa: BLE001 - a failed connection counts as an error
+        errors.append(f"{type(exc).__name__}: {exc}"[:200])
+
+
+async def rest_vehicle(
+    client: httpx.AsyncClient,
+    vid: str,
+    token: str,
+    index: int,
+    duration_s: float,
+    latencies: list[float],
+    errors: list[str],
+) -> None:
+    headers = {"Authorization": f"Bearer {token}"}
+    start = time.monotonic()
+    k = 0
+    while time.monotonic() - start < duration_s:
+        sent = time.perf_counter()
+        try:
+            r = await client.post(
+                f"/v1/vehicles/{vid}/reports", json=report(k / RATE_HZ, index), headers=headers
+            )
+            if r.status_code == 200:
+                latencies.append(time.perf_counter() - sent)
+            else:
+                errors.append(f"{r.status_code}: {r.text[:200]}")
+        except httpx.HTTPError as exc:
+            errors.append(f"{type(exc).__name__}: {exc}"[:200])
+        k += 1
+        await asyncio.sleep(max(0.0, start + k / RATE_HZ - time.monotonic()))
+
+
+async def run_level(
+    base: str, transport: str, tokens: dict[str, str], duration_s: float
+) -> dict[str, Any]:
+    latencies: list[float] = []
+    errors: list[str] = []
+    ws_base = base.replace("http://", "ws://")
+    started = time.monotonic()
+    if transport == "websocket":
+        await asyncio.gather(
+            *(
+                ws_vehicle(
+                    f"{ws_base}/v1/vehicles/{vid}/stream", token, i, duration_s, latencies, errors
+                )
+                for i, (vid, token) in enumerate(tokens.items())
+            )
+        )
+    else:
+        limits = httpx.Limits(max_connections=min(len(tokens), 200))
+        async with httpx.AsyncClient(base_url=base, timeout=10.0, limits=limits) as client:
+            await asyncio.gather(
+                *(
+                    rest_vehicle(client, vid, token, i, duration_s, latencies, errors)
+                    for i, (vid, token) in enumerate(tokens.items())
+                )
+            )
+    elapsed = time.monotonic() - started
+    ordered = sorted(latencies)
+
+    def quantile(q: float) -> float | None:
+        return None if not ordered else 1000 * ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+    return {
+        "transport": transport,
+        "vehicles": len(tokens),
+        "offered_per_s": len(tokens) * RATE_HZ,
+        "reports_per_s": len(latencies) / elapsed,
+        "p50_ms": None if not ordered else 1000 * statistics.median(ordered),
+        "p99_ms": quantile(0.99),
+        "errors": len(errors),
+        "first_errors": errors[:3],
+        "duration_s": elapsed,
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small load, under a minute")
+    parser.add_argument("--database-url", help="default: a fresh SQLite file")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    parser.add_argument("--port", type=int, default=8799)
+    args = parser.parse_args()
+    levels = (50, 200) if args.quick else (100, 300, 1000)
+    duration_s = 8.0 if args.quick else 20.0
+    with tempfile.TemporaryDirectory() as directory:
+        url = args.database_url or f"sqlite:///{Path(directory) / 'bench.sqlite3'}"
+        backend = url.split(":", 1)[0].split("+", 1)[0]
+        base = f"http://127.0.0.1:{args.port}"
+        server = start_server(args.port, url)
+        try:
+            wait_ready(base, server)
+            tokens = asyncio.run(register(base, max(levels), f"b{int(time.time())}-"))
+            rows = []
+            for transport in ("websocket", "rest"):
+                for count in levels:
+                    subset = dict(list(tokens.items())[:count])
+                    row = asyncio.run(run_level(base, transport, subset, duration_s))
+                    row["backend"] = backend
+                    rows.append(row)
+                    print(
+                        f"{backend:>10} {transport:>9} {count:>5} vehicles: "
+                        f"{row['reports_per_s']:8.0f} reports/s of {row['offered_per_s']:6.0f}"
+                        f" offered, p50 {row['p50_ms'] or 0:7.1f} ms, "
+                        f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}",
+                        flush=True,
+                    )
+        finally:
+            server.terminate()
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+    best = max(
+        (r for r in rows if r["errors"] == 0 and (r["p99_ms"] or 1e9) < 50.0),
+        key=lambda r: r["reports_per_s"],
+        default=None,
+    )
+    summary = {
+        "backend": backend,
+        "vehicles": best["vehicles"] if best else 0,
+        "reports_per_s": best["reports_per_s"] if best else 0.0,
+        "p50_ms": best["p50_ms"] if best else None,
+        "p99_ms": best["p99_ms"] if best else None,
+        "errors": sum(r["errors"] for r in rows),
+        "note": "the highest load level held with zero errors and p99 under 50 ms",
+        "levels": rows,
+    }
+    print(json.dumps({k: v for k, v in summary.items() if k != "levels"}))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
