@@ -54,15 +54,20 @@ def make_machine(fresh_ledger) -> type[RuleBasedStateMachine]:
             self.pool_tokens = 0
             self.issued_tokens = 0
 
-        @initialize(humans=st.lists(st.booleans(), min_size=3, max_size=3))
-        def seed(self, humans: list[bool]) -> None:
-            """Three funded wallets (v0-v2); v3 is left for create_wallet."""
+        @initialize(
+            humans=st.lists(st.booleans(), min_size=3, max_size=3),
+            tolls=st.lists(st.integers(0, 50), min_size=3, max_size=3),
+        )
+        def seed(self, humans: list[bool], tolls: list[int]) -> None:
+            """Three funded wallets (v0-v2, v3 is left for create_wallet) in an open period."""
             for vehicle_id, is_human in zip(VEHICLES, humans, strict=False):
                 self.ledger.create_wallet(vehicle_id, is_human=is_human)
                 self.ledger.top_up(vehicle_id, 100, transfer_id=f"seed-{vehicle_id}")
                 self.humans[vehicle_id] = is_human
                 self.available[vehicle_id] = 100
                 self.issued_tokens += 100
+            self.open_period("p0", dict(zip(VEHICLES, tolls, strict=False)))
+            assert "p0" in self.periods
 
         @rule(vehicle_id=st.sampled_from(VEHICLES), is_human=st.booleans())
         def create_wallet(self, vehicle_id: str, is_human: bool) -> None:
