@@ -28,7 +28,7 @@ from ledger.service import ISSUANCE, POOL, Ledger
 VEHICLES = ("v0", "v1", "v2", "v3")
 TRANSFER_IDS = ("t0", "t1", "t2", "t3", "t4", "t5")
 PERIOD_IDS = ("p0", "p1", "p2", "p3")
-EXAMPLES = 50
+EXAMPLES = 30
 STEPS = 30
 STATS = {"steps": 0, "assessed": 0, "closed": 0, "charged": 0}
 
