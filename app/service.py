@@ -32,6 +32,9 @@ from planner.scenario import Scenario, parse_scenario
 from planner.snapshot import restore, snapshot, trajectory_to_dict
 from planner.vehicles import VehicleKind, VehicleState
 
+AUTH_CACHE_S = 2.0
+AUTH_CACHE_SIZE = 100_000
+
 
 @dataclass(frozen=True)
 class IssuedCredential:
@@ -43,6 +46,7 @@ class SocialPlanner:
     def __init__(self, ledger: Ledger, registry: Registry, scenario: Scenario) -> None:
         self.ledger, self.registry, self.scenario = ledger, registry, scenario
         self._solvers_by_params: dict[Any, tuple[MergePlanner, LateralOcp]] = {}
+        self._auth_cache: dict[str, tuple[VehicleRecord | None, float]] = {}
 
     # -- parameters ----------------------------------------------------------------------
 
@@ -104,10 +108,23 @@ class SocialPlanner:
         token = new_token()
         expires = int((time.time() + lifetime_s) * 1_000_000)
         self.registry.set_credential(vehicle_id, digest(token), expires)
+        self._auth_cache.clear()
         return IssuedCredential(record, token)
 
     def authenticate(self, token: str) -> VehicleRecord | None:
-        record = self.registry.vehicle_by_credential(digest(token))
+        """The vehicle whose unexpired credential this is. Lookups are cached for
+        ``AUTH_CACHE_S``: a credential rotated on another SP process stops working there
+        within that time."""
+        key = digest(token)
+        now = time.monotonic()
+        cached = self._auth_cache.get(key)
+        if cached is not None and cached[1] > now:
+            record: VehicleRecord | None = cached[0]
+        else:
+            record = self.registry.vehicle_by_credential(key)
+            if len(self._auth_cache) >= AUTH_CACHE_SIZE:
+                self._auth_cache.clear()
+            self._auth_cache[key] = (record, now + AUTH_CACHE_S)
         if record is None or record.credential_expires_at_us < time.time() * 1_000_000:
             return None
         return record
