@@ -31,6 +31,7 @@ from app.schemas import (
     TopUpCreate,
     VehicleCreate,
     VehicleRead,
+    VehicleUpdate,
     WsAdvice,
     WsTick,
 )
@@ -211,6 +212,20 @@ def rotate_credential(
     return _credential(sp.rotate_credential(station_id, settings.credential_lifetime_s))
 
 
+@router.put("/vehicles/{station_id}", response_model=VehicleRead, tags=["operator"])
+def update_vehicle(
+    station_id: StationId, body: VehicleUpdate, sp: PlannerDep, _: Operator
+) -> VehicleRead:
+    """Change a vehicle's desired speed and the SP's prior q_i of its driver."""
+    v = sp.registry.update_vehicle(station_id, body.desired_speed_mps, body.proclivity)
+    return VehicleRead(
+        station_id=v.vehicle_id,
+        station_type=v.station_type,
+        desired_speed_mps=v.desired_speed_mps,
+        proclivity=v.proclivity,
+    )
+
+
 @router.post("/wallets/{station_id}/top-ups", status_code=201, tags=["operator"])
 def top_up(
     station_id: StationId, body: TopUpCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
@@ -328,7 +343,11 @@ def request_lane_change(
     """A CAV asks for a cooperative lane change (Step 1)."""
     return _maneuver(
         sp.request_lane_change(
-            vehicle.vehicle_id, body.maneuver_id, body.obstacle_id, body.period_id
+            vehicle.vehicle_id,
+            body.maneuver_id,
+            body.obstacle_id,
+            body.period_id,
+            body.continue_from_period,
         )
     )
 

@@ -53,6 +53,11 @@ class VehicleCreate(_In):
     """The SP's prior q_i of the driver's compliance (Step 1)."""
 
 
+class VehicleUpdate(_In):
+    desired_speed_mps: float | None = Field(default=None, gt=0.0, le=100.0)
+    proclivity: float = Field(ge=0.0, le=1.0)
+
+
 class CredentialRead(BaseModel):
     station_id: str
     station_type: str
@@ -88,6 +93,8 @@ class ManeuverCreate(_In):
     maneuver_id: str = ID
     obstacle_id: str = ID
     period_id: str | None = Field(default=None, pattern=ID_PATTERN)
+    continue_from_period: str | None = Field(default=None, pattern=ID_PATTERN)
+    """Seed C and each driver's c_i and M̄_i with how that period ended."""
 
 
 class ManeuverRead(BaseModel):
@@ -160,6 +167,8 @@ class ChargeRuleConfig(_In):
 class ConfigUpdate(_In):
     """Overrides of the scenario's parameters (unset fields keep the scenario's value)."""
 
+    controller_mode: Literal["both", "local", "global", "none"] | None = None
+    """Which cost controllers act (none: the baseline without compliance control)."""
     compliance: ComplianceConfig | None = None
     maneuver: ManeuverConfig | None = None
     weights: WeightsConfig | None = None

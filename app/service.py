@@ -19,6 +19,7 @@ from ledger.registry import ManeuverRecord, Registry, StateReport, TickRecord, V
 from ledger.rules import ChargeRule
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
+from planner.compliance import ControllerMode
 from planner.maneuver import (
     LaneChangeProcess,
     ManeuverParams,
@@ -64,6 +65,10 @@ class SocialPlanner:
         self.scenario_with(config)
         ChargeRule(**config.get("charge_rule", {}))
         return self.registry.set_config(config)
+
+    def params_for(self, config: dict[str, Any]) -> ManeuverParams:
+        mode = ControllerMode(config.get("controller_mode", ControllerMode.BOTH.value))
+        return self.scenario_with(config).maneuver_params(mode)
 
     def _solvers(self, params: ManeuverParams) -> tuple[MergePlanner, LateralOcp]:
         key = (params.planner, params.wheelbase_m, params.lane_width_m)
@@ -132,7 +137,12 @@ class SocialPlanner:
     # -- maneuvers -----------------------------------------------------------------------
 
     def request_lane_change(
-        self, cav_id: str, maneuver_id: str, obstacle_id: str, period_id: str | None
+        self,
+        cav_id: str,
+        maneuver_id: str,
+        obstacle_id: str,
+        period_id: str | None,
+        continue_from_period: str | None = None,
     ) -> ManeuverRecord:
         """Step 1: C asks; S(t_0) is taken from the latest reports."""
         cav = self.registry.get_vehicle(cav_id)
@@ -157,12 +167,17 @@ class SocialPlanner:
                 continue
             if c.x_m - m.sensor_rear_m <= r.x_m <= u.x_m + m.sensor_front_m:
                 participants.append(vid)
-        params = scenario.maneuver_params()
+        params = self.params_for(config)
         planner, lateral = self._solvers(params)
         infos = self._infos(participants, reports)
         process = LaneChangeProcess(
             params, cav_id, obstacle_id, infos, c.generation_time_s, planner, lateral
         )
+        if continue_from_period is not None:
+            previous = self.ledger.controller_state(continue_from_period)
+            process.compliance.seed(
+                previous.global_cost, previous.individual_costs, previous.compliance_avgs
+            )
         return self.registry.create_maneuver(
             maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
         )
@@ -207,7 +222,7 @@ class SocialPlanner:
         states = {
             v: VehicleState(r.x_m, r.y_m, r.heading_rad, r.speed_mps) for v, r in reports.items()
         }
-        params = scenario.maneuver_params()
+        params = self.params_for(maneuver.config)
         planner, lateral = self._solvers(params)
         infos = self._infos(maneuver.participants, reports)
         process = restore(maneuver.snapshot, params, infos, planner, lateral)

@@ -244,6 +244,28 @@ class Registry:
 
         return self._write(write)
 
+    def update_vehicle(
+        self, vehicle_id: str, desired_speed_mps: float | None, proclivity: float
+    ) -> VehicleRecord:
+        """Change the SP's prior of a driver (q_i) and its desired speed."""
+        if not (0.0 <= proclivity <= 1.0):
+            raise InvalidInput("proclivity must lie in [0, 1]")
+
+        def write(conn: Connection) -> VehicleRecord:
+            done = conn.execute(
+                update(VehicleRow)
+                .where(VehicleRow.vehicle_id == vehicle_id)
+                .values(desired_speed_mps=desired_speed_mps, proclivity=proclivity)
+            )
+            if done.rowcount == 0:
+                raise NotFound(f"unknown vehicle {vehicle_id!r}")
+            row = conn.execute(
+                select(VehicleRow).where(VehicleRow.vehicle_id == vehicle_id)
+            ).first()
+            return _vehicle(row)
+
+        return self._write(write)
+
     def set_credential(self, vehicle_id: str, credential_sha256: str, expires_at_us: int) -> None:
         def write(conn: Connection) -> None:
             done = conn.execute(

@@ -63,6 +63,15 @@ class RunResult:
         return self.process.phase is Phase.COMPLETED
 
     @property
+    def numbering(self) -> dict[str, int]:
+        """The paper's numbering of S(t_0): 1 = front."""
+        return self.process.numbering
+
+    @property
+    def lateral_start_s(self) -> float | None:
+        return self.process.lateral_start_s
+
+    @property
     def t_lateral_s(self) -> float | None:
         start = self.process.lateral_start_s
         return None if start is None else start - self.process.start_s

@@ -268,6 +268,25 @@ class ComplianceController:
         )
         return self.state
 
+    def seed(
+        self,
+        global_cost: float,
+        local_costs: Mapping[str, float],
+        mbars: Mapping[str, float],
+    ) -> ComplianceState:
+        """Start from the costs and averages a previous period ended with (the paper's
+        "subsequent maneuvers"): drivers keep what they earned; unknown ones start fresh."""
+        state = self._initial_state()
+        state.global_cost = float(global_cost)
+        for agent_id, agent in self.agents.items():
+            if agent.human and agent_id in local_costs:
+                state.local_cost[agent_id] = float(local_costs[agent_id])
+            if agent.human and agent_id in mbars:
+                state.mbar[agent_id] = float(mbars[agent_id])
+        state.probability = {a: self._probability(a, state) for a in self.agents}
+        self.state = state
+        return state
+
     def probability_for(self, agent_id: str) -> float:
         """P_i in force now: what agent i's driver uses until the next sampling time."""
         return self.state.probability[agent_id]

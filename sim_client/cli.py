@@ -8,17 +8,26 @@ ccc demo --out results
 
 from __future__ import annotations
 
+import secrets
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
+import httpx
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from planner.compliance import ControllerMode
 from planner.scenario import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
 from sim_client import experiments
+from sim_client.client import ServiceError, ServiceUnreachable, SPClient
+from sim_client.embedded import embedded_server
+from sim_client.runner import Fleet, SimResult, play
 
 cli = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 console = Console()
@@ -106,20 +115,159 @@ def serve(
     uvicorn.run("app.main:create_app", factory=True, host=host, port=port, workers=workers)
 
 
+sim = typer.Typer(no_args_is_help=True, help="Play scenarios against an SP service.")
+cli.add_typer(sim, name="sim")
+
+ServerOption = Annotated[
+    str | None,
+    typer.Option("--server", help="URL of a running service; default: start one of its own."),
+]
+OperatorOption = Annotated[
+    str | None, typer.Option(envvar="CCC_OPERATOR_TOKEN", help="With --server: operator token.")
+]
+AuditorOption = Annotated[
+    str | None, typer.Option(envvar="CCC_AUDITOR_TOKEN", help="With --server: auditor token.")
+]
+
+
+class ModeName(StrEnum):
+    both = "both"
+    local = "local"
+    none = "none"
+    # "global" is a Python keyword, hence the spelling of the member
+    global_ = "global"
+
+
+@contextmanager
+def _service(
+    server: str | None, operator_token: str | None, auditor_token: str | None
+) -> Iterator[SPClient]:
+    """A client of the given service, or of an embedded one started for this command."""
+    try:
+        if server is None:
+            console.print("[dim]- starting an embedded service (SQLite)[/dim]")
+            with embedded_server() as embedded:
+                with SPClient(
+                    embedded.url, embedded.operator_token, embedded.auditor_token
+                ) as client:
+                    yield client
+            return
+        if not operator_token or not auditor_token:
+            raise _fail(
+                "--server needs the operator and auditor tokens "
+                "(--operator-token/--auditor-token or CCC_OPERATOR_TOKEN/"
+                "CCC_AUDITOR_TOKEN)"
+            )
+        with SPClient(server, operator_token, auditor_token) as client:
+            client.http.get("/readyz").raise_for_status()
+            yield client
+    except (ServiceUnreachable, httpx.TransportError) as exc:
+        raise _fail(f"the service is unreachable: {exc}") from None
+    except ServiceError as exc:
+        if exc.status in (401, 403):
+            raise _fail(f"the service refused a credential: {exc}") from None
+        raise _fail(f"the service refused a request: {exc}") from None
+    except httpx.HTTPStatusError as exc:
+        raise _fail(f"the service is not ready: {exc}") from None
+    except RuntimeError as exc:
+        raise _fail(str(exc)) from None
+
+
+def _service_runner(client: SPClient) -> experiments.Runner:
+    fleet = Fleet()
+    session = secrets.token_hex(3)
+
+    def run(scenario: Scenario, mode: ControllerMode) -> SimResult:
+        run_id = f"{scenario.meta.name[:30]}-{session}-{fleet.runs + 1}-{mode.value}"
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            transient=True,
+        ) as bar:
+            ticks = (
+                int(scenario.maneuver.maneuver_time_max_s / scenario.maneuver.sampling_period_s)
+                + 30
+            )
+            task = bar.add_task(f"{run_id}", total=ticks)
+            return play(
+                client,
+                scenario,
+                mode,
+                _valid_id(run_id),
+                fleet,
+                progress=lambda k: bar.update(task, completed=k + 1),
+            )
+
+    return run
+
+
+def _valid_id(text: str) -> str:
+    cleaned = "".join(ch if ch.isalnum() or ch in "._-" else "-" for ch in text)
+    return cleaned[:64]
+
+
+@sim.command("run")
+def sim_run(
+    scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for figures and JSON.")],
+    mode: Annotated[ModeName, typer.Option(help="Cost controllers.")] = ModeName.both,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+) -> None:
+    """Play one scenario through the service; write summary.json, series and figures."""
+    loaded = _load(scenario)
+    with _service(server, operator_token, auditor_token) as client:
+        result = _service_runner(client)(loaded, ControllerMode(mode.value))
+    out.mkdir(parents=True, exist_ok=True)
+    summary = experiments.write_run(result, out)
+    _print_paper(summary)
+    console.print(f"ledger verified: {summary['ledger_verified']}; results in {out}/")
+
+
+@sim.command("experiment")
+def sim_experiment(
+    name: Annotated[ExperimentName, typer.Argument(help="paper, ablation or table1")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
+    scenario: ScenarioOption = PAPER_SCENARIO,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+) -> None:
+    """One of the paper's experiments, every run through the service."""
+    loaded = _load(scenario)
+    with _service(server, operator_token, auditor_token) as client:
+        _run_experiment(name, loaded, out, _service_runner(client))
+
+
+def _run_experiment(
+    name: ExperimentName, scenario: Scenario, out: Path, run: experiments.Runner
+) -> None:
+    if name is ExperimentName.paper:
+        _print_paper(experiments.experiment_paper(scenario, out, _progress, run))
+    elif name is ExperimentName.ablation:
+        _print_ablation(experiments.experiment_ablation(scenario, out, _progress, run))
+    else:
+        _print_table1(experiments.experiment_table1(scenario, out, progress=_progress, run=run))
+
+
 @cli.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Folder for all results.")] = Path("results"),
     scenario: ScenarioOption = PAPER_SCENARIO,
 ) -> None:
-    """The paper's main run, its controller ablation and Table I, with a summary."""
+    """The paper's main run and Table I (and the ablation) through an embedded service."""
     loaded = _load(scenario)
     started = time.perf_counter()
-    _print_paper(experiments.experiment_paper(loaded, out / "paper", _progress))
-    _print_ablation(experiments.experiment_ablation(loaded, out / "ablation", _progress))
-    _print_table1(experiments.experiment_table1(loaded, out / "table1", progress=_progress))
+    with _service(None, None, None) as client:
+        run = _service_runner(client)
+        for name in (ExperimentName.paper, ExperimentName.ablation, ExperimentName.table1):
+            _run_experiment(name, loaded, out / name.value, run)
     console.print(
         f"figures and tables in {out}/paper, {out}/ablation, {out}/table1 "
-        f"({time.perf_counter() - started:.0f} s)"
+        f"({time.perf_counter() - started:.0f} s, every run through the service)"
     )
 
 
@@ -143,8 +291,8 @@ def _print_paper(summary: dict[str, Any]) -> None:
     table.add_row("c_4 final", "0.12", _cell(summary["c_final"].get("4")))
     table.add_row("Mbar_4 final", "-> 1", _cell(summary["Mbar_final"].get("4")))
     solve = summary["solve_ms_median"]
-    table.add_row("C's OCP (ms)", "200", _cell(solve.get("merging_cav"), 1))
-    table.add_row("vehicle OCP (ms)", "30", _cell(solve.get("front"), 1))
+    table.add_row("C's OCP (ms)", "200", _cell(solve.get("merging_cav"), 3))
+    table.add_row("vehicle OCP (ms)", "30", _cell(solve.get("front"), 3))
     console.print(table)
 
 

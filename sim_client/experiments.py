@@ -9,16 +9,17 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from planner.closed_loop import RunResult, run_closed_loop  # noqa: E402
+from planner.closed_loop import run_closed_loop  # noqa: E402
 from planner.compliance import ControllerMode  # noqa: E402
 from planner.scenario import Scenario  # noqa: E402
+from planner.world import Trace  # noqa: E402
 
 # What the paper reports (Sec. IV), for side-by-side tables.
 PAPER: dict[str, Any] = {
@@ -42,6 +43,28 @@ HUMAN_UNDER_TEST = "4"
 Progress = Callable[[str], None]
 
 
+class RunView(Protocol):
+    """What the figures and tables read of a run, in-process or through the service."""
+
+    scenario: Scenario
+    mode: ControllerMode
+    trace: Trace
+
+    @property
+    def numbering(self) -> dict[str, int]: ...
+
+    @property
+    def lateral_start_s(self) -> float | None: ...
+
+    def series(self) -> dict[str, Any]: ...
+
+    def summary(self) -> dict[str, Any]: ...
+
+
+Runner = Callable[[Scenario, ControllerMode], RunView]
+"""Runs one closed loop: in-process (run_closed_loop) or through a service (sim_client)."""
+
+
 def _quiet(_: str) -> None:
     pass
 
@@ -59,11 +82,18 @@ def _fmt(value: float | None, digits: int = 2) -> str:
 # -- the main run ---------------------------------------------------------------------------
 
 
-def experiment_paper(scenario: Scenario, out: Path, progress: Progress = _quiet) -> dict[str, Any]:
+def experiment_paper(
+    scenario: Scenario, out: Path, progress: Progress = _quiet, run: Runner = run_closed_loop
+) -> dict[str, Any]:
     """Figs. 3-4: x-t of every vehicle, Mbar_i, C and c_i; summary.json, series.json/csv."""
     out.mkdir(parents=True, exist_ok=True)
     progress("paper: closed loop with both controllers")
-    result = run_closed_loop(scenario, ControllerMode.BOTH)
+    return write_run(run(scenario, ControllerMode.BOTH), out)
+
+
+def write_run(result: RunView, out: Path) -> dict[str, Any]:
+    """A run's summary.json, series.json, CSVs, figures and summary.md."""
+    out.mkdir(parents=True, exist_ok=True)
     summary = result.summary()
     _write_json(out / "summary.json", summary)
     series = result.series()
@@ -110,7 +140,7 @@ ABLATION_MODES = (ControllerMode.BOTH, ControllerMode.LOCAL, ControllerMode.GLOB
 
 
 def experiment_ablation(
-    scenario: Scenario, out: Path, progress: Progress = _quiet
+    scenario: Scenario, out: Path, progress: Progress = _quiet, run: Runner = run_closed_loop
 ) -> dict[str, Any]:
     """Fig. 5: P_i of the human drivers under both, local-only and global-only control, and
     Mbar_i, C and c_i under each."""
@@ -118,7 +148,7 @@ def experiment_ablation(
     results = []
     for mode in ABLATION_MODES:
         progress(f"ablation: {mode.value}")
-        results.append(run_closed_loop(scenario, mode))
+        results.append(run(scenario, mode))
     data = {r.mode.value: r.summary() for r in results}
     data_series = {r.mode.value: r.series()["compliance"] for r in results}
     _write_json(out / "ablation.json", data)
@@ -150,6 +180,7 @@ def experiment_table1(
     out: Path,
     proclivities: Sequence[float] = TABLE1_Q,
     progress: Progress = _quiet,
+    run: Runner = run_closed_loop,
 ) -> list[dict[str, Any]]:
     """Table I: maneuver time and triplet energy against HDV 4's initial compliance."""
     out.mkdir(parents=True, exist_ok=True)
@@ -157,7 +188,7 @@ def experiment_table1(
     for label, mode in (("ccc", ControllerMode.BOTH), ("baseline", ControllerMode.NONE)):
         for q in proclivities:
             progress(f"table1: {label} q={q}")
-            result = run_closed_loop(scenario.with_proclivity(HUMAN_UNDER_TEST, q), mode)
+            result = run(scenario.with_proclivity(HUMAN_UNDER_TEST, q), mode)
             s = result.summary()
             rows.append(
                 {
@@ -237,15 +268,15 @@ def _write_positions_csv(path: Path, positions: dict[str, list[list[float]]]) ->
 # -- figures ------------------------------------------------------------------------------
 
 
-def _label(result: RunResult, vid: str) -> str:
-    numbering = result.process.numbering
+def _label(result: RunView, vid: str) -> str:
+    numbering = result.numbering
     kind = result.scenario.vehicle(vid).kind
     if vid in numbering:
         return f"{kind} {numbering[vid]}"
     return vid
 
 
-def plot_positions(result: RunResult, path: Path) -> None:
+def plot_positions(result: RunView, path: Path) -> None:
     """Fig. 3: longitudinal position (and speed) of every vehicle over the maneuver."""
     fig, (ax, ax_v) = plt.subplots(1, 2, figsize=(11, 4.2))
     times = result.trace.times_s
@@ -255,8 +286,8 @@ def plot_positions(result: RunResult, path: Path) -> None:
         ax.plot(times, [s.x_m for s in states], style, label=label)
         ax_v.plot(times, [s.speed_mps for s in states], style, label=label)
     for axis in (ax, ax_v):
-        if result.process.lateral_start_s is not None:
-            axis.axvline(result.process.lateral_start_s, color="grey", lw=0.8, ls=":")
+        if result.lateral_start_s is not None:
+            axis.axvline(result.lateral_start_s, color="grey", lw=0.8, ls=":")
         axis.set_xlabel("t [s]")
         axis.grid(alpha=0.3)
     ax.set_ylabel("x [m]")
@@ -269,7 +300,7 @@ def plot_positions(result: RunResult, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_compliance(result: RunResult, path: Path) -> None:
+def plot_compliance(result: RunView, path: Path) -> None:
     """Fig. 4: Mbar_i of every agent, C(t), c_i(t) of the human drivers."""
     rows = result.series()["compliance"]
     t = [r["t_s"] for r in rows]
@@ -293,7 +324,7 @@ def plot_compliance(result: RunResult, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_probability(results: Sequence[RunResult], path: Path) -> None:
+def plot_probability(results: Sequence[RunView], path: Path) -> None:
     """Fig. 5: P_i of the human drivers, one panel per controller mode."""
     fig, axes = plt.subplots(1, len(results), figsize=(4.4 * len(results), 3.6), squeeze=False)
     for ax, result in zip(axes[0], results, strict=True):

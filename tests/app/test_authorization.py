@@ -35,6 +35,13 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     ),
     ("POST", "/v1/vehicles/x1/credentials", None, "h1", OPERATOR_ONLY),
     (
+        "PUT",
+        "/v1/vehicles/x1",
+        lambda: {"proclivity": 0.4},
+        "h1",
+        {**OPERATOR_ONLY, "operator": 200},
+    ),
+    (
         "POST",
         "/v1/wallets/h1/top-ups",
         lambda: {"transfer_id": new_id("t"), "amount_tokens": 5},

@@ -1,0 +1,216 @@
+"""The simulator client against the service: in-process, and against a real uvicorn
+subprocess on SQLite and on PostgreSQL. The paper's qualitative results and a clean ledger."""
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from planner.closed_loop import run_closed_loop
+from planner.compliance import ControllerMode
+from planner.scenario import Scenario
+from sim_client.client import SPClient
+from sim_client.embedded import embedded_server
+from sim_client.runner import Fleet, SimResult, play
+from tests.ledger.conftest import postgres_schema
+
+CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]
+
+
+@pytest.fixture
+def in_process(tmp_path: Path) -> Iterator[SPClient]:
+    settings = Settings(
+        environment="test",
+        database_url=f"sqlite:///{tmp_path / 'sp.sqlite3'}",
+        operator_token="op",
+        auditor_token="au",
+    )
+    with TestClient(create_app(settings)) as test_client:
+        client = SPClient("http://testserver", "op", "au")
+        client.http = test_client  # the same interface as httpx.Client, in-process
+        yield client
+
+
+def assert_paper_results(result: SimResult) -> None:
+    summary = result.summary()
+    assert summary["merging_pair"] == [3, 4]
+    assert summary["feasible"] and summary["ledger_verified"]
+    assert summary["c_final"]["1"] == pytest.approx(0.0, abs=1e-9)
+    assert summary["Mbar_final"]["4"] > 0.95
+    assert summary["tokens"]["1"] == {"committed": 20, "forfeited": 0, "refunded": 20}
+    hdv4 = summary["tokens"]["4"]
+    assert hdv4["forfeited"] > 0 and hdv4["forfeited"] + hdv4["refunded"] == 20
+
+
+def test_paper_run_in_process_matches_the_closed_loop(
+    in_process: SPClient, paper: Scenario
+) -> None:
+    result = play(in_process, paper, ControllerMode.BOTH, "paper-1")
+    assert_paper_results(result)
+    expected = run_closed_loop(paper).summary()
+    assert result.summary()["C_final"] == pytest.approx(expected["C_final"], rel=1e-9)
+    assert result.summary()["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
+    assert result.summary()["energy"] == pytest.approx(expected["energy"], rel=1e-9)
+
+
+def test_table1_extremes_through_one_service(in_process: SPClient, paper: Scenario) -> None:
+    fleet = Fleet()
+    stubborn = paper.with_proclivity("4", 0.0)
+    baseline = play(in_process, stubborn, ControllerMode.NONE, "t1-baseline", fleet)
+    controlled = play(in_process, stubborn, ControllerMode.BOTH, "t1-ccc", fleet)
+    assert not baseline.feasible and baseline.summary()["maneuver_time_s"] is None
+    assert controlled.feasible
+    # the SP was told HDV 4's new prior, so its estimate starts from q = 0
+    assert controlled.records[0]["compliance"]["probability"]["4"] == 0.0
+    assert baseline.ledger_verified and controlled.ledger_verified
+
+
+def test_paper_against_uvicorn_on_sqlite(paper: Scenario) -> None:
+    with embedded_server() as server:
+        with SPClient(server.url, server.operator_token, server.auditor_token) as client:
+            assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-sqlite"))
+
+
+def test_paper_against_uvicorn_on_postgresql(paper: Scenario, tmp_path: Path) -> None:
+    with postgres_schema() as url:
+        env = dict(
+            os.environ,
+            DATABASE_URL=url,
+            CCC_ENVIRONMENT="test",
+            CCC_OPERATOR_TOKEN="op",
+            CCC_AUDITOR_TOKEN="au",
+        )
+        port = "8791"
+        process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "--factory",
+                "app.main:create_app",
+                "--port",
+                port,
+                "--log-level",
+                "warning",
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            from sim_client.embedded import _wait_ready
+
+            log = tmp_path / "none.log"
+            log.write_text("")
+            _wait_ready(f"http://127.0.0.1:{port}", process, log, 60.0)
+            with SPClient(f"http://127.0.0.1:{port}", "op", "au") as client:
+                assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-pg"))
+        finally:
+            process.terminate()
+            process.wait(timeout=15)
+
+
+def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [*CCC, "sim", "run", "scenarios/paper.toml", "--out", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert done.returncode == 0, done.stderr
+    import json
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    for key in (
+        "merging_pair",
+        "feasible",
+        "t_lateral_s",
+        "maneuver_time_s",
+        "energy",
+        "C_final",
+        "c_final",
+        "Mbar_final",
+        "P_final",
+        "solve_ms_median",
+        "ledger_verified",
+        "tokens",
+    ):
+        assert key in summary
+    assert summary["ledger_verified"] is True
+    assert (tmp_path / "run" / "x_t.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            [
+                "sim",
+                "run",
+                "scenarios/paper.toml",
+                "--out",
+                "x",
+                "--server",
+                "http://127.0.0.1:9",
+                "--operator-token",
+                "a",
+                "--auditor-token",
+                "b",
+            ],
+            "unreachable",
+        ),
+        (["sim", "run", "missing.toml", "--out", "x"], "no such"),
+        (
+            ["sim", "run", "scenarios/paper.toml", "--out", "x", "--server", "http://127.0.0.1:9"],
+            "tokens",
+        ),
+    ],
+)
+def test_cli_errors_are_one_line_and_exit_1(args: list[str], message: str) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CCC_")}
+    done = subprocess.run(
+        [*CCC, *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        env=env,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert done.returncode == 1
+    assert message in done.stderr and "Traceback" not in done.stderr
+
+
+def test_cli_refused_credential(tmp_path: Path) -> None:
+    with embedded_server() as server:
+        done = subprocess.run(
+            [
+                *CCC,
+                "sim",
+                "run",
+                "scenarios/paper.toml",
+                "--out",
+                str(tmp_path),
+                "--server",
+                server.url,
+                "--operator-token",
+                "wrong",
+                "--auditor-token",
+                "wrong",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+            cwd=Path(__file__).resolve().parents[2],
+        )
+    assert done.returncode == 1
+    assert "refused a credential" in done.stderr and "Traceback" not in done.stderr
