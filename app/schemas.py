@@ -150,6 +150,8 @@ class ComplianceConfig(_In):
 class ManeuverConfig(_In):
     sampling_period_s: float | None = Field(default=None, gt=0.0, le=1.0)
     maneuver_time_max_s: float | None = Field(default=None, gt=0.0, le=120.0)
+    sensor_rear_m: float | None = Field(default=None, ge=0.0, le=5000.0)
+    sensor_front_m: float | None = Field(default=None, ge=0.0, le=5000.0)
 
 
 class WeightsConfig(_In):

@@ -24,7 +24,7 @@ from planner.ocp import FixedHorizonSolver, LateralOcp, OcpKind
 from planner.scenario import Scenario
 from planner.snapshot import restore, snapshot
 from planner.vehicles import VehicleKind, VehicleLimits
-from planner.world import DriverModel, KinematicWorld, SimVehicle, Trace
+from planner.world import KinematicWorld, SimVehicle, Trace
 
 # Hard stop for a run: T plus the longest lateral move, in sampling periods.
 _MAX_EXTRA_TICKS = 200
@@ -195,7 +195,7 @@ def build_closed_loop(
     c = scenario.compliance
     vehicles = []
     for v in scenario.vehicles:
-        driver = DriverModel(v.proclivity, c.w_q, c.w_c, c.w_i) if v.kind == "HDV" else None
+        driver = v.driver_model(c)
         vehicles.append(SimVehicle(v.id, VehicleKind(v.kind), v.state(), v.desired, driver))
     world = KinematicWorld(
         vehicles, _human(params.planner), merging.id, scenario.road.lane_width_m, start_s

@@ -24,6 +24,7 @@ from planner.maneuver import ManeuverParams, VehicleInfo
 from planner.merging import PlannerParams
 from planner.ocp import SolverKind, SolverSettings
 from planner.vehicles import SafetyParams, VehicleKind, VehicleLimits, VehicleState
+from planner.world import DriverModel
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PAPER_SCENARIO = REPO_ROOT / "scenarios" / "paper.toml"
@@ -117,6 +118,23 @@ class Vehicle(_Strict):
     """Defaults to the initial speed (the paper's choice for HDVs)."""
     proclivity: float = Field(default=1.0, ge=0, le=1)
     """q_i; only human drivers use it."""
+    response_weights: tuple[float, float] | None = None
+    """(w_c, w_i) with which this driver reacts to the costs (default: the scenario's); a
+    stubborn driver reacts little. The SP does not know them: it assumes the scenario's."""
+
+    @field_validator("response_weights")
+    @classmethod
+    def _weights_in_unit_interval(cls, value: tuple[float, float] | None) -> Any:
+        if value is not None and not all(0.0 <= w <= 1.0 for w in value):
+            raise ValueError("response weights must lie in [0, 1]")
+        return value
+
+    def driver_model(self, compliance: Compliance) -> DriverModel | None:
+        """How this vehicle's driver turns published costs into P (None for a CAV)."""
+        if self.kind != "HDV":
+            return None
+        w_c, w_i = self.response_weights or (compliance.w_c, compliance.w_i)
+        return DriverModel(self.proclivity, compliance.w_q, w_c, w_i)
 
     @property
     def desired(self) -> float:

@@ -27,6 +27,7 @@ from planner.scenario import PAPER_SCENARIO, Scenario, ScenarioError, load_scena
 from sim_client import experiments
 from sim_client.client import ServiceError, ServiceUnreachable, SPClient
 from sim_client.embedded import embedded_server
+from sim_client.periods import run_periods, write_periods
 from sim_client.runner import Fleet, SimResult, play
 
 cli = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -240,6 +241,36 @@ def sim_experiment(
     loaded = _load(scenario)
     with _service(server, operator_token, auditor_token) as client:
         _run_experiment(name, loaded, out, _service_runner(client))
+
+
+@sim.command("periods")
+def sim_periods(
+    out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
+    periods: Annotated[int, typer.Option(min=1, max=200, help="Driving periods.")] = 6,
+    seed: Annotated[int, typer.Option(help="Seed of the random traffic.")] = 1,
+    scenario: ScenarioOption = PAPER_SCENARIO,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+) -> None:
+    """Periods one after another: new traffic, the same drivers, wallets and costs carried."""
+    loaded = _load(scenario)
+    with _service(server, operator_token, auditor_token) as client:
+        rows = run_periods(client, loaded, periods, seed, progress=_progress)
+    write_periods(rows, out)
+    table = Table(title="Periods: P_i at the start / tokens forfeited")
+    table.add_column("period")
+    table.add_column("feasible")
+    for driver in rows[0]["drivers"]:
+        table.add_column(driver)
+    for row in rows:
+        table.add_row(
+            str(row["period"]),
+            str(row["feasible"]),
+            *(f"{d['P_start']:.2f} / {d.get('forfeited', '-')}" for d in row["drivers"].values()),
+        )
+    console.print(table)
+    console.print(f"results in {out}/")
 
 
 def _run_experiment(

@@ -25,7 +25,7 @@ from planner.ocp import FixedHorizonSolver, LateralTrajectory
 from planner.scenario import Scenario
 from planner.snapshot import trajectory_from_dict
 from planner.vehicles import VehicleKind
-from planner.world import DriverModel, KinematicWorld, SimVehicle, Trace
+from planner.world import KinematicWorld, SimVehicle, Trace
 from sim_client.client import ServiceError, SPClient
 
 MAX_TICKS = 1000
@@ -69,7 +69,7 @@ def make_world(
             VehicleKind(v.kind),
             v.state(),
             v.desired,
-            DriverModel(v.proclivity, c.w_q, c.w_c, c.w_i) if v.kind == "HDV" else None,
+            v.driver_model(c),
         )
         for v in scenario.vehicles
     ]
@@ -156,9 +156,9 @@ class SimResult:
             else self.maneuver_time_s,
             "energy": None if not math.isfinite(self.energy) else self.energy,
             "C_final": last["global_cost"],
-            "c_final": {h: last["local_cost"][h] for h in humans},
+            "c_final": {h: last["local_cost"][h] for h in humans if h in last["local_cost"]},
             "Mbar_final": dict(last["mbar"]),
-            "P_final": {h: last["probability"][h] for h in humans},
+            "P_final": {h: last["probability"][h] for h in humans if h in last["probability"]},
             "ticks": len(self.compliance_records()),
             "solve_ms_median": {k: statistics.median(v) for k, v in sorted(solve.items()) if v},
             "ledger_verified": self.ledger_verified,
@@ -212,6 +212,7 @@ def play(
     top_up_tokens: int = 100,
     continue_from_period: str | None = None,
     progress: Callable[[int], None] | None = None,
+    config: dict[str, Any] | None = None,
 ) -> SimResult:
     """One lane change through the service, in a period of its own (``run_id``)."""
     fleet = fleet if fleet is not None else Fleet()
@@ -231,7 +232,7 @@ def play(
         if v.kind == "HDV" and top_up_tokens > 0:
             client.top_up(v.id, top_up_tokens, f"{run_id}-topup-{v.id}")
     humans = [v.id for v in scenario.fast_lane if v.kind == "HDV"]
-    client.set_config({"controller_mode": mode.value})
+    client.set_config({**(config or {}), "controller_mode": mode.value})
     committed = {h: client.wallet(h)["available_tokens"] for h in humans}
     if humans:
         client.open_period(run_id, {h: toll_tokens for h in humans})

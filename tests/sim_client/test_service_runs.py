@@ -214,3 +214,29 @@ def test_cli_refused_credential(tmp_path: Path) -> None:
         )
     assert done.returncode == 1
     assert "refused a credential" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_periods_carry_wallets_and_costs(
+    in_process: SPClient, paper: Scenario, tmp_path: Path
+) -> None:
+    from sim_client.periods import run_periods, write_periods
+
+    rows = run_periods(in_process, paper, periods=3, seed=1)
+    assert [r["period"] for r in rows] == [1, 2, 3]
+    assert all(r["ledger_verified"] for r in rows)
+    for driver in rows[0]["drivers"]:
+        wallet = 100
+        for row in rows:
+            d = row["drivers"][driver]
+            wallet -= d["forfeited"]
+            assert d["wallet_tokens"] == wallet  # what a period forfeits is gone, the rest back
+            assert d["forfeited"] + d["refunded"] == d["committed"] == 20
+        # costs carry over: no driver starts a later period less likely to comply
+        starts = [row["drivers"][driver]["P_start"] for row in rows]
+        assert starts == sorted(starts)
+    assert (
+        rows[-1]["drivers"]["responsive-1"]["P_start"]
+        > rows[0]["drivers"]["responsive-1"]["P_start"]
+    )
+    write_periods(rows, tmp_path)
+    assert (tmp_path / "periods.png").exists() and (tmp_path / "periods.csv").exists()

@@ -1,0 +1,187 @@
+"""Driving periods one after another (the paper's "subsequent maneuvers").
+
+Each period is a fresh lane change with new random traffic (seeded), by the same drivers:
+their wallets carry over, and so do the costs C, c_i and the averages M̄_i the SP ended the
+previous period with. Two kinds of human driver show what the refundable toll does over
+time: *responsive* ones react to the costs as the scenario assumes, *stubborn* ones barely.
+Infeasible draws are reported as such, never dropped.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from planner.compliance import ControllerMode  # noqa: E402
+from planner.scenario import Scenario, parse_scenario, random_scenario  # noqa: E402
+from sim_client.client import SPClient  # noqa: E402
+from sim_client.runner import Fleet, SimResult, play  # noqa: E402
+
+# (id, kind, proclivity q_i, response weights (w_c, w_i) or None for the scenario's)
+DRIVERS: tuple[tuple[str, str, float, tuple[float, float] | None], ...] = (
+    ("responsive-1", "HDV", 0.3, None),
+    ("responsive-2", "HDV", 0.5, None),
+    ("stubborn-1", "HDV", 0.0, (0.05, 0.05)),
+    ("cav-1", "CAV", 1.0, None),
+    ("cav-2", "CAV", 1.0, None),
+)
+
+
+# every driver of the fleet takes part in every period's maneuver
+WIDE_SENSORS = {"maneuver": {"sensor_rear_m": 1000.0, "sensor_front_m": 1000.0}}
+
+
+def period_scenario(base: Scenario, seed: int, period: int) -> Scenario:
+    """New traffic for period ``period``: random positions and speeds, the same drivers in
+    a random order."""
+    draw = random_scenario(seed * 1000 + period, len(DRIVERS), 0.5, base)
+    order = np.random.default_rng(seed * 1000 + period).permutation(len(DRIVERS))
+    lane = sorted(draw.fast_lane, key=lambda v: -v.x_m)
+    vehicles = []
+    for slot, driver_index in zip(lane, order, strict=True):
+        vid, kind, q, weights = DRIVERS[int(driver_index)]
+        entry = slot.model_dump(mode="json") | {
+            "id": vid,
+            "kind": kind,
+            "proclivity": q,
+            "response_weights": weights,
+        }
+        entry["desired_speed_mps"] = 30.0 if kind == "CAV" else slot.speed_mps
+        vehicles.append(entry)
+    data = draw.model_dump(mode="json")
+    others = [v for v in data["vehicles"] if v["role"] == "merging" or v["kind"] == "obstacle"]
+    data["vehicles"] = vehicles + others
+    data["meta"]["name"] = f"periods-{seed}-{period}"
+    return parse_scenario(data, f"period {period}")
+
+
+def run_periods(
+    client: SPClient,
+    base: Scenario,
+    periods: int,
+    seed: int,
+    toll_tokens: int = 20,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    fleet = Fleet()
+    rows: list[dict[str, Any]] = []
+    previous: str | None = None
+    humans = [d[0] for d in DRIVERS if d[1] == "HDV"]
+    for period in range(1, periods + 1):
+        scenario = period_scenario(base, seed, period)
+        run_id = f"period-{seed}-{period}-{fleet.clock_s:.0f}"
+        if progress:
+            progress(f"period {period}/{periods}")
+        result: SimResult = play(
+            client,
+            scenario,
+            ControllerMode.BOTH,
+            run_id,
+            fleet,
+            toll_tokens=toll_tokens,
+            top_up_tokens=100 if period == 1 else 0,
+            continue_from_period=previous,
+            config=WIDE_SENSORS,
+        )
+        summary = result.summary()
+        first = result.compliance_records()[0]["compliance"]
+        rows.append(
+            {
+                "period": period,
+                "feasible": summary["feasible"],
+                "merging_pair_ids": summary["merging_pair_ids"],
+                "maneuver_time_s": summary["maneuver_time_s"],
+                "energy": summary["energy"],
+                "ledger_verified": summary["ledger_verified"],
+                "drivers": {
+                    h: {
+                        "P_start": first["probability"][h],
+                        "P_end": summary["P_final"][h],
+                        "c_end": summary["c_final"][h],
+                        "Mbar_end": summary["Mbar_final"][h],
+                        **summary["tokens"].get(h, {}),
+                        "wallet_tokens": client.wallet(h)["available_tokens"],
+                    }
+                    for h in humans
+                },
+            }
+        )
+        previous = run_id
+    return rows
+
+
+def write_periods(rows: list[dict[str, Any]], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "periods.json").write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
+    humans = list(rows[0]["drivers"])
+    with (out / "periods.csv").open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(
+            [
+                "period",
+                "feasible",
+                "maneuver_time_s",
+                "energy",
+                "driver",
+                "P_start",
+                "P_end",
+                "c_end",
+                "Mbar_end",
+                "forfeited",
+                "refunded",
+                "wallet",
+            ]
+        )
+        for row in rows:
+            for h in humans:
+                d = row["drivers"][h]
+                writer.writerow(
+                    [
+                        row["period"],
+                        row["feasible"],
+                        row["maneuver_time_s"],
+                        row["energy"],
+                        h,
+                        d["P_start"],
+                        d["P_end"],
+                        d["c_end"],
+                        d["Mbar_end"],
+                        d.get("forfeited"),
+                        d.get("refunded"),
+                        d["wallet_tokens"],
+                    ]
+                )
+    periods = [r["period"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    for h in humans:
+        axes[0].plot(periods, [r["drivers"][h]["P_start"] for r in rows], "o-", label=h)
+        axes[1].plot(
+            periods,
+            [r["drivers"][h].get("forfeited", 0) for r in rows],
+            "o-",
+            label=f"{h} forfeited",
+        )
+    axes[0].set_title("P_i at the start of each period")
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[1].set_title("tokens forfeited per period (of the toll)")
+    axes[2].plot(
+        periods, [r["maneuver_time_s"] or np.nan for r in rows], "o-", label="maneuver time [s]"
+    )
+    axes[2].plot(periods, [r["energy"] or np.nan for r in rows], "s-", label="triplet energy")
+    axes[2].set_title("maneuver time and energy (gaps: infeasible)")
+    for ax in axes:
+        ax.set_xlabel("period")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "periods.png", dpi=120)
+    plt.close(fig)
