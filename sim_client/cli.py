@@ -258,7 +258,7 @@ def sim_periods(
     with _service(server, operator_token, auditor_token) as client:
         rows = run_periods(client, loaded, periods, seed, progress=_progress)
     write_periods(rows, out)
-    table = Table(title="Periods: P_i at the start / tokens forfeited")
+    table = Table(title="Periods: the driver's P_i at the start / tokens forfeited of 20")
     table.add_column("period")
     table.add_column("feasible")
     for driver in rows[0]["drivers"]:

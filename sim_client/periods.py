@@ -105,6 +105,7 @@ def run_periods(
                 "drivers": {
                     h: {
                         "P_start": first["probability"][h],
+                        "P_driver_start": _first(result.trace.probability.get(h)),
                         "P_end": summary["P_final"][h],
                         "c_end": summary["c_final"][h],
                         "Mbar_end": summary["Mbar_final"][h],
@@ -117,6 +118,10 @@ def run_periods(
         )
         previous = run_id
     return rows
+
+
+def _first(values: list[float] | None) -> float | None:
+    return values[0] if values else None
 
 
 def write_periods(rows: list[dict[str, Any]], out: Path) -> None:
@@ -163,7 +168,16 @@ def write_periods(rows: list[dict[str, Any]], out: Path) -> None:
     periods = [r["period"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for h in humans:
-        axes[0].plot(periods, [r["drivers"][h]["P_start"] for r in rows], "o-", label=h)
+        line = axes[0].plot(
+            periods, [r["drivers"][h]["P_driver_start"] for r in rows], "o-", label=f"{h} (driver)"
+        )
+        axes[0].plot(
+            periods,
+            [r["drivers"][h]["P_start"] for r in rows],
+            ":",
+            color=line[0].get_color(),
+            label=f"{h} (SP's estimate)",
+        )
         axes[1].plot(
             periods,
             [r["drivers"][h].get("forfeited", 0) for r in rows],
