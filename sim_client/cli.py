@@ -267,7 +267,10 @@ def sim_periods(
         table.add_row(
             str(row["period"]),
             str(row["feasible"]),
-            *(f"{d['P_start']:.2f} / {d.get('forfeited', '-')}" for d in row["drivers"].values()),
+            *(
+                f"{d['P_driver_start']:.2f} / {d.get('forfeited', '-')}"
+                for d in row["drivers"].values()
+            ),
         )
     console.print(table)
     console.print(f"results in {out}/")
