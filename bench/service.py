@@ -14,11 +14,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -26,58 +23,14 @@ from typing import Any
 import httpx
 import websockets
 
-OPERATOR_TOKEN = "bench-operator"
+from sim_client.embedded import embedded_server
+
 RATE_HZ = 10.0
 
 
-def start_server(port: int, database_url: str) -> subprocess.Popen[bytes]:
-    env = dict(
-        os.environ,
-        DATABASE_URL=database_url,
-        CCC_ENVIRONMENT="test",
-        CCC_OPERATOR_TOKEN=OPERATOR_TOKEN,
-        CCC_AUDITOR_TOKEN="bench-auditor",
-        CCC_WS_MESSAGES_PER_S="1000",
-        CCC_WS_BURST="1000",
-    )
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "app.main:create_app",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-            "--no-access-log",
-        ],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-
-
-def wait_ready(base: str, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise SystemExit(f"the service exited: {server.stderr.read().decode()[-2000:]}")  # type: ignore[union-attr]
-        try:
-            if httpx.get(f"{base}/readyz", timeout=1.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise SystemExit("the service did not become ready")
-
-
-async def register(base: str, count: int, prefix: str) -> dict[str, str]:
+async def register(base: str, operator_token: str, count: int, prefix: str) -> dict[str, str]:
     tokens: dict[str, str] = {}
-    headers = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+    headers = {"Authorization": f"Bearer {operator_token}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30.0) as client:
         for i in range(count):
             vid = f"{prefix}{i}"
@@ -197,38 +150,30 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="small load, under a minute")
     parser.add_argument("--database-url", help="default: a fresh SQLite file")
     parser.add_argument("--json", type=Path, help="write the results here")
-    parser.add_argument("--port", type=int, default=8799)
     args = parser.parse_args()
     levels = (50, 200) if args.quick else (100, 300, 1000)
     duration_s = 8.0 if args.quick else 20.0
-    with tempfile.TemporaryDirectory() as directory:
-        url = args.database_url or f"sqlite:///{Path(directory) / 'bench.sqlite3'}"
-        backend = url.split(":", 1)[0].split("+", 1)[0]
-        base = f"http://127.0.0.1:{args.port}"
-        server = start_server(args.port, url)
-        try:
-            wait_ready(base, server)
-            tokens = asyncio.run(register(base, max(levels), f"b{int(time.time())}-"))
-            rows = []
-            for transport in ("websocket", "rest"):
-                for count in levels:
-                    subset = dict(list(tokens.items())[:count])
-                    row = asyncio.run(run_level(base, transport, subset, duration_s))
-                    row["backend"] = backend
-                    rows.append(row)
-                    print(
-                        f"{backend:>10} {transport:>9} {count:>5} vehicles: "
-                        f"{row['reports_per_s']:8.0f} reports/s of {row['offered_per_s']:6.0f}"
-                        f" offered, p50 {row['p50_ms'] or 0:7.1f} ms, "
-                        f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}",
-                        flush=True,
-                    )
-        finally:
-            server.terminate()
-            try:
-                server.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                server.kill()
+    url = args.database_url
+    backend = "sqlite" if url is None else url.split(":", 1)[0].split("+", 1)[0]
+    rows = []
+    unlimited = {"CCC_WS_MESSAGES_PER_S": "1000", "CCC_WS_BURST": "1000", "CCC_ENVIRONMENT": "test"}
+    with embedded_server(database_url=url, environment=unlimited) as server:
+        tokens = asyncio.run(
+            register(server.url, server.operator_token, max(levels), f"b{int(time.time())}-")
+        )
+        for transport in ("websocket", "rest"):
+            for count in levels:
+                subset = dict(list(tokens.items())[:count])
+                row = asyncio.run(run_level(server.url, transport, subset, duration_s))
+                row["backend"] = backend
+                rows.append(row)
+                print(
+                    f"{backend:>10} {transport:>9} {count:>5} vehicles: "
+                    f"{row['reports_per_s']:8.0f} reports/s of {row['offered_per_s']:6.0f}"
+                    f" offered, p50 {row['p50_ms'] or 0:7.1f} ms, "
+                    f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}",
+                    flush=True,
+                )
     best = max(
         (r for r in rows if r["errors"] == 0 and (r["p99_ms"] or 1e9) < 50.0),
         key=lambda r: r["reports_per_s"],

@@ -177,6 +177,18 @@ def _vehicle(row: Any) -> VehicleRecord:
     )
 
 
+def _report(row: Any) -> StateReport:
+    return StateReport(
+        row.vehicle_id,
+        row.generation_time_s,
+        row.x_m,
+        row.y_m,
+        row.heading_rad,
+        row.speed_mps,
+        row.accel_mps2,
+    )
+
+
 def _maneuver(row: Any) -> ManeuverRecord:
     return ManeuverRecord(
         row.maneuver_id,
@@ -349,40 +361,19 @@ class Registry:
 
         return self._write(write)
 
-    def latest_reports(self, vehicle_ids: Sequence[str]) -> dict[str, StateReport]:
+    def latest_reports(self, vehicle_ids: Sequence[str] | None = None) -> dict[str, StateReport]:
+        """The latest report of each listed vehicle (of every vehicle without a list)."""
+
         def read(conn: Connection) -> dict[str, StateReport]:
-            rows = conn.execute(select(ReportRow).where(ReportRow.vehicle_id.in_(vehicle_ids)))
-            return {
-                r.vehicle_id: StateReport(
-                    r.vehicle_id,
-                    r.generation_time_s,
-                    r.x_m,
-                    r.y_m,
-                    r.heading_rad,
-                    r.speed_mps,
-                    r.accel_mps2,
-                )
-                for r in rows
-            }
+            query = select(ReportRow)
+            if vehicle_ids is not None:
+                query = query.where(ReportRow.vehicle_id.in_(vehicle_ids))
+            return {r.vehicle_id: _report(r) for r in conn.execute(query)}
 
         return self._read(read)
 
     def all_reports(self) -> dict[str, StateReport]:
-        def read(conn: Connection) -> dict[str, StateReport]:
-            return {
-                r.vehicle_id: StateReport(
-                    r.vehicle_id,
-                    r.generation_time_s,
-                    r.x_m,
-                    r.y_m,
-                    r.heading_rad,
-                    r.speed_mps,
-                    r.accel_mps2,
-                )
-                for r in conn.execute(select(ReportRow))
-            }
-
-        return self._read(read)
+        return self.latest_reports(None)
 
     # -- maneuvers -----------------------------------------------------------------------
 

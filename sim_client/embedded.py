@@ -31,8 +31,15 @@ def _free_port() -> int:
 
 
 @contextmanager
-def embedded_server(ready_timeout_s: float = 120.0) -> Iterator[Server]:
-    """Start the service, wait for /readyz, yield where it listens; stop it afterwards."""
+def embedded_server(
+    ready_timeout_s: float = 120.0,
+    database_url: str | None = None,
+    environment: dict[str, str] | None = None,
+) -> Iterator[Server]:
+    """Start the service, wait for /readyz, yield where it listens; stop it afterwards.
+
+    ``database_url`` defaults to a temporary SQLite file; ``environment`` adds settings.
+    """
     with tempfile.TemporaryDirectory(prefix="social-planner-") as directory:
         port = _free_port()
         server = Server(
@@ -41,9 +48,10 @@ def embedded_server(ready_timeout_s: float = 120.0) -> Iterator[Server]:
         env = dict(
             os.environ,
             CCC_ENVIRONMENT="production",
-            DATABASE_URL=f"sqlite:///{Path(directory) / 'social-planner.sqlite3'}",
+            DATABASE_URL=database_url or f"sqlite:///{Path(directory) / 'social-planner.sqlite3'}",
             CCC_OPERATOR_TOKEN=server.operator_token,
             CCC_AUDITOR_TOKEN=server.auditor_token,
+            **(environment or {}),
         )
         log = (Path(directory) / "server.log").open("wb")
         process = subprocess.Popen(

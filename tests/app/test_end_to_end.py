@@ -5,19 +5,15 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from planner.closed_loop import run_closed_loop
-from planner.maneuver import Phase, TickReport
-from planner.ocp import LateralTrajectory
+from planner.closed_loop import _human, run_closed_loop
 from planner.scenario import Scenario, load_scenario
-from planner.snapshot import trajectory_from_dict
-from planner.vehicles import VehicleKind
-from planner.world import DriverModel, KinematicWorld, SimVehicle
+from planner.world import KinematicWorld
+from sim_client.runner import make_world, report_from_record
 from tests.ledger.conftest import BACKENDS, fresh_database
 
 OPERATOR = {"Authorization": "Bearer operator-secret"}
@@ -40,48 +36,8 @@ def settings(url: str) -> Settings:
     )
 
 
-def as_report(record: dict[str, Any]) -> TickReport:
-    lateral = record["lateral"]
-    return TickReport(
-        k=record["k"],
-        time_s=record["time_s"],
-        phase=Phase(record["phase"]),
-        pair=None,
-        numbering={},
-        compliance=None,
-        costs_in_force=(
-            record["costs_in_force"]["global_cost"],
-            record["costs_in_force"]["local_cost"],
-        ),
-        references={v: trajectory_from_dict(t) for v, t in record["references"].items()},
-        lateral=None
-        if lateral is None
-        else LateralTrajectory(
-            lateral["start_s"],
-            lateral["step_s"],
-            lateral["speed_mps"],
-            np.asarray(lateral["states"]),
-            np.asarray(lateral["steer_rad"]),
-        ),
-        fresh_references=record["fresh_references"],
-    )
-
-
 def world_of(paper: Scenario) -> KinematicWorld:
-    from planner.closed_loop import _human
-
-    c = paper.compliance
-    vehicles = [
-        SimVehicle(
-            v.id,
-            VehicleKind(v.kind),
-            v.state(),
-            v.desired,
-            DriverModel(v.proclivity, c.w_q, c.w_c, c.w_i) if v.kind == "HDV" else None,
-        )
-        for v in paper.vehicles
-    ]
-    return KinematicWorld(vehicles, _human(paper.planner_params()), "C", paper.road.lane_width_m)
+    return make_world(paper, _human(paper.planner_params()))
 
 
 def report_all(client: TestClient, tokens: dict[str, str], world: KinematicWorld) -> None:
@@ -144,7 +100,7 @@ def drive(
         record = r.json()["record"]
         if record["phase"] in ("completed", "failed"):
             return record
-        world.advance(as_report(record), delta)
+        world.advance(report_from_record(record), delta)
         report_all(client, tokens, world)
 
 

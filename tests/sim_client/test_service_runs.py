@@ -77,43 +77,10 @@ def test_paper_against_uvicorn_on_sqlite(paper: Scenario) -> None:
             assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-sqlite"))
 
 
-def test_paper_against_uvicorn_on_postgresql(paper: Scenario, tmp_path: Path) -> None:
-    with postgres_schema() as url:
-        env = dict(
-            os.environ,
-            DATABASE_URL=url,
-            CCC_ENVIRONMENT="test",
-            CCC_OPERATOR_TOKEN="op",
-            CCC_AUDITOR_TOKEN="au",
-        )
-        port = "8791"
-        process = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "--factory",
-                "app.main:create_app",
-                "--port",
-                port,
-                "--log-level",
-                "warning",
-            ],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        try:
-            from sim_client.embedded import _wait_ready
-
-            log = tmp_path / "none.log"
-            log.write_text("")
-            _wait_ready(f"http://127.0.0.1:{port}", process, log, 60.0)
-            with SPClient(f"http://127.0.0.1:{port}", "op", "au") as client:
-                assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-pg"))
-        finally:
-            process.terminate()
-            process.wait(timeout=15)
+def test_paper_against_uvicorn_on_postgresql(paper: Scenario) -> None:
+    with postgres_schema() as url, embedded_server(database_url=url) as server:
+        with SPClient(server.url, server.operator_token, server.auditor_token) as client:
+            assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-pg"))
 
 
 def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
