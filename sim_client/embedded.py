@@ -45,14 +45,15 @@ def embedded_server(
         server = Server(
             f"http://127.0.0.1:{port}", secrets.token_urlsafe(24), secrets.token_urlsafe(24)
         )
-        env = dict(
-            os.environ,
-            CCC_ENVIRONMENT="production",
-            DATABASE_URL=database_url or f"sqlite:///{Path(directory) / 'social-planner.sqlite3'}",
-            CCC_OPERATOR_TOKEN=server.operator_token,
-            CCC_AUDITOR_TOKEN=server.auditor_token,
+        env = {
+            **os.environ,
+            "CCC_ENVIRONMENT": "production",
+            "DATABASE_URL": database_url
+            or f"sqlite:///{Path(directory) / 'social-planner.sqlite3'}",
+            "CCC_OPERATOR_TOKEN": server.operator_token,
+            "CCC_AUDITOR_TOKEN": server.auditor_token,
             **(environment or {}),
-        )
+        }
         log = (Path(directory) / "server.log").open("wb")
         process = subprocess.Popen(
             [
