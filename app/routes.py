@@ -7,7 +7,16 @@ import time
 from dataclasses import asdict
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, Path, Request, WebSocket, WebSocketDisconnect
+from fastapi import (
+    APIRouter,
+    Depends,
+    Header,
+    Path,
+    Query,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+)
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
@@ -393,6 +402,71 @@ def get_vehicle(station_id: StationId, sp: PlannerDep, _: Auditor) -> VehicleRea
 def get_wallet(station_id: StationId, sp: PlannerDep, _: Auditor) -> dict[str, Any]:
     wallet = sp.ledger.get_wallet(station_id)
     return asdict(wallet) | {"available_tokens": wallet.available_tokens}
+
+
+AfterQuery = Annotated[int, Query(ge=0, le=2**62, description="continue after this sequence")]
+AfterKQuery = Annotated[int, Query(ge=-1, le=10**9, description="continue after this tick")]
+LimitQuery = Annotated[int, Query(ge=1, le=1000)]
+
+
+def _page(page: Any) -> dict[str, Any]:
+    return {"items": [asdict(item) for item in page.items], "next_after": page.next_after}
+
+
+@router.get("/wallets/{station_id}/entries", tags=["auditor"])
+def wallet_entries(
+    station_id: StationId,
+    sp: PlannerDep,
+    settings: SettingsDep,
+    _: Auditor,
+    after: AfterQuery = 0,
+    limit: LimitQuery = 100,
+) -> dict[str, Any]:
+    """A wallet's transfers in journal order, one page at a time."""
+    limit = min(limit, settings.max_page_size)
+    return _page(sp.ledger.wallet_entries(station_id, after_seq=after, limit=limit))
+
+
+@router.get("/periods/{period_id}/assessments", tags=["auditor"])
+def period_assessments(
+    period_id: PeriodId,
+    sp: PlannerDep,
+    settings: SettingsDep,
+    _: Auditor,
+    after: AfterQuery = 0,
+    limit: LimitQuery = 100,
+) -> dict[str, Any]:
+    """Every tick's assessment of every driver of the period, with the tokens charged."""
+    limit = min(limit, settings.max_page_size)
+    return _page(sp.ledger.period_assessments(period_id, after_seq=after, limit=limit))
+
+
+@router.get("/periods/{period_id}/transfers", tags=["auditor"])
+def period_transfers(
+    period_id: PeriodId,
+    sp: PlannerDep,
+    settings: SettingsDep,
+    _: Auditor,
+    after: AfterQuery = 0,
+    limit: LimitQuery = 100,
+) -> dict[str, Any]:
+    """The period's settlements: tolls committed, charges posted, remainders voided."""
+    limit = min(limit, settings.max_page_size)
+    return _page(sp.ledger.period_transfers(period_id, after_seq=after, limit=limit))
+
+
+@router.get("/periods/{period_id}/controller", tags=["auditor"])
+def controller_history(
+    period_id: PeriodId,
+    sp: PlannerDep,
+    settings: SettingsDep,
+    _: Auditor,
+    after_k: AfterKQuery = -1,
+    limit: LimitQuery = 100,
+) -> dict[str, Any]:
+    """C(k) and every c_i(k) of the period, tick by tick."""
+    limit = min(limit, settings.max_page_size)
+    return _page(sp.ledger.controller_history(period_id, after_k=after_k, limit=limit))
 
 
 @router.get("/periods/{period_id}", tags=["auditor"])

@@ -138,6 +138,19 @@ def test_paper_through_the_api_matches_the_closed_loop(database_url: str) -> Non
         assert hdv1["available_tokens"] == 100  # HDV 1 complied: full refund
         hdv4 = client.get("/v1/wallets/4", headers=AUDITOR).json()
         assert 80 <= hdv4["available_tokens"] < 100  # HDV 4 forfeited part of its toll
+        # the audit trail adds up: HDV 4's charges are what its wallet lost
+        charges, after = 0, 0
+        while after is not None:
+            page = client.get(
+                f"/v1/periods/p1/assessments?after={after}&limit=1000", headers=AUDITOR
+            ).json()
+            charges += sum(a["charge_tokens"] for a in page["items"] if a["vehicle_id"] == "4")
+            after = page["next_after"]
+        assert charges == 100 - hdv4["available_tokens"]
+        history = client.get("/v1/periods/p1/controller?limit=1000", headers=AUDITOR).json()
+        assert len(history["items"]) == len(ticks) - 1  # every tick but the final one
+        entries = client.get("/v1/wallets/4/entries", headers=AUDITOR).json()["items"]
+        assert {e["kind"] for e in entries} >= {"single", "pending"}
 
 
 def test_restart_mid_maneuver_continues_the_same_maneuver(database_url: str) -> None:
