@@ -174,19 +174,20 @@ def main() -> int:
                     f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}",
                     flush=True,
                 )
-    best = max(
-        (r for r in rows if r["errors"] == 0 and (r["p99_ms"] or 1e9) < 50.0),
-        key=lambda r: r["reports_per_s"],
-        default=None,
-    )
+    # the highest load held: every report answered, none failed; its latency as measured
+    held = [r for r in rows if r["errors"] == 0 and r["reports_per_s"] >= 0.95 * r["offered_per_s"]]
+    best = max(held, key=lambda r: r["reports_per_s"], default=None)
     summary = {
         "backend": backend,
+        "transport": best["transport"] if best else None,
         "vehicles": best["vehicles"] if best else 0,
         "reports_per_s": best["reports_per_s"] if best else 0.0,
         "p50_ms": best["p50_ms"] if best else None,
         "p99_ms": best["p99_ms"] if best else None,
         "errors": sum(r["errors"] for r in rows),
-        "note": "the highest load level held with zero errors and p99 under 50 ms",
+        "target_met": bool(best and best["vehicles"] >= 1000 and (best["p99_ms"] or 1e9) < 50),
+        "note": "the highest load level held (>= 95 % of the offered reports answered, no "
+        "error); target: 1,000 vehicles at 10 Hz with p99 under 50 ms",
         "levels": rows,
     }
     print(json.dumps({k: v for k, v in summary.items() if k != "levels"}))

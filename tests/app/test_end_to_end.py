@@ -182,3 +182,70 @@ def test_restart_mid_maneuver_continues_the_same_maneuver(database_url: str) -> 
         # a replayed tick returns the recorded one
         again = client.post("/v1/maneuvers/m1/ticks", json={"time_s": 0.0}, headers=tokens["C"])
         assert again.status_code == 200 and again.json()["k"] == 0
+
+
+def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
+    """The 10 Hz loop over each vehicle's stream: reports in, C's ticks and advice out."""
+    from contextlib import ExitStack
+
+    paper = load_scenario()
+    expected = run_closed_loop(paper).summary()
+    world = world_of(paper)
+    delta = paper.maneuver.sampling_period_s
+    with TestClient(create_app(settings(f"sqlite:///{tmp_path / 'ws.sqlite3'}"))) as client:
+        tokens = setup_paper(client, paper)
+        with ExitStack() as stack:
+            streams = {
+                vid: stack.enter_context(
+                    client.websocket_connect(f"/v1/vehicles/{vid}/stream", headers=tokens[vid])
+                )
+                for vid in tokens
+            }
+
+            def report_over_streams() -> None:
+                for vid, state in world.states().items():
+                    streams[vid].send_json(
+                        {
+                            "type": "report",
+                            "report": {
+                                "generation_time_s": world.time_s,
+                                "position": {"x_m": state.x_m, "y_m": state.y_m},
+                                "heading_rad": state.heading_rad,
+                                "speed_mps": state.speed_mps,
+                            },
+                        }
+                    )
+                    assert streams[vid].receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+
+            report_over_streams()
+            r = client.post(
+                "/v1/maneuvers",
+                json={"maneuver_id": "m1", "obstacle_id": "U", "period_id": "p1"},
+                headers=tokens["C"],
+            )
+            assert r.status_code == 201, r.text
+            while True:
+                streams["C"].send_json(
+                    {"type": "tick", "maneuver_id": "m1", "time_s": world.time_s}
+                )
+                tick = streams["C"].receive_json()
+                assert tick["type"] == "tick", tick
+                record = tick["record"]
+                if record["phase"] in ("completed", "failed"):
+                    break
+                world.advance(report_from_record(record), delta)
+                report_over_streams()
+            streams["4"].send_json({"type": "advice", "maneuver_id": "m1"})
+            advice = streams["4"].receive_json()
+        assert record["phase"] == "completed"
+        assert record["pair"]["numbering"] == expected["merging_pair"]
+        assert record["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
+        assert advice["type"] == "advice" and advice["role"] == "rear"
+        final = [
+            t
+            for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()
+            if t["record"]["compliance"]
+        ]
+        assert final[-1]["record"]["compliance"]["global_cost"] == pytest.approx(
+            expected["C_final"], rel=1e-6
+        )
