@@ -582,7 +582,8 @@ class LateralResult:
         return self.status is SolveStatus.OPTIMAL
 
     @property
-    def duration_s(self) -> float:
+    def move_time_s(self) -> float:
+        """t_f^l - t^l: how long C's lateral move takes (simulated time)."""
         if self.trajectory is None:
             return INF
         return self.trajectory.end_s - self.trajectory.start_s

@@ -42,7 +42,7 @@ def test_paper_run_merges_between_cav3_and_hdv4() -> None:
     assert t_l <= result.scenario.maneuver.maneuver_time_max_s  # eq. 13c bounds t^l
     lateral = result.process.lateral
     assert lateral is not None
-    assert summary["maneuver_time_s"] == pytest.approx(t_l + lateral.duration_s)
+    assert summary["maneuver_time_s"] == pytest.approx(t_l + lateral.move_time_s)
 
 
 def test_hdv4_slows_down_to_open_the_gap() -> None:

@@ -213,10 +213,10 @@ def test_lateral_ocp_reaches_the_fast_lane(
     end = result.trajectory.states[-1]
     assert end[1] == pytest.approx(4.0, abs=1e-6)
     assert end[2] == pytest.approx(0.0, abs=1e-6)
-    assert 0.05 < result.duration_s < 3.0
+    assert 0.05 < result.move_time_s < 3.0
     assert np.all(np.abs(result.trajectory.steer_rad) <= planner_params.limits.steer_max_rad + 1e-7)
     ys = result.trajectory.states[:, 1]
     assert ys.min() >= -2.0 - 1e-9 and ys.max() <= 6.0 + 1e-9
     # a costlier steering makes the move slower
     slow = lateral_ocp.solve(3.0, 100.0, 29.5, alpha_phi=100.0, alpha_t=ALPHA_T)
-    assert slow.duration_s > result.duration_s
+    assert slow.move_time_s > result.move_time_s
