@@ -176,10 +176,10 @@ def _service(
 
 def _service_runner(client: SPClient) -> experiments.Runner:
     fleet = Fleet()
-    session = secrets.token_hex(3)
+    invocation = secrets.token_hex(3)  # keeps run ids unique across invocations
 
     def run(scenario: Scenario, mode: ControllerMode) -> SimResult:
-        run_id = f"{scenario.meta.name[:30]}-{session}-{fleet.runs + 1}-{mode.value}"
+        run_id = f"{scenario.meta.name[:30]}-{invocation}-{fleet.runs + 1}-{mode.value}"
         with Progress(
             TextColumn("{task.description}"),
             BarColumn(),

@@ -1,4 +1,4 @@
-"""Shared fixtures: the paper's parameters and solvers built once per test session."""
+"""Shared fixtures: the paper's parameters and solvers built once per test run."""
 
 import pytest
 
