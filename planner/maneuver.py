@@ -224,8 +224,10 @@ class LaneChangeProcess:
         report_notes = list(plan.notes)
         lateral_go = False
         d = self.params.planner.safety.distance_m
-        if self.pair is not None and longitudinally_safe(
-            states, self.cav_id, self.obstacle_id, self.pair, d
+        # eq. 20 is checked for a pair this tick's plan found feasible; with none, the
+        # process tries again at t_{k+1} (docs/planner.md)
+        if chosen is not None and longitudinally_safe(
+            states, self.cav_id, self.obstacle_id, chosen, d
         ):
             lateral_go = self._start_lateral(time_s, states, report_notes)
         if (

@@ -45,6 +45,8 @@ INF = math.inf
 FEASIBILITY_TOL = 1e-5
 # Slack below which the exact pre-checks call a QP infeasible (IPOPT's constr_viol_tol).
 PRECHECK_TOL = 1e-8
+MIN_LATERAL_SPEED_MPS = 0.5
+"""Below this speed C does not start its lateral move (the lateral OCP reports infeasible)."""
 _INFEASIBLE_STATUSES = ("Infeasible_Problem_Detected", "Restoration_Failed")
 
 
@@ -651,6 +653,15 @@ class LateralOcp:
         by tightening |phi| (eq. 10's steering bound alone lets the kinematic model change
         lanes in half a second at tens of m/s^2).
         """
+        if not speed_mps > MIN_LATERAL_SPEED_MPS:
+            # the kinematic bicycle moves sideways only while it rolls forwards
+            return LateralResult(
+                SolveStatus.INFEASIBLE,
+                INF,
+                None,
+                0.0,
+                f"no lane change at {speed_mps:g} m/s (needs > {MIN_LATERAL_SPEED_MPS} m/s)",
+            )
         n, lane = self._n, self.lane_width_m
         y0, y_target = 0.0, lane
         guess_h = min(1.5, horizon_max_s)

@@ -1,13 +1,14 @@
 """The lane-changing process: errors, eq. 20, the T rule, the lateral move, resuming."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from planner.closed_loop import run_closed_loop
+from planner.closed_loop import build_closed_loop, run_closed_loop
 from planner.maneuver import LaneChangeProcess, Phase, longitudinally_safe, state_error
-from planner.merging import PairOption
+from planner.merging import MergePlanner, PairOption, TickPlan
 from planner.ocp import LateralOcp, LateralResult, SolveStatus
 from planner.scenario import Scenario
 from planner.vehicles import LongitudinalTrajectory, SafetyParams, VehicleState
@@ -90,3 +91,46 @@ def test_lateral_move_respects_the_lateral_acceleration_bound(paper: Scenario) -
     end = {vid: states[-1] for vid, states in result.trace.states.items()}
     assert end["3"].x_m > end["C"].x_m > end["4"].x_m
     assert end["C"].y_m == pytest.approx(paper.road.lane_width_m, abs=1e-6)
+
+
+class ForgetsThePair:
+    """A merge planner whose plan at one tick finds no feasible pair."""
+
+    def __init__(self, inner: MergePlanner, at_call: int) -> None:
+        self.inner, self.at_call, self.calls = inner, at_call, 0
+
+    def plan(self, *args: object, **kwargs: object) -> TickPlan:
+        plan = self.inner.plan(*args, **kwargs)  # type: ignore[arg-type]
+        self.calls += 1
+        return replace(plan, chosen=None) if self.calls == self.at_call else plan
+
+
+def _first_lateral_go(paper: Scenario, forget_at_call: int | None) -> int:
+    process, world = build_closed_loop(paper)
+    if forget_at_call is not None:
+        process.planner = ForgetsThePair(process.planner, forget_at_call)  # type: ignore[assignment]
+    delta = process.params.sampling_period_s
+    for k in range(100):
+        report = process.tick(k * delta, world.states())
+        if report.lateral_go:
+            return k
+        world.advance(report, delta)
+    raise AssertionError("never merged")
+
+
+def test_eq20_is_checked_only_for_a_pair_found_feasible_at_this_tick(paper: Scenario) -> None:
+    k_go = _first_lateral_go(paper, None)
+    assert k_go == 38
+    # the tick at which eq. 20 first holds finds no feasible pair: no lateral move on the
+    # strength of an earlier tick's pair; the next tick (pair feasible again) starts it
+    assert _first_lateral_go(paper, forget_at_call=k_go + 1) == k_go + 1
+
+
+def test_no_lane_change_at_standstill(paper: Scenario) -> None:
+    params = paper.maneuver_params()
+    ocp = LateralOcp(params.planner.limits, params.wheelbase_m, params.lane_width_m)
+    for speed in (0.0, 0.1, -1.0):
+        result = ocp.solve(0.0, 0.0, speed, params.alpha_phi, params.planner.alpha_t)
+        assert result.status is SolveStatus.INFEASIBLE and result.trajectory is None
+        assert "m/s" in result.message
+    assert ocp.solve(0.0, 0.0, 20.0, params.alpha_phi, params.planner.alpha_t).feasible
