@@ -35,6 +35,7 @@ STATUS = [
     (ledger_errors.OutOfOrder, 409),
     (ledger_errors.ConflictingUpdate, 409),
     (ledger_errors.InsufficientFunds, 409),
+    (ledger_errors.CapacityExceeded, 409),
     (Conflict, 409),
     (ledger_errors.InvalidInput, 422),
     (ScenarioError, 422),

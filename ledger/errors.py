@@ -42,6 +42,10 @@ class OutOfOrder(LedgerError):
     """An assessment tick is not later than the period's last recorded tick."""
 
 
+class CapacityExceeded(LedgerError):
+    """A transfer would push an account's counter past ``MAX_COUNTER_TOKENS``."""
+
+
 class ConstraintViolation(LedgerError):
     """The database refused a write that the code believed valid.
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from sqlalchemy import Connection, bindparam, insert, select, update
 
-from ledger.errors import AlreadyResolved, InsufficientFunds, NotFound
+from ledger.errors import AlreadyResolved, CapacityExceeded, InsufficientFunds, NotFound
 from ledger.journal import ChainCursor
 from ledger.models import Account, AccountKind, Transfer, TransferKind
 
@@ -24,6 +24,8 @@ _COUNTERS = (
     "credits_pending_tokens",
     "credits_posted_tokens",
 )
+MAX_COUNTER_TOKENS = 2**62
+"""Ceiling of every account counter, half the 64-bit column's range (issuance only grows)."""
 
 
 @dataclass
@@ -147,6 +149,11 @@ class WriteTx:
             else:
                 assert amount_tokens == released_tokens
         debit.check_no_overdraft()
+        for account in (debit, credit):
+            if any(getattr(account, name) > MAX_COUNTER_TOKENS for name in _COUNTERS):
+                raise CapacityExceeded(
+                    f"account {account.code} would exceed {MAX_COUNTER_TOKENS} tokens"
+                )
         debit.dirty = credit.dirty = True
         row: dict[str, Any] = {
             "id": transfer_id,

@@ -8,9 +8,11 @@ import pytest
 from sqlalchemy import text, update
 from sqlalchemy.exc import IntegrityError
 
+from ledger import postings
 from ledger.database import make_engine
 from ledger.errors import (
     AlreadyResolved,
+    CapacityExceeded,
     IdempotencyConflict,
     InsufficientFunds,
     InvalidInput,
@@ -42,6 +44,19 @@ def test_top_up_is_idempotent_and_conflicts_on_other_body(ledger: Ledger) -> Non
     with pytest.raises(IdempotencyConflict):
         ledger.top_up("h1", 101, transfer_id="t-1")
     assert ledger.get_account(ISSUANCE).debits_posted_tokens == 100
+    assert ledger.verify().clean
+
+
+def test_counters_stop_at_the_capacity_with_a_clear_error(
+    ledger: Ledger, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(postings, "MAX_COUNTER_TOKENS", 3 * 10**15)
+    ledger.create_wallet("h1")
+    for n in range(3):
+        ledger.top_up("h1", 10**15, transfer_id=f"big-{n}")
+    with pytest.raises(CapacityExceeded, match="would exceed"):
+        ledger.top_up("h1", 1, transfer_id="one-more")
+    assert available(ledger, "h1") == 3 * 10**15
     assert ledger.verify().clean
 
 
