@@ -1,10 +1,15 @@
 """Shared fixtures: the paper's parameters and solvers built once per test run."""
 
 import pytest
+from hypothesis import settings
 
 from planner.merging import MergePlanner, PlannerParams
 from planner.ocp import FixedHorizonOcp, LateralOcp, MergingCavOcp
 from planner.scenario import Scenario, load_scenario
+
+# Property tests check behaviour, not speed: a busy machine must not fail them on a deadline.
+settings.register_profile("project", deadline=None)
+settings.load_profile("project")
 
 
 @pytest.fixture(scope="session")
