@@ -18,7 +18,7 @@ from planner.compliance import ComplianceState
 from planner.maneuver import LaneChangeProcess, ManeuverParams, Phase, VehicleInfo
 from planner.merging import MergePlanner, PairOption
 from planner.ocp import LateralOcp, LateralResult, LateralTrajectory, SolveStatus
-from planner.vehicles import LongitudinalTrajectory
+from planner.vehicles import LongitudinalTrajectory, VehicleKind
 
 VERSION = 1
 
@@ -122,7 +122,9 @@ def compliance_from_dict(data: dict[str, Any]) -> ComplianceState:
 
 
 def snapshot(process: LaneChangeProcess) -> dict[str, Any]:
-    """The process's state between ticks (parameters and vehicles are not included)."""
+    """The process's state between ticks, with each participant's desired speed and q_i as
+    they were when the maneuver started (the maneuver keeps them to its end). The
+    scenario's parameters are not included."""
     return {
         "version": VERSION,
         "cav_id": process.cav_id,
@@ -137,19 +139,49 @@ def snapshot(process: LaneChangeProcess) -> dict[str, Any]:
         "lateral": None if process.lateral is None else _lateral_to_dict(process.lateral),
         "lateral_start_s": process.lateral_start_s,
         "compliance": compliance_to_dict(process.compliance.state),
+        "vehicles": [
+            {
+                "vehicle_id": info.vehicle_id,
+                "kind": info.kind.value,
+                "desired_speed_mps": info.desired_speed_mps,
+                "proclivity": info.proclivity,
+            }
+            for info in process.info.values()
+        ],
     }
+
+
+def vehicles_of(data: dict[str, Any]) -> list[VehicleInfo] | None:
+    """The participants stored in a snapshot (None for one written without them)."""
+    stored = data.get("vehicles")
+    if stored is None:
+        return None
+    return [
+        VehicleInfo(
+            str(v["vehicle_id"]),
+            VehicleKind(v["kind"]),
+            float(v["desired_speed_mps"]),
+            float(v["proclivity"]),
+        )
+        for v in stored
+    ]
 
 
 def restore(
     data: dict[str, Any],
     params: ManeuverParams,
-    vehicles: Sequence[VehicleInfo],
+    vehicles: Sequence[VehicleInfo] | None = None,
     planner: MergePlanner | None = None,
     lateral_ocp: LateralOcp | None = None,
 ) -> LaneChangeProcess:
-    """A process that continues exactly where the snapshotted one stopped."""
+    """A process that continues exactly where the snapshotted one stopped; ``vehicles``
+    defaults to the participants stored in the snapshot."""
     if data.get("version") != VERSION:
         raise ValueError(f"unsupported snapshot version {data.get('version')!r}")
+    if vehicles is None:
+        vehicles = vehicles_of(data)
+        if vehicles is None:
+            raise ValueError("the snapshot lists no vehicles: pass them")
     process = LaneChangeProcess(
         params,
         data["cav_id"],

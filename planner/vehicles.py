@@ -42,6 +42,24 @@ class VehicleState:
     def is_finite(self) -> bool:
         return all(math.isfinite(value) for value in self.as_array())
 
+    def predicted(self, dt_s: float, accel_mps2: float = 0.0) -> VehicleState:
+        """The state ``dt_s`` later (earlier when negative) at constant heading and
+        acceleration, the speed never below zero (a vehicle that stops stays stopped)."""
+        if dt_s == 0.0:
+            return self
+        v, a = self.speed_mps, accel_mps2
+        speed = v + a * dt_s
+        if speed < 0.0:  # at rest for part of the interval: only the rolling part moves it
+            distance, speed = -(v * v) / (2.0 * a), 0.0
+        else:
+            distance = v * dt_s + 0.5 * a * dt_s * dt_s
+        return VehicleState(
+            self.x_m + distance * math.cos(self.heading_rad),
+            self.y_m + distance * math.sin(self.heading_rad),
+            self.heading_rad,
+            speed,
+        )
+
 
 @dataclass(frozen=True)
 class VehicleLimits:

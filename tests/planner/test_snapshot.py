@@ -6,7 +6,7 @@ import pytest
 
 from planner.closed_loop import run_closed_loop
 from planner.scenario import Scenario
-from planner.snapshot import restore, snapshot
+from planner.snapshot import restore, snapshot, vehicles_of
 
 
 def test_restart_mid_maneuver_changes_nothing(paper: Scenario) -> None:
@@ -27,3 +27,13 @@ def test_snapshot_is_plain_json_and_versioned(paper: Scenario) -> None:
     assert json.loads(text)["phase"] == "completed"
     with pytest.raises(ValueError, match="version"):
         restore({**data, "version": 99}, paper.maneuver_params(), paper.vehicle_infos())
+
+
+def test_snapshot_keeps_the_participants_as_they_started(paper: Scenario) -> None:
+    result = run_closed_loop(paper)
+    data = json.loads(json.dumps(snapshot(result.process)))
+    assert vehicles_of(data) == list(paper.vehicle_infos())
+    again = restore(data, paper.maneuver_params())  # the vehicles come from the snapshot
+    assert again.info == result.process.info
+    with pytest.raises(ValueError, match="no vehicles"):
+        restore({k: v for k, v in data.items() if k != "vehicles"}, paper.maneuver_params())

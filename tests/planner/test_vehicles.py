@@ -9,6 +9,7 @@ from planner.vehicles import (
     LongitudinalTrajectory,
     SafetyParams,
     VehicleLimits,
+    VehicleState,
     bicycle_step,
     cruise,
 )
@@ -76,3 +77,19 @@ def test_energy_and_pieces() -> None:
     assert traj.energy(0.25, 0.75) == pytest.approx(0.25 * 4 + 0.25 * 1)
     assert cruise(0.0, 1.0, 2.0).energy(0.0, 5.0) == 0.0
     assert sum(d for d, _ in traj.accel_between(0.1, 2.0)) == pytest.approx(1.9)
+
+
+def test_prediction_at_constant_acceleration() -> None:
+    state = VehicleState(10.0, 4.0, 0.0, 20.0)
+    assert state.predicted(0.0) is state
+    ahead = state.predicted(0.5, accel_mps2=2.0)
+    assert (ahead.x_m, ahead.y_m, ahead.speed_mps) == pytest.approx((20.25, 4.0, 21.0))
+    back = state.predicted(-0.5, accel_mps2=2.0)
+    assert (back.x_m, back.speed_mps) == pytest.approx((0.25, 19.0))
+    assert back.predicted(0.5, accel_mps2=2.0).x_m == pytest.approx(state.x_m)
+    # braking to a stop within the interval: it stays where it stopped
+    stopped = VehicleState(0.0, 0.0, 0.0, 4.0).predicted(3.0, accel_mps2=-2.0)
+    assert (stopped.x_m, stopped.speed_mps) == (4.0, 0.0)
+    # along the heading
+    slanted = VehicleState(0.0, 0.0, np.pi / 2, 10.0).predicted(0.1)
+    assert (slanted.x_m, slanted.y_m) == pytest.approx((0.0, 1.0))
