@@ -8,6 +8,9 @@ Tables (in the ledger's metadata, so Alembic manages them too):
 - ``sp_vehicles``: one row per vehicle: station type, desired speed, the SP's prior of its
   compliance (q_i), the SHA-256 of its credential and when the credential expires.
 - ``sp_reports``: each vehicle's latest state report (a newer generation time replaces it).
+- ``sp_report_history``: every stored report of the last ``REPORT_HISTORY_S`` seconds of
+  each vehicle, so a tick at t_k uses the report nearest t_k even when later ones arrived
+  first.
 - ``sp_maneuvers``: a lane change by one CAV: participants, phase, the process snapshot
   and a version number for optimistic concurrency between SP processes.
 - ``sp_maneuver_ticks``: append-only, one row per tick: time, pair, lateral_go, references.
@@ -33,6 +36,7 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    delete,
     func,
     insert,
     select,
@@ -47,6 +51,8 @@ from ledger.models import ID_LENGTH, Base
 from ledger.validation import MAX_PAGE_SIZE, check_id
 
 R = TypeVar("R")
+REPORT_HISTORY_S = 10.0
+"""How long each vehicle's reports are kept for the ticks (pruned about once a second)."""
 STATION_TYPES = ("CAV", "HDV", "obstacle")
 
 
@@ -80,6 +86,20 @@ class ReportRow(Base):
     speed_mps: Mapped[float] = mapped_column(Double)
     accel_mps2: Mapped[float] = mapped_column(Double)
     received_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+class ReportHistoryRow(Base):
+    __tablename__ = "sp_report_history"
+
+    vehicle_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"), primary_key=True
+    )
+    generation_time_s: Mapped[float] = mapped_column(Double, primary_key=True)
+    x_m: Mapped[float] = mapped_column(Double)
+    y_m: Mapped[float] = mapped_column(Double)
+    heading_rad: Mapped[float] = mapped_column(Double)
+    speed_mps: Mapped[float] = mapped_column(Double)
+    accel_mps2: Mapped[float] = mapped_column(Double)
 
 
 class ManeuverRow(Base):
@@ -329,6 +349,7 @@ class Registry:
 
         def write(conn: Connection) -> list[bool]:
             stored = []
+            history: list[dict[str, Any]] = []
             now = self._now_us()
             for report in reports:
                 row = conn.execute(
@@ -343,20 +364,34 @@ class Registry:
                     "heading_rad": report.heading_rad,
                     "speed_mps": report.speed_mps,
                     "accel_mps2": report.accel_mps2,
-                    "received_at_us": now,
                 }
                 if row is None:
-                    conn.execute(insert(ReportRow).values(vehicle_id=report.vehicle_id, **values))
-                    stored.append(True)
+                    conn.execute(
+                        insert(ReportRow).values(
+                            vehicle_id=report.vehicle_id, received_at_us=now, **values
+                        )
+                    )
                 elif report.generation_time_s > row.generation_time_s:
                     conn.execute(
                         update(ReportRow)
                         .where(ReportRow.vehicle_id == report.vehicle_id)
-                        .values(**values)
+                        .values(received_at_us=now, **values)
                     )
-                    stored.append(True)
+                    if math.floor(report.generation_time_s) > math.floor(row.generation_time_s):
+                        conn.execute(
+                            delete(ReportHistoryRow).where(
+                                ReportHistoryRow.vehicle_id == report.vehicle_id,
+                                ReportHistoryRow.generation_time_s
+                                < report.generation_time_s - REPORT_HISTORY_S,
+                            )
+                        )
                 else:
                     stored.append(False)
+                    continue
+                stored.append(True)
+                history.append({"vehicle_id": report.vehicle_id, **values})
+            if history:
+                conn.execute(insert(ReportHistoryRow), history)
             return stored
 
         return self._write(write)
@@ -374,6 +409,29 @@ class Registry:
 
     def all_reports(self) -> dict[str, StateReport]:
         return self.latest_reports(None)
+
+    def reports_between(
+        self, vehicle_ids: Sequence[str], start_s: float, end_s: float
+    ) -> dict[str, list[StateReport]]:
+        """The listed vehicles' stored reports generated in [start_s, end_s], oldest first
+        (reports older than ``REPORT_HISTORY_S`` before a vehicle's latest are gone)."""
+
+        def read(conn: Connection) -> dict[str, list[StateReport]]:
+            query = (
+                select(ReportHistoryRow)
+                .where(
+                    ReportHistoryRow.vehicle_id.in_(vehicle_ids),
+                    ReportHistoryRow.generation_time_s >= start_s,
+                    ReportHistoryRow.generation_time_s <= end_s,
+                )
+                .order_by(ReportHistoryRow.vehicle_id, ReportHistoryRow.generation_time_s)
+            )
+            found: dict[str, list[StateReport]] = {}
+            for r in conn.execute(query):
+                found.setdefault(r.vehicle_id, []).append(_report(r))
+            return found
+
+        return self._read(read)
 
     # -- maneuvers -----------------------------------------------------------------------
 

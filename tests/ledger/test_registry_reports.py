@@ -1,0 +1,34 @@
+"""The registry's state reports: the latest per vehicle and the recent history the ticks
+read, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+from sqlalchemy import Engine, func, select
+
+from ledger.registry import REPORT_HISTORY_S, Registry, ReportHistoryRow, StateReport
+
+
+def _report(t: float, x: float = 0.0) -> StateReport:
+    return StateReport("B", t, x, 4.0, 0.0, 25.0, 0.5)
+
+
+def test_history_keeps_recent_reports_and_ignores_late_ones(engine: Engine) -> None:
+    registry = Registry(engine)
+    registry.register_vehicle("B", "HDV", "0" * 64, 2**62)
+    times = [round(0.1 * n, 1) for n in range(0, 151)]  # 15 s at 10 Hz
+    assert registry.record_reports([_report(t, 25.0 * t) for t in times[:50]]) == [True] * 50
+    for t in times[50:]:
+        assert registry.record_reports([_report(t, 25.0 * t)]) == [True]
+    # late and duplicated reports change neither the latest nor the history
+    assert registry.record_reports([_report(3.0, -1.0), _report(15.0, -1.0)]) == [False, False]
+    assert registry.latest_reports(["B"])["B"] == _report(15.0, 375.0)
+    kept = registry.reports_between(["B"], 0.0, 100.0)["B"]
+    assert kept[-1] == _report(15.0, 375.0)
+    assert [r.generation_time_s for r in kept] == sorted(r.generation_time_s for r in kept)
+    # pruned about once a second: nothing older than the window plus that second
+    assert 15.0 - REPORT_HISTORY_S - 1.0 <= kept[0].generation_time_s <= 15.0 - REPORT_HISTORY_S
+    assert registry.reports_between(["B"], 4.95, 5.05)["B"] == [_report(5.0, 125.0)]
+    assert registry.reports_between(["B", "nobody"], 20.0, 30.0) == {}
+    with engine.connect() as conn:
+        rows = conn.execute(select(func.count()).select_from(ReportHistoryRow)).scalar_one()
+    assert rows == len(kept)
