@@ -485,8 +485,8 @@ def maneuver_ticks(
     sp: PlannerDep,
     settings: SettingsDep,
     _: Auditor,
-    after_k: int = -1,
-    limit: int = 100,
+    after_k: AfterKQuery = -1,
+    limit: LimitQuery = 100,
 ) -> list[TickRead]:
     sp.registry.get_maneuver(maneuver_id)
     limit = max(1, min(limit, settings.max_page_size))

@@ -14,8 +14,21 @@ from typing import Any
 
 from app.errors import Conflict, Forbidden
 from app.security import digest, new_token
-from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, NotFound
-from ledger.registry import ManeuverRecord, Registry, StateReport, TickRecord, VehicleRecord
+from ledger.errors import (
+    AlreadyExists,
+    ConflictingUpdate,
+    InvalidInput,
+    NotFound,
+    PeriodClosed,
+)
+from ledger.registry import (
+    REPORT_HISTORY_S,
+    ManeuverRecord,
+    Registry,
+    StateReport,
+    TickRecord,
+    VehicleRecord,
+)
 from ledger.rules import ChargeRule
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
@@ -30,7 +43,7 @@ from planner.maneuver import (
 from planner.merging import MergePlanner
 from planner.ocp import LateralOcp
 from planner.scenario import Scenario, parse_scenario
-from planner.snapshot import restore, snapshot, trajectory_to_dict
+from planner.snapshot import restore, snapshot, trajectory_to_dict, vehicles_of
 from planner.vehicles import VehicleKind, VehicleState
 
 AUTH_CACHE_S = 2.0
@@ -152,21 +165,39 @@ class SocialPlanner:
         if obstacle.station_type != "obstacle":
             raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
         if period_id is not None:
-            self.ledger.get_period(period_id)  # NotFound when unknown
-        reports = self.registry.all_reports()
-        for needed in (cav_id, obstacle_id):
-            if needed not in reports:
-                raise Conflict(f"no state report from {needed!r} yet")
-        c, u = reports[cav_id], reports[obstacle_id]
+            self.ledger.get_period(period_id)  # NotFound when unknown, before anything else
         _, config = self.registry.get_config()
         scenario = self.scenario_with(config)
         lane, m = scenario.road.lane_width_m, scenario.maneuver
+        reports = self.registry.all_reports()
+        if cav_id not in reports:
+            raise Conflict(f"no state report from {cav_id!r} yet")
+        c = reports[cav_id]
+        # S(t_0) holds the vehicles heard from around t_0 (C's latest report): one silent
+        # for longer than Delta/2 is not known to be there, and could never be ticked
+        oldest = c.generation_time_s - m.sampling_period_s / 2
+        reports = {vid: r for vid, r in reports.items() if r.generation_time_s >= oldest}
+        if obstacle_id not in reports:
+            raise Conflict(f"no state report from {obstacle_id!r} at t_0 = {c.generation_time_s}")
+        u = reports[obstacle_id]
         participants = [cav_id, obstacle_id]
         for vid, r in sorted(reports.items()):
             if vid in participants or abs(r.y_m - lane) >= lane / 2:
                 continue
             if c.x_m - m.sensor_rear_m <= r.x_m <= u.x_m + m.sensor_front_m:
                 participants.append(vid)
+        if period_id is not None:
+            tolls = {t.vehicle_id for t in self.ledger.get_period(period_id).tolls}
+            outside = [
+                v
+                for v in participants
+                if v not in tolls and self.registry.get_vehicle(v).station_type == "HDV"
+            ]
+            if outside:
+                raise Conflict(
+                    f"human drivers {outside} are in range but not in period {period_id!r}: "
+                    "open the period with them"
+                )
         params = self.params_for(config)
         planner, lateral = self._solvers(params)
         infos = self._infos(participants, reports)
@@ -192,7 +223,7 @@ class SocialPlanner:
         return infos
 
     def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> TickRecord:
-        """Steps 3-5 at t_k, on the participants' latest reports. Idempotent per t_k."""
+        """Steps 3-5 at t_k, on the participants' reports nearest t_k. Idempotent per t_k."""
         maneuver = self.registry.get_maneuver(maneuver_id)
         if maneuver.cav_id != cav_id:
             raise Forbidden("only the maneuver's CAV drives its ticks")
@@ -205,31 +236,25 @@ class SocialPlanner:
         if k < maneuver.next_k:
             done = self.registry.ticks(maneuver_id, after_k=k - 1, limit=1)
             if done and done[0].k == k:
+                self._assess(maneuver, done[0])  # completes one a crash cut short; else a no-op
                 return done[0]
             raise Conflict(f"tick {k} is not recorded")
         if k > maneuver.next_k:
             raise Conflict(f"the next tick is k = {maneuver.next_k}, not {k}")
         if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
             raise Conflict(f"the maneuver has ended ({maneuver.phase})")
-        reports = self.registry.latest_reports(maneuver.participants)
-        late = sorted(
-            v
-            for v in maneuver.participants
-            if v not in reports or reports[v].generation_time_s < time_s - delta / 2
-        )
-        if late:
-            raise Conflict(f"waiting for state reports at t = {time_s} from {late}")
-        states = {
-            v: VehicleState(r.x_m, r.y_m, r.heading_rad, r.speed_mps) for v, r in reports.items()
-        }
+        if k > 0:
+            self._catch_up(maneuver, k - 1)
+        states, notes = self._states_at(maneuver.participants, time_s, delta)
         params = self.params_for(maneuver.config)
         planner, lateral = self._solvers(params)
-        infos = self._infos(maneuver.participants, reports)
+        infos = None
+        if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
+            infos = self._infos(maneuver.participants, self.registry.latest_reports())
         process = restore(maneuver.snapshot, params, infos, planner, lateral)
         report = process.tick(time_s, states)
         record = tick_record(report, process)
-        if maneuver.period_id is not None and report.compliance is not None:
-            self._assess(maneuver, report)
+        record["notes"].extend(notes)
         tick = TickRecord(
             maneuver_id, report.k, time_s, report.phase.value, report.lateral_go, record
         )
@@ -237,27 +262,85 @@ class SocialPlanner:
             self.registry.save_tick(maneuver, snapshot(process), tick)
         except ConflictingUpdate:
             return self.tick(cav_id, maneuver_id, time_s)  # another process ticked: replay
+        # the tick is stored first and assessed from its record, so a crash in between is
+        # completed from the same values (a replay of t_k, or the next tick's catch-up)
+        self._assess(maneuver, tick)
         return tick
 
-    def _assess(self, maneuver: ManeuverRecord, report: TickReport) -> None:
-        state = report.compliance
-        assert state is not None
-        humans = [
-            v for v in maneuver.participants if self.registry.get_vehicle(v).station_type == "HDV"
-        ]
+    def _states_at(
+        self, participants: list[str], time_s: float, delta: float
+    ) -> tuple[dict[str, VehicleState], list[str]]:
+        """Each participant's state at t_k: its report nearest t_k, carried to t_k at the
+        reported speed and acceleration (a report at t_k itself is used as it is)."""
+        latest = self.registry.latest_reports(participants)
+        late = sorted(
+            v
+            for v in participants
+            if v not in latest or latest[v].generation_time_s < time_s - delta / 2
+        )
+        if late:
+            raise Conflict(f"waiting for state reports at t = {time_s} from {late}")
+        history = self.registry.reports_between(
+            participants, time_s - REPORT_HISTORY_S, time_s + REPORT_HISTORY_S
+        )
+        states: dict[str, VehicleState] = {}
+        notes: list[str] = []
+        for v in participants:
+            nearest = min(
+                [*history.get(v, []), latest[v]],
+                key=lambda r: (abs(r.generation_time_s - time_s), r.generation_time_s),
+            )
+            dt = time_s - nearest.generation_time_s
+            reported = VehicleState(
+                nearest.x_m, nearest.y_m, nearest.heading_rad, nearest.speed_mps
+            )
+            states[v] = reported.predicted(dt, nearest.accel_mps2)
+            if abs(dt) > delta / 2:
+                notes.append(
+                    f"no report from {v} within Delta/2 of t_k: its state is predicted from "
+                    f"its report at {nearest.generation_time_s} s"
+                )
+        return states, notes
+
+    def _catch_up(self, maneuver: ManeuverRecord, k: int) -> None:
+        """Assess tick k if a crash stopped the SP between storing and assessing it."""
+        if maneuver.period_id is None:
+            return
+        last_k = self.ledger.get_period(maneuver.period_id).last_k
+        if last_k is not None and last_k >= k:
+            return
+        done = self.registry.ticks(maneuver.maneuver_id, after_k=k - 1, limit=1)
+        if done and done[0].k == k:
+            self._assess(maneuver, done[0])
+
+    def _assess(self, maneuver: ManeuverRecord, tick: TickRecord) -> None:
+        """Append the tick's assessment of every human driver to the period (idempotent)."""
+        state = tick.record["compliance"]
+        if maneuver.period_id is None or state is None:
+            return
+        stored = vehicles_of(maneuver.snapshot)
+        if stored is not None:
+            kinds = {info.vehicle_id: info.kind.value for info in stored}
+        else:
+            kinds = {v: self.registry.get_vehicle(v).station_type for v in maneuver.participants}
+        humans = [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
+        if not humans:
+            return
         rows = [
             AssessmentRow(
                 v,
-                state.local_cost[v],
-                state.measured.get(v, 1.0),
-                state.mbar[v],
-                state.probability[v],
-                state.errors.get(v, 0.0),
+                state["local_cost"][v],
+                state["measured"].get(v, 1.0),
+                state["mbar"][v],
+                state["probability"][v],
+                state["errors"].get(v, 0.0),
             )
             for v in humans
         ]
-        assert maneuver.period_id is not None
-        self.ledger.record_assessments(maneuver.period_id, report.k, state.global_cost, rows)
+        try:
+            self.ledger.record_assessments(maneuver.period_id, tick.k, state["global_cost"], rows)
+        except PeriodClosed:
+            pass  # the operator settled the period: the rest of the maneuver is not charged
 
     def latest_tick(self, maneuver_id: str) -> TickRecord | None:
         maneuver = self.registry.get_maneuver(maneuver_id)

@@ -377,7 +377,8 @@ class Ledger:
     ) -> TickResult:
         """Append tick k's assessment of each listed driver and charge the toll.
 
-        ``global_cost`` is C(k); each row has c_i(k), M_i, M̄_i, P_i and the error.
+        ``global_cost`` is C after the tick's update; each row has c_i after it, M_i(k),
+        M̄_i(k), P_i(k) and the error (docs/ledger.md, "Controller state").
         The ledger computes each tick's charge with the period's ``ChargeRule``.
         The same (period, k) again with the same rows returns the first result.
         """

@@ -1,0 +1,240 @@
+"""What a maneuver makes of the vehicles' reports, the period and the registry: the state
+at t_k, who takes part, what is frozen at t_0, and completing a tick a crash cut short."""
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.service import SocialPlanner
+from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[TestClient]:
+    app = create_app(make_settings(tmp_path / "sp.sqlite3"))
+    with TestClient(app, raise_server_exceptions=False) as test_client:
+        yield test_client
+
+
+class Road:
+    """C behind the slow vehicle U, human driver B in the fast lane, each with its
+    credential; ``send`` posts one report and insists that it is stored."""
+
+    def __init__(self, api: TestClient, b_type: str = "HDV", **b_fields: Any) -> None:
+        self.api = api
+        self.auth = {
+            "C": register(api, "C", "CAV", desired_speed_mps=30.0),
+            "U": register(api, "U", "obstacle"),
+            "B": register(api, "B", b_type, **b_fields),
+        }
+
+    def send(self, vid: str, t: float, x: float, y: float, v: float, a: float = 0.0) -> None:
+        body = report(t, x, y, v) | {"acceleration_mps2": a}
+        r = self.api.post(f"/v1/vehicles/{vid}/reports", json=body, headers=self.auth[vid])
+        assert r.status_code == 200 and r.json()["stored"] == 1, r.text
+
+    def start(self, period_id: str | None = None) -> Any:
+        body: dict[str, Any] = {"maneuver_id": "m1", "obstacle_id": "U"}
+        if period_id is not None:
+            body["period_id"] = period_id
+        return self.api.post("/v1/maneuvers", json=body, headers=self.auth["C"])
+
+    def tick(self, t: float) -> Any:
+        return self.api.post("/v1/maneuvers/m1/ticks", json={"time_s": t}, headers=self.auth["C"])
+
+    def fund_and_open(self, tolls: dict[str, int]) -> None:
+        for vid in tolls:
+            r = self.api.post(
+                f"/v1/wallets/{vid}/top-ups",
+                json={"transfer_id": f"t-{vid}", "amount_tokens": 100},
+                headers=OPERATOR,
+            )
+            assert r.status_code in (200, 201), r.text
+        r = self.api.post(
+            "/v1/periods", json={"period_id": "p1", "tolls_tokens": tolls}, headers=OPERATOR
+        )
+        assert r.status_code in (200, 201), r.text
+
+
+def _cruise_b_to_t1(road: Road, b_first_report: float) -> Any:
+    """B cruises exactly on its reference; its reports for t = 0.1 and 0.2 both arrive
+    before C's tick at t = 0.1. Returns that tick."""
+    road.send("B", 0.0, -50.0, 4.0, 28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 25.0)
+    assert road.start("p1").status_code == 201
+    first = road.tick(0.0)
+    assert first.status_code == 200, first.text
+    reference = first.json()["record"]["references"]["B"]
+    x1 = reference["x0_m"] + 28.0 * 0.1 + 0.5 * reference["accel_mps2"][0] * 0.01
+    v1 = 28.0 + reference["accel_mps2"][0] * 0.1
+    road.send("B", b_first_report, x1 + 28.0 * (b_first_report - 0.1), 4.0, v1)
+    road.send("B", 0.2, x1 + 2.8, 4.0, v1)
+    road.send("C", 0.1, 2.5, 0.0, 25.0)
+    road.send("U", 0.1, 42.5, 0.0, 25.0)
+    return road.tick(0.1)
+
+
+@pytest.mark.parametrize("b_first_report", [0.1, 0.08])
+def test_the_tick_uses_the_report_nearest_t_k_not_a_later_one(
+    api: TestClient, b_first_report: float
+) -> None:
+    road = Road(api, desired_speed_mps=28.0)
+    road.fund_and_open({"B": 20})
+    second = _cruise_b_to_t1(road, b_first_report)
+    assert second.status_code == 200, second.text
+    compliance = second.json()["record"]["compliance"]
+    # B did what it was asked: measured at t_1 (its t = 0.08 report carried 20 ms on), it
+    # deviates by rounding only, never by the 2.8 m it drove until its t = 0.2 report
+    assert compliance["errors"]["B"] < 0.05
+    assert compliance["measured"]["B"] > 0.75
+    assessments = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
+    assert [a["charge_tokens"] for a in assessments if a["vehicle_id"] == "B"] == [0, 0]
+
+
+def test_a_vehicle_that_skipped_t_k_is_predicted_and_noted(api: TestClient) -> None:
+    road = Road(api, desired_speed_mps=28.0)
+    road.send("B", 0.0, -50.0, 4.0, 28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 25.0)
+    assert road.start().status_code == 201
+    assert road.tick(0.0).status_code == 200
+    road.send("B", 0.3, -50.0 + 8.4, 4.0, 28.0)  # nothing for t = 0.1
+    road.send("C", 0.1, 2.5, 0.0, 25.0)
+    road.send("U", 0.1, 42.5, 0.0, 25.0)
+    second = road.tick(0.1)
+    assert second.status_code == 200, second.text
+    assert any("predicted" in note and "B" in note for note in second.json()["record"]["notes"])
+
+
+def test_c_at_standstill_is_an_answer_not_a_server_error(api: TestClient) -> None:
+    road = Road(api, desired_speed_mps=28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 16.3, 0.0, 30.0)
+    road.send("B", 0.0, -400.0, 8.0, 25.0)  # another lane: not a participant
+    assert road.start().status_code == 201
+    assert road.tick(0.0).status_code == 200
+    road.send("C", 0.1, 2.5, 0.0, 0.0)
+    road.send("U", 0.1, 19.3, 0.0, 30.0)
+    second = road.tick(0.1)
+    assert second.status_code == 200, second.text
+    assert not second.json()["lateral_go"]
+
+
+def test_page_parameters_are_bounded(api: TestClient) -> None:
+    road = Road(api)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 20.0)
+    assert road.start().status_code == 201
+    for params in ({"after_k": 10**30}, {"limit": 10**30}, {"limit": 0}, {"after_k": -2}):
+        r = api.get("/v1/maneuvers/m1/ticks", params=params, headers=AUDITOR)
+        assert r.status_code == 422, (params, r.text)
+
+
+def test_a_human_in_range_but_not_in_the_period_is_refused_at_the_request(
+    api: TestClient,
+) -> None:
+    road = Road(api)
+    a = register(api, "A", "HDV")
+    road.auth["A"] = a
+    road.fund_and_open({"A": 10})
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 20.0)
+    road.send("A", 0.0, 30.0, 4.0, 28.0)
+    road.send("B", 0.0, -10.0, 4.0, 28.0)
+    r = road.start("p1")
+    assert r.status_code == 409 and "'B'" in r.json()["detail"], r.text
+    assert api.get("/v1/maneuvers/m1", headers=AUDITOR).status_code == 404
+
+
+def test_a_period_without_human_participants_ticks(api: TestClient) -> None:
+    road = Road(api, b_type="CAV", desired_speed_mps=30.0)
+    road.fund_and_open({"B": 0})
+    road.send("B", 0.0, 10.0, 4.0, 28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 20.0)
+    started = road.start("p1")
+    assert started.status_code == 201 and "B" in started.json()["participants"]
+    assert road.tick(0.0).status_code == 200
+
+
+def test_a_vehicle_silent_since_long_before_t_0_takes_no_part(api: TestClient) -> None:
+    road = Road(api)
+    road.send("B", 0.0, 2990.0, 4.0, 28.0)  # its only report, 100 s before t_0
+    road.send("C", 100.0, 3000.0, 0.0, 25.0)
+    road.send("U", 100.0, 3040.0, 0.0, 20.0)
+    started = road.start()
+    assert started.status_code == 201 and started.json()["participants"] == ["C", "U"]
+    assert road.tick(100.0).status_code == 200
+    # the slow vehicle itself must have been heard from at t_0
+    road.send("C", 200.0, 6000.0, 0.0, 25.0)
+    r = api.post(
+        "/v1/maneuvers", json={"maneuver_id": "m2", "obstacle_id": "U"}, headers=road.auth["C"]
+    )
+    assert r.status_code == 409 and "t_0" in r.json()["detail"], r.text
+
+
+def test_desired_speed_and_proclivity_stay_as_they_were_at_t_0(api: TestClient) -> None:
+    road = Road(api, proclivity=0.3)  # no desired speed: its speed at t_0
+    road.send("B", 0.0, -20.0, 4.0, 26.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 20.0)
+    assert road.start().status_code == 201
+    sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
+    assert road.tick(0.0).status_code == 200
+    r = api.put(
+        "/v1/vehicles/B", json={"desired_speed_mps": 35.0, "proclivity": 0.9}, headers=OPERATOR
+    )
+    assert r.status_code == 200, r.text
+    road.send("B", 0.1, -20.0 + 2.4, 4.0, 22.0)
+    road.send("C", 0.1, 2.5, 0.0, 25.0)
+    road.send("U", 0.1, 42.0, 0.0, 20.0)
+    assert road.tick(0.1).status_code == 200
+    stored = sp.registry.get_maneuver("m1").snapshot["vehicles"]
+    b = next(v for v in stored if v["vehicle_id"] == "B")
+    assert (b["desired_speed_mps"], b["proclivity"]) == (26.0, 0.3)
+
+
+def test_a_tick_stored_but_not_assessed_is_assessed_when_replayed_or_passed(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    road = Road(api, desired_speed_mps=28.0)
+    road.fund_and_open({"B": 20})
+    sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
+    real = sp.ledger.record_assessments
+    crashes = {"left": 1}
+
+    def crash_once(*args: Any, **kwargs: Any) -> Any:
+        if crashes["left"]:
+            crashes["left"] -= 1
+            raise ConnectionError("the process died here")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sp.ledger, "record_assessments", crash_once)
+    road.send("B", 0.0, -50.0, 4.0, 28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 25.0)
+    assert road.start("p1").status_code == 201
+    assert road.tick(0.0).status_code == 500  # the tick is stored, its assessment is not
+    assert api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"] == []
+    again = road.tick(0.0)  # the CAV retries t_0: the stored tick, now assessed
+    assert again.status_code == 200, again.text
+    items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
+    assert [(a["k"], a["vehicle_id"]) for a in items] == [(0, "B")]
+    # a crash again, and this time the CAV goes on to t_1: t_0's assessment comes first
+    crashes["left"] = 1
+    road.send("B", 0.1, -47.2, 4.0, 28.0)
+    road.send("C", 0.1, 2.5, 0.0, 25.0)
+    road.send("U", 0.1, 42.5, 0.0, 25.0)
+    assert road.tick(0.1).status_code == 500
+    road.send("B", 0.2, -44.4, 4.0, 28.0)
+    road.send("C", 0.2, 5.0, 0.0, 25.0)
+    road.send("U", 0.2, 45.0, 0.0, 25.0)
+    assert road.tick(0.2).status_code == 200
+    items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
+    assert [a["k"] for a in items] == [0, 1, 2]
+    assert api.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
