@@ -36,6 +36,7 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    bindparam,
     delete,
     func,
     insert,
@@ -197,6 +198,25 @@ def _vehicle(row: Any) -> VehicleRecord:
     )
 
 
+_IN_CHUNK = 500
+_REPORT_FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
+_UPDATE_REPORT = (
+    update(ReportRow)
+    .where(ReportRow.vehicle_id == bindparam("b_vehicle_id"))
+    .values({name: bindparam(f"b_{name}") for name in (*_REPORT_FIELDS, "received_at_us")})
+)
+_PRUNE_HISTORY = delete(ReportHistoryRow).where(
+    ReportHistoryRow.vehicle_id == bindparam("b_vehicle_id"),
+    ReportHistoryRow.generation_time_s < bindparam("b_before_s"),
+)
+
+
+def _report_values(report: StateReport) -> dict[str, Any]:
+    return {"vehicle_id": report.vehicle_id} | {
+        name: getattr(report, name) for name in _REPORT_FIELDS
+    }
+
+
 def _report(row: Any) -> StateReport:
     return StateReport(
         row.vehicle_id,
@@ -348,48 +368,53 @@ class Registry:
         late or duplicated messages never move a vehicle back in time). True = stored."""
 
         def write(conn: Connection) -> list[bool]:
-            stored = []
+            ids = sorted({r.vehicle_id for r in reports})
+            before: dict[str, float] = {}
+            for start in range(0, len(ids), _IN_CHUNK):
+                chunk = ids[start : start + _IN_CHUNK]
+                query = select(ReportRow.vehicle_id, ReportRow.generation_time_s).where(
+                    ReportRow.vehicle_id.in_(chunk)
+                )
+                before.update(
+                    {row.vehicle_id: row.generation_time_s for row in conn.execute(query)}
+                )
+            latest: dict[str, StateReport] = {}
+            stored: list[bool] = []
             history: list[dict[str, Any]] = []
-            now = self._now_us()
             for report in reports:
-                row = conn.execute(
-                    select(ReportRow.generation_time_s).where(
-                        ReportRow.vehicle_id == report.vehicle_id
-                    )
-                ).first()
-                values = {
-                    "generation_time_s": report.generation_time_s,
-                    "x_m": report.x_m,
-                    "y_m": report.y_m,
-                    "heading_rad": report.heading_rad,
-                    "speed_mps": report.speed_mps,
-                    "accel_mps2": report.accel_mps2,
-                }
-                if row is None:
-                    conn.execute(
-                        insert(ReportRow).values(
-                            vehicle_id=report.vehicle_id, received_at_us=now, **values
-                        )
-                    )
-                elif report.generation_time_s > row.generation_time_s:
-                    conn.execute(
-                        update(ReportRow)
-                        .where(ReportRow.vehicle_id == report.vehicle_id)
-                        .values(received_at_us=now, **values)
-                    )
-                    if math.floor(report.generation_time_s) > math.floor(row.generation_time_s):
-                        conn.execute(
-                            delete(ReportHistoryRow).where(
-                                ReportHistoryRow.vehicle_id == report.vehicle_id,
-                                ReportHistoryRow.generation_time_s
-                                < report.generation_time_s - REPORT_HISTORY_S,
-                            )
-                        )
-                else:
+                current = latest.get(report.vehicle_id)
+                newest = (
+                    before.get(report.vehicle_id) if current is None else current.generation_time_s
+                )
+                if newest is not None and report.generation_time_s <= newest:
                     stored.append(False)
                     continue
                 stored.append(True)
-                history.append({"vehicle_id": report.vehicle_id, **values})
+                latest[report.vehicle_id] = report
+                history.append(_report_values(report))
+            now = self._now_us()
+            fresh = [
+                _report_values(r) | {"received_at_us": now}
+                for v, r in latest.items()
+                if v not in before
+            ]
+            moved = [
+                {f"b_{key}": value for key, value in _report_values(r).items()}
+                | {"b_received_at_us": now}
+                for v, r in latest.items()
+                if v in before
+            ]
+            pruned = [
+                {"b_vehicle_id": v, "b_before_s": r.generation_time_s - REPORT_HISTORY_S}
+                for v, r in latest.items()
+                if v in before and math.floor(r.generation_time_s) > math.floor(before[v])
+            ]
+            if fresh:
+                conn.execute(insert(ReportRow), fresh)
+            if moved:
+                conn.execute(_UPDATE_REPORT, moved)
+            if pruned:
+                conn.execute(_PRUNE_HISTORY, pruned)
             if history:
                 conn.execute(insert(ReportHistoryRow), history)
             return stored
