@@ -50,17 +50,17 @@ from app.settings import Settings
 from ledger.registry import ManeuverRecord, StateReport, TickRecord, VehicleRecord
 
 
-def planner_of(request: Request) -> SocialPlanner:
+async def planner_of(request: Request) -> SocialPlanner:
     sp: SocialPlanner = request.app.state.planner
     return sp
 
 
-def metrics_of(request: Request) -> Metrics:
+async def metrics_of(request: Request) -> Metrics:
     metrics: Metrics = request.app.state.metrics
     return metrics
 
 
-def settings_of(request: Request) -> Settings:
+async def settings_of(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
@@ -70,7 +70,7 @@ SettingsDep = Annotated[Settings, Depends(settings_of)]
 MetricsDep = Annotated[Metrics, Depends(metrics_of)]
 
 
-def writer_of(request: Request) -> ReportWriter:
+async def writer_of(request: Request) -> ReportWriter:
     writer: ReportWriter = request.app.state.report_writer
     return writer
 
@@ -92,11 +92,22 @@ def _role(token: str, settings: Settings) -> str | None:
     return None
 
 
-def current_vehicle(
+async def _authenticate(sp: SocialPlanner, token: str) -> VehicleRecord | None:
+    """The credential's vehicle: from the cache on the event loop, else from the database
+    in a worker thread."""
+    hit, vehicle = sp.cached_authentication(token)
+    if hit:
+        return vehicle
+    return await run_in_threadpool(sp.authenticate, token)
+
+
+# The dependencies are coroutines: each synchronous one would cost a worker-thread round
+# trip per request, and a report passes through several.
+async def current_vehicle(
     sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
 ) -> VehicleRecord:
     token = _bearer(authorization)
-    vehicle = sp.authenticate(token)
+    vehicle = await _authenticate(sp, token)
     if vehicle is None:
         if _role(token, settings) is not None:
             raise Forbidden("this endpoint is for vehicles")
@@ -109,28 +120,28 @@ def _require(role: str, allowed: tuple[str, ...]) -> None:
         raise Forbidden(f"this endpoint needs scope {' or '.join(allowed)}")
 
 
-def _staff_role(sp: SocialPlanner, settings: Settings, authorization: str | None) -> str:
+async def _staff_role(sp: SocialPlanner, settings: Settings, authorization: str | None) -> str:
     token = _bearer(authorization)
     role = _role(token, settings)
     if role is None:
-        if sp.authenticate(token) is not None:
+        if await _authenticate(sp, token) is not None:
             return "vehicle"
         raise Unauthorized("unknown credential")
     return role
 
 
-def operator(
+async def operator(
     sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
 ) -> str:
-    role = _staff_role(sp, settings, authorization)
+    role = await _staff_role(sp, settings, authorization)
     _require(role, ("operator",))
     return role
 
 
-def auditor(
+async def auditor(
     sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
 ) -> str:
-    role = _staff_role(sp, settings, authorization)
+    role = await _staff_role(sp, settings, authorization)
     _require(role, ("operator", "auditor"))
     return role
 

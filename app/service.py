@@ -129,6 +129,20 @@ class SocialPlanner:
         self._auth_cache.clear()
         return IssuedCredential(record, token)
 
+    def cached_authentication(self, token: str) -> tuple[bool, VehicleRecord | None]:
+        """(True, what ``authenticate`` would answer) when the cache knows the credential,
+        else (False, None); never touches the database."""
+        cached = self._auth_cache.get(digest(token))
+        if cached is None or cached[1] <= time.monotonic():
+            return False, None
+        return True, self._unexpired(cached[0])
+
+    @staticmethod
+    def _unexpired(record: VehicleRecord | None) -> VehicleRecord | None:
+        if record is None or record.credential_expires_at_us < time.time() * 1_000_000:
+            return None
+        return record
+
     def authenticate(self, token: str) -> VehicleRecord | None:
         """The vehicle whose unexpired credential this is. Lookups are cached for
         ``AUTH_CACHE_S``: a credential rotated on another SP process stops working there
@@ -143,9 +157,7 @@ class SocialPlanner:
             if len(self._auth_cache) >= AUTH_CACHE_SIZE:
                 self._auth_cache.clear()
             self._auth_cache[key] = (record, now + AUTH_CACHE_S)
-        if record is None or record.credential_expires_at_us < time.time() * 1_000_000:
-            return None
-        return record
+        return self._unexpired(record)
 
     # -- maneuvers -----------------------------------------------------------------------
 
