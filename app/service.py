@@ -21,11 +21,11 @@ from ledger.errors import (
     NotFound,
     PeriodClosed,
 )
+from ledger.models import PeriodStatus
 from ledger.registry import (
     REPORT_HISTORY_S,
     ManeuverRecord,
     Registry,
-    StateReport,
     TickRecord,
     VehicleRecord,
 )
@@ -177,7 +177,11 @@ class SocialPlanner:
         if obstacle.station_type != "obstacle":
             raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
         if period_id is not None:
-            self.ledger.get_period(period_id)  # NotFound when unknown, before anything else
+            period = self.ledger.get_period(period_id)  # NotFound when unknown
+            if period.status != PeriodStatus.OPEN:
+                raise Conflict(f"period {period_id!r} is {period.status}")
+            if period.last_k is not None:
+                raise Conflict(f"period {period_id!r} has assessed another maneuver already")
         _, config = self.registry.get_config()
         scenario = self.scenario_with(config)
         lane, m = scenario.road.lane_width_m, scenario.maneuver
@@ -212,7 +216,10 @@ class SocialPlanner:
                 )
         params = self.params_for(config)
         planner, lateral = self._solvers(params)
-        infos = self._infos(participants, reports)
+        # desired speeds not registered are the speeds at t_0 (S(t_0) itself is chosen on
+        # the latest reports: at most Delta/2 away from t_0's positions)
+        at_t0, _ = self._states_at(participants, c.generation_time_s, m.sampling_period_s)
+        infos = self._infos(participants, {v: s.speed_mps for v, s in at_t0.items()})
         process = LaneChangeProcess(
             params, cav_id, obstacle_id, infos, c.generation_time_s, planner, lateral
         )
@@ -225,12 +232,12 @@ class SocialPlanner:
             maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
         )
 
-    def _infos(self, participants: list[str], reports: dict[str, StateReport]) -> list[VehicleInfo]:
+    def _infos(self, participants: list[str], speeds: dict[str, float]) -> list[VehicleInfo]:
         infos = []
         for vid in participants:
             record = self.registry.get_vehicle(vid)
             kind = VehicleKind(record.station_type)
-            desired = record.desired_speed_mps or reports[vid].speed_mps
+            desired = record.desired_speed_mps or speeds[vid]
             infos.append(VehicleInfo(vid, kind, desired, record.proclivity))
         return infos
 
@@ -248,21 +255,23 @@ class SocialPlanner:
         if k < maneuver.next_k:
             done = self.registry.ticks(maneuver_id, after_k=k - 1, limit=1)
             if done and done[0].k == k:
-                self._assess(maneuver, done[0])  # completes one a crash cut short; else a no-op
+                self._catch_up(maneuver, done[0])  # completes one a crash cut short
                 return done[0]
             raise Conflict(f"tick {k} is not recorded")
+        if maneuver.next_k > 0:  # first, the previous tick's assessment, if a crash lost it
+            self._catch_up(maneuver, maneuver.next_k - 1)
         if k > maneuver.next_k:
             raise Conflict(f"the next tick is k = {maneuver.next_k}, not {k}")
         if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
             raise Conflict(f"the maneuver has ended ({maneuver.phase})")
-        if k > 0:
-            self._catch_up(maneuver, k - 1)
         states, notes = self._states_at(maneuver.participants, time_s, delta)
         params = self.params_for(maneuver.config)
         planner, lateral = self._solvers(params)
         infos = None
         if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
-            infos = self._infos(maneuver.participants, self.registry.latest_reports())
+            infos = self._infos(
+                maneuver.participants, {v: state.speed_mps for v, state in states.items()}
+            )
         process = restore(maneuver.snapshot, params, infos, planner, lateral)
         report = process.tick(time_s, states)
         record = tick_record(report, process)
@@ -314,28 +323,36 @@ class SocialPlanner:
                 )
         return states, notes
 
-    def _catch_up(self, maneuver: ManeuverRecord, k: int) -> None:
-        """Assess tick k if a crash stopped the SP between storing and assessing it."""
-        if maneuver.period_id is None:
+    def _catch_up(self, maneuver: ManeuverRecord, tick: TickRecord | int) -> None:
+        """Assess a stored tick (or tick k) if a crash stopped the SP between storing and
+        assessing it; reads only, unless the period lacks it."""
+        if maneuver.period_id is None or not self._humans(maneuver):
             return
-        last_k = self.ledger.get_period(maneuver.period_id).last_k
-        if last_k is not None and last_k >= k:
+        period = self.ledger.get_period(maneuver.period_id)
+        k = tick if isinstance(tick, int) else tick.k
+        if period.status != PeriodStatus.OPEN or (period.last_k is not None and period.last_k >= k):
             return
-        done = self.registry.ticks(maneuver.maneuver_id, after_k=k - 1, limit=1)
-        if done and done[0].k == k:
-            self._assess(maneuver, done[0])
+        if isinstance(tick, int):
+            done = self.registry.ticks(maneuver.maneuver_id, after_k=k - 1, limit=1)
+            if not done or done[0].k != k:
+                return
+            tick = done[0]
+        self._assess(maneuver, tick)
+
+    def _humans(self, maneuver: ManeuverRecord) -> list[str]:
+        stored = vehicles_of(maneuver.snapshot)
+        if stored is not None:
+            kinds = {info.vehicle_id: info.kind.value for info in stored}
+        else:
+            kinds = {v: self.registry.get_vehicle(v).station_type for v in maneuver.participants}
+        return [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
 
     def _assess(self, maneuver: ManeuverRecord, tick: TickRecord) -> None:
         """Append the tick's assessment of every human driver to the period (idempotent)."""
         state = tick.record["compliance"]
         if maneuver.period_id is None or state is None:
             return
-        stored = vehicles_of(maneuver.snapshot)
-        if stored is not None:
-            kinds = {info.vehicle_id: info.kind.value for info in stored}
-        else:
-            kinds = {v: self.registry.get_vehicle(v).station_type for v in maneuver.participants}
-        humans = [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
+        humans = self._humans(maneuver)
         if not humans:
             return
         rows = [

@@ -43,6 +43,7 @@ from sqlalchemy import (
     select,
     update,
 )
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Mapped, mapped_column
 
@@ -109,7 +110,8 @@ class ManeuverRow(Base):
     maneuver_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
     cav_id: Mapped[str] = mapped_column(String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"))
     obstacle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
-    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH))
+    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), unique=True)
+    """One maneuver per period: the ledger numbers a period's ticks by its k."""
     participants_json: Mapped[str] = mapped_column(Text)
     config_json: Mapped[str] = mapped_column(Text)
     """The parameters in force when the maneuver started; it keeps them to the end."""
@@ -202,13 +204,23 @@ _IN_CHUNK = 500
 _REPORT_FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
 _UPDATE_REPORT = (
     update(ReportRow)
-    .where(ReportRow.vehicle_id == bindparam("b_vehicle_id"))
+    .where(
+        ReportRow.vehicle_id == bindparam("b_vehicle_id"),
+        ReportRow.generation_time_s < bindparam("b_generation_time_s"),
+    )
     .values({name: bindparam(f"b_{name}") for name in (*_REPORT_FIELDS, "received_at_us")})
 )
 _PRUNE_HISTORY = delete(ReportHistoryRow).where(
     ReportHistoryRow.vehicle_id == bindparam("b_vehicle_id"),
     ReportHistoryRow.generation_time_s < bindparam("b_before_s"),
 )
+
+
+def _insert(conn: Connection, table: type[Base]) -> Any:
+    """INSERT with ON CONFLICT support on both backends."""
+    if conn.dialect.name == "postgresql":
+        return postgresql.insert(table)
+    return sqlite.insert(table)
 
 
 def _report_values(report: StateReport) -> dict[str, Any]:
@@ -409,14 +421,16 @@ class Registry:
                 for v, r in latest.items()
                 if v in before and math.floor(r.generation_time_s) > math.floor(before[v])
             ]
+            # another SP process may store the same vehicle's reports at the same time: a
+            # vehicle's first row, the newer-only update and the history rows all tolerate it
             if fresh:
-                conn.execute(insert(ReportRow), fresh)
+                conn.execute(_insert(conn, ReportRow).on_conflict_do_nothing(), fresh)
             if moved:
                 conn.execute(_UPDATE_REPORT, moved)
             if pruned:
                 conn.execute(_PRUNE_HISTORY, pruned)
             if history:
-                conn.execute(insert(ReportHistoryRow), history)
+                conn.execute(_insert(conn, ReportHistoryRow).on_conflict_do_nothing(), history)
             return stored
 
         return self._write(write)
@@ -477,6 +491,14 @@ class Registry:
                 select(ManeuverRow.maneuver_id).where(ManeuverRow.maneuver_id == maneuver_id)
             ).first():
                 raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+            if period_id is not None:
+                other = conn.execute(
+                    select(ManeuverRow.maneuver_id).where(ManeuverRow.period_id == period_id)
+                ).first()
+                if other is not None:  # the ledger numbers a period's ticks by one maneuver's k
+                    raise AlreadyExists(
+                        f"period {period_id!r} belongs to maneuver {other.maneuver_id!r}"
+                    )
             now = self._now_us()
             conn.execute(
                 insert(ManeuverRow).values(

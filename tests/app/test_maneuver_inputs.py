@@ -238,3 +238,70 @@ def test_a_tick_stored_but_not_assessed_is_assessed_when_replayed_or_passed(
     items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
     assert [a["k"] for a in items] == [0, 1, 2]
     assert api.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
+
+
+def _drive(road: Road, ticks: int, start_k: int = 0) -> list[int]:
+    """Report (at t_0 the reports the request used) and tick t_k for k = start_k ..
+    start_k + ticks - 1; the statuses."""
+    statuses = []
+    for k in range(start_k, start_k + ticks):
+        t = round(0.1 * k, 10)
+        if k > 0:
+            road.send("B", t, -50.0 + 28.0 * t, 4.0, 28.0)
+            road.send("C", t, 25.0 * t, 0.0, 25.0)
+            road.send("U", t, 40.0 + 25.0 * t, 0.0, 25.0)
+        statuses.append(road.tick(t).status_code)
+    return statuses
+
+
+def test_a_period_serves_one_maneuver_and_must_be_open(api: TestClient) -> None:
+    road = Road(api, desired_speed_mps=28.0)
+    road.fund_and_open({"B": 20})
+    road.send("B", 0.0, -50.0, 4.0, 28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 25.0)
+    assert road.start("p1").status_code == 201
+    other = {"maneuver_id": "m2", "obstacle_id": "U", "period_id": "p1"}
+    r = api.post("/v1/maneuvers", json=other, headers=road.auth["C"])
+    assert r.status_code == 409 and "m1" in r.json()["detail"], r.text  # before any tick
+    assert _drive(road, 2, start_k=0) == [200, 200]
+    r = api.post("/v1/maneuvers", json=other, headers=road.auth["C"])
+    assert r.status_code == 409, r.text
+    assert api.post("/v1/periods/p1/close", headers=OPERATOR).status_code == 200
+    r = api.post(
+        "/v1/periods", json={"period_id": "p2", "tolls_tokens": {"B": 5}}, headers=OPERATOR
+    )
+    assert r.status_code == 201, r.text
+    assert api.post("/v1/periods/p2/close", headers=OPERATOR).status_code == 200
+    closed = other | {"maneuver_id": "m3", "period_id": "p2"}
+    r = api.post("/v1/maneuvers", json=closed, headers=road.auth["C"])
+    assert r.status_code == 409 and "closed" in r.json()["detail"], r.text
+
+
+def test_the_last_tick_of_a_maneuver_is_assessed_even_if_its_cav_moves_on(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # T = 0.2 s and no gap: the maneuver fails at its third tick (k = 2)
+    r = api.put("/v1/config", json={"maneuver": {"maneuver_time_max_s": 0.2}}, headers=OPERATOR)
+    assert r.status_code == 200, r.text
+    road = Road(api, desired_speed_mps=28.0)
+    road.fund_and_open({"B": 20})
+    sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
+    real = sp.ledger.record_assessments
+    crashed: list[int] = []
+
+    def crash_at_k2(period_id: str, k: int, *args: Any, **kwargs: Any) -> Any:
+        if k == 2 and not crashed:
+            crashed.append(k)
+            raise ConnectionError("the process died here")
+        return real(period_id, k, *args, **kwargs)
+
+    monkeypatch.setattr(sp.ledger, "record_assessments", crash_at_k2)
+    road.send("B", 0.0, -50.0, 4.0, 28.0)
+    road.send("C", 0.0, 0.0, 0.0, 25.0)
+    road.send("U", 0.0, 40.0, 0.0, 25.0)
+    assert road.start("p1").status_code == 201
+    assert _drive(road, 4) == [200, 200, 500, 409]  # k = 3: the maneuver has ended
+    assert api.get("/v1/maneuvers/m1", headers=AUDITOR).json()["phase"] == "failed"
+    items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
+    assert [a["k"] for a in items] == [0, 1, 2]

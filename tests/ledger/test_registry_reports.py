@@ -3,7 +3,7 @@ read, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, func, insert, select
 
 from ledger.registry import REPORT_HISTORY_S, Registry, ReportHistoryRow, StateReport
 
@@ -32,3 +32,25 @@ def test_history_keeps_recent_reports_and_ignores_late_ones(engine: Engine) -> N
     with engine.connect() as conn:
         rows = conn.execute(select(func.count()).select_from(ReportHistoryRow)).scalar_one()
     assert rows == len(kept)
+
+
+def test_a_report_another_process_stored_meanwhile_is_no_error(engine: Engine) -> None:
+    """Two SP processes can take the same report at once: the second finds its history row
+    (or the newer latest row) written already, and the batch still goes through."""
+    registry = Registry(engine)
+    registry.register_vehicle("B", "HDV", "0" * 64, 2**62)
+    registry.register_vehicle("A", "HDV", "1" * 64, 2**62)
+    assert registry.record_reports([_report(1.0)]) == [True]
+    with engine.begin() as conn:  # what the other process wrote between our read and write
+        conn.execute(insert(ReportHistoryRow).values(**_values(_report(2.0))))
+    other = StateReport("A", 2.0, 0.0, 4.0, 0.0, 25.0, 0.0)
+    assert registry.record_reports([_report(2.0), other]) == [True, True]
+    assert registry.latest_reports(["B", "A"]) == {"B": _report(2.0), "A": other}
+    assert [r.generation_time_s for r in registry.reports_between(["B"], 0, 9)["B"]] == [1, 2]
+
+
+def _values(report: StateReport) -> dict[str, object]:
+    return {
+        name: getattr(report, name)
+        for name in ("vehicle_id", "generation_time_s", "x_m", "y_m", "heading_rad")
+    } | {"speed_mps": report.speed_mps, "accel_mps2": report.accel_mps2}
