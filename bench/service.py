@@ -4,9 +4,10 @@
 
 Starts the service (uvicorn, one worker) in a subprocess on 127.0.0.1 on a fresh SQLite
 file (or on --database-url), registers the vehicles, then this process plays them: each
-vehicle sends one report every 100 ms over its WebSocket stream (or over REST) and waits for
-the acknowledgement. Prints sustained reports/s, p50/p99 latency and the error count per
-load level; stops by itself (every level is bounded in time). Loopback only.
+vehicle sends one report every 100 ms over its WebSocket stream (or over REST, one
+keep-alive connection per vehicle) and waits for the acknowledgement. Prints sustained
+reports/s, p50/p99 latency and the error count per load level; stops by itself (every level
+is bounded in time). Loopback only.
 """
 
 from __future__ import annotations
@@ -73,8 +74,46 @@ async def ws_vehicle(
         errors.append(f"{type(exc).__name__}: {exc}"[:200])
 
 
+class KeepAliveConnection:
+    """A minimal HTTP/1.1 keep-alive client over one asyncio connection: a vehicle's REST
+    link. (httpx's async client spends more CPU per request than the service does, so with
+    it the load generator, not the service, sets the REST rate on a 2-core machine.)"""
+
+    def __init__(self, base: str) -> None:
+        host, port = base.removeprefix("http://").split(":")
+        self.host, self.port = host, int(port)
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post_json(self, path: str, body: Any, token: str) -> tuple[int, bytes]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        assert self.reader is not None
+        data = json.dumps(body).encode()
+        head = (
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nAuthorization: Bearer {token}\r\n"
+            f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n"
+        )
+        self.writer.write(head.encode() + data)
+        await self.writer.drain()
+        response = await self.reader.readuntil(b"\r\n\r\n")
+        lines = response.decode("latin-1").split("\r\n")
+        status = int(lines[0].split()[1])
+        length = next(
+            int(line.split(":", 1)[1])
+            for line in lines
+            if line.lower().startswith("content-length")
+        )
+        return status, await self.reader.readexactly(length)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
 async def rest_vehicle(
-    client: httpx.AsyncClient,
+    base: str,
     vid: str,
     token: str,
     index: int,
@@ -82,23 +121,30 @@ async def rest_vehicle(
     latencies: list[float],
     errors: list[str],
 ) -> None:
-    headers = {"Authorization": f"Bearer {token}"}
+    link = KeepAliveConnection(base)
     start = time.monotonic()
     k = 0
-    while time.monotonic() - start < duration_s:
-        sent = time.perf_counter()
-        try:
-            r = await client.post(
-                f"/v1/vehicles/{vid}/reports", json=report(k / RATE_HZ, index), headers=headers
-            )
-            if r.status_code == 200:
-                latencies.append(time.perf_counter() - sent)
-            else:
-                errors.append(f"{r.status_code}: {r.text[:200]}")
-        except httpx.HTTPError as exc:
-            errors.append(f"{type(exc).__name__}: {exc}"[:200])
-        k += 1
-        await asyncio.sleep(max(0.0, start + k / RATE_HZ - time.monotonic()))
+    try:
+        while time.monotonic() - start < duration_s:
+            sent = time.perf_counter()
+            try:
+                status, body = await asyncio.wait_for(
+                    link.post_json(
+                        f"/v1/vehicles/{vid}/reports", report(k / RATE_HZ, index), token
+                    ),
+                    timeout=10.0,
+                )
+                if status == 200:
+                    latencies.append(time.perf_counter() - sent)
+                else:
+                    errors.append(f"{status}: {body[:200]!r}")
+            except (OSError, asyncio.IncompleteReadError, TimeoutError, ValueError) as exc:
+                errors.append(f"{type(exc).__name__}: {exc}"[:200])
+                link.close()  # a fresh connection for the next report
+            k += 1
+            await asyncio.sleep(max(0.0, start + k / RATE_HZ - time.monotonic()))
+    finally:
+        link.close()
 
 
 async def run_level(
@@ -118,14 +164,12 @@ async def run_level(
             )
         )
     else:
-        limits = httpx.Limits(max_connections=min(len(tokens), 200))
-        async with httpx.AsyncClient(base_url=base, timeout=10.0, limits=limits) as client:
-            await asyncio.gather(
-                *(
-                    rest_vehicle(client, vid, token, i, duration_s, latencies, errors)
-                    for i, (vid, token) in enumerate(tokens.items())
-                )
+        await asyncio.gather(
+            *(
+                rest_vehicle(base, vid, token, i, duration_s, latencies, errors)
+                for i, (vid, token) in enumerate(tokens.items())
             )
+        )
     elapsed = time.monotonic() - started
     ordered = sorted(latencies)
 
