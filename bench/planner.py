@@ -173,8 +173,11 @@ def scaling_in_m(
 def scaling_in_maneuvers(
     paper: Scenario, counts: tuple[int, ...], rounds: int, ipopt_max: int
 ) -> dict[str, Any]:
-    """K independent maneuvers (random M = 5 scenarios) ticked one after the other each
-    sampling period in one process: SP time per round, and per maneuver tick."""
+    """K independent maneuvers ticked one after the other each sampling period in one
+    process: SP time per round, and per maneuver tick. Every maneuver plays the same random
+    M = 5 scenario, so the work per maneuver is the same at every K and only K changes
+    (with different scenarios a round's time would depend on which of them happen to solve
+    their lateral OCP in the rounds measured)."""
     out: dict[str, Any] = {}
     for count in counts:
         entry: dict[str, Any] = {}
@@ -182,8 +185,8 @@ def scaling_in_maneuvers(
             if solver == "ipopt" and count > ipopt_max:
                 continue
             loops = [
-                build_closed_loop(random_scenario(900 + i, 5, 0.5, paper).with_solver(solver))
-                for i in range(count)
+                build_closed_loop(random_scenario(900, 5, 0.5, paper).with_solver(solver))
+                for _ in range(count)
             ]
             delta = paper.maneuver.sampling_period_s
             per_round = []
