@@ -176,6 +176,12 @@ class SocialPlanner:
         obstacle = self.registry.get_vehicle(obstacle_id)
         if obstacle.station_type != "obstacle":
             raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
+        try:
+            self.registry.get_maneuver(maneuver_id)
+        except NotFound:
+            pass
+        else:
+            raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
         if period_id is not None:
             period = self.ledger.get_period(period_id)  # NotFound when unknown
             if period.status != PeriodStatus.OPEN:

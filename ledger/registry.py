@@ -202,14 +202,6 @@ def _vehicle(row: Any) -> VehicleRecord:
 
 _IN_CHUNK = 500
 _REPORT_FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
-_UPDATE_REPORT = (
-    update(ReportRow)
-    .where(
-        ReportRow.vehicle_id == bindparam("b_vehicle_id"),
-        ReportRow.generation_time_s < bindparam("b_generation_time_s"),
-    )
-    .values({name: bindparam(f"b_{name}") for name in (*_REPORT_FIELDS, "received_at_us")})
-)
 _PRUNE_HISTORY = delete(ReportHistoryRow).where(
     ReportHistoryRow.vehicle_id == bindparam("b_vehicle_id"),
     ReportHistoryRow.generation_time_s < bindparam("b_before_s"),
@@ -405,28 +397,31 @@ class Registry:
                 latest[report.vehicle_id] = report
                 history.append(_report_values(report))
             now = self._now_us()
-            fresh = [
-                _report_values(r) | {"received_at_us": now}
-                for v, r in latest.items()
-                if v not in before
-            ]
-            moved = [
-                {f"b_{key}": value for key, value in _report_values(r).items()}
-                | {"b_received_at_us": now}
-                for v, r in latest.items()
-                if v in before
-            ]
+            # rows in vehicle order, so two writers lock them in the same order (no deadlock)
+            order = sorted(latest)
+            rows = [_report_values(latest[v]) | {"received_at_us": now} for v in order]
             pruned = [
-                {"b_vehicle_id": v, "b_before_s": r.generation_time_s - REPORT_HISTORY_S}
-                for v, r in latest.items()
-                if v in before and math.floor(r.generation_time_s) > math.floor(before[v])
+                {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
+                for v in order
+                if v in before and math.floor(latest[v].generation_time_s) > math.floor(before[v])
             ]
-            # another SP process may store the same vehicle's reports at the same time: a
-            # vehicle's first row, the newer-only update and the history rows all tolerate it
-            if fresh:
-                conn.execute(_insert(conn, ReportRow).on_conflict_do_nothing(), fresh)
-            if moved:
-                conn.execute(_UPDATE_REPORT, moved)
+            history.sort(key=lambda row: (row["vehicle_id"], row["generation_time_s"]))
+            # another SP process may store the same vehicle's reports at the same time: the
+            # latest row takes the newer report whoever writes first, a history row written
+            # twice is kept once
+            if rows:
+                insert_row = _insert(conn, ReportRow)
+                conn.execute(
+                    insert_row.on_conflict_do_update(
+                        index_elements=[ReportRow.vehicle_id],
+                        set_={
+                            name: insert_row.excluded[name]
+                            for name in (*_REPORT_FIELDS, "received_at_us")
+                        },
+                        where=ReportRow.generation_time_s < insert_row.excluded.generation_time_s,
+                    ),
+                    rows,
+                )
             if pruned:
                 conn.execute(_PRUNE_HISTORY, pruned)
             if history:

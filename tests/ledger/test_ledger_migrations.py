@@ -8,7 +8,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.migration import MigrationContext
-from sqlalchemy import CheckConstraint, inspect
+from sqlalchemy import CheckConstraint, inspect, text
 
 from ledger.database import make_engine
 from ledger.models import Base
@@ -64,5 +64,43 @@ def test_compare_detects_a_drift(empty_url: str) -> None:
         with engine.connect() as conn:
             diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
         assert diff and diff[0][0] == "add_index"
+    finally:
+        engine.dispose()
+
+
+def test_0004_keeps_a_period_on_its_earliest_maneuver(empty_url: str) -> None:
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0003")
+    engine = make_engine(empty_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO sp_vehicles (vehicle_id, station_type, proclivity,"
+                    " credential_expires_at_us, created_at_us) VALUES ('C', 'CAV', 1, 0, 0)"
+                )
+            )
+            for maneuver_id, period_id, created in (
+                ("m2", "p1", 5),
+                ("m1", "p1", 5),
+                ("m3", "p1", 9),
+                ("m4", "p2", 1),
+                ("m5", None, 1),
+            ):
+                conn.execute(
+                    text(
+                        "INSERT INTO sp_maneuvers (maneuver_id, cav_id, obstacle_id, period_id,"
+                        " participants_json, config_json, phase, next_k, version,"
+                        " snapshot_json, created_at_us, updated_at_us) VALUES (:m, 'C', 'U', :p,"
+                        " '[]', '{}', 'longitudinal', 0, 0, '{}', :t, :t)"
+                    ),
+                    {"m": maneuver_id, "p": period_id, "t": created},
+                )
+        command.upgrade(config, "head")
+        with engine.connect() as conn:
+            periods = dict(
+                conn.execute(text("SELECT maneuver_id, period_id FROM sp_maneuvers")).all()
+            )
+        assert periods == {"m1": "p1", "m2": None, "m3": None, "m4": "p2", "m5": None}
     finally:
         engine.dispose()

@@ -3,9 +3,13 @@ read, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+from typing import Any
+
+import pytest
 from sqlalchemy import Engine, func, insert, select
 
-from ledger.registry import REPORT_HISTORY_S, Registry, ReportHistoryRow, StateReport
+from ledger import registry as registry_module
+from ledger.registry import REPORT_HISTORY_S, Registry, ReportHistoryRow, ReportRow, StateReport
 
 
 def _report(t: float, x: float = 0.0) -> StateReport:
@@ -54,3 +58,29 @@ def _values(report: StateReport) -> dict[str, object]:
         name: getattr(report, name)
         for name in ("vehicle_id", "generation_time_s", "x_m", "y_m", "heading_rad")
     } | {"speed_mps": report.speed_mps, "accel_mps2": report.accel_mps2}
+
+
+def test_the_newer_first_report_wins_a_race_with_another_writer(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Another process writes a vehicle's first row, older than ours, after we looked for
+    it and before we write it: ours, the newer, is the latest all the same."""
+    if engine.dialect.name != "postgresql":
+        pytest.skip("SQLite's write lock keeps the other writer out of that window")
+    registry = Registry(engine)
+    registry.register_vehicle("D", "HDV", "2" * 64, 2**62)
+    real = registry_module._report_values
+    raced: list[bool] = []
+
+    def with_a_racing_writer(report: StateReport) -> dict[str, Any]:
+        if not raced:
+            raced.append(True)
+            with engine.begin() as other:
+                older = StateReport("D", 1.0, 0.0, 4.0, 0.0, 25.0, 0.0)
+                other.execute(insert(ReportRow).values(**real(older), received_at_us=0))
+        return real(report)
+
+    monkeypatch.setattr(registry_module, "_report_values", with_a_racing_writer)
+    mine = StateReport("D", 2.0, 25.0, 4.0, 0.0, 25.0, 0.0)
+    assert registry.record_reports([mine]) == [True]
+    assert raced and registry.latest_reports(["D"])["D"] == mine
