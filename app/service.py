@@ -209,7 +209,7 @@ class SocialPlanner:
             if c.x_m - m.sensor_rear_m <= r.x_m <= u.x_m + m.sensor_front_m:
                 participants.append(vid)
         if period_id is not None:
-            tolls = {t.vehicle_id for t in self.ledger.get_period(period_id).tolls}
+            tolls = {t.vehicle_id for t in period.tolls}
             outside = [
                 v
                 for v in participants
