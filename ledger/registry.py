@@ -383,6 +383,7 @@ class Registry:
                     {row.vehicle_id: row.generation_time_s for row in conn.execute(query)}
                 )
             latest: dict[str, StateReport] = {}
+            values: dict[str, dict[str, Any]] = {}  # of the latest, as they are written
             stored: list[bool] = []
             history: list[dict[str, Any]] = []
             for report in reports:
@@ -395,11 +396,12 @@ class Registry:
                     continue
                 stored.append(True)
                 latest[report.vehicle_id] = report
-                history.append(_report_values(report))
+                values[report.vehicle_id] = _report_values(report)
+                history.append(values[report.vehicle_id])
             now = self._now_us()
             # rows in vehicle order, so two writers lock them in the same order (no deadlock)
             order = sorted(latest)
-            rows = [_report_values(latest[v]) | {"received_at_us": now} for v in order]
+            rows = [values[v] | {"received_at_us": now} for v in order]
             pruned = [
                 {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
                 for v in order

@@ -46,18 +46,13 @@ def test_a_report_another_process_stored_meanwhile_is_no_error(engine: Engine) -
     registry.register_vehicle("A", "HDV", "1" * 64, 2**62)
     assert registry.record_reports([_report(1.0)]) == [True]
     with engine.begin() as conn:  # what the other process wrote between our read and write
-        conn.execute(insert(ReportHistoryRow).values(**_values(_report(2.0))))
+        conn.execute(
+            insert(ReportHistoryRow).values(**registry_module._report_values(_report(2.0)))
+        )
     other = StateReport("A", 2.0, 0.0, 4.0, 0.0, 25.0, 0.0)
     assert registry.record_reports([_report(2.0), other]) == [True, True]
     assert registry.latest_reports(["B", "A"]) == {"B": _report(2.0), "A": other}
     assert [r.generation_time_s for r in registry.reports_between(["B"], 0, 9)["B"]] == [1, 2]
-
-
-def _values(report: StateReport) -> dict[str, object]:
-    return {
-        name: getattr(report, name)
-        for name in ("vehicle_id", "generation_time_s", "x_m", "y_m", "heading_rad")
-    } | {"speed_mps": report.speed_mps, "accel_mps2": report.accel_mps2}
 
 
 def test_the_newer_first_report_wins_a_race_with_another_writer(
