@@ -23,9 +23,9 @@ from app.reports import ReportWriter
 from app.routes import router
 from app.service import SocialPlanner
 from app.settings import Settings, get_settings
-from ledger.registry import Registry
 from ledger.service import create_ledger
 from planner.scenario import load_scenario
+from registry import Registry
 
 log = logging.getLogger("app")
 
@@ -42,7 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         registry = Registry(ledger.engine)
         app.state.planner = SocialPlanner(ledger, registry, scenario)
         app.state.head_revision = head_revision(settings.database_url)
-        app.state.report_writer = writer = ReportWriter(registry.record_reports)
+        app.state.report_writer = writer = ReportWriter(registry.reports.record)
         writer.start()
         yield
         await writer.stop()

@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 
 from fastapi.concurrency import run_in_threadpool
 
-from ledger.registry import StateReport
+from registry import StateReport
 
 Write = Callable[[Sequence[StateReport]], list[bool]]
 

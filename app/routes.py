@@ -47,7 +47,7 @@ from app.schemas import (
 from app.security import same_secret
 from app.service import IssuedCredential, SocialPlanner
 from app.settings import Settings
-from ledger.registry import ManeuverRecord, StateReport, TickRecord, VehicleRecord
+from registry import ManeuverRecord, StateReport, StoredTick, VehicleRecord
 
 
 async def planner_of(request: Request) -> SocialPlanner:
@@ -191,7 +191,7 @@ def _maneuver(m: ManeuverRecord) -> ManeuverRead:
     )
 
 
-def _tick(t: TickRecord) -> TickRead:
+def _tick(t: StoredTick) -> TickRead:
     return TickRead(
         maneuver_id=t.maneuver_id,
         k=t.k,
@@ -237,7 +237,7 @@ def update_vehicle(
     station_id: StationId, body: VehicleUpdate, sp: PlannerDep, _: Operator
 ) -> VehicleRead:
     """Change a vehicle's desired speed and the SP's prior q_i of its driver."""
-    v = sp.registry.update_vehicle(station_id, body.desired_speed_mps, body.proclivity)
+    v = sp.registry.vehicles.update(station_id, body.desired_speed_mps, body.proclivity)
     return VehicleRead(
         station_id=v.vehicle_id,
         station_type=v.station_type,
@@ -272,7 +272,7 @@ def set_config(body: ConfigUpdate, sp: PlannerDep, _: Operator) -> dict[str, Any
 
 @router.get("/config", tags=["auditor"])
 def get_config(sp: PlannerDep, _: Auditor) -> dict[str, Any]:
-    version, values = sp.registry.get_config()
+    version, values = sp.registry.config.get()
     return {"version": version, "values": values}
 
 
@@ -386,7 +386,7 @@ def tick(
 
 def run_tick(
     sp: SocialPlanner, metrics: Metrics, vehicle: VehicleRecord, maneuver_id: str, time_s: float
-) -> TickRecord:
+) -> StoredTick:
     record = sp.tick(vehicle.vehicle_id, maneuver_id, time_s)
     metrics.ticks.labels(record.phase).inc()
     for kind, times_ms in record.record.get("solve_ms", {}).items():
@@ -400,7 +400,7 @@ def run_tick(
 
 @router.get("/vehicles/{station_id}", response_model=VehicleRead, tags=["auditor"])
 def get_vehicle(station_id: StationId, sp: PlannerDep, _: Auditor) -> VehicleRead:
-    v = sp.registry.get_vehicle(station_id)
+    v = sp.registry.vehicles.get(station_id)
     return VehicleRead(
         station_id=v.vehicle_id,
         station_type=v.station_type,
@@ -487,7 +487,7 @@ def get_period(period_id: PeriodId, sp: PlannerDep, _: Auditor) -> dict[str, Any
 
 @router.get("/maneuvers/{maneuver_id}", response_model=ManeuverRead, tags=["auditor"])
 def get_maneuver(maneuver_id: ManeuverId, sp: PlannerDep, _: Auditor) -> ManeuverRead:
-    return _maneuver(sp.registry.get_maneuver(maneuver_id))
+    return _maneuver(sp.registry.maneuvers.get(maneuver_id))
 
 
 @router.get("/maneuvers/{maneuver_id}/ticks", response_model=list[TickRead], tags=["auditor"])
@@ -499,9 +499,9 @@ def maneuver_ticks(
     after_k: AfterKQuery = -1,
     limit: LimitQuery = 100,
 ) -> list[TickRead]:
-    sp.registry.get_maneuver(maneuver_id)
+    sp.registry.maneuvers.get(maneuver_id)
     limit = max(1, min(limit, settings.max_page_size))
-    return [_tick(t) for t in sp.registry.ticks(maneuver_id, after_k, limit)]
+    return [_tick(t) for t in sp.registry.maneuvers.ticks(maneuver_id, after_k, limit)]
 
 
 @router.get("/ledger/verify", tags=["auditor"])

@@ -22,13 +22,6 @@ from ledger.errors import (
     PeriodClosed,
 )
 from ledger.models import PeriodStatus
-from ledger.registry import (
-    REPORT_HISTORY_S,
-    ManeuverRecord,
-    Registry,
-    TickRecord,
-    VehicleRecord,
-)
 from ledger.rules import ChargeRule
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
@@ -45,6 +38,13 @@ from planner.ocp import LateralOcp
 from planner.scenario import Scenario, parse_scenario
 from planner.snapshot import restore, snapshot, trajectory_to_dict, vehicles_of
 from planner.vehicles import VehicleKind, VehicleState
+from registry import (
+    REPORT_HISTORY_S,
+    ManeuverRecord,
+    Registry,
+    StoredTick,
+    VehicleRecord,
+)
 
 AUTH_CACHE_S = 2.0
 AUTH_CACHE_SIZE = 100_000
@@ -77,7 +77,7 @@ class SocialPlanner:
         """Replace the parameter overrides; maneuvers already running keep theirs."""
         self.scenario_with(config)
         ChargeRule(**config.get("charge_rule", {}))
-        return self.registry.set_config(config)
+        return self.registry.config.set(config)
 
     def params_for(self, config: dict[str, Any]) -> ManeuverParams:
         mode = ControllerMode(config.get("controller_mode", ControllerMode.BOTH.value))
@@ -94,9 +94,10 @@ class SocialPlanner:
 
     def open_period(self, period_id: str, tolls: dict[str, int]) -> Any:
         """Open a period under the charge rule in force (the ledger freezes it)."""
-        _, config = self.registry.get_config()
-        self.ledger.charge_rule = ChargeRule(**config.get("charge_rule", {}))
-        return self.ledger.open_period(period_id, tolls)
+        _, config = self.registry.config.get()
+        return self.ledger.open_period(
+            period_id, tolls, rule=ChargeRule(**config.get("charge_rule", {}))
+        )
 
     # -- vehicles ------------------------------------------------------------------------
 
@@ -111,7 +112,7 @@ class SocialPlanner:
     ) -> IssuedCredential:
         token = new_token()
         expires = int((time.time() + lifetime_s) * 1_000_000)
-        record = self.registry.register_vehicle(
+        record = self.registry.vehicles.register(
             vehicle_id, station_type, digest(token), expires, desired_speed_mps, proclivity
         )
         if wallet and station_type != "obstacle":
@@ -122,10 +123,10 @@ class SocialPlanner:
         return IssuedCredential(record, token)
 
     def rotate_credential(self, vehicle_id: str, lifetime_s: float) -> IssuedCredential:
-        record = self.registry.get_vehicle(vehicle_id)
+        record = self.registry.vehicles.get(vehicle_id)
         token = new_token()
         expires = int((time.time() + lifetime_s) * 1_000_000)
-        self.registry.set_credential(vehicle_id, digest(token), expires)
+        self.registry.vehicles.set_credential(vehicle_id, digest(token), expires)
         self._auth_cache.clear()
         return IssuedCredential(record, token)
 
@@ -153,7 +154,7 @@ class SocialPlanner:
         if cached is not None and cached[1] > now:
             record: VehicleRecord | None = cached[0]
         else:
-            record = self.registry.vehicle_by_credential(key)
+            record = self.registry.vehicles.by_credential(key)
             if len(self._auth_cache) >= AUTH_CACHE_SIZE:
                 self._auth_cache.clear()
             self._auth_cache[key] = (record, now + AUTH_CACHE_S)
@@ -170,14 +171,14 @@ class SocialPlanner:
         continue_from_period: str | None = None,
     ) -> ManeuverRecord:
         """Step 1: C asks; S(t_0) is taken from the latest reports."""
-        cav = self.registry.get_vehicle(cav_id)
+        cav = self.registry.vehicles.get(cav_id)
         if cav.station_type != "CAV":
             raise Forbidden("only a CAV can request a cooperative lane change")
-        obstacle = self.registry.get_vehicle(obstacle_id)
+        obstacle = self.registry.vehicles.get(obstacle_id)
         if obstacle.station_type != "obstacle":
             raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
         try:
-            self.registry.get_maneuver(maneuver_id)
+            self.registry.maneuvers.get(maneuver_id)
         except NotFound:
             pass
         else:
@@ -188,10 +189,10 @@ class SocialPlanner:
                 raise Conflict(f"period {period_id!r} is {period.status}")
             if period.last_k is not None:
                 raise Conflict(f"period {period_id!r} has assessed another maneuver already")
-        _, config = self.registry.get_config()
+        _, config = self.registry.config.get()
         scenario = self.scenario_with(config)
         lane, m = scenario.road.lane_width_m, scenario.maneuver
-        reports = self.registry.all_reports()
+        reports = self.registry.reports.latest()
         if cav_id not in reports:
             raise Conflict(f"no state report from {cav_id!r} yet")
         c = reports[cav_id]
@@ -213,7 +214,7 @@ class SocialPlanner:
             outside = [
                 v
                 for v in participants
-                if v not in tolls and self.registry.get_vehicle(v).station_type == "HDV"
+                if v not in tolls and self.registry.vehicles.get(v).station_type == "HDV"
             ]
             if outside:
                 raise Conflict(
@@ -232,24 +233,24 @@ class SocialPlanner:
         if continue_from_period is not None:
             previous = self.ledger.controller_state(continue_from_period)
             process.compliance.seed(
-                previous.global_cost, previous.individual_costs, previous.compliance_avgs
+                previous.global_cost, previous.individual_cost, previous.compliance_avg
             )
-        return self.registry.create_maneuver(
+        return self.registry.maneuvers.create(
             maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
         )
 
     def _infos(self, participants: list[str], speeds: dict[str, float]) -> list[VehicleInfo]:
         infos = []
         for vid in participants:
-            record = self.registry.get_vehicle(vid)
+            record = self.registry.vehicles.get(vid)
             kind = VehicleKind(record.station_type)
             desired = record.desired_speed_mps or speeds[vid]
             infos.append(VehicleInfo(vid, kind, desired, record.proclivity))
         return infos
 
-    def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> TickRecord:
+    def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> StoredTick:
         """Steps 3-5 at t_k, on the participants' reports nearest t_k. Idempotent per t_k."""
-        maneuver = self.registry.get_maneuver(maneuver_id)
+        maneuver = self.registry.maneuvers.get(maneuver_id)
         if maneuver.cav_id != cav_id:
             raise Forbidden("only the maneuver's CAV drives its ticks")
         scenario = self.scenario_with(maneuver.config)
@@ -259,7 +260,7 @@ class SocialPlanner:
         if not math.isclose(start + k * delta, time_s, abs_tol=delta / 100) or k < 0:
             raise InvalidInput(f"t_k must be t_0 + k Delta = {start} + k {delta}")
         if k < maneuver.next_k:
-            done = self.registry.ticks(maneuver_id, after_k=k - 1, limit=1)
+            done = self.registry.maneuvers.ticks(maneuver_id, after_k=k - 1, limit=1)
             if done and done[0].k == k:
                 self._catch_up(maneuver, done[0])  # completes one a crash cut short
                 return done[0]
@@ -282,11 +283,11 @@ class SocialPlanner:
         report = process.tick(time_s, states)
         record = tick_record(report, process)
         record["notes"].extend(notes)
-        tick = TickRecord(
+        tick = StoredTick(
             maneuver_id, report.k, time_s, report.phase.value, report.lateral_go, record
         )
         try:
-            self.registry.save_tick(maneuver, snapshot(process), tick)
+            self.registry.maneuvers.save_tick(maneuver, snapshot(process), tick)
         except ConflictingUpdate:
             return self.tick(cav_id, maneuver_id, time_s)  # another process ticked: replay
         # the tick is stored first and assessed from its record, so a crash in between is
@@ -299,7 +300,7 @@ class SocialPlanner:
     ) -> tuple[dict[str, VehicleState], list[str]]:
         """Each participant's state at t_k: its report nearest t_k, carried to t_k at the
         reported speed and acceleration (a report at t_k itself is used as it is)."""
-        latest = self.registry.latest_reports(participants)
+        latest = self.registry.reports.latest(participants)
         late = sorted(
             v
             for v in participants
@@ -307,7 +308,7 @@ class SocialPlanner:
         )
         if late:
             raise Conflict(f"waiting for state reports at t = {time_s} from {late}")
-        history = self.registry.reports_between(
+        history = self.registry.reports.between(
             participants, time_s - REPORT_HISTORY_S, time_s + REPORT_HISTORY_S
         )
         states: dict[str, VehicleState] = {}
@@ -329,7 +330,7 @@ class SocialPlanner:
                 )
         return states, notes
 
-    def _catch_up(self, maneuver: ManeuverRecord, tick: TickRecord | int) -> None:
+    def _catch_up(self, maneuver: ManeuverRecord, tick: StoredTick | int) -> None:
         """Assess a stored tick (or tick k) if a crash stopped the SP between storing and
         assessing it; reads only, unless the period lacks it."""
         if maneuver.period_id is None or not self._humans(maneuver):
@@ -339,7 +340,7 @@ class SocialPlanner:
         if period.status != PeriodStatus.OPEN or (period.last_k is not None and period.last_k >= k):
             return
         if isinstance(tick, int):
-            done = self.registry.ticks(maneuver.maneuver_id, after_k=k - 1, limit=1)
+            done = self.registry.maneuvers.ticks(maneuver.maneuver_id, after_k=k - 1, limit=1)
             if not done or done[0].k != k:
                 return
             tick = done[0]
@@ -350,10 +351,10 @@ class SocialPlanner:
         if stored is not None:
             kinds = {info.vehicle_id: info.kind.value for info in stored}
         else:
-            kinds = {v: self.registry.get_vehicle(v).station_type for v in maneuver.participants}
+            kinds = {v: self.registry.vehicles.get(v).station_type for v in maneuver.participants}
         return [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
 
-    def _assess(self, maneuver: ManeuverRecord, tick: TickRecord) -> None:
+    def _assess(self, maneuver: ManeuverRecord, tick: StoredTick) -> None:
         """Append the tick's assessment of every human driver to the period (idempotent)."""
         state = tick.record["compliance"]
         if maneuver.period_id is None or state is None:
@@ -377,16 +378,16 @@ class SocialPlanner:
         except PeriodClosed:
             pass  # the operator settled the period: the rest of the maneuver is not charged
 
-    def latest_tick(self, maneuver_id: str) -> TickRecord | None:
-        maneuver = self.registry.get_maneuver(maneuver_id)
+    def latest_tick(self, maneuver_id: str) -> StoredTick | None:
+        maneuver = self.registry.maneuvers.get(maneuver_id)
         if maneuver.next_k == 0:
             return None
-        ticks = self.registry.ticks(maneuver_id, after_k=maneuver.next_k - 2, limit=1)
+        ticks = self.registry.maneuvers.ticks(maneuver_id, after_k=maneuver.next_k - 2, limit=1)
         return ticks[0] if ticks else None
 
     def advice(self, vehicle_id: str, maneuver_id: str) -> dict[str, Any]:
         """What the SP tells one vehicle after the latest tick."""
-        maneuver = self.registry.get_maneuver(maneuver_id)
+        maneuver = self.registry.maneuvers.get(maneuver_id)
         if vehicle_id not in maneuver.participants:
             raise Forbidden(f"{vehicle_id!r} takes no part in maneuver {maneuver_id!r}")
         tick = self.latest_tick(maneuver_id)

@@ -1,25 +1,24 @@
 """Domain exceptions of the token ledger.
 
-Every expected operating failure (unknown account, balance too low, clashing
-idempotency key, ...) is one of these, so that callers can map them to a
-response without parsing messages. Programmer errors stay assertions.
+Every expected operating failure (unknown account, balance too low, clashing idempotency
+key, ...) is one of these, so that callers can map them to a response without parsing
+messages. Programmer errors stay assertions. The failures any store can report (bad
+input, unknown record, database unavailable, ...) are ``db.errors``'s, re-exported here.
 """
 
-
-class LedgerError(Exception):
-    """Base class of every ledger domain error."""
-
-
-class InvalidInput(LedgerError, ValueError):
-    """An argument is malformed: bad id, non-finite float, out-of-range amount."""
-
-
-class NotFound(LedgerError, LookupError):
-    """An account, period, pending transfer or vehicle is unknown."""
+from db.errors import (
+    AlreadyExists,
+    ConflictingUpdate,
+    ConstraintViolation,
+    InvalidInput,
+    NotFound,
+    StoreError,
+    Unavailable,
+)
 
 
-class AlreadyExists(LedgerError):
-    """An account exists already with different attributes."""
+class LedgerError(StoreError):
+    """Base class of the ledger's money-specific errors."""
 
 
 class InsufficientFunds(LedgerError):
@@ -46,17 +45,18 @@ class CapacityExceeded(LedgerError):
     """A transfer would push an account's counter past ``MAX_COUNTER_TOKENS``."""
 
 
-class ConstraintViolation(LedgerError):
-    """The database refused a write that the code believed valid.
-
-    This means a bug or a concurrent writer outside the ledger; the write was
-    rolled back and nothing was changed.
-    """
-
-
-class Unavailable(LedgerError):
-    """The database stayed busy (lock contention) beyond the bounded retries."""
-
-
-class ConflictingUpdate(LedgerError):
-    """Another writer changed the record since it was read (optimistic concurrency)."""
+__all__ = [
+    "AlreadyExists",
+    "AlreadyResolved",
+    "CapacityExceeded",
+    "ConflictingUpdate",
+    "ConstraintViolation",
+    "IdempotencyConflict",
+    "InsufficientFunds",
+    "InvalidInput",
+    "LedgerError",
+    "NotFound",
+    "OutOfOrder",
+    "PeriodClosed",
+    "Unavailable",
+]

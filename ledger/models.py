@@ -24,31 +24,19 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
-    MetaData,
     String,
     UniqueConstraint,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.orm import Mapped, mapped_column
 
-ID_LENGTH = 64
-"""Longest vehicle id, period id or client transfer id."""
+from db.base import Base
+from db.base import in_values as _in
+from db.ids import ID_LENGTH
 
 TRANSFER_ID_LENGTH = 160
 """Longest stored transfer id (derived ids are ``period:kind:vehicle``)."""
 
 HASH_LENGTH = 64
-
-NAMING_CONVENTION = {
-    "ix": "ix_%(column_0_label)s",
-    "uq": "uq_%(table_name)s_%(column_0_name)s",
-    "ck": "ck_%(table_name)s_%(constraint_name)s",
-    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
-    "pk": "pk_%(table_name)s",
-}
-
-
-class Base(DeclarativeBase):
-    metadata = MetaData(naming_convention=NAMING_CONVENTION)
 
 
 class AccountKind:
@@ -74,10 +62,6 @@ class PeriodStatus:
     CLOSED = "closed"
     EXPIRED = "expired"
     ALL = (OPEN, CLOSED, EXPIRED)
-
-
-def _in(column: str, values: tuple[str, ...]) -> str:
-    return f"{column} IN ({', '.join(repr(v) for v in values)})"
 
 
 class Account(Base):

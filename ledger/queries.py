@@ -148,9 +148,9 @@ def controller_state(conn: Connection, period_id: str | None) -> ControllerState
         period_id=period_id,
         k=latest.k,
         global_cost=latest.global_cost,
-        individual_costs={row.vehicle_id: row.individual_cost for row in rows},
-        compliance_avgs={row.vehicle_id: row.compliance_avg for row in rows},
-        compliance_probabilities={row.vehicle_id: row.compliance_probability for row in rows},
+        individual_cost={row.vehicle_id: row.individual_cost for row in rows},
+        compliance_avg={row.vehicle_id: row.compliance_avg for row in rows},
+        compliance_probability={row.vehicle_id: row.compliance_probability for row in rows},
         last_k_by_vehicle={row.vehicle_id: row.k for row in rows},
     )
 

@@ -156,9 +156,9 @@ class ControllerState:
     period_id: str
     k: int
     global_cost: float
-    individual_costs: dict[str, float]
-    compliance_avgs: dict[str, float]
-    compliance_probabilities: dict[str, float]
+    individual_cost: dict[str, float]
+    compliance_avg: dict[str, float]
+    compliance_probability: dict[str, float]
     last_k_by_vehicle: dict[str, int]
 
 

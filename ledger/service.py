@@ -13,44 +13,29 @@ Usage::
 Every write runs in one database transaction that first locks the chain-head
 row, so writes are serialized and the hash chain never forks. Every write is
 idempotent by a key (transfer id, period id, or period id and tick), which
-also makes the bounded retry after a lost connection safe.
+also makes the bounded retry after a lost connection safe. The period life cycle
+(open, assess, close, expire) is ``ledger.periods``.
 """
 
 from __future__ import annotations
 
-import random
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from sqlalchemy import Connection, Engine, insert, or_, select, update
-from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import IntegrityError
 
-from ledger import queries
-from ledger.database import READ_ONLY_OPTION, is_sqlite, make_engine
-from ledger.errors import (
-    ConstraintViolation,
-    IdempotencyConflict,
-    InvalidInput,
-    NotFound,
-    OutOfOrder,
-    PeriodClosed,
-    Unavailable,
-)
+from db import transactions
+from db.base import Base
+from db.engine import make_engine
+from ledger import periods, queries
+from ledger.accounts import ESCROW, ISSUANCE, POOL, SYSTEM_ACCOUNTS, new_account, wallet_code
+from ledger.errors import IdempotencyConflict, InvalidInput, NotFound
 from ledger.journal import GENESIS_HASH, ChainCursor
-from ledger.models import (
-    Account,
-    AccountKind,
-    Assessment,
-    Base,
-    ChainHead,
-    Period,
-    PeriodStatus,
-    PeriodToll,
-    TransferKind,
-)
-from ledger.postings import LockedAccount, WriteTx, check_unresolved
-from ledger.rules import ChargeRule, redistribution_shares
+from ledger.models import Account, AccountKind, ChainHead, TransferKind
+from ledger.postings import WriteTx, check_unresolved
+from ledger.rules import ChargeRule
 from ledger.schemas import (
     AccountRead,
     AssessmentRead,
@@ -77,24 +62,6 @@ from ledger.verify import verify_ledger
 
 R = TypeVar("R")
 
-ESCROW = "escrow"
-POOL = "pool"
-ISSUANCE = "issuance"
-SYSTEM_ACCOUNTS = {
-    ESCROW: AccountKind.ESCROW,
-    POOL: AccountKind.POOL,
-    ISSUANCE: AccountKind.ISSUANCE,
-}
-
-MAX_WRITE_ATTEMPTS = 8
-"""Bounded retry of a write on lock contention or a lost connection."""
-
-_TRANSIENT_SQLSTATES = {"40001", "40P01", "55P03"}
-
-
-def wallet_code(vehicle_id: str) -> str:
-    return f"wallet:{vehicle_id}"
-
 
 class Ledger:
     """The token ledger on one SQLAlchemy engine (SQLite file or PostgreSQL)."""
@@ -117,18 +84,20 @@ class Ledger:
     # ---------------------------------------------------------------- setup
 
     def create_schema(self) -> None:
-        """Create the tables (embedded use; production runs ``alembic upgrade head``)."""
-        Base.metadata.create_all(self.engine)
+        """Create the ledger's tables (embedded use and tests; production runs
+        ``alembic upgrade head``)."""
+        tables = [t for name, t in Base.metadata.tables.items() if name.startswith("ledger_")]
+        Base.metadata.create_all(self.engine, tables=tables)
 
     def setup(self) -> None:
         """Insert the chain head and the system accounts if they are missing."""
-        for attempt in range(MAX_WRITE_ATTEMPTS):
+        for attempt in range(transactions.MAX_WRITE_ATTEMPTS):
             try:
                 with self.engine.begin() as conn:
                     self._insert_missing_system_rows(conn)
                 return
             except IntegrityError:
-                if attempt + 1 == MAX_WRITE_ATTEMPTS:
+                if attempt + 1 == transactions.MAX_WRITE_ATTEMPTS:
                     raise
                 # A concurrent setup inserted the same rows first; look again.
                 time.sleep(0.01 * (attempt + 1))
@@ -140,7 +109,7 @@ class Ledger:
         existing_codes = {row[0] for row in existing}
         for code, kind in SYSTEM_ACCOUNTS.items():
             if code not in existing_codes:
-                conn.execute(insert(Account).values(_new_account(code, kind, None, False, 0)))
+                conn.execute(insert(Account).values(new_account(code, kind, None, False, 0)))
 
     # ------------------------------------------------------------- accounts
 
@@ -159,7 +128,7 @@ class Ledger:
                         f"wallet {vehicle_id} exists with is_human={row.is_human}"
                     )
                 return row
-            values = _new_account(code, AccountKind.WALLET, vehicle_id, is_human, tx.now_us)
+            values = new_account(code, AccountKind.WALLET, vehicle_id, is_human, tx.now_us)
             tx.conn.execute(insert(Account).values(values))
             found = queries.account_by_code(tx.conn, code)
             assert found is not None
@@ -285,13 +254,21 @@ class Ledger:
     # -------------------------------------------------------------- periods
 
     def open_period(
-        self, period_id: str, tolls: Mapping[str, int], *, timeout_s: float | None = None
+        self,
+        period_id: str,
+        tolls: Mapping[str, int],
+        *,
+        rule: ChargeRule | None = None,
+        redistribute: bool | None = None,
+        timeout_s: float | None = None,
     ) -> PeriodRead:
         """Open a driving period: each human driver commits its toll (wallet -> escrow).
 
         ``tolls`` maps every participating vehicle to its toll; CAVs commit
         nothing, whatever toll is given for them (their entry is stored as 0).
-        The same call again returns the period; other tolls raise a conflict.
+        ``rule``, ``redistribute`` and ``timeout_s`` default to the ledger's; the
+        period keeps them frozen to its end. The same call again returns the
+        period; other tolls raise a conflict.
         """
         check_id(period_id, "period_id")
         if not isinstance(tolls, Mapping) or not 1 <= len(tolls) <= MAX_PARTICIPANTS:
@@ -301,64 +278,12 @@ class Ledger:
             check_tokens(toll_tokens, f"toll_tokens of {vehicle_id}", minimum=0)
         timeout = self.period_timeout_s if timeout_s is None else timeout_s
         check_float(timeout, "timeout_s", low=0.0)
-
-        def operation(tx: WriteTx) -> PeriodRead:
-            existing = queries.period_read(tx.conn, period_id)
-            if existing is not None:
-                stored = {toll.vehicle_id: toll for toll in existing.tolls}
-                same = set(stored) == set(tolls) and all(
-                    stored[v].toll_tokens == (toll if stored[v].is_human else 0)
-                    for v, toll in tolls.items()
-                )
-                if not same:
-                    raise IdempotencyConflict(f"period {period_id} was opened with other tolls")
-                return existing
-            codes = [wallet_code(vehicle_id) for vehicle_id in sorted(tolls)]
-            wallets = tx.lock_accounts(codes)
-            committed = {
-                vehicle_id: (toll if wallets[wallet_code(vehicle_id)].is_human else 0)
-                for vehicle_id, toll in tolls.items()
-            }
-            self._insert_period(tx, period_id, timeout)
-            escrow = tx.lock_accounts([ESCROW])[ESCROW]
-            toll_rows = []
-            for vehicle_id in sorted(committed):
-                wallet = wallets[wallet_code(vehicle_id)]
-                pending_id = None
-                if committed[vehicle_id] > 0:
-                    pending_id = f"{period_id}:commit:{vehicle_id}"
-                    tx.add(
-                        pending_id,
-                        TransferKind.PENDING,
-                        wallet,
-                        escrow,
-                        committed[vehicle_id],
-                        period_id=period_id,
-                    )
-                toll_rows.append(_toll_row(period_id, wallet, committed[vehicle_id], pending_id))
-            tx.flush()
-            tx.conn.execute(insert(PeriodToll), toll_rows)
-            found = queries.period_read(tx.conn, period_id)
-            assert found is not None
-            return found
-
-        return self._write(operation)
-
-    def _insert_period(self, tx: WriteTx, period_id: str, timeout_s: float) -> None:
-        rule = self.charge_rule
-        tx.conn.execute(
-            insert(Period).values(
-                id=period_id,
-                status=PeriodStatus.OPEN,
-                opened_at_us=tx.now_us,
-                expires_at_us=tx.now_us + int(timeout_s * 1_000_000),
-                resolved_at_us=None,
-                last_k=None,
-                charge_fraction_per_tick=rule.charge_fraction_per_tick,
-                deviation_exponent=rule.deviation_exponent,
-                cost_weight=rule.cost_weight,
-                redistribute=self.redistribute,
-            )
+        if rule is not None and not isinstance(rule, ChargeRule):
+            raise InvalidInput("rule must be a ChargeRule")
+        frozen_rule = self.charge_rule if rule is None else rule
+        shared = self.redistribute if redistribute is None else bool(redistribute)
+        return self._write(
+            lambda tx: periods.open_period(tx, period_id, tolls, frozen_rule, shared, timeout)
         )
 
     def get_period(self, period_id: str) -> PeriodRead:
@@ -385,60 +310,8 @@ class Ledger:
         check_id(period_id, "period_id")
         check_int(k, "k", 0, MAX_TICK)
         global_cost = check_float(global_cost, "global_cost")
-        inputs = _check_assessment_rows(rows)
-
-        def operation(tx: WriteTx) -> TickResult:
-            period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
-            if period is None:
-                raise NotFound(f"unknown period {period_id}")
-            stored = queries.tick_rows(tx.conn, period_id, k)
-            if stored:
-                return _replay_tick(period_id, k, global_cost, inputs, stored)
-            if period.status != PeriodStatus.OPEN:
-                raise PeriodClosed(f"period {period_id} is {period.status}")
-            if period.last_k is not None and k <= period.last_k:
-                raise OutOfOrder(f"tick {k} is not after the last tick {period.last_k}")
-            return self._append_tick(tx, period, k, global_cost, inputs)
-
-        return self._write(operation)
-
-    def _append_tick(
-        self, tx: WriteTx, period: Any, k: int, global_cost: float, inputs: list[AssessmentRow]
-    ) -> TickResult:
-        tolls = queries.period_tolls(tx.conn, period.id)
-        unknown = sorted(row.vehicle_id for row in inputs if row.vehicle_id not in tolls)
-        if unknown:
-            raise NotFound(f"not participants of {period.id}: {', '.join(unknown[:10])}")
-        rule = ChargeRule(
-            period.charge_fraction_per_tick, period.deviation_exponent, period.cost_weight
-        )
-        charges: dict[str, int] = {}
-        records = []
-        for row in inputs:
-            toll = tolls[row.vehicle_id]
-            charge = rule.charge_tokens(
-                toll.toll_tokens, toll.charged_tokens, row.compliance, row.individual_cost
-            )
-            charges[row.vehicle_id] = charge
-            record: dict[str, Any] = {
-                "period_id": period.id, "vehicle_id": row.vehicle_id, "k": k,
-                "global_cost": global_cost, "individual_cost": row.individual_cost,
-                "compliance": row.compliance, "compliance_avg": row.compliance_avg,
-                "compliance_probability": row.compliance_probability, "error": row.error,
-                "charge_tokens": charge, "created_at_us": tx.now_us,
-            }  # fmt: skip
-            tx.chain.append_assessment(record)
-            records.append(record)
-        tx.conn.execute(insert(Assessment), records)
-        charged = [
-            {"b_vehicle_id": vehicle_id, "b_charged": tolls[vehicle_id].charged_tokens + charge}
-            for vehicle_id, charge in charges.items()
-            if charge > 0
-        ]
-        if charged:
-            queries.update_charged(tx.conn, period.id, charged)
-        tx.conn.execute(update(Period).where(Period.id == period.id).values(last_k=k))
-        return TickResult(period.id, k, charges)
+        inputs = periods.check_rows(rows)
+        return self._write(lambda tx: periods.record_tick(tx, period_id, k, global_cost, inputs))
 
     def close_period(self, period_id: str) -> Settlement:
         """Settle a period: charges posted and moved to the pool, the rest voided back.
@@ -448,105 +321,17 @@ class Ledger:
         (see ``ledger.rules``). Closing a closed period returns its settlement.
         """
         check_id(period_id, "period_id")
-
-        def operation(tx: WriteTx) -> Settlement:
-            period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
-            if period is None:
-                raise NotFound(f"unknown period {period_id}")
-            if period.status == PeriodStatus.CLOSED:
-                return queries.settlement(tx.conn, period_id)
-            if period.status != PeriodStatus.OPEN:
-                raise PeriodClosed(f"period {period_id} is {period.status}")
-            self._settle(tx, period)
-            return queries.settlement(tx.conn, period_id)
-
-        return self._write(operation)
-
-    def _settle(self, tx: WriteTx, period: Any) -> None:
-        tolls = queries.period_tolls(tx.conn, period.id)
-        tx.lock_account_ids([t.account_id for t in tolls.values()])
-        escrow, pool = (tx.lock_accounts([ESCROW, POOL])[code] for code in (ESCROW, POOL))
-        # An open period's tolls are unresolved: only the period resolves them, and
-        # the UNIQUE pending_id would refuse a second resolution anyway.
-        pendings = _toll_pendings(tolls, escrow)
-        collected_tokens = 0
-        kept_tokens: dict[str, int] = {}
-        for vehicle_id, toll in sorted(tolls.items()):
-            if toll.pending_transfer_id is None:
-                continue
-            wallet = tx.account_by_id(toll.account_id)
-            pending = pendings[toll.pending_transfer_id]
-            if toll.charged_tokens > 0:
-                tx.add(f"{period.id}:post:{vehicle_id}", TransferKind.POST, wallet, escrow,
-                       toll.charged_tokens, pending=pending, period_id=period.id)  # fmt: skip
-            else:
-                tx.add(f"{period.id}:void:{vehicle_id}", TransferKind.VOID, wallet, escrow,
-                       toll.toll_tokens, pending=pending, period_id=period.id)  # fmt: skip
-            collected_tokens += toll.charged_tokens
-            kept_tokens[vehicle_id] = toll.toll_tokens - toll.charged_tokens
-        if collected_tokens > 0:
-            tx.add(f"{period.id}:pool", TransferKind.SINGLE, escrow, pool, collected_tokens,
-                   period_id=period.id)  # fmt: skip
-        if period.redistribute:
-            shares = redistribution_shares(collected_tokens, kept_tokens)
-            for vehicle_id, share in shares.items():
-                wallet = tx.account_by_id(tolls[vehicle_id].account_id)
-                tx.add(f"{period.id}:share:{vehicle_id}", TransferKind.SINGLE, pool, wallet,
-                       share, period_id=period.id)  # fmt: skip
-        tx.flush()
-        _mark_resolved(tx, period.id, PeriodStatus.CLOSED)
+        return self._write(lambda tx: periods.close_period(tx, period_id))
 
     def expire_period(self, period_id: str) -> Settlement:
         """Expire an open period now: every toll goes back in full."""
         check_id(period_id, "period_id")
-
-        def operation(tx: WriteTx) -> Settlement:
-            period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
-            if period is None:
-                raise NotFound(f"unknown period {period_id}")
-            if period.status == PeriodStatus.EXPIRED:
-                return queries.settlement(tx.conn, period_id)
-            if period.status != PeriodStatus.OPEN:
-                raise PeriodClosed(f"period {period_id} is {period.status}")
-            self._expire(tx, period_id)
-            return queries.settlement(tx.conn, period_id)
-
-        return self._write(operation)
+        return self._write(lambda tx: periods.expire_period(tx, period_id))
 
     def expire_due_periods(self, *, limit: int = 100) -> list[str]:
         """Expire (full refund) up to ``limit`` open periods past their deadline."""
         check_limit(limit)
-
-        def operation(tx: WriteTx) -> list[str]:
-            due = list(
-                tx.conn.execute(
-                    select(Period.id)
-                    .where(Period.status == PeriodStatus.OPEN)
-                    .where(Period.expires_at_us <= tx.now_us)
-                    .order_by(Period.expires_at_us, Period.id)
-                    .limit(limit)
-                ).scalars()
-            )
-            for period_id in due:
-                self._expire(tx, period_id)
-            return due
-
-        return self._write(operation)
-
-    def _expire(self, tx: WriteTx, period_id: str) -> None:
-        tolls = queries.period_tolls(tx.conn, period_id)
-        tx.lock_account_ids([t.account_id for t in tolls.values()])
-        escrow = tx.lock_accounts([ESCROW])[ESCROW]
-        pendings = _toll_pendings(tolls, escrow)
-        for vehicle_id, toll in sorted(tolls.items()):
-            if toll.pending_transfer_id is None:
-                continue
-            wallet = tx.account_by_id(toll.account_id)
-            tx.add(f"{period_id}:expire:{vehicle_id}", TransferKind.EXPIRE, wallet, escrow,
-                   toll.toll_tokens, pending=pendings[toll.pending_transfer_id],
-                   period_id=period_id)  # fmt: skip
-        tx.flush()
-        _mark_resolved(tx, period_id, PeriodStatus.EXPIRED)
+        return self._write(lambda tx: periods.expire_due(tx, limit))
 
     def settlement(self, period_id: str) -> Settlement:
         """How a period stands: accrued charges while open, the result once resolved."""
@@ -641,46 +426,28 @@ class Ledger:
         return int(self._clock() * 1_000_000)
 
     def _read(self, operation: Callable[[Connection], R], *, snapshot: bool = False) -> R:
-        try:
-            with self.engine.connect() as conn:
-                conn = conn.execution_options(**{READ_ONLY_OPTION: True})
-                if snapshot and not is_sqlite(self.engine):
-                    conn = conn.execution_options(isolation_level="REPEATABLE READ")
-                with conn.begin():
-                    return operation(conn)
-        except OperationalError as exc:
-            raise Unavailable(f"database unavailable: {exc.orig}") from exc
+        return transactions.read(self.engine, operation, snapshot=snapshot)
 
     def _write(self, operation: Callable[[WriteTx], R]) -> R:
         """Run ``operation`` in one transaction holding the chain head, with bounded retry."""
-        for attempt in range(MAX_WRITE_ATTEMPTS):
-            try:
-                with self.engine.begin() as conn:
-                    head = conn.execute(
-                        select(ChainHead.seq, ChainHead.hash)
-                        .where(ChainHead.id == 1)
-                        .with_for_update()
-                    ).first()
-                    if head is None:
-                        raise NotFound("the ledger is not set up: run setup() first")
-                    tx = WriteTx(conn, ChainCursor(head.seq, head.hash), self._now_us())
-                    result = operation(tx)
-                    if tx.chain.seq != head.seq:
-                        conn.execute(
-                            update(ChainHead)
-                            .where(ChainHead.id == 1)
-                            .values(seq=tx.chain.seq, hash=tx.chain.hash)
-                        )
-                return result
-            except IntegrityError as exc:
-                raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
-            except OperationalError as exc:
-                if not _transient(exc):
-                    raise Unavailable(f"database unavailable: {exc.orig}") from exc
-                if attempt + 1 == MAX_WRITE_ATTEMPTS:
-                    raise Unavailable(f"database busy after {attempt + 1} attempts") from exc
-                time.sleep(random.uniform(0.005, 0.02) * (2**attempt))
-        raise AssertionError("unreachable")
+
+        def transaction(conn: Connection) -> R:
+            head = conn.execute(
+                select(ChainHead.seq, ChainHead.hash).where(ChainHead.id == 1).with_for_update()
+            ).first()
+            if head is None:
+                raise NotFound("the ledger is not set up: run setup() first")
+            tx = WriteTx(conn, ChainCursor(head.seq, head.hash), self._now_us())
+            result = operation(tx)
+            if tx.chain.seq != head.seq:
+                conn.execute(
+                    update(ChainHead)
+                    .where(ChainHead.id == 1)
+                    .values(seq=tx.chain.seq, hash=tx.chain.hash)
+                )
+            return result
+
+        return transactions.write(self.engine, transaction)
 
 
 def create_ledger(url: str, *, create_schema: bool = True, **options: Any) -> Ledger:
@@ -701,61 +468,6 @@ def check_id_or_derived(transfer_id: Any) -> str:
     return transfer_id
 
 
-def _transient(exc: DBAPIError) -> bool:
-    if exc.connection_invalidated:
-        return True
-    if getattr(exc.orig, "sqlstate", None) in _TRANSIENT_SQLSTATES:
-        return True
-    message = str(exc.orig).lower()
-    return "database is locked" in message or "database is busy" in message
-
-
-def _new_account(
-    code: str, kind: str, vehicle_id: str | None, is_human: bool, now_us: int
-) -> dict[str, Any]:
-    return {
-        "code": code,
-        "kind": kind,
-        "vehicle_id": vehicle_id,
-        "is_human": is_human,
-        "debits_pending_tokens": 0,
-        "debits_posted_tokens": 0,
-        "credits_pending_tokens": 0,
-        "credits_posted_tokens": 0,
-        "created_at_us": now_us,
-    }
-
-
-def _toll_row(
-    period_id: str, wallet: LockedAccount, toll_tokens: int, pending_id: str | None
-) -> dict[str, Any]:
-    assert wallet.vehicle_id is not None
-    return {
-        "period_id": period_id,
-        "vehicle_id": wallet.vehicle_id,
-        "account_id": wallet.id,
-        "is_human": wallet.is_human,
-        "toll_tokens": toll_tokens,
-        "charged_tokens": 0,
-        "pending_transfer_id": pending_id,
-    }
-
-
-def _toll_pendings(tolls: Mapping[str, Any], escrow: LockedAccount) -> dict[str, dict[str, Any]]:
-    """The pending transfers of a period's tolls, rebuilt from the toll rows."""
-    return {
-        toll.pending_transfer_id: {
-            "id": toll.pending_transfer_id,
-            "kind": TransferKind.PENDING,
-            "debit_account_id": toll.account_id,
-            "credit_account_id": escrow.id,
-            "amount_tokens": toll.toll_tokens,
-        }
-        for toll in tolls.values()
-        if toll.pending_transfer_id is not None
-    }
-
-
 def _replay(tx: WriteTx, transfer_id: str, body: tuple[Any, ...]) -> TransferRead | None:
     """The first result for a replayed id with the same body; conflict otherwise.
 
@@ -774,62 +486,6 @@ def _replay(tx: WriteTx, transfer_id: str, body: tuple[Any, ...]) -> TransferRea
     if stored != body:
         raise IdempotencyConflict(f"transfer {transfer_id} exists with another body")
     return queries.transfer_read(existing)
-
-
-def _check_assessment_rows(
-    rows: Sequence[AssessmentRow | Mapping[str, Any]],
-) -> list[AssessmentRow]:
-    if isinstance(rows, str | bytes) or not isinstance(rows, Sequence):
-        raise InvalidInput("rows must be a sequence of assessment rows")
-    if not 1 <= len(rows) <= MAX_PARTICIPANTS:
-        raise InvalidInput(f"a tick has 1 to {MAX_PARTICIPANTS} rows, got {len(rows)}")
-    checked = []
-    for raw in rows:
-        if isinstance(raw, Mapping):
-            raw = AssessmentRow.from_mapping(raw)
-        if not isinstance(raw, AssessmentRow):
-            raise InvalidInput(f"not an assessment row: {raw!r}")
-        checked.append(
-            AssessmentRow(
-                vehicle_id=check_id(raw.vehicle_id, "vehicle_id"),
-                individual_cost=check_float(raw.individual_cost, "c_i"),
-                compliance=check_float(raw.compliance, "M_i", low=0.0, high=1.0),
-                compliance_avg=check_float(raw.compliance_avg, "Mbar_i", low=0.0, high=1.0),
-                compliance_probability=check_float(
-                    raw.compliance_probability, "P_i", low=0.0, high=1.0
-                ),
-                error=check_float(raw.error, "error", low=0.0),
-            )
-        )
-    vehicle_ids = [row.vehicle_id for row in checked]
-    if len(set(vehicle_ids)) != len(vehicle_ids):
-        raise InvalidInput("a tick lists a vehicle more than once")
-    return checked
-
-
-def _replay_tick(
-    period_id: str,
-    k: int,
-    global_cost: float,
-    inputs: list[AssessmentRow],
-    stored: list[AssessmentRead],
-) -> TickResult:
-    def key(row: AssessmentRow | AssessmentRead) -> tuple[Any, ...]:
-        return (row.vehicle_id, row.individual_cost, row.compliance, row.compliance_avg,
-                row.compliance_probability, row.error)  # fmt: skip
-
-    same = sorted(map(key, inputs)) == sorted(map(key, stored)) and all(
-        row.global_cost == global_cost for row in stored
-    )
-    if not same:
-        raise IdempotencyConflict(f"tick {k} of {period_id} was recorded with other values")
-    return TickResult(period_id, k, {row.vehicle_id: row.charge_tokens for row in stored})
-
-
-def _mark_resolved(tx: WriteTx, period_id: str, status: str) -> None:
-    tx.conn.execute(
-        update(Period).where(Period.id == period_id).values(status=status, resolved_at_us=tx.now_us)
-    )
 
 
 __all__ = ["ESCROW", "ISSUANCE", "POOL", "AssessmentRow", "ChargeRule", "Ledger", "create_ledger"]

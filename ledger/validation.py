@@ -3,27 +3,15 @@
 from __future__ import annotations
 
 import math
-import re
 from typing import Any
 
+from db.ids import check_id
 from ledger.errors import InvalidInput
-
-ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
-"""Vehicle, period and client transfer ids. No ':' so that the ids the ledger
-derives (``period:commit:vehicle``) can never clash with a client's."""
 
 MAX_AMOUNT_TOKENS = 10**15
 MAX_PARTICIPANTS = 1_000
 MAX_PAGE_SIZE = 1_000
 MAX_TICK = 10**9
-
-
-def check_id(value: Any, what: str) -> str:
-    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
-        raise InvalidInput(
-            f"{what} must be 1-64 characters of letters, digits, '.', '_' or '-', got {value!r}"
-        )
-    return value
 
 
 def check_tokens(value: Any, what: str, *, minimum: int = 1) -> int:
@@ -56,3 +44,6 @@ def check_float(
 
 def check_limit(value: Any) -> int:
     return check_int(value, "limit", 1, MAX_PAGE_SIZE)
+
+
+__all__ = ["check_float", "check_id", "check_int", "check_limit", "check_tokens"]

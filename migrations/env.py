@@ -7,7 +7,8 @@ Where the database is, in order of precedence:
 2. ``sqlalchemy.url`` set on the config by a caller (``Config.set_main_option``);
 3. the ``DATABASE_URL`` environment variable.
 
-The target metadata is the ledger's own (``ledger.models.Base.metadata``).
+The target metadata is ``db.base.Base.metadata``, which holds the ledger's tables and the
+registry's: both are imported here explicitly.
 """
 
 from __future__ import annotations
@@ -18,9 +19,22 @@ from logging.config import fileConfig
 from alembic import context
 from sqlalchemy import Connection
 
-import ledger.registry  # noqa: F401  (the registry's tables join the metadata)
-from ledger.database import make_engine
-from ledger.models import Base
+import ledger.models
+import registry.config.models
+import registry.maneuvers.models
+import registry.reports.models
+import registry.vehicles.models
+from db.base import Base
+from db.engine import make_engine
+
+MODEL_MODULES = (
+    ledger.models,
+    registry.vehicles.models,
+    registry.reports.models,
+    registry.maneuvers.models,
+    registry.config.models,
+)
+"""Every module whose tables the migrations manage."""
 
 config = context.config
 if config.config_file_name is not None and config.attributes.get("configure_logger", True):

@@ -1,11 +1,18 @@
 """Shared fixtures: the paper's parameters and solvers built once per test run."""
 
+from collections.abc import Iterator
+from pathlib import Path
+
 import pytest
 from hypothesis import settings
+from sqlalchemy import Engine
 
+from db.base import Base
+from db.engine import make_engine
 from planner.merging import MergePlanner, PlannerParams
 from planner.ocp import FixedHorizonOcp, LateralOcp, MergingCavOcp
 from planner.scenario import Scenario, load_scenario
+from tests.databases import BACKENDS, FakeClock, empty_tables, fresh_database
 
 # Property tests check behaviour, not speed: a busy machine must not fail them on a deadline.
 settings.register_profile("project", deadline=None)
@@ -40,3 +47,35 @@ def lateral_ocp(planner_params: PlannerParams, paper: Scenario) -> LateralOcp:
 @pytest.fixture(scope="session")
 def merge_planner(planner_params: PlannerParams) -> MergePlanner:
     return MergePlanner(planner_params)
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def database_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+    """An empty database (module scope) with every table (ledger and registry)."""
+    with fresh_database(request.param, tmp_path_factory.mktemp("ledger")) as url:
+        engine = make_engine(url)
+        try:
+            Base.metadata.create_all(engine)
+        finally:
+            engine.dispose()
+        yield url
+
+
+@pytest.fixture(params=BACKENDS)
+def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A database without any table, for one test."""
+    with fresh_database(request.param, tmp_path) as url:
+        yield url
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+@pytest.fixture
+def engine(database_url: str) -> Iterator[Engine]:
+    engine = make_engine(database_url)
+    empty_tables(engine)
+    yield engine
+    engine.dispose()

@@ -14,7 +14,7 @@ from planner.closed_loop import _human, run_closed_loop
 from planner.scenario import Scenario, load_scenario
 from planner.world import KinematicWorld
 from sim_client.runner import make_world, report_from_record
-from tests.ledger.conftest import BACKENDS, fresh_database
+from tests.databases import BACKENDS, fresh_database
 
 OPERATOR = {"Authorization": "Bearer operator-secret"}
 AUDITOR = {"Authorization": "Bearer auditor-secret"}

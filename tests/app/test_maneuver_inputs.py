@@ -194,7 +194,7 @@ def test_desired_speed_and_proclivity_stay_as_they_were_at_t_0(api: TestClient) 
     road.send("C", 0.1, 2.5, 0.0, 25.0)
     road.send("U", 0.1, 42.0, 0.0, 20.0)
     assert road.tick(0.1).status_code == 200
-    stored = sp.registry.get_maneuver("m1").snapshot["vehicles"]
+    stored = sp.registry.maneuvers.get("m1").snapshot["vehicles"]
     b = next(v for v in stored if v["vehicle_id"] == "B")
     assert (b["desired_speed_mps"], b["proclivity"]) == (26.0, 0.3)
 

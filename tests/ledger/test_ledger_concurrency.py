@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from sqlalchemy import func, select
 
-from ledger.database import make_engine
+from db.engine import make_engine
 from ledger.errors import IdempotencyConflict, InsufficientFunds
 from ledger.models import Transfer
 from ledger.schemas import AssessmentRow

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from ledger.database import make_engine
+from db.engine import make_engine
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
 

@@ -10,8 +10,8 @@ from alembic.config import Config
 from alembic.migration import MigrationContext
 from sqlalchemy import CheckConstraint, inspect, text
 
-from ledger.database import make_engine
-from ledger.models import Base
+from db.base import Base
+from db.engine import make_engine
 from ledger.service import Ledger
 
 ROOT = Path(__file__).resolve().parents[2]

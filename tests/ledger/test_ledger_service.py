@@ -8,8 +8,8 @@ import pytest
 from sqlalchemy import text, update
 from sqlalchemy.exc import IntegrityError
 
+from db.engine import make_engine
 from ledger import postings
-from ledger.database import make_engine
 from ledger.errors import (
     AlreadyResolved,
     CapacityExceeded,
@@ -303,9 +303,9 @@ def test_controller_state_survives_a_restart(database_url, engine, clock, fund) 
     restarted = Ledger(engine, clock=clock)
     state = restarted.controller_state()
     assert state.period_id == "p1" and state.k == 2 and state.global_cost == 0.15
-    assert state.individual_costs == {"h1": 0.03, "h2": 0.02}
+    assert state.individual_cost == {"h1": 0.03, "h2": 0.02}
     assert state.last_k_by_vehicle == {"h1": 2, "h2": 1}
-    assert state.compliance_avgs == {"h1": 0.7, "h2": 0.8}
+    assert state.compliance_avg == {"h1": 0.7, "h2": 0.8}
     assert restarted.controller_state("p1") == state
     history = restarted.controller_history("p1")
     assert [(tick.k, tick.global_cost) for tick in history.items] == [(1, 0.1), (2, 0.15)]

@@ -18,7 +18,7 @@ from planner.scenario import Scenario
 from sim_client.client import SPClient
 from sim_client.embedded import embedded_server
 from sim_client.runner import Fleet, SimResult, play
-from tests.ledger.conftest import postgres_schema
+from tests.databases import postgres_schema
 
 CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]
 

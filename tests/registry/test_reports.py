@@ -8,8 +8,21 @@ from typing import Any
 import pytest
 from sqlalchemy import Engine, func, insert, select
 
-from ledger import registry as registry_module
-from ledger.registry import REPORT_HISTORY_S, Registry, ReportHistoryRow, ReportRow, StateReport
+from registry import REPORT_HISTORY_S, Registry, StateReport
+from registry.reports import service as reports_service
+from registry.reports.models import ReportHistoryRow, ReportRow
+
+
+def _row(report: StateReport) -> dict[str, Any]:
+    return {
+        "vehicle_id": report.vehicle_id,
+        "generation_time_s": report.generation_time_s,
+        "x_m": report.x_m,
+        "y_m": report.y_m,
+        "heading_rad": report.heading_rad,
+        "speed_mps": report.speed_mps,
+        "accel_mps2": report.accel_mps2,
+    }
 
 
 def _report(t: float, x: float = 0.0) -> StateReport:
@@ -18,21 +31,21 @@ def _report(t: float, x: float = 0.0) -> StateReport:
 
 def test_history_keeps_recent_reports_and_ignores_late_ones(engine: Engine) -> None:
     registry = Registry(engine)
-    registry.register_vehicle("B", "HDV", "0" * 64, 2**62)
+    registry.vehicles.register("B", "HDV", "0" * 64, 2**62)
     times = [round(0.1 * n, 1) for n in range(0, 151)]  # 15 s at 10 Hz
-    assert registry.record_reports([_report(t, 25.0 * t) for t in times[:50]]) == [True] * 50
+    assert registry.reports.record([_report(t, 25.0 * t) for t in times[:50]]) == [True] * 50
     for t in times[50:]:
-        assert registry.record_reports([_report(t, 25.0 * t)]) == [True]
+        assert registry.reports.record([_report(t, 25.0 * t)]) == [True]
     # late and duplicated reports change neither the latest nor the history
-    assert registry.record_reports([_report(3.0, -1.0), _report(15.0, -1.0)]) == [False, False]
-    assert registry.latest_reports(["B"])["B"] == _report(15.0, 375.0)
-    kept = registry.reports_between(["B"], 0.0, 100.0)["B"]
+    assert registry.reports.record([_report(3.0, -1.0), _report(15.0, -1.0)]) == [False, False]
+    assert registry.reports.latest(["B"])["B"] == _report(15.0, 375.0)
+    kept = registry.reports.between(["B"], 0.0, 100.0)["B"]
     assert kept[-1] == _report(15.0, 375.0)
     assert [r.generation_time_s for r in kept] == sorted(r.generation_time_s for r in kept)
     # pruned about once a second: nothing older than the window plus that second
     assert 15.0 - REPORT_HISTORY_S - 1.0 <= kept[0].generation_time_s <= 15.0 - REPORT_HISTORY_S
-    assert registry.reports_between(["B"], 4.95, 5.05)["B"] == [_report(5.0, 125.0)]
-    assert registry.reports_between(["B", "nobody"], 20.0, 30.0) == {}
+    assert registry.reports.between(["B"], 4.95, 5.05)["B"] == [_report(5.0, 125.0)]
+    assert registry.reports.between(["B", "nobody"], 20.0, 30.0) == {}
     with engine.connect() as conn:
         rows = conn.execute(select(func.count()).select_from(ReportHistoryRow)).scalar_one()
     assert rows == len(kept)
@@ -42,17 +55,15 @@ def test_a_report_another_process_stored_meanwhile_is_no_error(engine: Engine) -
     """Two SP processes can take the same report at once: the second finds its history row
     (or the newer latest row) written already, and the batch still goes through."""
     registry = Registry(engine)
-    registry.register_vehicle("B", "HDV", "0" * 64, 2**62)
-    registry.register_vehicle("A", "HDV", "1" * 64, 2**62)
-    assert registry.record_reports([_report(1.0)]) == [True]
+    registry.vehicles.register("B", "HDV", "0" * 64, 2**62)
+    registry.vehicles.register("A", "HDV", "1" * 64, 2**62)
+    assert registry.reports.record([_report(1.0)]) == [True]
     with engine.begin() as conn:  # what the other process wrote between our read and write
-        conn.execute(
-            insert(ReportHistoryRow).values(**registry_module._report_values(_report(2.0)))
-        )
+        conn.execute(insert(ReportHistoryRow).values(**_row(_report(2.0))))
     other = StateReport("A", 2.0, 0.0, 4.0, 0.0, 25.0, 0.0)
-    assert registry.record_reports([_report(2.0), other]) == [True, True]
-    assert registry.latest_reports(["B", "A"]) == {"B": _report(2.0), "A": other}
-    assert [r.generation_time_s for r in registry.reports_between(["B"], 0, 9)["B"]] == [1, 2]
+    assert registry.reports.record([_report(2.0), other]) == [True, True]
+    assert registry.reports.latest(["B", "A"]) == {"B": _report(2.0), "A": other}
+    assert [r.generation_time_s for r in registry.reports.between(["B"], 0, 9)["B"]] == [1, 2]
 
 
 def test_the_newer_first_report_wins_a_race_with_another_writer(
@@ -63,8 +74,8 @@ def test_the_newer_first_report_wins_a_race_with_another_writer(
     if engine.dialect.name != "postgresql":
         pytest.skip("SQLite's write lock keeps the other writer out of that window")
     registry = Registry(engine)
-    registry.register_vehicle("D", "HDV", "2" * 64, 2**62)
-    real = registry_module._report_values
+    registry.vehicles.register("D", "HDV", "2" * 64, 2**62)
+    real = reports_service._values
     raced: list[bool] = []
 
     def with_a_racing_writer(report: StateReport) -> dict[str, Any]:
@@ -72,10 +83,10 @@ def test_the_newer_first_report_wins_a_race_with_another_writer(
             raced.append(True)
             with engine.begin() as other:
                 older = StateReport("D", 1.0, 0.0, 4.0, 0.0, 25.0, 0.0)
-                other.execute(insert(ReportRow).values(**real(older), received_at_us=0))
+                other.execute(insert(ReportRow).values(**_row(older), received_at_us=0))
         return real(report)
 
-    monkeypatch.setattr(registry_module, "_report_values", with_a_racing_writer)
+    monkeypatch.setattr(reports_service, "_values", with_a_racing_writer)
     mine = StateReport("D", 2.0, 25.0, 4.0, 0.0, 25.0, 0.0)
-    assert registry.record_reports([mine]) == [True]
-    assert raced and registry.latest_reports(["D"])["D"] == mine
+    assert registry.reports.record([mine]) == [True]
+    assert raced and registry.reports.latest(["D"])["D"] == mine

@@ -1,11 +1,9 @@
 """Engines for the two supported databases.
 
-SQLite (the embedded default) runs in WAL mode with ``synchronous=FULL``;
-writers open their transactions with ``BEGIN IMMEDIATE`` so that they
-serialize on the database lock instead of failing on a lock upgrade, readers
-with a plain ``BEGIN`` (a WAL snapshot that never blocks writers).
-PostgreSQL uses READ COMMITTED; writers serialize on the chain-head row
-(``SELECT ... FOR UPDATE``), see ``ledger.service``.
+SQLite (the embedded default) runs in WAL mode with ``synchronous=FULL``; writers open
+their transactions with ``BEGIN IMMEDIATE`` so that they serialize on the database lock
+instead of failing on a lock upgrade, readers with a plain ``BEGIN`` (a WAL snapshot that
+never blocks writers). PostgreSQL uses READ COMMITTED.
 """
 
 from __future__ import annotations
@@ -15,9 +13,9 @@ from typing import Any
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 
-from ledger.errors import InvalidInput
+from db.errors import InvalidInput
 
-READ_ONLY_OPTION = "ledger_read_only"
+READ_ONLY_OPTION = "store_read_only"
 """Execution option that marks a connection's transactions as read-only."""
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
@@ -33,7 +31,7 @@ def make_engine(url: str, *, pool_size: int = 10) -> Engine:
     backend = parsed.get_backend_name()
     if backend == "sqlite":
         if parsed.database in (None, "", ":memory:"):
-            raise InvalidInput("the SQLite ledger needs a file, not an in-memory database")
+            raise InvalidInput("the SQLite database needs a file, not an in-memory database")
         engine = create_engine(
             parsed,
             pool_size=pool_size,

@@ -1,0 +1,320 @@
+"""The life cycle of a driving period, inside one write transaction (``WriteTx``).
+
+open: each human driver commits its toll (a pending transfer wallet -> escrow); assess:
+one row per driver per tick, charged by the period's frozen ``ChargeRule``; close: the
+charges are posted and moved to the pool, the rest voided back (optionally the pool is
+shared out); expire: every toll goes back in full. Each function is idempotent by its key
+(period id, or period id and tick), so a retried transaction is harmless. The arguments
+are checked by ``ledger.service.Ledger``, which runs these in its transactions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from sqlalchemy import insert, select, update
+
+from ledger import queries
+from ledger.accounts import ESCROW, POOL, wallet_code
+from ledger.errors import IdempotencyConflict, InvalidInput, NotFound, OutOfOrder, PeriodClosed
+from ledger.models import Assessment, Period, PeriodStatus, PeriodToll, TransferKind
+from ledger.postings import LockedAccount, WriteTx
+from ledger.rules import ChargeRule, redistribution_shares
+from ledger.schemas import AssessmentRead, AssessmentRow, PeriodRead, Settlement, TickResult
+from ledger.validation import MAX_PARTICIPANTS, check_float, check_id
+
+
+def open_period(
+    tx: WriteTx,
+    period_id: str,
+    tolls: Mapping[str, int],
+    rule: ChargeRule,
+    redistribute: bool,
+    timeout_s: float,
+) -> PeriodRead:
+    """Open the period (or return it, opened before with the same tolls)."""
+    existing = queries.period_read(tx.conn, period_id)
+    if existing is not None:
+        stored = {toll.vehicle_id: toll for toll in existing.tolls}
+        same = set(stored) == set(tolls) and all(
+            stored[v].toll_tokens == (toll if stored[v].is_human else 0)
+            for v, toll in tolls.items()
+        )
+        if not same:
+            raise IdempotencyConflict(f"period {period_id} was opened with other tolls")
+        return existing
+    wallets = tx.lock_accounts([wallet_code(vehicle_id) for vehicle_id in sorted(tolls)])
+    committed = {
+        vehicle_id: (toll if wallets[wallet_code(vehicle_id)].is_human else 0)
+        for vehicle_id, toll in tolls.items()
+    }
+    _insert_period(tx, period_id, rule, redistribute, timeout_s)
+    escrow = tx.lock_accounts([ESCROW])[ESCROW]
+    toll_rows = []
+    for vehicle_id in sorted(committed):
+        wallet = wallets[wallet_code(vehicle_id)]
+        pending_id = None
+        if committed[vehicle_id] > 0:
+            pending_id = f"{period_id}:commit:{vehicle_id}"
+            tx.add(pending_id, TransferKind.PENDING, wallet, escrow, committed[vehicle_id],
+                   period_id=period_id)  # fmt: skip
+        toll_rows.append(_toll_row(period_id, wallet, committed[vehicle_id], pending_id))
+    tx.flush()
+    tx.conn.execute(insert(PeriodToll), toll_rows)
+    found = queries.period_read(tx.conn, period_id)
+    assert found is not None
+    return found
+
+
+def _insert_period(
+    tx: WriteTx, period_id: str, rule: ChargeRule, redistribute: bool, timeout_s: float
+) -> None:
+    tx.conn.execute(
+        insert(Period).values(
+            id=period_id,
+            status=PeriodStatus.OPEN,
+            opened_at_us=tx.now_us,
+            expires_at_us=tx.now_us + int(timeout_s * 1_000_000),
+            resolved_at_us=None,
+            last_k=None,
+            charge_fraction_per_tick=rule.charge_fraction_per_tick,
+            deviation_exponent=rule.deviation_exponent,
+            cost_weight=rule.cost_weight,
+            redistribute=redistribute,
+        )
+    )
+
+
+def record_tick(
+    tx: WriteTx, period_id: str, k: int, global_cost: float, inputs: list[AssessmentRow]
+) -> TickResult:
+    """Append tick k's assessments and charge them (a replay returns the first result)."""
+    period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
+    if period is None:
+        raise NotFound(f"unknown period {period_id}")
+    stored = queries.tick_rows(tx.conn, period_id, k)
+    if stored:
+        return _replay_tick(period_id, k, global_cost, inputs, stored)
+    if period.status != PeriodStatus.OPEN:
+        raise PeriodClosed(f"period {period_id} is {period.status}")
+    if period.last_k is not None and k <= period.last_k:
+        raise OutOfOrder(f"tick {k} is not after the last tick {period.last_k}")
+    return _append_tick(tx, period, k, global_cost, inputs)
+
+
+def _append_tick(
+    tx: WriteTx, period: Any, k: int, global_cost: float, inputs: list[AssessmentRow]
+) -> TickResult:
+    tolls = queries.period_tolls(tx.conn, period.id)
+    unknown = sorted(row.vehicle_id for row in inputs if row.vehicle_id not in tolls)
+    if unknown:
+        raise NotFound(f"not participants of {period.id}: {', '.join(unknown[:10])}")
+    rule = ChargeRule(
+        period.charge_fraction_per_tick, period.deviation_exponent, period.cost_weight
+    )
+    charges: dict[str, int] = {}
+    records = []
+    for row in inputs:
+        toll = tolls[row.vehicle_id]
+        charge = rule.charge_tokens(
+            toll.toll_tokens, toll.charged_tokens, row.compliance, row.individual_cost
+        )
+        charges[row.vehicle_id] = charge
+        record: dict[str, Any] = {
+            "period_id": period.id, "vehicle_id": row.vehicle_id, "k": k,
+            "global_cost": global_cost, "individual_cost": row.individual_cost,
+            "compliance": row.compliance, "compliance_avg": row.compliance_avg,
+            "compliance_probability": row.compliance_probability, "error": row.error,
+            "charge_tokens": charge, "created_at_us": tx.now_us,
+        }  # fmt: skip
+        tx.chain.append_assessment(record)
+        records.append(record)
+    tx.conn.execute(insert(Assessment), records)
+    charged = [
+        {"b_vehicle_id": vehicle_id, "b_charged": tolls[vehicle_id].charged_tokens + charge}
+        for vehicle_id, charge in charges.items()
+        if charge > 0
+    ]
+    if charged:
+        queries.update_charged(tx.conn, period.id, charged)
+    tx.conn.execute(update(Period).where(Period.id == period.id).values(last_k=k))
+    return TickResult(period.id, k, charges)
+
+
+def _replay_tick(
+    period_id: str,
+    k: int,
+    global_cost: float,
+    inputs: list[AssessmentRow],
+    stored: list[AssessmentRead],
+) -> TickResult:
+    def key(row: AssessmentRow | AssessmentRead) -> tuple[Any, ...]:
+        return (row.vehicle_id, row.individual_cost, row.compliance, row.compliance_avg,
+                row.compliance_probability, row.error)  # fmt: skip
+
+    same = sorted(map(key, inputs)) == sorted(map(key, stored)) and all(
+        row.global_cost == global_cost for row in stored
+    )
+    if not same:
+        raise IdempotencyConflict(f"tick {k} of {period_id} was recorded with other values")
+    return TickResult(period_id, k, {row.vehicle_id: row.charge_tokens for row in stored})
+
+
+def close_period(tx: WriteTx, period_id: str) -> Settlement:
+    """Settle an open period; closing a closed period returns its settlement."""
+    period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
+    if period is None:
+        raise NotFound(f"unknown period {period_id}")
+    if period.status == PeriodStatus.CLOSED:
+        return queries.settlement(tx.conn, period_id)
+    if period.status != PeriodStatus.OPEN:
+        raise PeriodClosed(f"period {period_id} is {period.status}")
+    _settle(tx, period)
+    return queries.settlement(tx.conn, period_id)
+
+
+def _settle(tx: WriteTx, period: Any) -> None:
+    tolls = queries.period_tolls(tx.conn, period.id)
+    tx.lock_account_ids([t.account_id for t in tolls.values()])
+    escrow, pool = (tx.lock_accounts([ESCROW, POOL])[code] for code in (ESCROW, POOL))
+    # An open period's tolls are unresolved: only the period resolves them, and
+    # the UNIQUE pending_id would refuse a second resolution anyway.
+    pendings = _toll_pendings(tolls, escrow)
+    collected_tokens = 0
+    kept_tokens: dict[str, int] = {}
+    for vehicle_id, toll in sorted(tolls.items()):
+        if toll.pending_transfer_id is None:
+            continue
+        wallet = tx.account_by_id(toll.account_id)
+        pending = pendings[toll.pending_transfer_id]
+        if toll.charged_tokens > 0:
+            tx.add(f"{period.id}:post:{vehicle_id}", TransferKind.POST, wallet, escrow,
+                   toll.charged_tokens, pending=pending, period_id=period.id)  # fmt: skip
+        else:
+            tx.add(f"{period.id}:void:{vehicle_id}", TransferKind.VOID, wallet, escrow,
+                   toll.toll_tokens, pending=pending, period_id=period.id)  # fmt: skip
+        collected_tokens += toll.charged_tokens
+        kept_tokens[vehicle_id] = toll.toll_tokens - toll.charged_tokens
+    if collected_tokens > 0:
+        tx.add(f"{period.id}:pool", TransferKind.SINGLE, escrow, pool, collected_tokens,
+               period_id=period.id)  # fmt: skip
+    if period.redistribute:
+        shares = redistribution_shares(collected_tokens, kept_tokens)
+        for vehicle_id, share in shares.items():
+            wallet = tx.account_by_id(tolls[vehicle_id].account_id)
+            tx.add(f"{period.id}:share:{vehicle_id}", TransferKind.SINGLE, pool, wallet,
+                   share, period_id=period.id)  # fmt: skip
+    tx.flush()
+    _mark_resolved(tx, period.id, PeriodStatus.CLOSED)
+
+
+def expire_period(tx: WriteTx, period_id: str) -> Settlement:
+    """Expire an open period now (an expired one returns its settlement)."""
+    period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
+    if period is None:
+        raise NotFound(f"unknown period {period_id}")
+    if period.status == PeriodStatus.EXPIRED:
+        return queries.settlement(tx.conn, period_id)
+    if period.status != PeriodStatus.OPEN:
+        raise PeriodClosed(f"period {period_id} is {period.status}")
+    _expire(tx, period_id)
+    return queries.settlement(tx.conn, period_id)
+
+
+def expire_due(tx: WriteTx, limit: int) -> list[str]:
+    """Expire up to ``limit`` open periods past their deadline, oldest deadline first."""
+    due = list(
+        tx.conn.execute(
+            select(Period.id)
+            .where(Period.status == PeriodStatus.OPEN)
+            .where(Period.expires_at_us <= tx.now_us)
+            .order_by(Period.expires_at_us, Period.id)
+            .limit(limit)
+        ).scalars()
+    )
+    for period_id in due:
+        _expire(tx, period_id)
+    return due
+
+
+def _expire(tx: WriteTx, period_id: str) -> None:
+    tolls = queries.period_tolls(tx.conn, period_id)
+    tx.lock_account_ids([t.account_id for t in tolls.values()])
+    escrow = tx.lock_accounts([ESCROW])[ESCROW]
+    pendings = _toll_pendings(tolls, escrow)
+    for vehicle_id, toll in sorted(tolls.items()):
+        if toll.pending_transfer_id is None:
+            continue
+        wallet = tx.account_by_id(toll.account_id)
+        tx.add(f"{period_id}:expire:{vehicle_id}", TransferKind.EXPIRE, wallet, escrow,
+               toll.toll_tokens, pending=pendings[toll.pending_transfer_id],
+               period_id=period_id)  # fmt: skip
+    tx.flush()
+    _mark_resolved(tx, period_id, PeriodStatus.EXPIRED)
+
+
+def _toll_row(
+    period_id: str, wallet: LockedAccount, toll_tokens: int, pending_id: str | None
+) -> dict[str, Any]:
+    assert wallet.vehicle_id is not None
+    return {
+        "period_id": period_id,
+        "vehicle_id": wallet.vehicle_id,
+        "account_id": wallet.id,
+        "is_human": wallet.is_human,
+        "toll_tokens": toll_tokens,
+        "charged_tokens": 0,
+        "pending_transfer_id": pending_id,
+    }
+
+
+def _toll_pendings(tolls: Mapping[str, Any], escrow: LockedAccount) -> dict[str, dict[str, Any]]:
+    """The pending transfers of a period's tolls, rebuilt from the toll rows."""
+    return {
+        toll.pending_transfer_id: {
+            "id": toll.pending_transfer_id,
+            "kind": TransferKind.PENDING,
+            "debit_account_id": toll.account_id,
+            "credit_account_id": escrow.id,
+            "amount_tokens": toll.toll_tokens,
+        }
+        for toll in tolls.values()
+        if toll.pending_transfer_id is not None
+    }
+
+
+def _mark_resolved(tx: WriteTx, period_id: str, status: str) -> None:
+    tx.conn.execute(
+        update(Period).where(Period.id == period_id).values(status=status, resolved_at_us=tx.now_us)
+    )
+
+
+def check_rows(rows: Sequence[AssessmentRow | Mapping[str, Any]]) -> list[AssessmentRow]:
+    """The rows of one tick, validated (see ``ledger.validation``)."""
+    if isinstance(rows, str | bytes) or not isinstance(rows, Sequence):
+        raise InvalidInput("rows must be a sequence of assessment rows")
+    if not 1 <= len(rows) <= MAX_PARTICIPANTS:
+        raise InvalidInput(f"a tick has 1 to {MAX_PARTICIPANTS} rows, got {len(rows)}")
+    checked = []
+    for raw in rows:
+        if isinstance(raw, Mapping):
+            raw = AssessmentRow.from_mapping(raw)
+        if not isinstance(raw, AssessmentRow):
+            raise InvalidInput(f"not an assessment row: {raw!r}")
+        checked.append(
+            AssessmentRow(
+                vehicle_id=check_id(raw.vehicle_id, "vehicle_id"),
+                individual_cost=check_float(raw.individual_cost, "c_i"),
+                compliance=check_float(raw.compliance, "M_i", low=0.0, high=1.0),
+                compliance_avg=check_float(raw.compliance_avg, "Mbar_i", low=0.0, high=1.0),
+                compliance_probability=check_float(
+                    raw.compliance_probability, "P_i", low=0.0, high=1.0
+                ),
+                error=check_float(raw.error, "error", low=0.0),
+            )
+        )
+    vehicle_ids = [row.vehicle_id for row in checked]
+    if len(set(vehicle_ids)) != len(vehicle_ids):
+        raise InvalidInput("a tick lists a vehicle more than once")
+    return checked

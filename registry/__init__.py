@@ -1,0 +1,58 @@
+"""The SP's registry: what it knows besides money, split by domain.
+
+- ``vehicles``: station type, the SP's priors (q_i, desired speed), the credential's
+  SHA-256 and when it expires;
+- ``reports``: each vehicle's latest state report and its reports of the last
+  ``REPORT_HISTORY_S`` seconds, so a tick at t_k uses the report nearest t_k;
+- ``maneuvers``: a lane change by one CAV (participants, phase, the process snapshot, a
+  version for optimistic concurrency between SP processes) and its append-only ticks;
+- ``config``: the operator's parameter overrides, versioned.
+
+Each domain has its rows (``models``), its typed records (``records``) and its queries
+(``service``), over ``db``'s engine and transactions. Tokens live in ``ledger``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from sqlalchemy import Engine
+
+from db.base import Base
+from registry.config.service import ConfigStore
+from registry.maneuvers.records import ManeuverRecord, StoredTick
+from registry.maneuvers.service import ManeuverStore
+from registry.reports.records import MAX_BATCH_REPORTS, REPORT_HISTORY_S, StateReport
+from registry.reports.service import ReportStore
+from registry.vehicles.records import STATION_TYPES, VehicleRecord
+from registry.vehicles.service import VehicleStore
+
+
+class Registry:
+    """The four stores on one engine (SQLite or PostgreSQL)."""
+
+    def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
+        self.engine = engine
+        self.vehicles = VehicleStore(engine, clock)
+        self.reports = ReportStore(engine, clock)
+        self.maneuvers = ManeuverStore(engine, clock)
+        self.config = ConfigStore(engine, clock)
+
+    def create_schema(self) -> None:
+        """Create the registry's tables (embedded use and tests; production runs
+        ``alembic upgrade head``)."""
+        tables = [t for name, t in Base.metadata.tables.items() if name.startswith("sp_")]
+        Base.metadata.create_all(self.engine, tables=tables)
+
+
+__all__ = [
+    "MAX_BATCH_REPORTS",
+    "REPORT_HISTORY_S",
+    "STATION_TYPES",
+    "ManeuverRecord",
+    "Registry",
+    "StateReport",
+    "StoredTick",
+    "VehicleRecord",
+]

@@ -1,0 +1,42 @@
+"""Maneuvers (a lane change by one CAV) and their append-only ticks."""
+
+from __future__ import annotations
+
+from sqlalchemy import BigInteger, Boolean, Double, ForeignKey, Integer, String, Text
+from sqlalchemy.orm import Mapped, mapped_column
+
+from db.base import Base
+from db.ids import ID_LENGTH
+
+
+class ManeuverRow(Base):
+    __tablename__ = "sp_maneuvers"
+
+    maneuver_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    cav_id: Mapped[str] = mapped_column(String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"))
+    obstacle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
+    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), unique=True)
+    """One maneuver per period: the ledger numbers a period's ticks by its k."""
+    participants_json: Mapped[str] = mapped_column(Text)
+    config_json: Mapped[str] = mapped_column(Text)
+    """The parameters in force when the maneuver started; it keeps them to the end."""
+    phase: Mapped[str] = mapped_column(String(16))
+    next_k: Mapped[int] = mapped_column(Integer)
+    version: Mapped[int] = mapped_column(Integer)
+    snapshot_json: Mapped[str] = mapped_column(Text)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
+    updated_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+class ManeuverTickRow(Base):
+    __tablename__ = "sp_maneuver_ticks"
+
+    maneuver_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_maneuvers.maneuver_id"), primary_key=True
+    )
+    k: Mapped[int] = mapped_column(Integer, primary_key=True)
+    time_s: Mapped[float] = mapped_column(Double)
+    phase: Mapped[str] = mapped_column(String(16))
+    lateral_go: Mapped[bool] = mapped_column(Boolean)
+    record_json: Mapped[str] = mapped_column(Text)
+    created_at_us: Mapped[int] = mapped_column(BigInteger)

@@ -1,0 +1,38 @@
+"""A maneuver and its ticks as the registry keeps them.
+
+The snapshot and the tick record are JSON documents the registry stores and returns as
+they were given: their types are the planner's (``planner.snapshot``,
+``planner.record.TickRecord``), which the registry does not import.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ManeuverRecord:
+    maneuver_id: str
+    cav_id: str
+    obstacle_id: str
+    period_id: str | None
+    participants: list[str]
+    phase: str
+    next_k: int
+    """The k of the next tick (0 before the first)."""
+    version: int
+    """Counts the stored ticks: a writer that read an older version lost a race."""
+    snapshot: dict[str, Any]
+    config: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class StoredTick:
+    maneuver_id: str
+    k: int
+    time_s: float
+    phase: str
+    lateral_go: bool
+    record: dict[str, Any]
+    """``planner.record.TickRecord.to_dict()`` of the tick."""

@@ -1,0 +1,38 @@
+"""Each vehicle's latest state report, and its reports of the last few seconds."""
+
+from __future__ import annotations
+
+from sqlalchemy import BigInteger, Double, ForeignKey, String
+from sqlalchemy.orm import Mapped, mapped_column
+
+from db.base import Base
+from db.ids import ID_LENGTH
+
+
+class ReportRow(Base):
+    __tablename__ = "sp_reports"
+
+    vehicle_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"), primary_key=True
+    )
+    generation_time_s: Mapped[float] = mapped_column(Double)
+    x_m: Mapped[float] = mapped_column(Double)
+    y_m: Mapped[float] = mapped_column(Double)
+    heading_rad: Mapped[float] = mapped_column(Double)
+    speed_mps: Mapped[float] = mapped_column(Double)
+    accel_mps2: Mapped[float] = mapped_column(Double)
+    received_at_us: Mapped[int] = mapped_column(BigInteger)
+
+
+class ReportHistoryRow(Base):
+    __tablename__ = "sp_report_history"
+
+    vehicle_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"), primary_key=True
+    )
+    generation_time_s: Mapped[float] = mapped_column(Double, primary_key=True)
+    x_m: Mapped[float] = mapped_column(Double)
+    y_m: Mapped[float] = mapped_column(Double)
+    heading_rad: Mapped[float] = mapped_column(Double)
+    speed_mps: Mapped[float] = mapped_column(Double)
+    accel_mps2: Mapped[float] = mapped_column(Double)
