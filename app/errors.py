@@ -1,10 +1,10 @@
 """Domain errors of the service and the one table that maps every expected failure to an
-HTTP status: no request ends in a 500."""
+HTTP status. Anything else is a bug: a logged 500 that names its request id."""
 
 from __future__ import annotations
 
-from ledger import errors as ledger_errors
-from planner.scenario import ScenarioError
+from ledger import errors as store
+from sim.scenario import ScenarioError
 
 
 class Unauthorized(Exception):
@@ -19,30 +19,34 @@ class Conflict(Exception):
     """The request clashes with the current state (e.g. reports missing for a tick)."""
 
 
-class RateLimited(Exception):
-    """More messages than the per-connection rate allows."""
+class Overloaded(Exception):
+    """More work queued than the service holds: try again after ``retry_after_s``."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
-STATUS = [
+STATUS: list[tuple[type[Exception], int]] = [
     (Unauthorized, 401),
-    (RateLimited, 429),
     (Forbidden, 403),
-    (ledger_errors.NotFound, 404),
-    (ledger_errors.AlreadyExists, 409),
-    (ledger_errors.IdempotencyConflict, 409),
-    (ledger_errors.AlreadyResolved, 409),
-    (ledger_errors.PeriodClosed, 409),
-    (ledger_errors.OutOfOrder, 409),
-    (ledger_errors.ConflictingUpdate, 409),
-    (ledger_errors.InsufficientFunds, 409),
-    (ledger_errors.CapacityExceeded, 409),
+    (store.NotFound, 404),
+    (store.AlreadyExists, 409),
+    (store.ConflictingUpdate, 409),
+    (store.IdempotencyConflict, 409),
+    (store.AlreadyResolved, 409),
+    (store.PeriodClosed, 409),
+    (store.OutOfOrder, 409),
+    (store.InsufficientFunds, 409),
+    (store.CapacityExceeded, 409),
     (Conflict, 409),
-    (ledger_errors.InvalidInput, 422),
+    (store.InvalidInput, 422),
     (ScenarioError, 422),
-    (ValueError, 422),
-    (ledger_errors.Unavailable, 503),
-    (ledger_errors.LedgerError, 409),
+    (Overloaded, 503),
+    (store.Unavailable, 503),
 ]
+"""Expected failures, most specific first. ``ConstraintViolation`` (the database refused
+what the code believed valid) is deliberately absent: it is a bug, a 500."""
 
 
 def status_of(exc: Exception) -> int:

@@ -2,8 +2,10 @@
 
 At 10 Hz per vehicle, a transaction per report spends its time committing. The writer
 queues the reports of all connections and writes them in batches (at most
-``max_batch`` reports, waiting at most ``max_wait_s`` for more); every caller is answered
-only after its batch is committed, so an acknowledged report is stored.
+``MAX_BATCH_REPORTS`` reports, waiting at most ``max_wait_s`` for more); every caller is
+answered only after its batch is committed, so an acknowledged report is stored. The queue
+is bounded: past ``max_queued`` waiting requests the sender is told to come back later
+(``Overloaded``, a 503 with Retry-After), never an unbounded growth of memory.
 """
 
 from __future__ import annotations
@@ -13,16 +15,25 @@ from collections.abc import Callable, Sequence
 
 from fastapi.concurrency import run_in_threadpool
 
-from registry import StateReport
+from app.errors import Overloaded
+from registry import MAX_BATCH_REPORTS, StateReport
 
 Write = Callable[[Sequence[StateReport]], list[bool]]
+MAX_QUEUED = 10_000
+"""Requests (a report or a batch each) waiting for a write, at most."""
 
 
 class ReportWriter:
-    def __init__(self, write: Write, max_batch: int = 2000, max_wait_s: float = 0.002) -> None:
-        self.write, self.max_batch, self.max_wait_s = write, max_batch, max_wait_s
+    def __init__(
+        self,
+        write: Write,
+        max_wait_s: float = 0.002,
+        max_queued: int = MAX_QUEUED,
+        retry_after_s: float = 1.0,
+    ) -> None:
+        self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
         self._queue: asyncio.Queue[tuple[list[StateReport], asyncio.Future[list[bool]]]] = (
-            asyncio.Queue()
+            asyncio.Queue(maxsize=max_queued)
         )
         self._task: asyncio.Task[None] | None = None
 
@@ -42,24 +53,36 @@ class ReportWriter:
         if self._task is None or self._task.done():
             return await run_in_threadpool(self.write, reports)
         future: asyncio.Future[list[bool]] = asyncio.get_running_loop().create_future()
-        await self._queue.put((reports, future))
+        try:
+            self._queue.put_nowait((reports, future))
+        except asyncio.QueueFull:
+            raise Overloaded(
+                "too many reports waiting to be stored: try again shortly", self.retry_after_s
+            ) from None
         return await future
+
+    async def _collect(self) -> list[tuple[list[StateReport], asyncio.Future[list[bool]]]]:
+        """The next batch: the first waiting request, then whatever arrives within
+        ``max_wait_s``, up to ``MAX_BATCH_REPORTS`` reports."""
+        loop = asyncio.get_running_loop()
+        items = [await self._queue.get()]
+        size = len(items[0][0])
+        deadline = loop.time() + self.max_wait_s
+        while size < MAX_BATCH_REPORTS:
+            timeout = deadline - loop.time()
+            if timeout <= 0:
+                break
+            try:
+                item = await asyncio.wait_for(self._queue.get(), timeout)
+            except TimeoutError:
+                break
+            items.append(item)
+            size += len(item[0])
+        return items
 
     async def _run(self) -> None:
         while True:
-            items = [await self._queue.get()]
-            size = len(items[0][0])
-            deadline = asyncio.get_running_loop().time() + self.max_wait_s
-            while size < self.max_batch:
-                timeout = deadline - asyncio.get_running_loop().time()
-                if timeout <= 0:
-                    break
-                try:
-                    item = await asyncio.wait_for(self._queue.get(), timeout)
-                except TimeoutError:
-                    break
-                items.append(item)
-                size += len(item[0])
+            items = await self._collect()
             batch = [report for reports, _ in items for report in reports]
             try:
                 stored = await run_in_threadpool(self.write, batch)

@@ -1,20 +1,37 @@
 """Request and response bodies. Inputs forbid unknown fields and non-finite numbers; field
 names follow the spirit of ETSI ITS CAM/MCM (station id and type, generation time,
 position, speed, heading, acceleration; maneuver id, role, advised trajectory), SI units
-last in the names. No token amount or penalty is ever client-settable by a vehicle."""
+last in the names. No token amount or penalty is ever client-settable by a vehicle.
+
+Every response is one of these models (or ``planner.record.TickRecord``, the tick record,
+defined once and published as it is), so the OpenAPI document names every property.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from enum import StrEnum
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
-ID = Field(pattern=ID_PATTERN)
+from planner.record import LateralRecord, Phase, TickRecord, TrajectoryRecord
+from registry import ID_REGEX, MAX_BATCH_REPORTS, STATION_TYPES
+
+ID = Field(pattern=ID_REGEX)
+StationType = Literal["CAV", "HDV", "obstacle"]
+assert set(STATION_TYPES) == {"CAV", "HDV", "obstacle"}
+T = TypeVar("T")
 
 
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# -- reports ------------------------------------------------------------------------------
 
 
 class Position(_In):
@@ -32,9 +49,6 @@ class ReportCreate(_In):
     acceleration_mps2: float = Field(default=0.0, ge=-20.0, le=20.0)
 
 
-MAX_BATCH_REPORTS = 2000
-
-
 class ReportBatch(_In):
     reports: list[ReportCreate] = Field(min_length=1, max_length=MAX_BATCH_REPORTS)
 
@@ -45,9 +59,12 @@ class ReportAck(BaseModel):
     """Reports not newer than the stored one (late or duplicated): ignored, not errors."""
 
 
+# -- vehicles -----------------------------------------------------------------------------
+
+
 class VehicleCreate(_In):
     station_id: str = ID
-    station_type: Literal["CAV", "HDV", "obstacle"]
+    station_type: StationType
     desired_speed_mps: float | None = Field(default=None, gt=0.0, le=100.0)
     proclivity: float = Field(default=1.0, ge=0.0, le=1.0)
     """The SP's prior q_i of the driver's compliance (Step 1)."""
@@ -60,16 +77,19 @@ class VehicleUpdate(_In):
 
 class CredentialRead(BaseModel):
     station_id: str
-    station_type: str
+    station_type: StationType
     credential: str
     expires_at_us: int
 
 
 class VehicleRead(BaseModel):
     station_id: str
-    station_type: str
+    station_type: StationType
     desired_speed_mps: float | None
     proclivity: float
+
+
+# -- the ledger ---------------------------------------------------------------------------
 
 
 class TopUpCreate(_In):
@@ -77,7 +97,7 @@ class TopUpCreate(_In):
     amount_tokens: int = Field(ge=1, le=10**15)
 
 
-StationKey = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
+StationKey = Annotated[str, StringConstraints(pattern=ID_REGEX)]
 Tokens = Annotated[int, Field(ge=0, le=10**15)]
 
 
@@ -89,21 +109,116 @@ class PeriodCreate(_In):
     """Each participating vehicle's toll; CAVs commit nothing whatever is given."""
 
 
+class WalletRead(_Out):
+    """A vehicle's wallet: the four counters, and what it can still commit."""
+
+    code: str
+    vehicle_id: str | None
+    is_human: bool
+    debits_pending_tokens: int
+    debits_posted_tokens: int
+    credits_pending_tokens: int
+    credits_posted_tokens: int
+    available_tokens: int
+
+
+class TransferRead(_Out):
+    id: str
+    seq: int
+    kind: str
+    debit_account_id: int
+    credit_account_id: int
+    amount_tokens: int
+    pending_id: str | None
+    period_id: str | None
+    created_at_us: int
+    hash: str
+
+
+class TollRead(_Out):
+    vehicle_id: str
+    is_human: bool
+    toll_tokens: int
+    charged_tokens: int
+    pending_transfer_id: str | None
+
+
+class PeriodRead(_Out):
+    id: str
+    status: Literal["open", "closed", "expired"]
+    opened_at_us: int
+    expires_at_us: int
+    resolved_at_us: int | None
+    last_k: int | None
+    redistribute: bool
+    tolls: list[TollRead]
+
+
+class SettlementRead(_Out):
+    period_id: str
+    status: Literal["open", "closed", "expired"]
+    charged_tokens: dict[str, int]
+    refunded_tokens: dict[str, int]
+    redistributed_tokens: dict[str, int]
+
+
+class AssessmentRead(_Out):
+    """One driver's assessment at tick k (C and c_i after the tick's update)."""
+
+    seq: int
+    period_id: str
+    vehicle_id: str
+    k: int
+    global_cost: float
+    individual_cost: float
+    compliance: float
+    compliance_avg: float
+    compliance_probability: float
+    error: float
+    charge_tokens: int
+    hash: str
+
+
+class ControllerTickRead(_Out):
+    k: int
+    global_cost: float
+
+
+class VerifyRead(_Out):
+    clean: bool
+    journal_rows: int
+    transfers: int
+    assessments: int
+    head_hash: str
+    first_mismatch: str | None
+    mismatches: list[str]
+
+
+class Page(_Out, Generic[T]):
+    """One page; pass ``next_after`` back as ``after`` (``after_k``) for the next one."""
+
+    items: list[T]
+    next_after: int | None
+
+
+# -- maneuvers ----------------------------------------------------------------------------
+
+
 class ManeuverCreate(_In):
     maneuver_id: str = ID
     obstacle_id: str = ID
-    period_id: str | None = Field(default=None, pattern=ID_PATTERN)
-    continue_from_period: str | None = Field(default=None, pattern=ID_PATTERN)
+    period_id: str | None = Field(default=None, pattern=ID_REGEX)
+    continue_from_period: str | None = Field(default=None, pattern=ID_REGEX)
     """Seed C and each driver's c_i and M̄_i with how that period ended."""
 
 
-class ManeuverRead(BaseModel):
+class ManeuverRead(_Out):
     maneuver_id: str
     cav_id: str
     obstacle_id: str
     period_id: str | None
     participants: list[str]
-    phase: str
+    phase: Phase
     next_k: int
 
 
@@ -115,25 +230,53 @@ class TickRead(BaseModel):
     maneuver_id: str
     k: int
     time_s: float
-    phase: str
+    phase: Phase
     lateral_go: bool
-    record: dict[str, Any]
+    record: TickRecord
+
+    @classmethod
+    def of(cls, maneuver_id: str, record: TickRecord) -> TickRead:
+        return cls(
+            maneuver_id=maneuver_id,
+            k=record.k,
+            time_s=record.time_s,
+            phase=record.phase,
+            lateral_go=record.lateral_go,
+            record=record,
+        )
 
 
-class AdviceRead(BaseModel):
+class Role(StrEnum):
+    MERGING = "merging"
+    OBSTACLE = "obstacle"
+    FRONT = "front"
+    REAR = "rear"
+    LANE_KEEPING = "lane_keeping"
+
+
+class AdviceRead(_Out):
+    """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
+
     maneuver_id: str
     station_id: str
     k: int
     time_s: float
-    phase: str
-    role: str
-    advised_trajectory: dict[str, Any] | None
+    phase: Phase
+    role: Role
+    advised_trajectory: TrajectoryRecord | None
     global_cost: float
+    """C(k) in force."""
     individual_cost: float
+    """The caller's c_i(k) in force."""
     compliance_avg: float | None
+    """The caller's M̄_i after the tick (None once the maneuver has ended)."""
     lateral_go: bool | None
-    lateral: dict[str, Any] | None
-    references: dict[str, Any]
+    """C's go; None for every other vehicle."""
+    lateral: LateralRecord | None
+    references: dict[str, TrajectoryRecord]
+
+
+# -- configuration ------------------------------------------------------------------------
 
 
 class ComplianceConfig(_In):
@@ -177,6 +320,20 @@ class ConfigUpdate(_In):
     charge_rule: ChargeRuleConfig | None = None
 
 
+class ConfigRead(BaseModel):
+    version: int
+    """0 before the first change."""
+    values: ConfigUpdate
+
+
+# -- the stream ---------------------------------------------------------------------------
+
+
+class WsReport(_In):
+    type: Literal["report"]
+    report: ReportCreate
+
+
 class WsTick(_In):
     type: Literal["tick"]
     maneuver_id: str = ID
@@ -188,5 +345,26 @@ class WsAdvice(_In):
     maneuver_id: str = ID
 
 
+class HealthRead(BaseModel):
+    status: Literal["ok"]
+
+
+class ReadyRead(BaseModel):
+    status: str
+    """ready; or starting, database unreachable, migrations behind (with a 503)."""
+    revision: str | None = None
+    head: str | None = None
+
+
 class ErrorRead(BaseModel):
     detail: str
+    request_id: str | None = None
+    """Quote it when reporting a server error: the log line carries it too."""
+
+
+def page_of(page: Any, model: type[BaseModel]) -> dict[str, Any]:
+    """A ledger or registry page as the fields of ``Page[model]``."""
+    return {
+        "items": [model.model_validate(item) for item in page.items],
+        "next_after": page.next_after,
+    }

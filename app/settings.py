@@ -13,7 +13,7 @@ from typing import Literal
 from pydantic import AliasChoices, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from planner.scenario import PAPER_SCENARIO
+from sim.scenario import PAPER_SCENARIO
 
 PLACEHOLDER = "change-me"
 
@@ -31,7 +31,6 @@ class Settings(BaseSettings):
     operator_token: SecretStr = SecretStr(f"{PLACEHOLDER}-operator")
     auditor_token: SecretStr = SecretStr(f"{PLACEHOLDER}-auditor")
     credential_lifetime_s: float = Field(default=24 * 3600.0, gt=0)
-    max_batch_reports: int = Field(default=2000, ge=1, le=2000)
     max_page_size: int = Field(default=500, ge=1, le=1000)
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
     ws_messages_per_s: float = Field(default=50.0, gt=0)

@@ -30,11 +30,12 @@ import numpy as np
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     del sys.path[0]
 
-from planner.closed_loop import RunResult, build_closed_loop, run_closed_loop  # noqa: E402
-from planner.maneuver import Phase  # noqa: E402
 from planner.merging import MergePlanner, PlanVehicle, TickPlan  # noqa: E402
-from planner.scenario import Scenario, load_scenario, random_scenario  # noqa: E402
+from planner.record import TickRecord  # noqa: E402
 from planner.vehicles import VehicleKind  # noqa: E402
+from sim.closed_loop import build_process, build_world, run_closed_loop  # noqa: E402
+from sim.results import RunResult  # noqa: E402
+from sim.scenario import Scenario, load_scenario, random_scenario  # noqa: E402
 
 SOLVERS = ("ipopt", "fast")
 COST_RTOL = 1e-3
@@ -70,33 +71,34 @@ def same_plan(a: TickPlan, b: TickPlan) -> bool:
     return pair_a == pair_b
 
 
-def same_run(a: RunResult, b: RunResult) -> bool:
-    if (a.feasible, a.t_lateral_s, a.pair_numbering()) != (
-        b.feasible,
-        b.t_lateral_s,
-        b.pair_numbering(),
-    ):
+Planned = list[tuple[TickRecord, TickPlan | None]]
+"""A run's tick records, each with the full plan of its tick."""
+
+
+def planned_run(scenario: Scenario) -> tuple[RunResult, Planned]:
+    ticks: Planned = []
+    run = run_closed_loop(scenario, on_tick=lambda process, r: ticks.append((r, process.last_plan)))
+    return run, ticks
+
+
+def same_run(a: RunResult, b: RunResult, ticks_a: Planned, ticks_b: Planned) -> bool:
+    if (a.feasible, a.t_lateral_s, a.last.pair) != (b.feasible, b.t_lateral_s, b.last.pair):
         return False
-    if len(a.ticks) != len(b.ticks):
+    if len(ticks_a) != len(ticks_b):
         return False
-    for x, y in zip(a.ticks, b.ticks, strict=True):
-        if x.phase != y.phase or x.pair_numbering != y.pair_numbering:
+    for (x, plan_x), (y, plan_y) in zip(ticks_a, ticks_b, strict=True):
+        if x.phase != y.phase or x.pair != y.pair:
             return False
-        if (x.plan is None) != (y.plan is None):
+        if (plan_x is None) != (plan_y is None):
             return False
-        if x.plan is not None and y.plan is not None and not same_plan(x.plan, y.plan):
+        if plan_x is not None and plan_y is not None and not same_plan(plan_x, plan_y):
             return False
     return True
 
 
 def kind_times(result: RunResult, into: dict[str, list[float]]) -> None:
-    for tick in result.ticks:
-        if tick.plan is not None:
-            for kind, values in tick.plan.solve_times_s.items():
-                into[str(kind)].extend(values)
-    lateral = result.process.lateral
-    if lateral is not None:
-        into["lateral"].append(lateral.solve_time_s)
+    for kind, values in result.solve_times_ms().items():
+        into[kind].extend(v / 1000.0 for v in values)
 
 
 def closed_loops(
@@ -109,25 +111,27 @@ def closed_loops(
     identical = True
     rows = []
     for scenario in scenarios:
-        runs: dict[str, RunResult] = {}
+        runs: dict[str, tuple[RunResult, Planned]] = {}
         for solver in SOLVERS:
             for _ in range(repeats[solver]):
-                run = run_closed_loop(scenario.with_solver(solver))
+                run, planned = planned_run(scenario.with_solver(solver))
                 ticks[solver].extend(run.tick_times_s)
                 planning[solver].extend(
-                    t for t, r in zip(run.tick_times_s, run.ticks, strict=True) if not r.lateral_go
+                    t
+                    for t, r in zip(run.tick_times_s, run.records, strict=True)
+                    if not r.lateral_go
                 )
                 kind_times(run, kinds[solver])
-                runs[solver] = run
-        agree = same_run(runs["ipopt"], runs["fast"])
+                runs[solver] = (run, planned)
+        agree = same_run(runs["ipopt"][0], runs["fast"][0], runs["ipopt"][1], runs["fast"][1])
         identical &= agree
         rows.append(
             {
                 "scenario": scenario.meta.name,
                 "identical": agree,
-                "merging_pair": runs["fast"].pair_numbering(),
-                "feasible": runs["fast"].feasible,
-                "t_lateral_s": runs["fast"].t_lateral_s,
+                "merging_pair": runs["fast"][0].summary()["merging_pair"],
+                "feasible": runs["fast"][0].feasible,
+                "t_lateral_s": runs["fast"][0].t_lateral_s,
             }
         )
     ticks["planning_" + SOLVERS[0]] = planning[SOLVERS[0]]
@@ -184,19 +188,17 @@ def scaling_in_maneuvers(
         for solver in SOLVERS:
             if solver == "ipopt" and count > ipopt_max:
                 continue
-            loops = [
-                build_closed_loop(random_scenario(900, 5, 0.5, paper).with_solver(solver))
-                for _ in range(count)
-            ]
+            scenario = random_scenario(900, 5, 0.5, paper).with_solver(solver)
+            loops = [(build_process(scenario), build_world(scenario)) for _ in range(count)]
             delta = paper.maneuver.sampling_period_s
             per_round = []
             for k in range(rounds):
                 started = time.perf_counter()
                 reports = [process.tick(k * delta, world.states()) for process, world in loops]
                 per_round.append(time.perf_counter() - started)
-                for (_, world), report in zip(loops, reports, strict=True):
-                    if report.phase not in (Phase.COMPLETED, Phase.FAILED):
-                        world.advance(report, delta)
+                for (_, world), record in zip(loops, reports, strict=True):
+                    if not record.phase.ended:
+                        world.advance(record, delta)
             median_ms = 1000.0 * statistics.median(per_round)
             entry[solver] = {"round_ms_median": median_ms, "per_maneuver_ms": median_ms / count}
         out[str(count)] = entry

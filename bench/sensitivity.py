@@ -16,9 +16,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from planner.closed_loop import run_closed_loop
 from planner.compliance import ControllerMode
-from planner.scenario import PAPER_SCENARIO, Scenario, load_scenario
+from sim.closed_loop import run_closed_loop
+from sim.scenario import PAPER_SCENARIO, Scenario, load_scenario
 
 
 def with_values(base: Scenario, section: str, **values: float) -> Scenario:

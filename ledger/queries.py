@@ -11,10 +11,10 @@ from ledger.schemas import (
     AccountRead,
     AssessmentRead,
     ControllerState,
+    ControllerTickRead,
     Page,
     PeriodRead,
     Settlement,
-    TickRead,
     TollRead,
     TransferRead,
 )
@@ -157,7 +157,7 @@ def controller_state(conn: Connection, period_id: str | None) -> ControllerState
 
 def controller_history(
     conn: Connection, period_id: str, after_k: int, limit: int
-) -> Page[TickRead]:
+) -> Page[ControllerTickRead]:
     rows = conn.execute(
         select(ASSESSMENT.c.k, func.min(ASSESSMENT.c.global_cost).label("global_cost"))
         .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k > after_k)
@@ -165,7 +165,7 @@ def controller_history(
         .order_by(ASSESSMENT.c.k)
         .limit(limit)
     ).all()
-    items = [TickRead(row.k, row.global_cost) for row in rows]
+    items = [ControllerTickRead(row.k, row.global_cost) for row in rows]
     return Page(items, items[-1].k if len(items) == limit else None)
 
 

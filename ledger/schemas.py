@@ -6,6 +6,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+from ledger.models import PeriodStatus
+
 T = TypeVar("T")
 
 
@@ -120,6 +122,11 @@ class PeriodRead:
     redistribute: bool
     tolls: tuple[TollRead, ...]
 
+    @property
+    def is_open(self) -> bool:
+        """Takes commitments and charges (neither closed nor expired)."""
+        return self.status == PeriodStatus.OPEN
+
 
 @dataclass(frozen=True)
 class TickResult:
@@ -163,7 +170,7 @@ class ControllerState:
 
 
 @dataclass(frozen=True)
-class TickRead:
+class ControllerTickRead:
     k: int
     global_cost: float
 

@@ -41,10 +41,10 @@ from ledger.schemas import (
     AssessmentRead,
     AssessmentRow,
     ControllerState,
+    ControllerTickRead,
     Page,
     PeriodRead,
     Settlement,
-    TickRead,
     TickResult,
     TransferRead,
     VerifyReport,
@@ -354,7 +354,7 @@ class Ledger:
 
     def controller_history(
         self, period_id: str, *, after_k: int = -1, limit: int = 100
-    ) -> Page[TickRead]:
+    ) -> Page[ControllerTickRead]:
         """C(k) of each recorded tick, in order, one page at a time."""
         check_id(period_id, "period_id")
         check_int(after_k, "after_k", -1, MAX_TICK)

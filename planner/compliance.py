@@ -59,10 +59,10 @@ def clip_probability(x: float) -> float:
 
 
 def compliance_probability(
-    q: float, global_cost: float, local_cost: float, w_q: float, w_c: float, w_i: float
+    q: float, global_cost: float, individual_cost: float, w_q: float, w_c: float, w_i: float
 ) -> float:
     """Eq. 5: P = p(w_q q + w_c C + w_i c)."""
-    return clip_probability(w_q * q + w_c * global_cost + w_i * local_cost)
+    return clip_probability(w_q * q + w_c * global_cost + w_i * individual_cost)
 
 
 def microscopic_compliance(error: float, e_max: float) -> float:
@@ -96,9 +96,9 @@ def global_cost_update(
     return cost + alpha * (q_star - sum(values) / len(values))
 
 
-def local_cost_update(cost: float, mbar: float, beta: float, q_star: float) -> float:
+def individual_cost_update(cost: float, compliance_avg: float, beta: float, q_star: float) -> float:
     """Eq. 2: c_i(k+1) = c_i(k) + beta (Q* - Mbar_i(k))."""
-    return cost + beta * (q_star - mbar)
+    return cost + beta * (q_star - compliance_avg)
 
 
 @dataclass(frozen=True)
@@ -119,8 +119,8 @@ class ComplianceParams:
     e_max: float
     """Largest tolerated state error, eq. 18 (not given by the paper)."""
     global_cost_initial: float = 0.0
-    local_cost_initial: float = 0.0
-    mbar_initial: float = 1.0
+    individual_cost_initial: float = 0.0
+    compliance_avg_initial: float = 1.0
     average_over: AgentAverage = AgentAverage.ALL
     measure: ComplianceMeasure = ComplianceMeasure.MICROSCOPIC
 
@@ -129,7 +129,7 @@ class ComplianceParams:
             raise ValueError("alpha and beta must be positive")
         if not 0.0 < self.gamma < 1.0:
             raise ValueError("gamma must lie in (0, 1)")
-        for name in ("q_star", "w_q", "w_c", "w_i", "mbar_initial"):
+        for name in ("q_star", "w_q", "w_c", "w_i", "compliance_avg_initial"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {value}")
@@ -154,15 +154,19 @@ class Agent:
 
 @dataclass
 class ComplianceState:
-    """C(k), every c_i(k), Mbar_i(k), P_i and the last M_i; enough to resume the loop."""
+    """C(k), every c_i(k), Mbar_i(k), P_i and the last M_i and e_i; enough to resume the
+    loop. The per-agent maps are keyed by agent id and named after the quantity they hold
+    (``compliance_avg["4"]`` is M̄_4), as in ``planner.record``."""
 
     k: int
     global_cost: float
-    local_cost: dict[str, float]
-    mbar: dict[str, float]
-    probability: dict[str, float]
-    measured: dict[str, float] = field(default_factory=dict)
-    errors: dict[str, float] = field(default_factory=dict)
+    individual_cost: dict[str, float]
+    compliance_avg: dict[str, float]
+    compliance_probability: dict[str, float]
+    compliance: dict[str, float] = field(default_factory=dict)
+    """M_i of the last sampling time (the agents measured then)."""
+    error: dict[str, float] = field(default_factory=dict)
+    """e_i of the last sampling time."""
 
 
 class ComplianceController:
@@ -171,10 +175,10 @@ class ComplianceController:
     >>> params = ComplianceParams(alpha=0.2, beta=0.1, gamma=0.7, q_star=1.0,
     ...                           w_q=1.0, w_c=0.5, w_i=0.5, e_max=1.0)
     >>> loop = ComplianceController(params, [Agent("4", True, 0.3)])
-    >>> loop.state.probability["4"]
+    >>> loop.state.compliance_probability["4"]
     0.3
     >>> _ = loop.step({"4": 0.5})  # half the tolerated error at t_1
-    >>> round(loop.state.mbar["4"], 2), round(loop.state.local_cost["4"], 3)
+    >>> round(loop.state.compliance_avg["4"], 2), round(loop.state.individual_cost["4"], 3)
     (0.85, 0.015)
     """
 
@@ -190,24 +194,27 @@ class ComplianceController:
         self.agents = {agent.agent_id: agent for agent in agents}
         if state is None:
             state = self._initial_state()
-        missing = set(self.agents) - set(state.mbar)
+        missing = set(self.agents) - set(state.compliance_avg)
         if missing:
             raise ValueError(f"state has no entry for agents {sorted(missing)}")
         self.state = state
 
     def _initial_state(self) -> ComplianceState:
         p = self.params
-        local = {
-            a: p.local_cost_initial if agent.human else 0.0 for a, agent in self.agents.items()
+        individual = {
+            a: p.individual_cost_initial if agent.human else 0.0 for a, agent in self.agents.items()
         }
         state = ComplianceState(
             k=0,
             global_cost=p.global_cost_initial,
-            local_cost=local,
-            mbar={a: p.mbar_initial if agent.human else 1.0 for a, agent in self.agents.items()},
-            probability={},
+            individual_cost=individual,
+            compliance_avg={
+                a: p.compliance_avg_initial if agent.human else 1.0
+                for a, agent in self.agents.items()
+            },
+            compliance_probability={},
         )
-        state.probability = {a: self._probability(a, state) for a in self.agents}
+        state.compliance_probability = {a: self._probability(a, state) for a in self.agents}
         return state
 
     def _probability(self, agent_id: str, state: ComplianceState) -> float:
@@ -218,7 +225,7 @@ class ComplianceController:
         return compliance_probability(
             agent.proclivity,
             state.global_cost,
-            state.local_cost[agent_id],
+            state.individual_cost[agent_id],
             p.w_q,
             p.w_c,
             p.w_i,
@@ -237,9 +244,9 @@ class ComplianceController:
         measured = {
             a: (p.measure_compliance(e) if self.agents[a].human else 1.0) for a, e in errors.items()
         }
-        mbar = dict(old.mbar)
+        compliance_avg = dict(old.compliance_avg)
         for a, m in measured.items():
-            mbar[a] = windowed_average(old.mbar[a], m, p.gamma)
+            compliance_avg[a] = windowed_average(old.compliance_avg[a], m, p.gamma)
         # eq. 5 uses the costs in force at t_k, C(k) and c_i(k), before this tick's update
         probability = {a: self._probability(a, old) for a in self.agents}
 
@@ -251,42 +258,40 @@ class ComplianceController:
                 if p.average_over is AgentAverage.ALL or self.agents[a].human
             ]
             global_cost = global_cost_update(old.global_cost, averaged, p.alpha, p.q_star)
-        local = dict(old.local_cost)
+        individual = dict(old.individual_cost)
         if self.mode in (ControllerMode.BOTH, ControllerMode.LOCAL):
             for a in measured:
                 if self.agents[a].human:
-                    local[a] = local_cost_update(old.local_cost[a], mbar[a], p.beta, p.q_star)
+                    individual[a] = individual_cost_update(
+                        old.individual_cost[a], compliance_avg[a], p.beta, p.q_star
+                    )
 
         self.state = ComplianceState(
             k=old.k + 1,
             global_cost=global_cost,
-            local_cost=local,
-            mbar=mbar,
-            probability=probability,
-            measured=measured,
-            errors=dict(errors),
+            individual_cost=individual,
+            compliance_avg=compliance_avg,
+            compliance_probability=probability,
+            compliance=measured,
+            error=dict(errors),
         )
         return self.state
 
     def seed(
         self,
         global_cost: float,
-        local_costs: Mapping[str, float],
-        mbars: Mapping[str, float],
+        individual_cost: Mapping[str, float],
+        compliance_avg: Mapping[str, float],
     ) -> ComplianceState:
         """Start from the costs and averages a previous period ended with (the paper's
         "subsequent maneuvers"): drivers keep what they earned; unknown ones start fresh."""
         state = self._initial_state()
         state.global_cost = float(global_cost)
         for agent_id, agent in self.agents.items():
-            if agent.human and agent_id in local_costs:
-                state.local_cost[agent_id] = float(local_costs[agent_id])
-            if agent.human and agent_id in mbars:
-                state.mbar[agent_id] = float(mbars[agent_id])
-        state.probability = {a: self._probability(a, state) for a in self.agents}
+            if agent.human and agent_id in individual_cost:
+                state.individual_cost[agent_id] = float(individual_cost[agent_id])
+            if agent.human and agent_id in compliance_avg:
+                state.compliance_avg[agent_id] = float(compliance_avg[agent_id])
+        state.compliance_probability = {a: self._probability(a, state) for a in self.agents}
         self.state = state
         return state
-
-    def probability_for(self, agent_id: str) -> float:
-        """P_i in force now: what agent i's driver uses until the next sampling time."""
-        return self.state.probability[agent_id]

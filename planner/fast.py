@@ -1,6 +1,7 @@
-"""Fast solvers of the longitudinal OCPs: the same discretised problems as :mod:`planner.ocp`.
+"""Fast solvers of the longitudinal OCPs: the same discretised problems as :mod:`planner.ipopt`.
 
-Same interfaces (:class:`~planner.ocp.MergingCavSolver`, :class:`~planner.ocp.FixedHorizonSolver`),
+Same interfaces (:class:`~planner.problems.MergingCavSolver`,
+:class:`~planner.problems.FixedHorizonSolver`),
 same grids, same condensed double integrator, same exact pre-checks, same
 :class:`~planner.ocp.OcpResult`; only the numerical method differs:
 
@@ -14,10 +15,11 @@ same grids, same condensed double integrator, same exact pre-checks, same
   over the horizon H (a grid, then Brent's method) with the fixed-H QP inside, whose value
   is continuous and piecewise smooth in H.
 
->>> from planner.scenario import load_scenario
+>>> from sim.scenario import load_scenario
 >>> p = load_scenario().planner_params()
 >>> ocp = FastMergingCavOcp(p.limits, p.safety, p.settings)
->>> round(ocp.solve(0, 30, 23, 30, 0.5, 80, 22, 0.6, 0.4, 0.1, 4.0).trajectory.end_s, 2)
+>>> problem = MergingCavProblem(0, 30, 23, 30, 0.5, 80, 22, 0.6, 0.4, 0.1, 4.0)
+>>> round(ocp.solve(problem).trajectory.end_s, 2)
 3.75
 """
 
@@ -30,18 +32,19 @@ from collections.abc import Callable
 import numpy as np
 from numba import njit
 
-from planner.ocp import (
+from planner.problems import (
     INF,
     PRECHECK_TOL,
     FixedHorizonProblem,
+    MergingCavProblem,
     OcpKind,
     OcpResult,
     SolverSettings,
     SolveStatus,
-    _speed_change_needed,
     analytic_merging_time,
+    speed_change_needed,
 )
-from planner.qp import FAILED, INFEASIBLE, MAX_ITERATIONS, OPTIMAL, _dual_active_set
+from planner.qp import FAILED, INFEASIBLE, MAX_ITERATIONS, OPTIMAL, dual_active_set
 from planner.vehicles import (
     FloatArray,
     LongitudinalTrajectory,
@@ -189,7 +192,7 @@ def _fixed_holds(  # compiled
 def _fixed_infeasible(  # compiled
     n, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, umin, umax, vmin, vmax, phi, delta
 ):
-    """planner.ocp.decided_infeasible with the extreme profiles in closed form: braking at
+    """planner.problems.decided_infeasible with the extreme profiles in closed form: braking at
     u_min until v_min (full throttle at u_max until v_max) on the nodes."""
     floor, ceiling = min(vmin, v0), max(vmax, v0)
     position = x0
@@ -250,6 +253,29 @@ def _normalise(rows, bounds):  # compiled
 
 
 @njit(cache=True)
+def _fixed_rows(h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, constants, n):  # compiled
+    """Every constraint of the fixed-horizon QP as rows u >= bounds, normalised."""
+    umin, umax, vmin, vmax, phi, delta = constants
+    m = 4 * n + (n if has_pred else 0) + (1 if kind != 0 else 0)
+    rows = np.zeros((m, n))
+    bounds = np.zeros(m)
+    _box_and_speed_rows(rows, bounds, h, v0, umin, umax, vmin, vmax)
+    i = 4 * n
+    if has_pred:
+        for j in range(1, n + 1):
+            _gap_row(rows, bounds, i, j, h, x0, v0, x_pred[j], phi, delta)
+            i += 1
+    if kind == 1:
+        for k in range(n):
+            rows[i, k] = h * h * (n - k - 0.5)
+        bounds[i] = merge_x + merge_gap - x0 - v0 * h * n
+    elif kind == 2:
+        _gap_row(rows, bounds, i, n, h, x0, v0, merge_x, phi, delta)
+    _normalise(rows, bounds)
+    return rows, bounds
+
+
+@njit(cache=True)
 def _fixed_horizon_kernel(  # compiled
     scalars, constants, u_ref, has_pred, x_pred, kind, precheck
 ):
@@ -258,7 +284,6 @@ def _fixed_horizon_kernel(  # compiled
     h, x0, v0, vd, w_u, w_r, w_v, merge_x, merge_gap = scalars
     umin, umax, vmin, vmax, phi, delta = constants
     n = u_ref.shape[0]
-    max_iterations = MAX_ITERATIONS
     alpha, beta = 2.0 * h * (w_u + w_r), 2.0 * w_v * h * h
     linear = np.empty(n)
     total = 0.0
@@ -274,42 +299,16 @@ def _fixed_horizon_kernel(  # compiled
         u, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, umin, umax, vmin, vmax, phi, delta
     ):
         if precheck and _fixed_infeasible(
-            n,
-            h,
-            x0,
-            v0,
-            has_pred,
-            x_pred,
-            kind,
-            merge_x,
-            merge_gap,
-            umin,
-            umax,
-            vmin,
-            vmax,
-            phi,
-            delta,
-        ):
+            n, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap,
+            umin, umax, vmin, vmax, phi, delta,
+        ):  # fmt: skip
             return INFEASIBLE, PRECHECK, u, math.inf, 0
-        m = 4 * n + (n if has_pred else 0) + (1 if kind != 0 else 0)
-        rows = np.zeros((m, n))
-        bounds = np.zeros(m)
-        _box_and_speed_rows(rows, bounds, h, v0, umin, umax, vmin, vmax)
-        i = 4 * n
-        if has_pred:
-            for j in range(1, n + 1):
-                _gap_row(rows, bounds, i, j, h, x0, v0, x_pred[j], phi, delta)
-                i += 1
-        if kind == 1:
-            for k in range(n):
-                rows[i, k] = h * h * (n - k - 0.5)
-            bounds[i] = merge_x + merge_gap - x0 - v0 * h * n
-        elif kind == 2:
-            _gap_row(rows, bounds, i, n, h, x0, v0, merge_x, phi, delta)
-        _normalise(rows, bounds)
+        rows, bounds = _fixed_rows(
+            h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, constants, n
+        )
         gamma = beta / (alpha + n * beta)
         kappa = (1.0 - math.sqrt(1.0 - n * gamma)) / n
-        code, u, iterations, _ = _dual_active_set(alpha, kappa, u, rows, bounds, max_iterations)
+        code, u, iterations, _ = dual_active_set(alpha, kappa, u, rows, bounds, MAX_ITERATIONS)
         how = ACTIVE_SET
         if code != OPTIMAL:
             return code, how, u, math.inf, iterations
@@ -360,7 +359,7 @@ def _cav_fixed_horizon_kernel(  # compiled
     bounds[5 * n + 1] = v0 - vd - tol
     _normalise(rows, bounds)
     alpha = alpha_u * h
-    code, u, _, _ = _dual_active_set(alpha, 0.0, np.zeros(n), rows, bounds, max_iterations)
+    code, u, _, _ = dual_active_set(alpha, 0.0, np.zeros(n), rows, bounds, max_iterations)
     if code != OPTIMAL:
         return False, math.inf, u
     energy = 0.0
@@ -381,77 +380,47 @@ class FastMergingCavOcp:
         self._n = settings.intervals
         self._constants = _constants(limits, safety)
 
-    def solve(
-        self,
-        start_s: float,
-        x0_m: float,
-        v0_mps: float,
-        desired_speed_mps: float,
-        speed_tolerance_mps: float,
-        obstacle_x_m: float,
-        obstacle_speed_mps: float,
-        alpha_t: float,
-        alpha_u: float,
-        horizon_min_s: float,
-        horizon_max_s: float,
-    ) -> OcpResult:
-        """The same contract as :meth:`planner.ocp.MergingCavOcp.solve`."""
-        if horizon_max_s < horizon_min_s:
+    def solve(self, problem: MergingCavProblem) -> OcpResult:
+        """The same contract as :meth:`planner.ipopt.MergingCavOcp.solve`."""
+        q = problem
+        if q.horizon_max_s < q.horizon_min_s:
             return OcpResult(self.kind, SolveStatus.INFEASIBLE, INF, None, 0.0, "t_f > T")
         started = time.perf_counter()
-        delta_v = _speed_change_needed(v0_mps, desired_speed_mps, speed_tolerance_mps)
+        delta_v = speed_change_needed(q.v0_mps, q.desired_speed_mps, q.speed_tolerance_mps)
         tau = analytic_merging_time(
-            v0_mps, desired_speed_mps, speed_tolerance_mps, alpha_t, alpha_u
+            q.v0_mps, q.desired_speed_mps, q.speed_tolerance_mps, q.alpha_t, q.alpha_u
         )
-        horizon0 = min(max(tau, horizon_min_s), horizon_max_s)
-        lim, safety = self.limits, self.safety
-
-        def value(horizon: float) -> tuple[float, FloatArray | None]:
-            ok, cost, u = _cav_fixed_horizon_kernel(
-                self._n,
-                horizon,
-                float(x0_m),
-                float(v0_mps),
-                float(desired_speed_mps),
-                float(speed_tolerance_mps),
-                float(obstacle_x_m),
-                float(obstacle_speed_mps),
-                float(alpha_t),
-                float(alpha_u),
-                lim.accel_min_mps2,
-                lim.accel_max_mps2,
-                lim.speed_min_mps,
-                lim.speed_max_mps,
-                safety.reaction_time_s,
-                safety.standstill_gap_m,
-                MAX_ITERATIONS,
-            )
-            return (cost, u) if ok else (INF, None)
-
+        horizon0 = min(max(tau, q.horizon_min_s), q.horizon_max_s)
         accel = delta_v / horizon0
         u = np.full(self._n, accel)
-        if self._holds(horizon0, u, x0_m, v0_mps, obstacle_x_m, obstacle_speed_mps):
+        if self._holds(horizon0, u, q.x0_m, q.v0_mps, q.obstacle_x_m, q.obstacle_speed_mps):
             horizon, message, evaluations = horizon0, "closed form", 0
-            cost = alpha_t * horizon0 + 0.5 * alpha_u * horizon0 * accel * accel
+            cost = q.alpha_t * horizon0 + 0.5 * q.alpha_u * horizon0 * accel * accel
         else:
             horizon, cost, found, evaluations = _search_horizon(
-                value, horizon_min_s, horizon_max_s, horizon0
+                lambda h: self._value(q, h), q.horizon_min_s, q.horizon_max_s, horizon0
             )
-            elapsed = time.perf_counter() - started
             if found is None:
                 return OcpResult(
-                    self.kind,
-                    SolveStatus.INFEASIBLE,
-                    INF,
-                    None,
-                    elapsed,
-                    "no feasible horizon",
-                    evaluations,
-                )
+                    self.kind, SolveStatus.INFEASIBLE, INF, None,
+                    time.perf_counter() - started, "no feasible horizon", evaluations,
+                )  # fmt: skip
             u, message = found, "horizon search"
-        traj = LongitudinalTrajectory(start_s, horizon / self._n, x0_m, v0_mps, u)
+        traj = LongitudinalTrajectory(q.start_s, horizon / self._n, q.x0_m, q.v0_mps, u)
         elapsed = time.perf_counter() - started
         return OcpResult(self.kind, SolveStatus.OPTIMAL, cost, traj, elapsed, message, evaluations)
+
+    def _value(self, q: MergingCavProblem, horizon: float) -> tuple[float, FloatArray | None]:
+        """J(H) and its controls at a fixed horizon H (inf, None when infeasible)."""
+        lim, safety = self.limits, self.safety
+        ok, cost, u = _cav_fixed_horizon_kernel(
+            self._n, horizon, float(q.x0_m), float(q.v0_mps), float(q.desired_speed_mps),
+            float(q.speed_tolerance_mps), float(q.obstacle_x_m), float(q.obstacle_speed_mps),
+            float(q.alpha_t), float(q.alpha_u), lim.accel_min_mps2, lim.accel_max_mps2,
+            lim.speed_min_mps, lim.speed_max_mps, safety.reaction_time_s,
+            safety.standstill_gap_m, MAX_ITERATIONS,
+        )  # fmt: skip
+        return (cost, u) if ok else (INF, None)
 
     def _holds(
         self,

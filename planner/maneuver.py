@@ -21,8 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from enum import StrEnum
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -40,17 +39,28 @@ from planner.merging import (
     PlannerParams,
     PlanVehicle,
     TickPlan,
-    Trajectory,
 )
-from planner.ocp import LateralOcp, LateralResult, LateralTrajectory
-from planner.vehicles import LongitudinalTrajectory, VehicleKind, VehicleState
-
-
-class Phase(StrEnum):
-    LONGITUDINAL = "longitudinal"
-    LATERAL = "lateral"
-    COMPLETED = "completed"
-    FAILED = "failed"
+from planner.problems import LateralResult, LateralSolver, OcpKind
+from planner.record import (
+    AgentAssessment,
+    AssessmentRecord,
+    CostsRecord,
+    LateralRecord,
+    PairRecord,
+    Phase,
+    TickRecord,
+    TrajectoryRecord,
+    finite_or_none,
+    numbering_of_pair,
+)
+from planner.vehicles import (
+    FAST_LANE,
+    LongitudinalTrajectory,
+    Trajectory,
+    VehicleKind,
+    VehicleState,
+    lane_index,
+)
 
 
 @dataclass(frozen=True)
@@ -81,33 +91,6 @@ class VehicleInfo:
     kind: VehicleKind
     desired_speed_mps: float
     proclivity: float = 1.0
-
-
-@dataclass(frozen=True)
-class TickReport:
-    """What the SP decided at one sampling time."""
-
-    k: int
-    time_s: float
-    phase: Phase
-    pair: PairOption | None
-    """The pair in force (chosen at this tick, or the last one chosen)."""
-    numbering: dict[str, int]
-    """Paper numbering of S(t_0): front vehicle = 1."""
-    costs_in_force: tuple[float, dict[str, float]]
-    """(C(k), {i: c_i(k)}): the costs published at t_k, to which drivers react."""
-    compliance: ComplianceState | None
-    references: Mapping[str, LongitudinalTrajectory]
-    lateral_go: bool = False
-    lateral: LateralTrajectory | None = None
-    plan: TickPlan | None = None
-    notes: list[str] = field(default_factory=list)
-    fresh_references: bool = False
-    """True when ``references`` were planned at this tick (vehicles re-plan on them)."""
-
-    @property
-    def pair_numbering(self) -> tuple[int, int] | None:
-        return None if self.pair is None else self.pair.numbering
 
 
 def state_error(
@@ -160,7 +143,7 @@ class LaneChangeProcess:
         vehicles: Sequence[VehicleInfo],
         start_s: float = 0.0,
         planner: MergePlanner | None = None,
-        lateral_ocp: LateralOcp | None = None,
+        lateral_ocp: LateralSolver | None = None,
         compliance_state: ComplianceState | None = None,
     ) -> None:
         self.params = params
@@ -171,9 +154,11 @@ class LaneChangeProcess:
                 raise ValueError(f"vehicle {needed!r} is not in the scenario")
         self.start_s = start_s
         self.planner = planner or MergePlanner(params.planner)
-        self.lateral_ocp = lateral_ocp or LateralOcp(
-            params.planner.limits, params.wheelbase_m, params.lane_width_m
-        )
+        if lateral_ocp is None:  # the lateral OCP has no fast path: CasADi from here on
+            from planner.lateral import LateralOcp
+
+            lateral_ocp = LateralOcp(params.planner.limits, params.wheelbase_m, params.lane_width_m)
+        self.lateral_ocp = lateral_ocp
         agents = [
             Agent(v.vehicle_id, v.kind is VehicleKind.HDV, v.proclivity)
             for v in vehicles
@@ -190,6 +175,8 @@ class LaneChangeProcess:
         self.references: dict[str, LongitudinalTrajectory] = {}
         self.lateral: LateralResult | None = None
         self.lateral_start_s: float | None = None
+        self.last_plan: TickPlan | None = None
+        """The full plan of the last longitudinal tick (every pair option), for inspection."""
 
     # -- public --------------------------------------------------------------------------
 
@@ -200,28 +187,32 @@ class LaneChangeProcess:
             return math.inf
         return self.lateral.trajectory.end_s - self.start_s
 
-    def tick(self, time_s: float, states: Mapping[str, VehicleState]) -> TickReport:
+    def tick(self, time_s: float, states: Mapping[str, VehicleState]) -> TickRecord:
         """Steps 3-5 at t_k = ``time_s`` given every vehicle's measured state."""
         missing = set(self.info) - set(states)
         if missing:
             raise ValueError(f"no state reported for {sorted(missing)}")
         if self.phase is Phase.LATERAL and self._lateral_done(time_s):
             self.phase = Phase.COMPLETED
-        if self.phase in (Phase.COMPLETED, Phase.FAILED):
-            return self._idle_report(time_s)
-        costs = (self.compliance.state.global_cost, dict(self.compliance.state.local_cost))
-        errors = self._errors(time_s, states)
-        compliance = self.compliance.step(errors)
+        if self.phase.ended:
+            return self._record(time_s, self._costs(), None)
+        costs = self._costs()
+        compliance = self.compliance.step(self._errors(time_s, states))
         if self.phase is Phase.LATERAL:
-            return self._lateral_tick(time_s, states, costs, compliance)
+            self._plan_lane_keeping(time_s, states)
+            return self._record(time_s, costs, compliance, fresh_references=True)
         plan = self._plan(time_s, states)
+        self.last_plan = plan
         if not self.numbering:
             self.numbering = {vid: n + 1 for n, vid in enumerate(plan.candidates)}
         chosen = self._select(plan)
         if chosen is not None:
             self.pair = chosen
         self.references = dict(plan.references)
-        report_notes = list(plan.notes)
+        notes = list(plan.notes)
+        solve_ms = {
+            str(kind): [1000 * t for t in times] for kind, times in plan.solve_times_s.items()
+        }
         lateral_go = False
         d = self.params.planner.safety.distance_m
         # eq. 20 is checked for a pair this tick's plan found feasible; with none, the
@@ -229,25 +220,25 @@ class LaneChangeProcess:
         if chosen is not None and longitudinally_safe(
             states, self.cav_id, self.obstacle_id, chosen, d
         ):
-            lateral_go = self._start_lateral(time_s, states, report_notes)
+            lateral_go = self._start_lateral(time_s, states, notes, solve_ms)
         if (
             not lateral_go
             and time_s - self.start_s >= self.params.planner.maneuver_time_max_s - 1e-9
         ):
             # eq. 13c: the longitudinal maneuver must end (t^l) by t_0 + T
             self.phase = Phase.FAILED
-            report_notes.append("T reached before the merge was safe (eq. 20)")
-        return self._report(
-            time_s,
-            costs,
-            compliance,
-            lateral_go=lateral_go,
-            plan=plan,
-            notes=report_notes,
+            notes.append("T reached before the merge was safe (eq. 20)")
+        return self._record(
+            time_s, costs, compliance, lateral_go=lateral_go, notes=notes, solve_ms=solve_ms,
             fresh_references=True,
-        )
+        )  # fmt: skip
 
     # -- steps -------------------------------------------------------------------------
+
+    def _costs(self) -> CostsRecord:
+        """C(k) and every c_i(k) in force now, before this tick's update."""
+        state = self.compliance.state
+        return CostsRecord(state.global_cost, dict(state.individual_cost))
 
     def _errors(self, time_s: float, states: Mapping[str, VehicleState]) -> dict[str, float]:
         lane = self.params.lane_width_m
@@ -273,7 +264,7 @@ class LaneChangeProcess:
             for vid, info in self.info.items()
             if info.kind is not VehicleKind.OBSTACLE
             and vid != self.cav_id
-            and abs(states[vid].y_m - lane) < lane / 2
+            and lane_index(states[vid].y_m, lane) == FAST_LANE
         ]
 
     def _plan_vehicle(self, vid: str, states: Mapping[str, VehicleState]) -> PlanVehicle:
@@ -290,22 +281,15 @@ class LaneChangeProcess:
             only_pair=None if self.params.reselect_pair else self.locked_pair,
         )
 
-    def _lateral_tick(
-        self,
-        time_s: float,
-        states: Mapping[str, VehicleState],
-        costs: tuple[float, dict[str, float]],
-        compliance: ComplianceState,
-    ) -> TickReport:
-        """During C's lateral move: keep measuring, and plan lane keeping with C entering
-        the lane ahead of i*+1."""
+    def _plan_lane_keeping(self, time_s: float, states: Mapping[str, VehicleState]) -> None:
+        """During C's lateral move: plan lane keeping with C entering the lane ahead of
+        i*+1."""
         inserted: dict[str, Trajectory] = {}
         if self.pair is not None and self.pair.rear_id is not None and self.lateral is not None:
             assert self.lateral.trajectory is not None
             inserted[self.pair.rear_id] = self.lateral.trajectory
         references, _ = self.planner.plan_lane_keeping(time_s, self._fast_lane(states), inserted)
         self.references = references
-        return self._report(time_s, costs, compliance, fresh_references=True)
 
     def _lateral_done(self, time_s: float) -> bool:
         traj = self.lateral.trajectory if self.lateral else None
@@ -317,7 +301,11 @@ class LaneChangeProcess:
         return plan.chosen
 
     def _start_lateral(
-        self, time_s: float, states: Mapping[str, VehicleState], notes: list[str]
+        self,
+        time_s: float,
+        states: Mapping[str, VehicleState],
+        notes: list[str],
+        solve_ms: dict[str, list[float]],
     ) -> bool:
         c = states[self.cav_id]
         result = self.lateral_ocp.solve(
@@ -328,6 +316,7 @@ class LaneChangeProcess:
             self.params.planner.alpha_t,
             lateral_accel_max_mps2=self.params.lateral_accel_max_mps2,
         )
+        solve_ms.setdefault(OcpKind.LATERAL.value, []).append(1000 * result.solve_time_s)
         if not result.feasible:
             notes.append(f"lateral OCP {result.status}: waiting")
             return False
@@ -336,29 +325,56 @@ class LaneChangeProcess:
         self.phase = Phase.LATERAL
         return True
 
-    def _idle_report(self, time_s: float) -> TickReport:
-        state = self.compliance.state
-        return self._report(time_s, (state.global_cost, dict(state.local_cost)), None)
+    def _pair_record(self) -> PairRecord | None:
+        pair = self.pair
+        if pair is None:
+            return None
+        numbering = numbering_of_pair(pair.front_id, pair.rear_id, self.numbering)
+        # a member that joined S after t_0 has no number of S(t_0): its place in S(t_k)
+        return PairRecord(pair.front_id, pair.rear_id, numbering or pair.numbering)
 
-    def _report(
+    def _record(
         self,
         time_s: float,
-        costs: tuple[float, dict[str, float]],
+        costs: CostsRecord,
         compliance: ComplianceState | None,
         **fields: Any,
-    ) -> TickReport:
-        """The report of this tick; counts the tick."""
-        report = TickReport(
+    ) -> TickRecord:
+        """The record of this tick; counts the tick."""
+        lateral = self.lateral.trajectory if self.lateral else None
+        record = TickRecord(
             k=self.k,
             time_s=time_s,
             phase=self.phase,
-            pair=self.pair,
+            pair=self._pair_record(),
             numbering=dict(self.numbering),
             costs_in_force=costs,
-            compliance=compliance,
-            references=self.references,
-            lateral=self.lateral.trajectory if self.lateral else None,
+            assessment=None if compliance is None else assessment_of(compliance),
+            references={v: TrajectoryRecord.of(t) for v, t in self.references.items()},
+            fresh_references=fields.pop("fresh_references", False),
+            lateral=None if lateral is None else LateralRecord.of(lateral),
+            t_lateral_s=None
+            if self.lateral_start_s is None
+            else self.lateral_start_s - self.start_s,
+            maneuver_time_s=finite_or_none(self.maneuver_time_s),
             **fields,
         )
         self.k += 1
-        return report
+        return record
+
+
+def assessment_of(state: ComplianceState) -> AssessmentRecord:
+    """The loop after a tick as the record shows it: each agent measured at this tick."""
+    return AssessmentRecord(
+        state.global_cost,
+        {
+            a: AgentAssessment(
+                compliance=state.compliance.get(a, 1.0),
+                compliance_avg=state.compliance_avg[a],
+                compliance_probability=state.compliance_probability[a],
+                error=state.error.get(a, 0.0),
+                individual_cost=state.individual_cost[a],
+            )
+            for a in state.compliance_avg
+        },
+    )

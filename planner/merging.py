@@ -21,17 +21,16 @@ import math
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from planner.fast import FastFixedHorizonOcp, FastMergingCavOcp
-from planner.ocp import (
+from planner.problems import (
     INF,
-    FixedHorizonOcp,
     FixedHorizonProblem,
     FixedHorizonSolver,
-    LateralTrajectory,
-    MergingCavOcp,
+    MergingCavProblem,
     MergingCavSolver,
     OcpKind,
     OcpResult,
@@ -44,15 +43,13 @@ from planner.vehicles import (
     FloatArray,
     LongitudinalTrajectory,
     SafetyParams,
+    Trajectory,
     VehicleKind,
     VehicleLimits,
     cruise,
 )
 
 TIE_RTOL = 1e-9
-
-Trajectory = LongitudinalTrajectory | LateralTrajectory
-"""Anything with ``at(t) -> (x, ...)``: what a follower keeps its distance to."""
 
 
 @dataclass(frozen=True)
@@ -86,12 +83,15 @@ class PlannerParams:
 
 
 def build_solvers(params: PlannerParams) -> tuple[MergingCavSolver, FixedHorizonSolver]:
-    """C's OCP and the fixed-horizon QP solver for ``params.solver``."""
+    """C's OCP and the fixed-horizon QP solver for ``params.solver`` (CasADi is imported
+    only for the IPOPT reference)."""
     if params.solver is SolverKind.FAST:
         return (
             FastMergingCavOcp(params.limits, params.safety, params.settings),
             FastFixedHorizonOcp(params.limits, params.safety, params.settings),
         )
+    from planner.ipopt import FixedHorizonOcp, MergingCavOcp
+
     return (
         MergingCavOcp(params.limits, params.safety, params.settings),
         FixedHorizonOcp(params.limits, params.safety, params.settings),
@@ -160,14 +160,25 @@ class TickPlan:
         return traj.start_s, traj.step_s, traj.intervals
 
 
+class Positioned(Protocol):
+    """Anything with an id and a longitudinal position (a planned vehicle, a report)."""
+
+    @property
+    def vehicle_id(self) -> str: ...
+
+    @property
+    def x_m(self) -> float: ...
+
+
 def candidate_set(
-    vehicles: Sequence[PlanVehicle],
+    vehicles: Sequence[Positioned],
     cav_x_m: float,
     obstacle_x_m: float,
     rear_m: float,
     front_m: float,
 ) -> list[str]:
-    """Eq. 12: S(t) = {i | x_C - L_r <= x_i <= x_U + L_f}, ordered front to back."""
+    """Eq. 12: S(t) = {i | x_C - L_r <= x_i <= x_U + L_f}, ordered front to back (the
+    vehicles given are the fast lane's)."""
     inside = [v for v in vehicles if cav_x_m - rear_m <= v.x_m <= obstacle_x_m + front_m]
     inside.sort(key=lambda v: (-v.x_m, v.vehicle_id))
     return [v.vehicle_id for v in inside]
@@ -205,21 +216,7 @@ class MergePlanner:
         """
         p = self.params
         times: dict[str, list[float]] = defaultdict(list)
-        cav_result = self.cav_ocp.solve(
-            time_s,
-            cav.x_m,
-            cav.speed_mps,
-            cav.desired_speed_mps,
-            p.speed_tolerance_mps,
-            obstacle.x_m,
-            obstacle.speed_mps,
-            p.alpha_t,
-            p.alpha_u,
-            p.horizon_min_s,
-            # t_f <= t_0 + T (eq. 13c); in the last sampling periods before T the plan may
-            # overrun T by less than horizon_min_s rather than vanish
-            max(start_s + p.maneuver_time_max_s - time_s, p.horizon_min_s),
-        )
+        cav_result = self.cav_ocp.solve(self._cav_problem(time_s, start_s, cav, obstacle))
         times[OcpKind.MERGING_CAV].append(cav_result.solve_time_s)
         candidates = candidate_set(
             fast_lane, cav.x_m, obstacle.x_m, p.sensor_rear_m, p.sensor_front_m
@@ -234,25 +231,22 @@ class MergePlanner:
         merge_x, merge_gap = float(x_c[-1]), float(p.safety.distance_m(v_c[-1]))
 
         keep = self._keep_lane_chain(ordered, self._keep_grid(grid), times)
-        options = []
         members = [by_id[i] for i in candidates]
-        for index in range(len(members) + 1):
-            front = members[index - 1] if index >= 1 else None
-            rear = members[index] if index < len(members) else None
-            options.append(
-                self._pair(
-                    index,
-                    front,
-                    rear,
-                    ordered,
-                    keep,
-                    grid,
-                    merge_x,
-                    merge_gap,
-                    cav_result.cost,
-                    times,
-                )
-            )
+        options = [
+            self._pair(
+                index,
+                members[index - 1] if index >= 1 else None,
+                members[index] if index < len(members) else None,
+                ordered,
+                keep,
+                grid,
+                merge_x,
+                merge_gap,
+                cav_result.cost,
+                times,
+            )  # fmt: skip
+            for index in range(len(members) + 1)
+        ]
         allowed = [o for o in options if only_pair is None or (o.front_id, o.rear_id) == only_pair]
         chosen = _argmin(allowed)
         references = {v.vehicle_id: keep[v.vehicle_id] for v in ordered}
@@ -267,6 +261,27 @@ class MergePlanner:
         )
 
     # -- pieces -------------------------------------------------------------------------
+
+    def _cav_problem(
+        self, time_s: float, start_s: float, cav: PlanVehicle, obstacle: PlanVehicle
+    ) -> MergingCavProblem:
+        """C's OCP (eq. 13) at t_k."""
+        p = self.params
+        return MergingCavProblem(
+            start_s=time_s,
+            x0_m=cav.x_m,
+            v0_mps=cav.speed_mps,
+            desired_speed_mps=cav.desired_speed_mps,
+            speed_tolerance_mps=p.speed_tolerance_mps,
+            obstacle_x_m=obstacle.x_m,
+            obstacle_speed_mps=obstacle.speed_mps,
+            alpha_t=p.alpha_t,
+            alpha_u=p.alpha_u,
+            horizon_min_s=p.horizon_min_s,
+            # t_f <= t_0 + T (eq. 13c); in the last sampling periods before T the plan may
+            # overrun T by less than horizon_min_s rather than vanish
+            horizon_max_s=max(start_s + p.maneuver_time_max_s - time_s, p.horizon_min_s),
+        )
 
     def _problem(
         self,

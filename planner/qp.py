@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from planner.ocp import SolveStatus
+from planner.problems import SolveStatus
 from planner.vehicles import FloatArray
 
 # Violation (in the units of the row-normalised constraints) below which a constraint holds.
@@ -83,7 +83,7 @@ def solve_dual_active_set(
     kappa = root_kappa(alpha, beta, start.shape[0])
     c = np.ascontiguousarray(rows, dtype=float)
     norms = np.sqrt(np.einsum("ij,ij->i", c, c))
-    code, u, iterations, active = _dual_active_set(
+    code, u, iterations, active = dual_active_set(
         alpha,
         kappa,
         np.array(start, dtype=float),
@@ -116,7 +116,89 @@ def _normal(rows: FloatArray, i: int, alpha: float, kappa: float, out: FloatArra
 
 
 @njit(cache=True)
-def _dual_active_set(  # compiled
+def _most_violated(rows, bounds, u, is_active):  # compiled
+    """The inactive constraint violated most (beyond PRIMAL_TOL), or -1."""
+    p = -1
+    worst = -PRIMAL_TOL
+    for i in range(rows.shape[0]):
+        if not is_active[i]:
+            s = _dot(rows[i], u) - bounds[i]
+            if s < worst:
+                worst, p = s, i
+    return p
+
+
+@njit(cache=True)
+def _project(n_p, basis, upper, q, w, coords, r):  # compiled
+    """w = n_p off the span of the q active normals (Gram-Schmidt, twice), coords its
+    components along them, r = R^-1 coords (the multipliers' rates of change)."""
+    n = n_p.shape[0]
+    for k in range(n):
+        w[k] = n_p[k]
+    for k in range(q):
+        coords[k] = 0.0
+    for _ in range(2):
+        for j in range(q):
+            c = 0.0
+            for k in range(n):
+                c += basis[k, j] * w[k]
+            coords[j] += c
+            for k in range(n):
+                w[k] -= c * basis[k, j]
+    for j in range(q - 1, -1, -1):  # R r = coords
+        s = coords[j]
+        for k in range(j + 1, q):
+            s -= upper[j, k] * r[k]
+        r[j] = s / upper[j, j]
+
+
+@njit(cache=True)
+def _dual_step(multipliers, r, q):  # compiled
+    """The largest step before an active multiplier turns negative, and which one."""
+    t_dual, drop = math.inf, -1
+    for j in range(q):
+        if r[j] > 0.0:
+            ratio = multipliers[j] / r[j]
+            if ratio < t_dual:
+                t_dual, drop = ratio, j
+    return t_dual, drop
+
+
+@njit(cache=True)
+def _add_active(basis, upper, coords, w, w_norm, q):  # compiled
+    """Extend Q R by the new normal's component w (its coordinates on Q in coords)."""
+    for j in range(q):
+        upper[j, q] = coords[j]
+        upper[q, j] = 0.0
+    upper[q, q] = w_norm
+    for k in range(w.shape[0]):
+        basis[k, q] = w[k] / w_norm
+
+
+@njit(cache=True)
+def _rebuild(rows, active, q, alpha, kappa, basis, upper, scratch):  # compiled
+    """Q R of the q remaining active normals, from scratch (Gram-Schmidt, twice)."""
+    n = basis.shape[0]
+    for j in range(q):
+        _normal(rows, active[j], alpha, kappa, scratch)
+        for i in range(n):
+            upper[i, j] = 0.0
+        for _ in range(2):
+            for i in range(j):
+                c = 0.0
+                for k in range(n):
+                    c += basis[k, i] * scratch[k]
+                upper[i, j] += c
+                for k in range(n):
+                    scratch[k] -= c * basis[k, i]
+        norm = math.sqrt(_dot(scratch, scratch))
+        upper[j, j] = norm
+        for k in range(n):
+            basis[k, j] = scratch[k] / norm
+
+
+@njit(cache=True)
+def dual_active_set(  # compiled
     alpha, kappa, u, rows, bounds, max_iterations
 ):
     m, n = rows.shape
@@ -125,22 +207,12 @@ def _dual_active_set(  # compiled
     active = np.zeros(n, dtype=np.int64)
     multipliers = np.zeros(n)
     is_active = np.zeros(m, dtype=np.bool_)
-    n_p = np.zeros(n)
-    w = np.zeros(n)
-    coords = np.zeros(n)
-    r = np.zeros(n)
-    scratch = np.zeros(n)
+    n_p, w, coords, r, scratch = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     q = 0
     iterations = 0
     scale = 1.0 / math.sqrt(alpha)
     while True:
-        p = -1
-        worst = -PRIMAL_TOL
-        for i in range(m):
-            if not is_active[i]:
-                s = _dot(rows[i], u) - bounds[i]
-                if s < worst:
-                    worst, p = s, i
+        p = _most_violated(rows, bounds, u, is_active)
         if p < 0:
             for i in range(m):
                 if _dot(rows[i], u) - bounds[i] < -CHECK_TOL:
@@ -153,29 +225,8 @@ def _dual_active_set(  # compiled
             iterations += 1
             if iterations > max_iterations:
                 return FAILED, u, iterations, active[:0].copy()
-            for k in range(n):
-                w[k] = n_p[k]
-            for k in range(q):
-                coords[k] = 0.0
-            for _ in range(2):  # Gram-Schmidt, twice
-                for j in range(q):
-                    c = 0.0
-                    for k in range(n):
-                        c += basis[k, j] * w[k]
-                    coords[j] += c
-                    for k in range(n):
-                        w[k] -= c * basis[k, j]
-            for j in range(q - 1, -1, -1):  # R r = coords
-                s = coords[j]
-                for k in range(j + 1, q):
-                    s -= upper[j, k] * r[k]
-                r[j] = s / upper[j, j]
-            t_dual, drop = math.inf, -1
-            for j in range(q):
-                if r[j] > 0.0:
-                    ratio = multipliers[j] / r[j]
-                    if ratio < t_dual:
-                        t_dual, drop = ratio, j
+            _project(n_p, basis, upper, q, w, coords, r)
+            t_dual, drop = _dual_step(multipliers, r, q)
             s_p = _dot(rows[p], u) - bounds[p]
             w_norm = math.sqrt(_dot(w, w))
             dependent = w_norm <= DEPENDENCE_TOL * norm_p
@@ -193,12 +244,7 @@ def _dual_active_set(  # compiled
                 multipliers[j] -= step * r[j]
             lam_p += step
             if step == t_primal:
-                for j in range(q):
-                    upper[j, q] = coords[j]
-                    upper[q, j] = 0.0
-                upper[q, q] = w_norm
-                for k in range(n):
-                    basis[k, q] = w[k] / w_norm
+                _add_active(basis, upper, coords, w, w_norm, q)
                 active[q] = p
                 multipliers[q] = lam_p
                 is_active[p] = True
@@ -209,19 +255,4 @@ def _dual_active_set(  # compiled
                 active[j] = active[j + 1]
                 multipliers[j] = multipliers[j + 1]
             q -= 1
-            for j in range(q):  # rebuild Q R of the remaining normals
-                _normal(rows, active[j], alpha, kappa, scratch)
-                for i in range(n):
-                    upper[i, j] = 0.0
-                for _ in range(2):
-                    for i in range(j):
-                        c = 0.0
-                        for k in range(n):
-                            c += basis[k, i] * scratch[k]
-                        upper[i, j] += c
-                        for k in range(n):
-                            scratch[k] -= c * basis[k, i]
-                norm = math.sqrt(_dot(scratch, scratch))
-                upper[j, j] = norm
-                for k in range(n):
-                    basis[k, j] = scratch[k] / norm
+            _rebuild(rows, active, q, alpha, kappa, basis, upper, scratch)

@@ -10,17 +10,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
 from planner.compliance import ComplianceState
-from planner.maneuver import LaneChangeProcess, ManeuverParams, Phase, VehicleInfo
+from planner.maneuver import LaneChangeProcess, ManeuverParams, VehicleInfo
 from planner.merging import MergePlanner, PairOption
-from planner.ocp import LateralOcp, LateralResult, LateralTrajectory, SolveStatus
-from planner.vehicles import LongitudinalTrajectory, VehicleKind
+from planner.problems import LateralResult, LateralSolver, SolveStatus
+from planner.record import Phase, TrajectoryRecord
+from planner.vehicles import LateralTrajectory, LongitudinalTrajectory, VehicleKind
 
-VERSION = 1
+VERSION = 2
+"""2: the compliance state in the vocabulary of ``planner.record`` (1 used local_cost,
+mbar, probability, measured and errors); ``restore`` reads both."""
 
 
 def _number(value: float) -> float | None:
@@ -28,23 +32,11 @@ def _number(value: float) -> float | None:
 
 
 def trajectory_to_dict(traj: LongitudinalTrajectory) -> dict[str, Any]:
-    return {
-        "start_s": traj.start_s,
-        "step_s": traj.step_s,
-        "x0_m": traj.x0_m,
-        "v0_mps": traj.v0_mps,
-        "accel_mps2": [float(u) for u in traj.accel_mps2],
-    }
+    return asdict(TrajectoryRecord.of(traj))
 
 
 def trajectory_from_dict(data: dict[str, Any]) -> LongitudinalTrajectory:
-    return LongitudinalTrajectory(
-        float(data["start_s"]),
-        float(data["step_s"]),
-        float(data["x0_m"]),
-        float(data["v0_mps"]),
-        np.asarray(data["accel_mps2"], dtype=float),
-    )
+    return TrajectoryRecord(**data).trajectory()
 
 
 def _lateral_to_dict(result: LateralResult) -> dict[str, Any]:
@@ -97,28 +89,28 @@ def _pair_from_dict(data: dict[str, Any]) -> PairOption:
     )
 
 
+_COMPLIANCE_MAPS = ("individual_cost", "compliance_avg", "compliance_probability",
+                    "compliance", "error")  # fmt: skip
+_VERSION_1_NAMES = {
+    "local_cost": "individual_cost",
+    "mbar": "compliance_avg",
+    "probability": "compliance_probability",
+    "measured": "compliance",
+    "errors": "error",
+}
+
+
 def compliance_to_dict(state: ComplianceState) -> dict[str, Any]:
-    return {
-        "k": state.k,
-        "global_cost": state.global_cost,
-        "local_cost": dict(state.local_cost),
-        "mbar": dict(state.mbar),
-        "probability": dict(state.probability),
-        "measured": dict(state.measured),
-        "errors": dict(state.errors),
+    return {"k": state.k, "global_cost": state.global_cost} | {
+        name: dict(getattr(state, name)) for name in _COMPLIANCE_MAPS
     }
 
 
-def compliance_from_dict(data: dict[str, Any]) -> ComplianceState:
-    return ComplianceState(
-        k=int(data["k"]),
-        global_cost=float(data["global_cost"]),
-        local_cost={k: float(v) for k, v in data["local_cost"].items()},
-        mbar={k: float(v) for k, v in data["mbar"].items()},
-        probability={k: float(v) for k, v in data["probability"].items()},
-        measured={k: float(v) for k, v in data["measured"].items()},
-        errors={k: float(v) for k, v in data["errors"].items()},
-    )
+def compliance_from_dict(data: dict[str, Any], version: int = VERSION) -> ComplianceState:
+    if version == 1:
+        data = {_VERSION_1_NAMES.get(key, key): value for key, value in data.items()}
+    maps = {name: {k: float(v) for k, v in data[name].items()} for name in _COMPLIANCE_MAPS}
+    return ComplianceState(k=int(data["k"]), global_cost=float(data["global_cost"]), **maps)
 
 
 def snapshot(process: LaneChangeProcess) -> dict[str, Any]:
@@ -172,12 +164,13 @@ def restore(
     params: ManeuverParams,
     vehicles: Sequence[VehicleInfo] | None = None,
     planner: MergePlanner | None = None,
-    lateral_ocp: LateralOcp | None = None,
+    lateral_ocp: LateralSolver | None = None,
 ) -> LaneChangeProcess:
     """A process that continues exactly where the snapshotted one stopped; ``vehicles``
     defaults to the participants stored in the snapshot."""
-    if data.get("version") != VERSION:
-        raise ValueError(f"unsupported snapshot version {data.get('version')!r}")
+    version = data.get("version")
+    if version not in (1, VERSION):
+        raise ValueError(f"unsupported snapshot version {version!r}")
     if vehicles is None:
         vehicles = vehicles_of(data)
         if vehicles is None:
@@ -190,7 +183,7 @@ def restore(
         float(data["start_s"]),
         planner,
         lateral_ocp,
-        compliance_from_dict(data["compliance"]),
+        compliance_from_dict(data["compliance"], version),
     )
     process.k = int(data["k"])
     process.phase = Phase(data["phase"])

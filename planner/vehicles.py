@@ -39,9 +39,6 @@ class VehicleState:
     def as_array(self) -> FloatArray:
         return np.array([self.x_m, self.y_m, self.heading_rad, self.speed_mps], dtype=float)
 
-    def is_finite(self) -> bool:
-        return all(math.isfinite(value) for value in self.as_array())
-
     def predicted(self, dt_s: float, accel_mps2: float = 0.0) -> VehicleState:
         """The state ``dt_s`` later (earlier when negative) at constant heading and
         acceleration, the speed never below zero (a vehicle that stops stays stopped)."""
@@ -255,3 +252,47 @@ def _positions(start, step, x0, v0, u, times, out):  # compiled
 def cruise(start_s: float, x0_m: float, v0_mps: float) -> LongitudinalTrajectory:
     """Constant speed from ``start_s`` on."""
     return LongitudinalTrajectory(start_s, 0.0, x0_m, v0_mps, np.zeros(0))
+
+
+@dataclass(frozen=True)
+class LateralTrajectory:
+    """C's lateral move on the bicycle model: node times and states [x, y, theta]."""
+
+    start_s: float
+    step_s: float
+    speed_mps: float
+    states: FloatArray  # (N + 1, 3)
+    steer_rad: FloatArray  # (N,)
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.step_s * self.steer_rad.shape[0]
+
+    def at(self, time_s: float) -> tuple[float, float, float]:
+        """(x, y, theta), linearly interpolated between nodes; held after the end."""
+        if time_s >= self.end_s:
+            last = self.states[-1]
+            return (
+                float(last[0] + self.speed_mps * (time_s - self.end_s)),
+                float(last[1]),
+                float(last[2]),
+            )
+        offset = max(time_s - self.start_s, 0.0) / self.step_s
+        j = min(int(offset), self.steer_rad.shape[0] - 1)
+        w = offset - j
+        s = (1 - w) * self.states[j] + w * self.states[j + 1]
+        return float(s[0]), float(s[1]), float(s[2])
+
+
+Trajectory = LongitudinalTrajectory | LateralTrajectory
+"""Anything with ``at(t) -> (x, ...)``: what a follower keeps its distance to."""
+
+
+def lane_index(y_m: float, lane_width_m: float) -> int:
+    """The lane a lateral position lies in: 0 the slow lane (centre y = 0), 1 the fast lane
+    (centre y = l), and so on. A position exactly between two centres belongs to the
+    upper lane (round half up): the one test of "which lane" everywhere."""
+    return math.floor(y_m / lane_width_m + 0.5)
+
+
+SLOW_LANE, FAST_LANE = 0, 1

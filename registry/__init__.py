@@ -20,6 +20,7 @@ from collections.abc import Callable
 from sqlalchemy import Engine
 
 from db.base import Base
+from db.ids import ID_REGEX
 from registry.config.service import ConfigStore
 from registry.maneuvers.records import ManeuverRecord, StoredTick
 from registry.maneuvers.service import ManeuverStore
@@ -47,6 +48,7 @@ class Registry:
 
 
 __all__ = [
+    "ID_REGEX",
     "MAX_BATCH_REPORTS",
     "REPORT_HISTORY_S",
     "STATION_TYPES",

@@ -23,12 +23,14 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from planner.compliance import ControllerMode
-from planner.scenario import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
+from planner.problems import SolverKind
+from sim.results import RunResult
+from sim.scenario import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
 from sim_client import experiments
 from sim_client.client import ServiceError, ServiceUnreachable, SPClient
 from sim_client.embedded import embedded_server
 from sim_client.periods import run_periods, write_periods
-from sim_client.runner import Fleet, SimResult, play
+from sim_client.runner import Fleet, play
 
 cli = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 console = Console()
@@ -39,11 +41,6 @@ class ExperimentName(StrEnum):
     paper = "paper"
     ablation = "ablation"
     table1 = "table1"
-
-
-class SolverName(StrEnum):
-    ipopt = "ipopt"
-    fast = "fast"
 
 
 ScenarioOption = Annotated[
@@ -78,14 +75,14 @@ def experiment(
     out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
     scenario: ScenarioOption = PAPER_SCENARIO,
     solver: Annotated[
-        SolverName | None,
+        SolverKind | None,
         typer.Option(help="OCP solvers: ipopt (the reference) or fast; default: the scenario's."),
     ] = None,
 ) -> None:
     """Run one of the paper's experiments in-process and write its results into OUT."""
     loaded = _load(scenario)
     if solver is not None:
-        loaded = loaded.with_solver(solver.value)
+        loaded = loaded.with_solver(solver)
     started = time.perf_counter()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -131,14 +128,6 @@ AuditorOption = Annotated[
 ]
 
 
-class ModeName(StrEnum):
-    both = "both"
-    local = "local"
-    none = "none"
-    # "global" is a Python keyword, hence the spelling of the member
-    global_ = "global"
-
-
 @contextmanager
 def _service(
     server: str | None, operator_token: str | None, auditor_token: str | None
@@ -178,7 +167,7 @@ def _service_runner(client: SPClient) -> experiments.Runner:
     fleet = Fleet()
     invocation = secrets.token_hex(3)  # keeps run ids unique across invocations
 
-    def run(scenario: Scenario, mode: ControllerMode) -> SimResult:
+    def run(scenario: Scenario, mode: ControllerMode) -> RunResult:
         run_id = f"{scenario.meta.name[:30]}-{invocation}-{fleet.runs + 1}-{mode.value}"
         with Progress(
             TextColumn("{task.description}"),
@@ -213,7 +202,7 @@ def _valid_id(text: str) -> str:
 def sim_run(
     scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
     out: Annotated[Path, typer.Option("--out", help="Folder for figures and JSON.")],
-    mode: Annotated[ModeName, typer.Option(help="Cost controllers.")] = ModeName.both,
+    mode: Annotated[ControllerMode, typer.Option(help="Cost controllers.")] = ControllerMode.BOTH,
     server: ServerOption = None,
     operator_token: OperatorOption = None,
     auditor_token: AuditorOption = None,
@@ -221,7 +210,7 @@ def sim_run(
     """Play one scenario through the service; write summary.json, series and figures."""
     loaded = _load(scenario)
     with _service(server, operator_token, auditor_token) as client:
-        result = _service_runner(client)(loaded, ControllerMode(mode.value))
+        result = _service_runner(client)(loaded, mode)
     out.mkdir(parents=True, exist_ok=True)
     summary = experiments.write_run(result, out)
     _print_paper(summary)

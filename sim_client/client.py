@@ -156,18 +156,19 @@ class SPClient:
         return self._call("GET", "/v1/ledger/verify", self._auditor, "verifying the ledger")
 
     def ticks(self, maneuver_id: str) -> list[Any]:
+        """Every tick of the maneuver, page after page."""
         ticks: list[Any] = []
-        while True:
+        after: int | None = -1
+        while after is not None:
             page = self._call(
                 "GET",
-                f"/v1/maneuvers/{maneuver_id}/ticks?after_k="
-                f"{ticks[-1]['k'] if ticks else -1}&limit=500",
+                f"/v1/maneuvers/{maneuver_id}/ticks?after_k={after}&limit=500",
                 self._auditor,
                 f"reading the ticks of {maneuver_id}",
             )
-            ticks += page
-            if len(page) < 500:
-                return ticks
+            ticks += page["items"]
+            after = page["next_after"]
+        return ticks
 
     # -- vehicles ------------------------------------------------------------------------
 

@@ -9,17 +9,17 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from planner.closed_loop import run_closed_loop  # noqa: E402
 from planner.compliance import ControllerMode  # noqa: E402
-from planner.scenario import Scenario  # noqa: E402
-from planner.world import Trace  # noqa: E402
+from sim.closed_loop import run_closed_loop  # noqa: E402
+from sim.results import RunResult  # noqa: E402
+from sim.scenario import Scenario  # noqa: E402
 
 # What the paper reports (Sec. IV), for side-by-side tables.
 PAPER: dict[str, Any] = {
@@ -43,25 +43,7 @@ HUMAN_UNDER_TEST = "4"
 Progress = Callable[[str], None]
 
 
-class RunView(Protocol):
-    """What the figures and tables read of a run, in-process or through the service."""
-
-    scenario: Scenario
-    mode: ControllerMode
-    trace: Trace
-
-    @property
-    def numbering(self) -> dict[str, int]: ...
-
-    @property
-    def lateral_start_s(self) -> float | None: ...
-
-    def series(self) -> dict[str, Any]: ...
-
-    def summary(self) -> dict[str, Any]: ...
-
-
-Runner = Callable[[Scenario, ControllerMode], RunView]
+Runner = Callable[[Scenario, ControllerMode], RunResult]
 """Runs one closed loop: in-process (run_closed_loop) or through a service (sim_client)."""
 
 
@@ -91,7 +73,7 @@ def experiment_paper(
     return write_run(run(scenario, ControllerMode.BOTH), out)
 
 
-def write_run(result: RunView, out: Path) -> dict[str, Any]:
+def write_run(result: RunResult, out: Path) -> dict[str, Any]:
     """A run's summary.json, series.json, CSVs, figures and summary.md."""
     out.mkdir(parents=True, exist_ok=True)
     summary = result.summary()
@@ -268,7 +250,7 @@ def _write_positions_csv(path: Path, positions: dict[str, list[list[float]]]) ->
 # -- figures ------------------------------------------------------------------------------
 
 
-def _label(result: RunView, vid: str) -> str:
+def _label(result: RunResult, vid: str) -> str:
     numbering = result.numbering
     kind = result.scenario.vehicle(vid).kind
     if vid in numbering:
@@ -276,7 +258,7 @@ def _label(result: RunView, vid: str) -> str:
     return vid
 
 
-def plot_positions(result: RunView, path: Path) -> None:
+def plot_positions(result: RunResult, path: Path) -> None:
     """Fig. 3: longitudinal position (and speed) of every vehicle over the maneuver."""
     fig, (ax, ax_v) = plt.subplots(1, 2, figsize=(11, 4.2))
     times = result.trace.times_s
@@ -286,8 +268,8 @@ def plot_positions(result: RunView, path: Path) -> None:
         ax.plot(times, [s.x_m for s in states], style, label=label)
         ax_v.plot(times, [s.speed_mps for s in states], style, label=label)
     for axis in (ax, ax_v):
-        if result.lateral_start_s is not None:
-            axis.axvline(result.lateral_start_s, color="grey", lw=0.8, ls=":")
+        if result.t_lateral_s is not None:
+            axis.axvline(result.t_lateral_s, color="grey", lw=0.8, ls=":")
         axis.set_xlabel("t [s]")
         axis.grid(alpha=0.3)
     ax.set_ylabel("x [m]")
@@ -300,7 +282,7 @@ def plot_positions(result: RunView, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_compliance(result: RunView, path: Path) -> None:
+def plot_compliance(result: RunResult, path: Path) -> None:
     """Fig. 4: Mbar_i of every agent, C(t), c_i(t) of the human drivers."""
     rows = result.series()["compliance"]
     t = [r["t_s"] for r in rows]
@@ -324,7 +306,7 @@ def plot_compliance(result: RunView, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_probability(results: Sequence[RunView], path: Path) -> None:
+def plot_probability(results: Sequence[RunResult], path: Path) -> None:
     """Fig. 5: P_i of the human drivers, one panel per controller mode."""
     fig, axes = plt.subplots(1, len(results), figsize=(4.4 * len(results), 3.6), squeeze=False)
     for ax, result in zip(axes[0], results, strict=True):

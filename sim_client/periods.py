@@ -22,9 +22,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from planner.compliance import ControllerMode  # noqa: E402
-from planner.scenario import Scenario, parse_scenario, random_scenario  # noqa: E402
+from sim.results import RunResult  # noqa: E402
+from sim.scenario import Scenario, parse_scenario, random_scenario  # noqa: E402
 from sim_client.client import SPClient  # noqa: E402
-from sim_client.runner import Fleet, SimResult, play  # noqa: E402
+from sim_client.runner import Fleet, play  # noqa: E402
 
 # (id, kind, proclivity q_i, response weights (w_c, w_i) or None for the scenario's)
 DRIVERS: tuple[tuple[str, str, float, tuple[float, float] | None], ...] = (
@@ -81,7 +82,7 @@ def run_periods(
         run_id = f"period-{seed}-{period}-{fleet.clock_s:.0f}"
         if progress:
             progress(f"period {period}/{periods}")
-        result: SimResult = play(
+        result: RunResult = play(
             client,
             scenario,
             ControllerMode.BOTH,
@@ -93,7 +94,8 @@ def run_periods(
             config=WIDE_SENSORS,
         )
         summary = result.summary()
-        first = result.compliance_records()[0]["compliance"]
+        first = result.assessed()[0].assessment
+        assert first is not None
         rows.append(
             {
                 "period": period,
@@ -104,7 +106,7 @@ def run_periods(
                 "ledger_verified": summary["ledger_verified"],
                 "drivers": {
                     h: {
-                        "P_start": first["probability"][h],
+                        "P_start": first.agents[h].compliance_probability,
                         "P_driver_start": _first(result.trace.probability.get(h)),
                         "P_end": summary["P_final"][h],
                         "c_end": summary["c_final"][h],
@@ -124,47 +126,29 @@ def _first(values: list[float] | None) -> float | None:
     return values[0] if values else None
 
 
+PERIOD_COLUMNS = ("period", "feasible", "maneuver_time_s", "energy")
+DRIVER_COLUMNS = ("P_start", "P_end", "c_end", "Mbar_end", "forfeited", "refunded")
+
+
 def write_periods(rows: list[dict[str, Any]], out: Path) -> None:
+    """periods.json, periods.csv (a row per period and driver) and periods.png."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "periods.json").write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
     humans = list(rows[0]["drivers"])
     with (out / "periods.csv").open("w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle)
-        writer.writerow(
-            [
-                "period",
-                "feasible",
-                "maneuver_time_s",
-                "energy",
-                "driver",
-                "P_start",
-                "P_end",
-                "c_end",
-                "Mbar_end",
-                "forfeited",
-                "refunded",
-                "wallet",
-            ]
-        )
+        writer.writerow([*PERIOD_COLUMNS, "driver", *DRIVER_COLUMNS, "wallet"])
         for row in rows:
             for h in humans:
                 d = row["drivers"][h]
                 writer.writerow(
-                    [
-                        row["period"],
-                        row["feasible"],
-                        row["maneuver_time_s"],
-                        row["energy"],
-                        h,
-                        d["P_start"],
-                        d["P_end"],
-                        d["c_end"],
-                        d["Mbar_end"],
-                        d.get("forfeited"),
-                        d.get("refunded"),
-                        d["wallet_tokens"],
-                    ]
+                    [row[c] for c in PERIOD_COLUMNS]
+                    + [h, *(d.get(c) for c in DRIVER_COLUMNS), d["wallet_tokens"]]
                 )
+    plot_periods(rows, humans, out / "periods.png")
+
+
+def plot_periods(rows: list[dict[str, Any]], humans: list[str], path: Path) -> None:
     periods = [r["period"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for h in humans:
@@ -197,5 +181,5 @@ def write_periods(rows: list[dict[str, Any]], out: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "periods.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)

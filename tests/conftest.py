@@ -9,10 +9,26 @@ from sqlalchemy import Engine
 
 from db.base import Base
 from db.engine import make_engine
+from planner.ipopt import FixedHorizonOcp, MergingCavOcp
+from planner.lateral import LateralOcp
 from planner.merging import MergePlanner, PlannerParams
-from planner.ocp import FixedHorizonOcp, LateralOcp, MergingCavOcp
-from planner.scenario import Scenario, load_scenario
+from sim.scenario import Scenario, load_scenario
 from tests.databases import BACKENDS, FakeClock, empty_tables, fresh_database
+
+SLOW_MODULES = (
+    "tests/ledger/test_ledger_concurrency.py",
+    "tests/ledger/test_ledger_crash.py",
+    "tests/ledger/test_ledger_stateful.py",
+)
+"""Modules of slow tests (many processes, SIGKILLs, long property runs), marked here."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    root = Path(str(config.rootpath))
+    for item in items:
+        if str(Path(str(item.path)).relative_to(root)) in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+
 
 # Property tests check behaviour, not speed: a busy machine must not fail them on a deadline.
 settings.register_profile("project", deadline=None)

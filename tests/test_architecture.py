@@ -1,4 +1,6 @@
-"""The import rules of the architecture: arrows only go down the dependency order."""
+"""The architecture as docs/architecture.md states it: arrows only go down, no module
+reaches into another's private names, the planner core is pure, and no file or function
+grows past what one reading can hold."""
 
 import ast
 from pathlib import Path
@@ -6,40 +8,121 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PROJECT = ("planner", "sim", "db", "ledger", "registry", "app", "sim_client", "migrations")
+PACKAGES = ("planner", "sim", "db", "ledger", "registry", "app", "sim_client")
+WEB = {"fastapi", "starlette", "uvicorn", "httpx", "websockets"}
+DATABASE = {"sqlalchemy", "alembic", "psycopg"}
 
-FORBIDDEN = {
-    "planner": {
-        "fastapi",
-        "starlette",
-        "sqlalchemy",
-        "httpx",
-        "uvicorn",
-        "alembic",
-        "app",
-        "ledger",
-        "sim_client",
-    },
-    "ledger": {"fastapi", "starlette", "app", "sim_client", "httpx", "uvicorn"},
-    "sim_client": {"app", "ledger", "sqlalchemy", "alembic"},
+# package -> the project's packages it may import (besides itself)
+MAY_IMPORT = {
+    "planner": set(),
+    "sim": {"planner"},
+    "db": set(),
+    "ledger": {"db"},
+    "registry": {"db"},
+    "app": {"registry", "ledger", "planner", "sim"},
+    "sim_client": {"sim", "planner"},
 }
+# third-party libraries a package must not import
+MUST_NOT_IMPORT = {
+    "planner": WEB | DATABASE | {"pydantic", "tomllib", "pathlib", "traci", "libsumo"},
+    "sim": WEB | DATABASE,
+    "db": WEB | {"pydantic"},
+    "ledger": WEB | {"pydantic"},
+    "registry": WEB | {"pydantic"},
+    "app": DATABASE,
+    "sim_client": DATABASE,
+}
+COMPOSITION_ROOT = {"app/main.py": {"db"}}
+"""Modules that wire the stores and may import more: the app's factory runs the schema
+migrations (``db.schema``) before it opens the ledger and the registry."""
+MAX_FILE_LINES = 600
+MAX_FUNCTION_LINES = 70
 
 
-def imported_roots(path: Path) -> set[str]:
+def modules(package: str) -> list[Path]:
+    return sorted((ROOT / package).rglob("*.py"))
+
+
+def imports(path: Path) -> list[tuple[str, list[str]]]:
+    """(module, names) of every absolute import in the file."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
-    roots: set[str] = set()
+    found: list[tuple[str, list[str]]] = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            roots.update(alias.name.split(".")[0] for alias in node.names)
+            found += [(alias.name, []) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            roots.add(node.module.split(".")[0])
-    return roots
+            found.append((node.module, [alias.name for alias in node.names]))
+    return found
 
 
-@pytest.mark.parametrize("package", sorted(FORBIDDEN))
-def test_package_imports_only_what_it_may(package: str) -> None:
-    offenders = {}
-    for path in sorted((ROOT / package).rglob("*.py")):
-        bad = imported_roots(path) & FORBIDDEN[package]
-        if bad:
-            offenders[str(path.relative_to(ROOT))] = sorted(bad)
+@pytest.mark.parametrize("package", PACKAGES)
+def test_arrows_only_go_down(package: str) -> None:
+    offenders: dict[str, list[str]] = {}
+    for path in modules(package):
+        name = str(path.relative_to(ROOT))
+        allowed = MAY_IMPORT[package] | {package} | COMPOSITION_ROOT.get(name, set())
+        for module, _ in imports(path):
+            root = module.split(".")[0]
+            project_arrow = root in PROJECT and root not in allowed
+            if project_arrow or root in MUST_NOT_IMPORT[package]:
+                offenders.setdefault(name, []).append(module)
     assert offenders == {}
+
+
+def test_the_app_reaches_no_table() -> None:
+    """The routes and flows talk to stores through their services and records, never to
+    their rows (``*.models``)."""
+    offenders = [
+        f"{path.relative_to(ROOT)}: {module}"
+        for path in modules("app")
+        for module, _ in imports(path)
+        if module.split(".")[-1] == "models" and module.split(".")[0] in PROJECT
+    ]
+    assert offenders == []
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_module_imports_another_modules_private_names(package: str) -> None:
+    offenders = [
+        f"{path.relative_to(ROOT)}: {module}.{name}"
+        for path in modules(package)
+        for module, names in imports(path)
+        if module.split(".")[0] in PROJECT
+        for name in names
+        if name.startswith("_")
+    ]
+    assert offenders == []
+
+
+def test_the_planner_core_reads_no_files() -> None:
+    offenders = [
+        str(path.relative_to(ROOT))
+        for path in modules("planner")
+        if any(word in path.read_text(encoding="utf-8") for word in ("open(", "__file__"))
+    ]
+    assert offenders == []
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_files_and_functions_stay_short(package: str) -> None:
+    long_files = []
+    long_functions = []
+    for path in modules(package):
+        text = path.read_text(encoding="utf-8")
+        name = str(path.relative_to(ROOT))
+        if len(text.splitlines()) > MAX_FILE_LINES:
+            long_files.append(name)
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                length = (node.end_lineno or node.lineno) - node.lineno + 1
+                if length > MAX_FUNCTION_LINES:
+                    long_functions.append(f"{name}:{node.name} ({length} lines)")
+    assert long_files == [] and long_functions == []
+
+
+def test_the_checker_sees_a_forbidden_arrow(tmp_path: Path) -> None:
+    """The import scan finds what it looks for."""
+    sample = tmp_path / "sample.py"
+    sample.write_text("from app.sp import SocialPlanner\nimport sqlalchemy.orm\n")
+    assert [m for m, _ in imports(sample)] == ["app.sp", "sqlalchemy.orm"]

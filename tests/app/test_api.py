@@ -1,15 +1,15 @@
 """The API's contract: health, bad input, stale reports, the stream, metrics, configuration."""
 
-import time
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
+from app.api.stream import TokenBucket
 from app.main import create_app
-from app.routes import TokenBucket
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
+from tests.databases import FakeClock
 
 
 def test_health_and_readiness(client: TestClient) -> None:
@@ -68,12 +68,14 @@ def test_oversized_bodies_are_refused(tmp_path: Path) -> None:
 
 
 def test_expired_credentials_are_refused(tmp_path: Path) -> None:
-    with TestClient(
-        create_app(make_settings(tmp_path / "sp.sqlite3", credential_lifetime_s=0.05))
-    ) as client:
+    clock = FakeClock()
+    settings = make_settings(tmp_path / "sp.sqlite3", credential_lifetime_s=60.0)
+    with TestClient(create_app(settings, clock=clock)) as client:
         token = register(client, "h1")
-        time.sleep(0.1)
-        r = client.post("/v1/vehicles/h1/reports", json=report(), headers=token)
+        clock.now += 59.0
+        assert client.post("/v1/vehicles/h1/reports", json=report(), headers=token).is_success
+        clock.now += 2.0  # past its lifetime (and past the lookup cache)
+        r = client.post("/v1/vehicles/h1/reports", json=report(1.0), headers=token)
         assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
 
 
@@ -156,3 +158,39 @@ def test_token_bucket() -> None:
     assert bucket.take() and bucket.take() and not bucket.take()
     now[0] += 0.1
     assert bucket.take() and not bucket.take()
+
+
+def _resolve(schema: dict, spec: dict) -> dict:  # type: ignore[type-arg]
+    while "$ref" in schema:
+        schema = spec["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+    return schema
+
+
+def test_every_answer_has_a_schema_with_named_properties(client: TestClient) -> None:
+    """OpenAPI names the properties of every 2xx answer, the tick record's included."""
+    spec = client.get("/openapi.json").json()
+    unnamed = []
+    for path, operations in spec["paths"].items():
+        for method, operation in operations.items():
+            for status, answer in operation["responses"].items():
+                if not status.startswith("2"):
+                    continue
+                schema = _resolve(answer["content"]["application/json"]["schema"], spec)
+                if not schema.get("properties"):
+                    unnamed.append(f"{method.upper()} {path} {status}")
+            assert operation.get("operationId"), (method, path)
+    assert unnamed == []
+    tick = _resolve(spec["components"]["schemas"]["TickRead"], spec)
+    record = _resolve(tick["properties"]["record"], spec)
+    assert {"k", "phase", "pair", "assessment", "references", "lateral_go"} <= set(
+        record["properties"]
+    )
+    assessment = record["properties"]["assessment"]["anyOf"][0]
+    agents = _resolve(assessment, spec)["properties"]["agents"]["additionalProperties"]
+    assert set(_resolve(agents, spec)["properties"]) == {
+        "compliance",
+        "compliance_avg",
+        "compliance_probability",
+        "error",
+        "individual_cost",
+    }

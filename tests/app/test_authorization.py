@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from app.routes import router
+from app.api import auditor, operator, stream, vehicle
 from tests.app.conftest import AUDITOR, OPERATOR, register, report
 
 CALLERS = ("own", "other", "operator", "auditor", "none", "bad")
@@ -169,7 +169,12 @@ def test_authorization_matrix(
 
 
 def test_every_route_is_in_the_matrix() -> None:
-    routes = {(m, r.path) for r in router.routes for m in getattr(r, "methods", None) or ()}
+    routes = {
+        (m, r.path)
+        for router in (operator.router, vehicle.router, auditor.router, stream.router)
+        for r in router.routes
+        for m in getattr(r, "methods", None) or ()
+    }
     covered = {
         (
             m,

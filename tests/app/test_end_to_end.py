@@ -10,11 +10,13 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from planner.closed_loop import _human, run_closed_loop
-from planner.scenario import Scenario, load_scenario
-from planner.world import KinematicWorld
-from sim_client.runner import make_world, report_from_record
+from planner.record import TickRecord
+from sim.closed_loop import build_world, run_closed_loop
+from sim.scenario import Scenario, load_scenario
+from sim.world import KinematicWorld
 from tests.databases import BACKENDS, fresh_database
+
+pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
 
 OPERATOR = {"Authorization": "Bearer operator-secret"}
 AUDITOR = {"Authorization": "Bearer auditor-secret"}
@@ -37,7 +39,7 @@ def settings(url: str) -> Settings:
 
 
 def world_of(paper: Scenario) -> KinematicWorld:
-    return make_world(paper, _human(paper.planner_params()))
+    return build_world(paper)
 
 
 def report_all(client: TestClient, tokens: dict[str, str], world: KinematicWorld) -> None:
@@ -100,7 +102,7 @@ def drive(
         record = r.json()["record"]
         if record["phase"] in ("completed", "failed"):
             return record
-        world.advance(report_from_record(record), delta)
+        world.advance(TickRecord.from_dict(record), delta)
         report_all(client, tokens, world)
 
 
@@ -121,13 +123,15 @@ def test_paper_through_the_api_matches_the_closed_loop(database_url: str) -> Non
         assert sorted(r.json()["participants"]) == sorted(v.id for v in paper.vehicles)
         last = drive(client, tokens, world, delta)
         assert last is not None and last["phase"] == "completed"
-        ticks = client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()
-        final = [t for t in ticks if t["record"]["compliance"]][-1]["record"]
+        ticks = client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()["items"]
+        final = [t for t in ticks if t["record"]["assessment"]][-1]["record"]
         assert final["pair"]["numbering"] == expected["merging_pair"]
         assert final["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
-        assert final["compliance"]["global_cost"] == pytest.approx(expected["C_final"], rel=1e-6)
+        assert final["assessment"]["global_cost"] == pytest.approx(expected["C_final"], rel=1e-6)
         for vid, value in expected["c_final"].items():
-            assert final["compliance"]["local_cost"][vid] == pytest.approx(value, abs=1e-9)
+            assert final["assessment"]["agents"][vid]["individual_cost"] == pytest.approx(
+                value, abs=1e-9
+            )
         advice = client.get("/v1/vehicles/4/advice/m1", headers=tokens["4"]).json()
         assert advice["role"] == "rear" and advice["station_id"] == "4"
         settled = client.post("/v1/periods/p1/close", headers=OPERATOR)
@@ -173,10 +177,10 @@ def test_restart_mid_maneuver_continues_the_same_maneuver(database_url: str) -> 
         assert last["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
         final = [
             t
-            for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()
-            if t["record"]["compliance"]
+            for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()["items"]
+            if t["record"]["assessment"]
         ]
-        assert final[-1]["record"]["compliance"]["global_cost"] == pytest.approx(
+        assert final[-1]["record"]["assessment"]["global_cost"] == pytest.approx(
             expected["C_final"], rel=1e-6
         )
         # a replayed tick returns the recorded one
@@ -233,7 +237,7 @@ def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
                 record = tick["record"]
                 if record["phase"] in ("completed", "failed"):
                     break
-                world.advance(report_from_record(record), delta)
+                world.advance(TickRecord.from_dict(record), delta)
                 report_over_streams()
             streams["4"].send_json({"type": "advice", "maneuver_id": "m1"})
             advice = streams["4"].receive_json()
@@ -243,9 +247,9 @@ def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
         assert advice["type"] == "advice" and advice["role"] == "rear"
         final = [
             t
-            for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()
-            if t["record"]["compliance"]
+            for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()["items"]
+            if t["record"]["assessment"]
         ]
-        assert final[-1]["record"]["compliance"]["global_cost"] == pytest.approx(
+        assert final[-1]["record"]["assessment"]["global_cost"] == pytest.approx(
             expected["C_final"], rel=1e-6
         )

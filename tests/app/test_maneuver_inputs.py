@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.service import SocialPlanner
+from app.sp import SocialPlanner
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
 
@@ -87,11 +87,11 @@ def test_the_tick_uses_the_report_nearest_t_k_not_a_later_one(
     road.fund_and_open({"B": 20})
     second = _cruise_b_to_t1(road, b_first_report)
     assert second.status_code == 200, second.text
-    compliance = second.json()["record"]["compliance"]
+    agents = second.json()["record"]["assessment"]["agents"]
     # B did what it was asked: measured at t_1 (its t = 0.08 report carried 20 ms on), it
     # deviates by rounding only, never by the 2.8 m it drove until its t = 0.2 report
-    assert compliance["errors"]["B"] < 0.05
-    assert compliance["measured"]["B"] > 0.75
+    assert agents["B"]["error"] < 0.05
+    assert agents["B"]["compliance"] > 0.75
     assessments = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
     assert [a["charge_tokens"] for a in assessments if a["vehicle_id"] == "B"] == [0, 0]
 
@@ -111,6 +111,7 @@ def test_a_vehicle_that_skipped_t_k_is_predicted_and_noted(api: TestClient) -> N
     assert any("predicted" in note and "B" in note for note in second.json()["record"]["notes"])
 
 
+@pytest.mark.slow
 def test_c_at_standstill_is_an_answer_not_a_server_error(api: TestClient) -> None:
     road = Road(api, desired_speed_mps=28.0)
     road.send("C", 0.0, 0.0, 0.0, 25.0)

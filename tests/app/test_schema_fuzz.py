@@ -14,6 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from app.main import create_app
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
+pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
+
 CALLERS = ("operator", "auditor", "vehicle", "none")
 
 

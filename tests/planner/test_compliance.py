@@ -16,7 +16,7 @@ from planner.compliance import (
     clip_probability,
     compliance_probability,
     global_cost_update,
-    local_cost_update,
+    individual_cost_update,
     macroscopic_compliance,
     microscopic_compliance,
     windowed_average,
@@ -80,9 +80,9 @@ def test_windowed_average_is_eq3_with_m_of_j() -> None:
 def test_cost_updates() -> None:  # eqs. 1-2
     assert global_cost_update(0.1, [1.0, 0.5, 1.0, 0.5], 0.2, 1.0) == pytest.approx(0.15)
     assert global_cost_update(0.1, [], 0.2, 1.0) == 0.1
-    assert local_cost_update(0.0, 0.4, 0.1, 1.0) == pytest.approx(0.06)
+    assert individual_cost_update(0.0, 0.4, 0.1, 1.0) == pytest.approx(0.06)
     # above the target compliance the cost falls again
-    assert local_cost_update(0.5, 1.0, 0.1, 0.8) == pytest.approx(0.48)
+    assert individual_cost_update(0.5, 1.0, 0.1, 0.8) == pytest.approx(0.48)
 
 
 def test_params_are_validated() -> None:
@@ -102,22 +102,22 @@ def agents() -> list[Agent]:
 
 def test_controller_first_steps_by_hand() -> None:
     loop = ComplianceController(params(), agents())
-    assert loop.state.probability == {"1": 0.0, "2": 1.0, "4": 0.3}
+    assert loop.state.compliance_probability == {"1": 0.0, "2": 1.0, "4": 0.3}
     # t_0: no earlier reference, every error is zero
     s0 = loop.step({"1": 0.0, "2": 0.0, "4": 0.0})
-    assert s0.global_cost == 0.0 and s0.local_cost["4"] == 0.0
+    assert s0.global_cost == 0.0 and s0.individual_cost["4"] == 0.0
     # t_1: HDV 4 off by half of e_max, a CAV's error never counts against it
     s1 = loop.step({"1": 0.0, "2": 0.5, "4": 0.1})
-    assert s1.measured == {"1": 1.0, "2": 1.0, "4": 0.5}
-    assert s1.mbar["4"] == pytest.approx(0.7 + 0.3 * 0.5)
+    assert s1.compliance == {"1": 1.0, "2": 1.0, "4": 0.5}
+    assert s1.compliance_avg["4"] == pytest.approx(0.7 + 0.3 * 0.5)
     assert s1.global_cost == pytest.approx(0.2 * (1 - 2.5 / 3))
-    assert s1.local_cost["4"] == pytest.approx(0.1 * (1 - 0.85))
-    assert s1.local_cost["1"] == 0.0
+    assert s1.individual_cost["4"] == pytest.approx(0.1 * (1 - 0.85))
+    assert s1.individual_cost["1"] == 0.0
     # eq. 5: the probability after this step still uses the costs in force at t_1
-    assert s1.probability["4"] == pytest.approx(0.3)
+    assert s1.compliance_probability["4"] == pytest.approx(0.3)
     s2 = loop.step({"1": 0.0, "2": 0.0, "4": 0.0})
-    assert s2.probability["4"] == pytest.approx(0.3 + 0.5 * s1.global_cost + 0.5 * 0.015)
-    assert s2.probability["1"] == pytest.approx(0.5 * s1.global_cost)
+    assert s2.compliance_probability["4"] == pytest.approx(0.3 + 0.5 * s1.global_cost + 0.5 * 0.015)
+    assert s2.compliance_probability["1"] == pytest.approx(0.5 * s1.global_cost)
 
 
 def test_average_over_humans_only() -> None:
@@ -129,7 +129,7 @@ def test_average_over_humans_only() -> None:
 def test_macroscopic_measure_in_the_loop() -> None:
     loop = ComplianceController(params(measure=ComplianceMeasure.MACROSCOPIC), agents())
     state = loop.step({"1": 0.0, "2": 0.0, "4": 0.3})
-    assert state.measured["4"] == 0.0
+    assert state.compliance["4"] == 0.0
 
 
 @pytest.mark.parametrize(
@@ -148,8 +148,8 @@ def test_modes_switch_the_controllers(
     for _ in range(5):
         loop.step({"1": 0.0, "2": 0.0, "4": 0.15})
     assert (loop.state.global_cost > 0) is global_moves
-    assert (loop.state.local_cost["4"] > 0) is local_moves
-    assert loop.state.local_cost["1"] == 0.0
+    assert (loop.state.individual_cost["4"] > 0) is local_moves
+    assert loop.state.individual_cost["1"] == 0.0
 
 
 def test_unknown_agent_is_refused() -> None:
@@ -191,10 +191,10 @@ def test_loop_keeps_its_bounds(errors: list[float], q: float, gamma: float) -> N
     previous_local = 0.0
     for e in errors:
         state = loop.step({"h": e, "a": e})
-        assert 0.0 <= state.measured["h"] <= 1.0
-        assert 0.0 <= state.mbar["h"] <= 1.0
-        assert 0.0 <= state.probability["h"] <= 1.0
-        assert state.probability["a"] == 1.0 and state.mbar["a"] == 1.0
+        assert 0.0 <= state.compliance["h"] <= 1.0
+        assert 0.0 <= state.compliance_avg["h"] <= 1.0
+        assert 0.0 <= state.compliance_probability["h"] <= 1.0
+        assert state.compliance_probability["a"] == 1.0 and state.compliance_avg["a"] == 1.0
         # with Q* = 1 the costs can only grow
-        assert state.local_cost["h"] >= previous_local - 1e-12
-        previous_local = state.local_cost["h"]
+        assert state.individual_cost["h"] >= previous_local - 1e-12
+        previous_local = state.individual_cost["h"]

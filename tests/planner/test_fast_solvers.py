@@ -14,21 +14,23 @@ from functools import cache
 import numpy as np
 import pytest
 
-from planner.closed_loop import RunResult, run_closed_loop
 from planner.fast import FastFixedHorizonOcp, FastMergingCavOcp
+from planner.ipopt import FixedHorizonOcp, MergingCavOcp
 from planner.merging import MergePlanner, PlannerParams, PlanVehicle, TickPlan
-from planner.ocp import (
-    FixedHorizonOcp,
+from planner.problems import (
     FixedHorizonProblem,
-    MergingCavOcp,
+    MergingCavProblem,
     OcpKind,
     SolverKind,
     SolveStatus,
     analytic_merging_time,
 )
 from planner.qp import solve_dual_active_set
-from planner.scenario import Scenario, load_scenario, random_scenario
+from planner.record import TickRecord
 from planner.vehicles import VehicleKind
+from sim.closed_loop import run_closed_loop
+from sim.results import RunResult
+from sim.scenario import Scenario, load_scenario, random_scenario
 
 ALPHA_T, ALPHA_U = 0.6, 0.4
 COST_RTOL = 1e-3
@@ -45,13 +47,6 @@ def fast_cav(planner_params: PlannerParams) -> FastMergingCavOcp:
 def fast_vehicle(planner_params: PlannerParams) -> FastFixedHorizonOcp:
     p = planner_params
     return FastFixedHorizonOcp(p.limits, p.safety, p.settings)
-
-
-@pytest.fixture(scope="module")
-def planners(planner_params: PlannerParams) -> tuple[MergePlanner, MergePlanner]:
-    ipopt = dataclasses.replace(planner_params, solver=SolverKind.IPOPT)
-    fast = dataclasses.replace(planner_params, solver=SolverKind.FAST)
-    return MergePlanner(ipopt), MergePlanner(fast)
 
 
 def close(a: float, b: float, rtol: float = COST_RTOL) -> bool:
@@ -78,7 +73,7 @@ def solve_cav(ocp: object, **changes: float):  # type: ignore[no-untyped-def]
         horizon_max_s=10.0,
     )
     args.update(changes)
-    return ocp.solve(**args)  # type: ignore[attr-defined]
+    return ocp.solve(MergingCavProblem(**args))  # type: ignore[attr-defined]
 
 
 def test_fast_cav_ocp_is_the_analytic_optimum(fast_cav: FastMergingCavOcp) -> None:
@@ -289,6 +284,7 @@ def random_tick_results() -> list[tuple[int, TickPlan, TickPlan]]:
     return results
 
 
+@pytest.mark.slow
 def test_random_ticks_take_the_same_decisions() -> None:
     results = random_tick_results()
     assert len(results) >= 200
@@ -309,22 +305,37 @@ def closed_loop(solver: str) -> RunResult:
     return run_closed_loop(load_scenario().with_solver(solver))
 
 
+def plans_of(scenario: Scenario) -> list[tuple[TickRecord, TickPlan | None]]:
+    """A closed loop's tick records, each with the full plan (every pair option) of its
+    tick (None for a tick that planned no merge)."""
+    ticks: list[tuple[TickRecord, TickPlan | None]] = []
+    run_closed_loop(scenario, on_tick=lambda process, r: ticks.append((r, process.last_plan)))
+    return ticks
+
+
+@pytest.mark.slow
 def test_paper_closed_loop_takes_the_same_decisions() -> None:
     ref, fast = closed_loop("ipopt"), closed_loop("fast")
     assert fast.summary()["merging_pair"] == ref.summary()["merging_pair"] == [3, 4]
     assert fast.t_lateral_s == ref.t_lateral_s  # the same sampling time t^l
     assert fast.feasible == ref.feasible
-    assert len(fast.ticks) == len(ref.ticks)
-    for a, b in zip(ref.ticks, fast.ticks, strict=True):
+    paper = load_scenario()
+    ref_ticks, fast_ticks = (
+        plans_of(paper.with_solver("ipopt")),
+        plans_of(paper.with_solver("fast")),
+    )
+    assert len(fast_ticks) == len(ref_ticks) == len(ref.records)
+    for (a, plan_a), (b, plan_b) in zip(ref_ticks, fast_ticks, strict=True):
         assert a.phase == b.phase and a.lateral_go == b.lateral_go, a.k
-        assert a.pair_numbering == b.pair_numbering, a.k
-        if a.plan is not None:
-            assert b.plan is not None
-            assert_same_decisions(a.plan, b.plan, a.k)
+        assert a.pair == b.pair, a.k
+        if plan_a is not None:
+            assert plan_b is not None
+            assert_same_decisions(plan_a, plan_b, a.k)
     assert fast.maneuver_time_s == pytest.approx(ref.maneuver_time_s, rel=1e-9)
     assert fast.energy == pytest.approx(ref.energy, rel=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("seed", "count", "cav_share"), [(2, 4, 0.5), (7, 6, 0.2)])
 def test_random_closed_loops_take_the_same_decisions(
     paper: Scenario, seed: int, count: int, cav_share: float
@@ -334,13 +345,15 @@ def test_random_closed_loops_take_the_same_decisions(
     fast = run_closed_loop(scenario.with_solver("fast"))
     assert fast.summary()["merging_pair"] == ref.summary()["merging_pair"]
     assert fast.t_lateral_s == ref.t_lateral_s and fast.feasible == ref.feasible
-    for a, b in zip(ref.ticks, fast.ticks, strict=True):
-        if a.plan is not None and b.plan is not None:
-            assert_same_decisions(a.plan, b.plan, (seed, a.k))
+    ref_ticks = plans_of(scenario.with_solver("ipopt"))
+    fast_ticks = plans_of(scenario.with_solver("fast"))
+    for (a, plan_a), (_, plan_b) in zip(ref_ticks, fast_ticks, strict=True):
+        if plan_a is not None and plan_b is not None:
+            assert_same_decisions(plan_a, plan_b, (seed, a.k))
 
 
 def test_the_solver_is_a_validated_scenario_setting(paper: Scenario) -> None:
-    from planner.scenario import ScenarioError, parse_scenario
+    from sim.scenario import ScenarioError, parse_scenario
 
     data = paper.model_dump(mode="json")
     data["maneuver"]["solver"] = "fast"

@@ -6,12 +6,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from planner.closed_loop import build_closed_loop, run_closed_loop
-from planner.maneuver import LaneChangeProcess, Phase, longitudinally_safe, state_error
+from planner.lateral import LateralOcp
+from planner.maneuver import LaneChangeProcess, longitudinally_safe, state_error
 from planner.merging import MergePlanner, PairOption, TickPlan
-from planner.ocp import LateralOcp, LateralResult, SolveStatus
-from planner.scenario import Scenario
+from planner.problems import LateralResult, SolveStatus
+from planner.record import Phase
 from planner.vehicles import LongitudinalTrajectory, SafetyParams, VehicleState
+from sim.closed_loop import build_process, build_world, run_closed_loop
+from sim.scenario import Scenario
 
 
 def test_state_error_is_the_norm_over_the_full_state() -> None:
@@ -81,9 +83,9 @@ def test_missing_states_are_refused(paper: Scenario) -> None:
 
 def test_lateral_move_respects_the_lateral_acceleration_bound(paper: Scenario) -> None:
     result = run_closed_loop(paper)
-    lateral = result.process.lateral
-    assert lateral is not None and lateral.trajectory is not None
-    traj = lateral.trajectory
+    lateral = result.last.lateral
+    assert lateral is not None
+    traj = lateral.trajectory()
     a_lat = traj.speed_mps**2 * np.abs(traj.steer_rad) / paper.road.wheelbase_m
     assert a_lat.max() <= paper.limits.lateral_accel_max_mps2 * (1 + 1e-5)
     assert traj.states[-1][1] == pytest.approx(paper.road.lane_width_m, abs=1e-6)
@@ -106,7 +108,7 @@ class ForgetsThePair:
 
 
 def _first_lateral_go(paper: Scenario, forget_at_call: int | None) -> int:
-    process, world = build_closed_loop(paper)
+    process, world = build_process(paper), build_world(paper)
     if forget_at_call is not None:
         process.planner = ForgetsThePair(process.planner, forget_at_call)  # type: ignore[assignment]
     delta = process.params.sampling_period_s

@@ -11,9 +11,9 @@ from planner.merging import (
     _argmin,
     candidate_set,
 )
-from planner.ocp import SolveStatus
-from planner.scenario import Scenario
+from planner.problems import SolveStatus
 from planner.vehicles import VehicleKind
+from sim.scenario import Scenario
 
 CAV, HDV = VehicleKind.CAV, VehicleKind.HDV
 

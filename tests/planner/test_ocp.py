@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
+from planner.ipopt import FixedHorizonOcp, MergingCavOcp
+from planner.lateral import LateralOcp
 from planner.merging import PlannerParams
-from planner.ocp import (
-    FixedHorizonOcp,
+from planner.problems import (
     FixedHorizonProblem,
-    LateralOcp,
-    MergingCavOcp,
+    MergingCavProblem,
     OcpKind,
     SolveStatus,
     analytic_merging_time,
@@ -27,7 +27,9 @@ def solve_cav(
     v_u: float = 30.0,
     horizon_max: float = 10.0,
 ):  # type: ignore[no-untyped-def]
-    return ocp.solve(0.0, 0.0, v0, 30.0, 0.5, gap_u, v_u, ALPHA_T, ALPHA_U, 0.1, horizon_max)
+    return ocp.solve(
+        MergingCavProblem(0.0, 0.0, v0, 30.0, 0.5, gap_u, v_u, ALPHA_T, ALPHA_U, 0.1, horizon_max)
+    )
 
 
 def test_cav_ocp_matches_the_hamiltonian_solution(cav_ocp: MergingCavOcp) -> None:
@@ -129,6 +131,7 @@ def test_front_that_cannot_get_ahead_is_infeasible(vehicle_ocp: FixedHorizonOcp)
     assert not vehicle_ocp.solve(p, exact_feasibility=False).feasible
 
 
+@pytest.mark.slow
 def test_exact_feasibility_agrees_with_ipopt(vehicle_ocp: FixedHorizonOcp) -> None:
     """The hardest-braking test and IPOPT give the same verdicts on random REAR/KEEP QPs."""
     rng = np.random.default_rng(7)

@@ -4,9 +4,22 @@ import json
 
 import pytest
 
-from planner.closed_loop import run_closed_loop
-from planner.scenario import Scenario
+from planner.maneuver import LaneChangeProcess
 from planner.snapshot import restore, snapshot, vehicles_of
+from sim.closed_loop import build_process, build_world, max_ticks, run_closed_loop
+from sim.scenario import Scenario
+
+
+def finished_process(scenario: Scenario) -> LaneChangeProcess:
+    """The SP's process of a whole closed loop, at its end."""
+    process, world = build_process(scenario), build_world(scenario)
+    delta = scenario.maneuver.sampling_period_s
+    for k in range(max_ticks(scenario)):
+        record = process.tick(k * delta, world.states())
+        if record.phase.ended:
+            break
+        world.advance(record, delta)
+    return process
 
 
 def test_restart_mid_maneuver_changes_nothing(paper: Scenario) -> None:
@@ -21,8 +34,7 @@ def test_restart_mid_maneuver_changes_nothing(paper: Scenario) -> None:
 
 
 def test_snapshot_is_plain_json_and_versioned(paper: Scenario) -> None:
-    result = run_closed_loop(paper)
-    data = snapshot(result.process)
+    data = snapshot(finished_process(paper))
     text = json.dumps(data, allow_nan=False)  # no inf/NaN leaks into the JSON
     assert json.loads(text)["phase"] == "completed"
     with pytest.raises(ValueError, match="version"):
@@ -30,10 +42,26 @@ def test_snapshot_is_plain_json_and_versioned(paper: Scenario) -> None:
 
 
 def test_snapshot_keeps_the_participants_as_they_started(paper: Scenario) -> None:
-    result = run_closed_loop(paper)
-    data = json.loads(json.dumps(snapshot(result.process)))
+    process = finished_process(paper)
+    data = json.loads(json.dumps(snapshot(process)))
     assert vehicles_of(data) == list(paper.vehicle_infos())
     again = restore(data, paper.maneuver_params())  # the vehicles come from the snapshot
-    assert again.info == result.process.info
+    assert again.info == process.info
     with pytest.raises(ValueError, match="no vehicles"):
         restore({k: v for k, v in data.items() if k != "vehicles"}, paper.maneuver_params())
+
+
+def test_a_version_1_snapshot_is_restored_in_the_new_vocabulary(paper: Scenario) -> None:
+    """Snapshots stored before the compliance state took the record's names still load."""
+    process = finished_process(paper)
+    data = json.loads(json.dumps(snapshot(process)))
+    old_names = {
+        "individual_cost": "local_cost",
+        "compliance_avg": "mbar",
+        "compliance_probability": "probability",
+        "compliance": "measured",
+        "error": "errors",
+    }
+    compliance = {old_names.get(k, k): v for k, v in data["compliance"].items()}
+    again = restore({**data, "version": 1, "compliance": compliance}, paper.maneuver_params())
+    assert again.compliance.state == process.compliance.state

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from planner.scenario import Scenario
+from sim.scenario import Scenario
 from sim_client import experiments
+
+pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
 
 PNG = b"\x89PNG\r\n\x1a\n"
 CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]

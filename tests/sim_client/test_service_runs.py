@@ -12,13 +12,16 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from planner.closed_loop import run_closed_loop
 from planner.compliance import ControllerMode
-from planner.scenario import Scenario
+from sim.closed_loop import run_closed_loop
+from sim.results import RunResult
+from sim.scenario import Scenario
 from sim_client.client import SPClient
 from sim_client.embedded import embedded_server
-from sim_client.runner import Fleet, SimResult, play
+from sim_client.runner import Fleet, play
 from tests.databases import postgres_schema
+
+pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
 
 CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]
 
@@ -37,7 +40,7 @@ def in_process(tmp_path: Path) -> Iterator[SPClient]:
         yield client
 
 
-def assert_paper_results(result: SimResult) -> None:
+def assert_paper_results(result: RunResult) -> None:
     summary = result.summary()
     assert summary["merging_pair"] == [3, 4]
     assert summary["feasible"] and summary["ledger_verified"]
@@ -67,7 +70,8 @@ def test_table1_extremes_through_one_service(in_process: SPClient, paper: Scenar
     assert not baseline.feasible and baseline.summary()["maneuver_time_s"] is None
     assert controlled.feasible
     # the SP was told HDV 4's new prior, so its estimate starts from q = 0
-    assert controlled.records[0]["compliance"]["probability"]["4"] == 0.0
+    first = controlled.records[0].assessment
+    assert first is not None and first.agents["4"].compliance_probability == 0.0
     assert baseline.ledger_verified and controlled.ledger_verified
 
 
@@ -85,7 +89,7 @@ def test_paper_against_uvicorn_on_postgresql(paper: Scenario) -> None:
 
 def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
     done = subprocess.run(
-        [*CCC, "sim", "run", "scenarios/paper.toml", "--out", str(tmp_path / "run")],
+        [*CCC, "sim", "run", "paper", "--out", str(tmp_path / "run")],
         capture_output=True,
         text=True,
         timeout=300,
@@ -122,7 +126,7 @@ def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
             [
                 "sim",
                 "run",
-                "scenarios/paper.toml",
+                "paper",
                 "--out",
                 "x",
                 "--server",
@@ -136,7 +140,7 @@ def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
         ),
         (["sim", "run", "missing.toml", "--out", "x"], "no such"),
         (
-            ["sim", "run", "scenarios/paper.toml", "--out", "x", "--server", "http://127.0.0.1:9"],
+            ["sim", "run", "paper", "--out", "x", "--server", "http://127.0.0.1:9"],
             "tokens",
         ),
     ],
@@ -163,7 +167,7 @@ def test_cli_refused_credential(tmp_path: Path) -> None:
                 *CCC,
                 "sim",
                 "run",
-                "scenarios/paper.toml",
+                "paper",
                 "--out",
                 str(tmp_path),
                 "--server",

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from planner.scenario import (
+from sim.scenario import (
     PAPER_SCENARIO,
     Scenario,
     ScenarioError,

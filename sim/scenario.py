@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import math
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, Self
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from planner.compliance import (
@@ -22,12 +24,21 @@ from planner.compliance import (
 )
 from planner.maneuver import ManeuverParams, VehicleInfo
 from planner.merging import PlannerParams
-from planner.ocp import SolverKind, SolverSettings
-from planner.vehicles import SafetyParams, VehicleKind, VehicleLimits, VehicleState
-from planner.world import DriverModel
+from planner.problems import SolverKind, SolverSettings
+from planner.vehicles import (
+    FAST_LANE,
+    SLOW_LANE,
+    SafetyParams,
+    VehicleKind,
+    VehicleLimits,
+    VehicleState,
+    lane_index,
+)
+from sim.drivers import DriverModel
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-PAPER_SCENARIO = REPO_ROOT / "scenarios" / "paper.toml"
+SCENARIOS = Path(str(resources.files("sim.scenarios")))
+"""The folder of the scenarios shipped with the package."""
+PAPER_SCENARIO = SCENARIOS / "paper.toml"
 
 
 class ScenarioError(ValueError):
@@ -100,8 +111,8 @@ class Compliance(_Strict):
     w_i: float = Field(ge=0, le=1)
     e_max: float = Field(gt=0)
     global_cost_initial: float = 0.0
-    local_cost_initial: float = 0.0
-    mbar_initial: float = Field(default=1.0, ge=0, le=1)
+    individual_cost_initial: float = 0.0
+    compliance_avg_initial: float = Field(default=1.0, ge=0, le=1)
     average_over: AgentAverage = AgentAverage.ALL
     measure: ComplianceMeasure = ComplianceMeasure.MICROSCOPIC
 
@@ -176,12 +187,12 @@ class Scenario(_Strict):
             raise ValueError("the fast lane needs at least one vehicle (M >= 1)")
         lane = self.road.lane_width_m
         c, u = merging[0], obstacles[0]
-        if abs(c.y_m) > lane / 2 or abs(u.y_m) > lane / 2:
-            raise ValueError("C and U start in the slow lane (|y| <= l/2)")
+        if lane_index(c.y_m, lane) != SLOW_LANE or lane_index(u.y_m, lane) != SLOW_LANE:
+            raise ValueError("C and U start in the slow lane (-l/2 <= y < l/2)")
         if u.x_m <= c.x_m:
             raise ValueError("the obstacle U must be ahead of C")
         for v in fast:
-            if abs(v.y_m - lane) > lane / 2:
+            if lane_index(v.y_m, lane) != FAST_LANE:
                 raise ValueError(f"fast-lane vehicle {v.id} must start in the fast lane")
         for v in self.vehicles:
             if v.kind != "obstacle" and not (
@@ -295,13 +306,31 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         raise ScenarioError(f"{source}: {problems}") from None
 
 
+def bundled_scenarios() -> list[str]:
+    """The names of the scenarios shipped with the package."""
+    return sorted(p.stem for p in SCENARIOS.glob("*.toml"))
+
+
+def scenario_path(path_or_name: str | Path) -> Path:
+    """A scenario file's path: the path given, or the shipped scenario of that name
+    (``paper`` is ``sim/scenarios/paper.toml``) when no such file exists."""
+    path = Path(path_or_name)
+    if not path.exists() and path.parent == Path(".") and path.stem in bundled_scenarios():
+        return SCENARIOS / f"{path.stem}.toml"
+    return path
+
+
 def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
-    """Read and validate a scenario file; errors name the file and the offending field."""
-    path = Path(path)
+    """Read and validate a scenario file (or a shipped one by name); errors name the file
+    and the offending field."""
+    path = scenario_path(path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file") from None
+        shipped = ", ".join(bundled_scenarios())
+        raise ScenarioError(
+            f"{path}: no such scenario file (shipped scenarios, by name: {shipped})"
+        ) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: cannot read ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
@@ -309,33 +338,16 @@ def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
     return parse_scenario(data, str(path))
 
 
-def random_scenario(
-    seed: int,
-    fast_lane_count: int,
-    cav_share: float = 0.5,
-    base: Scenario | None = None,
-) -> Scenario:
-    """A reproducible random traffic draw on the paper's parameters.
-
-    ``fast_lane_count`` = M vehicles spaced at least d(v) + 5 m apart at 24-30 m/s, each a CAV
-    with probability ``cav_share`` (an HDV otherwise, proclivity uniform in [0, 1]); C starts
-    at 22-25 m/s somewhere beside the fast-lane platoon, U 40-60 m ahead of it at 20-23 m/s.
-    Not every draw is feasible: that is part of what it is for.
-    """
-    import numpy as np
-
-    if fast_lane_count < 1:
-        raise ValueError("M must be at least 1")
-    if not 0.0 <= cav_share <= 1.0:
-        raise ValueError("cav_share must lie in [0, 1]")
-    base = base or load_scenario()
-    rng = np.random.default_rng(seed)
+def _random_fast_lane(
+    rng: np.random.Generator, count: int, cav_share: float, base: Scenario
+) -> tuple[list[dict[str, Any]], float]:
+    """The fast lane of a random draw, back to front, and its length."""
     lane = base.road.lane_width_m
     phi, delta = base.safety.reaction_time_s, base.safety.standstill_gap_m
     vehicles: list[dict[str, Any]] = []
     x = 0.0
-    speeds = rng.uniform(24.0, 30.0, fast_lane_count)
-    for index in reversed(range(fast_lane_count)):
+    speeds = rng.uniform(24.0, 30.0, count)
+    for index in reversed(range(count)):
         speed = float(speeds[index])
         cav = bool(rng.random() < cav_share)
         entry: dict[str, Any] = {
@@ -351,7 +363,29 @@ def random_scenario(
             entry["proclivity"] = round(float(rng.uniform(0.0, 1.0)), 3)
         vehicles.append(entry)
         x += phi * 30.0 + delta + float(rng.uniform(5.0, 30.0))
-    span = x
+    return vehicles, x
+
+
+def random_scenario(
+    seed: int,
+    fast_lane_count: int,
+    cav_share: float = 0.5,
+    base: Scenario | None = None,
+) -> Scenario:
+    """A reproducible random traffic draw on the paper's parameters.
+
+    ``fast_lane_count`` = M vehicles spaced at least d(v) + 5 m apart at 24-30 m/s, each a CAV
+    with probability ``cav_share`` (an HDV otherwise, proclivity uniform in [0, 1]); C starts
+    at 22-25 m/s somewhere beside the fast-lane platoon, U 40-60 m ahead of it at 20-23 m/s.
+    Not every draw is feasible: that is part of what it is for.
+    """
+    if fast_lane_count < 1:
+        raise ValueError("M must be at least 1")
+    if not 0.0 <= cav_share <= 1.0:
+        raise ValueError("cav_share must lie in [0, 1]")
+    base = base or load_scenario()
+    rng = np.random.default_rng(seed)
+    vehicles, span = _random_fast_lane(rng, fast_lane_count, cav_share, base)
     c_x = float(rng.uniform(0.0, max(span - 20.0, 1.0)))
     vehicles.append(
         {

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from planner.closed_loop import RunResult, run_closed_loop
 from planner.compliance import ControllerMode
-from planner.maneuver import Phase
-from planner.scenario import Scenario, load_scenario, random_scenario
+from planner.record import Phase
+from sim.closed_loop import RunResult, run_closed_loop
+from sim.scenario import Scenario, load_scenario, random_scenario
 
 GOLDEN = Path(__file__).resolve().parents[1] / "golden" / "paper_run.json"
 CAVS = ("2", "3", "5", "C")
@@ -35,14 +35,15 @@ def test_paper_run_merges_between_cav3_and_hdv4() -> None:
     summary = result.summary()
     assert summary["merging_pair"] == [3, 4]
     assert summary["merging_pair_ids"] == ["3", "4"]
-    assert result.feasible and result.process.phase is Phase.COMPLETED
+    assert result.feasible and result.last.phase is Phase.COMPLETED
     t_l = summary["t_lateral_s"]
     delta = result.scenario.maneuver.sampling_period_s
     assert t_l is not None and abs(t_l / delta - round(t_l / delta)) < 1e-9  # on the grid
     assert t_l <= result.scenario.maneuver.maneuver_time_max_s  # eq. 13c bounds t^l
-    lateral = result.process.lateral
+    lateral = result.last.lateral
     assert lateral is not None
-    assert summary["maneuver_time_s"] == pytest.approx(t_l + lateral.move_time_s)
+    move_time_s = lateral.trajectory().end_s - lateral.start_s
+    assert summary["maneuver_time_s"] == pytest.approx(t_l + move_time_s)
 
 
 def test_hdv4_slows_down_to_open_the_gap() -> None:
@@ -165,7 +166,7 @@ def assert_close(actual: object, expected: object, path: str = "") -> None:
         assert actual == expected, path
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "fast"])
+@pytest.mark.parametrize("solver", [pytest.param("ipopt", marks=pytest.mark.slow), "fast"])
 def test_golden_paper_run(solver: str) -> None:
     """The paper run against the stored reference (rel/abs tolerance 1e-4), with the IPOPT
     reference solvers and with the fast ones.
@@ -185,9 +186,9 @@ def test_random_scenarios_run_to_an_end(
     paper: Scenario, seed: int, count: int, cav_share: float
 ) -> None:
     result = run_closed_loop(random_scenario(seed, count, cav_share, paper))
-    assert result.process.phase in (Phase.COMPLETED, Phase.FAILED)
+    assert result.last.phase.ended
     summary = result.summary()
     assert summary["feasible"] is result.feasible
-    assert len(result.process.numbering) >= 1
+    assert len(result.numbering) >= 1
     for values in (summary["Mbar_final"], summary["P_final"]):
         assert all(0.0 <= v <= 1.0 for v in values.values())

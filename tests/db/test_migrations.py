@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from alembic import command
@@ -13,6 +14,7 @@ from sqlalchemy import CheckConstraint, inspect, text
 from db.base import Base
 from db.engine import make_engine
 from ledger.service import Ledger
+from planner.record import AgentAssessment, TickRecord
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -102,5 +104,92 @@ def test_0004_keeps_a_period_on_its_earliest_maneuver(empty_url: str) -> None:
                 conn.execute(text("SELECT maneuver_id, period_id FROM sp_maneuvers")).all()
             )
         assert periods == {"m1": "p1", "m2": None, "m3": None, "m4": "p2", "m5": None}
+    finally:
+        engine.dispose()
+
+
+OLD_RECORD = {
+    "k": 3,
+    "time_s": 0.3,
+    "phase": "longitudinal",
+    "pair": {"front_id": "3", "rear_id": "4", "numbering": [3, 4]},
+    "lateral_go": False,
+    "t_lateral_s": None,
+    "maneuver_time_s": None,
+    "costs_in_force": {"global_cost": 0.05, "local_cost": {"4": 0.01, "C": 0.0}},
+    "compliance": {
+        "global_cost": 0.07,
+        "local_cost": {"4": 0.02, "C": 0.0},
+        "mbar": {"4": 0.6, "C": 1.0},
+        "probability": {"4": 0.33, "C": 1.0},
+        "measured": {"4": 0.4, "C": 1.0},
+        "errors": {"4": 0.12, "C": 0.0},
+    },
+    "fresh_references": True,
+    "references": {
+        "4": {
+            "start_s": 0.3,
+            "step_s": 0.2,
+            "x0_m": 27.0,
+            "v0_mps": 25.0,
+            "accel_mps2": [-1.0, 0.5],
+        }
+    },  # fmt: skip
+    "lateral": None,
+    "notes": ["a note"],
+    "solve_ms": {"merging_cav": [0.1]},
+}
+
+
+def test_0005_moves_stored_ticks_and_snapshots_to_the_record_vocabulary(empty_url: str) -> None:
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0004")
+    engine = make_engine(empty_url)
+    snapshot_v1 = {"version": 1, "phase": "longitudinal", "k": 4,
+                   "compliance": {"k": 4, "global_cost": 0.07, "local_cost": {"4": 0.02},
+                                  "mbar": {"4": 0.6}, "probability": {"4": 0.33},
+                                  "measured": {"4": 0.4}, "errors": {"4": 0.12}}}  # fmt: skip
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO sp_vehicles (vehicle_id, station_type, proclivity,"
+                    " credential_expires_at_us, created_at_us) VALUES ('C', 'CAV', 1, 0, 0)"
+                )
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO sp_maneuvers (maneuver_id, cav_id, obstacle_id, period_id,"
+                    " participants_json, config_json, phase, next_k, version, snapshot_json,"
+                    " created_at_us, updated_at_us) VALUES ('m1', 'C', 'U', NULL, '[]', '{}',"
+                    " 'longitudinal', 4, 4, :snapshot, 0, 0)"
+                ),
+                {"snapshot": json.dumps(snapshot_v1)},
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO sp_maneuver_ticks (maneuver_id, k, time_s, phase, lateral_go,"
+                    " record_json, created_at_us) VALUES ('m1', 3, 0.3, 'longitudinal', false,"
+                    " :record, 0)"
+                ),
+                {"record": json.dumps(OLD_RECORD)},
+            )
+        command.upgrade(config, "head")
+        with engine.connect() as conn:
+            stored = conn.execute(text("SELECT record_json FROM sp_maneuver_ticks")).scalar_one()
+            snapshot = conn.execute(text("SELECT snapshot_json FROM sp_maneuvers")).scalar_one()
+        record = TickRecord.from_dict(json.loads(stored))
+        assert record.assessment is not None
+        assert record.assessment.agents["4"] == AgentAssessment(0.4, 0.6, 0.33, 0.12, 0.02)
+        assert record.costs_in_force.individual_cost == {"4": 0.01, "C": 0.0}
+        assert record.pair is not None and record.pair.numbering == (3, 4)
+        assert record.numbering == {}
+        assert json.loads(snapshot)["compliance"]["compliance_avg"] == {"4": 0.6}
+        command.downgrade(config, "0004")
+        with engine.connect() as conn:
+            back = conn.execute(text("SELECT record_json FROM sp_maneuver_ticks")).scalar_one()
+            snapshot = conn.execute(text("SELECT snapshot_json FROM sp_maneuvers")).scalar_one()
+        assert json.loads(back) == OLD_RECORD
+        assert json.loads(snapshot) == snapshot_v1
     finally:
         engine.dispose()

@@ -1,7 +1,12 @@
-"""Alembic from the service: upgrade to head at start, and the readiness check."""
+"""The schema under Alembic: upgrade to head at start, and the readiness check.
+
+The migrations are the ``migrations`` package, shipped with the project (so an installed
+``ccc`` finds them outside the checkout).
+"""
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 from alembic import command
@@ -10,7 +15,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
 
-MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
+MIGRATIONS = Path(str(resources.files("migrations")))
 
 
 def alembic_config(url: str) -> Config:

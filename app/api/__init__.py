@@ -1,0 +1,1 @@
+"""The HTTP and WebSocket API by audience: operators, vehicles, auditors, the stream."""

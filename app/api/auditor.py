@@ -1,0 +1,114 @@
+"""The auditors' read-only routes (the operator may read them too)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import (
+    ERRORS,
+    Auditor,
+    ManeuverId,
+    PageDep,
+    PeriodId,
+    PlannerDep,
+    StationId,
+    TickPageDep,
+)
+from app.api.operator import vehicle_read
+from app.schemas import (
+    AssessmentRead,
+    ConfigRead,
+    ConfigUpdate,
+    ControllerTickRead,
+    ManeuverRead,
+    Page,
+    PeriodRead,
+    TickRead,
+    TransferRead,
+    VehicleRead,
+    VerifyRead,
+    WalletRead,
+    page_of,
+)
+
+router = APIRouter(prefix="/v1", responses=ERRORS, tags=["auditor"])
+
+
+@router.get("/vehicles/{station_id}", operation_id="get_vehicle")
+def get_vehicle(station_id: StationId, sp: PlannerDep, _: Auditor) -> VehicleRead:
+    return vehicle_read(sp.views.vehicle(station_id))
+
+
+@router.get("/wallets/{station_id}", operation_id="get_wallet")
+def get_wallet(station_id: StationId, sp: PlannerDep, _: Auditor) -> WalletRead:
+    return WalletRead.model_validate(sp.views.wallet(station_id))
+
+
+@router.get("/wallets/{station_id}/entries", operation_id="list_wallet_entries")
+def wallet_entries(
+    station_id: StationId, sp: PlannerDep, page: PageDep, _: Auditor
+) -> Page[TransferRead]:
+    """A wallet's transfers in journal order, one page at a time."""
+    found = sp.views.wallet_entries(station_id, page.after, page.limit)
+    return Page[TransferRead](**page_of(found, TransferRead))
+
+
+@router.get("/periods/{period_id}", operation_id="get_period")
+def get_period(period_id: PeriodId, sp: PlannerDep, _: Auditor) -> PeriodRead:
+    return PeriodRead.model_validate(sp.views.period(period_id))
+
+
+@router.get("/periods/{period_id}/assessments", operation_id="list_period_assessments")
+def period_assessments(
+    period_id: PeriodId, sp: PlannerDep, page: PageDep, _: Auditor
+) -> Page[AssessmentRead]:
+    """Every tick's assessment of every driver of the period, with the tokens charged."""
+    found = sp.views.period_assessments(period_id, page.after, page.limit)
+    return Page[AssessmentRead](**page_of(found, AssessmentRead))
+
+
+@router.get("/periods/{period_id}/transfers", operation_id="list_period_transfers")
+def period_transfers(
+    period_id: PeriodId, sp: PlannerDep, page: PageDep, _: Auditor
+) -> Page[TransferRead]:
+    """The period's settlements: tolls committed, charges posted, remainders voided."""
+    found = sp.views.period_transfers(period_id, page.after, page.limit)
+    return Page[TransferRead](**page_of(found, TransferRead))
+
+
+@router.get("/periods/{period_id}/controller", operation_id="list_period_controller")
+def controller_history(
+    period_id: PeriodId, sp: PlannerDep, page: TickPageDep, _: Auditor
+) -> Page[ControllerTickRead]:
+    """C(k) of the period, tick by tick."""
+    found = sp.views.controller_history(period_id, page.after, page.limit)
+    return Page[ControllerTickRead](**page_of(found, ControllerTickRead))
+
+
+@router.get("/maneuvers/{maneuver_id}", operation_id="get_maneuver")
+def get_maneuver(maneuver_id: ManeuverId, sp: PlannerDep, _: Auditor) -> ManeuverRead:
+    return ManeuverRead.model_validate(sp.views.maneuver(maneuver_id))
+
+
+@router.get("/maneuvers/{maneuver_id}/ticks", operation_id="list_maneuver_ticks")
+def maneuver_ticks(
+    maneuver_id: ManeuverId, sp: PlannerDep, page: TickPageDep, _: Auditor
+) -> Page[TickRead]:
+    """The maneuver's tick records in order, one page at a time."""
+    found = sp.views.ticks(maneuver_id, page.after, page.limit)
+    return Page[TickRead](
+        items=[TickRead.of(maneuver_id, record) for record in found.items],
+        next_after=found.next_after,
+    )
+
+
+@router.get("/config", operation_id="get_config", response_model_exclude_none=True)
+def get_config(sp: PlannerDep, _: Auditor) -> ConfigRead:
+    version, values = sp.views.config()
+    return ConfigRead(version=version, values=ConfigUpdate.model_validate(values))
+
+
+@router.get("/ledger/verify", operation_id="verify_ledger")
+def verify(sp: PlannerDep, _: Auditor) -> VerifyRead:
+    """Recompute the journal's hash chain, the conservation sums and every balance."""
+    return VerifyRead.model_validate(sp.views.verify())

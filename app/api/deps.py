@@ -1,0 +1,176 @@
+"""Request dependencies: the Social Planner, settings, metrics, the report writer, who is
+calling (a vehicle, the operator or an auditor) and the page parameters.
+
+They are coroutines: each synchronous one would cost a worker-thread round trip per
+request, and a report passes through several.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, Header, Path, Query, Request
+from fastapi.concurrency import run_in_threadpool
+
+from app.errors import Forbidden, Unauthorized
+from app.metrics import Metrics
+from app.reports import ReportWriter
+from app.schemas import ErrorRead
+from app.security import same_secret
+from app.settings import Settings
+from app.sp import SocialPlanner
+from registry import ID_REGEX, VehicleRecord
+
+
+async def planner_of(request: Request) -> SocialPlanner:
+    sp: SocialPlanner = request.app.state.planner
+    return sp
+
+
+async def settings_of(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+async def metrics_of(request: Request) -> Metrics:
+    metrics: Metrics = request.app.state.metrics
+    return metrics
+
+
+async def writer_of(request: Request) -> ReportWriter:
+    writer: ReportWriter = request.app.state.report_writer
+    return writer
+
+
+PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
+SettingsDep = Annotated[Settings, Depends(settings_of)]
+MetricsDep = Annotated[Metrics, Depends(metrics_of)]
+WriterDep = Annotated[ReportWriter, Depends(writer_of)]
+
+
+def bearer(authorization: str | None) -> str:
+    if not authorization or not authorization.startswith("Bearer "):
+        raise Unauthorized("a bearer credential is required")
+    return authorization.removeprefix("Bearer ").strip()
+
+
+def staff_role(token: str, settings: Settings) -> str | None:
+    if same_secret(token, settings.operator_token.get_secret_value()):
+        return "operator"
+    if same_secret(token, settings.auditor_token.get_secret_value()):
+        return "auditor"
+    return None
+
+
+async def authenticate(sp: SocialPlanner, token: str) -> VehicleRecord | None:
+    """The credential's vehicle: from the cache on the event loop, else from the database
+    in a worker thread."""
+    hit, vehicle = sp.credentials.cached(token)
+    if hit:
+        return vehicle
+    return await run_in_threadpool(sp.credentials.authenticate, token)
+
+
+async def current_vehicle(
+    sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
+) -> VehicleRecord:
+    token = bearer(authorization)
+    vehicle = await authenticate(sp, token)
+    if vehicle is None:
+        if staff_role(token, settings) is not None:
+            raise Forbidden("this endpoint is for vehicles")
+        raise Unauthorized("unknown or expired vehicle credential")
+    return vehicle
+
+
+async def _caller_role(sp: SocialPlanner, settings: Settings, authorization: str | None) -> str:
+    token = bearer(authorization)
+    role = staff_role(token, settings)
+    if role is None:
+        if await authenticate(sp, token) is not None:
+            return "vehicle"
+        raise Unauthorized("unknown credential")
+    return role
+
+
+def _require(role: str, allowed: tuple[str, ...]) -> None:
+    if role not in allowed:
+        raise Forbidden(f"this endpoint needs scope {' or '.join(allowed)}")
+
+
+async def operator(
+    sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
+) -> str:
+    role = await _caller_role(sp, settings, authorization)
+    _require(role, ("operator",))
+    return role
+
+
+async def auditor(
+    sp: PlannerDep, settings: SettingsDep, authorization: Annotated[str | None, Header()] = None
+) -> str:
+    role = await _caller_role(sp, settings, authorization)
+    _require(role, ("operator", "auditor"))
+    return role
+
+
+CurrentVehicle = Annotated[VehicleRecord, Depends(current_vehicle)]
+Operator = Annotated[str, Depends(operator)]
+Auditor = Annotated[str, Depends(auditor)]
+
+
+def own(vehicle: VehicleRecord, station_id: str) -> None:
+    """The station id comes from the credential: a vehicle acts for itself only."""
+    if vehicle.vehicle_id != station_id:
+        raise Forbidden(f"this credential belongs to {vehicle.vehicle_id!r}, not {station_id!r}")
+
+
+StationId = Annotated[str, Path(pattern=ID_REGEX, description="the vehicle's station id")]
+ManeuverId = Annotated[str, Path(pattern=ID_REGEX)]
+PeriodId = Annotated[str, Path(pattern=ID_REGEX)]
+
+
+@dataclass(frozen=True)
+class PageParams:
+    after: int
+    """Continue after this sequence number (or tick)."""
+    limit: int
+    """At most this many items (clamped to the service's page size)."""
+
+
+MAX_AFTER = 2**62
+
+
+async def page_params(
+    settings: SettingsDep,
+    after: Annotated[int, Query(ge=0, le=MAX_AFTER, description="continue after this")] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> PageParams:
+    return PageParams(after, min(limit, settings.max_page_size))
+
+
+async def tick_page_params(
+    settings: SettingsDep,
+    after_k: Annotated[int, Query(ge=-1, le=10**9, description="continue after this tick")] = -1,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> PageParams:
+    return PageParams(after_k, min(limit, settings.max_page_size))
+
+
+PageDep = Annotated[PageParams, Depends(page_params)]
+TickPageDep = Annotated[PageParams, Depends(tick_page_params)]
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    status: {"model": ErrorRead, "description": description}
+    for status, description in (
+        (401, "no credential, a wrong one or an expired one"),
+        (403, "not this caller's to read or change"),
+        (404, "unknown vehicle, wallet, period or maneuver"),
+        (409, "conflicts with the current state or an earlier request"),
+        (413, "request body too large"),
+        (422, "invalid input"),
+        (503, "database unavailable or the service overloaded (see Retry-After)"),
+    )
+}
+"""The error answers every route documents."""

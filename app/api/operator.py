@@ -1,0 +1,109 @@
+"""The operator's routes: vehicles and credentials, wallets, periods, configuration."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import ERRORS, MetricsDep, Operator, PeriodId, PlannerDep, SettingsDep, StationId
+from app.schemas import (
+    ConfigRead,
+    ConfigUpdate,
+    CredentialRead,
+    PeriodCreate,
+    PeriodRead,
+    SettlementRead,
+    TopUpCreate,
+    TransferRead,
+    VehicleCreate,
+    VehicleRead,
+    VehicleUpdate,
+)
+from app.sp.credentials import IssuedCredential
+from registry import VehicleRecord
+
+router = APIRouter(prefix="/v1", responses=ERRORS, tags=["operator"])
+
+
+def credential_read(issued: IssuedCredential) -> CredentialRead:
+    v = issued.vehicle
+    return CredentialRead(
+        station_id=v.vehicle_id,
+        station_type=v.station_type,  # type: ignore[arg-type]
+        credential=issued.token,
+        expires_at_us=v.credential_expires_at_us,
+    )
+
+
+def vehicle_read(v: VehicleRecord) -> VehicleRead:
+    return VehicleRead(
+        station_id=v.vehicle_id,
+        station_type=v.station_type,  # type: ignore[arg-type]
+        desired_speed_mps=v.desired_speed_mps,
+        proclivity=v.proclivity,
+    )
+
+
+@router.post("/vehicles", status_code=201, operation_id="register_vehicle")
+def register_vehicle(
+    body: VehicleCreate, sp: PlannerDep, settings: SettingsDep, _: Operator
+) -> CredentialRead:
+    """Register a vehicle and issue its credential (shown once, stored hashed)."""
+    issued = sp.credentials.register(
+        body.station_id,
+        body.station_type,
+        body.desired_speed_mps,
+        body.proclivity,
+        settings.credential_lifetime_s,
+    )
+    return credential_read(issued)
+
+
+@router.post(
+    "/vehicles/{station_id}/credentials", status_code=201, operation_id="rotate_credential"
+)
+def rotate_credential(
+    station_id: StationId, sp: PlannerDep, settings: SettingsDep, _: Operator
+) -> CredentialRead:
+    """A new credential for the vehicle; the old one stops working."""
+    return credential_read(sp.credentials.rotate(station_id, settings.credential_lifetime_s))
+
+
+@router.put("/vehicles/{station_id}", operation_id="update_vehicle")
+def update_vehicle(
+    station_id: StationId, body: VehicleUpdate, sp: PlannerDep, _: Operator
+) -> VehicleRead:
+    """Change a vehicle's desired speed and the SP's prior q_i of its driver."""
+    return vehicle_read(sp.credentials.update(station_id, body.desired_speed_mps, body.proclivity))
+
+
+@router.post("/wallets/{station_id}/top-ups", status_code=201, operation_id="top_up_wallet")
+def top_up(
+    station_id: StationId, body: TopUpCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
+) -> TransferRead:
+    """Issue new tokens into a vehicle's wallet (idempotent by ``transfer_id``)."""
+    metrics.ledger_operations.labels("top_up").inc()
+    transfer = sp.accounts.top_up(station_id, body.amount_tokens, body.transfer_id)
+    return TransferRead.model_validate(transfer)
+
+
+@router.post("/periods", status_code=201, operation_id="open_period")
+def open_period(body: PeriodCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator) -> PeriodRead:
+    """Open a driving period: every human driver listed commits its toll."""
+    metrics.ledger_operations.labels("open_period").inc()
+    return PeriodRead.model_validate(sp.accounts.open_period(body.period_id, body.tolls_tokens))
+
+
+@router.post("/periods/{period_id}/close", operation_id="close_period")
+def close_period(
+    period_id: PeriodId, sp: PlannerDep, metrics: MetricsDep, _: Operator
+) -> SettlementRead:
+    """Settle the period: charges to the pool, the rest of every toll back to its wallet."""
+    metrics.ledger_operations.labels("close_period").inc()
+    return SettlementRead.model_validate(sp.accounts.close_period(period_id))
+
+
+@router.put("/config", operation_id="set_config", response_model_exclude_none=True)
+def set_config(body: ConfigUpdate, sp: PlannerDep, _: Operator) -> ConfigRead:
+    """Controller, planner and charge-rule parameters for maneuvers and periods to come."""
+    values = body.model_dump(exclude_none=True)
+    return ConfigRead(version=sp.parameters.replace(values), values=body)

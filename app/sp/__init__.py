@@ -1,0 +1,42 @@
+"""The Social Planner's flows, the only door the routes use.
+
+``SocialPlanner`` holds one object per responsibility: ``credentials`` (vehicles and
+their bearer credentials), ``accounts`` (wallets, top-ups, driving periods), ``maneuvers``
+(a CAV's lane change, tick by tick, and its assessments in the ledger), ``views`` (what
+vehicles, operators and auditors read) and ``parameters`` (the scenario's parameters with
+the operator's overrides). They decide with ``planner``, remember with ``registry`` and
+``ledger``, and hold no math and no SQL.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from app.sp.accounts import Accounts
+from app.sp.credentials import Credentials, IssuedCredential
+from app.sp.maneuvers import Maneuvers
+from app.sp.parameters import Parameters
+from app.sp.views import Views
+from ledger.service import Ledger
+from registry import Registry
+from sim.scenario import Scenario
+
+
+class SocialPlanner:
+    def __init__(
+        self,
+        ledger: Ledger,
+        registry: Registry,
+        scenario: Scenario,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.ledger, self.registry = ledger, registry
+        self.parameters = Parameters(scenario, registry)
+        self.credentials = Credentials(ledger, registry, clock)
+        self.accounts = Accounts(ledger, self.parameters)
+        self.maneuvers = Maneuvers(ledger, registry, self.parameters)
+        self.views = Views(ledger, registry, self.parameters)
+
+
+__all__ = ["IssuedCredential", "SocialPlanner"]

@@ -1,0 +1,282 @@
+"""A CAV's lane change through the service, tick by tick (Steps 1-5), and each tick's
+assessment of the human drivers in the ledger.
+
+Every tick restores the lane-changing process from its stored snapshot and stores the new
+one, so any SP process, or one restarted mid-maneuver, continues the same maneuver. A tick
+is stored before it is assessed and assessed from its stored record, so a crash in
+between is completed from the same values (by a replay of t_k, or the next tick).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
+
+from app.errors import Conflict, Forbidden
+from app.sp.parameters import Parameters
+from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, PeriodClosed
+from ledger.schemas import AssessmentRow, PeriodRead
+from ledger.service import Ledger
+from planner.maneuver import LaneChangeProcess, VehicleInfo
+from planner.measurement import Sample, state_at, tick_index
+from planner.merging import candidate_set
+from planner.record import Phase, TickRecord
+from planner.snapshot import restore, snapshot, vehicles_of
+from planner.vehicles import FAST_LANE, VehicleKind, VehicleState, lane_index
+from registry import REPORT_HISTORY_S, ManeuverRecord, Registry, StateReport, StoredTick
+
+MAX_TICK_ATTEMPTS = 3
+"""How often a tick is decided again after another SP process stored the same maneuver's
+tick first (each attempt replays what that process stored)."""
+
+
+def sample_of(report: StateReport) -> Sample:
+    state = VehicleState(report.x_m, report.y_m, report.heading_rad, report.speed_mps)
+    return Sample(report.generation_time_s, state, report.accel_mps2)
+
+
+class Maneuvers:
+    def __init__(self, ledger: Ledger, registry: Registry, parameters: Parameters) -> None:
+        self.ledger, self.registry, self.parameters = ledger, registry, parameters
+
+    # -- Step 1 --------------------------------------------------------------------------
+
+    def request(
+        self,
+        cav_id: str,
+        maneuver_id: str,
+        obstacle_id: str,
+        period_id: str | None,
+        continue_from_period: str | None = None,
+    ) -> ManeuverRecord:
+        """C asks; S(t_0) is taken from the latest reports."""
+        cav = self.registry.vehicles.get(cav_id)
+        if cav.station_type != "CAV":
+            raise Forbidden("only a CAV can request a cooperative lane change")
+        obstacle = self.registry.vehicles.get(obstacle_id)
+        if obstacle.station_type != "obstacle":
+            raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
+        if self.registry.maneuvers.find(maneuver_id) is not None:
+            raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+        period = None if period_id is None else self._open_period(period_id)
+        _, config = self.parameters.current()
+        setup = self.parameters.setup(config)
+        start_s, participants = self._participants(cav_id, obstacle_id, config)
+        if period is not None:
+            self._check_tolls(period, participants)
+        at_t0 = self._measure(participants, start_s)
+        infos = self._infos(participants, {v: m.speed_mps for v, m in at_t0.items()})
+        process = LaneChangeProcess(
+            setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
+        )
+        if continue_from_period is not None:
+            previous = self.ledger.controller_state(continue_from_period)
+            process.compliance.seed(
+                previous.global_cost, previous.individual_cost, previous.compliance_avg
+            )
+        return self.registry.maneuvers.create(
+            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
+        )
+
+    def _open_period(self, period_id: str) -> PeriodRead:
+        period = self.ledger.get_period(period_id)  # NotFound when unknown
+        if not period.is_open:
+            raise Conflict(f"period {period_id!r} is {period.status}")
+        if period.last_k is not None:
+            raise Conflict(f"period {period_id!r} has assessed another maneuver already")
+        return period
+
+    def _participants(
+        self, cav_id: str, obstacle_id: str, config: dict[str, Any]
+    ) -> tuple[float, list[str]]:
+        """t_0 (C's latest report) and S(t_0) with C and U: the fast-lane vehicles heard
+        from around t_0 within [x_C - L_r, x_U + L_f] (eq. 12)."""
+        setup = self.parameters.setup(config)
+        reports = self.registry.reports.latest()
+        if cav_id not in reports:
+            raise Conflict(f"no state report from {cav_id!r} yet")
+        c = reports[cav_id]
+        # one silent for longer than Delta/2 is not known to be there, and could never be
+        # ticked
+        oldest = c.generation_time_s - setup.sampling_period_s / 2
+        heard = {vid: r for vid, r in reports.items() if r.generation_time_s >= oldest}
+        if obstacle_id not in heard:
+            raise Conflict(f"no state report from {obstacle_id!r} at t_0 = {c.generation_time_s}")
+        lane = setup.params.lane_width_m
+        fast_lane = [
+            r
+            for vid, r in heard.items()
+            if vid not in (cav_id, obstacle_id) and lane_index(r.y_m, lane) == FAST_LANE
+        ]
+        window = candidate_set(
+            fast_lane, c.x_m, heard[obstacle_id].x_m, setup.sensor_rear_m, setup.sensor_front_m
+        )
+        return c.generation_time_s, [cav_id, obstacle_id, *sorted(window)]
+
+    def _check_tolls(self, period: PeriodRead, participants: list[str]) -> None:
+        tolls = {t.vehicle_id for t in period.tolls}
+        vehicles = self.registry.vehicles.many([v for v in participants if v not in tolls])
+        outside = [v for v in participants if v in vehicles and vehicles[v].station_type == "HDV"]
+        if outside:
+            raise Conflict(
+                f"human drivers {outside} are in range but not in period {period.id!r}: "
+                "open the period with them"
+            )
+
+    def _infos(self, participants: list[str], speeds: dict[str, float]) -> list[VehicleInfo]:
+        """Each participant as the maneuver keeps it to its end: its desired speed (the
+        registered one, else its speed at t_0) and q_i."""
+        vehicles = self.registry.vehicles.many(participants)
+        infos = []
+        for vid in participants:
+            record = vehicles[vid]
+            desired = record.desired_speed_mps or speeds[vid]
+            infos.append(
+                VehicleInfo(vid, VehicleKind(record.station_type), desired, record.proclivity)
+            )
+        return infos
+
+    # -- Steps 3-5 -----------------------------------------------------------------------
+
+    def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> TickRecord:
+        """Steps 3-5 at t_k, on the participants' reports nearest t_k. Idempotent per t_k."""
+        for _ in range(MAX_TICK_ATTEMPTS):
+            maneuver = self.registry.maneuvers.get(maneuver_id)
+            if maneuver.cav_id != cav_id:
+                raise Forbidden("only the maneuver's CAV drives its ticks")
+            done = self._replayed(maneuver, time_s)
+            if done is not None:
+                return done
+            try:
+                return self._advance(maneuver, time_s)
+            except ConflictingUpdate:
+                continue  # another process ticked meanwhile: replay what it stored
+        raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere: try again")
+
+    def _replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
+        """The stored tick at ``time_s`` when it exists (completing its assessment); None
+        when ``time_s`` is the next tick to decide."""
+        setup = self.parameters.setup(maneuver.config)
+        start = float(maneuver.snapshot["start_s"])
+        k = tick_index(start, setup.sampling_period_s, time_s)
+        if k is None:
+            raise InvalidInput(f"t_k must be t_0 + k Delta = {start} + k {setup.sampling_period_s}")
+        if k < maneuver.next_k:
+            stored = self.registry.maneuvers.tick(maneuver.maneuver_id, k)
+            if stored is None:
+                raise Conflict(f"tick {k} is not recorded")
+            self._catch_up(maneuver, k, stored)  # completes one a crash cut short
+            return TickRecord.from_dict(stored.record)
+        if maneuver.next_k > 0:  # first, the previous tick's assessment, if a crash lost it
+            self._catch_up(maneuver, maneuver.next_k - 1)
+        if k > maneuver.next_k:
+            raise Conflict(f"the next tick is k = {maneuver.next_k}, not {k}")
+        if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
+            raise Conflict(f"the maneuver has ended ({maneuver.phase})")
+        return None
+
+    def _advance(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord:
+        setup = self.parameters.setup(maneuver.config)
+        states, notes = self._states_at(maneuver.participants, time_s, setup.sampling_period_s)
+        infos = None
+        if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
+            infos = self._infos(maneuver.participants, {v: s.speed_mps for v, s in states.items()})
+        process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
+        record = process.tick(time_s, states)
+        if notes:
+            record = replace(record, notes=[*record.notes, *notes])
+        stored = StoredTick(
+            maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
+            record.to_dict(),
+        )  # fmt: skip
+        self.registry.maneuvers.save_tick(maneuver, snapshot(process), stored)
+        self._assess(maneuver, record)
+        return record
+
+    def _measure(self, participants: Sequence[str], time_s: float) -> dict[str, VehicleState]:
+        states, _ = self._states_at(list(participants), time_s, None)
+        return states
+
+    def _states_at(
+        self, participants: list[str], time_s: float, sampling_period_s: float | None
+    ) -> tuple[dict[str, VehicleState], list[str]]:
+        """Each participant's state at t_k (``planner.measurement``), and the notes on
+        those measured from a report farther than Delta/2 from t_k. With a sampling
+        period, every participant must have reported by t_k - Delta/2."""
+        latest = self.registry.reports.latest(participants)
+        if sampling_period_s is not None:
+            late = sorted(
+                v
+                for v in participants
+                if v not in latest or latest[v].generation_time_s < time_s - sampling_period_s / 2
+            )
+            if late:
+                raise Conflict(f"waiting for state reports at t = {time_s} from {late}")
+        history = self.registry.reports.between(
+            participants, time_s - REPORT_HISTORY_S, time_s + REPORT_HISTORY_S
+        )
+        states: dict[str, VehicleState] = {}
+        notes: list[str] = []
+        for v in participants:
+            measured = state_at([sample_of(r) for r in (*history.get(v, []), latest[v])], time_s)
+            states[v] = measured.state
+            if sampling_period_s is not None and abs(measured.offset_s(time_s)) > (
+                sampling_period_s / 2
+            ):
+                notes.append(
+                    f"no report from {v} within Delta/2 of t_k: its state is predicted from "
+                    f"its report at {measured.sample.time_s} s"
+                )
+        return states, notes
+
+    # -- the ledger ----------------------------------------------------------------------
+
+    def _catch_up(self, maneuver: ManeuverRecord, k: int, stored: StoredTick | None = None) -> None:
+        """Assess stored tick k if a crash stopped the SP between storing and assessing
+        it; reads only (the tick itself only when the period lacks it)."""
+        if maneuver.period_id is None or not self.humans(maneuver):
+            return
+        period = self.ledger.get_period(maneuver.period_id)
+        if not period.is_open or (period.last_k is not None and period.last_k >= k):
+            return
+        stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
+        if stored is not None:
+            self._assess(maneuver, TickRecord.from_dict(stored.record))
+
+    def humans(self, maneuver: ManeuverRecord) -> list[str]:
+        """The maneuver's human drivers."""
+        stored = vehicles_of(maneuver.snapshot)
+        if stored is not None:
+            kinds = {info.vehicle_id: info.kind.value for info in stored}
+        else:
+            vehicles = self.registry.vehicles.many(maneuver.participants)
+            kinds = {v: r.station_type for v, r in vehicles.items()}
+        return [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
+
+    def _assess(self, maneuver: ManeuverRecord, record: TickRecord) -> None:
+        """Append the tick's assessment of every human driver to the period (idempotent);
+        the record is the stored one (or its equal), so a replay charges nothing twice."""
+        if maneuver.period_id is None or record.assessment is None:
+            return
+        humans = self.humans(maneuver)
+        if not humans:
+            return
+        agents = record.assessment.agents
+        rows = [
+            AssessmentRow(
+                v,
+                agents[v].individual_cost,
+                agents[v].compliance,
+                agents[v].compliance_avg,
+                agents[v].compliance_probability,
+                agents[v].error,
+            )
+            for v in humans
+        ]
+        try:
+            self.ledger.record_assessments(
+                maneuver.period_id, record.k, record.assessment.global_cost, rows
+            )
+        except PeriodClosed:
+            pass  # the operator settled the period: the rest of the maneuver is not charged

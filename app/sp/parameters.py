@@ -1,0 +1,86 @@
+"""The parameters a maneuver runs with: the scenario's, with the operator's overrides.
+
+A maneuver keeps the overrides in force at its start (stored with it); the parameters
+derived from them are built once per distinct set of overrides and cached, so a tick does
+not re-validate the scenario.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+from ledger.rules import ChargeRule
+from planner.compliance import ControllerMode
+from planner.maneuver import ManeuverParams
+from planner.merging import MergePlanner
+from planner.problems import LateralSolver
+from registry import Registry
+from sim.scenario import Scenario, parse_scenario
+from sim.solvers import lateral_ocp, merge_planner
+
+OVERRIDABLE_SECTIONS = ("compliance", "maneuver", "weights")
+CACHED_CONFIGS = 64
+
+
+@dataclass(frozen=True)
+class ManeuverSetup:
+    """Everything a maneuver's ticks need, derived once from its overrides."""
+
+    params: ManeuverParams
+    sampling_period_s: float
+    sensor_rear_m: float
+    sensor_front_m: float
+    planner: MergePlanner
+    lateral: LateralSolver
+
+
+class Parameters:
+    def __init__(self, scenario: Scenario, registry: Registry) -> None:
+        self.scenario = scenario
+        self.registry = registry
+        self._setup = lru_cache(maxsize=CACHED_CONFIGS)(self._build_setup)
+
+    def scenario_with(self, config: dict[str, Any]) -> Scenario:
+        """The base scenario with the operator's overrides, validated like a file."""
+        if not any(config.get(section) for section in OVERRIDABLE_SECTIONS):
+            return self.scenario
+        data = self.scenario.model_dump(mode="json")
+        for section in OVERRIDABLE_SECTIONS:
+            data[section].update(config.get(section) or {})
+        return parse_scenario(data, "configuration")
+
+    def current(self) -> tuple[int, dict[str, Any]]:
+        """(version, overrides) in force now."""
+        return self.registry.config.get()
+
+    def replace(self, config: dict[str, Any]) -> int:
+        """Replace the overrides (validated first); maneuvers already running keep theirs."""
+        self.scenario_with(config)
+        self.charge_rule(config)
+        return self.registry.config.set(config)
+
+    @staticmethod
+    def charge_rule(config: dict[str, Any]) -> ChargeRule:
+        return ChargeRule(**(config.get("charge_rule") or {}))
+
+    def setup(self, config: dict[str, Any]) -> ManeuverSetup:
+        """The parameters and solvers of a maneuver with these overrides (cached)."""
+        return self._setup(json.dumps(config, sort_keys=True, allow_nan=False))
+
+    def _build_setup(self, config_json: str) -> ManeuverSetup:
+        config = json.loads(config_json)
+        scenario = self.scenario_with(config)
+        mode = ControllerMode(config.get("controller_mode") or ControllerMode.BOTH.value)
+        params = scenario.maneuver_params(mode)
+        m = scenario.maneuver
+        return ManeuverSetup(
+            params,
+            m.sampling_period_s,
+            m.sensor_rear_m,
+            m.sensor_front_m,
+            merge_planner(params.planner),
+            lateral_ocp(params.planner.limits, params.wheelbase_m, params.lane_width_m),
+        )

@@ -1,0 +1,114 @@
+"""What vehicles, operators and auditors read: advice, wallets, periods, journal pages,
+maneuvers and their ticks, the configuration and the ledger's verdict."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from app.errors import Conflict, Forbidden
+from app.sp.parameters import Parameters
+from ledger.schemas import (
+    AccountRead,
+    AssessmentRead,
+    ControllerTickRead,
+    Page,
+    PeriodRead,
+    TransferRead,
+    VerifyReport,
+)
+from ledger.service import Ledger
+from planner.record import TickRecord, TrajectoryRecord
+from registry import ManeuverRecord, Registry, VehicleRecord
+
+
+@dataclass(frozen=True)
+class Advice:
+    """What the SP tells one vehicle after the latest tick of a maneuver."""
+
+    maneuver: ManeuverRecord
+    vehicle_id: str
+    record: TickRecord
+    role: str
+
+    @property
+    def advised_trajectory(self) -> TrajectoryRecord | None:
+        return self.record.references.get(self.vehicle_id)
+
+    @property
+    def individual_cost(self) -> float:
+        return self.record.costs_in_force.individual_cost.get(self.vehicle_id, 0.0)
+
+    @property
+    def compliance_avg(self) -> float | None:
+        assessment = self.record.assessment
+        if assessment is None or self.vehicle_id not in assessment.agents:
+            return None
+        return assessment.agents[self.vehicle_id].compliance_avg
+
+    @property
+    def lateral_go(self) -> bool | None:
+        """C's go; None for every other vehicle."""
+        return self.record.lateral_go if self.vehicle_id == self.maneuver.cav_id else None
+
+
+class Views:
+    def __init__(self, ledger: Ledger, registry: Registry, parameters: Parameters) -> None:
+        self.ledger, self.registry, self.parameters = ledger, registry, parameters
+
+    # -- vehicles and maneuvers ---------------------------------------------------------
+
+    def vehicle(self, vehicle_id: str) -> VehicleRecord:
+        return self.registry.vehicles.get(vehicle_id)
+
+    def maneuver(self, maneuver_id: str) -> ManeuverRecord:
+        return self.registry.maneuvers.get(maneuver_id)
+
+    def ticks(self, maneuver_id: str, after_k: int, limit: int) -> Page[TickRecord]:
+        self.registry.maneuvers.get(maneuver_id)  # NotFound when unknown
+        stored = self.registry.maneuvers.ticks(maneuver_id, after_k, limit)
+        items = [TickRecord.from_dict(t.record) for t in stored]
+        return Page(items, items[-1].k if len(items) == limit else None)
+
+    def latest_tick(self, maneuver: ManeuverRecord) -> TickRecord | None:
+        if maneuver.next_k == 0:
+            return None
+        stored = self.registry.maneuvers.tick(maneuver.maneuver_id, maneuver.next_k - 1)
+        return None if stored is None else TickRecord.from_dict(stored.record)
+
+    def advice(self, vehicle_id: str, maneuver_id: str) -> Advice:
+        maneuver = self.registry.maneuvers.get(maneuver_id)
+        if vehicle_id not in maneuver.participants:
+            raise Forbidden(f"{vehicle_id!r} takes no part in maneuver {maneuver_id!r}")
+        record = self.latest_tick(maneuver)
+        if record is None:
+            raise Conflict("no tick yet: the maneuver's CAV has not started it")
+        role = record.role_of(vehicle_id, maneuver.cav_id, maneuver.obstacle_id)
+        return Advice(maneuver, vehicle_id, record, role)
+
+    def config(self) -> tuple[int, dict[str, object]]:
+        return self.parameters.current()
+
+    # -- the ledger ----------------------------------------------------------------------
+
+    def wallet(self, vehicle_id: str) -> AccountRead:
+        return self.ledger.get_wallet(vehicle_id)
+
+    def period(self, period_id: str) -> PeriodRead:
+        return self.ledger.get_period(period_id)
+
+    def wallet_entries(self, vehicle_id: str, after: int, limit: int) -> Page[TransferRead]:
+        return self.ledger.wallet_entries(vehicle_id, after_seq=after, limit=limit)
+
+    def period_assessments(self, period_id: str, after: int, limit: int) -> Page[AssessmentRead]:
+        return self.ledger.period_assessments(period_id, after_seq=after, limit=limit)
+
+    def period_transfers(self, period_id: str, after: int, limit: int) -> Page[TransferRead]:
+        return self.ledger.period_transfers(period_id, after_seq=after, limit=limit)
+
+    def controller_history(
+        self, period_id: str, after_k: int, limit: int
+    ) -> Page[ControllerTickRead]:
+        return self.ledger.controller_history(period_id, after_k=after_k, limit=limit)
+
+    def verify(self) -> VerifyReport:
+        return self.ledger.verify()

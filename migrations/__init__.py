@@ -1,0 +1,1 @@
+"""Alembic migrations of every table (ledger and registry); shipped with the package."""

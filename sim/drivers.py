@@ -1,0 +1,120 @@
+"""How the simulated vehicles answer the SP's references: the driver policies.
+
+A policy turns the reference the SP issued at t_k into the plan the vehicle drives until
+t_{k+1} (HighwayEnv layers its driver models on kinematics the same way):
+
+* :class:`FollowReference` -- a CAV follows its reference exactly. (Eq. 19 with P = 1
+  has the reference as its minimiser, since the reference satisfies the same
+  constraints; the tests check it.)
+* :class:`HumanResponse` -- a human driver solves eq. 19 at every sampling time with its
+  own compliance probability P_i = p(w_q q_i + w_c C + w_i c_i), computed from the costs
+  the SP publishes (:class:`DriverModel`), and drives the first Delta of the solution. The
+  selfish term (v(t_f) - v_d)^2 sits inside the integral of eq. 19; integrated over
+  [t_k, t_f^k] it weighs (1 - P)(t_f^k - t_k). A *responsive* driver reacts to the costs
+  with the scenario's weights, a *stubborn* one with small weights of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+from planner.compliance import compliance_probability
+from planner.merging import positions_on_grid
+from planner.problems import FixedHorizonProblem, FixedHorizonSolver, OcpKind
+from planner.record import CostsRecord
+from planner.vehicles import LongitudinalTrajectory, Trajectory, VehicleState
+
+
+@dataclass(frozen=True)
+class DriverModel:
+    """How a human driver turns published costs into a compliance probability (eq. 5)."""
+
+    proclivity: float
+    w_q: float
+    w_c: float
+    w_i: float
+
+    def probability(self, global_cost: float, individual_cost: float) -> float:
+        return compliance_probability(
+            self.proclivity, global_cost, individual_cost, self.w_q, self.w_c, self.w_i
+        )
+
+
+@dataclass(frozen=True)
+class Response:
+    """What a driver does over [t_k, t_{k+1}): its plan, and its own P_i when human."""
+
+    plan: LongitudinalTrajectory
+    probability: float | None = None
+
+
+class DriverPolicy(Protocol):
+    def respond(
+        self,
+        vehicle_id: str,
+        state: VehicleState,
+        desired_speed_mps: float,
+        reference: LongitudinalTrajectory,
+        costs: CostsRecord,
+        predecessor: Trajectory | None,
+    ) -> Response:
+        """The vehicle's answer to a fresh reference at t_k; ``predecessor`` is what it
+        keeps its distance to (the plan published for the vehicle ahead)."""
+        ...
+
+
+class FollowReference:
+    """A CAV: the reference is the plan."""
+
+    def respond(
+        self,
+        vehicle_id: str,
+        state: VehicleState,
+        desired_speed_mps: float,
+        reference: LongitudinalTrajectory,
+        costs: CostsRecord,
+        predecessor: Trajectory | None,
+    ) -> Response:
+        return Response(reference)
+
+
+class HumanResponse:
+    """A human driver: eq. 19 with the driver's own compliance probability."""
+
+    def __init__(self, model: DriverModel, solver: FixedHorizonSolver) -> None:
+        self.model = model
+        self.solver = solver
+
+    def respond(
+        self,
+        vehicle_id: str,
+        state: VehicleState,
+        desired_speed_mps: float,
+        reference: LongitudinalTrajectory,
+        costs: CostsRecord,
+        predecessor: Trajectory | None,
+    ) -> Response:
+        p = self.model.probability(costs.global_cost, costs.individual_cost.get(vehicle_id, 0.0))
+        if reference.intervals == 0:
+            return Response(reference, p)
+        start, step, n = reference.start_s, reference.step_s, reference.intervals
+        horizon = step * n
+        problem = FixedHorizonProblem(
+            kind=OcpKind.HUMAN_RESPONSE,
+            start_s=start,
+            horizon_s=horizon,
+            x0_m=state.x_m,
+            v0_mps=state.speed_mps,
+            desired_speed_mps=desired_speed_mps,
+            weight_accel=1.0 - p,
+            weight_tracking=p,
+            weight_speed=(1.0 - p) * horizon,
+            reference_accel_mps2=reference.accel_mps2,
+            predecessor_x_m=None
+            if predecessor is None
+            else positions_on_grid(predecessor, start, step, n),
+        )
+        result = self.solver.solve(problem)
+        # no safe selfish answer on this horizon: the driver takes the SP's reference
+        return Response(reference if result.trajectory is None else result.trajectory, p)

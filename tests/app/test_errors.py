@@ -1,0 +1,124 @@
+"""What the service answers when something goes wrong: a bug is a logged 500 with a
+request id (never "invalid input"), overload and contention are bounded."""
+
+import asyncio
+import logging
+import threading
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.errors import Overloaded
+from app.main import create_app
+from app.reports import ReportWriter
+from app.sp import SocialPlanner
+from ledger.errors import ConflictingUpdate
+from registry import StateReport
+from tests.app.conftest import make_settings, register, report
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[TestClient]:
+    app = create_app(make_settings(tmp_path / "sp.sqlite3"))
+    with TestClient(app, raise_server_exceptions=False) as test_client:
+        yield test_client
+
+
+def planner(api: TestClient) -> SocialPlanner:
+    sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
+    return sp
+
+
+def test_a_bug_is_a_500_with_a_request_id_in_the_answer_and_the_log(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    token = register(api, "h1")
+
+    def broken(*_: object) -> None:
+        raise ValueError("an invariant of the planner failed")
+
+    monkeypatch.setattr(planner(api).views, "advice", broken)
+    with caplog.at_level(logging.ERROR, logger="app"):
+        r = api.get("/v1/vehicles/h1/advice/m1", headers={**token, "X-Request-ID": "req-42"})
+    assert r.status_code == 500
+    assert r.json() == {"detail": "internal error", "request_id": "req-42"}
+    assert any("req-42" in record.getMessage() for record in caplog.records)
+
+
+def test_every_answer_names_its_request(api: TestClient) -> None:
+    r = api.get("/healthz")
+    assert len(r.headers["x-request-id"]) == 16
+    assert api.get("/healthz", headers={"X-Request-ID": "mine-1"}).headers["x-request-id"] == (
+        "mine-1"
+    )
+    # a header that does not look like an id is not echoed
+    assert api.get("/healthz", headers={"X-Request-ID": "a b"}).headers["x-request-id"] != "a b"
+
+
+def test_a_tick_raced_forever_gives_up_with_a_conflict(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    auth = {
+        "C": register(api, "C", "CAV", desired_speed_mps=30.0),
+        "U": register(api, "U", "obstacle"),
+    }
+    for vid, x, y, v in (("C", 0.0, 0.0, 23.0), ("U", 50.0, 0.0, 22.0)):
+        body = report(0.0, x, y, v)
+        assert api.post(f"/v1/vehicles/{vid}/reports", json=body, headers=auth[vid]).is_success
+    body = {"maneuver_id": "m1", "obstacle_id": "U"}
+    assert api.post("/v1/maneuvers", json=body, headers=auth["C"]).status_code == 201
+    sp = planner(api)
+    attempts: list[int] = []
+
+    def always_behind(*_: object) -> None:
+        attempts.append(1)
+        raise ConflictingUpdate("maneuver 'm1' moved on meanwhile")
+
+    monkeypatch.setattr(sp.registry.maneuvers, "save_tick", always_behind)
+    r = api.post("/v1/maneuvers/m1/ticks", json={"time_s": 0.0}, headers=auth["C"])
+    assert r.status_code == 409 and "try again" in r.json()["detail"]
+    assert len(attempts) == 3
+
+
+def test_the_report_queue_is_bounded() -> None:
+    """While a write is under way, at most ``max_queued`` requests wait for the next; one
+    more is refused at once (and the waiting ones are all stored once the write is done)."""
+    entered, gate = threading.Event(), threading.Event()
+
+    def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
+        entered.set()
+        gate.wait(10.0)
+        return [True] * len(reports)
+
+    async def scenario() -> None:
+        writer = ReportWriter(blocked_write, max_wait_s=0.0, max_queued=2, retry_after_s=3.0)
+        writer.start()
+        one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
+        first = asyncio.ensure_future(writer.submit(one))
+        await asyncio.to_thread(entered.wait, 10.0)  # the writer is inside its write
+        queued = [asyncio.ensure_future(writer.submit(one)) for _ in range(2)]
+        await asyncio.sleep(0)
+        with pytest.raises(Overloaded) as refused:
+            await writer.submit(one)
+        assert refused.value.retry_after_s == 3.0
+        gate.set()
+        assert [await first, *[await f for f in queued]] == [[True]] * 3
+        await writer.stop()
+
+    asyncio.run(scenario())
+
+
+def test_an_overloaded_service_says_when_to_come_back(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    token = register(api, "h1")
+    writer: ReportWriter = api.app.state.report_writer  # type: ignore[attr-defined]
+
+    async def full(_: object) -> list[bool]:
+        raise Overloaded("too many reports waiting to be stored: try again shortly", 2.0)
+
+    monkeypatch.setattr(writer, "submit", full)
+    r = api.post("/v1/vehicles/h1/reports", json=report(), headers=token)
+    assert r.status_code == 503 and r.headers["retry-after"] == "2"
