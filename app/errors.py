@@ -3,7 +3,9 @@ HTTP status. Anything else is a bug: a logged 500 that names its request id."""
 
 from __future__ import annotations
 
+from app.limits import RateLimited
 from ledger import errors as store
+from registry import errors as records
 from sim.scenario import ScenarioError
 
 
@@ -30,6 +32,7 @@ class Overloaded(Exception):
 STATUS: list[tuple[type[Exception], int]] = [
     (Unauthorized, 401),
     (Forbidden, 403),
+    (records.Forbidden, 403),
     (store.NotFound, 404),
     (store.AlreadyExists, 409),
     (store.ConflictingUpdate, 409),
@@ -40,6 +43,7 @@ STATUS: list[tuple[type[Exception], int]] = [
     (store.InsufficientFunds, 409),
     (store.CapacityExceeded, 409),
     (Conflict, 409),
+    (RateLimited, 429),
     (store.InvalidInput, 422),
     (ScenarioError, 422),
     (Overloaded, 503),

@@ -7,6 +7,7 @@ uvicorn --factory app.main:create_app
 from __future__ import annotations
 
 import logging
+import math
 import re
 import secrets
 import time
@@ -14,24 +15,32 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
+import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
+from starlette.exceptions import HTTPException
+from starlette.routing import Match
 
 from app.api import auditor, operator, stream, vehicle
-from app.errors import STATUS, Overloaded, status_of
+from app.api.stream import Streams
+from app.errors import STATUS, status_of
+from app.housekeeping import Housekeeping
 from app.metrics import Metrics
+from app.middleware import RequestGuard
 from app.reports import ReportWriter
 from app.schemas import HealthRead, ReadyRead
 from app.settings import Settings, get_settings
 from app.sp import SocialPlanner
+from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
-from ledger.service import create_ledger
-from registry import Registry
+from ledger.service import Ledger
+from registry import ClockBounds, Registry
 from sim.scenario import load_scenario
 
 log = logging.getLogger("app")
+ROUTERS = (operator.router, vehicle.router, auditor.router, stream.router)
 REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 """A caller's own X-Request-ID is kept when it looks like an id; else a new one is made."""
 
@@ -44,40 +53,51 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.migrate_on_start:
             upgrade_to_head(settings.database_url)
-        ledger = create_ledger(settings.database_url, create_schema=False, clock=clock)
-        registry = Registry(ledger.engine, clock)
-        app.state.planner = SocialPlanner(ledger, registry, scenario, clock)
+        engine = make_engine(
+            settings.database_url,
+            pool_size=settings.db_pool_size,
+            pool_timeout_s=settings.db_pool_timeout_s,
+            lock_timeout_ms=settings.db_lock_timeout_ms,
+            statement_timeout_ms=settings.db_statement_timeout_ms,
+        )
+        # as many worker threads as connections: no thread waits for one
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.db_pool_size
+        ledger = Ledger(engine, clock=clock)
+        ledger.setup()
+        bounds = ClockBounds(
+            settings.clock_rate_max, settings.clock_jump_max_s, settings.first_report_window_s
+        )
+        registry = Registry(engine, clock, settings.history_spacing_s, bounds)
+        app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
         app.state.head_revision = head_revision(settings.database_url)
         app.state.report_writer = writer = ReportWriter(registry.reports.record)
+        app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
         writer.start()
+        chores.start(warm_up=settings.warm_up_on_start)
         yield
+        await chores.stop()
         await writer.stop()
-        ledger.engine.dispose()
+        engine.dispose()
 
     app = FastAPI(title="Social Planner", version="0.1.0", lifespan=lifespan)
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
-    for router in (operator.router, vehicle.router, auditor.router, stream.router):
+    app.state.streams = Streams(settings)
+    for router in ROUTERS:
         app.include_router(router)
-    _add_middleware(app, settings, metrics)
+    _add_middleware(app, metrics)
+    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes)
     _add_error_handlers(app)
     _add_health(app, metrics)
     return app
 
 
-def _add_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
+def _add_middleware(app: FastAPI, metrics: Metrics) -> None:
     @app.middleware("http")
-    async def measure_and_bound(request: Request, call_next: Any) -> Response:
+    async def measure(request: Request, call_next: Any) -> Response:
         given = request.headers.get("x-request-id", "")
         request_id = given if REQUEST_ID.fullmatch(given) else secrets.token_hex(8)
         request.state.request_id = request_id
-        length = request.headers.get("content-length")
-        if length is not None and (not length.isdigit() or int(length) > settings.max_body_bytes):
-            return JSONResponse(
-                {"detail": f"request body over {settings.max_body_bytes} bytes"},
-                status_code=413,
-                headers={"X-Request-ID": request_id},
-            )
         started = time.perf_counter()
         response: Response = await call_next(request)
         response.headers["X-Request-ID"] = request_id
@@ -87,6 +107,19 @@ def _add_middleware(app: FastAPI, settings: Settings, metrics: Metrics) -> None:
             time.perf_counter() - started
         )
         return response
+
+
+def allowed_methods(app: FastAPI, scope: dict[str, Any]) -> list[str]:
+    """Every method some route serves at this path (a path served by several routers)."""
+    methods: set[str] = set()
+    routes = [*app.router.routes, *(route for router in ROUTERS for route in router.routes)]
+    for route in routes:
+        if not hasattr(route, "path_regex"):
+            continue
+        match, _ = route.matches({**scope, "method": "GET"})
+        if match is not Match.NONE:
+            methods |= getattr(route, "methods", None) or set()
+    return sorted(methods)
 
 
 def _add_error_handlers(app: FastAPI) -> None:
@@ -101,9 +134,9 @@ def _add_error_handlers(app: FastAPI) -> None:
         headers: dict[str, str] = {}
         if status == 401:
             headers["WWW-Authenticate"] = "Bearer"
-        if status == 503:
-            retry = exc.retry_after_s if isinstance(exc, Overloaded) else 1.0
-            headers["Retry-After"] = str(max(1, round(retry)))
+        if status in (429, 503):
+            retry = getattr(exc, "retry_after_s", 1.0)
+            headers["Retry-After"] = str(max(1, math.ceil(retry)))
         return JSONResponse({"detail": str(exc)}, status_code=status, headers=headers)
 
     for kind in {kind for kind, _ in STATUS} | {Exception}:
@@ -115,6 +148,13 @@ def _add_error_handlers(app: FastAPI) -> None:
             f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
         )
         return JSONResponse({"detail": problems}, status_code=422)
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = ", ".join(allowed_methods(app, dict(request.scope)))
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
 
 
 def _add_health(app: FastAPI, metrics: Metrics) -> None:
@@ -135,16 +175,20 @@ def _add_health(app: FastAPI, metrics: Metrics) -> None:
         responses={503: {"model": ReadyRead, "description": "not ready"}},
     )
     def readyz(request: Request) -> Response:
-        """Ready when the database answers and its schema is at the newest migration."""
+        """Ready when the solvers are warm, the database answers and its schema is at the
+        newest migration. A failure says what is not ready, never why in detail (that is
+        in the log)."""
         sp: SocialPlanner | None = getattr(request.app.state, "planner", None)
-        if sp is None:
+        chores: Housekeeping | None = getattr(request.app.state, "housekeeping", None)
+        if sp is None or chores is None:
             return JSONResponse({"status": "starting"}, status_code=503)
+        if not chores.warm:
+            return JSONResponse({"status": "warming up"}, status_code=503)
         try:
             revision = current_revision(sp.registry.engine)
-        except Exception as exc:  # noqa: BLE001 - any database failure means not ready
-            return JSONResponse(
-                {"status": "database unreachable", "detail": str(exc)}, status_code=503
-            )
+        except Exception:  # noqa: BLE001 - any database failure means not ready
+            log.warning("readiness: the database does not answer", exc_info=True)
+            return JSONResponse({"status": "database unreachable"}, status_code=503)
         head = request.app.state.head_revision
         if revision != head:
             return JSONResponse(

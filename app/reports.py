@@ -16,9 +16,9 @@ from collections.abc import Callable, Sequence
 from fastapi.concurrency import run_in_threadpool
 
 from app.errors import Overloaded
-from registry import MAX_BATCH_REPORTS, StateReport
+from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 
-Write = Callable[[Sequence[StateReport]], list[bool]]
+Write = Callable[[Sequence[StateReport]], list[Outcome]]
 MAX_QUEUED = 10_000
 """Requests (a report or a batch each) waiting for a write, at most."""
 
@@ -32,7 +32,7 @@ class ReportWriter:
         retry_after_s: float = 1.0,
     ) -> None:
         self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
-        self._queue: asyncio.Queue[tuple[list[StateReport], asyncio.Future[list[bool]]]] = (
+        self._queue: asyncio.Queue[tuple[list[StateReport], asyncio.Future[list[Outcome]]]] = (
             asyncio.Queue(maxsize=max_queued)
         )
         self._task: asyncio.Task[None] | None = None
@@ -48,11 +48,11 @@ class ReportWriter:
             except asyncio.CancelledError:
                 pass
 
-    async def submit(self, reports: list[StateReport]) -> list[bool]:
-        """Store the reports; True for each one stored, False for each one ignored (stale)."""
+    async def submit(self, reports: list[StateReport]) -> list[Outcome]:
+        """Store the reports; what became of each (stored, stale, implausible)."""
         if self._task is None or self._task.done():
             return await run_in_threadpool(self.write, reports)
-        future: asyncio.Future[list[bool]] = asyncio.get_running_loop().create_future()
+        future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
         try:
             self._queue.put_nowait((reports, future))
         except asyncio.QueueFull:
@@ -61,7 +61,7 @@ class ReportWriter:
             ) from None
         return await future
 
-    async def _collect(self) -> list[tuple[list[StateReport], asyncio.Future[list[bool]]]]:
+    async def _collect(self) -> list[tuple[list[StateReport], asyncio.Future[list[Outcome]]]]:
         """The next batch: the first waiting request, then whatever arrives within
         ``max_wait_s``, up to ``MAX_BATCH_REPORTS`` reports."""
         loop = asyncio.get_running_loop()

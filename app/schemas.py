@@ -15,7 +15,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from planner.record import LateralRecord, Phase, TickRecord, TrajectoryRecord
-from registry import ID_REGEX, MAX_BATCH_REPORTS, STATION_TYPES
+from registry import ID_REGEX, MAX_BATCH_REPORTS, MAX_OBSERVATIONS, STATION_TYPES
 
 ID = Field(pattern=ID_REGEX)
 StationType = Literal["CAV", "HDV", "obstacle"]
@@ -24,7 +24,10 @@ T = TypeVar("T")
 
 
 class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    """An input: unknown fields are refused, and nothing is coerced (``true``, ``"5"`` or
+    ``1e3`` is no integer number of tokens; a float field takes JSON integers)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class _Out(BaseModel):
@@ -39,14 +42,28 @@ class Position(_In):
     y_m: float = Field(ge=-100.0, le=100.0)
 
 
+class ObservedObject(_In):
+    """A neighbour a CAV's sensors see (in the spirit of ETSI's Collective Perception
+    Message): its station id (as the CAV associates it), position and speed, and their
+    standard deviations."""
+
+    station_id: str = ID
+    position: Position
+    speed_mps: float = Field(ge=0.0, le=100.0)
+    position_sigma_m: float = Field(gt=0.0, le=100.0)
+    speed_sigma_mps: float = Field(gt=0.0, le=50.0)
+
+
 class ReportCreate(_In):
-    """A vehicle's state (CAM-like). The station id comes from the credential."""
+    """A vehicle's state (CAM-like). The station id comes from the credential. A CAV may
+    add what its sensors observe of its neighbours (only CAVs' observations are taken)."""
 
     generation_time_s: float = Field(ge=0.0, le=1e9)
     position: Position
     heading_rad: float = Field(ge=-3.15, le=3.15)
     speed_mps: float = Field(ge=0.0, le=100.0)
     acceleration_mps2: float = Field(default=0.0, ge=-20.0, le=20.0)
+    observations: list[ObservedObject] = Field(default_factory=list, max_length=MAX_OBSERVATIONS)
 
 
 class ReportBatch(_In):
@@ -103,6 +120,8 @@ Tokens = Annotated[int, Field(ge=0, le=10**15)]
 
 class PeriodCreate(_In):
     period_id: str = ID
+    cav_id: str = ID
+    """The CAV whose maneuver the period is for: no other CAV may run one in it."""
     tolls_tokens: dict[StationKey, Tokens] = Field(
         min_length=1, max_length=1000, json_schema_extra={"additionalProperties": False}
     )
@@ -220,6 +239,14 @@ class ManeuverRead(_Out):
     participants: list[str]
     phase: Phase
     next_k: int
+    ended_reason: str | None = None
+    """Why it ended early (abandoned, aborted by the operator)."""
+
+
+class ResetRead(BaseModel):
+    station_id: str
+    removed: int
+    """Stored reports and observations forgotten."""
 
 
 class TickCreate(_In):

@@ -1,7 +1,8 @@
 """Service settings, from the environment (prefix ``CCC_``) with safe defaults.
 
 ``DATABASE_URL`` (no prefix) overrides the database; the default is an SQLite file.
-Placeholder secrets are refused outside ``environment = "development"``.
+Outside ``environment = "development"`` the staff tokens must be real secrets: at least
+32 characters, different from each other, and no placeholder in any case.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sim.scenario import PAPER_SCENARIO
 
 PLACEHOLDER = "change-me"
+MIN_TOKEN_LENGTH = 32
 
 
 class Settings(BaseSettings):
@@ -33,18 +35,81 @@ class Settings(BaseSettings):
     credential_lifetime_s: float = Field(default=24 * 3600.0, gt=0)
     max_page_size: int = Field(default=500, ge=1, le=1000)
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
-    ws_messages_per_s: float = Field(default=50.0, gt=0)
-    """Per vehicle stream: a 10 Hz vehicle sends a report, a tick and an advice request."""
-    ws_burst: float = Field(default=100.0, ge=1)
+    """Largest request body, counted as it streams in (413 past it)."""
     migrate_on_start: bool = True
     """Upgrade the database to the newest migration at start."""
+    warm_up_on_start: bool = True
+    """Compile and run every solver once before /readyz says ready."""
+
+    # -- the database -------------------------------------------------------------------
+    db_pool_size: int = Field(default=20, ge=1, le=200)
+    """Connections; the worker threads are as many, so no thread waits for one."""
+    db_pool_timeout_s: float = Field(default=5.0, gt=0)
+    """A request that waits longer for a connection gets 503 with Retry-After."""
+    db_lock_timeout_ms: int = Field(default=2000, ge=0)
+    """PostgreSQL: a lock not granted in this time fails the statement (then retried)."""
+    db_statement_timeout_ms: int = Field(default=10_000, ge=0)
+    """PostgreSQL: a statement running longer is cancelled (503)."""
+
+    # -- what the SP believes -----------------------------------------------------------
+    clock_rate_max: float = Field(default=50.0, ge=1.0)
+    """How much faster than the server's clock a vehicle's clock may run (a simulation may
+    play faster than real time): a report may be at most ``clock_jump_max_s`` plus this
+    rate times the server time elapsed ahead of the vehicle's previous one."""
+    clock_jump_max_s: float = Field(default=10.0, gt=0)
+    first_report_window_s: float = Field(default=30.0, gt=0)
+    """A vehicle's first report (or its first after a reset) must lie this close to the
+    road's clock (the newest report of the other vehicles, carried to now)."""
+    measurement_window_periods: float = Field(default=3.0, gt=0)
+    """A report farther than this many sampling periods from t_k does not measure the
+    vehicle at t_k: a human driver is then non-compliant (M_i = 0), never compliant."""
+    history_spacing_s: float = Field(default=0.025, gt=0)
+    """At most one stored report per vehicle per this much of its clock (a quarter of the
+    paper's 0.1 s sampling period)."""
+    observation_sigma_floor_m: float = Field(default=0.01, gt=0)
+    """The smallest position uncertainty a CAV's observation is believed to have (with the
+    paper's e_max = 0.2 the sensors must resolve centimetres to measure anyone fairly)."""
+    self_report_sigma_m: float = Field(default=0.5, gt=0)
+    """The position uncertainty of a vehicle's own report (GNSS class)."""
+
+    # -- bounds on what one vehicle may start -------------------------------------------
+    max_active_maneuvers_per_cav: int = Field(default=1, ge=1, le=100)
+    maneuver_idle_timeout_s: float = Field(default=30.0, gt=0)
+    """A maneuver not ticked for this long (server time) is ended as abandoned."""
+    vehicle_requests_per_s: float = Field(default=40.0, gt=0)
+    """Lane-change and tick requests per vehicle (over REST and its streams together)."""
+    ws_messages_per_s: float = Field(default=50.0, gt=0)
+    """Per vehicle, over all its streams: a 10 Hz vehicle sends a report, a tick and an
+    advice request."""
+    ws_burst: float = Field(default=100.0, ge=1)
+    ws_max_message_bytes: int = Field(default=65_536, ge=1024)
+    max_streams_per_vehicle: int = Field(default=2, ge=1, le=16)
+    credential_recheck_s: float = Field(default=2.0, gt=0)
+    """An open stream re-checks its credential this often (rotated or expired: 4401)."""
+    period_expiry_scan_s: float = Field(default=5.0, gt=0)
+    """How often the service expires the periods past their deadline."""
 
     @model_validator(mode="after")
-    def _no_placeholders_in_production(self) -> Settings:
-        if self.environment != "development":
-            for name in ("operator_token", "auditor_token"):
-                if getattr(self, name).get_secret_value().startswith(PLACEHOLDER):
-                    raise ValueError(f"{name} is a placeholder; set CCC_{name.upper()}")
+    def _real_secrets_outside_development(self) -> Settings:
+        for name in ("operator_token", "auditor_token"):
+            if not getattr(self, name).get_secret_value().strip():
+                raise ValueError(f"{name} is empty; set CCC_{name.upper()}")
+        if self.environment == "development":
+            return self
+        tokens = {
+            name: getattr(self, name).get_secret_value()
+            for name in ("operator_token", "auditor_token")
+        }
+        for name, token in tokens.items():
+            if PLACEHOLDER in token.lower():
+                raise ValueError(f"{name} is a placeholder; set CCC_{name.upper()}")
+            if len(token.strip()) < MIN_TOKEN_LENGTH or token != token.strip():
+                raise ValueError(
+                    f"{name} must be at least {MIN_TOKEN_LENGTH} characters without "
+                    "surrounding spaces"
+                )
+        if tokens["operator_token"] == tokens["auditor_token"]:
+            raise ValueError("the operator and auditor tokens must differ")
         return self
 
 

@@ -25,25 +25,60 @@ def is_sqlite(engine: Engine) -> bool:
     return engine.dialect.name == "sqlite"
 
 
-def make_engine(url: str, *, pool_size: int = 10) -> Engine:
-    """An engine for a ``sqlite:///FILE`` or ``postgresql+psycopg://...`` URL."""
+def make_engine(
+    url: str,
+    *,
+    pool_size: int = 10,
+    pool_timeout_s: float = 30.0,
+    lock_timeout_ms: int | None = None,
+    statement_timeout_ms: int | None = None,
+) -> Engine:
+    """An engine for a ``sqlite:///FILE`` or ``postgresql+psycopg://...`` URL.
+
+    ``pool_size`` connections at most (no overflow: a service sizes its worker threads to
+    it); waiting longer than ``pool_timeout_s`` for one fails (``db.errors.Unavailable``).
+    On PostgreSQL every connection gets ``lock_timeout`` and ``statement_timeout`` (a
+    stalled writer elsewhere makes statements fail in bounded time instead of piling up).
+    """
     parsed = make_url(url)
     backend = parsed.get_backend_name()
+    pool = {"pool_size": pool_size, "max_overflow": 0, "pool_timeout": pool_timeout_s}
     if backend == "sqlite":
         if parsed.database in (None, "", ":memory:"):
             raise InvalidInput("the SQLite database needs a file, not an in-memory database")
         engine = create_engine(
-            parsed,
-            pool_size=pool_size,
-            max_overflow=pool_size,
-            connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000},
+            parsed, **pool, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}
         )
         _configure_sqlite(engine)
         return engine
     if backend == "postgresql":
         # No pre-ping: a dropped connection fails the write, which is retried (idempotent).
-        return create_engine(parsed, pool_size=pool_size, max_overflow=pool_size)
+        engine = create_engine(parsed, **pool)
+        _configure_postgresql(engine, lock_timeout_ms, statement_timeout_ms)
+        return engine
     raise InvalidInput(f"unsupported database backend {backend!r} (use sqlite or postgresql)")
+
+
+def _configure_postgresql(
+    engine: Engine, lock_timeout_ms: int | None, statement_timeout_ms: int | None
+) -> None:
+    settings = [
+        f"SET {name} = {int(value)}"
+        for name, value in (
+            ("lock_timeout", lock_timeout_ms),
+            ("statement_timeout", statement_timeout_ms),
+        )
+        if value is not None
+    ]
+    if not settings:
+        return
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        with dbapi_connection.cursor() as cursor:
+            for statement in settings:
+                cursor.execute(statement)
+        dbapi_connection.commit()
 
 
 def _configure_sqlite(engine: Engine) -> None:

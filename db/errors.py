@@ -36,3 +36,7 @@ class ConstraintViolation(StoreError):
 
 class Unavailable(StoreError):
     """The database is unreachable, or stayed busy beyond the bounded retries."""
+
+
+class Forbidden(StoreError):
+    """The record belongs to someone else (a period opened for another CAV)."""

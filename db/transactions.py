@@ -14,6 +14,7 @@ from typing import TypeVar
 
 from sqlalchemy import Connection, Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from db.engine import READ_ONLY_OPTION, is_sqlite
 from db.errors import ConstraintViolation, StoreError, Unavailable
@@ -38,8 +39,10 @@ def read(engine: Engine, operation: Callable[[Connection], R], *, snapshot: bool
                 conn = conn.execution_options(isolation_level="REPEATABLE READ")
             with conn.begin():
                 return operation(conn)
+    except PoolTimeout as exc:
+        raise Unavailable("no database connection free: try again shortly") from exc
     except OperationalError as exc:
-        raise Unavailable(f"database unavailable: {exc.orig}") from exc
+        raise Unavailable(f"database unavailable: {_reason(exc)}") from exc
 
 
 def write(
@@ -61,13 +64,29 @@ def write(
                 return operation(conn)
         except IntegrityError as exc:
             raise refused(f"the database refused the write: {exc.orig}") from exc
+        except PoolTimeout as exc:
+            raise Unavailable("no database connection free: try again shortly") from exc
         except OperationalError as exc:
             if not transient(exc):
-                raise Unavailable(f"database unavailable: {exc.orig}") from exc
+                raise Unavailable(f"database unavailable: {_reason(exc)}") from exc
             if attempt + 1 == attempts:
-                raise Unavailable(f"database busy after {attempt + 1} attempts") from exc
+                raise Unavailable(
+                    f"database busy after {attempt + 1} attempts ({_reason(exc)})"
+                ) from exc
             time.sleep(random.uniform(*BACKOFF_S) * (2**attempt))
     raise AssertionError("unreachable")
+
+
+def _reason(exc: DBAPIError) -> str:
+    """What went wrong, in a few words and without the statement or its parameters."""
+    sqlstate = getattr(exc.orig, "sqlstate", None)
+    if sqlstate == "57014":
+        return "a statement took longer than the statement timeout"
+    if sqlstate == "55P03":
+        return "a lock was not granted within the lock timeout"
+    if exc.connection_invalidated:
+        return "the connection was lost"
+    return type(exc.orig).__name__
 
 
 def transient(exc: DBAPIError) -> bool:

@@ -51,14 +51,30 @@ def database_url() -> str:
 
 
 def _configure(connection: Connection) -> None:
-    context.configure(
-        connection=connection,
-        target_metadata=target_metadata,
-        render_as_batch=connection.dialect.name == "sqlite",
-        compare_type=True,
-    )
-    with context.begin_transaction():
-        context.run_migrations()
+    # SQLite rebuilds a table to alter it (batch mode): with foreign keys enforced the
+    # rebuild of a referenced table fails. The pragma only works outside a transaction.
+    relax = connection.dialect.name == "sqlite" and not connection.in_transaction()
+    raw = connection.connection.driver_connection
+    if relax:
+        raw.execute("PRAGMA foreign_keys = OFF")  # type: ignore[union-attr]
+    try:
+        context.configure(
+            connection=connection,
+            target_metadata=target_metadata,
+            render_as_batch=connection.dialect.name == "sqlite",
+            compare_type=True,
+        )
+        with context.begin_transaction():
+            context.run_migrations()
+        if relax and connection.in_transaction():
+            connection.commit()
+    except BaseException:
+        if relax and connection.in_transaction():
+            connection.rollback()
+        raise
+    finally:
+        if relax:
+            raw.execute("PRAGMA foreign_keys = ON")  # type: ignore[union-attr]
 
 
 def run_migrations_offline() -> None:

@@ -25,7 +25,7 @@ one-sample lag that eq. 5 prescribes.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -231,19 +231,23 @@ class ComplianceController:
             p.w_i,
         )
 
-    def step(self, errors: Mapping[str, float]) -> ComplianceState:
+    def step(self, errors: Mapping[str, float], unseen: Collection[str] = ()) -> ComplianceState:
         """Take the state errors e_i(t_k) of one sampling time and advance the loop by one k.
 
-        Agents without an error this tick (not measured) keep their values. CAVs are
-        compliant by design: M = 1 whatever their numerical error (paper Sec. II).
+        Agents without an error this tick keep their values. CAVs are compliant by design:
+        M = 1 whatever their numerical error (paper Sec. II). A human driver in ``unseen``
+        (nothing credible says where it is at t_k) is non-compliant, M = 0, never compliant.
         """
-        unknown = set(errors) - set(self.agents)
+        unknown = (set(errors) | set(unseen)) - set(self.agents)
         if unknown:
             raise ValueError(f"errors for unknown agents {sorted(unknown)}")
         p, old = self.params, self.state
         measured = {
             a: (p.measure_compliance(e) if self.agents[a].human else 1.0) for a, e in errors.items()
         }
+        for a in unseen:
+            if self.agents[a].human:
+                measured[a] = 0.0
         compliance_avg = dict(old.compliance_avg)
         for a, m in measured.items():
             compliance_avg[a] = windowed_average(old.compliance_avg[a], m, p.gamma)

@@ -33,6 +33,7 @@ from planner.compliance import (
     ComplianceState,
     ControllerMode,
 )
+from planner.measurement import Source
 from planner.merging import (
     MergePlanner,
     PairOption,
@@ -175,6 +176,7 @@ class LaneChangeProcess:
         self.references: dict[str, LongitudinalTrajectory] = {}
         self.lateral: LateralResult | None = None
         self.lateral_start_s: float | None = None
+        self._sources: dict[str, str] = {}
         self.last_plan: TickPlan | None = None
         """The full plan of the last longitudinal tick (every pair option), for inspection."""
 
@@ -187,17 +189,33 @@ class LaneChangeProcess:
             return math.inf
         return self.lateral.trajectory.end_s - self.start_s
 
-    def tick(self, time_s: float, states: Mapping[str, VehicleState]) -> TickRecord:
-        """Steps 3-5 at t_k = ``time_s`` given every vehicle's measured state."""
+    def tick(
+        self,
+        time_s: float,
+        states: Mapping[str, VehicleState],
+        sources: Mapping[str, str] | None = None,
+        allowances: Mapping[str, float] | None = None,
+    ) -> TickRecord:
+        """Steps 3-5 at t_k = ``time_s`` given every vehicle's state. ``sources`` says
+        where each state comes from (``planner.measurement.Source``; default: its report);
+        a human driver whose source is ``none`` is measured non-compliant. ``allowances``
+        is the part of each error that measurement noise explains (it is forgiven)."""
         missing = set(self.info) - set(states)
         if missing:
             raise ValueError(f"no state reported for {sorted(missing)}")
         if self.phase is Phase.LATERAL and self._lateral_done(time_s):
             self.phase = Phase.COMPLETED
+        sources = dict(sources or {})
+        self._sources = {a: sources.get(a, Source.REPORT) for a in self.compliance.agents}
         if self.phase.ended:
             return self._record(time_s, self._costs(), None)
         costs = self._costs()
-        compliance = self.compliance.step(self._errors(time_s, states))
+        unseen = [a for a, source in self._sources.items() if source == Source.NONE]
+        errors = self._errors(time_s, states)
+        for a, allowance in (allowances or {}).items():
+            if a in errors:
+                errors[a] = max(errors[a] - allowance, 0.0)
+        compliance = self.compliance.step(errors, unseen)
         if self.phase is Phase.LATERAL:
             self._plan_lane_keeping(time_s, states)
             return self._record(time_s, costs, compliance, fresh_references=True)
@@ -349,7 +367,7 @@ class LaneChangeProcess:
             pair=self._pair_record(),
             numbering=dict(self.numbering),
             costs_in_force=costs,
-            assessment=None if compliance is None else assessment_of(compliance),
+            assessment=None if compliance is None else assessment_of(compliance, self._sources),
             references={v: TrajectoryRecord.of(t) for v, t in self.references.items()},
             fresh_references=fields.pop("fresh_references", False),
             lateral=None if lateral is None else LateralRecord.of(lateral),
@@ -363,8 +381,12 @@ class LaneChangeProcess:
         return record
 
 
-def assessment_of(state: ComplianceState) -> AssessmentRecord:
-    """The loop after a tick as the record shows it: each agent measured at this tick."""
+def assessment_of(
+    state: ComplianceState, sources: Mapping[str, str] | None = None
+) -> AssessmentRecord:
+    """The loop after a tick as the record shows it: each agent measured at this tick, and
+    where its state came from."""
+    sources = sources or {}
     return AssessmentRecord(
         state.global_cost,
         {
@@ -374,6 +396,7 @@ def assessment_of(state: ComplianceState) -> AssessmentRecord:
                 compliance_probability=state.compliance_probability[a],
                 error=state.error.get(a, 0.0),
                 individual_cost=state.individual_cost[a],
+                measured_from=sources.get(a, Source.REPORT),
             )
             for a in state.compliance_avg
         },

@@ -82,6 +82,9 @@ class AgentAssessment:
     """e_i(t_k)."""
     individual_cost: float
     """c_i(k+1), after this tick's update (eq. 2)."""
+    measured_from: str = "report"
+    """report (its own), observation (what the CAVs saw: its report was not believed) or
+    none (nothing credible near t_k: M_i = 0), see ``planner.measurement.Source``."""
 
 
 @dataclass(frozen=True)

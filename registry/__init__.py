@@ -24,7 +24,16 @@ from db.ids import ID_REGEX
 from registry.config.service import ConfigStore
 from registry.maneuvers.records import ManeuverRecord, StoredTick
 from registry.maneuvers.service import ManeuverStore
-from registry.reports.records import MAX_BATCH_REPORTS, REPORT_HISTORY_S, StateReport
+from registry.reports.records import (
+    MAX_BATCH_REPORTS,
+    MAX_OBSERVATIONS,
+    REPORT_HISTORY_S,
+    ClockBounds,
+    Observation,
+    ObservationRecord,
+    Outcome,
+    StateReport,
+)
 from registry.reports.service import ReportStore
 from registry.vehicles.records import STATION_TYPES, VehicleRecord
 from registry.vehicles.service import VehicleStore
@@ -33,10 +42,16 @@ from registry.vehicles.service import VehicleStore
 class Registry:
     """The four stores on one engine (SQLite or PostgreSQL)."""
 
-    def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        clock: Callable[[], float] = time.time,
+        history_spacing_s: float = 0.0,
+        clock_bounds: ClockBounds | None = None,
+    ) -> None:
         self.engine = engine
         self.vehicles = VehicleStore(engine, clock)
-        self.reports = ReportStore(engine, clock)
+        self.reports = ReportStore(engine, clock, history_spacing_s, clock_bounds)
         self.maneuvers = ManeuverStore(engine, clock)
         self.config = ConfigStore(engine, clock)
 
@@ -50,6 +65,11 @@ class Registry:
 __all__ = [
     "ID_REGEX",
     "MAX_BATCH_REPORTS",
+    "MAX_OBSERVATIONS",
+    "ClockBounds",
+    "Observation",
+    "ObservationRecord",
+    "Outcome",
     "REPORT_HISTORY_S",
     "STATION_TYPES",
     "ManeuverRecord",

@@ -43,6 +43,10 @@ class ExperimentName(StrEnum):
     table1 = "table1"
 
 
+SERVE_LIMITS = {"limit_concurrency": 1000, "timeout_keep_alive": 5, "ws_max_size": 65_536}
+"""What one service process takes at most (uvicorn's own defaults set no concurrency bound
+and accept 16 MiB WebSocket messages)."""
+
 ScenarioOption = Annotated[
     Path, typer.Option("--scenario", help="Scenario TOML file.", show_default=True)
 ]
@@ -105,12 +109,32 @@ def serve(
     host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port.", min=1, max=65535)] = 8000,
     workers: Annotated[int, typer.Option(help="Worker processes.", min=1, max=64)] = 1,
+    limit_concurrency: Annotated[
+        int, typer.Option(help="Connections and tasks at once; past it new ones get 503.")
+    ] = SERVE_LIMITS["limit_concurrency"],
+    timeout_keep_alive: Annotated[
+        int, typer.Option(help="Seconds an idle keep-alive connection is kept.")
+    ] = SERVE_LIMITS["timeout_keep_alive"],
+    ws_max_size: Annotated[
+        int, typer.Option(help="Largest WebSocket message in bytes.")
+    ] = SERVE_LIMITS["ws_max_size"],
 ) -> None:
     """Start the Social Planner service (settings from the environment: DATABASE_URL,
-    CCC_OPERATOR_TOKEN, CCC_AUDITOR_TOKEN, ...; an SQLite file by default)."""
+    CCC_OPERATOR_TOKEN, CCC_AUDITOR_TOKEN, ...; an SQLite file by default). Put a proxy
+    with per-client limits and header timeouts in front of it (docs/deploy.md)."""
     import uvicorn
 
-    uvicorn.run("app.main:create_app", factory=True, host=host, port=port, workers=workers)
+    uvicorn.run(
+        "app.main:create_app",
+        factory=True,
+        host=host,
+        port=port,
+        workers=workers,
+        limit_concurrency=limit_concurrency,
+        timeout_keep_alive=timeout_keep_alive,
+        ws_max_size=ws_max_size,
+        http="app.serving:HeadTimeoutProtocol",  # a deadline on request heads
+    )
 
 
 sim = typer.Typer(no_args_is_help=True, help="Play scenarios against an SP service.")

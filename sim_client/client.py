@@ -125,13 +125,13 @@ class SPClient:
             {"transfer_id": transfer_id, "amount_tokens": amount_tokens},
         )
 
-    def open_period(self, period_id: str, tolls_tokens: dict[str, int]) -> Any:
+    def open_period(self, period_id: str, tolls_tokens: dict[str, int], cav_id: str) -> Any:
         return self._call(
             "POST",
             "/v1/periods",
             self._operator,
             f"opening {period_id}",
-            {"period_id": period_id, "tolls_tokens": tolls_tokens},
+            {"period_id": period_id, "cav_id": cav_id, "tolls_tokens": tolls_tokens},
         )
 
     def close_period(self, period_id: str) -> Any:

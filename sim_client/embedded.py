@@ -11,7 +11,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import httpx
@@ -22,6 +22,8 @@ class Server:
     url: str
     operator_token: str
     auditor_token: str
+    pid: int = 0
+    """The service process (its resident memory can be read in /proc)."""
 
 
 def _free_port() -> int:
@@ -69,6 +71,14 @@ def embedded_server(
                 "--log-level",
                 "warning",
                 "--no-access-log",
+                "--limit-concurrency",
+                "1000",
+                "--timeout-keep-alive",
+                "5",
+                "--ws-max-size",
+                "65536",
+                "--http",
+                "app.serving:HeadTimeoutProtocol",
             ],
             env=env,
             stdout=log,
@@ -76,7 +86,7 @@ def embedded_server(
         )
         try:
             _wait_ready(server.url, process, Path(directory) / "server.log", ready_timeout_s)
-            yield server
+            yield replace(server, pid=process.pid)
         finally:
             process.terminate()
             try:

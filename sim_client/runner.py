@@ -57,7 +57,7 @@ def play(
     client.set_config({**(config or {}), "controller_mode": mode.value})
     committed = {h: client.wallet(h)["available_tokens"] for h in humans}
     if humans:
-        client.open_period(run_id, {h: toll_tokens for h in humans})
+        client.open_period(run_id, {h: toll_tokens for h in humans}, scenario.merging.id)
     start_s = fleet.clock_s
     world = build_world(scenario, start_s)
     _report_all(client, fleet, world)
@@ -81,7 +81,7 @@ def play(
                 "refunded": toll_tokens - forfeited,
             }
     verified = bool(client.verify()["clean"])
-    fleet.clock_s = world.time_s + 10.0
+    fleet.clock_s = world.time_s + 5.0
     fleet.runs += 1
     trace = world.trace.shifted(-start_s)
     return RunResult(scenario, mode, records, trace, ledger_verified=verified, tokens=tokens)

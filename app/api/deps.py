@@ -50,16 +50,28 @@ WriterDep = Annotated[ReportWriter, Depends(writer_of)]
 
 
 def bearer(authorization: str | None) -> str:
+    """The credential of an ``Authorization: Bearer <credential>`` header: printable
+    ASCII, never empty (only ASCII spaces around it are dropped)."""
     if not authorization or not authorization.startswith("Bearer "):
         raise Unauthorized("a bearer credential is required")
-    return authorization.removeprefix("Bearer ").strip()
+    return credential_of(authorization.removeprefix("Bearer "))
+
+
+def credential_of(text: str) -> str:
+    token = text.strip(" \t")
+    if not token or not token.isascii() or not token.isprintable() or " " in token:
+        raise Unauthorized("the bearer credential is empty or malformed")
+    return token
 
 
 def staff_role(token: str, settings: Settings) -> str | None:
-    if same_secret(token, settings.operator_token.get_secret_value()):
-        return "operator"
-    if same_secret(token, settings.auditor_token.get_secret_value()):
-        return "auditor"
+    for role, secret in (
+        ("operator", settings.operator_token),
+        ("auditor", settings.auditor_token),
+    ):
+        expected = secret.get_secret_value()
+        if expected and same_secret(token, expected):
+            return role
     return None
 
 

@@ -4,13 +4,24 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app.api.deps import ERRORS, MetricsDep, Operator, PeriodId, PlannerDep, SettingsDep, StationId
+from app.api.deps import (
+    ERRORS,
+    ManeuverId,
+    MetricsDep,
+    Operator,
+    PeriodId,
+    PlannerDep,
+    SettingsDep,
+    StationId,
+)
 from app.schemas import (
     ConfigRead,
     ConfigUpdate,
     CredentialRead,
+    ManeuverRead,
     PeriodCreate,
     PeriodRead,
+    ResetRead,
     SettlementRead,
     TopUpCreate,
     TransferRead,
@@ -90,7 +101,8 @@ def top_up(
 def open_period(body: PeriodCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator) -> PeriodRead:
     """Open a driving period: every human driver listed commits its toll."""
     metrics.ledger_operations.labels("open_period").inc()
-    return PeriodRead.model_validate(sp.accounts.open_period(body.period_id, body.tolls_tokens))
+    period = sp.accounts.open_period(body.period_id, body.tolls_tokens, body.cav_id)
+    return PeriodRead.model_validate(period)
 
 
 @router.post("/periods/{period_id}/close", operation_id="close_period")
@@ -100,6 +112,20 @@ def close_period(
     """Settle the period: charges to the pool, the rest of every toll back to its wallet."""
     metrics.ledger_operations.labels("close_period").inc()
     return SettlementRead.model_validate(sp.accounts.close_period(period_id))
+
+
+@router.delete("/vehicles/{station_id}/reports", operation_id="reset_vehicle_state")
+def reset_vehicle_state(station_id: StationId, sp: PlannerDep, _: Operator) -> ResetRead:
+    """Forget what the vehicle reported and what was observed of it (a poisoned state);
+    its next report starts afresh."""
+    return ResetRead(station_id=station_id, removed=sp.credentials.reset_state(station_id))
+
+
+@router.post("/maneuvers/{maneuver_id}/abort", operation_id="abort_maneuver")
+def abort_maneuver(maneuver_id: ManeuverId, sp: PlannerDep, _: Operator) -> ManeuverRead:
+    """End a maneuver now: C keeps its lane; its period is free again when nothing was
+    assessed in it (else close it)."""
+    return ManeuverRead.model_validate(sp.maneuvers.abort(maneuver_id))
 
 
 @router.put("/config", operation_id="set_config", response_model_exclude_none=True)

@@ -7,18 +7,20 @@ stream stays open. Close codes: 4401 no or bad credential, 4403 another vehicle'
 
 from __future__ import annotations
 
+import asyncio
+import json
 import logging
 import time
-from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
-from app.api.deps import authenticate
+from app.api.deps import authenticate, credential_of
 from app.api.vehicle import advice_read, run_tick, store_reports
-from app.errors import status_of
+from app.errors import Unauthorized, status_of
+from app.limits import PerVehicle
 from app.metrics import Metrics
 from app.reports import ReportWriter
 from app.schemas import TickRead, WsAdvice, WsReport, WsTick
@@ -28,25 +30,6 @@ from registry import VehicleRecord
 
 log = logging.getLogger("app")
 router = APIRouter(prefix="/v1")
-
-
-class TokenBucket:
-    """At most ``rate`` messages per second on average, bursts up to ``burst``."""
-
-    def __init__(
-        self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic
-    ) -> None:
-        self.rate, self.burst, self.clock = rate, burst, clock
-        self.tokens, self.last = burst, clock()
-
-    def take(self) -> bool:
-        now = self.clock()
-        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
-        self.last = now
-        if self.tokens < 1.0:
-            return False
-        self.tokens -= 1.0
-        return True
 
 
 def error_frame(status: int, detail: str) -> dict[str, Any]:
@@ -99,36 +82,120 @@ async def _answer(
     return answer
 
 
+class Streams:
+    """The open streams of this process, per vehicle, and each vehicle's message budget
+    (shared by all its streams)."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.open: dict[str, int] = {}
+        self.budget = PerVehicle(settings.ws_messages_per_s, settings.ws_burst, "messages")
+
+    def admit(self, vehicle_id: str) -> bool:
+        if self.open.get(vehicle_id, 0) >= self.settings.max_streams_per_vehicle:
+            return False
+        self.open[vehicle_id] = self.open.get(vehicle_id, 0) + 1
+        return True
+
+    def leave(self, vehicle_id: str) -> None:
+        self.open[vehicle_id] -= 1
+        if not self.open[vehicle_id]:
+            del self.open[vehicle_id]
+
+
+def stream_credential(websocket: WebSocket) -> str | None:
+    """The credential: ``Authorization: Bearer``, else the ``bearer, <credential>``
+    subprotocol (kept out of URLs and access logs), else ``?credential=``."""
+    header = websocket.headers.get("authorization", "")
+    if header.startswith("Bearer "):
+        return header.removeprefix("Bearer ")
+    offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
+    if len(offered) == 2 and offered[0] == "bearer":
+        return offered[1]
+    return websocket.query_params.get("credential")
+
+
+def _parse(text: str, limit: int) -> tuple[Any, dict[str, Any] | None]:
+    """(message, None) or (None, an error frame)."""
+    if len(text) > limit:
+        return None, error_frame(413, f"message over {limit} bytes")
+    try:
+        return json.loads(text), None
+    except (ValueError, RecursionError):
+        return None, error_frame(422, "not JSON (or nested too deeply)")
+
+
 @router.websocket("/vehicles/{station_id}/stream")
 async def stream(websocket: WebSocket, station_id: str) -> None:
-    """Authenticate with ``Authorization: Bearer <credential>`` (or ``?credential=``).
-    Messages over the rate limit are answered with status 429 and dropped."""
+    """Authenticate with ``Authorization: Bearer <credential>`` (or the ``bearer``
+    subprotocol, or ``?credential=``). Messages over the vehicle's rate are answered with
+    status 429 and dropped; the credential is checked again every few seconds (rotated or
+    expired: closed with 4401); a vehicle holds at most a few streams (4429)."""
     app = websocket.app
     sp: SocialPlanner = app.state.planner
     settings: Settings = app.state.settings
-    metrics: Metrics = app.state.metrics
-    writer: ReportWriter = app.state.report_writer
-    header = websocket.headers.get("authorization", "")
-    token = header.removeprefix("Bearer ").strip() or websocket.query_params.get("credential")
-    await websocket.accept()
-    vehicle = await authenticate(sp, token) if token else None
+    streams: Streams = app.state.streams
+    raw = stream_credential(websocket)
+    offered = websocket.headers.get("sec-websocket-protocol", "")
+    await websocket.accept(subprotocol="bearer" if offered.startswith("bearer") else None)
+    vehicle = await _vehicle_of(sp, raw)
     if vehicle is None:
         await websocket.close(code=4401, reason="unknown or expired vehicle credential")
         return
     if vehicle.vehicle_id != station_id:
         await websocket.close(code=4403, reason=f"this credential belongs to {vehicle.vehicle_id}")
         return
-    bucket = TokenBucket(settings.ws_messages_per_s, settings.ws_burst)
+    if not streams.admit(vehicle.vehicle_id):
+        await websocket.close(code=4429, reason="too many streams for this vehicle")
+        return
+    try:
+        await _serve(websocket, sp, settings, streams, vehicle, raw or "")
+    finally:
+        streams.leave(vehicle.vehicle_id)
+
+
+async def _vehicle_of(sp: SocialPlanner, raw: str | None) -> VehicleRecord | None:
+    if not raw:
+        return None
+    try:
+        token = credential_of(raw)
+    except Unauthorized:
+        return None
+    return await authenticate(sp, token)
+
+
+async def _serve(
+    websocket: WebSocket,
+    sp: SocialPlanner,
+    settings: Settings,
+    streams: Streams,
+    vehicle: VehicleRecord,
+    raw: str,
+) -> None:
+    metrics: Metrics = websocket.app.state.metrics
+    writer: ReportWriter = websocket.app.state.report_writer
+    checked = time.monotonic()
     while True:
+        if time.monotonic() - checked >= settings.credential_recheck_s:
+            again = await _vehicle_of(sp, raw)
+            if again is None or again.vehicle_id != vehicle.vehicle_id:
+                await websocket.close(code=4401, reason="the credential was rotated or expired")
+                return
+            checked = time.monotonic()
         try:
-            message = await websocket.receive_json()
+            text = await asyncio.wait_for(websocket.receive_text(), settings.credential_recheck_s)
+        except TimeoutError:
+            continue
         except WebSocketDisconnect:
             return
-        except (ValueError, KeyError):
+        except KeyError:  # a binary frame
             await websocket.send_json(error_frame(422, "not JSON"))
             continue
-        if not bucket.take():
+        message, problem = _parse(text, settings.ws_max_message_bytes)
+        if problem is None and not streams.budget.take(vehicle.vehicle_id):
             metrics.websocket_messages.labels("rate_limited").inc()
-            await websocket.send_json(error_frame(429, "message rate over the limit"))
+            problem = error_frame(429, "message rate over the limit")
+        if problem is not None:
+            await websocket.send_json(problem)
             continue
         await websocket.send_json(await _answer(sp, writer, metrics, vehicle, message))

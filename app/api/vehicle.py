@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from typing import Annotated
+
+from fastapi import APIRouter, Query
 
 from app.api.deps import (
     ERRORS,
@@ -20,6 +22,7 @@ from app.schemas import (
     AdviceRead,
     ManeuverCreate,
     ManeuverRead,
+    Page,
     ReportAck,
     ReportBatch,
     ReportCreate,
@@ -30,13 +33,28 @@ from app.schemas import (
 )
 from app.sp import SocialPlanner
 from app.sp.views import Advice
+from ledger.errors import InvalidInput
 from planner.record import TickRecord
-from registry import StateReport, VehicleRecord
+from registry import Observation, Outcome, StateReport, VehicleRecord
 
 router = APIRouter(prefix="/v1", responses=ERRORS, tags=["vehicle"])
 
 
 def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
+    if report.observations and vehicle.station_type != "CAV":
+        raise InvalidInput("only a CAV reports what it observes of its neighbours")
+    observations = tuple(
+        Observation(
+            o.station_id,
+            o.position.x_m,
+            o.position.y_m,
+            o.speed_mps,
+            o.position_sigma_m,
+            o.speed_sigma_mps,
+        )  # fmt: skip
+        for o in report.observations
+        if o.station_id != vehicle.vehicle_id
+    )
     return StateReport(
         vehicle.vehicle_id,
         report.generation_time_s,
@@ -45,6 +63,7 @@ def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
         report.heading_rad,
         report.speed_mps,
         report.acceleration_mps2,
+        observations,
     )
 
 
@@ -54,11 +73,20 @@ async def store_reports(
     vehicle: VehicleRecord,
     reports: list[ReportCreate],
 ) -> ReportAck:
-    """Queue the reports for the next batch write; answered once it is committed."""
-    stored = await writer.submit([state_report(vehicle, r) for r in reports])
-    ack = ReportAck(stored=sum(stored), ignored=len(stored) - sum(stored))
+    """Queue the reports for the next batch write; answered once it is committed. A report
+    too far ahead of the vehicle's clock is refused (422) and the plausible ones of the
+    same request are stored."""
+    outcomes = await writer.submit([state_report(vehicle, r) for r in reports])
+    ack = ReportAck(stored=outcomes.count(Outcome.STORED), ignored=outcomes.count(Outcome.STALE))
     metrics.reports.labels("stored").inc(ack.stored)
     metrics.reports.labels("ignored").inc(ack.ignored)
+    refused = [r for r, o in zip(reports, outcomes, strict=True) if o is Outcome.IMPLAUSIBLE]
+    if refused:
+        metrics.reports.labels("implausible").inc(len(refused))
+        raise InvalidInput(
+            f"generation_time_s: {refused[0].generation_time_s} is too far ahead of the "
+            f"vehicle's clock ({len(refused)} report(s) refused, {ack.stored} stored)"
+        )
     return ack
 
 
@@ -109,11 +137,27 @@ async def report_state(
 
 @router.get("/vehicles/{station_id}/advice/{maneuver_id}", operation_id="get_advice")
 def advice(
-    station_id: StationId, maneuver_id: ManeuverId, sp: PlannerDep, vehicle: CurrentVehicle
+    station_id: StationId,
+    maneuver_id: ManeuverId,
+    sp: PlannerDep,
+    vehicle: CurrentVehicle,
+    k: Annotated[int | None, Query(ge=0, le=10**9, description="that tick's advice")] = None,
 ) -> AdviceRead:
-    """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
+    """The caller's reference, the costs in force, its compliance, and C's lateral_go:
+    after the latest tick, or after tick ``k`` (the advice the caller is assessed against
+    at tick k + 1)."""
     own(vehicle, station_id)
-    return advice_read(sp.views.advice(vehicle.vehicle_id, maneuver_id))
+    return advice_read(sp.views.advice(vehicle.vehicle_id, maneuver_id, k))
+
+
+@router.get("/vehicles/{station_id}/maneuvers", operation_id="list_own_maneuvers")
+def own_maneuvers(
+    station_id: StationId, sp: PlannerDep, vehicle: CurrentVehicle
+) -> Page[ManeuverRead]:
+    """The maneuvers the caller takes part in (the newest first, the latest 100)."""
+    own(vehicle, station_id)
+    found = [ManeuverRead.model_validate(m) for m in sp.views.maneuvers_of(station_id)]
+    return Page[ManeuverRead](items=found, next_after=None)
 
 
 @router.get("/vehicles/{station_id}/wallet", operation_id="get_own_wallet")

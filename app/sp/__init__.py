@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from app.settings import Settings
 from app.sp.accounts import Accounts
 from app.sp.credentials import Credentials, IssuedCredential
 from app.sp.maneuvers import Maneuvers
@@ -29,13 +30,15 @@ class SocialPlanner:
         ledger: Ledger,
         registry: Registry,
         scenario: Scenario,
+        settings: Settings | None = None,
         clock: Callable[[], float] = time.time,
     ) -> None:
-        self.ledger, self.registry = ledger, registry
+        settings = settings or Settings()
+        self.ledger, self.registry, self.settings = ledger, registry, settings
         self.parameters = Parameters(scenario, registry)
         self.credentials = Credentials(ledger, registry, clock)
-        self.accounts = Accounts(ledger, self.parameters)
-        self.maneuvers = Maneuvers(ledger, registry, self.parameters)
+        self.maneuvers = Maneuvers(ledger, registry, self.parameters, settings, clock)
+        self.accounts = Accounts(ledger, registry, self.parameters, self.maneuvers)
         self.views = Views(ledger, registry, self.parameters)
 
 

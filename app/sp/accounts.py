@@ -1,24 +1,53 @@
-"""Money flows the operator starts: top-ups and driving periods (the ledger keeps them)."""
+"""Money flows the operator starts (top-ups and driving periods, kept by the ledger),
+and the ones the service runs by itself (periods past their deadline expire)."""
 
 from __future__ import annotations
 
+from app.errors import Conflict
+from app.sp.maneuvers import Maneuvers
 from app.sp.parameters import Parameters
+from ledger.errors import NotFound
 from ledger.schemas import PeriodRead, Settlement, TransferRead
 from ledger.service import Ledger
+from registry import Registry
 
 
 class Accounts:
-    def __init__(self, ledger: Ledger, parameters: Parameters) -> None:
-        self.ledger, self.parameters = ledger, parameters
+    def __init__(
+        self, ledger: Ledger, registry: Registry, parameters: Parameters, maneuvers: Maneuvers
+    ) -> None:
+        self.ledger, self.registry = ledger, registry
+        self.parameters, self.maneuvers = parameters, maneuvers
 
     def top_up(self, vehicle_id: str, amount_tokens: int, transfer_id: str) -> TransferRead:
-        return self.ledger.top_up(vehicle_id, amount_tokens, transfer_id)
+        try:
+            return self.ledger.top_up(vehicle_id, amount_tokens, transfer_id)
+        except NotFound:
+            # a vehicle registered before its wallet was: create the wallet and go on
+            vehicle = self.registry.vehicles.get(vehicle_id)  # NotFound when unknown
+            if vehicle.station_type == "obstacle":
+                raise
+            self.ledger.create_wallet(vehicle_id, is_human=vehicle.station_type == "HDV")
+            return self.ledger.top_up(vehicle_id, amount_tokens, transfer_id)
 
-    def open_period(self, period_id: str, tolls: dict[str, int]) -> PeriodRead:
-        """Open a period under the charge rule in force (the ledger freezes it)."""
+    def open_period(self, period_id: str, tolls: dict[str, int], cav_id: str) -> PeriodRead:
+        """Open a period for one CAV's maneuver, under the charge rule in force (the ledger
+        freezes it): only that CAV may run a maneuver in it."""
+        cav = self.registry.vehicles.get(cav_id)
+        if cav.station_type != "CAV":
+            raise Conflict(f"{cav_id!r} is not a CAV: a period is opened for a CAV's maneuver")
+        self.registry.maneuvers.bind_period(period_id, cav_id)
         _, config = self.parameters.current()
         return self.ledger.open_period(period_id, tolls, rule=self.parameters.charge_rule(config))
 
     def close_period(self, period_id: str) -> Settlement:
-        """Settle the period: charges to the pool, the rest of every toll back."""
+        """Settle the period: charges to the pool, the rest of every toll back. A tick its
+        maneuver stored but did not assess (a crash) is assessed first."""
+        maneuver = self.registry.maneuvers.of_period(period_id)
+        if maneuver is not None:
+            self.maneuvers.catch_up(maneuver)
         return self.ledger.close_period(period_id)
+
+    def expire_due(self) -> list[str]:
+        """Expire the open periods past their deadline (every toll back in full)."""
+        return self.ledger.expire_due_periods()

@@ -40,7 +40,13 @@ class Credentials:
         proclivity: float,
         lifetime_s: float,
     ) -> IssuedCredential:
-        """A new vehicle, its credential and (but for the slow vehicle) its wallet."""
+        """A new vehicle, its credential and (but for the slow vehicle) its wallet.
+
+        The wallet comes first: creating it again is no change, so a registration cut
+        short between the two is completed by the next attempt (never a vehicle without
+        its wallet)."""
+        if station_type != "obstacle":
+            self.ensure_wallet(vehicle_id, station_type)
         token = new_token()
         record = self.registry.vehicles.register(
             vehicle_id,
@@ -50,12 +56,13 @@ class Credentials:
             desired_speed_mps,
             proclivity,
         )
-        if station_type != "obstacle":
-            try:
-                self.ledger.create_wallet(vehicle_id, is_human=station_type == "HDV")
-            except AlreadyExists:
-                pass
         return IssuedCredential(record, token)
+
+    def ensure_wallet(self, vehicle_id: str, station_type: str) -> None:
+        try:
+            self.ledger.create_wallet(vehicle_id, is_human=station_type == "HDV")
+        except AlreadyExists:
+            pass  # a wallet of the other kind: the registration decides (409 below)
 
     def rotate(self, vehicle_id: str, lifetime_s: float) -> IssuedCredential:
         """A new credential; the old one stops working (here at once)."""
@@ -71,6 +78,12 @@ class Credentials:
     ) -> VehicleRecord:
         """Change a vehicle's desired speed and the SP's prior q_i of its driver."""
         return self.registry.vehicles.update(vehicle_id, desired_speed_mps, proclivity)
+
+    def reset_state(self, vehicle_id: str) -> int:
+        """Forget the vehicle's reports and what was observed of it (an operator's repair
+        of a poisoned state); rows removed."""
+        self.registry.vehicles.get(vehicle_id)  # NotFound when unknown
+        return self.registry.reports.reset(vehicle_id)
 
     def cached(self, token: str) -> tuple[bool, VehicleRecord | None]:
         """(True, what ``authenticate`` would answer) when the cache knows the credential,

@@ -9,36 +9,49 @@ between is completed from the same values (by a replay of t_k, or the next tick)
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
 from app.errors import Conflict, Forbidden
-from app.sp.parameters import Parameters
+from app.limits import PerVehicle
+from app.settings import Settings
+from app.sp.measure import Measurement, Measurer
+from app.sp.parameters import ManeuverSetup, Parameters
 from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, PeriodClosed
 from ledger.schemas import AssessmentRow, PeriodRead
 from ledger.service import Ledger
 from planner.maneuver import LaneChangeProcess, VehicleInfo
-from planner.measurement import Sample, state_at, tick_index
+from planner.measurement import tick_index
 from planner.merging import candidate_set
 from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
-from planner.vehicles import FAST_LANE, VehicleKind, VehicleState, lane_index
-from registry import REPORT_HISTORY_S, ManeuverRecord, Registry, StateReport, StoredTick
+from planner.vehicles import FAST_LANE, VehicleKind, lane_index
+from registry import ManeuverRecord, Registry, StoredTick
 
 MAX_TICK_ATTEMPTS = 3
 """How often a tick is decided again after another SP process stored the same maneuver's
 tick first (each attempt replays what that process stored)."""
 
 
-def sample_of(report: StateReport) -> Sample:
-    state = VehicleState(report.x_m, report.y_m, report.heading_rad, report.speed_mps)
-    return Sample(report.generation_time_s, state, report.accel_mps2)
-
-
 class Maneuvers:
-    def __init__(self, ledger: Ledger, registry: Registry, parameters: Parameters) -> None:
+    def __init__(
+        self,
+        ledger: Ledger,
+        registry: Registry,
+        parameters: Parameters,
+        settings: Settings,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
         self.ledger, self.registry, self.parameters = ledger, registry, parameters
+        self.settings, self.clock = settings, clock
+        self.measurer = Measurer(registry, settings)
+        self.requests = PerVehicle(
+            settings.vehicle_requests_per_s,
+            2 * settings.vehicle_requests_per_s,
+            "lane-change and tick requests",
+        )
 
     # -- Step 1 --------------------------------------------------------------------------
 
@@ -51,22 +64,29 @@ class Maneuvers:
         continue_from_period: str | None = None,
     ) -> ManeuverRecord:
         """C asks; S(t_0) is taken from the latest reports."""
+        self.requests.check(cav_id)
         cav = self.registry.vehicles.get(cav_id)
         if cav.station_type != "CAV":
             raise Forbidden("only a CAV can request a cooperative lane change")
+        active = self.registry.maneuvers.active_count(cav_id)
+        if active >= self.settings.max_active_maneuvers_per_cav:
+            raise Conflict(
+                f"{cav_id!r} has {active} maneuver(s) under way "
+                f"(at most {self.settings.max_active_maneuvers_per_cav})"
+            )
         obstacle = self.registry.vehicles.get(obstacle_id)
         if obstacle.station_type != "obstacle":
             raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
         if self.registry.maneuvers.find(maneuver_id) is not None:
             raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
-        period = None if period_id is None else self._open_period(period_id)
+        period = None if period_id is None else self._open_period(period_id, cav_id)
         _, config = self.parameters.current()
         setup = self.parameters.setup(config)
         start_s, participants = self._participants(cav_id, obstacle_id, config)
         if period is not None:
             self._check_tolls(period, participants)
-        at_t0 = self._measure(participants, start_s)
-        infos = self._infos(participants, {v: m.speed_mps for v, m in at_t0.items()})
+        at_t0 = self._measure(participants, start_s, setup)
+        infos = self._infos(participants, {v: m.speed_mps for v, m in at_t0.states.items()})
         process = LaneChangeProcess(
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
         )
@@ -79,8 +99,10 @@ class Maneuvers:
             maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
         )
 
-    def _open_period(self, period_id: str) -> PeriodRead:
+    def _open_period(self, period_id: str, cav_id: str) -> PeriodRead:
         period = self.ledger.get_period(period_id)  # NotFound when unknown
+        if self.registry.maneuvers.period_cav(period_id) != cav_id:
+            raise Forbidden(f"period {period_id!r} is not opened for {cav_id!r}")
         if not period.is_open:
             raise Conflict(f"period {period_id!r} is {period.status}")
         if period.last_k is not None:
@@ -141,6 +163,7 @@ class Maneuvers:
 
     def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> TickRecord:
         """Steps 3-5 at t_k, on the participants' reports nearest t_k. Idempotent per t_k."""
+        self.requests.check(cav_id)
         for _ in range(MAX_TICK_ATTEMPTS):
             maneuver = self.registry.maneuvers.get(maneuver_id)
             if maneuver.cav_id != cav_id:
@@ -178,14 +201,18 @@ class Maneuvers:
 
     def _advance(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord:
         setup = self.parameters.setup(maneuver.config)
-        states, notes = self._states_at(maneuver.participants, time_s, setup.sampling_period_s)
+        measured = self.measurer.measure(
+            maneuver.participants, self.humans(maneuver), time_s, setup.sampling_period_s,
+            setup.params.planner.limits,
+        )  # fmt: skip
+        states = measured.states
         infos = None
         if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
             infos = self._infos(maneuver.participants, {v: s.speed_mps for v, s in states.items()})
         process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
-        record = process.tick(time_s, states)
-        if notes:
-            record = replace(record, notes=[*record.notes, *notes])
+        record = process.tick(time_s, states, measured.sources, measured.allowances)
+        if measured.notes:
+            record = replace(record, notes=[*record.notes, *measured.notes])
         stored = StoredTick(
             maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
             record.to_dict(),
@@ -194,41 +221,51 @@ class Maneuvers:
         self._assess(maneuver, record)
         return record
 
-    def _measure(self, participants: Sequence[str], time_s: float) -> dict[str, VehicleState]:
-        states, _ = self._states_at(list(participants), time_s, None)
-        return states
+    def _measure(
+        self, participants: Sequence[str], time_s: float, setup: ManeuverSetup
+    ) -> Measurement:
+        """The participants' states at t_0 (their speeds fix the desired speeds not
+        registered)."""
+        return self.measurer.measure(
+            participants, [], time_s, setup.sampling_period_s, setup.params.planner.limits,
+            wait=False,
+        )  # fmt: skip
 
-    def _states_at(
-        self, participants: list[str], time_s: float, sampling_period_s: float | None
-    ) -> tuple[dict[str, VehicleState], list[str]]:
-        """Each participant's state at t_k (``planner.measurement``), and the notes on
-        those measured from a report farther than Delta/2 from t_k. With a sampling
-        period, every participant must have reported by t_k - Delta/2."""
-        latest = self.registry.reports.latest(participants)
-        if sampling_period_s is not None:
-            late = sorted(
-                v
-                for v in participants
-                if v not in latest or latest[v].generation_time_s < time_s - sampling_period_s / 2
-            )
-            if late:
-                raise Conflict(f"waiting for state reports at t = {time_s} from {late}")
-        history = self.registry.reports.between(
-            participants, time_s - REPORT_HISTORY_S, time_s + REPORT_HISTORY_S
+    # -- ending early ----------------------------------------------------------------------
+
+    def end_idle(self, timeout_s: float) -> list[str]:
+        """End the maneuvers nobody ticked for ``timeout_s`` of server time (abandoned);
+        their periods are free again when nothing was assessed in them."""
+        before_us = int((self.clock() - timeout_s) * 1_000_000)
+        ended = []
+        for maneuver in self.registry.maneuvers.idle(before_us):
+            try:
+                self.end(maneuver, f"abandoned: not ticked for {timeout_s:g} s")
+            except ConflictingUpdate:
+                continue  # ticked meanwhile: not idle after all
+            ended.append(maneuver.maneuver_id)
+        return ended
+
+    def abort(self, maneuver_id: str) -> ManeuverRecord:
+        """The operator ends a maneuver (C keeps its lane)."""
+        maneuver = self.registry.maneuvers.get(maneuver_id)
+        if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
+            raise Conflict(f"the maneuver has ended ({maneuver.phase})")
+        return self.end(maneuver, "aborted by the operator")
+
+    def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
+        """End the maneuver early: its last tick assessed first, its period released when
+        it assessed nothing there (the ledger numbers a period's ticks by one maneuver)."""
+        self.catch_up(maneuver)
+        free = (
+            maneuver.period_id is None or self.ledger.get_period(maneuver.period_id).last_k is None
         )
-        states: dict[str, VehicleState] = {}
-        notes: list[str] = []
-        for v in participants:
-            measured = state_at([sample_of(r) for r in (*history.get(v, []), latest[v])], time_s)
-            states[v] = measured.state
-            if sampling_period_s is not None and abs(measured.offset_s(time_s)) > (
-                sampling_period_s / 2
-            ):
-                notes.append(
-                    f"no report from {v} within Delta/2 of t_k: its state is predicted from "
-                    f"its report at {measured.sample.time_s} s"
-                )
-        return states, notes
+        return self.registry.maneuvers.end(maneuver, reason, free_period=free)
+
+    def catch_up(self, maneuver: ManeuverRecord) -> None:
+        """Assess the maneuver's last stored tick if a crash left it unassessed."""
+        if maneuver.next_k > 0:
+            self._catch_up(maneuver, maneuver.next_k - 1)
 
     # -- the ledger ----------------------------------------------------------------------
 

@@ -18,6 +18,7 @@ from planner.maneuver import ManeuverParams
 from planner.merging import MergePlanner
 from planner.problems import LateralSolver
 from registry import Registry
+from sim.closed_loop import run_closed_loop
 from sim.scenario import Scenario, parse_scenario
 from sim.solvers import lateral_ocp, merge_planner
 
@@ -65,6 +66,13 @@ class Parameters:
     @staticmethod
     def charge_rule(config: dict[str, Any]) -> ChargeRule:
         return ChargeRule(**(config.get("charge_rule") or {}))
+
+    def warm_up(self) -> None:
+        """Compile and run every solver once (the paper's closed loop on the scenario's
+        vehicles, in-process): the first real tick then costs what every tick costs."""
+        setup = self.setup(self.current()[1])
+        scenario = self.scenario.with_solver(setup.params.planner.solver)
+        run_closed_loop(scenario)
 
     def setup(self, config: dict[str, Any]) -> ManeuverSetup:
         """The parameters and solvers of a maneuver with these overrides (cached)."""

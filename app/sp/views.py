@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from app.errors import Conflict, Forbidden
 from app.sp.parameters import Parameters
+from ledger.errors import NotFound
 from ledger.schemas import (
     AccountRead,
     AssessmentRead,
@@ -63,6 +64,9 @@ class Views:
     def maneuver(self, maneuver_id: str) -> ManeuverRecord:
         return self.registry.maneuvers.get(maneuver_id)
 
+    def maneuvers_of(self, vehicle_id: str) -> list[ManeuverRecord]:
+        return self.registry.maneuvers.of_vehicle(vehicle_id)
+
     def ticks(self, maneuver_id: str, after_k: int, limit: int) -> Page[TickRecord]:
         self.registry.maneuvers.get(maneuver_id)  # NotFound when unknown
         stored = self.registry.maneuvers.ticks(maneuver_id, after_k, limit)
@@ -75,13 +79,19 @@ class Views:
         stored = self.registry.maneuvers.tick(maneuver.maneuver_id, maneuver.next_k - 1)
         return None if stored is None else TickRecord.from_dict(stored.record)
 
-    def advice(self, vehicle_id: str, maneuver_id: str) -> Advice:
+    def advice(self, vehicle_id: str, maneuver_id: str, k: int | None = None) -> Advice:
         maneuver = self.registry.maneuvers.get(maneuver_id)
         if vehicle_id not in maneuver.participants:
             raise Forbidden(f"{vehicle_id!r} takes no part in maneuver {maneuver_id!r}")
-        record = self.latest_tick(maneuver)
-        if record is None:
-            raise Conflict("no tick yet: the maneuver's CAV has not started it")
+        if k is None:
+            record = self.latest_tick(maneuver)
+            if record is None:
+                raise Conflict("no tick yet: the maneuver's CAV has not started it")
+        else:
+            stored = self.registry.maneuvers.tick(maneuver_id, k)
+            if stored is None:
+                raise NotFound(f"maneuver {maneuver_id!r} has no tick {k}")
+            record = TickRecord.from_dict(stored.record)
         role = record.role_of(vehicle_id, maneuver.cav_id, maneuver.obstacle_id)
         return Advice(maneuver, vehicle_id, record, role)
 

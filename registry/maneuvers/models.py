@@ -25,7 +25,30 @@ class ManeuverRow(Base):
     version: Mapped[int] = mapped_column(Integer)
     snapshot_json: Mapped[str] = mapped_column(Text)
     created_at_us: Mapped[int] = mapped_column(BigInteger)
-    updated_at_us: Mapped[int] = mapped_column(BigInteger)
+    updated_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
+    ended_reason: Mapped[str | None] = mapped_column(String(200))
+    """Why the maneuver ended early (abandoned, aborted by the operator), else None."""
+
+
+class ParticipantRow(Base):
+    """Who takes part in which maneuver (a vehicle can list its maneuvers)."""
+
+    __tablename__ = "sp_maneuver_participants"
+
+    vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    maneuver_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_maneuvers.maneuver_id"), primary_key=True
+    )
+
+
+class PeriodCavRow(Base):
+    """The CAV a driving period is opened for: only it may run a maneuver in the period."""
+
+    __tablename__ = "sp_period_cavs"
+
+    period_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    cav_id: Mapped[str] = mapped_column(String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"))
+    created_at_us: Mapped[int] = mapped_column(BigInteger)
 
 
 class ManeuverTickRow(Base):

@@ -25,6 +25,8 @@ class ManeuverRecord:
     """Counts the stored ticks: a writer that read an older version lost a race."""
     snapshot: dict[str, Any]
     config: dict[str, Any]
+    ended_reason: str | None = None
+    updated_at_us: int = 0
 
 
 @dataclass(frozen=True)

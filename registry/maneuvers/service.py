@@ -9,15 +9,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
-from sqlalchemy import Connection, Engine, insert, select, update
+from sqlalchemy import Connection, Engine, func, insert, select, update
 
 from db import transactions
-from db.errors import AlreadyExists, ConflictingUpdate, NotFound
+from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
 from db.ids import check_id
-from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
+from registry.maneuvers.models import ManeuverRow, ManeuverTickRow, ParticipantRow, PeriodCavRow
 from registry.maneuvers.records import ManeuverRecord, StoredTick
 
 MAX_PAGE_SIZE = 1_000
+
+
+ENDED_PHASES = ("completed", "failed")
 
 
 def _record(row: Any) -> ManeuverRecord:
@@ -32,6 +35,8 @@ def _record(row: Any) -> ManeuverRecord:
         row.version,
         json.loads(row.snapshot_json),
         json.loads(row.config_json),
+        row.ended_reason,
+        row.updated_at_us,
     )
 
 
@@ -83,6 +88,11 @@ class ManeuverStore:
                         f"period {period_id!r} belongs to maneuver {other.maneuver_id!r}"
                     )
             now = self._now_us()
+            bound = conn.execute(
+                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
+            ).scalar()
+            if period_id is not None and bound is not None and bound != cav_id:
+                raise Forbidden(f"period {period_id!r} is opened for another CAV")
             conn.execute(
                 insert(ManeuverRow).values(
                     maneuver_id=maneuver_id,
@@ -99,7 +109,11 @@ class ManeuverStore:
                     updated_at_us=now,
                 )
             )
-            return record
+            conn.execute(
+                insert(ParticipantRow),
+                [{"vehicle_id": v, "maneuver_id": maneuver_id} for v in sorted(set(participants))],
+            )
+            return replace(record, updated_at_us=now)
 
         return transactions.write(self.engine, write, refused=AlreadyExists)
 
@@ -159,9 +173,120 @@ class ManeuverStore:
                 next_k=int(snapshot["k"]),
                 version=maneuver.version + 1,
                 snapshot=snapshot,
+                updated_at_us=now,
             )
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
+
+    def end(self, maneuver: ManeuverRecord, reason: str, free_period: bool) -> ManeuverRecord:
+        """End a maneuver early (phase failed, the reason kept), if nobody ticked it in
+        between; ``free_period`` releases its period for another maneuver."""
+
+        def write(conn: Connection) -> ManeuverRecord:
+            snapshot = {**maneuver.snapshot, "phase": "failed"}
+            period_id = None if free_period else maneuver.period_id
+            done = conn.execute(
+                update(ManeuverRow)
+                .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
+                .where(ManeuverRow.version == maneuver.version)
+                .values(
+                    phase="failed",
+                    version=maneuver.version + 1,
+                    snapshot_json=_dumps(snapshot),
+                    ended_reason=reason[:200],
+                    period_id=period_id,
+                    updated_at_us=self._now_us(),
+                )
+            )
+            if done.rowcount == 0:
+                raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
+            return replace(
+                maneuver, phase="failed", version=maneuver.version + 1, snapshot=snapshot,
+                ended_reason=reason[:200], period_id=period_id,
+            )  # fmt: skip
+
+        return transactions.write(self.engine, write, refused=ConflictingUpdate)
+
+    def active_count(self, cav_id: str) -> int:
+        """How many of the CAV's maneuvers have not ended."""
+
+        def read(conn: Connection) -> int:
+            query = (
+                select(func.count())
+                .select_from(ManeuverRow)
+                .where(ManeuverRow.cav_id == cav_id, ManeuverRow.phase.not_in(ENDED_PHASES))
+            )
+            return int(conn.execute(query).scalar_one())
+
+        return transactions.read(self.engine, read)
+
+    def idle(self, before_us: int, limit: int = 100) -> list[ManeuverRecord]:
+        """Maneuvers that have not ended and were last changed before ``before_us``."""
+
+        def read(conn: Connection) -> list[ManeuverRecord]:
+            query = (
+                select(ManeuverRow)
+                .where(ManeuverRow.phase.not_in(ENDED_PHASES))
+                .where(ManeuverRow.updated_at_us < before_us)
+                .order_by(ManeuverRow.updated_at_us)
+                .limit(limit)
+            )
+            return [_record(r) for r in conn.execute(query)]
+
+        return transactions.read(self.engine, read)
+
+    def of_vehicle(self, vehicle_id: str, limit: int = 100) -> list[ManeuverRecord]:
+        """The maneuvers the vehicle takes part in, the newest first."""
+
+        def read(conn: Connection) -> list[ManeuverRecord]:
+            query = (
+                select(ManeuverRow)
+                .join(ParticipantRow, ParticipantRow.maneuver_id == ManeuverRow.maneuver_id)
+                .where(ParticipantRow.vehicle_id == vehicle_id)
+                .order_by(ManeuverRow.created_at_us.desc(), ManeuverRow.maneuver_id)
+                .limit(max(1, min(limit, MAX_PAGE_SIZE)))
+            )
+            return [_record(r) for r in conn.execute(query)]
+
+        return transactions.read(self.engine, read)
+
+    def of_period(self, period_id: str) -> ManeuverRecord | None:
+        """The maneuver that runs (or ran) in the period."""
+
+        def read(conn: Connection) -> ManeuverRecord | None:
+            row = conn.execute(
+                select(ManeuverRow).where(ManeuverRow.period_id == period_id)
+            ).first()
+            return None if row is None else _record(row)
+
+        return transactions.read(self.engine, read)
+
+    def bind_period(self, period_id: str, cav_id: str) -> None:
+        """The period is opened for this CAV (the same binding again is no change)."""
+
+        def write(conn: Connection) -> None:
+            bound = conn.execute(
+                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
+            ).scalar()
+            if bound is None:
+                conn.execute(
+                    insert(PeriodCavRow).values(
+                        period_id=period_id, cav_id=cav_id, created_at_us=self._now_us()
+                    )
+                )
+            elif bound != cav_id:
+                raise AlreadyExists(f"period {period_id!r} is opened for CAV {bound!r}")
+
+        transactions.write(self.engine, write, refused=AlreadyExists)
+
+    def period_cav(self, period_id: str) -> str | None:
+        def read(conn: Connection) -> str | None:
+            found = conn.execute(
+                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
+            ).scalar()
+            return None if found is None else str(found)
+
+        return transactions.read(self.engine, read)
 
     def ticks(self, maneuver_id: str, after_k: int = -1, limit: int = 100) -> list[StoredTick]:
         """The maneuver's ticks after ``after_k``, in order, at most ``limit``."""

@@ -1,8 +1,9 @@
-"""Each vehicle's latest state report, and its reports of the last few seconds."""
+"""Each vehicle's latest state report, its reports of the last few seconds, and what the
+CAVs observe of their neighbours."""
 
 from __future__ import annotations
 
-from sqlalchemy import BigInteger, Double, ForeignKey, String
+from sqlalchemy import BigInteger, Double, ForeignKey, Index, String
 from sqlalchemy.orm import Mapped, mapped_column
 
 from db.base import Base
@@ -21,7 +22,9 @@ class ReportRow(Base):
     heading_rad: Mapped[float] = mapped_column(Double)
     speed_mps: Mapped[float] = mapped_column(Double)
     accel_mps2: Mapped[float] = mapped_column(Double)
-    received_at_us: Mapped[int] = mapped_column(BigInteger)
+    received_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
+    history_at_s: Mapped[float | None] = mapped_column(Double)
+    """The generation time of the vehicle's newest history row."""
 
 
 class ReportHistoryRow(Base):
@@ -36,3 +39,22 @@ class ReportHistoryRow(Base):
     heading_rad: Mapped[float] = mapped_column(Double)
     speed_mps: Mapped[float] = mapped_column(Double)
     accel_mps2: Mapped[float] = mapped_column(Double)
+
+
+class ObservationRow(Base):
+    __tablename__ = "sp_observations"
+
+    observer_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"), primary_key=True
+    )
+    observed_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    generation_time_s: Mapped[float] = mapped_column(Double, primary_key=True)
+    x_m: Mapped[float] = mapped_column(Double)
+    y_m: Mapped[float] = mapped_column(Double)
+    speed_mps: Mapped[float] = mapped_column(Double)
+    sigma_position_m: Mapped[float] = mapped_column(Double)
+    sigma_speed_mps: Mapped[float] = mapped_column(Double)
+
+    __table_args__ = (
+        Index("ix_sp_observations_observed_time", "observed_id", "generation_time_s"),
+    )

@@ -1,10 +1,13 @@
-"""State reports: the latest of each vehicle, and the history the ticks look up.
+"""State reports: the latest of each vehicle, the history the ticks look up, and the
+observations CAVs make of their neighbours.
 
-A report whose generation time is not later than the stored one is ignored (late or
-duplicated messages never move a vehicle back in time). Two SP processes may store the
-same vehicle's reports at once: the latest row takes the newer report whoever writes
-first, a history row written twice is kept once, and rows are written in vehicle order so
-two writers lock them in the same order (no deadlock).
+A report whose generation time is not later than the stored one is stale and ignored
+(late or duplicated messages never move a vehicle back in time); one too far ahead of the
+vehicle's clock is implausible and refused (``ClockBounds``). The history keeps at most
+one report per vehicle per ``history_spacing_s`` of its clock, so no vehicle can flood
+it. Two SP processes may store the same vehicle's reports at once: the latest row takes
+the newer report whoever writes first, a history row written twice is kept once, and rows
+are written in vehicle order so two writers lock them in the same order (no deadlock).
 """
 
 from __future__ import annotations
@@ -12,21 +15,43 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, Engine, bindparam, delete, select
+from sqlalchemy import Connection, Engine, bindparam, delete, func, or_, select
 
 from db import transactions
 from db.upsert import insert_or
-from registry.reports.models import ReportHistoryRow, ReportRow
-from registry.reports.records import REPORT_HISTORY_S, StateReport
+from registry.reports.models import ObservationRow, ReportHistoryRow, ReportRow
+from registry.reports.records import (
+    REPORT_HISTORY_S,
+    ClockBounds,
+    Observation,
+    ObservationRecord,
+    Outcome,
+    StateReport,
+)
 
 _IN_CHUNK = 500
 _FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
+_OBSERVED = ("x_m", "y_m", "speed_mps", "sigma_position_m", "sigma_speed_mps")
 _PRUNE_HISTORY = delete(ReportHistoryRow).where(
     ReportHistoryRow.vehicle_id == bindparam("b_vehicle_id"),
     ReportHistoryRow.generation_time_s < bindparam("b_before_s"),
 )
+_PRUNE_OBSERVATIONS = delete(ObservationRow).where(
+    ObservationRow.observer_id == bindparam("b_vehicle_id"),
+    ObservationRow.generation_time_s < bindparam("b_before_s"),
+)
+
+
+@dataclass
+class _Stored:
+    """What is stored of a vehicle before this batch (and what the batch changes)."""
+
+    time_s: float
+    received_s: float
+    history_at_s: float | None
 
 
 def _values(report: StateReport) -> dict[str, Any]:
@@ -45,80 +70,142 @@ def _record(row: Any) -> StateReport:
     )
 
 
-def _stored_times(conn: Connection, vehicle_ids: list[str]) -> dict[str, float]:
-    """The generation time of each listed vehicle's latest stored report."""
-    found: dict[str, float] = {}
+def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, _Stored]:
+    """Each listed vehicle's latest stored report time, when it arrived, its history mark."""
+    found: dict[str, _Stored] = {}
     for start in range(0, len(vehicle_ids), _IN_CHUNK):
         chunk = vehicle_ids[start : start + _IN_CHUNK]
-        query = select(ReportRow.vehicle_id, ReportRow.generation_time_s).where(
-            ReportRow.vehicle_id.in_(chunk)
-        )
-        found.update({row.vehicle_id: row.generation_time_s for row in conn.execute(query)})
+        query = select(
+            ReportRow.vehicle_id,
+            ReportRow.generation_time_s,
+            ReportRow.received_at_us,
+            ReportRow.history_at_s,
+        ).where(ReportRow.vehicle_id.in_(chunk))
+        for row in conn.execute(query):
+            found[row.vehicle_id] = _Stored(
+                row.generation_time_s, row.received_at_us / 1e6, row.history_at_s
+            )
     return found
 
 
-def _newer(
-    reports: Sequence[StateReport], before: dict[str, float]
-) -> tuple[list[bool], dict[str, StateReport], list[dict[str, Any]]]:
-    """Which reports are newer than what is stored (and than the batch's earlier ones):
-    (stored flags, the latest per vehicle, the history rows to add)."""
-    latest: dict[str, StateReport] = {}
-    stored: list[bool] = []
-    history: list[dict[str, Any]] = []
-    for report in reports:
-        current = latest.get(report.vehicle_id)
-        newest = before.get(report.vehicle_id) if current is None else current.generation_time_s
-        if newest is not None and report.generation_time_s <= newest:
-            stored.append(False)
-            continue
-        stored.append(True)
-        latest[report.vehicle_id] = report
-        history.append(_values(report))
-    history.sort(key=lambda row: (row["vehicle_id"], row["generation_time_s"]))
-    return stored, latest, history
-
-
-def _upsert_latest(conn: Connection, rows: list[dict[str, Any]]) -> None:
-    insert_row = insert_or(conn, ReportRow)
-    conn.execute(
-        insert_row.on_conflict_do_update(
-            index_elements=[ReportRow.vehicle_id],
-            set_={name: insert_row.excluded[name] for name in (*_FIELDS, "received_at_us")},
-            where=ReportRow.generation_time_s < insert_row.excluded.generation_time_s,
-        ),
-        rows,
+def _road_clock_s(conn: Connection, bounds: ClockBounds, now_s: float) -> float | None:
+    """The road's clock now: the newest report received within the first-report window,
+    carried to now at the highest clock rate (None when nobody reported lately)."""
+    since_us = int((now_s - bounds.first_window_s) * 1e6)
+    carried = ReportRow.generation_time_s + bounds.rate_max * (
+        (now_s * 1e6 - ReportRow.received_at_us) / 1e6
     )
+    value = conn.execute(
+        select(func.max(carried)).where(ReportRow.received_at_us >= since_us)
+    ).scalar()
+    return None if value is None else float(value)
 
 
 class ReportStore:
-    def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        engine: Engine,
+        clock: Callable[[], float] = time.time,
+        history_spacing_s: float = 0.0,
+        bounds: ClockBounds | None = None,
+    ) -> None:
         self.engine = engine
         self._clock = clock
+        self.history_spacing_s = history_spacing_s
+        self.bounds = bounds
 
-    def record(self, reports: Sequence[StateReport]) -> list[bool]:
-        """Store each report unless an equal or newer one is stored (then it is ignored).
-        True = stored."""
+    def record(self, reports: Sequence[StateReport]) -> list[Outcome]:
+        """Store each report unless it is stale or implausible; one outcome per report."""
 
-        def write(conn: Connection) -> list[bool]:
-            before = _stored_times(conn, sorted({r.vehicle_id for r in reports}))
-            stored, latest, history = _newer(reports, before)
-            now = int(self._clock() * 1_000_000)
-            order = sorted(latest)  # vehicle order: two writers lock rows in the same order
-            rows = [_values(latest[v]) | {"received_at_us": now} for v in order]
-            pruned = [
-                {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
-                for v in order
-                if v in before and math.floor(latest[v].generation_time_s) > math.floor(before[v])
-            ]
-            if rows:
-                _upsert_latest(conn, rows)
-            if pruned:
-                conn.execute(_PRUNE_HISTORY, pruned)
-            if history:
-                conn.execute(insert_or(conn, ReportHistoryRow).on_conflict_do_nothing(), history)
-            return stored
+        def write(conn: Connection) -> list[Outcome]:
+            now_s = self._clock()
+            stored = _stored(conn, sorted({r.vehicle_id for r in reports}))
+            before = {v: s.time_s for v, s in stored.items()}
+            outcomes, latest, history = self._sort_out(conn, reports, stored, now_s)
+            self._write(conn, latest, history, stored, before, now_s)
+            return outcomes
 
         return transactions.write(self.engine, write)
+
+    def _sort_out(
+        self,
+        conn: Connection,
+        reports: Sequence[StateReport],
+        stored: dict[str, _Stored],
+        now_s: float,
+    ) -> tuple[list[Outcome], dict[str, StateReport], list[StateReport]]:
+        """Each report's outcome, the newest plausible report per vehicle, and the reports
+        the history keeps (one per ``history_spacing_s``)."""
+        road_s: list[float | None] = []  # looked up once, only for a first report
+        latest: dict[str, StateReport] = {}
+        outcomes: list[Outcome] = []
+        history: list[StateReport] = []
+        for report in reports:
+            previous = stored.get(report.vehicle_id)
+            t = report.generation_time_s
+            if previous is not None and t <= previous.time_s:
+                outcomes.append(Outcome.STALE)
+                continue
+            if self.bounds is not None:
+                if previous is None and not road_s:
+                    road_s.append(_road_clock_s(conn, self.bounds, now_s))
+                plausible = (
+                    self.bounds.allows_first(road_s[0], t)
+                    if previous is None
+                    else self.bounds.allows_next(previous.time_s, previous.received_s, now_s, t)
+                )
+                if not plausible:
+                    outcomes.append(Outcome.IMPLAUSIBLE)
+                    continue
+            outcomes.append(Outcome.STORED)
+            latest[report.vehicle_id] = report
+            mark = None if previous is None else previous.history_at_s
+            if mark is None or t >= mark + self.history_spacing_s:
+                history.append(report)
+                mark = t
+            stored[report.vehicle_id] = _Stored(t, now_s, mark)
+        return outcomes, latest, history
+
+    def _write(
+        self,
+        conn: Connection,
+        latest: dict[str, StateReport],
+        history: list[StateReport],
+        stored: dict[str, _Stored],
+        before: dict[str, float],
+        now_s: float,
+    ) -> None:
+        now_us = int(now_s * 1_000_000)
+        order = sorted(latest)  # vehicle order: two writers lock rows in the same order
+        rows = [
+            _values(latest[v]) | {"received_at_us": now_us, "history_at_s": stored[v].history_at_s}
+            for v in order
+        ]
+        pruned = [
+            {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
+            for v in order
+            if v in before and math.floor(latest[v].generation_time_s) > math.floor(before[v])
+        ]
+        if rows:
+            _upsert_latest(conn, rows)
+        if pruned:
+            conn.execute(_PRUNE_HISTORY, pruned)
+            conn.execute(_PRUNE_OBSERVATIONS, pruned)
+        if history:
+            history_rows = sorted(
+                (_values(r) for r in history),
+                key=lambda row: (row["vehicle_id"], row["generation_time_s"]),
+            )
+            conn.execute(insert_or(conn, ReportHistoryRow).on_conflict_do_nothing(), history_rows)
+        observations = [
+            {"observer_id": r.vehicle_id, "observed_id": o.observed_id,
+             "generation_time_s": r.generation_time_s}
+            | {name: getattr(o, name) for name in _OBSERVED}
+            for r in history
+            for o in r.observations
+        ]  # fmt: skip
+        if observations:
+            conn.execute(insert_or(conn, ObservationRow).on_conflict_do_nothing(), observations)
 
     def latest(self, vehicle_ids: Sequence[str] | None = None) -> dict[str, StateReport]:
         """The latest report of each listed vehicle (of every vehicle without a list)."""
@@ -153,3 +240,62 @@ class ReportStore:
             return found
 
         return transactions.read(self.engine, read)
+
+    def observations_between(
+        self, observed_ids: Sequence[str], start_s: float, end_s: float
+    ) -> dict[str, list[ObservationRecord]]:
+        """What was observed of the listed vehicles in [start_s, end_s], by observed id."""
+
+        def read(conn: Connection) -> dict[str, list[ObservationRecord]]:
+            query = (
+                select(ObservationRow)
+                .where(
+                    ObservationRow.observed_id.in_(observed_ids),
+                    ObservationRow.generation_time_s >= start_s,
+                    ObservationRow.generation_time_s <= end_s,
+                )
+                .order_by(ObservationRow.observed_id, ObservationRow.generation_time_s)
+            )
+            found: dict[str, list[ObservationRecord]] = {}
+            for r in conn.execute(query):
+                seen = Observation(r.observed_id, *(getattr(r, name) for name in _OBSERVED))
+                found.setdefault(r.observed_id, []).append(
+                    ObservationRecord(r.observer_id, r.generation_time_s, seen)
+                )
+            return found
+
+        return transactions.read(self.engine, read) if observed_ids else {}
+
+    def reset(self, vehicle_id: str) -> int:
+        """Forget everything the vehicle reported and what others observed of it (an
+        operator's repair of a poisoned state); the number of rows removed."""
+
+        def write(conn: Connection) -> int:
+            removed = 0
+            for statement in (
+                delete(ObservationRow).where(
+                    or_(
+                        ObservationRow.observer_id == vehicle_id,
+                        ObservationRow.observed_id == vehicle_id,
+                    )
+                ),
+                delete(ReportHistoryRow).where(ReportHistoryRow.vehicle_id == vehicle_id),
+                delete(ReportRow).where(ReportRow.vehicle_id == vehicle_id),
+            ):
+                removed += conn.execute(statement).rowcount
+            return removed
+
+        return transactions.write(self.engine, write)
+
+
+def _upsert_latest(conn: Connection, rows: list[dict[str, Any]]) -> None:
+    insert_row = insert_or(conn, ReportRow)
+    updated = (*_FIELDS, "received_at_us", "history_at_s")
+    conn.execute(
+        insert_row.on_conflict_do_update(
+            index_elements=[ReportRow.vehicle_id],
+            set_={name: insert_row.excluded[name] for name in updated},
+            where=ReportRow.generation_time_s < insert_row.excluded.generation_time_s,
+        ),
+        rows,
+    )

@@ -9,16 +9,17 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 
-OPERATOR = {"Authorization": "Bearer operator-secret"}
-AUDITOR = {"Authorization": "Bearer auditor-secret"}
+OPERATOR = {"Authorization": "Bearer operator-secret-for-the-tests-0123456789"}
+AUDITOR = {"Authorization": "Bearer auditor-secret-for-the-tests-01234567890"}
 
 
 def make_settings(db: Path, **changes: object) -> Settings:
     values: dict[str, object] = dict(
         environment="test",
         database_url=f"sqlite:///{db}",
-        operator_token="operator-secret",
-        auditor_token="auditor-secret",
+        operator_token="operator-secret-for-the-tests-0123456789",
+        auditor_token="auditor-secret-for-the-tests-01234567890",
+        warm_up_on_start=False,
     )
     values.update(changes)
     return Settings(**values)  # type: ignore[arg-type]

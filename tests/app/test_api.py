@@ -6,7 +6,7 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from app.api.stream import TokenBucket
+from app.limits import TokenBucket
 from app.main import create_app
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 from tests.databases import FakeClock
@@ -193,4 +193,5 @@ def test_every_answer_has_a_schema_with_named_properties(client: TestClient) -> 
         "compliance_probability",
         "error",
         "individual_cost",
+        "measured_from",
     }

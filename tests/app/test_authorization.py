@@ -2,14 +2,16 @@
 auditor, no credential, a wrong credential."""
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
 from app.api import auditor, operator, stream, vehicle
-from tests.app.conftest import AUDITOR, OPERATOR, register, report
+from app.main import create_app
+from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
 CALLERS = ("own", "other", "operator", "auditor", "none", "bad")
 fresh = itertools.count()
@@ -51,7 +53,7 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     (
         "POST",
         "/v1/periods",
-        lambda: {"period_id": new_id("p"), "tolls_tokens": {"h1": 1}},
+        lambda: {"period_id": new_id("p"), "cav_id": "c1", "tolls_tokens": {"h1": 1}},
         "h1",
         OPERATOR_ONLY,
     ),
@@ -62,9 +64,12 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
         "h1",
         {**OPERATOR_ONLY, "operator": 200},
     ),
-    ("POST", "/v1/vehicles/h1/reports", lambda: report(float(next(fresh))), "h1", VEHICLE_ONLY),
+    ("POST", "/v1/vehicles/h1/reports", lambda: report(0.5), "h1", VEHICLE_ONLY),
     ("GET", "/v1/vehicles/h1/advice/m1", None, "h1", VEHICLE_ONLY),
     ("GET", "/v1/vehicles/h1/wallet", None, "h1", VEHICLE_ONLY),
+    ("GET", "/v1/vehicles/h1/maneuvers", None, "h1", VEHICLE_ONLY),
+    ("DELETE", "/v1/vehicles/x1/reports", None, "h1", {**OPERATOR_ONLY, "operator": 200}),
+    ("POST", "/v1/maneuvers/m1/abort", None, "c1", {**OPERATOR_ONLY, "operator": 200}),
     (
         "POST",
         "/v1/maneuvers",
@@ -86,6 +91,14 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     ("GET", "/v1/ledger/verify", None, "h1", AUDIT),
     ("POST", "/v1/periods/p2/close", None, "h1", {**OPERATOR_ONLY, "operator": 200}),
 ]
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    """The service, with room for a second maneuver of the same CAV."""
+    settings = make_settings(tmp_path / "sp.sqlite3", max_active_maneuvers_per_cav=5)
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
 
 
 @pytest.fixture
@@ -112,7 +125,9 @@ def world(client: TestClient) -> dict[str, dict[str, str]]:
     )
     for period in ("p1", "p2"):
         client.post(
-            "/v1/periods", json={"period_id": period, "tolls_tokens": {"h1": 10}}, headers=OPERATOR
+            "/v1/periods",
+            json={"period_id": period, "cav_id": "c1", "tolls_tokens": {"h1": 10}},
+            headers=OPERATOR,
         )
     r = client.post(
         "/v1/maneuvers",

@@ -3,23 +3,26 @@ the ledger, and survives a restart of the service mid-maneuver."""
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.settings import Settings
 from planner.record import TickRecord
-from sim.closed_loop import build_world, run_closed_loop
-from sim.scenario import Scenario, load_scenario
-from sim.world import KinematicWorld
+from sim.closed_loop import run_closed_loop
+from sim.scenario import load_scenario
+from tests.app.paper_api import (
+    AUDITOR,
+    OPERATOR,
+    drive,
+    report_all,
+    settings,
+    setup_paper,
+    world_of,
+)
 from tests.databases import BACKENDS, fresh_database
 
 pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
-
-OPERATOR = {"Authorization": "Bearer operator-secret"}
-AUDITOR = {"Authorization": "Bearer auditor-secret"}
 
 
 @pytest.fixture(params=BACKENDS)
@@ -27,83 +30,6 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str
     """An empty database: an SQLite file, or a fresh PostgreSQL schema."""
     with fresh_database(request.param, tmp_path) as url:
         yield url
-
-
-def settings(url: str) -> Settings:
-    return Settings(
-        environment="test",
-        database_url=url,
-        operator_token="operator-secret",
-        auditor_token="auditor-secret",
-    )
-
-
-def world_of(paper: Scenario) -> KinematicWorld:
-    return build_world(paper)
-
-
-def report_all(client: TestClient, tokens: dict[str, str], world: KinematicWorld) -> None:
-    for vid, state in world.states().items():
-        body = {
-            "generation_time_s": world.time_s,
-            "position": {"x_m": state.x_m, "y_m": state.y_m},
-            "heading_rad": state.heading_rad,
-            "speed_mps": state.speed_mps,
-        }
-        r = client.post(f"/v1/vehicles/{vid}/reports", json=body, headers=tokens[vid])
-        assert r.status_code == 200, r.text
-
-
-def setup_paper(client: TestClient, paper: Scenario) -> dict[str, dict[str, str]]:
-    tokens = {}
-    for v in paper.vehicles:
-        body = {
-            "station_id": v.id,
-            "station_type": v.kind,
-            "proclivity": v.proclivity,
-            "desired_speed_mps": v.desired,
-        }
-        r = client.post("/v1/vehicles", json=body, headers=OPERATOR)
-        assert r.status_code == 201, r.text
-        tokens[v.id] = {"Authorization": f"Bearer {r.json()['credential']}"}
-    humans = [v.id for v in paper.fast_lane if v.kind == "HDV"]
-    for vid in humans:
-        r = client.post(
-            f"/v1/wallets/{vid}/top-ups",
-            json={"transfer_id": f"top-{vid}", "amount_tokens": 100},
-            headers=OPERATOR,
-        )
-        assert r.status_code == 201, r.text
-    r = client.post(
-        "/v1/periods",
-        json={"period_id": "p1", "tolls_tokens": {h: 20 for h in humans}},
-        headers=OPERATOR,
-    )
-    assert r.status_code == 201, r.text
-    return tokens
-
-
-def drive(
-    client: TestClient,
-    tokens: dict[str, dict[str, str]],
-    world: KinematicWorld,
-    delta: float,
-    until_k: int | None = None,
-) -> dict[str, Any] | None:
-    record = None
-    while True:
-        k = round(world.time_s / delta)
-        if until_k is not None and k >= until_k:
-            return record
-        r = client.post(
-            "/v1/maneuvers/m1/ticks", json={"time_s": world.time_s}, headers=tokens["C"]
-        )
-        assert r.status_code == 200, r.text
-        record = r.json()["record"]
-        if record["phase"] in ("completed", "failed"):
-            return record
-        world.advance(TickRecord.from_dict(record), delta)
-        report_all(client, tokens, world)
 
 
 def test_paper_through_the_api_matches_the_closed_loop(database_url: str) -> None:

@@ -10,54 +10,22 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.sp import SocialPlanner
-from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
+from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register
+from tests.app.roads import Road
+from tests.databases import FakeClock
 
 
 @pytest.fixture
-def api(tmp_path: Path) -> Iterator[TestClient]:
-    app = create_app(make_settings(tmp_path / "sp.sqlite3"))
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+@pytest.fixture
+def api(tmp_path: Path, clock: FakeClock) -> Iterator[TestClient]:
+    settings = make_settings(tmp_path / "sp.sqlite3", max_active_maneuvers_per_cav=5)
+    app = create_app(settings, clock=clock)
     with TestClient(app, raise_server_exceptions=False) as test_client:
         yield test_client
-
-
-class Road:
-    """C behind the slow vehicle U, human driver B in the fast lane, each with its
-    credential; ``send`` posts one report and insists that it is stored."""
-
-    def __init__(self, api: TestClient, b_type: str = "HDV", **b_fields: Any) -> None:
-        self.api = api
-        self.auth = {
-            "C": register(api, "C", "CAV", desired_speed_mps=30.0),
-            "U": register(api, "U", "obstacle"),
-            "B": register(api, "B", b_type, **b_fields),
-        }
-
-    def send(self, vid: str, t: float, x: float, y: float, v: float, a: float = 0.0) -> None:
-        body = report(t, x, y, v) | {"acceleration_mps2": a}
-        r = self.api.post(f"/v1/vehicles/{vid}/reports", json=body, headers=self.auth[vid])
-        assert r.status_code == 200 and r.json()["stored"] == 1, r.text
-
-    def start(self, period_id: str | None = None) -> Any:
-        body: dict[str, Any] = {"maneuver_id": "m1", "obstacle_id": "U"}
-        if period_id is not None:
-            body["period_id"] = period_id
-        return self.api.post("/v1/maneuvers", json=body, headers=self.auth["C"])
-
-    def tick(self, t: float) -> Any:
-        return self.api.post("/v1/maneuvers/m1/ticks", json={"time_s": t}, headers=self.auth["C"])
-
-    def fund_and_open(self, tolls: dict[str, int]) -> None:
-        for vid in tolls:
-            r = self.api.post(
-                f"/v1/wallets/{vid}/top-ups",
-                json={"transfer_id": f"t-{vid}", "amount_tokens": 100},
-                headers=OPERATOR,
-            )
-            assert r.status_code in (200, 201), r.text
-        r = self.api.post(
-            "/v1/periods", json={"period_id": "p1", "tolls_tokens": tolls}, headers=OPERATOR
-        )
-        assert r.status_code in (200, 201), r.text
 
 
 def _cruise_b_to_t1(road: Road, b_first_report: float) -> Any:
@@ -163,15 +131,19 @@ def test_a_period_without_human_participants_ticks(api: TestClient) -> None:
     assert road.tick(0.0).status_code == 200
 
 
-def test_a_vehicle_silent_since_long_before_t_0_takes_no_part(api: TestClient) -> None:
+def test_a_vehicle_silent_since_long_before_t_0_takes_no_part(
+    api: TestClient, clock: FakeClock
+) -> None:
     road = Road(api)
     road.send("B", 0.0, 2990.0, 4.0, 28.0)  # its only report, 100 s before t_0
+    clock.now += 100.0
     road.send("C", 100.0, 3000.0, 0.0, 25.0)
     road.send("U", 100.0, 3040.0, 0.0, 20.0)
     started = road.start()
     assert started.status_code == 201 and started.json()["participants"] == ["C", "U"]
     assert road.tick(100.0).status_code == 200
     # the slow vehicle itself must have been heard from at t_0
+    clock.now += 100.0
     road.send("C", 200.0, 6000.0, 0.0, 25.0)
     r = api.post(
         "/v1/maneuvers", json={"maneuver_id": "m2", "obstacle_id": "U"}, headers=road.auth["C"]
@@ -270,7 +242,9 @@ def test_a_period_serves_one_maneuver_and_must_be_open(api: TestClient) -> None:
     assert r.status_code == 409, r.text
     assert api.post("/v1/periods/p1/close", headers=OPERATOR).status_code == 200
     r = api.post(
-        "/v1/periods", json={"period_id": "p2", "tolls_tokens": {"B": 5}}, headers=OPERATOR
+        "/v1/periods",
+        json={"period_id": "p2", "cav_id": "C", "tolls_tokens": {"B": 5}},
+        headers=OPERATOR,
     )
     assert r.status_code == 201, r.text
     assert api.post("/v1/periods/p2/close", headers=OPERATOR).status_code == 200

@@ -8,9 +8,11 @@ from typing import Any
 import pytest
 from sqlalchemy import Engine, func, insert, select
 
-from registry import REPORT_HISTORY_S, Registry, StateReport
+from registry import REPORT_HISTORY_S, ClockBounds, Outcome, Registry, StateReport
 from registry.reports import service as reports_service
 from registry.reports.models import ReportHistoryRow, ReportRow
+
+STORED, STALE = Outcome.STORED, Outcome.STALE
 
 
 def _row(report: StateReport) -> dict[str, Any]:
@@ -33,11 +35,11 @@ def test_history_keeps_recent_reports_and_ignores_late_ones(engine: Engine) -> N
     registry = Registry(engine)
     registry.vehicles.register("B", "HDV", "0" * 64, 2**62)
     times = [round(0.1 * n, 1) for n in range(0, 151)]  # 15 s at 10 Hz
-    assert registry.reports.record([_report(t, 25.0 * t) for t in times[:50]]) == [True] * 50
+    assert registry.reports.record([_report(t, 25.0 * t) for t in times[:50]]) == [STORED] * 50
     for t in times[50:]:
-        assert registry.reports.record([_report(t, 25.0 * t)]) == [True]
+        assert registry.reports.record([_report(t, 25.0 * t)]) == [STORED]
     # late and duplicated reports change neither the latest nor the history
-    assert registry.reports.record([_report(3.0, -1.0), _report(15.0, -1.0)]) == [False, False]
+    assert registry.reports.record([_report(3.0, -1.0), _report(15.0, -1.0)]) == [STALE, STALE]
     assert registry.reports.latest(["B"])["B"] == _report(15.0, 375.0)
     kept = registry.reports.between(["B"], 0.0, 100.0)["B"]
     assert kept[-1] == _report(15.0, 375.0)
@@ -57,11 +59,11 @@ def test_a_report_another_process_stored_meanwhile_is_no_error(engine: Engine) -
     registry = Registry(engine)
     registry.vehicles.register("B", "HDV", "0" * 64, 2**62)
     registry.vehicles.register("A", "HDV", "1" * 64, 2**62)
-    assert registry.reports.record([_report(1.0)]) == [True]
+    assert registry.reports.record([_report(1.0)]) == [STORED]
     with engine.begin() as conn:  # what the other process wrote between our read and write
         conn.execute(insert(ReportHistoryRow).values(**_row(_report(2.0))))
     other = StateReport("A", 2.0, 0.0, 4.0, 0.0, 25.0, 0.0)
-    assert registry.reports.record([_report(2.0), other]) == [True, True]
+    assert registry.reports.record([_report(2.0), other]) == [STORED, STORED]
     assert registry.reports.latest(["B", "A"]) == {"B": _report(2.0), "A": other}
     assert [r.generation_time_s for r in registry.reports.between(["B"], 0, 9)["B"]] == [1, 2]
 
@@ -88,5 +90,22 @@ def test_the_newer_first_report_wins_a_race_with_another_writer(
 
     monkeypatch.setattr(reports_service, "_values", with_a_racing_writer)
     mine = StateReport("D", 2.0, 25.0, 4.0, 0.0, 25.0, 0.0)
-    assert registry.reports.record([mine]) == [True]
+    assert registry.reports.record([mine]) == [STORED]
     assert raced and registry.reports.latest(["D"])["D"] == mine
+
+
+def test_a_report_far_ahead_of_the_vehicles_clock_is_implausible(engine: Engine) -> None:
+    now = [1000.0]
+    bounds = ClockBounds(rate_max=50.0, jump_max_s=10.0, first_window_s=30.0)
+    registry = Registry(engine, clock=lambda: now[0], clock_bounds=bounds)
+    for vid in ("B", "A"):
+        registry.vehicles.register(vid, "HDV", vid * 64, 2**62)
+    assert registry.reports.record([_report(1.0)]) == [STORED]
+    far, near = _report(1e9), _report(5.0)
+    assert registry.reports.record([far, near]) == [Outcome.IMPLAUSIBLE, STORED]
+    now[0] += 2.0  # two seconds later the vehicle may be up to 100 s ahead
+    assert registry.reports.record([_report(104.0), _report(106.0)]) == [STORED, STORED]
+    # A's first report is bounded by the road's clock (B's newest, carried to now)
+    first = StateReport("A", 500.0, 0.0, 4.0, 0.0, 25.0)
+    assert registry.reports.record([first]) == [Outcome.IMPLAUSIBLE]
+    assert registry.reports.record([StateReport("A", 130.0, 0.0, 4.0, 0.0, 25.0)]) == [STORED]

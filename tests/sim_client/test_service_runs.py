@@ -24,6 +24,8 @@ from tests.databases import postgres_schema
 pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
 
 CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]
+OPERATOR_TOKEN = "operator-token-of-the-in-process-service"
+AUDITOR_TOKEN = "auditor-token-of-the-in-process-service-"
 
 
 @pytest.fixture
@@ -31,11 +33,12 @@ def in_process(tmp_path: Path) -> Iterator[SPClient]:
     settings = Settings(
         environment="test",
         database_url=f"sqlite:///{tmp_path / 'sp.sqlite3'}",
-        operator_token="op",
-        auditor_token="au",
+        operator_token=OPERATOR_TOKEN,
+        auditor_token=AUDITOR_TOKEN,
+        warm_up_on_start=False,
     )
     with TestClient(create_app(settings)) as test_client:
-        client = SPClient("http://testserver", "op", "au")
+        client = SPClient("http://testserver", OPERATOR_TOKEN, AUDITOR_TOKEN)
         client.http = test_client  # the same interface as httpx.Client, in-process
         yield client
 

@@ -1,0 +1,63 @@
+"""What the service does by itself, not because someone asked: warm the solvers at
+start, expire the driving periods past their deadline (every toll back), and end the
+maneuvers nobody ticks any more (their periods are free again)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from fastapi.concurrency import run_in_threadpool
+
+from app.metrics import Metrics
+from app.settings import Settings
+from app.sp import SocialPlanner
+
+log = logging.getLogger("app")
+
+
+class Housekeeping:
+    def __init__(self, sp: SocialPlanner, settings: Settings, metrics: Metrics) -> None:
+        self.sp, self.settings, self.metrics = sp, settings, metrics
+        self.warm = False
+        self._tasks: list[asyncio.Task[None]] = []
+
+    def start(self, warm_up: bool = True) -> None:
+        loop = asyncio.get_running_loop()
+        if warm_up:
+            self._tasks.append(loop.create_task(self._warm_up()))
+        else:
+            self.warm = True
+        self._tasks.append(loop.create_task(self._chores()))
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+
+    async def _warm_up(self) -> None:
+        try:
+            await run_in_threadpool(self.sp.parameters.warm_up)
+        except Exception:  # noqa: BLE001 - a cold solver is slow, not wrong
+            log.exception("warming the solvers failed; the first ticks will compile them")
+        self.warm = True
+
+    async def _chores(self) -> None:
+        while True:
+            await asyncio.sleep(self.settings.period_expiry_scan_s)
+            try:
+                await run_in_threadpool(self.run_once)
+            except Exception:  # noqa: BLE001 - the next round tries again
+                log.exception("housekeeping failed")
+
+    def run_once(self) -> tuple[list[str], list[str]]:
+        """(periods expired, maneuvers ended as abandoned) by this round."""
+        expired = self.sp.accounts.expire_due()
+        abandoned = self.sp.maneuvers.end_idle(self.settings.maneuver_idle_timeout_s)
+        for _ in expired:
+            self.metrics.ledger_operations.labels("expire_period").inc()
+        return expired, abandoned
