@@ -26,7 +26,15 @@ class InsufficientFunds(LedgerError):
 
 
 class IdempotencyConflict(LedgerError):
-    """The same idempotency key was used before with a different body."""
+    """The same idempotency key was used before with a different body.
+
+    ``field`` names the first field that differs (``amount_tokens``,
+    ``debit_account``, ``toll_tokens of hdv-1``, ...); the message says both values.
+    """
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 class AlreadyResolved(LedgerError):
@@ -35,6 +43,26 @@ class AlreadyResolved(LedgerError):
 
 class PeriodClosed(LedgerError):
     """The period is closed or expired and takes no further writes."""
+
+
+class PeriodExpired(PeriodClosed):
+    """The period's deadline has passed: it takes no charge and expires to a full refund."""
+
+
+class PendingExpired(LedgerError):
+    """A pending transfer's deadline has passed: it can no longer be posted or voided."""
+
+
+class BatchFailed(LedgerError):
+    """One transfer of a linked batch failed, so none was applied.
+
+    ``index`` is the failing transfer's place in the batch and ``cause`` its error.
+    """
+
+    def __init__(self, index: int, cause: LedgerError) -> None:
+        super().__init__(f"transfer {index} of the batch failed: {type(cause).__name__}: {cause}")
+        self.index = index
+        self.cause = cause
 
 
 class OutOfOrder(LedgerError):
@@ -48,6 +76,7 @@ class CapacityExceeded(LedgerError):
 __all__ = [
     "AlreadyExists",
     "AlreadyResolved",
+    "BatchFailed",
     "CapacityExceeded",
     "ConflictingUpdate",
     "ConstraintViolation",
@@ -57,6 +86,8 @@ __all__ = [
     "LedgerError",
     "NotFound",
     "OutOfOrder",
+    "PendingExpired",
     "PeriodClosed",
+    "PeriodExpired",
     "Unavailable",
 ]

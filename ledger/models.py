@@ -10,8 +10,12 @@ Tables:
   each participant committed.
 - ``ledger_assessments``: one row per driver per tick with C(k), c_i(k), M_i,
   M̄_i, P_i, the error and the tokens charged for that tick.
-- ``ledger_chain_head``: the single row holding the journal's last sequence
-  number and hash; writers lock it, so the hash chain never forks.
+- ``ledger_pending_timeouts``: the unresolved pending transfers that carry a
+  deadline (a row leaves when its transfer is posted, voided or expired).
+- ``ledger_blocks``: the journal sealed in blocks, each block's hash chained to the
+  previous one (``ledger.journal``); writers never touch it, one sealer appends.
+- ``ledger_chain_head``: one row: on SQLite the last sequence number and transaction
+  number handed out (SQLite serializes its writers anyway); on both, the last block.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ from sqlalchemy import (
     Index,
     Integer,
     String,
+    Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
@@ -100,12 +106,19 @@ class Account(Base):
 
 
 class Transfer(Base):
-    """An immutable journal row moving ``amount_tokens`` from debit to credit."""
+    """An immutable journal row moving ``amount_tokens`` from debit to credit.
+
+    ``tx_id`` is the writing transaction (PostgreSQL's transaction id, SQLite's
+    counter): it says which block seals the row. ``expires_at_us`` is a pending
+    transfer's deadline (TigerBeetle's timeout). The four ``*_after_tokens`` are the
+    debit and credit accounts' posted balance and available tokens right after it.
+    """
 
     __tablename__ = "ledger_transfers"
 
     id: Mapped[str] = mapped_column(String(TRANSFER_ID_LENGTH), primary_key=True)
     seq: Mapped[int] = mapped_column(BigInteger, unique=True)
+    tx_id: Mapped[int] = mapped_column(BigInteger)
     kind: Mapped[str] = mapped_column(String(16))
     debit_account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"), index=True)
     credit_account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"), index=True)
@@ -113,11 +126,19 @@ class Transfer(Base):
     pending_id: Mapped[str | None] = mapped_column(ForeignKey("ledger_transfers.id"), unique=True)
     period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
     created_at_us: Mapped[int] = mapped_column(BigInteger)
-    prev_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    expires_at_us: Mapped[int | None] = mapped_column(BigInteger)
+    debit_balance_after_tokens: Mapped[int] = mapped_column(BigInteger)
+    debit_available_after_tokens: Mapped[int] = mapped_column(BigInteger)
+    credit_balance_after_tokens: Mapped[int] = mapped_column(BigInteger)
+    credit_available_after_tokens: Mapped[int] = mapped_column(BigInteger)
     hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
 
     __table_args__ = (
+        Index("ix_ledger_transfers_tx_id", "tx_id", postgresql_using="brin"),
         CheckConstraint(_in("kind", TransferKind.ALL), name="kind"),
+        CheckConstraint(
+            "expires_at_us IS NULL OR kind = 'pending'", name="timeout_only_on_pending"
+        ),
         CheckConstraint("amount_tokens > 0", name="amount_positive"),
         CheckConstraint("debit_account_id <> credit_account_id", name="distinct_accounts"),
         CheckConstraint(
@@ -135,7 +156,7 @@ class Period(Base):
     id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
     status: Mapped[str] = mapped_column(String(16))
     opened_at_us: Mapped[int] = mapped_column(BigInteger)
-    expires_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
+    expires_at_us: Mapped[int] = mapped_column(BigInteger)
     resolved_at_us: Mapped[int | None] = mapped_column(BigInteger)
     last_k: Mapped[int | None] = mapped_column(Integer)
     charge_fraction_per_tick: Mapped[float] = mapped_column(Double)
@@ -143,7 +164,10 @@ class Period(Base):
     cost_weight: Mapped[float] = mapped_column(Double)
     redistribute: Mapped[bool] = mapped_column(Boolean)
 
-    __table_args__ = (CheckConstraint(_in("status", PeriodStatus.ALL), name="status"),)
+    __table_args__ = (
+        Index("ix_ledger_periods_status_expires", "status", "expires_at_us"),
+        CheckConstraint(_in("status", PeriodStatus.ALL), name="status"),
+    )
 
 
 class PeriodToll(Base):
@@ -173,6 +197,7 @@ class Assessment(Base):
     __tablename__ = "ledger_assessments"
 
     seq: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
+    tx_id: Mapped[int] = mapped_column(BigInteger)
     period_id: Mapped[str] = mapped_column(ForeignKey("ledger_periods.id"))
     vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
     k: Mapped[int] = mapped_column(Integer)
@@ -184,21 +209,67 @@ class Assessment(Base):
     error: Mapped[float] = mapped_column(Double)
     charge_tokens: Mapped[int] = mapped_column(BigInteger)
     created_at_us: Mapped[int] = mapped_column(BigInteger)
-    prev_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
     hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
 
     __table_args__ = (
+        Index("ix_ledger_assessments_tx_id", "tx_id", postgresql_using="brin"),
         UniqueConstraint("period_id", "vehicle_id", "k"),
         Index("ix_ledger_assessments_period_k", "period_id", "k"),
         CheckConstraint("charge_tokens >= 0", name="charge_non_negative"),
     )
 
 
+class PendingTimeout(Base):
+    """An unresolved pending transfer with a deadline; ``expire_due`` finds it here."""
+
+    __tablename__ = "ledger_pending_timeouts"
+
+    pending_id: Mapped[str] = mapped_column(ForeignKey("ledger_transfers.id"), primary_key=True)
+    expires_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
+
+
+class Block(Base):
+    """A sealed block: the journal rows of the transactions that had finished when it was
+    sealed and were not in an earlier block.
+
+    After block n the sealed transactions are those below ``tx_to`` except
+    ``pending_txs`` (comma-separated ids still running at the seal; a later block takes
+    them when they have finished). ``rows_digest`` is SHA-256 over the rows' hashes in
+    ``seq`` order and ``hash`` chains the block to the previous one
+    (``ledger.journal.block_hash``).
+    """
+
+    __tablename__ = "ledger_blocks"
+
+    number: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
+    tx_from: Mapped[int] = mapped_column(BigInteger)
+    tx_to: Mapped[int] = mapped_column(BigInteger)
+    row_count: Mapped[int] = mapped_column(BigInteger)
+    first_seq: Mapped[int] = mapped_column(BigInteger)
+    last_seq: Mapped[int] = mapped_column(BigInteger)
+    rows_digest: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    pending_txs: Mapped[str] = mapped_column(Text)
+    sealed_at_us: Mapped[int] = mapped_column(BigInteger)
+    prev_hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+    hash: Mapped[str] = mapped_column(String(HASH_LENGTH))
+
+    __table_args__ = (CheckConstraint("tx_from <= tx_to AND row_count > 0", name="not_empty"),)
+
+
 class ChainHead(Base):
-    """The journal head: one row (id 1), locked by every writer."""
+    """One row (id 1): the last block, and SQLite's sequence and transaction counters.
+
+    PostgreSQL writers never touch it: they take ``seq`` from the sequence
+    ``ledger_journal_seq`` and ``tx_id`` from their transaction id. Only the sealer
+    updates it there.
+    """
 
     __tablename__ = "ledger_chain_head"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
     seq: Mapped[int] = mapped_column(BigInteger)
+    tx: Mapped[int] = mapped_column(BigInteger, server_default=text("0"))
+    block: Mapped[int] = mapped_column(BigInteger, server_default=text("0"))
+    tx_to: Mapped[int] = mapped_column(BigInteger, server_default=text("0"))
+    pending_txs: Mapped[str] = mapped_column(Text, server_default=text("''"))
     hash: Mapped[str] = mapped_column(String(HASH_LENGTH))

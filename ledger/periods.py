@@ -6,6 +6,11 @@ charges are posted and moved to the pool, the rest voided back (optionally the p
 shared out); expire: every toll goes back in full. Each function is idempotent by its key
 (period id, or period id and tick), so a retried transaction is harmless. The arguments
 are checked by ``ledger.service.Ledger``, which runs these in its transactions.
+
+Deadlines hold: from ``expires_at_us`` on, a period takes no charge (``PeriodExpired``),
+and closing it expires it instead (every toll back, nothing charged).
+
+This is the SQLite path; ``ledger/sql/v1/`` does the same on PostgreSQL.
 """
 
 from __future__ import annotations
@@ -17,12 +22,39 @@ from sqlalchemy import insert, select, update
 
 from ledger import queries
 from ledger.accounts import ESCROW, POOL, wallet_code
-from ledger.errors import IdempotencyConflict, InvalidInput, NotFound, OutOfOrder, PeriodClosed
-from ledger.models import Assessment, Period, PeriodStatus, PeriodToll, TransferKind
+from ledger.errors import (
+    IdempotencyConflict,
+    InvalidInput,
+    NotFound,
+    OutOfOrder,
+    PeriodClosed,
+    PeriodExpired,
+)
+from ledger.models import (
+    Assessment,
+    PendingTimeout,
+    Period,
+    PeriodStatus,
+    PeriodToll,
+    Transfer,
+    TransferKind,
+)
 from ledger.postings import LockedAccount, WriteTx
 from ledger.rules import ChargeRule, redistribution_shares
-from ledger.schemas import AssessmentRead, AssessmentRow, PeriodRead, Settlement, TickResult
+from ledger.schemas import (
+    AssessmentRead,
+    AssessmentRow,
+    ExpiredRead,
+    PeriodRead,
+    Settlement,
+    TickResult,
+)
+from ledger.transfers import expire_pending
 from ledger.validation import MAX_PARTICIPANTS, check_float, check_id
+
+TICK_FIELDS = ("individual_cost", "compliance", "compliance_avg", "compliance_probability",
+               "error")  # fmt: skip
+"""The per-driver values a replayed tick must repeat, in the order a conflict names them."""
 
 
 def open_period(
@@ -36,13 +68,7 @@ def open_period(
     """Open the period (or return it, opened before with the same tolls)."""
     existing = queries.period_read(tx.conn, period_id)
     if existing is not None:
-        stored = {toll.vehicle_id: toll for toll in existing.tolls}
-        same = set(stored) == set(tolls) and all(
-            stored[v].toll_tokens == (toll if stored[v].is_human else 0)
-            for v, toll in tolls.items()
-        )
-        if not same:
-            raise IdempotencyConflict(f"period {period_id} was opened with other tolls")
+        check_same_tolls(existing, tolls)
         return existing
     wallets = tx.lock_accounts([wallet_code(vehicle_id) for vehicle_id in sorted(tolls)])
     committed = {
@@ -65,6 +91,25 @@ def open_period(
     found = queries.period_read(tx.conn, period_id)
     assert found is not None
     return found
+
+
+def check_same_tolls(existing: PeriodRead, tolls: Mapping[str, int]) -> None:
+    """Conflict, naming the first difference, unless ``tolls`` repeat the stored ones."""
+    stored = {toll.vehicle_id: toll for toll in existing.tolls}
+    if set(stored) != set(tolls):
+        raise IdempotencyConflict(
+            f"period {existing.id} was opened with participants {sorted(stored)}",
+            field="participants",
+        )
+    for vehicle_id in sorted(tolls):
+        toll = stored[vehicle_id]
+        wanted = tolls[vehicle_id] if toll.is_human else 0
+        if toll.toll_tokens != wanted:
+            raise IdempotencyConflict(
+                f"period {existing.id} was opened with toll_tokens {toll.toll_tokens} "
+                f"for {vehicle_id}, not {wanted}",
+                field=f"toll_tokens of {vehicle_id}",
+            )
 
 
 def _insert_period(
@@ -98,6 +143,8 @@ def record_tick(
         return _replay_tick(period_id, k, global_cost, inputs, stored)
     if period.status != PeriodStatus.OPEN:
         raise PeriodClosed(f"period {period_id} is {period.status}")
+    if tx.now_us >= period.expires_at_us:
+        raise PeriodExpired(f"period {period_id} passed its deadline: it takes no charge")
     if period.last_k is not None and k <= period.last_k:
         raise OutOfOrder(f"tick {k} is not after the last tick {period.last_k}")
     return _append_tick(tx, period, k, global_cost, inputs)
@@ -128,7 +175,7 @@ def _append_tick(
             "compliance_probability": row.compliance_probability, "error": row.error,
             "charge_tokens": charge, "created_at_us": tx.now_us,
         }  # fmt: skip
-        tx.chain.append_assessment(record)
+        tx.journal.append_assessment(record)
         records.append(record)
     tx.conn.execute(insert(Assessment), records)
     charged = [
@@ -149,28 +196,46 @@ def _replay_tick(
     inputs: list[AssessmentRow],
     stored: list[AssessmentRead],
 ) -> TickResult:
-    def key(row: AssessmentRow | AssessmentRead) -> tuple[Any, ...]:
-        return (row.vehicle_id, row.individual_cost, row.compliance, row.compliance_avg,
-                row.compliance_probability, row.error)  # fmt: skip
+    """The first result of a replayed tick, or a conflict naming the first difference."""
+    have = {row.vehicle_id: row for row in stored}
+    wanted = {row.vehicle_id: row for row in inputs}
 
-    same = sorted(map(key, inputs)) == sorted(map(key, stored)) and all(
-        row.global_cost == global_cost for row in stored
-    )
-    if not same:
-        raise IdempotencyConflict(f"tick {k} of {period_id} was recorded with other values")
+    def conflict(name: str, detail: str) -> IdempotencyConflict:
+        return IdempotencyConflict(f"tick {k} of {period_id} was recorded with {detail}",
+                                   field=name)  # fmt: skip
+
+    if set(have) != set(wanted):
+        raise conflict("participants", f"participants {sorted(have)}")
+    if stored[0].global_cost != global_cost:
+        raise conflict("global_cost", f"global_cost {stored[0].global_cost!r}")
+    for vehicle_id in sorted(have):
+        for name in TICK_FIELDS:
+            value = getattr(have[vehicle_id], name)
+            if value != getattr(wanted[vehicle_id], name):
+                raise conflict(f"{name} of {vehicle_id}", f"{name} {value!r} for {vehicle_id}")
     return TickResult(period_id, k, {row.vehicle_id: row.charge_tokens for row in stored})
 
 
 def close_period(tx: WriteTx, period_id: str) -> Settlement:
-    """Settle an open period; closing a closed period returns its settlement."""
+    """Settle an open period; closing a closed period returns its settlement.
+
+    Past the deadline a period is not settled: it is expired (every toll back), and
+    closing it returns that expiry, now or later.
+    """
     period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
     if period is None:
         raise NotFound(f"unknown period {period_id}")
+    overdue = tx.now_us >= period.expires_at_us
     if period.status == PeriodStatus.CLOSED:
+        return queries.settlement(tx.conn, period_id)
+    if period.status == PeriodStatus.EXPIRED and overdue:
         return queries.settlement(tx.conn, period_id)
     if period.status != PeriodStatus.OPEN:
         raise PeriodClosed(f"period {period_id} is {period.status}")
-    _settle(tx, period)
+    if overdue:
+        _expire(tx, period_id)
+    else:
+        _settle(tx, period)
     return queries.settlement(tx.conn, period_id)
 
 
@@ -222,8 +287,9 @@ def expire_period(tx: WriteTx, period_id: str) -> Settlement:
     return queries.settlement(tx.conn, period_id)
 
 
-def expire_due(tx: WriteTx, limit: int) -> list[str]:
-    """Expire up to ``limit`` open periods past their deadline, oldest deadline first."""
+def expire_due(tx: WriteTx, limit: int) -> ExpiredRead:
+    """Expire up to ``limit`` open periods and up to ``limit`` client pending transfers
+    past their deadline, oldest deadline first."""
     due = list(
         tx.conn.execute(
             select(Period.id)
@@ -235,7 +301,20 @@ def expire_due(tx: WriteTx, limit: int) -> list[str]:
     )
     for period_id in due:
         _expire(tx, period_id)
-    return due
+    pendings = [
+        dict(row)
+        for row in tx.conn.execute(
+            select(*Transfer.__table__.columns)
+            .join(PendingTimeout, PendingTimeout.pending_id == Transfer.id)
+            .where(PendingTimeout.expires_at_us <= tx.now_us)
+            .order_by(PendingTimeout.expires_at_us, PendingTimeout.pending_id)
+            .limit(limit)
+        ).mappings()
+    ]
+    for pending in pendings:
+        expire_pending(tx, pending)
+    tx.flush()
+    return ExpiredRead(due, [pending["id"] for pending in pendings])
 
 
 def _expire(tx: WriteTx, period_id: str) -> None:

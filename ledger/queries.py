@@ -8,6 +8,7 @@ from sqlalchemy import ColumnElement, Connection, Table, and_, bindparam, func, 
 
 from ledger.models import Account, Assessment, Period, PeriodStatus, PeriodToll, Transfer
 from ledger.schemas import (
+    AccountEntryRead,
     AccountRead,
     AssessmentRead,
     ControllerState,
@@ -39,6 +40,31 @@ def transfer_read(row: Any) -> TransferRead:
 
 def assessment_read(row: Any) -> AssessmentRead:
     return AssessmentRead(**{name: row[name] for name in _ASSESSMENT_FIELDS})
+
+
+def entry_read(transfer: TransferRead, account_id: int) -> AccountEntryRead:
+    """A transfer as the history of one of its two accounts shows it."""
+    debit = transfer.debit_account_id == account_id
+    assert debit or transfer.credit_account_id == account_id
+    return AccountEntryRead(
+        seq=transfer.seq,
+        transfer_id=transfer.id,
+        kind=transfer.kind,
+        side="debit" if debit else "credit",
+        amount_tokens=transfer.amount_tokens,
+        counterparty_account_id=transfer.credit_account_id if debit else transfer.debit_account_id,
+        pending_id=transfer.pending_id,
+        period_id=transfer.period_id,
+        created_at_us=transfer.created_at_us,
+        balance_after_tokens=(
+            transfer.debit_balance_after_tokens if debit else transfer.credit_balance_after_tokens
+        ),
+        available_after_tokens=(
+            transfer.debit_available_after_tokens
+            if debit
+            else transfer.credit_available_after_tokens
+        ),
+    )
 
 
 def account_by_code(conn: Connection, code: str) -> AccountRead | None:

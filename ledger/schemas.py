@@ -43,6 +43,76 @@ class TransferRead:
     period_id: str | None
     created_at_us: int
     hash: str
+    expires_at_us: int | None = None
+    """A pending transfer's deadline (None: it never expires)."""
+    debit_balance_after_tokens: int = 0
+    debit_available_after_tokens: int = 0
+    credit_balance_after_tokens: int = 0
+    credit_available_after_tokens: int = 0
+
+
+@dataclass(frozen=True)
+class TransferCreate:
+    """One transfer of a batch (``Ledger.transfer_batch``), TigerBeetle style.
+
+    ``kind`` is ``single`` or ``pending`` (accounts and amount), ``post`` (a pending
+    transfer's id and, for a partial post, the amount) or ``void`` (a pending id).
+    ``timeout_s`` gives a pending transfer a deadline: past it, it can no longer be
+    posted or voided, and ``Ledger.expire_due`` expires it (everything goes back).
+    """
+
+    id: str
+    kind: str
+    debit_code: str | None = None
+    credit_code: str | None = None
+    amount_tokens: int | None = None
+    pending_id: str | None = None
+    timeout_s: float | None = None
+
+
+@dataclass(frozen=True)
+class AccountEntryRead:
+    """One transfer as an account's history shows it, with the balance right after it."""
+
+    seq: int
+    transfer_id: str
+    kind: str
+    side: str
+    """``debit`` or ``credit``: which side of the transfer the account is on."""
+    amount_tokens: int
+    counterparty_account_id: int
+    pending_id: str | None
+    period_id: str | None
+    created_at_us: int
+    balance_after_tokens: int
+    """The account's posted balance (credits posted - debits posted) after the entry."""
+    available_after_tokens: int
+    """What the account could still spend or commit after the entry."""
+
+
+@dataclass(frozen=True)
+class ExpiredRead:
+    """What one ``Ledger.expire_due`` call expired."""
+
+    period_ids: list[str]
+    pending_ids: list[str]
+
+
+@dataclass(frozen=True)
+class BlockRead:
+    """A sealed block of the journal (``ledger.journal``)."""
+
+    number: int
+    row_count: int
+    first_seq: int
+    last_seq: int
+    rows_digest: str
+    sealed_at_us: int
+    prev_hash: str
+    hash: str
+    pending_txs: str = ""
+    """Transactions below the block's bound still running when it was sealed (their rows
+    go to a later block); always empty on SQLite."""
 
 
 @dataclass(frozen=True)
@@ -183,5 +253,12 @@ class VerifyReport:
     transfers: int
     assessments: int
     head_hash: str
+    """The hash of the last sealed block (64 zeros before the first seal)."""
     first_mismatch: str | None = None
     mismatches: list[str] = field(default_factory=list)
+    blocks: int = 0
+    sealed_rows: int = 0
+    unsealed_rows: int = 0
+    """Rows written after the last seal: their hashes and balances were checked, but
+    only a block (and a checkpoint of it) makes them tamper-evident."""
+    checkpoints_checked: int = 0

@@ -8,13 +8,17 @@ Usage::
     ledger.open_period("p1", {"hdv-1": 20, "cav-2": 0})
     ledger.record_assessments("p1", 1, 0.02, [AssessmentRow("hdv-1", 0.01, 0.8, 0.9, 0.7, 1.5)])
     settlement = ledger.close_period("p1")
+    ledger.seal()  # what a scheduler does every second or so
     assert ledger.verify().clean
 
-Every write runs in one database transaction that first locks the chain-head
-row, so writes are serialized and the hash chain never forks. Every write is
-idempotent by a key (transfer id, period id, or period id and tick), which
-also makes the bounded retry after a lost connection safe. The period life cycle
-(open, assess, close, expire) is ``ledger.periods``.
+On PostgreSQL every write operation is one call of a PL/pgSQL function
+(``ledger.pg_path``): one round trip, locking only the rows it changes. On SQLite,
+whose writers the database serializes anyway, the same operations run in Python
+(``ledger.transfers``, ``ledger.periods``) with the same rows and the same checks.
+Every write is idempotent by a key (transfer id, period id, or period id and tick),
+which also makes the bounded retry after a lost connection safe. The journal is
+sealed in blocks (``ledger.journal``, ``seal()``) and its head can be signed
+(``ledger.checkpoints``).
 """
 
 from __future__ import annotations
@@ -23,33 +27,49 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from sqlalchemy import Connection, Engine, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
 
 from db import transactions
 from db.base import Base
 from db.engine import make_engine
-from ledger import periods, queries
+from db.upsert import insert_or
+from ledger import checkpoints, functions, periods, queries, sealing
 from ledger.accounts import ESCROW, ISSUANCE, POOL, SYSTEM_ACCOUNTS, new_account, wallet_code
-from ledger.errors import IdempotencyConflict, InvalidInput, NotFound
-from ledger.journal import GENESIS_HASH, ChainCursor
+from ledger.checkpoints import Checkpoint
+from ledger.errors import (
+    BatchFailed,
+    IdempotencyConflict,
+    InvalidInput,
+    LedgerError,
+    NotFound,
+)
+from ledger.journal import GENESIS_HASH, JournalCursor
 from ledger.models import Account, AccountKind, ChainHead, TransferKind
-from ledger.postings import WriteTx, check_unresolved
+from ledger.pg_path import PostgresPath
+from ledger.postings import WriteTx
 from ledger.rules import ChargeRule
 from ledger.schemas import (
+    AccountEntryRead,
     AccountRead,
     AssessmentRead,
     AssessmentRow,
+    BlockRead,
     ControllerState,
+    ExpiredRead,
     Page,
     PeriodRead,
     Settlement,
     TickRead,
     TickResult,
+    TransferCreate,
     TransferRead,
     VerifyReport,
 )
+from ledger.transfers import apply_transfer
 from ledger.validation import (
+    MAX_BATCH_TRANSFERS,
     MAX_PARTICIPANTS,
     MAX_TICK,
     check_float,
@@ -57,6 +77,7 @@ from ledger.validation import (
     check_int,
     check_limit,
     check_tokens,
+    check_transfer_create,
 )
 from ledger.verify import verify_ledger
 
@@ -80,6 +101,7 @@ class Ledger:
         self.redistribute = redistribute
         self.period_timeout_s = check_float(period_timeout_s, "period_timeout_s", low=0.0)
         self._clock = clock
+        self._pg = PostgresPath(engine) if engine.dialect.name == "postgresql" else None
 
     # ---------------------------------------------------------------- setup
 
@@ -90,11 +112,14 @@ class Ledger:
         Base.metadata.create_all(self.engine, tables=tables)
 
     def setup(self) -> None:
-        """Insert the chain head and the system accounts if they are missing."""
+        """Insert the chain head and the system accounts if they are missing; on
+        PostgreSQL, create the ledger's functions if they are missing."""
         for attempt in range(transactions.MAX_WRITE_ATTEMPTS):
             try:
                 with self.engine.begin() as conn:
                     self._insert_missing_system_rows(conn)
+                    if self._pg is not None and not functions.installed(conn):
+                        functions.install(conn)
                 return
             except IntegrityError:
                 if attempt + 1 == transactions.MAX_WRITE_ATTEMPTS:
@@ -104,7 +129,9 @@ class Ledger:
 
     def _insert_missing_system_rows(self, conn: Connection) -> None:
         if conn.execute(select(ChainHead.id).where(ChainHead.id == 1)).first() is None:
-            conn.execute(insert(ChainHead).values(id=1, seq=0, hash=GENESIS_HASH))
+            conn.execute(
+                insert(ChainHead).values(id=1, seq=0, tx=0, block=0, tx_to=0, hash=GENESIS_HASH)
+            )
         existing = set(conn.execute(select(Account.code).where(Account.vehicle_id.is_(None))))
         existing_codes = {row[0] for row in existing}
         for code, kind in SYSTEM_ACCOUNTS.items():
@@ -118,23 +145,22 @@ class Ledger:
         check_id(vehicle_id, "vehicle_id")
         if not isinstance(is_human, bool):
             raise InvalidInput("is_human must be a bool")
+        code = wallet_code(vehicle_id)
 
-        def operation(tx: WriteTx) -> AccountRead:
-            code = wallet_code(vehicle_id)
-            row = queries.account_by_code(tx.conn, code)
-            if row is not None:
-                if row.is_human != is_human:
-                    raise IdempotencyConflict(
-                        f"wallet {vehicle_id} exists with is_human={row.is_human}"
-                    )
-                return row
-            values = new_account(code, AccountKind.WALLET, vehicle_id, is_human, tx.now_us)
-            tx.conn.execute(insert(Account).values(values))
-            found = queries.account_by_code(tx.conn, code)
-            assert found is not None
-            return found
+        def transaction(conn: Connection) -> AccountRead:
+            row = queries.account_by_code(conn, code)
+            if row is None:
+                values = new_account(code, AccountKind.WALLET, vehicle_id, is_human, self._now_us())
+                conn.execute(insert_or(conn, Account).values(values).on_conflict_do_nothing())
+                row = queries.account_by_code(conn, code)
+                assert row is not None
+            if row.is_human != is_human:
+                raise IdempotencyConflict(
+                    f"wallet {vehicle_id} exists with is_human={row.is_human}", field="is_human"
+                )
+            return row
 
-        return self._write(operation)
+        return transactions.write(self.engine, transaction)
 
     def get_wallet(self, vehicle_id: str) -> AccountRead:
         return self.get_account(wallet_code(check_id(vehicle_id, "vehicle_id")))
@@ -159,88 +185,79 @@ class Ledger:
         self, transfer_id: str, debit_code: str, credit_code: str, amount_tokens: int
     ) -> TransferRead:
         """A single-phase transfer between two accounts (codes as in ``get_account``)."""
-        return self._simple_transfer(
-            transfer_id, TransferKind.SINGLE, debit_code, credit_code, amount_tokens
-        )
+        item = TransferCreate(transfer_id, TransferKind.SINGLE, debit_code, credit_code,
+                              amount_tokens)  # fmt: skip
+        return self._one(item)
 
     def create_pending(
-        self, transfer_id: str, debit_code: str, credit_code: str, amount_tokens: int
+        self,
+        transfer_id: str,
+        debit_code: str,
+        credit_code: str,
+        amount_tokens: int,
+        *,
+        timeout_s: float | None = None,
     ) -> TransferRead:
-        """Reserve ``amount_tokens`` (first phase of a two-phase transfer)."""
-        return self._simple_transfer(
-            transfer_id, TransferKind.PENDING, debit_code, credit_code, amount_tokens
-        )
+        """Reserve ``amount_tokens`` (first phase of a two-phase transfer).
 
-    def _simple_transfer(
-        self, transfer_id: str, kind: str, debit_code: str, credit_code: str, amount_tokens: int
-    ) -> TransferRead:
-        check_id(transfer_id, "transfer_id")
-        check_tokens(amount_tokens, "amount_tokens")
-        if not isinstance(debit_code, str) or not isinstance(credit_code, str):
-            raise InvalidInput("account codes must be strings")
-        if debit_code == credit_code:
-            raise InvalidInput("debit and credit accounts must differ")
-
-        def operation(tx: WriteTx) -> TransferRead:
-            existing = tx.find_transfers([transfer_id]).get(transfer_id)
-            if existing is not None:  # a replay: compare bodies, whatever the accounts are
-                ids = queries.account_ids(tx.conn, [debit_code, credit_code])
-                body = (kind, ids.get(debit_code), ids.get(credit_code), amount_tokens, None)
-                replay = _replay(tx, transfer_id, body)
-                assert replay is not None
-                return replay
-            accounts = tx.lock_accounts([debit_code, credit_code])
-            debit, credit = accounts[debit_code], accounts[credit_code]
-            row = tx.add(transfer_id, kind, debit, credit, amount_tokens)
-            tx.flush()
-            return queries.transfer_read(row)
-
-        return self._write(operation)
+        With ``timeout_s`` the reservation has a deadline (TigerBeetle's timeout): from
+        then on it can no longer be posted or voided (``PendingExpired``), and
+        ``expire_due`` gives everything back.
+        """
+        item = TransferCreate(transfer_id, TransferKind.PENDING, debit_code, credit_code,
+                              amount_tokens, timeout_s=timeout_s)  # fmt: skip
+        return self._one(item)
 
     def post_pending(
         self, transfer_id: str, pending_id: str, amount_tokens: int | None = None
     ) -> TransferRead:
         """Post a pending transfer, fully or partially; the rest goes back."""
-        check_id(transfer_id, "transfer_id")
-        check_id(pending_id, "pending_id")
-        if amount_tokens is not None:
-            check_tokens(amount_tokens, "amount_tokens")
-        return self._resolve(transfer_id, TransferKind.POST, pending_id, amount_tokens)
+        item = TransferCreate(transfer_id, TransferKind.POST, pending_id=pending_id,
+                              amount_tokens=amount_tokens)  # fmt: skip
+        return self._one(item)
 
     def void_pending(self, transfer_id: str, pending_id: str) -> TransferRead:
         """Void a pending transfer: everything it reserved goes back."""
-        check_id(transfer_id, "transfer_id")
-        check_id(pending_id, "pending_id")
-        return self._resolve(transfer_id, TransferKind.VOID, pending_id, None)
+        return self._one(TransferCreate(transfer_id, TransferKind.VOID, pending_id=pending_id))
 
-    def _resolve(
-        self, transfer_id: str, kind: str, pending_id: str, amount_tokens: int | None
-    ) -> TransferRead:
-        def operation(tx: WriteTx) -> TransferRead:
-            found = tx.find_transfers([pending_id, transfer_id])
-            pending = found.get(pending_id)
-            if pending is None and transfer_id in found:
-                raise IdempotencyConflict(f"transfer {transfer_id} exists with another body")
-            if pending is None:
-                raise NotFound(f"unknown pending transfer {pending_id}")
-            amount = pending["amount_tokens"] if amount_tokens is None else amount_tokens
-            body = (kind, pending["debit_account_id"], pending["credit_account_id"], amount)
-            replay = _replay(tx, transfer_id, (*body, pending_id))
-            if replay is not None:
-                return replay
-            if pending["period_id"] is not None:
-                raise InvalidInput(f"{pending_id} is a toll: it is settled by its period")
-            check_unresolved(tx, pending)
-            if amount > pending["amount_tokens"]:
-                raise InvalidInput(
-                    f"cannot post {amount} tokens of a {pending['amount_tokens']}-token pending"
-                )
-            tx.lock_account_ids([pending["debit_account_id"], pending["credit_account_id"]])
-            debit = tx.account_by_id(pending["debit_account_id"])
-            credit = tx.account_by_id(pending["credit_account_id"])
-            row = tx.add(transfer_id, kind, debit, credit, amount, pending=pending)
+    def transfer_batch(self, transfers: Sequence[TransferCreate]) -> list[TransferRead]:
+        """Apply up to ``MAX_BATCH_TRANSFERS`` transfers all or nothing (a linked chain).
+
+        They apply in order, so a later one may post or void a pending transfer made by
+        an earlier one. A transfer whose id exists with the same body is a replay (it
+        returns the stored transfer, no new effect), so the whole call can be retried.
+        If any fails, none is applied: ``BatchFailed`` names its index and its error.
+        """
+        if isinstance(transfers, str | bytes) or not isinstance(transfers, Sequence):
+            raise InvalidInput("transfers must be a sequence of TransferCreate")
+        if not 1 <= len(transfers) <= MAX_BATCH_TRANSFERS:
+            raise InvalidInput(f"a batch has 1 to {MAX_BATCH_TRANSFERS} transfers")
+        items = [check_transfer_create(item) for item in transfers]
+        ids = [item.id for item in items]
+        if len(set(ids)) != len(ids):
+            raise InvalidInput("a batch lists a transfer id more than once")
+        try:
+            return self._apply(items)
+        except LedgerError as exc:
+            raise BatchFailed(getattr(exc, "batch_index", 0), exc) from exc
+
+    def _one(self, item: TransferCreate) -> TransferRead:
+        return self._apply([check_transfer_create(item)])[0]
+
+    def _apply(self, items: list[TransferCreate]) -> list[TransferRead]:
+        if self._pg is not None:
+            return self._pg.apply_transfers(items, self._now_us())
+
+        def operation(tx: WriteTx) -> list[TransferRead]:
+            results = []
+            for index, item in enumerate(items):
+                try:
+                    results.append(apply_transfer(tx, item))
+                except LedgerError as exc:
+                    exc.batch_index = index  # type: ignore[attr-defined]
+                    raise
             tx.flush()
-            return queries.transfer_read(row)
+            return results
 
         return self._write(operation)
 
@@ -268,7 +285,7 @@ class Ledger:
         nothing, whatever toll is given for them (their entry is stored as 0).
         ``rule``, ``redistribute`` and ``timeout_s`` default to the ledger's; the
         period keeps them frozen to its end. The same call again returns the
-        period; other tolls raise a conflict.
+        period; other tolls raise a conflict naming the first difference.
         """
         check_id(period_id, "period_id")
         if not isinstance(tolls, Mapping) or not 1 <= len(tolls) <= MAX_PARTICIPANTS:
@@ -282,6 +299,9 @@ class Ledger:
             raise InvalidInput("rule must be a ChargeRule")
         frozen_rule = self.charge_rule if rule is None else rule
         shared = self.redistribute if redistribute is None else bool(redistribute)
+        if self._pg is not None:
+            return self._pg.open_period(period_id, dict(tolls), frozen_rule, shared, timeout,
+                                        self._now_us())  # fmt: skip
         return self._write(
             lambda tx: periods.open_period(tx, period_id, tolls, frozen_rule, shared, timeout)
         )
@@ -306,11 +326,14 @@ class Ledger:
         M̄_i(k), P_i(k) and the error (docs/ledger.md, "Controller state").
         The ledger computes each tick's charge with the period's ``ChargeRule``.
         The same (period, k) again with the same rows returns the first result.
+        From the period's deadline on it takes no charge: ``PeriodExpired``.
         """
         check_id(period_id, "period_id")
         check_int(k, "k", 0, MAX_TICK)
         global_cost = check_float(global_cost, "global_cost")
         inputs = periods.check_rows(rows)
+        if self._pg is not None:
+            return self._pg.record_tick(period_id, k, global_cost, inputs, self._now_us())
         return self._write(lambda tx: periods.record_tick(tx, period_id, k, global_cost, inputs))
 
     def close_period(self, period_id: str) -> Settlement:
@@ -319,19 +342,35 @@ class Ledger:
         A driver that complied with every request gets its whole toll back.
         With redistribution on, the collected charges go back out of the pool
         (see ``ledger.rules``). Closing a closed period returns its settlement.
+        From the period's deadline on, closing it expires it instead: the
+        settlement's status is ``expired`` and every toll goes back in full.
         """
         check_id(period_id, "period_id")
+        if self._pg is not None:
+            return self._pg.close_period(period_id, self._now_us())
         return self._write(lambda tx: periods.close_period(tx, period_id))
 
     def expire_period(self, period_id: str) -> Settlement:
         """Expire an open period now: every toll goes back in full."""
         check_id(period_id, "period_id")
+        if self._pg is not None:
+            return self._pg.expire_period(period_id, self._now_us())
         return self._write(lambda tx: periods.expire_period(tx, period_id))
 
-    def expire_due_periods(self, *, limit: int = 100) -> list[str]:
-        """Expire (full refund) up to ``limit`` open periods past their deadline."""
+    def expire_due(self, *, limit: int = 100) -> ExpiredRead:
+        """The scheduler's call: expire (full refund) up to ``limit`` open periods and up
+        to ``limit`` client pending transfers past their deadline, oldest first.
+
+        Call it every second or so; several processes may call it at once.
+        """
         check_limit(limit)
+        if self._pg is not None:
+            return self._pg.expire_due(limit, self._now_us())
         return self._write(lambda tx: periods.expire_due(tx, limit))
+
+    def expire_due_periods(self, *, limit: int = 100) -> list[str]:
+        """``expire_due``, returning the ids of the periods it expired."""
+        return self.expire_due(limit=limit).period_ids
 
     def settlement(self, period_id: str) -> Settlement:
         """How a period stands: accrued charges while open, the result once resolved."""
@@ -390,6 +429,21 @@ class Ledger:
             )
         )
 
+    def account_history(
+        self, code: str, *, after_seq: int = 0, limit: int = 100
+    ) -> Page[AccountEntryRead]:
+        """An account's entries in journal order, each with the balance right after it."""
+        account = self.get_account(code)
+        page = self.account_entries(code, after_seq=after_seq, limit=limit)
+        return Page([queries.entry_read(t, account.id) for t in page.items], page.next_after)
+
+    def wallet_history(
+        self, vehicle_id: str, *, after_seq: int = 0, limit: int = 100
+    ) -> Page[AccountEntryRead]:
+        return self.account_history(
+            wallet_code(check_id(vehicle_id, "vehicle_id")), after_seq=after_seq, limit=limit
+        )
+
     def period_transfers(
         self, period_id: str, *, after_seq: int = 0, limit: int = 100
     ) -> Page[TransferRead]:
@@ -416,9 +470,53 @@ class Ledger:
         """Sum of each counter over all accounts (debits equal credits when sound)."""
         return self._read(queries.totals)
 
-    def verify(self) -> VerifyReport:
-        """Recompute the hash chain, the conservation sums and every balance."""
-        return self._read(verify_ledger, snapshot=True)
+    # ------------------------------------------------------ journal, verify
+
+    def seal(self, *, max_rows: int = sealing.MAX_BLOCK_ROWS) -> BlockRead | None:
+        """Seal the journal rows of every finished transaction into the next block.
+
+        None when there was nothing new. Call it every second or so (one block per
+        call); writers never wait for it. Rows become tamper-evident once sealed.
+        """
+        check_int(max_rows, "max_rows", 1, sealing.MAX_BLOCK_ROWS)
+        if self._pg is not None:
+            return self._pg.seal(self._now_us(), max_rows)
+        return transactions.write(
+            self.engine, lambda conn: sealing.seal(conn, self._now_us(), max_rows)
+        )
+
+    def checkpoint(self, signing_key: Ed25519PrivateKey) -> Checkpoint:
+        """Seal, then sign the head block (``ledger.checkpoints``): publish the result
+        outside the database and pass it to ``verify(against=...)`` later."""
+        self.seal()
+        block = self.latest_block()
+        if block is None:
+            raise NotFound("nothing to checkpoint: the journal is empty")
+        return checkpoints.sign_block(block, signing_key, self._now_us())
+
+    def latest_block(self) -> BlockRead | None:
+        """The last sealed block (what a checkpoint signs), None before the first seal."""
+        return self._read(sealing.latest_block)
+
+    def verify(
+        self, *, against: Sequence[Checkpoint] = (), trusted_keys: Sequence[str] = ()
+    ) -> VerifyReport:
+        """Recompute every row hash, the blocks, the conservation sums and every balance.
+
+        ``against``: signed checkpoints (``ledger.checkpoints.Checkpoint``) made
+        earlier and kept outside the database; each must verify (by one of
+        ``trusted_keys``, hex public keys, when given) and its block must still be
+        stored with the same hash. That catches a rewrite that recomputed every hash.
+        """
+        report = self._read(verify_ledger, snapshot=True)
+        if not against:
+            return report
+        return self._read(
+            lambda conn: checkpoints.check_checkpoints(
+                conn, report, list(against), list(trusted_keys)
+            ),
+            snapshot=True,
+        )
 
     # ------------------------------------------------------------ machinery
 
@@ -429,21 +527,26 @@ class Ledger:
         return transactions.read(self.engine, operation, snapshot=snapshot)
 
     def _write(self, operation: Callable[[WriteTx], R]) -> R:
-        """Run ``operation`` in one transaction holding the chain head, with bounded retry."""
+        """SQLite: run ``operation`` in one write transaction, with bounded retry.
+
+        SQLite's ``BEGIN IMMEDIATE`` already serializes writers, so the head row's
+        counters hand out the transaction number and the sequence numbers.
+        """
+        assert self._pg is None
 
         def transaction(conn: Connection) -> R:
             head = conn.execute(
-                select(ChainHead.seq, ChainHead.hash).where(ChainHead.id == 1).with_for_update()
+                select(ChainHead.seq, ChainHead.tx).where(ChainHead.id == 1)
             ).first()
             if head is None:
                 raise NotFound("the ledger is not set up: run setup() first")
-            tx = WriteTx(conn, ChainCursor(head.seq, head.hash), self._now_us())
+            tx = WriteTx(conn, JournalCursor(head.seq, head.tx + 1), self._now_us())
             result = operation(tx)
-            if tx.chain.seq != head.seq:
+            if tx.journal.seq != head.seq:
                 conn.execute(
                     update(ChainHead)
                     .where(ChainHead.id == 1)
-                    .values(seq=tx.chain.seq, hash=tx.chain.hash)
+                    .values(seq=tx.journal.seq, tx=tx.journal.tx_id)
                 )
             return result
 
@@ -468,24 +571,13 @@ def check_id_or_derived(transfer_id: Any) -> str:
     return transfer_id
 
 
-def _replay(tx: WriteTx, transfer_id: str, body: tuple[Any, ...]) -> TransferRead | None:
-    """The first result for a replayed id with the same body; conflict otherwise.
-
-    None when the id is new.
-    """
-    existing = tx.find_transfers([transfer_id]).get(transfer_id)
-    if existing is None:
-        return None
-    stored = (
-        existing["kind"],
-        existing["debit_account_id"],
-        existing["credit_account_id"],
-        existing["amount_tokens"],
-        existing["pending_id"],
-    )
-    if stored != body:
-        raise IdempotencyConflict(f"transfer {transfer_id} exists with another body")
-    return queries.transfer_read(existing)
-
-
-__all__ = ["ESCROW", "ISSUANCE", "POOL", "AssessmentRow", "ChargeRule", "Ledger", "create_ledger"]
+__all__ = [
+    "ESCROW",
+    "ISSUANCE",
+    "POOL",
+    "AssessmentRow",
+    "ChargeRule",
+    "Ledger",
+    "TransferCreate",
+    "create_ledger",
+]

@@ -12,6 +12,10 @@ MAX_AMOUNT_TOKENS = 10**15
 MAX_PARTICIPANTS = 1_000
 MAX_PAGE_SIZE = 1_000
 MAX_TICK = 10**9
+MAX_BATCH_TRANSFERS = 1_000
+MAX_TIMEOUT_S = 10.0**8
+"""Longest deadline of a pending transfer (about three years)."""
+CLIENT_KINDS = ("single", "pending", "post", "void")
 
 
 def check_tokens(value: Any, what: str, *, minimum: int = 1) -> int:
@@ -46,4 +50,45 @@ def check_limit(value: Any) -> int:
     return check_int(value, "limit", 1, MAX_PAGE_SIZE)
 
 
-__all__ = ["check_float", "check_id", "check_int", "check_limit", "check_tokens"]
+def check_transfer_create(item: Any) -> Any:
+    """A ``ledger.schemas.TransferCreate`` whose fields fit its kind."""
+    from ledger.schemas import TransferCreate
+
+    if not isinstance(item, TransferCreate):
+        raise InvalidInput(f"not a TransferCreate: {item!r}")
+    check_id(item.id, "transfer_id")
+    if item.kind not in CLIENT_KINDS:
+        raise InvalidInput(f"kind must be one of {CLIENT_KINDS}, got {item.kind!r}")
+    if item.kind in ("single", "pending"):
+        if not isinstance(item.debit_code, str) or not isinstance(item.credit_code, str):
+            raise InvalidInput("account codes must be strings")
+        if item.debit_code == item.credit_code:
+            raise InvalidInput("debit and credit accounts must differ")
+        check_tokens(item.amount_tokens, "amount_tokens")
+        if item.pending_id is not None:
+            raise InvalidInput(f"a {item.kind} transfer names no pending transfer")
+    else:
+        check_id(item.pending_id, "pending_id")
+        if item.debit_code is not None or item.credit_code is not None:
+            raise InvalidInput(f"a {item.kind} takes its accounts from the pending transfer")
+        if item.amount_tokens is not None:
+            if item.kind == "void":
+                raise InvalidInput("a void releases the whole pending amount: give no amount")
+            check_tokens(item.amount_tokens, "amount_tokens")
+    if item.timeout_s is not None:
+        if item.kind != "pending":
+            raise InvalidInput("only a pending transfer takes a timeout")
+        timeout = check_float(item.timeout_s, "timeout_s", low=0.0, high=MAX_TIMEOUT_S)
+        if round(timeout * 1_000_000) < 1:
+            raise InvalidInput("timeout_s must be at least one microsecond")
+    return item
+
+
+__all__ = [
+    "check_float",
+    "check_id",
+    "check_int",
+    "check_limit",
+    "check_tokens",
+    "check_transfer_create",
+]

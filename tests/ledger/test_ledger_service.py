@@ -366,10 +366,24 @@ def test_verify_finds_a_deleted_row(ledger: Ledger, engine, fund) -> None:
     fund({"h1": 100, "h2": 0})
     ledger.transfer("x-1", "wallet:h1", "wallet:h2", 10)
     ledger.transfer("x-2", "wallet:h1", "wallet:h2", 10)
+    assert ledger.seal() is not None
     with engine.begin() as conn:
         conn.execute(text("DELETE FROM ledger_transfers WHERE id = 'x-1'"))
     report = ledger.verify()
-    assert not report.clean and report.first_mismatch.startswith("journal gap")
+    assert not report.clean
+    assert report.first_mismatch.startswith("block 1: row_count is 3, its rows give 2")
+
+
+def test_verify_finds_a_deleted_unsealed_row_by_the_balances(ledger: Ledger, engine, fund) -> None:
+    fund({"h1": 100, "h2": 0})
+    ledger.seal()
+    ledger.transfer("x-1", "wallet:h1", "wallet:h2", 10)
+    ledger.transfer("x-2", "wallet:h1", "wallet:h2", 10)
+    with engine.begin() as conn:
+        conn.execute(text("DELETE FROM ledger_transfers WHERE id = 'x-1'"))
+    report = ledger.verify()
+    assert not report.clean and report.unsealed_rows == 1
+    assert report.first_mismatch.startswith("transfer x-2: balances after are")
 
 
 def test_negative_zero_floats_keep_the_chain_verifiable(ledger: Ledger, fund) -> None:

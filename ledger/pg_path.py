@@ -1,0 +1,225 @@
+"""The PostgreSQL path: each write operation is one statement, one round trip.
+
+Every call is ``SELECT * FROM ledger_<operation>(...)`` on an autocommit connection:
+the function runs in the statement's own transaction, so there is no BEGIN and no
+COMMIT to send, and nothing is held between round trips. The functions
+(``ledger/sql/v1/``) raise P0001 with the ``ledger.errors`` class name in
+HINT on an expected failure; ``_translate`` turns that back into the exception. A
+transient failure (lost connection, deadlock, serialization) is retried a bounded
+number of times: every operation is idempotent by its key.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+
+from db import transactions
+from ledger import errors, postings
+from ledger.errors import ConstraintViolation, LedgerError, StoreError, Unavailable
+from ledger.rules import ChargeRule
+from ledger.schemas import (
+    AssessmentRow,
+    BlockRead,
+    ExpiredRead,
+    PeriodRead,
+    Settlement,
+    TickResult,
+    TollRead,
+    TransferCreate,
+    TransferRead,
+)
+from ledger.transfers import timeout_us
+
+_ERRORS: dict[str, type[StoreError]] = {
+    name: getattr(errors, name)
+    for name in errors.__all__
+    if isinstance(getattr(errors, name), type) and issubclass(getattr(errors, name), StoreError)
+}
+
+_APPLY = (
+    "SELECT * FROM ledger_apply_transfers(%(ids)s::text[], %(kinds)s::text[],"
+    " %(debits)s::text[], %(credits)s::text[], %(amounts)s::bigint[], %(pendings)s::text[],"
+    " %(timeouts)s::bigint[], %(now)s, %(max)s)"
+)
+_OPEN = (
+    "SELECT * FROM ledger_open_period(%(period)s, %(vehicles)s::text[], %(tolls)s::bigint[],"
+    " %(fraction)s, %(exponent)s, %(weight)s, %(redistribute)s, %(timeout)s, %(now)s,"
+    " %(max)s)"
+)
+_TICK = (
+    "SELECT * FROM ledger_record_tick(%(period)s, %(k)s, %(cost)s, %(vehicles)s::text[],"
+    " %(c)s::float8[], %(m)s::float8[], %(mbar)s::float8[], %(p)s::float8[],"
+    " %(e)s::float8[], %(now)s)"
+)
+_CLOSE = "SELECT * FROM ledger_close_period(%(period)s, %(now)s, %(max)s)"
+_EXPIRE = "SELECT * FROM ledger_expire_period(%(period)s, %(now)s, %(max)s)"
+_EXPIRE_DUE = "SELECT * FROM ledger_expire_due(%(now)s, %(limit)s, %(max)s)"
+_SEAL = "SELECT * FROM ledger_seal(%(now)s, %(max_rows)s)"
+
+
+class PostgresPath:
+    """The ledger's write operations on PostgreSQL."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine.execution_options(isolation_level="AUTOCOMMIT")
+
+    def apply_transfers(self, items: Sequence[TransferCreate], now_us: int) -> list[TransferRead]:
+        params = {
+            "ids": [item.id for item in items],
+            "kinds": [item.kind for item in items],
+            "debits": [item.debit_code for item in items],
+            "credits": [item.credit_code for item in items],
+            "amounts": [item.amount_tokens for item in items],
+            "pendings": [item.pending_id for item in items],
+            "timeouts": [timeout_us(item) for item in items],
+            "now": now_us,
+            "max": postings.MAX_COUNTER_TOKENS,
+        }
+        rows = self._call(_APPLY, params)
+        assert len(rows) == len(items)
+        return [_transfer_read(row) for row in rows]
+
+    def open_period(
+        self,
+        period_id: str,
+        tolls: dict[str, int],
+        rule: ChargeRule,
+        redistribute: bool,
+        timeout_s: float,
+        now_us: int,
+    ) -> PeriodRead:
+        rows = self._call(_OPEN, {
+            "period": period_id, "vehicles": list(tolls), "tolls": list(tolls.values()),
+            "fraction": rule.charge_fraction_per_tick, "exponent": rule.deviation_exponent,
+            "weight": rule.cost_weight, "redistribute": redistribute,
+            "timeout": int(timeout_s * 1_000_000), "now": now_us,
+            "max": postings.MAX_COUNTER_TOKENS,
+        })  # fmt: skip
+        return _period_read(period_id, rows)
+
+    def record_tick(
+        self, period_id: str, k: int, global_cost: float, rows: list[AssessmentRow], now_us: int
+    ) -> TickResult:
+        found = self._call(_TICK, {
+            "period": period_id, "k": k, "cost": global_cost,
+            "vehicles": [row.vehicle_id for row in rows],
+            "c": [row.individual_cost for row in rows], "m": [row.compliance for row in rows],
+            "mbar": [row.compliance_avg for row in rows],
+            "p": [row.compliance_probability for row in rows],
+            "e": [row.error for row in rows], "now": now_us,
+        })  # fmt: skip
+        return TickResult(period_id, k, {row[0]: row[1] for row in found})
+
+    def close_period(self, period_id: str, now_us: int) -> Settlement:
+        rows = self._call(_CLOSE, {"period": period_id, "now": now_us,
+                                   "max": postings.MAX_COUNTER_TOKENS})  # fmt: skip
+        return _settlement(period_id, rows)
+
+    def expire_period(self, period_id: str, now_us: int) -> Settlement:
+        rows = self._call(_EXPIRE, {"period": period_id, "now": now_us,
+                                    "max": postings.MAX_COUNTER_TOKENS})  # fmt: skip
+        return _settlement(period_id, rows)
+
+    def expire_due(self, limit: int, now_us: int) -> ExpiredRead:
+        rows = self._call(_EXPIRE_DUE, {"now": now_us, "limit": limit,
+                                        "max": postings.MAX_COUNTER_TOKENS})  # fmt: skip
+        return ExpiredRead([r[1] for r in rows if r[0] == "period"],
+                           [r[1] for r in rows if r[0] == "pending"])  # fmt: skip
+
+    def seal(self, now_us: int, max_rows: int) -> BlockRead | None:
+        rows = self._call(_SEAL, {"now": now_us, "max_rows": max_rows})
+        if not rows:
+            return None
+        return BlockRead(
+            **{name: rows[0]._mapping[name] for name in BlockRead.__dataclass_fields__}
+        )
+
+    def _call(self, sql: str, params: dict[str, Any]) -> list[Any]:
+        """One statement on an autocommit connection, retried on transient failures."""
+        attempts = transactions.MAX_WRITE_ATTEMPTS
+        for attempt in range(attempts):
+            try:
+                with self.engine.connect() as conn:
+                    return list(conn.exec_driver_sql(sql, params).all())
+            except IntegrityError as exc:
+                raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
+            except DBAPIError as exc:
+                translated = _translate(exc)
+                if translated is not None:
+                    raise translated from None
+                if not isinstance(exc, OperationalError):
+                    raise
+                if not transactions.transient(exc):
+                    raise Unavailable(f"database unavailable: {exc.orig}") from exc
+                if attempt + 1 == attempts:
+                    raise Unavailable(f"database busy after {attempt + 1} attempts") from exc
+                time.sleep(random.uniform(*transactions.BACKOFF_S) * (2**attempt))
+        raise AssertionError("unreachable")
+
+
+def _translate(exc: DBAPIError) -> StoreError | None:
+    """The domain error a ledger function raised, or None for any other failure."""
+    orig = exc.orig
+    if getattr(orig, "sqlstate", None) != "P0001":
+        return None
+    diag = getattr(orig, "diag", None)
+    name = getattr(diag, "message_hint", None)
+    cls = _ERRORS.get(name or "")
+    if cls is None:
+        return None
+    message = getattr(diag, "message_primary", None) or str(orig)
+    detail = dict(
+        part.split("=", 1) for part in (getattr(diag, "message_detail", "") or "").split(";")
+        if "=" in part
+    )  # fmt: skip
+    field = detail.get("field") or None
+    error = cls(message, field=field) if cls is errors.IdempotencyConflict else cls(message)
+    index = detail.get("index")
+    if index and isinstance(error, LedgerError):
+        error.batch_index = int(index)  # type: ignore[attr-defined]
+    return error
+
+
+def _transfer_read(row: Any) -> TransferRead:
+    mapping = row._mapping
+    return TransferRead(**{name: mapping[name] for name in TransferRead.__dataclass_fields__})
+
+
+def _period_read(period_id: str, rows: list[Any]) -> PeriodRead:
+    assert rows, period_id
+    first = rows[0]
+    return PeriodRead(
+        id=period_id,
+        status=first.status,
+        opened_at_us=first.opened_at_us,
+        expires_at_us=first.expires_at_us,
+        resolved_at_us=first.resolved_at_us,
+        last_k=first.last_k,
+        redistribute=first.redistribute,
+        tolls=tuple(
+            TollRead(
+                r.vehicle_id, r.is_human, r.toll_tokens, r.charged_tokens, r.pending_transfer_id
+            )  # fmt: skip
+            for r in rows
+        ),
+    )
+
+
+def _settlement(period_id: str, rows: list[Any]) -> Settlement:
+    """As ``ledger.queries.settlement``, from ``ledger_settlement_rows``."""
+    assert rows, period_id  # one row even for a period without any committed toll
+    status = rows[0].status
+    rows = [r for r in rows if r.vehicle_id is not None]
+    expired = status == "expired"
+    charged = {r.vehicle_id: 0 if expired else r.charged_tokens for r in rows}
+    refunded = {r.vehicle_id: r.toll_tokens - (0 if expired else r.charged_tokens) for r in rows}
+    if status == "open":
+        refunded = {}
+    shares = {r.vehicle_id: r.share_tokens for r in rows if r.share_tokens is not None}
+    return Settlement(period_id, status, charged, refunded, shares)

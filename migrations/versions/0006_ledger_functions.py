@@ -1,0 +1,48 @@
+"""The ledger's write operations as PostgreSQL functions (one round trip each).
+
+Creates ``ledger_journal_seq`` (the journal's sequence numbers, owned by
+``ledger_transfers.seq`` and started after the last one in use) and the functions of
+``ledger/sql/v1/`` (its files in name order), which are never edited once released (a
+later version is a new folder and a new revision). Nothing to do on SQLite, whose path is
+Python.
+
+Revision ID: 0006
+Revises: 0005
+Create Date: 2026-12-16 10:06:00.000000
+"""
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = "0006"
+down_revision: str | None = "0005"
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql" / "v1"
+
+
+def upgrade() -> None:
+    conn = op.get_bind()
+    if conn.dialect.name != "postgresql":
+        return
+    for path in sorted(SQL_FOLDER.glob("*.sql")):
+        conn.exec_driver_sql(path.read_text(encoding="utf-8"))
+
+
+def downgrade() -> None:
+    conn = op.get_bind()
+    if conn.dialect.name != "postgresql":
+        return
+    functions = conn.execute(
+        sa.text(
+            "SELECT p.oid::regprocedure::text FROM pg_proc p"
+            " WHERE p.proname LIKE 'ledger\\_%' AND p.pronamespace = current_schema()::regnamespace"
+        )
+    ).scalars()
+    for signature in list(functions):
+        conn.exec_driver_sql(f"DROP FUNCTION {signature}")
+    conn.exec_driver_sql("DROP SEQUENCE IF EXISTS ledger_journal_seq")
