@@ -40,7 +40,7 @@ from ledger.models import (
     TransferKind,
 )
 from ledger.postings import LockedAccount, WriteTx
-from ledger.rules import ChargeRule, redistribution_shares
+from ledger.rules import MAX_ABS_COST, ChargeRule, redistribution_shares
 from ledger.schemas import (
     AssessmentRead,
     AssessmentRow,
@@ -384,7 +384,9 @@ def check_rows(rows: Sequence[AssessmentRow | Mapping[str, Any]]) -> list[Assess
         checked.append(
             AssessmentRow(
                 vehicle_id=check_id(raw.vehicle_id, "vehicle_id"),
-                individual_cost=check_float(raw.individual_cost, "c_i"),
+                individual_cost=check_float(
+                    raw.individual_cost, "c_i", low=-MAX_ABS_COST, high=MAX_ABS_COST
+                ),
                 compliance=check_float(raw.compliance, "M_i", low=0.0, high=1.0),
                 compliance_avg=check_float(raw.compliance_avg, "Mbar_i", low=0.0, high=1.0),
                 compliance_probability=check_float(

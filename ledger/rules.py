@@ -28,6 +28,10 @@ from ledger.errors import InvalidInput
 
 ROUNDING_TOLERANCE = 1e-9
 """Added before rounding a charge down to whole tokens."""
+MAX_DEVIATION_EXPONENT = 100.0
+MAX_COST_WEIGHT = 1e6
+MAX_ABS_COST = 1e15
+"""Largest |c_i(k)| a tick may carry: with the weight's bound, no float overflows."""
 
 
 @dataclass(frozen=True)
@@ -47,10 +51,10 @@ class ChargeRule:
             raise InvalidInput("charge rule parameters must be finite")
         if not 0.0 <= self.charge_fraction_per_tick <= 1.0:
             raise InvalidInput("charge_fraction_per_tick must be in [0, 1]")
-        if self.deviation_exponent <= 0.0:
-            raise InvalidInput("deviation_exponent must be positive")
-        if self.cost_weight < 0.0:
-            raise InvalidInput("cost_weight must be non-negative")
+        if not 0.0 < self.deviation_exponent <= MAX_DEVIATION_EXPONENT:
+            raise InvalidInput(f"deviation_exponent must be in (0, {MAX_DEVIATION_EXPONENT}]")
+        if not 0.0 <= self.cost_weight <= MAX_COST_WEIGHT:
+            raise InvalidInput(f"cost_weight must be in [0, {MAX_COST_WEIGHT}]")
 
     def charge_tokens(
         self, toll_tokens: int, charged_tokens: int, compliance: float, individual_cost: float

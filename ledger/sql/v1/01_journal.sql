@@ -76,18 +76,38 @@ CREATE OR REPLACE FUNCTION ledger_block_hash(
 $$;
 
 -- ledger.rules.ChargeRule.charge_tokens, operation for operation (same IEEE results).
+-- PostgreSQL raises on a float product that underflows to 0, where Python gives 0.
+-- Such an underflow anywhere in fraction * deviation ** exponent makes Python's charge
+-- 0 (the product is below 1e-283 and the toll at most 1e15), so it is answered 0 here;
+-- and 1 + weight * cost is exactly 1 once weight * cost < 1e-43. Every operand is made
+-- harmless first, so that no branch raises even when the planner folds constants.
 CREATE OR REPLACE FUNCTION ledger_charge_tokens(
     toll bigint, charged bigint, compliance float8, individual_cost float8,
     fraction float8, exponent float8, weight float8
 ) RETURNS bigint LANGUAGE sql IMMUTABLE AS $$
-    SELECT CASE WHEN d = 0.0::float8 OR toll = 0 THEN 0::bigint
+    SELECT CASE WHEN q.d = 0.0::float8 OR toll = 0 OR fraction = 0.0::float8 OR b.tiny
+        THEN 0::bigint
         ELSE greatest(0::bigint, least(
-            floor(toll::float8 * least(fraction * power(d, exponent)
-                * (1.0::float8 + weight * greatest(individual_cost, 0.0::float8)), 1.0::float8)
+            floor(toll::float8 * least(c.fraction_s * power(c.d_s, exponent) * e.m, 1.0::float8)
                 + 1e-9::float8)::bigint,
             toll - charged))
         END
-    FROM (SELECT least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) AS d) AS q
+    FROM (SELECT least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) AS d) AS q,
+    LATERAL (SELECT CASE WHEN q.d > 0.0::float8 THEN exponent * ln(q.d)
+                    ELSE 0.0::float8 END AS ln_p) AS a,
+    LATERAL (SELECT a.ln_p < -700.0::float8
+        OR ln(CASE WHEN fraction > 0.0::float8 THEN fraction ELSE 1.0::float8 END) + a.ln_p
+           < -700.0::float8 AS tiny) AS b,
+    LATERAL (SELECT
+        CASE WHEN b.tiny OR q.d = 0.0::float8 THEN 1.0::float8 ELSE q.d END AS d_s,
+        CASE WHEN b.tiny OR fraction = 0.0::float8 THEN 1.0::float8 ELSE fraction END
+            AS fraction_s) AS c,
+    LATERAL (SELECT weight > 0.0::float8 AND individual_cost > 0.0::float8
+        AND ln(CASE WHEN weight > 0.0::float8 THEN weight ELSE 1.0::float8 END)
+          + ln(CASE WHEN individual_cost > 0.0::float8 THEN individual_cost ELSE 1.0::float8 END)
+          >= -100.0::float8 AS weighs) AS w,
+    LATERAL (SELECT CASE WHEN w.weighs
+        THEN 1.0::float8 + weight * individual_cost ELSE 1.0::float8 END AS m) AS e
 $$;
 
 -- The no-overdraft rule (debit side only) and the counter ceiling, as postings.py.
