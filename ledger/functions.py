@@ -30,4 +30,14 @@ def installed(conn: Connection) -> bool:
 def install(conn: Connection) -> None:
     """Create (or replace) the functions, one installer at a time."""
     conn.execute(text("SELECT pg_advisory_xact_lock('ledger_transfers'::regclass::oid::bigint)"))
-    conn.exec_driver_sql(functions_sql())
+    execute_script(conn, functions_sql())
+
+
+def execute_script(conn: Connection, sql: str) -> None:
+    """Run ``sql`` as it is: through the driver's cursor without parameters, so that
+    the ``%s`` of PL/pgSQL's ``format()`` are not taken for placeholders."""
+    cursor = conn.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
+    try:
+        cursor.execute(sql)
+    finally:
+        cursor.close()

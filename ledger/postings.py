@@ -16,7 +16,13 @@ from typing import Any
 
 from sqlalchemy import Connection, bindparam, delete, insert, select, update
 
-from ledger.errors import AlreadyResolved, CapacityExceeded, InsufficientFunds, NotFound
+from ledger.errors import (
+    AlreadyResolved,
+    CapacityExceeded,
+    InsufficientFunds,
+    NotFound,
+    PendingExpired,
+)
 from ledger.journal import JournalCursor
 from ledger.models import Account, AccountKind, PendingTimeout, Transfer, TransferKind
 
@@ -124,13 +130,14 @@ class WriteTx:
         found.update({row["id"]: dict(row) for row in rows})
         return found
 
-    def is_resolved(self, pending_id: str) -> bool:
-        if any(row["pending_id"] == pending_id for row in self._rows):
-            return True
-        found = self.conn.execute(
-            select(Transfer.id).where(Transfer.pending_id == pending_id)
-        ).first()
-        return found is not None
+    def resolution_kind(self, pending_id: str) -> str | None:
+        """How a pending transfer was resolved (post, void, expire), None if it was not."""
+        for row in self._rows:
+            if row["pending_id"] == pending_id:
+                return str(row["kind"])
+        return self.conn.execute(
+            select(Transfer.kind).where(Transfer.pending_id == pending_id)
+        ).scalar()
 
     def add(
         self,
@@ -236,5 +243,8 @@ def _apply(
 def check_unresolved(tx: WriteTx, pending: dict[str, Any]) -> None:
     if pending["kind"] != TransferKind.PENDING:
         raise NotFound(f"transfer {pending['id']} is not a pending transfer")
-    if tx.is_resolved(pending["id"]):
+    resolution = tx.resolution_kind(pending["id"])
+    if resolution == TransferKind.EXPIRE:
+        raise PendingExpired(f"pending transfer {pending['id']} expired")
+    if resolution is not None:
         raise AlreadyResolved(f"pending transfer {pending['id']} was resolved before")

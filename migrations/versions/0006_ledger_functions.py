@@ -29,8 +29,13 @@ def upgrade() -> None:
     conn = op.get_bind()
     if conn.dialect.name != "postgresql":
         return
-    for path in sorted(SQL_FOLDER.glob("*.sql")):
-        conn.exec_driver_sql(path.read_text(encoding="utf-8"))
+    # The driver's cursor without parameters: format()'s %s are not placeholders.
+    cursor = conn.connection.dbapi_connection.cursor()
+    try:
+        for path in sorted(SQL_FOLDER.glob("*.sql")):
+            cursor.execute(path.read_text(encoding="utf-8"))
+    finally:
+        cursor.close()
 
 
 def downgrade() -> None:

@@ -2,8 +2,10 @@
 
 Each worker opens, assesses, closes and expires its own periods, tops up,
 moves tokens between wallets, and replays ids: its own and ids that every
-worker uses with the same body at the same time. Afterwards: verify() is
-clean, no token was created or lost, no wallet is negative, and every
+worker uses with the same body at the same time. It also reserves tokens with a
+deadline of a few milliseconds and races to post them while every worker runs the
+expiry scheduler and the sealer. Afterwards: verify() is clean, every row is
+sealed, no token was created or lost, no wallet is negative, and every
 idempotency key had exactly one effect.
 """
 
@@ -16,7 +18,7 @@ from dataclasses import dataclass, field
 from sqlalchemy import func, select
 
 from db.engine import make_engine
-from ledger.errors import IdempotencyConflict, InsufficientFunds
+from ledger.errors import IdempotencyConflict, InsufficientFunds, PendingExpired
 from ledger.models import Transfer
 from ledger.schemas import AssessmentRow
 from ledger.service import ISSUANCE, Ledger
@@ -46,6 +48,7 @@ class Worker:
         self.cold = [f"cold-{index}-{j}" for j in range(3)]
         self.open: dict[str, int] = {}  # period id -> last k
         self.members: dict[str, list[str]] = {}
+        self.timed: list[str] = []
         self.periods = 0
         self.log = WorkerLog()
 
@@ -53,7 +56,8 @@ class Worker:
         ops = [
             (self.top_up, 2), (self.shared_top_up, 2), (self.replay_top_up, 1),
             (self.open_period, 2), (self.assess, 5), (self.close, 2), (self.expire, 1),
-            (self.move, 2),
+            (self.move, 2), (self.timed_pending, 1), (self.post_timed, 1),
+            (self.scheduler, 1),
         ]  # fmt: skip
         functions, weights = zip(*ops, strict=True)
         for i in range(OPS_PER_WORKER):
@@ -63,6 +67,8 @@ class Worker:
                 self.log.count(operation.__name__)
             except InsufficientFunds:
                 self.log.count("insufficient")
+            except PendingExpired:
+                self.log.count("too_late")
             except Exception as exc:  # recorded, and the test fails on it
                 self.log.errors.append(f"{operation.__name__}: {type(exc).__name__}: {exc}")
 
@@ -133,6 +139,26 @@ class Worker:
             self.ledger.expire_period(period_id)
             del self.open[period_id]
 
+    def timed_pending(self, i: int) -> None:
+        source = self.rng.choice(self.cold)
+        transfer_id = f"w{self.index}-r{i}"
+        self.ledger.create_pending(
+            transfer_id,
+            f"wallet:{source}",
+            f"wallet:{HOT[0]}",
+            self.rng.randint(1, 10),
+            timeout_s=self.rng.uniform(0.001, 0.05),
+        )
+        self.timed.append(transfer_id)
+
+    def post_timed(self, i: int) -> None:
+        if self.timed:
+            self.ledger.post_pending(f"w{self.index}-q{i}", self.timed.pop(0))
+
+    def scheduler(self, i: int) -> None:
+        self.ledger.expire_due(limit=10)
+        self.ledger.seal()
+
     def move(self, i: int) -> None:
         source = self.rng.choice(self.cold)
         target = self.rng.choice(HOT)
@@ -187,8 +213,12 @@ def test_concurrent_mixed_operations(ledger: Ledger, engine, database_url: str) 
     done = [worker.log.done for worker in workers]
     assert all(d.get("close", 0) > 10 and d.get("assess", 0) > 100 for d in done), done
 
+    assert sum(d.get("too_late", 0) + d.get("post_timed", 0) for d in done) > 0, done
+    ledger.expire_due(limit=1000)
+    ledger.seal()
     report = ledger.verify()
     assert report.clean, report.mismatches
+    assert report.unsealed_rows == 0 and report.blocks > 1
     with engine.connect() as conn:
         ids = dict(conn.execute(select(Transfer.id, Transfer.amount_tokens)).all())
         shared = conn.execute(select(func.count()).where(Transfer.id.like("shared-%"))).scalar_one()

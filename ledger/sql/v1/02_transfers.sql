@@ -140,6 +140,7 @@ DECLARE
     t ledger_transfers;
     pend ledger_transfers;
     amount bigint;
+    resolution text;
 BEGIN
     SELECT * INTO pend FROM ledger_transfers WHERE id = p_pending_id;
     SELECT * INTO t FROM ledger_transfers WHERE id = p_id;
@@ -161,7 +162,11 @@ BEGIN
     END IF;
     PERFORM 1 FROM ledger_accounts
     WHERE id IN (pend.debit_account_id, pend.credit_account_id) ORDER BY id FOR UPDATE;
-    IF EXISTS (SELECT 1 FROM ledger_transfers WHERE pending_id = p_pending_id) THEN
+    SELECT kind INTO resolution FROM ledger_transfers WHERE pending_id = p_pending_id;
+    IF resolution = 'expire' THEN
+        PERFORM ledger_fail('PendingExpired', format('pending transfer %s expired',
+            p_pending_id), NULL, p_index);
+    ELSIF resolution IS NOT NULL THEN
         PERFORM ledger_fail('AlreadyResolved', format(
             'pending transfer %s was resolved before', p_pending_id), NULL, p_index);
     END IF;
