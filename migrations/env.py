@@ -80,7 +80,17 @@ def run_migrations_online() -> None:
     engine = make_engine(database_url())
     try:
         with engine.connect() as connection:
+            sqlite = connection.dialect.name == "sqlite"
+            if sqlite:
+                # SQLite rebuilds an altered table (copy, drop, rename): with rows that
+                # reference it, its foreign keys must be off meanwhile. The switch only
+                # works outside a transaction; they are checked before the commit.
+                connection.connection.dbapi_connection.execute("PRAGMA foreign_keys = OFF")  # type: ignore[union-attr]
             _configure(connection)
+            if sqlite:
+                broken = connection.exec_driver_sql("PRAGMA foreign_key_check").all()
+                if broken:
+                    raise RuntimeError(f"the migration broke foreign keys: {broken[:5]}")
             connection.commit()
     finally:
         engine.dispose()

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
+from typing import Any
 
 from alembic import command
 from alembic.autogenerate import compare_metadata
@@ -102,5 +104,99 @@ def test_0004_keeps_a_period_on_its_earliest_maneuver(empty_url: str) -> None:
                 conn.execute(text("SELECT maneuver_id, period_id FROM sp_maneuvers")).all()
             )
         assert periods == {"m1": "p1", "m2": None, "m3": None, "m4": "p2", "m5": None}
+    finally:
+        engine.dispose()
+
+
+def _migration(name: str) -> Any:
+    path = ROOT / "migrations" / "versions" / name
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+OLD_ACCOUNTS = [  # id, code, kind, vehicle, human, debits pending/posted, credits pending/posted
+    (1, "escrow", "escrow", None, False, 0, 0, 0, 0),
+    (2, "pool", "pool", None, False, 0, 0, 0, 0),
+    (3, "issuance", "issuance", None, False, 0, 100, 0, 0),
+    (4, "wallet:h1", "wallet", "h1", True, 0, 20, 0, 100),
+    (5, "wallet:h2", "wallet", "h2", True, 0, 0, 0, 20),
+    (6, "wallet:c1", "wallet", "c1", False, 0, 0, 0, 0),
+]
+OLD_TRANSFERS = [  # seq, id, kind, debit, credit, amount, pending
+    (1, "t1", "single", 3, 4, 100, None),
+    (2, "r1", "pending", 4, 5, 30, None),
+    (3, "p1", "post", 4, 5, 20, "r1"),
+]
+
+
+def _write_old_journal(conn: Any, old: Any) -> None:
+    for values in OLD_ACCOUNTS:
+        conn.execute(text(
+            "INSERT INTO ledger_accounts VALUES (:a, :b, :c, :d, :e, :f, :g, :h, :i, 0)"
+        ), dict(zip("abcdefghi", values, strict=True)))  # fmt: skip
+    prev = "0" * 64
+    for seq, transfer_id, kind, debit, credit, amount, pending in OLD_TRANSFERS:
+        row = {"seq": seq, "id": transfer_id, "kind": kind, "debit_account_id": debit,
+               "credit_account_id": credit, "amount_tokens": amount, "pending_id": pending,
+               "period_id": None, "created_at_us": 7}  # fmt: skip
+        row["hash"] = old._old_hash(prev, "T", old.OLD_TRANSFER_FIELDS, row)
+        conn.execute(text(
+            "INSERT INTO ledger_transfers (id, seq, kind, debit_account_id, credit_account_id,"
+            " amount_tokens, pending_id, period_id, created_at_us, prev_hash, hash) VALUES"
+            " (:id, :seq, :kind, :debit_account_id, :credit_account_id, :amount_tokens,"
+            " :pending_id, :period_id, :created_at_us, :prev, :hash)"
+        ), {**row, "prev": prev})  # fmt: skip
+        prev = row["hash"]
+    conn.execute(text(
+        "INSERT INTO ledger_periods VALUES ('q', 'open', 0, 10000000000000000, NULL, 1,"
+        " 0.1, 1.0, 0.0, false)"
+    ))  # fmt: skip
+    conn.execute(text("INSERT INTO ledger_period_tolls VALUES ('q', 'c1', 6, false, 0, 0, NULL)"))
+    row = {"seq": 4, "period_id": "q", "vehicle_id": "c1", "k": 1, "global_cost": 0.25,
+           "individual_cost": -0.0, "compliance": 0.5, "compliance_avg": 0.75,
+           "compliance_probability": 0.1, "error": 1e-300, "charge_tokens": 0,
+           "created_at_us": 7}  # fmt: skip
+    row["hash"] = old._old_hash(prev, "A", old.ASSESSMENT_FIELDS, row)
+    conn.execute(text(
+        "INSERT INTO ledger_assessments VALUES (:seq, :period_id, :vehicle_id, :k, :global_cost,"
+        " :individual_cost, :compliance, :compliance_avg, :compliance_probability, :error,"
+        " :charge_tokens, :created_at_us, :prev, :hash)"
+    ), {**row, "prev": prev})  # fmt: skip
+    conn.execute(text("INSERT INTO ledger_chain_head VALUES (1, 4, :hash)"), {"hash": row["hash"]})
+
+
+def test_0005_carries_an_existing_journal_over_and_back(empty_url: str) -> None:
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0004")
+    old = _migration("0005_ledger_blocks_and_deadlines.py")
+    engine = make_engine(empty_url)
+    try:
+        with engine.begin() as conn:
+            _write_old_journal(conn, old)
+            before = conn.execute(text("SELECT hash FROM ledger_chain_head")).scalar()
+        command.upgrade(config, "head")
+        ledger = Ledger(engine)
+        ledger.setup()
+        report = ledger.verify()
+        assert report.clean, report.mismatches
+        assert report.journal_rows == 4 and report.unsealed_rows == 4
+        assert ledger.seal() is not None and ledger.verify().sealed_rows == 4
+        history = [(e.transfer_id, e.balance_after_tokens, e.available_after_tokens)
+                   for e in ledger.wallet_history("h1").items]  # fmt: skip
+        assert history == [("t1", 100, 100), ("r1", 100, 70), ("p1", 80, 80)]
+        assert ledger.top_up("h1", 5, "t2").seq == 5  # the journal goes on after seq 4
+        with engine.begin() as conn:  # back to 0004: take the new row out first
+            conn.execute(text("DELETE FROM ledger_transfers WHERE id = 't2'"))
+            conn.execute(text("UPDATE ledger_accounts SET credits_posted_tokens = 100"
+                              " WHERE code = 'wallet:h1'"))  # fmt: skip
+            conn.execute(text("UPDATE ledger_accounts SET debits_posted_tokens = 100"
+                              " WHERE code = 'issuance'"))  # fmt: skip
+        command.downgrade(config, "0004")
+        with engine.connect() as conn:
+            after = conn.execute(text("SELECT seq, hash FROM ledger_chain_head")).one()
+        assert tuple(after) == (4, before)  # the old chain recomputes to the same head
     finally:
         engine.dispose()
