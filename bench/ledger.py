@@ -1,6 +1,6 @@
-"""Ledger benchmark: settled tolls/s and assessments/s, with p50/p99 latency.
+"""Ledger benchmark: settled tolls/s, assessments/s and single transfers/s at 1 and 8 clients.
 
-    python bench/ledger.py [--quick] [--database-url URL] --json FILE
+    python bench/ledger.py [--quick] [--database-url URL] [--pgledger DIR] --json FILE
 
 Without ``--database-url`` it runs on a fresh SQLite file in a temporary
 folder. On PostgreSQL it works in a fresh schema that it drops at the end.
@@ -14,13 +14,27 @@ the tokens created or lost (must be 0).
 - ``assessments_per_s``: assessment rows / time spent in record_assessments.
 - ``transfers_per_s``: single top-ups per second, one transfer per call.
 - ``p50_ms`` / ``p99_ms``: over every timed call; ``latency_ms`` per operation.
+- ``single_transfers_per_s`` / ``single_p99_ms``: ``{"1": ..., "8": ...}``, single
+  transfers between random wallets, each its own operation (as pgledger's own
+  performance check does), by 1 and by 8 client processes at once for a fixed time;
+  the median over ``--rounds`` rounds.
+
+With ``--pgledger DIR`` (a checkout of pgledger: its ``pgledger.sql`` and
+``vendor/scoville-pgsql-ulid/*.sql``; PostgreSQL only) the same single-transfer load
+also runs against pgledger, applied to a schema of its own, in the same rounds,
+interleaved with ours (ours 1, pgledger 1, ours 8, pgledger 8, ...), and
+``pgledger`` holds its figures and the ratios ours / pgledger.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
+import multiprocessing
 import random
+import statistics
 import sys
 import tempfile
 import time
@@ -38,6 +52,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 from sqlalchemy import create_engine, text  # noqa: E402
 
+from db.engine import make_engine  # noqa: E402
 from ledger.errors import LedgerError  # noqa: E402
 from ledger.schemas import AssessmentRow  # noqa: E402
 from ledger.service import ISSUANCE, Ledger, create_ledger  # noqa: E402
@@ -57,6 +72,22 @@ QUICK = Workload(periods=30, humans_per_period=100, cavs_per_period=10, ticks_pe
                  wallets=400, top_ups=300)  # fmt: skip
 FULL = Workload(periods=150, humans_per_period=100, cavs_per_period=10, ticks_per_period=40,
                 wallets=1000, top_ups=2000)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SingleLoad:
+    clients: tuple[int, ...]
+    seconds: float
+    """How long each client runs, per round."""
+    rounds: int
+    wallets: int
+    """Random pairs among these (as pgledger's check picks among its accounts)."""
+
+
+QUICK_SINGLE = SingleLoad(clients=(1, 8), seconds=1.0, rounds=1, wallets=100)
+FULL_SINGLE = SingleLoad(clients=(1, 8), seconds=5.0, rounds=3, wallets=100)
+MAX_OPS_PER_CLIENT = 1_000_000
+"""A bound on every client's loop besides its time."""
 
 
 @dataclass
@@ -135,7 +166,9 @@ def _row(vehicle_id: str, rng: random.Random) -> AssessmentRow:
                          (1 - compliance) * 3)  # fmt: skip
 
 
-def run(url: str, backend: str, work: Workload) -> dict[str, Any]:
+def run(
+    url: str, backend: str, work: Workload, single: SingleLoad, pgledger: Path | None
+) -> dict[str, Any]:
     ledger = create_ledger(url)
     timings = Timings()
     rng = random.Random(42)
@@ -143,6 +176,11 @@ def run(url: str, backend: str, work: Workload) -> dict[str, Any]:
         tolls_settled = run_periods(ledger, work, timings, rng)
         for i in range(work.top_ups):
             timings.time("top_up", ledger.top_up, "h0", 1, f"bench-t{i}")
+        timings.time("seal", ledger.seal)
+        fund_single_wallets(ledger, single)
+        ledger.engine.dispose()  # the client processes open their own connections
+        singles = run_single(url, single, pgledger if backend == "postgresql" else None)
+        timings.time("seal", ledger.seal)
         verify_start = time.perf_counter()
         report = ledger.verify()
         verify_s = time.perf_counter() - verify_start
@@ -154,13 +192,17 @@ def run(url: str, backend: str, work: Workload) -> dict[str, Any]:
     held = totals["credits_posted_tokens"] - totals["debits_posted_tokens"] + issued
     unbalanced = abs(totals["debits_pending_tokens"] - totals["credits_pending_tokens"])
     rows = work.periods * work.ticks_per_period * (work.humans_per_period + work.cavs_per_period)
-    every = [s for samples in timings.samples_s.values() for s in samples]
-    return {
+    every = [s for name, samples in timings.samples_s.items() if name != "seal" for s in samples]
+    result = {
         "backend": backend,
         "workload": work.__dict__,
+        "single_load": single.__dict__,
         "settled_tolls_per_s": tolls_settled / timings.total_s("open_period", "close_period"),
         "assessments_per_s": rows / timings.total_s("record_assessments"),
         "transfers_per_s": work.top_ups / timings.total_s("top_up"),
+        "single_transfers_per_s": singles["ours"]["single_transfers_per_s"],
+        "single_p99_ms": singles["ours"]["single_p99_ms"],
+        "single_rounds": singles["ours"]["rounds"],
         "p50_ms": percentile_ms(every, 50),
         "p99_ms": percentile_ms(every, 99),
         "latency_ms": {
@@ -170,8 +212,151 @@ def run(url: str, backend: str, work: Workload) -> dict[str, Any]:
         "verify_clean": report.clean,
         "verify_s": verify_s,
         "journal_rows": report.journal_rows,
+        "unsealed_rows": report.unsealed_rows,
         "tokens_created_or_lost": abs(held - issued) + unbalanced,
     }
+    if "pgledger" in singles:
+        theirs = singles["pgledger"]
+        theirs["ratio_single_transfers"] = {
+            c: result["single_transfers_per_s"][c] / theirs["single_transfers_per_s"][c]
+            for c in theirs["single_transfers_per_s"]
+        }
+        result["pgledger"] = theirs
+    return result
+
+
+SEAL_EVERY_S = 1.0
+"""How often the benchmark's sealer runs (what a scheduler would do)."""
+
+
+def _client(target: str, url: str, index: int, run_id: str, load: SingleLoad,
+            start: Any, queue: Any) -> None:  # fmt: skip
+    """One client process: single transfers between random wallets for ``load.seconds``."""
+    rng = random.Random(f"{run_id}-{index}")
+    transfer = _ours(url) if target == "ours" else _pgledger(url)
+    latencies: list[float] = []
+    try:
+        transfer(f"{run_id}-{index}-warm", 0, 1, 1)
+        start.wait()
+        end = time.perf_counter() + load.seconds
+        for i in range(MAX_OPS_PER_CLIENT):
+            if time.perf_counter() >= end:
+                break
+            a, b = rng.sample(range(load.wallets), 2)
+            began = time.perf_counter()
+            transfer(f"{run_id}-{index}-{i}", a, b, rng.randint(1, 100))
+            latencies.append(time.perf_counter() - began)
+        queue.put((index, latencies, None))
+    except Exception as exc:  # reported by the parent
+        queue.put((index, latencies, f"{type(exc).__name__}: {exc}"))
+
+
+def _ours(url: str) -> Callable[[str, int, int, int], Any]:
+    ledger = Ledger(make_engine(url, pool_size=1))
+
+    def transfer(transfer_id: str, a: int, b: int, amount: int) -> Any:
+        return ledger.transfer(transfer_id, f"wallet:w{a}", f"wallet:w{b}", amount)
+
+    return transfer
+
+
+def _pgledger(url: str) -> Callable[[str, int, int, int], Any]:
+    import psycopg
+
+    dsn, schema = url.split("#", 1)
+    conn = psycopg.connect(dsn, autocommit=True)
+    ids = [row[0] for row in conn.execute(f'SELECT id FROM "{schema}".pgledger_accounts '
+                                          "ORDER BY name, id")]  # fmt: skip
+    conn.execute(f'SET search_path = "{schema}"')
+
+    def transfer(transfer_id: str, a: int, b: int, amount: int) -> Any:
+        sql = "SELECT id FROM pgledger_create_transfer(%s, %s, %s)"
+        return conn.execute(sql, (ids[a], ids[b], amount)).fetchone()
+
+    return transfer
+
+
+def _sealer(url: str, stop: Any) -> None:
+    ledger = Ledger(make_engine(url, pool_size=1))
+    while not stop.wait(SEAL_EVERY_S):
+        ledger.seal()
+
+
+def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str
+                 ) -> tuple[float, float]:  # fmt: skip
+    """(transfers/s, p99 ms) of ``clients`` processes at once, for ``load.seconds``."""
+    context = multiprocessing.get_context("fork")
+    start, queue, stop = context.Barrier(clients), context.Queue(), context.Event()
+    workers = [context.Process(target=_client, args=(target, url, i, run_id, load, start, queue))
+               for i in range(clients)]  # fmt: skip
+    if target == "ours":
+        workers.append(context.Process(target=_sealer, args=(url, stop)))
+    for worker in workers:
+        worker.start()
+    results = [queue.get(timeout=load.seconds + 120) for _ in range(clients)]
+    stop.set()
+    for worker in workers:
+        worker.join(timeout=30)
+    errors = [error for _, _, error in results if error]
+    if errors:
+        raise RuntimeError(f"{target} client failed: {errors[0]}")
+    latencies = [s for _, samples, _ in results for s in samples]
+    return len(latencies) / load.seconds, percentile_ms(latencies, 99)
+
+
+def fund_single_wallets(ledger: Ledger, load: SingleLoad) -> int:
+    for w in range(load.wallets):
+        ledger.create_wallet(f"w{w}")
+        ledger.top_up(f"w{w}", 10**12, transfer_id=f"single-seed-{w}")
+    return load.wallets * 10**12
+
+
+@contextmanager
+def pgledger_schema(url: str, folder: Path, wallets: int) -> Iterator[str]:
+    """pgledger's SQL in a schema of its own, with ``wallets`` accounts; yields the
+    psycopg DSN and the schema, as ``DSN#SCHEMA``."""
+    import psycopg
+
+    dsn = url.replace("postgresql+psycopg://", "postgresql://", 1)
+    schema = f"pgledger_bench_{uuid.uuid4().hex[:10]}"
+    files = sorted((folder / "vendor" / "scoville-pgsql-ulid").glob("*.sql"))
+    files.append(folder / "pgledger.sql")
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        conn.execute(f'CREATE SCHEMA "{schema}"')
+        try:
+            conn.execute(f'SET search_path = "{schema}", public')
+            for path in files:
+                conn.execute(path.read_text(encoding="utf-8"))  # type: ignore[call-overload]
+            for w in range(wallets):
+                conn.execute("SELECT id FROM pgledger_create_account(%s, 'USD')", (f"w{w:04d}",))
+            yield f"{dsn}#{schema}"
+        finally:
+            conn.execute(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE')
+
+
+def run_single(url: str, load: SingleLoad, pgledger: Path | None) -> dict[str, Any]:
+    """The single-transfer rounds, interleaved with pgledger's when it is given."""
+    targets = {"ours": url}
+    samples: dict[str, dict[int, list[tuple[float, float]]]] = {}
+    with contextlib.ExitStack() as stack:
+        if pgledger is not None:
+            targets["pgledger"] = stack.enter_context(pgledger_schema(url, pgledger,
+                                                                      load.wallets))  # fmt: skip
+        for r in range(load.rounds):
+            for clients in load.clients:
+                for name, target_url in targets.items():
+                    figures = single_round(name, target_url, clients, load, f"r{r}c{clients}")
+                    samples.setdefault(name, {}).setdefault(clients, []).append(figures)
+    result: dict[str, Any] = {}
+    for name, by_clients in samples.items():
+        result[name] = {
+            "single_transfers_per_s": {str(c): statistics.median(f[0] for f in runs)
+                                       for c, runs in by_clients.items()},
+            "single_p99_ms": {str(c): statistics.median(f[1] for f in runs)
+                              for c, runs in by_clients.items()},
+            "rounds": {str(c): [list(f) for f in runs] for c, runs in by_clients.items()},
+        }  # fmt: skip
+    return result
 
 
 def print_table(result: dict[str, Any]) -> None:
@@ -181,7 +366,16 @@ def print_table(result: dict[str, Any]) -> None:
         print(f"{name:<20}{stats['calls']:>8}{stats['p50']:>10.2f}{stats['p99']:>10.2f}")
     print(f"{'settled tolls/s':<28}{result['settled_tolls_per_s']:>12.0f}")
     print(f"{'assessments/s':<28}{result['assessments_per_s']:>12.0f}")
-    print(f"{'single transfers/s':<28}{result['transfers_per_s']:>12.0f}")
+    print(f"{'top-ups/s (1 client)':<28}{result['transfers_per_s']:>12.0f}")
+    theirs = result.get("pgledger")
+    for clients, rate in result["single_transfers_per_s"].items():
+        line = (f"{f'single transfers/s, {clients} cl.':<28}{rate:>12.0f}"
+                f"  p99 {result['single_p99_ms'][clients]:.1f} ms")  # fmt: skip
+        if theirs:
+            line += (f"   pgledger {theirs['single_transfers_per_s'][clients]:.0f}"
+                     f" (p99 {theirs['single_p99_ms'][clients]:.1f} ms),"
+                     f" ratio {theirs['ratio_single_transfers'][clients]:.2f}")  # fmt: skip
+        print(line)
     print(f"{'p50 / p99 ms (all calls)':<28}{result['p50_ms']:>6.2f} / {result['p99_ms']:.2f}")
     print(f"{'verify':<28}{'clean' if result['verify_clean'] else 'NOT CLEAN':>12}"
           f"  ({result['journal_rows']} rows, {result['verify_s']:.2f} s)")  # fmt: skip
@@ -193,11 +387,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="a smaller run (under a minute)")
     parser.add_argument("--database-url", help="sqlite:///FILE or postgresql+psycopg://...")
     parser.add_argument("--json", required=True, type=Path, help="where to write the results")
+    parser.add_argument("--pgledger", type=Path, help="a pgledger checkout to compare with")
+    parser.add_argument("--rounds", type=int, help="single-transfer rounds (median taken)")
+    parser.add_argument("--seconds", type=float, help="seconds per single-transfer run")
     args = parser.parse_args(argv)
+    single = QUICK_SINGLE if args.quick else FULL_SINGLE
+    single = dataclasses.replace(single, rounds=args.rounds or single.rounds,
+                                 seconds=args.seconds or single.seconds)  # fmt: skip
+    if args.pgledger is not None and not (args.pgledger / "pgledger.sql").is_file():
+        parser.error(f"{args.pgledger} holds no pgledger.sql")
     try:
         with database(args.database_url) as (url, backend):
-            result = run(url, backend, QUICK if args.quick else FULL)
-    except (LedgerError, OSError) as exc:
+            result = run(url, backend, QUICK if args.quick else FULL, single, args.pgledger)
+    except (LedgerError, OSError, RuntimeError) as exc:
         print(f"bench/ledger.py: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     result["quick"] = args.quick

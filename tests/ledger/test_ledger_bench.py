@@ -11,7 +11,7 @@ import pytest
 
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "ledger.py"
 KEYS = {"backend", "settled_tolls_per_s", "assessments_per_s", "p99_ms", "verify_clean",
-        "tokens_created_or_lost"}  # fmt: skip
+        "tokens_created_or_lost", "single_transfers_per_s", "single_p99_ms"}  # fmt: skip
 
 
 @pytest.fixture
@@ -24,6 +24,8 @@ def bench(monkeypatch: pytest.MonkeyPatch):
     tiny = module.Workload(periods=3, humans_per_period=5, cavs_per_period=2,
                            ticks_per_period=4, wallets=10, top_ups=5)  # fmt: skip
     monkeypatch.setattr(module, "QUICK", tiny)
+    single = module.SingleLoad(clients=(1, 2), seconds=0.2, rounds=1, wallets=4)
+    monkeypatch.setattr(module, "QUICK_SINGLE", single)
     return module
 
 
@@ -33,6 +35,8 @@ def test_quick_bench_writes_its_json(bench, tmp_path: Path, capsys) -> None:
     result = json.loads(out.read_text())
     assert KEYS <= set(result)
     assert result["backend"] == "sqlite" and result["verify_clean"] is True
-    assert result["tokens_created_or_lost"] == 0
+    assert result["tokens_created_or_lost"] == 0 and result["unsealed_rows"] == 0
+    assert set(result["single_transfers_per_s"]) == {"1", "2"}
+    assert all(rate > 0 for rate in result["single_transfers_per_s"].values())
     assert result["latency_ms"]["record_assessments"]["calls"] == 12
     assert "settled tolls/s" in capsys.readouterr().out

@@ -34,8 +34,10 @@ BEGIN
         DETAIL = 'field=' || coalesce(p_field, '') || ';index=' || coalesce(p_index::text, '');
 END $$;
 
+-- The hash functions are STABLE, not IMMUTABLE, only because concat_ws and convert_to
+-- are: so the planner inlines them into the INSERTs (a call per row costs 20 us).
 CREATE OR REPLACE FUNCTION ledger_f8(x float8) RETURNS text
-LANGUAGE sql IMMUTABLE AS $$
+LANGUAGE sql STABLE AS $$
     SELECT encode(float8send(x + 0.0::float8), 'hex')
 $$;
 
@@ -49,7 +51,7 @@ CREATE OR REPLACE FUNCTION ledger_transfer_hash(
     pending_id text, period_id text, created_at_us bigint, expires_at_us bigint,
     debit_balance bigint, debit_available bigint, credit_balance bigint,
     credit_available bigint
-) RETURNS text LANGUAGE sql IMMUTABLE AS $$
+) RETURNS text LANGUAGE sql STABLE AS $$
     SELECT encode(sha256(convert_to(concat_ws('|', 'T', seq, id, kind, debit_id, credit_id,
         amount, coalesce(pending_id, '~'), coalesce(period_id, '~'), created_at_us,
         coalesce(expires_at_us::text, '~'), debit_balance, debit_available, credit_balance,
@@ -60,7 +62,7 @@ CREATE OR REPLACE FUNCTION ledger_assessment_hash(
     seq bigint, period_id text, vehicle_id text, k int, global_cost float8,
     individual_cost float8, compliance float8, compliance_avg float8,
     compliance_probability float8, error float8, charge bigint, created_at_us bigint
-) RETURNS text LANGUAGE sql IMMUTABLE AS $$
+) RETURNS text LANGUAGE sql STABLE AS $$
     SELECT encode(sha256(convert_to(concat_ws('|', 'A', seq, period_id, vehicle_id, k,
         ledger_f8(global_cost), ledger_f8(individual_cost), ledger_f8(compliance),
         ledger_f8(compliance_avg), ledger_f8(compliance_probability), ledger_f8(error),
@@ -70,7 +72,7 @@ $$;
 CREATE OR REPLACE FUNCTION ledger_block_hash(
     prev_hash text, number bigint, row_count bigint, first_seq bigint, last_seq bigint,
     rows_digest text
-) RETURNS text LANGUAGE sql IMMUTABLE AS $$
+) RETURNS text LANGUAGE sql STABLE AS $$
     SELECT encode(sha256(convert_to(concat_ws('|', prev_hash, 'B', number, row_count,
         first_seq, last_seq, rows_digest), 'UTF8')), 'hex')
 $$;
@@ -78,36 +80,33 @@ $$;
 -- ledger.rules.ChargeRule.charge_tokens, operation for operation (same IEEE results).
 -- PostgreSQL raises on a float product that underflows to 0, where Python gives 0.
 -- Such an underflow anywhere in fraction * deviation ** exponent makes Python's charge
--- 0 (the product is below 1e-283 and the toll at most 1e15), so it is answered 0 here;
--- and 1 + weight * cost is exactly 1 once weight * cost < 1e-43. Every operand is made
--- harmless first, so that no branch raises even when the planner folds constants.
+-- 0 (the product is below 1e-283 and the toll at most 1e15), so it is answered 0 here
+-- ("tiny"); and 1 + weight * cost is exactly 1 once weight * cost < 1e-43. Every operand
+-- is made harmless first, so that no branch raises even when the planner folds
+-- constants. One expression without FROM, so that the planner inlines it (a function
+-- call per row costs 50 times more). Spelled out, with d the clamped deviation:
+--   ln_p = exponent * ln(d);  tiny = ln_p < -700 or ln(fraction) + ln_p < -700
+--   charge = floor(toll * min(fraction * d ** exponent * (1 + weight * cost), 1) + 1e-9)
 CREATE OR REPLACE FUNCTION ledger_charge_tokens(
     toll bigint, charged bigint, compliance float8, individual_cost float8,
     fraction float8, exponent float8, weight float8
 ) RETURNS bigint LANGUAGE sql IMMUTABLE AS $$
-    SELECT CASE WHEN q.d = 0.0::float8 OR toll = 0 OR fraction = 0.0::float8 OR b.tiny
-        THEN 0::bigint
-        ELSE greatest(0::bigint, least(
-            floor(toll::float8 * least(c.fraction_s * power(c.d_s, exponent) * e.m, 1.0::float8)
-                + 1e-9::float8)::bigint,
-            toll - charged))
-        END
-    FROM (SELECT least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) AS d) AS q,
-    LATERAL (SELECT CASE WHEN q.d > 0.0::float8 THEN exponent * ln(q.d)
-                    ELSE 0.0::float8 END AS ln_p) AS a,
-    LATERAL (SELECT a.ln_p < -700.0::float8
-        OR ln(CASE WHEN fraction > 0.0::float8 THEN fraction ELSE 1.0::float8 END) + a.ln_p
-           < -700.0::float8 AS tiny) AS b,
-    LATERAL (SELECT
-        CASE WHEN b.tiny OR q.d = 0.0::float8 THEN 1.0::float8 ELSE q.d END AS d_s,
-        CASE WHEN b.tiny OR fraction = 0.0::float8 THEN 1.0::float8 ELSE fraction END
-            AS fraction_s) AS c,
-    LATERAL (SELECT weight > 0.0::float8 AND individual_cost > 0.0::float8
-        AND ln(CASE WHEN weight > 0.0::float8 THEN weight ELSE 1.0::float8 END)
-          + ln(CASE WHEN individual_cost > 0.0::float8 THEN individual_cost ELSE 1.0::float8 END)
-          >= -100.0::float8 AS weighs) AS w,
-    LATERAL (SELECT CASE WHEN w.weighs
-        THEN 1.0::float8 + weight * individual_cost ELSE 1.0::float8 END AS m) AS e
+    SELECT CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) = 0.0::float8 OR toll = 0 OR fraction = 0.0::float8
+        OR ((CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) > 0.0::float8 THEN exponent * ln(least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8)) ELSE 0.0::float8 END) < -700.0::float8
+            OR ln(CASE WHEN fraction > 0.0::float8 THEN fraction ELSE 1.0::float8 END) + (CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) > 0.0::float8 THEN exponent * ln(least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8)) ELSE 0.0::float8 END) < -700.0::float8)
+    THEN 0::bigint
+    ELSE greatest(0::bigint, least(
+        floor(toll::float8 * least((CASE WHEN ((CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) > 0.0::float8 THEN exponent * ln(least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8)) ELSE 0.0::float8 END) < -700.0::float8
+            OR ln(CASE WHEN fraction > 0.0::float8 THEN fraction ELSE 1.0::float8 END) + (CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) > 0.0::float8 THEN exponent * ln(least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8)) ELSE 0.0::float8 END) < -700.0::float8) OR fraction = 0.0::float8 THEN 1.0::float8 ELSE fraction END)
+            * power((CASE WHEN ((CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) > 0.0::float8 THEN exponent * ln(least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8)) ELSE 0.0::float8 END) < -700.0::float8
+            OR ln(CASE WHEN fraction > 0.0::float8 THEN fraction ELSE 1.0::float8 END) + (CASE WHEN least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) > 0.0::float8 THEN exponent * ln(least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8)) ELSE 0.0::float8 END) < -700.0::float8) OR least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) = 0.0::float8 THEN 1.0::float8 ELSE least(greatest(1.0::float8 - compliance, 0.0::float8), 1.0::float8) END), exponent)
+            * (CASE WHEN weight > 0.0::float8 AND individual_cost > 0.0::float8
+            AND ln(CASE WHEN weight > 0.0::float8 THEN weight ELSE 1.0::float8 END)
+              + ln(CASE WHEN individual_cost > 0.0::float8 THEN individual_cost ELSE 1.0::float8 END)
+              >= -100.0::float8
+        THEN 1.0::float8 + weight * individual_cost ELSE 1.0::float8 END), 1.0::float8) + 1e-9::float8)::bigint,
+        toll - charged))
+    END
 $$;
 
 -- The no-overdraft rule (debit side only) and the counter ceiling, as postings.py.

@@ -199,6 +199,7 @@ DECLARE
     per ledger_periods;
     missing text;
     seqs bigint[];
+    charges bigint[];
 BEGIN
     SELECT * INTO per FROM ledger_periods WHERE id = p_period_id FOR UPDATE;
     IF NOT FOUND THEN
@@ -231,31 +232,27 @@ BEGIN
         PERFORM ledger_fail('NotFound', format('not participants of %s: %s', p_period_id,
                                                 missing));
     END IF;
+    SELECT array_agg(ledger_charge_tokens(t.toll_tokens, t.charged_tokens, u.m, u.c,
+            per.charge_fraction_per_tick, per.deviation_exponent, per.cost_weight)
+            ORDER BY u.ord)
+    INTO charges
+    FROM unnest(p_vehicle_ids, p_m, p_c) WITH ORDINALITY AS u(v, m, c, ord)
+    JOIN ledger_period_tolls t ON t.period_id = p_period_id AND t.vehicle_id = u.v;
     seqs := ARRAY(SELECT nextval('ledger_journal_seq')
                   FROM generate_series(1, cardinality(p_vehicle_ids)));
-    RETURN QUERY
-    WITH r AS (
-        SELECT u.ord::int AS ord, u.v, u.c, u.m, u.mb, u.p, u.e,
-            ledger_charge_tokens(t.toll_tokens, t.charged_tokens, u.m, u.c,
-                per.charge_fraction_per_tick, per.deviation_exponent, per.cost_weight)
-                AS charge
-        FROM unnest(p_vehicle_ids, p_c, p_m, p_mbar, p_p, p_e)
-            WITH ORDINALITY AS u(v, c, m, mb, p, e, ord)
-        JOIN ledger_period_tolls t ON t.period_id = p_period_id AND t.vehicle_id = u.v
-    ), inserted AS (
-        INSERT INTO ledger_assessments (seq, tx_id, period_id, vehicle_id, k, global_cost,
-            individual_cost, compliance, compliance_avg, compliance_probability, error,
-            charge_tokens, created_at_us, hash)
-        SELECT seqs[r.ord], ledger_tx_id(), p_period_id, r.v, p_k, p_global_cost, r.c, r.m,
-            r.mb, r.p, r.e, r.charge, p_now,
-            ledger_assessment_hash(seqs[r.ord], p_period_id, r.v, p_k, p_global_cost, r.c,
-                r.m, r.mb, r.p, r.e, r.charge, p_now)
-        FROM r
-    ), charged AS (
-        UPDATE ledger_period_tolls t SET charged_tokens = t.charged_tokens + r.charge
-        FROM r WHERE t.period_id = p_period_id AND t.vehicle_id = r.v AND r.charge > 0
-    )
-    SELECT r.v, r.charge FROM r ORDER BY r.ord;
+    INSERT INTO ledger_assessments (seq, tx_id, period_id, vehicle_id, k, global_cost,
+        individual_cost, compliance, compliance_avg, compliance_probability, error,
+        charge_tokens, created_at_us, hash)
+    SELECT u.s, ledger_tx_id(), p_period_id, u.v, p_k, p_global_cost, u.c, u.m, u.mb, u.p,
+        u.e, u.charge, p_now,
+        ledger_assessment_hash(u.s, p_period_id, u.v, p_k, p_global_cost, u.c, u.m, u.mb,
+            u.p, u.e, u.charge, p_now)
+    FROM unnest(seqs, p_vehicle_ids, p_c, p_m, p_mbar, p_p, p_e, charges)
+        AS u(s, v, c, m, mb, p, e, charge);
+    UPDATE ledger_period_tolls t SET charged_tokens = t.charged_tokens + u.charge
+    FROM unnest(p_vehicle_ids, charges) AS u(v, charge)
+    WHERE t.period_id = p_period_id AND t.vehicle_id = u.v AND u.charge > 0;
+    RETURN QUERY SELECT u.v, u.charge FROM unnest(p_vehicle_ids, charges) AS u(v, charge);
     UPDATE ledger_periods SET last_k = p_k WHERE id = p_period_id;
 END $$;
 
