@@ -67,7 +67,7 @@ class PostgresPath:
     """The ledger's write operations on PostgreSQL."""
 
     def __init__(self, engine: Engine) -> None:
-        self.engine = engine.execution_options(isolation_level="AUTOCOMMIT")
+        self.engine = engine
 
     def apply_transfers(self, items: Sequence[TransferCreate], now_us: int) -> list[TransferRead]:
         params = {
@@ -145,8 +145,7 @@ class PostgresPath:
         attempts = transactions.MAX_WRITE_ATTEMPTS
         for attempt in range(attempts):
             try:
-                with self.engine.connect() as conn:
-                    return list(conn.exec_driver_sql(sql, params).all())
+                return self._execute(sql, params)
             except IntegrityError as exc:
                 raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
             except DBAPIError as exc:
@@ -161,6 +160,54 @@ class PostgresPath:
                     raise Unavailable(f"database busy after {attempt + 1} attempts") from exc
                 time.sleep(random.uniform(*transactions.BACKOFF_S) * (2**attempt))
         raise AssertionError("unreachable")
+
+    def _execute(self, sql: str, params: dict[str, Any]) -> list[Row]:
+        """The statement on the pool's driver connection, in autocommit mode.
+
+        Straight on the driver: SQLAlchemy's Connection costs as much client time as the
+        whole call takes on the server. Driver errors come back wrapped as SQLAlchemy's,
+        so that ``_call`` treats them as every other store does.
+        """
+        pooled = self.engine.raw_connection()
+        driver = pooled.driver_connection
+        assert driver is not None
+        try:
+            driver.autocommit = True
+            try:
+                cursor = driver.execute(sql, params)
+                names = [column.name for column in cursor.description or ()]
+                rows = [Row(names, values) for values in cursor.fetchall()]
+            finally:
+                driver.autocommit = False
+        except self.engine.dialect.loaded_dbapi.Error as exc:
+            dialect = self.engine.dialect
+            lost = dialect.is_disconnect(exc, pooled, None)
+            if lost:
+                pooled.invalidate(exc)
+            wrapped = DBAPIError.instance(sql, params, exc, dialect.loaded_dbapi.Error,
+                                          connection_invalidated=lost, dialect=dialect)  # fmt: skip
+            raise wrapped from exc
+        finally:
+            pooled.close()
+        return rows
+
+
+class Row:
+    """A result row read by column name, as ``row.name`` or ``row._mapping[name]``."""
+
+    __slots__ = ("_mapping",)
+
+    def __init__(self, names: list[str], values: Sequence[Any]) -> None:
+        self._mapping = dict(zip(names, values, strict=True))
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self._mapping[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __getitem__(self, index: int) -> Any:
+        return list(self._mapping.values())[index]
 
 
 def _translate(exc: DBAPIError) -> StoreError | None:

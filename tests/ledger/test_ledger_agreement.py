@@ -82,7 +82,9 @@ def outcome(call: Callable[[], Any]) -> tuple[Any, ...]:
         return ("error", type(exc).__name__, getattr(exc, "field", None),
                 getattr(exc, "index", None), type(cause).__name__ if cause else None)  # fmt: skip
     if dataclasses.is_dataclass(result) and not isinstance(result, type):
-        return ("ok", dataclasses.asdict(result))
+        fields = dataclasses.asdict(result)
+        fields.pop("pending_txs", None)  # other sessions' running transactions, on PostgreSQL
+        return ("ok", fields)
     if isinstance(result, list):
         return ("ok", [dataclasses.asdict(r) for r in result])
     return ("ok", result)

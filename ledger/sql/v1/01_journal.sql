@@ -109,7 +109,18 @@ CREATE OR REPLACE FUNCTION ledger_charge_tokens(
     END
 $$;
 
--- The no-overdraft rule (debit side only) and the counter ceiling, as postings.py.
+-- The no-overdraft rule (debit side only) and the counter ceiling, as postings.py:
+-- ledger_account_ok is the test (an expression the planner inlines, so cheap to call
+-- for every row), ledger_check_account raises the error when it fails.
+CREATE OR REPLACE FUNCTION ledger_account_ok(a ledger_accounts, p_debit boolean, p_max bigint)
+RETURNS boolean LANGUAGE sql IMMUTABLE AS $$
+    SELECT NOT (p_debit AND a.kind <> 'issuance'
+                AND a.credits_posted_tokens - a.debits_posted_tokens - a.debits_pending_tokens
+                    < 0)
+       AND greatest(a.debits_pending_tokens, a.debits_posted_tokens, a.credits_pending_tokens,
+                    a.credits_posted_tokens) <= p_max
+$$;
+
 CREATE OR REPLACE FUNCTION ledger_check_account(
     a ledger_accounts, p_debit boolean, p_max bigint, p_index int
 ) RETURNS void LANGUAGE plpgsql AS $$
@@ -127,6 +138,20 @@ BEGIN
             'account %s would exceed %s tokens', a.code, p_max), NULL, p_index);
     END IF;
 END $$;
+
+-- The counters of the two accounts of a transfer, in one statement.
+CREATE OR REPLACE FUNCTION ledger_store_pair(d ledger_accounts, c ledger_accounts) RETURNS void
+LANGUAGE sql AS $$
+    UPDATE ledger_accounts a SET
+        debits_pending_tokens = u.dp, debits_posted_tokens = u.dpo,
+        credits_pending_tokens = u.cp, credits_posted_tokens = u.cpo
+    FROM (VALUES
+        (d.id, d.debits_pending_tokens, d.debits_posted_tokens, d.credits_pending_tokens,
+         d.credits_posted_tokens),
+        (c.id, c.debits_pending_tokens, c.debits_posted_tokens, c.credits_pending_tokens,
+         c.credits_posted_tokens)) AS u(id, dp, dpo, cp, cpo)
+    WHERE a.id = u.id
+$$;
 
 CREATE OR REPLACE FUNCTION ledger_store_counters(a ledger_accounts) RETURNS void
 LANGUAGE sql AS $$

@@ -56,9 +56,13 @@ CREATE OR REPLACE FUNCTION ledger_apply_simple(
 ) RETURNS ledger_transfers LANGUAGE plpgsql AS $$
 DECLARE
     t ledger_transfers;
+    a ledger_accounts;
     d ledger_accounts;
     c ledger_accounts;
     missing text;
+    s bigint;
+    dba bigint;
+    cba bigint;
 BEGIN
     SELECT * INTO t FROM ledger_transfers WHERE id = p_id;
     IF FOUND THEN
@@ -67,8 +71,14 @@ BEGIN
             (SELECT id FROM ledger_accounts WHERE code = p_credit),
             p_amount, NULL, p_timeout, p_index);
     END IF;
-    SELECT * INTO d FROM ledger_accounts WHERE code = p_debit;
-    SELECT * INTO c FROM ledger_accounts WHERE code = p_credit;
+    FOR a IN SELECT * FROM ledger_accounts WHERE code IN (p_debit, p_credit)
+             ORDER BY id FOR UPDATE LOOP
+        IF a.code = p_debit THEN
+            d := a;
+        ELSE
+            c := a;
+        END IF;
+    END LOOP;
     IF d.id IS NULL OR c.id IS NULL THEN
         SELECT string_agg(x, ', ' ORDER BY x COLLATE "C") INTO missing
         FROM unnest(ARRAY[p_debit, p_credit]) AS x
@@ -82,16 +92,32 @@ BEGIN
         d.debits_pending_tokens := d.debits_pending_tokens + p_amount;
         c.credits_pending_tokens := c.credits_pending_tokens + p_amount;
     END IF;
-    PERFORM ledger_check_account(d, true, p_max, p_index);
-    PERFORM ledger_check_account(c, false, p_max, p_index);
-    t := ledger_insert_transfer(p_id, p_kind, d, c, p_amount, NULL, NULL, p_now,
-                                p_now + p_timeout);
+    IF NOT ledger_account_ok(d, true, p_max) THEN
+        PERFORM ledger_check_account(d, true, p_max, p_index);
+    END IF;
+    IF NOT ledger_account_ok(c, false, p_max) THEN
+        PERFORM ledger_check_account(c, false, p_max, p_index);
+    END IF;
+    s := nextval('ledger_journal_seq');
+    dba := d.credits_posted_tokens - d.debits_posted_tokens;
+    cba := c.credits_posted_tokens - c.debits_posted_tokens;
+    INSERT INTO ledger_transfers (id, seq, tx_id, kind, debit_account_id, credit_account_id,
+        amount_tokens, pending_id, period_id, created_at_us, expires_at_us,
+        debit_balance_after_tokens, debit_available_after_tokens,
+        credit_balance_after_tokens, credit_available_after_tokens, hash)
+    VALUES (p_id, s, ledger_tx_id(), p_kind, d.id, c.id, p_amount, NULL, NULL, p_now,
+        p_now + p_timeout, dba, dba - d.debits_pending_tokens, cba,
+        cba - c.debits_pending_tokens,
+        ledger_transfer_hash(s, p_id, p_kind, d.id, c.id, p_amount, NULL, NULL, p_now,
+            p_now + p_timeout, dba, dba - d.debits_pending_tokens, cba,
+            cba - c.debits_pending_tokens))
+    ON CONFLICT (id) DO NOTHING
+    RETURNING * INTO t;
     IF t.id IS NULL THEN  -- the same id, committed meanwhile by another writer
         SELECT * INTO t FROM ledger_transfers WHERE id = p_id;
         RETURN ledger_check_replay(t, p_kind, d.id, c.id, p_amount, NULL, p_timeout, p_index);
     END IF;
-    PERFORM ledger_store_counters(d);
-    PERFORM ledger_store_counters(c);
+    PERFORM ledger_store_pair(d, c);
     IF p_timeout IS NOT NULL THEN
         INSERT INTO ledger_pending_timeouts (pending_id, expires_at_us)
         VALUES (p_id, p_now + p_timeout);
@@ -117,15 +143,18 @@ BEGIN
         d.debits_posted_tokens := d.debits_posted_tokens + p_amount;
         c.credits_posted_tokens := c.credits_posted_tokens + p_amount;
     END IF;
-    PERFORM ledger_check_account(d, true, p_max, p_index);
-    PERFORM ledger_check_account(c, false, p_max, p_index);
+    IF NOT ledger_account_ok(d, true, p_max) THEN
+        PERFORM ledger_check_account(d, true, p_max, p_index);
+    END IF;
+    IF NOT ledger_account_ok(c, false, p_max) THEN
+        PERFORM ledger_check_account(c, false, p_max, p_index);
+    END IF;
     t := ledger_insert_transfer(p_id, p_kind, d, c, p_amount, pend.id, NULL, p_now, NULL);
     IF t.id IS NULL THEN
         SELECT * INTO t FROM ledger_transfers WHERE id = p_id;
         RETURN ledger_check_replay(t, p_kind, d.id, c.id, p_amount, pend.id, NULL, p_index);
     END IF;
-    PERFORM ledger_store_counters(d);
-    PERFORM ledger_store_counters(c);
+    PERFORM ledger_store_pair(d, c);
     IF pend.expires_at_us IS NOT NULL THEN
         DELETE FROM ledger_pending_timeouts WHERE pending_id = pend.id;
     END IF;
@@ -192,9 +221,11 @@ CREATE OR REPLACE FUNCTION ledger_apply_transfers(
 DECLARE
     i int;
 BEGIN
+    -- (a batch of one locks its two accounts itself, in id order too)
     PERFORM 1 FROM ledger_accounts
-    WHERE code = ANY(p_debits || p_credits)
-       OR id IN (SELECT debit_account_id FROM ledger_transfers WHERE id = ANY(p_pending_ids)
+    WHERE cardinality(p_ids) > 1 AND code = ANY(p_debits || p_credits)
+       OR cardinality(p_ids) > 1
+          AND id IN (SELECT debit_account_id FROM ledger_transfers WHERE id = ANY(p_pending_ids)
                  UNION ALL
                  SELECT credit_account_id FROM ledger_transfers WHERE id = ANY(p_pending_ids))
     ORDER BY id FOR UPDATE;

@@ -81,6 +81,7 @@ LANGUAGE plpgsql AS $$
 #variable_conflict use_column
 DECLARE
     w record;
+    after ledger_accounts;
     escrow ledger_accounts;
     missing text;
     ids text[] := '{}';
@@ -114,11 +115,15 @@ BEGIN
     LOOP
         CONTINUE WHEN w.toll = 0;
         escrow.credits_pending_tokens := escrow.credits_pending_tokens + w.toll;
-        PERFORM ledger_check_account(ROW(w.id, w.code, w.kind, w.vehicle_id, w.is_human,
+        after := ROW(w.id, w.code, w.kind, w.vehicle_id, w.is_human,
             w.debits_pending_tokens + w.toll, w.debits_posted_tokens,
-            w.credits_pending_tokens, w.credits_posted_tokens, w.created_at_us)::ledger_accounts,
-            true, p_max, NULL);
-        PERFORM ledger_check_account(escrow, false, p_max, NULL);
+            w.credits_pending_tokens, w.credits_posted_tokens, w.created_at_us)::ledger_accounts;
+        IF NOT ledger_account_ok(after, true, p_max) THEN
+            PERFORM ledger_check_account(after, true, p_max, NULL);
+        END IF;
+        IF NOT ledger_account_ok(escrow, false, p_max) THEN
+            PERFORM ledger_check_account(escrow, false, p_max, NULL);
+        END IF;
         committed := committed + w.toll;
         ids := ids || (p_period_id || ':commit:' || w.v);
         debits := debits || w.id;
@@ -321,8 +326,12 @@ BEGIN
             kinds := kinds || 'void'::text;
             amounts := amounts || t.toll_tokens;
         END IF;
-        PERFORM ledger_check_account(w, true, p_max, NULL);
-        PERFORM ledger_check_account(escrow, false, p_max, NULL);
+        IF NOT ledger_account_ok(w, true, p_max) THEN
+            PERFORM ledger_check_account(w, true, p_max, NULL);
+        END IF;
+        IF NOT ledger_account_ok(escrow, false, p_max) THEN
+            PERFORM ledger_check_account(escrow, false, p_max, NULL);
+        END IF;
         debits := debits || w.id; credits := credits || escrow.id;
         pendings := pendings || t.pending_transfer_id;
         dba := dba || (w.credits_posted_tokens - w.debits_posted_tokens);
@@ -340,8 +349,12 @@ BEGIN
     IF collected > 0 THEN
         escrow.debits_posted_tokens := escrow.debits_posted_tokens + collected;
         pool.credits_posted_tokens := pool.credits_posted_tokens + collected;
-        PERFORM ledger_check_account(escrow, true, p_max, NULL);
-        PERFORM ledger_check_account(pool, false, p_max, NULL);
+        IF NOT ledger_account_ok(escrow, true, p_max) THEN
+            PERFORM ledger_check_account(escrow, true, p_max, NULL);
+        END IF;
+        IF NOT ledger_account_ok(pool, false, p_max) THEN
+            PERFORM ledger_check_account(pool, false, p_max, NULL);
+        END IF;
         ids := ids || (per.id || ':pool'); kinds := kinds || 'single'::text;
         debits := debits || escrow.id; credits := credits || pool.id;
         amounts := amounts || collected; pendings := pendings || NULL::text;
@@ -360,8 +373,12 @@ BEGIN
             w := wallets[i];
             pool.debits_posted_tokens := pool.debits_posted_tokens + share;
             w.credits_posted_tokens := w.credits_posted_tokens + share;
-            PERFORM ledger_check_account(pool, true, p_max, NULL);
-            PERFORM ledger_check_account(w, false, p_max, NULL);
+            IF NOT ledger_account_ok(pool, true, p_max) THEN
+                PERFORM ledger_check_account(pool, true, p_max, NULL);
+            END IF;
+            IF NOT ledger_account_ok(w, false, p_max) THEN
+                PERFORM ledger_check_account(w, false, p_max, NULL);
+            END IF;
             wallets[i] := w;
             ids := ids || (per.id || ':share:' || vehicles[i]); kinds := kinds || 'single'::text;
             debits := debits || pool.id; credits := credits || w.id;
