@@ -59,7 +59,7 @@ class BatchFailed(LedgerError):
     ``index`` is the failing transfer's place in the batch and ``cause`` its error.
     """
 
-    def __init__(self, index: int, cause: LedgerError) -> None:
+    def __init__(self, index: int, cause: StoreError) -> None:
         super().__init__(f"transfer {index} of the batch failed: {type(cause).__name__}: {cause}")
         self.index = index
         self.cause = cause

@@ -21,7 +21,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 
 from db import transactions
 from ledger import errors, postings
-from ledger.errors import ConstraintViolation, LedgerError, StoreError, Unavailable
+from ledger.errors import ConstraintViolation, StoreError, Unavailable
 from ledger.rules import ChargeRule
 from ledger.schemas import (
     AssessmentRow,
@@ -228,7 +228,7 @@ def _translate(exc: DBAPIError) -> StoreError | None:
     field = detail.get("field") or None
     error = cls(message, field=field) if cls is errors.IdempotencyConflict else cls(message)
     index = detail.get("index")
-    if index and isinstance(error, LedgerError):
+    if index:
         error.batch_index = int(index)  # type: ignore[attr-defined]
     return error
 

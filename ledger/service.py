@@ -42,8 +42,8 @@ from ledger.errors import (
     BatchFailed,
     IdempotencyConflict,
     InvalidInput,
-    LedgerError,
     NotFound,
+    StoreError,
 )
 from ledger.journal import GENESIS_HASH, JournalCursor
 from ledger.models import Account, AccountKind, ChainHead, TransferKind
@@ -238,8 +238,11 @@ class Ledger:
             raise InvalidInput("a batch lists a transfer id more than once")
         try:
             return self._apply(items)
-        except LedgerError as exc:
-            raise BatchFailed(getattr(exc, "batch_index", 0), exc) from exc
+        except StoreError as exc:
+            index = getattr(exc, "batch_index", None)
+            if index is None:  # not one transfer's failure (Unavailable, ...)
+                raise
+            raise BatchFailed(index, exc) from exc
 
     def _one(self, item: TransferCreate) -> TransferRead:
         return self._apply([check_transfer_create(item)])[0]
@@ -253,7 +256,7 @@ class Ledger:
             for index, item in enumerate(items):
                 try:
                     results.append(apply_transfer(tx, item))
-                except LedgerError as exc:
+                except StoreError as exc:
                     exc.batch_index = index  # type: ignore[attr-defined]
                     raise
             tx.flush()

@@ -8,7 +8,14 @@ import time
 import pytest
 from sqlalchemy import text
 
-from ledger.errors import BatchFailed, IdempotencyConflict, InsufficientFunds, InvalidInput
+from ledger.errors import (
+    AlreadyResolved,
+    BatchFailed,
+    IdempotencyConflict,
+    InsufficientFunds,
+    InvalidInput,
+    NotFound,
+)
 from ledger.schemas import AssessmentRow, TransferCreate
 from ledger.service import Ledger
 
@@ -36,6 +43,12 @@ def test_a_batch_applies_in_order_and_all_or_nothing(ledger: Ledger, fund) -> No
         ledger.transfer_batch([batch[0], TransferCreate("b2", "void", pending_id="b1")])
     assert isinstance(caught.value.cause, IdempotencyConflict)
     assert caught.value.cause.field == "kind"
+    with pytest.raises(BatchFailed) as caught:
+        ledger.transfer_batch([failing[0], TransferCreate("c4", "void", pending_id="nope")])
+    assert caught.value.index == 1 and isinstance(caught.value.cause, NotFound)
+    with pytest.raises(BatchFailed) as caught:
+        ledger.transfer_batch([failing[0], TransferCreate("c5", "post", pending_id="b1")])
+    assert caught.value.index == 1 and isinstance(caught.value.cause, AlreadyResolved)
     assert [ledger.get_wallet(v).available_tokens for v in ("h1", "h2", "h3")] == [75, 0, 25]
     report = ledger.verify()
     assert report.clean, report.mismatches
