@@ -47,6 +47,10 @@ _APPLY = (
     " %(debits)s::text[], %(credits)s::text[], %(amounts)s::bigint[], %(pendings)s::text[],"
     " %(timeouts)s::bigint[], %(now)s, %(max)s)"
 )
+_APPLY_ONE = (
+    "SELECT * FROM ledger_apply_one(%(id)s, %(kind)s, %(debit)s, %(credit)s, %(amount)s,"
+    " %(pending)s, %(timeout)s, %(now)s, %(max)s)"
+)
 _OPEN = (
     "SELECT * FROM ledger_open_period(%(period)s, %(vehicles)s::text[], %(tolls)s::bigint[],"
     " %(fraction)s, %(exponent)s, %(weight)s, %(redistribute)s, %(timeout)s, %(now)s,"
@@ -70,6 +74,15 @@ class PostgresPath:
         self.engine = engine
 
     def apply_transfers(self, items: Sequence[TransferCreate], now_us: int) -> list[TransferRead]:
+        if len(items) == 1:
+            item = items[0]
+            one = {
+                "id": item.id, "kind": item.kind, "debit": item.debit_code,
+                "credit": item.credit_code, "amount": item.amount_tokens,
+                "pending": item.pending_id, "timeout": timeout_us(item), "now": now_us,
+                "max": postings.MAX_COUNTER_TOKENS,
+            }  # fmt: skip
+            return [_transfer_read(row) for row in self._call(_APPLY_ONE, one)]
         params = {
             "ids": [item.id for item in items],
             "kinds": [item.kind for item in items],

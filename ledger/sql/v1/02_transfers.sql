@@ -240,3 +240,19 @@ BEGIN
     END LOOP;
 END $$;
 
+
+-- One transfer without arrays (what Ledger.transfer, create_pending, post_pending and
+-- void_pending call): the same functions as a batch of one, fewer values to adapt.
+CREATE OR REPLACE FUNCTION ledger_apply_one(
+    p_id text, p_kind text, p_debit text, p_credit text, p_amount bigint,
+    p_pending_id text, p_timeout bigint, p_now bigint, p_max bigint
+) RETURNS SETOF ledger_transfers LANGUAGE plpgsql AS $$
+BEGIN
+    IF p_kind IN ('single', 'pending') THEN
+        RETURN NEXT ledger_apply_simple(0, p_id, p_kind, p_debit, p_credit, p_amount,
+                                        p_timeout, p_now, p_max);
+    ELSE
+        RETURN NEXT ledger_apply_resolve(0, p_id, p_kind, p_pending_id, p_amount, p_now,
+                                         p_max);
+    END IF;
+END $$;
