@@ -86,8 +86,9 @@ class Settings(BaseSettings):
     max_streams_per_vehicle: int = Field(default=2, ge=1, le=16)
     credential_recheck_s: float = Field(default=2.0, gt=0)
     """An open stream re-checks its credential this often (rotated or expired: 4401)."""
-    period_expiry_scan_s: float = Field(default=5.0, gt=0)
-    """How often the service expires the periods past their deadline."""
+    period_expiry_scan_s: float = Field(default=1.0, gt=0)
+    """How often the service expires the periods (and pending transfers) past their
+    deadline, ends idle maneuvers and seals the ledger's journal."""
 
     @model_validator(mode="after")
     def _real_secrets_outside_development(self) -> Settings:

@@ -51,30 +51,14 @@ def database_url() -> str:
 
 
 def _configure(connection: Connection) -> None:
-    # SQLite rebuilds a table to alter it (batch mode): with foreign keys enforced the
-    # rebuild of a referenced table fails. The pragma only works outside a transaction.
-    relax = connection.dialect.name == "sqlite" and not connection.in_transaction()
-    raw = connection.connection.driver_connection
-    if relax:
-        raw.execute("PRAGMA foreign_keys = OFF")  # type: ignore[union-attr]
-    try:
-        context.configure(
-            connection=connection,
-            target_metadata=target_metadata,
-            render_as_batch=connection.dialect.name == "sqlite",
-            compare_type=True,
-        )
-        with context.begin_transaction():
-            context.run_migrations()
-        if relax and connection.in_transaction():
-            connection.commit()
-    except BaseException:
-        if relax and connection.in_transaction():
-            connection.rollback()
-        raise
-    finally:
-        if relax:
-            raw.execute("PRAGMA foreign_keys = ON")  # type: ignore[union-attr]
+    context.configure(
+        connection=connection,
+        target_metadata=target_metadata,
+        render_as_batch=connection.dialect.name == "sqlite",
+        compare_type=True,
+    )
+    with context.begin_transaction():
+        context.run_migrations()
 
 
 def run_migrations_offline() -> None:
@@ -96,7 +80,17 @@ def run_migrations_online() -> None:
     engine = make_engine(database_url())
     try:
         with engine.connect() as connection:
+            sqlite = connection.dialect.name == "sqlite"
+            if sqlite:
+                # SQLite rebuilds an altered table (copy, drop, rename): with rows that
+                # reference it, its foreign keys must be off meanwhile. The switch only
+                # works outside a transaction; they are checked before the commit.
+                connection.connection.dbapi_connection.execute("PRAGMA foreign_keys = OFF")  # type: ignore[union-attr]
             _configure(connection)
+            if sqlite:
+                broken = connection.exec_driver_sql("PRAGMA foreign_key_check").all()
+                if broken:
+                    raise RuntimeError(f"the migration broke foreign keys: {broken[:5]}")
             connection.commit()
     finally:
         engine.dispose()

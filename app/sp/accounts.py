@@ -48,6 +48,15 @@ class Accounts:
             self.maneuvers.catch_up(maneuver)
         return self.ledger.close_period(period_id)
 
-    def expire_due(self) -> list[str]:
-        """Expire the open periods past their deadline (every toll back in full)."""
-        return self.ledger.expire_due_periods()
+    def expire_due(self, batch: int = 100) -> list[str]:
+        """Expire the open periods (every toll back in full) and the client pending
+        transfers past their deadline, then seal the journal's new rows into a block;
+        the ids of the periods expired."""
+        expired: list[str] = []
+        while True:
+            done = self.ledger.expire_due(limit=batch)
+            expired += done.period_ids
+            if len(done.period_ids) < batch and len(done.pending_ids) < batch:
+                break
+        self.ledger.seal()
+        return expired

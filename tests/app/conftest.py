@@ -1,5 +1,8 @@
 """An application on a fresh SQLite file, with an operator, an auditor and a few vehicles."""
 
+import functools
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -8,12 +11,27 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
+from db.schema import upgrade_to_head
 
 OPERATOR = {"Authorization": "Bearer operator-secret-for-the-tests-0123456789"}
 AUDITOR = {"Authorization": "Bearer auditor-secret-for-the-tests-01234567890"}
 
 
+@functools.cache
+def migrated_template() -> Path:
+    """An SQLite file at the newest migration, made once per test process."""
+    folder = Path(tempfile.mkdtemp(prefix="sp-template-"))
+    path = folder / "template.sqlite3"
+    upgrade_to_head(f"sqlite:///{path}")
+    return path
+
+
 def make_settings(db: Path, **changes: object) -> Settings:
+    """Settings for a service on the SQLite file ``db`` (a copy of a migrated template
+    when it does not exist yet, so that a test does not pay for every migration)."""
+    if not db.exists():
+        db.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(migrated_template(), db)
     values: dict[str, object] = dict(
         environment="test",
         database_url=f"sqlite:///{db}",
