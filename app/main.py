@@ -27,30 +27,42 @@ from app.api import auditor, operator, stream, vehicle
 from app.api.stream import Streams
 from app.errors import STATUS, status_of
 from app.housekeeping import Housekeeping
+from app.logs import RequestIdMiddleware, check_single_worker, protect_uvicorn_loggers, startup_line
 from app.metrics import Metrics
 from app.middleware import RequestGuard
+from app.openapi import add_docs
 from app.reports import ReportWriter
-from app.schemas import HealthRead, ReadyRead
-from app.settings import Settings, get_settings
+from app.settings import PLACEHOLDER, Settings, get_settings
 from app.sp import SocialPlanner
 from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
 from ledger.service import Ledger
 from registry import ClockBounds, Registry
 from sim.scenario import load_scenario
+from wire.schemas import HealthRead, ReadyRead
 
 log = logging.getLogger("app")
 ROUTERS = (operator.router, vehicle.router, auditor.router, stream.router)
+DESCRIPTION = (
+    "The Social Planner of *Towards Achieving Cooperation Compliance of Human Drivers in "
+    "Mixed Traffic* (Li and Cassandras): vehicles report their states, a CAV asks for a "
+    "cooperative lane change, the SP plans it by optimal control, measures each human "
+    "driver's compliance and charges refundable tolls. Authorize with a bearer token: a "
+    "vehicle's credential (issued by the operator), or the operator's or an auditor's "
+    "token. The vehicles' WebSocket stream is documented in docs/stream.md."
+)
 REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 """A caller's own X-Request-ID is kept when it looks like an id; else a new one is made."""
 
 
 def create_app(settings: Settings | None = None, clock: Callable[[], float] = time.time) -> FastAPI:
     settings = settings or get_settings()
+    check_single_worker()
     scenario = load_scenario(settings.scenario_path)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        log.log(*startup_line(settings, scenario.meta.name, PLACEHOLDER))
         if settings.migrate_on_start:
             upgrade_to_head(settings.database_url)
         engine = make_engine(
@@ -79,7 +91,14 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         await writer.stop()
         engine.dispose()
 
-    app = FastAPI(title="Social Planner", version="0.1.0", lifespan=lifespan)
+    app = FastAPI(
+        title="Social Planner",
+        version="0.1.0",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        description=DESCRIPTION,
+    )
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
     app.state.streams = Streams(settings)
@@ -87,8 +106,11 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         app.include_router(router)
     _add_middleware(app, metrics)
     app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestIdMiddleware)  # outermost: the id is set before anything logs
+    protect_uvicorn_loggers()
     _add_error_handlers(app)
     _add_health(app, metrics)
+    add_docs(app)
     return app
 
 

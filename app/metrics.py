@@ -4,7 +4,16 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
 
-LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+LATENCY_BUCKETS_S = (
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
+    2.5, 5.0,
+)  # fmt: skip
+"""HTTP requests: from 100 µs to 5 s."""
+SOLVE_BUCKETS_S = (
+    1e-6, 2.5e-6, 5e-6, 1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 0.001, 0.0025, 0.005, 0.01,
+    0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
+)  # fmt: skip
+"""OCP solves: the fast solvers take microseconds (3-8 µs), IPOPT milliseconds."""
 
 
 class Metrics:
@@ -24,7 +33,7 @@ class Metrics:
             "sp_ocp_solve_seconds",
             "OCP solve time per kind",
             ["kind"],
-            buckets=LATENCY_BUCKETS_S,
+            buckets=SOLVE_BUCKETS_S,
             registry=self.registry,
         )
         self.ledger_operations = Counter(

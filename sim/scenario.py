@@ -7,6 +7,7 @@ of it. ``meta.chosen`` lists the values the paper leaves open (checked to name r
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from importlib import resources
@@ -36,6 +37,8 @@ from planner.vehicles import (
 )
 from sim.drivers import DriverModel
 
+LANE_CENTRE_TOLERANCE_M = 1e-3
+"""How far from a lane centre a vehicle may start."""
 SCENARIOS = Path(str(resources.files("sim.scenarios")))
 """The folder of the scenarios shipped with the package."""
 PAPER_SCENARIO = SCENARIOS / "paper.toml"
@@ -198,9 +201,44 @@ class Scenario(_Strict):
             if v.kind != "obstacle" and not (
                 self.limits.speed_min_mps <= v.speed_mps <= self.limits.speed_max_mps
             ):
-                raise ValueError(f"vehicle {v.id}: initial speed outside [v_min, v_max]")
+                raise ValueError(
+                    f"vehicle {v.id}: initial speed {v.speed_mps:g} m/s outside "
+                    f"[v_min, v_max] = [{self.limits.speed_min_mps:g}, "
+                    f"{self.limits.speed_max_mps:g}] m/s"
+                )
+        self._check_lane_centres()
+        self._check_safe_gaps()
         self._check_chosen()
         return self
+
+    def _check_lane_centres(self) -> None:
+        """Every vehicle starts on a lane centre (y = 0 or l, within a millimetre)."""
+        lane = self.road.lane_width_m
+        for v in self.vehicles:
+            centre = lane_index(v.y_m, lane) * lane
+            if abs(v.y_m - centre) > LANE_CENTRE_TOLERANCE_M:
+                raise ValueError(
+                    f"vehicle {v.id}: y_m = {v.y_m:g} is off the lane centres "
+                    f"(0 and {lane:g} m: the slow and the fast lane)"
+                )
+
+    def _check_safe_gaps(self) -> None:
+        """In each lane, every vehicle starts at least the safe gap d(v) = phi v + delta
+        (eq. 11, its own speed) behind the vehicle ahead of it."""
+        safety = SafetyParams(self.safety.reaction_time_s, self.safety.standstill_gap_m)
+        lanes: dict[int, list[Vehicle]] = {}
+        for v in self.vehicles:
+            lanes.setdefault(lane_index(v.y_m, self.road.lane_width_m), []).append(v)
+        for vehicles in lanes.values():
+            ordered = sorted(vehicles, key=lambda v: v.x_m, reverse=True)
+            for front, rear in zip(ordered, ordered[1:], strict=False):
+                gap, needed = front.x_m - rear.x_m, float(safety.distance_m(rear.speed_mps))
+                if gap < needed:
+                    raise ValueError(
+                        f"vehicles {front.id} and {rear.id} start {gap:g} m apart in one "
+                        f"lane, under the safe gap d(v) = phi v + delta = {needed:g} m of "
+                        f"{rear.id} at {rear.speed_mps:g} m/s"
+                    )
 
     def _check_chosen(self) -> None:
         for entry in self.meta.chosen:
@@ -233,17 +271,25 @@ class Scenario(_Strict):
                 return v
         raise KeyError(vehicle_id)
 
+    def with_values(self, values: dict[str, Any], source: str = "") -> Scenario:
+        """The scenario with fields replaced, validated exactly like a file.
+
+        Keys are dotted paths: ``compliance.e_max``, ``maneuver.solver``, or
+        ``vehicles.<id>.<field>`` (by vehicle id): ``{"vehicles.4.proclivity": 0.5}``.
+        """
+        data = self.model_dump(mode="json")
+        for path, value in values.items():
+            set_field(data, path, value)
+        return parse_scenario(data, source or self.meta.name)
+
     def with_proclivity(self, vehicle_id: str, proclivity: float) -> Scenario:
-        vehicles = [
-            v.model_copy(update={"proclivity": proclivity}) if v.id == vehicle_id else v
-            for v in self.vehicles
-        ]
-        return self.model_copy(update={"vehicles": vehicles})
+        """The same scenario with vehicle ``vehicle_id``'s q_i (validated: an unknown id or
+        a q outside [0, 1] is refused)."""
+        return self.with_values({f"vehicles.{vehicle_id}.proclivity": proclivity})
 
     def with_solver(self, solver: SolverKind | str) -> Scenario:
         """The same scenario solved by another solver (``"ipopt"`` or ``"fast"``)."""
-        maneuver = self.maneuver.model_copy(update={"solver": SolverKind(solver)})
-        return self.model_copy(update={"maneuver": maneuver})
+        return self.with_values({"maneuver.solver": str(SolverKind(solver).value)})
 
     def limits_params(self) -> VehicleLimits:
         lim = self.limits
@@ -295,12 +341,54 @@ class Scenario(_Strict):
         ]
 
 
+def set_field(data: dict[str, Any], path: str, value: Any) -> None:
+    """Set ``path`` (``section.field`` or ``vehicles.<id>.field``) in a scenario's data;
+    an unknown section, field or vehicle id is a ``ScenarioError``."""
+    parts = path.split(".")
+    if parts[0] == "vehicles":
+        if len(parts) != 3:
+            raise ScenarioError(f"{path}: a vehicle's field is vehicles.<id>.<field>")
+        found = [v for v in data["vehicles"] if v["id"] == parts[1]]
+        if not found:
+            ids = ", ".join(v["id"] for v in data["vehicles"])
+            raise ScenarioError(f"{path}: no vehicle {parts[1]!r} (the vehicles: {ids})")
+        target, name, fields = found[0], parts[2], Vehicle.model_fields
+    else:
+        section = Scenario.model_fields.get(parts[0])
+        block = section.annotation if section is not None else None
+        if len(parts) != 2 or not (isinstance(block, type) and issubclass(block, BaseModel)):
+            sections = ", ".join(n for n in Scenario.model_fields if n != "vehicles")
+            raise ScenarioError(
+                f"{path}: not a scenario field (section.field, with a section of "
+                f"{sections}; or vehicles.<id>.<field>)"
+            )
+        target, name, fields = data[parts[0]], parts[1], block.model_fields
+    if name not in fields:
+        raise ScenarioError(f"{path}: unknown field {name!r} (known: {', '.join(fields)})")
+    target[name] = value
+
+
+def _location(loc: tuple[Any, ...], data: Any) -> str:
+    """A pydantic error location in the file's terms: a vehicle by its id, not its index."""
+    parts = [str(p) for p in loc]
+    if len(loc) >= 2 and loc[0] == "vehicles" and isinstance(loc[1], int):
+        vehicles = data.get("vehicles") if isinstance(data, dict) else None
+        if isinstance(vehicles, list) and loc[1] < len(vehicles):
+            entry = vehicles[loc[1]]
+            vid = entry.get("id") if isinstance(entry, dict) else None
+            parts[1] = f"[id={vid}]" if vid is not None else f"[#{loc[1] + 1}]"
+            return "vehicles" + ".".join(parts[1:])
+    return ".".join(parts)
+
+
 def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
         problems = "; ".join(
-            f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}"
+            f"{_location(tuple(err['loc']), data)}: {err['msg'].removeprefix('Value error, ')}"
+            if err["loc"]
+            else err["msg"].removeprefix("Value error, ")
             for err in exc.errors()
         )
         raise ScenarioError(f"{source}: {problems}") from None
@@ -321,11 +409,12 @@ def scenario_path(path_or_name: str | Path) -> Path:
 
 
 def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
-    """Read and validate a scenario file (or a shipped one by name); errors name the file
-    and the offending field."""
+    """Read and validate a scenario file, TOML (or the JSON a results folder holds, its
+    ``scenario.json``), or a shipped one by name; errors name the file and the field."""
     path = scenario_path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except FileNotFoundError:
         shipped = ", ".join(bundled_scenarios())
         raise ScenarioError(
@@ -335,6 +424,10 @@ def load_scenario(path: str | Path = PAPER_SCENARIO) -> Scenario:
         raise ScenarioError(f"{path}: cannot read ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: a scenario is a table of sections")
     return parse_scenario(data, str(path))
 
 

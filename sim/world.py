@@ -92,6 +92,12 @@ class KinematicWorld:
     def states(self) -> dict[str, VehicleState]:
         return {vid: v.state for vid, v in self.vehicles.items()}
 
+    def acceleration_mps2(self, vehicle_id: str) -> float:
+        """The longitudinal acceleration the vehicle last applied (0 before it moved): what
+        its state report carries."""
+        pieces = self.trace.accel_pieces.get(vehicle_id)
+        return pieces[-1][2] if pieces else 0.0
+
     def advance(self, record: TickRecord, step_s: float) -> None:
         """Drive every vehicle from t_k to t_k + ``step_s`` given the SP's decisions."""
         t0, t1 = self.time_s, self.time_s + step_s

@@ -1,40 +1,60 @@
 """The `ccc` command line.
 
-ccc experiment paper    --out results/paper
-ccc experiment ablation --out results/ablation
-ccc experiment table1   --out results/table1 [--scenario FILE] [--solver ipopt|fast]
+ccc run [SCENARIO] --out DIR [--set FIELD=VALUE] [--animate] [--through-service]
+ccc sweep [SCENARIO] --set compliance.e_max=0.1,0.2,0.5 --out DIR [--workers N]
+ccc experiment paper|ablation|table1 --out DIR [--scenario S] [--through-service]
 ccc demo --out results
+ccc periods --out DIR
+ccc serve
+ccc scenarios
+
+Runs are in-process unless asked to go through the service (``--through-service`` starts
+an embedded one; ``--server URL`` uses a running one). The heavy modules (the planner,
+matplotlib, the service) are imported by the command that needs them, so ``ccc --help``
+answers at once.
 """
 
 from __future__ import annotations
 
-import secrets
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import httpx
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
-from planner.compliance import ControllerMode
-from planner.problems import SolverKind
-from sim.results import RunResult
-from sim.scenario import PAPER_SCENARIO, Scenario, ScenarioError, load_scenario
-from sim_client import experiments
-from sim_client.client import ServiceError, ServiceUnreachable, SPClient
-from sim_client.embedded import embedded_server
-from sim_client.periods import run_periods, write_periods
-from sim_client.runner import Fleet, play
+if TYPE_CHECKING:
+    from sim.scenario import Scenario
+    from sim_client.experiments import Runner
+    from sim_client.runner import Service
 
-cli = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
-console = Console()
-errors = Console(stderr=True)
+cli = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+class Mode(StrEnum):
+    both = "both"
+    local = "local"
+    global_ = "global"
+    none = "none"
+
+
+class Solver(StrEnum):
+    fast = "fast"
+    ipopt = "ipopt"
+
+
+class LogFormat(StrEnum):
+    json = "json"
+    text = "text"
 
 
 class ExperimentName(StrEnum):
@@ -47,68 +67,428 @@ SERVE_LIMITS = {"limit_concurrency": 1000, "timeout_keep_alive": 5, "ws_max_size
 """What one service process takes at most (uvicorn's own defaults set no concurrency bound
 and accept 16 MiB WebSocket messages)."""
 
+
+class Failure(Exception):
+    """A refused input or an unusable service: one line on stderr, exit code 1."""
+
+
+ScenarioArgument = Annotated[
+    str | None,
+    typer.Argument(
+        metavar="[SCENARIO]",
+        help="Scenario: a file, or a shipped name (paper, random); the same as --scenario.",
+    ),
+]
 ScenarioOption = Annotated[
-    Path, typer.Option("--scenario", help="Scenario TOML file.", show_default=True)
+    str | None,
+    typer.Option(
+        "--scenario",
+        "-s",
+        help="Scenario: a TOML file, a results folder's scenario.json, or a shipped name "
+        "(paper, random; see `ccc scenarios`). Default: paper.",
+    ),
+]
+OutOption = Annotated[Path, typer.Option("--out", "-o", help="Folder for the results.")]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="FIELD=VALUE: change a scenario field (compliance.e_max=0.5, "
+                 "vehicles.4.proclivity=0.3); validated like the file. Repeatable."),
+]  # fmt: skip
+SeedOption = Annotated[
+    int | None, typer.Option(help="Seed of the scenario's random draw (scenario random).")
+]
+SolverOption = Annotated[
+    Solver | None, typer.Option(help="OCP solvers: fast or ipopt; default: the scenario's.")
+]
+ModeOption = Annotated[Mode, typer.Option(help="Cost controllers acting (none: the baseline).")]
+OverwriteOption = Annotated[
+    bool, typer.Option(help="Replace a results folder that holds other inputs.")
+]
+ThroughServiceOption = Annotated[
+    bool,
+    typer.Option(help="Play every vehicle through an embedded SP service (SQLite) instead "
+                 "of in-process; the ledger is verified after each run."),
+]  # fmt: skip
+ServerOption = Annotated[
+    str | None,
+    typer.Option(help="Play through a running service at this URL (needs the tokens)."),
+]
+OperatorOption = Annotated[
+    str | None, typer.Option(envvar="CCC_OPERATOR_TOKEN", help="With --server: operator token.")
+]
+AuditorOption = Annotated[
+    str | None, typer.Option(envvar="CCC_AUDITOR_TOKEN", help="With --server: auditor token.")
 ]
 
 
+def _version(value: bool) -> None:
+    if value:
+        from sim_client.outputs import version
+
+        typer.echo(f"ccc {version()}")
+        raise typer.Exit()
+
+
 @cli.callback()
-def _root() -> None:
-    """Social Planner for mixed traffic: cooperation compliance control of human drivers."""
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version.")
+    ] = False,
+) -> None:
+    """Social Planner for mixed traffic: cooperation compliance control of human drivers
+    (Li and Cassandras). Runs are in-process unless --through-service or --server."""
+
+
+# -- shared steps ---------------------------------------------------------------------------
+
+
+@contextmanager
+def _guard() -> Iterator[None]:
+    """Expected failures as one line on stderr and exit code 1; Ctrl-C as exit code 130."""
+    from sim.scenario import ScenarioError
+    from sim_client.embedded import EmbeddedServiceError
+    from sim_client.outputs import OutputError
+    from sim_client.sdk import ServiceError, ServiceUnreachable, SPError
+
+    try:
+        yield
+    except (Failure, ScenarioError, OutputError, EmbeddedServiceError) as exc:
+        raise _fail(str(exc)) from None
+    except ServiceUnreachable as exc:
+        raise _fail(f"the service is unreachable: {exc}") from None
+    except ServiceError as exc:
+        refused = exc.status in (401, 403)
+        raise _fail(
+            f"the service refused {'a credential' if refused else 'a request'}: {exc}"
+        ) from None
+    except SPError as exc:
+        raise _fail(str(exc)) from None
+    except KeyboardInterrupt:
+        from sim_client.console import error
+
+        error("interrupted (no results folder written; a run's period was closed)")
+        raise typer.Exit(code=130) from None
+    except OSError as exc:
+        raise _fail(f"{exc.filename or ''}: {exc.strerror or exc}") from None
 
 
 def _fail(message: str) -> typer.Exit:
-    errors.print(f"[red]error:[/red] {message}", highlight=False)
+    from sim_client.console import error
+
+    error(message)
     return typer.Exit(code=1)
 
 
-def _load(path: Path) -> Scenario:
-    try:
-        return load_scenario(path)
-    except ScenarioError as exc:
-        raise _fail(str(exc)) from None
+def _scenario(
+    positional: str | None,
+    option: str | None,
+    sets: list[str] | None = None,
+    seed: int | None = None,
+    solver: Solver | None = None,
+) -> Scenario:
+    """The scenario named (by argument or --scenario), drawn (random) and changed (--set,
+    --solver), validated like a file."""
+    from sim.scenario import load_scenario, random_scenario
+    from sim_client.sweep import parse_sets
+
+    if positional and option and positional != option:
+        raise Failure(f"two scenarios given: {positional} and --scenario {option}")
+    name = positional or option or "paper"
+    if name == "random":
+        scenario = random_scenario(0 if seed is None else seed, 5, 0.5, load_scenario())
+    else:
+        if seed is not None:
+            raise Failure(
+                f"--seed: scenario {name} draws nothing at random (the closed loop is "
+                "deterministic); --seed applies to the scenario random"
+            )
+        scenario = load_scenario(name)
+    values: dict[str, Any] = {}
+    for field, given in parse_sets(sets or []).items():
+        if len(given) != 1:
+            raise Failure(f"--set {field}: one value here (ccc sweep takes several)")
+        values[field] = given[0]
+    if solver is not None:
+        values["maneuver.solver"] = solver.value
+    return scenario.with_values(values, f"{name} with --set") if values else scenario
 
 
-def _progress(message: str) -> None:
-    console.print(f"[dim]- {message}[/dim]", highlight=False)
+def _inputs(kind: str, scenario: Scenario, **more: Any) -> dict[str, Any]:
+    return {"command": kind, "scenario": scenario.model_dump(mode="json"), **more}
+
+
+@contextmanager
+def _results(
+    out: Path, inputs: dict[str, Any], scenario: Scenario, overwrite: bool
+) -> Iterator[Path]:
+    """Check ``out`` first; write into a temporary folder renamed into place at the end."""
+    from sim_client.outputs import atomic_folder, check_out, write_provenance
+
+    check_out(out, inputs, overwrite)
+    with atomic_folder(out) as folder:
+        write_provenance(folder, inputs, scenario)
+        yield folder
+
+
+@contextmanager
+def _service(
+    through_service: bool, server: str | None, operator_token: str | None, auditor_token: str | None
+) -> Iterator[Service | None]:
+    """None (in-process), a client of an embedded service, or of the one at ``server``."""
+    if server is None and not through_service:
+        yield None
+        return
+    from sim_client.console import progress
+    from sim_client.runner import Service
+
+    if server is None:
+        from sim_client.embedded import embedded_server
+
+        progress("starting an embedded service (SQLite)")
+        with embedded_server() as embedded:
+            with Service.connect(
+                embedded.url, embedded.operator_token, embedded.auditor_token
+            ) as s:
+                yield s
+        return
+    if not operator_token or not auditor_token:
+        raise Failure(
+            "--server needs the operator and auditor tokens (--operator-token/--auditor-token "
+            "or CCC_OPERATOR_TOKEN/CCC_AUDITOR_TOKEN)"
+        )
+    with Service.connect(server, operator_token, auditor_token) as service:
+        service.auditor.ready()
+        service.operator.config()  # both tokens checked before any work
+        service.auditor.config()
+        yield service
+
+
+def _runner(service: Service | None) -> Runner:
+    from sim_client import experiments
+
+    if service is None:
+        return experiments.in_process
+    from sim_client.service_runs import service_runner
+
+    return service_runner(service)
+
+
+# -- commands -------------------------------------------------------------------------------
+
+
+@cli.command()
+def run(
+    out: OutOption,
+    scenario_name: ScenarioArgument = None,
+    scenario: ScenarioOption = None,
+    set_: SetOption = None,
+    seed: SeedOption = None,
+    mode: ModeOption = Mode.both,
+    solver: SolverOption = None,
+    animate: Annotated[bool, typer.Option(help="Also write the maneuver as maneuver.gif.")] = False,
+    through_service: ThroughServiceOption = False,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+    overwrite: OverwriteOption = False,
+) -> None:
+    """One closed-loop run of a scenario: summary.json, series, CSVs, figures (and a GIF)."""
+    with _guard():
+        loaded = _scenario(scenario_name, scenario, set_, seed, solver)
+        runner = "service" if through_service or server else "in-process"
+        inputs = _inputs("run", loaded, mode=mode.value, seed=seed, runner=runner)
+        started = time.perf_counter()
+        from planner.compliance import ControllerMode
+        from sim_client import console, experiments
+
+        with _results(out, inputs, loaded, overwrite) as folder:
+            with _service(through_service, server, operator_token, auditor_token) as service:
+                result = _runner(service)(loaded, ControllerMode(mode.value))
+            summary = experiments.write_run(result, folder)
+            if animate:
+                from sim_client.animation import animate as write_gif
+
+                write_gif(result, folder / "maneuver.gif")
+        console.print_run(loaded, summary)
+        verified = summary.get("ledger_verified")
+        ledger = "" if verified is None else f"; ledger verified: {verified}"
+        console.say(f"results in {out}/ ({time.perf_counter() - started:.1f} s{ledger})")
+
+
+@cli.command()
+def sweep(
+    out: OutOption,
+    scenario_name: ScenarioArgument = None,
+    set_: SetOption = None,
+    scenario: ScenarioOption = None,
+    metric: Annotated[
+        list[str] | None,
+        typer.Option(help="A summary key to tabulate (C_final, c_final.4, ...). Repeatable."),
+    ] = None,
+    seed: SeedOption = None,
+    mode: ModeOption = Mode.both,
+    solver: SolverOption = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, max=64, help="Processes; default: the cores.")
+    ] = None,
+    overwrite: OverwriteOption = False,
+) -> None:
+    """A grid over scenario fields (--set FIELD=V1,V2,... per axis), in parallel processes:
+    sweep.csv, sweep.md, sweep.json and sweep.png of the chosen metrics."""
+    with _guard():
+        from planner.compliance import ControllerMode
+        from sim_client import console
+        from sim_client import sweep as grid_sweep
+
+        if not set_:
+            raise Failure("--set FIELD=V1,V2,... is needed: the axes of the grid")
+        base = _scenario(scenario_name, scenario, None, seed, solver)
+        axes = grid_sweep.parse_sets(set_)
+        points = grid_sweep.grid(axes)
+        scenarios = grid_sweep.scenarios(base, points)
+        metrics = list(metric or grid_sweep.default_metrics(base))
+        inputs = _inputs("sweep", base, axes=axes, metrics=metrics, mode=mode.value, seed=seed)
+        count = workers or grid_sweep.default_workers()
+        started = time.perf_counter()
+        with _results(out, inputs, base, overwrite) as folder:
+            console.progress(f"{len(points)} points on {min(count, len(points))} processes")
+            summaries = grid_sweep.run_grid(
+                scenarios, ControllerMode(mode.value), count,
+                lambda done, total: console.progress(f"{done}/{total} points"),
+            )  # fmt: skip
+            rows = grid_sweep.rows_of(points, summaries, metrics)
+            grid_sweep.write_sweep(folder, axes, rows, summaries, metrics)
+        console.print_sweep([*axes, *metrics], rows)
+        console.say(f"results in {out}/ ({time.perf_counter() - started:.1f} s)")
 
 
 @cli.command()
 def experiment(
     name: Annotated[ExperimentName, typer.Argument(help="paper, ablation or table1")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
-    scenario: ScenarioOption = PAPER_SCENARIO,
-    solver: Annotated[
-        SolverKind | None,
-        typer.Option(help="OCP solvers: ipopt (the reference) or fast; default: the scenario's."),
+    out: OutOption,
+    scenario: ScenarioOption = None,
+    set_: SetOption = None,
+    solver: SolverOption = None,
+    vehicle: Annotated[
+        str | None,
+        typer.Option(help="table1: the human driver whose q varies; default: the one behind C."),
     ] = None,
+    through_service: ThroughServiceOption = False,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+    overwrite: OverwriteOption = False,
 ) -> None:
-    """Run one of the paper's experiments in-process and write its results into OUT."""
-    loaded = _load(scenario)
-    if solver is not None:
-        loaded = loaded.with_solver(solver)
-    started = time.perf_counter()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise _fail(f"cannot create {out}: {exc}") from None
+    """One of the paper's experiments (Figs. 3-4, Fig. 5 or Table I) on a scenario."""
+    with _guard():
+        loaded = _scenario(None, scenario, set_, None, solver)
+        if vehicle is not None and name is not ExperimentName.table1:
+            raise Failure("--vehicle is for table1")
+        runner = "service" if through_service or server else "in-process"
+        inputs = _inputs(f"experiment {name.value}", loaded, vehicle=vehicle, runner=runner)
+        started = time.perf_counter()
+        with _results(out, inputs, loaded, overwrite) as folder:
+            with _service(through_service, server, operator_token, auditor_token) as service:
+                _run_experiment(name, loaded, folder, _runner(service), vehicle)
+        from sim_client.console import say
+
+        say(f"results in {out}/ ({time.perf_counter() - started:.1f} s, {runner})")
+
+
+def _run_experiment(
+    name: ExperimentName, scenario: Scenario, out: Path, run: Runner, vehicle: str | None = None
+) -> None:
+    from sim_client import console, experiments
+    from sim_client.console import progress
+
     if name is ExperimentName.paper:
-        _print_paper(experiments.experiment_paper(loaded, out, _progress))
+        console.print_run(scenario, experiments.experiment_paper(scenario, out, progress, run))
     elif name is ExperimentName.ablation:
-        _print_ablation(experiments.experiment_ablation(loaded, out, _progress))
+        console.print_ablation(
+            scenario, experiments.experiment_ablation(scenario, out, progress, run)
+        )
     else:
-        _print_table1(experiments.experiment_table1(loaded, out, progress=_progress))
-    console.print(
-        f"results in {out}/ ({time.perf_counter() - started:.0f} s, "
-        f"solver {loaded.maneuver.solver.value})"
-    )
+        rows = experiments.experiment_table1(
+            scenario, out, progress=progress, run=run, vehicle_id=vehicle
+        )
+        console.print_table1(scenario, rows)
+
+
+@cli.command()
+def demo(
+    out: OutOption = Path("results"),
+    scenario: ScenarioOption = None,
+    solver: SolverOption = None,
+    overwrite: OverwriteOption = False,
+) -> None:
+    """The paper's three experiments in-process, then one run through an embedded service
+    with its ledger verified: OUT/paper, OUT/ablation, OUT/table1, OUT/service."""
+    with _guard():
+        from sim_client.demo import run_demo
+
+        loaded = _scenario(None, scenario, None, None, solver)
+        started = time.perf_counter()
+        for name in ExperimentName:
+            inputs = _inputs(f"experiment {name.value}", loaded, vehicle=None, runner="in-process")
+            with _results(out / name.value, inputs, loaded, overwrite) as folder:
+                _run_experiment(name, loaded, folder, _runner(None))
+        local_s = time.perf_counter() - started
+        inputs = _inputs("run", loaded, mode="both", seed=None, runner="service")
+        with _results(out / "service", inputs, loaded, overwrite) as folder:
+            with _service(True, None, None, None) as service:
+                assert service is not None
+                run_demo(service, loaded, folder, out / "paper" / "summary.json")
+        from sim_client.console import say
+
+        service_s = time.perf_counter() - started - local_s
+        say(
+            f"figures and tables in {out}/paper, {out}/ablation, {out}/table1; one run "
+            f"through the service in {out}/service ({local_s:.0f} s in-process, "
+            f"{service_s:.0f} s through the service)"
+        )
+
+
+@cli.command()
+def periods(
+    out: OutOption,
+    count: Annotated[int, typer.Option("--periods", min=1, max=200, help="Driving periods.")] = 6,
+    seed: Annotated[int, typer.Option(help="Seed of the random traffic.")] = 1,
+    scenario: ScenarioOption = None,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+    overwrite: OverwriteOption = False,
+) -> None:
+    """Periods one after another through the service (the ledger carries wallets and
+    costs): new traffic, the same drivers."""
+    with _guard():
+        from sim_client import console
+        from sim_client.periods import run_periods, write_periods
+
+        loaded = _scenario(None, scenario)
+        inputs = _inputs("periods", loaded, periods=count, seed=seed, runner="service")
+        with _results(out, inputs, loaded, overwrite) as folder:
+            with _service(True, server, operator_token, auditor_token) as service:
+                assert service is not None
+                rows = run_periods(service, loaded, count, seed, progress=console.progress)
+            write_periods(rows, folder)
+        console.print_periods(rows)
+        console.say(f"results in {out}/")
 
 
 @cli.command()
 def serve(
     host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port.", min=1, max=65535)] = 8000,
-    workers: Annotated[int, typer.Option(help="Worker processes.", min=1, max=64)] = 1,
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=1, max=64, help="Worker processes: one (scale out by replicas; docs/service.md)."
+        ),
+    ] = 1,
+    log_format: Annotated[
+        LogFormat, typer.Option(help="json: one JSON object per line; text: plain lines.")
+    ] = LogFormat.json,
     limit_concurrency: Annotated[
         int, typer.Option(help="Connections and tasks at once; past it new ones get 503.")
     ] = SERVE_LIMITS["limit_concurrency"],
@@ -122,258 +502,40 @@ def serve(
     """Start the Social Planner service (settings from the environment: DATABASE_URL,
     CCC_OPERATOR_TOKEN, CCC_AUDITOR_TOKEN, ...; an SQLite file by default). Put a proxy
     with per-client limits and header timeouts in front of it (docs/deploy.md)."""
-    import uvicorn
+    from app.logs import serve as serve_app
 
-    uvicorn.run(
-        "app.main:create_app",
-        factory=True,
-        host=host,
-        port=port,
-        workers=workers,
+    serve_app(
+        host,
+        port,
+        workers,
+        log_format.value,
         limit_concurrency=limit_concurrency,
         timeout_keep_alive=timeout_keep_alive,
         ws_max_size=ws_max_size,
-        http="app.serving:HeadTimeoutProtocol",  # a deadline on request heads
     )
-
-
-sim = typer.Typer(no_args_is_help=True, help="Play scenarios against an SP service.")
-cli.add_typer(sim, name="sim")
-
-ServerOption = Annotated[
-    str | None,
-    typer.Option("--server", help="URL of a running service; default: start one of its own."),
-]
-OperatorOption = Annotated[
-    str | None, typer.Option(envvar="CCC_OPERATOR_TOKEN", help="With --server: operator token.")
-]
-AuditorOption = Annotated[
-    str | None, typer.Option(envvar="CCC_AUDITOR_TOKEN", help="With --server: auditor token.")
-]
-
-
-@contextmanager
-def _service(
-    server: str | None, operator_token: str | None, auditor_token: str | None
-) -> Iterator[SPClient]:
-    """A client of the given service, or of an embedded one started for this command."""
-    try:
-        if server is None:
-            console.print("[dim]- starting an embedded service (SQLite)[/dim]")
-            with embedded_server() as embedded:
-                with SPClient(
-                    embedded.url, embedded.operator_token, embedded.auditor_token
-                ) as client:
-                    yield client
-            return
-        if not operator_token or not auditor_token:
-            raise _fail(
-                "--server needs the operator and auditor tokens "
-                "(--operator-token/--auditor-token or CCC_OPERATOR_TOKEN/"
-                "CCC_AUDITOR_TOKEN)"
-            )
-        with SPClient(server, operator_token, auditor_token) as client:
-            client.http.get("/readyz").raise_for_status()
-            yield client
-    except (ServiceUnreachable, httpx.TransportError) as exc:
-        raise _fail(f"the service is unreachable: {exc}") from None
-    except ServiceError as exc:
-        if exc.status in (401, 403):
-            raise _fail(f"the service refused a credential: {exc}") from None
-        raise _fail(f"the service refused a request: {exc}") from None
-    except httpx.HTTPStatusError as exc:
-        raise _fail(f"the service is not ready: {exc}") from None
-    except RuntimeError as exc:
-        raise _fail(str(exc)) from None
-
-
-def _service_runner(client: SPClient) -> experiments.Runner:
-    fleet = Fleet()
-    invocation = secrets.token_hex(3)  # keeps run ids unique across invocations
-
-    def run(scenario: Scenario, mode: ControllerMode) -> RunResult:
-        run_id = f"{scenario.meta.name[:30]}-{invocation}-{fleet.runs + 1}-{mode.value}"
-        with Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            transient=True,
-        ) as bar:
-            ticks = (
-                int(scenario.maneuver.maneuver_time_max_s / scenario.maneuver.sampling_period_s)
-                + 30
-            )
-            task = bar.add_task(f"{run_id}", total=ticks)
-            return play(
-                client,
-                scenario,
-                mode,
-                _valid_id(run_id),
-                fleet,
-                progress=lambda k: bar.update(task, completed=k + 1),
-            )
-
-    return run
-
-
-def _valid_id(text: str) -> str:
-    cleaned = "".join(ch if ch.isalnum() or ch in "._-" else "-" for ch in text)
-    return cleaned[:64]
-
-
-@sim.command("run")
-def sim_run(
-    scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for figures and JSON.")],
-    mode: Annotated[ControllerMode, typer.Option(help="Cost controllers.")] = ControllerMode.BOTH,
-    server: ServerOption = None,
-    operator_token: OperatorOption = None,
-    auditor_token: AuditorOption = None,
-) -> None:
-    """Play one scenario through the service; write summary.json, series and figures."""
-    loaded = _load(scenario)
-    with _service(server, operator_token, auditor_token) as client:
-        result = _service_runner(client)(loaded, mode)
-    out.mkdir(parents=True, exist_ok=True)
-    summary = experiments.write_run(result, out)
-    _print_paper(summary)
-    console.print(f"ledger verified: {summary['ledger_verified']}; results in {out}/")
-
-
-@sim.command("experiment")
-def sim_experiment(
-    name: Annotated[ExperimentName, typer.Argument(help="paper, ablation or table1")],
-    out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
-    scenario: ScenarioOption = PAPER_SCENARIO,
-    server: ServerOption = None,
-    operator_token: OperatorOption = None,
-    auditor_token: AuditorOption = None,
-) -> None:
-    """One of the paper's experiments, every run through the service."""
-    loaded = _load(scenario)
-    with _service(server, operator_token, auditor_token) as client:
-        _run_experiment(name, loaded, out, _service_runner(client))
-
-
-@sim.command("periods")
-def sim_periods(
-    out: Annotated[Path, typer.Option("--out", help="Folder for figures, tables and JSON.")],
-    periods: Annotated[int, typer.Option(min=1, max=200, help="Driving periods.")] = 6,
-    seed: Annotated[int, typer.Option(help="Seed of the random traffic.")] = 1,
-    scenario: ScenarioOption = PAPER_SCENARIO,
-    server: ServerOption = None,
-    operator_token: OperatorOption = None,
-    auditor_token: AuditorOption = None,
-) -> None:
-    """Periods one after another: new traffic, the same drivers, wallets and costs carried."""
-    loaded = _load(scenario)
-    with _service(server, operator_token, auditor_token) as client:
-        rows = run_periods(client, loaded, periods, seed, progress=_progress)
-    write_periods(rows, out)
-    table = Table(title="Periods: the driver's P_i at the start / tokens forfeited of 20")
-    table.add_column("period")
-    table.add_column("feasible")
-    for driver in rows[0]["drivers"]:
-        table.add_column(driver)
-    for row in rows:
-        table.add_row(
-            str(row["period"]),
-            str(row["feasible"]),
-            *(
-                f"{d['P_driver_start']:.2f} / {d.get('forfeited', '-')}"
-                for d in row["drivers"].values()
-            ),
-        )
-    console.print(table)
-    console.print(f"results in {out}/")
-
-
-def _run_experiment(
-    name: ExperimentName, scenario: Scenario, out: Path, run: experiments.Runner
-) -> None:
-    if name is ExperimentName.paper:
-        _print_paper(experiments.experiment_paper(scenario, out, _progress, run))
-    elif name is ExperimentName.ablation:
-        _print_ablation(experiments.experiment_ablation(scenario, out, _progress, run))
-    else:
-        _print_table1(experiments.experiment_table1(scenario, out, progress=_progress, run=run))
 
 
 @cli.command()
-def demo(
-    out: Annotated[Path, typer.Option("--out", help="Folder for all results.")] = Path("results"),
-    scenario: ScenarioOption = PAPER_SCENARIO,
-) -> None:
-    """The paper's main run and Table I (and the ablation) through an embedded service."""
-    loaded = _load(scenario)
-    started = time.perf_counter()
-    with _service(None, None, None) as client:
-        run = _service_runner(client)
-        for name in (ExperimentName.paper, ExperimentName.ablation, ExperimentName.table1):
-            _run_experiment(name, loaded, out / name.value, run)
-    console.print(
-        f"figures and tables in {out}/paper, {out}/ablation, {out}/table1 "
-        f"({time.perf_counter() - started:.0f} s, every run through the service)"
+def scenarios() -> None:
+    """The scenarios shipped with the package, by name (and random, a seeded draw)."""
+    from sim.scenario import SCENARIOS, bundled_scenarios
+
+    for name in bundled_scenarios():
+        typer.echo(f"{name}\t{SCENARIOS / f'{name}.toml'}")
+    typer.echo("random\ta random draw of 5 fast-lane vehicles on the paper's parameters (--seed)")
+
+
+@cli.command(
+    "sim",
+    hidden=True,
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+)
+def sim_moved() -> None:
+    """The commands of earlier versions (`ccc sim run|experiment|periods`)."""
+    raise _fail(
+        "`ccc sim ...` is gone: `ccc run`, `ccc experiment` and `ccc periods` run in-process, "
+        "through an embedded service with --through-service, or through --server URL"
     )
-
-
-def _cell(value: Any, digits: int = 3) -> str:
-    if value is None:
-        return "Inf"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def _print_paper(summary: dict[str, Any]) -> None:
-    table = Table(title="Main run (paper Figs. 3-4)")
-    for column in ("quantity", "paper", "ours"):
-        table.add_column(column)
-    paper = experiments.PAPER
-    table.add_row("merging pair", str(paper["merging_pair"]), str(summary["merging_pair"]))
-    table.add_row("t^l (s)", "3.0", _cell(summary["t_lateral_s"], 1))
-    table.add_row("C final", "0.04", _cell(summary["C_final"]))
-    table.add_row("c_1 final", "0", _cell(summary["c_final"].get("1")))
-    table.add_row("c_4 final", "0.12", _cell(summary["c_final"].get("4")))
-    table.add_row("Mbar_4 final", "-> 1", _cell(summary["Mbar_final"].get("4")))
-    solve = summary["solve_ms_median"]
-    table.add_row("C's OCP (ms)", "200", _cell(solve.get("merging_cav"), 3))
-    table.add_row("vehicle OCP (ms)", "30", _cell(solve.get("front"), 3))
-    console.print(table)
-
-
-def _print_ablation(data: dict[str, Any]) -> None:
-    table = Table(title="Controller ablation (paper Fig. 5): final P_i")
-    for column in ("mode", "P_1", "P_4", "feasible"):
-        table.add_column(column)
-    for mode, s in data.items():
-        table.add_row(
-            mode, _cell(s["P_final"].get("1")), _cell(s["P_final"].get("4")), str(s["feasible"])
-        )
-    console.print(table)
-
-
-def _print_table1(rows: list[dict[str, Any]]) -> None:
-    table = Table(title="Table I: ours (paper)")
-    table.add_column("mode")
-    table.add_column("q_4")
-    table.add_column("maneuver time (s)")
-    table.add_column("energy")
-    paper = experiments.PAPER_TABLE1
-    for row in rows:
-        ref: dict[str, Any] = paper[row["mode"]]
-        qs: list[float] = paper["q"]
-        index = qs.index(row["q"]) if row["q"] in qs else None
-        p_time = _cell(ref["maneuver_time_s"][index], 2) if index is not None else "-"
-        p_energy = _cell(ref["energy"][index], 2) if index is not None else "-"
-        table.add_row(
-            row["mode"],
-            str(row["q"]),
-            f"{_cell(row['maneuver_time_s'], 2)} ({p_time})",
-            f"{_cell(row['energy'], 2)} ({p_energy})",
-        )
-    console.print(table)
 
 
 def main() -> None:
@@ -384,3 +546,6 @@ def main() -> None:
         if exc.code == 2:
             raise SystemExit(1) from None
         raise
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted\n")
+        raise SystemExit(130) from None

@@ -17,6 +17,10 @@ from pathlib import Path
 import httpx
 
 
+class EmbeddedServiceError(RuntimeError):
+    """The embedded service did not start."""
+
+
 @dataclass(frozen=True)
 class Server:
     url: str
@@ -83,6 +87,9 @@ def embedded_server(
             env=env,
             stdout=log,
             stderr=subprocess.STDOUT,
+            # not in the terminal's process group: a Ctrl-C reaches the client, which
+            # closes its run's period on the service before it stops the service
+            start_new_session=True,
         )
         try:
             _wait_ready(server.url, process, Path(directory) / "server.log", ready_timeout_s)
@@ -100,12 +107,13 @@ def _wait_ready(url: str, process: subprocess.Popen[bytes], log: Path, timeout_s
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
-            tail = log.read_text(errors="replace")[-1500:]
-            raise RuntimeError(f"the embedded service exited at start:\n{tail}")
+            lines = [line for line in log.read_text(errors="replace").splitlines() if line]
+            last = lines[-1] if lines else "no output"
+            raise EmbeddedServiceError(f"the embedded service exited at start: {last}")
         try:
             if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
         time.sleep(0.2)
-    raise RuntimeError(f"the embedded service was not ready within {timeout_s:.0f} s")
+    raise EmbeddedServiceError(f"the embedded service was not ready within {timeout_s:.0f} s")

@@ -1,5 +1,7 @@
-"""The paper's experiments: the main run (Figs. 3-4), the controller ablation (Fig. 5) and
-Table I, each writing PNG figures, a Markdown table and JSON/CSV into a results folder.
+"""The paper's experiments on any scenario: the main run (Figs. 3-4), the controller
+ablation (Fig. 5) and Table I, each writing PNG figures, a Markdown table and JSON/CSV
+into a results folder. On the paper's own scenario the tables set the paper's numbers
+beside ours; on any other they show ours only.
 """
 
 from __future__ import annotations
@@ -11,17 +13,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+from planner.compliance import ControllerMode
+from sim.results import RunResult
+from sim.scenario import Scenario, ScenarioError
+from sim_client.figures import plot_compliance, plot_positions, plot_probability
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from planner.compliance import ControllerMode  # noqa: E402
-from sim.closed_loop import run_closed_loop  # noqa: E402
-from sim.results import RunResult  # noqa: E402
-from sim.scenario import Scenario  # noqa: E402
-
-# What the paper reports (Sec. IV), for side-by-side tables.
+# What the paper reports (Sec. IV), for side-by-side tables on its own scenario.
 PAPER: dict[str, Any] = {
     "merging_pair": [3, 4],
     "t_lateral_s": 3.0,
@@ -30,6 +27,7 @@ PAPER: dict[str, Any] = {
     "solve_ms": {"merging_cav": 200.0, "vehicle": 30.0},
 }
 PAPER_TABLE1: dict[str, Any] = {
+    "vehicle": "4",
     "q": [0.0, 0.2, 0.5, 0.8],
     "ccc": {"maneuver_time_s": [3.7, 3.68, 3.63, 3.51], "energy": [214.47, 130.7, 88.34, 78.85]},
     "baseline": {
@@ -38,91 +36,164 @@ PAPER_TABLE1: dict[str, Any] = {
     },
 }
 TABLE1_Q = (0.0, 0.2, 0.5, 0.8)
-HUMAN_UNDER_TEST = "4"
+TABLE1_MODES = (("ccc", ControllerMode.BOTH), ("baseline", ControllerMode.NONE))
+ABLATION_MODES = (ControllerMode.BOTH, ControllerMode.LOCAL, ControllerMode.GLOBAL)
+INFEASIBLE = "infeasible"
+MISSING = "-"
 
 Progress = Callable[[str], None]
-
-
 Runner = Callable[[Scenario, ControllerMode], RunResult]
 """Runs one closed loop: in-process (run_closed_loop) or through a service (sim_client)."""
+
+
+def in_process(scenario: Scenario, mode: ControllerMode) -> RunResult:
+    from sim.closed_loop import run_closed_loop
+
+    return run_closed_loop(scenario, mode)
 
 
 def _quiet(_: str) -> None:
     pass
 
 
-def _write_json(path: Path, data: Any) -> None:
+def is_paper(scenario: Scenario) -> bool:
+    """The paper's own scenario: its numbers may be set beside ours."""
+    return scenario.meta.name == "paper"
+
+
+def humans(scenario: Scenario) -> list[str]:
+    return [v.id for v in scenario.fast_lane if v.kind == "HDV"]
+
+
+def write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
-def _fmt(value: float | None, digits: int = 2) -> str:
+def fmt(value: float | None, digits: int = 2, feasible: bool = True) -> str:
+    """A number for a table: ``infeasible`` where the maneuver failed, ``-`` where the
+    value does not exist (never ``Inf``)."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "Inf"
+        return INFEASIBLE if not feasible else MISSING
     return f"{value:.{digits}f}"
+
+
+def on_grid(t_s: float, step_s: float) -> float:
+    """A time on the sampling grid, without float noise (0.30000000000000004 -> 0.3)."""
+    return round(round(t_s / step_s) * step_s, 9)
 
 
 # -- the main run ---------------------------------------------------------------------------
 
 
 def experiment_paper(
-    scenario: Scenario, out: Path, progress: Progress = _quiet, run: Runner = run_closed_loop
+    scenario: Scenario, out: Path, progress: Progress = _quiet, run: Runner = in_process
 ) -> dict[str, Any]:
-    """Figs. 3-4: x-t of every vehicle, Mbar_i, C and c_i; summary.json, series.json/csv."""
-    out.mkdir(parents=True, exist_ok=True)
-    progress("paper: closed loop with both controllers")
+    """Figs. 3-4: x-t, v-t, y-t of every vehicle, Mbar_i, C and c_i; summary.json, series."""
+    progress("main run: closed loop with both controllers")
     return write_run(run(scenario, ControllerMode.BOTH), out)
 
 
 def write_run(result: RunResult, out: Path) -> dict[str, Any]:
     """A run's summary.json, series.json, CSVs, figures and summary.md."""
     out.mkdir(parents=True, exist_ok=True)
-    summary = result.summary()
-    _write_json(out / "summary.json", summary)
-    series = result.series()
-    _write_json(out / "series.json", series)
+    summary = gridded_summary(result)
+    write_json(out / "summary.json", summary)
+    series = gridded_series(result)
+    write_json(out / "series.json", series)
     _write_series_csv(out / "compliance.csv", series["compliance"])
     _write_positions_csv(out / "positions.csv", series["positions"])
     plot_positions(result, out / "x_t.png")
     plot_compliance(result, out / "compliance.png")
     plot_probability([result], out / "probability.png")
-    (out / "summary.md").write_text(paper_markdown(summary), encoding="utf-8")
+    (out / "summary.md").write_text(run_markdown(result.scenario, summary), encoding="utf-8")
     return summary
 
 
-def paper_markdown(summary: dict[str, Any]) -> str:
-    c = summary["c_final"]
-    solve = summary["solve_ms_median"]
+def gridded_summary(result: RunResult) -> dict[str, Any]:
+    """``result.summary()`` with t^l on the sampling grid (3.8, not 3.800000000000002)."""
+    summary = result.summary()
+    if summary["t_lateral_s"] is not None:
+        step = result.scenario.maneuver.sampling_period_s
+        summary["t_lateral_s"] = on_grid(summary["t_lateral_s"], step)
+    return summary
+
+
+def gridded_series(result: RunResult) -> dict[str, Any]:
+    """``result.series()`` with every time on the sampling grid."""
+    step = result.scenario.maneuver.sampling_period_s
+    series = result.series()
+    for row in series["compliance"]:
+        row["t_s"] = on_grid(row["t_s"], step)
+    for samples in series["positions"].values():
+        for sample in samples:
+            sample[0] = on_grid(sample[0], step)
+    return series
+
+
+def run_rows(scenario: Scenario, summary: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(quantity, the paper's value or "", ours): the rows of a run's table."""
+    paper = is_paper(scenario)
+    ok = bool(summary["feasible"])
+    pair = summary["merging_pair_ids"]
     rows = [
-        ("merging pair", str(PAPER["merging_pair"]), str(summary["merging_pair"])),
-        ("t^l [s]", _fmt(PAPER["t_lateral_s"], 1), _fmt(summary["t_lateral_s"], 1)),
-        ("C final", _fmt(PAPER["C_final"], 3), _fmt(summary["C_final"], 3)),
-        ("c_1 final", "0", _fmt(c.get("1"), 3)),
-        ("c_4 final", _fmt(0.12, 3), _fmt(c.get("4"), 3)),
-        ("maneuver time [s]", "-", _fmt(summary["maneuver_time_s"], 2)),
-        ("triplet energy", "-", _fmt(summary["energy"], 2)),
-        ("C's OCP, eq. 13, median solve [ms]", "200", _fmt(solve.get("merging_cav"), 1)),
-        ("vehicle i, eq. 14, median solve [ms]", "30", _fmt(solve.get("front"), 1)),
+        ("feasible", "yes" if paper else "", "yes" if ok else "no (C could not merge within T)"),
         (
-            "vehicle i+1, eq. 15, median solve [ms] (most decided by the exact test)",
-            "30",
-            _fmt(solve.get("rear"), 2),
+            "merging pair: ids (numbering of S(t_0))",
+            "(3, 4)" if paper else "",
+            MISSING if pair is None else pair_text(pair, summary["merging_pair"]),
         ),
-        ("lane keeping, median solve [ms]", "-", _fmt(solve.get("keep_lane"), 1)),
-        ("lateral, eq. 21, solve [ms]", "-", _fmt(solve.get("lateral"), 1)),
+        (
+            "t^l [s]",
+            fmt(PAPER["t_lateral_s"], 1) if paper else "",
+            fmt(summary["t_lateral_s"], 1, ok),
+        ),
+        ("maneuver time t_f^l - t_0 [s]", "", fmt(summary["maneuver_time_s"], 2, ok)),
+        ("triplet energy", "", fmt(summary["energy"], 2, ok)),
+        ("C final", fmt(PAPER["C_final"], 3) if paper else "", fmt(summary["C_final"], 3)),
     ]
-    lines = ["| quantity | paper | ours |", "|---|---|---|"]
-    lines += [f"| {a} | {b} | {c_} |" for a, b, c_ in rows]
+    for h in humans(scenario):
+        reported = PAPER["c_final"].get(h) if paper else None
+        rows.append((f"c_{h} final", fmt(reported, 3) if reported is not None else "",
+                     fmt(summary["c_final"].get(h), 3)))  # fmt: skip
+        rows.append((f"Mbar_{h} final", "", fmt(summary["Mbar_final"].get(h), 3)))
+        rows.append((f"P_{h} final", "", fmt(summary["P_final"].get(h), 3)))
+    for h, tokens in summary.get("tokens", {}).items():
+        rows.append((f"tokens of {h}: forfeited / refunded", "",
+                     f"{tokens['forfeited']} / {tokens['refunded']}"))  # fmt: skip
+    solve = summary["solve_ms_median"]
+    for kind, what, reported in (
+        ("merging_cav", "C's OCP, eq. 13, median solve [ms]", "200"),
+        ("front", "vehicle i, eq. 14, median solve [ms]", "30"),
+        ("rear", "vehicle i+1, eq. 15, median solve [ms]", "30"),
+        ("keep_lane", "lane keeping, median solve [ms]", ""),
+        ("lateral", "lateral, eq. 21, solve [ms]", ""),
+    ):
+        rows.append((what, reported if paper else "", fmt(solve.get(kind), 3)))
+    return rows
+
+
+def pair_text(ids: list[str | None], numbering: list[int]) -> str:
+    """``3, 4 (3, 4)``; a virtual vehicle (no one ahead or behind) is ``-``."""
+    shown = ", ".join(MISSING if i is None else i for i in ids)
+    return f"{shown} ({numbering[0]}, {numbering[1]})"
+
+
+def run_markdown(scenario: Scenario, summary: dict[str, Any]) -> str:
+    rows = run_rows(scenario, summary)
+    if is_paper(scenario):
+        lines = ["| quantity | paper | ours |", "|---|---|---|"]
+        lines += [f"| {a} | {b or MISSING} | {c} |" for a, b, c in rows]
+    else:
+        lines = [f"| quantity | {scenario.meta.name} |", "|---|---|"]
+        lines += [f"| {a} | {c} |" for a, _, c in rows]
     return "\n".join(lines) + "\n"
 
 
 # -- the ablation -------------------------------------------------------------------------
 
 
-ABLATION_MODES = (ControllerMode.BOTH, ControllerMode.LOCAL, ControllerMode.GLOBAL)
-
-
 def experiment_ablation(
-    scenario: Scenario, out: Path, progress: Progress = _quiet, run: Runner = run_closed_loop
+    scenario: Scenario, out: Path, progress: Progress = _quiet, run: Runner = in_process
 ) -> dict[str, Any]:
     """Fig. 5: P_i of the human drivers under both, local-only and global-only control, and
     Mbar_i, C and c_i under each."""
@@ -131,30 +202,62 @@ def experiment_ablation(
     for mode in ABLATION_MODES:
         progress(f"ablation: {mode.value}")
         results.append(run(scenario, mode))
-    data = {r.mode.value: r.summary() for r in results}
-    data_series = {r.mode.value: r.series()["compliance"] for r in results}
-    _write_json(out / "ablation.json", data)
-    _write_json(out / "ablation_series.json", data_series)
+    data = {r.mode.value: gridded_summary(r) for r in results}
+    data_series = {r.mode.value: gridded_series(r)["compliance"] for r in results}
+    write_json(out / "ablation.json", data)
+    write_json(out / "ablation_series.json", data_series)
     for r in results:
         _write_series_csv(out / f"ablation_{r.mode.value}.csv", data_series[r.mode.value])
     plot_probability(results, out / "ablation_probability.png")
     for r in results:
         plot_compliance(r, out / f"ablation_compliance_{r.mode.value}.png")
-    lines = [
-        "| mode | P_1 final | P_4 final | c_4 final | C final | Mbar_4 final | feasible |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for label, s in data.items():
-        lines.append(
-            f"| {label} | {_fmt(s['P_final'].get('1'), 3)} | {_fmt(s['P_final'].get('4'), 3)} | "
-            f"{_fmt(s['c_final'].get('4'), 3)} | {_fmt(s['C_final'], 3)} | "
-            f"{_fmt(s['Mbar_final'].get('4'), 3)} | {s['feasible']} |"
-        )
-    (out / "ablation.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    (out / "ablation.md").write_text(ablation_markdown(scenario, data), encoding="utf-8")
     return data
 
 
+def ablation_columns(scenario: Scenario) -> list[str]:
+    hs = humans(scenario)
+    return [f"P_{h} final" for h in hs] + [f"c_{h} final" for h in hs] + ["C final", "feasible"]
+
+
+def ablation_cells(scenario: Scenario, s: dict[str, Any]) -> list[str]:
+    hs = humans(scenario)
+    return (
+        [fmt(s["P_final"].get(h), 3) for h in hs]
+        + [fmt(s["c_final"].get(h), 3) for h in hs]
+        + [fmt(s["C_final"], 3), "yes" if s["feasible"] else "no"]
+    )
+
+
+def ablation_markdown(scenario: Scenario, data: dict[str, Any]) -> str:
+    columns = ablation_columns(scenario)
+    lines = ["| mode | " + " | ".join(columns) + " |", "|---" * (1 + len(columns)) + "|"]
+    for mode, s in data.items():
+        lines.append(f"| {mode} | " + " | ".join(ablation_cells(scenario, s)) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # -- Table I ------------------------------------------------------------------------------
+
+
+def vehicle_under_test(scenario: Scenario, vehicle_id: str | None = None) -> str:
+    """Table I's human driver: the one given (an unknown id, or one not a human driver of
+    the fast lane, is an error), else the human driver nearest behind C at t_0 (the one
+    that must give way; HDV 4 in the paper), else the nearest one."""
+    hs = humans(scenario)
+    if vehicle_id is not None:
+        if vehicle_id not in hs:
+            raise ScenarioError(
+                f"--vehicle {vehicle_id}: not a human driver of the fast lane of "
+                f"{scenario.meta.name} (its human drivers: {', '.join(hs) or 'none'})"
+            )
+        return vehicle_id
+    if not hs:
+        raise ScenarioError(f"Table I needs a human driver; {scenario.meta.name} has none")
+    c_x = scenario.merging.x_m
+    behind = [scenario.vehicle(h) for h in hs if scenario.vehicle(h).x_m <= c_x]
+    pool = behind or [scenario.vehicle(h) for h in hs]
+    return min(pool, key=lambda v: abs(v.x_m - c_x)).id
 
 
 def experiment_table1(
@@ -162,60 +265,67 @@ def experiment_table1(
     out: Path,
     proclivities: Sequence[float] = TABLE1_Q,
     progress: Progress = _quiet,
-    run: Runner = run_closed_loop,
+    run: Runner = in_process,
+    vehicle_id: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Table I: maneuver time and triplet energy against HDV 4's initial compliance."""
+    """Table I: maneuver time and triplet energy against one human driver's initial
+    compliance q (``vehicle_id``; default: see ``vehicle_under_test``)."""
+    vehicle = vehicle_under_test(scenario, vehicle_id)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
-    for label, mode in (("ccc", ControllerMode.BOTH), ("baseline", ControllerMode.NONE)):
+    for label, mode in TABLE1_MODES:
         for q in proclivities:
-            progress(f"table1: {label} q={q}")
-            result = run(scenario.with_proclivity(HUMAN_UNDER_TEST, q), mode)
-            s = result.summary()
+            progress(f"table1: {label}, q_{vehicle} = {q:g}")
+            s = gridded_summary(run(scenario.with_proclivity(vehicle, q), mode))
             rows.append(
                 {
                     "mode": label,
+                    "vehicle": vehicle,
                     "q": q,
+                    "feasible": s["feasible"],
                     "maneuver_time_s": s["maneuver_time_s"],
                     "energy": s["energy"],
                     "t_lateral_s": s["t_lateral_s"],
                     "merging_pair": s["merging_pair"],
                 }
             )
-    _write_json(out / "table1.json", rows)
+    write_json(out / "table1.json", rows)
     with (out / "table1.csv").open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(
-            handle,
-            fieldnames=["mode", "q", "maneuver_time_s", "energy", "t_lateral_s"],
-            extrasaction="ignore",
-        )
+        fields = ["mode", "vehicle", "q", "feasible", "maneuver_time_s", "energy", "t_lateral_s"]
+        writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    (out / "table1.md").write_text(table1_markdown(rows), encoding="utf-8")
+    (out / "table1.md").write_text(table1_markdown(scenario, rows), encoding="utf-8")
     return rows
 
 
-def table1_markdown(rows: Sequence[dict[str, Any]]) -> str:
+def paper_table1_value(scenario: Scenario, label: str, key: str, q: float, vehicle: str) -> str:
+    """The paper's Table I cell, on the paper's scenario and vehicle only."""
+    if not is_paper(scenario) or vehicle != PAPER_TABLE1["vehicle"] or q not in PAPER_TABLE1["q"]:
+        return ""
+    value = PAPER_TABLE1[label][key][list(PAPER_TABLE1["q"]).index(q)]
+    return fmt(value, 2, feasible=value is not None)
+
+
+def table1_cell(scenario: Scenario, row: dict[str, Any], key: str) -> str:
+    ours = fmt(row[key], 2, row["feasible"])
+    paper = paper_table1_value(scenario, row["mode"], key, row["q"], row["vehicle"])
+    return f"{ours} ({paper})" if paper else ours
+
+
+def table1_markdown(scenario: Scenario, rows: Sequence[dict[str, Any]]) -> str:
     qs = sorted({r["q"] for r in rows})
-    header = "| | " + " | ".join(f"time q={q}" for q in qs) + " | "
-    header += " | ".join(f"energy q={q}" for q in qs) + " |"
+    vehicle = rows[0]["vehicle"] if rows else ""
+    header = "| | " + " | ".join(f"time q_{vehicle}={q:g}" for q in qs) + " | "
+    header += " | ".join(f"energy q_{vehicle}={q:g}" for q in qs) + " |"
     lines = [header, "|---" * (1 + 2 * len(qs)) + "|"]
-    for label in ("ccc", "baseline"):
+    paper = is_paper(scenario) and vehicle == PAPER_TABLE1["vehicle"]
+    for label, _ in TABLE1_MODES:
         ours = {r["q"]: r for r in rows if r["mode"] == label}
-        paper = PAPER_TABLE1[label]
-
-        def paper_value(key: str, q: float, paper: dict[str, Any] = paper) -> str:
-            if q not in PAPER_TABLE1["q"]:
-                return "-"
-            value = paper[key][list(PAPER_TABLE1["q"]).index(q)]
-            return _fmt(value)
-
-        name = "Compliance control" if label == "ccc" else "Baseline"
-        cells = [
-            f"{_fmt(ours[q]['maneuver_time_s'])} ({paper_value('maneuver_time_s', q)})" for q in qs
-        ]
-        cells += [f"{_fmt(ours[q]['energy'])} ({paper_value('energy', q)})" for q in qs]
-        lines.append(f"| {name}: ours (paper) | " + " | ".join(cells) + " |")
+        name = "Compliance control" if label == "ccc" else "Baseline (no compliance control)"
+        cells = [table1_cell(scenario, ours[q], "maneuver_time_s") for q in qs]
+        cells += [table1_cell(scenario, ours[q], "energy") for q in qs]
+        lines.append(f"| {name}{': ours (paper)' if paper else ''} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -245,81 +355,3 @@ def _write_positions_csv(path: Path, positions: dict[str, list[list[float]]]) ->
         for vid, samples in sorted(positions.items()):
             for t, x, y, v in samples:
                 writer.writerow([vid, t, x, y, v])
-
-
-# -- figures ------------------------------------------------------------------------------
-
-
-def _label(result: RunResult, vid: str) -> str:
-    numbering = result.numbering
-    kind = result.scenario.vehicle(vid).kind
-    if vid in numbering:
-        return f"{kind} {numbering[vid]}"
-    return vid
-
-
-def plot_positions(result: RunResult, path: Path) -> None:
-    """Fig. 3: longitudinal position (and speed) of every vehicle over the maneuver."""
-    fig, (ax, ax_v) = plt.subplots(1, 2, figsize=(11, 4.2))
-    times = result.trace.times_s
-    for vid, states in result.trace.states.items():
-        style = "--" if result.scenario.vehicle(vid).kind == "obstacle" else "-"
-        label = _label(result, vid)
-        ax.plot(times, [s.x_m for s in states], style, label=label)
-        ax_v.plot(times, [s.speed_mps for s in states], style, label=label)
-    for axis in (ax, ax_v):
-        if result.t_lateral_s is not None:
-            axis.axvline(result.t_lateral_s, color="grey", lw=0.8, ls=":")
-        axis.set_xlabel("t [s]")
-        axis.grid(alpha=0.3)
-    ax.set_ylabel("x [m]")
-    ax.set_title("Longitudinal positions (t^l dotted)")
-    ax_v.set_ylabel("v [m/s]")
-    ax_v.set_title("Speeds")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_compliance(result: RunResult, path: Path) -> None:
-    """Fig. 4: Mbar_i of every agent, C(t), c_i(t) of the human drivers."""
-    rows = result.series()["compliance"]
-    t = [r["t_s"] for r in rows]
-    humans = [v.id for v in result.scenario.fast_lane if v.kind == "HDV"]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for vid in rows[0]["Mbar"]:
-        axes[0].plot(t, [r["Mbar"][vid] for r in rows], label=_label(result, vid))
-    axes[0].set_title("Compliance behaviour Mbar_i")
-    axes[1].plot(t, [r["C"] for r in rows], color="k")
-    axes[1].set_title("Global cost C")
-    for vid in humans:
-        axes[2].plot(t, [r["c"][vid] for r in rows], label=_label(result, vid))
-    axes[2].set_title("Individual costs c_i")
-    for ax in axes:
-        ax.set_xlabel("t [s]")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    axes[2].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_probability(results: Sequence[RunResult], path: Path) -> None:
-    """Fig. 5: P_i of the human drivers, one panel per controller mode."""
-    fig, axes = plt.subplots(1, len(results), figsize=(4.4 * len(results), 3.6), squeeze=False)
-    for ax, result in zip(axes[0], results, strict=True):
-        rows = result.series()["compliance"]
-        t = [r["t_s"] for r in rows]
-        for v in result.scenario.fast_lane:
-            if v.kind == "HDV":
-                ax.plot(t, [r["P"][v.id] for r in rows], label=_label(result, v.id))
-        ax.set_ylim(-0.05, 1.05)
-        ax.set_title(f"P_i, controllers: {result.mode.value}")
-        ax.set_xlabel("t [s]")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -24,8 +24,7 @@ import numpy as np  # noqa: E402
 from planner.compliance import ControllerMode  # noqa: E402
 from sim.results import RunResult  # noqa: E402
 from sim.scenario import Scenario, parse_scenario, random_scenario  # noqa: E402
-from sim_client.client import SPClient  # noqa: E402
-from sim_client.runner import Fleet, play  # noqa: E402
+from sim_client.runner import Fleet, Service, play  # noqa: E402
 
 # (id, kind, proclivity q_i, response weights (w_c, w_i) or None for the scenario's)
 DRIVERS: tuple[tuple[str, str, float, tuple[float, float] | None], ...] = (
@@ -66,7 +65,7 @@ def period_scenario(base: Scenario, seed: int, period: int) -> Scenario:
 
 
 def run_periods(
-    client: SPClient,
+    service: Service,
     base: Scenario,
     periods: int,
     seed: int,
@@ -83,7 +82,7 @@ def run_periods(
         if progress:
             progress(f"period {period}/{periods}")
         result: RunResult = play(
-            client,
+            service,
             scenario,
             ControllerMode.BOTH,
             run_id,
@@ -112,7 +111,7 @@ def run_periods(
                         "c_end": summary["c_final"][h],
                         "Mbar_end": summary["Mbar_final"][h],
                         **summary["tokens"].get(h, {}),
-                        "wallet_tokens": client.wallet(h)["available_tokens"],
+                        "wallet_tokens": service.auditor.wallet(h).available_tokens,
                     }
                     for h in humans
                 },

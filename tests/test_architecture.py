@@ -8,8 +8,18 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PROJECT = ("planner", "sim", "db", "ledger", "registry", "app", "sim_client", "migrations")
-PACKAGES = ("planner", "sim", "db", "ledger", "registry", "app", "sim_client")
+PROJECT = (
+    "planner",
+    "sim",
+    "db",
+    "ledger",
+    "registry",
+    "wire",
+    "app",
+    "sim_client",
+    "migrations",
+)
+PACKAGES = ("planner", "sim", "db", "ledger", "registry", "wire", "app", "sim_client")
 WEB = {"fastapi", "starlette", "uvicorn", "httpx", "websockets"}
 DATABASE = {"sqlalchemy", "alembic", "psycopg"}
 
@@ -20,8 +30,9 @@ MAY_IMPORT = {
     "db": set(),
     "ledger": {"db"},
     "registry": {"db"},
-    "app": {"registry", "ledger", "planner", "sim"},
-    "sim_client": {"sim", "planner"},
+    "wire": {"planner"},
+    "app": {"wire", "registry", "ledger", "planner", "sim"},
+    "sim_client": {"wire", "sim", "planner"},
 }
 # third-party libraries a package must not import
 MUST_NOT_IMPORT = {
@@ -30,12 +41,15 @@ MUST_NOT_IMPORT = {
     "db": WEB | {"pydantic"},
     "ledger": WEB | {"pydantic"},
     "registry": WEB | {"pydantic"},
+    "wire": WEB | DATABASE,
     "app": DATABASE,
     "sim_client": DATABASE,
 }
-COMPOSITION_ROOT = {"app/main.py": {"db"}}
+COMPOSITION_ROOT = {"app/main.py": {"db"}, "sim_client/cli.py": {"app"}}
 """Modules that wire the stores and may import more: the app's factory runs the schema
-migrations (``db.schema``) before it opens the ledger and the registry."""
+migrations (``db.schema``) before it opens the ledger and the registry; ``ccc serve``
+starts the service itself (``app.logs.serve``, inside that command only: every other
+command reaches the service over the wire)."""
 MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 70
 

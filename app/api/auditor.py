@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter
+from pydantic import BaseModel
 
 from app.api.deps import (
     ERRORS,
@@ -15,7 +18,7 @@ from app.api.deps import (
     TickPageDep,
 )
 from app.api.operator import vehicle_read
-from app.schemas import (
+from wire.schemas import (
     AssessmentRead,
     ConfigRead,
     ConfigUpdate,
@@ -28,10 +31,17 @@ from app.schemas import (
     VehicleRead,
     VerifyRead,
     WalletRead,
-    page_of,
 )
 
 router = APIRouter(prefix="/v1", responses=ERRORS, tags=["auditor"])
+
+
+def page_of(page: Any, model: type[BaseModel]) -> dict[str, Any]:
+    """A ledger or registry page as the fields of ``Page[model]``."""
+    return {
+        "items": [model.model_validate(item) for item in page.items],
+        "next_after": page.next_after,
+    }
 
 
 @router.get("/vehicles/{station_id}", operation_id="get_vehicle")

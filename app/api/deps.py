@@ -16,11 +16,11 @@ from fastapi.concurrency import run_in_threadpool
 from app.errors import Forbidden, Unauthorized
 from app.metrics import Metrics
 from app.reports import ReportWriter
-from app.schemas import ErrorRead
 from app.security import same_secret
 from app.settings import Settings
 from app.sp import SocialPlanner
 from registry import ID_REGEX, VehicleRecord
+from wire.schemas import ErrorRead
 
 
 async def planner_of(request: Request) -> SocialPlanner:

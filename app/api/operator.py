@@ -14,7 +14,9 @@ from app.api.deps import (
     SettingsDep,
     StationId,
 )
-from app.schemas import (
+from app.sp.credentials import IssuedCredential
+from registry import VehicleRecord
+from wire.schemas import (
     ConfigRead,
     ConfigUpdate,
     CredentialRead,
@@ -29,8 +31,6 @@ from app.schemas import (
     VehicleRead,
     VehicleUpdate,
 )
-from app.sp.credentials import IssuedCredential
-from registry import VehicleRecord
 
 router = APIRouter(prefix="/v1", responses=ERRORS, tags=["operator"])
 

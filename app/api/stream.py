@@ -23,10 +23,10 @@ from app.errors import Unauthorized, status_of
 from app.limits import PerVehicle
 from app.metrics import Metrics
 from app.reports import ReportWriter
-from app.schemas import TickRead, WsAdvice, WsReport, WsTick
 from app.settings import Settings
 from app.sp import SocialPlanner
 from registry import VehicleRecord
+from wire.schemas import TickRead, WsAdvice, WsReport, WsTick
 
 log = logging.getLogger("app")
 router = APIRouter(prefix="/v1")

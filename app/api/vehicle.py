@@ -18,7 +18,12 @@ from app.api.deps import (
 )
 from app.metrics import Metrics
 from app.reports import ReportWriter
-from app.schemas import (
+from app.sp import SocialPlanner
+from app.sp.views import Advice
+from ledger.errors import InvalidInput
+from planner.record import TickRecord
+from registry import Observation, Outcome, StateReport, VehicleRecord
+from wire.schemas import (
     AdviceRead,
     ManeuverCreate,
     ManeuverRead,
@@ -31,11 +36,6 @@ from app.schemas import (
     TickRead,
     WalletRead,
 )
-from app.sp import SocialPlanner
-from app.sp.views import Advice
-from ledger.errors import InvalidInput
-from planner.record import TickRecord
-from registry import Observation, Outcome, StateReport, VehicleRecord
 
 router = APIRouter(prefix="/v1", responses=ERRORS, tags=["vehicle"])
 

@@ -195,3 +195,22 @@ def test_every_answer_has_a_schema_with_named_properties(client: TestClient) -> 
         "individual_cost",
         "measured_from",
     }
+
+
+def test_the_grafana_dashboard_queries_only_metrics_that_exist() -> None:
+    """docs/grafana/social-planner.json: every metric it plots is one the service exports,
+    and the solve-time buckets resolve microseconds."""
+    import json
+    import re
+    from pathlib import Path
+
+    from app.metrics import SOLVE_BUCKETS_S, Metrics
+
+    dashboard = Path(__file__).resolve().parents[2] / "docs" / "grafana" / "social-planner.json"
+    exprs = [t["expr"] for p in json.loads(dashboard.read_text())["panels"] for t in p["targets"]]
+    used = {
+        m for e in exprs for m in re.findall(r"\b(sp_\w+?)(?:_bucket|_count|_sum)?\b[\[{( ]", e)
+    }
+    exported = {metric.name for metric in Metrics().registry.collect()}
+    assert used and used <= exported | {f"{name}_total" for name in exported}
+    assert SOLVE_BUCKETS_S[0] <= 1e-6 and 5e-6 in SOLVE_BUCKETS_S

@@ -105,3 +105,43 @@ def test_random_scenarios_are_reproducible(paper: Scenario) -> None:
     assert all(v.kind == "HDV" for v in random_scenario(1, 4, 0.0, paper).fast_lane)
     with pytest.raises(ValueError):
         random_scenario(1, 0)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        # HDV 1 at 90 m, CAV 2 moved to 80 m at 27 m/s: d(27) = 0.6 * 27 + 1.5 = 17.7 m
+        (lambda d: d["vehicles"][1].update(x_m=80.0), "vehicles 1 and 2 start 10 m apart"),
+        (lambda d: d["vehicles"][6].update(x_m=40.0), "vehicles U and C start 10 m apart"),
+        (lambda d: d["vehicles"][3].update(y_m=3.0), "vehicle 4: y_m = 3 is off the lane"),
+        (lambda d: d["vehicles"][2].update(speed_mps=50.0), r"\[v_min, v_max\] = \[15, 35\]"),
+        (lambda d: d["vehicles"][3].update(proclivity=2.0), r"vehicles\[id=4\]\.proclivity"),
+    ],
+)
+def test_unsafe_or_misplaced_vehicles_are_refused_by_id(
+    paper: Scenario, change, message: str
+) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ScenarioError, match=message):
+        parse_scenario(broken(paper, change))
+
+
+def test_the_helpers_validate_like_the_file(paper: Scenario) -> None:
+    with pytest.raises(ScenarioError, match=r"vehicles\[id=4\]\.proclivity"):
+        paper.with_proclivity("4", 3.0)
+    with pytest.raises(ScenarioError, match="no vehicle '9'"):
+        paper.with_proclivity("9", 0.5)
+    with pytest.raises(ScenarioError, match="unknown field 'nothing'"):
+        paper.with_values({"compliance.nothing": 1.0})
+    with pytest.raises(ScenarioError, match="not a scenario field"):
+        paper.with_values({"colour": "red"})
+    changed = paper.with_values({"compliance.e_max": 0.5, "vehicles.4.proclivity": 0.0})
+    assert changed.compliance.e_max == 0.5 and changed.vehicle("4").proclivity == 0.0
+    assert paper.with_proclivity("4", 0.3) == paper  # the same values, the same scenario
+
+
+def test_a_results_folders_scenario_json_loads(paper: Scenario, tmp_path: Path) -> None:
+    import json
+
+    resolved = tmp_path / "scenario.json"
+    resolved.write_text(json.dumps(paper.model_dump(mode="json")), encoding="utf-8")
+    assert load_scenario(resolved) == paper

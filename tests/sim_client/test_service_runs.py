@@ -16,9 +16,8 @@ from planner.compliance import ControllerMode
 from sim.closed_loop import run_closed_loop
 from sim.results import RunResult
 from sim.scenario import Scenario
-from sim_client.client import SPClient
 from sim_client.embedded import embedded_server
-from sim_client.runner import Fleet, play
+from sim_client.runner import Fleet, Service, play
 from tests.databases import postgres_schema
 
 pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
@@ -29,7 +28,7 @@ AUDITOR_TOKEN = "auditor-token-of-the-in-process-service-"
 
 
 @pytest.fixture
-def in_process(tmp_path: Path) -> Iterator[SPClient]:
+def in_process(tmp_path: Path) -> Iterator[Service]:
     settings = Settings(
         environment="test",
         database_url=f"sqlite:///{tmp_path / 'sp.sqlite3'}",
@@ -38,9 +37,8 @@ def in_process(tmp_path: Path) -> Iterator[SPClient]:
         warm_up_on_start=False,
     )
     with TestClient(create_app(settings)) as test_client:
-        client = SPClient("http://testserver", OPERATOR_TOKEN, AUDITOR_TOKEN)
-        client.http = test_client  # the same interface as httpx.Client, in-process
-        yield client
+        # the TestClient is an httpx.Client: the SDK's clients share it, in-process
+        yield Service.connect("http://testserver", OPERATOR_TOKEN, AUDITOR_TOKEN, http=test_client)
 
 
 def assert_paper_results(result: RunResult) -> None:
@@ -54,9 +52,7 @@ def assert_paper_results(result: RunResult) -> None:
     assert hdv4["forfeited"] > 0 and hdv4["forfeited"] + hdv4["refunded"] == 20
 
 
-def test_paper_run_in_process_matches_the_closed_loop(
-    in_process: SPClient, paper: Scenario
-) -> None:
+def test_paper_run_in_process_matches_the_closed_loop(in_process: Service, paper: Scenario) -> None:
     result = play(in_process, paper, ControllerMode.BOTH, "paper-1")
     assert_paper_results(result)
     expected = run_closed_loop(paper).summary()
@@ -65,7 +61,7 @@ def test_paper_run_in_process_matches_the_closed_loop(
     assert result.summary()["energy"] == pytest.approx(expected["energy"], rel=1e-9)
 
 
-def test_table1_extremes_through_one_service(in_process: SPClient, paper: Scenario) -> None:
+def test_table1_extremes_through_one_service(in_process: Service, paper: Scenario) -> None:
     fleet = Fleet()
     stubborn = paper.with_proclivity("4", 0.0)
     baseline = play(in_process, stubborn, ControllerMode.NONE, "t1-baseline", fleet)
@@ -80,19 +76,19 @@ def test_table1_extremes_through_one_service(in_process: SPClient, paper: Scenar
 
 def test_paper_against_uvicorn_on_sqlite(paper: Scenario) -> None:
     with embedded_server() as server:
-        with SPClient(server.url, server.operator_token, server.auditor_token) as client:
-            assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-sqlite"))
+        with Service.connect(server.url, server.operator_token, server.auditor_token) as service:
+            assert_paper_results(play(service, paper, ControllerMode.BOTH, "uv-sqlite"))
 
 
 def test_paper_against_uvicorn_on_postgresql(paper: Scenario) -> None:
     with postgres_schema() as url, embedded_server(database_url=url) as server:
-        with SPClient(server.url, server.operator_token, server.auditor_token) as client:
-            assert_paper_results(play(client, paper, ControllerMode.BOTH, "uv-pg"))
+        with Service.connect(server.url, server.operator_token, server.auditor_token) as service:
+            assert_paper_results(play(service, paper, ControllerMode.BOTH, "uv-pg"))
 
 
 def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
     done = subprocess.run(
-        [*CCC, "sim", "run", "paper", "--out", str(tmp_path / "run")],
+        [*CCC, "run", "paper", "--through-service", "--out", str(tmp_path / "run")],
         capture_output=True,
         text=True,
         timeout=300,
@@ -127,7 +123,6 @@ def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
     [
         (
             [
-                "sim",
                 "run",
                 "paper",
                 "--out",
@@ -141,9 +136,9 @@ def test_cli_run_writes_the_summary_with_the_ledger(tmp_path: Path) -> None:
             ],
             "unreachable",
         ),
-        (["sim", "run", "missing.toml", "--out", "x"], "no such"),
+        (["run", "missing.toml", "--out", "x", "--through-service"], "no such"),
         (
-            ["sim", "run", "paper", "--out", "x", "--server", "http://127.0.0.1:9"],
+            ["run", "paper", "--out", "x", "--server", "http://127.0.0.1:9"],
             "tokens",
         ),
     ],
@@ -168,11 +163,10 @@ def test_cli_refused_credential(tmp_path: Path) -> None:
         done = subprocess.run(
             [
                 *CCC,
-                "sim",
                 "run",
                 "paper",
                 "--out",
-                str(tmp_path),
+                str(tmp_path / "refused"),
                 "--server",
                 server.url,
                 "--operator-token",
@@ -191,7 +185,7 @@ def test_cli_refused_credential(tmp_path: Path) -> None:
 
 
 def test_periods_carry_wallets_and_costs(
-    in_process: SPClient, paper: Scenario, tmp_path: Path
+    in_process: Service, paper: Scenario, tmp_path: Path
 ) -> None:
     from sim_client.periods import run_periods, write_periods
 
@@ -214,3 +208,44 @@ def test_periods_carry_wallets_and_costs(
     )
     write_periods(rows, tmp_path)
     assert (tmp_path / "periods.png").exists() and (tmp_path / "periods.csv").exists()
+
+
+def test_ctrl_c_closes_the_runs_period(tmp_path: Path, paper: Scenario) -> None:
+    """SIGINT in the middle of a run through a service: exit code 130, no results folder,
+    and no toll left committed on the service."""
+    import signal
+    import time
+
+    from sim_client.sdk import AuditorClient
+
+    with embedded_server() as server:
+        out = tmp_path / "stopped"
+        process = subprocess.Popen(
+            [*CCC, "run", "paper", "--out", str(out), "--server", server.url],
+            env={
+                **os.environ,
+                "CCC_OPERATOR_TOKEN": server.operator_token,
+                "CCC_AUDITOR_TOKEN": server.auditor_token,
+            },
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        with AuditorClient(server.url, server.auditor_token) as auditor:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:  # until HDV 4's toll is committed
+                try:
+                    if auditor.wallet("4").debits_pending_tokens > 0:
+                        break
+                except Exception:  # noqa: BLE001 - not registered yet
+                    pass
+                time.sleep(0.05)
+            time.sleep(0.3)  # a few ticks into the maneuver
+            process.send_signal(signal.SIGINT)
+            _, stderr = process.communicate(timeout=60)
+            assert process.returncode == 130, stderr
+            assert "interrupted" in stderr and "Traceback" not in stderr
+            assert not out.exists() and list(tmp_path.iterdir()) == []
+            for driver in ("1", "4"):
+                assert auditor.wallet(driver).debits_pending_tokens == 0
+            assert auditor.verify().clean

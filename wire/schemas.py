@@ -10,12 +10,12 @@ defined once and published as it is), so the OpenAPI document names every proper
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Any, Generic, Literal, TypeVar
+from typing import Annotated, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from planner.record import LateralRecord, Phase, TickRecord, TrajectoryRecord
-from registry import ID_REGEX, MAX_BATCH_REPORTS, MAX_OBSERVATIONS, STATION_TYPES
+from wire.limits import ID_REGEX, MAX_BATCH_REPORTS, MAX_OBSERVATIONS, STATION_TYPES
 
 ID = Field(pattern=ID_REGEX)
 StationType = Literal["CAV", "HDV", "obstacle"]
@@ -387,11 +387,3 @@ class ErrorRead(BaseModel):
     detail: str
     request_id: str | None = None
     """Quote it when reporting a server error: the log line carries it too."""
-
-
-def page_of(page: Any, model: type[BaseModel]) -> dict[str, Any]:
-    """A ledger or registry page as the fields of ``Page[model]``."""
-    return {
-        "items": [model.model_validate(item) for item in page.items],
-        "next_after": page.next_after,
-    }

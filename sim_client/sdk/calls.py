@@ -1,0 +1,217 @@
+"""Every call of the API, once: its method, path, body, answer model and whether the
+service makes it idempotent. The sync and async clients run these."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from sim_client.sdk.core import Call
+from wire.schemas import (
+    AdviceRead,
+    AssessmentRead,
+    ConfigRead,
+    ConfigUpdate,
+    ControllerTickRead,
+    CredentialRead,
+    HealthRead,
+    ManeuverCreate,
+    ManeuverRead,
+    Page,
+    PeriodCreate,
+    PeriodRead,
+    ReadyRead,
+    ReportAck,
+    ReportBatch,
+    ReportCreate,
+    SettlementRead,
+    StationType,
+    TickCreate,
+    TickRead,
+    TopUpCreate,
+    TransferRead,
+    VehicleCreate,
+    VehicleRead,
+    VehicleUpdate,
+    VerifyRead,
+    WalletRead,
+)
+
+V1 = "/v1"
+
+# -- vehicles -----------------------------------------------------------------------------
+
+
+def report(station_id: str, reports: ReportCreate | Sequence[ReportCreate]) -> Call[ReportAck]:
+    """One report, or a batch (a sequence): a replayed report is ignored as stale."""
+    body = reports if isinstance(reports, ReportCreate) else ReportBatch(reports=list(reports))
+    return Call(
+        "POST", f"{V1}/vehicles/{station_id}/reports", ReportAck, f"report of {station_id}",
+        body, idempotent=True,
+    )  # fmt: skip
+
+
+def advice(station_id: str, maneuver_id: str) -> Call[AdviceRead]:
+    return Call(
+        "GET", f"{V1}/vehicles/{station_id}/advice/{maneuver_id}", AdviceRead,
+        f"advice for {station_id} in {maneuver_id}", idempotent=True,
+    )  # fmt: skip
+
+
+def own_wallet(station_id: str) -> Call[WalletRead]:
+    return Call(
+        "GET", f"{V1}/vehicles/{station_id}/wallet", WalletRead,
+        f"the wallet of {station_id}", idempotent=True,
+    )  # fmt: skip
+
+
+def request_lane_change(body: ManeuverCreate) -> Call[ManeuverRead]:
+    return Call("POST", f"{V1}/maneuvers", ManeuverRead, f"lane change {body.maneuver_id}", body)
+
+
+def tick(maneuver_id: str, time_s: float) -> Call[TickRead]:
+    """Asked for again, a tick returns the recorded one."""
+    return Call(
+        "POST", f"{V1}/maneuvers/{maneuver_id}/ticks", TickRead,
+        f"tick of {maneuver_id} at {time_s:g} s", TickCreate(time_s=time_s), idempotent=True,
+    )  # fmt: skip
+
+
+# -- the operator -------------------------------------------------------------------------
+
+
+def register(
+    station_id: str,
+    station_type: StationType,
+    proclivity: float = 1.0,
+    desired_speed_mps: float | None = None,
+) -> Call[CredentialRead]:
+    body = VehicleCreate(
+        station_id=station_id,
+        station_type=station_type,
+        proclivity=proclivity,
+        desired_speed_mps=desired_speed_mps,
+    )
+    return Call("POST", f"{V1}/vehicles", CredentialRead, f"registering {station_id}", body)
+
+
+def rotate_credential(station_id: str) -> Call[CredentialRead]:
+    return Call(
+        "POST", f"{V1}/vehicles/{station_id}/credentials", CredentialRead,
+        f"a new credential for {station_id}",
+    )  # fmt: skip
+
+
+def update_vehicle(
+    station_id: str, proclivity: float, desired_speed_mps: float | None = None
+) -> Call[VehicleRead]:
+    body = VehicleUpdate(proclivity=proclivity, desired_speed_mps=desired_speed_mps)
+    return Call(
+        "PUT", f"{V1}/vehicles/{station_id}", VehicleRead, f"updating {station_id}", body,
+        idempotent=True,
+    )  # fmt: skip
+
+
+def top_up(station_id: str, amount_tokens: int, transfer_id: str) -> Call[TransferRead]:
+    """Idempotent by ``transfer_id``: the same id with the same body returns the first."""
+    body = TopUpCreate(transfer_id=transfer_id, amount_tokens=amount_tokens)
+    return Call(
+        "POST", f"{V1}/wallets/{station_id}/top-ups", TransferRead,
+        f"topping up {station_id}", body, idempotent=True,
+    )  # fmt: skip
+
+
+def open_period(period_id: str, tolls_tokens: Mapping[str, int], cav_id: str) -> Call[PeriodRead]:
+    body = PeriodCreate(period_id=period_id, cav_id=cav_id, tolls_tokens=dict(tolls_tokens))
+    return Call("POST", f"{V1}/periods", PeriodRead, f"opening {period_id}", body, idempotent=True)
+
+
+def close_period(period_id: str) -> Call[SettlementRead]:
+    return Call(
+        "POST", f"{V1}/periods/{period_id}/close", SettlementRead, f"closing {period_id}",
+        idempotent=True,
+    )  # fmt: skip
+
+
+def set_config(config: ConfigUpdate | Mapping[str, Any]) -> Call[ConfigRead]:
+    body = config if isinstance(config, ConfigUpdate) else ConfigUpdate.model_validate(config)
+    return Call("PUT", f"{V1}/config", ConfigRead, "configuring", body, idempotent=True)
+
+
+# -- reads (auditors; the operator may read too) -----------------------------------------
+
+
+def _get(path: str, model: Any, what: str, **params: Any) -> Call[Any]:
+    given = {k: v for k, v in params.items() if v is not None}
+    return Call("GET", f"{V1}{path}", model, what, params=given or None, idempotent=True)
+
+
+def vehicle(station_id: str) -> Call[VehicleRead]:
+    return _get(f"/vehicles/{station_id}", VehicleRead, f"reading {station_id}")
+
+
+def wallet(station_id: str) -> Call[WalletRead]:
+    return _get(f"/wallets/{station_id}", WalletRead, f"reading the wallet of {station_id}")
+
+
+def wallet_entries(station_id: str, after: int = 0, limit: int = 100) -> Call[Page[TransferRead]]:
+    return _get(
+        f"/wallets/{station_id}/entries", Page[TransferRead],
+        f"reading the entries of {station_id}", after=after, limit=limit,
+    )  # fmt: skip
+
+
+def period(period_id: str) -> Call[PeriodRead]:
+    return _get(f"/periods/{period_id}", PeriodRead, f"reading {period_id}")
+
+
+def period_assessments(
+    period_id: str, after: int = 0, limit: int = 100
+) -> Call[Page[AssessmentRead]]:
+    return _get(
+        f"/periods/{period_id}/assessments", Page[AssessmentRead],
+        f"reading the assessments of {period_id}", after=after, limit=limit,
+    )  # fmt: skip
+
+
+def period_transfers(period_id: str, after: int = 0, limit: int = 100) -> Call[Page[TransferRead]]:
+    return _get(
+        f"/periods/{period_id}/transfers", Page[TransferRead],
+        f"reading the transfers of {period_id}", after=after, limit=limit,
+    )  # fmt: skip
+
+
+def period_controller(
+    period_id: str, after_k: int = -1, limit: int = 100
+) -> Call[Page[ControllerTickRead]]:
+    return _get(
+        f"/periods/{period_id}/controller", Page[ControllerTickRead],
+        f"reading C(k) of {period_id}", after_k=after_k, limit=limit,
+    )  # fmt: skip
+
+
+def maneuver(maneuver_id: str) -> Call[ManeuverRead]:
+    return _get(f"/maneuvers/{maneuver_id}", ManeuverRead, f"reading {maneuver_id}")
+
+
+def ticks(maneuver_id: str, after_k: int = -1, limit: int = 500) -> Call[Page[TickRead]]:
+    return _get(
+        f"/maneuvers/{maneuver_id}/ticks", Page[TickRead],
+        f"reading the ticks of {maneuver_id}", after_k=after_k, limit=limit,
+    )  # fmt: skip
+
+
+def config() -> Call[ConfigRead]:
+    return _get("/config", ConfigRead, "reading the configuration")
+
+
+def verify() -> Call[VerifyRead]:
+    return _get("/ledger/verify", VerifyRead, "verifying the ledger")
+
+
+def health() -> Call[HealthRead]:
+    return Call("GET", "/healthz", HealthRead, "health", idempotent=True)
+
+
+def ready() -> Call[ReadyRead]:
+    return Call("GET", "/readyz", ReadyRead, "readiness", idempotent=True)

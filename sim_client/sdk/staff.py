@@ -1,0 +1,166 @@
+"""The operator's and the auditors' clients (synchronous; bearer tokens of the service's
+settings, ``CCC_OPERATOR_TOKEN`` and ``CCC_AUDITOR_TOKEN``).
+
+>>> with OperatorClient("http://127.0.0.1:8000", operator_token) as op:     # doctest: +SKIP
+...     issued = op.register("hdv-4", "HDV", proclivity=0.3)   # CredentialRead, shown once
+...     op.top_up("hdv-4", 100, transfer_id="hdv-4-topup-1")   # TransferRead
+...     op.open_period("trip-1", {"hdv-4": 20}, "cav-1")      # PeriodRead
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import httpx
+
+from sim_client.sdk import calls
+from sim_client.sdk.core import DEFAULT_TIMEOUT_S, SyncSession
+from sim_client.sdk.retry import RetryPolicy
+from wire.schemas import (
+    AssessmentRead,
+    ConfigRead,
+    ConfigUpdate,
+    ControllerTickRead,
+    CredentialRead,
+    HealthRead,
+    ManeuverRead,
+    Page,
+    PeriodRead,
+    ReadyRead,
+    SettlementRead,
+    StationType,
+    TickRead,
+    TransferRead,
+    VehicleRead,
+    VerifyRead,
+    WalletRead,
+)
+
+
+class AuditorClient:
+    """The read-only routes: vehicles, wallets, periods, maneuvers, ticks, the ledger."""
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str,
+        *,
+        http: httpx.Client | None = None,
+        transport: httpx.BaseTransport | None = None,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        retry: RetryPolicy | None = None,
+    ) -> None:
+        self.base_url = base_url
+        self.session = SyncSession(
+            base_url, token, http=http, transport=transport, timeout_s=timeout_s, retry=retry
+        )
+
+    def health(self) -> HealthRead:
+        return self.session.run(calls.health())
+
+    def ready(self) -> ReadyRead:
+        """Raises ``Unavailable`` while the service is not ready."""
+        return self.session.run(calls.ready())
+
+    def vehicle(self, station_id: str) -> VehicleRead:
+        return self.session.run(calls.vehicle(station_id))
+
+    def wallet(self, station_id: str) -> WalletRead:
+        return self.session.run(calls.wallet(station_id))
+
+    def wallet_entries(
+        self, station_id: str, after: int = 0, limit: int = 100
+    ) -> Page[TransferRead]:
+        return self.session.run(calls.wallet_entries(station_id, after, limit))
+
+    def period(self, period_id: str) -> PeriodRead:
+        return self.session.run(calls.period(period_id))
+
+    def period_assessments(
+        self, period_id: str, after: int = 0, limit: int = 100
+    ) -> Page[AssessmentRead]:
+        return self.session.run(calls.period_assessments(period_id, after, limit))
+
+    def period_transfers(
+        self, period_id: str, after: int = 0, limit: int = 100
+    ) -> Page[TransferRead]:
+        return self.session.run(calls.period_transfers(period_id, after, limit))
+
+    def period_controller(
+        self, period_id: str, after_k: int = -1, limit: int = 100
+    ) -> Page[ControllerTickRead]:
+        return self.session.run(calls.period_controller(period_id, after_k, limit))
+
+    def maneuver(self, maneuver_id: str) -> ManeuverRead:
+        return self.session.run(calls.maneuver(maneuver_id))
+
+    def ticks(self, maneuver_id: str, after_k: int = -1, limit: int = 500) -> Page[TickRead]:
+        return self.session.run(calls.ticks(maneuver_id, after_k, limit))
+
+    def all_ticks(self, maneuver_id: str) -> Iterator[TickRead]:
+        """Every tick of the maneuver, page after page."""
+        after: int | None = -1
+        while after is not None:
+            page = self.ticks(maneuver_id, after)
+            yield from page.items
+            after = page.next_after
+
+    def config(self) -> ConfigRead:
+        return self.session.run(calls.config())
+
+    def verify(self) -> VerifyRead:
+        """The ledger's hash chain, conservation sums and balances, recomputed."""
+        return self.session.run(calls.verify())
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> AuditorClient:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+
+class OperatorClient(AuditorClient):
+    """Vehicles and credentials, wallets, periods, configuration; and every read."""
+
+    def register(
+        self,
+        station_id: str,
+        station_type: StationType,
+        proclivity: float = 1.0,
+        desired_speed_mps: float | None = None,
+    ) -> CredentialRead:
+        """Register a vehicle; its credential is in the answer, once. Not retried."""
+        return self.session.run(
+            calls.register(station_id, station_type, proclivity, desired_speed_mps)
+        )
+
+    def rotate_credential(self, station_id: str) -> CredentialRead:
+        """A new credential; the old one stops working. Not retried."""
+        return self.session.run(calls.rotate_credential(station_id))
+
+    def update_vehicle(
+        self, station_id: str, proclivity: float, desired_speed_mps: float | None = None
+    ) -> VehicleRead:
+        return self.session.run(calls.update_vehicle(station_id, proclivity, desired_speed_mps))
+
+    def top_up(self, station_id: str, amount_tokens: int, transfer_id: str) -> TransferRead:
+        """New tokens into a wallet; idempotent by ``transfer_id`` (so retried)."""
+        return self.session.run(calls.top_up(station_id, amount_tokens, transfer_id))
+
+    def open_period(
+        self, period_id: str, tolls_tokens: Mapping[str, int], cav_id: str
+    ) -> PeriodRead:
+        """Each human driver listed commits its toll, for the lane changes ``cav_id``
+        asks for; idempotent by ``period_id``."""
+        return self.session.run(calls.open_period(period_id, tolls_tokens, cav_id))
+
+    def close_period(self, period_id: str) -> SettlementRead:
+        """Charges to the pool, the rest of each toll back; closing again returns the same."""
+        return self.session.run(calls.close_period(period_id))
+
+    def set_config(self, config: ConfigUpdate | Mapping[str, Any]) -> ConfigRead:
+        return self.session.run(calls.set_config(config))

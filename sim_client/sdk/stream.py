@@ -1,0 +1,172 @@
+"""A vehicle's WebSocket stream, the fast path of the 10 Hz loop: one connection, a JSON
+message each way per report, tick or advice, answers typed as over REST.
+
+>>> with VehicleStream("http://127.0.0.1:8000", "C", credential) as stream:  # doctest: +SKIP
+...     stream.report(state_report(0.0, 30.0, 0.0, 0.0, 23.0))   # ReportAck
+...     tick = stream.tick("merge-1", 0.0)                          # TickRead
+...     tick.record.lateral_go
+
+Error frames raise the REST errors (``InvalidInput``, ``Conflict``, ``RateLimited``, ...);
+the stream stays open. A refused credential closes it: ``Unauthorized`` (close code
+4401) or ``Forbidden`` (4403, another vehicle's stream).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, TypeVar
+
+from pydantic import TypeAdapter
+from websockets.asyncio.client import ClientConnection as AsyncConnection
+from websockets.asyncio.client import connect as connect_async
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.sync.client import ClientConnection, connect
+
+from sim_client.sdk.core import bearer
+from sim_client.sdk.errors import Forbidden, ServiceUnreachable, SPError, Unauthorized, error_for
+from wire.schemas import AdviceRead, ReportAck, ReportCreate, TickRead
+
+T = TypeVar("T")
+CLOSE_CODES: dict[int, type[SPError]] = {4401: Unauthorized, 4403: Forbidden}
+
+
+def stream_url(base_url: str, station_id: str) -> str:
+    scheme, _, rest = base_url.rstrip("/").partition("://")
+    ws = {"http": "ws", "https": "wss"}.get(scheme, scheme)
+    return f"{ws}://{rest}/v1/vehicles/{station_id}/stream"
+
+
+def report_message(report: ReportCreate) -> str:
+    return json.dumps({"type": "report", "report": report.model_dump(mode="json")})
+
+
+def tick_message(maneuver_id: str, time_s: float) -> str:
+    return json.dumps({"type": "tick", "maneuver_id": maneuver_id, "time_s": time_s})
+
+
+def advice_message(maneuver_id: str) -> str:
+    return json.dumps({"type": "advice", "maneuver_id": maneuver_id})
+
+
+def answer_of(raw: str | bytes, model: type[T], what: str) -> T:
+    """The frame as ``model``; an error frame raised as the REST error of its status."""
+    frame: dict[str, Any] = json.loads(raw)
+    kind = frame.pop("type", None)
+    if kind == "error":
+        raise error_for(int(frame.get("status", 500)), str(frame.get("detail", "")), what)
+    return TypeAdapter(model).validate_python(frame)
+
+
+def closed_error(exc: ConnectionClosed, what: str) -> SPError:
+    code = exc.rcvd.code if exc.rcvd is not None else None
+    reason = exc.rcvd.reason if exc.rcvd is not None else "connection lost"
+    kind = CLOSE_CODES.get(code or 0)
+    if kind is Unauthorized or kind is Forbidden:
+        return kind(401 if kind is Unauthorized else 403, reason, what)
+    return ServiceUnreachable(f"{what}: the stream closed ({code} {reason})")
+
+
+class VehicleStream:
+    """The stream of one vehicle, synchronous (``websockets.sync``)."""
+
+    def __init__(
+        self, base_url: str, station_id: str, credential: str, open_timeout_s: float = 10.0
+    ) -> None:
+        self.url, self.station_id = stream_url(base_url, station_id), station_id
+        self.credential, self.open_timeout_s = credential, open_timeout_s
+        self.connection: ClientConnection | None = None
+
+    def open(self) -> VehicleStream:
+        try:
+            # entered as a context manager (websockets 17 asks it; earlier ones allow it)
+            self.connection = connect(
+                self.url,
+                additional_headers=bearer(self.credential),
+                open_timeout=self.open_timeout_s,
+                proxy=None,
+            ).__enter__()
+        except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
+            raise ServiceUnreachable(f"stream of {self.station_id}: {self.url}: {exc!r}") from exc
+        return self
+
+    def _exchange(self, message: str, model: type[T], what: str) -> T:
+        assert self.connection is not None, "open the stream first (or use it in a with)"
+        try:
+            self.connection.send(message)
+            return answer_of(self.connection.recv(), model, what)
+        except ConnectionClosed as exc:
+            raise closed_error(exc, what) from exc
+
+    def report(self, report: ReportCreate) -> ReportAck:
+        return self._exchange(report_message(report), ReportAck, f"report of {self.station_id}")
+
+    def tick(self, maneuver_id: str, time_s: float) -> TickRead:
+        return self._exchange(tick_message(maneuver_id, time_s), TickRead, f"tick {maneuver_id}")
+
+    def advice(self, maneuver_id: str) -> AdviceRead:
+        return self._exchange(advice_message(maneuver_id), AdviceRead, f"advice {maneuver_id}")
+
+    def close(self) -> None:
+        if self.connection is not None:
+            self.connection.close()
+            self.connection = None
+
+    def __enter__(self) -> VehicleStream:
+        return self.open()
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+
+class AsyncVehicleStream:
+    """``VehicleStream`` on asyncio (``websockets.asyncio``)."""
+
+    def __init__(
+        self, base_url: str, station_id: str, credential: str, open_timeout_s: float = 10.0
+    ) -> None:
+        self.url, self.station_id = stream_url(base_url, station_id), station_id
+        self.credential, self.open_timeout_s = credential, open_timeout_s
+        self.connection: AsyncConnection | None = None
+
+    async def open(self) -> AsyncVehicleStream:
+        try:
+            self.connection = await connect_async(
+                self.url,
+                additional_headers=bearer(self.credential),
+                open_timeout=self.open_timeout_s,
+                proxy=None,
+            )
+        except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
+            raise ServiceUnreachable(f"stream of {self.station_id}: {self.url}: {exc!r}") from exc
+        return self
+
+    async def _exchange(self, message: str, model: type[T], what: str) -> T:
+        assert self.connection is not None, "open the stream first (or use it in an async with)"
+        try:
+            await self.connection.send(message)
+            return answer_of(await self.connection.recv(), model, what)
+        except ConnectionClosed as exc:
+            raise closed_error(exc, what) from exc
+
+    async def report(self, report: ReportCreate) -> ReportAck:
+        what = f"report of {self.station_id}"
+        return await self._exchange(report_message(report), ReportAck, what)
+
+    async def tick(self, maneuver_id: str, time_s: float) -> TickRead:
+        what = f"tick {maneuver_id}"
+        return await self._exchange(tick_message(maneuver_id, time_s), TickRead, what)
+
+    async def advice(self, maneuver_id: str) -> AdviceRead:
+        what = f"advice {maneuver_id}"
+        return await self._exchange(advice_message(maneuver_id), AdviceRead, what)
+
+    async def aclose(self) -> None:
+        if self.connection is not None:
+            await self.connection.close()
+            self.connection = None
+
+    async def __aenter__(self) -> AsyncVehicleStream:
+        return await self.open()
+
+    async def __aexit__(self, *_: object) -> None:
+        await self.aclose()

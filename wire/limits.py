@@ -1,0 +1,19 @@
+"""The limits the wire contract states: what an id looks like, the largest report batch,
+the most observations in a report, the station types.
+
+The registry enforces the same values on its side (``db.ids.ID_REGEX``,
+``registry.MAX_BATCH_REPORTS``, ``registry.MAX_OBSERVATIONS``, ``registry.STATION_TYPES``);
+``wire`` does not import the registry, so that a client can depend on the contract without
+the service's database layer. ``tests/test_wire.py`` keeps the two statements equal.
+"""
+
+from __future__ import annotations
+
+ID_REGEX = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+"""Station, maneuver, period and transfer ids: 1-64 characters, letters, digits, ``._-``."""
+MAX_BATCH_REPORTS = 2000
+"""The most reports one batch may carry."""
+MAX_OBSERVATIONS = 32
+"""The most other vehicles one report may say it observes."""
+STATION_TYPES = ("CAV", "HDV", "obstacle")
+"""What a registered station may be."""
