@@ -9,6 +9,7 @@ bounds.
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
@@ -32,6 +33,12 @@ from planner.problems import (
 from planner.vehicles import FloatArray, LongitudinalTrajectory, SafetyParams, VehicleLimits
 
 _INFEASIBLE_STATUSES = ("Infeasible_Problem_Detected", "Restoration_Failed")
+
+IPOPT_LOCK = threading.Lock()
+"""Held around every IPOPT solve and the reading of its stats: MUMPS, IPOPT's linear
+solver here, keeps global state (two solves at once in one process can crash it), and a
+solver's ``stats()`` describe its last call, whoever made it. Threads of one process
+solve one at a time; processes solve in parallel."""
 
 
 def ipopt_options(settings: SolverSettings, quadratic: bool) -> dict[str, Any]:
@@ -130,12 +137,13 @@ class MergingCavOcp:
         ubx = [lim.accel_max_mps2] * n + [q.horizon_max_s]
         lbg = np.concatenate(([lim.speed_min_mps] * n, [0.0] * n, [-tol])).astype(float)
         ubg = np.concatenate(([lim.speed_max_mps] * n, [INF] * n, [tol])).astype(float)
-        started = time.perf_counter()
-        sol = self._solver(
-            x0=[guess_u] * n + [guess_h], p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
-        )
-        elapsed = time.perf_counter() - started
-        stats = self._solver.stats()
+        with IPOPT_LOCK:
+            started = time.perf_counter()
+            sol = self._solver(
+                x0=[guess_u] * n + [guess_h], p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
+            )
+            elapsed = time.perf_counter() - started
+            stats = self._solver.stats()
         z = np.asarray(sol["x"]).ravel()
         status = classify(stats, violation(np.asarray(sol["g"]).ravel(), lbg, ubg))
         message, iterations = str(stats.get("return_status", "")), int(stats.get("iter_count", 0))
@@ -236,16 +244,17 @@ class FixedHorizonOcp:
                 time.perf_counter() - started, "infeasible by the extreme-profile test",
             )  # fmt: skip
         guess = np.clip(u_ref, lim.accel_min_mps2, lim.accel_max_mps2)
-        sol = self._solver(
-            x0=guess,
-            p=params,
-            lbx=[lim.accel_min_mps2] * n,
-            ubx=[lim.accel_max_mps2] * n,
-            lbg=lbg,
-            ubg=ubg,
-        )
-        elapsed = time.perf_counter() - started
-        stats = self._solver.stats()
+        with IPOPT_LOCK:
+            sol = self._solver(
+                x0=guess,
+                p=params,
+                lbx=[lim.accel_min_mps2] * n,
+                ubx=[lim.accel_max_mps2] * n,
+                lbg=lbg,
+                ubg=ubg,
+            )
+            elapsed = time.perf_counter() - started
+            stats = self._solver.stats()
         status = classify(stats, violation(np.asarray(sol["g"]).ravel(), lbg, ubg))
         iterations = int(stats.get("iter_count", 0))
         message = str(stats.get("return_status", ""))

@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from planner.casadi_params import ParameterVector
-from planner.ipopt import classify, ipopt_options, violation
+from planner.ipopt import IPOPT_LOCK, classify, ipopt_options, violation
 from planner.problems import (
     INF,
     MIN_LATERAL_SPEED_MPS,
@@ -109,19 +109,20 @@ class LateralOcp:
         lbx = np.concatenate((lb_states, [-phi] * n, [0.05]))
         ubx = np.concatenate((ub_states, [phi] * n, [horizon_max_s]))
         zeros = np.zeros(self._n_g)
-        started = time.perf_counter()
-        sol = self._solver(
-            x0=z0,
-            p=self._params.pack(
-                v=speed_mps, y0=y0, y_target=y_target, alpha_phi=alpha_phi, alpha_t=alpha_t
-            ),
-            lbx=lbx,
-            ubx=ubx,
-            lbg=zeros,
-            ubg=zeros,
-        )
-        elapsed = time.perf_counter() - started
-        stats = self._solver.stats()
+        with IPOPT_LOCK:
+            started = time.perf_counter()
+            sol = self._solver(
+                x0=z0,
+                p=self._params.pack(
+                    v=speed_mps, y0=y0, y_target=y_target, alpha_phi=alpha_phi, alpha_t=alpha_t
+                ),
+                lbx=lbx,
+                ubx=ubx,
+                lbg=zeros,
+                ubg=zeros,
+            )
+            elapsed = time.perf_counter() - started
+            stats = self._solver.stats()
         status = classify(stats, violation(np.asarray(sol["g"]).ravel(), zeros, zeros))
         message = str(stats.get("return_status", ""))
         if status is not SolveStatus.OPTIMAL:

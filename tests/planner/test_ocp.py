@@ -2,6 +2,7 @@
 constraints and verdicts where constraints are."""
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -223,3 +224,29 @@ def test_lateral_ocp_reaches_the_fast_lane(
     # a costlier steering makes the move slower
     slow = lateral_ocp.solve(3.0, 100.0, 29.5, alpha_phi=100.0, alpha_t=ALPHA_T)
     assert slow.move_time_s > result.move_time_s
+
+
+def test_ipopt_solves_from_several_threads_agree_with_one_thread(
+    lateral_ocp: LateralOcp, vehicle_ocp: FixedHorizonOcp
+) -> None:
+    """The service solves from a pool of threads (and warms its solvers in one): IPOPT's
+    MUMPS keeps global state and a solver's stats describe its last call, so concurrent
+    solves are serialized; each thread gets its own problem's answer."""
+    alphas = [0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0]
+    alone = {a: lateral_ocp.solve(3.0, 100.0, 29.5, alpha_phi=a, alpha_t=ALPHA_T) for a in alphas}
+    keep = vehicle_ocp.solve(problem(OcpKind.KEEP_LANE))
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        lateral = list(
+            pool.map(
+                lambda a: (a, lateral_ocp.solve(3.0, 100.0, 29.5, alpha_phi=a, alpha_t=ALPHA_T)),
+                alphas * 3,
+            )
+        )
+        longitudinal = list(
+            pool.map(lambda _: vehicle_ocp.solve(problem(OcpKind.KEEP_LANE)), range(12))
+        )
+    for a, result in lateral:
+        assert result.status is alone[a].status
+        assert result.move_time_s == pytest.approx(alone[a].move_time_s, rel=1e-9)
+    for result in longitudinal:
+        assert result.status is keep.status and result.cost == pytest.approx(keep.cost, rel=1e-9)
