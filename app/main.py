@@ -6,6 +6,7 @@ uvicorn --factory app.main:create_app
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import re
@@ -25,12 +26,14 @@ from starlette.routing import Match
 
 from app.api import auditor, operator, stream, vehicle
 from app.api.stream import Streams
+from app.clock import WallClock
 from app.errors import STATUS, status_of
 from app.housekeeping import Housekeeping
 from app.logs import RequestIdMiddleware, check_single_worker, protect_uvicorn_loggers, startup_line
 from app.metrics import Metrics
 from app.middleware import RequestGuard
 from app.openapi import add_docs
+from app.push import Hub
 from app.reports import ReportWriter
 from app.settings import PLACEHOLDER, Settings, get_settings
 from app.sp import SocialPlanner
@@ -84,9 +87,15 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         app.state.head_revision = head_revision(settings.database_url)
         app.state.report_writer = writer = ReportWriter(registry.reports.record)
         app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
+        hub: Hub = app.state.hub
+        hub.bind(asyncio.get_running_loop())
+        sp.maneuvers.listeners.append(hub)
+        app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock)
         writer.start()
         chores.start(warm_up=settings.warm_up_on_start)
+        wall.start()
         yield
+        await wall.stop()
         await chores.stop()
         await writer.stop()
         engine.dispose()
@@ -102,6 +111,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
     app.state.streams = Streams(settings)
+    app.state.hub = Hub(metrics)
     for router in ROUTERS:
         app.include_router(router)
     _add_middleware(app, metrics)

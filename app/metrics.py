@@ -52,5 +52,38 @@ class Metrics:
             registry=self.registry,
         )
 
+        self.tick_lateness = Histogram(
+            "sp_tick_lateness_seconds",
+            "how late a wall tick started after t_k plus the report grace",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.tick_duration = Histogram(
+            "sp_tick_seconds",
+            "a tick from its start to stored, assessed and pushed",
+            ["clock"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.tick_overruns = Counter(
+            "sp_tick_overruns_total",
+            "wall ticks that finished after their sampling period ended (never skipped)",
+            registry=self.registry,
+        )
+        self.lost_vehicles = Counter(
+            "sp_lost_vehicles_total",
+            "participants silent past the bound at a wall tick (their maneuver ends)",
+            registry=self.registry,
+        )
+        self.pushes = Counter(
+            "sp_pushes_total", "frames pushed to open streams", registry=self.registry
+        )
+        self.push_delivery = Histogram(
+            "sp_push_delivery_seconds",
+            "from a tick's start to the last participant's stream sending its frame",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

@@ -90,6 +90,24 @@ class Settings(BaseSettings):
     """How often the service expires the periods (and pending transfers) past their
     deadline, ends idle maneuvers and seals the ledger's journal."""
 
+    # -- the SP's clock -----------------------------------------------------------------
+    default_clock: Literal["stepped", "wall"] = "stepped"
+    """The clock of a maneuver whose request names none: ``stepped`` (its CAV asks for
+    each t_k) or ``wall`` (the SP ticks at t_0 + k Delta on the road's clock, ``wire.clock``)."""
+    report_grace_s: float = Field(default=0.05, ge=0)
+    """A wall tick for t_k starts this long after t_k, so that the reports generated at
+    t_k are in (their flight time: ETSI asks 100 ms at most of a CAM's latency); its
+    lateness is counted from then."""
+    lost_after_periods: float = Field(default=3.0, gt=0)
+    """A participant silent for longer than this many sampling periods at a wall tick is
+    lost: the maneuver ends (C keeps its lane) and every participant is told why."""
+    wall_clock_skew_max_s: float = Field(default=1.0, gt=0)
+    """A wall maneuver starts only when C's latest report lies this close to the road's
+    clock now (a vehicle on another clock could never be ticked on time)."""
+    tick_concurrency: int = Field(default=8, ge=1, le=64)
+    """Wall ticks of different maneuvers run at once in worker threads (their solves
+    share the process's cores; IPOPT solves one at a time)."""
+
     @model_validator(mode="after")
     def _real_secrets_outside_development(self) -> Settings:
         for name in ("operator_token", "auditor_token"):

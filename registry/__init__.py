@@ -22,7 +22,7 @@ from sqlalchemy import Engine
 from db.base import Base
 from db.ids import ID_REGEX
 from registry.config.service import ConfigStore
-from registry.maneuvers.records import ManeuverRecord, StoredTick
+from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 from registry.maneuvers.service import ManeuverStore
 from registry.reports.records import (
     MAX_BATCH_REPORTS,
@@ -75,6 +75,7 @@ __all__ = [
     "ManeuverRecord",
     "Registry",
     "StateReport",
+    "ScheduledManeuver",
     "StoredTick",
     "VehicleRecord",
 ]

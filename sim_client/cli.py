@@ -52,6 +52,11 @@ class Solver(StrEnum):
     ipopt = "ipopt"
 
 
+class Clock(StrEnum):
+    stepped = "stepped"
+    wall = "wall"
+
+
 class LogFormat(StrEnum):
     json = "json"
     text = "text"
@@ -101,6 +106,13 @@ SolverOption = Annotated[
     Solver | None, typer.Option(help="OCP solvers: fast or ipopt; default: the scenario's.")
 ]
 ModeOption = Annotated[Mode, typer.Option(help="Cost controllers acting (none: the baseline).")]
+ClockOption = Annotated[
+    Clock,
+    typer.Option(
+        help="stepped: C asks for each t_k; wall: the SP ticks by itself in real time and "
+        "pushes the references (through a service)."
+    ),
+]
 OverwriteOption = Annotated[
     bool, typer.Option(help="Replace a results folder that holds other inputs.")
 ]
@@ -263,14 +275,14 @@ def _service(
         yield service
 
 
-def _runner(service: Service | None) -> Runner:
+def _runner(service: Service | None, clock: str = "stepped") -> Runner:
     from sim_client import experiments
 
     if service is None:
         return experiments.in_process
     from sim_client.service_runs import service_runner
 
-    return service_runner(service)
+    return service_runner(service, clock)
 
 
 # -- commands -------------------------------------------------------------------------------
@@ -291,19 +303,23 @@ def run(
     operator_token: OperatorOption = None,
     auditor_token: AuditorOption = None,
     overwrite: OverwriteOption = False,
+    clock: ClockOption = Clock.stepped,
 ) -> None:
     """One closed-loop run of a scenario: summary.json, series, CSVs, figures (and a GIF)."""
     with _guard():
         loaded = _scenario(scenario_name, scenario, set_, seed, solver)
+        through_service = through_service or clock is Clock.wall
         runner = "service" if through_service or server else "in-process"
-        inputs = _inputs("run", loaded, mode=mode.value, seed=seed, runner=runner)
+        inputs = _inputs(
+            "run", loaded, mode=mode.value, seed=seed, runner=runner, clock=clock.value
+        )
         started = time.perf_counter()
         from planner.compliance import ControllerMode
         from sim_client import console, experiments
 
         with _results(out, inputs, loaded, overwrite) as folder:
             with _service(through_service, server, operator_token, auditor_token) as service:
-                result = _runner(service)(loaded, ControllerMode(mode.value))
+                result = _runner(service, clock.value)(loaded, ControllerMode(mode.value))
             summary = experiments.write_run(result, folder)
             if animate:
                 from sim_client.animation import animate as write_gif
@@ -525,17 +541,35 @@ def scenarios() -> None:
     typer.echo("random\ta random draw of 5 fast-lane vehicles on the paper's parameters (--seed)")
 
 
-@cli.command(
-    "sim",
-    hidden=True,
-    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+sim_cli = typer.Typer(
+    help="Runs played through a Social Planner service (embedded, or --server URL).",
+    no_args_is_help=True,
 )
-def sim_moved() -> None:
-    """The commands of earlier versions (`ccc sim run|experiment|periods`)."""
-    raise _fail(
-        "`ccc sim ...` is gone: `ccc run`, `ccc experiment` and `ccc periods` run in-process, "
-        "through an embedded service with --through-service, or through --server URL"
-    )
+cli.add_typer(sim_cli, name="sim")
+
+
+@sim_cli.command("run")
+def sim_run(
+    out: OutOption,
+    scenario_name: ScenarioArgument = None,
+    scenario: ScenarioOption = None,
+    set_: SetOption = None,
+    seed: SeedOption = None,
+    mode: ModeOption = Mode.both,
+    solver: SolverOption = None,
+    clock: ClockOption = Clock.stepped,
+    server: ServerOption = None,
+    operator_token: OperatorOption = None,
+    auditor_token: AuditorOption = None,
+    overwrite: OverwriteOption = False,
+) -> None:
+    """One run through the service: stepped (C asks for each t_k) or --clock wall (the SP
+    ticks by itself, the vehicles are paced in real time, report over their streams and
+    act on the pushed references)."""
+    run(
+        out, scenario_name, scenario, set_, seed, mode, solver, False, True, server,
+        operator_token, auditor_token, overwrite, clock,
+    )  # fmt: skip
 
 
 def main() -> None:

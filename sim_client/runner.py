@@ -11,6 +11,8 @@ stays committed: what was charged so far is posted, the rest refunded.
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -20,12 +22,22 @@ import httpx
 
 from planner.compliance import ControllerMode
 from planner.record import TickRecord
-from sim.closed_loop import build_world, max_ticks
+from sim.closed_loop import build_world, max_ticks, run_closed_loop
 from sim.results import RunResult
 from sim.scenario import Scenario
 from sim.world import KinematicWorld
-from sim_client.sdk import AuditorClient, Conflict, OperatorClient, SPError, VehicleClient
+from sim_client.sdk import (
+    AuditorClient,
+    Conflict,
+    OperatorClient,
+    ServiceUnreachable,
+    SPError,
+    VehicleClient,
+)
+from sim_client.sdk.stream import VehicleStream
 from sim_client.sdk.vehicle import state_report
+from wire.clock import ClockMode, road_time_s
+from wire.schemas import PushedAdvice, PushedEnded, PushedTick
 
 
 @dataclass
@@ -216,4 +228,194 @@ def _report_all(fleet: Fleet, world: KinematicWorld) -> None:
     with ThreadPoolExecutor(max_workers=min(REPORTERS, len(reports))) as pool:
         acks = pool.map(lambda vid: fleet.vehicles[vid].report(reports[vid]), reports)
         for _ in acks:  # every report acknowledged (or its error raised) before the tick
+            pass
+
+
+@dataclass
+class WallStats:
+    """What a wall-clock run saw of the SP's pushes."""
+
+    pushes: dict[str, int] = field(default_factory=dict)
+    """Pushed advice received, per vehicle."""
+    late_ticks: int = 0
+    """Periods at whose end C had not yet been pushed that period's tick (the vehicles
+    kept following their last references)."""
+    ended_reason: str | None = None
+    arrival_ms: list[float] = field(default_factory=list)
+    """For each tick C received: from t_k to its arrival, in ms."""
+
+
+def play_wall(
+    service: Service,
+    scenario: Scenario,
+    mode: ControllerMode,
+    run_id: str,
+    fleet: Fleet | None = None,
+    toll_tokens: int = 20,
+    top_up_tokens: int = 100,
+    progress: Callable[[int], None] | None = None,
+    config: dict[str, Any] | None = None,
+    stats: WallStats | None = None,
+) -> RunResult:
+    """One lane change on the SP's own clock: the vehicles are paced in real time on the
+    road's clock (``wire.clock``), report over their streams at every t_k, and act on
+    the references the SP pushes (C's stream carries each tick's whole record); nobody
+    asks for a tick."""
+    fleet = fleet if fleet is not None else Fleet()
+    stats = stats if stats is not None else WallStats()
+    operator = service.operator
+    _register(service, scenario, fleet)
+    humans = [v.id for v in scenario.fast_lane if v.kind == "HDV"]
+    for h in humans:
+        if top_up_tokens > 0:
+            operator.top_up(h, top_up_tokens, f"{run_id}-topup-{h}")
+    operator.set_config({**(config or {}), "controller_mode": mode.value})
+    committed = {h: service.auditor.wallet(h).available_tokens for h in humans}
+    _warm_up(scenario)
+    delta = scenario.maneuver.sampling_period_s
+    start_s = (math.floor(road_time_s() / delta) + 2) * delta  # a grid instant ahead
+    world = build_world(scenario, start_s)
+    period = run_id if humans else None
+    if period is not None:
+        operator.open_period(period, {h: toll_tokens for h in humans}, scenario.merging.id)
+    streams = {
+        vid: VehicleStream(service.base_url, vid, client.credential).open()
+        for vid, client in fleet.vehicles.items()
+        if vid in {v.id for v in scenario.vehicles}
+    }
+    try:
+        records = _wall_maneuver(streams, fleet, world, scenario, run_id, period, progress, stats)
+    except BaseException:
+        if period is not None:
+            _close_after_interruption(service, period)
+        raise
+    finally:
+        for vid, stream in streams.items():
+            stats.pushes[vid] = stats.pushes.get(vid, 0) + sum(
+                1 for p in stream.pushes if isinstance(p, PushedAdvice)
+            )
+            stream.close()
+    tokens: dict[str, dict[str, int]] = {}
+    if period is not None:
+        operator.close_period(period)
+        for h in humans:
+            forfeited = committed[h] - service.auditor.wallet(h).available_tokens
+            tokens[h] = {
+                "committed": toll_tokens,
+                "forfeited": forfeited,
+                "refunded": toll_tokens - forfeited,
+            }
+    verified = service.auditor.verify().clean
+    fleet.runs += 1
+    trace = world.trace.shifted(-start_s)
+    return RunResult(scenario, mode, records, trace, ledger_verified=verified, tokens=tokens)
+
+
+_warm: set[str] = set()
+
+
+def _warm_up(scenario: Scenario) -> None:
+    """Compile the world's solvers (the human drivers answer by eq. 19) before the vehicles
+    are paced in real time: a first call that compiles would make them late."""
+    if scenario.maneuver.solver.value in _warm:
+        return
+    run_closed_loop(scenario)
+    _warm.add(scenario.maneuver.solver.value)
+
+
+FIRST_TICK_WAIT_S = 1.0
+"""How long C waits for the first pushed tick after its request was answered."""
+REPORT_SLACK_S = 0.03
+"""How long after t_(k+1) the vehicles wait for tick k before they report t_(k+1) on
+their last references: less than the SP's report grace (50 ms by default), so that a
+tick pushed a little late still shapes the next reports."""
+
+
+def _sleep_until(road_s: float) -> None:
+    left = road_s - road_time_s()
+    if left > 0:
+        time.sleep(left)
+
+
+def _wall_maneuver(
+    streams: dict[str, VehicleStream],
+    fleet: Fleet,
+    world: KinematicWorld,
+    scenario: Scenario,
+    run_id: str,
+    period_id: str | None,
+    progress: Callable[[int], None] | None,
+    stats: WallStats,
+) -> list[TickRecord]:
+    delta = scenario.maneuver.sampling_period_s
+    cav = scenario.merging.id
+    _sleep_until(world.time_s)
+    _report_over(streams, world)
+    fleet.vehicles[cav].request_lane_change(
+        run_id, scenario.obstacle.id, period_id, clock=ClockMode.WALL
+    )
+    records: list[TickRecord] = []
+    last: TickRecord | None = None
+    for k in range(max_ticks(scenario)):
+        # tick 0 is pushed as the request is answered; tick k at t_k plus the SP's grace
+        until = world.time_s + delta + REPORT_SLACK_S
+        if k == 0:
+            until = max(until, road_time_s() + FIRST_TICK_WAIT_S)
+        record = _pushed_tick(streams[cav], run_id, k, until, stats)
+        if isinstance(record, str):
+            stats.ended_reason = record
+            break
+        if record is None or record.k < k:
+            stats.late_ticks += 1  # the vehicles follow the newest references they have
+            if record is None or (last is not None and record.k <= last.k):
+                if last is None:
+                    raise ServiceUnreachable(f"{run_id}: the SP pushed no tick at t_0")
+                record = last
+        if last is None or record.k > last.k:
+            records.append(record)
+            if progress is not None:
+                progress(record.k)
+            if record.phase.ended:
+                break
+        last = record
+        world.advance(record, delta)
+        _sleep_until(world.time_s)
+        _report_over(streams, world)
+    return records
+
+
+def _pushed_tick(
+    stream: VehicleStream, maneuver_id: str, k: int, until_s: float, stats: WallStats
+) -> TickRecord | str | None:
+    """Tick k of the maneuver as pushed to C, waiting until ``until_s`` on the road's clock;
+    when it has not come by then, the newest earlier tick that came meanwhile (or None);
+    the reason when the maneuver ended early."""
+    newest: TickRecord | None = None
+    while True:
+        left = until_s - road_time_s()
+        pushed = stream.pushed(timeout_s=max(0.0, left)) if left > 0 else None
+        if pushed is None:
+            return newest
+        if isinstance(pushed, PushedAdvice):
+            stats.pushes[stream.station_id] = stats.pushes.get(stream.station_id, 0) + 1
+        if isinstance(pushed, PushedEnded) and pushed.maneuver_id == maneuver_id:
+            return pushed.reason
+        if isinstance(pushed, PushedTick) and pushed.maneuver_id == maneuver_id:
+            if pushed.k >= k:
+                stats.arrival_ms.append(1000 * (road_time_s() - pushed.time_s))
+                return pushed.record
+            if newest is None or pushed.k > newest.k:
+                newest = pushed.record
+
+
+def _report_over(streams: dict[str, VehicleStream], world: KinematicWorld) -> None:
+    """Every vehicle reports its state at the world's time over its own stream."""
+    reports = {
+        vid: state_report(
+            world.time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, world.acceleration_mps2(vid)
+        )
+        for vid, s in world.states().items()
+    }
+    with ThreadPoolExecutor(max_workers=min(REPORTERS, len(reports))) as pool:
+        for _ in pool.map(lambda vid: streams[vid].report(reports[vid]), reports):
             pass

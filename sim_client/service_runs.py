@@ -13,7 +13,7 @@ from sim.results import RunResult
 from sim.scenario import Scenario
 from sim_client.console import progress_console
 from sim_client.experiments import Runner
-from sim_client.runner import Fleet, Service, play
+from sim_client.runner import Fleet, Service, play, play_wall
 
 
 def valid_id(text: str) -> str:
@@ -21,8 +21,9 @@ def valid_id(text: str) -> str:
     return cleaned[:64]
 
 
-def service_runner(service: Service) -> Runner:
-    """A runner playing every run through ``service``, one fleet for all of them."""
+def service_runner(service: Service, clock: str = "stepped") -> Runner:
+    """A runner playing every run through ``service``, one fleet for all of them; with
+    ``clock = wall`` the SP ticks by itself and the vehicles are paced in real time."""
     fleet = Fleet()
     invocation = secrets.token_hex(3)  # keeps run ids unique across invocations
 
@@ -36,6 +37,15 @@ def service_runner(service: Service) -> Runner:
             transient=True,
         ) as bar:
             task = bar.add_task(run_id, total=max_ticks(scenario))
+            if clock == "wall":
+                return play_wall(
+                    service,
+                    scenario,
+                    mode,
+                    run_id,
+                    fleet,
+                    progress=lambda k: bar.update(task, completed=k + 1),
+                )
             return play(
                 service,
                 scenario,

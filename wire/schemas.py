@@ -15,6 +15,7 @@ from typing import Annotated, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from planner.record import LateralRecord, Phase, TickRecord, TrajectoryRecord
+from wire.clock import ClockMode
 from wire.limits import ID_REGEX, MAX_BATCH_REPORTS, MAX_OBSERVATIONS, STATION_TYPES
 
 ID = Field(pattern=ID_REGEX)
@@ -229,6 +230,9 @@ class ManeuverCreate(_In):
     period_id: str | None = Field(default=None, pattern=ID_REGEX)
     continue_from_period: str | None = Field(default=None, pattern=ID_REGEX)
     """Seed C and each driver's c_i and M̄_i with how that period ended."""
+    clock: Literal["stepped", "wall"] | None = None
+    """``stepped`` (the CAV asks for each t_k) or ``wall`` (the SP ticks on the road's
+    clock by itself and pushes the advice); the operator's default when left out."""
 
 
 class ManeuverRead(_Out):
@@ -240,7 +244,8 @@ class ManeuverRead(_Out):
     phase: Phase
     next_k: int
     ended_reason: str | None = None
-    """Why it ended early (abandoned, aborted by the operator)."""
+    """Why it ended early (abandoned, aborted by the operator, a vehicle lost)."""
+    clock: ClockMode = ClockMode.STEPPED
 
 
 class ResetRead(BaseModel):
@@ -370,6 +375,34 @@ class WsTick(_In):
 class WsAdvice(_In):
     type: Literal["advice"]
     maneuver_id: str = ID
+
+
+class PushedAdvice(AdviceRead):
+    """Pushed on the vehicle's stream after every tick of a maneuver it takes part in
+    (``{"type": "advice", "pushed": true, ...}``), and sent at once when a stream opens
+    while a maneuver is under way; the same record a long poll or an SSE event carries."""
+
+    type: Literal["advice"] = "advice"
+    pushed: Literal[True] = True
+
+
+class PushedTick(TickRead):
+    """Pushed to the maneuver's CAV after every tick (``{"type": "tick", "pushed": true,
+    ...}``): the whole tick record, as a stepped CAV gets it in the tick's answer."""
+
+    type: Literal["tick"] = "tick"
+    pushed: Literal[True] = True
+
+
+class PushedEnded(_Out):
+    """Pushed to every participant when a maneuver ends early (a vehicle lost, aborted,
+    abandoned): C keeps its lane."""
+
+    type: Literal["ended"] = "ended"
+    pushed: Literal[True] = True
+    maneuver_id: str
+    phase: Phase
+    reason: str
 
 
 class HealthRead(BaseModel):

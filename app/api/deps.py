@@ -15,6 +15,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from app.errors import Forbidden, Unauthorized
 from app.metrics import Metrics
+from app.push import Hub
 from app.reports import ReportWriter
 from app.security import same_secret
 from app.settings import Settings
@@ -43,7 +44,13 @@ async def writer_of(request: Request) -> ReportWriter:
     return writer
 
 
+async def hub_of(request: Request) -> Hub:
+    hub: Hub = request.app.state.hub
+    return hub
+
+
 PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
+HubDep = Annotated[Hub, Depends(hub_of)]
 SettingsDep = Annotated[Settings, Depends(settings_of)]
 MetricsDep = Annotated[Metrics, Depends(metrics_of)]
 WriterDep = Annotated[ReportWriter, Depends(writer_of)]

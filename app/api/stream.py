@@ -3,6 +3,10 @@
 Messages are JSON objects with a ``type``: ``report`` -> ``ack``, ``tick`` -> ``tick``,
 ``advice`` -> ``advice``; an error is ``{"type": "error", "status", "detail"}`` and the
 stream stays open. Close codes: 4401 no or bad credential, 4403 another vehicle's stream.
+Pushed without asking (``"pushed": true``): after every tick of a maneuver the vehicle
+takes part in, its ``advice`` (and, to the maneuver's CAV, the whole ``tick``); an
+``ended`` when a maneuver ends early; on opening, the latest advice of every maneuver
+under way that the vehicle takes part in.
 """
 
 from __future__ import annotations
@@ -18,15 +22,16 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app.api.deps import authenticate, credential_of
-from app.api.vehicle import advice_read, run_tick, store_reports
+from app.api.vehicle import run_tick, store_reports
 from app.errors import Unauthorized, status_of
 from app.limits import PerVehicle
 from app.metrics import Metrics
+from app.push import Hub, Subscription, advice_read
 from app.reports import ReportWriter
 from app.settings import Settings
 from app.sp import SocialPlanner
 from registry import VehicleRecord
-from wire.schemas import TickRead, WsAdvice, WsReport, WsTick
+from wire.schemas import PushedAdvice, TickRead, WsAdvice, WsReport, WsTick
 
 log = logging.getLogger("app")
 router = APIRouter(prefix="/v1")
@@ -174,12 +179,64 @@ async def _serve(
 ) -> None:
     metrics: Metrics = websocket.app.state.metrics
     writer: ReportWriter = websocket.app.state.report_writer
+    hub: Hub = websocket.app.state.hub
+    sending = asyncio.Lock()
+    subscription = hub.subscribe(vehicle.vehicle_id)
+    pusher = asyncio.get_running_loop().create_task(_push(websocket, sending, subscription))
+    try:
+        for text in await run_in_threadpool(_current_advice, sp, vehicle.vehicle_id):
+            async with sending:
+                await websocket.send_text(text)
+        await _receive(websocket, sp, settings, streams, vehicle, raw, metrics, writer, sending)
+    finally:
+        pusher.cancel()
+        hub.unsubscribe(subscription)
+
+
+def _current_advice(sp: SocialPlanner, vehicle_id: str) -> list[str]:
+    """The latest advice of each maneuver under way that the vehicle takes part in (a
+    stream that reconnects mid-maneuver is up to date at once)."""
+    texts = []
+    for maneuver in sp.views.maneuvers_of(vehicle_id):
+        if maneuver.phase in ("completed", "failed") or maneuver.next_k == 0:
+            continue
+        advice = advice_read(sp.views.advice(vehicle_id, maneuver.maneuver_id))
+        texts.append(PushedAdvice(**advice.model_dump()).model_dump_json())
+    return texts
+
+
+async def _push(websocket: WebSocket, sending: asyncio.Lock, subscription: Subscription) -> None:
+    """Send what the hub pushes, as it comes (the receive loop runs beside it)."""
+    while True:
+        frame = await subscription.queue.get()
+        try:
+            async with sending:
+                await websocket.send_text(frame.text)
+        except Exception:  # noqa: BLE001 - the stream closed: the receive loop ends it
+            return
+        finally:
+            if frame.delivery is not None:
+                frame.delivery.sent()
+
+
+async def _receive(
+    websocket: WebSocket,
+    sp: SocialPlanner,
+    settings: Settings,
+    streams: Streams,
+    vehicle: VehicleRecord,
+    raw: str,
+    metrics: Metrics,
+    writer: ReportWriter,
+    sending: asyncio.Lock,
+) -> None:
     checked = time.monotonic()
     while True:
         if time.monotonic() - checked >= settings.credential_recheck_s:
             again = await _vehicle_of(sp, raw)
             if again is None or again.vehicle_id != vehicle.vehicle_id:
-                await websocket.close(code=4401, reason="the credential was rotated or expired")
+                async with sending:
+                    await websocket.close(code=4401, reason="the credential was rotated or expired")
                 return
             checked = time.monotonic()
         try:
@@ -189,13 +246,17 @@ async def _serve(
         except WebSocketDisconnect:
             return
         except KeyError:  # a binary frame
-            await websocket.send_json(error_frame(422, "not JSON"))
+            async with sending:
+                await websocket.send_json(error_frame(422, "not JSON"))
             continue
         message, problem = _parse(text, settings.ws_max_message_bytes)
         if problem is None and not streams.budget.take(vehicle.vehicle_id):
             metrics.websocket_messages.labels("rate_limited").inc()
             problem = error_frame(429, "message rate over the limit")
         if problem is not None:
-            await websocket.send_json(problem)
+            async with sending:
+                await websocket.send_json(problem)
             continue
-        await websocket.send_json(await _answer(sp, writer, metrics, vehicle, message))
+        answer = await _answer(sp, writer, metrics, vehicle, message)
+        async with sending:
+            await websocket.send_json(answer)

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+import asyncio
+import time
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import Response, StreamingResponse
 
 from app.api.deps import (
     ERRORS,
     CurrentVehicle,
+    HubDep,
     ManeuverId,
     MetricsDep,
     PlannerDep,
@@ -17,9 +23,9 @@ from app.api.deps import (
     own,
 )
 from app.metrics import Metrics
+from app.push import advice_read
 from app.reports import ReportWriter
 from app.sp import SocialPlanner
-from app.sp.views import Advice
 from ledger.errors import InvalidInput
 from planner.record import TickRecord
 from registry import Observation, Outcome, StateReport, VehicleRecord
@@ -31,7 +37,6 @@ from wire.schemas import (
     ReportAck,
     ReportBatch,
     ReportCreate,
-    Role,
     TickCreate,
     TickRead,
     WalletRead,
@@ -90,25 +95,6 @@ async def store_reports(
     return ack
 
 
-def advice_read(advice: Advice) -> AdviceRead:
-    record = advice.record
-    return AdviceRead(
-        maneuver_id=advice.maneuver.maneuver_id,
-        station_id=advice.vehicle_id,
-        k=record.k,
-        time_s=record.time_s,
-        phase=record.phase,
-        role=Role(advice.role),
-        advised_trajectory=advice.advised_trajectory,
-        global_cost=record.costs_in_force.global_cost,
-        individual_cost=advice.individual_cost,
-        compliance_avg=advice.compliance_avg,
-        lateral_go=advice.lateral_go,
-        lateral=record.lateral,
-        references=record.references,
-    )
-
-
 def run_tick(
     sp: SocialPlanner, metrics: Metrics, vehicle: VehicleRecord, maneuver_id: str, time_s: float
 ) -> TickRecord:
@@ -135,19 +121,102 @@ async def report_state(
     return await store_reports(writer, metrics, vehicle, reports)
 
 
-@router.get("/vehicles/{station_id}/advice/{maneuver_id}", operation_id="get_advice")
-def advice(
+LONG_POLL_MAX_S = 30.0
+SSE_KEEPALIVE_S = 15.0
+
+
+@router.get(
+    "/vehicles/{station_id}/advice/{maneuver_id}",
+    operation_id="get_advice",
+    response_model=AdviceRead,
+    responses={204: {"description": "no tick after ``after_k`` within ``wait_s``"}},
+)
+async def advice(
     station_id: StationId,
     maneuver_id: ManeuverId,
     sp: PlannerDep,
+    hub: HubDep,
     vehicle: CurrentVehicle,
     k: Annotated[int | None, Query(ge=0, le=10**9, description="that tick's advice")] = None,
-) -> AdviceRead:
+    after_k: Annotated[
+        int | None, Query(ge=-1, le=10**9, description="long poll: wait for a later tick")
+    ] = None,
+    wait_s: Annotated[
+        float, Query(ge=0.0, le=LONG_POLL_MAX_S, description="how long a long poll waits")
+    ] = 10.0,
+) -> Any:
     """The caller's reference, the costs in force, its compliance, and C's lateral_go:
     after the latest tick, or after tick ``k`` (the advice the caller is assessed against
-    at tick k + 1)."""
+    at tick k + 1). With ``after_k``, a long poll: answered as soon as a tick later than
+    ``after_k`` is stored (or the maneuver has ended), 204 when none came in ``wait_s``."""
     own(vehicle, station_id)
-    return advice_read(sp.views.advice(vehicle.vehicle_id, maneuver_id, k))
+    if k is not None or after_k is None:
+        found = await run_in_threadpool(sp.views.advice, vehicle.vehicle_id, maneuver_id, k)
+        return advice_read(found)
+    deadline = time.monotonic() + wait_s
+    while True:
+        ticked = hub.next_tick(maneuver_id)
+        maneuver = await run_in_threadpool(sp.views.own_maneuver, vehicle.vehicle_id, maneuver_id)
+        if maneuver.next_k - 1 > after_k or (maneuver.phase_ended and maneuver.next_k > 0):
+            found = await run_in_threadpool(sp.views.advice, vehicle.vehicle_id, maneuver_id)
+            return advice_read(found)
+        left = deadline - time.monotonic()
+        if left <= 0 or maneuver.phase_ended:
+            return Response(status_code=204)
+        try:  # a tick in another process is seen at the latest one Delta later
+            await asyncio.wait_for(ticked.wait(), min(left, POLL_RECHECK_S))
+        except TimeoutError:
+            pass
+
+
+POLL_RECHECK_S = 0.1
+"""A waiting long poll reads the maneuver again this often, for ticks stored elsewhere."""
+
+
+@router.get(
+    "/vehicles/{station_id}/advice/{maneuver_id}/events",
+    operation_id="stream_advice",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
+async def advice_events(
+    station_id: StationId,
+    maneuver_id: ManeuverId,
+    sp: PlannerDep,
+    hub: HubDep,
+    vehicle: CurrentVehicle,
+) -> StreamingResponse:
+    """Server-Sent Events: the current advice at once (when there is a tick), then every
+    pushed advice of the maneuver (``event: advice``) and its early end (``event:
+    ended``); the stream closes when the maneuver has ended."""
+    own(vehicle, station_id)
+    maneuver = await run_in_threadpool(sp.views.own_maneuver, vehicle.vehicle_id, maneuver_id)
+    subscription = hub.subscribe(vehicle.vehicle_id)
+
+    async def events() -> AsyncIterator[str]:
+        try:
+            if maneuver.next_k > 0:
+                found = await run_in_threadpool(sp.views.advice, vehicle.vehicle_id, maneuver_id)
+                yield f"event: advice\ndata: {advice_read(found).model_dump_json()}\n\n"
+            if maneuver.phase_ended:
+                return
+            while True:
+                try:
+                    frame = await asyncio.wait_for(subscription.queue.get(), SSE_KEEPALIVE_S)
+                except TimeoutError:
+                    yield ": keep-alive\n\n"
+                    continue
+                if frame.delivery is not None:
+                    frame.delivery.sent()
+                if frame.maneuver_id != maneuver_id or frame.kind == "tick":
+                    continue
+                yield f"event: {frame.kind}\ndata: {frame.text}\n\n"
+                if frame.final:
+                    return
+        finally:
+            hub.unsubscribe(subscription)
+
+    return StreamingResponse(events(), media_type="text/event-stream")
 
 
 @router.get("/vehicles/{station_id}/maneuvers", operation_id="list_own_maneuvers")
@@ -177,6 +246,7 @@ def request_lane_change(
         body.obstacle_id,
         body.period_id,
         body.continue_from_period,
+        body.clock,
     )
     return ManeuverRead.model_validate(maneuver)
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 from app.errors import Conflict, Forbidden
 from app.limits import PerVehicle
@@ -29,10 +29,34 @@ from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
 from planner.vehicles import FAST_LANE, VehicleKind, lane_index
 from registry import ManeuverRecord, Registry, StoredTick
+from wire.clock import ClockMode, road_time_s
 
 MAX_TICK_ATTEMPTS = 3
 """How often a tick is decided again after another SP process stored the same maneuver's
 tick first (each attempt replays what that process stored)."""
+
+
+@dataclass(frozen=True)
+class Scheduled:
+    maneuver_id: str
+    next_k: int
+    start_s: float
+    delta_s: float
+
+
+@dataclass(frozen=True)
+class Lost:
+    """A wall tick that found participants silent past the bound: the maneuver ended."""
+
+    vehicles: list[str]
+
+
+class Listener(Protocol):
+    """Told of every stored tick and every maneuver that ends early (the push)."""
+
+    def ticked(self, maneuver: ManeuverRecord, record: TickRecord, started: float) -> None: ...
+
+    def ended(self, maneuver: ManeuverRecord, reason: str) -> None: ...
 
 
 class Maneuvers:
@@ -52,6 +76,7 @@ class Maneuvers:
             2 * settings.vehicle_requests_per_s,
             "lane-change and tick requests",
         )
+        self.listeners: list[Listener] = []
 
     # -- Step 1 --------------------------------------------------------------------------
 
@@ -62,8 +87,11 @@ class Maneuvers:
         obstacle_id: str,
         period_id: str | None,
         continue_from_period: str | None = None,
+        clock: str | None = None,
     ) -> ManeuverRecord:
-        """C asks; S(t_0) is taken from the latest reports."""
+        """C asks; S(t_0) is taken from the latest reports. A ``wall`` maneuver starts on
+        the road's Delta grid (every wall maneuver ticks at the same instants) and only
+        when C's clock is the road's."""
         self.requests.check(cav_id)
         cav = self.registry.vehicles.get(cav_id)
         if cav.station_type != "CAV":
@@ -82,7 +110,10 @@ class Maneuvers:
         period = None if period_id is None else self._open_period(period_id, cav_id)
         _, config = self.parameters.current()
         setup = self.parameters.setup(config)
+        mode = ClockMode(clock or self.settings.default_clock)
         start_s, participants = self._participants(cav_id, obstacle_id, config)
+        if mode is ClockMode.WALL:
+            start_s = self._wall_start(start_s, setup.sampling_period_s)
         if period is not None:
             self._check_tolls(period, participants)
         at_t0 = self._measure(participants, start_s, setup)
@@ -95,9 +126,26 @@ class Maneuvers:
             process.compliance.seed(
                 previous.global_cost, previous.individual_cost, previous.compliance_avg
             )
-        return self.registry.maneuvers.create(
-            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config
-        )
+        created = self.registry.maneuvers.create(
+            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config,
+            mode.value,
+        )  # fmt: skip
+        if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
+            self.tick_on_clock(maneuver_id, start_s, time.perf_counter())
+            return self.registry.maneuvers.get(maneuver_id)
+        return created
+
+    def _wall_start(self, reported_s: float, delta_s: float) -> float:
+        """t_0 of a wall maneuver: C's latest report on the road's Delta grid."""
+        now = road_time_s(self.clock())
+        skew = reported_s - now
+        if abs(skew) > self.settings.wall_clock_skew_max_s:
+            raise Conflict(
+                f"C's latest report is {skew:+.3f} s from the road's clock (seconds since "
+                f"2004-01-01 UTC, now {now:.3f}): a wall maneuver needs the vehicles on "
+                "the road's clock (or ask for clock = stepped)"
+            )
+        return round(reported_s / delta_s) * delta_s
 
     def _open_period(self, period_id: str, cav_id: str) -> PeriodRead:
         period = self.ledger.get_period(period_id)  # NotFound when unknown
@@ -162,20 +210,73 @@ class Maneuvers:
     # -- Steps 3-5 -----------------------------------------------------------------------
 
     def tick(self, cav_id: str, maneuver_id: str, time_s: float) -> TickRecord:
-        """Steps 3-5 at t_k, on the participants' reports nearest t_k. Idempotent per t_k."""
+        """Steps 3-5 at t_k, on the participants' reports nearest t_k. Idempotent per t_k.
+        A stepped maneuver's CAV asks; a wall maneuver is ticked by the SP only."""
         self.requests.check(cav_id)
+        started = time.perf_counter()
         for _ in range(MAX_TICK_ATTEMPTS):
             maneuver = self.registry.maneuvers.get(maneuver_id)
             if maneuver.cav_id != cav_id:
                 raise Forbidden("only the maneuver's CAV drives its ticks")
+            if maneuver.clock == ClockMode.WALL.value:
+                raise Conflict(
+                    "the SP ticks this maneuver on its own clock (wall): read the pushed "
+                    "advice, or long-poll it"
+                )
             done = self._replayed(maneuver, time_s)
             if done is not None:
                 return done
             try:
-                return self._advance(maneuver, time_s)
+                return self._advance(maneuver, time_s, started)
             except ConflictingUpdate:
                 continue  # another process ticked meanwhile: replay what it stored
         raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere: try again")
+
+    def tick_on_clock(self, maneuver_id: str, time_s: float, started: float) -> TickRecord | Lost:
+        """The SP's own tick of a wall maneuver at t_k: late reports are predicted (and
+        the tick says so); a participant silent past the bound is lost and the maneuver
+        ends (``Lost``). Idempotent per t_k like a stepped tick."""
+        for _ in range(MAX_TICK_ATTEMPTS):
+            maneuver = self.registry.maneuvers.get(maneuver_id)
+            done = self._replayed(maneuver, time_s)
+            if done is not None:
+                return done
+            lost = self._lost(maneuver, time_s)
+            try:
+                if lost:
+                    self.end(maneuver, f"lost: no report from {', '.join(lost)} "
+                             f"for over {self._lost_after_s(maneuver):g} s")  # fmt: skip
+                    return Lost(lost)
+                return self._advance(maneuver, time_s, started, wait=False)
+            except ConflictingUpdate:
+                continue
+        raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere")
+
+    def scheduled(self) -> list[Scheduled]:
+        """The wall maneuvers under way, with t_0, Delta and the k of their next tick."""
+        return [
+            Scheduled(
+                m.maneuver_id,
+                m.next_k,
+                m.start_s,
+                self.parameters.setup(m.config).sampling_period_s,
+            )
+            for m in self.registry.maneuvers.on_clock()
+        ]
+
+    def _lost_after_s(self, maneuver: ManeuverRecord) -> float:
+        delta = self.parameters.setup(maneuver.config).sampling_period_s
+        return self.settings.lost_after_periods * delta
+
+    def _lost(self, maneuver: ManeuverRecord, time_s: float) -> list[str]:
+        """The participants not heard from within the bound before t_k."""
+        oldest = time_s - self._lost_after_s(maneuver)
+        latest = self.registry.reports.latest(list(maneuver.participants))
+        return [
+            v
+            for v in maneuver.participants
+            if v not in latest or latest[v].generation_time_s < oldest
+        ]
 
     def _replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
         """The stored tick at ``time_s`` when it exists (completing its assessment); None
@@ -199,11 +300,13 @@ class Maneuvers:
             raise Conflict(f"the maneuver has ended ({maneuver.phase})")
         return None
 
-    def _advance(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord:
+    def _advance(
+        self, maneuver: ManeuverRecord, time_s: float, started: float, wait: bool = True
+    ) -> TickRecord:
         setup = self.parameters.setup(maneuver.config)
         measured = self.measurer.measure(
             maneuver.participants, self.humans(maneuver), time_s, setup.sampling_period_s,
-            setup.params.planner.limits,
+            setup.params.planner.limits, wait=wait,
         )  # fmt: skip
         states = measured.states
         infos = None
@@ -217,8 +320,10 @@ class Maneuvers:
             maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
             record.to_dict(),
         )  # fmt: skip
-        self.registry.maneuvers.save_tick(maneuver, snapshot(process), stored)
+        saved = self.registry.maneuvers.save_tick(maneuver, snapshot(process), stored)
         self._assess(maneuver, record)
+        for listener in self.listeners:
+            listener.ticked(saved, record, started)
         return record
 
     def _measure(
@@ -260,7 +365,10 @@ class Maneuvers:
         free = (
             maneuver.period_id is None or self.ledger.get_period(maneuver.period_id).last_k is None
         )
-        return self.registry.maneuvers.end(maneuver, reason, free_period=free)
+        ended = self.registry.maneuvers.end(maneuver, reason, free_period=free)
+        for listener in self.listeners:
+            listener.ended(ended, reason)
+        return ended
 
     def catch_up(self, maneuver: ManeuverRecord) -> None:
         """Assess the maneuver's last stored tick if a crash left it unassessed."""

@@ -52,6 +52,12 @@ class Advice:
         return self.record.lateral_go if self.vehicle_id == self.maneuver.cav_id else None
 
 
+@dataclass(frozen=True)
+class OwnManeuver:
+    next_k: int
+    phase_ended: bool
+
+
 class Views:
     def __init__(self, ledger: Ledger, registry: Registry, parameters: Parameters) -> None:
         self.ledger, self.registry, self.parameters = ledger, registry, parameters
@@ -63,6 +69,13 @@ class Views:
 
     def maneuver(self, maneuver_id: str) -> ManeuverRecord:
         return self.registry.maneuvers.get(maneuver_id)
+
+    def own_maneuver(self, vehicle_id: str, maneuver_id: str) -> OwnManeuver:
+        """Where a participant's maneuver stands (Forbidden to anyone else)."""
+        maneuver = self.registry.maneuvers.get(maneuver_id)
+        if vehicle_id not in maneuver.participants:
+            raise Forbidden(f"{vehicle_id!r} takes no part in maneuver {maneuver_id!r}")
+        return OwnManeuver(maneuver.next_k, maneuver.phase in ("completed", "failed"))
 
     def maneuvers_of(self, vehicle_id: str) -> list[ManeuverRecord]:
         return self.registry.maneuvers.of_vehicle(vehicle_id)

@@ -28,6 +28,10 @@ class ManeuverRow(Base):
     updated_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
     ended_reason: Mapped[str | None] = mapped_column(String(200))
     """Why the maneuver ended early (abandoned, aborted by the operator), else None."""
+    clock: Mapped[str] = mapped_column(String(8), server_default="stepped", default="stepped")
+    """``stepped`` (its CAV asks for each t_k) or ``wall`` (the SP ticks it by itself)."""
+    start_s: Mapped[float | None] = mapped_column(Double)
+    """t_0 (the snapshot's), for the SP's clock to find what is due without reading it."""
 
 
 class ParticipantRow(Base):

@@ -27,6 +27,7 @@ class ManeuverRecord:
     config: dict[str, Any]
     ended_reason: str | None = None
     updated_at_us: int = 0
+    clock: str = "stepped"
 
 
 @dataclass(frozen=True)
@@ -38,3 +39,13 @@ class StoredTick:
     lateral_go: bool
     record: dict[str, Any]
     """``planner.record.TickRecord.to_dict()`` of the tick."""
+
+
+@dataclass(frozen=True)
+class ScheduledManeuver:
+    """What the SP's clock needs of a wall maneuver to know when it is due."""
+
+    maneuver_id: str
+    next_k: int
+    start_s: float
+    config: dict[str, Any]

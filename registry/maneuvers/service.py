@@ -15,7 +15,7 @@ from db import transactions
 from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
 from db.ids import check_id
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow, ParticipantRow, PeriodCavRow
-from registry.maneuvers.records import ManeuverRecord, StoredTick
+from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 
 MAX_PAGE_SIZE = 1_000
 
@@ -37,6 +37,7 @@ def _record(row: Any) -> ManeuverRecord:
         json.loads(row.config_json),
         row.ended_reason,
         row.updated_at_us,
+        row.clock,
     )
 
 
@@ -67,11 +68,12 @@ class ManeuverStore:
         participants: Sequence[str],
         snapshot: dict[str, Any],
         config: dict[str, Any],
+        clock: str = "stepped",
     ) -> ManeuverRecord:
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
             maneuver_id, cav_id, obstacle_id, period_id, list(participants),
-            snapshot["phase"], int(snapshot["k"]), 0, snapshot, config,
+            snapshot["phase"], int(snapshot["k"]), 0, snapshot, config, clock=clock,
         )  # fmt: skip
 
         def write(conn: Connection) -> ManeuverRecord:
@@ -107,6 +109,8 @@ class ManeuverStore:
                     snapshot_json=_dumps(snapshot),
                     created_at_us=now,
                     updated_at_us=now,
+                    clock=clock,
+                    start_s=float(snapshot["start_s"]),
                 )
             )
             conn.execute(
@@ -232,6 +236,29 @@ class ManeuverStore:
                 .limit(limit)
             )
             return [_record(r) for r in conn.execute(query)]
+
+        return transactions.read(self.engine, read)
+
+    def on_clock(self, limit: int = 10_000) -> list[ScheduledManeuver]:
+        """The wall-clock maneuvers that have not ended, the oldest first."""
+
+        def read(conn: Connection) -> list[ScheduledManeuver]:
+            query = (
+                select(
+                    ManeuverRow.maneuver_id,
+                    ManeuverRow.next_k,
+                    ManeuverRow.start_s,
+                    ManeuverRow.config_json,
+                )
+                .where(ManeuverRow.clock == "wall", ManeuverRow.phase.not_in(ENDED_PHASES))
+                .order_by(ManeuverRow.created_at_us, ManeuverRow.maneuver_id)
+                .limit(limit)
+            )
+            return [
+                ScheduledManeuver(r.maneuver_id, r.next_k, r.start_s, json.loads(r.config_json))
+                for r in conn.execute(query)
+                if r.start_s is not None
+            ]
 
         return transactions.read(self.engine, read)
 

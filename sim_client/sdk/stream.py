@@ -6,17 +6,22 @@ message each way per report, tick or advice, answers typed as over REST.
 ...     tick = stream.tick("merge-1", 0.0)                          # TickRead
 ...     tick.record.lateral_go
 
-Error frames raise the REST errors (``InvalidInput``, ``Conflict``, ``RateLimited``, ...);
-the stream stays open. A refused credential closes it: ``Unauthorized`` (close code
-4401) or ``Forbidden`` (4403, another vehicle's stream).
+Frames the service pushes without being asked (``"pushed": true``: each tick's advice,
+the whole tick to the maneuver's CAV, a maneuver's early end) are kept aside while an
+answer is awaited and read with ``pushed()``. Error frames raise the REST errors
+(``InvalidInput``, ``Conflict``, ``RateLimited``, ...); the stream stays open. A refused
+credential closes it: ``Unauthorized`` (close code 4401) or ``Forbidden`` (4403, another
+vehicle's stream).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
-from typing import Any, TypeVar
+from collections import deque
+from typing import Annotated, Any, TypeVar
 
-from pydantic import TypeAdapter
+from pydantic import Field, TypeAdapter
 from websockets.asyncio.client import ClientConnection as AsyncConnection
 from websockets.asyncio.client import connect as connect_async
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
@@ -24,9 +29,21 @@ from websockets.sync.client import ClientConnection, connect
 
 from sim_client.sdk.core import bearer
 from sim_client.sdk.errors import Forbidden, ServiceUnreachable, SPError, Unauthorized, error_for
-from wire.schemas import AdviceRead, ReportAck, ReportCreate, TickRead
+from wire.schemas import (
+    AdviceRead,
+    PushedAdvice,
+    PushedEnded,
+    PushedTick,
+    ReportAck,
+    ReportCreate,
+    TickRead,
+)
 
 T = TypeVar("T")
+Pushed = PushedAdvice | PushedTick | PushedEnded
+PUSHED: TypeAdapter[Pushed] = TypeAdapter(
+    Annotated[PushedAdvice | PushedTick | PushedEnded, Field(discriminator="type")]
+)
 CLOSE_CODES: dict[int, type[SPError]] = {4401: Unauthorized, 4403: Forbidden}
 
 
@@ -57,6 +74,14 @@ def answer_of(raw: str | bytes, model: type[T], what: str) -> T:
     return TypeAdapter(model).validate_python(frame)
 
 
+def pushed_of(raw: str | bytes) -> Pushed | None:
+    """The frame as what was pushed, or None when it answers a request."""
+    frame: dict[str, Any] = json.loads(raw)
+    if frame.get("pushed") is not True:
+        return None
+    return PUSHED.validate_python(frame)
+
+
 def closed_error(exc: ConnectionClosed, what: str) -> SPError:
     code = exc.rcvd.code if exc.rcvd is not None else None
     reason = exc.rcvd.reason if exc.rcvd is not None else "connection lost"
@@ -75,6 +100,7 @@ class VehicleStream:
         self.url, self.station_id = stream_url(base_url, station_id), station_id
         self.credential, self.open_timeout_s = credential, open_timeout_s
         self.connection: ClientConnection | None = None
+        self.pushes: deque[Pushed] = deque(maxlen=64)
 
     def open(self) -> VehicleStream:
         try:
@@ -93,9 +119,31 @@ class VehicleStream:
         assert self.connection is not None, "open the stream first (or use it in a with)"
         try:
             self.connection.send(message)
-            return answer_of(self.connection.recv(), model, what)
+            while True:
+                raw = self.connection.recv()
+                pushed = pushed_of(raw)
+                if pushed is None:
+                    return answer_of(raw, model, what)
+                self.pushes.append(pushed)
         except ConnectionClosed as exc:
             raise closed_error(exc, what) from exc
+
+    def pushed(self, timeout_s: float | None = None) -> Pushed | None:
+        """The oldest pushed frame not read yet, waiting at most ``timeout_s`` for one
+        (None when none came)."""
+        assert self.connection is not None, "open the stream first (or use it in a with)"
+        if self.pushes:
+            return self.pushes.popleft()
+        try:
+            while True:
+                raw = self.connection.recv(timeout=timeout_s)
+                pushed = pushed_of(raw)
+                if pushed is not None:
+                    return pushed
+        except TimeoutError:
+            return None
+        except ConnectionClosed as exc:
+            raise closed_error(exc, f"pushes to {self.station_id}") from exc
 
     def report(self, report: ReportCreate) -> ReportAck:
         return self._exchange(report_message(report), ReportAck, f"report of {self.station_id}")
@@ -127,6 +175,7 @@ class AsyncVehicleStream:
         self.url, self.station_id = stream_url(base_url, station_id), station_id
         self.credential, self.open_timeout_s = credential, open_timeout_s
         self.connection: AsyncConnection | None = None
+        self.pushes: deque[Pushed] = deque(maxlen=64)
 
     async def open(self) -> AsyncVehicleStream:
         try:
@@ -144,9 +193,30 @@ class AsyncVehicleStream:
         assert self.connection is not None, "open the stream first (or use it in an async with)"
         try:
             await self.connection.send(message)
-            return answer_of(await self.connection.recv(), model, what)
+            while True:
+                raw = await self.connection.recv()
+                pushed = pushed_of(raw)
+                if pushed is None:
+                    return answer_of(raw, model, what)
+                self.pushes.append(pushed)
         except ConnectionClosed as exc:
             raise closed_error(exc, what) from exc
+
+    async def pushed(self, timeout_s: float | None = None) -> Pushed | None:
+        """The oldest pushed frame not read yet, waiting at most ``timeout_s``."""
+        assert self.connection is not None, "open the stream first (or use it in an async with)"
+        if self.pushes:
+            return self.pushes.popleft()
+        try:
+            async with asyncio.timeout(timeout_s):
+                while True:
+                    pushed = pushed_of(await self.connection.recv())
+                    if pushed is not None:
+                        return pushed
+        except TimeoutError:
+            return None
+        except ConnectionClosed as exc:
+            raise closed_error(exc, f"pushes to {self.station_id}") from exc
 
     async def report(self, report: ReportCreate) -> ReportAck:
         what = f"report of {self.station_id}"

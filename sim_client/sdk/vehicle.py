@@ -16,6 +16,7 @@ import httpx
 from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, AsyncSession, SyncSession
 from sim_client.sdk.retry import RetryPolicy
+from wire.clock import ClockMode
 from wire.schemas import (
     AdviceRead,
     ManeuverCreate,
@@ -52,12 +53,14 @@ def lane_change(
     obstacle_id: str,
     period_id: str | None = None,
     continue_from_period: str | None = None,
+    clock: ClockMode | None = None,
 ) -> ManeuverCreate:
     return ManeuverCreate(
         maneuver_id=maneuver_id,
         obstacle_id=obstacle_id,
         period_id=period_id,
         continue_from_period=continue_from_period,
+        clock=None if clock is None else ClockMode(clock).value,
     )
 
 
@@ -104,9 +107,11 @@ class VehicleClient:
         obstacle_id: str,
         period_id: str | None = None,
         continue_from_period: str | None = None,
+        clock: ClockMode | None = None,
     ) -> ManeuverRead:
-        """A CAV asks for a cooperative lane change (Step 1); not retried (not idempotent)."""
-        body = lane_change(maneuver_id, obstacle_id, period_id, continue_from_period)
+        """A CAV asks for a cooperative lane change (Step 1); not retried (not idempotent).
+        ``clock = wall``: the SP ticks it by itself and pushes the advice."""
+        body = lane_change(maneuver_id, obstacle_id, period_id, continue_from_period, clock)
         return self.session.run(calls.request_lane_change(body))
 
     def tick(self, maneuver_id: str, time_s: float) -> TickRead:
@@ -160,8 +165,9 @@ class AsyncVehicleClient:
         obstacle_id: str,
         period_id: str | None = None,
         continue_from_period: str | None = None,
+        clock: ClockMode | None = None,
     ) -> ManeuverRead:
-        body = lane_change(maneuver_id, obstacle_id, period_id, continue_from_period)
+        body = lane_change(maneuver_id, obstacle_id, period_id, continue_from_period, clock)
         return await self.session.run(calls.request_lane_change(body))
 
     async def tick(self, maneuver_id: str, time_s: float) -> TickRead:

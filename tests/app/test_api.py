@@ -173,8 +173,10 @@ def test_every_answer_has_a_schema_with_named_properties(client: TestClient) -> 
     for path, operations in spec["paths"].items():
         for method, operation in operations.items():
             for status, answer in operation["responses"].items():
-                if not status.startswith("2"):
-                    continue
+                if not status.startswith("2") or status == "204":
+                    continue  # 204: no body
+                if "text/event-stream" in answer.get("content", {}):
+                    continue  # Server-Sent Events: each event's data is a documented model
                 schema = _resolve(answer["content"]["application/json"]["schema"], spec)
                 if not schema.get("properties"):
                     unnamed.append(f"{method.upper()} {path} {status}")

@@ -66,6 +66,7 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     ),
     ("POST", "/v1/vehicles/h1/reports", lambda: report(0.5), "h1", VEHICLE_ONLY),
     ("GET", "/v1/vehicles/h1/advice/m1", None, "h1", VEHICLE_ONLY),
+    ("GET", "/v1/vehicles/h1/advice/m1/events", None, "h1", VEHICLE_ONLY),
     ("GET", "/v1/vehicles/h1/wallet", None, "h1", VEHICLE_ONLY),
     ("GET", "/v1/vehicles/h1/maneuvers", None, "h1", VEHICLE_ONLY),
     ("DELETE", "/v1/vehicles/x1/reports", None, "h1", {**OPERATOR_ONLY, "operator": 200}),
@@ -172,6 +173,8 @@ def test_authorization_matrix(
     expected: dict[str, int],
 ) -> None:
     got = {}
+    if path.endswith("/events"):  # an event stream closes once its maneuver has ended
+        assert client.post("/v1/maneuvers/m1/abort", headers=OPERATOR).status_code == 200
     for caller in CALLERS:
         response = client.request(
             method,

@@ -3,6 +3,7 @@ the ledger, and survives a restart of the service mid-maneuver."""
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -132,6 +133,16 @@ def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
                 for vid in tokens
             }
 
+            pushed: dict[str, list[dict[str, Any]]] = {vid: [] for vid in tokens}
+
+            def answer(vid: str) -> dict[str, Any]:
+                """The next answer on the stream; what was pushed meanwhile is kept."""
+                while True:
+                    frame: dict[str, Any] = streams[vid].receive_json()
+                    if not frame.get("pushed"):
+                        return frame
+                    pushed[vid].append(frame)
+
             def report_over_streams() -> None:
                 for vid, state in world.states().items():
                     streams[vid].send_json(
@@ -145,7 +156,7 @@ def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
                             },
                         }
                     )
-                    assert streams[vid].receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+                    assert answer(vid) == {"type": "ack", "stored": 1, "ignored": 0}
 
             report_over_streams()
             r = client.post(
@@ -158,7 +169,7 @@ def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
                 streams["C"].send_json(
                     {"type": "tick", "maneuver_id": "m1", "time_s": world.time_s}
                 )
-                tick = streams["C"].receive_json()
+                tick = answer("C")
                 assert tick["type"] == "tick", tick
                 record = tick["record"]
                 if record["phase"] in ("completed", "failed"):
@@ -166,11 +177,24 @@ def test_paper_over_the_websocket_streams(tmp_path: Path) -> None:
                 world.advance(TickRecord.from_dict(record), delta)
                 report_over_streams()
             streams["4"].send_json({"type": "advice", "maneuver_id": "m1"})
-            advice = streams["4"].receive_json()
+            advice = answer("4")
+            ticks = record["k"] + 1
+            for vid in tokens:  # every participant was pushed every tick's advice unasked
+                while len([f for f in pushed[vid] if f["type"] == "advice"]) < ticks:
+                    pushed[vid].append(streams[vid].receive_json())
         assert record["phase"] == "completed"
         assert record["pair"]["numbering"] == expected["merging_pair"]
         assert record["t_lateral_s"] == pytest.approx(expected["t_lateral_s"])
         assert advice["type"] == "advice" and advice["role"] == "rear"
+        for vid, frames in pushed.items():
+            advices = [f for f in frames if f["type"] == "advice"]
+            assert [f["k"] for f in advices] == list(range(ticks)), vid
+            assert all(f["station_id"] == vid for f in advices)
+            assert advices[-1]["phase"] == "completed"
+        assert [f["k"] for f in pushed["C"] if f["type"] == "tick"] == list(range(ticks))
+        for vid, frames in pushed.items():  # C is told lateral_go the same way
+            gos = [f["lateral_go"] for f in frames if f["type"] == "advice"]
+            assert (True in gos) if vid == "C" else set(gos) == {None}, vid
         final = [
             t
             for t in client.get("/v1/maneuvers/m1/ticks?limit=500", headers=AUDITOR).json()["items"]

@@ -384,8 +384,12 @@ def test_the_solvers_are_warm_before_the_service_says_ready(tmp_path: Path) -> N
     settings = make_settings(tmp_path / "sp.sqlite3", warm_up_on_start=True)
     with TestClient(create_app(settings)) as api:
         housekeeping = api.app.state.housekeeping  # type: ignore[attr-defined]
+        warm_before = housekeeping.warm
         status = api.get("/readyz").json()["status"]
-        assert status == ("ready" if housekeeping.warm else "warming up")
+        if warm_before:
+            assert status == "ready"
+        elif not housekeeping.warm:  # still warming after the answer: it said so
+            assert status == "warming up"
         for task in housekeeping._tasks[:1]:  # noqa: SLF001 - wait for the warm-up only
             api.portal.call(asyncio.wait_for, asyncio.shield(task), 120)  # type: ignore[union-attr]
         assert housekeeping.warm and api.get("/readyz").json()["status"] == "ready"

@@ -1,0 +1,162 @@
+"""The SP's own clock: every wall maneuver is ticked at t_0 + k Delta on the road's clock
+(``wire.clock``), from the latest reports, with no client call.
+
+Every wall maneuver starts on the road's Delta grid, so one wake-up per Delta serves
+them all: the clock wakes at each grid instant plus the report grace, reads which wall
+maneuvers are due (one query), and runs their ticks in worker threads, at most
+``tick_concurrency`` at once. A tick starts on time whatever the vehicles do; one that
+starts late has its lateness measured, one that finishes after its sampling period has
+ended is an overrun, counted and logged, and the next tick of that maneuver follows at
+once: no tick is ever skipped. A tick that fails (the database gone for a moment) is
+tried again at the next wake-up.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from fastapi.concurrency import run_in_threadpool
+
+from app.metrics import Metrics
+from app.settings import Settings
+from app.sp import SocialPlanner
+from app.sp.maneuvers import Lost
+from wire.clock import road_time_s
+
+log = logging.getLogger("app")
+
+
+@dataclass(frozen=True)
+class Due:
+    maneuver_id: str
+    k: int
+    time_s: float
+    """t_k on the road's clock."""
+    delta_s: float
+
+
+class WallClock:
+    def __init__(
+        self,
+        sp: SocialPlanner,
+        settings: Settings,
+        metrics: Metrics,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.sp, self.settings, self.metrics, self.clock = sp, settings, metrics, clock
+        self.delta_s = sp.parameters.setup({}).sampling_period_s
+        self.running: set[str] = set()
+        self.overruns = 0
+        self.lost_vehicles = 0
+        self.failures = 0
+        self._slots = asyncio.Semaphore(settings.tick_concurrency)
+        self._task: asyncio.Task[None] | None = None
+        self._ticks: set[asyncio.Task[None]] = set()
+
+    def now_s(self) -> float:
+        return road_time_s(self.clock())
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._run())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+        for task in list(self._ticks):
+            task.cancel()
+        await asyncio.gather(*self._ticks, return_exceptions=True)
+
+    async def _run(self) -> None:
+        while True:
+            wait_s = self._until_next_s()
+            wake_s = self.now_s() + wait_s  # a timer may fire a little early
+            await asyncio.sleep(wait_s)
+            try:
+                due = await run_in_threadpool(self.due, wake_s)
+            except Exception:  # noqa: BLE001 - the next wake-up reads again
+                log.exception("reading the wall maneuvers failed")
+                continue
+            for item in due:
+                if item.maneuver_id in self.running:
+                    continue  # its previous tick is still running: it follows at once
+                self.running.add(item.maneuver_id)
+                task = asyncio.get_running_loop().create_task(self._tick_chain(item))
+                self._ticks.add(task)
+                task.add_done_callback(self._ticks.discard)
+
+    def _until_next_s(self) -> float:
+        """Seconds to the next grid instant plus the report grace."""
+        now = self.now_s()
+        grace = self.settings.report_grace_s
+        following = (math.floor((now - grace) / self.delta_s) + 1) * self.delta_s + grace
+        return max(0.0, following - now)
+
+    def due(self, at_s: float | None = None) -> list[Due]:
+        """The wall maneuvers whose next tick's start (t_k plus the grace) has come by
+        now (or by ``at_s``, the instant the clock woke for)."""
+        now = max(self.now_s(), at_s or 0.0)
+        found = []
+        for m in self.sp.maneuvers.scheduled():
+            if m.next_k == 0:
+                continue  # the request ticks t_0 itself (one a crash cut short ends idle)
+            time_s = m.start_s + m.next_k * m.delta_s
+            if time_s + self.settings.report_grace_s <= now + 1e-6:
+                found.append(Due(m.maneuver_id, m.next_k, time_s, m.delta_s))
+        return found
+
+    async def _tick_chain(self, item: Due | None) -> None:
+        """Tick the maneuver until it is no longer due (an overrun is followed at once)."""
+        maneuver_id = item.maneuver_id if item is not None else ""
+        try:
+            while item is not None:
+                async with self._slots:
+                    item = await self._tick(item)
+        finally:
+            self.running.discard(maneuver_id)
+
+    async def _tick(self, item: Due) -> Due | None:
+        scheduled = item.time_s + self.settings.report_grace_s
+        lateness = self.now_s() - scheduled
+        self.metrics.tick_lateness.observe(max(0.0, lateness))
+        started = time.perf_counter()
+        try:
+            record = await run_in_threadpool(
+                self.sp.maneuvers.tick_on_clock, item.maneuver_id, item.time_s, started
+            )
+        except Exception as exc:  # noqa: BLE001 - tried again at the next wake-up
+            self.failures += 1
+            log.warning("wall tick %s k=%d failed: %s", item.maneuver_id, item.k, exc)
+            return None
+        self.metrics.tick_duration.labels("wall").observe(time.perf_counter() - started)
+        finished = self.now_s()
+        if isinstance(record, Lost):
+            self.metrics.lost_vehicles.inc(len(record.vehicles))
+            self.lost_vehicles += len(record.vehicles)
+            return None
+        self.metrics.ticks.labels(record.phase.value).inc()
+        for kind, times_ms in record.solve_ms.items():
+            for ms in times_ms:
+                self.metrics.solves.labels(kind).observe(ms / 1000)
+        if finished > item.time_s + item.delta_s + self.settings.report_grace_s:
+            self.overruns += 1
+            self.metrics.tick_overruns.inc()
+            log.warning(
+                "wall tick %s k=%d overran: finished %.1f ms after its period ended",
+                item.maneuver_id, item.k,
+                1000 * (finished - item.time_s - item.delta_s - self.settings.report_grace_s),
+            )  # fmt: skip
+        if record.phase.ended:
+            return None
+        following = item.time_s + item.delta_s
+        if following + self.settings.report_grace_s <= finished:
+            return Due(item.maneuver_id, item.k + 1, following, item.delta_s)
+        return None

@@ -1,0 +1,192 @@
+"""Pushed advice: after every tick, each participant's advice goes to its open streams
+(WebSocket, Server-Sent Events) and wakes its long polls, without the vehicle asking.
+
+Ticks run in worker threads; the hub hands their frames to the event loop
+(``call_soon_threadsafe``), where every subscriber has a small queue. A subscriber that
+cannot keep up loses its oldest frames, never the newest: advice is a state, and only
+the latest one matters. The hub also measures each tick's delivery: from the tick's
+start to the moment the last participant's stream has sent its frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from app.metrics import Metrics
+from app.sp.views import Advice
+from planner.record import Phase, TickRecord
+from registry import ManeuverRecord
+from wire.schemas import AdviceRead, PushedAdvice, PushedEnded, PushedTick, Role, TickRead
+
+QUEUE_FRAMES = 8
+"""Frames a subscriber may have waiting; past it the oldest is dropped."""
+
+
+def advice_read(advice: Advice) -> AdviceRead:
+    record = advice.record
+    return AdviceRead(
+        maneuver_id=advice.maneuver.maneuver_id,
+        station_id=advice.vehicle_id,
+        k=record.k,
+        time_s=record.time_s,
+        phase=record.phase,
+        role=Role(advice.role),
+        advised_trajectory=advice.advised_trajectory,
+        global_cost=record.costs_in_force.global_cost,
+        individual_cost=advice.individual_cost,
+        compliance_avg=advice.compliance_avg,
+        lateral_go=advice.lateral_go,
+        lateral=record.lateral,
+        references=record.references,
+    )
+
+
+def advice_of(maneuver: ManeuverRecord, vehicle_id: str, record: TickRecord) -> Advice:
+    role = record.role_of(vehicle_id, maneuver.cav_id, maneuver.obstacle_id)
+    return Advice(maneuver, vehicle_id, record, role)
+
+
+@dataclass
+class Frame:
+    """One pushed message: its JSON text, the maneuver and tick it belongs to, and the
+    tick's delivery it counts towards."""
+
+    text: str
+    maneuver_id: str
+    k: int
+    kind: str
+    """``advice``, ``tick`` (the whole record, to C) or ``ended``."""
+    final: bool
+    """The maneuver has ended with this frame."""
+    delivery: Delivery | None = None
+
+
+@dataclass
+class Delivery:
+    """One tick's pushes: done when every participant with an open stream has sent its
+    frame (or dropped it)."""
+
+    started: float
+    """``time.perf_counter()`` when the tick started."""
+    pending: int
+    observe: Callable[[float], None]
+    latest_s: float = 0.0
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def sent(self) -> None:
+        with self._lock:
+            self.pending -= 1
+            self.latest_s = time.perf_counter() - self.started
+            if self.pending == 0:
+                self.observe(self.latest_s)
+
+
+class Subscription:
+    def __init__(self, vehicle_id: str) -> None:
+        self.vehicle_id = vehicle_id
+        self.queue: asyncio.Queue[Frame] = asyncio.Queue(QUEUE_FRAMES)
+        self.dropped = 0
+
+    def offer(self, frame: Frame) -> None:
+        if self.queue.full():
+            stale = self.queue.get_nowait()
+            self.dropped += 1
+            if stale.delivery is not None:
+                stale.delivery.sent()
+        self.queue.put_nowait(frame)
+
+
+class Hub:
+    """The subscribers of this process, per vehicle, and the waiters for each maneuver's
+    next tick."""
+
+    def __init__(self, metrics: Metrics) -> None:
+        self.metrics = metrics
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._subscribers: dict[str, set[Subscription]] = {}
+        self._ticked: dict[str, asyncio.Event] = {}
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def subscribe(self, vehicle_id: str) -> Subscription:
+        subscription = Subscription(vehicle_id)
+        self._subscribers.setdefault(vehicle_id, set()).add(subscription)
+        return subscription
+
+    def unsubscribe(self, subscription: Subscription) -> None:
+        found = self._subscribers.get(subscription.vehicle_id)
+        if found is not None:
+            found.discard(subscription)
+            if not found:
+                del self._subscribers[subscription.vehicle_id]
+
+    def next_tick(self, maneuver_id: str) -> asyncio.Event:
+        """An event set when the maneuver next ticks (or ends) in this process: take it
+        before reading the latest tick, then wait on it, and no tick slips in between."""
+        return self._ticked.setdefault(maneuver_id, asyncio.Event())
+
+    # -- from the ticks' threads --------------------------------------------------------
+
+    def ticked(self, maneuver: ManeuverRecord, record: TickRecord, started: float) -> None:
+        """Push tick ``record`` of ``maneuver``: its advice to every participant, the
+        whole record to its CAV."""
+        frames: dict[str, list[tuple[str, str]]] = {}
+        for vid in maneuver.participants:
+            advice = advice_read(advice_of(maneuver, vid, record))
+            frames[vid] = [("advice", PushedAdvice(**advice.model_dump()).model_dump_json())]
+        tick = PushedTick(**TickRead.of(maneuver.maneuver_id, record).model_dump())
+        frames.setdefault(maneuver.cav_id, []).insert(0, ("tick", tick.model_dump_json()))
+        self._post(maneuver.maneuver_id, record.k, frames, record.phase.ended, started)
+
+    def ended(self, maneuver: ManeuverRecord, reason: str) -> None:
+        """Tell every participant that the maneuver ended early, and why."""
+        text = PushedEnded(
+            maneuver_id=maneuver.maneuver_id, phase=Phase(maneuver.phase), reason=reason
+        ).model_dump_json()
+        frames = {v: [("ended", text)] for v in maneuver.participants}
+        self._post(maneuver.maneuver_id, maneuver.next_k, frames, True)
+
+    def _post(
+        self,
+        maneuver_id: str,
+        k: int,
+        frames: dict[str, list[tuple[str, str]]],
+        final: bool,
+        started: float | None = None,
+    ) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(self._deliver, maneuver_id, k, frames, final, started)
+        except RuntimeError:  # the loop closed meanwhile (shutting down)
+            return
+
+    def _deliver(
+        self,
+        maneuver_id: str,
+        k: int,
+        frames: dict[str, list[tuple[str, str]]],
+        final: bool,
+        started: float | None,
+    ) -> None:
+        targets = [
+            (s, kind, text)
+            for vid, texts in frames.items()
+            for s in self._subscribers.get(vid, ())
+            for kind, text in texts
+        ]
+        delivery = None
+        if started is not None and targets:
+            delivery = Delivery(started, len(targets), self.metrics.push_delivery.observe)
+        for subscription, kind, text in targets:
+            subscription.offer(Frame(text, maneuver_id, k, kind, final, delivery))
+        self.metrics.pushes.inc(len(targets))
+        event = self._ticked.pop(maneuver_id, None)
+        if event is not None:
+            event.set()

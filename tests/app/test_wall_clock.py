@@ -1,0 +1,137 @@
+"""A maneuver on the SP's own clock: ticked at t_0 + k Delta with no client call, its
+advice pushed (stream, long poll, Server-Sent Events), its vehicles lost when silent."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from tests.app.conftest import OPERATOR, make_settings, register, report
+from wire.clock import road_time_s
+
+DELTA = 0.1
+
+
+def _road(client: TestClient) -> tuple[dict[str, dict[str, str]], float]:
+    """C behind U in the slow lane, h1 in the fast lane, all reporting now on the road's
+    clock (on the Delta grid)."""
+    tokens = {
+        "C": register(client, "C", "CAV", desired_speed_mps=30.0),
+        "U": register(client, "U", "obstacle"),
+        "h1": register(client, "h1", "HDV", proclivity=0.5),
+    }
+    t0 = math.floor(road_time_s() / DELTA) * DELTA
+    for vid, state in (
+        ("C", report(t0, 30.0, 0.0, 23.0)),
+        ("U", report(t0, 80.0, 0.0, 22.0)),
+        ("h1", report(t0, 20.0, 4.0, 26.0)),
+    ):
+        r = client.post(f"/v1/vehicles/{vid}/reports", json=state, headers=tokens[vid])
+        assert r.status_code == 200, r.text
+    return tokens, t0
+
+
+def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_silent(
+    tmp_path: Path,
+) -> None:
+    settings = make_settings(tmp_path / "sp.sqlite3")
+    with TestClient(create_app(settings)) as client:
+        tokens, t0 = _road(client)
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=tokens["h1"]) as h1:
+            r = client.post(
+                "/v1/maneuvers",
+                json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+                headers=tokens["C"],
+            )
+            assert r.status_code == 201, r.text
+            assert r.json()["clock"] == "wall" and r.json()["next_k"] == 1  # t_0 with it
+            first = h1.receive_json()  # pushed unasked
+            assert first["pushed"] is True and first["type"] == "advice" and first["k"] == 0
+            assert first["time_s"] == t0 and first["station_id"] == "h1"
+            # nobody asks for ticks on the SP's clock
+            stepped = client.post(
+                "/v1/maneuvers/m1/ticks", json={"time_s": t0 + DELTA}, headers=tokens["C"]
+            )
+            assert stepped.status_code == 409 and "wall" in stepped.json()["detail"]
+            # a long poll is answered by the next tick
+            polled = client.get(
+                "/v1/vehicles/h1/advice/m1?after_k=0&wait_s=5", headers=tokens["h1"]
+            )
+            assert polled.status_code == 200 and polled.json()["k"] >= 1
+            # silent for longer than 3 Delta: lost, the maneuver ends, everyone is told
+            frames = [h1.receive_json()]
+            while frames[-1]["type"] != "ended" and len(frames) < 20:
+                frames.append(h1.receive_json())
+            ended = frames[-1]
+        assert ended["pushed"] is True and ended["maneuver_id"] == "m1"
+        assert ended["reason"].startswith("lost: no report from C, U, h1")
+        advices = [f for f in frames if f["type"] == "advice"]
+        assert [f["k"] for f in advices] == list(range(1, 1 + len(advices)))
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["phase"] == "failed" and maneuver["ended_reason"] == ended["reason"]
+        ticks = client.get("/v1/maneuvers/m1/ticks?limit=50", headers=OPERATOR).json()["items"]
+        assert [t["k"] for t in ticks] == list(range(len(ticks)))
+        assert 1 <= len(ticks) <= 4  # ticks until 3 Delta of silence, none skipped
+        late = [t for t in ticks[1:] if any("predicted" in n for n in t["record"]["notes"])]
+        assert late == ticks[1:]  # every tick after t_0 says its states were predicted
+        # a long poll on an ended maneuver answers at once; the event stream closes
+        polled = client.get("/v1/vehicles/h1/advice/m1?after_k=99&wait_s=5", headers=tokens["h1"])
+        assert polled.status_code == 200 and polled.json()["k"] == ticks[-1]["k"]  # at once
+        with client.stream("GET", "/v1/vehicles/h1/advice/m1/events", headers=tokens["h1"]) as sse:
+            assert sse.headers["content-type"].startswith("text/event-stream")
+            body = "".join(sse.iter_text())
+        events = [block for block in body.split("\n\n") if block]
+        assert len(events) == 1 and events[0].startswith("event: advice\ndata: ")
+        assert json.loads(events[0].split("data: ", 1)[1])["k"] == ticks[-1]["k"]
+        metrics = client.get("/metrics").text
+        assert "sp_lost_vehicles_total 3.0" in metrics
+        assert "sp_tick_lateness_seconds_count" in metrics
+
+
+def test_a_long_poll_without_a_tick_answers_204(tmp_path: Path) -> None:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens, _ = _road(client)
+        r = client.post(
+            "/v1/maneuvers", json={"maneuver_id": "m1", "obstacle_id": "U"}, headers=tokens["C"]
+        )
+        assert r.status_code == 201 and r.json()["clock"] == "stepped"
+        started = time.monotonic()
+        polled = client.get("/v1/vehicles/h1/advice/m1?after_k=-1&wait_s=0.3", headers=tokens["h1"])
+        assert polled.status_code == 204 and time.monotonic() - started >= 0.3
+        bad = client.get("/v1/vehicles/h1/advice/m1?after_k=0&wait_s=31", headers=tokens["h1"])
+        assert bad.status_code == 422
+
+
+def test_a_wall_maneuver_needs_the_road_clock(tmp_path: Path) -> None:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = {
+            "C": register(client, "C", "CAV", desired_speed_mps=30.0),
+            "U": register(client, "U", "obstacle"),
+        }
+        for vid, state in (
+            ("C", report(1.0, 30.0, 0.0, 23.0)),
+            ("U", report(1.0, 80.0, 0.0, 22.0)),
+        ):
+            assert (
+                client.post(
+                    f"/v1/vehicles/{vid}/reports", json=state, headers=tokens[vid]
+                ).status_code
+                == 200
+            )
+        r = client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+            headers=tokens["C"],
+        )
+        assert r.status_code == 409 and "road's clock" in r.json()["detail"]
+        r = client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "sundial"},
+            headers=tokens["C"],
+        )
+        assert r.status_code == 422
