@@ -3,6 +3,9 @@ HTTP status. Anything else is a bug: a logged 500 that names its request id."""
 
 from __future__ import annotations
 
+import re
+from typing import Any
+
 from app.limits import RateLimited
 from ledger import errors as store
 from registry import errors as records
@@ -29,6 +32,13 @@ class Overloaded(Exception):
         self.retry_after_s = retry_after_s
 
 
+class NotConfigured(Exception):
+    """The service was started without what this request needs (e.g. no signing key for
+    checkpoints): 503 without Retry-After, since waiting does not help."""
+
+    retry_after_s = None
+
+
 STATUS: list[tuple[type[Exception], int]] = [
     (Unauthorized, 401),
     (Forbidden, 403),
@@ -38,7 +48,9 @@ STATUS: list[tuple[type[Exception], int]] = [
     (store.ConflictingUpdate, 409),
     (store.IdempotencyConflict, 409),
     (store.AlreadyResolved, 409),
+    (store.PeriodExpired, 409),
     (store.PeriodClosed, 409),
+    (store.PendingExpired, 409),
     (store.OutOfOrder, 409),
     (store.InsufficientFunds, 409),
     (store.CapacityExceeded, 409),
@@ -47,14 +59,38 @@ STATUS: list[tuple[type[Exception], int]] = [
     (store.InvalidInput, 422),
     (ScenarioError, 422),
     (Overloaded, 503),
+    (NotConfigured, 503),
     (store.Unavailable, 503),
 ]
 """Expected failures, most specific first. ``ConstraintViolation`` (the database refused
 what the code believed valid) is deliberately absent: it is a bug, a 500."""
 
+EXPECTED: tuple[type[Exception], ...] = (*(kind for kind, _ in STATUS), store.BatchFailed)
+"""Every exception class answered by its status (a batch by its failing transfer's)."""
+
 
 def status_of(exc: Exception) -> int:
+    if isinstance(exc, store.BatchFailed):  # a linked batch answers as its failing transfer
+        return status_of(exc.cause)
     for kind, status in STATUS:
         if isinstance(exc, kind):
             return status
     return 500
+
+
+def cause_name(exc: Exception) -> str:
+    """``InsufficientFunds`` -> ``insufficient_funds``."""
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", type(exc).__name__).lower()
+
+
+def error_body(exc: Exception) -> dict[str, Any]:
+    """``{"detail"}``, with the differing ``field`` of an idempotency conflict and the
+    ``index`` and ``cause`` of a failed linked batch (``wire.schemas.ErrorRead``)."""
+    body: dict[str, Any] = {"detail": str(exc)}
+    cause = exc.cause if isinstance(exc, store.BatchFailed) else None
+    if isinstance(exc, store.BatchFailed):
+        body.update(index=exc.index, cause=cause_name(exc.cause))
+    conflict = cause if cause is not None else exc
+    if isinstance(conflict, store.IdempotencyConflict) and conflict.field is not None:
+        body["field"] = conflict.field
+    return body

@@ -25,7 +25,7 @@ from starlette.routing import Match
 
 from app.api import auditor, operator, stream, vehicle
 from app.api.stream import Streams
-from app.errors import STATUS, status_of
+from app.errors import EXPECTED, error_body, status_of
 from app.housekeeping import Housekeeping
 from app.logs import RequestIdMiddleware, check_single_worker, protect_uvicorn_loggers, startup_line
 from app.metrics import Metrics
@@ -156,12 +156,12 @@ def _add_error_handlers(app: FastAPI) -> None:
         headers: dict[str, str] = {}
         if status == 401:
             headers["WWW-Authenticate"] = "Bearer"
-        if status in (429, 503):
-            retry = getattr(exc, "retry_after_s", 1.0)
+        retry = getattr(exc, "retry_after_s", 1.0)
+        if status in (429, 503) and retry is not None:
             headers["Retry-After"] = str(max(1, math.ceil(retry)))
-        return JSONResponse({"detail": str(exc)}, status_code=status, headers=headers)
+        return JSONResponse(error_body(exc), status_code=status, headers=headers)
 
-    for kind in {kind for kind, _ in STATUS} | {Exception}:
+    for kind in {*EXPECTED, Exception}:
         app.add_exception_handler(kind, domain_error)
 
     @app.exception_handler(RequestValidationError)
