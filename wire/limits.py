@@ -17,3 +17,12 @@ MAX_OBSERVATIONS = 32
 """The most other vehicles one report may say it observes."""
 STATION_TYPES = ("CAV", "HDV", "obstacle")
 """What a registered station may be."""
+MAX_BATCH_TRANSFERS = 1000
+"""The most transfers one linked batch may carry (the ledger's limit)."""
+MAX_VERIFY_CHECKPOINTS = 1000
+"""The most checkpoints one verification request may carry (each pins every block before
+it, so the newest ones are the ones that matter)."""
+ACCOUNT_REGEX = r"^(issuance|pool|wallet:[A-Za-z0-9][A-Za-z0-9._-]{0,63})$"
+"""The accounts an operator's transfer may name: ``issuance`` (where top-ups come from),
+``pool`` (the planner's) and any vehicle's ``wallet:<station id>``; never ``escrow``,
+which only the periods move."""

@@ -12,10 +12,18 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from planner.record import LateralRecord, Phase, TickRecord, TrajectoryRecord
-from wire.limits import ID_REGEX, MAX_BATCH_REPORTS, MAX_OBSERVATIONS, STATION_TYPES
+from wire.limits import (
+    ACCOUNT_REGEX,
+    ID_REGEX,
+    MAX_BATCH_REPORTS,
+    MAX_BATCH_TRANSFERS,
+    MAX_OBSERVATIONS,
+    MAX_VERIFY_CHECKPOINTS,
+    STATION_TYPES,
+)
 
 ID = Field(pattern=ID_REGEX)
 StationType = Literal["CAV", "HDV", "obstacle"]
@@ -152,6 +160,99 @@ class TransferRead(_Out):
     period_id: str | None
     created_at_us: int
     hash: str
+    expires_at_us: int | None = None
+    """A pending transfer's deadline (None: it never expires)."""
+    debit_balance_after_tokens: int
+    """The debit account's posted balance right after this transfer."""
+    debit_available_after_tokens: int
+    credit_balance_after_tokens: int
+    credit_available_after_tokens: int
+
+
+class AccountEntryRead(_Out):
+    """One entry of an account's history, with the running balance right after it."""
+
+    seq: int
+    transfer_id: str
+    kind: str
+    side: Literal["debit", "credit"]
+    amount_tokens: int
+    counterparty_account_id: int
+    pending_id: str | None
+    period_id: str | None
+    created_at_us: int
+    balance_after_tokens: int
+    """Posted balance (credits posted - debits posted) after the entry."""
+    available_after_tokens: int
+    """What the account could still spend or commit after the entry."""
+
+
+TransferKind = Literal["single", "pending", "post", "void"]
+AccountCode = Annotated[str, StringConstraints(pattern=ACCOUNT_REGEX)]
+
+
+class TransferCreate(_In):
+    """One transfer of a linked batch (TigerBeetle's two-phase transfers).
+
+    ``single`` and ``pending`` name both accounts and the amount (a pending transfer may
+    have a deadline, ``timeout_s``); ``post`` names a pending transfer of the batch or an
+    earlier one, and an amount for a partial post (the rest goes back); ``void`` names the
+    pending transfer only. The id is the idempotency key: the same id with the same body
+    is a replay."""
+
+    id: str = ID
+    kind: TransferKind
+    debit_account: AccountCode | None = None
+    """``issuance``, ``pool`` or ``wallet:<station id>``."""
+    credit_account: AccountCode | None = None
+    amount_tokens: int | None = Field(default=None, ge=1, le=10**15)
+    pending_id: str | None = Field(default=None, pattern=ID_REGEX)
+    timeout_s: float | None = Field(default=None, gt=0.0, le=1e8)
+
+    @model_validator(mode="after")
+    def _fields_fit_the_kind(self) -> TransferCreate:
+        if self.kind in ("single", "pending"):
+            if self.debit_account is None or self.credit_account is None:
+                raise ValueError(f"a {self.kind} transfer names debit_account and credit_account")
+            if self.debit_account == self.credit_account:
+                raise ValueError("debit_account and credit_account must differ")
+            if self.amount_tokens is None:
+                raise ValueError(f"a {self.kind} transfer needs amount_tokens")
+            if self.pending_id is not None:
+                raise ValueError(f"a {self.kind} transfer names no pending_id")
+        else:
+            if self.pending_id is None:
+                raise ValueError(f"a {self.kind} names the pending transfer (pending_id)")
+            if self.debit_account is not None or self.credit_account is not None:
+                raise ValueError(f"a {self.kind} takes its accounts from the pending transfer")
+            if self.kind == "void" and self.amount_tokens is not None:
+                raise ValueError("a void releases the whole pending amount: give no amount")
+        if self.timeout_s is not None and self.kind != "pending":
+            raise ValueError("only a pending transfer takes timeout_s")
+        return self
+
+
+class TransferBatchCreate(_In):
+    """Transfers applied in order, all or nothing (a linked chain)."""
+
+    transfers: list[TransferCreate] = Field(min_length=1, max_length=MAX_BATCH_TRANSFERS)
+
+    @model_validator(mode="after")
+    def _ids_are_unique(self) -> TransferBatchCreate:
+        first: dict[str, int] = {}
+        for index, transfer in enumerate(self.transfers):
+            if transfer.id in first:
+                raise ValueError(
+                    f"transfer {index} repeats the id {transfer.id!r} of transfer "
+                    f"{first[transfer.id]}"
+                )
+            first[transfer.id] = index
+        return self
+
+
+class TransferBatchRead(_Out):
+    transfers: list[TransferRead]
+    """In the batch's order; a replayed transfer is the stored one."""
 
 
 class TollRead(_Out):
@@ -211,6 +312,60 @@ class VerifyRead(_Out):
     head_hash: str
     first_mismatch: str | None
     mismatches: list[str]
+    blocks: int = 0
+    sealed_rows: int = 0
+    unsealed_rows: int = 0
+    """Rows written after the last seal (tamper-evident once sealed and checkpointed)."""
+    checkpoints_checked: int = 0
+
+
+HEX64 = r"^[0-9a-f]{64}$"
+
+
+class CheckpointRead(_Out):
+    """A signed statement: the ledger's journal had this head block (Ed25519 over
+    ``ccc-ledger-checkpoint|version|block|block_hash|last_seq|sealed_at_us|signed_at_us``).
+    Keep it outside the service's database."""
+
+    block: int
+    block_hash: str
+    last_seq: int
+    sealed_at_us: int
+    signed_at_us: int
+    public_key: str
+    """The signer's Ed25519 public key, 64 hex digits."""
+    signature: str
+    """128 hex digits."""
+    version: int
+
+
+class CheckpointItem(_In):
+    """A checkpoint given back for verification, as ``CheckpointRead`` gave it."""
+
+    block: int = Field(ge=1, le=2**62)
+    block_hash: str = Field(pattern=HEX64)
+    last_seq: int = Field(ge=0, le=2**62)
+    sealed_at_us: int = Field(ge=0, le=2**62)
+    signed_at_us: int = Field(ge=0, le=2**62)
+    public_key: str = Field(pattern=HEX64)
+    signature: str = Field(pattern=r"^[0-9a-f]{128}$")
+    version: int = Field(ge=1, le=1000)
+
+
+class VerifyCreate(_In):
+    """Verify the ledger against checkpoints kept outside it."""
+
+    checkpoints: list[CheckpointItem] = Field(min_length=1, max_length=MAX_VERIFY_CHECKPOINTS)
+    trusted_keys: list[Annotated[str, StringConstraints(pattern=HEX64)]] = Field(
+        default_factory=list, max_length=16
+    )
+    """Public keys a checkpoint must be signed by (empty: any valid signature)."""
+
+
+class PublicKeyRead(BaseModel):
+    algorithm: Literal["Ed25519"]
+    public_key: str
+    """64 hex digits: what ``trusted_keys`` takes."""
 
 
 class Page(_Out, Generic[T]):
@@ -387,3 +542,10 @@ class ErrorRead(BaseModel):
     detail: str
     request_id: str | None = None
     """Quote it when reporting a server error: the log line carries it too."""
+    field: str | None = None
+    """An idempotency conflict (409): the first field of the body that differs from the
+    stored one (``amount_tokens``, ``toll_tokens of hdv-1``, ...)."""
+    index: int | None = None
+    """A linked batch that failed: the place of the failing transfer (none was applied)."""
+    cause: str | None = None
+    """A linked batch that failed: what failed it (``insufficient_funds``, ...)."""
