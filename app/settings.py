@@ -32,6 +32,10 @@ class Settings(BaseSettings):
     """Planner and controller parameters (the vehicles of the file are not used)."""
     operator_token: SecretStr = SecretStr(f"{PLACEHOLDER}-operator")
     auditor_token: SecretStr = SecretStr(f"{PLACEHOLDER}-auditor")
+    ledger_signing_key: SecretStr | None = None
+    """The Ed25519 key that signs the ledger's checkpoints (``CCC_LEDGER_SIGNING_KEY``, 64
+    hex digits; ``ledger.checkpoints.generate_signing_key()`` makes one). Unset: the
+    checkpoint routes answer 503; malformed: the service does not start."""
     credential_lifetime_s: float = Field(default=24 * 3600.0, gt=0)
     max_page_size: int = Field(default=500, ge=1, le=1000)
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
@@ -89,6 +93,17 @@ class Settings(BaseSettings):
     period_expiry_scan_s: float = Field(default=1.0, gt=0)
     """How often the service expires the periods (and pending transfers) past their
     deadline, ends idle maneuvers and seals the ledger's journal."""
+
+    @model_validator(mode="after")
+    def _a_signing_key_that_loads(self) -> Settings:
+        if self.ledger_signing_key is not None:
+            value = self.ledger_signing_key.get_secret_value().strip()
+            if len(value) != 64 or any(c not in "0123456789abcdefABCDEF" for c in value):
+                raise ValueError(
+                    "ledger_signing_key must be a 32-byte Ed25519 key as 64 hex digits; "
+                    "set CCC_LEDGER_SIGNING_KEY"
+                )
+        return self
 
     @model_validator(mode="after")
     def _real_secrets_outside_development(self) -> Settings:

@@ -19,16 +19,20 @@ from app.api.deps import (
 )
 from app.api.operator import vehicle_read
 from wire.schemas import (
+    AccountEntryRead,
     AssessmentRead,
+    CheckpointRead,
     ConfigRead,
     ConfigUpdate,
     ControllerTickRead,
     ManeuverRead,
     Page,
     PeriodRead,
+    PublicKeyRead,
     TickRead,
     TransferRead,
     VehicleRead,
+    VerifyCreate,
     VerifyRead,
     WalletRead,
 )
@@ -61,6 +65,15 @@ def wallet_entries(
     """A wallet's transfers in journal order, one page at a time."""
     found = sp.views.wallet_entries(station_id, page.after, page.limit)
     return Page[TransferRead](**page_of(found, TransferRead))
+
+
+@router.get("/wallets/{station_id}/history", operation_id="list_wallet_history")
+def wallet_history(
+    station_id: StationId, sp: PlannerDep, page: PageDep, _: Auditor
+) -> Page[AccountEntryRead]:
+    """A wallet's entries in journal order, each with its running balance after it."""
+    found = sp.views.wallet_history(station_id, page.after, page.limit)
+    return Page[AccountEntryRead](**page_of(found, AccountEntryRead))
 
 
 @router.get("/periods/{period_id}", operation_id="get_period")
@@ -122,3 +135,25 @@ def get_config(sp: PlannerDep, _: Auditor) -> ConfigRead:
 def verify(sp: PlannerDep, _: Auditor) -> VerifyRead:
     """Recompute the journal's hash chain, the conservation sums and every balance."""
     return VerifyRead.model_validate(sp.views.verify())
+
+
+@router.post("/ledger/verify", operation_id="verify_ledger_against_checkpoints")
+def verify_against(body: VerifyCreate, sp: PlannerDep, _: Auditor) -> VerifyRead:
+    """``GET /v1/ledger/verify``, and every checkpoint given: its signature (by one of
+    ``trusted_keys`` when given) and its block, still stored with the signed hash. A rewrite
+    that recomputed every hash and fixed the balances fails here."""
+    return VerifyRead.model_validate(sp.audit.verify(body.checkpoints, body.trusted_keys))
+
+
+@router.get("/ledger/checkpoint", operation_id="get_ledger_checkpoint")
+def checkpoint(sp: PlannerDep, _: Auditor) -> CheckpointRead:
+    """Seal the journal's finished rows and sign the head block (Ed25519): keep the answer
+    outside the service's database and give it back to ``POST /v1/ledger/verify``. 503 when
+    the service was started without ``CCC_LEDGER_SIGNING_KEY``."""
+    return CheckpointRead.model_validate(sp.audit.checkpoint())
+
+
+@router.get("/ledger/public-key", operation_id="get_ledger_public_key")
+def public_key(sp: PlannerDep, _: Auditor) -> PublicKeyRead:
+    """The key the checkpoints are signed with: publish it, and trust only it."""
+    return PublicKeyRead(algorithm="Ed25519", public_key=sp.audit.public_key())

@@ -26,6 +26,8 @@ from wire.schemas import (
     ResetRead,
     SettlementRead,
     TopUpCreate,
+    TransferBatchCreate,
+    TransferBatchRead,
     TransferRead,
     VehicleCreate,
     VehicleRead,
@@ -95,6 +97,19 @@ def top_up(
     metrics.ledger_operations.labels("top_up").inc()
     transfer = sp.accounts.top_up(station_id, body.amount_tokens, body.transfer_id)
     return TransferRead.model_validate(transfer)
+
+
+@router.post("/transfers/batch", status_code=201, operation_id="create_transfer_batch")
+def transfer_batch(
+    body: TransferBatchCreate, sp: PlannerDep, metrics: MetricsDep, _: Operator
+) -> TransferBatchRead:
+    """Apply the transfers in order, all or nothing (a linked chain: a later one may post
+    or void a pending transfer made by an earlier one). Each id is an idempotency key, so
+    the batch may be sent again. If one fails, none is applied: the error names its
+    ``index`` and ``cause`` (and the differing ``field`` of an idempotency conflict)."""
+    metrics.ledger_operations.labels("transfer_batch").inc()
+    done = sp.accounts.transfer_batch(body.transfers)
+    return TransferBatchRead(transfers=[TransferRead.model_validate(t) for t in done])
 
 
 @router.post("/periods", status_code=201, operation_id="open_period")

@@ -1,7 +1,8 @@
 """The Social Planner's flows, the only door the routes use.
 
 ``SocialPlanner`` holds one object per responsibility: ``credentials`` (vehicles and
-their bearer credentials), ``accounts`` (wallets, top-ups, driving periods), ``maneuvers``
+their bearer credentials), ``accounts`` (wallets, top-ups, linked batches of transfers,
+driving periods), ``audit`` (signed checkpoints and verification), ``maneuvers``
 (a CAV's lane change, tick by tick, and its assessments in the ledger), ``views`` (what
 vehicles, operators and auditors read) and ``parameters`` (the scenario's parameters with
 the operator's overrides). They decide with ``planner``, remember with ``registry`` and
@@ -15,6 +16,7 @@ from collections.abc import Callable
 
 from app.settings import Settings
 from app.sp.accounts import Accounts
+from app.sp.audit import Audit, signing_key_of
 from app.sp.credentials import Credentials, IssuedCredential
 from app.sp.maneuvers import Maneuvers
 from app.sp.parameters import Parameters
@@ -40,6 +42,8 @@ class SocialPlanner:
         self.maneuvers = Maneuvers(ledger, registry, self.parameters, settings, clock)
         self.accounts = Accounts(ledger, registry, self.parameters, self.maneuvers)
         self.views = Views(ledger, registry, self.parameters)
+        key = settings.ledger_signing_key
+        self.audit = Audit(ledger, signing_key_of(None if key is None else key.get_secret_value()))
 
 
 __all__ = ["IssuedCredential", "SocialPlanner"]

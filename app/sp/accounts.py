@@ -3,13 +3,16 @@ and the ones the service runs by itself (periods past their deadline expire)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from app.errors import Conflict
 from app.sp.maneuvers import Maneuvers
 from app.sp.parameters import Parameters
 from ledger.errors import NotFound
-from ledger.schemas import PeriodRead, Settlement, TransferRead
+from ledger.schemas import PeriodRead, Settlement, TransferCreate, TransferRead
 from ledger.service import Ledger
 from registry import Registry
+from wire import schemas as wire
 
 
 class Accounts:
@@ -29,6 +32,24 @@ class Accounts:
                 raise
             self.ledger.create_wallet(vehicle_id, is_human=vehicle.station_type == "HDV")
             return self.ledger.top_up(vehicle_id, amount_tokens, transfer_id)
+
+    def transfer_batch(self, transfers: Sequence[wire.TransferCreate]) -> list[TransferRead]:
+        """Apply the transfers in order, all or nothing; a transfer whose id exists with the
+        same body is a replay, so the whole batch may be sent again. ``BatchFailed`` names
+        the failing transfer's index and cause."""
+        items = [
+            TransferCreate(
+                t.id,
+                t.kind,
+                t.debit_account,
+                t.credit_account,
+                t.amount_tokens,
+                t.pending_id,
+                t.timeout_s,
+            )  # fmt: skip
+            for t in transfers
+        ]
+        return self.ledger.transfer_batch(items)
 
     def open_period(self, period_id: str, tolls: dict[str, int], cav_id: str) -> PeriodRead:
         """Open a period for one CAV's maneuver, under the charge rule in force (the ledger

@@ -9,6 +9,7 @@ from app.errors import Conflict, Forbidden
 from app.sp.parameters import Parameters
 from ledger.errors import NotFound
 from ledger.schemas import (
+    AccountEntryRead,
     AccountRead,
     AssessmentRead,
     ControllerTickRead,
@@ -108,6 +109,9 @@ class Views:
 
     def wallet_entries(self, vehicle_id: str, after: int, limit: int) -> Page[TransferRead]:
         return self.ledger.wallet_entries(vehicle_id, after_seq=after, limit=limit)
+
+    def wallet_history(self, vehicle_id: str, after: int, limit: int) -> Page[AccountEntryRead]:
+        return self.ledger.wallet_history(vehicle_id, after_seq=after, limit=limit)
 
     def period_assessments(self, period_id: str, after: int, limit: int) -> Page[AssessmentRead]:
         return self.ledger.period_assessments(period_id, after_seq=after, limit=limit)

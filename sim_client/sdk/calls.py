@@ -8,8 +8,11 @@ from typing import Any
 
 from sim_client.sdk.core import Call
 from wire.schemas import (
+    AccountEntryRead,
     AdviceRead,
     AssessmentRead,
+    CheckpointItem,
+    CheckpointRead,
     ConfigRead,
     ConfigUpdate,
     ControllerTickRead,
@@ -20,6 +23,7 @@ from wire.schemas import (
     Page,
     PeriodCreate,
     PeriodRead,
+    PublicKeyRead,
     ReadyRead,
     ReportAck,
     ReportBatch,
@@ -29,10 +33,14 @@ from wire.schemas import (
     TickCreate,
     TickRead,
     TopUpCreate,
+    TransferBatchCreate,
+    TransferBatchRead,
+    TransferCreate,
     TransferRead,
     VehicleCreate,
     VehicleRead,
     VehicleUpdate,
+    VerifyCreate,
     VerifyRead,
     WalletRead,
 )
@@ -121,6 +129,15 @@ def top_up(station_id: str, amount_tokens: int, transfer_id: str) -> Call[Transf
     )  # fmt: skip
 
 
+def transfer_batch(transfers: Sequence[TransferCreate]) -> Call[TransferBatchRead]:
+    """All or nothing; idempotent by each transfer's id, so the batch may be sent again."""
+    body = TransferBatchCreate(transfers=list(transfers))
+    return Call(
+        "POST", f"{V1}/transfers/batch", TransferBatchRead,
+        f"a batch of {len(body.transfers)} transfers", body, idempotent=True,
+    )  # fmt: skip
+
+
 def open_period(period_id: str, tolls_tokens: Mapping[str, int], cav_id: str) -> Call[PeriodRead]:
     body = PeriodCreate(period_id=period_id, cav_id=cav_id, tolls_tokens=dict(tolls_tokens))
     return Call("POST", f"{V1}/periods", PeriodRead, f"opening {period_id}", body, idempotent=True)
@@ -158,6 +175,15 @@ def wallet_entries(station_id: str, after: int = 0, limit: int = 100) -> Call[Pa
     return _get(
         f"/wallets/{station_id}/entries", Page[TransferRead],
         f"reading the entries of {station_id}", after=after, limit=limit,
+    )  # fmt: skip
+
+
+def wallet_history(
+    station_id: str, after: int = 0, limit: int = 100
+) -> Call[Page[AccountEntryRead]]:
+    return _get(
+        f"/wallets/{station_id}/history", Page[AccountEntryRead],
+        f"reading the history of {station_id}", after=after, limit=limit,
     )  # fmt: skip
 
 
@@ -207,6 +233,26 @@ def config() -> Call[ConfigRead]:
 
 def verify() -> Call[VerifyRead]:
     return _get("/ledger/verify", VerifyRead, "verifying the ledger")
+
+
+def verify_against(
+    checkpoints: Sequence[CheckpointItem], trusted_keys: Sequence[str] = ()
+) -> Call[VerifyRead]:
+    """A read: sent again, it verifies again."""
+    body = VerifyCreate(checkpoints=list(checkpoints), trusted_keys=list(trusted_keys))
+    return Call(
+        "POST", f"{V1}/ledger/verify", VerifyRead,
+        f"verifying the ledger against {len(body.checkpoints)} checkpoints", body,
+        idempotent=True,
+    )  # fmt: skip
+
+
+def checkpoint() -> Call[CheckpointRead]:
+    return _get("/ledger/checkpoint", CheckpointRead, "a signed checkpoint of the ledger")
+
+
+def public_key() -> Call[PublicKeyRead]:
+    return _get("/ledger/public-key", PublicKeyRead, "the ledger's checkpoint key")
 
 
 def health() -> Call[HealthRead]:

@@ -44,17 +44,23 @@ def decode(call: Call[T], response: httpx.Response) -> T:
         value: T = _adapter(call.model).validate_json(response.content)
         return value
     try:
-        detail = str(response.json().get("detail", response.text))
+        body = response.json()
+        detail = str(body.get("detail", response.text))
     except (ValueError, AttributeError):
-        detail = response.text
+        body, detail = {}, response.text
     retry_after = response.headers.get("retry-after")
-    raise error_for(
+    error = error_for(
         response.status_code,
         detail,
         call.what,
         response.headers.get("x-request-id"),
         float(retry_after) if retry_after and retry_after.isdigit() else None,
     )
+    for name, kind in (("field", str), ("index", int), ("cause", str)):
+        given = body.get(name) if isinstance(body, dict) else None
+        if isinstance(given, kind) and not isinstance(given, bool):
+            setattr(error, name, given)
+    raise error
 
 
 def _request_args(call: Call[Any], headers: dict[str, str]) -> dict[str, Any]:

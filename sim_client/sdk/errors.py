@@ -20,7 +20,13 @@ class ServiceUnreachable(SPError):
 
 class ServiceError(SPError):
     """The service answered with an error status: ``status``, its ``detail`` and, for a
-    server error, the ``request_id`` to quote (the service's log line carries it too)."""
+    server error, the ``request_id`` to quote (the service's log line carries it too).
+    An idempotency conflict names the differing ``field``; a failed linked batch the
+    ``index`` and ``cause`` of its failing transfer."""
+
+    field: str | None = None
+    index: int | None = None
+    cause: str | None = None
 
     def __init__(self, status: int, detail: str, what: str, request_id: str | None = None) -> None:
         super().__init__(f"{what}: {status} {detail}")

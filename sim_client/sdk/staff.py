@@ -5,11 +5,17 @@ settings, ``CCC_OPERATOR_TOKEN`` and ``CCC_AUDITOR_TOKEN``).
 ...     issued = op.register("hdv-4", "HDV", proclivity=0.3)   # CredentialRead, shown once
 ...     op.top_up("hdv-4", 100, transfer_id="hdv-4-topup-1")   # TransferRead
 ...     op.open_period("trip-1", {"hdv-4": 20}, "cav-1")      # PeriodRead
+...     op.transfer_batch([                                    # TransferBatchRead
+...         TransferCreate(id="t-1", kind="single", debit_account="issuance",
+...                        credit_account="wallet:hdv-4", amount_tokens=5),
+...         TransferCreate(id="t-2", kind="single", debit_account="issuance",
+...                        credit_account="wallet:hdv-5", amount_tokens=5),
+...     ])
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import httpx
@@ -18,7 +24,10 @@ from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, SyncSession
 from sim_client.sdk.retry import RetryPolicy
 from wire.schemas import (
+    AccountEntryRead,
     AssessmentRead,
+    CheckpointItem,
+    CheckpointRead,
     ConfigRead,
     ConfigUpdate,
     ControllerTickRead,
@@ -27,10 +36,13 @@ from wire.schemas import (
     ManeuverRead,
     Page,
     PeriodRead,
+    PublicKeyRead,
     ReadyRead,
     SettlementRead,
     StationType,
     TickRead,
+    TransferBatchRead,
+    TransferCreate,
     TransferRead,
     VehicleRead,
     VerifyRead,
@@ -74,6 +86,12 @@ class AuditorClient:
     ) -> Page[TransferRead]:
         return self.session.run(calls.wallet_entries(station_id, after, limit))
 
+    def wallet_history(
+        self, station_id: str, after: int = 0, limit: int = 100
+    ) -> Page[AccountEntryRead]:
+        """The wallet's entries, each with its running balance after it."""
+        return self.session.run(calls.wallet_history(station_id, after, limit))
+
     def period(self, period_id: str) -> PeriodRead:
         return self.session.run(calls.period(period_id))
 
@@ -113,6 +131,21 @@ class AuditorClient:
         """The ledger's hash chain, conservation sums and balances, recomputed."""
         return self.session.run(calls.verify())
 
+    def verify_against(
+        self, checkpoints: Sequence[CheckpointItem], trusted_keys: Sequence[str] = ()
+    ) -> VerifyRead:
+        """``verify()``, and each checkpoint (signed by one of ``trusted_keys`` when given)
+        against the blocks the service still stores."""
+        return self.session.run(calls.verify_against(checkpoints, trusted_keys))
+
+    def checkpoint(self) -> CheckpointRead:
+        """The ledger's head block, sealed and signed; ``Unavailable`` (503) when the
+        service has no signing key."""
+        return self.session.run(calls.checkpoint())
+
+    def public_key(self) -> PublicKeyRead:
+        return self.session.run(calls.public_key())
+
     def close(self) -> None:
         self.session.close()
 
@@ -150,6 +183,12 @@ class OperatorClient(AuditorClient):
     def top_up(self, station_id: str, amount_tokens: int, transfer_id: str) -> TransferRead:
         """New tokens into a wallet; idempotent by ``transfer_id`` (so retried)."""
         return self.session.run(calls.top_up(station_id, amount_tokens, transfer_id))
+
+    def transfer_batch(self, transfers: Sequence[TransferCreate]) -> TransferBatchRead:
+        """Apply the transfers in order, all or nothing; idempotent by each transfer's id
+        (so retried). A failure is the failing transfer's error (``Conflict`` for
+        ``insufficient_funds``, ...) with its ``index`` and ``cause``."""
+        return self.session.run(calls.transfer_batch(transfers))
 
     def open_period(
         self, period_id: str, tolls_tokens: Mapping[str, int], cav_id: str
