@@ -7,6 +7,7 @@ ccc demo --out results
 ccc periods --out DIR
 ccc serve
 ccc scenarios
+ccc ledger checkpoint --out FILE | verify --against FILE | public-key   (sim_client/ledger_cli.py)
 
 Runs are in-process unless asked to go through the service (``--through-service`` starts
 an embedded one; ``--server URL`` uses a running one). The heavy modules (the planner,
@@ -26,6 +27,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from sim_client.ledger_cli import ledger_cli
+
 if TYPE_CHECKING:
     from sim.scenario import Scenario
     from sim_client.experiments import Runner
@@ -38,6 +41,7 @@ cli = typer.Typer(
     rich_markup_mode=None,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
+cli.add_typer(ledger_cli, name="ledger")
 
 
 class Mode(StrEnum):

@@ -45,11 +45,17 @@ MUST_NOT_IMPORT = {
     "app": DATABASE,
     "sim_client": DATABASE,
 }
-COMPOSITION_ROOT = {"app/main.py": {"db"}, "sim_client/cli.py": {"app"}}
+COMPOSITION_ROOT = {
+    "app/main.py": {"db"},
+    "sim_client/cli.py": {"app"},
+    "sim_client/ledger_cli.py": {"ledger", "db"},
+}
 """Modules that wire the stores and may import more: the app's factory runs the schema
 migrations (``db.schema``) before it opens the ledger and the registry; ``ccc serve``
 starts the service itself (``app.logs.serve``, inside that command only: every other
-command reaches the service over the wire)."""
+command reaches the service over the wire); ``ccc ledger`` without ``--server`` opens a
+ledger's database itself, so that an auditor's verification need not trust the service
+it audits."""
 MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 70
 
