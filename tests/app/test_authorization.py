@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 
 from app.api import auditor, operator, stream, vehicle
 from app.main import create_app
+from ledger.checkpoints import generate_signing_key
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
 CALLERS = ("own", "other", "operator", "auditor", "none", "bad")
@@ -26,6 +27,17 @@ VEHICLE_ONLY = dict(own=200, other=403, operator=403, auditor=403, none=401, bad
 OPERATOR_ONLY = dict(own=403, other=403, operator=201, auditor=403, none=401, bad=401)
 AUDIT = dict(own=403, other=403, operator=200, auditor=200, none=401, bad=401)
 Body = Callable[[], Any] | None
+UNSIGNED = {
+    "block": 1,
+    "block_hash": "0" * 64,
+    "last_seq": 0,
+    "sealed_at_us": 0,
+    "signed_at_us": 0,
+    "public_key": "0" * 64,
+    "signature": "0" * 128,
+    "version": 1,
+}
+"""A checkpoint whose signature does not verify: verification answers 200, not clean."""
 
 ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     (
@@ -89,6 +101,27 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     ("GET", "/v1/maneuvers/m1", None, "c1", AUDIT),
     ("GET", "/v1/maneuvers/m1/ticks", None, "c1", AUDIT),
     ("GET", "/v1/ledger/verify", None, "h1", AUDIT),
+    ("POST", "/v1/ledger/verify", lambda: {"checkpoints": [UNSIGNED]}, "h1", AUDIT),
+    ("GET", "/v1/ledger/checkpoint", None, "h1", AUDIT),
+    ("GET", "/v1/ledger/public-key", None, "h1", AUDIT),
+    ("GET", "/v1/wallets/h1/history", None, "h1", AUDIT),
+    (
+        "POST",
+        "/v1/transfers/batch",
+        lambda: {
+            "transfers": [
+                {
+                    "id": new_id("t"),
+                    "kind": "single",
+                    "debit_account": "issuance",
+                    "credit_account": "wallet:h1",
+                    "amount_tokens": 1,
+                }
+            ]
+        },
+        "h1",
+        OPERATOR_ONLY,
+    ),  # fmt: skip
     ("POST", "/v1/periods/p2/close", None, "h1", {**OPERATOR_ONLY, "operator": 200}),
 ]
 
@@ -96,7 +129,11 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
     """The service, with room for a second maneuver of the same CAV."""
-    settings = make_settings(tmp_path / "sp.sqlite3", max_active_maneuvers_per_cav=5)
+    settings = make_settings(
+        tmp_path / "sp.sqlite3",
+        max_active_maneuvers_per_cav=5,
+        ledger_signing_key=generate_signing_key(),
+    )
     with TestClient(create_app(settings)) as test_client:
         yield test_client
 
