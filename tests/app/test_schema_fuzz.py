@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 
 from app.main import create_app
+from ledger.checkpoints import generate_signing_key
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
 pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
@@ -22,7 +23,9 @@ CALLERS = ("operator", "auditor", "vehicle", "none")
 @pytest.fixture(scope="module")
 def api_app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FastAPI]:
     db: Path = tmp_path_factory.mktemp("fuzz") / "sp.sqlite3"
-    app = create_app(make_settings(db))
+    # with a signing key: an unconfigured checkpoint route answers 503, which is documented
+    # (tests/app/test_ledger_api.py) but would count here as a server error
+    app = create_app(make_settings(db, ledger_signing_key=generate_signing_key()))
     with TestClient(app) as client:  # runs the lifespan: the planner stays on app.state
         vehicle = register(client, "c1", "CAV")
         register(client, "u1", "obstacle")
