@@ -153,6 +153,8 @@ class Maneuvers:
             raise Forbidden(f"period {period_id!r} is not opened for {cav_id!r}")
         if not period.is_open:
             raise Conflict(f"period {period_id!r} is {period.status}")
+        if period.expires_at_us <= int(self.clock() * 1_000_000):
+            raise Conflict(f"period {period_id!r} is past its deadline (it expires to a refund)")
         if period.last_k is not None:
             raise Conflict(f"period {period_id!r} has assessed another maneuver already")
         return period
