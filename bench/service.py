@@ -1,13 +1,21 @@
-"""Load on the Social Planner service: N simulated vehicles streaming state reports at 10 Hz.
+"""Load on the Social Planner service against the stack's own limit, in the same run.
 
-    python bench/service.py [--quick] [--database-url URL] --json FILE
+    python bench/service.py [--quick] [--database-url URL] [--generators N] --json FILE
 
-Starts the service (uvicorn, one worker) in a subprocess on 127.0.0.1 on a fresh SQLite
-file (or on --database-url), registers the vehicles, then this process plays them: each
-vehicle sends one report every 100 ms over its WebSocket stream (or over REST, one
-keep-alive connection per vehicle) and waits for the acknowledgement. Prints sustained
-reports/s, p50/p99 latency and the error count per load level; stops by itself (every level
-is bounded in time). Loopback only.
+Starts the SP (uvicorn, one worker) in a subprocess on 127.0.0.1 on a fresh SQLite file
+(or on --database-url) and, beside it, the bare echo endpoint of ``bench/echo.py`` (the
+same uvicorn, protocols and flags; no parsing beyond the frame, no validation, no
+database). Registers the vehicles, then plays them from a load generator of its own
+(``bench/loadgen.py``: separate process(es), uvloop, prebuilt frames): each vehicle sends
+one report every 100 ms over its WebSocket stream or over REST (one keep-alive connection
+per vehicle) and waits for the answer. Every load level is played against the echo
+endpoint and then against the SP, with the same vehicles, rate and bytes.
+
+A level is *held* when at least 95 % of the offered reports are answered, none fails, and
+p99 is under 50 ms; a refusal (REST 503, stream ``slow_down``) is not an error but is not
+an answer either. Per target and transport it reports the highest level held, and
+``ratio_vs_echo``: the SP's held reports/s over the echo endpoint's. Prints one line per
+level; stops by itself (every level is bounded in time). Loopback only.
 """
 
 from __future__ import annotations
@@ -15,6 +23,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import multiprocessing
+import os
 import statistics
 import sys
 import time
@@ -22,11 +32,15 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import websockets
+import loadgen
+from echo import echo_server
 
 from sim_client.embedded import embedded_server
 
 RATE_HZ = 10.0
+P99_MAX_MS = 50.0
+ANSWERED_MIN = 0.95
+TRANSPORTS = ("websocket", "rest")
 
 
 async def register(base: str, operator_token: str, count: int, prefix: str) -> dict[str, str]:
@@ -41,187 +55,80 @@ async def register(base: str, operator_token: str, count: int, prefix: str) -> d
     return tokens
 
 
-def report(t: float, i: int) -> dict[str, Any]:
-    return {
-        "generation_time_s": t,
-        "position": {"x_m": 10.0 * i, "y_m": 4.0},
-        "heading_rad": 0.0,
-        "speed_mps": 25.0,
-    }
-
-
-async def ws_vehicle(
-    url: str, token: str, index: int, duration_s: float, latencies: list[float], errors: list[str]
-) -> None:
-    try:
-        async with websockets.connect(
-            url, additional_headers={"Authorization": f"Bearer {token}"}, open_timeout=30
-        ) as ws:
-            start = time.monotonic()
-            k = 0
-            while (now := time.monotonic()) - start < duration_s:
-                sent = time.perf_counter()
-                await ws.send(json.dumps({"type": "report", "report": report(k / RATE_HZ, index)}))
-                answer = json.loads(await asyncio.wait_for(ws.recv(), timeout=10.0))
-                if answer.get("type") == "ack":
-                    latencies.append(time.perf_counter() - sent)
-                else:
-                    errors.append(str(answer)[:200])
-                k += 1
-                await asyncio.sleep(max(0.0, start + k / RATE_HZ - time.monotonic()))
-                del now
-    except Exception as exc:  # noqa: BLE001 - a failed connection counts as an error
-        errors.append(f"{type(exc).__name__}: {exc}"[:200])
-
-
-class KeepAliveConnection:
-    """A minimal HTTP/1.1 keep-alive client over one asyncio connection: a vehicle's REST
-    link. (httpx's async client spends more CPU per request than the service does, so with
-    it the load generator, not the service, sets the REST rate on a 2-core machine.)"""
-
-    def __init__(self, base: str) -> None:
-        host, port = base.removeprefix("http://").split(":")
-        self.host, self.port = host, int(port)
-        self.reader: asyncio.StreamReader | None = None
-        self.writer: asyncio.StreamWriter | None = None
-
-    async def post_json(self, path: str, body: Any, token: str) -> tuple[int, bytes]:
-        if self.writer is None:
-            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
-        assert self.reader is not None
-        data = json.dumps(body).encode()
-        head = (
-            f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nAuthorization: Bearer {token}\r\n"
-            f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n\r\n"
-        )
-        self.writer.write(head.encode() + data)
-        await self.writer.drain()
-        response = await self.reader.readuntil(b"\r\n\r\n")
-        lines = response.decode("latin-1").split("\r\n")
-        status = int(lines[0].split()[1])
-        length = next(
-            int(line.split(":", 1)[1])
-            for line in lines
-            if line.lower().startswith("content-length")
-        )
-        return status, await self.reader.readexactly(length)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
-
-async def rest_vehicle(
-    base: str,
-    vid: str,
-    token: str,
-    index: int,
-    duration_s: float,
-    latencies: list[float],
-    errors: list[str],
-) -> None:
-    link = KeepAliveConnection(base)
-    start = time.monotonic()
-    k = 0
-    try:
-        while time.monotonic() - start < duration_s:
-            sent = time.perf_counter()
-            try:
-                status, body = await asyncio.wait_for(
-                    link.post_json(
-                        f"/v1/vehicles/{vid}/reports", report(k / RATE_HZ, index), token
-                    ),
-                    timeout=10.0,
-                )
-                if status == 200:
-                    latencies.append(time.perf_counter() - sent)
-                else:
-                    errors.append(f"{status}: {body[:200]!r}")
-            except (OSError, asyncio.IncompleteReadError, TimeoutError, ValueError) as exc:
-                errors.append(f"{type(exc).__name__}: {exc}"[:200])
-                link.close()  # a fresh connection for the next report
-            k += 1
-            await asyncio.sleep(max(0.0, start + k / RATE_HZ - time.monotonic()))
-    finally:
-        link.close()
-
-
-async def run_level(
-    base: str, transport: str, tokens: dict[str, str], duration_s: float
-) -> dict[str, Any]:
-    latencies: list[float] = []
-    errors: list[str] = []
-    ws_base = base.replace("http://", "ws://")
-    started = time.monotonic()
-    if transport == "websocket":
-        await asyncio.gather(
-            *(
-                ws_vehicle(
-                    f"{ws_base}/v1/vehicles/{vid}/stream", token, i, duration_s, latencies, errors
-                )
-                for i, (vid, token) in enumerate(tokens.items())
-            )
-        )
-    else:
-        await asyncio.gather(
-            *(
-                rest_vehicle(base, vid, token, i, duration_s, latencies, errors)
-                for i, (vid, token) in enumerate(tokens.items())
-            )
-        )
-    elapsed = time.monotonic() - started
-    ordered = sorted(latencies)
+def play(spec: dict[str, Any], generators: int) -> dict[str, Any]:
+    """One level from ``generators`` processes of the load generator, merged."""
+    context = multiprocessing.get_context("spawn")
+    shares = [spec["vehicles"][g::generators] for g in range(generators)]
+    barrier = context.Barrier(generators) if generators > 1 else None
+    results = context.Queue()
+    workers = [
+        context.Process(target=loadgen.worker, args=({**spec, "vehicles": s}, barrier, results))
+        for s in shares
+        if s
+    ]
+    for w in workers:
+        w.start()
+    parts = [results.get(timeout=spec["duration_s"] + 180) for _ in workers]
+    for w in workers:
+        w.join(timeout=30)
+    failures = [p["failure"] for p in parts if "failure" in p]
+    if failures:
+        raise RuntimeError(f"the load generator failed: {failures[0]}")
+    latencies = sorted(x for p in parts for x in p["latencies"])
+    window_s = max(p["window_s"] for p in parts)
+    errors = [e for p in parts for e in p["errors"]]
+    cores = os.cpu_count() or 1
 
     def quantile(q: float) -> float | None:
-        return None if not ordered else 1000 * ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+        if not latencies:
+            return None
+        return 1000 * latencies[min(len(latencies) - 1, int(q * len(latencies)))]
 
     return {
-        "transport": transport,
-        "vehicles": len(tokens),
-        "offered_per_s": len(tokens) * RATE_HZ,
-        "reports_per_s": len(latencies) / elapsed,
-        "p50_ms": None if not ordered else 1000 * statistics.median(ordered),
+        "transport": spec["transport"],
+        "vehicles": spec["count"],
+        "offered_per_s": spec["count"] * RATE_HZ,
+        "reports_per_s": len(latencies) / window_s,
+        "p50_ms": None if not latencies else 1000 * statistics.median(latencies),
         "p99_ms": quantile(0.99),
+        "refused_per_s": sum(p["refused"] for p in parts) / window_s,
+        "unanswered_at_end": sum(p["lost"] for p in parts),
         "errors": len(errors),
         "first_errors": errors[:3],
-        "duration_s": elapsed,
+        "duration_s": window_s,
+        "loadgen_cpu_share": sum(p["loadgen_cpu_s"] for p in parts) / window_s / cores,
+        "server_cpu_share": parts[0]["server_cpu_s"] / window_s / cores,
     }
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="small load, under a minute")
-    parser.add_argument("--database-url", help="default: a fresh SQLite file")
-    parser.add_argument("--json", type=Path, help="write the results here")
-    args = parser.parse_args()
-    levels = (50, 200) if args.quick else (100, 300, 1000)
-    duration_s = 8.0 if args.quick else 20.0
-    url = args.database_url
-    backend = "sqlite" if url is None else url.split(":", 1)[0].split("+", 1)[0]
-    rows = []
-    unlimited = {"CCC_WS_MESSAGES_PER_S": "1000", "CCC_WS_BURST": "1000", "CCC_ENVIRONMENT": "test"}
-    with embedded_server(database_url=url, environment=unlimited) as server:
-        tokens = asyncio.run(
-            register(server.url, server.operator_token, max(levels), f"b{int(time.time())}-")
+def held(row: dict[str, Any]) -> bool:
+    return (
+        row["errors"] == 0
+        and row["reports_per_s"] >= ANSWERED_MIN * row["offered_per_s"]
+        and (row["p99_ms"] if row["p99_ms"] is not None else 1e9) < P99_MAX_MS
+    )
+
+
+def summarize(rows: list[dict[str, Any]], backend: str) -> dict[str, Any]:
+    """The highest level held (over both transports, and per transport)."""
+
+    def best_of(candidates: list[dict[str, Any]]) -> dict[str, Any] | None:
+        return max(
+            (r for r in candidates if held(r)), key=lambda r: r["reports_per_s"], default=None
         )
-        for transport in ("websocket", "rest"):
-            for count in levels:
-                subset = dict(list(tokens.items())[:count])
-                row = asyncio.run(run_level(server.url, transport, subset, duration_s))
-                row["backend"] = backend
-                rows.append(row)
-                print(
-                    f"{backend:>10} {transport:>9} {count:>5} vehicles: "
-                    f"{row['reports_per_s']:8.0f} reports/s of {row['offered_per_s']:6.0f}"
-                    f" offered, p50 {row['p50_ms'] or 0:7.1f} ms, "
-                    f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}",
-                    flush=True,
-                )
-    # the highest load held: every report answered, none failed; its latency as measured
-    held = [r for r in rows if r["errors"] == 0 and r["reports_per_s"] >= 0.95 * r["offered_per_s"]]
-    best = max(held, key=lambda r: r["reports_per_s"], default=None)
-    summary = {
+
+    best = best_of(rows)
+    per_transport = {}
+    for transport in TRANSPORTS:
+        top = best_of([r for r in rows if r["transport"] == transport])
+        per_transport[transport] = {
+            "vehicles": top["vehicles"] if top else 0,
+            "reports_per_s": top["reports_per_s"] if top else 0.0,
+            "p50_ms": top["p50_ms"] if top else None,
+            "p99_ms": top["p99_ms"] if top else None,
+        }
+    websocket = per_transport["websocket"]
+    return {
         "backend": backend,
         "transport": best["transport"] if best else None,
         "vehicles": best["vehicles"] if best else 0,
@@ -229,12 +136,80 @@ def main() -> int:
         "p50_ms": best["p50_ms"] if best else None,
         "p99_ms": best["p99_ms"] if best else None,
         "errors": sum(r["errors"] for r in rows),
-        "target_met": bool(best and best["vehicles"] >= 1000 and (best["p99_ms"] or 1e9) < 50),
+        "target_met": websocket["vehicles"] >= 1000,
+        "held": per_transport,
         "note": "the highest load level held (>= 95 % of the offered reports answered, no "
-        "error); target: 1,000 vehicles at 10 Hz with p99 under 50 ms",
+        "error, p99 under 50 ms); target: 1,000 vehicles at 10 Hz over WebSocket",
         "levels": rows,
     }
-    print(json.dumps({k: v for k, v in summary.items() if k != "levels"}))
+
+
+def line(target: str, row: dict[str, Any]) -> str:
+    return (
+        f"{target:>14} {row['transport']:>9} {row['vehicles']:>5} vehicles: "
+        f"{row['reports_per_s']:7.0f}/s of {row['offered_per_s']:6.0f}, "
+        f"refused {row['refused_per_s']:6.0f}/s, p50 {row['p50_ms'] or 0:6.1f} ms, "
+        f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}, "
+        f"cpu loadgen {row['loadgen_cpu_share']:.0%} server {row['server_cpu_share']:.0%}"
+        f"{' held' if held(row) else ''}"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer, shorter levels")
+    parser.add_argument("--database-url", help="default: a fresh SQLite file")
+    parser.add_argument("--generators", type=int, default=1, help="load generator processes")
+    parser.add_argument("--levels", help="comma-separated vehicle counts (overrides)")
+    parser.add_argument("--duration", type=float, help="seconds per level (overrides)")
+    parser.add_argument("--transports", default=",".join(TRANSPORTS))
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args()
+    levels = (100, 300, 1000) if args.quick else (100, 300, 600, 1000, 1500, 2000)
+    if args.levels:
+        levels = tuple(int(x) for x in args.levels.split(","))
+    duration_s = args.duration or (8.0 if args.quick else 20.0)
+    transports = tuple(args.transports.split(","))
+    url = args.database_url
+    backend = "sqlite" if url is None else url.split(":", 1)[0].split("+", 1)[0]
+    rows: dict[str, list[dict[str, Any]]] = {"sp": [], "echo": []}
+    unlimited = {"CCC_WS_MESSAGES_PER_S": "1000", "CCC_WS_BURST": "1000", "CCC_ENVIRONMENT": "test"}
+    epoch = time.time()
+    with embedded_server(database_url=url, environment=unlimited) as sp, echo_server() as echo:
+        tokens = asyncio.run(register(sp.url, sp.operator_token, max(levels), f"b{int(epoch)}-"))
+        vehicles = [(vid, token, i) for i, (vid, token) in enumerate(tokens.items())]
+        for transport in transports:
+            for count in levels:
+                for target, (base, pid) in (("echo", echo), (backend, (sp.url, sp.pid))):
+                    spec = {
+                        "url": base,
+                        "server_pid": pid,
+                        "transport": transport,
+                        "vehicles": vehicles[:count],
+                        "count": count,
+                        "rate_hz": RATE_HZ,
+                        "duration_s": duration_s,
+                        "time_offset_s": time.time() - epoch,
+                    }
+                    row = play(spec, args.generators)
+                    rows["echo" if target == "echo" else "sp"].append(row)
+                    print(line(target, row), flush=True)
+    summary = summarize(rows["sp"], backend)
+    summary["echo"] = summarize(rows["echo"], "none")
+    summary["ratio_vs_echo"] = {
+        t: (
+            summary["held"][t]["reports_per_s"] / summary["echo"]["held"][t]["reports_per_s"]
+            if summary["echo"]["held"][t]["reports_per_s"]
+            else None
+        )
+        for t in transports
+    }
+    every = rows["sp"] + rows["echo"]
+    summary["loadgen_cpu_share"] = max(r["loadgen_cpu_share"] for r in every)
+    summary["generators"] = args.generators
+    summary["cores"] = os.cpu_count()
+    shown = {k: v for k, v in summary.items() if k not in ("levels", "echo")}
+    print(json.dumps(shown | {"echo_held": summary["echo"]["held"]}))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
