@@ -8,10 +8,20 @@ one report per vehicle per ``history_spacing_s`` of its clock, so no vehicle can
 it. Two SP processes may store the same vehicle's reports at once: the latest row takes
 the newer report whoever writes first, a history row written twice is kept once, and rows
 are written in vehicle order so two writers lock them in the same order (no deadlock).
+
+The rows are written with the driver's own ``executemany`` on fixed statements (no SQL
+compiled per batch, no dictionary per row): the Python work per report is what limits a
+batch. On PostgreSQL the reports' transaction commits with ``synchronous_commit = off``
+(for that transaction only): a database crash can lose the report transactions of the
+last moments (at most three ``wal_writer_delay``, 0.6 s by default) though they were
+acknowledged, never a ledger entry or a tick (they commit synchronously, and their commit
+makes every earlier one durable too, the reports they read included). SQLite commits
+them as it commits everything (``synchronous=FULL``).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,7 +31,6 @@ from typing import Any
 from sqlalchemy import Connection, Engine, bindparam, delete, func, or_, select
 
 from db import transactions
-from db.upsert import insert_or
 from registry.reports.models import ObservationRow, ReportHistoryRow, ReportRow
 from registry.reports.records import (
     REPORT_HISTORY_S,
@@ -35,6 +44,10 @@ from registry.reports.records import (
 _IN_CHUNK = 500
 _FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
 _OBSERVED = ("x_m", "y_m", "speed_mps", "sigma_position_m", "sigma_speed_mps")
+_LATEST_COLUMNS = ("vehicle_id", *_FIELDS, "received_at_us", "history_at_s")
+_HISTORY_COLUMNS = ("vehicle_id", *_FIELDS)
+_OBSERVATION_COLUMNS = ("observer_id", "observed_id", "generation_time_s", *_OBSERVED)
+_ASYNC_COMMIT = "SET LOCAL synchronous_commit = off"
 _PRUNE_HISTORY = delete(ReportHistoryRow).where(
     ReportHistoryRow.vehicle_id == bindparam("b_vehicle_id"),
     ReportHistoryRow.generation_time_s < bindparam("b_before_s"),
@@ -52,10 +65,6 @@ class _Stored:
     time_s: float
     received_s: float
     history_at_s: float | None
-
-
-def _values(report: StateReport) -> dict[str, Any]:
-    return {"vehicle_id": report.vehicle_id} | {name: getattr(report, name) for name in _FIELDS}
 
 
 def _record(row: Any) -> StateReport:
@@ -118,6 +127,8 @@ class ReportStore:
         """Store each report unless it is stale or implausible; one outcome per report."""
 
         def write(conn: Connection) -> list[Outcome]:
+            if conn.dialect.name == "postgresql":
+                conn.exec_driver_sql(_ASYNC_COMMIT)
             now_s = self._clock()
             stored = _stored(conn, sorted({r.vehicle_id for r in reports}))
             before = {v: s.time_s for v, s in stored.items()}
@@ -177,35 +188,29 @@ class ReportStore:
     ) -> None:
         now_us = int(now_s * 1_000_000)
         order = sorted(latest)  # vehicle order: two writers lock rows in the same order
-        rows = [
-            _values(latest[v]) | {"received_at_us": now_us, "history_at_s": stored[v].history_at_s}
-            for v in order
-        ]
+        statements = _statements(conn.dialect.paramstyle)
+        rows = [(*_row(latest[v]), now_us, stored[v].history_at_s) for v in order]
         pruned = [
             {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
             for v in order
             if v in before and math.floor(latest[v].generation_time_s) > math.floor(before[v])
         ]
         if rows:
-            _upsert_latest(conn, rows)
+            conn.exec_driver_sql(statements.latest, rows)
         if pruned:
             conn.execute(_PRUNE_HISTORY, pruned)
             conn.execute(_PRUNE_OBSERVATIONS, pruned)
         if history:
-            history_rows = sorted(
-                (_values(r) for r in history),
-                key=lambda row: (row["vehicle_id"], row["generation_time_s"]),
-            )
-            conn.execute(insert_or(conn, ReportHistoryRow).on_conflict_do_nothing(), history_rows)
+            history_rows = sorted(_row(r) for r in history)  # by vehicle, then time
+            conn.exec_driver_sql(statements.history, history_rows)
         observations = [
-            {"observer_id": r.vehicle_id, "observed_id": o.observed_id,
-             "generation_time_s": r.generation_time_s}
-            | {name: getattr(o, name) for name in _OBSERVED}
+            (r.vehicle_id, o.observed_id, r.generation_time_s, o.x_m, o.y_m, o.speed_mps,
+             o.sigma_position_m, o.sigma_speed_mps)
             for r in history
             for o in r.observations
         ]  # fmt: skip
         if observations:
-            conn.execute(insert_or(conn, ObservationRow).on_conflict_do_nothing(), observations)
+            conn.exec_driver_sql(statements.observations, sorted(observations))
 
     def latest(self, vehicle_ids: Sequence[str] | None = None) -> dict[str, StateReport]:
         """The latest report of each listed vehicle (of every vehicle without a list)."""
@@ -288,14 +293,40 @@ class ReportStore:
         return transactions.write(self.engine, write)
 
 
-def _upsert_latest(conn: Connection, rows: list[dict[str, Any]]) -> None:
-    insert_row = insert_or(conn, ReportRow)
-    updated = (*_FIELDS, "received_at_us", "history_at_s")
-    conn.execute(
-        insert_row.on_conflict_do_update(
-            index_elements=[ReportRow.vehicle_id],
-            set_={name: insert_row.excluded[name] for name in updated},
-            where=ReportRow.generation_time_s < insert_row.excluded.generation_time_s,
-        ),
-        rows,
+def _row(report: StateReport) -> tuple[Any, ...]:
+    return (
+        report.vehicle_id,
+        report.generation_time_s,
+        report.x_m,
+        report.y_m,
+        report.heading_rad,
+        report.speed_mps,
+        report.accel_mps2,
+    )
+
+
+@dataclass(frozen=True)
+class _Statements:
+    latest: str
+    history: str
+    observations: str
+
+
+@functools.cache
+def _statements(paramstyle: str) -> _Statements:
+    """The three INSERTs in the driver's parameter style (``qmark`` for sqlite3,
+    ``format``/``pyformat`` for psycopg); the same SQL on both databases."""
+    mark = "?" if paramstyle == "qmark" else "%s"
+
+    def insert(table: str, columns: tuple[str, ...]) -> str:
+        marks = ", ".join(mark for _ in columns)
+        return f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({marks}) ON CONFLICT"
+
+    updated = ", ".join(f"{name} = excluded.{name}" for name in _LATEST_COLUMNS[1:])
+    return _Statements(
+        latest=f"{insert(ReportRow.__tablename__, _LATEST_COLUMNS)} (vehicle_id) DO UPDATE "
+        f"SET {updated} WHERE {ReportRow.__tablename__}.generation_time_s "
+        "< excluded.generation_time_s",
+        history=f"{insert(ReportHistoryRow.__tablename__, _HISTORY_COLUMNS)} DO NOTHING",
+        observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
     )

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine, func, insert, select
+from sqlalchemy import Engine, create_engine, event, func, insert, select
 
 from registry import REPORT_HISTORY_S, ClockBounds, Outcome, Registry, StateReport
 from registry.reports import service as reports_service
@@ -77,10 +77,10 @@ def test_the_newer_first_report_wins_a_race_with_another_writer(
         pytest.skip("SQLite's write lock keeps the other writer out of that window")
     registry = Registry(engine)
     registry.vehicles.register("D", "HDV", "2" * 64, 2**62)
-    real = reports_service._values
+    real = reports_service._row
     raced: list[bool] = []
 
-    def with_a_racing_writer(report: StateReport) -> dict[str, Any]:
+    def with_a_racing_writer(report: StateReport) -> tuple[Any, ...]:
         if not raced:
             raced.append(True)
             with engine.begin() as other:
@@ -88,7 +88,7 @@ def test_the_newer_first_report_wins_a_race_with_another_writer(
                 other.execute(insert(ReportRow).values(**_row(older), received_at_us=0))
         return real(report)
 
-    monkeypatch.setattr(reports_service, "_values", with_a_racing_writer)
+    monkeypatch.setattr(reports_service, "_row", with_a_racing_writer)
     mine = StateReport("D", 2.0, 25.0, 4.0, 0.0, 25.0, 0.0)
     assert registry.reports.record([mine]) == [STORED]
     assert raced and registry.reports.latest(["D"])["D"] == mine
@@ -109,3 +109,23 @@ def test_a_report_far_ahead_of_the_vehicles_clock_is_implausible(engine: Engine)
     first = StateReport("A", 500.0, 0.0, 4.0, 0.0, 25.0)
     assert registry.reports.record([first]) == [Outcome.IMPLAUSIBLE]
     assert registry.reports.record([StateReport("A", 130.0, 0.0, 4.0, 0.0, 25.0)]) == [STORED]
+
+
+def test_only_the_reports_transaction_commits_without_waiting_for_the_disk(engine: Engine) -> None:
+    """On PostgreSQL the reports commit with ``synchronous_commit = off`` for their own
+    transaction only: the connection goes back to the pool committing synchronously, so the
+    ledger's and the ticks' transactions on it stay durable at commit."""
+    if engine.dialect.name != "postgresql":
+        pytest.skip("SQLite commits the reports as it commits everything")
+    single = create_engine(engine.url, pool_size=1, max_overflow=0)
+    statements: list[str] = []
+    event.listen(single, "before_cursor_execute", lambda *a: statements.append(a[2]))
+    try:
+        registry = Registry(single)
+        registry.vehicles.register("S", "HDV", "5" * 64, 2**62)
+        assert registry.reports.record([StateReport("S", 1.0, 0.0, 4.0, 0.0, 25.0)]) == [STORED]
+        assert "SET LOCAL synchronous_commit = off" in statements
+        with single.connect() as conn:  # the same connection, back from the pool
+            assert conn.exec_driver_sql("SHOW synchronous_commit").scalar() == "on"
+    finally:
+        single.dispose()
