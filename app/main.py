@@ -115,20 +115,41 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
 
 
 def _add_middleware(app: FastAPI, metrics: Metrics) -> None:
-    @app.middleware("http")
-    async def measure(request: Request, call_next: Any) -> Response:
-        given = request.headers.get("x-request-id", "")
-        request_id = given if REQUEST_ID.fullmatch(given) else secrets.token_hex(8)
-        request.state.request_id = request_id
+    app.add_middleware(MeasureMiddleware, metrics=metrics)
+
+
+class MeasureMiddleware:
+    """Each request's id (``request.state.request_id``, answered as ``X-Request-ID``) and
+    its latency by route and status. Plain ASGI: ``@app.middleware("http")`` would run
+    every request through a second task and a stream of its body."""
+
+    def __init__(self, app: Any, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"")
+        text = given.decode("latin-1")
+        request_id = text if REQUEST_ID.fullmatch(text) else secrets.token_hex(8)
+        scope.setdefault("state", {})["request_id"] = request_id
         started = time.perf_counter()
-        response: Response = await call_next(request)
-        response.headers["X-Request-ID"] = request_id
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        metrics.requests.labels(request.method, path, str(response.status_code)).observe(
+        status = 500
+
+        async def answered(message: dict[str, Any]) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                headers = [(k, v) for k, v in message.get("headers", []) if k != b"x-request-id"]
+                message["headers"] = [*headers, (b"x-request-id", request_id.encode())]
+            await send(message)
+
+        await self.app(scope, receive, answered)
+        path = getattr(scope.get("route"), "path", "unmatched")
+        self.metrics.requests.labels(scope["method"], path, str(status)).observe(
             time.perf_counter() - started
         )
-        return response
 
 
 def allowed_methods(app: FastAPI, scope: dict[str, Any]) -> list[str]:

@@ -1,16 +1,30 @@
-"""Group the state reports that arrive together into one database transaction.
+"""Group the state reports that arrive together into one database transaction, and refuse
+what the service cannot store in time.
 
 At 10 Hz per vehicle, a transaction per report spends its time committing. The writer
 queues the reports of all connections and writes them in batches (at most
-``MAX_BATCH_REPORTS`` reports, waiting at most ``max_wait_s`` for more); every caller is
-answered only after its batch is committed, so an acknowledged report is stored. The queue
-is bounded: past ``max_queued`` waiting requests the sender is told to come back later
-(``Overloaded``, a 503 with Retry-After), never an unbounded growth of memory.
+``MAX_BATCH_REPORTS`` reports, gathered for ``max_wait_s``); every caller is answered only
+after its batch is committed, so an acknowledged report is stored (on PostgreSQL, see
+``registry.reports.service`` for what a database crash can still lose).
+
+Back-pressure: a report is refused at once (``Overloaded``: 503 with Retry-After over
+REST, ``slow_down`` on the stream), never queued behind more than it can wait for, when
+
+* the reports already waiting would take the writer longer than ``queue_delay_max_s`` to
+  store at the rate it has been storing them, or
+* the event loop has run more than ``loop_lag_max_s`` late at ``LATE_PROBES`` probes in a
+  row (the process has no CPU to spare: what it accepted would wait in its sockets
+  instead; one stall, a collection or a start, is not overload).
+
+A refusal costs no database work, so the process keeps the latency of what it accepts
+bounded instead of letting every answer grow late together.
 """
 
 from __future__ import annotations
 
 import asyncio
+import time
+from collections import deque
 from collections.abc import Callable, Sequence
 
 from fastapi.concurrency import run_in_threadpool
@@ -20,7 +34,11 @@ from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 
 Write = Callable[[Sequence[StateReport]], list[Outcome]]
 MAX_QUEUED = 10_000
-"""Requests (a report or a batch each) waiting for a write, at most."""
+"""Reports waiting for a write, at most, whatever the measured rate."""
+LAG_PROBE_S = 0.01
+"""How often the event loop's lateness is measured."""
+LATE_PROBES = 3
+"""Late probes in a row that mean the loop is overloaded."""
 
 
 class ReportWriter:
@@ -30,60 +48,90 @@ class ReportWriter:
         max_wait_s: float = 0.002,
         max_queued: int = MAX_QUEUED,
         retry_after_s: float = 1.0,
+        queue_delay_max_s: float = 0.02,
+        loop_lag_max_s: float = 0.02,
     ) -> None:
         self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
-        self._queue: asyncio.Queue[tuple[list[StateReport], asyncio.Future[list[Outcome]]]] = (
-            asyncio.Queue(maxsize=max_queued)
-        )
-        self._task: asyncio.Task[None] | None = None
+        self.max_queued, self.queue_delay_max_s = max_queued, queue_delay_max_s
+        self.loop_lag_max_s = loop_lag_max_s
+        self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]]]] = deque()
+        self._queued = 0
+        self._wake: asyncio.Event | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self.rate_per_s: float | None = None
+        """Reports stored per second of writing, as last measured (None before a write)."""
+        self.lag_s = 0.0
+        """How late the event loop ran at the last probe."""
+        self._late_probes = 0
+        self.refused = 0
 
     def start(self) -> None:
-        self._task = asyncio.get_running_loop().create_task(self._run())
+        loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
+        self._tasks = [loop.create_task(self._run()), loop.create_task(self._probe())]
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
             try:
-                await self._task
+                await task
             except asyncio.CancelledError:
                 pass
+        self._tasks = []
+
+    def capacity(self) -> int:
+        """How many reports may wait: what the writer stores within ``queue_delay_max_s``
+        at its measured rate (one batch before it has measured one), within
+        ``max_queued``."""
+        if self.rate_per_s is None:
+            return min(self.max_queued, MAX_BATCH_REPORTS)
+        return max(1, min(self.max_queued, int(self.rate_per_s * self.queue_delay_max_s)))
+
+    def admit(self, count: int) -> None:
+        """Raise ``Overloaded`` when ``count`` more reports cannot be stored in time."""
+        if self._late_probes >= LATE_PROBES:
+            reason = "the service is busy"
+        elif self._queued and self._queued + count > self.capacity():
+            reason = "too many reports waiting to be stored"
+        else:
+            return
+        self.refused += count
+        raise Overloaded(f"{reason}: slow down and try again shortly", self.retry_after_s)
 
     async def submit(self, reports: list[StateReport]) -> list[Outcome]:
         """Store the reports; what became of each (stored, stale, implausible)."""
-        if self._task is None or self._task.done():
+        if not self._tasks or self._tasks[0].done() or self._wake is None:
             return await run_in_threadpool(self.write, reports)
+        self.admit(len(reports))
         future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
-        try:
-            self._queue.put_nowait((reports, future))
-        except asyncio.QueueFull:
-            raise Overloaded(
-                "too many reports waiting to be stored: try again shortly", self.retry_after_s
-            ) from None
+        self._waiting.append((reports, future))
+        self._queued += len(reports)
+        self._wake.set()
         return await future
 
-    async def _collect(self) -> list[tuple[list[StateReport], asyncio.Future[list[Outcome]]]]:
-        """The next batch: the first waiting request, then whatever arrives within
-        ``max_wait_s``, up to ``MAX_BATCH_REPORTS`` reports."""
-        loop = asyncio.get_running_loop()
-        items = [await self._queue.get()]
+    def _take(self) -> list[tuple[list[StateReport], asyncio.Future[list[Outcome]]]]:
+        """The next batch: the waiting requests in order, up to ``MAX_BATCH_REPORTS``
+        reports (a request is never split)."""
+        items = [self._waiting.popleft()]
         size = len(items[0][0])
-        deadline = loop.time() + self.max_wait_s
-        while size < MAX_BATCH_REPORTS:
-            timeout = deadline - loop.time()
-            if timeout <= 0:
-                break
-            try:
-                item = await asyncio.wait_for(self._queue.get(), timeout)
-            except TimeoutError:
-                break
+        while self._waiting and size + len(self._waiting[0][0]) <= MAX_BATCH_REPORTS:
+            item = self._waiting.popleft()
             items.append(item)
             size += len(item[0])
+        self._queued -= size
         return items
 
     async def _run(self) -> None:
+        assert self._wake is not None
         while True:
-            items = await self._collect()
+            if not self._waiting:
+                self._wake.clear()
+                await self._wake.wait()
+                await asyncio.sleep(self.max_wait_s)  # let the reports arriving together join
+            items = self._take()
             batch = [report for reports, _ in items for report in reports]
+            started = time.perf_counter()
             try:
                 stored = await run_in_threadpool(self.write, batch)
             except Exception as exc:  # noqa: BLE001 - every waiting caller gets the error
@@ -91,8 +139,21 @@ class ReportWriter:
                     if not future.done():
                         future.set_exception(exc)
                 continue
+            self._measured(len(batch), time.perf_counter() - started)
             offset = 0
             for reports, future in items:
                 if not future.done():
                     future.set_result(stored[offset : offset + len(reports)])
                 offset += len(reports)
+
+    def _measured(self, count: int, elapsed_s: float) -> None:
+        rate = count / max(elapsed_s, 1e-6)
+        self.rate_per_s = rate if self.rate_per_s is None else 0.8 * self.rate_per_s + 0.2 * rate
+
+    async def _probe(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            due = loop.time() + LAG_PROBE_S
+            await asyncio.sleep(LAG_PROBE_S)
+            self.lag_s = loop.time() - due
+            self._late_probes = self._late_probes + 1 if self.lag_s > self.loop_lag_max_s else 0

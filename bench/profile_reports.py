@@ -56,7 +56,7 @@ def main() -> int:
         tokens = asyncio.run(register(sp.url, sp.operator_token, args.vehicles, f"p{int(epoch)}-"))
         spy = subprocess.Popen(
             [Path(sys.executable).parent / "py-spy", "record", "--pid", str(sp.pid), "--rate",
-             "200", "--format", "raw", "--output", str(args.out), "--nonblocking"],
+             "200", "--format", "raw", "--output", str(args.out), "--nonblocking", "--threads", "--idle"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         time.sleep(1.0)

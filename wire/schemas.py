@@ -372,6 +372,16 @@ class WsAdvice(_In):
     maneuver_id: str = ID
 
 
+class WsSlowDown(BaseModel):
+    """The answer to a report the service cannot store in time (it is overloaded): the
+    report was dropped, not stored; send the next one no sooner than ``retry_after_s``
+    from now (the REST twin is a 503 with ``Retry-After``)."""
+
+    type: Literal["slow_down"] = "slow_down"
+    retry_after_s: float
+    detail: str
+
+
 class HealthRead(BaseModel):
     status: Literal["ok"]
 

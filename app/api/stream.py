@@ -1,6 +1,7 @@
 """A vehicle's WebSocket stream for the 10 Hz loop: reports in, acks, ticks and advice out.
 
-Messages are JSON objects with a ``type``: ``report`` -> ``ack``, ``tick`` -> ``tick``,
+Messages are JSON objects with a ``type``: ``report`` -> ``ack`` (or ``slow_down`` when
+the service cannot store it in time: the report is dropped), ``tick`` -> ``tick``,
 ``advice`` -> ``advice``; an error is ``{"type": "error", "status", "detail"}`` and the
 stream stays open. Close codes: 4401 no or bad credential, 4403 another vehicle's stream.
 """
@@ -8,6 +9,7 @@ stream stays open. Close codes: 4401 no or bad credential, 4403 another vehicle'
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import time
@@ -19,14 +21,14 @@ from pydantic import ValidationError
 
 from app.api.deps import authenticate, credential_of
 from app.api.vehicle import advice_read, run_tick, store_reports
-from app.errors import Unauthorized, status_of
+from app.errors import Overloaded, Unauthorized, status_of
 from app.limits import PerVehicle
 from app.metrics import Metrics
 from app.reports import ReportWriter
 from app.settings import Settings
 from app.sp import SocialPlanner
 from registry import VehicleRecord
-from wire.schemas import TickRead, WsAdvice, WsReport, WsTick
+from wire.schemas import TickRead, WsAdvice, WsReport, WsSlowDown, WsTick
 
 log = logging.getLogger("app")
 router = APIRouter(prefix="/v1")
@@ -34,6 +36,29 @@ router = APIRouter(prefix="/v1")
 
 def error_frame(status: int, detail: str) -> dict[str, Any]:
     return {"type": "error", "status": status, "detail": detail}
+
+
+@functools.cache
+def ack_frame(stored: int, ignored: int) -> str:
+    """An ack, built once per count (a report's ack is one of two strings)."""
+    return json.dumps({"type": "ack", "stored": stored, "ignored": ignored})
+
+
+def slow_down_frame(exc: Overloaded) -> str:
+    return WsSlowDown(retry_after_s=exc.retry_after_s, detail=str(exc)).model_dump_json()
+
+
+async def _report(
+    writer: ReportWriter, metrics: Metrics, vehicle: VehicleRecord, body: WsReport
+) -> str:
+    """A report's answer: its ack, or ``slow_down`` (the report dropped, not an error)."""
+    try:
+        ack = await store_reports(writer, metrics, vehicle, [body.report])
+    except Overloaded as exc:
+        metrics.websocket_messages.labels("slowed_down").inc()
+        return slow_down_frame(exc)
+    metrics.websocket_messages.labels("ok").inc()
+    return ack_frame(ack.stored, ack.ignored)
 
 
 def _validation_detail(exc: ValidationError) -> str:
@@ -60,7 +85,12 @@ async def _answer(
     metrics: Metrics,
     vehicle: VehicleRecord,
     message: Any,
-) -> dict[str, Any]:
+) -> dict[str, Any] | str:
+    if isinstance(message, WsReport):
+        try:
+            return await _report(writer, metrics, vehicle, message)
+        except Exception as exc:  # noqa: BLE001 - mapped like HTTP errors, never a crash
+            return _error_answer(exc, vehicle)
     if not isinstance(message, dict) or message.get("type") not in ("report", "tick", "advice"):
         return error_frame(422, 'a message is an object with a "type": report, tick or advice')
     try:
@@ -70,16 +100,20 @@ async def _answer(
             answer = {"type": "ack", **ack.model_dump()}
         else:
             answer = await run_in_threadpool(_sync_message, sp, metrics, vehicle, message)
-    except ValidationError as exc:
-        return error_frame(422, _validation_detail(exc))
     except Exception as exc:  # noqa: BLE001 - mapped like HTTP errors, never a crash
-        status = status_of(exc)
-        if status == 500:
-            log.exception("unexpected error on the stream of %s", vehicle.vehicle_id)
-            return error_frame(500, "internal error")
-        return error_frame(status, str(exc))
+        return _error_answer(exc, vehicle)
     metrics.websocket_messages.labels("ok").inc()
     return answer
+
+
+def _error_answer(exc: Exception, vehicle: VehicleRecord) -> dict[str, Any]:
+    if isinstance(exc, ValidationError):
+        return error_frame(422, _validation_detail(exc))
+    status = status_of(exc)
+    if status == 500:
+        log.exception("unexpected error on the stream of %s", vehicle.vehicle_id)
+        return error_frame(500, "internal error")
+    return error_frame(status, str(exc))
 
 
 class Streams:
@@ -116,9 +150,15 @@ def stream_credential(websocket: WebSocket) -> str | None:
 
 
 def _parse(text: str, limit: int) -> tuple[Any, dict[str, Any] | None]:
-    """(message, None) or (None, an error frame)."""
+    """(message, None) or (None, an error frame). A report, the stream's commonest message,
+    is decoded and validated in one pass (a ``WsReport``); anything else is decoded again
+    as JSON, to be told apart and described."""
     if len(text) > limit:
         return None, error_frame(413, f"message over {limit} bytes")
+    try:
+        return WsReport.model_validate_json(text), None
+    except ValidationError:
+        pass
     try:
         return json.loads(text), None
     except (ValueError, RecursionError):
@@ -183,7 +223,8 @@ async def _serve(
                 return
             checked = time.monotonic()
         try:
-            text = await asyncio.wait_for(websocket.receive_text(), settings.credential_recheck_s)
+            async with asyncio.timeout(settings.credential_recheck_s):  # no task per message
+                text = await websocket.receive_text()
         except TimeoutError:
             continue
         except WebSocketDisconnect:
@@ -198,4 +239,8 @@ async def _serve(
         if problem is not None:
             await websocket.send_json(problem)
             continue
-        await websocket.send_json(await _answer(sp, writer, metrics, vehicle, message))
+        answer = await _answer(sp, writer, metrics, vehicle, message)
+        if isinstance(answer, str):
+            await websocket.send_text(answer)
+        else:
+            await websocket.send_json(answer)
