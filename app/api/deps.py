@@ -7,6 +7,8 @@ request, and a report passes through several.
 
 from __future__ import annotations
 
+import asyncio
+import weakref
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -75,13 +77,68 @@ def staff_role(token: str, settings: Settings) -> str | None:
     return None
 
 
+class Lookups:
+    """Credential lookups that miss the cache, gathered for ``LOOKUP_WAIT_S`` and made in
+    one database read in one worker thread: a process's streams re-check their credentials
+    every few seconds, and a thread trip and a read each would cost more than the reports."""
+
+    def __init__(self, sp: SocialPlanner) -> None:
+        self.sp = sp
+        self._waiting: dict[str, list[asyncio.Future[VehicleRecord | None]]] = {}
+        self._flush: asyncio.TimerHandle | None = None
+
+    async def lookup(self, token: str) -> VehicleRecord | None:
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[VehicleRecord | None] = loop.create_future()
+        self._waiting.setdefault(token, []).append(future)
+        if len(self._waiting) >= MAX_LOOKUPS:
+            self._start()
+        elif self._flush is None:
+            self._flush = loop.call_later(LOOKUP_WAIT_S, self._start)
+        return await future
+
+    def _start(self) -> None:
+        if self._flush is not None:
+            self._flush.cancel()
+            self._flush = None
+        waiting, self._waiting = self._waiting, {}
+        if waiting:
+            task = asyncio.get_running_loop().create_task(self._run(waiting))
+            _RUNNING.add(task)
+            task.add_done_callback(_RUNNING.discard)
+
+    async def _run(self, waiting: dict[str, list[asyncio.Future[VehicleRecord | None]]]) -> None:
+        try:
+            found = await run_in_threadpool(self.sp.credentials.authenticate_many, list(waiting))
+        except Exception as exc:  # noqa: BLE001 - every waiting caller gets the error
+            for futures in waiting.values():
+                for future in futures:
+                    if not future.done():
+                        future.set_exception(exc)
+            return
+        for futures, vehicle in zip(waiting.values(), found, strict=True):
+            for future in futures:
+                if not future.done():
+                    future.set_result(vehicle)
+
+
+LOOKUP_WAIT_S = 0.002
+MAX_LOOKUPS = 2_000
+"""Distinct credentials in one lookup, at most."""
+_LOOKUPS: weakref.WeakKeyDictionary[SocialPlanner, Lookups] = weakref.WeakKeyDictionary()
+_RUNNING: set[asyncio.Task[None]] = set()
+
+
 async def authenticate(sp: SocialPlanner, token: str) -> VehicleRecord | None:
-    """The credential's vehicle: from the cache on the event loop, else from the database
-    in a worker thread."""
+    """The credential's vehicle: from the cache on the event loop, else from the database,
+    looked up together with the other misses of the same moment."""
     hit, vehicle = sp.credentials.cached(token)
     if hit:
         return vehicle
-    return await run_in_threadpool(sp.credentials.authenticate, token)
+    lookups = _LOOKUPS.get(sp)
+    if lookups is None:
+        lookups = _LOOKUPS[sp] = Lookups(sp)
+    return await lookups.lookup(token)
 
 
 async def current_vehicle(

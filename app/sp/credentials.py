@@ -107,6 +107,20 @@ class Credentials:
             self._cache[key] = (record, now + AUTH_CACHE_S)
         return self._unexpired(record)
 
+    def authenticate_many(self, tokens: list[str]) -> list[VehicleRecord | None]:
+        """``authenticate`` of each token, with one database read for all the cache misses
+        (the streams of a process re-check their credentials together)."""
+        now = self.clock()
+        keys = [digest(token) for token in tokens]
+        missing = [k for k in keys if (f := self._cache.get(k)) is None or f[1] <= now]
+        if missing:
+            found = self.registry.vehicles.by_credentials(missing)
+            if len(self._cache) + len(missing) >= AUTH_CACHE_SIZE:
+                self._cache.clear()
+            for key in missing:
+                self._cache[key] = (found.get(key), now + AUTH_CACHE_S)
+        return [self._unexpired(self._cache[k][0]) for k in keys]
+
     def _unexpired(self, record: VehicleRecord | None) -> VehicleRecord | None:
         if record is None or record.credential_expires_at_us < self.clock() * 1_000_000:
             return None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from sqlalchemy import Connection, Engine, insert, select, update
@@ -118,6 +118,20 @@ class VehicleStore:
                 select(VehicleRow).where(VehicleRow.credential_sha256 == credential_sha256)
             ).first()
             return None if row is None else _record(row)
+
+        return transactions.read(self.engine, read)
+
+    def by_credentials(self, credentials_sha256: Sequence[str]) -> dict[str, VehicleRecord]:
+        """The vehicles of the listed credentials (by digest), in one read."""
+
+        def read(conn: Connection) -> dict[str, VehicleRecord]:
+            found: dict[str, VehicleRecord] = {}
+            for start in range(0, len(credentials_sha256), 500):
+                chunk = list(credentials_sha256[start : start + 500])
+                query = select(VehicleRow).where(VehicleRow.credential_sha256.in_(chunk))
+                for row in conn.execute(query):
+                    found[row.credential_sha256] = _record(row)
+            return found
 
         return transactions.read(self.engine, read)
 

@@ -72,6 +72,12 @@ class Unavailable(ServiceError):
         self.retry_after_s = retry_after_s
 
 
+class SlowDown(Unavailable):
+    """The stream's ``slow_down``: the service could not store the report in time and
+    dropped it; the stream sends the next one no sooner than ``retry_after_s`` from now
+    (it waits by itself)."""
+
+
 BY_STATUS: dict[int, type[ServiceError]] = {
     401: Unauthorized,
     403: Forbidden,

@@ -7,13 +7,17 @@ message each way per report, tick or advice, answers typed as over REST.
 ...     tick.record.lateral_go
 
 Error frames raise the REST errors (``InvalidInput``, ``Conflict``, ``RateLimited``, ...);
-the stream stays open. A refused credential closes it: ``Unauthorized`` (close code
+the stream stays open. A ``slow_down`` answer (the service is overloaded and dropped the
+report) raises ``SlowDown`` and the stream backs off: its next message waits until the
+answer's ``retry_after_s`` has passed. A refused credential closes it: ``Unauthorized`` (close code
 4401) or ``Forbidden`` (4403, another vehicle's stream).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 from typing import Any, TypeVar
 
 from pydantic import TypeAdapter
@@ -23,7 +27,14 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from websockets.sync.client import ClientConnection, connect
 
 from sim_client.sdk.core import bearer
-from sim_client.sdk.errors import Forbidden, ServiceUnreachable, SPError, Unauthorized, error_for
+from sim_client.sdk.errors import (
+    Forbidden,
+    ServiceUnreachable,
+    SlowDown,
+    SPError,
+    Unauthorized,
+    error_for,
+)
 from wire.schemas import AdviceRead, ReportAck, ReportCreate, TickRead
 
 T = TypeVar("T")
@@ -54,6 +65,9 @@ def answer_of(raw: str | bytes, model: type[T], what: str) -> T:
     kind = frame.pop("type", None)
     if kind == "error":
         raise error_for(int(frame.get("status", 500)), str(frame.get("detail", "")), what)
+    if kind == "slow_down":
+        retry_after_s = float(frame.get("retry_after_s", 1.0))
+        raise SlowDown(503, str(frame.get("detail", "")), what, None, retry_after_s)
     return TypeAdapter(model).validate_python(frame)
 
 
@@ -75,6 +89,8 @@ class VehicleStream:
         self.url, self.station_id = stream_url(base_url, station_id), station_id
         self.credential, self.open_timeout_s = credential, open_timeout_s
         self.connection: ClientConnection | None = None
+        self.not_before = 0.0
+        """No message before this ``time.monotonic()`` (set by a ``slow_down``)."""
 
     def open(self) -> VehicleStream:
         try:
@@ -91,11 +107,15 @@ class VehicleStream:
 
     def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in a with)"
+        time.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
         try:
             self.connection.send(message)
             return answer_of(self.connection.recv(), model, what)
         except ConnectionClosed as exc:
             raise closed_error(exc, what) from exc
+        except SlowDown as exc:
+            self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+            raise
 
     def report(self, report: ReportCreate) -> ReportAck:
         return self._exchange(report_message(report), ReportAck, f"report of {self.station_id}")
@@ -127,6 +147,8 @@ class AsyncVehicleStream:
         self.url, self.station_id = stream_url(base_url, station_id), station_id
         self.credential, self.open_timeout_s = credential, open_timeout_s
         self.connection: AsyncConnection | None = None
+        self.not_before = 0.0
+        """No message before this ``time.monotonic()`` (set by a ``slow_down``)."""
 
     async def open(self) -> AsyncVehicleStream:
         try:
@@ -142,11 +164,15 @@ class AsyncVehicleStream:
 
     async def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in an async with)"
+        await asyncio.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
         try:
             await self.connection.send(message)
             return answer_of(await self.connection.recv(), model, what)
         except ConnectionClosed as exc:
             raise closed_error(exc, what) from exc
+        except SlowDown as exc:
+            self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+            raise
 
     async def report(self, report: ReportCreate) -> ReportAck:
         what = f"report of {self.station_id}"

@@ -4,6 +4,7 @@ request id (never "invalid input"), overload and contention are bounded."""
 import asyncio
 import logging
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from app.sp import SocialPlanner
 from ledger.errors import ConflictingUpdate
 from registry import StateReport
 from tests.app.conftest import make_settings, register, report
+from wire.schemas import WsSlowDown
 
 
 @pytest.fixture
@@ -122,3 +124,77 @@ def test_an_overloaded_service_says_when_to_come_back(
     monkeypatch.setattr(writer, "submit", full)
     r = api.post("/v1/vehicles/h1/reports", json=report(), headers=token)
     assert r.status_code == 503 and r.headers["retry-after"] == "2"
+
+
+def test_the_report_queue_is_bounded_by_the_writers_measured_rate() -> None:
+    """Past what the writer stores within ``queue_delay_max_s`` at its measured rate, a
+    report is refused at once, however short ``max_queued`` is not."""
+    entered, gate = threading.Event(), threading.Event()
+
+    def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
+        entered.set()
+        gate.wait(10.0)
+        return [True] * len(reports)
+
+    async def scenario() -> None:
+        writer = ReportWriter(blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02)
+        writer.start()
+        writer.rate_per_s = 100.0  # as if measured: 2 reports within 20 ms
+        one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
+        first = asyncio.ensure_future(writer.submit(one))
+        await asyncio.to_thread(entered.wait, 10.0)
+        queued = [asyncio.ensure_future(writer.submit(one)) for _ in range(2)]
+        await asyncio.sleep(0)
+        with pytest.raises(Overloaded):
+            await writer.submit(one)
+        gate.set()
+        assert [await first, *[await f for f in queued]] == [[True]] * 3
+        await writer.stop()
+
+    asyncio.run(scenario())
+
+
+def test_a_late_event_loop_refuses_reports_until_it_catches_up() -> None:
+    """Several late probes in a row mean the process has no CPU to spare: reports are
+    refused at once; one late probe is not overload."""
+
+    async def scenario() -> None:
+        writer = ReportWriter(lambda reports: [True] * len(reports), loop_lag_max_s=0.005)
+        writer.start()
+        one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
+        assert await writer.submit(one) == [True]
+        for _ in range(4):  # the loop blocked 30 ms at a time: every probe late
+            time.sleep(0.03)
+            await asyncio.sleep(0.001)
+        with pytest.raises(Overloaded) as refused:
+            await writer.submit(one)
+        assert refused.value.retry_after_s == 1.0
+        await asyncio.sleep(0.1)  # on time again
+        assert await writer.submit(one) == [True]
+        await writer.stop()
+
+    asyncio.run(scenario())
+
+
+def test_an_overloaded_service_says_slow_down_on_the_stream_and_503_over_rest(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The real admission, not a stub: a refused report is not stored; the stream answers
+    ``slow_down`` with when to come back and stays open, REST a 503 with Retry-After."""
+    token = register(api, "h1")
+    writer: ReportWriter = api.app.state.report_writer  # type: ignore[attr-defined]
+    monkeypatch.setattr(writer, "admit", _always_overloaded)
+    with api.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+        ws.send_json({"type": "report", "report": report(0.1)})
+        answer = ws.receive_json()
+        assert answer["type"] == "slow_down" and answer["retry_after_s"] == 1.0
+        assert WsSlowDown.model_validate(answer).detail
+        r = api.post("/v1/vehicles/h1/reports", json=report(0.2), headers=token)
+        assert r.status_code == 503 and r.headers["retry-after"] == "1"
+        monkeypatch.undo()
+        ws.send_json({"type": "report", "report": report(0.3)})
+        assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+
+
+def _always_overloaded(count: int) -> None:
+    raise Overloaded("the service is busy: slow down and try again shortly", 1.0)

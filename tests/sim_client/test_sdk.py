@@ -226,3 +226,17 @@ def test_the_stream_helpers_against_a_server() -> None:
                 return await stream.report(state_report(0.2, 34.6, 0.0, 0.0, 23.0))
 
         assert asyncio.run(asynchronous()) == ReportAck(stored=1, ignored=0)
+
+
+def test_a_slow_down_frame_is_raised_with_its_back_off() -> None:
+    """The service's ``slow_down`` (wire.schemas.WsSlowDown) becomes ``SlowDown``, a 503
+    with the back-off the stream then waits out before its next message."""
+    from sim_client.sdk import SlowDown, Unavailable
+    from sim_client.sdk.stream import answer_of
+    from wire.schemas import WsSlowDown
+
+    frame = WsSlowDown(retry_after_s=0.5, detail="the service is busy").model_dump_json()
+    with pytest.raises(SlowDown) as raised:
+        answer_of(frame, ReportAck, "report of h1")
+    assert isinstance(raised.value, Unavailable) and raised.value.status == 503
+    assert raised.value.retry_after_s == 0.5
