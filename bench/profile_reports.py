@@ -4,7 +4,7 @@
         [--duration S] [--database-url URL] --out FILE
 
 Serves the SP as ``bench/service.py`` does (same uvicorn flags), attaches ``py-spy record``
-to it (``pip install py-spy``; collapsed stacks, ``--idle`` off), plays one level with
+to it (``pip install py-spy``; collapsed stacks per thread, idle samples kept), plays one level with
 ``bench/loadgen.py`` and prints the heaviest frames (self and inclusive share of samples).
 """
 
@@ -56,7 +56,8 @@ def main() -> int:
         tokens = asyncio.run(register(sp.url, sp.operator_token, args.vehicles, f"p{int(epoch)}-"))
         spy = subprocess.Popen(
             [Path(sys.executable).parent / "py-spy", "record", "--pid", str(sp.pid), "--rate",
-             "200", "--format", "raw", "--output", str(args.out), "--nonblocking", "--threads", "--idle"],
+             "200", "--format", "raw", "--output", str(args.out), "--nonblocking", "--threads",
+             "--idle"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         time.sleep(1.0)
