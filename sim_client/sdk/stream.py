@@ -9,15 +9,18 @@ message each way per report, tick or advice, answers typed as over REST.
 Frames the service pushes without being asked (``"pushed": true``: each tick's advice,
 the whole tick to the maneuver's CAV, a maneuver's early end) are kept aside while an
 answer is awaited and read with ``pushed()``. Error frames raise the REST errors
-(``InvalidInput``, ``Conflict``, ``RateLimited``, ...); the stream stays open. A refused
-credential closes it: ``Unauthorized`` (close code 4401) or ``Forbidden`` (4403, another
-vehicle's stream).
+(``InvalidInput``, ``Conflict``, ``RateLimited``, ...); the stream stays open. A
+``slow_down`` answer (the service is overloaded and dropped the report) raises
+``SlowDown`` and the stream backs off: its next message waits until the answer's
+``retry_after_s`` has passed. A refused credential closes it: ``Unauthorized`` (close
+code 4401) or ``Forbidden`` (4403, another vehicle's stream).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import time
 from collections import deque
 from typing import Annotated, Any, TypeVar
 
@@ -28,7 +31,14 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from websockets.sync.client import ClientConnection, connect
 
 from sim_client.sdk.core import bearer
-from sim_client.sdk.errors import Forbidden, ServiceUnreachable, SPError, Unauthorized, error_for
+from sim_client.sdk.errors import (
+    Forbidden,
+    ServiceUnreachable,
+    SlowDown,
+    SPError,
+    Unauthorized,
+    error_for,
+)
 from wire.schemas import (
     AdviceRead,
     PushedAdvice,
@@ -71,6 +81,9 @@ def answer_of(raw: str | bytes, model: type[T], what: str) -> T:
     kind = frame.pop("type", None)
     if kind == "error":
         raise error_for(int(frame.get("status", 500)), str(frame.get("detail", "")), what)
+    if kind == "slow_down":
+        retry_after_s = float(frame.get("retry_after_s", 1.0))
+        raise SlowDown(503, str(frame.get("detail", "")), what, None, retry_after_s)
     return TypeAdapter(model).validate_python(frame)
 
 
@@ -101,6 +114,8 @@ class VehicleStream:
         self.credential, self.open_timeout_s = credential, open_timeout_s
         self.connection: ClientConnection | None = None
         self.pushes: deque[Pushed] = deque(maxlen=64)
+        self.not_before = 0.0
+        """No message before this ``time.monotonic()`` (set by a ``slow_down``)."""
 
     def open(self) -> VehicleStream:
         try:
@@ -117,6 +132,7 @@ class VehicleStream:
 
     def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in a with)"
+        time.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
         try:
             self.connection.send(message)
             while True:
@@ -127,6 +143,9 @@ class VehicleStream:
                 self.pushes.append(pushed)
         except ConnectionClosed as exc:
             raise closed_error(exc, what) from exc
+        except SlowDown as exc:
+            self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+            raise
 
     def pushed(self, timeout_s: float | None = None) -> Pushed | None:
         """The oldest pushed frame not read yet, waiting at most ``timeout_s`` for one
@@ -176,6 +195,8 @@ class AsyncVehicleStream:
         self.credential, self.open_timeout_s = credential, open_timeout_s
         self.connection: AsyncConnection | None = None
         self.pushes: deque[Pushed] = deque(maxlen=64)
+        self.not_before = 0.0
+        """No message before this ``time.monotonic()`` (set by a ``slow_down``)."""
 
     async def open(self) -> AsyncVehicleStream:
         try:
@@ -191,6 +212,7 @@ class AsyncVehicleStream:
 
     async def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in an async with)"
+        await asyncio.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
         try:
             await self.connection.send(message)
             while True:
@@ -201,6 +223,9 @@ class AsyncVehicleStream:
                 self.pushes.append(pushed)
         except ConnectionClosed as exc:
             raise closed_error(exc, what) from exc
+        except SlowDown as exc:
+            self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+            raise
 
     async def pushed(self, timeout_s: float | None = None) -> Pushed | None:
         """The oldest pushed frame not read yet, waiting at most ``timeout_s``."""

@@ -17,14 +17,20 @@ from wire.clock import road_time_s
 DELTA = 0.1
 
 
-def _road(client: TestClient) -> tuple[dict[str, dict[str, str]], float]:
-    """C behind U in the slow lane, h1 in the fast lane, all reporting now on the road's
-    clock (on the Delta grid)."""
-    tokens = {
+def _vehicles(client: TestClient) -> dict[str, dict[str, str]]:
+    return {
         "C": register(client, "C", "CAV", desired_speed_mps=30.0),
         "U": register(client, "U", "obstacle"),
         "h1": register(client, "h1", "HDV", proclivity=0.5),
     }
+
+
+def _road(
+    client: TestClient, tokens: dict[str, dict[str, str]] | None = None
+) -> tuple[dict[str, dict[str, str]], float]:
+    """C behind U in the slow lane, h1 in the fast lane, all reporting now on the road's
+    clock (on the Delta grid)."""
+    tokens = tokens or _vehicles(client)
     t0 = math.floor(road_time_s() / DELTA) * DELTA
     for vid, state in (
         ("C", report(t0, 30.0, 0.0, 23.0)),
@@ -41,8 +47,9 @@ def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_si
 ) -> None:
     settings = make_settings(tmp_path / "sp.sqlite3")
     with TestClient(create_app(settings)) as client:
-        tokens, t0 = _road(client)
+        tokens = _vehicles(client)
         with client.websocket_connect("/v1/vehicles/h1/stream", headers=tokens["h1"]) as h1:
+            _, t0 = _road(client, tokens)  # just before the request: C is on the road's clock
             r = client.post(
                 "/v1/maneuvers",
                 json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
