@@ -9,6 +9,10 @@ starts late has its lateness measured, one that finishes after its sampling peri
 ended is an overrun, counted and logged, and the next tick of that maneuver follows at
 once: no tick is ever skipped. A tick that fails (the database gone for a moment) is
 tried again at the next wake-up.
+
+With several replicas on one PostgreSQL, each ticks only the maneuvers it holds a lease
+of (``app.leases``): at each wake-up it takes its share of those due that nobody holds,
+gives back the leases of those that ended, and ticks the rest of its own.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from dataclasses import dataclass
 
 from fastapi.concurrency import run_in_threadpool
 
+from app.leases import Claimable, Leases, SoleLeases
 from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
@@ -47,8 +52,10 @@ class WallClock:
         settings: Settings,
         metrics: Metrics,
         clock: Callable[[], float] = time.time,
+        leases: Leases | None = None,
     ) -> None:
         self.sp, self.settings, self.metrics, self.clock = sp, settings, metrics, clock
+        self.leases: Leases = leases if leases is not None else SoleLeases()
         self.delta_s = sp.parameters.setup({}).sampling_period_s
         self.running: set[str] = set()
         self.overruns = 0
@@ -74,6 +81,7 @@ class WallClock:
         for task in list(self._ticks):
             task.cancel()
         await asyncio.gather(*self._ticks, return_exceptions=True)
+        await run_in_threadpool(self.leases.close)
 
     async def _run(self) -> None:
         while True:
@@ -105,13 +113,18 @@ class WallClock:
         now (or by ``at_s``, the instant the clock woke for)."""
         now = max(self.now_s(), at_s or 0.0)
         found = []
-        for m in self.sp.maneuvers.scheduled():
+        scheduled = self.sp.maneuvers.scheduled()
+        for m in scheduled:
             if m.next_k == 0:
                 continue  # the request ticks t_0 itself (one a crash cut short ends idle)
             time_s = m.start_s + m.next_k * m.delta_s
             if time_s + self.settings.report_grace_s <= now + 1e-6:
                 found.append(Due(m.maneuver_id, m.next_k, time_s, m.delta_s))
-        return found
+        grace = self.settings.report_grace_s
+        claimable = [Claimable(d.maneuver_id, now - d.time_s - grace) for d in found]
+        mine = self.leases.claim(claimable, [m.maneuver_id for m in scheduled])
+        self.metrics.show_leases(self.leases.held(), self.leases.replicas)
+        return [d for d in found if d.maneuver_id in mine]
 
     async def _tick_chain(self, item: Due | None) -> None:
         """Tick the maneuver until it is no longer due (an overrun is followed at once)."""
@@ -141,6 +154,7 @@ class WallClock:
         if isinstance(record, Lost):
             self.metrics.lost_vehicles.inc(len(record.vehicles))
             self.lost_vehicles += len(record.vehicles)
+            await run_in_threadpool(self.leases.release, item.maneuver_id)
             return None
         self.metrics.ticks.labels(record.phase.value).inc()
         for kind, times_ms in record.solve_ms.items():
@@ -155,7 +169,10 @@ class WallClock:
                 1000 * (finished - item.time_s - item.delta_s - self.settings.report_grace_s),
             )  # fmt: skip
         if record.phase.ended:
+            await run_in_threadpool(self.leases.release, item.maneuver_id)
             return None
+        if not await run_in_threadpool(self.leases.after_tick, item.maneuver_id):
+            return None  # handed over to a replica with room: it ticks the next t_k
         following = item.time_s + item.delta_s
         if following + self.settings.report_grace_s <= finished:
             return Due(item.maneuver_id, item.k + 1, following, item.delta_s)

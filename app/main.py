@@ -7,10 +7,13 @@ uvicorn --factory app.main:create_app
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
+import os
 import re
 import secrets
+import socket
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -29,14 +32,17 @@ from app.api.stream import Streams
 from app.clock import WallClock
 from app.errors import EXPECTED, error_body, status_of
 from app.housekeeping import Housekeeping
+from app.leases import AdvisoryLeases, Leases, SoleLeases
 from app.logs import RequestIdMiddleware, check_single_worker, protect_uvicorn_loggers, startup_line
 from app.metrics import Metrics
 from app.middleware import RequestGuard
 from app.openapi import add_docs
 from app.push import Hub
+from app.relay import CHANNEL, Relay
 from app.reports import ReportWriter
 from app.settings import PLACEHOLDER, Settings, get_settings
 from app.sp import SocialPlanner
+from db import replicas
 from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
 from ledger.service import Ledger
@@ -54,6 +60,51 @@ DESCRIPTION = (
     "vehicle's credential (issued by the operator), or the operator's or an auditor's "
     "token. The vehicles' WebSocket stream is documented in docs/stream.md."
 )
+
+
+def _stores(settings: Settings, clock: Callable[[], float]) -> tuple[Ledger, Registry]:
+    engine = make_engine(
+        settings.database_url,
+        pool_size=settings.db_pool_size,
+        pool_timeout_s=settings.db_pool_timeout_s,
+        lock_timeout_ms=settings.db_lock_timeout_ms,
+        statement_timeout_ms=settings.db_statement_timeout_ms,
+    )
+    # as many worker threads as connections: no thread waits for one
+    anyio.to_thread.current_default_thread_limiter().total_tokens = settings.db_pool_size
+    ledger = Ledger(engine, clock=clock)
+    ledger.setup()
+    bounds = ClockBounds(
+        settings.clock_rate_max, settings.clock_jump_max_s, settings.first_report_window_s
+    )
+    return ledger, Registry(engine, clock, settings.history_spacing_s, bounds)
+
+
+def _replicas(
+    settings: Settings, sp: SocialPlanner, hub: Hub, metrics: Metrics
+) -> tuple[Leases, Relay | None]:
+    """On PostgreSQL, the leases of the wall maneuvers and the push relay between
+    replicas; on SQLite (one process) every maneuver is this one's and nothing crosses."""
+    url = settings.database_url
+    if not replicas.is_postgresql(url):
+        return SoleLeases(), None
+    name = replica_name(settings)
+    delta_s = sp.parameters.setup({}).sampling_period_s
+    leases = AdvisoryLeases(replicas.LockSession(url), name, delta_s, settings.lease_depose_after_s)
+    relay = Relay(
+        functools.partial(replicas.publish_forever, url, CHANNEL),
+        functools.partial(replicas.listen_forever, url, CHANNEL),
+        name, hub, sp.registry, metrics,
+    )  # fmt: skip
+    sp.maneuvers.listeners.append(relay)
+    return leases, relay
+
+
+def replica_name(settings: Settings) -> str:
+    """This replica's name: ``CCC_REPLICA_ID``, else the host name and process id."""
+    return settings.replica_id or f"{socket.gethostname()}-{os.getpid()}"
+
+
 REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 """A caller's own X-Request-ID is kept when it looks like an id; else a new one is made."""
 
@@ -68,21 +119,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         log.log(*startup_line(settings, scenario.meta.name, PLACEHOLDER))
         if settings.migrate_on_start:
             upgrade_to_head(settings.database_url)
-        engine = make_engine(
-            settings.database_url,
-            pool_size=settings.db_pool_size,
-            pool_timeout_s=settings.db_pool_timeout_s,
-            lock_timeout_ms=settings.db_lock_timeout_ms,
-            statement_timeout_ms=settings.db_statement_timeout_ms,
-        )
-        # as many worker threads as connections: no thread waits for one
-        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.db_pool_size
-        ledger = Ledger(engine, clock=clock)
-        ledger.setup()
-        bounds = ClockBounds(
-            settings.clock_rate_max, settings.clock_jump_max_s, settings.first_report_window_s
-        )
-        registry = Registry(engine, clock, settings.history_spacing_s, bounds)
+        ledger, registry = _stores(settings, clock)
         app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
         app.state.head_revision = head_revision(settings.database_url)
         app.state.report_writer = writer = ReportWriter(registry.reports.record)
@@ -90,15 +127,21 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         hub: Hub = app.state.hub
         hub.bind(asyncio.get_running_loop())
         sp.maneuvers.listeners.append(hub)
-        app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock)
+        leases, relay = _replicas(settings, sp, hub, app.state.metrics)
+        app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock, leases)
+        app.state.relay = relay
+        if relay is not None:
+            relay.start()
         writer.start()
         chores.start(warm_up=settings.warm_up_on_start)
         wall.start()
         yield
+        if relay is not None:
+            await relay.stop()
         await wall.stop()
         await chores.stop()
         await writer.stop()
-        engine.dispose()
+        registry.engine.dispose()
 
     app = FastAPI(
         title="Social Planner",
@@ -237,6 +280,9 @@ def _add_health(app: FastAPI, metrics: Metrics) -> None:
             return JSONResponse({"status": "starting"}, status_code=503)
         if not chores.warm:
             return JSONResponse({"status": "warming up"}, status_code=503)
+        relay: Relay | None = getattr(request.app.state, "relay", None)
+        if relay is not None and not relay.listening:  # its streams would miss pushes
+            return JSONResponse({"status": "push relay down"}, status_code=503)
         try:
             revision = current_revision(sp.registry.engine)
         except Exception:  # noqa: BLE001 - any database failure means not ready

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from collections.abc import Set
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 LATENCY_BUCKETS_S = (
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
@@ -84,6 +86,46 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
+
+        self._replica_metrics()
+
+    def _replica_metrics(self) -> None:
+        """What a replica among several shows: its leases, and the pushes between them."""
+        self.leases_held = Gauge(
+            "sp_leases_held", "wall maneuvers this replica holds the lease of (ticks)",
+            registry=self.registry,
+        )  # fmt: skip
+        self.lease = Gauge(
+            "sp_lease", "1 for each wall maneuver this replica ticks", ["maneuver_id"],
+            registry=self.registry,
+        )  # fmt: skip
+        self.replicas_seen = Gauge(
+            "sp_replicas_seen", "replicas alive on the database, as this one last saw",
+            registry=self.registry,
+        )  # fmt: skip
+        self.relayed = Counter(
+            "sp_relay_notifications_total",
+            "tick notifications between replicas",
+            ["direction"],
+            registry=self.registry,
+        )
+        self.relay_delay = Histogram(
+            "sp_relay_delay_seconds",
+            "from a tick stored on another replica to its frames queued on this one's streams",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self._shown: set[str] = set()
+
+    def show_leases(self, held: Set[str], replicas: int) -> None:
+        """The leases held now (one series per maneuver, removed when given back)."""
+        for gone in self._shown - held:
+            self.lease.remove(gone)
+        for maneuver_id in held - self._shown:
+            self.lease.labels(maneuver_id).set(1)
+        self._shown = set(held)
+        self.leases_held.set(len(held))
+        self.replicas_seen.set(replicas)
 
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

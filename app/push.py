@@ -13,7 +13,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from app.metrics import Metrics
@@ -130,11 +130,21 @@ class Hub:
         before reading the latest tick, then wait on it, and no tick slips in between."""
         return self._ticked.setdefault(maneuver_id, asyncio.Event())
 
-    # -- from the ticks' threads --------------------------------------------------------
+    def has_subscribers(self, vehicle_ids: Iterable[str]) -> bool:
+        """Whether any of the vehicles has a stream open here."""
+        return any(v in self._subscribers for v in vehicle_ids)
 
-    def ticked(self, maneuver: ManeuverRecord, record: TickRecord, started: float) -> None:
+    def wake(self, maneuver_id: str) -> None:
+        """Wake the long polls of the maneuver (it ticked on another replica)."""
+        event = self._ticked.pop(maneuver_id, None)
+        if event is not None:
+            event.set()
+
+    # -- from the ticks' threads (or, relayed from another replica, the event loop) -----
+
+    def ticked(self, maneuver: ManeuverRecord, record: TickRecord, started: float | None) -> None:
         """Push tick ``record`` of ``maneuver``: its advice to every participant, the
-        whole record to its CAV."""
+        whole record to its CAV (``started`` None: it ticked on another replica)."""
         frames: dict[str, list[tuple[str, str]]] = {}
         for vid in maneuver.participants:
             advice = advice_read(advice_of(maneuver, vid, record))
@@ -187,6 +197,4 @@ class Hub:
         for subscription, kind, text in targets:
             subscription.offer(Frame(text, maneuver_id, k, kind, final, delivery))
         self.metrics.pushes.inc(len(targets))
-        event = self._ticked.pop(maneuver_id, None)
-        if event is not None:
-            event.set()
+        self.wake(maneuver_id)
