@@ -31,13 +31,14 @@ from sim_client.sdk import (
     Conflict,
     OperatorClient,
     ServiceUnreachable,
+    SlowDown,
     SPError,
     VehicleClient,
 )
 from sim_client.sdk.stream import VehicleStream
 from sim_client.sdk.vehicle import state_report
 from wire.clock import ClockMode, road_time_s
-from wire.schemas import PushedAdvice, PushedEnded, PushedTick
+from wire.schemas import PushedAdvice, PushedEnded, PushedTick, ReportCreate
 
 
 @dataclass
@@ -243,6 +244,8 @@ class WallStats:
     ended_reason: str | None = None
     arrival_ms: list[float] = field(default_factory=list)
     """For each tick C received: from t_k to its arrival, in ms."""
+    reports_dropped: int = 0
+    """Reports the SP answered with slow_down (dropped, not stored)."""
 
 
 def play_wall(
@@ -380,7 +383,7 @@ def _wall_maneuver(
         last = record
         world.advance(record, delta)
         _sleep_until(world.time_s)
-        _report_over(streams, world)
+        _report_over(streams, world, stats)
     return records
 
 
@@ -408,8 +411,11 @@ def _pushed_tick(
                 newest = pushed.record
 
 
-def _report_over(streams: dict[str, VehicleStream], world: KinematicWorld) -> None:
-    """Every vehicle reports its state at the world's time over its own stream."""
+def _report_over(
+    streams: dict[str, VehicleStream], world: KinematicWorld, stats: WallStats | None = None
+) -> None:
+    """Every vehicle reports its state at the world's time over its own stream (one the
+    SP is too busy to store is dropped, as on a road: the SP predicts the state)."""
     reports = {
         vid: state_report(
             world.time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, world.acceleration_mps2(vid)
@@ -417,5 +423,14 @@ def _report_over(streams: dict[str, VehicleStream], world: KinematicWorld) -> No
         for vid, s in world.states().items()
     }
     with ThreadPoolExecutor(max_workers=min(REPORTERS, len(reports))) as pool:
-        for _ in pool.map(lambda vid: streams[vid].report(reports[vid]), reports):
-            pass
+        for stored in pool.map(lambda vid: _report_once(streams[vid], reports[vid]), reports):
+            if not stored and stats is not None:
+                stats.reports_dropped += 1
+
+
+def _report_once(stream: VehicleStream, report: ReportCreate) -> bool:
+    try:
+        stream.report(report)
+    except SlowDown:
+        return False
+    return True

@@ -14,6 +14,13 @@ answer is awaited and read with ``pushed()``. Error frames raise the REST errors
 ``SlowDown`` and the stream backs off: its next message waits until the answer's
 ``retry_after_s`` has passed. A refused credential closes it: ``Unauthorized`` (close
 code 4401) or ``Forbidden`` (4403, another vehicle's stream).
+
+A stream that drops (its replica died; the load balancer sends the next connection to
+another) is opened again with jittered exponential backoff (``RetryPolicy``: at most
+``reconnect.attempts`` tries) and the message in flight sent again: a report already
+stored is ignored as stale (its ack says ``ignored``), a tick asked for again is the
+stored one, advice is read only. The service sends the current advice of every maneuver
+under way as the stream opens, so a reconnected vehicle has it at once.
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from sim_client.sdk.errors import (
     Unauthorized,
     error_for,
 )
+from sim_client.sdk.retry import RetryPolicy
 from wire.schemas import (
     AdviceRead,
     PushedAdvice,
@@ -104,14 +112,31 @@ def closed_error(exc: ConnectionClosed, what: str) -> SPError:
     return ServiceUnreachable(f"{what}: the stream closed ({code} {reason})")
 
 
+RECONNECT = RetryPolicy(attempts=8, base_delay_s=0.05, max_delay_s=1.0)
+"""A dropped stream's reconnection: up to about 4 s in all, the first try within 50 ms."""
+
+
+def refused(exc: ConnectionClosed) -> bool:
+    """The service closed the stream on purpose (a credential): reconnecting is futile."""
+    return exc.rcvd is not None and exc.rcvd.code in CLOSE_CODES
+
+
 class VehicleStream:
     """The stream of one vehicle, synchronous (``websockets.sync``)."""
 
     def __init__(
-        self, base_url: str, station_id: str, credential: str, open_timeout_s: float = 10.0
+        self,
+        base_url: str,
+        station_id: str,
+        credential: str,
+        open_timeout_s: float = 10.0,
+        reconnect: RetryPolicy = RECONNECT,
     ) -> None:
         self.url, self.station_id = stream_url(base_url, station_id), station_id
         self.credential, self.open_timeout_s = credential, open_timeout_s
+        self.reconnect = reconnect
+        self.reconnects = 0
+        """How often the stream was opened again after it dropped."""
         self.connection: ClientConnection | None = None
         self.pushes: deque[Pushed] = deque(maxlen=64)
         self.not_before = 0.0
@@ -130,9 +155,34 @@ class VehicleStream:
             raise ServiceUnreachable(f"stream of {self.station_id}: {self.url}: {exc!r}") from exc
         return self
 
+    def _reopen(self, exc: ConnectionClosed | None, what: str) -> None:
+        """Open the dropped stream again (with backoff), or raise why not."""
+        if exc is not None and refused(exc):
+            raise closed_error(exc, what) from exc
+        if self.connection is not None:
+            self.connection.close()
+            self.connection = None
+        for attempt in range(self.reconnect.attempts):
+            time.sleep(self.reconnect.delay_s(attempt))
+            try:
+                self.open()
+            except ServiceUnreachable:
+                continue
+            self.reconnects += 1
+            return
+        raise ServiceUnreachable(f"{what}: the stream dropped and could not be opened again")
+
     def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in a with)"
         time.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
+        while True:
+            try:
+                return self._once(message, model, what)
+            except ConnectionClosed as exc:
+                self._reopen(exc, what)  # the message is sent again (see the docstring)
+
+    def _once(self, message: str, model: type[T], what: str) -> T:
+        assert self.connection is not None
         try:
             self.connection.send(message)
             while True:
@@ -141,8 +191,6 @@ class VehicleStream:
                 if pushed is None:
                     return answer_of(raw, model, what)
                 self.pushes.append(pushed)
-        except ConnectionClosed as exc:
-            raise closed_error(exc, what) from exc
         except SlowDown as exc:
             self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
             raise
@@ -153,16 +201,20 @@ class VehicleStream:
         assert self.connection is not None, "open the stream first (or use it in a with)"
         if self.pushes:
             return self.pushes.popleft()
-        try:
-            while True:
-                raw = self.connection.recv(timeout=timeout_s)
-                pushed = pushed_of(raw)
-                if pushed is not None:
-                    return pushed
-        except TimeoutError:
-            return None
-        except ConnectionClosed as exc:
-            raise closed_error(exc, f"pushes to {self.station_id}") from exc
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                while True:
+                    assert self.connection is not None
+                    raw = self.connection.recv(timeout=left)
+                    pushed = pushed_of(raw)
+                    if pushed is not None:
+                        return pushed
+            except TimeoutError:
+                return None
+            except ConnectionClosed as exc:  # opened again: the current advice comes first
+                self._reopen(exc, f"pushes to {self.station_id}")
 
     def report(self, report: ReportCreate) -> ReportAck:
         return self._exchange(report_message(report), ReportAck, f"report of {self.station_id}")

@@ -1,0 +1,108 @@
+"""Two SP replicas on one PostgreSQL behind a balancer: a wall maneuver whose ticking
+replica is SIGKILLed at a random tick is finished by the other, with the same pair and
+t^l as an undisturbed run, every tick stored once and assessed once, the ledger clean."""
+
+from __future__ import annotations
+
+import random
+import re
+import secrets
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine
+
+from app.cluster import Replicas
+from db.schema import upgrade_to_head
+from ledger.service import Ledger
+from planner.compliance import ControllerMode
+from sim.scenario import load_scenario
+from sim_client.runner import Service, WallStats, play_wall
+from tests.databases import postgres_schema
+
+pytestmark = pytest.mark.slow
+
+
+def holder(cluster: Replicas, maneuver_id: str) -> int | None:
+    """The replica whose /metrics show the maneuver's lease."""
+    pattern = re.compile(rf'^sp_lease\{{maneuver_id="{re.escape(maneuver_id)}"\}} 1', re.M)
+    for replica in cluster.replicas:
+        try:
+            if pattern.search(cluster.metrics(replica.index)):
+                return replica.index
+        except OSError:
+            continue
+        except Exception:  # noqa: BLE001 - a replica going down answers nothing
+            continue
+    return None
+
+
+def kill_the_ticking_one(
+    cluster: Replicas, service: Service, maneuver_id: str, at_k: int, killed: list[int]
+) -> None:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            maneuver = service.operator.maneuver(maneuver_id)
+        except Exception:  # noqa: BLE001 - not requested yet
+            time.sleep(0.02)
+            continue
+        index = holder(cluster, maneuver_id)
+        if maneuver.next_k >= at_k and index is not None:
+            cluster.kill(index)
+            killed.append(index)
+            return
+        time.sleep(0.02)
+
+
+def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
+    paper = load_scenario()
+    with postgres_schema() as url:
+        upgrade_to_head(url)
+        operator, auditor = secrets.token_urlsafe(24), secrets.token_urlsafe(24)
+        env = {
+            "CCC_ENVIRONMENT": "production",
+            "CCC_OPERATOR_TOKEN": operator,
+            "CCC_AUDITOR_TOKEN": auditor,
+            "CCC_MIGRATE_ON_START": "false",
+        }
+        with Replicas(2, url, env, tmp_path, restart=False) as cluster:
+            with Service.connect(cluster.url, operator, auditor) as service:
+                calm = play_wall(service, paper, ControllerMode.BOTH, "calm", stats=WallStats())
+                at_k = random.Random().randint(2, 12)
+                killed: list[int] = []
+                killer = threading.Thread(
+                    target=kill_the_ticking_one,
+                    args=(cluster, service, "fault", at_k, killed),
+                    daemon=True,
+                )
+                killer.start()
+                stats = WallStats()
+                fault = play_wall(service, paper, ControllerMode.BOTH, "fault", stats=stats)
+                killer.join(5)
+                assert killed, "the ticking replica was never seen"
+                ticks = list(service.operator.all_ticks("fault"))
+                assessed = service.auditor.period_assessments("fault", limit=1000).items
+        ledger = Ledger(create_engine(url))
+        totals = ledger.totals()
+        verified = ledger.verify().clean
+        ledger.engine.dispose()
+    assert stats.ended_reason is None, (at_k, stats)
+    assert fault.summary()["merging_pair"] == calm.summary()["merging_pair"], at_k
+    assert fault.last.t_lateral_s == pytest.approx(calm.last.t_lateral_s, abs=1e-6), at_k
+    # no tick lost: 0..n-1 stored once each; none assessed twice: one row per (driver, k)
+    assert [t.k for t in ticks] == list(range(len(ticks)))
+    keys = [(a.vehicle_id, a.k) for a in assessed]
+    assert len(keys) == len(set(keys))
+    humans = [v.id for v in paper.fast_lane if v.kind == "HDV"]
+    assessed_ks = sorted({a.k for a in assessed})
+    assert assessed_ks == sorted({t.k for t in ticks if t.record.assessment is not None})
+    assert all(sum(1 for a in assessed if a.k == k) == len(humans) for k in assessed_ks)
+    # the ledger: its journal verified, and not a token created or lost
+    assert fault.summary()["ledger_verified"] is True and verified
+    assert totals["debits_posted_tokens"] == totals["credits_posted_tokens"]
+    assert totals["debits_pending_tokens"] == totals["credits_pending_tokens"]
+    for vid, tokens in fault.tokens.items():
+        assert tokens["forfeited"] + tokens["refunded"] == tokens["committed"], vid
