@@ -122,7 +122,9 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         ledger, registry = _stores(settings, clock)
         app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
         app.state.head_revision = head_revision(settings.database_url)
-        app.state.report_writer = writer = ReportWriter(registry.reports.record)
+        app.state.report_writer = writer = ReportWriter(
+            registry.reports.record, retry_after_s=settings.report_retry_after_s
+        )
         app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
         hub: Hub = app.state.hub
         hub.bind(asyncio.get_running_loop())

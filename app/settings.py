@@ -112,6 +112,12 @@ class Settings(BaseSettings):
     """Wall ticks of different maneuvers run at once in worker threads (their solves
     share the process's cores; IPOPT solves one at a time)."""
 
+    report_retry_after_s: float = Field(default=0.15, gt=0, le=60)
+    """How long a vehicle told to slow down (its report dropped under load) waits before
+    its next report: under the lost bound (``lost_after_periods`` Delta, 0.3 s), or a
+    participant told to wait would be lost from its wall maneuver for obeying. A burst
+    (a replica's streams all reconnecting to another) sheds one report per vehicle."""
+
     # -- replicas (PostgreSQL) ----------------------------------------------------------
     replica_id: str = Field(default="", max_length=64)
     """This replica's name in logs, /metrics and the pushes it publishes (default: the
