@@ -281,6 +281,25 @@ class ComplianceController:
         )
         return self.state
 
+    def admit(self, agent: Agent) -> None:
+        """An agent that joins the loop (it came into S(t)): its own values start where a
+        first tick's do (c_i(0), M̄_i(0), P_i from them); C and the others keep theirs."""
+        if agent.agent_id in self.agents:
+            return
+        self.agents[agent.agent_id] = agent
+        p, state = self.params, self.state
+        state.individual_cost.setdefault(
+            agent.agent_id, p.individual_cost_initial if agent.human else 0.0
+        )
+        state.compliance_avg.setdefault(
+            agent.agent_id, p.compliance_avg_initial if agent.human else 1.0
+        )
+        state.compliance_probability[agent.agent_id] = self._probability(agent.agent_id, state)
+
+    def release(self, agent_id: str) -> None:
+        """An agent that left S(t): no longer measured (its last values stay in the state)."""
+        self.agents.pop(agent_id, None)
+
     def seed(
         self,
         global_cost: float,

@@ -92,6 +92,12 @@ class VehicleInfo:
     kind: VehicleKind
     desired_speed_mps: float
     proclivity: float = 1.0
+    measured: bool = True
+    """False for a human driver planned around but not measured (no toll covers it)."""
+
+
+def _agent(vehicle: VehicleInfo) -> Agent:
+    return Agent(vehicle.vehicle_id, vehicle.kind is VehicleKind.HDV, vehicle.proclivity)
 
 
 def state_error(
@@ -160,11 +166,7 @@ class LaneChangeProcess:
 
             lateral_ocp = LateralOcp(params.planner.limits, params.wheelbase_m, params.lane_width_m)
         self.lateral_ocp = lateral_ocp
-        agents = [
-            Agent(v.vehicle_id, v.kind is VehicleKind.HDV, v.proclivity)
-            for v in vehicles
-            if v.kind is not VehicleKind.OBSTACLE
-        ]
+        agents = [_agent(v) for v in vehicles if v.kind is not VehicleKind.OBSTACLE and v.measured]
         self.compliance = ComplianceController(
             params.compliance, agents, params.mode, compliance_state
         )
@@ -181,6 +183,25 @@ class LaneChangeProcess:
         """The full plan of the last longitudinal tick (every pair option), for inspection."""
 
     # -- public --------------------------------------------------------------------------
+
+    def admit(self, vehicle: VehicleInfo) -> None:
+        """Step 4: a fast-lane vehicle that came into S(t) is planned for from this tick
+        on, and measured (M_i, c_i from their initial values) unless ``measured`` is
+        False."""
+        if vehicle.vehicle_id in self.info or vehicle.kind is VehicleKind.OBSTACLE:
+            return
+        self.info[vehicle.vehicle_id] = vehicle
+        if vehicle.measured:
+            self.compliance.admit(_agent(vehicle))
+
+    def release(self, vehicle_id: str) -> None:
+        """Step 4: a vehicle that left S(t) is no longer planned for or measured (what it
+        was measured so far stays in the records)."""
+        if vehicle_id in (self.cav_id, self.obstacle_id):
+            raise ValueError("C and the slow vehicle take part to the end")
+        self.info.pop(vehicle_id, None)
+        self.compliance.release(vehicle_id)
+        self.references.pop(vehicle_id, None)
 
     @property
     def maneuver_time_s(self) -> float:
@@ -398,6 +419,6 @@ def assessment_of(
                 individual_cost=state.individual_cost[a],
                 measured_from=sources.get(a, Source.REPORT),
             )
-            for a in state.compliance_avg
+            for a in state.compliance_probability  # the agents in S(t) now
         },
     )

@@ -137,6 +137,7 @@ def snapshot(process: LaneChangeProcess) -> dict[str, Any]:
                 "kind": info.kind.value,
                 "desired_speed_mps": info.desired_speed_mps,
                 "proclivity": info.proclivity,
+                "measured": info.measured,
             }
             for info in process.info.values()
         ],
@@ -154,6 +155,7 @@ def vehicles_of(data: dict[str, Any]) -> list[VehicleInfo] | None:
             VehicleKind(v["kind"]),
             float(v["desired_speed_mps"]),
             float(v["proclivity"]),
+            bool(v.get("measured", True)),
         )
         for v in stored
     ]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 from app.errors import Conflict, Forbidden
@@ -42,6 +42,16 @@ class Scheduled:
     next_k: int
     start_s: float
     delta_s: float
+
+
+@dataclass
+class Change:
+    """How S(t) changes at a tick (Step 4)."""
+
+    participants: list[str]
+    joined: list[VehicleInfo] = field(default_factory=list)
+    left: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -306,8 +316,12 @@ class Maneuvers:
         self, maneuver: ManeuverRecord, time_s: float, started: float, wait: bool = True
     ) -> TickRecord:
         setup = self.parameters.setup(maneuver.config)
+        change = self._reform(maneuver, time_s, setup)
+        humans = [v for v in self.humans(maneuver) if v in change.participants] + [
+            i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
+        ]
         measured = self.measurer.measure(
-            maneuver.participants, self.humans(maneuver), time_s, setup.sampling_period_s,
+            change.participants, humans, time_s, setup.sampling_period_s,
             setup.params.planner.limits, wait=wait,
         )  # fmt: skip
         states = measured.states
@@ -315,18 +329,74 @@ class Maneuvers:
         if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
             infos = self._infos(maneuver.participants, {v: s.speed_mps for v, s in states.items()})
         process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
+        for vid in change.left:
+            process.release(vid)
+        for info in change.joined:
+            process.admit(info)
         record = process.tick(time_s, states, measured.sources, measured.allowances)
-        if measured.notes:
-            record = replace(record, notes=[*record.notes, *measured.notes])
+        if measured.notes or change.notes:
+            record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
         stored = StoredTick(
             maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
             record.to_dict(),
         )  # fmt: skip
-        saved = self.registry.maneuvers.save_tick(maneuver, snapshot(process), stored)
-        self._assess(maneuver, record)
+        saved = self.registry.maneuvers.save_tick(
+            maneuver, snapshot(process), stored, change.participants
+        )
+        self._assess(saved, record)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
         return record
+
+    def _reform(self, maneuver: ManeuverRecord, time_s: float, setup: ManeuverSetup) -> Change:
+        """Step 4: S(t_k) from every vehicle in range. A fast-lane vehicle heard within
+        Delta/2 of t_k inside [x_C - L_r, x_U + L_f] that takes no part yet joins (a human
+        driver without a toll in the maneuver's period is planned around, not measured);
+        a participant heard there outside the window, or out of the fast lane, leaves. C
+        and U take part to the end; S(t_0) is the request's."""
+        current = list(maneuver.participants)
+        if maneuver.next_k == 0:
+            return Change(current)
+        reports = self.registry.reports.latest()
+        c, u = reports.get(maneuver.cav_id), reports.get(maneuver.obstacle_id)
+        if c is None or u is None:
+            return Change(current)
+        half = setup.sampling_period_s / 2
+        lane = setup.params.lane_width_m
+        fresh = {
+            vid: r
+            for vid, r in reports.items()
+            if vid not in (maneuver.cav_id, maneuver.obstacle_id)
+            and abs(r.generation_time_s - time_s) <= half + 1e-9
+        }
+        fast = [r for r in fresh.values() if lane_index(r.y_m, lane) == FAST_LANE]
+        window = set(candidate_set(fast, c.x_m, u.x_m, setup.sensor_rear_m, setup.sensor_front_m))
+        left = [
+            v
+            for v in current
+            if v in fresh and v not in window and v not in (maneuver.cav_id, maneuver.obstacle_id)
+        ]
+        entering = sorted(window - set(current))
+        records = self.registry.vehicles.many(entering) if entering else {}
+        entering = [v for v in entering if v in records and records[v].station_type != "obstacle"]
+        tolls: set[str] | None = None
+        if maneuver.period_id is not None and any(
+            records[v].station_type == "HDV" for v in entering
+        ):
+            tolls = {t.vehicle_id for t in self.ledger.get_period(maneuver.period_id).tolls}
+        joined, notes = [], [f"{v} left S(t): no longer planned for" for v in left]
+        for info in self._infos(entering, {v: fresh[v].speed_mps for v in entering}):
+            if info.kind is VehicleKind.HDV and tolls is not None and info.vehicle_id not in tolls:
+                info = replace(info, measured=False)
+                notes.append(
+                    f"{info.vehicle_id} came into S(t) without a toll in period "
+                    f"{maneuver.period_id!r}: planned around, not measured"
+                )
+            else:
+                notes.append(f"{info.vehicle_id} came into S(t): planned for from this tick")
+            joined.append(info)
+        participants = [v for v in current if v not in left] + [i.vehicle_id for i in joined]
+        return Change(participants, joined, left, notes)
 
     def _measure(
         self, participants: Sequence[str], time_s: float, setup: ManeuverSetup
@@ -394,8 +464,8 @@ class Maneuvers:
     def humans(self, maneuver: ManeuverRecord) -> list[str]:
         """The maneuver's human drivers."""
         stored = vehicles_of(maneuver.snapshot)
-        if stored is not None:
-            kinds = {info.vehicle_id: info.kind.value for info in stored}
+        if stored is not None:  # a human driver planned around without a toll is not one
+            kinds = {info.vehicle_id: info.kind.value for info in stored if info.measured}
         else:
             vehicles = self.registry.vehicles.many(maneuver.participants)
             kinds = {v: r.station_type for v, r in vehicles.items()}
@@ -420,7 +490,10 @@ class Maneuvers:
                 agents[v].error,
             )
             for v in humans
+            if v in agents  # the human drivers measured at this tick (S(t_k))
         ]
+        if not rows:
+            return
         try:
             self.ledger.record_assessments(
                 maneuver.period_id, record.k, record.assessment.global_cost, rows

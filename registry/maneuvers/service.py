@@ -139,27 +139,51 @@ class ManeuverStore:
             return None
 
     def save_tick(
-        self, maneuver: ManeuverRecord, snapshot: dict[str, Any], tick: StoredTick
+        self,
+        maneuver: ManeuverRecord,
+        snapshot: dict[str, Any],
+        tick: StoredTick,
+        participants: Sequence[str] | None = None,
     ) -> ManeuverRecord:
-        """Append the tick and store the new snapshot, if nobody else ticked in between
-        (``ConflictingUpdate`` otherwise: reload and decide again)."""
+        """Append the tick and store the new snapshot (and the participants, when S(t)
+        changed), if nobody else ticked in between (``ConflictingUpdate`` otherwise:
+        reload and decide again)."""
+        members = list(maneuver.participants if participants is None else participants)
 
         def write(conn: Connection) -> ManeuverRecord:
             now = self._now_us()
+            values: dict[str, Any] = {
+                "phase": snapshot["phase"],
+                "next_k": int(snapshot["k"]),
+                "version": maneuver.version + 1,
+                "snapshot_json": _dumps(snapshot),
+                "updated_at_us": now,
+            }
+            if members != maneuver.participants:
+                values["participants_json"] = _dumps(members)
             done = conn.execute(
                 update(ManeuverRow)
                 .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
                 .where(ManeuverRow.version == maneuver.version)
-                .values(
-                    phase=snapshot["phase"],
-                    next_k=int(snapshot["k"]),
-                    version=maneuver.version + 1,
-                    snapshot_json=_dumps(snapshot),
-                    updated_at_us=now,
-                )
+                .values(**values)
             )
             if done.rowcount == 0:
                 raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
+            joined = sorted(set(members) - set(maneuver.participants))
+            if joined:  # a vehicle keeps its row once it took part, to list its maneuvers
+                known = set(
+                    conn.execute(
+                        select(ParticipantRow.vehicle_id).where(
+                            ParticipantRow.maneuver_id == maneuver.maneuver_id
+                        )
+                    ).scalars()
+                )
+                fresh = [v for v in joined if v not in known]
+                if fresh:
+                    conn.execute(
+                        insert(ParticipantRow),
+                        [{"vehicle_id": v, "maneuver_id": maneuver.maneuver_id} for v in fresh],
+                    )
             conn.execute(
                 insert(ManeuverTickRow).values(
                     maneuver_id=tick.maneuver_id,
@@ -173,6 +197,7 @@ class ManeuverStore:
             )
             return replace(
                 maneuver,
+                participants=members,
                 phase=snapshot["phase"],
                 next_k=int(snapshot["k"]),
                 version=maneuver.version + 1,

@@ -1,0 +1,86 @@
+"""Step 4: S(t) re-formed at every tick from every vehicle in range, not frozen at t_0."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
+
+DELTA = 0.1
+
+
+def test_vehicles_that_come_into_range_join_and_those_that_leave_are_released(
+    tmp_path: Path,
+) -> None:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = {
+            "C": register(client, "C", "CAV", desired_speed_mps=30.0),
+            "U": register(client, "U", "obstacle"),
+            "h1": register(client, "h1", proclivity=0.5),
+            "h2": register(client, "h2", proclivity=0.5),
+            "c2": register(client, "c2", "CAV"),
+        }
+        client.post(
+            "/v1/wallets/h1/top-ups",
+            json={"transfer_id": "t-h1", "amount_tokens": 50},
+            headers=OPERATOR,
+        )
+        period = {"period_id": "p1", "cav_id": "C", "tolls_tokens": {"h1": 10}}
+        assert client.post("/v1/periods", json=period, headers=OPERATOR).status_code == 201
+        # at t_0 only h1 is in the fast lane within [x_C - L_r, x_U + L_f] = [-30, 140]
+        road = {"C": (30.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0), "h1": (20.0, 4.0, 26.0)}
+
+        def report_all(t: float) -> None:
+            for vid, (x, y, v) in road.items():
+                r = client.post(
+                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * (t - 1.0), y, v),
+                    headers=tokens[vid],
+                )  # fmt: skip
+                assert r.status_code == 200, r.text
+
+        def tick(k: int) -> dict[str, object]:
+            report_all(1.0 + k * DELTA)
+            r = client.post(
+                "/v1/maneuvers/m1/ticks", json={"time_s": 1.0 + k * DELTA}, headers=tokens["C"]
+            )
+            assert r.status_code == 200, r.text
+            record: dict[str, object] = r.json()["record"]
+            return record
+
+        report_all(1.0)
+        r = client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "period_id": "p1"},
+            headers=tokens["C"],
+        )
+        assert r.status_code == 201 and r.json()["participants"] == ["C", "U", "h1"]
+        tick(0)
+        # h2 (a human driver with no toll in p1) and the CAV c2 come into range
+        road |= {"h2": (100.0 - 26.0 * 0.1, 4.0, 26.0), "c2": (-20.0 - 27.0 * 0.1, 4.0, 27.0)}
+        first = tick(1)
+        notes = " ".join(first["notes"])  # type: ignore[arg-type]
+        assert "h2 came into S(t) without a toll in period 'p1': planned around" in notes
+        assert "c2 came into S(t): planned for from this tick" in notes
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["participants"] == ["C", "U", "h1", "c2", "h2"]
+        agents = first["assessment"]["agents"]  # type: ignore[index]
+        assert "c2" in agents and "h2" not in agents and "h1" in agents
+        pushed = client.get("/v1/vehicles/h2/advice/m1", headers=tokens["h2"])
+        assert pushed.status_code == 200  # h2 is told the plan it is planned around
+        # h1 leaves the window ahead
+        road["h1"] = (400.0, 4.0, 26.0)
+        second = tick(2)
+        assert "h1 left S(t): no longer planned for" in " ".join(second["notes"])  # type: ignore[arg-type]
+        assert "h1" not in second["assessment"]["agents"]  # type: ignore[index]
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["participants"] == ["C", "U", "c2", "h2"]
+        tick(3)
+        assessed = client.get("/v1/periods/p1/assessments?limit=100", headers=AUDITOR).json()
+        ks = sorted(a["k"] for a in assessed["items"] if a["vehicle_id"] == "h1")
+        assert ks == [0, 1]  # measured while it was in S(t)
+        assert {a["vehicle_id"] for a in assessed["items"]} == {"h1"}  # h2 is charged nothing
+        own = client.get("/v1/vehicles/h2/maneuvers", headers=tokens["h2"]).json()["items"]
+        assert [m["maneuver_id"] for m in own] == ["m1"]
