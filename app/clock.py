@@ -121,7 +121,7 @@ class WallClock:
             if time_s + self.settings.report_grace_s <= now + 1e-6:
                 found.append(Due(m.maneuver_id, m.next_k, time_s, m.delta_s))
         grace = self.settings.report_grace_s
-        claimable = [Claimable(d.maneuver_id, now - d.time_s - grace) for d in found]
+        claimable = [Claimable(d.maneuver_id, now - d.time_s - grace, d.k) for d in found]
         mine = self.leases.claim(claimable, [m.maneuver_id for m in scheduled])
         self.metrics.show_leases(self.leases.held(), self.leases.replicas)
         return [d for d in found if d.maneuver_id in mine]

@@ -14,8 +14,10 @@ be renewed every Delta by every replica and lapse after about 2 Delta: a replica
 What the lock alone does not see is a replica that hangs without dying (stopped, or cut
 off on its side only): its session lives on. The lease session asks the server for short
 TCP keep-alives and a user timeout (a peer gone from the network ends the session within
-a few seconds), and a maneuver left unticked past ``lease_depose_after_s`` while its lock
-is held is taken: the holder's lease session is ended (``pg_terminate_backend``). The
+a few seconds), and a maneuver due whose next k has not moved for ``lease_depose_after_s``
+while its lock is held is taken: the holder's lease session is ended
+(``pg_terminate_backend``). A holder that runs late but ticks (overruns, followed at
+once) keeps its leases: deposing it would only move the lateness elsewhere. The
 lease is for liveness only. Safety does not rest on it: a tick is stored only over the
 snapshot version it read (two tickers: one stores, the other replays it) and the ledger's
 assessments are idempotent per (period, vehicle, k).
@@ -34,6 +36,7 @@ import hashlib
 import logging
 import math
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -72,6 +75,8 @@ class Claimable:
     maneuver_id: str
     late_s: float
     """How long past t_k plus the report grace it is."""
+    k: int = 0
+    """The k of its next tick (it moves on while its holder ticks it, however late)."""
 
 
 class Leases(Protocol):
@@ -138,6 +143,8 @@ class AdvisoryLeases:
         self._handing: set[str] = set()
         self._space = self._presence = 0
         self._present = False
+        self._moved: dict[str, tuple[int, float]] = {}
+        """Each due maneuver another replica holds: its next k, and when it was first seen."""
 
     def _connect(self) -> None:
         if self._present:
@@ -182,11 +189,7 @@ class AdvisoryLeases:
             (d for d in due if d.maneuver_id not in self._held), key=lambda d: -d.late_s
         )
         free = [d for d in candidates if key32(d.maneuver_id) not in others]
-        stuck = {
-            others[key32(d.maneuver_id)]
-            for d in candidates
-            if key32(d.maneuver_id) in others and d.late_s > self.depose_after_s
-        }
+        stuck = self._stuck(candidates, others)
         for pid in sorted(stuck):
             log.warning("ending lease session %d: its maneuvers are overdue", pid)
             self.session.terminate(pid)
@@ -205,6 +208,24 @@ class AdvisoryLeases:
                     self._held[d.maneuver_id] = key
                     self.claims += 1
         return {d.maneuver_id for d in due if d.maneuver_id in self._held}
+
+    def _stuck(self, candidates: list[Claimable], others: dict[int, int]) -> set[int]:
+        """The holders of maneuvers due whose next k has not moved for
+        ``depose_after_s`` (a holder that runs late but ticks is left alone)."""
+        now = time.monotonic()
+        moved, stuck = {}, set()
+        for d in candidates:
+            pid = others.get(key32(d.maneuver_id))
+            if pid is None:
+                continue
+            k, since = self._moved.get(d.maneuver_id, (d.k, now))
+            if k != d.k:
+                since = now
+            moved[d.maneuver_id] = (d.k, since)
+            if d.late_s > self.depose_after_s and now - since > self.depose_after_s:
+                stuck.add(pid)
+        self._moved = moved
+        return stuck
 
     def _unlock(self, maneuvers: list[str]) -> None:
         keys = [self._held.pop(m) for m in maneuvers]

@@ -128,8 +128,12 @@ class Relay:
         await self.listen(self._received, self._listening_now)
 
     def _received(self, payload: str) -> None:
-        note = json.loads(payload)
-        if note.get("o") != self.origin:
+        try:
+            note = json.loads(payload)
+        except ValueError:
+            log.warning("push relay: a notification that is not JSON: %.80r", payload)
+            return
+        if isinstance(note, dict) and note.get("o") != self.origin:
             self._queue(self._inbox, note)
 
     def _listening_now(self, up: bool) -> None:
@@ -138,26 +142,28 @@ class Relay:
     async def _delivering(self) -> None:
         while True:
             batch = await _batch(self._inbox)
-            self.metrics.relayed.labels("received").inc(len(batch))
-            latest: dict[str, dict[str, Any]] = {}
-            for note in batch:  # the newest per maneuver; an end is never passed over
-                kept = latest.get(note["m"])
-                if kept is None or kept["e"] is None:
-                    latest[note["m"]] = note
-            wanted = [n for n in latest.values() if self._wanted(n)]
-            if not wanted:
-                continue
             try:
-                found = await run_in_threadpool(self._read, wanted)
-            except Exception:  # noqa: BLE001 - the next tick pushes the newest advice
-                log.exception("push relay: reading the notified ticks failed")
-                continue
-            for note, maneuver, record in found:
-                self.metrics.relay_delay.observe(max(0.0, time.time() - float(note["t"])))
-                if note["e"] is not None:
-                    self.hub.ended(maneuver, str(note["e"]))
-                elif record is not None:
-                    self.hub.ticked(maneuver, record, None)
+                await self._deliver(batch)
+            except Exception:  # noqa: BLE001 - one bad batch must not stop the relay
+                log.exception("push relay: delivering %d notifications failed", len(batch))
+
+    async def _deliver(self, batch: list[dict[str, Any]]) -> None:
+        self.metrics.relayed.labels("received").inc(len(batch))
+        latest: dict[str, dict[str, Any]] = {}
+        for note in batch:  # the newest per maneuver; an end is never passed over
+            kept = latest.get(note["m"])
+            if kept is None or kept["e"] is None:
+                latest[note["m"]] = note
+        wanted = [n for n in latest.values() if self._wanted(n)]
+        if not wanted:
+            return
+        found = await run_in_threadpool(self._read, wanted)
+        for note, maneuver, record in found:
+            self.metrics.relay_delay.observe(max(0.0, time.time() - float(note["t"])))
+            if note["e"] is not None:
+                self.hub.ended(maneuver, str(note["e"]))
+            elif record is not None:
+                self.hub.ticked(maneuver, record, None)
 
     def _wanted(self, note: dict[str, Any]) -> bool:
         participants = note["p"]

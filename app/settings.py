@@ -122,10 +122,10 @@ class Settings(BaseSettings):
     replica_id: str = Field(default="", max_length=64)
     """This replica's name in logs, /metrics and the pushes it publishes (default: the
     host name and process id)."""
-    lease_depose_after_s: float = Field(default=1.0, gt=0)
-    """A wall maneuver whose lease holder has not ticked it for this long past its due
-    time is taken from it: the holder's lease session is ended (a replica that hangs
-    without dying, e.g. stopped, or cut off from the database on one side only)."""
+    lease_depose_after_s: float = Field(default=2.0, gt=0)
+    """A wall maneuver due whose lease holder has not moved it on for this long is taken
+    from it: the holder's lease session is ended (a replica that hangs without dying,
+    e.g. stopped, or cut off from the database on one side only)."""
 
     @model_validator(mode="after")
     def _a_signing_key_that_loads(self) -> Settings:

@@ -4,6 +4,7 @@ t^l as an undisturbed run, every tick stored once and assessed once, the ledger 
 
 from __future__ import annotations
 
+import math
 import random
 import re
 import secrets
@@ -11,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 from sqlalchemy import create_engine
 
@@ -20,7 +22,11 @@ from ledger.service import Ledger
 from planner.compliance import ControllerMode
 from sim.scenario import load_scenario
 from sim_client.runner import Service, WallStats, play_wall
+from sim_client.sdk.stream import VehicleStream
+from tests.app.conftest import OPERATOR, register, report
 from tests.databases import postgres_schema
+from wire.clock import road_time_s
+from wire.schemas import PushedAdvice, PushedEnded
 
 pytestmark = pytest.mark.slow
 
@@ -106,3 +112,52 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
     assert totals["debits_pending_tokens"] == totals["credits_pending_tokens"]
     for vid, tokens in fault.tokens.items():
         assert tokens["forfeited"] + tokens["refunded"] == tokens["committed"], vid
+
+
+def test_a_push_reaches_a_stream_on_another_replica(tmp_path: Path) -> None:
+    """h1's stream is on replica 1; C asks replica 0, which ticks t_0 in the request: the
+    advice of k = 0, and the end when the vehicles fall silent, cross by NOTIFY."""
+    with postgres_schema() as url:
+        upgrade_to_head(url)
+        env = {
+            "CCC_ENVIRONMENT": "production",
+            "CCC_OPERATOR_TOKEN": OPERATOR["Authorization"].removeprefix("Bearer "),
+            "CCC_AUDITOR_TOKEN": "auditor-secret-for-the-tests-01234567890",
+            "CCC_MIGRATE_ON_START": "false",
+        }
+        with Replicas(2, url, env, tmp_path, restart=False) as cluster:
+            zero, one = (httpx.Client(base_url=r.url) for r in cluster.replicas)
+            tokens = {
+                "C": register(zero, "C", "CAV", desired_speed_mps=30.0),  # type: ignore[arg-type]
+                "U": register(zero, "U", "obstacle"),  # type: ignore[arg-type]
+                "h1": register(zero, "h1", "HDV", proclivity=0.5),  # type: ignore[arg-type]
+            }
+            credential = tokens["h1"]["Authorization"].removeprefix("Bearer ")
+            with VehicleStream(cluster.replicas[1].url, "h1", credential) as h1:
+                t0 = math.floor(road_time_s() / 0.1) * 0.1
+                for vid, state in (
+                    ("C", report(t0, 30.0, 0.0, 23.0)),
+                    ("U", report(t0, 80.0, 0.0, 22.0)),
+                    ("h1", report(t0, 20.0, 4.0, 26.0)),
+                ):
+                    r = one.post(f"/v1/vehicles/{vid}/reports", json=state, headers=tokens[vid])
+                    assert r.status_code == 200, r.text
+                r = zero.post(
+                    "/v1/maneuvers",
+                    json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+                    headers=tokens["C"],
+                )
+                assert r.status_code == 201, r.text
+                frames = [h1.pushed(timeout_s=5.0)]
+                while not isinstance(frames[-1], PushedEnded | None) and len(frames) < 20:
+                    frames.append(h1.pushed(timeout_s=5.0))
+            relayed = cluster.metrics(1)
+            zero.close()
+            one.close()
+    first = frames[0]
+    assert isinstance(first, PushedAdvice) and first.k == 0 and first.station_id == "h1"
+    assert isinstance(frames[-1], PushedEnded) and frames[-1].reason.startswith("lost")
+    received = re.search(
+        r'^sp_relay_notifications_total\{direction="received"\} ([0-9.]+)', relayed, re.M
+    )
+    assert received is not None and float(received.group(1)) >= 1
