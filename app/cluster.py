@@ -202,6 +202,13 @@ class Replicas:
             os.kill(process.pid, signal.SIGKILL)
             process.wait()
 
+    def restart(self, index: int, ready_timeout_s: float = 120.0) -> None:
+        """Start a killed replica again (with ``restart=False``) and wait until ready."""
+        process = self.replicas[index].process
+        if process is None or process.poll() is not None:
+            self._spawn(self.replicas[index])
+        self.wait_ready(index, ready_timeout_s)
+
     def metrics(self, index: int) -> str:
         return httpx.get(f"{self.replicas[index].url}/metrics", timeout=2.0).text
 

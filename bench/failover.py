@@ -7,7 +7,7 @@ behind a round-robin TCP balancer, each one killed started again) and N copies o
 paper's road (``bench/realtime.py``'s: 7 vehicles each, 2 tolled human drivers, every C
 on the wall clock). This process plays every vehicle over its stream (reconnecting
 through the balancer when its replica dies) and kills K times a replica that holds
-leases, at a random moment, once both others are ready. Then it reads the database:
+leases, at a random moment, once another is ready. Then it reads the database:
 
 - ``takeover_ms_p50`` / ``_max``: from a kill to the first tick stored after it of each
   maneuver the dead replica held (its /metrics, read just before the kill), and
@@ -136,13 +136,14 @@ def ready(cluster: Replicas, index: int) -> bool:
 
 
 def killer(cluster: Replicas, kills: int, stop: threading.Event, log: list[dict[str, Any]]) -> None:
-    """Kill a replica that holds leases, at a random moment, while both others are ready."""
+    """Kill a replica that holds leases, at a random moment, while another is ready (one
+    may still be starting again: the last one then ticks everything)."""
     rng = random.Random()
     while len(log) < kills and not stop.is_set():
         time.sleep(rng.uniform(0.3, 1.5))
         victims = [r.index for r in cluster.replicas if ready(cluster, r.index)]
-        if len(victims) < len(cluster.replicas):
-            continue  # one is still starting again: a kill now could leave none
+        if len(victims) < 2:
+            continue  # a kill now could leave none
         rng.shuffle(victims)
         for index in victims:
             try:
@@ -559,7 +560,7 @@ def main() -> int:
     )
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
-    count = args.maneuvers or (3 if args.quick else 4)
+    count = args.maneuvers or 3
     kills = args.kills or (8 if args.quick else 30)
     ladder_count = int(args.ladder or (3 if args.quick else 6))
     tokens = (secrets.token_urlsafe(24), secrets.token_urlsafe(24))

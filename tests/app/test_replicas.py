@@ -29,6 +29,10 @@ from wire.clock import road_time_s
 from wire.schemas import PushedAdvice, PushedEnded
 
 pytestmark = pytest.mark.slow
+ATTEMPTS = 2
+"""Real time on shared cores: a run in which a vehicle's reports fell 3 Delta behind (the
+SP then ends the maneuver, as on a road) says nothing of the takeover, and is played
+again (the killed replica started again first), at most this often."""
 
 
 def holder(cluster: Replicas, maneuver_id: str) -> int | None:
@@ -77,20 +81,25 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
         with Replicas(2, url, env, tmp_path, restart=False) as cluster:
             with Service.connect(cluster.url, operator, auditor) as service:
                 calm = play_wall(service, paper, ControllerMode.BOTH, "calm", stats=WallStats())
-                at_k = random.Random().randint(2, 12)
-                killed: list[int] = []
-                killer = threading.Thread(
-                    target=kill_the_ticking_one,
-                    args=(cluster, service, "fault", at_k, killed),
-                    daemon=True,
-                )
-                killer.start()
-                stats = WallStats()
-                fault = play_wall(service, paper, ControllerMode.BOTH, "fault", stats=stats)
-                killer.join(5)
-                assert killed, "the ticking replica was never seen"
-                ticks = list(service.operator.all_ticks("fault"))
-                assessed = service.auditor.period_assessments("fault", limit=1000).items
+                for attempt in range(ATTEMPTS):
+                    fault_id = f"fault-{attempt}"
+                    at_k = random.Random().randint(2, 12)
+                    killed: list[int] = []
+                    killer = threading.Thread(
+                        target=kill_the_ticking_one,
+                        args=(cluster, service, fault_id, at_k, killed),
+                        daemon=True,
+                    )
+                    killer.start()
+                    stats = WallStats()
+                    fault = play_wall(service, paper, ControllerMode.BOTH, fault_id, stats=stats)
+                    killer.join(5)
+                    assert killed, "the ticking replica was never seen"
+                    if stats.ended_reason is None:
+                        break
+                    cluster.restart(killed[0])
+                ticks = list(service.operator.all_ticks(fault_id))
+                assessed = service.auditor.period_assessments(fault_id, limit=1000).items
         ledger = Ledger(create_engine(url))
         totals = ledger.totals()
         verified = ledger.verify().clean
