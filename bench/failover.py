@@ -16,7 +16,7 @@ leases, at a random moment, once another is ready. Then it reads the database:
 - ``ticks_lost``: ticks due by the end that are not stored, over the maneuvers under way;
   ``maneuvers_ended_early`` and why (a vehicle lost: a whole 3 Delta without its report);
 - ``ticks_assessed_twice``: ledger rows for one (period, driver, k) past the first;
-  ``ticks_unassessed``: stored ticks with an assessment and no ledger row;
+  ``ticks_unassessed``: a human driver a stored tick measured with no ledger row;
 - ``ledger_verified``, ``tokens_created_or_lost`` (every period closed; the drivers' and
   the pool's tokens against the top-ups);
 - ``postgres``: its commit and row-write rates during the campaign (pg_stat_database) and
@@ -444,14 +444,16 @@ def assessments(url: str) -> dict[str, int]:
                 "ledger_assessments GROUP BY period_id, vehicle_id, k) AS t"
             )
         ).scalar_one()
-        unassessed = conn.execute(
+        unassessed = conn.execute(  # a measured human driver of a tick with no ledger row
             text(
                 "SELECT count(*) FROM sp_maneuver_ticks t JOIN sp_maneuvers m USING "
-                "(maneuver_id) WHERE m.period_id IS NOT NULL "
-                "AND t.record_json::jsonb -> 'assessment' <> 'null'::jsonb "
-                "AND EXISTS (SELECT 1 FROM ledger_assessments a WHERE a.period_id = m.period_id) "
-                "AND NOT EXISTS (SELECT 1 FROM ledger_assessments a "
-                "WHERE a.period_id = m.period_id AND a.k = t.k)"
+                "(maneuver_id) CROSS JOIN LATERAL jsonb_object_keys(CASE WHEN "
+                "jsonb_typeof(t.record_json::jsonb -> 'assessment') = 'object' THEN "
+                "t.record_json::jsonb -> 'assessment' -> 'agents' ELSE '{}'::jsonb END) AS v(vid) "
+                "JOIN sp_vehicles s ON s.vehicle_id = v.vid AND s.station_type = 'HDV' "
+                "WHERE m.period_id IS NOT NULL AND NOT EXISTS (SELECT 1 FROM "
+                "ledger_assessments a WHERE a.period_id = m.period_id AND a.k = t.k "
+                "AND a.vehicle_id = v.vid)"
             )
         ).scalar_one()
     engine.dispose()
