@@ -15,9 +15,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e .
 	touch $(STAMP)
 
-# The test tools on top (the `test` extra).
+# The test tools on top (the `test` extra), and SUMO (the `sumo` extra): `make test` runs
+# a small co-simulation.
 $(TEST_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,sumo]'
 	touch $(TEST_STAMP)
 
 install: $(TEST_STAMP)

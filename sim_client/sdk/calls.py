@@ -150,6 +150,14 @@ def close_period(period_id: str) -> Call[SettlementRead]:
     )  # fmt: skip
 
 
+def abort_maneuver(maneuver_id: str) -> Call[ManeuverRead]:
+    """The operator ends a maneuver (a participant left the road); an ended one is a 409,
+    so a retry could not tell its own success from a refusal: not retried."""
+    return Call(
+        "POST", f"{V1}/maneuvers/{maneuver_id}/abort", ManeuverRead, f"aborting {maneuver_id}",
+    )  # fmt: skip
+
+
 def set_config(config: ConfigUpdate | Mapping[str, Any]) -> Call[ConfigRead]:
     body = config if isinstance(config, ConfigUpdate) else ConfigUpdate.model_validate(config)
     return Call("PUT", f"{V1}/config", ConfigRead, "configuring", body, idempotent=True)

@@ -201,5 +201,9 @@ class OperatorClient(AuditorClient):
         """Charges to the pool, the rest of each toll back; closing again returns the same."""
         return self.session.run(calls.close_period(period_id))
 
+    def abort_maneuver(self, maneuver_id: str) -> ManeuverRead:
+        """End a maneuver early (its participants are told; its period stays to close)."""
+        return self.session.run(calls.abort_maneuver(maneuver_id))
+
     def set_config(self, config: ConfigUpdate | Mapping[str, Any]) -> ConfigRead:
         return self.session.run(calls.set_config(config))

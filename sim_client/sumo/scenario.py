@@ -1,0 +1,237 @@
+"""Co-simulation scenarios: TOML files validated by pydantic, every value stated.
+
+A scenario names the road (a straight two-lane highway, optionally with the slow lane
+ending: a lane drop), SUMO's settings, the vehicle types, and either hand-placed vehicles
+(the paper's platoon) or a seeded demand (flows, CAV share, the human drivers' q drawn
+from a stated distribution), and the CCC parameters the SP and the human drivers use: a
+CCC scenario of ``sim/scenarios`` with overrides. Lane 0 is the slow lane, lane 1 the
+fast lane; x is the distance along the road from its start; the SP's y is lane x lane
+width (plus the lateral offset in the lane).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from enum import StrEnum
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from sim.scenario import Scenario, ScenarioError, load_scenario, scenario_path
+
+SUMO_SCENARIOS = Path(str(resources.files("sim_client.sumo.scenarios")))
+"""The co-simulation scenarios shipped with the package."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Meta(_Strict):
+    name: str
+    description: str = ""
+    seed: int = Field(ge=0, le=2**31 - 1)
+    """Seeds SUMO (--seed), the demand and the drivers' q."""
+
+
+class Ccc(_Strict):
+    scenario: str = "paper"
+    """The CCC scenario whose parameters the SP and the drivers use (a shipped one by name,
+    or a file beside this one); its vehicles are not used."""
+    set: dict[str, Any] = Field(default_factory=dict)
+    """Overrides of its fields (``safety.standstill_gap_m = 6.5``)."""
+
+
+class Road(_Strict):
+    length_m: float = Field(gt=50, le=20_000)
+    lane_width_m: float = Field(gt=2, le=6)
+    speed_limit_mps: float = Field(gt=0, le=70)
+    lane_drop_m: float | None = Field(default=None, gt=0)
+    """Where the slow lane ends (None: both lanes run to the end)."""
+    origin_m: float = Field(default=0.0, ge=0)
+    """The SUMO position reported as x = 0 (so hand-placed vehicles keep their x)."""
+
+    @model_validator(mode="after")
+    def _drop_inside(self) -> Self:
+        if self.lane_drop_m is not None and self.lane_drop_m >= self.length_m - 10:
+            raise ValueError("lane_drop_m must lie at least 10 m before the road's end")
+        return self
+
+
+class Sumo(_Strict):
+    step_s: float = Field(default=0.1, gt=0, le=1)
+    """SUMO's step; it must be the SP's Delta (every step is a sampling time)."""
+    duration_s: float = Field(gt=0, le=7200)
+    ballistic: bool = True
+    """Ballistic position update (exact for constant acceleration over a step)."""
+    lanechange_duration_s: float = Field(default=3.0, gt=0, le=10)
+    """How long every lane change takes (SUMO's continuous lane change)."""
+    time_to_teleport_s: float = Field(default=300.0)
+    """SUMO removes a vehicle stuck this long (<= 0: never)."""
+
+
+class SpeedMode(StrEnum):
+    EXACT = "exact"
+    """A vehicle under a reference drives its speed exactly (SUMO's checks off): what the
+    bundled simulator does."""
+    SAFE = "safe"
+    """SUMO's safe speed and acceleration bounds stay on: a vehicle never drives into what
+    is ahead of it, whatever its reference says."""
+
+
+class Bridge(_Strict):
+    request_gap_m: float = Field(default=60.0, gt=0)
+    """A CAV in the slow lane asks for a lane change when a slow vehicle is ahead of it
+    within this distance."""
+    period_margin_m: float = Field(default=20.0, ge=0)
+    """The period of a maneuver takes the human drivers within [x_C - L_r - margin, x_U +
+    L_f + margin] in the fast lane (the SP takes those within the window at t_0)."""
+    toll_tokens: int = Field(default=20, ge=1)
+    top_up_tokens: int = Field(default=200, ge=1)
+    """Each human driver's wallet at entry."""
+    speed_mode: SpeedMode = SpeedMode.SAFE
+    retry_after_s: float = Field(default=1.0, gt=0)
+    """A CAV whose request was refused (or failed) asks again no sooner than this."""
+    lane_end_release_m: float = Field(default=150.0, gt=0)
+    """A CAV still in the slow lane this close to the lane drop is handed to SUMO's own
+    lane changing (LC2013): a lane change the SP did not complete."""
+
+
+class VehicleType(_Strict):
+    length_m: float = Field(default=5.0, gt=0)
+    min_gap_m: float = Field(default=2.5, ge=0)
+    accel_mps2: float = Field(default=3.3, gt=0)
+    decel_mps2: float = Field(default=7.0, gt=0)
+    sigma: float = Field(default=0.5, ge=0, le=1)
+    """Krauss' driver imperfection."""
+    tau_s: float = Field(default=1.0, gt=0)
+    max_speed_mps: float = Field(default=35.0, gt=0)
+    speed_factor: float = Field(default=1.0, gt=0)
+    speed_dev: float = Field(default=0.0, ge=0)
+    """Spread of the desired speed: SUMO's speedDev (a normal law around speedFactor)."""
+
+
+class Types(_Strict):
+    car: VehicleType
+    truck: VehicleType
+    """The slow vehicles U (station type obstacle)."""
+
+
+class Distribution(_Strict):
+    distribution: Literal["uniform", "beta"]
+    low: float = Field(default=0.0, ge=0, le=1)
+    high: float = Field(default=1.0, ge=0, le=1)
+    a: float = Field(default=2.0, gt=0)
+    b: float = Field(default=2.0, gt=0)
+
+
+class Demand(_Strict):
+    flow_veh_per_h: float = Field(ge=1, le=7200)
+    """All vehicles entering, over both lanes (a Poisson stream per lane)."""
+    cav_share: float = Field(ge=0, le=1)
+    """Of the cars (not the trucks)."""
+    truck_share: float = Field(ge=0, le=1)
+    """Slow vehicles, all in the slow lane."""
+    slow_lane_share: float = Field(default=0.5, ge=0, le=1)
+    """Of the cars, those entering in the slow lane."""
+    stubborn_share: float = Field(default=0.0, ge=0, le=1)
+    """Of the human drivers, those who react little to the costs (response weights
+    ``stubborn_weights``)."""
+    stubborn_weights: tuple[float, float] = (0.05, 0.05)
+    q: Distribution
+    """The human drivers' compliance proclivity q_i; the SP is told it as its prior."""
+    end_s: float = Field(gt=0)
+    """Vehicles enter during [0, end_s)."""
+    depart_speed_mps: float = Field(default=25.0, gt=0)
+    truck_speed_mps: float = Field(default=22.0, gt=0)
+
+
+class Placed(_Strict):
+    id: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,40}$")
+    kind: Literal["CAV", "HDV", "obstacle"]
+    lane: Literal[0, 1]
+    x_m: float
+    speed_mps: float = Field(gt=0)
+    desired_speed_mps: float | None = Field(default=None, gt=0)
+    proclivity: float = Field(default=1.0, ge=0, le=1)
+    depart_s: float = Field(default=0.0, ge=0)
+    response_weights: tuple[float, float] | None = None
+
+
+class CoScenario(_Strict):
+    meta: Meta
+    ccc: Ccc = Ccc()
+    road: Road
+    sumo: Sumo
+    bridge: Bridge = Bridge()
+    types: Types
+    demand: Demand | None = None
+    vehicles: list[Placed] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _traffic(self) -> Self:
+        if self.demand is None and not self.vehicles:
+            raise ValueError("a scenario needs a [demand] or [[vehicles]]")
+        ids = [v.id for v in self.vehicles]
+        if len(set(ids)) != len(ids):
+            raise ValueError("duplicate vehicle ids")
+        for v in self.vehicles:
+            if not 0 <= v.x_m + self.road.origin_m < self.road.length_m:
+                raise ValueError(f"vehicle {v.id} is not on the road (x_m {v.x_m})")
+            if self.road.lane_drop_m is not None and v.lane == 0:
+                if v.x_m + self.road.origin_m >= self.road.lane_drop_m:
+                    raise ValueError(f"vehicle {v.id} starts past the end of the slow lane")
+        return self
+
+
+def resolve_ccc(co: CoScenario, base_dir: Path | None) -> Scenario:
+    """The CCC scenario with the overrides applied, validated like any scenario file."""
+    name = co.ccc.scenario
+    path = Path(name)
+    if base_dir is not None and not path.is_absolute() and (base_dir / path).exists():
+        path = base_dir / path
+    base = load_scenario(scenario_path(path))
+    scenario = base.with_values(dict(co.ccc.set), f"{name} with the co-simulation's [ccc.set]")
+    if abs(scenario.maneuver.sampling_period_s - co.sumo.step_s) > 1e-9:
+        raise ScenarioError(
+            f"sumo.step_s ({co.sumo.step_s}) must equal the SP's Delta "
+            f"(maneuver.sampling_period_s = {scenario.maneuver.sampling_period_s})"
+        )
+    return scenario
+
+
+def co_scenario_path(path_or_name: str | Path) -> Path:
+    path = Path(path_or_name)
+    shipped = SUMO_SCENARIOS / f"{path.stem}.toml"
+    if not path.exists() and path.parent == Path(".") and shipped.exists():
+        return shipped
+    return path
+
+
+def shipped_co_scenarios() -> list[str]:
+    return sorted(p.stem for p in SUMO_SCENARIOS.glob("*.toml"))
+
+
+def load_co_scenario(path_or_name: str | Path) -> tuple[CoScenario, Scenario]:
+    """The co-simulation scenario and its resolved CCC scenario; errors name the file."""
+    path = co_scenario_path(path_or_name)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        shipped = ", ".join(shipped_co_scenarios())
+        raise ScenarioError(f"{path}: no such scenario (shipped, by name: {shipped})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        co = CoScenario.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg'].removeprefix('Value error, ')}"
+            for e in exc.errors()
+        )
+        raise ScenarioError(f"{path}: {problems}") from None
+    return co, resolve_ccc(co, path.parent)
