@@ -1,0 +1,323 @@
+"""One co-simulation run: SUMO stepped at Delta, its vehicles played against the SP.
+
+Every step: SUMO moves the traffic; vehicles that entered are registered (a human
+driver's wallet topped up) and open their streams; every vehicle reports its state over
+its stream; each maneuver under way is ticked by its CAV (stepped clock: the bridge asks
+for t_k, so SUMO may run faster or slower than real time); a CAV in the slow lane with a
+slow vehicle close ahead asks for a lane change, in a period opened for the human drivers
+in range; the references are answered (CAVs follow them, human drivers answer with eq. 19
+and their own compliance probability) and driven through TraCI; C changes lanes on
+``lateral_go``. Vehicles that are not under a reference keep SUMO's own models (Krauss,
+LC2013). At the end every period is closed and the ledger verified.
+
+Without a service (mode ``lc2013``) the same traffic runs on SUMO's models alone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from planner.compliance import ControllerMode
+from planner.record import TickRecord
+from planner.vehicles import VehicleState
+from sim.drivers import DriverModel, DriverPolicy, FollowReference, HumanResponse
+from sim.scenario import Scenario
+from sim.solvers import human_solver
+from sim_client.runner import Service
+from sim_client.sdk import Conflict, SPError
+from sim_client.sdk.stream import AsyncVehicleStream
+from sim_client.sdk.vehicle import state_report
+from sim_client.sumo.maneuvers import Maneuver, Maneuvers, Outcome
+from sim_client.sumo.metrics import RunLog
+from sim_client.sumo.network import SLOW_LANE, VehicleSpec
+from sim_client.sumo.scenario import CoScenario, SpeedMode
+from sim_client.sumo.traffic import (
+    LANE_CHANGE_MODE_DEFAULT,
+    LANE_CHANGE_MODE_TRACI_ONLY,
+    SPEED_MODE_NO_CHECKS,
+    Observed,
+    Traffic,
+)
+
+
+@dataclass
+class Tracked:
+    """A vehicle on the road, as the bridge plays it."""
+
+    spec: VehicleSpec
+    sp_id: str
+    policy: DriverPolicy | None
+    length_m: float = 5.0
+    credential: str = ""
+    stream: AsyncVehicleStream | None = None
+    seen: Observed | None = None
+    maneuver: str | None = None
+    """The maneuver it takes part in (at most one at a time)."""
+    retry_at_s: float = 0.0
+    """A CAV asks again no sooner than this."""
+    released: bool = False
+    """A CAV handed to LC2013 at the lane end."""
+
+
+@dataclass
+class Clock:
+    """Where the run's time goes (seconds of wall time), for the bench."""
+
+    sumo_s: float = 0.0
+    traci_s: float = 0.0
+    reports_s: float = 0.0
+    ticks_s: float = 0.0
+    requests_s: float = 0.0
+    drivers_s: float = 0.0
+    tick_ms: list[float] = field(default_factory=list)
+
+
+class Bridge:
+    """Plays one run; ``service`` None is SUMO alone (LC2013, no SP)."""
+
+    def __init__(
+        self,
+        co: CoScenario,
+        ccc: Scenario,
+        traffic: Traffic,
+        specs: list[VehicleSpec],
+        service: Service | None,
+        controller_mode: ControllerMode = ControllerMode.BOTH,
+        tag: str = "r",
+        offset_s: float = 0.0,
+        progress: Callable[[float], None] | None = None,
+    ) -> None:
+        self.co, self.ccc, self.traffic, self.service = co, ccc, traffic, service
+        self.specs = {s.id: s for s in specs}
+        self.controller_mode = controller_mode
+        self.tag, self.offset_s, self.progress = tag, offset_s, progress
+        self.vehicles: dict[str, Tracked] = {}
+        self.loop = asyncio.new_event_loop()
+        self.clock = Clock()
+        self.log = RunLog()
+        self.solver = human_solver(ccc.planner_params())
+        self.maneuvers = Maneuvers(self) if service is not None else None
+        self.now_s = 0.0
+
+    # -- the run -----------------------------------------------------------------------
+
+    def run(self, command: list[str]) -> RunLog:
+        self.traffic.start(command)
+        started = time.perf_counter()
+        try:
+            if self.service is not None:
+                self.service.operator.set_config({"controller_mode": self.controller_mode.value})
+            steps = round(self.co.sumo.duration_s / self.co.sumo.step_s)
+            for _ in range(steps):
+                self._step()
+        finally:
+            try:
+                if self.maneuvers is not None:
+                    self.maneuvers.close_all()
+            finally:
+                self.traffic.close()
+                self._close_streams()
+                self.loop.close()
+        self.log.wall_s = time.perf_counter() - started
+        self.log.sim_s = self.now_s
+        if self.service is not None:
+            self.log.ledger_verified = self.service.auditor.verify().clean
+        return self.log
+
+    def _step(self) -> None:
+        t = time.perf_counter()
+        self.now_s = round(self.traffic.step(), 6)
+        self.clock.sumo_s += time.perf_counter() - t
+        t = time.perf_counter()
+        self._entered(self.traffic.departed())
+        left = self.traffic.arrived() + self.traffic.teleported()
+        for collider, victim in self.traffic.collisions():
+            self.log.collision(self.now_s, collider, victim)
+        for vid in self.vehicles:
+            self.vehicles[vid].seen = self.traffic.observe(vid)
+        self.clock.traci_s += time.perf_counter() - t
+        if self.maneuvers is not None:
+            self.maneuvers.left(left, self.now_s)
+        self._forget(left)
+        if self.maneuvers is not None:
+            self._report_all()
+            self.maneuvers.tick_all(self.sp_time(self.now_s))
+            self.maneuvers.start_requests(self.now_s)
+        t = time.perf_counter()
+        self._drive()
+        self.clock.traci_s += time.perf_counter() - t
+        self.log.sample(self.now_s, self.vehicles, self.co.road)
+        if self.progress is not None:
+            self.progress(self.now_s)
+
+    def sp_time(self, road_s: float) -> float:
+        """The time the SP is told: the run's clock moved past any earlier run's."""
+        return round(road_s + self.offset_s, 6)
+
+    def sp_id(self, vehicle_id: str) -> str:
+        return f"{self.tag}.{vehicle_id}"
+
+    # -- vehicles entering and leaving ---------------------------------------------------
+
+    def _entered(self, departed: list[str]) -> None:
+        fresh: list[Tracked] = []
+        for vid in departed:
+            spec = self.specs[vid]
+            kind = self.co.types.truck if spec.kind == "obstacle" else self.co.types.car
+            tracked = Tracked(spec, self.sp_id(vid), self._policy(spec), kind.length_m)
+            self.vehicles[vid] = tracked
+            self._hand_to_sumo_or_bridge(tracked)
+            if self.maneuvers is not None:
+                fresh.append(tracked)
+        if fresh:
+            t = time.perf_counter()
+            assert self.maneuvers is not None
+            credentials = self.maneuvers.register(fresh)
+            self.loop.run_until_complete(self._open_streams(fresh, credentials))
+            self.clock.requests_s += time.perf_counter() - t
+
+    def _policy(self, spec: VehicleSpec) -> DriverPolicy | None:
+        if spec.kind == "CAV":
+            return FollowReference()
+        if spec.kind == "HDV":
+            c = self.ccc.compliance
+            w_c, w_i = spec.response_weights or (c.w_c, c.w_i)
+            return HumanResponse(DriverModel(spec.proclivity, c.w_q, w_c, w_i), self.solver)
+        return None
+
+    def _hand_to_sumo_or_bridge(self, tracked: Tracked) -> None:
+        """CAVs change lanes only when the SP says so (with an SP); an obstacle of a
+        hand-placed scenario keeps its speed, as the bundled simulator's U does."""
+        vid, spec = tracked.spec.id, tracked.spec
+        if spec.kind == "CAV" and self.service is not None:
+            self.traffic.lane_change_mode(vid, LANE_CHANGE_MODE_TRACI_ONLY)
+        if spec.kind == "obstacle" and spec.placed:
+            self.traffic.lane_change_mode(vid, 0)
+            if self.co.bridge.speed_mode is SpeedMode.EXACT:
+                self.traffic.speed_mode(vid, SPEED_MODE_NO_CHECKS)
+            self.traffic.set_speed(vid, spec.depart_speed_mps)
+
+    async def _open_streams(self, fresh: list[Tracked], credentials: dict[str, str]) -> None:
+        assert self.service is not None
+        base = self.service.base_url
+        streams = [AsyncVehicleStream(base, t.sp_id, credentials[t.sp_id]) for t in fresh]
+        await asyncio.gather(*(s.open() for s in streams))
+        for tracked, stream in zip(fresh, streams, strict=True):
+            tracked.stream = stream
+
+    def _forget(self, left: list[str]) -> None:
+        gone = [self.vehicles.pop(vid) for vid in left if vid in self.vehicles]
+        self.log.left(self.now_s, [t.spec for t in gone])
+        streams = [t.stream for t in gone if t.stream is not None]
+        if streams:
+            self.loop.run_until_complete(_close(streams))
+
+    def _close_streams(self) -> None:
+        streams = [t.stream for t in self.vehicles.values() if t.stream is not None]
+        if streams and not self.loop.is_closed():
+            self.loop.run_until_complete(_close(streams))
+
+    # -- reports -------------------------------------------------------------------------
+
+    def _report_all(self) -> None:
+        t = time.perf_counter()
+        self.loop.run_until_complete(self._reports(self.sp_time(self.now_s)))
+        self.clock.reports_s += time.perf_counter() - t
+
+    async def _reports(self, time_s: float) -> None:
+        sends = []
+        for tracked in self.vehicles.values():
+            s = tracked.seen
+            if tracked.stream is None or s is None:
+                continue
+            report = state_report(time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, s.accel_mps2)
+            sends.append(tracked.stream.report(report))
+        for answer in await asyncio.gather(*sends, return_exceptions=True):
+            if isinstance(answer, SPError):
+                self.log.reports_refused += 1  # slow_down, 429: dropped, counted
+            elif isinstance(answer, BaseException):
+                raise answer
+            else:
+                self.log.reports += 1
+
+    # -- driving -------------------------------------------------------------------------
+
+    def respond(
+        self, maneuver: Maneuver, record: TickRecord, seen: dict[str, tuple[float, int, float]]
+    ) -> None:
+        """Every participant's answer to fresh references at t_k (the plan it drives
+        until the next ones)."""
+        t = time.perf_counter()
+        references = {sp: r.trajectory() for sp, r in record.references.items()}
+        lateral = None if record.lateral is None else record.lateral.trajectory()
+        for vid in maneuver.participants:
+            tracked = self.vehicles.get(vid)
+            if tracked is None or tracked.policy is None or tracked.seen is None:
+                continue
+            reference = references.get(tracked.sp_id)
+            if reference is None:
+                continue
+            s = tracked.seen
+            state = VehicleState(s.x_m, s.y_m, s.heading_rad, s.speed_mps)
+            predecessor = maneuver.predecessor(vid, references, lateral, seen, record.time_s)
+            response = tracked.policy.respond(
+                tracked.sp_id, state, tracked.spec.desired_speed_mps, reference,
+                record.costs_in_force, predecessor,
+            )  # fmt: skip
+            maneuver.plans[vid] = response.plan
+            if response.probability is not None:
+                self.log.probability(tracked.spec, response.probability)
+        self.clock.drivers_s += time.perf_counter() - t
+
+    def take(self, vehicle_id: str) -> None:
+        """A vehicle under a reference: its speed is the bridge's."""
+        if self.co.bridge.speed_mode is SpeedMode.EXACT:
+            self.traffic.speed_mode(vehicle_id, SPEED_MODE_NO_CHECKS)
+
+    def release(self, vehicle_id: str) -> None:
+        """Back to SUMO's car-following (and a placed obstacle back to its own speed)."""
+        tracked = self.vehicles.get(vehicle_id)
+        if tracked is None:
+            return
+        tracked.maneuver = None
+        if tracked.spec.kind != "obstacle":
+            self.traffic.release_speed(vehicle_id)
+
+    def change_lane(self, vehicle_id: str) -> None:
+        self.traffic.change_to_fast_lane(vehicle_id, self.co.sumo.duration_s)
+
+    def _drive(self) -> None:
+        """Speeds over [t, t + Delta): the plans of the maneuvers under way; a CAV left
+        in the slow lane near its end is handed to LC2013."""
+        step = self.co.sumo.step_s
+        if self.maneuvers is not None:
+            for maneuver in self.maneuvers.active.values():
+                for vid, speed in maneuver.speeds(self.sp_time(self.now_s + step)).items():
+                    if vid in self.vehicles:
+                        self.traffic.set_speed(vid, speed)
+        drop = self.co.road.lane_drop_m
+        if drop is None or self.service is None:
+            return
+        for vid, tracked in self.vehicles.items():
+            s = tracked.seen
+            if (
+                tracked.spec.kind == "CAV"
+                and not tracked.released
+                and tracked.maneuver is None
+                and s is not None
+                and s.lane == SLOW_LANE
+                and s.x_m + self.co.road.origin_m > drop - self.co.bridge.lane_end_release_m
+            ):
+                tracked.released = True
+                self.traffic.lane_change_mode(vid, LANE_CHANGE_MODE_DEFAULT)
+                self.log.outcome(Outcome.RELEASED_AT_LANE_END, vid, self.now_s)
+
+
+async def _close(streams: list[AsyncVehicleStream]) -> None:
+    await asyncio.gather(*(s.aclose() for s in streams), return_exceptions=True)
+
+
+__all__ = ["Bridge", "Clock", "Conflict", "Tracked"]

@@ -1,0 +1,316 @@
+"""The SP's side of the bridge: vehicles registered as they enter, lane changes asked for,
+ticked and answered, periods opened and settled.
+
+A period serves one maneuver and is opened for one CAV (the service's rule today): when a
+CAV asks, the bridge opens a period with the human drivers in the fast lane within
+[x_C - L_r - margin, x_U + L_f + margin], the SP's window at t_0 widened by a margin,
+then asks for the lane change in it; when the maneuver ends the period is closed (the
+charges posted, the rest refunded). A vehicle takes part in one maneuver at a time: a CAV
+waits while a vehicle in its window is in another one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import TYPE_CHECKING
+
+from planner.record import TickRecord
+from planner.vehicles import (
+    FAST_LANE,
+    LateralTrajectory,
+    LongitudinalTrajectory,
+    Trajectory,
+    cruise,
+)
+from sim_client.sdk import Conflict, ServiceError, SPError
+from sim_client.sumo.network import SLOW_LANE
+
+if TYPE_CHECKING:
+    from sim_client.sumo.bridge import Bridge, Tracked
+
+LATERAL_HOLD_MARGIN_S = 1.0
+
+
+class Outcome(StrEnum):
+    COMPLETED = "completed"
+    FAILED = "failed"
+    """T reached before the merge was safe (eq. 20)."""
+    ABORTED = "aborted"
+    """A participant left the road (or the run ended) before the maneuver did."""
+    REFUSED = "refused"
+    """The SP refused the request (409: a vehicle not heard, a driver outside the period)."""
+    RELEASED_AT_LANE_END = "released_at_lane_end"
+    """A CAV still in the slow lane near the lane drop, handed to LC2013."""
+
+
+@dataclass
+class Maneuver:
+    id: str
+    cav: str
+    obstacle: str
+    period: str | None
+    participants: list[str]
+    """SUMO ids (C, U and S(t_0))."""
+    start_s: float
+    """t_0 on the road's clock (the SP's minus the run's offset)."""
+    step_s: float
+    tolls: dict[str, int] = field(default_factory=dict)
+    next_k: int = 0
+    plans: dict[str, LongitudinalTrajectory] = field(default_factory=dict)
+    lateral: LateralTrajectory | None = None
+    records: list[TickRecord] = field(default_factory=list)
+    sp_ids: dict[str, str] = field(default_factory=dict)
+    """SUMO id of each SP id."""
+
+    def next_time_s(self) -> float:
+        return round(self.start_s + self.next_k * self.step_s, 6)
+
+    def speeds(self, at_s: float) -> dict[str, float]:
+        """What each vehicle under a reference drives at ``at_s``: its plan's speed; C at
+        its lateral trajectory's constant speed once it moves."""
+        out = {vid: plan.at(at_s)[1] for vid, plan in self.plans.items()}
+        if self.lateral is not None:
+            out[self.cav] = self.lateral.speed_mps
+        return out
+
+    def predecessor(
+        self,
+        vehicle_id: str,
+        references: Mapping[str, LongitudinalTrajectory],
+        lateral: LateralTrajectory | None,
+        seen: Mapping[str, tuple[float, int, float]],
+        time_s: float,
+    ) -> Trajectory | None:
+        """What a driver keeps its distance to: the nearest participant ahead in the fast
+        lane, on the plan the SP published for it; C once its lateral move started (as
+        ``sim.world`` does)."""
+        x = seen[vehicle_id][0]
+        ahead = [
+            (xv, vid, v)
+            for vid, (xv, lane, v) in seen.items()
+            if vid not in (vehicle_id, self.obstacle)
+            and (lane == FAST_LANE or (lateral is not None and vid == self.cav))
+            and xv > x
+        ]
+        if not ahead:
+            return None
+        x_ahead, nearest, v_ahead = min(ahead)
+        if nearest == self.cav and lateral is not None:
+            return lateral
+        sp_id = next((s for s, v in self.sp_ids.items() if v == nearest), nearest)
+        found = references.get(sp_id)
+        return found if found is not None else cruise(time_s, x_ahead, v_ahead)
+
+
+class Maneuvers:
+    """Every maneuver of one run (``bridge.service`` is the SP)."""
+
+    def __init__(self, bridge: Bridge) -> None:
+        self.bridge = bridge
+        assert bridge.service is not None
+        self.service = bridge.service
+        self.active: dict[str, Maneuver] = {}
+        self.count = 0
+
+    # -- entering ------------------------------------------------------------------------
+
+    def register(self, fresh: list[Tracked]) -> dict[str, str]:
+        """Each vehicle known to the SP with its q_i and desired speed; a human driver's
+        wallet topped up. Returns each one's credential."""
+        operator, bridge = self.service.operator, self.bridge
+        credentials: dict[str, str] = {}
+        for tracked in fresh:
+            spec = tracked.spec
+            try:
+                issued = operator.register(
+                    tracked.sp_id, spec.kind, spec.proclivity, spec.desired_speed_mps
+                )
+            except Conflict:  # registered by an earlier run on this service
+                issued = operator.rotate_credential(tracked.sp_id)
+            credentials[tracked.sp_id] = tracked.credential = issued.credential
+            if spec.kind == "HDV":
+                operator.top_up(
+                    tracked.sp_id, bridge.co.bridge.top_up_tokens, f"{tracked.sp_id}.topup"
+                )
+        return credentials
+
+    # -- asking --------------------------------------------------------------------------
+
+    def start_requests(self, now_s: float) -> None:
+        bridge = self.bridge
+        for vid, tracked in list(bridge.vehicles.items()):
+            s = tracked.seen
+            if (
+                tracked.spec.kind != "CAV"
+                or tracked.maneuver is not None
+                or tracked.released
+                or s is None
+                or s.lane != SLOW_LANE
+                or s.changing
+                or now_s < tracked.retry_at_s
+            ):
+                continue
+            leader = bridge.traffic.leader(vid, bridge.co.bridge.request_gap_m)
+            if leader is None or leader[0] not in bridge.vehicles:
+                continue
+            obstacle = bridge.vehicles[leader[0]]
+            if obstacle.spec.kind != "obstacle" or obstacle.maneuver is not None:
+                continue
+            window = self._window(tracked, obstacle)
+            if window is None:  # a vehicle in range is in another maneuver: wait
+                continue
+            t = time.perf_counter()
+            self._request(tracked, obstacle, window, now_s)
+            bridge.clock.requests_s += time.perf_counter() - t
+
+    def _window(self, cav: Tracked, obstacle: Tracked) -> list[Tracked] | None:
+        """The fast-lane vehicles in (the widened) range, None when one is busy."""
+        setup, margin = self.bridge.ccc.maneuver, self.bridge.co.bridge.period_margin_m
+        assert cav.seen is not None and obstacle.seen is not None
+        low = cav.seen.x_m - setup.sensor_rear_m - margin
+        high = obstacle.seen.x_m + setup.sensor_front_m + margin
+        found = [
+            t
+            for t in self.bridge.vehicles.values()
+            if t.seen is not None and t.seen.lane == FAST_LANE and low <= t.seen.x_m <= high
+        ]
+        return None if any(t.maneuver is not None for t in found) else found
+
+    def _request(
+        self, cav: Tracked, obstacle: Tracked, window: list[Tracked], now_s: float
+    ) -> None:
+        bridge, operator = self.bridge, self.service.operator
+        self.count += 1
+        maneuver_id = f"{cav.sp_id}.m{self.count}"
+        humans = [t for t in window if t.spec.kind == "HDV"]
+        toll = bridge.co.bridge.toll_tokens
+        period = None
+        if humans:
+            period = f"{maneuver_id}.p"
+            operator.open_period(period, {t.sp_id: toll for t in humans}, cav.sp_id)
+        cav.retry_at_s = now_s + bridge.co.bridge.retry_after_s
+        try:  # the request is REST only (and not retried: not idempotent)
+            created = self.service.vehicle(cav.sp_id, cav.credential).request_lane_change(
+                maneuver_id, obstacle.sp_id, period
+            )
+        except ServiceError as exc:
+            if period is not None:
+                operator.close_period(period)
+            bridge.log.outcome(Outcome.REFUSED, cav.spec.id, now_s, detail=str(exc))
+            return
+        tag = len(bridge.tag) + 1
+        participants = [p[tag:] for p in created.participants]
+        maneuver = Maneuver(
+            maneuver_id, cav.spec.id, obstacle.spec.id, period, participants, now_s,
+            bridge.co.sumo.step_s, {t.sp_id: toll for t in humans},
+            sp_ids={p: p[tag:] for p in created.participants},
+        )  # fmt: skip
+        self.active[maneuver_id] = maneuver
+        for vid in participants:
+            if vid in bridge.vehicles:
+                bridge.vehicles[vid].maneuver = maneuver_id
+                if vid != maneuver.obstacle:
+                    bridge.take(vid)
+        self._tick(maneuver)
+
+    # -- ticking -------------------------------------------------------------------------
+
+    def tick_all(self, sp_now_s: float) -> None:
+        """Every maneuver's due ticks, in order (one a round; a tick that waited for a
+        report is asked again at the next step, and the one after catches up)."""
+        for _ in range(3):
+            due = [
+                m
+                for m in self.active.values()
+                if self.bridge.sp_time(m.next_time_s()) <= sp_now_s + 1e-9
+            ]
+            if not due:
+                return
+            for m in due:
+                self._tick(m)
+
+    def _tick(self, maneuver: Maneuver) -> None:
+        bridge = self.bridge
+        cav = bridge.vehicles[maneuver.cav]
+        assert cav.stream is not None
+        at_s = bridge.sp_time(maneuver.next_time_s())
+        t = time.perf_counter()
+        try:
+            tick = bridge.loop.run_until_complete(cav.stream.tick(maneuver.id, at_s))
+        except Conflict:
+            bridge.log.ticks_waited += 1  # a report missing: asked again next step
+            return
+        except SPError as exc:
+            self.finish(maneuver, Outcome.ABORTED, str(exc))
+            return
+        finally:
+            elapsed = time.perf_counter() - t
+            bridge.clock.ticks_s += elapsed
+            bridge.clock.tick_ms.append(1000 * elapsed)
+        record = tick.record
+        maneuver.records.append(record)
+        maneuver.next_k = record.k + 1
+        self._apply(maneuver, record)
+
+    def _apply(self, maneuver: Maneuver, record: TickRecord) -> None:
+        bridge = self.bridge
+        if record.fresh_references and not record.phase.ended:
+            seen = {}
+            for vid in maneuver.participants:
+                observed = bridge.vehicles[vid].seen if vid in bridge.vehicles else None
+                if observed is not None:
+                    seen[vid] = (observed.x_m, observed.lane, observed.speed_mps)
+            bridge.respond(maneuver, record, seen)
+        if record.lateral is not None and maneuver.lateral is None:
+            maneuver.lateral = record.lateral.trajectory()
+            maneuver.plans.pop(maneuver.cav, None)
+            bridge.change_lane(maneuver.cav)
+        if record.phase.ended:
+            outcome = Outcome.COMPLETED if record.phase.value == "completed" else Outcome.FAILED
+            self.finish(maneuver, outcome, "; ".join(record.notes))
+
+    # -- ending --------------------------------------------------------------------------
+
+    def finish(self, maneuver: Maneuver, outcome: Outcome, detail: str = "") -> None:
+        """Release the participants to SUMO, close the period, log the outcome and the
+        tokens."""
+        bridge = self.bridge
+        self.active.pop(maneuver.id, None)
+        for vid in maneuver.participants:
+            bridge.release(vid)
+        cav = bridge.vehicles.get(maneuver.cav)
+        if cav is not None and outcome is not Outcome.COMPLETED:
+            cav.retry_at_s = bridge.now_s + bridge.co.bridge.retry_after_s
+        tokens: dict[str, tuple[int, int, int]] = {}
+        if maneuver.period is not None:
+            settled = self.service.operator.close_period(maneuver.period)
+            for sp_id, toll in maneuver.tolls.items():
+                charged = settled.charged_tokens.get(sp_id, 0)
+                tokens[maneuver.sp_ids.get(sp_id, sp_id[len(bridge.tag) + 1 :])] = (
+                    toll, charged, settled.refunded_tokens.get(sp_id, toll - charged),
+                )  # fmt: skip
+        bridge.log.maneuver(maneuver, outcome, detail, tokens, bridge.specs)
+
+    def left(self, gone: list[str], now_s: float) -> None:
+        """A participant that left the road (its route's end, or SUMO removed it): the
+        operator aborts its maneuver, and its period is settled."""
+        gone_set = set(gone)
+        for maneuver in list(self.active.values()):
+            lost = [v for v in maneuver.participants if v in gone_set]
+            if lost:
+                self._abort(maneuver, f"{', '.join(lost)} left the road at t = {now_s:.1f} s")
+
+    def close_all(self) -> None:
+        for maneuver in list(self.active.values()):
+            self._abort(maneuver, "the run ended")
+
+    def _abort(self, maneuver: Maneuver, detail: str) -> None:
+        try:
+            self.service.operator.abort_maneuver(maneuver.id)
+        except Conflict:
+            pass  # it had ended meanwhile
+        self.finish(maneuver, Outcome.ABORTED, detail)
+

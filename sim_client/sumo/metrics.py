@@ -1,0 +1,224 @@
+"""What one co-simulation run measured, and its summary.
+
+Throughput is counted where vehicles cross the bottleneck (the lane drop, or 50 m before
+the road's end without one); travel times from entry to exit of the vehicles that left;
+the minimum time headway over every follower with a leader in its lane (gap over the
+follower's speed, gap = the leader's rear minus the follower's front); collisions and
+emergency braking as SUMO counts them (``statistics.xml``), and every collision as it
+happened.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ElementTree
+from collections import defaultdict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from planner.record import TickRecord
+from sim_client.sumo.network import VehicleSpec
+from sim_client.sumo.scenario import Road
+
+if TYPE_CHECKING:
+    from sim_client.sumo.bridge import Tracked
+    from sim_client.sumo.maneuvers import Maneuver, Outcome
+
+MIN_SPEED_FOR_HEADWAY_MPS = 1.0
+"""Headways of slower followers are not counted (a queue at standstill has none)."""
+
+
+def driver_class(spec: VehicleSpec) -> str:
+    if spec.kind == "HDV":
+        return "human (stubborn)" if spec.response_weights is not None else "human"
+    return "CAV" if spec.kind == "CAV" else "slow vehicle"
+
+
+@dataclass
+class ManeuverLog:
+    id: str
+    cav: str
+    outcome: str
+    detail: str
+    start_s: float
+    participants: list[str]
+    records: list[TickRecord]
+
+    def pair(self) -> list[int] | None:
+        last = next((r for r in reversed(self.records) if r.pair is not None), None)
+        return None if last is None or last.pair is None else list(last.pair.numbering)
+
+    def t_lateral_s(self) -> float | None:
+        """t^l - t_0, when the lateral move started."""
+        found = next((r.time_s for r in self.records if r.lateral_go), None)
+        first = self.records[0].time_s if self.records else None
+        return None if found is None or first is None else round(found - first, 6)
+
+
+@dataclass
+class RunLog:
+    reports: int = 0
+    reports_refused: int = 0
+    ticks_waited: int = 0
+    collisions: list[tuple[float, str, str]] = field(default_factory=list)
+    maneuvers: list[ManeuverLog] = field(default_factory=list)
+    outcomes: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    released: list[tuple[str, float]] = field(default_factory=list)
+    tokens: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0, 0]))
+    """By driver class: committed, forfeited, refunded."""
+    forfeited: dict[str, list[int]] = field(default_factory=lambda: defaultdict(list))
+    """By driver class: each settled toll's forfeited tokens."""
+    probabilities: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    entered: dict[str, float] = field(default_factory=dict)
+    travel: list[tuple[str, float]] = field(default_factory=list)
+    crossings: list[float] = field(default_factory=list)
+    series: list[tuple[float, int, float]] = field(default_factory=list)
+    """(t, vehicles on the road, their mean speed)."""
+    trajectories: list[tuple[float, str, str, float, float, int, float, float]] = field(
+        default_factory=list
+    )
+    keep_trajectories: bool = True
+    min_headway_s: float = math.inf
+    vehicles_max: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    ledger_verified: bool | None = None
+    sumo_statistics: dict[str, float] = field(default_factory=dict)
+    _x: dict[str, float] = field(default_factory=dict)
+
+    # -- events --------------------------------------------------------------------------
+
+    def collision(self, t: float, collider: str, victim: str) -> None:
+        self.collisions.append((t, collider, victim))
+
+    def outcome(self, outcome: Outcome, vehicle_id: str, t: float, detail: str = "") -> None:
+        self.outcomes[outcome.value] += 1
+        if outcome.value == "released_at_lane_end":
+            self.released.append((vehicle_id, t))
+
+    def maneuver(
+        self,
+        maneuver: Maneuver,
+        outcome: Outcome,
+        detail: str,
+        tokens: Mapping[str, tuple[int, int, int]],
+        specs: Mapping[str, VehicleSpec],
+    ) -> None:
+        self.outcomes[outcome.value] += 1
+        self.maneuvers.append(
+            ManeuverLog(
+                maneuver.id, maneuver.cav, outcome.value, detail, maneuver.start_s,
+                list(maneuver.participants), list(maneuver.records),
+            )  # fmt: skip
+        )
+        for vid, (committed, forfeited, refunded) in tokens.items():
+            cls = driver_class(specs[vid]) if vid in specs else "human"
+            totals = self.tokens[cls]
+            totals[0] += committed
+            totals[1] += forfeited
+            totals[2] += refunded
+            self.forfeited[cls].append(forfeited)
+
+    def probability(self, spec: VehicleSpec, p: float) -> None:
+        self.probabilities[driver_class(spec)].append(p)
+
+    def left(self, t: float, specs: list[VehicleSpec]) -> None:
+        for spec in specs:
+            if spec.id in self.entered:
+                self.travel.append((driver_class(spec), t - self.entered.pop(spec.id)))
+            self._x.pop(spec.id, None)
+
+    def sample(self, t: float, vehicles: Mapping[str, Tracked], road: Road) -> None:
+        """One step: trajectories, crossings of the bottleneck, headways, the series."""
+        bottleneck = (road.lane_drop_m or road.length_m - 50.0) - road.origin_m
+        lanes: dict[int, list[tuple[float, float, float]]] = defaultdict(list)
+        speeds = []
+        for vid, tracked in vehicles.items():
+            s = tracked.seen
+            if s is None:
+                continue
+            self.entered.setdefault(vid, t)
+            before = self._x.get(vid)
+            if before is not None and before < bottleneck <= s.x_m:
+                self.crossings.append(t)
+            self._x[vid] = s.x_m
+            speeds.append(s.speed_mps)
+            lanes[s.lane].append((s.x_m, s.speed_mps, tracked.length_m))
+            if self.keep_trajectories:
+                self.trajectories.append((t, vid, tracked.spec.kind, s.x_m, s.y_m, s.lane,
+                                          s.speed_mps, s.accel_mps2))  # fmt: skip
+        for queue in lanes.values():
+            queue.sort()
+            for (x_f, v_f, _), (x_l, _, length_l) in zip(queue, queue[1:], strict=False):
+                if v_f >= MIN_SPEED_FOR_HEADWAY_MPS:
+                    self.min_headway_s = min(self.min_headway_s, (x_l - length_l - x_f) / v_f)
+        self.vehicles_max = max(self.vehicles_max, len(speeds))
+        self.series.append((t, len(speeds), float(np.mean(speeds)) if speeds else 0.0))
+
+    def read_statistics(self, path: Path) -> None:
+        """SUMO's own counts (``--statistic-output``): collisions, emergency stops and
+        braking, teleports, vehicles inserted and still waiting to enter."""
+        if not path.exists():
+            return
+        root = ElementTree.parse(path).getroot()
+        wanted = {
+            "safety": ("collisions", "emergencyStops", "emergencyBraking"),
+            "teleports": ("total",),
+            "vehicles": ("loaded", "inserted", "running", "waiting"),
+        }
+        for tag, keys in wanted.items():
+            element = root.find(tag)
+            for key in keys if element is not None else ():
+                value = element.get(key) if element is not None else None
+                if value is not None:
+                    self.sumo_statistics[f"{tag}.{key}"] = float(value)
+
+    # -- summary -------------------------------------------------------------------------
+
+    def summary(self, duration_s: float) -> dict[str, Any]:
+        times = [tt for _, tt in self.travel]
+        speeds = [v for _, n, v in self.series if n]
+        stats = self.sumo_statistics
+        return {
+            "sim_s": round(self.sim_s, 3),
+            "wall_s": round(self.wall_s, 3),
+            "sim_s_per_wall_s": round(self.sim_s / self.wall_s, 3) if self.wall_s else None,
+            "vehicles_max": self.vehicles_max,
+            "throughput_veh_per_h": round(len(self.crossings) * 3600.0 / duration_s, 1),
+            "travel_time_mean_s": _round(np.mean(times)) if times else None,
+            "travel_time_p95_s": _round(np.percentile(times, 95)) if times else None,
+            "vehicles_finished": len(times),
+            "speed_mean_mps": _round(np.mean(speeds)) if speeds else None,
+            "lane_changes_completed": self.outcomes.get("completed", 0),
+            "lane_changes_failed": self.outcomes.get("failed", 0)
+            + self.outcomes.get("released_at_lane_end", 0),
+            "maneuvers": dict(self.outcomes),
+            "collisions": int(stats.get("safety.collisions", len(self.collisions))),
+            "collisions_seen": [list(c) for c in self.collisions],
+            "emergency_braking": int(stats.get("safety.emergencyBraking", 0)),
+            "emergency_stops": int(stats.get("safety.emergencyStops", 0)),
+            "teleports": int(stats.get("teleports.total", 0)),
+            "vehicles_waiting_to_enter": int(stats.get("vehicles.waiting", 0)),
+            "min_time_headway_s": _round(self.min_headway_s)
+            if math.isfinite(self.min_headway_s)
+            else None,
+            "tokens": {
+                cls: {"committed": c, "forfeited": f, "refunded": r}
+                for cls, (c, f, r) in sorted(self.tokens.items())
+            },
+            "compliance_probability_mean": {
+                cls: _round(np.mean(ps)) for cls, ps in sorted(self.probabilities.items())
+            },
+            "reports": self.reports,
+            "reports_refused": self.reports_refused,
+            "ticks_waited": self.ticks_waited,
+            "ledger_verified": self.ledger_verified,
+        }
+
+
+def _round(value: Any, digits: int = 3) -> float:
+    return round(float(value), digits)

@@ -1,0 +1,129 @@
+"""The modes of one co-simulation, side by side on the same demand and seed:
+
+* ``sp``          the SP with compliance control (controller_mode both);
+* ``sp_fixed_p``  the SP without it (controller_mode none: P_i stays at the prior q_i,
+                  the costs are published but move nobody's probability);
+* ``lc2013``      SUMO alone: its own lane-change model (LC2013) for every vehicle, no SP.
+
+Each mode runs SUMO afresh on the same files; the SP's modes share one service, each run
+with its own vehicle ids (``<mode>.<sumo id>``) and its clock moved past the previous
+run's, since the service ignores reports older than what it has.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from planner.compliance import ControllerMode
+from sim.scenario import Scenario
+from sim_client.runner import Service
+from sim_client.sumo.bridge import Bridge
+from sim_client.sumo.install import Api, Sumo, find_sumo
+from sim_client.sumo.metrics import RunLog
+from sim_client.sumo.network import demand_specs, placed_specs, sumo_command, write_files
+from sim_client.sumo.scenario import CoScenario
+from sim_client.sumo.traffic import Traffic
+
+EMBEDDED_SETTINGS = {
+    # the co-simulation reports faster than real time: the per-vehicle stream limit of a
+    # road (50 messages/s) would refuse a vehicle reporting at 10 Hz played 5x faster
+    "CCC_WS_MESSAGES_PER_S": "2000",
+    "CCC_WS_BURST": "4000",
+}
+"""Settings of the embedded service for a co-simulation (a --server needs the same)."""
+RUN_GAP_S = 5.0
+
+
+class RunMode(StrEnum):
+    SP = "sp"
+    SP_FIXED_P = "sp_fixed_p"
+    LC2013 = "lc2013"
+
+    @property
+    def controller_mode(self) -> ControllerMode | None:
+        return {
+            RunMode.SP: ControllerMode.BOTH,
+            RunMode.SP_FIXED_P: ControllerMode.NONE,
+            RunMode.LC2013: None,
+        }[self]
+
+
+@dataclass
+class ModeRun:
+    mode: RunMode
+    log: RunLog
+    clock: Any
+    summary: dict[str, Any]
+
+
+def run_modes(
+    co: CoScenario,
+    ccc: Scenario,
+    folder: Path,
+    modes: list[RunMode],
+    service: Service | None,
+    api: Api = Api.LIBSUMO,
+    progress: Callable[[str, float], None] | None = None,
+    keep_trajectories: bool = True,
+) -> list[ModeRun]:
+    """Every mode in turn; SUMO's files and each mode's outputs under ``folder/<mode>``."""
+    sumo = find_sumo(api)
+    specs = placed_specs(co) + demand_specs(co)
+    runs: list[ModeRun] = []
+    offset_s = 0.0
+    stamp = secrets.token_hex(2)
+    for mode in modes:
+        target = folder / mode.value
+        files = write_files(co, sumo, specs, target)
+        command = sumo_command(co, sumo, files, target)
+        uses_sp = mode.controller_mode is not None
+        if uses_sp and service is None:
+            raise ValueError(f"mode {mode.value} needs a service")
+        bridge = Bridge(
+            co, ccc, Traffic(sumo.module, co.road.lane_width_m, co.road.origin_m), specs,
+            service if uses_sp else None, mode.controller_mode or ControllerMode.BOTH,
+            tag=f"{mode.value}-{stamp}", offset_s=offset_s,
+            progress=None if progress is None else (lambda t, m=mode: progress(m.value, t)),
+        )  # fmt: skip
+        bridge.log.keep_trajectories = keep_trajectories
+        log = bridge.run(command)
+        log.read_statistics(target / "statistics.xml")
+        summary = log.summary(co.sumo.duration_s)
+        (target / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        runs.append(ModeRun(mode, log, bridge.clock, summary))
+        if uses_sp:
+            offset_s += co.sumo.duration_s + RUN_GAP_S
+    return runs
+
+
+@contextmanager
+def co_service(
+    ccc: Scenario, folder: Path, server: str | None, tokens: tuple[str, str] | None
+) -> Iterator[Service]:
+    """An embedded service on the co-simulation's CCC parameters, or the one at
+    ``server`` (whose parameters are its own)."""
+    if server is not None:
+        assert tokens is not None
+        with Service.connect(server, *tokens) as service:
+            service.operator.config()  # the operator's token checked before any work
+            yield service
+        return
+    from sim_client.embedded import embedded_server
+
+    path = folder / "ccc_scenario.json"
+    path.write_text(json.dumps(ccc.model_dump(mode="json"), indent=2) + "\n")
+    settings = {**EMBEDDED_SETTINGS, "CCC_SCENARIO_PATH": str(path)}
+    with embedded_server(environment=settings) as embedded:
+        with Service.connect(embedded.url, embedded.operator_token, embedded.auditor_token) as s:
+            yield s
+
+
+def sumo_version(api: Api = Api.LIBSUMO) -> Sumo:
+    return find_sumo(api)
