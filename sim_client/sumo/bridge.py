@@ -132,16 +132,16 @@ class Bridge:
         self.now_s = round(self.traffic.step(), 6)
         self.clock.sumo_s += time.perf_counter() - t
         t = time.perf_counter()
-        self._entered(self.traffic.departed())
         left = self.traffic.arrived() + self.traffic.teleported()
+        self._forget(left)
+        if self.maneuvers is not None:
+            self.maneuvers.left(left, self.now_s)
+        self._entered(self.traffic.departed())
         for collider, victim in self.traffic.collisions():
             self.log.collision(self.now_s, collider, victim)
         for vid in self.vehicles:
             self.vehicles[vid].seen = self.traffic.observe(vid)
         self.clock.traci_s += time.perf_counter() - t
-        if self.maneuvers is not None:
-            self.maneuvers.left(left, self.now_s)
-        self._forget(left)
         if self.maneuvers is not None:
             self._report_all()
             self.maneuvers.tick_all(self.sp_time(self.now_s))
