@@ -5,6 +5,7 @@ ccc sweep [SCENARIO] --set compliance.e_max=0.1,0.2,0.5 --out DIR [--workers N]
 ccc experiment paper|ablation|table1 --out DIR [--scenario S] [--through-service]
 ccc demo --out results
 ccc periods --out DIR
+ccc sim run|sumo SCENARIO --out DIR   (sumo: sim_client/sumo/command.py)
 ccc serve
 ccc scenarios
 ccc ledger checkpoint --out FILE | verify --against FILE | public-key   (sim_client/ledger_cli.py)
@@ -28,6 +29,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from sim_client.ledger_cli import ledger_cli
+from sim_client.sumo.command import sumo_command
 
 if TYPE_CHECKING:
     from sim.scenario import Scenario
@@ -574,6 +576,9 @@ def sim_run(
         out, scenario_name, scenario, set_, seed, mode, solver, False, True, server,
         operator_token, auditor_token, overwrite, clock,
     )  # fmt: skip
+
+
+sim_cli.command("sumo")(sumo_command)
 
 
 def main() -> None:

@@ -82,6 +82,9 @@ class RunLog:
         default_factory=list
     )
     keep_trajectories: bool = True
+    cav_lane_changes: int = 0
+    """CAVs that moved from the slow lane to the fast lane, by whatever model."""
+    _lane: dict[str, int] = field(default_factory=dict)
     min_headway_s: float = math.inf
     vehicles_max: int = 0
     wall_s: float = 0.0
@@ -131,6 +134,7 @@ class RunLog:
             if spec.id in self.entered:
                 self.travel.append((driver_class(spec), t - self.entered.pop(spec.id)))
             self._x.pop(spec.id, None)
+            self._lane.pop(spec.id, None)
 
     def sample(self, t: float, vehicles: Mapping[str, Tracked], road: Road) -> None:
         """One step: trajectories, crossings of the bottleneck, headways, the series."""
@@ -146,6 +150,9 @@ class RunLog:
             if before is not None and before < bottleneck <= s.x_m:
                 self.crossings.append(t)
             self._x[vid] = s.x_m
+            if tracked.spec.kind == "CAV" and self._lane.get(vid, s.lane) < s.lane:
+                self.cav_lane_changes += 1
+            self._lane[vid] = s.lane
             speeds.append(s.speed_mps)
             lanes[s.lane].append((s.x_m, s.speed_mps, tracked.length_m))
             if self.keep_trajectories:
@@ -194,6 +201,7 @@ class RunLog:
             "vehicles_finished": len(times),
             "speed_mean_mps": _round(np.mean(speeds)) if speeds else None,
             "lane_changes_completed": self.outcomes.get("completed", 0),
+            "cav_lane_changes": self.cav_lane_changes,
             "lane_changes_failed": self.outcomes.get("failed", 0)
             + self.outcomes.get("released_at_lane_end", 0),
             "maneuvers": dict(self.outcomes),

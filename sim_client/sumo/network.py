@@ -196,7 +196,7 @@ def sumo_command(co: CoScenario, sumo: Sumo, files: Files, folder: Path) -> list
         "--collision.check-junctions", "true",
         "--tripinfo-output", str(folder / "tripinfo.xml"),
         "--statistic-output", str(folder / "statistics.xml"),
-        "--no-step-log", "true", "--log", str(folder / "sumo.log"),
+        "--no-step-log", "true", "--no-warnings", "true", "--log", str(folder / "sumo.log"),
     ]  # fmt: skip
 
 
