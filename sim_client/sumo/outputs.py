@@ -132,7 +132,8 @@ def time_space(co: CoScenario, run: ModeRun, path: Path) -> None:
             ax.axhline(co.road.lane_drop_m - co.road.origin_m, color="0.3", lw=0.8, ls="--")
     axes[1].set_xlabel("t (s)")
     fig.colorbar(points, ax=axes, label="speed (m/s)")
-    fig.suptitle(f"{co.meta.name}: {TITLES[run.mode.value]} (dashed: the lane drop)")
+    drop = " (dashed: the lane drop)" if co.road.lane_drop_m is not None else ""
+    fig.suptitle(f"{co.meta.name}: {TITLES[run.mode.value]}{drop}")
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
 

@@ -190,8 +190,10 @@ def resolve_ccc(co: CoScenario, base_dir: Path | None) -> Scenario:
     """The CCC scenario with the overrides applied, validated like any scenario file."""
     name = co.ccc.scenario
     path = Path(name)
-    if base_dir is not None and not path.is_absolute() and (base_dir / path).exists():
-        path = base_dir / path
+    for folder in (base_dir, SUMO_SCENARIOS):  # beside the file, else beside the shipped ones
+        if folder is not None and not path.is_absolute() and (folder / path).exists():
+            path = folder / path
+            break
     base = load_scenario(scenario_path(path))
     scenario = base.with_values(dict(co.ccc.set), f"{name} with the co-simulation's [ccc.set]")
     if abs(scenario.maneuver.sampling_period_s - co.sumo.step_s) > 1e-9:
