@@ -313,4 +313,3 @@ class Maneuvers:
         except Conflict:
             pass  # it had ended meanwhile
         self.finish(maneuver, Outcome.ABORTED, detail)
-

@@ -114,8 +114,13 @@ class RunLog:
         self.outcomes[outcome.value] += 1
         self.maneuvers.append(
             ManeuverLog(
-                maneuver.id, maneuver.cav, outcome.value, detail, maneuver.start_s,
-                list(maneuver.participants), list(maneuver.records),
+                maneuver.id,
+                maneuver.cav,
+                outcome.value,
+                detail,
+                maneuver.start_s,
+                list(maneuver.participants),
+                list(maneuver.records),
             )  # fmt: skip
         )
         for vid, (committed, forfeited, refunded) in tokens.items():

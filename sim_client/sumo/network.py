@@ -12,6 +12,7 @@ from __future__ import annotations
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -28,8 +29,8 @@ class VehicleSpec:
     """What the bridge knows of a vehicle before it enters: its class and its driver."""
 
     id: str
-    kind: str
-    """CAV, HDV or obstacle (the SP's station type)."""
+    kind: Literal["CAV", "HDV", "obstacle"]
+    """The SP's station type."""
     depart_s: float
     lane: int
     depart_pos_m: float | None
@@ -121,7 +122,7 @@ def write_routes(co: CoScenario, specs: list[VehicleSpec], folder: Path) -> Path
         pos = "base" if s.depart_pos_m is None else f"{s.depart_pos_m:.3f}"
         checks = ' insertionChecks="none"' if s.placed else ""
         lines.append(
-            f"<vehicle id={quoteattr(s.id)} type=\"{TYPE_OF[s.kind]}\" route=\"{ROUTE_ID}\" "
+            f'<vehicle id={quoteattr(s.id)} type="{TYPE_OF[s.kind]}" route="{ROUTE_ID}" '
             f'depart="{s.depart_s:.1f}" departLane="{s.lane}" departPos="{pos}" '
             f'departSpeed="{s.depart_speed_mps:.3f}"{checks}/>'
         )
@@ -134,8 +135,16 @@ def write_routes(co: CoScenario, specs: list[VehicleSpec], folder: Path) -> Path
 def placed_specs(co: CoScenario) -> list[VehicleSpec]:
     return [
         VehicleSpec(
-            v.id, v.kind, v.depart_s, v.lane, v.x_m + co.road.origin_m, v.speed_mps,
-            v.desired_speed_mps or v.speed_mps, v.proclivity, v.response_weights, placed=True,
+            v.id,
+            v.kind,
+            v.depart_s,
+            v.lane,
+            v.x_m + co.road.origin_m,
+            v.speed_mps,
+            v.desired_speed_mps or v.speed_mps,
+            v.proclivity,
+            v.response_weights,
+            placed=True,
         )  # fmt: skip
         for v in co.vehicles
     ]

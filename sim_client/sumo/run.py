@@ -90,7 +90,7 @@ def run_modes(
             co, ccc, Traffic(sumo.module, co.road.lane_width_m, co.road.origin_m), specs,
             service if uses_sp else None, mode.controller_mode or ControllerMode.BOTH,
             tag=f"{mode.value}-{stamp}", offset_s=offset_s,
-            progress=None if progress is None else (lambda t, m=mode: progress(m.value, t)),
+            progress=_per_mode(progress, mode),
         )  # fmt: skip
         bridge.log.keep_trajectories = keep_trajectories
         log = bridge.run(command)
@@ -101,6 +101,15 @@ def run_modes(
         if uses_sp:
             offset_s += co.sumo.duration_s + RUN_GAP_S
     return runs
+
+
+def _per_mode(
+    progress: Callable[[str, float], None] | None, mode: RunMode
+) -> Callable[[float], None] | None:
+    if progress is None:
+        return None
+    report = progress
+    return lambda t: report(mode.value, t)
 
 
 @contextmanager

@@ -169,8 +169,18 @@ def test_a_run_ending_mid_maneuver_aborts_it_and_settles_the_tolls(
 def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Path) -> None:
     out = tmp_path / "highway"
     result = CliRunner().invoke(
-        cli, ["sim", "sumo", "highway", "--duration", "60", "--modes", "sp,lc2013",
-              "--out", str(out)],  # fmt: skip
+        cli,
+        [
+            "sim",
+            "sumo",
+            "highway",
+            "--duration",
+            "60",
+            "--modes",
+            "sp,lc2013",
+            "--out",
+            str(out),
+        ],  # fmt: skip
     )
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
