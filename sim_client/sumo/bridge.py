@@ -20,6 +20,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from planner.compliance import ControllerMode
 from planner.record import TickRecord
 from planner.vehicles import VehicleState
@@ -229,9 +231,12 @@ class Bridge:
 
     async def _reports(self, time_s: float) -> None:
         sends = []
+        near = self._near_cavs() if self.co.bridge.reports == "near_cavs" else None
         for tracked in self.vehicles.values():
             s = tracked.seen
             if tracked.stream is None or s is None:
+                continue
+            if near is not None and tracked.maneuver is None and not near(s.x_m):
                 continue
             report = state_report(time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, s.accel_mps2)
             sends.append(tracked.stream.report(report))
@@ -242,6 +247,20 @@ class Bridge:
                 raise answer
             else:
                 self.log.reports += 1
+
+    def _near_cavs(self) -> Callable[[float], bool]:
+        """Whether a position lies within reach of a CAV that may ask for a lane change."""
+        b, m = self.co.bridge, self.ccc.maneuver
+        behind, ahead = m.sensor_rear_m + b.period_margin_m, b.request_gap_m + m.sensor_front_m
+        xs = np.array(
+            [
+                t.seen.x_m
+                for t in self.vehicles.values()
+                if t.spec.kind == "CAV" and t.seen is not None and t.seen.lane == SLOW_LANE
+            ]
+        )
+        low, high = xs - behind, xs + ahead + b.period_margin_m
+        return lambda x: bool(np.any((low <= x) & (x <= high)))
 
     # -- driving -------------------------------------------------------------------------
 

@@ -94,6 +94,12 @@ class Bridge(_Strict):
     speed_mode: SpeedMode = SpeedMode.SAFE
     retry_after_s: float = Field(default=1.0, gt=0)
     """A CAV whose request was refused (or failed) asks again no sooner than this."""
+    reports: Literal["all", "near_cavs"] = "all"
+    """Who reports each step: every vehicle (as on a road), or only those the SP may need,
+    the vehicles within reach of a CAV in the slow lane (its window behind it to L_r plus
+    a margin, ahead to the request gap plus L_f plus a margin) and every participant of a
+    maneuver under way. ``near_cavs`` is a bench setting: it spares the SP reports no
+    maneuver reads."""
     lane_end_release_m: float = Field(default=150.0, gt=0)
     """A CAV still in the slow lane this close to the lane drop is handed to SUMO's own
     lane changing (LC2013): a lane change the SP did not complete."""
