@@ -97,7 +97,7 @@ class Bridge:
         self.controller_mode = controller_mode
         self.tag, self.offset_s, self.progress = tag, offset_s, progress
         self.vehicles: dict[str, Tracked] = {}
-        self.loop = asyncio.new_event_loop()
+        self.loop = _event_loop()
         self.clock = Clock()
         self.log = RunLog()
         self.solver = human_solver(ccc.planner_params())
@@ -333,6 +333,16 @@ class Bridge:
                 tracked.released = True
                 self.traffic.lane_change_mode(vid, LANE_CHANGE_MODE_DEFAULT)
                 self.log.outcome(Outcome.RELEASED_AT_LANE_END, vid, self.now_s)
+
+
+def _event_loop() -> asyncio.AbstractEventLoop:
+    """uvloop where it is installed (a runtime dependency off Windows): the streams' many
+    small messages cost less of the loop."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.new_event_loop()
+    return uvloop.new_event_loop()
 
 
 async def _close(streams: list[AsyncVehicleStream]) -> None:
