@@ -121,6 +121,8 @@ def write_routes(co: CoScenario, specs: list[VehicleSpec], folder: Path) -> Path
     for s in sorted(specs, key=lambda s: (s.depart_s, s.id)):
         pos = "base" if s.depart_pos_m is None else f"{s.depart_pos_m:.3f}"
         checks = ' insertionChecks="none"' if s.placed else ""
+        if not s.placed and s.kind != "obstacle":  # SUMO's desired speed is the SP's
+            checks += f' speedFactor="{s.desired_speed_mps / co.road.speed_limit_mps:.4f}"'
         lines.append(
             f'<vehicle id={quoteattr(s.id)} type="{TYPE_OF[s.kind]}" route="{ROUTE_ID}" '
             f'depart="{s.depart_s:.1f}" departLane="{s.lane}" departPos="{pos}" '
