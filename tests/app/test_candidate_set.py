@@ -84,3 +84,39 @@ def test_vehicles_that_come_into_range_join_and_those_that_leave_are_released(
         assert {a["vehicle_id"] for a in assessed["items"]} == {"h1"}  # h2 is charged nothing
         own = client.get("/v1/vehicles/h2/maneuvers", headers=tokens["h2"]).json()["items"]
         assert [m["maneuver_id"] for m in own] == ["m1"]
+
+
+def test_a_stream_that_reconnects_mid_maneuver_gets_the_latest_advice_at_once(
+    tmp_path: Path,
+) -> None:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = {
+            "C": register(client, "C", "CAV", desired_speed_mps=30.0),
+            "U": register(client, "U", "obstacle"),
+            "h1": register(client, "h1", proclivity=0.5),
+        }
+        road = {"C": (30.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0), "h1": (20.0, 4.0, 26.0)}
+
+        def report_all(t: float) -> None:
+            for vid, (x, y, v) in road.items():
+                r = client.post(
+                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * t, y, v),
+                    headers=tokens[vid],
+                )  # fmt: skip
+                assert r.status_code == 200, r.text
+
+        report_all(0.0)
+        r = client.post(
+            "/v1/maneuvers", json={"maneuver_id": "m1", "obstacle_id": "U"}, headers=tokens["C"]
+        )
+        assert r.status_code == 201
+        for k in range(2):
+            report_all(k * DELTA)
+            t = client.post(
+                "/v1/maneuvers/m1/ticks", json={"time_s": k * DELTA}, headers=tokens["C"]
+            )
+            assert t.status_code == 200
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=tokens["h1"]) as h1:
+            first = h1.receive_json()  # before any message of its own
+        assert first["type"] == "advice" and first["pushed"] is True
+        assert first["maneuver_id"] == "m1" and first["k"] == 1 and first["station_id"] == "h1"
