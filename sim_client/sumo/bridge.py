@@ -274,7 +274,12 @@ class Bridge:
         lateral = None if record.lateral is None else record.lateral.trajectory()
         for vid in maneuver.participants:
             tracked = self.vehicles.get(vid)
-            if tracked is None or tracked.policy is None or tracked.seen is None:
+            if (
+                tracked is None
+                or tracked.policy is None
+                or tracked.seen is None
+                or tracked.maneuver != maneuver.id  # it follows another maneuver
+            ):
                 continue
             reference = references.get(tracked.sp_id)
             if reference is None:
@@ -296,10 +301,11 @@ class Bridge:
         if self.co.bridge.speed_mode is SpeedMode.EXACT:
             self.traffic.speed_mode(vehicle_id, SPEED_MODE_NO_CHECKS)
 
-    def release(self, vehicle_id: str) -> None:
-        """Back to SUMO's car-following (and a placed obstacle back to its own speed)."""
+    def release(self, vehicle_id: str, maneuver_id: str) -> None:
+        """Back to SUMO's car-following, when it follows that maneuver (a placed obstacle
+        keeps its own speed)."""
         tracked = self.vehicles.get(vehicle_id)
-        if tracked is None:
+        if tracked is None or tracked.maneuver != maneuver_id:
             return
         tracked.maneuver = None
         if tracked.spec.kind != "obstacle":

@@ -210,7 +210,7 @@ class Maneuvers:
         )  # fmt: skip
         self.active[maneuver_id] = maneuver
         for vid in participants:
-            if vid in bridge.vehicles:
+            if vid in bridge.vehicles and bridge.vehicles[vid].maneuver is None:
                 bridge.vehicles[vid].maneuver = maneuver_id
                 if vid != maneuver.obstacle:
                     bridge.take(vid)
@@ -258,6 +258,7 @@ class Maneuvers:
     def _apply(self, maneuver: Maneuver, record: TickRecord) -> None:
         bridge = self.bridge
         if record.fresh_references and not record.phase.ended:
+            self._follow_participants(maneuver, record)
             seen = {}
             for vid in maneuver.participants:
                 observed = bridge.vehicles[vid].seen if vid in bridge.vehicles else None
@@ -272,6 +273,28 @@ class Maneuvers:
             outcome = Outcome.COMPLETED if record.phase.value == "completed" else Outcome.FAILED
             self.finish(maneuver, outcome, "; ".join(record.notes))
 
+    def _follow_participants(self, maneuver: Maneuver, record: TickRecord) -> None:
+        """S(t) as the tick has it (the SP re-forms it at every tick): a vehicle given a
+        reference joins, one no longer given one is handed back to SUMO. A joiner that
+        already follows another maneuver keeps following that one (counted)."""
+        bridge, tag = self.bridge, len(self.bridge.tag) + 1
+        current = {maneuver.sp_ids.setdefault(sp, sp[tag:]) for sp in record.references}
+        current |= {maneuver.cav, maneuver.obstacle}
+        for vid in sorted(current - set(maneuver.participants)):
+            maneuver.participants.append(vid)
+            tracked = bridge.vehicles.get(vid)
+            if tracked is None:
+                continue
+            if tracked.maneuver is None:
+                tracked.maneuver = maneuver.id
+                bridge.take(vid)
+            elif tracked.maneuver != maneuver.id:
+                bridge.log.shared_participants += 1
+        for vid in [v for v in maneuver.participants if v not in current]:
+            maneuver.participants.remove(vid)
+            maneuver.plans.pop(vid, None)
+            bridge.release(vid, maneuver.id)
+
     # -- ending --------------------------------------------------------------------------
 
     def finish(self, maneuver: Maneuver, outcome: Outcome, detail: str = "") -> None:
@@ -280,7 +303,7 @@ class Maneuvers:
         bridge = self.bridge
         self.active.pop(maneuver.id, None)
         for vid in maneuver.participants:
-            bridge.release(vid)
+            bridge.release(vid, maneuver.id)
         cav = bridge.vehicles.get(maneuver.cav)
         if cav is not None and outcome is not Outcome.COMPLETED:
             cav.retry_at_s = bridge.now_s + bridge.co.bridge.retry_after_s

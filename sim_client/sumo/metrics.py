@@ -64,6 +64,9 @@ class RunLog:
     reports: int = 0
     reports_refused: int = 0
     ticks_waited: int = 0
+    shared_participants: int = 0
+    """Vehicles the SP put into a second maneuver while they followed a first (each keeps
+    following the first)."""
     collisions: list[tuple[float, str, str]] = field(default_factory=list)
     maneuvers: list[ManeuverLog] = field(default_factory=list)
     outcomes: dict[str, int] = field(default_factory=lambda: defaultdict(int))
@@ -229,6 +232,7 @@ class RunLog:
             "reports": self.reports,
             "reports_refused": self.reports_refused,
             "ticks_waited": self.ticks_waited,
+            "shared_participants": self.shared_participants,
             "ledger_verified": self.ledger_verified,
         }
 
