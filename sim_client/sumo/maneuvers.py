@@ -31,7 +31,9 @@ from sim_client.sumo.network import SLOW_LANE
 if TYPE_CHECKING:
     from sim_client.sumo.bridge import Bridge, Tracked
 
-LATERAL_HOLD_MARGIN_S = 1.0
+WAITS_MAX = 30
+"""Ticks in a row refused with 409 (a report missing, or the maneuver ended on the
+service) before the bridge aborts the maneuver: 3 s of simulated time."""
 
 
 class Outcome(StrEnum):
@@ -59,6 +61,7 @@ class Maneuver:
     step_s: float
     tolls: dict[str, int] = field(default_factory=dict)
     next_k: int = 0
+    waits: int = 0
     plans: dict[str, LongitudinalTrajectory] = field(default_factory=dict)
     lateral: LateralTrajectory | None = None
     records: list[TickRecord] = field(default_factory=list)
@@ -240,8 +243,11 @@ class Maneuvers:
         t = time.perf_counter()
         try:
             tick = bridge.loop.run_until_complete(cav.stream.tick(maneuver.id, at_s))
-        except Conflict:
+        except Conflict as exc:
             bridge.log.ticks_waited += 1  # a report missing: asked again next step
+            maneuver.waits += 1
+            if maneuver.waits >= WAITS_MAX:
+                self._abort(maneuver, f"{WAITS_MAX} ticks refused in a row, the last: {exc}")
             return
         except SPError as exc:
             self.finish(maneuver, Outcome.ABORTED, str(exc))
@@ -251,6 +257,7 @@ class Maneuvers:
             bridge.clock.ticks_s += elapsed
             bridge.clock.tick_ms.append(1000 * elapsed)
         record = tick.record
+        maneuver.waits = 0
         maneuver.records.append(record)
         maneuver.next_k = record.k + 1
         self._apply(maneuver, record)
