@@ -20,12 +20,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from fastapi.concurrency import run_in_threadpool
-
 from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
 from app.sp.maneuvers import Lost
+from app.threads import Inflight
 from wire.clock import road_time_s
 
 log = logging.getLogger("app")
@@ -57,6 +56,7 @@ class WallClock:
         self._slots = asyncio.Semaphore(settings.tick_concurrency)
         self._task: asyncio.Task[None] | None = None
         self._ticks: set[asyncio.Task[None]] = set()
+        self._threads = Inflight()
 
     def now_s(self) -> float:
         return road_time_s(self.clock())
@@ -74,6 +74,7 @@ class WallClock:
         for task in list(self._ticks):
             task.cancel()
         await asyncio.gather(*self._ticks, return_exceptions=True)
+        await self._threads.drain()  # ticks under way finish with their connections
 
     async def _run(self) -> None:
         while True:
@@ -81,7 +82,7 @@ class WallClock:
             wake_s = self.now_s() + wait_s  # a timer may fire a little early
             await asyncio.sleep(wait_s)
             try:
-                due = await run_in_threadpool(self.due, wake_s)
+                due = await self._threads.run(self.due, wake_s)
             except Exception:  # noqa: BLE001 - the next wake-up reads again
                 log.exception("reading the wall maneuvers failed")
                 continue
@@ -129,7 +130,7 @@ class WallClock:
         self.metrics.tick_lateness.observe(max(0.0, lateness))
         started = time.perf_counter()
         try:
-            record = await run_in_threadpool(
+            record = await self._threads.run(
                 self.sp.maneuvers.tick_on_clock, item.maneuver_id, item.time_s, started
             )
         except Exception as exc:  # noqa: BLE001 - tried again at the next wake-up

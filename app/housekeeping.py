@@ -12,6 +12,7 @@ from fastapi.concurrency import run_in_threadpool
 from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
+from app.threads import Inflight
 
 log = logging.getLogger("app")
 
@@ -21,6 +22,7 @@ class Housekeeping:
         self.sp, self.settings, self.metrics = sp, settings, metrics
         self.warm = False
         self._tasks: list[asyncio.Task[None]] = []
+        self._threads = Inflight()
 
     def start(self, warm_up: bool = True) -> None:
         loop = asyncio.get_running_loop()
@@ -38,6 +40,7 @@ class Housekeeping:
                 await task
             except asyncio.CancelledError:
                 pass
+        await self._threads.drain()  # a round under way finishes with its connections
 
     async def _warm_up(self) -> None:
         try:
@@ -50,7 +53,7 @@ class Housekeeping:
         while True:
             await asyncio.sleep(self.settings.period_expiry_scan_s)
             try:
-                await run_in_threadpool(self.run_once)
+                await self._threads.run(self.run_once)
             except Exception:  # noqa: BLE001 - the next round tries again
                 log.exception("housekeeping failed")
 

@@ -75,30 +75,32 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             lock_timeout_ms=settings.db_lock_timeout_ms,
             statement_timeout_ms=settings.db_statement_timeout_ms,
         )
-        # as many worker threads as connections: no thread waits for one
-        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.db_pool_size
-        ledger = Ledger(engine, clock=clock)
-        ledger.setup()
-        bounds = ClockBounds(
-            settings.clock_rate_max, settings.clock_jump_max_s, settings.first_report_window_s
-        )
-        registry = Registry(engine, clock, settings.history_spacing_s, bounds)
-        app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
-        app.state.head_revision = head_revision(settings.database_url)
-        app.state.report_writer = writer = ReportWriter(registry.reports.record)
-        app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
-        hub: Hub = app.state.hub
-        hub.bind(asyncio.get_running_loop())
-        sp.maneuvers.listeners.append(hub)
-        app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock)
-        writer.start()
-        chores.start(warm_up=settings.warm_up_on_start)
-        wall.start()
-        yield
-        await wall.stop()
-        await chores.stop()
-        await writer.stop()
-        engine.dispose()
+        try:
+            # as many worker threads as connections: no thread waits for one
+            anyio.to_thread.current_default_thread_limiter().total_tokens = settings.db_pool_size
+            ledger = Ledger(engine, clock=clock)
+            ledger.setup()
+            bounds = ClockBounds(
+                settings.clock_rate_max, settings.clock_jump_max_s, settings.first_report_window_s
+            )
+            registry = Registry(engine, clock, settings.history_spacing_s, bounds)
+            app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
+            app.state.head_revision = head_revision(settings.database_url)
+            app.state.report_writer = writer = ReportWriter(registry.reports.record)
+            app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
+            hub: Hub = app.state.hub
+            hub.bind(asyncio.get_running_loop())
+            sp.maneuvers.listeners.append(hub)
+            app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock)
+            writer.start()
+            chores.start(warm_up=settings.warm_up_on_start)
+            wall.start()
+            yield
+            await wall.stop()
+            await chores.stop()
+            await writer.stop()
+        finally:  # also when the start fails half way (a bad signing key)
+            engine.dispose()
 
     app = FastAPI(
         title="Social Planner",

@@ -30,6 +30,7 @@ from collections.abc import Callable, Sequence
 from fastapi.concurrency import run_in_threadpool
 
 from app.errors import Overloaded
+from app.threads import Inflight
 from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 
 Write = Callable[[Sequence[StateReport]], list[Outcome]]
@@ -58,6 +59,7 @@ class ReportWriter:
         self._queued = 0
         self._wake: asyncio.Event | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._threads = Inflight()
         self.rate_per_s: float | None = None
         """Reports stored per second of writing, as last measured (None before a write)."""
         self.lag_s = 0.0
@@ -79,6 +81,7 @@ class ReportWriter:
             except asyncio.CancelledError:
                 pass
         self._tasks = []
+        await self._threads.drain()  # a batch under way is written with its connection
 
     def capacity(self) -> int:
         """How many reports may wait: what the writer stores within ``queue_delay_max_s``
@@ -133,7 +136,7 @@ class ReportWriter:
             batch = [report for reports, _ in items for report in reports]
             started = time.perf_counter()
             try:
-                stored = await run_in_threadpool(self.write, batch)
+                stored = await self._threads.run(self.write, batch)
             except Exception as exc:  # noqa: BLE001 - every waiting caller gets the error
                 for _, future in items:
                     if not future.done():

@@ -31,6 +31,7 @@ from sim_client.sdk import (
     Conflict,
     OperatorClient,
     ServiceUnreachable,
+    SlowDown,
     SPError,
     VehicleClient,
 )
@@ -243,6 +244,9 @@ class WallStats:
     ended_reason: str | None = None
     arrival_ms: list[float] = field(default_factory=list)
     """For each tick C received: from t_k to its arrival, in ms."""
+    dropped_reports: int = 0
+    """Reports the service answered ``slow_down`` (dropped; the SP predicted those
+    vehicles at that tick)."""
 
 
 def play_wall(
@@ -350,7 +354,7 @@ def _wall_maneuver(
     delta = scenario.maneuver.sampling_period_s
     cav = scenario.merging.id
     _sleep_until(world.time_s)
-    _report_over(streams, world)
+    _report_over(streams, world, stats)
     fleet.vehicles[cav].request_lane_change(
         run_id, scenario.obstacle.id, period_id, clock=ClockMode.WALL
     )
@@ -380,7 +384,7 @@ def _wall_maneuver(
         last = record
         world.advance(record, delta)
         _sleep_until(world.time_s)
-        _report_over(streams, world)
+        _report_over(streams, world, stats)
     return records
 
 
@@ -408,14 +412,26 @@ def _pushed_tick(
                 newest = pushed.record
 
 
-def _report_over(streams: dict[str, VehicleStream], world: KinematicWorld) -> None:
-    """Every vehicle reports its state at the world's time over its own stream."""
+def _report_over(
+    streams: dict[str, VehicleStream], world: KinematicWorld, stats: WallStats
+) -> None:
+    """Every vehicle reports its state at the world's time over its own stream; a report
+    the overloaded service drops (``slow_down``) is counted, and the vehicle goes on (a
+    vehicle on a road does not wait for its next report)."""
     reports = {
         vid: state_report(
             world.time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, world.acceleration_mps2(vid)
         )
         for vid, s in world.states().items()
     }
+
+    def send(vid: str) -> bool:
+        try:
+            streams[vid].report(reports[vid])
+        except SlowDown:
+            streams[vid].not_before = 0.0  # the next report is due at the next t_k anyway
+            return False
+        return True
+
     with ThreadPoolExecutor(max_workers=min(REPORTERS, len(reports))) as pool:
-        for _ in pool.map(lambda vid: streams[vid].report(reports[vid]), reports):
-            pass
+        stats.dropped_reports += sum(1 for stored in pool.map(send, reports) if not stored)

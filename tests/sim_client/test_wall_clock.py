@@ -16,8 +16,18 @@ from sim_client.runner import Service, WallStats, play_wall
 pytestmark = pytest.mark.slow
 ATTEMPTS = 3
 """Real time on shared cores: a run in which some tick came late (the vehicles then
-followed older references, as they would on a road) is not a run with nothing late, and
-is played again, at most this often."""
+followed older references, as they would on a road) or some report was dropped or late
+is not a run with nothing late, and is played again, at most this often."""
+
+
+def on_time(stats: WallStats, result: RunResult) -> bool:
+    """Nothing late: every tick reached the vehicles in time, every report was stored
+    before its tick (none dropped by an overloaded service, none predicted)."""
+    return (
+        stats.late_ticks == 0
+        and stats.dropped_reports == 0
+        and not any(r.notes for r in result.records)
+    )
 
 
 def test_wall_mode_takes_the_stepped_decisions_on_the_paper_scenario() -> None:
@@ -34,15 +44,14 @@ def test_wall_mode_takes_the_stepped_decisions_on_the_paper_scenario() -> None:
                 runs.append((stats, result))
                 assert stats.ended_reason is None, stats
                 assert result.summary()["ledger_verified"] is True
-                if stats.late_ticks == 0:
+                if on_time(stats, result):
                     break
     stats, wall = runs[-1]
-    assert stats.late_ticks == 0, [s.late_ticks for s, _ in runs]
+    assert on_time(stats, wall), [(s.late_ticks, s.dropped_reports) for s, _ in runs]
     ours, theirs = wall.summary(), stepped.summary()
     assert ours["merging_pair"] == theirs["merging_pair"]
     assert ours["ticks"] == theirs["ticks"]
     assert wall.last.t_lateral_s == pytest.approx(stepped.last.t_lateral_s, abs=1e-6)
-    assert [r.k for r in wall.records if r.notes] == []  # no report came after its tick
     # the compliance series, within rounding of the states' timing: the vehicles' clock
     # near 7e8 s is a sum of 0.1 s steps (about 1e-7 s off per step, micrometres of
     # position), against e_max = 0.2 m
