@@ -24,13 +24,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from fastapi.concurrency import run_in_threadpool
-
 from app.leases import Claimable, Leases, SoleLeases
 from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
 from app.sp.maneuvers import Lost
+from app.threads import Inflight
 from wire.clock import road_time_s
 
 log = logging.getLogger("app")
@@ -64,6 +63,7 @@ class WallClock:
         self._slots = asyncio.Semaphore(settings.tick_concurrency)
         self._task: asyncio.Task[None] | None = None
         self._ticks: set[asyncio.Task[None]] = set()
+        self._threads = Inflight()
 
     def now_s(self) -> float:
         return road_time_s(self.clock())
@@ -81,7 +81,8 @@ class WallClock:
         for task in list(self._ticks):
             task.cancel()
         await asyncio.gather(*self._ticks, return_exceptions=True)
-        await run_in_threadpool(self.leases.close)
+        await self._threads.drain()  # ticks under way finish with their connections
+        await self._threads.run(self.leases.close)
 
     async def _run(self) -> None:
         while True:
@@ -89,7 +90,7 @@ class WallClock:
             wake_s = self.now_s() + wait_s  # a timer may fire a little early
             await asyncio.sleep(wait_s)
             try:
-                due = await run_in_threadpool(self.due, wake_s)
+                due = await self._threads.run(self.due, wake_s)
             except Exception:  # noqa: BLE001 - the next wake-up reads again
                 log.exception("reading the wall maneuvers failed")
                 continue
@@ -142,7 +143,7 @@ class WallClock:
         self.metrics.tick_lateness.observe(max(0.0, lateness))
         started = time.perf_counter()
         try:
-            record = await run_in_threadpool(
+            record = await self._threads.run(
                 self.sp.maneuvers.tick_on_clock, item.maneuver_id, item.time_s, started
             )
         except Exception as exc:  # noqa: BLE001 - tried again at the next wake-up
@@ -154,7 +155,7 @@ class WallClock:
         if isinstance(record, Lost):
             self.metrics.lost_vehicles.inc(len(record.vehicles))
             self.lost_vehicles += len(record.vehicles)
-            await run_in_threadpool(self.leases.release, item.maneuver_id)
+            await self._threads.run(self.leases.release, item.maneuver_id)
             return None
         self.metrics.ticks.labels(record.phase.value).inc()
         for kind, times_ms in record.solve_ms.items():
@@ -169,9 +170,9 @@ class WallClock:
                 1000 * (finished - item.time_s - item.delta_s - self.settings.report_grace_s),
             )  # fmt: skip
         if record.phase.ended:
-            await run_in_threadpool(self.leases.release, item.maneuver_id)
+            await self._threads.run(self.leases.release, item.maneuver_id)
             return None
-        if not await run_in_threadpool(self.leases.after_tick, item.maneuver_id):
+        if not await self._threads.run(self.leases.after_tick, item.maneuver_id):
             return None  # handed over to a replica with room: it ticks the next t_k
         following = item.time_s + item.delta_s
         if following + self.settings.report_grace_s <= finished:

@@ -124,7 +124,7 @@ class Replicas:
         restart: bool = True,
     ) -> None:
         assert count >= 1
-        self.database_url, self.environment, self.restart = database_url, environment, restart
+        self.database_url, self.environment, self.respawn = database_url, environment, restart
         ports = [port + 1 + i if port else free_port() for i in range(count)]
         self.replicas = [Replica(i, ports[i], directory / f"replica-{i}.log") for i in range(count)]
         self.balancer = Balancer([r.port for r in self.replicas], host, port)
@@ -179,7 +179,7 @@ class Replicas:
             await asyncio.sleep(RESTART_AFTER_S)
             for replica in self.replicas:
                 process = replica.process
-                if self.restart and process is not None and process.poll() is not None:
+                if self.respawn and process is not None and process.poll() is not None:
                     self._spawn(replica)
 
     def wait_ready(self, index: int, timeout_s: float = 120.0) -> None:

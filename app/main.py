@@ -62,14 +62,8 @@ DESCRIPTION = (
 )
 
 
-def _stores(settings: Settings, clock: Callable[[], float]) -> tuple[Ledger, Registry]:
-    engine = make_engine(
-        settings.database_url,
-        pool_size=settings.db_pool_size,
-        pool_timeout_s=settings.db_pool_timeout_s,
-        lock_timeout_ms=settings.db_lock_timeout_ms,
-        statement_timeout_ms=settings.db_statement_timeout_ms,
-    )
+def _stores(engine: Any, settings: Settings, clock: Callable[[], float]) -> tuple[Ledger, Registry]:
+    """The ledger and the registry on ``engine`` (a ``db.engine.make_engine`` engine)."""
     # as many worker threads as connections: no thread waits for one
     anyio.to_thread.current_default_thread_limiter().total_tokens = settings.db_pool_size
     ledger = Ledger(engine, clock=clock)
@@ -119,31 +113,40 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         log.log(*startup_line(settings, scenario.meta.name, PLACEHOLDER))
         if settings.migrate_on_start:
             upgrade_to_head(settings.database_url)
-        ledger, registry = _stores(settings, clock)
-        app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
-        app.state.head_revision = head_revision(settings.database_url)
-        app.state.report_writer = writer = ReportWriter(
-            registry.reports.record, retry_after_s=settings.report_retry_after_s
+        engine = make_engine(
+            settings.database_url,
+            pool_size=settings.db_pool_size,
+            pool_timeout_s=settings.db_pool_timeout_s,
+            lock_timeout_ms=settings.db_lock_timeout_ms,
+            statement_timeout_ms=settings.db_statement_timeout_ms,
         )
-        app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
-        hub: Hub = app.state.hub
-        hub.bind(asyncio.get_running_loop())
-        sp.maneuvers.listeners.append(hub)
-        leases, relay = _replicas(settings, sp, hub, app.state.metrics)
-        app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock, leases)
-        app.state.relay = relay
-        if relay is not None:
-            relay.start()
-        writer.start()
-        chores.start(warm_up=settings.warm_up_on_start)
-        wall.start()
-        yield
-        if relay is not None:
-            await relay.stop()
-        await wall.stop()
-        await chores.stop()
-        await writer.stop()
-        registry.engine.dispose()
+        try:
+            ledger, registry = _stores(engine, settings, clock)
+            app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
+            app.state.head_revision = head_revision(settings.database_url)
+            app.state.report_writer = writer = ReportWriter(
+                registry.reports.record, retry_after_s=settings.report_retry_after_s
+            )
+            app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
+            hub: Hub = app.state.hub
+            hub.bind(asyncio.get_running_loop())
+            sp.maneuvers.listeners.append(hub)
+            leases, relay = _replicas(settings, sp, hub, app.state.metrics)
+            app.state.wall_clock = wall = WallClock(sp, settings, app.state.metrics, clock, leases)
+            app.state.relay = relay
+            if relay is not None:
+                relay.start()
+            writer.start()
+            chores.start(warm_up=settings.warm_up_on_start)
+            wall.start()
+            yield
+            if relay is not None:
+                await relay.stop()
+            await wall.stop()
+            await chores.stop()
+            await writer.stop()
+        finally:  # also when the start fails half way (a bad signing key)
+            engine.dispose()
 
     app = FastAPI(
         title="Social Planner",

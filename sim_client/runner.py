@@ -38,7 +38,7 @@ from sim_client.sdk import (
 from sim_client.sdk.stream import VehicleStream
 from sim_client.sdk.vehicle import state_report
 from wire.clock import ClockMode, road_time_s
-from wire.schemas import PushedAdvice, PushedEnded, PushedTick, ReportCreate
+from wire.schemas import PushedAdvice, PushedEnded, PushedTick
 
 
 @dataclass
@@ -244,8 +244,9 @@ class WallStats:
     ended_reason: str | None = None
     arrival_ms: list[float] = field(default_factory=list)
     """For each tick C received: from t_k to its arrival, in ms."""
-    reports_dropped: int = 0
-    """Reports the SP answered with slow_down (dropped, not stored)."""
+    dropped_reports: int = 0
+    """Reports the service answered ``slow_down`` (dropped; the SP predicted those
+    vehicles at that tick)."""
 
 
 def play_wall(
@@ -353,7 +354,7 @@ def _wall_maneuver(
     delta = scenario.maneuver.sampling_period_s
     cav = scenario.merging.id
     _sleep_until(world.time_s)
-    _report_over(streams, world)
+    _report_over(streams, world, stats)
     fleet.vehicles[cav].request_lane_change(
         run_id, scenario.obstacle.id, period_id, clock=ClockMode.WALL
     )
@@ -412,25 +413,25 @@ def _pushed_tick(
 
 
 def _report_over(
-    streams: dict[str, VehicleStream], world: KinematicWorld, stats: WallStats | None = None
+    streams: dict[str, VehicleStream], world: KinematicWorld, stats: WallStats
 ) -> None:
-    """Every vehicle reports its state at the world's time over its own stream (one the
-    SP is too busy to store is dropped, as on a road: the SP predicts the state)."""
+    """Every vehicle reports its state at the world's time over its own stream; a report
+    the overloaded service drops (``slow_down``) is counted, and the vehicle goes on (a
+    vehicle on a road does not wait for its next report)."""
     reports = {
         vid: state_report(
             world.time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, world.acceleration_mps2(vid)
         )
         for vid, s in world.states().items()
     }
+
+    def send(vid: str) -> bool:
+        try:
+            streams[vid].report(reports[vid])
+        except SlowDown:
+            streams[vid].not_before = 0.0  # the next report is due at the next t_k anyway
+            return False
+        return True
+
     with ThreadPoolExecutor(max_workers=min(REPORTERS, len(reports))) as pool:
-        for stored in pool.map(lambda vid: _report_once(streams[vid], reports[vid]), reports):
-            if not stored and stats is not None:
-                stats.reports_dropped += 1
-
-
-def _report_once(stream: VehicleStream, report: ReportCreate) -> bool:
-    try:
-        stream.report(report)
-    except SlowDown:
-        return False
-    return True
+        stats.dropped_reports += sum(1 for stored in pool.map(send, reports) if not stored)
