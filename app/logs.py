@@ -23,6 +23,7 @@ import re
 import secrets
 import time
 from contextvars import ContextVar
+from pathlib import Path
 from typing import Any
 
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -166,13 +167,22 @@ def check_single_worker(workers: int | None = None) -> None:
         )
 
 
-def serve(host: str, port: int, workers: int = 1, fmt: str = "json", **limits: int) -> None:
+def serve(
+    host: str, port: int, workers: int = 1, fmt: str = "json", replicas: int = 1, **limits: int
+) -> None:
     """uvicorn on ``app.main:create_app`` with the service's logging and ``limits``
     (``limit_concurrency``, ``timeout_keep_alive``, ``ws_max_size``) and a deadline on
-    request heads (``app.serving.HeadTimeoutProtocol``)."""
+    request heads (``app.serving.HeadTimeoutProtocol``); ``replicas`` above 1: that many
+    processes behind a balancer on ``port`` (``app.cluster``, their logs in
+    ``CCC_REPLICA_LOG_DIR``)."""
     import uvicorn
 
     check_single_worker(workers)
+    if replicas > 1:
+        from app.cluster import serve_replicas
+
+        serve_replicas(replicas, host, port, Path(os.environ.get("CCC_REPLICA_LOG_DIR", ".")))
+        return
     uvicorn.run(
         "app.main:create_app",
         factory=True,

@@ -18,7 +18,6 @@ answers at once.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections.abc import Iterator
@@ -522,26 +521,13 @@ def serve(
         int, typer.Option(help="Largest WebSocket message in bytes.")
     ] = SERVE_LIMITS["ws_max_size"],
     replicas: Annotated[
-        int,
-        typer.Option(
-            min=1,
-            max=16,
-            help="Replicas on one PostgreSQL DATABASE_URL: N processes on ports port+1.. "
-            "port+N, a round-robin TCP balancer on port (docs/deploy.md).",
-        ),
+        int, typer.Option(min=1, max=16, help="N processes on one PostgreSQL (docs/deploy.md).")
     ] = 1,
 ) -> None:
     """Start the Social Planner service (settings from the environment: DATABASE_URL,
     CCC_OPERATOR_TOKEN, CCC_AUDITOR_TOKEN, ...; an SQLite file by default). Put a proxy
     with per-client limits and header timeouts in front of it (docs/deploy.md)."""
     from app.logs import serve as serve_app
-
-    if replicas > 1:
-        from app.cluster import serve_replicas
-
-        logs = Path(os.environ.get("CCC_REPLICA_LOG_DIR", "."))
-        serve_replicas(replicas, host, port, logs)
-        return
 
     serve_app(
         host,
@@ -551,6 +537,7 @@ def serve(
         limit_concurrency=limit_concurrency,
         timeout_keep_alive=timeout_keep_alive,
         ws_max_size=ws_max_size,
+        replicas=replicas,
     )
 
 
