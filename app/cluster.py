@@ -82,6 +82,14 @@ class Balancer:
             await server.serve_forever()
 
     async def _forward(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            await self._to_a_replica(reader, writer)
+        finally:
+            writer.close()
+
+    async def _to_a_replica(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         first = next(self._turn)
         for attempt in range(len(self.ports)):
             port = self.ports[(first + attempt) % len(self.ports)]
@@ -92,11 +100,13 @@ class Balancer:
             except (OSError, TimeoutError):
                 continue
             self.connections += 1
-            await asyncio.gather(
-                _pipe(reader, up_writer), _pipe(up_reader, writer), return_exceptions=True
-            )
+            try:
+                await asyncio.gather(
+                    _pipe(reader, up_writer), _pipe(up_reader, writer), return_exceptions=True
+                )
+            finally:
+                up_writer.close()
             return
-        writer.close()
 
 
 async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -171,7 +181,11 @@ class Replicas:
         loop.create_task(self._supervise())
         try:
             loop.run_forever()
-        finally:
+        finally:  # every connection and the listening socket closed before the loop
+            tasks = asyncio.all_tasks(loop)
+            for task in tasks:
+                task.cancel()
+            loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
             loop.close()
 
     async def _supervise(self) -> None:
