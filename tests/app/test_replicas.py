@@ -1,6 +1,7 @@
 """Two SP replicas on one PostgreSQL behind a balancer: a wall maneuver whose ticking
 replica is SIGKILLed at a random tick is finished by the other, with the same pair and
-t^l as an undisturbed run, every tick stored once and assessed once, the ledger clean."""
+t^l as an undisturbed run when no tick came late (within one sampling period when the
+takeover's tick did), every tick stored once and assessed once, the ledger clean."""
 
 from __future__ import annotations
 
@@ -106,7 +107,12 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
         ledger.engine.dispose()
     assert stats.ended_reason is None, (at_k, stats)
     assert fault.summary()["merging_pair"] == calm.summary()["merging_pair"], at_k
-    assert fault.last.t_lateral_s == pytest.approx(calm.last.t_lateral_s, abs=1e-6), at_k
+    assert fault.last.t_lateral_s is not None and calm.last.t_lateral_s is not None
+    if stats.late_ticks == 0 and stats.dropped_reports == 0:
+        assert fault.last.t_lateral_s == pytest.approx(calm.last.t_lateral_s, abs=1e-6), at_k
+    else:  # the takeover's tick came late: the vehicles followed older references a period
+        delta = paper.maneuver.sampling_period_s
+        assert abs(fault.last.t_lateral_s - calm.last.t_lateral_s) <= delta + 1e-6, at_k
     # no tick lost: 0..n-1 stored once each; none assessed twice: one row per (driver, k)
     assert [t.k for t in ticks] == list(range(len(ticks)))
     keys = [(a.vehicle_id, a.k) for a in assessed]
