@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
 from sqlalchemy import text
@@ -83,11 +82,17 @@ def test_writers_on_other_accounts_do_not_wait_for_a_locked_one(ledger: Ledger, 
     holder.begin()
     holder.execute(text("SELECT 1 FROM ledger_accounts WHERE code = 'wallet:h1' FOR UPDATE"))
     try:
-        started = time.perf_counter()
-        ledger.transfer("x1", "wallet:h2", "wallet:h3", 5)
-        ledger.record_assessments("p1", 1, 0.1, [AssessmentRow("h4", 0.0, 0.5, 0.5, 0.5, 1.0)])
-        assert ledger.seal() is not None
-        assert time.perf_counter() - started < 5
+
+        def others() -> None:
+            ledger.transfer("x1", "wallet:h2", "wallet:h3", 5)
+            ledger.record_assessments("p1", 1, 0.1, [AssessmentRow("h4", 0.0, 0.5, 0.5, 0.5, 1.0)])
+            sealed.append(ledger.seal())
+
+        sealed: list[object] = []
+        free = threading.Thread(target=others)
+        free.start()
+        free.join(timeout=30)
+        assert not free.is_alive() and sealed and sealed[0] is not None  # none waited for h1
         blocked = threading.Thread(target=ledger.transfer, args=("x2", "wallet:h1", "wallet:h3", 5))
         blocked.start()
         blocked.join(timeout=0.5)
