@@ -182,18 +182,23 @@ async def stream(websocket: WebSocket, station_id: str) -> None:
     streams: Streams = app.state.streams
     raw = stream_credential(websocket)
     offered = websocket.headers.get("sec-websocket-protocol", "")
-    await websocket.accept(subprotocol="bearer" if offered.startswith("bearer") else None)
+    # The verdict comes before the handshake's answer: a client that opens its streams one
+    # after another learns of each in turn (the third of three is the one refused).
     vehicle = await _vehicle_of(sp, raw)
+    refusal: tuple[int, str] | None = None
     if vehicle is None:
-        await websocket.close(code=4401, reason="unknown or expired vehicle credential")
-        return
-    if vehicle.vehicle_id != station_id:
-        await websocket.close(code=4403, reason=f"this credential belongs to {vehicle.vehicle_id}")
-        return
-    if not streams.admit(vehicle.vehicle_id):
-        await websocket.close(code=4429, reason="too many streams for this vehicle")
+        refusal = (4401, "unknown or expired vehicle credential")
+    elif vehicle.vehicle_id != station_id:
+        refusal = (4403, f"this credential belongs to {vehicle.vehicle_id}")
+    elif not streams.admit(vehicle.vehicle_id):
+        refusal = (4429, "too many streams for this vehicle")
+    if refusal is not None or vehicle is None:
+        await websocket.accept(subprotocol="bearer" if offered.startswith("bearer") else None)
+        code, reason = refusal or (4401, "unknown or expired vehicle credential")
+        await websocket.close(code=code, reason=reason)
         return
     try:
+        await websocket.accept(subprotocol="bearer" if offered.startswith("bearer") else None)
         await _serve(websocket, sp, settings, streams, vehicle, raw or "")
     finally:
         streams.leave(vehicle.vehicle_id)
