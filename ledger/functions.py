@@ -1,6 +1,7 @@
-"""The PostgreSQL functions of the ledger (``ledger/sql/v1/*.sql``, in name order).
+"""The PostgreSQL functions of the ledger (``ledger/sql/v1/*.sql`` then ``v2/*.sql``, each
+in name order; a later version replaces some of an earlier one's functions).
 
-Migration 0008 creates them; ``Ledger.setup()`` creates them on a PostgreSQL database
+Migrations 0008 and 0010 create them; ``Ledger.setup()`` creates them on a PostgreSQL database
 made without the migrations (``create_ledger(url)``, the tests' ``create_all``).
 """
 
@@ -10,20 +11,26 @@ from pathlib import Path
 
 from sqlalchemy import Connection, text
 
-FUNCTIONS_VERSION = 1
-SQL_FOLDER = Path(__file__).with_name("sql") / f"v{FUNCTIONS_VERSION}"
-CHECK_FUNCTION = "ledger_apply_transfers"
-"""A function whose presence says the set is installed."""
+FUNCTIONS_VERSION = 2
+SQL_ROOT = Path(__file__).with_name("sql")
+CHECK_FUNCTION = (
+    "ledger_record_tick(text, text, int, float8, text[], float8[], float8[], float8[],"
+    " float8[], float8[], bigint)"
+)
+"""A function of the latest version, whose presence says the set is installed."""
 
 
 def functions_sql() -> str:
-    files = sorted(SQL_FOLDER.glob("*.sql"))
-    assert files, SQL_FOLDER
-    return "\n".join(path.read_text(encoding="utf-8") for path in files)
+    texts = []
+    for version in range(1, FUNCTIONS_VERSION + 1):
+        files = sorted((SQL_ROOT / f"v{version}").glob("*.sql"))
+        assert files, SQL_ROOT / f"v{version}"
+        texts += [path.read_text(encoding="utf-8") for path in files]
+    return "\n".join(texts)
 
 
 def installed(conn: Connection) -> bool:
-    found = conn.execute(text("SELECT to_regproc(:name)"), {"name": CHECK_FUNCTION}).scalar()
+    found = conn.execute(text("SELECT to_regprocedure(:name)"), {"name": CHECK_FUNCTION}).scalar()
     return found is not None
 
 

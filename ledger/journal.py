@@ -59,6 +59,8 @@ ASSESSMENT_FIELDS = (
     "created_at_us",
 )
 
+ASSESSMENT_MANEUVER_FIELDS = (*ASSESSMENT_FIELDS, "maneuver_id")
+
 BLOCK_FIELDS = ("number", "row_count", "first_seq", "last_seq", "rows_digest")
 """What a block hash covers besides the previous hash. The transaction bounds are
 left out: they differ between databases, and the digest already pins the rows."""
@@ -88,6 +90,11 @@ def transfer_hash(row: Mapping[str, Any]) -> str:
 
 
 def assessment_hash(row: Mapping[str, Any]) -> str:
+    """The row's hash; a row of a maneuver (``maneuver_id`` not "") also covers its
+    maneuver, appended last (the rows of no maneuver, older than maneuver ids in the
+    ledger, keep the hash they were written with)."""
+    if row.get("maneuver_id"):
+        return row_hash("A", ASSESSMENT_MANEUVER_FIELDS, row)
     return row_hash("A", ASSESSMENT_FIELDS, row)
 
 

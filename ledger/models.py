@@ -200,6 +200,9 @@ class Assessment(Base):
     tx_id: Mapped[int] = mapped_column(BigInteger)
     period_id: Mapped[str] = mapped_column(ForeignKey("ledger_periods.id"))
     vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
+    maneuver_id: Mapped[str] = mapped_column(String(ID_LENGTH), server_default="")
+    """The maneuver whose tick k this is ("" for a tick of no maneuver): a period is a
+    driver's trip and spans many maneuvers, each numbering its ticks from 0."""
     k: Mapped[int] = mapped_column(Integer)
     global_cost: Mapped[float] = mapped_column(Double)
     individual_cost: Mapped[float] = mapped_column(Double)
@@ -213,8 +216,8 @@ class Assessment(Base):
 
     __table_args__ = (
         Index("ix_ledger_assessments_tx_id", "tx_id", postgresql_using="brin"),
-        UniqueConstraint("period_id", "vehicle_id", "k"),
-        Index("ix_ledger_assessments_period_k", "period_id", "k"),
+        UniqueConstraint("period_id", "maneuver_id", "vehicle_id", "k"),
+        Index("ix_ledger_assessments_period_maneuver_k", "period_id", "maneuver_id", "k"),
         CheckConstraint("charge_tokens >= 0", name="charge_non_negative"),
     )
 

@@ -132,26 +132,43 @@ def _insert_period(
 
 
 def record_tick(
-    tx: WriteTx, period_id: str, k: int, global_cost: float, inputs: list[AssessmentRow]
+    tx: WriteTx,
+    period_id: str,
+    k: int,
+    global_cost: float,
+    inputs: list[AssessmentRow],
+    maneuver_id: str = "",
 ) -> TickResult:
-    """Append tick k's assessments and charge them (a replay returns the first result)."""
+    """Append tick k of the maneuver (of none: "") and charge it; a replay returns the
+    first result. A period is a trip: its maneuvers number their ticks each from 0, and
+    each maneuver's ticks come in order."""
     period = tx.conn.execute(select(Period).where(Period.id == period_id)).first()
     if period is None:
         raise NotFound(f"unknown period {period_id}")
-    stored = queries.tick_rows(tx.conn, period_id, k)
+    stored = queries.tick_rows(tx.conn, period_id, k, maneuver_id)
     if stored:
-        return _replay_tick(period_id, k, global_cost, inputs, stored)
+        return _replay_tick(period_id, k, global_cost, inputs, stored, maneuver_id)
     if period.status != PeriodStatus.OPEN:
         raise PeriodClosed(f"period {period_id} is {period.status}")
     if tx.now_us >= period.expires_at_us:
         raise PeriodExpired(f"period {period_id} passed its deadline: it takes no charge")
-    if period.last_k is not None and k <= period.last_k:
-        raise OutOfOrder(f"tick {k} is not after the last tick {period.last_k}")
-    return _append_tick(tx, period, k, global_cost, inputs)
+    last = queries.last_k(tx.conn, period_id, maneuver_id)
+    if last is not None and k <= last:
+        raise OutOfOrder(f"tick {k}{_of(maneuver_id)} is not after the last tick {last}")
+    return _append_tick(tx, period, k, global_cost, inputs, maneuver_id)
+
+
+def _of(maneuver_id: str) -> str:
+    return f" of maneuver {maneuver_id}" if maneuver_id else ""
 
 
 def _append_tick(
-    tx: WriteTx, period: Any, k: int, global_cost: float, inputs: list[AssessmentRow]
+    tx: WriteTx,
+    period: Any,
+    k: int,
+    global_cost: float,
+    inputs: list[AssessmentRow],
+    maneuver_id: str,
 ) -> TickResult:
     tolls = queries.period_tolls(tx.conn, period.id)
     unknown = sorted(row.vehicle_id for row in inputs if row.vehicle_id not in tolls)
@@ -169,7 +186,8 @@ def _append_tick(
         )
         charges[row.vehicle_id] = charge
         record: dict[str, Any] = {
-            "period_id": period.id, "vehicle_id": row.vehicle_id, "k": k,
+            "period_id": period.id, "vehicle_id": row.vehicle_id,
+            "maneuver_id": maneuver_id, "k": k,
             "global_cost": global_cost, "individual_cost": row.individual_cost,
             "compliance": row.compliance, "compliance_avg": row.compliance_avg,
             "compliance_probability": row.compliance_probability, "error": row.error,
@@ -186,7 +204,7 @@ def _append_tick(
     if charged:
         queries.update_charged(tx.conn, period.id, charged)
     tx.conn.execute(update(Period).where(Period.id == period.id).values(last_k=k))
-    return TickResult(period.id, k, charges)
+    return TickResult(period.id, k, charges, maneuver_id)
 
 
 def _replay_tick(
@@ -195,14 +213,16 @@ def _replay_tick(
     global_cost: float,
     inputs: list[AssessmentRow],
     stored: list[AssessmentRead],
+    maneuver_id: str,
 ) -> TickResult:
     """The first result of a replayed tick, or a conflict naming the first difference."""
     have = {row.vehicle_id: row for row in stored}
     wanted = {row.vehicle_id: row for row in inputs}
 
     def conflict(name: str, detail: str) -> IdempotencyConflict:
-        return IdempotencyConflict(f"tick {k} of {period_id} was recorded with {detail}",
-                                   field=name)  # fmt: skip
+        return IdempotencyConflict(
+            f"tick {k}{_of(maneuver_id)} of {period_id} was recorded with {detail}", field=name
+        )
 
     if set(have) != set(wanted):
         raise conflict("participants", f"participants {sorted(have)}")
@@ -213,7 +233,9 @@ def _replay_tick(
             value = getattr(have[vehicle_id], name)
             if value != getattr(wanted[vehicle_id], name):
                 raise conflict(f"{name} of {vehicle_id}", f"{name} {value!r} for {vehicle_id}")
-    return TickResult(period_id, k, {row.vehicle_id: row.charge_tokens for row in stored})
+    return TickResult(
+        period_id, k, {row.vehicle_id: row.charge_tokens for row in stored}, maneuver_id
+    )
 
 
 def close_period(tx: WriteTx, period_id: str) -> Settlement:

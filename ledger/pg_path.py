@@ -3,10 +3,10 @@
 Every call is ``SELECT * FROM ledger_<operation>(...)`` on an autocommit connection:
 the function runs in the statement's own transaction, so there is no BEGIN and no
 COMMIT to send, and nothing is held between round trips. The functions
-(``ledger/sql/v1/``) raise P0001 with the ``ledger.errors`` class name in
-HINT on an expected failure; ``_translate`` turns that back into the exception. A
-transient failure (lost connection, deadlock, serialization) is retried a bounded
-number of times: every operation is idempotent by its key.
+(``ledger/sql/v1/``, and ``v2/`` where it redefines one) raise P0001 with the
+``ledger.errors`` class name in HINT on an expected failure; ``_translate`` turns that
+back into the exception. A transient failure (lost connection, deadlock, serialization)
+is retried a bounded number of times: every operation is idempotent by its key.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ _OPEN = (
     " %(max)s)"
 )
 _TICK = (
-    "SELECT * FROM ledger_record_tick(%(period)s, %(k)s, %(cost)s, %(vehicles)s::text[],"
+    "SELECT * FROM ledger_record_tick(%(period)s, %(maneuver)s, %(k)s, %(cost)s,"
+    " %(vehicles)s::text[],"
     " %(c)s::float8[], %(m)s::float8[], %(mbar)s::float8[], %(p)s::float8[],"
     " %(e)s::float8[], %(now)s)"
 )
@@ -117,17 +118,23 @@ class PostgresPath:
         return _period_read(period_id, rows)
 
     def record_tick(
-        self, period_id: str, k: int, global_cost: float, rows: list[AssessmentRow], now_us: int
+        self,
+        period_id: str,
+        k: int,
+        global_cost: float,
+        rows: list[AssessmentRow],
+        maneuver_id: str,
+        now_us: int,
     ) -> TickResult:
         found = self._call(_TICK, {
-            "period": period_id, "k": k, "cost": global_cost,
+            "period": period_id, "maneuver": maneuver_id, "k": k, "cost": global_cost,
             "vehicles": [row.vehicle_id for row in rows],
             "c": [row.individual_cost for row in rows], "m": [row.compliance for row in rows],
             "mbar": [row.compliance_avg for row in rows],
             "p": [row.compliance_probability for row in rows],
             "e": [row.error for row in rows], "now": now_us,
         })  # fmt: skip
-        return TickResult(period_id, k, {row[0]: row[1] for row in found})
+        return TickResult(period_id, k, {row[0]: row[1] for row in found}, maneuver_id)
 
     def close_period(self, period_id: str, now_us: int) -> Settlement:
         rows = self._call(_CLOSE, {"period": period_id, "now": now_us,

@@ -118,13 +118,29 @@ def update_charged(conn: Connection, period_id: str, params: list[dict[str, Any]
     )
 
 
-def tick_rows(conn: Connection, period_id: str, k: int) -> list[AssessmentRead]:
+def tick_rows(
+    conn: Connection, period_id: str, k: int, maneuver_id: str = ""
+) -> list[AssessmentRead]:
     rows = conn.execute(
         select(ASSESSMENT)
-        .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k == k)
+        .where(
+            ASSESSMENT.c.period_id == period_id,
+            ASSESSMENT.c.maneuver_id == maneuver_id,
+            ASSESSMENT.c.k == k,
+        )
         .order_by(ASSESSMENT.c.seq)
     ).mappings()
     return [assessment_read(row) for row in rows]
+
+
+def last_k(conn: Connection, period_id: str, maneuver_id: str) -> int | None:
+    """The last tick of the maneuver assessed in the period (None: none yet)."""
+    found: int | None = conn.execute(
+        select(func.max(ASSESSMENT.c.k)).where(
+            ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.maneuver_id == maneuver_id
+        )
+    ).scalar()
+    return found
 
 
 def settlement(conn: Connection, period_id: str) -> Settlement:
@@ -155,23 +171,22 @@ def controller_state(conn: Connection, period_id: str | None) -> ControllerState
         ).scalar()
         if period_id is None:
             return None
+    # each driver's latest assessment in the period, whatever maneuver it was in
     last = (
-        select(ASSESSMENT.c.vehicle_id, func.max(ASSESSMENT.c.k).label("k"))
+        select(func.max(ASSESSMENT.c.seq).label("seq"))
         .where(ASSESSMENT.c.period_id == period_id)
         .group_by(ASSESSMENT.c.vehicle_id)
         .subquery()
     )
     rows = conn.execute(
-        select(ASSESSMENT)
-        .join(last, and_(ASSESSMENT.c.vehicle_id == last.c.vehicle_id, ASSESSMENT.c.k == last.c.k))
-        .where(ASSESSMENT.c.period_id == period_id)
-        .order_by(ASSESSMENT.c.seq)
+        select(ASSESSMENT).join(last, ASSESSMENT.c.seq == last.c.seq).order_by(ASSESSMENT.c.seq)
     ).all()
     if not rows:
         return None
     latest = max(rows, key=lambda row: row.seq)
     return ControllerState(
         period_id=period_id,
+        maneuver_id=latest.maneuver_id,
         k=latest.k,
         global_cost=latest.global_cost,
         individual_cost={row.vehicle_id: row.individual_cost for row in rows},
@@ -182,17 +197,36 @@ def controller_state(conn: Connection, period_id: str | None) -> ControllerState
 
 
 def controller_history(
-    conn: Connection, period_id: str, after_k: int, limit: int
+    conn: Connection, period_id: str, after_k: int, limit: int, maneuver_id: str | None = None
 ) -> Page[ControllerTickRead]:
-    rows = conn.execute(
-        select(ASSESSMENT.c.k, func.min(ASSESSMENT.c.global_cost).label("global_cost"))
-        .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k > after_k)
-        .group_by(ASSESSMENT.c.k)
-        .order_by(ASSESSMENT.c.k)
-        .limit(limit)
-    ).all()
-    items = [ControllerTickRead(row.k, row.global_cost) for row in rows]
-    return Page(items, items[-1].k if len(items) == limit else None)
+    """C(k) per (k, maneuver) in that order; a page holds whole k's (all the maneuvers of
+    one k even past ``limit``), so that ``after_k`` goes on without losing a tick."""
+    where = [ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k > after_k]
+    if maneuver_id is not None:
+        where.append(ASSESSMENT.c.maneuver_id == maneuver_id)
+
+    def ticks(*more: ColumnElement[bool], top: int | None = None) -> list[ControllerTickRead]:
+        query = (
+            select(
+                ASSESSMENT.c.k,
+                ASSESSMENT.c.maneuver_id,
+                func.min(ASSESSMENT.c.global_cost).label("global_cost"),
+            )
+            .where(*where, *more)
+            .group_by(ASSESSMENT.c.k, ASSESSMENT.c.maneuver_id)
+            .order_by(ASSESSMENT.c.k, ASSESSMENT.c.maneuver_id)
+        )
+        rows = conn.execute(query if top is None else query.limit(top)).all()
+        return [ControllerTickRead(row.k, row.global_cost, row.maneuver_id) for row in rows]
+
+    items = ticks(top=limit + 1)
+    if len(items) <= limit:
+        return Page(items, None)
+    cut = items[limit].k  # the first k left out, perhaps in part
+    whole = [item for item in items[:limit] if item.k < cut]
+    if not whole:  # one k fills the page: all of it
+        whole = ticks(ASSESSMENT.c.k == cut)
+    return Page(whole, whole[-1].k)
 
 
 def transfers_page(

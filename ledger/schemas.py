@@ -161,6 +161,8 @@ class AssessmentRead:
     seq: int
     period_id: str
     vehicle_id: str
+    maneuver_id: str
+    """The maneuver whose tick k this is ("" for a tick of no maneuver)."""
     k: int
     global_cost: float
     individual_cost: float
@@ -205,6 +207,7 @@ class TickResult:
     period_id: str
     k: int
     charges_tokens: dict[str, int]
+    maneuver_id: str = ""
 
     @property
     def total_tokens(self) -> int:
@@ -231,6 +234,8 @@ class ControllerState:
     """The feedback loop's state after the last recorded tick of a period."""
 
     period_id: str
+    maneuver_id: str
+    """The maneuver of the period's latest assessment ("" for none)."""
     k: int
     global_cost: float
     individual_cost: dict[str, float]
@@ -243,6 +248,7 @@ class ControllerState:
 class ControllerTickRead:
     k: int
     global_cost: float
+    maneuver_id: str = ""
 
 
 @dataclass(frozen=True)

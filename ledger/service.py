@@ -74,8 +74,10 @@ from ledger.validation import (
     MAX_TICK,
     check_float,
     check_id,
+    check_id_or_derived,
     check_int,
     check_limit,
+    check_maneuver_id,
     check_tokens,
     check_transfer_create,
 )
@@ -322,22 +324,35 @@ class Ledger:
         k: int,
         global_cost: float,
         rows: Sequence[AssessmentRow | Mapping[str, Any]],
+        *,
+        maneuver_id: str = "",
     ) -> TickResult:
-        """Append tick k's assessment of each listed driver and charge the toll.
+        """Append tick k (of ``maneuver_id``) of each listed driver and charge the toll.
 
         ``global_cost`` is C after the tick's update; each row has c_i after it, M_i(k),
         M̄_i(k), P_i(k) and the error (docs/ledger.md, "Controller state").
         The ledger computes each tick's charge with the period's ``ChargeRule``.
-        The same (period, k) again with the same rows returns the first result.
+        A period is a trip: a tick is keyed by (period, maneuver, k) (maneuver "": none),
+        each maneuver's ticks in order; the same key and rows again give the first result.
         From the period's deadline on it takes no charge: ``PeriodExpired``.
         """
         check_id(period_id, "period_id")
+        check_maneuver_id(maneuver_id)
         check_int(k, "k", 0, MAX_TICK)
         global_cost = check_float(global_cost, "global_cost")
         inputs = periods.check_rows(rows)
         if self._pg is not None:
-            return self._pg.record_tick(period_id, k, global_cost, inputs, self._now_us())
-        return self._write(lambda tx: periods.record_tick(tx, period_id, k, global_cost, inputs))
+            return self._pg.record_tick(
+                period_id, k, global_cost, inputs, maneuver_id, self._now_us()
+            )
+        return self._write(
+            lambda tx: periods.record_tick(tx, period_id, k, global_cost, inputs, maneuver_id)
+        )
+
+    def last_tick(self, period_id: str, maneuver_id: str = "") -> int | None:
+        """The last tick k of the maneuver assessed in the period (None: none yet)."""
+        check_id(period_id, "period_id")
+        return self._read(lambda conn: queries.last_k(conn, period_id, maneuver_id))
 
     def close_period(self, period_id: str) -> Settlement:
         """Settle a period: charges posted and moved to the pool, the rest voided back.
@@ -395,14 +410,22 @@ class Ledger:
         return found
 
     def controller_history(
-        self, period_id: str, *, after_k: int = -1, limit: int = 100
+        self,
+        period_id: str,
+        *,
+        after_k: int = -1,
+        limit: int = 100,
+        maneuver_id: str | None = None,
     ) -> Page[ControllerTickRead]:
-        """C(k) of each recorded tick, in order, one page at a time."""
+        """C(k) of each recorded tick (of each maneuver, or of one) by k, a page at a time."""
         check_id(period_id, "period_id")
+        check_maneuver_id(maneuver_id)
         check_int(after_k, "after_k", -1, MAX_TICK)
         check_limit(limit)
         self.get_period(period_id)
-        return self._read(lambda conn: queries.controller_history(conn, period_id, after_k, limit))
+        return self._read(
+            lambda conn: queries.controller_history(conn, period_id, after_k, limit, maneuver_id)
+        )
 
     # ---------------------------------------------------------------- audit
 
@@ -563,15 +586,6 @@ def create_ledger(url: str, *, create_schema: bool = True, **options: Any) -> Le
         ledger.create_schema()
     ledger.setup()
     return ledger
-
-
-def check_id_or_derived(transfer_id: Any) -> str:
-    """Client ids, or the ledger's own ``period:kind:vehicle`` ids."""
-    if not isinstance(transfer_id, str) or not transfer_id:
-        raise InvalidInput("transfer_id must be a non-empty string")
-    for part in transfer_id.split(":"):
-        check_id(part, "transfer_id part")
-    return transfer_id
 
 
 __all__ = [

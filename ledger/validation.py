@@ -92,3 +92,18 @@ __all__ = [
     "check_tokens",
     "check_transfer_create",
 ]
+
+
+def check_id_or_derived(transfer_id: Any) -> str:
+    """Client ids, or the ledger's own ``period:kind:vehicle`` ids."""
+    if not isinstance(transfer_id, str) or not transfer_id:
+        raise InvalidInput("transfer_id must be a non-empty string")
+    for part in transfer_id.split(":"):
+        check_id(part, "transfer_id part")
+    return transfer_id
+
+
+def check_maneuver_id(value: Any) -> None:
+    """A maneuver id, or "" (or None where allowed) for none."""
+    if value is not None and value != "":
+        check_id(value, "maneuver_id")

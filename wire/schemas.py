@@ -129,8 +129,9 @@ Tokens = Annotated[int, Field(ge=0, le=10**15)]
 
 class PeriodCreate(_In):
     period_id: str = ID
-    cav_id: str = ID
-    """The CAV whose maneuver the period is for: no other CAV may run one in it."""
+    cav_id: str | None = Field(default=None, pattern=ID_REGEX)
+    """The CAV whose maneuvers the period is for (no other CAV may run one in it); none:
+    a trip of its drivers, in which any CAV's maneuvers may assess them."""
     tolls_tokens: dict[StationKey, Tokens] = Field(
         min_length=1, max_length=1000, json_schema_extra={"additionalProperties": False}
     )
@@ -284,11 +285,13 @@ class SettlementRead(_Out):
 
 
 class AssessmentRead(_Out):
-    """One driver's assessment at tick k (C and c_i after the tick's update)."""
+    """One driver's assessment at tick k of a maneuver (C and c_i after the tick's update).
+    A period is a trip: its maneuvers number their ticks each from 0."""
 
     seq: int
     period_id: str
     vehicle_id: str
+    maneuver_id: str = Field(description='the maneuver of tick k ("" for none)')
     k: int
     global_cost: float
     individual_cost: float
@@ -303,6 +306,7 @@ class AssessmentRead(_Out):
 class ControllerTickRead(_Out):
     k: int
     global_cost: float
+    maneuver_id: str = Field("", description='the maneuver of tick k ("" for none)')
 
 
 class VerifyRead(_Out):

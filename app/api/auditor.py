@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 from pydantic import BaseModel
 
 from app.api.deps import (
@@ -18,6 +18,7 @@ from app.api.deps import (
     TickPageDep,
 )
 from app.api.operator import vehicle_read
+from registry import ID_REGEX
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
@@ -101,10 +102,17 @@ def period_transfers(
 
 @router.get("/periods/{period_id}/controller", operation_id="list_period_controller")
 def controller_history(
-    period_id: PeriodId, sp: PlannerDep, page: TickPageDep, _: Auditor
+    period_id: PeriodId,
+    sp: PlannerDep,
+    page: TickPageDep,
+    _: Auditor,
+    maneuver_id: Annotated[
+        str | None, Query(pattern=ID_REGEX, description="only this maneuver's ticks")
+    ] = None,
 ) -> Page[ControllerTickRead]:
-    """C(k) of the period, tick by tick."""
-    found = sp.views.controller_history(period_id, page.after, page.limit)
+    """C(k) of the period, tick by tick (a period is a trip: each of its maneuvers has its
+    ticks k = 0, 1, ...; a page holds whole k's)."""
+    found = sp.views.controller_history(period_id, page.after, page.limit, maneuver_id)
     return Page[ControllerTickRead](**page_of(found, ControllerTickRead))
 
 

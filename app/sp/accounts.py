@@ -51,21 +51,24 @@ class Accounts:
         ]
         return self.ledger.transfer_batch(items)
 
-    def open_period(self, period_id: str, tolls: dict[str, int], cav_id: str) -> PeriodRead:
-        """Open a period for one CAV's maneuver, under the charge rule in force (the ledger
-        freezes it): only that CAV may run a maneuver in it."""
-        cav = self.registry.vehicles.get(cav_id)
-        if cav.station_type != "CAV":
-            raise Conflict(f"{cav_id!r} is not a CAV: a period is opened for a CAV's maneuver")
-        self.registry.maneuvers.bind_period(period_id, cav_id)
+    def open_period(
+        self, period_id: str, tolls: dict[str, int], cav_id: str | None = None
+    ) -> PeriodRead:
+        """Open a driving period (a trip of its drivers: any number of maneuvers assess
+        them in it) under the charge rule in force (the ledger freezes it); with
+        ``cav_id``, only that CAV's maneuvers may use it."""
+        if cav_id is not None:
+            cav = self.registry.vehicles.get(cav_id)
+            if cav.station_type != "CAV":
+                raise Conflict(f"{cav_id!r} is not a CAV: a period is opened for a CAV")
+            self.registry.maneuvers.bind_period(period_id, cav_id)
         _, config = self.parameters.current()
         return self.ledger.open_period(period_id, tolls, rule=self.parameters.charge_rule(config))
 
     def close_period(self, period_id: str) -> Settlement:
-        """Settle the period: charges to the pool, the rest of every toll back. A tick its
-        maneuver stored but did not assess (a crash) is assessed first."""
-        maneuver = self.registry.maneuvers.of_period(period_id)
-        if maneuver is not None:
+        """Settle the period: charges to the pool, the rest of every toll back. A tick one
+        of its maneuvers stored but did not assess (a crash) is assessed first."""
+        for maneuver in self.registry.maneuvers.of_period(period_id):
             self.maneuvers.catch_up(maneuver)
         return self.ledger.close_period(period_id)
 

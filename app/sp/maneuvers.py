@@ -19,7 +19,13 @@ from app.limits import PerVehicle
 from app.settings import Settings
 from app.sp.measure import Measurement, Measurer
 from app.sp.parameters import ManeuverSetup, Parameters
-from ledger.errors import AlreadyExists, ConflictingUpdate, InvalidInput, PeriodClosed
+from ledger.errors import (
+    AlreadyExists,
+    ConflictingUpdate,
+    InvalidInput,
+    NotFound,
+    PeriodClosed,
+)
 from ledger.schemas import AssessmentRow, PeriodRead
 from ledger.service import Ledger
 from planner.maneuver import LaneChangeProcess, VehicleInfo
@@ -131,11 +137,7 @@ class Maneuvers:
         process = LaneChangeProcess(
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
         )
-        if continue_from_period is not None:
-            previous = self.ledger.controller_state(continue_from_period)
-            process.compliance.seed(
-                previous.global_cost, previous.individual_cost, previous.compliance_avg
-            )
+        self._carry_over(process, period_id, continue_from_period)
         created = self.registry.maneuvers.create(
             maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config,
             mode.value,
@@ -144,6 +146,26 @@ class Maneuvers:
             self.tick_on_clock(maneuver_id, start_s, time.perf_counter())
             return self.registry.maneuvers.get(maneuver_id)
         return created
+
+    def _carry_over(
+        self, process: LaneChangeProcess, period_id: str | None, continue_from: str | None
+    ) -> None:
+        """A period is a trip: a maneuver in a period that assessed others before starts
+        from the feedback loop's state there (C of the period's latest tick, each driver's
+        latest c_i and M-bar_i, whatever maneuver they were in); ``continue_from`` names
+        another period to start from instead (a driver's earlier trip)."""
+        source = continue_from if continue_from is not None else period_id
+        if source is None:
+            return
+        try:
+            previous = self.ledger.controller_state(source)
+        except NotFound:
+            if continue_from is not None:
+                raise
+            return  # the period's first maneuver starts from the scenario's C and c_i
+        process.compliance.seed(
+            previous.global_cost, previous.individual_cost, previous.compliance_avg
+        )
 
     def _wall_start(self, reported_s: float, delta_s: float) -> float:
         """t_0 of a wall maneuver: C's latest report on the road's Delta grid."""
@@ -159,14 +181,13 @@ class Maneuvers:
 
     def _open_period(self, period_id: str, cav_id: str) -> PeriodRead:
         period = self.ledger.get_period(period_id)  # NotFound when unknown
-        if self.registry.maneuvers.period_cav(period_id) != cav_id:
+        bound = self.registry.maneuvers.period_cav(period_id)
+        if bound is not None and bound != cav_id:  # None: a period any CAV's maneuver uses
             raise Forbidden(f"period {period_id!r} is not opened for {cav_id!r}")
         if not period.is_open:
             raise Conflict(f"period {period_id!r} is {period.status}")
         if period.expires_at_us <= int(self.clock() * 1_000_000):
             raise Conflict(f"period {period_id!r} is past its deadline (it expires to a refund)")
-        if period.last_k is not None:
-            raise Conflict(f"period {period_id!r} has assessed another maneuver already")
         return period
 
     def _participants(
@@ -431,13 +452,10 @@ class Maneuvers:
         return self.end(maneuver, "aborted by the operator")
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
-        """End the maneuver early: its last tick assessed first, its period released when
-        it assessed nothing there (the ledger numbers a period's ticks by one maneuver)."""
+        """End the maneuver early: its last tick assessed first (its period goes on: the
+        trip's other maneuvers use it)."""
         self.catch_up(maneuver)
-        free = (
-            maneuver.period_id is None or self.ledger.get_period(maneuver.period_id).last_k is None
-        )
-        ended = self.registry.maneuvers.end(maneuver, reason, free_period=free)
+        ended = self.registry.maneuvers.end(maneuver, reason)
         for listener in self.listeners:
             listener.ended(ended, reason)
         return ended
@@ -455,7 +473,10 @@ class Maneuvers:
         if maneuver.period_id is None or not self.humans(maneuver):
             return
         period = self.ledger.get_period(maneuver.period_id)
-        if not period.is_open or (period.last_k is not None and period.last_k >= k):
+        if not period.is_open:
+            return
+        last = self.ledger.last_tick(maneuver.period_id, maneuver.maneuver_id)
+        if last is not None and last >= k:
             return
         stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
         if stored is not None:
@@ -496,7 +517,11 @@ class Maneuvers:
             return
         try:
             self.ledger.record_assessments(
-                maneuver.period_id, record.k, record.assessment.global_cost, rows
+                maneuver.period_id,
+                record.k,
+                record.assessment.global_cost,
+                rows,
+                maneuver_id=maneuver.maneuver_id,
             )
         except PeriodClosed:
             pass  # the operator settled the period: the rest of the maneuver is not charged

@@ -133,9 +133,11 @@ class Views:
         return self.ledger.period_transfers(period_id, after_seq=after, limit=limit)
 
     def controller_history(
-        self, period_id: str, after_k: int, limit: int
+        self, period_id: str, after_k: int, limit: int, maneuver_id: str | None = None
     ) -> Page[ControllerTickRead]:
-        return self.ledger.controller_history(period_id, after_k=after_k, limit=limit)
+        return self.ledger.controller_history(
+            period_id, after_k=after_k, limit=limit, maneuver_id=maneuver_id
+        )
 
     def verify(self) -> VerifyReport:
         return self.ledger.verify()

@@ -15,8 +15,9 @@ class ManeuverRow(Base):
     maneuver_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
     cav_id: Mapped[str] = mapped_column(String(ID_LENGTH), ForeignKey("sp_vehicles.vehicle_id"))
     obstacle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
-    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), unique=True)
-    """One maneuver per period: the ledger numbers a period's ticks by its k."""
+    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
+    """The driving period the maneuver's drivers are assessed in (a period is a trip:
+    many maneuvers run in one)."""
     participants_json: Mapped[str] = mapped_column(Text)
     config_json: Mapped[str] = mapped_column(Text)
     """The parameters in force when the maneuver started; it keeps them to the end."""

@@ -81,14 +81,6 @@ class ManeuverStore:
                 select(ManeuverRow.maneuver_id).where(ManeuverRow.maneuver_id == maneuver_id)
             ).first():
                 raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
-            if period_id is not None:
-                other = conn.execute(
-                    select(ManeuverRow.maneuver_id).where(ManeuverRow.period_id == period_id)
-                ).first()
-                if other is not None:  # the ledger numbers a period's ticks by one maneuver's k
-                    raise AlreadyExists(
-                        f"period {period_id!r} belongs to maneuver {other.maneuver_id!r}"
-                    )
             now = self._now_us()
             bound = conn.execute(
                 select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
@@ -207,13 +199,12 @@ class ManeuverStore:
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
 
-    def end(self, maneuver: ManeuverRecord, reason: str, free_period: bool) -> ManeuverRecord:
+    def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
         """End a maneuver early (phase failed, the reason kept), if nobody ticked it in
-        between; ``free_period`` releases its period for another maneuver."""
+        between."""
 
         def write(conn: Connection) -> ManeuverRecord:
             snapshot = {**maneuver.snapshot, "phase": "failed"}
-            period_id = None if free_period else maneuver.period_id
             done = conn.execute(
                 update(ManeuverRow)
                 .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
@@ -223,7 +214,6 @@ class ManeuverStore:
                     version=maneuver.version + 1,
                     snapshot_json=_dumps(snapshot),
                     ended_reason=reason[:200],
-                    period_id=period_id,
                     updated_at_us=self._now_us(),
                 )
             )
@@ -231,7 +221,7 @@ class ManeuverStore:
                 raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
             return replace(
                 maneuver, phase="failed", version=maneuver.version + 1, snapshot=snapshot,
-                ended_reason=reason[:200], period_id=period_id,
+                ended_reason=reason[:200],
             )  # fmt: skip
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
@@ -302,14 +292,16 @@ class ManeuverStore:
 
         return transactions.read(self.engine, read)
 
-    def of_period(self, period_id: str) -> ManeuverRecord | None:
-        """The maneuver that runs (or ran) in the period."""
+    def of_period(self, period_id: str) -> list[ManeuverRecord]:
+        """The maneuvers that run (or ran) in the period (a trip), oldest first."""
 
-        def read(conn: Connection) -> ManeuverRecord | None:
-            row = conn.execute(
-                select(ManeuverRow).where(ManeuverRow.period_id == period_id)
-            ).first()
-            return None if row is None else _record(row)
+        def read(conn: Connection) -> list[ManeuverRecord]:
+            rows = conn.execute(
+                select(ManeuverRow)
+                .where(ManeuverRow.period_id == period_id)
+                .order_by(ManeuverRow.created_at_us, ManeuverRow.maneuver_id)
+            )
+            return [_record(row) for row in rows]
 
         return transactions.read(self.engine, read)
 

@@ -227,28 +227,55 @@ def _drive(road: Road, ticks: int, start_k: int = 0) -> list[int]:
     return statuses
 
 
-def test_a_period_serves_one_maneuver_and_must_be_open(api: TestClient) -> None:
+def test_a_period_is_a_trip_that_many_maneuvers_assess_in(api: TestClient) -> None:
+    """Two maneuvers one after another in one period: each numbers its ticks from 0, the
+    second starts from the feedback state the first left (C and B's c_i, M-bar_i), and a
+    closed period takes no maneuver."""
     road = Road(api, desired_speed_mps=28.0)
     road.fund_and_open({"B": 20})
     road.send("B", 0.0, -50.0, 4.0, 28.0)
     road.send("C", 0.0, 0.0, 0.0, 25.0)
     road.send("U", 0.0, 40.0, 0.0, 25.0)
     assert road.start("p1").status_code == 201
-    other = {"maneuver_id": "m2", "obstacle_id": "U", "period_id": "p1"}
-    r = api.post("/v1/maneuvers", json=other, headers=road.auth["C"])
-    assert r.status_code == 409 and "m1" in r.json()["detail"], r.text  # before any tick
     assert _drive(road, 2, start_k=0) == [200, 200]
-    r = api.post("/v1/maneuvers", json=other, headers=road.auth["C"])
-    assert r.status_code == 409, r.text
-    assert api.post("/v1/periods/p1/close", headers=OPERATOR).status_code == 200
+    sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
+    left = sp.ledger.controller_state("p1")
+    assert left.maneuver_id == "m1" and left.k == 1
+    assert api.post("/v1/maneuvers/m1/abort", headers=OPERATOR).status_code == 200
+    second = {"maneuver_id": "m2", "obstacle_id": "U", "period_id": "p1"}
+    r = api.post("/v1/maneuvers", json=second, headers=road.auth["C"])
+    assert r.status_code == 201, r.text
+    seeded = sp.registry.maneuvers.get("m2").snapshot["compliance"]
+    assert seeded["global_cost"] == left.global_cost
+    assert seeded["individual_cost"]["B"] == left.individual_cost["B"]
+    assert seeded["compliance_avg"]["B"] == left.compliance_avg["B"]
+    for k, t in ((0, 0.1), (1, 0.2)):
+        if k:
+            road.send("B", t, -50.0 + 28.0 * t, 4.0, 28.0)
+            road.send("C", t, 25.0 * t, 0.0, 25.0)
+            road.send("U", t, 40.0 + 25.0 * t, 0.0, 25.0)
+        tick = api.post("/v1/maneuvers/m2/ticks", json={"time_s": t}, headers=road.auth["C"])
+        assert tick.status_code == 200, tick.text
+    rows = api.get("/v1/periods/p1/assessments", headers=OPERATOR).json()["items"]
+    assert [(a["maneuver_id"], a["k"]) for a in rows] == [
+        ("m1", 0),
+        ("m1", 1),
+        ("m2", 0),
+        ("m2", 1),
+    ]
+    history = api.get("/v1/periods/p1/controller?maneuver_id=m2", headers=OPERATOR).json()
+    assert [(t["maneuver_id"], t["k"]) for t in history["items"]] == [("m2", 0), ("m2", 1)]
+    charged = sum(a["charge_tokens"] for a in rows)
+    settled = api.post("/v1/periods/p1/close", headers=OPERATOR).json()
+    assert settled["refunded_tokens"]["B"] == 20 - charged
     r = api.post(
         "/v1/periods",
-        json={"period_id": "p2", "cav_id": "C", "tolls_tokens": {"B": 5}},
+        json={"period_id": "p2", "tolls_tokens": {"B": 5}},  # no CAV: any CAV's maneuvers
         headers=OPERATOR,
     )
     assert r.status_code == 201, r.text
     assert api.post("/v1/periods/p2/close", headers=OPERATOR).status_code == 200
-    closed = other | {"maneuver_id": "m3", "period_id": "p2"}
+    closed = second | {"maneuver_id": "m3", "period_id": "p2"}
     r = api.post("/v1/maneuvers", json=closed, headers=road.auth["C"])
     assert r.status_code == 409 and "closed" in r.json()["detail"], r.text
 

@@ -289,3 +289,42 @@ def test_0007_carries_an_existing_journal_over_and_back(empty_url: str) -> None:
         assert tuple(after) == (4, before)  # the old chain recomputes to the same head
     finally:
         engine.dispose()
+
+
+def test_0010_keeps_the_rows_of_no_maneuver_and_refuses_to_merge_two(empty_url: str) -> None:
+    """Rows written before maneuver ids (maneuver "") keep their key and hash across 0010
+    both ways; once a period holds ticks of two maneuvers, going back is refused."""
+    config = alembic_config(empty_url)
+    command.upgrade(config, "head")
+    engine = make_engine(empty_url)
+    row = {"vehicle_id": "h1", "individual_cost": 0.1, "compliance": 0.5,
+           "compliance_avg": 0.5, "compliance_probability": 0.4, "error": 0.2}  # fmt: skip
+    try:
+        ledger = Ledger(engine)
+        ledger.setup()
+        ledger.create_wallet("h1")
+        ledger.top_up("h1", 100, transfer_id="t-1")
+        ledger.open_period("P", {"h1": 50})
+        ledger.record_assessments("P", 0, 0.2, [row])
+        ledger.record_assessments("P", 1, 0.3, [row])
+        assert ledger.verify().clean
+        command.downgrade(config, "0009")
+        with engine.connect() as conn:
+            keys = conn.execute(text("SELECT period_id, vehicle_id, k FROM ledger_assessments"
+                                     " ORDER BY seq")).all()  # fmt: skip
+        assert [tuple(key) for key in keys] == [("P", "h1", 0), ("P", "h1", 1)]
+        command.upgrade(config, "head")
+        ledger = Ledger(engine)
+        assert ledger.verify().clean  # the same hashes, recomputed with maneuver ""
+        # a trip: two maneuvers number their ticks each from 0 in the same period
+        ledger.record_assessments("P", 0, 0.2, [row], maneuver_id="m-1")
+        ledger.record_assessments("P", 0, 0.2, [row], maneuver_id="m-2")
+        assert ledger.verify().clean
+        try:
+            command.downgrade(config, "0009")
+        except RuntimeError as exc:
+            assert "several maneuvers" in str(exc)
+        else:
+            raise AssertionError("a downgrade merged the ticks of two maneuvers")
+    finally:
+        engine.dispose()

@@ -242,6 +242,54 @@ def test_assessment_replay_conflict_and_order(ledger: Ledger, fund) -> None:
     assert ledger.verify().clean
 
 
+def test_a_period_is_a_trip_over_many_maneuvers(ledger: Ledger, fund) -> None:
+    """Each maneuver numbers its ticks from 0 in the period; replays, conflicts and order
+    are per maneuver; the charges of all add up within the toll, and the controller's
+    state is each driver's latest row, whatever maneuver it was in."""
+    fund({"h1": 100, "h2": 100})
+    ledger.open_period("trip", {"h1": 50, "h2": 50})
+    first = ledger.record_assessments("trip", 0, 0.2, [row("h1", 0.2)], maneuver_id="m-1")
+    ledger.record_assessments("trip", 2, 0.3, [row("h1", 0.2, 0.1)], maneuver_id="m-1")
+    other = ledger.record_assessments(
+        "trip", 0, 0.1, [row("h1", 0.5), row("h2", 1.0)], maneuver_id="m-2"
+    )
+    assert (first.maneuver_id, other.maneuver_id) == ("m-1", "m-2")
+    assert ledger.record_assessments("trip", 0, 0.2, [row("h1", 0.2)], maneuver_id="m-1") == first
+    with pytest.raises(IdempotencyConflict, match="of maneuver m-2") as conflict:
+        ledger.record_assessments("trip", 0, 0.2, [row("h1", 0.5), row("h2", 1.0)],
+                                  maneuver_id="m-2")  # fmt: skip
+    assert conflict.value.field == "global_cost"
+    with pytest.raises(OutOfOrder, match="of maneuver m-1"):
+        ledger.record_assessments("trip", 1, 0.2, [row("h1", 0.1)], maneuver_id="m-1")
+    ledger.record_assessments("trip", 0, 0.3, [row("h1", 0.2)], maneuver_id="m-3")
+    with pytest.raises(InvalidInput):
+        ledger.record_assessments("trip", 1, 0.2, [row("h1", 0.1)], maneuver_id="bad id")
+    state = ledger.controller_state("trip")
+    assert (state.maneuver_id, state.k, state.global_cost) == ("m-3", 0, 0.3)
+    assert state.last_k_by_vehicle == {"h1": 0, "h2": 0}
+    history = ledger.controller_history("trip", limit=2)  # one k alone fills the page
+    assert [(t.k, t.maneuver_id) for t in history.items] == [(0, "m-1"), (0, "m-2"), (0, "m-3")]
+    rest = ledger.controller_history("trip", after_k=history.next_after or 0, limit=2)
+    assert [(t.k, t.maneuver_id, t.global_cost) for t in rest.items] == [(2, "m-1", 0.3)]
+    assert rest.next_after is None
+    only = ledger.controller_history("trip", maneuver_id="m-2").items
+    assert [(t.k, t.global_cost) for t in only] == [(0, 0.1)]
+    charged = {t.vehicle_id: t.charged_tokens for t in ledger.get_period("trip").tolls}
+    rows = ledger.period_assessments("trip").items
+    assert {(r.maneuver_id, r.k, r.vehicle_id) for r in rows} == {
+        ("m-1", 0, "h1"),
+        ("m-1", 2, "h1"),
+        ("m-2", 0, "h1"),
+        ("m-2", 0, "h2"),
+        ("m-3", 0, "h1"),
+    }
+    assert charged["h1"] == sum(r.charge_tokens for r in rows if r.vehicle_id == "h1") > 0
+    settled = ledger.close_period("trip")
+    assert settled.refunded_tokens["h1"] == 50 - charged["h1"]
+    assert settled.refunded_tokens["h2"] == 50 - charged["h2"]
+    assert ledger.verify().clean
+
+
 def test_closed_and_expired_periods_take_no_writes(ledger: Ledger, fund, clock) -> None:
     fund({"h1": 100})
     ledger.open_period("p1", {"h1": 10})
