@@ -28,6 +28,9 @@ class RunResult:
     """The ledger's verdict after the run (runs through the service only)."""
     tokens: dict[str, dict[str, int]] = field(default_factory=dict)
     """Each human driver's tokens committed, forfeited and refunded (through the service)."""
+    participants: list[list[str]] = field(default_factory=list)
+    """Who took part after each tick, as the service stored it: C, U and S(t_k) (runs
+    through the service on the stepped clock only; empty otherwise)."""
 
     @property
     def last(self) -> TickRecord:

@@ -472,6 +472,8 @@ def random_scenario(
     at 22-25 m/s somewhere beside the fast-lane platoon, U 40-60 m ahead of it at 20-23 m/s.
     Not every draw is feasible: that is part of what it is for.
     """
+    if seed < 0:
+        raise ValueError("the seed must be a non-negative integer")
     if fast_lane_count < 1:
         raise ValueError("M must be at least 1")
     if not 0.0 <= cav_share <= 1.0:

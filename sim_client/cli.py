@@ -212,6 +212,8 @@ def _scenario(
     if positional and option and positional != option:
         raise Failure(f"two scenarios given: {positional} and --scenario {option}")
     name = positional or option or "paper"
+    if seed is not None and seed < 0:
+        raise Failure(f"--seed {seed}: a seed is a non-negative integer")
     if name == "random":
         scenario = random_scenario(0 if seed is None else seed, 5, 0.5, load_scenario())
     else:

@@ -17,6 +17,7 @@ from planner.compliance import ControllerMode
 from sim.results import RunResult
 from sim.scenario import Scenario, ScenarioError
 from sim_client.figures import plot_compliance, plot_positions, plot_probability
+from sim_client.membership import write_membership
 
 # What the paper reports (Sec. IV), for side-by-side tables on its own scenario.
 PAPER: dict[str, Any] = {
@@ -105,6 +106,7 @@ def write_run(result: RunResult, out: Path) -> dict[str, Any]:
     plot_positions(result, out / "x_t.png")
     plot_compliance(result, out / "compliance.png")
     plot_probability([result], out / "probability.png")
+    write_membership(result, out)  # S(t) per tick, when the service recorded it
     (out / "summary.md").write_text(run_markdown(result.scenario, summary), encoding="utf-8")
     return summary
 
@@ -336,7 +338,7 @@ def _write_series_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     if not rows:
         path.write_text("", encoding="utf-8")
         return
-    ids = sorted(rows[0]["Mbar"])
+    ids = sorted({vid for row in rows for vid in row["Mbar"]})  # S(t) may change
     fields = ["t_s", "C"] + [f"{name}_{i}" for name in ("c", "M", "Mbar", "P", "e") for i in ids]
     with path.open("w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle)

@@ -4,8 +4,10 @@ position), an infeasible maneuver marked; and the maneuver as an animated GIF.""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -99,6 +101,17 @@ def plot_positions(result: RunResult, path: Path) -> None:
     _finish(fig, axes, path)
 
 
+def agents_of(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Every agent measured at some tick, in the order they were first measured (S(t)
+    changes: an agent that joined or left is measured at some ticks only)."""
+    return list(dict.fromkeys(vid for r in rows for vid in r["Mbar"]))
+
+
+def _at(values: dict[str, float], vehicle_id: str) -> float:
+    """An agent's value at a tick, NaN (a gap in its line) when it was not in S(t)."""
+    return values.get(vehicle_id, math.nan)
+
+
 def plot_compliance(result: RunResult, path: Path) -> None:
     """Fig. 4: M̄_i(k) of every agent, C(k), and c_i(k) of the human drivers."""
     rows = result.series()["compliance"]
@@ -106,16 +119,18 @@ def plot_compliance(result: RunResult, path: Path) -> None:
     colours = vehicle_colours(result.scenario)
     humans = [v.id for v in result.scenario.fast_lane if v.kind == "HDV"]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.0))
-    for vid in rows[0]["Mbar"] if rows else []:
+    for vid in agents_of(rows):
         axes[0].plot(
-            t, [r["Mbar"][vid] for r in rows], color=colours[vid], label=label(result, vid)
+            t, [_at(r["Mbar"], vid) for r in rows], color=colours[vid], label=label(result, vid)
         )
     axes[0].set(ylabel=r"$\bar{M}_i(k)$ [-]", title=r"Compliance behaviour $\bar{M}_i$")
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].plot(t, [r["C"] for r in rows], color="k", label="$C(k)$")
     axes[1].set(ylabel="$C(k)$ [-]", title="Global cost $C(k)$ (eq. 1)")
     for vid in humans:
-        axes[2].plot(t, [r["c"][vid] for r in rows], color=colours[vid], label=label(result, vid))
+        axes[2].plot(
+            t, [_at(r["c"], vid) for r in rows], color=colours[vid], label=label(result, vid)
+        )
     axes[2].set(ylabel="$c_i(k)$ [-]", title="Individual costs $c_i(k)$ (eq. 2)")
     for ax in axes:
         _t_lateral(ax, result)
@@ -136,7 +151,10 @@ def plot_probability(results: Sequence[RunResult], path: Path) -> None:
         for v in result.scenario.fast_lane:
             if v.kind == "HDV":
                 ax.plot(
-                    t, [r["P"][v.id] for r in rows], color=colours[v.id], label=label(result, v.id)
+                    t,
+                    [_at(r["P"], v.id) for r in rows],
+                    color=colours[v.id],
+                    label=label(result, v.id),
                 )
         ax.set_ylim(-0.05, 1.05)
         ax.set(ylabel="$P_i(k)$ [-]", title=f"$P_i$, controllers: {result.mode}")

@@ -125,8 +125,12 @@ def play(
     period = run_id if humans else None
     if period is not None:
         operator.open_period(period, {h: toll_tokens for h in humans}, scenario.merging.id)
+    members: list[list[str]] = []
     try:
-        records = _maneuver(fleet, world, scenario, run_id, period, continue_from_period, progress)
+        records = _maneuver(
+            fleet, world, scenario, run_id, period, continue_from_period, progress,
+            lambda: members.append(service.auditor.maneuver(run_id).participants),
+        )  # fmt: skip
     except BaseException:
         if period is not None:
             _close_after_interruption(service, period)
@@ -145,7 +149,10 @@ def play(
     fleet.clock_s = world.time_s + 5.0
     fleet.runs += 1
     trace = world.trace.shifted(-start_s)
-    return RunResult(scenario, mode, records, trace, ledger_verified=verified, tokens=tokens)
+    return RunResult(
+        scenario, mode, records, trace, ledger_verified=verified, tokens=tokens,
+        participants=members,
+    )  # fmt: skip
 
 
 def _close_after_interruption(service: Service, period_id: str) -> None:
@@ -166,13 +173,14 @@ def _maneuver(
     period_id: str | None,
     continue_from_period: str | None,
     progress: Callable[[int], None] | None,
+    ticked: Callable[[], None],
 ) -> list[TickRecord]:
-    """Report at t_0, ask for the lane change, drive the ticks."""
+    """Report at t_0, ask for the lane change, drive the ticks (``ticked`` after each)."""
     _report_all(fleet, world)
     fleet.vehicles[scenario.merging.id].request_lane_change(
         run_id, scenario.obstacle.id, period_id, continue_from_period
     )
-    return _drive(fleet, world, scenario, run_id, progress)
+    return _drive(fleet, world, scenario, run_id, progress, ticked)
 
 
 def _register(service: Service, scenario: Scenario, fleet: Fleet) -> None:
@@ -198,6 +206,7 @@ def _drive(
     scenario: Scenario,
     run_id: str,
     progress: Callable[[int], None] | None,
+    ticked: Callable[[], None],
 ) -> list[TickRecord]:
     """C asks for each t_k, the world answers the records, until the maneuver ends."""
     cav, delta = fleet.vehicles[scenario.merging.id], scenario.maneuver.sampling_period_s
@@ -205,6 +214,7 @@ def _drive(
     for k in range(max_ticks(scenario)):
         record = cav.tick(run_id, world.time_s).record
         records.append(record)
+        ticked()
         if progress is not None:
             progress(k)
         if record.phase.ended:
