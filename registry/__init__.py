@@ -34,7 +34,7 @@ from registry.reports.records import (
     Outcome,
     StateReport,
 )
-from registry.reports.service import ReportStore
+from registry.reports.service import Around, ReportStore
 from registry.vehicles.records import STATION_TYPES, VehicleRecord
 from registry.vehicles.service import VehicleStore
 
@@ -63,6 +63,7 @@ class Registry:
 
 
 __all__ = [
+    "Around",
     "ID_REGEX",
     "MAX_BATCH_REPORTS",
     "MAX_OBSERVATIONS",

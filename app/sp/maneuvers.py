@@ -34,9 +34,11 @@ from planner.merging import candidate_set
 from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
 from planner.vehicles import FAST_LANE, VehicleKind, lane_index
-from registry import ManeuverRecord, Registry, StoredTick
+from registry import Around, ManeuverRecord, Registry, StateReport, StoredTick
 from wire.clock import ClockMode, road_time_s
 
+MAX_REMEMBERED = 100_000
+"""Maneuvers whose last assessed tick a process remembers, at most."""
 MAX_TICK_ATTEMPTS = 3
 """How often a tick is decided again after another SP process stored the same maneuver's
 tick first (each attempt replays what that process stored)."""
@@ -93,6 +95,9 @@ class Maneuvers:
             "lane-change and tick requests",
         )
         self.listeners: list[Listener] = []
+        self._assessed: dict[str, int] = {}
+        """The last tick of each maneuver this process assessed (or found nothing to
+        assess in): the next tick need not ask the ledger whether a crash lost it."""
 
     # -- Step 1 --------------------------------------------------------------------------
 
@@ -274,13 +279,14 @@ class Maneuvers:
             done = self._replayed(maneuver, time_s)
             if done is not None:
                 return done
-            lost = self._lost(maneuver, time_s)
+            read = self._read(maneuver, time_s)
+            lost = self._lost(maneuver, time_s, read.latest)
             try:
                 if lost:
                     self.end(maneuver, f"lost: no report from {', '.join(lost)} "
                              f"for over {self._lost_after_s(maneuver):g} s")  # fmt: skip
                     return Lost(lost)
-                return self._advance(maneuver, time_s, started, wait=False)
+                return self._advance(maneuver, time_s, started, wait=False, read=read)
             except ConflictingUpdate:
                 continue
         raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere")
@@ -301,10 +307,21 @@ class Maneuvers:
         delta = self.parameters.setup(maneuver.config).sampling_period_s
         return self.settings.lost_after_periods * delta
 
-    def _lost(self, maneuver: ManeuverRecord, time_s: float) -> list[str]:
+    def _read(self, maneuver: ManeuverRecord, time_s: float) -> Around:
+        """What the tick at t_k reads, in one read: the latest reports of the participants
+        and of every vehicle in range of C and U, their history and the observations."""
+        setup = self.parameters.setup(maneuver.config)
+        window = self.measurer.window_s(setup.sampling_period_s)
+        return self.registry.reports.around(
+            maneuver.cav_id, maneuver.obstacle_id, setup.sensor_rear_m, setup.sensor_front_m,
+            maneuver.participants, time_s - window, time_s + window,
+        )  # fmt: skip
+
+    def _lost(
+        self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
+    ) -> list[str]:
         """The participants not heard from within the bound before t_k."""
         oldest = time_s - self._lost_after_s(maneuver)
-        latest = self.registry.reports.latest(list(maneuver.participants))
         return [
             v
             for v in maneuver.participants
@@ -334,16 +351,22 @@ class Maneuvers:
         return None
 
     def _advance(
-        self, maneuver: ManeuverRecord, time_s: float, started: float, wait: bool = True
+        self,
+        maneuver: ManeuverRecord,
+        time_s: float,
+        started: float,
+        wait: bool = True,
+        read: Around | None = None,
     ) -> TickRecord:
         setup = self.parameters.setup(maneuver.config)
-        change = self._reform(maneuver, time_s, setup)
+        read = read or self._read(maneuver, time_s)
+        change = self._reform(maneuver, time_s, setup, read.latest)
         humans = [v for v in self.humans(maneuver) if v in change.participants] + [
             i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
         ]
         measured = self.measurer.measure(
             change.participants, humans, time_s, setup.sampling_period_s,
-            setup.params.planner.limits, wait=wait,
+            setup.params.planner.limits, wait=wait, read=read,
         )  # fmt: skip
         states = measured.states
         infos = None
@@ -369,7 +392,13 @@ class Maneuvers:
             listener.ticked(saved, record, started)
         return record
 
-    def _reform(self, maneuver: ManeuverRecord, time_s: float, setup: ManeuverSetup) -> Change:
+    def _reform(
+        self,
+        maneuver: ManeuverRecord,
+        time_s: float,
+        setup: ManeuverSetup,
+        reports: dict[str, StateReport],
+    ) -> Change:
         """Step 4: S(t_k) from every vehicle in range. A fast-lane vehicle heard within
         Delta/2 of t_k inside [x_C - L_r, x_U + L_f] that takes no part yet joins (a human
         driver without a toll in the maneuver's period is planned around, not measured);
@@ -378,7 +407,6 @@ class Maneuvers:
         current = list(maneuver.participants)
         if maneuver.next_k == 0:
             return Change(current)
-        reports = self.registry.reports.latest()
         c, u = reports.get(maneuver.cav_id), reports.get(maneuver.obstacle_id)
         if c is None or u is None:
             return Change(current)
@@ -470,7 +498,9 @@ class Maneuvers:
     def _catch_up(self, maneuver: ManeuverRecord, k: int, stored: StoredTick | None = None) -> None:
         """Assess stored tick k if a crash stopped the SP between storing and assessing
         it; reads only (the tick itself only when the period lacks it)."""
-        if maneuver.period_id is None or not self.humans(maneuver):
+        if maneuver.period_id is None or self._assessed.get(maneuver.maneuver_id, -1) >= k:
+            return
+        if not self.humans(maneuver):
             return
         period = self.ledger.get_period(maneuver.period_id)
         if not period.is_open:
@@ -499,7 +529,7 @@ class Maneuvers:
             return
         humans = self.humans(maneuver)
         if not humans:
-            return
+            return self._done(maneuver.maneuver_id, record.k)
         agents = record.assessment.agents
         rows = [
             AssessmentRow(
@@ -513,15 +543,20 @@ class Maneuvers:
             for v in humans
             if v in agents  # the human drivers measured at this tick (S(t_k))
         ]
-        if not rows:
-            return
-        try:
-            self.ledger.record_assessments(
-                maneuver.period_id,
-                record.k,
-                record.assessment.global_cost,
-                rows,
-                maneuver_id=maneuver.maneuver_id,
-            )
-        except PeriodClosed:
-            pass  # the operator settled the period: the rest of the maneuver is not charged
+        if rows:
+            try:
+                self.ledger.record_assessments(
+                    maneuver.period_id,
+                    record.k,
+                    record.assessment.global_cost,
+                    rows,
+                    maneuver_id=maneuver.maneuver_id,
+                )
+            except PeriodClosed:
+                pass  # the operator settled the period: the rest is not charged
+        self._done(maneuver.maneuver_id, record.k)
+
+    def _done(self, maneuver_id: str, k: int) -> None:
+        if len(self._assessed) >= MAX_REMEMBERED:
+            self._assessed.clear()  # only a shortcut: the ledger is asked again
+        self._assessed[maneuver_id] = max(k, self._assessed.get(maneuver_id, -1))

@@ -29,7 +29,7 @@ from planner.measurement import (
     state_at,
 )
 from planner.vehicles import VehicleLimits, VehicleState
-from registry import ObservationRecord, Registry, StateReport
+from registry import Around, ObservationRecord, Registry, StateReport
 
 
 def sample_of(report: StateReport) -> Sample:
@@ -75,14 +75,22 @@ class Measurer:
         sampling_period_s: float,
         limits: VehicleLimits,
         wait: bool = True,
+        read: Around | None = None,
     ) -> Measurement:
         """The participants' states at t_k. With ``wait``, every participant must have
-        reported by t_k - Delta/2 (a stepped tick waits for its reports: 409)."""
-        latest = self.registry.reports.latest(list(participants))
-        self._check_reported(participants, latest, time_s, sampling_period_s, wait)
-        window = self.settings.measurement_window_periods * sampling_period_s
-        history = self.registry.reports.between(participants, time_s - window, time_s + window)
-        seen = self.registry.reports.observations_between(humans, time_s - window, time_s + window)
+        reported by t_k - Delta/2 (a stepped tick waits for its reports: 409). ``read``:
+        the tick's reads made already (``window_s`` wide; every participant among them)."""
+        window = self.window_s(sampling_period_s)
+        if read is None:
+            latest = self.registry.reports.latest(list(participants))
+            self._check_reported(participants, latest, time_s, sampling_period_s, wait)
+            history = self.registry.reports.between(participants, time_s - window, time_s + window)
+            seen = self.registry.reports.observations_between(
+                humans, time_s - window, time_s + window
+            )
+        else:
+            latest, history, seen = read.latest, read.history, read.observations
+            self._check_reported(participants, latest, time_s, sampling_period_s, wait)
         result = Measurement()
         for v in participants:
             samples = [sample_of(r) for r in (*history.get(v, []), latest[v])]
@@ -94,6 +102,10 @@ class Measurer:
                 result.sources[v] = Source.REPORT
             self._note_offset(v, samples, time_s, sampling_period_s, result)
         return result
+
+    def window_s(self, sampling_period_s: float) -> float:
+        """Half the width of the window of reports and observations a tick reads."""
+        return self.settings.measurement_window_periods * sampling_period_s
 
     @staticmethod
     def _check_reported(

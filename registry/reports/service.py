@@ -214,12 +214,31 @@ class ReportStore:
 
     def latest(self, vehicle_ids: Sequence[str] | None = None) -> dict[str, StateReport]:
         """The latest report of each listed vehicle (of every vehicle without a list)."""
+        return transactions.read(self.engine, lambda conn: _latest(conn, vehicle_ids))
 
-        def read(conn: Connection) -> dict[str, StateReport]:
-            query = select(ReportRow)
-            if vehicle_ids is not None:
-                query = query.where(ReportRow.vehicle_id.in_(vehicle_ids))
-            return {r.vehicle_id: _record(r) for r in conn.execute(query)}
+    def around(
+        self,
+        cav_id: str,
+        obstacle_id: str,
+        rear_m: float,
+        front_m: float,
+        also: Sequence[str],
+        start_s: float,
+        end_s: float,
+    ) -> Around:
+        """What a tick reads, in one read transaction: the latest reports of the vehicles
+        within [x_C - rear_m, x_U + front_m] of C's and U's latest reports and of ``also``
+        wherever they are (on a long road the rest stay in the database), and the history
+        and the observations in [start_s, end_s] of every vehicle among them."""
+
+        def read(conn: Connection) -> Around:
+            latest = _near(conn, cav_id, obstacle_id, rear_m, front_m, also)
+            ids = sorted(latest)
+            return Around(
+                latest,
+                _between(conn, ids, start_s, end_s),
+                _observations(conn, ids, start_s, end_s),
+            )
 
         return transactions.read(self.engine, read)
 
@@ -228,48 +247,19 @@ class ReportStore:
     ) -> dict[str, list[StateReport]]:
         """The listed vehicles' stored reports generated in [start_s, end_s], oldest first
         (reports older than ``REPORT_HISTORY_S`` before a vehicle's latest are gone)."""
-
-        def read(conn: Connection) -> dict[str, list[StateReport]]:
-            query = (
-                select(ReportHistoryRow)
-                .where(
-                    ReportHistoryRow.vehicle_id.in_(vehicle_ids),
-                    ReportHistoryRow.generation_time_s >= start_s,
-                    ReportHistoryRow.generation_time_s <= end_s,
-                )
-                .order_by(ReportHistoryRow.vehicle_id, ReportHistoryRow.generation_time_s)
-            )
-            found: dict[str, list[StateReport]] = {}
-            for r in conn.execute(query):
-                found.setdefault(r.vehicle_id, []).append(_record(r))
-            return found
-
-        return transactions.read(self.engine, read)
+        return transactions.read(
+            self.engine, lambda conn: _between(conn, vehicle_ids, start_s, end_s)
+        )
 
     def observations_between(
         self, observed_ids: Sequence[str], start_s: float, end_s: float
     ) -> dict[str, list[ObservationRecord]]:
         """What was observed of the listed vehicles in [start_s, end_s], by observed id."""
-
-        def read(conn: Connection) -> dict[str, list[ObservationRecord]]:
-            query = (
-                select(ObservationRow)
-                .where(
-                    ObservationRow.observed_id.in_(observed_ids),
-                    ObservationRow.generation_time_s >= start_s,
-                    ObservationRow.generation_time_s <= end_s,
-                )
-                .order_by(ObservationRow.observed_id, ObservationRow.generation_time_s)
-            )
-            found: dict[str, list[ObservationRecord]] = {}
-            for r in conn.execute(query):
-                seen = Observation(r.observed_id, *(getattr(r, name) for name in _OBSERVED))
-                found.setdefault(r.observed_id, []).append(
-                    ObservationRecord(r.observer_id, r.generation_time_s, seen)
-                )
-            return found
-
-        return transactions.read(self.engine, read) if observed_ids else {}
+        if not observed_ids:
+            return {}
+        return transactions.read(
+            self.engine, lambda conn: _observations(conn, observed_ids, start_s, end_s)
+        )
 
     def reset(self, vehicle_id: str) -> int:
         """Forget everything the vehicle reported and what others observed of it (an
@@ -303,6 +293,80 @@ def _row(report: StateReport) -> tuple[Any, ...]:
         report.speed_mps,
         report.accel_mps2,
     )
+
+
+@dataclass(frozen=True)
+class Around:
+    """A tick's reads: latest reports by vehicle, and each one's history and what was
+    observed of it in the measurement window."""
+
+    latest: dict[str, StateReport]
+    history: dict[str, list[StateReport]]
+    observations: dict[str, list[ObservationRecord]]
+
+
+def _latest(conn: Connection, vehicle_ids: Sequence[str] | None) -> dict[str, StateReport]:
+    query = select(ReportRow)
+    if vehicle_ids is not None:
+        query = query.where(ReportRow.vehicle_id.in_(vehicle_ids))
+    return {r.vehicle_id: _record(r) for r in conn.execute(query)}
+
+
+def _near(
+    conn: Connection,
+    cav_id: str,
+    obstacle_id: str,
+    rear_m: float,
+    front_m: float,
+    also: Sequence[str],
+) -> dict[str, StateReport]:
+    def x_of(vehicle_id: str) -> Any:
+        return (select(ReportRow.x_m).where(ReportRow.vehicle_id == vehicle_id)).scalar_subquery()
+
+    query = select(ReportRow).where(
+        ReportRow.vehicle_id.in_([cav_id, obstacle_id, *also])
+        | ReportRow.x_m.between(x_of(cav_id) - rear_m, x_of(obstacle_id) + front_m)
+    )
+    return {r.vehicle_id: _record(r) for r in conn.execute(query)}
+
+
+def _between(
+    conn: Connection, vehicle_ids: Sequence[str], start_s: float, end_s: float
+) -> dict[str, list[StateReport]]:
+    query = (
+        select(ReportHistoryRow)
+        .where(
+            ReportHistoryRow.vehicle_id.in_(vehicle_ids),
+            ReportHistoryRow.generation_time_s >= start_s,
+            ReportHistoryRow.generation_time_s <= end_s,
+        )
+        .order_by(ReportHistoryRow.vehicle_id, ReportHistoryRow.generation_time_s)
+    )
+    found: dict[str, list[StateReport]] = {}
+    for r in conn.execute(query):
+        found.setdefault(r.vehicle_id, []).append(_record(r))
+    return found
+
+
+def _observations(
+    conn: Connection, observed_ids: Sequence[str], start_s: float, end_s: float
+) -> dict[str, list[ObservationRecord]]:
+    query = (
+        select(ObservationRow)
+        .where(
+            ObservationRow.observed_id.in_(observed_ids),
+            ObservationRow.generation_time_s >= start_s,
+            ObservationRow.generation_time_s <= end_s,
+        )
+        .order_by(ObservationRow.observed_id, ObservationRow.generation_time_s)
+    )
+    found: dict[str, list[ObservationRecord]] = {}
+    for r in conn.execute(query):
+        seen = Observation(r.observed_id, *(getattr(r, name) for name in _OBSERVED))
+        found.setdefault(r.observed_id, []).append(
+            ObservationRecord(r.observer_id, r.generation_time_s, seen)
+        )
+    return found
 
 
 @dataclass(frozen=True)
