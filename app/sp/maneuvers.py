@@ -96,6 +96,10 @@ class Maneuvers:
         )
         self.listeners: list[Listener] = []
         self._assessed: dict[str, int] = {}
+        self._held: dict[str, ManeuverRecord] = {}
+        """Each wall maneuver as this process stored it last: its next tick starts from it
+        (a write by anyone else in between changed its version, so the save is refused and
+        the tick decided again from a fresh read)."""
         """The last tick of each maneuver this process assessed (or found nothing to
         assess in): the next tick need not ask the ledger whether a crash lost it."""
 
@@ -274,8 +278,9 @@ class Maneuvers:
         """The SP's own tick of a wall maneuver at t_k: late reports are predicted (and
         the tick says so); a participant silent past the bound is lost and the maneuver
         ends (``Lost``). Idempotent per t_k like a stepped tick."""
-        for _ in range(MAX_TICK_ATTEMPTS):
-            maneuver = self.registry.maneuvers.get(maneuver_id)
+        for attempt in range(MAX_TICK_ATTEMPTS):
+            held = self._held.pop(maneuver_id, None) if attempt == 0 else None
+            maneuver = held or self.registry.maneuvers.get(maneuver_id)
             done = self._replayed(maneuver, time_s)
             if done is not None:
                 return done
@@ -387,6 +392,10 @@ class Maneuvers:
         saved = self.registry.maneuvers.save_tick(
             maneuver, snapshot(process), stored, change.participants
         )
+        if saved.clock == ClockMode.WALL.value and not record.phase.ended:
+            if len(self._held) >= MAX_REMEMBERED:
+                self._held.clear()  # only a shortcut: the next tick reads the maneuver
+            self._held[saved.maneuver_id] = saved
         self._assess(saved, record)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
