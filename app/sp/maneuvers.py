@@ -139,10 +139,16 @@ class Maneuvers:
         start_s, participants = self._participants(cav_id, obstacle_id, config)
         if mode is ClockMode.WALL:
             start_s = self._wall_start(start_s, setup.sampling_period_s)
+        busy = self.registry.maneuvers.elsewhere(participants[2:], maneuver_id)
         if period is not None:
-            self._check_tolls(period, participants)
+            self._check_tolls(period, [v for v in participants if v not in busy])
         at_t0 = self._measure(participants, start_s, setup)
-        infos = self._infos(participants, {v: m.speed_mps for v, m in at_t0.states.items()})
+        infos = [
+            replace(info, measured=False)
+            if info.vehicle_id in busy and info.kind is VehicleKind.HDV
+            else info
+            for info in self._infos(participants, {v: m.speed_mps for v, m in at_t0.states.items()})
+        ]  # a driver is measured in one maneuver at a time
         process = LaneChangeProcess(
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
         )
@@ -175,6 +181,18 @@ class Maneuvers:
         process.compliance.seed(
             previous.global_cost, previous.individual_cost, previous.compliance_avg
         )
+
+    @staticmethod
+    def _unmeasured_at_t0(maneuver: ManeuverRecord) -> list[str]:
+        """The notes of t_0 on the human drivers planned around from the start (each in
+        another maneuver under way: a driver is measured in one at a time)."""
+        stored = vehicles_of(maneuver.snapshot) or []
+        return [
+            f"{info.vehicle_id} takes part in another maneuver under way: planned around, "
+            "measured there only"
+            for info in stored
+            if info.kind is VehicleKind.HDV and not info.measured
+        ]
 
     def _wall_start(self, reported_s: float, delta_s: float) -> float:
         """t_0 of a wall maneuver: C's latest report on the road's Delta grid."""
@@ -415,7 +433,7 @@ class Maneuvers:
         and U take part to the end; S(t_0) is the request's."""
         current = list(maneuver.participants)
         if maneuver.next_k == 0:
-            return Change(current)
+            return Change(current, notes=self._unmeasured_at_t0(maneuver))
         c, u = reports.get(maneuver.cav_id), reports.get(maneuver.obstacle_id)
         if c is None or u is None:
             return Change(current)
@@ -438,13 +456,21 @@ class Maneuvers:
         records = self.registry.vehicles.many(entering) if entering else {}
         entering = [v for v in entering if v in records and records[v].station_type != "obstacle"]
         tolls: set[str] | None = None
-        if maneuver.period_id is not None and any(
-            records[v].station_type == "HDV" for v in entering
-        ):
+        drivers = [v for v in entering if records[v].station_type == "HDV"]
+        if maneuver.period_id is not None and drivers:
             tolls = {t.vehicle_id for t in self.ledger.get_period(maneuver.period_id).tolls}
+        busy = self.registry.maneuvers.elsewhere(drivers, maneuver.maneuver_id)
         joined, notes = [], [f"{v} left S(t): no longer planned for" for v in left]
         for info in self._infos(entering, {v: fresh[v].speed_mps for v in entering}):
-            if info.kind is VehicleKind.HDV and tolls is not None and info.vehicle_id not in tolls:
+            if info.vehicle_id in busy:
+                info = replace(info, measured=False)
+                notes.append(
+                    f"{info.vehicle_id} came into S(t) while in maneuver "
+                    f"{busy[info.vehicle_id]!r}: planned around, measured there only"
+                )
+            elif (
+                info.kind is VehicleKind.HDV and tolls is not None and info.vehicle_id not in tolls
+            ):
                 info = replace(info, measured=False)
                 notes.append(
                     f"{info.vehicle_id} came into S(t) without a toll in period "

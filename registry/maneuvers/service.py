@@ -239,6 +239,30 @@ class ManeuverStore:
 
         return transactions.read(self.engine, read)
 
+    def elsewhere(self, vehicle_ids: Sequence[str], maneuver_id: str) -> dict[str, str]:
+        """Of the listed vehicles, those in the S(t) of another maneuver under way, each
+        with that maneuver's id."""
+
+        def read(conn: Connection) -> dict[str, str]:
+            rows = conn.execute(
+                select(ParticipantRow.vehicle_id, ManeuverRow.maneuver_id,
+                       ManeuverRow.participants_json)
+                .join(ManeuverRow, ManeuverRow.maneuver_id == ParticipantRow.maneuver_id)
+                .where(
+                    ParticipantRow.vehicle_id.in_(vehicle_ids),
+                    ManeuverRow.maneuver_id != maneuver_id,
+                    ManeuverRow.phase.not_in(ENDED_PHASES),
+                )
+                .order_by(ManeuverRow.maneuver_id)
+            )  # fmt: skip
+            found: dict[str, str] = {}
+            for vehicle_id, other, members in rows:
+                if vehicle_id in json.loads(members):  # a member now, not one who left
+                    found.setdefault(vehicle_id, other)
+            return found
+
+        return transactions.read(self.engine, read) if vehicle_ids else {}
+
     def idle(self, before_us: int, limit: int = 100) -> list[ManeuverRecord]:
         """Maneuvers that have not ended and were last changed before ``before_us``."""
 

@@ -120,3 +120,55 @@ def test_a_stream_that_reconnects_mid_maneuver_gets_the_latest_advice_at_once(
             first = h1.receive_json()  # before any message of its own
         assert first["type"] == "advice" and first["pushed"] is True
         assert first["maneuver_id"] == "m1" and first["k"] == 1 and first["station_id"] == "h1"
+
+
+def test_a_driver_is_measured_in_one_maneuver_at_a_time(tmp_path: Path) -> None:
+    """Two CAVs' maneuvers at once with one human driver in both windows: the first one
+    measures it, the second plans around it and says so (its toll is charged once)."""
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = {
+            "C": register(client, "C", "CAV", desired_speed_mps=30.0),
+            "D": register(client, "D", "CAV", desired_speed_mps=30.0),
+            "U": register(client, "U", "obstacle"),
+            "h1": register(client, "h1", proclivity=0.5),
+        }
+        client.post(
+            "/v1/wallets/h1/top-ups",
+            json={"transfer_id": "t-h1", "amount_tokens": 50},
+            headers=OPERATOR,
+        )
+        period = {"period_id": "trip", "tolls_tokens": {"h1": 10}}  # any CAV's maneuvers
+        assert client.post("/v1/periods", json=period, headers=OPERATOR).status_code == 201
+        road = {"C": (30.0, 0.0, 23.0), "D": (0.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0),
+                "h1": (20.0, 4.0, 26.0)}  # fmt: skip
+
+        def report_all(t: float) -> None:
+            for vid, (x, y, v) in road.items():
+                r = client.post(
+                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * (t - 1.0), y, v),
+                    headers=tokens[vid],
+                )  # fmt: skip
+                assert r.status_code == 200, r.text
+
+        def tick(maneuver: str, cav: str, k: int) -> dict[str, object]:
+            r = client.post(
+                f"/v1/maneuvers/{maneuver}/ticks", json={"time_s": 1.0 + k * DELTA},
+                headers=tokens[cav],
+            )  # fmt: skip
+            assert r.status_code == 200, r.text
+            record: dict[str, object] = r.json()["record"]
+            return record
+
+        report_all(1.0)
+        for maneuver, cav in (("m1", "C"), ("m2", "D")):
+            body = {"maneuver_id": maneuver, "obstacle_id": "U", "period_id": "trip"}
+            r = client.post("/v1/maneuvers", json=body, headers=tokens[cav])
+            assert r.status_code == 201, r.text
+            assert "h1" in r.json()["participants"]
+        first, second = tick("m1", "C", 0), tick("m2", "D", 0)
+        assert "h1" in first["assessment"]["agents"]  # type: ignore[index]
+        assert "h1" not in second["assessment"]["agents"]  # type: ignore[index]
+        notes = " ".join(second["notes"])  # type: ignore[arg-type]
+        assert "h1 takes part in another maneuver under way: planned around" in notes
+        rows = client.get("/v1/periods/trip/assessments", headers=AUDITOR).json()["items"]
+        assert [(a["maneuver_id"], a["vehicle_id"]) for a in rows] == [("m1", "h1")]
