@@ -17,10 +17,13 @@ code 4401) or ``Forbidden`` (4403, another vehicle's stream).
 
 A stream that drops (its replica died; the load balancer sends the next connection to
 another) is opened again with jittered exponential backoff (``RetryPolicy``: at most
-``reconnect.attempts`` tries) and the message in flight sent again: a report already
-stored is ignored as stale (its ack says ``ignored``), a tick asked for again is the
-stored one, advice is read only. The service sends the current advice of every maneuver
-under way as the stream opens, so a reconnected vehicle has it at once.
+``reconnect.attempts`` tries for one call, each success counted in ``reconnects``), by
+``VehicleStream`` and ``AsyncVehicleStream`` alike (the latter awaits its backoff), and
+the message in flight sent again: a report already stored is ignored as stale (its ack
+says ``ignored``), a tick asked for again is the stored one, advice is read only. The
+service sends the current advice of every maneuver under way as the stream opens, so a
+reconnected vehicle has it at once (``pushed()``). A close on purpose (4401, 4403) is
+raised at once; when every try failed, ``ServiceUnreachable``.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ import asyncio
 import json
 import time
 from collections import deque
-from typing import Annotated, Any, TypeVar
+from collections.abc import Iterator
+from typing import Annotated, Any, Generic, TypeVar
 
 from pydantic import Field, TypeAdapter
 from websockets.asyncio.client import ClientConnection as AsyncConnection
@@ -58,6 +62,7 @@ from wire.schemas import (
 )
 
 T = TypeVar("T")
+C = TypeVar("C", ClientConnection, AsyncConnection)
 Pushed = PushedAdvice | PushedTick | PushedEnded
 PUSHED: TypeAdapter[Pushed] = TypeAdapter(
     Annotated[PushedAdvice | PushedTick | PushedEnded, Field(discriminator="type")]
@@ -121,8 +126,9 @@ def refused(exc: ConnectionClosed) -> bool:
     return exc.rcvd is not None and exc.rcvd.code in CLOSE_CODES
 
 
-class VehicleStream:
-    """The stream of one vehicle, synchronous (``websockets.sync``)."""
+class _Stream(Generic[C]):
+    """What both streams share: where they connect, the frames pushed meanwhile, a
+    ``slow_down``'s back-off, and the reconnection (its policy, its count, its tries)."""
 
     def __init__(
         self,
@@ -137,10 +143,60 @@ class VehicleStream:
         self.reconnect = reconnect
         self.reconnects = 0
         """How often the stream was opened again after it dropped."""
-        self.connection: ClientConnection | None = None
+        self.connection: C | None = None
         self.pushes: deque[Pushed] = deque(maxlen=64)
         self.not_before = 0.0
         """No message before this ``time.monotonic()`` (set by a ``slow_down``)."""
+
+    def _unreachable(self, exc: Exception) -> ServiceUnreachable:
+        return ServiceUnreachable(f"stream of {self.station_id}: {self.url}: {exc!r}")
+
+    def _tries(self) -> Iterator[int]:
+        """The reconnection tries of one call: ``reconnect.attempts`` in all, whether the
+        stream could not be opened again or was opened and dropped again before answering
+        (a service that accepts and closes at once is not tried for ever)."""
+        return iter(range(self.reconnect.attempts))
+
+    def _delays(self, exc: ConnectionClosed, what: str, tries: Iterator[int]) -> Iterator[float]:
+        """The waits before each try left, or the SDK's error at once when the service closed
+        the stream on purpose."""
+        if refused(exc):
+            raise closed_error(exc, what) from exc
+        return (self.reconnect.delay_s(attempt) for attempt in tries)
+
+    def _gave_up(self, what: str, last: Exception) -> ServiceUnreachable:
+        tried = self.reconnect.attempts
+        return ServiceUnreachable(
+            f"{what}: the stream dropped and could not be opened again in {tried} tries "
+            f"(the last: {last})"
+        )
+
+    def _back_off_s(self) -> float:
+        """How long the next message waits (what is left of a ``slow_down``'s back-off)."""
+        return max(0.0, self.not_before - time.monotonic())
+
+    def _slowed_down(self, exc: SlowDown) -> None:
+        self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+
+    def _answer(self, raw: str | bytes, model: type[T], what: str) -> T | None:
+        """The frame as the answer awaited, or None when it was pushed (kept aside)."""
+        pushed = pushed_of(raw)
+        if pushed is None:
+            return answer_of(raw, model, what)
+        self.pushes.append(pushed)
+        return None
+
+
+def _left_s(deadline: float | None) -> float | None:
+    return None if deadline is None else max(0.0, deadline - time.monotonic())
+
+
+def _deadline(timeout_s: float | None) -> float | None:
+    return None if timeout_s is None else time.monotonic() + timeout_s
+
+
+class VehicleStream(_Stream[ClientConnection]):
+    """The stream of one vehicle, synchronous (``websockets.sync``)."""
 
     def open(self) -> VehicleStream:
         try:
@@ -152,47 +208,45 @@ class VehicleStream:
                 proxy=None,
             ).__enter__()
         except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
-            raise ServiceUnreachable(f"stream of {self.station_id}: {self.url}: {exc!r}") from exc
+            raise self._unreachable(exc) from exc
         return self
 
-    def _reopen(self, exc: ConnectionClosed | None, what: str) -> None:
+    def _reopen(self, exc: ConnectionClosed, what: str, tries: Iterator[int]) -> None:
         """Open the dropped stream again (with backoff), or raise why not."""
-        if exc is not None and refused(exc):
-            raise closed_error(exc, what) from exc
-        if self.connection is not None:
-            self.connection.close()
-            self.connection = None
-        for attempt in range(self.reconnect.attempts):
-            time.sleep(self.reconnect.delay_s(attempt))
+        delays = self._delays(exc, what, tries)
+        self.close()
+        last: Exception = exc
+        for delay in delays:
+            time.sleep(delay)
             try:
                 self.open()
-            except ServiceUnreachable:
+            except ServiceUnreachable as failed:
+                last = failed
                 continue
             self.reconnects += 1
             return
-        raise ServiceUnreachable(f"{what}: the stream dropped and could not be opened again")
+        raise self._gave_up(what, last)
 
     def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in a with)"
-        time.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
+        time.sleep(self._back_off_s())
+        tries = self._tries()
         while True:
             try:
                 return self._once(message, model, what)
             except ConnectionClosed as exc:
-                self._reopen(exc, what)  # the message is sent again (see the docstring)
+                self._reopen(exc, what, tries)  # the message is sent again (see the docstring)
 
     def _once(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None
         try:
             self.connection.send(message)
-            while True:
-                raw = self.connection.recv()
-                pushed = pushed_of(raw)
-                if pushed is None:
-                    return answer_of(raw, model, what)
-                self.pushes.append(pushed)
+            answer = None
+            while answer is None:  # pushed frames are kept aside
+                answer = self._answer(self.connection.recv(), model, what)
+            return answer
         except SlowDown as exc:
-            self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+            self._slowed_down(exc)
             raise
 
     def pushed(self, timeout_s: float | None = None) -> Pushed | None:
@@ -201,20 +255,18 @@ class VehicleStream:
         assert self.connection is not None, "open the stream first (or use it in a with)"
         if self.pushes:
             return self.pushes.popleft()
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        deadline, tries = _deadline(timeout_s), self._tries()
         while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
                 while True:
                     assert self.connection is not None
-                    raw = self.connection.recv(timeout=left)
-                    pushed = pushed_of(raw)
+                    pushed = pushed_of(self.connection.recv(timeout=_left_s(deadline)))
                     if pushed is not None:
                         return pushed
             except TimeoutError:
                 return None
             except ConnectionClosed as exc:  # opened again: the current advice comes first
-                self._reopen(exc, f"pushes to {self.station_id}")
+                self._reopen(exc, f"pushes to {self.station_id}", tries)
 
     def report(self, report: ReportCreate) -> ReportAck:
         return self._exchange(report_message(report), ReportAck, f"report of {self.station_id}")
@@ -237,18 +289,9 @@ class VehicleStream:
         self.close()
 
 
-class AsyncVehicleStream:
-    """``VehicleStream`` on asyncio (``websockets.asyncio``)."""
-
-    def __init__(
-        self, base_url: str, station_id: str, credential: str, open_timeout_s: float = 10.0
-    ) -> None:
-        self.url, self.station_id = stream_url(base_url, station_id), station_id
-        self.credential, self.open_timeout_s = credential, open_timeout_s
-        self.connection: AsyncConnection | None = None
-        self.pushes: deque[Pushed] = deque(maxlen=64)
-        self.not_before = 0.0
-        """No message before this ``time.monotonic()`` (set by a ``slow_down``)."""
+class AsyncVehicleStream(_Stream[AsyncConnection]):
+    """``VehicleStream`` on asyncio (``websockets.asyncio``), reconnecting the same way
+    (its backoff awaited with ``asyncio.sleep``)."""
 
     async def open(self) -> AsyncVehicleStream:
         try:
@@ -259,41 +302,66 @@ class AsyncVehicleStream:
                 proxy=None,
             )
         except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
-            raise ServiceUnreachable(f"stream of {self.station_id}: {self.url}: {exc!r}") from exc
+            raise self._unreachable(exc) from exc
         return self
+
+    async def _reopen(self, exc: ConnectionClosed, what: str, tries: Iterator[int]) -> None:
+        """Open the dropped stream again (with backoff), or raise why not."""
+        delays = self._delays(exc, what, tries)
+        await self.aclose()
+        last: Exception = exc
+        for delay in delays:
+            await asyncio.sleep(delay)
+            try:
+                await self.open()
+            except ServiceUnreachable as failed:
+                last = failed
+                continue
+            self.reconnects += 1
+            return
+        raise self._gave_up(what, last)
 
     async def _exchange(self, message: str, model: type[T], what: str) -> T:
         assert self.connection is not None, "open the stream first (or use it in an async with)"
-        await asyncio.sleep(max(0.0, self.not_before - time.monotonic()))  # a slow_down's back-off
+        await asyncio.sleep(self._back_off_s())
+        tries = self._tries()
+        while True:
+            try:
+                return await self._once(message, model, what)
+            except ConnectionClosed as exc:
+                await self._reopen(exc, what, tries)  # the message is sent again
+
+    async def _once(self, message: str, model: type[T], what: str) -> T:
+        assert self.connection is not None
         try:
             await self.connection.send(message)
-            while True:
-                raw = await self.connection.recv()
-                pushed = pushed_of(raw)
-                if pushed is None:
-                    return answer_of(raw, model, what)
-                self.pushes.append(pushed)
-        except ConnectionClosed as exc:
-            raise closed_error(exc, what) from exc
+            answer = None
+            while answer is None:  # pushed frames are kept aside
+                answer = self._answer(await self.connection.recv(), model, what)
+            return answer
         except SlowDown as exc:
-            self.not_before = time.monotonic() + (exc.retry_after_s or 0.0)
+            self._slowed_down(exc)
             raise
 
     async def pushed(self, timeout_s: float | None = None) -> Pushed | None:
-        """The oldest pushed frame not read yet, waiting at most ``timeout_s``."""
+        """The oldest pushed frame not read yet, waiting at most ``timeout_s`` for one
+        (None when none came)."""
         assert self.connection is not None, "open the stream first (or use it in an async with)"
         if self.pushes:
             return self.pushes.popleft()
-        try:
-            async with asyncio.timeout(timeout_s):
-                while True:
-                    pushed = pushed_of(await self.connection.recv())
-                    if pushed is not None:
-                        return pushed
-        except TimeoutError:
-            return None
-        except ConnectionClosed as exc:
-            raise closed_error(exc, f"pushes to {self.station_id}") from exc
+        deadline, tries = _deadline(timeout_s), self._tries()
+        while True:
+            try:
+                async with asyncio.timeout(_left_s(deadline)):
+                    while True:
+                        assert self.connection is not None
+                        pushed = pushed_of(await self.connection.recv())
+                        if pushed is not None:
+                            return pushed
+            except TimeoutError:
+                return None
+            except ConnectionClosed as exc:  # opened again: the current advice comes first
+                await self._reopen(exc, f"pushes to {self.station_id}", tries)
 
     async def report(self, report: ReportCreate) -> ReportAck:
         what = f"report of {self.station_id}"
