@@ -512,3 +512,33 @@ def random_scenario(
     data["maneuver"]["sensor_rear_m"] = max(base.maneuver.sensor_rear_m, span + 100.0)
     data["maneuver"]["sensor_front_m"] = max(base.maneuver.sensor_front_m, span + 100.0)
     return parse_scenario(data, f"random scenario {seed}")
+
+
+TRAFFIC_JITTER = {"x_m": 3.0, "speed_mps": 0.5}
+"""How far a seeded draw of the traffic scenario moves each of its traffic vehicles (5, 6
+and 7) from the file's values, at most: uniform in [-a, a]."""
+
+
+def traffic_scenario(seed: int, base: Scenario | None = None) -> Scenario:
+    """A seeded draw of the ``traffic`` scenario: its traffic vehicles (the ones that leave
+    and join S(t)) placed and paced uniformly within ``TRAFFIC_JITTER`` of the file's
+    values, and the human drivers' proclivities q_i uniform in [0, 1]; the paper's vehicles,
+    C and U as in the file. Small enough that they still leave and join mid-maneuver."""
+    if seed < 0:
+        raise ValueError("the seed must be a non-negative integer")
+    base = base or load_scenario("traffic")
+    rng = np.random.default_rng(seed)
+    data = base.model_dump(mode="json")
+    paper = {v.id for v in load_scenario().vehicles}
+    for vehicle in data["vehicles"]:
+        if vehicle["id"] in paper:
+            continue
+        for name, spread in TRAFFIC_JITTER.items():
+            vehicle[name] = round(vehicle[name] + float(rng.uniform(-spread, spread)), 3)
+        if vehicle["kind"] == "HDV":
+            vehicle["proclivity"] = round(float(rng.uniform(0.0, 1.0)), 3)
+    data["meta"] = dict(data["meta"]) | {
+        "name": f"traffic-{seed}",
+        "description": f"the traffic scenario, seed {seed}: its traffic vehicles jittered",
+    }
+    return parse_scenario(data, f"traffic scenario {seed}")

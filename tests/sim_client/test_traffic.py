@@ -18,7 +18,7 @@ from planner.compliance import ControllerMode
 from planner.merging import candidate_set
 from planner.vehicles import FAST_LANE, lane_index
 from sim.results import RunResult
-from sim.scenario import Scenario, load_scenario
+from sim.scenario import TRAFFIC_JITTER, Scenario, load_scenario, traffic_scenario
 from sim_client import experiments
 from sim_client.cli import cli
 from sim_client.membership import Membership, changes, membership
@@ -178,6 +178,40 @@ def test_the_run_writes_s_of_t_and_its_figure(
     assert "Mbar_7" in compliance and "Mbar_6" in compliance  # joined and left both shown
 
 
+# -- seeded draws --------------------------------------------------------------------------
+
+
+def test_a_seeded_draw_moves_the_traffic_only_and_repeats_itself(traffic: Scenario) -> None:
+    drawn = traffic_scenario(4)
+    assert drawn.model_dump() == traffic_scenario(4).model_dump()
+    assert drawn.model_dump()["vehicles"] != traffic_scenario(5).model_dump()["vehicles"]
+    given = {v.id: v for v in traffic.vehicles}
+    paper = {v.id for v in load_scenario().vehicles}
+    for vehicle in drawn.vehicles:
+        if vehicle.id in paper:
+            assert vehicle == given[vehicle.id]
+            continue
+        assert abs(vehicle.x_m - given[vehicle.id].x_m) <= TRAFFIC_JITTER["x_m"] + 1e-9
+        assert (
+            abs(vehicle.speed_mps - given[vehicle.id].speed_mps)
+            <= TRAFFIC_JITTER["speed_mps"] + 1e-9
+        )
+    assert drawn.meta.name == "traffic-4"
+    with pytest.raises(ValueError):
+        traffic_scenario(-1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+def test_every_seeded_draw_changes_s_of_t_mid_maneuver(seed: int, tmp_path: Path) -> None:
+    for service in _service(tmp_path):
+        result = play(service, traffic_scenario(seed), ControllerMode.BOTH, f"traffic-s{seed}")
+        assert result.feasible and result.ledger_verified
+        found = changes(membership(result))
+        assert {what for _, what, _ in found} == {"joined", "left"}
+        assert all(k > 0 and not result.records[k].phase.ended for k, _, _ in found)
+
+
 # -- refused input -----------------------------------------------------------------------
 
 
@@ -185,7 +219,8 @@ def test_the_run_writes_s_of_t_and_its_figure(
     ("args", "message"),
     [
         (["sim", "run", "trafic", "--out", "x"], "no such scenario file"),
-        (["sim", "run", "traffic", "--out", "x", "--seed", "3"], "draws nothing at random"),
+        (["sim", "run", "paper", "--out", "x", "--seed", "3"], "draws nothing at random"),
+        (["sim", "run", "traffic", "--out", "x", "--seed", "-3"], "non-negative integer"),
         (["sim", "run", "random", "--out", "x", "--seed", "-1"], "non-negative integer"),
         (["run", "random", "--out", "x", "--seed", "-4"], "non-negative integer"),
     ],
