@@ -138,7 +138,9 @@ def transfer_batch(transfers: Sequence[TransferCreate]) -> Call[TransferBatchRea
     )  # fmt: skip
 
 
-def open_period(period_id: str, tolls_tokens: Mapping[str, int], cav_id: str) -> Call[PeriodRead]:
+def open_period(
+    period_id: str, tolls_tokens: Mapping[str, int], cav_id: str | None = None
+) -> Call[PeriodRead]:
     body = PeriodCreate(period_id=period_id, cav_id=cav_id, tolls_tokens=dict(tolls_tokens))
     return Call("POST", f"{V1}/periods", PeriodRead, f"opening {period_id}", body, idempotent=True)
 

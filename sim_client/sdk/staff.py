@@ -191,10 +191,11 @@ class OperatorClient(AuditorClient):
         return self.session.run(calls.transfer_batch(transfers))
 
     def open_period(
-        self, period_id: str, tolls_tokens: Mapping[str, int], cav_id: str
+        self, period_id: str, tolls_tokens: Mapping[str, int], cav_id: str | None = None
     ) -> PeriodRead:
-        """Each human driver listed commits its toll, for the lane changes ``cav_id``
-        asks for; idempotent by ``period_id``."""
+        """Each human driver listed commits its toll for a driving period (a trip: any
+        number of maneuvers assess it there); with ``cav_id``, only that CAV's lane
+        changes may use it. Idempotent by ``period_id``."""
         return self.session.run(calls.open_period(period_id, tolls_tokens, cav_id))
 
     def close_period(self, period_id: str) -> SettlementRead:
