@@ -5,6 +5,7 @@ maneuvers nobody ticks any more (their periods are free again)."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 
 from fastapi.concurrency import run_in_threadpool
@@ -47,6 +48,11 @@ class Housekeeping:
             await run_in_threadpool(self.sp.parameters.warm_up)
         except Exception:  # noqa: BLE001 - a cold solver is slow, not wrong
             log.exception("warming the solvers failed; the first ticks will compile them")
+        # What start-up and the warm-up built lives as long as the process: kept out of
+        # the collector's full passes, which would otherwise walk it (a pause of a tick's
+        # length) every time they run.
+        gc.collect()
+        gc.freeze()
         self.warm = True
 
     async def _chores(self) -> None:

@@ -233,6 +233,8 @@ async def _serve(
             async with sending:
                 await websocket.send_text(text)
         await _receive(websocket, sp, settings, streams, vehicle, raw, metrics, writer, sending)
+    except WebSocketDisconnect:
+        pass  # the vehicle went away while it was being answered: a normal end
     finally:
         pusher.cancel()
         hub.unsubscribe(subscription)
