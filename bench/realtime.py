@@ -53,6 +53,8 @@ SPACING_M = 5000.0
 TOLL = 20
 TOP_UP = 100
 GRACE_S = 0.05
+START_ATTEMPTS = 5
+"""How often C asks for its lane change while the SP has not heard a vehicle at t_0 yet."""
 POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
 
@@ -221,7 +223,9 @@ class Player:
                 self.receipts_ms.append(1000 * (now - frame["time_s"]))
 
 
-async def level(url: str, tokens: tuple[str, str], count: int, duration_s: float) -> dict[str, Any]:
+async def level(
+    url: str, tokens: tuple[str, str], count: int, duration_s: float, settle_s: float = 0.0
+) -> dict[str, Any]:
     operator = {"Authorization": f"Bearer {tokens[0]}"}
     auditor = {"Authorization": f"Bearer {tokens[1]}"}
     tag = uuid.uuid4().hex[:4]
@@ -249,19 +253,25 @@ async def level(url: str, tokens: tuple[str, str], count: int, duration_s: float
         async def start(road: Road) -> None:
             await firsts[road.maneuver].event.wait()
             await asyncio.sleep(2 * DELTA_S)  # every vehicle of the road has reported
-            async with gate:
-                r = await http.post(
-                    "/v1/maneuvers",
-                    json={
-                        "maneuver_id": road.maneuver, "obstacle_id": road.obstacle,
-                        "period_id": road.maneuver, "clock": "wall",
-                    },
-                    headers={"Authorization": f"Bearer {road.credentials[road.cav]}"},
-                )  # fmt: skip
+            for _ in range(START_ATTEMPTS):
+                async with gate:
+                    r = await http.post(
+                        "/v1/maneuvers",
+                        json={
+                            "maneuver_id": road.maneuver, "obstacle_id": road.obstacle,
+                            "period_id": road.maneuver, "clock": "wall",
+                        },
+                        headers={"Authorization": f"Bearer {road.credentials[road.cav]}"},
+                    )  # fmt: skip
+                if r.status_code != 409 or "no state report" not in r.text:
+                    break
+                # C's report of this instant was stored before U's: C asks again at the next
+                await asyncio.sleep(DELTA_S)
             if r.status_code != 201:
                 player.errors.append(f"{road.maneuver}: {r.status_code} {r.text[:150]}")
 
         await asyncio.gather(*(start(r) for r in roads))
+        await asyncio.sleep(settle_s)  # the first ticks' planning left out, when asked
         before = (await http.get("/metrics")).text
         cpu_before, wall_before = os.times(), time.monotonic()
         player.measuring = True
@@ -364,6 +374,13 @@ def main() -> int:
         default="postgresql",
         help="postgresql (a fresh schema on the local server), sqlite, or a URL",
     )
+    parser.add_argument(
+        "--settle",
+        type=float,
+        default=0.0,
+        help="seconds after the last maneuver starts before the measured window (default 0:"
+        " every maneuver's first ticks, which plan its first pair, are measured, all at once)",
+    )
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     levels = [int(x) for x in (args.levels or ("10,30" if args.quick else "10,30,100")).split(",")]
@@ -387,7 +404,13 @@ def main() -> int:
                 )
             )
             row = asyncio.run(
-                level(server.url, (server.operator_token, server.auditor_token), count, duration)
+                level(
+                    server.url,
+                    (server.operator_token, server.auditor_token),
+                    count,
+                    duration,
+                    args.settle,
+                )
             )
         row["held"] = held(row)
         rows.append(row)
@@ -413,6 +436,7 @@ def main() -> int:
         "delta_s": DELTA_S,
         "levels": rows,
         "maneuvers_held": best,
+        "settle_s": args.settle,
         "note": "one service process; the load generator runs on the same two cores",
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
