@@ -34,7 +34,7 @@ from sim_client.sdk.stream import AsyncVehicleStream
 from sim_client.sdk.vehicle import state_report
 from sim_client.sumo.maneuvers import Maneuver, Maneuvers, Outcome
 from sim_client.sumo.metrics import RunLog
-from sim_client.sumo.network import SLOW_LANE, VehicleSpec
+from sim_client.sumo.network import LANE_END_ID, SLOW_LANE, VehicleSpec
 from sim_client.sumo.scenario import CoScenario, SpeedMode
 from sim_client.sumo.traffic import (
     LANE_CHANGE_MODE_DEFAULT,
@@ -62,6 +62,8 @@ class Tracked:
     """A CAV asks again no sooner than this."""
     released: bool = False
     """A CAV handed to LC2013 at the lane end."""
+    virtual: bool = False
+    """Not in SUMO: the end of the slow lane as a standing obstacle (``lane_end``)."""
 
 
 @dataclass
@@ -112,6 +114,8 @@ class Bridge:
         try:
             if self.service is not None:
                 self.service.operator.set_config({"controller_mode": self.controller_mode.value})
+                if self.co.bridge.lane_end_obstacle:
+                    self._add_lane_end()
             steps = round(self.co.sumo.duration_s / self.co.sumo.step_s)
             for _ in range(steps):
                 self._step()
@@ -141,8 +145,9 @@ class Bridge:
         self._entered(self.traffic.departed())
         for collider, victim in self.traffic.collisions():
             self.log.collision(self.now_s, collider, victim)
-        for vid in self.vehicles:
-            self.vehicles[vid].seen = self.traffic.observe(vid)
+        for vid, tracked in self.vehicles.items():
+            if not tracked.virtual:
+                tracked.seen = self.traffic.observe(vid)
         self.clock.traci_s += time.perf_counter() - t
         if self.maneuvers is not None:
             self._report_all()
@@ -151,7 +156,7 @@ class Bridge:
         t = time.perf_counter()
         self._drive()
         self.clock.traci_s += time.perf_counter() - t
-        self.log.sample(self.now_s, self.vehicles, self.co.road)
+        self.log.sample(self.now_s, self.vehicles, self.co.road)  # (not the virtual lane end)
         if self.progress is not None:
             self.progress(self.now_s)
 
@@ -175,11 +180,40 @@ class Bridge:
             if self.maneuvers is not None:
                 fresh.append(tracked)
         if fresh:
-            t = time.perf_counter()
-            assert self.maneuvers is not None
-            credentials = self.maneuvers.register(fresh)
-            self.loop.run_until_complete(self._open_streams(fresh, credentials))
-            self.clock.requests_s += time.perf_counter() - t
+            self._register(fresh)
+
+    def _register(self, fresh: list[Tracked]) -> None:
+        t = time.perf_counter()
+        assert self.maneuvers is not None
+        credentials = self.maneuvers.register(fresh)
+        self.loop.run_until_complete(self._open_streams(fresh, credentials))
+        self.clock.requests_s += time.perf_counter() - t
+
+    def _add_lane_end(self) -> None:
+        """The end of the slow lane as a standing obstacle: registered, reporting at the
+        lane drop at speed 0 every step; SUMO has no vehicle there (its lane simply ends)."""
+        drop = self.co.road.lane_drop_m
+        assert drop is not None
+        spec = VehicleSpec(LANE_END_ID, "obstacle", 0.0, SLOW_LANE, drop, 0.0, 0.0, placed=True)
+        x = drop - self.co.road.origin_m
+        tracked = Tracked(spec, self.sp_id(LANE_END_ID), None, 0.0, virtual=True)
+        tracked.seen = Observed(x, 0.0, 0.0, 0.0, 0.0, SLOW_LANE, False, False)
+        self.specs[LANE_END_ID] = spec
+        self.vehicles[LANE_END_ID] = tracked
+        self._register([tracked])
+
+    def lane_end(self, cav: Tracked) -> Tracked | None:
+        """The lane end as U for ``cav``, when it is within ``lane_end_request_m`` and
+        nothing lies between them (``None`` otherwise)."""
+        end, s = self.vehicles.get(LANE_END_ID), cav.seen
+        if end is None or end.seen is None or s is None:
+            return None
+        ahead = end.seen.x_m - s.x_m
+        if not 0 < ahead <= self.co.bridge.lane_end_request_m:
+            return None
+        if self.traffic.leader(cav.spec.id, ahead) is not None:
+            return None
+        return end
 
     def _policy(self, spec: VehicleSpec) -> DriverPolicy | None:
         if spec.kind == "CAV":

@@ -17,7 +17,8 @@ MODES_HELP = (
 
 def sumo_command(
     scenario: Annotated[
-        str, typer.Argument(help="A co-simulation scenario: a TOML file, or paper / highway.")
+        str,
+        typer.Argument(help="A co-simulation scenario: a TOML file, or paper / highway / onramp."),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the results.")],
     modes: Annotated[str, typer.Option(help=MODES_HELP)] = "sp,sp_fixed_p,lc2013",

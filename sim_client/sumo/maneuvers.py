@@ -129,7 +129,7 @@ class Maneuvers:
             spec = tracked.spec
             try:
                 issued = operator.register(
-                    tracked.sp_id, spec.kind, spec.proclivity, spec.desired_speed_mps
+                    tracked.sp_id, spec.kind, spec.proclivity, spec.desired_speed_mps or None
                 )
             except Conflict:  # registered by an earlier run on this service
                 issued = operator.rotate_credential(tracked.sp_id)
@@ -152,15 +152,16 @@ class Maneuvers:
                 or tracked.released
                 or s is None
                 or s.lane != SLOW_LANE
+                or not s.may_merge
                 or s.changing
                 or now_s < tracked.retry_at_s
             ):
                 continue
             leader = bridge.traffic.leader(vid, bridge.co.bridge.request_gap_m)
-            if leader is None or leader[0] not in bridge.vehicles:
-                continue
-            obstacle = bridge.vehicles[leader[0]]
-            if obstacle.spec.kind != "obstacle" or obstacle.maneuver is not None:
+            obstacle = None if leader is None else bridge.vehicles.get(leader[0])
+            if obstacle is None or obstacle.spec.kind != "obstacle":
+                obstacle = bridge.lane_end(tracked) if leader is None else None
+            if obstacle is None or obstacle.maneuver is not None:
                 continue
             window = self._window(tracked, obstacle)
             if window is None:  # a vehicle in range is in another maneuver: wait

@@ -151,14 +151,14 @@ class RunLog:
         speeds = []
         for vid, tracked in vehicles.items():
             s = tracked.seen
-            if s is None:
+            if s is None or tracked.virtual:
                 continue
             self.entered.setdefault(vid, t)
             before = self._x.get(vid)
             if before is not None and before < bottleneck <= s.x_m:
                 self.crossings.append(t)
             self._x[vid] = s.x_m
-            if tracked.spec.kind == "CAV" and self._lane.get(vid, s.lane) < s.lane:
+            if tracked.spec.kind == "CAV" and self._lane.get(vid, s.lane) == 0 < s.lane:
                 self.cav_lane_changes += 1
             self._lane[vid] = s.lane
             speeds.append(s.speed_mps)

@@ -87,7 +87,8 @@ def run_modes(
         if uses_sp and service is None:
             raise ValueError(f"mode {mode.value} needs a service")
         bridge = Bridge(
-            co, ccc, Traffic(sumo.module, co.road.lane_width_m, co.road.origin_m), specs,
+            co, ccc, Traffic(sumo.module, co.road.lane_width_m, co.road.origin_m,
+                             co.road.onramp is not None), specs,
             service if uses_sp else None, mode.controller_mode or ControllerMode.BOTH,
             tag=f"{mode.value}-{stamp}", offset_s=offset_s,
             progress=_per_mode(progress, mode),

@@ -1,7 +1,8 @@
 """Co-simulation scenarios: TOML files validated by pydantic, every value stated.
 
 A scenario names the road (a straight two-lane highway, optionally with the slow lane
-ending: a lane drop), SUMO's settings, the vehicle types, and either hand-placed vehicles
+ending: a lane drop; or a two-lane main road with an on-ramp whose acceleration lane is
+the slow lane), SUMO's settings, the vehicle types, and either hand-placed vehicles
 (the paper's platoon) or a seeded demand (flows, CAV share, the human drivers' q drawn
 from a stated distribution), and the CCC parameters the SP and the human drivers use: a
 CCC scenario of ``sim/scenarios`` with overrides. Lane 0 is the slow lane, lane 1 the
@@ -44,6 +45,22 @@ class Ccc(_Strict):
     """Overrides of its fields (``safety.standstill_gap_m = 6.5``)."""
 
 
+class OnRamp(_Strict):
+    """A single-lane ramp that joins the main road as an acceleration lane on its right:
+    the acceleration lane is the SP's slow lane (it ends at the road's ``lane_drop_m``),
+    the main road's right lane the SP's fast lane, its left lane outside the SP's two-lane
+    model (y = 2 lane widths)."""
+
+    join_m: float = Field(gt=0)
+    """Where the ramp meets the main road: the acceleration lane starts here."""
+    ramp_length_m: float = Field(gt=20)
+    """The ramp before the acceleration lane (it ends at ``join_m``)."""
+    acceleration_lane_m: float = Field(ge=50)
+    """The acceleration lane's length: it ends at ``join_m`` + this, the road's
+    ``lane_drop_m``."""
+    speed_limit_mps: float = Field(gt=0, le=70)
+
+
 class Road(_Strict):
     length_m: float = Field(gt=50, le=20_000)
     lane_width_m: float = Field(gt=2, le=6)
@@ -52,11 +69,23 @@ class Road(_Strict):
     """Where the slow lane ends (None: both lanes run to the end)."""
     origin_m: float = Field(default=0.0, ge=0)
     """The SUMO position reported as x = 0 (so hand-placed vehicles keep their x)."""
+    onramp: OnRamp | None = None
+    """An on-ramp: the slow lane is its acceleration lane (None: a straight road)."""
 
     @model_validator(mode="after")
     def _drop_inside(self) -> Self:
         if self.lane_drop_m is not None and self.lane_drop_m >= self.length_m - 10:
             raise ValueError("lane_drop_m must lie at least 10 m before the road's end")
+        ramp = self.onramp
+        if ramp is not None:
+            if ramp.ramp_length_m > ramp.join_m:
+                raise ValueError("the ramp must start on the road: ramp_length_m <= join_m")
+            end = ramp.join_m + ramp.acceleration_lane_m
+            if self.lane_drop_m is None or abs(self.lane_drop_m - end) > 1e-6:
+                raise ValueError(
+                    "with an on-ramp, lane_drop_m must be onramp.join_m + "
+                    f"onramp.acceleration_lane_m ({end:g} m): the end of the acceleration lane"
+                )
         return self
 
 
@@ -103,6 +132,13 @@ class Bridge(_Strict):
     lane_end_release_m: float = Field(default=150.0, gt=0)
     """A CAV still in the slow lane this close to the lane drop is handed to SUMO's own
     lane changing (LC2013): a lane change the SP did not complete."""
+    lane_end_obstacle: bool = False
+    """The end of the slow lane is a standing obstacle the SP knows: a virtual vehicle
+    (station type obstacle, SUMO has none) reported at the lane drop, y = 0, at speed 0.
+    A CAV in the slow lane with nothing ahead of it up to the lane end asks for a lane
+    change with it as U once the end is within ``lane_end_request_m``; a truck within
+    ``request_gap_m`` ahead is U as before."""
+    lane_end_request_m: float = Field(default=300.0, gt=0)
 
 
 class VehicleType(_Strict):
@@ -139,9 +175,13 @@ class Demand(_Strict):
     cav_share: float = Field(ge=0, le=1)
     """Of the cars (not the trucks)."""
     truck_share: float = Field(ge=0, le=1)
-    """Slow vehicles, all in the slow lane."""
+    """Slow vehicles, all in the slow lane (with an on-ramp: of the ramp's vehicles)."""
     slow_lane_share: float = Field(default=0.5, ge=0, le=1)
-    """Of the cars, those entering in the slow lane."""
+    """Of the cars, those entering in the slow lane (with an on-ramp: of the main road's
+    cars, those entering in its right lane, the SP's fast lane)."""
+    ramp_share: float = Field(default=0.0, ge=0, lt=1)
+    """With an on-ramp: of all vehicles, those entering from the ramp (a Poisson stream of
+    its own); the trucks (``truck_share`` of the ramp's vehicles) enter there only."""
     stubborn_share: float = Field(default=0.0, ge=0, le=1)
     """Of the human drivers, those who react little to the costs (response weights
     ``stubborn_weights``)."""
@@ -186,9 +226,17 @@ class CoScenario(_Strict):
         for v in self.vehicles:
             if not 0 <= v.x_m + self.road.origin_m < self.road.length_m:
                 raise ValueError(f"vehicle {v.id} is not on the road (x_m {v.x_m})")
+            if self.road.onramp is not None:
+                raise ValueError("an on-ramp scenario takes a [demand], not [[vehicles]]")
             if self.road.lane_drop_m is not None and v.lane == 0:
                 if v.x_m + self.road.origin_m >= self.road.lane_drop_m:
                     raise ValueError(f"vehicle {v.id} starts past the end of the slow lane")
+        if self.bridge.lane_end_obstacle and self.road.lane_drop_m is None:
+            raise ValueError("bridge.lane_end_obstacle needs a road.lane_drop_m")
+        if self.road.onramp is not None and (self.demand is None or not self.demand.ramp_share):
+            raise ValueError("an on-ramp scenario needs a [demand] with ramp_share > 0")
+        if self.road.onramp is None and self.demand is not None and self.demand.ramp_share:
+            raise ValueError("demand.ramp_share needs a [road.onramp]")
         return self
 
 

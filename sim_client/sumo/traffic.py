@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
-from sim_client.sumo.network import FAST_LANE, frame_lane
+from sim_client.sumo.network import FAST_LANE, frame_lane, may_merge
 
 SPEED_MODE_ALL_CHECKS = 31
 """SUMO's default: safe speed, acceleration and deceleration bounds, right of way."""
@@ -34,14 +34,22 @@ class Observed:
     """The SP's lane (0 slow, 1 fast)."""
     changing: bool
     """Between lanes (SUMO's continuous lane change)."""
+    may_merge: bool = True
+    """The fast lane lies beside it (not on an on-ramp's ramp)."""
 
 
 class Traffic:
     """The calls the bridge makes on SUMO (``module`` is ``libsumo`` or ``traci``)."""
 
-    def __init__(self, module: ModuleType, lane_width_m: float, origin_m: float) -> None:
+    def __init__(
+        self, module: ModuleType, lane_width_m: float, origin_m: float, onramp: bool = False
+    ) -> None:
         self.sumo: Any = module
         self.lane_width_m, self.origin_m = lane_width_m, origin_m
+        self.onramp = onramp
+        """An on-ramp network (``network.frame_lane``)."""
+        self._junction: dict[str, tuple[str, int]] = {}
+        """The lane each junction lane leads to (on-ramp networks)."""
 
     def start(self, command: list[str]) -> None:
         self.sumo.start(command)
@@ -76,7 +84,10 @@ class Traffic:
     def observe(self, vehicle_id: str) -> Observed:
         v = self.sumo.vehicle
         x, _ = v.getPosition(vehicle_id)
-        lane = frame_lane(v.getRoadID(vehicle_id), v.getLaneIndex(vehicle_id))
+        road, index = v.getRoadID(vehicle_id), v.getLaneIndex(vehicle_id)
+        if self.onramp and road.startswith(":"):
+            road, index = self._leads_to(v.getLaneID(vehicle_id))
+        lane = frame_lane(road, index, self.onramp)
         lateral = float(v.getLateralLanePosition(vehicle_id))
         heading = math.radians(90.0 - float(v.getAngle(vehicle_id)))
         return Observed(
@@ -87,7 +98,16 @@ class Traffic:
             float(v.getAcceleration(vehicle_id)),
             lane,
             abs(lateral) > 1e-6,
+            may_merge(road, self.onramp),
         )
+
+    def _leads_to(self, lane_id: str) -> tuple[str, int]:
+        """The edge and lane index a junction lane leads to."""
+        found = self._junction.get(lane_id)
+        if found is None:
+            to = str(self.sumo.lane.getLinks(lane_id)[0][0])
+            found = self._junction[lane_id] = (to.rsplit("_", 1)[0], int(to.rsplit("_", 1)[1]))
+        return found
 
     def leader(self, vehicle_id: str, within_m: float) -> tuple[str, float] | None:
         found = self.sumo.vehicle.getLeader(vehicle_id, within_m)
