@@ -1,12 +1,14 @@
 """The SUMO co-simulation: scenarios, the seeded demand, a missing SUMO, and runs of SUMO
 against a real (embedded) service: the paper's platoon takes the bundled simulator's
 decisions, a run that ends mid-maneuver settles its toll, the highway with its lane drop
-runs collision-free from the command line."""
+and the on-ramp merge run collision-free from the command line."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
+import xml.etree.ElementTree as ElementTree
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -41,7 +43,7 @@ needs_sumo = pytest.mark.skipif(SUMO_MISSING is not None, reason=str(SUMO_MISSIN
 
 
 def test_the_shipped_scenarios_load_with_every_value_stated() -> None:
-    assert {"paper", "highway"} <= set(shipped_co_scenarios())
+    assert {"paper", "highway", "onramp"} <= set(shipped_co_scenarios())
     co, ccc = load_co_scenario("highway")
     assert co.road.lane_drop_m == 1800.0
     assert co.demand is not None and 1200 <= co.demand.flow_veh_per_h <= 3600
@@ -99,6 +101,30 @@ def test_the_demand_is_seeded_and_follows_its_shares() -> None:
     assert all(0.0 <= s.proclivity <= 1.0 for s in humans)
     assert all(s.lane == 0 for s in first if s.kind == "obstacle")
     assert all(s.depart_s < co.demand.end_s for s in first)
+
+
+def test_the_onramp_demand_enters_from_the_main_road_and_the_ramp() -> None:
+    co, _ = load_co_scenario("onramp")
+    ramp, d = co.road.onramp, co.demand
+    assert ramp is not None and d is not None and co.bridge.lane_end_obstacle
+    assert co.road.lane_drop_m == ramp.join_m + ramp.acceleration_lane_m
+    specs = demand_specs(co)
+    assert specs == demand_specs(co)
+    from_ramp = [s for s in specs if s.route == "ramp"]
+    main = [s for s in specs if s.route == "main"]
+    for stream, flow in ((from_ramp, d.ramp_share), (main, 1 - d.ramp_share)):
+        mean = d.flow_veh_per_h * flow * d.end_s / 3600  # Poisson: within 4 sigma
+        assert abs(len(stream) - mean) < 4 * math.sqrt(mean)
+    assert all(s.lane == 0 for s in from_ramp) and {s.lane for s in main} == {0, 1}
+    assert all(s.kind != "obstacle" for s in main)  # the trucks enter from the ramp only
+    assert any(s.kind == "CAV" for s in from_ramp)
+    assert len({s.id for s in specs}) == len(specs)
+
+
+def test_an_onramp_needs_its_lane_drop_at_the_acceleration_lanes_end() -> None:
+    co, _ = load_co_scenario("onramp")
+    with pytest.raises(ValueError, match="lane_drop_m must be onramp.join_m"):
+        CoScenario.model_validate(_with(co, "road", lane_drop_m=1000.0))
 
 
 def test_a_missing_sumo_is_one_line_and_exit_1(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -193,3 +219,61 @@ def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Pat
         assert (out / name).is_file(), name
     header = (out / "sp" / "trajectories.csv").read_text().splitlines()[0]
     assert header == "t_s,vehicle,kind,x_m,y_m,lane,speed_mps,accel_mps2"
+
+
+@pytest.mark.slow
+@needs_sumo
+def test_the_onramp_merges_from_the_acceleration_lane_without_collisions(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "onramp"
+    result = CliRunner().invoke(
+        cli,
+        [
+            "sim",
+            "sumo",
+            "onramp",
+            "--duration",
+            "60",
+            "--modes",
+            "sp,lc2013",
+            "--out",
+            str(out),
+        ],  # fmt: skip
+    )
+    assert result.exit_code == 0, result.output
+    co, _ = load_co_scenario("onramp")
+    assert co.road.onramp is not None and co.road.lane_drop_m is not None
+    # the network: the ramp, then the acceleration lane (lane 0 of acc) that leads nowhere
+    net = ElementTree.parse(out / "sp" / "road.net.xml").getroot()
+    lanes = {lane.get("id"): lane for lane in net.iter("lane")}
+    assert {"ramp_0", "acc_0", "acc_1", "acc_2", "up_0", "up_1", "down_0", "down_1"} <= set(lanes)
+    acc_0 = float(lanes["acc_0"].get("length") or 0)
+    assert abs(acc_0 - co.road.onramp.acceleration_lane_m) < 10  # less the junctions
+    links = {(c.get("from"), c.get("fromLane"), c.get("to")) for c in net.iter("connection")}
+    assert ("ramp", "0", "acc") in links and ("acc", "1", "down") in links
+    assert not any(f == "acc" and lane == "0" for f, lane, _ in links)
+    # vehicles enter from both; the lane end is the SP's, not SUMO's
+    with (out / "sp" / "trajectories.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    seen = {r["vehicle"] for r in rows}
+    assert any(v.startswith("ramp.") for v in seen) and any(not v.startswith("ramp.") for v in seen)
+    assert "lane_end" not in seen
+    drop = co.road.lane_drop_m - co.road.origin_m
+    assert all(float(r["x_m"]) < drop for r in rows if r["lane"] == "0")  # nobody past it
+    # the CAVs from the ramp ask with the lane end as U; a completed merge ends in lane 1
+    with (out / "sp" / "maneuvers.csv").open() as f:
+        maneuvers = list(csv.DictReader(f))
+    assert maneuvers and all(m["cav"].startswith("ramp.cav.") for m in maneuvers)
+    assert all("lane_end" in m["participants"].split() for m in maneuvers)
+    assert all(m["outcome"] in {"completed", "failed", "refused", "aborted"} for m in maneuvers)
+    completed = [m["cav"] for m in maneuvers if m["outcome"] == "completed"]
+    assert completed
+    for cav in completed:
+        last = [r for r in rows if r["vehicle"] == cav][-1]
+        assert last["lane"] == "1", cav
+    summary = json.loads((out / "summary.json").read_text())
+    sp, alone = summary["modes"]["sp"], summary["modes"]["lc2013"]
+    assert sp["collisions"] == 0 and sp["ledger_verified"] is True
+    assert sp["lane_changes_completed"] == len(completed)
+    assert alone["lane_changes_completed"] == 0 and alone["cav_lane_changes"] >= 1
