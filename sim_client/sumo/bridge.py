@@ -270,7 +270,8 @@ class Bridge:
             s = tracked.seen
             if tracked.stream is None or s is None:
                 continue
-            if near is not None and tracked.maneuver is None and not near(s.x_m):
+            far = near is not None and not near(s.x_m)
+            if far and tracked.maneuver is None and not tracked.virtual:  # lane end: always
                 continue
             report = state_report(time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, s.accel_mps2)
             sends.append(tracked.stream.report(report))
