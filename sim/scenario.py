@@ -542,3 +542,13 @@ def traffic_scenario(seed: int, base: Scenario | None = None) -> Scenario:
         "description": f"the traffic scenario, seed {seed}: its traffic vehicles jittered",
     }
     return parse_scenario(data, f"traffic scenario {seed}")
+
+
+def named_scenario(name: str, seed: int | None = None) -> Scenario:
+    """A shipped scenario or a file by ``name``; ``random`` and ``traffic`` drawn with
+    ``seed`` (``random`` with 0 when none is given, ``traffic`` as its file)."""
+    if name == "random":
+        return random_scenario(0 if seed is None else seed, 5, 0.5, load_scenario())
+    if name == "traffic" and seed is not None:
+        return traffic_scenario(seed)
+    return load_scenario(name)

@@ -206,7 +206,7 @@ def _scenario(
 ) -> Scenario:
     """The scenario named (by argument or --scenario), drawn (random) and changed (--set,
     --solver), validated like a file."""
-    from sim.scenario import load_scenario, random_scenario, traffic_scenario
+    from sim.scenario import named_scenario
     from sim_client.sweep import parse_sets
 
     if positional and option and positional != option:
@@ -214,17 +214,12 @@ def _scenario(
     name = positional or option or "paper"
     if seed is not None and seed < 0:
         raise Failure(f"--seed {seed}: a seed is a non-negative integer")
-    if name == "random":
-        scenario = random_scenario(0 if seed is None else seed, 5, 0.5, load_scenario())
-    elif name == "traffic" and seed is not None:
-        scenario = traffic_scenario(seed)
-    else:
-        if seed is not None:
-            raise Failure(
-                f"--seed: scenario {name} draws nothing at random (the closed loop is "
-                "deterministic); --seed applies to the scenarios random and traffic"
-            )
-        scenario = load_scenario(name)
+    if seed is not None and name not in ("random", "traffic"):
+        raise Failure(
+            f"--seed: scenario {name} draws nothing at random (the closed loop is "
+            "deterministic); --seed applies to the scenarios random and traffic"
+        )
+    scenario = named_scenario(name, seed)
     values: dict[str, Any] = {}
     for field, given in parse_sets(sets or []).items():
         if len(given) != 1:
