@@ -127,6 +127,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             app.state.report_writer = writer = ReportWriter(
                 registry.reports.record, retry_after_s=settings.report_retry_after_s
             )
+            sp.maneuvers.heard = writer.heard
             app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
             hub: Hub = app.state.hub
             hub.bind(asyncio.get_running_loop())

@@ -23,6 +23,7 @@ bounded instead of letting every answer grow late together.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -38,6 +39,8 @@ MAX_QUEUED = 10_000
 """Reports waiting for a write, at most, whatever the measured rate."""
 LAG_PROBE_S = 0.01
 """How often the event loop's lateness is measured."""
+MAX_HEARD = 100_000
+"""Vehicles whose latest report time the writer remembers, at most."""
 LATE_PROBES = 3
 """Late probes in a row that mean the loop is overloaded."""
 
@@ -66,6 +69,10 @@ class ReportWriter:
         """How late the event loop ran at the last probe."""
         self._late_probes = 0
         self.refused = 0
+        self.heard: dict[str, float] = {}
+        """The latest generation time each vehicle reported here, stored or not: a report
+        refused for overload still says the vehicle is there (the SP predicts its state
+        instead of declaring it lost for the service's own lag)."""
 
     def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -104,6 +111,7 @@ class ReportWriter:
 
     async def submit(self, reports: list[StateReport]) -> list[Outcome]:
         """Store the reports; what became of each (stored, stale, implausible)."""
+        self._hear(reports)
         if not self._tasks or self._tasks[0].done() or self._wake is None:
             return await run_in_threadpool(self.write, reports)
         self.admit(len(reports))
@@ -112,6 +120,13 @@ class ReportWriter:
         self._queued += len(reports)
         self._wake.set()
         return await future
+
+    def _hear(self, reports: list[StateReport]) -> None:
+        if len(self.heard) >= MAX_HEARD:
+            self.heard.clear()  # only a hint: the stored reports remain
+        for report in reports:
+            if report.generation_time_s > self.heard.get(report.vehicle_id, -math.inf):
+                self.heard[report.vehicle_id] = report.generation_time_s
 
     def _take(self) -> list[tuple[list[StateReport], asyncio.Future[list[Outcome]]]]:
         """The next batch: the waiting requests in order, up to ``MAX_BATCH_REPORTS``

@@ -9,9 +9,10 @@ between is completed from the same values (by a replay of t_k, or the next tick)
 
 from __future__ import annotations
 
+import math
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 from app.errors import Conflict, Forbidden
@@ -19,6 +20,7 @@ from app.limits import PerVehicle
 from app.settings import Settings
 from app.sp.measure import Measurement, Measurer
 from app.sp.parameters import ManeuverSetup, Parameters
+from app.sp.reform import infos_of, reform
 from ledger.errors import (
     AlreadyExists,
     ConflictingUpdate,
@@ -28,7 +30,7 @@ from ledger.errors import (
 )
 from ledger.schemas import AssessmentRow, PeriodRead
 from ledger.service import Ledger
-from planner.maneuver import LaneChangeProcess, VehicleInfo
+from planner.maneuver import LaneChangeProcess
 from planner.measurement import tick_index
 from planner.merging import candidate_set
 from planner.record import Phase, TickRecord
@@ -50,16 +52,6 @@ class Scheduled:
     next_k: int
     start_s: float
     delta_s: float
-
-
-@dataclass
-class Change:
-    """How S(t) changes at a tick (Step 4)."""
-
-    participants: list[str]
-    joined: list[VehicleInfo] = field(default_factory=list)
-    left: list[str] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -96,6 +88,9 @@ class Maneuvers:
         )
         self.listeners: list[Listener] = []
         self._assessed: dict[str, int] = {}
+        self.heard: Mapping[str, float] = {}
+        """The latest report time of each vehicle as received (``app.reports``), stored
+        or refused for overload: a vehicle heard is not lost, only predicted."""
         self._held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
@@ -143,11 +138,12 @@ class Maneuvers:
         if period is not None:
             self._check_tolls(period, [v for v in participants if v not in busy])
         at_t0 = self._measure(participants, start_s, setup)
+        speeds = {v: m.speed_mps for v, m in at_t0.states.items()}
         infos = [
             replace(info, measured=False)
             if info.vehicle_id in busy and info.kind is VehicleKind.HDV
             else info
-            for info in self._infos(participants, {v: m.speed_mps for v, m in at_t0.states.items()})
+            for info in infos_of(self.registry, participants, speeds)
         ]  # a driver is measured in one maneuver at a time
         process = LaneChangeProcess(
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
@@ -181,18 +177,6 @@ class Maneuvers:
         process.compliance.seed(
             previous.global_cost, previous.individual_cost, previous.compliance_avg
         )
-
-    @staticmethod
-    def _unmeasured_at_t0(maneuver: ManeuverRecord) -> list[str]:
-        """The notes of t_0 on the human drivers planned around from the start (each in
-        another maneuver under way: a driver is measured in one at a time)."""
-        stored = vehicles_of(maneuver.snapshot) or []
-        return [
-            f"{info.vehicle_id} takes part in another maneuver under way: planned around, "
-            "measured there only"
-            for info in stored
-            if info.kind is VehicleKind.HDV and not info.measured
-        ]
 
     def _wall_start(self, reported_s: float, delta_s: float) -> float:
         """t_0 of a wall maneuver: C's latest report on the road's Delta grid."""
@@ -253,19 +237,6 @@ class Maneuvers:
                 f"human drivers {outside} are in range but not in period {period.id!r}: "
                 "open the period with them"
             )
-
-    def _infos(self, participants: list[str], speeds: dict[str, float]) -> list[VehicleInfo]:
-        """Each participant as the maneuver keeps it to its end: its desired speed (the
-        registered one, else its speed at t_0) and q_i."""
-        vehicles = self.registry.vehicles.many(participants)
-        infos = []
-        for vid in participants:
-            record = vehicles[vid]
-            desired = record.desired_speed_mps or speeds[vid]
-            infos.append(
-                VehicleInfo(vid, VehicleKind(record.station_type), desired, record.proclivity)
-            )
-        return infos
 
     # -- Steps 3-5 -----------------------------------------------------------------------
 
@@ -343,13 +314,15 @@ class Maneuvers:
     def _lost(
         self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
     ) -> list[str]:
-        """The participants not heard from within the bound before t_k."""
+        """The participants not heard from within the bound before t_k (by their stored
+        reports, or by ones this process received and could not store in time)."""
         oldest = time_s - self._lost_after_s(maneuver)
-        return [
-            v
-            for v in maneuver.participants
-            if v not in latest or latest[v].generation_time_s < oldest
-        ]
+
+        def last_s(v: str) -> float:
+            stored = latest[v].generation_time_s if v in latest else -math.inf
+            return max(stored, min(self.heard.get(v, -math.inf), time_s))
+
+        return [v for v in maneuver.participants if last_s(v) < oldest]
 
     def _replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
         """The stored tick at ``time_s`` when it exists (completing its assessment); None
@@ -383,7 +356,7 @@ class Maneuvers:
     ) -> TickRecord:
         setup = self.parameters.setup(maneuver.config)
         read = read or self._read(maneuver, time_s)
-        change = self._reform(maneuver, time_s, setup, read.latest)
+        change = reform(self.registry, self.ledger, maneuver, time_s, setup, read.latest)
         humans = [v for v in self.humans(maneuver) if v in change.participants] + [
             i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
         ]
@@ -394,7 +367,9 @@ class Maneuvers:
         states = measured.states
         infos = None
         if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
-            infos = self._infos(maneuver.participants, {v: s.speed_mps for v, s in states.items()})
+            infos = infos_of(
+                self.registry, maneuver.participants, {v: s.speed_mps for v, s in states.items()}
+            )
         process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
         for vid in change.left:
             process.release(vid)
@@ -418,69 +393,6 @@ class Maneuvers:
         for listener in self.listeners:
             listener.ticked(saved, record, started)
         return record
-
-    def _reform(
-        self,
-        maneuver: ManeuverRecord,
-        time_s: float,
-        setup: ManeuverSetup,
-        reports: dict[str, StateReport],
-    ) -> Change:
-        """Step 4: S(t_k) from every vehicle in range. A fast-lane vehicle heard within
-        Delta/2 of t_k inside [x_C - L_r, x_U + L_f] that takes no part yet joins (a human
-        driver without a toll in the maneuver's period is planned around, not measured);
-        a participant heard there outside the window, or out of the fast lane, leaves. C
-        and U take part to the end; S(t_0) is the request's."""
-        current = list(maneuver.participants)
-        if maneuver.next_k == 0:
-            return Change(current, notes=self._unmeasured_at_t0(maneuver))
-        c, u = reports.get(maneuver.cav_id), reports.get(maneuver.obstacle_id)
-        if c is None or u is None:
-            return Change(current)
-        half = setup.sampling_period_s / 2
-        lane = setup.params.lane_width_m
-        fresh = {
-            vid: r
-            for vid, r in reports.items()
-            if vid not in (maneuver.cav_id, maneuver.obstacle_id)
-            and abs(r.generation_time_s - time_s) <= half + 1e-9
-        }
-        fast = [r for r in fresh.values() if lane_index(r.y_m, lane) == FAST_LANE]
-        window = set(candidate_set(fast, c.x_m, u.x_m, setup.sensor_rear_m, setup.sensor_front_m))
-        left = [
-            v
-            for v in current
-            if v in fresh and v not in window and v not in (maneuver.cav_id, maneuver.obstacle_id)
-        ]
-        entering = sorted(window - set(current))
-        records = self.registry.vehicles.many(entering) if entering else {}
-        entering = [v for v in entering if v in records and records[v].station_type != "obstacle"]
-        tolls: set[str] | None = None
-        drivers = [v for v in entering if records[v].station_type == "HDV"]
-        if maneuver.period_id is not None and drivers:
-            tolls = {t.vehicle_id for t in self.ledger.get_period(maneuver.period_id).tolls}
-        busy = self.registry.maneuvers.elsewhere(drivers, maneuver.maneuver_id)
-        joined, notes = [], [f"{v} left S(t): no longer planned for" for v in left]
-        for info in self._infos(entering, {v: fresh[v].speed_mps for v in entering}):
-            if info.vehicle_id in busy:
-                info = replace(info, measured=False)
-                notes.append(
-                    f"{info.vehicle_id} came into S(t) while in maneuver "
-                    f"{busy[info.vehicle_id]!r}: planned around, measured there only"
-                )
-            elif (
-                info.kind is VehicleKind.HDV and tolls is not None and info.vehicle_id not in tolls
-            ):
-                info = replace(info, measured=False)
-                notes.append(
-                    f"{info.vehicle_id} came into S(t) without a toll in period "
-                    f"{maneuver.period_id!r}: planned around, not measured"
-                )
-            else:
-                notes.append(f"{info.vehicle_id} came into S(t): planned for from this tick")
-            joined.append(info)
-        participants = [v for v in current if v not in left] + [i.vehicle_id for i in joined]
-        return Change(participants, joined, left, notes)
 
     def _measure(
         self, participants: Sequence[str], time_s: float, setup: ManeuverSetup

@@ -140,3 +140,58 @@ def test_a_wall_maneuver_needs_the_road_clock(tmp_path: Path) -> None:
             headers=tokens["C"],
         )
         assert r.status_code == 422
+
+
+def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
+    tmp_path: Path,
+) -> None:
+    """The service's own lag is not a vehicle's silence: reports refused with 503 (the
+    writer overloaded) still say the vehicles are there, so the ticks go on predicted;
+    once the reports stop, the vehicles are lost."""
+    import time
+
+    from app.errors import Overloaded
+
+    settings = make_settings(tmp_path / "sp.sqlite3")
+    with TestClient(create_app(settings)) as client:
+        tokens, t0 = _road(client)
+        r = client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+            headers=tokens["C"],
+        )
+        assert r.status_code == 201, r.text
+        writer = client.app.state.report_writer  # type: ignore[attr-defined]
+
+        def overloaded(count: int) -> None:
+            raise Overloaded("the service is busy: slow down", 1.0)
+
+        writer.admit = overloaded
+        start = {"C": (30.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0), "h1": (20.0, 4.0, 26.0)}
+        refused = 0
+        for k in range(1, 9):  # 8 Delta of refused reports: more than the 3 Delta bound
+            t = t0 + k * DELTA
+            while road_time_s() < t:
+                time.sleep(0.01)
+            for vid, (x, y, v) in start.items():
+                sent = client.post(
+                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * (t - t0), y, v),
+                    headers=tokens[vid],
+                )  # fmt: skip
+                assert sent.status_code == 503, sent.text
+                refused += 1
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["phase"] != "failed", maneuver["ended_reason"]
+        ticks = client.get("/v1/maneuvers/m1/ticks?limit=50", headers=OPERATOR).json()["items"]
+        assert len(ticks) >= 3  # it went on ticking through the refusals
+        assert all(any("predicted" in n for n in t["record"]["notes"]) for t in ticks[2:])
+        # silence now: lost within a few Delta
+        polled = client.get("/v1/vehicles/h1/advice/m1?after_k=99&wait_s=0", headers=tokens["h1"])
+        assert polled.status_code in (200, 204)
+        for _ in range(100):
+            maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+            if maneuver["phase"] == "failed":
+                break
+            time.sleep(0.05)
+        assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
+        assert refused == 24

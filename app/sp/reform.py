@@ -1,0 +1,109 @@
+"""S(t) at every tick (Step 4): who joins the maneuver, who leaves it, and on what terms a
+human driver takes part (measured, or planned around)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from app.sp.parameters import ManeuverSetup
+from ledger.service import Ledger
+from planner.maneuver import VehicleInfo
+from planner.merging import candidate_set
+from planner.snapshot import vehicles_of
+from planner.vehicles import FAST_LANE, VehicleKind, lane_index
+from registry import ManeuverRecord, Registry, StateReport
+
+
+@dataclass
+class Change:
+    """How S(t) changes at a tick (Step 4)."""
+
+    participants: list[str]
+    joined: list[VehicleInfo] = field(default_factory=list)
+    left: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def infos_of(
+    registry: Registry, participants: list[str], speeds: dict[str, float]
+) -> list[VehicleInfo]:
+    """Each participant as the maneuver keeps it to its end: its desired speed (the
+    registered one, else its speed at t_0) and q_i."""
+    vehicles = registry.vehicles.many(participants)
+    infos = []
+    for vid in participants:
+        record = vehicles[vid]
+        desired = record.desired_speed_mps or speeds[vid]
+        infos.append(VehicleInfo(vid, VehicleKind(record.station_type), desired, record.proclivity))
+    return infos
+
+
+def unmeasured_at_t0(maneuver: ManeuverRecord) -> list[str]:
+    """The notes of t_0 on the human drivers planned around from the start (each in
+    another maneuver under way: a driver is measured in one at a time)."""
+    stored = vehicles_of(maneuver.snapshot) or []
+    return [
+        f"{info.vehicle_id} takes part in another maneuver under way: planned around, "
+        "measured there only"
+        for info in stored
+        if info.kind is VehicleKind.HDV and not info.measured
+    ]
+
+
+def reform(
+    registry: Registry,
+    ledger: Ledger,
+    maneuver: ManeuverRecord,
+    time_s: float,
+    setup: ManeuverSetup,
+    reports: dict[str, StateReport],
+) -> Change:
+    """Step 4: S(t_k) from every vehicle in range. A fast-lane vehicle heard within
+    Delta/2 of t_k inside [x_C - L_r, x_U + L_f] that takes no part yet joins (a human
+    driver without a toll in the maneuver's period, or in another maneuver's S(t), is
+    planned around, not measured); a participant heard there outside the window, or out
+    of the fast lane, leaves. C and U take part to the end; S(t_0) is the request's."""
+    current = list(maneuver.participants)
+    if maneuver.next_k == 0:
+        return Change(current, notes=unmeasured_at_t0(maneuver))
+    c, u = reports.get(maneuver.cav_id), reports.get(maneuver.obstacle_id)
+    if c is None or u is None:
+        return Change(current)
+    ends = (maneuver.cav_id, maneuver.obstacle_id)
+    half = setup.sampling_period_s / 2
+    fresh = {
+        vid: r
+        for vid, r in reports.items()
+        if vid not in ends and abs(r.generation_time_s - time_s) <= half + 1e-9
+    }
+    lane = setup.params.lane_width_m
+    fast = [r for r in fresh.values() if lane_index(r.y_m, lane) == FAST_LANE]
+    window = set(candidate_set(fast, c.x_m, u.x_m, setup.sensor_rear_m, setup.sensor_front_m))
+    left = [v for v in current if v in fresh and v not in window and v not in ends]
+    entering = sorted(window - set(current))
+    records = registry.vehicles.many(entering) if entering else {}
+    entering = [v for v in entering if v in records and records[v].station_type != "obstacle"]
+    drivers = [v for v in entering if records[v].station_type == "HDV"]
+    tolls: set[str] | None = None
+    if maneuver.period_id is not None and drivers:
+        tolls = {t.vehicle_id for t in ledger.get_period(maneuver.period_id).tolls}
+    busy = registry.maneuvers.elsewhere(drivers, maneuver.maneuver_id)
+    joined, notes = [], [f"{v} left S(t): no longer planned for" for v in left]
+    for info in infos_of(registry, entering, {v: fresh[v].speed_mps for v in entering}):
+        if info.vehicle_id in busy:
+            info = replace(info, measured=False)
+            notes.append(
+                f"{info.vehicle_id} came into S(t) while in maneuver "
+                f"{busy[info.vehicle_id]!r}: planned around, measured there only"
+            )
+        elif info.kind is VehicleKind.HDV and tolls is not None and info.vehicle_id not in tolls:
+            info = replace(info, measured=False)
+            notes.append(
+                f"{info.vehicle_id} came into S(t) without a toll in period "
+                f"{maneuver.period_id!r}: planned around, not measured"
+            )
+        else:
+            notes.append(f"{info.vehicle_id} came into S(t): planned for from this tick")
+        joined.append(info)
+    participants = [v for v in current if v not in left] + [i.vehicle_id for i in joined]
+    return Change(participants, joined, left, notes)
