@@ -15,7 +15,8 @@ leases, at a random moment, once another is ready. Then it reads the database:
   t_k within 3 Delta of the last tick);
 - ``ticks_lost``: ticks due by the end that are not stored, over the maneuvers under way;
   ``maneuvers_ended_early`` and why (a vehicle lost: a whole 3 Delta without its report);
-- ``ticks_assessed_twice``: ledger rows for one (period, driver, k) past the first;
+- ``ticks_assessed_twice``: ledger rows for one (period, maneuver, driver, k) past the
+  first;
   ``ticks_unassessed``: a human driver a stored tick measured with no ledger row;
 - ``ledger_verified``, ``tokens_created_or_lost`` (every period closed; the drivers' and
   the pool's tokens against the top-ups);
@@ -441,7 +442,7 @@ def assessments(url: str) -> dict[str, int]:
         twice = conn.execute(
             text(
                 "SELECT coalesce(sum(n - 1), 0) FROM (SELECT count(*) AS n FROM "
-                "ledger_assessments GROUP BY period_id, vehicle_id, k) AS t"
+                "ledger_assessments GROUP BY period_id, maneuver_id, vehicle_id, k) AS t"
             )
         ).scalar_one()
         unassessed = conn.execute(  # a measured human driver of a tick with no ledger row
@@ -453,6 +454,7 @@ def assessments(url: str) -> dict[str, int]:
                 "JOIN sp_vehicles s ON s.vehicle_id = v.vid AND s.station_type = 'HDV' "
                 "WHERE m.period_id IS NOT NULL AND NOT EXISTS (SELECT 1 FROM "
                 "ledger_assessments a WHERE a.period_id = m.period_id AND a.k = t.k "
+                "AND a.maneuver_id = m.maneuver_id "
                 "AND a.vehicle_id = v.vid)"
             )
         ).scalar_one()
