@@ -29,6 +29,8 @@ def top(collapsed: Path, count: int = 40) -> None:
     total = 0
     for row in collapsed.read_text().splitlines():
         stack, _, n = row.rpartition(" ")
+        if not n.isdigit():  # a frame name broken over lines by its source
+            continue
         frames = stack.split(";")
         total += int(n)
         own[frames[-1]] += int(n)
