@@ -132,6 +132,16 @@ def tour(ledger: Ledger, clock: FakeClock) -> list[tuple[Any, ...]]:
         lambda: ledger.record_assessments("A", 2, 0.2, [row("stranger", 1.0)]),
         lambda: ledger.record_assessments("R", 1, -0.0, [row("h1", 0.25, 0.7),
                                                          row("h2", 0.9, -0.3)]),
+        # a trip: two maneuvers number their ticks from 0 in one period
+        lambda: ledger.record_assessments("R", 0, 0.1, [row("h1", 0.5)], maneuver_id="m-1"),
+        lambda: ledger.record_assessments("R", 0, 0.1, [row("h1", 0.5), row("h2", 0.2)],
+                                          maneuver_id="m-2"),
+        lambda: ledger.record_assessments("R", 0, 0.1, [row("h1", 0.5)], maneuver_id="m-1"),
+        lambda: ledger.record_assessments("R", 0, 0.2, [row("h1", 0.5)], maneuver_id="m-1"),
+        lambda: ledger.record_assessments("R", 2, 0.1, [row("h1", 0.1)], maneuver_id="m-1"),
+        lambda: ledger.record_assessments("R", 1, 0.1, [row("h1", 0.1)], maneuver_id="m-1"),
+        lambda: ledger.controller_state("R"),
+        lambda: ledger.controller_history("R", limit=1),
         lambda: ledger.transfer_batch([
             TransferCreate("b1", "pending", "wallet:h1", "wallet:h2", 15),
             TransferCreate("b2", "post", pending_id="b1", amount_tokens=5),
@@ -169,7 +179,7 @@ def random_ops(ledger: Ledger, clock: FakeClock, seed: int, count: int) -> list[
     rng = random.Random(seed)
     vehicles = ["v0", "v1", "v2", "v3", "c0"]
     log = [outcome(lambda v=v: ledger.create_wallet(v, is_human=v != "c0")) for v in vehicles]
-    ticks: dict[str, int] = {}
+    ticks: dict[tuple[str, str], int] = {}
     for _ in range(count):
         log.append(outcome(random_op(ledger, clock, rng, vehicles, ticks)))
     log.append(outcome(ledger.verify))
@@ -181,7 +191,7 @@ def random_op(
     clock: FakeClock,
     rng: random.Random,
     vehicles: list[str],
-    ticks: dict[str, int],
+    ticks: dict[tuple[str, str], int],
 ) -> Callable[[], Any]:
     choice = rng.randrange(11)
     a, b = rng.sample(vehicles, 2)
@@ -208,12 +218,13 @@ def random_op(
         return lambda: ledger.open_period(period, tolls, timeout_s=timeout_s,
                                           redistribute=shared)  # fmt: skip
     if choice in (6, 7):
-        k = ticks.get(period, 0) + rng.choice([0, 1, 1, 2])
-        ticks[period] = max(k, ticks.get(period, 0))
+        maneuver = rng.choice(["", "m-1", "m-2"])  # a period is a trip of maneuvers
+        k = ticks.get((period, maneuver), 0) + rng.choice([0, 1, 1, 2])
+        ticks[(period, maneuver)] = max(k, ticks.get((period, maneuver), 0))
         rows = [row(v, rng.choice([1.0, 0.0, 0.5, rng.random()]), rng.uniform(-1, 1))
                 for v in rng.sample(vehicles, rng.randint(1, 3))]  # fmt: skip
         cost = rng.random()
-        return lambda: ledger.record_assessments(period, k, cost, rows)
+        return lambda: ledger.record_assessments(period, k, cost, rows, maneuver_id=maneuver)
     if choice == 8:
         return lambda: ledger.close_period(period)
     if choice == 9:
