@@ -88,6 +88,8 @@ class Maneuvers:
         )
         self.listeners: list[Listener] = []
         self._assessed: dict[str, int] = {}
+        """The last tick of each maneuver this process assessed (or found nothing to
+        assess in): the next tick need not ask the ledger whether a crash lost it."""
         self.heard: Mapping[str, float] = {}
         """The latest report time of each vehicle as received (``app.reports``), stored
         or refused for overload: a vehicle heard is not lost, only predicted."""
@@ -95,8 +97,6 @@ class Maneuvers:
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
         the tick decided again from a fresh read)."""
-        """The last tick of each maneuver this process assessed (or found nothing to
-        assess in): the next tick need not ask the ledger whether a crash lost it."""
 
     # -- Step 1 --------------------------------------------------------------------------
 
