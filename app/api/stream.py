@@ -50,7 +50,30 @@ def ack_frame(stored: int, ignored: int) -> str:
 
 
 def slow_down_frame(exc: Overloaded) -> str:
-    return WsSlowDown(retry_after_s=exc.retry_after_s, detail=str(exc)).model_dump_json()
+    return _slow_down_text(exc.retry_after_s, str(exc))
+
+
+@functools.cache
+def _slow_down_text(retry_after_s: float, detail: str) -> str:
+    """A ``slow_down``, built once per reason (past capacity it is most answers)."""
+    return WsSlowDown(retry_after_s=retry_after_s, detail=detail).model_dump_json()
+
+
+REPORT_PREFIXES = ('{"type": "report"', '{"type":"report"')
+"""How a report message starts as the SDK (and ``json.dumps``) writes it."""
+
+
+def _refused_unread(writer: ReportWriter, text: str) -> str | None:
+    """Past capacity, a report is refused before it is decoded: the refusal must cost the
+    event loop next to nothing, or refusing would not free it (a message that starts
+    otherwise takes the full path)."""
+    if not text.startswith(REPORT_PREFIXES):
+        return None
+    try:
+        writer.admit(1)
+    except Overloaded as exc:
+        return slow_down_frame(exc)
+    return None
 
 
 async def _report(
@@ -296,6 +319,12 @@ async def _receive(
         except KeyError:  # a binary frame
             async with sending:
                 await websocket.send_json(error_frame(422, "not JSON"))
+            continue
+        refusal = _refused_unread(writer, text)
+        if refusal is not None:
+            metrics.websocket_messages.labels("slowed_down").inc()
+            async with sending:
+                await websocket.send_text(refusal)
             continue
         message, problem = _parse(text, settings.ws_max_message_bytes)
         if problem is None and not streams.budget.take(vehicle.vehicle_id):

@@ -196,5 +196,26 @@ def test_an_overloaded_service_says_slow_down_on_the_stream_and_503_over_rest(
         assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
 
 
+def test_past_capacity_a_stream_report_is_refused_before_it_is_decoded(
+    api: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A refusal must cost next to nothing: an overloaded service answers a report
+    message ``slow_down`` from its first bytes, without decoding it (the same malformed
+    report gets its 422 once the service has room); other messages take the full path."""
+    token = register(api, "h1")
+    writer: ReportWriter = api.app.state.report_writer  # type: ignore[attr-defined]
+    broken = '{"type": "report", "report": {"generation_time_s": "soon"}}'
+    with api.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+        monkeypatch.setattr(writer, "admit", _always_overloaded)
+        ws.send_text(broken)
+        assert ws.receive_json()["type"] == "slow_down"
+        ws.send_json({"type": "advice", "maneuver_id": "nope"})
+        assert ws.receive_json()["status"] == 404  # not a report: answered as ever
+        monkeypatch.setattr(writer, "admit", lambda count: None)  # room again
+        ws.send_text(broken)
+        answer = ws.receive_json()
+        assert answer["type"] == "error" and answer["status"] == 422, answer
+
+
 def _always_overloaded(count: int) -> None:
     raise Overloaded("the service is busy: slow down and try again shortly", 1.0)
