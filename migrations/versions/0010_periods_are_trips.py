@@ -26,11 +26,11 @@ depends_on: str | Sequence[str] | None = None
 SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql"
 
 
-def _run_sql(version: str) -> None:
+def _run_sql(paths: list[Path]) -> None:
     # The driver's cursor without parameters: format()'s %s are not placeholders.
     cursor = op.get_bind().connection.dbapi_connection.cursor()
     try:
-        for path in sorted((SQL_FOLDER / version).glob("*.sql")):
+        for path in paths:
             cursor.execute(path.read_text(encoding="utf-8"))
     finally:
         cursor.close()
@@ -54,7 +54,7 @@ def upgrade() -> None:
         batch_op.drop_constraint("uq_sp_maneuvers_period_id", type_="unique")
         batch_op.create_index("ix_sp_maneuvers_period_id", ["period_id"])
     if op.get_bind().dialect.name == "postgresql":
-        _run_sql("v2")
+        _run_sql(sorted((SQL_FOLDER / "v2").glob("*.sql")))
 
 
 def downgrade() -> None:
@@ -94,9 +94,4 @@ def downgrade() -> None:
             "DROP FUNCTION IF EXISTS ledger_assessment_hash(bigint, text, text, int, float8,"
             " float8, float8, float8, float8, float8, bigint, bigint, text)"
         )
-        sql = (SQL_FOLDER / "v1" / "03_periods.sql").read_text(encoding="utf-8")
-        cursor = conn.connection.dbapi_connection.cursor()
-        try:
-            cursor.execute(sql)
-        finally:
-            cursor.close()
+        _run_sql([SQL_FOLDER / "v1" / "03_periods.sql"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from fastapi.testclient import TestClient
@@ -10,6 +11,25 @@ from app.main import create_app
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
 DELTA = 0.1
+
+
+def _reporter(
+    client: TestClient,
+    tokens: dict[str, dict[str, str]],
+    road: dict[str, tuple[float, float, float]],
+) -> Callable[[float], None]:
+    """``report_all(t)``: every vehicle of ``road`` (x, y, v at t = 1 s, changed in place
+    by the test) reports its state at t, moving at constant speed."""
+
+    def report_all(t: float) -> None:
+        for vid, (x, y, v) in road.items():
+            r = client.post(
+                f"/v1/vehicles/{vid}/reports", json=report(t, x + v * (t - 1.0), y, v),
+                headers=tokens[vid],
+            )  # fmt: skip
+            assert r.status_code == 200, r.text
+
+    return report_all
 
 
 def test_vehicles_that_come_into_range_join_and_those_that_leave_are_released(
@@ -33,13 +53,7 @@ def test_vehicles_that_come_into_range_join_and_those_that_leave_are_released(
         # at t_0 only h1 is in the fast lane within [x_C - L_r, x_U + L_f] = [-30, 140]
         road = {"C": (30.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0), "h1": (20.0, 4.0, 26.0)}
 
-        def report_all(t: float) -> None:
-            for vid, (x, y, v) in road.items():
-                r = client.post(
-                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * (t - 1.0), y, v),
-                    headers=tokens[vid],
-                )  # fmt: skip
-                assert r.status_code == 200, r.text
+        report_all = _reporter(client, tokens, road)
 
         def tick(k: int) -> dict[str, object]:
             report_all(1.0 + k * DELTA)
@@ -142,13 +156,7 @@ def test_a_driver_is_measured_in_one_maneuver_at_a_time(tmp_path: Path) -> None:
         road = {"C": (30.0, 0.0, 23.0), "D": (0.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0),
                 "h1": (20.0, 4.0, 26.0)}  # fmt: skip
 
-        def report_all(t: float) -> None:
-            for vid, (x, y, v) in road.items():
-                r = client.post(
-                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * (t - 1.0), y, v),
-                    headers=tokens[vid],
-                )  # fmt: skip
-                assert r.status_code == 200, r.text
+        report_all = _reporter(client, tokens, road)
 
         def tick(maneuver: str, cav: str, k: int) -> dict[str, object]:
             r = client.post(

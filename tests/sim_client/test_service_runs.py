@@ -8,10 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
 
-from app.main import create_app
-from app.settings import Settings
 from planner.compliance import ControllerMode
 from sim.closed_loop import run_closed_loop
 from sim.results import RunResult
@@ -19,26 +16,17 @@ from sim.scenario import Scenario
 from sim_client.embedded import embedded_server
 from sim_client.runner import Fleet, Service, play
 from tests.databases import postgres_schema
+from tests.sim_client.services import in_process_service
 
 pytestmark = pytest.mark.slow  # servers, subprocesses or long closed loops: `make test`
 
 CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]
-OPERATOR_TOKEN = "operator-token-of-the-in-process-service"
-AUDITOR_TOKEN = "auditor-token-of-the-in-process-service-"
 
 
 @pytest.fixture
 def in_process(tmp_path: Path) -> Iterator[Service]:
-    settings = Settings(
-        environment="test",
-        database_url=f"sqlite:///{tmp_path / 'sp.sqlite3'}",
-        operator_token=OPERATOR_TOKEN,
-        auditor_token=AUDITOR_TOKEN,
-        warm_up_on_start=False,
-    )
-    with TestClient(create_app(settings)) as test_client:
-        # the TestClient is an httpx.Client: the SDK's clients share it, in-process
-        yield Service.connect("http://testserver", OPERATOR_TOKEN, AUDITOR_TOKEN, http=test_client)
+    with in_process_service(tmp_path) as service:
+        yield service
 
 
 def assert_paper_results(result: RunResult) -> None:

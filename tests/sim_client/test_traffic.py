@@ -9,11 +9,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from app.main import create_app
-from app.settings import Settings
 from planner.compliance import ControllerMode
 from planner.merging import candidate_set
 from planner.vehicles import FAST_LANE, lane_index
@@ -22,11 +19,10 @@ from sim.scenario import TRAFFIC_JITTER, Scenario, load_scenario, traffic_scenar
 from sim_client import experiments
 from sim_client.cli import cli
 from sim_client.membership import Membership, changes, membership
-from sim_client.runner import Service, play
+from sim_client.runner import play
+from tests.sim_client.services import in_process_service
 
 PNG = b"\x89PNG\r\n\x1a\n"
-OPERATOR_TOKEN = "operator-token-of-the-in-process-service"
-AUDITOR_TOKEN = "auditor-token-of-the-in-process-service-"
 
 
 @pytest.fixture(scope="module")
@@ -34,24 +30,12 @@ def traffic() -> Scenario:
     return load_scenario("traffic")
 
 
-def _service(directory: Path) -> Iterator[Service]:
-    settings = Settings(
-        environment="test",
-        database_url=f"sqlite:///{directory / 'sp.sqlite3'}",
-        operator_token=OPERATOR_TOKEN,
-        auditor_token=AUDITOR_TOKEN,
-        warm_up_on_start=False,
-    )
-    with TestClient(create_app(settings)) as test_client:
-        yield Service.connect("http://testserver", OPERATOR_TOKEN, AUDITOR_TOKEN, http=test_client)
-
-
 @pytest.fixture(scope="module")
 def played(
     traffic: Scenario, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[tuple[RunResult, list[dict[str, object]]]]:
     """One run through the service, and every assessment its ledger holds."""
-    for service in _service(tmp_path_factory.mktemp("traffic")):
+    with in_process_service(tmp_path_factory.mktemp("traffic")) as service:
         result = play(service, traffic, ControllerMode.BOTH, "traffic-1")
         rows = []
         after = 0
@@ -151,7 +135,7 @@ def test_the_run_is_deterministic(
     played: tuple[RunResult, list[dict[str, object]]], traffic: Scenario, tmp_path: Path
 ) -> None:
     result, _ = played
-    for service in _service(tmp_path):
+    with in_process_service(tmp_path) as service:
         again = play(service, traffic, ControllerMode.BOTH, "traffic-2")
     assert membership(again) == membership(result)
     assert again.summary()["C_final"] == result.summary()["C_final"]
@@ -204,7 +188,7 @@ def test_a_seeded_draw_moves_the_traffic_only_and_repeats_itself(traffic: Scenar
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2])
 def test_every_seeded_draw_changes_s_of_t_mid_maneuver(seed: int, tmp_path: Path) -> None:
-    for service in _service(tmp_path):
+    with in_process_service(tmp_path) as service:
         result = play(service, traffic_scenario(seed), ControllerMode.BOTH, f"traffic-s{seed}")
         assert result.feasible and result.ledger_verified
         found = changes(membership(result))
