@@ -25,7 +25,7 @@ from pydantic import ValidationError
 
 from app.api.deps import authenticate, credential_of
 from app.api.vehicle import run_tick, store_reports
-from app.errors import Overloaded, Unauthorized, status_of
+from app.errors import Conflict, Forbidden, Overloaded, Unauthorized, status_of
 from app.limits import PerVehicle
 from app.metrics import Metrics
 from app.push import Hub, Subscription, advice_read
@@ -264,13 +264,19 @@ async def _serve(
 
 
 def _current_advice(sp: SocialPlanner, vehicle_id: str) -> list[str]:
-    """The latest advice of each maneuver under way that the vehicle takes part in (a
-    stream that reconnects mid-maneuver is up to date at once)."""
+    """The latest advice of each maneuver under way that the vehicle takes part in now (a
+    stream that reconnects mid-maneuver is up to date at once; one the vehicle has left,
+    S(t) having moved on, is listed among its maneuvers but advises it no longer)."""
     texts = []
     for maneuver in sp.views.maneuvers_of(vehicle_id):
         if maneuver.phase in ("completed", "failed") or maneuver.next_k == 0:
             continue
-        advice = advice_read(sp.views.advice(vehicle_id, maneuver.maneuver_id))
+        if vehicle_id not in maneuver.participants:
+            continue
+        try:
+            advice = advice_read(sp.views.advice(vehicle_id, maneuver.maneuver_id))
+        except (Forbidden, Conflict):
+            continue  # it left S(t), or the maneuver moved on, since it was listed
         texts.append(PushedAdvice(**advice.model_dump()).model_dump_json())
     return texts
 

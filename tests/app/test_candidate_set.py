@@ -91,6 +91,10 @@ def test_vehicles_that_come_into_range_join_and_those_that_leave_are_released(
         assert "h1" not in second["assessment"]["agents"]  # type: ignore[index]
         maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
         assert maneuver["participants"] == ["C", "U", "c2", "h2"]
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=tokens["h1"]) as h1:
+            # no advice of a maneuver it has left: its own report is answered first
+            h1.send_json({"type": "report", "report": report(1.25, 400.0, 4.0, 26.0)})
+            assert h1.receive_json()["type"] == "ack"
         tick(3)
         assessed = client.get("/v1/periods/p1/assessments?limit=100", headers=AUDITOR).json()
         ks = sorted(a["k"] for a in assessed["items"] if a["vehicle_id"] == "h1")
