@@ -72,7 +72,7 @@ from realtime import (  # noqa: E402
 
 from app.cluster import Replicas  # noqa: E402
 from db.schema import upgrade_to_head  # noqa: E402
-from wire.clock import road_time_s  # noqa: E402
+from wire.clock import ITS_EPOCH_UNIX_S, road_time_s  # noqa: E402
 
 SETTLE_S = 1.5
 """After the last kill, how long the survivors run before the end is read."""
@@ -317,7 +317,8 @@ async def campaign(
     await asyncio.sleep(1.0)  # the maneuvers end (their vehicles silent), assessed first
     ledger = await settle(cluster.url, tokens, roads, waves)
     ledger |= await asyncio.to_thread(assessments, url)
-    result = takeovers(log, state["ticks"])
+    starts = {m[0]: float(m[2]) for m in state["maneuvers"]}
+    result = takeovers(log, state["ticks"], starts)
     result |= lost_ticks(state["maneuvers"], later["maneuvers"], measured_at_s)
     result["maneuvers_run"] = sum(len(v) for v in waves.maneuvers.values())
     result["errors"] = player.errors[:5]
@@ -349,20 +350,34 @@ def read_ticks(url: str) -> dict[str, Any]:
     return {"ticks": by, "maneuvers": [tuple(r) for r in maneuvers]}
 
 
-def takeovers(log: list[dict[str, Any]], ticks: dict[str, list[tuple[int, int]]]) -> dict[str, Any]:
-    takeover_ms, gap_ms, missing = [], [], 0
+def takeovers(
+    log: list[dict[str, Any]],
+    ticks: dict[str, list[tuple[int, int]]],
+    starts: dict[str, float] | None = None,
+) -> dict[str, Any]:
+    """The takeovers' figures, and each one's detail: the k stored first after the kill,
+    and how far past its due instant (t_k plus the report grace) it was stored
+    (``starts``: each maneuver's t_0 on the road's clock)."""
+    takeover_ms, gap_ms, missing, detail = [], [], 0, []
     for kill in log:
         at_us = kill["at_s"] * 1e6
         for m in kill["leases"]:
             stored = ticks.get(m, [])
-            after = [at for _, at in stored if at > at_us]
+            after = [(at, k) for k, at in stored if at > at_us]
             before = [at for _, at in stored if at <= at_us]
             if not after:
                 missing += 1
                 continue
-            takeover_ms.append((min(after) - at_us) / 1000)
+            first_us, k = min(after)
+            takeover_ms.append((first_us - at_us) / 1000)
             if before:
-                gap_ms.append((min(after) - max(before)) / 1000)
+                gap_ms.append((first_us - max(before)) / 1000)
+            row = {"maneuver": m, "k": k, "takeover_ms": _round(takeover_ms[-1])}
+            if starts and m in starts:
+                due_unix_s = starts[m] + k * DELTA_S + GRACE_S + ITS_EPOCH_UNIX_S
+                row["due_after_kill_ms"] = _round((due_unix_s * 1e6 - at_us) / 1000)
+                row["stored_past_due_ms"] = _round((first_us - due_unix_s * 1e6) / 1000)
+            detail.append(row)
     for m, stored in ticks.items():  # stored once each, 0..n-1
         assert [k for k, _ in stored] == list(range(len(stored))), m
     return {
@@ -375,6 +390,7 @@ def takeovers(log: list[dict[str, Any]], ticks: dict[str, list[tuple[int, int]]]
         "tick_gap_ms_p50": _round(percentile(gap_ms, 0.5)),
         "tick_gap_ms_max": _round(max(gap_ms, default=None)),
         "takeovers_within_3_delta": sum(1 for g in gap_ms if g <= 3000 * DELTA_S),
+        "takeover_detail": detail,
     }
 
 
@@ -562,6 +578,8 @@ def main() -> int:
         default=None,
         help="CCC_LOST_AFTER_PERIODS for the replicas (default the service's, 3)",
     )
+    parser.add_argument("--logs", type=Path, default=None, help="keep the replicas' logs here")
+    parser.add_argument("--no-ladder", action="store_true", help="the campaign only")
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     count = args.maneuvers or 3
@@ -579,12 +597,14 @@ def main() -> int:
     with ExitStack() as stack, tempfile.TemporaryDirectory(prefix="failover-") as directory:
         url = fresh_schema(stack)
         upgrade_to_head(url)
-        with Replicas(3, url, env, Path(directory)) as cluster:
+        logs = args.logs or Path(directory)
+        logs.mkdir(parents=True, exist_ok=True)
+        with Replicas(3, url, env, logs) as cluster:
             print(f"campaign: {count} maneuvers, {kills} kills across 3 replicas", flush=True)
             result |= asyncio.run(campaign(cluster, url, tokens, count, kills))
         result["postgres_write_ceiling"] = write_ceiling(url)
     ladder = []
-    for replicas in (1, 2, 3):
+    for replicas in () if args.no_ladder else (1, 2, 3):
         with ExitStack() as stack, tempfile.TemporaryDirectory(prefix="ladder-") as directory:
             url = fresh_schema(stack)
             upgrade_to_head(url)
