@@ -60,6 +60,7 @@ class WallClock:
         self.overruns = 0
         self.lost_vehicles = 0
         self.failures = 0
+        self._held_before: frozenset[str] = frozenset()
         self._slots = asyncio.Semaphore(settings.tick_concurrency)
         self._task: asyncio.Task[None] | None = None
         self._ticks: set[asyncio.Task[None]] = set()
@@ -124,8 +125,22 @@ class WallClock:
         grace = self.settings.report_grace_s
         claimable = [Claimable(d.maneuver_id, now - d.time_s - grace, d.k) for d in found]
         mine = self.leases.claim(claimable, [m.maneuver_id for m in scheduled])
-        self.metrics.show_leases(self.leases.held(), self.leases.replicas)
+        held = self.leases.held()
+        self._note_takeovers(found, held)
+        self.metrics.show_leases(held, self.leases.replicas)
         return [d for d in found if d.maneuver_id in mine]
+
+    def _note_takeovers(self, found: list[Due], held: frozenset[str]) -> None:
+        """A maneuver this replica holds now and did not before, already ticked past t_1
+        by another holder, is a takeover: its vehicles' silence is counted from now."""
+        taken_over = self.sp.maneuvers.taken_over
+        for d in found:
+            if d.k > 1 and d.maneuver_id in held and d.maneuver_id not in self._held_before:
+                taken_over[d.maneuver_id] = self.now_s()
+                self.metrics.takeovers.inc()
+        for m in [m for m in taken_over if m not in held]:
+            del taken_over[m]
+        self._held_before = held
 
     async def _tick_chain(self, item: Due | None) -> None:
         """Tick the maneuver until it is no longer due (an overrun is followed at once)."""

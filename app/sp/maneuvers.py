@@ -93,6 +93,11 @@ class Maneuvers:
         self.heard: Mapping[str, float] = {}
         """The latest report time of each vehicle as received (``app.reports``), stored
         or refused for overload: a vehicle heard is not lost, only predicted."""
+        self.taken_over: dict[str, float] = {}
+        """Each wall maneuver this process took over from another holder (a replica that
+        died, or this process before a restart), and when, on the road's clock: its
+        participants' silence is counted from then at the earliest (their streams may have
+        died with the holder; the SP was not listening, the vehicles were not silent)."""
         self._held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
@@ -315,12 +320,14 @@ class Maneuvers:
         self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
     ) -> list[str]:
         """The participants not heard from within the bound before t_k (by their stored
-        reports, or by ones this process received and could not store in time)."""
+        reports, or by ones this process received and could not store in time), the
+        bound counted from a takeover at the earliest."""
         oldest = time_s - self._lost_after_s(maneuver)
+        taken_s = min(self.taken_over.get(maneuver.maneuver_id, -math.inf), time_s)
 
         def last_s(v: str) -> float:
             stored = latest[v].generation_time_s if v in latest else -math.inf
-            return max(stored, min(self.heard.get(v, -math.inf), time_s))
+            return max(stored, min(self.heard.get(v, -math.inf), time_s), taken_s)
 
         return [v for v in maneuver.participants if last_s(v) < oldest]
 

@@ -195,3 +195,39 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
             time.sleep(0.05)
         assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
         assert refused == 24
+
+
+def test_a_takeover_counts_the_vehicles_silence_from_itself(tmp_path: Path) -> None:
+    """A replica that takes a maneuver over from a dead one was not listening before: a
+    participant whose last report is older than the bound is not lost at once, only once
+    it stays silent for the bound after the takeover."""
+    import time
+
+    from app.sp.maneuvers import Lost
+
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = _vehicles(client)
+        for vid, state in (
+            ("C", report(1.0, 30.0, 0.0, 23.0)),
+            ("U", report(1.0, 80.0, 0.0, 22.0)),
+            ("h1", report(1.0, 20.0, 4.0, 26.0)),
+        ):
+            r = client.post(f"/v1/vehicles/{vid}/reports", json=state, headers=tokens[vid])
+            assert r.status_code == 200, r.text
+        r = client.post(
+            "/v1/maneuvers", json={"maneuver_id": "m1", "obstacle_id": "U"}, headers=tokens["C"]
+        )
+        assert r.status_code == 201, r.text
+        maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
+        for k in range(4):  # silent since t = 1.0: within the 3 Delta bound up to t = 1.3
+            assert not isinstance(maneuvers.tick_on_clock("m1", 1.0 + k * DELTA, 0.0), Lost)
+        # at t = 1.4 past the bound, unless taken over at 1.2: then lost after t = 1.5
+        maneuvers.taken_over["m1"] = 1.2
+        for k in (4, 5):
+            record = maneuvers.tick_on_clock("m1", 1.0 + k * DELTA, time.perf_counter())
+            assert not isinstance(record, Lost) and record.k == k
+            assert any("predicted" in n for n in record.notes)
+        lost = maneuvers.tick_on_clock("m1", 1.6, time.perf_counter())
+        assert isinstance(lost, Lost) and lost.vehicles == ["C", "U", "h1"]
+        ended = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert ended["ended_reason"].startswith("lost: no report from C, U, h1")
