@@ -95,6 +95,54 @@ def test_the_operator_resets_a_poisoned_state(api: TestClient) -> None:
     }
 
 
+def seen(vid: str, x: float, y: float, v: float) -> dict[str, Any]:
+    return {"station_id": vid, "position": {"x_m": x, "y_m": y}, "speed_mps": v,
+            "position_sigma_m": 0.05, "speed_sigma_mps": 0.05}  # fmt: skip
+
+
+def b_at_k1(api: TestClient, b_x: float, observed: bool) -> dict[str, Any]:
+    """B's measurement at t_1 = 0.1 s when it reports ``b_x`` (it drives -50 + 2.8 m),
+    with C observing it truthfully or nobody observing it."""
+    road = Road(api, desired_speed_mps=28.0)
+    road.fund_and_open({"B": 20})
+    for t, b_true in ((0.0, -50.0), (0.1, -47.2)):
+        c = report(t, 2.5 * t * 10, 0.0, 25.0) | {
+            "observations": [seen("B", b_true, 4.0, 28.0)] if observed else []
+        }
+        assert api.post("/v1/vehicles/C/reports", json=c, headers=road.auth["C"]).is_success
+        road.send("U", t, 40.0 + 25.0 * t, 0.0, 25.0)
+        road.send("B", t, b_true if t == 0.0 else b_x, 4.0, 28.0)
+        if t == 0.0:
+            assert road.start("p1").status_code == 201
+        tick = road.tick(t)
+        assert tick.status_code == 200, tick.text
+    record: dict[str, Any] = tick.json()["record"]
+    return record
+
+
+@pytest.mark.parametrize("lie_m", [0.0, 10.0])
+def test_a_self_report_the_observations_contradict_is_flagged_and_not_believed(
+    api: TestClient, lie_m: float
+) -> None:
+    record = b_at_k1(api, -47.2 + lie_m, observed=True)  # B says it is lie_m ahead
+    assert record["assessment"]["agents"]["B"]["measured_from"] == "observation"
+    flagged = any("report of B disagrees with what C observed" in n for n in record["notes"])
+    assert flagged == (lie_m > 0)
+
+
+@pytest.mark.parametrize("jump_m", [0.0, 30.0])
+def test_an_unobserved_report_its_own_kinematics_rule_out_is_no_measurement(
+    api: TestClient, jump_m: float
+) -> None:
+    record = b_at_k1(api, -47.2 + jump_m, observed=False)  # 30 m more in 0.1 s at 28 m/s
+    b = record["assessment"]["agents"]["B"]
+    if not jump_m:
+        assert b["measured_from"] == "report"
+        return
+    assert b["measured_from"] == "none" and b["compliance"] == 0.0
+    assert any("nothing credible says where B is" in n for n in record["notes"])
+
+
 # -- 2. whose period ----------------------------------------------------------------------
 
 
@@ -255,6 +303,22 @@ def test_a_stream_closes_when_its_credential_is_rotated(tmp_path: Path) -> None:
             ws.send_json({"type": "report", "report": report(0.1)})
             assert ws.receive_json()["type"] == "ack"
             assert api.post("/v1/vehicles/h1/credentials", headers=OPERATOR).status_code == 201
+            with pytest.raises(WebSocketDisconnect) as closed:
+                ws.receive_json()
+            assert closed.value.code == 4401
+
+
+def test_a_stream_closes_when_its_credential_expires(tmp_path: Path) -> None:
+    clock = FakeClock()
+    settings = make_settings(
+        tmp_path / "sp.sqlite3", credential_recheck_s=0.05, credential_lifetime_s=60.0
+    )
+    with TestClient(create_app(settings, clock=clock)) as api:
+        token = register(api, "h1")
+        with api.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+            ws.send_json({"type": "report", "report": report(0.1)})
+            assert ws.receive_json()["type"] == "ack"
+            clock.now += 61.0  # past the credential's lifetime (and the lookup cache's)
             with pytest.raises(WebSocketDisconnect) as closed:
                 ws.receive_json()
             assert closed.value.code == 4401
