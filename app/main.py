@@ -28,9 +28,10 @@ from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
 from app.api import auditor, operator, stream, vehicle
+from app.api.deps import authenticate, bearer, staff_role
 from app.api.stream import Streams
 from app.clock import WallClock
-from app.errors import EXPECTED, error_body, status_of
+from app.errors import EXPECTED, Unauthorized, error_body, status_of
 from app.housekeeping import Housekeeping
 from app.leases import AdvisoryLeases, Leases, SoleLeases
 from app.logs import RequestIdMiddleware, check_single_worker, protect_uvicorn_loggers, startup_line
@@ -224,6 +225,22 @@ def allowed_methods(app: FastAPI, scope: dict[str, Any]) -> list[str]:
     return sorted(methods)
 
 
+NOT_JSON = "body: not JSON (malformed, not UTF-8, or nested too deeply)"
+"""A body the JSON parser rejects is invalid input (422), as on the stream."""
+
+
+async def _known_caller(request: Request) -> bool:
+    """The request's bearer credential is the operator's, an auditor's or a vehicle's."""
+    try:
+        token = bearer(request.headers.get("authorization"))
+    except Unauthorized:
+        return False
+    if staff_role(token, request.app.state.settings) is not None:
+        return True
+    sp: SocialPlanner | None = getattr(request.app.state, "planner", None)
+    return sp is not None and await authenticate(sp, token) is not None
+
+
 def _add_error_handlers(app: FastAPI) -> None:
     async def domain_error(request: Request, exc: Exception) -> JSONResponse:
         status = status_of(exc)
@@ -244,15 +261,32 @@ def _add_error_handlers(app: FastAPI) -> None:
     for kind in {*EXPECTED, Exception}:
         app.add_exception_handler(kind, domain_error)
 
+    async def not_json(request: Request, detail: str) -> JSONResponse:
+        """The body was refused before the route's dependencies ran: a stranger learns
+        nothing of it (401), a known caller why (422)."""
+        try:
+            known = await _known_caller(request)
+        except Exception as exc:  # noqa: BLE001 - answered like the route's own failures
+            return await domain_error(request, exc)
+        if not known:
+            return await domain_error(
+                request, Unauthorized("a valid bearer credential is required")
+            )
+        return JSONResponse({"detail": detail}, status_code=422)
+
     @app.exception_handler(RequestValidationError)
-    async def invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
         )
+        if any(e["type"] == "json_invalid" for e in exc.errors()):
+            return await not_json(request, problems)
         return JSONResponse({"detail": problems}, status_code=422)
 
     @app.exception_handler(HTTPException)
     async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        if exc.status_code == 400:  # FastAPI's "error parsing the body" (not UTF-8, too deep)
+            return await not_json(request, NOT_JSON)
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             headers["Allow"] = ", ".join(allowed_methods(app, dict(request.scope)))

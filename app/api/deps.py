@@ -245,7 +245,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         (404, "unknown vehicle, wallet, period or maneuver"),
         (409, "conflicts with the current state or an earlier request"),
         (413, "request body too large"),
-        (422, "invalid input"),
+        (422, "invalid input (a body that is not JSON included)"),
         (503, "database unavailable or the service overloaded (see Retry-After)"),
     )
 }

@@ -426,6 +426,18 @@ def test_a_probability_is_a_number_never_coerced(api: TestClient, proclivity: ob
     assert api.post("/v1/vehicles", json=body, headers=OPERATOR).status_code == 422
 
 
+@pytest.mark.parametrize("body", [b"{", b'{"station_id": "\xff"}', b"[" * 100_000 + b"]" * 100_000])
+def test_a_body_the_json_parser_rejects_is_422_and_a_stranger_learns_nothing(
+    api: TestClient, body: bytes
+) -> None:
+    json_type = {"content-type": "application/json"}
+    known = api.post("/v1/vehicles", content=body, headers=OPERATOR | json_type)
+    assert known.status_code == 422 and "JSON" in known.json()["detail"]
+    stranger = {"Authorization": "Bearer not-a-credential"} | json_type
+    unknown = api.post("/v1/vehicles", content=body, headers=stranger)
+    assert unknown.status_code == 401 and unknown.headers["www-authenticate"] == "Bearer"
+
+
 def test_405_lists_every_method_of_the_path(api: TestClient) -> None:
     r = api.delete("/v1/vehicles/h1", headers=OPERATOR)
     assert r.status_code == 405 and r.headers["allow"] == "GET, PUT"
