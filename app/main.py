@@ -27,7 +27,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
-from app.api import auditor, operator, stream, vehicle
+from app.api import auditor, operator, relay, stream, vehicle
 from app.api.deps import authenticate, bearer, staff_role
 from app.api.stream import Streams
 from app.clock import WallClock
@@ -52,7 +52,7 @@ from sim.scenario import load_scenario
 from wire.schemas import HealthRead, ReadyRead
 
 log = logging.getLogger("app")
-ROUTERS = (operator.router, vehicle.router, auditor.router, stream.router)
+ROUTERS = (operator.router, vehicle.router, auditor.router, stream.router, relay.router)
 DESCRIPTION = (
     "The Social Planner of *Towards Achieving Cooperation Compliance of Human Drivers in "
     "Mixed Traffic* (Li and Cassandras): vehicles report their states, a CAV asks for a "

@@ -1,0 +1,84 @@
+"""The relay's route: many vehicles' state reports in one request.
+
+A roadside unit or a simulator playing a whole road sends, each Delta, what the vehicles
+in its range reported, each report with its vehicle's own credential (``wire.relay``).
+Per report, the answer is the one the vehicle's own call would have had: stored, ignored
+(not newer than the stored one), or refused with the status of that call (401 unknown or
+expired credential, 403 another vehicle's credential, 422 an implausible report); the
+others of the batch are stored. The batch is one write of the report writer: a few
+hundred vehicles cost one request and one commit, not one of each per vehicle.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import ERRORS, MetricsDep, Operator, PlannerDep, WriterDep, authenticate
+from app.api.vehicle import state_report
+from app.errors import status_of
+from app.metrics import Metrics
+from app.reports import ReportWriter
+from app.sp import SocialPlanner
+from registry import Outcome, StateReport, VehicleRecord
+from wire.relay import RelayAck, RelayBatch, RelayedReport, RelayRefusal
+
+router = APIRouter(prefix="/v1", tags=["relay"], responses=ERRORS)
+
+
+async def _vehicle(sp: SocialPlanner, token: str) -> VehicleRecord | None:
+    hit, vehicle = sp.credentials.cached(token)
+    return vehicle if hit else await authenticate(sp, token)
+
+
+async def relay_reports(
+    sp: SocialPlanner, writer: ReportWriter, metrics: Metrics, items: list[RelayedReport]
+) -> RelayAck:
+    """Check each report as its vehicle's own would be, store the plausible ones in one
+    write (``Overloaded`` when the writer cannot take them: nothing is stored)."""
+    refused: list[RelayRefusal] = []
+    reports: list[StateReport] = []
+    for item in items:
+        vehicle = await _vehicle(sp, item.credential)
+        if vehicle is None:
+            status, detail = 401, "unknown or expired vehicle credential"
+        elif vehicle.vehicle_id != item.station_id:
+            status, detail = 403, "this credential is another vehicle's"
+        else:
+            try:
+                reports.append(state_report(vehicle, item.report))
+                continue
+            except Exception as exc:  # noqa: BLE001 - an input the vehicle's call refuses
+                status, detail = status_of(exc), str(exc)
+                if status >= 500:
+                    raise
+        refused.append(RelayRefusal(station_id=item.station_id, status=status, detail=detail))
+    outcomes = await writer.submit(reports) if reports else []
+    for report, outcome in zip(reports, outcomes, strict=True):
+        if outcome is Outcome.IMPLAUSIBLE:
+            refused.append(RelayRefusal(
+                station_id=report.vehicle_id, status=422,
+                detail=f"generation_time_s: {report.generation_time_s} is too far ahead of "
+                "the vehicle's clock",
+            ))  # fmt: skip
+    ack = RelayAck(
+        stored=outcomes.count(Outcome.STORED), ignored=outcomes.count(Outcome.STALE),
+        refused=refused,
+    )  # fmt: skip
+    metrics.reports.labels("stored").inc(ack.stored)
+    metrics.reports.labels("ignored").inc(ack.ignored)
+    metrics.reports.labels("refused").inc(len(refused))
+    return ack
+
+
+@router.post("/relay/reports", operation_id="relay_reports")
+async def relay(
+    body: RelayBatch,
+    sp: PlannerDep,
+    writer: WriterDep,
+    metrics: MetricsDep,
+    _: Operator,
+) -> RelayAck:
+    """Many vehicles' reports, each with its vehicle's credential (a roadside unit's or a
+    simulator's batch; operator scope). Answered once the batch is committed; 503 with
+    Retry-After when the service cannot take it (nothing stored)."""
+    return await relay_reports(sp, writer, metrics, body.reports)
