@@ -142,3 +142,17 @@ class RunResult:
             for vid, states in self.trace.states.items()
         }
         return {"compliance": rows, "positions": positions}
+
+
+def on_grid(t_s: float, step_s: float) -> float:
+    """A time on the sampling grid, without float noise (0.30000000000000004 -> 0.3)."""
+    return round(round(t_s / step_s) * step_s, 9)
+
+
+def gridded_summary(result: RunResult) -> dict[str, Any]:
+    """``result.summary()`` with t^l on the sampling grid (3.8, not 3.800000000000002)."""
+    summary = result.summary()
+    if summary["t_lateral_s"] is not None:
+        step = result.scenario.maneuver.sampling_period_s
+        summary["t_lateral_s"] = on_grid(summary["t_lateral_s"], step)
+    return summary

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.compliance import ControllerMode
-from sim.results import RunResult
+from sim.results import RunResult, gridded_summary, on_grid
 from sim.scenario import Scenario, ScenarioError
 from sim_client.figures import plot_compliance, plot_positions, plot_probability
 from sim_client.membership import write_membership
@@ -78,11 +78,6 @@ def fmt(value: float | None, digits: int = 2, feasible: bool = True) -> str:
     return f"{value:.{digits}f}"
 
 
-def on_grid(t_s: float, step_s: float) -> float:
-    """A time on the sampling grid, without float noise (0.30000000000000004 -> 0.3)."""
-    return round(round(t_s / step_s) * step_s, 9)
-
-
 # -- the main run ---------------------------------------------------------------------------
 
 
@@ -108,15 +103,6 @@ def write_run(result: RunResult, out: Path) -> dict[str, Any]:
     plot_probability([result], out / "probability.png")
     write_membership(result, out)  # S(t) per tick, when the service recorded it
     (out / "summary.md").write_text(run_markdown(result.scenario, summary), encoding="utf-8")
-    return summary
-
-
-def gridded_summary(result: RunResult) -> dict[str, Any]:
-    """``result.summary()`` with t^l on the sampling grid (3.8, not 3.800000000000002)."""
-    summary = result.summary()
-    if summary["t_lateral_s"] is not None:
-        step = result.scenario.maneuver.sampling_period_s
-        summary["t_lateral_s"] = on_grid(summary["t_lateral_s"], step)
     return summary
 
 

@@ -102,10 +102,12 @@ def default_metrics(base: Scenario) -> list[str]:
 
 
 def run_point(scenario: Scenario, mode: ControllerMode) -> dict[str, Any]:
-    """One point, in a worker process: its summary."""
+    """One point, in a worker process: its summary (t^l on the sampling grid, as in a
+    run's summary.json)."""
     from sim.closed_loop import run_closed_loop
+    from sim.results import gridded_summary
 
-    return run_closed_loop(scenario, mode).summary()
+    return gridded_summary(run_closed_loop(scenario, mode))
 
 
 def run_grid(

@@ -197,6 +197,25 @@ def test_sweep_runs_a_grid_in_processes(tmp_path: Path) -> None:
     }
 
 
+def test_a_sweep_point_has_t_l_on_the_grid(
+    paper: Scenario, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """sweep.csv/json say 3.8 as summary.json does, not 3.8000000000000003."""
+    import sim.closed_loop
+    from planner.compliance import ControllerMode
+    from sim_client import sweep
+
+    class Noisy:
+        scenario = paper
+
+        def summary(self) -> dict[str, object]:
+            return {"t_lateral_s": 0.1 * 38, "feasible": True}
+
+    monkeypatch.setattr(sim.closed_loop, "run_closed_loop", lambda *_: Noisy())
+    assert 0.1 * 38 != 3.8
+    assert sweep.run_point(paper, ControllerMode.BOTH)["t_lateral_s"] == 3.8
+
+
 # -- the experiments' files -------------------------------------------------------------
 
 
