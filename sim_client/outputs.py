@@ -62,7 +62,11 @@ def check_out(out: Path, inputs: dict[str, Any], overwrite: bool = False) -> Non
 
 
 def differences(before: Any, after: Any, prefix: str = "") -> list[str]:
-    """The dotted paths where two JSON documents differ."""
+    """The dotted paths where two JSON documents differ; entries of a list of objects with
+    ids by their id, as ``--set`` names them (``scenario.vehicles.4.proclivity``)."""
+    by_id = _by_id(before), _by_id(after)
+    if by_id[0] is not None and by_id[1] is not None:
+        before, after = by_id
     if isinstance(before, dict) and isinstance(after, dict):
         found: list[str] = []
         for key in sorted(set(before) | set(after), key=str):
@@ -75,6 +79,16 @@ def differences(before: Any, after: Any, prefix: str = "") -> list[str]:
             found += differences(b, a, f"{prefix}[{index}]")
         return found
     return [] if before == after else [prefix or "(all)"]
+
+
+def _by_id(value: Any) -> dict[str, Any] | None:
+    """A list of objects with distinct ``id``s as a mapping by id, else None."""
+    if not isinstance(value, list) or not value:
+        return None
+    if not all(isinstance(item, dict) and isinstance(item.get("id"), str) for item in value):
+        return None
+    keyed = {item["id"]: item for item in value}
+    return keyed if len(keyed) == len(value) else None
 
 
 @contextmanager

@@ -88,6 +88,17 @@ def test_out_is_checked_before_the_run(tmp_path: Path) -> None:
     assert done.exit_code == 1 and "other files" in done.output
 
 
+def test_other_inputs_in_a_folder_are_named_by_vehicle_id(tmp_path: Path, paper: Scenario) -> None:
+    from sim_client.outputs import OutputError, check_out, write_provenance
+
+    out = tmp_path / "run"
+    out.mkdir()
+    write_provenance(out, {"scenario": paper.model_dump(mode="json")})
+    other = {"scenario": paper.with_proclivity("4", 0.5).model_dump(mode="json")}
+    with pytest.raises(OutputError, match=r"differing: scenario\.vehicles\.4\.proclivity\)"):
+        check_out(out, other)
+
+
 def test_version_and_help() -> None:
     assert invoke("--version").output.startswith("ccc ")
     helped = invoke("--help")
