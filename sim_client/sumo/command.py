@@ -1,6 +1,6 @@
-"""``ccc sim sumo SCENARIO --out DIR``: the co-simulation's command (registered by
-``sim_client.cli``). Only typer at import: the bridge, SUMO and matplotlib load when the
-command runs."""
+"""``ccc sim sumo [SCENARIO] --out DIR`` (or ``--scenario SCENARIO``): the
+co-simulation's command (registered by ``sim_client.cli``). Only typer at import: the
+bridge, SUMO and matplotlib load when the command runs."""
 
 from __future__ import annotations
 
@@ -15,12 +15,19 @@ MODES_HELP = (
 )
 
 
+SCENARIO_HELP = "A co-simulation scenario: a TOML file, or paper / highway / onramp."
+
+
 def sumo_command(
-    scenario: Annotated[
-        str,
-        typer.Argument(help="A co-simulation scenario: a TOML file, or paper / highway / onramp."),
-    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the results.")],
+    scenario_name: Annotated[
+        str | None,
+        typer.Argument(metavar="[SCENARIO]", help=f"{SCENARIO_HELP} The same as --scenario."),
+    ] = None,
+    scenario: Annotated[
+        str | None,
+        typer.Option("--scenario", "-s", help=f"{SCENARIO_HELP} Default: paper."),
+    ] = None,
     modes: Annotated[str, typer.Option(help=MODES_HELP)] = "sp,sp_fixed_p,lc2013",
     duration_s: Annotated[
         float | None, typer.Option("--duration", help="Simulated seconds (the file's else).")
@@ -45,8 +52,11 @@ def sumo_command(
     from sim_client import cli
 
     with cli._guard():
-        _run(scenario, out, modes, duration_s, seed, api, server, operator_token,
-             auditor_token, overwrite)  # fmt: skip
+        if scenario_name and scenario and scenario_name != scenario:
+            raise cli.Failure(f"two scenarios given: {scenario_name} and --scenario {scenario}")
+        chosen = scenario_name or scenario or "paper"
+        _run(chosen, out, modes, duration_s, seed, api, server, operator_token, auditor_token,
+             overwrite)  # fmt: skip
 
 
 def _run(

@@ -57,6 +57,7 @@ def invoke(*args: str):  # type: ignore[no-untyped-def]
         (["sweep", "paper", "--out", "x", "--set", "a=1", "--metric", "x"], "not a scenario"),
         (["experiment", "table1", "--out", "x", "--vehicle", "9"], "not a human driver"),
         (["experiment", "paper", "--out", "x", "--vehicle", "4"], "--vehicle is for table1"),
+        (["sim", "sumo", "paper", "--out", "x", "--scenario", "onramp"], "two scenarios"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_1(args: list[str], message: str, tmp_path: Path) -> None:
@@ -105,8 +106,8 @@ def test_version_and_help() -> None:
     assert helped.exit_code == 0
     for command in ("run", "sweep", "experiment", "demo", "periods", "serve", "scenarios"):
         assert command in helped.output
-    for command in ("run", "sweep", "experiment", "demo", "periods"):
-        assert "--scenario" in invoke(command, "--help").output
+    for command in ("run", "sweep", "experiment", "demo", "periods", "sim run", "sim sumo"):
+        assert "--scenario" in invoke(*command.split(), "--help").output
 
 
 def test_usage_errors_exit_1_not_2() -> None:
