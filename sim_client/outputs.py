@@ -118,22 +118,36 @@ def version() -> str:
         return "unknown"
 
 
-def git_commit() -> dict[str, Any] | None:
-    """The commit of the checkout the code runs from (and whether it has changes), or None
-    for an installed package outside a checkout."""
-    source = Path(__file__).resolve().parents[1]
+def git_commit(source: Path | None = None) -> dict[str, Any] | None:
+    """The commit of the checkout the code runs from (and whether it has changes); for an
+    installed package, the commit pip recorded when it installed from a repository, else
+    None. A checkout counts only when ``source`` is its top level: a package installed
+    into a virtual environment inside some other repository does not take that one's."""
+    source = source or Path(__file__).resolve().parents[1]
     try:
-        head = subprocess.run(
-            ["git", "-C", str(source), "rev-parse", "HEAD"],
+        top, head = subprocess.run(
+            ["git", "-C", str(source), "rev-parse", "--show-toplevel", "HEAD"],
             capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.strip()  # fmt: skip
+        ).stdout.splitlines()  # fmt: skip
+        if Path(top).resolve() != source.resolve():
+            return installed_commit()
         status = subprocess.run(
             ["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no"],
             capture_output=True, text=True, timeout=5, check=True,
         ).stdout  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return installed_commit()
     return {"commit": head, "dirty": bool(status.strip())}
+
+
+def installed_commit() -> dict[str, Any] | None:
+    """The commit in pip's ``direct_url.json`` (``pip install git+URL@REF``), or None."""
+    try:
+        recorded = metadata.distribution("social-planner").read_text("direct_url.json")
+        commit = json.loads(recorded or "{}").get("vcs_info", {}).get("commit_id")
+    except (metadata.PackageNotFoundError, ValueError, AttributeError):
+        return None
+    return {"commit": commit, "dirty": None} if isinstance(commit, str) else None
 
 
 def provenance(inputs: dict[str, Any]) -> dict[str, Any]:

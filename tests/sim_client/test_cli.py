@@ -1,6 +1,7 @@
 """The `ccc` command line and the files the experiments write."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -98,6 +99,22 @@ def test_other_inputs_in_a_folder_are_named_by_vehicle_id(tmp_path: Path, paper:
     other = {"scenario": paper.with_proclivity("4", 0.5).model_dump(mode="json")}
     with pytest.raises(OutputError, match=r"differing: scenario\.vehicles\.4\.proclivity\)"):
         check_out(out, other)
+
+
+def test_the_commit_is_this_checkouts_only(tmp_path: Path) -> None:
+    from sim_client.outputs import git_commit
+
+    if shutil.which("git") is None:
+        pytest.skip("no git")
+    here = git_commit() or {"commit": None}  # None outside a checkout (a source archive)
+    other = tmp_path / "their-project"
+    site = other / ".venv" / "site-packages"
+    site.mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(other)], check=True)
+    subprocess.run(["git", "-C", str(other), "-c", "user.name=x", "-c", "user.email=x@x",
+                    "commit", "-q", "--allow-empty", "-m", "theirs"], check=True)  # fmt: skip
+    assert git_commit(site) is None  # installed into another repository: not its commit
+    assert git_commit(other)["commit"] != here["commit"]  # type: ignore[index]
 
 
 def test_version_and_help() -> None:
