@@ -14,7 +14,16 @@ from rich.text import Text
 from sim.scenario import Scenario
 from sim_client import experiments
 
-console = Console(highlight=False)
+PIPED_WIDTH = 200
+"""Columns of a table written to a file or a pipe (``make demo | tee demo.log``): rich's
+own 80 would cut a sweep's or the ablation's headers to ``com…``; on a terminal, its width."""
+
+
+def _width(stream: Any) -> int | None:
+    return None if stream.isatty() else PIPED_WIDTH
+
+
+console = Console(highlight=False, width=_width(sys.stdout))
 progress_console = Console(stderr=True, highlight=False)
 
 

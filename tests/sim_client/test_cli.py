@@ -245,6 +245,17 @@ def test_a_sweep_point_has_t_l_on_the_grid(
     assert sweep.run_point(paper, ControllerMode.BOTH)["t_lateral_s"] == 3.8
 
 
+def test_a_piped_table_keeps_its_headers(capsys: pytest.CaptureFixture[str]) -> None:
+    """Written to a pipe or a file, a sweep of many metrics is not cut to 80 columns."""
+    from sim_client import console
+
+    columns = ["compliance.e_max", "vehicles.4.proclivity", "maneuver_time_s", "c_final.4",
+               "P_final.4", "energy", "C_final", "t_lateral_s"]  # fmt: skip
+    console.print_sweep(columns, [dict.fromkeys(columns, 0.5)])
+    printed = capsys.readouterr().out
+    assert all(column in printed for column in columns) and "…" not in printed
+
+
 # -- the experiments' files -------------------------------------------------------------
 
 
