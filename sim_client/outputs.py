@@ -62,7 +62,11 @@ def check_out(out: Path, inputs: dict[str, Any], overwrite: bool = False) -> Non
 
 
 def differences(before: Any, after: Any, prefix: str = "") -> list[str]:
-    """The dotted paths where two JSON documents differ."""
+    """The dotted paths where two JSON documents differ; entries of a list of objects with
+    ids by their id, as ``--set`` names them (``scenario.vehicles.4.proclivity``)."""
+    by_id = _by_id(before), _by_id(after)
+    if by_id[0] is not None and by_id[1] is not None:
+        before, after = by_id
     if isinstance(before, dict) and isinstance(after, dict):
         found: list[str] = []
         for key in sorted(set(before) | set(after), key=str):
@@ -75,6 +79,16 @@ def differences(before: Any, after: Any, prefix: str = "") -> list[str]:
             found += differences(b, a, f"{prefix}[{index}]")
         return found
     return [] if before == after else [prefix or "(all)"]
+
+
+def _by_id(value: Any) -> dict[str, Any] | None:
+    """A list of objects with distinct ``id``s as a mapping by id, else None."""
+    if not isinstance(value, list) or not value:
+        return None
+    if not all(isinstance(item, dict) and isinstance(item.get("id"), str) for item in value):
+        return None
+    keyed = {item["id"]: item for item in value}
+    return keyed if len(keyed) == len(value) else None
 
 
 @contextmanager
@@ -104,22 +118,36 @@ def version() -> str:
         return "unknown"
 
 
-def git_commit() -> dict[str, Any] | None:
-    """The commit of the checkout the code runs from (and whether it has changes), or None
-    for an installed package outside a checkout."""
-    source = Path(__file__).resolve().parents[1]
+def git_commit(source: Path | None = None) -> dict[str, Any] | None:
+    """The commit of the checkout the code runs from (and whether it has changes); for an
+    installed package, the commit pip recorded when it installed from a repository, else
+    None. A checkout counts only when ``source`` is its top level: a package installed
+    into a virtual environment inside some other repository does not take that one's."""
+    source = source or Path(__file__).resolve().parents[1]
     try:
-        head = subprocess.run(
-            ["git", "-C", str(source), "rev-parse", "HEAD"],
+        top, head = subprocess.run(
+            ["git", "-C", str(source), "rev-parse", "--show-toplevel", "HEAD"],
             capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.strip()  # fmt: skip
+        ).stdout.splitlines()  # fmt: skip
+        if Path(top).resolve() != source.resolve():
+            return installed_commit()
         status = subprocess.run(
             ["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no"],
             capture_output=True, text=True, timeout=5, check=True,
         ).stdout  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return installed_commit()
     return {"commit": head, "dirty": bool(status.strip())}
+
+
+def installed_commit() -> dict[str, Any] | None:
+    """The commit in pip's ``direct_url.json`` (``pip install git+URL@REF``), or None."""
+    try:
+        recorded = metadata.distribution("social-planner").read_text("direct_url.json")
+        commit = json.loads(recorded or "{}").get("vcs_info", {}).get("commit_id")
+    except (metadata.PackageNotFoundError, ValueError, AttributeError):
+        return None
+    return {"commit": commit, "dirty": None} if isinstance(commit, str) else None
 
 
 def provenance(inputs: dict[str, Any]) -> dict[str, Any]:

@@ -1,6 +1,7 @@
 """The `ccc` command line and the files the experiments write."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -57,6 +58,7 @@ def invoke(*args: str):  # type: ignore[no-untyped-def]
         (["sweep", "paper", "--out", "x", "--set", "a=1", "--metric", "x"], "not a scenario"),
         (["experiment", "table1", "--out", "x", "--vehicle", "9"], "not a human driver"),
         (["experiment", "paper", "--out", "x", "--vehicle", "4"], "--vehicle is for table1"),
+        (["sim", "sumo", "paper", "--out", "x", "--scenario", "onramp"], "two scenarios"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_1(args: list[str], message: str, tmp_path: Path) -> None:
@@ -88,14 +90,41 @@ def test_out_is_checked_before_the_run(tmp_path: Path) -> None:
     assert done.exit_code == 1 and "other files" in done.output
 
 
+def test_other_inputs_in_a_folder_are_named_by_vehicle_id(tmp_path: Path, paper: Scenario) -> None:
+    from sim_client.outputs import OutputError, check_out, write_provenance
+
+    out = tmp_path / "run"
+    out.mkdir()
+    write_provenance(out, {"scenario": paper.model_dump(mode="json")})
+    other = {"scenario": paper.with_proclivity("4", 0.5).model_dump(mode="json")}
+    with pytest.raises(OutputError, match=r"differing: scenario\.vehicles\.4\.proclivity\)"):
+        check_out(out, other)
+
+
+def test_the_commit_is_this_checkouts_only(tmp_path: Path) -> None:
+    from sim_client.outputs import git_commit
+
+    if shutil.which("git") is None:
+        pytest.skip("no git")
+    here = git_commit() or {"commit": None}  # None outside a checkout (a source archive)
+    other = tmp_path / "their-project"
+    site = other / ".venv" / "site-packages"
+    site.mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(other)], check=True)
+    subprocess.run(["git", "-C", str(other), "-c", "user.name=x", "-c", "user.email=x@x",
+                    "commit", "-q", "--allow-empty", "-m", "theirs"], check=True)  # fmt: skip
+    assert git_commit(site) is None  # installed into another repository: not its commit
+    assert git_commit(other)["commit"] != here["commit"]  # type: ignore[index]
+
+
 def test_version_and_help() -> None:
     assert invoke("--version").output.startswith("ccc ")
     helped = invoke("--help")
     assert helped.exit_code == 0
     for command in ("run", "sweep", "experiment", "demo", "periods", "serve", "scenarios"):
         assert command in helped.output
-    for command in ("run", "sweep", "experiment", "demo", "periods"):
-        assert "--scenario" in invoke(command, "--help").output
+    for command in ("run", "sweep", "experiment", "demo", "periods", "sim run", "sim sumo"):
+        assert "--scenario" in invoke(*command.split(), "--help").output
 
 
 def test_usage_errors_exit_1_not_2() -> None:
@@ -195,6 +224,36 @@ def test_sweep_runs_a_grid_in_processes(tmp_path: Path) -> None:
         "compliance.e_max": [0.1, 0.5],
         "vehicles.4.proclivity": [0, 0.5],
     }
+
+
+def test_a_sweep_point_has_t_l_on_the_grid(
+    paper: Scenario, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """sweep.csv/json say 3.8 as summary.json does, not 3.8000000000000003."""
+    import sim.closed_loop
+    from planner.compliance import ControllerMode
+    from sim_client import sweep
+
+    class Noisy:
+        scenario = paper
+
+        def summary(self) -> dict[str, object]:
+            return {"t_lateral_s": 0.1 * 38, "feasible": True}
+
+    monkeypatch.setattr(sim.closed_loop, "run_closed_loop", lambda *_: Noisy())
+    assert 0.1 * 38 != 3.8
+    assert sweep.run_point(paper, ControllerMode.BOTH)["t_lateral_s"] == 3.8
+
+
+def test_a_piped_table_keeps_its_headers(capsys: pytest.CaptureFixture[str]) -> None:
+    """Written to a pipe or a file, a sweep of many metrics is not cut to 80 columns."""
+    from sim_client import console
+
+    columns = ["compliance.e_max", "vehicles.4.proclivity", "maneuver_time_s", "c_final.4",
+               "P_final.4", "energy", "C_final", "t_lateral_s"]  # fmt: skip
+    console.print_sweep(columns, [dict.fromkeys(columns, 0.5)])
+    printed = capsys.readouterr().out
+    assert all(column in printed for column in columns) and "…" not in printed
 
 
 # -- the experiments' files -------------------------------------------------------------
