@@ -51,6 +51,8 @@ class Service:
     auditor: AuditorClient
     http: httpx.Client
     owns_http: bool = True
+    operator_token: str = field(default="", repr=False)
+    """For a relay of many vehicles' reports (``sim_client.sdk.relay``)."""
 
     @classmethod
     def connect(
@@ -69,6 +71,7 @@ class Service:
             AuditorClient(base_url, auditor_token, http=shared),
             shared,
             owns_http=http is None,
+            operator_token=operator_token,
         )
 
     def vehicle(self, station_id: str, credential: str) -> VehicleClient:

@@ -23,6 +23,7 @@ from sim_client.sdk.errors import (
     Unauthorized,
     Unavailable,
 )
+from sim_client.sdk.relay import AsyncRelayClient, relayed
 from sim_client.sdk.retry import NO_RETRY, RetryPolicy
 from sim_client.sdk.staff import AuditorClient, OperatorClient
 from sim_client.sdk.stream import AsyncVehicleStream, VehicleStream
@@ -30,6 +31,7 @@ from sim_client.sdk.vehicle import AsyncVehicleClient, VehicleClient, state_repo
 
 __all__ = [
     "NO_RETRY",
+    "AsyncRelayClient",
     "AsyncVehicleClient",
     "AsyncVehicleStream",
     "AuditorClient",
@@ -49,5 +51,6 @@ __all__ = [
     "Unavailable",
     "VehicleClient",
     "VehicleStream",
+    "relayed",
     "state_report",
 ]

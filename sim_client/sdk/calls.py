@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from sim_client.sdk.core import Call
+from wire.relay import RelayAck, RelayBatch, RelayedReport
 from wire.schemas import (
     AccountEntryRead,
     AdviceRead,
@@ -46,6 +47,17 @@ from wire.schemas import (
 )
 
 V1 = "/v1"
+
+# -- relays -------------------------------------------------------------------------------
+
+
+def relay_reports(items: Sequence[RelayedReport]) -> Call[RelayAck]:
+    """Many vehicles' reports, each with its own credential: a replayed one is ignored."""
+    return Call(
+        "POST", f"{V1}/relay/reports", RelayAck, f"{len(items)} relayed reports",
+        RelayBatch(reports=list(items)), idempotent=True,
+    )  # fmt: skip
+
 
 # -- vehicles -----------------------------------------------------------------------------
 

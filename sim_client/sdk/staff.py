@@ -23,6 +23,7 @@ import httpx
 from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, SyncSession
 from sim_client.sdk.retry import RetryPolicy
+from wire.relay import RelayAck, RelayedReport
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
@@ -170,6 +171,11 @@ class OperatorClient(AuditorClient):
         return self.session.run(
             calls.register(station_id, station_type, proclivity, desired_speed_mps)
         )
+
+    def relay_reports(self, items: Sequence[RelayedReport]) -> RelayAck:
+        """Many vehicles' reports (a roadside unit's or a simulator's batch), each with its
+        vehicle's credential (``sim_client.sdk.relay`` for the async twin). Retried."""
+        return self.session.run(calls.relay_reports(items))
 
     def rotate_credential(self, station_id: str) -> CredentialRead:
         """A new credential; the old one stops working. Not retried."""

@@ -29,7 +29,7 @@ from sim.drivers import DriverModel, DriverPolicy, FollowReference, HumanRespons
 from sim.scenario import Scenario
 from sim.solvers import human_solver
 from sim_client.runner import Service
-from sim_client.sdk import Conflict, SPError
+from sim_client.sdk import NO_RETRY, AsyncRelayClient, Conflict, SPError, relayed
 from sim_client.sdk.stream import AsyncVehicleStream
 from sim_client.sdk.vehicle import state_report
 from sim_client.sumo.maneuvers import Maneuver, Maneuvers, Outcome
@@ -43,6 +43,7 @@ from sim_client.sumo.traffic import (
     Observed,
     Traffic,
 )
+from wire.schemas import ReportCreate
 
 
 @dataclass
@@ -104,6 +105,7 @@ class Bridge:
         self.log = RunLog()
         self.solver = human_solver(ccc.planner_params())
         self.maneuvers = Maneuvers(self) if service is not None else None
+        self._relay_client: AsyncRelayClient | None = None
         self.now_s = 0.0
 
     # -- the run -----------------------------------------------------------------------
@@ -239,6 +241,8 @@ class Bridge:
     async def _open_streams(self, fresh: list[Tracked], credentials: dict[str, str]) -> None:
         assert self.service is not None
         base = self.service.base_url
+        if self.co.bridge.transport == "relay":  # the CAVs' streams carry their ticks
+            fresh = [t for t in fresh if t.spec.kind == "CAV"]
         streams = [AsyncVehicleStream(base, t.sp_id, credentials[t.sp_id]) for t in fresh]
         await asyncio.gather(*(s.open() for s in streams))
         for tracked, stream in zip(fresh, streams, strict=True):
@@ -255,6 +259,8 @@ class Bridge:
         streams = [t.stream for t in self.vehicles.values() if t.stream is not None]
         if streams and not self.loop.is_closed():
             self.loop.run_until_complete(_close(streams))
+        if self._relay_client is not None and not self.loop.is_closed():
+            self.loop.run_until_complete(self._relay_client.aclose())
 
     # -- reports -------------------------------------------------------------------------
 
@@ -263,18 +269,27 @@ class Bridge:
         self.loop.run_until_complete(self._reports(self.sp_time(self.now_s)))
         self.clock.reports_s += time.perf_counter() - t
 
-    async def _reports(self, time_s: float) -> None:
-        sends = []
+    def _reporting(self, time_s: float) -> list[tuple[Tracked, ReportCreate]]:
+        """Who reports this step (registered and seen), and what."""
+        out = []
         near = self._near_cavs() if self.co.bridge.reports == "near_cavs" else None
         for tracked in self.vehicles.values():
             s = tracked.seen
-            if tracked.stream is None or s is None:
+            if not tracked.credential or s is None:
                 continue
             far = near is not None and not near(s.x_m)
             if far and tracked.maneuver is None and not tracked.virtual:  # lane end: always
                 continue
             report = state_report(time_s, s.x_m, s.y_m, s.heading_rad, s.speed_mps, s.accel_mps2)
-            sends.append(tracked.stream.report(report))
+            out.append((tracked, report))
+        return out
+
+    async def _reports(self, time_s: float) -> None:
+        reporting = self._reporting(time_s)
+        if self.co.bridge.transport == "relay":
+            await self._relay(reporting)
+            return
+        sends = [t.stream.report(r) for t, r in reporting if t.stream is not None]
         for answer in await asyncio.gather(*sends, return_exceptions=True):
             if isinstance(answer, SPError):
                 self.log.reports_refused += 1  # slow_down, 429: dropped, counted
@@ -282,6 +297,25 @@ class Bridge:
                 raise answer
             else:
                 self.log.reports += 1
+
+    async def _relay(self, reporting: list[tuple[Tracked, ReportCreate]]) -> None:
+        """Every report of the step in one request (a roadside unit's batch): refused ones
+        (and all, when the service is overloaded) are dropped and counted."""
+        if not reporting:
+            return
+        if self._relay_client is None:
+            assert self.service is not None
+            self._relay_client = AsyncRelayClient(
+                self.service.base_url, self.service.operator_token, retry=NO_RETRY
+            )
+        items = [relayed(t.sp_id, t.credential, r) for t, r in reporting]
+        try:
+            ack = await self._relay_client.report(items)
+        except SPError:  # slow_down's twin: 503, the batch dropped
+            self.log.reports_refused += len(items)
+            return
+        self.log.reports += ack.stored + ack.ignored
+        self.log.reports_refused += len(ack.refused)
 
     def _near_cavs(self) -> Callable[[float], bool]:
         """Whether a position lies within reach of a CAV that may ask for a lane change."""

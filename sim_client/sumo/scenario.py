@@ -129,6 +129,11 @@ class Bridge(_Strict):
     a margin, ahead to the request gap plus L_f plus a margin) and every participant of a
     maneuver under way. ``near_cavs`` is a bench setting: it spares the SP reports no
     maneuver reads."""
+    transport: Literal["streams", "relay"] = "streams"
+    """How the reports reach the SP: each vehicle over its own stream (as on a road), or
+    in one request a step for all of them, each with its vehicle's credential, as a
+    roadside unit relays them (``POST /v1/relay/reports``; the CAVs keep their streams
+    for their ticks)."""
     lane_end_release_m: float = Field(default=150.0, gt=0)
     """A CAV still in the slow lane this close to the lane drop is handed to SUMO's own
     lane changing (LC2013): a lane change the SP did not complete."""
