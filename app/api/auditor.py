@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from fastapi import APIRouter, Query
 from pydantic import BaseModel
@@ -38,15 +38,15 @@ from wire.schemas import (
     WalletRead,
 )
 
+M = TypeVar("M", bound=BaseModel)
 router = APIRouter(prefix="/v1", responses=ERRORS, tags=["auditor"])
 
 
-def page_of(page: Any, model: type[BaseModel]) -> dict[str, Any]:
-    """A ledger or registry page as the fields of ``Page[model]``."""
-    return {
-        "items": [model.model_validate(item) for item in page.items],
-        "next_after": page.next_after,
-    }
+def page_of(page: Any, model: type[M]) -> Page[M]:
+    """A ledger or registry page as ``Page[model]``."""
+    items = [model.model_validate(item) for item in page.items]
+    # the model is a value here: pydantic builds Page[model] at run time
+    return Page[model](items=items, next_after=page.next_after)  # type: ignore[valid-type]
 
 
 @router.get("/vehicles/{station_id}", operation_id="get_vehicle")
@@ -65,7 +65,7 @@ def wallet_entries(
 ) -> Page[TransferRead]:
     """A wallet's transfers in journal order, one page at a time."""
     found = sp.views.wallet_entries(station_id, page.after, page.limit)
-    return Page[TransferRead](**page_of(found, TransferRead))
+    return page_of(found, TransferRead)
 
 
 @router.get("/wallets/{station_id}/history", operation_id="list_wallet_history")
@@ -74,7 +74,7 @@ def wallet_history(
 ) -> Page[AccountEntryRead]:
     """A wallet's entries in journal order, each with its running balance after it."""
     found = sp.views.wallet_history(station_id, page.after, page.limit)
-    return Page[AccountEntryRead](**page_of(found, AccountEntryRead))
+    return page_of(found, AccountEntryRead)
 
 
 @router.get("/periods/{period_id}", operation_id="get_period")
@@ -88,7 +88,7 @@ def period_assessments(
 ) -> Page[AssessmentRead]:
     """Every tick's assessment of every driver of the period, with the tokens charged."""
     found = sp.views.period_assessments(period_id, page.after, page.limit)
-    return Page[AssessmentRead](**page_of(found, AssessmentRead))
+    return page_of(found, AssessmentRead)
 
 
 @router.get("/periods/{period_id}/transfers", operation_id="list_period_transfers")
@@ -97,7 +97,7 @@ def period_transfers(
 ) -> Page[TransferRead]:
     """The period's settlements: tolls committed, charges posted, remainders voided."""
     found = sp.views.period_transfers(period_id, page.after, page.limit)
-    return Page[TransferRead](**page_of(found, TransferRead))
+    return page_of(found, TransferRead)
 
 
 @router.get("/periods/{period_id}/controller", operation_id="list_period_controller")
@@ -113,7 +113,7 @@ def controller_history(
     """C(k) of the period, tick by tick (a period is a trip: each of its maneuvers has its
     ticks k = 0, 1, ...; a page holds whole k's)."""
     found = sp.views.controller_history(period_id, page.after, page.limit, maneuver_id)
-    return Page[ControllerTickRead](**page_of(found, ControllerTickRead))
+    return page_of(found, ControllerTickRead)
 
 
 @router.get("/maneuvers/{maneuver_id}", operation_id="get_maneuver")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import AsyncIterator
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Query
 from fastapi.concurrency import run_in_threadpool
@@ -144,7 +144,7 @@ async def advice(
     wait_s: Annotated[
         float, Query(ge=0.0, le=LONG_POLL_MAX_S, description="how long a long poll waits")
     ] = 10.0,
-) -> Any:
+) -> AdviceRead | Response:
     """The caller's reference, the costs in force, its compliance, and C's lateral_go:
     after the latest tick, or after tick ``k`` (the advice the caller is assessed against
     at tick k + 1). With ``after_k``, a long poll: answered as soon as a tick later than
