@@ -11,7 +11,6 @@ import functools
 import logging
 import math
 import os
-import re
 import secrets
 import socket
 import time
@@ -33,7 +32,13 @@ from app.clock import WallClock
 from app.errors import EXPECTED, error_body, status_of
 from app.housekeeping import Housekeeping
 from app.leases import AdvisoryLeases, Leases, SoleLeases
-from app.logs import RequestIdMiddleware, check_single_worker, protect_uvicorn_loggers, startup_line
+from app.logs import (
+    REQUEST_ID,
+    RequestIdMiddleware,
+    check_single_worker,
+    protect_uvicorn_loggers,
+    startup_line,
+)
 from app.metrics import Metrics
 from app.middleware import RequestGuard
 from app.openapi import add_docs
@@ -97,10 +102,6 @@ def _replicas(
 def replica_name(settings: Settings) -> str:
     """This replica's name: ``CCC_REPLICA_ID``, else the host name and process id."""
     return settings.replica_id or f"{socket.gethostname()}-{os.getpid()}"
-
-
-REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
-"""A caller's own X-Request-ID is kept when it looks like an id; else a new one is made."""
 
 
 def create_app(settings: Settings | None = None, clock: Callable[[], float] = time.time) -> FastAPI:
