@@ -1,10 +1,11 @@
 """The limits the wire contract states: what an id looks like, the largest report batch,
 the most observations in a report, the station types.
 
-The registry enforces the same values on its side (``db.ids.ID_REGEX``,
-``registry.MAX_BATCH_REPORTS``, ``registry.MAX_OBSERVATIONS``, ``registry.STATION_TYPES``);
-``wire`` does not import the registry, so that a client can depend on the contract without
-the service's database layer. ``tests/test_wire.py`` keeps the two statements equal.
+The registry and the ledger enforce the same values on their side (``db.ids.ID_REGEX``,
+``registry.MAX_BATCH_REPORTS``, ``registry.MAX_OBSERVATIONS``, ``registry.STATION_TYPES``,
+``ledger.validation.MAX_BATCH_TRANSFERS``); ``wire`` imports neither, so that a client can
+depend on the contract without the service's database layer. ``tests/test_wire.py`` keeps
+the two statements equal.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ MAX_BATCH_TRANSFERS = 1000
 MAX_VERIFY_CHECKPOINTS = 1000
 """The most checkpoints one verification request may carry (each pins every block before
 it, so the newest ones are the ones that matter)."""
-ACCOUNT_REGEX = r"^(issuance|pool|wallet:[A-Za-z0-9][A-Za-z0-9._-]{0,63})$"
+ACCOUNT_REGEX = rf"^(issuance|pool|wallet:{ID_REGEX[1:-1]})$"
 """The accounts an operator's transfer may name: ``issuance`` (where top-ups come from),
 ``pool`` (the planner's) and any vehicle's ``wallet:<station id>``; never ``escrow``,
 which only the periods move."""
