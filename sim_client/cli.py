@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from planner.compliance import ControllerMode
 from sim_client.ledger_cli import ledger_cli
 from sim_client.sumo.command import sumo_command
 
@@ -46,14 +47,10 @@ cli = typer.Typer(
 cli.add_typer(ledger_cli, name="ledger")
 
 
-class Mode(StrEnum):
-    both = "both"
-    local = "local"
-    global_ = "global"
-    none = "none"
-
-
 class Solver(StrEnum):
+    """``planner.problems.SolverKind``'s values, stated here so that ``ccc`` starts without
+    numba (a second at every command); ``tests/sim_client/test_cli.py`` keeps them equal."""
+
     fast = "fast"
     ipopt = "ipopt"
 
@@ -111,7 +108,9 @@ SeedOption = Annotated[
 SolverOption = Annotated[
     Solver | None, typer.Option(help="OCP solvers: fast or ipopt; default: the scenario's.")
 ]
-ModeOption = Annotated[Mode, typer.Option(help="Cost controllers acting (none: the baseline).")]
+ModeOption = Annotated[
+    ControllerMode, typer.Option(help="Cost controllers acting (none: the baseline).")
+]
 ClockOption = Annotated[
     Clock,
     typer.Option(
@@ -300,7 +299,7 @@ def run(
     scenario: ScenarioOption = None,
     set_: SetOption = None,
     seed: SeedOption = None,
-    mode: ModeOption = Mode.both,
+    mode: ModeOption = ControllerMode.BOTH,
     solver: SolverOption = None,
     animate: Annotated[bool, typer.Option(help="Also write the maneuver as maneuver.gif.")] = False,
     through_service: ThroughServiceOption = False,
@@ -319,12 +318,11 @@ def run(
             "run", loaded, mode=mode.value, seed=seed, runner=runner, clock=clock.value
         )
         started = time.perf_counter()
-        from planner.compliance import ControllerMode
         from sim_client import console, experiments
 
         with _results(out, inputs, loaded, overwrite) as folder:
             with _service(through_service, server, operator_token, auditor_token) as service:
-                result = _runner(service, clock.value)(loaded, ControllerMode(mode.value))
+                result = _runner(service, clock.value)(loaded, mode)
             summary = experiments.write_run(result, folder)
             if animate:
                 from sim_client.animation import animate as write_gif
@@ -347,7 +345,7 @@ def sweep(
         typer.Option(help="A summary key to tabulate (C_final, c_final.4, ...). Repeatable."),
     ] = None,
     seed: SeedOption = None,
-    mode: ModeOption = Mode.both,
+    mode: ModeOption = ControllerMode.BOTH,
     solver: SolverOption = None,
     workers: Annotated[
         int | None, typer.Option(min=1, max=64, help="Processes; default: the cores.")
@@ -357,7 +355,6 @@ def sweep(
     """A grid over scenario fields (--set FIELD=V1,V2,... per axis), in parallel processes:
     sweep.csv, sweep.md, sweep.json and sweep.png of the chosen metrics."""
     with _guard():
-        from planner.compliance import ControllerMode
         from sim_client import console
         from sim_client import sweep as grid_sweep
 
@@ -374,7 +371,7 @@ def sweep(
         with _results(out, inputs, base, overwrite) as folder:
             console.progress(f"{len(points)} points on {min(count, len(points))} processes")
             summaries = grid_sweep.run_grid(
-                scenarios, ControllerMode(mode.value), count,
+                scenarios, mode, count,
                 lambda done, total: console.progress(f"{done}/{total} points"),
             )  # fmt: skip
             rows = grid_sweep.rows_of(points, summaries, metrics)
@@ -564,7 +561,7 @@ def sim_run(
     scenario: ScenarioOption = None,
     set_: SetOption = None,
     seed: SeedOption = None,
-    mode: ModeOption = Mode.both,
+    mode: ModeOption = ControllerMode.BOTH,
     solver: SolverOption = None,
     clock: ClockOption = Clock.stepped,
     server: ServerOption = None,

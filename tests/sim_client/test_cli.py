@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from sim.scenario import Scenario
 from sim_client import experiments
-from sim_client.cli import cli
+from sim_client.cli import Failure, cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
 CCC = [sys.executable, "-c", "from sim_client.cli import main; main()"]
@@ -96,6 +96,26 @@ def test_version_and_help() -> None:
         assert command in helped.output
     for command in ("run", "sweep", "experiment", "demo", "periods"):
         assert "--scenario" in invoke(command, "--help").output
+
+
+def test_the_choices_are_the_planners(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--mode is the planner's ControllerMode itself; --solver states SolverKind's values
+    (so that ``ccc`` starts without numba) and must stay equal to them."""
+    from planner.compliance import ControllerMode
+    from planner.problems import SolverKind
+    from sim_client import cli as module
+
+    assert {s.value for s in module.Solver} == {s.value for s in SolverKind}
+    given: list[object] = []
+
+    def runner(_: object, mode: object) -> None:
+        given.append(mode)
+        raise Failure("stopped before the run")
+
+    monkeypatch.setattr(module, "_runner", lambda *_: runner)
+    done = invoke("run", "paper", "--out", str(tmp_path / "run"), "--mode", "global")
+    assert done.exit_code == 1 and "stopped before the run" in done.output
+    assert given == [ControllerMode.GLOBAL]
 
 
 def test_usage_errors_exit_1_not_2() -> None:
