@@ -37,7 +37,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -130,10 +130,17 @@ class AdvisoryLeases:
     is one or two round trips on that session)."""
 
     def __init__(
-        self, session: LockSession, replica_id: str, delta_s: float, depose_after_s: float
+        self,
+        session: LockSession,
+        replica_id: str,
+        delta_s: float,
+        depose_after_s: float,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self.session, self.replica_id = session, replica_id
         self.delta_s, self.depose_after_s = delta_s, depose_after_s
+        self.monotonic = monotonic
+        """How long a holder's next k has not moved is measured on this clock."""
         self.replicas = 1
         self.claims = 0
         self.depositions = 0
@@ -212,7 +219,7 @@ class AdvisoryLeases:
     def _stuck(self, candidates: list[Claimable], others: dict[int, int]) -> set[int]:
         """The holders of maneuvers due whose next k has not moved for
         ``depose_after_s`` (a holder that runs late but ticks is left alone)."""
-        now = time.monotonic()
+        now = self.monotonic()
         moved, stuck = {}, set()
         for d in candidates:
             pid = others.get(key32(d.maneuver_id))

@@ -79,8 +79,13 @@ def due(ids: list[str], late_s: float = 0.0, k: int = 1) -> list[Claimable]:
     return [Claimable(m, late_s, k) for m in ids]
 
 
-def replica(server: Server, name: str, depose_after_s: float = 2.0) -> AdvisoryLeases:
+def replica(
+    server: Server, name: str, depose_after_s: float = 2.0, clock: list[float] | None = None
+) -> AdvisoryLeases:
+    """A replica on the fake server; with ``clock``, its monotonic clock reads ``clock[0]``."""
     leases = AdvisoryLeases(FakeSession(server), name, DELTA, depose_after_s)
+    if clock is not None:
+        leases.monotonic = lambda: clock[0]
     leases.claim([], [])  # present: counted among the replicas
     return leases
 
@@ -126,13 +131,14 @@ def test_a_surplus_is_handed_over_after_its_tick() -> None:
 
 
 def test_a_holder_that_does_not_move_is_deposed_one_that_ticks_late_is_not() -> None:
-    server = Server()
-    a, b = replica(server, "a", depose_after_s=0.05), replica(server, "b", depose_after_s=0.05)
+    server, now = Server(), [0.0]
+    a = replica(server, "a", depose_after_s=0.05, clock=now)
+    b = replica(server, "b", depose_after_s=0.05, clock=now)
     assert a.claim(due(IDS[:2], 2 * DELTA), IDS[:2]) == set(IDS[:2])  # overdue: both
     late = 1.0  # a whole second late, but its next k moves on every time b looks
     for k in range(1, 4):
         b.claim(due(IDS[:2], late, k), IDS[:2])
-        time.sleep(0.06)
+        now[0] += 0.06
     assert b.depositions == 0 and a.held() == frozenset(IDS[:2])
     b.claim(due(IDS[:2], late, 3), IDS[:2])  # stuck at k = 3 for longer than 0.05 s
     assert b.depositions == 1
