@@ -146,3 +146,44 @@ def test_the_checker_sees_a_forbidden_arrow(tmp_path: Path) -> None:
     sample = tmp_path / "sample.py"
     sample.write_text("from app.sp import SocialPlanner\nimport sqlalchemy.orm\n")
     assert [m for m, _ in imports(sample)] == ["app.sp", "sqlalchemy.orm"]
+
+
+DEEPEST = 3
+"""The tree's folders nest this deep at most (``app/sp/parameters``); a line indented
+further is a description carried over."""
+
+
+def layout_tree() -> dict[str, set[str]]:
+    """The modules docs/architecture.md's tree names, by folder: the tree's first column,
+    indented two spaces per level; ``fast, qp`` names two modules on one line."""
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    block = text.split("```\n", 2)[1]
+    named: dict[str, set[str]] = {}
+    folders: list[str] = []
+    for line in block.splitlines():
+        indent = len(line) - len(line.lstrip(" "))
+        head = line.strip().split("  ")[0]
+        if not head or indent % 2 or indent > 2 * DEEPEST:
+            continue  # a wrapped description
+        folders = folders[: indent // 2]
+        parent = "/".join(folders)
+        for name in head.split(", "):
+            if parent:
+                named.setdefault(parent, set()).add(name.rstrip("/"))
+        if head.endswith("/"):
+            folders.append(head.rstrip("/"))
+    return named
+
+
+def test_the_layout_tree_names_every_module() -> None:
+    """Every folder the tree opens lists exactly its modules and subpackages, one line
+    each (a folder summarised on one line, such as ``sim_client/sdk/``, opens none; a
+    folder of data files, such as ``sim/scenarios/``, is no module)."""
+    tree = layout_tree()
+    assert set(PACKAGES) <= set(tree)
+    for folder, names in tree.items():
+        path = ROOT / folder
+        actual = {p.stem for p in path.glob("*.py") if p.stem != "__init__"} | {
+            p.name for p in path.iterdir() if len(list(p.glob("*.py"))) > 1
+        }
+        assert names == actual, folder
