@@ -1,18 +1,21 @@
 """The SUMO co-simulation's speed: simulated seconds per wall second, and where the time goes.
 
-    python bench/sumo.py [--quick] [--reports all|near_cavs|both] --json FILE
+    python bench/sumo.py [--quick] [--reports all|near_cavs|both]
+                         [--transport relay|streams|both] [--no-traci] --json FILE
 
 A long version of the shipped highway (sim_client/sumo/scenarios/highway.toml): the road
 lengthened so that about 300 vehicles are on it at once (quick: a shorter road and run),
 3,600 veh/h, the same shares and drivers. First SUMO alone (LC2013, no SP) through libsumo
 and through TraCI, the same run: the cost of the API. Then the bridge against an embedded
-SP (SQLite) through libsumo, every vehicle reporting over its stream each step
-(``reports = all``) and, with ``both``, only the vehicles within reach of a CAV in the
-slow lane (``near_cavs``). Keys: ``vehicles_max``, ``sim_s_per_wall_s``,
-``sp_tick_ms_p99`` (a tick's round trip as C sees it), ``maneuvers``, ``collisions``, and
-``where_the_time_goes`` (wall seconds: SUMO's steps, the other libsumo/TraCI calls, the
-reports over the streams, the ticks over C's stream, registrations, periods and requests
-over REST, the human drivers' eq. 19 in the bridge; and the SP's planner time, from its
+SP (SQLite) through libsumo, every vehicle reporting each step (``reports = all``) and,
+with ``both``, only the vehicles within reach of a CAV in the slow lane (``near_cavs``);
+the reports sent in one request a step, as a roadside unit relays them (``--transport
+relay``, the default), or each vehicle over its own stream (``streams``). Keys:
+``vehicles_max``, ``sim_s_per_wall_s``, ``sp_tick_ms_p99`` (a tick's round trip as C sees
+it), ``maneuvers``, ``collisions``, and ``where_the_time_goes`` (wall seconds: SUMO's
+steps, the other libsumo/TraCI calls, the reports, the ticks over C's stream,
+registrations, periods and requests over REST, the human drivers' eq. 19 in the bridge;
+and the SP's planner time, from its
 /metrics). The machine has 2 cores shared with the SP and other work: one run each.
 """
 
@@ -40,14 +43,14 @@ from sim_client.sumo.run import ModeRun, RunMode, co_service, run_modes  # noqa:
 from sim_client.sumo.scenario import CoScenario, load_co_scenario  # noqa: E402
 
 
-def long_highway(quick: bool, reports: str) -> CoScenario:
+def long_highway(quick: bool, reports: str, transport: str = "streams") -> CoScenario:
     co, _ = load_co_scenario("highway")
     length_m, duration_s = (3000.0, 60.0) if quick else (9000.0, 420.0)
     data = co.model_dump()
     data["road"].update(length_m=length_m, lane_drop_m=length_m - 200.0)
     data["sumo"].update(duration_s=duration_s)
     data["demand"].update(flow_veh_per_h=3600.0, end_s=duration_s)
-    data["bridge"].update(reports=reports)
+    data["bridge"].update(reports=reports, transport=transport)
     return CoScenario.model_validate(data)
 
 
@@ -79,7 +82,7 @@ def row(run: ModeRun, planner_s: float | None = None) -> dict[str, Any]:
         "where_the_time_goes": {
             "sumo_step_s": round(c.sumo_s, 2),
             "traci_calls_s": round(c.traci_s, 2),
-            "reports_ws_s": round(c.reports_s, 2),
+            "reports_s": round(c.reports_s, 2),
             "ticks_ws_s": round(c.ticks_s, 2),
             "rest_registrations_periods_requests_s": round(c.requests_s, 2),
             "human_drivers_eq19_s": round(c.drivers_s, 2),
@@ -92,6 +95,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a shorter road and run")
     parser.add_argument("--reports", default="both", choices=["all", "near_cavs", "both"])
+    parser.add_argument("--transport", default="relay", choices=["relay", "streams", "both"])
+    parser.add_argument("--no-traci", action="store_true", help="SUMO alone through libsumo only")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
     _, ccc = load_co_scenario("highway")
@@ -99,32 +104,37 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench-sumo-") as tmp:
         folder = Path(tmp)
         alone = long_highway(args.quick, "all")
-        for api in (Api.LIBSUMO, Api.TRACI):
+        for api in (Api.LIBSUMO,) if args.no_traci else (Api.LIBSUMO, Api.TRACI):
             (run,) = run_modes(alone, ccc, folder / api.value, [RunMode.LC2013], None, api,
                                keep_trajectories=False)  # fmt: skip
             results[f"sumo_alone_{api.value}"] = row(run)
             print(api.value, json.dumps(results[f"sumo_alone_{api.value}"]), flush=True)
-        lib, tra = results["sumo_alone_libsumo"], results["sumo_alone_traci"]
-        results["libsumo_over_traci"] = round(lib["sim_s_per_wall_s"] / tra["sim_s_per_wall_s"], 2)
+        if not args.no_traci:
+            lib, tra = results["sumo_alone_libsumo"], results["sumo_alone_traci"]
+            ratio = lib["sim_s_per_wall_s"] / tra["sim_s_per_wall_s"]
+            results["libsumo_over_traci"] = round(ratio, 2)
         kinds = ["all", "near_cavs"] if args.reports == "both" else [args.reports]
+        transports = ["relay", "streams"] if args.transport == "both" else [args.transport]
+        names = []
         with co_service(ccc, folder, None, None) as service:
             for reports in kinds:
-                co = long_highway(args.quick, reports)
-                before = planner_seconds(service.base_url)
-                started = time.perf_counter()
-                (run,) = run_modes(co, ccc, folder / reports, [RunMode.SP], service,
-                                   keep_trajectories=False)  # fmt: skip
-                planner = planner_seconds(service.base_url) - before
-                results[f"sp_reports_{reports}"] = row(run, planner)
-                results[f"sp_reports_{reports}"]["bench_wall_s"] = round(
-                    time.perf_counter() - started, 1
-                )
-                print(reports, json.dumps(results[f"sp_reports_{reports}"]), flush=True)
-    headline = results[f"sp_reports_{kinds[0]}"]
+                for transport in transports:
+                    name = f"sp_reports_{reports}" + ("_relay" if transport == "relay" else "")
+                    names.append(name)
+                    co = long_highway(args.quick, reports, transport)
+                    before = planner_seconds(service.base_url)
+                    started = time.perf_counter()
+                    (run,) = run_modes(co, ccc, folder / name, [RunMode.SP], service,
+                                       keep_trajectories=False)  # fmt: skip
+                    planner = planner_seconds(service.base_url) - before
+                    results[name] = row(run, planner)
+                    results[name]["bench_wall_s"] = round(time.perf_counter() - started, 1)
+                    print(name, json.dumps(results[name]), flush=True)
+    headline = results[names[0]]
     for key in ("vehicles_max", "sim_s_per_wall_s", "sp_tick_ms_p99", "maneuvers", "collisions"):
         results[key] = headline[key]
     results["where_the_time_goes"] = headline["where_the_time_goes"]
-    results["headline"] = f"sp_reports_{kinds[0]}"
+    results["headline"] = names[0]
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")

@@ -155,12 +155,16 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
 
 @pytest.mark.slow
 @needs_sumo
+@pytest.mark.parametrize("transport", ["streams", "relay"])
 def test_the_paper_platoon_on_sumo_takes_the_bundled_simulators_decisions(
-    service: Service, tmp_path: Path
+    service: Service, tmp_path: Path, transport: str
 ) -> None:
+    """Whether each vehicle reports over its stream or a relay sends them all at once."""
     co, ccc = load_co_scenario("paper")
+    co = co.model_copy(update={"bridge": co.bridge.model_copy(update={"transport": transport})})
     bundled = run_closed_loop(ccc).summary()
     (run,) = run_modes(co, ccc, tmp_path, [RunMode.SP], service)
+    assert run.summary["reports"] > 0 and run.summary["reports_refused"] == 0
     (maneuver,) = run.log.maneuvers
     assert maneuver.outcome == "completed", maneuver.detail
     assert maneuver.pair() == bundled["merging_pair"]
