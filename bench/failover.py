@@ -1,13 +1,16 @@
 """A fault campaign: SP replicas SIGKILLed at random moments while wall maneuvers run.
 
-    python bench/failover.py [--quick] [--maneuvers N] [--kills K] --json FILE
+    python bench/failover.py [--quick] [--maneuvers N] [--kills K] [--overlapping]
+                             [--no-ladder] [--logs DIR] --json FILE
 
 Three replicas (``app.cluster.Replicas``: uvicorn processes on one fresh PostgreSQL schema
 behind a round-robin TCP balancer, each one killed started again) and N copies of the
 paper's road (``bench/realtime.py``'s: 7 vehicles each, 2 tolled human drivers, every C
 on the wall clock). This process plays every vehicle over its stream (reconnecting
 through the balancer when its replica dies) and kills K times a replica that holds
-leases, at a random moment, once another is ready. Then it reads the database:
+leases, at a random moment once every replica is ready (the one killed before has started
+again; ``--overlapping``: once another is ready, so that restarts overlap the next kills).
+Then it reads the database:
 
 - ``takeover_ms_p50`` / ``_max``: from a kill to the first tick stored after it of each
   maneuver the dead replica held (its /metrics, read just before the kill), and
@@ -136,15 +139,23 @@ def ready(cluster: Replicas, index: int) -> bool:
         return False
 
 
-def killer(cluster: Replicas, kills: int, stop: threading.Event, log: list[dict[str, Any]]) -> None:
-    """Kill a replica that holds leases, at a random moment, while another is ready (one
-    may still be starting again: the last one then ticks everything)."""
+def killer(
+    cluster: Replicas,
+    kills: int,
+    stop: threading.Event,
+    log: list[dict[str, Any]],
+    overlapping: bool = False,
+) -> None:
+    """Kill a replica that holds leases, at a random moment once every replica is ready
+    (the one killed before has started again: each kill is one death in a cluster at
+    work); ``overlapping``: once any other is ready (one may still be starting again, its
+    start-up taking a core from the survivors on two shared cores)."""
     rng = random.Random()
     while len(log) < kills and not stop.is_set():
         time.sleep(rng.uniform(0.3, 1.5))
         victims = [r.index for r in cluster.replicas if ready(cluster, r.index)]
-        if len(victims) < 2:
-            continue  # a kill now could leave none
+        if len(victims) < (2 if overlapping else len(cluster.replicas)):
+            continue  # a kill now could leave none (or one still starting)
         rng.shuffle(victims)
         for index in victims:
             try:
@@ -289,7 +300,12 @@ def pg_counters(url: str) -> dict[str, float]:
 
 
 async def campaign(
-    cluster: Replicas, url: str, tokens: tuple[str, str], count: int, kills: int
+    cluster: Replicas,
+    url: str,
+    tokens: tuple[str, str],
+    count: int,
+    kills: int,
+    overlapping: bool = False,
 ) -> dict[str, Any]:
     operator = {"Authorization": f"Bearer {tokens[0]}"}
     roads = [Road(i, uuid.uuid4().hex[:4]) for i in range(count)]
@@ -302,7 +318,7 @@ async def campaign(
     stop = threading.Event()
     pg_before = pg_counters(url)
     started = time.monotonic()
-    await asyncio.to_thread(killer, cluster, kills, stop, log)
+    await asyncio.to_thread(killer, cluster, kills, stop, log, overlapping)
     await asyncio.sleep(SETTLE_S)
     pg_after = pg_counters(url)
     measured_at_s = road_time_s()
@@ -580,6 +596,11 @@ def main() -> int:
     )
     parser.add_argument("--logs", type=Path, default=None, help="keep the replicas' logs here")
     parser.add_argument("--no-ladder", action="store_true", help="the campaign only")
+    parser.add_argument(
+        "--overlapping",
+        action="store_true",
+        help="kill once any other replica is ready (restarts overlap the next kills)",
+    )
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     count = args.maneuvers or 3
@@ -601,7 +622,8 @@ def main() -> int:
         logs.mkdir(parents=True, exist_ok=True)
         with Replicas(3, url, env, logs) as cluster:
             print(f"campaign: {count} maneuvers, {kills} kills across 3 replicas", flush=True)
-            result |= asyncio.run(campaign(cluster, url, tokens, count, kills))
+            result |= asyncio.run(campaign(cluster, url, tokens, count, kills, args.overlapping))
+            result["kills_overlapping_restarts"] = args.overlapping
         result["postgres_write_ceiling"] = write_ceiling(url)
     ladder = []
     for replicas in () if args.no_ladder else (1, 2, 3):
