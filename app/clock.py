@@ -61,6 +61,7 @@ class WallClock:
         self.lost_vehicles = 0
         self.failures = 0
         self._held_before: frozenset[str] = frozenset()
+        self._taken: set[str] = set()
         self._slots = asyncio.Semaphore(settings.tick_concurrency)
         self._task: asyncio.Task[None] | None = None
         self._ticks: set[asyncio.Task[None]] = set()
@@ -116,9 +117,10 @@ class WallClock:
         now = max(self.now_s(), at_s or 0.0)
         found = []
         scheduled = self.sp.maneuvers.scheduled()
+        cut_short_after_s = self.settings.lost_after_periods * self.delta_s
         for m in scheduled:
-            if m.next_k == 0:
-                continue  # the request ticks t_0 itself (one a crash cut short ends idle)
+            if m.next_k == 0 and now < m.start_s + cut_short_after_s:
+                continue  # the request ticks t_0 itself; past the bound, its replica died
             time_s = m.start_s + m.next_k * m.delta_s
             if time_s + self.settings.report_grace_s <= now + 1e-6:
                 found.append(Due(m.maneuver_id, m.next_k, time_s, m.delta_s))
@@ -137,9 +139,11 @@ class WallClock:
         for d in found:
             if d.k > 1 and d.maneuver_id in held and d.maneuver_id not in self._held_before:
                 taken_over[d.maneuver_id] = self.now_s()
+                self._taken.add(d.maneuver_id)
                 self.metrics.takeovers.inc()
-        for m in [m for m in taken_over if m not in held]:
-            del taken_over[m]
+        for m in [m for m in self._taken if m not in held]:  # given back, or ended
+            taken_over.pop(m, None)
+            self._taken.discard(m)
         self._held_before = held
 
     async def _tick_chain(self, item: Due | None) -> None:

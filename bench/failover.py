@@ -421,6 +421,7 @@ def lost_ticks(
     cannot be skipped: k counts up one by one and t_k = t_0 + k Delta, checked above);
     and the maneuvers that ended, by why."""
     lost, late, past_t = 0, 0, 0
+    behind: list[dict[str, Any]] = []
     ended: dict[str, int] = {}
     after = {row[0]: row for row in later}
     for m, next_k, start_s, phase, reason in maneuvers:
@@ -436,11 +437,14 @@ def lost_ticks(
         _, next_k_later, _, phase_later, _ = after[m]
         if phase_later not in ("completed", "failed"):
             lost += max(0, due - int(next_k_later))
+        if due > int(next_k):
+            behind.append({"maneuver": m, "next_k": int(next_k), "due_k": due, "phase": phase})
     return {
         "ticks_lost": lost,
         "ticks_late_at_the_end": late,
         "maneuvers_ended_early": ended,
         "maneuvers_ended_past_T": past_t,
+        "maneuvers_behind": behind,
     }
 
 

@@ -274,6 +274,8 @@ class Maneuvers:
         ends (``Lost``). Idempotent per t_k like a stepped tick."""
         for attempt in range(MAX_TICK_ATTEMPTS):
             held = self._held.pop(maneuver_id, None) if attempt == 0 else None
+            if held is not None and not self._next_is_at(held, time_s):
+                held = None  # ticked elsewhere since (this process lost its lease a while)
             maneuver = held or self.registry.maneuvers.get(maneuver_id)
             done = self._replayed(maneuver, time_s)
             if done is not None:
@@ -289,6 +291,12 @@ class Maneuvers:
             except ConflictingUpdate:
                 continue
         raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere")
+
+    def _next_is_at(self, maneuver: ManeuverRecord, time_s: float) -> bool:
+        """Whether the maneuver's next tick, as this record has it, is the one at t_k."""
+        delta_s = self.parameters.setup(maneuver.config).sampling_period_s
+        start_s = float(maneuver.snapshot["start_s"])
+        return abs(start_s + maneuver.next_k * delta_s - time_s) < delta_s / 2
 
     def scheduled(self) -> list[Scheduled]:
         """The wall maneuvers under way, with t_0, Delta and the k of their next tick."""

@@ -231,3 +231,72 @@ def test_a_takeover_counts_the_vehicles_silence_from_itself(tmp_path: Path) -> N
         assert isinstance(lost, Lost) and lost.vehicles == ["C", "U", "h1"]
         ended = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
         assert ended["ended_reason"].startswith("lost: no report from C, U, h1")
+
+
+def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
+    tmp_path: Path,
+) -> None:
+    """A replica keeps the record it stored last to start its next tick from; when others
+    ticked the maneuver in between (its lease was lost and came back), that record is
+    stale: the tick reads the maneuver again instead of failing for ever."""
+    import time
+
+    from app.sp.maneuvers import Lost
+
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens, t0 = _road(client)
+        r = client.post(
+            "/v1/maneuvers",
+            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+            headers=tokens["C"],
+        )
+        assert r.status_code == 201, r.text
+        maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
+        registry = client.app.state.planner.registry  # type: ignore[attr-defined]
+        stale = registry.maneuvers.get("m1")
+        assert stale.next_k == 1
+        for _ in range(200):  # the clock ticks on (then loses the silent vehicles)
+            if registry.maneuvers.get("m1").next_k >= 3:
+                break
+            time.sleep(0.02)
+        assert registry.maneuvers.get("m1").next_k >= 3
+        maneuvers._held["m1"] = stale  # as if this process had ticked it last at t_0
+        record = maneuvers.tick_on_clock("m1", t0 + 2 * DELTA, time.perf_counter())
+        assert not isinstance(record, Lost) and record.k == 2  # the stored tick, replayed
+
+
+def test_a_wall_maneuver_whose_request_was_cut_short_is_started_by_the_clock(
+    tmp_path: Path,
+) -> None:
+    """A request that stored the maneuver and died before its t_0 tick (its replica was
+    killed) leaves no maneuver idle: past the lost bound, the clock ticks t_0 itself."""
+    import time
+
+    import pytest
+
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens, _ = _road(client)
+        maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
+        registry = client.app.state.planner.registry  # type: ignore[attr-defined]
+        original = maneuvers.tick_on_clock
+        calls: list[str] = []
+
+        def cut_short(maneuver_id: str, time_s: float, started: float) -> object:
+            if not calls:
+                calls.append(maneuver_id)
+                raise RuntimeError("the replica died here")
+            return original(maneuver_id, time_s, started)
+
+        maneuvers.tick_on_clock = cut_short
+        with pytest.raises(RuntimeError, match="died here"):
+            client.post(
+                "/v1/maneuvers",
+                json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+                headers=tokens["C"],
+            )
+        assert registry.maneuvers.get("m1").next_k == 0
+        for _ in range(200):
+            if registry.maneuvers.get("m1").next_k >= 1:
+                break
+            time.sleep(0.02)
+        assert registry.maneuvers.tick("m1", 0) is not None  # t_0, ticked by the clock
