@@ -191,6 +191,8 @@ class Replicas:
     async def _supervise(self) -> None:
         while not self._stop.is_set():
             await asyncio.sleep(RESTART_AFTER_S)
+            if self._stop.is_set():
+                return  # stopping: a replica that ended stays ended
             for replica in self.replicas:
                 process = replica.process
                 if self.respawn and process is not None and process.poll() is not None:
@@ -227,7 +229,13 @@ class Replicas:
         return httpx.get(f"{self.replicas[index].url}/metrics", timeout=2.0).text
 
     def stop(self) -> None:
+        """The supervisor and the balancer first (none is started again while the replicas
+        end), then every replica."""
         self._stop.set()
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+        if self._thread is not None:
+            self._thread.join(5)
         for replica in self.replicas:
             process = replica.process
             if process is not None and process.poll() is None:
@@ -239,10 +247,6 @@ class Replicas:
                     process.wait(timeout=15)
                 except subprocess.TimeoutExpired:
                     process.kill()
-        if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._loop.stop)
-        if self._thread is not None:
-            self._thread.join(5)
 
     def __enter__(self) -> Replicas:
         return self.start()

@@ -179,3 +179,20 @@ def test_a_push_reaches_a_stream_on_another_replica(tmp_path: Path) -> None:
         r'^sp_relay_notifications_total\{direction="received"\} ([0-9.]+)', relayed, re.M
     )
     assert received is not None and float(received.group(1)) >= 1
+
+
+def test_a_replica_killed_just_before_the_stop_is_not_started_again(tmp_path: Path) -> None:
+    """The supervisor starts a killed replica again, but not once the cluster is stopping:
+    after ``stop`` no replica process is left running."""
+    with postgres_schema() as url:
+        upgrade_to_head(url)
+        env = {"CCC_MIGRATE_ON_START": "false", "CCC_WARM_UP_ON_START": "false"}
+        cluster = Replicas(2, url, env, tmp_path).start()
+        first = cluster.replicas[0].process
+        cluster.kill(0)  # the supervisor would start it again within its period
+        cluster.stop()
+        time.sleep(1.0)  # past the supervisor's period: nothing started it meanwhile
+        assert first is not None and first.poll() is not None
+        for replica in cluster.replicas:
+            assert replica.process is not None and replica.process.poll() is not None
+            assert replica.starts == 1, replica.index
