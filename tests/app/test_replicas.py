@@ -81,7 +81,13 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
         }
         with Replicas(2, url, env, tmp_path, restart=False) as cluster:
             with Service.connect(cluster.url, operator, auditor) as service:
-                calm = play_wall(service, paper, ControllerMode.BOTH, "calm", stats=WallStats())
+                for attempt in range(ATTEMPTS):  # the undisturbed run, played to its end
+                    calm_stats = WallStats()
+                    calm = play_wall(
+                        service, paper, ControllerMode.BOTH, f"calm-{attempt}", stats=calm_stats
+                    )
+                    if calm_stats.ended_reason is None:
+                        break
                 for attempt in range(ATTEMPTS):
                     fault_id = f"fault-{attempt}"
                     at_k = random.Random().randint(2, 12)
@@ -108,6 +114,7 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
         totals = ledger.totals()
         verified = ledger.verify().clean
         ledger.engine.dispose()
+    assert calm_stats.ended_reason is None, calm_stats
     assert stats.ended_reason is None, (at_k, stats)
     assert fault.summary()["merging_pair"] == calm.summary()["merging_pair"], at_k
     assert fault.last.t_lateral_s is not None and calm.last.t_lateral_s is not None

@@ -200,7 +200,9 @@ def test_periods_carry_wallets_and_costs(
 
 def test_ctrl_c_closes_the_runs_period(tmp_path: Path, paper: Scenario) -> None:
     """SIGINT in the middle of a run through a service: exit code 130, no results folder,
-    and no toll left committed on the service."""
+    and no toll left committed on the service. The run is on the wall clock (its maneuver
+    lasts its 6 s of real time), so that the signal comes mid-run however fast or loaded
+    the machine is (a stepped run can end before it on a quiet one)."""
     import signal
     import time
 
@@ -209,7 +211,7 @@ def test_ctrl_c_closes_the_runs_period(tmp_path: Path, paper: Scenario) -> None:
     with embedded_server() as server:
         out = tmp_path / "stopped"
         process = subprocess.Popen(
-            [*CCC, "run", "paper", "--out", str(out), "--server", server.url],
+            [*CCC, "run", "paper", "--out", str(out), "--server", server.url, "--clock", "wall"],
             env={
                 **os.environ,
                 "CCC_OPERATOR_TOKEN": server.operator_token,
