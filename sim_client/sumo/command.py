@@ -33,6 +33,13 @@ def sumo_command(
         float | None, typer.Option("--duration", help="Simulated seconds (the file's else).")
     ] = None,
     seed: Annotated[int | None, typer.Option(help="The demand's and SUMO's seed.")] = None,
+    transport: Annotated[
+        str | None,
+        typer.Option(
+            help="The reports: streams (one per vehicle) or relay (one request a "
+            "step, as a roadside unit sends them); the file's else."
+        ),
+    ] = None,
     api: Annotated[str, typer.Option(help="libsumo (in-process) or traci (a socket).")] = (
         "libsumo"
     ),
@@ -56,7 +63,7 @@ def sumo_command(
             raise cli.Failure(f"two scenarios given: {scenario_name} and --scenario {scenario}")
         chosen = scenario_name or scenario or "paper"
         _run(chosen, out, modes, duration_s, seed, api, server, operator_token, auditor_token,
-             overwrite)  # fmt: skip
+             overwrite, transport)  # fmt: skip
 
 
 def _run(
@@ -70,6 +77,7 @@ def _run(
     operator_token: str | None,
     auditor_token: str | None,
     overwrite: bool,
+    transport: str | None = None,
 ) -> None:
     from sim_client import cli, console
     from sim_client.sumo.install import Api, SumoUnavailable, find_sumo
@@ -89,6 +97,10 @@ def _run(
         changes["sumo"] = co.sumo.model_copy(update={"duration_s": duration_s})
     if seed is not None:
         changes["meta"] = co.meta.model_copy(update={"seed": seed})
+    if transport is not None:
+        if transport not in ("streams", "relay"):
+            raise cli.Failure(f"--transport {transport!r}: streams or relay")
+        changes["bridge"] = co.bridge.model_copy(update={"transport": transport})
     co = co.model_validate({**co.model_dump(), **{k: v.model_dump() for k, v in changes.items()}})
     if server is not None and not (operator_token and auditor_token):
         raise cli.Failure("--server needs --operator-token and --auditor-token")

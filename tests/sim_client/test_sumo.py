@@ -139,6 +139,15 @@ def test_a_missing_sumo_is_one_line_and_exit_1(monkeypatch: pytest.MonkeyPatch) 
     assert len(lines) == 1 and "SUMO's sumo binary was not found" in lines[0], result.output
 
 
+def test_an_unknown_transport_is_one_line_and_exit_1(tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        cli, ["sim", "sumo", "paper", "--transport", "pigeon", "--out", str(tmp_path / "x")]
+    )
+    assert result.exit_code == 1
+    assert "--transport 'pigeon': streams or relay" in result.output
+    assert not (tmp_path / "x").exists()
+
+
 def _no_module(name: str) -> object:
     raise ImportError(f"No module named {name!r}")
 
