@@ -220,6 +220,9 @@ def test_ctrl_c_closes_the_runs_period(tmp_path: Path, paper: Scenario) -> None:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
+            # a suite started in the background has SIGINT ignored, and a child would inherit
+            # that: the run is given the default, as a terminal's Ctrl-C finds it
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
         with AuditorClient(server.url, server.auditor_token) as auditor:
             deadline = time.monotonic() + 120
