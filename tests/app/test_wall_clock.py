@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import httpx
 from fastapi.testclient import TestClient
 
 from app.main import create_app
@@ -41,6 +42,15 @@ def _road(
     return tokens, t0
 
 
+def _wall_maneuver(client: TestClient, tokens: dict[str, dict[str, str]]) -> httpx.Response:
+    """C asks for maneuver m1 with U on the wall clock (the answer, not checked)."""
+    return client.post(
+        "/v1/maneuvers",
+        json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
+        headers=tokens["C"],
+    )
+
+
 def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_silent(
     tmp_path: Path,
 ) -> None:
@@ -49,11 +59,7 @@ def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_si
         tokens = _vehicles(client)
         with client.websocket_connect("/v1/vehicles/h1/stream", headers=tokens["h1"]) as h1:
             _, t0 = _road(client, tokens)  # just before the request: C is on the road's clock
-            r = client.post(
-                "/v1/maneuvers",
-                json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
-                headers=tokens["C"],
-            )
+            r = _wall_maneuver(client, tokens)
             assert r.status_code == 201, r.text
             assert r.json()["clock"] == "wall" and r.json()["next_k"] == 1  # t_0 with it
             first = h1.receive_json()  # pushed unasked
@@ -128,11 +134,7 @@ def test_a_wall_maneuver_needs_the_road_clock(tmp_path: Path) -> None:
                 ).status_code
                 == 200
             )
-        r = client.post(
-            "/v1/maneuvers",
-            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
-            headers=tokens["C"],
-        )
+        r = _wall_maneuver(client, tokens)
         assert r.status_code == 409 and "road's clock" in r.json()["detail"]
         r = client.post(
             "/v1/maneuvers",
@@ -155,11 +157,7 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
     settings = make_settings(tmp_path / "sp.sqlite3")
     with TestClient(create_app(settings)) as client:
         tokens, t0 = _road(client)
-        r = client.post(
-            "/v1/maneuvers",
-            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
-            headers=tokens["C"],
-        )
+        r = _wall_maneuver(client, tokens)
         assert r.status_code == 201, r.text
         writer = client.app.state.report_writer  # type: ignore[attr-defined]
 
@@ -245,11 +243,7 @@ def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
 
     with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
         tokens, t0 = _road(client)
-        r = client.post(
-            "/v1/maneuvers",
-            json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
-            headers=tokens["C"],
-        )
+        r = _wall_maneuver(client, tokens)
         assert r.status_code == 201, r.text
         maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
         registry = client.app.state.planner.registry  # type: ignore[attr-defined]
@@ -289,11 +283,7 @@ def test_a_wall_maneuver_whose_request_was_cut_short_is_started_by_the_clock(
 
         maneuvers.tick_on_clock = cut_short
         with pytest.raises(RuntimeError, match="died here"):
-            client.post(
-                "/v1/maneuvers",
-                json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
-                headers=tokens["C"],
-            )
+            _wall_maneuver(client, tokens)
         assert registry.maneuvers.get("m1").next_k == 0
         for _ in range(200):
             if registry.maneuvers.get("m1").next_k >= 1:
