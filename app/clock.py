@@ -60,8 +60,6 @@ class WallClock:
         self.overruns = 0
         self.lost_vehicles = 0
         self.failures = 0
-        self._held_before: frozenset[str] = frozenset()
-        self._taken: set[str] = set()
         self._slots = asyncio.Semaphore(settings.tick_concurrency)
         self._task: asyncio.Task[None] | None = None
         self._ticks: set[asyncio.Task[None]] = set()
@@ -117,34 +115,22 @@ class WallClock:
         now = max(self.now_s(), at_s or 0.0)
         found = []
         scheduled = self.sp.maneuvers.scheduled()
-        cut_short_after_s = self.settings.lost_after_periods * self.delta_s
+        skew_s, lost_periods = self.settings.wall_clock_skew_max_s, self.settings.lost_after_periods
         for m in scheduled:
-            if m.next_k == 0 and now < m.start_s + cut_short_after_s:
-                continue  # the request ticks t_0 itself; past the bound, its replica died
+            cut_short_s = skew_s + lost_periods * m.delta_s
+            if m.next_k == 0 and now < m.start_s + cut_short_s:
+                # the request ticks t_0 itself (t_0 is C's latest report, up to the allowed
+                # skew old); past this bound its replica died before t_0 (a failed request
+                # ends its maneuver): the clock starts it
+                continue
             time_s = m.start_s + m.next_k * m.delta_s
             if time_s + self.settings.report_grace_s <= now + 1e-6:
                 found.append(Due(m.maneuver_id, m.next_k, time_s, m.delta_s))
         grace = self.settings.report_grace_s
         claimable = [Claimable(d.maneuver_id, now - d.time_s - grace, d.k) for d in found]
         mine = self.leases.claim(claimable, [m.maneuver_id for m in scheduled])
-        held = self.leases.held()
-        self._note_takeovers(found, held)
-        self.metrics.show_leases(held, self.leases.replicas)
+        self.metrics.show_leases(self.leases.held(), self.leases.replicas)
         return [d for d in found if d.maneuver_id in mine]
-
-    def _note_takeovers(self, found: list[Due], held: frozenset[str]) -> None:
-        """A maneuver this replica holds now and did not before, already ticked past t_1
-        by another holder, is a takeover: its vehicles' silence is counted from now."""
-        taken_over = self.sp.maneuvers.taken_over
-        for d in found:
-            if d.k > 1 and d.maneuver_id in held and d.maneuver_id not in self._held_before:
-                taken_over[d.maneuver_id] = self.now_s()
-                self._taken.add(d.maneuver_id)
-                self.metrics.takeovers.inc()
-        for m in [m for m in self._taken if m not in held]:  # given back, or ended
-            taken_over.pop(m, None)
-            self._taken.discard(m)
-        self._held_before = held
 
     async def _tick_chain(self, item: Due | None) -> None:
         """Tick the maneuver until it is no longer due (an overrun is followed at once)."""

@@ -103,11 +103,6 @@ class Metrics:
             "sp_replicas_seen", "replicas alive on the database, as this one last saw",
             registry=self.registry,
         )  # fmt: skip
-        self.takeovers = Counter(
-            "sp_lease_takeovers_total",
-            "wall maneuvers this replica took over from another holder (one that died)",
-            registry=self.registry,
-        )
         self.relayed = Counter(
             "sp_relay_notifications_total",
             "tick notifications between replicas",

@@ -110,16 +110,26 @@ class ReportWriter:
         raise Overloaded(f"{reason}: slow down and try again shortly", self.retry_after_s)
 
     async def submit(self, reports: list[StateReport]) -> list[Outcome]:
-        """Store the reports; what became of each (stored, stale, implausible)."""
-        self._hear(reports)
+        """Store the reports; what became of each (stored, stale, implausible). A vehicle
+        is heard by a report stored or ignored, and by one refused for overload (the
+        service's lag is not its silence); not by one refused as implausible."""
         if not self._tasks or self._tasks[0].done() or self._wake is None:
-            return await run_in_threadpool(self.write, reports)
-        self.admit(len(reports))
-        future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
-        self._waiting.append((reports, future))
-        self._queued += len(reports)
-        self._wake.set()
-        return await future
+            outcomes = await run_in_threadpool(self.write, reports)
+        else:
+            try:
+                self.admit(len(reports))
+            except Overloaded:
+                self._hear(reports)
+                raise
+            future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
+            self._waiting.append((reports, future))
+            self._queued += len(reports)
+            self._wake.set()
+            outcomes = await future
+        self._hear(
+            [r for r, o in zip(reports, outcomes, strict=True) if o is not Outcome.IMPLAUSIBLE]
+        )
+        return outcomes
 
     def _hear(self, reports: list[StateReport]) -> None:
         if len(self.heard) >= MAX_HEARD:

@@ -11,6 +11,8 @@ hundred vehicles cost one request and one commit, not one of each per vehicle.
 
 from __future__ import annotations
 
+import asyncio
+
 from fastapi import APIRouter
 
 from app.api.deps import ERRORS, MetricsDep, Operator, PlannerDep, WriterDep, authenticate
@@ -25,9 +27,21 @@ from wire.relay import RelayAck, RelayBatch, RelayedReport, RelayRefusal
 router = APIRouter(prefix="/v1", tags=["relay"], responses=ERRORS)
 
 
-async def _vehicle(sp: SocialPlanner, token: str) -> VehicleRecord | None:
-    hit, vehicle = sp.credentials.cached(token)
-    return vehicle if hit else await authenticate(sp, token)
+async def _vehicles(sp: SocialPlanner, tokens: list[str]) -> list[VehicleRecord | None]:
+    """Each credential's vehicle: from the cache, the misses looked up together (one read
+    for a batch whose credentials the cache has not seen, or has let expire)."""
+    found: list[VehicleRecord | None] = []
+    missed: dict[int, str] = {}
+    for i, token in enumerate(tokens):
+        hit, vehicle = sp.credentials.cached(token)
+        found.append(vehicle)
+        if not hit:
+            missed[i] = token
+    if missed:
+        looked_up = await asyncio.gather(*(authenticate(sp, t) for t in missed.values()))
+        for i, vehicle in zip(missed, looked_up, strict=True):
+            found[i] = vehicle
+    return found
 
 
 async def relay_reports(
@@ -37,8 +51,8 @@ async def relay_reports(
     write (``Overloaded`` when the writer cannot take them: nothing is stored)."""
     refused: list[RelayRefusal] = []
     reports: list[StateReport] = []
-    for item in items:
-        vehicle = await _vehicle(sp, item.credential)
+    vehicles = await _vehicles(sp, [item.credential for item in items])
+    for item, vehicle in zip(items, vehicles, strict=True):
         if vehicle is None:
             status, detail = 401, "unknown or expired vehicle credential"
         elif vehicle.vehicle_id != item.station_id:

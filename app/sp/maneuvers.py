@@ -9,6 +9,7 @@ between is completed from the same values (by a replay of t_k, or the next tick)
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -38,6 +39,8 @@ from planner.snapshot import restore, snapshot, vehicles_of
 from planner.vehicles import FAST_LANE, VehicleKind, lane_index
 from registry import Around, ManeuverRecord, Registry, StateReport, StoredTick
 from wire.clock import ClockMode, road_time_s
+
+log = logging.getLogger("app")
 
 MAX_REMEMBERED = 100_000
 """Maneuvers whose last assessed tick a process remembers, at most."""
@@ -93,11 +96,6 @@ class Maneuvers:
         self.heard: Mapping[str, float] = {}
         """The latest report time of each vehicle as received (``app.reports``), stored
         or refused for overload: a vehicle heard is not lost, only predicted."""
-        self.taken_over: dict[str, float] = {}
-        """Each wall maneuver this process took over from another holder (a replica that
-        died, or this process before a restart), and when, on the road's clock: its
-        participants' silence is counted from then at the earliest (their streams may have
-        died with the holder; the SP was not listening, the vehicles were not silent)."""
         self._held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
@@ -159,9 +157,24 @@ class Maneuvers:
             mode.value,
         )  # fmt: skip
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
-            self.tick_on_clock(maneuver_id, start_s, time.perf_counter())
+            try:
+                self.tick_on_clock(maneuver_id, start_s, time.perf_counter())
+            except Exception as exc:
+                self._fail_request(created, exc)
+                raise
             return self.registry.maneuvers.get(maneuver_id)
         return created
+
+    def _fail_request(self, created: ManeuverRecord, exc: Exception) -> None:
+        """A wall maneuver whose t_0 tick failed in its request ends at once: its CAV is
+        told the request failed, and nobody may be advised or charged by it later."""
+        try:
+            current = self.registry.maneuvers.get(created.maneuver_id)
+            if current.next_k == 0:  # (ticked meanwhile by a clock: it runs)
+                self.end(current, f"the request failed at t_0: {type(exc).__name__}")
+        except Exception:  # noqa: BLE001 - the request's own error is the one to report
+            log.warning("ending maneuver %s after its failed request failed too",
+                        created.maneuver_id, exc_info=True)  # fmt: skip
 
     def _carry_over(
         self, process: LaneChangeProcess, period_id: str | None, continue_from: str | None
@@ -328,14 +341,12 @@ class Maneuvers:
         self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
     ) -> list[str]:
         """The participants not heard from within the bound before t_k (by their stored
-        reports, or by ones this process received and could not store in time), the
-        bound counted from a takeover at the earliest."""
+        reports, or by ones this process received and could not store in time)."""
         oldest = time_s - self._lost_after_s(maneuver)
-        taken_s = min(self.taken_over.get(maneuver.maneuver_id, -math.inf), time_s)
 
         def last_s(v: str) -> float:
             stored = latest[v].generation_time_s if v in latest else -math.inf
-            return max(stored, min(self.heard.get(v, -math.inf), time_s), taken_s)
+            return max(stored, min(self.heard.get(v, -math.inf), time_s))
 
         return [v for v in maneuver.participants if last_s(v) < oldest]
 

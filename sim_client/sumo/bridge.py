@@ -29,7 +29,15 @@ from sim.drivers import DriverModel, DriverPolicy, FollowReference, HumanRespons
 from sim.scenario import Scenario
 from sim.solvers import human_solver
 from sim_client.runner import Service
-from sim_client.sdk import NO_RETRY, AsyncRelayClient, Conflict, SPError, relayed
+from sim_client.sdk import (
+    NO_RETRY,
+    AsyncRelayClient,
+    Conflict,
+    RateLimited,
+    SPError,
+    Unavailable,
+    relayed,
+)
 from sim_client.sdk.stream import AsyncVehicleStream
 from sim_client.sdk.vehicle import state_report
 from sim_client.sumo.maneuvers import Maneuver, Maneuvers, Outcome
@@ -311,7 +319,7 @@ class Bridge:
         items = [relayed(t.sp_id, t.credential, r) for t, r in reporting]
         try:
             ack = await self._relay_client.report(items)
-        except SPError:  # slow_down's twin: 503, the batch dropped
+        except (Unavailable, RateLimited):  # slow_down's twins (503, 429): the batch dropped
             self.log.reports_refused += len(items)
             return
         self.log.reports += ack.stored + ack.ignored

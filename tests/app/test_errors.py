@@ -219,3 +219,33 @@ def test_past_capacity_a_stream_report_is_refused_before_it_is_decoded(
 
 def _always_overloaded(count: int) -> None:
     raise Overloaded("the service is busy: slow down and try again shortly", 1.0)
+
+
+def test_a_vehicle_is_heard_by_its_reports_but_not_by_an_implausible_one() -> None:
+    """The writer's ``heard`` keeps a vehicle from being declared lost while the service
+    lags: a report refused for overload counts, one refused as implausible (a far-future
+    time) does not, or one such report would keep its vehicle from ever being lost."""
+    from registry import Outcome
+
+    def write(reports: list[StateReport]) -> list[Outcome]:
+        return [
+            Outcome.IMPLAUSIBLE if r.generation_time_s > 1e6 else Outcome.STORED for r in reports
+        ]
+
+    async def scenario() -> None:
+        writer = ReportWriter(write, max_wait_s=0.0)
+        writer.start()
+        await writer.submit([StateReport("h1", 1.0, 0.0, 4.0, 0.0, 25.0),
+                             StateReport("h2", 1e8, 0.0, 4.0, 0.0, 25.0)])  # fmt: skip
+        assert writer.heard == {"h1": 1.0}
+
+        def overloaded(count: int) -> None:
+            raise Overloaded("the service is busy", 1.0)
+
+        writer.admit = overloaded  # type: ignore[method-assign]
+        with pytest.raises(Overloaded):
+            await writer.submit([StateReport("h3", 2.0, 0.0, 4.0, 0.0, 25.0)])
+        assert writer.heard == {"h1": 1.0, "h3": 2.0}
+        await writer.stop()
+
+    asyncio.run(scenario())

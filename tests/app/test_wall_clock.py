@@ -195,42 +195,6 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
         assert refused == 24
 
 
-def test_a_takeover_counts_the_vehicles_silence_from_itself(tmp_path: Path) -> None:
-    """A replica that takes a maneuver over from a dead one was not listening before: a
-    participant whose last report is older than the bound is not lost at once, only once
-    it stays silent for the bound after the takeover."""
-    import time
-
-    from app.sp.maneuvers import Lost
-
-    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
-        tokens = _vehicles(client)
-        for vid, state in (
-            ("C", report(1.0, 30.0, 0.0, 23.0)),
-            ("U", report(1.0, 80.0, 0.0, 22.0)),
-            ("h1", report(1.0, 20.0, 4.0, 26.0)),
-        ):
-            r = client.post(f"/v1/vehicles/{vid}/reports", json=state, headers=tokens[vid])
-            assert r.status_code == 200, r.text
-        r = client.post(
-            "/v1/maneuvers", json={"maneuver_id": "m1", "obstacle_id": "U"}, headers=tokens["C"]
-        )
-        assert r.status_code == 201, r.text
-        maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
-        for k in range(4):  # silent since t = 1.0: within the 3 Delta bound up to t = 1.3
-            assert not isinstance(maneuvers.tick_on_clock("m1", 1.0 + k * DELTA, 0.0), Lost)
-        # at t = 1.4 past the bound, unless taken over at 1.2: then lost after t = 1.5
-        maneuvers.taken_over["m1"] = 1.2
-        for k in (4, 5):
-            record = maneuvers.tick_on_clock("m1", 1.0 + k * DELTA, time.perf_counter())
-            assert not isinstance(record, Lost) and record.k == k
-            assert any("predicted" in n for n in record.notes)
-        lost = maneuvers.tick_on_clock("m1", 1.6, time.perf_counter())
-        assert isinstance(lost, Lost) and lost.vehicles == ["C", "U", "h1"]
-        ended = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
-        assert ended["ended_reason"].startswith("lost: no report from C, U, h1")
-
-
 def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
     tmp_path: Path,
 ) -> None:
@@ -259,11 +223,13 @@ def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
         assert not isinstance(record, Lost) and record.k == 2  # the stored tick, replayed
 
 
-def test_a_wall_maneuver_whose_request_was_cut_short_is_started_by_the_clock(
+def test_a_wall_maneuver_whose_request_failed_ends_and_one_cut_short_is_started(
     tmp_path: Path,
 ) -> None:
-    """A request that stored the maneuver and died before its t_0 tick (its replica was
-    killed) leaves no maneuver idle: past the lost bound, the clock ticks t_0 itself."""
+    """A request whose t_0 tick fails ends its maneuver (its CAV was told it failed: nobody
+    is advised or charged by it later). One whose process died between storing the
+    maneuver and ticking t_0 (the CAV's retry is told it exists) leaves no maneuver idle:
+    past the lost bound plus the allowed clock skew, the clock ticks t_0 itself."""
     import time
 
     import pytest
@@ -275,18 +241,32 @@ def test_a_wall_maneuver_whose_request_was_cut_short_is_started_by_the_clock(
         original = maneuvers.tick_on_clock
         calls: list[str] = []
 
-        def cut_short(maneuver_id: str, time_s: float, started: float) -> object:
+        def fails_once(maneuver_id: str, time_s: float, started: float) -> object:
             if not calls:
                 calls.append(maneuver_id)
-                raise RuntimeError("the replica died here")
+                raise RuntimeError("the solver broke here")
             return original(maneuver_id, time_s, started)
 
-        maneuvers.tick_on_clock = cut_short
-        with pytest.raises(RuntimeError, match="died here"):
+        maneuvers.tick_on_clock = fails_once
+        with pytest.raises(RuntimeError, match="broke here"):
             _wall_maneuver(client, tokens)
-        assert registry.maneuvers.get("m1").next_k == 0
-        for _ in range(200):
-            if registry.maneuvers.get("m1").next_k >= 1:
+        failed = registry.maneuvers.get("m1")
+        assert failed.phase == "failed" and failed.next_k == 0
+        assert failed.ended_reason == "the request failed at t_0: RuntimeError"
+        # the process dies after storing m2 and before its t_0 (nothing ends it)
+        calls.clear()
+        maneuvers._fail_request = lambda created, exc: None
+        _road(client, tokens)
+        with pytest.raises(RuntimeError, match="broke here"):
+            client.post(
+                "/v1/maneuvers",
+                json={"maneuver_id": "m2", "obstacle_id": "U", "clock": "wall"},
+                headers=tokens["C"],
+            )
+        assert registry.maneuvers.get("m2").next_k == 0
+        for _ in range(300):
+            if registry.maneuvers.get("m2").next_k >= 1:
                 break
             time.sleep(0.02)
-        assert registry.maneuvers.tick("m1", 0) is not None  # t_0, ticked by the clock
+        assert registry.maneuvers.tick("m2", 0) is not None  # t_0, ticked by the clock
+        assert registry.maneuvers.tick("m1", 0) is None  # the failed request's never
