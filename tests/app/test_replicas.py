@@ -30,7 +30,7 @@ from wire.clock import road_time_s
 from wire.schemas import PushedAdvice, PushedEnded
 
 pytestmark = pytest.mark.slow
-ATTEMPTS = 2
+ATTEMPTS = 3
 """Real time on shared cores: a run in which a vehicle's reports fell 3 Delta behind (the
 SP then ends the maneuver, as on a road) says nothing of the takeover, and is played
 again (the killed replica started again first), at most this often."""
