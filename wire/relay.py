@@ -33,6 +33,8 @@ class RelayBatch(_In):
 
 
 class RelayRefusal(BaseModel):
+    index: int
+    """The report's place in the batch (0-based)."""
     station_id: str
     status: int
     """What the vehicle's own call would have been answered: 401, 403 or 422."""
@@ -44,4 +46,4 @@ class RelayAck(BaseModel):
     ignored: int
     """Reports not newer than the stored one (late or duplicated): ignored, not errors."""
     refused: list[RelayRefusal]
-    """Reports refused one by one (the rest of the batch is stored)."""
+    """Reports refused one by one, in the batch's order (the rest of it is stored)."""

@@ -51,8 +51,9 @@ async def relay_reports(
     write (``Overloaded`` when the writer cannot take them: nothing is stored)."""
     refused: list[RelayRefusal] = []
     reports: list[StateReport] = []
+    places: list[int] = []
     vehicles = await _vehicles(sp, [item.credential for item in items])
-    for item, vehicle in zip(items, vehicles, strict=True):
+    for index, (item, vehicle) in enumerate(zip(items, vehicles, strict=True)):
         if vehicle is None:
             status, detail = 401, "unknown or expired vehicle credential"
         elif vehicle.vehicle_id != item.station_id:
@@ -60,27 +61,34 @@ async def relay_reports(
         else:
             try:
                 reports.append(state_report(vehicle, item.report))
+                places.append(index)
                 continue
             except Exception as exc:  # noqa: BLE001 - an input the vehicle's call refuses
                 status, detail = status_of(exc), str(exc)
                 if status >= 500:
                     raise
-        refused.append(RelayRefusal(station_id=item.station_id, status=status, detail=detail))
+        refused.append(RelayRefusal(
+            index=index, station_id=item.station_id, status=status, detail=detail
+        ))  # fmt: skip
     outcomes = await writer.submit(reports) if reports else []
-    for report, outcome in zip(reports, outcomes, strict=True):
+    implausible = 0
+    for index, report, outcome in zip(places, reports, outcomes, strict=True):
         if outcome is Outcome.IMPLAUSIBLE:
+            implausible += 1
             refused.append(RelayRefusal(
-                station_id=report.vehicle_id, status=422,
+                index=index, station_id=report.vehicle_id, status=422,
                 detail=f"generation_time_s: {report.generation_time_s} is too far ahead of "
                 "the vehicle's clock",
             ))  # fmt: skip
+    refused.sort(key=lambda r: r.index)
     ack = RelayAck(
         stored=outcomes.count(Outcome.STORED), ignored=outcomes.count(Outcome.STALE),
         refused=refused,
     )  # fmt: skip
     metrics.reports.labels("stored").inc(ack.stored)
     metrics.reports.labels("ignored").inc(ack.ignored)
-    metrics.reports.labels("refused").inc(len(refused))
+    metrics.reports.labels("implausible").inc(implausible)  # as on the vehicles' own route
+    metrics.reports.labels("refused").inc(len(refused) - implausible)
     return ack
 
 

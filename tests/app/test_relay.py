@@ -53,12 +53,20 @@ def test_a_relay_stores_many_vehicles_reports_each_checked_as_its_own(tmp_path: 
         assert r.status_code == 200, r.text
         ack = r.json()
         assert (ack["stored"], ack["ignored"]) == (1, 1)
-        assert [(x["station_id"], x["status"]) for x in ack["refused"]] == [
-            ("h1", 401), ("h2", 403), ("h1", 422),
+        assert [(x["index"], x["station_id"], x["status"]) for x in ack["refused"]] == [
+            (0, "h1", 401), (1, "h2", 403), (2, "h1", 422),
         ]  # fmt: skip
         assert "only a CAV reports what it observes" in ack["refused"][2]["detail"]
         latest = client.app.state.planner.registry.reports.latest()  # type: ignore[attr-defined]
         assert latest["h1"].x_m == 20.0 and latest["h2"].x_m == 62.6
+        # a report far ahead of its vehicle's clock is refused in its place, after the stored
+        far = _item("h2", tokens, t=1e8, x=70.0)
+        body = {"reports": [_item("h1", tokens, t=1.2, x=25.2), far]}
+        ack = client.post("/v1/relay/reports", json=body, headers=OPERATOR).json()
+        assert ack["stored"] == 1
+        assert [(x["index"], x["station_id"], x["status"]) for x in ack["refused"]] == [
+            (1, "h2", 422),
+        ]  # fmt: skip
 
 
 def test_a_relay_is_the_operators_and_answers_503_when_overloaded(tmp_path: Path) -> None:
