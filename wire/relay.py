@@ -9,26 +9,21 @@ checked as the vehicle's own would be (its clock, its kind, its history spacing)
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
+from wire.base import Input
 from wire.limits import ID_REGEX, MAX_BATCH_REPORTS
 from wire.schemas import ReportCreate
 
 
-class _In(BaseModel):
-    """An input, as strict as the vehicles' own (``wire.schemas``)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
-
-
-class RelayedReport(_In):
+class RelayedReport(Input):
     station_id: str = Field(pattern=ID_REGEX)
     credential: str = Field(min_length=1, max_length=512)
     """The vehicle's own credential (as on its stream or its REST calls)."""
     report: ReportCreate
 
 
-class RelayBatch(_In):
+class RelayBatch(Input):
     reports: list[RelayedReport] = Field(min_length=1, max_length=MAX_BATCH_REPORTS)
 
 

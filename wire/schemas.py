@@ -12,9 +12,10 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import BaseModel, Field, StringConstraints, model_validator
 
 from planner.record import LateralRecord, Phase, TickRecord, TrajectoryRecord
+from wire.base import Input, Output
 from wire.clock import ClockMode
 from wire.limits import (
     ACCOUNT_REGEX,
@@ -32,26 +33,15 @@ assert set(STATION_TYPES) == {"CAV", "HDV", "obstacle"}
 T = TypeVar("T")
 
 
-class _In(BaseModel):
-    """An input: unknown fields are refused, and nothing is coerced (``true``, ``"5"`` or
-    ``1e3`` is no integer number of tokens; a float field takes JSON integers)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
-
-
-class _Out(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-
-
 # -- reports ------------------------------------------------------------------------------
 
 
-class Position(_In):
+class Position(Input):
     x_m: float = Field(ge=-1e7, le=1e7)
     y_m: float = Field(ge=-100.0, le=100.0)
 
 
-class ObservedObject(_In):
+class ObservedObject(Input):
     """A neighbour a CAV's sensors see (in the spirit of ETSI's Collective Perception
     Message): its station id (as the CAV associates it), position and speed, and their
     standard deviations."""
@@ -63,7 +53,7 @@ class ObservedObject(_In):
     speed_sigma_mps: float = Field(gt=0.0, le=50.0)
 
 
-class ReportCreate(_In):
+class ReportCreate(Input):
     """A vehicle's state (CAM-like). The station id comes from the credential. A CAV may
     add what its sensors observe of its neighbours (only CAVs' observations are taken)."""
 
@@ -75,7 +65,7 @@ class ReportCreate(_In):
     observations: list[ObservedObject] = Field(default_factory=list, max_length=MAX_OBSERVATIONS)
 
 
-class ReportBatch(_In):
+class ReportBatch(Input):
     reports: list[ReportCreate] = Field(min_length=1, max_length=MAX_BATCH_REPORTS)
 
 
@@ -88,7 +78,7 @@ class ReportAck(BaseModel):
 # -- vehicles -----------------------------------------------------------------------------
 
 
-class VehicleCreate(_In):
+class VehicleCreate(Input):
     station_id: str = ID
     station_type: StationType
     desired_speed_mps: float | None = Field(default=None, gt=0.0, le=100.0)
@@ -96,7 +86,7 @@ class VehicleCreate(_In):
     """The SP's prior q_i of the driver's compliance (Step 1)."""
 
 
-class VehicleUpdate(_In):
+class VehicleUpdate(Input):
     desired_speed_mps: float | None = Field(default=None, gt=0.0, le=100.0)
     proclivity: float = Field(ge=0.0, le=1.0)
 
@@ -118,7 +108,7 @@ class VehicleRead(BaseModel):
 # -- the ledger ---------------------------------------------------------------------------
 
 
-class TopUpCreate(_In):
+class TopUpCreate(Input):
     transfer_id: str = ID
     amount_tokens: int = Field(ge=1, le=10**15)
 
@@ -127,7 +117,7 @@ StationKey = Annotated[str, StringConstraints(pattern=ID_REGEX)]
 Tokens = Annotated[int, Field(ge=0, le=10**15)]
 
 
-class PeriodCreate(_In):
+class PeriodCreate(Input):
     period_id: str = ID
     cav_id: str | None = Field(default=None, pattern=ID_REGEX)
     """The CAV whose maneuvers the period is for (no other CAV may run one in it); none:
@@ -138,7 +128,7 @@ class PeriodCreate(_In):
     """Each participating vehicle's toll; CAVs commit nothing whatever is given."""
 
 
-class WalletRead(_Out):
+class WalletRead(Output):
     """A vehicle's wallet: the four counters, and what it can still commit."""
 
     code: str
@@ -151,7 +141,7 @@ class WalletRead(_Out):
     available_tokens: int
 
 
-class TransferRead(_Out):
+class TransferRead(Output):
     id: str
     seq: int
     kind: str
@@ -171,7 +161,7 @@ class TransferRead(_Out):
     credit_available_after_tokens: int
 
 
-class AccountEntryRead(_Out):
+class AccountEntryRead(Output):
     """One entry of an account's history, with the running balance right after it."""
 
     seq: int
@@ -193,7 +183,7 @@ TransferKind = Literal["single", "pending", "post", "void"]
 AccountCode = Annotated[str, StringConstraints(pattern=ACCOUNT_REGEX)]
 
 
-class TransferCreate(_In):
+class TransferCreate(Input):
     """One transfer of a linked batch (TigerBeetle's two-phase transfers).
 
     ``single`` and ``pending`` name both accounts and the amount (a pending transfer may
@@ -234,7 +224,7 @@ class TransferCreate(_In):
         return self
 
 
-class TransferBatchCreate(_In):
+class TransferBatchCreate(Input):
     """Transfers applied in order, all or nothing (a linked chain)."""
 
     transfers: list[TransferCreate] = Field(min_length=1, max_length=MAX_BATCH_TRANSFERS)
@@ -252,12 +242,12 @@ class TransferBatchCreate(_In):
         return self
 
 
-class TransferBatchRead(_Out):
+class TransferBatchRead(Output):
     transfers: list[TransferRead]
     """In the batch's order; a replayed transfer is the stored one."""
 
 
-class TollRead(_Out):
+class TollRead(Output):
     vehicle_id: str
     is_human: bool
     toll_tokens: int
@@ -265,7 +255,7 @@ class TollRead(_Out):
     pending_transfer_id: str | None
 
 
-class PeriodRead(_Out):
+class PeriodRead(Output):
     id: str
     status: Literal["open", "closed", "expired"]
     opened_at_us: int
@@ -276,7 +266,7 @@ class PeriodRead(_Out):
     tolls: list[TollRead]
 
 
-class SettlementRead(_Out):
+class SettlementRead(Output):
     period_id: str
     status: Literal["open", "closed", "expired"]
     charged_tokens: dict[str, int]
@@ -284,7 +274,7 @@ class SettlementRead(_Out):
     redistributed_tokens: dict[str, int]
 
 
-class AssessmentRead(_Out):
+class AssessmentRead(Output):
     """One driver's assessment at tick k of a maneuver (C and c_i after the tick's update).
     A period is a trip: its maneuvers number their ticks each from 0."""
 
@@ -303,13 +293,13 @@ class AssessmentRead(_Out):
     hash: str
 
 
-class ControllerTickRead(_Out):
+class ControllerTickRead(Output):
     k: int
     global_cost: float
     maneuver_id: str = Field("", description='the maneuver of tick k ("" for none)')
 
 
-class VerifyRead(_Out):
+class VerifyRead(Output):
     clean: bool
     journal_rows: int
     transfers: int
@@ -327,7 +317,7 @@ class VerifyRead(_Out):
 HEX64 = r"^[0-9a-f]{64}$"
 
 
-class CheckpointRead(_Out):
+class CheckpointRead(Output):
     """A signed statement: the ledger's journal had this head block (Ed25519 over
     ``ccc-ledger-checkpoint|version|block|block_hash|last_seq|sealed_at_us|signed_at_us``).
     Keep it outside the service's database."""
@@ -344,7 +334,7 @@ class CheckpointRead(_Out):
     version: int
 
 
-class CheckpointItem(_In):
+class CheckpointItem(Input):
     """A checkpoint given back for verification, as ``CheckpointRead`` gave it."""
 
     block: int = Field(ge=1, le=2**62)
@@ -357,7 +347,7 @@ class CheckpointItem(_In):
     version: int = Field(ge=1, le=1000)
 
 
-class VerifyCreate(_In):
+class VerifyCreate(Input):
     """Verify the ledger against checkpoints kept outside it."""
 
     checkpoints: list[CheckpointItem] = Field(min_length=1, max_length=MAX_VERIFY_CHECKPOINTS)
@@ -373,7 +363,7 @@ class PublicKeyRead(BaseModel):
     """64 hex digits: what ``trusted_keys`` takes."""
 
 
-class Page(_Out, Generic[T]):
+class Page(Output, Generic[T]):
     """One page; pass ``next_after`` back as ``after`` (``after_k``) for the next one."""
 
     items: list[T]
@@ -383,7 +373,7 @@ class Page(_Out, Generic[T]):
 # -- maneuvers ----------------------------------------------------------------------------
 
 
-class ManeuverCreate(_In):
+class ManeuverCreate(Input):
     maneuver_id: str = ID
     obstacle_id: str = ID
     period_id: str | None = Field(default=None, pattern=ID_REGEX)
@@ -394,7 +384,7 @@ class ManeuverCreate(_In):
     clock by itself and pushes the advice); the operator's default when left out."""
 
 
-class ManeuverRead(_Out):
+class ManeuverRead(Output):
     maneuver_id: str
     cav_id: str
     obstacle_id: str
@@ -413,7 +403,7 @@ class ResetRead(BaseModel):
     """Stored reports and observations forgotten."""
 
 
-class TickCreate(_In):
+class TickCreate(Input):
     time_s: float = Field(ge=0.0, le=1e9)
 
 
@@ -445,7 +435,7 @@ class Role(StrEnum):
     LANE_KEEPING = "lane_keeping"
 
 
-class AdviceRead(_Out):
+class AdviceRead(Output):
     """The caller's reference, the costs in force, its compliance, and C's lateral_go."""
 
     maneuver_id: str
@@ -467,71 +457,21 @@ class AdviceRead(_Out):
     references: dict[str, TrajectoryRecord]
 
 
-# -- configuration ------------------------------------------------------------------------
-
-
-class ComplianceConfig(_In):
-    alpha: float | None = Field(default=None, gt=0.0, le=100.0)
-    beta: float | None = Field(default=None, gt=0.0, le=100.0)
-    gamma: float | None = Field(default=None, gt=0.0, lt=1.0)
-    q_star: float | None = Field(default=None, ge=0.0, le=1.0)
-    w_q: float | None = Field(default=None, ge=0.0, le=1.0)
-    w_c: float | None = Field(default=None, ge=0.0, le=1.0)
-    w_i: float | None = Field(default=None, ge=0.0, le=1.0)
-    e_max: float | None = Field(default=None, gt=0.0, le=1000.0)
-
-
-class ManeuverConfig(_In):
-    sampling_period_s: float | None = Field(default=None, gt=0.0, le=1.0)
-    maneuver_time_max_s: float | None = Field(default=None, gt=0.0, le=120.0)
-    sensor_rear_m: float | None = Field(default=None, ge=0.0, le=5000.0)
-    sensor_front_m: float | None = Field(default=None, ge=0.0, le=5000.0)
-
-
-class WeightsConfig(_In):
-    alpha_t: float | None = Field(default=None, gt=0.0, le=1000.0)
-    alpha_u: float | None = Field(default=None, gt=0.0, le=1000.0)
-    alpha_v: float | None = Field(default=None, ge=0.0, le=1000.0)
-
-
-class ChargeRuleConfig(_In):
-    charge_fraction_per_tick: float | None = Field(default=None, ge=0.0, le=1.0)
-    deviation_exponent: float | None = Field(default=None, gt=0.0, le=10.0)
-    cost_weight: float | None = Field(default=None, ge=0.0, le=100.0)
-
-
-class ConfigUpdate(_In):
-    """Overrides of the scenario's parameters (unset fields keep the scenario's value)."""
-
-    controller_mode: Literal["both", "local", "global", "none"] | None = None
-    """Which cost controllers act (none: the baseline without compliance control)."""
-    compliance: ComplianceConfig | None = None
-    maneuver: ManeuverConfig | None = None
-    weights: WeightsConfig | None = None
-    charge_rule: ChargeRuleConfig | None = None
-
-
-class ConfigRead(BaseModel):
-    version: int
-    """0 before the first change."""
-    values: ConfigUpdate
-
-
 # -- the stream ---------------------------------------------------------------------------
 
 
-class WsReport(_In):
+class WsReport(Input):
     type: Literal["report"]
     report: ReportCreate
 
 
-class WsTick(_In):
+class WsTick(Input):
     type: Literal["tick"]
     maneuver_id: str = ID
     time_s: float = Field(ge=0.0, le=1e9)
 
 
-class WsAdvice(_In):
+class WsAdvice(Input):
     type: Literal["advice"]
     maneuver_id: str = ID
 
@@ -553,7 +493,7 @@ class PushedTick(TickRead):
     pushed: Literal[True] = True
 
 
-class PushedEnded(_Out):
+class PushedEnded(Output):
     """Pushed to every participant when a maneuver ends early (a vehicle lost, aborted,
     abandoned): C keeps its lane."""
 

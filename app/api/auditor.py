@@ -19,12 +19,11 @@ from app.api.deps import (
 )
 from app.api.operator import vehicle_read
 from registry import ID_REGEX
+from wire.config import ConfigRead, ConfigUpdate
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
     CheckpointRead,
-    ConfigRead,
-    ConfigUpdate,
     ControllerTickRead,
     ManeuverRead,
     Page,

@@ -16,9 +16,8 @@ from app.api.deps import (
 )
 from app.sp.credentials import IssuedCredential
 from registry import VehicleRecord
+from wire.config import ConfigRead, ConfigUpdate
 from wire.schemas import (
-    ConfigRead,
-    ConfigUpdate,
     CredentialRead,
     ManeuverRead,
     PeriodCreate,

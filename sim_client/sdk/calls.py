@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from sim_client.sdk.core import Call
+from wire.config import ConfigRead, ConfigUpdate
 from wire.relay import RelayAck, RelayBatch, RelayedReport
 from wire.schemas import (
     AccountEntryRead,
@@ -14,8 +15,6 @@ from wire.schemas import (
     AssessmentRead,
     CheckpointItem,
     CheckpointRead,
-    ConfigRead,
-    ConfigUpdate,
     ControllerTickRead,
     CredentialRead,
     HealthRead,

@@ -23,14 +23,13 @@ import httpx
 from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, SyncSession
 from sim_client.sdk.retry import RetryPolicy
+from wire.config import ConfigRead, ConfigUpdate
 from wire.relay import RelayAck, RelayedReport
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
     CheckpointItem,
     CheckpointRead,
-    ConfigRead,
-    ConfigUpdate,
     ControllerTickRead,
     CredentialRead,
     HealthRead,

@@ -1,0 +1,57 @@
+"""The operator's configuration: overrides of the scenario's parameters, as
+``PUT /v1/config`` takes them and ``GET /v1/config`` returns them."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from wire.base import Input
+
+
+class ComplianceConfig(Input):
+    alpha: float | None = Field(default=None, gt=0.0, le=100.0)
+    beta: float | None = Field(default=None, gt=0.0, le=100.0)
+    gamma: float | None = Field(default=None, gt=0.0, lt=1.0)
+    q_star: float | None = Field(default=None, ge=0.0, le=1.0)
+    w_q: float | None = Field(default=None, ge=0.0, le=1.0)
+    w_c: float | None = Field(default=None, ge=0.0, le=1.0)
+    w_i: float | None = Field(default=None, ge=0.0, le=1.0)
+    e_max: float | None = Field(default=None, gt=0.0, le=1000.0)
+
+
+class ManeuverConfig(Input):
+    sampling_period_s: float | None = Field(default=None, gt=0.0, le=1.0)
+    maneuver_time_max_s: float | None = Field(default=None, gt=0.0, le=120.0)
+    sensor_rear_m: float | None = Field(default=None, ge=0.0, le=5000.0)
+    sensor_front_m: float | None = Field(default=None, ge=0.0, le=5000.0)
+
+
+class WeightsConfig(Input):
+    alpha_t: float | None = Field(default=None, gt=0.0, le=1000.0)
+    alpha_u: float | None = Field(default=None, gt=0.0, le=1000.0)
+    alpha_v: float | None = Field(default=None, ge=0.0, le=1000.0)
+
+
+class ChargeRuleConfig(Input):
+    charge_fraction_per_tick: float | None = Field(default=None, ge=0.0, le=1.0)
+    deviation_exponent: float | None = Field(default=None, gt=0.0, le=10.0)
+    cost_weight: float | None = Field(default=None, ge=0.0, le=100.0)
+
+
+class ConfigUpdate(Input):
+    """Overrides of the scenario's parameters (unset fields keep the scenario's value)."""
+
+    controller_mode: Literal["both", "local", "global", "none"] | None = None
+    """Which cost controllers act (none: the baseline without compliance control)."""
+    compliance: ComplianceConfig | None = None
+    maneuver: ManeuverConfig | None = None
+    weights: WeightsConfig | None = None
+    charge_rule: ChargeRuleConfig | None = None
+
+
+class ConfigRead(BaseModel):
+    version: int
+    """0 before the first change."""
+    values: ConfigUpdate
