@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from ledger.models import AccountKind
+from sqlalchemy import Connection, insert, select
+
+from ledger.journal import GENESIS_HASH
+from ledger.models import Account, AccountKind, ChainHead
 
 ESCROW = "escrow"
 """Holds the tolls committed in open periods."""
@@ -38,3 +41,17 @@ def new_account(
         "credits_posted_tokens": 0,
         "created_at_us": now_us,
     }
+
+
+def insert_missing_system_rows(conn: Connection) -> None:
+    """The chain head and the system accounts, where they are missing."""
+    if conn.execute(select(ChainHead.id).where(ChainHead.id == 1)).first() is None:
+        conn.execute(
+            insert(ChainHead).values(id=1, seq=0, tx=0, block=0, tx_to=0, hash=GENESIS_HASH)
+        )
+    existing = {
+        row[0] for row in conn.execute(select(Account.code).where(Account.vehicle_id.is_(None)))
+    }
+    for code, kind in SYSTEM_ACCOUNTS.items():
+        if code not in existing:
+            conn.execute(insert(Account).values(new_account(code, kind, None, False, 0)))

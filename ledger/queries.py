@@ -109,6 +109,24 @@ def period_read(conn: Connection, period_id: str) -> PeriodRead | None:
     )
 
 
+def open_trips(conn: Connection, vehicle_ids: list[str], now_us: int) -> dict[str, list[str]]:
+    """Each driver's open periods before their deadline, the latest opened first."""
+    rows = conn.execute(
+        select(PeriodToll.vehicle_id, Period.id)
+        .join(Period, Period.id == PeriodToll.period_id)
+        .where(
+            PeriodToll.vehicle_id.in_(vehicle_ids),
+            Period.status == PeriodStatus.OPEN,
+            Period.expires_at_us > now_us,
+        )
+        .order_by(Period.opened_at_us.desc(), Period.id)
+    )
+    found: dict[str, list[str]] = {}
+    for vehicle_id, period_id in rows:
+        found.setdefault(vehicle_id, []).append(period_id)
+    return found
+
+
 def update_charged(conn: Connection, period_id: str, params: list[dict[str, Any]]) -> None:
     conn.execute(
         update(TOLL)
@@ -193,6 +211,7 @@ def controller_state(conn: Connection, period_id: str | None) -> ControllerState
         compliance_avg={row.vehicle_id: row.compliance_avg for row in rows},
         compliance_probability={row.vehicle_id: row.compliance_probability for row in rows},
         last_k_by_vehicle={row.vehicle_id: row.k for row in rows},
+        seq=latest.seq,
     )
 
 

@@ -242,6 +242,9 @@ class ControllerState:
     compliance_avg: dict[str, float]
     compliance_probability: dict[str, float]
     last_k_by_vehicle: dict[str, int]
+    seq: int = 0
+    """The journal position of the period's latest assessment (which of two periods'
+    states is the more recent)."""
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from sqlalchemy import Connection, Engine, insert, or_, select, update
+from sqlalchemy import Connection, Engine, or_, select, update
 from sqlalchemy.exc import IntegrityError
 
 from db import transactions
@@ -36,7 +36,8 @@ from db.base import Base
 from db.engine import make_engine
 from db.upsert import insert_or
 from ledger import checkpoints, functions, periods, queries, sealing
-from ledger.accounts import ESCROW, ISSUANCE, POOL, SYSTEM_ACCOUNTS, new_account, wallet_code
+from ledger.accounts import ESCROW, ISSUANCE, POOL, new_account, wallet_code
+from ledger.accounts import insert_missing_system_rows as insert_system_rows
 from ledger.checkpoints import Checkpoint
 from ledger.errors import (
     BatchFailed,
@@ -45,7 +46,7 @@ from ledger.errors import (
     NotFound,
     StoreError,
 )
-from ledger.journal import GENESIS_HASH, JournalCursor
+from ledger.journal import JournalCursor
 from ledger.models import Account, AccountKind, ChainHead, TransferKind
 from ledger.pg_path import PostgresPath
 from ledger.postings import WriteTx
@@ -119,7 +120,7 @@ class Ledger:
         for attempt in range(transactions.MAX_WRITE_ATTEMPTS):
             try:
                 with self.engine.begin() as conn:
-                    self._insert_missing_system_rows(conn)
+                    insert_system_rows(conn)
                     if self._pg is not None and not functions.installed(conn):
                         functions.install(conn)
                 return
@@ -128,17 +129,6 @@ class Ledger:
                     raise
                 # A concurrent setup inserted the same rows first; look again.
                 time.sleep(0.01 * (attempt + 1))
-
-    def _insert_missing_system_rows(self, conn: Connection) -> None:
-        if conn.execute(select(ChainHead.id).where(ChainHead.id == 1)).first() is None:
-            conn.execute(
-                insert(ChainHead).values(id=1, seq=0, tx=0, block=0, tx_to=0, hash=GENESIS_HASH)
-            )
-        existing = set(conn.execute(select(Account.code).where(Account.vehicle_id.is_(None))))
-        existing_codes = {row[0] for row in existing}
-        for code, kind in SYSTEM_ACCOUNTS.items():
-            if code not in existing_codes:
-                conn.execute(insert(Account).values(new_account(code, kind, None, False, 0)))
 
     # ------------------------------------------------------------- accounts
 
@@ -317,6 +307,13 @@ class Ledger:
         if found is None:
             raise NotFound(f"unknown period {period_id}")
         return found
+
+    def open_trips(self, vehicle_ids: Sequence[str]) -> dict[str, list[str]]:
+        """The open periods each listed driver holds a toll in and that have not passed
+        their deadline (its trips), the latest opened first; a driver on none is left out."""
+        ids = [check_id(v, "vehicle_id") for v in vehicle_ids][:MAX_PARTICIPANTS]
+        now = self._now_us()
+        return self._read(lambda conn: queries.open_trips(conn, ids, now)) if ids else {}
 
     def record_assessments(
         self,

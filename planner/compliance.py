@@ -281,13 +281,18 @@ class ComplianceController:
         )
         return self.state
 
-    def admit(self, agent: Agent) -> None:
+    def admit(self, agent: Agent, carried: tuple[float, float] | None = None) -> None:
         """An agent that joins the loop (it came into S(t)): its own values start where a
-        first tick's do (c_i(0), M̄_i(0), P_i from them); C and the others keep theirs."""
+        first tick's do (c_i(0), M̄_i(0), P_i from them), or where its driver's trip left
+        them (``carried``: c_i, M̄_i), unless it took part before; C and the others keep
+        theirs."""
         if agent.agent_id in self.agents:
             return
         self.agents[agent.agent_id] = agent
         p, state = self.params, self.state
+        if carried is not None and agent.human and agent.agent_id not in state.individual_cost:
+            state.individual_cost[agent.agent_id] = float(carried[0])
+            state.compliance_avg[agent.agent_id] = float(carried[1])
         state.individual_cost.setdefault(
             agent.agent_id, p.individual_cost_initial if agent.human else 0.0
         )

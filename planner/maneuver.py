@@ -184,15 +184,15 @@ class LaneChangeProcess:
 
     # -- public --------------------------------------------------------------------------
 
-    def admit(self, vehicle: VehicleInfo) -> None:
+    def admit(self, vehicle: VehicleInfo, carried: tuple[float, float] | None = None) -> None:
         """Step 4: a fast-lane vehicle that came into S(t) is planned for from this tick
-        on, and measured (M_i, c_i from their initial values) unless ``measured`` is
-        False."""
+        on, and measured (M_i, c_i from their initial values, or from ``carried``: the
+        c_i and M̄_i its driver's trip left) unless ``measured`` is False."""
         if vehicle.vehicle_id in self.info or vehicle.kind is VehicleKind.OBSTACLE:
             return
         self.info[vehicle.vehicle_id] = vehicle
         if vehicle.measured:
-            self.compliance.admit(_agent(vehicle))
+            self.compliance.admit(_agent(vehicle), carried)
 
     def release(self, vehicle_id: str) -> None:
         """Step 4: a vehicle that left S(t) is no longer planned for or measured (what it

@@ -382,6 +382,15 @@ class ManeuverCreate(Input):
     clock: Literal["stepped", "wall"] | None = None
     """``stepped`` (the CAV asks for each t_k) or ``wall`` (the SP ticks on the road's
     clock by itself and pushes the advice); the operator's default when left out."""
+    driver_trips: bool = False
+    """Assess each human driver in its own trip (its open period) instead of in
+    ``period_id``: a period is a trip of its driver, opened as it enters the road."""
+
+    @model_validator(mode="after")
+    def _one_place(self) -> ManeuverCreate:
+        if self.driver_trips and self.period_id is not None:
+            raise ValueError("give period_id or driver_trips, not both")
+        return self
 
 
 class ManeuverRead(Output):
@@ -395,6 +404,8 @@ class ManeuverRead(Output):
     ended_reason: str | None = None
     """Why it ended early (abandoned, aborted by the operator, a vehicle lost)."""
     clock: ClockMode = ClockMode.STEPPED
+    trips: dict[str, str] | None = None
+    """With ``driver_trips``: the trip (period) each measured human driver is assessed in."""
 
 
 class ResetRead(BaseModel):

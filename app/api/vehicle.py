@@ -247,6 +247,7 @@ def request_lane_change(
         body.period_id,
         body.continue_from_period,
         body.clock,
+        body.driver_trips,
     )
     return ManeuverRead.model_validate(maneuver)
 

@@ -22,6 +22,7 @@ from app.settings import Settings
 from app.sp.measure import Measurement, Measurer
 from app.sp.parameters import ManeuverSetup, Parameters
 from app.sp.reform import infos_of, reform
+from app.sp.trips import Carried, by_period, drivers_among, find_trips, periods_of
 from ledger.errors import (
     AlreadyExists,
     ConflictingUpdate,
@@ -111,10 +112,14 @@ class Maneuvers:
         period_id: str | None,
         continue_from_period: str | None = None,
         clock: str | None = None,
+        driver_trips: bool = False,
     ) -> ManeuverRecord:
         """C asks; S(t_0) is taken from the latest reports. A ``wall`` maneuver starts on
         the road's Delta grid (every wall maneuver ticks at the same instants) and only
-        when C's clock is the road's."""
+        when C's clock is the road's. Its drivers are assessed in ``period_id``, or each in
+        its own trip (``driver_trips``; ``app.sp.trips``)."""
+        if driver_trips and period_id is not None:
+            raise InvalidInput("drivers are assessed in one period or each in its own trip")
         self.requests.check(cav_id)
         cav = self.registry.vehicles.get(cav_id)
         if cav.station_type != "CAV":
@@ -138,7 +143,10 @@ class Maneuvers:
         if mode is ClockMode.WALL:
             start_s = self._wall_start(start_s, setup.sampling_period_s)
         busy = self.registry.maneuvers.elsewhere(participants[2:], maneuver_id)
-        if period is not None:
+        trips = None
+        if driver_trips:
+            trips = self._trips(cav_id, [v for v in participants if v not in busy])
+        elif period is not None:
             self._check_tolls(period, [v for v in participants if v not in busy])
         at_t0 = self._measure(participants, start_s, setup)
         speeds = {v: m.speed_mps for v, m in at_t0.states.items()}
@@ -151,10 +159,10 @@ class Maneuvers:
         process = LaneChangeProcess(
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
         )
-        self._carry_over(process, period_id, continue_from_period)
+        self._carry_over(process, period_id, continue_from_period, trips)
         created = self.registry.maneuvers.create(
             maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config,
-            mode.value,
+            mode.value, trips,
         )  # fmt: skip
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
             try:
@@ -177,12 +185,24 @@ class Maneuvers:
                         created.maneuver_id, exc_info=True)  # fmt: skip
 
     def _carry_over(
-        self, process: LaneChangeProcess, period_id: str | None, continue_from: str | None
+        self,
+        process: LaneChangeProcess,
+        period_id: str | None,
+        continue_from: str | None,
+        trips: dict[str, str] | None = None,
     ) -> None:
         """A period is a trip: a maneuver in a period that assessed others before starts
         from the feedback loop's state there (C of the period's latest tick, each driver's
-        latest c_i and M-bar_i, whatever maneuver they were in); ``continue_from`` names
-        another period to start from instead (a driver's earlier trip)."""
+        latest c_i and M-bar_i, whatever maneuver they were in); with its drivers each in
+        its own trip, from each driver's trip (C: the most recent of theirs);
+        ``continue_from`` names another period to start from instead."""
+        if continue_from is None and trips is not None:
+            carried = Carried(self.ledger, trips)
+            if carried.global_cost is not None:
+                process.compliance.seed(
+                    carried.global_cost, carried.individual_cost, carried.compliance_avg
+                )
+            return
         source = continue_from if continue_from is not None else period_id
         if source is None:
             return
@@ -245,6 +265,18 @@ class Maneuvers:
             fast_lane, c.x_m, heard[obstacle_id].x_m, setup.sensor_rear_m, setup.sensor_front_m
         )
         return c.generation_time_s, [cav_id, obstacle_id, *sorted(window)]
+
+    def _trips(self, cav_id: str, candidates: list[str]) -> dict[str, str]:
+        """Each human driver's own trip (409 naming the drivers on none)."""
+        drivers = drivers_among(self.registry, candidates)
+        trips = find_trips(self.ledger, self.registry, cav_id, drivers)
+        outside = [v for v in drivers if v not in trips]
+        if outside:
+            raise Conflict(
+                f"human drivers {outside} are in range but on no open trip: open a period "
+                f"for each as it enters the road (opened for no CAV, or for {cav_id!r})"
+            )
+        return trips
 
     def _check_tolls(self, period: PeriodRead, participants: list[str]) -> None:
         tolls = {t.vehicle_id for t in period.tolls}
@@ -399,8 +431,9 @@ class Maneuvers:
         process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
         for vid in change.left:
             process.release(vid)
+        carried = Carried(self.ledger, change.trips) if change.trips else None
         for info in change.joined:
-            process.admit(info)
+            process.admit(info, carried.of(info.vehicle_id) if carried else None)
         record = process.tick(time_s, states, measured.sources, measured.allowances)
         if measured.notes or change.notes:
             record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
@@ -409,8 +442,9 @@ class Maneuvers:
             record.to_dict(),
         )  # fmt: skip
         saved = self.registry.maneuvers.save_tick(
-            maneuver, snapshot(process), stored, change.participants
-        )
+            maneuver, snapshot(process), stored, change.participants,
+            change.trips if maneuver.trips is not None else None,
+        )  # fmt: skip
         if saved.clock == ClockMode.WALL.value and not record.phase.ended:
             if len(self._held) >= MAX_REMEMBERED:
                 self._held.clear()  # only a shortcut: the next tick reads the maneuver
@@ -470,20 +504,33 @@ class Maneuvers:
 
     def _catch_up(self, maneuver: ManeuverRecord, k: int, stored: StoredTick | None = None) -> None:
         """Assess stored tick k if a crash stopped the SP between storing and assessing
-        it; reads only (the tick itself only when the period lacks it)."""
-        if maneuver.period_id is None or self._assessed.get(maneuver.maneuver_id, -1) >= k:
+        it; reads only (the tick itself only when a period lacks it)."""
+        if maneuver.period_id is None and maneuver.trips is None:
             return
-        if not self.humans(maneuver):
+        if self._assessed.get(maneuver.maneuver_id, -1) >= k or not self.humans(maneuver):
             return
-        period = self.ledger.get_period(maneuver.period_id)
-        if not period.is_open:
-            return
-        last = self.ledger.last_tick(maneuver.period_id, maneuver.maneuver_id)
-        if last is not None and last >= k:
-            return
-        stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
+        if maneuver.trips is None:  # one period: it holds tick k, or the tick is read
+            if not self._lacks(maneuver, maneuver.period_id, k):
+                return
+            stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
+        else:  # the drivers' own trips: those of the drivers the tick measured
+            stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
+            if stored is None:
+                return
+            record = TickRecord.from_dict(stored.record)
+            measured = list(record.assessment.agents) if record.assessment else []
+            trips = set(periods_of(maneuver, measured).values())
+            if not any(self._lacks(maneuver, period, k) for period in sorted(trips)):
+                return
         if stored is not None:
             self._assess(maneuver, TickRecord.from_dict(stored.record))
+
+    def _lacks(self, maneuver: ManeuverRecord, period_id: str | None, k: int) -> bool:
+        """Whether the open period has not recorded the maneuver's tick k."""
+        if period_id is None or not self.ledger.get_period(period_id).is_open:
+            return False
+        last = self.ledger.last_tick(period_id, maneuver.maneuver_id)
+        return last is None or last < k
 
     def humans(self, maneuver: ManeuverRecord) -> list[str]:
         """The maneuver's human drivers."""
@@ -496,12 +543,14 @@ class Maneuvers:
         return [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
 
     def _assess(self, maneuver: ManeuverRecord, record: TickRecord) -> None:
-        """Append the tick's assessment of every human driver to the period (idempotent);
-        the record is the stored one (or its equal), so a replay charges nothing twice."""
-        if maneuver.period_id is None or record.assessment is None:
+        """Append the tick's assessment of every human driver to the period it is
+        assessed in (idempotent); the record is the stored one (or its equal), so a replay
+        charges nothing twice."""
+        if record.assessment is None:
             return
         humans = self.humans(maneuver)
-        if not humans:
+        periods = periods_of(maneuver, humans)
+        if not periods:
             return self._done(maneuver.maneuver_id, record.k)
         agents = record.assessment.agents
         rows = [
@@ -516,17 +565,17 @@ class Maneuvers:
             for v in humans
             if v in agents  # the human drivers measured at this tick (S(t_k))
         ]
-        if rows:
+        for period_id, group in sorted(by_period(rows, periods).items()):
             try:
                 self.ledger.record_assessments(
-                    maneuver.period_id,
+                    period_id,
                     record.k,
                     record.assessment.global_cost,
-                    rows,
+                    group,
                     maneuver_id=maneuver.maneuver_id,
                 )
             except PeriodClosed:
-                pass  # the operator settled the period: the rest is not charged
+                pass  # settled (the driver left, or the operator closed it): not charged
         self._done(maneuver.maneuver_id, record.k)
 
     def _done(self, maneuver_id: str, k: int) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from app.sp.parameters import ManeuverSetup
+from app.sp.trips import find_trips
 from ledger.service import Ledger
 from planner.maneuver import VehicleInfo
 from planner.merging import candidate_set
@@ -22,6 +23,9 @@ class Change:
     joined: list[VehicleInfo] = field(default_factory=list)
     left: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    trips: dict[str, str] = field(default_factory=dict)
+    """The period each measured human driver who joined is assessed in (its own trip, or
+    the maneuver's period)."""
 
 
 def infos_of(
@@ -84,10 +88,8 @@ def reform(
     records = registry.vehicles.many(entering) if entering else {}
     entering = [v for v in entering if v in records and records[v].station_type != "obstacle"]
     drivers = [v for v in entering if records[v].station_type == "HDV"]
-    tolls: set[str] | None = None
-    if maneuver.period_id is not None and drivers:
-        tolls = {t.vehicle_id for t in ledger.get_period(maneuver.period_id).tolls}
     busy = registry.maneuvers.elsewhere(drivers, maneuver.maneuver_id)
+    covered = _covered(ledger, registry, maneuver, [v for v in drivers if v not in busy])
     joined, notes = [], [f"{v} left S(t): no longer planned for" for v in left]
     for info in infos_of(registry, entering, {v: fresh[v].speed_mps for v in entering}):
         if info.vehicle_id in busy:
@@ -96,14 +98,37 @@ def reform(
                 f"{info.vehicle_id} came into S(t) while in maneuver "
                 f"{busy[info.vehicle_id]!r}: planned around, measured there only"
             )
-        elif info.kind is VehicleKind.HDV and tolls is not None and info.vehicle_id not in tolls:
+        elif (
+            info.kind is VehicleKind.HDV and covered is not None and info.vehicle_id not in covered
+        ):
             info = replace(info, measured=False)
-            notes.append(
-                f"{info.vehicle_id} came into S(t) without a toll in period "
-                f"{maneuver.period_id!r}: planned around, not measured"
-            )
+            where = "on no open trip" if maneuver.trips is not None else (
+                f"without a toll in period {maneuver.period_id!r}"
+            )  # fmt: skip
+            notes.append(f"{info.vehicle_id} came into S(t) {where}: planned around, not measured")
         else:
             notes.append(f"{info.vehicle_id} came into S(t): planned for from this tick")
         joined.append(info)
     participants = [v for v in current if v not in left] + [i.vehicle_id for i in joined]
-    return Change(participants, joined, left, notes)
+    trips = {
+        i.vehicle_id: covered[i.vehicle_id]
+        for i in joined
+        if i.measured and covered is not None and i.vehicle_id in covered
+    }
+    return Change(participants, joined, left, notes, trips)
+
+
+def _covered(
+    ledger: Ledger, registry: Registry, maneuver: ManeuverRecord, drivers: list[str]
+) -> dict[str, str] | None:
+    """The period each joining driver would be assessed in: its own trip, or the
+    maneuver's period when it holds a toll of the driver (None: the maneuver assesses in
+    no period, and every driver is measured)."""
+    if maneuver.trips is not None:
+        return find_trips(ledger, registry, maneuver.cav_id, drivers) if drivers else {}
+    if maneuver.period_id is None:
+        return None
+    if not drivers:
+        return {}
+    tolls = {t.vehicle_id for t in ledger.get_period(maneuver.period_id).tolls}
+    return {v: maneuver.period_id for v in drivers if v in tolls}

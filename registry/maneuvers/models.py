@@ -33,6 +33,9 @@ class ManeuverRow(Base):
     """``stepped`` (its CAV asks for each t_k) or ``wall`` (the SP ticks it by itself)."""
     start_s: Mapped[float | None] = mapped_column(Double)
     """t_0 (the snapshot's), for the SP's clock to find what is due without reading it."""
+    trips_json: Mapped[str | None] = mapped_column(Text)
+    """Each measured human driver's own trip (the period it is assessed in), when the
+    maneuver assesses its drivers in their own trips; None: in ``period_id`` (or none)."""
 
 
 class ParticipantRow(Base):
@@ -44,6 +47,8 @@ class ParticipantRow(Base):
     maneuver_id: Mapped[str] = mapped_column(
         String(ID_LENGTH), ForeignKey("sp_maneuvers.maneuver_id"), primary_key=True
     )
+    period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
+    """The driver's own trip the maneuver assesses it in (None: the maneuver's period)."""
 
 
 class PeriodCavRow(Base):

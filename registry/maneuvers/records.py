@@ -28,6 +28,9 @@ class ManeuverRecord:
     ended_reason: str | None = None
     updated_at_us: int = 0
     clock: str = "stepped"
+    trips: dict[str, str] | None = None
+    """Each measured human driver's own trip (its period), when the maneuver assesses
+    its drivers in their own trips; None: all in ``period_id`` (or nowhere)."""
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ def _record(row: Any) -> ManeuverRecord:
         row.ended_reason,
         row.updated_at_us,
         row.clock,
+        None if row.trips_json is None else json.loads(row.trips_json),
     )
 
 
@@ -69,11 +70,15 @@ class ManeuverStore:
         snapshot: dict[str, Any],
         config: dict[str, Any],
         clock: str = "stepped",
+        trips: dict[str, str] | None = None,
     ) -> ManeuverRecord:
+        """A new maneuver; ``trips``: each measured driver's own trip it is assessed in
+        (instead of ``period_id``)."""
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
             maneuver_id, cav_id, obstacle_id, period_id, list(participants),
             snapshot["phase"], int(snapshot["k"]), 0, snapshot, config, clock=clock,
+            trips=None if trips is None else dict(trips),
         )  # fmt: skip
 
         def write(conn: Connection) -> ManeuverRecord:
@@ -103,11 +108,15 @@ class ManeuverStore:
                     updated_at_us=now,
                     clock=clock,
                     start_s=float(snapshot["start_s"]),
+                    trips_json=None if trips is None else _dumps(trips),
                 )
             )
             conn.execute(
                 insert(ParticipantRow),
-                [{"vehicle_id": v, "maneuver_id": maneuver_id} for v in sorted(set(participants))],
+                [
+                    {"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": (trips or {}).get(v)}
+                    for v in sorted(set(participants))
+                ],
             )
             return replace(record, updated_at_us=now)
 
@@ -136,11 +145,17 @@ class ManeuverStore:
         snapshot: dict[str, Any],
         tick: StoredTick,
         participants: Sequence[str] | None = None,
+        trips: dict[str, str] | None = None,
     ) -> ManeuverRecord:
         """Append the tick and store the new snapshot (and the participants, when S(t)
-        changed), if nobody else ticked in between (``ConflictingUpdate`` otherwise:
-        reload and decide again)."""
+        changed, and the trips of drivers who joined), if nobody else ticked in between
+        (``ConflictingUpdate`` otherwise: reload and decide again)."""
         members = list(maneuver.participants if participants is None else participants)
+        held = maneuver.trips
+        if held is not None and trips:
+            trips = {**held, **trips}
+        else:
+            trips = held
 
         def write(conn: Connection) -> ManeuverRecord:
             now = self._now_us()
@@ -153,6 +168,8 @@ class ManeuverStore:
             }
             if members != maneuver.participants:
                 values["participants_json"] = _dumps(members)
+            if trips != held:
+                values["trips_json"] = _dumps(trips)
             done = conn.execute(
                 update(ManeuverRow)
                 .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
@@ -162,20 +179,8 @@ class ManeuverStore:
             if done.rowcount == 0:
                 raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
             joined = sorted(set(members) - set(maneuver.participants))
-            if joined:  # a vehicle keeps its row once it took part, to list its maneuvers
-                known = set(
-                    conn.execute(
-                        select(ParticipantRow.vehicle_id).where(
-                            ParticipantRow.maneuver_id == maneuver.maneuver_id
-                        )
-                    ).scalars()
-                )
-                fresh = [v for v in joined if v not in known]
-                if fresh:
-                    conn.execute(
-                        insert(ParticipantRow),
-                        [{"vehicle_id": v, "maneuver_id": maneuver.maneuver_id} for v in fresh],
-                    )
+            if joined:
+                self._join(conn, maneuver.maneuver_id, joined, trips or {})
             conn.execute(
                 insert(ManeuverTickRow).values(
                     maneuver_id=tick.maneuver_id,
@@ -190,6 +195,7 @@ class ManeuverStore:
             return replace(
                 maneuver,
                 participants=members,
+                trips=trips,
                 phase=snapshot["phase"],
                 next_k=int(snapshot["k"]),
                 version=maneuver.version + 1,
@@ -198,6 +204,31 @@ class ManeuverStore:
             )
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
+
+    @staticmethod
+    def _join(conn: Connection, maneuver_id: str, joined: list[str], trips: dict[str, str]) -> None:
+        """Rows for the vehicles that joined S(t); a vehicle keeps its row once it took
+        part (to list its maneuvers), and one that comes back takes its trip now."""
+        known = set(
+            conn.execute(
+                select(ParticipantRow.vehicle_id).where(ParticipantRow.maneuver_id == maneuver_id)
+            ).scalars()
+        )
+        fresh = [v for v in joined if v not in known]
+        if fresh:
+            conn.execute(
+                insert(ParticipantRow),
+                [{"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": trips.get(v)}
+                 for v in fresh],
+            )  # fmt: skip
+        for v in joined:
+            if v in known and v in trips:
+                conn.execute(
+                    update(ParticipantRow)
+                    .where(ParticipantRow.maneuver_id == maneuver_id)
+                    .where(ParticipantRow.vehicle_id == v)
+                    .values(period_id=trips[v])
+                )
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
         """End a maneuver early (phase failed, the reason kept), if nobody ticked it in
@@ -317,12 +348,16 @@ class ManeuverStore:
         return transactions.read(self.engine, read)
 
     def of_period(self, period_id: str) -> list[ManeuverRecord]:
-        """The maneuvers that run (or ran) in the period (a trip), oldest first."""
+        """The maneuvers that run (or ran) in the period (a trip), oldest first: those of
+        the period, and those that assess a driver in it as its own trip."""
 
         def read(conn: Connection) -> list[ManeuverRecord]:
+            in_trip = select(ParticipantRow.maneuver_id).where(
+                ParticipantRow.period_id == period_id
+            )
             rows = conn.execute(
                 select(ManeuverRow)
-                .where(ManeuverRow.period_id == period_id)
+                .where((ManeuverRow.period_id == period_id) | ManeuverRow.maneuver_id.in_(in_trip))
                 .order_by(ManeuverRow.created_at_us, ManeuverRow.maneuver_id)
             )
             return [_record(row) for row in rows]
@@ -355,6 +390,19 @@ class ManeuverStore:
             return None if found is None else str(found)
 
         return transactions.read(self.engine, read)
+
+    def period_cavs(self, period_ids: Sequence[str]) -> dict[str, str]:
+        """The CAV each listed period is opened for (periods opened for none left out)."""
+
+        def read(conn: Connection) -> dict[str, str]:
+            rows = conn.execute(
+                select(PeriodCavRow.period_id, PeriodCavRow.cav_id).where(
+                    PeriodCavRow.period_id.in_(period_ids)
+                )
+            )
+            return {period_id: cav_id for period_id, cav_id in rows}
+
+        return transactions.read(self.engine, read) if period_ids else {}
 
     def ticks(self, maneuver_id: str, after_k: int = -1, limit: int = 100) -> list[StoredTick]:
         """The maneuver's ticks after ``after_k``, in order, at most ``limit``."""

@@ -54,6 +54,7 @@ def lane_change(
     period_id: str | None = None,
     continue_from_period: str | None = None,
     clock: ClockMode | None = None,
+    driver_trips: bool = False,
 ) -> ManeuverCreate:
     return ManeuverCreate(
         maneuver_id=maneuver_id,
@@ -61,6 +62,7 @@ def lane_change(
         period_id=period_id,
         continue_from_period=continue_from_period,
         clock=None if clock is None else ClockMode(clock).value,
+        driver_trips=driver_trips,
     )
 
 
@@ -108,10 +110,14 @@ class VehicleClient:
         period_id: str | None = None,
         continue_from_period: str | None = None,
         clock: ClockMode | None = None,
+        driver_trips: bool = False,
     ) -> ManeuverRead:
         """A CAV asks for a cooperative lane change (Step 1); not retried (not idempotent).
-        ``clock = wall``: the SP ticks it by itself and pushes the advice."""
-        body = lane_change(maneuver_id, obstacle_id, period_id, continue_from_period, clock)
+        ``clock = wall``: the SP ticks it by itself and pushes the advice;
+        ``driver_trips``: each human driver assessed in its own trip, not in ``period_id``."""
+        body = lane_change(
+            maneuver_id, obstacle_id, period_id, continue_from_period, clock, driver_trips
+        )
         return self.session.run(calls.request_lane_change(body))
 
     def tick(self, maneuver_id: str, time_s: float) -> TickRead:
@@ -166,8 +172,11 @@ class AsyncVehicleClient:
         period_id: str | None = None,
         continue_from_period: str | None = None,
         clock: ClockMode | None = None,
+        driver_trips: bool = False,
     ) -> ManeuverRead:
-        body = lane_change(maneuver_id, obstacle_id, period_id, continue_from_period, clock)
+        body = lane_change(
+            maneuver_id, obstacle_id, period_id, continue_from_period, clock, driver_trips
+        )
         return await self.session.run(calls.request_lane_change(body))
 
     async def tick(self, maneuver_id: str, time_s: float) -> TickRead:

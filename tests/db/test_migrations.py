@@ -328,3 +328,48 @@ def test_0010_keeps_the_rows_of_no_maneuver_and_refuses_to_merge_two(empty_url: 
             raise AssertionError("a downgrade merged the ticks of two maneuvers")
     finally:
         engine.dispose()
+
+
+def test_0011_keeps_maneuvers_in_their_period_and_refuses_to_drop_drivers_trips(
+    empty_url: str,
+) -> None:
+    """Maneuvers before 0011 assess in their period (no trips); once one assesses its
+    drivers in their own trips, going back is refused (it would forget where each was
+    charged)."""
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0010")
+    engine = make_engine(empty_url)
+    insert_vehicle = text(
+        "INSERT INTO sp_vehicles (vehicle_id, station_type, proclivity, credential_expires_at_us,"
+        " created_at_us) VALUES ('C', 'CAV', 1.0, 0, 0)"
+    )
+    insert_maneuver = text(
+        "INSERT INTO sp_maneuvers (maneuver_id, cav_id, obstacle_id, period_id,"
+        " participants_json, config_json, phase, next_k, version, snapshot_json,"
+        " created_at_us, updated_at_us) VALUES (:id, 'C', 'U', 'P', '[\"C\",\"U\"]', '{}',"
+        " 'requested', 0, 0, '{}', 0, 0)"
+    )
+    try:
+        with engine.begin() as conn:
+            conn.execute(insert_vehicle)
+            conn.execute(insert_maneuver, {"id": "m-old"})
+            conn.execute(text("INSERT INTO sp_maneuver_participants VALUES ('C', 'm-old')"))
+        command.upgrade(config, "head")
+        with engine.connect() as conn:
+            old = conn.execute(text("SELECT trips_json FROM sp_maneuvers")).scalar()
+            where = conn.execute(text("SELECT period_id FROM sp_maneuver_participants")).scalar()
+        assert old is None and where is None  # assessed in its period, as before
+        command.downgrade(config, "0010")
+        command.upgrade(config, "head")
+        with engine.begin() as conn:
+            conn.execute(insert_maneuver, {"id": "m-trips"})
+            trips = "UPDATE sp_maneuvers SET period_id = NULL, trips_json = :trips WHERE"
+            conn.execute(text(trips + " maneuver_id = 'm-trips'"), {"trips": '{"h": "trip-h"}'})
+        try:
+            command.downgrade(config, "0010")
+        except RuntimeError as exc:
+            assert "own trips" in str(exc)
+        else:
+            raise AssertionError("a downgrade forgot the trips drivers were charged in")
+    finally:
+        engine.dispose()
