@@ -1,12 +1,12 @@
 """The SP's side of the bridge: vehicles registered as they enter, lane changes asked for,
-ticked and answered, periods opened and settled.
+ticked and answered, trips opened and settled.
 
-A period serves one maneuver and is opened for one CAV (the service's rule today): when a
-CAV asks, the bridge opens a period with the human drivers in the fast lane within
-[x_C - L_r - margin, x_U + L_f + margin], the SP's window at t_0 widened by a margin,
-then asks for the lane change in it; when the maneuver ends the period is closed (the
-charges posted, the rest refunded). A vehicle takes part in one maneuver at a time: a CAV
-waits while a vehicle in its window is in another one.
+A period is a trip (the paper's driving period): each human driver commits its toll as it
+enters the network, in a period of its own opened for no CAV, and every maneuver it takes
+part in assesses it there (the CAVs ask with ``driver_trips``); when it leaves the network
+(its route's end, or SUMO removes it) its trip is closed: the charges of all its maneuvers
+posted, the rest refunded. A vehicle takes part in one maneuver at a time: a CAV waits
+while a vehicle in the SP's window at t_0, widened by a margin, is in another one.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class Outcome(StrEnum):
     ABORTED = "aborted"
     """A participant left the road (or the run ended) before the maneuver did."""
     REFUSED = "refused"
-    """The SP refused the request (409: a vehicle not heard, a driver outside the period)."""
+    """The SP refused the request (409: a vehicle not heard, a driver on no open trip)."""
     RELEASED_AT_LANE_END = "released_at_lane_end"
     """A CAV still in the slow lane near the lane drop, handed to LC2013."""
 
@@ -53,13 +53,11 @@ class Maneuver:
     id: str
     cav: str
     obstacle: str
-    period: str | None
     participants: list[str]
     """SUMO ids (C, U and S(t_0))."""
     start_s: float
     """t_0 on the road's clock (the SP's minus the run's offset)."""
     step_s: float
-    tolls: dict[str, int] = field(default_factory=dict)
     next_k: int = 0
     waits: int = 0
     plans: dict[str, LongitudinalTrajectory] = field(default_factory=dict)
@@ -117,12 +115,14 @@ class Maneuvers:
         self.service = bridge.service
         self.active: dict[str, Maneuver] = {}
         self.count = 0
+        self.trips: dict[str, str] = {}
+        """The open trip (period) of each human driver on the road, by SUMO id."""
 
     # -- entering ------------------------------------------------------------------------
 
     def register(self, fresh: list[Tracked]) -> dict[str, str]:
         """Each vehicle known to the SP with its q_i and desired speed; a human driver's
-        wallet topped up. Returns each one's credential."""
+        wallet topped up and its trip opened with its toll. Returns each one's credential."""
         operator, bridge = self.service.operator, self.bridge
         credentials: dict[str, str] = {}
         for tracked in fresh:
@@ -138,6 +138,9 @@ class Maneuvers:
                 operator.top_up(
                     tracked.sp_id, bridge.co.bridge.top_up_tokens, f"{tracked.sp_id}.topup"
                 )
+                trip = f"{tracked.sp_id}.trip"
+                operator.open_period(trip, {tracked.sp_id: bridge.co.bridge.toll_tokens})
+                self.trips[spec.id] = trip
         return credentials
 
     # -- asking --------------------------------------------------------------------------
@@ -186,31 +189,22 @@ class Maneuvers:
     def _request(
         self, cav: Tracked, obstacle: Tracked, window: list[Tracked], now_s: float
     ) -> None:
-        bridge, operator = self.bridge, self.service.operator
+        bridge = self.bridge
         self.count += 1
         maneuver_id = f"{cav.sp_id}.m{self.count}"
-        humans = [t for t in window if t.spec.kind == "HDV"]
-        toll = bridge.co.bridge.toll_tokens
-        period = None
-        if humans:
-            period = f"{maneuver_id}.p"
-            operator.open_period(period, {t.sp_id: toll for t in humans}, cav.sp_id)
         cav.retry_at_s = now_s + bridge.co.bridge.retry_after_s
         try:  # the request is REST only (and not retried: not idempotent)
             created = self.service.vehicle(cav.sp_id, cav.credential).request_lane_change(
-                maneuver_id, obstacle.sp_id, period
+                maneuver_id, obstacle.sp_id, driver_trips=True
             )
         except ServiceError as exc:
-            if period is not None:
-                operator.close_period(period)
             bridge.log.outcome(Outcome.REFUSED, cav.spec.id, now_s, detail=str(exc))
             return
         tag = len(bridge.tag) + 1
         participants = [p[tag:] for p in created.participants]
         maneuver = Maneuver(
-            maneuver_id, cav.spec.id, obstacle.spec.id, period, participants, now_s,
-            bridge.co.sumo.step_s, {t.sp_id: toll for t in humans},
-            sp_ids={p: p[tag:] for p in created.participants},
+            maneuver_id, cav.spec.id, obstacle.spec.id, participants, now_s,
+            bridge.co.sumo.step_s, sp_ids={p: p[tag:] for p in created.participants},
         )  # fmt: skip
         self.active[maneuver_id] = maneuver
         for vid in participants:
@@ -306,8 +300,7 @@ class Maneuvers:
     # -- ending --------------------------------------------------------------------------
 
     def finish(self, maneuver: Maneuver, outcome: Outcome, detail: str = "") -> None:
-        """Release the participants to SUMO, close the period, log the outcome and the
-        tokens."""
+        """Release the participants to SUMO and log the outcome (the drivers' trips go on)."""
         bridge = self.bridge
         self.active.pop(maneuver.id, None)
         for vid in maneuver.participants:
@@ -315,28 +308,35 @@ class Maneuvers:
         cav = bridge.vehicles.get(maneuver.cav)
         if cav is not None and outcome is not Outcome.COMPLETED:
             cav.retry_at_s = bridge.now_s + bridge.co.bridge.retry_after_s
-        tokens: dict[str, tuple[int, int, int]] = {}
-        if maneuver.period is not None:
-            settled = self.service.operator.close_period(maneuver.period)
-            for sp_id, toll in maneuver.tolls.items():
-                charged = settled.charged_tokens.get(sp_id, 0)
-                tokens[maneuver.sp_ids.get(sp_id, sp_id[len(bridge.tag) + 1 :])] = (
-                    toll, charged, settled.refunded_tokens.get(sp_id, toll - charged),
-                )  # fmt: skip
-        bridge.log.maneuver(maneuver, outcome, detail, tokens, bridge.specs)
+        bridge.log.maneuver(maneuver, outcome, detail)
 
     def left(self, gone: list[str], now_s: float) -> None:
-        """A participant that left the road (its route's end, or SUMO removed it): the
-        operator aborts its maneuver, and its period is settled."""
+        """Vehicles that left the road (their route's end, or SUMO removed them): the
+        operator aborts their maneuvers (the last tick assessed first), and each human
+        driver's trip is settled."""
         gone_set = set(gone)
         for maneuver in list(self.active.values()):
             lost = [v for v in maneuver.participants if v in gone_set]
             if lost:
                 self._abort(maneuver, f"{', '.join(lost)} left the road at t = {now_s:.1f} s")
+        self._settle([v for v in gone if v in self.trips])
 
     def close_all(self) -> None:
+        """The run ended: every maneuver aborted, every trip still open settled."""
         for maneuver in list(self.active.values()):
             self._abort(maneuver, "the run ended")
+        self._settle(sorted(self.trips))
+
+    def _settle(self, drivers: list[str]) -> None:
+        """Close each driver's trip and log its toll: committed, forfeited, refunded."""
+        bridge, toll = self.bridge, self.bridge.co.bridge.toll_tokens
+        for vid in drivers:
+            trip = self.trips.pop(vid)
+            settled = self.service.operator.close_period(trip)
+            sp_id = bridge.sp_id(vid)
+            charged = settled.charged_tokens.get(sp_id, 0)
+            refunded = settled.refunded_tokens.get(sp_id, toll - charged)
+            bridge.log.trip(bridge.specs.get(vid), toll, charged, refunded)
 
     def _abort(self, maneuver: Maneuver, detail: str) -> None:
         try:

@@ -106,14 +106,7 @@ class RunLog:
         if outcome.value == "released_at_lane_end":
             self.released.append((vehicle_id, t))
 
-    def maneuver(
-        self,
-        maneuver: Maneuver,
-        outcome: Outcome,
-        detail: str,
-        tokens: Mapping[str, tuple[int, int, int]],
-        specs: Mapping[str, VehicleSpec],
-    ) -> None:
+    def maneuver(self, maneuver: Maneuver, outcome: Outcome, detail: str) -> None:
         self.outcomes[outcome.value] += 1
         self.maneuvers.append(
             ManeuverLog(
@@ -126,13 +119,15 @@ class RunLog:
                 list(maneuver.records),
             )  # fmt: skip
         )
-        for vid, (committed, forfeited, refunded) in tokens.items():
-            cls = driver_class(specs[vid]) if vid in specs else "human"
-            totals = self.tokens[cls]
-            totals[0] += committed
-            totals[1] += forfeited
-            totals[2] += refunded
-            self.forfeited[cls].append(forfeited)
+
+    def trip(self, spec: VehicleSpec | None, committed: int, forfeited: int, refunded: int) -> None:
+        """A human driver's trip settled as it left (or as the run ended)."""
+        cls = driver_class(spec) if spec is not None else "human"
+        totals = self.tokens[cls]
+        totals[0] += committed
+        totals[1] += forfeited
+        totals[2] += refunded
+        self.forfeited[cls].append(forfeited)
 
     def probability(self, spec: VehicleSpec, p: float) -> None:
         self.probabilities[driver_class(spec)].append(p)

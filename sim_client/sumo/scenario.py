@@ -115,9 +115,11 @@ class Bridge(_Strict):
     """A CAV in the slow lane asks for a lane change when a slow vehicle is ahead of it
     within this distance."""
     period_margin_m: float = Field(default=20.0, ge=0)
-    """The period of a maneuver takes the human drivers within [x_C - L_r - margin, x_U +
-    L_f + margin] in the fast lane (the SP takes those within the window at t_0)."""
+    """A CAV asks only when no vehicle within [x_C - L_r - margin, x_U + L_f + margin] in
+    the fast lane (the SP's window at t_0, widened) is in another maneuver (the name is
+    kept for the scenario files)."""
     toll_tokens: int = Field(default=20, ge=1)
+    """Each human driver's toll, committed in its trip as it enters the network."""
     top_up_tokens: int = Field(default=200, ge=1)
     """Each human driver's wallet at entry."""
     speed_mode: SpeedMode = SpeedMode.SAFE

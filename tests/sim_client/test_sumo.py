@@ -186,6 +186,15 @@ def test_the_paper_platoon_on_sumo_takes_the_bundled_simulators_decisions(
     tokens = run.summary["tokens"]["human"]
     assert tokens["committed"] == 2 * co.bridge.toll_tokens
     assert tokens["forfeited"] + tokens["refunded"] == tokens["committed"]
+    # a period is a trip: each human driver assessed in the one it opened as it entered
+    sp_id = {v: f"{p.split('.', 1)[0]}.{v}" for p in [maneuver.id] for v in maneuver.participants}
+    trips = service.auditor.maneuver(maneuver.id).trips
+    humans = [v.id for v in ccc.vehicles if v.kind == "HDV"]
+    assert trips == {sp_id[h]: f"{sp_id[h]}.trip" for h in humans}
+    for trip in trips.values():
+        rows = service.auditor.period_assessments(trip).items
+        assert rows and {a.maneuver_id for a in rows} == {maneuver.id}
+        assert service.auditor.period(trip).status == "closed"
 
 
 @pytest.mark.slow
