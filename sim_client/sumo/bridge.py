@@ -1,14 +1,15 @@
 """One co-simulation run: SUMO stepped at Delta, its vehicles played against the SP.
 
-Every step: SUMO moves the traffic; vehicles that entered are registered (a human
-driver's wallet topped up) and open their streams; every vehicle reports its state over
-its stream; each maneuver under way is ticked by its CAV (stepped clock: the bridge asks
-for t_k, so SUMO may run faster or slower than real time); a CAV in the slow lane with a
-slow vehicle close ahead asks for a lane change, in a period opened for the human drivers
-in range; the references are answered (CAVs follow them, human drivers answer with eq. 19
+Every step: SUMO moves the traffic; vehicles that left are forgotten (a human driver's
+trip settled); vehicles that entered are registered (a human driver's wallet topped up
+and its trip opened with its toll) and open their streams; every vehicle reports its
+state; each maneuver under way is ticked by its CAV (stepped clock: the bridge asks for
+t_k, so SUMO may run faster or slower than real time); a CAV in the slow lane with a
+slow vehicle close ahead asks for a lane change, each human driver assessed in its own
+trip; the references are answered (CAVs follow them, human drivers answer with eq. 19
 and their own compliance probability) and driven through TraCI; C changes lanes on
 ``lateral_go``. Vehicles that are not under a reference keep SUMO's own models (Krauss,
-LC2013). At the end every period is closed and the ledger verified.
+LC2013). At the end every trip still open is closed and the ledger verified.
 
 Without a service (mode ``lc2013``) the same traffic runs on SUMO's models alone.
 """
