@@ -405,7 +405,15 @@ class ManeuverRead(Output):
     """Why it ended early (abandoned, aborted by the operator, a vehicle lost)."""
     clock: ClockMode = ClockMode.STEPPED
     trips: dict[str, str] | None = None
-    """With ``driver_trips``: the trip (period) each measured human driver is assessed in."""
+    """With ``driver_trips``: the trip (period) each measured human driver is assessed in
+    (a vehicle is shown its own only; the operator and auditors, every one)."""
+
+    def seen_by(self, station_id: str) -> ManeuverRead:
+        """As a vehicle reads it: its own trip only."""
+        if self.trips is None:
+            return self
+        own = {v: p for v, p in self.trips.items() if v == station_id}
+        return self.model_copy(update={"trips": own})
 
 
 class ResetRead(BaseModel):

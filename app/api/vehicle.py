@@ -225,7 +225,10 @@ def own_maneuvers(
 ) -> Page[ManeuverRead]:
     """The maneuvers the caller takes part in (the newest first, the latest 100)."""
     own(vehicle, station_id)
-    found = [ManeuverRead.model_validate(m) for m in sp.views.maneuvers_of(station_id)]
+    found = [
+        ManeuverRead.model_validate(m).seen_by(station_id)
+        for m in sp.views.maneuvers_of(station_id)
+    ]
     return Page[ManeuverRead](items=found, next_after=None)
 
 
@@ -249,7 +252,7 @@ def request_lane_change(
         body.clock,
         body.driver_trips,
     )
-    return ManeuverRead.model_validate(maneuver)
+    return ManeuverRead.model_validate(maneuver).seen_by(vehicle.vehicle_id)
 
 
 @router.post("/maneuvers/{maneuver_id}/ticks", operation_id="run_tick")

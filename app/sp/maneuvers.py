@@ -526,8 +526,12 @@ class Maneuvers:
             self._assess(maneuver, TickRecord.from_dict(stored.record))
 
     def _lacks(self, maneuver: ManeuverRecord, period_id: str | None, k: int) -> bool:
-        """Whether the open period has not recorded the maneuver's tick k."""
-        if period_id is None or not self.ledger.get_period(period_id).is_open:
+        """Whether the open period, before its deadline, has not recorded the maneuver's
+        tick k (one past its deadline takes no charge: nothing to catch up)."""
+        if period_id is None:
+            return False
+        period = self.ledger.get_period(period_id)
+        if not period.is_open or period.expires_at_us <= int(self.clock() * 1_000_000):
             return False
         last = self.ledger.last_tick(period_id, maneuver.maneuver_id)
         return last is None or last < k

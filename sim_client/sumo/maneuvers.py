@@ -331,8 +331,8 @@ class Maneuvers:
         """Close each driver's trip and log its toll: committed, forfeited, refunded."""
         bridge, toll = self.bridge, self.bridge.co.bridge.toll_tokens
         for vid in drivers:
-            trip = self.trips.pop(vid)
-            settled = self.service.operator.close_period(trip)
+            settled = self.service.operator.close_period(self.trips[vid])
+            del self.trips[vid]  # (a close that failed is tried again at the run's end)
             sp_id = bridge.sp_id(vid)
             charged = settled.charged_tokens.get(sp_id, 0)
             refunded = settled.refunded_tokens.get(sp_id, toll - charged)

@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.sp import SocialPlanner
+from ledger.schemas import AssessmentRow
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 
 DELTA = 0.1
@@ -87,7 +88,11 @@ def test_each_driver_is_assessed_in_its_own_trip_and_settled_when_it_leaves(
     r = trips.request()
     assert r.status_code == 201, r.text
     assert r.json()["period_id"] is None
-    assert r.json()["trips"] == {"h1": "trip-h1", "h2": "trip-h2"}
+    assert r.json()["trips"] == {}  # a vehicle is shown its own trip only (C has none)
+    read = trips.client.get("/v1/maneuvers/m1", headers=AUDITOR).json()
+    assert read["trips"] == {"h1": "trip-h1", "h2": "trip-h2"}
+    own = trips.client.get("/v1/vehicles/h1/maneuvers", headers=trips.tokens["h1"]).json()
+    assert own["items"][0]["trips"] == {"h1": "trip-h1"}
     for k in range(3):
         trips.tick(k)
     assert trips.assessed("trip-h1") == [("m1", "h1", k) for k in range(3)]
@@ -201,3 +206,117 @@ def test_closing_a_trip_first_assesses_a_tick_a_crash_left_unassessed(
     assert trips.assessed("trip-h2") == [("m1", "h2", 0), ("m1", "h2", 1)]
     assert trips.assessed("trip-h1") == [("m1", "h1", 0), ("m1", "h1", 1)]  # once each
     assert trips.client.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
+
+
+def _planner(trips: Trips) -> SocialPlanner:
+    sp: SocialPlanner = trips.client.app.state.planner  # type: ignore[attr-defined]
+    return sp
+
+
+def test_c_comes_from_the_most_recent_of_the_drivers_trips_and_joiners_carry_c_i(
+    trips: Trips,
+) -> None:
+    """Each driver's c_i and M-bar_i start where its trip left them, a driver who joins
+    too; C starts from the trip assessed last (journal order), not the first listed."""
+    for h in ("h1", "h2", "h3"):
+        trips.enter(h)
+    sp = _planner(trips)
+    earlier = {"maneuver_id": "earlier"}
+    sp.ledger.record_assessments(
+        "trip-h2", 0, 0.2, [AssessmentRow("h2", 0.11, 0.5, 0.61, 0.4, 0.3)], **earlier
+    )
+    sp.ledger.record_assessments(
+        "trip-h1", 0, 0.7, [AssessmentRow("h1", 0.22, 0.5, 0.72, 0.4, 0.3)], **earlier
+    )
+    sp.ledger.record_assessments(
+        "trip-h3", 0, 0.9, [AssessmentRow("h3", 0.33, 0.5, 0.83, 0.4, 0.3)], **earlier
+    )  # (h3's trip is not among the maneuver's at t_0: its C does not count)
+    trips.road |= {"h1": (20.0, 4.0, 26.0), "h2": (60.0, 4.0, 26.0)}
+    trips.report_all(1.0)
+    assert trips.request().status_code == 201
+    seeded = sp.registry.maneuvers.get("m1").snapshot["compliance"]
+    assert seeded["global_cost"] == 0.7  # trip-h1's, assessed after trip-h2's
+    assert {h: seeded["individual_cost"][h] for h in ("h1", "h2")} == {"h1": 0.22, "h2": 0.11}
+    assert {h: seeded["compliance_avg"][h] for h in ("h1", "h2")} == {"h1": 0.72, "h2": 0.61}
+    trips.tick(0)
+    trips.road["h3"] = (100.0 - 2.6, 4.0, 26.0)
+    joined = trips.tick(1)["assessment"]["agents"]["h3"]
+    # its first update (eq. 2) starts from the 0.33 its trip left, not from c_i(0)
+    fresh = sp.registry.maneuvers.get("m1").snapshot["compliance"]
+    assert fresh["individual_cost"]["h3"] == joined["individual_cost"]
+    assert trips.assessed("trip-h3")[-1] == ("m1", "h3", 1)
+    start = sp.parameters.setup(sp.parameters.current()[1]).params.compliance
+    assert joined["individual_cost"] != start.individual_cost_initial
+
+
+def test_a_joiner_s_trip_survives_a_crash_and_a_driver_back_on_a_new_trip_pays_there(
+    trips: Trips, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    trips.enter("h1")
+    trips.enter("h2")
+    trips.road |= {"h1": (20.0, 4.0, 26.0)}
+    trips.report_all(1.0)
+    assert trips.request().status_code == 201
+    trips.tick(0)
+    sp = _planner(trips)
+    real = sp.ledger.record_assessments
+
+    def dies_on_the_joiners_trip(period_id: str, k: int, *args: Any, **kwargs: Any) -> Any:
+        if period_id == "trip-h2":
+            raise ConnectionError("the process died here")
+        return real(period_id, k, *args, **kwargs)
+
+    monkeypatch.setattr(sp.ledger, "record_assessments", dies_on_the_joiners_trip)
+    trips.road["h2"] = (100.0 - 2.6, 4.0, 26.0)  # h2 joins at k = 1
+    trips.report_all(1.1)
+    with pytest.raises(ConnectionError):
+        trips.client.post("/v1/maneuvers/m1/ticks", json={"time_s": 1.1}, headers=trips.tokens["C"])
+    monkeypatch.setattr(sp.ledger, "record_assessments", real)
+    sp.maneuvers._assessed.clear()  # a new process: it remembers nothing
+    settled = trips.client.post("/v1/periods/trip-h2/close", headers=OPERATOR)
+    assert settled.status_code == 200, settled.text
+    assert trips.assessed("trip-h2") == [("m1", "h2", 1)]  # found through its joiner's row
+    # h2 leaves S(t) (far ahead), comes back on a new trip, and pays in that one
+    trips.road["h2"] = (400.0, 4.0, 26.0)
+    trips.tick(2)
+    trip = {"period_id": "trip-h2b", "tolls_tokens": {"h2": TOLL}}
+    assert trips.client.post("/v1/periods", json=trip, headers=OPERATOR).status_code == 201
+    trips.road["h2"] = (100.0 - 2.6 - 0.3 * 26.0 + 0.3 * 22.0, 4.0, 26.0)  # back in range
+    back = trips.tick(3)
+    assert "h2" in back["assessment"]["agents"], back["notes"]
+    read = trips.client.get("/v1/maneuvers/m1", headers=AUDITOR).json()
+    assert read["trips"]["h2"] == "trip-h2b"
+    assert trips.assessed("trip-h2b") == [("m1", "h2", 3)]
+    assert trips.assessed("trip-h2") == [("m1", "h2", 1)]
+    assert [m.maneuver_id for m in sp.registry.maneuvers.of_period("trip-h2b")] == ["m1"]
+    assert trips.client.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
+
+
+def test_a_joiner_carries_c_i_from_the_maneuver_s_period_too(trips: Trips) -> None:
+    """The one-period mode: a driver that joins starts where the period left it."""
+    for h in ("h1", "h2"):
+        r = trips.client.post(
+            f"/v1/wallets/{h}/top-ups", json={"transfer_id": f"t-{h}", "amount_tokens": 100},
+            headers=OPERATOR,
+        )  # fmt: skip
+        assert r.status_code in (200, 201), r.text
+    period = {"period_id": "p1", "cav_id": "C", "tolls_tokens": {"h1": TOLL, "h2": TOLL}}
+    assert trips.client.post("/v1/periods", json=period, headers=OPERATOR).status_code == 201
+    sp = _planner(trips)
+    sp.ledger.record_assessments(
+        "p1", 0, 0.2, [AssessmentRow("h2", 0.11, 0.5, 0.61, 0.4, 0.3)], maneuver_id="earlier"
+    )
+    trips.road |= {"h1": (20.0, 4.0, 26.0)}
+    trips.report_all(1.0)
+    body = {"maneuver_id": "m1", "obstacle_id": "U", "period_id": "p1"}
+    assert (
+        trips.client.post("/v1/maneuvers", json=body, headers=trips.tokens["C"]).status_code == 201
+    )
+    trips.tick(0)
+    snapshot = sp.registry.maneuvers.get("m1").snapshot["compliance"]
+    assert "h2" not in snapshot["individual_cost"]
+    trips.road["h2"] = (100.0 - 2.6, 4.0, 26.0)
+    joined = trips.tick(1)["assessment"]["agents"]["h2"]
+    start = sp.parameters.setup(sp.parameters.current()[1]).params.compliance
+    assert joined["individual_cost"] != start.individual_cost_initial
+    assert trips.assessed("p1")[-1] == ("m1", "h2", 1)

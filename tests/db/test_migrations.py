@@ -371,5 +371,10 @@ def test_0011_keeps_maneuvers_in_their_period_and_refuses_to_drop_drivers_trips(
             assert "own trips" in str(exc)
         else:
             raise AssertionError("a downgrade forgot the trips drivers were charged in")
+        with engine.connect() as conn:  # nothing was dropped on the way
+            kept = conn.execute(text("SELECT trips_json FROM sp_maneuvers"
+                                     " WHERE maneuver_id = 'm-trips'")).scalar()  # fmt: skip
+            column = conn.execute(text("SELECT period_id FROM sp_maneuver_participants")).all()
+        assert kept == '{"h": "trip-h"}' and column
     finally:
         engine.dispose()
