@@ -65,6 +65,8 @@ class Vehicle(asyncio.Protocol):
         self.opened: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.k, self.sent_at, self.waiting = 0, 0.0, False
         self.start, self.step_s = 0.0, 0.1
+        self.host = ""
+        """The server's ``host:port`` it talks to."""
 
     def connection_made(self, transport: Any) -> None:
         self.transport = transport
@@ -200,24 +202,33 @@ def _rest_request(host: str, path: str, token: str, body: str) -> bytes:
     ).encode() + data
 
 
+def targets(spec: dict[str, Any]) -> list[str]:
+    """The servers' ``host:port``: vehicle i talks to the (i mod n)-th (several processes
+    of one service, as a balancer in front of them spreads the connections)."""
+    return [u.removeprefix("http://") for u in spec.get("urls") or [spec["url"]]]
+
+
 def build(spec: dict[str, Any], tally: Tally) -> list[Vehicle]:
     """Every vehicle with all its frames, before anything is measured."""
-    host = spec["url"].removeprefix("http://")
+    hosts = targets(spec)
     count, rate = spec["count"], spec["rate_hz"]
     frames_each = int(spec["duration_s"] * rate) + 2
     vehicles: list[Vehicle] = []
     for vid, token, index in spec["vehicles"]:
+        host = hosts[index % len(hosts)]
         times = report_times(spec["time_offset_s"], index, count, rate, frames_each)
         texts = [REPORT % (t, 10.0 * index) for t in times]
         phase_s = index / count / rate
         if spec["transport"] == "websocket":
             opening = _ws_opening(host, f"/v1/vehicles/{vid}/stream", token)
             vehicles.append(WsVehicle(tally, opening, [ws_frame(x) for x in texts], phase_s))
+            vehicles[-1].host = host
         else:
             path = f"/v1/vehicles/{vid}/reports"
             bodies = [x[x.index('"report": ') + 10 : -1] for x in texts]
             requests = [_rest_request(host, path, token, b) for b in bodies]
             vehicles.append(RestVehicle(tally, b"", requests, phase_s))
+            vehicles[-1].host = host
     return vehicles
 
 
@@ -228,13 +239,18 @@ def _cpu_of(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def _connect(vehicles: list[Vehicle], host: str, port: int) -> None:
+def _servers_cpu(pids: list[int]) -> float:
+    return sum(_cpu_of(pid) for pid in pids)
+
+
+async def _connect(vehicles: list[Vehicle]) -> None:
     loop = asyncio.get_running_loop()
     gate = asyncio.Semaphore(100)
 
     async def one(vehicle: Vehicle) -> None:
+        host, port = vehicle.host.split(":")
         async with gate:
-            await loop.create_connection(lambda: vehicle, host, port)
+            await loop.create_connection(lambda: vehicle, host, int(port))
             await asyncio.wait_for(vehicle.opened, 30.0)
 
     await asyncio.gather(*(one(v) for v in vehicles))
@@ -243,18 +259,18 @@ async def _connect(vehicles: list[Vehicle], host: str, port: int) -> None:
 async def _level(spec: dict[str, Any], barrier: Any) -> dict[str, Any]:
     tally = Tally()
     vehicles = build(spec, tally)
-    host, port = spec["url"].removeprefix("http://").split(":")
-    await _connect(vehicles, host, int(port))
+    await _connect(vehicles)
     if barrier is not None:
         barrier.wait(60)
     loop = asyncio.get_running_loop()
-    cpu0, server0, wall0 = time.process_time(), _cpu_of(spec["server_pid"]), time.monotonic()
+    pids = spec.get("server_pids") or [spec["server_pid"]]
+    cpu0, server0, wall0 = time.process_time(), _servers_cpu(pids), time.monotonic()
     start = loop.time() + 0.05
     for vehicle in vehicles:
         vehicle.begin(start, 1.0 / spec["rate_hz"])
     await asyncio.sleep(spec["duration_s"] + 0.05)
     tally.running = False
-    cpu, server, wall = time.process_time() - cpu0, _cpu_of(spec["server_pid"]) - server0, 0.0
+    cpu, server, wall = time.process_time() - cpu0, _servers_cpu(pids) - server0, 0.0
     wall = time.monotonic() - wall0
     late = time.monotonic() + GRACE_S
     while any(v.waiting for v in vehicles) and time.monotonic() < late:

@@ -1,6 +1,7 @@
 """Load on the Social Planner service against the stack's own limit, in the same run.
 
-    python bench/service.py [--quick] [--database-url URL] [--generators N] --json FILE
+    python bench/service.py [--quick] [--database-url URL] [--generators N] [--replicas N]
+                            --json FILE
 
 Starts the SP (uvicorn, one worker) in a subprocess on 127.0.0.1 on a fresh SQLite file
 (or on --database-url) and, beside it, the bare echo endpoint of ``bench/echo.py`` (the
@@ -16,18 +17,27 @@ p99 is under 50 ms; a refusal (REST 503, stream ``slow_down``) is not an error b
 an answer either. Per target and transport it reports the highest level held, and
 ``ratio_vs_echo``: the SP's held reports/s over the echo endpoint's. Prints one line per
 level; stops by itself (every level is bounded in time). Loopback only.
+
+``--replicas N`` (PostgreSQL): the SP runs as N replica processes on the database
+(``app.cluster``, as ``ccc serve --replicas N``) and the echo endpoint as N processes too;
+vehicle i talks to the (i mod N)-th of each, as a balancer in front of them spreads the
+connections (the project's own TCP balancer is not in the path: on a road that is the
+operator's load balancer).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import multiprocessing
 import os
 import statistics
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +45,7 @@ import httpx
 import loadgen
 from echo import echo_server
 
+from app.cluster import Replicas
 from sim_client.embedded import embedded_server
 
 RATE_HZ = 10.0
@@ -155,6 +166,31 @@ def line(target: str, row: dict[str, Any]) -> str:
     )
 
 
+@contextlib.contextmanager
+def servers(
+    url: str | None, replicas: int, environment: dict[str, str]
+) -> Iterator[tuple[tuple[list[str], list[int]], tuple[list[str], list[int]], str]]:
+    """The SP's and the echo endpoint's processes: their URLs and pids, and the operator
+    token."""
+    with contextlib.ExitStack() as stack:
+        echoes = [stack.enter_context(echo_server()) for _ in range(replicas)]
+        echo = ([u for u, _ in echoes], [p for _, p in echoes])
+        if replicas == 1:
+            sp = stack.enter_context(embedded_server(database_url=url, environment=environment))
+            yield ([sp.url], [sp.pid]), echo, sp.operator_token
+            return
+        if url is None or not url.startswith("postgresql"):
+            raise SystemExit("error: --replicas needs --database-url postgresql+psycopg://...")
+        token = "operator-token-of-the-service-bench-0123456789"
+        env = {**environment, "CCC_OPERATOR_TOKEN": token,
+               "CCC_AUDITOR_TOKEN": "auditor-token-of-the-service-bench-012345678"}  # fmt: skip
+        folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="sp-bench-")))
+        cluster = stack.enter_context(Replicas(replicas, url, env, folder, restart=False))
+        urls = [f"http://127.0.0.1:{r.port}" for r in cluster.replicas]
+        pids = [r.process.pid for r in cluster.replicas if r.process is not None]
+        yield (urls, pids), echo, token
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer, shorter levels")
@@ -163,6 +199,7 @@ def main() -> int:
     parser.add_argument("--levels", help="comma-separated vehicle counts (overrides)")
     parser.add_argument("--duration", type=float, help="seconds per level (overrides)")
     parser.add_argument("--transports", default=",".join(TRANSPORTS))
+    parser.add_argument("--replicas", type=int, default=1, help="SP (and echo) processes")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
     levels = (100, 300, 1000) if args.quick else (100, 300, 600, 1000, 1500, 2000)
@@ -175,15 +212,17 @@ def main() -> int:
     rows: dict[str, list[dict[str, Any]]] = {"sp": [], "echo": []}
     unlimited = {"CCC_WS_MESSAGES_PER_S": "1000", "CCC_WS_BURST": "1000", "CCC_ENVIRONMENT": "test"}
     epoch = time.time()
-    with embedded_server(database_url=url, environment=unlimited) as sp, echo_server() as echo:
-        tokens = asyncio.run(register(sp.url, sp.operator_token, max(levels), f"b{int(epoch)}-"))
+    with servers(url, args.replicas, unlimited) as (sp, echo, operator_token):
+        tokens = asyncio.run(register(sp[0][0], operator_token, max(levels), f"b{int(epoch)}-"))
         vehicles = [(vid, token, i) for i, (vid, token) in enumerate(tokens.items())]
         for transport in transports:
             for count in levels:
-                for target, (base, pid) in (("echo", echo), (backend, (sp.url, sp.pid))):
+                for target, (bases, pids) in (("echo", echo), (backend, sp)):
                     spec = {
-                        "url": base,
-                        "server_pid": pid,
+                        "url": bases[0],
+                        "urls": bases,
+                        "server_pid": pids[0],
+                        "server_pids": pids,
                         "transport": transport,
                         "vehicles": vehicles[:count],
                         "count": count,
@@ -207,6 +246,7 @@ def main() -> int:
     every = rows["sp"] + rows["echo"]
     summary["loadgen_cpu_share"] = max(r["loadgen_cpu_share"] for r in every)
     summary["generators"] = args.generators
+    summary["replicas"] = args.replicas
     summary["cores"] = os.cpu_count()
     shown = {k: v for k, v in summary.items() if k not in ("levels", "echo")}
     print(json.dumps(shown | {"echo_held": summary["echo"]["held"]}))
