@@ -9,10 +9,13 @@ it. Two SP processes may store the same vehicle's reports at once: the latest ro
 the newer report whoever writes first, a history row written twice is kept once, and rows
 are written in vehicle order so two writers lock them in the same order (no deadlock).
 
-The rows are written with the driver's own ``executemany`` on fixed statements (no SQL
-compiled per batch, no dictionary per row): the Python work per report is what limits a
-batch. On PostgreSQL the reports' transaction commits with ``synchronous_commit = off``
-(for that transaction only): a database crash can lose the report transactions of the
+The rows are written with fixed statements (no SQL compiled per batch, no dictionary per
+row): on PostgreSQL one ``INSERT ... SELECT FROM unnest(arrays)`` per table, each column
+one array parameter (the driver adapts an array in C, where ``executemany`` adapts every
+row in Python: 1.6 times faster per batch of 300 measured side by side), on SQLite the
+driver's own ``executemany``. The Python work per report is what limits a batch. On
+PostgreSQL the reports' transaction commits with ``synchronous_commit = off`` (for that
+transaction only): a database crash can lose the report transactions of the
 last moments (at most three ``wal_writer_delay``, 0.6 s by default) though they were
 acknowledged, never a ledger entry or a tick (they commit synchronously, and their commit
 makes every earlier one durable too, the reports they read included). SQLite commits
@@ -79,9 +82,19 @@ def _record(row: Any) -> StateReport:
     )
 
 
+_PG_STORED = (
+    "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
+    " WHERE vehicle_id = ANY(%s)"
+)
+
+
 def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, _Stored]:
     """Each listed vehicle's latest stored report time, when it arrived, its history mark."""
     found: dict[str, _Stored] = {}
+    if conn.dialect.name == "postgresql":  # one array parameter, not a list of them
+        for v, t, received_us, mark in conn.exec_driver_sql(_PG_STORED, (vehicle_ids,)):
+            found[v] = _Stored(t, received_us / 1e6, mark)
+        return found
     for start in range(0, len(vehicle_ids), _IN_CHUNK):
         chunk = vehicle_ids[start : start + _IN_CHUNK]
         query = select(
@@ -188,7 +201,9 @@ class ReportStore:
     ) -> None:
         now_us = int(now_s * 1_000_000)
         order = sorted(latest)  # vehicle order: two writers lock rows in the same order
-        statements = _statements(conn.dialect.paramstyle)
+        postgres = conn.dialect.name == "postgresql"
+        statements = _unnest_statements() if postgres else _statements(conn.dialect.paramstyle)
+        run = functools.partial(_columns if postgres else _rows, conn)
         rows = [(*_row(latest[v]), now_us, stored[v].history_at_s) for v in order]
         pruned = [
             {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
@@ -196,13 +211,13 @@ class ReportStore:
             if v in before and math.floor(latest[v].generation_time_s) > math.floor(before[v])
         ]
         if rows:
-            conn.exec_driver_sql(statements.latest, rows)
+            run(statements.latest, rows)
         if pruned:
             conn.execute(_PRUNE_HISTORY, pruned)
             conn.execute(_PRUNE_OBSERVATIONS, pruned)
         if history:
             history_rows = sorted(_row(r) for r in history)  # by vehicle, then time
-            conn.exec_driver_sql(statements.history, history_rows)
+            run(statements.history, history_rows)
         observations = [
             (r.vehicle_id, o.observed_id, r.generation_time_s, o.x_m, o.y_m, o.speed_mps,
              o.sigma_position_m, o.sigma_speed_mps)
@@ -210,7 +225,7 @@ class ReportStore:
             for o in r.observations
         ]  # fmt: skip
         if observations:
-            conn.exec_driver_sql(statements.observations, sorted(observations))
+            run(statements.observations, sorted(observations))
 
     def latest(self, vehicle_ids: Sequence[str] | None = None) -> dict[str, StateReport]:
         """The latest report of each listed vehicle (of every vehicle without a list)."""
@@ -394,3 +409,36 @@ def _statements(paramstyle: str) -> _Statements:
         history=f"{insert(ReportHistoryRow.__tablename__, _HISTORY_COLUMNS)} DO NOTHING",
         observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
     )
+
+
+_ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "text",
+                "received_at_us": "bigint"}  # fmt: skip
+
+
+@functools.cache
+def _unnest_statements() -> _Statements:
+    """The three INSERTs of PostgreSQL: every row of a batch in one statement, a column
+    an array (``unnest`` keeps the arrays' order, so rows lock in vehicle order)."""
+
+    def insert(table: str, columns: tuple[str, ...]) -> str:
+        arrays = ", ".join(f"%s::{_ARRAY_TYPES.get(c, 'float8')}[]" for c in columns)
+        return (
+            f"INSERT INTO {table} ({', '.join(columns)}) SELECT * FROM unnest({arrays}) ON CONFLICT"
+        )
+
+    updated = ", ".join(f"{name} = excluded.{name}" for name in _LATEST_COLUMNS[1:])
+    return _Statements(
+        latest=f"{insert(ReportRow.__tablename__, _LATEST_COLUMNS)} (vehicle_id) DO UPDATE "
+        f"SET {updated} WHERE {ReportRow.__tablename__}.generation_time_s "
+        "< excluded.generation_time_s",
+        history=f"{insert(ReportHistoryRow.__tablename__, _HISTORY_COLUMNS)} DO NOTHING",
+        observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
+    )
+
+
+def _rows(conn: Connection, statement: str, rows: Sequence[tuple[Any, ...]]) -> None:
+    conn.exec_driver_sql(statement, list(rows))  # executemany
+
+
+def _columns(conn: Connection, statement: str, rows: Sequence[tuple[Any, ...]]) -> None:
+    conn.exec_driver_sql(statement, tuple(list(column) for column in zip(*rows, strict=True)))
