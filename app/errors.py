@@ -3,8 +3,12 @@ HTTP status. Anything else is a bug: a logged 500 that names its request id."""
 
 from __future__ import annotations
 
+import logging
+import math
 import re
 from typing import Any
+
+from starlette.responses import JSONResponse
 
 from app.limits import RateLimited
 from ledger import errors as store
@@ -94,3 +98,19 @@ def error_body(exc: Exception) -> dict[str, Any]:
     if isinstance(conflict, store.IdempotencyConflict) and conflict.field is not None:
         body["field"] = conflict.field
     return body
+
+
+def error_response(exc: Exception, request_id: str | None) -> JSONResponse:
+    """The answer to a failure: its status, ``error_body`` and headers (a logged 500 that
+    names its request id for anything unexpected)."""
+    status = status_of(exc)
+    if status == 500:
+        logging.getLogger("app").exception("unexpected error (request %s)", request_id)
+        return JSONResponse({"detail": "internal error", "request_id": request_id}, status_code=500)
+    headers: dict[str, str] = {}
+    if status == 401:
+        headers["WWW-Authenticate"] = "Bearer"
+    retry = getattr(exc, "retry_after_s", 1.0)
+    if status in (429, 503) and retry is not None:
+        headers["Retry-After"] = str(max(1, math.ceil(retry)))
+    return JSONResponse(error_body(exc), status_code=status, headers=headers)

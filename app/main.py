@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
-import math
 import os
 import secrets
 import socket
@@ -28,9 +27,10 @@ from starlette.routing import Match
 
 from app.api import auditor, operator, relay, stream, vehicle
 from app.api.deps import authenticate, bearer, staff_role
+from app.api.fast_reports import FastReports
 from app.api.stream import Streams
 from app.clock import WallClock
-from app.errors import EXPECTED, Unauthorized, error_body, status_of
+from app.errors import EXPECTED, Unauthorized, error_response
 from app.housekeeping import Housekeeping
 from app.leases import AdvisoryLeases, Leases, SoleLeases
 from app.logs import (
@@ -165,6 +165,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     app.state.hub = Hub(metrics)
     for router in ROUTERS:
         app.include_router(router)
+    if settings.fast_reports:
+        app.add_middleware(FastReports)  # innermost: inside the guard and the measure
     _add_middleware(app, metrics)
     app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)  # outermost: the id is set before anything logs
@@ -244,20 +246,7 @@ async def _known_caller(request: Request) -> bool:
 
 def _add_error_handlers(app: FastAPI) -> None:
     async def domain_error(request: Request, exc: Exception) -> JSONResponse:
-        status = status_of(exc)
-        request_id = getattr(request.state, "request_id", None)
-        if status == 500:
-            log.exception("unexpected error (request %s)", request_id)
-            return JSONResponse(
-                {"detail": "internal error", "request_id": request_id}, status_code=500
-            )
-        headers: dict[str, str] = {}
-        if status == 401:
-            headers["WWW-Authenticate"] = "Bearer"
-        retry = getattr(exc, "retry_after_s", 1.0)
-        if status in (429, 503) and retry is not None:
-            headers["Retry-After"] = str(max(1, math.ceil(retry)))
-        return JSONResponse(error_body(exc), status_code=status, headers=headers)
+        return error_response(exc, getattr(request.state, "request_id", None))
 
     for kind in {*EXPECTED, Exception}:
         app.add_exception_handler(kind, domain_error)

@@ -40,6 +40,9 @@ class Settings(BaseSettings):
     max_page_size: int = Field(default=500, ge=1, le=1000)
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
     """Largest request body, counted as it streams in (413 past it)."""
+    fast_reports: bool = True
+    """REST state reports that are nothing unusual answered by ``app.api.fast_reports``
+    (the same answers as the route's, with less of the event loop)."""
     migrate_on_start: bool = True
     """Upgrade the database to the newest migration at start."""
     warm_up_on_start: bool = True
