@@ -158,6 +158,25 @@ def record_tick(
     return _append_tick(tx, period, k, global_cost, inputs, maneuver_id)
 
 
+def record_ticks(
+    tx: WriteTx,
+    k: int,
+    global_cost: float,
+    items: dict[str, list[AssessmentRow]],
+    maneuver_id: str,
+) -> dict[str, TickResult | None]:
+    """Tick k of the maneuver in each listed period, in this one transaction; a period
+    closed or past its deadline is refused before anything of it is written, and takes
+    none (None)."""
+    found: dict[str, TickResult | None] = {}
+    for period_id, rows in items.items():
+        try:
+            found[period_id] = record_tick(tx, period_id, k, global_cost, rows, maneuver_id)
+        except PeriodClosed:  # (PeriodExpired too) raised before the period's writes
+            found[period_id] = None
+    return found
+
+
 def _of(maneuver_id: str) -> str:
     return f" of maneuver {maneuver_id}" if maneuver_id else ""
 

@@ -117,6 +117,18 @@ class PostgresPath:
         })  # fmt: skip
         return _period_read(period_id, rows)
 
+    def record_ticks(
+        self, items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
+    ) -> dict[str, TickResult | None]:
+        """Tick k in each period, one call each; a closed or expired period takes none."""
+        found: dict[str, TickResult | None] = {}
+        for period_id, rows in items.items():
+            try:
+                found[period_id] = self.record_tick(period_id, k, cost, rows, maneuver, now_us)
+            except errors.PeriodClosed:
+                found[period_id] = None
+        return found
+
     def record_tick(
         self,
         period_id: str,

@@ -70,16 +70,16 @@ from ledger.schemas import (
 )
 from ledger.transfers import apply_transfer
 from ledger.validation import (
-    MAX_BATCH_TRANSFERS,
     MAX_PARTICIPANTS,
     MAX_TICK,
+    check_batch,
     check_float,
     check_id,
     check_id_or_derived,
     check_int,
     check_limit,
     check_maneuver_id,
-    check_tokens,
+    check_tolls,
     check_transfer_create,
 )
 from ledger.verify import verify_ledger
@@ -220,14 +220,7 @@ class Ledger:
         returns the stored transfer, no new effect), so the whole call can be retried.
         If any fails, none is applied: ``BatchFailed`` names its index and its error.
         """
-        if isinstance(transfers, str | bytes) or not isinstance(transfers, Sequence):
-            raise InvalidInput("transfers must be a sequence of TransferCreate")
-        if not 1 <= len(transfers) <= MAX_BATCH_TRANSFERS:
-            raise InvalidInput(f"a batch has 1 to {MAX_BATCH_TRANSFERS} transfers")
-        items = [check_transfer_create(item) for item in transfers]
-        ids = [item.id for item in items]
-        if len(set(ids)) != len(ids):
-            raise InvalidInput("a batch lists a transfer id more than once")
+        items = check_batch(transfers)
         try:
             return self._apply(items)
         except StoreError as exc:
@@ -283,11 +276,7 @@ class Ledger:
         period; other tolls raise a conflict naming the first difference.
         """
         check_id(period_id, "period_id")
-        if not isinstance(tolls, Mapping) or not 1 <= len(tolls) <= MAX_PARTICIPANTS:
-            raise InvalidInput(f"tolls must map 1 to {MAX_PARTICIPANTS} vehicle ids to tokens")
-        for vehicle_id, toll_tokens in tolls.items():
-            check_id(vehicle_id, "vehicle_id")
-            check_tokens(toll_tokens, f"toll_tokens of {vehicle_id}", minimum=0)
+        check_tolls(tolls)
         timeout = self.period_timeout_s if timeout_s is None else timeout_s
         check_float(timeout, "timeout_s", low=0.0)
         if rule is not None and not isinstance(rule, ChargeRule):
@@ -346,6 +335,21 @@ class Ledger:
             lambda tx: periods.record_tick(tx, period_id, k, global_cost, inputs, maneuver_id)
         )
 
+    def record_ticks(
+        self, k: int, global_cost: float, groups: Mapping[str, Sequence[AssessmentRow]],
+        *, maneuver_id: str = "",
+    ) -> dict[str, TickResult | None]:  # fmt: skip
+        """Tick k of one maneuver in several periods (its drivers' own trips), each as
+        ``record_assessments`` records it (on SQLite in one transaction); a period closed
+        or past its deadline takes none (None)."""
+        check_maneuver_id(maneuver_id)
+        check_int(k, "k", 0, MAX_TICK)
+        cost = check_float(global_cost, "global_cost")
+        items = {check_id(p, "period_id"): periods.check_rows(rows) for p, rows in groups.items()}
+        if self._pg is not None:
+            return self._pg.record_ticks(items, k, cost, maneuver_id, self._now_us())
+        return self._write(lambda tx: periods.record_ticks(tx, k, cost, items, maneuver_id))
+
     def last_tick(self, period_id: str, maneuver_id: str = "") -> int | None:
         """The last tick k of the maneuver assessed in the period (None: none yet)."""
         check_id(period_id, "period_id")
@@ -382,10 +386,6 @@ class Ledger:
         if self._pg is not None:
             return self._pg.expire_due(limit, self._now_us())
         return self._write(lambda tx: periods.expire_due(tx, limit))
-
-    def expire_due_periods(self, *, limit: int = 100) -> list[str]:
-        """``expire_due``, returning the ids of the periods it expired."""
-        return self.expire_due(limit=limit).period_ids
 
     def settlement(self, period_id: str) -> Settlement:
         """How a period stands: accrued charges while open, the result once resolved."""

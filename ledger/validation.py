@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from db.ids import check_id
@@ -44,6 +45,28 @@ def check_float(
     if (low is not None and number < low) or (high is not None and number > high):
         raise InvalidInput(f"{what} must be in [{low}, {high}], got {number}")
     return number
+
+
+def check_batch(transfers: Any) -> list[Any]:
+    """A linked batch: 1 to ``MAX_BATCH_TRANSFERS`` transfers, each checked, no id twice."""
+    if isinstance(transfers, str | bytes) or not isinstance(transfers, Sequence):
+        raise InvalidInput("transfers must be a sequence of TransferCreate")
+    if not 1 <= len(transfers) <= MAX_BATCH_TRANSFERS:
+        raise InvalidInput(f"a batch has 1 to {MAX_BATCH_TRANSFERS} transfers")
+    items = [check_transfer_create(item) for item in transfers]
+    ids = [item.id for item in items]
+    if len(set(ids)) != len(ids):
+        raise InvalidInput("a batch lists a transfer id more than once")
+    return items
+
+
+def check_tolls(tolls: Any) -> None:
+    """A period's tolls: 1 to ``MAX_PARTICIPANTS`` vehicle ids, each to whole tokens."""
+    if not isinstance(tolls, Mapping) or not 1 <= len(tolls) <= MAX_PARTICIPANTS:
+        raise InvalidInput(f"tolls must map 1 to {MAX_PARTICIPANTS} vehicle ids to tokens")
+    for vehicle_id, toll_tokens in tolls.items():
+        check_id(vehicle_id, "vehicle_id")
+        check_tokens(toll_tokens, f"toll_tokens of {vehicle_id}", minimum=0)
 
 
 def check_limit(value: Any) -> int:

@@ -28,7 +28,6 @@ from ledger.errors import (
     ConflictingUpdate,
     InvalidInput,
     NotFound,
-    PeriodClosed,
 )
 from ledger.schemas import AssessmentRow, PeriodRead
 from ledger.service import Ledger
@@ -569,17 +568,12 @@ class Maneuvers:
             for v in humans
             if v in agents  # the human drivers measured at this tick (S(t_k))
         ]
-        for period_id, group in sorted(by_period(rows, periods).items()):
-            try:
-                self.ledger.record_assessments(
-                    period_id,
-                    record.k,
-                    record.assessment.global_cost,
-                    group,
-                    maneuver_id=maneuver.maneuver_id,
-                )
-            except PeriodClosed:
-                pass  # settled (the driver left, or the operator closed it): not charged
+        groups = by_period(rows, periods)
+        if groups:  # one write for every period (a period settled meanwhile takes none)
+            self.ledger.record_ticks(
+                record.k, record.assessment.global_cost, dict(sorted(groups.items())),
+                maneuver_id=maneuver.maneuver_id,
+            )  # fmt: skip
         self._done(maneuver.maneuver_id, record.k)
 
     def _done(self, maneuver_id: str, k: int) -> None:

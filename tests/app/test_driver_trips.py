@@ -187,18 +187,19 @@ def test_closing_a_trip_first_assesses_a_tick_a_crash_left_unassessed(
     assert trips.request().status_code == 201
     trips.tick(0)
     sp: SocialPlanner = trips.client.app.state.planner  # type: ignore[attr-defined]
-    real = sp.ledger.record_assessments
+    real = sp.ledger.record_ticks
 
-    def dies_after_the_first_trip(period_id: str, k: int, *args: Any, **kwargs: Any) -> Any:
-        if k == 1 and period_id == "trip-h2":
+    def dies_after_the_first_trip(k: int, cost: float, groups: Any, **kwargs: Any) -> Any:
+        if k == 1:  # trip-h1 written, then the process dies (each its own call on PostgreSQL)
+            real(k, cost, {"trip-h1": groups["trip-h1"]}, **kwargs)
             raise ConnectionError("the process died here")
-        return real(period_id, k, *args, **kwargs)
+        return real(k, cost, groups, **kwargs)
 
-    monkeypatch.setattr(sp.ledger, "record_assessments", dies_after_the_first_trip)
+    monkeypatch.setattr(sp.ledger, "record_ticks", dies_after_the_first_trip)
     trips.report_all(1.1)
     with pytest.raises(ConnectionError):  # stored, and assessed in trip-h1 only
         trips.client.post("/v1/maneuvers/m1/ticks", json={"time_s": 1.1}, headers=trips.tokens["C"])
-    monkeypatch.setattr(sp.ledger, "record_assessments", real)
+    monkeypatch.setattr(sp.ledger, "record_ticks", real)
     sp.maneuvers._assessed.clear()  # a new process: it remembers nothing
     assert trips.assessed("trip-h2") == [("m1", "h2", 0)]
     settled = trips.client.post("/v1/periods/trip-h2/close", headers=OPERATOR)
@@ -259,19 +260,19 @@ def test_a_joiner_s_trip_survives_a_crash_and_a_driver_back_on_a_new_trip_pays_t
     assert trips.request().status_code == 201
     trips.tick(0)
     sp = _planner(trips)
-    real = sp.ledger.record_assessments
+    real = sp.ledger.record_ticks
 
-    def dies_on_the_joiners_trip(period_id: str, k: int, *args: Any, **kwargs: Any) -> Any:
-        if period_id == "trip-h2":
+    def dies_on_the_joiners_trip(k: int, cost: float, groups: Any, **kwargs: Any) -> Any:
+        if "trip-h2" in groups:
             raise ConnectionError("the process died here")
-        return real(period_id, k, *args, **kwargs)
+        return real(k, cost, groups, **kwargs)
 
-    monkeypatch.setattr(sp.ledger, "record_assessments", dies_on_the_joiners_trip)
+    monkeypatch.setattr(sp.ledger, "record_ticks", dies_on_the_joiners_trip)
     trips.road["h2"] = (100.0 - 2.6, 4.0, 26.0)  # h2 joins at k = 1
     trips.report_all(1.1)
     with pytest.raises(ConnectionError):
         trips.client.post("/v1/maneuvers/m1/ticks", json={"time_s": 1.1}, headers=trips.tokens["C"])
-    monkeypatch.setattr(sp.ledger, "record_assessments", real)
+    monkeypatch.setattr(sp.ledger, "record_ticks", real)
     sp.maneuvers._assessed.clear()  # a new process: it remembers nothing
     settled = trips.client.post("/v1/periods/trip-h2/close", headers=OPERATOR)
     assert settled.status_code == 200, settled.text

@@ -178,7 +178,7 @@ def test_a_tick_stored_but_not_assessed_is_assessed_when_replayed_or_passed(
     road = Road(api, desired_speed_mps=28.0)
     road.fund_and_open({"B": 20})
     sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
-    real = sp.ledger.record_assessments
+    real = sp.ledger.record_ticks
     crashes = {"left": 1}
 
     def crash_once(*args: Any, **kwargs: Any) -> Any:
@@ -187,7 +187,7 @@ def test_a_tick_stored_but_not_assessed_is_assessed_when_replayed_or_passed(
             raise ConnectionError("the process died here")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(sp.ledger, "record_assessments", crash_once)
+    monkeypatch.setattr(sp.ledger, "record_ticks", crash_once)
     road.send("B", 0.0, -50.0, 4.0, 28.0)
     road.send("C", 0.0, 0.0, 0.0, 25.0)
     road.send("U", 0.0, 40.0, 0.0, 25.0)
@@ -289,16 +289,16 @@ def test_the_last_tick_of_a_maneuver_is_assessed_even_if_its_cav_moves_on(
     road = Road(api, desired_speed_mps=28.0)
     road.fund_and_open({"B": 20})
     sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
-    real = sp.ledger.record_assessments
+    real = sp.ledger.record_ticks
     crashed: list[int] = []
 
-    def crash_at_k2(period_id: str, k: int, *args: Any, **kwargs: Any) -> Any:
+    def crash_at_k2(k: int, *args: Any, **kwargs: Any) -> Any:
         if k == 2 and not crashed:
             crashed.append(k)
             raise ConnectionError("the process died here")
-        return real(period_id, k, *args, **kwargs)
+        return real(k, *args, **kwargs)
 
-    monkeypatch.setattr(sp.ledger, "record_assessments", crash_at_k2)
+    monkeypatch.setattr(sp.ledger, "record_ticks", crash_at_k2)
     road.send("B", 0.0, -50.0, 4.0, 28.0)
     road.send("C", 0.0, 0.0, 0.0, 25.0)
     road.send("U", 0.0, 40.0, 0.0, 25.0)

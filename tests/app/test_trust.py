@@ -382,14 +382,14 @@ def test_closing_a_period_assesses_a_tick_a_crash_left_unassessed(
         road.send(vid, 0.0, x, y, v)
     assert road.start("p1").status_code == 201
     sp = planner(api)
-    real = sp.ledger.record_assessments
+    real = sp.ledger.record_ticks
 
     def crash(*_: Any, **__: Any) -> Any:
         raise RuntimeError("the process died after storing the tick")
 
-    monkeypatch.setattr(sp.ledger, "record_assessments", crash)
+    monkeypatch.setattr(sp.ledger, "record_ticks", crash)
     assert road.tick(0.0).status_code == 500
-    monkeypatch.setattr(sp.ledger, "record_assessments", real)
+    monkeypatch.setattr(sp.ledger, "record_ticks", real)
     assert assessments(api, "B") == []
     assert api.post("/v1/periods/p1/close", headers=OPERATOR).status_code == 200
     assert [a["k"] for a in assessments(api, "B")] == [0]

@@ -242,6 +242,32 @@ def test_assessment_replay_conflict_and_order(ledger: Ledger, fund) -> None:
     assert ledger.verify().clean
 
 
+def test_a_tick_in_its_drivers_own_trips_is_one_write_and_skips_a_settled_trip(
+    ledger: Ledger, fund
+) -> None:
+    """``record_ticks``: one maneuver's tick k in several periods (each driver's trip), as
+    ``record_assessments`` records each; a trip closed meanwhile takes none (None), and
+    the same call again is a replay."""
+    fund({"h1": 100, "h2": 100, "h3": 100})
+    for h in ("h1", "h2", "h3"):
+        ledger.open_period(f"trip-{h}", {h: 40})
+    ledger.close_period("trip-h3")  # h3 left the road
+    groups = {"trip-h1": [row("h1", 0.2)], "trip-h2": [row("h2", 0.9)], "trip-h3": [row("h3", 0.1)]}
+    done = ledger.record_ticks(0, 0.25, groups, maneuver_id="m-1")
+    assert done["trip-h3"] is None and done["trip-h1"] is not None and done["trip-h2"] is not None
+    assert ledger.record_ticks(0, 0.25, groups, maneuver_id="m-1") == done  # a replay
+    alone = ledger.record_assessments("trip-h1", 0, 0.25, [row("h1", 0.2)], maneuver_id="m-1")
+    assert alone == done["trip-h1"]
+    charged = {
+        h: ledger.get_period(f"trip-{h}").tolls[0].charged_tokens for h in ("h1", "h2", "h3")
+    }
+    assert charged["h1"] > charged["h2"] >= 0 and charged["h3"] == 0
+    assert [a.k for a in ledger.period_assessments("trip-h3").items] == []
+    with pytest.raises(InvalidInput):
+        ledger.record_ticks(0, 0.25, {"trip-h1": []}, maneuver_id="m-1")
+    assert ledger.verify().clean
+
+
 def test_a_period_is_a_trip_over_many_maneuvers(ledger: Ledger, fund) -> None:
     """Each maneuver numbers its ticks from 0 in the period; replays, conflicts and order
     are per maneuver; the charges of all add up within the toll, and the controller's
@@ -312,10 +338,10 @@ def test_unsettled_periods_expire_to_a_full_refund(ledger: Ledger, fund, clock) 
     ledger.open_period("short", {"h1": 30}, timeout_s=60)
     ledger.open_period("long", {"h2": 30}, timeout_s=600)
     ledger.record_assessments("short", 1, 1.0, [row("h1", 0.0)])
-    assert ledger.expire_due_periods() == []
+    assert ledger.expire_due().period_ids == []
     clock.now += 61
-    assert ledger.expire_due_periods() == ["short"]
-    assert ledger.expire_due_periods() == []
+    assert ledger.expire_due().period_ids == ["short"]
+    assert ledger.expire_due().period_ids == []
     assert available(ledger, "h1") == 100
     assert ledger.settlement("short").refunded_tokens == {"h1": 30}
     assert ledger.get_period("long").status == "open"
