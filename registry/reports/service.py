@@ -391,16 +391,8 @@ class _Statements:
     observations: str
 
 
-@functools.cache
-def _statements(paramstyle: str) -> _Statements:
-    """The three INSERTs in the driver's parameter style (``qmark`` for sqlite3,
-    ``format``/``pyformat`` for psycopg); the same SQL on both databases."""
-    mark = "?" if paramstyle == "qmark" else "%s"
-
-    def insert(table: str, columns: tuple[str, ...]) -> str:
-        marks = ", ".join(mark for _ in columns)
-        return f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({marks}) ON CONFLICT"
-
+def _assemble(insert: Callable[[str, tuple[str, ...]], str]) -> _Statements:
+    """The three INSERTs, given how one starts (``INSERT INTO t (...) ... ON CONFLICT``)."""
     updated = ", ".join(f"{name} = excluded.{name}" for name in _LATEST_COLUMNS[1:])
     return _Statements(
         latest=f"{insert(ReportRow.__tablename__, _LATEST_COLUMNS)} (vehicle_id) DO UPDATE "
@@ -409,6 +401,19 @@ def _statements(paramstyle: str) -> _Statements:
         history=f"{insert(ReportHistoryRow.__tablename__, _HISTORY_COLUMNS)} DO NOTHING",
         observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
     )
+
+
+@functools.cache
+def _statements(paramstyle: str) -> _Statements:
+    """The three INSERTs in the driver's parameter style (``qmark`` for sqlite3,
+    ``format``/``pyformat`` for psycopg), a row at a time (``executemany``)."""
+    mark = "?" if paramstyle == "qmark" else "%s"
+
+    def insert(table: str, columns: tuple[str, ...]) -> str:
+        marks = ", ".join(mark for _ in columns)
+        return f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({marks}) ON CONFLICT"
+
+    return _assemble(insert)
 
 
 _ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "text",
@@ -426,14 +431,7 @@ def _unnest_statements() -> _Statements:
             f"INSERT INTO {table} ({', '.join(columns)}) SELECT * FROM unnest({arrays}) ON CONFLICT"
         )
 
-    updated = ", ".join(f"{name} = excluded.{name}" for name in _LATEST_COLUMNS[1:])
-    return _Statements(
-        latest=f"{insert(ReportRow.__tablename__, _LATEST_COLUMNS)} (vehicle_id) DO UPDATE "
-        f"SET {updated} WHERE {ReportRow.__tablename__}.generation_time_s "
-        "< excluded.generation_time_s",
-        history=f"{insert(ReportHistoryRow.__tablename__, _HISTORY_COLUMNS)} DO NOTHING",
-        observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
-    )
+    return _assemble(insert)
 
 
 def _rows(conn: Connection, statement: str, rows: Sequence[tuple[Any, ...]]) -> None:

@@ -43,6 +43,15 @@ class Trips:
         r = self.client.post("/v1/periods", json=trip, headers=OPERATOR)
         assert r.status_code == 201, r.text
 
+    def begin(self, drivers: list[str], road: dict[str, tuple[float, float, float]]) -> None:
+        """The drivers enter, the road is as given at t = 1 s, C asks, and t_0 is ticked."""
+        for driver in drivers:
+            self.enter(driver)
+        self.road |= road
+        self.report_all(1.0)
+        assert self.request().status_code == 201
+        self.tick(0)
+
     def report_all(self, t: float) -> None:
         for vid, (x, y, v) in self.road.items():
             r = self.client.post(
@@ -158,12 +167,7 @@ def test_c_i_is_carried_by_the_driver_from_its_trip_into_the_next_maneuver(
 def test_a_driver_who_joins_is_measured_in_its_trip_one_on_none_is_planned_around(
     trips: Trips,
 ) -> None:
-    trips.enter("h1")
-    trips.enter("h2")
-    trips.road |= {"h1": (20.0, 4.0, 26.0)}
-    trips.report_all(1.0)
-    assert trips.request().status_code == 201
-    trips.tick(0)
+    trips.begin(["h1", "h2"], {"h1": (20.0, 4.0, 26.0)})
     trips.road |= {"h2": (100.0 - 2.6, 4.0, 26.0), "h3": (-20.0 - 2.6, 4.0, 26.0)}
     first = trips.tick(1)
     notes = " ".join(first["notes"])
@@ -253,12 +257,7 @@ def test_c_comes_from_the_most_recent_of_the_drivers_trips_and_joiners_carry_c_i
 def test_a_joiner_s_trip_survives_a_crash_and_a_driver_back_on_a_new_trip_pays_there(
     trips: Trips, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    trips.enter("h1")
-    trips.enter("h2")
-    trips.road |= {"h1": (20.0, 4.0, 26.0)}
-    trips.report_all(1.0)
-    assert trips.request().status_code == 201
-    trips.tick(0)
+    trips.begin(["h1", "h2"], {"h1": (20.0, 4.0, 26.0)})
     sp = _planner(trips)
     real = sp.ledger.record_ticks
 
