@@ -10,13 +10,15 @@ the path names that vehicle and the body validates as one report or a batch (the
 own models, in one ``validate_json``); it then does what the route does
 (``store_reports``) and answers as the route would: the same acknowledgement, the same
 422 and 503 bodies and headers. Anything else (no or a foreign credential, a staff token,
-a body that does not validate, not JSON, too large) goes on to the route itself with the
-body it sent, so every refusal keeps the route's exact answer. The route stays the
-documented one (OpenAPI), and its latency is measured under the route's path.
+a body not declared JSON, not JSON or that does not validate, one too large) goes on to
+the route itself with the body it sent, so every refusal keeps the route's exact answer.
+The route stays the documented one (OpenAPI), and its latency is measured under the
+route's path.
 """
 
 from __future__ import annotations
 
+import email.message
 import re
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
@@ -60,7 +62,7 @@ class FastReports:
         body, more = await _body(receive)
         replay = _replaying(body, more, receive)
         vehicle = await _vehicle(scope)
-        if vehicle is None or vehicle.vehicle_id != found.group(1) or more:
+        if vehicle is None or vehicle.vehicle_id != found.group(1) or more or not _json(scope):
             await self.app(scope, replay, send)
             return
         try:
@@ -113,6 +115,20 @@ def _replaying(body: bytes, cut: bool, receive: Receive) -> Receive:
         return {"type": "http.request", "body": body, "more_body": False}
 
     return replay
+
+
+def _json(scope: Scope) -> bool:
+    """Whether the body is declared JSON, as FastAPI reads it (``application/json`` or
+    ``application/*+json``; no content type: not JSON)."""
+    value = next((v for k, v in scope["headers"] if k == b"content-type"), None)
+    if not value:
+        return False
+    message = email.message.Message()
+    message["content-type"] = value.decode("latin-1")
+    subtype = message.get_content_subtype()
+    return message.get_content_maintype() == "application" and (
+        subtype == "json" or subtype.endswith("+json")
+    )
 
 
 async def _vehicle(scope: Scope) -> VehicleRecord | None:

@@ -36,7 +36,8 @@ def pair(tmp_path: Path) -> Iterator[list[tuple[TestClient, Tokens]]]:
 
 def _answer(client: TestClient, path: str, body: Any, headers: dict[str, str]) -> tuple:
     content = body if isinstance(body, bytes) else json.dumps(body).encode()
-    r = client.post(path, content=content, headers={**headers, "content-type": "application/json"})
+    sent = {"content-type": "application/json", **headers}
+    r = client.post(path, content=content, headers={k: v for k, v in sent.items() if v})
     shown = {k: r.headers.get(k) for k in ("retry-after", "www-authenticate", "content-type")}
     return r.status_code, r.json(), shown
 
@@ -65,7 +66,10 @@ def _cases(own: dict[str, str], other: dict[str, str]) -> list[tuple[str, Any, d
                 "position_sigma_m": 0.5, "speed_sigma_mps": 0.2}]},
             own,
         ),  # a human driver reporting what it observes: 422
-        ("/v1/vehicles/h1/reports", report(1.6), own),
+        ("/v1/vehicles/h1/reports", report(1.6), own | {"content-type": "text/plain"}),
+        ("/v1/vehicles/h1/reports", report(1.6), own | {"content-type": ""}),  # none
+        ("/v1/vehicles/h1/reports", report(1.6), own | {"content-type": "application/geo+json"}),
+        ("/v1/vehicles/h1/reports", report(1.7), own),
     ]  # fmt: skip
 
 
@@ -94,6 +98,7 @@ def test_the_fast_path_answers_every_request_as_the_route_does(
         1e8,
         1.5,
         1.6,
+        1.7,
     ]  # the requests without anything unusual took the fast path
     metrics = fast.get("/metrics").text
     assert f'route="{ROUTE},status="200"' in metrics  # measured under the route's path
