@@ -219,9 +219,7 @@ def main() -> int:
             for count in levels:
                 for target, (bases, pids) in (("echo", echo), (backend, sp)):
                     spec = {
-                        "url": bases[0],
                         "urls": bases,
-                        "server_pid": pids[0],
                         "server_pids": pids,
                         "transport": transport,
                         "vehicles": vehicles[:count],

@@ -43,7 +43,7 @@ def new_account(
     }
 
 
-def insert_missing_system_rows(conn: Connection) -> None:
+def insert_system_rows(conn: Connection) -> None:
     """The chain head and the system accounts, where they are missing."""
     if conn.execute(select(ChainHead.id).where(ChainHead.id == 1)).first() is None:
         conn.execute(

@@ -36,8 +36,7 @@ from db.base import Base
 from db.engine import make_engine
 from db.upsert import insert_or
 from ledger import checkpoints, functions, periods, queries, sealing
-from ledger.accounts import ESCROW, ISSUANCE, POOL, new_account, wallet_code
-from ledger.accounts import insert_missing_system_rows as insert_system_rows
+from ledger.accounts import ESCROW, ISSUANCE, POOL, insert_system_rows, new_account, wallet_code
 from ledger.checkpoints import Checkpoint
 from ledger.errors import (
     BatchFailed,
@@ -70,7 +69,6 @@ from ledger.schemas import (
 )
 from ledger.transfers import apply_transfer
 from ledger.validation import (
-    MAX_PARTICIPANTS,
     MAX_TICK,
     check_batch,
     check_float,
@@ -300,7 +298,7 @@ class Ledger:
     def open_trips(self, vehicle_ids: Sequence[str]) -> dict[str, list[str]]:
         """The open periods each listed driver holds a toll in and that have not passed
         their deadline (its trips), the latest opened first; a driver on none is left out."""
-        ids = [check_id(v, "vehicle_id") for v in vehicle_ids][:MAX_PARTICIPANTS]
+        ids = [check_id(v, "vehicle_id") for v in vehicle_ids]
         now = self._now_us()
         return self._read(lambda conn: queries.open_trips(conn, ids, now)) if ids else {}
 

@@ -279,8 +279,7 @@ class Maneuvers:
 
     def _check_tolls(self, period: PeriodRead, participants: list[str]) -> None:
         tolls = {t.vehicle_id for t in period.tolls}
-        vehicles = self.registry.vehicles.many([v for v in participants if v not in tolls])
-        outside = [v for v in participants if v in vehicles and vehicles[v].station_type == "HDV"]
+        outside = drivers_among(self.registry, [v for v in participants if v not in tolls])
         if outside:
             raise Conflict(
                 f"human drivers {outside} are in range but not in period {period.id!r}: "
@@ -503,32 +502,23 @@ class Maneuvers:
 
     def _catch_up(self, maneuver: ManeuverRecord, k: int, stored: StoredTick | None = None) -> None:
         """Assess stored tick k if a crash stopped the SP between storing and assessing
-        it; reads only (the tick itself only when a period lacks it)."""
+        it: when a period the tick's measured drivers are assessed in lacks it."""
         if maneuver.period_id is None and maneuver.trips is None:
             return
         if self._assessed.get(maneuver.maneuver_id, -1) >= k or not self.humans(maneuver):
             return
-        if maneuver.trips is None:  # one period: it holds tick k, or the tick is read
-            if not self._lacks(maneuver, maneuver.period_id, k):
-                return
-            stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
-        else:  # the drivers' own trips: those of the drivers the tick measured
-            stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
-            if stored is None:
-                return
-            record = TickRecord.from_dict(stored.record)
-            measured = list(record.assessment.agents) if record.assessment else []
-            trips = set(periods_of(maneuver, measured).values())
-            if not any(self._lacks(maneuver, period, k) for period in sorted(trips)):
-                return
-        if stored is not None:
-            self._assess(maneuver, TickRecord.from_dict(stored.record))
+        stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
+        if stored is None:
+            return
+        record = TickRecord.from_dict(stored.record)
+        measured = list(record.assessment.agents) if record.assessment else []
+        periods = sorted(set(periods_of(maneuver, measured).values()))
+        if any(self._lacks(maneuver, period, k) for period in periods):
+            self._assess(maneuver, record)
 
-    def _lacks(self, maneuver: ManeuverRecord, period_id: str | None, k: int) -> bool:
+    def _lacks(self, maneuver: ManeuverRecord, period_id: str, k: int) -> bool:
         """Whether the open period, before its deadline, has not recorded the maneuver's
         tick k (one past its deadline takes no charge: nothing to catch up)."""
-        if period_id is None:
-            return False
         period = self.ledger.get_period(period_id)
         if not period.is_open or period.expires_at_us <= int(self.clock() * 1_000_000):
             return False
