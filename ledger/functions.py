@@ -1,7 +1,7 @@
-"""The PostgreSQL functions of the ledger (``ledger/sql/v1/*.sql`` then ``v2/*.sql``, each
-in name order; a later version replaces some of an earlier one's functions).
+"""The PostgreSQL functions of the ledger (``ledger/sql/v1/*.sql``, then ``v2/``, ``v3/``,
+each in name order; a later version replaces some of an earlier one's functions).
 
-Migrations 0008 and 0010 create them; ``Ledger.setup()`` creates them on a PostgreSQL database
+Migrations 0008, 0010 and 0012 create them; ``Ledger.setup()`` creates them on a PostgreSQL database
 made without the migrations (``create_ledger(url)``, the tests' ``create_all``).
 """
 
@@ -11,13 +11,10 @@ from pathlib import Path
 
 from sqlalchemy import Connection, text
 
-FUNCTIONS_VERSION = 2
+FUNCTIONS_VERSION = 3
 SQL_ROOT = Path(__file__).with_name("sql")
-CHECK_FUNCTION = (
-    "ledger_record_tick(text, text, int, float8, text[], float8[], float8[], float8[],"
-    " float8[], float8[], bigint)"
-)
-"""A function of the latest version, whose presence says the set is installed."""
+VERSION_FUNCTION = "ledger_functions_version()"
+"""Installed from v3 on: the version of the set in the database."""
 
 
 def functions_sql() -> str:
@@ -30,8 +27,12 @@ def functions_sql() -> str:
 
 
 def installed(conn: Connection) -> bool:
-    found = conn.execute(text("SELECT to_regprocedure(:name)"), {"name": CHECK_FUNCTION}).scalar()
-    return found is not None
+    """Whether the database holds this version of the set (or a later one)."""
+    found = conn.execute(text("SELECT to_regprocedure(:name)"), {"name": VERSION_FUNCTION})
+    if found.scalar() is None:
+        return False
+    version = conn.execute(text("SELECT ledger_functions_version()")).scalar()
+    return version is not None and int(version) >= FUNCTIONS_VERSION
 
 
 def install(conn: Connection) -> None:

@@ -198,7 +198,9 @@ class Assessment(Base):
 
     seq: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
     tx_id: Mapped[int] = mapped_column(BigInteger)
-    period_id: Mapped[str] = mapped_column(ForeignKey("ledger_periods.id"))
+    period_id: Mapped[str] = mapped_column(String(ID_LENGTH))
+    """No foreign key (migration 0012): a tick is written under its period's row lock, a
+    period is never deleted, and ``verify()`` checks each row's toll in its period."""
     vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH))
     maneuver_id: Mapped[str] = mapped_column(String(ID_LENGTH), server_default="")
     """The maneuver whose tick k this is ("" for a tick of no maneuver): a period is a

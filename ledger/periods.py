@@ -15,6 +15,7 @@ This is the SQLite path; ``ledger/sql/v1/`` does the same on PostgreSQL.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -410,6 +411,21 @@ def _mark_resolved(tx: WriteTx, period_id: str, status: str) -> None:
     )
 
 
+def _plain_row(raw: AssessmentRow) -> AssessmentRow | None:
+    """The row as ``check_rows`` would give it, when its values are floats in range (as
+    the planner's always are), or None: the per-field checks then say what is wrong."""
+    c, m, mb, p, e = (raw.individual_cost, raw.compliance, raw.compliance_avg,
+                      raw.compliance_probability, raw.error)  # fmt: skip
+    if not (type(c) is type(m) is type(mb) is type(p) is type(e) is float):
+        return None
+    if not (-MAX_ABS_COST <= c <= MAX_ABS_COST and 0.0 <= m <= 1.0 and 0.0 <= mb <= 1.0
+            and 0.0 <= p <= 1.0 and 0.0 <= e < math.inf):  # fmt: skip
+        return None  # NaN fails every comparison
+    vehicle_id = check_id(raw.vehicle_id, "vehicle_id")
+    # + 0.0 as check_float: -0.0 is stored and hashed as 0.0
+    return AssessmentRow(vehicle_id, c + 0.0, m + 0.0, mb + 0.0, p + 0.0, e + 0.0)
+
+
 def check_rows(rows: Sequence[AssessmentRow | Mapping[str, Any]]) -> list[AssessmentRow]:
     """The rows of one tick, validated (see ``ledger.validation``)."""
     if isinstance(rows, str | bytes) or not isinstance(rows, Sequence):
@@ -422,6 +438,10 @@ def check_rows(rows: Sequence[AssessmentRow | Mapping[str, Any]]) -> list[Assess
             raw = AssessmentRow.from_mapping(raw)
         if not isinstance(raw, AssessmentRow):
             raise InvalidInput(f"not an assessment row: {raw!r}")
+        fast = _plain_row(raw)
+        if fast is not None:
+            checked.append(fast)
+            continue
         checked.append(
             AssessmentRow(
                 vehicle_id=check_id(raw.vehicle_id, "vehicle_id"),

@@ -7,6 +7,8 @@ COMMIT to send, and nothing is held between round trips. The functions
 ``ledger.errors`` class name in HINT on an expected failure; ``_translate`` turns that
 back into the exception. A transient failure (lost connection, deadlock, serialization)
 is retried a bounded number of times: every operation is idempotent by its key.
+Arrays go in the binary format (``%(name)b``): a tick's six arrays cost the client a
+sixth of the text format's time, and a float arrives as its exact bits.
 """
 
 from __future__ import annotations
@@ -43,24 +45,24 @@ _ERRORS: dict[str, type[StoreError]] = {
 }
 
 _APPLY = (
-    "SELECT * FROM ledger_apply_transfers(%(ids)s::text[], %(kinds)s::text[],"
-    " %(debits)s::text[], %(credits)s::text[], %(amounts)s::bigint[], %(pendings)s::text[],"
-    " %(timeouts)s::bigint[], %(now)s, %(max)s)"
+    "SELECT * FROM ledger_apply_transfers(%(ids)b::text[], %(kinds)b::text[],"
+    " %(debits)b::text[], %(credits)b::text[], %(amounts)b::bigint[], %(pendings)b::text[],"
+    " %(timeouts)b::bigint[], %(now)s, %(max)s)"
 )
 _APPLY_ONE = (
     "SELECT * FROM ledger_apply_one(%(id)s, %(kind)s, %(debit)s, %(credit)s, %(amount)s,"
     " %(pending)s, %(timeout)s, %(now)s, %(max)s)"
 )
 _OPEN = (
-    "SELECT * FROM ledger_open_period(%(period)s, %(vehicles)s::text[], %(tolls)s::bigint[],"
+    "SELECT * FROM ledger_open_period(%(period)s, %(vehicles)b::text[], %(tolls)b::bigint[],"
     " %(fraction)s, %(exponent)s, %(weight)s, %(redistribute)s, %(timeout)s, %(now)s,"
     " %(max)s)"
 )
 _TICK = (
     "SELECT * FROM ledger_record_tick(%(period)s, %(maneuver)s, %(k)s, %(cost)s,"
-    " %(vehicles)s::text[],"
-    " %(c)s::float8[], %(m)s::float8[], %(mbar)s::float8[], %(p)s::float8[],"
-    " %(e)s::float8[], %(now)s)"
+    " %(vehicles)b::text[],"
+    " %(c)b::float8[], %(m)b::float8[], %(mbar)b::float8[], %(p)b::float8[],"
+    " %(e)b::float8[], %(now)s)"
 )
 _CLOSE = "SELECT * FROM ledger_close_period(%(period)s, %(now)s, %(max)s)"
 _EXPIRE = "SELECT * FROM ledger_expire_period(%(period)s, %(now)s, %(max)s)"

@@ -15,11 +15,11 @@ Checks, in order, and reports the first mismatch (and up to 20 in all):
    journal order, each transfer's balances-after equal the recomputed running
    balances, no account but issuance is overdrawn, and over all accounts
    sum(debits) = sum(credits), pending and posted;
-4. every period: the charges stored per toll equal the sum of its assessment
-   charges and stay within the toll, no assessment is dated at or past the
-   deadline, a closed period posted exactly the charges and voided the rest before
-   its deadline, an expired one released every toll, an open one left its tolls
-   pending.
+4. every period: every assessment belongs to a toll of its period, the charges
+   stored per toll equal the sum of its assessment charges and stay within the
+   toll, no assessment is dated at or past the deadline, a closed period posted
+   exactly the charges and voided the rest before its deadline, an expired one
+   released every toll, an open one left its tolls pending.
 
 What it proves: rows in sealed blocks cannot have been changed, removed, added or
 reordered unless every later block hash was recomputed too; with signed checkpoints
@@ -315,7 +315,9 @@ def _check_periods(
     statuses = {period_id: row.status for period_id, row in periods.items()}
     _check_deadlines(periods, assessments, findings)
     collected: dict[str, int] = defaultdict(int)
+    tolls = set()
     for toll in conn.execute(select(TOLL).order_by(TOLL.c.period_id, TOLL.c.vehicle_id)):
+        tolls.add((toll.period_id, toll.vehicle_id))
         name = f"toll {toll.period_id}/{toll.vehicle_id}"
         if toll.charged_tokens != charges[(toll.period_id, toll.vehicle_id)]:
             findings.add(f"{name}: charged {toll.charged_tokens}, assessments sum to "
@@ -334,6 +336,8 @@ def _check_periods(
             findings.add(f"{name}: period {status} expects {expected}, found {actual}")
         if status == PeriodStatus.CLOSED:
             collected[toll.period_id] += toll.charged_tokens
+    for period_id, vehicle_id in sorted(charges.keys() - tolls):
+        findings.add(f"assessment of {vehicle_id} in {period_id}: no such toll")
     for period_id, tokens in sorted(collected.items()):
         if pool_moves.get(f"{period_id}:pool", 0) != tokens:
             findings.add(f"period {period_id}: {tokens} tokens charged, "

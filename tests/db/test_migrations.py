@@ -378,3 +378,49 @@ def test_0011_keeps_maneuvers_in_their_period_and_refuses_to_drop_drivers_trips(
         assert kept == '{"h": "trip-h"}' and column
     finally:
         engine.dispose()
+
+
+def test_0012_drops_the_tick_rows_key_to_periods_and_back(empty_url: str) -> None:
+    """0012 drops ``ledger_assessments``' foreign key (and, on PostgreSQL, installs v3's
+    ``ledger_record_tick``); the rows, their hashes and verify() hold both ways."""
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0011")
+    engine = make_engine(empty_url)
+    row = {"vehicle_id": "h1", "individual_cost": 0.1, "compliance": 0.5,
+           "compliance_avg": 0.5, "compliance_probability": 0.4, "error": 0.2}  # fmt: skip
+
+    def keys() -> list[str]:
+        engine.dispose()  # SQLite: a connection from before the migration reads a stale list
+        with engine.connect() as conn:
+            found = inspect(conn).get_foreign_keys("ledger_assessments")
+        return [key["referred_table"] for key in found]
+
+    def version() -> int | None:
+        if engine.dialect.name != "postgresql":
+            return None
+        with engine.connect() as conn:
+            if conn.execute(text("SELECT to_regprocedure('ledger_functions_version()')")).scalar():
+                return int(conn.execute(text("SELECT ledger_functions_version()")).scalar_one())
+        return 0
+
+    try:
+        ledger = Ledger(engine)
+        ledger.setup()
+        ledger.create_wallet("h1")
+        ledger.top_up("h1", 100, transfer_id="t-1")
+        ledger.open_period("P", {"h1": 50})
+        ledger.record_assessments("P", 0, 0.2, [row], maneuver_id="m-1")
+        assert keys() == ["ledger_periods"]
+        command.upgrade(config, "head")
+        assert keys() == [] and version() in (None, 3)
+        ledger = Ledger(engine)
+        ledger.record_assessments("P", 1, 0.3, [row], maneuver_id="m-1")
+        assert ledger.verify().clean
+        command.downgrade(config, "0011")
+        assert keys() == ["ledger_periods"] and version() in (None, 0)
+        ledger = Ledger(engine)
+        ledger.record_assessments("P", 2, 0.4, [row], maneuver_id="m-1")  # v2's function
+        assert ledger.verify().clean
+        assert [a.k for a in ledger.period_assessments("P").items] == [0, 1, 2]
+    finally:
+        engine.dispose()

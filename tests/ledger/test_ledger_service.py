@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from sqlalchemy import text, update
+from sqlalchemy import select, text, update
 from sqlalchemy.exc import IntegrityError
 
 from db.engine import make_engine
@@ -21,7 +21,9 @@ from ledger.errors import (
     PeriodClosed,
     Unavailable,
 )
+from ledger.journal import assessment_hash
 from ledger.models import Account, Transfer
+from ledger.queries import ASSESSMENT
 from ledger.rules import ChargeRule
 from ledger.schemas import AssessmentRow
 from ledger.service import ESCROW, ISSUANCE, POOL, Ledger
@@ -458,6 +460,22 @@ def test_verify_finds_a_deleted_unsealed_row_by_the_balances(ledger: Ledger, eng
     report = ledger.verify()
     assert not report.clean and report.unsealed_rows == 1
     assert report.first_mismatch.startswith("transfer x-2: balances after are")
+
+
+def test_verify_finds_an_assessment_of_no_toll(ledger: Ledger, engine, fund) -> None:
+    """A row moved to a period that holds no toll of its driver, its hash recomputed:
+    no key refuses it (0012), verify() does."""
+    fund({"h1": 100, "h2": 100})
+    ledger.open_period("p1", {"h1": 10})
+    ledger.open_period("p2", {"h2": 10})
+    ledger.record_assessments("p1", 1, 0.0, [row("h1", 1.0)])
+    with engine.begin() as conn:
+        stored = dict(conn.execute(select(ASSESSMENT)).mappings().one())
+        stored["period_id"] = "p2"
+        conn.execute(update(ASSESSMENT).where(ASSESSMENT.c.seq == stored["seq"])
+                     .values(period_id="p2", hash=assessment_hash(stored)))  # fmt: skip
+    report = ledger.verify()
+    assert report.mismatches == ["assessment of h1 in p2: no such toll"]
 
 
 def test_negative_zero_floats_keep_the_chain_verifiable(ledger: Ledger, fund) -> None:
