@@ -60,6 +60,13 @@ _PRUNE_OBSERVATIONS = delete(ObservationRow).where(
     ObservationRow.generation_time_s < bindparam("b_before_s"),
 )
 
+_PG_PRUNE = (
+    "DELETE FROM {table} t USING unnest(%b::text[], %b::float8[]) AS u(vehicle_id, before_s)"
+    " WHERE t.{vehicle} = u.vehicle_id AND t.generation_time_s < u.before_s"
+)
+_PG_PRUNE_HISTORY = _PG_PRUNE.format(table=ReportHistoryRow.__tablename__, vehicle="vehicle_id")
+_PG_PRUNE_OBSERVATIONS = _PG_PRUNE.format(table=ObservationRow.__tablename__, vehicle="observer_id")
+
 
 @dataclass
 class _Stored:
@@ -84,7 +91,7 @@ def _record(row: Any) -> StateReport:
 
 _PG_STORED = (
     "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
-    " WHERE vehicle_id = ANY(%s)"
+    " WHERE vehicle_id = ANY(%b::text[])"
 )
 
 
@@ -212,7 +219,11 @@ class ReportStore:
         ]
         if rows:
             run(statements.latest, rows)
-        if pruned:
+        if pruned and postgres:  # one statement a table, each vehicle's bound an array
+            columns = ([p["b_vehicle_id"] for p in pruned], [p["b_before_s"] for p in pruned])
+            conn.exec_driver_sql(_PG_PRUNE_HISTORY, columns)
+            conn.exec_driver_sql(_PG_PRUNE_OBSERVATIONS, columns)
+        elif pruned:
             conn.execute(_PRUNE_HISTORY, pruned)
             conn.execute(_PRUNE_OBSERVATIONS, pruned)
         if history:
@@ -426,7 +437,7 @@ def _unnest_statements() -> _Statements:
     an array (``unnest`` keeps the arrays' order, so rows lock in vehicle order)."""
 
     def insert(table: str, columns: tuple[str, ...]) -> str:
-        arrays = ", ".join(f"%s::{_ARRAY_TYPES.get(c, 'float8')}[]" for c in columns)
+        arrays = ", ".join(f"%b::{_ARRAY_TYPES.get(c, 'float8')}[]" for c in columns)
         return (
             f"INSERT INTO {table} ({', '.join(columns)}) SELECT * FROM unnest({arrays}) ON CONFLICT"
         )

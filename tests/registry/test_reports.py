@@ -11,6 +11,7 @@ from sqlalchemy import Engine, create_engine, event, func, insert, select
 from registry import REPORT_HISTORY_S, ClockBounds, Outcome, Registry, StateReport
 from registry.reports import service as reports_service
 from registry.reports.models import ReportHistoryRow, ReportRow
+from registry.reports.records import Observation
 
 STORED, STALE = Outcome.STORED, Outcome.STALE
 
@@ -51,6 +52,29 @@ def test_history_keeps_recent_reports_and_ignores_late_ones(engine: Engine) -> N
     with engine.connect() as conn:
         rows = conn.execute(select(func.count()).select_from(ReportHistoryRow)).scalar_one()
     assert rows == len(kept)
+
+
+def test_observations_are_pruned_with_their_observers_history(engine: Engine) -> None:
+    """Two observers' observations, each pruned to the window as their history is (on
+    PostgreSQL one statement for all the vehicles of a batch)."""
+    registry = Registry(engine)
+    for vehicle_id in ("C", "D", "B"):
+        registry.vehicles.register(vehicle_id, "CAV", vehicle_id * 64, 2**62)
+    seen = Observation("B", 10.0, 4.0, 25.0, 0.5, 0.2)
+    for n in range(0, 151):  # 15 s at 10 Hz, both observers in every batch
+        t = round(0.1 * n, 1)
+        registry.reports.record(
+            [StateReport(v, t, 25.0 * t, 0.0, 0.0, 25.0, 0.0, (seen,)) for v in ("C", "D")]
+        )
+    kept = registry.reports.observations_between(["B"], 0.0, 100.0)["B"]
+    for observer in ("C", "D"):
+        times = [o.generation_time_s for o in kept if o.observer_id == observer]
+        assert 15.0 - REPORT_HISTORY_S - 1.0 <= min(times) <= 15.0 - REPORT_HISTORY_S
+        assert max(times) == 15.0
+    history = registry.reports.between(["C", "D"], 0.0, 100.0)
+    assert {v: len(r) for v, r in history.items()} == {
+        o: len([k for k in kept if k.observer_id == o]) for o in ("C", "D")
+    }
 
 
 def test_a_report_another_process_stored_meanwhile_is_no_error(engine: Engine) -> None:
