@@ -38,7 +38,10 @@ def make_engine(
     ``pool_size`` connections at most (no overflow: a service sizes its worker threads to
     it); waiting longer than ``pool_timeout_s`` for one fails (``db.errors.Unavailable``).
     On PostgreSQL every connection gets ``lock_timeout`` and ``statement_timeout`` (a
-    stalled writer elsewhere makes statements fail in bounded time instead of piling up).
+    stalled writer elsewhere makes statements fail in bounded time instead of piling up),
+    and ``jit = off``: the project's statements are short, and a plan whose cost the
+    planner overestimates (a prune of many vehicles' history, measured) was compiled for
+    150 ms before it ran for 10.
     """
     parsed = make_url(url)
     backend = parsed.get_backend_name()
@@ -62,7 +65,7 @@ def make_engine(
 def _configure_postgresql(
     engine: Engine, lock_timeout_ms: int | None, statement_timeout_ms: int | None
 ) -> None:
-    settings = [
+    settings = ["SET jit = off"] + [
         f"SET {name} = {int(value)}"
         for name, value in (
             ("lock_timeout", lock_timeout_ms),
@@ -70,8 +73,6 @@ def _configure_postgresql(
         )
         if value is not None
     ]
-    if not settings:
-        return
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection: Any, _record: Any) -> None:

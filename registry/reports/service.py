@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -60,13 +61,6 @@ _PRUNE_OBSERVATIONS = delete(ObservationRow).where(
     ObservationRow.generation_time_s < bindparam("b_before_s"),
 )
 
-_PG_PRUNE = (
-    "DELETE FROM {table} t USING unnest(%b::text[], %b::float8[]) AS u(vehicle_id, before_s)"
-    " WHERE t.{vehicle} = u.vehicle_id AND t.generation_time_s < u.before_s"
-)
-_PG_PRUNE_HISTORY = _PG_PRUNE.format(table=ReportHistoryRow.__tablename__, vehicle="vehicle_id")
-_PG_PRUNE_OBSERVATIONS = _PG_PRUNE.format(table=ObservationRow.__tablename__, vehicle="observer_id")
-
 
 @dataclass
 class _Stored:
@@ -75,6 +69,14 @@ class _Stored:
     time_s: float
     received_s: float
     history_at_s: float | None
+
+
+def _second(vehicle_id: str, time_s: float) -> int:
+    """The second of the vehicle's clock that ``time_s`` falls in, each vehicle's seconds
+    starting at a phase of its own: a fleet reporting on one grid crosses its whole
+    seconds together, and pruning every history in one batch cost that batch 15-50 ms
+    (measured at 200 vehicles); spread out, each batch prunes a few."""
+    return math.floor(time_s + (zlib.crc32(vehicle_id.encode()) % 1000) / 1000)
 
 
 def _record(row: Any) -> StateReport:
@@ -215,15 +217,11 @@ class ReportStore:
         pruned = [
             {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
             for v in order
-            if v in before and math.floor(latest[v].generation_time_s) > math.floor(before[v])
+            if v in before and _second(v, latest[v].generation_time_s) > _second(v, before[v])
         ]
         if rows:
             run(statements.latest, rows)
-        if pruned and postgres:  # one statement a table, each vehicle's bound an array
-            columns = ([p["b_vehicle_id"] for p in pruned], [p["b_before_s"] for p in pruned])
-            conn.exec_driver_sql(_PG_PRUNE_HISTORY, columns)
-            conn.exec_driver_sql(_PG_PRUNE_OBSERVATIONS, columns)
-        elif pruned:
+        if pruned:  # one range of the key per vehicle (a join over arrays scans the table)
             conn.execute(_PRUNE_HISTORY, pruned)
             conn.execute(_PRUNE_OBSERVATIONS, pruned)
         if history:
