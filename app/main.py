@@ -53,6 +53,7 @@ from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
 from ledger.service import Ledger
 from registry import ClockBounds, Registry
+from registry.reports.loop_writes import LoopWrites
 from sim.scenario import load_scenario
 from wire.schemas import HealthRead, ReadyRead
 
@@ -105,6 +106,15 @@ def replica_name(settings: Settings) -> str:
     return settings.replica_id or f"{socket.gethostname()}-{os.getpid()}"
 
 
+def _report_writer(settings: Settings, registry: Registry) -> ReportWriter:
+    on_loop = settings.report_writes == "loop" and registry.engine.dialect.name == "postgresql"
+    return ReportWriter(
+        registry.reports.record,
+        retry_after_s=settings.report_retry_after_s,
+        on_loop=LoopWrites(registry.reports) if on_loop else None,
+    )
+
+
 def create_app(settings: Settings | None = None, clock: Callable[[], float] = time.time) -> FastAPI:
     settings = settings or get_settings()
     check_single_worker()
@@ -126,9 +136,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             ledger, registry = _stores(engine, settings, clock)
             app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
             app.state.head_revision = head_revision(settings.database_url)
-            app.state.report_writer = writer = ReportWriter(
-                registry.reports.record, retry_after_s=settings.report_retry_after_s
-            )
+            app.state.report_writer = writer = _report_writer(settings, registry)
             sp.maneuvers.heard = writer.heard
             app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
             hub: Hub = app.state.hub

@@ -2,7 +2,8 @@
 what the service cannot store in time.
 
 At 10 Hz per vehicle, a transaction per report spends its time committing. The writer
-queues the reports of all connections and writes them in batches (at most
+queues the reports of all connections and writes them in batches (in a worker thread, or
+on PostgreSQL on the event loop itself: ``registry.reports.loop_writes``) (at most
 ``MAX_BATCH_REPORTS`` reports, gathered for ``max_wait_s``); every caller is answered only
 after its batch is committed, so an acknowledged report is stored (on PostgreSQL, see
 ``registry.reports.service`` for what a database crash can still lose).
@@ -27,6 +28,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from typing import Protocol
 
 from fastapi.concurrency import run_in_threadpool
 
@@ -35,6 +37,16 @@ from app.threads import Inflight
 from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 
 Write = Callable[[Sequence[StateReport]], list[Outcome]]
+
+
+class LoopWrite(Protocol):
+    """A batch written on the event loop (``registry.reports.loop_writes.LoopWrites``)."""
+
+    async def record(self, reports: Sequence[StateReport]) -> list[Outcome]: ...
+
+    async def close(self) -> None: ...
+
+
 MAX_QUEUED = 10_000
 """Reports waiting for a write, at most, whatever the measured rate."""
 LAG_PROBE_S = 0.01
@@ -54,8 +66,11 @@ class ReportWriter:
         retry_after_s: float = 1.0,
         queue_delay_max_s: float = 0.02,
         loop_lag_max_s: float = 0.02,
+        on_loop: LoopWrite | None = None,
     ) -> None:
         self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
+        self.on_loop = on_loop
+        """When given, the batches are written on the event loop, not in a worker thread."""
         self.max_queued, self.queue_delay_max_s = max_queued, queue_delay_max_s
         self.loop_lag_max_s = loop_lag_max_s
         self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]]]] = deque()
@@ -89,6 +104,8 @@ class ReportWriter:
                 pass
         self._tasks = []
         await self._threads.drain()  # a batch under way is written with its connection
+        if self.on_loop is not None:
+            await self.on_loop.close()
 
     def capacity(self) -> int:
         """How many reports may wait: what the writer stores within ``queue_delay_max_s``
@@ -161,7 +178,10 @@ class ReportWriter:
             batch = [report for reports, _ in items for report in reports]
             started = time.perf_counter()
             try:
-                stored = await self._threads.run(self.write, batch)
+                if self.on_loop is not None:
+                    stored = await self.on_loop.record(batch)
+                else:
+                    stored = await self._threads.run(self.write, batch)
             except Exception as exc:  # noqa: BLE001 - every waiting caller gets the error
                 for _, future in items:
                     if not future.done():

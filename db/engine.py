@@ -8,8 +8,10 @@ never blocks writers). PostgreSQL uses READ COMMITTED.
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
+import psycopg
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 
@@ -19,6 +21,7 @@ READ_ONLY_OPTION = "store_read_only"
 """Execution option that marks a connection's transactions as read-only."""
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+_SESSION_SETTINGS: weakref.WeakKeyDictionary[Engine, list[str]] = weakref.WeakKeyDictionary()
 
 
 def is_sqlite(engine: Engine) -> bool:
@@ -73,6 +76,7 @@ def _configure_postgresql(
         )
         if value is not None
     ]
+    _SESSION_SETTINGS[engine] = settings
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection: Any, _record: Any) -> None:
@@ -102,3 +106,18 @@ def _configure_sqlite(engine: Engine) -> None:
             connection.exec_driver_sql("BEGIN")
         else:
             connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+
+async def connect_async(engine: Engine) -> psycopg.AsyncConnection[Any]:
+    """A connection of psycopg's own to the PostgreSQL database of ``engine``, for code
+    that runs on the event loop, with the same arguments and session settings as the
+    engine's connections."""
+    if engine.dialect.name != "postgresql":
+        raise InvalidInput("an event-loop connection is for PostgreSQL only")
+    _, arguments = engine.dialect.create_connect_args(engine.url)
+    connection = await psycopg.AsyncConnection.connect(**arguments)
+    async with connection.cursor() as cursor:
+        for statement in _SESSION_SETTINGS.get(engine, []):
+            await cursor.execute(statement)
+    await connection.commit()
+    return connection

@@ -80,13 +80,18 @@ def write(
 def _reason(exc: DBAPIError) -> str:
     """What went wrong, in a few words and without the statement or its parameters."""
     sqlstate = getattr(exc.orig, "sqlstate", None)
+    return reason(sqlstate, exc.connection_invalidated, type(exc.orig).__name__)
+
+
+def reason(sqlstate: str | None, connection_lost: bool, error_name: str) -> str:
+    """A driver's failure in a few words (``_reason``, and the event loop's writes)."""
     if sqlstate == "57014":
         return "a statement took longer than the statement timeout"
     if sqlstate == "55P03":
         return "a lock was not granted within the lock timeout"
-    if exc.connection_invalidated:
+    if connection_lost:
         return "the connection was lost"
-    return type(exc.orig).__name__
+    return error_name
 
 
 def transient(exc: DBAPIError) -> bool:

@@ -32,7 +32,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, Engine, bindparam, delete, func, or_, select
+from sqlalchemy import Connection, Engine, delete, func, or_, select
 
 from db import transactions
 from registry.reports.models import ObservationRow, ReportHistoryRow, ReportRow
@@ -51,19 +51,11 @@ _OBSERVED = ("x_m", "y_m", "speed_mps", "sigma_position_m", "sigma_speed_mps")
 _LATEST_COLUMNS = ("vehicle_id", *_FIELDS, "received_at_us", "history_at_s")
 _HISTORY_COLUMNS = ("vehicle_id", *_FIELDS)
 _OBSERVATION_COLUMNS = ("observer_id", "observed_id", "generation_time_s", *_OBSERVED)
-_ASYNC_COMMIT = "SET LOCAL synchronous_commit = off"
-_PRUNE_HISTORY = delete(ReportHistoryRow).where(
-    ReportHistoryRow.vehicle_id == bindparam("b_vehicle_id"),
-    ReportHistoryRow.generation_time_s < bindparam("b_before_s"),
-)
-_PRUNE_OBSERVATIONS = delete(ObservationRow).where(
-    ObservationRow.observer_id == bindparam("b_vehicle_id"),
-    ObservationRow.generation_time_s < bindparam("b_before_s"),
-)
+ASYNC_COMMIT = "SET LOCAL synchronous_commit = off"
 
 
 @dataclass
-class _Stored:
+class Stored:
     """What is stored of a vehicle before this batch (and what the batch changes)."""
 
     time_s: float
@@ -91,18 +83,18 @@ def _record(row: Any) -> StateReport:
     )
 
 
-_PG_STORED = (
+PG_STORED = (
     "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
     " WHERE vehicle_id = ANY(%b::text[])"
 )
 
 
-def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, _Stored]:
+def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, Stored]:
     """Each listed vehicle's latest stored report time, when it arrived, its history mark."""
-    found: dict[str, _Stored] = {}
+    found: dict[str, Stored] = {}
     if conn.dialect.name == "postgresql":  # one array parameter, not a list of them
-        for v, t, received_us, mark in conn.exec_driver_sql(_PG_STORED, (vehicle_ids,)):
-            found[v] = _Stored(t, received_us / 1e6, mark)
+        for v, t, received_us, mark in conn.exec_driver_sql(PG_STORED, (vehicle_ids,)):
+            found[v] = Stored(t, received_us / 1e6, mark)
         return found
     for start in range(0, len(vehicle_ids), _IN_CHUNK):
         chunk = vehicle_ids[start : start + _IN_CHUNK]
@@ -113,15 +105,24 @@ def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, _Stored]:
             ReportRow.history_at_s,
         ).where(ReportRow.vehicle_id.in_(chunk))
         for row in conn.execute(query):
-            found[row.vehicle_id] = _Stored(
+            found[row.vehicle_id] = Stored(
                 row.generation_time_s, row.received_at_us / 1e6, row.history_at_s
             )
     return found
 
 
-def _road_clock_s(conn: Connection, bounds: ClockBounds, now_s: float) -> float | None:
+PG_ROAD_CLOCK = (
+    "SELECT max(generation_time_s + %s * ((%s - received_at_us) / 1e6)) FROM sp_reports"
+    " WHERE received_at_us >= %s"
+)
+"""``_road_clock_s`` as one statement (rate_max, now in µs, since in µs)."""
+
+
+def _road_clock_s(conn: Connection, bounds: ClockBounds | None, now_s: float) -> float | None:
     """The road's clock now: the newest report received within the first-report window,
     carried to now at the highest clock rate (None when nobody reported lately)."""
+    if bounds is None:
+        return None
     since_us = int((now_s - bounds.first_window_s) * 1e6)
     carried = ReportRow.generation_time_s + bounds.rate_max * (
         (now_s * 1e6 - ReportRow.received_at_us) / 1e6
@@ -145,31 +146,40 @@ class ReportStore:
         self.history_spacing_s = history_spacing_s
         self.bounds = bounds
 
+    def now_s(self) -> float:
+        return self._clock()
+
     def record(self, reports: Sequence[StateReport]) -> list[Outcome]:
-        """Store each report unless it is stale or implausible; one outcome per report."""
+        """Store each report unless it is stale or implausible; one outcome per report
+        (``registry.reports.loop_writes`` does the same on the event loop)."""
 
         def write(conn: Connection) -> list[Outcome]:
-            if conn.dialect.name == "postgresql":
-                conn.exec_driver_sql(_ASYNC_COMMIT)
+            postgres = conn.dialect.name == "postgresql"
+            if postgres:
+                conn.exec_driver_sql(ASYNC_COMMIT)
             now_s = self._clock()
             stored = _stored(conn, sorted({r.vehicle_id for r in reports}))
             before = {v: s.time_s for v, s in stored.items()}
-            outcomes, latest, history = self._sort_out(conn, reports, stored, now_s)
-            self._write(conn, latest, history, stored, before, now_s)
+            road_s = functools.partial(_road_clock_s, conn, self.bounds, now_s)
+            outcomes, latest, history = self.sort_out(road_s, reports, stored, now_s)
+            statements = pg_statements() if postgres else _statements("qmark")
+            for sql, params in writes(statements, latest, history, stored, before, now_s):
+                conn.exec_driver_sql(sql, params)
             return outcomes
 
         return transactions.write(self.engine, write)
 
-    def _sort_out(
+    def sort_out(
         self,
-        conn: Connection,
+        road_clock_s: Callable[[], float | None],
         reports: Sequence[StateReport],
-        stored: dict[str, _Stored],
+        stored: dict[str, Stored],
         now_s: float,
     ) -> tuple[list[Outcome], dict[str, StateReport], list[StateReport]]:
         """Each report's outcome, the newest plausible report per vehicle, and the reports
-        the history keeps (one per ``history_spacing_s``)."""
-        road_s: list[float | None] = []  # looked up once, only for a first report
+        the history keeps (one per ``history_spacing_s``); ``stored`` is updated to what
+        the batch stores. ``road_clock_s`` is asked at most once, for a first report."""
+        road_s: list[float | None] = []
         latest: dict[str, StateReport] = {}
         outcomes: list[Outcome] = []
         history: list[StateReport] = []
@@ -181,7 +191,7 @@ class ReportStore:
                 continue
             if self.bounds is not None:
                 if previous is None and not road_s:
-                    road_s.append(_road_clock_s(conn, self.bounds, now_s))
+                    road_s.append(road_clock_s())
                 plausible = (
                     self.bounds.allows_first(road_s[0], t)
                     if previous is None
@@ -196,45 +206,8 @@ class ReportStore:
             if mark is None or t >= mark + self.history_spacing_s:
                 history.append(report)
                 mark = t
-            stored[report.vehicle_id] = _Stored(t, now_s, mark)
+            stored[report.vehicle_id] = Stored(t, now_s, mark)
         return outcomes, latest, history
-
-    def _write(
-        self,
-        conn: Connection,
-        latest: dict[str, StateReport],
-        history: list[StateReport],
-        stored: dict[str, _Stored],
-        before: dict[str, float],
-        now_s: float,
-    ) -> None:
-        now_us = int(now_s * 1_000_000)
-        order = sorted(latest)  # vehicle order: two writers lock rows in the same order
-        postgres = conn.dialect.name == "postgresql"
-        statements = _unnest_statements() if postgres else _statements(conn.dialect.paramstyle)
-        run = functools.partial(_columns if postgres else _rows, conn)
-        rows = [(*_row(latest[v]), now_us, stored[v].history_at_s) for v in order]
-        pruned = [
-            {"b_vehicle_id": v, "b_before_s": latest[v].generation_time_s - REPORT_HISTORY_S}
-            for v in order
-            if v in before and _second(v, latest[v].generation_time_s) > _second(v, before[v])
-        ]
-        if rows:
-            run(statements.latest, rows)
-        if pruned:  # one range of the key per vehicle (a join over arrays scans the table)
-            conn.execute(_PRUNE_HISTORY, pruned)
-            conn.execute(_PRUNE_OBSERVATIONS, pruned)
-        if history:
-            history_rows = sorted(_row(r) for r in history)  # by vehicle, then time
-            run(statements.history, history_rows)
-        observations = [
-            (r.vehicle_id, o.observed_id, r.generation_time_s, o.x_m, o.y_m, o.speed_mps,
-             o.sigma_position_m, o.sigma_speed_mps)
-            for r in history
-            for o in r.observations
-        ]  # fmt: skip
-        if observations:
-            run(statements.observations, sorted(observations))
 
     def latest(self, vehicle_ids: Sequence[str] | None = None) -> dict[str, StateReport]:
         """The latest report of each listed vehicle (of every vehicle without a list)."""
@@ -393,28 +366,81 @@ def _observations(
     return found
 
 
+def writes(
+    statements: Statements,
+    latest: dict[str, StateReport],
+    history: list[StateReport],
+    stored: dict[str, Stored],
+    before: dict[str, float],
+    now_s: float,
+) -> list[tuple[str, Any]]:
+    """A batch's statements, each with its parameters: a tuple of column arrays for one
+    statement (PostgreSQL's ``unnest``), a list of rows for ``executemany``."""
+    now_us = int(now_s * 1_000_000)
+    order = sorted(latest)  # vehicle order: two writers lock rows in the same order
+    found: list[tuple[str, Any]] = []
+
+    def add(statement: str, rows: list[tuple[Any, ...]]) -> None:
+        if rows:
+            found.append((statement, statements.parameters(rows)))
+
+    add(statements.latest, [(*_row(latest[v]), now_us, stored[v].history_at_s) for v in order])
+    pruned = [
+        (v, latest[v].generation_time_s - REPORT_HISTORY_S)
+        for v in order
+        if v in before and _second(v, latest[v].generation_time_s) > _second(v, before[v])
+    ]
+    if pruned:  # one range of the key per vehicle (a join over arrays scans the table)
+        found += [(statements.prune_history, pruned), (statements.prune_observations, pruned)]
+    add(statements.history, sorted(_row(r) for r in history))  # by vehicle, then time
+    observations = [
+        (r.vehicle_id, o.observed_id, r.generation_time_s, o.x_m, o.y_m, o.speed_mps,
+         o.sigma_position_m, o.sigma_speed_mps)
+        for r in history
+        for o in r.observations
+    ]  # fmt: skip
+    add(statements.observations, sorted(observations))
+    return found
+
+
 @dataclass(frozen=True)
-class _Statements:
+class Statements:
     latest: str
     history: str
     observations: str
+    prune_history: str
+    prune_observations: str
+    columns: bool
+    """Whether an INSERT takes its rows as column arrays (else one row at a time)."""
+
+    def parameters(self, rows: list[tuple[Any, ...]]) -> Any:
+        if self.columns:
+            return tuple(list(column) for column in zip(*rows, strict=True))
+        return rows
 
 
-def _assemble(insert: Callable[[str, tuple[str, ...]], str]) -> _Statements:
-    """The three INSERTs, given how one starts (``INSERT INTO t (...) ... ON CONFLICT``)."""
+def _assemble(
+    insert: Callable[[str, tuple[str, ...]], str], mark: str, columns: bool
+) -> Statements:
+    """The three INSERTs, given how one starts (``INSERT INTO t (...) ... ON CONFLICT``),
+    and the two prunes (a vehicle and a bound a row, with the driver's ``mark``)."""
     updated = ", ".join(f"{name} = excluded.{name}" for name in _LATEST_COLUMNS[1:])
-    return _Statements(
+    prune = "DELETE FROM {} WHERE {} = {mark} AND generation_time_s < {mark}"
+    return Statements(
         latest=f"{insert(ReportRow.__tablename__, _LATEST_COLUMNS)} (vehicle_id) DO UPDATE "
         f"SET {updated} WHERE {ReportRow.__tablename__}.generation_time_s "
         "< excluded.generation_time_s",
         history=f"{insert(ReportHistoryRow.__tablename__, _HISTORY_COLUMNS)} DO NOTHING",
         observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
+        prune_history=prune.format(ReportHistoryRow.__tablename__, "vehicle_id", mark=mark),
+        prune_observations=prune.format(ObservationRow.__tablename__, "observer_id", mark=mark),
+        columns=columns,
     )
 
 
 @functools.cache
-def _statements(paramstyle: str) -> _Statements:
-    """The three INSERTs in the driver's parameter style (``qmark`` for sqlite3,
+def _statements(paramstyle: str) -> Statements:
+    """The statements in the driver's parameter style (``qmark`` for sqlite3,
     ``format``/``pyformat`` for psycopg), a row at a time (``executemany``)."""
     mark = "?" if paramstyle == "qmark" else "%s"
 
@@ -422,7 +448,7 @@ def _statements(paramstyle: str) -> _Statements:
         marks = ", ".join(mark for _ in columns)
         return f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({marks}) ON CONFLICT"
 
-    return _assemble(insert)
+    return _assemble(insert, mark, columns=False)
 
 
 _ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "text",
@@ -430,7 +456,7 @@ _ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "tex
 
 
 @functools.cache
-def _unnest_statements() -> _Statements:
+def pg_statements() -> Statements:
     """The three INSERTs of PostgreSQL: every row of a batch in one statement, a column
     an array (``unnest`` keeps the arrays' order, so rows lock in vehicle order)."""
 
@@ -440,12 +466,4 @@ def _unnest_statements() -> _Statements:
             f"INSERT INTO {table} ({', '.join(columns)}) SELECT * FROM unnest({arrays}) ON CONFLICT"
         )
 
-    return _assemble(insert)
-
-
-def _rows(conn: Connection, statement: str, rows: Sequence[tuple[Any, ...]]) -> None:
-    conn.exec_driver_sql(statement, list(rows))  # executemany
-
-
-def _columns(conn: Connection, statement: str, rows: Sequence[tuple[Any, ...]]) -> None:
-    conn.exec_driver_sql(statement, tuple(list(column) for column in zip(*rows, strict=True)))
+    return _assemble(insert, "%s", columns=True)
