@@ -137,7 +137,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
             app.state.head_revision = head_revision(settings.database_url)
             app.state.report_writer = writer = _report_writer(settings, registry)
-            sp.maneuvers.heard = writer.heard
+            sp.maneuvers.heard, sp.maneuvers.listened = writer.heard, writer.listened_s
             app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
             hub: Hub = app.state.hub
             hub.bind(asyncio.get_running_loop())

@@ -35,6 +35,7 @@ from fastapi.concurrency import run_in_threadpool
 from app.errors import Overloaded
 from app.threads import Inflight
 from registry import MAX_BATCH_REPORTS, Outcome, StateReport
+from wire.clock import road_time_s
 
 Write = Callable[[Sequence[StateReport]], list[Outcome]]
 
@@ -74,6 +75,10 @@ class ReportWriter:
         self.max_queued, self.queue_delay_max_s = max_queued, queue_delay_max_s
         self.loop_lag_max_s = loop_lag_max_s
         self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]]]] = deque()
+        self._received: deque[float] = deque()
+        """When each waiting request arrived (wall time), in the same order."""
+        self._writing_since: float | None = None
+        """When the oldest request of the batch being written arrived."""
         self._queued = 0
         self._wake: asyncio.Event | None = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -82,6 +87,7 @@ class ReportWriter:
         """Reports stored per second of writing, as last measured (None before a write)."""
         self.lag_s = 0.0
         """How late the event loop ran at the last probe."""
+        self._listened_at: float | None = None
         self._late_probes = 0
         self.refused = 0
         self.heard: dict[str, float] = {}
@@ -140,6 +146,7 @@ class ReportWriter:
                 raise
             future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
             self._waiting.append((reports, future))
+            self._received.append(time.time())
             self._queued += len(reports)
             self._wake.set()
             outcomes = await future
@@ -159,9 +166,11 @@ class ReportWriter:
         """The next batch: the waiting requests in order, up to ``MAX_BATCH_REPORTS``
         reports (a request is never split)."""
         items = [self._waiting.popleft()]
+        self._writing_since = self._received.popleft()
         size = len(items[0][0])
         while self._waiting and size + len(self._waiting[0][0]) <= MAX_BATCH_REPORTS:
             item = self._waiting.popleft()
+            self._received.popleft()
             items.append(item)
             size += len(item[0])
         self._queued -= size
@@ -187,6 +196,8 @@ class ReportWriter:
                     if not future.done():
                         future.set_exception(exc)
                 continue
+            finally:
+                self._writing_since = None
             self._measured(len(batch), time.perf_counter() - started)
             offset = 0
             for reports, future in items:
@@ -198,10 +209,33 @@ class ReportWriter:
         rate = count / max(elapsed_s, 1e-6)
         self.rate_per_s = rate if self.rate_per_s is None else 0.8 * self.rate_per_s + 0.2 * rate
 
+    def listened_s(self) -> float:
+        """The road time up to which this process has heard its vehicles: what arrived
+        before it was read and stored, or refused. The event loop's reading stops at the
+        previous probe's time until a probe runs on time again, and a report waiting in the
+        queue or in the batch being written holds it at its arrival: a stall of the loop or
+        of the writer is the SP's silence, not the vehicles'. No bound before the probes."""
+        at = self._listened_at
+        if at is None:
+            return math.inf
+        pending = self._writing_since
+        try:
+            queued: float | None = self._received[0]
+        except IndexError:  # read from a tick's thread while the loop takes the queue
+            queued = None
+        for arrived in (pending, queued):
+            if arrived is not None:
+                at = min(at, arrived)
+        return road_time_s(at)
+
     async def _probe(self) -> None:
         loop = asyncio.get_running_loop()
+        previous = time.time()
         while True:
             due = loop.time() + LAG_PROBE_S
             await asyncio.sleep(LAG_PROBE_S)
             self.lag_s = loop.time() - due
+            if self.lag_s <= self.loop_lag_max_s:
+                self._listened_at = previous
+            previous = time.time()
             self._late_probes = self._late_probes + 1 if self.lag_s > self.loop_lag_max_s else 0

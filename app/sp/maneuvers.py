@@ -96,6 +96,9 @@ class Maneuvers:
         self.heard: Mapping[str, float] = {}
         """The latest report time of each vehicle as received (``app.reports``), stored
         or refused for overload: a vehicle heard is not lost, only predicted."""
+        self.listened: Callable[[], float] = lambda: math.inf
+        """The road time up to which this process has been reading its streams: a
+        silence while its event loop stalled is the SP's, not the vehicles'."""
         self._held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
@@ -371,8 +374,9 @@ class Maneuvers:
         self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
     ) -> list[str]:
         """The participants not heard from within the bound before t_k (by their stored
-        reports, or by ones this process received and could not store in time)."""
-        oldest = time_s - self._lost_after_s(maneuver)
+        reports, or by ones this process received and could not store in time), while
+        this process was listening (the bound counts from where it stopped, if earlier)."""
+        oldest = min(time_s, self.listened()) - self._lost_after_s(maneuver)
 
         def last_s(v: str) -> float:
             stored = latest[v].generation_time_s if v in latest else -math.inf

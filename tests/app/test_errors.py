@@ -3,6 +3,7 @@ request id (never "invalid input"), overload and contention are bounded."""
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -246,6 +247,57 @@ def test_a_vehicle_is_heard_by_its_reports_but_not_by_an_implausible_one() -> No
         with pytest.raises(Overloaded):
             await writer.submit([StateReport("h3", 2.0, 0.0, 4.0, 0.0, 25.0)])
         assert writer.heard == {"h1": 1.0, "h3": 2.0}
+        await writer.stop()
+
+    asyncio.run(scenario())
+
+
+def test_a_stalled_event_loop_holds_back_how_far_the_service_has_listened() -> None:
+    """While the loop is blocked the service hears no one: the road time up to which it
+    has been reading its streams stays where the stall began, and moves on after it."""
+    from wire.clock import road_time_s
+
+    async def scenario() -> None:
+        writer = ReportWriter(lambda reports: [], loop_lag_max_s=0.02)
+        assert writer.listened_s() == math.inf  # no bound before the first probes
+        writer.start()
+        await asyncio.sleep(0.1)
+        before = road_time_s()
+        assert before - 0.05 <= writer.listened_s() <= before
+        time.sleep(0.4)  # the loop stalls: a tick's solve holding it, say
+        await asyncio.sleep(0)
+        assert writer.listened_s() <= before + 0.01
+        await asyncio.sleep(0.1)  # on time again: it has read what came meanwhile
+        assert writer.listened_s() >= before + 0.4
+        await writer.stop()
+
+    asyncio.run(scenario())
+
+
+def test_a_report_waiting_to_be_stored_holds_back_how_far_the_service_has_listened() -> None:
+    from wire.clock import road_time_s
+
+    entered, gate = threading.Event(), threading.Event()
+
+    def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
+        entered.set()
+        gate.wait(10.0)
+        return [True] * len(reports)
+
+    async def scenario() -> None:
+        writer = ReportWriter(blocked_write, max_wait_s=0.0)
+        writer.start()
+        await asyncio.sleep(0.05)
+        sent = road_time_s()
+        first = asyncio.ensure_future(writer.submit([StateReport("h1", 0.0, 0.0, 4.0, 0, 25)]))
+        await asyncio.to_thread(entered.wait, 10.0)  # in the batch being written
+        second = asyncio.ensure_future(writer.submit([StateReport("h2", 0.0, 0.0, 4.0, 0, 25)]))
+        await asyncio.sleep(0.2)  # the loop runs on time all along
+        assert writer.listened_s() <= sent + 0.01
+        gate.set()
+        assert await first == [True] and await second == [True]
+        await asyncio.sleep(0.1)
+        assert writer.listened_s() >= sent + 0.2
         await writer.stop()
 
     asyncio.run(scenario())

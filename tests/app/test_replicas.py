@@ -115,19 +115,31 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
     assert stats.ended_reason is None, (at_k, stats)
     assert fault.summary()["merging_pair"] == calm.summary()["merging_pair"], at_k
     assert fault.last.t_lateral_s is not None and calm.last.t_lateral_s is not None
-    if stats.late_ticks == 0 and stats.dropped_reports == 0:
+    late = stats.late_ticks + calm_stats.late_ticks
+    if late == 0 and stats.dropped_reports == 0 and calm_stats.dropped_reports == 0:
         assert fault.last.t_lateral_s == pytest.approx(calm.last.t_lateral_s, abs=1e-6), at_k
-    else:  # the takeover's tick came late: the vehicles followed older references a period
+    else:  # a tick came late (the takeover's, or one on a busy machine): the vehicles
+        # followed older references for a period each time
         delta = paper.maneuver.sampling_period_s
-        assert abs(fault.last.t_lateral_s - calm.last.t_lateral_s) <= delta + 1e-6, at_k
+        gap = abs(fault.last.t_lateral_s - calm.last.t_lateral_s)
+        assert gap <= max(1, late) * delta + 1e-6, (at_k, late)
     # no tick lost: 0..n-1 stored once each; none assessed twice: one row per (driver, k)
     assert [t.k for t in ticks] == list(range(len(ticks)))
     keys = [(a.vehicle_id, a.k) for a in assessed]
     assert len(keys) == len(set(keys))
-    humans = [v.id for v in paper.fast_lane if v.kind == "HDV"]
-    assessed_ks = sorted({a.k for a in assessed})
-    assert assessed_ks == sorted({t.k for t in ticks if t.record.assessment is not None})
-    assert all(sum(1 for a in assessed if a.k == k) == len(humans) for k in assessed_ks)
+    # the ledger charged exactly the drivers each tick measured (a driver out of S(t) at a
+    # tick, its reports late around the takeover, is measured and charged at neither)
+    humans = {v.id for v in paper.fast_lane if v.kind == "HDV"}
+    measured = {
+        t.k: humans & set(t.record.assessment.agents)
+        for t in ticks
+        if t.record.assessment is not None and humans & set(t.record.assessment.agents)
+    }
+    charged: dict[int, set[str]] = {}
+    for a in assessed:
+        charged.setdefault(a.k, set()).add(a.vehicle_id)
+    assert charged == measured
+    assert len(measured) >= len(ticks) // 2  # the drivers were measured along the maneuver
     # the ledger: its journal verified, and not a token created or lost
     assert fault.summary()["ledger_verified"] is True and verified
     assert totals["debits_posted_tokens"] == totals["credits_posted_tokens"]

@@ -195,6 +195,37 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
         assert refused == 24
 
 
+def test_a_silence_while_the_service_was_not_listening_is_not_a_lost_vehicle(
+    tmp_path: Path,
+) -> None:
+    """A stall of the service's own event loop (its streams unread) is not the vehicles'
+    silence: the 3 Delta bound counts from where it stopped listening; once it listens
+    again, the silent vehicles are lost."""
+    import time
+
+    settings = make_settings(tmp_path / "sp.sqlite3")
+    with TestClient(create_app(settings)) as client:
+        tokens, t0 = _road(client)
+        r = _wall_maneuver(client, tokens)
+        assert r.status_code == 201, r.text
+        maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
+        listening = maneuvers.listened
+        maneuvers.listened = lambda: t0 + DELTA / 2  # it stopped reading just after t_0
+        while road_time_s() < t0 + 8 * DELTA:  # 8 Delta of silence: past the bound
+            time.sleep(0.02)
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["phase"] != "failed", maneuver["ended_reason"]
+        ticks = client.get("/v1/maneuvers/m1/ticks?limit=50", headers=OPERATOR).json()["items"]
+        assert len(ticks) >= 5  # ticked on, predicted
+        maneuvers.listened = listening  # listening again: the vehicles are silent
+        for _ in range(100):
+            maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+            if maneuver["phase"] == "failed":
+                break
+            time.sleep(0.05)
+        assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
+
+
 def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
     tmp_path: Path,
 ) -> None:
