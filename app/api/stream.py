@@ -17,6 +17,7 @@ import functools
 import json
 import logging
 import time
+from collections.abc import Coroutine
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -142,6 +143,75 @@ def _error_answer(exc: Exception, vehicle: VehicleRecord) -> dict[str, Any]:
         log.exception("unexpected error on the stream of %s", vehicle.vehicle_id)
         return error_frame(500, "internal error")
     return error_frame(status, str(exc))
+
+
+READ_AHEAD = 32
+"""Answers a stream may owe at once: it reads its next messages while its reports wait
+for their batch (their wait is then the writer's, which the lost rule accounts for)."""
+
+Answer = dict[str, Any] | str
+
+
+class Answers:
+    """The answers a stream owes, sent in the order of its messages, at most
+    ``READ_AHEAD`` owed (then the stream reads no further until one is sent). Only
+    reports are owed while the stream reads on; any other message waits until every
+    answer before it was sent, and is answered before the stream reads on."""
+
+    def __init__(self, websocket: WebSocket, sending: asyncio.Lock) -> None:
+        self.websocket, self.sending = websocket, sending
+        self._owed: asyncio.Queue[asyncio.Future[Answer]] = asyncio.Queue()
+        self._room = asyncio.Semaphore(READ_AHEAD)
+        self.closed = False
+        self._task = asyncio.get_running_loop().create_task(self._send())
+
+    async def owe(self, answer: Answer | Coroutine[Any, Any, Answer]) -> None:
+        """Queue the answer (a frame, or the coroutine that makes it); raises
+        ``WebSocketDisconnect`` once the stream can take no more answers."""
+        await self._room.acquire()
+        if self.closed:
+            raise WebSocketDisconnect(1006)
+        if isinstance(answer, dict | str):
+            done: asyncio.Future[Answer] = asyncio.get_running_loop().create_future()
+            done.set_result(answer)
+            self._owed.put_nowait(done)
+        else:
+            self._owed.put_nowait(asyncio.ensure_future(answer))
+
+    async def drain(self) -> None:
+        """Wait until every owed answer was sent (or the stream closed)."""
+        for _ in range(READ_AHEAD):
+            await self._room.acquire()
+        for _ in range(READ_AHEAD):
+            self._room.release()
+
+    async def close(self) -> None:
+        self._task.cancel()
+        try:
+            await self._task
+        except asyncio.CancelledError:
+            pass
+
+    async def _send(self) -> None:
+        try:
+            while True:
+                answer = await (await self._owed.get())
+                try:
+                    async with self.sending:
+                        if isinstance(answer, str):
+                            await self.websocket.send_text(answer)
+                        else:
+                            await self.websocket.send_json(answer)
+                finally:
+                    self._room.release()
+        except Exception:  # noqa: BLE001 - the stream closed: the receive loop ends it
+            pass
+        finally:
+            self.closed = True
+            while not self._owed.empty():
+                self._owed.get_nowait().cancel()
+            for _ in range(READ_AHEAD):  # whoever waits for room learns the stream closed
+                self._room.release()
 
 
 class Streams:
@@ -306,12 +376,31 @@ async def _receive(
     writer: ReportWriter,
     sending: asyncio.Lock,
 ) -> None:
+    answers = Answers(websocket, sending)
+    try:
+        await _read(websocket, sp, settings, streams, vehicle, raw, metrics, writer, answers)
+    finally:
+        await answers.close()
+
+
+async def _read(
+    websocket: WebSocket,
+    sp: SocialPlanner,
+    settings: Settings,
+    streams: Streams,
+    vehicle: VehicleRecord,
+    raw: str,
+    metrics: Metrics,
+    writer: ReportWriter,
+    answers: Answers,
+) -> None:
     checked = time.monotonic()
     while True:
         if time.monotonic() - checked >= settings.credential_recheck_s:
             again = await _vehicle_of(sp, raw)
             if again is None or again.vehicle_id != vehicle.vehicle_id:
-                async with sending:
+                await answers.drain()
+                async with answers.sending:
                     await websocket.close(code=4401, reason="the credential was rotated or expired")
                 return
             checked = time.monotonic()
@@ -323,26 +412,24 @@ async def _receive(
         except WebSocketDisconnect:
             return
         except KeyError:  # a binary frame
-            async with sending:
-                await websocket.send_json(error_frame(422, "not JSON"))
+            await answers.owe(error_frame(422, "not JSON"))
             continue
         refusal = _refused_unread(writer, text)
         if refusal is not None:
             metrics.websocket_messages.labels("slowed_down").inc()
-            async with sending:
-                await websocket.send_text(refusal)
+            await answers.owe(refusal)
             continue
         message, problem = _parse(text, settings.ws_max_message_bytes)
         if problem is None and not streams.budget.take(vehicle.vehicle_id):
             metrics.websocket_messages.labels("rate_limited").inc()
             problem = error_frame(429, "message rate over the limit")
         if problem is not None:
-            async with sending:
-                await websocket.send_json(problem)
+            await answers.owe(problem)
             continue
-        answer = await _answer(sp, writer, metrics, vehicle, message)
-        async with sending:
-            if isinstance(answer, str):
-                await websocket.send_text(answer)
-            else:
-                await websocket.send_json(answer)
+        if isinstance(message, WsReport) or (
+            isinstance(message, dict) and message.get("type") == "report"
+        ):  # reports are stored in order by the writer: the stream reads on meanwhile
+            await answers.owe(_answer(sp, writer, metrics, vehicle, message))
+            continue
+        await answers.drain()  # a tick or advice request follows every report before it
+        await answers.owe(await _answer(sp, writer, metrics, vehicle, message))

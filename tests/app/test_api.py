@@ -216,3 +216,39 @@ def test_the_grafana_dashboard_queries_only_metrics_that_exist() -> None:
     exported = {metric.name for metric in Metrics().registry.collect()}
     assert used and used <= exported | {f"{name}_total" for name in exported}
     assert SOLVE_BUCKETS_S[0] <= 1e-6 and 5e-6 in SOLVE_BUCKETS_S
+
+
+def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path) -> None:
+    """Reports sent back to back all reach the writer while the first batch is still
+    being written (the stream reads ahead), their acks come in order, and a later advice
+    request is answered only after them."""
+    import threading
+
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        token = register(client, "h1")
+        writer = client.app.state.report_writer  # type: ignore[attr-defined]
+        store, gate, entered = writer.write, threading.Event(), threading.Event()
+
+        def slow(reports: object) -> object:
+            entered.set()
+            gate.wait(10.0)
+            return store(reports)
+
+        writer.write = slow
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+            ws.send_json({"type": "report", "report": report(0.1)})
+            assert entered.wait(10.0)  # the first batch is being written
+            for t in (0.2, 0.3, 0.3):
+                ws.send_json({"type": "report", "report": report(t)})
+            ws.send_json({"type": "advice", "maneuver_id": "nope"})
+            for _ in range(100):  # the stream read the three while the batch waited
+                if writer._queued == 3:
+                    break
+                threading.Event().wait(0.02)
+            assert writer._queued == 3
+            gate.set()
+            answers = [ws.receive_json() for _ in range(5)]
+        assert answers[:4] == [{"type": "ack", "stored": 1, "ignored": 0}] * 3 + [
+            {"type": "ack", "stored": 0, "ignored": 1}  # 0.3 again: stale
+        ]
+        assert answers[4]["status"] == 404
