@@ -325,7 +325,11 @@ async def _serve(
         for text in await run_in_threadpool(_current_advice, sp, vehicle.vehicle_id):
             async with sending:
                 await websocket.send_text(text)
-        await _receive(websocket, sp, settings, streams, vehicle, raw, metrics, writer, sending)
+        answers = Answers(websocket, sending)
+        try:
+            await _read(websocket, sp, settings, streams, vehicle, raw, metrics, writer, answers)
+        finally:
+            await answers.close()
     except WebSocketDisconnect:
         pass  # the vehicle went away while it was being answered: a normal end
     finally:
@@ -363,24 +367,6 @@ async def _push(websocket: WebSocket, sending: asyncio.Lock, subscription: Subsc
         finally:
             if frame.delivery is not None:
                 frame.delivery.sent()
-
-
-async def _receive(
-    websocket: WebSocket,
-    sp: SocialPlanner,
-    settings: Settings,
-    streams: Streams,
-    vehicle: VehicleRecord,
-    raw: str,
-    metrics: Metrics,
-    writer: ReportWriter,
-    sending: asyncio.Lock,
-) -> None:
-    answers = Answers(websocket, sending)
-    try:
-        await _read(websocket, sp, settings, streams, vehicle, raw, metrics, writer, answers)
-    finally:
-        await answers.close()
 
 
 async def _read(

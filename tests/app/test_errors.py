@@ -8,6 +8,7 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -85,15 +86,22 @@ def test_a_tick_raced_forever_gives_up_with_a_conflict(
     assert len(attempts) == 3
 
 
-def test_the_report_queue_is_bounded() -> None:
-    """While a write is under way, at most ``max_queued`` requests wait for the next; one
-    more is refused at once (and the waiting ones are all stored once the write is done)."""
+def _blocked_write() -> tuple[threading.Event, threading.Event, Any]:
+    """(entered, gate, write): the write says it has begun and waits for the gate."""
     entered, gate = threading.Event(), threading.Event()
 
     def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
         entered.set()
         gate.wait(10.0)
         return [True] * len(reports)
+
+    return entered, gate, blocked_write
+
+
+def test_the_report_queue_is_bounded() -> None:
+    """While a write is under way, at most ``max_queued`` requests wait for the next; one
+    more is refused at once (and the waiting ones are all stored once the write is done)."""
+    entered, gate, blocked_write = _blocked_write()
 
     async def scenario() -> None:
         writer = ReportWriter(blocked_write, max_wait_s=0.0, max_queued=2, retry_after_s=3.0)
@@ -130,12 +138,7 @@ def test_an_overloaded_service_says_when_to_come_back(
 def test_the_report_queue_is_bounded_by_the_writers_measured_rate() -> None:
     """Past what the writer stores within ``queue_delay_max_s`` at its measured rate, a
     report is refused at once, however short ``max_queued`` is not."""
-    entered, gate = threading.Event(), threading.Event()
-
-    def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
-        entered.set()
-        gate.wait(10.0)
-        return [True] * len(reports)
+    entered, gate, blocked_write = _blocked_write()
 
     async def scenario() -> None:
         writer = ReportWriter(blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02)
@@ -277,12 +280,7 @@ def test_a_stalled_event_loop_holds_back_how_far_the_service_has_listened() -> N
 def test_a_report_waiting_to_be_stored_holds_back_how_far_the_service_has_listened() -> None:
     from wire.clock import road_time_s
 
-    entered, gate = threading.Event(), threading.Event()
-
-    def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
-        entered.set()
-        gate.wait(10.0)
-        return [True] * len(reports)
+    entered, gate, blocked_write = _blocked_write()
 
     async def scenario() -> None:
         writer = ReportWriter(blocked_write, max_wait_s=0.0)

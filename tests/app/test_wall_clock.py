@@ -51,6 +51,18 @@ def _wall_maneuver(client: TestClient, tokens: dict[str, dict[str, str]]) -> htt
     )
 
 
+def _ended(client: TestClient) -> dict[str, object]:
+    """m1 once it has failed (within 5 s), or as it is then."""
+    import time
+
+    for _ in range(100):
+        maneuver: dict[str, object] = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        if maneuver["phase"] == "failed":
+            break
+        time.sleep(0.05)
+    return maneuver
+
+
 def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_silent(
     tmp_path: Path,
 ) -> None:
@@ -186,12 +198,7 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
         # silence now: lost within a few Delta
         polled = client.get("/v1/vehicles/h1/advice/m1?after_k=99&wait_s=0", headers=tokens["h1"])
         assert polled.status_code in (200, 204)
-        for _ in range(100):
-            maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
-            if maneuver["phase"] == "failed":
-                break
-            time.sleep(0.05)
-        assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
+        assert _ended(client)["ended_reason"].startswith("lost: no report from C, U, h1")
         assert refused == 24
 
 
@@ -218,12 +225,7 @@ def test_a_silence_while_the_service_was_not_listening_is_not_a_lost_vehicle(
         ticks = client.get("/v1/maneuvers/m1/ticks?limit=50", headers=OPERATOR).json()["items"]
         assert len(ticks) >= 5  # ticked on, predicted
         maneuvers.listened = listening  # listening again: the vehicles are silent
-        for _ in range(100):
-            maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
-            if maneuver["phase"] == "failed":
-                break
-            time.sleep(0.05)
-        assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
+        assert _ended(client)["ended_reason"].startswith("lost: no report from C, U, h1")
 
 
 def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(

@@ -19,6 +19,19 @@ from ledger.service import Ledger
 from planner.record import AgentAssessment, TickRecord
 
 ROOT = Path(__file__).resolve().parents[2]
+ROW = {"vehicle_id": "h1", "individual_cost": 0.1, "compliance": 0.5,
+       "compliance_avg": 0.5, "compliance_probability": 0.4, "error": 0.2}  # fmt: skip
+"""One driver's assessment row, as the migrations' tests record it."""
+
+
+def _funded_period(engine: Any) -> Ledger:
+    """A ledger on ``engine`` with h1's wallet funded and period P holding h1's toll."""
+    ledger = Ledger(engine)
+    ledger.setup()
+    ledger.create_wallet("h1")
+    ledger.top_up("h1", 100, transfer_id="t-1")
+    ledger.open_period("P", {"h1": 50})
+    return ledger
 
 
 def alembic_config(url: str) -> Config:
@@ -297,16 +310,10 @@ def test_0010_keeps_the_rows_of_no_maneuver_and_refuses_to_merge_two(empty_url: 
     config = alembic_config(empty_url)
     command.upgrade(config, "head")
     engine = make_engine(empty_url)
-    row = {"vehicle_id": "h1", "individual_cost": 0.1, "compliance": 0.5,
-           "compliance_avg": 0.5, "compliance_probability": 0.4, "error": 0.2}  # fmt: skip
     try:
-        ledger = Ledger(engine)
-        ledger.setup()
-        ledger.create_wallet("h1")
-        ledger.top_up("h1", 100, transfer_id="t-1")
-        ledger.open_period("P", {"h1": 50})
-        ledger.record_assessments("P", 0, 0.2, [row])
-        ledger.record_assessments("P", 1, 0.3, [row])
+        ledger = _funded_period(engine)
+        ledger.record_assessments("P", 0, 0.2, [ROW])
+        ledger.record_assessments("P", 1, 0.3, [ROW])
         assert ledger.verify().clean
         command.downgrade(config, "0009")
         with engine.connect() as conn:
@@ -317,8 +324,8 @@ def test_0010_keeps_the_rows_of_no_maneuver_and_refuses_to_merge_two(empty_url: 
         ledger = Ledger(engine)
         assert ledger.verify().clean  # the same hashes, recomputed with maneuver ""
         # a trip: two maneuvers number their ticks each from 0 in the same period
-        ledger.record_assessments("P", 0, 0.2, [row], maneuver_id="m-1")
-        ledger.record_assessments("P", 0, 0.2, [row], maneuver_id="m-2")
+        ledger.record_assessments("P", 0, 0.2, [ROW], maneuver_id="m-1")
+        ledger.record_assessments("P", 0, 0.2, [ROW], maneuver_id="m-2")
         assert ledger.verify().clean
         try:
             command.downgrade(config, "0009")
@@ -386,8 +393,6 @@ def test_0012_drops_the_tick_rows_key_to_periods_and_back(empty_url: str) -> Non
     config = alembic_config(empty_url)
     command.upgrade(config, "0011")
     engine = make_engine(empty_url)
-    row = {"vehicle_id": "h1", "individual_cost": 0.1, "compliance": 0.5,
-           "compliance_avg": 0.5, "compliance_probability": 0.4, "error": 0.2}  # fmt: skip
 
     def keys() -> list[str]:
         engine.dispose()  # SQLite: a connection from before the migration reads a stale list
@@ -404,22 +409,18 @@ def test_0012_drops_the_tick_rows_key_to_periods_and_back(empty_url: str) -> Non
         return 0
 
     try:
-        ledger = Ledger(engine)
-        ledger.setup()
-        ledger.create_wallet("h1")
-        ledger.top_up("h1", 100, transfer_id="t-1")
-        ledger.open_period("P", {"h1": 50})
-        ledger.record_assessments("P", 0, 0.2, [row], maneuver_id="m-1")
+        ledger = _funded_period(engine)
+        ledger.record_assessments("P", 0, 0.2, [ROW], maneuver_id="m-1")
         assert keys() == ["ledger_periods"]
         command.upgrade(config, "head")
         assert keys() == [] and version() in (None, 3)
         ledger = Ledger(engine)
-        ledger.record_assessments("P", 1, 0.3, [row], maneuver_id="m-1")
+        ledger.record_assessments("P", 1, 0.3, [ROW], maneuver_id="m-1")
         assert ledger.verify().clean
         command.downgrade(config, "0011")
         assert keys() == ["ledger_periods"] and version() in (None, 0)
         ledger = Ledger(engine)
-        ledger.record_assessments("P", 2, 0.4, [row], maneuver_id="m-1")  # v2's function
+        ledger.record_assessments("P", 2, 0.4, [ROW], maneuver_id="m-1")  # v2's function
         assert ledger.verify().clean
         assert [a.k for a in ledger.period_assessments("P").items] == [0, 1, 2]
     finally:
