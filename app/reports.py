@@ -2,11 +2,11 @@
 what the service cannot store in time.
 
 At 10 Hz per vehicle, a transaction per report spends its time committing. The writer
-queues the reports of all connections and writes them in batches (in a worker thread, or
-on PostgreSQL on the event loop itself: ``registry.reports.loop_writes``) (at most
-``MAX_BATCH_REPORTS`` reports, gathered for ``max_wait_s``); every caller is answered only
-after its batch is committed, so an acknowledged report is stored (on PostgreSQL, see
-``registry.reports.service`` for what a database crash can still lose).
+queues the reports of all connections and writes them in batches (at most
+``MAX_BATCH_REPORTS`` reports, gathered for ``max_wait_s``), in a worker thread or, on
+PostgreSQL, on the event loop itself (``registry.reports.loop_writes``); every caller is
+answered only after its batch is committed, so an acknowledged report is stored (on
+PostgreSQL, see ``registry.reports.service`` for what a database crash can still lose).
 
 Back-pressure: a report is refused at once (``Overloaded``: 503 with Retry-After over
 REST, ``slow_down`` on the stream), never queued behind more than it can wait for, when
@@ -74,9 +74,9 @@ class ReportWriter:
         """When given, the batches are written on the event loop, not in a worker thread."""
         self.max_queued, self.queue_delay_max_s = max_queued, queue_delay_max_s
         self.loop_lag_max_s = loop_lag_max_s
-        self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]]]] = deque()
-        self._received: deque[float] = deque()
-        """When each waiting request arrived (wall time), in the same order."""
+        self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]], float]]
+        self._waiting = deque()
+        """Each waiting request: its reports, its answer, when it arrived (wall time)."""
         self._writing_since: float | None = None
         """When the oldest request of the batch being written arrived."""
         self._queued = 0
@@ -145,8 +145,7 @@ class ReportWriter:
                 self._hear(reports)
                 raise
             future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
-            self._waiting.append((reports, future))
-            self._received.append(time.time())
+            self._waiting.append((reports, future, time.time()))
             self._queued += len(reports)
             self._wake.set()
             outcomes = await future
@@ -165,14 +164,13 @@ class ReportWriter:
     def _take(self) -> list[tuple[list[StateReport], asyncio.Future[list[Outcome]]]]:
         """The next batch: the waiting requests in order, up to ``MAX_BATCH_REPORTS``
         reports (a request is never split)."""
-        items = [self._waiting.popleft()]
-        self._writing_since = self._received.popleft()
-        size = len(items[0][0])
+        reports, future, self._writing_since = self._waiting.popleft()
+        items = [(reports, future)]
+        size = len(reports)
         while self._waiting and size + len(self._waiting[0][0]) <= MAX_BATCH_REPORTS:
-            item = self._waiting.popleft()
-            self._received.popleft()
-            items.append(item)
-            size += len(item[0])
+            reports, future, _ = self._waiting.popleft()
+            items.append((reports, future))
+            size += len(reports)
         self._queued -= size
         return items
 
@@ -220,7 +218,7 @@ class ReportWriter:
             return math.inf
         pending = self._writing_since
         try:
-            queued: float | None = self._received[0]
+            queued: float | None = self._waiting[0][2]
         except IndexError:  # read from a tick's thread while the loop takes the queue
             queued = None
         for arrived in (pending, queued):

@@ -26,7 +26,8 @@ MAX_WRITE_ATTEMPTS = 8
 BACKOFF_S = (0.005, 0.02)
 """Jitter range of the first retry's pause; it doubles with every attempt."""
 
-_TRANSIENT_SQLSTATES = {"40001", "40P01", "55P03"}
+TRANSIENT_SQLSTATES = {"40001", "40P01", "55P03"}
+"""Serialization failure, deadlock, lock not granted in time: worth a retry."""
 
 
 def read(engine: Engine, operation: Callable[[Connection], R], *, snapshot: bool = False) -> R:
@@ -98,7 +99,7 @@ def transient(exc: DBAPIError) -> bool:
     """A failure that a retry of the same transaction may not meet again."""
     if exc.connection_invalidated:
         return True
-    if getattr(exc.orig, "sqlstate", None) in _TRANSIENT_SQLSTATES:
+    if getattr(exc.orig, "sqlstate", None) in TRANSIENT_SQLSTATES:
         return True
     message = str(exc.orig).lower()
     return "database is locked" in message or "database is busy" in message

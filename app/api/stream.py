@@ -160,7 +160,7 @@ class Answers:
 
     def __init__(self, websocket: WebSocket, sending: asyncio.Lock) -> None:
         self.websocket, self.sending = websocket, sending
-        self._owed: asyncio.Queue[asyncio.Future[Answer]] = asyncio.Queue()
+        self._owed: asyncio.Queue[Answer | asyncio.Future[Answer]] = asyncio.Queue()
         self._room = asyncio.Semaphore(READ_AHEAD)
         self.closed = False
         self._task = asyncio.get_running_loop().create_task(self._send())
@@ -171,10 +171,8 @@ class Answers:
         await self._room.acquire()
         if self.closed:
             raise WebSocketDisconnect(1006)
-        if isinstance(answer, dict | str):
-            done: asyncio.Future[Answer] = asyncio.get_running_loop().create_future()
-            done.set_result(answer)
-            self._owed.put_nowait(done)
+        if isinstance(answer, dict | str):  # past capacity most answers are (slow_down)
+            self._owed.put_nowait(answer)
         else:
             self._owed.put_nowait(asyncio.ensure_future(answer))
 
@@ -195,7 +193,8 @@ class Answers:
     async def _send(self) -> None:
         try:
             while True:
-                answer = await (await self._owed.get())
+                owed = await self._owed.get()
+                answer = await owed if isinstance(owed, asyncio.Future) else owed
                 try:
                     async with self.sending:
                         if isinstance(answer, str):
@@ -209,7 +208,9 @@ class Answers:
         finally:
             self.closed = True
             while not self._owed.empty():
-                self._owed.get_nowait().cancel()
+                owed = self._owed.get_nowait()
+                if isinstance(owed, asyncio.Future):
+                    owed.cancel()
             for _ in range(READ_AHEAD):  # whoever waits for room learns the stream closed
                 self._room.release()
 

@@ -28,15 +28,13 @@ from db.errors import ConstraintViolation, Unavailable
 from registry.reports.records import Outcome, StateReport
 from registry.reports.service import (
     ASYNC_COMMIT,
-    PG_ROAD_CLOCK,
     PG_STORED,
     ReportStore,
     Stored,
     pg_statements,
+    road_clock_parameters,
     writes,
 )
-
-_TRANSIENT = {"40001", "40P01", "55P03"}
 
 
 class LoopWrites:
@@ -61,7 +59,7 @@ class LoopWrites:
                     if lost:
                         await self.close()
                     why = transactions.reason(exc.sqlstate, lost, type(exc).__name__)
-                    if not lost and exc.sqlstate not in _TRANSIENT:
+                    if not lost and exc.sqlstate not in transactions.TRANSIENT_SQLSTATES:
                         raise Unavailable(f"database unavailable: {why}") from exc
                     if attempt + 1 == transactions.MAX_WRITE_ATTEMPTS:
                         raise Unavailable(
@@ -80,16 +78,16 @@ class LoopWrites:
             ids = sorted({r.vehicle_id for r in reports})
             await cursor.execute(PG_STORED, (ids,))
             stored = {v: Stored(t, us / 1e6, mark) for v, t, us, mark in await cursor.fetchall()}
+            statements = pg_statements()
             road_s = None
             if store.bounds is not None and any(v not in stored for v in ids):
-                bounds = store.bounds
-                since_us = int((now_s - bounds.first_window_s) * 1e6)
-                await cursor.execute(PG_ROAD_CLOCK, (bounds.rate_max, now_s * 1e6, since_us))
+                parameters = road_clock_parameters(store.bounds, now_s)
+                await cursor.execute(statements.road_clock, parameters)
                 found = await cursor.fetchone()
                 road_s = None if found is None or found[0] is None else float(found[0])
             before = {v: s.time_s for v, s in stored.items()}
             outcomes, latest, history = store.sort_out(lambda: road_s, reports, stored, now_s)
-            for sql, params in writes(pg_statements(), latest, history, stored, before, now_s):
+            for sql, params in writes(statements, latest, history, stored, before, now_s):
                 if isinstance(params, list):
                     await cursor.executemany(sql, params)
                 else:

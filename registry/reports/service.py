@@ -32,7 +32,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, Engine, delete, func, or_, select
+from sqlalchemy import Connection, Engine, delete, or_, select
 
 from db import transactions
 from registry.reports.models import ObservationRow, ReportHistoryRow, ReportRow
@@ -111,24 +111,21 @@ def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, Stored]:
     return found
 
 
-PG_ROAD_CLOCK = (
-    "SELECT max(generation_time_s + %s * ((%s - received_at_us) / 1e6)) FROM sp_reports"
-    " WHERE received_at_us >= %s"
-)
-"""``_road_clock_s`` as one statement (rate_max, now in µs, since in µs)."""
+def road_clock_parameters(bounds: ClockBounds, now_s: float) -> tuple[float, float, int]:
+    """``Statements.road_clock``'s parameters: the highest clock rate, now and the start of
+    the first-report window (µs)."""
+    return bounds.rate_max, now_s * 1e6, int((now_s - bounds.first_window_s) * 1e6)
 
 
-def _road_clock_s(conn: Connection, bounds: ClockBounds | None, now_s: float) -> float | None:
+def _road_clock_s(
+    conn: Connection, statements: Statements, bounds: ClockBounds | None, now_s: float
+) -> float | None:
     """The road's clock now: the newest report received within the first-report window,
     carried to now at the highest clock rate (None when nobody reported lately)."""
     if bounds is None:
         return None
-    since_us = int((now_s - bounds.first_window_s) * 1e6)
-    carried = ReportRow.generation_time_s + bounds.rate_max * (
-        (now_s * 1e6 - ReportRow.received_at_us) / 1e6
-    )
-    value = conn.execute(
-        select(func.max(carried)).where(ReportRow.received_at_us >= since_us)
+    value = conn.exec_driver_sql(
+        statements.road_clock, road_clock_parameters(bounds, now_s)
     ).scalar()
     return None if value is None else float(value)
 
@@ -160,9 +157,9 @@ class ReportStore:
             now_s = self._clock()
             stored = _stored(conn, sorted({r.vehicle_id for r in reports}))
             before = {v: s.time_s for v, s in stored.items()}
-            road_s = functools.partial(_road_clock_s, conn, self.bounds, now_s)
+            statements = pg_statements() if postgres else sqlite_statements()
+            road_s = functools.partial(_road_clock_s, conn, statements, self.bounds, now_s)
             outcomes, latest, history = self.sort_out(road_s, reports, stored, now_s)
-            statements = pg_statements() if postgres else _statements("qmark")
             for sql, params in writes(statements, latest, history, stored, before, now_s):
                 conn.exec_driver_sql(sql, params)
             return outcomes
@@ -410,6 +407,8 @@ class Statements:
     observations: str
     prune_history: str
     prune_observations: str
+    road_clock: str
+    """``_road_clock_s``: max(t + rate (now - received) / 1e6) over the window's reports."""
     columns: bool
     """Whether an INSERT takes its rows as column arrays (else one row at a time)."""
 
@@ -423,9 +422,14 @@ def _assemble(
     insert: Callable[[str, tuple[str, ...]], str], mark: str, columns: bool
 ) -> Statements:
     """The three INSERTs, given how one starts (``INSERT INTO t (...) ... ON CONFLICT``),
-    and the two prunes (a vehicle and a bound a row, with the driver's ``mark``)."""
+    the two prunes (a vehicle and a bound a row) and the road's clock, with the driver's
+    parameter ``mark``."""
     updated = ", ".join(f"{name} = excluded.{name}" for name in _LATEST_COLUMNS[1:])
     prune = "DELETE FROM {} WHERE {} = {mark} AND generation_time_s < {mark}"
+    road_clock = (
+        f"SELECT max(generation_time_s + {mark} * (({mark} - received_at_us) / 1e6))"
+        f" FROM {ReportRow.__tablename__} WHERE received_at_us >= {mark}"
+    )
     return Statements(
         latest=f"{insert(ReportRow.__tablename__, _LATEST_COLUMNS)} (vehicle_id) DO UPDATE "
         f"SET {updated} WHERE {ReportRow.__tablename__}.generation_time_s "
@@ -434,21 +438,20 @@ def _assemble(
         observations=f"{insert(ObservationRow.__tablename__, _OBSERVATION_COLUMNS)} DO NOTHING",
         prune_history=prune.format(ReportHistoryRow.__tablename__, "vehicle_id", mark=mark),
         prune_observations=prune.format(ObservationRow.__tablename__, "observer_id", mark=mark),
+        road_clock=road_clock,
         columns=columns,
     )
 
 
 @functools.cache
-def _statements(paramstyle: str) -> Statements:
-    """The statements in the driver's parameter style (``qmark`` for sqlite3,
-    ``format``/``pyformat`` for psycopg), a row at a time (``executemany``)."""
-    mark = "?" if paramstyle == "qmark" else "%s"
+def sqlite_statements() -> Statements:
+    """The statements of SQLite (sqlite3's ``?``), a row at a time (``executemany``)."""
 
     def insert(table: str, columns: tuple[str, ...]) -> str:
-        marks = ", ".join(mark for _ in columns)
+        marks = ", ".join("?" for _ in columns)
         return f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({marks}) ON CONFLICT"
 
-    return _assemble(insert, mark, columns=False)
+    return _assemble(insert, "?", columns=False)
 
 
 _ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "text",
@@ -457,7 +460,7 @@ _ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "tex
 
 @functools.cache
 def pg_statements() -> Statements:
-    """The three INSERTs of PostgreSQL: every row of a batch in one statement, a column
+    """The statements of PostgreSQL: every row of a batch in one INSERT, a column
     an array (``unnest`` keeps the arrays' order, so rows lock in vehicle order)."""
 
     def insert(table: str, columns: tuple[str, ...]) -> str:
