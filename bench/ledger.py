@@ -16,8 +16,13 @@ the tokens created or lost (must be 0).
 - ``p50_ms`` / ``p99_ms``: over every timed call; ``latency_ms`` per operation.
 - ``single_transfers_per_s`` / ``single_p99_ms``: ``{"1": ..., "8": ...}``, single
   transfers between random wallets, each its own operation (as pgledger's own
-  performance check does), by 1 and by 8 client processes at once for a fixed time;
-  the median over ``--rounds`` rounds.
+  performance check does), by 1 and by 8 clients at once for a fixed time; the median
+  over ``--rounds`` rounds. The clients run as threads of one process, each on its own
+  connection (as pgledger's check runs its workers; ours share one ``Ledger``, as the
+  service's handlers do, and it combines their concurrent transfers into one call),
+  and, unless ``--quick``, as processes too, one client each: ``single_by_shape``
+  holds both; the top-level keys are the first shape of ``--shapes``.
+- ``single_combined_per_call``: our transfers per database call in the threads' rounds.
 
 With ``--pgledger DIR`` (a checkout of pgledger: its ``pgledger.sql`` and
 ``vendor/scoville-pgsql-ulid/*.sql``; PostgreSQL only) the same single-transfer load
@@ -82,9 +87,13 @@ class SingleLoad:
     rounds: int
     wallets: int
     """Random pairs among these (as pgledger's check picks among its accounts)."""
+    shapes: tuple[str, ...] = ("threads", "processes")
+    """How the clients run: ``threads`` of one process (the first is the headline)
+    and/or ``processes``, one client each."""
 
 
-QUICK_SINGLE = SingleLoad(clients=(1, 8), seconds=1.0, rounds=1, wallets=100)
+QUICK_SINGLE = SingleLoad(clients=(1, 8), seconds=1.0, rounds=1, wallets=100,
+                          shapes=("threads",))  # fmt: skip
 FULL_SINGLE = SingleLoad(clients=(1, 8), seconds=5.0, rounds=3, wallets=100)
 MAX_OPS_PER_CLIENT = 1_000_000
 """A bound on every client's loop besides its time."""
@@ -203,6 +212,13 @@ def run(
         "single_transfers_per_s": singles["ours"]["single_transfers_per_s"],
         "single_p99_ms": singles["ours"]["single_p99_ms"],
         "single_rounds": singles["ours"]["rounds"],
+        "single_shape": single.shapes[0],
+        "single_by_shape": singles["ours"]["by_shape"],
+        "single_combined_per_call": (
+            sum(n for n, _ in COMBINED) / sum(c for _, c in COMBINED)
+            if any(c for _, c in COMBINED)
+            else None
+        ),  # fmt: skip
         "p50_ms": percentile_ms(every, 50),
         "p99_ms": percentile_ms(every, 99),
         "latency_ms": {
@@ -217,10 +233,12 @@ def run(
     }
     if "pgledger" in singles:
         theirs = singles["pgledger"]
-        theirs["ratio_single_transfers"] = {
-            c: result["single_transfers_per_s"][c] / theirs["single_transfers_per_s"][c]
-            for c in theirs["single_transfers_per_s"]
-        }
+        theirs["ratio_single_transfers"] = ratios(result["single_transfers_per_s"],
+                                                  theirs["single_transfers_per_s"])  # fmt: skip
+        for shape, figures in theirs["by_shape"].items():
+            figures["ratio_single_transfers"] = ratios(
+                result["single_by_shape"][shape]["single_transfers_per_s"],
+                figures["single_transfers_per_s"])  # fmt: skip
         result["pgledger"] = theirs
     return result
 
@@ -232,27 +250,33 @@ SEAL_EVERY_S = 1.0
 def _client(target: str, url: str, index: int, run_id: str, load: SingleLoad,
             start: Any, queue: Any) -> None:  # fmt: skip
     """One client process: single transfers between random wallets for ``load.seconds``."""
-    rng = random.Random(f"{run_id}-{index}")
     transfer = _ours(url) if target == "ours" else _pgledger(url)
     latencies: list[float] = []
     try:
-        transfer(f"{run_id}-{index}-warm", 0, 1, 1)
-        start.wait()
-        end = time.perf_counter() + load.seconds
-        for i in range(MAX_OPS_PER_CLIENT):
-            if time.perf_counter() >= end:
-                break
-            a, b = rng.sample(range(load.wallets), 2)
-            began = time.perf_counter()
-            transfer(f"{run_id}-{index}-{i}", a, b, rng.randint(1, 100))
-            latencies.append(time.perf_counter() - began)
+        _transfers(transfer, index, run_id, load, start, latencies)
         queue.put((index, latencies, None))
     except Exception as exc:  # reported by the parent
         queue.put((index, latencies, f"{type(exc).__name__}: {exc}"))
 
 
-def _ours(url: str) -> Callable[[str, int, int, int], Any]:
-    ledger = Ledger(make_engine(url, pool_size=1))
+def _transfers(transfer: Callable[[str, int, int, int], Any], index: int, run_id: str,
+               load: SingleLoad, start: Any, latencies: list[float]) -> None:  # fmt: skip
+    """One client's loop: a warm-up transfer, the start together, then timed transfers."""
+    rng = random.Random(f"{run_id}-{index}")
+    transfer(f"{run_id}-{index}-warm", 0, 1, 1)
+    start.wait()
+    end = time.perf_counter() + load.seconds
+    for i in range(MAX_OPS_PER_CLIENT):
+        if time.perf_counter() >= end:
+            break
+        a, b = rng.sample(range(load.wallets), 2)
+        began = time.perf_counter()
+        transfer(f"{run_id}-{index}-{i}", a, b, rng.randint(1, 100))
+        latencies.append(time.perf_counter() - began)
+
+
+def _ours(url: str, ledger: Ledger | None = None) -> Callable[[str, int, int, int], Any]:
+    ledger = ledger or Ledger(make_engine(url, pool_size=1))
 
     def transfer(transfer_id: str, a: int, b: int, amount: int) -> Any:
         return ledger.transfer(transfer_id, f"wallet:w{a}", f"wallet:w{b}", amount)
@@ -282,9 +306,11 @@ def _sealer(url: str, stop: Any) -> None:
         ledger.seal()
 
 
-def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str
-                 ) -> tuple[float, float]:  # fmt: skip
-    """(transfers/s, p99 ms) of ``clients`` processes at once, for ``load.seconds``."""
+def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str,
+                 shape: str) -> tuple[float, float]:  # fmt: skip
+    """(transfers/s, p99 ms) of ``clients`` clients at once, for ``load.seconds``."""
+    if shape == "threads":
+        return thread_round(target, url, clients, load, run_id)
     context = multiprocessing.get_context("fork")
     start, queue, stop = context.Barrier(clients), context.Queue(), context.Event()
     workers = [context.Process(target=_client, args=(target, url, i, run_id, load, start, queue))
@@ -302,6 +328,55 @@ def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: 
         raise RuntimeError(f"{target} client failed: {errors[0]}")
     latencies = [s for _, samples, _ in results for s in samples]
     return len(latencies) / load.seconds, percentile_ms(latencies, 99)
+
+
+def thread_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str
+                 ) -> tuple[float, float]:  # fmt: skip
+    """As ``single_round`` with the clients as threads of this process, each on its own
+    connection, as pgledger's own check runs its workers. Ours share one ``Ledger``
+    (as the service's request handlers do), which combines the single transfers its
+    callers make at the same moment into one call (``ledger.combine``); the sealer
+    runs in a process of its own, as in the processes' shape."""
+    import threading
+
+    shared = Ledger(make_engine(url, pool_size=clients)) if target == "ours" else None
+    context = multiprocessing.get_context("fork")
+    stop = context.Event()
+    sealer = context.Process(target=_sealer, args=(url, stop)) if shared else None
+    if sealer is not None:
+        sealer.start()
+    start = threading.Barrier(clients)
+    latencies: list[list[float]] = [[] for _ in range(clients)]
+    errors: list[str] = []
+
+    def client(index: int) -> None:
+        transfer = _ours(url, shared) if shared else _pgledger(url)
+        try:
+            _transfers(transfer, index, run_id, load, start, latencies[index])
+        except Exception as exc:
+            errors.append(f"{type(exc).__name__}: {exc}")
+            start.abort()
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=load.seconds + 120)
+    stop.set()
+    if sealer is not None:
+        sealer.join(timeout=30)
+    if shared is not None:
+        COMBINED.append((shared._pg.combiner.items, shared._pg.combiner.calls)
+                        if shared._pg is not None else (0, 0))  # fmt: skip
+        shared.engine.dispose()
+    if errors:
+        raise RuntimeError(f"{target} client failed: {errors[0]}")
+    every = [s for samples in latencies for s in samples]
+    return len(every) / load.seconds, percentile_ms(every, 99)
+
+
+COMBINED: list[tuple[int, int]] = []
+"""(transfers, calls) of our clients' shared ledger, per threads round (PostgreSQL)."""
 
 
 def fund_single_wallets(ledger: Ledger, load: SingleLoad) -> int:
@@ -337,26 +412,37 @@ def pgledger_schema(url: str, folder: Path, wallets: int) -> Iterator[str]:
 def run_single(url: str, load: SingleLoad, pgledger: Path | None) -> dict[str, Any]:
     """The single-transfer rounds, interleaved with pgledger's when it is given."""
     targets = {"ours": url}
-    samples: dict[str, dict[int, list[tuple[float, float]]]] = {}
+    samples: dict[str, dict[str, dict[int, list[tuple[float, float]]]]] = {}
     with contextlib.ExitStack() as stack:
         if pgledger is not None:
             targets["pgledger"] = stack.enter_context(pgledger_schema(url, pgledger,
                                                                       load.wallets))  # fmt: skip
-        for r in range(load.rounds):
-            for clients in load.clients:
-                for name, target_url in targets.items():
-                    figures = single_round(name, target_url, clients, load, f"r{r}c{clients}")
-                    samples.setdefault(name, {}).setdefault(clients, []).append(figures)
+        for shape in load.shapes:
+            for r in range(load.rounds):
+                for clients in load.clients:
+                    for name, target_url in targets.items():
+                        figures = single_round(name, target_url, clients, load,
+                                               f"{shape[0]}r{r}c{clients}", shape)  # fmt: skip
+                        samples.setdefault(name, {}).setdefault(shape, {}).setdefault(
+                            clients, []).append(figures)  # fmt: skip
     result: dict[str, Any] = {}
-    for name, by_clients in samples.items():
-        result[name] = {
-            "single_transfers_per_s": {str(c): statistics.median(f[0] for f in runs)
-                                       for c, runs in by_clients.items()},
-            "single_p99_ms": {str(c): statistics.median(f[1] for f in runs)
-                              for c, runs in by_clients.items()},
-            "rounds": {str(c): [list(f) for f in runs] for c, runs in by_clients.items()},
+    for name, by_shape in samples.items():
+        shapes = {
+            shape: {
+                "single_transfers_per_s": {str(c): statistics.median(f[0] for f in runs)
+                                           for c, runs in by_clients.items()},
+                "single_p99_ms": {str(c): statistics.median(f[1] for f in runs)
+                                  for c, runs in by_clients.items()},
+                "rounds": {str(c): [list(f) for f in runs] for c, runs in by_clients.items()},
+            }
+            for shape, by_clients in by_shape.items()
         }  # fmt: skip
+        result[name] = {**shapes[load.shapes[0]], "by_shape": shapes}
     return result
+
+
+def ratios(ours: dict[str, float], theirs: dict[str, float]) -> dict[str, float]:
+    return {c: ours[c] / theirs[c] for c in theirs}
 
 
 def print_table(result: dict[str, Any]) -> None:
@@ -368,14 +454,18 @@ def print_table(result: dict[str, Any]) -> None:
     print(f"{'assessments/s':<28}{result['assessments_per_s']:>12.0f}")
     print(f"{'top-ups/s (1 client)':<28}{result['transfers_per_s']:>12.0f}")
     theirs = result.get("pgledger")
-    for clients, rate in result["single_transfers_per_s"].items():
-        line = (f"{f'single transfers/s, {clients} cl.':<28}{rate:>12.0f}"
-                f"  p99 {result['single_p99_ms'][clients]:.1f} ms")  # fmt: skip
-        if theirs:
-            line += (f"   pgledger {theirs['single_transfers_per_s'][clients]:.0f}"
-                     f" (p99 {theirs['single_p99_ms'][clients]:.1f} ms),"
-                     f" ratio {theirs['ratio_single_transfers'][clients]:.2f}")  # fmt: skip
-        print(line)
+    for shape, ours in result["single_by_shape"].items():
+        for clients, rate in ours["single_transfers_per_s"].items():
+            line = (f"{f'single transfers/s, {clients} {shape}':<28}{rate:>12.0f}"
+                    f"  p99 {ours['single_p99_ms'][clients]:.1f} ms")  # fmt: skip
+            if theirs:
+                them = theirs["by_shape"][shape]
+                line += (f"   pgledger {them['single_transfers_per_s'][clients]:.0f}"
+                         f" (p99 {them['single_p99_ms'][clients]:.1f} ms),"
+                         f" ratio {them['ratio_single_transfers'][clients]:.2f}")  # fmt: skip
+            print(line)
+    if result["single_combined_per_call"] is not None:
+        print(f"{'transfers per call (threads)':<28}{result['single_combined_per_call']:>12.2f}")
     print(f"{'p50 / p99 ms (all calls)':<28}{result['p50_ms']:>6.2f} / {result['p99_ms']:.2f}")
     print(f"{'verify':<28}{'clean' if result['verify_clean'] else 'NOT CLEAN':>12}"
           f"  ({result['journal_rows']} rows, {result['verify_s']:.2f} s)")  # fmt: skip
@@ -390,10 +480,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pgledger", type=Path, help="a pgledger checkout to compare with")
     parser.add_argument("--rounds", type=int, help="single-transfer rounds (median taken)")
     parser.add_argument("--seconds", type=float, help="seconds per single-transfer run")
+    parser.add_argument("--shapes", help="threads and/or processes, comma-separated "
+                        "(default: both; --quick: threads)")  # fmt: skip
     args = parser.parse_args(argv)
     single = QUICK_SINGLE if args.quick else FULL_SINGLE
+    shapes = tuple(args.shapes.split(",")) if args.shapes else single.shapes
+    if not shapes or set(shapes) - {"threads", "processes"}:
+        parser.error(f"--shapes takes threads and/or processes, not {args.shapes!r}")
     single = dataclasses.replace(single, rounds=args.rounds or single.rounds,
-                                 seconds=args.seconds or single.seconds)  # fmt: skip
+                                 seconds=args.seconds or single.seconds, shapes=shapes)  # fmt: skip
     if args.pgledger is not None and not (args.pgledger / "pgledger.sql").is_file():
         parser.error(f"{args.pgledger} holds no pgledger.sql")
     try:

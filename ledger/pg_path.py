@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from sqlalchemy import Engine
@@ -23,6 +23,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 
 from db import transactions
 from ledger import errors, postings
+from ledger.combine import Combiner
 from ledger.errors import ConstraintViolation, StoreError, Unavailable
 from ledger.rules import ChargeRule
 from ledger.schemas import (
@@ -53,6 +54,11 @@ _APPLY_ONE = (
     "SELECT * FROM ledger_apply_one(%(id)s, %(kind)s, %(debit)s, %(credit)s, %(amount)s,"
     " %(pending)s, %(timeout)s, %(now)s, %(max)s)"
 )
+_EACH = (
+    "SELECT * FROM ledger_apply_each(%(ids)b::text[], %(kinds)b::text[],"
+    " %(debits)b::text[], %(credits)b::text[], %(amounts)b::bigint[], %(pendings)b::text[],"
+    " %(timeouts)b::bigint[], %(now)s, %(max)s)"
+)
 _OPEN = (
     "SELECT * FROM ledger_open_period(%(period)s, %(vehicles)b::text[], %(tolls)b::bigint[],"
     " %(fraction)s, %(exponent)s, %(weight)s, %(redistribute)s, %(timeout)s, %(now)s,"
@@ -73,8 +79,46 @@ _SEAL = "SELECT * FROM ledger_seal(%(now)s, %(max_rows)s)"
 class PostgresPath:
     """The ledger's write operations on PostgreSQL."""
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, clock_us: Callable[[], int]) -> None:
         self.engine = engine
+        self._clock_us = clock_us
+        self.combiner: Combiner[TransferCreate, TransferRead] = Combiner(
+            lambda item: self.apply_transfers([item], clock_us())[0],
+            lambda items: self.apply_each(items, clock_us()),
+        )
+
+    def apply_single(self, item: TransferCreate) -> TransferRead:
+        """One transfer, combined with those of concurrent callers (``ledger.combine``)."""
+        return self.combiner.submit(item)
+
+    def apply_each(
+        self, items: Sequence[TransferCreate], now_us: int
+    ) -> list[TransferRead | BaseException]:
+        """Independent transfers in one call: each one's row, or the error it alone met.
+
+        Should the call itself fail on something that is not the database's absence
+        (a constraint no check foresaw), each transfer is made alone, so that only its
+        own error reaches each caller.
+        """
+        try:
+            rows = self._call(_EACH, _arrays(items, now_us))
+        except Unavailable:
+            raise
+        except StoreError:
+            return [self._alone(item, now_us) for item in items]
+        assert len(rows) == len(items)
+        return [
+            _transfer_read(row) if row.id is not None
+            else _domain_error(row.error_class, row.error_message, row.error_detail)
+            or StoreError(row.error_message)
+            for row in rows
+        ]  # fmt: skip
+
+    def _alone(self, item: TransferCreate, now_us: int) -> TransferRead | BaseException:
+        try:
+            return self.apply_transfers([item], now_us)[0]
+        except StoreError as exc:
+            return exc
 
     def apply_transfers(self, items: Sequence[TransferCreate], now_us: int) -> list[TransferRead]:
         if len(items) == 1:
@@ -86,18 +130,7 @@ class PostgresPath:
                 "max": postings.MAX_COUNTER_TOKENS,
             }  # fmt: skip
             return [_transfer_read(row) for row in self._call(_APPLY_ONE, one)]
-        params = {
-            "ids": [item.id for item in items],
-            "kinds": [item.kind for item in items],
-            "debits": [item.debit_code for item in items],
-            "credits": [item.credit_code for item in items],
-            "amounts": [item.amount_tokens for item in items],
-            "pendings": [item.pending_id for item in items],
-            "timeouts": [timeout_us(item) for item in items],
-            "now": now_us,
-            "max": postings.MAX_COUNTER_TOKENS,
-        }
-        rows = self._call(_APPLY, params)
+        rows = self._call(_APPLY, _arrays(items, now_us))
         assert len(rows) == len(items)
         return [_transfer_read(row) for row in rows]
 
@@ -244,20 +277,38 @@ class Row:
         return list(self._mapping.values())[index]
 
 
+def _arrays(items: Sequence[TransferCreate], now_us: int) -> dict[str, Any]:
+    return {
+        "ids": [item.id for item in items],
+        "kinds": [item.kind for item in items],
+        "debits": [item.debit_code for item in items],
+        "credits": [item.credit_code for item in items],
+        "amounts": [item.amount_tokens for item in items],
+        "pendings": [item.pending_id for item in items],
+        "timeouts": [timeout_us(item) for item in items],
+        "now": now_us,
+        "max": postings.MAX_COUNTER_TOKENS,
+    }
+
+
 def _translate(exc: DBAPIError) -> StoreError | None:
     """The domain error a ledger function raised, or None for any other failure."""
     orig = exc.orig
     if getattr(orig, "sqlstate", None) != "P0001":
         return None
     diag = getattr(orig, "diag", None)
-    name = getattr(diag, "message_hint", None)
+    return _domain_error(getattr(diag, "message_hint", None),
+                         getattr(diag, "message_primary", None) or str(orig),
+                         getattr(diag, "message_detail", None))  # fmt: skip
+
+
+def _domain_error(name: str | None, message: str, detail_text: str | None) -> StoreError | None:
+    """The ``ledger.errors`` exception of ledger_fail's HINT, MESSAGE and DETAIL."""
     cls = _ERRORS.get(name or "")
     if cls is None:
         return None
-    message = getattr(diag, "message_primary", None) or str(orig)
     detail = dict(
-        part.split("=", 1) for part in (getattr(diag, "message_detail", "") or "").split(";")
-        if "=" in part
+        part.split("=", 1) for part in (detail_text or "").split(";") if "=" in part
     )  # fmt: skip
     field = detail.get("field") or None
     error = cls(message, field=field) if cls is errors.IdempotencyConflict else cls(message)

@@ -102,7 +102,8 @@ class Ledger:
         self.redistribute = redistribute
         self.period_timeout_s = check_float(period_timeout_s, "period_timeout_s", low=0.0)
         self._clock = clock
-        self._pg = PostgresPath(engine) if engine.dialect.name == "postgresql" else None
+        postgres = engine.dialect.name == "postgresql"
+        self._pg = PostgresPath(engine, self._now_us) if postgres else None
 
     # ---------------------------------------------------------------- setup
 
@@ -228,7 +229,10 @@ class Ledger:
             raise BatchFailed(index, exc) from exc
 
     def _one(self, item: TransferCreate) -> TransferRead:
-        return self._apply([check_transfer_create(item)])[0]
+        item = check_transfer_create(item)
+        if self._pg is not None:  # combined with concurrent callers' (ledger.combine)
+            return self._pg.apply_single(item)
+        return self._apply([item])[0]
 
     def _apply(self, items: list[TransferCreate]) -> list[TransferRead]:
         if self._pg is not None:

@@ -412,7 +412,7 @@ def test_0012_drops_the_tick_rows_key_to_periods_and_back(empty_url: str) -> Non
         ledger = _funded_period(engine)
         ledger.record_assessments("P", 0, 0.2, [ROW], maneuver_id="m-1")
         assert keys() == ["ledger_periods"]
-        command.upgrade(config, "head")
+        command.upgrade(config, "0012")
         assert keys() == [] and version() in (None, 3)
         ledger = Ledger(engine)
         ledger.record_assessments("P", 1, 0.3, [ROW], maneuver_id="m-1")
@@ -423,5 +423,35 @@ def test_0012_drops_the_tick_rows_key_to_periods_and_back(empty_url: str) -> Non
         ledger.record_assessments("P", 2, 0.4, [ROW], maneuver_id="m-1")  # v2's function
         assert ledger.verify().clean
         assert [a.k for a in ledger.period_assessments("P").items] == [0, 1, 2]
+    finally:
+        engine.dispose()
+
+
+def test_0013_adds_the_combined_transfers_function_and_back(empty_url: str) -> None:
+    """0013 installs v4's ``ledger_apply_each`` on PostgreSQL (nothing on SQLite); the
+    downgrade takes it away and leaves v3's set, and the journal verifies both ways."""
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0012")
+    engine = make_engine(empty_url)
+    postgres = engine.dialect.name == "postgresql"
+
+    def installed() -> tuple[int, bool] | None:
+        if not postgres:
+            return None
+        with engine.connect() as conn:
+            version = int(conn.execute(text("SELECT ledger_functions_version()")).scalar_one())
+            each = conn.execute(text("SELECT to_regproc('ledger_apply_each')")).scalar()
+        return version, each is not None
+
+    try:
+        assert installed() in (None, (3, False))
+        command.upgrade(config, "0013")
+        assert installed() in (None, (4, True))
+        ledger = _funded_period(engine)
+        assert ledger.verify().clean
+        command.downgrade(config, "0012")
+        assert installed() in (None, (3, False))
+        Ledger(engine).top_up("h1", 5, transfer_id="t-2")  # v3's set still writes
+        assert Ledger(engine).verify().clean
     finally:
         engine.dispose()
