@@ -106,12 +106,16 @@ def replica_name(settings: Settings) -> str:
     return settings.replica_id or f"{socket.gethostname()}-{os.getpid()}"
 
 
-def _report_writer(settings: Settings, registry: Registry) -> ReportWriter:
+def _report_writer(settings: Settings, registry: Registry, metrics: Metrics) -> ReportWriter:
     on_loop = settings.report_writes == "loop" and registry.engine.dialect.name == "postgresql"
     return ReportWriter(
         registry.reports.record,
         retry_after_s=settings.report_retry_after_s,
+        queue_delay_max_s=settings.report_queue_delay_s,
+        shed_interval_s=settings.report_shed_interval_s,
         on_loop=LoopWrites(registry.reports) if on_loop else None,
+        on_refused=lambda reason, count: metrics.reports.labels(f"refused_{reason}").inc(count),
+        on_batch=lambda count, seconds: metrics.report_batches.observe(seconds),
     )
 
 
@@ -136,7 +140,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             ledger, registry = _stores(engine, settings, clock)
             app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
             app.state.head_revision = head_revision(settings.database_url)
-            app.state.report_writer = writer = _report_writer(settings, registry)
+            app.state.report_writer = writer = _report_writer(settings, registry, app.state.metrics)
             sp.maneuvers.heard, sp.maneuvers.listened = writer.heard, writer.listened_s
             app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
             hub: Hub = app.state.hub

@@ -47,6 +47,12 @@ class Metrics:
         self.reports = Counter(
             "sp_reports_total", "state reports received", ["outcome"], registry=self.registry
         )
+        self.report_batches = Histogram(
+            "sp_report_batch_seconds",
+            "time to store one batch of state reports",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
         self.websocket_messages = Counter(
             "sp_websocket_messages_total",
             "WebSocket messages",

@@ -11,8 +11,11 @@ PostgreSQL, see ``registry.reports.service`` for what a database crash can still
 Back-pressure: a report is refused at once (``Overloaded``: 503 with Retry-After over
 REST, ``slow_down`` on the stream), never queued behind more than it can wait for, when
 
-* the reports already waiting would take the writer longer than ``queue_delay_max_s`` to
-  store at the rate it has been storing them, or
+* the oldest report not yet stored has waited longer than ``queue_delay_max_s`` for a
+  whole ``shed_interval_s`` (a standing queue, as CoDel reads a router's queue: a burst
+  that one slow batch leaves behind drains by itself and refuses nothing; a queue that
+  stays is more than the writer can store in time), at the pace of CoDel's control law
+  (``_shed``), or more than ``max_queued`` reports wait, or
 * the event loop has run more than ``loop_lag_max_s`` late at ``LATE_PROBES`` probes in a
   row (the process has no CPU to spare: what it accepted would wait in its sockets
   instead; one stall, a collection or a start, is not overload).
@@ -67,13 +70,21 @@ class ReportWriter:
         retry_after_s: float = 1.0,
         queue_delay_max_s: float = 0.02,
         loop_lag_max_s: float = 0.02,
+        shed_interval_s: float = 0.03,
         on_loop: LoopWrite | None = None,
+        on_refused: Callable[[str, int], None] | None = None,
+        on_batch: Callable[[int, float], None] | None = None,
     ) -> None:
         self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
         self.on_loop = on_loop
         """When given, the batches are written on the event loop, not in a worker thread."""
         self.max_queued, self.queue_delay_max_s = max_queued, queue_delay_max_s
-        self.loop_lag_max_s = loop_lag_max_s
+        self.loop_lag_max_s, self.shed_interval_s = loop_lag_max_s, shed_interval_s
+        self.on_refused = on_refused
+        self.on_batch = on_batch
+        """Told each batch written: its reports and its seconds (the service's metrics)."""
+        """Told each refusal's reason (``busy``: the loop ran late; ``queue``: too many
+        waiting) and its count of reports (the service's metrics)."""
         self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]], float]]
         self._waiting = deque()
         """Each waiting request: its reports, its answer, when it arrived (wall time)."""
@@ -83,8 +94,12 @@ class ReportWriter:
         self._wake: asyncio.Event | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._threads = Inflight()
-        self.rate_per_s: float | None = None
-        """Reports stored per second of writing, as last measured (None before a write)."""
+        self._above_since: float | None = None
+        """Since when the oldest report not yet stored has waited too long, if it has."""
+        self.shedding = False
+        """A standing queue: some arriving reports are refused until it drains."""
+        self._shed_count = 0
+        self._next_shed = -math.inf
         self.lag_s = 0.0
         """How late the event loop ran at the last probe."""
         self._listened_at: float | None = None
@@ -113,23 +128,48 @@ class ReportWriter:
         if self.on_loop is not None:
             await self.on_loop.close()
 
-    def capacity(self) -> int:
-        """How many reports may wait: what the writer stores within ``queue_delay_max_s``
-        at its measured rate (one batch before it has measured one), within
-        ``max_queued``."""
-        if self.rate_per_s is None:
-            return min(self.max_queued, MAX_BATCH_REPORTS)
-        return max(1, min(self.max_queued, int(self.rate_per_s * self.queue_delay_max_s)))
+    def _shed(self, now: float) -> bool:
+        """Whether to refuse this arrival: CoDel's control law (Nichols and Jacobson,
+        RFC 8289) on the age of the oldest report not yet stored. Once that age has stayed
+        above ``queue_delay_max_s`` for a whole ``shed_interval_s`` the writer refuses one
+        arrival, then another after interval / sqrt(n) for the n-th, more and more often
+        while the queue stands, none once it is back under the target. Each refused
+        vehicle waits its Retry-After, so a few refusals drain a queue that a burst left,
+        and a lasting overload meets refusals often enough to shed it."""
+        oldest = self._writing_since
+        if self._waiting:
+            waiting = self._waiting[0][2]
+            oldest = waiting if oldest is None else min(oldest, waiting)
+        if oldest is None or now - oldest <= self.queue_delay_max_s:
+            self._above_since, self.shedding = None, False
+            return False
+        if self._above_since is None:
+            self._above_since = now
+        if not self.shedding:
+            if now - self._above_since < self.shed_interval_s:
+                return False
+            self.shedding = True  # a standing queue: refuse, and keep refusing more often
+            recent = now - self._next_shed < 16 * self.shed_interval_s
+            self._shed_count = max(1, self._shed_count - 2) if recent else 1
+            self._next_shed = now + self.shed_interval_s / math.sqrt(self._shed_count)
+            return True
+        if now < self._next_shed:
+            return False
+        self._shed_count += 1
+        self._next_shed += self.shed_interval_s / math.sqrt(self._shed_count)
+        return True
 
     def admit(self, count: int) -> None:
         """Raise ``Overloaded`` when ``count`` more reports cannot be stored in time."""
         if self._late_probes >= LATE_PROBES:
-            reason = "the service is busy"
-        elif self._queued and self._queued + count > self.capacity():
-            reason = "too many reports waiting to be stored"
+            kind, reason = "busy", "the service is busy"
+        elif self._queued + count > self.max_queued or self._shed(time.time()):
+            kind, reason = "queue", "too many reports waiting to be stored"
         else:
             return
         self.refused += count
+        if self.on_refused is not None:
+            self.on_refused(kind, count)
         raise Overloaded(f"{reason}: slow down and try again shortly", self.retry_after_s)
 
     async def submit(self, reports: list[StateReport]) -> list[Outcome]:
@@ -196,16 +236,14 @@ class ReportWriter:
                 continue
             finally:
                 self._writing_since = None
-            self._measured(len(batch), time.perf_counter() - started)
+            elapsed = time.perf_counter() - started
+            if self.on_batch is not None:
+                self.on_batch(len(batch), elapsed)
             offset = 0
             for reports, future in items:
                 if not future.done():
                     future.set_result(stored[offset : offset + len(reports)])
                 offset += len(reports)
-
-    def _measured(self, count: int, elapsed_s: float) -> None:
-        rate = count / max(elapsed_s, 1e-6)
-        self.rate_per_s = rate if self.rate_per_s is None else 0.8 * self.rate_per_s + 0.2 * rate
 
     def listened_s(self) -> float:
         """The road time up to which this process has heard its vehicles: what arrived

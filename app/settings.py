@@ -119,6 +119,12 @@ class Settings(BaseSettings):
     """Wall ticks of different maneuvers run at once in worker threads (their solves
     share the process's cores; IPOPT solves one at a time)."""
 
+    report_queue_delay_s: float = Field(default=0.02, gt=0, le=10)
+    """The report writer's target: the oldest report not yet stored waits at most this long
+    before the writer calls its queue standing (``app.reports``)."""
+    report_shed_interval_s: float = Field(default=0.03, gt=0, le=10)
+    """How long the queue must stand above the target before the writer refuses arrivals
+    (CoDel's interval, ``app.reports``)."""
     report_retry_after_s: float = Field(default=0.15, gt=0, le=60)
     """How long a vehicle told to slow down (its report dropped under load) waits before
     its next report: under the lost bound (``lost_after_periods`` Delta, 0.3 s), or a

@@ -7,6 +7,11 @@ masked with the zero key, which RFC 6455 allows, so a prebuilt frame is sent as 
 The same code, with the same vehicles, rate and bytes, is played against the bare echo
 endpoint (``bench/echo.py``) and the SP. It reports the answers, their latencies, the
 refusals (REST 503, stream ``slow_down``), the errors, its own CPU time and the server's.
+
+A refused vehicle waits as the SDK does (``sim_client.sdk``): its next report goes no
+sooner than the refusal's ``Retry-After`` (REST) or ``retry_after_s`` (stream) from the
+refusal, the reports due meanwhile are skipped (offered, not answered). With
+``"retry_after": false`` in the spec it sends the next report when it is due, as before.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import asyncio
 import base64
 import json
 import os
+import re
 import time
 from typing import Any
 
@@ -24,6 +30,7 @@ REPORT = (
     '"y_m": 4.0}, "heading_rad": 0.0, "speed_mps": 25.0}}'
 )
 """A stream message; over REST the body is its inner ``report`` object."""
+RETRY_AFTER_S = re.compile(rb'"retry_after_s":\s*([0-9.]+)')
 TIMEOUT_S = 10.0
 GRACE_S = 2.0
 
@@ -67,6 +74,7 @@ class Vehicle(asyncio.Protocol):
         self.start, self.step_s = 0.0, 0.1
         self.host = ""
         """The server's ``host:port`` it talks to."""
+        self.honour_retry_after = True
 
     def connection_made(self, transport: Any) -> None:
         self.transport = transport
@@ -94,16 +102,20 @@ class Vehicle(asyncio.Protocol):
         self.transport.write(self.frames[self.k])
         self.k += 1
 
-    def answered(self, outcome: str) -> None:
+    def answered(self, outcome: str, retry_after_s: float = 0.0) -> None:
         if not self.waiting:
             self.tally.error("an answer nobody asked for")
             return
         self.waiting = False
+        loop = asyncio.get_running_loop()
         if outcome == "ok":
             self.tally.latencies.append(time.perf_counter() - self.sent_at)
         elif outcome == "refused":
             self.tally.refused += 1
-        loop = asyncio.get_running_loop()
+            if self.honour_retry_after and retry_after_s > 0:
+                back = loop.time() + retry_after_s  # as the SDK: nothing sent before it
+                while self.start + self.phase_s + self.k * self.step_s < back:
+                    self.k += 1
         due = self.start + self.phase_s + self.k * self.step_s
         if due <= loop.time():
             self.send()
@@ -149,7 +161,8 @@ class WsVehicle(Vehicle):
             if b'"ack"' in payload[:24]:
                 self.answered("ok")
             elif b'"slow_down"' in payload[:32]:
-                self.answered("refused")
+                found = RETRY_AFTER_S.search(payload)
+                self.answered("refused", float(found.group(1)) if found else 0.0)
             else:
                 self.tally.error(payload.decode(errors="replace"))
                 self.answered("error")
@@ -179,7 +192,9 @@ class RestVehicle(Vehicle):
             if status == 200:
                 self.answered("ok")
             elif status == 503:
-                self.answered("refused")
+                after = next((h.split(":", 1)[1] for h in head
+                              if h.lower().startswith("retry-after")), "")  # fmt: skip
+                self.answered("refused", float(after) if after.strip().isdigit() else 0.0)
             else:
                 self.tally.error(f"{status}: {body[:150]!r}")
                 self.answered("error")
@@ -222,13 +237,13 @@ def build(spec: dict[str, Any], tally: Tally) -> list[Vehicle]:
         if spec["transport"] == "websocket":
             opening = _ws_opening(host, f"/v1/vehicles/{vid}/stream", token)
             vehicles.append(WsVehicle(tally, opening, [ws_frame(x) for x in texts], phase_s))
-            vehicles[-1].host = host
         else:
             path = f"/v1/vehicles/{vid}/reports"
             bodies = [x[x.index('"report": ') + 10 : -1] for x in texts]
             requests = [_rest_request(host, path, token, b) for b in bodies]
             vehicles.append(RestVehicle(tally, b"", requests, phase_s))
-            vehicles[-1].host = host
+        vehicles[-1].host = host
+        vehicles[-1].honour_retry_after = spec.get("retry_after", True)
     return vehicles
 
 

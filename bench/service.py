@@ -66,6 +66,37 @@ async def register(base: str, operator_token: str, count: int, prefix: str) -> d
     return tokens
 
 
+def refusals(bases: list[str]) -> dict[str, float]:
+    """The servers' refused reports by reason so far (the SP's ``sp_reports_total``
+    counters with ``outcome="refused_*"``; the echo endpoint has none)."""
+    found: dict[str, float] = {}
+    for base in bases:
+        try:
+            text = httpx.get(f"{base}/metrics", timeout=10.0).text
+        except httpx.HTTPError:
+            continue
+        for row in text.splitlines():
+            if row.startswith('sp_reports_total{outcome="refused_'):
+                reason = row.split('"')[1].removeprefix("refused_")
+                found[reason] = found.get(reason, 0.0) + float(row.rsplit(" ", 1)[1])
+            elif row.startswith("sp_report_batch_seconds_bucket"):
+                bound = row.split('le="')[1].split('"')[0]
+                key = f"batch_le_{bound}"
+                found[key] = found.get(key, 0.0) + float(row.rsplit(" ", 1)[1])
+    return found
+
+
+def batch_quantile(counts: dict[str, float], q: float) -> float | None:
+    """The upper bound (ms) of the histogram bucket holding the q-quantile of the batch
+    times counted in ``counts`` (cumulative ``batch_le_*`` entries)."""
+    buckets = sorted((float(k.removeprefix("batch_le_")), v) for k, v in counts.items()
+                     if k.startswith("batch_le_"))  # fmt: skip
+    if not buckets or buckets[-1][1] <= 0:
+        return None
+    total = buckets[-1][1]
+    return next(1000 * bound for bound, seen in buckets if seen >= q * total)
+
+
 def play(spec: dict[str, Any], generators: int) -> dict[str, Any]:
     """One level from ``generators`` processes of the load generator, merged."""
     context = multiprocessing.get_context("spawn")
@@ -156,13 +187,17 @@ def summarize(rows: list[dict[str, Any]], backend: str) -> dict[str, Any]:
 
 
 def line(target: str, row: dict[str, Any]) -> str:
+    reasons = ", ".join(f"{k} {v:.0f}" for k, v in sorted(row.get("refused_by", {}).items()))
+    if row.get("batch_ms_p99_bucket") is not None:
+        reasons += (f"; batches p50 <= {row['batch_ms_p50_bucket']:g} ms,"
+                    f" p99 <= {row['batch_ms_p99_bucket']:g} ms")  # fmt: skip
     return (
         f"{target:>14} {row['transport']:>9} {row['vehicles']:>5} vehicles: "
         f"{row['reports_per_s']:7.0f}/s of {row['offered_per_s']:6.0f}, "
         f"refused {row['refused_per_s']:6.0f}/s, p50 {row['p50_ms'] or 0:6.1f} ms, "
         f"p99 {row['p99_ms'] or 0:7.1f} ms, errors {row['errors']}, "
         f"cpu loadgen {row['loadgen_cpu_share']:.0%} server {row['server_cpu_share']:.0%}"
-        f"{' held' if held(row) else ''}"
+        f"{' held' if held(row) else ''}{f' (refused: {reasons})' if reasons else ''}"
     )
 
 
@@ -200,6 +235,9 @@ def main() -> int:
     parser.add_argument("--duration", type=float, help="seconds per level (overrides)")
     parser.add_argument("--transports", default=",".join(TRANSPORTS))
     parser.add_argument("--replicas", type=int, default=1, help="SP (and echo) processes")
+    parser.add_argument("--ignore-retry-after", action="store_true",
+                        help="refused vehicles send their next report when due, not after "
+                        "the refusal's Retry-After (the SDK waits)")  # fmt: skip
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
     levels = (100, 300, 1000) if args.quick else (100, 300, 600, 1000, 1500, 2000)
@@ -227,8 +265,15 @@ def main() -> int:
                         "rate_hz": RATE_HZ,
                         "duration_s": duration_s,
                         "time_offset_s": time.time() - epoch,
+                        "retry_after": not args.ignore_retry_after,
                     }
+                    before = refusals(bases) if target != "echo" else {}
                     row = play(spec, args.generators)
+                    after = refusals(bases) if target != "echo" else {}
+                    moved = {k: v - before.get(k, 0.0) for k, v in after.items()}
+                    row["refused_by"] = {k: v for k, v in moved.items() if "batch_le_" not in k}
+                    row["batch_ms_p50_bucket"] = batch_quantile(moved, 0.5)
+                    row["batch_ms_p99_bucket"] = batch_quantile(moved, 0.99)
                     rows["echo" if target == "echo" else "sp"].append(row)
                     print(line(target, row), flush=True)
     summary = summarize(rows["sp"], backend)
@@ -246,6 +291,7 @@ def main() -> int:
     summary["generators"] = args.generators
     summary["replicas"] = args.replicas
     summary["cores"] = os.cpu_count()
+    summary["retry_after_honoured"] = not args.ignore_retry_after
     shown = {k: v for k, v in summary.items() if k not in ("levels", "echo")}
     print(json.dumps(shown | {"echo_held": summary["echo"]["held"]}))
     if args.json:

@@ -135,27 +135,50 @@ def test_an_overloaded_service_says_when_to_come_back(
     assert r.status_code == 503 and r.headers["retry-after"] == "2"
 
 
-def test_the_report_queue_is_bounded_by_the_writers_measured_rate() -> None:
-    """Past what the writer stores within ``queue_delay_max_s`` at its measured rate, a
-    report is refused at once, however short ``max_queued`` is not."""
+def test_a_standing_queue_refuses_reports_and_a_burst_does_not() -> None:
+    """While the oldest report not stored has waited past ``queue_delay_max_s`` for less
+    than ``shed_interval_s``, reports are still taken (a burst); once it has stood that
+    long, they are refused at once; when the queue has drained, taken again."""
     entered, gate, blocked_write = _blocked_write()
 
     async def scenario() -> None:
-        writer = ReportWriter(blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02)
+        writer = ReportWriter(blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02,
+                              shed_interval_s=0.1)  # fmt: skip
         writer.start()
-        writer.rate_per_s = 100.0  # as if measured: 2 reports within 20 ms
         one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
         first = asyncio.ensure_future(writer.submit(one))
         await asyncio.to_thread(entered.wait, 10.0)
-        queued = [asyncio.ensure_future(writer.submit(one)) for _ in range(2)]
-        await asyncio.sleep(0)
-        with pytest.raises(Overloaded):
+        await asyncio.sleep(0.04)  # the batch in flight is 40 ms old: above the target
+        queued = [asyncio.ensure_future(writer.submit(one))]
+        await asyncio.sleep(0.03)  # above it for 30 ms: still a burst
+        queued.append(asyncio.ensure_future(writer.submit(one)))
+        await asyncio.sleep(0.1)  # above it for a whole interval: a standing queue
+        with pytest.raises(Overloaded, match="too many reports waiting"):
             await writer.submit(one)
+        assert writer.shedding
         gate.set()
         assert [await first, *[await f for f in queued]] == [[True]] * 3
+        assert await writer.submit(one) == [True]  # drained: taken again
+        assert not writer.shedding
         await writer.stop()
 
     asyncio.run(scenario())
+
+
+def test_a_queue_that_keeps_standing_meets_refusals_more_and_more_often() -> None:
+    """CoDel's control law: the n-th refusal comes interval / sqrt(n) after the one
+    before, so each 100 ms of a standing queue refuses more arrivals than the last;
+    back under the target, none."""
+    writer = ReportWriter(lambda reports: [True] * len(reports), queue_delay_max_s=0.02,
+                          shed_interval_s=0.03)  # fmt: skip
+    writer._writing_since = 0.0  # a batch under way since t = 0 that never ends
+    arrivals = [i * 0.001 for i in range(1, 601)]  # one a millisecond for 0.6 s
+    refused = [t for t in arrivals if writer._shed(t)]
+    assert refused and refused[0] == pytest.approx(0.05, abs=0.0015)  # 20 + 30 ms
+    windows = [sum(a <= t < a + 0.1 for t in refused) for a in (0.1, 0.3, 0.5)]
+    assert windows[0] < windows[1] < windows[2]
+    writer._writing_since = None  # stored: nothing waits
+    assert not writer._shed(0.7) and not writer.shedding
 
 
 def test_a_late_event_loop_refuses_reports_until_it_catches_up() -> None:
