@@ -163,7 +163,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
         finally:  # also when the start fails half way (a bad signing key)
             engine.dispose()
 
-    app = FastAPI(
+    app = ServiceApp(
         title="Social Planner",
         version="0.1.0",
         lifespan=lifespan,
@@ -177,8 +177,10 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     app.state.hub = Hub(metrics)
     for router in ROUTERS:
         app.include_router(router)
-    if settings.fast_reports:
-        app.add_middleware(FastReports)  # innermost: inside the guard and the measure
+    if settings.fast_reports:  # in front of everything (app.api.fast_reports)
+        app.fast_reports = FastReports(
+            functools.partial(FastAPI.__call__, app), app, settings.max_body_bytes
+        )
     _add_middleware(app, metrics)
     app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)  # outermost: the id is set before anything logs
@@ -187,6 +189,19 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     _add_health(app, metrics)
     add_docs(app)
     return app
+
+
+class ServiceApp(FastAPI):
+    """The application, with the REST state reports that are nothing unusual answered in
+    front of it (``app.api.fast_reports``) when ``fast_reports`` is set."""
+
+    fast_reports: FastReports | None = None
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if self.fast_reports is not None:
+            await self.fast_reports(scope, receive, send)
+        else:
+            await super().__call__(scope, receive, send)
 
 
 def _add_middleware(app: FastAPI, metrics: Metrics) -> None:

@@ -14,21 +14,34 @@ a body not declared JSON, not JSON or that does not validate, one too large) goe
 the route itself with the body it sent, so every refusal keeps the route's exact answer.
 The route stays the documented one (OpenAPI), and its latency is measured under the
 route's path.
+
+It sits in front of the whole application (``app.main.ServiceApp``), not among its
+middleware: FastAPI's and Starlette's layers, the request id, the body guard and the
+measure cost a report more of the event loop than the fast path itself. So it does their
+part for what it answers: the body bound (anything over ``max_body_bytes`` or without a
+bearer header goes to the application, whose guard answers 413 or 401), the request id
+(the caller's ``X-Request-ID`` when it looks like one, else a new one, in the answer's
+headers, and in the body of a 500) and the latency metric. An acknowledgement is sent as
+bytes built once per (stored, ignored) pair.
 """
 
 from __future__ import annotations
 
 import email.message
+import functools
+import json
 import re
+import secrets
+import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 from pydantic import TypeAdapter, ValidationError
-from starlette.responses import JSONResponse
 
 from app.api.deps import authenticate, bearer
-from app.api.vehicle import router, store_reports
+from app.api.vehicle import store_reports
 from app.errors import Unauthorized, error_response
+from app.logs import REQUEST_ID
 from registry import ID_REGEX, VehicleRecord
 from wire.schemas import ReportBatch, ReportCreate
 
@@ -44,10 +57,11 @@ BODY: TypeAdapter[ReportCreate | ReportBatch] = TypeAdapter(ReportCreate | Repor
 
 
 class FastReports:
-    """ASGI: the fast path in front of the application's router (see the module)."""
+    """ASGI: the fast path in front of the application (see the module); ``app`` is the
+    application's own entry, ``service`` the application (its state and metrics)."""
 
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
+    def __init__(self, app: ASGIApp, service: Any, max_body_bytes: int) -> None:
+        self.app, self.service, self.max_body_bytes = app, service, max_body_bytes
         self._route: Any = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -56,12 +70,16 @@ class FastReports:
             if scope["type"] == "http" and scope["method"] == "POST"
             else None
         )
-        if found is None:
+        if found is None or not self._bounded(scope):
             await self.app(scope, receive, send)
             return
-        body, more = await _body(receive)
-        replay = _replaying(body, more, receive)
-        vehicle = await _vehicle(scope)
+        started = time.perf_counter()
+        body, more = await _body(receive, self.max_body_bytes)
+        replay = _replaying(body, more == "disconnected", receive)
+        try:
+            vehicle = await _vehicle(self.service, scope)
+        except Exception:  # noqa: BLE001 - the application meets it again and answers it
+            vehicle = None
         if vehicle is None or vehicle.vehicle_id != found.group(1) or more or not _json(scope):
             await self.app(scope, replay, send)
             return
@@ -71,34 +89,96 @@ class FastReports:
             await self.app(scope, replay, send)  # the route words the refusal
             return
         reports = parsed.reports if isinstance(parsed, ReportBatch) else [parsed]
-        state = scope["app"].state
-        scope["route"] = self._route_of()
-        request_id = scope.get("state", {}).get("request_id")
+        state = self.service.state
+        request_id = _request_id(scope)
         try:
             ack = await store_reports(state.report_writer, state.metrics, vehicle, reports)
-            response = JSONResponse(ack.model_dump(mode="json"))
         except Exception as exc:  # noqa: BLE001 - answered as the route's failures are
-            response = error_response(exc, request_id)
-        await response(scope, replay, send)
+            status = await _send_error(error_response(exc, request_id), scope, send, request_id)
+        else:
+            status = 200
+            await send(_ack_start(_ack_bytes(ack.stored, ack.ignored), request_id))
+            await send({"type": "http.response.body", "body": _ack_bytes(ack.stored, ack.ignored)})
+        state.metrics.requests.labels("POST", ROUTE_PATH, str(status)).observe(
+            time.perf_counter() - started
+        )
 
-    def _route_of(self) -> Any:
-        """The route this path answers for (the latency metric's label)."""
-        if self._route is None:
-            self._route = next(r for r in router.routes if getattr(r, "path", None) == ROUTE_PATH)
-        return self._route
+    def _bounded(self, scope: Scope) -> bool:
+        """A declared length within the bound and a bearer header: else the application's
+        guard answers (413, 401)."""
+        length = authorization = None
+        for key, value in scope["headers"]:
+            if key == b"content-length":
+                length = value
+            elif key == b"authorization":
+                authorization = value
+        return (
+            length is not None
+            and length.isdigit()
+            and int(length) <= self.max_body_bytes
+            and authorization is not None
+            and authorization.startswith(b"Bearer ")
+        )
 
 
-async def _body(receive: Receive) -> tuple[bytes, bool]:
-    """The request's body, and whether it did not arrive whole (a disconnect, or the
-    guard's refusal): the route then answers as it does."""
+def _ack_start(body: bytes, request_id: str) -> Message:
+    """The acknowledgement's head, as the route answers it (``ReportAck`` as JSON)."""
+    return {
+        "type": "http.response.start",
+        "status": 200,
+        "headers": [
+            (b"content-length", str(len(body)).encode()),
+            (b"content-type", b"application/json"),
+            (b"x-request-id", request_id.encode()),
+        ],
+    }
+
+
+@functools.lru_cache(maxsize=256)
+def _ack_bytes(stored: int, ignored: int) -> bytes:
+    return json.dumps({"stored": stored, "ignored": ignored}, separators=(",", ":")).encode()
+
+
+async def _send_error(response: Any, scope: Scope, send: Send, request_id: str) -> int:
+    """An error answer with the request id in its headers; its status."""
+    status = response.status_code
+
+    async def with_id(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            headers = [(k, v) for k, v in message.get("headers", []) if k != b"x-request-id"]
+            message["headers"] = [*headers, (b"x-request-id", request_id.encode())]
+        await send(message)
+
+    await response(scope, _never, with_id)
+    return int(status)
+
+
+async def _never() -> Message:
+    return {"type": "http.disconnect"}
+
+
+def _request_id(scope: Scope) -> str:
+    given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"").decode("latin-1")
+    return given if REQUEST_ID.fullmatch(given) else secrets.token_hex(8)
+
+
+async def _body(receive: Receive, max_bytes: int) -> tuple[bytes, str]:
+    """The request's body and ``""``, or what it read and why it stopped (``disconnected``,
+    ``over`` ``max_bytes``): the application then answers as it does (its guard counts
+    the body again)."""
     chunks: list[bytes] = []
+    size = 0
     while True:
         message = await receive()
         if message["type"] != "http.request":
-            return b"".join(chunks), True
-        chunks.append(message.get("body", b""))
+            return b"".join(chunks), "disconnected"
+        chunk = message.get("body", b"")
+        chunks.append(chunk)
+        size += len(chunk)
+        if size > max_bytes:
+            return b"".join(chunks), "over"
         if not message.get("more_body", False):
-            return b"".join(chunks), False
+            return b"".join(chunks), ""
 
 
 def _replaying(body: bytes, cut: bool, receive: Receive) -> Receive:
@@ -131,9 +211,9 @@ def _json(scope: Scope) -> bool:
     )
 
 
-async def _vehicle(scope: Scope) -> VehicleRecord | None:
+async def _vehicle(service: Any, scope: Scope) -> VehicleRecord | None:
     """The vehicle of the request's bearer credential, None for anything else."""
-    sp = getattr(scope["app"].state, "planner", None)
+    sp = getattr(service.state, "planner", None)
     if sp is None:
         return None
     header = next((v for k, v in scope["headers"] if k == b"authorization"), None)

@@ -118,3 +118,15 @@ def test_an_overloaded_service_answers_503_with_retry_after_on_the_fast_path(
         answers.append(_answer(client, "/v1/vehicles/h1/reports", report(2.0), tokens["h1"]))
     assert answers[0] == answers[1]
     assert answers[0][0] == 503 and answers[0][2]["retry-after"] == "2"
+
+
+def test_the_fast_path_answers_with_the_request_id_as_the_application_does(pair: Any) -> None:
+    """In front of the application, the fast path still answers ``X-Request-ID``: the
+    caller's own when it looks like an id, else a new one, on a refusal too."""
+    (fast, tokens), _ = pair
+    own = {"content-type": "application/json", **tokens["h1"]}
+    r = fast.post("/v1/vehicles/h1/reports", json=report(3.0),
+                  headers=own | {"X-Request-ID": "trip-42.a"})  # fmt: skip
+    assert r.status_code == 200 and r.headers["x-request-id"] == "trip-42.a"
+    r = fast.post("/v1/vehicles/h1/reports", json=report(1e8), headers=own)  # implausible
+    assert r.status_code == 422 and len(r.headers["x-request-id"]) == 16
