@@ -154,7 +154,9 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             writer.start()
             chores.start(warm_up=settings.warm_up_on_start)
             wall.start()
+            app.state.metrics.watch_collector()
             yield
+            app.state.metrics.stop_watching()
             if relay is not None:
                 await relay.stop()
             await wall.stop()

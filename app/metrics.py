@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+import time
 from collections.abc import Set
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -50,6 +52,13 @@ class Metrics:
         self.report_batches = Histogram(
             "sp_report_batch_seconds",
             "time to store one batch of state reports",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.gc_pauses = Histogram(
+            "sp_gc_pause_seconds",
+            "the collector's pauses of the whole process, by generation",
+            ["generation"],
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
@@ -132,6 +141,24 @@ class Metrics:
         self._shown = set(held)
         self.leases_held.set(len(held))
         self.replicas_seen.set(replicas)
+
+    def watch_collector(self) -> None:
+        """Time every pass of Python's garbage collector (it stops every thread)."""
+        started: list[float] = []
+        children = [self.gc_pauses.labels(str(g)) for g in range(3)]
+
+        def timed(phase: str, info: dict[str, int]) -> None:
+            if phase == "start":
+                started[:] = [time.perf_counter()]
+            elif started:
+                children[info["generation"]].observe(time.perf_counter() - started[0])
+
+        gc.callbacks.append(timed)
+        self._collector = timed
+
+    def stop_watching(self) -> None:
+        if getattr(self, "_collector", None) in gc.callbacks:
+            gc.callbacks.remove(self._collector)
 
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

@@ -79,6 +79,11 @@ def refusals(bases: list[str]) -> dict[str, float]:
             if row.startswith('sp_reports_total{outcome="refused_'):
                 reason = row.split('"')[1].removeprefix("refused_")
                 found[reason] = found.get(reason, 0.0) + float(row.rsplit(" ", 1)[1])
+            elif row.startswith(("sp_gc_pause_seconds_sum", "sp_gc_pause_seconds_count")):
+                generation = row.split('generation="')[1][0]
+                part = row.split("{")[0].rsplit("_", 1)[1]
+                key = f"gc{generation}_{part}"
+                found[key] = found.get(key, 0.0) + float(row.rsplit(" ", 1)[1])
             elif row.startswith("sp_report_batch_seconds_bucket"):
                 bound = row.split('le="')[1].split('"')[0]
                 key = f"batch_le_{bound}"
@@ -188,6 +193,10 @@ def summarize(rows: list[dict[str, Any]], backend: str) -> dict[str, Any]:
 
 def line(target: str, row: dict[str, Any]) -> str:
     reasons = ", ".join(f"{k} {v:.0f}" for k, v in sorted(row.get("refused_by", {}).items()))
+    gc = row.get("gc") or {}
+    if gc.get("gc2_count"):
+        reasons += (f"; full collections {gc['gc2_count']:.0f},"
+                    f" {1000 * gc['gc2_sum'] / gc['gc2_count']:.0f} ms each")  # fmt: skip
     if row.get("batch_ms_p99_bucket") is not None:
         reasons += (f"; batches p50 <= {row['batch_ms_p50_bucket']:g} ms,"
                     f" p99 <= {row['batch_ms_p99_bucket']:g} ms")  # fmt: skip
@@ -271,7 +280,12 @@ def main() -> int:
                     row = play(spec, args.generators)
                     after = refusals(bases) if target != "echo" else {}
                     moved = {k: v - before.get(k, 0.0) for k, v in after.items()}
-                    row["refused_by"] = {k: v for k, v in moved.items() if "batch_le_" not in k}
+                    row["refused_by"] = {
+                        k: v
+                        for k, v in moved.items()
+                        if "batch_le_" not in k and not k.startswith("gc")
+                    }
+                    row["gc"] = {k: v for k, v in moved.items() if k.startswith("gc")}
                     row["batch_ms_p50_bucket"] = batch_quantile(moved, 0.5)
                     row["batch_ms_p99_bucket"] = batch_quantile(moved, 0.99)
                     rows["echo" if target == "echo" else "sp"].append(row)

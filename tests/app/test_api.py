@@ -218,6 +218,32 @@ def test_the_grafana_dashboard_queries_only_metrics_that_exist() -> None:
     assert SOLVE_BUCKETS_S[0] <= 1e-6 and 5e-6 in SOLVE_BUCKETS_S
 
 
+def test_the_metrics_time_the_collector_and_count_refusals_by_reason(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full pass of the garbage collector while the service runs is in
+    ``sp_gc_pause_seconds{generation="2"}``; a report refused for a standing queue is in
+    ``sp_reports_total{outcome="refused_queue"}``; a batch written, in the batch times."""
+    import gc
+    import re
+
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        token = register(client, "h1")
+        assert client.post("/v1/vehicles/h1/reports", json=report(0.1), headers=token).is_success
+        gc.collect()
+        writer = client.app.state.report_writer  # type: ignore[attr-defined]
+        monkeypatch.setattr(writer, "_shed", lambda now: True)  # as a standing queue decides
+        refused = client.post("/v1/vehicles/h1/reports", json=report(0.2), headers=token)
+        monkeypatch.undo()
+        text = client.get("/metrics").text
+    assert refused.status_code == 503
+    assert 'sp_reports_total{outcome="refused_queue"} 1.0' in text
+    found = re.search(r'sp_gc_pause_seconds_count\{generation="2"\} (\d+)', text)
+    assert found and int(found.group(1)) >= 1
+    batches = re.search(r"sp_report_batch_seconds_count (\d+)", text)
+    assert batches and batches.group(1) != "0"
+
+
 def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path) -> None:
     """Reports sent back to back all reach the writer while the first batch is still
     being written (the stream reads ahead), their acks come in order, and a later advice
