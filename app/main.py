@@ -180,9 +180,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     for router in ROUTERS:
         app.include_router(router)
     if settings.fast_reports:  # in front of everything (app.api.fast_reports)
-        app.fast_reports = FastReports(
-            functools.partial(FastAPI.__call__, app), app, settings.max_body_bytes
-        )
+        app.fast_reports = FastReports(_inner(app), app, settings.max_body_bytes)
     _add_middleware(app, metrics)
     app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)  # outermost: the id is set before anything logs
@@ -191,6 +189,11 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     _add_health(app, metrics)
     add_docs(app)
     return app
+
+
+def _inner(app: FastAPI) -> Any:
+    """The application's own entry, past ``ServiceApp``'s fast path."""
+    return functools.partial(FastAPI.__call__, app)
 
 
 class ServiceApp(FastAPI):

@@ -46,29 +46,7 @@ class Metrics:
             ["operation"],
             registry=self.registry,
         )
-        self.reports = Counter(
-            "sp_reports_total", "state reports received", ["outcome"], registry=self.registry
-        )
-        self.report_batches = Histogram(
-            "sp_report_batch_seconds",
-            "time to store one batch of state reports",
-            buckets=LATENCY_BUCKETS_S,
-            registry=self.registry,
-        )
-        self.gc_pauses = Histogram(
-            "sp_gc_pause_seconds",
-            "the collector's pauses of the whole process, by generation",
-            ["generation"],
-            buckets=LATENCY_BUCKETS_S,
-            registry=self.registry,
-        )
-        self.websocket_messages = Counter(
-            "sp_websocket_messages_total",
-            "WebSocket messages",
-            ["outcome"],
-            registry=self.registry,
-        )
-
+        self._report_metrics()
         self.tick_lateness = Histogram(
             "sp_tick_lateness_seconds",
             "how late a wall tick started after t_k plus the report grace",
@@ -103,6 +81,32 @@ class Metrics:
         )
 
         self._replica_metrics()
+
+    def _report_metrics(self) -> None:
+        """The state reports' path: what became of them, their batches, the streams, and
+        the collector's pauses (which stop every report under way)."""
+        self.reports = Counter(
+            "sp_reports_total", "state reports received", ["outcome"], registry=self.registry
+        )
+        self.report_batches = Histogram(
+            "sp_report_batch_seconds",
+            "time to store one batch of state reports",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.gc_pauses = Histogram(
+            "sp_gc_pause_seconds",
+            "the collector's pauses of the whole process, by generation",
+            ["generation"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.websocket_messages = Counter(
+            "sp_websocket_messages_total",
+            "WebSocket messages",
+            ["outcome"],
+            registry=self.registry,
+        )
 
     def _replica_metrics(self) -> None:
         """What a replica among several shows: its leases, and the pushes between them."""
