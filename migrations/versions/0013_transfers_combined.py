@@ -36,10 +36,16 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    """Back to v3's set: its version function, without ``ledger_apply_each``."""
+    """Back to the set of 0012 (v1 to v3 again, so v1's account writers too), without
+    v4's new functions."""
     if op.get_bind().dialect.name == "postgresql":
-        op.execute(
-            "DROP FUNCTION IF EXISTS ledger_apply_each(text[], text[], text[], text[],"
-            " bigint[], text[], bigint[], bigint, bigint)"
-        )
-        _run_sql(sorted((SQL_FOLDER / "v3").glob("*.sql")))
+        for signature in (
+            "ledger_apply_each(text[], text[], text[], text[], bigint[], text[], bigint[],"
+            " bigint, bigint)",
+            "ledger_flush_each(text[], bigint[], text[], int[], int[], bigint[], bigint[],"
+            " bigint[], bigint[], bigint[], bigint[], bigint, int[], bigint[], bigint[],"
+            " bigint[], bigint[])",
+            "ledger_lock_ids(text[], text[])",
+        ):
+            op.execute(f"DROP FUNCTION IF EXISTS {signature}")
+        _run_sql([path for v in (1, 2, 3) for path in sorted((SQL_FOLDER / f"v{v}").glob("*.sql"))])

@@ -435,22 +435,25 @@ def test_0013_adds_the_combined_transfers_function_and_back(empty_url: str) -> N
     engine = make_engine(empty_url)
     postgres = engine.dialect.name == "postgresql"
 
-    def installed() -> tuple[int, bool] | None:
+    def installed() -> tuple[int, bool, str] | None:
         if not postgres:
             return None
         with engine.connect() as conn:
             version = int(conn.execute(text("SELECT ledger_functions_version()")).scalar_one())
             each = conn.execute(text("SELECT to_regproc('ledger_apply_each')")).scalar()
-        return version, each is not None
+            language = conn.execute(text(
+                "SELECT l.lanname FROM pg_proc p JOIN pg_language l ON l.oid = p.prolang"
+                " WHERE p.oid = to_regproc('ledger_store_pair')")).scalar()  # fmt: skip
+        return version, each is not None, language
 
     try:
-        assert installed() in (None, (3, False))
+        assert installed() in (None, (3, False, "sql"))
         command.upgrade(config, "0013")
-        assert installed() in (None, (4, True))
+        assert installed() in (None, (4, True, "plpgsql"))
         ledger = _funded_period(engine)
         assert ledger.verify().clean
         command.downgrade(config, "0012")
-        assert installed() in (None, (3, False))
+        assert installed() in (None, (3, False, "sql"))  # v1's account writers again
         Ledger(engine).top_up("h1", 5, transfer_id="t-2")  # v3's set still writes
         assert Ledger(engine).verify().clean
     finally:

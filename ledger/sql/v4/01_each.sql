@@ -23,7 +23,15 @@ CREATE OR REPLACE FUNCTION ledger_flush_each(
     p_amounts bigint[], p_expires bigint[], p_dba bigint[], p_dav bigint[], p_cba bigint[],
     p_cav bigint[], p_now bigint,
     a_id int[], a_dp bigint[], a_dpo bigint[], a_cp bigint[], a_cpo bigint[]
-) RETURNS SETOF ledger_transfers LANGUAGE plpgsql AS $$
+) RETURNS TABLE (
+    error_class text, error_message text, error_detail text,
+    id text, seq bigint, kind text, debit_account_id int, credit_account_id int,
+    amount_tokens bigint, pending_id text, period_id text, created_at_us bigint,
+    hash text, expires_at_us bigint, debit_balance_after_tokens bigint,
+    debit_available_after_tokens bigint, credit_balance_after_tokens bigint,
+    credit_available_after_tokens bigint
+) LANGUAGE plpgsql AS $$
+#variable_conflict use_column
 DECLARE
     n int := coalesce(array_length(p_ids, 1), 0);
     stored int;
@@ -45,7 +53,12 @@ BEGIN
             AS u(id, s, kind, d, c, amount, expires, dba, dav, cba, cav)
         ON CONFLICT (id) DO NOTHING
         RETURNING *)
-    SELECT * FROM ins ORDER BY ins.seq;
+    SELECT NULL::text, NULL::text, NULL::text, f.id::text, f.seq, f.kind::text,
+        f.debit_account_id, f.credit_account_id, f.amount_tokens, f.pending_id::text,
+        f.period_id::text, f.created_at_us, f.hash::text, f.expires_at_us,
+        f.debit_balance_after_tokens, f.debit_available_after_tokens,
+        f.credit_balance_after_tokens, f.credit_available_after_tokens
+    FROM ins AS f ORDER BY f.seq;
     GET DIAGNOSTICS stored = ROW_COUNT;
     IF stored < n THEN  -- an id committed meanwhile by another writer: decide again
         RAISE EXCEPTION 'a transfer id of the call was written concurrently'
@@ -171,13 +184,9 @@ BEGIN
             seen := seen || p_ids[i];
             CONTINUE;
         END IF;
-        RETURN QUERY SELECT NULL::text, NULL::text, NULL::text, f.id::text, f.seq, f.kind::text,
-            f.debit_account_id, f.credit_account_id, f.amount_tokens, f.pending_id::text,
-            f.period_id::text, f.created_at_us, f.hash::text, f.expires_at_us,
-            f.debit_balance_after_tokens, f.debit_available_after_tokens,
-            f.credit_balance_after_tokens, f.credit_available_after_tokens
-        FROM ledger_flush_each(r_id, r_seq, r_kind, r_d, r_c, r_amount, r_expires, r_dba,
-            r_dav, r_cba, r_cav, p_now, a_id, a_dp, a_dpo, a_cp, a_cpo) AS f;
+        RETURN QUERY SELECT * FROM ledger_flush_each(r_id, r_seq, r_kind, r_d, r_c,
+            r_amount, r_expires, r_dba, r_dav, r_cba, r_cav, p_now,
+            a_id, a_dp, a_dpo, a_cp, a_cpo);
         r_id := '{}'; r_seq := '{}'; r_kind := '{}'; r_d := '{}'; r_c := '{}';
         r_amount := '{}'; r_expires := '{}'; r_dba := '{}'; r_dav := '{}'; r_cba := '{}';
         r_cav := '{}';
@@ -221,13 +230,8 @@ BEGIN
         credit_available_after_tokens := t.credit_available_after_tokens;
         RETURN NEXT;
     END LOOP;
-    RETURN QUERY SELECT NULL::text, NULL::text, NULL::text, f.id::text, f.seq, f.kind::text,
-        f.debit_account_id, f.credit_account_id, f.amount_tokens, f.pending_id::text,
-        f.period_id::text, f.created_at_us, f.hash::text, f.expires_at_us,
-        f.debit_balance_after_tokens, f.debit_available_after_tokens,
-        f.credit_balance_after_tokens, f.credit_available_after_tokens
-    FROM ledger_flush_each(r_id, r_seq, r_kind, r_d, r_c, r_amount, r_expires, r_dba,
-        r_dav, r_cba, r_cav, p_now, a_id, a_dp, a_dpo, a_cp, a_cpo) AS f;
+    RETURN QUERY SELECT * FROM ledger_flush_each(r_id, r_seq, r_kind, r_d, r_c, r_amount,
+        r_expires, r_dba, r_dav, r_cba, r_cav, p_now, a_id, a_dp, a_dpo, a_cp, a_cpo);
 END $$;
 
 -- v1's counters writers were SQL functions, and ledger_store_pair joined a VALUES list
@@ -235,23 +239,6 @@ END $$;
 -- function keeps no plan) and chose a hash join over a scan of every account, so a
 -- transfer's cost grew with the number of wallets. Here each account is updated by its
 -- key, in PL/pgSQL, which keeps the plans for the session.
-CREATE OR REPLACE FUNCTION ledger_store_pair(d ledger_accounts, c ledger_accounts) RETURNS void
-LANGUAGE plpgsql AS $$
-BEGIN
-    UPDATE ledger_accounts SET
-        debits_pending_tokens = d.debits_pending_tokens,
-        debits_posted_tokens = d.debits_posted_tokens,
-        credits_pending_tokens = d.credits_pending_tokens,
-        credits_posted_tokens = d.credits_posted_tokens
-    WHERE id = d.id;
-    UPDATE ledger_accounts SET
-        debits_pending_tokens = c.debits_pending_tokens,
-        debits_posted_tokens = c.debits_posted_tokens,
-        credits_pending_tokens = c.credits_pending_tokens,
-        credits_posted_tokens = c.credits_posted_tokens
-    WHERE id = c.id;
-END $$;
-
 CREATE OR REPLACE FUNCTION ledger_store_counters(a ledger_accounts) RETURNS void
 LANGUAGE plpgsql AS $$
 BEGIN
@@ -261,4 +248,11 @@ BEGIN
         credits_pending_tokens = a.credits_pending_tokens,
         credits_posted_tokens = a.credits_posted_tokens
     WHERE id = a.id;
+END $$;
+
+CREATE OR REPLACE FUNCTION ledger_store_pair(d ledger_accounts, c ledger_accounts) RETURNS void
+LANGUAGE plpgsql AS $$
+BEGIN
+    PERFORM ledger_store_counters(d);
+    PERFORM ledger_store_counters(c);
 END $$;
