@@ -22,6 +22,7 @@ import os
 import re
 import secrets
 import time
+from collections.abc import Iterable
 from contextvars import ContextVar
 from pathlib import Path
 from typing import Any
@@ -132,6 +133,21 @@ def protect_uvicorn_loggers() -> None:
                 handler.addFilter(RequestIdFilter())
 
 
+def request_id_of(headers: Iterable[tuple[bytes, bytes]]) -> str:
+    """The request's id: the caller's ``X-Request-ID`` when it looks like an id, else a
+    new one."""
+    given = next((v for k, v in headers if k == b"x-request-id"), b"").decode("latin-1")
+    return given if REQUEST_ID.fullmatch(given) else secrets.token_hex(8)
+
+
+def with_request_id(
+    headers: Iterable[tuple[bytes, bytes]], request_id: str
+) -> list[tuple[bytes, bytes]]:
+    """An answer's headers with ``X-Request-ID`` set to ``request_id`` (and only once)."""
+    return [*((k, v) for k, v in headers if k != b"x-request-id"),
+            (b"x-request-id", request_id.encode())]  # fmt: skip
+
+
 class RequestIdMiddleware:
     """The request's id: the caller's ``X-Request-ID`` when it looks like an id, else a new
     one; set in the headers the app reads and in ``request_id_var`` for the logs."""
@@ -143,10 +159,7 @@ class RequestIdMiddleware:
         if scope["type"] not in ("http", "websocket"):
             await self.app(scope, receive, send)
             return
-        given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"").decode(
-            "latin-1"
-        )
-        request_id = given if REQUEST_ID.fullmatch(given) else secrets.token_hex(8)
+        request_id = request_id_of(scope["headers"])
         headers = [(k, v) for k, v in scope["headers"] if k != b"x-request-id"]
         scope = {**scope, "headers": [*headers, (b"x-request-id", request_id.encode())]}
         token = request_id_var.set(request_id)

@@ -10,7 +10,6 @@ import asyncio
 import functools
 import logging
 import os
-import secrets
 import socket
 import time
 from collections.abc import AsyncIterator, Callable
@@ -34,11 +33,12 @@ from app.errors import EXPECTED, Unauthorized, error_response
 from app.housekeeping import Housekeeping
 from app.leases import AdvisoryLeases, Leases, SoleLeases
 from app.logs import (
-    REQUEST_ID,
     RequestIdMiddleware,
     check_single_worker,
     protect_uvicorn_loggers,
+    request_id_of,
     startup_line,
+    with_request_id,
 )
 from app.metrics import Metrics
 from app.middleware import RequestGuard
@@ -225,9 +225,7 @@ class MeasureMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"")
-        text = given.decode("latin-1")
-        request_id = text if REQUEST_ID.fullmatch(text) else secrets.token_hex(8)
+        request_id = request_id_of(scope["headers"])
         scope.setdefault("state", {})["request_id"] = request_id
         started = time.perf_counter()
         status = 500
@@ -236,8 +234,7 @@ class MeasureMiddleware:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
-                headers = [(k, v) for k, v in message.get("headers", []) if k != b"x-request-id"]
-                message["headers"] = [*headers, (b"x-request-id", request_id.encode())]
+                message["headers"] = with_request_id(message.get("headers", []), request_id)
             await send(message)
 
         await self.app(scope, receive, answered)

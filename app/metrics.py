@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gc
 import time
-from collections.abc import Set
+from collections.abc import Callable, Set
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
@@ -107,6 +107,7 @@ class Metrics:
             ["outcome"],
             registry=self.registry,
         )
+        self._collector: Callable[[str, dict[str, int]], None] | None = None
 
     def _replica_metrics(self) -> None:
         """What a replica among several shows: its leases, and the pushes between them."""
@@ -161,8 +162,9 @@ class Metrics:
         self._collector = timed
 
     def stop_watching(self) -> None:
-        if getattr(self, "_collector", None) in gc.callbacks:
+        if self._collector in gc.callbacks:
             gc.callbacks.remove(self._collector)
+        self._collector = None
 
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

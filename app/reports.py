@@ -136,10 +136,7 @@ class ReportWriter:
         while the queue stands, none once it is back under the target. Each refused
         vehicle waits its Retry-After, so a few refusals drain a queue that a burst left,
         and a lasting overload meets refusals often enough to shed it."""
-        oldest = self._writing_since
-        if self._waiting:
-            waiting = self._waiting[0][2]
-            oldest = waiting if oldest is None else min(oldest, waiting)
+        oldest = self._oldest_arrival()
         if oldest is None or now - oldest <= self.queue_delay_max_s:
             self._above_since, self.shedding = None, False
             return False
@@ -254,15 +251,20 @@ class ReportWriter:
         at = self._listened_at
         if at is None:
             return math.inf
-        pending = self._writing_since
+        oldest = self._oldest_arrival()
+        return road_time_s(at if oldest is None else min(at, oldest))
+
+    def _oldest_arrival(self) -> float | None:
+        """When the oldest report not yet stored arrived (in the batch being written or
+        waiting), None when none is."""
+        writing = self._writing_since
         try:
-            queued: float | None = self._waiting[0][2]
-        except IndexError:  # read from a tick's thread while the loop takes the queue
-            queued = None
-        for arrived in (pending, queued):
-            if arrived is not None:
-                at = min(at, arrived)
-        return road_time_s(at)
+            waiting: float | None = self._waiting[0][2]
+        except IndexError:  # empty, or read from a tick's thread while the loop takes it
+            waiting = None
+        if writing is None or waiting is None:
+            return waiting if writing is None else writing
+        return min(writing, waiting)
 
     async def _probe(self) -> None:
         loop = asyncio.get_running_loop()

@@ -66,9 +66,11 @@ async def register(base: str, operator_token: str, count: int, prefix: str) -> d
     return tokens
 
 
-def refusals(bases: list[str]) -> dict[str, float]:
-    """The servers' refused reports by reason so far (the SP's ``sp_reports_total``
-    counters with ``outcome="refused_*"``; the echo endpoint has none)."""
+def server_counters(bases: list[str]) -> dict[str, float]:
+    """The servers' counters so far, summed over them: refused reports by reason
+    (``refused_queue``, ``refused_busy``), the batch times' cumulative buckets
+    (``batch_le_<bound>``), the collector's passes (``gc<generation>_count`` and
+    ``_sum``). The echo endpoint has none."""
     found: dict[str, float] = {}
     for base in bases:
         try:
@@ -77,17 +79,15 @@ def refusals(bases: list[str]) -> dict[str, float]:
             continue
         for row in text.splitlines():
             if row.startswith('sp_reports_total{outcome="refused_'):
-                reason = row.split('"')[1].removeprefix("refused_")
-                found[reason] = found.get(reason, 0.0) + float(row.rsplit(" ", 1)[1])
+                key = row.split('"')[1]
             elif row.startswith(("sp_gc_pause_seconds_sum", "sp_gc_pause_seconds_count")):
                 generation = row.split('generation="')[1][0]
-                part = row.split("{")[0].rsplit("_", 1)[1]
-                key = f"gc{generation}_{part}"
-                found[key] = found.get(key, 0.0) + float(row.rsplit(" ", 1)[1])
+                key = f"gc{generation}_{row.split('{')[0].rsplit('_', 1)[1]}"
             elif row.startswith("sp_report_batch_seconds_bucket"):
-                bound = row.split('le="')[1].split('"')[0]
-                key = f"batch_le_{bound}"
-                found[key] = found.get(key, 0.0) + float(row.rsplit(" ", 1)[1])
+                key = "batch_le_" + row.split('le="')[1].split('"')[0]
+            else:
+                continue
+            found[key] = found.get(key, 0.0) + float(row.rsplit(" ", 1)[1])
     return found
 
 
@@ -276,14 +276,14 @@ def main() -> int:
                         "time_offset_s": time.time() - epoch,
                         "retry_after": not args.ignore_retry_after,
                     }
-                    before = refusals(bases) if target != "echo" else {}
+                    before = server_counters(bases) if target != "echo" else {}
                     row = play(spec, args.generators)
-                    after = refusals(bases) if target != "echo" else {}
+                    after = server_counters(bases) if target != "echo" else {}
                     moved = {k: v - before.get(k, 0.0) for k, v in after.items()}
                     row["refused_by"] = {
-                        k: v
+                        k.removeprefix("refused_"): v
                         for k, v in moved.items()
-                        if "batch_le_" not in k and not k.startswith("gc")
+                        if k.startswith("refused_")
                     }
                     row["gc"] = {k: v for k, v in moved.items() if k.startswith("gc")}
                     row["batch_ms_p50_bucket"] = batch_quantile(moved, 0.5)

@@ -31,7 +31,6 @@ import email.message
 import functools
 import json
 import re
-import secrets
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
@@ -41,7 +40,7 @@ from pydantic import TypeAdapter, ValidationError
 from app.api.deps import authenticate, bearer
 from app.api.vehicle import store_reports
 from app.errors import Unauthorized, error_response
-from app.logs import REQUEST_ID
+from app.logs import request_id_of, with_request_id
 from registry import ID_REGEX, VehicleRecord
 from wire.schemas import ReportBatch, ReportCreate
 
@@ -62,7 +61,6 @@ class FastReports:
 
     def __init__(self, app: ASGIApp, service: Any, max_body_bytes: int) -> None:
         self.app, self.service, self.max_body_bytes = app, service, max_body_bytes
-        self._route: Any = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         found = (
@@ -90,15 +88,15 @@ class FastReports:
             return
         reports = parsed.reports if isinstance(parsed, ReportBatch) else [parsed]
         state = self.service.state
-        request_id = _request_id(scope)
+        request_id = request_id_of(scope["headers"])
         try:
             ack = await store_reports(state.report_writer, state.metrics, vehicle, reports)
         except Exception as exc:  # noqa: BLE001 - answered as the route's failures are
             status = await _send_error(error_response(exc, request_id), scope, send, request_id)
         else:
-            status = 200
-            await send(_ack_start(_ack_bytes(ack.stored, ack.ignored), request_id))
-            await send({"type": "http.response.body", "body": _ack_bytes(ack.stored, ack.ignored)})
+            status, body = 200, _ack_bytes(ack.stored, ack.ignored)
+            await send(_ack_start(body, request_id))
+            await send({"type": "http.response.body", "body": body})
         state.metrics.requests.labels("POST", ROUTE_PATH, str(status)).observe(
             time.perf_counter() - started
         )
@@ -145,8 +143,7 @@ async def _send_error(response: Any, scope: Scope, send: Send, request_id: str) 
 
     async def with_id(message: Message) -> None:
         if message["type"] == "http.response.start":
-            headers = [(k, v) for k, v in message.get("headers", []) if k != b"x-request-id"]
-            message["headers"] = [*headers, (b"x-request-id", request_id.encode())]
+            message["headers"] = with_request_id(message.get("headers", []), request_id)
         await send(message)
 
     await response(scope, _never, with_id)
@@ -155,11 +152,6 @@ async def _send_error(response: Any, scope: Scope, send: Send, request_id: str) 
 
 async def _never() -> Message:
     return {"type": "http.disconnect"}
-
-
-def _request_id(scope: Scope) -> str:
-    given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"").decode("latin-1")
-    return given if REQUEST_ID.fullmatch(given) else secrets.token_hex(8)
 
 
 async def _body(receive: Receive, max_bytes: int) -> tuple[bytes, str]:
