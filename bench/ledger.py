@@ -12,6 +12,10 @@ the tokens created or lost (must be 0).
 
 - ``settled_tolls_per_s``: tolls / time spent in open_period + close_period.
 - ``assessments_per_s``: assessment rows / time spent in record_assessments.
+- ``assessments_per_s_by_writers``: ``{"1": ..., "2": ..., "4": ...}``, assessment rows
+  per second of wall time with that many writers at once, each ticking periods of its
+  own (threads sharing one ``Ledger``, as the service's concurrent ticks do); the median
+  over the rounds.
 - ``transfers_per_s``: single top-ups per second, one transfer per call.
 - ``p50_ms`` / ``p99_ms``: over every timed call; ``latency_ms`` per operation.
 - ``single_transfers_per_s`` / ``single_p99_ms``: ``{"1": ..., "8": ...}``, single
@@ -42,6 +46,7 @@ import random
 import statistics
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -95,6 +100,19 @@ class SingleLoad:
 QUICK_SINGLE = SingleLoad(clients=(1, 8), seconds=1.0, rounds=1, wallets=100,
                           shapes=("threads",))  # fmt: skip
 FULL_SINGLE = SingleLoad(clients=(1, 8), seconds=5.0, rounds=3, wallets=100)
+
+
+@dataclass(frozen=True)
+class TickLoad:
+    clients: tuple[int, ...]
+    """Writers at once, each ticking periods of its own."""
+    periods: int
+    """Periods per writer and round."""
+    rounds: int
+
+
+QUICK_TICKS = TickLoad(clients=(1, 2, 4), periods=1, rounds=1)
+FULL_TICKS = TickLoad(clients=(1, 2, 4), periods=2, rounds=3)
 MAX_OPS_PER_CLIENT = 1_000_000
 """A bound on every client's loop besides its time."""
 
@@ -169,6 +187,72 @@ def run_periods(ledger: Ledger, work: Workload, timings: Timings, rng: random.Ra
     return tolls_settled
 
 
+def concurrent_ticks(ledger: Ledger, work: Workload, load: TickLoad) -> dict[str, Any]:
+    """Assessment rows/s by writers at once, each ticking periods of its own (as the
+    service's concurrent ticks of different maneuvers do, threads sharing one ``Ledger``):
+    rows over the wall time; the median over the rounds. The periods are closed after."""
+    rates: dict[str, list[float]] = {}
+    for r in range(load.rounds):
+        for clients in load.clients:
+            rate = _tick_round(ledger, work, load, clients, f"t{r}c{clients}")
+            rates.setdefault(str(clients), []).append(rate)
+    return {c: statistics.median(runs) for c, runs in rates.items()}
+
+
+def _tick_round(ledger: Ledger, work: Workload, load: TickLoad, clients: int,
+                tag: str) -> float:  # fmt: skip
+    """Rows/s of ``clients`` tick writers started together; their periods closed after."""
+    plans = [_tick_plan(ledger, work, load, f"{tag}w{i}") for i in range(clients)]
+    start = threading.Barrier(clients + 1)
+    errors: list[BaseException] = []
+
+    def writer(plan: tuple[list[str], list[str], list[str]], seed: int) -> None:
+        humans, cavs, periods = plan
+        rng = random.Random(seed)
+        start.wait()
+        try:
+            for period_id in periods:
+                for k in range(1, work.ticks_per_period + 1):
+                    rows = [_row(v, rng) for v in humans]
+                    rows += [AssessmentRow(v, 0.0, 1.0, 1.0, 1.0, 0.0) for v in cavs]
+                    ledger.record_assessments(period_id, k, 0.01 * k, rows)
+        except BaseException as exc:  # noqa: BLE001 - raised below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer, args=(plan, i)) for i, plan in enumerate(plans)]
+    for thread in threads:
+        thread.start()
+    start.wait()
+    began = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    elapsed = time.perf_counter() - began
+    if errors:
+        raise RuntimeError(f"a tick writer failed: {errors[0]!r}")
+    for _, _, periods in plans:
+        for period_id in periods:
+            ledger.close_period(period_id)
+    rows_per_writer = load.periods * work.ticks_per_period * (
+        work.humans_per_period + work.cavs_per_period)  # fmt: skip
+    return clients * rows_per_writer / elapsed
+
+
+def _tick_plan(ledger: Ledger, work: Workload, load: TickLoad,
+               tag: str) -> tuple[list[str], list[str], list[str]]:  # fmt: skip
+    """One writer's drivers (funded), CAVs and open periods."""
+    humans = [f"{tag}h{i}" for i in range(work.humans_per_period)]
+    cavs = [f"{tag}c{i}" for i in range(work.cavs_per_period)]
+    for vehicle_id in humans:
+        ledger.create_wallet(vehicle_id)
+        ledger.top_up(vehicle_id, 1_000, transfer_id=f"seed-{vehicle_id}")
+    for vehicle_id in cavs:
+        ledger.create_wallet(vehicle_id, is_human=False)
+    periods = [f"{tag}p{p}" for p in range(load.periods)]
+    for period_id in periods:
+        ledger.open_period(period_id, {**dict.fromkeys(humans, 100), **dict.fromkeys(cavs, 0)})
+    return humans, cavs, periods
+
+
 def _row(vehicle_id: str, rng: random.Random) -> AssessmentRow:
     compliance = 1.0 if rng.random() < 0.6 else rng.random()
     return AssessmentRow(vehicle_id, rng.uniform(0, 0.2), compliance, compliance, 0.5,
@@ -176,13 +260,19 @@ def _row(vehicle_id: str, rng: random.Random) -> AssessmentRow:
 
 
 def run(
-    url: str, backend: str, work: Workload, single: SingleLoad, pgledger: Path | None
+    url: str,
+    backend: str,
+    work: Workload,
+    single: SingleLoad,
+    pgledger: Path | None,
+    ticks: TickLoad = QUICK_TICKS,
 ) -> dict[str, Any]:
     ledger = create_ledger(url)
     timings = Timings()
     rng = random.Random(42)
     try:
         tolls_settled = run_periods(ledger, work, timings, rng)
+        by_writers = concurrent_ticks(ledger, work, ticks)
         for i in range(work.top_ups):
             timings.time("top_up", ledger.top_up, "h0", 1, f"bench-t{i}")
         timings.time("seal", ledger.seal)
@@ -208,6 +298,7 @@ def run(
         "single_load": single.__dict__,
         "settled_tolls_per_s": tolls_settled / timings.total_s("open_period", "close_period"),
         "assessments_per_s": rows / timings.total_s("record_assessments"),
+        "assessments_per_s_by_writers": by_writers,
         "transfers_per_s": work.top_ups / timings.total_s("top_up"),
         "single_transfers_per_s": singles["ours"]["single_transfers_per_s"],
         "single_p99_ms": singles["ours"]["single_p99_ms"],
@@ -337,7 +428,6 @@ def thread_round(target: str, url: str, clients: int, load: SingleLoad, run_id: 
     (as the service's request handlers do), which combines the single transfers its
     callers make at the same moment into one call (``ledger.combine``); the sealer
     runs in a process of its own, as in the processes' shape."""
-    import threading
 
     shared = Ledger(make_engine(url, pool_size=clients)) if target == "ours" else None
     context = multiprocessing.get_context("fork")
@@ -452,6 +542,8 @@ def print_table(result: dict[str, Any]) -> None:
         print(f"{name:<20}{stats['calls']:>8}{stats['p50']:>10.2f}{stats['p99']:>10.2f}")
     print(f"{'settled tolls/s':<28}{result['settled_tolls_per_s']:>12.0f}")
     print(f"{'assessments/s':<28}{result['assessments_per_s']:>12.0f}")
+    for writers, rate in result["assessments_per_s_by_writers"].items():
+        print(f"{f'assessments/s, {writers} writers':<28}{rate:>12.0f}  (rows / wall time)")
     print(f"{'top-ups/s (1 client)':<28}{result['transfers_per_s']:>12.0f}")
     theirs = result.get("pgledger")
     for shape, ours in result["single_by_shape"].items():
@@ -493,7 +585,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.pgledger} holds no pgledger.sql")
     try:
         with database(args.database_url) as (url, backend):
-            result = run(url, backend, QUICK if args.quick else FULL, single, args.pgledger)
+            work, ticks = (QUICK, QUICK_TICKS) if args.quick else (FULL, FULL_TICKS)
+            result = run(url, backend, work, single, args.pgledger, ticks)
     except (LedgerError, OSError, RuntimeError) as exc:
         print(f"bench/ledger.py: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

@@ -224,7 +224,12 @@ class Player:
 
 
 async def level(
-    url: str, tokens: tuple[str, str], count: int, duration_s: float, settle_s: float = 0.0
+    url: str,
+    tokens: tuple[str, str],
+    count: int,
+    duration_s: float,
+    settle_s: float = 0.0,
+    maneuver_time_s: float | None = None,
 ) -> dict[str, Any]:
     operator = {"Authorization": f"Bearer {tokens[0]}"}
     auditor = {"Authorization": f"Bearer {tokens[1]}"}
@@ -239,6 +244,13 @@ async def level(
                 await setup_road(http, road, operator)
 
         await asyncio.gather(*(one(r) for r in roads))
+        if maneuver_time_s is not None:
+            r = await http.put(
+                "/v1/config",
+                json={"maneuver": {"maneuver_time_max_s": maneuver_time_s}},
+                headers=operator,
+            )
+            r.raise_for_status()
         player = Player(url, roads)
         now = road_time_s()
         for road in roads:
@@ -381,6 +393,14 @@ def main() -> int:
         help="seconds after the last maneuver starts before the measured window (default 0:"
         " every maneuver's first ticks, which plan its first pair, are measured, all at once)",
     )
+    parser.add_argument(
+        "--maneuver-time-s",
+        type=float,
+        default=None,
+        help="T of eq. 13c for every maneuver (PUT /v1/config; default the paper's 4 s, after"
+        " which every maneuver here fails: its vehicles do not follow the advice); a T longer"
+        " than settle + duration keeps every maneuver running through the measured window",
+    )
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     levels = [int(x) for x in (args.levels or ("10,30" if args.quick else "10,30,100")).split(",")]
@@ -410,6 +430,7 @@ def main() -> int:
                     count,
                     duration,
                     args.settle,
+                    args.maneuver_time_s,
                 )
             )
         row["held"] = held(row)
@@ -437,6 +458,7 @@ def main() -> int:
         "levels": rows,
         "maneuvers_held": best,
         "settle_s": args.settle,
+        "maneuver_time_s": args.maneuver_time_s,
         "note": "one service process; the load generator runs on the same two cores",
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)

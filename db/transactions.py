@@ -43,7 +43,7 @@ def read(engine: Engine, operation: Callable[[Connection], R], *, snapshot: bool
     except PoolTimeout as exc:
         raise Unavailable("no database connection free: try again shortly") from exc
     except OperationalError as exc:
-        raise Unavailable(f"database unavailable: {_reason(exc)}") from exc
+        raise Unavailable(f"database unavailable: {reason_of(exc)}") from exc
 
 
 def write(
@@ -69,16 +69,16 @@ def write(
             raise Unavailable("no database connection free: try again shortly") from exc
         except OperationalError as exc:
             if not transient(exc):
-                raise Unavailable(f"database unavailable: {_reason(exc)}") from exc
+                raise Unavailable(f"database unavailable: {reason_of(exc)}") from exc
             if attempt + 1 == attempts:
                 raise Unavailable(
-                    f"database busy after {attempt + 1} attempts ({_reason(exc)})"
+                    f"database busy after {attempt + 1} attempts ({reason_of(exc)})"
                 ) from exc
             time.sleep(random.uniform(*BACKOFF_S) * (2**attempt))
     raise AssertionError("unreachable")
 
 
-def _reason(exc: DBAPIError) -> str:
+def reason_of(exc: DBAPIError) -> str:
     """What went wrong, in a few words and without the statement or its parameters."""
     sqlstate = getattr(exc.orig, "sqlstate", None)
     return reason(sqlstate, exc.connection_invalidated, type(exc.orig).__name__)

@@ -21,7 +21,7 @@ from typing import Any
 from sqlalchemy import Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 
-from db import transactions
+from db import direct, transactions
 from ledger import errors, postings
 from ledger.combine import Combiner
 from ledger.errors import ConstraintViolation, StoreError, Unavailable
@@ -229,34 +229,11 @@ class PostgresPath:
         raise AssertionError("unreachable")
 
     def _execute(self, sql: str, params: dict[str, Any]) -> list[Row]:
-        """The statement on the pool's driver connection, in autocommit mode.
-
-        Straight on the driver: SQLAlchemy's Connection costs as much client time as the
-        whole call takes on the server. Driver errors come back wrapped as SQLAlchemy's,
-        so that ``_call`` treats them as every other store does.
-        """
-        pooled = self.engine.raw_connection()
-        driver = pooled.driver_connection
-        assert driver is not None
-        try:
-            driver.autocommit = True
-            try:
-                cursor = driver.execute(sql, params)
-                names = [column.name for column in cursor.description or ()]
-                rows = [Row(names, values) for values in cursor.fetchall()]
-            finally:
-                driver.autocommit = False
-        except self.engine.dialect.loaded_dbapi.Error as exc:
-            dialect = self.engine.dialect
-            lost = dialect.is_disconnect(exc, pooled, None)
-            if lost:
-                pooled.invalidate(exc)
-            wrapped = DBAPIError.instance(sql, params, exc, dialect.loaded_dbapi.Error,
-                                          connection_invalidated=lost, dialect=dialect)  # fmt: skip
-            raise wrapped from exc
-        finally:
-            pooled.close()
-        return rows
+        """The statement on the pool's driver connection, in autocommit mode
+        (``db.direct``: SQLAlchemy's Connection costs as much client time as the whole
+        call takes on the server)."""
+        names, rows = direct.execute(self.engine, sql, params)
+        return [Row(names, values) for values in rows]
 
 
 class Row:

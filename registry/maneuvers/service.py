@@ -11,7 +11,8 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
-from db import transactions
+from db import direct, transactions
+from db.engine import is_sqlite
 from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
 from db.ids import check_id
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow, ParticipantRow, PeriodCavRow
@@ -50,6 +51,27 @@ def _tick(row: Any) -> StoredTick:
 
 def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
+
+
+PG_SAVE_TICK = f"""
+WITH moved AS (
+    UPDATE {ManeuverRow.__tablename__}
+    SET phase = %(phase)s, next_k = %(next_k)s, version = %(version)s + 1,
+        snapshot_json = %(snapshot)s, updated_at_us = %(now)s,
+        participants_json = coalesce(%(participants)s, participants_json),
+        trips_json = CASE WHEN %(set_trips)s THEN %(trips)s ELSE trips_json END
+    WHERE maneuver_id = %(id)s AND version = %(version)s
+    RETURNING maneuver_id
+)
+INSERT INTO {ManeuverTickRow.__tablename__}
+    (maneuver_id, k, time_s, phase, lateral_go, record_json, created_at_us)
+SELECT maneuver_id, %(k)s, %(time_s)s, %(tick_phase)s, %(lateral_go)s, %(record)s, %(now)s
+FROM moved
+RETURNING k
+"""
+"""``ManeuverStore.save_tick`` on PostgreSQL in one statement when nobody joined S(t):
+the version-checked update of the maneuver and its tick's row, or neither (no row
+back: another writer moved the version on)."""
 
 
 class ManeuverStore:
@@ -157,6 +179,14 @@ class ManeuverStore:
         else:
             trips = held
 
+        saved = replace(
+            maneuver, participants=members, trips=trips, phase=snapshot["phase"],
+            next_k=int(snapshot["k"]), version=maneuver.version + 1, snapshot=snapshot,
+        )  # fmt: skip
+        joined = sorted(set(members) - set(maneuver.participants))
+        if not joined and not is_sqlite(self.engine):  # one statement, one round trip
+            return self._save_tick_at_once(maneuver, saved, tick)
+
         def write(conn: Connection) -> ManeuverRecord:
             now = self._now_us()
             values: dict[str, Any] = {
@@ -178,7 +208,6 @@ class ManeuverStore:
             )
             if done.rowcount == 0:
                 raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
-            joined = sorted(set(members) - set(maneuver.participants))
             if joined:
                 self._join(conn, maneuver.maneuver_id, joined, trips or {})
             conn.execute(
@@ -192,18 +221,31 @@ class ManeuverStore:
                     created_at_us=now,
                 )
             )
-            return replace(
-                maneuver,
-                participants=members,
-                trips=trips,
-                phase=snapshot["phase"],
-                next_k=int(snapshot["k"]),
-                version=maneuver.version + 1,
-                snapshot=snapshot,
-                updated_at_us=now,
-            )
+            return replace(saved, updated_at_us=now)
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
+
+    def _save_tick_at_once(
+        self, maneuver: ManeuverRecord, saved: ManeuverRecord, tick: StoredTick
+    ) -> ManeuverRecord:
+        """``save_tick`` as ``PG_SAVE_TICK`` (PostgreSQL, nobody joined S(t))."""
+        now = self._now_us()
+        params = {
+            "id": maneuver.maneuver_id, "version": maneuver.version,
+            "phase": saved.phase, "next_k": saved.next_k,
+            "snapshot": _dumps(saved.snapshot), "now": now,
+            "participants": (
+                _dumps(saved.participants) if saved.participants != maneuver.participants
+                else None
+            ),
+            "set_trips": saved.trips != maneuver.trips,
+            "trips": None if saved.trips is None else _dumps(saved.trips),
+            "k": tick.k, "time_s": tick.time_s, "tick_phase": tick.phase,
+            "lateral_go": tick.lateral_go, "record": _dumps(tick.record),
+        }  # fmt: skip
+        if not direct.write(self.engine, PG_SAVE_TICK, params, refused=ConflictingUpdate):
+            raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
+        return replace(saved, updated_at_us=now)
 
     @staticmethod
     def _join(conn: Connection, maneuver_id: str, joined: list[str], trips: dict[str, str]) -> None:

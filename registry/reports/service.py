@@ -34,7 +34,8 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, delete, or_, select
 
-from db import transactions
+from db import direct, transactions
+from db.engine import is_sqlite
 from registry.reports.models import ObservationRow, ReportHistoryRow, ReportRow
 from registry.reports.records import (
     REPORT_HISTORY_S,
@@ -223,18 +224,19 @@ class ReportStore:
         """What a tick reads, in one read transaction: the latest reports of the vehicles
         within [x_C - rear_m, x_U + front_m] of C's and U's latest reports and of ``also``
         wherever they are (on a long road the rest stay in the database), and the history
-        and the observations in [start_s, end_s] of every vehicle among them."""
+        and the observations in [start_s, end_s] of every vehicle among them (on
+        PostgreSQL one statement, ``PG_AROUND``)."""
+        if not is_sqlite(self.engine):  # one statement, one round trip
+            params = {"cav": cav_id, "obstacle": obstacle_id, "rear": rear_m,
+                      "front": front_m, "start": start_s, "end": end_s,
+                      "ids": [cav_id, obstacle_id, *also]}  # fmt: skip
+            return _around_of(direct.read(self.engine, PG_AROUND, params))
 
-        def read(conn: Connection) -> Around:
-            latest = _near(conn, cav_id, obstacle_id, rear_m, front_m, also)
-            ids = sorted(latest)
-            return Around(
-                latest,
-                _between(conn, ids, start_s, end_s),
-                _observations(conn, ids, start_s, end_s),
-            )
-
-        return transactions.read(self.engine, read)
+        return transactions.read(
+            self.engine,
+            lambda conn: read_around(conn, cav_id, obstacle_id, rear_m, front_m, also,
+                                     start_s, end_s),
+        )  # fmt: skip
 
     def between(
         self, vehicle_ids: Sequence[str], start_s: float, end_s: float
@@ -297,6 +299,72 @@ class Around:
     latest: dict[str, StateReport]
     history: dict[str, list[StateReport]]
     observations: dict[str, list[ObservationRecord]]
+
+
+PG_AROUND = f"""
+WITH near AS (
+    SELECT vehicle_id, generation_time_s, x_m, y_m, heading_rad, speed_mps, accel_mps2
+    FROM {ReportRow.__tablename__}
+    WHERE vehicle_id = ANY(%(ids)s::text[])
+       OR x_m BETWEEN (SELECT x_m FROM {ReportRow.__tablename__} WHERE vehicle_id = %(cav)s)
+                      - %(rear)s
+                  AND (SELECT x_m FROM {ReportRow.__tablename__}
+                       WHERE vehicle_id = %(obstacle)s) + %(front)s
+)
+SELECT 0, vehicle_id, NULL::text, generation_time_s, x_m, y_m, heading_rad, speed_mps,
+       accel_mps2, NULL::float8, NULL::float8
+FROM near
+UNION ALL
+SELECT 1, h.vehicle_id, NULL, h.generation_time_s, h.x_m, h.y_m, h.heading_rad,
+       h.speed_mps, h.accel_mps2, NULL, NULL
+FROM {ReportHistoryRow.__tablename__} h
+WHERE h.vehicle_id IN (SELECT vehicle_id FROM near)
+  AND h.generation_time_s >= %(start)s AND h.generation_time_s <= %(end)s
+UNION ALL
+SELECT 2, o.observed_id, o.observer_id, o.generation_time_s, o.x_m, o.y_m, NULL,
+       o.speed_mps, NULL, o.sigma_position_m, o.sigma_speed_mps
+FROM {ObservationRow.__tablename__} o
+WHERE o.observed_id IN (SELECT vehicle_id FROM near)
+  AND o.generation_time_s >= %(start)s AND o.generation_time_s <= %(end)s
+ORDER BY 1, 2, 4
+"""
+"""``ReportStore.around`` on PostgreSQL in one statement (one snapshot): the latest
+reports near C and U, then their history, then what was observed of them, each part
+ordered by vehicle and time. A row: part, vehicle (observed), observer, time, the state."""
+
+
+def read_around(
+    conn: Connection,
+    cav_id: str,
+    obstacle_id: str,
+    rear_m: float,
+    front_m: float,
+    also: Sequence[str],
+    start_s: float,
+    end_s: float,
+) -> Around:
+    """``ReportStore.around`` as three queries in the caller's transaction (SQLite's)."""
+    latest = _near(conn, cav_id, obstacle_id, rear_m, front_m, also)
+    ids = sorted(latest)
+    return Around(
+        latest, _between(conn, ids, start_s, end_s), _observations(conn, ids, start_s, end_s)
+    )
+
+
+def _around_of(rows: list[tuple[Any, ...]]) -> Around:
+    latest: dict[str, StateReport] = {}
+    history: dict[str, list[StateReport]] = {}
+    observations: dict[str, list[ObservationRecord]] = {}
+    for part, vehicle_id, observer_id, t, x, y, heading, speed, accel, sigma_x, sigma_v in rows:
+        if part == 0:
+            latest[vehicle_id] = StateReport(vehicle_id, t, x, y, heading, speed, accel)
+        elif part == 1:
+            report = StateReport(vehicle_id, t, x, y, heading, speed, accel)
+            history.setdefault(vehicle_id, []).append(report)
+        else:
+            seen = Observation(vehicle_id, x, y, speed, sigma_x, sigma_v)
+            observations.setdefault(vehicle_id, []).append(ObservationRecord(observer_id, t, seen))
+    return Around(latest, history, observations)
 
 
 def _latest(conn: Connection, vehicle_ids: Sequence[str] | None) -> dict[str, StateReport]:

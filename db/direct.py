@@ -1,0 +1,94 @@
+"""One statement straight on the pool's driver connection (PostgreSQL), in autocommit.
+
+A single statement is atomic and reads one snapshot, so a read or write that fits in one
+statement (CTEs and ``RETURNING`` make many do) needs no transaction around it: one
+round trip instead of BEGIN, the statements and COMMIT. And it skips SQLAlchemy's
+``Connection``, whose compilation, parameter and result processing cost as much client
+time as the whole call takes on the server (measured for the ledger's calls first, then
+for a wall tick's reads and save). Failures come back as the stores' errors, as from
+``db.transactions``: a refused write as ``refused``, a lost connection or a busy
+database as ``Unavailable`` (writes retried first, with the same bounded backoff).
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
+
+from db import transactions
+from db.errors import ConstraintViolation, StoreError, Unavailable
+
+Params = dict[str, Any] | Sequence[Any]
+
+
+def execute(engine: Engine, sql: str, params: Params) -> tuple[list[str], list[tuple[Any, ...]]]:
+    """The statement's column names and rows. Driver errors come back wrapped as
+    SQLAlchemy's (``DBAPIError``, with ``connection_invalidated`` set when the connection
+    was lost and is dropped from the pool), so callers treat them as every store does."""
+    pooled = engine.raw_connection()
+    driver = pooled.driver_connection
+    assert driver is not None
+    try:
+        driver.autocommit = True
+        try:
+            cursor = driver.execute(sql, params)
+            names = [column.name for column in cursor.description or ()]
+            rows = cursor.fetchall() if cursor.description else []
+        finally:
+            driver.autocommit = False
+    except engine.dialect.loaded_dbapi.Error as exc:
+        dialect = engine.dialect
+        lost = dialect.is_disconnect(exc, pooled, None)
+        if lost:
+            pooled.invalidate(exc)
+        raise DBAPIError.instance(
+            sql, params, exc, dialect.loaded_dbapi.Error, connection_invalidated=lost,
+            dialect=dialect,
+        ) from exc  # fmt: skip
+    finally:
+        pooled.close()
+    return names, rows
+
+
+def read(engine: Engine, sql: str, params: Params) -> list[tuple[Any, ...]]:
+    """The rows of one reading statement (its own snapshot)."""
+    try:
+        return execute(engine, sql, params)[1]
+    except PoolTimeout as exc:
+        raise Unavailable("no database connection free: try again shortly") from exc
+    except OperationalError as exc:
+        raise Unavailable(f"database unavailable: {transactions.reason_of(exc)}") from exc
+
+
+def write(
+    engine: Engine,
+    sql: str,
+    params: Params,
+    *,
+    refused: type[StoreError] = ConstraintViolation,
+    attempts: int = transactions.MAX_WRITE_ATTEMPTS,
+) -> list[tuple[Any, ...]]:
+    """The rows of one writing statement, retried on transient failures (so it must be
+    idempotent, or refused the second time: by a version or a key)."""
+    for attempt in range(attempts):
+        try:
+            return execute(engine, sql, params)[1]
+        except IntegrityError as exc:
+            raise refused(f"the database refused the write: {exc.orig}") from exc
+        except PoolTimeout as exc:
+            raise Unavailable("no database connection free: try again shortly") from exc
+        except OperationalError as exc:
+            if not transactions.transient(exc):
+                raise Unavailable(f"database unavailable: {transactions.reason_of(exc)}") from exc
+            if attempt + 1 == attempts:
+                raise Unavailable(
+                    f"database busy after {attempt + 1} attempts ({transactions.reason_of(exc)})"
+                ) from exc
+            time.sleep(random.uniform(*transactions.BACKOFF_S) * (2**attempt))
+    raise AssertionError("unreachable")

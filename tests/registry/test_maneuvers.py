@@ -1,0 +1,94 @@
+"""The maneuvers' store: a tick's save is version-checked and all or nothing, and on
+PostgreSQL its one statement stores what the transaction of several does."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from sqlalchemy import Engine, select
+
+from db.errors import ConflictingUpdate
+from registry import Registry
+from registry.maneuvers import service as maneuvers_service
+from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
+from registry.maneuvers.records import ManeuverRecord, StoredTick
+
+VEHICLES = ("C", "U", "A", "B")
+
+
+def _snapshot(k: int, phase: str = "planning") -> dict[str, Any]:
+    return {"k": k, "phase": phase, "start_s": 10.0, "state": [k, 0.5 * k]}
+
+
+def _tick(maneuver_id: str, k: int) -> StoredTick:
+    return StoredTick(maneuver_id, k, 10.0 + 0.1 * k, "planning", k == 2, {"k": k, "pair": ["A"]})
+
+
+def _create(registry: Registry, maneuver_id: str, trips: dict[str, str] | None) -> ManeuverRecord:
+    return registry.maneuvers.create(
+        maneuver_id, "C", "U", None if trips else "p1", list(VEHICLES), _snapshot(0),
+        {"delta": 0.1}, clock="wall", trips=trips,
+    )  # fmt: skip
+
+
+def _rows(engine: Engine, maneuver_id: str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    with engine.connect() as conn:
+        row = conn.execute(select(ManeuverRow).where(ManeuverRow.maneuver_id == maneuver_id)).one()
+        ticks = conn.execute(
+            select(ManeuverTickRow)
+            .where(ManeuverTickRow.maneuver_id == maneuver_id)
+            .order_by(ManeuverTickRow.k)
+        ).all()
+    skip = {"maneuver_id", "created_at_us", "updated_at_us"}
+    return (
+        {k: v for k, v in row._mapping.items() if k not in skip},
+        [{k: v for k, v in t._mapping.items() if k not in skip} for t in ticks],
+    )
+
+
+def _play(registry: Registry, maneuver: ManeuverRecord) -> ManeuverRecord:
+    """Three ticks: one as is, one where B left S(t), one that ends the maneuver."""
+    m = registry.maneuvers.save_tick(maneuver, _snapshot(1), _tick(maneuver.maneuver_id, 0))
+    m = registry.maneuvers.save_tick(
+        m, _snapshot(2), _tick(m.maneuver_id, 1), participants=["C", "U", "A"]
+    )
+    return registry.maneuvers.save_tick(
+        m, _snapshot(3, "completed"), _tick(m.maneuver_id, 2), participants=["C", "U", "A"],
+        trips={"A": "trip-a2"} if m.trips is not None else None,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("trips", [None, {"A": "trip-a", "B": "trip-b"}])
+def test_a_ticks_save_stores_what_the_transaction_stores(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch, trips: dict[str, str] | None
+) -> None:
+    registry = Registry(engine)
+    for vehicle_id in VEHICLES:
+        registry.vehicles.register(vehicle_id, "CAV", vehicle_id * 64, 2**62)
+    fast = _play(registry, _create(registry, "fast", trips))
+    with monkeypatch.context() as patched:  # the statements of several round trips
+        patched.setattr(maneuvers_service, "is_sqlite", lambda _: True)
+        slow = _play(registry, _create(registry, "slow", trips))
+    assert _rows(engine, "fast") == _rows(engine, "slow")
+    assert fast == registry.maneuvers.get("fast")
+    assert slow == registry.maneuvers.get("slow")
+    assert (fast.version, fast.next_k, fast.phase, fast.participants) == (
+        3, 3, "completed", ["C", "U", "A"]
+    )  # fmt: skip
+    assert fast.trips == (None if trips is None else {"A": "trip-a2", "B": "trip-b"})
+
+
+def test_a_save_on_a_stale_version_or_a_stored_k_writes_nothing(engine: Engine) -> None:
+    registry = Registry(engine)
+    for vehicle_id in VEHICLES:
+        registry.vehicles.register(vehicle_id, "CAV", vehicle_id * 64, 2**62)
+    created = _create(registry, "m1", None)
+    moved = registry.maneuvers.save_tick(created, _snapshot(1), _tick("m1", 0))
+    before = _rows(engine, "m1")
+    with pytest.raises(ConflictingUpdate):  # another writer moved the version on
+        registry.maneuvers.save_tick(created, _snapshot(1), _tick("m1", 1))
+    with pytest.raises(ConflictingUpdate):  # k = 0 is stored: the update is undone too
+        registry.maneuvers.save_tick(moved, _snapshot(2), _tick("m1", 0))
+    assert _rows(engine, "m1") == before
+    assert registry.maneuvers.get("m1") == moved
