@@ -110,26 +110,31 @@ class LockSession:
         self._conn = None
 
 
+NOTIFY_BATCH = (
+    "SELECT pg_notify(%s, t) FROM unnest(%s::text[]) WITH ORDINALITY AS u(t, n) ORDER BY n"
+)
+"""A batch of notifications in one round trip, in the batch's order."""
+
+
 async def publish_forever(
     database_url: str,
     channel: str,
     next_batch: Callable[[], Awaitable[list[str]]],
     sent: Callable[[int], None],
 ) -> None:
-    """NOTIFY each batch ``next_batch`` gives on ``channel``, one transaction per batch
-    with ``synchronous_commit`` off for it; reconnects (a batch in flight is lost)."""
+    """NOTIFY each batch ``next_batch`` gives on ``channel``, in order, one statement (and
+    so one transaction) per batch, on a session of its own with ``synchronous_commit``
+    off; reconnects (a batch in flight is lost)."""
     conninfo = libpq_url(database_url)
     while True:
         try:
             async with await psycopg.AsyncConnection.connect(
-                conninfo, connect_timeout=CONNECT_TIMEOUT_S
+                conninfo, connect_timeout=CONNECT_TIMEOUT_S, autocommit=True
             ) as conn:
+                await conn.execute("SET synchronous_commit = off")
                 while True:
                     batch = await next_batch()
-                    async with conn.transaction():
-                        await conn.execute("SET LOCAL synchronous_commit = off")
-                        for text in batch:
-                            await conn.execute("SELECT pg_notify(%s, %s)", (channel, text))
+                    await conn.execute(NOTIFY_BATCH, (channel, batch))
                     sent(len(batch))
         except (psycopg.Error, OSError) as exc:
             log.warning("notify on %s failed, reconnecting: %s", channel, exc)
