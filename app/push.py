@@ -15,20 +15,30 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 from app.metrics import Metrics
 from app.sp.views import Advice
 from planner.record import Phase, TickRecord
 from registry import ManeuverRecord
-from wire.schemas import AdviceRead, PushedAdvice, PushedEnded, PushedTick, Role, TickRead
+from wire.schemas import AdviceRead, PushedAdvice, PushedEnded, PushedTick, Role
 
 QUEUE_FRAMES = 8
 """Frames a subscriber may have waiting; past it the oldest is dropped."""
 
 
 def advice_read(advice: Advice) -> AdviceRead:
+    return AdviceRead(**_advice_fields(advice))
+
+
+def pushed_advice(advice: Advice) -> PushedAdvice:
+    """The advice as its pushed frame, built in one step."""
+    return PushedAdvice(**_advice_fields(advice))
+
+
+def _advice_fields(advice: Advice) -> dict[str, Any]:
     record = advice.record
-    return AdviceRead(
+    return dict(
         maneuver_id=advice.maneuver.maneuver_id,
         station_id=advice.vehicle_id,
         k=record.k,
@@ -147,9 +157,9 @@ class Hub:
         whole record to its CAV (``started`` None: it ticked on another replica)."""
         frames: dict[str, list[tuple[str, str]]] = {}
         for vid in maneuver.participants:
-            advice = advice_read(advice_of(maneuver, vid, record))
-            frames[vid] = [("advice", PushedAdvice(**advice.model_dump()).model_dump_json())]
-        tick = PushedTick(**TickRead.of(maneuver.maneuver_id, record).model_dump())
+            advice = pushed_advice(advice_of(maneuver, vid, record))
+            frames[vid] = [("advice", advice.model_dump_json())]
+        tick = PushedTick.of(maneuver.maneuver_id, record)
         frames.setdefault(maneuver.cav_id, []).insert(0, ("tick", tick.model_dump_json()))
         self._post(maneuver.maneuver_id, record.k, frames, record.phase.ended, started)
 

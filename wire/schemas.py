@@ -10,7 +10,7 @@ defined once and published as it is), so the OpenAPI document names every proper
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Generic, Literal, TypeVar
+from typing import Annotated, Generic, Literal, Self, TypeVar
 
 from pydantic import BaseModel, Field, StringConstraints, model_validator
 
@@ -435,7 +435,7 @@ class TickRead(BaseModel):
     record: TickRecord
 
     @classmethod
-    def of(cls, maneuver_id: str, record: TickRecord) -> TickRead:
+    def of(cls, maneuver_id: str, record: TickRecord) -> Self:
         return cls(
             maneuver_id=maneuver_id,
             k=record.k,

@@ -29,12 +29,12 @@ from app.api.vehicle import run_tick, store_reports
 from app.errors import Conflict, Forbidden, Overloaded, Unauthorized, status_of
 from app.limits import PerVehicle
 from app.metrics import Metrics
-from app.push import Hub, Subscription, advice_read
+from app.push import Hub, Subscription, advice_read, pushed_advice
 from app.reports import ReportWriter
 from app.settings import Settings
 from app.sp import SocialPlanner
 from registry import VehicleRecord
-from wire.schemas import PushedAdvice, TickRead, WsAdvice, WsReport, WsSlowDown, WsTick
+from wire.schemas import TickRead, WsAdvice, WsReport, WsSlowDown, WsTick
 
 log = logging.getLogger("app")
 router = APIRouter(prefix="/v1")
@@ -349,10 +349,10 @@ def _current_advice(sp: SocialPlanner, vehicle_id: str) -> list[str]:
         if vehicle_id not in maneuver.participants:
             continue
         try:
-            advice = advice_read(sp.views.advice(vehicle_id, maneuver.maneuver_id))
+            advice = pushed_advice(sp.views.advice(vehicle_id, maneuver.maneuver_id))
         except (Forbidden, Conflict):
             continue  # it left S(t), or the maneuver moved on, since it was listed
-        texts.append(PushedAdvice(**advice.model_dump()).model_dump_json())
+        texts.append(advice.model_dump_json())
     return texts
 
 
