@@ -18,9 +18,12 @@ It reports per level: ``maneuvers``, ``vehicles``, ``tick_lateness_ms_p50`` / ``
 ``delivery_ms_p99`` (from the tick's start to the last participant's stream sending its
 frame, the service's histogram; and ``receipt_ms_p99``, from t_k to this process reading
 the pushed advice), ``overruns``, ``lost_vehicles``, ``ticks``, ``ledger_verified``,
-``tokens_created_or_lost``, the load generator's CPU share of the machine and the
-service's; and the highest level held: tick lateness p99 under Delta/2 and no overrun.
-The load generator shares the two cores with the service (said in the output).
+``tokens_created_or_lost``, the load generator's CPU share of the machine, the cores
+the service process and the local PostgreSQL server used (``service_cpu_cores``,
+``postgres_cpu_cores``, from /proc); and the highest level held: tick lateness p99
+under Delta/2 and no overrun. The load generator shares the two cores with the service
+(said in the output). ``--maneuver-time-s`` sets T for every maneuver: past the
+window, every maneuver ticks through all of it (a steady load).
 """
 
 from __future__ import annotations
@@ -90,6 +93,34 @@ def quantile(before: dict[float, float], after: dict[float, float], q: float) ->
             return lower + (bound - lower) * ((rank - below) / inside if inside else 1.0)
         lower, below = bound, cumulative
     return lower
+
+
+def cpu_s(pids: list[int]) -> float | None:
+    """CPU seconds (user + system) the processes have used (Linux's /proc; None elsewhere)."""
+    total = 0.0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile (a backend that ended)
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total if Path("/proc/self/stat").exists() else None
+
+
+def _cores(before: float | None, after: float | None, elapsed_s: float) -> float | None:
+    return None if before is None or after is None else round((after - before) / elapsed_s, 3)
+
+
+def postgres_pids() -> list[int]:
+    """The local PostgreSQL server's processes (its backends among them), by name."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/comm"):
+        try:
+            if stat.read_text().strip() == "postgres":
+                found.append(int(stat.parent.name))
+        except OSError:
+            continue
+    return found
 
 
 def percentile(values: list[float], q: float) -> float | None:
@@ -230,6 +261,7 @@ async def level(
     duration_s: float,
     settle_s: float = 0.0,
     maneuver_time_s: float | None = None,
+    server_pid: int = 0,
 ) -> dict[str, Any]:
     operator = {"Authorization": f"Bearer {tokens[0]}"}
     auditor = {"Authorization": f"Bearer {tokens[1]}"}
@@ -286,11 +318,14 @@ async def level(
         await asyncio.sleep(settle_s)  # the first ticks' planning left out, when asked
         before = (await http.get("/metrics")).text
         cpu_before, wall_before = os.times(), time.monotonic()
+        server_before, pg_pids = cpu_s([server_pid]), postgres_pids()
+        pg_before = cpu_s(pg_pids)
         player.measuring = True
         await asyncio.sleep(duration_s)
         player.measuring = False
         after = (await http.get("/metrics")).text
         cpu_after, wall_after = os.times(), time.monotonic()
+        server_after, pg_after = cpu_s([server_pid]), cpu_s(pg_pids)
         player.running = False
         await asyncio.gather(*tasks, return_exceptions=True)
         created_or_lost = 0
@@ -341,6 +376,8 @@ async def level(
         "tokens_created_or_lost": created_or_lost,
         "errors": player.errors[:10],
         "error_count": len(player.errors),
+        "service_cpu_cores": _cores(server_before, server_after, elapsed),
+        "postgres_cpu_cores": _cores(pg_before, pg_after, elapsed),
         "load_generator_cpu_share": round(
             (cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system)
             / (elapsed * (os.cpu_count() or 1)),
@@ -431,6 +468,7 @@ def main() -> int:
                     duration,
                     args.settle,
                     args.maneuver_time_s,
+                    server.pid,
                 )
             )
         row["held"] = held(row)
@@ -445,6 +483,7 @@ def main() -> int:
             f"ledger {'verified' if row['ledger_verified'] else 'NOT verified'}  "
             f"tokens created/lost {row['tokens_created_or_lost']}  "
             f"load generator {100 * row['load_generator_cpu_share']:.0f}% of the CPU  "
+            f"service {row['service_cpu_cores']} cores, PostgreSQL {row['postgres_cpu_cores']}  "
             f"{'held' if row['held'] else 'NOT held'}",
             flush=True,
         )
