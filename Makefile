@@ -34,9 +34,10 @@ lint: $(TEST_STAMP)
 test: lint
 	$(PY) -m pytest -q
 
-# The fast lane: lint and the tests not marked slow, a verdict in about a minute.
+# The fast lane: lint and the tests not marked slow, on every core, a verdict in about a
+# minute (`make test` runs everything, one test at a time, as CI does).
 check: lint
-	$(PY) -m pytest -q -m "not slow" -x
+	$(PY) -m pytest -q -m "not slow" -x -n auto
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -102,6 +102,8 @@ def test_an_untrusted_key_is_a_finding(ledger: Ledger, database_url: str, tmp_pa
         (["checkpoint", "-o", "{tmp}/c.jsonl", "--server", "http://127.0.0.1:9"], KEY,
          "auditor token"),
     ],
+    ids=["no-key", "no-database", "folder", "bad-url", "missing", "not-checkpoints", "empty",
+         "no-auditor-token"],
 )  # fmt: skip
 def test_bad_input_is_one_line_and_exit_1(
     tmp_path: Path, args: list[str], key: str | None, message: str
