@@ -12,17 +12,14 @@ database as ``Unavailable`` (writes retried first, with the same bounded backoff
 
 from __future__ import annotations
 
-import random
-import time
 from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import Engine
-from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
-from sqlalchemy.exc import TimeoutError as PoolTimeout
+from sqlalchemy.exc import DBAPIError
 
 from db import transactions
-from db.errors import ConstraintViolation, StoreError, Unavailable
+from db.errors import ConstraintViolation, StoreError
 
 Params = dict[str, Any] | Sequence[Any]
 
@@ -58,12 +55,7 @@ def execute(engine: Engine, sql: str, params: Params) -> tuple[list[str], list[t
 
 def read(engine: Engine, sql: str, params: Params) -> list[tuple[Any, ...]]:
     """The rows of one reading statement (its own snapshot)."""
-    try:
-        return execute(engine, sql, params)[1]
-    except PoolTimeout as exc:
-        raise Unavailable("no database connection free: try again shortly") from exc
-    except OperationalError as exc:
-        raise Unavailable(f"database unavailable: {transactions.reason_of(exc)}") from exc
+    return transactions.reading(lambda: execute(engine, sql, params)[1])
 
 
 def write(
@@ -72,23 +64,7 @@ def write(
     params: Params,
     *,
     refused: type[StoreError] = ConstraintViolation,
-    attempts: int = transactions.MAX_WRITE_ATTEMPTS,
 ) -> list[tuple[Any, ...]]:
     """The rows of one writing statement, retried on transient failures (so it must be
     idempotent, or refused the second time: by a version or a key)."""
-    for attempt in range(attempts):
-        try:
-            return execute(engine, sql, params)[1]
-        except IntegrityError as exc:
-            raise refused(f"the database refused the write: {exc.orig}") from exc
-        except PoolTimeout as exc:
-            raise Unavailable("no database connection free: try again shortly") from exc
-        except OperationalError as exc:
-            if not transactions.transient(exc):
-                raise Unavailable(f"database unavailable: {transactions.reason_of(exc)}") from exc
-            if attempt + 1 == attempts:
-                raise Unavailable(
-                    f"database busy after {attempt + 1} attempts ({transactions.reason_of(exc)})"
-                ) from exc
-            time.sleep(random.uniform(*transactions.BACKOFF_S) * (2**attempt))
-    raise AssertionError("unreachable")
+    return transactions.writing(lambda: execute(engine, sql, params)[1], refused=refused)

@@ -33,13 +33,22 @@ TRANSIENT_SQLSTATES = {"40001", "40P01", "55P03"}
 def read(engine: Engine, operation: Callable[[Connection], R], *, snapshot: bool = False) -> R:
     """Run ``operation`` in a read-only transaction (``snapshot``: one consistent view of
     the whole database, REPEATABLE READ on PostgreSQL; SQLite's WAL reads always are)."""
-    try:
+
+    def once() -> R:
         with engine.connect() as conn:
             conn = conn.execution_options(**{READ_ONLY_OPTION: True})
             if snapshot and not is_sqlite(engine):
                 conn = conn.execution_options(isolation_level="REPEATABLE READ")
             with conn.begin():
                 return operation(conn)
+
+    return reading(once)
+
+
+def reading(once: Callable[[], R]) -> R:
+    """``once()``, a read, with the failures mapped to ``Unavailable``."""
+    try:
+        return once()
     except PoolTimeout as exc:
         raise Unavailable("no database connection free: try again shortly") from exc
     except OperationalError as exc:
@@ -59,10 +68,25 @@ def write(
     what such a refusal means for its records (a race on a unique key is ``AlreadyExists``
     for the registry, a bug for the ledger).
     """
+
+    def once() -> R:
+        with engine.begin() as conn:
+            return operation(conn)
+
+    return writing(once, refused=refused, attempts=attempts)
+
+
+def writing(
+    once: Callable[[], R],
+    *,
+    refused: type[StoreError] = ConstraintViolation,
+    attempts: int = MAX_WRITE_ATTEMPTS,
+) -> R:
+    """``once()``, a write that commits or not as a whole, retried on transient failures
+    with jittered exponential backoff; the failures mapped as ``write`` says."""
     for attempt in range(attempts):
         try:
-            with engine.begin() as conn:
-                return operation(conn)
+            return once()
         except IntegrityError as exc:
             raise refused(f"the database refused the write: {exc.orig}") from exc
         except PoolTimeout as exc:
