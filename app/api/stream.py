@@ -16,7 +16,6 @@ import asyncio
 import functools
 import json
 import logging
-import time
 from collections.abc import Coroutine
 from typing import Any
 
@@ -327,9 +326,13 @@ async def _serve(
             async with sending:
                 await websocket.send_text(text)
         answers = Answers(websocket, sending)
+        watch = asyncio.get_running_loop().create_task(
+            _watch(websocket, sp, settings, vehicle, raw, answers)
+        )
         try:
-            await _read(websocket, sp, settings, streams, vehicle, raw, metrics, writer, answers)
+            await _read(websocket, sp, settings, streams, vehicle, metrics, writer, answers)
         finally:
+            watch.cancel()
             await answers.close()
     except WebSocketDisconnect:
         pass  # the vehicle went away while it was being answered: a normal end
@@ -370,32 +373,40 @@ async def _push(websocket: WebSocket, sending: asyncio.Lock, subscription: Subsc
                 frame.delivery.sent()
 
 
+async def _watch(
+    websocket: WebSocket,
+    sp: SocialPlanner,
+    settings: Settings,
+    vehicle: VehicleRecord,
+    raw: str,
+    answers: Answers,
+) -> None:
+    """Check the credential again every ``credential_recheck_s``: rotated or expired, the
+    answers owed are sent and the stream is closed with 4401 (one timer per stream, not
+    one per message; the read loop then ends on the close)."""
+    while True:
+        await asyncio.sleep(settings.credential_recheck_s)
+        again = await _vehicle_of(sp, raw)
+        if again is None or again.vehicle_id != vehicle.vehicle_id:
+            await answers.drain()
+            async with answers.sending:
+                await websocket.close(code=4401, reason="the credential was rotated or expired")
+            return
+
+
 async def _read(
     websocket: WebSocket,
     sp: SocialPlanner,
     settings: Settings,
     streams: Streams,
     vehicle: VehicleRecord,
-    raw: str,
     metrics: Metrics,
     writer: ReportWriter,
     answers: Answers,
 ) -> None:
-    checked = time.monotonic()
     while True:
-        if time.monotonic() - checked >= settings.credential_recheck_s:
-            again = await _vehicle_of(sp, raw)
-            if again is None or again.vehicle_id != vehicle.vehicle_id:
-                await answers.drain()
-                async with answers.sending:
-                    await websocket.close(code=4401, reason="the credential was rotated or expired")
-                return
-            checked = time.monotonic()
         try:
-            async with asyncio.timeout(settings.credential_recheck_s):  # no task per message
-                text = await websocket.receive_text()
-        except TimeoutError:
-            continue
+            text = await websocket.receive_text()
         except WebSocketDisconnect:
             return
         except KeyError:  # a binary frame
