@@ -278,3 +278,40 @@ def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path
             {"type": "ack", "stored": 0, "ignored": 1}  # 0.3 again: stale
         ]
         assert answers[4]["status"] == 404
+
+
+def test_a_streams_report_is_answered_by_its_batch_in_order_whatever_became_of_it(
+    tmp_path: Path,
+) -> None:
+    """Each report's answer comes from its batch (no task per report): a far-future
+    report is a 422 naming its time, a batch the database refused is a 503, and the
+    acks around them keep their order."""
+    from db.errors import Unavailable
+
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        token = register(client, "h1")
+        writer = client.app.state.report_writer  # type: ignore[attr-defined]
+        store, failures = writer.write, []
+
+        def flaky(reports: list[object]) -> object:
+            if failures:
+                failures.pop()
+                raise Unavailable("database unavailable: the connection was lost")
+            return store(reports)
+
+        writer.write = flaky
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+            ws.send_json({"type": "report", "report": report(0.1)})
+            assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+            ws.send_json({"type": "report", "report": report(1e8)})
+            far = ws.receive_json()
+            assert far["status"] == 422 and "too far ahead" in far["detail"]
+            failures.append(True)
+            ws.send_json({"type": "report", "report": report(0.2)})
+            lost = ws.receive_json()
+            assert lost["status"] == 503 and "unavailable" in lost["detail"]
+            ws.send_json({"type": "report", "report": report(0.3)})
+            assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+        metrics = client.get("/metrics").text
+        assert 'sp_reports_total{outcome="implausible"} 1.0' in metrics
+        assert 'sp_websocket_messages_total{outcome="ok"} 2.0' in metrics
