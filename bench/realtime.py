@@ -22,8 +22,9 @@ the pushed advice), ``overruns``, ``lost_vehicles``, ``ticks``, ``ledger_verifie
 the service process and the local PostgreSQL server used (``service_cpu_cores``,
 ``postgres_cpu_cores``, from /proc); and the highest level held: tick lateness p99
 under Delta/2 and no overrun. The load generator shares the two cores with the service
-(said in the output). ``--maneuver-time-s`` sets T for every maneuver: past the
-window, every maneuver ticks through all of it (a steady load).
+(said in the output). ``--maneuver-time-s`` sets T for every maneuver; by default it lies
+past the measured window, so every maneuver ticks through all of it (a steady load; with
+the paper's T = 4 s they would fail mid-window, their vehicles ignoring the advice).
 """
 
 from __future__ import annotations
@@ -434,14 +435,15 @@ def main() -> int:
         "--maneuver-time-s",
         type=float,
         default=None,
-        help="T of eq. 13c for every maneuver (PUT /v1/config; default the paper's 4 s, after"
-        " which every maneuver here fails: its vehicles do not follow the advice); a T longer"
-        " than settle + duration keeps every maneuver running through the measured window",
+        help="T of eq. 13c for every maneuver (PUT /v1/config). Default: settle + duration +"
+        " 10 s, so that every maneuver ticks through the whole measured window (its vehicles"
+        " do not follow the advice: at T it fails); 4 is the paper's T",
     )
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     levels = [int(x) for x in (args.levels or ("10,30" if args.quick else "10,30,100")).split(",")]
     duration = args.duration or (6.0 if args.quick else 10.0)
+    maneuver_time_s = args.maneuver_time_s or args.settle + duration + 10.0
     rows = []
     for count in levels:
         with ExitStack() as stack:
@@ -467,7 +469,7 @@ def main() -> int:
                     count,
                     duration,
                     args.settle,
-                    args.maneuver_time_s,
+                    maneuver_time_s,
                     server.pid,
                 )
             )
@@ -497,7 +499,7 @@ def main() -> int:
         "levels": rows,
         "maneuvers_held": best,
         "settle_s": args.settle,
-        "maneuver_time_s": args.maneuver_time_s,
+        "maneuver_time_s": maneuver_time_s,
         "note": "one service process; the load generator runs on the same two cores",
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
