@@ -19,6 +19,7 @@ from typing import Any, Protocol
 from app.errors import Conflict, Forbidden
 from app.limits import PerVehicle
 from app.settings import Settings
+from app.sp.documents import json_text
 from app.sp.measure import Measurement, Measurer
 from app.sp.parameters import ManeuverSetup, Parameters
 from app.sp.reform import infos_of, reform
@@ -441,11 +442,12 @@ class Maneuvers:
             record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
         stored = StoredTick(
             maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
-            record.to_dict(),
+            json_text(record),
         )  # fmt: skip
+        state = snapshot(process)
         saved = self.registry.maneuvers.save_tick(
-            maneuver, snapshot(process), stored, change.participants,
-            change.trips if maneuver.trips is not None else None,
+            maneuver, state, stored, change.participants,
+            change.trips if maneuver.trips is not None else None, snapshot_json=json_text(state),
         )  # fmt: skip
         if saved.clock == ClockMode.WALL.value and not record.phase.ended:
             if len(self._held) >= MAX_REMEMBERED:

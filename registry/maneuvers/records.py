@@ -7,6 +7,8 @@ they were given: their types are the planner's (``planner.snapshot``,
 
 from __future__ import annotations
 
+import functools
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,8 +42,15 @@ class StoredTick:
     time_s: float
     phase: str
     lateral_go: bool
-    record: dict[str, Any]
-    """``planner.record.TickRecord.to_dict()`` of the tick."""
+    record_json: str
+    """The JSON text of the tick's record (``planner.record.TickRecord``), as stored."""
+
+    @functools.cached_property
+    def record(self) -> dict[str, Any]:
+        """The tick's record as a JSON document (``TickRecord.from_dict`` reads it),
+        decoded once, when asked."""
+        document: dict[str, Any] = json.loads(self.record_json)
+        return document
 
 
 @dataclass(frozen=True)

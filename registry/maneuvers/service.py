@@ -45,7 +45,7 @@ def _record(row: Any) -> ManeuverRecord:
 
 def _tick(row: Any) -> StoredTick:
     return StoredTick(
-        row.maneuver_id, row.k, row.time_s, row.phase, row.lateral_go, json.loads(row.record_json)
+        row.maneuver_id, row.k, row.time_s, row.phase, row.lateral_go, row.record_json
     )
 
 
@@ -168,10 +168,13 @@ class ManeuverStore:
         tick: StoredTick,
         participants: Sequence[str] | None = None,
         trips: dict[str, str] | None = None,
+        snapshot_json: str | None = None,
     ) -> ManeuverRecord:
         """Append the tick and store the new snapshot (and the participants, when S(t)
         changed, and the trips of drivers who joined), if nobody else ticked in between
-        (``ConflictingUpdate`` otherwise: reload and decide again)."""
+        (``ConflictingUpdate`` otherwise: reload and decide again). ``snapshot_json``:
+        the snapshot's JSON text, when the caller encoded it already."""
+        text = snapshot_json if snapshot_json is not None else _dumps(snapshot)
         members = list(maneuver.participants if participants is None else participants)
         held = maneuver.trips
         if held is not None and trips:
@@ -185,7 +188,7 @@ class ManeuverStore:
         )  # fmt: skip
         joined = sorted(set(members) - set(maneuver.participants))
         if not joined and not is_sqlite(self.engine):  # one statement, one round trip
-            return self._save_tick_at_once(maneuver, saved, tick)
+            return self._save_tick_at_once(maneuver, saved, tick, text)
 
         def write(conn: Connection) -> ManeuverRecord:
             now = self._now_us()
@@ -193,7 +196,7 @@ class ManeuverStore:
                 "phase": snapshot["phase"],
                 "next_k": int(snapshot["k"]),
                 "version": maneuver.version + 1,
-                "snapshot_json": _dumps(snapshot),
+                "snapshot_json": text,
                 "updated_at_us": now,
             }
             if members != maneuver.participants:
@@ -217,7 +220,7 @@ class ManeuverStore:
                     time_s=tick.time_s,
                     phase=tick.phase,
                     lateral_go=tick.lateral_go,
-                    record_json=_dumps(tick.record),
+                    record_json=tick.record_json,
                     created_at_us=now,
                 )
             )
@@ -226,14 +229,14 @@ class ManeuverStore:
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
 
     def _save_tick_at_once(
-        self, maneuver: ManeuverRecord, saved: ManeuverRecord, tick: StoredTick
+        self, maneuver: ManeuverRecord, saved: ManeuverRecord, tick: StoredTick, snapshot: str
     ) -> ManeuverRecord:
         """``save_tick`` as ``PG_SAVE_TICK`` (PostgreSQL, nobody joined S(t))."""
         now = self._now_us()
         params = {
             "id": maneuver.maneuver_id, "version": maneuver.version,
             "phase": saved.phase, "next_k": saved.next_k,
-            "snapshot": _dumps(saved.snapshot), "now": now,
+            "snapshot": snapshot, "now": now,
             "participants": (
                 _dumps(saved.participants) if saved.participants != maneuver.participants
                 else None
@@ -241,7 +244,7 @@ class ManeuverStore:
             "set_trips": saved.trips != maneuver.trips,
             "trips": None if saved.trips is None else _dumps(saved.trips),
             "k": tick.k, "time_s": tick.time_s, "tick_phase": tick.phase,
-            "lateral_go": tick.lateral_go, "record": _dumps(tick.record),
+            "lateral_go": tick.lateral_go, "record": tick.record_json,
         }  # fmt: skip
         if not direct.write(self.engine, PG_SAVE_TICK, params, refused=ConflictingUpdate):
             raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")

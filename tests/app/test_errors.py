@@ -76,7 +76,7 @@ def test_a_tick_raced_forever_gives_up_with_a_conflict(
     sp = planner(api)
     attempts: list[int] = []
 
-    def always_behind(*_: object) -> None:
+    def always_behind(*_: object, **__: object) -> None:
         attempts.append(1)
         raise ConflictingUpdate("maneuver 'm1' moved on meanwhile")
 

@@ -3,6 +3,7 @@ PostgreSQL its one statement stores what the transaction of several does."""
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import pytest
@@ -22,7 +23,8 @@ def _snapshot(k: int, phase: str = "planning") -> dict[str, Any]:
 
 
 def _tick(maneuver_id: str, k: int) -> StoredTick:
-    return StoredTick(maneuver_id, k, 10.0 + 0.1 * k, "planning", k == 2, {"k": k, "pair": ["A"]})
+    record = json.dumps({"k": k, "pair": ["A"]})
+    return StoredTick(maneuver_id, k, 10.0 + 0.1 * k, "planning", k == 2, record)
 
 
 def _create(registry: Registry, maneuver_id: str, trips: dict[str, str] | None) -> ManeuverRecord:
