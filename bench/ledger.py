@@ -161,13 +161,7 @@ def database(url: str | None) -> Iterator[tuple[str, str]]:
 
 
 def run_periods(ledger: Ledger, work: Workload, timings: Timings, rng: random.Random) -> int:
-    humans = [f"h{i}" for i in range(work.wallets)]
-    cavs = [f"c{i}" for i in range(work.cavs_per_period)]
-    for vehicle_id in humans:
-        ledger.create_wallet(vehicle_id)
-        ledger.top_up(vehicle_id, 1_000_000, transfer_id=f"seed-{vehicle_id}")
-    for vehicle_id in cavs:
-        ledger.create_wallet(vehicle_id, is_human=False)
+    humans, cavs = _wallets(ledger, "", work.wallets, work.cavs_per_period, 1_000_000)
     tolls_settled = 0
     for p in range(work.periods):
         period_id = f"bench-p{p}"
@@ -240,17 +234,24 @@ def _tick_round(ledger: Ledger, work: Workload, load: TickLoad, clients: int,
 def _tick_plan(ledger: Ledger, work: Workload, load: TickLoad,
                tag: str) -> tuple[list[str], list[str], list[str]]:  # fmt: skip
     """One writer's drivers (funded), CAVs and open periods."""
-    humans = [f"{tag}h{i}" for i in range(work.humans_per_period)]
-    cavs = [f"{tag}c{i}" for i in range(work.cavs_per_period)]
-    for vehicle_id in humans:
-        ledger.create_wallet(vehicle_id)
-        ledger.top_up(vehicle_id, 1_000, transfer_id=f"seed-{vehicle_id}")
-    for vehicle_id in cavs:
-        ledger.create_wallet(vehicle_id, is_human=False)
+    humans, cavs = _wallets(ledger, tag, work.humans_per_period, work.cavs_per_period, 1_000)
     periods = [f"{tag}p{p}" for p in range(load.periods)]
     for period_id in periods:
         ledger.open_period(period_id, {**dict.fromkeys(humans, 100), **dict.fromkeys(cavs, 0)})
     return humans, cavs, periods
+
+
+def _wallets(ledger: Ledger, tag: str, humans: int, cavs: int,
+             tokens: int) -> tuple[list[str], list[str]]:  # fmt: skip
+    """``humans`` funded drivers' wallets and ``cavs`` CAVs' (ids ``{tag}h0``, ``{tag}c0``...)."""
+    drivers = [f"{tag}h{i}" for i in range(humans)]
+    automated = [f"{tag}c{i}" for i in range(cavs)]
+    for vehicle_id in drivers:
+        ledger.create_wallet(vehicle_id)
+        ledger.top_up(vehicle_id, tokens, transfer_id=f"seed-{vehicle_id}")
+    for vehicle_id in automated:
+        ledger.create_wallet(vehicle_id, is_human=False)
+    return drivers, automated
 
 
 def _row(vehicle_id: str, rng: random.Random) -> AssessmentRow:

@@ -98,6 +98,8 @@ def quantile(before: dict[float, float], after: dict[float, float], q: float) ->
 
 def cpu_s(pids: list[int]) -> float | None:
     """CPU seconds (user + system) the processes have used (Linux's /proc; None elsewhere)."""
+    if not Path("/proc/self/stat").exists():
+        return None
     total = 0.0
     for pid in pids:
         try:
@@ -105,7 +107,7 @@ def cpu_s(pids: list[int]) -> float | None:
         except OSError:
             continue  # gone meanwhile (a backend that ended)
         total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return total if Path("/proc/self/stat").exists() else None
+    return total
 
 
 def _cores(before: float | None, after: float | None, elapsed_s: float) -> float | None:
@@ -115,10 +117,10 @@ def _cores(before: float | None, after: float | None, elapsed_s: float) -> float
 def postgres_pids() -> list[int]:
     """The local PostgreSQL server's processes (its backends among them), by name."""
     found = []
-    for stat in Path("/proc").glob("[0-9]*/comm"):
+    for comm in Path("/proc").glob("[0-9]*/comm"):
         try:
-            if stat.read_text().strip() == "postgres":
-                found.append(int(stat.parent.name))
+            if comm.read_text().strip() == "postgres":
+                found.append(int(comm.parent.name))
         except OSError:
             continue
     return found

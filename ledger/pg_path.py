@@ -13,18 +13,16 @@ sixth of the text format's time, and a float arrives as its exact bits.
 
 from __future__ import annotations
 
-import random
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from sqlalchemy import Engine
-from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.exc import DBAPIError
 
 from db import direct, transactions
 from ledger import errors, postings
 from ledger.combine import Combiner
-from ledger.errors import ConstraintViolation, StoreError, Unavailable
+from ledger.errors import StoreError, Unavailable
 from ledger.rules import ChargeRule
 from ledger.schemas import (
     AssessmentRow,
@@ -208,25 +206,19 @@ class PostgresPath:
         )
 
     def _call(self, sql: str, params: dict[str, Any]) -> list[Any]:
-        """One statement on an autocommit connection, retried on transient failures."""
-        attempts = transactions.MAX_WRITE_ATTEMPTS
-        for attempt in range(attempts):
+        """One statement on an autocommit connection, retried on transient failures
+        (``transactions.writing``); a ledger function's own refusal is its domain error."""
+
+        def once() -> list[Row]:
             try:
                 return self._execute(sql, params)
-            except IntegrityError as exc:
-                raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
             except DBAPIError as exc:
                 translated = _translate(exc)
                 if translated is not None:
                     raise translated from None
-                if not isinstance(exc, OperationalError):
-                    raise
-                if not transactions.transient(exc):
-                    raise Unavailable(f"database unavailable: {exc.orig}") from exc
-                if attempt + 1 == attempts:
-                    raise Unavailable(f"database busy after {attempt + 1} attempts") from exc
-                time.sleep(random.uniform(*transactions.BACKOFF_S) * (2**attempt))
-        raise AssertionError("unreachable")
+                raise
+
+        return transactions.writing(once)
 
     def _execute(self, sql: str, params: dict[str, Any]) -> list[Row]:
         """The statement on the pool's driver connection, in autocommit mode
