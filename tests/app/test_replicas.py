@@ -115,7 +115,11 @@ def test_a_replica_killed_mid_maneuver_costs_no_tick(tmp_path: Path) -> None:
     assert stats.ended_reason is None, (at_k, stats)
     assert fault.summary()["merging_pair"] == calm.summary()["merging_pair"], at_k
     assert fault.last.t_lateral_s is not None and calm.last.t_lateral_s is not None
+    # late: a tick that reached the vehicles after its period, or one that predicted a
+    # vehicle whose report was not stored in time (its notes say so; test_wall_clock's
+    # "nothing late" is the same)
     late = stats.late_ticks + calm_stats.late_ticks
+    late += sum(1 for r in (*fault.records, *calm.records) if r.notes)
     if late == 0 and stats.dropped_reports == 0 and calm_stats.dropped_reports == 0:
         assert fault.last.t_lateral_s == pytest.approx(calm.last.t_lateral_s, abs=1e-6), at_k
     else:  # a tick came late (the takeover's, or one on a busy machine): the vehicles

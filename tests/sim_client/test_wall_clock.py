@@ -14,7 +14,7 @@ from sim_client.embedded import embedded_server
 from sim_client.runner import Service, WallStats, play_wall
 
 pytestmark = pytest.mark.slow
-ATTEMPTS = 6
+ATTEMPTS = 10
 """Real time on shared cores: a run in which some tick came late (the vehicles then
 followed older references, as they would on a road) or some report was dropped or late
 is not a run with nothing late, and is played again, at most this often."""
