@@ -25,7 +25,6 @@ from sqlalchemy import (
     Boolean,
     CheckConstraint,
     Double,
-    ForeignKey,
     Index,
     Integer,
     String,
@@ -120,10 +119,13 @@ class Transfer(Base):
     seq: Mapped[int] = mapped_column(BigInteger, unique=True)
     tx_id: Mapped[int] = mapped_column(BigInteger)
     kind: Mapped[str] = mapped_column(String(16))
-    debit_account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"), index=True)
-    credit_account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"), index=True)
+    debit_account_id: Mapped[int] = mapped_column(Integer, index=True)
+    """No foreign keys on a transfer's references (migration 0014, as 0012 for the
+    assessments): every writer locks the accounts and the pending transfer it names
+    before it writes, nothing is ever deleted, and ``verify()`` checks each reference."""
+    credit_account_id: Mapped[int] = mapped_column(Integer, index=True)
     amount_tokens: Mapped[int] = mapped_column(BigInteger)
-    pending_id: Mapped[str | None] = mapped_column(ForeignKey("ledger_transfers.id"), unique=True)
+    pending_id: Mapped[str | None] = mapped_column(String(TRANSFER_ID_LENGTH), unique=True)
     period_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
     created_at_us: Mapped[int] = mapped_column(BigInteger)
     expires_at_us: Mapped[int | None] = mapped_column(BigInteger)
@@ -175,13 +177,15 @@ class PeriodToll(Base):
 
     __tablename__ = "ledger_period_tolls"
 
-    period_id: Mapped[str] = mapped_column(ForeignKey("ledger_periods.id"), primary_key=True)
+    period_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    """No foreign keys (migration 0014): a toll is written under its period's lock and
+    its wallet's, and ``verify()`` checks its period, wallet and commit transfer."""
     vehicle_id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
-    account_id: Mapped[int] = mapped_column(ForeignKey("ledger_accounts.id"))
+    account_id: Mapped[int] = mapped_column(Integer)
     is_human: Mapped[bool] = mapped_column(Boolean)
     toll_tokens: Mapped[int] = mapped_column(BigInteger)
     charged_tokens: Mapped[int] = mapped_column(BigInteger)
-    pending_transfer_id: Mapped[str | None] = mapped_column(ForeignKey("ledger_transfers.id"))
+    pending_transfer_id: Mapped[str | None] = mapped_column(String(TRANSFER_ID_LENGTH))
 
     __table_args__ = (
         CheckConstraint("toll_tokens >= 0", name="toll_non_negative"),
@@ -229,7 +233,9 @@ class PendingTimeout(Base):
 
     __tablename__ = "ledger_pending_timeouts"
 
-    pending_id: Mapped[str] = mapped_column(ForeignKey("ledger_transfers.id"), primary_key=True)
+    pending_id: Mapped[str] = mapped_column(String(TRANSFER_ID_LENGTH), primary_key=True)
+    """No foreign key (migration 0014): ``verify()`` checks that this table holds exactly
+    the unresolved pending transfers that have a deadline."""
     expires_at_us: Mapped[int] = mapped_column(BigInteger, index=True)
 
 

@@ -15,7 +15,9 @@ Checks, in order, and reports the first mismatch (and up to 20 in all):
    journal order, each transfer's balances-after equal the recomputed running
    balances, no account but issuance is overdrawn, and over all accounts
    sum(debits) = sum(credits), pending and posted;
-4. every period: every assessment belongs to a toll of its period, the charges
+4. every period: each toll's period, wallet and pending commit exist and agree
+   (the references no foreign key checks since migration 0014), every assessment
+   belongs to a toll of its period, the charges
    stored per toll equal the sum of its assessment charges and stay within the
    toll, no assessment is dated at or past the deadline, a closed period posted
    exactly the charges and voided the rest before its deadline, an expired one
@@ -89,7 +91,7 @@ def verify_ledger(conn: Connection) -> VerifyReport:
     _check_references(transfers, by_id, findings)
     _check_timeouts(conn, transfers, findings)
     _check_balances(conn, transfers, by_id, findings)
-    _check_periods(conn, transfers, assessments, findings)
+    _check_periods(conn, transfers, by_id, assessments, findings)
     rows = len(transfers) + len(assessments)
     return VerifyReport(
         clean=not findings.items,
@@ -303,6 +305,7 @@ def _check_balances(
 def _check_periods(
     conn: Connection,
     transfers: list[dict[str, Any]],
+    by_id: dict[str, dict[str, Any]],
     assessments: list[dict[str, Any]],
     findings: Findings,
 ) -> None:
@@ -316,9 +319,13 @@ def _check_periods(
     _check_deadlines(periods, assessments, findings)
     collected: dict[str, int] = defaultdict(int)
     tolls = set()
+    codes: dict[int, str] = {
+        row.id: row.code for row in conn.execute(select(ACCOUNT.c.id, ACCOUNT.c.code))
+    }
     for toll in conn.execute(select(TOLL).order_by(TOLL.c.period_id, TOLL.c.vehicle_id)):
         tolls.add((toll.period_id, toll.vehicle_id))
         name = f"toll {toll.period_id}/{toll.vehicle_id}"
+        _check_toll_references(name, toll, statuses, codes, by_id, findings)
         if toll.charged_tokens != charges[(toll.period_id, toll.vehicle_id)]:
             findings.add(f"{name}: charged {toll.charged_tokens}, assessments sum to "
                          f"{charges[(toll.period_id, toll.vehicle_id)]}")  # fmt: skip
@@ -342,6 +349,33 @@ def _check_periods(
         if pool_moves.get(f"{period_id}:pool", 0) != tokens:
             findings.add(f"period {period_id}: {tokens} tokens charged, "
                          f"{pool_moves.get(f'{period_id}:pool', 0)} moved to the pool")  # fmt: skip
+
+
+def _check_toll_references(
+    name: str,
+    toll: Any,
+    statuses: dict[str, str],
+    codes: dict[int, str],
+    by_id: dict[str, dict[str, Any]],
+    findings: Findings,
+) -> None:
+    """What the tolls' foreign keys checked before migration 0014, and more: the period
+    exists, the account is the vehicle's wallet, the commit is a pending transfer of the
+    toll from that wallet."""
+    if toll.period_id not in statuses:
+        findings.add(f"{name}: no such period")
+    if codes.get(toll.account_id) != f"wallet:{toll.vehicle_id}":
+        findings.add(f"{name}: account {toll.account_id} is not wallet:{toll.vehicle_id}")
+    if toll.pending_transfer_id is None:
+        return
+    commit = by_id.get(toll.pending_transfer_id)
+    if (
+        commit is None
+        or commit["kind"] != TransferKind.PENDING
+        or commit["debit_account_id"] != toll.account_id
+        or commit["amount_tokens"] != toll.toll_tokens
+    ):
+        findings.add(f"{name}: {toll.pending_transfer_id} is not the pending commit of its toll")
 
 
 def _check_deadlines(

@@ -458,3 +458,43 @@ def test_0013_adds_the_combined_transfers_function_and_back(empty_url: str) -> N
         assert Ledger(engine).verify().clean
     finally:
         engine.dispose()
+
+
+def test_0014_drops_the_journal_and_toll_keys_and_back(empty_url: str) -> None:
+    """0014 drops the foreign keys of transfers, tolls and deadlines; a period opened,
+    ticked and closed on either side verifies, and the downgrade puts every key back."""
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0013")
+    engine = make_engine(empty_url)
+    tables = ("ledger_transfers", "ledger_period_tolls", "ledger_pending_timeouts")
+
+    def keys() -> dict[str, list[str]]:
+        engine.dispose()  # SQLite: a connection from before the migration reads a stale list
+        inspector = inspect(engine)
+        return {t: sorted(k["constrained_columns"][0] for k in inspector.get_foreign_keys(t))
+                for t in tables}  # fmt: skip
+
+    before = {
+        "ledger_transfers": ["credit_account_id", "debit_account_id", "pending_id"],
+        "ledger_period_tolls": ["account_id", "pending_transfer_id", "period_id"],
+        "ledger_pending_timeouts": ["pending_id"],
+    }
+    try:
+        ledger = _funded_period(engine)
+        assert keys() == before
+        command.upgrade(config, "0014")
+        assert keys() == dict.fromkeys(tables, [])
+        ledger = Ledger(engine)
+        ledger.record_assessments("P", 1, 0.3, [ROW])
+        ledger.close_period("P")
+        ledger.top_up("h1", 5, transfer_id="t-2")
+        ledger.create_pending("q-1", "wallet:h1", "pool", 3, timeout_s=60.0)
+        assert ledger.verify().clean
+        command.downgrade(config, "0013")  # every row still names what it refers to
+        assert keys() == before
+        ledger = Ledger(engine)
+        ledger.void_pending("q-2", "q-1")
+        ledger.open_period("P2", {"h1": 10})
+        assert ledger.verify().clean
+    finally:
+        engine.dispose()
