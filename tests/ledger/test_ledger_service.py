@@ -62,6 +62,31 @@ def test_counters_stop_at_the_capacity_with_a_clear_error(
     assert ledger.verify().clean
 
 
+@pytest.mark.parametrize(
+    ("tolls", "error", "message"),
+    [
+        ({"h2": 61, "h1": 61}, InsufficientFunds, "wallet:h1 would be overdrawn by 1 tokens"),
+        ({"h1": 50, "h2": 40, "h3": 30}, CapacityExceeded, "escrow would exceed 100 tokens"),
+        ({"h1": 50, "h2": 40, "h3": 70}, InsufficientFunds, "wallet:h3 would be overdrawn"),
+        ({"h1": 50, "h2": 61, "h3": 30}, InsufficientFunds, "wallet:h2 would be overdrawn"),
+        ({"h1": 50, "h2": 55, "h3": 70}, CapacityExceeded, "escrow would exceed 100 tokens"),
+    ],
+)
+def test_a_period_is_refused_for_its_first_failing_commit(
+    ledger: Ledger, fund, monkeypatch: pytest.MonkeyPatch, tolls, error, message
+) -> None:
+    """The commits are checked in vehicle order, each wallet before the escrow it fills
+    (the same error on both databases), and a refused period writes nothing."""
+    fund({"h1": 60, "h2": 60, "h3": 60})
+    rows = ledger.verify().journal_rows
+    monkeypatch.setattr(postings, "MAX_COUNTER_TOKENS", 100)
+    with pytest.raises(error, match=message):
+        ledger.open_period("p1", tolls)
+    assert ledger.verify().journal_rows == rows
+    with pytest.raises(NotFound):
+        ledger.get_period("p1")
+
+
 def test_wallet_creation_is_idempotent(ledger: Ledger) -> None:
     first = ledger.create_wallet("h1")
     assert ledger.create_wallet("h1") == first
