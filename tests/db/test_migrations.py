@@ -498,3 +498,31 @@ def test_0014_drops_the_journal_and_toll_keys_and_back(empty_url: str) -> None:
         assert ledger.verify().clean
     finally:
         engine.dispose()
+
+
+def test_0015_lets_a_latest_report_be_replaced_in_place_and_back(empty_url: str) -> None:
+    """0015 drops the index on ``sp_reports.received_at_us`` and, on PostgreSQL, leaves room
+    on its pages (fillfactor 70); the downgrade restores both."""
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0014")
+    engine = make_engine(empty_url)
+    postgres = engine.dialect.name == "postgresql"
+
+    def state() -> tuple[list[str], Any]:
+        engine.dispose()
+        indexes = sorted(i["name"] for i in inspect(engine).get_indexes("sp_reports"))
+        if not postgres:
+            return indexes, None
+        with engine.connect() as conn:
+            query = "SELECT reloptions FROM pg_class WHERE oid = 'sp_reports'::regclass"
+            options = conn.execute(text(query)).scalar()
+        return indexes, options
+
+    try:
+        assert state() == (["ix_sp_reports_received_at_us"], None)
+        command.upgrade(config, "0015")
+        assert state() == ([], ["fillfactor=70"] if postgres else None)
+        command.downgrade(config, "0014")
+        assert state() == (["ix_sp_reports_received_at_us"], None)
+    finally:
+        engine.dispose()

@@ -10,7 +10,7 @@ from sqlalchemy import Engine, create_engine, event, func, insert, select
 
 from registry import REPORT_HISTORY_S, ClockBounds, Outcome, Registry, StateReport
 from registry.reports import service as reports_service
-from registry.reports.models import ReportHistoryRow, ReportRow
+from registry.reports.models import REPORTS_FILLFACTOR, ReportHistoryRow, ReportRow
 from registry.reports.records import Observation
 
 STORED, STALE = Outcome.STORED, Outcome.STALE
@@ -153,6 +153,28 @@ def test_only_the_reports_transaction_commits_without_waiting_for_the_disk(engin
             assert conn.exec_driver_sql("SHOW synchronous_commit").scalar() == "on"
     finally:
         single.dispose()
+
+
+def test_a_latest_report_is_replaced_in_place(engine: Engine) -> None:
+    """On PostgreSQL replacing a vehicle's latest report is a HOT update (migration 0015: no
+    replaced column indexed, room left on the page): no new index entry, nothing for vacuum.
+    An index on ``received_at_us`` made every one of them a full update."""
+    if engine.dialect.name != "postgresql":
+        pytest.skip("HOT updates are PostgreSQL's")
+    Registry(engine).vehicles.register("B", "HDV", "0" * 64, 2**62)
+    statements = reports_service.pg_statements()
+    count = "SELECT pg_stat_get_xact_tuples_{}('sp_reports'::regclass)"
+    with engine.begin() as conn:  # the counts of this transaction, exact
+        for k in range(1, 7):
+            row = (*reports_service._row(_report(float(k), x=float(k))), 1000 * k, None)
+            conn.exec_driver_sql(statements.latest, statements.parameters([row]))
+        updated = conn.exec_driver_sql(count.format("updated")).scalar()
+        hot = conn.exec_driver_sql(count.format("hot_updated")).scalar()
+        fillfactor = conn.exec_driver_sql(
+            "SELECT reloptions FROM pg_class WHERE oid = 'sp_reports'::regclass"
+        ).scalar()
+    assert (updated, hot) == (5, 5)
+    assert fillfactor == [f"fillfactor={REPORTS_FILLFACTOR}"]
 
 
 def test_a_ticks_read_takes_the_vehicles_near_c_and_u_with_their_history(engine: Engine) -> None:
