@@ -30,6 +30,7 @@ import numpy as np
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     del sys.path[0]
 
+from planner.lateral import LateralOcp  # noqa: E402
 from planner.merging import MergePlanner, PlanVehicle, TickPlan  # noqa: E402
 from planner.record import TickRecord  # noqa: E402
 from planner.vehicles import VehicleKind  # noqa: E402
@@ -205,6 +206,40 @@ def scaling_in_maneuvers(
     return out
 
 
+def lateral_expansion(paper: Scenario, rounds: int) -> dict[str, Any]:
+    """Eq. 21 (the lateral OCP, IPOPT on both paths) as the SP builds it, expanded to scalar
+    expressions, against the same problem left as an MX graph: solve times side by side,
+    alternating, at C's speeds around the paper's, and whether the optima agree."""
+    params = paper.maneuver_params()
+    solvers = {
+        name: LateralOcp(
+            params.planner.limits,
+            paper.road.wheelbase_m,
+            paper.road.lane_width_m,
+            expand=name == "expanded",
+        )
+        for name in ("expanded", "graph")
+    }
+    times: dict[str, list[float]] = {name: [] for name in solvers}
+    agree = True
+    for k in range(rounds):
+        speed = 20.0 + 10.0 * k / max(1, rounds - 1)
+        results = {
+            name: ocp.solve(0.0, 100.0, speed, params.alpha_phi, params.planner.alpha_t,
+                            lateral_accel_max_mps2=params.lateral_accel_max_mps2)
+            for name, ocp in solvers.items()
+        }  # fmt: skip
+        for name, result in results.items():
+            times[name].append(result.solve_time_s)
+        agree = agree and _close(results["expanded"].cost, results["graph"].cost)
+    stats = {name: stats_ms(values) for name, values in times.items()}
+    return {
+        "solve_ms": stats,
+        "speedup": stats["graph"]["median"] / stats["expanded"]["median"],
+        "optima_agree": agree,
+    }
+
+
 def print_table(title: str, rows: list[tuple[str, ...]]) -> None:
     print(f"\n{title}")
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
@@ -233,10 +268,16 @@ def main(argv: list[str] | None = None) -> int:
     m_sizes = (2, 5, 10, 20)
     by_m = scaling_in_m(paper, m_sizes, {"ipopt": 1, "fast": 5 if quick else 20})
     by_k = scaling_in_maneuvers(paper, (1, 10, 100), 5 if quick else 20, 10 if quick else 10)
+    lateral = lateral_expansion(paper, 6 if quick else 20)
 
     tick = {s: stats_ms(ticks[s]) for s in SOLVERS}
     speedup = tick["ipopt"]["median"] / tick["fast"]["median"]
-    identical = paper_identical and random_identical and all(v["identical"] for v in by_m.values())
+    identical = (
+        paper_identical
+        and random_identical
+        and all(v["identical"] for v in by_m.values())
+        and lateral["optima_agree"]
+    )
     per_kind = {s: {k: stats_ms(v) for k, v in sorted(kinds[s].items())} for s in SOLVERS}
     result = {
         "tick_ms_median": {"reference": tick["ipopt"]["median"], "fast": tick["fast"]["median"]},
@@ -259,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "tick_ms_by_candidates": by_m,
         "tick_ms_by_maneuvers": by_k,
+        "lateral_solve": lateral,
         "quick": quick,
         "bench_s": time.perf_counter() - started,
     }
@@ -321,6 +363,13 @@ def report(result: dict[str, Any]) -> None:
             )
         )
     print_table("Concurrent maneuvers, one tick each per round (median)", rows)
+    lateral = result["lateral_solve"]
+    solve = lateral["solve_ms"]
+    print(
+        f"\nlateral OCP (eq. 21): expanded {solve['expanded']['median']:.1f} ms, as an MX graph "
+        f"{solve['graph']['median']:.1f} ms (median; {lateral['speedup']:.1f}x), "
+        f"optima agree: {lateral['optima_agree']}"
+    )
     print(
         f"\ndecisions identical: {result['decisions_identical']} "
         f"({result['scenarios_checked']} scenarios); {result['bench_s']:.0f} s"

@@ -1,5 +1,5 @@
 """C's lateral move, eq. 21, with CasADi + IPOPT (it has no fast path: it is solved once
-per maneuver, at t^l)."""
+per maneuver, at t^l, within that tick's budget)."""
 
 from __future__ import annotations
 
@@ -36,6 +36,7 @@ class LateralOcp:
         lane_width_m: float,
         intervals: int = 20,
         settings: SolverSettings | None = None,
+        expand: bool = True,
     ) -> None:
         settings = settings or SolverSettings()
         self.limits, self.lane_width_m, self._n = limits, lane_width_m, intervals
@@ -64,7 +65,12 @@ class LateralOcp:
         cost = 0.5 * p["alpha_phi"] * h * ca.sumsqr(steer) + p["alpha_t"] * horizon
         z = ca.vertcat(ca.vec(states), steer, horizon)
         nlp = {"x": z, "p": p.symbol, "f": cost, "g": ca.vertcat(*g)}
-        self._solver = ca.nlpsol("lateral", "ipopt", nlp, ipopt_options(settings, False))
+        # Expanded to scalar expressions (SX) before IPOPT sees it: evaluated as an MX graph,
+        # the derivatives made a solve take 80-120 ms on a loaded machine, more than a 10 Hz
+        # tick leaves; expanded, 13-19 ms side by side, the same optimum (``expand=False``
+        # keeps the graph, for ``bench/planner.py``'s comparison).
+        options = {**ipopt_options(settings, False), "expand": expand}
+        self._solver = ca.nlpsol("lateral", "ipopt", nlp, options)
         self._params = p
         self._n_g = 3 * (n + 1) + 2
 

@@ -20,6 +20,12 @@ followed older references, as they would on a road) or some report was dropped o
 is not a run with nothing late, and is played again, at most this often."""
 
 
+LOST = "lost: no report"
+"""How the SP ends a maneuver whose vehicles stopped reporting: here, the test's own
+vehicles stalled on the shared cores (a disturbance like a late tick, played again); any
+other early end fails the test."""
+
+
 def on_time(stats: WallStats, result: RunResult) -> bool:
     """Nothing late: every tick reached the vehicles in time, every report was stored
     before its tick (none dropped by an overloaded service, none predicted)."""
@@ -42,12 +48,14 @@ def test_wall_mode_takes_the_stepped_decisions_on_the_paper_scenario() -> None:
                     service, paper, ControllerMode.BOTH, f"wall-{attempt}", stats=stats
                 )
                 runs.append((stats, result))
-                assert stats.ended_reason is None, stats
+                assert stats.ended_reason is None or stats.ended_reason.startswith(LOST), stats
                 assert result.summary()["ledger_verified"] is True
-                if on_time(stats, result):
+                if stats.ended_reason is None and on_time(stats, result):
                     break
     stats, wall = runs[-1]
-    assert on_time(stats, wall), [(s.late_ticks, s.dropped_reports) for s, _ in runs]
+    assert stats.ended_reason is None and on_time(stats, wall), [
+        (s.late_ticks, s.dropped_reports, s.ended_reason) for s, _ in runs
+    ]
     ours, theirs = wall.summary(), stepped.summary()
     assert ours["merging_pair"] == theirs["merging_pair"]
     assert ours["ticks"] == theirs["ticks"]
