@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 from collections import defaultdict
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import Connection, select
@@ -90,8 +91,10 @@ def verify_ledger(conn: Connection) -> VerifyReport:
     by_id = {t["id"]: t for t in transfers}
     _check_references(transfers, by_id, findings)
     _check_timeouts(conn, transfers, findings)
-    _check_balances(conn, transfers, by_id, findings)
-    _check_periods(conn, transfers, by_id, assessments, findings)
+    accounts = conn.execute(select(ACCOUNT).order_by(ACCOUNT.c.id)).mappings().all()
+    _check_balances(accounts, transfers, by_id, findings)
+    codes = {account["id"]: account["code"] for account in accounts}
+    _check_periods(conn, transfers, by_id, codes, assessments, findings)
     rows = len(transfers) + len(assessments)
     return VerifyReport(
         clean=not findings.items,
@@ -275,13 +278,12 @@ def _apply_row(
 
 
 def _check_balances(
-    conn: Connection,
+    accounts: Sequence[Any],
     transfers: list[dict[str, Any]],
     by_id: dict[str, dict[str, Any]],
     findings: Findings,
 ) -> None:
     recomputed = _recompute_balances(transfers, by_id, findings)
-    accounts = conn.execute(select(ACCOUNT).order_by(ACCOUNT.c.id)).mappings().all()
     known = {account["id"] for account in accounts}
     for account_id in sorted(set(recomputed) - known):
         findings.add(f"transfers name unknown account id {account_id}")
@@ -306,6 +308,7 @@ def _check_periods(
     conn: Connection,
     transfers: list[dict[str, Any]],
     by_id: dict[str, dict[str, Any]],
+    codes: dict[int, str],
     assessments: list[dict[str, Any]],
     findings: Findings,
 ) -> None:
@@ -319,9 +322,6 @@ def _check_periods(
     _check_deadlines(periods, assessments, findings)
     collected: dict[str, int] = defaultdict(int)
     tolls = set()
-    codes: dict[int, str] = {
-        row.id: row.code for row in conn.execute(select(ACCOUNT.c.id, ACCOUNT.c.code))
-    }
     for toll in conn.execute(select(TOLL).order_by(TOLL.c.period_id, TOLL.c.vehicle_id)):
         tolls.add((toll.period_id, toll.vehicle_id))
         name = f"toll {toll.period_id}/{toll.vehicle_id}"

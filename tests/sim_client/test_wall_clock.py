@@ -27,10 +27,12 @@ other early end fails the test."""
 
 
 def on_time(stats: WallStats, result: RunResult) -> bool:
-    """Nothing late: every tick reached the vehicles in time, every report was stored
-    before its tick (none dropped by an overloaded service, none predicted)."""
+    """Nothing late: the maneuver was not lost, every tick reached the vehicles in time,
+    every report was stored before its tick (none dropped by an overloaded service, none
+    predicted)."""
     return (
-        stats.late_ticks == 0
+        stats.ended_reason is None
+        and stats.late_ticks == 0
         and stats.dropped_reports == 0
         and not any(r.notes for r in result.records)
     )
@@ -50,10 +52,10 @@ def test_wall_mode_takes_the_stepped_decisions_on_the_paper_scenario() -> None:
                 runs.append((stats, result))
                 assert stats.ended_reason is None or stats.ended_reason.startswith(LOST), stats
                 assert result.summary()["ledger_verified"] is True
-                if stats.ended_reason is None and on_time(stats, result):
+                if on_time(stats, result):
                     break
     stats, wall = runs[-1]
-    assert stats.ended_reason is None and on_time(stats, wall), [
+    assert on_time(stats, wall), [
         (s.late_ticks, s.dropped_reports, s.ended_reason) for s, _ in runs
     ]
     ours, theirs = wall.summary(), stepped.summary()
