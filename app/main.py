@@ -53,7 +53,7 @@ from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
 from ledger.service import Ledger
 from registry import ClockBounds, Registry
-from registry.reports.loop_writes import LoopWrites
+from registry.reports.loop_writes import LoopWrites, SqliteLoopWrites
 from sim.scenario import load_scenario
 from wire.schemas import HealthRead, ReadyRead
 
@@ -107,13 +107,16 @@ def replica_name(settings: Settings) -> str:
 
 
 def _report_writer(settings: Settings, registry: Registry, metrics: Metrics) -> ReportWriter:
-    on_loop = settings.report_writes == "loop" and registry.engine.dialect.name == "postgresql"
+    on_loop: LoopWrites | SqliteLoopWrites | None = None
+    if settings.report_writes == "loop":
+        postgres = registry.engine.dialect.name == "postgresql"
+        on_loop = (LoopWrites if postgres else SqliteLoopWrites)(registry.reports)
     return ReportWriter(
         registry.reports.record,
         retry_after_s=settings.report_retry_after_s,
         queue_delay_max_s=settings.report_queue_delay_s,
         shed_interval_s=settings.report_shed_interval_s,
-        on_loop=LoopWrites(registry.reports) if on_loop else None,
+        on_loop=on_loop,
         on_refused=lambda reason, count: metrics.reports.labels(f"refused_{reason}").inc(count),
         on_batch=lambda count, seconds: metrics.report_batches.observe(seconds),
     )

@@ -1,12 +1,15 @@
-"""The report batches of PostgreSQL written on the event loop, with a connection of
-psycopg's own (``psycopg.AsyncConnection``) instead of a worker thread.
+"""The report batches written on the event loop instead of in a worker thread: on
+PostgreSQL with a connection of psycopg's own (``psycopg.AsyncConnection``, ``LoopWrites``),
+on SQLite with a connection of the driver's own, in place (``SqliteLoopWrites``).
 
 Same statements, outcomes and rows as ``ReportStore.record`` (its ``sort_out`` and
 ``writes``; the tests run both on one sequence and compare). Why: the writer's thread
 waited for the interpreter lock at each of a batch's round trips while the event loop
 held it, up to the 5 ms switch interval each time, so a batch of 30 reports took 10-20 ms
 under load where it takes 2-3 ms alone (measured at 300-450 vehicles). On the loop a
-round trip is a wait the loop spends serving the streams.
+round trip is a wait the loop spends serving the streams. On SQLite the same wait came at
+every row (the driver lets the lock go at each step of a statement): with one busy thread
+beside it, a batch of 300 took seconds where it takes 7 ms alone (measured).
 
 Failures as the thread's path maps them: a write the database refuses is
 ``ConstraintViolation``; a lost connection, a deadlock or a serialization failure is
@@ -17,6 +20,8 @@ from __future__ import annotations
 
 import asyncio
 import random
+import sqlite3
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,11 +33,13 @@ from db.errors import ConstraintViolation, Unavailable
 from registry.reports.records import Outcome, StateReport
 from registry.reports.service import (
     ASYNC_COMMIT,
+    IN_CHUNK,
     PG_STORED,
     ReportStore,
     Stored,
     pg_statements,
     road_clock_parameters,
+    sqlite_statements,
     writes,
 )
 
@@ -101,3 +108,140 @@ class LoopWrites:
                 await connection.close()
             except psycopg.Error:
                 pass  # closing a lost connection: nothing to keep
+
+
+CHECKPOINT_EVERY_S = 0.5
+"""How often the SQLite report writer has the write-ahead log copied into the database."""
+SQLITE_STORED = "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
+
+
+class SqliteLoopWrites:
+    """``record`` for the event loop on SQLite, done in place with a connection of its own:
+    the batch's statements run on the loop's thread (a batch of 300 reports takes a few
+    milliseconds of it), so no worker waits for the interpreter lock at each row.
+
+    The connection never waits for the database's write lock: when another writer holds it
+    (a tick's, a registration's), the batch goes to a worker thread instead
+    (``ReportStore.record``, which waits and retries), and so does a batch that meets any
+    other operational error; the loop is never blocked on another transaction. It commits
+    with ``synchronous = NORMAL``: the write-ahead log is not flushed to disk at each
+    report commit, but at the next commit of any other connection (they commit with
+    ``FULL``, and the log is one file: flushing it flushes every earlier commit) and at
+    each checkpoint. So a crash of the machine can lose the report commits since the last
+    of those, though they were acknowledged, never a ledger entry or a tick; a crash of the
+    service alone loses nothing committed.
+
+    Nor does the loop's connection copy the log into the database at its commits (SQLite's
+    automatic checkpoint, a copy and two flushes that took 20 ms of the loop, measured):
+    every ``CHECKPOINT_EVERY_S`` after a commit a worker thread runs a passive checkpoint
+    on a connection of its own, which waits for nobody and flushes what it copies. So the
+    reports a machine crash can lose are at most those of the last half second or so."""
+
+    def __init__(self, store: ReportStore) -> None:
+        self.store = store
+        self._connection: sqlite3.Connection | None = None
+        self._handed: set[asyncio.Future[Any]] = set()
+        self.handed_over = 0
+        """Batches written by a worker thread because the database was busy."""
+        self._checkpointer: sqlite3.Connection | None = None
+        self._checkpointing = False
+        self._checkpointed_at = -float("inf")
+
+    def _connect(self) -> sqlite3.Connection:
+        if self._connection is None:
+            database = self.store.engine.url.database
+            connection = sqlite3.connect(database or "", isolation_level=None, timeout=0)
+            for pragma in ("busy_timeout = 0", "journal_mode = WAL", "synchronous = NORMAL",
+                           "foreign_keys = ON", "wal_autocheckpoint = 0"):  # fmt: skip
+                connection.execute(f"PRAGMA {pragma}")
+            self._connection = connection
+        return self._connection
+
+    async def record(self, reports: Sequence[StateReport]) -> list[Outcome]:
+        """Store each report unless it is stale or implausible; one outcome per report."""
+        try:
+            outcomes = self._attempt(reports)
+        except sqlite3.IntegrityError as exc:
+            raise ConstraintViolation(f"the database refused the write: {exc}") from exc
+        except sqlite3.OperationalError:  # busy, or worse: the thread's path waits and maps
+            self.handed_over += 1
+            return await asyncio.shield(self._in_thread(self.store.record, reports))
+        if (
+            not self._checkpointing
+            and time.monotonic() >= self._checkpointed_at + CHECKPOINT_EVERY_S
+        ):
+            self._checkpointing = True
+            self._in_thread(self._checkpoint)
+        return outcomes
+
+    def _in_thread(self, fn: Any, *args: Any) -> asyncio.Future[Any]:
+        """``fn(*args)`` in a worker thread, waited for by ``close``."""
+        future = asyncio.ensure_future(asyncio.to_thread(fn, *args))
+        self._handed.add(future)
+        future.add_done_callback(self._handed.discard)
+        return future
+
+    def _checkpoint(self) -> None:
+        """Copy the log into the database as far as no reader needs it (a worker thread)."""
+        try:
+            if self._checkpointer is None:
+                database = self.store.engine.url.database or ""
+                self._checkpointer = sqlite3.connect(database, check_same_thread=False)
+            self._checkpointer.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        except sqlite3.Error:  # busy or unusable: the next round tries again, afresh
+            if self._checkpointer is not None:
+                self._checkpointer.close()
+            self._checkpointer = None
+        finally:
+            self._checkpointed_at = time.monotonic()
+            self._checkpointing = False
+
+    def _attempt(self, reports: Sequence[StateReport]) -> list[Outcome]:
+        connection = self._connect()
+        store = self.store
+        now_s = store.now_s()
+        connection.execute("BEGIN IMMEDIATE")  # busy at once when another writer holds it
+        try:
+            ids = sorted({r.vehicle_id for r in reports})
+            stored: dict[str, Stored] = {}
+            for start in range(0, len(ids), IN_CHUNK):
+                chunk = ids[start : start + IN_CHUNK]
+                query = f"{SQLITE_STORED} WHERE vehicle_id IN ({', '.join('?' * len(chunk))})"
+                for v, t, us, mark in connection.execute(query, chunk):
+                    stored[v] = Stored(t, us / 1e6, mark)
+            statements = sqlite_statements()
+
+            def road_s() -> float | None:
+                if store.bounds is None:
+                    return None
+                parameters = road_clock_parameters(store.bounds, now_s)
+                value = connection.execute(statements.road_clock, parameters).fetchone()[0]
+                return None if value is None else float(value)
+
+            before = {v: s.time_s for v, s in stored.items()}
+            outcomes, latest, history = store.sort_out(road_s, reports, stored, now_s)
+            for sql, rows in writes(statements, latest, history, stored, before, now_s):
+                connection.executemany(sql, rows)
+            connection.execute("COMMIT")
+        except BaseException:
+            self._roll_back()
+            raise
+        return outcomes
+
+    def _roll_back(self) -> None:
+        connection = self._connection
+        if connection is None or not connection.in_transaction:
+            return
+        try:
+            connection.execute("ROLLBACK")
+        except sqlite3.Error:  # the connection is unusable: the next batch opens another
+            self._connection = None
+            connection.close()
+
+    async def close(self) -> None:
+        if self._handed:  # a batch handed to a thread is written with its connection
+            await asyncio.wait(set(self._handed))
+        for connection in (self._connection, self._checkpointer):
+            if connection is not None:
+                connection.close()
+        self._connection = self._checkpointer = None

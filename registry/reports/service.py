@@ -18,8 +18,10 @@ PostgreSQL the reports' transaction commits with ``synchronous_commit = off`` (f
 transaction only): a database crash can lose the report transactions of the
 last moments (at most three ``wal_writer_delay``, 0.6 s by default) though they were
 acknowledged, never a ledger entry or a tick (they commit synchronously, and their commit
-makes every earlier one durable too, the reports they read included). SQLite commits
-them as it commits everything (``synchronous=FULL``).
+makes every earlier one durable too, the reports they read included). On SQLite the
+writer of the service commits them with ``synchronous = NORMAL`` on a connection of its own
+(``registry.reports.loop_writes.SqliteLoopWrites``); this path commits them as it commits
+everything (``synchronous=FULL``).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ from registry.reports.records import (
     StateReport,
 )
 
-_IN_CHUNK = 500
+IN_CHUNK = 500
 _FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
 _OBSERVED = ("x_m", "y_m", "speed_mps", "sigma_position_m", "sigma_speed_mps")
 _LATEST_COLUMNS = ("vehicle_id", *_FIELDS, "received_at_us", "history_at_s")
@@ -97,8 +99,8 @@ def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, Stored]:
         for v, t, received_us, mark in conn.exec_driver_sql(PG_STORED, (vehicle_ids,)):
             found[v] = Stored(t, received_us / 1e6, mark)
         return found
-    for start in range(0, len(vehicle_ids), _IN_CHUNK):
-        chunk = vehicle_ids[start : start + _IN_CHUNK]
+    for start in range(0, len(vehicle_ids), IN_CHUNK):
+        chunk = vehicle_ids[start : start + IN_CHUNK]
         query = select(
             ReportRow.vehicle_id,
             ReportRow.generation_time_s,

@@ -244,13 +244,33 @@ def test_the_metrics_time_the_collector_and_count_refusals_by_reason(
     assert batches and batches.group(1) != "0"
 
 
+def test_on_sqlite_the_reports_are_written_on_the_event_loop(tmp_path: Path) -> None:
+    """The default writes the batches on the loop on SQLite too; ``thread`` keeps them in a
+    worker thread. Either way a report is stored and acknowledged."""
+    from registry.reports.loop_writes import SqliteLoopWrites
+
+    for mode, kind in (("loop", SqliteLoopWrites), ("thread", type(None))):
+        settings = make_settings(tmp_path / f"{mode}.sqlite3", report_writes=mode)
+        with TestClient(create_app(settings)) as client:
+            token = register(client, "h1")
+            writer = client.app.state.report_writer  # type: ignore[attr-defined]
+            assert isinstance(writer.on_loop, kind)
+            with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+                ws.send_json({"type": "report", "report": report(0.1)})
+                assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+            latest = client.app.state.planner.registry.reports.latest(["h1"])  # type: ignore[attr-defined]
+            assert latest["h1"].generation_time_s == 0.1
+
+
 def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path) -> None:
     """Reports sent back to back all reach the writer while the first batch is still
     being written (the stream reads ahead), their acks come in order, and a later advice
     request is answered only after them."""
     import threading
 
-    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+    # The batches in a worker thread (``report_writes = thread``), where a test can hold one.
+    settings = make_settings(tmp_path / "sp.sqlite3", report_writes="thread")
+    with TestClient(create_app(settings)) as client:
         token = register(client, "h1")
         writer = client.app.state.report_writer  # type: ignore[attr-defined]
         store, gate, entered = writer.write, threading.Event(), threading.Event()
@@ -288,7 +308,8 @@ def test_a_streams_report_is_answered_by_its_batch_in_order_whatever_became_of_i
     acks around them keep their order."""
     from db.errors import Unavailable
 
-    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+    settings = make_settings(tmp_path / "sp.sqlite3", report_writes="thread")
+    with TestClient(create_app(settings)) as client:
         token = register(client, "h1")
         writer = client.app.state.report_writer  # type: ignore[attr-defined]
         store, failures = writer.write, []
