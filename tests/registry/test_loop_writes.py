@@ -36,6 +36,12 @@ def sqlite(engine: Engine) -> Engine:
     return engine
 
 
+def _with_vehicle_r(engine: Engine) -> Registry:
+    registry = Registry(engine)
+    registry.vehicles.register("R", "HDV", "R" * 64, 2**62)
+    return registry
+
+
 def _loop_writes(registry: Registry) -> LoopWrites | SqliteLoopWrites:
     postgres = registry.engine.dialect.name == "postgresql"
     return (LoopWrites if postgres else SqliteLoopWrites)(registry.reports)
@@ -113,38 +119,13 @@ def test_the_loop_writes_what_the_thread_writes(engine: Engine) -> None:
     assert _rows(engine) == rows
 
 
-def test_the_loop_refuses_and_retries_as_the_thread_does(pg: Engine) -> None:
-    registry = Registry(pg)
-    registry.vehicles.register("R", "HDV", "R" * 64, 2**62)
+def test_a_refused_batch_is_a_constraint_violation_and_leaves_nothing_open(
+    engine: Engine,
+) -> None:
+    registry = _with_vehicle_r(engine)
 
     async def play() -> None:
-        writes = LoopWrites(registry.reports)
-        try:
-            with pytest.raises(ConstraintViolation):  # an unregistered vehicle
-                await writes.record([StateReport("nobody", 1.0, 0.0, 0.0, 0.0, 1.0)])
-            assert await writes.record([StateReport("R", 1.0, 0.0, 0.0, 0.0, 1.0)]) == [
-                Outcome.STORED
-            ]
-            assert writes._connection is not None
-            pid = writes._connection.info.backend_pid
-            with pg.connect() as conn:  # the database drops the writer's connection
-                conn.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": pid})
-            assert await writes.record([StateReport("R", 2.0, 0.0, 0.0, 0.0, 1.0)]) == [
-                Outcome.STORED
-            ]
-        finally:
-            await writes.close()
-
-    asyncio.run(play())
-    assert registry.reports.latest(["R"])["R"].generation_time_s == 2.0
-
-
-def test_a_refused_sqlite_batch_is_a_constraint_violation(sqlite: Engine) -> None:
-    registry = Registry(sqlite)
-    registry.vehicles.register("R", "HDV", "R" * 64, 2**62)
-
-    async def play() -> None:
-        writes = SqliteLoopWrites(registry.reports)
+        writes = _loop_writes(registry)
         try:
             with pytest.raises(ConstraintViolation):  # an unregistered vehicle
                 await writes.record([StateReport("nobody", 1.0, 0.0, 0.0, 0.0, 1.0)])
@@ -157,14 +138,33 @@ def test_a_refused_sqlite_batch_is_a_constraint_violation(sqlite: Engine) -> Non
     assert registry.reports.latest(["R"])["R"].generation_time_s == 1.0
 
 
+def test_the_loop_retries_on_a_fresh_connection_when_the_database_drops_it(pg: Engine) -> None:
+    registry = _with_vehicle_r(pg)
+
+    async def play() -> None:
+        writes = LoopWrites(registry.reports)
+        try:
+            await writes.record([StateReport("R", 1.0, 0.0, 0.0, 0.0, 1.0)])
+            assert writes._connection is not None
+            pid = writes._connection.info.backend_pid
+            with pg.connect() as conn:  # the database drops the writer's connection
+                conn.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": pid})
+            stored = await writes.record([StateReport("R", 2.0, 0.0, 0.0, 0.0, 1.0)])
+            assert stored == [Outcome.STORED]
+        finally:
+            await writes.close()
+
+    asyncio.run(play())
+    assert registry.reports.latest(["R"])["R"].generation_time_s == 2.0
+
+
 def test_a_sqlite_batch_meeting_a_lock_goes_to_a_thread_and_the_loop_runs_on(
     sqlite: Engine,
 ) -> None:
     """Another connection holds the write lock for a while: the batch is stored once the
     lock is let go (by a worker thread, which waits for it), and meanwhile the event loop
     keeps running other tasks (it is never blocked on the lock)."""
-    registry = Registry(sqlite)
-    registry.vehicles.register("R", "HDV", "R" * 64, 2**62)
+    registry = _with_vehicle_r(sqlite)
     locked, release = threading.Event(), threading.Event()
 
     def hold_the_lock() -> None:
@@ -210,8 +210,7 @@ def test_a_sqlite_batch_meeting_a_lock_goes_to_a_thread_and_the_loop_runs_on(
 def test_the_sqlite_loop_writer_checkpoints_the_log_itself(sqlite: Engine) -> None:
     """Its connection never checkpoints at a commit; a worker thread does, so the log is
     copied into the database while only reports are written."""
-    registry = Registry(sqlite)
-    registry.vehicles.register("R", "HDV", "R" * 64, 2**62)
+    registry = _with_vehicle_r(sqlite)
 
     async def play() -> None:
         writes = SqliteLoopWrites(registry.reports)
