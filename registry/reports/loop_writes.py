@@ -33,13 +33,11 @@ from db.errors import ConstraintViolation, Unavailable
 from registry.reports.records import Outcome, StateReport
 from registry.reports.service import (
     ASYNC_COMMIT,
-    IN_CHUNK,
     PG_STORED,
     ReportStore,
     Stored,
     pg_statements,
     road_clock_parameters,
-    sqlite_statements,
     writes,
 )
 
@@ -112,7 +110,6 @@ class LoopWrites:
 
 CHECKPOINT_EVERY_S = 0.5
 """How often the SQLite report writer has the write-ahead log copied into the database."""
-SQLITE_STORED = "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
 
 
 class SqliteLoopWrites:
@@ -198,30 +195,11 @@ class SqliteLoopWrites:
 
     def _attempt(self, reports: Sequence[StateReport]) -> list[Outcome]:
         connection = self._connect()
-        store = self.store
-        now_s = store.now_s()
         connection.execute("BEGIN IMMEDIATE")  # busy at once when another writer holds it
         try:
-            ids = sorted({r.vehicle_id for r in reports})
-            stored: dict[str, Stored] = {}
-            for start in range(0, len(ids), IN_CHUNK):
-                chunk = ids[start : start + IN_CHUNK]
-                query = f"{SQLITE_STORED} WHERE vehicle_id IN ({', '.join('?' * len(chunk))})"
-                for v, t, us, mark in connection.execute(query, chunk):
-                    stored[v] = Stored(t, us / 1e6, mark)
-            statements = sqlite_statements()
-
-            def road_s() -> float | None:
-                if store.bounds is None:
-                    return None
-                parameters = road_clock_parameters(store.bounds, now_s)
-                value = connection.execute(statements.road_clock, parameters).fetchone()[0]
-                return None if value is None else float(value)
-
-            before = {v: s.time_s for v, s in stored.items()}
-            outcomes, latest, history = store.sort_out(road_s, reports, stored, now_s)
-            for sql, rows in writes(statements, latest, history, stored, before, now_s):
-                connection.executemany(sql, rows)
+            outcomes = self.store.record_with(
+                connection.execute, connection.executemany, reports, postgres=False
+            )
             connection.execute("COMMIT")
         except BaseException:
             self._roll_back()

@@ -48,7 +48,7 @@ from registry.reports.records import (
     StateReport,
 )
 
-IN_CHUNK = 500
+_IN_CHUNK = 500
 _FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
 _OBSERVED = ("x_m", "y_m", "speed_mps", "sigma_position_m", "sigma_speed_mps")
 _LATEST_COLUMNS = ("vehicle_id", *_FIELDS, "received_at_us", "history_at_s")
@@ -86,32 +86,29 @@ def _record(row: Any) -> StateReport:
     )
 
 
-PG_STORED = (
+Execute = Callable[[str, Any], Any]
+"""A driver's ``execute(sql, parameters)`` (SQLAlchemy's ``exec_driver_sql`` or a DB-API
+connection's): its result iterates over rows and has ``fetchone``."""
+
+STORED_COLUMNS = (
     "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
-    " WHERE vehicle_id = ANY(%b::text[])"
 )
+PG_STORED = f"{STORED_COLUMNS} WHERE vehicle_id = ANY(%b::text[])"
 
 
-def _stored(conn: Connection, vehicle_ids: list[str]) -> dict[str, Stored]:
+@functools.cache
+def _sqlite_stored(count: int) -> str:
+    return f"{STORED_COLUMNS} WHERE vehicle_id IN ({', '.join('?' * count)})"
+
+
+def _stored(execute: Execute, vehicle_ids: list[str], postgres: bool) -> dict[str, Stored]:
     """Each listed vehicle's latest stored report time, when it arrived, its history mark."""
-    found: dict[str, Stored] = {}
-    if conn.dialect.name == "postgresql":  # one array parameter, not a list of them
-        for v, t, received_us, mark in conn.exec_driver_sql(PG_STORED, (vehicle_ids,)):
-            found[v] = Stored(t, received_us / 1e6, mark)
-        return found
-    for start in range(0, len(vehicle_ids), IN_CHUNK):
-        chunk = vehicle_ids[start : start + IN_CHUNK]
-        query = select(
-            ReportRow.vehicle_id,
-            ReportRow.generation_time_s,
-            ReportRow.received_at_us,
-            ReportRow.history_at_s,
-        ).where(ReportRow.vehicle_id.in_(chunk))
-        for row in conn.execute(query):
-            found[row.vehicle_id] = Stored(
-                row.generation_time_s, row.received_at_us / 1e6, row.history_at_s
-            )
-    return found
+    if postgres:  # one array parameter, not a list of them
+        rows = [execute(PG_STORED, (vehicle_ids,))]
+    else:
+        chunks = (vehicle_ids[i : i + _IN_CHUNK] for i in range(0, len(vehicle_ids), _IN_CHUNK))
+        rows = [execute(_sqlite_stored(len(chunk)), tuple(chunk)) for chunk in chunks]
+    return {v: Stored(t, us / 1e6, mark) for found in rows for v, t, us, mark in found}
 
 
 def road_clock_parameters(bounds: ClockBounds, now_s: float) -> tuple[float, float, int]:
@@ -121,15 +118,13 @@ def road_clock_parameters(bounds: ClockBounds, now_s: float) -> tuple[float, flo
 
 
 def _road_clock_s(
-    conn: Connection, statements: Statements, bounds: ClockBounds | None, now_s: float
+    execute: Execute, statements: Statements, bounds: ClockBounds | None, now_s: float
 ) -> float | None:
     """The road's clock now: the newest report received within the first-report window,
     carried to now at the highest clock rate (None when nobody reported lately)."""
     if bounds is None:
         return None
-    value = conn.exec_driver_sql(
-        statements.road_clock, road_clock_parameters(bounds, now_s)
-    ).scalar()
+    value = execute(statements.road_clock, road_clock_parameters(bounds, now_s)).fetchone()[0]
     return None if value is None else float(value)
 
 
@@ -157,17 +152,29 @@ class ReportStore:
             postgres = conn.dialect.name == "postgresql"
             if postgres:
                 conn.exec_driver_sql(ASYNC_COMMIT)
-            now_s = self._clock()
-            stored = _stored(conn, sorted({r.vehicle_id for r in reports}))
-            before = {v: s.time_s for v, s in stored.items()}
-            statements = pg_statements() if postgres else sqlite_statements()
-            road_s = functools.partial(_road_clock_s, conn, statements, self.bounds, now_s)
-            outcomes, latest, history = self.sort_out(road_s, reports, stored, now_s)
-            for sql, params in writes(statements, latest, history, stored, before, now_s):
-                conn.exec_driver_sql(sql, params)
-            return outcomes
+            return self.record_with(conn.exec_driver_sql, conn.exec_driver_sql, reports, postgres)
 
         return transactions.write(self.engine, write)
+
+    def record_with(
+        self,
+        execute: Execute,
+        executemany: Execute,
+        reports: Sequence[StateReport],
+        postgres: bool,
+    ) -> list[Outcome]:
+        """``record``'s work in the caller's transaction, through a driver's ``execute``
+        and ``executemany`` (the thread's SQLAlchemy connection, or the SQLite writer's own
+        connection on the event loop)."""
+        now_s = self._clock()
+        stored = _stored(execute, sorted({r.vehicle_id for r in reports}), postgres)
+        before = {v: s.time_s for v, s in stored.items()}
+        statements = pg_statements() if postgres else sqlite_statements()
+        road_s = functools.partial(_road_clock_s, execute, statements, self.bounds, now_s)
+        outcomes, latest, history = self.sort_out(road_s, reports, stored, now_s)
+        for sql, params in writes(statements, latest, history, stored, before, now_s):
+            (executemany if isinstance(params, list) else execute)(sql, params)
+        return outcomes
 
     def sort_out(
         self,
