@@ -234,17 +234,29 @@ def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
     """A replica keeps the record it stored last to start its next tick from; when others
     ticked the maneuver in between (its lease was lost and came back), that record is
     stale: the tick reads the maneuver again instead of failing for ever."""
+    import threading
     import time
 
     from app.sp.maneuvers import Lost
 
     with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
         tokens, t0 = _road(client)
-        r = _wall_maneuver(client, tokens)
-        assert r.status_code == 201, r.text
         maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
         registry = client.app.state.planner.registry  # type: ignore[attr-defined]
+        tick_on_clock, read, calls = maneuvers.tick_on_clock, threading.Event(), []
+
+        def after_the_record_is_read(*args: object) -> object:
+            calls.append(args)
+            if len(calls) > 1:  # the request's own tick at t_0 goes on; the clock's wait
+                read.wait(10.0)
+            return tick_on_clock(*args)
+
+        maneuvers.tick_on_clock = after_the_record_is_read
+        r = _wall_maneuver(client, tokens)
+        assert r.status_code == 201, r.text
         stale = registry.maneuvers.get("m1")
+        read.set()
+        del maneuvers.tick_on_clock
         assert stale.next_k == 1
         for _ in range(200):  # the clock ticks on (then loses the silent vehicles)
             if registry.maneuvers.get("m1").next_k >= 3:
