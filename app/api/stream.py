@@ -383,15 +383,26 @@ async def _watch(
 ) -> None:
     """Check the credential again every ``credential_recheck_s``: rotated or expired, the
     answers owed are sent and the stream is closed with 4401 (one timer per stream, not
-    one per message; the read loop then ends on the close)."""
+    one per message; the read loop then ends on the close). Every stream of the process
+    re-checks on one grid of the loop's clock, so that the cache misses of a re-check come
+    together and are one database read (``deps.Lookups``), not one read per stream."""
+    loop = asyncio.get_running_loop()
     while True:
-        await asyncio.sleep(settings.credential_recheck_s)
+        await asyncio.sleep(recheck_delay(loop.time(), settings.credential_recheck_s))
         again = await _vehicle_of(sp, raw)
         if again is None or again.vehicle_id != vehicle.vehicle_id:
             await answers.drain()
             async with answers.sending:
                 await websocket.close(code=4401, reason="the credential was rotated or expired")
             return
+
+
+def recheck_delay(now: float, period: float) -> float:
+    """Seconds from ``now`` to the next instant of the re-check grid (multiples of
+    ``period``), at least half a period: a stream that opens just before an instant
+    skips it (its credential was just looked up)."""
+    delay = period - now % period
+    return delay + period if delay < period / 2 else delay
 
 
 async def _read(

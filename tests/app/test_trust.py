@@ -2,6 +2,8 @@
 per attack of the adversarial probe (each fails on the service as it stood before)."""
 
 import asyncio
+import contextlib
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -11,6 +13,7 @@ from fastapi.testclient import TestClient
 from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect
 
+from app.api.stream import recheck_delay
 from app.main import create_app
 from app.middleware import RequestGuard
 from app.settings import Settings
@@ -324,6 +327,36 @@ def test_a_stream_closes_when_its_credential_expires(tmp_path: Path) -> None:
             assert closed.value.code == 4401
 
 
+def test_the_streams_of_a_process_recheck_their_credentials_in_one_read(tmp_path: Path) -> None:
+    """Streams opened at different moments re-check on one grid: when their cached
+    lookups have expired, the next re-check reads all their credentials at once."""
+    clock = FakeClock()
+    settings = make_settings(tmp_path / "sp.sqlite3", credential_recheck_s=0.2)
+    with TestClient(create_app(settings, clock=clock)) as api:
+        sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
+        tokens = {v: register(api, v) for v in ("h1", "h2", "h3", "h4")}
+        reads: list[int] = []
+        authenticate_many = sp.credentials.authenticate_many
+
+        def counted(credentials: list[str]) -> Any:
+            reads.append(len(credentials))
+            return authenticate_many(credentials)
+
+        sp.credentials.authenticate_many = counted  # type: ignore[method-assign]
+        with contextlib.ExitStack() as streams:
+            for vehicle, token in tokens.items():  # opened 50 ms apart
+                ws = streams.enter_context(
+                    api.websocket_connect(f"/v1/vehicles/{vehicle}/stream", headers=token)
+                )
+                ws.send_json({"type": "report", "report": report(0.1)})
+                assert ws.receive_json()["type"] == "ack"
+                time.sleep(0.05)
+            reads.clear()
+            clock.now += 10.0  # every cached lookup expires
+            time.sleep(0.6)  # at least two instants of the grid
+        assert reads and reads[0] == 4, reads
+
+
 def test_a_stream_takes_its_credential_out_of_the_url(api: TestClient) -> None:
     token = register(api, "h1")["Authorization"].removeprefix("Bearer ")
     with api.websocket_connect("/v1/vehicles/h1/stream", subprotocols=["bearer", token]) as ws:
@@ -509,3 +542,10 @@ def test_no_free_connection_is_a_503(tmp_path: Path) -> None:
             r = api.post("/v1/vehicles/h1/reports", json=report(0.1), headers=token)
         assert r.status_code == 503 and "connection" in r.json()["detail"]
         assert api.post("/v1/vehicles/h1/reports", json=report(0.2), headers=token).is_success
+
+
+def test_the_recheck_grid_is_at_least_half_a_period_away() -> None:
+    assert recheck_delay(10.0, 2.0) == pytest.approx(2.0)  # on an instant: the next one
+    assert recheck_delay(10.5, 2.0) == pytest.approx(1.5)
+    assert recheck_delay(11.5, 2.0) == pytest.approx(2.5)  # 0.5 s to go: skip it
+    assert all(1.0 <= recheck_delay(t / 10, 2.0) <= 3.0 for t in range(100))
