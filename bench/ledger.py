@@ -27,6 +27,9 @@ the tokens created or lost (must be 0).
   and, unless ``--quick``, as processes too, one client each: ``single_by_shape``
   holds both; the top-level keys are the first shape of ``--shapes``.
 - ``single_combined_per_call``: our transfers per database call in the threads' rounds.
+- ``single_idle_share``: ``{"1": ..., "8": ...}``, the share of the machine's CPU time
+  left idle during the rounds (from ``/proc/stat``; null where there is none): a ledger
+  whose rate is held by one call in flight leaves cores idle, one held by the CPU not.
 
 With ``--pgledger DIR`` (a checkout of pgledger: its ``pgledger.sql`` and
 ``vendor/scoville-pgsql-ulid/*.sql``; PostgreSQL only) the same single-transfer load
@@ -303,6 +306,7 @@ def run(
         "transfers_per_s": work.top_ups / timings.total_s("top_up"),
         "single_transfers_per_s": singles["ours"]["single_transfers_per_s"],
         "single_p99_ms": singles["ours"]["single_p99_ms"],
+        "single_idle_share": singles["ours"]["single_idle_share"],
         "single_rounds": singles["ours"]["rounds"],
         "single_shape": single.shapes[0],
         "single_by_shape": singles["ours"]["by_shape"],
@@ -398,9 +402,30 @@ def _sealer(url: str, stop: Any) -> None:
         ledger.seal()
 
 
+def machine_times() -> tuple[int, int] | None:
+    """(idle, total) CPU time of the machine so far, in clock ticks (Linux), else None."""
+    try:
+        with open("/proc/stat", encoding="ascii") as stat:
+            fields = [int(x) for x in stat.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return fields[3] + fields[4], sum(fields[:8])  # idle + iowait; without guest time
+
+
 def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str,
-                 shape: str) -> tuple[float, float]:  # fmt: skip
-    """(transfers/s, p99 ms) of ``clients`` clients at once, for ``load.seconds``."""
+                 shape: str) -> tuple[float, float, float | None]:  # fmt: skip
+    """(transfers/s, p99 ms, the machine's idle share) of ``clients`` clients at once,
+    for ``load.seconds``."""
+    before = machine_times()
+    rate, p99 = _single_round(target, url, clients, load, run_id, shape)
+    after = machine_times()
+    if before is None or after is None or after[1] <= before[1]:
+        return rate, p99, None
+    return rate, p99, (after[0] - before[0]) / (after[1] - before[1])
+
+
+def _single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str,
+                  shape: str) -> tuple[float, float]:  # fmt: skip
     if shape == "threads":
         return thread_round(target, url, clients, load, run_id)
     context = multiprocessing.get_context("fork")
@@ -503,7 +528,7 @@ def pgledger_schema(url: str, folder: Path, wallets: int) -> Iterator[str]:
 def run_single(url: str, load: SingleLoad, pgledger: Path | None) -> dict[str, Any]:
     """The single-transfer rounds, interleaved with pgledger's when it is given."""
     targets = {"ours": url}
-    samples: dict[str, dict[str, dict[int, list[tuple[float, float]]]]] = {}
+    samples: dict[str, dict[str, dict[int, list[tuple[float, float, float | None]]]]] = {}
     with contextlib.ExitStack() as stack:
         if pgledger is not None:
             targets["pgledger"] = stack.enter_context(pgledger_schema(url, pgledger,
@@ -524,12 +549,19 @@ def run_single(url: str, load: SingleLoad, pgledger: Path | None) -> dict[str, A
                                            for c, runs in by_clients.items()},
                 "single_p99_ms": {str(c): statistics.median(f[1] for f in runs)
                                   for c, runs in by_clients.items()},
+                "single_idle_share": {str(c): _median_or_none([f[2] for f in runs])
+                                      for c, runs in by_clients.items()},
                 "rounds": {str(c): [list(f) for f in runs] for c, runs in by_clients.items()},
             }
             for shape, by_clients in by_shape.items()
         }  # fmt: skip
         result[name] = {**shapes[load.shapes[0]], "by_shape": shapes}
     return result
+
+
+def _median_or_none(values: list[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return statistics.median(known) if known else None
 
 
 def ratios(ours: dict[str, float], theirs: dict[str, float]) -> dict[str, float]:
@@ -550,11 +582,13 @@ def print_table(result: dict[str, Any]) -> None:
     for shape, ours in result["single_by_shape"].items():
         for clients, rate in ours["single_transfers_per_s"].items():
             line = (f"{f'single transfers/s, {clients} {shape}':<28}{rate:>12.0f}"
-                    f"  p99 {ours['single_p99_ms'][clients]:.1f} ms")  # fmt: skip
+                    f"  p99 {ours['single_p99_ms'][clients]:.1f} ms"
+                    f"{_idle(ours['single_idle_share'][clients])}")  # fmt: skip
             if theirs:
                 them = theirs["by_shape"][shape]
                 line += (f"   pgledger {them['single_transfers_per_s'][clients]:.0f}"
-                         f" (p99 {them['single_p99_ms'][clients]:.1f} ms),"
+                         f" (p99 {them['single_p99_ms'][clients]:.1f} ms"
+                         f"{_idle(them['single_idle_share'][clients])}),"
                          f" ratio {them['ratio_single_transfers'][clients]:.2f}")  # fmt: skip
             print(line)
     if result["single_combined_per_call"] is not None:
@@ -563,6 +597,10 @@ def print_table(result: dict[str, Any]) -> None:
     print(f"{'verify':<28}{'clean' if result['verify_clean'] else 'NOT CLEAN':>12}"
           f"  ({result['journal_rows']} rows, {result['verify_s']:.2f} s)")  # fmt: skip
     print(f"{'tokens created or lost':<28}{result['tokens_created_or_lost']:>12}")
+
+
+def _idle(share: float | None) -> str:
+    return "" if share is None else f", {share:.0%} idle"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,5 +38,10 @@ def test_quick_bench_writes_its_json(bench, tmp_path: Path, capsys) -> None:
     assert result["tokens_created_or_lost"] == 0 and result["unsealed_rows"] == 0
     assert set(result["single_transfers_per_s"]) == {"1", "2"}
     assert all(rate > 0 for rate in result["single_transfers_per_s"].values())
+    idle = result["single_idle_share"]
+    assert set(idle) == {"1", "2"}
+    assert all(share is None or 0.0 <= share <= 1.0 for share in idle.values())
+    if Path("/proc/stat").exists():
+        assert all(share is not None for share in idle.values())
     assert result["latency_ms"]["record_assessments"]["calls"] == 12
     assert "settled tolls/s" in capsys.readouterr().out
