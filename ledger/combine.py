@@ -25,7 +25,7 @@ R = TypeVar("R")
 
 MAX_COMBINED = 64
 """Transfers in one call, at most (what waits beyond goes in the next call)."""
-LINGER_S = 0.0003
+LINGER_S = 0.001
 """How long a leader waits for the callers of the last call to come back, at most,
 when that call carried more than one: they were woken together and return one at a
 time (a thread at a time holds the interpreter), so the first would otherwise lead a
