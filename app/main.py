@@ -110,7 +110,11 @@ def _report_writer(settings: Settings, registry: Registry, metrics: Metrics) -> 
     on_loop: LoopWrites | SqliteLoopWrites | None = None
     if settings.report_writes == "loop":
         postgres = registry.engine.dialect.name == "postgresql"
-        on_loop = (LoopWrites if postgres else SqliteLoopWrites)(registry.reports)
+        on_loop = (
+            LoopWrites(registry.reports)
+            if postgres
+            else SqliteLoopWrites(registry.reports, metrics.report_batches_handed_over.inc)
+        )
     return ReportWriter(
         registry.reports.record,
         retry_after_s=settings.report_retry_after_s,

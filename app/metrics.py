@@ -94,6 +94,11 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
+        self.report_batches_handed_over = Counter(
+            "sp_report_batches_handed_over_total",
+            "report batches written by a worker thread because SQLite's write lock was held",
+            registry=self.registry,
+        )
         self.gc_pauses = Histogram(
             "sp_gc_pause_seconds",
             "the collector's pauses of the whole process, by generation",

@@ -22,7 +22,7 @@ import asyncio
 import random
 import sqlite3
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import psycopg
@@ -134,12 +134,16 @@ class SqliteLoopWrites:
     on a connection of its own, which waits for nobody and flushes what it copies. So the
     reports a machine crash can lose are at most those of the last half second or so."""
 
-    def __init__(self, store: ReportStore) -> None:
+    def __init__(
+        self, store: ReportStore, on_handed_over: Callable[[], None] | None = None
+    ) -> None:
         self.store = store
         self._connection: sqlite3.Connection | None = None
         self._handed: set[asyncio.Future[Any]] = set()
         self.handed_over = 0
         """Batches written by a worker thread because the database was busy."""
+        self.on_handed_over = on_handed_over
+        """Told each batch handed to a worker thread (the service's metrics)."""
         self._checkpointer: sqlite3.Connection | None = None
         self._checkpointing = False
         self._checkpointed_at = -float("inf")
@@ -162,6 +166,8 @@ class SqliteLoopWrites:
             raise ConstraintViolation(f"the database refused the write: {exc}") from exc
         except sqlite3.OperationalError:  # busy, or worse: the thread's path waits and maps
             self.handed_over += 1
+            if self.on_handed_over is not None:
+                self.on_handed_over()
             return await asyncio.shield(self._in_thread(self.store.record, reports))
         if (
             not self._checkpointing

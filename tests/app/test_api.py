@@ -260,6 +260,11 @@ def test_on_sqlite_the_reports_are_written_on_the_event_loop(tmp_path: Path) -> 
                 assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
             latest = client.app.state.planner.registry.reports.latest(["h1"])  # type: ignore[attr-defined]
             assert latest["h1"].generation_time_s == 0.1
+            if mode == "loop":  # a batch handed to a thread (SQLite's lock held) is counted
+                handed = "sp_report_batches_handed_over_total 0.0"
+                assert handed in client.get("/metrics").text
+                writer.on_loop.on_handed_over()
+                assert handed.replace("0.0", "1.0") in client.get("/metrics").text
 
 
 def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path) -> None:

@@ -179,7 +179,8 @@ def test_a_sqlite_batch_meeting_a_lock_goes_to_a_thread_and_the_loop_runs_on(
         holder = threading.Thread(target=hold_the_lock)
         holder.start()
         await asyncio.to_thread(locked.wait, 10)
-        writes = SqliteLoopWrites(registry.reports)
+        told: list[int] = []
+        writes = SqliteLoopWrites(registry.reports, lambda: told.append(1))
         beats = 0
 
         async def beat() -> None:
@@ -195,6 +196,7 @@ def test_a_sqlite_batch_meeting_a_lock_goes_to_a_thread_and_the_loop_runs_on(
             started = time.monotonic()
             outcomes = await writes.record([StateReport("R", 1.0, 0.0, 0.0, 0.0, 1.0)])
             assert time.monotonic() - started < 10
+            assert told == [1]  # the service's metric is told
             return outcomes, beats, writes.handed_over
         finally:
             beating.cancel()
