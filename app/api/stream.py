@@ -398,11 +398,11 @@ async def _watch(
 
 
 def recheck_delay(now: float, period: float) -> float:
-    """Seconds from ``now`` to the next instant of the re-check grid (multiples of
-    ``period``), at least half a period: a stream that opens just before an instant
-    skips it (its credential was just looked up)."""
+    """Seconds from ``now`` to the next instant of the re-check grid (the multiples of
+    ``period`` on the loop's clock), the same for every stream of the process; a timer
+    that woke a hair before its instant waits for the next one, not for a hair."""
     delay = period - now % period
-    return delay + period if delay < period / 2 else delay
+    return delay if delay > period / 1000 else delay + period
 
 
 async def _read(

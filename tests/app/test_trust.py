@@ -544,8 +544,12 @@ def test_no_free_connection_is_a_503(tmp_path: Path) -> None:
         assert api.post("/v1/vehicles/h1/reports", json=report(0.2), headers=token).is_success
 
 
-def test_the_recheck_grid_is_at_least_half_a_period_away() -> None:
+def test_the_recheck_grid_is_the_multiples_of_the_period() -> None:
     assert recheck_delay(10.0, 2.0) == pytest.approx(2.0)  # on an instant: the next one
     assert recheck_delay(10.5, 2.0) == pytest.approx(1.5)
-    assert recheck_delay(11.5, 2.0) == pytest.approx(2.5)  # 0.5 s to go: skip it
-    assert all(1.0 <= recheck_delay(t / 10, 2.0) <= 3.0 for t in range(100))
+    assert recheck_delay(11.9, 2.0) == pytest.approx(0.1)
+    assert recheck_delay(11.9999999, 2.0) == pytest.approx(2.0)  # woke early: the next
+    assert all(0.0 < recheck_delay(t / 10, 2.0) <= 2.002 for t in range(100))
+    assert all((t / 10 + recheck_delay(t / 10, 2.0)) % 2.0 == pytest.approx(0.0, abs=1e-9)
+               or (t / 10 + recheck_delay(t / 10, 2.0)) % 2.0 == pytest.approx(2.0)
+               for t in range(100))  # fmt: skip
