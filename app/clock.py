@@ -44,6 +44,13 @@ EARLY_WAKE_S = 0.005
 loop's timers run on the monotonic clock and the road's on the wall clock, and one that
 wakes a hair early would otherwise leave the tick to the next wake-up, a whole Delta late
 (``_on_time`` still holds every tick back until t_k itself has passed)."""
+LOOK_AGAIN_AT = (0.35, 0.65)
+"""When, after a wake-up, the maneuvers due that another replica held are looked at again
+(in sampling periods after it): a holder killed just before the wake-up has lost its locks
+by one of them (its kernel ends its sessions 10-100 ms after its death), and a tick taken
+over then is stored within the period."""
+LOOK_AGAIN_MARGIN = 0.1
+"""No look this near the next wake-up (in sampling periods): that one claims."""
 MAX_EARLY_WAITS = 3
 """How often a tick woken before its t_k waits again before it gives the turn up (the
 next wake-up finds it due)."""
@@ -108,25 +115,58 @@ class WallClock:
     async def _run(self) -> None:
         while True:
             await self.sleep(self._until_next_s())
+            woke_s = self.now_s()
+            await self._start_due()
+            await self._look_again(woke_s)
+
+    async def _start_due(self) -> None:
+        try:
+            due = await self._threads.run(self.due)
+        except Exception:  # noqa: BLE001 - the next wake-up reads again
+            log.exception("reading the wall maneuvers failed")
+            return
+        for item in due:
+            if item.maneuver_id in self.running:
+                continue  # its previous tick is still running: it follows at once
+            self.running.add(item.maneuver_id)
+            task = asyncio.get_running_loop().create_task(self._tick_chain(item))
+            self._ticks.add(task)
+            task.add_done_callback(self._ticks.discard)
+
+    async def _look_again(self, woke_s: float) -> None:
+        """Maneuvers due that another replica held at the wake-up (``woke_s``, on the
+        road's clock) are looked at again at ``LOOK_AGAIN_AT`` of the period, between
+        wake-ups: a replica killed just before the wake-up loses its locks only once its
+        kernel has torn its memory down (tens of milliseconds for a replica's few hundred
+        megabytes), and a lock freed then is taken at the next look, not a whole Delta
+        later. A live holder keeps its lock: a look costs one round trip."""
+        next_wake_s = self._next_wake_s(woke_s + EARLY_WAKE_S)
+        for at in LOOK_AGAIN_AT:
+            look_s = woke_s + at * self.delta_s
+            if (
+                not self.leases.watching()
+                or look_s > next_wake_s - LOOK_AGAIN_MARGIN * self.delta_s
+            ):
+                return  # nothing to look at, or the next wake-up is near: it claims
+            await self.sleep(max(0.0, look_s - self.now_s()))
             try:
-                due = await self._threads.run(self.due)
-            except Exception:  # noqa: BLE001 - the next wake-up reads again
-                log.exception("reading the wall maneuvers failed")
-                continue
-            for item in due:
-                if item.maneuver_id in self.running:
-                    continue  # its previous tick is still running: it follows at once
-                self.running.add(item.maneuver_id)
-                task = asyncio.get_running_loop().create_task(self._tick_chain(item))
-                self._ticks.add(task)
-                task.add_done_callback(self._ticks.discard)
+                taken = await self._threads.run(self.leases.look_again)
+            except Exception:  # noqa: BLE001 - the next wake-up claims
+                log.exception("looking again at the wall maneuvers failed")
+                return
+            if taken:
+                log.info("took %d maneuvers over between wake-ups", len(taken))
+                await self._start_due()
 
     def _until_next_s(self) -> float:
         """Seconds to the next grid instant plus the report grace."""
         now = self.now_s()
+        return max(0.0, self._next_wake_s(now) - now)
+
+    def _next_wake_s(self, after_s: float) -> float:
+        """The first grid instant plus the report grace after ``after_s`` (road time)."""
         grace = self.settings.report_grace_s
-        following = (math.floor((now - grace) / self.delta_s) + 1) * self.delta_s + grace
-        return max(0.0, following - now)
+        return (math.floor((after_s - grace) / self.delta_s) + 1) * self.delta_s + grace
 
     def due(self) -> list[Due]:
         """The wall maneuvers this replica ticks now: those whose next tick's start (t_k

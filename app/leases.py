@@ -3,8 +3,10 @@ session-level advisory lock on one connection of the replica's own.
 
 Why an advisory lock and not a lease row with an expiry: a replica that dies (SIGKILL,
 an out-of-memory kill, a crash) has its socket closed by its kernel, and PostgreSQL ends
-its session and drops every lock it held at once; the others take the maneuvers over at
-their next wake-up (within one Delta), with no expiry to wait out and no write per tick
+its session and drops every lock it held once the kernel has torn the process down (its
+memory goes before its sockets: 10-100 ms for a replica); the others take the maneuvers
+over at their next wake-up, or at a look again between wake-ups (``look_again``: a due
+maneuver another replica held at the claim), with no expiry to wait out and no write per tick
 to renew anything (PostgreSQL's write rate is what limits the replicas: every write kept
 off it is a tick it can store). A lease row must expire before it can be taken, so its
 expiry bounds the takeover from below and, to take over within 3 Delta, it would have to
@@ -92,6 +94,17 @@ class Leases(Protocol):
 
     def release(self, maneuver_id: str) -> None: ...
 
+    def watching(self) -> bool:
+        """Whether the last claim saw maneuvers due that another replica holds (a look
+        again, ``look_again``, may find their holder gone)."""
+        ...
+
+    def look_again(self) -> set[str]:
+        """Take those of the last claim's maneuvers held elsewhere whose lock is free now
+        (their holder died just before the claim, or handed them over); the ones taken
+        (the others are watched until the next claim)."""
+        ...
+
     def after_tick(self, maneuver_id: str) -> bool:
         """Whether this replica still ticks the maneuver after its tick (a lease past the
         replica's share is handed over then, between ticks, for the next to be on time)."""
@@ -126,6 +139,12 @@ class SoleLeases:
 
     def release(self, maneuver_id: str) -> None:
         self._held.discard(maneuver_id)
+
+    def watching(self) -> bool:
+        return False
+
+    def look_again(self) -> set[str]:
+        return set()
 
     def after_tick(self, maneuver_id: str) -> bool:
         return True
@@ -170,6 +189,8 @@ class AdvisoryLeases:
         self._present = False
         self._moved: dict[str, tuple[int, float]] = {}
         """Each due maneuver another replica holds: its next k, and when it was first seen."""
+        self._watched: dict[str, int] = {}
+        """The due maneuvers another replica held at the last claim, and their keys."""
 
     def _connect(self) -> None:
         if self._present:
@@ -186,6 +207,7 @@ class AdvisoryLeases:
         log.warning("lease session lost (%d leases dropped): %s", len(self._held), exc)
         self._held.clear()
         self._handing.clear()
+        self._watched.clear()
         self._present = False
         self.session.close()
 
@@ -214,6 +236,11 @@ class AdvisoryLeases:
             (d for d in due if d.maneuver_id not in self._held), key=lambda d: -d.late_s
         )
         free = [d for d in candidates if key32(d.maneuver_id) not in others]
+        self._watched = {
+            d.maneuver_id: key32(d.maneuver_id)
+            for d in candidates
+            if key32(d.maneuver_id) in others
+        }
         stuck = self._stuck(candidates, others)
         for pid in sorted(stuck):
             log.warning("ending lease session %d: its maneuvers are overdue", pid)
@@ -233,6 +260,25 @@ class AdvisoryLeases:
                     self._held[d.maneuver_id] = key
                     self.claims += 1
         return {d.maneuver_id for d in due if d.maneuver_id in self._held}
+
+    def watching(self) -> bool:
+        with self._lock:
+            return bool(self._watched)
+
+    def look_again(self) -> set[str]:
+        with self._lock:
+            if not self._watched or not self._present:
+                return set()
+            try:
+                got = self.session.try_lock(self._space, list(self._watched.values()))
+            except ConnectionError as exc:
+                self._lost(exc)
+                return set()
+            taken = {m for m, ok in zip(self._watched, got, strict=True) if ok}
+            for m in taken:
+                self._held[m] = self._watched.pop(m)
+                self.claims += 1
+            return taken
 
     def _stuck(self, candidates: list[Claimable], others: dict[int, int]) -> set[int]:
         """The holders of maneuvers due whose next k has not moved for
