@@ -176,6 +176,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             pool_timeout_s=settings.db_pool_timeout_s,
             lock_timeout_ms=settings.db_lock_timeout_ms,
             statement_timeout_ms=settings.db_statement_timeout_ms,
+            sqlite_synchronous=settings.sqlite_synchronous.upper(),
         )
         try:
             ledger, registry = _stores(engine, settings, clock)

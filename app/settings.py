@@ -81,6 +81,10 @@ class Settings(BaseSettings):
     """PostgreSQL: a lock not granted in this time fails the statement (then retried)."""
     db_statement_timeout_ms: int = Field(default=10_000, ge=0)
     """PostgreSQL: a statement running longer is cancelled (503)."""
+    sqlite_synchronous: Literal["full", "normal"] = "full"
+    """SQLite: ``full`` syncs every commit to disk; ``normal`` (a scratch database, such as
+    a co-simulation's) syncs at checkpoints only: a commit survives a crash of any
+    process, the last ones may be lost in a power cut."""
 
     # -- what the SP believes -----------------------------------------------------------
     clock_rate_max: float = Field(default=50.0, ge=1.0)

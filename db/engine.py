@@ -1,6 +1,8 @@
 """Engines for the two supported databases.
 
-SQLite (the embedded default) runs in WAL mode with ``synchronous=FULL``; writers open
+SQLite (the embedded default) runs in WAL mode with ``synchronous=FULL`` (or ``NORMAL``,
+where the database is a scratch record of a simulated run: a commit then survives a crash
+of any process, not a power cut; ``sqlite_synchronous``); writers open
 their transactions with ``BEGIN IMMEDIATE`` so that they serialize on the database lock
 instead of failing on a lock upgrade, readers with a plain ``BEGIN`` (a WAL snapshot that
 never blocks writers). PostgreSQL uses READ COMMITTED.
@@ -21,6 +23,10 @@ READ_ONLY_OPTION = "store_read_only"
 """Execution option that marks a connection's transactions as read-only."""
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+SQLITE_SYNCHRONOUS = ("FULL", "NORMAL")
+"""SQLite's durability in WAL mode: FULL syncs the log at every commit; NORMAL at each
+checkpoint only (a commit survives a crash of any process, the last ones may not survive
+a power cut; the database stays whole either way)."""
 _SESSION_SETTINGS: weakref.WeakKeyDictionary[Engine, list[str]] = weakref.WeakKeyDictionary()
 
 
@@ -35,6 +41,7 @@ def make_engine(
     pool_timeout_s: float = 30.0,
     lock_timeout_ms: int | None = None,
     statement_timeout_ms: int | None = None,
+    sqlite_synchronous: str = "FULL",
 ) -> Engine:
     """An engine for a ``sqlite:///FILE`` or ``postgresql+psycopg://...`` URL.
 
@@ -48,6 +55,8 @@ def make_engine(
     """
     parsed = make_url(url)
     backend = parsed.get_backend_name()
+    if sqlite_synchronous not in SQLITE_SYNCHRONOUS:
+        raise InvalidInput(f"sqlite_synchronous must be one of {', '.join(SQLITE_SYNCHRONOUS)}")
     pool = {"pool_size": pool_size, "max_overflow": 0, "pool_timeout": pool_timeout_s}
     if backend == "sqlite":
         if parsed.database in (None, "", ":memory:"):
@@ -55,7 +64,7 @@ def make_engine(
         engine = create_engine(
             parsed, **pool, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}
         )
-        _configure_sqlite(engine)
+        _configure_sqlite(engine, sqlite_synchronous)
         return engine
     if backend == "postgresql":
         # No pre-ping: a dropped connection fails the write, which is retried (idempotent).
@@ -86,7 +95,7 @@ def _configure_postgresql(
         dbapi_connection.commit()
 
 
-def _configure_sqlite(engine: Engine) -> None:
+def _configure_sqlite(engine: Engine, synchronous: str) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection: Any, _record: Any) -> None:
         # The driver must not open transactions on its own: we emit BEGIN below.
@@ -95,7 +104,7 @@ def _configure_sqlite(engine: Engine) -> None:
         try:
             cursor.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
             cursor.execute("PRAGMA journal_mode = WAL")
-            cursor.execute("PRAGMA synchronous = FULL")
+            cursor.execute(f"PRAGMA synchronous = {synchronous}")
             cursor.execute("PRAGMA foreign_keys = ON")
         finally:
             cursor.close()

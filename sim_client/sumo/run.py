@@ -43,6 +43,10 @@ EMBEDDED_SETTINGS = {
     # road (50 messages/s) would refuse a vehicle reporting at 10 Hz played 5x faster
     "CCC_WS_MESSAGES_PER_S": "2000",
     "CCC_WS_BURST": "4000",
+    # the run's database is the record of a simulated run, written far faster than a road
+    # writes it: its commits survive a crash of any process, not a power cut (about a
+    # quarter of a traffic-mode run's wall time went to syncing every commit)
+    "CCC_SQLITE_SYNCHRONOUS": "normal",
 }
 """Settings of the embedded service for a co-simulation (a --server needs the same)."""
 RUN_GAP_S = 5.0
