@@ -64,8 +64,14 @@ class Checkpoint:
     version: int = CHECKPOINT_VERSION
 
     def message(self) -> bytes:
-        fields = (self.version, self.block, self.block_hash, self.last_seq, self.sealed_at_us,
-                  self.signed_at_us)  # fmt: skip
+        fields = (
+            self.version,
+            self.block,
+            self.block_hash,
+            self.last_seq,
+            self.sealed_at_us,
+            self.signed_at_us,
+        )
         return ("ccc-ledger-checkpoint|" + "|".join(map(str, fields))).encode("ascii")
 
     def signature_valid(self) -> bool:
@@ -110,8 +116,15 @@ def public_key_hex(key: Ed25519PrivateKey) -> str:
 
 
 def sign_block(block: BlockRead, key: Ed25519PrivateKey, now_us: int) -> Checkpoint:
-    unsigned = Checkpoint(block.number, block.hash, block.last_seq, block.sealed_at_us,
-                          now_us, public_key_hex(key), "")  # fmt: skip
+    unsigned = Checkpoint(
+        block.number,
+        block.hash,
+        block.last_seq,
+        block.sealed_at_us,
+        now_us,
+        public_key_hex(key),
+        "",
+    )
     return dataclasses.replace(unsigned, signature=key.sign(unsigned.message()).hex())
 
 
@@ -157,8 +170,9 @@ def check_checkpoints(
         elif checkpoint.block not in stored:
             findings.append(f"{name}: the block is no longer stored (journal rewritten)")
         elif stored[checkpoint.block] != checkpoint.block_hash:
-            findings.append(f"{name}: the stored block's hash differs from the signed one "
-                            "(journal rewritten)")  # fmt: skip
+            findings.append(
+                f"{name}: the stored block's hash differs from the signed one (journal rewritten)"
+            )
     mismatches = report.mismatches + findings
     return dataclasses.replace(
         report,

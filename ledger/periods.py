@@ -53,8 +53,7 @@ from ledger.schemas import (
 from ledger.transfers import expire_pending
 from ledger.validation import MAX_PARTICIPANTS, check_float, check_id
 
-TICK_FIELDS = ("individual_cost", "compliance", "compliance_avg", "compliance_probability",
-               "error")  # fmt: skip
+TICK_FIELDS = ("individual_cost", "compliance", "compliance_avg", "compliance_probability", "error")
 """The per-driver values a replayed tick must repeat, in the order a conflict names them."""
 
 
@@ -219,13 +218,19 @@ def _append_tick(
         )
         charges[row.vehicle_id] = charge
         record: dict[str, Any] = {
-            "period_id": period.id, "vehicle_id": row.vehicle_id,
-            "maneuver_id": maneuver_id, "k": k,
-            "global_cost": global_cost, "individual_cost": row.individual_cost,
-            "compliance": row.compliance, "compliance_avg": row.compliance_avg,
-            "compliance_probability": row.compliance_probability, "error": row.error,
-            "charge_tokens": charge, "created_at_us": tx.now_us,
-        }  # fmt: skip
+            "period_id": period.id,
+            "vehicle_id": row.vehicle_id,
+            "maneuver_id": maneuver_id,
+            "k": k,
+            "global_cost": global_cost,
+            "individual_cost": row.individual_cost,
+            "compliance": row.compliance,
+            "compliance_avg": row.compliance_avg,
+            "compliance_probability": row.compliance_probability,
+            "error": row.error,
+            "charge_tokens": charge,
+            "created_at_us": tx.now_us,
+        }
         tx.journal.append_assessment(record)
         records.append(record)
     tx.conn.execute(insert(Assessment), records)
@@ -309,22 +314,48 @@ def _settle(tx: WriteTx, period: Any) -> None:
         wallet = tx.account_by_id(toll.account_id)
         pending = pendings[toll.pending_transfer_id]
         if toll.charged_tokens > 0:
-            tx.add(f"{period.id}:post:{vehicle_id}", TransferKind.POST, wallet, escrow,
-                   toll.charged_tokens, pending=pending, period_id=period.id)  # fmt: skip
+            tx.add(
+                f"{period.id}:post:{vehicle_id}",
+                TransferKind.POST,
+                wallet,
+                escrow,
+                toll.charged_tokens,
+                pending=pending,
+                period_id=period.id,
+            )
         else:
-            tx.add(f"{period.id}:void:{vehicle_id}", TransferKind.VOID, wallet, escrow,
-                   toll.toll_tokens, pending=pending, period_id=period.id)  # fmt: skip
+            tx.add(
+                f"{period.id}:void:{vehicle_id}",
+                TransferKind.VOID,
+                wallet,
+                escrow,
+                toll.toll_tokens,
+                pending=pending,
+                period_id=period.id,
+            )
         collected_tokens += toll.charged_tokens
         kept_tokens[vehicle_id] = toll.toll_tokens - toll.charged_tokens
     if collected_tokens > 0:
-        tx.add(f"{period.id}:pool", TransferKind.SINGLE, escrow, pool, collected_tokens,
-               period_id=period.id)  # fmt: skip
+        tx.add(
+            f"{period.id}:pool",
+            TransferKind.SINGLE,
+            escrow,
+            pool,
+            collected_tokens,
+            period_id=period.id,
+        )
     if period.redistribute:
         shares = redistribution_shares(collected_tokens, kept_tokens)
         for vehicle_id, share in shares.items():
             wallet = tx.account_by_id(tolls[vehicle_id].account_id)
-            tx.add(f"{period.id}:share:{vehicle_id}", TransferKind.SINGLE, pool, wallet,
-                   share, period_id=period.id)  # fmt: skip
+            tx.add(
+                f"{period.id}:share:{vehicle_id}",
+                TransferKind.SINGLE,
+                pool,
+                wallet,
+                share,
+                period_id=period.id,
+            )
     tx.flush()
     _mark_resolved(tx, period.id, PeriodStatus.CLOSED)
 
@@ -381,9 +412,15 @@ def _expire(tx: WriteTx, period_id: str) -> None:
         if toll.pending_transfer_id is None:
             continue
         wallet = tx.account_by_id(toll.account_id)
-        tx.add(f"{period_id}:expire:{vehicle_id}", TransferKind.EXPIRE, wallet, escrow,
-               toll.toll_tokens, pending=pendings[toll.pending_transfer_id],
-               period_id=period_id)  # fmt: skip
+        tx.add(
+            f"{period_id}:expire:{vehicle_id}",
+            TransferKind.EXPIRE,
+            wallet,
+            escrow,
+            toll.toll_tokens,
+            pending=pendings[toll.pending_transfer_id],
+            period_id=period_id,
+        )
     tx.flush()
     _mark_resolved(tx, period_id, PeriodStatus.EXPIRED)
 
@@ -427,12 +464,22 @@ def _mark_resolved(tx: WriteTx, period_id: str, status: str) -> None:
 def _plain_row(raw: AssessmentRow) -> AssessmentRow | None:
     """The row as ``check_rows`` would give it, when its values are floats in range (as
     the planner's always are), or None: the per-field checks then say what is wrong."""
-    c, m, mb, p, e = (raw.individual_cost, raw.compliance, raw.compliance_avg,
-                      raw.compliance_probability, raw.error)  # fmt: skip
+    c, m, mb, p, e = (
+        raw.individual_cost,
+        raw.compliance,
+        raw.compliance_avg,
+        raw.compliance_probability,
+        raw.error,
+    )
     if not (type(c) is type(m) is type(mb) is type(p) is type(e) is float):
         return None
-    if not (-MAX_ABS_COST <= c <= MAX_ABS_COST and 0.0 <= m <= 1.0 and 0.0 <= mb <= 1.0
-            and 0.0 <= p <= 1.0 and 0.0 <= e < math.inf):  # fmt: skip
+    if not (
+        -MAX_ABS_COST <= c <= MAX_ABS_COST
+        and 0.0 <= m <= 1.0
+        and 0.0 <= mb <= 1.0
+        and 0.0 <= p <= 1.0
+        and 0.0 <= e < math.inf
+    ):
         return None  # NaN fails every comparison
     vehicle_id = check_id(raw.vehicle_id, "vehicle_id")
     # + 0.0 as check_float: -0.0 is stored and hashed as 0.0

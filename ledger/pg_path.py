@@ -106,11 +106,12 @@ class PostgresPath:
             return [self._alone(item, now_us) for item in items]
         assert len(rows) == len(items)
         return [
-            _transfer_read(row) if row.id is not None
+            _transfer_read(row)
+            if row.id is not None
             else _domain_error(row.error_class, row.error_message, row.error_detail)
             or StoreError(row.error_message)
             for row in rows
-        ]  # fmt: skip
+        ]
 
     def _alone(self, item: TransferCreate, now_us: int) -> TransferRead | BaseException:
         try:
@@ -122,11 +123,16 @@ class PostgresPath:
         if len(items) == 1:
             item = items[0]
             one = {
-                "id": item.id, "kind": item.kind, "debit": item.debit_code,
-                "credit": item.credit_code, "amount": item.amount_tokens,
-                "pending": item.pending_id, "timeout": timeout_us(item), "now": now_us,
+                "id": item.id,
+                "kind": item.kind,
+                "debit": item.debit_code,
+                "credit": item.credit_code,
+                "amount": item.amount_tokens,
+                "pending": item.pending_id,
+                "timeout": timeout_us(item),
+                "now": now_us,
                 "max": postings.MAX_COUNTER_TOKENS,
-            }  # fmt: skip
+            }
             return [_transfer_read(row) for row in self._call(_APPLY_ONE, one)]
         rows = self._call(_APPLY, _arrays(items, now_us))
         assert len(rows) == len(items)
@@ -141,13 +147,21 @@ class PostgresPath:
         timeout_s: float,
         now_us: int,
     ) -> PeriodRead:
-        rows = self._call(_OPEN, {
-            "period": period_id, "vehicles": list(tolls), "tolls": list(tolls.values()),
-            "fraction": rule.charge_fraction_per_tick, "exponent": rule.deviation_exponent,
-            "weight": rule.cost_weight, "redistribute": redistribute,
-            "timeout": int(timeout_s * 1_000_000), "now": now_us,
-            "max": postings.MAX_COUNTER_TOKENS,
-        })  # fmt: skip
+        rows = self._call(
+            _OPEN,
+            {
+                "period": period_id,
+                "vehicles": list(tolls),
+                "tolls": list(tolls.values()),
+                "fraction": rule.charge_fraction_per_tick,
+                "exponent": rule.deviation_exponent,
+                "weight": rule.cost_weight,
+                "redistribute": redistribute,
+                "timeout": int(timeout_s * 1_000_000),
+                "now": now_us,
+                "max": postings.MAX_COUNTER_TOKENS,
+            },
+        )
         return _period_read(period_id, rows)
 
     def record_ticks(
@@ -171,31 +185,43 @@ class PostgresPath:
         maneuver_id: str,
         now_us: int,
     ) -> TickResult:
-        found = self._call(_TICK, {
-            "period": period_id, "maneuver": maneuver_id, "k": k, "cost": global_cost,
-            "vehicles": [row.vehicle_id for row in rows],
-            "c": [row.individual_cost for row in rows], "m": [row.compliance for row in rows],
-            "mbar": [row.compliance_avg for row in rows],
-            "p": [row.compliance_probability for row in rows],
-            "e": [row.error for row in rows], "now": now_us,
-        })  # fmt: skip
+        found = self._call(
+            _TICK,
+            {
+                "period": period_id,
+                "maneuver": maneuver_id,
+                "k": k,
+                "cost": global_cost,
+                "vehicles": [row.vehicle_id for row in rows],
+                "c": [row.individual_cost for row in rows],
+                "m": [row.compliance for row in rows],
+                "mbar": [row.compliance_avg for row in rows],
+                "p": [row.compliance_probability for row in rows],
+                "e": [row.error for row in rows],
+                "now": now_us,
+            },
+        )
         return TickResult(period_id, k, {row[0]: row[1] for row in found}, maneuver_id)
 
     def close_period(self, period_id: str, now_us: int) -> Settlement:
-        rows = self._call(_CLOSE, {"period": period_id, "now": now_us,
-                                   "max": postings.MAX_COUNTER_TOKENS})  # fmt: skip
+        rows = self._call(
+            _CLOSE, {"period": period_id, "now": now_us, "max": postings.MAX_COUNTER_TOKENS}
+        )
         return _settlement(period_id, rows)
 
     def expire_period(self, period_id: str, now_us: int) -> Settlement:
-        rows = self._call(_EXPIRE, {"period": period_id, "now": now_us,
-                                    "max": postings.MAX_COUNTER_TOKENS})  # fmt: skip
+        rows = self._call(
+            _EXPIRE, {"period": period_id, "now": now_us, "max": postings.MAX_COUNTER_TOKENS}
+        )
         return _settlement(period_id, rows)
 
     def expire_due(self, limit: int, now_us: int) -> ExpiredRead:
-        rows = self._call(_EXPIRE_DUE, {"now": now_us, "limit": limit,
-                                        "max": postings.MAX_COUNTER_TOKENS})  # fmt: skip
-        return ExpiredRead([r[1] for r in rows if r[0] == "period"],
-                           [r[1] for r in rows if r[0] == "pending"])  # fmt: skip
+        rows = self._call(
+            _EXPIRE_DUE, {"now": now_us, "limit": limit, "max": postings.MAX_COUNTER_TOKENS}
+        )
+        return ExpiredRead(
+            [r[1] for r in rows if r[0] == "period"], [r[1] for r in rows if r[0] == "pending"]
+        )
 
     def seal(self, now_us: int, max_rows: int) -> BlockRead | None:
         rows = self._call(_SEAL, {"now": now_us, "max_rows": max_rows})
@@ -266,9 +292,11 @@ def _translate(exc: DBAPIError) -> StoreError | None:
     if getattr(orig, "sqlstate", None) != "P0001":
         return None
     diag = getattr(orig, "diag", None)
-    return _domain_error(getattr(diag, "message_hint", None),
-                         getattr(diag, "message_primary", None) or str(orig),
-                         getattr(diag, "message_detail", None))  # fmt: skip
+    return _domain_error(
+        getattr(diag, "message_hint", None),
+        getattr(diag, "message_primary", None) or str(orig),
+        getattr(diag, "message_detail", None),
+    )
 
 
 def _domain_error(name: str | None, message: str, detail_text: str | None) -> StoreError | None:
@@ -276,9 +304,7 @@ def _domain_error(name: str | None, message: str, detail_text: str | None) -> St
     cls = _ERRORS.get(name or "")
     if cls is None:
         return None
-    detail = dict(
-        part.split("=", 1) for part in (detail_text or "").split(";") if "=" in part
-    )  # fmt: skip
+    detail = dict(part.split("=", 1) for part in (detail_text or "").split(";") if "=" in part)
     field = detail.get("field") or None
     error = cls(message, field=field) if cls is errors.IdempotencyConflict else cls(message)
     index = detail.get("index")
@@ -306,7 +332,7 @@ def _period_read(period_id: str, rows: list[Any]) -> PeriodRead:
         tolls=tuple(
             TollRead(
                 r.vehicle_id, r.is_human, r.toll_tokens, r.charged_tokens, r.pending_transfer_id
-            )  # fmt: skip
+            )
             for r in rows
         ),
     )

@@ -103,7 +103,7 @@ def period_read(conn: Connection, period_id: str) -> PeriodRead | None:
         tolls=tuple(
             TollRead(
                 t.vehicle_id, t.is_human, t.toll_tokens, t.charged_tokens, t.pending_transfer_id
-            )  # fmt: skip
+            )
             for t in tolls
         ),
     )

@@ -1,4 +1,5 @@
-"""The ledger service: wallets, refundable tolls, assessments, audit and verify.
+"""The ledger service: wallets, refundable tolls, assessments, audit and verify (its
+reads in ``ledger.reads``, its writes here).
 
 Usage::
 
@@ -28,7 +29,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from sqlalchemy import Connection, Engine, or_, select, update
+from sqlalchemy import Connection, Engine, select, update
 from sqlalchemy.exc import IntegrityError
 
 from db import transactions
@@ -49,23 +50,18 @@ from ledger.journal import JournalCursor
 from ledger.models import Account, AccountKind, ChainHead, TransferKind
 from ledger.pg_path import PostgresPath
 from ledger.postings import WriteTx
+from ledger.reads import LedgerReads
 from ledger.rules import ChargeRule
 from ledger.schemas import (
-    AccountEntryRead,
     AccountRead,
-    AssessmentRead,
     AssessmentRow,
     BlockRead,
-    ControllerState,
-    ControllerTickRead,
     ExpiredRead,
-    Page,
     PeriodRead,
     Settlement,
     TickResult,
     TransferCreate,
     TransferRead,
-    VerifyReport,
 )
 from ledger.transfers import apply_transfer
 from ledger.validation import (
@@ -73,19 +69,17 @@ from ledger.validation import (
     check_batch,
     check_float,
     check_id,
-    check_id_or_derived,
     check_int,
     check_limit,
     check_maneuver_id,
     check_tolls,
     check_transfer_create,
 )
-from ledger.verify import verify_ledger
 
 R = TypeVar("R")
 
 
-class Ledger:
+class Ledger(LedgerReads):
     """The token ledger on one SQLAlchemy engine (SQLite file or PostgreSQL)."""
 
     def __init__(
@@ -153,18 +147,6 @@ class Ledger:
 
         return transactions.write(self.engine, transaction)
 
-    def get_wallet(self, vehicle_id: str) -> AccountRead:
-        return self.get_account(wallet_code(check_id(vehicle_id, "vehicle_id")))
-
-    def get_account(self, code: str) -> AccountRead:
-        """An account by code: ``escrow``, ``pool``, ``issuance`` or ``wallet:<vehicle_id>``."""
-        if not isinstance(code, str):
-            raise InvalidInput("account code must be a string")
-        found = self._read(lambda conn: queries.account_by_code(conn, code))
-        if found is None:
-            raise NotFound(f"unknown account {code}")
-        return found
-
     # ------------------------------------------------------------ transfers
 
     def top_up(self, vehicle_id: str, amount_tokens: int, transfer_id: str) -> TransferRead:
@@ -176,8 +158,9 @@ class Ledger:
         self, transfer_id: str, debit_code: str, credit_code: str, amount_tokens: int
     ) -> TransferRead:
         """A single-phase transfer between two accounts (codes as in ``get_account``)."""
-        item = TransferCreate(transfer_id, TransferKind.SINGLE, debit_code, credit_code,
-                              amount_tokens)  # fmt: skip
+        item = TransferCreate(
+            transfer_id, TransferKind.SINGLE, debit_code, credit_code, amount_tokens
+        )
         return self._one(item)
 
     def create_pending(
@@ -195,16 +178,23 @@ class Ledger:
         then on it can no longer be posted or voided (``PendingExpired``), and
         ``expire_due`` gives everything back.
         """
-        item = TransferCreate(transfer_id, TransferKind.PENDING, debit_code, credit_code,
-                              amount_tokens, timeout_s=timeout_s)  # fmt: skip
+        item = TransferCreate(
+            transfer_id,
+            TransferKind.PENDING,
+            debit_code,
+            credit_code,
+            amount_tokens,
+            timeout_s=timeout_s,
+        )
         return self._one(item)
 
     def post_pending(
         self, transfer_id: str, pending_id: str, amount_tokens: int | None = None
     ) -> TransferRead:
         """Post a pending transfer, fully or partially; the rest goes back."""
-        item = TransferCreate(transfer_id, TransferKind.POST, pending_id=pending_id,
-                              amount_tokens=amount_tokens)  # fmt: skip
+        item = TransferCreate(
+            transfer_id, TransferKind.POST, pending_id=pending_id, amount_tokens=amount_tokens
+        )
         return self._one(item)
 
     def void_pending(self, transfer_id: str, pending_id: str) -> TransferRead:
@@ -251,13 +241,6 @@ class Ledger:
 
         return self._write(operation)
 
-    def get_transfer(self, transfer_id: str) -> TransferRead:
-        check_id_or_derived(transfer_id)
-        found = self._read(lambda conn: queries.transfer_by_id(conn, transfer_id))
-        if found is None:
-            raise NotFound(f"unknown transfer {transfer_id}")
-        return found
-
     # -------------------------------------------------------------- periods
 
     def open_period(
@@ -286,25 +269,12 @@ class Ledger:
         frozen_rule = self.charge_rule if rule is None else rule
         shared = self.redistribute if redistribute is None else bool(redistribute)
         if self._pg is not None:
-            return self._pg.open_period(period_id, dict(tolls), frozen_rule, shared, timeout,
-                                        self._now_us())  # fmt: skip
+            return self._pg.open_period(
+                period_id, dict(tolls), frozen_rule, shared, timeout, self._now_us()
+            )
         return self._write(
             lambda tx: periods.open_period(tx, period_id, tolls, frozen_rule, shared, timeout)
         )
-
-    def get_period(self, period_id: str) -> PeriodRead:
-        check_id(period_id, "period_id")
-        found = self._read(lambda conn: queries.period_read(conn, period_id))
-        if found is None:
-            raise NotFound(f"unknown period {period_id}")
-        return found
-
-    def open_trips(self, vehicle_ids: Sequence[str]) -> dict[str, list[str]]:
-        """The open periods each listed driver holds a toll in and that have not passed
-        their deadline (its trips), the latest opened first; a driver on none is left out."""
-        ids = [check_id(v, "vehicle_id") for v in vehicle_ids]
-        now = self._now_us()
-        return self._read(lambda conn: queries.open_trips(conn, ids, now)) if ids else {}
 
     def record_assessments(
         self,
@@ -338,9 +308,13 @@ class Ledger:
         )
 
     def record_ticks(
-        self, k: int, global_cost: float, groups: Mapping[str, Sequence[AssessmentRow]],
-        *, maneuver_id: str = "",
-    ) -> dict[str, TickResult | None]:  # fmt: skip
+        self,
+        k: int,
+        global_cost: float,
+        groups: Mapping[str, Sequence[AssessmentRow]],
+        *,
+        maneuver_id: str = "",
+    ) -> dict[str, TickResult | None]:
         """Tick k of one maneuver in several periods (its drivers' own trips), each as
         ``record_assessments`` records it (on SQLite in one transaction); a period closed
         or past its deadline takes none (None)."""
@@ -351,11 +325,6 @@ class Ledger:
         if self._pg is not None:
             return self._pg.record_ticks(items, k, cost, maneuver_id, self._now_us())
         return self._write(lambda tx: periods.record_ticks(tx, k, cost, items, maneuver_id))
-
-    def last_tick(self, period_id: str, maneuver_id: str = "") -> int | None:
-        """The last tick k of the maneuver assessed in the period (None: none yet)."""
-        check_id(period_id, "period_id")
-        return self._read(lambda conn: queries.last_k(conn, period_id, maneuver_id))
 
     def close_period(self, period_id: str) -> Settlement:
         """Settle a period: charges posted and moved to the pool, the rest voided back.
@@ -389,113 +358,7 @@ class Ledger:
             return self._pg.expire_due(limit, self._now_us())
         return self._write(lambda tx: periods.expire_due(tx, limit))
 
-    def settlement(self, period_id: str) -> Settlement:
-        """How a period stands: accrued charges while open, the result once resolved."""
-        self.get_period(period_id)
-        return self._read(lambda conn: queries.settlement(conn, period_id))
-
-    # ----------------------------------------------------------- controller
-
-    def controller_state(self, period_id: str | None = None) -> ControllerState:
-        """The last C(k) and every driver's last c_i(k), M̄_i, P_i of a period.
-
-        Without ``period_id``: of the period that recorded the latest tick.
-        """
-        if period_id is not None:
-            check_id(period_id, "period_id")
-        found = self._read(lambda conn: queries.controller_state(conn, period_id))
-        if found is None:
-            raise NotFound("no assessment recorded" + (f" for {period_id}" if period_id else ""))
-        return found
-
-    def controller_history(
-        self,
-        period_id: str,
-        *,
-        after_k: int = -1,
-        limit: int = 100,
-        maneuver_id: str | None = None,
-    ) -> Page[ControllerTickRead]:
-        """C(k) of each recorded tick (of each maneuver, or of one) by k, a page at a time."""
-        check_id(period_id, "period_id")
-        check_maneuver_id(maneuver_id)
-        check_int(after_k, "after_k", -1, MAX_TICK)
-        check_limit(limit)
-        self.get_period(period_id)
-        return self._read(
-            lambda conn: queries.controller_history(conn, period_id, after_k, limit, maneuver_id)
-        )
-
-    # ---------------------------------------------------------------- audit
-
-    def wallet_entries(
-        self, vehicle_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[TransferRead]:
-        """A wallet's transfers in journal order, one page at a time."""
-        return self.account_entries(
-            wallet_code(check_id(vehicle_id, "vehicle_id")), after_seq=after_seq, limit=limit
-        )
-
-    def account_entries(
-        self, code: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[TransferRead]:
-        check_int(after_seq, "after_seq", 0, 2**62)
-        check_limit(limit)
-        account = self.get_account(code)
-        return self._read(
-            lambda conn: queries.transfers_page(
-                conn,
-                or_(
-                    queries.TRANSFER.c.debit_account_id == account.id,
-                    queries.TRANSFER.c.credit_account_id == account.id,
-                ),
-                after_seq,
-                limit,
-            )
-        )
-
-    def account_history(
-        self, code: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[AccountEntryRead]:
-        """An account's entries in journal order, each with the balance right after it."""
-        account = self.get_account(code)
-        page = self.account_entries(code, after_seq=after_seq, limit=limit)
-        return Page([queries.entry_read(t, account.id) for t in page.items], page.next_after)
-
-    def wallet_history(
-        self, vehicle_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[AccountEntryRead]:
-        return self.account_history(
-            wallet_code(check_id(vehicle_id, "vehicle_id")), after_seq=after_seq, limit=limit
-        )
-
-    def period_transfers(
-        self, period_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[TransferRead]:
-        """A period's commits and settlements in journal order."""
-        check_int(after_seq, "after_seq", 0, 2**62)
-        check_limit(limit)
-        self.get_period(period_id)
-        return self._read(
-            lambda conn: queries.transfers_page(
-                conn, queries.TRANSFER.c.period_id == period_id, after_seq, limit
-            )
-        )
-
-    def period_assessments(
-        self, period_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[AssessmentRead]:
-        """A period's assessments in journal order."""
-        check_int(after_seq, "after_seq", 0, 2**62)
-        check_limit(limit)
-        self.get_period(period_id)
-        return self._read(lambda conn: queries.assessments_page(conn, period_id, after_seq, limit))
-
-    def totals(self) -> dict[str, int]:
-        """Sum of each counter over all accounts (debits equal credits when sound)."""
-        return self._read(queries.totals)
-
-    # ------------------------------------------------------ journal, verify
+    # -------------------------------------------------------------- journal
 
     def seal(self, *, max_rows: int = sealing.MAX_BLOCK_ROWS) -> BlockRead | None:
         """Seal the journal rows of every finished transaction into the next block.
@@ -519,38 +382,7 @@ class Ledger:
             raise NotFound("nothing to checkpoint: the journal is empty")
         return checkpoints.sign_block(block, signing_key, self._now_us())
 
-    def latest_block(self) -> BlockRead | None:
-        """The last sealed block (what a checkpoint signs), None before the first seal."""
-        return self._read(sealing.latest_block)
-
-    def verify(
-        self, *, against: Sequence[Checkpoint] = (), trusted_keys: Sequence[str] = ()
-    ) -> VerifyReport:
-        """Recompute every row hash, the blocks, the conservation sums and every balance.
-
-        ``against``: signed checkpoints (``ledger.checkpoints.Checkpoint``) made
-        earlier and kept outside the database; each must verify by one of
-        ``trusted_keys`` (hex public keys, required) and its block must still be stored
-        with the same hash. That catches a rewrite that recomputed every hash.
-        """
-        checkpoints.require_trusted_keys(against, trusted_keys)
-        report = self._read(verify_ledger, snapshot=True)
-        if not against:
-            return report
-        return self._read(
-            lambda conn: checkpoints.check_checkpoints(
-                conn, report, list(against), list(trusted_keys)
-            ),
-            snapshot=True,
-        )
-
     # ------------------------------------------------------------ machinery
-
-    def _now_us(self) -> int:
-        return int(self._clock() * 1_000_000)
-
-    def _read(self, operation: Callable[[Connection], R], *, snapshot: bool = False) -> R:
-        return transactions.read(self.engine, operation, snapshot=snapshot)
 
     def _write(self, operation: Callable[[WriteTx], R]) -> R:
         """SQLite: run ``operation`` in one write transaction, with bounded retry.

@@ -22,8 +22,14 @@ from ledger.models import TransferKind
 from ledger.postings import WriteTx, check_unresolved
 from ledger.schemas import TransferCreate, TransferRead
 
-BODY_FIELDS = ("kind", "debit_account", "credit_account", "amount_tokens", "pending_id",
-               "timeout_us")  # fmt: skip
+BODY_FIELDS = (
+    "kind",
+    "debit_account",
+    "credit_account",
+    "amount_tokens",
+    "pending_id",
+    "timeout_us",
+)
 """The fields an idempotent replay must repeat, in the order a conflict names them."""
 
 
@@ -80,8 +86,7 @@ def _apply_simple(tx: WriteTx, item: TransferCreate) -> TransferRead:
     debit, credit = accounts[item.debit_code], accounts[item.credit_code]
     timeout = timeout_us(item)
     expires_at_us = None if timeout is None else tx.now_us + timeout
-    row = tx.add(item.id, item.kind, debit, credit, item.amount_tokens,
-                 expires_at_us=expires_at_us)  # fmt: skip
+    row = tx.add(item.id, item.kind, debit, credit, item.amount_tokens, expires_at_us=expires_at_us)
     return queries.transfer_read(row)
 
 
@@ -128,5 +133,11 @@ def expire_pending(tx: WriteTx, pending: dict[str, Any]) -> None:
     tx.lock_account_ids([pending["debit_account_id"], pending["credit_account_id"]])
     debit = tx.account_by_id(pending["debit_account_id"])
     credit = tx.account_by_id(pending["credit_account_id"])
-    tx.add(f"{pending['id']}:expire", TransferKind.EXPIRE, debit, credit,
-           pending["amount_tokens"], pending=pending)  # fmt: skip
+    tx.add(
+        f"{pending['id']}:expire",
+        TransferKind.EXPIRE,
+        debit,
+        credit,
+        pending["amount_tokens"],
+        pending=pending,
+    )

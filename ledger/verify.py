@@ -84,8 +84,9 @@ def verify_ledger(conn: Connection) -> VerifyReport:
     assessments = [
         dict(r) for r in conn.execute(select(ASSESSMENT).order_by(ASSESSMENT.c.seq)).mappings()
     ]
-    blocks = [dict(r) for r in conn.execute(select(Block.__table__).order_by(Block.number))
-              .mappings()]  # fmt: skip
+    blocks = [
+        dict(r) for r in conn.execute(select(Block.__table__).order_by(Block.number)).mappings()
+    ]
     head = conn.execute(select(ChainHead.__table__).where(ChainHead.id == 1)).mappings().first()
     _check_rows(transfers, assessments, findings)
     sealed = _check_blocks(transfers, assessments, blocks, head, findings)
@@ -173,16 +174,19 @@ def _check_blocks(
             findings.add(f"{name}: its hash does not chain (block altered or removed)")
         for field, value in expected.items():
             if block[field] != value:
-                findings.add(f"{name}: {field} is {block[field]}, its rows give {value} "
-                             "(a sealed row was changed, removed or added)")  # fmt: skip
+                findings.add(
+                    f"{name}: {field} is {block[field]}, its rows give {value} "
+                    "(a sealed row was changed, removed or added)"
+                )
         prev_hash, prev_tx_to = block["hash"], block["tx_to"]
         prev_pending = pendings[number - 1]
     last = (len(blocks), prev_hash, prev_tx_to, blocks[-1]["pending_txs"] if blocks else "")
     if head is None:
         findings.add("the chain head row is missing")
     elif (head["block"], head["hash"], head["tx_to"], head["pending_txs"]) != last:
-        findings.add(f"chain head (block {head['block']}) does not match the last block "
-                     f"({len(blocks)})")  # fmt: skip
+        findings.add(
+            f"chain head (block {head['block']}) does not match the last block ({len(blocks)})"
+        )
     return sum(len(rows) for rows in members)
 
 
@@ -207,13 +211,16 @@ def _check_references(
         # expiry on the operator's word may come early (the period's checks cover it)
         timed = expires is not None and pending["period_id"] is None
         if timed and (row["kind"] == TransferKind.EXPIRE) != (row["created_at_us"] >= expires):
-            findings.add(f"transfer {row['id']} resolves {pending['id']} on the wrong side of "
-                         "its deadline")  # fmt: skip
+            findings.add(
+                f"transfer {row['id']} resolves {pending['id']} on the wrong side of its deadline"
+            )
         too_much = row["amount_tokens"] > pending["amount_tokens"]
         partial = row["amount_tokens"] != pending["amount_tokens"]
         if too_much or (row["kind"] != TransferKind.POST and partial):
-            findings.add(f"transfer {row['id']} moves {row['amount_tokens']} of a "
-                         f"{pending['amount_tokens']}-token pending")  # fmt: skip
+            findings.add(
+                f"transfer {row['id']} moves {row['amount_tokens']} of a "
+                f"{pending['amount_tokens']}-token pending"
+            )
 
 
 def _check_timeouts(conn: Connection, transfers: list[dict[str, Any]], findings: Findings) -> None:
@@ -250,11 +257,14 @@ def _recompute_balances(
             row["credit_balance_after_tokens"],
             row["credit_available_after_tokens"],
         )
-        running = (*_running(balances[row["debit_account_id"]]),
-                   *_running(balances[row["credit_account_id"]]))  # fmt: skip
+        running = (
+            *_running(balances[row["debit_account_id"]]),
+            *_running(balances[row["credit_account_id"]]),
+        )
         if stored != running:
-            findings.add(f"transfer {row['id']}: balances after are {stored}, the journal "
-                         f"gives {running}")  # fmt: skip
+            findings.add(
+                f"transfer {row['id']}: balances after are {stored}, the journal gives {running}"
+            )
     return balances
 
 
@@ -295,8 +305,10 @@ def _check_balances(
         for name in _COUNTERS:
             totals[name] += account[name]
             if account[name] != expected[name]:
-                findings.add(f"account {account['code']}: {name} is {account[name]}, "
-                             f"the journal gives {expected[name]}")  # fmt: skip
+                findings.add(
+                    f"account {account['code']}: {name} is {account[name]}, "
+                    f"the journal gives {expected[name]}"
+                )
         spent = account["debits_pending_tokens"] + account["debits_posted_tokens"]
         if account["kind"] != AccountKind.ISSUANCE and spent > account["credits_posted_tokens"]:
             findings.add(f"account {account['code']} is overdrawn")
@@ -330,8 +342,10 @@ def _check_periods(
         _check_toll_references(name, toll, statuses, codes, by_id, findings)
         _check_committed_deadline(name, toll, periods, by_id, findings)
         if toll.charged_tokens != charges[(toll.period_id, toll.vehicle_id)]:
-            findings.add(f"{name}: charged {toll.charged_tokens}, assessments sum to "
-                         f"{charges[(toll.period_id, toll.vehicle_id)]}")  # fmt: skip
+            findings.add(
+                f"{name}: charged {toll.charged_tokens}, assessments sum to "
+                f"{charges[(toll.period_id, toll.vehicle_id)]}"
+            )
         if not 0 <= toll.charged_tokens <= toll.toll_tokens:
             findings.add(f"{name}: charged {toll.charged_tokens} outside [0, toll]")
         if toll.pending_transfer_id is None:
@@ -350,8 +364,10 @@ def _check_periods(
         findings.add(f"assessment of {vehicle_id} in {period_id}: no such toll")
     for period_id, tokens in sorted(collected.items()):
         if pool_moves.get(f"{period_id}:pool", 0) != tokens:
-            findings.add(f"period {period_id}: {tokens} tokens charged, "
-                         f"{pool_moves.get(f'{period_id}:pool', 0)} moved to the pool")  # fmt: skip
+            findings.add(
+                f"period {period_id}: {tokens} tokens charged, "
+                f"{pool_moves.get(f'{period_id}:pool', 0)} moved to the pool"
+            )
 
 
 def _check_toll_references(
@@ -406,9 +422,12 @@ def _check_deadlines(
     periods: dict[str, Any], assessments: list[dict[str, Any]], findings: Findings
 ) -> None:
     """No charge at or past a period's deadline, and no close either."""
-    late = {row["period_id"] for row in assessments
-            if row["period_id"] in periods
-            and row["created_at_us"] >= periods[row["period_id"]].expires_at_us}  # fmt: skip
+    late = {
+        row["period_id"]
+        for row in assessments
+        if row["period_id"] in periods
+        and row["created_at_us"] >= periods[row["period_id"]].expires_at_us
+    }
     for period_id in sorted(late):
         findings.add(f"period {period_id}: an assessment is dated at or past its deadline")
     for period_id, period in sorted(periods.items()):
