@@ -35,6 +35,7 @@ from sim_client.sdk import (
     SPError,
     VehicleClient,
 )
+from sim_client.sdk.core import LIMITS
 from sim_client.sdk.stream import VehicleStream
 from sim_client.sdk.vehicle import state_report
 from wire.clock import ClockMode, road_time_s
@@ -64,7 +65,7 @@ class Service:
         timeout_s: float = 30.0,
     ) -> Service:
         """``http`` may be an in-process client (``fastapi.testclient.TestClient``)."""
-        shared = http or httpx.Client(base_url=base_url, timeout=timeout_s)
+        shared = http or httpx.Client(base_url=base_url, timeout=timeout_s, limits=LIMITS)
         return cls(
             base_url,
             OperatorClient(base_url, operator_token, http=shared),

@@ -20,6 +20,14 @@ T = TypeVar("T")
 DEFAULT_TIMEOUT_S = 10.0
 
 
+KEEPALIVE_EXPIRY_S = 2.0
+"""An idle connection is not reused after this long: under the service's keep-alive
+timeout (5 s, ``ccc serve``), so that a request never goes out on a connection the service
+is closing at that moment (it would fail with "Server disconnected without sending a
+response", and a call that is not idempotent cannot be retried)."""
+LIMITS = httpx.Limits(keepalive_expiry=KEEPALIVE_EXPIRY_S)
+
+
 @dataclass(frozen=True)
 class Call(Generic[T]):
     method: str
@@ -94,7 +102,9 @@ class SyncSession:
         retry: RetryPolicy | None = None,
     ) -> None:
         self.owns_http = http is None
-        self.http = http or httpx.Client(base_url=base_url, transport=transport, timeout=timeout_s)
+        self.http = http or httpx.Client(
+            base_url=base_url, transport=transport, timeout=timeout_s, limits=LIMITS
+        )
         self.headers = bearer(token)
         self.retry = retry or RetryPolicy()
 
@@ -134,7 +144,7 @@ class AsyncSession:
     ) -> None:
         self.owns_http = http is None
         self.http = http or httpx.AsyncClient(
-            base_url=base_url, transport=transport, timeout=timeout_s
+            base_url=base_url, transport=transport, timeout=timeout_s, limits=LIMITS
         )
         self.headers = bearer(token)
         self.retry = retry or RetryPolicy()

@@ -246,3 +246,21 @@ def test_a_slow_down_frame_is_raised_with_its_back_off() -> None:
         answer_of(frame, ReportAck, "report of h1")
     assert isinstance(raised.value, Unavailable) and raised.value.status == 503
     assert raised.value.retry_after_s == 0.5
+
+
+def test_the_sdk_never_reuses_a_connection_the_service_may_be_closing() -> None:
+    """Idle connections expire on the client's side before the service's keep-alive ends
+    them: a request sent as the service closes its connection fails with no answer, and a
+    registration (not idempotent) cannot be retried."""
+    from sim_client.cli import SERVE_LIMITS
+    from sim_client.sdk.core import KEEPALIVE_EXPIRY_S, AsyncSession, SyncSession
+
+    assert KEEPALIVE_EXPIRY_S < SERVE_LIMITS["timeout_keep_alive"]
+    sync = SyncSession("http://127.0.0.1:9", "token")
+    pool = sync.http._transport._pool  # type: ignore[attr-defined]  # noqa: SLF001
+    assert pool._keepalive_expiry == KEEPALIVE_EXPIRY_S  # noqa: SLF001
+    sync.close()
+    session = AsyncSession("http://127.0.0.1:9", "token")
+    pool = session.http._transport._pool  # type: ignore[attr-defined]  # noqa: SLF001
+    assert pool._keepalive_expiry == KEEPALIVE_EXPIRY_S  # noqa: SLF001
+    asyncio.run(session.http.aclose())
