@@ -94,9 +94,12 @@ def run_closed_loop(
         if k in restart_at:
             data = json.loads(json.dumps(snapshot(process)))
             process = restore(
-                data, process.params, scenario.vehicle_infos(), process.planner,
+                data,
+                process.params,
+                scenario.vehicle_infos(),
+                process.planner,
                 process.lateral_ocp,
-            )  # fmt: skip
+            )
         process.last_plan = None
         started = time.perf_counter()
         record = process.tick(start_s + k * delta, world.states())

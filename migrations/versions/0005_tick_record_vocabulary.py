@@ -111,10 +111,12 @@ def _rewrite(
     found = conn.execute(sa.select(*(rows.c[k] for k in keys), rows.c[column])).all()
     for start in range(0, len(found), BATCH):
         params = [
-            {**{f"b_{k}": getattr(row, k) for k in keys},
-             "b_document": json.dumps(convert(json.loads(getattr(row, column))))}
+            {
+                **{f"b_{k}": getattr(row, k) for k in keys},
+                "b_document": json.dumps(convert(json.loads(getattr(row, column)))),
+            }
             for row in found[start : start + BATCH]
-        ]  # fmt: skip
+        ]
         if params:
             conn.execute(statement, params)
 

@@ -33,17 +33,53 @@ branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
 GENESIS_HASH = "0" * 64
-TRANSFER_FIELDS = ("seq", "id", "kind", "debit_account_id", "credit_account_id", "amount_tokens",
-                   "pending_id", "period_id", "created_at_us", "expires_at_us",
-                   "debit_balance_after_tokens", "debit_available_after_tokens",
-                   "credit_balance_after_tokens", "credit_available_after_tokens")  # fmt: skip
-OLD_TRANSFER_FIELDS = ("seq", "id", "kind", "debit_account_id", "credit_account_id",
-                       "amount_tokens", "pending_id", "period_id", "created_at_us")  # fmt: skip
-ASSESSMENT_FIELDS = ("seq", "period_id", "vehicle_id", "k", "global_cost", "individual_cost",
-                     "compliance", "compliance_avg", "compliance_probability", "error",
-                     "charge_tokens", "created_at_us")  # fmt: skip
-AFTER_COLUMNS = ("debit_balance_after_tokens", "debit_available_after_tokens",
-                 "credit_balance_after_tokens", "credit_available_after_tokens")  # fmt: skip
+TRANSFER_FIELDS = (
+    "seq",
+    "id",
+    "kind",
+    "debit_account_id",
+    "credit_account_id",
+    "amount_tokens",
+    "pending_id",
+    "period_id",
+    "created_at_us",
+    "expires_at_us",
+    "debit_balance_after_tokens",
+    "debit_available_after_tokens",
+    "credit_balance_after_tokens",
+    "credit_available_after_tokens",
+)
+OLD_TRANSFER_FIELDS = (
+    "seq",
+    "id",
+    "kind",
+    "debit_account_id",
+    "credit_account_id",
+    "amount_tokens",
+    "pending_id",
+    "period_id",
+    "created_at_us",
+)
+ASSESSMENT_FIELDS = (
+    "seq",
+    "period_id",
+    "vehicle_id",
+    "k",
+    "global_cost",
+    "individual_cost",
+    "compliance",
+    "compliance_avg",
+    "compliance_probability",
+    "error",
+    "charge_tokens",
+    "created_at_us",
+)
+AFTER_COLUMNS = (
+    "debit_balance_after_tokens",
+    "debit_available_after_tokens",
+    "credit_balance_after_tokens",
+    "credit_available_after_tokens",
+)
 
 
 def _canonical(value: Any, float_format: str) -> str:
@@ -69,10 +105,12 @@ def _old_hash(prev: str, tag: str, fields: tuple[str, ...], row: Any) -> str:
 
 
 def _journal(conn: sa.Connection) -> list[tuple[str, dict[str, Any]]]:
-    rows = [("T", dict(r)) for r in conn.execute(sa.text("SELECT * FROM ledger_transfers"))
-            .mappings()]  # fmt: skip
-    rows += [("A", dict(r)) for r in conn.execute(sa.text("SELECT * FROM ledger_assessments"))
-             .mappings()]  # fmt: skip
+    rows = [
+        ("T", dict(r)) for r in conn.execute(sa.text("SELECT * FROM ledger_transfers")).mappings()
+    ]
+    rows += [
+        ("A", dict(r)) for r in conn.execute(sa.text("SELECT * FROM ledger_assessments")).mappings()
+    ]
     return sorted(rows, key=lambda item: item[1]["seq"])
 
 
@@ -110,13 +148,16 @@ def _rehash_forward(conn: sa.Connection) -> None:
         if tag == "T":
             values = {name: row[name] for name in AFTER_COLUMNS}
             values.update(id=row["id"], hash=_new_hash("T", TRANSFER_FIELDS, row))
-            conn.execute(sa.text(
-                "UPDATE ledger_transfers SET hash = :hash, tx_id = 0,"
-                " debit_balance_after_tokens = :debit_balance_after_tokens,"
-                " debit_available_after_tokens = :debit_available_after_tokens,"
-                " credit_balance_after_tokens = :credit_balance_after_tokens,"
-                " credit_available_after_tokens = :credit_available_after_tokens WHERE id = :id"
-            ), values)  # fmt: skip
+            conn.execute(
+                sa.text(
+                    "UPDATE ledger_transfers SET hash = :hash, tx_id = 0,"
+                    " debit_balance_after_tokens = :debit_balance_after_tokens,"
+                    " debit_available_after_tokens = :debit_available_after_tokens,"
+                    " credit_balance_after_tokens = :credit_balance_after_tokens,"
+                    " credit_available_after_tokens = :credit_available_after_tokens WHERE id = :id"
+                ),
+                values,
+            )
         else:
             conn.execute(
                 sa.text("UPDATE ledger_assessments SET hash = :hash, tx_id = 0 WHERE seq = :seq"),
@@ -141,8 +182,10 @@ def _rehash_backward(conn: sa.Connection) -> None:
             " UNION ALL SELECT seq FROM ledger_assessments) AS j"
         )
     ).scalar()
-    conn.execute(sa.text("UPDATE ledger_chain_head SET seq = :seq, hash = :hash"),
-                 {"seq": last, "hash": prev})  # fmt: skip
+    conn.execute(
+        sa.text("UPDATE ledger_chain_head SET seq = :seq, hash = :hash"),
+        {"seq": last, "hash": prev},
+    )
 
 
 def upgrade() -> None:
