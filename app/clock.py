@@ -34,6 +34,7 @@ from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
 from app.sp.maneuvers import Lost
+from app.supervisor import Loops
 from app.threads import Inflight
 from wire.clock import road_time_s
 
@@ -88,7 +89,7 @@ class WallClock:
         self.lost_vehicles = 0
         self.failures = 0
         self._slots = asyncio.Semaphore(settings.tick_concurrency)
-        self._task: asyncio.Task[None] | None = None
+        self.loops = Loops("wall clock")
         self._ticks: set[asyncio.Task[None]] = set()
         self._threads = Inflight()
 
@@ -97,15 +98,10 @@ class WallClock:
         return road_time_s(self.agreed.now())
 
     def start(self) -> None:
-        self._task = asyncio.get_running_loop().create_task(self._run())
+        self.loops.spawn(self._run())
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
+        await self.loops.cancel()
         for task in list(self._ticks):
             task.cancel()
         await asyncio.gather(*self._ticks, return_exceptions=True)

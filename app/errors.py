@@ -97,7 +97,7 @@ def cause_name(exc: Exception) -> str:
 
 def error_body(exc: Exception) -> dict[str, Any]:
     """``{"detail"}``, with the differing ``field`` of an idempotency conflict and the
-    ``index`` and ``cause`` of a failed linked batch (``wire.schemas.ErrorRead``)."""
+    ``index`` and ``cause`` of a failed linked batch (``wire.service.ErrorRead``)."""
     body: dict[str, Any] = {"detail": str(exc)}
     cause = exc.cause if isinstance(exc, store.BatchFailed) else None
     if isinstance(exc, store.BatchFailed):

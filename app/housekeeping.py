@@ -14,34 +14,32 @@ from fastapi.concurrency import run_in_threadpool
 from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
+from app.supervisor import Loops
 from app.threads import Inflight
 
 log = logging.getLogger("app")
 
 
 class Housekeeping:
-    def __init__(self, sp: SocialPlanner, settings: Settings, metrics: Metrics) -> None:
+    def __init__(
+        self, sp: SocialPlanner, settings: Settings, metrics: Metrics, warm_up: bool = True
+    ) -> None:
         self.sp, self.settings, self.metrics = sp, settings, metrics
+        self.warm_up = warm_up
+        """Compile and run every solver once at start (``warm`` until then False)."""
         self.warm = False
-        self._tasks: list[asyncio.Task[None]] = []
+        self.loops = Loops("housekeeping")
         self._threads = Inflight()
 
-    def start(self, warm_up: bool = True) -> None:
-        loop = asyncio.get_running_loop()
-        if warm_up:
-            self._tasks.append(loop.create_task(self._warm_up()))
+    def start(self) -> None:
+        if self.warm_up:
+            self.loops.spawn(self._warm_up())
         else:
             self.warm = True
-        self._tasks.append(loop.create_task(self._chores()))
+        self.loops.spawn(self._chores())
 
     async def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
+        await self.loops.cancel()
         await self._threads.drain()  # a round under way finishes with its connections
 
     async def _warm_up(self) -> None:

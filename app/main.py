@@ -50,6 +50,7 @@ from app.relay import CHANNEL, Relay
 from app.reports import ReportWriter
 from app.settings import PLACEHOLDER, Settings, get_settings
 from app.sp import SocialPlanner
+from app.supervisor import Hooks, Supervisor
 from db import replicas
 from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
@@ -57,7 +58,7 @@ from ledger.service import Ledger
 from registry import ClockBounds, Registry
 from registry.reports.loop_writes import LoopWrites, SqliteLoopWrites
 from sim.scenario import load_scenario
-from wire.schemas import HealthRead, ReadyRead
+from wire.service import HealthRead, ReadyRead
 
 log = logging.getLogger("app")
 ROUTERS = (
@@ -157,6 +158,7 @@ def _add_state(app: FastAPI, settings: Settings) -> Metrics:
     app.state.streams = Streams(settings)
     app.state.hub = Hub(metrics)
     app.state.waits = Holds(settings.max_waits_per_vehicle, settings.max_waits, "waiting requests")
+    app.state.supervisor = Supervisor()
     return metrics
 
 
@@ -184,27 +186,27 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             app.state.head_revision = head_revision(settings.database_url)
             app.state.report_writer = writer = _report_writer(settings, registry, app.state.metrics)
             sp.maneuvers.heard, sp.maneuvers.listened = writer.heard, writer.listened_s
-            app.state.housekeeping = chores = Housekeeping(sp, settings, app.state.metrics)
+            metrics: Metrics = app.state.metrics
+            app.state.housekeeping = chores = Housekeeping(
+                sp, settings, metrics, warm_up=settings.warm_up_on_start
+            )
             hub: Hub = app.state.hub
             hub.bind(asyncio.get_running_loop())
             sp.maneuvers.listeners.append(hub)
-            wall, relay = await _wall_clock(settings, sp, hub, app.state.metrics, clock)
+            wall, relay = await _wall_clock(settings, sp, hub, metrics, clock)
             app.state.wall_clock = wall
             app.state.relay = relay
+            parts = app.state.supervisor
             if relay is not None:
-                relay.start()
-            writer.start()
-            chores.start(warm_up=settings.warm_up_on_start)
-            wall.start()
-            app.state.metrics.watch_collector()
+                parts.add("push relay", relay)
+            parts.add("report writer", writer)
+            parts.add("housekeeping", chores)
+            parts.add("wall clock", wall)
+            parts.add("collector watch", Hooks(metrics.watch_collector, metrics.stop_watching))
+            parts.start()
             yield
-            app.state.metrics.stop_watching()
-            if relay is not None:
-                await relay.stop()
-            await wall.stop()
-            await chores.stop()
-            await writer.stop()
         finally:  # also when the start fails half way (a bad signing key)
+            await app.state.supervisor.stop()
             engine.dispose()
 
     app = ServiceApp(
@@ -384,6 +386,11 @@ def _add_health(app: FastAPI, metrics: Metrics) -> None:
         relay: Relay | None = getattr(request.app.state, "relay", None)
         if relay is not None and not relay.listening:  # its streams would miss pushes
             return JSONResponse({"status": "push relay down"}, status_code=503)
+        failed = request.app.state.supervisor.failed()
+        if failed:  # a background part's loop ended with an error (in the log)
+            return JSONResponse(
+                {"status": "background part failed", "parts": sorted(failed)}, status_code=503
+            )
         try:
             revision = current_revision(sp.registry.engine)
         except Exception:  # noqa: BLE001 - any database failure means not ready

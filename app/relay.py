@@ -30,6 +30,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from app.metrics import Metrics
 from app.push import Hub
+from app.supervisor import Loops
 from planner.record import TickRecord
 from registry import ManeuverRecord, Registry
 
@@ -81,20 +82,16 @@ class Relay:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outbox: asyncio.Queue[str] = asyncio.Queue(QUEUE_NOTES)
         self._inbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue(QUEUE_NOTES)
-        self._tasks: list[asyncio.Task[None]] = []
+        self.loops = Loops("push relay")
 
     def start(self) -> None:
-        self._loop = loop = asyncio.get_running_loop()
-        self._tasks = [
-            loop.create_task(self._publishing()),
-            loop.create_task(self._listening()),
-            loop.create_task(self._delivering()),
-        ]
+        self._loop = asyncio.get_running_loop()
+        self.loops.spawn(self._publishing())
+        self.loops.spawn(self._listening())
+        self.loops.spawn(self._delivering())
 
     async def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self.loops.cancel()
 
     # -- from the ticks' threads --------------------------------------------------------
 

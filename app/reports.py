@@ -36,6 +36,7 @@ from typing import Protocol
 from fastapi.concurrency import run_in_threadpool
 
 from app.errors import Overloaded
+from app.supervisor import Loops
 from app.threads import Inflight
 from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 from wire.clock import road_time_s
@@ -92,7 +93,7 @@ class ReportWriter:
         """When the oldest request of the batch being written arrived."""
         self._queued = 0
         self._wake: asyncio.Event | None = None
-        self._tasks: list[asyncio.Task[None]] = []
+        self.loops = Loops("report writer")
         self._threads = Inflight()
         self._above_since: float | None = None
         """Since when the oldest report not yet stored has waited too long, if it has."""
@@ -111,19 +112,12 @@ class ReportWriter:
         instead of declaring it lost for the service's own lag)."""
 
     def start(self) -> None:
-        loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
-        self._tasks = [loop.create_task(self._run()), loop.create_task(self._probe())]
+        self.loops.spawn(self._run())
+        self.loops.spawn(self._probe())
 
     async def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
-        self._tasks = []
+        await self.loops.cancel()
         await self._threads.drain()  # a batch under way is written with its connection
         if self.on_loop is not None:
             await self.on_loop.close()
@@ -173,7 +167,8 @@ class ReportWriter:
         """Store the reports; what became of each (stored, stale, implausible). A vehicle
         is heard by a report stored or ignored, and by one refused for overload (the
         service's lag is not its silence); not by one refused as implausible."""
-        if not self._tasks or self._tasks[0].done() or self._wake is None:
+        writing = self.loops.first()
+        if writing is None or writing.done() or self._wake is None:
             outcomes = await run_in_threadpool(self.write, reports)
         else:
             try:

@@ -573,27 +573,3 @@ class WsSlowDown(BaseModel):
     type: Literal["slow_down"] = "slow_down"
     retry_after_s: float
     detail: str
-
-
-class HealthRead(BaseModel):
-    status: Literal["ok"]
-
-
-class ReadyRead(BaseModel):
-    status: str
-    """ready; or starting, database unreachable, migrations behind (with a 503)."""
-    revision: str | None = None
-    head: str | None = None
-
-
-class ErrorRead(BaseModel):
-    detail: str
-    request_id: str | None = None
-    """Quote it when reporting a server error: the log line carries it too."""
-    field: str | None = None
-    """An idempotency conflict (409): the first field of the body that differs from the
-    stored one (``amount_tokens``, ``toll_tokens of hdv-1``, ...)."""
-    index: int | None = None
-    """A linked batch that failed: the place of the failing transfer (none was applied)."""
-    cause: str | None = None
-    """A linked batch that failed: what failed it (``insufficient_funds``, ...)."""

@@ -24,7 +24,7 @@ from app.security import same_secret
 from app.settings import Settings
 from app.sp import SocialPlanner
 from registry import ID_REGEX, VehicleRecord
-from wire.schemas import ErrorRead
+from wire.service import ErrorRead
 
 
 async def planner_of(request: Request) -> SocialPlanner:

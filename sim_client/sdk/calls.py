@@ -17,7 +17,6 @@ from wire.schemas import (
     CheckpointRead,
     ControllerTickRead,
     CredentialRead,
-    HealthRead,
     ManeuverCreate,
     ManeuverRead,
     Page,
@@ -25,7 +24,6 @@ from wire.schemas import (
     PeriodRead,
     Position,
     PublicKeyRead,
-    ReadyRead,
     ReportAck,
     ReportBatch,
     ReportCreate,
@@ -45,6 +43,7 @@ from wire.schemas import (
     VerifyRead,
     WalletRead,
 )
+from wire.service import HealthRead, ReadyRead
 
 V1 = "/v1"
 

@@ -31,12 +31,10 @@ from wire.schemas import (
     CheckpointRead,
     ControllerTickRead,
     CredentialRead,
-    HealthRead,
     ManeuverRead,
     Page,
     PeriodRead,
     PublicKeyRead,
-    ReadyRead,
     SettlementRead,
     StationType,
     TickRead,
@@ -47,6 +45,7 @@ from wire.schemas import (
     VerifyRead,
     WalletRead,
 )
+from wire.service import HealthRead, ReadyRead
 
 
 class AuditorClient:

@@ -517,8 +517,9 @@ def test_the_solvers_are_warm_before_the_service_says_ready(tmp_path: Path) -> N
             assert status == "ready"
         elif not housekeeping.warm:  # still warming after the answer: it said so
             assert status == "warming up"
-        for task in housekeeping._tasks[:1]:  # noqa: SLF001 - wait for the warm-up only
-            api.portal.call(asyncio.wait_for, asyncio.shield(task), 120)  # type: ignore[union-attr]
+        warm_up = housekeeping.loops.first()  # its first loop is the warm-up
+        assert warm_up is not None and warm_up.get_name() == "housekeeping: _warm_up"
+        api.portal.call(asyncio.wait_for, asyncio.shield(warm_up), 120)  # type: ignore[union-attr]
         assert housekeeping.warm and api.get("/readyz").json()["status"] == "ready"
 
 
