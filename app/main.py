@@ -49,7 +49,8 @@ from app.push import Hub
 from app.relay import CHANNEL, Relay
 from app.reports import ReportWriter
 from app.settings import PLACEHOLDER, Settings, get_settings
-from app.sp import SocialPlanner
+from app.sp import Runtime, SocialPlanner
+from app.sp.maneuvers import Listener
 from app.supervisor import Hooks, Supervisor
 from db import replicas
 from db.engine import make_engine
@@ -57,7 +58,7 @@ from db.schema import current_revision, head_revision, upgrade_to_head
 from ledger.service import Ledger
 from registry import ClockBounds, Registry
 from registry.reports.loop_writes import LoopWrites, SqliteLoopWrites
-from sim.scenario import load_scenario
+from sim.scenario import Scenario, load_scenario
 from wire.service import HealthRead, ReadyRead
 
 log = logging.getLogger("app")
@@ -92,7 +93,12 @@ def _stores(engine: Any, settings: Settings, clock: Callable[[], float]) -> tupl
 
 
 def _replicas(
-    settings: Settings, sp: SocialPlanner, hub: Hub, metrics: Metrics, clock: Callable[[], float]
+    settings: Settings,
+    scenario: Scenario,
+    registry: Registry,
+    hub: Hub,
+    metrics: Metrics,
+    clock: Callable[[], float],
 ) -> tuple[Leases, Relay | None, AgreedClock]:
     """On PostgreSQL, the leases of the wall maneuvers, the push relay between replicas
     and the database's clock read on the lease session; on SQLite (one process) every
@@ -101,29 +107,26 @@ def _replicas(
     if not replicas.is_postgresql(url):
         return SoleLeases(), None, AgreedClock(clock)
     name = replica_name(settings)
-    delta_s = sp.parameters.setup({}).sampling_period_s
+    delta_s = scenario.maneuver.sampling_period_s
     leases = AdvisoryLeases(replicas.LockSession(url), name, delta_s, settings.lease_depose_after_s)
     agreed = AgreedClock(clock, settings.clock_skew_max_s, leases.database_clock_s)
     leases.monotonic = agreed.now  # the deposition's deadlines are the database's clock
     relay = Relay(
         functools.partial(replicas.publish_forever, url, CHANNEL),
         functools.partial(replicas.listen_forever, url, CHANNEL),
-        name, hub, sp.registry, metrics,
-    )  # fmt: skip
-    sp.maneuvers.listeners.append(relay)
+        name,
+        hub,
+        registry,
+        metrics,
+    )
     return leases, relay, agreed
 
 
-async def _wall_clock(
-    settings: Settings, sp: SocialPlanner, hub: Hub, metrics: Metrics, clock: Callable[[], float]
-) -> tuple[WallClock, Relay | None]:
-    """The SP's own clock on the agreed one, read once before any tick or request."""
-    leases, relay, agreed = _replicas(settings, sp, hub, metrics, clock)
+async def _agree(agreed: AgreedClock, metrics: Metrics) -> None:
+    """The agreed clock read once before any tick or request."""
     for _ in range(2):  # the first reading opens the lease session: the second is the good one
         await asyncio.to_thread(agreed.sync)
     metrics.show_clock(agreed.offset_s, agreed.measured_skewed)
-    sp.maneuvers.agreed = agreed
-    return WallClock(sp, settings, metrics, clock, leases, agreed), relay
 
 
 def replica_name(settings: Settings) -> str:
@@ -162,6 +165,38 @@ def _add_state(app: FastAPI, settings: Settings) -> Metrics:
     return metrics
 
 
+async def _start(
+    app: FastAPI, settings: Settings, scenario: Scenario, engine: Any, clock: Callable[[], float]
+) -> None:
+    """The stores on ``engine``, the SP with its runtime (the report writer's hearing, the
+    agreed clock, the pushes) given at construction, and its background parts added to the
+    supervisor in their order and started."""
+    ledger, registry = _stores(engine, settings, clock)
+    metrics: Metrics = app.state.metrics
+    app.state.report_writer = writer = _report_writer(settings, registry, metrics)
+    hub: Hub = app.state.hub
+    hub.bind(asyncio.get_running_loop())
+    leases, relay, agreed = _replicas(settings, scenario, registry, hub, metrics, clock)
+    listeners: list[Listener] = [hub] if relay is None else [hub, relay]
+    runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)
+    app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock, runtime)
+    await _agree(agreed, metrics)  # opens the lease session: after what may refuse to start
+    app.state.head_revision = head_revision(settings.database_url)
+    app.state.housekeeping = chores = Housekeeping(
+        sp, settings, metrics, warm_up=settings.warm_up_on_start
+    )
+    app.state.wall_clock = wall = WallClock(sp, settings, metrics, clock, leases, agreed)
+    app.state.relay = relay
+    parts = app.state.supervisor
+    if relay is not None:
+        parts.add("push relay", relay)
+    parts.add("report writer", writer)
+    parts.add("housekeeping", chores)
+    parts.add("wall clock", wall)
+    parts.add("collector watch", Hooks(metrics.watch_collector, metrics.stop_watching))
+    parts.start()
+
+
 def create_app(settings: Settings | None = None, clock: Callable[[], float] = time.time) -> FastAPI:
     settings = settings or get_settings()
     check_single_worker()
@@ -181,29 +216,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             sqlite_synchronous=settings.sqlite_synchronous.upper(),
         )
         try:
-            ledger, registry = _stores(engine, settings, clock)
-            app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock)
-            app.state.head_revision = head_revision(settings.database_url)
-            app.state.report_writer = writer = _report_writer(settings, registry, app.state.metrics)
-            sp.maneuvers.heard, sp.maneuvers.listened = writer.heard, writer.listened_s
-            metrics: Metrics = app.state.metrics
-            app.state.housekeeping = chores = Housekeeping(
-                sp, settings, metrics, warm_up=settings.warm_up_on_start
-            )
-            hub: Hub = app.state.hub
-            hub.bind(asyncio.get_running_loop())
-            sp.maneuvers.listeners.append(hub)
-            wall, relay = await _wall_clock(settings, sp, hub, metrics, clock)
-            app.state.wall_clock = wall
-            app.state.relay = relay
-            parts = app.state.supervisor
-            if relay is not None:
-                parts.add("push relay", relay)
-            parts.add("report writer", writer)
-            parts.add("housekeeping", chores)
-            parts.add("wall clock", wall)
-            parts.add("collector watch", Hooks(metrics.watch_collector, metrics.stop_watching))
-            parts.start()
+            await _start(app, settings, scenario, engine, clock)
             yield
         finally:  # also when the start fails half way (a bad signing key)
             await app.state.supervisor.stop()

@@ -18,7 +18,7 @@ from app.settings import Settings
 from app.sp.accounts import Accounts
 from app.sp.audit import Audit, signing_key_of
 from app.sp.credentials import Credentials, IssuedCredential
-from app.sp.maneuvers import Maneuvers
+from app.sp.maneuvers import Maneuvers, Runtime
 from app.sp.observers import Standing
 from app.sp.parameters import Parameters
 from app.sp.views import Views
@@ -35,12 +35,13 @@ class SocialPlanner:
         scenario: Scenario,
         settings: Settings | None = None,
         clock: Callable[[], float] = time.time,
+        runtime: Runtime | None = None,
     ) -> None:
         settings = settings or Settings()
         self.ledger, self.registry, self.settings = ledger, registry, settings
         self.parameters = Parameters(scenario, registry)
         self.credentials = Credentials(ledger, registry, clock)
-        self.maneuvers = Maneuvers(ledger, registry, self.parameters, settings, clock)
+        self.maneuvers = Maneuvers(ledger, registry, self.parameters, settings, clock, runtime)
         self.accounts = Accounts(ledger, registry, self.parameters, self.maneuvers)
         self.views = Views(ledger, registry, self.parameters)
         self.observers = Standing(registry, self.maneuvers.verdicts)
@@ -48,4 +49,4 @@ class SocialPlanner:
         self.audit = Audit(ledger, signing_key_of(None if key is None else key.get_secret_value()))
 
 
-__all__ = ["IssuedCredential", "SocialPlanner"]
+__all__ = ["IssuedCredential", "Runtime", "SocialPlanner"]

@@ -13,7 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from app.agreed_clock import AgreedClock, wall_start
@@ -75,6 +75,24 @@ class Listener(Protocol):
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None: ...
 
 
+@dataclass(frozen=True)
+class Runtime:
+    """What the maneuvers' flows take from the service's runtime (the defaults: one
+    process on its own clock that has heard nobody and tells nobody)."""
+
+    heard: Mapping[str, float] = field(default_factory=dict)
+    """The latest report time of each vehicle as received (``app.reports``), stored or
+    refused for overload: a vehicle heard is not lost, only predicted."""
+    listened: Callable[[], float] = lambda: math.inf
+    """The road time up to which this process has been reading its streams: a silence
+    while its event loop stalled is the SP's, not the vehicles'."""
+    agreed: AgreedClock | None = None
+    """The clock the replicas agree on (``app.agreed_clock``): t_0 is on it (default: this
+    process's own)."""
+    listeners: Sequence[Listener] = ()
+    """Told of every stored tick and every maneuver that ends early (the push, the relay)."""
+
+
 class Maneuvers:
     def __init__(
         self,
@@ -83,7 +101,9 @@ class Maneuvers:
         parameters: Parameters,
         settings: Settings,
         clock: Callable[[], float] = time.time,
+        runtime: Runtime | None = None,
     ) -> None:
+        runtime = runtime or Runtime()
         self.ledger, self.registry, self.parameters = ledger, registry, parameters
         self.settings, self.clock = settings, clock
         self.measurer = Measurer(registry, settings)
@@ -94,18 +114,12 @@ class Maneuvers:
             2 * settings.vehicle_requests_per_s,
             "lane-change and tick requests",
         )
-        self.listeners: list[Listener] = []
+        self.listeners: list[Listener] = list(runtime.listeners)
         self._assessed: dict[str, int] = {}
         """The last tick of each maneuver this process assessed (or found nothing to
         assess in): the next tick need not ask the ledger whether a crash lost it."""
-        self.heard: Mapping[str, float] = {}
-        """The latest report time of each vehicle as received (``app.reports``), stored
-        or refused for overload: a vehicle heard is not lost, only predicted."""
-        self.listened: Callable[[], float] = lambda: math.inf
-        """The road time up to which this process has been reading its streams: a
-        silence while its event loop stalled is the SP's, not the vehicles'."""
-        self.agreed = AgreedClock(clock)
-        """The clock the replicas agree on (``app.agreed_clock``): t_0 is on it."""
+        self.heard, self.listened = runtime.heard, runtime.listened
+        self.agreed = runtime.agreed or AgreedClock(clock)
         self._held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
