@@ -1,0 +1,313 @@
+"""Each human driver's response to the costs, learned from its own past (paper Sec. II:
+"an opportunity for appropriate Machine Learning (ML) methods to learn its exact form for
+each agent i"; the conclusion's "learning human reactions from past data").
+
+The paper assumes P_i(k+1) = p(w_q q_i + w_c C(k) + w_i c_i(k)) with q_i and the weights
+given. Here the SP holds, per driver, a Bayesian logistic regression of the compliance it
+measured on the costs it had shown:
+
+    P_i(C, c) = sigma(theta_0 + theta_c C + theta_i c),   theta ~ N(m, S)
+
+theta_0 is the driver's proclivity (on the logit scale), theta_c and theta_i its
+sensitivity to the global and the individual cost. The evidence of one tick is the pair
+(C(k), c_i(k)) in force over [t_{k-1}, t_k) and the compliance M_i(k) measured at t_k
+(eq. 18, or Remark 1's 0/1); a fractional M_i enters the Bernoulli likelihood as a
+fractional outcome. The posterior is kept Gaussian by a Laplace approximation: after each
+maneuver, the MAP of (last posterior) x (the maneuver's ticks) by Newton's method, and the
+inverse Hessian there (assumed-density filtering, one step per maneuver).
+
+It starts from the operator's prior: the logistic curve through the paper's P at zero
+costs and at unit costs (``ResponsePrior.mean``), with a spread the operator chooses.
+
+>>> prior = ResponsePrior(proclivity=0.3, w_q=1.0, w_c=0.5, w_i=0.5)
+>>> model = ResponseModel.from_prior(prior)
+>>> round(model.probability(0.0, 0.0), 2)  # eq. 5 says 0.3; the prior's spread widens it
+0.35
+>>> never = Evidence((0.5,) * 40, tuple(0.1 * k for k in range(40)), (0.0,) * 40)
+>>> model.update(never).probability(0.5, 3.0) < model.probability(0.5, 3.0)
+True
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+PRIOR_CLAMP = 0.02
+"""CHOSEN: the paper's P is clipped to [0, 1]; the logistic prior passes through it at zero
+and unit costs after clamping to [PRIOR_CLAMP, 1 - PRIOR_CLAMP] (a logit is finite)."""
+MAX_NEWTON_STEPS = 50
+"""At most this many Newton steps per update (the log posterior is strictly concave: a
+handful suffice)."""
+NEWTON_TOL = 1e-10
+"""Newton stops when the step's largest component is below this."""
+MAX_TICKS_PER_UPDATE = 10_000
+"""The evidence of one update, at most (a maneuver has T / Delta ticks; T = 4 s, Delta =
+0.1 s in the paper)."""
+
+
+def sigmoid(z: FloatArray) -> FloatArray:
+    out: FloatArray = np.exp(-np.logaddexp(0.0, -z))
+    return out
+
+
+def logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def _check_unit(name: str, value: float) -> None:
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise ValueError(f"{name} must lie in [0, 1], got {value}")
+
+
+@dataclass(frozen=True)
+class ResponsePrior:
+    """What the operator believes of a driver before any evidence: today's q_i and the
+    scenario's weights (eq. 5), and how sure it is of them."""
+
+    proclivity: float
+    """q_i in [0, 1]."""
+    w_q: float
+    w_c: float
+    w_i: float
+    sd_proclivity: float = 1.5
+    """CHOSEN: standard deviation of theta_0 (logit scale)."""
+    sd_sensitivity: float = 1.5
+    """CHOSEN: standard deviation of theta_c and theta_i (logit per unit cost)."""
+
+    def __post_init__(self) -> None:
+        for name in ("proclivity", "w_q", "w_c", "w_i"):
+            _check_unit(name, getattr(self, name))
+        for name in ("sd_proclivity", "sd_sensitivity"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value}")
+
+    def paper_probability(self, global_cost: float, individual_cost: float) -> float:
+        """Eq. 5 with the prior's values: p(w_q q + w_c C + w_i c)."""
+        x = self.w_q * self.proclivity + self.w_c * global_cost + self.w_i * individual_cost
+        return min(1.0, max(0.0, x))
+
+    def mean(self) -> FloatArray:
+        """theta of the logistic curve through eq. 5 (clamped) at (C, c) = (0, 0), (1, 0)
+        and (0, 1)."""
+        at = self._clamped_logit
+        zero = at(0.0, 0.0)
+        return np.array([zero, at(1.0, 0.0) - zero, at(0.0, 1.0) - zero], dtype=float)
+
+    def covariance(self) -> FloatArray:
+        sd = np.array([self.sd_proclivity, self.sd_sensitivity, self.sd_sensitivity])
+        cov: FloatArray = np.diag(sd**2)
+        return cov
+
+    def _clamped_logit(self, global_cost: float, individual_cost: float) -> float:
+        p = self.paper_probability(global_cost, individual_cost)
+        return logit(min(1.0 - PRIOR_CLAMP, max(PRIOR_CLAMP, p)))
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """One maneuver's evidence on one driver: per tick, the costs in force C(k), c_i(k)
+    and the compliance M_i(k) measured after them."""
+
+    global_cost: tuple[float, ...]
+    individual_cost: tuple[float, ...]
+    compliance: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.compliance)
+        if len(self.global_cost) != n or len(self.individual_cost) != n:
+            raise ValueError("every tick needs C(k), c_i(k) and M_i(k)")
+        if n > MAX_TICKS_PER_UPDATE:
+            raise ValueError(f"at most {MAX_TICKS_PER_UPDATE} ticks per update, got {n}")
+        for value in (*self.global_cost, *self.individual_cost):
+            if not math.isfinite(value):
+                raise ValueError("costs must be finite numbers")
+        for m in self.compliance:
+            _check_unit("a measured compliance M_i", m)
+
+    @property
+    def ticks(self) -> int:
+        return len(self.compliance)
+
+    def design(self) -> FloatArray:
+        """The features [1, C(k), c_i(k)], one row per tick."""
+        ones = np.ones(self.ticks)
+        x: FloatArray = np.column_stack([ones, self.global_cost, self.individual_cost])
+        return x.astype(float)
+
+
+@dataclass(frozen=True)
+class StubbornRule:
+    """When the posterior says a driver does not respond to the costs."""
+
+    respond_level: float = 0.5
+    """CHOSEN: a driver that responds complies at least this often under high costs."""
+    confidence: float = 0.9
+    """CHOSEN: the posterior probability that it complies less than ``respond_level`` at
+    the highest costs it was shown, above which it is stubborn."""
+    prior_level: float = 0.9
+    """CHOSEN: the costs shown count as high when the operator's prior expected at least
+    this compliance under them (a driver never pressed is never called stubborn)."""
+    min_maneuvers: int = 3
+    """CHOSEN: no verdict before this many maneuvers."""
+
+    def __post_init__(self) -> None:
+        for name in ("respond_level", "confidence", "prior_level"):
+            value = getattr(self, name)
+            if not 0.0 < value < 1.0:
+                raise ValueError(f"{name} must lie in (0, 1), got {value}")
+        if self.min_maneuvers < 1:
+            raise ValueError("min_maneuvers must be at least 1")
+
+
+@dataclass(frozen=True)
+class ResponseModel:
+    """One driver's posterior N(mean, covariance) over theta = (theta_0, theta_c, theta_i)
+    and the evidence it rests on."""
+
+    mean: tuple[float, float, float]
+    covariance: tuple[tuple[float, float, float], ...]
+    maneuvers: int = 0
+    ticks: int = 0
+    compliance_sum: float = 0.0
+    """Sum of the M_i seen (the evidence's observed compliance rate is this / ticks)."""
+    highest_costs: tuple[float, float] = (0.0, 0.0)
+    """The largest C(k) and c_i(k) the driver was shown (each on its own)."""
+    converged: bool = True
+    """False when the last update's Newton solve hit its step limit."""
+
+    @classmethod
+    def from_prior(cls, prior: ResponsePrior) -> ResponseModel:
+        return cls.of(prior.mean(), prior.covariance())
+
+    @classmethod
+    def of(cls, mean: FloatArray, covariance: FloatArray, **fields: object) -> ResponseModel:
+        m = tuple(float(v) for v in mean)
+        s = tuple(tuple(float(v) for v in row) for row in covariance)
+        assert len(m) == 3 and len(s) == 3 and all(len(row) == 3 for row in s)
+        return cls(m, s, **fields)  # type: ignore[arg-type]
+
+    def mean_array(self) -> FloatArray:
+        return np.array(self.mean, dtype=float)
+
+    def covariance_array(self) -> FloatArray:
+        return np.array(self.covariance, dtype=float)
+
+    def logit_moments(self, global_cost: float, individual_cost: float) -> tuple[float, float]:
+        """Mean and standard deviation of theta . [1, C, c] under the posterior."""
+        x = np.array([1.0, global_cost, individual_cost])
+        mean = float(self.mean_array() @ x)
+        var = float(x @ self.covariance_array() @ x)
+        return mean, math.sqrt(max(var, 0.0))
+
+    def probability(self, global_cost: float, individual_cost: float) -> float:
+        """The predicted compliance: the posterior mean of sigma(theta . x), by the probit
+        approximation sigma(mu / sqrt(1 + pi s^2 / 8)) (MacKay 1992)."""
+        mu, sd = self.logit_moments(global_cost, individual_cost)
+        return float(sigmoid(np.array(mu / math.sqrt(1.0 + math.pi * sd * sd / 8.0))))
+
+    def observed_rate(self) -> float | None:
+        return None if self.ticks == 0 else self.compliance_sum / self.ticks
+
+    def update(self, evidence: Evidence, tick_weight: float = 1.0) -> ResponseModel:
+        """The posterior after one more maneuver (Laplace). No ticks: unchanged but for
+        the count of maneuvers."""
+        if not 0.0 < tick_weight <= 1.0:
+            raise ValueError("tick_weight must lie in (0, 1]")
+        if evidence.ticks == 0:
+            return self._next(self.mean_array(), self.covariance_array(), evidence, True)
+        x, y = evidence.design(), np.array(evidence.compliance, dtype=float)
+        mean, covariance, converged = laplace_update(
+            self.mean_array(), self.covariance_array(), x, y, tick_weight
+        )
+        return self._next(mean, covariance, evidence, converged)
+
+    def _next(
+        self, mean: FloatArray, covariance: FloatArray, evidence: Evidence, converged: bool
+    ) -> ResponseModel:
+        highest = self.highest_costs
+        if evidence.ticks:
+            highest = (
+                max(highest[0], max(evidence.global_cost)),
+                max(highest[1], max(evidence.individual_cost)),
+            )
+        return ResponseModel.of(
+            mean,
+            covariance,
+            maneuvers=self.maneuvers + 1,
+            ticks=self.ticks + evidence.ticks,
+            compliance_sum=self.compliance_sum + float(sum(evidence.compliance)),
+            highest_costs=highest,
+            converged=converged,
+        )
+
+    def stubborn(self, prior: ResponsePrior, rule: StubbornRule) -> bool:
+        """Does the posterior say the driver does not respond to the costs? At the highest
+        costs it was shown, which the prior expected to move it, it most likely complies
+        less than ``rule.respond_level``."""
+        if self.maneuvers < rule.min_maneuvers:
+            return False
+        high_c, high_i = self.highest_costs
+        if prior.paper_probability(high_c, high_i) < rule.prior_level:
+            return False
+        return self.chance_below(high_c, high_i, rule.respond_level) >= rule.confidence
+
+    def chance_below(self, global_cost: float, individual_cost: float, level: float) -> float:
+        """Posterior probability that sigma(theta . x) < level."""
+        mu, sd = self.logit_moments(global_cost, individual_cost)
+        threshold = logit(level)
+        if sd == 0.0:
+            return 1.0 if mu < threshold else 0.0
+        return 0.5 * (1.0 + math.erf((threshold - mu) / (sd * math.sqrt(2.0))))
+
+
+def laplace_update(
+    prior_mean: FloatArray,
+    prior_covariance: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    weight: float = 1.0,
+) -> tuple[FloatArray, FloatArray, bool]:
+    """MAP of N(theta; m, S) x prod_k Bern(y_k; sigma(theta . x_k))^weight by damped
+    Newton, and the inverse of the negative Hessian there (the Laplace covariance).
+    Returns (mean, covariance, converged)."""
+    precision = np.linalg.inv(prior_covariance)
+    theta = prior_mean.copy()
+
+    def objective(t: FloatArray) -> float:
+        z = x @ t
+        loglik = weight * float(
+            np.sum(y * -np.logaddexp(0.0, -z) + (1 - y) * -np.logaddexp(0.0, z))
+        )
+        d = t - prior_mean
+        return loglik - 0.5 * float(d @ precision @ d)
+
+    converged = False
+    value = objective(theta)
+    for _ in range(MAX_NEWTON_STEPS):
+        p = sigmoid(x @ theta)
+        gradient = weight * x.T @ (y - p) - precision @ (theta - prior_mean)
+        hessian = weight * (x.T * (p * (1 - p))) @ x + precision
+        step = np.linalg.solve(hessian, gradient)
+        scale = 1.0
+        while scale > 1e-6:  # the log posterior is concave: halving finds an ascent
+            candidate = theta + scale * step
+            new_value = objective(candidate)
+            if new_value >= value - 1e-12:
+                break
+            scale /= 2
+        theta, value = candidate, new_value
+        if float(np.max(np.abs(scale * step))) < NEWTON_TOL:
+            converged = True
+            break
+    p = sigmoid(x @ theta)
+    hessian = weight * (x.T * (p * (1 - p))) @ x + precision
+    covariance: FloatArray = np.linalg.inv(hessian)
+    covariance = 0.5 * (covariance + covariance.T)
+    return theta, covariance, converged
