@@ -17,12 +17,17 @@ maneuver, the MAP of (last posterior) x (the maneuver's ticks) by Newton's metho
 inverse Hessian there (assumed-density filtering, one step per maneuver).
 
 It starts from the operator's prior: the logistic curve through the paper's P at zero
-costs and at unit costs (``ResponsePrior.mean``), with a spread the operator chooses.
+costs and at unit costs (``ResponsePrior.mean``), with a spread the operator chooses. Its
+prediction averages that curve with eq. 5 as the operator gave it, weighed by how well
+each predicted the driver so far (``ResponseModel``): learning does not make a right prior
+worse.
 
 >>> prior = ResponsePrior(proclivity=0.3, w_q=1.0, w_c=0.5, w_i=0.5)
 >>> model = ResponseModel.from_prior(prior)
->>> round(model.probability(0.0, 0.0), 2)  # eq. 5 says 0.3; the prior's spread widens it
+>>> round(model.learned_probability(0.0, 0.0), 2)  # eq. 5 says 0.3; the spread widens it
 0.35
+>>> model.prior_weight  # eq. 5 as given and the learned curve, even odds at the start
+0.5
 >>> never = Evidence((0.5,) * 40, tuple(0.1 * k for k in range(40)), (0.0,) * 40)
 >>> model.update(never).probability(0.5, 3.0) < model.probability(0.5, 3.0)
 True
@@ -41,6 +46,11 @@ FloatArray = npt.NDArray[np.float64]
 PRIOR_CLAMP = 0.02
 """CHOSEN: the paper's P is clipped to [0, 1]; the logistic prior passes through it at zero
 and unit costs after clamping to [PRIOR_CLAMP, 1 - PRIOR_CLAMP] (a logit is finite)."""
+PAPER_CLAMP = 1e-3
+"""CHOSEN: eq. 5 predicts exactly 0 or 1 where it clips; as one of the models averaged it
+is kept in [PAPER_CLAMP, 1 - PAPER_CLAMP] (one surprise must not give it -inf evidence)."""
+MAX_LOG_ODDS = 50.0
+"""The log odds of the two models are kept within +-MAX_LOG_ODDS (weights of 1e-22)."""
 MAX_NEWTON_STEPS = 50
 """At most this many Newton steps per update (the log posterior is strictly concave: a
 handful suffice)."""
@@ -146,8 +156,9 @@ class Evidence:
 class StubbornRule:
     """When the posterior says a driver does not respond to the costs."""
 
-    respond_level: float = 0.5
-    """CHOSEN: a driver that responds complies at least this often under high costs."""
+    respond_level: float = 0.7
+    """CHOSEN: a driver that responds complies at least this often under costs the prior
+    expected to make it comply (``prior_level``)."""
     confidence: float = 0.9
     """CHOSEN: the posterior probability that it complies less than ``respond_level`` at
     the highest costs it was shown, above which it is stubborn."""
@@ -168,9 +179,17 @@ class StubbornRule:
 
 @dataclass(frozen=True)
 class ResponseModel:
-    """One driver's posterior N(mean, covariance) over theta = (theta_0, theta_c, theta_i)
-    and the evidence it rests on."""
+    """One driver's posterior N(mean, covariance) over theta = (theta_0, theta_c, theta_i),
+    the operator's prior it started from, and the evidence it rests on.
 
+    Its prediction averages two models by their evidence (Bayesian model averaging): the
+    operator's eq. 5 as given, and the learned curve. ``log_odds_prior`` is the log of
+    their posterior odds, prior odds 1:1 plus the sum over the maneuvers seen of each
+    model's log likelihood of the ticks it predicted before it saw them (the prequential
+    evidence). Where eq. 5 with the operator's values is the truth, the average comes back
+    to it; where it is wrong, the learned curve takes over."""
+
+    prior: ResponsePrior
     mean: tuple[float, float, float]
     covariance: tuple[tuple[float, float, float], ...]
     maneuvers: int = 0
@@ -178,26 +197,36 @@ class ResponseModel:
     compliance_sum: float = 0.0
     """Sum of the M_i seen (the evidence's observed compliance rate is this / ticks)."""
     highest_costs: tuple[float, float] = (0.0, 0.0)
-    """The largest C(k) and c_i(k) the driver was shown (each on its own)."""
+    """(C(k), c_i(k)) of the tick that pressed the driver hardest: the largest C + c_i
+    shown (a point the evidence holds, never a corner it does not)."""
+    log_odds_prior: float = 0.0
+    """log P(eq. 5 as given | evidence) - log P(learned curve | evidence)."""
     converged: bool = True
     """False when the last update's Newton solve hit its step limit."""
 
     @classmethod
     def from_prior(cls, prior: ResponsePrior) -> ResponseModel:
-        return cls.of(prior.mean(), prior.covariance())
+        return cls.of(prior, prior.mean(), prior.covariance())
 
     @classmethod
-    def of(cls, mean: FloatArray, covariance: FloatArray, **fields: object) -> ResponseModel:
+    def of(
+        cls, prior: ResponsePrior, mean: FloatArray, covariance: FloatArray, **fields: object
+    ) -> ResponseModel:
         m = tuple(float(v) for v in mean)
         s = tuple(tuple(float(v) for v in row) for row in covariance)
         assert len(m) == 3 and len(s) == 3 and all(len(row) == 3 for row in s)
-        return cls(m, s, **fields)  # type: ignore[arg-type]
+        return cls(prior, m, s, **fields)  # type: ignore[arg-type]
 
     def mean_array(self) -> FloatArray:
         return np.array(self.mean, dtype=float)
 
     def covariance_array(self) -> FloatArray:
         return np.array(self.covariance, dtype=float)
+
+    @property
+    def prior_weight(self) -> float:
+        """The posterior probability of eq. 5 with the operator's values."""
+        return float(sigmoid(np.array(self.log_odds_prior)))
 
     def logit_moments(self, global_cost: float, individual_cost: float) -> tuple[float, float]:
         """Mean and standard deviation of theta . [1, C, c] under the posterior."""
@@ -206,11 +235,22 @@ class ResponseModel:
         var = float(x @ self.covariance_array() @ x)
         return mean, math.sqrt(max(var, 0.0))
 
-    def probability(self, global_cost: float, individual_cost: float) -> float:
-        """The predicted compliance: the posterior mean of sigma(theta . x), by the probit
-        approximation sigma(mu / sqrt(1 + pi s^2 / 8)) (MacKay 1992)."""
+    def learned_probability(self, global_cost: float, individual_cost: float) -> float:
+        """The learned curve's prediction: the posterior mean of sigma(theta . x), by the
+        probit approximation sigma(mu / sqrt(1 + pi s^2 / 8)) (MacKay 1992)."""
         mu, sd = self.logit_moments(global_cost, individual_cost)
         return float(sigmoid(np.array(mu / math.sqrt(1.0 + math.pi * sd * sd / 8.0))))
+
+    def paper_probability(self, global_cost: float, individual_cost: float) -> float:
+        """Eq. 5 with the operator's values, kept off 0 and 1 by PAPER_CLAMP."""
+        p = self.prior.paper_probability(global_cost, individual_cost)
+        return min(1.0 - PAPER_CLAMP, max(PAPER_CLAMP, p))
+
+    def probability(self, global_cost: float, individual_cost: float) -> float:
+        """The predicted compliance under these costs (the two models averaged)."""
+        w = self.prior_weight
+        paper = self.paper_probability(global_cost, individual_cost)
+        return w * paper + (1.0 - w) * self.learned_probability(global_cost, individual_cost)
 
     def observed_rate(self) -> float | None:
         return None if self.ticks == 0 else self.compliance_sum / self.ticks
@@ -221,50 +261,73 @@ class ResponseModel:
         if not 0.0 < tick_weight <= 1.0:
             raise ValueError("tick_weight must lie in (0, 1]")
         if evidence.ticks == 0:
-            return self._next(self.mean_array(), self.covariance_array(), evidence, True)
+            return self._next(self.mean_array(), self.covariance_array(), evidence, 0.0, True)
         x, y = evidence.design(), np.array(evidence.compliance, dtype=float)
+        ticks = list(zip(evidence.global_cost, evidence.individual_cost, strict=True))
+        paper = np.array([self.paper_probability(c, i) for c, i in ticks])
+        learned = np.array([self.learned_probability(c, i) for c, i in ticks])
+        gain = tick_weight * (_log_likelihood(paper, y) - _log_likelihood(learned, y))
         mean, covariance, converged = laplace_update(
             self.mean_array(), self.covariance_array(), x, y, tick_weight
         )
-        return self._next(mean, covariance, evidence, converged)
+        return self._next(mean, covariance, evidence, gain, converged)
 
     def _next(
-        self, mean: FloatArray, covariance: FloatArray, evidence: Evidence, converged: bool
+        self,
+        mean: FloatArray,
+        covariance: FloatArray,
+        evidence: Evidence,
+        gain: float,
+        converged: bool,
     ) -> ResponseModel:
-        highest = self.highest_costs
-        if evidence.ticks:
-            highest = (
-                max(highest[0], max(evidence.global_cost)),
-                max(highest[1], max(evidence.individual_cost)),
-            )
+        odds = min(MAX_LOG_ODDS, max(-MAX_LOG_ODDS, self.log_odds_prior + gain))
         return ResponseModel.of(
+            self.prior,
             mean,
             covariance,
             maneuvers=self.maneuvers + 1,
             ticks=self.ticks + evidence.ticks,
             compliance_sum=self.compliance_sum + float(sum(evidence.compliance)),
-            highest_costs=highest,
+            highest_costs=_hardest_press(self.highest_costs, evidence),
+            log_odds_prior=odds,
             converged=converged,
         )
 
-    def stubborn(self, prior: ResponsePrior, rule: StubbornRule) -> bool:
-        """Does the posterior say the driver does not respond to the costs? At the highest
-        costs it was shown, which the prior expected to move it, it most likely complies
-        less than ``rule.respond_level``."""
+    def stubborn(self, rule: StubbornRule) -> bool:
+        """Does the posterior say the driver does not respond to the costs? At the costs
+        that pressed it hardest, under which the operator's prior expected it to comply,
+        it most likely complies less than ``rule.respond_level``."""
         if self.maneuvers < rule.min_maneuvers:
             return False
         high_c, high_i = self.highest_costs
-        if prior.paper_probability(high_c, high_i) < rule.prior_level:
+        if self.prior.paper_probability(high_c, high_i) < rule.prior_level:
             return False
         return self.chance_below(high_c, high_i, rule.respond_level) >= rule.confidence
 
     def chance_below(self, global_cost: float, individual_cost: float, level: float) -> float:
-        """Posterior probability that sigma(theta . x) < level."""
+        """Posterior probability that the driver complies less than ``level`` under these
+        costs (the two models averaged)."""
+        w = self.prior_weight
+        paper = 1.0 if self.prior.paper_probability(global_cost, individual_cost) < level else 0.0
         mu, sd = self.logit_moments(global_cost, individual_cost)
         threshold = logit(level)
         if sd == 0.0:
-            return 1.0 if mu < threshold else 0.0
-        return 0.5 * (1.0 + math.erf((threshold - mu) / (sd * math.sqrt(2.0))))
+            learned = 1.0 if mu < threshold else 0.0
+        else:
+            learned = 0.5 * (1.0 + math.erf((threshold - mu) / (sd * math.sqrt(2.0))))
+        return w * paper + (1.0 - w) * learned
+
+
+def _log_likelihood(p: FloatArray, y: FloatArray) -> float:
+    return float(np.sum(y * np.log(p) + (1.0 - y) * np.log(1.0 - p)))
+
+
+def _hardest_press(highest: tuple[float, float], evidence: Evidence) -> tuple[float, float]:
+    best = highest
+    for pair in zip(evidence.global_cost, evidence.individual_cost, strict=True):
+        if pair[0] + pair[1] > best[0] + best[1]:
+            best = (float(pair[0]), float(pair[1]))
+    return best
 
 
 def laplace_update(
@@ -273,15 +336,17 @@ def laplace_update(
     x: FloatArray,
     y: FloatArray,
     weight: float = 1.0,
+    offset: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, bool]:
     """MAP of N(theta; m, S) x prod_k Bern(y_k; sigma(theta . x_k))^weight by damped
     Newton, and the inverse of the negative Hessian there (the Laplace covariance).
     Returns (mean, covariance, converged)."""
     precision = np.linalg.inv(prior_covariance)
     theta = prior_mean.copy()
+    base = np.zeros(len(y)) if offset is None else offset
 
     def objective(t: FloatArray) -> float:
-        z = x @ t
+        z = x @ t + base
         loglik = weight * float(
             np.sum(y * -np.logaddexp(0.0, -z) + (1 - y) * -np.logaddexp(0.0, z))
         )
@@ -291,7 +356,7 @@ def laplace_update(
     converged = False
     value = objective(theta)
     for _ in range(MAX_NEWTON_STEPS):
-        p = sigmoid(x @ theta)
+        p = sigmoid(x @ theta + base)
         gradient = weight * x.T @ (y - p) - precision @ (theta - prior_mean)
         hessian = weight * (x.T * (p * (1 - p))) @ x + precision
         step = np.linalg.solve(hessian, gradient)
@@ -306,7 +371,7 @@ def laplace_update(
         if float(np.max(np.abs(scale * step))) < NEWTON_TOL:
             converged = True
             break
-    p = sigmoid(x @ theta)
+    p = sigmoid(x @ theta + base)
     hessian = weight * (x.T * (p * (1 - p))) @ x + precision
     covariance: FloatArray = np.linalg.inv(hessian)
     covariance = 0.5 * (covariance + covariance.T)

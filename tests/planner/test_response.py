@@ -151,11 +151,11 @@ def test_a_stubborn_driver_is_flagged_and_a_responsive_one_is_not() -> None:
     rule = StubbornRule()
     stubborn = _rising_costs_driver(0.0, 0.05, 10, seed=1)
     responsive = _rising_costs_driver(0.3, 0.5, 10, seed=1)
-    assert stubborn.stubborn(PAPER_PRIOR, rule)
-    assert not responsive.stubborn(PAPER_PRIOR, rule)
+    assert stubborn.stubborn(rule)
+    assert not responsive.stubborn(rule)
     # no verdict before min_maneuvers
     early = _rising_costs_driver(0.0, 0.05, 2, seed=1)
-    assert not early.stubborn(PAPER_PRIOR, rule)
+    assert not early.stubborn(rule)
 
 
 def test_a_driver_never_pressed_is_not_called_stubborn() -> None:
@@ -163,4 +163,21 @@ def test_a_driver_never_pressed_is_not_called_stubborn() -> None:
     for _ in range(5):
         model = model.update(Evidence((0.0,) * 30, (0.0,) * 30, (0.0,) * 30))
     assert model.chance_below(0.0, 0.0, 0.5) > 0.9  # it does not comply ...
-    assert not model.stubborn(PAPER_PRIOR, StubbornRule())  # ... but was never pressed
+    assert not model.stubborn(StubbornRule())  # ... but was never pressed
+
+
+def test_the_evidence_weighs_eq5_as_given_against_the_learned_curve() -> None:
+    """A driver that is eq. 5 with the operator's values brings the average back to eq. 5;
+    one that is not hands it to the learned curve."""
+    rng = np.random.default_rng(2)
+    right = ResponseModel.from_prior(PAPER_PRIOR)
+    wrong = ResponseModel.from_prior(ResponsePrior(proclivity=0.9, w_q=1.0, w_c=0.5, w_i=0.5))
+    for _ in range(10):
+        c = rng.uniform(0.0, 1.0, 40)
+        p = np.clip(0.3 + 0.5 * c, 0, 1)
+        m = (rng.random(40) < p).astype(float)
+        e = Evidence(tuple(np.zeros(40)), tuple(c), tuple(m))
+        right, wrong = right.update(e), wrong.update(e)
+    assert right.prior_weight > 0.75  # a logistic fits [0.3, 0.8] nearly as well
+    assert wrong.prior_weight < 1e-6
+    assert wrong.probability(0.0, 0.0) == pytest.approx(wrong.learned_probability(0.0, 0.0))
