@@ -36,7 +36,9 @@ True
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -46,6 +48,8 @@ FloatArray = npt.NDArray[np.float64]
 PRIOR_CLAMP = 0.02
 """CHOSEN: the paper's P is clipped to [0, 1]; the logistic prior passes through it at zero
 and unit costs after clamping to [PRIOR_CLAMP, 1 - PRIOR_CLAMP] (a logit is finite)."""
+MODEL_FORMAT = 1
+"""The version of ``ResponseModel.as_dict``'s layout."""
 PAPER_CLAMP = 1e-3
 """CHOSEN: eq. 5 predicts exactly 0 or 1 where it clips; as one of the models averaged it
 is kept in [PAPER_CLAMP, 1 - PAPER_CLAMP] (one surprise must not give it -inf evidence)."""
@@ -216,6 +220,38 @@ class ResponseModel:
         s = tuple(tuple(float(v) for v in row) for row in covariance)
         assert len(m) == 3 and len(s) == 3 and all(len(row) == 3 for row in s)
         return cls(prior, m, s, **fields)  # type: ignore[arg-type]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain values (JSON): the prior, the posterior, the counts."""
+        return {
+            "version": MODEL_FORMAT,
+            "prior": asdict(self.prior),
+            "mean": list(self.mean),
+            "covariance": [list(row) for row in self.covariance],
+            "maneuvers": self.maneuvers,
+            "ticks": self.ticks,
+            "compliance_sum": self.compliance_sum,
+            "highest_costs": list(self.highest_costs),
+            "log_odds_prior": self.log_odds_prior,
+            "converged": self.converged,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ResponseModel:
+        if data.get("version") != MODEL_FORMAT:
+            raise ValueError(f"unknown response model format {data.get('version')!r}")
+        c, i = data["highest_costs"]
+        return cls.of(
+            ResponsePrior(**data["prior"]),
+            np.array(data["mean"], dtype=float),
+            np.array(data["covariance"], dtype=float),
+            maneuvers=int(data["maneuvers"]),
+            ticks=int(data["ticks"]),
+            compliance_sum=float(data["compliance_sum"]),
+            highest_costs=(float(c), float(i)),
+            log_odds_prior=float(data["log_odds_prior"]),
+            converged=bool(data["converged"]),
+        )
 
     def mean_array(self) -> FloatArray:
         return np.array(self.mean, dtype=float)

@@ -8,7 +8,9 @@
   version for optimistic concurrency between SP processes) and its append-only ticks;
 - ``config``: the operator's parameter overrides, versioned;
 - ``observers``: how often each observer (a CAV, a roadside unit) agreed with the others,
-  and whether its observations still count.
+  and whether its observations still count;
+- ``responses``: each human driver's learned response to the costs and the evidence of
+  every maneuver behind it.
 
 Each domain has its rows (``models``), its typed records (``records``) and its queries
 (``service``), over ``db``'s engine and transactions. Tokens live in ``ledger``.
@@ -39,6 +41,8 @@ from registry.reports.records import (
     StateReport,
 )
 from registry.reports.service import Around, ReportStore
+from registry.responses.records import DriverModelRecord, EvidenceRecord, Learned
+from registry.responses.service import ResponseStore
 from registry.vehicles.records import STATION_TYPES, VehicleRecord
 from registry.vehicles.service import Station, VehicleStore
 
@@ -59,6 +63,7 @@ class Registry:
         self.maneuvers = ManeuverStore(engine, clock)
         self.config = ConfigStore(engine, clock)
         self.observers = ObserverStore(engine, clock)
+        self.responses = ResponseStore(engine, clock)
 
     def create_schema(self) -> None:
         """Create the registry's tables (embedded use and tests; production runs
@@ -73,6 +78,9 @@ __all__ = [
     "MAX_BATCH_REPORTS",
     "MAX_OBSERVATIONS",
     "ClockBounds",
+    "DriverModelRecord",
+    "EvidenceRecord",
+    "Learned",
     "Observation",
     "ObservationRecord",
     "ObserverStanding",

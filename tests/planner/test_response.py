@@ -181,3 +181,14 @@ def test_the_evidence_weighs_eq5_as_given_against_the_learned_curve() -> None:
     assert right.prior_weight > 0.75  # a logistic fits [0.3, 0.8] nearly as well
     assert wrong.prior_weight < 1e-6
     assert wrong.probability(0.0, 0.0) == pytest.approx(wrong.learned_probability(0.0, 0.0))
+
+
+def test_a_model_survives_its_plain_values() -> None:
+    rng = np.random.default_rng(4)
+    model = ResponseModel.from_prior(PAPER_PRIOR).update(
+        evidence_of(rng, np.array([0.0, 1.0, 1.0]), 30, 0.0)
+    )
+    again = ResponseModel.from_prior(PAPER_PRIOR).from_dict(model.as_dict())
+    assert again == model
+    with pytest.raises(ValueError, match="format"):
+        ResponseModel.from_dict(model.as_dict() | {"version": 99})
