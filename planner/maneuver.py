@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -37,12 +38,14 @@ from planner.lateral_fast import build_lateral_solver
 from planner.measurement import Source
 from planner.merging import (
     SAFE_GAP_TOL_M,
+    Chooser,
     MergePlanner,
     PairOption,
     PlannerMode,
     PlannerParams,
     PlanVehicle,
     TickPlan,
+    argmin,
 )
 from planner.problems import LateralResult, LateralSolver, OcpKind
 from planner.record import (
@@ -58,6 +61,7 @@ from planner.record import (
     finite_or_none,
     numbering_of_pair,
 )
+from planner.response import LearnedResponses
 from planner.traffic import plan_for_traffic
 from planner.vehicles import (
     FAST_LANE,
@@ -189,6 +193,9 @@ class LaneChangeProcess:
         self._sources: dict[str, str] = {}
         self.last_plan: TickPlan | None = None
         """The full plan of the last longitudinal tick (every pair option), for inspection."""
+        self.learned: LearnedResponses | None = None
+        """What the SP learned of the drivers, when it plans with it (set before each tick;
+        None: the paper's planning)."""
 
     # -- public --------------------------------------------------------------------------
 
@@ -323,22 +330,58 @@ class LaneChangeProcess:
         return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
 
     def _plan(self, time_s: float, states: Mapping[str, VehicleState]) -> TickPlan:
+        choose = self._chooser()
         if self.params.planner.mode is PlannerMode.TRAFFIC:
-            return plan_for_traffic(
+            plan = plan_for_traffic(
                 self.planner,
                 time_s,
                 self._plan_vehicle(self.cav_id, states),
                 self._plan_vehicle(self.obstacle_id, states),
                 self._fast_lane(states),
+                choose,
             )
-        return self.planner.plan(
-            time_s,
-            self.start_s,
-            self._plan_vehicle(self.cav_id, states),
-            self._plan_vehicle(self.obstacle_id, states),
-            self._fast_lane(states),
-            only_pair=None if self.params.reselect_pair else self.locked_pair,
-        )
+        else:
+            plan = self.planner.plan(
+                time_s,
+                self.start_s,
+                self._plan_vehicle(self.cav_id, states),
+                self._plan_vehicle(self.obstacle_id, states),
+                self._fast_lane(states),
+                only_pair=None if self.params.reselect_pair else self.locked_pair,
+                choose=choose,
+            )
+        if self.learned is not None:
+            plan.notes.extend(self._learned_notes(plan))
+        return plan
+
+    def _chooser(self) -> Chooser:
+        """Eq. 16's argmin, or the learned chance constraint on the pair's compliance (the
+        costs the drivers act on over [t_k, t_{k+1}): C(k+1) and c_i(k+1))."""
+        learned = self.learned
+        if learned is None:
+            return argmin
+        state = self.compliance.state
+        return partial(learned.choose, global_cost=state.global_cost,
+                       individual_cost=state.individual_cost)  # fmt: skip
+
+    def _learned_notes(self, plan: TickPlan) -> list[str]:
+        assert self.learned is not None
+        notes = [
+            f"{v} is flagged stubborn (learned): planned around as an unmeasured vehicle"
+            for v in plan.candidates
+            if v in self.learned.stubborn
+        ]
+        plain = argmin(plan.options)
+        if plan.chosen is not None and plain is not None and plain is not plan.chosen:
+            state = self.compliance.state
+            chance = partial(self.learned.success, global_cost=state.global_cost,
+                             individual_cost=state.individual_cost)  # fmt: skip
+            notes.append(
+                f"pair ({plan.chosen.front_id}, {plan.chosen.rear_id}) chosen over "
+                f"({plain.front_id}, {plain.rear_id}): its drivers comply with probability "
+                f"{chance(plan.chosen):.2f} (learned), the cheaper pair's {chance(plain):.2f}"
+            )
+        return notes
 
     def _deadline_s(self) -> float:
         """T (eq. 13c), or the traffic mode's deadline (its T bounds each horizon)."""

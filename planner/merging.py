@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
@@ -209,6 +209,10 @@ class TickPlan:
         return traj.start_s, traj.step_s, traj.intervals
 
 
+Chooser = Callable[[Sequence[PairOption]], PairOption | None]
+"""Picks the merging pair among the options of a tick (None: none is feasible)."""
+
+
 class Positioned(Protocol):
     """Anything with an id and a longitudinal position (a planned vehicle, a report)."""
 
@@ -258,10 +262,12 @@ class MergePlanner:
         obstacle: PlanVehicle,
         fast_lane: Sequence[PlanVehicle],
         only_pair: tuple[str | None, str | None] | None = None,
+        choose: Chooser | None = None,
     ) -> TickPlan:
         """Plan at t_k = ``time_s`` for a maneuver that started at ``start_s`` (t_0).
 
         ``only_pair`` = (front id, rear id) restricts the choice to that pair (None = virtual).
+        ``choose`` picks among the options (eq. 16's argmin; a learned chance constraint).
         """
         p = self.params
         times: dict[str, list[float]] = defaultdict(list)
@@ -299,7 +305,7 @@ class MergePlanner:
             for index in range(len(members) + 1)
         ]
         allowed = [o for o in options if only_pair is None or (o.front_id, o.rear_id) == only_pair]
-        chosen = argmin(allowed)
+        chosen = (choose or argmin)(allowed)
         references = {v.vehicle_id: keep[v.vehicle_id] for v in ordered}
         references[cav.vehicle_id] = cav_result.trajectory
         notes: list[str] = []

@@ -36,12 +36,14 @@ True
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
+from planner.merging import PairOption, argmin
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -412,3 +414,45 @@ def laplace_update(
     covariance: FloatArray = np.linalg.inv(hessian)
     covariance = 0.5 * (covariance + covariance.T)
     return theta, covariance, converged
+
+
+@dataclass(frozen=True)
+class LearnedResponses:
+    """What the SP plans a maneuver's tick with when it plans with what it learned: each
+    driver's model, the drivers flagged stubborn, the merge's chance constraint."""
+
+    models: Mapping[str, ResponseModel]
+    stubborn: frozenset[str] = frozenset()
+    min_success: float = 0.5
+
+    def success(
+        self, option: PairOption, global_cost: float, individual_cost: Mapping[str, float]
+    ) -> float:
+        """The chance that the pair's drivers all comply under the costs they will act on
+        (a CAV, a virtual vehicle and a driver the SP knows nothing of: 1; a stubborn one:
+        0, planned around as an unmeasured vehicle would be)."""
+        chance = 1.0
+        for member in (option.front_id, option.rear_id):
+            if member is None:
+                continue
+            if member in self.stubborn:
+                return 0.0
+            model = self.models.get(member)
+            if model is not None:
+                chance *= model.probability(global_cost, individual_cost.get(member, 0.0))
+        return chance
+
+    def choose(
+        self,
+        options: Sequence[PairOption],
+        global_cost: float,
+        individual_cost: Mapping[str, float],
+    ) -> PairOption | None:
+        """Eq. 16's argmin among the feasible pairs that meet the chance constraint, or
+        among all feasible pairs when none does."""
+        likely = [
+            o
+            for o in options
+            if o.feasible and self.success(o, global_cost, individual_cost) >= self.min_success
+        ]
+        return argmin(likely) or argmin(options)

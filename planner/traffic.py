@@ -42,6 +42,7 @@ from dataclasses import dataclass, replace
 
 from planner.merging import (
     SAFE_GAP_TOL_M,
+    Chooser,
     MergePlanner,
     PairOption,
     PlanVehicle,
@@ -85,8 +86,10 @@ def plan_for_traffic(
     cav: PlanVehicle,
     obstacle: PlanVehicle,
     fast_lane: Sequence[PlanVehicle],
+    choose: Chooser = argmin,
 ) -> TickPlan:
-    """The traffic mode's plan at t_k (see the module's docstring)."""
+    """The traffic mode's plan at t_k (see the module's docstring); ``choose`` picks the
+    pair (eq. 16's argmin, or a learned chance constraint)."""
     p = planner.params
     times: dict[str, list[float]] = defaultdict(list)
     ordered = sorted(fast_lane, key=lambda v: (-v.x_m, v.vehicle_id))
@@ -105,7 +108,7 @@ def plan_for_traffic(
         )
         for index in range(len(members) + 1)
     ]
-    chosen = argmin(options)
+    chosen = choose(options)
     references: dict[str, LongitudinalTrajectory] = dict(keep)
     notes: list[str] = []
     blocker = None

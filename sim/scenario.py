@@ -37,6 +37,7 @@ from planner.vehicles import (
     lane_index,
 )
 from sim.drivers import DriverModel
+from sim.learning_mode import Learning
 from sim.traffic_mode import Traffic
 
 LANE_CENTRE_TOLERANCE_M = 1e-3
@@ -172,6 +173,7 @@ class Scenario(_Strict):
     compliance: Compliance
     vehicles: list[Vehicle] = Field(min_length=3)
     traffic: Traffic = Field(default_factory=Traffic)
+    learning: Learning = Field(default_factory=Learning)
 
     @field_validator("vehicles")
     @classmethod

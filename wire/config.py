@@ -42,6 +42,15 @@ class ChargeRuleConfig(Input):
     cost_weight: float | None = Field(default=None, ge=0.0, le=100.0)
 
 
+class LearningConfig(Input):
+    mode: Literal["off", "learn", "plan"] | None = None
+    """Learn each driver's response to the costs (learn), and plan with it (plan)."""
+    stubborn_toll: Literal["charge", "exempt"] | None = None
+    """Charge a driver flagged stubborn as anyone, or plan around it unmeasured."""
+    min_success: float | None = Field(default=None, ge=0.0, le=1.0)
+    """The merge's chance constraint on its drivers' learned compliance."""
+
+
 class ConfigUpdate(Input):
     """Overrides of the scenario's parameters (unset fields keep the scenario's value)."""
 
@@ -51,6 +60,7 @@ class ConfigUpdate(Input):
     maneuver: ManeuverConfig | None = None
     weights: WeightsConfig | None = None
     charge_rule: ChargeRuleConfig | None = None
+    learning: LearningConfig | None = None
 
 
 class ConfigRead(BaseModel):

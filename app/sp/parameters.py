@@ -19,10 +19,11 @@ from planner.merging import MergePlanner
 from planner.problems import LateralSolver
 from registry import Registry
 from sim.closed_loop import run_closed_loop
+from sim.learning_mode import Learning
 from sim.scenario import Scenario, parse_scenario
 from sim.solvers import lateral_ocp, merge_planner
 
-OVERRIDABLE_SECTIONS = ("compliance", "maneuver", "weights")
+OVERRIDABLE_SECTIONS = ("compliance", "maneuver", "weights", "learning")
 CACHED_CONFIGS = 64
 
 
@@ -36,6 +37,8 @@ class ManeuverSetup:
     sensor_front_m: float
     planner: MergePlanner
     lateral: LateralSolver
+    learning: Learning
+    """What the SP learns of its drivers and how it plans with it (off: the paper)."""
 
 
 class Parameters:
@@ -96,4 +99,5 @@ class Parameters:
                 params.lane_width_m,
                 params.planner.solver,
             ),
+            scenario.learning,
         )

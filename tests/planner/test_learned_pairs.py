@@ -1,0 +1,60 @@
+"""Planning with what was learned: the merge's chance constraint and the stubborn driver
+planned around (planner.response.LearnedResponses); off, the paper's choice."""
+
+from __future__ import annotations
+
+from planner.merging import PairOption, argmin
+from planner.problems import SolveStatus
+from planner.response import Evidence, LearnedResponses, ResponseModel, ResponsePrior
+from sim.closed_loop import build_process, build_world
+from sim.scenario import Scenario
+
+PRIOR = ResponsePrior(proclivity=0.3, w_q=1.0, w_c=0.5, w_i=0.5)
+
+
+def _option(index: int, front: str | None, rear: str | None, cost: float) -> PairOption:
+    return PairOption(index, front, rear, SolveStatus.OPTIMAL, cost, 0)
+
+
+def _never_complies(maneuvers: int = 5) -> ResponseModel:
+    model = ResponseModel.from_prior(PRIOR)
+    for _ in range(maneuvers):
+        costs = tuple(0.1 * k for k in range(40))
+        model = model.update(Evidence((0.5,) * 40, costs, (0.0,) * 40))
+    return model
+
+
+def test_the_chance_constraint_passes_over_a_cheaper_pair_its_driver_would_not_make() -> None:
+    cheap = _option(1, "2", "4", 1.0)  # 4 yields: the learned model says it will not
+    dear = _option(2, "4", "5", 1.5)
+    cav_only = _option(3, "5", None, 2.0)
+    learned = LearnedResponses({"4": _never_complies()}, min_success=0.5)
+    assert learned.success(cheap, 0.5, {"4": 3.0}) < 0.5
+    assert learned.choose([cheap, dear, cav_only], 0.5, {"4": 3.0}) is cav_only
+    # nothing learned of a driver: eq. 16's argmin
+    assert LearnedResponses({}).choose([cheap, dear, cav_only], 0.5, {}) is cheap
+    # no pair meets the constraint: the argmin of the feasible ones still merges
+    assert learned.choose([cheap, dear], 0.5, {"4": 3.0}) is argmin([cheap, dear])
+
+
+def test_a_stubborn_driver_is_no_pairs_member_while_another_pair_is_feasible() -> None:
+    learned = LearnedResponses({}, stubborn=frozenset({"4"}))
+    options = [_option(1, "2", "4", 1.0), _option(3, "5", None, 3.0)]
+    assert learned.success(options[0], 0.0, {}) == 0.0
+    assert learned.choose(options, 0.0, {}).rear_id is None  # type: ignore[union-attr]
+
+
+def test_the_process_plans_around_a_stubborn_driver_and_says_so(paper: Scenario) -> None:
+    """The paper's t_0 with HDV 4 flagged stubborn: the pair of the paper (with 4) is
+    passed over, and the tick's notes say why; without it the paper's pair stays."""
+    plain = build_process(paper)
+    world = build_world(paper)
+    first = plain.tick(0.0, world.states())
+    assert first.pair is not None and "4" in (first.pair.front_id, first.pair.rear_id)
+
+    learned = build_process(paper)
+    learned.learned = LearnedResponses({"4": _never_complies()}, stubborn=frozenset({"4"}))
+    record = learned.tick(0.0, build_world(paper).states())
+    assert record.pair is not None and "4" not in (record.pair.front_id, record.pair.rear_id)
+    assert any("4 is flagged stubborn" in note for note in record.notes)
+    assert any("chosen over" in note for note in record.notes)
