@@ -284,26 +284,9 @@ class MergePlanner:
             )
 
         grid = (time_s, cav_result.trajectory.step_s, cav_result.trajectory.intervals)
-        _, x_c, v_c = cav_result.trajectory.nodes()
-        merge_x, merge_gap = float(x_c[-1]), float(p.safety.distance_m(v_c[-1]))
-
         keep = self.keep_lane_chain(ordered, self._keep_grid(grid), times)
         members = [by_id[i] for i in candidates]
-        options = [
-            self._pair(
-                index,
-                members[index - 1] if index >= 1 else None,
-                members[index] if index < len(members) else None,
-                ordered,
-                keep,
-                grid,
-                merge_x,
-                merge_gap,
-                cav_result.cost,
-                times,
-            )
-            for index in range(len(members) + 1)
-        ]
+        options = self._options(members, ordered, keep, grid, cav_result, times)
         allowed = [o for o in options if only_pair is None or (o.front_id, o.rear_id) == only_pair]
         chosen = (choose or argmin)(allowed)
         references = {v.vehicle_id: keep[v.vehicle_id] for v in ordered}
@@ -328,6 +311,35 @@ class MergePlanner:
         )
 
     # -- pieces -------------------------------------------------------------------------
+
+    def _options(
+        self,
+        members: Sequence[PlanVehicle],
+        ordered: Sequence[PlanVehicle],
+        keep: Mapping[str, LongitudinalTrajectory],
+        grid: tuple[float, float, int],
+        cav_result: OcpResult,
+        times: dict[str, list[float]],
+    ) -> list[PairOption]:
+        """Every candidate pair (i, i+1) of S(t), virtual vehicles 0 and M+1 included."""
+        assert cav_result.trajectory is not None
+        _, x_c, v_c = cav_result.trajectory.nodes()
+        merge_x, merge_gap = float(x_c[-1]), float(self.params.safety.distance_m(v_c[-1]))
+        return [
+            self._pair(
+                index,
+                members[index - 1] if index >= 1 else None,
+                members[index] if index < len(members) else None,
+                ordered,
+                keep,
+                grid,
+                merge_x,
+                merge_gap,
+                cav_result.cost,
+                times,
+            )
+            for index in range(len(members) + 1)
+        ]
 
     def _cav_problem(
         self, time_s: float, start_s: float, cav: PlanVehicle, obstacle: PlanVehicle
