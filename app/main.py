@@ -25,7 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
 from app.agreed_clock import AgreedClock
-from app.api import auditor, observers, operator, relay, stream, vehicle
+from app.api import auditor, learning, observers, operator, relay, stream, vehicle
 from app.api.deps import authenticate, bearer, staff_role
 from app.api.fast_reports import FastReports
 from app.api.stream import Streams
@@ -65,6 +65,7 @@ ROUTERS = (
     vehicle.router,
     auditor.router,
     observers.router,
+    learning.router,
     stream.router,
     relay.router,
 )

@@ -263,7 +263,7 @@ class LaneChangeProcess:
         if self.phase is Phase.LATERAL:
             self._plan_lane_keeping(time_s, states)
             return self._record(time_s, costs, compliance, fresh_references=True)
-        plan = self._plan(time_s, states)
+        plan = self._plan(time_s, states, costs)
         self.last_plan = plan
         if not self.numbering:
             self.numbering = {vid: n + 1 for n, vid in enumerate(plan.candidates)}
@@ -329,8 +329,10 @@ class LaneChangeProcess:
         info, state = self.info[vid], states[vid]
         return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
 
-    def _plan(self, time_s: float, states: Mapping[str, VehicleState]) -> TickPlan:
-        choose = self._chooser()
+    def _plan(
+        self, time_s: float, states: Mapping[str, VehicleState], costs: CostsRecord
+    ) -> TickPlan:
+        choose = self._chooser(costs)
         if self.params.planner.mode is PlannerMode.TRAFFIC:
             plan = plan_for_traffic(
                 self.planner,
@@ -351,20 +353,20 @@ class LaneChangeProcess:
                 choose=choose,
             )
         if self.learned is not None:
-            plan.notes.extend(self._learned_notes(plan))
+            plan.notes.extend(self._learned_notes(plan, costs))
         return plan
 
-    def _chooser(self) -> Chooser:
-        """Eq. 16's argmin, or the learned chance constraint on the pair's compliance (the
-        costs the drivers act on over [t_k, t_{k+1}): C(k+1) and c_i(k+1))."""
+    def _chooser(self, costs: CostsRecord) -> Chooser:
+        """Eq. 16's argmin, or the learned chance constraint on the pair's compliance under
+        the costs this tick publishes (the drivers act on them over [t_k, t_{k+1}))."""
         learned = self.learned
         if learned is None:
             return argmin
-        state = self.compliance.state
-        return partial(learned.choose, global_cost=state.global_cost,
-                       individual_cost=state.individual_cost)  # fmt: skip
+        return partial(
+            learned.choose, global_cost=costs.global_cost, individual_cost=costs.individual_cost
+        )
 
-    def _learned_notes(self, plan: TickPlan) -> list[str]:
+    def _learned_notes(self, plan: TickPlan, costs: CostsRecord) -> list[str]:
         assert self.learned is not None
         notes = [
             f"{v} is flagged stubborn (learned): planned around as an unmeasured vehicle"
@@ -373,9 +375,11 @@ class LaneChangeProcess:
         ]
         plain = argmin(plan.options)
         if plan.chosen is not None and plain is not None and plain is not plan.chosen:
-            state = self.compliance.state
-            chance = partial(self.learned.success, global_cost=state.global_cost,
-                             individual_cost=state.individual_cost)  # fmt: skip
+            chance = partial(
+                self.learned.success,
+                global_cost=costs.global_cost,
+                individual_cost=costs.individual_cost,
+            )
             notes.append(
                 f"pair ({plan.chosen.front_id}, {plan.chosen.rear_id}) chosen over "
                 f"({plain.front_id}, {plain.rear_id}): its drivers comply with probability "

@@ -43,7 +43,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from planner.measurement import Source
 from planner.merging import PairOption, argmin
+from planner.record import TickRecord
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -456,3 +458,26 @@ class LearnedResponses:
             if o.feasible and self.success(o, global_cost, individual_cost) >= self.min_success
         ]
         return argmin(likely) or argmin(options)
+
+
+def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
+    """One maneuver's evidence on one driver from its tick records, in k order: the costs
+    a tick published (``costs_in_force``: the driver acts on them over [t_k, t_{k+1}))
+    and the compliance the next tick measured after them. A tick at which nothing
+    credible said where the driver was (M_i = 0 by rule, not by what it did) is left out."""
+    global_cost: list[float] = []
+    individual_cost: list[float] = []
+    compliance: list[float] = []
+    ordered = sorted(records, key=lambda r: r.k)
+    for shown, measured in zip(ordered, ordered[1:], strict=False):
+        agents = measured.assessment.agents if measured.assessment else {}
+        if driver_id not in agents or measured.k != shown.k + 1:
+            continue
+        if driver_id not in shown.costs_in_force.individual_cost:
+            continue  # not yet in the loop when the costs went out
+        if agents[driver_id].measured_from == Source.NONE:
+            continue
+        global_cost.append(shown.costs_in_force.global_cost)
+        individual_cost.append(shown.costs_in_force.individual_cost[driver_id])
+        compliance.append(agents[driver_id].compliance)
+    return Evidence(tuple(global_cost), tuple(individual_cost), tuple(compliance))

@@ -6,7 +6,8 @@ driving periods), ``audit`` (signed checkpoints and verification), ``maneuvers``
 (a CAV's lane change, tick by tick, and its assessments in the ledger), ``views`` (what
 vehicles, operators and auditors read) and ``parameters`` (the scenario's parameters with
 the operator's overrides). They decide with ``planner``, remember with ``registry`` and
-``ledger``, and hold no math and no SQL.
+``ledger``, and hold no math and no SQL. ``learning`` (each driver's response, learned
+at each maneuver's end) is the one ``maneuvers`` learns with.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class SocialPlanner:
         self.parameters = Parameters(scenario, registry)
         self.credentials = Credentials(ledger, registry, clock)
         self.maneuvers = Maneuvers(ledger, registry, self.parameters, settings, clock)
+        self.learning = self.maneuvers.learning
         self.accounts = Accounts(ledger, registry, self.parameters, self.maneuvers)
         self.views = Views(ledger, registry, self.parameters)
         self.observers = Standing(registry, self.maneuvers.verdicts)

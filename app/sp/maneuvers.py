@@ -22,6 +22,7 @@ from app.limits import PerVehicle
 from app.settings import Settings
 from app.sp.admission import Admission
 from app.sp.documents import json_text
+from app.sp.learning import Learning
 from app.sp.measure import Measurement, Measurer
 from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
@@ -89,6 +90,7 @@ class Maneuvers:
         self.measurer = Measurer(registry, settings)
         self.verdicts = VerdictBook(registry)
         self.admission = Admission(ledger, registry, parameters, settings, self.measurer, clock)
+        self.learning = Learning(registry, parameters)
         self.requests = PerVehicle(
             settings.vehicle_requests_per_s,
             2 * settings.vehicle_requests_per_s,
@@ -156,6 +158,9 @@ class Maneuvers:
         trips, unmeasured = self.admission.where_assessed(
             maneuver_id, cav_id, participants, period, driver_trips
         )
+        exempt = self.learning.exempt(config, participants)  # stubborn, tolls waived
+        unmeasured = set(unmeasured) | exempt
+        trips = None if trips is None else {v: p for v, p in trips.items() if v not in exempt}
         at_t0 = self._measure(participants, start_s, setup)
         speeds = {v: m.speed_mps for v, m in at_t0.states.items()}
         infos = [
@@ -356,6 +361,7 @@ class Maneuvers:
         setup = self.parameters.setup(maneuver.config)
         read = read or self._read(maneuver, time_s)
         change = reform(self.registry, self.ledger, maneuver, time_s, setup, read.latest)
+        change = self.learning.exempt_joined(maneuver.config, change)
         humans = [v for v in self.humans(maneuver) if v in change.participants] + [
             i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
         ]
@@ -370,6 +376,7 @@ class Maneuvers:
                 self.registry, maneuver.participants, {v: s.speed_mps for v, s in states.items()}
             )
         process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
+        process.learned = self.learning.for_planning(maneuver.config, change.participants)
         for vid in change.left:
             process.release(vid)
         carried = Carried(self.ledger, change.trips) if change.trips else None
@@ -397,6 +404,8 @@ class Maneuvers:
         self._assess(saved, record)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
+        if record.phase.ended:
+            self.learning.learn_safely(saved)
         return record
 
     def _measure(
@@ -438,6 +447,7 @@ class Maneuvers:
         ended = self.registry.maneuvers.end(maneuver, reason)
         for listener in self.listeners:
             listener.ended(ended, reason)
+        self.learning.learn_safely(ended)
         return ended
 
     def catch_up(self, maneuver: ManeuverRecord) -> None:

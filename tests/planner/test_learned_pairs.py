@@ -5,7 +5,13 @@ from __future__ import annotations
 
 from planner.merging import PairOption, argmin
 from planner.problems import SolveStatus
-from planner.response import Evidence, LearnedResponses, ResponseModel, ResponsePrior
+from planner.response import (
+    Evidence,
+    LearnedResponses,
+    ResponseModel,
+    ResponsePrior,
+    evidence_of,
+)
 from sim.closed_loop import build_process, build_world
 from sim.scenario import Scenario
 
@@ -58,3 +64,21 @@ def test_the_process_plans_around_a_stubborn_driver_and_says_so(paper: Scenario)
     assert record.pair is not None and "4" not in (record.pair.front_id, record.pair.rear_id)
     assert any("4 is flagged stubborn" in note for note in record.notes)
     assert any("chosen over" in note for note in record.notes)
+
+
+def test_a_maneuvers_evidence_pairs_the_costs_shown_with_the_next_measurement(
+    paper: Scenario,
+) -> None:
+    """The paper's run: HDV 4's evidence is (C(k), c_4(k)) of tick k and M_4 of tick k+1."""
+    from sim.closed_loop import run_closed_loop
+
+    records = list(run_closed_loop(paper).records)
+    e = evidence_of(records, "4")
+    assessed = [r for r in records if r.assessment is not None and "4" in r.assessment.agents]
+    assert e.ticks == len(assessed) - 1  # the first has no costs shown before it
+    k = 3
+    assert e.individual_cost[k] == records[k].costs_in_force.individual_cost["4"]
+    assert e.compliance[k] == records[k + 1].assessment.agents["4"].compliance  # type: ignore[union-attr]
+    assert evidence_of(records, "nobody").ticks == 0
+    model = ResponseModel.from_prior(PRIOR).update(e)
+    assert model.ticks == e.ticks
