@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from planner.compliance import ControllerMode
+from sim_client.drivers_cli import drivers_cli
 from sim_client.ledger_cli import ledger_cli
 from sim_client.sumo.command import sumo_command
 from sim_client.sumo.matrix_command import matrix_command
@@ -47,6 +48,7 @@ cli = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 cli.add_typer(ledger_cli, name="ledger")
+cli.add_typer(drivers_cli, name="drivers")
 
 
 class Solver(StrEnum):

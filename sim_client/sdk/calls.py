@@ -8,6 +8,7 @@ from typing import Any
 
 from sim_client.sdk.core import Call
 from wire.config import ConfigRead, ConfigUpdate
+from wire.learning import DriverEvidencePage, DriverModelPage, DriverModelRead
 from wire.relay import RelayAck, RelayBatch, SignedReport
 from wire.schemas import (
     AccountEntryRead,
@@ -253,6 +254,51 @@ def ticks(maneuver_id: str, after_k: int = -1, limit: int = 500) -> Call[Page[Ti
         f"/maneuvers/{maneuver_id}/ticks", Page[TickRead],
         f"reading the ticks of {maneuver_id}", after_k=after_k, limit=limit,
     )  # fmt: skip
+
+
+# -- learned driver responses (docs/learning.md) ---------------------------------------
+
+
+def driver_models(
+    after: str | None = None, limit: int = 100, stubborn: bool | None = None
+) -> Call[DriverModelPage]:
+    what = "reading the drivers' learned models"
+    return _get(
+        "/drivers/models",
+        DriverModelPage,
+        what,
+        after=after,
+        limit=limit,
+        stubborn=None if stubborn is None else str(stubborn).lower(),
+    )
+
+
+def driver_model(station_id: str) -> Call[DriverModelRead]:
+    what = f"reading the learned model of {station_id}"
+    return _get(f"/drivers/{station_id}/model", DriverModelRead, what)
+
+
+def driver_evidence(
+    station_id: str, after: int | None = None, limit: int = 100
+) -> Call[DriverEvidencePage]:
+    what = f"reading the evidence on {station_id}"
+    return _get(
+        f"/drivers/{station_id}/evidence", DriverEvidencePage, what, after=after, limit=limit
+    )
+
+
+def own_model(station_id: str) -> Call[DriverModelRead]:
+    what = f"reading what the SP learned of {station_id}"
+    return _get(f"/vehicles/{station_id}/model", DriverModelRead, what)
+
+
+def own_evidence(
+    station_id: str, after: int | None = None, limit: int = 100
+) -> Call[DriverEvidencePage]:
+    what = f"reading the evidence on {station_id}"
+    return _get(
+        f"/vehicles/{station_id}/model/evidence", DriverEvidencePage, what, after=after, limit=limit
+    )
 
 
 def config() -> Call[ConfigRead]:

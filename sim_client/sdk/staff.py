@@ -24,6 +24,7 @@ from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, SyncSession
 from sim_client.sdk.retry import RetryPolicy
 from wire.config import ConfigRead, ConfigUpdate
+from wire.learning import DriverEvidencePage, DriverModelPage, DriverModelRead
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
@@ -122,6 +123,31 @@ class AuditorClient:
             page = self.ticks(maneuver_id, after)
             yield from page.items
             after = page.next_after
+
+    def driver_models(
+        self, after: str | None = None, limit: int = 100, stubborn: bool | None = None
+    ) -> DriverModelPage:
+        """The drivers' learned response models, in id order (``stubborn``: only those)."""
+        return self.session.run(calls.driver_models(after, limit, stubborn))
+
+    def all_driver_models(self, stubborn: bool | None = None) -> Iterator[DriverModelRead]:
+        """Every driver's learned model, page after page."""
+        after: str | None = None
+        while True:
+            page = self.driver_models(after, stubborn=stubborn)
+            yield from page.items
+            if page.next_after is None:
+                return
+            after = page.next_after
+
+    def driver_model(self, station_id: str) -> DriverModelRead:
+        return self.session.run(calls.driver_model(station_id))
+
+    def driver_evidence(
+        self, station_id: str, after: int | None = None, limit: int = 100
+    ) -> DriverEvidencePage:
+        """The evidence of each maneuver behind the driver's model, oldest first."""
+        return self.session.run(calls.driver_evidence(station_id, after, limit))
 
     def config(self) -> ConfigRead:
         return self.session.run(calls.config())

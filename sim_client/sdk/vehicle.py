@@ -17,6 +17,7 @@ from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, AsyncSession, SyncSession
 from sim_client.sdk.retry import RetryPolicy
 from wire.clock import ClockMode
+from wire.learning import DriverEvidencePage, DriverModelRead
 from wire.schemas import (
     AdviceRead,
     ManeuverCreate,
@@ -103,6 +104,13 @@ class VehicleClient:
     def wallet(self) -> WalletRead:
         return self.session.run(calls.own_wallet(self.station_id))
 
+    def model(self) -> DriverModelRead:
+        """What the SP has learned of this driver's response to the costs."""
+        return self.session.run(calls.own_model(self.station_id))
+
+    def model_evidence(self, after: int | None = None, limit: int = 100) -> DriverEvidencePage:
+        return self.session.run(calls.own_evidence(self.station_id, after, limit))
+
     def request_lane_change(
         self,
         maneuver_id: str,
@@ -164,6 +172,9 @@ class AsyncVehicleClient:
 
     async def wallet(self) -> WalletRead:
         return await self.session.run(calls.own_wallet(self.station_id))
+
+    async def model(self) -> DriverModelRead:
+        return await self.session.run(calls.own_model(self.station_id))
 
     async def request_lane_change(
         self,
