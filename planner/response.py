@@ -460,10 +460,18 @@ class LearnedResponses:
         return argmin(likely) or argmin(options)
 
 
+def _asked(record: TickRecord, driver_id: str) -> bool:
+    pair = record.pair
+    return pair is not None and driver_id in (pair.front_id, pair.rear_id)
+
+
 def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
     """One maneuver's evidence on one driver from its tick records, in k order: the costs
     a tick published (``costs_in_force``: the driver acts on them over [t_k, t_{k+1}))
-    and the compliance the next tick measured after them. A tick at which nothing
+    and the compliance the next tick measured after them, at the ticks that asked
+    something of it: it was a member of the tick's merging pair (Remark 1's request). A
+    driver only asked to keep its lane at its own speed complies whatever it would do
+    when asked, and says nothing of its response to the costs. A tick at which nothing
     credible said where the driver was (M_i = 0 by rule, not by what it did) is left out."""
     global_cost: list[float] = []
     individual_cost: list[float] = []
@@ -471,7 +479,7 @@ def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
     ordered = sorted(records, key=lambda r: r.k)
     for shown, measured in zip(ordered, ordered[1:], strict=False):
         agents = measured.assessment.agents if measured.assessment else {}
-        if driver_id not in agents or measured.k != shown.k + 1:
+        if driver_id not in agents or measured.k != shown.k + 1 or not _asked(shown, driver_id):
             continue
         if driver_id not in shown.costs_in_force.individual_cost:
             continue  # not yet in the loop when the costs went out

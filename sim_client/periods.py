@@ -76,6 +76,9 @@ def run_periods(
     rows: list[dict[str, Any]] = []
     previous: str | None = None
     humans = [d[0] for d in DRIVERS if d[1] == "HDV"]
+    config: dict[str, Any] = dict(WIDE_SENSORS)
+    if base.learning.learns:  # the scenario's [learning] section (docs/learning.md)
+        config["learning"] = base.learning.model_dump(mode="json", include=LEARNING_CONFIG)
     for period in range(1, periods + 1):
         scenario = period_scenario(base, seed, period)
         run_id = f"period-{seed}-{period}-{fleet.clock_s:.0f}"
@@ -90,7 +93,7 @@ def run_periods(
             toll_tokens=toll_tokens,
             top_up_tokens=100 if period == 1 else 0,
             continue_from_period=previous,
-            config=WIDE_SENSORS,
+            config=config,
         )
         summary = result.summary()
         first = result.assessed()[0].assessment
@@ -112,6 +115,7 @@ def run_periods(
                         "Mbar_end": summary["Mbar_final"][h],
                         **summary["tokens"].get(h, {}),
                         "wallet_tokens": service.auditor.wallet(h).available_tokens,
+                        **(learned_of(service, h) if base.learning.learns else {}),
                     }
                     for h in humans
                 },
@@ -119,6 +123,25 @@ def run_periods(
         )
         previous = run_id
     return rows
+
+
+LEARNING_CONFIG = {"mode", "stubborn_toll", "min_success"}
+"""The [learning] values the operator's configuration carries (wire.config.LearningConfig)."""
+
+
+def learned_of(service: Service, driver: str) -> dict[str, Any]:
+    """What the SP has learned of the driver after the period (nothing yet: empty)."""
+    from sim_client.sdk import NotFound
+
+    try:
+        model = service.auditor.driver_model(driver)
+    except NotFound:
+        return {}
+    return {
+        "learned_P_zero_costs": model.compliance_at_zero_costs,
+        "learned_stubborn": model.stubborn,
+        "learned_maneuvers": model.maneuvers,
+    }
 
 
 def _first(values: list[float] | None) -> float | None:

@@ -69,13 +69,16 @@ def test_the_process_plans_around_a_stubborn_driver_and_says_so(paper: Scenario)
 def test_a_maneuvers_evidence_pairs_the_costs_shown_with_the_next_measurement(
     paper: Scenario,
 ) -> None:
-    """The paper's run: HDV 4's evidence is (C(k), c_4(k)) of tick k and M_4 of tick k+1."""
+    """The paper's run: HDV 4 (the pair's rear) has for evidence (C(k), c_4(k)) of tick k
+    and M_4 of tick k+1; HDV 1, never in the pair, none."""
     from sim.closed_loop import run_closed_loop
 
     records = list(run_closed_loop(paper).records)
     e = evidence_of(records, "4")
     assessed = [r for r in records if r.assessment is not None and "4" in r.assessment.agents]
+    assert all(r.pair is not None and r.pair.rear_id == "4" for r in assessed)
     assert e.ticks == len(assessed) - 1  # the first has no costs shown before it
+    assert evidence_of(records, "1").ticks == 0
     k = 3
     assert e.individual_cost[k] == records[k].costs_in_force.individual_cost["4"]
     assert e.compliance[k] == records[k + 1].assessment.agents["4"].compliance  # type: ignore[union-attr]
