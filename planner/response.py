@@ -45,7 +45,7 @@ import numpy.typing as npt
 
 from planner.measurement import Source
 from planner.merging import PairOption, argmin
-from planner.record import TickRecord
+from planner.record import Blocker, TickRecord
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -460,9 +460,20 @@ class LearnedResponses:
         return argmin(likely) or argmin(options)
 
 
+PAIR_CHOSEN_BLOCKERS = frozenset(
+    {Blocker.EQ20_U, Blocker.EQ20_FRONT, Blocker.EQ20_REAR, Blocker.LATERAL_INFEASIBLE}
+)
+"""The blockers of a tick that chose a pair (the others say no pair was chosen: the record's
+pair is the last one, and its members were asked for nothing then)."""
+
+
 def _asked(record: TickRecord, driver_id: str) -> bool:
+    """Was the driver a member of the pair this tick chose (or of the pair C moves beside
+    in its lateral phase)?"""
     pair = record.pair
-    return pair is not None and driver_id in (pair.front_id, pair.rear_id)
+    if pair is None or driver_id not in (pair.front_id, pair.rear_id):
+        return False
+    return record.blocker is None or record.blocker in PAIR_CHOSEN_BLOCKERS
 
 
 def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
