@@ -85,3 +85,19 @@ def test_a_maneuvers_evidence_pairs_the_costs_shown_with_the_next_measurement(
     assert evidence_of(records, "nobody").ticks == 0
     model = ResponseModel.from_prior(PRIOR).update(e)
     assert model.ticks == e.ticks
+
+
+def test_a_tick_that_chose_no_pair_asked_its_last_pair_for_nothing(paper: Scenario) -> None:
+    """A record keeps the last pair when a tick chooses none (its blocker says why): such a
+    tick is no evidence on that pair's drivers; a tick held back by eq. 20 is."""
+    from dataclasses import replace
+
+    from planner.record import Blocker
+    from sim.closed_loop import run_closed_loop
+
+    records = list(run_closed_loop(paper).records)
+    before = evidence_of(records, "4").ticks
+    no_pair = [replace(r, blocker=Blocker.NO_GAP_REAR) if 3 <= r.k < 8 else r for r in records]
+    assert evidence_of(no_pair, "4").ticks == before - 5
+    held = [replace(r, blocker=Blocker.EQ20_REAR) if 3 <= r.k < 8 else r for r in records]
+    assert evidence_of(held, "4").ticks == before
