@@ -270,7 +270,11 @@ def plot(result: dict[str, Any], path: Path) -> None:
 SUMO_NOT_RUN = {
     "completed_share": {"with_learning": None, "without_learning": None},
     "honest_forfeited_tokens": {"with_learning": None, "without_learning": None},
-    "sumo": {"run": False, "reason": "the SUMO comparison is not part of this script"},
+    "sumo": {
+        "run": False,
+        "reason": "a SUMO run meets most drivers in one maneuver: the comparison needs the "
+        "same drivers over many runs sharing one registry, which the bridge does not do",
+    },
 }
 
 
