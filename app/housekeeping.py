@@ -1,7 +1,8 @@
 """What the service does by itself, not because someone asked: warm the solvers at
 start, expire the driving periods past their deadline (every toll back), write the
-observers' verdicts gathered since the last round, and end the maneuvers nobody ticks any
-more (their periods are free again)."""
+observers' verdicts gathered since the last round, end the maneuvers nobody ticks any
+more (their periods are free again), and learn from the maneuvers whose drivers could not
+be learned at their end (docs/learning.md)."""
 
 from __future__ import annotations
 
@@ -69,6 +70,7 @@ class Housekeeping:
         expired = self.sp.accounts.expire_due()
         self.sp.maneuvers.verdicts.flush()
         abandoned = self.sp.maneuvers.end_idle(self.settings.maneuver_idle_timeout_s)
+        self.sp.learning.retry()  # maneuvers whose drivers could not be learned at their end
         for _ in expired:
             self.metrics.ledger_operations.labels("expire_period").inc()
         return expired, abandoned

@@ -7,8 +7,10 @@ per tick: a maneuver's ticks are one situation (the same pair, the same neighbou
 window running across them), the update is a Newton solve the tick's Delta has no room for,
 and it writes once per driver where the trip's c_i and M̄_i are written anyway. The
 evidence row is keyed by driver and maneuver, so a replica that takes a maneuver over and
-ends it again adds nothing, and a failure to learn loses nothing: the ticks stay stored,
-and the next end of the same maneuver (or ``catch_up``) learns from them.
+ends it again adds nothing. A failure to learn (the database gone at that instant) is
+logged and fails no tick; the ticks stay stored, and the maneuver is learned from at the
+next housekeeping round (``retry``; a process that dies first forgets it: its evidence is
+missing from the models, though still in its ticks).
 
 When the scenario or the operator's configuration says ``learning.mode = "plan"``, every
 tick plans with the models of its drivers (``LearnedResponses``: the merge's chance
@@ -43,6 +45,8 @@ log = logging.getLogger("app")
 
 TICKS_PER_READ = 500
 """Ticks read per query when a maneuver's evidence is gathered."""
+MAX_PENDING = 10_000
+"""Maneuvers whose learning failed that a process remembers to retry, at most."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,8 @@ class Learning:
 
     def __init__(self, registry: Registry, parameters: Parameters) -> None:
         self.registry, self.parameters = registry, parameters
+        self.pending: dict[str, ManeuverRecord] = {}
+        """Maneuvers whose learning failed, to retry (``retry``)."""
 
     def learn_safely(self, maneuver: ManeuverRecord) -> None:
         """Learn from the ended maneuver; a failure is logged, never the tick's (its ticks
@@ -75,6 +81,20 @@ class Learning:
             self.learn(maneuver)
         except Exception:  # noqa: BLE001 - the tick is stored and answered already
             log.warning("learning from maneuver %s failed", maneuver.maneuver_id, exc_info=True)
+            if len(self.pending) < MAX_PENDING:
+                self.pending[maneuver.maneuver_id] = maneuver
+            return
+        self.pending.pop(maneuver.maneuver_id, None)
+
+    def retry(self) -> list[str]:
+        """Learn from the maneuvers whose learning failed (a housekeeping round): the ones
+        learned now."""
+        done = []
+        for maneuver in list(self.pending.values()):
+            self.learn_safely(maneuver)
+            if maneuver.maneuver_id not in self.pending:
+                done.append(maneuver.maneuver_id)
+        return done
 
     # -- learning --------------------------------------------------------------------------
 

@@ -109,3 +109,30 @@ def test_a_learning_configuration_out_of_range_is_refused(
 ) -> None:
     r = client.put("/v1/config", json={"learning": learning}, headers=OPERATOR)
     assert r.status_code == 422, r.text
+
+
+def _database_down(*args: object, **kwargs: object) -> None:
+    from db.errors import Unavailable
+
+    raise Unavailable("database unavailable: connection refused")
+
+
+@pytest.mark.slow
+def test_a_maneuver_whose_learning_failed_is_learned_at_the_next_round(
+    tmp_path: Path, paper: Scenario, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The database gone when the maneuver ends: the tick is answered, nothing is learned;
+    the next housekeeping round learns from the stored ticks."""
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        store = client.app.state.planner.registry.responses  # type: ignore[attr-defined]
+        real = store.learn
+        monkeypatch.setattr(store, "learn", _database_down)
+        _play_paper(client, paper, "learn")
+        assert client.get("/v1/drivers/models", headers=AUDITOR).json()["items"] == []
+        monkeypatch.setattr(store, "learn", real)
+        client.app.state.housekeeping.run_once()  # type: ignore[attr-defined]
+        models = client.get("/v1/drivers/models", headers=AUDITOR).json()["items"]
+        assert sorted(m["vehicle_id"] for m in models) == ["1", "4"]
+        client.app.state.housekeeping.run_once()  # type: ignore[attr-defined]
+        again = client.get("/v1/drivers/4/model", headers=AUDITOR).json()
+        assert again["version"] == 1  # learned once
