@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -443,6 +443,19 @@ class LaneChangeProcess:
         self.phase = Phase.LATERAL
         return True
 
+    def _assessment(self, compliance: ComplianceState, costs: CostsRecord) -> AssessmentRecord:
+        """The loop after this tick; planning with what was learned, each modelled
+        driver's P_i is the learned one under the costs in force (what eq. 19 takes)."""
+        assessment = assessment_of(compliance, self._sources)
+        if self.learned is None:
+            return assessment
+        agents = dict(assessment.agents)
+        for a, model in self.learned.models.items():
+            if a in agents:
+                p = model.probability(costs.global_cost, costs.individual_cost.get(a, 0.0))
+                agents[a] = replace(agents[a], compliance_probability=p)
+        return replace(assessment, agents=agents)
+
     def _pair_record(self) -> PairRecord | None:
         pair = self.pair
         if pair is None:
@@ -467,7 +480,7 @@ class LaneChangeProcess:
             pair=self._pair_record(),
             numbering=dict(self.numbering),
             costs_in_force=costs,
-            assessment=None if compliance is None else assessment_of(compliance, self._sources),
+            assessment=None if compliance is None else self._assessment(compliance, costs),
             references={v: TrajectoryRecord.of(t) for v, t in self.references.items()},
             fresh_references=fields.pop("fresh_references", False),
             lateral=None if lateral is None else LateralRecord.of(lateral),

@@ -101,3 +101,19 @@ def test_a_tick_that_chose_no_pair_asked_its_last_pair_for_nothing(paper: Scenar
     assert evidence_of(no_pair, "4").ticks == before - 5
     held = [replace(r, blocker=Blocker.EQ20_REAR) if 3 <= r.k < 8 else r for r in records]
     assert evidence_of(held, "4").ticks == before
+
+
+def test_planning_with_the_model_the_record_carries_the_learned_p(paper: Scenario) -> None:
+    """P_i of a modelled driver in the record is the learned one under the costs in force
+    (the P_i eq. 19 takes); eq. 5's otherwise."""
+    model = _never_complies()
+    plain = build_process(paper).tick(0.0, build_world(paper).states())
+    process = build_process(paper)
+    process.learned = LearnedResponses({"4": model})
+    record = process.tick(0.0, build_world(paper).states())
+    assert plain.assessment is not None and record.assessment is not None
+    costs = record.costs_in_force
+    expected = model.probability(costs.global_cost, costs.individual_cost["4"])
+    assert record.assessment.agents["4"].compliance_probability == expected
+    assert plain.assessment.agents["4"].compliance_probability == 0.3  # eq. 5: q_4
+    assert record.assessment.agents["1"] == plain.assessment.agents["1"]  # no model of 1
