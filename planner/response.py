@@ -10,11 +10,13 @@ measured on the costs it had shown:
 
 theta_0 is the driver's proclivity (on the logit scale), theta_c and theta_i its
 sensitivity to the global and the individual cost. The evidence of one tick is the pair
-(C(k), c_i(k)) in force over [t_{k-1}, t_k) and the compliance M_i(k) measured at t_k
-(eq. 18, or Remark 1's 0/1); a fractional M_i enters the Bernoulli likelihood as a
-fractional outcome. The posterior is kept Gaussian by a Laplace approximation: after each
-maneuver, the MAP of (last posterior) x (the maneuver's ticks) by Newton's method, and the
-inverse Hessian there (assumed-density filtering, one step per maneuver).
+(C(k), c_i(k)) the tick published, which the driver acts on until the next, and the
+compliance M_i(k+1) the next tick measured (eq. 18, or Remark 1's 0/1), at the ticks that
+asked something of the driver (``evidence_of``); a fractional M_i enters the Bernoulli
+likelihood as a fractional outcome. The posterior is kept Gaussian by a Laplace
+approximation: after each maneuver, the MAP of (last posterior) x (the maneuver's ticks) by
+Newton's method, and the inverse Hessian there (assumed-density filtering, one step per
+maneuver).
 
 It starts from the operator's prior: the logistic curve through the paper's P at zero
 costs and at unit costs (``ResponsePrior.mean``), with a spread the operator chooses. Its
