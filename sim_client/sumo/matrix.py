@@ -28,7 +28,7 @@ from sim_client.sumo.run import RunMode, mode_scenario
 from sim_client.sumo.scenario import CoScenario, load_co_scenario
 
 MATRICES = Path(str(resources.files("sim_client.sumo.matrices")))
-"""The matrices shipped with the package (``full``, ``quick``, ``tiny``)."""
+"""The matrices shipped with the package (``full``, ``quick``, ``congested``, ``tiny``)."""
 CAPACITY_MODE = RunMode.LC2013
 Demand = Annotated[float, Field(gt=0, le=7200)]
 Share = Annotated[float, Field(ge=0, le=1)]

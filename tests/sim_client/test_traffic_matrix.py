@@ -58,6 +58,8 @@ def test_the_shipped_matrices_load_and_the_full_one_is_the_issues_grid() -> None
     assert full.cav_shares == [0.1, 0.3, 0.5] and len(full.seeds) == 5
     assert {m.value for m in full.modes} >= {"sp", "lc2013", "lc2013_tuned", "sl2015"}
     assert load_spec("quick").measure_s > 0 and load_spec("tiny").modes == [RunMode.LC2013]
+    congested = load_spec("congested")  # the highway's congested cell, for its verdict
+    assert congested.demands_veh_per_h == [3600.0] and len(congested.seeds) == 3
 
 
 @pytest.mark.parametrize(
@@ -109,7 +111,7 @@ def test_an_unknown_mode_on_the_command_line_is_one_line(tmp_path: Path) -> None
 
 
 def test_an_unknown_matrix_names_the_shipped_ones(tmp_path: Path) -> None:
-    with pytest.raises(ScenarioError, match="no such matrix .*full, quick, tiny"):
+    with pytest.raises(ScenarioError, match="no such matrix .*congested, full, quick, tiny"):
         load_spec("no-such-matrix")
 
 
