@@ -25,7 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
 from app.agreed_clock import AgreedClock
-from app.api import auditor, observers, operator, relay, stream, vehicle
+from app.api import auditor, live, observers, operator, relay, stream, vehicle
 from app.api.deps import authenticate, bearer, staff_role
 from app.api.fast_reports import FastReports
 from app.api.stream import Streams
@@ -34,6 +34,7 @@ from app.errors import EXPECTED, Unauthorized, error_response
 from app.housekeeping import Housekeeping
 from app.leases import AdvisoryLeases, Leases, SoleLeases
 from app.limits import Holds
+from app.live import LiveFeed
 from app.logs import (
     RequestIdMiddleware,
     check_single_worker,
@@ -56,7 +57,8 @@ from db.schema import current_revision, head_revision, upgrade_to_head
 from ledger.service import Ledger
 from registry import ClockBounds, Registry
 from registry.reports.loop_writes import LoopWrites, SqliteLoopWrites
-from sim.scenario import load_scenario
+from sim.scenario import Scenario, load_scenario
+from wire.live import RoadFrame
 from wire.schemas import HealthRead, ReadyRead
 
 log = logging.getLogger("app")
@@ -67,6 +69,7 @@ ROUTERS = (
     observers.router,
     stream.router,
     relay.router,
+    live.router,
 )
 DESCRIPTION = (
     "The Social Planner of *Towards Achieving Cooperation Compliance of Human Drivers in "
@@ -187,6 +190,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             hub: Hub = app.state.hub
             hub.bind(asyncio.get_running_loop())
             sp.maneuvers.listeners.append(hub)
+            hub.watcher = feed = _live_feed(app, sp, scenario)  # the live view (app.live)
             wall, relay = await _wall_clock(settings, sp, hub, app.state.metrics, clock)
             app.state.wall_clock = wall
             app.state.relay = relay
@@ -196,7 +200,9 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             chores.start(warm_up=settings.warm_up_on_start)
             wall.start()
             app.state.metrics.watch_collector()
+            feed.start()
             yield
+            await feed.stop()
             app.state.metrics.stop_watching()
             if relay is not None:
                 await relay.stop()
@@ -224,9 +230,23 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     app.add_middleware(RequestIdMiddleware)  # outermost: the id is set before anything logs
     protect_uvicorn_loggers()
     _add_error_handlers(app)
+    _add_pages(app, metrics)
+    return app
+
+
+def _add_pages(app: FastAPI, metrics: Metrics) -> None:
+    """Health, metrics, the API's documents and the live view (``/live``)."""
     _add_health(app, metrics)
     add_docs(app)
-    return app
+    live.add_page(app)
+
+
+def _live_feed(app: FastAPI, sp: SocialPlanner, scenario: Scenario) -> LiveFeed:
+    """The live view's feed (``app.live``): the scenario's road, one frame a Delta."""
+    road = RoadFrame.two_lanes(scenario.road.lane_width_m, [v.x_m for v in scenario.vehicles])
+    period_s = sp.parameters.setup({}).sampling_period_s
+    app.state.live = feed = LiveFeed(sp.registry, app.state.metrics, road, period_s)
+    return feed
 
 
 def _inner(app: FastAPI) -> Any:

@@ -13,6 +13,9 @@ notifies, when it resumes, the tick it stored before the pause; a notification t
 on another session than the tick's), so the hub remembers the newest k it pushed per
 maneuver and each subscription the newest k it was given (and of which kinds); an older
 tick is dropped, counted (``sp_pushes_dropped_total``) and logged, a repeated one dropped.
+
+The operator's live stream (``app.live.LiveFeed``) is one more receiver of the hub: while
+anyone watches, every tick and every end goes to it as well, on the event loop.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from app.metrics import Metrics
 from app.sp.views import Advice
@@ -146,6 +149,17 @@ class Subscription:
         self.queue.put_nowait(frame)
 
 
+class Watcher(Protocol):
+    """Every tick and end of every maneuver, on the event loop (``app.live.LiveFeed``)."""
+
+    @property
+    def watched(self) -> bool: ...
+
+    def ticked(self, maneuver: ManeuverRecord, record: TickRecord) -> None: ...
+
+    def ended(self, maneuver: ManeuverRecord, reason: str) -> None: ...
+
+
 class Hub:
     """The subscribers of this process, per vehicle, and the waiters for each maneuver's
     next tick."""
@@ -157,6 +171,7 @@ class Hub:
         self._ticked: dict[str, asyncio.Event] = {}
         self._newest: OrderedDict[str, int] = OrderedDict()
         """Per maneuver, the newest k pushed by this hub."""
+        self.watcher: Watcher | None = None
 
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
@@ -201,6 +216,11 @@ class Hub:
         """Whether any of the vehicles has a stream open here."""
         return any(v in self._subscribers for v in vehicle_ids)
 
+    @property
+    def watched(self) -> bool:
+        """Whether anyone watches every tick here (the live stream)."""
+        return self.watcher is not None and self.watcher.watched
+
     def wake(self, maneuver_id: str) -> None:
         """Wake the long polls of the maneuver (it ticked on another replica)."""
         event = self._ticked.pop(maneuver_id, None)
@@ -219,6 +239,8 @@ class Hub:
         tick = PushedTick.of(maneuver.maneuver_id, record)
         frames.setdefault(maneuver.cav_id, []).insert(0, ("tick", tick.model_dump_json()))
         self._post(maneuver.maneuver_id, record.k, frames, record.phase.ended, started)
+        if self.watcher is not None and self.watcher.watched:
+            self._call(self.watcher.ticked, maneuver, record)
 
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None:
         """Tell every participant that the maneuver ended early, and why."""
@@ -227,6 +249,18 @@ class Hub:
         ).model_dump_json()
         frames = {v: [("ended", text)] for v in maneuver.participants}
         self._post(maneuver.maneuver_id, maneuver.next_k, frames, True)
+        if self.watcher is not None and self.watcher.watched:
+            self._call(self.watcher.ended, maneuver, reason)
+
+    def _call(self, function: Callable[..., None], *args: Any) -> None:
+        """Run ``function`` on the event loop (from a tick's thread or the loop itself)."""
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(function, *args)
+        except RuntimeError:  # the loop closed meanwhile (shutting down)
+            return
 
     def _post(
         self,

@@ -6,9 +6,10 @@ A notification names the tick, it does not carry it: ``{"o": replica, "m": maneu
 "k": k, "c": C, "u": U, "p": participants, "t": when, "e": why it ended or null}``, a few
 hundred bytes (NOTIFY takes 8000; a tick record with its references takes several
 thousand, and a replica with no participant's stream open needs none of it). A replica
-reads only the ticks one of its streams waits for, a whole batch of notifications in one
-worker-thread call, and only the latest tick per maneuver (advice is a state: a stream
-that lags loses the older frames, as the hub's own queues do).
+reads only the ticks one of its streams (or a live viewer, ``app.live``) waits for, a
+whole batch of notifications in one worker-thread call, and only the latest tick per
+maneuver (advice is a state: a stream that lags loses the older frames, as the hub's own
+queues do).
 
 Notifications are sent in batches, one transaction each, with ``synchronous_commit`` off
 for that transaction only: a notification lost in a database crash costs a push, never a
@@ -170,7 +171,7 @@ class Relay:
         if participants is None:
             return True
         self.hub.wake(note["m"])  # a long poll here reads the tick itself
-        return self.hub.has_subscribers(participants)
+        return self.hub.watched or self.hub.has_subscribers(participants)
 
     def _read(
         self, notes: list[dict[str, Any]]

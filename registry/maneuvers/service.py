@@ -55,6 +55,20 @@ def _tick(row: Any) -> StoredTick:
     )
 
 
+def _latest_tick(row: Any) -> StoredTick | None:
+    """The tick columns of a maneuver row joined with its latest tick (None: no tick)."""
+    if row.tick_k is None:
+        return None
+    return StoredTick(
+        row.maneuver_id,
+        row.tick_k,
+        row.tick_time_s,
+        row.tick_phase,
+        row.tick_lateral_go,
+        row.tick_record_json,
+    )
+
+
 def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
 
@@ -509,3 +523,40 @@ class ManeuverStore:
         """Tick k of the maneuver, if it is stored."""
         found = self.ticks(maneuver_id, after_k=k - 1, limit=1)
         return found[0] if found and found[0].k == k else None
+
+    def page(
+        self, ended: bool | None = None, after: str | None = None, limit: int = 100
+    ) -> list[tuple[ManeuverRecord, StoredTick | None]]:
+        """Maneuvers by id after ``after`` (under way, ended, or all: ``ended`` None),
+        each with its latest tick, in one read."""
+        limit = max(1, min(limit, MAX_PAGE_SIZE))
+
+        def read(conn: Connection) -> list[tuple[ManeuverRecord, StoredTick | None]]:
+            tick = ManeuverTickRow
+            query = (
+                select(
+                    ManeuverRow,
+                    tick.k.label("tick_k"),
+                    tick.time_s.label("tick_time_s"),
+                    tick.phase.label("tick_phase"),
+                    tick.lateral_go.label("tick_lateral_go"),
+                    tick.record_json.label("tick_record_json"),
+                )
+                .outerjoin(
+                    ManeuverTickRow,
+                    (ManeuverTickRow.maneuver_id == ManeuverRow.maneuver_id)
+                    & (ManeuverTickRow.k == ManeuverRow.next_k - 1),
+                )
+                .order_by(ManeuverRow.maneuver_id)
+                .limit(limit)
+            )
+            if ended is not None:
+                phase = ManeuverRow.phase
+                query = query.where(
+                    phase.in_(ENDED_PHASES) if ended else phase.not_in(ENDED_PHASES)
+                )
+            if after is not None:
+                query = query.where(ManeuverRow.maneuver_id > after)
+            return [(_record(row), _latest_tick(row)) for row in conn.execute(query)]
+
+        return transactions.read(self.engine, read)

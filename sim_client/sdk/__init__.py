@@ -23,6 +23,7 @@ from sim_client.sdk.errors import (
     Unauthorized,
     Unavailable,
 )
+from sim_client.sdk.live import Dropped, LiveStream
 from sim_client.sdk.relay import AsyncRelayClient, signed
 from sim_client.sdk.retry import NO_RETRY, RetryPolicy
 from sim_client.sdk.staff import AuditorClient, OperatorClient
@@ -36,8 +37,10 @@ __all__ = [
     "AsyncVehicleStream",
     "AuditorClient",
     "Conflict",
+    "Dropped",
     "Forbidden",
     "InvalidInput",
+    "LiveStream",
     "NotFound",
     "OperatorClient",
     "PayloadTooLarge",

@@ -8,6 +8,7 @@ from typing import Any
 
 from sim_client.sdk.core import Call
 from wire.config import ConfigRead, ConfigUpdate
+from wire.live import LiveManeuverPage, LiveVehiclePage, ManeuverState, MoneyRead
 from wire.relay import RelayAck, RelayBatch, SignedReport
 from wire.schemas import (
     AccountEntryRead,
@@ -253,6 +254,28 @@ def ticks(maneuver_id: str, after_k: int = -1, limit: int = 500) -> Call[Page[Ti
         f"/maneuvers/{maneuver_id}/ticks", Page[TickRead],
         f"reading the ticks of {maneuver_id}", after_k=after_k, limit=limit,
     )  # fmt: skip
+
+
+def live_vehicles(after: str | None = None, limit: int = 100) -> Call[LiveVehiclePage]:
+    return _get("/live/vehicles", LiveVehiclePage, "listing the vehicles", after=after, limit=limit)
+
+
+def live_maneuvers(
+    state: ManeuverState | None = None, after: str | None = None, limit: int = 100
+) -> Call[LiveManeuverPage]:
+    value = None if state is None else ManeuverState(state).value
+    return _get(
+        "/live/maneuvers",
+        LiveManeuverPage,
+        "listing the maneuvers",
+        state=value,
+        after=after,
+        limit=limit,
+    )
+
+
+def live_money(after: str | None = None, limit: int = 100) -> Call[MoneyRead]:
+    return _get("/live/money", MoneyRead, "reading the trips' money", after=after, limit=limit)
 
 
 def config() -> Call[ConfigRead]:

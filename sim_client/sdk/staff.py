@@ -24,6 +24,14 @@ from sim_client.sdk import calls
 from sim_client.sdk.core import DEFAULT_TIMEOUT_S, SyncSession
 from sim_client.sdk.retry import RetryPolicy
 from wire.config import ConfigRead, ConfigUpdate
+from wire.live import (
+    LiveManeuverPage,
+    LiveManeuverRead,
+    LiveVehiclePage,
+    LiveVehicleRead,
+    ManeuverState,
+    MoneyRead,
+)
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
@@ -122,6 +130,38 @@ class AuditorClient:
             page = self.ticks(maneuver_id, after)
             yield from page.items
             after = page.next_after
+
+    def live_vehicles(self, after: str | None = None, limit: int = 100) -> LiveVehiclePage:
+        """A page of the stations the SP knows, by id, with their latest states."""
+        return self.session.run(calls.live_vehicles(after, limit))
+
+    def all_live_vehicles(self) -> Iterator[LiveVehicleRead]:
+        after = None
+        while True:
+            page = self.live_vehicles(after, 1000)
+            yield from page.items
+            if page.next_after is None:
+                return
+            after = page.next_after
+
+    def live_maneuvers(
+        self, state: ManeuverState | None = None, after: str | None = None, limit: int = 100
+    ) -> LiveManeuverPage:
+        """A page of maneuvers (under way, ended, or all) with their latest tick."""
+        return self.session.run(calls.live_maneuvers(state, after, limit))
+
+    def all_live_maneuvers(self, state: ManeuverState | None = None) -> Iterator[LiveManeuverRead]:
+        after = None
+        while True:
+            page = self.live_maneuvers(state, after, 1000)
+            yield from page.items
+            if page.next_after is None:
+                return
+            after = page.next_after
+
+    def live_money(self, after: str | None = None, limit: int = 100) -> MoneyRead:
+        """Tokens committed, forfeited and refunded by the trips of a page of maneuvers."""
+        return self.session.run(calls.live_money(after, limit))
 
     def config(self) -> ConfigRead:
         return self.session.run(calls.config())

@@ -1,0 +1,288 @@
+"""The operator's live stream: every tick the SP makes (on any replica), the vehicles'
+latest states and the service's health, to every viewer of ``/live``.
+
+The ticks come from the push hub (``app.push.Hub``): its own ticks from the tick
+threads and the other replicas' through the relay, the same path the vehicles' streams
+take. The hub hands each one to ``LiveFeed.ticked`` on the event loop, which only queues
+it (a bounded inbox, the oldest dropped past it): a tick never waits for a viewer. One
+task per process turns a batch of queued ticks into frames, reading the participants'
+states in one worker-thread call; another, once a sampling period while anyone watches,
+reads every vehicle's latest state, and once a second sends the health.
+
+Each viewer has a bounded queue. A viewer whose queue is full (it stopped reading, or
+reads slower than the road moves) is dropped (``dropped`` set: its stream closes it) and
+counted; the others and the ticks go on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from prometheus_client.metrics import MetricWrapperBase
+
+from app.errors import Overloaded
+from app.metrics import Metrics
+from app.sp.overview import state_of
+from planner.record import Phase, TickRecord
+from registry import ManeuverRecord, Registry
+from wire.live import (
+    EndedFrame,
+    HealthFrame,
+    RoadFrame,
+    TickFrame,
+    VehicleOnRoad,
+    VehiclesFrame,
+    VehicleState,
+)
+
+log = logging.getLogger("app")
+
+VIEWER_FRAMES = 256
+"""Frames a viewer may have waiting; past it the viewer is dropped."""
+MAX_VIEWERS = 32
+INBOX_TICKS = 4_096
+"""Ticks waiting to be shown; past it the oldest is dropped (counted)."""
+BATCH_TICKS = 500
+MAX_ROAD_VEHICLES = 5_000
+"""Vehicles one ``vehicles`` frame holds at most."""
+STATE_WINDOW_S = 2.0
+"""How far before t_k a participant's state at the tick is looked for."""
+TIME_TOLERANCE_S = 1e-6
+HEALTH_EVERY_S = 1.0
+RATE_WINDOW_S = 10.0
+"""The window of ``ticks_per_s``."""
+
+
+class Viewer:
+    """One open live stream: its queue of frames (JSON texts) and whether it was dropped."""
+
+    def __init__(self) -> None:
+        self.queue: asyncio.Queue[str] = asyncio.Queue(VIEWER_FRAMES)
+        self.dropped = asyncio.Event()
+
+    def offer(self, text: str) -> bool:
+        """Queue a frame; False (and dropped) when the queue is full."""
+        if self.dropped.is_set():
+            return False
+        try:
+            self.queue.put_nowait(text)
+        except asyncio.QueueFull:
+            self.dropped.set()
+            return False
+        return True
+
+
+def _samples(metric: MetricWrapperBase) -> list[Any]:
+    return [s for family in metric.collect() for s in family.samples]
+
+
+def _total(metric: MetricWrapperBase) -> float:
+    return sum(s.value for s in _samples(metric) if s.name.endswith("_total"))
+
+
+def p99_ms(metric: MetricWrapperBase) -> float | None:
+    """The upper bound of the bucket that holds the 99th percentile (None: no sample)."""
+    buckets = [(float(s.labels["le"]), s.value) for s in _samples(metric) if "le" in s.labels]
+    count = buckets[-1][1] if buckets else 0
+    if count == 0:
+        return None
+    for bound, cumulative in buckets:
+        if cumulative >= 0.99 * count:
+            return None if bound == float("inf") else 1000 * bound
+    return None
+
+
+class LiveFeed:
+    def __init__(
+        self,
+        registry: Registry,
+        metrics: Metrics,
+        road: RoadFrame,
+        period_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        offload: Callable[..., Awaitable[Any]] = asyncio.to_thread,
+    ) -> None:
+        """``offload`` runs a registry read off the event loop (a worker thread)."""
+        self.registry, self.metrics, self.road = registry, metrics, road
+        self.period_s, self.clock, self.sleep, self.offload = period_s, clock, sleep, offload
+        self.viewers: set[Viewer] = set()
+        self.dropped_viewers = 0
+        self.dropped_ticks = 0
+        self._inbox: deque[TickFrame | EndedFrame | tuple[ManeuverRecord, TickRecord]] = deque(
+            maxlen=INBOX_TICKS
+        )
+        self._ready = asyncio.Event()
+        self._shown: deque[float] = deque(maxlen=100_000)
+        """When each tick was shown (``clock``), for ``ticks_per_s``."""
+        self._kinds: dict[str, tuple[str, float]] = {}
+        self._tasks: list[asyncio.Task[None]] = []
+
+    @property
+    def watched(self) -> bool:
+        return bool(self.viewers)
+
+    def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._tasks = [loop.create_task(self._showing()), loop.create_task(self._pacing())]
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    def join(self) -> Viewer:
+        if len(self.viewers) >= MAX_VIEWERS:
+            raise Overloaded(f"{MAX_VIEWERS} live viewers already: try again later", 5.0)
+        viewer = Viewer()
+        self.viewers.add(viewer)
+        viewer.offer(self.road.model_dump_json())
+        return viewer
+
+    def leave(self, viewer: Viewer) -> None:
+        self.viewers.discard(viewer)
+
+    # -- from the hub, on the event loop --------------------------------------------------
+
+    def ticked(self, maneuver: ManeuverRecord, record: TickRecord) -> None:
+        self._queue((maneuver, record))
+
+    def ended(self, maneuver: ManeuverRecord, reason: str) -> None:
+        frame = EndedFrame(
+            maneuver_id=maneuver.maneuver_id, phase=Phase(maneuver.phase), reason=reason
+        )
+        self._queue(frame)
+
+    def _queue(self, item: Any) -> None:
+        if not self.viewers:
+            return
+        if len(self._inbox) == self._inbox.maxlen:
+            self.dropped_ticks += 1
+        self._inbox.append(item)
+        self._ready.set()
+
+    # -- the feed's own tasks -------------------------------------------------------------
+
+    def send(self, text: str) -> None:
+        """Offer a frame to every viewer; drop those that cannot take it."""
+        for viewer in list(self.viewers):
+            if not viewer.offer(text):
+                self.viewers.discard(viewer)
+                self.dropped_viewers += 1
+                log.warning("a live viewer was dropped: %d frames unread", VIEWER_FRAMES)
+
+    async def _showing(self) -> None:
+        while True:
+            await self._ready.wait()
+            self._ready.clear()
+            batch = [self._inbox.popleft() for _ in range(min(len(self._inbox), BATCH_TICKS))]
+            if self._inbox:
+                self._ready.set()
+            try:
+                await self.show(batch)
+            except Exception:  # noqa: BLE001 - one bad batch must not stop the feed
+                log.exception("live feed: showing %d ticks failed", len(batch))
+
+    async def show(self, batch: list[Any]) -> None:
+        """Send a batch of ticks (and ends) with their participants' states at each tick."""
+        ticks = [item for item in batch if isinstance(item, tuple)]
+        states = await self.offload(self.states_at, ticks) if ticks else []
+        shown = iter(states)
+        for item in batch:
+            if isinstance(item, EndedFrame):
+                self.send(item.model_dump_json())
+                continue
+            maneuver, record = item
+            frame = TickFrame(
+                maneuver_id=maneuver.maneuver_id,
+                cav_id=maneuver.cav_id,
+                obstacle_id=maneuver.obstacle_id,
+                participants=list(maneuver.participants),
+                record=record,
+                states=next(shown),
+            )
+            self._shown.append(self.clock())
+            self.send(frame.model_dump_json())
+
+    def states_at(
+        self, ticks: list[tuple[ManeuverRecord, TickRecord]]
+    ) -> list[dict[str, VehicleState]]:
+        """Each tick's participants' newest reports generated by its t_k (one read; a
+        worker thread), else their latest."""
+        wanted = sorted({v for maneuver, _ in ticks for v in maneuver.participants})
+        times = [record.time_s for _, record in ticks]
+        history = self.registry.reports.between(
+            wanted, min(times) - STATE_WINDOW_S, max(times) + TIME_TOLERANCE_S
+        )
+        latest = self.registry.reports.latest(wanted)
+        found = []
+        for maneuver, record in ticks:
+            states = {}
+            for v in maneuver.participants:
+                before = [
+                    r
+                    for r in history.get(v, [])
+                    if r.generation_time_s <= record.time_s + TIME_TOLERANCE_S
+                ]
+                report = before[-1] if before else latest.get(v)
+                if report is not None:
+                    states[v] = state_of(report)
+            found.append(states)
+        return found
+
+    async def _pacing(self) -> None:
+        last_health = -HEALTH_EVERY_S
+        while True:
+            await self.sleep(self.period_s)
+            if not self.viewers:
+                continue
+            try:
+                self.send((await self.offload(self.vehicles)).model_dump_json())
+            except Exception:  # noqa: BLE001 - the next period reads again
+                log.exception("live feed: reading the vehicles failed")
+            if self.clock() - last_health >= HEALTH_EVERY_S:
+                last_health = self.clock()
+                self.send(self.health().model_dump_json())
+
+    def vehicles(self) -> VehiclesFrame:
+        """Every vehicle's latest state (a worker thread: it reads the registry)."""
+        latest = self.registry.reports.latest()
+        unknown = [v for v in latest if v not in self._kinds]
+        if unknown:
+            for v, record in self.registry.vehicles.many(unknown).items():
+                self._kinds[v] = (record.station_type, record.proclivity)
+        shown = sorted(latest.values(), key=lambda r: r.vehicle_id)[:MAX_ROAD_VEHICLES]
+        vehicles = [
+            VehicleOnRoad(
+                station_id=r.vehicle_id,
+                station_type=self._kinds.get(r.vehicle_id, ("HDV", 1.0))[0],  # type: ignore[arg-type]
+                proclivity=self._kinds.get(r.vehicle_id, ("HDV", 1.0))[1],
+                **state_of(r).model_dump(),
+            )
+            for r in shown
+            if self._kinds.get(r.vehicle_id, ("HDV",))[0] != "RSU"
+        ]
+        newest = max((r.generation_time_s for r in shown), default=0.0)
+        return VehiclesFrame(time_s=newest, vehicles=vehicles)
+
+    def health(self) -> HealthFrame:
+        now = self.clock()
+        while self._shown and self._shown[0] < now - RATE_WINDOW_S:
+            self._shown.popleft()
+        m = self.metrics
+        replicas = int(sum(s.value for s in _samples(m.replicas_seen)))
+        return HealthFrame(
+            time_s=time.time(),
+            ticks_per_s=len(self._shown) / RATE_WINDOW_S,
+            lateness_p99_ms=p99_ms(m.tick_lateness),
+            overruns=int(_total(m.tick_overruns)),
+            lost_vehicles=int(_total(m.lost_vehicles)),
+            replicas=max(1, replicas),
+            viewers=len(self.viewers),
+            viewers_dropped=self.dropped_viewers,
+        )

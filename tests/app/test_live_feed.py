@@ -1,0 +1,115 @@
+"""The live stream's feed: every tick of every replica reaches each viewer in order; a
+viewer that stalls is dropped, and the ticks stay on time while it does. Three replicas'
+wall clocks in simulated time (``tests.app.test_replica_time``): nothing sleeps."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from app.live import VIEWER_FRAMES, LiveFeed, Viewer, p99_ms
+from app.metrics import Metrics
+from db.engine import make_engine
+from registry import Registry
+from tests.app.test_replica_time import DELTA, Cluster, Database, true
+from wire.live import RoadFrame
+
+ROAD = RoadFrame(lane_width_m=4.0, lanes=2, x_from_m=0.0, x_to_m=500.0)
+
+
+async def inline(function: Callable[..., Any], *args: Any) -> Any:
+    """The registry read on the loop itself: the simulated time stays deterministic."""
+    return function(*args)
+
+
+def _feed(tmp_path: Path, database: Database) -> LiveFeed:
+    registry = Registry(make_engine(f"sqlite:///{tmp_path / 'sp.sqlite3'}"))
+    registry.create_schema()
+
+    async def sleep(seconds: float) -> None:  # the feed's pace, on the simulated clock
+        until = database.now + seconds
+        while database.now < until:
+            await asyncio.sleep(0)
+
+    return LiveFeed(
+        registry, Metrics(), ROAD, DELTA, clock=lambda: database.now, sleep=sleep, offload=inline
+    )
+
+
+async def _watch(cluster: Cluster, feed: LiveFeed, seconds: float) -> list[dict[str, Any]]:
+    """Run the cluster with a stalled viewer and a reading one; what the reader got."""
+    cluster.replicas[2].hub.watcher = feed
+    feed.start()
+    stalled, reader = feed.join(), feed.join()
+    got: list[dict[str, Any]] = []
+
+    async def read(viewer: Viewer) -> None:
+        while True:
+            got.append(json.loads(await viewer.queue.get()))
+
+    reading = asyncio.get_running_loop().create_task(read(reader))
+    await cluster.run(seconds)
+    for _ in range(10):  # the last ticks handed over, shown
+        await asyncio.sleep(0)
+    assert stalled.dropped.is_set() and stalled not in feed.viewers
+    assert stalled.queue.qsize() == VIEWER_FRAMES  # it read nothing, and was given no more
+    reading.cancel()
+    await feed.stop()
+    return got
+
+
+def test_a_stalled_viewer_is_dropped_while_the_ticks_stay_on_time(tmp_path: Path) -> None:
+    unwatched = Cluster([true, true, true])
+    asyncio.run(unwatched.run(6.0))
+    cluster = Cluster([true, true, true])
+    feed = _feed(tmp_path, cluster.database)
+    got = asyncio.run(_watch(cluster, feed, 6.0))
+    assert cluster.early_ticks() == [] and cluster.ticks_missing() == 0 and cluster.lost() == 0
+    # every tick started when it starts with nobody watching, to the simulated instant
+    assert [s[1:] for s in cluster.database.starts] == [s[1:] for s in unwatched.database.starts]
+    assert feed.dropped_viewers == 1 and len(feed.viewers) == 1
+    shown = [(f["maneuver_id"], f["record"]["k"]) for f in got if f["type"] == "tick"]
+    stored = [(m, k) for _, m, k, _ in cluster.database.starts]
+    assert sorted(shown) == sorted(stored) and len(stored) > 4 * 50  # every tick, once
+    for maneuver_id in {m for m, _ in stored}:
+        ks = [k for m, k in shown if m == maneuver_id]
+        assert ks == sorted(ks)  # in order
+    assert got[0]["type"] == "road"
+    assert any(f["type"] == "vehicles" for f in got) and any(f["type"] == "health" for f in got)
+    health = [f for f in got if f["type"] == "health"][-1]
+    assert health["viewers"] == 1 and health["viewers_dropped"] == 1
+    assert health["ticks_per_s"] > 0
+
+
+def test_a_full_house_is_refused_and_nobody_watching_costs_nothing(tmp_path: Path) -> None:
+    feed = _feed(tmp_path, Database())
+    cluster = Cluster([true])
+    feed.ticked(*_tick(cluster))  # nobody watches: not even queued
+    assert not feed._inbox  # noqa: SLF001 - what a tick costs with nobody watching
+    for _ in range(32):
+        feed.join()
+    try:
+        feed.join()
+    except Exception as exc:  # noqa: BLE001 - the refusal's kind is the point
+        assert type(exc).__name__ == "Overloaded" and "viewers" in str(exc)
+    else:
+        raise AssertionError("a 33rd viewer was let in")
+
+
+def _tick(cluster: Cluster) -> tuple[Any, Any]:
+    from tests.app.test_replica_time import maneuver, record
+
+    return maneuver("m0", 1), record(0, 0.0)
+
+
+def test_p99_is_the_bucket_bound_that_holds_it() -> None:
+    metrics = Metrics()
+    assert p99_ms(metrics.tick_lateness) is None
+    for _ in range(98):
+        metrics.tick_lateness.observe(0.0004)
+    metrics.tick_lateness.observe(0.02)
+    metrics.tick_lateness.observe(0.02)
+    assert p99_ms(metrics.tick_lateness) == 25.0  # the 99th of 100 is in (10, 25] ms
