@@ -7,6 +7,7 @@ ccc demo --out results
 ccc periods --out DIR
 ccc sim run|sumo SCENARIO --out DIR   (sumo: sim_client/sumo/command.py)
 ccc sim sumo-matrix --json FILE        (the traffic matrix: sim_client/sumo/matrix_command.py)
+ccc view RESULTS_DIR                   (a finished run's replay on the live page)
 ccc serve
 ccc scenarios
 ccc ledger checkpoint --out FILE | verify --against FILE | public-key   (sim_client/ledger_cli.py)
@@ -30,9 +31,11 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from planner.compliance import ControllerMode
+from sim_client import connect
 from sim_client.ledger_cli import ledger_cli
 from sim_client.sumo.command import sumo_command
 from sim_client.sumo.matrix_command import matrix_command
+from sim_client.view import view_command
 
 if TYPE_CHECKING:
     from sim.scenario import Scenario
@@ -99,6 +102,9 @@ ScenarioOption = Annotated[
     ),
 ]
 OutOption = Annotated[Path, typer.Option("--out", "-o", help="Folder for the results.")]
+ViewOption = Annotated[
+    bool, typer.Option(help="Watch the run on the service's /live page, on the wall clock.")
+]
 SetOption = Annotated[
     list[str] | None,
     typer.Option("--set", help="FIELD=VALUE: change a scenario field (compliance.e_max=0.5, "
@@ -248,39 +254,6 @@ def _results(
         yield folder
 
 
-@contextmanager
-def _service(
-    through_service: bool, server: str | None, operator_token: str | None, auditor_token: str | None
-) -> Iterator[Service | None]:
-    """None (in-process), a client of an embedded service, or of the one at ``server``."""
-    if server is None and not through_service:
-        yield None
-        return
-    from sim_client.console import progress
-    from sim_client.runner import Service
-
-    if server is None:
-        from sim_client.embedded import embedded_server
-
-        progress("starting an embedded service (SQLite)")
-        with embedded_server() as embedded:
-            with Service.connect(
-                embedded.url, embedded.operator_token, embedded.auditor_token
-            ) as s:
-                yield s
-        return
-    if not operator_token or not auditor_token:
-        raise Failure(
-            "--server needs the operator and auditor tokens (--operator-token/--auditor-token "
-            "or CCC_OPERATOR_TOKEN/CCC_AUDITOR_TOKEN)"
-        )
-    with Service.connect(server, operator_token, auditor_token) as service:
-        service.auditor.ready()
-        service.operator.config()  # both tokens checked before any work
-        service.auditor.config()
-        yield service
-
-
 def _runner(service: Service | None, clock: str = "stepped") -> Runner:
     from sim_client import experiments
 
@@ -310,10 +283,12 @@ def run(
     auditor_token: AuditorOption = None,
     overwrite: OverwriteOption = False,
     clock: ClockOption = Clock.stepped,
+    view: ViewOption = False,
 ) -> None:
     """One closed-loop run of a scenario: summary.json, series, CSVs, figures (and a GIF)."""
     with _guard():
         loaded = _scenario(scenario_name, scenario, set_, seed, solver)
+        clock = Clock.wall if view else clock  # watched as it is played, in real time
         through_service = through_service or clock is Clock.wall
         runner = "service" if through_service or server else "in-process"
         inputs = _inputs(
@@ -323,7 +298,9 @@ def run(
         from sim_client import console, experiments
 
         with _results(out, inputs, loaded, overwrite) as folder:
-            with _service(through_service, server, operator_token, auditor_token) as service:
+            with connect.service_for(
+                through_service, server, operator_token, auditor_token, view
+            ) as service:
                 result = _runner(service, clock.value)(loaded, mode)
             summary = experiments.write_run(result, folder)
             if animate:
@@ -408,7 +385,9 @@ def experiment(
         inputs = _inputs(f"experiment {name.value}", loaded, vehicle=vehicle, runner=runner)
         started = time.perf_counter()
         with _results(out, inputs, loaded, overwrite) as folder:
-            with _service(through_service, server, operator_token, auditor_token) as service:
+            with connect.service_for(
+                through_service, server, operator_token, auditor_token
+            ) as service:
                 _run_experiment(name, loaded, folder, _runner(service), vehicle)
         from sim_client.console import say
 
@@ -455,7 +434,7 @@ def demo(
         local_s = time.perf_counter() - started
         inputs = _inputs("run", loaded, mode="both", seed=None, runner="service")
         with _results(out / "service", inputs, loaded, overwrite) as folder:
-            with _service(True, None, None, None) as service:
+            with connect.service_for(True, None, None, None) as service:
                 assert service is not None
                 run_demo(service, loaded, folder, out / "paper" / "summary.json")
         from sim_client.console import say
@@ -488,7 +467,7 @@ def periods(
         loaded = _scenario(None, scenario)
         inputs = _inputs("periods", loaded, periods=count, seed=seed, runner="service")
         with _results(out, inputs, loaded, overwrite) as folder:
-            with _service(True, server, operator_token, auditor_token) as service:
+            with connect.service_for(True, server, operator_token, auditor_token) as service:
                 assert service is not None
                 rows = run_periods(service, loaded, count, seed, progress=console.progress)
             write_periods(rows, folder)
@@ -570,15 +549,31 @@ def sim_run(
     operator_token: OperatorOption = None,
     auditor_token: AuditorOption = None,
     overwrite: OverwriteOption = False,
+    view: ViewOption = False,
 ) -> None:
     """One run through the service: stepped (C asks for each t_k) or --clock wall (the SP
     ticks by itself, the vehicles are paced in real time, report over their streams and
-    act on the pushed references)."""
+    act on the pushed references); --view: on the wall clock, watched on /live."""
     run(
-        out, scenario_name, scenario, set_, seed, mode, solver, False, True, server,
-        operator_token, auditor_token, overwrite, clock,
-    )  # fmt: skip
+        out,
+        scenario_name,
+        scenario,
+        set_,
+        seed,
+        mode,
+        solver,
+        False,
+        True,
+        server,
+        operator_token,
+        auditor_token,
+        overwrite,
+        clock,
+        view,
+    )
 
+
+cli.command("view")(view_command)
 
 sim_cli.command("sumo")(sumo_command)
 sim_cli.command("sumo-matrix")(matrix_command)

@@ -18,6 +18,7 @@ from sim.results import RunResult, gridded_summary, on_grid
 from sim.scenario import Scenario, ScenarioError
 from sim_client.figures import plot_compliance, plot_positions, plot_probability
 from sim_client.membership import write_membership
+from sim_client.replay import write_run_replay
 
 # What the paper reports (Sec. IV), for side-by-side tables on its own scenario.
 PAPER: dict[str, Any] = {
@@ -102,6 +103,7 @@ def write_run(result: RunResult, out: Path) -> dict[str, Any]:
     plot_compliance(result, out / "compliance.png")
     plot_probability([result], out / "probability.png")
     write_membership(result, out)  # S(t) per tick, when the service recorded it
+    write_run_replay(result, out)  # live.jsonl, money.json: `ccc view` plays them
     (out / "summary.md").write_text(run_markdown(result.scenario, summary), encoding="utf-8")
     return summary
 

@@ -55,6 +55,7 @@ def sumo_command(
         str | None, typer.Option(envvar="CCC_AUDITOR_TOKEN", help="With --server.")
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing results folder.")] = False,
+    view: Annotated[bool, typer.Option(help="Watch the run on the service's /live page.")] = False,
 ) -> None:
     """SUMO runs the traffic, the bridge plays every vehicle against the SP: the modes side
     by side (table.md, summary.json), trajectories, time-space diagrams (docs/sumo.md)."""
@@ -65,7 +66,7 @@ def sumo_command(
             raise cli.Failure(f"two scenarios given: {scenario_name} and --scenario {scenario}")
         chosen = scenario_name or scenario or "paper"
         _run(chosen, out, modes, duration_s, seed, api, server, operator_token, auditor_token,
-             overwrite, transport)  # fmt: skip
+             overwrite, transport, view)  # fmt: skip
 
 
 def _run(
@@ -80,6 +81,7 @@ def _run(
     auditor_token: str | None,
     overwrite: bool,
     transport: str | None = None,
+    view: bool = False,
 ) -> None:
     from sim_client import cli, console
     from sim_client.sumo.install import Api, SumoUnavailable, find_sumo
@@ -113,7 +115,7 @@ def _run(
     inputs = {"command": "sim sumo", "scenario": co.model_dump(mode="json"),
               "modes": [m.value for m in chosen], "api": api_kind.value}  # fmt: skip
     with cli._results(out, inputs, co, overwrite) as folder:  # type: ignore[arg-type]
-        runs = _play(co, ccc, folder, chosen, api_kind, server, operator_token, auditor_token)
+        runs = _play(co, ccc, folder, chosen, api_kind, server, operator_token, auditor_token, view)
         from sim_client.sumo.outputs import markdown_table, write_outputs
 
         about = {"scenario": co.meta.name, "seed": co.meta.seed, "sumo": sumo.version,
@@ -134,6 +136,7 @@ def _play(
     server: str | None,
     operator_token: str | None,
     auditor_token: str | None,
+    view: bool = False,
 ) -> list[Any]:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -158,7 +161,7 @@ def _play(
             return run_modes(co, ccc, folder, chosen, None, api, progress)
         if server is None:
             console.progress("starting an embedded service (SQLite)")
-        with co_service(ccc, folder, server, tokens) as service:
+        with co_service(ccc, folder, server, tokens, view) as service:
             return run_modes(co, ccc, folder, chosen, service, api, progress)
 
 

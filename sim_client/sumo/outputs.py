@@ -17,9 +17,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from planner.record import TickRecord  # noqa: E402
+from sim_client.replay import money_of, sumo_frames, write_replay  # noqa: E402
 from sim_client.sumo.anatomy import Anatomy, blockers_of  # noqa: E402
 from sim_client.sumo.run import ModeRun  # noqa: E402
 from sim_client.sumo.scenario import CoScenario  # noqa: E402
+from wire.live import MoneyRead, TripMoney  # noqa: E402
 
 DPI = 110
 ROWS = [
@@ -124,11 +126,27 @@ def write_outputs(co: CoScenario, runs: list[ModeRun], folder: Path, about: dict
         lane_changes_csv(r.log.anatomy, target / "lane_changes.csv")
         if r.log.trajectories:
             time_space(co, r, target / "time_space.png")
+            write_replay(target, sumo_frames(co, r), sumo_money(r))  # `ccc view`
     over_time(co, runs, folder / "over_time.png")
     if any(r.log.maneuvers for r in runs):
         causes_figure(co, runs, folder / "causes.png")
     if any(r.log.forfeited for r in runs):
         forfeited(runs, folder / "forfeited_tokens.png")
+
+
+def sumo_money(run: ModeRun) -> MoneyRead:
+    """The trips' tokens by driver class (each class's settled trips summed)."""
+    trips = [
+        TripMoney(
+            period_id=f"{cls} drivers' trips",
+            status="closed",
+            committed_tokens=c,
+            forfeited_tokens=f,
+            refunded_tokens=r,
+        )
+        for cls, (c, f, r) in sorted(run.log.tokens.items())
+    ]
+    return money_of(trips)
 
 
 def _trajectories(run: ModeRun, path: Path) -> None:

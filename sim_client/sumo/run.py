@@ -158,14 +158,22 @@ def _per_mode(
 
 @contextmanager
 def co_service(
-    ccc: Scenario, folder: Path, server: str | None, tokens: tuple[str, str] | None
+    ccc: Scenario,
+    folder: Path,
+    server: str | None,
+    tokens: tuple[str, str] | None,
+    view: bool = False,
 ) -> Iterator[Service]:
     """An embedded service on the co-simulation's CCC parameters, or the one at
-    ``server`` (whose parameters are its own)."""
+    ``server`` (whose parameters are its own); ``view``: where to watch it (``/live``)."""
+    from sim_client.connect import announce, hold
+
     if server is not None:
         assert tokens is not None
         with Service.connect(server, *tokens) as service:
             service.operator.config()  # the operator's token checked before any work
+            if view:
+                announce(server, None)
             yield service
         return
     from sim_client.embedded import embedded_server
@@ -175,7 +183,11 @@ def co_service(
     settings = {**EMBEDDED_SETTINGS, "CCC_SCENARIO_PATH": str(path)}
     with embedded_server(environment=settings) as embedded:
         with Service.connect(embedded.url, embedded.operator_token, embedded.auditor_token) as s:
+            if view:
+                announce(embedded.url, embedded.auditor_token)
             yield s
+            if view:
+                hold()
 
 
 def sumo_version(api: Api = Api.LIBSUMO) -> Sumo:

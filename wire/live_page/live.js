@@ -90,7 +90,7 @@ function showManeuvers() {
   const m = model.maneuvers.get(chosen);
   const record = model.latest(chosen);
   $("maneuver-info").textContent = m && record
-    ? `C ${m.cav_id} · U ${m.obstacle_id} · pair ${pairText(record.pair)} · k ${record.k} · t_k ${record.time_s.toFixed(2)} s · C(k) ${record.costs_in_force.global_cost.toFixed(3)}`
+    ? `C = ${m.cav_id} · U = ${m.obstacle_id || "lane end"} · pair ${pairText(record.pair)} · k ${record.k} · t_k ${record.time_s.toFixed(2)} s · C(k) ${record.costs_in_force.global_cost.toFixed(3)}`
     : "";
 }
 
@@ -180,9 +180,15 @@ function connect() {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
   const socket = new WebSocket(`${scheme}://${location.host}/v1/live/stream`, ["bearer", token]);
   status("connecting");
-  socket.onopen = () => status("live");
+  let admitted = false;
   socket.onmessage = (event) => {
     const frame = JSON.parse(event.data);
+    if (!admitted) { // the first frame (the road) comes only to the operator or an auditor
+      admitted = true;
+      status("live");
+      refreshMoney();
+      loadManeuvers();
+    }
     const received = performance.now();
     model.apply(frame, received);
     if (frame.type === "tick") pendingTicks.push({ maneuver_id: frame.maneuver_id, k: frame.record.k, received_ms: received });
@@ -197,7 +203,17 @@ function connect() {
     status(event.code === 4408 ? "dropped: this view fell behind (reconnecting)" : "disconnected (reconnecting)");
     setTimeout(() => token && connect(), 2000);
   };
-  refreshMoney();
+}
+
+// The maneuvers the SP knows already (the stream brings their next ticks).
+async function loadManeuvers() {
+  try {
+    const page = await authorized("/v1/live/maneuvers?limit=100");
+    for (const m of page.items) model.know(m);
+    if (!chosen && page.items.length) choose(page.items[0].maneuver_id);
+  } catch (error) {
+    // signed out meanwhile: the stream's close says why
+  }
 }
 
 function refreshMoney() {

@@ -54,6 +54,7 @@ export class RoadModel {
     if (last && last.k >= frame.record.k) return; // never backwards
     m.ticks.push(frame.record);
     if (m.ticks.length > MAX_TICKS) m.ticks.shift();
+    m.states = frame.states; // where the latest tick put its participants
     for (const [id, state] of Object.entries(frame.states)) {
       const known = this.vehicles.get(id);
       if (known && known.state && known.state.time_s > state.time_s) continue;
@@ -62,6 +63,16 @@ export class RoadModel {
     }
     this.time_s = Math.max(this.time_s, frame.record.time_s);
     this.lastTick = { maneuver_id: frame.maneuver_id, k: frame.record.k, received_ms };
+  }
+
+  // A maneuver as the maneuvers' list has it (its ticks are read or streamed apart).
+  know(summary) {
+    if (this.maneuvers.has(summary.maneuver_id)) return;
+    this.maneuvers.set(summary.maneuver_id, {
+      cav_id: summary.cav_id, obstacle_id: summary.obstacle_id, participants: summary.participants,
+      ticks: [], ended: summary.ended_reason,
+    });
+    this.version += 1;
   }
 
   applyEnded(frame) {

@@ -5,7 +5,7 @@
 import { KIND_SHAPES, ROLE_COLOURS, probabilityColour } from "./palette.js";
 import { referenceX } from "./model.js";
 
-const MIN_LANE_PX = 16;
+const MIN_LANE_PX = 28;
 const LENGTH_M = { CAV: 4.5, HDV: 4.5, obstacle: 12, RSU: 1 };
 
 export class RoadView {

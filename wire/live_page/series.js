@@ -6,7 +6,7 @@ import { seriesColour } from "./palette.js";
 const PANELS = [
   { key: "C", label: "C(k)" },
   { key: "c", label: "c_i(k)" },
-  { key: "Mbar", label: "M̄_i(k) — and M_i(k) ·", dots: "M", range: [0, 1] },
+  { key: "Mbar", label: "M̄_i(k) line, M_i(k) dots", dots: "M", range: [0, 1] },
   { key: "P", label: "P_i(k)", range: [0, 1] },
 ];
 
@@ -56,9 +56,9 @@ export function paintSeries(canvas, series, agents) {
       const colour = panel.key === "C" ? "#e8eaed" : seriesColour(agents.indexOf(name));
       line(ctx, series.t, lines[name], px, py, colour);
       if (panel.dots && series[panel.dots][name]) dots(ctx, series.t, series[panel.dots][name], px, py, colour);
-      if (panel.key !== "C") {
+      if (panel.key === "c") {
         ctx.fillStyle = colour;
-        ctx.fillText(name, w - 10 - 70 * (names.length - j), top - 2);
+        ctx.fillText(name, w - 10 - 50 * (names.length - j), top - 2);
       }
     });
   });
