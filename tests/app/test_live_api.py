@@ -10,13 +10,14 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import TypeAdapter
 from starlette.websockets import WebSocketDisconnect
 
 from app.main import create_app
 from sim.scenario import load_scenario
 from tests.app.conftest import make_settings
 from tests.app.paper_api import AUDITOR, OPERATOR, drive, report_all, setup_paper, world_of
-from wire.live import LiveManeuverPage, LiveVehiclePage, MoneyRead
+from wire.live import LiveFrame, LiveManeuverPage, LiveVehiclePage, MoneyRead
 
 AUDITOR_TOKEN = AUDITOR["Authorization"].removeprefix("Bearer ")
 
@@ -119,10 +120,15 @@ def test_money_sums_the_trips_of_the_maneuvers(paper_client: Any) -> None:
     assert money.committed_tokens == money.forfeited_tokens + money.refunded_tokens
 
 
+FRAMES: TypeAdapter[Any] = TypeAdapter(LiveFrame)
+
+
 def _frames_until_tick(stream: Any) -> list[dict[str, Any]]:
+    """The stream's frames up to the next tick, each one of the documented frames."""
     frames = []
     while not frames or frames[-1]["type"] != "tick":
         frames.append(stream.receive_json())
+        FRAMES.validate_python(frames[-1])
     return frames
 
 

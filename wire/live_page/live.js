@@ -21,7 +21,7 @@ let token = null;
 let seriesVersion = -1;
 let replay = null;
 let follow = false;
-const stats = { paints: 0, fps: 0, delays_ms: [], painted: [] };
+const stats = { paints: 0, total: 0, fps: 0, delays_ms: [], painted: [] };
 let pendingTicks = [];
 
 // -- painting ---------------------------------------------------------------------------
@@ -37,7 +37,8 @@ function paint() {
   if (stats.painted.length > PAINT_DELAYS) stats.painted.splice(0, stats.painted.length - PAINT_DELAYS);
   pendingTicks = [];
   stats.paints += 1;
-  if (follow && chosen) focusChosen();
+  stats.total += 1;
+  if (follow && chosen) focusChosen(false);
   if (model.version !== seriesVersion) {
     seriesVersion = model.version;
     showManeuvers();
@@ -65,11 +66,14 @@ function agentsOf(m) {
   return [...names].sort();
 }
 
-function focusChosen() {
+// Centre the road on the chosen maneuver's participants (fit: zoom to them as well).
+function focusChosen(fit) {
   const m = model.maneuvers.get(chosen);
   if (!m) return;
   const xs = m.participants.map((v) => model.vehicles.get(v)).filter((v) => v && v.state).map((v) => v.state.x_m);
-  view.focus(xs);
+  if (!xs.length) return;
+  if (fit) view.focus(xs);
+  else view.centreX_m = (Math.min(...xs) + Math.max(...xs)) / 2;
 }
 
 // -- the side panel ---------------------------------------------------------------------
@@ -253,7 +257,7 @@ const KEYS = {
   "=": () => view.zoom(1.25),
   "-": () => view.zoom(0.8),
   0: () => { follow = false; view.fitAll(model); },
-  f: () => { follow = !follow; },
+  f: () => { follow = !follow; if (follow) focusChosen(true); },
   r: () => { view.colourBy = view.colourBy === "role" ? "compliance" : "role"; showLegend(); },
   n: () => cycle(1),
   p: () => cycle(-1),

@@ -10,7 +10,7 @@ export const ROLE_COLOURS = {
   front: "#0072b2", // i*: blue
   rear: "#cc79a7", // i*+1: reddish purple
   lane_keeping: "#56b4e9", // the rest of S(t): sky blue
-  other: "#4d4d4d",
+  other: "#c8ccd2", // not in a maneuver: light grey
 };
 
 export const KIND_SHAPES = { CAV: "cav", HDV: "hdv", obstacle: "truck", RSU: "rsu" };

@@ -147,9 +147,9 @@ export class RoadView {
 
   paintVehicle(ctx, g, v, colour, role) {
     const s = v.state;
-    const length = Math.max(LENGTH_M[v.station_type] || 4.5, 0) * this.scale;
-    const lengthPx = Math.max(length, 4);
-    const widthPx = Math.max(g.lane * 0.5 * g.laneScale, 4);
+    const lengthPx = Math.max((LENGTH_M[v.station_type] || 4.5) * this.scale, 6);
+    // as wide as a car is (about 1.8 m), never wider than half its long side when zoomed out
+    const widthPx = Math.max(Math.min(1.8 * g.laneScale, lengthPx * 0.6), 5);
     const x = g.px(s.x_m);
     const y = g.py(s.y_m);
     ctx.save();
