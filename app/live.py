@@ -50,6 +50,8 @@ MAX_ROAD_VEHICLES = 5_000
 STATE_WINDOW_S = 0.5
 """How far before t_k a participant's state at the tick is looked for."""
 TIME_TOLERANCE_S = 1e-6
+GONE_AFTER_S = 10.0
+"""A vehicle whose latest report is this much older than the newest left the road."""
 HEALTH_EVERY_S = 1.0
 RATE_WINDOW_S = 10.0
 """The window of ``ticks_per_s``."""
@@ -270,14 +272,17 @@ class LiveFeed:
                 self.send(self.health().model_dump_json())
 
     def vehicles(self) -> str:
-        """Every vehicle's latest state, a ``VehiclesFrame`` as JSON text (a worker
-        thread: it reads the registry)."""
+        """Every vehicle's latest state, a ``VehiclesFrame`` as JSON text, but those
+        silent for ``GONE_AFTER_S`` before the newest report (they left the road) (a
+        worker thread: it reads the registry)."""
         latest = self.registry.reports.latest()
         unknown = [v for v in latest if v not in self._kinds]
         if unknown:
             for v, record in self.registry.vehicles.many(unknown).items():
                 self._kinds[v] = (record.station_type, record.proclivity)
-        shown = sorted(latest.values(), key=lambda r: r.vehicle_id)[:MAX_ROAD_VEHICLES]
+        newest = max((r.generation_time_s for r in latest.values()), default=0.0)
+        on_road = [r for r in latest.values() if r.generation_time_s >= newest - GONE_AFTER_S]
+        shown = sorted(on_road, key=lambda r: r.vehicle_id)[:MAX_ROAD_VEHICLES]
         vehicles = []
         for r in shown:
             kind, proclivity = self._kinds.get(r.vehicle_id, ("HDV", 1.0))
@@ -286,7 +291,6 @@ class LiveFeed:
                     {"station_id": r.vehicle_id, "station_type": kind, "proclivity": proclivity}
                     | _state(r)
                 )
-        newest = max((r.generation_time_s for r in shown), default=0.0)
         return json_text({"type": "vehicles", "time_s": newest, "vehicles": vehicles})
 
     def health(self) -> HealthFrame:

@@ -113,3 +113,33 @@ def test_p99_is_the_bucket_bound_that_holds_it() -> None:
     metrics.tick_lateness.observe(0.02)
     metrics.tick_lateness.observe(0.02)
     assert p99_ms(metrics.tick_lateness) == 25.0  # the 99th of 100 is in (10, 25] ms
+
+
+def test_the_vehicles_frame_shows_who_is_on_the_road(tmp_path: Path) -> None:
+    """Every vehicle's latest report with its kind and prior; not a roadside unit, not a
+    vehicle silent long before the newest report (it left the road)."""
+    from registry import StateReport
+    from registry.vehicles.service import Station
+    from wire.live import VehiclesFrame
+
+    feed = _feed(tmp_path, Database())
+    registry = feed.registry
+    for vid, kind in (("C", "CAV"), ("h1", "HDV"), ("gone", "HDV")):
+        registry.vehicles.register(Station(vid, kind, proclivity=0.25), vid * 8, 2**62)
+    unit = Station("rsu-1", "RSU", position_x_m=500.0, position_y_m=-6.0, sensor_range_m=1e3)
+    registry.vehicles.register(unit, "rsu" * 8, 2**62)
+    registry.reports.record(
+        [
+            StateReport("gone", 100.0, 5.0, 4.0, 0.0, 20.0),
+            StateReport("C", 130.0, 30.0, 0.0, 0.0, 23.0),
+            StateReport("h1", 130.0, 20.0, 4.0, 0.0, 26.0),
+            StateReport("rsu-1", 130.0, 500.0, -6.0, 0.0, 0.0),
+        ]
+    )
+    frame = VehiclesFrame.model_validate_json(feed.vehicles())
+    assert frame.time_s == 130.0
+    assert [(v.station_id, v.station_type, v.proclivity) for v in frame.vehicles] == [
+        ("C", "CAV", 0.25),
+        ("h1", "HDV", 0.25),
+    ]
+    assert (frame.vehicles[1].x_m, frame.vehicles[1].y_m) == (20.0, 4.0)

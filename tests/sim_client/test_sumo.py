@@ -29,6 +29,7 @@ from sim_client.sumo.scenario import (
     resolve_ccc,
     shipped_co_scenarios,
 )
+from tests.sim_client.test_view import sumo_replay_checks
 
 SUMO_MISSING: str | None
 try:
@@ -241,6 +242,10 @@ def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Pat
         assert (out / name).is_file(), name
     header = (out / "sp" / "trajectories.csv").read_text().splitlines()[0]
     assert header == "t_s,vehicle,kind,x_m,y_m,lane,speed_mps,accel_mps2"
+    with (out / "sp" / "maneuvers.csv").open() as f:
+        logged = {m["maneuver"] for m in csv.DictReader(f) if int(m["ticks"])}
+    sumo_replay_checks(out / "sp", logged)  # `ccc view` plays it
+    sumo_replay_checks(out / "lc2013", set())
 
 
 @pytest.mark.slow
@@ -298,4 +303,6 @@ def test_the_onramp_merges_from_the_acceleration_lane_without_collisions(
     sp, alone = summary["modes"]["sp"], summary["modes"]["lc2013"]
     assert sp["collisions"] == 0 and sp["ledger_verified"] is True
     assert sp["lane_changes_completed"] == len(completed)
+    road = json.loads((out / "sp" / "live.jsonl").read_text().splitlines()[0])
+    assert [f["kind"] for f in road["features"]] == ["on_ramp"]  # what the page draws
     assert alone["lane_changes_completed"] == 0 and alone["cav_lane_changes"] >= 1
