@@ -14,7 +14,7 @@ import asyncio
 import contextlib
 from typing import Annotated
 
-from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, FastAPI, Query, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
@@ -159,9 +159,7 @@ async def live_page_html() -> HTMLResponse:
     return HTMLResponse(text, headers={"Cache-Control": "no-store"})
 
 
-def add_page(app: object) -> None:
-    """``/live`` and its files (``app`` is the FastAPI application)."""
-    app.include_router(page_router)  # type: ignore[attr-defined]
-    app.mount(  # type: ignore[attr-defined]
-        ASSETS_URL, StaticFiles(directory=live_page.folder()), name="live-assets"
-    )
+def add_page(app: FastAPI) -> None:
+    """``/live`` and its files."""
+    app.include_router(page_router)
+    app.mount(ASSETS_URL, StaticFiles(directory=live_page.folder()), name="live-assets")

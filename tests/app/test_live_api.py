@@ -185,3 +185,21 @@ def test_the_page_and_its_files_are_served_with_no_other_host(paper_client: Any)
         assert r.status_code == 200 and "javascript" in r.headers["content-type"], asset
         assert "http://" not in r.text and "https://" not in r.text, asset
     assert "http" not in page.text.replace("http-equiv", "")
+
+
+def test_a_viewer_dropped_for_falling_behind_is_closed_with_4408(paper_client: Any) -> None:
+    """The feed drops a viewer whose queue is full (``tests/app/test_live_feed.py``); its
+    stream then closes with 4408 and the feed holds it no more."""
+    client, _, _ = paper_client
+    feed = client.app.state.live  # type: ignore[attr-defined]
+    with client.websocket_connect(
+        "/v1/live/stream", subprotocols=["bearer", AUDITOR_TOKEN]
+    ) as stream:
+        assert stream.receive_json()["type"] == "road"
+        [viewer] = feed.viewers
+        stream.portal.call(viewer.dropped.set)  # on the stream's own event loop
+        with pytest.raises(WebSocketDisconnect) as closed:
+            while True:
+                stream.receive_json()
+    assert closed.value.code == 4408 and "too slow" in str(closed.value.reason)
+    assert not feed.viewers
