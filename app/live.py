@@ -54,7 +54,7 @@ GONE_AFTER_S = 10.0
 """A vehicle whose latest report is this much older than the newest left the road."""
 HEALTH_EVERY_S = 1.0
 RATE_WINDOW_S = 10.0
-"""The window of ``ticks_per_s``."""
+"""The window of ``ticks_per_s`` and of the lateness p99."""
 
 
 class Viewer:
@@ -95,14 +95,25 @@ def _total(metric: MetricWrapperBase) -> float:
     return sum(s.value for s in _samples(metric) if s.name.endswith("_total"))
 
 
-def p99_ms(metric: MetricWrapperBase) -> float | None:
-    """The upper bound of the bucket that holds the 99th percentile (None: no sample)."""
-    buckets = [(float(s.labels["le"]), s.value) for s in _samples(metric) if "le" in s.labels]
-    count = buckets[-1][1] if buckets else 0
-    if count == 0:
+Buckets = list[tuple[float, float]]
+"""A histogram's cumulative counts by upper bound."""
+
+
+def buckets_of(metric: MetricWrapperBase) -> Buckets:
+    return [(float(s.labels["le"]), s.value) for s in _samples(metric) if "le" in s.labels]
+
+
+def p99_ms(now: Buckets, before: Buckets | None = None) -> float | None:
+    """The upper bound of the bucket that holds the 99th percentile of what was observed
+    since ``before`` (a reading of the same histogram; None: since it was made), or None
+    when nothing was."""
+    earlier = dict(before or [])
+    since = [(bound, count - earlier.get(bound, 0.0)) for bound, count in now]
+    total = since[-1][1] if since else 0
+    if total <= 0:
         return None
-    for bound, cumulative in buckets:
-        if cumulative >= 0.99 * count:
+    for bound, cumulative in since:
+        if cumulative >= 0.99 * total:
             return None if bound == float("inf") else 1000 * bound
     return None
 
@@ -131,6 +142,8 @@ class LiveFeed:
         self._shown: deque[float] = deque(maxlen=100_000)
         """When each tick was shown (``clock``), for ``ticks_per_s``."""
         self._kinds: dict[str, tuple[str, float]] = {}
+        self._lateness: deque[tuple[float, Buckets]] = deque()
+        """Readings of the lateness histogram over the last ``RATE_WINDOW_S``."""
         self._tasks: list[asyncio.Task[None]] = []
 
     @property
@@ -299,10 +312,14 @@ class LiveFeed:
             self._shown.popleft()
         m = self.metrics
         replicas = int(sum(s.value for s in _samples(m.replicas_seen)))
+        lateness = buckets_of(m.tick_lateness)
+        self._lateness.append((now, lateness))
+        while self._lateness[0][0] < now - RATE_WINDOW_S:
+            self._lateness.popleft()
         return HealthFrame(
             time_s=time.time(),
             ticks_per_s=len(self._shown) / RATE_WINDOW_S,
-            lateness_p99_ms=p99_ms(m.tick_lateness),
+            lateness_p99_ms=p99_ms(lateness, self._lateness[0][1]),
             overruns=int(_total(m.tick_overruns)),
             lost_vehicles=int(_total(m.lost_vehicles)),
             replicas=max(1, replicas),

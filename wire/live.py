@@ -168,7 +168,8 @@ class HealthFrame(BaseModel):
     ticks_per_s: float
     """Ticks shown in the last window (every replica's), per second."""
     lateness_p99_ms: float | None
-    """This replica's wall ticks' lateness, p99 (a histogram bucket's upper bound)."""
+    """This replica's wall ticks' lateness over the last 10 s, p99 (the upper bound of a
+    histogram bucket); None when it made no wall tick then."""
     overruns: int
     lost_vehicles: int
     replicas: int

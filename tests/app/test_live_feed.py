@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app.live import VIEWER_FRAMES, LiveFeed, Viewer, p99_ms
+from app.live import VIEWER_FRAMES, LiveFeed, Viewer, buckets_of, p99_ms
 from app.metrics import Metrics
 from db.engine import make_engine
 from registry import Registry
@@ -105,14 +105,19 @@ def _tick(cluster: Cluster) -> tuple[Any, Any]:
     return maneuver("m0", 1), record(0, 0.0)
 
 
-def test_p99_is_the_bucket_bound_that_holds_it() -> None:
+def test_p99_is_the_bucket_bound_that_holds_it_over_the_window() -> None:
     metrics = Metrics()
-    assert p99_ms(metrics.tick_lateness) is None
+    assert p99_ms(buckets_of(metrics.tick_lateness)) is None
     for _ in range(98):
         metrics.tick_lateness.observe(0.0004)
     metrics.tick_lateness.observe(0.02)
     metrics.tick_lateness.observe(0.02)
-    assert p99_ms(metrics.tick_lateness) == 25.0  # the 99th of 100 is in (10, 25] ms
+    before = buckets_of(metrics.tick_lateness)
+    assert p99_ms(before) == 25.0  # the 99th of 100 is in (10, 25] ms
+    for _ in range(10):
+        metrics.tick_lateness.observe(0.0002)
+    assert p99_ms(buckets_of(metrics.tick_lateness), before) == 0.25  # only the last 10
+    assert p99_ms(before, before) is None  # nothing since
 
 
 def test_the_vehicles_frame_shows_who_is_on_the_road(tmp_path: Path) -> None:
