@@ -58,22 +58,50 @@ RATE_WINDOW_S = 10.0
 
 
 class Viewer:
-    """One open live stream: its queue of frames (JSON texts) and whether it was dropped."""
+    """One open live stream: the frames (JSON texts) it has not sent yet, at most
+    ``VIEWER_FRAMES``, and whether it was dropped. Offered from any thread or event loop
+    (the feed's); read on the loop of the stream that opened it."""
 
     def __init__(self) -> None:
-        self.queue: asyncio.Queue[str] = asyncio.Queue(VIEWER_FRAMES)
+        self.loop = asyncio.get_running_loop()
+        self._frames: deque[str] = deque()
+        self._ready = asyncio.Event()
         self.dropped = asyncio.Event()
+        self._dropped = False
+
+    def __len__(self) -> int:
+        return len(self._frames)
 
     def offer(self, text: str) -> bool:
-        """Queue a frame; False (and dropped) when the queue is full."""
-        if self.dropped.is_set():
+        """Queue a frame; False (and dropped) when ``VIEWER_FRAMES`` wait already."""
+        if self._dropped:
             return False
-        try:
-            self.queue.put_nowait(text)
-        except asyncio.QueueFull:
-            self.dropped.set()
+        if len(self._frames) >= VIEWER_FRAMES:
+            self._dropped = True
+            self._on_own_loop(self.dropped.set)
             return False
+        self._frames.append(text)
+        self._on_own_loop(self._ready.set)
         return True
+
+    async def next(self) -> str:
+        """The oldest frame not sent yet (waiting for one)."""
+        while True:
+            if self._frames:
+                return self._frames.popleft()
+            self._ready.clear()
+            if not self._frames:  # one offered since is followed by its _ready.set()
+                await self._ready.wait()
+
+    def _on_own_loop(self, signal: Callable[[], None]) -> None:
+        try:
+            here = asyncio.get_running_loop()
+        except RuntimeError:
+            here = None
+        if here is self.loop:
+            signal()
+        elif not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(signal)
 
 
 def _state(report: StateReport) -> dict[str, float]:

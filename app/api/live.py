@@ -136,7 +136,7 @@ async def _serve(websocket: WebSocket, viewer: Viewer) -> None:
 
 async def _send(websocket: WebSocket, viewer: Viewer) -> None:
     while True:
-        text = await viewer.queue.get()
+        text = await viewer.next()
         await websocket.send_text(text)
 
 

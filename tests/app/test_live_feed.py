@@ -10,6 +10,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
+
+from app.errors import Overloaded
 from app.live import VIEWER_FRAMES, LiveFeed, Viewer, buckets_of, p99_ms
 from app.metrics import Metrics
 from db.engine import make_engine
@@ -48,14 +51,14 @@ async def _watch(cluster: Cluster, feed: LiveFeed, seconds: float) -> list[dict[
 
     async def read(viewer: Viewer) -> None:
         while True:
-            got.append(json.loads(await viewer.queue.get()))
+            got.append(json.loads(await viewer.next()))
 
     reading = asyncio.get_running_loop().create_task(read(reader))
     await cluster.run(seconds)
     for _ in range(10):  # the last ticks handed over, shown
         await asyncio.sleep(0)
     assert stalled.dropped.is_set() and stalled not in feed.viewers
-    assert stalled.queue.qsize() == VIEWER_FRAMES  # it read nothing, and was given no more
+    assert len(stalled) == VIEWER_FRAMES  # it read nothing, and was given no more
     reading.cancel()
     await feed.stop()
     return got
@@ -89,14 +92,14 @@ def test_a_full_house_is_refused_and_nobody_watching_costs_nothing(tmp_path: Pat
     cluster = Cluster([true])
     feed.ticked(*_tick(cluster))  # nobody watches: not even queued
     assert not feed._inbox  # noqa: SLF001 - what a tick costs with nobody watching
-    for _ in range(32):
-        feed.join()
-    try:
-        feed.join()
-    except Exception as exc:  # noqa: BLE001 - the refusal's kind is the point
-        assert type(exc).__name__ == "Overloaded" and "viewers" in str(exc)
-    else:
-        raise AssertionError("a 33rd viewer was let in")
+
+    async def fill() -> None:  # a viewer belongs to its stream's event loop
+        for _ in range(32):
+            feed.join()
+        with pytest.raises(Overloaded, match="viewers"):
+            feed.join()
+
+    asyncio.run(fill())
 
 
 def _tick(cluster: Cluster) -> tuple[Any, Any]:
