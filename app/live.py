@@ -30,11 +30,11 @@ from app.metrics import Metrics
 from app.sp.documents import json_text
 from planner.record import Phase, TickRecord
 from registry import ManeuverRecord, Registry, StateReport
+from wire.clock import road_time_s
 from wire.live import (
     EndedFrame,
     HealthFrame,
     RoadFrame,
-    TickFrame,
 )
 
 log = logging.getLogger("app")
@@ -156,14 +156,17 @@ class LiveFeed:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
         offload: Callable[..., Awaitable[Any]] = asyncio.to_thread,
+        grace_s: float = 0.0,
     ) -> None:
-        """``offload`` runs a registry read off the event loop (a worker thread)."""
+        """``offload`` runs a registry read off the event loop (a worker thread);
+        ``grace_s`` is the report grace a wall tick starts after its t_k."""
         self.registry, self.metrics, self.road = registry, metrics, road
+        self.grace_s = grace_s
         self.period_s, self.clock, self.sleep, self.offload = period_s, clock, sleep, offload
         self.viewers: set[Viewer] = set()
         self.dropped_viewers = 0
         self.dropped_ticks = 0
-        self._inbox: deque[TickFrame | EndedFrame | tuple[ManeuverRecord, TickRecord]] = deque(
+        self._inbox: deque[EndedFrame | tuple[ManeuverRecord, TickRecord, Any]] = deque(
             maxlen=INBOX_TICKS
         )
         self._ready = asyncio.Event()
@@ -200,8 +203,25 @@ class LiveFeed:
 
     # -- from the hub, on the event loop --------------------------------------------------
 
-    def ticked(self, maneuver: ManeuverRecord, record: TickRecord) -> None:
-        self._queue((maneuver, record))
+    def ticked(
+        self, maneuver: ManeuverRecord, record: TickRecord, took: tuple[float, float] | None
+    ) -> None:
+        self._queue((maneuver, record, self.tick_health(maneuver, record, took)))
+
+    def tick_health(
+        self, maneuver: ManeuverRecord, record: TickRecord, took: tuple[float, float] | None
+    ) -> dict[str, Any] | None:
+        """A wall tick's lateness (from t_k plus the grace to its start), duration and
+        whether it overran its period, when this process made it (``wire.live.TickHealth``)."""
+        if took is None or maneuver.clock != "wall":
+            return None  # relayed, or a stepped tick (the client's clock, not the road's)
+        due_s = record.time_s + self.grace_s
+        started_s, ended_s = road_time_s(took[0]), road_time_s(took[1])
+        return {
+            "lateness_ms": round(1000 * max(0.0, started_s - due_s), 3),
+            "duration_ms": round(1000 * (took[1] - took[0]), 3),
+            "overran": ended_s > due_s + self.period_s,
+        }
 
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None:
         frame = EndedFrame(
@@ -250,14 +270,14 @@ class LiveFeed:
     def frames_of(self, batch: list[Any]) -> list[tuple[bool, str]]:
         """Each item's frame as JSON text (a ``TickFrame`` or an ``EndedFrame``), encoded
         by pydantic-core from the records as they are (a worker thread)."""
-        ticks = [item for item in batch if isinstance(item, tuple)]
+        ticks = [item[:2] for item in batch if isinstance(item, tuple)]
         states = iter(self.states_at(ticks) if ticks else [])
         texts = []
         for item in batch:
             if isinstance(item, EndedFrame):
                 texts.append((False, item.model_dump_json()))
                 continue
-            maneuver, record = item
+            maneuver, record, health = item
             frame = {
                 "type": "tick",
                 "maneuver_id": maneuver.maneuver_id,
@@ -266,6 +286,7 @@ class LiveFeed:
                 "participants": list(maneuver.participants),
                 "record": record,
                 "states": next(states),
+                "health": health,
             }
             texts.append((True, json_text(frame)))
         return texts

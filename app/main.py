@@ -246,7 +246,10 @@ def _live_feed(app: FastAPI, sp: SocialPlanner, scenario: Scenario) -> LiveFeed:
     """The live view's feed (``app.live``): the scenario's road, one frame a Delta."""
     road = RoadFrame.two_lanes(scenario.road.lane_width_m, [v.x_m for v in scenario.vehicles])
     period_s = sp.parameters.setup({}).sampling_period_s
-    app.state.live = feed = LiveFeed(sp.registry, app.state.metrics, road, period_s)
+    grace_s = app.state.settings.report_grace_s
+    app.state.live = feed = LiveFeed(
+        sp.registry, app.state.metrics, road, period_s, grace_s=grace_s
+    )
     return feed
 
 

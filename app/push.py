@@ -149,13 +149,24 @@ class Subscription:
         self.queue.put_nowait(frame)
 
 
+def _wall_times(started: float) -> tuple[float, float]:
+    """(start, end) on the wall clock of a tick that started at ``started``
+    (``time.perf_counter()``) and ends now."""
+    now = time.time()
+    return now - (time.perf_counter() - started), now
+
+
 class Watcher(Protocol):
     """Every tick and end of every maneuver, on the event loop (``app.live.LiveFeed``)."""
 
     @property
     def watched(self) -> bool: ...
 
-    def ticked(self, maneuver: ManeuverRecord, record: TickRecord) -> None: ...
+    def ticked(
+        self, maneuver: ManeuverRecord, record: TickRecord, took: tuple[float, float] | None
+    ) -> None:
+        """``took``: when the tick started and ended (``time.time()``), for one this
+        process made (None: relayed from another replica)."""
 
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None: ...
 
@@ -240,7 +251,8 @@ class Hub:
         frames.setdefault(maneuver.cav_id, []).insert(0, ("tick", tick.model_dump_json()))
         self._post(maneuver.maneuver_id, record.k, frames, record.phase.ended, started)
         if self.watcher is not None and self.watcher.watched:
-            self._call(self.watcher.ticked, maneuver, record)
+            took = None if started is None else _wall_times(started)
+            self._call(self.watcher.ticked, maneuver, record, took)
 
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None:
         """Tell every participant that the maneuver ended early, and why."""

@@ -142,6 +142,16 @@ class VehiclesFrame(BaseModel):
     vehicles: list[VehicleOnRoad]
 
 
+class TickHealth(BaseModel):
+    """How a wall tick went on the replica that made it."""
+
+    lateness_ms: float
+    """From t_k plus the report grace to the tick's start."""
+    duration_ms: float
+    overran: bool
+    """It ended after its sampling period (the next tick followed at once)."""
+
+
 class TickFrame(BaseModel):
     """One tick of one maneuver, on whichever replica ticked it."""
 
@@ -152,7 +162,10 @@ class TickFrame(BaseModel):
     participants: list[str]
     record: TickRecord
     states: dict[str, VehicleState]
-    """The participants' states at the tick (their latest reports when it was shown)."""
+    """The participants' states at the tick (their newest reports by its t_k)."""
+    health: TickHealth | None = None
+    """A wall tick's, when the viewer's replica made it (None: a stepped tick, or one
+    relayed from another replica: the health frames count those)."""
 
 
 class EndedFrame(BaseModel):

@@ -102,10 +102,10 @@ def test_a_full_house_is_refused_and_nobody_watching_costs_nothing(tmp_path: Pat
     asyncio.run(fill())
 
 
-def _tick(cluster: Cluster) -> tuple[Any, Any]:
+def _tick(cluster: Cluster) -> tuple[Any, Any, None]:
     from tests.app.test_replica_time import maneuver, record
 
-    return maneuver("m0", 1), record(0, 0.0)
+    return maneuver("m0", 1), record(0, 0.0), None
 
 
 def test_p99_is_the_bucket_bound_that_holds_it_over_the_window() -> None:
@@ -151,3 +151,22 @@ def test_the_vehicles_frame_shows_who_is_on_the_road(tmp_path: Path) -> None:
         ("h1", "HDV", 0.25),
     ]
     assert (frame.vehicles[1].x_m, frame.vehicles[1].y_m) == (20.0, 4.0)
+
+
+def test_a_wall_ticks_health_is_its_lateness_duration_and_overrun(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from tests.app.test_replica_time import maneuver, record
+    from wire.clock import ITS_EPOCH_UNIX_S
+
+    feed = _feed(tmp_path, Database())
+    feed.grace_s = 0.02
+    wall = replace(maneuver("m0", 5), clock="wall")
+    tick = record(4, 1000.0)
+    unix = 1000.0 + ITS_EPOCH_UNIX_S  # t_k on the wall clock
+    on_time = feed.tick_health(wall, tick, (unix + 0.025, unix + 0.045))
+    assert on_time == {"lateness_ms": 5.0, "duration_ms": 20.0, "overran": False}
+    late = feed.tick_health(wall, tick, (unix + 0.1, unix + 0.15))
+    assert late is not None and late["overran"] and late["lateness_ms"] == 80.0
+    assert feed.tick_health(wall, tick, None) is None  # relayed: its replica knows
+    assert feed.tick_health(maneuver("m0", 5), tick, (unix, unix)) is None  # stepped

@@ -94,8 +94,14 @@ function showManeuvers() {
   const m = model.maneuvers.get(chosen);
   const record = model.latest(chosen);
   $("maneuver-info").textContent = m && record
-    ? `C = ${m.cav_id} · U = ${m.obstacle_id || "lane end"} · pair ${pairText(record.pair)} · k ${record.k} · t_k ${record.time_s.toFixed(2)} s · C(k) ${record.costs_in_force.global_cost.toFixed(3)}`
+    ? `C = ${m.cav_id} · U = ${m.obstacle_id || "lane end"} · pair ${pairText(record.pair)} · k ${record.k} · t_k ${record.time_s.toFixed(2)} s · C(k) ${record.costs_in_force.global_cost.toFixed(3)}${tickHealth(m.health)}`
     : "";
+}
+
+function tickHealth(health) {
+  if (!health) return "";
+  const overran = health.overran ? " · OVERRAN" : "";
+  return ` · late ${health.lateness_ms.toFixed(1)} ms, took ${health.duration_ms.toFixed(1)} ms${overran}`;
 }
 
 function pairText(pair) {

@@ -55,6 +55,7 @@ export class RoadModel {
     m.ticks.push(frame.record);
     if (m.ticks.length > MAX_TICKS) m.ticks.shift();
     m.states = frame.states; // where the latest tick put its participants
+    m.health = frame.health; // a wall tick's lateness, duration, overrun (null: not known here)
     for (const [id, state] of Object.entries(frame.states)) {
       const known = this.vehicles.get(id);
       if (known && known.state && known.state.time_s > state.time_s) continue;
