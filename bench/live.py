@@ -104,6 +104,8 @@ class Feed:
         self.handed: dict[tuple[str, int], float] = {}
         self.stop = threading.Event()
         self.t0 = road_time_s()
+        self.rounds_s: list[float] = []
+        """How long each Delta's reports and ticks took to hand over."""
 
     def register(self) -> None:
         registry = self.app.state.planner.registry
@@ -140,6 +142,7 @@ class Feed:
                 self.handed[(f"m{m}", k)] = time.time()
                 hub.ticked(maneuver, _record(k, now, members), None)
             k += 1
+            self.rounds_s.append(road_time_s() - now)
             self.stop.wait(max(0.0, DELTA_S - (road_time_s() - now)))
 
 
@@ -194,6 +197,9 @@ def measure(seconds: float) -> dict[str, Any]:
     result["receive_to_paint_ms_p99"] = round(_p99(sorted(on_page)) or 0.0, 1)
     result["load_average_1m"] = round(os.getloadavg()[0], 2)
     result["ticks_handed"] = len(feed.handed)
+    # writing 300 reports and handing 10 ticks to the hub, each Delta: past 100 ms the feed
+    # runs slower than 10 Hz (the machine's cores are then the limit, not the page)
+    result["feed_round_ms_median"] = round(1000 * statistics.median(feed.rounds_s), 1)
     return result
 
 
