@@ -169,9 +169,10 @@ def sumo_frames(co: Any, run: Any) -> list[BaseModel]:
                 kind="lane_drop", lane=0, x_from_m=drop, x_to_m=road.length_m - road.origin_m
             )
         )
+    lanes = max((row[5] for row in run.log.trajectories), default=1) + 1
     frame = RoadFrame(
         lane_width_m=road.lane_width_m,
-        lanes=2,
+        lanes=max(2, int(lanes)),  # an on-ramp's acceleration lane beside the two
         x_from_m=-road.origin_m,
         x_to_m=road.length_m - road.origin_m,
         features=features,

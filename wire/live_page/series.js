@@ -52,13 +52,17 @@ export function paintSeries(canvas, series, agents) {
       ctx.stroke();
     }
     const names = panel.key === "C" ? ["C"] : agents.filter((a) => a in lines);
-    names.forEach((name, j) => {
+    let right = w - 10; // the agents' names, right-aligned above the c_i panel
+    names.forEach((name) => {
       const colour = panel.key === "C" ? "#e8eaed" : seriesColour(agents.indexOf(name));
       line(ctx, series.t, lines[name], px, py, colour);
       if (panel.dots && series[panel.dots][name]) dots(ctx, series.t, series[panel.dots][name], px, py, colour);
       if (panel.key === "c") {
+        const width = ctx.measureText(name).width;
+        if (right - width < 110) return; // no room left beside the panel's title
         ctx.fillStyle = colour;
-        ctx.fillText(name, w - 10 - 50 * (names.length - j), top - 2);
+        ctx.fillText(name, right - width, top - 2);
+        right -= width + 10;
       }
     });
   });
@@ -88,5 +92,6 @@ function dots(ctx, ts, vs, px, py, colour) {
 }
 
 function formatTick(v) {
+  if (v !== 0 && Math.abs(v) < 0.01) return v.toExponential(1);
   return Math.abs(v) >= 100 ? v.toFixed(0) : v.toFixed(2);
 }
