@@ -42,6 +42,8 @@ def test_the_wheel_ships_the_packages_and_their_data(tmp_path: Path) -> None:
     for package in PACKAGES:
         assert f"{package}/__init__.py" in names, package
     assert "sim/scenarios/paper.toml" in names
+    for asset in ("index.html", "style.css", "live.js", "model.js", "road.js", "replay.js"):
+        assert f"wire/live_page/{asset}" in names, asset  # /live and `ccc view`
     assert "migrations/script.py.mako" in names and "migrations/env.py" in names
     assert any(n.startswith("migrations/versions/0001_") for n in names)
     assert not any(n.startswith(("tests/", "bench/")) for n in names)
