@@ -4,6 +4,7 @@
 // rebuilds the model at the time it is asked for.
 
 export const MAX_TICKS = 5000; // ticks kept per maneuver (the oldest forgotten first)
+export const MAX_MANEUVERS = 200; // maneuvers kept (the oldest ended ones forgotten first)
 
 export class RoadModel {
   constructor() {
@@ -46,6 +47,7 @@ export class RoadModel {
     if (!m) {
       m = { ticks: [], ended: null };
       this.maneuvers.set(frame.maneuver_id, m);
+      this.forget();
     }
     m.cav_id = frame.cav_id;
     m.obstacle_id = frame.obstacle_id;
@@ -74,6 +76,15 @@ export class RoadModel {
       ticks: [], ended: summary.ended_reason,
     });
     this.version += 1;
+  }
+
+  // Past MAX_MANEUVERS, the oldest that ended (a map keeps the order they came in).
+  forget() {
+    for (const [id, m] of this.maneuvers) {
+      if (this.maneuvers.size <= MAX_MANEUVERS) return;
+      const last = m.ticks[m.ticks.length - 1];
+      if (m.ended || (last && (last.phase === "completed" || last.phase === "failed"))) this.maneuvers.delete(id);
+    }
   }
 
   applyEnded(frame) {
