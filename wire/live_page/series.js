@@ -52,22 +52,29 @@ export function paintSeries(canvas, series, agents) {
       ctx.stroke();
     }
     const names = panel.key === "C" ? ["C"] : agents.filter((a) => a in lines);
-    let right = w - 10; // the agents' names, right-aligned above the c_i panel
     names.forEach((name) => {
       const colour = panel.key === "C" ? "#e8eaed" : seriesColour(agents.indexOf(name));
       line(ctx, series.t, lines[name], px, py, colour);
       if (panel.dots && series[panel.dots][name]) dots(ctx, series.t, series[panel.dots][name], px, py, colour);
-      if (panel.key === "c") {
-        const width = ctx.measureText(name).width;
-        if (right - width < 110) return; // no room left beside the panel's title
-        ctx.fillStyle = colour;
-        ctx.fillText(name, right - width, top - 2);
-        right -= width + 10;
-      }
     });
+    if (panel.key === "c") legend(ctx, names, agents, w - 10, top - 2);
   });
   ctx.fillStyle = "#9aa3ad";
   ctx.fillText(`t - t0 [s], 0 … ${tMax.toFixed(1)}`, 44, h - 1);
+}
+
+// The agents' names, right-aligned above the c_i panel, in order; those with no room left
+// beside the panel's title are left out.
+function legend(ctx, names, agents, right, y) {
+  const widths = names.map((name) => ctx.measureText(name).width);
+  let shown = names.length;
+  while (shown > 0 && widths.slice(0, shown).reduce((a, b) => a + b + 10, 0) > right - 110) shown -= 1;
+  let x = right - widths.slice(0, shown).reduce((a, b) => a + b + 10, -10);
+  names.slice(0, shown).forEach((name, i) => {
+    ctx.fillStyle = seriesColour(agents.indexOf(name));
+    ctx.fillText(name, x, y);
+    x += widths[i] + 10;
+  });
 }
 
 function line(ctx, ts, vs, px, py, colour) {
