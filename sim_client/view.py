@@ -52,7 +52,7 @@ def replay_app(folder: Path) -> Starlette:
     from wire import live_page
 
     async def page(_: object) -> Response:
-        return HTMLResponse(live_page.index_html("replay"), headers={"Cache-Control": "no-store"})
+        return HTMLResponse(live_page.index_html("replay"), headers=live_page.HEADERS)
 
     async def home(_: object) -> Response:
         return RedirectResponse("/live")

@@ -156,7 +156,7 @@ ASSETS_URL = "/live/assets"
 async def live_page_html() -> HTMLResponse:
     """The live view (it asks for the token itself, and keeps it in the tab's memory)."""
     text = await run_in_threadpool(live_page.index_html, "live")
-    return HTMLResponse(text, headers={"Cache-Control": "no-store"})
+    return HTMLResponse(text, headers=live_page.HEADERS)
 
 
 def add_page(app: FastAPI) -> None:

@@ -180,6 +180,7 @@ def test_the_page_and_its_files_are_served_with_no_other_host(paper_client: Any)
     client, _, _ = paper_client
     page = client.get("/live")
     assert page.status_code == 200 and 'data-mode="live"' in page.text
+    assert "default-src 'self'" in page.headers["content-security-policy"]
     for asset in ("live.js", "model.js", "road.js", "series.js", "palette.js", "replay.js"):
         r = client.get(f"/live/assets/{asset}")
         assert r.status_code == 200 and "javascript" in r.headers["content-type"], asset

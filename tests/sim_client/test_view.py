@@ -124,3 +124,16 @@ def sumo_replay_checks(folder: Path, maneuver_ids: set[str]) -> None:
         assert named <= seen | {"lane_end"}, named - seen
         assert tick.cav_id in seen
     json.dumps([f.model_dump(mode="json") for f in frames[:1]])  # the road, as JSON
+
+
+@pytest.mark.slow
+def test_sim_run_with_view_says_where_to_watch_and_plays_on_the_wall_clock(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "watched"
+    result = CliRunner().invoke(cli, ["sim", "run", "paper", "--out", str(out), "--view"])
+    assert result.exit_code == 0, result.output
+    assert "live view: open http://127.0.0.1:" in result.output and "/live" in result.output
+    provenance = json.loads((out / "provenance.json").read_text())
+    assert provenance["inputs"]["clock"] == "wall"  # watched as it is played
+    assert replay_of(out)  # and replayed afterwards

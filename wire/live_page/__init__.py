@@ -8,6 +8,13 @@ from importlib import resources
 from typing import Literal
 
 MODES = ("live", "replay")
+HEADERS = {
+    "Cache-Control": "no-store",
+    # nothing from another host, no inline script: the page's own files and its stream
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; "
+    "connect-src 'self'; frame-ancestors 'none'",
+}
+"""The page's response headers (the SP's and ``ccc view``'s)."""
 
 
 def folder() -> str:
