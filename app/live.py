@@ -28,6 +28,7 @@ from prometheus_client.metrics import MetricWrapperBase
 from app.errors import Overloaded
 from app.metrics import Metrics
 from app.sp.documents import json_text
+from app.supervisor import Loops
 from planner.record import Phase, TickRecord
 from registry import ManeuverRecord, Registry, StateReport
 from wire.clock import road_time_s
@@ -175,20 +176,19 @@ class LiveFeed:
         self._kinds: dict[str, tuple[str, float]] = {}
         self._lateness: deque[tuple[float, Buckets]] = deque()
         """Readings of the lateness histogram over the last ``RATE_WINDOW_S``."""
-        self._tasks: list[asyncio.Task[None]] = []
+        self.loops = Loops("live feed")
 
     @property
     def watched(self) -> bool:
         return bool(self.viewers)
 
     def start(self) -> None:
-        loop = asyncio.get_running_loop()
-        self._tasks = [loop.create_task(self._showing()), loop.create_task(self._pacing())]
+        """Its two loops (a part of the service's supervisor, ``app.supervisor``)."""
+        self.loops.spawn(self._showing())
+        self.loops.spawn(self._pacing())
 
     async def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self.loops.cancel()
 
     def join(self) -> Viewer:
         if len(self.viewers) >= MAX_VIEWERS:

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -37,12 +38,14 @@ from planner.lateral_fast import build_lateral_solver
 from planner.measurement import Source
 from planner.merging import (
     SAFE_GAP_TOL_M,
+    Chooser,
     MergePlanner,
     PairOption,
     PlannerMode,
     PlannerParams,
     PlanVehicle,
     TickPlan,
+    argmin,
 )
 from planner.problems import LateralResult, LateralSolver, OcpKind
 from planner.record import (
@@ -58,6 +61,7 @@ from planner.record import (
     finite_or_none,
     numbering_of_pair,
 )
+from planner.response import LearnedResponses
 from planner.traffic import plan_for_traffic
 from planner.vehicles import (
     FAST_LANE,
@@ -189,6 +193,9 @@ class LaneChangeProcess:
         self._sources: dict[str, str] = {}
         self.last_plan: TickPlan | None = None
         """The full plan of the last longitudinal tick (every pair option), for inspection."""
+        self.learned: LearnedResponses | None = None
+        """What the SP learned of the drivers, when it plans with it (set before each tick;
+        None: the paper's planning)."""
 
     # -- public --------------------------------------------------------------------------
 
@@ -256,7 +263,7 @@ class LaneChangeProcess:
         if self.phase is Phase.LATERAL:
             self._plan_lane_keeping(time_s, states)
             return self._record(time_s, costs, compliance, fresh_references=True)
-        plan = self._plan(time_s, states)
+        plan = self._plan(time_s, states, costs)
         self.last_plan = plan
         if not self.numbering:
             self.numbering = {vid: n + 1 for n, vid in enumerate(plan.candidates)}
@@ -322,23 +329,63 @@ class LaneChangeProcess:
         info, state = self.info[vid], states[vid]
         return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
 
-    def _plan(self, time_s: float, states: Mapping[str, VehicleState]) -> TickPlan:
+    def _plan(
+        self, time_s: float, states: Mapping[str, VehicleState], costs: CostsRecord
+    ) -> TickPlan:
+        choose = self._chooser(costs)
         if self.params.planner.mode is PlannerMode.TRAFFIC:
-            return plan_for_traffic(
+            plan = plan_for_traffic(
                 self.planner,
                 time_s,
                 self._plan_vehicle(self.cav_id, states),
                 self._plan_vehicle(self.obstacle_id, states),
                 self._fast_lane(states),
+                choose,
             )
-        return self.planner.plan(
-            time_s,
-            self.start_s,
-            self._plan_vehicle(self.cav_id, states),
-            self._plan_vehicle(self.obstacle_id, states),
-            self._fast_lane(states),
-            only_pair=None if self.params.reselect_pair else self.locked_pair,
+        else:
+            plan = self.planner.plan(
+                time_s,
+                self.start_s,
+                self._plan_vehicle(self.cav_id, states),
+                self._plan_vehicle(self.obstacle_id, states),
+                self._fast_lane(states),
+                only_pair=None if self.params.reselect_pair else self.locked_pair,
+                choose=choose,
+            )
+        if self.learned is not None:
+            plan.notes.extend(self._learned_notes(plan, costs))
+        return plan
+
+    def _chooser(self, costs: CostsRecord) -> Chooser:
+        """Eq. 16's argmin, or the learned chance constraint on the pair's compliance under
+        the costs this tick publishes (the drivers act on them over [t_k, t_{k+1}))."""
+        learned = self.learned
+        if learned is None:
+            return argmin
+        return partial(
+            learned.choose, global_cost=costs.global_cost, individual_cost=costs.individual_cost
         )
+
+    def _learned_notes(self, plan: TickPlan, costs: CostsRecord) -> list[str]:
+        assert self.learned is not None
+        notes = [
+            f"{v} is flagged stubborn (learned): planned around as an unmeasured vehicle"
+            for v in plan.candidates
+            if v in self.learned.stubborn
+        ]
+        plain = argmin(plan.options)
+        if plan.chosen is not None and plain is not None and plain is not plan.chosen:
+            chance = partial(
+                self.learned.success,
+                global_cost=costs.global_cost,
+                individual_cost=costs.individual_cost,
+            )
+            notes.append(
+                f"pair ({plan.chosen.front_id}, {plan.chosen.rear_id}) chosen over "
+                f"({plain.front_id}, {plain.rear_id}): its drivers comply with probability "
+                f"{chance(plan.chosen):.2f} (learned), the cheaper pair's {chance(plain):.2f}"
+            )
+        return notes
 
     def _deadline_s(self) -> float:
         """T (eq. 13c), or the traffic mode's deadline (its T bounds each horizon)."""
@@ -396,6 +443,19 @@ class LaneChangeProcess:
         self.phase = Phase.LATERAL
         return True
 
+    def _assessment(self, compliance: ComplianceState, costs: CostsRecord) -> AssessmentRecord:
+        """The loop after this tick; planning with what was learned, each modelled
+        driver's P_i is the learned one under the costs in force (what eq. 19 takes)."""
+        assessment = assessment_of(compliance, self._sources)
+        if self.learned is None:
+            return assessment
+        agents = dict(assessment.agents)
+        for a, model in self.learned.models.items():
+            if a in agents:
+                p = model.probability(costs.global_cost, costs.individual_cost.get(a, 0.0))
+                agents[a] = replace(agents[a], compliance_probability=p)
+        return replace(assessment, agents=agents)
+
     def _pair_record(self) -> PairRecord | None:
         pair = self.pair
         if pair is None:
@@ -420,7 +480,7 @@ class LaneChangeProcess:
             pair=self._pair_record(),
             numbering=dict(self.numbering),
             costs_in_force=costs,
-            assessment=None if compliance is None else assessment_of(compliance, self._sources),
+            assessment=None if compliance is None else self._assessment(compliance, costs),
             references={v: TrajectoryRecord.of(t) for v, t in self.references.items()},
             fresh_references=fields.pop("fresh_references", False),
             lateral=None if lateral is None else LateralRecord.of(lateral),

@@ -13,7 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from app.agreed_clock import AgreedClock, wall_start
@@ -22,6 +22,7 @@ from app.limits import PerVehicle
 from app.settings import Settings
 from app.sp.admission import Admission
 from app.sp.documents import json_text
+from app.sp.learning import Learning
 from app.sp.measure import Measurement, Measurer
 from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
@@ -75,6 +76,24 @@ class Listener(Protocol):
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None: ...
 
 
+@dataclass(frozen=True)
+class Runtime:
+    """What the maneuvers' flows take from the service's runtime (the defaults: one
+    process on its own clock that has heard nobody and tells nobody)."""
+
+    heard: Mapping[str, float] = field(default_factory=dict)
+    """The latest report time of each vehicle as received (``app.reports``), stored or
+    refused for overload: a vehicle heard is not lost, only predicted."""
+    listened: Callable[[], float] = lambda: math.inf
+    """The road time up to which this process has been reading its streams: a silence
+    while its event loop stalled is the SP's, not the vehicles'."""
+    agreed: AgreedClock | None = None
+    """The clock the replicas agree on (``app.agreed_clock``): t_0 is on it (default: this
+    process's own)."""
+    listeners: Sequence[Listener] = ()
+    """Told of every stored tick and every maneuver that ends early (the push, the relay)."""
+
+
 class Maneuvers:
     def __init__(
         self,
@@ -83,29 +102,26 @@ class Maneuvers:
         parameters: Parameters,
         settings: Settings,
         clock: Callable[[], float] = time.time,
+        runtime: Runtime | None = None,
     ) -> None:
+        runtime = runtime or Runtime()
         self.ledger, self.registry, self.parameters = ledger, registry, parameters
         self.settings, self.clock = settings, clock
         self.measurer = Measurer(registry, settings)
         self.verdicts = VerdictBook(registry)
         self.admission = Admission(ledger, registry, parameters, settings, self.measurer, clock)
+        self.learning = Learning(registry, parameters)
         self.requests = PerVehicle(
             settings.vehicle_requests_per_s,
             2 * settings.vehicle_requests_per_s,
             "lane-change and tick requests",
         )
-        self.listeners: list[Listener] = []
+        self.listeners: list[Listener] = list(runtime.listeners)
         self._assessed: dict[str, int] = {}
         """The last tick of each maneuver this process assessed (or found nothing to
         assess in): the next tick need not ask the ledger whether a crash lost it."""
-        self.heard: Mapping[str, float] = {}
-        """The latest report time of each vehicle as received (``app.reports``), stored
-        or refused for overload: a vehicle heard is not lost, only predicted."""
-        self.listened: Callable[[], float] = lambda: math.inf
-        """The road time up to which this process has been reading its streams: a
-        silence while its event loop stalled is the SP's, not the vehicles'."""
-        self.agreed = AgreedClock(clock)
-        """The clock the replicas agree on (``app.agreed_clock``): t_0 is on it."""
+        self.heard, self.listened = runtime.heard, runtime.listened
+        self.agreed = runtime.agreed or AgreedClock(clock)
         self._held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
@@ -156,6 +172,9 @@ class Maneuvers:
         trips, unmeasured = self.admission.where_assessed(
             maneuver_id, cav_id, participants, period, driver_trips
         )
+        exempt = self.learning.exempt(config, participants)  # stubborn, tolls waived
+        unmeasured = set(unmeasured) | exempt
+        trips = None if trips is None else {v: p for v, p in trips.items() if v not in exempt}
         at_t0 = self._measure(participants, start_s, setup)
         speeds = {v: m.speed_mps for v, m in at_t0.states.items()}
         infos = [
@@ -356,6 +375,7 @@ class Maneuvers:
         setup = self.parameters.setup(maneuver.config)
         read = read or self._read(maneuver, time_s)
         change = reform(self.registry, self.ledger, maneuver, time_s, setup, read.latest)
+        change = self.learning.exempt_joined(maneuver.config, change)
         humans = [v for v in self.humans(maneuver) if v in change.participants] + [
             i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
         ]
@@ -370,6 +390,7 @@ class Maneuvers:
                 self.registry, maneuver.participants, {v: s.speed_mps for v, s in states.items()}
             )
         process = restore(maneuver.snapshot, setup.params, infos, setup.planner, setup.lateral)
+        process.learned = self.learning.for_planning(maneuver.config, change.participants)
         for vid in change.left:
             process.release(vid)
         carried = Carried(self.ledger, change.trips) if change.trips else None
@@ -397,6 +418,8 @@ class Maneuvers:
         self._assess(saved, record)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
+        if record.phase.ended:
+            self.learning.learn_safely(saved)
         return record
 
     def _measure(
@@ -438,6 +461,7 @@ class Maneuvers:
         ended = self.registry.maneuvers.end(maneuver, reason)
         for listener in self.listeners:
             listener.ended(ended, reason)
+        self.learning.learn_safely(ended)
         return ended
 
     def catch_up(self, maneuver: ManeuverRecord) -> None:
