@@ -25,7 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
 from app.agreed_clock import AgreedClock
-from app.api import auditor, learning, observers, operator, relay, stream, vehicle
+from app.api import auditor, learning, live, observers, operator, relay, stream, vehicle
 from app.api.deps import authenticate, bearer, staff_role
 from app.api.fast_reports import FastReports
 from app.api.stream import Streams
@@ -34,6 +34,7 @@ from app.errors import EXPECTED, Unauthorized, error_response
 from app.housekeeping import Housekeeping
 from app.leases import AdvisoryLeases, Leases, SoleLeases
 from app.limits import Holds
+from app.live import LiveFeed
 from app.logs import (
     RequestIdMiddleware,
     check_single_worker,
@@ -59,6 +60,7 @@ from ledger.service import Ledger
 from registry import ClockBounds, Registry
 from registry.reports.loop_writes import LoopWrites, SqliteLoopWrites
 from sim.scenario import Scenario, load_scenario
+from wire.live import RoadFrame
 from wire.service import HealthRead, ReadyRead
 
 log = logging.getLogger("app")
@@ -70,6 +72,7 @@ ROUTERS = (
     learning.router,
     stream.router,
     relay.router,
+    live.router,
 )
 DESCRIPTION = (
     "The Social Planner of *Towards Achieving Cooperation Compliance of Human Drivers in "
@@ -177,6 +180,7 @@ async def _start(
     app.state.report_writer = writer = _report_writer(settings, registry, metrics)
     hub: Hub = app.state.hub
     hub.bind(asyncio.get_running_loop())
+    hub.watcher = feed = _live_feed(app, settings, scenario, registry)  # the live view
     leases, relay, agreed = _replicas(settings, scenario, registry, hub, metrics, clock)
     listeners: list[Listener] = [hub] if relay is None else [hub, relay]
     runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)
@@ -195,6 +199,7 @@ async def _start(
     parts.add("housekeeping", chores)
     parts.add("wall clock", wall)
     parts.add("collector watch", Hooks(metrics.watch_collector, metrics.stop_watching))
+    parts.add("live feed", feed)
     parts.start()
 
 
@@ -241,9 +246,27 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
     app.add_middleware(RequestIdMiddleware)  # outermost: the id is set before anything logs
     protect_uvicorn_loggers()
     _add_error_handlers(app)
+    _add_pages(app, metrics)
+    return app
+
+
+def _add_pages(app: FastAPI, metrics: Metrics) -> None:
+    """Health, metrics, the API's documents and the live view (``/live``)."""
     _add_health(app, metrics)
     add_docs(app)
-    return app
+    live.add_page(app)
+
+
+def _live_feed(
+    app: FastAPI, settings: Settings, scenario: Scenario, registry: Registry
+) -> LiveFeed:
+    """The live view's feed (``app.live``): the scenario's road, one frame a Delta."""
+    road = RoadFrame.two_lanes(scenario.road.lane_width_m, [v.x_m for v in scenario.vehicles])
+    delta_s = scenario.maneuver.sampling_period_s
+    app.state.live = feed = LiveFeed(
+        registry, app.state.metrics, road, delta_s, grace_s=settings.report_grace_s
+    )
+    return feed
 
 
 def _inner(app: FastAPI) -> Any:
