@@ -33,6 +33,7 @@ import typer
 from planner.compliance import ControllerMode
 from sim_client import connect
 from sim_client.drivers_cli import drivers_cli
+from sim_client.failures import guarded
 from sim_client.ledger_cli import ledger_cli
 from sim_client.sumo.command import sumo_command
 from sim_client.sumo.matrix_command import matrix_command
@@ -169,43 +170,6 @@ def _root(
 # -- shared steps ---------------------------------------------------------------------------
 
 
-@contextmanager
-def _guard() -> Iterator[None]:
-    """Expected failures as one line on stderr and exit code 1; Ctrl-C as exit code 130."""
-    from sim.scenario import ScenarioError
-    from sim_client.embedded import EmbeddedServiceError
-    from sim_client.outputs import OutputError
-    from sim_client.sdk import ServiceError, ServiceUnreachable, SPError
-
-    try:
-        yield
-    except (Failure, ScenarioError, OutputError, EmbeddedServiceError) as exc:
-        raise _fail(str(exc)) from None
-    except ServiceUnreachable as exc:
-        raise _fail(f"the service is unreachable: {exc}") from None
-    except ServiceError as exc:
-        refused = exc.status in (401, 403)
-        raise _fail(
-            f"the service refused {'a credential' if refused else 'a request'}: {exc}"
-        ) from None
-    except SPError as exc:
-        raise _fail(str(exc)) from None
-    except KeyboardInterrupt:
-        from sim_client.console import error
-
-        error("interrupted (no results folder written; a run's period was closed)")
-        raise typer.Exit(code=130) from None
-    except OSError as exc:
-        raise _fail(f"{exc.filename or ''}: {exc.strerror or exc}") from None
-
-
-def _fail(message: str) -> typer.Exit:
-    from sim_client.console import error
-
-    error(message)
-    return typer.Exit(code=1)
-
-
 def _scenario(
     positional: str | None,
     option: str | None,
@@ -288,7 +252,7 @@ def run(
     view: ViewOption = False,
 ) -> None:
     """One closed-loop run of a scenario: summary.json, series, CSVs, figures (and a GIF)."""
-    with _guard():
+    with guarded(Failure):
         loaded = _scenario(scenario_name, scenario, set_, seed, solver)
         clock = Clock.wall if view else clock  # watched as it is played, in real time
         through_service = through_service or clock is Clock.wall
@@ -335,7 +299,7 @@ def sweep(
 ) -> None:
     """A grid over scenario fields (--set FIELD=V1,V2,... per axis), in parallel processes:
     sweep.csv, sweep.md, sweep.json and sweep.png of the chosen metrics."""
-    with _guard():
+    with guarded(Failure):
         from sim_client import console
         from sim_client import sweep as grid_sweep
 
@@ -379,7 +343,7 @@ def experiment(
     overwrite: OverwriteOption = False,
 ) -> None:
     """One of the paper's experiments (Figs. 3-4, Fig. 5 or Table I) on a scenario."""
-    with _guard():
+    with guarded(Failure):
         loaded = _scenario(None, scenario, set_, None, solver)
         if vehicle is not None and name is not ExperimentName.table1:
             raise Failure("--vehicle is for table1")
@@ -424,7 +388,7 @@ def demo(
 ) -> None:
     """The paper's three experiments in-process, then one run through an embedded service
     with its ledger verified: OUT/paper, OUT/ablation, OUT/table1, OUT/service."""
-    with _guard():
+    with guarded(Failure):
         from sim_client.demo import run_demo
 
         loaded = _scenario(None, scenario, None, None, solver)
@@ -462,7 +426,7 @@ def periods(
 ) -> None:
     """Periods one after another through the service (the ledger carries wallets and
     costs): new traffic, the same drivers."""
-    with _guard():
+    with guarded(Failure):
         from sim_client import console
         from sim_client.periods import run_periods, write_periods
 

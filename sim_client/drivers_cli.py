@@ -15,11 +15,11 @@ stderr, exit code 1.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+from sim_client.failures import guarded
 
 if TYPE_CHECKING:
     from sim_client.sdk import AuditorClient
@@ -39,27 +39,6 @@ JsonOption = Annotated[bool, typer.Option("--json", help="Print the answers as J
 
 class DriversFailure(Exception):
     """Refused input: one line on stderr, exit code 1."""
-
-
-@contextmanager
-def _guard() -> Iterator[None]:
-    from sim_client.console import error
-    from sim_client.sdk import ServiceError, ServiceUnreachable, SPError
-
-    try:
-        yield
-    except DriversFailure as exc:
-        error(str(exc))
-        raise typer.Exit(code=1) from None
-    except ServiceUnreachable as exc:
-        error(f"the service is unreachable: {exc}")
-        raise typer.Exit(code=1) from None
-    except ServiceError as exc:
-        error(f"the service refused the request: {exc}")
-        raise typer.Exit(code=1) from None
-    except SPError as exc:
-        error(str(exc))
-        raise typer.Exit(code=1) from None
 
 
 def auditor_client(server: str, token: str | None) -> AuditorClient:
@@ -94,7 +73,7 @@ def list_drivers(
     as_json: JsonOption = False,
 ) -> None:
     """Every driver the SP has learned about."""
-    with _guard():
+    with guarded(DriversFailure):
         with auditor_client(server, auditor_token) as client:
             models = list(client.all_driver_models(True if stubborn else None))
         if as_json:
@@ -114,7 +93,7 @@ def show_driver(
     as_json: JsonOption = False,
 ) -> None:
     """One driver's learned model (and the evidence behind it)."""
-    with _guard():
+    with guarded(DriversFailure):
         with auditor_client(server, auditor_token) as client:
             model = client.driver_model(driver_id)
             pages = []

@@ -24,11 +24,13 @@ with each finding otherwise.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+from sim_client.failures import guarded
 
 if TYPE_CHECKING:
     from ledger.checkpoints import Checkpoint
@@ -64,29 +66,11 @@ DatabaseOption = Annotated[
 ]  # fmt: skip
 
 
-@contextmanager
-def _guard() -> Iterator[None]:
+def _guarded() -> AbstractContextManager[None]:
+    """``guarded``, with the ledger's own refusals (imported only when a command runs)."""
     from ledger.errors import StoreError
-    from sim_client.console import error
-    from sim_client.sdk import ServiceError, ServiceUnreachable, SPError
 
-    try:
-        yield
-    except (LedgerFailure, StoreError) as exc:
-        error(str(exc))
-        raise typer.Exit(code=1) from None
-    except ServiceUnreachable as exc:
-        error(f"the service is unreachable: {exc}")
-        raise typer.Exit(code=1) from None
-    except ServiceError as exc:
-        error(f"the service refused the request: {exc}")
-        raise typer.Exit(code=1) from None
-    except SPError as exc:
-        error(str(exc))
-        raise typer.Exit(code=1) from None
-    except OSError as exc:
-        error(f"{exc.filename or ''}: {exc.strerror or exc}")
-        raise typer.Exit(code=1) from None
+    return guarded(LedgerFailure, StoreError)
 
 
 def auditor_client(server: str, token: str | None) -> AuditorClient:
@@ -138,7 +122,7 @@ def checkpoint(
     database_url: DatabaseOption = None,
 ) -> None:
     """Seal the journal and append a signed checkpoint of its head block to OUT."""
-    with _guard():
+    with _guarded():
         from ledger.checkpoints import append_checkpoints, load_signing_key
         from sim_client.console import say
 
@@ -175,7 +159,7 @@ def verify(
 ) -> None:
     """Check the ledger (hashes, blocks, balances, conservation) and that every checkpoint
     of AGAINST is still what the stored journal says: exit 0 when consistent, else 1."""
-    with _guard():
+    with _guarded():
         from ledger.checkpoints import read_checkpoints
         from sim_client.console import error, say
 
@@ -239,7 +223,7 @@ def public_key(
 ) -> None:
     """The public key checkpoints are signed with (the service's with --server, else the
     one of CCC_LEDGER_SIGNING_KEY): what --trusted-key takes."""
-    with _guard():
+    with _guarded():
         from ledger.checkpoints import load_signing_key, public_key_hex
 
         if server is not None:

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from sim_client.failures import guarded
+
 if TYPE_CHECKING:  # imported by the command itself: `ccc --help` answers at once
     from starlette.applications import Starlette
 
@@ -107,7 +109,7 @@ def view_command(
     slider (, .); the road, the vehicles, the references and the series of each maneuver."""
     from sim_client import cli, console
 
-    with cli._guard():
+    with guarded(cli.Failure):
         try:
             folder = replay_folder(results_dir, mode)
             with serving(folder, port=port) as url:

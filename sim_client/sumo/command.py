@@ -9,6 +9,8 @@ from typing import Annotated, Any
 
 import typer
 
+from sim_client.failures import guarded
+
 MODES_HELP = (
     "Comma-separated modes: sp (the SP with compliance control), sp_fixed_p (the SP with "
     "P fixed at q), sp_traffic (the SP's traffic mode), lc2013 (SUMO alone), lc2013_tuned "
@@ -61,7 +63,7 @@ def sumo_command(
     by side (table.md, summary.json), trajectories, time-space diagrams (docs/sumo.md)."""
     from sim_client import cli
 
-    with cli._guard():
+    with guarded(cli.Failure):
         if scenario_name and scenario and scenario_name != scenario:
             raise cli.Failure(f"two scenarios given: {scenario_name} and --scenario {scenario}")
         chosen = scenario_name or scenario or "paper"

@@ -11,6 +11,8 @@ from typing import Annotated, Any
 
 import typer
 
+from sim_client.failures import guarded
+
 
 def matrix_command(
     json_path: Annotated[Path, typer.Option("--json", help="The matrix's JSON document.")],
@@ -44,7 +46,7 @@ def matrix_command(
     figure per metric (docs/sumo.md, "The traffic matrix")."""
     from sim_client import cli
 
-    with cli._guard():
+    with guarded(cli.Failure):
         if quick and spec is not None and spec != "quick":
             raise cli.Failure(f"--quick and --spec {spec}: one matrix at a time")
         changes: dict[str, Any] = {}
