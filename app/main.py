@@ -192,7 +192,7 @@ async def _start(
     )
     app.state.wall_clock = wall = WallClock(sp, settings, metrics, clock, leases, agreed)
     app.state.relay = relay
-    parts = app.state.supervisor
+    app.state.supervisor = parts = Supervisor()  # this start's parts, none of an earlier one
     if relay is not None:
         parts.add("push relay", relay)
     parts.add("report writer", writer)

@@ -101,6 +101,9 @@ class Supervisor:
             self._started.append((name, part))
 
     async def stop(self) -> None:
+        """Stop the parts started, the last first; the supervisor then holds none (a
+        service started again builds its parts again)."""
+        self._parts = []
         while self._started:
             name, part = self._started.pop()
             try:

@@ -125,3 +125,22 @@ def test_the_service_is_not_ready_while_a_background_part_is_dead(tmp_path: Path
             "status": "background part failed",
             "parts": ["report writer"],
         }
+
+
+def test_a_service_started_twice_runs_the_parts_of_each_start_only(tmp_path: Path) -> None:
+    """A stopped supervisor holds no part: an application started again (a second test
+    client on it, as the schema fuzzer does) builds and starts its parts afresh, on its
+    new event loop, instead of starting the first start's again."""
+    app = create_app(make_settings(tmp_path / "sp.sqlite3"))
+    for _ in range(2):
+        with TestClient(app) as client:
+            ready = client.get("/readyz")
+            assert ready.json()["status"] == "ready", ready.json()
+            assert client.app.state.supervisor.failed() == {}  # type: ignore[attr-defined]
+    log: list[str] = []
+    parts = Supervisor()
+    parts.add("a", Recorded("a", log))
+    parts.start()
+    asyncio.run(parts.stop())
+    parts.start()  # nothing left to start
+    assert log == ["start a", "stop a"]
