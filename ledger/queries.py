@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import ColumnElement, Connection, Table, and_, bindparam, func, select, update
+from sqlalchemy import ColumnElement, Connection, Table, and_, bindparam, case, func, select, update
 
 from ledger.models import Account, Assessment, Period, PeriodStatus, PeriodToll, Transfer
 from ledger.schemas import (
@@ -24,6 +24,7 @@ ACCOUNT: Table = Account.__table__  # type: ignore[assignment]
 TRANSFER: Table = Transfer.__table__  # type: ignore[assignment]
 ASSESSMENT: Table = Assessment.__table__  # type: ignore[assignment]
 TOLL: Table = PeriodToll.__table__  # type: ignore[assignment]
+PERIOD: Table = Period.__table__  # type: ignore[assignment]
 
 _ACCOUNT_FIELDS = tuple(AccountRead.__dataclass_fields__)
 _TRANSFER_FIELDS = tuple(TransferRead.__dataclass_fields__)
@@ -285,3 +286,26 @@ def totals(conn: Connection) -> dict[str, int]:
         select(*(func.coalesce(func.sum(ACCOUNT.c[name]), 0).label(name) for name in names))
     ).one()
     return {name: int(row._mapping[name]) for name in names}
+
+
+def toll_totals(conn: Connection) -> dict[str, int]:
+    """Over every human driver's toll the ledger holds: committed, forfeited (charged so
+    far, in an open period) and refunded (what a resolved period gave back)."""
+    resolved = PERIOD.c.status != PeriodStatus.OPEN
+    row = conn.execute(
+        select(
+            func.coalesce(func.sum(TOLL.c.toll_tokens), 0).label("committed"),
+            func.coalesce(func.sum(TOLL.c.charged_tokens), 0).label("forfeited"),
+            func.coalesce(
+                func.sum(case((resolved, TOLL.c.toll_tokens - TOLL.c.charged_tokens), else_=0)),
+                0,
+            ).label("refunded"),
+        )
+        .select_from(TOLL.join(PERIOD, PERIOD.c.id == TOLL.c.period_id))
+        .where(TOLL.c.is_human.is_(True))
+    ).one()
+    return {
+        "committed_tokens": int(row.committed),
+        "forfeited_tokens": int(row.forfeited),
+        "refunded_tokens": int(row.refunded),
+    }

@@ -182,6 +182,12 @@ class LedgerReads:
         self.get_period(period_id)
         return self._read(lambda conn: queries.assessments_page(conn, period_id, after_seq, limit))
 
+    def toll_totals(self) -> dict[str, int]:
+        """Every human driver's tolls in all: ``committed_tokens``, ``forfeited_tokens``
+        (charged so far in an open period) and ``refunded_tokens`` (given back by a
+        resolved one)."""
+        return self._read(queries.toll_totals)
+
     def totals(self) -> dict[str, int]:
         """Sum of each counter over all accounts (debits equal credits when sound)."""
         return self._read(queries.totals)

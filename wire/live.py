@@ -101,7 +101,9 @@ class TripMoney(Output):
 
 class MoneyRead(Output):
     trips: list[TripMoney]
+    """The trips of the page's maneuvers."""
     committed_tokens: int
+    """In all: every human driver's toll the ledger holds (so the three below)."""
     forfeited_tokens: int
     refunded_tokens: int
 

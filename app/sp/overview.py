@@ -63,8 +63,9 @@ class Overview:
         )
 
     def money(self, after: str | None, limit: int) -> MoneyRead:
-        """The trips of a page of maneuvers (by id), each trip once, and their sums. An
-        open trip has refunded nothing yet: what it forfeits is what was charged so far."""
+        """The trips of a page of maneuvers (by id), each trip once, and the sums over
+        every trip the ledger holds. An open trip has refunded nothing yet: what it
+        forfeits is what was charged so far."""
         found = self.registry.maneuvers.page(None, after, limit)
         period_ids = sorted(
             {p for m, _ in found for p in [m.period_id, *(m.trips or {}).values()] if p}
@@ -75,12 +76,7 @@ class Overview:
                 trips.append(trip_money(self.ledger.get_period(period_id)))
             except NotFound:
                 continue  # bound to a maneuver, never opened in the ledger
-        return MoneyRead(
-            trips=trips,
-            committed_tokens=sum(t.committed_tokens for t in trips),
-            forfeited_tokens=sum(t.forfeited_tokens for t in trips),
-            refunded_tokens=sum(t.refunded_tokens for t in trips),
-        )
+        return MoneyRead(trips=trips, **self.ledger.toll_totals())
 
 
 def _next(items: Sequence[object], limit: int, name: str) -> str | None:

@@ -204,3 +204,25 @@ def test_a_viewer_dropped_for_falling_behind_is_closed_with_4408(paper_client: A
                 stream.receive_json()
     assert closed.value.code == 4408 and "too slow" in str(closed.value.reason)
     assert not feed.viewers
+
+
+def test_money_in_all_counts_every_trip_not_only_the_pages(paper_client: Any) -> None:
+    """The sums are the ledger's over every trip; the trips listed are the page's: a trip
+    no maneuver of the page holds (here none at all) is in the sums, not in the list."""
+    client, tokens, _ = paper_client
+    _start(client, tokens)
+    human = next(v for v in ("1", "2", "3", "4", "5") if v in tokens)
+    other = client.post(
+        "/v1/periods",
+        json={"period_id": "p2", "cav_id": "C", "tolls_tokens": {human: 30}},
+        headers=OPERATOR,
+    )
+    assert other.status_code == 201, other.text
+    money = MoneyRead.model_validate(client.get("/v1/live/money", headers=AUDITOR).json())
+    p1 = client.get("/v1/periods/p1", headers=AUDITOR).json()
+    in_p1 = sum(t["toll_tokens"] for t in p1["tolls"] if t["is_human"])
+    assert [t.period_id for t in money.trips] == ["p1"]
+    assert money.committed_tokens == in_p1 + 30
+    client.post("/v1/periods/p2/close", headers=OPERATOR)
+    money = MoneyRead.model_validate(client.get("/v1/live/money", headers=AUDITOR).json())
+    assert money.refunded_tokens == 30 and money.forfeited_tokens == 0  # p2 charged nothing
