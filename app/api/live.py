@@ -20,6 +20,7 @@ from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import ERRORS, Auditor, PlannerDep, SettingsDep, credential_of, staff_role
+from app.api.stream import bearer_of
 from app.errors import Overloaded, Unauthorized
 from app.live import LiveFeed, Viewer
 from app.settings import Settings
@@ -67,20 +68,9 @@ def live_maneuvers(
 def live_money(
     sp: PlannerDep, settings: SettingsDep, _: Auditor, after: After = None, limit: Limit = 100
 ) -> MoneyRead:
-    """The trips of a page of maneuvers (by id): tokens committed, forfeited (charged so
-    far while a trip is open) and refunded, per trip and in all."""
+    """Tokens committed, forfeited (charged so far while a trip is open) and refunded: per
+    trip for the trips of a page of maneuvers (by id), and in all over every trip."""
     return overview(sp).money(after, min(limit, settings.max_page_size))
-
-
-def live_token(websocket: WebSocket) -> str | None:
-    """The bearer token of a live stream: the header, or the ``bearer`` subprotocol."""
-    header = websocket.headers.get("authorization", "")
-    if header.startswith("Bearer "):
-        return header.removeprefix("Bearer ")
-    offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
-    if len(offered) == 2 and offered[0] == "bearer":
-        return offered[1]
-    return None
 
 
 def _refusal(raw: str | None, settings: Settings) -> tuple[int, str] | None:
@@ -101,7 +91,7 @@ async def live_stream(websocket: WebSocket) -> None:
     feed: LiveFeed = websocket.app.state.live
     offered = websocket.headers.get("sec-websocket-protocol", "")
     await websocket.accept(subprotocol="bearer" if offered.startswith("bearer") else None)
-    refusal = _refusal(live_token(websocket), settings)
+    refusal = _refusal(bearer_of(websocket), settings)
     viewer = None
     if refusal is None:
         try:

@@ -240,16 +240,22 @@ class Streams:
             del self.open[vehicle_id]
 
 
-def stream_credential(websocket: WebSocket) -> str | None:
-    """The credential: ``Authorization: Bearer``, else the ``bearer, <credential>``
-    subprotocol (kept out of URLs and access logs), else ``?credential=``."""
+def bearer_of(websocket: WebSocket) -> str | None:
+    """A stream's token from ``Authorization: Bearer``, else the ``bearer, <token>``
+    subprotocol (both kept out of URLs and access logs)."""
     header = websocket.headers.get("authorization", "")
     if header.startswith("Bearer "):
         return header.removeprefix("Bearer ")
     offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
     if len(offered) == 2 and offered[0] == "bearer":
         return offered[1]
-    return websocket.query_params.get("credential")
+    return None
+
+
+def stream_credential(websocket: WebSocket) -> str | None:
+    """A vehicle's credential: ``bearer_of``, else ``?credential=`` (for clients that can
+    do neither)."""
+    return bearer_of(websocket) or websocket.query_params.get("credential")
 
 
 def _parse(text: str, limit: int) -> tuple[Any, dict[str, Any] | None]:
