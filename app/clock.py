@@ -249,9 +249,10 @@ class WallClock:
             self.metrics.tick_overruns.inc()
             log.warning(
                 "wall tick %s k=%d overran: finished %.1f ms after its period ended",
-                item.maneuver_id, item.k,
+                item.maneuver_id,
+                item.k,
                 1000 * (finished - item.time_s - item.delta_s - self.settings.report_grace_s),
-            )  # fmt: skip
+            )
         if record.phase.ended:
             await self._threads.run(self.leases.release, item.maneuver_id)
             return None

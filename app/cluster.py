@@ -35,9 +35,15 @@ from types import TracebackType
 import httpx
 
 UVICORN_FLAGS = (
-    "--limit-concurrency", "1000", "--timeout-keep-alive", "5", "--ws-max-size", "65536",
-    "--http", "app.serving:HeadTimeoutProtocol",
-)  # fmt: skip
+    "--limit-concurrency",
+    "1000",
+    "--timeout-keep-alive",
+    "5",
+    "--ws-max-size",
+    "65536",
+    "--http",
+    "app.serving:HeadTimeoutProtocol",
+)
 RESTART_AFTER_S = 0.5
 """A replica that died is started again this long after (its maneuvers are another's)."""
 CONNECT_TIMEOUT_S = 1.0
@@ -161,14 +167,26 @@ class Replicas:
 
     def _spawn(self, replica: Replica) -> None:
         env = {
-            **os.environ, **self.environment, "DATABASE_URL": self.database_url,
+            **os.environ,
+            **self.environment,
+            "DATABASE_URL": self.database_url,
             "CCC_REPLICA_ID": f"replica-{replica.index}",
-        }  # fmt: skip
+        }
         command = [
-            sys.executable, "-m", "uvicorn", "--factory", "app.main:create_app", "--host",
-            "127.0.0.1", "--port", str(replica.port), "--log-level", "warning",
-            "--no-access-log", *UVICORN_FLAGS,
-        ]  # fmt: skip
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--factory",
+            "app.main:create_app",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(replica.port),
+            "--log-level",
+            "warning",
+            "--no-access-log",
+            *UVICORN_FLAGS,
+        ]
         with replica.log_path.open("ab") as log:
             replica.process = subprocess.Popen(
                 command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True

@@ -144,8 +144,10 @@ def with_request_id(
     headers: Iterable[tuple[bytes, bytes]], request_id: str
 ) -> list[tuple[bytes, bytes]]:
     """An answer's headers with ``X-Request-ID`` set to ``request_id`` (and only once)."""
-    return [*((k, v) for k, v in headers if k != b"x-request-id"),
-            (b"x-request-id", request_id.encode())]  # fmt: skip
+    return [
+        *((k, v) for k, v in headers if k != b"x-request-id"),
+        (b"x-request-id", request_id.encode()),
+    ]
 
 
 class RequestIdMiddleware:

@@ -9,14 +9,44 @@ from collections.abc import Callable, Set
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 LATENCY_BUCKETS_S = (
-    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
-    2.5, 5.0,
-)  # fmt: skip
+    0.0001,
+    0.00025,
+    0.0005,
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+)
 """HTTP requests: from 100 µs to 5 s."""
 SOLVE_BUCKETS_S = (
-    1e-6, 2.5e-6, 5e-6, 1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 0.001, 0.0025, 0.005, 0.01,
-    0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
-)  # fmt: skip
+    1e-6,
+    2.5e-6,
+    5e-6,
+    1e-5,
+    2.5e-5,
+    5e-5,
+    1e-4,
+    2.5e-4,
+    5e-4,
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+)
 """OCP solves: the fast solvers take microseconds (3-8 µs), IPOPT milliseconds."""
 
 
@@ -117,17 +147,21 @@ class Metrics:
     def _replica_metrics(self) -> None:
         """What a replica among several shows: its leases, and the pushes between them."""
         self.leases_held = Gauge(
-            "sp_leases_held", "wall maneuvers this replica holds the lease of (ticks)",
+            "sp_leases_held",
+            "wall maneuvers this replica holds the lease of (ticks)",
             registry=self.registry,
-        )  # fmt: skip
+        )
         self.lease = Gauge(
-            "sp_lease", "1 for each wall maneuver this replica ticks", ["maneuver_id"],
+            "sp_lease",
+            "1 for each wall maneuver this replica ticks",
+            ["maneuver_id"],
             registry=self.registry,
-        )  # fmt: skip
+        )
         self.replicas_seen = Gauge(
-            "sp_replicas_seen", "replicas alive on the database, as this one last saw",
+            "sp_replicas_seen",
+            "replicas alive on the database, as this one last saw",
             registry=self.registry,
-        )  # fmt: skip
+        )
         self.relayed = Counter(
             "sp_relay_notifications_total",
             "tick notifications between replicas",

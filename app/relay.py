@@ -52,10 +52,16 @@ Listen = Callable[[Callable[[str], None], Callable[[bool], None]], Awaitable[Non
 
 def note_of(origin: str, maneuver: ManeuverRecord, k: int, reason: str | None, now: float) -> str:
     note: dict[str, Any] = {
-        "o": origin, "m": maneuver.maneuver_id, "k": k, "c": maneuver.cav_id,
-        "u": maneuver.obstacle_id, "p": list(maneuver.participants), "t": now, "e": reason,
+        "o": origin,
+        "m": maneuver.maneuver_id,
+        "k": k,
+        "c": maneuver.cav_id,
+        "u": maneuver.obstacle_id,
+        "p": list(maneuver.participants),
+        "t": now,
+        "e": reason,
         "f": maneuver.phase,
-    }  # fmt: skip
+    }
     text = json.dumps(note, separators=(",", ":"))
     if len(text.encode()) > NOTIFY_MAX_BYTES:
         note["p"] = None  # the receiver reads the maneuver instead
@@ -181,9 +187,17 @@ class Relay:
             else:
                 next_k = int(note["k"]) + (1 if note["e"] is None else 0)
                 maneuver = ManeuverRecord(
-                    note["m"], note["c"], note["u"], None, list(note["p"]), note["f"], next_k,
-                    0, {}, {},
-                )  # fmt: skip
+                    note["m"],
+                    note["c"],
+                    note["u"],
+                    None,
+                    list(note["p"]),
+                    note["f"],
+                    next_k,
+                    0,
+                    {},
+                    {},
+                )
             record = None
             if note["e"] is None:
                 stored = self.registry.maneuvers.tick(note["m"], int(note["k"]))

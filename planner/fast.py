@@ -304,9 +304,22 @@ def _fixed_horizon_kernel(  # compiled
         u, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, umin, umax, vmin, vmax, phi, delta
     ):
         if precheck and _fixed_infeasible(
-            n, h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap,
-            umin, umax, vmin, vmax, phi, delta,
-        ):  # fmt: skip
+            n,
+            h,
+            x0,
+            v0,
+            has_pred,
+            x_pred,
+            kind,
+            merge_x,
+            merge_gap,
+            umin,
+            umax,
+            vmin,
+            vmax,
+            phi,
+            delta,
+        ):
             return INFEASIBLE, PRECHECK, u, math.inf, 0
         rows, bounds = _fixed_rows(
             h, x0, v0, has_pred, x_pred, kind, merge_x, merge_gap, constants, n
@@ -407,9 +420,14 @@ class FastMergingCavOcp:
             )
             if found is None:
                 return OcpResult(
-                    self.kind, SolveStatus.INFEASIBLE, INF, None,
-                    time.perf_counter() - started, "no feasible horizon", evaluations,
-                )  # fmt: skip
+                    self.kind,
+                    SolveStatus.INFEASIBLE,
+                    INF,
+                    None,
+                    time.perf_counter() - started,
+                    "no feasible horizon",
+                    evaluations,
+                )
             u, message = found, "horizon search"
         traj = LongitudinalTrajectory(q.start_s, horizon / self._n, q.x0_m, q.v0_mps, u)
         elapsed = time.perf_counter() - started
@@ -419,12 +437,24 @@ class FastMergingCavOcp:
         """J(H) and its controls at a fixed horizon H (inf, None when infeasible)."""
         lim, safety = self.limits, self.safety
         ok, cost, u = _cav_fixed_horizon_kernel(
-            self._n, horizon, float(q.x0_m), float(q.v0_mps), float(q.desired_speed_mps),
-            float(q.speed_tolerance_mps), float(q.obstacle_x_m), float(q.obstacle_speed_mps),
-            float(q.alpha_t), float(q.alpha_u), lim.accel_min_mps2, lim.accel_max_mps2,
-            lim.speed_min_mps, lim.speed_max_mps, safety.reaction_time_s,
-            safety.standstill_gap_m, MAX_ITERATIONS,
-        )  # fmt: skip
+            self._n,
+            horizon,
+            float(q.x0_m),
+            float(q.v0_mps),
+            float(q.desired_speed_mps),
+            float(q.speed_tolerance_mps),
+            float(q.obstacle_x_m),
+            float(q.obstacle_speed_mps),
+            float(q.alpha_t),
+            float(q.alpha_u),
+            lim.accel_min_mps2,
+            lim.accel_max_mps2,
+            lim.speed_min_mps,
+            lim.speed_max_mps,
+            safety.reaction_time_s,
+            safety.standstill_gap_m,
+            MAX_ITERATIONS,
+        )
         return (cost, u) if ok else (INF, None)
 
     def _holds(

@@ -89,8 +89,13 @@ def _pair_from_dict(data: dict[str, Any]) -> PairOption:
     )
 
 
-_COMPLIANCE_MAPS = ("individual_cost", "compliance_avg", "compliance_probability",
-                    "compliance", "error")  # fmt: skip
+_COMPLIANCE_MAPS = (
+    "individual_cost",
+    "compliance_avg",
+    "compliance_probability",
+    "compliance",
+    "error",
+)
 _VERSION_1_NAMES = {
     "local_cost": "individual_cost",
     "mbar": "compliance_avg",

@@ -63,7 +63,7 @@ def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
             o.speed_mps,
             o.position_sigma_m,
             o.speed_sigma_mps,
-        )  # fmt: skip
+        )
         for o in report.observations
         if o.station_id != vehicle.vehicle_id
     )

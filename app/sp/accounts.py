@@ -46,7 +46,7 @@ class Accounts:
                 t.amount_tokens,
                 t.pending_id,
                 t.timeout_s,
-            )  # fmt: skip
+            )
             for t in transfers
         ]
         return self.ledger.transfer_batch(items)

@@ -152,8 +152,13 @@ class SqliteLoopWrites:
         if self._connection is None:
             database = self.store.engine.url.database
             connection = sqlite3.connect(database or "", isolation_level=None, timeout=0)
-            for pragma in ("busy_timeout = 0", "journal_mode = WAL", "synchronous = NORMAL",
-                           "foreign_keys = ON", "wal_autocheckpoint = 0"):  # fmt: skip
+            for pragma in (
+                "busy_timeout = 0",
+                "journal_mode = WAL",
+                "synchronous = NORMAL",
+                "foreign_keys = ON",
+                "wal_autocheckpoint = 0",
+            ):
                 connection.execute(f"PRAGMA {pragma}")
             self._connection = connection
         return self._connection

@@ -236,16 +236,23 @@ class ReportStore:
         and the observations in [start_s, end_s] of every vehicle among them (on
         PostgreSQL one statement, ``PG_AROUND``)."""
         if not is_sqlite(self.engine):  # one statement, one round trip
-            params = {"cav": cav_id, "obstacle": obstacle_id, "rear": rear_m,
-                      "front": front_m, "start": start_s, "end": end_s,
-                      "ids": [cav_id, obstacle_id, *also]}  # fmt: skip
+            params = {
+                "cav": cav_id,
+                "obstacle": obstacle_id,
+                "rear": rear_m,
+                "front": front_m,
+                "start": start_s,
+                "end": end_s,
+                "ids": [cav_id, obstacle_id, *also],
+            }
             return _around_of(direct.read(self.engine, PG_AROUND, params))
 
         return transactions.read(
             self.engine,
-            lambda conn: read_around(conn, cav_id, obstacle_id, rear_m, front_m, also,
-                                     start_s, end_s),
-        )  # fmt: skip
+            lambda conn: read_around(
+                conn, cav_id, obstacle_id, rear_m, front_m, also, start_s, end_s
+            ),
+        )
 
     def between(
         self, vehicle_ids: Sequence[str], start_s: float, end_s: float
@@ -468,11 +475,19 @@ def writes(
         found += [(statements.prune_history, pruned), (statements.prune_observations, pruned)]
     add(statements.history, sorted(_row(r) for r in history))  # by vehicle, then time
     observations = [
-        (r.vehicle_id, o.observed_id, r.generation_time_s, o.x_m, o.y_m, o.speed_mps,
-         o.sigma_position_m, o.sigma_speed_mps)
+        (
+            r.vehicle_id,
+            o.observed_id,
+            r.generation_time_s,
+            o.x_m,
+            o.y_m,
+            o.speed_mps,
+            o.sigma_position_m,
+            o.sigma_speed_mps,
+        )
         for r in history
         for o in r.observations
-    ]  # fmt: skip
+    ]
     add(statements.observations, sorted(observations))
     return found
 
@@ -531,8 +546,12 @@ def sqlite_statements() -> Statements:
     return _assemble(insert, "?", columns=False)
 
 
-_ARRAY_TYPES = {"vehicle_id": "text", "observer_id": "text", "observed_id": "text",
-                "received_at_us": "bigint"}  # fmt: skip
+_ARRAY_TYPES = {
+    "vehicle_id": "text",
+    "observer_id": "text",
+    "observed_id": "text",
+    "received_at_us": "bigint",
+}
 
 
 @functools.cache
