@@ -37,7 +37,8 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 from planner.lateral import LateralOcp  # noqa: E402
 from planner.lateral_fast import FastLateralOcp, same_move  # noqa: E402
-from planner.merging import MergePlanner, PlanVehicle, TickPlan  # noqa: E402
+from planner.merging import MergePlanner
+from planner.options import PlanVehicle, TickPlan
 from planner.problems import LateralSolver  # noqa: E402
 from planner.record import TickRecord  # noqa: E402
 from planner.vehicles import VehicleKind  # noqa: E402

@@ -34,19 +34,11 @@ from planner.compliance import (
     ComplianceState,
     ControllerMode,
 )
+from planner.forecast import MergeForecaster
 from planner.lateral_fast import build_lateral_solver
 from planner.measurement import Source
-from planner.merging import (
-    SAFE_GAP_TOL_M,
-    Chooser,
-    MergePlanner,
-    PairOption,
-    PlannerMode,
-    PlannerParams,
-    PlanVehicle,
-    TickPlan,
-    argmin,
-)
+from planner.merging import SAFE_GAP_TOL_M, MergePlanner, PlannerMode, PlannerParams
+from planner.options import Chooser, PairOption, PlanVehicle, TickPlan, argmin
 from planner.problems import LateralResult, LateralSolver, OcpKind
 from planner.record import (
     AgentAssessment,
@@ -357,13 +349,24 @@ class LaneChangeProcess:
         return plan
 
     def _chooser(self, costs: CostsRecord) -> Chooser:
-        """Eq. 16's argmin, or the learned chance constraint on the pair's compliance under
-        the costs this tick publishes (the drivers act on them over [t_k, t_{k+1}))."""
+        """Eq. 16's argmin, or, planning with what was learned, the chance constraint on
+        the pair's compliance under the costs this tick publishes (the drivers act on them
+        over [t_k, t_{k+1})) and eq. 19's forecast of its drivers with their learned P_i."""
         learned = self.learned
         if learned is None:
             return argmin
         return partial(
-            learned.choose, global_cost=costs.global_cost, individual_cost=costs.individual_cost
+            learned.choose,
+            global_cost=costs.global_cost,
+            individual_cost=costs.individual_cost,
+            forecast=self._forecaster().forecast,
+        )
+
+    def _forecaster(self) -> MergeForecaster:
+        """Eq. 19 on the SP's side, by the solver of the pair's OCPs."""
+        desired = {v: info.desired_speed_mps for v, info in self.info.items()}
+        return MergeForecaster(
+            self.planner.vehicle_ocp, self.params.planner.safety.distance_m, desired
         )
 
     def _learned_notes(self, plan: TickPlan, costs: CostsRecord) -> list[str]:
@@ -384,8 +387,17 @@ class LaneChangeProcess:
                 f"pair ({plan.chosen.front_id}, {plan.chosen.rear_id}) chosen over "
                 f"({plain.front_id}, {plain.rear_id}): its drivers comply with probability "
                 f"{chance(plan.chosen):.2f} (learned), the cheaper pair's {chance(plain):.2f}"
+                + self._forecast_note(plain, costs)
             )
         return notes
+
+    def _forecast_note(self, option: PairOption, costs: CostsRecord) -> str:
+        assert self.learned is not None
+        p = self.learned.probabilities(costs.global_cost, costs.individual_cost)
+        forecast = self._forecaster().forecast(option, p)
+        if forecast is None or forecast.short_share <= self.learned.forecast_tolerance:
+            return ""
+        return f"; eq. 19 forecasts it {forecast.short_m:.1f} m short of eq. 20 at t_f"
 
     def _deadline_s(self) -> float:
         """T (eq. 13c), or the traffic mode's deadline (its T bounds each horizon)."""

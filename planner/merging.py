@@ -8,8 +8,8 @@ virtual vehicles 0 (x = +inf) and M+1 (x = -inf), solves eq. 14 for i and eq. 15
 the feasible pair of least J_i + J_{i+1} + J_C wins and the vehicles behind it re-plan
 their lane keeping behind the new reference of i+1.
 
-Ties (costs within ``TIE_RTOL``) go to the pair with fewer human drivers, whose
-cooperation is certain, then to the pair further ahead. When no pair is feasible the plan
+Ties go to the pair with fewer human drivers, then to the pair further ahead
+(``planner.options.argmin``). When no pair is feasible the plan
 has no pair: C keeps its own OCP trajectory (or, when even that is infeasible, follows U
 at a safe distance) and every fast-lane vehicle keeps its lane; the process tries again at
 the next sampling time, until t_0 + T.
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
@@ -27,6 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from planner.fast import FastFixedHorizonOcp, FastMergingCavOcp
+from planner.options import Chooser, PairOption, PlanVehicle, TickPlan, argmin
 from planner.problems import (
     INF,
     FixedHorizonProblem,
@@ -52,7 +53,6 @@ from planner.vehicles import (
     cruise,
 )
 
-TIE_RTOL = 1e-9
 # Eq. 20 holds up to this shortfall (m). A reference planned with the merge constraint
 # active ends exactly at d(v); solvers deliver it to their feasibility tolerance (IPOPT
 # relaxes bounds by 1e-8), so without it the verdict on an exact tie would be rounding.
@@ -139,78 +139,6 @@ def build_solvers(params: PlannerParams) -> tuple[MergingCavSolver, FixedHorizon
         MergingCavOcp(params.limits, params.safety, params.settings),
         FixedHorizonOcp(params.limits, params.safety, params.settings),
     )
-
-
-@dataclass(frozen=True)
-class PlanVehicle:
-    """What the planner knows of one vehicle at t_k."""
-
-    vehicle_id: str
-    kind: VehicleKind
-    x_m: float
-    speed_mps: float
-    desired_speed_mps: float
-
-
-@dataclass(frozen=True)
-class PairOption:
-    """One candidate pair (i, i+1) in the paper's numbering of S(t): 1 = front."""
-
-    index: int
-    front_id: str | None
-    rear_id: str | None
-    status: SolveStatus
-    cost: float
-    """J_i + J_{i+1} + J_C, +inf when infeasible."""
-    human_count: int
-    front: OcpResult | None = None
-    rear: OcpResult | None = None
-    cav: OcpResult | None = None
-    """C's own plan for this pair (the traffic mode's; the paper's C plans once a tick)."""
-    horizon_s: float | None = None
-    """The horizon at which C lines up with this pair (the traffic mode's)."""
-
-    @property
-    def feasible(self) -> bool:
-        return self.status is SolveStatus.OPTIMAL
-
-    @property
-    def numbering(self) -> tuple[int, int]:
-        return self.index, self.index + 1
-
-
-@dataclass
-class TickPlan:
-    """The SP's plan at one sampling time."""
-
-    time_s: float
-    candidates: list[str]
-    """S(t_k), front to back."""
-    cav: OcpResult
-    options: list[PairOption]
-    chosen: PairOption | None
-    references: dict[str, LongitudinalTrajectory]
-    solve_times_s: dict[str, list[float]]
-    notes: list[str] = field(default_factory=list)
-    blocker: Blocker | None = None
-    """Why no pair was chosen (None when one was)."""
-
-    @property
-    def feasible(self) -> bool:
-        return self.chosen is not None
-
-    @property
-    def grid(self) -> tuple[float, float, int]:
-        """(start, step, N) of C's OCP: the grid of C's and the pair's references (lane
-        keeping runs on a grid of at least ``keep_lane_horizon_s``)."""
-        traj = self.cav.trajectory
-        if traj is None:
-            raise ValueError("no grid: C's OCP is infeasible at this tick")
-        return traj.start_s, traj.step_s, traj.intervals
-
-
-Chooser = Callable[[Sequence[PairOption]], PairOption | None]
-"""Picks the merging pair among the options of a tick (None: none is feasible)."""
 
 
 class Positioned(Protocol):
@@ -335,7 +263,7 @@ class MergePlanner:
                 grid,
                 merge_x,
                 merge_gap,
-                cav_result.cost,
+                cav_result,
                 times,
             )
             for index in range(len(members) + 1)
@@ -460,11 +388,11 @@ class MergePlanner:
         grid: tuple[float, float, int],
         merge_x: float,
         merge_gap: float,
-        cav_cost: float,
+        cav: OcpResult,
         times: dict[str, list[float]],
     ) -> PairOption:
         humans = sum(1 for v in (front, rear) if v is not None and v.kind is VehicleKind.HDV)
-        cost = cav_cost
+        cost = cav.cost
         front_result = rear_result = None
         rear_predecessor = predecessor_plan(ordered, rear, keep) if rear is not None else None
         if front is not None:
@@ -490,7 +418,9 @@ class MergePlanner:
         status = SolveStatus.OPTIMAL if math.isfinite(cost) else SolveStatus.INFEASIBLE
         front_id = front.vehicle_id if front else None
         rear_id = rear.vehicle_id if rear else None
-        return PairOption(index, front_id, rear_id, status, cost, humans, front_result, rear_result)
+        return PairOption(
+            index, front_id, rear_id, status, cost, humans, front_result, rear_result, cav
+        )
 
     def apply_pair(
         self,
@@ -587,12 +517,3 @@ def predecessor_plan(
     ids = [v.vehicle_id for v in ordered]
     position = ids.index(vehicle.vehicle_id)
     return None if position == 0 else keep[ids[position - 1]]
-
-
-def argmin(options: Sequence[PairOption]) -> PairOption | None:
-    feasible = [o for o in options if o.feasible]
-    if not feasible:
-        return None
-    best = min(o.cost for o in feasible)
-    tied = [o for o in feasible if o.cost <= best + TIE_RTOL * max(1.0, abs(best))]
-    return min(tied, key=lambda o: (o.human_count, o.index))

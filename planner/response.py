@@ -38,15 +38,16 @@ True
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from planner.forecast import MergeForecast
 from planner.measurement import Source
-from planner.merging import PairOption, argmin
+from planner.options import PairOption, argmin
 from planner.record import Blocker, TickRecord
 
 FloatArray = npt.NDArray[np.float64]
@@ -66,6 +67,8 @@ MAX_NEWTON_STEPS = 50
 handful suffice)."""
 NEWTON_TOL = 1e-10
 """Newton stops when the step's largest component is below this."""
+Forecast = Callable[[PairOption, Mapping[str, float]], MergeForecast | None]
+"""A pair's eq. 19 forecast under the drivers' P_i (planner.forecast.MergeForecaster)."""
 MAX_TICKS_PER_UPDATE = 10_000
 """The evidence of one update, at most (a maneuver has T / Delta ticks; T = 4 s, Delta =
 0.1 s in the paper)."""
@@ -428,6 +431,9 @@ class LearnedResponses:
     models: Mapping[str, ResponseModel]
     stubborn: frozenset[str] = frozenset()
     min_success: float = 0.5
+    forecast_tolerance: float = 0.1
+    """A pair whose drivers eq. 19 forecasts to leave C short of eq. 20 at t_f by at most
+    this share of the safe distance counts as forecast safe (the next ticks re-plan)."""
 
     def success(
         self, option: PairOption, global_cost: float, individual_cost: Mapping[str, float]
@@ -446,20 +452,41 @@ class LearnedResponses:
                 chance *= model.probability(global_cost, individual_cost.get(member, 0.0))
         return chance
 
+    def probabilities(
+        self, global_cost: float, individual_cost: Mapping[str, float]
+    ) -> dict[str, float]:
+        """Each modelled driver's P_i under the costs it will act on (a stubborn one: 0)."""
+        probabilities = {
+            v: m.probability(global_cost, individual_cost.get(v, 0.0))
+            for v, m in self.models.items()
+        }
+        return probabilities | dict.fromkeys(self.stubborn, 0.0)
+
     def choose(
         self,
         options: Sequence[PairOption],
         global_cost: float,
         individual_cost: Mapping[str, float],
+        forecast: Forecast | None = None,
     ) -> PairOption | None:
-        """Eq. 16's argmin among the feasible pairs that meet the chance constraint, or
-        among all feasible pairs when none does."""
+        """Eq. 16's argmin among the feasible pairs that meet the chance constraint and
+        whose drivers, as eq. 19 forecasts them with their learned P_i (``forecast``),
+        leave C eq. 20's safe gap at t_f; among those that meet the constraint when no pair
+        is forecast safe; among all feasible pairs when none meets it."""
         likely = [
             o
             for o in options
             if o.feasible and self.success(o, global_cost, individual_cost) >= self.min_success
         ]
+        if forecast is not None and likely:
+            p = self.probabilities(global_cost, individual_cost)
+            safe = [o for o in likely if self._safe(forecast(o, p))]
+            if safe:
+                return argmin(safe)
         return argmin(likely) or argmin(options)
+
+    def _safe(self, forecast: MergeForecast | None) -> bool:
+        return forecast is None or forecast.short_share <= self.forecast_tolerance
 
 
 PAIR_CHOSEN_BLOCKERS = frozenset(

@@ -17,7 +17,8 @@ import numpy as np
 
 from planner.compliance import ComplianceState
 from planner.maneuver import LaneChangeProcess, ManeuverParams, VehicleInfo
-from planner.merging import MergePlanner, PairOption
+from planner.merging import MergePlanner
+from planner.options import PairOption
 from planner.problems import LateralResult, LateralSolver, SolveStatus
 from planner.record import Phase, TrajectoryRecord
 from planner.vehicles import LateralTrajectory, LongitudinalTrajectory, VehicleKind

@@ -42,16 +42,12 @@ from dataclasses import dataclass, replace
 
 from planner.merging import (
     SAFE_GAP_TOL_M,
-    Chooser,
     MergePlanner,
-    PairOption,
-    PlanVehicle,
-    TickPlan,
-    argmin,
     candidate_set,
     positions_on_grid,
     predecessor_plan,
 )
+from planner.options import Chooser, PairOption, PlanVehicle, TickPlan, argmin
 from planner.problems import (
     INF,
     FixedHorizonProblem,

@@ -19,11 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-import numpy as np
-
 from planner.compliance import compliance_probability
-from planner.merging import positions_on_grid
-from planner.problems import FixedHorizonProblem, FixedHorizonSolver, OcpKind
+from planner.forecast import human_response
+from planner.problems import FixedHorizonSolver
 from planner.record import CostsRecord
 from planner.vehicles import LongitudinalTrajectory, Trajectory, VehicleState
 
@@ -98,29 +96,7 @@ class HumanResponse:
         predecessor: Trajectory | None,
     ) -> Response:
         p = self.model.probability(costs.global_cost, costs.individual_cost.get(vehicle_id, 0.0))
-        if reference.intervals == 0:
-            return Response(reference, p)
-        start, horizon = reference.start_s, reference.step_s * reference.intervals
-        n = self.solver.settings.intervals
-        step = horizon / n
-        accel = reference.accel_mps2
-        if reference.intervals != n:  # what is left of a late record, on the solver's grid
-            accel = np.array([reference.at(start + j * step)[2] for j in range(n)], dtype=float)
-        problem = FixedHorizonProblem(
-            kind=OcpKind.HUMAN_RESPONSE,
-            start_s=start,
-            horizon_s=horizon,
-            x0_m=state.x_m,
-            v0_mps=state.speed_mps,
-            desired_speed_mps=desired_speed_mps,
-            weight_accel=1.0 - p,
-            weight_tracking=p,
-            weight_speed=(1.0 - p) * horizon,
-            reference_accel_mps2=accel,
-            predecessor_x_m=None
-            if predecessor is None
-            else positions_on_grid(predecessor, start, step, n),
+        plan = human_response(
+            self.solver, reference, p, desired_speed_mps, state.x_m, state.speed_mps, predecessor
         )
-        result = self.solver.solve(problem)
-        # no safe selfish answer on this horizon: the driver takes the SP's reference
-        return Response(reference if result.trajectory is None else result.trajectory, p)
+        return Response(plan, p)

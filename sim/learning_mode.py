@@ -38,6 +38,10 @@ class Learning(BaseModel):
     min_success: float = Field(default=0.5, ge=0, le=1)
     """The merge's chance constraint: a pair whose drivers all comply with less than this
     probability (learned) is chosen only when no feasible pair reaches it."""
+    forecast_tolerance: float = Field(default=0.1, ge=0, le=1)
+    """A pair whose drivers eq. 19 forecasts (with their learned P_i) to leave C short of
+    eq. 20 at t_f by more than this share of the safe distance is chosen only when no
+    pair that meets the chance constraint is forecast safe."""
     respond_level: float = Field(default=0.7, gt=0, lt=1)
     confidence: float = Field(default=0.9, gt=0, lt=1)
     prior_level: float = Field(default=0.9, gt=0, lt=1)

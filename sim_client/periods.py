@@ -125,7 +125,7 @@ def run_periods(
     return rows
 
 
-LEARNING_CONFIG = {"mode", "stubborn_toll", "min_success"}
+LEARNING_CONFIG = {"mode", "stubborn_toll", "min_success", "forecast_tolerance"}
 """The [learning] values the operator's configuration carries (wire.config.LearningConfig)."""
 
 

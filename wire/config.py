@@ -49,6 +49,9 @@ class LearningConfig(Input):
     """Charge a driver flagged stubborn as anyone, or plan around it unmeasured."""
     min_success: float | None = Field(default=None, ge=0.0, le=1.0)
     """The merge's chance constraint on its drivers' learned compliance."""
+    forecast_tolerance: float | None = Field(default=None, ge=0.0, le=1.0)
+    """How far short of eq. 20 (a share of the safe distance) eq. 19's forecast of a pair's
+    drivers may leave C at t_f for the pair to count as forecast safe."""
 
 
 class ConfigUpdate(Input):

@@ -154,6 +154,7 @@ class Learning:
             {v: model_of(r) for v, r in found.items()},
             frozenset(v for v, r in found.items() if r.stubborn),
             section.min_success,
+            section.forecast_tolerance,
         )
 
     def exempt(self, config: dict[str, Any], drivers: Sequence[str]) -> set[str]:

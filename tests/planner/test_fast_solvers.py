@@ -16,7 +16,8 @@ import pytest
 
 from planner.fast import FastFixedHorizonOcp, FastMergingCavOcp
 from planner.ipopt import FixedHorizonOcp, MergingCavOcp
-from planner.merging import MergePlanner, PlannerParams, PlanVehicle, TickPlan
+from planner.merging import MergePlanner, PlannerParams
+from planner.options import PlanVehicle, TickPlan
 from planner.problems import (
     FixedHorizonProblem,
     MergingCavProblem,

@@ -3,7 +3,7 @@ planned around (planner.response.LearnedResponses); off, the paper's choice."""
 
 from __future__ import annotations
 
-from planner.merging import PairOption, argmin
+from planner.options import PairOption, argmin
 from planner.problems import SolveStatus
 from planner.response import (
     Evidence,
@@ -117,3 +117,53 @@ def test_planning_with_the_model_the_record_carries_the_learned_p(paper: Scenari
     assert record.assessment.agents["4"].compliance_probability == expected
     assert plain.assessment.agents["4"].compliance_probability == 0.3  # eq. 5: q_4
     assert record.assessment.agents["1"] == plain.assessment.agents["1"]  # no model of 1
+
+
+def _always_complies(maneuvers: int = 5) -> ResponseModel:
+    model = ResponseModel.from_prior(ResponsePrior(proclivity=0.9, w_q=1.0, w_c=0.5, w_i=0.5))
+    for _ in range(maneuvers):
+        costs = tuple(0.1 * k for k in range(40))
+        model = model.update(Evidence((0.5,) * 40, costs, (1.0,) * 40))
+    return model
+
+
+def test_eq19_forecasts_a_driver_who_will_not_yield_and_the_sp_merges_elsewhere(
+    paper: Scenario,
+) -> None:
+    """The paper's t_0, with no chance constraint to speak of (min_success 0): HDV 4, the
+    paper pair's rear, learned never to comply, is forecast by eq. 19 to leave C short of
+    eq. 20 at t_f, so the SP takes a pair that its forecast says will open; a driver learned
+    to comply is forecast to open the paper's gap, and the paper's pair stays."""
+    from planner.forecast import MergeForecaster
+
+    world = build_world(paper)
+    plain = build_process(paper).tick(0.0, world.states())
+    assert plain.pair is not None and plain.pair.rear_id == "4"
+
+    stubborn_like = build_process(paper)
+    stubborn_like.learned = LearnedResponses({"4": _never_complies()}, min_success=0.0)
+    record = stubborn_like.tick(0.0, build_world(paper).states())
+    assert record.pair is not None and "4" not in (record.pair.front_id, record.pair.rear_id)
+    assert any("eq. 19 forecasts it" in note for note in record.notes)
+    plan = stubborn_like.last_plan
+    assert plan is not None
+    forecaster = MergeForecaster(
+        stubborn_like.planner.vehicle_ocp,
+        paper.planner_params().safety.distance_m,
+        {v: info.desired_speed_mps for v, info in stubborn_like.info.items()},
+    )
+    paper_pair = next(o for o in plan.options if o.rear_id == "4" and o.front_id == "3")
+    learned_p = stubborn_like.learned.probabilities(0.0, {})
+    assert learned_p["4"] < 0.2
+    short = forecaster.forecast(paper_pair, learned_p)
+    assert short is not None and short.rear_short_m > 1.0  # 4 keeps its speed: no gap
+    complies = forecaster.forecast(paper_pair, {"4": 1.0})
+    assert complies is not None and complies.short_m < 1e-6  # its reference opens it
+
+    willing = build_process(paper)
+    willing.learned = LearnedResponses({"4": _always_complies()}, min_success=0.0)
+    again = willing.tick(0.0, build_world(paper).states())
+    assert again.pair is not None and (again.pair.front_id, again.pair.rear_id) == (
+        plain.pair.front_id,
+        plain.pair.rear_id,
+    )

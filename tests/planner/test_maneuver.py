@@ -8,7 +8,8 @@ import pytest
 
 from planner.lateral import LateralOcp
 from planner.maneuver import LaneChangeProcess, longitudinally_safe, state_error
-from planner.merging import MergePlanner, PairOption, TickPlan
+from planner.merging import MergePlanner
+from planner.options import PairOption, TickPlan
 from planner.problems import LateralResult, SolveStatus
 from planner.record import Phase
 from planner.vehicles import LongitudinalTrajectory, SafetyParams, VehicleState

@@ -4,13 +4,8 @@ import math
 
 import pytest
 
-from planner.merging import (
-    MergePlanner,
-    PairOption,
-    PlanVehicle,
-    argmin,
-    candidate_set,
-)
+from planner.merging import MergePlanner, candidate_set
+from planner.options import PairOption, PlanVehicle, argmin
 from planner.problems import SolveStatus
 from planner.vehicles import VehicleKind
 from sim.scenario import Scenario

@@ -4,7 +4,8 @@ itself with a gap of the fast lane, where the paper's C finds no plan behind U."
 
 import pytest
 
-from planner.merging import MergePlanner, PlannerMode, PlanVehicle
+from planner.merging import MergePlanner, PlannerMode
+from planner.options import PlanVehicle
 from planner.record import Blocker
 from planner.traffic import plan_for_traffic
 from planner.vehicles import VehicleKind
