@@ -50,8 +50,15 @@ def animate(result: RunResult, path: Path, fps: int = 10) -> None:
     clock = ax.text(0.99, 0.06, "", transform=ax.transAxes, ha="right", fontsize=9)
     clock.set_animated(True)
     if not result.feasible:
-        ax.text(0.5, 0.45, infeasible_note(result), transform=ax.transAxes, ha="center",
-                color="#b00020", fontsize=10)  # fmt: skip
+        ax.text(
+            0.5,
+            0.45,
+            infeasible_note(result),
+            transform=ax.transAxes,
+            ha="center",
+            color="#b00020",
+            fontsize=10,
+        )
     fig.tight_layout(rect=(0, 0, 1, 0.78))
     canvas.draw()
     background = canvas.copy_from_bbox(fig.bbox)
@@ -68,8 +75,11 @@ def animate(result: RunResult, path: Path, fps: int = 10) -> None:
         lateral = result.t_lateral_s is not None and t >= result.t_lateral_s - 1e-9
         clock.set_text(f"t = {t:.1f} s" + ("  (lateral move)" if lateral else ""))
         ax.draw_artist(clock)
-        frames.append(Image.frombuffer("RGBA", canvas.get_width_height(),
-                                       bytes(canvas.buffer_rgba())).convert("RGB"))  # fmt: skip
+        frames.append(
+            Image.frombuffer(
+                "RGBA", canvas.get_width_height(), bytes(canvas.buffer_rgba())
+            ).convert("RGB")
+        )
     plt.close(fig)
     frames[0].save(
         path, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0

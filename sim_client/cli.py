@@ -110,9 +110,12 @@ ViewOption = Annotated[
 ]
 SetOption = Annotated[
     list[str] | None,
-    typer.Option("--set", help="FIELD=VALUE: change a scenario field (compliance.e_max=0.5, "
-                 "vehicles.4.proclivity=0.3); validated like the file. Repeatable."),
-]  # fmt: skip
+    typer.Option(
+        "--set",
+        help="FIELD=VALUE: change a scenario field (compliance.e_max=0.5, "
+        "vehicles.4.proclivity=0.3); validated like the file. Repeatable.",
+    ),
+]
 SeedOption = Annotated[
     int | None, typer.Option(help="Seed of the scenario's random draw (scenario random).")
 ]
@@ -134,9 +137,11 @@ OverwriteOption = Annotated[
 ]
 ThroughServiceOption = Annotated[
     bool,
-    typer.Option(help="Play every vehicle through an embedded SP service (SQLite) instead "
-                 "of in-process; the ledger is verified after each run."),
-]  # fmt: skip
+    typer.Option(
+        help="Play every vehicle through an embedded SP service (SQLite) instead "
+        "of in-process; the ledger is verified after each run."
+    ),
+]
 ServerOption = Annotated[
     str | None,
     typer.Option(help="Play through a running service at this URL (needs the tokens)."),
@@ -316,9 +321,11 @@ def sweep(
         with _results(out, inputs, base, overwrite) as folder:
             console.progress(f"{len(points)} points on {min(count, len(points))} processes")
             summaries = grid_sweep.run_grid(
-                scenarios, mode, count,
+                scenarios,
+                mode,
+                count,
                 lambda done, total: console.progress(f"{done}/{total} points"),
-            )  # fmt: skip
+            )
             rows = grid_sweep.rows_of(points, summaries, metrics)
             grid_sweep.write_sweep(folder, axes, rows, summaries, metrics)
         console.print_sweep([*axes, *metrics], rows)

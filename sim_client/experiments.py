@@ -143,13 +143,23 @@ def run_rows(scenario: Scenario, summary: dict[str, Any]) -> list[tuple[str, str
     ]
     for h in humans(scenario):
         reported = PAPER["c_final"].get(h) if paper else None
-        rows.append((f"c_{h} final", fmt(reported, 3) if reported is not None else "",
-                     fmt(summary["c_final"].get(h), 3)))  # fmt: skip
+        rows.append(
+            (
+                f"c_{h} final",
+                fmt(reported, 3) if reported is not None else "",
+                fmt(summary["c_final"].get(h), 3),
+            )
+        )
         rows.append((f"Mbar_{h} final", "", fmt(summary["Mbar_final"].get(h), 3)))
         rows.append((f"P_{h} final", "", fmt(summary["P_final"].get(h), 3)))
     for h, tokens in summary.get("tokens", {}).items():
-        rows.append((f"tokens of {h}: forfeited / refunded", "",
-                     f"{tokens['forfeited']} / {tokens['refunded']}"))  # fmt: skip
+        rows.append(
+            (
+                f"tokens of {h}: forfeited / refunded",
+                "",
+                f"{tokens['forfeited']} / {tokens['refunded']}",
+            )
+        )
     solve = summary["solve_ms_median"]
     for kind, what, reported in (
         ("merging_cav", "C's OCP, eq. 13, median solve [ms]", "200"),

@@ -57,10 +57,16 @@ def _mark(fig: Figure, result: RunResult, title: str) -> None:
     fig.suptitle(f"{title}: scenario {result.scenario.meta.name}, controllers {result.mode}")
     if not result.feasible:
         fig.text(
-            0.5, 0.5, infeasible_note(result), ha="center", va="center", fontsize=13,
-            color="#b00020", alpha=0.85,
+            0.5,
+            0.5,
+            infeasible_note(result),
+            ha="center",
+            va="center",
+            fontsize=13,
+            color="#b00020",
+            alpha=0.85,
             bbox={"boxstyle": "round", "facecolor": "white", "edgecolor": "#b00020"},
-        )  # fmt: skip
+        )
 
 
 def _t_lateral(ax: Axes, result: RunResult) -> None:

@@ -53,17 +53,21 @@ class LedgerFailure(Exception):
 
 ServerOption = Annotated[
     str | None,
-    typer.Option(help="Ask the running service at this URL (auditor token) instead of "
-                 "opening the database."),
-]  # fmt: skip
+    typer.Option(
+        help="Ask the running service at this URL (auditor token) instead of opening the database."
+    ),
+]
 AuditorOption = Annotated[
     str | None, typer.Option(envvar="CCC_AUDITOR_TOKEN", help="With --server: auditor token.")
 ]
 DatabaseOption = Annotated[
     str | None,
-    typer.Option(envvar="DATABASE_URL", help="Without --server: the ledger's database "
-                 f"(sqlite:///FILE or postgresql+psycopg://...); default {DEFAULT_DATABASE_URL}."),
-]  # fmt: skip
+    typer.Option(
+        envvar="DATABASE_URL",
+        help="Without --server: the ledger's database "
+        f"(sqlite:///FILE or postgresql+psycopg://...); default {DEFAULT_DATABASE_URL}.",
+    ),
+]
 
 
 def _guarded() -> AbstractContextManager[None]:
@@ -78,8 +82,9 @@ def auditor_client(server: str, token: str | None) -> AuditorClient:
     from sim_client.sdk import AuditorClient
 
     if not token:
-        raise LedgerFailure("--server needs the auditor token (--auditor-token or "
-                            "CCC_AUDITOR_TOKEN)")  # fmt: skip
+        raise LedgerFailure(
+            "--server needs the auditor token (--auditor-token or CCC_AUDITOR_TOKEN)"
+        )
     return AuditorClient(server, token)
 
 
@@ -95,8 +100,9 @@ def open_ledger(database_url: str | None) -> Iterator[Ledger]:
         if not path.is_file():
             raise LedgerFailure(f"no such database file: {path}")
     elif not url.startswith("postgresql"):
-        raise LedgerFailure(f"--database-url must be sqlite:///FILE or postgresql+psycopg://..., "
-                            f"got {url!r}")  # fmt: skip
+        raise LedgerFailure(
+            f"--database-url must be sqlite:///FILE or postgresql+psycopg://..., got {url!r}"
+        )
     ledger = Ledger(make_engine(url, pool_size=2))
     try:
         yield ledger
@@ -109,8 +115,9 @@ def _checkpoint_of(answer: Any) -> Checkpoint:
 
     checkpoint = Checkpoint(**answer.model_dump())
     if not checkpoint.signature_valid():
-        raise LedgerFailure(f"the service's checkpoint of block {checkpoint.block} does not "
-                            "verify: not appended")  # fmt: skip
+        raise LedgerFailure(
+            f"the service's checkpoint of block {checkpoint.block} does not verify: not appended"
+        )
     return checkpoint
 
 
@@ -178,9 +185,11 @@ def verify(
         else:
             with open_ledger(database_url) as ledger:
                 report = ledger.verify(against=checkpoints, trusted_keys=trusted)
-        summary = (f"{report.journal_rows} journal rows, {report.blocks} blocks "
-                   f"({report.unsealed_rows} rows unsealed), {report.checkpoints_checked} "
-                   f"checkpoints of {against} checked")  # fmt: skip
+        summary = (
+            f"{report.journal_rows} journal rows, {report.blocks} blocks "
+            f"({report.unsealed_rows} rows unsealed), {report.checkpoints_checked} "
+            f"checkpoints of {against} checked"
+        )
         if not report.clean:
             findings = report.mismatches
             error(f"the ledger is NOT consistent ({summary}); {len(findings)} findings:")

@@ -119,9 +119,13 @@ def plot_membership(result: RunResult, rows: list[Membership], path: Path) -> No
                 if vid in ids:
                     raster.plot(r.t_s, row_index + 0.45, marker, color=colour, ms=9)
                     raster.annotate(
-                        f"k={r.k}", (r.t_s, row_index + 0.45), xytext=(6, -3),
-                        textcoords="offset points", fontsize=8, color=colour,
-                    )  # fmt: skip
+                        f"k={r.k}",
+                        (r.t_s, row_index + 0.45),
+                        xytext=(6, -3),
+                        textcoords="offset points",
+                        fontsize=8,
+                        color=colour,
+                    )
     raster.set_yticks(range(len(fast)), [names[v] for v in fast])
     raster.set_ylim(-0.7, len(fast) - 0.2)
     raster.set(title="Membership of S(t) (▲ joined, ▼ left)", ylabel="fast-lane vehicle")
@@ -130,13 +134,15 @@ def plot_membership(result: RunResult, rows: list[Membership], path: Path) -> No
     u = [s.x_m for s in result.trace.states[scenario.obstacle.id]]
     rear, front = scenario.maneuver.sensor_rear_m, scenario.maneuver.sensor_front_m
     positions.fill_between(
-        times, [x - rear for x in c], [x + front for x in u], color="0.85",
+        times,
+        [x - rear for x in c],
+        [x + front for x in u],
+        color="0.85",
         label=r"$[x_C - L_r,\ x_U + L_f]$",
-    )  # fmt: skip
+    )
     for vid, states in result.trace.states.items():
         style = "--" if vid == scenario.obstacle.id else "-"
-        positions.plot(times, [s.x_m for s in states], style, color=colours[vid],
-                       label=names[vid])  # fmt: skip
+        positions.plot(times, [s.x_m for s in states], style, color=colours[vid], label=names[vid])
     index = {round(t, 6): i for i, t in enumerate(times)}
     for r in rows:
         i = index.get(round(r.t_s, 6))

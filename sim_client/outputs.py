@@ -127,14 +127,20 @@ def git_commit(source: Path | None = None) -> dict[str, Any] | None:
     try:
         top, head = subprocess.run(
             ["git", "-C", str(source), "rev-parse", "--show-toplevel", "HEAD"],
-            capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.splitlines()  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.splitlines()
         if Path(top).resolve() != source.resolve():
             return installed_commit()
         status = subprocess.run(
             ["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=5, check=True,
-        ).stdout  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout
     except (OSError, subprocess.SubprocessError, ValueError):
         return installed_commit()
     return {"commit": head, "dirty": bool(status.strip())}

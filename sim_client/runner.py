@@ -132,9 +132,15 @@ def play(
     members: list[list[str]] = []
     try:
         records = _maneuver(
-            fleet, world, scenario, run_id, period, continue_from_period, progress,
+            fleet,
+            world,
+            scenario,
+            run_id,
+            period,
+            continue_from_period,
+            progress,
             lambda: members.append(service.auditor.maneuver(run_id).participants),
-        )  # fmt: skip
+        )
     except BaseException:
         if period is not None:
             _close_after_interruption(service, period)
@@ -154,9 +160,14 @@ def play(
     fleet.runs += 1
     trace = world.trace.shifted(-start_s)
     return RunResult(
-        scenario, mode, records, trace, ledger_verified=verified, tokens=tokens,
+        scenario,
+        mode,
+        records,
+        trace,
+        ledger_verified=verified,
+        tokens=tokens,
         participants=members,
-    )  # fmt: skip
+    )
 
 
 def _close_after_interruption(service: Service, period_id: str) -> None:

@@ -55,9 +55,13 @@ V1 = "/v1"
 def relay_reports(items: Sequence[SignedReport]) -> Call[RelayAck]:
     """Many vehicles' signed reports (a roadside unit's batch): a replayed one is ignored."""
     return Call(
-        "POST", f"{V1}/relay/reports", RelayAck, f"{len(items)} relayed reports",
-        RelayBatch(reports=list(items)), idempotent=True,
-    )  # fmt: skip
+        "POST",
+        f"{V1}/relay/reports",
+        RelayAck,
+        f"{len(items)} relayed reports",
+        RelayBatch(reports=list(items)),
+        idempotent=True,
+    )
 
 
 # -- vehicles -----------------------------------------------------------------------------
@@ -67,23 +71,33 @@ def report(station_id: str, reports: ReportCreate | Sequence[ReportCreate]) -> C
     """One report, or a batch (a sequence): a replayed report is ignored as stale."""
     body = reports if isinstance(reports, ReportCreate) else ReportBatch(reports=list(reports))
     return Call(
-        "POST", f"{V1}/vehicles/{station_id}/reports", ReportAck, f"report of {station_id}",
-        body, idempotent=True,
-    )  # fmt: skip
+        "POST",
+        f"{V1}/vehicles/{station_id}/reports",
+        ReportAck,
+        f"report of {station_id}",
+        body,
+        idempotent=True,
+    )
 
 
 def advice(station_id: str, maneuver_id: str) -> Call[AdviceRead]:
     return Call(
-        "GET", f"{V1}/vehicles/{station_id}/advice/{maneuver_id}", AdviceRead,
-        f"advice for {station_id} in {maneuver_id}", idempotent=True,
-    )  # fmt: skip
+        "GET",
+        f"{V1}/vehicles/{station_id}/advice/{maneuver_id}",
+        AdviceRead,
+        f"advice for {station_id} in {maneuver_id}",
+        idempotent=True,
+    )
 
 
 def own_wallet(station_id: str) -> Call[WalletRead]:
     return Call(
-        "GET", f"{V1}/vehicles/{station_id}/wallet", WalletRead,
-        f"the wallet of {station_id}", idempotent=True,
-    )  # fmt: skip
+        "GET",
+        f"{V1}/vehicles/{station_id}/wallet",
+        WalletRead,
+        f"the wallet of {station_id}",
+        idempotent=True,
+    )
 
 
 def request_lane_change(body: ManeuverCreate) -> Call[ManeuverRead]:
@@ -93,9 +107,13 @@ def request_lane_change(body: ManeuverCreate) -> Call[ManeuverRead]:
 def tick(maneuver_id: str, time_s: float) -> Call[TickRead]:
     """Asked for again, a tick returns the recorded one."""
     return Call(
-        "POST", f"{V1}/maneuvers/{maneuver_id}/ticks", TickRead,
-        f"tick of {maneuver_id} at {time_s:g} s", TickCreate(time_s=time_s), idempotent=True,
-    )  # fmt: skip
+        "POST",
+        f"{V1}/maneuvers/{maneuver_id}/ticks",
+        TickRead,
+        f"tick of {maneuver_id} at {time_s:g} s",
+        TickCreate(time_s=time_s),
+        idempotent=True,
+    )
 
 
 # -- the operator -------------------------------------------------------------------------
@@ -124,9 +142,11 @@ def register(
 
 def rotate_credential(station_id: str) -> Call[CredentialRead]:
     return Call(
-        "POST", f"{V1}/vehicles/{station_id}/credentials", CredentialRead,
+        "POST",
+        f"{V1}/vehicles/{station_id}/credentials",
+        CredentialRead,
         f"a new credential for {station_id}",
-    )  # fmt: skip
+    )
 
 
 def update_vehicle(
@@ -134,27 +154,39 @@ def update_vehicle(
 ) -> Call[VehicleRead]:
     body = VehicleUpdate(proclivity=proclivity, desired_speed_mps=desired_speed_mps)
     return Call(
-        "PUT", f"{V1}/vehicles/{station_id}", VehicleRead, f"updating {station_id}", body,
+        "PUT",
+        f"{V1}/vehicles/{station_id}",
+        VehicleRead,
+        f"updating {station_id}",
+        body,
         idempotent=True,
-    )  # fmt: skip
+    )
 
 
 def top_up(station_id: str, amount_tokens: int, transfer_id: str) -> Call[TransferRead]:
     """Idempotent by ``transfer_id``: the same id with the same body returns the first."""
     body = TopUpCreate(transfer_id=transfer_id, amount_tokens=amount_tokens)
     return Call(
-        "POST", f"{V1}/wallets/{station_id}/top-ups", TransferRead,
-        f"topping up {station_id}", body, idempotent=True,
-    )  # fmt: skip
+        "POST",
+        f"{V1}/wallets/{station_id}/top-ups",
+        TransferRead,
+        f"topping up {station_id}",
+        body,
+        idempotent=True,
+    )
 
 
 def transfer_batch(transfers: Sequence[TransferCreate]) -> Call[TransferBatchRead]:
     """All or nothing; idempotent by each transfer's id, so the batch may be sent again."""
     body = TransferBatchCreate(transfers=list(transfers))
     return Call(
-        "POST", f"{V1}/transfers/batch", TransferBatchRead,
-        f"a batch of {len(body.transfers)} transfers", body, idempotent=True,
-    )  # fmt: skip
+        "POST",
+        f"{V1}/transfers/batch",
+        TransferBatchRead,
+        f"a batch of {len(body.transfers)} transfers",
+        body,
+        idempotent=True,
+    )
 
 
 def open_period(
@@ -166,17 +198,23 @@ def open_period(
 
 def close_period(period_id: str) -> Call[SettlementRead]:
     return Call(
-        "POST", f"{V1}/periods/{period_id}/close", SettlementRead, f"closing {period_id}",
+        "POST",
+        f"{V1}/periods/{period_id}/close",
+        SettlementRead,
+        f"closing {period_id}",
         idempotent=True,
-    )  # fmt: skip
+    )
 
 
 def abort_maneuver(maneuver_id: str) -> Call[ManeuverRead]:
     """The operator ends a maneuver (a participant left the road); an ended one is a 409,
     so a retry could not tell its own success from a refusal: not retried."""
     return Call(
-        "POST", f"{V1}/maneuvers/{maneuver_id}/abort", ManeuverRead, f"aborting {maneuver_id}",
-    )  # fmt: skip
+        "POST",
+        f"{V1}/maneuvers/{maneuver_id}/abort",
+        ManeuverRead,
+        f"aborting {maneuver_id}",
+    )
 
 
 def set_config(config: ConfigUpdate | Mapping[str, Any]) -> Call[ConfigRead]:
@@ -202,18 +240,24 @@ def wallet(station_id: str) -> Call[WalletRead]:
 
 def wallet_entries(station_id: str, after: int = 0, limit: int = 100) -> Call[Page[TransferRead]]:
     return _get(
-        f"/wallets/{station_id}/entries", Page[TransferRead],
-        f"reading the entries of {station_id}", after=after, limit=limit,
-    )  # fmt: skip
+        f"/wallets/{station_id}/entries",
+        Page[TransferRead],
+        f"reading the entries of {station_id}",
+        after=after,
+        limit=limit,
+    )
 
 
 def wallet_history(
     station_id: str, after: int = 0, limit: int = 100
 ) -> Call[Page[AccountEntryRead]]:
     return _get(
-        f"/wallets/{station_id}/history", Page[AccountEntryRead],
-        f"reading the history of {station_id}", after=after, limit=limit,
-    )  # fmt: skip
+        f"/wallets/{station_id}/history",
+        Page[AccountEntryRead],
+        f"reading the history of {station_id}",
+        after=after,
+        limit=limit,
+    )
 
 
 def period(period_id: str) -> Call[PeriodRead]:
@@ -224,25 +268,34 @@ def period_assessments(
     period_id: str, after: int = 0, limit: int = 100
 ) -> Call[Page[AssessmentRead]]:
     return _get(
-        f"/periods/{period_id}/assessments", Page[AssessmentRead],
-        f"reading the assessments of {period_id}", after=after, limit=limit,
-    )  # fmt: skip
+        f"/periods/{period_id}/assessments",
+        Page[AssessmentRead],
+        f"reading the assessments of {period_id}",
+        after=after,
+        limit=limit,
+    )
 
 
 def period_transfers(period_id: str, after: int = 0, limit: int = 100) -> Call[Page[TransferRead]]:
     return _get(
-        f"/periods/{period_id}/transfers", Page[TransferRead],
-        f"reading the transfers of {period_id}", after=after, limit=limit,
-    )  # fmt: skip
+        f"/periods/{period_id}/transfers",
+        Page[TransferRead],
+        f"reading the transfers of {period_id}",
+        after=after,
+        limit=limit,
+    )
 
 
 def period_controller(
     period_id: str, after_k: int = -1, limit: int = 100
 ) -> Call[Page[ControllerTickRead]]:
     return _get(
-        f"/periods/{period_id}/controller", Page[ControllerTickRead],
-        f"reading C(k) of {period_id}", after_k=after_k, limit=limit,
-    )  # fmt: skip
+        f"/periods/{period_id}/controller",
+        Page[ControllerTickRead],
+        f"reading C(k) of {period_id}",
+        after_k=after_k,
+        limit=limit,
+    )
 
 
 def maneuver(maneuver_id: str) -> Call[ManeuverRead]:
@@ -251,9 +304,12 @@ def maneuver(maneuver_id: str) -> Call[ManeuverRead]:
 
 def ticks(maneuver_id: str, after_k: int = -1, limit: int = 500) -> Call[Page[TickRead]]:
     return _get(
-        f"/maneuvers/{maneuver_id}/ticks", Page[TickRead],
-        f"reading the ticks of {maneuver_id}", after_k=after_k, limit=limit,
-    )  # fmt: skip
+        f"/maneuvers/{maneuver_id}/ticks",
+        Page[TickRead],
+        f"reading the ticks of {maneuver_id}",
+        after_k=after_k,
+        limit=limit,
+    )
 
 
 def live_vehicles(after: str | None = None, limit: int = 100) -> Call[LiveVehiclePage]:
@@ -337,10 +393,13 @@ def verify_against(
     """A read: sent again, it verifies again."""
     body = VerifyCreate(checkpoints=list(checkpoints), trusted_keys=list(trusted_keys))
     return Call(
-        "POST", f"{V1}/ledger/verify", VerifyRead,
-        f"verifying the ledger against {len(body.checkpoints)} checkpoints", body,
+        "POST",
+        f"{V1}/ledger/verify",
+        VerifyRead,
+        f"verifying the ledger against {len(body.checkpoints)} checkpoints",
+        body,
         idempotent=True,
-    )  # fmt: skip
+    )
 
 
 def checkpoint() -> Call[CheckpointRead]:

@@ -47,9 +47,13 @@ class AsyncRelayClient:
         retry: RetryPolicy | None = None,
     ) -> None:
         self.session = AsyncSession(
-            base_url, relay_credential, http=http, transport=transport, timeout_s=timeout_s,
+            base_url,
+            relay_credential,
+            http=http,
+            transport=transport,
+            timeout_s=timeout_s,
             retry=retry,
-        )  # fmt: skip
+        )
 
     async def report(self, items: Sequence[SignedReport]) -> RelayAck:
         """Every report of ``items`` (in requests of at most the service's batch limit),
@@ -59,9 +63,10 @@ class AsyncRelayClient:
             for i in range(0, len(items), MAX_BATCH_REPORTS)
         ]
         return RelayAck(
-            stored=sum(a.stored for a in acks), ignored=sum(a.ignored for a in acks),
+            stored=sum(a.stored for a in acks),
+            ignored=sum(a.ignored for a in acks),
             refused=[r for a in acks for r in a.refused],
-        )  # fmt: skip
+        )
 
     async def aclose(self) -> None:
         await self.session.close()
