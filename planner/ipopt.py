@@ -126,9 +126,14 @@ class MergingCavOcp:
         if q.horizon_max_s < q.horizon_min_s:
             return OcpResult(self.kind, SolveStatus.INFEASIBLE, INF, None, 0.0, "t_f > T")
         params = self._params.pack(
-            x0=q.x0_m, v0=q.v0_mps, vd=q.desired_speed_mps, xu0=q.obstacle_x_m,
-            vu=q.obstacle_speed_mps, alpha_t=q.alpha_t, alpha_u=q.alpha_u,
-        )  # fmt: skip
+            x0=q.x0_m,
+            v0=q.v0_mps,
+            vd=q.desired_speed_mps,
+            xu0=q.obstacle_x_m,
+            vu=q.obstacle_speed_mps,
+            alpha_t=q.alpha_t,
+            alpha_u=q.alpha_u,
+        )
         guess_h, guess_u = _initial_guess(q)
         guess_h = min(max(guess_h, q.horizon_min_s), q.horizon_max_s)
         guess_u = float(np.clip(guess_u, lim.accel_min_mps2, lim.accel_max_mps2))
@@ -176,9 +181,18 @@ class FixedHorizonOcp:
         n = settings.intervals
         u = ca.MX.sym("u", n)
         p = ParameterVector(
-            x0=1, v0=1, h=1, vd=1, w_u=1, w_r=1, w_v=1, merge_x=1, merge_gap=1,
-            x_pred=n + 1, u_ref=n,
-        )  # fmt: skip
+            x0=1,
+            v0=1,
+            h=1,
+            vd=1,
+            w_u=1,
+            w_r=1,
+            w_v=1,
+            merge_x=1,
+            merge_gap=1,
+            x_pred=n + 1,
+            u_ref=n,
+        )
         a_mat, b_mat = _condensed_matrices(n)
         j = ca.DM(np.arange(n + 1))
         h = p["h"]
@@ -201,14 +215,15 @@ class FixedHorizonOcp:
         self._params = p
         self._n = n
 
-    def solve(self, problem: FixedHorizonProblem, exact_feasibility: bool = True) -> OcpResult:
-        """Solve one QP. ``exact_feasibility`` runs the extreme-profile tests first: exact
-        for every kind but FRONT, and far cheaper than IPOPT's verdict."""
-        n, lim = self._n, problem.limits_for(self.limits)
-        if problem.horizon_s <= 0:
-            raise ValueError("a fixed-horizon OCP needs a positive horizon")
-        has_pred = problem.predecessor_x_m is not None
-        x_pred = np.asarray(problem.predecessor_x_m, dtype=float) if has_pred else np.zeros(n + 1)
+    def _inputs(self, problem: FixedHorizonProblem) -> tuple[FloatArray, FloatArray]:
+        """The predecessor's positions at the N + 1 nodes (zeros when there is none) and
+        the reference's N controls (zeros when there is none)."""
+        n = self._n
+        x_pred = (
+            np.asarray(problem.predecessor_x_m, dtype=float)
+            if problem.predecessor_x_m is not None
+            else np.zeros(n + 1)
+        )
         u_ref = (
             np.asarray(problem.reference_accel_mps2, dtype=float)
             if problem.reference_accel_mps2 is not None
@@ -216,12 +231,31 @@ class FixedHorizonOcp:
         )
         if x_pred.shape != (n + 1,) or u_ref.shape != (n,):
             raise ValueError("predecessor positions need N+1 nodes, reference controls N values")
-        h = problem.horizon_s / n
-        params = self._params.pack(
-            x0=problem.x0_m, v0=problem.v0_mps, h=h, vd=problem.desired_speed_mps,
-            w_u=problem.weight_accel, w_r=problem.weight_tracking, w_v=problem.weight_speed,
-            merge_x=problem.merge_x_m, merge_gap=problem.merge_gap_m, x_pred=x_pred, u_ref=u_ref,
-        )  # fmt: skip
+        return x_pred, u_ref
+
+    def _pack(
+        self, problem: FixedHorizonProblem, h: float, x_pred: FloatArray, u_ref: FloatArray
+    ) -> Any:
+        return self._params.pack(
+            x0=problem.x0_m,
+            v0=problem.v0_mps,
+            h=h,
+            vd=problem.desired_speed_mps,
+            w_u=problem.weight_accel,
+            w_r=problem.weight_tracking,
+            w_v=problem.weight_speed,
+            merge_x=problem.merge_x_m,
+            merge_gap=problem.merge_gap_m,
+            x_pred=x_pred,
+            u_ref=u_ref,
+        )
+
+    def _bounds(
+        self, problem: FixedHorizonProblem, lim: VehicleLimits, has_pred: bool
+    ) -> tuple[FloatArray, FloatArray]:
+        """The constraints' bounds: eq. 10's speeds, eq. 11a's safe distance to the
+        predecessor, and the merge's 11c (FRONT) or 11b (REAR)."""
+        n = self._n
         lbg = np.concatenate(
             (
                 [lim.speed_min_mps] * n,
@@ -231,6 +265,19 @@ class FixedHorizonOcp:
             )
         ).astype(float)
         ubg = np.concatenate(([lim.speed_max_mps] * n, [INF] * (n + 2))).astype(float)
+        return lbg, ubg
+
+    def solve(self, problem: FixedHorizonProblem, exact_feasibility: bool = True) -> OcpResult:
+        """Solve one QP. ``exact_feasibility`` runs the extreme-profile tests first: exact
+        for every kind but FRONT, and far cheaper than IPOPT's verdict."""
+        n, lim = self._n, problem.limits_for(self.limits)
+        if problem.horizon_s <= 0:
+            raise ValueError("a fixed-horizon OCP needs a positive horizon")
+        has_pred = problem.predecessor_x_m is not None
+        x_pred, u_ref = self._inputs(problem)
+        h = problem.horizon_s / n
+        params = self._pack(problem, h, x_pred, u_ref)
+        lbg, ubg = self._bounds(problem, lim, has_pred)
         started = time.perf_counter()
         if (
             exact_feasibility
@@ -239,10 +286,9 @@ class FixedHorizonOcp:
                 problem, x_pred if has_pred else None, self.limits, self.safety, n
             )
         ):
-            return OcpResult(
-                problem.kind, SolveStatus.INFEASIBLE, INF, None,
-                time.perf_counter() - started, "infeasible by the extreme-profile test",
-            )  # fmt: skip
+            elapsed = time.perf_counter() - started
+            message = "infeasible by the extreme-profile test"
+            return OcpResult(problem.kind, SolveStatus.INFEASIBLE, INF, None, elapsed, message)
         guess = np.clip(u_ref, lim.accel_min_mps2, lim.accel_max_mps2)
         with IPOPT_LOCK:
             sol = self._solver(
