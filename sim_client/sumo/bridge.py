@@ -41,6 +41,7 @@ from sim_client.sdk import (
 )
 from sim_client.sdk.stream import AsyncVehicleStream
 from sim_client.sdk.vehicle import state_report
+from sim_client.sumo.drivers import Population
 from sim_client.sumo.maneuvers import Maneuver, Maneuvers, Outcome
 from sim_client.sumo.metrics import RunLog
 from sim_client.sumo.network import LANE_END_ID, SLOW_LANE, VehicleSpec
@@ -124,6 +125,14 @@ class Bridge:
         self.roadside: Roadside | None = None
         self._roadside_streams: dict[str, AsyncVehicleStream] = {}
         self.now_s = 0.0
+        demand = co.demand
+        self.population = Population(demand) if demand and demand.drivers else None
+        """The people who drive the human vehicles, when they come back (None: each human
+        vehicle its own driver)."""
+        self._driver_ids: dict[str, str] = {}
+        """Each human vehicle's driver on the SP, by SUMO id (kept after it left)."""
+        self._driven: dict[str, str] = {}
+        """The vehicle each driver drives (or drove last), by the driver's SP id."""
 
     # -- the run -----------------------------------------------------------------------
 
@@ -187,7 +196,13 @@ class Bridge:
         return round(road_s + self.offset_s, 6)
 
     def sp_id(self, vehicle_id: str) -> str:
-        return f"{self.tag}.{vehicle_id}"
+        """The vehicle's id on the SP: its driver's, when the drivers come back."""
+        return self._driver_ids.get(vehicle_id) or f"{self.tag}.{vehicle_id}"
+
+    def sumo_id(self, sp_id: str) -> str:
+        """The SUMO vehicle an SP id names (a driver's: the vehicle it drives, or drove
+        last, in this run)."""
+        return self._driven.get(sp_id) or sp_id[len(self.tag) + 1 :]
 
     # -- vehicles entering and leaving ---------------------------------------------------
 
@@ -195,6 +210,10 @@ class Bridge:
         fresh: list[Tracked] = []
         for vid in departed:
             spec = self.specs[vid]
+            if self.population is not None and spec.kind == "HDV":
+                driver = self.population.take(vid)
+                spec = self.specs[vid] = driver.drives(spec)
+                self._driver_ids[vid], self._driven[driver.id] = driver.id, vid
             kind = self.co.types.truck if spec.kind == "obstacle" else self.co.types.car
             tracked = Tracked(spec, self.sp_id(vid), self._policy(spec), kind.length_m)
             self.vehicles[vid] = tracked
@@ -270,6 +289,9 @@ class Bridge:
 
     def _forget(self, left: list[str]) -> None:
         gone = [self.vehicles.pop(vid) for vid in left if vid in self.vehicles]
+        if self.population is not None:
+            for vid in left:
+                self.population.leave(vid)
         self.log.left(self.now_s, [t.spec for t in gone])
         streams = [t.stream for t in gone if t.stream is not None]
         if streams:

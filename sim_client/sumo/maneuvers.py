@@ -137,10 +137,11 @@ class Maneuvers:
             credentials[tracked.sp_id] = tracked.credential = issued.credential
             tracked.report_key = issued.report_key
             if spec.kind == "HDV":
+                run_vehicle = f"{bridge.tag}.{spec.id}"  # one per run, a driver or not
                 operator.top_up(
-                    tracked.sp_id, bridge.co.bridge.top_up_tokens, f"{tracked.sp_id}.topup"
+                    tracked.sp_id, bridge.co.bridge.top_up_tokens, f"{run_vehicle}.topup"
                 )
-                trip = f"{tracked.sp_id}.trip"
+                trip = f"{run_vehicle}.trip"
                 operator.open_period(trip, {tracked.sp_id: bridge.co.bridge.toll_tokens})
                 self.trips[spec.id] = trip
         return credentials
@@ -214,14 +215,18 @@ class Maneuvers:
             return
         bridge.log.anatomy.requested(cav.spec.id, now_s)
         cav.waiting = ""
-        tag = len(bridge.tag) + 1
-        participants = [p[tag:] for p in created.participants]
+        sp_ids = {p: bridge.sumo_id(p) for p in created.participants}
         maneuver = Maneuver(
-            maneuver_id, cav.spec.id, obstacle.spec.id, participants, now_s,
-            bridge.co.sumo.step_s, sp_ids={p: p[tag:] for p in created.participants},
-        )  # fmt: skip
+            maneuver_id,
+            cav.spec.id,
+            obstacle.spec.id,
+            list(sp_ids.values()),
+            now_s,
+            bridge.co.sumo.step_s,
+            sp_ids=sp_ids,
+        )
         self.active[maneuver_id] = maneuver
-        for vid in participants:
+        for vid in list(maneuver.participants):
             tracked = bridge.vehicles.get(vid)
             if tracked is None:
                 continue
@@ -305,8 +310,8 @@ class Maneuvers:
         """S(t) as the tick has it (the SP re-forms it at every tick): a vehicle given a
         reference joins, one no longer given one is handed back to SUMO. A joiner that
         already follows another maneuver keeps following that one (counted)."""
-        bridge, tag = self.bridge, len(self.bridge.tag) + 1
-        current = {maneuver.sp_ids.setdefault(sp, sp[tag:]) for sp in record.references}
+        bridge = self.bridge
+        current = {maneuver.sp_ids.setdefault(sp, bridge.sumo_id(sp)) for sp in record.references}
         current |= {maneuver.cav, maneuver.obstacle}
         for vid in sorted(current - set(maneuver.participants)):
             maneuver.participants.append(vid)

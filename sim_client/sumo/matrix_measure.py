@@ -119,7 +119,7 @@ def maneuver_energies(run: ModeRun, table: measures.Table, window: measures.Wind
         if not window.holds(np.array(m.start_s)):
             continue
         pair = [] if last.pair is None else [last.pair.front_id, last.pair.rear_id]
-        sumo_ids = [m.cav, *(p.split(".", 1)[-1] for p in pair if p)]  # SP ids: tag.vid
+        sumo_ids = [m.cav, *(m.sp_ids.get(p, p.split(".", 1)[-1]) for p in pair if p)]
         triplet = [index[v] for v in sumo_ids if v in index]
         out.append(
             measures.maneuver_energy(table, triplet, m.start_s, m.start_s + last.maneuver_time_s)

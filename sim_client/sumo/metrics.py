@@ -49,6 +49,8 @@ class ManeuverLog:
     start_s: float
     participants: list[str]
     records: list[TickRecord]
+    sp_ids: dict[str, str] = field(default_factory=dict)
+    """The SUMO id of each SP id the maneuver named."""
 
     def pair(self) -> list[int] | None:
         last = next((r for r in reversed(self.records) if r.pair is not None), None)
@@ -127,6 +129,7 @@ class RunLog:
             maneuver.start_s,
             list(maneuver.participants),
             list(maneuver.records),
+            dict(maneuver.sp_ids),
         )
         self.maneuvers.append(log)
         self.anatomy.ended(maneuver.cav, cause, log.lateral_at_s())

@@ -114,13 +114,15 @@ def run_modes(
     api: Api = Api.LIBSUMO,
     progress: Callable[[str, float], None] | None = None,
     keep_trajectories: bool = True,
+    offset_s: float = 0.0,
 ) -> list[ModeRun]:
-    """Every mode in turn; SUMO's files and each mode's outputs under ``folder/<mode>``."""
+    """Every mode in turn; SUMO's files and each mode's outputs under ``folder/<mode>``.
+    ``offset_s``: the SP's clock at the first SP mode's start (past any earlier run's on
+    the same service; each SP mode moves it past its own run)."""
     sumo = find_sumo(api)
     specs = placed_specs(co) + demand_specs(co)
     scenarios = {mode: mode_scenario(co, mode) for mode in modes}  # refused before any run
     runs: list[ModeRun] = []
-    offset_s = 0.0
     stamp = secrets.token_hex(2)
     for mode in modes:
         target, co = folder / mode.value, scenarios[mode]

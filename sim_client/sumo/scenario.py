@@ -298,6 +298,14 @@ class Demand(_Strict):
     """Of the human drivers, those who react little to the costs (response weights
     ``stubborn_weights``)."""
     stubborn_weights: tuple[float, float] = (0.05, 0.05)
+    drivers: int | None = Field(default=None, ge=1, le=100_000)
+    """The human drivers are this many people who drive again and again: each human
+    vehicle that enters is driven by the driver off the road longest (a new one when all
+    are on it), under that driver's id, q_i and response, run after run on one service
+    (``sim_client.sumo.drivers``). None: every human vehicle its own driver."""
+    drivers_seed: int = 0
+    """The draw of those drivers' q_i and responses (the same population whatever the
+    run's seed)."""
     q: Distribution
     """The human drivers' compliance proclivity q_i; the SP is told it as its prior."""
     end_s: float = Field(gt=0)
