@@ -48,7 +48,7 @@ import numpy.typing as npt
 from planner.forecast import MergeForecast
 from planner.measurement import Source
 from planner.options import PairOption, argmin
-from planner.record import Blocker, TickRecord
+from planner.record import Blocker, Phase, TickRecord
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -497,10 +497,15 @@ pair is the last one, and its members were asked for nothing then)."""
 
 
 def _asked(record: TickRecord, driver_id: str) -> bool:
-    """Was the driver a member of the pair this tick chose (or of the pair C moves beside
-    in its lateral phase)?"""
+    """Was the driver asked to open C's gap at this tick: a member of the pair a tick of
+    the longitudinal phase chose? Once C moves laterally the gap was given: what the pair
+    does while C enters its lane is measured (and charged) as every tick is, but on a road
+    it is the traffic's as much as the driver's (the vehicle behind brakes for C whatever
+    its driver would do), so it is no evidence of the driver's response to the costs."""
     pair = record.pair
     if pair is None or driver_id not in (pair.front_id, pair.rear_id):
+        return False
+    if record.phase is not Phase.LONGITUDINAL:
         return False
     return record.blocker is None or record.blocker in PAIR_CHOSEN_BLOCKERS
 
@@ -509,7 +514,8 @@ def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
     """One maneuver's evidence on one driver from its tick records, in k order: the costs
     a tick published (``costs_in_force``: the driver acts on them over [t_k, t_{k+1}))
     and the compliance the next tick measured after them, at the ticks that asked
-    something of it: it was a member of the tick's merging pair (Remark 1's request). A
+    something of it: it was a member of the merging pair a longitudinal tick chose
+    (Remark 1's request: let C merge). A
     driver only asked to keep its lane at its own speed complies whatever it would do
     when asked, and says nothing of its response to the costs. A tick at which nothing
     credible said where the driver was (M_i = 0 by rule, not by what it did) is left out."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from planner.options import PairOption, argmin
 from planner.problems import SolveStatus
+from planner.record import Phase
 from planner.response import (
     Evidence,
     LearnedResponses,
@@ -70,14 +71,18 @@ def test_a_maneuvers_evidence_pairs_the_costs_shown_with_the_next_measurement(
     paper: Scenario,
 ) -> None:
     """The paper's run: HDV 4 (the pair's rear) has for evidence (C(k), c_4(k)) of tick k
-    and M_4 of tick k+1; HDV 1, never in the pair, none."""
+    and M_4 of tick k+1 while C waits for its gap (not while C moves laterally); HDV 1,
+    never in the pair, none."""
     from sim.closed_loop import run_closed_loop
 
     records = list(run_closed_loop(paper).records)
     e = evidence_of(records, "4")
     assessed = [r for r in records if r.assessment is not None and "4" in r.assessment.agents]
     assert all(r.pair is not None and r.pair.rear_id == "4" for r in assessed)
-    assert e.ticks == len(assessed) - 1  # the first has no costs shown before it
+    asked = [r for r in assessed if r.phase is Phase.LONGITUDINAL]
+    assert 0 < len(asked) < len(assessed)  # C's lateral move follows
+    # each longitudinal tick is evidence, measured at the next (the first lateral one too)
+    assert e.ticks == len(asked)
     assert evidence_of(records, "1").ticks == 0
     k = 3
     assert e.individual_cost[k] == records[k].costs_in_force.individual_cost["4"]
