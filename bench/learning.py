@@ -17,9 +17,11 @@ costs it shows; the predictions are scored against what the driver did (M_i in {
 * the same with each driver's truth as the prior: learning must not make things worse;
 * the Newton-Laplace update against scipy's BFGS on the same posteriors (agreement, time).
 
-The SUMO comparison (lane changes completed, tokens honest drivers forfeit, with and
-without learning) is not run by this script: its keys are null, and ``sumo.reason`` says
-why.
+And the effect on the road: the highway in SUMO played in rounds on one service, the same
+30 human drivers coming back round after round (``[demand] drivers``), learning off
+against planning with what was learned: the share of requested lane changes the SP
+completed and the tokens the responsive (honest) drivers forfeited, over the rounds after
+the first (``--no-sumo`` skips it; ``--sumo-mode`` sets the SP's run mode).
 """
 
 from __future__ import annotations
@@ -267,15 +269,53 @@ def plot(result: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-SUMO_NOT_RUN = {
-    "completed_share": {"with_learning": None, "without_learning": None},
-    "honest_forfeited_tokens": {"with_learning": None, "without_learning": None},
-    "sumo": {
-        "run": False,
-        "reason": "a SUMO run meets most drivers in one maneuver: the comparison needs the "
-        "same drivers over many runs sharing one registry, which the bridge does not do",
-    },
-}
+SUMO_ROUNDS = {"full": (6, 150.0), "quick": (3, 90.0)}
+"""(rounds, simulated seconds a round) of the SUMO comparison."""
+SUMO_DRIVERS = 30
+
+
+def sumo_comparison(quick: bool, mode: str, folder: Path) -> dict[str, Any]:
+    """The highway played in rounds on one service per arm, the same 30 drivers coming
+    back (sim_client.sumo.rounds), learning off against planning with what was learned;
+    figures over the rounds after the first."""
+    from sim_client.sumo.rounds import arm_figures, play_rounds
+    from sim_client.sumo.run import RunMode
+    from sim_client.sumo.scenario import CoScenario, load_co_scenario
+
+    rounds, duration_s = SUMO_ROUNDS["quick" if quick else "full"]
+    co, ccc = load_co_scenario("highway")
+    data = co.model_dump()
+    data["demand"] = {**data["demand"], "drivers": SUMO_DRIVERS}
+    data["sumo"] = {**data["sumo"], "duration_s": duration_s}
+    co = CoScenario.model_validate(data)
+    seeds = list(range(101, 101 + rounds))
+    arms = {}
+    for learning in ("off", "plan"):
+        started = time.perf_counter()
+        played = play_rounds(co, ccc, folder / learning, RunMode(mode), seeds, learning)
+        arms[learning] = arm_figures(co, played) | {"seconds": time.perf_counter() - started}
+        print(f"SUMO {mode}, learning {learning}: {arms[learning]['seconds']:.0f} s")
+    off, plan = arms["off"], arms["plan"]
+    return {
+        "completed_share": {
+            "with_learning": plan["completed_share"]["mean"],
+            "without_learning": off["completed_share"]["mean"],
+        },
+        "honest_forfeited_tokens": {
+            "with_learning": plan["honest_forfeited_tokens"]["mean"],
+            "without_learning": off["honest_forfeited_tokens"]["mean"],
+        },
+        "sumo": {
+            "run": True,
+            "scenario": "highway",
+            "mode": mode,
+            "drivers": SUMO_DRIVERS,
+            "seeds": seeds,
+            "duration_s": duration_s,
+            "measured": "rounds 2 and later (per round: mean and 95 % interval)",
+            "arms": arms,
+        },
+    }
 
 
 def main() -> int:
@@ -284,12 +324,20 @@ def main() -> int:
     parser.add_argument("--json", type=Path, required=True, help="write the figures here")
     parser.add_argument("--figure", type=Path, help="the calibration figure (PNG)")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--no-sumo", action="store_true", help="skip the SUMO comparison")
+    parser.add_argument("--sumo-mode", default="sp_traffic", help="the SP's run mode in SUMO")
+    parser.add_argument(
+        "--sumo-out", type=Path, default=Path("results/learning-sumo"), help="its runs"
+    )
     args = parser.parse_args()
     size = 60 if args.quick else 200
     started = time.perf_counter()
     result = run(size, max(CHECKPOINTS) + 1, per_trip=2, seed=args.seed)
     result.pop("_population")
-    result |= SUMO_NOT_RUN
+    if args.no_sumo:
+        result |= {"sumo": {"run": False, "reason": "--no-sumo"}}
+    else:
+        result |= sumo_comparison(args.quick, args.sumo_mode, args.sumo_out)
     result["drivers"] = size
     result["maneuvers_per_driver"] = max(CHECKPOINTS) + 1
     result["seconds"] = time.perf_counter() - started
@@ -303,6 +351,9 @@ def main() -> int:
         f"recall {result['stubborn_recall']:.3f}"
     )
     print("own truth as the prior:", result["own_truth_prior"]["brier_ratio_vs_prior"])
+    if result["sumo"]["run"]:
+        for key in ("completed_share", "honest_forfeited_tokens"):
+            print(f"SUMO {key}: {result[key]}")
     print(f"({result['seconds']:.0f} s)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
