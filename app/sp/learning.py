@@ -50,13 +50,18 @@ MAX_PENDING = 10_000
 
 
 @dataclass(frozen=True)
-class DriverModelPage:
+class ModelsFound:
+    """One page of the registry's driver models (the route answers it as
+    ``wire.learning.DriverModelPage``)."""
+
     items: list[DriverModelRecord]
     next_after: str | None
 
 
 @dataclass(frozen=True)
-class EvidencePage:
+class EvidenceFound:
+    """One page of a driver's evidence (answered as ``wire.learning.DriverEvidencePage``)."""
+
     items: list[EvidenceRecord]
     next_after: int | None
 
@@ -189,16 +194,16 @@ class Learning:
         assert found is not None
         return found
 
-    def page(self, after: str | None, limit: int, stubborn: bool | None) -> DriverModelPage:
+    def page(self, after: str | None, limit: int, stubborn: bool | None) -> ModelsFound:
         found = self.registry.responses.page(after, limit + 1, stubborn)
         items = found[:limit]
-        return DriverModelPage(items, items[-1].vehicle_id if len(found) > limit else None)
+        return ModelsFound(items, items[-1].vehicle_id if len(found) > limit else None)
 
-    def evidence(self, vehicle_id: str, after: int | None, limit: int) -> EvidencePage:
+    def evidence(self, vehicle_id: str, after: int | None, limit: int) -> EvidenceFound:
         self.one(vehicle_id)
         found = self.registry.responses.evidence(vehicle_id, after, limit + 1)
         items = found[:limit]
-        return EvidencePage(items, items[-1].seq if len(found) > limit else None)
+        return EvidenceFound(items, items[-1].seq if len(found) > limit else None)
 
     def _unknown(self, vehicle_id: str) -> None:
         vehicle = self.registry.vehicles.many([vehicle_id]).get(vehicle_id)
