@@ -16,10 +16,11 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from sqlalchemy import Engine
+from sqlalchemy import Connection, Engine
 from sqlalchemy.exc import DBAPIError
 
 from db import direct, transactions
+from db.unit import Call
 from ledger import errors, postings
 from ledger.combine import Combiner
 from ledger.errors import StoreError, Unavailable
@@ -68,6 +69,16 @@ _TICK = (
     " %(c)b::float8[], %(m)b::float8[], %(mbar)b::float8[], %(p)b::float8[],"
     " %(e)b::float8[], %(now)s)"
 )
+_TICKS_ARGS = (
+    "%(l_maneuver)s, {k}, %(l_cost)s, %(l_periods)b::text[], %(l_vehicles)b::text[],"
+    " %(l_c)b::float8[], %(l_m)b::float8[], %(l_mbar)b::float8[], %(l_p)b::float8[],"
+    " %(l_e)b::float8[], %(l_now)s"
+)
+TICKS_CALL = f"ledger_record_ticks({_TICKS_ARGS})"
+"""A tick's assessment in every period it is assessed in, as one set-returning call (its
+parameters prefixed ``l_``: a registry statement that carries it has its own; ``{k}``:
+the tick's k, which the statement that saves the tick fills in from the row it saved)."""
+_TICKS = "SELECT * FROM " + TICKS_CALL.format(k="%(l_k)s")
 _CLOSE = "SELECT * FROM ledger_close_period(%(period)s, %(now)s, %(max)s)"
 _EXPIRE = "SELECT * FROM ledger_expire_period(%(period)s, %(now)s, %(max)s)"
 _EXPIRE_DUE = "SELECT * FROM ledger_expire_due(%(now)s, %(limit)s, %(max)s)"
@@ -146,7 +157,9 @@ class PostgresPath:
         redistribute: bool,
         timeout_s: float,
         now_us: int,
+        conn: Connection | None = None,
     ) -> PeriodRead:
+        """Open the period (``conn``: in that transaction, the registry's part with it)."""
         rows = self._call(
             _OPEN,
             {
@@ -161,20 +174,28 @@ class PostgresPath:
                 "now": now_us,
                 "max": postings.MAX_COUNTER_TOKENS,
             },
+            conn,
         )
         return _period_read(period_id, rows)
 
     def record_ticks(
-        self, items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
+        self,
+        items: dict[str, list[AssessmentRow]],
+        k: int,
+        cost: float,
+        maneuver: str,
+        now_us: int,
+        conn: Connection | None = None,
     ) -> dict[str, TickResult | None]:
-        """Tick k in each period, one call each; a closed or expired period takes none."""
-        found: dict[str, TickResult | None] = {}
-        for period_id, rows in items.items():
-            try:
-                found[period_id] = self.record_tick(period_id, k, cost, rows, maneuver, now_us)
-            except errors.PeriodClosed:
-                found[period_id] = None
-        return found
+        """Tick k in each period, in one call; a closed or expired period takes none."""
+        rows = self._call(_TICKS, ticks_params(items, k, cost, maneuver, now_us), conn)
+        return ticks_result(rows, k, maneuver)
+
+    def ticks_call(
+        self, items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
+    ) -> Call:
+        """``record_ticks`` as the call a tick's save makes on the row it saved."""
+        return Call(TICKS_CALL, ticks_params(items, k, cost, maneuver, now_us), _translate)
 
     def record_tick(
         self,
@@ -231,12 +252,16 @@ class PostgresPath:
             **{name: rows[0]._mapping[name] for name in BlockRead.__dataclass_fields__}
         )
 
-    def _call(self, sql: str, params: dict[str, Any]) -> list[Any]:
+    def _call(self, sql: str, params: dict[str, Any], conn: Connection | None = None) -> list[Any]:
         """One statement on an autocommit connection, retried on transient failures
-        (``transactions.writing``); a ledger function's own refusal is its domain error."""
+        (``transactions.writing``), or, with ``conn``, in that connection's transaction (its
+        writer retries it whole); a ledger function's own refusal is its domain error."""
 
         def once() -> list[Row]:
             try:
+                if conn is not None:
+                    result = conn.exec_driver_sql(sql, params)
+                    return [Row(list(result.keys()), values) for values in result.fetchall()]
                 return self._execute(sql, params)
             except DBAPIError as exc:
                 translated = _translate(exc)
@@ -244,7 +269,7 @@ class PostgresPath:
                     raise translated from None
                 raise
 
-        return transactions.writing(once)
+        return once() if conn is not None else transactions.writing(once)
 
     def _execute(self, sql: str, params: dict[str, Any]) -> list[Row]:
         """The statement on the pool's driver connection, in autocommit mode
@@ -270,6 +295,40 @@ class Row:
 
     def __getitem__(self, index: int) -> Any:
         return list(self._mapping.values())[index]
+
+
+def ticks_params(
+    items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
+) -> dict[str, Any]:
+    """``TICKS_CALL``'s parameters: one entry per driver, with the period it is in."""
+    rows = [(period_id, row) for period_id, group in items.items() for row in group]
+    return {
+        "l_maneuver": maneuver,
+        "l_k": k,
+        "l_cost": cost,
+        "l_periods": [period_id for period_id, _ in rows],
+        "l_vehicles": [row.vehicle_id for _, row in rows],
+        "l_c": [row.individual_cost for _, row in rows],
+        "l_m": [row.compliance for _, row in rows],
+        "l_mbar": [row.compliance_avg for _, row in rows],
+        "l_p": [row.compliance_probability for _, row in rows],
+        "l_e": [row.error for _, row in rows],
+        "l_now": now_us,
+    }
+
+
+def ticks_result(rows: Sequence[Any], k: int, maneuver: str) -> dict[str, TickResult | None]:
+    """What ``ledger_record_ticks`` returned, by period (None: a period that took none)."""
+    found: dict[str, TickResult | None] = {}
+    for row in rows:
+        if row.vehicle_id is None:
+            found[row.period_id] = None
+            continue
+        result = found.get(row.period_id)
+        if result is None:
+            result = found[row.period_id] = TickResult(row.period_id, k, {}, maneuver)
+        result.charges_tokens[row.vehicle_id] = row.charge_tokens
+    return found
 
 
 def _arrays(items: Sequence[TransferCreate], now_us: int) -> dict[str, Any]:

@@ -35,12 +35,14 @@ from sqlalchemy.exc import IntegrityError
 from db import transactions
 from db.base import Base
 from db.engine import make_engine
+from db.unit import Part
 from db.upsert import insert_or
 from ledger import checkpoints, functions, periods, queries, sealing
 from ledger.accounts import ESCROW, ISSUANCE, POOL, insert_system_rows, new_account, wallet_code
 from ledger.checkpoints import Checkpoint
 from ledger.errors import (
     BatchFailed,
+    ConstraintViolation,
     IdempotencyConflict,
     InvalidInput,
     NotFound,
@@ -260,6 +262,24 @@ class Ledger(LedgerReads):
         period keeps them frozen to its end. The same call again returns the
         period; other tolls raise a conflict naming the first difference.
         """
+        opening = self.opening(
+            period_id, tolls, rule=rule, redistribute=redistribute, timeout_s=timeout_s
+        )
+        if self._pg is not None:
+            return opening.run(None)
+        return transactions.write(self.engine, opening.run)
+
+    def opening(
+        self,
+        period_id: str,
+        tolls: Mapping[str, int],
+        *,
+        rule: ChargeRule | None = None,
+        redistribute: bool | None = None,
+        timeout_s: float | None = None,
+    ) -> Part[PeriodRead]:
+        """``open_period`` as the part another store's write carries (``db.unit``): the
+        period opens in that write's transaction, or not at all."""
         check_id(period_id, "period_id")
         check_tolls(tolls)
         timeout = self.period_timeout_s if timeout_s is None else timeout_s
@@ -269,11 +289,17 @@ class Ledger(LedgerReads):
         frozen_rule = self.charge_rule if rule is None else rule
         shared = self.redistribute if redistribute is None else bool(redistribute)
         if self._pg is not None:
-            return self._pg.open_period(
-                period_id, dict(tolls), frozen_rule, shared, timeout, self._now_us()
+            pg = self._pg
+            return Part(
+                lambda conn: pg.open_period(
+                    period_id, dict(tolls), frozen_rule, shared, timeout, self._now_us(), conn
+                )
             )
-        return self._write(
-            lambda tx: periods.open_period(tx, period_id, tolls, frozen_rule, shared, timeout)
+        return Part(
+            lambda conn: self._in(
+                conn,
+                lambda tx: periods.open_period(tx, period_id, tolls, frozen_rule, shared, timeout),
+            )
         )
 
     def record_assessments(
@@ -316,15 +342,39 @@ class Ledger(LedgerReads):
         maneuver_id: str = "",
     ) -> dict[str, TickResult | None]:
         """Tick k of one maneuver in several periods (its drivers' own trips), each as
-        ``record_assessments`` records it (on SQLite in one transaction); a period closed
-        or past its deadline takes none (None)."""
+        ``record_assessments`` records it, in one transaction; a period closed or past its
+        deadline takes none (None)."""
+        assessing = self.assessing(k, global_cost, groups, maneuver_id=maneuver_id)
+        if self._pg is not None:
+            return assessing.run(None)
+        return transactions.write(self.engine, assessing.run)
+
+    def assessing(
+        self,
+        k: int,
+        global_cost: float,
+        groups: Mapping[str, Sequence[AssessmentRow]],
+        *,
+        maneuver_id: str = "",
+    ) -> Part[dict[str, TickResult | None]]:
+        """``record_ticks`` as the part a tick's save carries (``db.unit``): the tick and
+        its assessment commit together; on PostgreSQL also as the one function call the
+        save's statement makes on the row it saved."""
         check_maneuver_id(maneuver_id)
         check_int(k, "k", 0, MAX_TICK)
         cost = check_float(global_cost, "global_cost")
         items = {check_id(p, "period_id"): periods.check_rows(rows) for p, rows in groups.items()}
         if self._pg is not None:
-            return self._pg.record_ticks(items, k, cost, maneuver_id, self._now_us())
-        return self._write(lambda tx: periods.record_ticks(tx, k, cost, items, maneuver_id))
+            pg = self._pg
+            return Part(
+                lambda conn: pg.record_ticks(items, k, cost, maneuver_id, self._now_us(), conn),
+                pg.ticks_call(items, k, cost, maneuver_id, self._now_us()),
+            )
+        return Part(
+            lambda conn: self._in(
+                conn, lambda tx: periods.record_ticks(tx, k, cost, items, maneuver_id)
+            )
+        )
 
     def close_period(self, period_id: str) -> Settlement:
         """Settle a period: charges posted and moved to the pool, the rest voided back.
@@ -385,30 +435,34 @@ class Ledger(LedgerReads):
     # ------------------------------------------------------------ machinery
 
     def _write(self, operation: Callable[[WriteTx], R]) -> R:
-        """SQLite: run ``operation`` in one write transaction, with bounded retry.
+        """SQLite: run ``operation`` in one write transaction, with bounded retry."""
+        assert self._pg is None
+        return transactions.write(self.engine, lambda conn: self._in(conn, operation))
+
+    def _in(self, conn: Connection | None, operation: Callable[[WriteTx], R]) -> R:
+        """SQLite: run ``operation`` in the write transaction of ``conn`` (the ledger's
+        own, or another store's that carries the ledger's part of a flow).
 
         SQLite's ``BEGIN IMMEDIATE`` already serializes writers, so the head row's
-        counters hand out the transaction number and the sequence numbers.
+        counters hand out the transaction number and the sequence numbers. A write the
+        database refuses is the ledger's ``ConstraintViolation`` whoever's write it is in.
         """
-        assert self._pg is None
-
-        def transaction(conn: Connection) -> R:
-            head = conn.execute(
-                select(ChainHead.seq, ChainHead.tx).where(ChainHead.id == 1)
-            ).first()
-            if head is None:
-                raise NotFound("the ledger is not set up: run setup() first")
-            tx = WriteTx(conn, JournalCursor(head.seq, head.tx + 1), self._now_us())
+        assert self._pg is None and conn is not None
+        head = conn.execute(select(ChainHead.seq, ChainHead.tx).where(ChainHead.id == 1)).first()
+        if head is None:
+            raise NotFound("the ledger is not set up: run setup() first")
+        tx = WriteTx(conn, JournalCursor(head.seq, head.tx + 1), self._now_us())
+        try:
             result = operation(tx)
-            if tx.journal.seq != head.seq:
-                conn.execute(
-                    update(ChainHead)
-                    .where(ChainHead.id == 1)
-                    .values(seq=tx.journal.seq, tx=tx.journal.tx_id)
-                )
-            return result
-
-        return transactions.write(self.engine, transaction)
+        except IntegrityError as exc:
+            raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
+        if tx.journal.seq != head.seq:
+            conn.execute(
+                update(ChainHead)
+                .where(ChainHead.id == 1)
+                .values(seq=tx.journal.seq, tx=tx.journal.tx_id)
+            )
+        return result
 
 
 def create_ledger(url: str, *, create_schema: bool = True, **options: Any) -> Ledger:

@@ -25,6 +25,7 @@ from sqlalchemy import Engine
 
 from db.base import Base
 from db.ids import ID_REGEX
+from db.unit import Part
 from registry.config.service import ConfigStore
 from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 from registry.maneuvers.service import ManeuverStore
@@ -88,6 +89,7 @@ __all__ = [
     "REPORT_HISTORY_S",
     "STATION_TYPES",
     "ManeuverRecord",
+    "Part",
     "Registry",
     "StateReport",
     "Station",

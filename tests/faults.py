@@ -1,4 +1,5 @@
-"""Faults the tests inject between the service and its PostgreSQL server.
+"""Faults the tests inject between the service and its PostgreSQL server, and into a
+flow's unit of work (``dying_after``).
 
 ``DatabaseLink`` is a TCP relay in front of the machine's server: the service is given
 its address instead of the server's, and the test cuts it (every open connection reset,
@@ -12,7 +13,12 @@ import socket
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 from urllib.parse import urlsplit, urlunsplit
+
+from sqlalchemy import Connection
+
+from db.unit import Part
 
 
 class DatabaseLink:
@@ -112,3 +118,15 @@ def database_link(database_url: str) -> Iterator[DatabaseLink]:
         yield link
     finally:
         link.close()
+
+
+def dying_after(part: Part[Any]) -> Part[Any]:
+    """``part`` run whole in its carrier's transaction, then the process dies before that
+    transaction commits (with no single-statement call: the carrier takes its
+    transaction's path)."""
+
+    def run(conn: Connection | None) -> Any:
+        part.run(conn)
+        raise ConnectionError("the process died here")
+
+    return Part(run)

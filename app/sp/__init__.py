@@ -8,6 +8,9 @@ vehicles, operators and auditors read) and ``parameters`` (the scenario's parame
 the operator's overrides). They decide with ``planner``, remember with ``registry`` and
 ``ledger``, and hold no math and no SQL. ``learning`` (each driver's response, learned
 at each maneuver's end) is the one ``maneuvers`` learns with.
+
+The ledger and the registry share one engine: a flow that changes both (a tick and its
+assessment; a period's binding and its opening) is one transaction (``db.unit``).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ class SocialPlanner:
         clock: Callable[[], float] = time.time,
         runtime: Runtime | None = None,
     ) -> None:
+        if ledger.engine is not registry.engine:  # a flow's unit of work spans both
+            raise ValueError("the ledger and the registry must share one database engine")
         settings = settings or Settings()
         self.ledger, self.registry, self.settings = ledger, registry, settings
         self.parameters = Parameters(scenario, registry)

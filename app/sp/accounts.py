@@ -66,17 +66,13 @@ class Accounts:
             cav = self.registry.vehicles.get(cav_id)
             if cav.station_type != "CAV":
                 raise Conflict(f"{cav_id!r} is not a CAV: a period is opened for a CAV")
-            self.registry.maneuvers.bind_period(period_id, cav_id)
-        if fleets:
-            self.registry.maneuvers.admit_fleets(period_id, fleets)
         _, config = self.parameters.current()
-        return self.ledger.open_period(period_id, tolls, rule=self.parameters.charge_rule(config))
+        opening = self.ledger.opening(period_id, tolls, rule=self.parameters.charge_rule(config))
+        return self.registry.maneuvers.open_period(period_id, cav_id, fleets or (), opening)
 
     def close_period(self, period_id: str) -> Settlement:
-        """Settle the period: charges to the pool, the rest of every toll back. A tick one
-        of its maneuvers stored but did not assess (a crash) is assessed first."""
-        for maneuver in self.registry.maneuvers.of_period(period_id):
-            self.maneuvers.catch_up(maneuver)
+        """Settle the period: charges to the pool, the rest of every toll back (one ledger
+        transaction: every tick its maneuvers stored is assessed in it already)."""
         return self.ledger.close_period(period_id)
 
     def expire_due(self, batch: int = 100) -> list[str]:

@@ -3,8 +3,9 @@ assessment of the human drivers in the ledger.
 
 Every tick restores the lane-changing process from its stored snapshot and stores the new
 one, so any SP process, or one restarted mid-maneuver, continues the same maneuver. A tick
-is stored before it is assessed and assessed from its stored record, so a crash in
-between is completed from the same values (by a replay of t_k, or the next tick).
+and its assessment are one unit of work (``registry``'s save carries the ledger's part):
+they commit together or not at all, so a tick stored is assessed, and a replay of t_k
+returns what is stored.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 from app.agreed_clock import AgreedClock, wall_start
 from app.errors import Conflict, Forbidden
@@ -41,13 +42,13 @@ from planner.measurement import tick_index
 from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
 from planner.vehicles import VehicleKind
-from registry import Around, ManeuverRecord, Registry, StateReport, StoredTick
+from registry import Around, ManeuverRecord, Part, Registry, StateReport, StoredTick
 from wire.clock import ClockMode
 
 log = logging.getLogger("app")
 
-MAX_REMEMBERED = 100_000
-"""Maneuvers whose last assessed tick a process remembers, at most."""
+MAX_HELD = 100_000
+"""Wall maneuvers a process holds as it stored them last, at most."""
 MAX_TICK_ATTEMPTS = 3
 """How often a tick is decided again after another SP process stored the same maneuver's
 tick first (each attempt replays what that process stored)."""
@@ -117,9 +118,6 @@ class Maneuvers:
             "lane-change and tick requests",
         )
         self.listeners: list[Listener] = list(runtime.listeners)
-        self._assessed: dict[str, int] = {}
-        """The last tick of each maneuver this process assessed (or found nothing to
-        assess in): the next tick need not ask the ledger whether a crash lost it."""
         self.heard, self.listened = runtime.heard, runtime.listened
         self.agreed = runtime.agreed or AgreedClock(clock)
         self._held: dict[str, ManeuverRecord] = {}
@@ -343,8 +341,8 @@ class Maneuvers:
         return [v for v in maneuver.participants if last_s(v) < oldest]
 
     def _replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
-        """The stored tick at ``time_s`` when it exists (completing its assessment); None
-        when ``time_s`` is the next tick to decide."""
+        """The stored tick at ``time_s`` when it exists (assessed with it); None when
+        ``time_s`` is the next tick to decide."""
         setup = self.parameters.setup(maneuver.config)
         start = float(maneuver.snapshot["start_s"])
         k = tick_index(start, setup.sampling_period_s, time_s)
@@ -354,10 +352,7 @@ class Maneuvers:
             stored = self.registry.maneuvers.tick(maneuver.maneuver_id, k)
             if stored is None:
                 raise Conflict(f"tick {k} is not recorded")
-            self._catch_up(maneuver, k, stored)  # completes one a crash cut short
             return TickRecord.from_dict(stored.record)
-        if maneuver.next_k > 0:  # first, the previous tick's assessment, if a crash lost it
-            self._catch_up(maneuver, maneuver.next_k - 1)
         if k > maneuver.next_k:
             raise Conflict(f"the next tick is k = {maneuver.next_k}, not {k}")
         if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
@@ -409,13 +404,13 @@ class Maneuvers:
         saved = self.registry.maneuvers.save_tick(
             maneuver, state, stored, change.participants,
             change.trips if maneuver.trips is not None else None, snapshot_json=json_text(state),
+            carrying=lambda as_saved: self._assessment(as_saved, record),
         )  # fmt: skip
         if saved.clock == ClockMode.WALL.value and not record.phase.ended:
-            if len(self._held) >= MAX_REMEMBERED:
+            if len(self._held) >= MAX_HELD:
                 self._held.clear()  # only a shortcut: the next tick reads the maneuver
             self._held[saved.maneuver_id] = saved
         self.verdicts.add(measured.verdicts)
-        self._assess(saved, record)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
         if record.phase.ended:
@@ -455,46 +450,15 @@ class Maneuvers:
         return self.end(maneuver, "aborted by the operator")
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
-        """End the maneuver early: its last tick assessed first (its period goes on: the
-        trip's other maneuvers use it)."""
-        self.catch_up(maneuver)
+        """End the maneuver early (its period goes on: the trip's other maneuvers use
+        it)."""
         ended = self.registry.maneuvers.end(maneuver, reason)
         for listener in self.listeners:
             listener.ended(ended, reason)
         self.learning.learn_safely(ended)
         return ended
 
-    def catch_up(self, maneuver: ManeuverRecord) -> None:
-        """Assess the maneuver's last stored tick if a crash left it unassessed."""
-        if maneuver.next_k > 0:
-            self._catch_up(maneuver, maneuver.next_k - 1)
-
     # -- the ledger ----------------------------------------------------------------------
-
-    def _catch_up(self, maneuver: ManeuverRecord, k: int, stored: StoredTick | None = None) -> None:
-        """Assess stored tick k if a crash stopped the SP between storing and assessing
-        it: when a period the tick's measured drivers are assessed in lacks it."""
-        if maneuver.period_id is None and maneuver.trips is None:
-            return
-        if self._assessed.get(maneuver.maneuver_id, -1) >= k or not self.humans(maneuver):
-            return
-        stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
-        if stored is None:
-            return
-        record = TickRecord.from_dict(stored.record)
-        measured = list(record.assessment.agents) if record.assessment else []
-        periods = sorted(set(periods_of(maneuver, measured).values()))
-        if any(self._lacks(maneuver, period, k) for period in periods):
-            self._assess(maneuver, record)
-
-    def _lacks(self, maneuver: ManeuverRecord, period_id: str, k: int) -> bool:
-        """Whether the open period, before its deadline, has not recorded the maneuver's
-        tick k (one past its deadline takes no charge: nothing to catch up)."""
-        period = self.ledger.get_period(period_id)
-        if not period.is_open or period.expires_at_us <= int(self.clock() * 1_000_000):
-            return False
-        last = self.ledger.last_tick(period_id, maneuver.maneuver_id)
-        return last is None or last < k
 
     def humans(self, maneuver: ManeuverRecord) -> list[str]:
         """The maneuver's human drivers."""
@@ -506,16 +470,15 @@ class Maneuvers:
             kinds = {v: r.station_type for v, r in vehicles.items()}
         return [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
 
-    def _assess(self, maneuver: ManeuverRecord, record: TickRecord) -> None:
-        """Append the tick's assessment of every human driver to the period it is
-        assessed in (idempotent); the record is the stored one (or its equal), so a replay
-        charges nothing twice."""
+    def _assessment(self, maneuver: ManeuverRecord, record: TickRecord) -> Part[Any] | None:
+        """The tick's assessment of every human driver in the period it is assessed in, as
+        the part of the ledger the tick's save carries (None: nothing to assess); the
+        record is the one saved, so the two commit together (a period settled meanwhile
+        takes none)."""
         if record.assessment is None:
-            return
+            return None
         humans = self.humans(maneuver)
         periods = periods_of(maneuver, humans)
-        if not periods:
-            return self._done(maneuver.maneuver_id, record.k)
         agents = record.assessment.agents
         rows = [
             AssessmentRow(
@@ -530,14 +493,11 @@ class Maneuvers:
             if v in agents  # the human drivers measured at this tick (S(t_k))
         ]
         groups = by_period(rows, periods)
-        if groups:  # one write for every period (a period settled meanwhile takes none)
-            self.ledger.record_ticks(
-                record.k, record.assessment.global_cost, dict(sorted(groups.items())),
-                maneuver_id=maneuver.maneuver_id,
-            )  # fmt: skip
-        self._done(maneuver.maneuver_id, record.k)
-
-    def _done(self, maneuver_id: str, k: int) -> None:
-        if len(self._assessed) >= MAX_REMEMBERED:
-            self._assessed.clear()  # only a shortcut: the ledger is asked again
-        self._assessed[maneuver_id] = max(k, self._assessed.get(maneuver_id, -1))
+        if not groups:
+            return None
+        return self.ledger.assessing(
+            record.k,
+            record.assessment.global_cost,
+            dict(sorted(groups.items())),
+            maneuver_id=maneuver.maneuver_id,
+        )

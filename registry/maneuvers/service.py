@@ -7,14 +7,16 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
+from sqlalchemy.exc import DBAPIError
 
 from db import direct, transactions
 from db.engine import is_sqlite
 from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
 from db.ids import check_id
+from db.unit import Part
 from registry.maneuvers.models import (
     ManeuverRow,
     ManeuverTickRow,
@@ -25,6 +27,7 @@ from registry.maneuvers.models import (
 from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 
 MAX_PAGE_SIZE = 1_000
+R = TypeVar("R")
 
 
 ENDED_PHASES = ("completed", "failed")
@@ -73,8 +76,7 @@ def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
 
 
-PG_SAVE_TICK = f"""
-WITH moved AS (
+_MOVED = f"""moved AS (
     UPDATE {ManeuverRow.__tablename__}
     SET phase = %(phase)s, next_k = %(next_k)s, version = %(version)s + 1,
         snapshot_json = %(snapshot)s, updated_at_us = %(now)s,
@@ -82,16 +84,24 @@ WITH moved AS (
         trips_json = CASE WHEN %(set_trips)s THEN %(trips)s ELSE trips_json END
     WHERE maneuver_id = %(id)s AND version = %(version)s
     RETURNING maneuver_id
-)
-INSERT INTO {ManeuverTickRow.__tablename__}
+)"""
+_SAVED = f"""INSERT INTO {ManeuverTickRow.__tablename__}
     (maneuver_id, k, time_s, phase, lateral_go, record_json, created_at_us)
 SELECT maneuver_id, %(k)s, %(time_s)s, %(tick_phase)s, %(lateral_go)s, %(record)s, %(now)s
 FROM moved
-RETURNING k
-"""
+RETURNING k"""
+PG_SAVE_TICK = f"WITH {_MOVED}\n{_SAVED}"
 """``ManeuverStore.save_tick`` on PostgreSQL in one statement when nobody joined S(t):
 the version-checked update of the maneuver and its tick's row, or neither (no row
 back: another writer moved the version on)."""
+PG_SAVE_TICK_CARRYING = (
+    f"WITH {_MOVED},\nsaved AS (\n{_SAVED}\n)\n"
+    "SELECT saved.k FROM saved LEFT JOIN LATERAL {call} AS carried ON true"
+)
+"""``PG_SAVE_TICK`` carrying another store's part of the tick (``db.unit.Call``, with
+``{call}`` to fill in: the ledger's assessment of the tick) as a lateral call on the saved
+tick's row: still one statement, so the tick and its assessment commit together or not at
+all, and a save refused by the version makes no call."""
 
 
 class ManeuverStore:
@@ -189,11 +199,14 @@ class ManeuverStore:
         participants: Sequence[str] | None = None,
         trips: dict[str, str] | None = None,
         snapshot_json: str | None = None,
+        carrying: Callable[[ManeuverRecord], Part[Any] | None] | None = None,
     ) -> ManeuverRecord:
         """Append the tick and store the new snapshot (and the participants, when S(t)
         changed, and the trips of drivers who joined), if nobody else ticked in between
         (``ConflictingUpdate`` otherwise: reload and decide again). ``snapshot_json``:
-        the snapshot's JSON text, when the caller encoded it already."""
+        the snapshot's JSON text, when the caller encoded it already. ``carrying``: the
+        part of another store the tick takes (``db.unit``: the ledger's assessment of it),
+        made from the maneuver as saved; it commits with the tick or not at all."""
         text = snapshot_json if snapshot_json is not None else _dumps(snapshot)
         members = list(maneuver.participants if participants is None else participants)
         held = maneuver.trips
@@ -207,8 +220,10 @@ class ManeuverStore:
             next_k=int(snapshot["k"]), version=maneuver.version + 1, snapshot=snapshot,
         )  # fmt: skip
         joined = sorted(set(members) - set(maneuver.participants))
-        if not joined and not is_sqlite(self.engine):  # one statement, one round trip
-            return self._save_tick_at_once(maneuver, saved, tick, text)
+        part = None if carrying is None else carrying(saved)
+        at_once = part is None or part.call is not None
+        if at_once and not joined and not is_sqlite(self.engine):  # one statement
+            return self._save_tick_at_once(maneuver, saved, tick, text, part)
 
         def write(conn: Connection) -> ManeuverRecord:
             now = self._now_us()
@@ -244,14 +259,22 @@ class ManeuverStore:
                     created_at_us=now,
                 )
             )
+            if part is not None:
+                part.run(conn)
             return replace(saved, updated_at_us=now)
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
 
     def _save_tick_at_once(
-        self, maneuver: ManeuverRecord, saved: ManeuverRecord, tick: StoredTick, snapshot: str
+        self,
+        maneuver: ManeuverRecord,
+        saved: ManeuverRecord,
+        tick: StoredTick,
+        snapshot: str,
+        part: Part[Any] | None,
     ) -> ManeuverRecord:
-        """``save_tick`` as ``PG_SAVE_TICK`` (PostgreSQL, nobody joined S(t))."""
+        """``save_tick`` as ``PG_SAVE_TICK`` (PostgreSQL, nobody joined S(t)), carrying
+        the part's call (``PG_SAVE_TICK_CARRYING``)."""
         now = self._now_us()
         params = {
             "id": maneuver.maneuver_id, "version": maneuver.version,
@@ -266,7 +289,19 @@ class ManeuverStore:
             "k": tick.k, "time_s": tick.time_s, "tick_phase": tick.phase,
             "lateral_go": tick.lateral_go, "record": tick.record_json,
         }  # fmt: skip
-        if not direct.write(self.engine, PG_SAVE_TICK, params, refused=ConflictingUpdate):
+        sql = PG_SAVE_TICK
+        call = None if part is None else part.call
+        if call is not None:
+            sql = PG_SAVE_TICK_CARRYING.format(call=call.sql.format(k="saved.k"))
+            params.update(call.params)
+        try:
+            rows = direct.write(self.engine, sql, params, refused=ConflictingUpdate)
+        except DBAPIError as exc:
+            translated = None if call is None else call.translate(exc)
+            if translated is None:
+                raise
+            raise translated from None
+        if not rows:
             raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
         return replace(saved, updated_at_us=now)
 
@@ -429,41 +464,48 @@ class ManeuverStore:
 
         return transactions.read(self.engine, read)
 
-    def bind_period(self, period_id: str, cav_id: str) -> None:
-        """The period is opened for this CAV (the same binding again is no change)."""
+    def open_period(
+        self, period_id: str, cav_id: str | None, fleets: Sequence[str], carrying: Part[R]
+    ) -> R:
+        """The period opened for this CAV (None: for any), admitting these fleets' CAVs
+        only (none: every fleet), and ``carrying``, the ledger's opening of it
+        (``db.unit``), in one transaction: all of it or nothing. The same binding and
+        fleets again are no change; others are a conflict (``AlreadyExists``)."""
 
-        def write(conn: Connection) -> None:
-            bound = conn.execute(
-                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
-            ).scalar()
-            if bound is None:
-                conn.execute(
-                    insert(PeriodCavRow).values(
-                        period_id=period_id, cav_id=cav_id, created_at_us=self._now_us()
-                    )
+        def write(conn: Connection) -> R:
+            if cav_id is not None:
+                self._bind(conn, period_id, cav_id)
+            if fleets:
+                self._admit(conn, period_id, fleets)
+            return carrying.run(conn)
+
+        return transactions.write(self.engine, write, refused=AlreadyExists)
+
+    def _bind(self, conn: Connection, period_id: str, cav_id: str) -> None:
+        bound = conn.execute(
+            select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
+        ).scalar()
+        if bound is None:
+            conn.execute(
+                insert(PeriodCavRow).values(
+                    period_id=period_id, cav_id=cav_id, created_at_us=self._now_us()
                 )
-            elif bound != cav_id:
-                raise AlreadyExists(f"period {period_id!r} is opened for CAV {bound!r}")
-
-        transactions.write(self.engine, write, refused=AlreadyExists)
-
-    def admit_fleets(self, period_id: str, fleets: Sequence[str]) -> None:
-        """The trip admits the maneuvers of these fleets' CAVs only (the same fleets again
-        is no change; other ones are a conflict)."""
-
-        def write(conn: Connection) -> None:
-            stored = set(
-                conn.execute(
-                    select(PeriodFleetRow.fleet).where(PeriodFleetRow.period_id == period_id)
-                ).scalars()
             )
-            if stored and stored != set(fleets):
-                raise AlreadyExists(f"period {period_id!r} admits fleets {sorted(stored)}")
-            if not stored:
-                rows = [{"period_id": period_id, "fleet": f} for f in sorted(set(fleets))]
-                conn.execute(insert(PeriodFleetRow), rows)
+        elif bound != cav_id:
+            raise AlreadyExists(f"period {period_id!r} is opened for CAV {bound!r}")
 
-        transactions.write(self.engine, write, refused=AlreadyExists)
+    @staticmethod
+    def _admit(conn: Connection, period_id: str, fleets: Sequence[str]) -> None:
+        stored = set(
+            conn.execute(
+                select(PeriodFleetRow.fleet).where(PeriodFleetRow.period_id == period_id)
+            ).scalars()
+        )
+        if stored and stored != set(fleets):
+            raise AlreadyExists(f"period {period_id!r} admits fleets {sorted(stored)}")
+        if not stored:
+            rows = [{"period_id": period_id, "fleet": f} for f in sorted(set(fleets))]
+            conn.execute(insert(PeriodFleetRow), rows)
 
     def period_fleets(self, period_ids: Sequence[str]) -> dict[str, frozenset[str]]:
         """The fleets each listed trip admits (trips that admit every fleet left out)."""

@@ -14,6 +14,7 @@ from app.main import create_app
 from app.sp import SocialPlanner
 from ledger.schemas import AssessmentRow
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
+from tests.faults import dying_after
 
 DELTA = 0.1
 TOLL = 20
@@ -209,7 +210,7 @@ def test_a_driver_who_joins_is_measured_in_its_trip_one_on_none_is_planned_aroun
     assert trips.assessed("trip-h2") == [("m1", "h2", 1), ("m1", "h2", 2)]
 
 
-def test_closing_a_trip_first_assesses_a_tick_a_crash_left_unassessed(
+def test_a_crash_in_one_trip_s_assessment_leaves_the_tick_absent_from_every_trip(
     trips: Trips, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     trips.enter("h1")
@@ -219,24 +220,25 @@ def test_closing_a_trip_first_assesses_a_tick_a_crash_left_unassessed(
     assert trips.request().status_code == 201
     trips.tick(0)
     sp: SocialPlanner = trips.client.app.state.planner  # type: ignore[attr-defined]
-    real = sp.ledger.record_ticks
+    real = sp.ledger.assessing
 
     def dies_after_the_first_trip(k: int, cost: float, groups: Any, **kwargs: Any) -> Any:
-        if k == 1:  # trip-h1 written, then the process dies (each its own call on PostgreSQL)
-            real(k, cost, {"trip-h1": groups["trip-h1"]}, **kwargs)
-            raise ConnectionError("the process died here")
+        if k == 1:  # trip-h1 written, then the process dies before the commit
+            return dying_after(real(k, cost, {"trip-h1": groups["trip-h1"]}, **kwargs))
         return real(k, cost, groups, **kwargs)
 
-    monkeypatch.setattr(sp.ledger, "record_ticks", dies_after_the_first_trip)
+    monkeypatch.setattr(sp.ledger, "assessing", dies_after_the_first_trip)
     trips.report_all(1.1)
-    with pytest.raises(ConnectionError):  # stored, and assessed in trip-h1 only
+    with pytest.raises(ConnectionError):  # neither stored nor assessed anywhere
         trips.client.post("/v1/maneuvers/m1/ticks", json={"time_s": 1.1}, headers=trips.tokens["C"])
-    monkeypatch.setattr(sp.ledger, "record_ticks", real)
-    sp.maneuvers._assessed.clear()  # a new process: it remembers nothing
+    monkeypatch.setattr(sp.ledger, "assessing", real)
+    assert sp.registry.maneuvers.get("m1").next_k == 1
+    assert trips.assessed("trip-h1") == [("m1", "h1", 0)]
     assert trips.assessed("trip-h2") == [("m1", "h2", 0)]
     settled = trips.client.post("/v1/periods/trip-h2/close", headers=OPERATOR)
     assert settled.status_code == 200, settled.text
-    assert trips.assessed("trip-h2") == [("m1", "h2", 0), ("m1", "h2", 1)]
+    trips.tick(1)  # decided again: h2's trip is closed and takes none of it
+    assert trips.assessed("trip-h2") == [("m1", "h2", 0)]
     assert trips.assessed("trip-h1") == [("m1", "h1", 0), ("m1", "h1", 1)]  # once each
     assert trips.client.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
 
@@ -287,20 +289,21 @@ def test_a_joiner_s_trip_survives_a_crash_and_a_driver_back_on_a_new_trip_pays_t
 ) -> None:
     trips.begin(["h1", "h2"], {"h1": (20.0, 4.0, 26.0)})
     sp = _planner(trips)
-    real = sp.ledger.record_ticks
+    real = sp.ledger.assessing
 
     def dies_on_the_joiners_trip(k: int, cost: float, groups: Any, **kwargs: Any) -> Any:
-        if "trip-h2" in groups:
-            raise ConnectionError("the process died here")
-        return real(k, cost, groups, **kwargs)
+        part = real(k, cost, groups, **kwargs)
+        return dying_after(part) if "trip-h2" in groups else part
 
-    monkeypatch.setattr(sp.ledger, "record_ticks", dies_on_the_joiners_trip)
+    monkeypatch.setattr(sp.ledger, "assessing", dies_on_the_joiners_trip)
     trips.road["h2"] = (100.0 - 2.6, 4.0, 26.0)  # h2 joins at k = 1
     trips.report_all(1.1)
-    with pytest.raises(ConnectionError):
+    with pytest.raises(ConnectionError):  # h2 neither joined nor assessed
         trips.client.post("/v1/maneuvers/m1/ticks", json={"time_s": 1.1}, headers=trips.tokens["C"])
-    monkeypatch.setattr(sp.ledger, "record_ticks", real)
-    sp.maneuvers._assessed.clear()  # a new process: it remembers nothing
+    monkeypatch.setattr(sp.ledger, "assessing", real)
+    assert sp.registry.maneuvers.get("m1").participants == ["C", "U", "h1"]
+    assert sp.registry.maneuvers.of_period("trip-h2") == []
+    trips.tick(1)  # decided again: h2 joins, assessed in its trip
     settled = trips.client.post("/v1/periods/trip-h2/close", headers=OPERATOR)
     assert settled.status_code == 200, settled.text
     assert trips.assessed("trip-h2") == [("m1", "h2", 1)]  # found through its joiner's row

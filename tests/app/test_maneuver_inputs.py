@@ -1,5 +1,5 @@
 """What a maneuver makes of the vehicles' reports, the period and the registry: the state
-at t_k, who takes part, what is frozen at t_0, and completing a tick a crash cut short."""
+at t_k, who takes part, what is frozen at t_0, and a tick a crash cut short decided again."""
 
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,6 +13,7 @@ from app.sp import SocialPlanner
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register
 from tests.app.roads import Road
 from tests.databases import FakeClock
+from tests.faults import dying_after
 
 
 @pytest.fixture
@@ -180,44 +181,58 @@ def test_desired_speed_and_proclivity_stay_as_they_were_at_t_0(api: TestClient) 
     assert (b["desired_speed_mps"], b["proclivity"]) == (26.0, 0.3)
 
 
-def test_a_tick_stored_but_not_assessed_is_assessed_when_replayed_or_passed(
+def _dies_in_assessment(sp: SocialPlanner, monkeypatch: pytest.MonkeyPatch, k: int) -> list[int]:
+    """The process dies in the assessment of tick ``k`` the first time (its ledger rows
+    written, not committed); the ks it died at."""
+    real = sp.ledger.assessing
+    died: list[int] = []
+
+    def dying(tick: int, *args: Any, **kwargs: Any) -> Any:
+        part = real(tick, *args, **kwargs)
+        if tick == k and not died:
+            died.append(tick)
+            return dying_after(part)
+        return part
+
+    monkeypatch.setattr(sp.ledger, "assessing", dying)
+    return died
+
+
+def test_a_crash_in_a_tick_s_assessment_leaves_no_tick_and_the_retry_decides_it_whole(
     api: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     road = Road(api, desired_speed_mps=28.0)
     road.fund_and_open({"B": 20})
     sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
-    real = sp.ledger.record_ticks
-    crashes = {"left": 1}
-
-    def crash_once(*args: Any, **kwargs: Any) -> Any:
-        if crashes["left"]:
-            crashes["left"] -= 1
-            raise ConnectionError("the process died here")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(sp.ledger, "record_ticks", crash_once)
+    died = _dies_in_assessment(sp, monkeypatch, 0)
     road.send("B", 0.0, -50.0, 4.0, 28.0)
     road.send("C", 0.0, 0.0, 0.0, 25.0)
     road.send("U", 0.0, 40.0, 0.0, 25.0)
     assert road.start("p1").status_code == 201
-    assert road.tick(0.0).status_code == 500  # the tick is stored, its assessment is not
+    assert road.tick(0.0).status_code == 500 and died == [0]  # neither stored nor assessed
+    assert sp.registry.maneuvers.get("m1").next_k == 0
+    assert sp.registry.maneuvers.ticks("m1") == []
     assert api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"] == []
-    again = road.tick(0.0)  # the CAV retries t_0: the stored tick, now assessed
+    again = road.tick(0.0)  # the CAV retries t_0: decided again, stored and assessed
     assert again.status_code == 200, again.text
     items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
     assert [(a["k"], a["vehicle_id"]) for a in items] == [(0, "B")]
-    # a crash again, and this time the CAV goes on to t_1: t_0's assessment comes first
-    crashes["left"] = 1
+    assert road.tick(0.0).status_code == 200  # a replay of the stored tick charges nothing
+    died = _dies_in_assessment(sp, monkeypatch, 1)
     road.send("B", 0.1, -47.2, 4.0, 28.0)
     road.send("C", 0.1, 2.5, 0.0, 25.0)
     road.send("U", 0.1, 42.5, 0.0, 25.0)
-    assert road.tick(0.1).status_code == 500
+    assert road.tick(0.1).status_code == 500 and died == [1]
     road.send("B", 0.2, -44.4, 4.0, 28.0)
     road.send("C", 0.2, 5.0, 0.0, 25.0)
     road.send("U", 0.2, 45.0, 0.0, 25.0)
+    skipped = road.tick(0.2)  # t_1 is not stored: the CAV must tick it first
+    assert skipped.status_code == 409 and "k = 1" in skipped.json()["detail"], skipped.text
+    assert road.tick(0.1).status_code == 200
     assert road.tick(0.2).status_code == 200
     items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
     assert [a["k"] for a in items] == [0, 1, 2]
+    assert [t.k for t in sp.registry.maneuvers.ticks("m1")] == [0, 1, 2]
     assert api.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
 
 
@@ -288,7 +303,7 @@ def test_a_period_is_a_trip_that_many_maneuvers_assess_in(api: TestClient) -> No
     assert r.status_code == 409 and "closed" in r.json()["detail"], r.text
 
 
-def test_the_last_tick_of_a_maneuver_is_assessed_even_if_its_cav_moves_on(
+def test_the_last_tick_of_a_maneuver_a_crash_cut_short_is_decided_again_whole(
     api: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # T = 0.2 s and no gap: the maneuver fails at its third tick (k = 2)
@@ -297,21 +312,15 @@ def test_the_last_tick_of_a_maneuver_is_assessed_even_if_its_cav_moves_on(
     road = Road(api, desired_speed_mps=28.0)
     road.fund_and_open({"B": 20})
     sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
-    real = sp.ledger.record_ticks
-    crashed: list[int] = []
-
-    def crash_at_k2(k: int, *args: Any, **kwargs: Any) -> Any:
-        if k == 2 and not crashed:
-            crashed.append(k)
-            raise ConnectionError("the process died here")
-        return real(k, *args, **kwargs)
-
-    monkeypatch.setattr(sp.ledger, "record_ticks", crash_at_k2)
+    died = _dies_in_assessment(sp, monkeypatch, 2)
     road.send("B", 0.0, -50.0, 4.0, 28.0)
     road.send("C", 0.0, 0.0, 0.0, 25.0)
     road.send("U", 0.0, 40.0, 0.0, 25.0)
     assert road.start("p1").status_code == 201
-    assert _drive(road, 4) == [200, 200, 500, 409]  # k = 3: the maneuver has ended
+    assert _drive(road, 3) == [200, 200, 500] and died == [2]
+    assert api.get("/v1/maneuvers/m1", headers=AUDITOR).json()["phase"] != "failed"
+    assert road.tick(0.2).status_code == 200  # the retry: the last tick, whole
+    assert road.tick(0.3).status_code == 409  # k = 3: the maneuver has ended
     assert api.get("/v1/maneuvers/m1", headers=AUDITOR).json()["phase"] == "failed"
     items = api.get("/v1/periods/p1/assessments", headers=AUDITOR).json()["items"]
     assert [a["k"] for a in items] == [0, 1, 2]
