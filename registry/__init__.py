@@ -6,6 +6,7 @@
   ``REPORT_HISTORY_S`` seconds, so a tick at t_k uses the report nearest t_k;
 - ``maneuvers``: a lane change by one CAV (participants, phase, the process snapshot, a
   version for optimistic concurrency between SP processes) and its append-only ticks;
+- ``periods``: the CAV a period is opened for and the fleets it admits;
 - ``config``: the operator's parameter overrides, versioned;
 - ``observers``: how often each observer (a CAV, a roadside unit) agreed with the others,
   and whether its observations still count;
@@ -27,6 +28,7 @@ from db.base import Base
 from db.ids import ID_REGEX
 from db.unit import Part
 from registry.config.service import ConfigStore
+from registry.maneuvers.periods import PeriodStore
 from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 from registry.maneuvers.service import ManeuverStore
 from registry.observers.records import ObserverStanding, Verdicts
@@ -62,6 +64,7 @@ class Registry:
         self.vehicles = VehicleStore(engine, clock)
         self.reports = ReportStore(engine, clock, history_spacing_s, clock_bounds)
         self.maneuvers = ManeuverStore(engine, clock)
+        self.periods = PeriodStore(engine, clock)
         self.config = ConfigStore(engine, clock)
         self.observers = ObserverStore(engine, clock)
         self.responses = ResponseStore(engine, clock)

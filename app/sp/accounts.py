@@ -68,7 +68,7 @@ class Accounts:
                 raise Conflict(f"{cav_id!r} is not a CAV: a period is opened for a CAV")
         _, config = self.parameters.current()
         opening = self.ledger.opening(period_id, tolls, rule=self.parameters.charge_rule(config))
-        return self.registry.maneuvers.open_period(period_id, cav_id, fleets or (), opening)
+        return self.registry.periods.open(period_id, cav_id, fleets or (), opening)
 
     def close_period(self, period_id: str) -> Settlement:
         """Settle the period: charges to the pool, the rest of every toll back (one ledger

@@ -35,7 +35,7 @@ class Admission:
 
     def open_period(self, period_id: str, cav_id: str) -> PeriodRead:
         period = self.ledger.get_period(period_id)  # NotFound when unknown
-        bound = self.registry.maneuvers.period_cav(period_id)
+        bound = self.registry.periods.cav(period_id)
         if bound is not None and bound != cav_id:  # None: a period any CAV's maneuver uses
             raise Forbidden(f"period {period_id!r} is not opened for {cav_id!r}")
         if not period.is_open:
@@ -45,7 +45,7 @@ class Admission:
         return period
 
     def bound(self, period_id: str | None, cav_id: str) -> bool:
-        return period_id is not None and self.registry.maneuvers.period_cav(period_id) == cav_id
+        return period_id is not None and self.registry.periods.cav(period_id) == cav_id
 
     def corroborate(self, cav_id: str, start_s: float, setup: ManeuverSetup) -> None:
         """A maneuver that charges drivers on their own trips, or in a period any CAV of a

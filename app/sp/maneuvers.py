@@ -27,7 +27,7 @@ from app.sp.learning import Learning
 from app.sp.measure import Measurement, Measurer
 from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
-from app.sp.reform import infos_of, reform
+from app.sp.reform import Change, infos_of, reform
 from app.sp.trips import Carried, by_period, periods_of
 from ledger.errors import (
     AlreadyExists,
@@ -143,21 +143,7 @@ class Maneuvers:
         its own trip (``driver_trips``; ``app.sp.trips``)."""
         if driver_trips and period_id is not None:
             raise InvalidInput("drivers are assessed in one period or each in its own trip")
-        self.requests.check(cav_id)
-        cav = self.registry.vehicles.get(cav_id)
-        if cav.station_type != "CAV":
-            raise Forbidden("only a CAV can request a cooperative lane change")
-        active = self.registry.maneuvers.active_count(cav_id)
-        if active >= self.settings.max_active_maneuvers_per_cav:
-            raise Conflict(
-                f"{cav_id!r} has {active} maneuver(s) under way "
-                f"(at most {self.settings.max_active_maneuvers_per_cav})"
-            )
-        obstacle = self.registry.vehicles.get(obstacle_id)
-        if obstacle.station_type != "obstacle":
-            raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
-        if self.registry.maneuvers.find(maneuver_id) is not None:
-            raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+        self._check_request(cav_id, maneuver_id, obstacle_id)
         period = None if period_id is None else self.admission.open_period(period_id, cav_id)
         _, config = self.parameters.current()
         setup = self.parameters.setup(config)
@@ -186,9 +172,16 @@ class Maneuvers:
         )
         self._carry_over(process, period_id, continue_from_period, trips)
         created = self.registry.maneuvers.create(
-            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config,
-            mode.value, trips,
-        )  # fmt: skip
+            maneuver_id,
+            cav_id,
+            obstacle_id,
+            period_id,
+            participants,
+            snapshot(process),
+            config,
+            mode.value,
+            trips,
+        )
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
             try:
                 self.tick_on_clock(maneuver_id, start_s, time.perf_counter())
@@ -198,6 +191,25 @@ class Maneuvers:
             return self.registry.maneuvers.get(maneuver_id)
         return created
 
+    def _check_request(self, cav_id: str, maneuver_id: str, obstacle_id: str) -> None:
+        """That a CAV asks, within its rate and its number of maneuvers under way, behind
+        a slow vehicle, for a maneuver id not taken."""
+        self.requests.check(cav_id)
+        cav = self.registry.vehicles.get(cav_id)
+        if cav.station_type != "CAV":
+            raise Forbidden("only a CAV can request a cooperative lane change")
+        active = self.registry.maneuvers.active_count(cav_id)
+        if active >= self.settings.max_active_maneuvers_per_cav:
+            raise Conflict(
+                f"{cav_id!r} has {active} maneuver(s) under way "
+                f"(at most {self.settings.max_active_maneuvers_per_cav})"
+            )
+        obstacle = self.registry.vehicles.get(obstacle_id)
+        if obstacle.station_type != "obstacle":
+            raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
+        if self.registry.maneuvers.find(maneuver_id) is not None:
+            raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+
     def _fail_request(self, created: ManeuverRecord, exc: Exception) -> None:
         """A wall maneuver whose t_0 tick failed in its request ends at once: its CAV is
         told the request failed, and nobody may be advised or charged by it later."""
@@ -206,8 +218,11 @@ class Maneuvers:
             if current.next_k == 0:  # (ticked meanwhile by a clock: it runs)
                 self.end(current, f"the request failed at t_0: {type(exc).__name__}")
         except Exception:  # noqa: BLE001 - the request's own error is the one to report
-            log.warning("ending maneuver %s after its failed request failed too",
-                        created.maneuver_id, exc_info=True)  # fmt: skip
+            log.warning(
+                "ending maneuver %s after its failed request failed too",
+                created.maneuver_id,
+                exc_info=True,
+            )
 
     def _carry_over(
         self,
@@ -286,8 +301,11 @@ class Maneuvers:
             lost = self._lost(maneuver, time_s, read.latest)
             try:
                 if lost:
-                    self.end(maneuver, f"lost: no report from {', '.join(lost)} "
-                             f"for over {self._lost_after_s(maneuver):g} s")  # fmt: skip
+                    self.end(
+                        maneuver,
+                        f"lost: no report from {', '.join(lost)} "
+                        f"for over {self._lost_after_s(maneuver):g} s",
+                    )
                     return Lost(lost)
                 return self._advance(maneuver, time_s, started, wait=False, read=read)
             except ConflictingUpdate:
@@ -322,9 +340,14 @@ class Maneuvers:
         setup = self.parameters.setup(maneuver.config)
         window = self.measurer.window_s(setup.sampling_period_s)
         return self.registry.reports.around(
-            maneuver.cav_id, maneuver.obstacle_id, setup.sensor_rear_m, setup.sensor_front_m,
-            maneuver.participants, time_s - window, time_s + window,
-        )  # fmt: skip
+            maneuver.cav_id,
+            maneuver.obstacle_id,
+            setup.sensor_rear_m,
+            setup.sensor_front_m,
+            maneuver.participants,
+            time_s - window,
+            time_s + window,
+        )
 
     def _lost(
         self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
@@ -375,9 +398,15 @@ class Maneuvers:
             i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
         ]
         measured = self.measurer.measure(
-            change.participants, humans, time_s, setup.sampling_period_s,
-            setup.params.planner.limits, wait=wait, read=read, heard=self.heard,
-        )  # fmt: skip
+            change.participants,
+            humans,
+            time_s,
+            setup.sampling_period_s,
+            setup.params.planner.limits,
+            wait=wait,
+            read=read,
+            heard=self.heard,
+        )
         states = measured.states
         infos = None
         if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
@@ -396,16 +425,7 @@ class Maneuvers:
         )
         if measured.notes or change.notes:
             record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
-        stored = StoredTick(
-            maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
-            json_text(record),
-        )  # fmt: skip
-        state = snapshot(process)
-        saved = self.registry.maneuvers.save_tick(
-            maneuver, state, stored, change.participants,
-            change.trips if maneuver.trips is not None else None, snapshot_json=json_text(state),
-            carrying=lambda as_saved: self._assessment(as_saved, record),
-        )  # fmt: skip
+        saved = self._save(maneuver, process, record, time_s, change)
         if saved.clock == ClockMode.WALL.value and not record.phase.ended:
             if len(self._held) >= MAX_HELD:
                 self._held.clear()  # only a shortcut: the next tick reads the maneuver
@@ -417,15 +437,48 @@ class Maneuvers:
             self.learning.learn_safely(saved)
         return record
 
+    def _save(
+        self,
+        maneuver: ManeuverRecord,
+        process: LaneChangeProcess,
+        record: TickRecord,
+        time_s: float,
+        change: Change,
+    ) -> ManeuverRecord:
+        """The tick stored with the process's new snapshot, and assessed with it: one unit
+        of work (the save carries the ledger's part, ``_assessment``)."""
+        stored = StoredTick(
+            maneuver.maneuver_id,
+            record.k,
+            time_s,
+            record.phase.value,
+            record.lateral_go,
+            json_text(record),
+        )
+        state = snapshot(process)
+        return self.registry.maneuvers.save_tick(
+            maneuver,
+            state,
+            stored,
+            change.participants,
+            change.trips if maneuver.trips is not None else None,
+            snapshot_json=json_text(state),
+            carrying=lambda as_saved: self._assessment(as_saved, record),
+        )
+
     def _measure(
         self, participants: Sequence[str], time_s: float, setup: ManeuverSetup
     ) -> Measurement:
         """The participants' states at t_0 (their speeds fix the desired speeds not
         registered)."""
         return self.measurer.measure(
-            participants, [], time_s, setup.sampling_period_s, setup.params.planner.limits,
+            participants,
+            [],
+            time_s,
+            setup.sampling_period_s,
+            setup.params.planner.limits,
             wait=False,
-        )  # fmt: skip
+        )
 
     # -- ending early ----------------------------------------------------------------------
 

@@ -32,8 +32,8 @@ def find_trips(
     """Each listed driver's trip (see the module); a driver on none is left out."""
     found = ledger.open_trips(drivers)
     candidates = sorted({p for ps in found.values() for p in ps})
-    bound = registry.maneuvers.period_cavs(candidates)
-    fleets = registry.maneuvers.period_fleets(candidates)
+    bound = registry.periods.cavs(candidates)
+    fleets = registry.periods.fleets(candidates)
     fleet = registry.vehicles.get(cav_id).fleet if fleets else None
     trips: dict[str, str] = {}
     for driver, periods in found.items():

@@ -7,27 +7,25 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Any, TypeVar
+from typing import Any
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
-from sqlalchemy.exc import DBAPIError
 
-from db import direct, transactions
+from db import transactions
 from db.engine import is_sqlite
 from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
 from db.ids import check_id
 from db.unit import Part
+from registry.maneuvers import statement
 from registry.maneuvers.models import (
     ManeuverRow,
     ManeuverTickRow,
     ParticipantRow,
     PeriodCavRow,
-    PeriodFleetRow,
 )
 from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 
 MAX_PAGE_SIZE = 1_000
-R = TypeVar("R")
 
 
 ENDED_PHASES = ("completed", "failed")
@@ -76,34 +74,6 @@ def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
 
 
-_MOVED = f"""moved AS (
-    UPDATE {ManeuverRow.__tablename__}
-    SET phase = %(phase)s, next_k = %(next_k)s, version = %(version)s + 1,
-        snapshot_json = %(snapshot)s, updated_at_us = %(now)s,
-        participants_json = coalesce(%(participants)s, participants_json),
-        trips_json = CASE WHEN %(set_trips)s THEN %(trips)s ELSE trips_json END
-    WHERE maneuver_id = %(id)s AND version = %(version)s
-    RETURNING maneuver_id
-)"""
-_SAVED = f"""INSERT INTO {ManeuverTickRow.__tablename__}
-    (maneuver_id, k, time_s, phase, lateral_go, record_json, created_at_us)
-SELECT maneuver_id, %(k)s, %(time_s)s, %(tick_phase)s, %(lateral_go)s, %(record)s, %(now)s
-FROM moved
-RETURNING k"""
-PG_SAVE_TICK = f"WITH {_MOVED}\n{_SAVED}"
-"""``ManeuverStore.save_tick`` on PostgreSQL in one statement when nobody joined S(t):
-the version-checked update of the maneuver and its tick's row, or neither (no row
-back: another writer moved the version on)."""
-PG_SAVE_TICK_CARRYING = (
-    f"WITH {_MOVED},\nsaved AS (\n{_SAVED}\n)\n"
-    "SELECT saved.k FROM saved LEFT JOIN LATERAL {call} AS carried ON true"
-)
-"""``PG_SAVE_TICK`` carrying another store's part of the tick (``db.unit.Call``, with
-``{call}`` to fill in: the ledger's assessment of the tick) as a lateral call on the saved
-tick's row: still one statement, so the tick and its assessment commit together or not at
-all, and a save refused by the version makes no call."""
-
-
 class ManeuverStore:
     def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
         self.engine = engine
@@ -128,10 +98,19 @@ class ManeuverStore:
         (instead of ``period_id``)."""
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
-            maneuver_id, cav_id, obstacle_id, period_id, list(participants),
-            snapshot["phase"], int(snapshot["k"]), 0, snapshot, config, clock=clock,
+            maneuver_id,
+            cav_id,
+            obstacle_id,
+            period_id,
+            list(participants),
+            snapshot["phase"],
+            int(snapshot["k"]),
+            0,
+            snapshot,
+            config,
+            clock=clock,
             trips=None if trips is None else dict(trips),
-        )  # fmt: skip
+        )
 
         def write(conn: Connection) -> ManeuverRecord:
             if conn.execute(
@@ -210,60 +189,74 @@ class ManeuverStore:
         text = snapshot_json if snapshot_json is not None else _dumps(snapshot)
         members = list(maneuver.participants if participants is None else participants)
         held = maneuver.trips
-        if held is not None and trips:
-            trips = {**held, **trips}
-        else:
-            trips = held
-
         saved = replace(
-            maneuver, participants=members, trips=trips, phase=snapshot["phase"],
-            next_k=int(snapshot["k"]), version=maneuver.version + 1, snapshot=snapshot,
-        )  # fmt: skip
+            maneuver,
+            participants=members,
+            trips={**held, **trips} if held is not None and trips else held,
+            phase=snapshot["phase"],
+            next_k=int(snapshot["k"]),
+            version=maneuver.version + 1,
+            snapshot=snapshot,
+        )
         joined = sorted(set(members) - set(maneuver.participants))
         part = None if carrying is None else carrying(saved)
         at_once = part is None or part.call is not None
         if at_once and not joined and not is_sqlite(self.engine):  # one statement
             return self._save_tick_at_once(maneuver, saved, tick, text, part)
+        return transactions.write(
+            self.engine,
+            lambda conn: self._save_tick_in(conn, maneuver, saved, tick, text, part),
+            refused=ConflictingUpdate,
+        )
 
-        def write(conn: Connection) -> ManeuverRecord:
-            now = self._now_us()
-            values: dict[str, Any] = {
-                "phase": snapshot["phase"],
-                "next_k": int(snapshot["k"]),
-                "version": maneuver.version + 1,
-                "snapshot_json": text,
-                "updated_at_us": now,
-            }
-            if members != maneuver.participants:
-                values["participants_json"] = _dumps(members)
-            if trips != held:
-                values["trips_json"] = _dumps(trips)
-            done = conn.execute(
-                update(ManeuverRow)
-                .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
-                .where(ManeuverRow.version == maneuver.version)
-                .values(**values)
+    def _save_tick_in(
+        self,
+        conn: Connection,
+        maneuver: ManeuverRecord,
+        saved: ManeuverRecord,
+        tick: StoredTick,
+        snapshot: str,
+        part: Part[Any] | None,
+    ) -> ManeuverRecord:
+        """``save_tick`` in the transaction of ``conn``: the maneuver, the rows of who
+        joined S(t), the tick's row, then the part it carries."""
+        now = self._now_us()
+        values: dict[str, Any] = {
+            "phase": saved.phase,
+            "next_k": saved.next_k,
+            "version": saved.version,
+            "snapshot_json": snapshot,
+            "updated_at_us": now,
+        }
+        if saved.participants != maneuver.participants:
+            values["participants_json"] = _dumps(saved.participants)
+        if saved.trips != maneuver.trips:
+            values["trips_json"] = _dumps(saved.trips)
+        done = conn.execute(
+            update(ManeuverRow)
+            .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
+            .where(ManeuverRow.version == maneuver.version)
+            .values(**values)
+        )
+        if done.rowcount == 0:
+            raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
+        joined = sorted(set(saved.participants) - set(maneuver.participants))
+        if joined:
+            self._join(conn, maneuver.maneuver_id, joined, saved.trips or {})
+        conn.execute(
+            insert(ManeuverTickRow).values(
+                maneuver_id=tick.maneuver_id,
+                k=tick.k,
+                time_s=tick.time_s,
+                phase=tick.phase,
+                lateral_go=tick.lateral_go,
+                record_json=tick.record_json,
+                created_at_us=now,
             )
-            if done.rowcount == 0:
-                raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
-            if joined:
-                self._join(conn, maneuver.maneuver_id, joined, trips or {})
-            conn.execute(
-                insert(ManeuverTickRow).values(
-                    maneuver_id=tick.maneuver_id,
-                    k=tick.k,
-                    time_s=tick.time_s,
-                    phase=tick.phase,
-                    lateral_go=tick.lateral_go,
-                    record_json=tick.record_json,
-                    created_at_us=now,
-                )
-            )
-            if part is not None:
-                part.run(conn)
-            return replace(saved, updated_at_us=now)
-
-        return transactions.write(self.engine, write, refused=ConflictingUpdate)
+        )
+        if part is not None:
+            part.run(conn)
+        return replace(saved, updated_at_us=now)
 
     def _save_tick_at_once(
         self,
@@ -273,35 +266,28 @@ class ManeuverStore:
         snapshot: str,
         part: Part[Any] | None,
     ) -> ManeuverRecord:
-        """``save_tick`` as ``PG_SAVE_TICK`` (PostgreSQL, nobody joined S(t)), carrying
-        the part's call (``PG_SAVE_TICK_CARRYING``)."""
+        """``save_tick`` in one statement (PostgreSQL, nobody joined S(t)), carrying the
+        part's call (``registry.maneuvers.statement``)."""
         now = self._now_us()
         params = {
-            "id": maneuver.maneuver_id, "version": maneuver.version,
-            "phase": saved.phase, "next_k": saved.next_k,
-            "snapshot": snapshot, "now": now,
+            "id": maneuver.maneuver_id,
+            "version": maneuver.version,
+            "phase": saved.phase,
+            "next_k": saved.next_k,
+            "snapshot": snapshot,
+            "now": now,
             "participants": (
-                _dumps(saved.participants) if saved.participants != maneuver.participants
-                else None
+                _dumps(saved.participants) if saved.participants != maneuver.participants else None
             ),
             "set_trips": saved.trips != maneuver.trips,
             "trips": None if saved.trips is None else _dumps(saved.trips),
-            "k": tick.k, "time_s": tick.time_s, "tick_phase": tick.phase,
-            "lateral_go": tick.lateral_go, "record": tick.record_json,
-        }  # fmt: skip
-        sql = PG_SAVE_TICK
-        call = None if part is None else part.call
-        if call is not None:
-            sql = PG_SAVE_TICK_CARRYING.format(call=call.sql.format(k="saved.k"))
-            params.update(call.params)
-        try:
-            rows = direct.write(self.engine, sql, params, refused=ConflictingUpdate)
-        except DBAPIError as exc:
-            translated = None if call is None else call.translate(exc)
-            if translated is None:
-                raise
-            raise translated from None
-        if not rows:
+            "k": tick.k,
+            "time_s": tick.time_s,
+            "tick_phase": tick.phase,
+            "lateral_go": tick.lateral_go,
+            "record": tick.record_json,
+        }
+        if not statement.save_tick(self.engine, params, None if part is None else part.call):
             raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
         return replace(saved, updated_at_us=now)
 
@@ -318,9 +304,11 @@ class ManeuverStore:
         if fresh:
             conn.execute(
                 insert(ParticipantRow),
-                [{"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": trips.get(v)}
-                 for v in fresh],
-            )  # fmt: skip
+                [
+                    {"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": trips.get(v)}
+                    for v in fresh
+                ],
+            )
         for v in joined:
             if v in known and v in trips:
                 conn.execute(
@@ -351,9 +339,12 @@ class ManeuverStore:
             if done.rowcount == 0:
                 raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
             return replace(
-                maneuver, phase="failed", version=maneuver.version + 1, snapshot=snapshot,
+                maneuver,
+                phase="failed",
+                version=maneuver.version + 1,
+                snapshot=snapshot,
                 ended_reason=reason[:200],
-            )  # fmt: skip
+            )
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
 
@@ -376,8 +367,11 @@ class ManeuverStore:
 
         def read(conn: Connection) -> dict[str, str]:
             rows = conn.execute(
-                select(ParticipantRow.vehicle_id, ManeuverRow.maneuver_id,
-                       ManeuverRow.participants_json)
+                select(
+                    ParticipantRow.vehicle_id,
+                    ManeuverRow.maneuver_id,
+                    ManeuverRow.participants_json,
+                )
                 .join(ManeuverRow, ManeuverRow.maneuver_id == ParticipantRow.maneuver_id)
                 .where(
                     ParticipantRow.vehicle_id.in_(vehicle_ids),
@@ -385,7 +379,7 @@ class ManeuverStore:
                     ManeuverRow.phase.not_in(ENDED_PHASES),
                 )
                 .order_by(ManeuverRow.maneuver_id)
-            )  # fmt: skip
+            )
             found: dict[str, str] = {}
             for vehicle_id, other, members in rows:
                 if vehicle_id in json.loads(members):  # a member now, not one who left
@@ -463,87 +457,6 @@ class ManeuverStore:
             return [_record(row) for row in rows]
 
         return transactions.read(self.engine, read)
-
-    def open_period(
-        self, period_id: str, cav_id: str | None, fleets: Sequence[str], carrying: Part[R]
-    ) -> R:
-        """The period opened for this CAV (None: for any), admitting these fleets' CAVs
-        only (none: every fleet), and ``carrying``, the ledger's opening of it
-        (``db.unit``), in one transaction: all of it or nothing. The same binding and
-        fleets again are no change; others are a conflict (``AlreadyExists``)."""
-
-        def write(conn: Connection) -> R:
-            if cav_id is not None:
-                self._bind(conn, period_id, cav_id)
-            if fleets:
-                self._admit(conn, period_id, fleets)
-            return carrying.run(conn)
-
-        return transactions.write(self.engine, write, refused=AlreadyExists)
-
-    def _bind(self, conn: Connection, period_id: str, cav_id: str) -> None:
-        bound = conn.execute(
-            select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
-        ).scalar()
-        if bound is None:
-            conn.execute(
-                insert(PeriodCavRow).values(
-                    period_id=period_id, cav_id=cav_id, created_at_us=self._now_us()
-                )
-            )
-        elif bound != cav_id:
-            raise AlreadyExists(f"period {period_id!r} is opened for CAV {bound!r}")
-
-    @staticmethod
-    def _admit(conn: Connection, period_id: str, fleets: Sequence[str]) -> None:
-        stored = set(
-            conn.execute(
-                select(PeriodFleetRow.fleet).where(PeriodFleetRow.period_id == period_id)
-            ).scalars()
-        )
-        if stored and stored != set(fleets):
-            raise AlreadyExists(f"period {period_id!r} admits fleets {sorted(stored)}")
-        if not stored:
-            rows = [{"period_id": period_id, "fleet": f} for f in sorted(set(fleets))]
-            conn.execute(insert(PeriodFleetRow), rows)
-
-    def period_fleets(self, period_ids: Sequence[str]) -> dict[str, frozenset[str]]:
-        """The fleets each listed trip admits (trips that admit every fleet left out)."""
-
-        def read(conn: Connection) -> dict[str, frozenset[str]]:
-            rows = conn.execute(
-                select(PeriodFleetRow.period_id, PeriodFleetRow.fleet).where(
-                    PeriodFleetRow.period_id.in_(period_ids)
-                )
-            )
-            found: dict[str, set[str]] = {}
-            for period_id, fleet in rows:
-                found.setdefault(period_id, set()).add(fleet)
-            return {p: frozenset(f) for p, f in found.items()}
-
-        return transactions.read(self.engine, read) if period_ids else {}
-
-    def period_cav(self, period_id: str) -> str | None:
-        def read(conn: Connection) -> str | None:
-            found = conn.execute(
-                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
-            ).scalar()
-            return None if found is None else str(found)
-
-        return transactions.read(self.engine, read)
-
-    def period_cavs(self, period_ids: Sequence[str]) -> dict[str, str]:
-        """The CAV each listed period is opened for (periods opened for none left out)."""
-
-        def read(conn: Connection) -> dict[str, str]:
-            rows = conn.execute(
-                select(PeriodCavRow.period_id, PeriodCavRow.cav_id).where(
-                    PeriodCavRow.period_id.in_(period_ids)
-                )
-            )
-            return {period_id: cav_id for period_id, cav_id in rows}
-
-        return transactions.read(self.engine, read) if period_ids else {}
 
     def ticks(self, maneuver_id: str, after_k: int = -1, limit: int = 100) -> list[StoredTick]:
         """The maneuver's ticks after ``after_k``, in order, at most ``limit``."""

@@ -43,8 +43,9 @@ class Trips:
         """The driver enters the road: funded, and its trip opened (for no CAV)."""
         r = self.client.post(
             f"/v1/wallets/{driver}/top-ups",
-            json={"transfer_id": f"t-{driver}", "amount_tokens": 100}, headers=OPERATOR,
-        )  # fmt: skip
+            json={"transfer_id": f"t-{driver}", "amount_tokens": 100},
+            headers=OPERATOR,
+        )
         assert r.status_code in (200, 201), r.text
         trip = {"period_id": f"trip-{driver}", "tolls_tokens": {driver: TOLL}}
         r = self.client.post("/v1/periods", json=trip, headers=OPERATOR)
@@ -153,9 +154,10 @@ def test_a_driver_on_no_trip_is_planned_around_and_cannot_block_the_lane_change(
     # a trip opened for another CAV is not the driver's to use here
     register(trips.client, "C2", "CAV")
     trips.client.post(
-        "/v1/wallets/h3/top-ups", json={"transfer_id": "t-h3", "amount_tokens": 50},
+        "/v1/wallets/h3/top-ups",
+        json={"transfer_id": "t-h3", "amount_tokens": 50},
         headers=OPERATOR,
-    )  # fmt: skip
+    )
     bound = {"period_id": "p-C2", "cav_id": "C2", "tolls_tokens": {"h3": 5}}
     assert trips.client.post("/v1/periods", json=bound, headers=OPERATOR).status_code == 201
     r = trips.request()
@@ -327,9 +329,10 @@ def test_a_joiner_carries_c_i_from_the_maneuver_s_period_too(trips: Trips) -> No
     """The one-period mode: a driver that joins starts where the period left it."""
     for h in ("h1", "h2"):
         r = trips.client.post(
-            f"/v1/wallets/{h}/top-ups", json={"transfer_id": f"t-{h}", "amount_tokens": 100},
+            f"/v1/wallets/{h}/top-ups",
+            json={"transfer_id": f"t-{h}", "amount_tokens": 100},
             headers=OPERATOR,
-        )  # fmt: skip
+        )
         assert r.status_code in (200, 201), r.text
     period = {"period_id": "p1", "cav_id": "C", "tolls_tokens": {"h1": TOLL, "h2": TOLL}}
     assert trips.client.post("/v1/periods", json=period, headers=OPERATOR).status_code == 201

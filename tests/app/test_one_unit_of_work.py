@@ -187,7 +187,7 @@ class World:
         """The periods the ledger holds, each bound to C (or neither: never one alone)."""
         found = []
         for period_id in self.periods:
-            bound = self.sp.registry.maneuvers.period_cav(period_id)
+            bound = self.sp.registry.periods.cav(period_id)
             try:
                 self.sp.ledger.get_period(period_id)
             except NotFound:
