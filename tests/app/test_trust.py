@@ -22,6 +22,7 @@ from app.sp import SocialPlanner
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 from tests.app.roads import Road
 from tests.databases import FakeClock
+from tests.faults import dying_after
 
 
 @pytest.fixture
@@ -410,7 +411,7 @@ def test_a_registration_cut_short_is_completed_by_the_next_attempt(
     assert api.post("/v1/wallets/h1/top-ups", json=top_up, headers=OPERATOR).status_code == 201
 
 
-def test_closing_a_period_assesses_a_tick_a_crash_left_unassessed(
+def test_a_crash_in_a_tick_s_assessment_leaves_nothing_for_the_period_s_close_to_mend(
     api: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     road = Road(api, desired_speed_mps=28.0)
@@ -419,17 +420,16 @@ def test_closing_a_period_assesses_a_tick_a_crash_left_unassessed(
         road.send(vid, 0.0, x, y, v)
     assert road.start("p1").status_code == 201
     sp = planner(api)
-    real = sp.ledger.record_ticks
-
-    def crash(*_: Any, **__: Any) -> Any:
-        raise RuntimeError("the process died after storing the tick")
-
-    monkeypatch.setattr(sp.ledger, "record_ticks", crash)
-    assert road.tick(0.0).status_code == 500
-    monkeypatch.setattr(sp.ledger, "record_ticks", real)
+    real = sp.ledger.assessing
+    monkeypatch.setattr(sp.ledger, "assessing", lambda *a, **k: dying_after(real(*a, **k)))
+    assert road.tick(0.0).status_code == 500  # neither stored nor assessed
+    monkeypatch.setattr(sp.ledger, "assessing", real)
+    assert sp.registry.maneuvers.ticks("m1") == [] and assessments(api, "B") == []
+    settled = api.post("/v1/periods/p1/close", headers=OPERATOR)
+    assert settled.status_code == 200 and settled.json()["refunded_tokens"] == {"B": 20}
+    assert road.tick(0.0).status_code == 200  # decided again: the closed period takes none
     assert assessments(api, "B") == []
-    assert api.post("/v1/periods/p1/close", headers=OPERATOR).status_code == 200
-    assert [a["k"] for a in assessments(api, "B")] == [0]
+    assert api.get("/v1/ledger/verify", headers=AUDITOR).json()["clean"]
 
 
 def test_periods_past_their_deadline_expire_by_themselves(
