@@ -9,7 +9,9 @@ from typing import Any
 import pytest
 from sqlalchemy import Engine, select
 
-from db.errors import ConflictingUpdate
+from db.errors import ConflictingUpdate, NotFound
+from ledger.schemas import AssessmentRow
+from ledger.service import Ledger
 from registry import Registry
 from registry.maneuvers import service as maneuvers_service
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
@@ -95,3 +97,43 @@ def test_a_save_on_a_stale_version_or_a_stored_k_writes_nothing(engine: Engine) 
         registry.maneuvers.save_tick(moved, _snapshot(2), _tick("m1", 0))
     assert _rows(engine, "m1") == before
     assert registry.maneuvers.get("m1") == moved
+
+
+@pytest.mark.parametrize("path", ["one statement", "transaction"])
+def test_a_ticks_save_carries_its_assessment_whole_or_not_at_all(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch, path: str
+) -> None:
+    """On either path of the save (PostgreSQL's one statement when nobody joined, the
+    transaction otherwise and on SQLite) the tick and the ledger's part commit together:
+    a part the ledger refuses leaves no tick, and a period closed meanwhile takes none."""
+    if path == "transaction":
+        monkeypatch.setattr(maneuvers_service, "is_sqlite", lambda _: True)
+    registry = Registry(engine)
+    for vehicle_id in VEHICLES:
+        registry.vehicles.register(Station(vehicle_id, "CAV"), vehicle_id * 64, 2**62)
+    ledger = Ledger(engine)
+    ledger.setup()
+    ledger.create_wallet("B")
+    ledger.top_up("B", 100, transfer_id="t-B")
+    ledger.open_period("p1", {"B": 20})
+
+    def assessed(k: int, driver: str = "B") -> Any:
+        row = AssessmentRow(driver, 0.3, 0.2, 0.4, 0.5, 1.0)
+        return lambda saved: ledger.assessing(
+            k, 0.5, {saved.period_id: [row]}, maneuver_id=saved.maneuver_id
+        )
+
+    def assessments() -> list[int]:
+        return [a.k for a in ledger.period_assessments("p1").items]
+
+    m = _create(registry, "m1", None)
+    m = registry.maneuvers.save_tick(m, _snapshot(1), _tick("m1", 0), carrying=assessed(0))
+    assert assessments() == [0] and registry.maneuvers.get("m1") == m
+    with pytest.raises(NotFound):  # the ledger refuses a driver without a toll: no tick
+        registry.maneuvers.save_tick(m, _snapshot(2), _tick("m1", 1), carrying=assessed(1, "X"))
+    assert registry.maneuvers.get("m1") == m
+    assert [t.k for t in registry.maneuvers.ticks("m1")] == [0] and assessments() == [0]
+    ledger.close_period("p1")
+    m = registry.maneuvers.save_tick(m, _snapshot(2), _tick("m1", 1), carrying=assessed(1))
+    assert [t.k for t in registry.maneuvers.ticks("m1")] == [0, 1] and assessments() == [0]
+    assert ledger.verify().clean
