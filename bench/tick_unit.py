@@ -1,12 +1,13 @@
 """A tick's cost through the SP in one process: what a stepped tick sends to the database
 and how long it takes, with nothing else running in the service.
 
-    python bench/tick_unit.py [--database-url postgresql|sqlite|URL] [--ticks 30]
+    python bench/tick_unit.py [--database-url postgresql|sqlite|URL] [--ticks 20]
         [--rounds 5] --json FILE
 
 Each round opens a period for C holding B's toll and runs one stepped maneuver on the
 paper's road (C behind U, B in the fast lane: B measured and charged at every tick) for
-``--ticks`` ticks, the three vehicles' reports recorded before each tick (not timed).
+``--ticks`` ticks at most (to its end), the three vehicles' reports recorded before each
+tick (not timed).
 Per tick it counts the statements sent (through SQLAlchemy and ``db.direct``) and the
 commits, and times the tick call: wall time and this process's CPU time. It reports the
 medians per round and over all rounds, and checks the ledger (``verify`` clean, debits
@@ -106,17 +107,20 @@ def _round(sp: SocialPlanner, counts: Counts, index: int, ticks: int) -> dict[st
         road(t)
         before = (counts.statements, counts.commits)
         w0, c0 = time.perf_counter(), time.process_time()
-        sp.maneuvers.tick(c, f"m{index}", t)
+        record = sp.maneuvers.tick(c, f"m{index}", t)
         wall.append(1000 * (time.perf_counter() - w0))
         cpu.append(1000 * (time.process_time() - c0))
         statements.append(counts.statements - before[0])
         commits.append(counts.commits - before[1])
+        if record.phase.ended:  # (C merged: the last tick)
+            break
     charged = len(sp.ledger.period_assessments(f"p{index}", limit=1000).items)
     return {
         "tick_wall_ms_p50": round(statistics.median(wall), 3),
         "tick_cpu_ms_p50": round(statistics.median(cpu), 3),
         "statements_per_tick_p50": statistics.median(statements),
         "commits_per_tick_p50": statistics.median(commits),
+        "ticks": len(wall),
         "ticks_assessed": charged,
     }
 
@@ -143,7 +147,7 @@ def _database(kind: str, folder: Path) -> tuple[str, Any]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--database-url", default="postgresql")
-    parser.add_argument("--ticks", type=int, default=30)
+    parser.add_argument("--ticks", type=int, default=20)
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
