@@ -25,7 +25,7 @@ from app.sp import SocialPlanner
 from db import direct
 from db.engine import make_engine
 from db.schema import upgrade_to_head
-from ledger.errors import NotFound
+from ledger.errors import IdempotencyConflict, InsufficientFunds, NotFound
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
 from registry import Registry, StateReport, Station
@@ -299,3 +299,14 @@ def test_a_period_closes_whole_or_not_at_all(world: World, monkeypatch: pytest.M
     points = crashes.every_point(attempt, world.check)
     assert points >= 2
     assert all(world.sp.ledger.get_period(p).status == "closed" for p in world.periods)
+
+
+def test_a_period_the_ledger_refuses_leaves_no_binding(world: World) -> None:
+    with pytest.raises(InsufficientFunds):
+        world.sp.accounts.open_period("too-dear", {"B": 1_000_000}, cav_id="C")
+    assert world.sp.registry.periods.cav("too-dear") is None
+    world.open("fine")
+    with pytest.raises(IdempotencyConflict):  # the same period with other tolls
+        world.sp.accounts.open_period("fine", {"B": TOLL + 1}, cav_id="C")
+    assert world.opened() == ["fine"]
+    world.check()
