@@ -3,8 +3,9 @@ assessment of the human drivers in the ledger.
 
 Every tick restores the lane-changing process from its stored snapshot and stores the new
 one, so any SP process, or one restarted mid-maneuver, continues the same maneuver. A tick
-is stored before it is assessed and assessed from its stored record, so a crash in
-between is completed from the same values (by a replay of t_k, or the next tick).
+and its assessment are one unit of work (``registry``'s save carries the ledger's part):
+they commit together or not at all, so a tick stored is assessed, and a replay of t_k
+returns what is stored.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 from app.agreed_clock import AgreedClock, wall_start
 from app.errors import Conflict, Forbidden
@@ -26,7 +27,7 @@ from app.sp.learning import Learning
 from app.sp.measure import Measurement, Measurer
 from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
-from app.sp.reform import infos_of, reform
+from app.sp.reform import Change, infos_of, reform
 from app.sp.trips import Carried, by_period, periods_of
 from ledger.errors import (
     AlreadyExists,
@@ -41,13 +42,13 @@ from planner.measurement import tick_index
 from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
 from planner.vehicles import VehicleKind
-from registry import Around, ManeuverRecord, Registry, StateReport, StoredTick
+from registry import Around, ManeuverRecord, Part, Registry, StateReport, StoredTick
 from wire.clock import ClockMode
 
 log = logging.getLogger("app")
 
-MAX_REMEMBERED = 100_000
-"""Maneuvers whose last assessed tick a process remembers, at most."""
+MAX_HELD = 100_000
+"""Wall maneuvers a process holds as it stored them last, at most."""
 MAX_TICK_ATTEMPTS = 3
 """How often a tick is decided again after another SP process stored the same maneuver's
 tick first (each attempt replays what that process stored)."""
@@ -117,9 +118,6 @@ class Maneuvers:
             "lane-change and tick requests",
         )
         self.listeners: list[Listener] = list(runtime.listeners)
-        self._assessed: dict[str, int] = {}
-        """The last tick of each maneuver this process assessed (or found nothing to
-        assess in): the next tick need not ask the ledger whether a crash lost it."""
         self.heard, self.listened = runtime.heard, runtime.listened
         self.agreed = runtime.agreed or AgreedClock(clock)
         self._held: dict[str, ManeuverRecord] = {}
@@ -145,21 +143,7 @@ class Maneuvers:
         its own trip (``driver_trips``; ``app.sp.trips``)."""
         if driver_trips and period_id is not None:
             raise InvalidInput("drivers are assessed in one period or each in its own trip")
-        self.requests.check(cav_id)
-        cav = self.registry.vehicles.get(cav_id)
-        if cav.station_type != "CAV":
-            raise Forbidden("only a CAV can request a cooperative lane change")
-        active = self.registry.maneuvers.active_count(cav_id)
-        if active >= self.settings.max_active_maneuvers_per_cav:
-            raise Conflict(
-                f"{cav_id!r} has {active} maneuver(s) under way "
-                f"(at most {self.settings.max_active_maneuvers_per_cav})"
-            )
-        obstacle = self.registry.vehicles.get(obstacle_id)
-        if obstacle.station_type != "obstacle":
-            raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
-        if self.registry.maneuvers.find(maneuver_id) is not None:
-            raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+        self._check_request(cav_id, maneuver_id, obstacle_id)
         period = None if period_id is None else self.admission.open_period(period_id, cav_id)
         _, config = self.parameters.current()
         setup = self.parameters.setup(config)
@@ -188,9 +172,16 @@ class Maneuvers:
         )
         self._carry_over(process, period_id, continue_from_period, trips)
         created = self.registry.maneuvers.create(
-            maneuver_id, cav_id, obstacle_id, period_id, participants, snapshot(process), config,
-            mode.value, trips,
-        )  # fmt: skip
+            maneuver_id,
+            cav_id,
+            obstacle_id,
+            period_id,
+            participants,
+            snapshot(process),
+            config,
+            mode.value,
+            trips,
+        )
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
             try:
                 self.tick_on_clock(maneuver_id, start_s, time.perf_counter())
@@ -200,6 +191,25 @@ class Maneuvers:
             return self.registry.maneuvers.get(maneuver_id)
         return created
 
+    def _check_request(self, cav_id: str, maneuver_id: str, obstacle_id: str) -> None:
+        """That a CAV asks, within its rate and its number of maneuvers under way, behind
+        a slow vehicle, for a maneuver id not taken."""
+        self.requests.check(cav_id)
+        cav = self.registry.vehicles.get(cav_id)
+        if cav.station_type != "CAV":
+            raise Forbidden("only a CAV can request a cooperative lane change")
+        active = self.registry.maneuvers.active_count(cav_id)
+        if active >= self.settings.max_active_maneuvers_per_cav:
+            raise Conflict(
+                f"{cav_id!r} has {active} maneuver(s) under way "
+                f"(at most {self.settings.max_active_maneuvers_per_cav})"
+            )
+        obstacle = self.registry.vehicles.get(obstacle_id)
+        if obstacle.station_type != "obstacle":
+            raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
+        if self.registry.maneuvers.find(maneuver_id) is not None:
+            raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+
     def _fail_request(self, created: ManeuverRecord, exc: Exception) -> None:
         """A wall maneuver whose t_0 tick failed in its request ends at once: its CAV is
         told the request failed, and nobody may be advised or charged by it later."""
@@ -208,8 +218,11 @@ class Maneuvers:
             if current.next_k == 0:  # (ticked meanwhile by a clock: it runs)
                 self.end(current, f"the request failed at t_0: {type(exc).__name__}")
         except Exception:  # noqa: BLE001 - the request's own error is the one to report
-            log.warning("ending maneuver %s after its failed request failed too",
-                        created.maneuver_id, exc_info=True)  # fmt: skip
+            log.warning(
+                "ending maneuver %s after its failed request failed too",
+                created.maneuver_id,
+                exc_info=True,
+            )
 
     def _carry_over(
         self,
@@ -288,8 +301,11 @@ class Maneuvers:
             lost = self._lost(maneuver, time_s, read.latest)
             try:
                 if lost:
-                    self.end(maneuver, f"lost: no report from {', '.join(lost)} "
-                             f"for over {self._lost_after_s(maneuver):g} s")  # fmt: skip
+                    self.end(
+                        maneuver,
+                        f"lost: no report from {', '.join(lost)} "
+                        f"for over {self._lost_after_s(maneuver):g} s",
+                    )
                     return Lost(lost)
                 return self._advance(maneuver, time_s, started, wait=False, read=read)
             except ConflictingUpdate:
@@ -324,9 +340,14 @@ class Maneuvers:
         setup = self.parameters.setup(maneuver.config)
         window = self.measurer.window_s(setup.sampling_period_s)
         return self.registry.reports.around(
-            maneuver.cav_id, maneuver.obstacle_id, setup.sensor_rear_m, setup.sensor_front_m,
-            maneuver.participants, time_s - window, time_s + window,
-        )  # fmt: skip
+            maneuver.cav_id,
+            maneuver.obstacle_id,
+            setup.sensor_rear_m,
+            setup.sensor_front_m,
+            maneuver.participants,
+            time_s - window,
+            time_s + window,
+        )
 
     def _lost(
         self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
@@ -343,8 +364,8 @@ class Maneuvers:
         return [v for v in maneuver.participants if last_s(v) < oldest]
 
     def _replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
-        """The stored tick at ``time_s`` when it exists (completing its assessment); None
-        when ``time_s`` is the next tick to decide."""
+        """The stored tick at ``time_s`` when it exists (assessed with it); None when
+        ``time_s`` is the next tick to decide."""
         setup = self.parameters.setup(maneuver.config)
         start = float(maneuver.snapshot["start_s"])
         k = tick_index(start, setup.sampling_period_s, time_s)
@@ -354,10 +375,7 @@ class Maneuvers:
             stored = self.registry.maneuvers.tick(maneuver.maneuver_id, k)
             if stored is None:
                 raise Conflict(f"tick {k} is not recorded")
-            self._catch_up(maneuver, k, stored)  # completes one a crash cut short
             return TickRecord.from_dict(stored.record)
-        if maneuver.next_k > 0:  # first, the previous tick's assessment, if a crash lost it
-            self._catch_up(maneuver, maneuver.next_k - 1)
         if k > maneuver.next_k:
             raise Conflict(f"the next tick is k = {maneuver.next_k}, not {k}")
         if maneuver.phase in (Phase.COMPLETED, Phase.FAILED):
@@ -380,9 +398,15 @@ class Maneuvers:
             i.vehicle_id for i in change.joined if i.kind is VehicleKind.HDV and i.measured
         ]
         measured = self.measurer.measure(
-            change.participants, humans, time_s, setup.sampling_period_s,
-            setup.params.planner.limits, wait=wait, read=read, heard=self.heard,
-        )  # fmt: skip
+            change.participants,
+            humans,
+            time_s,
+            setup.sampling_period_s,
+            setup.params.planner.limits,
+            wait=wait,
+            read=read,
+            heard=self.heard,
+        )
         states = measured.states
         infos = None
         if vehicles_of(maneuver.snapshot) is None:  # a maneuver stored before they were kept
@@ -401,26 +425,46 @@ class Maneuvers:
         )
         if measured.notes or change.notes:
             record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
-        stored = StoredTick(
-            maneuver.maneuver_id, record.k, time_s, record.phase.value, record.lateral_go,
-            json_text(record),
-        )  # fmt: skip
-        state = snapshot(process)
-        saved = self.registry.maneuvers.save_tick(
-            maneuver, state, stored, change.participants,
-            change.trips if maneuver.trips is not None else None, snapshot_json=json_text(state),
-        )  # fmt: skip
+        saved = self._save(maneuver, process, record, time_s, change)
         if saved.clock == ClockMode.WALL.value and not record.phase.ended:
-            if len(self._held) >= MAX_REMEMBERED:
+            if len(self._held) >= MAX_HELD:
                 self._held.clear()  # only a shortcut: the next tick reads the maneuver
             self._held[saved.maneuver_id] = saved
         self.verdicts.add(measured.verdicts)
-        self._assess(saved, record)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
         if record.phase.ended:
             self.learning.learn_safely(saved)
         return record
+
+    def _save(
+        self,
+        maneuver: ManeuverRecord,
+        process: LaneChangeProcess,
+        record: TickRecord,
+        time_s: float,
+        change: Change,
+    ) -> ManeuverRecord:
+        """The tick stored with the process's new snapshot, and assessed with it: one unit
+        of work (the save carries the ledger's part, ``_assessment``)."""
+        stored = StoredTick(
+            maneuver.maneuver_id,
+            record.k,
+            time_s,
+            record.phase.value,
+            record.lateral_go,
+            json_text(record),
+        )
+        state = snapshot(process)
+        return self.registry.maneuvers.save_tick(
+            maneuver,
+            state,
+            stored,
+            change.participants,
+            change.trips if maneuver.trips is not None else None,
+            snapshot_json=json_text(state),
+            carrying=lambda as_saved: self._assessment(as_saved, record),
+        )
 
     def _measure(
         self, participants: Sequence[str], time_s: float, setup: ManeuverSetup
@@ -428,9 +472,13 @@ class Maneuvers:
         """The participants' states at t_0 (their speeds fix the desired speeds not
         registered)."""
         return self.measurer.measure(
-            participants, [], time_s, setup.sampling_period_s, setup.params.planner.limits,
+            participants,
+            [],
+            time_s,
+            setup.sampling_period_s,
+            setup.params.planner.limits,
             wait=False,
-        )  # fmt: skip
+        )
 
     # -- ending early ----------------------------------------------------------------------
 
@@ -455,46 +503,15 @@ class Maneuvers:
         return self.end(maneuver, "aborted by the operator")
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
-        """End the maneuver early: its last tick assessed first (its period goes on: the
-        trip's other maneuvers use it)."""
-        self.catch_up(maneuver)
+        """End the maneuver early (its period goes on: the trip's other maneuvers use
+        it)."""
         ended = self.registry.maneuvers.end(maneuver, reason)
         for listener in self.listeners:
             listener.ended(ended, reason)
         self.learning.learn_safely(ended)
         return ended
 
-    def catch_up(self, maneuver: ManeuverRecord) -> None:
-        """Assess the maneuver's last stored tick if a crash left it unassessed."""
-        if maneuver.next_k > 0:
-            self._catch_up(maneuver, maneuver.next_k - 1)
-
     # -- the ledger ----------------------------------------------------------------------
-
-    def _catch_up(self, maneuver: ManeuverRecord, k: int, stored: StoredTick | None = None) -> None:
-        """Assess stored tick k if a crash stopped the SP between storing and assessing
-        it: when a period the tick's measured drivers are assessed in lacks it."""
-        if maneuver.period_id is None and maneuver.trips is None:
-            return
-        if self._assessed.get(maneuver.maneuver_id, -1) >= k or not self.humans(maneuver):
-            return
-        stored = stored or self.registry.maneuvers.tick(maneuver.maneuver_id, k)
-        if stored is None:
-            return
-        record = TickRecord.from_dict(stored.record)
-        measured = list(record.assessment.agents) if record.assessment else []
-        periods = sorted(set(periods_of(maneuver, measured).values()))
-        if any(self._lacks(maneuver, period, k) for period in periods):
-            self._assess(maneuver, record)
-
-    def _lacks(self, maneuver: ManeuverRecord, period_id: str, k: int) -> bool:
-        """Whether the open period, before its deadline, has not recorded the maneuver's
-        tick k (one past its deadline takes no charge: nothing to catch up)."""
-        period = self.ledger.get_period(period_id)
-        if not period.is_open or period.expires_at_us <= int(self.clock() * 1_000_000):
-            return False
-        last = self.ledger.last_tick(period_id, maneuver.maneuver_id)
-        return last is None or last < k
 
     def humans(self, maneuver: ManeuverRecord) -> list[str]:
         """The maneuver's human drivers."""
@@ -506,16 +523,15 @@ class Maneuvers:
             kinds = {v: r.station_type for v, r in vehicles.items()}
         return [v for v in maneuver.participants if kinds.get(v) == VehicleKind.HDV.value]
 
-    def _assess(self, maneuver: ManeuverRecord, record: TickRecord) -> None:
-        """Append the tick's assessment of every human driver to the period it is
-        assessed in (idempotent); the record is the stored one (or its equal), so a replay
-        charges nothing twice."""
+    def _assessment(self, maneuver: ManeuverRecord, record: TickRecord) -> Part[Any] | None:
+        """The tick's assessment of every human driver in the period it is assessed in, as
+        the part of the ledger the tick's save carries (None: nothing to assess); the
+        record is the one saved, so the two commit together (a period settled meanwhile
+        takes none)."""
         if record.assessment is None:
-            return
+            return None
         humans = self.humans(maneuver)
         periods = periods_of(maneuver, humans)
-        if not periods:
-            return self._done(maneuver.maneuver_id, record.k)
         agents = record.assessment.agents
         rows = [
             AssessmentRow(
@@ -530,14 +546,11 @@ class Maneuvers:
             if v in agents  # the human drivers measured at this tick (S(t_k))
         ]
         groups = by_period(rows, periods)
-        if groups:  # one write for every period (a period settled meanwhile takes none)
-            self.ledger.record_ticks(
-                record.k, record.assessment.global_cost, dict(sorted(groups.items())),
-                maneuver_id=maneuver.maneuver_id,
-            )  # fmt: skip
-        self._done(maneuver.maneuver_id, record.k)
-
-    def _done(self, maneuver_id: str, k: int) -> None:
-        if len(self._assessed) >= MAX_REMEMBERED:
-            self._assessed.clear()  # only a shortcut: the ledger is asked again
-        self._assessed[maneuver_id] = max(k, self._assessed.get(maneuver_id, -1))
+        if not groups:
+            return None
+        return self.ledger.assessing(
+            record.k,
+            record.assessment.global_cost,
+            dict(sorted(groups.items())),
+            maneuver_id=maneuver.maneuver_id,
+        )

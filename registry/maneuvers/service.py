@@ -11,16 +11,17 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
-from db import direct, transactions
+from db import transactions
 from db.engine import is_sqlite
 from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
 from db.ids import check_id
+from db.unit import Part
+from registry.maneuvers import statement
 from registry.maneuvers.models import (
     ManeuverRow,
     ManeuverTickRow,
     ParticipantRow,
     PeriodCavRow,
-    PeriodFleetRow,
 )
 from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
 
@@ -73,27 +74,6 @@ def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
 
 
-PG_SAVE_TICK = f"""
-WITH moved AS (
-    UPDATE {ManeuverRow.__tablename__}
-    SET phase = %(phase)s, next_k = %(next_k)s, version = %(version)s + 1,
-        snapshot_json = %(snapshot)s, updated_at_us = %(now)s,
-        participants_json = coalesce(%(participants)s, participants_json),
-        trips_json = CASE WHEN %(set_trips)s THEN %(trips)s ELSE trips_json END
-    WHERE maneuver_id = %(id)s AND version = %(version)s
-    RETURNING maneuver_id
-)
-INSERT INTO {ManeuverTickRow.__tablename__}
-    (maneuver_id, k, time_s, phase, lateral_go, record_json, created_at_us)
-SELECT maneuver_id, %(k)s, %(time_s)s, %(tick_phase)s, %(lateral_go)s, %(record)s, %(now)s
-FROM moved
-RETURNING k
-"""
-"""``ManeuverStore.save_tick`` on PostgreSQL in one statement when nobody joined S(t):
-the version-checked update of the maneuver and its tick's row, or neither (no row
-back: another writer moved the version on)."""
-
-
 class ManeuverStore:
     def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
         self.engine = engine
@@ -118,10 +98,19 @@ class ManeuverStore:
         (instead of ``period_id``)."""
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
-            maneuver_id, cav_id, obstacle_id, period_id, list(participants),
-            snapshot["phase"], int(snapshot["k"]), 0, snapshot, config, clock=clock,
+            maneuver_id,
+            cav_id,
+            obstacle_id,
+            period_id,
+            list(participants),
+            snapshot["phase"],
+            int(snapshot["k"]),
+            0,
+            snapshot,
+            config,
+            clock=clock,
             trips=None if trips is None else dict(trips),
-        )  # fmt: skip
+        )
 
         def write(conn: Connection) -> ManeuverRecord:
             if conn.execute(
@@ -189,84 +178,116 @@ class ManeuverStore:
         participants: Sequence[str] | None = None,
         trips: dict[str, str] | None = None,
         snapshot_json: str | None = None,
+        carrying: Callable[[ManeuverRecord], Part[Any] | None] | None = None,
     ) -> ManeuverRecord:
         """Append the tick and store the new snapshot (and the participants, when S(t)
         changed, and the trips of drivers who joined), if nobody else ticked in between
         (``ConflictingUpdate`` otherwise: reload and decide again). ``snapshot_json``:
-        the snapshot's JSON text, when the caller encoded it already."""
+        the snapshot's JSON text, when the caller encoded it already. ``carrying``: the
+        part of another store the tick takes (``db.unit``: the ledger's assessment of it),
+        made from the maneuver as saved; it commits with the tick or not at all."""
         text = snapshot_json if snapshot_json is not None else _dumps(snapshot)
         members = list(maneuver.participants if participants is None else participants)
         held = maneuver.trips
-        if held is not None and trips:
-            trips = {**held, **trips}
-        else:
-            trips = held
-
         saved = replace(
-            maneuver, participants=members, trips=trips, phase=snapshot["phase"],
-            next_k=int(snapshot["k"]), version=maneuver.version + 1, snapshot=snapshot,
-        )  # fmt: skip
+            maneuver,
+            participants=members,
+            trips={**held, **trips} if held is not None and trips else held,
+            phase=snapshot["phase"],
+            next_k=int(snapshot["k"]),
+            version=maneuver.version + 1,
+            snapshot=snapshot,
+        )
         joined = sorted(set(members) - set(maneuver.participants))
-        if not joined and not is_sqlite(self.engine):  # one statement, one round trip
-            return self._save_tick_at_once(maneuver, saved, tick, text)
+        part = None if carrying is None else carrying(saved)
+        at_once = part is None or part.call is not None
+        if at_once and not joined and not is_sqlite(self.engine):  # one statement
+            return self._save_tick_at_once(maneuver, saved, tick, text, part)
+        return transactions.write(
+            self.engine,
+            lambda conn: self._save_tick_in(conn, maneuver, saved, tick, text, part),
+            refused=ConflictingUpdate,
+        )
 
-        def write(conn: Connection) -> ManeuverRecord:
-            now = self._now_us()
-            values: dict[str, Any] = {
-                "phase": snapshot["phase"],
-                "next_k": int(snapshot["k"]),
-                "version": maneuver.version + 1,
-                "snapshot_json": text,
-                "updated_at_us": now,
-            }
-            if members != maneuver.participants:
-                values["participants_json"] = _dumps(members)
-            if trips != held:
-                values["trips_json"] = _dumps(trips)
-            done = conn.execute(
-                update(ManeuverRow)
-                .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
-                .where(ManeuverRow.version == maneuver.version)
-                .values(**values)
+    def _save_tick_in(
+        self,
+        conn: Connection,
+        maneuver: ManeuverRecord,
+        saved: ManeuverRecord,
+        tick: StoredTick,
+        snapshot: str,
+        part: Part[Any] | None,
+    ) -> ManeuverRecord:
+        """``save_tick`` in the transaction of ``conn``: the maneuver, the rows of who
+        joined S(t), the tick's row, then the part it carries."""
+        now = self._now_us()
+        values: dict[str, Any] = {
+            "phase": saved.phase,
+            "next_k": saved.next_k,
+            "version": saved.version,
+            "snapshot_json": snapshot,
+            "updated_at_us": now,
+        }
+        if saved.participants != maneuver.participants:
+            values["participants_json"] = _dumps(saved.participants)
+        if saved.trips != maneuver.trips:
+            values["trips_json"] = _dumps(saved.trips)
+        done = conn.execute(
+            update(ManeuverRow)
+            .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
+            .where(ManeuverRow.version == maneuver.version)
+            .values(**values)
+        )
+        if done.rowcount == 0:
+            raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
+        joined = sorted(set(saved.participants) - set(maneuver.participants))
+        if joined:
+            self._join(conn, maneuver.maneuver_id, joined, saved.trips or {})
+        conn.execute(
+            insert(ManeuverTickRow).values(
+                maneuver_id=tick.maneuver_id,
+                k=tick.k,
+                time_s=tick.time_s,
+                phase=tick.phase,
+                lateral_go=tick.lateral_go,
+                record_json=tick.record_json,
+                created_at_us=now,
             )
-            if done.rowcount == 0:
-                raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
-            if joined:
-                self._join(conn, maneuver.maneuver_id, joined, trips or {})
-            conn.execute(
-                insert(ManeuverTickRow).values(
-                    maneuver_id=tick.maneuver_id,
-                    k=tick.k,
-                    time_s=tick.time_s,
-                    phase=tick.phase,
-                    lateral_go=tick.lateral_go,
-                    record_json=tick.record_json,
-                    created_at_us=now,
-                )
-            )
-            return replace(saved, updated_at_us=now)
-
-        return transactions.write(self.engine, write, refused=ConflictingUpdate)
+        )
+        if part is not None:
+            part.run(conn)
+        return replace(saved, updated_at_us=now)
 
     def _save_tick_at_once(
-        self, maneuver: ManeuverRecord, saved: ManeuverRecord, tick: StoredTick, snapshot: str
+        self,
+        maneuver: ManeuverRecord,
+        saved: ManeuverRecord,
+        tick: StoredTick,
+        snapshot: str,
+        part: Part[Any] | None,
     ) -> ManeuverRecord:
-        """``save_tick`` as ``PG_SAVE_TICK`` (PostgreSQL, nobody joined S(t))."""
+        """``save_tick`` in one statement (PostgreSQL, nobody joined S(t)), carrying the
+        part's call (``registry.maneuvers.statement``)."""
         now = self._now_us()
         params = {
-            "id": maneuver.maneuver_id, "version": maneuver.version,
-            "phase": saved.phase, "next_k": saved.next_k,
-            "snapshot": snapshot, "now": now,
+            "id": maneuver.maneuver_id,
+            "version": maneuver.version,
+            "phase": saved.phase,
+            "next_k": saved.next_k,
+            "snapshot": snapshot,
+            "now": now,
             "participants": (
-                _dumps(saved.participants) if saved.participants != maneuver.participants
-                else None
+                _dumps(saved.participants) if saved.participants != maneuver.participants else None
             ),
             "set_trips": saved.trips != maneuver.trips,
             "trips": None if saved.trips is None else _dumps(saved.trips),
-            "k": tick.k, "time_s": tick.time_s, "tick_phase": tick.phase,
-            "lateral_go": tick.lateral_go, "record": tick.record_json,
-        }  # fmt: skip
-        if not direct.write(self.engine, PG_SAVE_TICK, params, refused=ConflictingUpdate):
+            "k": tick.k,
+            "time_s": tick.time_s,
+            "tick_phase": tick.phase,
+            "lateral_go": tick.lateral_go,
+            "record": tick.record_json,
+        }
+        if not statement.save_tick(self.engine, params, None if part is None else part.call):
             raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
         return replace(saved, updated_at_us=now)
 
@@ -283,9 +304,11 @@ class ManeuverStore:
         if fresh:
             conn.execute(
                 insert(ParticipantRow),
-                [{"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": trips.get(v)}
-                 for v in fresh],
-            )  # fmt: skip
+                [
+                    {"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": trips.get(v)}
+                    for v in fresh
+                ],
+            )
         for v in joined:
             if v in known and v in trips:
                 conn.execute(
@@ -316,9 +339,12 @@ class ManeuverStore:
             if done.rowcount == 0:
                 raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
             return replace(
-                maneuver, phase="failed", version=maneuver.version + 1, snapshot=snapshot,
+                maneuver,
+                phase="failed",
+                version=maneuver.version + 1,
+                snapshot=snapshot,
                 ended_reason=reason[:200],
-            )  # fmt: skip
+            )
 
         return transactions.write(self.engine, write, refused=ConflictingUpdate)
 
@@ -341,8 +367,11 @@ class ManeuverStore:
 
         def read(conn: Connection) -> dict[str, str]:
             rows = conn.execute(
-                select(ParticipantRow.vehicle_id, ManeuverRow.maneuver_id,
-                       ManeuverRow.participants_json)
+                select(
+                    ParticipantRow.vehicle_id,
+                    ManeuverRow.maneuver_id,
+                    ManeuverRow.participants_json,
+                )
                 .join(ManeuverRow, ManeuverRow.maneuver_id == ParticipantRow.maneuver_id)
                 .where(
                     ParticipantRow.vehicle_id.in_(vehicle_ids),
@@ -350,7 +379,7 @@ class ManeuverStore:
                     ManeuverRow.phase.not_in(ENDED_PHASES),
                 )
                 .order_by(ManeuverRow.maneuver_id)
-            )  # fmt: skip
+            )
             found: dict[str, str] = {}
             for vehicle_id, other, members in rows:
                 if vehicle_id in json.loads(members):  # a member now, not one who left
@@ -428,80 +457,6 @@ class ManeuverStore:
             return [_record(row) for row in rows]
 
         return transactions.read(self.engine, read)
-
-    def bind_period(self, period_id: str, cav_id: str) -> None:
-        """The period is opened for this CAV (the same binding again is no change)."""
-
-        def write(conn: Connection) -> None:
-            bound = conn.execute(
-                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
-            ).scalar()
-            if bound is None:
-                conn.execute(
-                    insert(PeriodCavRow).values(
-                        period_id=period_id, cav_id=cav_id, created_at_us=self._now_us()
-                    )
-                )
-            elif bound != cav_id:
-                raise AlreadyExists(f"period {period_id!r} is opened for CAV {bound!r}")
-
-        transactions.write(self.engine, write, refused=AlreadyExists)
-
-    def admit_fleets(self, period_id: str, fleets: Sequence[str]) -> None:
-        """The trip admits the maneuvers of these fleets' CAVs only (the same fleets again
-        is no change; other ones are a conflict)."""
-
-        def write(conn: Connection) -> None:
-            stored = set(
-                conn.execute(
-                    select(PeriodFleetRow.fleet).where(PeriodFleetRow.period_id == period_id)
-                ).scalars()
-            )
-            if stored and stored != set(fleets):
-                raise AlreadyExists(f"period {period_id!r} admits fleets {sorted(stored)}")
-            if not stored:
-                rows = [{"period_id": period_id, "fleet": f} for f in sorted(set(fleets))]
-                conn.execute(insert(PeriodFleetRow), rows)
-
-        transactions.write(self.engine, write, refused=AlreadyExists)
-
-    def period_fleets(self, period_ids: Sequence[str]) -> dict[str, frozenset[str]]:
-        """The fleets each listed trip admits (trips that admit every fleet left out)."""
-
-        def read(conn: Connection) -> dict[str, frozenset[str]]:
-            rows = conn.execute(
-                select(PeriodFleetRow.period_id, PeriodFleetRow.fleet).where(
-                    PeriodFleetRow.period_id.in_(period_ids)
-                )
-            )
-            found: dict[str, set[str]] = {}
-            for period_id, fleet in rows:
-                found.setdefault(period_id, set()).add(fleet)
-            return {p: frozenset(f) for p, f in found.items()}
-
-        return transactions.read(self.engine, read) if period_ids else {}
-
-    def period_cav(self, period_id: str) -> str | None:
-        def read(conn: Connection) -> str | None:
-            found = conn.execute(
-                select(PeriodCavRow.cav_id).where(PeriodCavRow.period_id == period_id)
-            ).scalar()
-            return None if found is None else str(found)
-
-        return transactions.read(self.engine, read)
-
-    def period_cavs(self, period_ids: Sequence[str]) -> dict[str, str]:
-        """The CAV each listed period is opened for (periods opened for none left out)."""
-
-        def read(conn: Connection) -> dict[str, str]:
-            rows = conn.execute(
-                select(PeriodCavRow.period_id, PeriodCavRow.cav_id).where(
-                    PeriodCavRow.period_id.in_(period_ids)
-                )
-            )
-            return {period_id: cav_id for period_id, cav_id in rows}
-
-        return transactions.read(self.engine, read) if period_ids else {}
 
     def ticks(self, maneuver_id: str, after_k: int = -1, limit: int = 100) -> list[StoredTick]:
         """The maneuver's ticks after ``after_k``, in order, at most ``limit``."""
