@@ -21,7 +21,6 @@ import math
 from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
@@ -42,6 +41,7 @@ from planner.problems import (
     speed_change_needed,
 )
 from planner.record import Blocker
+from planner.traffic_params import PlannerMode, TrafficParams
 from planner.vehicles import (
     FloatArray,
     LongitudinalTrajectory,
@@ -57,39 +57,6 @@ TIE_RTOL = 1e-9
 # active ends exactly at d(v); solvers deliver it to their feasibility tolerance (IPOPT
 # relaxes bounds by 1e-8), so without it the verdict on an exact tie would be rounding.
 SAFE_GAP_TOL_M = 1e-6
-
-
-class PlannerMode(StrEnum):
-    """Which planner decides the merges (``docs/planner.md``)."""
-
-    PAPER = "paper"
-    """The paper's: C's OCP (eq. 13) to v_d within t_0 + T, then the pairs (eqs. 14-16)."""
-    TRAFFIC = "traffic"
-    """For a road in traffic: C lines up with a gap of S(t) (slowing down for one behind
-    it if need be), the pair opens it only when it is too small, on a receding horizon."""
-
-
-@dataclass(frozen=True)
-class TrafficParams:
-    """The traffic mode's values (``PlannerMode.TRAFFIC``); the paper gives none."""
-
-    horizon_max_s: float = 6.0
-    """The longest horizon from t_k over which C lines up with a gap."""
-    horizons: int = 6
-    """Horizons tried per pair: horizon_max_s / horizons, 2 horizon_max_s / horizons, ..."""
-    deadline_s: float = 60.0
-    """A maneuver fails when C has not started its lateral move this long after t_0 (T of
-    eq. 13c bounds each horizon's plan instead)."""
-    cooperation_accel_mps2: float = 1.0
-    """How much a gap may be widened by the pair: each of i and i+1 by 0.5 a H^2 over H."""
-    gap_margin_m: float = 2.0
-    """C lines up this far inside eq. 20's safe distances (to U, i and i+1)."""
-
-    def __post_init__(self) -> None:
-        if not (self.horizon_max_s > 0 and self.horizons >= 1 and self.deadline_s > 0):
-            raise ValueError("the traffic mode needs positive horizons and deadline")
-        if self.cooperation_accel_mps2 < 0 or self.gap_margin_m < 0:
-            raise ValueError("cooperation_accel_mps2 and gap_margin_m must not be negative")
 
 
 @dataclass(frozen=True)

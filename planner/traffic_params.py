@@ -1,0 +1,53 @@
+"""Which planner decides the merges, and the values of its traffic mode (the paper gives
+none): data only, shared by the planner, the scenario files and the bridge."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+
+class PlannerMode(StrEnum):
+    """Which planner decides the merges (``docs/planner.md``)."""
+
+    PAPER = "paper"
+    """The paper's: C's OCP (eq. 13) to v_d within t_0 + T, then the pairs (eqs. 14-16)."""
+    TRAFFIC = "traffic"
+    """For a road in traffic: C lines up with a gap of S(t) (slowing down for one behind
+    it if need be), the pair opens it only when it is too small, on a receding horizon."""
+
+
+@dataclass(frozen=True)
+class TrafficParams:
+    """The traffic mode's values (``PlannerMode.TRAFFIC``); the paper gives none."""
+
+    horizon_max_s: float = 6.0
+    """The longest horizon from t_k over which C lines up with a gap."""
+    horizons: int = 6
+    """Horizons tried per pair: horizon_max_s / horizons, 2 horizon_max_s / horizons, ..."""
+    deadline_s: float = 60.0
+    """A maneuver fails when C has not started its lateral move this long after t_0 (T of
+    eq. 13c bounds each horizon's plan instead)."""
+    cooperation_accel_mps2: float = 1.0
+    """How much a gap may be widened by the pair: each of i and i+1 by 0.5 a H^2 over H."""
+    gap_margin_m: float = 2.0
+    """C lines up this far inside eq. 20's safe distances (to U, i and i+1)."""
+    merge_decel_mps2: float = 0.0
+    """Eq. 20 in the traffic mode: a vehicle of the pair closing on the other side of the
+    gap (i+1 faster than C, or C faster than i) must be able to match its speed braking
+    at most this hard before it reaches the safe distance, so eq. 20's distance to it
+    grows by dv^2 / (2 b). 0: eq. 20 as in the paper."""
+
+    def __post_init__(self) -> None:
+        if not (self.horizon_max_s > 0 and self.horizons >= 1 and self.deadline_s > 0):
+            raise ValueError("the traffic mode needs positive horizons and deadline")
+        if self.cooperation_accel_mps2 < 0 or self.gap_margin_m < 0:
+            raise ValueError("cooperation_accel_mps2 and gap_margin_m must not be negative")
+        if self.merge_decel_mps2 < 0:
+            raise ValueError("merge_decel_mps2 must not be negative")
+
+    def closing_margin_m(self, closing_mps: float) -> float:
+        """What eq. 20's distance grows by for a vehicle closing at ``closing_mps``."""
+        if self.merge_decel_mps2 <= 0 or closing_mps <= 0:
+            return 0.0
+        return closing_mps * closing_mps / (2.0 * self.merge_decel_mps2)
