@@ -143,10 +143,10 @@ class FastFixedHorizonOcp:
             dtype=float,
         )
         constants = self._constants
-        if problem.speed_max_mps is not None:  # the vehicle's own top speed
-            lim = problem.limits_for(lim)
+        if problem.speed_max_mps is not None or problem.speed_min_mps is not None:
+            lim = problem.limits_for(lim)  # the vehicle's own floor and top speed
             constants = constants.copy()
-            constants[3] = lim.speed_max_mps
+            constants[2], constants[3] = lim.speed_min_mps, lim.speed_max_mps
         precheck = exact_feasibility and lim.speed_min_mps <= problem.v0_mps <= lim.speed_max_mps
         code, how, u, cost, iterations = _fixed_horizon_kernel(
             scalars,

@@ -41,7 +41,7 @@ from planner.problems import (
     speed_change_needed,
 )
 from planner.record import Blocker
-from planner.traffic_params import PlannerMode, TrafficParams
+from planner.traffic_params import PlannerMode, TrafficParams, speed_floor_mps
 from planner.vehicles import (
     FloatArray,
     LongitudinalTrajectory,
@@ -354,6 +354,9 @@ class MergePlanner:
             else positions_on_grid(predecessor, start, step, n),
             merge_x_m=merge_x,
             merge_gap_m=merge_gap,
+            speed_min_mps=speed_floor_mps(p.limits.speed_min_mps, vehicle.speed_mps)
+            if p.mode is PlannerMode.TRAFFIC
+            else None,
         )
 
     def keep_lane_chain(

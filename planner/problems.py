@@ -156,9 +156,15 @@ class FixedHorizonProblem:
     """d_C(v_C(t_f)) for the front constraint 11c."""
     speed_max_mps: float | None = None
     """This vehicle's own top speed when below eq. 10's v_max (None: v_max)."""
+    speed_min_mps: float | None = None
+    """This vehicle's own floor when below eq. 10's v_min (None: v_min): the traffic mode's
+    for a vehicle that starts slower than v_min (``traffic_params.speed_floor_mps``)."""
 
     def limits_for(self, limits: VehicleLimits) -> VehicleLimits:
-        """Eq. 10's bounds for this vehicle: v_max lowered to its own top speed."""
+        """Eq. 10's bounds for this vehicle: v_min lowered to its own floor, v_max to its
+        own top speed."""
+        if self.speed_min_mps is not None and self.speed_min_mps < limits.speed_min_mps:
+            limits = replace(limits, speed_min_mps=self.speed_min_mps)
         if self.speed_max_mps is None or self.speed_max_mps >= limits.speed_max_mps:
             return limits
         return replace(limits, speed_max_mps=max(self.speed_max_mps, limits.speed_min_mps))

@@ -60,6 +60,7 @@ from planner.problems import (
     SolveStatus,
 )
 from planner.record import Blocker
+from planner.traffic_params import speed_floor_mps
 from planner.vehicles import LongitudinalTrajectory, Trajectory, VehicleKind, cruise
 
 Grid = tuple[float, float, int]
@@ -242,6 +243,7 @@ class _Aligner:
             merge_x_m=merge_x,
             merge_gap_m=merge_gap,
             speed_max_mps=_top_speed(self.cav),
+            speed_min_mps=speed_floor_mps(p.limits.speed_min_mps, self.cav.speed_mps),
         )
         result = self.planner.vehicle_ocp.solve(problem)
         self.times[OcpKind.MERGING_CAV].append(result.solve_time_s)

@@ -51,3 +51,16 @@ class TrafficParams:
         if self.merge_decel_mps2 <= 0 or closing_mps <= 0:
             return 0.0
         return closing_mps * closing_mps / (2.0 * self.merge_decel_mps2)
+
+
+SPEED_FLOOR_MIN_MPS = 0.01
+"""The least floor (eq. 10 keeps v_min > 0): a vehicle at a standstill must creep."""
+
+
+def speed_floor_mps(speed_min_mps: float, speed_mps: float) -> float:
+    """Eq. 10's v_min as a vehicle can keep it from its speed now: a vehicle slower than
+    v_min (standing in a queue) may stay as slow while it gets going. With v_min itself
+    every plan of a vehicle at a standstill is infeasible (it cannot reach v_min by the
+    first node), and lane keeping's fallback, the hardest braking, holds it at 0 for
+    good."""
+    return max(min(speed_min_mps, speed_mps), SPEED_FLOOR_MIN_MPS)

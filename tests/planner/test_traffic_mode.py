@@ -2,15 +2,17 @@
 the default and the traffic section does not touch it; in the traffic mode C lines up by
 itself with a gap of the fast lane, where the paper's C finds no plan behind U."""
 
+from collections import defaultdict
+
 import pytest
 
 from planner.maneuver import eq20_blocker
 from planner.merging import MergePlanner, PairOption, PlannerMode, PlanVehicle
-from planner.problems import SolveStatus
+from planner.problems import OcpKind, SolveStatus
 from planner.record import Blocker
 from planner.traffic import plan_for_traffic
 from planner.traffic_params import TrafficParams
-from planner.vehicles import VehicleKind, VehicleState
+from planner.vehicles import VehicleKind, VehicleState, cruise
 from sim.scenario import Scenario
 
 CAV, OBSTACLE = VehicleKind.CAV, VehicleKind.OBSTACLE
@@ -120,3 +122,23 @@ def test_the_traffic_modes_eq20_waits_while_the_pair_closes_on_c(traffic: Scenar
         assert eq20_blocker(states(*case), "C", "U", pair, d) is None  # the paper's eq. 20
         assert eq20_blocker(states(*case), "C", "U", pair, d, closing) is blocker
     assert eq20_blocker(states(18.0, 18.0, 18.0), "C", "U", pair, d, closing) is None
+
+
+def test_a_vehicle_standing_still_gets_going_in_the_traffic_mode(
+    paper: Scenario, traffic: Scenario
+) -> None:
+    """A car at a standstill with free road ahead (a driver that has just squeezed into
+    the fast lane at the lane drop): the traffic mode's lane keeping starts it off; with
+    eq. 10's v_min as the floor from the first node every plan was infeasible and the
+    hardest braking held it at 0 (a SUMO run's single lane stood still for 40 s). The
+    paper's problems keep the paper's v_min."""
+    standing = PlanVehicle("h", VehicleKind.HDV, 100.0, 0.0, 30.0)
+    ahead = cruise(0.0, 160.0, 5.0)
+    grid = (0.0, 0.3, 20)
+    refs = MergePlanner(traffic.planner_params()).keep_lane_chain(
+        [standing], grid, defaultdict(list), ahead
+    )
+    _, _, v = refs["h"].nodes()
+    assert v[0] == 0.0 and v[-1] > 10.0
+    problem = MergePlanner(paper.planner_params()).problem(OcpKind.KEEP_LANE, standing, grid, ahead)
+    assert problem.speed_min_mps is None
