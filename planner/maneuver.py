@@ -125,31 +125,21 @@ def eq20_blocker(
     obstacle_id: str,
     pair: PairOption,
     safety_distance: Callable[[float], float],
-    closing_margin: Callable[[float], float] | None = None,
 ) -> Blocker | None:
     """The term of eq. 20 that does not hold at this instant (None: C is longitudinally
-    safe); the virtual vehicles 0 and M+1 are always far enough. ``closing_margin`` (the
-    traffic mode's): what the distance to i or i+1 grows by when the one behind closes
-    at a speed difference (``TrafficParams.closing_margin_m``)."""
-    d, extra = safety_distance, closing_margin or _no_margin
+    safe); the virtual vehicles 0 and M+1 are always far enough."""
+    d = safety_distance
     c, u = states[cav_id], states[obstacle_id]
     d_c = d(c.speed_mps) - SAFE_GAP_TOL_M
     if u.x_m - c.x_m < d_c:
         return Blocker.EQ20_U
-    if pair.front_id is not None:
-        front = states[pair.front_id]
-        if front.x_m - c.x_m < d_c + extra(c.speed_mps - front.speed_mps):
-            return Blocker.EQ20_FRONT
+    if pair.front_id is not None and states[pair.front_id].x_m - c.x_m < d_c:
+        return Blocker.EQ20_FRONT
     if pair.rear_id is not None:
         rear = states[pair.rear_id]
-        closing = extra(rear.speed_mps - c.speed_mps)
-        if c.x_m - rear.x_m < d(rear.speed_mps) + closing - SAFE_GAP_TOL_M:
+        if c.x_m - rear.x_m < d(rear.speed_mps) - SAFE_GAP_TOL_M:
             return Blocker.EQ20_REAR
     return None
-
-
-def _no_margin(closing_mps: float) -> float:
-    return 0.0
 
 
 def longitudinally_safe(
@@ -291,9 +281,7 @@ class LaneChangeProcess:
         # process tries again at t_{k+1} (docs/planner.md)
         blocker = plan.blocker
         if chosen is not None:
-            blocker = eq20_blocker(
-                states, self.cav_id, self.obstacle_id, chosen, d, self._closing_margin()
-            )
+            blocker = eq20_blocker(states, self.cav_id, self.obstacle_id, chosen, d)
         if chosen is not None and blocker is None:
             lateral_go = self._start_lateral(time_s, states, notes, solve_ms)
             blocker = None if lateral_go else Blocker.LATERAL_INFEASIBLE
@@ -398,14 +386,6 @@ class LaneChangeProcess:
                 f"{chance(plan.chosen):.2f} (learned), the cheaper pair's {chance(plain):.2f}"
             )
         return notes
-
-    def _closing_margin(self) -> Callable[[float], float] | None:
-        """Eq. 20's growth with the pair's closing speed (the traffic mode's; the paper's
-        eq. 20 has none)."""
-        planner = self.params.planner
-        if planner.mode is PlannerMode.TRAFFIC:
-            return planner.traffic.closing_margin_m
-        return None
 
     def _deadline_s(self) -> float:
         """T (eq. 13c), or the traffic mode's deadline (its T bounds each horizon)."""

@@ -32,25 +32,12 @@ class TrafficParams:
     """How much a gap may be widened by the pair: each of i and i+1 by 0.5 a H^2 over H."""
     gap_margin_m: float = 2.0
     """C lines up this far inside eq. 20's safe distances (to U, i and i+1)."""
-    merge_decel_mps2: float = 0.0
-    """Eq. 20 in the traffic mode: a vehicle of the pair closing on the other side of the
-    gap (i+1 faster than C, or C faster than i) must be able to match its speed braking
-    at most this hard before it reaches the safe distance, so eq. 20's distance to it
-    grows by dv^2 / (2 b). 0: eq. 20 as in the paper."""
 
     def __post_init__(self) -> None:
         if not (self.horizon_max_s > 0 and self.horizons >= 1 and self.deadline_s > 0):
             raise ValueError("the traffic mode needs positive horizons and deadline")
         if self.cooperation_accel_mps2 < 0 or self.gap_margin_m < 0:
             raise ValueError("cooperation_accel_mps2 and gap_margin_m must not be negative")
-        if self.merge_decel_mps2 < 0:
-            raise ValueError("merge_decel_mps2 must not be negative")
-
-    def closing_margin_m(self, closing_mps: float) -> float:
-        """What eq. 20's distance grows by for a vehicle closing at ``closing_mps``."""
-        if self.merge_decel_mps2 <= 0 or closing_mps <= 0:
-            return 0.0
-        return closing_mps * closing_mps / (2.0 * self.merge_decel_mps2)
 
 
 SPEED_FLOOR_MIN_MPS = 0.01

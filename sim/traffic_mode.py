@@ -23,9 +23,6 @@ class Traffic(BaseModel):
     """How much the pair may widen a gap: each end by 0.5 a H^2 over a horizon H."""
     gap_margin_m: float = Field(default=2.0, ge=0, le=20.0)
     """C lines up this far inside eq. 20's safe distances (to U, i and i+1)."""
-    merge_decel_mps2: float = Field(default=0.0, ge=0, le=10.0)
-    """Eq. 20's distance to i or i+1 grows by dv^2 / (2 b) when the one behind is faster
-    (0: eq. 20 as in the paper)."""
     speed_min_mps: float = Field(default=1.0, gt=0)
     """v_min of eq. 10 in the traffic mode: a queue moves slower than the paper's 15 m/s."""
 
@@ -36,5 +33,4 @@ class Traffic(BaseModel):
             self.deadline_s,
             self.cooperation_accel_mps2,
             self.gap_margin_m,
-            self.merge_decel_mps2,
         )

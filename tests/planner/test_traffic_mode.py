@@ -6,13 +6,11 @@ from collections import defaultdict
 
 import pytest
 
-from planner.maneuver import eq20_blocker
-from planner.merging import MergePlanner, PairOption, PlannerMode, PlanVehicle
-from planner.problems import OcpKind, SolveStatus
+from planner.merging import MergePlanner, PlannerMode, PlanVehicle
+from planner.problems import OcpKind
 from planner.record import Blocker
 from planner.traffic import plan_for_traffic
-from planner.traffic_params import TrafficParams
-from planner.vehicles import VehicleKind, VehicleState, cruise
+from planner.vehicles import VehicleKind, cruise
 from sim.scenario import Scenario
 
 CAV, OBSTACLE = VehicleKind.CAV, VehicleKind.OBSTACLE
@@ -91,37 +89,6 @@ def test_the_paper_mode_finds_no_plan_behind_u_where_the_traffic_mode_does(
     assert paper_plan.chosen is None and paper_plan.blocker is Blocker.U_BLOCKS_SPEED
     plan = plan_for_traffic(MergePlanner(traffic.planner_params()), 0.0, cav, obstacle, lane)
     assert plan.chosen is not None and plan.chosen.cav is not None
-
-
-def test_the_traffic_modes_eq20_waits_while_the_pair_closes_on_c(traffic: Scenario) -> None:
-    """Eq. 20's distances hold with a metre to spare on both sides, but i+1 comes 6 m/s
-    faster than C (or C 6 m/s faster than i): with ``merge_decel_mps2`` = 2 the one behind
-    would brake harder than 2 m/s^2 to match its speed before the safe distance
-    (6^2 / 4 = 9 m more), so the traffic mode's eq. 20 holds C back; with equal speeds,
-    or with the margin off (the paper's eq. 20), it lets C go."""
-
-    d = traffic.planner_params().safety.distance_m
-    pair = PairOption(1, "i", "i+1", SolveStatus.OPTIMAL, 1.0, 0)
-
-    def states(v_c: float, v_front: float, v_rear: float) -> dict[str, VehicleState]:
-        x_c = 100.0
-        return {
-            "C": VehicleState(x_c, 0.0, 0.0, v_c),
-            "U": VehicleState(x_c + 200.0, 0.0, 0.0, v_c),
-            "i": VehicleState(x_c + d(v_c) + 1.0, 4.0, 0.0, v_front),
-            "i+1": VehicleState(x_c - d(v_rear) - 1.0, 4.0, 0.0, v_rear),
-        }
-
-    closing = TrafficParams(merge_decel_mps2=2.0).closing_margin_m
-    assert closing(6.0) == pytest.approx(9.0) and closing(-6.0) == 0.0
-    assert TrafficParams().closing_margin_m(6.0) == 0.0  # off by default
-    for case, blocker in (
-        ((15.0, 15.0, 21.0), Blocker.EQ20_REAR),
-        ((21.0, 15.0, 15.0), Blocker.EQ20_FRONT),
-    ):
-        assert eq20_blocker(states(*case), "C", "U", pair, d) is None  # the paper's eq. 20
-        assert eq20_blocker(states(*case), "C", "U", pair, d, closing) is blocker
-    assert eq20_blocker(states(18.0, 18.0, 18.0), "C", "U", pair, d, closing) is None
 
 
 def test_a_vehicle_standing_still_gets_going_in_the_traffic_mode(
