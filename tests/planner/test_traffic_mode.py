@@ -3,9 +3,11 @@ the default and the traffic section does not touch it; in the traffic mode C lin
 itself with a gap of the fast lane, where the paper's C finds no plan behind U."""
 
 from collections import defaultdict
+from dataclasses import replace
 
 import pytest
 
+from planner.maneuver import LaneChangeProcess
 from planner.merging import MergePlanner, PlannerMode, PlanVehicle
 from planner.problems import OcpKind
 from planner.record import Blocker
@@ -109,3 +111,20 @@ def test_a_vehicle_standing_still_gets_going_in_the_traffic_mode(
     assert v[0] == 0.0 and v[-1] > 10.0
     problem = MergePlanner(paper.planner_params()).problem(OcpKind.KEEP_LANE, standing, grid, ahead)
     assert problem.speed_min_mps is None
+
+
+def test_the_traffic_modes_process_starts_off_a_driver_standing_in_the_fast_lane(
+    traffic: Scenario,
+) -> None:
+    """The paper's road in the traffic mode, its front vehicle of the fast lane (HDV 1,
+    nothing ahead of it) standing still: the reference the process publishes for it at
+    t_0 drives off instead of holding it at 0 m/s (it did before the floor, tick after
+    tick, since the driver's own eq. 19 is infeasible from 0 m/s too and it takes the
+    reference)."""
+    process = LaneChangeProcess(traffic.maneuver_params(), "C", "U", traffic.vehicle_infos())
+    states = {v.id: v.state() for v in traffic.vehicles}
+    states["1"] = replace(states["1"], speed_mps=0.0)
+    record = process.tick(0.0, states)
+    reference = record.references["1"].trajectory()
+    _, _, v = reference.nodes()
+    assert v[0] == 0.0 and v[-1] > 5.0
