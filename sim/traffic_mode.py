@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from planner.merging import TrafficParams
+from planner.traffic_params import TrafficParams
 
 
 class Traffic(BaseModel):

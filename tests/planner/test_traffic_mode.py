@@ -2,13 +2,18 @@
 the default and the traffic section does not touch it; in the traffic mode C lines up by
 itself with a gap of the fast lane, where the paper's C finds no plan behind U."""
 
+from collections import defaultdict
+from dataclasses import replace
+
 import pytest
 
+from planner.maneuver import LaneChangeProcess
 from planner.merging import MergePlanner, PlannerMode
 from planner.options import PlanVehicle
+from planner.problems import OcpKind
 from planner.record import Blocker
 from planner.traffic import plan_for_traffic
-from planner.vehicles import VehicleKind
+from planner.vehicles import VehicleKind, cruise
 from sim.scenario import Scenario
 
 CAV, OBSTACLE = VehicleKind.CAV, VehicleKind.OBSTACLE
@@ -87,3 +92,40 @@ def test_the_paper_mode_finds_no_plan_behind_u_where_the_traffic_mode_does(
     assert paper_plan.chosen is None and paper_plan.blocker is Blocker.U_BLOCKS_SPEED
     plan = plan_for_traffic(MergePlanner(traffic.planner_params()), 0.0, cav, obstacle, lane)
     assert plan.chosen is not None and plan.chosen.cav is not None
+
+
+def test_a_vehicle_standing_still_gets_going_in_the_traffic_mode(
+    paper: Scenario, traffic: Scenario
+) -> None:
+    """A car at a standstill with free road ahead (a driver that has just squeezed into
+    the fast lane at the lane drop): the traffic mode's lane keeping starts it off; with
+    eq. 10's v_min as the floor from the first node every plan was infeasible and the
+    hardest braking held it at 0 (a SUMO run's single lane stood still for 40 s). The
+    paper's problems keep the paper's v_min."""
+    standing = PlanVehicle("h", VehicleKind.HDV, 100.0, 0.0, 30.0)
+    ahead = cruise(0.0, 160.0, 5.0)
+    grid = (0.0, 0.3, 20)
+    refs = MergePlanner(traffic.planner_params()).keep_lane_chain(
+        [standing], grid, defaultdict(list), ahead
+    )
+    _, _, v = refs["h"].nodes()
+    assert v[0] == 0.0 and v[-1] > 10.0
+    problem = MergePlanner(paper.planner_params()).problem(OcpKind.KEEP_LANE, standing, grid, ahead)
+    assert problem.speed_min_mps is None
+
+
+def test_the_traffic_modes_process_starts_off_a_driver_standing_in_the_fast_lane(
+    traffic: Scenario,
+) -> None:
+    """The paper's road in the traffic mode, its front vehicle of the fast lane (HDV 1,
+    nothing ahead of it) standing still: the reference the process publishes for it at
+    t_0 drives off instead of holding it at 0 m/s (it did before the floor, tick after
+    tick, since the driver's own eq. 19 is infeasible from 0 m/s too and it takes the
+    reference)."""
+    process = LaneChangeProcess(traffic.maneuver_params(), "C", "U", traffic.vehicle_infos())
+    states = {v.id: v.state() for v in traffic.vehicles}
+    states["1"] = replace(states["1"], speed_mps=0.0)
+    record = process.tick(0.0, states)
+    reference = record.references["1"].trajectory()
+    _, _, v = reference.nodes()
+    assert v[0] == 0.0 and v[-1] > 5.0
