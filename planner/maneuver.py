@@ -242,19 +242,42 @@ class LaneChangeProcess:
             return self._record(time_s, self._costs(), None)
         costs = self._costs()
         unseen = [a for a, source in self._sources.items() if source == Source.NONE]
-        errors = self._errors(time_s, states)
-        for a, allowance in (allowances or {}).items():
-            if a in errors:
-                errors[a] = max(errors[a] - allowance, 0.0)
-        for a, views in (alternatives or {}).items():
-            if a in errors:
-                for state, allowance in views:
-                    error = self._error(a, state, time_s)
-                    errors[a] = min(errors[a], max(error - allowance, 0.0))
+        errors = self._measured_errors(time_s, states, allowances or {}, alternatives or {})
         compliance = self.compliance.step(errors, unseen)
         if self.phase is Phase.LATERAL:
             self._plan_lane_keeping(time_s, states)
             return self._record(time_s, costs, compliance, fresh_references=True)
+        return self._longitudinal(time_s, states, costs, compliance)
+
+    def _measured_errors(
+        self,
+        time_s: float,
+        states: Mapping[str, VehicleState],
+        allowances: Mapping[str, float],
+        alternatives: Mapping[str, Sequence[tuple[VehicleState, float]]],
+    ) -> dict[str, float]:
+        """Each agent's e_i(k), less what measurement noise explains, the least over the
+        states it may be measured from."""
+        errors = self._errors(time_s, states)
+        for a, allowance in allowances.items():
+            if a in errors:
+                errors[a] = max(errors[a] - allowance, 0.0)
+        for a, views in alternatives.items():
+            if a in errors:
+                for state, allowance in views:
+                    error = self._error(a, state, time_s)
+                    errors[a] = min(errors[a], max(error - allowance, 0.0))
+        return errors
+
+    def _longitudinal(
+        self,
+        time_s: float,
+        states: Mapping[str, VehicleState],
+        costs: CostsRecord,
+        compliance: ComplianceState,
+    ) -> TickRecord:
+        """Steps 2-3 and 5 in the longitudinal phase: plan, choose the pair, check eq. 20,
+        start the lateral move or fail at t_0 + T."""
         plan = self._plan(time_s, states, costs)
         self.last_plan = plan
         if not self.numbering:
@@ -282,9 +305,15 @@ class LaneChangeProcess:
             self.phase = Phase.FAILED
             notes.append(self._deadline_note())
         return self._record(
-            time_s, costs, compliance, lateral_go=lateral_go, notes=notes, solve_ms=solve_ms,
-            fresh_references=True, blocker=blocker,
-        )  # fmt: skip
+            time_s,
+            costs,
+            compliance,
+            lateral_go=lateral_go,
+            notes=notes,
+            solve_ms=solve_ms,
+            fresh_references=True,
+            blocker=blocker,
+        )
 
     # -- steps -------------------------------------------------------------------------
 
