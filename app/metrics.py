@@ -8,45 +8,16 @@ from collections.abc import Callable, Set
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-LATENCY_BUCKETS_S = (
-    0.0001,
-    0.00025,
-    0.0005,
-    0.001,
-    0.0025,
-    0.005,
-    0.01,
-    0.025,
-    0.05,
-    0.1,
-    0.25,
-    0.5,
-    1.0,
-    2.5,
-    5.0,
-)
+
+def _steps(first_exponent: int, last: float) -> tuple[float, ...]:
+    """Bucket bounds 1, 2.5, 5 x 10^k from 10^first_exponent up to ``last``."""
+    bounds = [round(m * 10.0**e, 12) for e in range(first_exponent, 3) for m in (1.0, 2.5, 5.0)]
+    return tuple(b for b in bounds if b <= last)
+
+
+LATENCY_BUCKETS_S = _steps(-4, 5.0)
 """HTTP requests: from 100 µs to 5 s."""
-SOLVE_BUCKETS_S = (
-    1e-6,
-    2.5e-6,
-    5e-6,
-    1e-5,
-    2.5e-5,
-    5e-5,
-    1e-4,
-    2.5e-4,
-    5e-4,
-    0.001,
-    0.0025,
-    0.005,
-    0.01,
-    0.025,
-    0.05,
-    0.1,
-    0.25,
-    0.5,
-    1.0,
-)
+SOLVE_BUCKETS_S = _steps(-6, 1.0)
 """OCP solves: the fast solvers take microseconds (3-8 µs), IPOPT milliseconds."""
 
 

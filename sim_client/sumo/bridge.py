@@ -427,9 +427,13 @@ class Bridge:
             state = VehicleState(s.x_m, s.y_m, s.heading_rad, s.speed_mps)
             predecessor = maneuver.predecessor(vid, references, lateral, seen, record.time_s)
             response = tracked.policy.respond(
-                tracked.sp_id, state, tracked.spec.desired_speed_mps, reference,
-                record.costs_in_force, predecessor,
-            )  # fmt: skip
+                tracked.sp_id,
+                state,
+                tracked.spec.desired_speed_mps,
+                reference,
+                record.costs_in_force,
+                predecessor,
+            )
             maneuver.plans[vid] = response.plan
             if response.probability is not None:
                 self.log.probability(tracked.spec, response.probability)

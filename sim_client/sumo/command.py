@@ -67,8 +67,20 @@ def sumo_command(
         if scenario_name and scenario and scenario_name != scenario:
             raise cli.Failure(f"two scenarios given: {scenario_name} and --scenario {scenario}")
         chosen = scenario_name or scenario or "paper"
-        _run(chosen, out, modes, duration_s, seed, api, server, operator_token, auditor_token,
-             overwrite, transport, view)  # fmt: skip
+        _run(
+            chosen,
+            out,
+            modes,
+            duration_s,
+            seed,
+            api,
+            server,
+            operator_token,
+            auditor_token,
+            overwrite,
+            transport,
+            view,
+        )
 
 
 def _run(
@@ -114,14 +126,23 @@ def _run(
         sumo = find_sumo(api_kind)
     except SumoUnavailable as exc:
         raise cli.Failure(str(exc)) from None
-    inputs = {"command": "sim sumo", "scenario": co.model_dump(mode="json"),
-              "modes": [m.value for m in chosen], "api": api_kind.value}  # fmt: skip
+    inputs = {
+        "command": "sim sumo",
+        "scenario": co.model_dump(mode="json"),
+        "modes": [m.value for m in chosen],
+        "api": api_kind.value,
+    }
     with cli._results(out, inputs, co, overwrite) as folder:  # type: ignore[arg-type]
         runs = _play(co, ccc, folder, chosen, api_kind, server, operator_token, auditor_token, view)
         from sim_client.sumo.outputs import markdown_table, write_outputs
 
-        about = {"scenario": co.meta.name, "seed": co.meta.seed, "sumo": sumo.version,
-                 "api": api_kind.value, "ccc_scenario": ccc.meta.name}  # fmt: skip
+        about = {
+            "scenario": co.meta.name,
+            "seed": co.meta.seed,
+            "sumo": sumo.version,
+            "api": api_kind.value,
+            "ccc_scenario": ccc.meta.name,
+        }
         write_outputs(co, runs, folder, about)
         table = markdown_table(co, runs)
     console.say(table)
@@ -148,9 +169,13 @@ def _play(
     needs_sp = any(m.controller_mode is not None for m in chosen)
     tokens = None if server is None else (str(operator_token), str(auditor_token))
     with Progress(
-        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[sim]}"),
-        TimeElapsedColumn(), console=console.progress_console, transient=True,
-    ) as bar:  # fmt: skip
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[sim]}"),
+        TimeElapsedColumn(),
+        console=console.progress_console,
+        transient=True,
+    ) as bar:
         tasks = {
             m.value: bar.add_task(m.value, total=co.sumo.duration_s, sim="0 s") for m in chosen
         }
@@ -175,8 +200,10 @@ def _loud_failures(runs: list[Any]) -> None:
     for r in runs:
         s = r.summary
         if r.mode.controller_mode is not None and s["collisions"]:
-            bad.append(f"{s['collisions']} COLLISION(S) with the SP in mode {r.mode.value}: "
-                       f"{s['collisions_seen'][:5]}")  # fmt: skip
+            bad.append(
+                f"{s['collisions']} COLLISION(S) with the SP in mode {r.mode.value}: "
+                f"{s['collisions_seen'][:5]}"
+            )
         if s["ledger_verified"] is False:
             bad.append(f"the ledger does NOT verify after mode {r.mode.value}")
     for line in bad:

@@ -174,8 +174,9 @@ class RunLog:
             width = self.widths_m.get(tracked.spec.kind, 1.8)
             placed.append((s.x_m, s.y_m, tracked.length_m, width, s.speed_mps))
             if self.keep_trajectories:
-                self.trajectories.append((t, vid, tracked.spec.kind, s.x_m, s.y_m, s.lane,
-                                          s.speed_mps, s.accel_mps2))  # fmt: skip
+                self.trajectories.append(
+                    (t, vid, tracked.spec.kind, s.x_m, s.y_m, s.lane, s.speed_mps, s.accel_mps2)
+                )
         if placed:  # followers behind the vehicle ahead whose width overlaps their own
             x, y, length, width, v = np.array(placed).T
             pairs = leaders(np.zeros(len(x)), x, y, length, width)

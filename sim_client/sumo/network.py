@@ -110,8 +110,9 @@ def write_network(co: CoScenario, sumo: Sumo, folder: Path) -> Path:
     nodes = ['<node id="start" x="0" y="0"/>', f'<node id="end" x="{road.length_m}" y="0"/>']
     width, speed = road.lane_width_m, road.speed_limit_mps
     if road.lane_drop_m is None:
-        links = [f'<edge id="road" from="start" to="end" numLanes="2" speed="{speed}" '
-                 f'width="{width}"/>']  # fmt: skip
+        links = [
+            f'<edge id="road" from="start" to="end" numLanes="2" speed="{speed}" width="{width}"/>'
+        ]
         connections: list[str] = []
     else:
         nodes.insert(1, f'<node id="drop" x="{road.lane_drop_m}" y="0"/>')
@@ -127,11 +128,20 @@ def write_network(co: CoScenario, sumo: Sumo, folder: Path) -> Path:
     (folder / "road.con.xml").write_text(f"<connections>{''.join(connections)}</connections>\n")
     net = folder / "road.net.xml"
     command = [
-        str(sumo.netconvert_binary), "--node-files", str(folder / "road.nod.xml"),
-        "--edge-files", str(folder / "road.edg.xml"),
-        "--connection-files", str(folder / "road.con.xml"),
-        "--no-turnarounds", "true", "--output-file", str(net), "--no-warnings", "true",
-    ]  # fmt: skip
+        str(sumo.netconvert_binary),
+        "--node-files",
+        str(folder / "road.nod.xml"),
+        "--edge-files",
+        str(folder / "road.edg.xml"),
+        "--connection-files",
+        str(folder / "road.con.xml"),
+        "--no-turnarounds",
+        "true",
+        "--output-file",
+        str(net),
+        "--no-warnings",
+        "true",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=60)
     if done.returncode != 0:
         last = (done.stderr or done.stdout).strip().splitlines()
@@ -228,7 +238,7 @@ def placed_specs(co: CoScenario) -> list[VehicleSpec]:
             v.proclivity,
             v.response_weights,
             placed=True,
-        )  # fmt: skip
+        )
         for v in co.vehicles
     ]
 
@@ -252,8 +262,7 @@ def demand_specs(co: CoScenario) -> list[VehicleSpec]:
     if co.road.onramp is None:
         return _stream(co, rng, d.flow_veh_per_h, d.truck_share, ROUTE_ID, "")
     main = _stream(co, rng, d.flow_veh_per_h * (1 - d.ramp_share), 0.0, ROUTE_ID, "")
-    ramp = _stream(co, rng, d.flow_veh_per_h * d.ramp_share, d.truck_share, RAMP_ROUTE_ID,
-                   "ramp.")  # fmt: skip
+    ramp = _stream(co, rng, d.flow_veh_per_h * d.ramp_share, d.truck_share, RAMP_ROUTE_ID, "ramp.")
     return main + ramp
 
 
@@ -285,21 +294,46 @@ def _stream(
         if rng.random() < truck_share:
             speed = min(d.truck_speed_mps, co.types.truck.max_speed_mps)
             speed = min(speed, depart_speed) if ramp else speed
-            specs.append(VehicleSpec(f"{prefix}truck.{n}", "obstacle", depart, 0, None, speed,
-                                     speed, route=route))  # fmt: skip
+            specs.append(
+                VehicleSpec(
+                    f"{prefix}truck.{n}", "obstacle", depart, 0, None, speed, speed, route=route
+                )
+            )
             continue
         lane = SLOW_LANE if rng.random() < d.slow_lane_share else FAST_LANE
         lane = SLOW_LANE if ramp else lane
         factor = max(0.8, float(rng.normal(co.types.car.speed_factor, 0.05)))
         desired = min(co.road.speed_limit_mps * factor, limit)
         if rng.random() < d.cav_share:
-            specs.append(VehicleSpec(f"{prefix}cav.{n}", "CAV", depart, lane, None,
-                                     depart_speed, desired, route=route))  # fmt: skip
+            specs.append(
+                VehicleSpec(
+                    f"{prefix}cav.{n}",
+                    "CAV",
+                    depart,
+                    lane,
+                    None,
+                    depart_speed,
+                    desired,
+                    route=route,
+                )
+            )
             continue
         q = draw_q(rng, d.q)
         weights = d.stubborn_weights if rng.random() < d.stubborn_share else None
-        specs.append(VehicleSpec(f"{prefix}hdv.{n}", "HDV", depart, lane, None, depart_speed,
-                                 desired, q, weights, route=route))  # fmt: skip
+        specs.append(
+            VehicleSpec(
+                f"{prefix}hdv.{n}",
+                "HDV",
+                depart,
+                lane,
+                None,
+                depart_speed,
+                desired,
+                q,
+                weights,
+                route=route,
+            )
+        )
     return specs
 
 
@@ -313,17 +347,43 @@ def sumo_command(co: CoScenario, sumo: Sumo, files: Files, folder: Path) -> list
         else ["--lateral-resolution", f"{sublanes}"]
     )
     return [
-        str(sumo.sumo_binary), "-n", str(files.net), "-r", str(files.routes),
-        "--begin", "0", "--end", f"{s.duration_s}", "--step-length", f"{s.step_s}",
-        "--step-method.ballistic", str(s.ballistic).lower(), *lateral,
-        "--device.emissions.probability", "1",
-        "--seed", str(co.meta.seed), "--time-to-teleport", f"{s.time_to_teleport_s}",
-        "--collision.action", "warn", "--collision.mingap-factor", "0",
-        "--collision.check-junctions", "true",
-        "--tripinfo-output", str(folder / "tripinfo.xml"),
-        "--statistic-output", str(folder / "statistics.xml"),
-        "--no-step-log", "true", "--no-warnings", "true", "--log", str(folder / "sumo.log"),
-    ]  # fmt: skip
+        str(sumo.sumo_binary),
+        "-n",
+        str(files.net),
+        "-r",
+        str(files.routes),
+        "--begin",
+        "0",
+        "--end",
+        f"{s.duration_s}",
+        "--step-length",
+        f"{s.step_s}",
+        "--step-method.ballistic",
+        str(s.ballistic).lower(),
+        *lateral,
+        "--device.emissions.probability",
+        "1",
+        "--seed",
+        str(co.meta.seed),
+        "--time-to-teleport",
+        f"{s.time_to_teleport_s}",
+        "--collision.action",
+        "warn",
+        "--collision.mingap-factor",
+        "0",
+        "--collision.check-junctions",
+        "true",
+        "--tripinfo-output",
+        str(folder / "tripinfo.xml"),
+        "--statistic-output",
+        str(folder / "statistics.xml"),
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--log",
+        str(folder / "sumo.log"),
+    ]
 
 
 def write_files(co: CoScenario, sumo: Sumo, specs: list[VehicleSpec], folder: Path) -> Files:

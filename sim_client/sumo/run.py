@@ -133,12 +133,19 @@ def run_modes(
             raise ValueError(f"mode {mode.value} needs a service")
         played, ccc_played = mode.scenarios(co, ccc)
         bridge = Bridge(
-            played, ccc_played, Traffic(sumo.module, co.road.lane_width_m, co.road.origin_m,
-                                        co.road.onramp is not None), specs,
-            service if uses_sp else None, mode.controller_mode or ControllerMode.BOTH,
-            mode.planner_mode, tag=f"{mode.value}-{stamp}", offset_s=offset_s,
+            played,
+            ccc_played,
+            Traffic(
+                sumo.module, co.road.lane_width_m, co.road.origin_m, co.road.onramp is not None
+            ),
+            specs,
+            service if uses_sp else None,
+            mode.controller_mode or ControllerMode.BOTH,
+            mode.planner_mode,
+            tag=f"{mode.value}-{stamp}",
+            offset_s=offset_s,
             progress=_per_mode(progress, mode),
-        )  # fmt: skip
+        )
         bridge.log.keep_trajectories = keep_trajectories
         car, truck = co.types.car.width_m, co.types.truck.width_m
         bridge.log.widths_m = {"CAV": car, "HDV": car, "obstacle": truck}
