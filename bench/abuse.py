@@ -167,12 +167,18 @@ def paper_run(
             }
             if observing and kinds[vid] == "CAV":
                 body["observations"] = [
-                    {"station_id": sid[o], "position": {"x_m": s.x_m + shift, "y_m": s.y_m},
-                     "speed_mps": s.speed_mps, "position_sigma_m": 0.02, "speed_sigma_mps": 0.02}
+                    {
+                        "station_id": sid[o],
+                        "position": {"x_m": s.x_m + shift, "y_m": s.y_m},
+                        "speed_mps": s.speed_mps,
+                        "position_sigma_m": 0.02,
+                        "speed_sigma_mps": 0.02,
+                    }
                     for o, s in world.states().items()
-                    if o not in (vid, "U") and lane_index(s.y_m, 4.0) == FAST_LANE
+                    if o not in (vid, "U")
+                    and lane_index(s.y_m, 4.0) == FAST_LANE
                     and abs(s.x_m - state.x_m) <= 60.0
-                ]  # fmt: skip
+                ]
             api.http.post(f"/v1/vehicles/{sid[vid]}/reports", json=body, headers=auth[vid])
             truth[vid] = (state.x_m + shift, state.y_m, state.speed_mps)
             said[vid] = (x + shift, state.y_m, v)
@@ -191,8 +197,12 @@ def paper_run(
     latencies, notes = [], []
     for k in range(ticks):
         if far_future_at_k == k:
-            far = {"generation_time_s": 1e9, "position": {"x_m": shift, "y_m": 4.0},
-                   "heading_rad": 0.0, "speed_mps": 25.0}  # fmt: skip
+            far = {
+                "generation_time_s": 1e9,
+                "position": {"x_m": shift, "y_m": 4.0},
+                "heading_rad": 0.0,
+                "speed_mps": 25.0,
+            }
             api.http.post(f"/v1/vehicles/{sid[HUMAN]}/reports", json=far, headers=auth[HUMAN])
         started = time.perf_counter()
         r = api.http.post(
@@ -239,11 +249,14 @@ def flood_history(api: Api, vid: str, auth: dict[str, str], count: int, shift: f
     """``count`` reports 1 ms apart of the vehicle's clock, in batches."""
     for start in range(0, count, 2000):
         reports = [
-            {"generation_time_s": 0.0005 + (start + i) * 1e-6,
-             "position": {"x_m": shift + 20.0, "y_m": 4.0}, "heading_rad": 0.0,
-             "speed_mps": 26.0}
+            {
+                "generation_time_s": 0.0005 + (start + i) * 1e-6,
+                "position": {"x_m": shift + 20.0, "y_m": 4.0},
+                "heading_rad": 0.0,
+                "speed_mps": 26.0,
+            }
             for i in range(min(2000, count - start))
-        ]  # fmt: skip
+        ]
         api.http.post(f"/v1/vehicles/{vid}/reports", json={"reports": reports}, headers=auth)
 
 
@@ -444,11 +457,12 @@ def odd_input(api: Api, server: Server) -> dict[str, Any]:
     nbsp = api.http.get("/v1/config", headers={"Authorization": "Bearer \u00a0".encode()})
     coerced = [
         api.http.post(
-            "/v1/wallets/oi-1/top-ups", json={"transfer_id": "t", "amount_tokens": amount},
+            "/v1/wallets/oi-1/top-ups",
+            json={"transfer_id": "t", "amount_tokens": amount},
             headers=api.operator,
         ).status_code
         for amount in (True, "5", 2.5)
-    ]  # fmt: skip
+    ]
     allow = api.http.delete("/v1/vehicles/oi-1", headers=api.operator).headers.get("allow")
     auth = api.register("oi-2", "HDV")
     token = auth["Authorization"].removeprefix("Bearer ")
@@ -477,8 +491,12 @@ FAR_AWAY_M = -5_000_000.0
 
 
 def _report(t: float, x: float = 0.0, y: float = 0.0) -> dict[str, Any]:
-    return {"generation_time_s": t, "position": {"x_m": FAR_AWAY_M + x, "y_m": y},
-            "heading_rad": 0.0, "speed_mps": 25.0}  # fmt: skip
+    return {
+        "generation_time_s": t,
+        "position": {"x_m": FAR_AWAY_M + x, "y_m": y},
+        "heading_rad": 0.0,
+        "speed_mps": 25.0,
+    }
 
 
 def wallets_total(api: Api, vehicle_ids: list[str]) -> int:

@@ -120,9 +120,11 @@ class Reconnecting(Player):
         while self.running:
             try:
                 async with websockets.connect(
-                    f"{self.url}/v1/vehicles/{vid}/stream", additional_headers=headers,
-                    open_timeout=10, max_queue=None,
-                ) as ws:  # fmt: skip
+                    f"{self.url}/v1/vehicles/{vid}/stream",
+                    additional_headers=headers,
+                    open_timeout=10,
+                    max_queue=None,
+                ) as ws:
                     reader = asyncio.get_running_loop().create_task(self.quietly(ws, vid))
                     while self.running:
                         t = max(t + DELTA_S, math.floor(road_time_s() / DELTA_S) * DELTA_S)
@@ -261,11 +263,13 @@ async def request(http: httpx.AsyncClient, road: Road, maneuver_id: str) -> http
     return await http.post(
         "/v1/maneuvers",
         json={
-            "maneuver_id": maneuver_id, "obstacle_id": road.obstacle, "period_id": maneuver_id,
+            "maneuver_id": maneuver_id,
+            "obstacle_id": road.obstacle,
+            "period_id": maneuver_id,
             "clock": "wall",
         },
         headers={"Authorization": f"Bearer {road.credentials[road.cav]}"},
-    )  # fmt: skip
+    )
 
 
 class Waves:
@@ -313,7 +317,7 @@ class Waves:
                             "tolls_tokens": {h: TOLL for h in road.humans},
                         },
                         headers=self.operator,
-                    )  # fmt: skip
+                    )
                 )
 
     async def start(self, http: httpx.AsyncClient, road: Road, maneuver_id: str) -> bool:
@@ -667,8 +671,10 @@ async def ladder_level(cluster: Replicas, tokens: tuple[str, str], count: int, d
             for m in re.finditer(rf"^{name} ([0-9.e+-]+)$", t, re.M)
         )
 
-    lateness = (summed(before, "sp_tick_lateness_seconds"),
-                summed(after, "sp_tick_lateness_seconds"))  # fmt: skip
+    lateness = (
+        summed(before, "sp_tick_lateness_seconds"),
+        summed(after, "sp_tick_lateness_seconds"),
+    )
     ticks = count_of(after, "sp_tick_lateness_seconds_count") - count_of(
         before, "sp_tick_lateness_seconds_count"
     )

@@ -81,10 +81,22 @@ class Workload:
     top_ups: int
 
 
-QUICK = Workload(periods=30, humans_per_period=100, cavs_per_period=10, ticks_per_period=20,
-                 wallets=400, top_ups=300)  # fmt: skip
-FULL = Workload(periods=150, humans_per_period=100, cavs_per_period=10, ticks_per_period=40,
-                wallets=1000, top_ups=2000)  # fmt: skip
+QUICK = Workload(
+    periods=30,
+    humans_per_period=100,
+    cavs_per_period=10,
+    ticks_per_period=20,
+    wallets=400,
+    top_ups=300,
+)
+FULL = Workload(
+    periods=150,
+    humans_per_period=100,
+    cavs_per_period=10,
+    ticks_per_period=40,
+    wallets=1000,
+    top_ups=2000,
+)
 
 
 @dataclass(frozen=True)
@@ -100,8 +112,7 @@ class SingleLoad:
     and/or ``processes``, one client each."""
 
 
-QUICK_SINGLE = SingleLoad(clients=(1, 8), seconds=1.0, rounds=1, wallets=100,
-                          shapes=("threads",))  # fmt: skip
+QUICK_SINGLE = SingleLoad(clients=(1, 8), seconds=1.0, rounds=1, wallets=100, shapes=("threads",))
 FULL_SINGLE = SingleLoad(clients=(1, 8), seconds=5.0, rounds=3, wallets=100)
 
 
@@ -177,8 +188,9 @@ def run_periods(ledger: Ledger, work: Workload, timings: Timings, rng: random.Ra
             rows = [_row(vehicle_id, rng) for vehicle_id in members]
             rows += [AssessmentRow(v, 0.0, 1.0, 1.0, 1.0, 0.0) for v in cavs]
             global_cost += 0.01
-            timings.time("record_assessments", ledger.record_assessments, period_id, k,
-                         global_cost, rows)  # fmt: skip
+            timings.time(
+                "record_assessments", ledger.record_assessments, period_id, k, global_cost, rows
+            )
         timings.time("close_period", ledger.close_period, period_id)
         tolls_settled += len(members)
     return tolls_settled
@@ -196,8 +208,7 @@ def concurrent_ticks(ledger: Ledger, work: Workload, load: TickLoad) -> dict[str
     return {c: statistics.median(runs) for c, runs in rates.items()}
 
 
-def _tick_round(ledger: Ledger, work: Workload, load: TickLoad, clients: int,
-                tag: str) -> float:  # fmt: skip
+def _tick_round(ledger: Ledger, work: Workload, load: TickLoad, clients: int, tag: str) -> float:
     """Rows/s of ``clients`` tick writers started together; their periods closed after."""
     plans = [_tick_plan(ledger, work, load, f"{tag}w{i}") for i in range(clients)]
     start = threading.Barrier(clients + 1)
@@ -229,13 +240,15 @@ def _tick_round(ledger: Ledger, work: Workload, load: TickLoad, clients: int,
     for _, _, periods in plans:
         for period_id in periods:
             ledger.close_period(period_id)
-    rows_per_writer = load.periods * work.ticks_per_period * (
-        work.humans_per_period + work.cavs_per_period)  # fmt: skip
+    rows_per_writer = (
+        load.periods * work.ticks_per_period * (work.humans_per_period + work.cavs_per_period)
+    )
     return clients * rows_per_writer / elapsed
 
 
-def _tick_plan(ledger: Ledger, work: Workload, load: TickLoad,
-               tag: str) -> tuple[list[str], list[str], list[str]]:  # fmt: skip
+def _tick_plan(
+    ledger: Ledger, work: Workload, load: TickLoad, tag: str
+) -> tuple[list[str], list[str], list[str]]:
     """One writer's drivers (funded), CAVs and open periods."""
     humans, cavs = _wallets(ledger, tag, work.humans_per_period, work.cavs_per_period, 1_000)
     periods = [f"{tag}p{p}" for p in range(load.periods)]
@@ -244,8 +257,9 @@ def _tick_plan(ledger: Ledger, work: Workload, load: TickLoad,
     return humans, cavs, periods
 
 
-def _wallets(ledger: Ledger, tag: str, humans: int, cavs: int,
-             tokens: int) -> tuple[list[str], list[str]]:  # fmt: skip
+def _wallets(
+    ledger: Ledger, tag: str, humans: int, cavs: int, tokens: int
+) -> tuple[list[str], list[str]]:
     """``humans`` funded drivers' wallets and ``cavs`` CAVs' (ids ``{tag}h0``, ``{tag}c0``...)."""
     drivers = [f"{tag}h{i}" for i in range(humans)]
     automated = [f"{tag}c{i}" for i in range(cavs)]
@@ -259,8 +273,9 @@ def _wallets(ledger: Ledger, tag: str, humans: int, cavs: int,
 
 def _row(vehicle_id: str, rng: random.Random) -> AssessmentRow:
     compliance = 1.0 if rng.random() < 0.6 else rng.random()
-    return AssessmentRow(vehicle_id, rng.uniform(0, 0.2), compliance, compliance, 0.5,
-                         (1 - compliance) * 3)  # fmt: skip
+    return AssessmentRow(
+        vehicle_id, rng.uniform(0, 0.2), compliance, compliance, 0.5, (1 - compliance) * 3
+    )
 
 
 def run(
@@ -314,7 +329,7 @@ def run(
             sum(n for n, _ in COMBINED) / sum(c for _, c in COMBINED)
             if any(c for _, c in COMBINED)
             else None
-        ),  # fmt: skip
+        ),
         "p50_ms": percentile_ms(every, 50),
         "p99_ms": percentile_ms(every, 99),
         "latency_ms": {
@@ -329,12 +344,14 @@ def run(
     }
     if "pgledger" in singles:
         theirs = singles["pgledger"]
-        theirs["ratio_single_transfers"] = ratios(result["single_transfers_per_s"],
-                                                  theirs["single_transfers_per_s"])  # fmt: skip
+        theirs["ratio_single_transfers"] = ratios(
+            result["single_transfers_per_s"], theirs["single_transfers_per_s"]
+        )
         for shape, figures in theirs["by_shape"].items():
             figures["ratio_single_transfers"] = ratios(
                 result["single_by_shape"][shape]["single_transfers_per_s"],
-                figures["single_transfers_per_s"])  # fmt: skip
+                figures["single_transfers_per_s"],
+            )
         result["pgledger"] = theirs
     return result
 
@@ -343,8 +360,9 @@ SEAL_EVERY_S = 1.0
 """How often the benchmark's sealer runs (what a scheduler would do)."""
 
 
-def _client(target: str, url: str, index: int, run_id: str, load: SingleLoad,
-            start: Any, queue: Any) -> None:  # fmt: skip
+def _client(
+    target: str, url: str, index: int, run_id: str, load: SingleLoad, start: Any, queue: Any
+) -> None:
     """One client process: single transfers between random wallets for ``load.seconds``."""
     transfer = _ours(url) if target == "ours" else _pgledger(url)
     latencies: list[float] = []
@@ -355,8 +373,14 @@ def _client(target: str, url: str, index: int, run_id: str, load: SingleLoad,
         queue.put((index, latencies, f"{type(exc).__name__}: {exc}"))
 
 
-def _transfers(transfer: Callable[[str, int, int, int], Any], index: int, run_id: str,
-               load: SingleLoad, start: Any, latencies: list[float]) -> None:  # fmt: skip
+def _transfers(
+    transfer: Callable[[str, int, int, int], Any],
+    index: int,
+    run_id: str,
+    load: SingleLoad,
+    start: Any,
+    latencies: list[float],
+) -> None:
     """One client's loop: a warm-up transfer, the start together, then timed transfers."""
     rng = random.Random(f"{run_id}-{index}")
     transfer(f"{run_id}-{index}-warm", 0, 1, 1)
@@ -385,8 +409,10 @@ def _pgledger(url: str) -> Callable[[str, int, int, int], Any]:
 
     dsn, schema = url.split("#", 1)
     conn = psycopg.connect(dsn, autocommit=True)
-    ids = [row[0] for row in conn.execute(f'SELECT id FROM "{schema}".pgledger_accounts '
-                                          "ORDER BY name, id")]  # fmt: skip
+    ids = [
+        row[0]
+        for row in conn.execute(f'SELECT id FROM "{schema}".pgledger_accounts ORDER BY name, id')
+    ]
     conn.execute(f'SET search_path = "{schema}"')
 
     def transfer(transfer_id: str, a: int, b: int, amount: int) -> Any:
@@ -412,8 +438,9 @@ def machine_times() -> tuple[int, int] | None:
     return fields[3] + fields[4], sum(fields[:8])  # idle + iowait; without guest time
 
 
-def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str,
-                 shape: str) -> tuple[float, float, float | None]:  # fmt: skip
+def single_round(
+    target: str, url: str, clients: int, load: SingleLoad, run_id: str, shape: str
+) -> tuple[float, float, float | None]:
     """(transfers/s, p99 ms, the machine's idle share) of ``clients`` clients at once,
     for ``load.seconds``."""
     before = machine_times()
@@ -424,14 +451,17 @@ def single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: 
     return rate, p99, (after[0] - before[0]) / (after[1] - before[1])
 
 
-def _single_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str,
-                  shape: str) -> tuple[float, float]:  # fmt: skip
+def _single_round(
+    target: str, url: str, clients: int, load: SingleLoad, run_id: str, shape: str
+) -> tuple[float, float]:
     if shape == "threads":
         return thread_round(target, url, clients, load, run_id)
     context = multiprocessing.get_context("fork")
     start, queue, stop = context.Barrier(clients), context.Queue(), context.Event()
-    workers = [context.Process(target=_client, args=(target, url, i, run_id, load, start, queue))
-               for i in range(clients)]  # fmt: skip
+    workers = [
+        context.Process(target=_client, args=(target, url, i, run_id, load, start, queue))
+        for i in range(clients)
+    ]
     if target == "ours":
         workers.append(context.Process(target=_sealer, args=(url, stop)))
     for worker in workers:
@@ -447,8 +477,9 @@ def _single_round(target: str, url: str, clients: int, load: SingleLoad, run_id:
     return len(latencies) / load.seconds, percentile_ms(latencies, 99)
 
 
-def thread_round(target: str, url: str, clients: int, load: SingleLoad, run_id: str
-                 ) -> tuple[float, float]:  # fmt: skip
+def thread_round(
+    target: str, url: str, clients: int, load: SingleLoad, run_id: str
+) -> tuple[float, float]:
     """As ``single_round`` with the clients as threads of this process, each on its own
     connection, as pgledger's own check runs its workers. Ours share one ``Ledger``
     (as the service's request handlers do), which combines the single transfers its
@@ -482,8 +513,11 @@ def thread_round(target: str, url: str, clients: int, load: SingleLoad, run_id: 
     if sealer is not None:
         sealer.join(timeout=30)
     if shared is not None:
-        COMBINED.append((shared._pg.combiner.items, shared._pg.combiner.calls)
-                        if shared._pg is not None else (0, 0))  # fmt: skip
+        COMBINED.append(
+            (shared._pg.combiner.items, shared._pg.combiner.calls)
+            if shared._pg is not None
+            else (0, 0)
+        )
         shared.engine.dispose()
     if errors:
         raise RuntimeError(f"{target} client failed: {errors[0]}")
@@ -531,30 +565,34 @@ def run_single(url: str, load: SingleLoad, pgledger: Path | None) -> dict[str, A
     samples: dict[str, dict[str, dict[int, list[tuple[float, float, float | None]]]]] = {}
     with contextlib.ExitStack() as stack:
         if pgledger is not None:
-            targets["pgledger"] = stack.enter_context(pgledger_schema(url, pgledger,
-                                                                      load.wallets))  # fmt: skip
+            targets["pgledger"] = stack.enter_context(pgledger_schema(url, pgledger, load.wallets))
         for shape in load.shapes:
             for r in range(load.rounds):
                 for clients in load.clients:
                     for name, target_url in targets.items():
-                        figures = single_round(name, target_url, clients, load,
-                                               f"{shape[0]}r{r}c{clients}", shape)  # fmt: skip
+                        figures = single_round(
+                            name, target_url, clients, load, f"{shape[0]}r{r}c{clients}", shape
+                        )
                         samples.setdefault(name, {}).setdefault(shape, {}).setdefault(
-                            clients, []).append(figures)  # fmt: skip
+                            clients, []
+                        ).append(figures)
     result: dict[str, Any] = {}
     for name, by_shape in samples.items():
         shapes = {
             shape: {
-                "single_transfers_per_s": {str(c): statistics.median(f[0] for f in runs)
-                                           for c, runs in by_clients.items()},
-                "single_p99_ms": {str(c): statistics.median(f[1] for f in runs)
-                                  for c, runs in by_clients.items()},
-                "single_idle_share": {str(c): _median_or_none([f[2] for f in runs])
-                                      for c, runs in by_clients.items()},
+                "single_transfers_per_s": {
+                    str(c): statistics.median(f[0] for f in runs) for c, runs in by_clients.items()
+                },
+                "single_p99_ms": {
+                    str(c): statistics.median(f[1] for f in runs) for c, runs in by_clients.items()
+                },
+                "single_idle_share": {
+                    str(c): _median_or_none([f[2] for f in runs]) for c, runs in by_clients.items()
+                },
                 "rounds": {str(c): [list(f) for f in runs] for c, runs in by_clients.items()},
             }
             for shape, by_clients in by_shape.items()
-        }  # fmt: skip
+        }
         result[name] = {**shapes[load.shapes[0]], "by_shape": shapes}
     return result
 
@@ -581,21 +619,27 @@ def print_table(result: dict[str, Any]) -> None:
     theirs = result.get("pgledger")
     for shape, ours in result["single_by_shape"].items():
         for clients, rate in ours["single_transfers_per_s"].items():
-            line = (f"{f'single transfers/s, {clients} {shape}':<28}{rate:>12.0f}"
-                    f"  p99 {ours['single_p99_ms'][clients]:.1f} ms"
-                    f"{_idle(ours['single_idle_share'][clients])}")  # fmt: skip
+            line = (
+                f"{f'single transfers/s, {clients} {shape}':<28}{rate:>12.0f}"
+                f"  p99 {ours['single_p99_ms'][clients]:.1f} ms"
+                f"{_idle(ours['single_idle_share'][clients])}"
+            )
             if theirs:
                 them = theirs["by_shape"][shape]
-                line += (f"   pgledger {them['single_transfers_per_s'][clients]:.0f}"
-                         f" (p99 {them['single_p99_ms'][clients]:.1f} ms"
-                         f"{_idle(them['single_idle_share'][clients])}),"
-                         f" ratio {them['ratio_single_transfers'][clients]:.2f}")  # fmt: skip
+                line += (
+                    f"   pgledger {them['single_transfers_per_s'][clients]:.0f}"
+                    f" (p99 {them['single_p99_ms'][clients]:.1f} ms"
+                    f"{_idle(them['single_idle_share'][clients])}),"
+                    f" ratio {them['ratio_single_transfers'][clients]:.2f}"
+                )
             print(line)
     if result["single_combined_per_call"] is not None:
         print(f"{'transfers per call (threads)':<28}{result['single_combined_per_call']:>12.2f}")
     print(f"{'p50 / p99 ms (all calls)':<28}{result['p50_ms']:>6.2f} / {result['p99_ms']:.2f}")
-    print(f"{'verify':<28}{'clean' if result['verify_clean'] else 'NOT CLEAN':>12}"
-          f"  ({result['journal_rows']} rows, {result['verify_s']:.2f} s)")  # fmt: skip
+    print(
+        f"{'verify':<28}{'clean' if result['verify_clean'] else 'NOT CLEAN':>12}"
+        f"  ({result['journal_rows']} rows, {result['verify_s']:.2f} s)"
+    )
     print(f"{'tokens created or lost':<28}{result['tokens_created_or_lost']:>12}")
 
 
@@ -611,15 +655,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pgledger", type=Path, help="a pgledger checkout to compare with")
     parser.add_argument("--rounds", type=int, help="single-transfer rounds (median taken)")
     parser.add_argument("--seconds", type=float, help="seconds per single-transfer run")
-    parser.add_argument("--shapes", help="threads and/or processes, comma-separated "
-                        "(default: both; --quick: threads)")  # fmt: skip
+    parser.add_argument(
+        "--shapes",
+        help="threads and/or processes, comma-separated (default: both; --quick: threads)",
+    )
     args = parser.parse_args(argv)
     single = QUICK_SINGLE if args.quick else FULL_SINGLE
     shapes = tuple(args.shapes.split(",")) if args.shapes else single.shapes
     if not shapes or set(shapes) - {"threads", "processes"}:
         parser.error(f"--shapes takes threads and/or processes, not {args.shapes!r}")
-    single = dataclasses.replace(single, rounds=args.rounds or single.rounds,
-                                 seconds=args.seconds or single.seconds, shapes=shapes)  # fmt: skip
+    single = dataclasses.replace(
+        single,
+        rounds=args.rounds or single.rounds,
+        seconds=args.seconds or single.seconds,
+        shapes=shapes,
+    )
     if args.pgledger is not None and not (args.pgledger / "pgledger.sql").is_file():
         parser.error(f"{args.pgledger} holds no pgledger.sql")
     try:

@@ -192,8 +192,9 @@ class RestVehicle(Vehicle):
             if status == 200:
                 self.answered("ok")
             elif status == 503:
-                after = next((h.split(":", 1)[1] for h in head
-                              if h.lower().startswith("retry-after")), "")  # fmt: skip
+                after = next(
+                    (h.split(":", 1)[1] for h in head if h.lower().startswith("retry-after")), ""
+                )
                 self.answered("refused", float(after) if after.strip().isdigit() else 0.0)
             else:
                 self.tally.error(f"{status}: {body[:150]!r}")
@@ -328,5 +329,8 @@ def worker(spec: dict[str, Any], barrier: Any, results: Any) -> None:
 if __name__ == "__main__":  # a smoke run: python bench/loadgen.py SPEC.json
     import sys
 
-    print(json.dumps({k: v for k, v in run_level(json.load(open(sys.argv[1]))).items()
-                      if k != "latencies"}))  # fmt: skip
+    print(
+        json.dumps(
+            {k: v for k, v in run_level(json.load(open(sys.argv[1]))).items() if k != "latencies"}
+        )
+    )

@@ -57,11 +57,24 @@ def main() -> int:
     with embedded_server(database_url=args.database_url, environment=unlimited) as sp:
         tokens = asyncio.run(register(sp.url, sp.operator_token, args.vehicles, f"p{int(epoch)}-"))
         spy = subprocess.Popen(
-            [Path(sys.executable).parent / "py-spy", "record", "--pid", str(sp.pid), "--rate",
-             "200", "--format", "raw", "--output", str(args.out), "--nonblocking", "--threads",
-             "--idle"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
+            [
+                Path(sys.executable).parent / "py-spy",
+                "record",
+                "--pid",
+                str(sp.pid),
+                "--rate",
+                "200",
+                "--format",
+                "raw",
+                "--output",
+                str(args.out),
+                "--nonblocking",
+                "--threads",
+                "--idle",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         time.sleep(1.0)
         spec = {
             "url": sp.url,

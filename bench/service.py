@@ -94,8 +94,11 @@ def server_counters(bases: list[str]) -> dict[str, float]:
 def batch_quantile(counts: dict[str, float], q: float) -> float | None:
     """The upper bound (ms) of the histogram bucket holding the q-quantile of the batch
     times counted in ``counts`` (cumulative ``batch_le_*`` entries)."""
-    buckets = sorted((float(k.removeprefix("batch_le_")), v) for k, v in counts.items()
-                     if k.startswith("batch_le_"))  # fmt: skip
+    buckets = sorted(
+        (float(k.removeprefix("batch_le_")), v)
+        for k, v in counts.items()
+        if k.startswith("batch_le_")
+    )
     if not buckets or buckets[-1][1] <= 0:
         return None
     total = buckets[-1][1]
@@ -195,11 +198,15 @@ def line(target: str, row: dict[str, Any]) -> str:
     reasons = ", ".join(f"{k} {v:.0f}" for k, v in sorted(row.get("refused_by", {}).items()))
     gc = row.get("gc") or {}
     if gc.get("gc2_count"):
-        reasons += (f"; full collections {gc['gc2_count']:.0f},"
-                    f" {1000 * gc['gc2_sum'] / gc['gc2_count']:.0f} ms each")  # fmt: skip
+        reasons += (
+            f"; full collections {gc['gc2_count']:.0f},"
+            f" {1000 * gc['gc2_sum'] / gc['gc2_count']:.0f} ms each"
+        )
     if row.get("batch_ms_p99_bucket") is not None:
-        reasons += (f"; batches p50 <= {row['batch_ms_p50_bucket']:g} ms,"
-                    f" p99 <= {row['batch_ms_p99_bucket']:g} ms")  # fmt: skip
+        reasons += (
+            f"; batches p50 <= {row['batch_ms_p50_bucket']:g} ms,"
+            f" p99 <= {row['batch_ms_p99_bucket']:g} ms"
+        )
     return (
         f"{target:>14} {row['transport']:>9} {row['vehicles']:>5} vehicles: "
         f"{row['reports_per_s']:7.0f}/s of {row['offered_per_s']:6.0f}, "
@@ -226,8 +233,11 @@ def servers(
         if url is None or not url.startswith("postgresql"):
             raise SystemExit("error: --replicas needs --database-url postgresql+psycopg://...")
         token = "operator-token-of-the-service-bench-0123456789"
-        env = {**environment, "CCC_OPERATOR_TOKEN": token,
-               "CCC_AUDITOR_TOKEN": "auditor-token-of-the-service-bench-012345678"}  # fmt: skip
+        env = {
+            **environment,
+            "CCC_OPERATOR_TOKEN": token,
+            "CCC_AUDITOR_TOKEN": "auditor-token-of-the-service-bench-012345678",
+        }
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="sp-bench-")))
         cluster = stack.enter_context(Replicas(replicas, url, env, folder, restart=False))
         urls = [f"http://127.0.0.1:{r.port}" for r in cluster.replicas]
@@ -244,9 +254,12 @@ def main() -> int:
     parser.add_argument("--duration", type=float, help="seconds per level (overrides)")
     parser.add_argument("--transports", default=",".join(TRANSPORTS))
     parser.add_argument("--replicas", type=int, default=1, help="SP (and echo) processes")
-    parser.add_argument("--ignore-retry-after", action="store_true",
-                        help="refused vehicles send their next report when due, not after "
-                        "the refusal's Retry-After (the SDK waits)")  # fmt: skip
+    parser.add_argument(
+        "--ignore-retry-after",
+        action="store_true",
+        help="refused vehicles send their next report when due, not after "
+        "the refusal's Retry-After (the SDK waits)",
+    )
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
     levels = (100, 300, 1000) if args.quick else (100, 300, 600, 1000, 1500, 2000)

@@ -105,8 +105,9 @@ def main() -> int:
         folder = Path(tmp)
         alone = long_highway(args.quick, "all")
         for api in (Api.LIBSUMO,) if args.no_traci else (Api.LIBSUMO, Api.TRACI):
-            (run,) = run_modes(alone, ccc, folder / api.value, [RunMode.LC2013], None, api,
-                               keep_trajectories=False)  # fmt: skip
+            (run,) = run_modes(
+                alone, ccc, folder / api.value, [RunMode.LC2013], None, api, keep_trajectories=False
+            )
             results[f"sumo_alone_{api.value}"] = row(run)
             print(api.value, json.dumps(results[f"sumo_alone_{api.value}"]), flush=True)
         if not args.no_traci:
@@ -124,8 +125,9 @@ def main() -> int:
                     co = long_highway(args.quick, reports, transport)
                     before = planner_seconds(service.base_url)
                     started = time.perf_counter()
-                    (run,) = run_modes(co, ccc, folder / name, [RunMode.SP], service,
-                                       keep_trajectories=False)  # fmt: skip
+                    (run,) = run_modes(
+                        co, ccc, folder / name, [RunMode.SP], service, keep_trajectories=False
+                    )
                     planner = planner_seconds(service.base_url) - before
                     results[name] = row(run, planner)
                     results[name]["bench_wall_s"] = round(time.perf_counter() - started, 1)

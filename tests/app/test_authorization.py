@@ -131,7 +131,7 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
         },
         "h1",
         OPERATOR_ONLY,
-    ),  # fmt: skip
+    ),
     ("POST", "/v1/periods/p2/close", None, "h1", {**OPERATOR_ONLY, "operator": 200}),
     ("GET", "/v1/observers", None, "h1", AUDIT),
     ("GET", "/v1/observers/c1", None, "c1", AUDIT),

@@ -136,9 +136,10 @@ def test_a_stream_that_reconnects_mid_maneuver_gets_the_latest_advice_at_once(
         def report_all(t: float) -> None:
             for vid, (x, y, v) in road.items():
                 r = client.post(
-                    f"/v1/vehicles/{vid}/reports", json=report(t, x + v * t, y, v),
+                    f"/v1/vehicles/{vid}/reports",
+                    json=report(t, x + v * t, y, v),
                     headers=tokens[vid],
-                )  # fmt: skip
+                )
                 assert r.status_code == 200, r.text
 
         report_all(0.0)
@@ -175,16 +176,21 @@ def test_a_driver_is_measured_in_one_maneuver_at_a_time(tmp_path: Path) -> None:
         )
         period = {"period_id": "trip", "tolls_tokens": {"h1": 10}}  # any CAV's maneuvers
         assert client.post("/v1/periods", json=period, headers=OPERATOR).status_code == 201
-        road = {"C": (30.0, 0.0, 23.0), "D": (0.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0),
-                "h1": (20.0, 4.0, 26.0)}  # fmt: skip
+        road = {
+            "C": (30.0, 0.0, 23.0),
+            "D": (0.0, 0.0, 23.0),
+            "U": (80.0, 0.0, 22.0),
+            "h1": (20.0, 4.0, 26.0),
+        }
 
         report_all = _reporter(client, tokens, road, cavs=("C", "D"))  # C and D see each other
 
         def tick(maneuver: str, cav: str, k: int) -> dict[str, object]:
             r = client.post(
-                f"/v1/maneuvers/{maneuver}/ticks", json={"time_s": 1.0 + k * DELTA},
+                f"/v1/maneuvers/{maneuver}/ticks",
+                json={"time_s": 1.0 + k * DELTA},
                 headers=tokens[cav],
-            )  # fmt: skip
+            )
             assert r.status_code == 200, r.text
             record: dict[str, object] = r.json()["record"]
             return record

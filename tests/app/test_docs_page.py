@@ -48,8 +48,9 @@ def headless(url: str, *extra: str) -> subprocess.CompletedProcess[str]:
 def test_swagger_ui_renders_offline_with_the_authorize_button(tmp_path: Path) -> None:
     with embedded_server() as server:
         done = headless(f"{server.url}/docs", "--dump-dom")
-        shot = headless(f"{server.url}/docs", f"--screenshot={tmp_path / 'docs.png'}",
-                        "--window-size=1280,1400")  # fmt: skip
+        shot = headless(
+            f"{server.url}/docs", f"--screenshot={tmp_path / 'docs.png'}", "--window-size=1280,1400"
+        )
         redoc = headless(f"{server.url}/redoc", "--dump-dom")
     dom = done.stdout
     assert done.returncode == 0, done.stderr[-2000:]

@@ -142,8 +142,9 @@ def test_a_standing_queue_refuses_reports_and_a_burst_does_not() -> None:
     entered, gate, blocked_write = _blocked_write()
 
     async def scenario() -> None:
-        writer = ReportWriter(blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02,
-                              shed_interval_s=0.1)  # fmt: skip
+        writer = ReportWriter(
+            blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02, shed_interval_s=0.1
+        )
         writer.start()
         one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
         first = asyncio.ensure_future(writer.submit(one))
@@ -169,8 +170,9 @@ def test_a_queue_that_keeps_standing_meets_refusals_more_and_more_often() -> Non
     """CoDel's control law: the n-th refusal comes interval / sqrt(n) after the one
     before, so each 100 ms of a standing queue refuses more arrivals than the last;
     back under the target, none."""
-    writer = ReportWriter(lambda reports: [True] * len(reports), queue_delay_max_s=0.02,
-                          shed_interval_s=0.03)  # fmt: skip
+    writer = ReportWriter(
+        lambda reports: [True] * len(reports), queue_delay_max_s=0.02, shed_interval_s=0.03
+    )
     writer._writing_since = 0.0  # a batch under way since t = 0 that never ends
     arrivals = [i * 0.001 for i in range(1, 601)]  # one a millisecond for 0.6 s
     refused = [t for t in arrivals if writer._shed(t)]
@@ -262,8 +264,12 @@ def test_a_vehicle_is_heard_by_its_reports_but_not_by_an_implausible_one() -> No
     async def scenario() -> None:
         writer = ReportWriter(write, max_wait_s=0.0)
         writer.start()
-        await writer.submit([StateReport("h1", 1.0, 0.0, 4.0, 0.0, 25.0),
-                             StateReport("h2", 1e8, 0.0, 4.0, 0.0, 25.0)])  # fmt: skip
+        await writer.submit(
+            [
+                StateReport("h1", 1.0, 0.0, 4.0, 0.0, 25.0),
+                StateReport("h2", 1e8, 0.0, 4.0, 0.0, 25.0),
+            ]
+        )
         assert writer.heard == {"h1": 1.0}
 
         def overloaded(count: int) -> None:

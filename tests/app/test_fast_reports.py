@@ -61,16 +61,25 @@ def _cases(own: dict[str, str], other: dict[str, str]) -> list[tuple[str, Any, d
         ("/v1/vehicles/h1/reports", far, own),  # implausible: 422 naming the time
         (
             "/v1/vehicles/h1/reports",
-            report(1.5) | {"observations": [{
-                "station_id": "c1", "speed_mps": 20.0, "position": {"x_m": 1.0, "y_m": 0.0},
-                "position_sigma_m": 0.5, "speed_sigma_mps": 0.2}]},
+            report(1.5)
+            | {
+                "observations": [
+                    {
+                        "station_id": "c1",
+                        "speed_mps": 20.0,
+                        "position": {"x_m": 1.0, "y_m": 0.0},
+                        "position_sigma_m": 0.5,
+                        "speed_sigma_mps": 0.2,
+                    }
+                ]
+            },
             own,
         ),  # a human driver reporting what it observes: 422
         ("/v1/vehicles/h1/reports", report(1.6), own | {"content-type": "text/plain"}),
         ("/v1/vehicles/h1/reports", report(1.6), own | {"content-type": ""}),  # none
         ("/v1/vehicles/h1/reports", report(1.6), own | {"content-type": "application/geo+json"}),
         ("/v1/vehicles/h1/reports", report(1.7), own),
-    ]  # fmt: skip
+    ]
 
 
 def test_the_fast_path_answers_every_request_as_the_route_does(
@@ -125,8 +134,9 @@ def test_the_fast_path_answers_with_the_request_id_as_the_application_does(pair:
     caller's own when it looks like an id, else a new one, on a refusal too."""
     (fast, tokens), _ = pair
     own = {"content-type": "application/json", **tokens["h1"]}
-    r = fast.post("/v1/vehicles/h1/reports", json=report(3.0),
-                  headers=own | {"X-Request-ID": "trip-42.a"})  # fmt: skip
+    r = fast.post(
+        "/v1/vehicles/h1/reports", json=report(3.0), headers=own | {"X-Request-ID": "trip-42.a"}
+    )
     assert r.status_code == 200 and r.headers["x-request-id"] == "trip-42.a"
     r = fast.post("/v1/vehicles/h1/reports", json=report(1e8), headers=own)  # implausible
     assert r.status_code == 422 and len(r.headers["x-request-id"]) == 16

@@ -36,13 +36,17 @@ def api(tmp_path: Path, clock: FakeClock) -> Iterator[TestClient]:
 
 
 def single(tid: str, debit: str, credit: str, amount: int) -> dict[str, Any]:
-    return {"id": tid, "kind": "single", "debit_account": debit, "credit_account": credit,
-            "amount_tokens": amount}  # fmt: skip
+    return {
+        "id": tid,
+        "kind": "single",
+        "debit_account": debit,
+        "credit_account": credit,
+        "amount_tokens": amount,
+    }
 
 
 def batch(client: TestClient, *transfers: dict[str, Any]) -> Any:
-    return client.post("/v1/transfers/batch", json={"transfers": list(transfers)},
-                       headers=OPERATOR)  # fmt: skip
+    return client.post("/v1/transfers/batch", json={"transfers": list(transfers)}, headers=OPERATOR)
 
 
 def available(client: TestClient, station_id: str) -> int:
@@ -60,10 +64,16 @@ def test_a_batch_applies_in_order_and_a_later_transfer_posts_an_earlier_pending(
     r = batch(
         api,
         single("b-1", "issuance", "wallet:h1", 100),
-        {"id": "b-2", "kind": "pending", "debit_account": "wallet:h1",
-         "credit_account": "wallet:h2", "amount_tokens": 30, "timeout_s": 60},
+        {
+            "id": "b-2",
+            "kind": "pending",
+            "debit_account": "wallet:h1",
+            "credit_account": "wallet:h2",
+            "amount_tokens": 30,
+            "timeout_s": 60,
+        },
         {"id": "b-3", "kind": "post", "pending_id": "b-2", "amount_tokens": 20},
-    )  # fmt: skip
+    )
     assert r.status_code == 201, r.text
     done = r.json()["transfers"]
     assert [t["id"] for t in done] == ["b-1", "b-2", "b-3"]
@@ -74,10 +84,16 @@ def test_a_batch_applies_in_order_and_a_later_transfer_posts_an_earlier_pending(
     again = batch(
         api,
         single("b-1", "issuance", "wallet:h1", 100),
-        {"id": "b-2", "kind": "pending", "debit_account": "wallet:h1",
-         "credit_account": "wallet:h2", "amount_tokens": 30, "timeout_s": 60},
+        {
+            "id": "b-2",
+            "kind": "pending",
+            "debit_account": "wallet:h1",
+            "credit_account": "wallet:h2",
+            "amount_tokens": 30,
+            "timeout_s": 60,
+        },
         {"id": "b-3", "kind": "post", "pending_id": "b-2", "amount_tokens": 20},
-    )  # fmt: skip
+    )
     assert again.status_code == 201 and again.json() == r.json()  # a replay, no new effect
     assert (available(api, "h1"), available(api, "h2")) == (80, 20)
 
@@ -96,20 +112,26 @@ def test_a_failing_transfer_applies_none_and_is_named_by_index_and_cause(
     assert (body["index"], body["cause"]) == (2, "insufficient_funds")
     assert "transfer 2 of the batch failed" in body["detail"]
     assert (available(api, "h1"), available(api, "h2")) == (0, 0)  # all or nothing
-    r = batch(api, single("f-4", "issuance", "wallet:h1", 1),
-              single("f-5", "issuance", "wallet:nobody", 1))  # fmt: skip
+    r = batch(
+        api,
+        single("f-4", "issuance", "wallet:h1", 1),
+        single("f-5", "issuance", "wallet:nobody", 1),
+    )
     assert r.status_code == 404 and r.json()["index"] == 1 and r.json()["cause"] == "not_found"
     assert available(api, "h1") == 0
 
 
 def test_a_reused_id_names_the_field_that_differs(api: TestClient) -> None:
     assert batch(api, single("i-1", "issuance", "wallet:h1", 10)).status_code == 201
-    r = batch(api, single("i-2", "issuance", "wallet:h1", 1),
-              single("i-1", "issuance", "wallet:h1", 11))  # fmt: skip
+    r = batch(
+        api, single("i-2", "issuance", "wallet:h1", 1), single("i-1", "issuance", "wallet:h1", 11)
+    )
     assert r.status_code == 409
     assert {k: r.json()[k] for k in ("index", "cause", "field")} == {
-        "index": 1, "cause": "idempotency_conflict", "field": "amount_tokens"
-    }  # fmt: skip
+        "index": 1,
+        "cause": "idempotency_conflict",
+        "field": "amount_tokens",
+    }
     top_up = {"transfer_id": "t-1", "amount_tokens": 5}
     assert api.post("/v1/wallets/h1/top-ups", json=top_up, headers=OPERATOR).status_code == 201
     r = api.post("/v1/wallets/h1/top-ups", json={**top_up, "amount_tokens": 6}, headers=OPERATOR)
@@ -123,8 +145,14 @@ def test_a_reused_id_names_the_field_that_differs(api: TestClient) -> None:
 def test_a_pending_transfer_past_its_deadline_cannot_be_posted(
     api: TestClient, clock: FakeClock
 ) -> None:
-    pending = {"id": "d-2", "kind": "pending", "debit_account": "wallet:h1",
-               "credit_account": "wallet:h2", "amount_tokens": 5, "timeout_s": 1}  # fmt: skip
+    pending = {
+        "id": "d-2",
+        "kind": "pending",
+        "debit_account": "wallet:h1",
+        "credit_account": "wallet:h2",
+        "amount_tokens": 5,
+        "timeout_s": 1,
+    }
     assert batch(api, single("d-1", "issuance", "wallet:h1", 5), pending).status_code == 201
     clock.now += 2
     r = batch(api, {"id": "d-3", "kind": "post", "pending_id": "d-2"})
@@ -141,7 +169,7 @@ def test_a_pending_transfer_past_its_deadline_cannot_be_posted(
                 {"id": "e-2", "kind": "void", "pending_id": "e-1", "amount_tokens": 1},
             ],
             "transfers.1",
-        ),  # fmt: skip
+        ),
         ([single("e-1", "issuance", "wallet:h1", 1)] * 2, "transfer 1 repeats the id"),
         ([single("e-1", "issuance", "wallet:h1", 0)], "transfers.0.amount_tokens"),
         ([{"id": "e-1", "kind": "single", "debit_account": "issuance"}], "credit_account"),
@@ -179,17 +207,25 @@ def test_an_overdue_period_closes_as_expired_with_every_toll_back(
 
 
 def test_the_history_gives_the_running_balance(api: TestClient) -> None:
-    assert batch(api, single("r-1", "issuance", "wallet:h1", 50),
-                 single("r-2", "wallet:h1", "wallet:h2", 20),
-                 single("r-3", "issuance", "wallet:h1", 5)).status_code == 201  # fmt: skip
+    assert (
+        batch(
+            api,
+            single("r-1", "issuance", "wallet:h1", 50),
+            single("r-2", "wallet:h1", "wallet:h2", 20),
+            single("r-3", "issuance", "wallet:h1", 5),
+        ).status_code
+        == 201
+    )
     r = api.get("/v1/wallets/h1/history", headers=AUDITOR, params={"limit": 2})
     assert r.status_code == 200, r.text
     first = r.json()
     assert [(e["side"], e["amount_tokens"], e["balance_after_tokens"]) for e in first["items"]] == [
-        ("credit", 50, 50), ("debit", 20, 30)
-    ]  # fmt: skip
-    rest = api.get("/v1/wallets/h1/history", headers=AUDITOR,
-                   params={"after": first["next_after"]}).json()  # fmt: skip
+        ("credit", 50, 50),
+        ("debit", 20, 30),
+    ]
+    rest = api.get(
+        "/v1/wallets/h1/history", headers=AUDITOR, params={"after": first["next_after"]}
+    ).json()
     assert [e["balance_after_tokens"] for e in rest["items"]] == [35]
     assert api.get("/v1/wallets/nobody/history", headers=AUDITOR).status_code == 404
 
@@ -198,8 +234,14 @@ def test_the_history_gives_the_running_balance(api: TestClient) -> None:
 
 
 def test_checkpoints_catch_a_full_rewrite_that_verify_alone_passes(api: TestClient) -> None:
-    assert batch(api, single("c-1", "issuance", "wallet:h1", 50),
-                 single("c-2", "wallet:h1", "wallet:h2", 10)).status_code == 201  # fmt: skip
+    assert (
+        batch(
+            api,
+            single("c-1", "issuance", "wallet:h1", 50),
+            single("c-2", "wallet:h1", "wallet:h2", 10),
+        ).status_code
+        == 201
+    )
     key = api.get("/v1/ledger/public-key", headers=AUDITOR).json()
     assert key["algorithm"] == "Ed25519" and len(key["public_key"]) == 64
     first = api.get("/v1/ledger/checkpoint", headers=AUDITOR)

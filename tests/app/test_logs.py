@@ -105,9 +105,18 @@ def test_ccc_serve_logs_json_lines_without_credentials(tmp_path: Path) -> None:
     env["DATABASE_URL"] = f"sqlite:///{tmp_path / 'sp.sqlite3'}"
     log = (tmp_path / "serve.log").open("w")
     process = subprocess.Popen(
-        [sys.executable, "-c", "from sim_client.cli import main; main()", "serve", "--port",
-         str(port)], env=env, stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-c",
+            "from sim_client.cli import main; main()",
+            "serve",
+            "--port",
+            str(port),
+        ],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         base = f"http://127.0.0.1:{port}"
         for _ in range(300):
@@ -116,8 +125,10 @@ def test_ccc_serve_logs_json_lines_without_credentials(tmp_path: Path) -> None:
                     break
             except httpx.HTTPError:
                 time.sleep(0.1)
-        answer = httpx.get(f"{base}/v1/vehicles/C/wallet?credential=s3cr3t",
-                           headers={"Authorization": "Bearer t0psecret"})  # fmt: skip
+        answer = httpx.get(
+            f"{base}/v1/vehicles/C/wallet?credential=s3cr3t",
+            headers={"Authorization": "Bearer t0psecret"},
+        )
         assert answer.status_code == 401
     finally:
         process.terminate()

@@ -93,9 +93,10 @@ def play(tmp_path: Path, lying: bool, observing: bool) -> tuple[int, list[dict[s
 def _report_all(client: TestClient, tokens: Any, world: KinematicWorld, reporter: Reporter) -> None:
     for vid, state in world.states().items():
         r = client.post(
-            f"/v1/vehicles/{vid}/reports", json=reporter(vid, state, world.time_s),
+            f"/v1/vehicles/{vid}/reports",
+            json=reporter(vid, state, world.time_s),
             headers=tokens[vid],
-        )  # fmt: skip
+        )
         assert r.status_code == 200, r.text
 
 

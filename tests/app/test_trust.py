@@ -101,8 +101,13 @@ def test_the_operator_resets_a_poisoned_state(api: TestClient) -> None:
 
 
 def seen(vid: str, x: float, y: float, v: float) -> dict[str, Any]:
-    return {"station_id": vid, "position": {"x_m": x, "y_m": y}, "speed_mps": v,
-            "position_sigma_m": 0.05, "speed_sigma_mps": 0.05}  # fmt: skip
+    return {
+        "station_id": vid,
+        "position": {"x_m": x, "y_m": y},
+        "speed_mps": v,
+        "position_sigma_m": 0.05,
+        "speed_sigma_mps": 0.05,
+    }
 
 
 def b_at_k1(api: TestClient, b_x: float, observed: bool) -> dict[str, Any]:
@@ -174,9 +179,10 @@ def test_a_cav_cannot_claim_a_period_opened_for_another(api: TestClient) -> None
 def test_a_period_is_opened_for_a_cav(api: TestClient) -> None:
     register(api, "h1")
     r = api.post(
-        "/v1/periods", json={"period_id": "p1", "cav_id": "h1", "tolls_tokens": {"h1": 0}},
+        "/v1/periods",
+        json={"period_id": "p1", "cav_id": "h1", "tolls_tokens": {"h1": 0}},
         headers=OPERATOR,
-    )  # fmt: skip
+    )
     assert r.status_code == 409 and "not a CAV" in r.json()["detail"]
 
 
@@ -451,9 +457,10 @@ def test_periods_past_their_deadline_expire_by_themselves(
 def test_money_is_an_integer_never_coerced(api: TestClient, amount: object) -> None:
     register(api, "h1")
     r = api.post(
-        "/v1/wallets/h1/top-ups", json={"transfer_id": "t1", "amount_tokens": amount},
+        "/v1/wallets/h1/top-ups",
+        json={"transfer_id": "t1", "amount_tokens": amount},
         headers=OPERATOR,
-    )  # fmt: skip
+    )
     assert r.status_code == 422
 
 
@@ -569,6 +576,8 @@ def test_the_recheck_grid_is_the_multiples_of_the_period() -> None:
     assert recheck_delay(11.9, 2.0) == pytest.approx(0.1)
     assert recheck_delay(11.9999999, 2.0) == pytest.approx(2.0)  # woke early: the next
     assert all(0.0 < recheck_delay(t / 10, 2.0) <= 2.002 for t in range(100))
-    assert all((t / 10 + recheck_delay(t / 10, 2.0)) % 2.0 == pytest.approx(0.0, abs=1e-9)
-               or (t / 10 + recheck_delay(t / 10, 2.0)) % 2.0 == pytest.approx(2.0)
-               for t in range(100))  # fmt: skip
+    assert all(
+        (t / 10 + recheck_delay(t / 10, 2.0)) % 2.0 == pytest.approx(0.0, abs=1e-9)
+        or (t / 10 + recheck_delay(t / 10, 2.0)) % 2.0 == pytest.approx(2.0)
+        for t in range(100)
+    )

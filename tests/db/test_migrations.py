@@ -19,8 +19,14 @@ from ledger.service import Ledger
 from planner.record import AgentAssessment, TickRecord
 
 ROOT = Path(__file__).resolve().parents[2]
-ROW = {"vehicle_id": "h1", "individual_cost": 0.1, "compliance": 0.5,
-       "compliance_avg": 0.5, "compliance_probability": 0.4, "error": 0.2}  # fmt: skip
+ROW = {
+    "vehicle_id": "h1",
+    "individual_cost": 0.1,
+    "compliance": 0.5,
+    "compliance_avg": 0.5,
+    "compliance_probability": 0.4,
+    "error": 0.2,
+}
 """One driver's assessment row, as the migrations' tests record it."""
 
 
@@ -149,7 +155,7 @@ OLD_RECORD = {
             "v0_mps": 25.0,
             "accel_mps2": [-1.0, 0.5],
         }
-    },  # fmt: skip
+    },
     "lateral": None,
     "notes": ["a note"],
     "solve_ms": {"merging_cav": [0.1]},
@@ -160,10 +166,20 @@ def test_0005_moves_stored_ticks_and_snapshots_to_the_record_vocabulary(empty_ur
     config = alembic_config(empty_url)
     command.upgrade(config, "0004")
     engine = make_engine(empty_url)
-    snapshot_v1 = {"version": 1, "phase": "longitudinal", "k": 4,
-                   "compliance": {"k": 4, "global_cost": 0.07, "local_cost": {"4": 0.02},
-                                  "mbar": {"4": 0.6}, "probability": {"4": 0.33},
-                                  "measured": {"4": 0.4}, "errors": {"4": 0.12}}}  # fmt: skip
+    snapshot_v1 = {
+        "version": 1,
+        "phase": "longitudinal",
+        "k": 4,
+        "compliance": {
+            "k": 4,
+            "global_cost": 0.07,
+            "local_cost": {"4": 0.02},
+            "mbar": {"4": 0.6},
+            "probability": {"4": 0.33},
+            "measured": {"4": 0.4},
+            "errors": {"4": 0.12},
+        },
+    }
     try:
         with engine.begin() as conn:
             conn.execute(
@@ -236,37 +252,64 @@ OLD_TRANSFERS = [  # seq, id, kind, debit, credit, amount, pending
 
 def _write_old_journal(conn: Any, old: Any) -> None:
     for values in OLD_ACCOUNTS:
-        conn.execute(text(
-            "INSERT INTO ledger_accounts VALUES (:a, :b, :c, :d, :e, :f, :g, :h, :i, 0)"
-        ), dict(zip("abcdefghi", values, strict=True)))  # fmt: skip
+        conn.execute(
+            text("INSERT INTO ledger_accounts VALUES (:a, :b, :c, :d, :e, :f, :g, :h, :i, 0)"),
+            dict(zip("abcdefghi", values, strict=True)),
+        )
     prev = "0" * 64
     for seq, transfer_id, kind, debit, credit, amount, pending in OLD_TRANSFERS:
-        row = {"seq": seq, "id": transfer_id, "kind": kind, "debit_account_id": debit,
-               "credit_account_id": credit, "amount_tokens": amount, "pending_id": pending,
-               "period_id": None, "created_at_us": 7}  # fmt: skip
+        row = {
+            "seq": seq,
+            "id": transfer_id,
+            "kind": kind,
+            "debit_account_id": debit,
+            "credit_account_id": credit,
+            "amount_tokens": amount,
+            "pending_id": pending,
+            "period_id": None,
+            "created_at_us": 7,
+        }
         row["hash"] = old._old_hash(prev, "T", old.OLD_TRANSFER_FIELDS, row)
-        conn.execute(text(
-            "INSERT INTO ledger_transfers (id, seq, kind, debit_account_id, credit_account_id,"
-            " amount_tokens, pending_id, period_id, created_at_us, prev_hash, hash) VALUES"
-            " (:id, :seq, :kind, :debit_account_id, :credit_account_id, :amount_tokens,"
-            " :pending_id, :period_id, :created_at_us, :prev, :hash)"
-        ), {**row, "prev": prev})  # fmt: skip
+        conn.execute(
+            text(
+                "INSERT INTO ledger_transfers (id, seq, kind, debit_account_id, credit_account_id,"
+                " amount_tokens, pending_id, period_id, created_at_us, prev_hash, hash) VALUES"
+                " (:id, :seq, :kind, :debit_account_id, :credit_account_id, :amount_tokens,"
+                " :pending_id, :period_id, :created_at_us, :prev, :hash)"
+            ),
+            {**row, "prev": prev},
+        )
         prev = row["hash"]
-    conn.execute(text(
-        "INSERT INTO ledger_periods VALUES ('q', 'open', 0, 10000000000000000, NULL, 1,"
-        " 0.1, 1.0, 0.0, false)"
-    ))  # fmt: skip
+    conn.execute(
+        text(
+            "INSERT INTO ledger_periods VALUES ('q', 'open', 0, 10000000000000000, NULL, 1,"
+            " 0.1, 1.0, 0.0, false)"
+        )
+    )
     conn.execute(text("INSERT INTO ledger_period_tolls VALUES ('q', 'c1', 6, false, 0, 0, NULL)"))
-    row = {"seq": 4, "period_id": "q", "vehicle_id": "c1", "k": 1, "global_cost": 0.25,
-           "individual_cost": -0.0, "compliance": 0.5, "compliance_avg": 0.75,
-           "compliance_probability": 0.1, "error": 1e-300, "charge_tokens": 0,
-           "created_at_us": 7}  # fmt: skip
+    row = {
+        "seq": 4,
+        "period_id": "q",
+        "vehicle_id": "c1",
+        "k": 1,
+        "global_cost": 0.25,
+        "individual_cost": -0.0,
+        "compliance": 0.5,
+        "compliance_avg": 0.75,
+        "compliance_probability": 0.1,
+        "error": 1e-300,
+        "charge_tokens": 0,
+        "created_at_us": 7,
+    }
     row["hash"] = old._old_hash(prev, "A", old.ASSESSMENT_FIELDS, row)
-    conn.execute(text(
-        "INSERT INTO ledger_assessments VALUES (:seq, :period_id, :vehicle_id, :k, :global_cost,"
-        " :individual_cost, :compliance, :compliance_avg, :compliance_probability, :error,"
-        " :charge_tokens, :created_at_us, :prev, :hash)"
-    ), {**row, "prev": prev})  # fmt: skip
+    conn.execute(
+        text(
+            "INSERT INTO ledger_assessments VALUES (:seq, :period_id, :vehicle_id, :k,"
+            " :global_cost, :individual_cost, :compliance, :compliance_avg,"
+            " :compliance_probability, :error, :charge_tokens, :created_at_us, :prev, :hash)"
+        ),
+        {**row, "prev": prev},
+    )
     conn.execute(text("INSERT INTO ledger_chain_head VALUES (1, 4, :hash)"), {"hash": row["hash"]})
 
 
@@ -286,16 +329,25 @@ def test_0007_carries_an_existing_journal_over_and_back(empty_url: str) -> None:
         assert report.clean, report.mismatches
         assert report.journal_rows == 4 and report.unsealed_rows == 4
         assert ledger.seal() is not None and ledger.verify().sealed_rows == 4
-        history = [(e.transfer_id, e.balance_after_tokens, e.available_after_tokens)
-                   for e in ledger.wallet_history("h1").items]  # fmt: skip
+        history = [
+            (e.transfer_id, e.balance_after_tokens, e.available_after_tokens)
+            for e in ledger.wallet_history("h1").items
+        ]
         assert history == [("t1", 100, 100), ("r1", 100, 70), ("p1", 80, 80)]
         assert ledger.top_up("h1", 5, "t2").seq == 5  # the journal goes on after seq 4
         with engine.begin() as conn:  # back to 0004: take the new row out first
             conn.execute(text("DELETE FROM ledger_transfers WHERE id = 't2'"))
-            conn.execute(text("UPDATE ledger_accounts SET credits_posted_tokens = 100"
-                              " WHERE code = 'wallet:h1'"))  # fmt: skip
-            conn.execute(text("UPDATE ledger_accounts SET debits_posted_tokens = 100"
-                              " WHERE code = 'issuance'"))  # fmt: skip
+            conn.execute(
+                text(
+                    "UPDATE ledger_accounts SET credits_posted_tokens = 100"
+                    " WHERE code = 'wallet:h1'"
+                )
+            )
+            conn.execute(
+                text(
+                    "UPDATE ledger_accounts SET debits_posted_tokens = 100 WHERE code = 'issuance'"
+                )
+            )
         command.downgrade(config, "0004")
         with engine.connect() as conn:
             after = conn.execute(text("SELECT seq, hash FROM ledger_chain_head")).one()
@@ -317,8 +369,9 @@ def test_0010_keeps_the_rows_of_no_maneuver_and_refuses_to_merge_two(empty_url: 
         assert ledger.verify().clean
         command.downgrade(config, "0009")
         with engine.connect() as conn:
-            keys = conn.execute(text("SELECT period_id, vehicle_id, k FROM ledger_assessments"
-                                     " ORDER BY seq")).all()  # fmt: skip
+            keys = conn.execute(
+                text("SELECT period_id, vehicle_id, k FROM ledger_assessments ORDER BY seq")
+            ).all()
         assert [tuple(key) for key in keys] == [("P", "h1", 0), ("P", "h1", 1)]
         command.upgrade(config, "head")
         ledger = Ledger(engine)
@@ -379,8 +432,9 @@ def test_0011_keeps_maneuvers_in_their_period_and_refuses_to_drop_drivers_trips(
         else:
             raise AssertionError("a downgrade forgot the trips drivers were charged in")
         with engine.connect() as conn:  # nothing was dropped on the way
-            kept = conn.execute(text("SELECT trips_json FROM sp_maneuvers"
-                                     " WHERE maneuver_id = 'm-trips'")).scalar()  # fmt: skip
+            kept = conn.execute(
+                text("SELECT trips_json FROM sp_maneuvers WHERE maneuver_id = 'm-trips'")
+            ).scalar()
             column = conn.execute(text("SELECT period_id FROM sp_maneuver_participants")).all()
         assert kept == '{"h": "trip-h"}' and column
     finally:
@@ -441,9 +495,12 @@ def test_0013_adds_the_combined_transfers_function_and_back(empty_url: str) -> N
         with engine.connect() as conn:
             version = int(conn.execute(text("SELECT ledger_functions_version()")).scalar_one())
             each = conn.execute(text("SELECT to_regproc('ledger_apply_each')")).scalar()
-            language = conn.execute(text(
-                "SELECT l.lanname FROM pg_proc p JOIN pg_language l ON l.oid = p.prolang"
-                " WHERE p.oid = to_regproc('ledger_store_pair')")).scalar()  # fmt: skip
+            language = conn.execute(
+                text(
+                    "SELECT l.lanname FROM pg_proc p JOIN pg_language l ON l.oid = p.prolang"
+                    " WHERE p.oid = to_regproc('ledger_store_pair')"
+                )
+            ).scalar()
         return version, each is not None, language
 
     try:
@@ -471,8 +528,10 @@ def test_0014_drops_the_journal_and_toll_keys_and_back(empty_url: str) -> None:
     def keys() -> dict[str, list[str]]:
         engine.dispose()  # SQLite: a connection from before the migration reads a stale list
         inspector = inspect(engine)
-        return {t: sorted(k["constrained_columns"][0] for k in inspector.get_foreign_keys(t))
-                for t in tables}  # fmt: skip
+        return {
+            t: sorted(k["constrained_columns"][0] for k in inspector.get_foreign_keys(t))
+            for t in tables
+        }
 
     before = {
         "ledger_transfers": ["credit_account_id", "debit_account_id", "pending_id"],
@@ -544,31 +603,40 @@ def test_0016_adds_roadside_units_fleets_standing_and_committed_deadlines_and_ba
         ledger.setup()
         ledger.open_period("Q", {"h1": 20})
         with engine.connect() as conn:
-            commits = dict(conn.execute(text(
-                "SELECT period_id, expires_at_us FROM ledger_transfers WHERE kind = 'pending'"
-            )).all())  # fmt: skip
+            commits = dict(
+                conn.execute(
+                    text(
+                        "SELECT period_id, expires_at_us FROM ledger_transfers"
+                        " WHERE kind = 'pending'"
+                    )
+                ).all()
+            )
             deadline = conn.execute(
                 text("SELECT expires_at_us FROM ledger_periods WHERE id = 'Q'")
             ).scalar_one()
         assert commits["Q"] == deadline
         assert ledger.verify().clean
         with engine.begin() as conn:  # a deadline moved a year later, in the table alone
-            conn.execute(text(
-                "UPDATE ledger_periods SET expires_at_us = expires_at_us + 31536000000000"
-                " WHERE id = 'Q'"
-            ))  # fmt: skip
+            conn.execute(
+                text(
+                    "UPDATE ledger_periods SET expires_at_us = expires_at_us + 31536000000000"
+                    " WHERE id = 'Q'"
+                )
+            )
         moved = ledger.verify()
         assert not moved.clean
         assert "is not the one its toll committed to" in moved.mismatches[0]
         with engine.begin() as conn:
-            conn.execute(text(
-                "UPDATE ledger_periods SET expires_at_us = :d WHERE id = 'Q'"
-            ), {"d": deadline})  # fmt: skip
-            conn.execute(text(
-                "INSERT INTO sp_vehicles (vehicle_id, station_type, proclivity,"
-                " credential_expires_at_us, created_at_us, position_x_m, position_y_m,"
-                " sensor_range_m) VALUES ('rsu-1', 'RSU', 1.0, 0, 0, 500.0, -6.0, 300.0)"
-            ))  # fmt: skip
+            conn.execute(
+                text("UPDATE ledger_periods SET expires_at_us = :d WHERE id = 'Q'"), {"d": deadline}
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO sp_vehicles (vehicle_id, station_type, proclivity,"
+                    " credential_expires_at_us, created_at_us, position_x_m, position_y_m,"
+                    " sensor_range_m) VALUES ('rsu-1', 'RSU', 1.0, 0, 0, 500.0, -6.0, 300.0)"
+                )
+            )
         try:
             command.downgrade(config, "0015")
             raise AssertionError("the downgrade went through with a roadside unit registered")

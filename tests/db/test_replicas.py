@@ -19,9 +19,10 @@ def test_a_batch_of_notifications_arrives_whole_and_in_order() -> None:
     async def play() -> None:
         up = asyncio.Event()
         listener = asyncio.create_task(
-            listen_forever(POSTGRES_URL, channel, received.append,
-                           lambda on: up.set() if on else None)
-        )  # fmt: skip
+            listen_forever(
+                POSTGRES_URL, channel, received.append, lambda on: up.set() if on else None
+            )
+        )
         await asyncio.wait_for(up.wait(), 10)
         queue: asyncio.Queue[list[str]] = asyncio.Queue()
         for batch in batches:

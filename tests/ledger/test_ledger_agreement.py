@@ -79,8 +79,13 @@ def outcome(call: Callable[[], Any]) -> tuple[Any, ...]:
         result = call()
     except StoreError as exc:
         cause = exc.cause if hasattr(exc, "cause") else None
-        return ("error", type(exc).__name__, getattr(exc, "field", None),
-                getattr(exc, "index", None), type(cause).__name__ if cause else None)  # fmt: skip
+        return (
+            "error",
+            type(exc).__name__,
+            getattr(exc, "field", None),
+            getattr(exc, "index", None),
+            type(cause).__name__ if cause else None,
+        )
     if dataclasses.is_dataclass(result) and not isinstance(result, type):
         fields = dataclasses.asdict(result)
         fields.pop("pending_txs", None)  # other sessions' running transactions, on PostgreSQL
@@ -97,21 +102,29 @@ def row(vehicle_id: str, compliance: float, cost: float = 0.1) -> AssessmentRow:
 def tour(ledger: Ledger, clock: FakeClock) -> list[tuple[Any, ...]]:
     """Every write operation, its replays, conflicts and refusals."""
     steps: list[Callable[[], Any]] = [
-        lambda: ledger.create_wallet("h1"), lambda: ledger.create_wallet("h2"),
-        lambda: ledger.create_wallet("h3"), lambda: ledger.create_wallet("c1", is_human=False),
+        lambda: ledger.create_wallet("h1"),
+        lambda: ledger.create_wallet("h2"),
+        lambda: ledger.create_wallet("h3"),
+        lambda: ledger.create_wallet("c1", is_human=False),
         lambda: ledger.create_wallet("h1", is_human=False),
-        lambda: ledger.top_up("h1", 500, "t1"), lambda: ledger.top_up("h2", 300, "t2"),
-        lambda: ledger.top_up("h3", 40, "t3"), lambda: ledger.top_up("h1", 500, "t1"),
-        lambda: ledger.top_up("h1", 501, "t1"), lambda: ledger.top_up("ghost", 5, "t4"),
+        lambda: ledger.top_up("h1", 500, "t1"),
+        lambda: ledger.top_up("h2", 300, "t2"),
+        lambda: ledger.top_up("h3", 40, "t3"),
+        lambda: ledger.top_up("h1", 500, "t1"),
+        lambda: ledger.top_up("h1", 501, "t1"),
+        lambda: ledger.top_up("ghost", 5, "t4"),
         lambda: ledger.transfer("m1", "wallet:h1", "wallet:h2", 25),
         lambda: ledger.transfer("m1", "wallet:h1", "wallet:h3", 25),
         lambda: ledger.transfer("m2", "wallet:h3", "wallet:h1", 41),
         lambda: ledger.create_pending("r1", "wallet:h2", "wallet:h3", 60),
         lambda: ledger.create_pending("r2", "wallet:h2", "wallet:h3", 30, timeout_s=10),
         lambda: ledger.create_pending("r2", "wallet:h2", "wallet:h3", 30, timeout_s=11),
-        lambda: ledger.post_pending("p1", "r1", 20), lambda: ledger.post_pending("p1", "r1", 20),
-        lambda: ledger.post_pending("p1", "r1", 21), lambda: ledger.void_pending("v1", "r1"),
-        lambda: ledger.post_pending("p2", "r9"), lambda: ledger.post_pending("p3", "t1"),
+        lambda: ledger.post_pending("p1", "r1", 20),
+        lambda: ledger.post_pending("p1", "r1", 20),
+        lambda: ledger.post_pending("p1", "r1", 21),
+        lambda: ledger.void_pending("v1", "r1"),
+        lambda: ledger.post_pending("p2", "r9"),
+        lambda: ledger.post_pending("p3", "t1"),
         lambda: ledger.seal(),
         lambda: ledger.open_period("A", {"h1": 50, "h2": 40, "h3": 20, "c1": 30}),
         lambda: ledger.open_period("A", {"h1": 50, "h2": 40, "h3": 20, "c1": 30}),
@@ -119,54 +132,74 @@ def tour(ledger: Ledger, clock: FakeClock) -> list[tuple[Any, ...]]:
         lambda: ledger.open_period("A", {"h1": 50, "h2": 40}),
         lambda: ledger.open_period("B", {"h1": 10, "ghost": 1}),
         lambda: ledger.open_period("B", {"h3": 10_000}),
-        lambda: ledger.open_period("R", {"h1": 30, "h2": 30}, redistribute=True,
-                                   rule=ChargeRule(0.3, 2.0, 0.5), timeout_s=100),
-        lambda: ledger.record_assessments("A", 1, 0.2, [row("h1", 1.0), row("h2", 0.3),
-                                                        row("h3", 0.0), row("c1", 0.5)]),
-        lambda: ledger.record_assessments("A", 1, 0.2, [row("h1", 1.0), row("h2", 0.3),
-                                                        row("h3", 0.0), row("c1", 0.5)]),
+        lambda: ledger.open_period(
+            "R",
+            {"h1": 30, "h2": 30},
+            redistribute=True,
+            rule=ChargeRule(0.3, 2.0, 0.5),
+            timeout_s=100,
+        ),
+        lambda: ledger.record_assessments(
+            "A", 1, 0.2, [row("h1", 1.0), row("h2", 0.3), row("h3", 0.0), row("c1", 0.5)]
+        ),
+        lambda: ledger.record_assessments(
+            "A", 1, 0.2, [row("h1", 1.0), row("h2", 0.3), row("h3", 0.0), row("c1", 0.5)]
+        ),
         lambda: ledger.record_assessments("A", 1, 0.3, [row("h1", 1.0)]),
-        lambda: ledger.record_assessments("A", 1, 0.2, [row("h1", 1.0), row("h2", 0.4),
-                                                        row("h3", 0.0), row("c1", 0.5)]),
+        lambda: ledger.record_assessments(
+            "A", 1, 0.2, [row("h1", 1.0), row("h2", 0.4), row("h3", 0.0), row("c1", 0.5)]
+        ),
         lambda: ledger.record_assessments("A", 0, 0.2, [row("h1", 1.0)]),
         lambda: ledger.record_assessments("A", 2, 0.2, [row("stranger", 1.0)]),
-        lambda: ledger.record_assessments("R", 1, -0.0, [row("h1", 0.25, 0.7),
-                                                         row("h2", 0.9, -0.3)]),
+        lambda: ledger.record_assessments(
+            "R", 1, -0.0, [row("h1", 0.25, 0.7), row("h2", 0.9, -0.3)]
+        ),
         # a trip: two maneuvers number their ticks from 0 in one period
         lambda: ledger.record_assessments("R", 0, 0.1, [row("h1", 0.5)], maneuver_id="m-1"),
-        lambda: ledger.record_assessments("R", 0, 0.1, [row("h1", 0.5), row("h2", 0.2)],
-                                          maneuver_id="m-2"),
+        lambda: ledger.record_assessments(
+            "R", 0, 0.1, [row("h1", 0.5), row("h2", 0.2)], maneuver_id="m-2"
+        ),
         lambda: ledger.record_assessments("R", 0, 0.1, [row("h1", 0.5)], maneuver_id="m-1"),
         lambda: ledger.record_assessments("R", 0, 0.2, [row("h1", 0.5)], maneuver_id="m-1"),
         lambda: ledger.record_assessments("R", 2, 0.1, [row("h1", 0.1)], maneuver_id="m-1"),
         lambda: ledger.record_assessments("R", 1, 0.1, [row("h1", 0.1)], maneuver_id="m-1"),
         lambda: ledger.controller_state("R"),
         lambda: ledger.controller_history("R", limit=1),
-        lambda: ledger.transfer_batch([
-            TransferCreate("b1", "pending", "wallet:h1", "wallet:h2", 15),
-            TransferCreate("b2", "post", pending_id="b1", amount_tokens=5),
-            TransferCreate("b3", "single", "issuance", "wallet:h3", 9)]),
+        lambda: ledger.transfer_batch(
+            [
+                TransferCreate("b1", "pending", "wallet:h1", "wallet:h2", 15),
+                TransferCreate("b2", "post", pending_id="b1", amount_tokens=5),
+                TransferCreate("b3", "single", "issuance", "wallet:h3", 9),
+            ]
+        ),
         # a failed batch (its first transfer fails: a later one would leave a gap in
         # PostgreSQL's sequence, which verify allows and test_ledger_batches covers)
-        lambda: ledger.transfer_batch([
-            TransferCreate("b5", "single", "wallet:h3", "wallet:h1", 10_000),
-            TransferCreate("b4", "single", "wallet:h3", "wallet:h1", 1)]),
-        lambda: ledger.close_period("A"), lambda: ledger.close_period("A"),
+        lambda: ledger.transfer_batch(
+            [
+                TransferCreate("b5", "single", "wallet:h3", "wallet:h1", 10_000),
+                TransferCreate("b4", "single", "wallet:h3", "wallet:h1", 1),
+            ]
+        ),
+        lambda: ledger.close_period("A"),
+        lambda: ledger.close_period("A"),
         lambda: ledger.record_assessments("A", 2, 0.2, [row("h1", 1.0)]),
-        lambda: ledger.expire_period("A"), lambda: ledger.close_period("R"),
+        lambda: ledger.expire_period("A"),
+        lambda: ledger.close_period("R"),
         lambda: ledger.seal(),
         lambda: ledger.open_period("L", {"h1": 20, "h2": 20}, timeout_s=5),
         lambda: ledger.record_assessments("L", 1, 0.1, [row("h1", 0.0), row("h2", 0.5)]),
-    ]  # fmt: skip
+    ]
     log = [outcome(step) for step in steps]
     clock.now += 6  # past L's deadline and r2's
     late: list[Callable[[], Any]] = [
         lambda: ledger.record_assessments("L", 2, 0.1, [row("h1", 0.0)]),
-        lambda: ledger.post_pending("p4", "r2"), lambda: ledger.void_pending("v2", "r2"),
+        lambda: ledger.post_pending("p4", "r2"),
+        lambda: ledger.void_pending("v2", "r2"),
         lambda: ledger.create_pending("r3", "wallet:h1", "wallet:h2", 7, timeout_s=1),
-        lambda: ledger.close_period("L"), lambda: ledger.close_period("L"),
+        lambda: ledger.close_period("L"),
+        lambda: ledger.close_period("L"),
         lambda: ledger.expire_due(),
-    ]  # fmt: skip
+    ]
     log += [outcome(step) for step in late]
     clock.now += 2
     log += [outcome(ledger.expire_due), outcome(ledger.expire_due), outcome(ledger.seal)]
@@ -205,8 +238,9 @@ def random_op(
         return lambda: ledger.transfer(key, f"wallet:{a}", f"wallet:{b}", amount)
     if choice == 2:
         timeout = rng.choice([None, 1.0, 30.0])
-        return lambda: ledger.create_pending(key, f"wallet:{a}", f"wallet:{b}", amount,
-                                             timeout_s=timeout)  # fmt: skip
+        return lambda: ledger.create_pending(
+            key, f"wallet:{a}", f"wallet:{b}", amount, timeout_s=timeout
+        )
     if choice == 3:
         part = rng.choice([None, 1, 5])
         return lambda: ledger.post_pending(key, other, part)
@@ -215,14 +249,15 @@ def random_op(
     if choice == 5:
         tolls = {v: rng.choice([0, 10, 35]) for v in rng.sample(vehicles, 3)}
         timeout_s, shared = rng.choice([3.0, 60.0]), rng.random() < 0.5
-        return lambda: ledger.open_period(period, tolls, timeout_s=timeout_s,
-                                          redistribute=shared)  # fmt: skip
+        return lambda: ledger.open_period(period, tolls, timeout_s=timeout_s, redistribute=shared)
     if choice in (6, 7):
         maneuver = rng.choice(["", "m-1", "m-2"])  # a period is a trip of maneuvers
         k = ticks.get((period, maneuver), 0) + rng.choice([0, 1, 1, 2])
         ticks[(period, maneuver)] = max(k, ticks.get((period, maneuver), 0))
-        rows = [row(v, rng.choice([1.0, 0.0, 0.5, rng.random()]), rng.uniform(-1, 1))
-                for v in rng.sample(vehicles, rng.randint(1, 3))]  # fmt: skip
+        rows = [
+            row(v, rng.choice([1.0, 0.0, 0.5, rng.random()]), rng.uniform(-1, 1))
+            for v in rng.sample(vehicles, rng.randint(1, 3))
+        ]
         cost = rng.random()
         return lambda: ledger.record_assessments(period, k, cost, rows, maneuver_id=maneuver)
     if choice == 8:
@@ -275,9 +310,16 @@ def test_the_charge_rule_in_sql_is_the_python_rule(
     expected = rule.charge_tokens(toll, charged, compliance + 0.0, cost + 0.0)
     found = postgres_connection.execute(
         text("SELECT ledger_charge_tokens(:t, :c, :m, :i, :f, :x, :w)"),
-        {"t": toll, "c": charged, "m": compliance, "i": cost, "f": fraction, "x": exponent,
-         "w": weight},
-    ).scalar_one()  # fmt: skip
+        {
+            "t": toll,
+            "c": charged,
+            "m": compliance,
+            "i": cost,
+            "f": fraction,
+            "x": exponent,
+            "w": weight,
+        },
+    ).scalar_one()
     assert found == expected
 
 

@@ -10,8 +10,16 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "ledger.py"
-KEYS = {"backend", "settled_tolls_per_s", "assessments_per_s", "p99_ms", "verify_clean",
-        "tokens_created_or_lost", "single_transfers_per_s", "single_p99_ms"}  # fmt: skip
+KEYS = {
+    "backend",
+    "settled_tolls_per_s",
+    "assessments_per_s",
+    "p99_ms",
+    "verify_clean",
+    "tokens_created_or_lost",
+    "single_transfers_per_s",
+    "single_p99_ms",
+}
 
 
 @pytest.fixture
@@ -21,8 +29,9 @@ def bench(monkeypatch: pytest.MonkeyPatch):
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, "ledger_bench", module)
     spec.loader.exec_module(module)
-    tiny = module.Workload(periods=3, humans_per_period=5, cavs_per_period=2,
-                           ticks_per_period=4, wallets=10, top_ups=5)  # fmt: skip
+    tiny = module.Workload(
+        periods=3, humans_per_period=5, cavs_per_period=2, ticks_per_period=4, wallets=10, top_ups=5
+    )
     monkeypatch.setattr(module, "QUICK", tiny)
     single = module.SingleLoad(clients=(1, 2), seconds=0.2, rounds=1, wallets=4)
     monkeypatch.setattr(module, "QUICK_SINGLE", single)

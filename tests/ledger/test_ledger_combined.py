@@ -46,8 +46,11 @@ def random_groups(seed: int, groups: int, keys: int = 80) -> list[list[TransferC
                 group.append(TransferCreate(key, kind, debit, credit, amount, timeout_s=timeout))
             else:
                 amount = rng.choice([None, 1, 3]) if kind == "post" else None
-                group.append(TransferCreate(key, kind, pending_id=f"k{rng.randrange(keys)}",
-                                            amount_tokens=amount))  # fmt: skip
+                group.append(
+                    TransferCreate(
+                        key, kind, pending_id=f"k{rng.randrange(keys)}", amount_tokens=amount
+                    )
+                )
         found.append(group)
     return found
 
@@ -58,8 +61,9 @@ def outcome(result: Any) -> tuple[Any, ...]:
     return ("ok", result)
 
 
-def play(ledger: Ledger, clock: FakeClock, groups: list[list[TransferCreate]], combined: bool
-         ) -> list[tuple[Any, ...]]:  # fmt: skip
+def play(
+    ledger: Ledger, clock: FakeClock, groups: list[list[TransferCreate]], combined: bool
+) -> list[tuple[Any, ...]]:
     for vehicle in ("v0", "v1", "v2", "v3"):
         ledger.create_wallet(vehicle)
     log = []

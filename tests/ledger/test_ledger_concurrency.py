@@ -54,11 +54,18 @@ class Worker:
 
     def run(self) -> None:
         ops = [
-            (self.top_up, 2), (self.shared_top_up, 2), (self.replay_top_up, 1),
-            (self.open_period, 2), (self.assess, 5), (self.close, 2), (self.expire, 1),
-            (self.move, 2), (self.timed_pending, 1), (self.post_timed, 1),
+            (self.top_up, 2),
+            (self.shared_top_up, 2),
+            (self.replay_top_up, 1),
+            (self.open_period, 2),
+            (self.assess, 5),
+            (self.close, 2),
+            (self.expire, 1),
+            (self.move, 2),
+            (self.timed_pending, 1),
+            (self.post_timed, 1),
             (self.scheduler, 1),
-        ]  # fmt: skip
+        ]
         functions, weights = zip(*ops, strict=True)
         for i in range(OPS_PER_WORKER):
             operation = self.rng.choices(functions, weights)[0]
@@ -116,10 +123,16 @@ class Worker:
         k = self.open[period_id] + 1
         members = self.members[period_id]
         rows = [
-            AssessmentRow(v, self.rng.random(), self.rng.choice([1.0, self.rng.random()]),
-                          self.rng.random(), self.rng.random(), self.rng.random())
+            AssessmentRow(
+                v,
+                self.rng.random(),
+                self.rng.choice([1.0, self.rng.random()]),
+                self.rng.random(),
+                self.rng.random(),
+                self.rng.random(),
+            )
             for v in members
-        ]  # fmt: skip
+        ]
         first = self.ledger.record_assessments(period_id, k, self.rng.random(), rows)
         assert first.charges_tokens.get("cav-0", 0) == 0
         self.open[period_id] = k

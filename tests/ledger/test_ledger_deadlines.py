@@ -133,15 +133,16 @@ def test_account_history_gives_the_balance_after_each_entry(ledger: Ledger, fund
     ledger.record_assessments("q1", 1, 0.0, [row("h1", 0.5)])
     ledger.close_period("q1")
     history = ledger.wallet_history("h1").items
-    assert [(e.transfer_id, e.side, e.balance_after_tokens, e.available_after_tokens)
-            for e in history] == [
+    assert [
+        (e.transfer_id, e.side, e.balance_after_tokens, e.available_after_tokens) for e in history
+    ] == [
         ("fund-h1", "credit", 100, 100),
         ("r1", "debit", 100, 70),
         ("p1", "debit", 88, 88),
         ("m1", "credit", 90, 90),
         ("q1:commit:h1", "debit", 90, 50),
         ("q1:post:h1", "debit", 88, 88),
-    ]  # fmt: skip
+    ]
     assert ledger.wallet_history("h2").items[-1].balance_after_tokens == 10
     last = ledger.get_wallet("h1")
     assert history[-1].balance_after_tokens == last.posted_balance_tokens

@@ -309,8 +309,9 @@ def test_a_period_is_a_trip_over_many_maneuvers(ledger: Ledger, fund) -> None:
     assert (first.maneuver_id, other.maneuver_id) == ("m-1", "m-2")
     assert ledger.record_assessments("trip", 0, 0.2, [row("h1", 0.2)], maneuver_id="m-1") == first
     with pytest.raises(IdempotencyConflict, match="of maneuver m-2") as conflict:
-        ledger.record_assessments("trip", 0, 0.2, [row("h1", 0.5), row("h2", 1.0)],
-                                  maneuver_id="m-2")  # fmt: skip
+        ledger.record_assessments(
+            "trip", 0, 0.2, [row("h1", 0.5), row("h2", 1.0)], maneuver_id="m-2"
+        )
     assert conflict.value.field == "global_cost"
     with pytest.raises(OutOfOrder, match="of maneuver m-1"):
         ledger.record_assessments("trip", 1, 0.2, [row("h1", 0.1)], maneuver_id="m-1")
@@ -497,8 +498,11 @@ def test_verify_finds_an_assessment_of_no_toll(ledger: Ledger, engine, fund) -> 
     with engine.begin() as conn:
         stored = dict(conn.execute(select(ASSESSMENT)).mappings().one())
         stored["period_id"] = "p2"
-        conn.execute(update(ASSESSMENT).where(ASSESSMENT.c.seq == stored["seq"])
-                     .values(period_id="p2", hash=assessment_hash(stored)))  # fmt: skip
+        conn.execute(
+            update(ASSESSMENT)
+            .where(ASSESSMENT.c.seq == stored["seq"])
+            .values(period_id="p2", hash=assessment_hash(stored))
+        )
     report = ledger.verify()
     assert report.mismatches == ["assessment of h1 in p2: no such toll"]
 

@@ -190,14 +190,16 @@ def make_machine(fresh_ledger) -> type[RuleBasedStateMachine]:
         def assess(self, data, global_cost: float) -> None:
             period_id = data.draw(st.sampled_from(sorted(self.periods)))
             period = self.periods[period_id]
-            members = data.draw(st.lists(st.sampled_from(sorted(period.tolls)), min_size=1,
-                                         unique=True))  # fmt: skip
+            members = data.draw(
+                st.lists(st.sampled_from(sorted(period.tolls)), min_size=1, unique=True)
+            )
             compliance = st.sampled_from([1.0, 0.0, 0.5]) | st.floats(0.0, 1.0)
             rows = [
-                AssessmentRow(v, data.draw(st.floats(-1.0, 1.0)), data.draw(compliance),
-                              0.5, 0.5, 0.0)
+                AssessmentRow(
+                    v, data.draw(st.floats(-1.0, 1.0)), data.draw(compliance), 0.5, 0.5, 0.0
+                )
                 for v in members
-            ]  # fmt: skip
+            ]
             k = period.last_k + 1
             if period.status != "open":
                 try:
@@ -209,9 +211,11 @@ def make_machine(fresh_ledger) -> type[RuleBasedStateMachine]:
             STATS["assessed"] += 1
             for row in rows:
                 expected = self.rule_.charge_tokens(
-                    period.tolls[row.vehicle_id], period.charged[row.vehicle_id],
-                    row.compliance, row.individual_cost,
-                )  # fmt: skip
+                    period.tolls[row.vehicle_id],
+                    period.charged[row.vehicle_id],
+                    row.compliance,
+                    row.individual_cost,
+                )
                 assert result.charges_tokens[row.vehicle_id] == expected
                 period.charged[row.vehicle_id] += expected
             period.last_k = k

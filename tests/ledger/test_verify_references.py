@@ -28,8 +28,9 @@ def test_a_transfer_naming_a_deleted_account_is_found(ledger: Ledger, engine, fu
     ledger.create_wallet("h2")
     ledger.transfer("x-1", "wallet:h1", "wallet:h2", 10)
     with engine.begin() as conn:
-        account_id = conn.execute(text("SELECT id FROM ledger_accounts"
-                                       " WHERE code = 'wallet:h2'")).scalar_one()  # fmt: skip
+        account_id = conn.execute(
+            text("SELECT id FROM ledger_accounts WHERE code = 'wallet:h2'")
+        ).scalar_one()
         conn.execute(text("DELETE FROM ledger_accounts WHERE code = 'wallet:h2'"))
     assert f"transfers name unknown account id {account_id}" in _mismatches(ledger)
 
@@ -57,8 +58,9 @@ def test_a_toll_moved_to_another_wallet_is_found(ledger: Ledger, engine, fund) -
     fund({"h1": 100, "h2": 100})
     ledger.open_period("p1", {"h1": 10})
     with engine.begin() as conn:
-        other = conn.execute(text("SELECT id FROM ledger_accounts"
-                                  " WHERE code = 'wallet:h2'")).scalar_one()  # fmt: skip
+        other = conn.execute(
+            text("SELECT id FROM ledger_accounts WHERE code = 'wallet:h2'")
+        ).scalar_one()
         conn.execute(text("UPDATE ledger_period_tolls SET account_id = :a"), {"a": other})
     found = _mismatches(ledger)
     assert found[0] == f"toll p1/h1: account {other} is not wallet:h1"
@@ -71,7 +73,8 @@ def test_a_toll_whose_commit_is_not_its_own_is_found(ledger: Ledger, engine, fun
     ledger.transfer("x-1", "wallet:h1", "pool", 10)
     for commit in ("nothing", "x-1"):
         with engine.begin() as conn:
-            conn.execute(text("UPDATE ledger_period_tolls SET pending_transfer_id = :c"),
-                         {"c": commit})  # fmt: skip
+            conn.execute(
+                text("UPDATE ledger_period_tolls SET pending_transfer_id = :c"), {"c": commit}
+            )
         expected = f"toll p1/h1: {commit} is not the pending commit of its toll"
         assert _mismatches(ledger) == [expected]

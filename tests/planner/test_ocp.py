@@ -231,16 +231,18 @@ def test_the_expanded_lateral_ocp_has_the_graphs_optimum(
 ) -> None:
     """The SP solves eq. 21 expanded to scalar expressions (faster); the same problem as an
     MX graph gives the same steering and states."""
-    graph = LateralOcp(planner_params.limits, paper.road.wheelbase_m, paper.road.lane_width_m,
-                       expand=False)  # fmt: skip
+    graph = LateralOcp(
+        planner_params.limits, paper.road.wheelbase_m, paper.road.lane_width_m, expand=False
+    )
     for speed in (12.0, 29.5):
         ours = lateral_ocp.solve(3.0, 100.0, speed, alpha_phi=1.0, alpha_t=ALPHA_T)
         theirs = graph.solve(3.0, 100.0, speed, alpha_phi=1.0, alpha_t=ALPHA_T)
         assert ours.trajectory is not None and theirs.trajectory is not None
         assert ours.cost == pytest.approx(theirs.cost, rel=1e-9)
         np.testing.assert_allclose(ours.trajectory.states, theirs.trajectory.states, atol=1e-7)
-        np.testing.assert_allclose(ours.trajectory.steer_rad, theirs.trajectory.steer_rad,
-                                   atol=1e-7)  # fmt: skip
+        np.testing.assert_allclose(
+            ours.trajectory.steer_rad, theirs.trajectory.steer_rad, atol=1e-7
+        )
 
 
 def test_ipopt_solves_from_several_threads_agree_with_one_thread(

@@ -53,20 +53,35 @@ def _batches() -> list[tuple[float, list[StateReport]]]:
     10 Hz (the history pruned to its window)."""
     seen = Observation("A", 10.0, 4.0, 25.0, 0.5, 0.2)
     found = [
-        (1000.0, [StateReport("A", 1.0, 0.0, 4.0, 0.0, 25.0),
-                  StateReport("B", 1.0, 5.0, 0.0, 0.0, 25.0, 0.1, (seen,))]),
-        (1000.1, [StateReport("A", 1.0, 9.0, 4.0, 0.0, 25.0),  # stale
-                  StateReport("A", 1.1, 2.5, 4.0, 0.0, 25.0),
-                  StateReport("B", 1e9, 0.0, 0.0, 0.0, 25.0)]),  # implausible
+        (
+            1000.0,
+            [
+                StateReport("A", 1.0, 0.0, 4.0, 0.0, 25.0),
+                StateReport("B", 1.0, 5.0, 0.0, 0.0, 25.0, 0.1, (seen,)),
+            ],
+        ),
+        (
+            1000.1,
+            [
+                StateReport("A", 1.0, 9.0, 4.0, 0.0, 25.0),  # stale
+                StateReport("A", 1.1, 2.5, 4.0, 0.0, 25.0),
+                StateReport("B", 1e9, 0.0, 0.0, 0.0, 25.0),
+            ],
+        ),  # implausible
         (1000.2, [StateReport("C", 500.0, 0.0, 0.0, 0.0, 25.0)]),  # ahead of the road
-    ]  # fmt: skip
+    ]
     for n in range(12, 160):
         t = round(0.1 * n, 1)
-        found.append((1000.0 + t, [
-            StateReport("A", t, 25.0 * t, 4.0, 0.0, 25.0),
-            StateReport("B", t, 25.0 * t + 5, 0.0, 0.0, 25.0, 0.2, (seen,)),
-            StateReport("C", t, 25.0 * t - 5, 0.0, 0.0, 25.0),
-        ]))  # fmt: skip
+        found.append(
+            (
+                1000.0 + t,
+                [
+                    StateReport("A", t, 25.0 * t, 4.0, 0.0, 25.0),
+                    StateReport("B", t, 25.0 * t + 5, 0.0, 0.0, 25.0, 0.2, (seen,)),
+                    StateReport("C", t, 25.0 * t - 5, 0.0, 0.0, 25.0),
+                ],
+            )
+        )
     return found
 
 

@@ -183,17 +183,26 @@ def test_a_ticks_read_takes_the_vehicles_near_c_and_u_with_their_history(engine:
     vehicles wherever they are, with their history and what was observed of them in the
     window; on PostgreSQL one statement, which must give what the three queries give."""
     registry = Registry(engine)
-    road = {"C": 100.0, "U": 150.0, "in1": 60.0, "in2": 200.0, "far": 900.0, "back": -100.0,
-            "listed": 5000.0}  # fmt: skip
+    road = {
+        "C": 100.0,
+        "U": 150.0,
+        "in1": 60.0,
+        "in2": 200.0,
+        "far": 900.0,
+        "back": -100.0,
+        "listed": 5000.0,
+    }
     for vehicle_id in road:
         registry.vehicles.register(Station(vehicle_id, "CAV"), vehicle_id.ljust(64, "0"), 2**62)
     for n in range(0, 31):  # 3 s at 10 Hz
         t = round(0.1 * n, 1)
         seen = (Observation("in1", road["in1"] + 25 * t, 4.0, 25.0, 0.5, 0.2),)
-        registry.reports.record([
-            StateReport(v, t, x + 25.0 * t, 0.0, 0.0, 25.0, 0.1, seen if v == "C" else ())
-            for v, x in road.items()
-        ])  # fmt: skip
+        registry.reports.record(
+            [
+                StateReport(v, t, x + 25.0 * t, 0.0, 0.0, 25.0, 0.1, seen if v == "C" else ())
+                for v, x in road.items()
+            ]
+        )
     # at t = 3: x_C = 175, x_U = 225: the window [175 - 120, 225 + 60] = [55, 285]
     found = registry.reports.around("C", "U", 120.0, 60.0, ["listed"], 2.45, 2.75)
     assert sorted(found.latest) == ["C", "U", "in1", "in2", "listed"]
@@ -203,20 +212,22 @@ def test_a_ticks_read_takes_the_vehicles_near_c_and_u_with_their_history(engine:
     assert [r.x_m for r in found.history["in1"]] == [122.5, 125.0, 127.5]
     assert list(found.observations) == ["in1"]
     assert [(o.observer_id, o.generation_time_s) for o in found.observations["in1"]] == [
-        ("C", 2.5), ("C", 2.6), ("C", 2.7)
-    ]  # fmt: skip
+        ("C", 2.5),
+        ("C", 2.6),
+        ("C", 2.7),
+    ]
     assert found.observations["in1"][0].observation == Observation(
         "in1", 122.5, 4.0, 25.0, 0.5, 0.2
     )
     # C without a report: no range to take, only U and the listed vehicles
-    assert sorted(registry.reports.around("nobody", "U", 120.0, 60.0, [], 0.0, 9.0).latest) == [
-        "U"
-    ]  # fmt: skip
+    assert sorted(registry.reports.around("nobody", "U", 120.0, 60.0, [], 0.0, 9.0).latest) == ["U"]
     with engine.connect() as conn:
         for window in ((2.45, 2.75), (0.0, 9.0), (5.0, 6.0)):
-            for cav, obstacle, also in (("C", "U", ["listed"]), ("back", "far", []),
-                                        ("nobody", "U", ["C"])):  # fmt: skip
-                three = reports_service.read_around(conn, cav, obstacle, 120.0, 60.0, also,
-                                                    *window)  # fmt: skip
+            for cav, obstacle, also in (
+                ("C", "U", ["listed"]),
+                ("back", "far", []),
+                ("nobody", "U", ["C"]),
+            ):
+                three = reports_service.read_around(conn, cav, obstacle, 120.0, 60.0, also, *window)
                 one = registry.reports.around(cav, obstacle, 120.0, 60.0, also, *window)
                 assert one == three

@@ -111,8 +111,23 @@ def test_the_commit_is_this_checkouts_only(tmp_path: Path) -> None:
     site = other / ".venv" / "site-packages"
     site.mkdir(parents=True)
     subprocess.run(["git", "init", "-q", str(other)], check=True)
-    subprocess.run(["git", "-C", str(other), "-c", "user.name=x", "-c", "user.email=x@x",
-                    "commit", "-q", "--allow-empty", "-m", "theirs"], check=True)  # fmt: skip
+    subprocess.run(
+        [
+            "git",
+            "-C",
+            str(other),
+            "-c",
+            "user.name=x",
+            "-c",
+            "user.email=x@x",
+            "commit",
+            "-q",
+            "--allow-empty",
+            "-m",
+            "theirs",
+        ],
+        check=True,
+    )
     assert git_commit(site) is None  # installed into another repository: not its commit
     assert git_commit(other)["commit"] != here["commit"]  # type: ignore[index]
 
@@ -181,8 +196,9 @@ def test_run_writes_results_provenance_and_a_gif(tmp_path: Path) -> None:
     assert invoke("run", "paper", "--out", str(out)).exit_code == 0
     other = invoke("run", "paper", "--out", str(out), "--set", "compliance.e_max=0.5")
     assert other.exit_code == 1 and "compliance.e_max" in other.output
-    again = invoke("run", "paper", "--out", str(out), "--set", "compliance.e_max=0.5",
-                   "--overwrite")  # fmt: skip
+    again = invoke(
+        "run", "paper", "--out", str(out), "--set", "compliance.e_max=0.5", "--overwrite"
+    )
     assert again.exit_code == 0
     resolved = json.loads((out / "scenario.json").read_text())
     assert resolved["compliance"]["e_max"] == 0.5
@@ -196,8 +212,9 @@ def test_a_failed_run_leaves_no_folder(tmp_path: Path, monkeypatch: pytest.Monke
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(module, "write_run", broken)
-    done = invoke("run", "paper", "--out", str(tmp_path / "run"), "--set",
-                  "maneuver.maneuver_time_max_s=0.3")  # fmt: skip
+    done = invoke(
+        "run", "paper", "--out", str(tmp_path / "run"), "--set", "maneuver.maneuver_time_max_s=0.3"
+    )
     assert done.exit_code == 1 and "No space left" in done.output
     assert list(tmp_path.iterdir()) == []
 
@@ -205,8 +222,9 @@ def test_a_failed_run_leaves_no_folder(tmp_path: Path, monkeypatch: pytest.Monke
 @pytest.mark.slow
 def test_an_infeasible_run_is_said_plainly(tmp_path: Path) -> None:
     out = tmp_path / "baseline"
-    done = invoke("run", "paper", "--out", str(out), "--mode", "none",
-                  "--set", "vehicles.4.proclivity=0")  # fmt: skip
+    done = invoke(
+        "run", "paper", "--out", str(out), "--mode", "none", "--set", "vehicles.4.proclivity=0"
+    )
     assert done.exit_code == 0, done.output
     assert "infeasible" in done.output and "Inf" not in done.output
     summary = json.loads((out / "summary.json").read_text())
@@ -218,10 +236,23 @@ def test_an_infeasible_run_is_said_plainly(tmp_path: Path) -> None:
 def test_sweep_runs_a_grid_in_processes(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     done = ccc(
-        "sweep", "paper", "--out", str(out), "--workers", "2",
-        "--set", "compliance.e_max=0.1,0.5", "--set", "vehicles.4.proclivity=0,0.5",
-        "--metric", "C_final", "--metric", "c_final.4", "--metric", "feasible",
-    )  # fmt: skip
+        "sweep",
+        "paper",
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--set",
+        "compliance.e_max=0.1,0.5",
+        "--set",
+        "vehicles.4.proclivity=0,0.5",
+        "--metric",
+        "C_final",
+        "--metric",
+        "c_final.4",
+        "--metric",
+        "feasible",
+    )
     assert done.returncode == 0, done.stderr
     rows = (out / "sweep.csv").read_text().splitlines()
     assert rows[0] == "compliance.e_max,vehicles.4.proclivity,C_final,c_final.4,feasible"
@@ -233,8 +264,12 @@ def test_sweep_runs_a_grid_in_processes(tmp_path: Path) -> None:
     }
     assert all(p["summary"]["feasible"] for p in points)
     # a larger e_max scales the costs down (docs/reproduction.md)
-    c = {(p["point"]["compliance.e_max"], p["point"]["vehicles.4.proclivity"]):
-         p["summary"]["C_final"] for p in points}  # fmt: skip
+    c = {
+        (p["point"]["compliance.e_max"], p["point"]["vehicles.4.proclivity"]): p["summary"][
+            "C_final"
+        ]
+        for p in points
+    }
     assert c[(0.5, 0)] < c[(0.1, 0)]
     assert (out / "sweep.png").read_bytes().startswith(PNG)
     assert "| compliance.e_max |" in (out / "sweep.md").read_text()
@@ -269,8 +304,16 @@ def test_a_piped_table_keeps_its_headers(capsys: pytest.CaptureFixture[str]) -> 
     """Written to a pipe or a file, a sweep of many metrics is not cut to 80 columns."""
     from sim_client import console
 
-    columns = ["compliance.e_max", "vehicles.4.proclivity", "maneuver_time_s", "c_final.4",
-               "P_final.4", "energy", "C_final", "t_lateral_s"]  # fmt: skip
+    columns = [
+        "compliance.e_max",
+        "vehicles.4.proclivity",
+        "maneuver_time_s",
+        "c_final.4",
+        "P_final.4",
+        "energy",
+        "C_final",
+        "t_lateral_s",
+    ]
     console.print_sweep(columns, [dict.fromkeys(columns, 0.5)])
     printed = capsys.readouterr().out
     assert all(column in printed for column in columns) and "…" not in printed
@@ -314,9 +357,15 @@ def test_table1s_vehicle_follows_the_scenario(paper: Scenario) -> None:
     markdown = experiments.table1_markdown(
         other,
         [
-            {"mode": m, "vehicle": "1", "q": 0.0, "feasible": m == "ccc",
-             "maneuver_time_s": 5.8 if m == "ccc" else None, "energy": 20.0 if m == "ccc" else None}
+            {
+                "mode": m,
+                "vehicle": "1",
+                "q": 0.0,
+                "feasible": m == "ccc",
+                "maneuver_time_s": 5.8 if m == "ccc" else None,
+                "energy": 20.0 if m == "ccc" else None,
+            }
             for m in ("ccc", "baseline")
         ],
-    )  # fmt: skip
+    )
     assert "q_1=0" in markdown and "5.80 |" in markdown and "(3.70)" not in markdown

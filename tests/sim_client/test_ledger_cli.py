@@ -62,10 +62,27 @@ def test_a_checkpoint_on_the_database_catches_a_later_full_rewrite(
     assert done.exit_code == 0, done.output
     assert "checkpoint of block 1" in said(done) and len(out.read_text().splitlines()) == 1
     ledger.transfer("x-2", "wallet:h1", "wallet:h2", 10)
-    assert invoke("ledger", "checkpoint", "-o", str(out), "--database-url", database_url,
-                  ).exit_code == 0  # fmt: skip
-    verify = ("ledger", "verify", "--against", str(out), "--database-url", database_url,
-              "--trusted-key", PUBLIC)  # fmt: skip
+    assert (
+        invoke(
+            "ledger",
+            "checkpoint",
+            "-o",
+            str(out),
+            "--database-url",
+            database_url,
+        ).exit_code
+        == 0
+    )
+    verify = (
+        "ledger",
+        "verify",
+        "--against",
+        str(out),
+        "--database-url",
+        database_url,
+        "--trusted-key",
+        PUBLIC,
+    )
     clean = invoke(*verify)
     assert clean.exit_code == 0 and "the ledger is consistent" in said(clean), clean.output
     assert "2 checkpoints" in said(clean)
@@ -82,10 +99,27 @@ def test_a_checkpoint_on_the_database_catches_a_later_full_rewrite(
 
 def test_an_untrusted_key_is_a_finding(ledger: Ledger, database_url: str, tmp_path: Path) -> None:
     out = tmp_path / "c.jsonl"
-    assert invoke("ledger", "checkpoint", "-o", str(out), "--database-url", database_url,
-                  ).exit_code == 0  # fmt: skip
-    done = invoke("ledger", "verify", "--against", str(out), "--database-url", database_url,
-                  "--trusted-key", "ab" * 32)  # fmt: skip
+    assert (
+        invoke(
+            "ledger",
+            "checkpoint",
+            "-o",
+            str(out),
+            "--database-url",
+            database_url,
+        ).exit_code
+        == 0
+    )
+    done = invoke(
+        "ledger",
+        "verify",
+        "--against",
+        str(out),
+        "--database-url",
+        database_url,
+        "--trusted-key",
+        "ab" * 32,
+    )
     assert done.exit_code == 1 and "signed by an untrusted key" in said(done)
 
 
@@ -118,25 +152,54 @@ def test_a_checkpoint_is_never_trusted_under_its_own_key(
 @pytest.mark.parametrize(
     ("args", "key", "message"),
     [
-        (["checkpoint", "-o", "{tmp}/c.jsonl", "--database-url", "{db}"], None,
-         "CCC_LEDGER_SIGNING_KEY"),
-        (["checkpoint", "-o", "{tmp}/c.jsonl", "--database-url", "sqlite:///{tmp}/none.db"], KEY,
-         "no such database file"),
+        (
+            ["checkpoint", "-o", "{tmp}/c.jsonl", "--database-url", "{db}"],
+            None,
+            "CCC_LEDGER_SIGNING_KEY",
+        ),
+        (
+            ["checkpoint", "-o", "{tmp}/c.jsonl", "--database-url", "sqlite:///{tmp}/none.db"],
+            KEY,
+            "no such database file",
+        ),
         (["checkpoint", "-o", "{tmp}", "--database-url", "{db}"], KEY, "is a folder"),
-        (["checkpoint", "-o", "{tmp}/c.jsonl", "--database-url", "mysql://x"], KEY,
-         "--database-url must be"),
-        (["verify", "--against", "{tmp}/missing.jsonl", "--database-url", "{db}"], KEY,
-         "missing.jsonl"),
-        (["verify", "--against", "{tmp}/bad.jsonl", "--database-url", "{db}"], KEY,
-         "not a ledger checkpoint"),
-        (["verify", "--against", "{tmp}/empty.jsonl", "--database-url", "{db}"], KEY,
-         "no checkpoint in"),
-        (["checkpoint", "-o", "{tmp}/c.jsonl", "--server", "http://127.0.0.1:9"], KEY,
-         "auditor token"),
+        (
+            ["checkpoint", "-o", "{tmp}/c.jsonl", "--database-url", "mysql://x"],
+            KEY,
+            "--database-url must be",
+        ),
+        (
+            ["verify", "--against", "{tmp}/missing.jsonl", "--database-url", "{db}"],
+            KEY,
+            "missing.jsonl",
+        ),
+        (
+            ["verify", "--against", "{tmp}/bad.jsonl", "--database-url", "{db}"],
+            KEY,
+            "not a ledger checkpoint",
+        ),
+        (
+            ["verify", "--against", "{tmp}/empty.jsonl", "--database-url", "{db}"],
+            KEY,
+            "no checkpoint in",
+        ),
+        (
+            ["checkpoint", "-o", "{tmp}/c.jsonl", "--server", "http://127.0.0.1:9"],
+            KEY,
+            "auditor token",
+        ),
     ],
-    ids=["no-key", "no-database", "folder", "bad-url", "missing", "not-checkpoints", "empty",
-         "no-auditor-token"],
-)  # fmt: skip
+    ids=[
+        "no-key",
+        "no-database",
+        "folder",
+        "bad-url",
+        "missing",
+        "not-checkpoints",
+        "empty",
+        "no-auditor-token",
+    ],
+)
 def test_bad_input_is_one_line_and_exit_1(
     tmp_path: Path, args: list[str], key: str | None, message: str
 ) -> None:
@@ -147,8 +210,9 @@ def test_bad_input_is_one_line_and_exit_1(
     (tmp_path / "bad.jsonl").write_text('{"block": 1}\n', encoding="utf-8")
     (tmp_path / "empty.jsonl").write_text("\n", encoding="utf-8")
     filled = [a.format(tmp=tmp_path, db=f"sqlite:///{db}") for a in args]
-    done = CliRunner().invoke(cli, ["ledger", *filled], env={"CCC_LEDGER_SIGNING_KEY": key or "",
-                                                             "CCC_AUDITOR_TOKEN": ""})  # fmt: skip
+    done = CliRunner().invoke(
+        cli, ["ledger", *filled], env={"CCC_LEDGER_SIGNING_KEY": key or "", "CCC_AUDITOR_TOKEN": ""}
+    )
     assert done.exit_code == 1, done.output
     assert message in said(done) and "Traceback" not in said(done)
 
@@ -167,9 +231,10 @@ def service(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[TestCli
     settings = make_settings(tmp_path / "sp.sqlite3", ledger_signing_key=KEY)
     with TestClient(create_app(settings)) as http:
         monkeypatch.setattr(
-            ledger_cli, "auditor_client",
+            ledger_cli,
+            "auditor_client",
             lambda server, token: AuditorClient(server, token or "", http=http),
-        )  # fmt: skip
+        )
         yield http
 
 
@@ -177,12 +242,24 @@ def test_checkpoint_and_verify_through_the_service(service: TestClient, tmp_path
     operator = OperatorClient("http://testserver", OPERATOR, http=service)
     for vehicle_id in ("h1", "h2"):
         operator.register(vehicle_id, "HDV")
-    operator.transfer_batch([
-        TransferCreate(id="s-1", kind="single", debit_account="issuance",
-                       credit_account="wallet:h1", amount_tokens=100),
-        TransferCreate(id="s-2", kind="single", debit_account="wallet:h1",
-                       credit_account="wallet:h2", amount_tokens=10),
-    ])  # fmt: skip
+    operator.transfer_batch(
+        [
+            TransferCreate(
+                id="s-1",
+                kind="single",
+                debit_account="issuance",
+                credit_account="wallet:h1",
+                amount_tokens=100,
+            ),
+            TransferCreate(
+                id="s-2",
+                kind="single",
+                debit_account="wallet:h1",
+                credit_account="wallet:h2",
+                amount_tokens=10,
+            ),
+        ]
+    )
     out = tmp_path / "service.jsonl"
     server = ("--server", "http://testserver", "--auditor-token", AUDITOR)
     done = invoke("ledger", "checkpoint", "--out", str(out), *server, key=None)
@@ -204,12 +281,24 @@ def test_the_sdk_names_a_failing_transfer(service: TestClient) -> None:
     operator = OperatorClient("http://testserver", OPERATOR, http=service)
     operator.register("h1", "HDV")
     with pytest.raises(Conflict) as failed:
-        operator.transfer_batch([
-            TransferCreate(id="n-1", kind="single", debit_account="issuance",
-                           credit_account="wallet:h1", amount_tokens=5),
-            TransferCreate(id="n-2", kind="single", debit_account="wallet:h1",
-                           credit_account="pool", amount_tokens=6),
-        ])  # fmt: skip
+        operator.transfer_batch(
+            [
+                TransferCreate(
+                    id="n-1",
+                    kind="single",
+                    debit_account="issuance",
+                    credit_account="wallet:h1",
+                    amount_tokens=5,
+                ),
+                TransferCreate(
+                    id="n-2",
+                    kind="single",
+                    debit_account="wallet:h1",
+                    credit_account="pool",
+                    amount_tokens=6,
+                ),
+            ]
+        )
     assert (failed.value.index, failed.value.cause) == (1, "insufficient_funds")
     assert operator.wallet("h1").available_tokens == 0
     operator.top_up("h1", 5, "top-1")

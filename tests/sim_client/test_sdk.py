@@ -197,8 +197,12 @@ def test_a_run_stopped_early_closes_its_period(http: TestClient, paper: Scenario
 @pytest.mark.slow  # a whole closed loop through the app
 def test_ticks_decode_into_the_tick_record(http: TestClient, paper: Scenario) -> None:
     service = Service.connect(URL, OPERATOR, AUDITOR, http=http)
-    result = play(service, paper.with_values({"maneuver.maneuver_time_max_s": 0.5}),
-                  ControllerMode.BOTH, "short")  # fmt: skip
+    result = play(
+        service,
+        paper.with_values({"maneuver.maneuver_time_max_s": 0.5}),
+        ControllerMode.BOTH,
+        "short",
+    )
     ticks = list(service.auditor.all_ticks("short"))
     assert all(isinstance(t, TickRead) for t in ticks)
     assert [t.record for t in ticks] == result.records  # the same records as the run's
