@@ -6,7 +6,6 @@ be learned at their end (docs/learning.md)."""
 
 from __future__ import annotations
 
-import asyncio
 import gc
 import logging
 
@@ -17,15 +16,21 @@ from app.settings import Settings
 from app.sp import SocialPlanner
 from app.supervisor import Loops
 from app.threads import Inflight
+from app.timing import SYSTEM, Timing
 
 log = logging.getLogger("app")
 
 
 class Housekeeping:
     def __init__(
-        self, sp: SocialPlanner, settings: Settings, metrics: Metrics, warm_up: bool = True
+        self,
+        sp: SocialPlanner,
+        settings: Settings,
+        metrics: Metrics,
+        warm_up: bool = True,
+        timing: Timing = SYSTEM,
     ) -> None:
-        self.sp, self.settings, self.metrics = sp, settings, metrics
+        self.sp, self.settings, self.metrics, self.timing = sp, settings, metrics, timing
         self.warm_up = warm_up
         """Compile and run every solver once at start (``warm`` until then False)."""
         self.warm = False
@@ -57,7 +62,7 @@ class Housekeeping:
 
     async def _chores(self) -> None:
         while True:
-            await asyncio.sleep(self.settings.period_expiry_scan_s)
+            await self.timing.sleep(self.settings.period_expiry_scan_s)
             try:
                 await self._threads.run(self.run_once)
             except Exception:  # noqa: BLE001 - the next round tries again

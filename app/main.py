@@ -53,6 +53,7 @@ from app.settings import PLACEHOLDER, Settings, get_settings
 from app.sp import Runtime, SocialPlanner
 from app.sp.maneuvers import Listener
 from app.supervisor import Hooks, Supervisor
+from app.timing import Timing
 from db import replicas
 from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
@@ -138,7 +139,9 @@ def replica_name(settings: Settings) -> str:
     return settings.replica_id or f"{socket.gethostname()}-{os.getpid()}"
 
 
-def _report_writer(settings: Settings, registry: Registry, metrics: Metrics) -> ReportWriter:
+def _report_writer(
+    settings: Settings, registry: Registry, metrics: Metrics, timing: Timing
+) -> ReportWriter:
     on_loop: LoopWrites | SqliteLoopWrites | None = None
     if settings.report_writes == "loop":
         postgres = registry.engine.dialect.name == "postgresql"
@@ -155,6 +158,7 @@ def _report_writer(settings: Settings, registry: Registry, metrics: Metrics) -> 
         on_loop=on_loop,
         on_refused=lambda reason, count: metrics.reports.labels(f"refused_{reason}").inc(count),
         on_batch=lambda count, seconds: metrics.report_batches.observe(seconds),
+        timing=timing,
     )
 
 
@@ -170,17 +174,19 @@ def _add_state(app: FastAPI, settings: Settings) -> Metrics:
 
 
 async def _start(
-    app: FastAPI, settings: Settings, scenario: Scenario, engine: Any, clock: Callable[[], float]
+    app: FastAPI, settings: Settings, scenario: Scenario, engine: Any, timing: Timing
 ) -> None:
     """The stores on ``engine``, the SP with its runtime (the report writer's hearing, the
     agreed clock, the pushes) given at construction, and its background parts added to the
-    supervisor in their order and started."""
+    supervisor in their order and started, all on one ``timing``."""
+    clock = timing.now
+    app.state.timing = timing
     ledger, registry = _stores(engine, settings, clock)
     metrics: Metrics = app.state.metrics
-    app.state.report_writer = writer = _report_writer(settings, registry, metrics)
+    app.state.report_writer = writer = _report_writer(settings, registry, metrics, timing)
     hub: Hub = app.state.hub
     hub.bind(asyncio.get_running_loop())
-    hub.watcher = feed = _live_feed(app, settings, scenario, registry)  # the live view
+    hub.watcher = feed = _live_feed(app, settings, scenario, registry, timing)  # the live view
     leases, relay, agreed = _replicas(settings, scenario, registry, hub, metrics, clock)
     listeners: list[Listener] = [hub] if relay is None else [hub, relay]
     runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)
@@ -188,9 +194,11 @@ async def _start(
     await _agree(agreed, metrics)  # opens the lease session: after what may refuse to start
     app.state.head_revision = head_revision(settings.database_url)
     app.state.housekeeping = chores = Housekeeping(
-        sp, settings, metrics, warm_up=settings.warm_up_on_start
+        sp, settings, metrics, warm_up=settings.warm_up_on_start, timing=timing
     )
-    app.state.wall_clock = wall = WallClock(sp, settings, metrics, clock, leases, agreed)
+    app.state.wall_clock = wall = WallClock(
+        sp, settings, metrics, clock, leases, agreed, sleep=timing.sleep
+    )
     app.state.relay = relay
     app.state.supervisor = parts = Supervisor()  # this start's parts, none of an earlier one
     if relay is not None:
@@ -203,8 +211,13 @@ async def _start(
     parts.start()
 
 
-def create_app(settings: Settings | None = None, clock: Callable[[], float] = time.time) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, clock: Callable[[], float] | Timing = time.time
+) -> FastAPI:
+    """The service. ``clock`` is the SP's clock (seconds since the epoch), or the whole
+    ``Timing`` of its background parts (a test's virtual time, ``tests/virtual_time.py``)."""
     settings = settings or get_settings()
+    timing = clock if isinstance(clock, Timing) else Timing(now=clock)
     check_single_worker()
     scenario = load_scenario(settings.scenario_path)
 
@@ -222,7 +235,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], float] = ti
             sqlite_synchronous=settings.sqlite_synchronous.upper(),
         )
         try:
-            await _start(app, settings, scenario, engine, clock)
+            await _start(app, settings, scenario, engine, timing)
             yield
         finally:  # also when the start fails half way (a bad signing key)
             await app.state.supervisor.stop()
@@ -258,13 +271,19 @@ def _add_pages(app: FastAPI, metrics: Metrics) -> None:
 
 
 def _live_feed(
-    app: FastAPI, settings: Settings, scenario: Scenario, registry: Registry
+    app: FastAPI, settings: Settings, scenario: Scenario, registry: Registry, timing: Timing
 ) -> LiveFeed:
     """The live view's feed (``app.live``): the scenario's road, one frame a Delta."""
     road = RoadFrame.two_lanes(scenario.road.lane_width_m, [v.x_m for v in scenario.vehicles])
     delta_s = scenario.maneuver.sampling_period_s
     app.state.live = feed = LiveFeed(
-        registry, app.state.metrics, road, delta_s, grace_s=settings.report_grace_s
+        registry,
+        app.state.metrics,
+        road,
+        delta_s,
+        clock=timing.monotonic,
+        sleep=timing.sleep,
+        grace_s=settings.report_grace_s,
     )
     return feed
 

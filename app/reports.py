@@ -38,6 +38,7 @@ from fastapi.concurrency import run_in_threadpool
 from app.errors import Overloaded
 from app.supervisor import Loops
 from app.threads import Inflight
+from app.timing import SYSTEM, Timing
 from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 from wire.clock import road_time_s
 
@@ -52,6 +53,8 @@ class LoopWrite(Protocol):
     async def close(self) -> None: ...
 
 
+MAX_WAIT_S = 0.002
+"""How long the first report of a batch waits for others to join it."""
 MAX_QUEUED = 10_000
 """Reports waiting for a write, at most, whatever the measured rate."""
 LAG_PROBE_S = 0.01
@@ -66,7 +69,7 @@ class ReportWriter:
     def __init__(
         self,
         write: Write,
-        max_wait_s: float = 0.002,
+        max_wait_s: float = MAX_WAIT_S,
         max_queued: int = MAX_QUEUED,
         retry_after_s: float = 1.0,
         queue_delay_max_s: float = 0.02,
@@ -75,7 +78,9 @@ class ReportWriter:
         on_loop: LoopWrite | None = None,
         on_refused: Callable[[str, int], None] | None = None,
         on_batch: Callable[[int, float], None] | None = None,
+        timing: Timing = SYSTEM,
     ) -> None:
+        self.timing = timing
         self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
         self.on_loop = on_loop
         """When given, the batches are written on the event loop, not in a worker thread."""
@@ -154,7 +159,7 @@ class ReportWriter:
         """Raise ``Overloaded`` when ``count`` more reports cannot be stored in time."""
         if self._late_probes >= LATE_PROBES:
             kind, reason = "busy", "the service is busy"
-        elif self._queued + count > self.max_queued or self._shed(time.time()):
+        elif self._queued + count > self.max_queued or self._shed(self.timing.now()):
             kind, reason = "queue", "too many reports waiting to be stored"
         else:
             return
@@ -177,7 +182,7 @@ class ReportWriter:
                 self._hear(reports)
                 raise
             future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
-            self._waiting.append((reports, future, time.time()))
+            self._waiting.append((reports, future, self.timing.now()))
             self._queued += len(reports)
             self._wake.set()
             outcomes = await future
@@ -212,7 +217,7 @@ class ReportWriter:
             if not self._waiting:
                 self._wake.clear()
                 await self._wake.wait()
-                await asyncio.sleep(self.max_wait_s)  # let the reports arriving together join
+                await self.timing.sleep(self.max_wait_s)  # let the reports arriving together join
             items = self._take()
             batch = [report for reports, _ in items for report in reports]
             started = time.perf_counter()
@@ -262,13 +267,13 @@ class ReportWriter:
         return min(writing, waiting)
 
     async def _probe(self) -> None:
-        loop = asyncio.get_running_loop()
-        previous = time.time()
+        timing = self.timing
+        previous = timing.now()
         while True:
-            due = loop.time() + LAG_PROBE_S
-            await asyncio.sleep(LAG_PROBE_S)
-            self.lag_s = loop.time() - due
+            due = timing.monotonic() + LAG_PROBE_S
+            await timing.sleep(LAG_PROBE_S)
+            self.lag_s = timing.monotonic() - due
             if self.lag_s <= self.loop_lag_max_s:
                 self._listened_at = previous
-            previous = time.time()
+            previous = timing.now()
             self._late_probes = self._late_probes + 1 if self.lag_s > self.loop_lag_max_s else 0

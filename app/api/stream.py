@@ -32,6 +32,7 @@ from app.push import Hub, Subscription, advice_read, pushed_advice
 from app.reports import ReportWriter
 from app.settings import Settings
 from app.sp import SocialPlanner
+from app.timing import Timing
 from registry import VehicleRecord
 from wire.schemas import TickRead, WsAdvice, WsReport, WsSlowDown, WsTick
 
@@ -398,9 +399,9 @@ async def _watch(
     one per message; the read loop then ends on the close). Every stream of the process
     re-checks on one grid of the loop's clock, so that the cache misses of a re-check come
     together and are one database read (``deps.Lookups``), not one read per stream."""
-    loop = asyncio.get_running_loop()
+    timing: Timing = websocket.app.state.timing
     while True:
-        await asyncio.sleep(recheck_delay(loop.time(), settings.credential_recheck_s))
+        await timing.sleep(recheck_delay(timing.monotonic(), settings.credential_recheck_s))
         again = await _vehicle_of(sp, raw)
         if again is None or again.vehicle_id != vehicle.vehicle_id:
             await answers.drain()

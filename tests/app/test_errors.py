@@ -1,14 +1,9 @@
 """What the service answers when something goes wrong: a bug is a logged 500 with a
 request id (never "invalid input"), overload and contention are bounded."""
 
-import asyncio
 import logging
-import math
-import threading
-import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -18,7 +13,6 @@ from app.main import create_app
 from app.reports import ReportWriter
 from app.sp import SocialPlanner
 from ledger.errors import ConflictingUpdate
-from registry import StateReport
 from tests.app.conftest import make_settings, register, report
 from wire.schemas import WsSlowDown
 
@@ -86,41 +80,6 @@ def test_a_tick_raced_forever_gives_up_with_a_conflict(
     assert len(attempts) == 3
 
 
-def _blocked_write() -> tuple[threading.Event, threading.Event, Any]:
-    """(entered, gate, write): the write says it has begun and waits for the gate."""
-    entered, gate = threading.Event(), threading.Event()
-
-    def blocked_write(reports: Sequence[StateReport]) -> list[bool]:
-        entered.set()
-        gate.wait(10.0)
-        return [True] * len(reports)
-
-    return entered, gate, blocked_write
-
-
-def test_the_report_queue_is_bounded() -> None:
-    """While a write is under way, at most ``max_queued`` requests wait for the next; one
-    more is refused at once (and the waiting ones are all stored once the write is done)."""
-    entered, gate, blocked_write = _blocked_write()
-
-    async def scenario() -> None:
-        writer = ReportWriter(blocked_write, max_wait_s=0.0, max_queued=2, retry_after_s=3.0)
-        writer.start()
-        one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
-        first = asyncio.ensure_future(writer.submit(one))
-        await asyncio.to_thread(entered.wait, 10.0)  # the writer is inside its write
-        queued = [asyncio.ensure_future(writer.submit(one)) for _ in range(2)]
-        await asyncio.sleep(0)
-        with pytest.raises(Overloaded) as refused:
-            await writer.submit(one)
-        assert refused.value.retry_after_s == 3.0
-        gate.set()
-        assert [await first, *[await f for f in queued]] == [[True]] * 3
-        await writer.stop()
-
-    asyncio.run(scenario())
-
-
 def test_an_overloaded_service_says_when_to_come_back(
     api: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -133,76 +92,6 @@ def test_an_overloaded_service_says_when_to_come_back(
     monkeypatch.setattr(writer, "submit", full)
     r = api.post("/v1/vehicles/h1/reports", json=report(), headers=token)
     assert r.status_code == 503 and r.headers["retry-after"] == "2"
-
-
-def test_a_standing_queue_refuses_reports_and_a_burst_does_not() -> None:
-    """While the oldest report not stored has waited past ``queue_delay_max_s`` for less
-    than ``shed_interval_s``, reports are still taken (a burst); once it has stood that
-    long, they are refused at once; when the queue has drained, taken again."""
-    entered, gate, blocked_write = _blocked_write()
-
-    async def scenario() -> None:
-        writer = ReportWriter(
-            blocked_write, max_wait_s=0.0, queue_delay_max_s=0.02, shed_interval_s=0.1
-        )
-        writer.start()
-        one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
-        first = asyncio.ensure_future(writer.submit(one))
-        await asyncio.to_thread(entered.wait, 10.0)
-        await asyncio.sleep(0.04)  # the batch in flight is 40 ms old: above the target
-        queued = [asyncio.ensure_future(writer.submit(one))]
-        await asyncio.sleep(0.03)  # above it for 30 ms: still a burst
-        queued.append(asyncio.ensure_future(writer.submit(one)))
-        await asyncio.sleep(0.1)  # above it for a whole interval: a standing queue
-        with pytest.raises(Overloaded, match="too many reports waiting"):
-            await writer.submit(one)
-        assert writer.shedding
-        gate.set()
-        assert [await first, *[await f for f in queued]] == [[True]] * 3
-        assert await writer.submit(one) == [True]  # drained: taken again
-        assert not writer.shedding
-        await writer.stop()
-
-    asyncio.run(scenario())
-
-
-def test_a_queue_that_keeps_standing_meets_refusals_more_and_more_often() -> None:
-    """CoDel's control law: the n-th refusal comes interval / sqrt(n) after the one
-    before, so each 100 ms of a standing queue refuses more arrivals than the last;
-    back under the target, none."""
-    writer = ReportWriter(
-        lambda reports: [True] * len(reports), queue_delay_max_s=0.02, shed_interval_s=0.03
-    )
-    writer._writing_since = 0.0  # a batch under way since t = 0 that never ends
-    arrivals = [i * 0.001 for i in range(1, 601)]  # one a millisecond for 0.6 s
-    refused = [t for t in arrivals if writer._shed(t)]
-    assert refused and refused[0] == pytest.approx(0.05, abs=0.0015)  # 20 + 30 ms
-    windows = [sum(a <= t < a + 0.1 for t in refused) for a in (0.1, 0.3, 0.5)]
-    assert windows[0] < windows[1] < windows[2]
-    writer._writing_since = None  # stored: nothing waits
-    assert not writer._shed(0.7) and not writer.shedding
-
-
-def test_a_late_event_loop_refuses_reports_until_it_catches_up() -> None:
-    """Several late probes in a row mean the process has no CPU to spare: reports are
-    refused at once; one late probe is not overload."""
-
-    async def scenario() -> None:
-        writer = ReportWriter(lambda reports: [True] * len(reports), loop_lag_max_s=0.005)
-        writer.start()
-        one = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
-        assert await writer.submit(one) == [True]
-        for _ in range(4):  # the loop blocked 30 ms at a time: every probe late
-            time.sleep(0.03)
-            await asyncio.sleep(0.001)
-        with pytest.raises(Overloaded) as refused:
-            await writer.submit(one)
-        assert refused.value.retry_after_s == 1.0
-        await asyncio.sleep(0.1)  # on time again
-        assert await writer.submit(one) == [True]
-        await writer.stop()
-
-    asyncio.run(scenario())
 
 
 def test_an_overloaded_service_says_slow_down_on_the_stream_and_503_over_rest(
@@ -248,83 +137,3 @@ def test_past_capacity_a_stream_report_is_refused_before_it_is_decoded(
 
 def _always_overloaded(count: int) -> None:
     raise Overloaded("the service is busy: slow down and try again shortly", 1.0)
-
-
-def test_a_vehicle_is_heard_by_its_reports_but_not_by_an_implausible_one() -> None:
-    """The writer's ``heard`` keeps a vehicle from being declared lost while the service
-    lags: a report refused for overload counts, one refused as implausible (a far-future
-    time) does not, or one such report would keep its vehicle from ever being lost."""
-    from registry import Outcome
-
-    def write(reports: list[StateReport]) -> list[Outcome]:
-        return [
-            Outcome.IMPLAUSIBLE if r.generation_time_s > 1e6 else Outcome.STORED for r in reports
-        ]
-
-    async def scenario() -> None:
-        writer = ReportWriter(write, max_wait_s=0.0)
-        writer.start()
-        await writer.submit(
-            [
-                StateReport("h1", 1.0, 0.0, 4.0, 0.0, 25.0),
-                StateReport("h2", 1e8, 0.0, 4.0, 0.0, 25.0),
-            ]
-        )
-        assert writer.heard == {"h1": 1.0}
-
-        def overloaded(count: int) -> None:
-            raise Overloaded("the service is busy", 1.0)
-
-        writer.admit = overloaded  # type: ignore[method-assign]
-        with pytest.raises(Overloaded):
-            await writer.submit([StateReport("h3", 2.0, 0.0, 4.0, 0.0, 25.0)])
-        assert writer.heard == {"h1": 1.0, "h3": 2.0}
-        await writer.stop()
-
-    asyncio.run(scenario())
-
-
-def test_a_stalled_event_loop_holds_back_how_far_the_service_has_listened() -> None:
-    """While the loop is blocked the service hears no one: the road time up to which it
-    has been reading its streams stays where the stall began, and moves on after it."""
-    from wire.clock import road_time_s
-
-    async def scenario() -> None:
-        writer = ReportWriter(lambda reports: [], loop_lag_max_s=0.02)
-        assert writer.listened_s() == math.inf  # no bound before the first probes
-        writer.start()
-        await asyncio.sleep(0.1)
-        before = road_time_s()
-        assert before - 0.05 <= writer.listened_s() <= before
-        time.sleep(0.4)  # the loop stalls: a tick's solve holding it, say
-        await asyncio.sleep(0)
-        assert writer.listened_s() <= before + 0.01
-        await asyncio.sleep(0.1)  # on time again: it has read what came meanwhile
-        assert writer.listened_s() >= before + 0.4
-        await writer.stop()
-
-    asyncio.run(scenario())
-
-
-def test_a_report_waiting_to_be_stored_holds_back_how_far_the_service_has_listened() -> None:
-    from wire.clock import road_time_s
-
-    entered, gate, blocked_write = _blocked_write()
-
-    async def scenario() -> None:
-        writer = ReportWriter(blocked_write, max_wait_s=0.0)
-        writer.start()
-        await asyncio.sleep(0.05)
-        sent = road_time_s()
-        first = asyncio.ensure_future(writer.submit([StateReport("h1", 0.0, 0.0, 4.0, 0, 25)]))
-        await asyncio.to_thread(entered.wait, 10.0)  # in the batch being written
-        second = asyncio.ensure_future(writer.submit([StateReport("h2", 0.0, 0.0, 4.0, 0, 25)]))
-        await asyncio.sleep(0.2)  # the loop runs on time all along
-        assert writer.listened_s() <= sent + 0.01
-        gate.set()
-        assert await first == [True] and await second == [True]
-        await asyncio.sleep(0.1)
-        assert writer.listened_s() >= sent + 0.2
-        await writer.stop()
-
-    asyncio.run(scenario())

@@ -4,7 +4,6 @@ per attack of the adversarial probe (each fails on the service as it stood befor
 import asyncio
 import contextlib
 import secrets
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,12 +16,14 @@ from starlette.websockets import WebSocketDisconnect
 from app.api.stream import recheck_delay
 from app.main import create_app
 from app.middleware import RequestGuard
+from app.reports import MAX_WAIT_S
 from app.settings import Settings
 from app.sp import SocialPlanner
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 from tests.app.roads import Road
 from tests.databases import FakeClock
 from tests.faults import dying_after
+from tests.virtual_time import VirtualTime
 
 
 @pytest.fixture
@@ -338,9 +339,9 @@ def test_a_stream_closes_when_its_credential_expires(tmp_path: Path) -> None:
 def test_the_streams_of_a_process_recheck_their_credentials_in_one_read(tmp_path: Path) -> None:
     """Streams opened at different moments re-check on one grid: when their cached
     lookups have expired, the next re-check reads all their credentials at once."""
-    clock = FakeClock()
+    clock = VirtualTime()
     settings = make_settings(tmp_path / "sp.sqlite3", credential_recheck_s=0.2)
-    with TestClient(create_app(settings, clock=clock)) as api:
+    with TestClient(create_app(settings, clock=clock.timing())) as api:
         sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
         tokens = {v: register(api, v) for v in ("h1", "h2", "h3", "h4")}
         reads: list[int] = []
@@ -357,12 +358,14 @@ def test_the_streams_of_a_process_recheck_their_credentials_in_one_read(tmp_path
                     api.websocket_connect(f"/v1/vehicles/{vehicle}/stream", headers=token)
                 )
                 ws.send_json({"type": "report", "report": report(0.1)})
+                api.portal.call(clock.sleeping, MAX_WAIT_S)  # the writer gathers a batch
+                api.portal.call(clock.advance, MAX_WAIT_S)
                 assert ws.receive_json()["type"] == "ack"
-                time.sleep(0.05)
+                api.portal.call(clock.advance, 0.05)
             reads.clear()
-            clock.now += 10.0  # every cached lookup expires
-            time.sleep(0.6)  # at least two instants of the grid
-        assert reads and reads[0] == 4, reads
+            api.portal.call(clock.jump, 10.0)  # every cached lookup expires
+            api.portal.call(clock.advance, 0.4)  # at least two instants of the grid
+            assert reads and reads[0] == 4, reads
 
 
 def test_a_stream_takes_its_credential_out_of_the_url(api: TestClient) -> None:

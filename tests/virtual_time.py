@@ -1,0 +1,83 @@
+"""A virtual clock for the runtime's background parts (``app.timing.Timing``): time moves
+only when the test advances it, and a sleeper wakes once the clock has passed its
+deadline, late by as much as the test let time jump past it."""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+
+from app.timing import Timing
+
+SETTLE_ROUNDS = 20
+"""Loop turns given to the woken tasks after each wake-up (they run until they sleep or
+wait again)."""
+
+
+class VirtualTime:
+    def __init__(self, now: float = 1_800_000_000.0) -> None:
+        self.now = now
+        self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._order = itertools.count()
+        self._durations: dict[int, float] = {}
+        """How long each sleeper asked to sleep, by its order."""
+        self._watchers: list[tuple[float, asyncio.Future[None]]] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def timing(self) -> Timing:
+        return Timing(now=self, monotonic=self, sleep=self.sleep)
+
+    async def sleep(self, seconds: float) -> None:
+        if seconds <= 0:
+            await asyncio.sleep(0)
+            return
+        woken: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        order = next(self._order)
+        heapq.heappush(self._sleepers, (self.now + seconds, order, woken))
+        self._durations[order] = seconds
+        for watched, told in self._watchers:
+            if watched == seconds and not told.done():
+                told.set_result(None)
+        try:
+            await woken
+        finally:
+            self._durations.pop(order, None)
+
+    async def sleeping(self, seconds: float) -> None:
+        """Return once some task sleeps for ``seconds`` (at once if one does now): what a
+        test waits for before it advances the clock past that sleep."""
+        if seconds in self._durations.values():
+            return
+        told: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._watchers.append((seconds, told))
+        try:
+            await told
+        finally:
+            self._watchers.remove((seconds, told))
+
+    def jump(self, seconds: float) -> None:
+        """Time passes and nobody wakes: the event loop was blocked meanwhile."""
+        self.now += seconds
+
+    async def advance(self, seconds: float) -> None:
+        """Move the clock on by ``seconds``, waking each sleeper at its deadline in turn
+        (or at once, late, if a jump already took the clock past it)."""
+        until = self.now + seconds
+        await settle()
+        while self._sleepers and self._sleepers[0][0] <= until:
+            self.now = max(self.now, self._sleepers[0][0])
+            while self._sleepers and self._sleepers[0][0] <= self.now:  # one loop turn's
+                _, _, woken = heapq.heappop(self._sleepers)
+                if not woken.done():
+                    woken.set_result(None)
+            await settle()
+        self.now = max(self.now, until)
+        await settle()
+
+
+async def settle() -> None:
+    for _ in range(SETTLE_ROUNDS):
+        await asyncio.sleep(0)
