@@ -257,6 +257,12 @@ class Replicas:
     def metrics(self, index: int) -> str:
         return httpx.get(f"{self.replicas[index].url}/metrics", timeout=2.0).text
 
+    @property
+    def supervising(self) -> bool:
+        """Whether the supervisor (which starts a replica that ended again) and the
+        balancer still run."""
+        return self._thread is not None and self._thread.is_alive()
+
     def stop(self) -> None:
         """The supervisor and the balancer first (none is started again while the replicas
         end), then every replica."""

@@ -211,7 +211,7 @@ def test_a_replica_killed_just_before_the_stop_is_not_started_again(tmp_path: Pa
         first = cluster.replicas[0].process
         cluster.kill(0)  # the supervisor would start it again within its period
         cluster.stop()
-        time.sleep(1.0)  # past the supervisor's period: nothing started it meanwhile
+        assert not cluster.supervising  # ended with the stop: nothing can start it later
         assert first is not None and first.poll() is not None
         for replica in cluster.replicas:
             assert replica.process is not None and replica.process.poll() is not None

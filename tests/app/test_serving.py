@@ -1,7 +1,6 @@
 """The service process as uvicorn runs it: a request head that never ends is cut off."""
 
 import socket
-import time
 from urllib.parse import urlparse
 
 import httpx
@@ -18,9 +17,8 @@ def test_a_request_head_that_never_ends_is_cut_off() -> None:
         stalled = [socket.create_connection((address.hostname, address.port)) for _ in range(20)]
         for sock in stalled:
             sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # the head goes on ...
-        time.sleep(1.5)  # the deadline passes (server time; nothing to inject here)
-        for sock in stalled:
+        for sock in stalled:  # the server's deadline passes (its own clock, 0.5 s) ...
             sock.settimeout(5.0)
-            assert sock.recv(100) == b""  # ... and the server has closed the connection
+            assert sock.recv(100) == b""  # ... and it has closed the connection
             sock.close()
         assert httpx.get(f"{server.url}/healthz", timeout=5.0).json() == {"status": "ok"}

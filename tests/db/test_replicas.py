@@ -17,11 +17,15 @@ def test_a_batch_of_notifications_arrives_whole_and_in_order() -> None:
     sent: list[int] = []
 
     async def play() -> None:
-        up = asyncio.Event()
+        up, all_in = asyncio.Event(), asyncio.Event()
+
+        def receive(note: str) -> None:
+            received.append(note)
+            if len(received) == 40:
+                all_in.set()
+
         listener = asyncio.create_task(
-            listen_forever(
-                POSTGRES_URL, channel, received.append, lambda on: up.set() if on else None
-            )
+            listen_forever(POSTGRES_URL, channel, receive, lambda on: up.set() if on else None)
         )
         await asyncio.wait_for(up.wait(), 10)
         queue: asyncio.Queue[list[str]] = asyncio.Queue()
@@ -30,10 +34,7 @@ def test_a_batch_of_notifications_arrives_whole_and_in_order() -> None:
         publisher = asyncio.create_task(
             publish_forever(POSTGRES_URL, channel, queue.get, sent.append)
         )
-        for _ in range(200):
-            if len(received) == 40:
-                break
-            await asyncio.sleep(0.05)
+        await asyncio.wait_for(all_in.wait(), 10)
         for task in (publisher, listener):
             task.cancel()
         await asyncio.gather(publisher, listener, return_exceptions=True)

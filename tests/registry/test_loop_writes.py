@@ -202,7 +202,7 @@ def test_a_sqlite_batch_meeting_a_lock_goes_to_a_thread_and_the_loop_runs_on(
         async def beat() -> None:
             nonlocal beats
             while True:
-                await asyncio.sleep(0.01)
+                await asyncio.sleep(0)
                 beats += 1
                 if beats == 20:
                     release.set()  # the loop ran 20 times while the batch waited
@@ -237,11 +237,8 @@ def test_the_sqlite_loop_writer_checkpoints_the_log_itself(sqlite: Engine) -> No
             assert writes._connection is not None
             autocheckpoint = writes._connection.execute("PRAGMA wal_autocheckpoint").fetchone()
             assert autocheckpoint == (0,)
-            for _ in range(100):  # the checkpoint of the first commit finishes
-                if not writes._checkpointing:
-                    break
-                await asyncio.sleep(0.01)
-            assert writes._checkpointer is not None
+            await asyncio.wait(set(writes._handed))  # the first commit's checkpoint
+            assert not writes._checkpointing and writes._checkpointer is not None
             writes._checkpointed_at = -float("inf")  # due again at the next commit
             await writes.record([StateReport("R", 2.0, 1.0, 0.0, 0.0, 1.0)])
             await asyncio.wait(set(writes._handed))

@@ -226,14 +226,14 @@ def test_ctrl_c_closes_the_runs_period(tmp_path: Path, paper: Scenario) -> None:
         )
         with AuditorClient(server.url, server.auditor_token) as auditor:
             deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:  # until HDV 4's toll is committed
-                try:
-                    if auditor.wallet("4").debits_pending_tokens > 0:
+            while time.monotonic() < deadline:  # until HDV 4's toll is committed and the
+                try:  # maneuver a few ticks in
+                    ticked = [m.k or 0 for m in auditor.all_live_maneuvers()]
+                    if auditor.wallet("4").debits_pending_tokens > 0 and max(ticked) >= 3:
                         break
-                except Exception:  # noqa: BLE001 - not registered yet
+                except Exception:  # noqa: BLE001 - not registered yet, no maneuver yet
                     pass
                 time.sleep(0.05)
-            time.sleep(0.3)  # a few ticks into the maneuver
             process.send_signal(signal.SIGINT)
             _, stderr = process.communicate(timeout=60)
             assert process.returncode == 130, stderr
