@@ -40,7 +40,7 @@ from sqlalchemy import Connection, select
 
 from ledger.errors import InvalidInput
 from ledger.models import Block
-from ledger.schemas import BlockRead, VerifyReport
+from ledger.schemas import BlockRecord, VerifyReport
 
 SIGNING_KEY_ENV = "CCC_LEDGER_SIGNING_KEY"
 CHECKPOINT_VERSION = 1
@@ -115,7 +115,7 @@ def public_key_hex(key: Ed25519PrivateKey) -> str:
     return key.public_key().public_bytes(Encoding.Raw, PublicFormat.Raw).hex()
 
 
-def sign_block(block: BlockRead, key: Ed25519PrivateKey, now_us: int) -> Checkpoint:
+def sign_block(block: BlockRecord, key: Ed25519PrivateKey, now_us: int) -> Checkpoint:
     unsigned = Checkpoint(
         block.number,
         block.hash,

@@ -43,10 +43,10 @@ from ledger.models import (
 from ledger.postings import LockedAccount, WriteTx
 from ledger.rules import MAX_ABS_COST, ChargeRule, redistribution_shares
 from ledger.schemas import (
-    AssessmentRead,
     AssessmentRow,
-    ExpiredRead,
-    PeriodRead,
+    ChargedAssessment,
+    ExpiredRecord,
+    PeriodRecord,
     Settlement,
     TickResult,
 )
@@ -64,7 +64,7 @@ def open_period(
     rule: ChargeRule,
     redistribute: bool,
     timeout_s: float,
-) -> PeriodRead:
+) -> PeriodRecord:
     """Open the period (or return it, opened before with the same tolls)."""
     existing = queries.period_read(tx.conn, period_id)
     if existing is not None:
@@ -103,7 +103,7 @@ def open_period(
     return found
 
 
-def check_same_tolls(existing: PeriodRead, tolls: Mapping[str, int]) -> None:
+def check_same_tolls(existing: PeriodRecord, tolls: Mapping[str, int]) -> None:
     """Conflict, naming the first difference, unless ``tolls`` repeat the stored ones."""
     stored = {toll.vehicle_id: toll for toll in existing.tolls}
     if set(stored) != set(tolls):
@@ -250,7 +250,7 @@ def _replay_tick(
     k: int,
     global_cost: float,
     inputs: list[AssessmentRow],
-    stored: list[AssessmentRead],
+    stored: list[ChargedAssessment],
     maneuver_id: str,
 ) -> TickResult:
     """The first result of a replayed tick, or a conflict naming the first difference."""
@@ -373,7 +373,7 @@ def expire_period(tx: WriteTx, period_id: str) -> Settlement:
     return queries.settlement(tx.conn, period_id)
 
 
-def expire_due(tx: WriteTx, limit: int) -> ExpiredRead:
+def expire_due(tx: WriteTx, limit: int) -> ExpiredRecord:
     """Expire up to ``limit`` open periods and up to ``limit`` client pending transfers
     past their deadline, oldest deadline first."""
     due = list(
@@ -400,7 +400,7 @@ def expire_due(tx: WriteTx, limit: int) -> ExpiredRead:
     for pending in pendings:
         expire_pending(tx, pending)
     tx.flush()
-    return ExpiredRead(due, [pending["id"] for pending in pendings])
+    return ExpiredRecord(due, [pending["id"] for pending in pendings])
 
 
 def _expire(tx: WriteTx, period_id: str) -> None:

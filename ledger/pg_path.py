@@ -27,14 +27,14 @@ from ledger.errors import StoreError, Unavailable
 from ledger.rules import ChargeRule
 from ledger.schemas import (
     AssessmentRow,
-    BlockRead,
-    ExpiredRead,
-    PeriodRead,
+    BlockRecord,
+    ExpiredRecord,
+    PeriodRecord,
     Settlement,
     TickResult,
-    TollRead,
-    TransferCreate,
-    TransferRead,
+    TollRecord,
+    TransferOrder,
+    TransferRecord,
 )
 from ledger.transfers import timeout_us
 
@@ -91,18 +91,18 @@ class PostgresPath:
     def __init__(self, engine: Engine, clock_us: Callable[[], int]) -> None:
         self.engine = engine
         self._clock_us = clock_us
-        self.combiner: Combiner[TransferCreate, TransferRead] = Combiner(
+        self.combiner: Combiner[TransferOrder, TransferRecord] = Combiner(
             lambda item: self.apply_transfers([item], clock_us())[0],
             lambda items: self.apply_each(items, clock_us()),
         )
 
-    def apply_single(self, item: TransferCreate) -> TransferRead:
+    def apply_single(self, item: TransferOrder) -> TransferRecord:
         """One transfer, combined with those of concurrent callers (``ledger.combine``)."""
         return self.combiner.submit(item)
 
     def apply_each(
-        self, items: Sequence[TransferCreate], now_us: int
-    ) -> list[TransferRead | BaseException]:
+        self, items: Sequence[TransferOrder], now_us: int
+    ) -> list[TransferRecord | BaseException]:
         """Independent transfers in one call: each one's row, or the error it alone met.
 
         Should the call itself fail on something that is not the database's absence
@@ -124,13 +124,13 @@ class PostgresPath:
             for row in rows
         ]
 
-    def _alone(self, item: TransferCreate, now_us: int) -> TransferRead | BaseException:
+    def _alone(self, item: TransferOrder, now_us: int) -> TransferRecord | BaseException:
         try:
             return self.apply_transfers([item], now_us)[0]
         except StoreError as exc:
             return exc
 
-    def apply_transfers(self, items: Sequence[TransferCreate], now_us: int) -> list[TransferRead]:
+    def apply_transfers(self, items: Sequence[TransferOrder], now_us: int) -> list[TransferRecord]:
         if len(items) == 1:
             item = items[0]
             one = {
@@ -158,7 +158,7 @@ class PostgresPath:
         timeout_s: float,
         now_us: int,
         conn: Connection | None = None,
-    ) -> PeriodRead:
+    ) -> PeriodRecord:
         """Open the period (``conn``: in that transaction, the registry's part with it)."""
         rows = self._call(
             _OPEN,
@@ -236,20 +236,20 @@ class PostgresPath:
         )
         return _settlement(period_id, rows)
 
-    def expire_due(self, limit: int, now_us: int) -> ExpiredRead:
+    def expire_due(self, limit: int, now_us: int) -> ExpiredRecord:
         rows = self._call(
             _EXPIRE_DUE, {"now": now_us, "limit": limit, "max": postings.MAX_COUNTER_TOKENS}
         )
-        return ExpiredRead(
+        return ExpiredRecord(
             [r[1] for r in rows if r[0] == "period"], [r[1] for r in rows if r[0] == "pending"]
         )
 
-    def seal(self, now_us: int, max_rows: int) -> BlockRead | None:
+    def seal(self, now_us: int, max_rows: int) -> BlockRecord | None:
         rows = self._call(_SEAL, {"now": now_us, "max_rows": max_rows})
         if not rows:
             return None
-        return BlockRead(
-            **{name: rows[0]._mapping[name] for name in BlockRead.__dataclass_fields__}
+        return BlockRecord(
+            **{name: rows[0]._mapping[name] for name in BlockRecord.__dataclass_fields__}
         )
 
     def _call(self, sql: str, params: dict[str, Any], conn: Connection | None = None) -> list[Any]:
@@ -331,7 +331,7 @@ def ticks_result(rows: Sequence[Any], k: int, maneuver: str) -> dict[str, TickRe
     return found
 
 
-def _arrays(items: Sequence[TransferCreate], now_us: int) -> dict[str, Any]:
+def _arrays(items: Sequence[TransferOrder], now_us: int) -> dict[str, Any]:
     return {
         "ids": [item.id for item in items],
         "kinds": [item.kind for item in items],
@@ -372,15 +372,15 @@ def _domain_error(name: str | None, message: str, detail_text: str | None) -> St
     return error
 
 
-def _transfer_read(row: Any) -> TransferRead:
+def _transfer_read(row: Any) -> TransferRecord:
     mapping = row._mapping
-    return TransferRead(**{name: mapping[name] for name in TransferRead.__dataclass_fields__})
+    return TransferRecord(**{name: mapping[name] for name in TransferRecord.__dataclass_fields__})
 
 
-def _period_read(period_id: str, rows: list[Any]) -> PeriodRead:
+def _period_read(period_id: str, rows: list[Any]) -> PeriodRecord:
     assert rows, period_id
     first = rows[0]
-    return PeriodRead(
+    return PeriodRecord(
         id=period_id,
         status=first.status,
         opened_at_us=first.opened_at_us,
@@ -389,7 +389,7 @@ def _period_read(period_id: str, rows: list[Any]) -> PeriodRead:
         last_k=first.last_k,
         redistribute=first.redistribute,
         tolls=tuple(
-            TollRead(
+            TollRecord(
                 r.vehicle_id, r.is_human, r.toll_tokens, r.charged_tokens, r.pending_transfer_id
             )
             for r in rows

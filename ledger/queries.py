@@ -8,16 +8,16 @@ from sqlalchemy import ColumnElement, Connection, Table, and_, bindparam, case, 
 
 from ledger.models import Account, Assessment, Period, PeriodStatus, PeriodToll, Transfer
 from ledger.schemas import (
-    AccountEntryRead,
-    AccountRead,
-    AssessmentRead,
+    AccountEntryRecord,
+    AccountRecord,
+    ChargedAssessment,
     ControllerState,
-    ControllerTickRead,
-    Page,
-    PeriodRead,
+    ControllerTickRecord,
+    PeriodRecord,
+    RecordPage,
     Settlement,
-    TollRead,
-    TransferRead,
+    TollRecord,
+    TransferRecord,
 )
 
 ACCOUNT: Table = Account.__table__  # type: ignore[assignment]
@@ -26,28 +26,28 @@ ASSESSMENT: Table = Assessment.__table__  # type: ignore[assignment]
 TOLL: Table = PeriodToll.__table__  # type: ignore[assignment]
 PERIOD: Table = Period.__table__  # type: ignore[assignment]
 
-_ACCOUNT_FIELDS = tuple(AccountRead.__dataclass_fields__)
-_TRANSFER_FIELDS = tuple(TransferRead.__dataclass_fields__)
-_ASSESSMENT_FIELDS = tuple(AssessmentRead.__dataclass_fields__)
+_ACCOUNT_FIELDS = tuple(AccountRecord.__dataclass_fields__)
+_TRANSFER_FIELDS = tuple(TransferRecord.__dataclass_fields__)
+_ASSESSMENT_FIELDS = tuple(ChargedAssessment.__dataclass_fields__)
 
 
-def account_read(row: Any) -> AccountRead:
-    return AccountRead(**{name: row[name] for name in _ACCOUNT_FIELDS})
+def account_read(row: Any) -> AccountRecord:
+    return AccountRecord(**{name: row[name] for name in _ACCOUNT_FIELDS})
 
 
-def transfer_read(row: Any) -> TransferRead:
-    return TransferRead(**{name: row[name] for name in _TRANSFER_FIELDS})
+def transfer_read(row: Any) -> TransferRecord:
+    return TransferRecord(**{name: row[name] for name in _TRANSFER_FIELDS})
 
 
-def assessment_read(row: Any) -> AssessmentRead:
-    return AssessmentRead(**{name: row[name] for name in _ASSESSMENT_FIELDS})
+def assessment_read(row: Any) -> ChargedAssessment:
+    return ChargedAssessment(**{name: row[name] for name in _ASSESSMENT_FIELDS})
 
 
-def entry_read(transfer: TransferRead, account_id: int) -> AccountEntryRead:
+def entry_read(transfer: TransferRecord, account_id: int) -> AccountEntryRecord:
     """A transfer as the history of one of its two accounts shows it."""
     debit = transfer.debit_account_id == account_id
     assert debit or transfer.credit_account_id == account_id
-    return AccountEntryRead(
+    return AccountEntryRecord(
         seq=transfer.seq,
         transfer_id=transfer.id,
         kind=transfer.kind,
@@ -68,7 +68,7 @@ def entry_read(transfer: TransferRead, account_id: int) -> AccountEntryRead:
     )
 
 
-def account_by_code(conn: Connection, code: str) -> AccountRead | None:
+def account_by_code(conn: Connection, code: str) -> AccountRecord | None:
     row = conn.execute(select(ACCOUNT).where(ACCOUNT.c.code == code)).mappings().first()
     return None if row is None else account_read(row)
 
@@ -78,7 +78,7 @@ def account_ids(conn: Connection, codes: list[str]) -> dict[str, int]:
     return {row.code: row.id for row in rows}
 
 
-def transfer_by_id(conn: Connection, transfer_id: str) -> TransferRead | None:
+def transfer_by_id(conn: Connection, transfer_id: str) -> TransferRecord | None:
     row = conn.execute(select(TRANSFER).where(TRANSFER.c.id == transfer_id)).mappings().first()
     return None if row is None else transfer_read(row)
 
@@ -88,12 +88,12 @@ def period_tolls(conn: Connection, period_id: str) -> dict[str, Any]:
     return {row.vehicle_id: row for row in rows}
 
 
-def period_read(conn: Connection, period_id: str) -> PeriodRead | None:
+def period_read(conn: Connection, period_id: str) -> PeriodRecord | None:
     period = conn.execute(select(Period.__table__).where(Period.id == period_id)).first()
     if period is None:
         return None
     tolls = sorted(period_tolls(conn, period_id).values(), key=lambda t: t.vehicle_id)
-    return PeriodRead(
+    return PeriodRecord(
         id=period.id,
         status=period.status,
         opened_at_us=period.opened_at_us,
@@ -102,7 +102,7 @@ def period_read(conn: Connection, period_id: str) -> PeriodRead | None:
         last_k=period.last_k,
         redistribute=period.redistribute,
         tolls=tuple(
-            TollRead(
+            TollRecord(
                 t.vehicle_id, t.is_human, t.toll_tokens, t.charged_tokens, t.pending_transfer_id
             )
             for t in tolls
@@ -139,7 +139,7 @@ def update_charged(conn: Connection, period_id: str, params: list[dict[str, Any]
 
 def tick_rows(
     conn: Connection, period_id: str, k: int, maneuver_id: str = ""
-) -> list[AssessmentRead]:
+) -> list[ChargedAssessment]:
     rows = conn.execute(
         select(ASSESSMENT)
         .where(
@@ -218,14 +218,14 @@ def controller_state(conn: Connection, period_id: str | None) -> ControllerState
 
 def controller_history(
     conn: Connection, period_id: str, after_k: int, limit: int, maneuver_id: str | None = None
-) -> Page[ControllerTickRead]:
+) -> RecordPage[ControllerTickRecord]:
     """C(k) per (k, maneuver) in that order; a page holds whole k's (all the maneuvers of
     one k even past ``limit``), so that ``after_k`` goes on without losing a tick."""
     where = [ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.k > after_k]
     if maneuver_id is not None:
         where.append(ASSESSMENT.c.maneuver_id == maneuver_id)
 
-    def ticks(*more: ColumnElement[bool], top: int | None = None) -> list[ControllerTickRead]:
+    def ticks(*more: ColumnElement[bool], top: int | None = None) -> list[ControllerTickRecord]:
         query = (
             select(
                 ASSESSMENT.c.k,
@@ -237,21 +237,21 @@ def controller_history(
             .order_by(ASSESSMENT.c.k, ASSESSMENT.c.maneuver_id)
         )
         rows = conn.execute(query if top is None else query.limit(top)).all()
-        return [ControllerTickRead(row.k, row.global_cost, row.maneuver_id) for row in rows]
+        return [ControllerTickRecord(row.k, row.global_cost, row.maneuver_id) for row in rows]
 
     items = ticks(top=limit + 1)
     if len(items) <= limit:
-        return Page(items, None)
+        return RecordPage(items, None)
     cut = items[limit].k  # the first k left out, perhaps in part
     whole = [item for item in items[:limit] if item.k < cut]
     if not whole:  # one k fills the page: all of it
         whole = ticks(ASSESSMENT.c.k == cut)
-    return Page(whole, whole[-1].k)
+    return RecordPage(whole, whole[-1].k)
 
 
 def transfers_page(
     conn: Connection, where: ColumnElement[bool], after_seq: int, limit: int
-) -> Page[TransferRead]:
+) -> RecordPage[TransferRecord]:
     rows = conn.execute(
         select(TRANSFER)
         .where(where, TRANSFER.c.seq > after_seq)
@@ -259,12 +259,12 @@ def transfers_page(
         .limit(limit)
     ).mappings()
     items = [transfer_read(row) for row in rows]
-    return Page(items, items[-1].seq if len(items) == limit else None)
+    return RecordPage(items, items[-1].seq if len(items) == limit else None)
 
 
 def assessments_page(
     conn: Connection, period_id: str, after_seq: int, limit: int
-) -> Page[AssessmentRead]:
+) -> RecordPage[ChargedAssessment]:
     rows = conn.execute(
         select(ASSESSMENT)
         .where(ASSESSMENT.c.period_id == period_id, ASSESSMENT.c.seq > after_seq)
@@ -272,7 +272,7 @@ def assessments_page(
         .limit(limit)
     ).mappings()
     items = [assessment_read(row) for row in rows]
-    return Page(items, items[-1].seq if len(items) == limit else None)
+    return RecordPage(items, items[-1].seq if len(items) == limit else None)
 
 
 def totals(conn: Connection) -> dict[str, int]:

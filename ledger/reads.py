@@ -15,16 +15,16 @@ from ledger.accounts import wallet_code
 from ledger.checkpoints import Checkpoint
 from ledger.errors import InvalidInput, NotFound
 from ledger.schemas import (
-    AccountEntryRead,
-    AccountRead,
-    AssessmentRead,
-    BlockRead,
+    AccountEntryRecord,
+    AccountRecord,
+    BlockRecord,
+    ChargedAssessment,
     ControllerState,
-    ControllerTickRead,
-    Page,
-    PeriodRead,
+    ControllerTickRecord,
+    PeriodRecord,
+    RecordPage,
     Settlement,
-    TransferRead,
+    TransferRecord,
     VerifyReport,
 )
 from ledger.validation import (
@@ -46,10 +46,10 @@ class LedgerReads:
     engine: Engine
     _clock: Callable[[], float]
 
-    def get_wallet(self, vehicle_id: str) -> AccountRead:
+    def get_wallet(self, vehicle_id: str) -> AccountRecord:
         return self.get_account(wallet_code(check_id(vehicle_id, "vehicle_id")))
 
-    def get_account(self, code: str) -> AccountRead:
+    def get_account(self, code: str) -> AccountRecord:
         """An account by code: ``escrow``, ``pool``, ``issuance`` or ``wallet:<vehicle_id>``."""
         if not isinstance(code, str):
             raise InvalidInput("account code must be a string")
@@ -58,14 +58,14 @@ class LedgerReads:
             raise NotFound(f"unknown account {code}")
         return found
 
-    def get_transfer(self, transfer_id: str) -> TransferRead:
+    def get_transfer(self, transfer_id: str) -> TransferRecord:
         check_id_or_derived(transfer_id)
         found = self._read(lambda conn: queries.transfer_by_id(conn, transfer_id))
         if found is None:
             raise NotFound(f"unknown transfer {transfer_id}")
         return found
 
-    def get_period(self, period_id: str) -> PeriodRead:
+    def get_period(self, period_id: str) -> PeriodRecord:
         check_id(period_id, "period_id")
         found = self._read(lambda conn: queries.period_read(conn, period_id))
         if found is None:
@@ -108,7 +108,7 @@ class LedgerReads:
         after_k: int = -1,
         limit: int = 100,
         maneuver_id: str | None = None,
-    ) -> Page[ControllerTickRead]:
+    ) -> RecordPage[ControllerTickRecord]:
         """C(k) of each recorded tick (of each maneuver, or of one) by k, a page at a time."""
         check_id(period_id, "period_id")
         check_maneuver_id(maneuver_id)
@@ -121,7 +121,7 @@ class LedgerReads:
 
     def wallet_entries(
         self, vehicle_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[TransferRead]:
+    ) -> RecordPage[TransferRecord]:
         """A wallet's transfers in journal order, one page at a time."""
         return self.account_entries(
             wallet_code(check_id(vehicle_id, "vehicle_id")), after_seq=after_seq, limit=limit
@@ -129,7 +129,7 @@ class LedgerReads:
 
     def account_entries(
         self, code: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[TransferRead]:
+    ) -> RecordPage[TransferRecord]:
         check_int(after_seq, "after_seq", 0, 2**62)
         check_limit(limit)
         account = self.get_account(code)
@@ -147,22 +147,22 @@ class LedgerReads:
 
     def account_history(
         self, code: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[AccountEntryRead]:
+    ) -> RecordPage[AccountEntryRecord]:
         """An account's entries in journal order, each with the balance right after it."""
         account = self.get_account(code)
         page = self.account_entries(code, after_seq=after_seq, limit=limit)
-        return Page([queries.entry_read(t, account.id) for t in page.items], page.next_after)
+        return RecordPage([queries.entry_read(t, account.id) for t in page.items], page.next_after)
 
     def wallet_history(
         self, vehicle_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[AccountEntryRead]:
+    ) -> RecordPage[AccountEntryRecord]:
         return self.account_history(
             wallet_code(check_id(vehicle_id, "vehicle_id")), after_seq=after_seq, limit=limit
         )
 
     def period_transfers(
         self, period_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[TransferRead]:
+    ) -> RecordPage[TransferRecord]:
         """A period's commits and settlements in journal order."""
         check_int(after_seq, "after_seq", 0, 2**62)
         check_limit(limit)
@@ -175,7 +175,7 @@ class LedgerReads:
 
     def period_assessments(
         self, period_id: str, *, after_seq: int = 0, limit: int = 100
-    ) -> Page[AssessmentRead]:
+    ) -> RecordPage[ChargedAssessment]:
         """A period's assessments in journal order."""
         check_int(after_seq, "after_seq", 0, 2**62)
         check_limit(limit)
@@ -192,7 +192,7 @@ class LedgerReads:
         """Sum of each counter over all accounts (debits equal credits when sound)."""
         return self._read(queries.totals)
 
-    def latest_block(self) -> BlockRead | None:
+    def latest_block(self) -> BlockRecord | None:
         """The last sealed block (what a checkpoint signs), None before the first seal."""
         return self._read(sealing.latest_block)
 

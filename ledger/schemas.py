@@ -12,7 +12,7 @@ T = TypeVar("T")
 
 
 @dataclass(frozen=True)
-class AccountRead:
+class AccountRecord:
     id: int
     code: str
     kind: str
@@ -34,7 +34,7 @@ class AccountRead:
 
 
 @dataclass(frozen=True)
-class TransferRead:
+class TransferRecord:
     id: str
     seq: int
     kind: str
@@ -54,7 +54,7 @@ class TransferRead:
 
 
 @dataclass(frozen=True)
-class TransferCreate:
+class TransferOrder:
     """One transfer of a batch (``Ledger.transfer_batch``), TigerBeetle style.
 
     ``kind`` is ``single`` or ``pending`` (accounts and amount), ``post`` (a pending
@@ -73,7 +73,7 @@ class TransferCreate:
 
 
 @dataclass(frozen=True)
-class AccountEntryRead:
+class AccountEntryRecord:
     """One transfer as an account's history shows it, with the balance right after it."""
 
     seq: int
@@ -93,7 +93,7 @@ class AccountEntryRead:
 
 
 @dataclass(frozen=True)
-class ExpiredRead:
+class ExpiredRecord:
     """What one ``Ledger.expire_due`` call expired."""
 
     period_ids: list[str]
@@ -101,7 +101,7 @@ class ExpiredRead:
 
 
 @dataclass(frozen=True)
-class BlockRead:
+class BlockRecord:
     """A sealed block of the journal (``ledger.journal``)."""
 
     number: int
@@ -157,7 +157,7 @@ class AssessmentRow:
 
 
 @dataclass(frozen=True)
-class AssessmentRead:
+class ChargedAssessment:
     seq: int
     period_id: str
     vehicle_id: str
@@ -175,7 +175,7 @@ class AssessmentRead:
 
 
 @dataclass(frozen=True)
-class TollRead:
+class TollRecord:
     vehicle_id: str
     is_human: bool
     toll_tokens: int
@@ -184,7 +184,7 @@ class TollRead:
 
 
 @dataclass(frozen=True)
-class PeriodRead:
+class PeriodRecord:
     id: str
     status: str
     opened_at_us: int
@@ -192,7 +192,7 @@ class PeriodRead:
     resolved_at_us: int | None
     last_k: int | None
     redistribute: bool
-    tolls: tuple[TollRead, ...]
+    tolls: tuple[TollRecord, ...]
 
     @property
     def is_open(self) -> bool:
@@ -248,14 +248,14 @@ class ControllerState:
 
 
 @dataclass(frozen=True)
-class ControllerTickRead:
+class ControllerTickRecord:
     k: int
     global_cost: float
     maneuver_id: str = ""
 
 
 @dataclass(frozen=True)
-class Page(Generic[T]):
+class RecordPage(Generic[T]):
     """One page of an audit query; pass ``next_after`` back to get the next one."""
 
     items: list[T]

@@ -15,13 +15,13 @@ from sqlalchemy import Connection, insert, select, union_all, update
 from ledger.errors import NotFound
 from ledger.journal import block_hash, rows_digest
 from ledger.models import Assessment, Block, ChainHead, Transfer
-from ledger.schemas import BlockRead
+from ledger.schemas import BlockRecord
 
 MAX_BLOCK_ROWS = 100_000
 """Rows of one block, unless one transaction alone has more."""
 
 
-def seal(conn: Connection, now_us: int, max_rows: int = MAX_BLOCK_ROWS) -> BlockRead | None:
+def seal(conn: Connection, now_us: int, max_rows: int = MAX_BLOCK_ROWS) -> BlockRecord | None:
     """Seal the rows of every finished transaction into one block (None: nothing new)."""
     head = conn.execute(select(ChainHead.__table__).where(ChainHead.id == 1)).first()
     if head is None:
@@ -67,12 +67,12 @@ def _rows(conn: Connection, tx_from: int, tx_to: int) -> list[tuple[int, int, st
     return [(row[0], row[1], row[2]) for row in conn.execute(union_all(*parts))]
 
 
-def block_read(row: object) -> BlockRead:
+def block_read(row: object) -> BlockRecord:
     get = row.__getitem__ if isinstance(row, dict) else lambda name: getattr(row, name)
-    return BlockRead(**{name: get(name) for name in BlockRead.__dataclass_fields__})
+    return BlockRecord(**{name: get(name) for name in BlockRecord.__dataclass_fields__})
 
 
-def latest_block(conn: Connection) -> BlockRead | None:
+def latest_block(conn: Connection) -> BlockRecord | None:
     row = conn.execute(select(Block.__table__).order_by(Block.number.desc()).limit(1)).first()
     return None if row is None else block_read(row)
 

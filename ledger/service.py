@@ -55,15 +55,15 @@ from ledger.postings import WriteTx
 from ledger.reads import LedgerReads
 from ledger.rules import ChargeRule
 from ledger.schemas import (
-    AccountRead,
+    AccountRecord,
     AssessmentRow,
-    BlockRead,
-    ExpiredRead,
-    PeriodRead,
+    BlockRecord,
+    ExpiredRecord,
+    PeriodRecord,
     Settlement,
     TickResult,
-    TransferCreate,
-    TransferRead,
+    TransferOrder,
+    TransferRecord,
 )
 from ledger.transfers import apply_transfer
 from ledger.validation import (
@@ -127,14 +127,14 @@ class Ledger(LedgerReads):
 
     # ------------------------------------------------------------- accounts
 
-    def create_wallet(self, vehicle_id: str, *, is_human: bool = True) -> AccountRead:
+    def create_wallet(self, vehicle_id: str, *, is_human: bool = True) -> AccountRecord:
         """Create a vehicle's wallet; the same call again returns the same wallet."""
         check_id(vehicle_id, "vehicle_id")
         if not isinstance(is_human, bool):
             raise InvalidInput("is_human must be a bool")
         code = wallet_code(vehicle_id)
 
-        def transaction(conn: Connection) -> AccountRead:
+        def transaction(conn: Connection) -> AccountRecord:
             row = queries.account_by_code(conn, code)
             if row is None:
                 values = new_account(code, AccountKind.WALLET, vehicle_id, is_human, self._now_us())
@@ -151,16 +151,16 @@ class Ledger(LedgerReads):
 
     # ------------------------------------------------------------ transfers
 
-    def top_up(self, vehicle_id: str, amount_tokens: int, transfer_id: str) -> TransferRead:
+    def top_up(self, vehicle_id: str, amount_tokens: int, transfer_id: str) -> TransferRecord:
         """Issue ``amount_tokens`` new tokens into a wallet (issuance -> wallet)."""
         check_id(vehicle_id, "vehicle_id")
         return self.transfer(transfer_id, ISSUANCE, wallet_code(vehicle_id), amount_tokens)
 
     def transfer(
         self, transfer_id: str, debit_code: str, credit_code: str, amount_tokens: int
-    ) -> TransferRead:
+    ) -> TransferRecord:
         """A single-phase transfer between two accounts (codes as in ``get_account``)."""
-        item = TransferCreate(
+        item = TransferOrder(
             transfer_id, TransferKind.SINGLE, debit_code, credit_code, amount_tokens
         )
         return self._one(item)
@@ -173,14 +173,14 @@ class Ledger(LedgerReads):
         amount_tokens: int,
         *,
         timeout_s: float | None = None,
-    ) -> TransferRead:
+    ) -> TransferRecord:
         """Reserve ``amount_tokens`` (first phase of a two-phase transfer).
 
         With ``timeout_s`` the reservation has a deadline (TigerBeetle's timeout): from
         then on it can no longer be posted or voided (``PendingExpired``), and
         ``expire_due`` gives everything back.
         """
-        item = TransferCreate(
+        item = TransferOrder(
             transfer_id,
             TransferKind.PENDING,
             debit_code,
@@ -192,18 +192,18 @@ class Ledger(LedgerReads):
 
     def post_pending(
         self, transfer_id: str, pending_id: str, amount_tokens: int | None = None
-    ) -> TransferRead:
+    ) -> TransferRecord:
         """Post a pending transfer, fully or partially; the rest goes back."""
-        item = TransferCreate(
+        item = TransferOrder(
             transfer_id, TransferKind.POST, pending_id=pending_id, amount_tokens=amount_tokens
         )
         return self._one(item)
 
-    def void_pending(self, transfer_id: str, pending_id: str) -> TransferRead:
+    def void_pending(self, transfer_id: str, pending_id: str) -> TransferRecord:
         """Void a pending transfer: everything it reserved goes back."""
-        return self._one(TransferCreate(transfer_id, TransferKind.VOID, pending_id=pending_id))
+        return self._one(TransferOrder(transfer_id, TransferKind.VOID, pending_id=pending_id))
 
-    def transfer_batch(self, transfers: Sequence[TransferCreate]) -> list[TransferRead]:
+    def transfer_batch(self, transfers: Sequence[TransferOrder]) -> list[TransferRecord]:
         """Apply up to ``MAX_BATCH_TRANSFERS`` transfers all or nothing (a linked chain).
 
         They apply in order, so a later one may post or void a pending transfer made by
@@ -220,17 +220,17 @@ class Ledger(LedgerReads):
                 raise
             raise BatchFailed(index, exc) from exc
 
-    def _one(self, item: TransferCreate) -> TransferRead:
+    def _one(self, item: TransferOrder) -> TransferRecord:
         item = check_transfer_create(item)
         if self._pg is not None:  # combined with concurrent callers' (ledger.combine)
             return self._pg.apply_single(item)
         return self._apply([item])[0]
 
-    def _apply(self, items: list[TransferCreate]) -> list[TransferRead]:
+    def _apply(self, items: list[TransferOrder]) -> list[TransferRecord]:
         if self._pg is not None:
             return self._pg.apply_transfers(items, self._now_us())
 
-        def operation(tx: WriteTx) -> list[TransferRead]:
+        def operation(tx: WriteTx) -> list[TransferRecord]:
             results = []
             for index, item in enumerate(items):
                 try:
@@ -253,7 +253,7 @@ class Ledger(LedgerReads):
         rule: ChargeRule | None = None,
         redistribute: bool | None = None,
         timeout_s: float | None = None,
-    ) -> PeriodRead:
+    ) -> PeriodRecord:
         """Open a driving period: each human driver commits its toll (wallet -> escrow).
 
         ``tolls`` maps every participating vehicle to its toll; CAVs commit
@@ -277,7 +277,7 @@ class Ledger(LedgerReads):
         rule: ChargeRule | None = None,
         redistribute: bool | None = None,
         timeout_s: float | None = None,
-    ) -> Part[PeriodRead]:
+    ) -> Part[PeriodRecord]:
         """``open_period`` as the part another store's write carries (``db.unit``): the
         period opens in that write's transaction, or not at all."""
         check_id(period_id, "period_id")
@@ -397,7 +397,7 @@ class Ledger(LedgerReads):
             return self._pg.expire_period(period_id, self._now_us())
         return self._write(lambda tx: periods.expire_period(tx, period_id))
 
-    def expire_due(self, *, limit: int = 100) -> ExpiredRead:
+    def expire_due(self, *, limit: int = 100) -> ExpiredRecord:
         """The scheduler's call: expire (full refund) up to ``limit`` open periods and up
         to ``limit`` client pending transfers past their deadline, oldest first.
 
@@ -410,7 +410,7 @@ class Ledger(LedgerReads):
 
     # -------------------------------------------------------------- journal
 
-    def seal(self, *, max_rows: int = sealing.MAX_BLOCK_ROWS) -> BlockRead | None:
+    def seal(self, *, max_rows: int = sealing.MAX_BLOCK_ROWS) -> BlockRecord | None:
         """Seal the journal rows of every finished transaction into the next block.
 
         None when there was nothing new. Call it every second or so (one block per
@@ -481,6 +481,6 @@ __all__ = [
     "AssessmentRow",
     "ChargeRule",
     "Ledger",
-    "TransferCreate",
+    "TransferOrder",
     "create_ledger",
 ]

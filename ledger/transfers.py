@@ -20,7 +20,7 @@ from ledger import queries
 from ledger.errors import IdempotencyConflict, InvalidInput, NotFound, PendingExpired
 from ledger.models import TransferKind
 from ledger.postings import WriteTx, check_unresolved
-from ledger.schemas import TransferCreate, TransferRead
+from ledger.schemas import TransferOrder, TransferRecord
 
 BODY_FIELDS = (
     "kind",
@@ -33,7 +33,7 @@ BODY_FIELDS = (
 """The fields an idempotent replay must repeat, in the order a conflict names them."""
 
 
-def timeout_us(item: TransferCreate) -> int | None:
+def timeout_us(item: TransferOrder) -> int | None:
     return None if item.timeout_s is None else round(item.timeout_s * 1_000_000)
 
 
@@ -49,7 +49,7 @@ def stored_body(row: Any) -> dict[str, Any]:
     }
 
 
-def check_replay(transfer_id: str, stored: Any, wanted: dict[str, Any]) -> TransferRead:
+def check_replay(transfer_id: str, stored: Any, wanted: dict[str, Any]) -> TransferRecord:
     """The stored transfer if ``wanted`` repeats its body; a conflict naming the field."""
     have = stored_body(stored)
     for name in BODY_FIELDS:
@@ -61,13 +61,13 @@ def check_replay(transfer_id: str, stored: Any, wanted: dict[str, Any]) -> Trans
     return queries.transfer_read(stored)
 
 
-def apply_transfer(tx: WriteTx, item: TransferCreate) -> TransferRead:
+def apply_transfer(tx: WriteTx, item: TransferOrder) -> TransferRecord:
     if item.kind in (TransferKind.SINGLE, TransferKind.PENDING):
         return _apply_simple(tx, item)
     return _apply_resolve(tx, item)
 
 
-def _apply_simple(tx: WriteTx, item: TransferCreate) -> TransferRead:
+def _apply_simple(tx: WriteTx, item: TransferOrder) -> TransferRecord:
     assert item.debit_code is not None and item.credit_code is not None
     assert item.amount_tokens is not None
     existing = tx.find_transfers([item.id]).get(item.id)
@@ -90,7 +90,7 @@ def _apply_simple(tx: WriteTx, item: TransferCreate) -> TransferRead:
     return queries.transfer_read(row)
 
 
-def _apply_resolve(tx: WriteTx, item: TransferCreate) -> TransferRead:
+def _apply_resolve(tx: WriteTx, item: TransferOrder) -> TransferRecord:
     assert item.pending_id is not None
     found = tx.find_transfers([item.pending_id, item.id])
     pending = found.get(item.pending_id)

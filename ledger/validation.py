@@ -50,7 +50,7 @@ def check_float(
 def check_batch(transfers: Any) -> list[Any]:
     """A linked batch: 1 to ``MAX_BATCH_TRANSFERS`` transfers, each checked, no id twice."""
     if isinstance(transfers, str | bytes) or not isinstance(transfers, Sequence):
-        raise InvalidInput("transfers must be a sequence of TransferCreate")
+        raise InvalidInput("transfers must be a sequence of TransferOrder")
     if not 1 <= len(transfers) <= MAX_BATCH_TRANSFERS:
         raise InvalidInput(f"a batch has 1 to {MAX_BATCH_TRANSFERS} transfers")
     items = [check_transfer_create(item) for item in transfers]
@@ -74,11 +74,11 @@ def check_limit(value: Any) -> int:
 
 
 def check_transfer_create(item: Any) -> Any:
-    """A ``ledger.schemas.TransferCreate`` whose fields fit its kind."""
-    from ledger.schemas import TransferCreate
+    """A ``ledger.schemas.TransferOrder`` whose fields fit its kind."""
+    from ledger.schemas import TransferOrder
 
-    if not isinstance(item, TransferCreate):
-        raise InvalidInput(f"not a TransferCreate: {item!r}")
+    if not isinstance(item, TransferOrder):
+        raise InvalidInput(f"not a TransferOrder: {item!r}")
     check_id(item.id, "transfer_id")
     if item.kind not in CLIENT_KINDS:
         raise InvalidInput(f"kind must be one of {CLIENT_KINDS}, got {item.kind!r}")

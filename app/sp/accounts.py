@@ -9,7 +9,7 @@ from app.errors import Conflict
 from app.sp.maneuvers import Maneuvers
 from app.sp.parameters import Parameters
 from ledger.errors import NotFound
-from ledger.schemas import PeriodRead, Settlement, TransferCreate, TransferRead
+from ledger.schemas import PeriodRecord, Settlement, TransferOrder, TransferRecord
 from ledger.service import Ledger
 from registry import Registry
 from wire import schemas as wire
@@ -22,7 +22,7 @@ class Accounts:
         self.ledger, self.registry = ledger, registry
         self.parameters, self.maneuvers = parameters, maneuvers
 
-    def top_up(self, vehicle_id: str, amount_tokens: int, transfer_id: str) -> TransferRead:
+    def top_up(self, vehicle_id: str, amount_tokens: int, transfer_id: str) -> TransferRecord:
         try:
             return self.ledger.top_up(vehicle_id, amount_tokens, transfer_id)
         except NotFound:
@@ -33,12 +33,12 @@ class Accounts:
             self.ledger.create_wallet(vehicle_id, is_human=vehicle.station_type == "HDV")
             return self.ledger.top_up(vehicle_id, amount_tokens, transfer_id)
 
-    def transfer_batch(self, transfers: Sequence[wire.TransferCreate]) -> list[TransferRead]:
+    def transfer_batch(self, transfers: Sequence[wire.TransferCreate]) -> list[TransferRecord]:
         """Apply the transfers in order, all or nothing; a transfer whose id exists with the
         same body is a replay, so the whole batch may be sent again. ``BatchFailed`` names
         the failing transfer's index and cause."""
         items = [
-            TransferCreate(
+            TransferOrder(
                 t.id,
                 t.kind,
                 t.debit_account,
@@ -57,7 +57,7 @@ class Accounts:
         tolls: dict[str, int],
         cav_id: str | None = None,
         fleets: Sequence[str] | None = None,
-    ) -> PeriodRead:
+    ) -> PeriodRecord:
         """Open a driving period (a trip of its drivers: any number of maneuvers assess
         them in it) under the charge rule in force (the ledger freezes it); with
         ``cav_id``, only that CAV's maneuvers may use it; with ``fleets``, only the

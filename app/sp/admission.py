@@ -13,7 +13,7 @@ from app.settings import Settings
 from app.sp.measure import Measurer
 from app.sp.parameters import ManeuverSetup, Parameters
 from app.sp.trips import drivers_among, find_trips
-from ledger.schemas import PeriodRead
+from ledger.schemas import PeriodRecord
 from ledger.service import Ledger
 from planner.merging import candidate_set
 from planner.vehicles import FAST_LANE, lane_index
@@ -33,7 +33,7 @@ class Admission:
         self.ledger, self.registry, self.parameters = ledger, registry, parameters
         self.settings, self.measurer, self.clock = settings, measurer, clock
 
-    def open_period(self, period_id: str, cav_id: str) -> PeriodRead:
+    def open_period(self, period_id: str, cav_id: str) -> PeriodRecord:
         period = self.ledger.get_period(period_id)  # NotFound when unknown
         bound = self.registry.periods.cav(period_id)
         if bound is not None and bound != cav_id:  # None: a period any CAV's maneuver uses
@@ -95,7 +95,7 @@ class Admission:
         maneuver_id: str,
         cav_id: str,
         participants: list[str],
-        period: PeriodRead | None,
+        period: PeriodRecord | None,
         driver_trips: bool,
     ) -> tuple[dict[str, str] | None, set[str]]:
         """Each measured driver's trip (with ``driver_trips``), and the drivers planned
@@ -109,7 +109,7 @@ class Admission:
         trips = find_trips(self.ledger, self.registry, cav_id, drivers)
         return trips, set(busy) | (set(drivers) - set(trips))
 
-    def _outside(self, period: PeriodRead | None, participants: list[str]) -> set[str]:
+    def _outside(self, period: PeriodRecord | None, participants: list[str]) -> set[str]:
         """The human drivers in range without a toll in the maneuver's period: planned
         around, not measured (a driver the maneuver cannot charge must not be able to
         block it either; none without a period: every driver is measured)."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from ledger.errors import NotFound
-from ledger.schemas import PeriodRead
+from ledger.schemas import PeriodRecord
 from ledger.service import Ledger
 from planner.record import TickRecord
 from registry import ManeuverRecord, Registry, StateReport, StoredTick
@@ -83,7 +83,7 @@ def _next(items: Sequence[object], limit: int, name: str) -> str | None:
     return str(getattr(items[-1], name)) if items and len(items) == limit else None
 
 
-def trip_money(period: PeriodRead) -> TripMoney:
+def trip_money(period: PeriodRecord) -> TripMoney:
     humans = [t for t in period.tolls if t.is_human]
     committed = sum(t.toll_tokens for t in humans)
     forfeited = sum(t.charged_tokens for t in humans)

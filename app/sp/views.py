@@ -9,13 +9,13 @@ from app.errors import Conflict, Forbidden
 from app.sp.parameters import Parameters
 from ledger.errors import NotFound
 from ledger.schemas import (
-    AccountEntryRead,
-    AccountRead,
-    AssessmentRead,
-    ControllerTickRead,
-    Page,
-    PeriodRead,
-    TransferRead,
+    AccountEntryRecord,
+    AccountRecord,
+    ChargedAssessment,
+    ControllerTickRecord,
+    PeriodRecord,
+    RecordPage,
+    TransferRecord,
     VerifyReport,
 )
 from ledger.service import Ledger
@@ -81,11 +81,11 @@ class Views:
     def maneuvers_of(self, vehicle_id: str) -> list[ManeuverRecord]:
         return self.registry.maneuvers.of_vehicle(vehicle_id)
 
-    def ticks(self, maneuver_id: str, after_k: int, limit: int) -> Page[TickRecord]:
+    def ticks(self, maneuver_id: str, after_k: int, limit: int) -> RecordPage[TickRecord]:
         self.registry.maneuvers.get(maneuver_id)  # NotFound when unknown
         stored = self.registry.maneuvers.ticks(maneuver_id, after_k, limit)
         items = [TickRecord.from_dict(t.record) for t in stored]
-        return Page(items, items[-1].k if len(items) == limit else None)
+        return RecordPage(items, items[-1].k if len(items) == limit else None)
 
     def latest_tick(self, maneuver: ManeuverRecord) -> TickRecord | None:
         if maneuver.next_k == 0:
@@ -114,27 +114,33 @@ class Views:
 
     # -- the ledger ----------------------------------------------------------------------
 
-    def wallet(self, vehicle_id: str) -> AccountRead:
+    def wallet(self, vehicle_id: str) -> AccountRecord:
         return self.ledger.get_wallet(vehicle_id)
 
-    def period(self, period_id: str) -> PeriodRead:
+    def period(self, period_id: str) -> PeriodRecord:
         return self.ledger.get_period(period_id)
 
-    def wallet_entries(self, vehicle_id: str, after: int, limit: int) -> Page[TransferRead]:
+    def wallet_entries(self, vehicle_id: str, after: int, limit: int) -> RecordPage[TransferRecord]:
         return self.ledger.wallet_entries(vehicle_id, after_seq=after, limit=limit)
 
-    def wallet_history(self, vehicle_id: str, after: int, limit: int) -> Page[AccountEntryRead]:
+    def wallet_history(
+        self, vehicle_id: str, after: int, limit: int
+    ) -> RecordPage[AccountEntryRecord]:
         return self.ledger.wallet_history(vehicle_id, after_seq=after, limit=limit)
 
-    def period_assessments(self, period_id: str, after: int, limit: int) -> Page[AssessmentRead]:
+    def period_assessments(
+        self, period_id: str, after: int, limit: int
+    ) -> RecordPage[ChargedAssessment]:
         return self.ledger.period_assessments(period_id, after_seq=after, limit=limit)
 
-    def period_transfers(self, period_id: str, after: int, limit: int) -> Page[TransferRead]:
+    def period_transfers(
+        self, period_id: str, after: int, limit: int
+    ) -> RecordPage[TransferRecord]:
         return self.ledger.period_transfers(period_id, after_seq=after, limit=limit)
 
     def controller_history(
         self, period_id: str, after_k: int, limit: int, maneuver_id: str | None = None
-    ) -> Page[ControllerTickRead]:
+    ) -> RecordPage[ControllerTickRecord]:
         return self.ledger.controller_history(
             period_id, after_k=after_k, limit=limit, maneuver_id=maneuver_id
         )

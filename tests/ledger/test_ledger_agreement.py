@@ -35,7 +35,7 @@ from ledger.models import (
     Transfer,
 )
 from ledger.rules import ChargeRule
-from ledger.schemas import AssessmentRow, TransferCreate
+from ledger.schemas import AssessmentRow, TransferOrder
 from ledger.service import Ledger
 from tests.databases import FakeClock, fresh_database
 
@@ -167,17 +167,17 @@ def tour(ledger: Ledger, clock: FakeClock) -> list[tuple[Any, ...]]:
         lambda: ledger.controller_history("R", limit=1),
         lambda: ledger.transfer_batch(
             [
-                TransferCreate("b1", "pending", "wallet:h1", "wallet:h2", 15),
-                TransferCreate("b2", "post", pending_id="b1", amount_tokens=5),
-                TransferCreate("b3", "single", "issuance", "wallet:h3", 9),
+                TransferOrder("b1", "pending", "wallet:h1", "wallet:h2", 15),
+                TransferOrder("b2", "post", pending_id="b1", amount_tokens=5),
+                TransferOrder("b3", "single", "issuance", "wallet:h3", 9),
             ]
         ),
         # a failed batch (its first transfer fails: a later one would leave a gap in
         # PostgreSQL's sequence, which verify allows and test_ledger_batches covers)
         lambda: ledger.transfer_batch(
             [
-                TransferCreate("b5", "single", "wallet:h3", "wallet:h1", 10_000),
-                TransferCreate("b4", "single", "wallet:h3", "wallet:h1", 1),
+                TransferOrder("b5", "single", "wallet:h3", "wallet:h1", 10_000),
+                TransferOrder("b4", "single", "wallet:h3", "wallet:h1", 1),
             ]
         ),
         lambda: ledger.close_period("A"),

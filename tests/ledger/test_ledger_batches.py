@@ -15,38 +15,38 @@ from ledger.errors import (
     InvalidInput,
     NotFound,
 )
-from ledger.schemas import AssessmentRow, TransferCreate
+from ledger.schemas import AssessmentRow, TransferOrder
 from ledger.service import Ledger
 
 
 def test_a_batch_applies_in_order_and_all_or_nothing(ledger: Ledger, fund) -> None:
     fund({"h1": 100, "h2": 0, "h3": 0})
     batch = [
-        TransferCreate("b1", "pending", "wallet:h1", "wallet:h2", 60),
-        TransferCreate("b2", "post", pending_id="b1", amount_tokens=25),
-        TransferCreate("b3", "single", "wallet:h2", "wallet:h3", 25),
+        TransferOrder("b1", "pending", "wallet:h1", "wallet:h2", 60),
+        TransferOrder("b2", "post", pending_id="b1", amount_tokens=25),
+        TransferOrder("b3", "single", "wallet:h2", "wallet:h3", 25),
     ]
     first = ledger.transfer_batch(batch)
     assert [t.id for t in first] == ["b1", "b2", "b3"]
     assert ledger.transfer_batch(batch) == first  # the whole call is a replay
     failing = [
-        TransferCreate("c1", "single", "wallet:h1", "wallet:h2", 10),
-        TransferCreate("c2", "single", "wallet:h3", "wallet:h1", 26),
-        TransferCreate("c3", "single", "wallet:h1", "wallet:h2", 10),
+        TransferOrder("c1", "single", "wallet:h1", "wallet:h2", 10),
+        TransferOrder("c2", "single", "wallet:h3", "wallet:h1", 26),
+        TransferOrder("c3", "single", "wallet:h1", "wallet:h2", 10),
     ]
     with pytest.raises(BatchFailed) as caught:
         ledger.transfer_batch(failing)
     assert caught.value.index == 1 and isinstance(caught.value.cause, InsufficientFunds)
     assert "account wallet:h3 would be overdrawn by 1 tokens" in str(caught.value.cause)
     with pytest.raises(BatchFailed) as caught:
-        ledger.transfer_batch([batch[0], TransferCreate("b2", "void", pending_id="b1")])
+        ledger.transfer_batch([batch[0], TransferOrder("b2", "void", pending_id="b1")])
     assert isinstance(caught.value.cause, IdempotencyConflict)
     assert caught.value.cause.field == "kind"
     with pytest.raises(BatchFailed) as caught:
-        ledger.transfer_batch([failing[0], TransferCreate("c4", "void", pending_id="nope")])
+        ledger.transfer_batch([failing[0], TransferOrder("c4", "void", pending_id="nope")])
     assert caught.value.index == 1 and isinstance(caught.value.cause, NotFound)
     with pytest.raises(BatchFailed) as caught:
-        ledger.transfer_batch([failing[0], TransferCreate("c5", "post", pending_id="b1")])
+        ledger.transfer_batch([failing[0], TransferOrder("c5", "post", pending_id="b1")])
     assert caught.value.index == 1 and isinstance(caught.value.cause, AlreadyResolved)
     assert [ledger.get_wallet(v).available_tokens for v in ("h1", "h2", "h3")] == [75, 0, 25]
     report = ledger.verify()
@@ -58,11 +58,11 @@ def test_a_batch_applies_in_order_and_all_or_nothing(ledger: Ledger, fund) -> No
     "batch",
     [
         [],
-        [TransferCreate("a", "single", "issuance", "wallet:h1", 1)] * 2,
-        [TransferCreate("a", "expire", pending_id="x")],
-        [TransferCreate("a", "void", pending_id="x", amount_tokens=1)],
-        [TransferCreate("a", "single", "issuance", "wallet:h1", 1, timeout_s=5)],
-        [TransferCreate("a", "pending", "issuance", "wallet:h1", 1, timeout_s=0)],
+        [TransferOrder("a", "single", "issuance", "wallet:h1", 1)] * 2,
+        [TransferOrder("a", "expire", pending_id="x")],
+        [TransferOrder("a", "void", pending_id="x", amount_tokens=1)],
+        [TransferOrder("a", "single", "issuance", "wallet:h1", 1, timeout_s=5)],
+        [TransferOrder("a", "pending", "issuance", "wallet:h1", 1, timeout_s=0)],
     ],
 )
 def test_malformed_batches_are_refused(ledger: Ledger, fund, batch) -> None:

@@ -18,7 +18,7 @@ import pytest
 
 from ledger.combine import Combiner, _Slot
 from ledger.errors import InsufficientFunds, StoreError, Unavailable
-from ledger.schemas import TransferCreate
+from ledger.schemas import TransferOrder
 from ledger.service import ISSUANCE, Ledger
 from tests.databases import FakeClock
 from tests.ledger.test_ledger_agreement import dump, ledger_on
@@ -26,7 +26,7 @@ from tests.ledger.test_ledger_agreement import dump, ledger_on
 KINDS = ("single", "single", "pending", "post", "void")
 
 
-def random_groups(seed: int, groups: int, keys: int = 80) -> list[list[TransferCreate]]:
+def random_groups(seed: int, groups: int, keys: int = 80) -> list[list[TransferOrder]]:
     """Runs of transfers over a few ids, so that replays, conflicts, overdrafts, posts
     of a pending made earlier in the same run, and unknown accounts all happen."""
     rng = random.Random(seed)
@@ -43,11 +43,11 @@ def random_groups(seed: int, groups: int, keys: int = 80) -> list[list[TransferC
                     debit = ISSUANCE
                 timeout = rng.choice([None, None, 1.0]) if kind == "pending" else None
                 amount = rng.choice([1, 5, 40, 300])
-                group.append(TransferCreate(key, kind, debit, credit, amount, timeout_s=timeout))
+                group.append(TransferOrder(key, kind, debit, credit, amount, timeout_s=timeout))
             else:
                 amount = rng.choice([None, 1, 3]) if kind == "post" else None
                 group.append(
-                    TransferCreate(
+                    TransferOrder(
                         key, kind, pending_id=f"k{rng.randrange(keys)}", amount_tokens=amount
                     )
                 )
@@ -62,7 +62,7 @@ def outcome(result: Any) -> tuple[Any, ...]:
 
 
 def play(
-    ledger: Ledger, clock: FakeClock, groups: list[list[TransferCreate]], combined: bool
+    ledger: Ledger, clock: FakeClock, groups: list[list[TransferOrder]], combined: bool
 ) -> list[tuple[Any, ...]]:
     for vehicle in ("v0", "v1", "v2", "v3"):
         ledger.create_wallet(vehicle)
