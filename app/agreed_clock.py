@@ -43,7 +43,7 @@ plus this."""
 
 
 @dataclass(frozen=True)
-class Sample:
+class ClockReading:
     """One reading of the database's clock."""
 
     at_s: float
@@ -69,8 +69,8 @@ class AgreedClock:
         """``source``: the database's clock now (Unix seconds), None when unreadable; no
         source: the local clock is the agreed one."""
         self.stale_after_s = stale_after_s
-        self._samples: deque[Sample] = deque(maxlen=KEEP_SAMPLES)
-        self._used: Sample | None = None
+        self._samples: deque[ClockReading] = deque(maxlen=KEEP_SAMPLES)
+        self._used: ClockReading | None = None
         self._skewed = False
 
     def sync(self) -> None:
@@ -83,7 +83,7 @@ class AgreedClock:
         if database_s is None:
             return
         middle = (before + after) / 2
-        self._samples.append(Sample(middle, database_s - middle, max(0.0, after - before)))
+        self._samples.append(ClockReading(middle, database_s - middle, max(0.0, after - before)))
         best = min(s.delay_s for s in self._samples)
         good = [s for s in self._samples if s.delay_s <= 2 * best + DELAY_SLACK_S]
         self._used = good[-1]

@@ -59,7 +59,7 @@ class Loops:
         await asyncio.gather(*tasks, return_exceptions=True)
 
 
-class Part(Protocol):
+class Background(Protocol):
     loops: Loops
 
     def start(self) -> None: ...
@@ -87,10 +87,10 @@ class Supervisor:
     (a part that fails to stop is logged and the others are still stopped)."""
 
     def __init__(self) -> None:
-        self._parts: list[tuple[str, Part]] = []
-        self._started: list[tuple[str, Part]] = []
+        self._parts: list[tuple[str, Background]] = []
+        self._started: list[tuple[str, Background]] = []
 
-    def add(self, name: str, part: Part) -> None:
+    def add(self, name: str, part: Background) -> None:
         self._parts.append((name, part))
 
     def start(self) -> None:

@@ -23,7 +23,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from planner.measurement import Estimate, Seen
+from planner.measurement import FusedView, Seen
 
 GATE_SIGMAS = 3.0
 """How many combined standard deviations two observations may lie apart and agree."""
@@ -49,11 +49,11 @@ class Observer:
 class Evidence:
     """What the observations of one vehicle at t_k support."""
 
-    view: Estimate | None
+    view: FusedView | None
     """The agreed view (the largest group's under no majority); None: nothing counts."""
-    leave_one_out: tuple[Estimate, ...] = ()
+    leave_one_out: tuple[FusedView, ...] = ()
     """The agreed group's view without each one of its members (two or more members)."""
-    alternatives: tuple[Estimate, ...] = ()
+    alternatives: tuple[FusedView, ...] = ()
     """The other groups' views, when the evidence is contested."""
     contested: bool = False
     agreed: tuple[str, ...] = ()
@@ -122,7 +122,7 @@ def _capped(weights: list[float]) -> list[float]:
     return w
 
 
-def fused(group: Sequence[Seen], time_s: float, floor_m: float) -> Estimate:
+def fused(group: Sequence[Seen], time_s: float, floor_m: float) -> FusedView:
     """The group's observations carried to ``time_s``, inverse-variance weighted with
     each observer's share capped."""
     sig_x = [max(s.sigma_position_m, floor_m) for s in group]
@@ -134,7 +134,7 @@ def fused(group: Sequence[Seen], time_s: float, floor_m: float) -> Estimate:
     # the spread of a capped mean: sum(w_i^2 sigma_i^2) / (sum w)^2
     sigma_x = math.sqrt(sum(w * w * s * s for w, s in zip(wx, sig_x, strict=True))) / tx
     sigma_v = math.sqrt(sum(w * w * s * s for w, s in zip(wv, sig_v, strict=True))) / tv
-    return Estimate(
+    return FusedView(
         sum(w * c[0] for w, c in zip(wx, carried, strict=True)) / tx,
         sum(w * c[1] for w, c in zip(wx, carried, strict=True)) / tx,
         sum(w * s.speed_mps for w, s in zip(wv, group, strict=True)) / tv,

@@ -83,7 +83,7 @@ class Seen:
 
 
 @dataclass(frozen=True)
-class Estimate:
+class FusedView:
     """The fused view of a vehicle at t_k: inverse-variance weighted observations."""
 
     x_m: float
@@ -97,7 +97,7 @@ class Estimate:
         return VehicleState(self.x_m, self.y_m, 0.0, self.speed_mps)
 
 
-def fuse(seen: Sequence[Seen], time_s: float, sigma_floor_m: float) -> Estimate | None:
+def fuse(seen: Sequence[Seen], time_s: float, sigma_floor_m: float) -> FusedView | None:
     """Every observation carried to ``time_s`` at its speed and weighted by its inverse
     variance (each observer's nearest only); None without observations."""
     nearest: dict[str, Seen] = {}
@@ -117,7 +117,7 @@ def fuse(seen: Sequence[Seen], time_s: float, sigma_floor_m: float) -> Estimate 
         y += wx * s.y_m
         v += wv * s.speed_mps
         weights_x, weights_v = weights_x + wx, weights_v + wv
-    return Estimate(
+    return FusedView(
         x / weights_x,
         y / weights_x,
         v / weights_v,
@@ -132,7 +132,10 @@ CONSISTENCY_SIGMAS = 3.0
 
 
 def consistent(
-    state: VehicleState, estimate: Estimate, sigma_self_m: float, sigmas: float = CONSISTENCY_SIGMAS
+    state: VehicleState,
+    estimate: FusedView,
+    sigma_self_m: float,
+    sigmas: float = CONSISTENCY_SIGMAS,
 ) -> bool:
     """A self-reported state agrees with the observations (position and speed, each within
     ``sigmas`` combined standard deviations; the speed's own sigma is taken as the

@@ -30,7 +30,7 @@ worse.
 0.35
 >>> model.prior_weight  # eq. 5 as given and the learned curve, even odds at the start
 0.5
->>> never = Evidence((0.5,) * 40, tuple(0.1 * k for k in range(40)), (0.0,) * 40)
+>>> never = ManeuverEvidence((0.5,) * 40, tuple(0.1 * k for k in range(40)), (0.0,) * 40)
 >>> model.update(never).probability(0.5, 3.0) < model.probability(0.5, 3.0)
 True
 """
@@ -134,7 +134,7 @@ class ResponsePrior:
 
 
 @dataclass(frozen=True)
-class Evidence:
+class ManeuverEvidence:
     """One maneuver's evidence on one driver: per tick, the costs in force C(k), c_i(k)
     and the compliance M_i(k) measured after them."""
 
@@ -300,7 +300,7 @@ class ResponseModel:
     def observed_rate(self) -> float | None:
         return None if self.ticks == 0 else self.compliance_sum / self.ticks
 
-    def update(self, evidence: Evidence, tick_weight: float = 1.0) -> ResponseModel:
+    def update(self, evidence: ManeuverEvidence, tick_weight: float = 1.0) -> ResponseModel:
         """The posterior after one more maneuver (Laplace). No ticks: unchanged but for
         the count of maneuvers."""
         if not 0.0 < tick_weight <= 1.0:
@@ -321,7 +321,7 @@ class ResponseModel:
         self,
         mean: FloatArray,
         covariance: FloatArray,
-        evidence: Evidence,
+        evidence: ManeuverEvidence,
         gain: float,
         converged: bool,
     ) -> ResponseModel:
@@ -367,7 +367,7 @@ def _log_likelihood(p: FloatArray, y: FloatArray) -> float:
     return float(np.sum(y * np.log(p) + (1.0 - y) * np.log(1.0 - p)))
 
 
-def _hardest_press(highest: tuple[float, float], evidence: Evidence) -> tuple[float, float]:
+def _hardest_press(highest: tuple[float, float], evidence: ManeuverEvidence) -> tuple[float, float]:
     best = highest
     for pair in zip(evidence.global_cost, evidence.individual_cost, strict=True):
         if pair[0] + pair[1] > best[0] + best[1]:
@@ -510,7 +510,7 @@ def _asked(record: TickRecord, driver_id: str) -> bool:
     return record.blocker is None or record.blocker in PAIR_CHOSEN_BLOCKERS
 
 
-def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
+def evidence_of(records: Sequence[TickRecord], driver_id: str) -> ManeuverEvidence:
     """One maneuver's evidence on one driver from its tick records, in k order: the costs
     a tick published (``costs_in_force``: the driver acts on them over [t_k, t_{k+1}))
     and the compliance the next tick measured after them, at the ticks that asked
@@ -534,4 +534,4 @@ def evidence_of(records: Sequence[TickRecord], driver_id: str) -> Evidence:
         global_cost.append(shown.costs_in_force.global_cost)
         individual_cost.append(shown.costs_in_force.individual_cost[driver_id])
         compliance.append(agents[driver_id].compliance)
-    return Evidence(tuple(global_cost), tuple(individual_cost), tuple(compliance))
+    return ManeuverEvidence(tuple(global_cost), tuple(individual_cost), tuple(compliance))

@@ -34,7 +34,7 @@ from planner.compliance import (
     ComplianceParams,
     compliance_probability,
 )
-from planner.response import Evidence, ResponsePrior
+from planner.response import ManeuverEvidence, ResponsePrior
 
 PAPER_LOOP = ComplianceParams(
     alpha=0.2,
@@ -81,7 +81,7 @@ class TrueDriver:
 class Maneuver:
     """One maneuver of one driver: the SP's evidence and the driver's true P_i per tick."""
 
-    evidence: Evidence
+    evidence: ManeuverEvidence
     true_probability: tuple[float, ...]
 
 
@@ -152,4 +152,4 @@ def _maneuver(
         loop.step(errors)
         measured.append(loop.state.compliance[vid])
         truth.append(probability)
-    return Maneuver(Evidence(tuple(shown_c), tuple(shown_i), tuple(measured)), tuple(truth))
+    return Maneuver(ManeuverEvidence(tuple(shown_c), tuple(shown_i), tuple(measured)), tuple(truth))

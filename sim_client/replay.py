@@ -24,7 +24,7 @@ from wire.live import (
     TripMoney,
     VehicleOnRoad,
     VehiclesFrame,
-    VehicleState,
+    VehicleStateRead,
 )
 
 KINDS = {"CAV", "HDV", "obstacle"}
@@ -108,7 +108,7 @@ def _tick(
     obstacle: str,
     participants: list[str],
     record: TickRecord,
-    states: dict[str, VehicleState],
+    states: dict[str, VehicleStateRead],
 ) -> TickFrame:
     return TickFrame(
         maneuver_id=maneuver_id,
@@ -122,14 +122,14 @@ def _tick(
 
 def _states_at(
     steps: list[VehiclesFrame], time_s: float, participants: list[str]
-) -> dict[str, VehicleState]:
+) -> dict[str, VehicleStateRead]:
     """The participants' states in the last vehicles frame at or before ``time_s``."""
     step = next((s for s in reversed(steps) if s.time_s <= time_s + 1e-9), None)
     if step is None:
         return {}
     wanted = set(participants)
     return {
-        v.station_id: VehicleState.model_validate(v.model_dump(include=_STATE_FIELDS))
+        v.station_id: VehicleStateRead.model_validate(v.model_dump(include=_STATE_FIELDS))
         for v in step.vehicles
         if v.station_id in wanted
     }

@@ -3,7 +3,7 @@ plan with them (the learning itself is tested in tests/planner and tests/app).""
 
 from __future__ import annotations
 
-from planner.response import Evidence, ResponseModel, ResponsePrior, StubbornRule
+from planner.response import ManeuverEvidence, ResponseModel, ResponsePrior, StubbornRule
 from registry import Learned, Registry
 
 PAPER_PRIOR = ResponsePrior(proclivity=0.3, w_q=1.0, w_c=0.5, w_i=0.5)
@@ -17,7 +17,7 @@ def learn(registry: Registry, driver: str, complied: float, maneuvers: int = 4) 
         ticks = 40
         compliance = tuple(1.0 if k % 10 < round(10 * complied) else 0.0 for k in range(ticks))
         costs = tuple(0.1 * k for k in range(ticks))
-        evidence = Evidence((0.5,) * ticks, costs, compliance)
+        evidence = ManeuverEvidence((0.5,) * ticks, costs, compliance)
         model = model.update(evidence)
         stubborn = model.stubborn(StubbornRule())
         document = {

@@ -28,7 +28,7 @@ class ManeuverState(StrEnum):
     ENDED = "ended"
 
 
-class VehicleState(BaseModel):
+class VehicleStateRead(BaseModel):
     """A vehicle's state as the SP knows it: its latest report (or its state at a tick)."""
 
     time_s: float
@@ -43,7 +43,7 @@ class LiveVehicleRead(Output):
     station_type: StationType
     proclivity: float
     """The SP's prior q_i of the driver's compliance."""
-    state: VehicleState | None
+    state: VehicleStateRead | None
     """Its latest report; None before the first."""
 
 
@@ -132,7 +132,7 @@ class RoadFrame(BaseModel):
         return cls(lane_width_m=lane_width_m, lanes=2, x_from_m=lo - 50.0, x_to_m=hi + 400.0)
 
 
-class VehicleOnRoad(VehicleState):
+class VehicleOnRoad(VehicleStateRead):
     station_id: str
     station_type: StationType
     proclivity: float = 1.0
@@ -163,7 +163,7 @@ class TickFrame(BaseModel):
     obstacle_id: str
     participants: list[str]
     record: TickRecord
-    states: dict[str, VehicleState]
+    states: dict[str, VehicleStateRead]
     """The participants' states at the tick (their newest reports by its t_k)."""
     health: TickHealth | None = None
     """A wall tick's, when the viewer's replica made it (None: a stepped tick, or one

@@ -30,8 +30,8 @@ from app.sp.reform import Change
 from ledger.errors import NotFound
 from planner.record import TickRecord
 from planner.response import (
-    Evidence,
     LearnedResponses,
+    ManeuverEvidence,
     ResponseModel,
     ResponsePrior,
     evidence_of,
@@ -216,7 +216,7 @@ class Learning:
         raise NotFound(f"nothing learned of {vehicle_id!r} yet: it has ended no maneuver")
 
 
-def _updater(prior: ResponsePrior, evidence: Evidence, section: LearningSection) -> Any:
+def _updater(prior: ResponsePrior, evidence: ManeuverEvidence, section: LearningSection) -> Any:
     rule = section.rule()
 
     def update(current: dict[str, Any] | None) -> Learned:
@@ -229,7 +229,7 @@ def _updater(prior: ResponsePrior, evidence: Evidence, section: LearningSection)
     return update
 
 
-def _evidence_document(evidence: Evidence) -> dict[str, Any]:
+def _evidence_document(evidence: ManeuverEvidence) -> dict[str, Any]:
     return {
         "ticks": evidence.ticks,
         "global_cost": list(evidence.global_cost),

@@ -29,7 +29,7 @@ from app.settings import Settings
 from app.sp.observers import Observers, credible_samples, sample_of
 from planner.evidence import Evidence, everyone, weigh
 from planner.measurement import (
-    Estimate,
+    FusedView,
     Sample,
     Seen,
     Source,
@@ -95,7 +95,7 @@ class Measurement:
             add(o, Verdicts(disagreed=1))
 
 
-def _view(estimate: Estimate) -> View:
+def _view(estimate: FusedView) -> View:
     return estimate.state(), ALLOWANCE_SIGMAS * estimate.sigma_position_m
 
 

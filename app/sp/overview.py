@@ -19,12 +19,12 @@ from wire.live import (
     MoneyRead,
     PairIds,
     TripMoney,
-    VehicleState,
+    VehicleStateRead,
 )
 
 
-def state_of(report: StateReport) -> VehicleState:
-    return VehicleState(
+def state_of(report: StateReport) -> VehicleStateRead:
+    return VehicleStateRead(
         time_s=report.generation_time_s,
         x_m=report.x_m,
         y_m=report.y_m,

@@ -7,8 +7,8 @@ from planner.options import PairOption, argmin
 from planner.problems import SolveStatus
 from planner.record import Phase
 from planner.response import (
-    Evidence,
     LearnedResponses,
+    ManeuverEvidence,
     ResponseModel,
     ResponsePrior,
     evidence_of,
@@ -27,7 +27,7 @@ def _never_complies(maneuvers: int = 5) -> ResponseModel:
     model = ResponseModel.from_prior(PRIOR)
     for _ in range(maneuvers):
         costs = tuple(0.1 * k for k in range(40))
-        model = model.update(Evidence((0.5,) * 40, costs, (0.0,) * 40))
+        model = model.update(ManeuverEvidence((0.5,) * 40, costs, (0.0,) * 40))
     return model
 
 
@@ -128,7 +128,7 @@ def _always_complies(maneuvers: int = 5) -> ResponseModel:
     model = ResponseModel.from_prior(ResponsePrior(proclivity=0.9, w_q=1.0, w_c=0.5, w_i=0.5))
     for _ in range(maneuvers):
         costs = tuple(0.1 * k for k in range(40))
-        model = model.update(Evidence((0.5,) * 40, costs, (1.0,) * 40))
+        model = model.update(ManeuverEvidence((0.5,) * 40, costs, (1.0,) * 40))
     return model
 
 

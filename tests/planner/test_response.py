@@ -7,7 +7,7 @@ import pytest
 from scipy.optimize import minimize
 
 from planner.response import (
-    Evidence,
+    ManeuverEvidence,
     ResponseModel,
     ResponsePrior,
     StubbornRule,
@@ -20,13 +20,13 @@ PAPER_PRIOR = ResponsePrior(proclivity=0.3, w_q=1.0, w_c=0.5, w_i=0.5)
 
 def evidence_of(
     rng: np.random.Generator, theta: np.ndarray, ticks: int, start_c: float
-) -> Evidence:
+) -> ManeuverEvidence:
     """A maneuver of a driver whose true response is sigma(theta . x): M_i ~ Bernoulli."""
     global_cost = rng.uniform(0.0, 1.0, ticks)
     individual = start_c + rng.uniform(0.0, 2.0, ticks)
     p = sigmoid(theta[0] + theta[1] * global_cost + theta[2] * individual)
     m = (rng.random(ticks) < p).astype(float)
-    return Evidence(tuple(global_cost), tuple(individual), tuple(m))
+    return ManeuverEvidence(tuple(global_cost), tuple(individual), tuple(m))
 
 
 def test_the_prior_passes_through_eq5_at_zero_and_unit_costs() -> None:
@@ -55,7 +55,7 @@ def test_a_prior_outside_its_range_is_refused(changes: dict[str, float]) -> None
 )
 def test_evidence_that_cannot_be_fitted_is_refused(c: tuple, i: tuple, m: tuple) -> None:
     with pytest.raises(ValueError):
-        Evidence(c, i, m)
+        ManeuverEvidence(c, i, m)
 
 
 def test_the_newton_map_is_scipys_map_and_the_covariance_its_inverse_hessian() -> None:
@@ -100,7 +100,7 @@ def test_per_maneuver_updates_come_close_to_one_batch_fit() -> None:
     sequential = ResponseModel.from_prior(PAPER_PRIOR)
     for e in chunks:
         sequential = sequential.update(e)
-    whole = Evidence(
+    whole = ManeuverEvidence(
         tuple(v for e in chunks for v in e.global_cost),
         tuple(v for e in chunks for v in e.individual_cost),
         tuple(v for e in chunks for v in e.compliance),
@@ -113,7 +113,7 @@ def test_a_history_without_variety_keeps_the_prior_where_it_says_nothing() -> No
     """One maneuver, every tick the same (zero costs, complied): the slopes are not
     identified and keep the prior's spread; the fit is finite and converged."""
     prior = ResponseModel.from_prior(PAPER_PRIOR)
-    e = Evidence((0.0,) * 20, (0.0,) * 20, (1.0,) * 20)
+    e = ManeuverEvidence((0.0,) * 20, (0.0,) * 20, (1.0,) * 20)
     after = prior.update(e)
     assert after.converged
     assert after.mean[0] > prior.mean[0]  # complied: higher proclivity
@@ -124,7 +124,7 @@ def test_a_history_without_variety_keeps_the_prior_where_it_says_nothing() -> No
 
 def test_a_maneuver_without_ticks_only_counts() -> None:
     prior = ResponseModel.from_prior(PAPER_PRIOR)
-    after = prior.update(Evidence((), (), ()))
+    after = prior.update(ManeuverEvidence((), (), ()))
     assert after.mean == prior.mean and after.maneuvers == 1 and after.ticks == 0
 
 
@@ -143,7 +143,7 @@ def _rising_costs_driver(q: float, w: float, maneuvers: int, seed: int) -> Respo
             cs.append(c)
             ms.append(m)
             c = max(0.0, c + 0.1 * (1.0 - m))
-        model = model.update(Evidence((0.3,) * 40, tuple(cs), tuple(ms)))
+        model = model.update(ManeuverEvidence((0.3,) * 40, tuple(cs), tuple(ms)))
     return model
 
 
@@ -161,7 +161,7 @@ def test_a_stubborn_driver_is_flagged_and_a_responsive_one_is_not() -> None:
 def test_a_driver_never_pressed_is_not_called_stubborn() -> None:
     model = ResponseModel.from_prior(PAPER_PRIOR)
     for _ in range(5):
-        model = model.update(Evidence((0.0,) * 30, (0.0,) * 30, (0.0,) * 30))
+        model = model.update(ManeuverEvidence((0.0,) * 30, (0.0,) * 30, (0.0,) * 30))
     assert model.chance_below(0.0, 0.0, 0.5) > 0.9  # it does not comply ...
     assert not model.stubborn(StubbornRule())  # ... but was never pressed
 
@@ -176,7 +176,7 @@ def test_the_evidence_weighs_eq5_as_given_against_the_learned_curve() -> None:
         c = rng.uniform(0.0, 1.0, 40)
         p = np.clip(0.3 + 0.5 * c, 0, 1)
         m = (rng.random(40) < p).astype(float)
-        e = Evidence(tuple(np.zeros(40)), tuple(c), tuple(m))
+        e = ManeuverEvidence(tuple(np.zeros(40)), tuple(c), tuple(m))
         right, wrong = right.update(e), wrong.update(e)
     assert right.prior_weight > 0.75  # a logistic fits [0.3, 0.8] nearly as well
     assert wrong.prior_weight < 1e-6
