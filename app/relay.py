@@ -2,8 +2,8 @@
 PostgreSQL's LISTEN/NOTIFY; each one that holds a participant's stream reads the stored
 tick and pushes it (``app.push.Hub``) as if it had ticked it itself.
 
-A notification names the tick, it does not carry it: ``{"o": replica, "m": maneuver,
-"k": k, "c": C, "u": U, "p": participants, "t": when, "e": why it ended or null}``, a few
+A notification (``Note``) names the tick, it does not carry it: the replica, the maneuver,
+k, C, U, the participants, when it was sent, why the maneuver ended (or null), a few
 hundred bytes (NOTIFY takes 8000; a tick record with its references takes several
 thousand, and a replica with no participant's stream open needs none of it). A replica
 reads only the ticks one of its streams (or a live viewer, ``app.live``) waits for, a
@@ -21,13 +21,13 @@ not ready (``/readyz``): its streams would miss the other replicas' ticks.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.metrics import Metrics
 from app.push import Hub
@@ -50,23 +50,56 @@ Listen = Callable[[Callable[[str], None], Callable[[bool], None]], Awaitable[Non
 """``db.replicas.listen_forever`` on the channel: hand over each payload."""
 
 
-def note_of(origin: str, maneuver: ManeuverRecord, k: int, reason: str | None, now: float) -> str:
-    note: dict[str, Any] = {
-        "o": origin,
-        "m": maneuver.maneuver_id,
-        "k": k,
-        "c": maneuver.cav_id,
-        "u": maneuver.obstacle_id,
-        "p": list(maneuver.participants),
-        "t": now,
-        "e": reason,
-        "f": maneuver.phase,
-    }
-    text = json.dumps(note, separators=(",", ":"))
-    if len(text.encode()) > NOTIFY_MAX_BYTES:
-        note["p"] = None  # the receiver reads the maneuver instead
-        text = json.dumps(note, separators=(",", ":"))
-    return text
+class Note(BaseModel):
+    """One notification: a tick of a maneuver (or its end), by the replica that made it.
+    On the channel its fields go by one letter each (the aliases), to stay far under
+    NOTIFY's payload limit; ``parse`` refuses a payload that is not one."""
+
+    model_config = ConfigDict(frozen=True, populate_by_name=True, extra="ignore")
+
+    origin: str = Field(validation_alias="o", serialization_alias="o")
+    """The replica that ticked."""
+    maneuver_id: str = Field(validation_alias="m", serialization_alias="m")
+    k: int = Field(validation_alias="k", serialization_alias="k")
+    cav_id: str = Field(validation_alias="c", serialization_alias="c")
+    obstacle_id: str = Field(validation_alias="u", serialization_alias="u")
+    participants: list[str] | None = Field(validation_alias="p", serialization_alias="p")
+    """None: too many for the payload; the receiver reads the maneuver instead."""
+    sent_s: float = Field(validation_alias="t", serialization_alias="t")
+    """When it was sent (seconds since the epoch, the sender's clock)."""
+    ended: str | None = Field(validation_alias="e", serialization_alias="e")
+    """Why the maneuver ended; None for a tick."""
+    phase: str = Field(validation_alias="f", serialization_alias="f")
+
+    @classmethod
+    def of(
+        cls, origin: str, maneuver: ManeuverRecord, k: int, reason: str | None, now: float
+    ) -> Note:
+        return cls(
+            origin=origin,
+            maneuver_id=maneuver.maneuver_id,
+            k=k,
+            cav_id=maneuver.cav_id,
+            obstacle_id=maneuver.obstacle_id,
+            participants=list(maneuver.participants),
+            sent_s=now,
+            ended=reason,
+            phase=maneuver.phase,
+        )
+
+    def payload(self) -> str:
+        """The notification's text, its participants left out past ``NOTIFY_MAX_BYTES``."""
+        text = self.model_dump_json(by_alias=True)
+        if len(text.encode()) > NOTIFY_MAX_BYTES:
+            text = self.model_copy(update={"participants": None}).model_dump_json(by_alias=True)
+        return text
+
+    @classmethod
+    def parse(cls, payload: str) -> Note | None:
+        try:
+            return cls.model_validate_json(payload)
+        except ValidationError:
+            return None
 
 
 class Relay:
@@ -88,7 +121,7 @@ class Relay:
         self.dropped = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outbox: asyncio.Queue[str] = asyncio.Queue(QUEUE_NOTES)
-        self._inbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue(QUEUE_NOTES)
+        self._inbox: asyncio.Queue[Note] = asyncio.Queue(QUEUE_NOTES)
         self.loops = Loops("push relay")
 
     def start(self) -> None:
@@ -103,10 +136,10 @@ class Relay:
     # -- from the ticks' threads --------------------------------------------------------
 
     def ticked(self, maneuver: ManeuverRecord, record: TickRecord, started: float) -> None:
-        self._send(note_of(self.origin, maneuver, record.k, None, time.time()))
+        self._send(Note.of(self.origin, maneuver, record.k, None, time.time()).payload())
 
     def ended(self, maneuver: ManeuverRecord, reason: str) -> None:
-        self._send(note_of(self.origin, maneuver, maneuver.next_k, reason, time.time()))
+        self._send(Note.of(self.origin, maneuver, maneuver.next_k, reason, time.time()).payload())
 
     def _send(self, text: str) -> None:
         loop = self._loop
@@ -132,12 +165,11 @@ class Relay:
         await self.listen(self._received, self._listening_now)
 
     def _received(self, payload: str) -> None:
-        try:
-            note = json.loads(payload)
-        except ValueError:
-            log.warning("push relay: a notification that is not JSON: %.80r", payload)
+        note = Note.parse(payload)
+        if note is None:
+            log.warning("push relay: a notification that is not one: %.80r", payload)
             return
-        if isinstance(note, dict) and note.get("o") != self.origin:
+        if note.origin != self.origin:
             self._queue(self._inbox, note)
 
     def _listening_now(self, up: bool) -> None:
@@ -151,56 +183,54 @@ class Relay:
             except Exception:  # noqa: BLE001 - one bad batch must not stop the relay
                 log.exception("push relay: delivering %d notifications failed", len(batch))
 
-    async def _deliver(self, batch: list[dict[str, Any]]) -> None:
+    async def _deliver(self, batch: list[Note]) -> None:
         self.metrics.relayed.labels("received").inc(len(batch))
-        latest: dict[str, dict[str, Any]] = {}
+        latest: dict[str, Note] = {}
         for note in batch:  # the newest per maneuver; an end is never passed over
-            kept = latest.get(note["m"])
-            if kept is None or kept["e"] is None:
-                latest[note["m"]] = note
+            kept = latest.get(note.maneuver_id)
+            if kept is None or kept.ended is None:
+                latest[note.maneuver_id] = note
         wanted = [n for n in latest.values() if self._wanted(n)]
         if not wanted:
             return
         found = await run_in_threadpool(self._read, wanted)
         for note, maneuver, record in found:
-            self.metrics.relay_delay.observe(max(0.0, time.time() - float(note["t"])))
-            if note["e"] is not None:
-                self.hub.ended(maneuver, str(note["e"]))
+            self.metrics.relay_delay.observe(max(0.0, time.time() - note.sent_s))
+            if note.ended is not None:
+                self.hub.ended(maneuver, note.ended)
             elif record is not None:
                 self.hub.ticked(maneuver, record, None)
 
-    def _wanted(self, note: dict[str, Any]) -> bool:
-        participants = note["p"]
+    def _wanted(self, note: Note) -> bool:
+        participants = note.participants
         if participants is None:
             return True
-        self.hub.wake(note["m"])  # a long poll here reads the tick itself
+        self.hub.wake(note.maneuver_id)  # a long poll here reads the tick itself
         return self.hub.watched or self.hub.has_subscribers(participants)
 
-    def _read(
-        self, notes: list[dict[str, Any]]
-    ) -> list[tuple[dict[str, Any], ManeuverRecord, TickRecord | None]]:
+    def _read(self, notes: list[Note]) -> list[tuple[Note, ManeuverRecord, TickRecord | None]]:
         """The notified ticks as stored (a worker thread)."""
         found = []
         for note in notes:
-            if note["p"] is None:
-                maneuver = self.registry.maneuvers.get(note["m"])
+            if note.participants is None:
+                maneuver = self.registry.maneuvers.get(note.maneuver_id)
             else:
-                next_k = int(note["k"]) + (1 if note["e"] is None else 0)
+                next_k = note.k + (1 if note.ended is None else 0)
                 maneuver = ManeuverRecord(
-                    note["m"],
-                    note["c"],
-                    note["u"],
+                    note.maneuver_id,
+                    note.cav_id,
+                    note.obstacle_id,
                     None,
-                    list(note["p"]),
-                    note["f"],
+                    list(note.participants),
+                    note.phase,
                     next_k,
                     0,
                     {},
                     {},
                 )
             record = None
-            if note["e"] is None:
-                stored = self.registry.maneuvers.tick(note["m"], int(note["k"]))
+            if note.ended is None:
+                stored = self.registry.maneuvers.tick(note.maneuver_id, note.k)
                 if stored is None:
                     continue  # not visible yet is impossible after its commit: skip
                 record = TickRecord.from_dict(stored.record)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from app.leases import AdvisoryLeases, Claimable, SoleLeases
-from app.relay import NOTIFY_MAX_BYTES, note_of
+from app.relay import NOTIFY_MAX_BYTES, Note
 from db.replicas import LockSession
 from registry import ManeuverRecord
 from tests.databases import postgres_schema
@@ -180,8 +180,16 @@ def test_leases_on_postgresql_sessions() -> None:
 def test_a_notification_names_the_tick_within_the_payload_limit(participants: int) -> None:
     ids = ["C", "U", *(f"vehicle-{i:04d}-on-a-long-road-name" for i in range(participants))]
     maneuver = ManeuverRecord("m1", "C", "U", "p1", ids, "longitudinal", 3, 3, {}, {})
-    text = note_of("replica-0", maneuver, 2, None, 1.0)
+    text = Note.of("replica-0", maneuver, 2, None, 1.0).payload()
     assert len(text.encode()) <= NOTIFY_MAX_BYTES
-    note = json.loads(text)
-    assert (note["m"], note["k"], note["e"]) == ("m1", 2, None)
-    assert note["p"] == (ids if participants == 7 else None)  # too many: read instead
+    assert json.loads(text)["m"] == "m1"  # one letter a field on the channel
+    note = Note.parse(text)
+    assert note is not None and (note.maneuver_id, note.k, note.ended) == ("m1", 2, None)
+    assert note.participants == (ids if participants == 7 else None)  # too many: read instead
+
+
+@pytest.mark.parametrize(
+    "payload", ["not json", "[1, 2]", '{"o": "replica-1", "m": "m1"}', '{"o": 1, "k": "two"}']
+)
+def test_a_notification_that_is_not_one_is_refused_alone(payload: str) -> None:
+    assert Note.parse(payload) is None
