@@ -185,28 +185,40 @@ def make_machine(fresh_ledger) -> type[RuleBasedStateMachine]:
             for vehicle_id, toll in committed.items():
                 self.available[vehicle_id] -= toll
 
-        @precondition(lambda self: self.periods)
-        @rule(data=st.data(), global_cost=st.floats(-1.0, 1.0))
-        def assess(self, data, global_cost: float) -> None:
-            period_id = data.draw(st.sampled_from(sorted(self.periods)))
-            period = self.periods[period_id]
+        def _rows(self, data, period: ModelPeriod) -> list[AssessmentRow]:
             members = data.draw(
                 st.lists(st.sampled_from(sorted(period.tolls)), min_size=1, unique=True)
             )
             compliance = st.sampled_from([1.0, 0.0, 0.5]) | st.floats(0.0, 1.0)
-            rows = [
+            return [
                 AssessmentRow(
                     v, data.draw(st.floats(-1.0, 1.0)), data.draw(compliance), 0.5, 0.5, 0.0
                 )
                 for v in members
             ]
+
+        def _with(self, status_open: bool) -> list[str]:
+            return sorted(p for p, m in self.periods.items() if (m.status == "open") == status_open)
+
+        @precondition(lambda self: self._with(status_open=False))
+        @rule(data=st.data(), global_cost=st.floats(-1.0, 1.0))
+        def assess_ended(self, data, global_cost: float) -> None:
+            period_id = data.draw(st.sampled_from(self._with(status_open=False)))
+            period = self.periods[period_id]
+            rows = self._rows(data, period)
+            try:
+                self.ledger.record_assessments(period_id, period.last_k + 1, global_cost, rows)
+            except PeriodClosed:
+                return
+            raise AssertionError("assessment accepted after the period ended")
+
+        @precondition(lambda self: self._with(status_open=True))
+        @rule(data=st.data(), global_cost=st.floats(-1.0, 1.0))
+        def assess(self, data, global_cost: float) -> None:
+            period_id = data.draw(st.sampled_from(self._with(status_open=True)))
+            period = self.periods[period_id]
+            rows = self._rows(data, period)
             k = period.last_k + 1
-            if period.status != "open":
-                try:
-                    self.ledger.record_assessments(period_id, k, global_cost, rows)
-                except PeriodClosed:
-                    return
-                raise AssertionError("assessment accepted after the period ended")
             result = self.ledger.record_assessments(period_id, k, global_cost, rows)
             STATS["assessed"] += 1
             for row in rows:
