@@ -1,9 +1,13 @@
-"""The PostgreSQL functions of the ledger (``ledger/sql/v1/*.sql``, then ``v2/`` to
-``v6/``, each in name order; a later version replaces some of an earlier one's functions).
+"""The PostgreSQL functions of the ledger: their live definitions, each once, in
+``ledger/sql/`` (journal, transfers, periods).
 
-Migrations 0008, 0010, 0012, 0013, 0016 and 0018 create them; ``Ledger.setup()`` creates them on a
-PostgreSQL database made without the migrations (``create_ledger(url)``, the tests'
-``create_all``).
+``Ledger.setup()`` installs them on a PostgreSQL database made without the migrations
+(``create_ledger(url)``, the tests' ``create_all``). The migrations keep the history: each
+released version is a folder of ``migrations/ledger_sql/`` that its revision runs (0008,
+0010, 0012, 0013, 0016, 0018 for v1 to v6). A change to a function is a new folder there,
+a revision, and its definition here edited to match; ``tests/ledger/test_ledger_sql.py``
+checks that a database migrated through the history and one given the live set hold the
+same functions, definition for definition.
 """
 
 from __future__ import annotations
@@ -14,16 +18,16 @@ from sqlalchemy import Connection, text
 
 FUNCTIONS_VERSION = 6
 SQL_ROOT = Path(__file__).with_name("sql")
+LIVE_FILES = ("journal.sql", "transfers.sql", "periods.sql")
 VERSION_FUNCTION = "ledger_functions_version()"
-"""Installed from v3 on: the version of the set in the database."""
+"""The version of the set in the database."""
 
 
 def functions_sql() -> str:
-    texts = []
-    for version in range(1, FUNCTIONS_VERSION + 1):
-        files = sorted((SQL_ROOT / f"v{version}").glob("*.sql"))
-        assert files, SQL_ROOT / f"v{version}"
-        texts += [path.read_text(encoding="utf-8") for path in files]
+    """The live set, as one script. Function bodies are not checked as they are created
+    (as pg_dump restores them): a definition may name one that the set creates later."""
+    texts = ["SET LOCAL check_function_bodies = false;"]
+    texts += [(SQL_ROOT / name).read_text(encoding="utf-8") for name in LIVE_FILES]
     return "\n".join(texts)
 
 

@@ -14,7 +14,7 @@ removing, adding or reordering a sealed row changes its block's digest and so ev
 later block hash; an attacker who recomputes all of them is caught by a signed
 checkpoint of an earlier head kept outside the database (``ledger.checkpoints``).
 
-PostgreSQL computes the same hashes in SQL (``ledger/sql/v1/``); the
+PostgreSQL computes the same hashes in SQL (``ledger/sql/``); the
 tests check that both give the same rows.
 """
 

@@ -10,7 +10,7 @@ are checked by ``ledger.service.Ledger``, which runs these in its transactions.
 Deadlines hold: from ``expires_at_us`` on, a period takes no charge (``PeriodExpired``),
 and closing it expires it instead (every toll back, nothing charged).
 
-This is the SQLite path; ``ledger/sql/v1/`` does the same on PostgreSQL.
+This is the SQLite path; ``ledger/sql/`` does the same on PostgreSQL.
 """
 
 from __future__ import annotations

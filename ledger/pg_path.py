@@ -3,7 +3,7 @@
 Every call is ``SELECT * FROM ledger_<operation>(...)`` on an autocommit connection:
 the function runs in the statement's own transaction, so there is no BEGIN and no
 COMMIT to send, and nothing is held between round trips. The functions
-(``ledger/sql/v1/``, and ``v2/`` where it redefines one) raise P0001 with the
+(``ledger/sql/``) raise P0001 with the
 ``ledger.errors`` class name in HINT on an expected failure; ``_translate`` turns that
 back into the exception. A transient failure (lost connection, deadlock, serialization)
 is retried a bounded number of times: every operation is idempotent by its key.

@@ -5,7 +5,7 @@ transaction (SQLite's writers are serialized by the database itself). Transfers 
 applied to in-memory copies of the account rows (checking the no-overdraft rule after
 each one), given their sequence number and hash, and written with one multi-row INSERT
 and one batched UPDATE at ``flush()``. PostgreSQL does the same in SQL
-(``ledger/sql/v1/``).
+(``ledger/sql/``).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 SQLite serializes its writers, so when the sealer holds the write lock every
 transaction numbered up to the head's counter has committed: the block covers
 ``tx_to`` (exclusive) = that counter + 1 and nothing is pending. PostgreSQL's sealer
-(``ledger_seal`` in ``ledger/sql/v1/``) takes the bound from its
+(``ledger_seal`` in ``ledger/sql/``) takes the bound from its
 snapshot (xmax) and leaves the transactions still running (xip) to a later block.
 Both cut a block at ``MAX_BLOCK_ROWS`` rows on a transaction boundary.
 """

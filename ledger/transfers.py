@@ -1,7 +1,7 @@
 """Client transfers on SQLite, inside one ``WriteTx``: single, pending, post, void.
 
 The same checks, in the same order, as ``ledger_apply_transfers`` in
-``ledger/sql/v1/`` (PostgreSQL), so both databases give the same rows
+``ledger/sql/`` (PostgreSQL), so both databases give the same rows
 and the same errors:
 
 1. a known id is a replay: the same body returns the stored transfer, another body

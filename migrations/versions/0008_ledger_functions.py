@@ -2,7 +2,7 @@
 
 Creates ``ledger_journal_seq`` (the journal's sequence numbers, owned by
 ``ledger_transfers.seq`` and started after the last one in use) and the functions of
-``ledger/sql/v1/`` (its files in name order), which are never edited once released (a
+``migrations/ledger_sql/v1/`` (its files in name order), which are never edited once released (a
 later version is a new folder and a new revision). Nothing to do on SQLite, whose path is
 Python.
 
@@ -22,7 +22,7 @@ down_revision: str | None = "0007"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql" / "v1"
+SQL_FOLDER = Path(__file__).resolve().parents[1] / "ledger_sql" / "v1"
 
 
 def upgrade() -> None:

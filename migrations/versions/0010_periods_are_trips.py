@@ -4,7 +4,7 @@ maneuver, k).
 ``ledger_assessments.maneuver_id`` ("" for a row of no maneuver: every row written before
 this revision keeps "", its key and its hash), the unique key and the index with it;
 ``sp_maneuvers.period_id`` is no longer unique (many maneuvers run in one period). On
-PostgreSQL the functions of ``ledger/sql/v2/`` replace v1's ``ledger_record_tick`` and
+PostgreSQL the functions of ``migrations/ledger_sql/v2/`` replace v1's ``ledger_record_tick`` and
 ``ledger_check_same_tick`` (v1's files stay as released).
 
 Revision ID: 0010
@@ -23,7 +23,7 @@ down_revision: str | None = "0009"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql"
+SQL_FOLDER = Path(__file__).resolve().parents[1] / "ledger_sql"
 
 
 def _run_sql(paths: list[Path]) -> None:

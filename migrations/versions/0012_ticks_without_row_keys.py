@@ -1,5 +1,5 @@
 """Ticks at the database's speed: ``ledger_assessments`` loses its foreign key to
-``ledger_periods``, and on PostgreSQL ``ledger/sql/v3/`` replaces ``ledger_record_tick``
+``ledger_periods``, and on PostgreSQL ``migrations/ledger_sql/v3/`` replaces ``ledger_record_tick``
 (same signature, rows, checks and journal; docs/ledger.md, "Schema and migrations").
 
 The key cost every row of a tick a lookup of its period (a quarter of a tick's time on
@@ -22,7 +22,7 @@ down_revision: str | None = "0011"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql"
+SQL_FOLDER = Path(__file__).resolve().parents[1] / "ledger_sql"
 KEY = "fk_ledger_assessments_period_id_ledger_periods"
 
 

@@ -1,4 +1,4 @@
-"""Single transfers of concurrent callers in one call: on PostgreSQL ``ledger/sql/v4/``
+"""Single transfers of concurrent callers in one call: on PostgreSQL ``migrations/ledger_sql/v4/``
 adds ``ledger_apply_each`` (independent transfers, each answered its own row or error;
 docs/ledger.md, "Group commit"). No table changes; nothing to do on SQLite.
 
@@ -17,7 +17,7 @@ down_revision: str | None = "0012"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql"
+SQL_FOLDER = Path(__file__).resolve().parents[1] / "ledger_sql"
 
 
 def _run_sql(paths: list[Path]) -> None:

@@ -8,7 +8,7 @@ standing, and a period's deadline carried in the journal by its tolls' commits.
   at their next credential), ``position_x_m``, ``position_y_m``, ``sensor_range_m``.
 * ``sp_period_fleets``: a trip opened for no CAV may admit only some fleets' maneuvers.
 * ``sp_observer_standing``: each observer's agreements and disagreements with the others.
-* PostgreSQL: ``ledger/sql/v5/`` (a toll's commit carries its period's deadline, hashed
+* PostgreSQL: ``migrations/ledger_sql/v5/`` (a toll's commit carries its period's deadline, hashed
   with it; verify() compares the two). The periods opened before keep commits without
   one, which verify() accepts.
 
@@ -28,7 +28,7 @@ down_revision: str | None = "0015"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql"
+SQL_FOLDER = Path(__file__).resolve().parents[1] / "ledger_sql"
 WITH_RSU = "station_type IN ('CAV', 'HDV', 'obstacle', 'RSU')"
 WITHOUT_RSU = "station_type IN ('CAV', 'HDV', 'obstacle')"
 

@@ -1,6 +1,6 @@
 """A tick's assessment in one call for every period it is assessed in: on PostgreSQL
-``ledger/sql/v6/`` adds ``ledger_record_ticks``, the call a tick's save makes on the row it
-saved, so that the tick and its assessment are one statement (docs/service.md, "One unit
+``migrations/ledger_sql/v6/`` adds ``ledger_record_ticks``, the call a tick's save makes on
+the row it saved, so that the tick and its assessment are one statement (docs/service.md, "One unit
 of work"). No table changes; nothing to do on SQLite.
 
 Revision ID: 0018
@@ -18,7 +18,7 @@ down_revision: str | None = "0017"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-SQL_FOLDER = Path(__file__).resolve().parents[2] / "ledger" / "sql"
+SQL_FOLDER = Path(__file__).resolve().parents[1] / "ledger_sql"
 RECORD_TICKS = (
     "ledger_record_ticks(text, int, float8, text[], text[], float8[], float8[], float8[],"
     " float8[], float8[], bigint)"

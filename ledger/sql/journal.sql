@@ -1,20 +1,20 @@
--- The ledger's write operations on PostgreSQL, one call (one round trip) each.
+-- The journal: errors, hashes, charges, accounts' counters, the seal, the version of the set.
 --
--- Version 1 (this folder, its files in name order), created by migration 0006 and by
--- Ledger.setup(). Do not edit a released version: write ledger/sql/v2/ and a migration
--- that replaces these.
+-- The live definition of every ledger function on PostgreSQL, each once: what
+-- Ledger.setup() installs and what the migrations have made of a database (their
+-- history, one folder per released version, is migrations/ledger_sql/vN; a change is a
+-- new folder there, a migration, and the definition here edited to match;
+-- tests/ledger/test_ledger_sql.py checks the two agree).
 --
 -- Each function does what the SQLite path (ledger/transfers.py, ledger/periods.py,
 -- ledger/sealing.py) does, with the same checks in the same order, the same rows and
 -- the same hashes (ledger/journal.py); tests/ledger/test_ledger_agreement.py proves it.
--- Writers lock only the rows they change (accounts in id order, a period row first
--- when they touch one); no writer touches ledger_chain_head, which only the sealer
--- updates. Journal rows take their seq from ledger_journal_seq after every check has
--- passed and their tx_id from the writing transaction.
---
 -- Expected failures raise P0001 with HINT = the ledger.errors class name and
 -- DETAIL = 'field=...;index=...' (the differing field of an idempotency conflict, the
--- failing transfer of a batch).
+-- failing transfer of a batch). Writers lock only the rows they change (accounts in id
+-- order, a period row first when they touch one); no writer touches ledger_chain_head,
+-- which only the sealer updates. Journal rows take their seq from ledger_journal_seq
+-- after every check has passed and their tx_id from the writing transaction.
 
 CREATE SEQUENCE IF NOT EXISTS ledger_journal_seq OWNED BY ledger_transfers.seq;
 
@@ -139,29 +139,28 @@ BEGIN
     END IF;
 END $$;
 
--- The counters of the two accounts of a transfer, in one statement.
 CREATE OR REPLACE FUNCTION ledger_store_pair(d ledger_accounts, c ledger_accounts) RETURNS void
-LANGUAGE sql AS $$
-    UPDATE ledger_accounts a SET
-        debits_pending_tokens = u.dp, debits_posted_tokens = u.dpo,
-        credits_pending_tokens = u.cp, credits_posted_tokens = u.cpo
-    FROM (VALUES
-        (d.id, d.debits_pending_tokens, d.debits_posted_tokens, d.credits_pending_tokens,
-         d.credits_posted_tokens),
-        (c.id, c.debits_pending_tokens, c.debits_posted_tokens, c.credits_pending_tokens,
-         c.credits_posted_tokens)) AS u(id, dp, dpo, cp, cpo)
-    WHERE a.id = u.id
-$$;
+LANGUAGE plpgsql AS $$
+BEGIN
+    PERFORM ledger_store_counters(d);
+    PERFORM ledger_store_counters(c);
+END $$;
 
+-- v1's counters writers were SQL functions, and ledger_store_pair joined a VALUES list
+-- to ledger_accounts: PostgreSQL planned that UPDATE again at every call (a SQL
+-- function keeps no plan) and chose a hash join over a scan of every account, so a
+-- transfer's cost grew with the number of wallets. Here each account is updated by its
+-- key, in PL/pgSQL, which keeps the plans for the session.
 CREATE OR REPLACE FUNCTION ledger_store_counters(a ledger_accounts) RETURNS void
-LANGUAGE sql AS $$
+LANGUAGE plpgsql AS $$
+BEGIN
     UPDATE ledger_accounts SET
         debits_pending_tokens = a.debits_pending_tokens,
         debits_posted_tokens = a.debits_posted_tokens,
         credits_pending_tokens = a.credits_pending_tokens,
         credits_posted_tokens = a.credits_posted_tokens
-    WHERE id = a.id
-$$;
+    WHERE id = a.id;
+END $$;
 
 -- The sealer: one block over the rows of every finished, unsealed transaction.
 -- Writers never wait for it; sealers wait for each other (an advisory lock). The
@@ -230,3 +229,6 @@ BEGIN
     WHERE id = 1;
     RETURN NEXT b;
 END $$;
+
+CREATE OR REPLACE FUNCTION ledger_functions_version() RETURNS int
+LANGUAGE sql IMMUTABLE AS $$ SELECT 6 $$;
