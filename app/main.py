@@ -53,7 +53,7 @@ from app.settings import PLACEHOLDER, Settings, get_settings
 from app.sp import Runtime, SocialPlanner
 from app.sp.maneuvers import Listener
 from app.supervisor import Hooks, Supervisor
-from app.timing import Timing
+from app.timing import SYSTEM, Timing
 from db import replicas
 from db.engine import make_engine
 from db.schema import current_revision, head_revision, upgrade_to_head
@@ -174,12 +174,16 @@ def _add_state(app: FastAPI, settings: Settings) -> Metrics:
 
 
 async def _start(
-    app: FastAPI, settings: Settings, scenario: Scenario, engine: Any, timing: Timing
+    app: FastAPI,
+    settings: Settings,
+    scenario: Scenario,
+    engine: Any,
+    clock: Callable[[], float],
+    timing: Timing,
 ) -> None:
-    """The stores on ``engine``, the SP with its runtime (the report writer's hearing, the
-    agreed clock, the pushes) given at construction, and its background parts added to the
-    supervisor in their order and started, all on one ``timing``."""
-    clock = timing.now
+    """The stores on ``engine``, the SP on ``clock`` with its runtime (the report writer's
+    hearing, the agreed clock, the pushes) given at construction, and its background parts
+    on ``timing`` added to the supervisor in their order and started."""
     app.state.timing = timing
     ledger, registry = _stores(engine, settings, clock)
     metrics: Metrics = app.state.metrics
@@ -214,10 +218,12 @@ async def _start(
 def create_app(
     settings: Settings | None = None, clock: Callable[[], float] | Timing = time.time
 ) -> FastAPI:
-    """The service. ``clock`` is the SP's clock (seconds since the epoch), or the whole
-    ``Timing`` of its background parts (a test's virtual time, ``tests/virtual_time.py``)."""
+    """The service. ``clock`` is the SP's clock (seconds since the epoch; the background
+    parts then run on the system's time), or a ``Timing`` that is the SP's clock and the
+    background parts' time together (a test's virtual time, ``tests/virtual_time.py``)."""
     settings = settings or get_settings()
-    timing = clock if isinstance(clock, Timing) else Timing(now=clock)
+    timing = clock if isinstance(clock, Timing) else SYSTEM
+    sp_clock = clock.now if isinstance(clock, Timing) else clock
     check_single_worker()
     scenario = load_scenario(settings.scenario_path)
 
@@ -235,7 +241,7 @@ def create_app(
             sqlite_synchronous=settings.sqlite_synchronous.upper(),
         )
         try:
-            await _start(app, settings, scenario, engine, timing)
+            await _start(app, settings, scenario, engine, sp_clock, timing)
             yield
         finally:  # also when the start fails half way (a bad signing key)
             await app.state.supervisor.stop()
