@@ -152,6 +152,7 @@ def _report_writer(
         )
     return ReportWriter(
         registry.reports.record,
+        max_wait_s=settings.report_batch_wait_s,
         retry_after_s=settings.report_retry_after_s,
         queue_delay_max_s=settings.report_queue_delay_s,
         shed_interval_s=settings.report_shed_interval_s,

@@ -157,6 +157,9 @@ class Settings(BaseSettings):
     """Wall ticks of different maneuvers run at once in worker threads (their solves
     share the process's cores; IPOPT solves one at a time)."""
 
+    report_batch_wait_s: float = Field(default=0.002, ge=0, le=0.1)
+    """How long the first report of a batch waits for others to join it (``app.reports``;
+    0: each batch is what has arrived by the time the writer is free)."""
     report_queue_delay_s: float = Field(default=0.02, gt=0, le=10)
     """The report writer's target: the oldest report not yet stored waits at most this long
     before the writer calls its queue standing (``app.reports``)."""

@@ -8,13 +8,18 @@ import asyncio
 import math
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
 
 from app.errors import Overloaded
+from app.main import create_app
 from app.reports import ReportWriter
 from registry import Outcome, StateReport
+from tests.app.conftest import make_settings
 from tests.virtual_time import VirtualTime, settle
 from wire.clock import road_time_s
 
@@ -246,3 +251,14 @@ def test_a_report_waiting_to_be_stored_holds_back_how_far_the_service_has_listen
         await writer.stop()
 
     asyncio.run(scenario())
+
+
+def test_the_service_gathers_its_batches_as_configured(tmp_path: Path) -> None:
+    """``CCC_REPORT_BATCH_WAIT_S`` is the writer's wait; out of its range, refused."""
+    with TestClient(
+        create_app(make_settings(tmp_path / "sp.sqlite3", report_batch_wait_s=0))
+    ) as api:
+        writer: ReportWriter = api.app.state.report_writer  # type: ignore[attr-defined]
+        assert writer.max_wait_s == 0
+    with pytest.raises(ValidationError, match="report_batch_wait_s"):
+        make_settings(tmp_path / "sp.sqlite3", report_batch_wait_s=0.5)
