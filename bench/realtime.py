@@ -20,7 +20,8 @@ frame, the service's histogram; and ``receipt_ms_p99``, from t_k to this process
 the pushed advice), ``overruns``, ``lost_vehicles``, ``ticks``, ``ledger_verified``,
 ``tokens_created_or_lost``, the load generator's CPU share of the machine, the cores
 the service process and the local PostgreSQL server used (``service_cpu_cores``,
-``postgres_cpu_cores``, from /proc); and the highest level held: tick lateness p99
+``postgres_cpu_cores``, from /proc) and the service's cores per maneuver
+(``service_cores_per_maneuver``); and the highest level held: tick lateness p99
 under Delta/2 and no overrun. The load generator shares the two cores with the service
 (said in the output). ``--maneuver-time-s`` sets T for every maneuver; by default it lies
 past the measured window, so every maneuver ticks through all of it (a steady load; with
@@ -435,6 +436,9 @@ async def level(
         "error_count": len(player.errors),
         "service_cpu_cores": _cores(server_before, server_after, elapsed),
         "postgres_cpu_cores": _cores(pg_before, pg_after, elapsed),
+        "service_cores_per_maneuver": _per_maneuver(
+            _cores(server_before, server_after, elapsed), count
+        ),
         "load_generator_cpu_share": round(
             (cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system)
             / (elapsed * (os.cpu_count() or 1)),
@@ -442,6 +446,12 @@ async def level(
         ),
         "duration_s": round(elapsed, 1),
     }
+
+
+def _per_maneuver(cores: float | None, count: int) -> float | None:
+    """The service's cores per steady maneuver (the whole process's cores over the level's
+    maneuvers: its fixed costs too, so a level's figure falls as it grows)."""
+    return None if cores is None or count == 0 else round(cores / count, 4)
 
 
 def held(row: dict[str, Any]) -> bool:
@@ -553,7 +563,9 @@ def main() -> int:
             f"ledger {'verified' if row['ledger_verified'] else 'NOT verified'}  "
             f"tokens created/lost {row['tokens_created_or_lost']}  "
             f"load generator {100 * row['load_generator_cpu_share']:.0f}% of the CPU  "
-            f"service {row['service_cpu_cores']} cores, PostgreSQL {row['postgres_cpu_cores']}  "
+            f"service {row['service_cpu_cores']} cores "
+            f"({row['service_cores_per_maneuver']} a maneuver), "
+            f"PostgreSQL {row['postgres_cpu_cores']}  "
             f"{'held' if row['held'] else 'NOT held'}",
             flush=True,
         )
