@@ -513,6 +513,11 @@ def main() -> int:
         " speed): with 20, every C's lateral OCP (eq. 21) is solved about 2.7 s after its"
         " start, all within a tick or two of each other",
     )
+    parser.add_argument(
+        "--every-level",
+        action="store_true",
+        help="run every level even after one not held (to compare two builds level by level)",
+    )
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     levels = [int(x) for x in (args.levels or ("10,30" if args.quick else "10,30,100")).split(",")]
@@ -569,7 +574,7 @@ def main() -> int:
             f"{'held' if row['held'] else 'NOT held'}",
             flush=True,
         )
-        if not row["held"] and count != levels[-1]:
+        if not row["held"] and count != levels[-1] and not args.every_level:
             print("  (not held: the higher levels are not tried)")
             break
     best = max((r["maneuvers"] for r in rows if r["held"]), default=0)
