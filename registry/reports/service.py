@@ -36,13 +36,13 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, delete, or_, select
 
-from db import direct, transactions
-from db.engine import is_sqlite
+from db import transactions
+from registry.reports import around
+from registry.reports.around import Around, Near, between, observed, report_of
 from registry.reports.models import ObservationRow, ReportHistoryRow, ReportRow
 from registry.reports.records import (
     REPORT_HISTORY_S,
     ClockBounds,
-    Observation,
     ObservationRecord,
     Outcome,
     StateReport,
@@ -50,10 +50,9 @@ from registry.reports.records import (
 
 _IN_CHUNK = 500
 _FIELDS = ("generation_time_s", "x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
-_OBSERVED = ("x_m", "y_m", "speed_mps", "sigma_position_m", "sigma_speed_mps")
 _LATEST_COLUMNS = ("vehicle_id", *_FIELDS, "received_at_us", "history_at_s")
 _HISTORY_COLUMNS = ("vehicle_id", *_FIELDS)
-_OBSERVATION_COLUMNS = ("observer_id", "observed_id", "generation_time_s", *_OBSERVED)
+_OBSERVATION_COLUMNS = ("observer_id", "observed_id", "generation_time_s", *around.OBSERVED)
 ASYNC_COMMIT = "SET LOCAL synchronous_commit = off"
 
 
@@ -72,18 +71,6 @@ def _second(vehicle_id: str, time_s: float) -> int:
     seconds together, and pruning every history in one batch cost that batch 15-50 ms
     (measured at 200 vehicles); spread out, each batch prunes a few."""
     return math.floor(time_s + (zlib.crc32(vehicle_id.encode()) % 1000) / 1000)
-
-
-def _record(row: Any) -> StateReport:
-    return StateReport(
-        row.vehicle_id,
-        row.generation_time_s,
-        row.x_m,
-        row.y_m,
-        row.heading_rad,
-        row.speed_mps,
-        row.accel_mps2,
-    )
 
 
 Execute = Callable[[str, Any], Any]
@@ -234,25 +221,15 @@ class ReportStore:
         within [x_C - rear_m, x_U + front_m] of C's and U's latest reports and of ``also``
         wherever they are (on a long road the rest stay in the database), and the history
         and the observations in [start_s, end_s] of every vehicle among them (on
-        PostgreSQL one statement, ``PG_AROUND``)."""
-        if not is_sqlite(self.engine):  # one statement, one round trip
-            params = {
-                "cav": cav_id,
-                "obstacle": obstacle_id,
-                "rear": rear_m,
-                "front": front_m,
-                "start": start_s,
-                "end": end_s,
-                "ids": [cav_id, obstacle_id, *also],
-            }
-            return _around_of(direct.read(self.engine, PG_AROUND, params))
+        PostgreSQL one statement: ``around_many`` of one)."""
+        return around.read(
+            self.engine, [Near(cav_id, obstacle_id, rear_m, front_m, also, start_s, end_s)]
+        )[0]
 
-        return transactions.read(
-            self.engine,
-            lambda conn: read_around(
-                conn, cav_id, obstacle_id, rear_m, front_m, also, start_s, end_s
-            ),
-        )
+    def around_many(self, queries: Sequence[Near]) -> list[Around]:
+        """``around`` for many ticks (an instant's), in one read: on PostgreSQL one
+        statement (``registry.reports.around.PG_AROUND``)."""
+        return around.read(self.engine, queries)
 
     def between(
         self, vehicle_ids: Sequence[str], start_s: float, end_s: float
@@ -260,7 +237,7 @@ class ReportStore:
         """The listed vehicles' stored reports generated in [start_s, end_s], oldest first
         (reports older than ``REPORT_HISTORY_S`` before a vehicle's latest are gone)."""
         return transactions.read(
-            self.engine, lambda conn: _between(conn, vehicle_ids, start_s, end_s)
+            self.engine, lambda conn: between(conn, vehicle_ids, start_s, end_s)
         )
 
     def observations_between(
@@ -270,7 +247,7 @@ class ReportStore:
         if not observed_ids:
             return {}
         return transactions.read(
-            self.engine, lambda conn: _observations(conn, observed_ids, start_s, end_s)
+            self.engine, lambda conn: observed(conn, observed_ids, start_s, end_s)
         )
 
     def reset(self, vehicle_id: str) -> int:
@@ -307,144 +284,11 @@ def _row(report: StateReport) -> tuple[Any, ...]:
     )
 
 
-@dataclass(frozen=True)
-class Around:
-    """A tick's reads: latest reports by vehicle, and each one's history and what was
-    observed of it in the measurement window."""
-
-    latest: dict[str, StateReport]
-    history: dict[str, list[StateReport]]
-    observations: dict[str, list[ObservationRecord]]
-
-
-PG_AROUND = f"""
-WITH near AS (
-    SELECT vehicle_id, generation_time_s, x_m, y_m, heading_rad, speed_mps, accel_mps2
-    FROM {ReportRow.__tablename__}
-    WHERE vehicle_id = ANY(%(ids)s::text[])
-       OR x_m BETWEEN (SELECT x_m FROM {ReportRow.__tablename__} WHERE vehicle_id = %(cav)s)
-                      - %(rear)s
-                  AND (SELECT x_m FROM {ReportRow.__tablename__}
-                       WHERE vehicle_id = %(obstacle)s) + %(front)s
-)
-SELECT 0, vehicle_id, NULL::text, generation_time_s, x_m, y_m, heading_rad, speed_mps,
-       accel_mps2, NULL::float8, NULL::float8
-FROM near
-UNION ALL
-SELECT 1, h.vehicle_id, NULL, h.generation_time_s, h.x_m, h.y_m, h.heading_rad,
-       h.speed_mps, h.accel_mps2, NULL, NULL
-FROM {ReportHistoryRow.__tablename__} h
-WHERE h.vehicle_id IN (SELECT vehicle_id FROM near)
-  AND h.generation_time_s >= %(start)s AND h.generation_time_s <= %(end)s
-UNION ALL
-SELECT 2, o.observed_id, o.observer_id, o.generation_time_s, o.x_m, o.y_m, NULL,
-       o.speed_mps, NULL, o.sigma_position_m, o.sigma_speed_mps
-FROM {ObservationRow.__tablename__} o
-WHERE o.observed_id IN (SELECT vehicle_id FROM near)
-  AND o.generation_time_s >= %(start)s AND o.generation_time_s <= %(end)s
-ORDER BY 1, 2, 4
-"""
-"""``ReportStore.around`` on PostgreSQL in one statement (one snapshot): the latest
-reports near C and U, then their history, then what was observed of them, each part
-ordered by vehicle and time. A row: part, vehicle (observed), observer, time, the state."""
-
-
-def read_around(
-    conn: Connection,
-    cav_id: str,
-    obstacle_id: str,
-    rear_m: float,
-    front_m: float,
-    also: Sequence[str],
-    start_s: float,
-    end_s: float,
-) -> Around:
-    """``ReportStore.around`` as three queries in the caller's transaction (SQLite's)."""
-    latest = _near(conn, cav_id, obstacle_id, rear_m, front_m, also)
-    ids = sorted(latest)
-    return Around(
-        latest, _between(conn, ids, start_s, end_s), _observations(conn, ids, start_s, end_s)
-    )
-
-
-def _around_of(rows: list[tuple[Any, ...]]) -> Around:
-    latest: dict[str, StateReport] = {}
-    history: dict[str, list[StateReport]] = {}
-    observations: dict[str, list[ObservationRecord]] = {}
-    for part, vehicle_id, observer_id, t, x, y, heading, speed, accel, sigma_x, sigma_v in rows:
-        if part == 0:
-            latest[vehicle_id] = StateReport(vehicle_id, t, x, y, heading, speed, accel)
-        elif part == 1:
-            report = StateReport(vehicle_id, t, x, y, heading, speed, accel)
-            history.setdefault(vehicle_id, []).append(report)
-        else:
-            seen = Observation(vehicle_id, x, y, speed, sigma_x, sigma_v)
-            observations.setdefault(vehicle_id, []).append(ObservationRecord(observer_id, t, seen))
-    return Around(latest, history, observations)
-
-
 def _latest(conn: Connection, vehicle_ids: Sequence[str] | None) -> dict[str, StateReport]:
     query = select(ReportRow)
     if vehicle_ids is not None:
         query = query.where(ReportRow.vehicle_id.in_(vehicle_ids))
-    return {r.vehicle_id: _record(r) for r in conn.execute(query)}
-
-
-def _near(
-    conn: Connection,
-    cav_id: str,
-    obstacle_id: str,
-    rear_m: float,
-    front_m: float,
-    also: Sequence[str],
-) -> dict[str, StateReport]:
-    def x_of(vehicle_id: str) -> Any:
-        return (select(ReportRow.x_m).where(ReportRow.vehicle_id == vehicle_id)).scalar_subquery()
-
-    query = select(ReportRow).where(
-        ReportRow.vehicle_id.in_([cav_id, obstacle_id, *also])
-        | ReportRow.x_m.between(x_of(cav_id) - rear_m, x_of(obstacle_id) + front_m)
-    )
-    return {r.vehicle_id: _record(r) for r in conn.execute(query)}
-
-
-def _between(
-    conn: Connection, vehicle_ids: Sequence[str], start_s: float, end_s: float
-) -> dict[str, list[StateReport]]:
-    query = (
-        select(ReportHistoryRow)
-        .where(
-            ReportHistoryRow.vehicle_id.in_(vehicle_ids),
-            ReportHistoryRow.generation_time_s >= start_s,
-            ReportHistoryRow.generation_time_s <= end_s,
-        )
-        .order_by(ReportHistoryRow.vehicle_id, ReportHistoryRow.generation_time_s)
-    )
-    found: dict[str, list[StateReport]] = {}
-    for r in conn.execute(query):
-        found.setdefault(r.vehicle_id, []).append(_record(r))
-    return found
-
-
-def _observations(
-    conn: Connection, observed_ids: Sequence[str], start_s: float, end_s: float
-) -> dict[str, list[ObservationRecord]]:
-    query = (
-        select(ObservationRow)
-        .where(
-            ObservationRow.observed_id.in_(observed_ids),
-            ObservationRow.generation_time_s >= start_s,
-            ObservationRow.generation_time_s <= end_s,
-        )
-        .order_by(ObservationRow.observed_id, ObservationRow.generation_time_s)
-    )
-    found: dict[str, list[ObservationRecord]] = {}
-    for r in conn.execute(query):
-        seen = Observation(r.observed_id, *(getattr(r, name) for name in _OBSERVED))
-        found.setdefault(r.observed_id, []).append(
-            ObservationRecord(r.observer_id, r.generation_time_s, seen)
-        )
-    return found
+    return {r.vehicle_id: report_of(r) for r in conn.execute(query)}
 
 
 def writes(

@@ -3,13 +3,16 @@ read, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+from dataclasses import astuple
 from typing import Any
 
 import pytest
 from sqlalchemy import Engine, create_engine, event, func, insert, select
 
 from registry import REPORT_HISTORY_S, ClockBounds, Outcome, Registry, StateReport
+from registry.reports import around as reports_around
 from registry.reports import service as reports_service
+from registry.reports.around import Near
 from registry.reports.models import REPORTS_FILLFACTOR, ReportHistoryRow, ReportRow
 from registry.reports.records import Observation
 from registry.vehicles.service import Station
@@ -216,7 +219,43 @@ def test_a_ticks_read_takes_the_vehicles_near_c_and_u_with_their_history(engine:
         for window in ((2.45, 2.75), (0.0, 9.0), (5.0, 6.0)):
             for cav, obstacle, also in (("C", "U", ["listed"]), ("back", "far", []),
                                         ("nobody", "U", ["C"])):  # fmt: skip
-                three = reports_service.read_around(conn, cav, obstacle, 120.0, 60.0, also,
+                three = reports_around.read_around(conn, cav, obstacle, 120.0, 60.0, also,
                                                     *window)  # fmt: skip
                 one = registry.reports.around(cav, obstacle, 120.0, 60.0, also, *window)
                 assert one == three
+
+
+def test_an_instants_ticks_are_read_together_each_as_alone(engine: Engine) -> None:
+    """``around_many``: every tick's read in one (on PostgreSQL one statement), each the
+    same as its own ``around``, in the order asked, overlaps and repeats included."""
+    registry = Registry(engine)
+    road = {"C1": 100.0, "U1": 150.0, "a": 60.0, "C2": 5000.0, "U2": 5050.0, "b": 5020.0}
+    for vehicle_id in road:
+        registry.vehicles.register(Station(vehicle_id, "CAV"), vehicle_id.ljust(64, "0"), 2**62)
+    for n in range(0, 11):
+        t = round(0.1 * n, 1)
+        seen = (Observation("a", road["a"] + 25 * t, 4.0, 25.0, 0.5, 0.2),)
+        registry.reports.record(
+            [
+                StateReport(v, t, x + 25.0 * t, 0.0, 0.0, 25.0, 0.1, seen if v == "C1" else ())
+                for v, x in road.items()
+            ]
+        )
+    queries = [
+        Near("C1", "U1", 120.0, 60.0, ["b"], 0.45, 0.75),
+        Near("C2", "U2", 10.0, 10.0, [], 0.0, 1.0),
+        Near("C1", "U1", 120.0, 60.0, ["b"], 0.45, 0.75),
+        Near("nobody", "U2", 120.0, 60.0, ["a"], 0.9, 1.0),
+    ]
+    statements = []
+    event.listen(engine, "before_cursor_execute", lambda *a: statements.append(a[2]))
+    together = registry.reports.around_many(queries)
+    if engine.dialect.name == "postgresql":
+        assert statements == []  # one statement on the driver's connection, not through these
+    alone = [registry.reports.around(*astuple(q)) for q in queries]
+    assert together == alone
+    assert sorted(together[0].latest) == ["C1", "U1", "a", "b"]
+    assert sorted(together[1].latest) == ["C2", "U2", "b"]
+    assert [o.observer_id for o in together[0].observations["a"]] == ["C1"] * 3
+    assert sorted(together[3].latest) == ["U2", "a"]
+    assert registry.reports.around_many([]) == []
