@@ -13,7 +13,7 @@ on the row it wrote, so the flow stays one statement and one round trip.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -26,12 +26,13 @@ R = TypeVar("R")
 @dataclass(frozen=True)
 class Call:
     """A part as one function call on PostgreSQL: ``sql`` is a set-returning call
-    (``name(%(p_x)s, {k}, ...)``) with its own ``params`` (their names prefixed, so that
-    they do not meet the carrying statement's); ``{k}`` is the key of the row the carrying
-    statement wrote (a tick's k), which it fills in from that row: the call is then made
-    once for the row written, and never when none was (a lateral call on it). ``translate``
-    turns a failure the function raised into the store's own error (None: not one of its
-    own)."""
+    (``name({saved}, %(p_x)s, ...)``) with its own ``params`` (their names prefixed, so
+    that they do not meet the carrying statement's); ``{saved}`` is the keys of the rows
+    the carrying statement wrote (the maneuvers whose tick it saved), which it fills in:
+    the call takes those rows' part only, and the statement makes it once for all of
+    them. A parameter that is a list has one entry per row of the part, so that the calls
+    of many writes join end to end (``joined_calls``); ``translate`` turns a failure the
+    function raised into the store's own error (None: not one of its own)."""
 
     sql: str
     params: dict[str, Any]
@@ -47,3 +48,17 @@ class Part(Generic[R]):
 
     run: Callable[[Connection | None], R]
     call: Call | None = field(default=None)
+
+
+def joined_calls(calls: Sequence[Call]) -> Call:
+    """Calls of one function made as one: their list parameters end to end (the others,
+    such as the time now, the first call's)."""
+    first = calls[0]
+    assert all(call.sql == first.sql for call in calls), "calls of one function only"
+    params = {
+        name: [item for call in calls for item in call.params[name]]
+        if isinstance(value, list)
+        else value
+        for name, value in first.params.items()
+    }
+    return Call(first.sql, params, first.translate)

@@ -1,9 +1,9 @@
 """The PostgreSQL functions of the ledger (``ledger/sql/v1/*.sql``, then ``v2/`` to
-``v6/``, each in name order; a later version replaces some of an earlier one's functions).
+``v7/``, each in name order; a later version replaces some of an earlier one's functions).
 
-Migrations 0008, 0010, 0012, 0013, 0016 and 0018 create them; ``Ledger.setup()`` creates them on a
-PostgreSQL database made without the migrations (``create_ledger(url)``, the tests'
-``create_all``).
+Migrations 0008, 0010, 0012, 0013, 0016, 0018 and 0019 create them; ``Ledger.setup()``
+creates them on a PostgreSQL database made without the migrations (``create_ledger(url)``,
+the tests' ``create_all``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sqlalchemy import Connection, text
 
-FUNCTIONS_VERSION = 6
+FUNCTIONS_VERSION = 7
 SQL_ROOT = Path(__file__).with_name("sql")
 VERSION_FUNCTION = "ledger_functions_version()"
 """Installed from v3 on: the version of the set in the database."""

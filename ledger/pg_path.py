@@ -69,16 +69,22 @@ _TICK = (
     " %(c)b::float8[], %(m)b::float8[], %(mbar)b::float8[], %(p)b::float8[],"
     " %(e)b::float8[], %(now)s)"
 )
-_TICKS_ARGS = (
-    "%(l_maneuver)s, {k}, %(l_cost)s, %(l_periods)b::text[], %(l_vehicles)b::text[],"
-    " %(l_c)b::float8[], %(l_m)b::float8[], %(l_mbar)b::float8[], %(l_p)b::float8[],"
-    " %(l_e)b::float8[], %(l_now)s"
+_TICKS = (
+    "SELECT * FROM ledger_record_ticks(%(l_maneuver)s, %(l_k)s, %(l_cost)s,"
+    " %(l_periods)b::text[], %(l_vehicles)b::text[], %(l_c)b::float8[], %(l_m)b::float8[],"
+    " %(l_mbar)b::float8[], %(l_p)b::float8[], %(l_e)b::float8[], %(l_now)s)"
 )
-TICKS_CALL = f"ledger_record_ticks({_TICKS_ARGS})"
-"""A tick's assessment in every period it is assessed in, as one set-returning call (its
-parameters prefixed ``l_``: a registry statement that carries it has its own; ``{k}``:
-the tick's k, which the statement that saves the tick fills in from the row it saved)."""
-_TICKS = "SELECT * FROM " + TICKS_CALL.format(k="%(l_k)s")
+BATCH_CALL = (
+    "ledger_record_batch({saved}, %(l_maneuvers)b::text[], %(l_ks)b::int[],"
+    " %(l_costs)b::float8[], %(l_periods)b::text[], %(l_vehicles)b::text[],"
+    " %(l_c)b::float8[], %(l_m)b::float8[], %(l_mbar)b::float8[], %(l_p)b::float8[],"
+    " %(l_e)b::float8[], %(l_now)s)"
+)
+"""Ticks' assessments in every period each is assessed in, as one set-returning call (its
+parameters prefixed ``l_``: a registry statement that carries it has its own; each array
+one entry per driver's row, so that the calls of many ticks join end to end,
+``db.unit.joined_calls``; ``{saved}``: the ids of the maneuvers whose tick the carrying
+statement saved, which it fills in: a tick it did not save takes no assessment)."""
 _CLOSE = "SELECT * FROM ledger_close_period(%(period)s, %(now)s, %(max)s)"
 _EXPIRE = "SELECT * FROM ledger_expire_period(%(period)s, %(now)s, %(max)s)"
 _EXPIRE_DUE = "SELECT * FROM ledger_expire_due(%(now)s, %(limit)s, %(max)s)"
@@ -194,8 +200,13 @@ class PostgresPath:
     def ticks_call(
         self, items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
     ) -> Call:
-        """``record_ticks`` as the call a tick's save makes on the row it saved."""
-        return Call(TICKS_CALL, ticks_params(items, k, cost, maneuver, now_us), _translate)
+        """``record_ticks`` as the call the save of a tick makes (``BATCH_CALL``; the
+        calls of an instant's ticks joined: one call for all of them)."""
+        params = ticks_params(items, k, cost, maneuver, now_us)
+        count = len(params["l_vehicles"])
+        del params["l_maneuver"], params["l_k"], params["l_cost"]
+        params |= {"l_maneuvers": [maneuver] * count, "l_ks": [k] * count}
+        return Call(BATCH_CALL, params | {"l_costs": [cost] * count}, _translate)
 
     def record_tick(
         self,
@@ -300,7 +311,7 @@ class Row:
 def ticks_params(
     items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
 ) -> dict[str, Any]:
-    """``TICKS_CALL``'s parameters: one entry per driver, with the period it is in."""
+    """``_TICKS``'s parameters: one entry per driver, with the period it is in."""
     rows = [(period_id, row) for period_id, group in items.items() for row in group]
     return {
         "l_maneuver": maneuver,

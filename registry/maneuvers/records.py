@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import functools
 import json
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
+
+from db.unit import Part
 
 
 @dataclass(frozen=True)
@@ -61,3 +64,20 @@ class ScheduledManeuver:
     next_k: int
     start_s: float
     config: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TickSave:
+    """One maneuver's tick to save (``ManeuverStore.save_ticks``): the tick, the process's
+    new snapshot (``snapshot_json``: its JSON text, when the caller encoded it already),
+    the participants when S(t) changed and the trips of drivers who joined; ``carrying``:
+    the part of another store the tick takes (``db.unit``: the ledger's assessment of it),
+    made from the maneuver as saved, which commits with the tick or not at all."""
+
+    maneuver: ManeuverRecord
+    snapshot: dict[str, Any]
+    tick: StoredTick
+    participants: Sequence[str] | None = None
+    trips: dict[str, str] | None = None
+    snapshot_json: str | None = None
+    carrying: Callable[[ManeuverRecord], Part[Any] | None] | None = None

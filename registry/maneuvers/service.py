@@ -12,18 +12,28 @@ from typing import Any
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
 from db import transactions
-from db.engine import is_sqlite
-from db.errors import AlreadyExists, ConflictingUpdate, Forbidden, NotFound
+from db.errors import (
+    AlreadyExists,
+    ConflictingUpdate,
+    Forbidden,
+    NotFound,
+    StoreError,
+)
 from db.ids import check_id
 from db.unit import Part
-from registry.maneuvers import statement
 from registry.maneuvers.models import (
     ManeuverRow,
     ManeuverTickRow,
     ParticipantRow,
     PeriodCavRow,
 )
-from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
+from registry.maneuvers.records import (
+    ManeuverRecord,
+    ScheduledManeuver,
+    StoredTick,
+    TickSave,
+)
+from registry.maneuvers.saves import TickSaves
 
 MAX_PAGE_SIZE = 1_000
 
@@ -78,6 +88,7 @@ class ManeuverStore:
     def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
         self.engine = engine
         self._clock = clock
+        self._saves = TickSaves(engine, self._now_us)
 
     def _now_us(self) -> int:
         return int(self._clock() * 1_000_000)
@@ -180,143 +191,25 @@ class ManeuverStore:
         snapshot_json: str | None = None,
         carrying: Callable[[ManeuverRecord], Part[Any] | None] | None = None,
     ) -> ManeuverRecord:
-        """Append the tick and store the new snapshot (and the participants, when S(t)
-        changed, and the trips of drivers who joined), if nobody else ticked in between
-        (``ConflictingUpdate`` otherwise: reload and decide again). ``snapshot_json``:
-        the snapshot's JSON text, when the caller encoded it already. ``carrying``: the
-        part of another store the tick takes (``db.unit``: the ledger's assessment of it),
-        made from the maneuver as saved; it commits with the tick or not at all."""
-        text = snapshot_json if snapshot_json is not None else _dumps(snapshot)
-        members = list(maneuver.participants if participants is None else participants)
-        held = maneuver.trips
-        saved = replace(
-            maneuver,
-            participants=members,
-            trips={**held, **trips} if held is not None and trips else held,
-            phase=snapshot["phase"],
-            next_k=int(snapshot["k"]),
-            version=maneuver.version + 1,
-            snapshot=snapshot,
-        )
-        joined = sorted(set(members) - set(maneuver.participants))
-        part = None if carrying is None else carrying(saved)
-        at_once = part is None or part.call is not None
-        if at_once and not joined and not is_sqlite(self.engine):  # one statement
-            return self._save_tick_at_once(maneuver, saved, tick, text, part)
-        return transactions.write(
-            self.engine,
-            lambda conn: self._save_tick_in(conn, maneuver, saved, tick, text, part),
-            refused=ConflictingUpdate,
-        )
+        """``save_ticks`` of one tick (``TickSave`` says what each argument is):
+        ``ConflictingUpdate`` when somebody else ticked in between (reload and decide
+        again); a part the other store refuses raises its error."""
+        save = TickSave(maneuver, snapshot, tick, participants, trips, snapshot_json, carrying)
+        found = self.save_ticks([save])[0]
+        if isinstance(found, StoreError):
+            raise found
+        return found
 
-    def _save_tick_in(
-        self,
-        conn: Connection,
-        maneuver: ManeuverRecord,
-        saved: ManeuverRecord,
-        tick: StoredTick,
-        snapshot: str,
-        part: Part[Any] | None,
-    ) -> ManeuverRecord:
-        """``save_tick`` in the transaction of ``conn``: the maneuver, the rows of who
-        joined S(t), the tick's row, then the part it carries."""
-        now = self._now_us()
-        values: dict[str, Any] = {
-            "phase": saved.phase,
-            "next_k": saved.next_k,
-            "version": saved.version,
-            "snapshot_json": snapshot,
-            "updated_at_us": now,
-        }
-        if saved.participants != maneuver.participants:
-            values["participants_json"] = _dumps(saved.participants)
-        if saved.trips != maneuver.trips:
-            values["trips_json"] = _dumps(saved.trips)
-        done = conn.execute(
-            update(ManeuverRow)
-            .where(ManeuverRow.maneuver_id == maneuver.maneuver_id)
-            .where(ManeuverRow.version == maneuver.version)
-            .values(**values)
-        )
-        if done.rowcount == 0:
-            raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
-        joined = sorted(set(saved.participants) - set(maneuver.participants))
-        if joined:
-            self._join(conn, maneuver.maneuver_id, joined, saved.trips or {})
-        conn.execute(
-            insert(ManeuverTickRow).values(
-                maneuver_id=tick.maneuver_id,
-                k=tick.k,
-                time_s=tick.time_s,
-                phase=tick.phase,
-                lateral_go=tick.lateral_go,
-                record_json=tick.record_json,
-                created_at_us=now,
-            )
-        )
-        if part is not None:
-            part.run(conn)
-        return replace(saved, updated_at_us=now)
-
-    def _save_tick_at_once(
-        self,
-        maneuver: ManeuverRecord,
-        saved: ManeuverRecord,
-        tick: StoredTick,
-        snapshot: str,
-        part: Part[Any] | None,
-    ) -> ManeuverRecord:
-        """``save_tick`` in one statement (PostgreSQL, nobody joined S(t)), carrying the
-        part's call (``registry.maneuvers.statement``)."""
-        now = self._now_us()
-        params = {
-            "id": maneuver.maneuver_id,
-            "version": maneuver.version,
-            "phase": saved.phase,
-            "next_k": saved.next_k,
-            "snapshot": snapshot,
-            "now": now,
-            "participants": (
-                _dumps(saved.participants) if saved.participants != maneuver.participants else None
-            ),
-            "set_trips": saved.trips != maneuver.trips,
-            "trips": None if saved.trips is None else _dumps(saved.trips),
-            "k": tick.k,
-            "time_s": tick.time_s,
-            "tick_phase": tick.phase,
-            "lateral_go": tick.lateral_go,
-            "record": tick.record_json,
-        }
-        if not statement.save_tick(self.engine, params, None if part is None else part.call):
-            raise ConflictingUpdate(f"maneuver {maneuver.maneuver_id!r} moved on meanwhile")
-        return replace(saved, updated_at_us=now)
-
-    @staticmethod
-    def _join(conn: Connection, maneuver_id: str, joined: list[str], trips: dict[str, str]) -> None:
-        """Rows for the vehicles that joined S(t); a vehicle keeps its row once it took
-        part (to list its maneuvers), and one that comes back takes its trip now."""
-        known = set(
-            conn.execute(
-                select(ParticipantRow.vehicle_id).where(ParticipantRow.maneuver_id == maneuver_id)
-            ).scalars()
-        )
-        fresh = [v for v in joined if v not in known]
-        if fresh:
-            conn.execute(
-                insert(ParticipantRow),
-                [
-                    {"vehicle_id": v, "maneuver_id": maneuver_id, "period_id": trips.get(v)}
-                    for v in fresh
-                ],
-            )
-        for v in joined:
-            if v in known and v in trips:
-                conn.execute(
-                    update(ParticipantRow)
-                    .where(ParticipantRow.maneuver_id == maneuver_id)
-                    .where(ParticipantRow.vehicle_id == v)
-                    .values(period_id=trips[v])
-                )
+    def save_ticks(self, saves: Sequence[TickSave]) -> list[ManeuverRecord | StoreError]:
+        """Append each tick and store its new snapshot (and the participants, when S(t)
+        changed, and the trips of drivers who joined) in one write with the parts they
+        carry: on PostgreSQL one statement when nobody joined (the parts one call,
+        ``registry.maneuvers.statement``), else one transaction. Each tick is whole or
+        absent: one whose maneuver somebody else ticked in between is left out alone
+        (its ``ConflictingUpdate`` in its place), and should the write fail on one tick's
+        part (the other store refused it), each tick is saved alone, with its own error.
+        The maneuvers as saved, in the order given."""
+        return self._saves.save(saves)
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
         """End a maneuver early (phase failed, the reason kept), if nobody ticked it in

@@ -1,7 +1,9 @@
-"""A tick's save on PostgreSQL as one statement: the version-checked update of the
-maneuver and its tick's row (``PG_SAVE_TICK``), carrying another store's part of the tick
-as a lateral call on the saved row (``PG_SAVE_TICK_CARRYING``, ``db.unit.Call``: the
-ledger's assessment of it). One statement commits whole or not at all, in one round trip.
+"""The save of an instant's ticks on PostgreSQL as one statement: the version-checked
+update of every maneuver and the row of each tick whose update held (``PG_SAVE_TICKS``),
+carrying another store's part of them as one call for the ticks saved
+(``PG_SAVE_TICKS_CARRYING``, ``db.unit.Call``: the ledger's assessments of them). One
+statement commits whole or not at all, in one round trip, however many ticks it saves; a
+maneuver another writer moved on is left out of it alone.
 """
 
 from __future__ import annotations
@@ -16,43 +18,58 @@ from db.errors import ConflictingUpdate
 from db.unit import Call
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
 
+_INPUT = """input AS (
+    SELECT * FROM unnest(%(ids)s::text[], %(versions)s::int[], %(phases)s::text[],
+                         %(next_ks)s::int[], %(snapshots)s::text[], %(participants)s::text[],
+                         %(set_trips)s::bool[], %(trips)s::text[], %(ks)s::int[],
+                         %(times)s::float8[], %(tick_phases)s::text[], %(lateral)s::bool[],
+                         %(records)s::text[])
+        AS i(id, version, phase, next_k, snapshot, participants, set_trips, trips, k, time_s,
+             tick_phase, lateral_go, record)
+)"""
 _MOVED = f"""moved AS (
-    UPDATE {ManeuverRow.__tablename__}
-    SET phase = %(phase)s, next_k = %(next_k)s, version = %(version)s + 1,
-        snapshot_json = %(snapshot)s, updated_at_us = %(now)s,
-        participants_json = coalesce(%(participants)s, participants_json),
-        trips_json = CASE WHEN %(set_trips)s THEN %(trips)s ELSE trips_json END
-    WHERE maneuver_id = %(id)s AND version = %(version)s
+    UPDATE {ManeuverRow.__tablename__} m
+    SET phase = i.phase, next_k = i.next_k, version = i.version + 1,
+        snapshot_json = i.snapshot, updated_at_us = %(now)s,
+        participants_json = coalesce(i.participants, m.participants_json),
+        trips_json = CASE WHEN i.set_trips THEN i.trips ELSE m.trips_json END
+    FROM input i
+    WHERE m.maneuver_id = i.id AND m.version = i.version
+    RETURNING m.maneuver_id
+)"""
+_SAVED = f"""saved AS (
+    INSERT INTO {ManeuverTickRow.__tablename__}
+        (maneuver_id, k, time_s, phase, lateral_go, record_json, created_at_us)
+    SELECT i.id, i.k, i.time_s, i.tick_phase, i.lateral_go, i.record, %(now)s
+    FROM input i JOIN moved ON moved.maneuver_id = i.id
     RETURNING maneuver_id
 )"""
-_SAVED = f"""INSERT INTO {ManeuverTickRow.__tablename__}
-    (maneuver_id, k, time_s, phase, lateral_go, record_json, created_at_us)
-SELECT maneuver_id, %(k)s, %(time_s)s, %(tick_phase)s, %(lateral_go)s, %(record)s, %(now)s
-FROM moved
-RETURNING k"""
-PG_SAVE_TICK = f"WITH {_MOVED}\n{_SAVED}"
-"""``ManeuverStore.save_tick`` on PostgreSQL in one statement when nobody joined S(t):
-the version-checked update of the maneuver and its tick's row, or neither (no row
-back: another writer moved the version on)."""
-PG_SAVE_TICK_CARRYING = (
-    f"WITH {_MOVED},\nsaved AS (\n{_SAVED}\n)\n"
-    "SELECT saved.k FROM saved LEFT JOIN LATERAL {call} AS carried ON true"
+PG_SAVE_TICKS = f"WITH {_INPUT},\n{_MOVED},\n{_SAVED}\nSELECT maneuver_id FROM saved"
+"""``ManeuverStore.save_ticks`` on PostgreSQL in one statement when nobody joined any
+S(t): each maneuver's version-checked update and its tick's row, both or neither (the
+ids back: the maneuvers saved; one missing was moved on by another writer)."""
+PG_SAVE_TICKS_CARRYING = (
+    f"WITH {_INPUT},\n{_MOVED},\n{_SAVED},\n"
+    "carried AS (SELECT count(*) AS n FROM {call})\n"
+    "SELECT saved.maneuver_id FROM saved, carried"
 )
-"""``PG_SAVE_TICK`` carrying another store's part of the tick (``db.unit.Call``, with
-``{call}`` to fill in: the ledger's assessment of the tick) as a lateral call on the saved
-tick's row: still one statement, so the tick and its assessment commit together or not at
-all, and a save refused by the version makes no call."""
+"""``PG_SAVE_TICKS`` carrying another store's part of the ticks (``db.unit.Call``, with
+``{call}`` to fill in: the ledger's assessments) as one call for the ticks saved: still
+one statement, so each tick and its assessment commit together or not at all, and a tick
+refused by its version takes none."""
+SAVED_IDS = "ARRAY(SELECT maneuver_id FROM saved)"
 
 
-def save_tick(engine: Engine, params: dict[str, Any], call: Call | None) -> bool:
-    """The tick saved (and ``call`` made on its row), or nothing (False: another writer
-    moved the maneuver's version on); a failure of the call is its store's error."""
-    sql = PG_SAVE_TICK
+def save_ticks(engine: Engine, params: dict[str, Any], call: Call | None) -> set[str]:
+    """The ticks saved (and ``call`` made for them): the ids of their maneuvers (one not
+    among them was moved on by another writer); a failure of the call is its store's
+    error."""
+    sql = PG_SAVE_TICKS
     if call is not None:
-        sql = PG_SAVE_TICK_CARRYING.format(call=call.sql.format(k="saved.k"))
+        sql = PG_SAVE_TICKS_CARRYING.format(call=call.sql.format(saved=SAVED_IDS))
         params = {**params, **call.params}
     try:
-        return bool(direct.write(engine, sql, params, refused=ConflictingUpdate))
+        return {row[0] for row in direct.write(engine, sql, params, refused=ConflictingUpdate)}
     except DBAPIError as exc:
         translated = None if call is None else call.translate(exc)
         if translated is None:

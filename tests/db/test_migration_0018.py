@@ -49,7 +49,7 @@ def test_0018_adds_the_one_call_tick_and_back(empty_url: str) -> None:
         assert ledger.verify().clean
         command.downgrade(config, "0017")
         assert installed(engine) in (None, (5, False))
-        command.upgrade(config, "head")
+        command.upgrade(config, "0018")
         assert installed(engine) in (None, (6, True))
     finally:
         engine.dispose()

@@ -7,15 +7,16 @@ import json
 from typing import Any
 
 import pytest
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, event, select
 
+from db import direct
 from db.errors import ConflictingUpdate, NotFound
 from ledger.schemas import AssessmentRow
 from ledger.service import Ledger
 from registry import Registry
-from registry.maneuvers import service as maneuvers_service
+from registry.maneuvers import saves as maneuvers_saves
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
-from registry.maneuvers.records import ManeuverRecord, StoredTick
+from registry.maneuvers.records import ManeuverRecord, StoredTick, TickSave
 from registry.vehicles.service import Station
 
 VEHICLES = ("C", "U", "A", "B")
@@ -73,7 +74,7 @@ def test_a_ticks_save_stores_what_the_transaction_stores(
         registry.vehicles.register(Station(vehicle_id, "CAV"), vehicle_id * 64, 2**62)
     fast = _play(registry, _create(registry, "fast", trips))
     with monkeypatch.context() as patched:  # the statements of several round trips
-        patched.setattr(maneuvers_service, "is_sqlite", lambda _: True)
+        patched.setattr(maneuvers_saves, "is_sqlite", lambda _: True)
         slow = _play(registry, _create(registry, "slow", trips))
     assert _rows(engine, "fast") == _rows(engine, "slow")
     assert fast == registry.maneuvers.get("fast")
@@ -107,7 +108,7 @@ def test_a_ticks_save_carries_its_assessment_whole_or_not_at_all(
     transaction otherwise and on SQLite) the tick and the ledger's part commit together:
     a part the ledger refuses leaves no tick, and a period closed meanwhile takes none."""
     if path == "transaction":
-        monkeypatch.setattr(maneuvers_service, "is_sqlite", lambda _: True)
+        monkeypatch.setattr(maneuvers_saves, "is_sqlite", lambda _: True)
     registry = Registry(engine)
     for vehicle_id in VEHICLES:
         registry.vehicles.register(Station(vehicle_id, "CAV"), vehicle_id * 64, 2**62)
@@ -137,3 +138,72 @@ def test_a_ticks_save_carries_its_assessment_whole_or_not_at_all(
     m = registry.maneuvers.save_tick(m, _snapshot(2), _tick("m1", 1), carrying=assessed(1))
     assert [t.k for t in registry.maneuvers.ticks("m1")] == [0, 1] and assessments() == [0]
     assert ledger.verify().clean
+
+
+@pytest.mark.parametrize("path", ["one statement", "transaction"])
+def test_an_instants_ticks_are_saved_in_one_write_each_whole_or_absent(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch, path: str
+) -> None:
+    """``save_ticks``: the ticks of many maneuvers and their assessments in one write (on
+    PostgreSQL one statement, the assessments one call), each whole or absent: one whose
+    maneuver moved on is left out alone, and one whose assessment the ledger refuses is
+    the only one refused."""
+    if path == "transaction":
+        monkeypatch.setattr(maneuvers_saves, "is_sqlite", lambda _: True)
+    registry = Registry(engine)
+    for vehicle_id in VEHICLES:
+        registry.vehicles.register(Station(vehicle_id, "CAV"), vehicle_id * 64, 2**62)
+    ledger = Ledger(engine)
+    ledger.setup()
+    ledger.create_wallet("B")
+    ledger.top_up("B", 100, transfer_id="t-B")
+    ledger.open_period("p1", {"B": 20})
+
+    def save(m: ManeuverRecord, k: int, driver: str = "B") -> TickSave:
+        row = AssessmentRow(driver, 0.3, 0.2, 0.4, 0.5, 1.0)
+
+        def assessed(saved: ManeuverRecord) -> Any:
+            return ledger.assessing(k, 0.5, {"p1": [row]}, maneuver_id=saved.maneuver_id)
+
+        return TickSave(m, _snapshot(k + 1), _tick(m.maneuver_id, k), carrying=assessed)
+
+    def assessed() -> list[tuple[str, int]]:
+        return sorted((a.maneuver_id, a.k) for a in ledger.period_assessments("p1").items)
+
+    m1, m2, m3 = (_create(registry, m, None) for m in ("m1", "m2", "m3"))
+    moved = registry.maneuvers.save_tick(m2, _snapshot(1), _tick("m2", 0))  # elsewhere
+    writes = _Writes(engine, monkeypatch)
+    found = registry.maneuvers.save_ticks([save(m1, 0), save(m2, 0), save(m3, 0)])
+    assert writes.count == 1  # one statement, or one transaction's commit
+    assert isinstance(found[1], ConflictingUpdate)
+    assert found[0] == registry.maneuvers.get("m1") and found[2] == registry.maneuvers.get("m3")
+    assert registry.maneuvers.get("m2") == moved
+    assert assessed() == [("m1", 0), ("m3", 0)]
+    assert [t.k for t in registry.maneuvers.ticks("m2")] == [0]
+    first, third = found[0], found[2]
+    assert isinstance(first, ManeuverRecord) and isinstance(third, ManeuverRecord)
+    again = registry.maneuvers.save_ticks([save(first, 1, driver="X"), save(third, 1)])
+    assert isinstance(again[0], NotFound)  # the ledger refuses a driver without a toll
+    assert again[1] == registry.maneuvers.get("m3")
+    assert registry.maneuvers.get("m1") == first
+    assert assessed() == [("m1", 0), ("m3", 0), ("m3", 1)]
+    assert ledger.verify().clean
+
+
+class _Writes:
+    """The writes to the database: statements on the driver's connection (``db.direct``)
+    and commits of transactions."""
+
+    def __init__(self, engine: Engine, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.count = 0
+        real = direct.execute
+
+        def execute(engine: Engine, sql: str, params: Any) -> Any:
+            self.count += 1
+            return real(engine, sql, params)
+
+        monkeypatch.setattr(direct, "execute", execute)
+        event.listen(engine, "commit", lambda *_: self._commit())
+
+    def _commit(self) -> None:
+        self.count += 1
