@@ -3,11 +3,13 @@
 
 Every wall maneuver starts on the road's Delta grid, so one wake-up per Delta serves
 them all: the clock wakes at each grid instant plus the report grace, reads which wall
-maneuvers are due (one query), and runs their ticks in worker threads, at most
-``tick_concurrency`` at once. A tick starts on time whatever the vehicles do; one that
-starts late has its lateness measured, one that finishes after its sampling period has
-ended is an overrun, counted and logged, and the next tick of that maneuver follows at
-once: no tick is ever skipped. A tick that fails (the database gone for a moment) is
+maneuvers are due (one query), and ticks those due at one instant t_k as one batch
+(``app.sp.wall.Instant``): read in one read, planned in worker threads (at most
+``tick_concurrency`` at once), saved in one write. A tick starts on time whatever the
+vehicles do; one that starts late has its lateness measured, one that finishes after its
+sampling period has ended is an overrun, counted and logged, and the next tick of that
+maneuver follows at once (the overrun ones of an instant together): no tick is ever
+skipped. A tick that fails (the database gone for a moment) is
 tried again at the next wake-up.
 
 With several replicas on one PostgreSQL, each ticks only the maneuvers it holds a lease
@@ -33,7 +35,7 @@ from app.leases import Claimable, Leases, SoleLeases
 from app.metrics import Metrics
 from app.settings import Settings
 from app.sp import SocialPlanner
-from app.sp.maneuvers import Lost
+from app.sp.wall import Entry, Instant, Lost, Outcome
 from app.supervisor import Loops
 from app.threads import Inflight
 from wire.clock import road_time_s
@@ -121,11 +123,11 @@ class WallClock:
         except Exception:  # noqa: BLE001 - the next wake-up reads again
             log.exception("reading the wall maneuvers failed")
             return
-        for item in due:
-            if item.maneuver_id in self.running:
-                continue  # its previous tick is still running: it follows at once
-            self.running.add(item.maneuver_id)
-            task = asyncio.get_running_loop().create_task(self._tick_chain(item))
+        # one whose previous tick is still running is left to it: it follows at once
+        fresh = [item for item in due if item.maneuver_id not in self.running]
+        for items in instants(fresh):
+            self.running.update(item.maneuver_id for item in items)
+            task = asyncio.get_running_loop().create_task(self._instant_chain(items))
             self._ticks.add(task)
             task.add_done_callback(self._ticks.discard)
 
@@ -194,15 +196,19 @@ class WallClock:
         self.metrics.show_leases(self.leases.held(), self.leases.replicas)
         return [d for d in found if d.maneuver_id in mine]
 
-    async def _tick_chain(self, item: Due | None) -> None:
-        """Tick the maneuver until it is no longer due (an overrun is followed at once)."""
-        maneuver_id = item.maneuver_id if item is not None else ""
+    async def _instant_chain(self, items: list[Due]) -> None:
+        """Tick the instant's maneuvers, then those of them overran, at once, as the next
+        instant, until none is due any more."""
         try:
-            while item is not None:
-                async with self._slots:
-                    item = await self._tick(item)
+            while items:
+                following = await self._instant(items)
+                going_on = {item.maneuver_id for item in following}
+                self.running.difference_update(
+                    item.maneuver_id for item in items if item.maneuver_id not in going_on
+                )
+                items = following
         finally:
-            self.running.discard(maneuver_id)
+            self.running.difference_update(item.maneuver_id for item in items)
 
     async def _on_time(self, item: Due) -> bool:
         """Whether the tick may start: the agreed clock is checked and t_k has passed by
@@ -218,30 +224,54 @@ class WallClock:
             await self.sleep(early_s)
         return False
 
-    async def _tick(self, item: Due) -> Due | None:
-        if not await self._on_time(item):
-            return None  # the next wake-up finds it due (or another replica does)
-        scheduled = item.time_s + self.settings.report_grace_s
-        lateness = self.now_s() - scheduled
-        self.metrics.tick_lateness.observe(max(0.0, lateness))
+    async def _instant(self, items: list[Due]) -> list[Due]:
+        """One instant's ticks (``app.sp.wall.Instant``): read in one read, each planned
+        in a worker thread (at most ``tick_concurrency`` at once), saved in one write;
+        the ticks that follow at once (their tick overran)."""
+        if not await self._on_time(items[0]):
+            return []  # the next wake-up finds them due (or another replica does)
+        lateness = self.now_s() - items[0].time_s - self.settings.report_grace_s
+        for _ in items:
+            self.metrics.tick_lateness.observe(max(0.0, lateness))
         started = time.perf_counter()
         try:
-            record = await self._threads.run(
-                self.sp.maneuvers.tick_on_clock, item.maneuver_id, item.time_s, started
+            ids = [item.maneuver_id for item in items]
+            instant = await self._threads.run(
+                self.sp.maneuvers.instant, items[0].time_s, ids, started
             )
+            await asyncio.gather(*(self._plan(instant, entry) for entry in instant.planning()))
+            outcomes = await self._threads.run(instant.close)
         except Exception as exc:  # noqa: BLE001 - tried again at the next wake-up
+            self.failures += len(items)
+            log.warning("wall ticks at %.3f failed: %s", items[0].time_s, exc)
+            return []
+        following = []
+        for item in items:
+            after = await self._after(item, outcomes[item.maneuver_id], started)
+            if after is not None:
+                following.append(after)
+        return following
+
+    async def _plan(self, instant: Instant, entry: Entry) -> None:
+        async with self._slots:
+            await self._threads.run(instant.plan, entry)
+
+    async def _after(self, item: Due, outcome: Outcome, started: float) -> Due | None:
+        """What one tick of an instant leaves: metrics, an overrun logged, the lease given
+        back at its end; its next tick when that is due already (it follows at once)."""
+        if isinstance(outcome, Exception):
             self.failures += 1
-            log.warning("wall tick %s k=%d failed: %s", item.maneuver_id, item.k, exc)
+            log.warning("wall tick %s k=%d failed: %s", item.maneuver_id, item.k, outcome)
             return None
         self.metrics.tick_duration.labels("wall").observe(time.perf_counter() - started)
         finished = self.now_s()
-        if isinstance(record, Lost):
-            self.metrics.lost_vehicles.inc(len(record.vehicles))
-            self.lost_vehicles += len(record.vehicles)
+        if isinstance(outcome, Lost):
+            self.metrics.lost_vehicles.inc(len(outcome.vehicles))
+            self.lost_vehicles += len(outcome.vehicles)
             await self._threads.run(self.leases.release, item.maneuver_id)
             return None
-        self.metrics.ticks.labels(record.phase.value).inc()
-        for kind, times_ms in record.solve_ms.items():
+        self.metrics.ticks.labels(outcome.phase.value).inc()
+        for kind, times_ms in outcome.solve_ms.items():
             for ms in times_ms:
                 self.metrics.solves.labels(kind).observe(ms / 1000)
         if finished > item.time_s + item.delta_s + self.settings.report_grace_s:
@@ -253,7 +283,7 @@ class WallClock:
                 item.k,
                 1000 * (finished - item.time_s - item.delta_s - self.settings.report_grace_s),
             )
-        if record.phase.ended:
+        if outcome.phase.ended:
             await self._threads.run(self.leases.release, item.maneuver_id)
             return None
         if not await self._threads.run(self.leases.after_tick, item.maneuver_id):
@@ -262,3 +292,12 @@ class WallClock:
         if following + self.settings.report_grace_s <= finished:
             return Due(item.maneuver_id, item.k + 1, following, item.delta_s)
         return None
+
+
+def instants(due: list[Due]) -> list[list[Due]]:
+    """The maneuvers due, by the instant t_k they are due at (earliest first): one batch
+    each."""
+    by_time: dict[float, list[Due]] = {}
+    for item in due:
+        by_time.setdefault(round(item.time_s, 6), []).append(item)
+    return [by_time[t] for t in sorted(by_time)]

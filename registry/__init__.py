@@ -29,10 +29,11 @@ from db.ids import ID_REGEX
 from db.unit import Part
 from registry.config.service import ConfigStore
 from registry.maneuvers.periods import PeriodStore
-from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick
+from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, StoredTick, TickSave
 from registry.maneuvers.service import ManeuverStore
 from registry.observers.records import ObserverStanding, Verdicts
 from registry.observers.service import ObserverStore
+from registry.reports.around import Around, Near
 from registry.reports.records import (
     MAX_BATCH_REPORTS,
     MAX_OBSERVATIONS,
@@ -43,7 +44,7 @@ from registry.reports.records import (
     Outcome,
     StateReport,
 )
-from registry.reports.service import Around, ReportStore
+from registry.reports.service import ReportStore
 from registry.responses.records import DriverModelRecord, EvidenceRecord, Learned
 from registry.responses.service import ResponseStore
 from registry.vehicles.records import STATION_TYPES, VehicleRecord
@@ -92,12 +93,14 @@ __all__ = [
     "REPORT_HISTORY_S",
     "STATION_TYPES",
     "ManeuverRecord",
+    "Near",
     "Part",
     "Registry",
     "StateReport",
     "Station",
     "ScheduledManeuver",
     "StoredTick",
+    "TickSave",
     "VehicleRecord",
     "Verdicts",
 ]

@@ -29,6 +29,7 @@ from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
 from app.sp.reform import Change, infos_of, reform
 from app.sp.trips import Carried, by_period, periods_of
+from app.sp.wall import MAX_TICK_ATTEMPTS, Instant, Lost, Scheduled, WallTicks
 from ledger.errors import (
     AlreadyExists,
     ConflictingUpdate,
@@ -42,31 +43,26 @@ from planner.measurement import tick_index
 from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
 from planner.vehicles import VehicleKind
-from registry import Around, ManeuverRecord, Part, Registry, StateReport, StoredTick
+from registry import Around, ManeuverRecord, Near, Part, Registry, StoredTick, TickSave, Verdicts
 from wire.clock import ClockMode
 
 log = logging.getLogger("app")
 
 MAX_HELD = 100_000
 """Wall maneuvers a process holds as it stored them last, at most."""
-MAX_TICK_ATTEMPTS = 3
-"""How often a tick is decided again after another SP process stored the same maneuver's
-tick first (each attempt replays what that process stored)."""
 
 
 @dataclass(frozen=True)
-class Scheduled:
-    maneuver_id: str
-    next_k: int
-    start_s: float
-    delta_s: float
+class Planned:
+    """A tick decided and not yet saved: the maneuver as read, the process ticked, its
+    record, t_k, how S(t) changed, the observers' verdicts."""
 
-
-@dataclass(frozen=True)
-class Lost:
-    """A wall tick that found participants silent past the bound: the maneuver ended."""
-
-    vehicles: list[str]
+    maneuver: ManeuverRecord
+    process: LaneChangeProcess
+    record: TickRecord
+    time_s: float
+    change: Change
+    verdicts: dict[str, Verdicts]
 
 
 class Listener(Protocol):
@@ -118,9 +114,10 @@ class Maneuvers:
             "lane-change and tick requests",
         )
         self.listeners: list[Listener] = list(runtime.listeners)
+        self.wall = WallTicks(self)
         self.heard, self.listened = runtime.heard, runtime.listened
         self.agreed = runtime.agreed or AgreedClock(clock)
-        self._held: dict[str, ManeuverRecord] = {}
+        self.held: dict[str, ManeuverRecord] = {}
         """Each wall maneuver as this process stored it last: its next tick starts from it
         (a write by anyone else in between changed its version, so the save is refused and
         the tick decided again from a fresh read)."""
@@ -276,7 +273,7 @@ class Maneuvers:
                     "the SP ticks this maneuver on its own clock (wall): read the pushed "
                     "advice, or long-poll it"
                 )
-            done = self._replayed(maneuver, time_s)
+            done = self.replayed(maneuver, time_s)
             if done is not None:
                 return done
             try:
@@ -286,60 +283,24 @@ class Maneuvers:
         raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere: try again")
 
     def tick_on_clock(self, maneuver_id: str, time_s: float, started: float) -> TickRecord | Lost:
-        """The SP's own tick of a wall maneuver at t_k: late reports are predicted (and
-        the tick says so); a participant silent past the bound is lost and the maneuver
-        ends (``Lost``). Idempotent per t_k like a stepped tick."""
-        for attempt in range(MAX_TICK_ATTEMPTS):
-            held = self._held.pop(maneuver_id, None) if attempt == 0 else None
-            if held is not None and not self._next_is_at(held, time_s):
-                held = None  # ticked elsewhere since (this process lost its lease a while)
-            maneuver = held or self.registry.maneuvers.get(maneuver_id)
-            done = self._replayed(maneuver, time_s)
-            if done is not None:
-                return done
-            read = self._read(maneuver, time_s)
-            lost = self._lost(maneuver, time_s, read.latest)
-            try:
-                if lost:
-                    self.end(
-                        maneuver,
-                        f"lost: no report from {', '.join(lost)} "
-                        f"for over {self._lost_after_s(maneuver):g} s",
-                    )
-                    return Lost(lost)
-                return self._advance(maneuver, time_s, started, wait=False, read=read)
-            except ConflictingUpdate:
-                continue
-        raise Conflict(f"maneuver {maneuver_id!r} is being ticked elsewhere")
+        """The SP's own tick of a wall maneuver at t_k: the instant's batch of one
+        (``app.sp.wall``)."""
+        return self.wall.tick(maneuver_id, time_s, started)
 
-    def _next_is_at(self, maneuver: ManeuverRecord, time_s: float) -> bool:
-        """Whether the maneuver's next tick, as this record has it, is the one at t_k."""
-        delta_s = self.parameters.setup(maneuver.config).sampling_period_s
-        start_s = float(maneuver.snapshot["start_s"])
-        return abs(start_s + maneuver.next_k * delta_s - time_s) < delta_s / 2
+    def instant(self, time_s: float, maneuver_ids: Sequence[str], started: float) -> Instant:
+        """The wall ticks due at t_k, read (``app.sp.wall.Instant``: plan each, then close)."""
+        return self.wall.open(time_s, maneuver_ids, started)
 
     def scheduled(self) -> list[Scheduled]:
         """The wall maneuvers under way, with t_0, Delta and the k of their next tick."""
-        return [
-            Scheduled(
-                m.maneuver_id,
-                m.next_k,
-                m.start_s,
-                self.parameters.setup(m.config).sampling_period_s,
-            )
-            for m in self.registry.maneuvers.on_clock()
-        ]
+        return self.wall.scheduled()
 
-    def _lost_after_s(self, maneuver: ManeuverRecord) -> float:
-        delta = self.parameters.setup(maneuver.config).sampling_period_s
-        return self.settings.lost_after_periods * delta
-
-    def _read(self, maneuver: ManeuverRecord, time_s: float) -> Around:
+    def near(self, maneuver: ManeuverRecord, time_s: float) -> Near:
         """What the tick at t_k reads, in one read: the latest reports of the participants
         and of every vehicle in range of C and U, their history and the observations."""
         setup = self.parameters.setup(maneuver.config)
         window = self.measurer.window_s(setup.sampling_period_s)
-        return self.registry.reports.around(
+        return Near(
             maneuver.cav_id,
             maneuver.obstacle_id,
             setup.sensor_rear_m,
@@ -349,21 +310,7 @@ class Maneuvers:
             time_s + window,
         )
 
-    def _lost(
-        self, maneuver: ManeuverRecord, time_s: float, latest: dict[str, StateReport]
-    ) -> list[str]:
-        """The participants not heard from within the bound before t_k (by their stored
-        reports, or by ones this process received and could not store in time), while
-        this process was listening (the bound counts from where it stopped, if earlier)."""
-        oldest = min(time_s, self.listened()) - self._lost_after_s(maneuver)
-
-        def last_s(v: str) -> float:
-            stored = latest[v].generation_time_s if v in latest else -math.inf
-            return max(stored, min(self.heard.get(v, -math.inf), time_s))
-
-        return [v for v in maneuver.participants if last_s(v) < oldest]
-
-    def _replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
+    def replayed(self, maneuver: ManeuverRecord, time_s: float) -> TickRecord | None:
         """The stored tick at ``time_s`` when it exists (assessed with it); None when
         ``time_s`` is the next tick to decide."""
         setup = self.parameters.setup(maneuver.config)
@@ -382,16 +329,26 @@ class Maneuvers:
             raise Conflict(f"the maneuver has ended ({maneuver.phase})")
         return None
 
-    def _advance(
+    def _advance(self, maneuver: ManeuverRecord, time_s: float, started: float) -> TickRecord:
+        """A stepped tick: planned, saved with its assessment, told."""
+        planned = self.plan_tick(maneuver, time_s)
+        saved = self.registry.maneuvers.save_ticks([self.tick_save(planned)])[0]
+        if isinstance(saved, Exception):
+            raise saved
+        return self.after_save(planned, saved, started)
+
+    def plan_tick(
         self,
         maneuver: ManeuverRecord,
         time_s: float,
-        started: float,
         wait: bool = True,
         read: Around | None = None,
-    ) -> TickRecord:
+    ) -> Planned:
+        """Steps 3-5 at t_k decided from the maneuver as read and the tick's reads
+        (``read``; a stepped tick reads them here): S(t) re-formed, the states measured,
+        the process ticked. Nothing is written."""
         setup = self.parameters.setup(maneuver.config)
-        read = read or self._read(maneuver, time_s)
+        read = read or self.registry.reports.around_many([self.near(maneuver, time_s)])[0]
         change = reform(self.registry, self.ledger, maneuver, time_s, setup, read.latest)
         change = self.learning.exempt_joined(maneuver.config, change)
         humans = [v for v in self.humans(maneuver) if v in change.participants] + [
@@ -425,38 +382,38 @@ class Maneuvers:
         )
         if measured.notes or change.notes:
             record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
-        saved = self._save(maneuver, process, record, time_s, change)
+        return Planned(maneuver, process, record, time_s, change, measured.verdicts)
+
+    def after_save(self, planned: Planned, saved: ManeuverRecord, started: float) -> TickRecord:
+        """What follows a tick's save: the maneuver kept as saved (a wall one's next tick
+        starts from it), the observers' verdicts, the listeners told (the push), and at
+        the end the drivers' responses learned."""
+        record = planned.record
         if saved.clock == ClockMode.WALL.value and not record.phase.ended:
-            if len(self._held) >= MAX_HELD:
-                self._held.clear()  # only a shortcut: the next tick reads the maneuver
-            self._held[saved.maneuver_id] = saved
-        self.verdicts.add(measured.verdicts)
+            if len(self.held) >= MAX_HELD:
+                self.held.clear()  # only a shortcut: the next tick reads the maneuver
+            self.held[saved.maneuver_id] = saved
+        self.verdicts.add(planned.verdicts)
         for listener in self.listeners:
             listener.ticked(saved, record, started)
         if record.phase.ended:
             self.learning.learn_safely(saved)
         return record
 
-    def _save(
-        self,
-        maneuver: ManeuverRecord,
-        process: LaneChangeProcess,
-        record: TickRecord,
-        time_s: float,
-        change: Change,
-    ) -> ManeuverRecord:
-        """The tick stored with the process's new snapshot, and assessed with it: one unit
-        of work (the save carries the ledger's part, ``_assessment``)."""
+    def tick_save(self, planned: Planned) -> TickSave:
+        """The tick's save with the process's new snapshot, and its assessment as the part
+        it carries (``_assessment``): one unit of work."""
+        maneuver, record, change = planned.maneuver, planned.record, planned.change
         stored = StoredTick(
             maneuver.maneuver_id,
             record.k,
-            time_s,
+            planned.time_s,
             record.phase.value,
             record.lateral_go,
             json_text(record),
         )
-        state = snapshot(process)
-        return self.registry.maneuvers.save_tick(
+        state = snapshot(planned.process)
+        return TickSave(
             maneuver,
             state,
             stored,

@@ -175,6 +175,17 @@ class ManeuverStore:
 
         return transactions.read(self.engine, read)
 
+    def many(self, maneuver_ids: Sequence[str]) -> dict[str, ManeuverRecord]:
+        """The listed maneuvers that exist, by id, in one read."""
+
+        def read(conn: Connection) -> dict[str, ManeuverRecord]:
+            rows = conn.execute(
+                select(ManeuverRow).where(ManeuverRow.maneuver_id.in_(maneuver_ids))
+            )
+            return {row.maneuver_id: _record(row) for row in rows}
+
+        return transactions.read(self.engine, read) if maneuver_ids else {}
+
     def find(self, maneuver_id: str) -> ManeuverRecord | None:
         try:
             return self.get(maneuver_id)

@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 import pytest
 
 from app.agreed_clock import AgreedClock
-from app.clock import WallClock
+from app.clock import WallClock, instants
 from app.leases import AdvisoryLeases
 from app.metrics import Metrics
 from app.push import Frame, Hub
 from app.settings import Settings
-from app.sp.maneuvers import Lost, Scheduled
+from app.sp.wall import Lost, Scheduled
 from planner.record import CostsRecord, Phase, TickRecord
 from registry import ManeuverRecord
 from tests.app.test_leases import FakeSession, Server
@@ -96,6 +96,9 @@ class Maneuvers:
         walls = self.database.walls.items()
         return [Scheduled(m, w.next_k, w.start_s, DELTA) for m, w in walls if w.ended is None]
 
+    def instant(self, time_s: float, maneuver_ids: list[str], started: float) -> Instant:
+        return Instant(self, time_s, maneuver_ids, started)
+
     def tick_on_clock(self, maneuver_id: str, time_s: float, started: float) -> TickRecord | Lost:
         wall, now = self.database.walls[maneuver_id], self.database.road_s()
         k = round((time_s - wall.start_s) / DELTA)
@@ -112,6 +115,23 @@ class Maneuvers:
             wall.ended = "completed"
         self.notify(self.name, maneuver_id, k, record(k, time_s, phase))
         return record(k, time_s, phase)
+
+
+@dataclass
+class Instant:
+    """The ticks due at one instant, each ticked as ``Maneuvers.tick_on_clock`` has it."""
+
+    maneuvers: Maneuvers
+    time_s: float
+    maneuver_ids: list[str]
+    started: float
+
+    def planning(self) -> list[object]:
+        return []
+
+    def close(self) -> dict[str, TickRecord | Lost]:
+        tick = self.maneuvers.tick_on_clock
+        return {m: tick(m, self.time_s, self.started) for m in self.maneuver_ids}
 
 
 @dataclass
@@ -154,8 +174,8 @@ class Replica:
 
     async def round(self) -> None:
         """One wake-up of its wall clock: what is due, ticked (overruns followed)."""
-        for item in self.wall.due():
-            await self.wall._tick_chain(item)  # noqa: SLF001 - one tick chain, in line
+        for items in instants(self.wall.due()):
+            await self.wall._instant_chain(items)  # noqa: SLF001 - one instant, in line
         self.wake_at = self.database.now + self.wall._until_next_s()  # noqa: SLF001
 
 

@@ -237,33 +237,31 @@ def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
     import threading
     import time
 
-    from app.sp.maneuvers import Lost
+    from app.sp.wall import Lost
 
     with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
         tokens, t0 = _road(client)
         maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
         registry = client.app.state.planner.registry  # type: ignore[attr-defined]
-        tick_on_clock, read, calls = maneuvers.tick_on_clock, threading.Event(), []
+        instant, read = maneuvers.instant, threading.Event()
 
         def after_the_record_is_read(*args: object) -> object:
-            calls.append(args)
-            if len(calls) > 1:  # the request's own tick at t_0 goes on; the clock's wait
-                read.wait(10.0)
-            return tick_on_clock(*args)
+            read.wait(10.0)  # the clock's instants wait (the request's own tick at t_0 goes on)
+            return instant(*args)
 
-        maneuvers.tick_on_clock = after_the_record_is_read
+        maneuvers.instant = after_the_record_is_read
         r = _wall_maneuver(client, tokens)
         assert r.status_code == 201, r.text
         stale = registry.maneuvers.get("m1")
         read.set()
-        del maneuvers.tick_on_clock
+        del maneuvers.instant
         assert stale.next_k == 1
         for _ in range(200):  # the clock ticks on (then loses the silent vehicles)
             if registry.maneuvers.get("m1").next_k >= 3:
                 break
             time.sleep(0.02)
         assert registry.maneuvers.get("m1").next_k >= 3
-        maneuvers._held["m1"] = stale  # as if this process had ticked it last at t_0
+        maneuvers.held["m1"] = stale  # as if this process had ticked it last at t_0
         record = maneuvers.tick_on_clock("m1", t0 + 2 * DELTA, time.perf_counter())
         assert not isinstance(record, Lost) and record.k == 2  # the stored tick, replayed
 
