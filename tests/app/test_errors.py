@@ -76,11 +76,11 @@ def test_a_tick_raced_forever_gives_up_with_a_conflict(
     sp = planner(api)
     attempts: list[int] = []
 
-    def always_behind(*_: object, **__: object) -> None:
+    def always_behind(*_: object, **__: object) -> list[ConflictingUpdate]:
         attempts.append(1)
-        raise ConflictingUpdate("maneuver 'm1' moved on meanwhile")
+        return [ConflictingUpdate("maneuver 'm1' moved on meanwhile")]
 
-    monkeypatch.setattr(sp.registry.maneuvers, "save_tick", always_behind)
+    monkeypatch.setattr(sp.registry.maneuvers, "save_ticks", always_behind)
     r = api.post("/v1/maneuvers/m1/ticks", json={"time_s": 0.0}, headers=auth["C"])
     assert r.status_code == 409 and "try again" in r.json()["detail"]
     assert len(attempts) == 3

@@ -3,7 +3,8 @@ point of it (before every statement it sends, before its commit, after its last
 statement; on PostgreSQL also after every write inside a statement) leaves it whole or
 absent, the SP process started again finds it so, and the flow done again is whole.
 
-The flows: a tick (its save and its assessment), opening a period (the CAV it is bound
+The flows: a tick (its save and its assessment), the ticks of one instant on the wall
+clock (each tick's save and assessment, all in one write), opening a period (the CAV it is bound
 to, and its tolls committed) and closing one (its settlement). After every crash: no tick
 without its assessment and no assessment without its tick, no period half-open or
 half-closed, the ledger's ``verify`` clean and its debits equal to its credits (no token
@@ -12,6 +13,7 @@ created or lost), each period's charges the sum of its assessments.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +34,7 @@ from registry import Registry, StateReport, Station
 from sim.scenario import load_scenario
 from tests.app.conftest import make_settings
 from tests.databases import BACKENDS, FakeClock, fresh_database
+from wire.clock import ITS_EPOCH_UNIX_S
 
 TOLL = 20
 DELTA = 0.1
@@ -158,6 +161,8 @@ class World:
     clock: FakeClock = field(default_factory=FakeClock)
     sp: SocialPlanner = field(init=False)
     periods: list[str] = field(default_factory=list)
+    cavs: dict[str, tuple[str, str]] = field(default_factory=dict)
+    """The CAV each period is opened for and its driver (default: C and B)."""
 
     def __post_init__(self) -> None:
         self.restart()
@@ -178,13 +183,14 @@ class World:
         ]
         self.sp.registry.reports.record(reports)
 
-    def open(self, period_id: str) -> None:
-        self.sp.accounts.open_period(period_id, {"B": TOLL}, cav_id="C")
+    def open(self, period_id: str, cav: str = "C", driver: str = "B") -> None:
+        self.sp.accounts.open_period(period_id, {driver: TOLL}, cav_id=cav)
+        self.cavs[period_id] = (cav, driver)
         if period_id not in self.periods:
             self.periods.append(period_id)
 
     def opened(self) -> list[str]:
-        """The periods the ledger holds, each bound to C (or neither: never one alone)."""
+        """The periods the ledger holds, each bound to its CAV (or neither: never one alone)."""
         found = []
         for period_id in self.periods:
             bound = self.sp.registry.periods.cav(period_id)
@@ -193,7 +199,8 @@ class World:
             except NotFound:
                 assert bound is None, f"{period_id} bound to a CAV but not opened"
                 continue
-            assert bound == "C", f"{period_id} opened but bound to {bound!r}"
+            cav, _ = self.cavs.get(period_id, ("C", "B"))
+            assert bound == cav, f"{period_id} opened but bound to {bound!r}"
             found.append(period_id)
         return found
 
@@ -206,18 +213,20 @@ class World:
         totals = ledger.totals()
         assert totals["debits_posted_tokens"] == totals["credits_posted_tokens"], totals
         assert totals["debits_pending_tokens"] == totals["credits_pending_tokens"], totals
-        committed = 0
+        committed = {driver: 0 for _, driver in [("C", "B"), *self.cavs.values()]}
         for period_id in self.opened():
+            _, driver = self.cavs.get(period_id, ("C", "B"))
             period = ledger.get_period(period_id)
             rows = ledger.period_assessments(period_id, limit=1000).items
             charged = {t.vehicle_id: t.charged_tokens for t in period.tolls}
-            assert charged["B"] == sum(a.charge_tokens for a in rows), period_id
+            assert charged[driver] == sum(a.charge_tokens for a in rows), period_id
             if period.is_open:
-                committed += TOLL
+                committed[driver] += TOLL
             else:  # settled whole: the charge posted, the rest given back
                 settled = ledger.settlement(period_id)
-                assert settled.charged_tokens["B"] + settled.refunded_tokens["B"] == TOLL
-        assert ledger.get_wallet("B").debits_pending_tokens == committed
+                assert settled.charged_tokens[driver] + settled.refunded_tokens[driver] == TOLL
+        for driver, tokens in committed.items():
+            assert ledger.get_wallet(driver).debits_pending_tokens == tokens
         assert ledger.verify().clean
 
 
@@ -282,6 +291,70 @@ def test_a_tick_is_stored_and_assessed_together_or_not_at_all(
     points = crashes.every_point(lambda: tick, check)
     assert points >= 10
     assert world.sp.registry.maneuvers.get("m1").next_k == asked["k"] > points
+
+
+def test_an_instants_ticks_are_each_stored_and_assessed_together_or_not_at_all(
+    world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The wall ticks of one instant (``app.sp.wall.Instant``: one read, one save with
+    one ledger call) cut at every point: each tick with its assessment or neither, and
+    the instant done again in a process started again ticks them all."""
+    credentials = world.sp.credentials
+    credentials.register(Station("C2", "CAV", desired_speed_mps=30.0), 3600.0)
+    credentials.register(Station("U2", "obstacle"), 3600.0)
+    credentials.register(Station("B2", "HDV", desired_speed_mps=28.0), 3600.0)
+    world.sp.accounts.top_up("B2", 10_000, transfer_id="t-B2")
+    start_s = 700_000_000.0  # t_0 on the road's clock
+
+    def roads(k: int) -> float:
+        """The clock at t_k, both roads (5 km apart) reporting at it."""
+        t = start_s + DELTA * k
+        world.clock.now = ITS_EPOCH_UNIX_S + t
+        reports = []
+        for x, (b, c, u) in ((0.0, ("B", "C", "U")), (5000.0, ("B2", "C2", "U2"))):
+            reports += [
+                StateReport(b, t, x - 50.0 + 28.0 * DELTA * k, 4.0, 0.0, 28.0),
+                StateReport(c, t, x + 25.0 * DELTA * k, 0.0, 0.0, 25.0),
+                StateReport(u, t, x + 40.0 + 25.0 * DELTA * k, 0.0, 0.0, 25.0),
+            ]
+        world.sp.registry.reports.record(reports)
+        return t
+
+    world.open("p1")
+    world.open("p2", cav="C2", driver="B2")
+    roads(0)
+    world.sp.maneuvers.request("C", "m1", "U", "p1", clock="wall")
+    world.sp.maneuvers.request("C2", "m2", "U2", "p2", clock="wall")
+    crashes = Crashes(world.engine, monkeypatch)
+    asked = {"k": 1}
+
+    def instant() -> None:
+        """The wall clock's instant t_k for both (again, after a crash: the same t_k)."""
+        t = roads(asked["k"])
+        phases = {m: world.sp.registry.maneuvers.get(m).phase for m in ("m1", "m2")}
+        under_way = [m for m, phase in phases.items() if phase not in ("completed", "failed")]
+        ticks = world.sp.maneuvers.instant(t, under_way, time.perf_counter())
+        for entry in ticks.planning():
+            ticks.plan(entry)
+        for outcome in ticks.close().values():
+            if isinstance(outcome, BaseException):
+                raise outcome
+        asked["k"] += 1
+
+    def check() -> None:
+        world.check()
+        for maneuver_id, period_id, driver in (("m1", "p1", "B"), ("m2", "p2", "B2")):
+            ticks = world.sp.registry.maneuvers.ticks(maneuver_id, limit=1000)
+            next_k = world.sp.registry.maneuvers.get(maneuver_id).next_k
+            assert [t.k for t in ticks] == list(range(next_k))
+            assessed = [(t.k, t.record["assessment"]) for t in ticks]
+            measured = [k for k, a in assessed if a and driver in a["agents"]]
+            rows = world.sp.ledger.period_assessments(period_id, limit=1000).items
+            assert [(a.maneuver_id, a.k) for a in rows] == [(maneuver_id, k) for k in measured]
+
+    points = crashes.every_point(lambda: instant, check)
+    assert points >= 6
+    assert [world.sp.registry.maneuvers.get(m).next_k >= 6 for m in ("m1", "m2")] == [True] * 2
 
 
 def test_a_period_closes_whole_or_not_at_all(world: World, monkeypatch: pytest.MonkeyPatch) -> None:
