@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from app.errors import Conflict
-from db.errors import ConflictingUpdate, NotFound
+from ledger.errors import ConflictingUpdate, NotFound
 from planner.record import TickRecord
 from registry import Around, ManeuverRecord, StateReport
 
