@@ -3,7 +3,9 @@ update of every maneuver and the row of each tick whose update held (``PG_SAVE_T
 carrying another store's part of them as one call for the ticks saved
 (``PG_SAVE_TICKS_CARRYING``, ``db.unit.Call``: the ledger's assessments of them). One
 statement commits whole or not at all, in one round trip, however many ticks it saves; a
-maneuver another writer moved on is left out of it alone.
+maneuver another writer moved on is left out of it alone. The columns go as arrays in the
+binary format (``%(name)b``): in the text format every quote of a snapshot's JSON is
+escaped in Python, which cost a tick more than the rest of its save.
 """
 
 from __future__ import annotations
@@ -19,11 +21,11 @@ from db.unit import Call
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
 
 _INPUT = """input AS (
-    SELECT * FROM unnest(%(ids)s::text[], %(versions)s::int[], %(phases)s::text[],
-                         %(next_ks)s::int[], %(snapshots)s::text[], %(participants)s::text[],
-                         %(set_trips)s::bool[], %(trips)s::text[], %(ks)s::int[],
-                         %(times)s::float8[], %(tick_phases)s::text[], %(lateral)s::bool[],
-                         %(records)s::text[])
+    SELECT * FROM unnest(%(ids)b::text[], %(versions)b::int[], %(phases)b::text[],
+                         %(next_ks)b::int[], %(snapshots)b::text[], %(participants)b::text[],
+                         %(set_trips)b::bool[], %(trips)b::text[], %(ks)b::int[],
+                         %(times)b::float8[], %(tick_phases)b::text[], %(lateral)b::bool[],
+                         %(records)b::text[])
         AS i(id, version, phase, next_k, snapshot, participants, set_trips, trips, k, time_s,
              tick_phase, lateral_go, record)
 )"""

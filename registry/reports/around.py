@@ -49,12 +49,12 @@ class Around:
 
 PG_AROUND = f"""
 WITH q AS (
-    SELECT * FROM unnest(%(cavs)s::text[], %(obstacles)s::text[], %(rears)s::float8[],
-                         %(fronts)s::float8[], %(starts)s::float8[], %(ends)s::float8[])
+    SELECT * FROM unnest(%(cavs)b::text[], %(obstacles)b::text[], %(rears)b::float8[],
+                         %(fronts)b::float8[], %(starts)b::float8[], %(ends)b::float8[])
         WITH ORDINALITY AS q(cav, obstacle, rear, front, start_s, end_s, n)
 ),
 listed AS (
-    SELECT * FROM unnest(%(listed_n)s::int8[], %(listed)s::text[]) AS l(n, vehicle_id)
+    SELECT * FROM unnest(%(listed_n)b::int8[], %(listed)b::text[]) AS l(n, vehicle_id)
 ),
 near AS (
     SELECT q.n, q.start_s, q.end_s, r.vehicle_id, r.generation_time_s, r.x_m, r.y_m,
