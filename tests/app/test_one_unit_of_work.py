@@ -322,39 +322,57 @@ def test_an_instants_ticks_are_each_stored_and_assessed_together_or_not_at_all(
 
     world.open("p1")
     world.open("p2", cav="C2", driver="B2")
-    roads(0)
-    world.sp.maneuvers.request("C", "m1", "U", "p1", clock="wall")
-    world.sp.maneuvers.request("C2", "m2", "U2", "p2", clock="wall")
-    crashes = Crashes(world.engine, monkeypatch)
-    asked = {"k": 1}
+    asked = {"k": 0, "pairs": 0}
+    made: list[tuple[str, str, str]] = []  # (maneuver, period, driver)
 
-    def instant() -> None:
-        """The wall clock's instant t_k for both (again, after a crash: the same t_k)."""
-        t = roads(asked["k"])
-        phases = {m: world.sp.registry.maneuvers.get(m).phase for m in ("m1", "m2")}
-        under_way = [m for m, phase in phases.items() if phase not in ("completed", "failed")]
-        ticks = world.sp.maneuvers.instant(t, under_way, time.perf_counter())
-        for entry in ticks.planning():
-            ticks.plan(entry)
-        for outcome in ticks.close().values():
-            if isinstance(outcome, BaseException):
-                raise outcome
+    def start_pair() -> None:
+        """Two new wall maneuvers at t_k (each request ticks its t_0)."""
+        asked["pairs"] += 1
+        roads(asked["k"])
+        for cav, obstacle, period, driver in (("C", "U", "p1", "B"), ("C2", "U2", "p2", "B2")):
+            maneuver_id = f"{cav}-{asked['pairs']}"
+            world.sp.maneuvers.request(cav, maneuver_id, obstacle, period, clock="wall")
+            made.append((maneuver_id, period, driver))
         asked["k"] += 1
+
+    def attempt() -> Callable[[], object]:
+        """The wall clock's next instant for the pair under way (a new pair when the last
+        has ended: C merged), the vehicles' reports for it sent first (not cut)."""
+        pair = [m for m, _, _ in made[-2:]]
+        ended = ("completed", "failed")
+        if not made or all(world.sp.registry.maneuvers.get(m).phase in ended for m in pair):
+            start_pair()
+            pair = [m for m, _, _ in made[-2:]]
+        t = roads(asked["k"])
+
+        def instant() -> None:
+            """The instant t_k for the pair (again, after a crash: the same t_k)."""
+            ticks = world.sp.maneuvers.instant(t, pair, time.perf_counter())
+            for entry in ticks.planning():
+                ticks.plan(entry)
+            for outcome in ticks.close().values():
+                if isinstance(outcome, BaseException):
+                    raise outcome
+            if asked["k"] == round((t - start_s) / DELTA):
+                asked["k"] += 1
+
+        return instant
 
     def check() -> None:
         world.check()
-        for maneuver_id, period_id, driver in (("m1", "p1", "B"), ("m2", "p2", "B2")):
+        for maneuver_id, period_id, driver in made:
             ticks = world.sp.registry.maneuvers.ticks(maneuver_id, limit=1000)
             next_k = world.sp.registry.maneuvers.get(maneuver_id).next_k
             assert [t.k for t in ticks] == list(range(next_k))
             assessed = [(t.k, t.record["assessment"]) for t in ticks]
             measured = [k for k, a in assessed if a and driver in a["agents"]]
             rows = world.sp.ledger.period_assessments(period_id, limit=1000).items
-            assert [(a.maneuver_id, a.k) for a in rows] == [(maneuver_id, k) for k in measured]
+            found = [a.k for a in rows if a.maneuver_id == maneuver_id]
+            assert found == measured, maneuver_id
 
-    points = crashes.every_point(lambda: instant, check)
-    assert points >= 6
-    assert [world.sp.registry.maneuvers.get(m).next_k >= 6 for m in ("m1", "m2")] == [True] * 2
+    crashes = Crashes(world.engine, monkeypatch)
+    points = crashes.every_point(attempt, check)
+    assert points >= 12  # about 14 on PostgreSQL, 20 on SQLite
 
 
 def test_a_period_closes_whole_or_not_at_all(world: World, monkeypatch: pytest.MonkeyPatch) -> None:
