@@ -358,8 +358,9 @@ class Ledger(LedgerReads):
         maneuver_id: str = "",
     ) -> Part[dict[str, TickResult | None]]:
         """``record_ticks`` as the part a tick's save carries (``db.unit``): the tick and
-        its assessment commit together; on PostgreSQL also as the one function call the
-        save's statement makes on the row it saved."""
+        its assessment commit together; on PostgreSQL also as the function call the save's
+        statement makes for the ticks it saved (an instant's ticks' calls joined as one:
+        ``ledger_record_batch``)."""
         check_maneuver_id(maneuver_id)
         check_int(k, "k", 0, MAX_TICK)
         cost = check_float(global_cost, "global_cost")
