@@ -5,8 +5,9 @@ another process moved on is decided again alone, and the others' ticks stand."""
 
 from __future__ import annotations
 
+import asyncio
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,8 +15,10 @@ from typing import Any
 import pytest
 from sqlalchemy import Engine, event
 
+from app.clock import WallClock, instants
+from app.metrics import Metrics
 from app.sp import SocialPlanner
-from app.sp.wall import Lost
+from app.sp.wall import Instant, Lost
 from db import direct
 from db.engine import make_engine
 from db.schema import upgrade_to_head
@@ -210,3 +213,33 @@ def test_an_instant_ends_its_lost_maneuver_and_ticks_the_others(
     assert outcomes["m3"] == Lost(["C3", "U3", "B3"])
     assert world.sp.registry.maneuvers.get("m3").phase == "failed"
     assert [a[1] for a in world.assessed("2")] == [0, 1, 2, 3, 4]
+
+
+def test_the_wall_clock_ticks_the_maneuvers_due_at_one_instant_together(
+    worlds: tuple[World, World], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The SP's clock (on the world's clock, its loop stepped by hand): at a wake-up the
+    maneuvers due at t_k are one instant (one read, one save), and every one is ticked."""
+    world = worlds[0]
+    settings = world.sp.settings
+    clock = WallClock(world.sp, settings, Metrics(), clock=world.clock)
+    opened, seen = world.sp.maneuvers.instant, []
+
+    def instant(time_s: float, ids: Sequence[str], started: float) -> Instant:
+        seen.append(sorted(ids))
+        return opened(time_s, ids, started)
+
+    monkeypatch.setattr(world.sp.maneuvers, "instant", instant)
+    for k in (1, 2):
+        world.at(k)
+        world.clock.now += settings.report_grace_s  # the wake-up: t_k plus the grace
+
+        async def wake_up() -> None:
+            for items in instants(clock.due()):
+                await clock._instant_chain(items)  # noqa: SLF001 - one instant, in line
+
+        asyncio.run(wake_up())
+        assert seen[-1] == ["m1", "m2", "m3"]
+        for road in ROADS:
+            assert world.sp.registry.maneuvers.get(f"m{road}").next_k == k + 1
+    assert len(seen) == 2 and clock.failures == clock.overruns == 0
