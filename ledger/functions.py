@@ -4,7 +4,7 @@
 ``Ledger.setup()`` installs them on a PostgreSQL database made without the migrations
 (``create_ledger(url)``, the tests' ``create_all``). The migrations keep the history: each
 released version is a folder of ``migrations/ledger_sql/`` that its revision runs (0008,
-0010, 0012, 0013, 0016, 0018 for v1 to v6). A change to a function is a new folder there,
+0010, 0012, 0013, 0016, 0018, 0019 for v1 to v7). A change to a function is a new folder there,
 a revision, and its definition here edited to match; ``tests/ledger/test_ledger_sql.py``
 checks that a database migrated through the history and one given the live set hold the
 same functions, definition for definition.
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from sqlalchemy import Connection, text
 
-FUNCTIONS_VERSION = 6
+FUNCTIONS_VERSION = 7
 SQL_ROOT = Path(__file__).with_name("sql")
 LIVE_FILES = ("journal.sql", "transfers.sql", "periods.sql")
 VERSION_FUNCTION = "ledger_functions_version()"

@@ -19,10 +19,17 @@ def test_a_batch_of_notifications_arrives_whole_and_in_order() -> None:
     async def play() -> None:
         up, all_in = asyncio.Event(), asyncio.Event()
 
+        def done() -> None:
+            if len(received) == 40 and sum(sent) == 40:  # every one sent and received
+                all_in.set()
+
         def receive(note: str) -> None:
             received.append(note)
-            if len(received) == 40:
-                all_in.set()
+            done()
+
+        def published(count: int) -> None:
+            sent.append(count)
+            done()
 
         listener = asyncio.create_task(
             listen_forever(POSTGRES_URL, channel, receive, lambda on: up.set() if on else None)
@@ -32,7 +39,7 @@ def test_a_batch_of_notifications_arrives_whole_and_in_order() -> None:
         for batch in batches:
             queue.put_nowait(batch)
         publisher = asyncio.create_task(
-            publish_forever(POSTGRES_URL, channel, queue.get, sent.append)
+            publish_forever(POSTGRES_URL, channel, queue.get, published)
         )
         await asyncio.wait_for(all_in.wait(), 10)
         for task in (publisher, listener):
