@@ -110,6 +110,12 @@ class WallClock:
         await self._threads.drain()  # ticks under way finish with their connections
         await self._threads.run(self.leases.close)
 
+    @property
+    def threads(self) -> Inflight:
+        """The thread work of its reads and instants under way (what a test that moves a
+        virtual clock, ``app.timing``, waits for before it moves it further)."""
+        return self._threads
+
     async def _run(self) -> None:
         while True:
             await self.sleep(self._until_next_s())

@@ -31,6 +31,10 @@ class Inflight:
         future.add_done_callback(self._running.discard)
         return await asyncio.shield(future)
 
+    def busy(self) -> bool:
+        """Whether thread work is under way."""
+        return bool(self._running)
+
     async def drain(self, timeout_s: float = STOP_WAIT_S) -> None:
         """Wait for the thread work under way (its errors were its callers')."""
         if self._running:

@@ -7,6 +7,8 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import math
+from collections.abc import Awaitable, Callable
 
 from app.timing import Timing
 
@@ -23,6 +25,9 @@ class VirtualTime:
         self._durations: dict[int, float] = {}
         """How long each sleeper asked to sleep, by its order."""
         self._watchers: list[tuple[float, asyncio.Future[None]]] = []
+        self.after_wake: list[Callable[[], Awaitable[None]]] = []
+        """What each wake-up waits for before the clock moves on (the work the woken
+        tasks handed to threads, say: the wall clock's thread work)."""
 
     def __call__(self) -> float:
         return self.now
@@ -36,7 +41,10 @@ class VirtualTime:
             return
         woken: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         order = next(self._order)
-        heapq.heappush(self._sleepers, (self.now + seconds, order, woken))
+        # at least one step of the clock's float: a sleep shorter than half of it (a
+        # deadline computed on another clock's rounding) would wake at the same instant
+        deadline = max(self.now + seconds, math.nextafter(self.now, math.inf))
+        heapq.heappush(self._sleepers, (deadline, order, woken))
         self._durations[order] = seconds
         for watched, told in self._watchers:
             if watched == seconds and not told.done():
@@ -73,9 +81,15 @@ class VirtualTime:
                 _, _, woken = heapq.heappop(self._sleepers)
                 if not woken.done():
                     woken.set_result(None)
-            await settle()
+            await self._settled()
         self.now = max(self.now, until)
+        await self._settled()
+
+    async def _settled(self) -> None:
         await settle()
+        for wait in self.after_wake:
+            await wait()
+            await settle()
 
 
 async def settle() -> None:

@@ -5,13 +5,17 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
 from fastapi.testclient import TestClient
 
+from app.clock import WallClock
 from app.main import create_app
 from tests.app.conftest import OPERATOR, make_settings, register, report
+from tests.virtual_time import VirtualTime, settle
 from wire.clock import road_time_s
 
 DELTA = 0.1
@@ -26,12 +30,14 @@ def _vehicles(client: TestClient) -> dict[str, dict[str, str]]:
 
 
 def _road(
-    client: TestClient, tokens: dict[str, dict[str, str]] | None = None
+    client: TestClient,
+    tokens: dict[str, dict[str, str]] | None = None,
+    clock: VirtualTime | None = None,
 ) -> tuple[dict[str, dict[str, str]], float]:
     """C behind U in the slow lane, h1 in the fast lane, all reporting now on the road's
-    clock (on the Delta grid)."""
+    clock (on the Delta grid; ``clock``'s now when the service runs on it)."""
     tokens = tokens or _vehicles(client)
-    t0 = math.floor(road_time_s() / DELTA) * DELTA
+    t0 = math.floor(road_time_s(None if clock is None else clock.now) / DELTA) * DELTA
     for vid, state in (
         ("C", report(t0, 30.0, 0.0, 23.0)),
         ("U", report(t0, 80.0, 0.0, 22.0)),
@@ -49,6 +55,32 @@ def _wall_maneuver(client: TestClient, tokens: dict[str, dict[str, str]]) -> htt
         json={"maneuver_id": "m1", "obstacle_id": "U", "clock": "wall"},
         headers=tokens["C"],
     )
+
+
+def _on_virtual_time(client: TestClient, clock: VirtualTime) -> Callable[[float], None]:
+    """The service's time moved by the test: ``advance(s)`` moves it ``s`` on, each
+    wake-up's reads and instants done before it moves further."""
+    wall: WallClock = client.app.state.wall_clock  # type: ignore[attr-defined]
+
+    async def quiet() -> None:  # the woken ticks' thread work done, hop after hop
+        while True:
+            await settle()
+            if not wall.threads.busy():
+                return
+            await wall.threads.drain()
+
+    clock.after_wake.append(quiet)
+
+    def advance(seconds: float) -> None:
+        client.portal.call(clock.advance, seconds)  # type: ignore[union-attr]
+
+    return advance
+
+
+def _virtual_service(tmp_path: Path) -> tuple[TestClient, VirtualTime]:
+    clock = VirtualTime(math.floor(time.time()))
+    settings = make_settings(tmp_path / "sp.sqlite3", report_batch_wait_s=0.0)
+    return TestClient(create_app(settings, clock=clock.timing())), clock
 
 
 def _ended(client: TestClient) -> dict[str, object]:
@@ -162,13 +194,12 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
     """The service's own lag is not a vehicle's silence: reports refused with 503 (the
     writer overloaded) still say the vehicles are there, so the ticks go on predicted;
     once the reports stop, the vehicles are lost."""
-    import time
-
     from app.errors import Overloaded
 
-    settings = make_settings(tmp_path / "sp.sqlite3")
-    with TestClient(create_app(settings)) as client:
-        tokens, t0 = _road(client)
+    service, clock = _virtual_service(tmp_path)
+    with service as client:
+        advance = _on_virtual_time(client, clock)
+        tokens, t0 = _road(client, clock=clock)
         r = _wall_maneuver(client, tokens)
         assert r.status_code == 201, r.text
         writer = client.app.state.report_writer  # type: ignore[attr-defined]
@@ -178,11 +209,9 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
 
         writer.admit = overloaded
         start = {"C": (30.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0), "h1": (20.0, 4.0, 26.0)}
-        refused = 0
         for k in range(1, 9):  # 8 Delta of refused reports: more than the 3 Delta bound
             t = t0 + k * DELTA
-            while road_time_s() < t:
-                time.sleep(0.01)
+            advance(t - road_time_s(clock.now))
             for vid, (x, y, v) in start.items():
                 sent = client.post(
                     f"/v1/vehicles/{vid}/reports",
@@ -190,17 +219,17 @@ def test_a_vehicle_whose_reports_are_refused_for_overload_is_predicted_not_lost(
                     headers=tokens[vid],
                 )
                 assert sent.status_code == 503, sent.text
-                refused += 1
+        advance(DELTA / 2)  # the tick of the last refused reports
         maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
         assert maneuver["phase"] != "failed", maneuver["ended_reason"]
         ticks = client.get("/v1/maneuvers/m1/ticks?limit=50", headers=OPERATOR).json()["items"]
-        assert len(ticks) >= 3  # it went on ticking through the refusals
-        assert all(any("predicted" in n for n in t["record"]["notes"]) for t in ticks[2:])
-        # silence now: lost within a few Delta
-        polled = client.get("/v1/vehicles/h1/advice/m1?after_k=99&wait_s=0", headers=tokens["h1"])
-        assert polled.status_code in (200, 204)
-        assert _ended(client)["ended_reason"].startswith("lost: no report from C, U, h1")
-        assert refused == 24
+        assert [t["k"] for t in ticks] == list(range(9))  # one tick a Delta, none skipped
+        assert all(any("predicted" in n for n in t["record"]["notes"]) for t in ticks[1:])
+        advance(3 * DELTA)  # silence now: at the 3 Delta bound, still there
+        assert client.get("/v1/maneuvers/m1", headers=OPERATOR).json()["phase"] != "failed"
+        advance(DELTA)  # past it: lost
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
 
 
 def test_a_silence_while_the_service_was_not_listening_is_not_a_lost_vehicle(
@@ -209,24 +238,24 @@ def test_a_silence_while_the_service_was_not_listening_is_not_a_lost_vehicle(
     """A stall of the service's own event loop (its streams unread) is not the vehicles'
     silence: the 3 Delta bound counts from where it stopped listening; once it listens
     again, the silent vehicles are lost."""
-    import time
-
-    settings = make_settings(tmp_path / "sp.sqlite3")
-    with TestClient(create_app(settings)) as client:
-        tokens, t0 = _road(client)
+    service, clock = _virtual_service(tmp_path)
+    with service as client:
+        advance = _on_virtual_time(client, clock)
+        tokens, t0 = _road(client, clock=clock)
         r = _wall_maneuver(client, tokens)
         assert r.status_code == 201, r.text
         maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
         listening = maneuvers.listened
         maneuvers.listened = lambda: t0 + DELTA / 2  # it stopped reading just after t_0
-        while road_time_s() < t0 + 8 * DELTA:  # 8 Delta of silence: past the bound
-            time.sleep(0.02)
+        advance(8 * DELTA + DELTA / 2)  # 8 Delta of silence: past the bound
         maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
         assert maneuver["phase"] != "failed", maneuver["ended_reason"]
         ticks = client.get("/v1/maneuvers/m1/ticks?limit=50", headers=OPERATOR).json()["items"]
-        assert len(ticks) >= 5  # ticked on, predicted
+        assert [t["k"] for t in ticks] == list(range(9))  # ticked on, predicted
         maneuvers.listened = listening  # listening again: the vehicles are silent
-        assert _ended(client)["ended_reason"].startswith("lost: no report from C, U, h1")
+        advance(1.2 * DELTA)  # the next tick (t_9, a grace after it)
+        maneuver = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
+        assert maneuver["ended_reason"].startswith("lost: no report from C, U, h1")
 
 
 def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
