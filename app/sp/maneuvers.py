@@ -41,6 +41,7 @@ from planner.maneuver import LaneChangeProcess
 from planner.measurement import tick_index
 from planner.record import Phase, TickRecord
 from planner.snapshot import restore, snapshot, vehicles_of
+from planner.traffic_params import PlannerMode
 from planner.vehicles import VehicleKind
 from registry import Around, ManeuverRecord, Part, Registry, StateReport, StoredTick
 from wire.clock import ClockMode
@@ -156,6 +157,8 @@ class Maneuvers:
         trips, unmeasured = self.admission.where_assessed(
             maneuver_id, cav_id, participants, period, driver_trips
         )
+        if cav_id in unmeasured:  # a human C is measured and tolled like any driver
+            raise Conflict(f"{cav_id!r} has no toll where this maneuver assesses it")
         exempt = self.learning.exempt(config, participants)  # stubborn, tolls waived
         unmeasured = set(unmeasured) | exempt
         trips = None if trips is None else {v: p for v, p in trips.items() if v not in exempt}
@@ -192,12 +195,18 @@ class Maneuvers:
         return created
 
     def _check_request(self, cav_id: str, maneuver_id: str, obstacle_id: str) -> None:
-        """That a CAV asks, within its rate and its number of maneuvers under way, behind
-        a slow vehicle, for a maneuver id not taken."""
+        """That C asks for itself (a CAV; in the traffic mode a human driver too, through
+        its own app), within its rate and its number of maneuvers under way, behind a slow
+        vehicle, for a maneuver id not taken."""
         self.requests.check(cav_id)
         cav = self.registry.vehicles.get(cav_id)
-        if cav.station_type != "CAV":
-            raise Forbidden("only a CAV can request a cooperative lane change")
+        if cav.station_type == "HDV":
+            self._check_human_c(cav_id, maneuver_id)
+        elif cav.station_type != "CAV":
+            raise Forbidden(
+                f"a station of type {cav.station_type} cannot request a cooperative lane "
+                "change (a CAV may, and in the traffic mode a human driver for itself)"
+            )
         active = self.registry.maneuvers.active_count(cav_id)
         if active >= self.settings.max_active_maneuvers_per_cav:
             raise Conflict(
@@ -209,6 +218,19 @@ class Maneuvers:
             raise Conflict(f"{obstacle_id!r} is not a slow vehicle (station type obstacle)")
         if self.registry.maneuvers.find(maneuver_id) is not None:
             raise AlreadyExists(f"maneuver {maneuver_id!r} exists already")
+
+    def _check_human_c(self, driver_id: str, maneuver_id: str) -> None:
+        """A human driver is C only in the traffic mode (the paper's C is a CAV), and only
+        while no other maneuver measures it (it is measured in one at a time)."""
+        _, config = self.parameters.current()
+        if self.parameters.setup(config).params.planner.mode is not PlannerMode.TRAFFIC:
+            raise Forbidden(
+                "a human driver can request a cooperative lane change only in the "
+                "planner's traffic mode (in the paper's, C is a CAV)"
+            )
+        busy = self.registry.maneuvers.elsewhere([driver_id], maneuver_id)
+        if busy:
+            raise Conflict(f"{driver_id!r} takes part in maneuver {busy[driver_id]!r}")
 
     def _fail_request(self, created: ManeuverRecord, exc: Exception) -> None:
         """A wall maneuver whose t_0 tick failed in its request ends at once: its CAV is
