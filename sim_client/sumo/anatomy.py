@@ -11,7 +11,7 @@ reached the lane drop says what kept it from asking (``Waiting``).
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
@@ -107,15 +107,21 @@ class Anatomy:
 
     cavs: dict[str, CavLaneChange]
     maneuver_causes: Counter[str]
+    humans: dict[str, CavLaneChange] = field(default_factory=dict)
+    """The human drivers advised as C (``advise_humans``), apart from the CAVs."""
 
     @classmethod
     def empty(cls) -> Anatomy:
         return cls({}, Counter())
 
     def cav(self, cav_id: str) -> CavLaneChange:
+        if cav_id in self.humans:
+            return self.humans[cav_id]
         return self.cavs.setdefault(cav_id, CavLaneChange(cav_id))
 
-    def requested(self, cav_id: str, t: float) -> None:
+    def requested(self, cav_id: str, t: float, human: bool = False) -> None:
+        if human:
+            self.humans.setdefault(cav_id, CavLaneChange(cav_id))
         entry = self.cav(cav_id)
         entry.attempts += 1
         if entry.first_request_s is None:
@@ -154,6 +160,10 @@ class Anatomy:
             "request_to_change_s_p95": _percentile(waits, 95),
             "maneuver_causes": dict(sorted(self.maneuver_causes.items())),
             "released_at_lane_end_while": dict(sorted(released.items())),
+            "human_lane_change_requests": sum(1 for h in self.humans.values() if h.attempts),
+            "human_lane_changes_by_sp": sum(
+                1 for h in self.humans.values() if h.changed_s is not None
+            ),
         }
 
 

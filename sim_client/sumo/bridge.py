@@ -243,14 +243,14 @@ class Bridge:
         self.vehicles[LANE_END_ID] = tracked
         self._register([tracked])
 
-    def lane_end(self, cav: Tracked) -> Tracked | None:
-        """The lane end as U for ``cav``, when it is within ``lane_end_request_m`` and
-        nothing lies between them (``None`` otherwise)."""
+    def lane_end(self, cav: Tracked, within_m: float | None = None) -> Tracked | None:
+        """The lane end as U for ``cav``, when it is within ``within_m`` (default
+        ``lane_end_request_m``) and nothing lies between them (``None`` otherwise)."""
         end, s = self.vehicles.get(LANE_END_ID), cav.seen
         if end is None or end.seen is None or s is None:
             return None
         ahead = end.seen.x_m - s.x_m
-        if not 0 < ahead <= self.co.bridge.lane_end_request_m:
+        if not 0 < ahead <= (within_m or self.co.bridge.lane_end_request_m):
             return None
         if not self.co.bridge.lane_end_behind_leader and self.traffic.leader(cav.spec.id, ahead):
             return None
@@ -286,6 +286,14 @@ class Bridge:
         await asyncio.gather(*(s.open() for s in streams))
         for tracked, stream in zip(fresh, streams, strict=True):
             tracked.stream = stream
+
+    def open_stream(self, tracked: Tracked) -> None:
+        """A stream of its own for a vehicle that reports through the relay and now ticks a
+        maneuver (a human driver asking as C)."""
+        assert self.service is not None
+        stream = AsyncVehicleStream(self.service.base_url, tracked.sp_id, tracked.credential)
+        self.loop.run_until_complete(stream.open())
+        tracked.stream = stream
 
     def _forget(self, left: list[str]) -> None:
         gone = [self.vehicles.pop(vid) for vid in left if vid in self.vehicles]
@@ -328,8 +336,9 @@ class Bridge:
         return out
 
     async def _roadside_reports(self, time_s: float) -> list[tuple[Unit, ReportCreate]]:
-        """What the roadside units see of the CAVs that may ask for a lane change (in the
-        slow lane, in no maneuver): the SP corroborates a requesting C's position by it."""
+        """What the roadside units see of the vehicles that may ask for a lane change (in
+        the slow lane, in no maneuver: the CAVs, and the human drivers the SP advises): the
+        SP corroborates a requesting C's position by it."""
         if self.roadside is None:
             assert self.service is not None
             self.roadside = Roadside(self.service, self.co.road, self.tag)
@@ -340,13 +349,23 @@ class Bridge:
         cavs = [
             Sighting(t.sp_id, t.seen.x_m, t.seen.y_m, t.seen.speed_mps)
             for t in self.vehicles.values()
-            if t.spec.kind == "CAV"
-            and t.seen is not None
+            if t.seen is not None
             and t.seen.lane == SLOW_LANE
             and t.maneuver is None
             and t.credential
+            and (t.spec.kind == "CAV" or self._advised(t))
         ]
         return self.roadside.reports(time_s, cavs)
+
+    def _advised(self, tracked: Tracked) -> bool:
+        """A human driver that may ask for its lane change (``advise_humans``): within
+        ``human_request_m`` of the lane end."""
+        rules = self.co.bridge
+        return (
+            tracked.spec.kind == "HDV"
+            and rules.advise_humans
+            and self.lane_end(tracked, rules.human_request_m) is not None
+        )
 
     async def _reports(self, time_s: float) -> None:
         reporting = self._reporting(time_s)

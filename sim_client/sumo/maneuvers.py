@@ -28,6 +28,7 @@ from planner.vehicles import (
 from sim_client.sdk import Conflict, ServiceError, SPError
 from sim_client.sumo.anatomy import EndCause, Waiting, cause_of_failure
 from sim_client.sumo.network import SLOW_LANE
+from sim_client.sumo.traffic import LANE_CHANGE_MODE_DEFAULT, LANE_CHANGE_MODE_TRACI_ONLY
 
 if TYPE_CHECKING:
     from sim_client.sumo.bridge import Bridge, Tracked
@@ -90,6 +91,9 @@ class Maneuver:
         lane, on the plan the SP published for it; C once its lateral move started (as
         ``sim.world`` does)."""
         x = seen[vehicle_id][0]
+        if vehicle_id == self.cav and lateral is None and self.obstacle in seen:
+            x_u, _, v_u = seen[self.obstacle]  # C, in the slow lane: U ahead of it
+            return cruise(time_s, x_u, v_u)
         ahead = [
             (xv, vid, v)
             for vid, (xv, lane, v) in seen.items()
@@ -150,10 +154,10 @@ class Maneuvers:
 
     def start_requests(self, now_s: float) -> None:
         bridge = self.bridge
-        for vid, tracked in list(bridge.vehicles.items()):
+        for tracked in list(bridge.vehicles.values()):
             s = tracked.seen
             if (
-                tracked.spec.kind != "CAV"
+                not self._asks(tracked)
                 or tracked.maneuver is not None
                 or tracked.released
                 or s is None
@@ -166,14 +170,9 @@ class Maneuvers:
             if now_s < tracked.retry_at_s:
                 tracked.waiting = Waiting.RETRY_WAIT
                 continue
-            rules = bridge.co.bridge
-            leader = bridge.traffic.leader(vid, rules.request_gap_m)
-            obstacle = None if leader is None else bridge.vehicles.get(leader[0])
-            if obstacle is None or obstacle.spec.kind != "obstacle":
-                behind_car = leader is not None and not rules.lane_end_behind_leader
-                obstacle = None if behind_car else bridge.lane_end(tracked)
+            obstacle = self._obstacle(tracked)
             held = obstacle is not None and obstacle.maneuver is not None
-            if obstacle is None or (held and rules.one_maneuver_per_vehicle):
+            if obstacle is None or (held and bridge.co.bridge.one_maneuver_per_vehicle):
                 tracked.waiting = Waiting.NO_U if obstacle is None else Waiting.U_HELD
                 continue
             window = self._window(tracked, obstacle)
@@ -183,6 +182,25 @@ class Maneuvers:
             t = time.perf_counter()
             self._request(tracked, obstacle, window, now_s)
             bridge.clock.requests_s += time.perf_counter() - t
+
+    def _asks(self, tracked: Tracked) -> bool:
+        """Who asks for a lane change out of the slow lane: a CAV; with ``advise_humans``
+        a human driver too (its own app asks, for it)."""
+        kind = tracked.spec.kind
+        return kind == "CAV" or (kind == "HDV" and self.bridge.co.bridge.advise_humans)
+
+    def _obstacle(self, tracked: Tracked) -> Tracked | None:
+        """U for a vehicle that may ask: a slow vehicle close ahead, or the lane end (a
+        human driver asks only behind the lane end, within ``human_request_m`` of it)."""
+        bridge, rules = self.bridge, self.bridge.co.bridge
+        if tracked.spec.kind == "HDV":
+            return bridge.lane_end(tracked, rules.human_request_m)
+        leader = bridge.traffic.leader(tracked.spec.id, rules.request_gap_m)
+        obstacle = None if leader is None else bridge.vehicles.get(leader[0])
+        if obstacle is None or obstacle.spec.kind != "obstacle":
+            behind_car = leader is not None and not rules.lane_end_behind_leader
+            obstacle = None if behind_car else bridge.lane_end(tracked)
+        return obstacle
 
     def _window(self, cav: Tracked, obstacle: Tracked) -> list[Tracked] | None:
         """The fast-lane vehicles in (the widened) range, None when one is busy."""
@@ -205,16 +223,21 @@ class Maneuvers:
         self.count += 1
         maneuver_id = f"{cav.sp_id}.m{self.count}"
         cav.retry_at_s = now_s + bridge.co.bridge.retry_after_s
+        if cav.stream is None:  # a human driver's app: its ticks go over a stream of its own
+            bridge.open_stream(cav)
         try:  # the request is REST only (and not retried: not idempotent)
             created = self.service.vehicle(cav.sp_id, cav.credential).request_lane_change(
                 maneuver_id, obstacle.sp_id, driver_trips=True
             )
         except ServiceError as exc:
             bridge.log.outcome(Outcome.REFUSED, cav.spec.id, now_s, detail=str(exc))
-            bridge.log.anatomy.refused(cav.spec.id)
+            if cav.spec.kind == "CAV":
+                bridge.log.anatomy.refused(cav.spec.id)
             return
-        bridge.log.anatomy.requested(cav.spec.id, now_s)
+        bridge.log.anatomy.requested(cav.spec.id, now_s, human=cav.spec.kind == "HDV")
         cav.waiting = ""
+        if cav.spec.kind == "HDV":  # the advised driver changes lanes when the SP says go
+            bridge.traffic.lane_change_mode(cav.spec.id, LANE_CHANGE_MODE_TRACI_ONLY)
         sp_ids = {p: bridge.sumo_id(p) for p in created.participants}
         maneuver = Maneuver(
             maneuver_id,
@@ -341,6 +364,8 @@ class Maneuvers:
         cav = bridge.vehicles.get(maneuver.cav)
         if cav is not None and outcome is not Outcome.COMPLETED:
             cav.retry_at_s = bridge.now_s + bridge.co.bridge.retry_after_s
+        if cav is not None and cav.spec.kind == "HDV":  # a human driver again
+            bridge.traffic.lane_change_mode(maneuver.cav, LANE_CHANGE_MODE_DEFAULT)
         bridge.log.maneuver(maneuver, outcome, cause, detail)
 
     def _hand_over(self, vehicle_id: str) -> None:

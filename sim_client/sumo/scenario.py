@@ -220,6 +220,11 @@ class Bridge(_Strict):
     lane_end_behind_leader: bool = False
     """The lane end is U also for a CAV with a car ahead of it in the slow lane (which
     SUMO's car-following keeps it safe from)."""
+    advise_humans: bool = False
+    """The closing lane's human drivers are advised too: a human driver in the slow lane
+    within ``human_request_m`` of the lane end asks, through its own app, for a lane change
+    with itself as C (the SP's traffic mode only; docs/sumo.md)."""
+    human_request_m: float = Field(default=300.0, gt=0)
     traffic: TrafficBridge = Field(default_factory=lambda: TrafficBridge())
     """What the bridge does differently for the SP's traffic mode (``sp_traffic``)."""
 
@@ -245,6 +250,11 @@ class TrafficBridge(_Strict):
     """The SP keeps the merge up to the lane end; LC2013 only as a last resort."""
     one_maneuver_per_vehicle: bool = False
     """Maneuvers near each other share vehicles (the i+1 of one is the i of the next)."""
+    advise_humans: bool = True
+    """The closing lane's human drivers are advised as C (each asks for itself)."""
+    human_request_m: float = Field(default=300.0, gt=0)
+    """A human driver asks this far before the lane end (those that LC2013 has not taken
+    into the fast lane by then)."""
 
 
 class VehicleType(_Strict):

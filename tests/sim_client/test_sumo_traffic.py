@@ -152,3 +152,51 @@ def _overlap(a: ManeuverLog, b: ManeuverLog) -> float:
 
     (a0, a1), (b0, b1) = span(a), span(b)
     return min(a1, b1) - max(a0, b0)
+
+
+@pytest.mark.slow
+@needs_sumo
+def test_a_human_driver_of_the_closing_lane_is_advised_as_c_and_merges(
+    service: Service, tmp_path: Path
+) -> None:
+    """The slow lane ends 200 m ahead of human driver D, the fast lane beside it is
+    taken. D's own app asks (the lane end is U); the SP plans D's merge, D answers with
+    eq. 19 and its own P, is measured and charged in its trip, and changes lanes when the
+    SP says so. Without ``advise_humans`` the SP plans nothing for D."""
+    co = _road(
+        [
+            Placed.model_validate(
+                {"id": "D", "kind": "HDV", "lane": 0, "x_m": 200.0, "speed_mps": U_SPEED}
+                | {"proclivity": 0.5, "desired_speed_mps": 30.0}
+            ),
+            _fast("1", 203.0),
+            _fast("2", 160.0, kind="CAV"),
+            _fast("3", 120.0),
+        ],
+        duration_s=15.0,
+    )
+    co = co.model_copy(update={"road": co.road.model_copy(update={"lane_drop_m": 500.0})})
+    _, ccc = load_co_scenario("paper")
+    (run,) = run_modes(co, ccc, tmp_path / "advised", [RunMode.SP_TRAFFIC], service)
+
+    (advised,) = run.log.maneuvers
+    assert advised.cav == "D" and "lane_end" in advised.participants
+    assert advised.outcome == Phase.COMPLETED.value, advised.detail
+    d = next(sp for sp, v in advised.sp_ids.items() if v == "D")
+    assert all(d in r.assessment.agents for r in advised.records if r.assessment)
+    assert any(d in r.references for r in advised.records)
+    assert _last_lane(run.log.trajectories, "D") == 1
+    assert run.summary["human_lane_changes_by_sp"] == 1
+    assert run.summary["lane_change_requests"] == 0  # (no CAV asked)
+    assert run.summary["tokens"]["human"]["committed"] >= 20
+    assert run.summary["collisions"] == 0 and run.summary["ledger_verified"] is True
+
+    quiet = co.model_copy(
+        update={
+            "bridge": co.bridge.model_copy(
+                update={"traffic": co.bridge.traffic.model_copy(update={"advise_humans": False})}
+            )
+        }
+    )
+    (alone,) = run_modes(quiet, ccc, tmp_path / "quiet", [RunMode.SP_TRAFFIC], service)
+    assert alone.log.maneuvers == []
