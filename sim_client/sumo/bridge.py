@@ -478,7 +478,8 @@ class Bridge:
 
     def _drive(self) -> None:
         """Speeds over [t, t + Delta): the plans of the maneuvers under way; a CAV left
-        in the slow lane near its end is handed to LC2013."""
+        in the slow lane near its end is handed to LC2013, and a human driver there gives
+        up the advice (LC2013 takes it in)."""
         step = self.co.sumo.step_s
         if self.maneuvers is not None:
             for maneuver in self.maneuvers.active.values():
@@ -488,20 +489,19 @@ class Bridge:
         drop = self.co.road.lane_drop_m
         if drop is None or self.service is None:
             return
-        for vid, tracked in self.vehicles.items():
+        near_end = drop - self.co.road.origin_m - self.co.bridge.lane_end_release_m
+        for vid, tracked in list(self.vehicles.items()):
             s = tracked.seen
-            if (
-                tracked.spec.kind == "CAV"
-                and not tracked.released
-                and tracked.maneuver is None
-                and s is not None
-                and s.lane == SLOW_LANE
-                and s.x_m + self.co.road.origin_m > drop - self.co.bridge.lane_end_release_m
-            ):
+            if s is None or tracked.released or s.lane != SLOW_LANE or s.x_m <= near_end:
+                continue
+            if tracked.spec.kind == "CAV" and tracked.maneuver is None:
                 tracked.released = True
                 self.traffic.lane_change_mode(vid, LANE_CHANGE_MODE_DEFAULT)
                 self.log.outcome(Outcome.RELEASED_AT_LANE_END, vid, self.now_s)
                 self.log.anatomy.released(vid, self.now_s, tracked.waiting)
+            elif tracked.spec.kind == "HDV" and self.maneuvers is not None:
+                tracked.released = True  # the advised driver gives up and forces its way in
+                self.maneuvers.give_up(vid)
 
 
 def _event_loop() -> asyncio.AbstractEventLoop:

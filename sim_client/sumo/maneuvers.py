@@ -415,6 +415,13 @@ class Maneuvers:
             refunded = settled.refunded_tokens.get(sp_id, toll - charged)
             bridge.log.trip(bridge.specs.get(vid), toll, charged, refunded)
 
+    def give_up(self, driver: str) -> None:
+        """A human driver at the lane end stops following the SP's advice: the maneuver it
+        is C of ends, and LC2013 takes it in as it would any driver."""
+        for maneuver in list(self.active.values()):
+            if maneuver.cav == driver:
+                self._abort(maneuver, EndCause.LANE_END_REACHED, "C reached the lane end")
+
     def _abort(self, maneuver: Maneuver, cause: EndCause, detail: str) -> None:
         try:
             self.service.operator.abort_maneuver(maneuver.id)

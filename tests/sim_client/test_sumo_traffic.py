@@ -200,3 +200,32 @@ def test_a_human_driver_of_the_closing_lane_is_advised_as_c_and_merges(
     )
     (alone,) = run_modes(quiet, ccc, tmp_path / "quiet", [RunMode.SP_TRAFFIC], service)
     assert alone.log.maneuvers == []
+
+
+@pytest.mark.slow
+@needs_sumo
+def test_an_advised_driver_at_the_lane_end_gives_up_and_lc2013_takes_it_in(
+    service: Service, tmp_path: Path
+) -> None:
+    """D is 15 m before the lane end, within ``lane_end_release_m`` (20 m): it asks, and
+    the same step gives the advice up (its maneuver aborted, ``lane_end_reached``); SUMO's
+    own lane changing takes it into the fast lane, and it does not ask again."""
+    co = _road(
+        [
+            Placed.model_validate(
+                {"id": "D", "kind": "HDV", "lane": 0, "x_m": 385.0, "speed_mps": 10.0}
+                | {"proclivity": 0.5, "desired_speed_mps": 30.0}
+            ),
+            _fast("1", 330.0),
+        ],
+        duration_s=12.0,
+    )
+    co = co.model_copy(update={"road": co.road.model_copy(update={"lane_drop_m": 500.0})})
+    _, ccc = load_co_scenario("paper")
+    (run,) = run_modes(co, ccc, tmp_path, [RunMode.SP_TRAFFIC], service)
+
+    (given_up,) = run.log.maneuvers
+    assert given_up.cav == "D" and given_up.outcome == "aborted"
+    assert given_up.cause == "lane_end_reached"
+    assert _last_lane(run.log.trajectories, "D") == 1
+    assert run.summary["collisions"] == 0 and run.summary["ledger_verified"] is True
