@@ -187,3 +187,17 @@ def test_the_layout_tree_names_every_module() -> None:
             p.name for p in path.iterdir() if len(list(p.glob("*.py"))) > 1
         }
         assert names == actual, folder
+
+
+def test_the_formatter_owns_every_layout() -> None:
+    """No line of the project's Python opts out of the formatter (limits are met by
+    splitting, never by squeezing)."""
+    markers = ("# fmt: " + "skip", "# fmt: " + "off")
+    offenders = [
+        f"{path.relative_to(ROOT)}:{number}"
+        for folder in (*PACKAGES, "tests", "bench", "migrations")
+        for path in sorted((ROOT / folder).rglob("*.py"))
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        if any(marker in line for marker in markers)
+    ]
+    assert offenders == []

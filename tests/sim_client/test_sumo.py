@@ -229,7 +229,7 @@ def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Pat
             "sp,lc2013",
             "--out",
             str(out),
-        ],  # fmt: skip
+        ],
     )
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
@@ -237,8 +237,15 @@ def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Pat
     assert sp["collisions"] == 0 and sp["ledger_verified"] is True
     assert sum(sp["maneuvers"].values()) >= 1
     assert sp["reports"] > 0 and alone["reports"] == 0
-    for name in ("table.md", "over_time.png", "sp/trajectories.csv", "sp/time_space.png",
-                 "sp/maneuvers.csv", "lc2013/tripinfo.xml", "provenance.json"):  # fmt: skip
+    for name in (
+        "table.md",
+        "over_time.png",
+        "sp/trajectories.csv",
+        "sp/time_space.png",
+        "sp/maneuvers.csv",
+        "lc2013/tripinfo.xml",
+        "provenance.json",
+    ):
         assert (out / name).is_file(), name
     header = (out / "sp" / "trajectories.csv").read_text().splitlines()[0]
     assert header == "t_s,vehicle,kind,x_m,y_m,lane,speed_mps,accel_mps2"
@@ -266,7 +273,7 @@ def test_the_onramp_merges_from_the_acceleration_lane_without_collisions(
             "sp,lc2013",
             "--out",
             str(out),
-        ],  # fmt: skip
+        ],
     )
     assert result.exit_code == 0, result.output
     co, _ = load_co_scenario("onramp")
