@@ -22,14 +22,16 @@ import statistics
 import sys
 import tempfile
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy import Engine, event
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from tick_unit import fresh_database  # noqa: E402
 
 from app.settings import Settings  # noqa: E402
 from app.sp import SocialPlanner  # noqa: E402
@@ -41,7 +43,6 @@ from registry import Registry, StateReport, Station  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
 from wire.clock import ITS_EPOCH_UNIX_S  # noqa: E402
 
-POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 DELTA_S = 0.1
 START_S = 700_000_000.0
 """t_0 on the road's clock (on the Delta grid)."""
@@ -134,32 +135,13 @@ class World:
         }
 
 
-def _database(kind: str, folder: Path, name: str) -> tuple[str, Callable[[], None]]:
-    """The URL of a fresh database, and what drops it afterwards."""
-    if kind == "sqlite":
-        return f"sqlite:///{folder / f'{name}.sqlite3'}", lambda: None
-    if kind != "postgresql":
-        return kind, lambda: None
-    schema = f"bench_instant_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(POSTGRES)
-    with admin.begin() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-
-    def drop() -> None:
-        with admin.begin() as conn:
-            conn.execute(text(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE'))
-        admin.dispose()
-
-    return f"{POSTGRES}?options=-csearch_path%3D{schema}", drop
-
-
 def level(kind: str, count: int, ticks: int, folder: Path) -> dict[str, Any]:
     """N maneuvers ticked both ways, the two ways in turn at every instant."""
     ways = ["each", "batch"]
     worlds, drops = {}, []
     batched = True
     for way in ways:
-        url, drop = _database(kind, folder, f"{way}-{count}")
+        url, drop = fresh_database(kind, folder, f"{way}-{count}")
         drops.append(drop)
         worlds[way] = World(url, count)
         batched = batched and hasattr(worlds[way].sp.maneuvers, "instant")

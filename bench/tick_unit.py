@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -125,13 +126,14 @@ def _round(sp: SocialPlanner, counts: Counts, index: int, ticks: int) -> dict[st
     }
 
 
-def _database(kind: str, folder: Path) -> tuple[str, Any]:
-    """The URL of a fresh database, and what drops it afterwards."""
+def fresh_database(kind: str, folder: Path, name: str = "tick") -> tuple[str, Callable[[], None]]:
+    """The URL of a fresh database (``sqlite``: a file ``name`` in ``folder``;
+    ``postgresql``: a schema of its own; else the URL given), and what drops it afterwards."""
     if kind == "sqlite":
-        return f"sqlite:///{folder / 'tick.sqlite3'}", lambda: None
+        return f"sqlite:///{folder / f'{name}.sqlite3'}", lambda: None
     if kind != "postgresql":
         return kind, lambda: None
-    schema = f"bench_tick_{uuid.uuid4().hex[:10]}"
+    schema = f"bench_{name.replace('-', '_')}_{uuid.uuid4().hex[:10]}"
     admin = create_engine(POSTGRES)
     with admin.begin() as conn:
         conn.execute(text(f'CREATE SCHEMA "{schema}"'))
@@ -152,7 +154,7 @@ def main() -> int:
     parser.add_argument("--json", type=Path, required=True)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
-        url, drop = _database(args.database_url, Path(folder))
+        url, drop = fresh_database(args.database_url, Path(folder))
         try:
             upgrade_to_head(url)
             engine = make_engine(url)

@@ -22,9 +22,6 @@ class VirtualTime:
         self.now = now
         self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
         self._order = itertools.count()
-        self._durations: dict[int, float] = {}
-        """How long each sleeper asked to sleep, by its order."""
-        self._watchers: list[tuple[float, asyncio.Future[None]]] = []
         self.after_wake: list[Callable[[], Awaitable[None]]] = []
         """What each wake-up waits for before the clock moves on (the work the woken
         tasks handed to threads, say: the wall clock's thread work)."""
@@ -40,31 +37,11 @@ class VirtualTime:
             await asyncio.sleep(0)
             return
         woken: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        order = next(self._order)
         # at least one step of the clock's float: a sleep shorter than half of it (a
         # deadline computed on another clock's rounding) would wake at the same instant
         deadline = max(self.now + seconds, math.nextafter(self.now, math.inf))
-        heapq.heappush(self._sleepers, (deadline, order, woken))
-        self._durations[order] = seconds
-        for watched, told in self._watchers:
-            if watched == seconds and not told.done():
-                told.set_result(None)
-        try:
-            await woken
-        finally:
-            self._durations.pop(order, None)
-
-    async def sleeping(self, seconds: float) -> None:
-        """Return once some task sleeps for ``seconds`` (at once if one does now): what a
-        test waits for before it advances the clock past that sleep."""
-        if seconds in self._durations.values():
-            return
-        told: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self._watchers.append((seconds, told))
-        try:
-            await told
-        finally:
-            self._watchers.remove((seconds, told))
+        heapq.heappush(self._sleepers, (deadline, next(self._order), woken))
+        await woken
 
     def jump(self, seconds: float) -> None:
         """Time passes and nobody wakes: the event loop was blocked meanwhile."""

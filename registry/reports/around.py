@@ -106,15 +106,7 @@ def read(engine: Engine, queries: Sequence[Near]) -> list[Around]:
             "listed": [v for _, v in listed],
         }
         return _around_of(direct.read(engine, PG_AROUND, params), len(queries))
-    return transactions.read(
-        engine,
-        lambda conn: [
-            read_around(
-                conn, q.cav_id, q.obstacle_id, q.rear_m, q.front_m, q.also, q.start_s, q.end_s
-            )
-            for q in queries
-        ],
-    )
+    return transactions.read(engine, lambda conn: [read_around(conn, q) for q in queries])
 
 
 def _listed(query: Near) -> list[str]:
@@ -122,20 +114,13 @@ def _listed(query: Near) -> list[str]:
     return list(dict.fromkeys([query.cav_id, query.obstacle_id, *query.also]))
 
 
-def read_around(
-    conn: Connection,
-    cav_id: str,
-    obstacle_id: str,
-    rear_m: float,
-    front_m: float,
-    also: Sequence[str],
-    start_s: float,
-    end_s: float,
-) -> Around:
+def read_around(conn: Connection, q: Near) -> Around:
     """One tick's ``Around`` as three queries in the caller's transaction (SQLite's)."""
-    latest = _near(conn, cav_id, obstacle_id, rear_m, front_m, also)
+    latest = _near(conn, q.cav_id, q.obstacle_id, q.rear_m, q.front_m, q.also)
     ids = sorted(latest)
-    return Around(latest, between(conn, ids, start_s, end_s), observed(conn, ids, start_s, end_s))
+    return Around(
+        latest, between(conn, ids, q.start_s, q.end_s), observed(conn, ids, q.start_s, q.end_s)
+    )
 
 
 def _around_of(rows: list[tuple[Any, ...]], count: int) -> list[Around]:

@@ -16,7 +16,6 @@ from starlette.websockets import WebSocketDisconnect
 from app.api.stream import recheck_delay
 from app.main import create_app
 from app.middleware import RequestGuard
-from app.reports import MAX_WAIT_S
 from app.settings import Settings
 from app.sp import SocialPlanner
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
@@ -340,7 +339,9 @@ def test_the_streams_of_a_process_recheck_their_credentials_in_one_read(tmp_path
     """Streams opened at different moments re-check on one grid: when their cached
     lookups have expired, the next re-check reads all their credentials at once."""
     clock = VirtualTime()
-    settings = make_settings(tmp_path / "sp.sqlite3", credential_recheck_s=0.2)
+    settings = make_settings(
+        tmp_path / "sp.sqlite3", credential_recheck_s=0.2, report_batch_wait_s=0.0
+    )
     with TestClient(create_app(settings, clock=clock.timing())) as api:
         sp: SocialPlanner = api.app.state.planner  # type: ignore[attr-defined]
         tokens = {v: register(api, v) for v in ("h1", "h2", "h3", "h4")}
@@ -358,8 +359,6 @@ def test_the_streams_of_a_process_recheck_their_credentials_in_one_read(tmp_path
                     api.websocket_connect(f"/v1/vehicles/{vehicle}/stream", headers=token)
                 )
                 ws.send_json({"type": "report", "report": report(0.1)})
-                api.portal.call(clock.sleeping, MAX_WAIT_S)  # the writer gathers a batch
-                api.portal.call(clock.advance, MAX_WAIT_S)
                 assert ws.receive_json()["type"] == "ack"
                 api.portal.call(clock.advance, 0.05)
             reads.clear()

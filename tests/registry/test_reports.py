@@ -231,7 +231,8 @@ def test_a_ticks_read_takes_the_vehicles_near_c_and_u_with_their_history(engine:
                 ("back", "far", []),
                 ("nobody", "U", ["C"]),
             ):
-                three = reports_around.read_around(conn, cav, obstacle, 120.0, 60.0, also, *window)
+                near = Near(cav, obstacle, 120.0, 60.0, also, *window)
+                three = reports_around.read_around(conn, near)
                 one = registry.reports.around(cav, obstacle, 120.0, 60.0, also, *window)
                 assert one == three
 
