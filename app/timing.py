@@ -12,6 +12,9 @@ import asyncio
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -21,6 +24,21 @@ class Timing:
     monotonic: Callable[[], float] = time.monotonic
     """Seconds on a clock that never steps (how late a loop ran)."""
     sleep: Callable[[float], Awaitable[None]] = asyncio.sleep
+
+    async def wait_for(self, waited: Awaitable[T], timeout_s: float) -> T:
+        """``waited``'s result, or ``TimeoutError`` once ``timeout_s`` has passed on this
+        clock (``asyncio.wait_for`` on the injected sleep: a virtual clock's timeout comes
+        when the test moves time past it, not when the wall clock does)."""
+        task = asyncio.ensure_future(waited)
+        timer = asyncio.ensure_future(self.sleep(timeout_s))
+        try:
+            await asyncio.wait((task, timer), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            timer.cancel()
+        if task.done():
+            return task.result()
+        task.cancel()
+        raise TimeoutError
 
 
 SYSTEM = Timing()

@@ -23,6 +23,7 @@ from app.reports import ReportWriter
 from app.security import same_secret
 from app.settings import Settings
 from app.sp import SocialPlanner
+from app.timing import Timing
 from registry import ID_REGEX, VehicleRecord
 from wire.service import ErrorRead
 
@@ -52,6 +53,11 @@ async def hub_of(request: Request) -> Hub:
     return hub
 
 
+async def timing_of(request: Request) -> Timing:
+    timing: Timing = request.app.state.timing
+    return timing
+
+
 async def waits_of(request: Request) -> Holds:
     waits: Holds = request.app.state.waits
     return waits
@@ -60,6 +66,7 @@ async def waits_of(request: Request) -> Holds:
 PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
 HubDep = Annotated[Hub, Depends(hub_of)]
 WaitsDep = Annotated[Holds, Depends(waits_of)]
+TimingDep = Annotated[Timing, Depends(timing_of)]
 SettingsDep = Annotated[Settings, Depends(settings_of)]
 MetricsDep = Annotated[Metrics, Depends(metrics_of)]
 WriterDep = Annotated[ReportWriter, Depends(writer_of)]

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-import time
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -20,6 +18,7 @@ from app.api.deps import (
     MetricsDep,
     PlannerDep,
     StationId,
+    TimingDep,
     WaitsDep,
     WriterDep,
     own,
@@ -28,6 +27,7 @@ from app.metrics import Metrics
 from app.push import Hub, advice_read
 from app.reports import ReportWriter
 from app.sp import SocialPlanner
+from app.timing import Timing
 from ledger.errors import InvalidInput
 from planner.record import TickRecord
 from registry import Observation, Outcome, StateReport, VehicleRecord
@@ -144,6 +144,7 @@ async def advice(
     sp: PlannerDep,
     hub: HubDep,
     waits: WaitsDep,
+    timing: TimingDep,
     vehicle: CurrentVehicle,
     k: Annotated[int | None, Query(ge=0, le=10**9, description="that tick's advice")] = None,
     after_k: Annotated[
@@ -163,26 +164,32 @@ async def advice(
         return advice_read(found)
     waits.take(vehicle.vehicle_id)
     try:
-        return await _long_poll(sp, hub, vehicle.vehicle_id, maneuver_id, after_k, wait_s)
+        return await _long_poll(sp, hub, timing, vehicle.vehicle_id, maneuver_id, after_k, wait_s)
     finally:
         waits.give_back(vehicle.vehicle_id)
 
 
 async def _long_poll(
-    sp: SocialPlanner, hub: Hub, vehicle_id: str, maneuver_id: str, after_k: int, wait_s: float
+    sp: SocialPlanner,
+    hub: Hub,
+    timing: Timing,
+    vehicle_id: str,
+    maneuver_id: str,
+    after_k: int,
+    wait_s: float,
 ) -> AdviceRead | Response:
-    deadline = time.monotonic() + wait_s
+    deadline = timing.monotonic() + wait_s
     while True:
         ticked = hub.next_tick(maneuver_id)
         maneuver = await run_in_threadpool(sp.views.own_maneuver, vehicle_id, maneuver_id)
         if maneuver.next_k - 1 > after_k or (maneuver.phase_ended and maneuver.next_k > 0):
             found = await run_in_threadpool(sp.views.advice, vehicle_id, maneuver_id)
             return advice_read(found)
-        left = deadline - time.monotonic()
+        left = deadline - timing.monotonic()
         if left <= 0 or maneuver.phase_ended:
             return Response(status_code=204)
         try:  # woken by the tick's push (here, or relayed from another replica)
-            await asyncio.wait_for(ticked.wait(), min(left, POLL_SAFETY_S))
+            await timing.wait_for(ticked.wait(), min(left, POLL_SAFETY_S))
         except TimeoutError:
             pass
 
@@ -205,6 +212,7 @@ async def advice_events(
     sp: PlannerDep,
     hub: HubDep,
     waits: WaitsDep,
+    timing: TimingDep,
     vehicle: CurrentVehicle,
 ) -> StreamingResponse:
     """Server-Sent Events: the current advice at once (when there is a tick), then every
@@ -234,7 +242,7 @@ async def advice_events(
                 return
             while True:
                 try:
-                    frame = await asyncio.wait_for(subscription.queue.get(), SSE_KEEPALIVE_S)
+                    frame = await timing.wait_for(subscription.queue.get(), SSE_KEEPALIVE_S)
                 except TimeoutError:
                     yield ": keep-alive\n\n"
                     continue

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -83,26 +85,29 @@ def _virtual_service(tmp_path: Path) -> tuple[TestClient, VirtualTime]:
     return TestClient(create_app(settings, clock=clock.timing())), clock
 
 
-def _ended(client: TestClient) -> dict[str, object]:
-    """m1 once it has failed (within 5 s), or as it is then."""
-    import time
+def _waiting(client: TestClient, maneuver_id: str) -> threading.Event:
+    """Set once a long poll on ``maneuver_id`` has taken the hub's event to wait on."""
+    hub = client.app.state.hub  # type: ignore[attr-defined]
+    taken, next_tick = threading.Event(), hub.next_tick
 
-    for _ in range(100):
-        maneuver: dict[str, object] = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()
-        if maneuver["phase"] == "failed":
-            break
-        time.sleep(0.05)
-    return maneuver
+    def noted(waited_for: str) -> object:
+        if waited_for == maneuver_id:
+            taken.set()
+        return next_tick(waited_for)
+
+    hub.next_tick = noted
+    return taken
 
 
 def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_silent(
     tmp_path: Path,
 ) -> None:
-    settings = make_settings(tmp_path / "sp.sqlite3")
-    with TestClient(create_app(settings)) as client:
+    service, clock = _virtual_service(tmp_path)
+    with service as client:
+        advance = _on_virtual_time(client, clock)
         tokens = _vehicles(client)
         with client.websocket_connect("/v1/vehicles/h1/stream", headers=tokens["h1"]) as h1:
-            _, t0 = _road(client, tokens)  # just before the request: C is on the road's clock
+            _, t0 = _road(client, tokens, clock=clock)  # C is on the road's clock
             r = _wall_maneuver(client, tokens)
             assert r.status_code == 201, r.text
             assert r.json()["clock"] == "wall" and r.json()["next_k"] == 1  # t_0 with it
@@ -114,11 +119,20 @@ def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_si
                 "/v1/maneuvers/m1/ticks", json={"time_s": t0 + DELTA}, headers=tokens["C"]
             )
             assert stepped.status_code == 409 and "wall" in stepped.json()["detail"]
-            # a long poll is answered by the next tick
-            polled = client.get(
-                "/v1/vehicles/h1/advice/m1?after_k=0&wait_s=5", headers=tokens["h1"]
-            )
-            assert polled.status_code == 200 and polled.json()["k"] >= 1
+            # a long poll waits, and is answered by the next tick
+            waiting = _waiting(client, "m1")
+            with ThreadPoolExecutor(1) as pool:
+                poll = pool.submit(
+                    client.get,
+                    "/v1/vehicles/h1/advice/m1?after_k=0&wait_s=5",
+                    headers=tokens["h1"],
+                )
+                assert waiting.wait(10.0)  # the poll is parked on the hub
+                assert not poll.done()
+                advance(t0 + DELTA - road_time_s(clock.now) + DELTA / 2)  # t_1 ticks
+                polled = poll.result(10.0)
+            assert polled.status_code == 200 and polled.json()["k"] == 1
+            advance(6 * DELTA)  # no report after t_0: past the 3 Delta bound
             # silent for longer than 3 Delta: lost, the maneuver ends, everyone is told
             frames = [h1.receive_json()]
             while frames[-1]["type"] != "ended" and len(frames) < 20:
@@ -150,13 +164,24 @@ def test_a_wall_maneuver_ticks_by_itself_pushes_and_ends_when_its_vehicles_go_si
 
 
 def test_a_long_poll_without_a_tick_answers_204(tmp_path: Path) -> None:
-    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
-        tokens, _ = _road(client)
+    service, clock = _virtual_service(tmp_path)
+    with service as client:
+        advance = _on_virtual_time(client, clock)
+        tokens, _ = _road(client, clock=clock)
         r = client.post(
             "/v1/maneuvers", json={"maneuver_id": "m1", "obstacle_id": "U"}, headers=tokens["C"]
         )
         assert r.status_code == 201 and r.json()["clock"] == "stepped"
-        polled = client.get("/v1/vehicles/h1/advice/m1?after_k=-1&wait_s=0.3", headers=tokens["h1"])
+        waiting = _waiting(client, "m1")
+        with ThreadPoolExecutor(1) as pool:
+            poll = pool.submit(
+                client.get, "/v1/vehicles/h1/advice/m1?after_k=-1&wait_s=0.3", headers=tokens["h1"]
+            )
+            assert waiting.wait(10.0)
+            advance(0.29)
+            assert not poll.done()  # still waiting
+            advance(0.02)
+            polled = poll.result(10.0)
         assert polled.status_code == 204  # no tick came: answered when the wait ran out
         bad = client.get("/v1/vehicles/h1/advice/m1?after_k=0&wait_s=31", headers=tokens["h1"])
         assert bad.status_code == 422
@@ -264,33 +289,20 @@ def test_a_record_remembered_from_before_a_lease_was_lost_is_not_trusted(
     """A replica keeps the record it stored last to start its next tick from; when others
     ticked the maneuver in between (its lease was lost and came back), that record is
     stale: the tick reads the maneuver again instead of failing for ever."""
-    import threading
-    import time
-
     from app.sp.wall import Lost
 
-    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
-        tokens, t0 = _road(client)
+    service, clock = _virtual_service(tmp_path)
+    with service as client:
+        advance = _on_virtual_time(client, clock)
+        tokens, t0 = _road(client, clock=clock)
         maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
         registry = client.app.state.planner.registry  # type: ignore[attr-defined]
-        instant, read = maneuvers.instant, threading.Event()
-
-        def after_the_record_is_read(*args: object) -> object:
-            read.wait(10.0)  # the clock's instants wait (the request's own tick at t_0 goes on)
-            return instant(*args)
-
-        maneuvers.instant = after_the_record_is_read
         r = _wall_maneuver(client, tokens)
         assert r.status_code == 201, r.text
-        stale = registry.maneuvers.get("m1")
-        read.set()
-        del maneuvers.instant
+        stale = registry.maneuvers.get("m1")  # read after t_0, before the clock's t_1
         assert stale.next_k == 1
-        for _ in range(200):  # the clock ticks on (then loses the silent vehicles)
-            if registry.maneuvers.get("m1").next_k >= 3:
-                break
-            time.sleep(0.02)
-        assert registry.maneuvers.get("m1").next_k >= 3
+        advance(t0 + 2 * DELTA - road_time_s(clock.now) + DELTA / 2)  # the clock ticks on
+        assert registry.maneuvers.get("m1").next_k == 3
         maneuvers.held["m1"] = stale  # as if this process had ticked it last at t_0
         record = maneuvers.tick_on_clock("m1", t0 + 2 * DELTA, time.perf_counter())
         assert not isinstance(record, Lost) and record.k == 2  # the stored tick, replayed
@@ -303,12 +315,13 @@ def test_a_wall_maneuver_whose_request_failed_ends_and_one_cut_short_is_started(
     is advised or charged by it later). One whose process died between storing the
     maneuver and ticking t_0 (the CAV's retry is told it exists) leaves no maneuver idle:
     past the lost bound plus the allowed clock skew, the clock ticks t_0 itself."""
-    import time
 
     import pytest
 
-    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
-        tokens, _ = _road(client)
+    service, clock = _virtual_service(tmp_path)
+    with service as client:
+        advance = _on_virtual_time(client, clock)
+        tokens, _ = _road(client, clock=clock)
         maneuvers = client.app.state.planner.maneuvers  # type: ignore[attr-defined]
         registry = client.app.state.planner.registry  # type: ignore[attr-defined]
         original = maneuvers.tick_on_clock
@@ -329,7 +342,7 @@ def test_a_wall_maneuver_whose_request_failed_ends_and_one_cut_short_is_started(
         # the process dies after storing m2 and before its t_0 (nothing ends it)
         calls.clear()
         maneuvers._fail_request = lambda created, exc: None
-        _road(client, tokens)
+        _road(client, tokens, clock)
         with pytest.raises(RuntimeError, match="broke here"):
             client.post(
                 "/v1/maneuvers",
@@ -337,9 +350,9 @@ def test_a_wall_maneuver_whose_request_failed_ends_and_one_cut_short_is_started(
                 headers=tokens["C"],
             )
         assert registry.maneuvers.get("m2").next_k == 0
-        for _ in range(300):
+        for _ in range(300):  # Delta by Delta, past the lost bound and the allowed skew
             if registry.maneuvers.get("m2").next_k >= 1:
                 break
-            time.sleep(0.02)
+            advance(DELTA)
         assert registry.maneuvers.tick("m2", 0) is not None  # t_0, ticked by the clock
         assert registry.maneuvers.tick("m1", 0) is None  # the failed request's never
