@@ -43,6 +43,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+from app.agreed_clock import AgreedClock
+
 log = logging.getLogger("app")
 
 
@@ -172,12 +174,15 @@ class AdvisoryLeases:
         replica_id: str,
         delta_s: float,
         depose_after_s: float,
-        monotonic: Callable[[], float] = time.monotonic,
+        local: Callable[[], float] = time.time,
+        skew_bound_s: float = 0.1,
     ) -> None:
         self.session, self.replica_id = session, replica_id
         self.delta_s, self.depose_after_s = delta_s, depose_after_s
-        self.monotonic = monotonic
-        """How long a holder's next k has not moved is measured on this clock."""
+        self.agreed = AgreedClock(local, skew_bound_s, self.database_clock_s)
+        """The database's clock read on the lease session from ``local`` (this replica's
+        clock): how long a holder's next k has not moved is measured on it, and the SP's
+        wall maneuvers start on it."""
         self.replicas = 1
         self.claims = 0
         self.depositions = 0
@@ -283,7 +288,7 @@ class AdvisoryLeases:
     def _stuck(self, candidates: list[Claimable], others: dict[int, int]) -> set[int]:
         """The holders of maneuvers due whose next k has not moved for
         ``depose_after_s`` (a holder that runs late but ticks is left alone)."""
-        now = self.monotonic()
+        now = self.agreed.now()
         moved, stuck = {}, set()
         for d in candidates:
             pid = others.get(key32(d.maneuver_id))

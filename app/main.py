@@ -113,9 +113,14 @@ def _replicas(
         return SoleLeases(), None, AgreedClock(clock)
     name = replica_name(settings)
     delta_s = scenario.maneuver.sampling_period_s
-    leases = AdvisoryLeases(replicas.LockSession(url), name, delta_s, settings.lease_depose_after_s)
-    agreed = AgreedClock(clock, settings.clock_skew_max_s, leases.database_clock_s)
-    leases.monotonic = agreed.now  # the deposition's deadlines are the database's clock
+    leases = AdvisoryLeases(
+        replicas.LockSession(url),
+        name,
+        delta_s,
+        settings.lease_depose_after_s,
+        local=clock,
+        skew_bound_s=settings.clock_skew_max_s,
+    )
     relay = Relay(
         functools.partial(replicas.publish_forever, url, CHANNEL),
         functools.partial(replicas.listen_forever, url, CHANNEL),
@@ -124,7 +129,7 @@ def _replicas(
         registry,
         metrics,
     )
-    return leases, relay, agreed
+    return leases, relay, leases.agreed
 
 
 async def _agree(agreed: AgreedClock, metrics: Metrics) -> None:
@@ -168,7 +173,6 @@ def _add_state(app: FastAPI, settings: Settings) -> Metrics:
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
     app.state.streams = Streams(settings)
-    app.state.hub = Hub(metrics)
     app.state.waits = Holds(settings.max_waits_per_vehicle, settings.max_waits, "waiting requests")
     app.state.supervisor = Supervisor()
     return metrics
@@ -189,9 +193,8 @@ async def _start(
     ledger, registry = _stores(engine, settings, clock)
     metrics: Metrics = app.state.metrics
     app.state.report_writer = writer = _report_writer(settings, registry, metrics, timing)
-    hub: Hub = app.state.hub
-    hub.bind(asyncio.get_running_loop())
-    hub.watcher = feed = _live_feed(app, settings, scenario, registry, timing)  # the live view
+    feed = _live_feed(app, settings, scenario, registry, timing)  # the live view
+    app.state.hub = hub = Hub(metrics, asyncio.get_running_loop(), watcher=feed)
     leases, relay, agreed = _replicas(settings, scenario, registry, hub, metrics, clock)
     listeners: list[Listener] = [hub] if relay is None else [hub, relay]
     runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)

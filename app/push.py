@@ -175,17 +175,21 @@ class Hub:
     """The subscribers of this process, per vehicle, and the waiters for each maneuver's
     next tick."""
 
-    def __init__(self, metrics: Metrics) -> None:
+    def __init__(
+        self,
+        metrics: Metrics,
+        loop: asyncio.AbstractEventLoop,
+        watcher: Watcher | None = None,
+    ) -> None:
+        """``loop``: the event loop the subscribers wait on (a tick's thread posts to it);
+        ``watcher``: who else sees every tick (the live view)."""
         self.metrics = metrics
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop = loop
         self._subscribers: dict[str, set[Subscription]] = {}
         self._ticked: dict[str, asyncio.Event] = {}
         self._newest: OrderedDict[str, int] = OrderedDict()
         """Per maneuver, the newest k pushed by this hub."""
-        self.watcher: Watcher | None = None
-
-    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._loop = loop
+        self.watcher = watcher
 
     def subscribe(self, vehicle_id: str) -> Subscription:
         subscription = Subscription(vehicle_id)
@@ -267,7 +271,7 @@ class Hub:
     def _call(self, function: Callable[..., None], *args: Any) -> None:
         """Run ``function`` on the event loop (from a tick's thread or the loop itself)."""
         loop = self._loop
-        if loop is None or loop.is_closed():
+        if loop.is_closed():
             return
         try:
             loop.call_soon_threadsafe(function, *args)
@@ -283,7 +287,7 @@ class Hub:
         started: float | None = None,
     ) -> None:
         loop = self._loop
-        if loop is None or loop.is_closed():
+        if loop.is_closed():
             return
         try:
             loop.call_soon_threadsafe(self._deliver, maneuver_id, k, frames, final, started)

@@ -83,9 +83,8 @@ def replica(
     server: Server, name: str, depose_after_s: float = 2.0, clock: list[float] | None = None
 ) -> AdvisoryLeases:
     """A replica on the fake server; with ``clock``, its monotonic clock reads ``clock[0]``."""
-    leases = AdvisoryLeases(FakeSession(server), name, DELTA, depose_after_s)
-    if clock is not None:
-        leases.monotonic = lambda: clock[0]
+    local = time.time if clock is None else (lambda: clock[0])
+    leases = AdvisoryLeases(FakeSession(server), name, DELTA, depose_after_s, local)
     leases.claim([], [])  # present: counted among the replicas
     return leases
 

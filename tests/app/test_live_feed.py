@@ -44,7 +44,6 @@ def _feed(tmp_path: Path, database: Database) -> LiveFeed:
 
 async def _watch(cluster: Cluster, feed: LiveFeed, seconds: float) -> list[dict[str, Any]]:
     """Run the cluster with a stalled viewer and a reading one; what the reader got."""
-    cluster.replicas[2].hub.watcher = feed
     feed.start()
     stalled, reader = feed.join(), feed.join()
     got: list[dict[str, Any]] = []
@@ -54,7 +53,7 @@ async def _watch(cluster: Cluster, feed: LiveFeed, seconds: float) -> list[dict[
             got.append(json.loads(await viewer.next()))
 
     reading = asyncio.get_running_loop().create_task(read(reader))
-    await cluster.run(seconds)
+    await cluster.run(seconds, watcher=feed)
     for _ in range(10):  # the last ticks handed over, shown
         await asyncio.sleep(0)
     assert stalled.dropped.is_set() and stalled not in feed.viewers

@@ -16,11 +16,10 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from app.agreed_clock import AgreedClock
 from app.clock import WallClock, instants
 from app.leases import AdvisoryLeases
 from app.metrics import Metrics
-from app.push import Frame, Hub
+from app.push import Frame, Hub, Watcher
 from app.settings import Settings
 from app.sp.wall import Lost, Scheduled
 from planner.record import CostsRecord, Phase, TickRecord
@@ -157,15 +156,17 @@ class Replica:
             operator_token="operator-secret-for-the-tests-0123456789",
             auditor_token="auditor-secret-for-the-tests-01234567890",
         )
-        leases = AdvisoryLeases(TimedSession(database), name, DELTA, 2.0)
-        self.agreed = AgreedClock(local, settings.clock_skew_max_s, leases.database_clock_s)
-        leases.monotonic = self.agreed.now
+        leases = AdvisoryLeases(
+            TimedSession(database), name, DELTA, 2.0, local, settings.clock_skew_max_s
+        )
+        self.agreed = leases.agreed
         self.metrics = Metrics()
         sp = SP(Maneuvers(database, name, notify), Parameters())
         self.wall = WallClock(
             sp, settings, self.metrics, local, leases, self.agreed, sleep=self._sleep
         )  # type: ignore[arg-type]
-        self.hub = Hub(self.metrics)
+        self.hub: Hub | None = None
+        """The serving replica's push (on the loop ``run`` plays on)."""
         self.wake_at = database.now
         self.paused_until = 0.0
 
@@ -204,11 +205,18 @@ class Cluster:
             if replica.paused:
                 continue
             for maneuver_id, k, tick in self.held.pop(replica.name, []):
+                assert self.replicas[2].hub is not None
                 self.replicas[2].hub.ticked(maneuver(maneuver_id, k + 1), tick, None)
 
-    async def run(self, seconds: float, pause: tuple[int, float, float] | None = None) -> None:
-        serving = self.replicas[2].hub
-        serving.bind(asyncio.get_running_loop())
+    async def run(
+        self,
+        seconds: float,
+        pause: tuple[int, float, float] | None = None,
+        watcher: Watcher | None = None,
+    ) -> None:
+        """Play ``seconds`` of the cluster; ``watcher`` sees the serving replica's ticks."""
+        serving = Hub(self.replicas[2].metrics, asyncio.get_running_loop(), watcher)
+        self.replicas[2].hub = serving
         self.subscription = subscription = serving.subscribe("h1")
         for i in range(4):  # four maneuvers, started on the grid
             self.database.walls[f"m{i}"] = Wall(self._grid_s() + i * DELTA)
@@ -361,8 +369,7 @@ def test_a_stream_is_given_each_tick_once_in_order_whatever_arrives_late() -> No
 
     async def play() -> tuple[list[tuple[int, str]], Metrics]:
         metrics = Metrics()
-        hub = Hub(metrics)
-        hub.bind(asyncio.get_running_loop())
+        hub = Hub(metrics, asyncio.get_running_loop())
         c = hub.subscribe("C")
         for k in (3, 3, 5, 4):
             hub.ticked(maneuver("m0", k + 1), record(k, 10.0 + k * DELTA), None)
