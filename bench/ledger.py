@@ -67,6 +67,7 @@ from sqlalchemy import create_engine, text  # noqa: E402
 
 from db.engine import make_engine  # noqa: E402
 from ledger.errors import LedgerError  # noqa: E402
+from ledger.pg_path import PostgresPath  # noqa: E402
 from ledger.schemas import AssessmentRow  # noqa: E402
 from ledger.service import ISSUANCE, Ledger, create_ledger  # noqa: E402
 
@@ -514,8 +515,8 @@ def thread_round(
         sealer.join(timeout=30)
     if shared is not None:
         COMBINED.append(
-            (shared._pg.combiner.items, shared._pg.combiner.calls)
-            if shared._pg is not None
+            (shared._backend.combiner.items, shared._backend.combiner.calls)
+            if isinstance(shared._backend, PostgresPath)
             else (0, 0)
         )
         shared.engine.dispose()

@@ -13,15 +13,15 @@ sixth of the text format's time, and a float arrives as its exact bits.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, TypeVar
 
 from sqlalchemy import Connection, Engine
 from sqlalchemy.exc import DBAPIError
 
 from db import direct, transactions
-from db.unit import Call
-from ledger import errors, postings
+from db.unit import Call, Part
+from ledger import errors, functions, postings
 from ledger.combine import Combiner
 from ledger.errors import StoreError, Unavailable
 from ledger.rules import ChargeRule
@@ -37,6 +37,8 @@ from ledger.schemas import (
     TransferRecord,
 )
 from ledger.transfers import timeout_us
+
+R = TypeVar("R")
 
 _ERRORS: dict[str, type[StoreError]] = {
     name: getattr(errors, name)
@@ -98,9 +100,17 @@ class PostgresPath:
         self.engine = engine
         self._clock_us = clock_us
         self.combiner: Combiner[TransferOrder, TransferRecord] = Combiner(
-            lambda item: self.apply_transfers([item], clock_us())[0],
+            lambda item: self._apply([item], clock_us())[0],
             lambda items: self.apply_each(items, clock_us()),
         )
+
+    def install(self, conn: Connection) -> None:
+        """The ledger's PL/pgSQL functions, where they are missing."""
+        if not functions.installed(conn):
+            functions.install(conn)
+
+    def alone(self, part: Part[R]) -> R:
+        return part.run(None)  # each function call commits on its own
 
     def apply_single(self, item: TransferOrder) -> TransferRecord:
         """One transfer, combined with those of concurrent callers (``ledger.combine``)."""
@@ -132,11 +142,14 @@ class PostgresPath:
 
     def _alone(self, item: TransferOrder, now_us: int) -> TransferRecord | BaseException:
         try:
-            return self.apply_transfers([item], now_us)[0]
+            return self._apply([item], now_us)[0]
         except StoreError as exc:
             return exc
 
-    def apply_transfers(self, items: Sequence[TransferOrder], now_us: int) -> list[TransferRecord]:
+    def apply_transfers(self, items: Sequence[TransferOrder]) -> list[TransferRecord]:
+        return self._apply(items, self._clock_us())
+
+    def _apply(self, items: Sequence[TransferOrder], now_us: int) -> list[TransferRecord]:
         if len(items) == 1:
             item = items[0]
             one = {
@@ -158,14 +171,29 @@ class PostgresPath:
     def open_period(
         self,
         period_id: str,
+        tolls: Mapping[str, int],
+        rule: ChargeRule,
+        redistribute: bool,
+        timeout_s: float,
+    ) -> Part[PeriodRecord]:
+        """Open the period (in the transaction of the write that carries it, the
+        registry's part with it; alone, on its own)."""
+        return Part(
+            lambda conn: self._open(
+                period_id, dict(tolls), rule, redistribute, timeout_s, self._clock_us(), conn
+            )
+        )
+
+    def _open(
+        self,
+        period_id: str,
         tolls: dict[str, int],
         rule: ChargeRule,
         redistribute: bool,
         timeout_s: float,
         now_us: int,
-        conn: Connection | None = None,
+        conn: Connection | None,
     ) -> PeriodRecord:
-        """Open the period (``conn``: in that transaction, the registry's part with it)."""
         rows = self._call(
             _OPEN,
             {
@@ -185,17 +213,17 @@ class PostgresPath:
         return _period_read(period_id, rows)
 
     def record_ticks(
-        self,
-        items: dict[str, list[AssessmentRow]],
-        k: int,
-        cost: float,
-        maneuver: str,
-        now_us: int,
-        conn: Connection | None = None,
-    ) -> dict[str, TickResult | None]:
-        """Tick k in each period, in one call; a closed or expired period takes none."""
-        rows = self._call(_TICKS, ticks_params(items, k, cost, maneuver, now_us), conn)
-        return ticks_result(rows, k, maneuver)
+        self, items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str
+    ) -> Part[dict[str, TickResult | None]]:
+        """Tick k in each period, in one call; a closed or expired period takes none. The
+        part is also the call the save of the tick makes for it (``ticks_call``)."""
+        now_us = self._clock_us()
+
+        def run(conn: Connection | None) -> dict[str, TickResult | None]:
+            rows = self._call(_TICKS, ticks_params(items, k, cost, maneuver, now_us), conn)
+            return ticks_result(rows, k, maneuver)
+
+        return Part(run, self.ticks_call(items, k, cost, maneuver, now_us))
 
     def ticks_call(
         self, items: dict[str, list[AssessmentRow]], k: int, cost: float, maneuver: str, now_us: int
@@ -215,7 +243,6 @@ class PostgresPath:
         global_cost: float,
         rows: list[AssessmentRow],
         maneuver_id: str,
-        now_us: int,
     ) -> TickResult:
         found = self._call(
             _TICK,
@@ -230,24 +257,27 @@ class PostgresPath:
                 "mbar": [row.compliance_avg for row in rows],
                 "p": [row.compliance_probability for row in rows],
                 "e": [row.error for row in rows],
-                "now": now_us,
+                "now": self._clock_us(),
             },
         )
         return TickResult(period_id, k, {row[0]: row[1] for row in found}, maneuver_id)
 
-    def close_period(self, period_id: str, now_us: int) -> Settlement:
+    def close_period(self, period_id: str) -> Settlement:
+        now_us = self._clock_us()
         rows = self._call(
             _CLOSE, {"period": period_id, "now": now_us, "max": postings.MAX_COUNTER_TOKENS}
         )
         return _settlement(period_id, rows)
 
-    def expire_period(self, period_id: str, now_us: int) -> Settlement:
+    def expire_period(self, period_id: str) -> Settlement:
+        now_us = self._clock_us()
         rows = self._call(
             _EXPIRE, {"period": period_id, "now": now_us, "max": postings.MAX_COUNTER_TOKENS}
         )
         return _settlement(period_id, rows)
 
-    def expire_due(self, limit: int, now_us: int) -> ExpiredRecord:
+    def expire_due(self, limit: int) -> ExpiredRecord:
+        now_us = self._clock_us()
         rows = self._call(
             _EXPIRE_DUE, {"now": now_us, "limit": limit, "max": postings.MAX_COUNTER_TOKENS}
         )
@@ -255,8 +285,8 @@ class PostgresPath:
             [r[1] for r in rows if r[0] == "period"], [r[1] for r in rows if r[0] == "pending"]
         )
 
-    def seal(self, now_us: int, max_rows: int) -> BlockRecord | None:
-        rows = self._call(_SEAL, {"now": now_us, "max_rows": max_rows})
+    def seal(self, max_rows: int) -> BlockRecord | None:
+        rows = self._call(_SEAL, {"now": self._clock_us(), "max_rows": max_rows})
         if not rows:
             return None
         return BlockRecord(

@@ -12,10 +12,12 @@ Usage::
     ledger.seal()  # what a scheduler does every second or so
     assert ledger.verify().clean
 
-On PostgreSQL every write operation is one call of a PL/pgSQL function
-(``ledger.pg_path``): one round trip, locking only the rows it changes. On SQLite,
-whose writers the database serializes anyway, the same operations run in Python
-(``ledger.transfers``, ``ledger.periods``) with the same rows and the same checks.
+The service checks its inputs and hands each write to its database's backend
+(``ledger.backend``), which implements each operation once: on PostgreSQL one call of a
+PL/pgSQL function (``ledger.pg_path``): one round trip, locking only the rows it changes;
+on SQLite, whose writers the database serializes anyway, in Python
+(``ledger.sqlite_path`` over ``ledger.transfers`` and ``ledger.periods``) with the same
+rows and the same checks.
 Every write is idempotent by a key (transfer id, period id, or period id and tick),
 which also makes the bounded retry after a lost connection safe. The journal is
 sealed in blocks (``ledger.journal``, ``seal()``) and its head can be signed
@@ -29,7 +31,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from sqlalchemy import Connection, Engine, select, update
+from sqlalchemy import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 
 from db import transactions
@@ -37,21 +39,18 @@ from db.base import Base
 from db.engine import make_engine
 from db.unit import Part
 from db.upsert import insert_or
-from ledger import checkpoints, functions, periods, queries, sealing
+from ledger import checkpoints, periods, queries, sealing
 from ledger.accounts import ESCROW, ISSUANCE, POOL, insert_system_rows, new_account, wallet_code
+from ledger.backend import backend_for
 from ledger.checkpoints import Checkpoint
 from ledger.errors import (
     BatchFailed,
-    ConstraintViolation,
     IdempotencyConflict,
     InvalidInput,
     NotFound,
     StoreError,
 )
-from ledger.journal import JournalCursor
-from ledger.models import Account, AccountKind, ChainHead, TransferKind
-from ledger.pg_path import PostgresPath
-from ledger.postings import WriteTx
+from ledger.models import Account, AccountKind, TransferKind
 from ledger.reads import LedgerReads
 from ledger.rules import ChargeRule
 from ledger.schemas import (
@@ -65,7 +64,6 @@ from ledger.schemas import (
     TransferOrder,
     TransferRecord,
 )
-from ledger.transfers import apply_transfer
 from ledger.validation import (
     MAX_TICK,
     check_batch,
@@ -98,8 +96,7 @@ class Ledger(LedgerReads):
         self.redistribute = redistribute
         self.period_timeout_s = check_float(period_timeout_s, "period_timeout_s", low=0.0)
         self._clock = clock
-        postgres = engine.dialect.name == "postgresql"
-        self._pg = PostgresPath(engine, self._now_us) if postgres else None
+        self._backend = backend_for(engine, self._now_us)
 
     # ---------------------------------------------------------------- setup
 
@@ -116,8 +113,7 @@ class Ledger(LedgerReads):
             try:
                 with self.engine.begin() as conn:
                     insert_system_rows(conn)
-                    if self._pg is not None and not functions.installed(conn):
-                        functions.install(conn)
+                    self._backend.install(conn)
                 return
             except IntegrityError:
                 if attempt + 1 == transactions.MAX_WRITE_ATTEMPTS:
@@ -213,7 +209,7 @@ class Ledger(LedgerReads):
         """
         items = check_batch(transfers)
         try:
-            return self._apply(items)
+            return self._backend.apply_transfers(items)
         except StoreError as exc:
             index = getattr(exc, "batch_index", None)
             if index is None:  # not one transfer's failure (Unavailable, ...)
@@ -221,27 +217,8 @@ class Ledger(LedgerReads):
             raise BatchFailed(index, exc) from exc
 
     def _one(self, item: TransferOrder) -> TransferRecord:
-        item = check_transfer_create(item)
-        if self._pg is not None:  # combined with concurrent callers' (ledger.combine)
-            return self._pg.apply_single(item)
-        return self._apply([item])[0]
-
-    def _apply(self, items: list[TransferOrder]) -> list[TransferRecord]:
-        if self._pg is not None:
-            return self._pg.apply_transfers(items, self._now_us())
-
-        def operation(tx: WriteTx) -> list[TransferRecord]:
-            results = []
-            for index, item in enumerate(items):
-                try:
-                    results.append(apply_transfer(tx, item))
-                except StoreError as exc:
-                    exc.batch_index = index  # type: ignore[attr-defined]
-                    raise
-            tx.flush()
-            return results
-
-        return self._write(operation)
+        # on PostgreSQL combined with concurrent callers' (ledger.combine)
+        return self._backend.apply_single(check_transfer_create(item))
 
     # -------------------------------------------------------------- periods
 
@@ -265,9 +242,7 @@ class Ledger(LedgerReads):
         opening = self.opening(
             period_id, tolls, rule=rule, redistribute=redistribute, timeout_s=timeout_s
         )
-        if self._pg is not None:
-            return opening.run(None)
-        return transactions.write(self.engine, opening.run)
+        return self._backend.alone(opening)
 
     def opening(
         self,
@@ -288,19 +263,7 @@ class Ledger(LedgerReads):
             raise InvalidInput("rule must be a ChargeRule")
         frozen_rule = self.charge_rule if rule is None else rule
         shared = self.redistribute if redistribute is None else bool(redistribute)
-        if self._pg is not None:
-            pg = self._pg
-            return Part(
-                lambda conn: pg.open_period(
-                    period_id, dict(tolls), frozen_rule, shared, timeout, self._now_us(), conn
-                )
-            )
-        return Part(
-            lambda conn: self._in(
-                conn,
-                lambda tx: periods.open_period(tx, period_id, tolls, frozen_rule, shared, timeout),
-            )
-        )
+        return self._backend.open_period(period_id, tolls, frozen_rule, shared, timeout)
 
     def record_assessments(
         self,
@@ -325,13 +288,7 @@ class Ledger(LedgerReads):
         check_int(k, "k", 0, MAX_TICK)
         global_cost = check_float(global_cost, "global_cost")
         inputs = periods.check_rows(rows)
-        if self._pg is not None:
-            return self._pg.record_tick(
-                period_id, k, global_cost, inputs, maneuver_id, self._now_us()
-            )
-        return self._write(
-            lambda tx: periods.record_tick(tx, period_id, k, global_cost, inputs, maneuver_id)
-        )
+        return self._backend.record_tick(period_id, k, global_cost, inputs, maneuver_id)
 
     def record_ticks(
         self,
@@ -345,9 +302,7 @@ class Ledger(LedgerReads):
         ``record_assessments`` records it, in one transaction; a period closed or past its
         deadline takes none (None)."""
         assessing = self.assessing(k, global_cost, groups, maneuver_id=maneuver_id)
-        if self._pg is not None:
-            return assessing.run(None)
-        return transactions.write(self.engine, assessing.run)
+        return self._backend.alone(assessing)
 
     def assessing(
         self,
@@ -365,17 +320,7 @@ class Ledger(LedgerReads):
         check_int(k, "k", 0, MAX_TICK)
         cost = check_float(global_cost, "global_cost")
         items = {check_id(p, "period_id"): periods.check_rows(rows) for p, rows in groups.items()}
-        if self._pg is not None:
-            pg = self._pg
-            return Part(
-                lambda conn: pg.record_ticks(items, k, cost, maneuver_id, self._now_us(), conn),
-                pg.ticks_call(items, k, cost, maneuver_id, self._now_us()),
-            )
-        return Part(
-            lambda conn: self._in(
-                conn, lambda tx: periods.record_ticks(tx, k, cost, items, maneuver_id)
-            )
-        )
+        return self._backend.record_ticks(items, k, cost, maneuver_id)
 
     def close_period(self, period_id: str) -> Settlement:
         """Settle a period: charges posted and moved to the pool, the rest voided back.
@@ -387,16 +332,12 @@ class Ledger(LedgerReads):
         settlement's status is ``expired`` and every toll goes back in full.
         """
         check_id(period_id, "period_id")
-        if self._pg is not None:
-            return self._pg.close_period(period_id, self._now_us())
-        return self._write(lambda tx: periods.close_period(tx, period_id))
+        return self._backend.close_period(period_id)
 
     def expire_period(self, period_id: str) -> Settlement:
         """Expire an open period now: every toll goes back in full."""
         check_id(period_id, "period_id")
-        if self._pg is not None:
-            return self._pg.expire_period(period_id, self._now_us())
-        return self._write(lambda tx: periods.expire_period(tx, period_id))
+        return self._backend.expire_period(period_id)
 
     def expire_due(self, *, limit: int = 100) -> ExpiredRecord:
         """The scheduler's call: expire (full refund) up to ``limit`` open periods and up
@@ -405,9 +346,7 @@ class Ledger(LedgerReads):
         Call it every second or so; several processes may call it at once.
         """
         check_limit(limit)
-        if self._pg is not None:
-            return self._pg.expire_due(limit, self._now_us())
-        return self._write(lambda tx: periods.expire_due(tx, limit))
+        return self._backend.expire_due(limit)
 
     # -------------------------------------------------------------- journal
 
@@ -418,11 +357,7 @@ class Ledger(LedgerReads):
         call); writers never wait for it. Rows become tamper-evident once sealed.
         """
         check_int(max_rows, "max_rows", 1, sealing.MAX_BLOCK_ROWS)
-        if self._pg is not None:
-            return self._pg.seal(self._now_us(), max_rows)
-        return transactions.write(
-            self.engine, lambda conn: sealing.seal(conn, self._now_us(), max_rows)
-        )
+        return self._backend.seal(max_rows)
 
     def checkpoint(self, signing_key: Ed25519PrivateKey) -> Checkpoint:
         """Seal, then sign the head block (``ledger.checkpoints``): publish the result
@@ -432,38 +367,6 @@ class Ledger(LedgerReads):
         if block is None:
             raise NotFound("nothing to checkpoint: the journal is empty")
         return checkpoints.sign_block(block, signing_key, self._now_us())
-
-    # ------------------------------------------------------------ machinery
-
-    def _write(self, operation: Callable[[WriteTx], R]) -> R:
-        """SQLite: run ``operation`` in one write transaction, with bounded retry."""
-        assert self._pg is None
-        return transactions.write(self.engine, lambda conn: self._in(conn, operation))
-
-    def _in(self, conn: Connection | None, operation: Callable[[WriteTx], R]) -> R:
-        """SQLite: run ``operation`` in the write transaction of ``conn`` (the ledger's
-        own, or another store's that carries the ledger's part of a flow).
-
-        SQLite's ``BEGIN IMMEDIATE`` already serializes writers, so the head row's
-        counters hand out the transaction number and the sequence numbers. A write the
-        database refuses is the ledger's ``ConstraintViolation`` whoever's write it is in.
-        """
-        assert self._pg is None and conn is not None
-        head = conn.execute(select(ChainHead.seq, ChainHead.tx).where(ChainHead.id == 1)).first()
-        if head is None:
-            raise NotFound("the ledger is not set up: run setup() first")
-        tx = WriteTx(conn, JournalCursor(head.seq, head.tx + 1), self._now_us())
-        try:
-            result = operation(tx)
-        except IntegrityError as exc:
-            raise ConstraintViolation(f"the database refused the write: {exc.orig}") from exc
-        if tx.journal.seq != head.seq:
-            conn.execute(
-                update(ChainHead)
-                .where(ChainHead.id == 1)
-                .values(seq=tx.journal.seq, tx=tx.journal.tx_id)
-            )
-        return result
 
 
 def create_ledger(url: str, *, create_schema: bool = True, **options: Any) -> Ledger:

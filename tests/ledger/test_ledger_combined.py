@@ -18,6 +18,7 @@ import pytest
 
 from ledger.combine import Combiner, _Slot
 from ledger.errors import InsufficientFunds, StoreError, Unavailable
+from ledger.pg_path import PostgresPath
 from ledger.schemas import TransferOrder
 from ledger.service import ISSUANCE, Ledger
 from tests.databases import FakeClock
@@ -69,8 +70,8 @@ def play(
     log = []
     for group in groups:
         if combined:
-            assert ledger._pg is not None
-            results = ledger._pg.apply_each(group, ledger._now_us())
+            assert isinstance(ledger._backend, PostgresPath)
+            results = ledger._backend.apply_each(group, ledger._now_us())
         else:
             results = []
             for item in group:
@@ -137,8 +138,8 @@ def test_concurrent_callers_share_calls_and_keep_every_token(tmp_path: Path) -> 
             worker.start()
         for worker in workers:
             worker.join()
-        assert ledger._pg is not None
-        combiner = ledger._pg.combiner
+        assert isinstance(ledger._backend, PostgresPath)
+        combiner = ledger._backend.combiner
         assert len(made) + len(refused) == threads * per_thread
         assert combiner.largest > 1 and combiner.calls < combiner.items
         expected = {f"w{i}": 50 for i in range(wallets)}
