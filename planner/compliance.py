@@ -254,14 +254,8 @@ class ComplianceController:
         # eq. 5 uses the costs in force at t_k, C(k) and c_i(k), before this tick's update
         probability = {a: self._probability(a, old) for a in self.agents}
 
-        global_cost = old.global_cost
-        if self.mode in (ControllerMode.BOTH, ControllerMode.GLOBAL):
-            averaged = [
-                m
-                for a, m in measured.items()
-                if p.average_over is AgentAverage.ALL or self.agents[a].human
-            ]
-            global_cost = global_cost_update(old.global_cost, averaged, p.alpha, p.q_star)
+        averaged = self._averaged(measured)
+        global_cost = global_cost_update(old.global_cost, averaged.values(), p.alpha, p.q_star)
         individual = dict(old.individual_cost)
         if self.mode in (ControllerMode.BOTH, ControllerMode.LOCAL):
             for a in measured:
@@ -280,6 +274,29 @@ class ComplianceController:
             error=dict(errors),
         )
         return self.state
+
+    def averaged(self) -> dict[str, float]:
+        """The M_j(k) of the last sampling time that eq. 1 averages, in the order measured:
+        every agent measured, or the human drivers only (``average_over``); none when the
+        global controller does not act (``mode``). A region's C(k) is moved by these
+        (``planner.regions.step``)."""
+        return self._averaged(self.state.compliance)
+
+    def _averaged(self, measured: Mapping[str, float]) -> dict[str, float]:
+        if self.mode not in (ControllerMode.BOTH, ControllerMode.GLOBAL):
+            return {}
+        human_only = self.params.average_over is AgentAverage.HUMAN
+        return {
+            a: m
+            for a, m in measured.items()
+            if not human_only or (a in self.agents and self.agents[a].human)
+        }
+
+    def impose_global_cost(self, global_cost: float) -> None:
+        """C(k) in force at the next sampling time is the region's (``planner.regions``),
+        not the one this loop moved alone: eq. 5 reads it at t_k, eq. 1 moves it from
+        there."""
+        self.state.global_cost = float(global_cost)
 
     def admit(self, agent: Agent, carried: tuple[float, float] | None = None) -> None:
         """An agent that joins the loop (it came into S(t)): its own values start where a

@@ -219,6 +219,10 @@ class TickRecord:
     """Why C did not start its lateral move at this longitudinal tick (None when it did,
     and in the lateral and ended phases); on the tick that fails the maneuver, the
     failure's cause."""
+    region_id: str | None = None
+    """The region of road whose C(k) this maneuver reads (``costs_in_force.global_cost``
+    is the region's C in force at t_k; ``planner.regions``); None: the maneuver keeps a C
+    of its own (a stepped maneuver in one period, the paper's setting)."""
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON document of this record (see :meth:`from_dict`)."""
@@ -258,6 +262,7 @@ class TickRecord:
             notes=list(data["notes"]),
             solve_ms={kind: list(times) for kind, times in data["solve_ms"].items()},
             blocker=None if data.get("blocker") is None else Blocker(data["blocker"]),
+            region_id=data.get("region_id"),
         )
 
     # -- views --------------------------------------------------------------------------

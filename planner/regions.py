@@ -89,18 +89,32 @@ def _check(regions: Sequence[Region], contiguous: frozenset[str]) -> None:
                 )
 
 
+def merged(
+    measured: Iterable[tuple[str, Mapping[str, float]]],
+) -> dict[str, tuple[str, float]]:
+    """Each agent measured at an instant once: (who measured it, its M), from the
+    compliance each maneuver ticked there measured of the agents it averages (``(maneuver
+    id, {agent: M})`` each); an agent measured by two counts once, with its lower M. In
+    the order first measured (so that eq. 1's sum over one maneuver adds in that
+    maneuver's own order, bit for bit)."""
+    agents: dict[str, tuple[str, float]] = {}
+    for source, one in measured:
+        for agent, m in one.items():
+            if agent not in agents or m < agents[agent][1]:
+                agents[agent] = (source, m)
+    return agents
+
+
 def step(
     cost: float,
     measured: Iterable[Mapping[str, float]],
     alpha: float,
     q_star: float,
 ) -> tuple[float, list[str]]:
-    """Eq. 1 for a region at one instant: (C(k+1), the agents that moved it), from the
-    compliance each maneuver ticked there measured of the agents it averages (one
-    mapping per maneuver; an agent measured by two counts once, with its lower M)."""
-    agents: dict[str, float] = {}
-    for one in measured:
-        for agent, m in one.items():
-            agents[agent] = min(m, agents.get(agent, m))
-    movers = sorted(agents)
-    return global_cost_update(cost, [agents[a] for a in movers], alpha, q_star), movers
+    """Eq. 1 for a region at one instant: (C(k+1), the agents that moved it, sorted), from
+    the compliance each maneuver ticked there measured of the agents it averages (one
+    mapping per maneuver; ``merged`` says how an agent measured twice counts). With one
+    maneuver it is that maneuver's own eq. 1 exactly (``ComplianceController.step``)."""
+    agents = merged((str(n), one) for n, one in enumerate(measured))
+    values = [m for _, m in agents.values()]
+    return global_cost_update(cost, values, alpha, q_star), sorted(agents)

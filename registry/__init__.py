@@ -11,7 +11,9 @@
 - ``observers``: how often each observer (a CAV, a roadside unit) agreed with the others,
   and whether its observations still count;
 - ``responses``: each human driver's learned response to the costs and the evidence of
-  every maneuver behind it.
+  every maneuver behind it;
+- ``regions``: each region of road's C(k) history, and the stepped ticks' measurements
+  waiting for their instant's close.
 
 Each domain has its rows (``models``), its typed records (``records``) and its queries
 (``service``), over ``db``'s engine and transactions. Tokens live in ``ledger``.
@@ -33,6 +35,8 @@ from registry.maneuvers.records import ManeuverRecord, ScheduledManeuver, Stored
 from registry.maneuvers.service import ManeuverStore
 from registry.observers.records import ObserverStanding, Verdicts
 from registry.observers.service import ObserverStore
+from registry.regions.records import Measure, Mover, RegionCost, Standing, instant_us
+from registry.regions.service import RegionStore
 from registry.reports.around import Around, Near
 from registry.reports.records import (
     MAX_BATCH_REPORTS,
@@ -69,6 +73,7 @@ class Registry:
         self.config = ConfigStore(engine, clock)
         self.observers = ObserverStore(engine, clock)
         self.responses = ResponseStore(engine, clock)
+        self.regions = RegionStore(engine, clock)
 
     def create_schema(self) -> None:
         """Create the registry's tables (embedded use and tests; production runs
@@ -93,14 +98,19 @@ __all__ = [
     "REPORT_HISTORY_S",
     "STATION_TYPES",
     "ManeuverRecord",
+    "Measure",
+    "Mover",
     "Near",
     "Part",
+    "RegionCost",
     "Registry",
     "StateReport",
+    "Standing",
     "Station",
     "ScheduledManeuver",
     "StoredTick",
     "TickSave",
     "VehicleRecord",
     "Verdicts",
+    "instant_us",
 ]

@@ -3,11 +3,17 @@
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import Literal, Self
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
+from planner.regions import Region, RegionError, Regions
 from wire.base import Input
+from wire.limits import ID_REGEX
+
+MAX_REGIONS = 1_000
+"""Regions of road an SP declares, at most."""
 
 
 class ComplianceConfig(Input):
@@ -54,6 +60,51 @@ class LearningConfig(Input):
     drivers may leave C at t_f for the pair to count as forecast safe."""
 
 
+class RegionConfig(Input):
+    """A region of road: a stretch ``[x_start_m, x_end_m)`` of one road."""
+
+    region_id: str = Field(pattern=ID_REGEX, max_length=64)
+    road: str = Field(default="main", pattern=ID_REGEX, max_length=64)
+    x_start_m: float
+    x_end_m: float | None = None
+    """Exclusive; None: open at its far end."""
+
+
+class RegionsConfig(Input):
+    """The operator's regions of road, each with one C(k) (docs/service.md, "Regions of
+    road"); every position no region holds is in the region ``default``."""
+
+    regions: list[RegionConfig] = Field(default_factory=list, max_length=MAX_REGIONS)
+    contiguous: list[str] = Field(default_factory=list, max_length=MAX_REGIONS)
+    """Roads on which no gap is allowed between the first region's start and the last's
+    end."""
+    road: str = Field(default="main", pattern=ID_REGEX, max_length=64)
+    """The road this SP's vehicles report on (a report carries no road of its own)."""
+
+    @model_validator(mode="after")
+    def _regions_that_can_be(self) -> Self:
+        try:
+            self.checked()
+        except RegionError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def checked(self) -> Regions:
+        """The regions as the planner takes them (``planner.regions.Regions``)."""
+        return Regions(
+            [
+                Region(
+                    r.region_id,
+                    r.road,
+                    r.x_start_m,
+                    math.inf if r.x_end_m is None else r.x_end_m,
+                )
+                for r in self.regions
+            ],
+            self.contiguous,
+        )
+
+
 class ConfigUpdate(Input):
     """Overrides of the scenario's parameters (unset fields keep the scenario's value)."""
 
@@ -64,6 +115,8 @@ class ConfigUpdate(Input):
     weights: WeightsConfig | None = None
     charge_rule: ChargeRuleConfig | None = None
     learning: LearningConfig | None = None
+    regions: RegionsConfig | None = None
+    """Regions of road, each with one C(k) (none: one region, ``default``)."""
 
 
 class ConfigRead(BaseModel):

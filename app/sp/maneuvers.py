@@ -28,6 +28,7 @@ from app.sp.measure import Measurement, Measurer
 from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
 from app.sp.reform import Change, infos_of, reform
+from app.sp.regional import Measured, Opening, RegionalCosts, measured_in, reads_region, region_at
 from app.sp.trips import Carried, by_period, periods_of
 from app.sp.wall import MAX_TICK_ATTEMPTS, Instant, Lost, Scheduled, WallTicks
 from ledger.errors import (
@@ -64,6 +65,10 @@ class Planned:
     time_s: float
     change: Change
     verdicts: dict[str, Verdicts]
+    measured: Measured = field(default_factory=dict)
+    """What the tick measured of the agents eq. 1 averages, by region (``app.sp.regional``)."""
+    region: Opening | None = None
+    """The maneuver's region as the tick found it (None: it keeps a C of its own)."""
 
 
 class Listener(Protocol):
@@ -109,6 +114,7 @@ class Maneuvers:
         self.verdicts = VerdictBook(registry)
         self.admission = Admission(ledger, registry, parameters, settings, self.measurer, clock)
         self.learning = Learning(registry, parameters)
+        self.regional = RegionalCosts(registry, self._region_parameters)
         self.requests = PerVehicle(
             settings.vehicle_requests_per_s,
             2 * settings.vehicle_requests_per_s,
@@ -181,6 +187,7 @@ class Maneuvers:
             config,
             mode.value,
             trips,
+            region_at(config, at_t0.states.get(cav_id)),
         )
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
             try:
@@ -352,9 +359,17 @@ class Maneuvers:
         return None
 
     def _advance(self, maneuver: ManeuverRecord, time_s: float, started: float) -> TickRecord:
-        """A stepped tick: planned, saved with its assessment, told."""
-        planned = self.plan_tick(maneuver, time_s)
-        saved = self.registry.maneuvers.save_ticks([self.tick_save(planned)])[0]
+        """A stepped tick: planned (with its region's C(k), the instants before closed on
+        the way), saved with its assessment and what it measured there, told."""
+        region, closing = None, None
+        if reads_region(maneuver):
+            region = self.regional.open(
+                [maneuver.region_id], time_s, maneuver.config, maneuver.maneuver_id
+            )[maneuver.region_id]
+        planned = self.plan_tick(maneuver, time_s, region=region)
+        if region is not None:
+            closing = self.regional.stepped(maneuver.maneuver_id, region, planned.measured, time_s)
+        saved = self.registry.maneuvers.save_ticks([self.tick_save(planned)], closing)[0]
         if isinstance(saved, Exception):
             raise saved
         return self.after_save(planned, saved, started)
@@ -365,10 +380,12 @@ class Maneuvers:
         time_s: float,
         wait: bool = True,
         read: Around | None = None,
+        region: Opening | None = None,
     ) -> Planned:
         """Steps 3-5 at t_k decided from the maneuver as read and the tick's reads
         (``read``; a stepped tick reads them here): S(t) re-formed, the states measured,
-        the process ticked. Nothing is written."""
+        the process ticked with its region's C(k) (``region``; None: its own C). Nothing
+        is written."""
         setup = self.parameters.setup(maneuver.config)
         read = read or self.registry.reports.around_many([self.near(maneuver, time_s)])[0]
         change = reform(self.registry, self.ledger, maneuver, time_s, setup, read.latest)
@@ -399,12 +416,26 @@ class Maneuvers:
         carried = Carried(self.ledger, change.trips) if change.trips else None
         for info in change.joined:
             process.admit(info, carried.of(info.vehicle_id) if carried else None)
+        if region is not None:
+            process.compliance.impose_global_cost(region.cost)
         record = process.tick(
             time_s, states, measured.sources, measured.allowances, measured.alternatives
         )
-        if measured.notes or change.notes:
-            record = replace(record, notes=[*record.notes, *change.notes, *measured.notes])
-        return Planned(maneuver, process, record, time_s, change, measured.verdicts)
+        notes = [
+            *change.notes,
+            *measured.notes,
+            *([region.note()] if region and region.late else []),
+        ]
+        if notes or region is not None:
+            record = replace(
+                record,
+                notes=[*record.notes, *notes],
+                region_id=None if region is None else region.region_id,
+            )
+        by_region = measured_in(maneuver, process, record, states)
+        return Planned(
+            maneuver, process, record, time_s, change, measured.verdicts, by_region, region
+        )
 
     def after_save(self, planned: Planned, saved: ManeuverRecord, started: float) -> TickRecord:
         """What follows a tick's save: the maneuver kept as saved (a wall one's next tick
@@ -444,6 +475,11 @@ class Maneuvers:
             snapshot_json=json_text(state),
             carrying=lambda as_saved: self._assessment(as_saved, record),
         )
+
+    def _region_parameters(self, config: dict[str, Any]) -> tuple[float, float, float]:
+        """C(0), alpha and Q* of eq. 1 with these overrides (a region's first C, its step)."""
+        compliance = self.parameters.setup(config).params.compliance
+        return compliance.global_cost_initial, compliance.alpha, compliance.q_star
 
     def _measure(
         self, participants: Sequence[str], time_s: float, setup: ManeuverSetup

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from app.errors import Conflict
+from app.sp.regional import Opening, reads_region, with_region_cost
+from db.unit import Part
 from ledger.errors import ConflictingUpdate, NotFound
 from planner.record import TickRecord
 from registry import Around, ManeuverRecord, StateReport
@@ -67,8 +69,17 @@ class Instant:
     """The wall ticks due at one instant t_k: read (``WallTicks.open``), each planned
     (``plan``, in any thread, each entry once), then saved together (``close``)."""
 
-    def __init__(self, ticks: WallTicks, time_s: float, started: float, entries: list[Entry]):
+    def __init__(
+        self,
+        ticks: WallTicks,
+        time_s: float,
+        started: float,
+        entries: list[Entry],
+        regions: dict[str, Opening] | None = None,
+    ):
         self.ticks, self.time_s, self.started, self.entries = ticks, time_s, started, entries
+        self.regions = regions or {}
+        """The regions of the instant's maneuvers as t_k found them (``app.sp.regional``)."""
 
     def planning(self) -> list[Entry]:
         """The entries to plan (the others are replayed, lost or failed already)."""
@@ -79,7 +90,11 @@ class Instant:
         assert entry.maneuver is not None and entry.read is not None
         try:
             entry.planned = self.ticks.maneuvers.plan_tick(
-                entry.maneuver, self.time_s, wait=False, read=entry.read
+                entry.maneuver,
+                self.time_s,
+                wait=False,
+                read=entry.read,
+                region=self.regions.get(entry.maneuver.region_id),
             )
         except Exception as exc:  # noqa: BLE001 - this tick fails, not the instant's others
             entry.outcome = exc
@@ -88,7 +103,7 @@ class Instant:
         """Save every tick planned in one write and tell of each; ``again``: a tick whose
         maneuver moved on meanwhile is decided again alone (else its outcome is the
         ``ConflictingUpdate``). Each maneuver's outcome, by id."""
-        self.ticks.save(self)
+        self.ticks.save(self, self._close_regions())
         for entry in self.entries:
             if again and isinstance(entry.outcome, ConflictingUpdate):
                 entry.outcome = self.ticks.again(entry.maneuver_id, self.time_s, self.started)
@@ -97,6 +112,26 @@ class Instant:
             assert entry.outcome is not None, "every tick planned is saved or failed"
             found[entry.maneuver_id] = entry.outcome
         return found
+
+    def _close_regions(self) -> Part[None] | None:
+        """Each region measured in at t_k moved once by every tick planned (eq. 1 over
+        all of them), each record given its region's C(k+1): the rows, as the part the
+        instant's save carries (None: no maneuver here reads a region)."""
+        planned = [e for e in self.entries if e.planned is not None and e.outcome is None]
+        if not self.regions or not planned:
+            return None
+        ticks = [(_planned(e).maneuver, _planned(e).measured) for e in planned]
+        regional = self.ticks.maneuvers.regional
+        after, late, part = regional.close(ticks, self.regions, self.time_s)
+        for entry in planned:
+            one = _planned(entry)
+            region = one.maneuver.region_id
+            if one.region is None or region not in after:
+                continue
+            notes = [one.region.note()] if region in late and not one.region.late else []
+            one.process.compliance.impose_global_cost(after[region])
+            entry.planned = replace(one, record=with_region_cost(one.record, after[region], notes))
+        return part
 
 
 class WallTicks:
@@ -148,7 +183,19 @@ class WallTicks:
         for entry, read in zip(reading, reads, strict=True):
             entry.read = read
             self._lose(entry, time_s)
-        return Instant(self, time_s, started, entries)
+        return Instant(self, time_s, started, entries, self._regions(entries, time_s))
+
+    def _regions(self, entries: list[Entry], time_s: float) -> dict[str, Opening]:
+        """The regions of the maneuvers to tick that read their region's C, in one read."""
+        ticking = [
+            _maneuver(e) for e in entries if e.outcome is None and reads_region(_maneuver(e))
+        ]
+        if not ticking:
+            return {}
+        first = ticking[0]
+        return self.maneuvers.regional.open(
+            [m.region_id for m in ticking], time_s, first.config, first.maneuver_id
+        )
 
     def _records(self, entries: list[Entry], time_s: float) -> None:
         """Each entry's maneuver (held, or read with the others in one read), or its
@@ -186,13 +233,15 @@ class WallTicks:
         except Exception as exc:  # noqa: BLE001 - moved on meanwhile: decided again
             entry.outcome = exc
 
-    def save(self, instant: Instant) -> None:
-        """Every tick planned saved in one write (``registry``'s ``save_ticks``), each
-        whole or absent, then told (``Maneuvers.after_save``); each entry's outcome."""
+    def save(self, instant: Instant, closing: Part[None] | None = None) -> None:
+        """Every tick planned saved in one write (``registry``'s ``save_ticks``, carrying
+        ``closing``: the regions' rows), each whole or absent, then told
+        (``Maneuvers.after_save``); each entry's outcome."""
         planned = [e for e in instant.entries if e.planned is not None and e.outcome is None]
         saves = [self.maneuvers.tick_save(_planned(e)) for e in planned]
         try:
-            results = self.maneuvers.registry.maneuvers.save_ticks(saves) if saves else []
+            found = self.maneuvers.registry.maneuvers.save_ticks
+            results = found(saves, closing) if saves else []
         except Exception as exc:  # noqa: BLE001 - the write failed whole: every tick of it
             for entry in planned:
                 entry.outcome = exc

@@ -36,6 +36,11 @@ class ManeuverRow(Base):
     trips_json: Mapped[str | None] = mapped_column(Text)
     """Each measured human driver's own trip (the period it is assessed in), when the
     maneuver assesses its drivers in their own trips; None: in ``period_id`` (or none)."""
+    region_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), server_default="default", default="default", index=True
+    )
+    """The region of road C was in at t_0 (``planner.regions``): the maneuver keeps it to
+    its end."""
 
 
 class ParticipantRow(Base):

@@ -36,6 +36,8 @@ class ManeuverRecord:
     trips: dict[str, str] | None = None
     """Each measured human driver's own trip (its period), when the maneuver assesses
     its drivers in their own trips; None: all in ``period_id`` (or nowhere)."""
+    region_id: str = "default"
+    """The region of road C was in at t_0; the maneuver keeps it to its end."""
 
 
 @dataclass(frozen=True)

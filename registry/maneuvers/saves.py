@@ -53,8 +53,12 @@ class TickSaves:
         self.engine = engine
         self._now_us = now_us
 
-    def save(self, saves: Sequence[TickSave]) -> list[ManeuverRecord | StoreError]:
+    def save(
+        self, saves: Sequence[TickSave], closing: Part[Any] | None = None
+    ) -> list[ManeuverRecord | StoreError]:
         prepared = [self._prepared(save) for save in saves]
+        if closing is not None:
+            return self._save_closing(prepared, closing)
         try:
             return self._save_all(prepared)
         except Unavailable:
@@ -101,6 +105,25 @@ class TickSaves:
             lambda conn: [self._save_tick_in(conn, p) for p in prepared],
             refused=ConflictingUpdate,
         )
+
+    def _save_closing(
+        self, prepared: Sequence[_Prepared], closing: Part[Any]
+    ) -> list[ManeuverRecord | StoreError]:
+        """The ticks and the part they carry together, in one transaction: all of them,
+        or each failed with the write's error (a tick moved on is left out alone)."""
+
+        def write(conn: Connection) -> list[ManeuverRecord | StoreError]:
+            closing.run(conn)
+            return [self._save_tick_in(conn, p) for p in prepared]
+
+        try:
+            return transactions.write(self.engine, write, refused=ConflictingUpdate)
+        except Unavailable:
+            raise
+        except StoreError as exc:
+            if len(prepared) == 1:
+                raise
+            return [exc for _ in prepared]
 
     def _save_tick_in(self, conn: Connection, one: _Prepared) -> ManeuverRecord | StoreError:
         """One tick's save in the transaction of ``conn``: the maneuver, the rows of who

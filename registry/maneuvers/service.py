@@ -57,6 +57,7 @@ def _record(row: Any) -> ManeuverRecord:
         row.updated_at_us,
         row.clock,
         None if row.trips_json is None else json.loads(row.trips_json),
+        row.region_id,
     )
 
 
@@ -104,9 +105,10 @@ class ManeuverStore:
         config: dict[str, Any],
         clock: str = "stepped",
         trips: dict[str, str] | None = None,
+        region_id: str = "default",
     ) -> ManeuverRecord:
         """A new maneuver; ``trips``: each measured driver's own trip it is assessed in
-        (instead of ``period_id``)."""
+        (instead of ``period_id``); ``region_id``: the region of road C is in."""
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
             maneuver_id,
@@ -121,6 +123,7 @@ class ManeuverStore:
             config,
             clock=clock,
             trips=None if trips is None else dict(trips),
+            region_id=region_id,
         )
 
         def write(conn: Connection) -> ManeuverRecord:
@@ -151,6 +154,7 @@ class ManeuverStore:
                     clock=clock,
                     start_s=float(snapshot["start_s"]),
                     trips_json=None if trips is None else _dumps(trips),
+                    region_id=region_id,
                 )
             )
             conn.execute(
@@ -211,7 +215,9 @@ class ManeuverStore:
             raise found
         return found
 
-    def save_ticks(self, saves: Sequence[TickSave]) -> list[ManeuverRecord | StoreError]:
+    def save_ticks(
+        self, saves: Sequence[TickSave], closing: Part[Any] | None = None
+    ) -> list[ManeuverRecord | StoreError]:
         """Append each tick and store its new snapshot (and the participants, when S(t)
         changed, and the trips of drivers who joined) in one write with the parts they
         carry: on PostgreSQL one statement when nobody joined (the parts one call,
@@ -219,8 +225,11 @@ class ManeuverStore:
         absent: one whose maneuver somebody else ticked in between is left out alone
         (its ``ConflictingUpdate`` in its place), and should the write fail on one tick's
         part (the other store refused it), each tick is saved alone, with its own error.
-        The maneuvers as saved, in the order given."""
-        return self._saves.save(saves)
+        The maneuvers as saved, in the order given. ``closing``: another part all the
+        ticks carry together (``app.sp.regional``: their regions' C(k) rows), in the same
+        transaction: then the ticks are saved together or each fails with the write's
+        error (they share what the part wrote)."""
+        return self._saves.save(saves, closing)
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
         """End a maneuver early (phase failed, the reason kept), if nobody ticked it in

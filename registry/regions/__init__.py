@@ -1,0 +1,1 @@
+"""Regions of road: each region's C(k) history and the measurements waiting for it."""

@@ -1,0 +1,52 @@
+"""0020 puts every existing maneuver into the default region and adds the regions' C(k)
+histories, and goes back."""
+
+from __future__ import annotations
+
+from alembic import command
+from sqlalchemy import inspect, text
+
+from db.engine import make_engine
+from planner.regions import DEFAULT_REGION
+from registry import Mover, RegionCost, Registry
+from tests.db.test_migrations import alembic_config
+
+TABLES = {"sp_region_costs", "sp_region_measures"}
+VEHICLE = (
+    "INSERT INTO sp_vehicles (vehicle_id, station_type, proclivity, credential_expires_at_us,"
+    " created_at_us) VALUES ('C', 'CAV', 1.0, 0, 0)"
+)
+MANEUVER = (
+    "INSERT INTO sp_maneuvers (maneuver_id, cav_id, obstacle_id, participants_json,"
+    " config_json, phase, next_k, version, snapshot_json, created_at_us, updated_at_us,"
+    " clock) VALUES ('m-old', 'C', 'U', '[\"C\"]', '{}', 'longitudinal', 0, 0, '{}', 0, 0,"
+    " 'stepped')"
+)
+
+
+def test_0020_moves_every_maneuver_into_the_default_region_and_back(empty_url: str) -> None:
+    config = alembic_config(empty_url)
+    command.upgrade(config, "0019")
+    engine = make_engine(empty_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text(VEHICLE))
+            conn.execute(text(MANEUVER))
+        command.upgrade(config, "0020")
+        engine.dispose()
+        assert TABLES <= set(inspect(engine).get_table_names())
+        registry = Registry(engine)
+        assert registry.maneuvers.get("m-old").region_id == DEFAULT_REGION
+        row = RegionCost("east", 1, 0.1, 0.0, 0.05, [Mover("h1", "m-old", 0.9)], "m-old")
+        with engine.begin() as conn:
+            registry.regions.appending([row], []).run(conn)
+        assert registry.regions.page("east") == [row]
+        command.downgrade(config, "0019")
+        engine.dispose()
+        assert not TABLES & set(inspect(engine).get_table_names())
+        columns = {c["name"] for c in inspect(engine).get_columns("sp_maneuvers")}
+        assert "region_id" not in columns
+        with engine.connect() as conn:  # the maneuver itself stays
+            assert conn.execute(text("SELECT maneuver_id FROM sp_maneuvers")).scalar() == "m-old"
+    finally:
+        engine.dispose()
