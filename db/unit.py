@@ -40,6 +40,17 @@ class Call:
 
 
 @dataclass(frozen=True)
+class Rows:
+    """A part as one data-modifying statement on PostgreSQL (``INSERT ... SELECT ... FROM
+    unnest(%(r_x)b, ...)``, its ``params`` prefixed): the carrying statement runs it as one
+    more of its ``WITH`` clauses, so the flow stays one statement; a key it violates fails
+    the whole statement."""
+
+    sql: str
+    params: dict[str, Any]
+
+
+@dataclass(frozen=True)
 class Part(Generic[R]):
     """What another store's write carries: ``run`` inside its transaction (given its
     connection; None: the part alone, where its store writes without a transaction of its
@@ -48,6 +59,9 @@ class Part(Generic[R]):
 
     run: Callable[[Connection | None], R]
     call: Call | None = field(default=None)
+    rows: Rows | None = field(default=None)
+    """The same as one data-modifying statement (PostgreSQL only; None where there is
+    none)."""
 
 
 def joined_calls(calls: Sequence[Call]) -> Call:

@@ -122,6 +122,17 @@ def closed(
     return RegionCost(opening.region_id, seq, opening.time_s, opening.cost, cost, movers, closer)
 
 
+@dataclass(frozen=True)
+class Closing:
+    """A wall instant's close: C(k+1) of each region closed (or found closed: ``late``),
+    the rows appended and the part the instant's save carries them in."""
+
+    after: dict[str, float]
+    late: list[str]
+    rows: list[RegionCost]
+    part: Part[None]
+
+
 class RegionalCosts:
     """The regions' C(k) as the maneuvers' ticks read and move it."""
 
@@ -129,14 +140,41 @@ class RegionalCosts:
         self.registry = registry
         self._initial = initial_cost
         """(config) -> (C(0), alpha, Q*) of a maneuver's parameters."""
+        self.held: dict[str, RegionCost] = {}
+        """Each region's last row as this process appended it in a wall instant: the next
+        instant starts from it without a read (a row appended by anyone else in between
+        takes its key, so the save is refused and the ticks decided again from a read)."""
 
     def open(
-        self, region_ids: Sequence[str], time_s: float, config: Mapping[str, Any], closer: str
+        self,
+        region_ids: Sequence[str],
+        time_s: float,
+        config: Mapping[str, Any],
+        closer: str,
+        held: bool = False,
     ) -> dict[str, Opening]:
         """Each listed region at t_k, in one read, with the stepped instants before t_k
-        not closed yet closed on the way (``Opening.catch_up``)."""
-        standings = self.registry.regions.standings(list(region_ids), time_s)
-        return {r: self._opening(s, time_s, config, closer) for r, s in standings.items()}
+        not closed yet closed on the way (``Opening.catch_up``); ``held``: a region this
+        process closed last is taken as it left it."""
+        found: dict[str, Opening] = {}
+        for region_id in dict.fromkeys(region_ids) if held else ():
+            row = self.held.get(region_id)
+            if row is not None and row.time_s < time_s:
+                found[region_id] = Opening(region_id, time_s, row.cost_after, row.seq)
+        unread = [r for r in region_ids if r not in found]
+        standings = self.registry.regions.standings(unread, time_s)
+        for r, standing in standings.items():
+            found[r] = self._opening(standing, time_s, config, closer)
+        return found
+
+    def saved(self, closing: Closing, stored: bool) -> None:
+        """After a wall instant's save: its rows held (``stored``), or the regions read
+        afresh next time."""
+        for row in closing.rows:
+            if stored:
+                self.held[row.region_id] = row
+            else:
+                self.held.pop(row.region_id, None)
 
     def _opening(
         self, standing: Standing, time_s: float, config: Mapping[str, Any], closer: str
@@ -177,11 +215,10 @@ class RegionalCosts:
         ticks: Sequence[tuple[ManeuverRecord, Measured]],
         openings: dict[str, Opening],
         time_s: float,
-    ) -> tuple[dict[str, float], list[str], Part[None]]:
+    ) -> Closing:
         """A wall instant's close: each region measured in at t_k moved once by every
         maneuver of the batch (``openings``: the regions read at the instant's open; one
-        only reached by a vehicle that crossed into it is read now). Returns C(k+1) of
-        each region closed here, the regions found closed already, and the rows' part."""
+        only reached by a vehicle that crossed into it is read now)."""
         touched = list(dict.fromkeys(r for _, measured in ticks for r in measured))
         unread = [r for r in touched if r not in openings]
         if unread and ticks:
@@ -207,7 +244,7 @@ class RegionalCosts:
             row = closed(opening, opening.seq + 1, here, alpha, q_star, first.maneuver_id)
             rows += [*opening.catch_up, row]
             after[region_id] = row.cost_after
-        return after, late, self.registry.regions.appending(rows, [])
+        return Closing(after, late, rows, self.registry.regions.appending(rows, []))
 
 
 def with_region_cost(record: TickRecord, cost: float | None, notes: Sequence[str]) -> TickRecord:

@@ -20,8 +20,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from app.errors import Conflict
-from app.sp.regional import Opening, reads_region, with_region_cost
-from db.unit import Part
+from app.sp.regional import Closing, Opening, reads_region, with_region_cost
 from ledger.errors import ConflictingUpdate, NotFound
 from planner.record import TickRecord
 from registry import Around, ManeuverRecord, StateReport
@@ -103,7 +102,8 @@ class Instant:
         """Save every tick planned in one write and tell of each; ``again``: a tick whose
         maneuver moved on meanwhile is decided again alone (else its outcome is the
         ``ConflictingUpdate``). Each maneuver's outcome, by id."""
-        self.ticks.save(self, self._close_regions())
+        closing = self._close_regions()
+        self.ticks.save(self, closing)
         for entry in self.entries:
             if again and isinstance(entry.outcome, ConflictingUpdate):
                 entry.outcome = self.ticks.again(entry.maneuver_id, self.time_s, self.started)
@@ -113,7 +113,7 @@ class Instant:
             found[entry.maneuver_id] = entry.outcome
         return found
 
-    def _close_regions(self) -> Part[None] | None:
+    def _close_regions(self) -> Closing | None:
         """Each region measured in at t_k moved once by every tick planned (eq. 1 over
         all of them), each record given its region's C(k+1): the rows, as the part the
         instant's save carries (None: no maneuver here reads a region)."""
@@ -122,7 +122,8 @@ class Instant:
             return None
         ticks = [(_planned(e).maneuver, _planned(e).measured) for e in planned]
         regional = self.ticks.maneuvers.regional
-        after, late, part = regional.close(ticks, self.regions, self.time_s)
+        closing = regional.close(ticks, self.regions, self.time_s)
+        after, late = closing.after, closing.late
         for entry in planned:
             one = _planned(entry)
             region = one.maneuver.region_id
@@ -131,7 +132,7 @@ class Instant:
             notes = [one.region.note()] if region in late and not one.region.late else []
             one.process.compliance.impose_global_cost(after[region])
             entry.planned = replace(one, record=with_region_cost(one.record, after[region], notes))
-        return part
+        return closing
 
 
 class WallTicks:
@@ -194,7 +195,7 @@ class WallTicks:
             return {}
         first = ticking[0]
         return self.maneuvers.regional.open(
-            [m.region_id for m in ticking], time_s, first.config, first.maneuver_id
+            [m.region_id for m in ticking], time_s, first.config, first.maneuver_id, held=True
         )
 
     def _records(self, entries: list[Entry], time_s: float) -> None:
@@ -233,7 +234,7 @@ class WallTicks:
         except Exception as exc:  # noqa: BLE001 - moved on meanwhile: decided again
             entry.outcome = exc
 
-    def save(self, instant: Instant, closing: Part[None] | None = None) -> None:
+    def save(self, instant: Instant, closing: Closing | None = None) -> None:
         """Every tick planned saved in one write (``registry``'s ``save_ticks``, carrying
         ``closing``: the regions' rows), each whole or absent, then told
         (``Maneuvers.after_save``); each entry's outcome."""
@@ -241,11 +242,16 @@ class WallTicks:
         saves = [self.maneuvers.tick_save(_planned(e)) for e in planned]
         try:
             found = self.maneuvers.registry.maneuvers.save_ticks
-            results = found(saves, closing) if saves else []
+            results = found(saves, None if closing is None else closing.part) if saves else []
         except Exception as exc:  # noqa: BLE001 - the write failed whole: every tick of it
             for entry in planned:
                 entry.outcome = exc
+            if closing is not None:
+                self.maneuvers.regional.saved(closing, stored=False)
             return
+        if closing is not None:
+            stored = any(not isinstance(saved, Exception) for saved in results)
+            self.maneuvers.regional.saved(closing, stored)
         for entry, saved in zip(planned, results, strict=True):
             if isinstance(saved, Exception):
                 entry.outcome = saved

@@ -15,7 +15,7 @@ from sqlalchemy import Connection, Engine, insert, select, update
 from db import transactions
 from db.engine import is_sqlite
 from db.errors import ConflictingUpdate, StoreError, Unavailable
-from db.unit import Part, joined_calls
+from db.unit import Part, Rows, joined_calls
 from registry.maneuvers import statement
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow, ParticipantRow
 from registry.maneuvers.records import ManeuverRecord, StoredTick, TickSave
@@ -116,7 +116,12 @@ class TickSaves:
             closing.run(conn)
             return [self._save_tick_in(conn, p) for p in prepared]
 
+        at_once = closing.rows is not None and all(
+            (p.part is None or p.part.call is not None) and not p.joined for p in prepared
+        )
         try:
+            if at_once and not is_sqlite(self.engine):  # one statement
+                return self._save_at_once(prepared, closing.rows)
             return transactions.write(self.engine, write, refused=ConflictingUpdate)
         except Unavailable:
             raise
@@ -167,9 +172,11 @@ class TickSaves:
             one.part.run(conn)
         return replace(saved, updated_at_us=now)
 
-    def _save_at_once(self, prepared: Sequence[_Prepared]) -> list[ManeuverRecord | StoreError]:
+    def _save_at_once(
+        self, prepared: Sequence[_Prepared], rows: Rows | None = None
+    ) -> list[ManeuverRecord | StoreError]:
         """``save_ticks`` in one statement (PostgreSQL, nobody joined S(t)), carrying the
-        parts' calls joined as one (``registry.maneuvers.statement``)."""
+        parts' calls joined as one and the ticks' ``rows`` (``registry.maneuvers.statement``)."""
         now = self._now_us()
 
         def changed(p: _Prepared) -> str | None:
@@ -193,7 +200,9 @@ class TickSaves:
             "now": now,
         }
         calls = [p.part.call for p in prepared if p.part is not None and p.part.call is not None]
-        saved = statement.save_ticks(self.engine, params, joined_calls(calls) if calls else None)
+        saved = statement.save_ticks(
+            self.engine, params, joined_calls(calls) if calls else None, rows
+        )
         return [
             replace(p.saved, updated_at_us=now)
             if p.maneuver.maneuver_id in saved

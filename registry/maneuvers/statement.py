@@ -17,7 +17,7 @@ from sqlalchemy.exc import DBAPIError
 
 from db import direct
 from db.errors import ConflictingUpdate
-from db.unit import Call
+from db.unit import Call, Rows
 from registry.maneuvers.models import ManeuverRow, ManeuverTickRow
 
 _INPUT = """input AS (
@@ -62,14 +62,20 @@ refused by its version takes none."""
 SAVED_IDS = "ARRAY(SELECT maneuver_id FROM saved)"
 
 
-def save_ticks(engine: Engine, params: dict[str, Any], call: Call | None) -> set[str]:
-    """The ticks saved (and ``call`` made for them): the ids of their maneuvers (one not
-    among them was moved on by another writer); a failure of the call is its store's
-    error."""
+def save_ticks(
+    engine: Engine, params: dict[str, Any], call: Call | None, rows: Rows | None = None
+) -> set[str]:
+    """The ticks saved (and ``call`` made for them, and ``rows`` written beside them: the
+    regions' C(k) rows): the ids of their maneuvers (one not among them was moved on by
+    another writer); a failure of the call is its store's error, a key ``rows`` violates
+    a ``ConflictingUpdate`` of them all."""
     sql = PG_SAVE_TICKS
     if call is not None:
         sql = PG_SAVE_TICKS_CARRYING.format(call=call.sql.format(saved=SAVED_IDS))
         params = {**params, **call.params}
+    if rows is not None:  # one more data-modifying WITH clause, run whether read or not
+        sql = sql.replace(f"{_SAVED}", f"{_SAVED},\nbeside AS ({rows.sql})", 1)
+        params = {**params, **rows.params}
     try:
         return {row[0] for row in direct.write(engine, sql, params, refused=ConflictingUpdate)}
     except DBAPIError as exc:

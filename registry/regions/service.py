@@ -11,7 +11,7 @@ from typing import Any
 from sqlalchemy import Connection, Engine, insert, select
 
 from db import transactions
-from db.unit import Part
+from db.unit import Part, Rows
 from registry.regions.models import RegionCostRow, RegionMeasureRow
 from registry.regions.records import Measure, Mover, RegionCost, Standing, instant_us
 
@@ -34,6 +34,31 @@ def _cost(row: Any) -> RegionCost:
 def _measure(row: Any) -> Measure:
     measured = {str(a): float(m) for a, m in json.loads(row.measured_json)}
     return Measure(row.region_id, row.time_s, row.maneuver_id, measured)
+
+
+_COLUMNS = (
+    ("region_id", "text"),
+    ("instant_us", "int8"),
+    ("seq", "int4"),
+    ("time_s", "float8"),
+    ("cost_before", "float8"),
+    ("cost_after", "float8"),
+    ("movers_json", "text"),
+    ("closed_by", "text"),
+)
+
+
+def _cost_rows(rows: Sequence[dict[str, Any]]) -> Rows:
+    """The rows as one INSERT of arrays (``db.unit.Rows``: PostgreSQL's one statement)."""
+    names = ", ".join(name for name, _ in _COLUMNS)
+    arrays = ", ".join(f"%(r_{name})b::{kind}[]" for name, kind in _COLUMNS)
+    sql = (
+        f"INSERT INTO {RegionCostRow.__tablename__} ({names}, created_at_us) "
+        f"SELECT r.*, %(r_now)s::int8 FROM unnest({arrays}) AS r({names})"
+    )
+    params: dict[str, Any] = {f"r_{name}": [row[name] for row in rows] for name, _ in _COLUMNS}
+    params["r_now"] = rows[0]["created_at_us"] if rows else 0
+    return Rows(sql, params)
 
 
 class RegionStore:
@@ -121,7 +146,7 @@ class RegionStore:
             if measure_rows:
                 conn.execute(insert(RegionMeasureRow), measure_rows)
 
-        return Part(run)
+        return Part(run, rows=None if measure_rows else _cost_rows(cost_rows))
 
     def page(self, region_id: str, after: int = 0, limit: int = 100) -> list[RegionCost]:
         """The region's closed instants after row ``after`` (``seq``), in order."""
