@@ -72,6 +72,7 @@ def _advice_fields(advice: Advice) -> dict[str, Any]:
         role=Role(advice.role),
         advised_trajectory=advice.advised_trajectory,
         global_cost=record.costs_in_force.global_cost,
+        region_id=record.region_id,
         individual_cost=advice.individual_cost,
         compliance_avg=advice.compliance_avg,
         lateral_go=advice.lateral_go,

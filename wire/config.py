@@ -3,12 +3,10 @@
 
 from __future__ import annotations
 
-import math
-from typing import Literal, Self
+from typing import Literal
 
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field
 
-from planner.regions import Region, RegionError, Regions
 from wire.base import Input
 from wire.limits import ID_REGEX
 
@@ -72,7 +70,8 @@ class RegionConfig(Input):
 
 class RegionsConfig(Input):
     """The operator's regions of road, each with one C(k) (docs/service.md, "Regions of
-    road"); every position no region holds is in the region ``default``."""
+    road"); every position no region holds is in the region ``default``. The SP checks
+    them (``planner.regions.Regions``: no overlap, no gap on a contiguous road)."""
 
     regions: list[RegionConfig] = Field(default_factory=list, max_length=MAX_REGIONS)
     contiguous: list[str] = Field(default_factory=list, max_length=MAX_REGIONS)
@@ -80,29 +79,6 @@ class RegionsConfig(Input):
     end."""
     road: str = Field(default="main", pattern=ID_REGEX, max_length=64)
     """The road this SP's vehicles report on (a report carries no road of its own)."""
-
-    @model_validator(mode="after")
-    def _regions_that_can_be(self) -> Self:
-        try:
-            self.checked()
-        except RegionError as exc:
-            raise ValueError(str(exc)) from None
-        return self
-
-    def checked(self) -> Regions:
-        """The regions as the planner takes them (``planner.regions.Regions``)."""
-        return Regions(
-            [
-                Region(
-                    r.region_id,
-                    r.road,
-                    r.x_start_m,
-                    math.inf if r.x_end_m is None else r.x_end_m,
-                )
-                for r in self.regions
-            ],
-            self.contiguous,
-        )
 
 
 class ConfigUpdate(Input):

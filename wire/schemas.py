@@ -507,7 +507,9 @@ class AdviceRead(Output):
     role: Role
     advised_trajectory: TrajectoryRecord | None
     global_cost: float
-    """C(k) in force."""
+    """C(k) in force: its region's, where ``region_id`` is set."""
+    region_id: str | None = None
+    """The region of road whose C(k) the maneuver reads (None: it keeps a C of its own)."""
     individual_cost: float
     """The caller's c_i(k) in force."""
     compliance_avg: float | None

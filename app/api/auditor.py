@@ -14,12 +14,14 @@ from app.api.deps import (
     PageDep,
     PeriodId,
     PlannerDep,
+    RegionId,
     StationId,
     TickPageDep,
 )
 from app.api.operator import vehicle_read
 from registry import ID_REGEX
 from wire.config import ConfigRead, ConfigUpdate
+from wire.regions import RegionCostRead, RegionRead
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
@@ -130,6 +132,22 @@ def maneuver_ticks(
         items=[TickRead.of(maneuver_id, record) for record in found.items],
         next_after=found.next_after,
     )
+
+
+@router.get("/regions", operation_id="list_regions")
+def list_regions(sp: PlannerDep, _: Auditor) -> list[RegionRead]:
+    """The regions of road, the default one first, each with C after its last closed
+    instant."""
+    return [RegionRead.model_validate(region) for region in sp.views.regions()]
+
+
+@router.get("/regions/{region_id}/costs", operation_id="list_region_costs")
+def region_costs(
+    region_id: RegionId, sp: PlannerDep, page: PageDep, _: Auditor
+) -> Page[RegionCostRead]:
+    """The region's C(k) instant by instant (``after``: the last ``seq`` read), each with
+    the agents whose compliance moved it."""
+    return page_of(sp.views.region_costs(region_id, page.after, page.limit), RegionCostRead)
 
 
 @router.get("/config", operation_id="get_config", response_model_exclude_none=True)

@@ -212,6 +212,7 @@ def own(vehicle: VehicleRecord, station_id: str) -> None:
 StationId = Annotated[str, Path(pattern=ID_REGEX, description="the vehicle's station id")]
 ManeuverId = Annotated[str, Path(pattern=ID_REGEX)]
 PeriodId = Annotated[str, Path(pattern=ID_REGEX)]
+RegionId = Annotated[str, Path(pattern=ID_REGEX)]
 
 
 @dataclass(frozen=True)

@@ -177,6 +177,10 @@ class Maneuvers:
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
         )
         self._carry_over(process, period_id, continue_from_period, trips)
+        region_id = region_at(config, at_t0.states.get(cav_id))
+        if mode is ClockMode.WALL or trips is not None:  # C is the region's (reads_region)
+            opened = self.regional.open([region_id], start_s, config, maneuver_id)
+            process.compliance.impose_global_cost(opened[region_id].cost)
         created = self.registry.maneuvers.create(
             maneuver_id,
             cav_id,
@@ -187,7 +191,7 @@ class Maneuvers:
             config,
             mode.value,
             trips,
-            region_at(config, at_t0.states.get(cav_id)),
+            region_id,
         )
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
             try:
@@ -260,14 +264,14 @@ class Maneuvers:
         """A period is a trip: a maneuver in a period that assessed others before starts
         from the feedback loop's state there (C of the period's latest tick, each driver's
         latest c_i and M-bar_i, whatever maneuver they were in); with its drivers each in
-        its own trip, from each driver's trip (C: the most recent of theirs);
-        ``continue_from`` names another period to start from instead."""
+        its own trip, each driver's c_i and M-bar_i from its trip (C is the region's:
+        ``request``); ``continue_from`` names another period to start from instead."""
         if continue_from is None and trips is not None:
             carried = Carried(self.ledger, trips)
-            if carried.global_cost is not None:
-                process.compliance.seed(
-                    carried.global_cost, carried.individual_cost, carried.compliance_avg
-                )
+            state = process.compliance.state
+            process.compliance.seed(
+                state.global_cost, carried.individual_cost, carried.compliance_avg
+            )
             return
         source = continue_from if continue_from is not None else period_id
         if source is None:

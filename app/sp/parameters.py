@@ -12,11 +12,14 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
+from app.sp.regional import regions_of
+from ledger.errors import InvalidInput
 from ledger.rules import ChargeRule
 from planner.compliance import ControllerMode
 from planner.maneuver import ManeuverParams
 from planner.merging import MergePlanner
 from planner.problems import LateralSolver
+from planner.regions import RegionError
 from registry import Registry
 from sim.closed_loop import run_closed_loop
 from sim.learning_mode import Learning
@@ -61,9 +64,14 @@ class Parameters:
         return self.registry.config.get()
 
     def replace(self, config: dict[str, Any]) -> int:
-        """Replace the overrides (validated first); maneuvers already running keep theirs."""
+        """Replace the overrides (validated first: the regions too, ``InvalidInput``
+        naming what cannot be); maneuvers already running keep theirs."""
         self.scenario_with(config)
         self.charge_rule(config)
+        try:
+            regions_of(config)
+        except RegionError as exc:
+            raise InvalidInput(f"regions: {exc}") from None
         return self.registry.config.set(config)
 
     @staticmethod

@@ -23,6 +23,7 @@ cooperation request and its period) keeps its own, as before.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -30,7 +31,7 @@ from typing import Any
 
 from planner.maneuver import LaneChangeProcess
 from planner.record import TickRecord
-from planner.regions import DEFAULT_REGION, Regions, merged, step
+from planner.regions import DEFAULT_REGION, Region, Regions, merged, step
 from planner.vehicles import VehicleState
 from registry import ManeuverRecord, Measure, Mover, Part, RegionCost, Registry, Standing
 from wire.clock import ClockMode
@@ -42,8 +43,13 @@ Measured = dict[str, dict[str, float]]
 
 @lru_cache(maxsize=64)
 def _parsed(values_json: str) -> tuple[Regions, str]:
-    checked = RegionsConfig.model_validate(json.loads(values_json))
-    return checked.checked(), checked.road
+    """The regions of a configuration's ``regions`` section, checked (``RegionError``)."""
+    values = RegionsConfig.model_validate(json.loads(values_json))
+    regions = [
+        Region(r.region_id, r.road, r.x_start_m, math.inf if r.x_end_m is None else r.x_end_m)
+        for r in values.regions
+    ]
+    return Regions(regions, values.contiguous), values.road
 
 
 def regions_of(config: Mapping[str, Any]) -> tuple[Regions, str]:

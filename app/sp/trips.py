@@ -70,7 +70,7 @@ def by_period(
 
 class Carried:
     """What the drivers' trips left of the feedback loop: each driver's last c_i and M̄_i
-    there, and the most recent C among those trips (None: nothing assessed yet)."""
+    there (C is not a trip's but the region's: ``app.sp.regional``)."""
 
     def __init__(self, ledger: Ledger, trips: Mapping[str, str]) -> None:
         states: dict[str, ControllerState] = {}
@@ -86,8 +86,6 @@ class Carried:
             if state is not None and driver in state.individual_cost:
                 self.individual_cost[driver] = state.individual_cost[driver]
                 self.compliance_avg[driver] = state.compliance_avg[driver]
-        latest = max(states.values(), key=lambda s: s.seq, default=None)
-        self.global_cost = None if latest is None else latest.global_cost
 
     def of(self, driver: str) -> tuple[float, float] | None:
         """The driver's c_i and M̄_i, or None when its trip assessed it nowhere yet."""

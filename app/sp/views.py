@@ -3,10 +3,12 @@ maneuvers and their ticks, the configuration and the ledger's verdict."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from app.errors import Conflict, Forbidden
 from app.sp.parameters import Parameters
+from app.sp.regional import regions_of
 from ledger.errors import NotFound
 from ledger.schemas import (
     AccountEntryRecord,
@@ -20,7 +22,8 @@ from ledger.schemas import (
 )
 from ledger.service import Ledger
 from planner.record import TickRecord, TrajectoryRecord
-from registry import ManeuverRecord, Registry, VehicleRecord
+from planner.regions import DEFAULT_REGION
+from registry import ManeuverRecord, RegionCost, Registry, VehicleRecord
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,25 @@ class Advice:
     def lateral_go(self) -> bool | None:
         """C's go; None for every other vehicle."""
         return self.record.lateral_go if self.vehicle_id == self.maneuver.cav_id else None
+
+
+@dataclass(frozen=True)
+class RegionView:
+    """A region of road and its last closed instant (None: none yet)."""
+
+    region_id: str
+    road: str | None
+    x_start_m: float | None
+    x_end_m: float | None
+    last: RegionCost | None
+
+    @property
+    def global_cost(self) -> float | None:
+        return None if self.last is None else self.last.cost_after
+
+    @property
+    def closed_instants(self) -> int:
+        return 0 if self.last is None else self.last.seq
 
 
 @dataclass(frozen=True)
@@ -111,6 +133,27 @@ class Views:
 
     def config(self) -> tuple[int, dict[str, object]]:
         return self.parameters.current()
+
+    # -- regions of road -----------------------------------------------------------------
+
+    def regions(self) -> list[RegionView]:
+        """The default region and the operator's regions now, each with its last C."""
+        declared, _ = regions_of(self.parameters.current()[1])
+        latest = self.registry.regions.latest(declared.ids())
+        found = [RegionView(DEFAULT_REGION, None, None, None, latest.get(DEFAULT_REGION))]
+        for r in declared.regions:
+            end = None if math.isinf(r.x_end_m) else r.x_end_m
+            found.append(RegionView(r.region_id, r.road, r.x_start_m, end, latest.get(r.region_id)))
+        return found
+
+    def region_costs(self, region_id: str, after: int, limit: int) -> RecordPage[RegionCost]:
+        """A region's closed instants after row ``after`` (a region neither declared now
+        nor with any history is unknown)."""
+        declared, _ = regions_of(self.parameters.current()[1])
+        items = self.registry.regions.page(region_id, after, limit)
+        if region_id not in declared.ids() and not items and after == 0:
+            raise NotFound(f"unknown region {region_id!r}")
+        return RecordPage(items, items[-1].seq if len(items) == limit else None)
 
     # -- the ledger ----------------------------------------------------------------------
 

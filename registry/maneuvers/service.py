@@ -85,6 +85,28 @@ def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
 
 
+def _row_of(record: ManeuverRecord, now_us: int) -> dict[str, Any]:
+    """The row of a new maneuver."""
+    return {
+        "maneuver_id": record.maneuver_id,
+        "cav_id": record.cav_id,
+        "obstacle_id": record.obstacle_id,
+        "period_id": record.period_id,
+        "participants_json": _dumps(record.participants),
+        "config_json": _dumps(record.config),
+        "phase": record.phase,
+        "next_k": record.next_k,
+        "version": 0,
+        "snapshot_json": _dumps(record.snapshot),
+        "created_at_us": now_us,
+        "updated_at_us": now_us,
+        "clock": record.clock,
+        "start_s": float(record.snapshot["start_s"]),
+        "trips_json": None if record.trips is None else _dumps(record.trips),
+        "region_id": record.region_id,
+    }
+
+
 class ManeuverStore:
     def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
         self.engine = engine
@@ -137,26 +159,7 @@ class ManeuverStore:
             ).scalar()
             if period_id is not None and bound is not None and bound != cav_id:
                 raise Forbidden(f"period {period_id!r} is opened for another CAV")
-            conn.execute(
-                insert(ManeuverRow).values(
-                    maneuver_id=maneuver_id,
-                    cav_id=cav_id,
-                    obstacle_id=obstacle_id,
-                    period_id=period_id,
-                    participants_json=_dumps(record.participants),
-                    config_json=_dumps(config),
-                    phase=record.phase,
-                    next_k=record.next_k,
-                    version=0,
-                    snapshot_json=_dumps(snapshot),
-                    created_at_us=now,
-                    updated_at_us=now,
-                    clock=clock,
-                    start_s=float(snapshot["start_s"]),
-                    trips_json=None if trips is None else _dumps(trips),
-                    region_id=region_id,
-                )
-            )
+            conn.execute(insert(ManeuverRow).values(**_row_of(record, now)))
             conn.execute(
                 insert(ParticipantRow),
                 [

@@ -250,11 +250,11 @@ def _planner(trips: Trips) -> SocialPlanner:
     return sp
 
 
-def test_c_comes_from_the_most_recent_of_the_drivers_trips_and_joiners_carry_c_i(
+def test_c_comes_from_the_region_and_c_i_from_each_driver_s_trip_joiners_too(
     trips: Trips,
 ) -> None:
     """Each driver's c_i and M-bar_i start where its trip left them, a driver who joins
-    too; C starts from the trip assessed last (journal order), not the first listed."""
+    too; C is the region's (nothing closed there yet: C(0)), not any trip's."""
     for h in ("h1", "h2", "h3"):
         trips.enter(h)
     sp = _planner(trips)
@@ -272,7 +272,9 @@ def test_c_comes_from_the_most_recent_of_the_drivers_trips_and_joiners_carry_c_i
     trips.report_all(1.0)
     assert trips.request().status_code == 201
     seeded = sp.registry.maneuvers.get("m1").snapshot["compliance"]
-    assert seeded["global_cost"] == 0.7  # trip-h1's, assessed after trip-h2's
+    start = sp.parameters.setup(sp.parameters.current()[1]).params.compliance
+    assert seeded["global_cost"] == start.global_cost_initial  # not 0.7, trip-h1's
+    assert start.global_cost_initial not in (0.2, 0.7, 0.9)
     assert {h: seeded["individual_cost"][h] for h in ("h1", "h2")} == {"h1": 0.22, "h2": 0.11}
     assert {h: seeded["compliance_avg"][h] for h in ("h1", "h2")} == {"h1": 0.72, "h2": 0.61}
     trips.tick(0)
