@@ -101,9 +101,16 @@ class Instant:
     def close(self, again: bool = True) -> dict[str, Outcome]:
         """Save every tick planned in one write and tell of each; ``again``: a tick whose
         maneuver moved on meanwhile is decided again alone (else its outcome is the
-        ``ConflictingUpdate``). Each maneuver's outcome, by id."""
+        ``ConflictingUpdate``), and an instant whose regions' rows were refused whole
+        (another process appended to a region meanwhile) is decided again whole, once,
+        from fresh reads, so that its maneuvers still meet. Each maneuver's outcome, by
+        id."""
         closing = self._close_regions()
         self.ticks.save(self, closing)
+        refused = [e for e in self.entries if isinstance(e.outcome, ConflictingUpdate)]
+        if again and closing is not None and closing.rows and len(refused) > 1:
+            if all(e.planned is None or e in refused for e in self.entries):
+                self._again_whole(refused)
         for entry in self.entries:
             if again and isinstance(entry.outcome, ConflictingUpdate):
                 entry.outcome = self.ticks.again(entry.maneuver_id, self.time_s, self.started)
@@ -112,6 +119,16 @@ class Instant:
             assert entry.outcome is not None, "every tick planned is saved or failed"
             found[entry.maneuver_id] = entry.outcome
         return found
+
+    def _again_whole(self, refused: list[Entry]) -> None:
+        """The refused ticks as an instant of their own, read afresh (its own refusals
+        are then decided again alone)."""
+        retry = self.ticks.open(self.time_s, [e.maneuver_id for e in refused], self.started)
+        for entry in retry.planning():
+            retry.plan(entry)
+        outcomes = retry.close(again=False)
+        for entry in refused:
+            entry.outcome = outcomes[entry.maneuver_id]
 
     def _close_regions(self) -> Closing | None:
         """Each region measured in at t_k moved once by every tick planned (eq. 1 over
