@@ -152,6 +152,9 @@ def test_the_paper_stepped_on_the_drivers_trips_is_the_reproduction_in_its_regio
         assert len(found) == sum(1 for r in records if r.assessment is not None)
         _same_series_costs(records, found)
         _close_to(records, expected, rel=1e-9)
+        advice = client.get("/v1/vehicles/4/advice/m1?k=3", headers=tokens["4"]).json()
+        assert advice["region_id"] == DEFAULT_REGION  # the region's C, as every advice
+        assert advice["global_cost"] == found[2].cost_after == records[3].costs_in_force.global_cost
         planner = client.app.state.planner  # type: ignore[attr-defined]
         movers = planner.registry.regions.page(DEFAULT_REGION, limit=1000)
         _same_series(records, movers, paper)
