@@ -135,10 +135,11 @@ def maneuver_ticks(
 
 
 @router.get("/regions", operation_id="list_regions")
-def list_regions(sp: PlannerDep, _: Auditor) -> list[RegionRead]:
+def list_regions(sp: PlannerDep, _: Auditor) -> Page[RegionRead]:
     """The regions of road, the default one first, each with C after its last closed
-    instant."""
-    return [RegionRead.model_validate(region) for region in sp.views.regions()]
+    instant (one page: the configuration holds at most ``MAX_REGIONS``)."""
+    items = [RegionRead.model_validate(region) for region in sp.views.regions()]
+    return Page[RegionRead](items=items, next_after=None)
 
 
 @router.get("/regions/{region_id}/costs", operation_id="list_region_costs")

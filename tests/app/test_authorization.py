@@ -95,6 +95,8 @@ ENDPOINTS: list[tuple[str, str, Body, str, dict[str, int]]] = [
     ),
     ("POST", "/v1/maneuvers/m1/ticks", lambda: {"time_s": 0.0}, "c1", VEHICLE_ONLY),
     ("GET", "/v1/config", None, "h1", AUDIT),
+    ("GET", "/v1/regions", None, "h1", AUDIT),
+    ("GET", "/v1/regions/default/costs", None, "h1", AUDIT),
     ("GET", "/v1/vehicles/h1", None, "h1", AUDIT),
     ("GET", "/v1/wallets/h1", None, "h1", AUDIT),
     ("GET", "/v1/periods/p1", None, "h1", AUDIT),
@@ -255,7 +257,8 @@ def test_every_route_is_in_the_matrix() -> None:
             .replace("x1", "{station_id}")
             .replace("m1", "{maneuver_id}")
             .replace("p1", "{period_id}")
-            .replace("p2", "{period_id}"),
+            .replace("p2", "{period_id}")
+            .replace("regions/default", "regions/{region_id}"),
         )
         for m, p, *_ in ENDPOINTS
     }

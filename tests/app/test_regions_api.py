@@ -60,7 +60,7 @@ def test_regions_that_cannot_be_are_refused_with_a_reason(
     r = _put(client, regions)
     assert r.status_code == 422, r.text
     assert message in r.text
-    assert client.get("/v1/regions", headers=AUDITOR).json() == [
+    assert client.get("/v1/regions", headers=AUDITOR).json()["items"] == [
         {
             "region_id": "default",
             "road": None,
@@ -82,7 +82,9 @@ def test_the_regions_declared_are_listed_with_where_their_c_stands(client: TestC
     ]
     with planner.registry.engine.begin() as conn:
         planner.registry.regions.appending(rows, []).run(conn)
-    listed = {r["region_id"]: r for r in client.get("/v1/regions", headers=AUDITOR).json()}
+    found = client.get("/v1/regions", headers=AUDITOR).json()
+    assert found["next_after"] is None
+    listed = {r["region_id"]: r for r in found["items"]}
     assert list(listed) == ["default", "west", "east"]
     assert listed["west"] == {
         "region_id": "west",
