@@ -52,12 +52,16 @@ def _parsed(values_json: str) -> tuple[Regions, str]:
     return Regions(regions, values.contiguous), values.road
 
 
+_NONE = Regions()
+"""No region declared: every position in the default one."""
+
+
 def regions_of(config: Mapping[str, Any]) -> tuple[Regions, str]:
     """The regions of a configuration and the road its reports are on (none declared:
     everything is in the default region)."""
     values = config.get("regions")
     if not values:
-        return Regions(), "main"
+        return _NONE, "main"
     return _parsed(json.dumps(values, sort_keys=True))
 
 
@@ -106,9 +110,11 @@ def measured_in(
     state is in at t_k (a vehicle that crossed into another region moves that one's C)."""
     if record.assessment is None:
         return {}  # ended: nothing measured at this tick
+    regions, road = regions_of(maneuver.config)
     found: Measured = {}
     for agent, m in process.compliance.averaged().items():
-        region = region_at(maneuver.config, states.get(agent))
+        state = states.get(agent)
+        region = DEFAULT_REGION if state is None else regions.locate(road, state.x_m)
         found.setdefault(region, {})[agent] = m
     return found
 
