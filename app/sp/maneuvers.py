@@ -153,7 +153,8 @@ class Maneuvers:
         setup = self.parameters.setup(config)
         mode = ClockMode(clock or self.settings.default_clock)
         start_s, participants = self.admission.participants(cav_id, obstacle_id, config)
-        if driver_trips or (period is not None and not self.admission.bound(period_id, cav_id)):
+        own_period = self.admission.bound(period_id, cav_id)
+        if driver_trips or (period is not None and not own_period):
             self.admission.corroborate(cav_id, start_s, setup)
         if mode is ClockMode.WALL:
             start_s = self._wall_start(start_s, setup.sampling_period_s)
@@ -178,7 +179,8 @@ class Maneuvers:
         )
         self._carry_over(process, period_id, continue_from_period, trips)
         region_id = region_at(config, at_t0.states.get(cav_id))
-        if mode is ClockMode.WALL or trips is not None:  # C is the region's (reads_region)
+        region_cost = reads_region(mode.value, driver_trips, own_period)
+        if region_cost:  # C at t_0 is the region's
             opened = self.regional.open([region_id], start_s, config, maneuver_id)
             process.compliance.impose_global_cost(opened[region_id].cost)
         created = self.registry.maneuvers.create(
@@ -192,6 +194,7 @@ class Maneuvers:
             mode.value,
             trips,
             region_id,
+            region_cost,
         )
         if mode is ClockMode.WALL:  # Step 2 at t_0: the references go out with the answer
             try:
@@ -366,7 +369,7 @@ class Maneuvers:
         """A stepped tick: planned (with its region's C(k), the instants before closed on
         the way), saved with its assessment and what it measured there, told."""
         region, closing = None, None
-        if reads_region(maneuver):
+        if maneuver.region_cost:
             region = self.regional.open(
                 [maneuver.region_id], time_s, maneuver.config, maneuver.maneuver_id
             )[maneuver.region_id]

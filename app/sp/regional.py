@@ -15,9 +15,10 @@ row per closed instant, appended in the unit of work of the ticks that close it.
   it reads its own C(k). A tick at an instant already closed is measured with that
   instant's C(k) and moves nothing (its notes say so).
 
-Only a maneuver on the wall clock or with its drivers on their own trips reads its
-region's C; a stepped maneuver in one period (the paper's setting: C is global to one
-cooperation request and its period) keeps its own, as before.
+Only a maneuver with its drivers on their own trips, or on the wall clock and not in a
+period opened for its CAV, reads its region's C (``reads_region``); a maneuver in a period
+opened for its CAV (the paper's setting: C is global to one cooperation request and its
+drivers), or a stepped one charging nobody, keeps its own, as before.
 """
 
 from __future__ import annotations
@@ -65,9 +66,14 @@ def regions_of(config: Mapping[str, Any]) -> tuple[Regions, str]:
     return _parsed(json.dumps(values, sort_keys=True))
 
 
-def reads_region(maneuver: ManeuverRecord) -> bool:
-    """Whether the maneuver reads its region's C (else it keeps its own)."""
-    return maneuver.clock == ClockMode.WALL.value or maneuver.trips is not None
+def reads_region(clock: str, driver_trips: bool, own_period: bool) -> bool:
+    """Whether a maneuver reads its region's C, decided at its request: with its drivers
+    on their trips, or on the wall clock and not in a period opened for its CAV; else
+    (the paper's setting, a period opened for the drivers of one cooperation request, or
+    a stepped maneuver charging nobody) it keeps a C of its own."""
+    if driver_trips:
+        return True
+    return clock == ClockMode.WALL.value and not own_period
 
 
 def region_at(config: Mapping[str, Any], state: VehicleState | None) -> str:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from app.errors import Conflict
-from app.sp.regional import Closing, Opening, reads_region, with_region_cost
+from app.sp.regional import Closing, Opening, with_region_cost
 from ledger.errors import ConflictingUpdate, NotFound
 from planner.record import TickRecord
 from registry import Around, ManeuverRecord, StateReport
@@ -109,7 +109,8 @@ class Instant:
         self.ticks.save(self, closing)
         refused = [e for e in self.entries if isinstance(e.outcome, ConflictingUpdate)]
         if again and closing is not None and closing.rows and len(refused) > 1:
-            if all(e.planned is None or e in refused for e in self.entries):
+            ids = {e.maneuver_id for e in refused}
+            if all(e.planned is None or e.maneuver_id in ids for e in self.entries):
                 self._again_whole(refused)
         for entry in self.entries:
             if again and isinstance(entry.outcome, ConflictingUpdate):
@@ -205,9 +206,7 @@ class WallTicks:
 
     def _regions(self, entries: list[Entry], time_s: float) -> dict[str, Opening]:
         """The regions of the maneuvers to tick that read their region's C, in one read."""
-        ticking = [
-            _maneuver(e) for e in entries if e.outcome is None and reads_region(_maneuver(e))
-        ]
+        ticking = [_maneuver(e) for e in entries if e.outcome is None and _maneuver(e).region_cost]
         if not ticking:
             return {}
         first = ticking[0]

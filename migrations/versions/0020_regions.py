@@ -2,6 +2,9 @@
 
 * ``sp_maneuvers.region_id``: the region C was in at t_0; every maneuver stored before
   this revision is in the region ``default`` (the one region of an SP without regions).
+  ``sp_maneuvers.region_cost``: whether its ticks read the region's C; for a maneuver
+  stored before, by the rule of ``app.sp.regional.reads_region``: on its drivers' trips,
+  or on the wall clock and not in a period opened for its CAV.
 * ``sp_region_costs``: each region's C(k) history, one row per closed instant (append-only;
   the key (region, instant) and the unique (region, seq) let one SP process only close an
   instant, or append a region's next row).
@@ -27,11 +30,17 @@ depends_on: str | Sequence[str] | None = None
 def upgrade() -> None:
     with op.batch_alter_table("sp_maneuvers", schema=None) as batch_op:
         batch_op.add_column(
-            sa.Column(
-                "region_id", sa.String(length=64), server_default="default", nullable=False
-            )
+            sa.Column("region_id", sa.String(length=64), server_default="default", nullable=False)
         )
         batch_op.create_index("ix_sp_maneuvers_region_id", ["region_id"])
+        batch_op.add_column(
+            sa.Column("region_cost", sa.Boolean(), server_default="0", nullable=False)
+        )
+    op.execute(
+        "UPDATE sp_maneuvers SET region_cost = (trips_json IS NOT NULL OR (clock = 'wall'"
+        " AND NOT EXISTS (SELECT 1 FROM sp_period_cavs c WHERE"
+        " c.period_id = sp_maneuvers.period_id AND c.cav_id = sp_maneuvers.cav_id)))"
+    )
     op.create_table(
         "sp_region_costs",
         sa.Column("region_id", sa.String(length=64), nullable=False),
@@ -67,5 +76,6 @@ def downgrade() -> None:
     op.drop_table("sp_region_measures")
     op.drop_table("sp_region_costs")
     with op.batch_alter_table("sp_maneuvers", schema=None) as batch_op:
+        batch_op.drop_column("region_cost")
         batch_op.drop_index("ix_sp_maneuvers_region_id")
         batch_op.drop_column("region_id")

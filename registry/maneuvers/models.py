@@ -41,6 +41,9 @@ class ManeuverRow(Base):
     )
     """The region of road C was in at t_0 (``planner.regions``): the maneuver keeps it to
     its end."""
+    region_cost: Mapped[bool] = mapped_column(Boolean, server_default="0", default=False)
+    """Whether its ticks read the region's C (else it keeps a C of its own: a maneuver in
+    a period opened for its CAV, the paper's setting)."""
 
 
 class ParticipantRow(Base):

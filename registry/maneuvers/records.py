@@ -38,6 +38,8 @@ class ManeuverRecord:
     its drivers in their own trips; None: all in ``period_id`` (or nowhere)."""
     region_id: str = "default"
     """The region of road C was in at t_0; the maneuver keeps it to its end."""
+    region_cost: bool = False
+    """Whether its ticks read the region's C (else it keeps a C of its own)."""
 
 
 @dataclass(frozen=True)

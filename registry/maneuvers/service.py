@@ -58,6 +58,7 @@ def _record(row: Any) -> ManeuverRecord:
         row.clock,
         None if row.trips_json is None else json.loads(row.trips_json),
         row.region_id,
+        row.region_cost,
     )
 
 
@@ -104,6 +105,7 @@ def _row_of(record: ManeuverRecord, now_us: int) -> dict[str, Any]:
         "start_s": float(record.snapshot["start_s"]),
         "trips_json": None if record.trips is None else _dumps(record.trips),
         "region_id": record.region_id,
+        "region_cost": record.region_cost,
     }
 
 
@@ -128,9 +130,11 @@ class ManeuverStore:
         clock: str = "stepped",
         trips: dict[str, str] | None = None,
         region_id: str = "default",
+        region_cost: bool = False,
     ) -> ManeuverRecord:
         """A new maneuver; ``trips``: each measured driver's own trip it is assessed in
-        (instead of ``period_id``); ``region_id``: the region of road C is in."""
+        (instead of ``period_id``); ``region_id``: the region of road C is in, whose C
+        its ticks read when ``region_cost``."""
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
             maneuver_id,
@@ -146,6 +150,7 @@ class ManeuverStore:
             clock=clock,
             trips=None if trips is None else dict(trips),
             region_id=region_id,
+            region_cost=region_cost,
         )
 
         def write(conn: Connection) -> ManeuverRecord:

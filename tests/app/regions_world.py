@@ -113,8 +113,9 @@ def _planner(engine: Engine, clock: FakeClock, settings: Any) -> SocialPlanner:
 def make_world(
     url: str, tmp_path: Path, roads: Sequence[Road], config: dict[str, Any] | None = None
 ) -> World:
-    """The SP on ``url``, the roads' stations registered, funded, each B with a period
-    for its road's C and a trip of its own; the operator's ``config`` set."""
+    """The SP on ``url``, the roads' stations registered, funded, each B with two periods
+    opened for no CAV (``p{road}`` for a maneuver to name, and a trip of its own); the
+    operator's ``config`` set."""
     upgrade_to_head(url)
     engine = make_engine(url)
     clock = FakeClock(ITS_EPOCH_UNIX_S + ROAD_START_S)
@@ -129,7 +130,7 @@ def make_world(
         sp.credentials.register(Station(f"U{r}", "obstacle"), 3600.0)
         sp.credentials.register(Station(f"B{r}", "HDV", desired_speed_mps=28.0), 3600.0)
         sp.accounts.top_up(f"B{r}", 10_000, transfer_id=f"t-B{r}")
-        sp.accounts.open_period(f"p{r}", {f"B{r}": TOLL}, cav_id=f"C{r}")
+        sp.accounts.open_period(f"p{r}", {f"B{r}": TOLL})  # any CAV's: a trip of B's
         sp.accounts.open_period(f"trip-B{r}", {f"B{r}": TOLL})
     if config is not None:
         sp.parameters.replace(config)

@@ -36,14 +36,6 @@ ROAD_START_S = 700_000_000.0
 ROADS = ("1", "2", "3")
 """Three copies of one road, 5 km apart: C, U and B (a human driver with a toll)."""
 TOLL = 20
-REGIONS = {
-    "regions": [
-        {"region_id": f"r{road}", "x_start_m": 5000.0 * n - 2500.0, "x_end_m": 5000.0 * n + 2500.0}
-        for n, road in enumerate(ROADS)
-    ]
-}
-"""One region of road per copy: each maneuver moves its own region's C(k), as it moves its
-own C alone."""
 
 
 @dataclass
@@ -105,7 +97,6 @@ def _world(url: str, tmp_path: Path) -> World:
         sp.credentials.register(Station(f"B{road}", "HDV", desired_speed_mps=28.0), 3600.0)
         sp.accounts.top_up(f"B{road}", 10_000, transfer_id=f"t-B{road}")
         sp.accounts.open_period(f"p{road}", {f"B{road}": TOLL}, cav_id=f"C{road}")
-    sp.parameters.replace({"regions": REGIONS})  # each road its own C(k)
     world.report(ROAD_START_S)
     for road in ROADS:  # each request ticks its t_0 (an instant of one)
         sp.maneuvers.request(f"C{road}", f"m{road}", f"U{road}", f"p{road}", clock="wall")

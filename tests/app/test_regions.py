@@ -189,3 +189,19 @@ def test_a_replica_s_take_over_continues_the_region_s_c_without_a_jump(
         finally:
             alone.engine.dispose()
             world.engine.dispose()
+
+
+def test_a_wall_maneuver_in_a_period_opened_for_its_cav_keeps_its_own_c(
+    url: str, tmp_path: Path
+) -> None:
+    """The paper's setting: a period opened for the drivers of one cooperation request."""
+    world = make_world(url, tmp_path, SIDE_BY_SIDE[:1])
+    try:
+        world.sp.accounts.open_period("own", {"B1": 20}, cav_id="C1")
+        world.sp.maneuvers.request("C1", "m1", "U1", "own", clock="wall")
+        _run(world, ["m1"], range(1, 4))
+        assert world.sp.registry.maneuvers.get("m1").region_cost is False
+        assert all(r.region_id is None for r in world.records("m1"))
+        assert world.rows(DEFAULT_REGION) == []
+    finally:
+        world.engine.dispose()

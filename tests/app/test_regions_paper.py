@@ -78,7 +78,8 @@ def test_the_paper_on_the_wall_clock_is_the_reproduction_in_its_region(tmp_path:
             humans = [v.id for v in paper.fast_lane if v.kind == "HDV"]
             for h in humans:
                 sp.accounts.top_up(h, 100, transfer_id=f"top-{h}")
-            sp.accounts.open_period("p1", dict.fromkeys(humans, 20), cav_id="C")
+            # opened for no CAV: a period of C's own keeps its own C (the paper's setting)
+            sp.accounts.open_period("p1", dict.fromkeys(humans, 20))
             road = build_world(paper)
 
             def report() -> None:
