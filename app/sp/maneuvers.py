@@ -178,11 +178,8 @@ class Maneuvers:
             setup.params, cav_id, obstacle_id, infos, start_s, setup.planner, setup.lateral
         )
         self._carry_over(process, period_id, continue_from_period, trips)
-        region_id = region_at(config, at_t0.states.get(cav_id))
         region_cost = reads_region(mode.value, driver_trips, own_period)
-        if region_cost:  # C at t_0 is the region's
-            opened = self.regional.open([region_id], start_s, config, maneuver_id)
-            process.compliance.impose_global_cost(opened[region_id].cost)
+        region_id = self._region(process, config, at_t0, maneuver_id, region_cost)
         created = self.registry.maneuvers.create(
             maneuver_id,
             cav_id,
@@ -204,6 +201,21 @@ class Maneuvers:
                 raise
             return self.registry.maneuvers.get(maneuver_id)
         return created
+
+    def _region(
+        self,
+        process: LaneChangeProcess,
+        config: dict[str, Any],
+        at_t0: Measurement,
+        maneuver_id: str,
+        region_cost: bool,
+    ) -> str:
+        """The region C is in at t_0; with ``region_cost``, C at t_0 is that region's."""
+        region_id = region_at(config, at_t0.states.get(process.cav_id))
+        if region_cost:
+            opened = self.regional.open([region_id], process.start_s, config, maneuver_id)
+            process.compliance.impose_global_cost(opened[region_id].cost)
+        return region_id
 
     def _check_request(self, cav_id: str, maneuver_id: str, obstacle_id: str) -> None:
         """That C asks for itself (a CAV; in the traffic mode a human driver too, through
