@@ -57,6 +57,8 @@ def _record(row: Any) -> ManeuverRecord:
         row.updated_at_us,
         row.clock,
         None if row.trips_json is None else json.loads(row.trips_json),
+        row.region_id,
+        row.region_cost,
     )
 
 
@@ -84,6 +86,29 @@ def _dumps(document: Any) -> str:
     return json.dumps(document, allow_nan=False)
 
 
+def _row_of(record: ManeuverRecord, now_us: int) -> dict[str, Any]:
+    """The row of a new maneuver."""
+    return {
+        "maneuver_id": record.maneuver_id,
+        "cav_id": record.cav_id,
+        "obstacle_id": record.obstacle_id,
+        "period_id": record.period_id,
+        "participants_json": _dumps(record.participants),
+        "config_json": _dumps(record.config),
+        "phase": record.phase,
+        "next_k": record.next_k,
+        "version": 0,
+        "snapshot_json": _dumps(record.snapshot),
+        "created_at_us": now_us,
+        "updated_at_us": now_us,
+        "clock": record.clock,
+        "start_s": float(record.snapshot["start_s"]),
+        "trips_json": None if record.trips is None else _dumps(record.trips),
+        "region_id": record.region_id,
+        "region_cost": record.region_cost,
+    }
+
+
 class ManeuverStore:
     def __init__(self, engine: Engine, clock: Callable[[], float] = time.time) -> None:
         self.engine = engine
@@ -104,9 +129,12 @@ class ManeuverStore:
         config: dict[str, Any],
         clock: str = "stepped",
         trips: dict[str, str] | None = None,
+        region_id: str = "default",
+        region_cost: bool = False,
     ) -> ManeuverRecord:
         """A new maneuver; ``trips``: each measured driver's own trip it is assessed in
-        (instead of ``period_id``)."""
+        (instead of ``period_id``); ``region_id``: the region of road C is in, whose C
+        its ticks read when ``region_cost``."""
         check_id(maneuver_id, "maneuver id")
         record = ManeuverRecord(
             maneuver_id,
@@ -121,6 +149,8 @@ class ManeuverStore:
             config,
             clock=clock,
             trips=None if trips is None else dict(trips),
+            region_id=region_id,
+            region_cost=region_cost,
         )
 
         def write(conn: Connection) -> ManeuverRecord:
@@ -134,25 +164,7 @@ class ManeuverStore:
             ).scalar()
             if period_id is not None and bound is not None and bound != cav_id:
                 raise Forbidden(f"period {period_id!r} is opened for another CAV")
-            conn.execute(
-                insert(ManeuverRow).values(
-                    maneuver_id=maneuver_id,
-                    cav_id=cav_id,
-                    obstacle_id=obstacle_id,
-                    period_id=period_id,
-                    participants_json=_dumps(record.participants),
-                    config_json=_dumps(config),
-                    phase=record.phase,
-                    next_k=record.next_k,
-                    version=0,
-                    snapshot_json=_dumps(snapshot),
-                    created_at_us=now,
-                    updated_at_us=now,
-                    clock=clock,
-                    start_s=float(snapshot["start_s"]),
-                    trips_json=None if trips is None else _dumps(trips),
-                )
-            )
+            conn.execute(insert(ManeuverRow).values(**_row_of(record, now)))
             conn.execute(
                 insert(ParticipantRow),
                 [
@@ -211,7 +223,9 @@ class ManeuverStore:
             raise found
         return found
 
-    def save_ticks(self, saves: Sequence[TickSave]) -> list[ManeuverRecord | StoreError]:
+    def save_ticks(
+        self, saves: Sequence[TickSave], closing: Part[Any] | None = None
+    ) -> list[ManeuverRecord | StoreError]:
         """Append each tick and store its new snapshot (and the participants, when S(t)
         changed, and the trips of drivers who joined) in one write with the parts they
         carry: on PostgreSQL one statement when nobody joined (the parts one call,
@@ -219,8 +233,11 @@ class ManeuverStore:
         absent: one whose maneuver somebody else ticked in between is left out alone
         (its ``ConflictingUpdate`` in its place), and should the write fail on one tick's
         part (the other store refused it), each tick is saved alone, with its own error.
-        The maneuvers as saved, in the order given."""
-        return self._saves.save(saves)
+        The maneuvers as saved, in the order given. ``closing``: another part all the
+        ticks carry together (``app.sp.regional``: their regions' C(k) rows), in the same
+        transaction: then the ticks are saved together or each fails with the write's
+        error (they share what the part wrote)."""
+        return self._saves.save(saves, closing)
 
     def end(self, maneuver: ManeuverRecord, reason: str) -> ManeuverRecord:
         """End a maneuver early (phase failed, the reason kept), if nobody ticked it in
