@@ -6,6 +6,10 @@ t_{k+1} (HighwayEnv layers its driver models on kinematics the same way):
 * :class:`FollowReference` -- a CAV follows its reference exactly. (Eq. 19 with P = 1
   has the reference as its minimiser, since the reference satisfies the same
   constraints; the tests check it.)
+* :class:`FollowReferenceSafely` -- a CAV that follows its reference where the reference
+  keeps the safe distance to what is ahead of it, and else the closest plan that does
+  (eq. 19 with P = 1 against that predecessor): the SUMO bridge's CAVs in the traffic
+  mode, where the vehicle ahead may be one the SP does not plan for.
 * :class:`HumanResponse` -- a human driver solves eq. 19 at every sampling time with its
   own compliance probability P_i = p(w_q q_i + w_c C + w_i c_i), computed from the costs
   the SP publishes (:class:`DriverModel`), and drives the first Delta of the solution. The
@@ -77,6 +81,31 @@ class FollowReference:
         predecessor: Trajectory | None,
     ) -> Response:
         return Response(reference)
+
+
+class FollowReferenceSafely:
+    """A CAV: its reference where that keeps d(v) to ``predecessor``; else eq. 19 with
+    P = 1, the plan nearest the reference's accelerations that does (the reference itself
+    when none can)."""
+
+    def __init__(self, solver: FixedHorizonSolver) -> None:
+        self.solver = solver
+
+    def respond(
+        self,
+        vehicle_id: str,
+        state: VehicleState,
+        desired_speed_mps: float,
+        reference: LongitudinalTrajectory,
+        costs: CostsRecord,
+        predecessor: Trajectory | None,
+    ) -> Response:
+        if predecessor is None:
+            return Response(reference)
+        plan = human_response(
+            self.solver, reference, 1.0, desired_speed_mps, state.x_m, state.speed_mps, predecessor
+        )
+        return Response(plan)
 
 
 class HumanResponse:

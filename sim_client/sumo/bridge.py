@@ -26,8 +26,14 @@ import numpy as np
 from planner.compliance import ControllerMode
 from planner.merging import PlannerMode
 from planner.record import TickRecord
-from planner.vehicles import VehicleState
-from sim.drivers import DriverModel, DriverPolicy, FollowReference, HumanResponse
+from planner.vehicles import LateralTrajectory, Trajectory, VehicleState, cruise
+from sim.drivers import (
+    DriverModel,
+    DriverPolicy,
+    FollowReference,
+    FollowReferenceSafely,
+    HumanResponse,
+)
 from sim.scenario import Scenario
 from sim.solvers import human_solver
 from sim_client.runner import Service
@@ -55,6 +61,10 @@ from sim_client.sumo.traffic import (
     Traffic,
 )
 from wire.schemas import ReportCreate
+
+LEADER_LOOKAHEAD_M = 200.0
+"""How far ahead a vehicle under a reference looks for the vehicle it keeps d(v) to
+(``keep_distance``): beyond a 6-s horizon at the speed limit."""
 
 
 @dataclass
@@ -258,6 +268,8 @@ class Bridge:
 
     def _policy(self, spec: VehicleSpec) -> DriverPolicy | None:
         if spec.kind == "CAV":
+            if self.co.bridge.keep_distance:
+                return FollowReferenceSafely(self.solver)
             return FollowReference()
         if spec.kind == "HDV":
             c = self.ccc.compliance
@@ -445,6 +457,8 @@ class Bridge:
             s = tracked.seen
             state = VehicleState(s.x_m, s.y_m, s.heading_rad, s.speed_mps)
             predecessor = maneuver.predecessor(vid, references, lateral, seen, record.time_s)
+            if self.co.bridge.keep_distance:
+                predecessor = self._nearer_leader(vid, predecessor, record.time_s)
             response = tracked.policy.respond(
                 tracked.sp_id,
                 state,
@@ -457,6 +471,24 @@ class Bridge:
             if response.probability is not None:
                 self.log.probability(tracked.spec, response.probability)
         self.clock.drivers_s += time.perf_counter() - t
+
+    def _nearer_leader(
+        self, vehicle_id: str, predecessor: Trajectory | None, time_s: float
+    ) -> Trajectory | None:
+        """The vehicle SUMO has ahead of ``vehicle_id`` in its lane, at its speed, when it
+        is nearer than ``predecessor`` (C's lateral move stays the predecessor). The SP's
+        d(v) is between the front bumpers of cars: a longer leader stands back by the
+        difference."""
+        if isinstance(predecessor, LateralTrajectory):
+            return predecessor
+        found = self.traffic.leader(vehicle_id, LEADER_LOOKAHEAD_M)
+        leader = None if found is None else self.vehicles.get(found[0])
+        if leader is None or leader.seen is None:
+            return predecessor
+        x = leader.seen.x_m - (leader.length_m - self.co.types.car.length_m)
+        if predecessor is not None and predecessor.at(time_s)[0] <= x:
+            return predecessor
+        return cruise(time_s, x, leader.seen.speed_mps)
 
     def take(self, vehicle_id: str) -> None:
         """A vehicle under a reference: its speed is the bridge's."""

@@ -225,6 +225,13 @@ class Bridge(_Strict):
     within ``human_request_m`` of the lane end asks, through its own app, for a lane change
     with itself as C (the SP's traffic mode only; docs/sumo.md)."""
     human_request_m: float = Field(default=300.0, gt=0)
+    keep_distance: bool = False
+    """A vehicle under a reference keeps the SP's safe distance d(v) to the vehicle SUMO
+    has ahead of it in its lane, where that one is nearer than the predecessor the
+    maneuver plans it behind (a vehicle ahead of the SP's window, a truck the planner does
+    not plan for, the car ahead of a C whose U is the lane end): a human driver answers
+    eq. 19 behind it, a CAV follows its reference where the reference keeps that distance
+    (``sim.drivers.FollowReferenceSafely``)."""
     traffic: TrafficBridge = Field(default_factory=lambda: TrafficBridge())
     """What the bridge does differently for the SP's traffic mode (``sp_traffic``)."""
 
@@ -255,6 +262,8 @@ class TrafficBridge(_Strict):
     human_request_m: float = Field(default=300.0, gt=0)
     """A human driver asks this far before the lane end (those that LC2013 has not taken
     into the fast lane by then)."""
+    keep_distance: bool = True
+    """Every vehicle under a reference keeps d(v) to what is really ahead of it."""
 
 
 class VehicleType(_Strict):
