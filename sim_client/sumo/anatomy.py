@@ -52,6 +52,9 @@ class Waiting(StrEnum):
     """Its last request failed or was refused a moment ago: it waits to ask again."""
     CANNOT_MERGE = "cannot_merge"
     """No fast lane beside it (an on-ramp's ramp), or between lanes."""
+    FAST_LANE_SLOWER = "fast_lane_slower"
+    """(``zipper_m``) The fast lane beside it moves slower than its own lane, with the
+    lane end still far: it keeps its lane."""
 
 
 def blockers_of(records: list[TickRecord]) -> Counter[Blocker]:

@@ -38,6 +38,14 @@ WAITS_MAX = 30
 service) before the bridge aborts the maneuver: 3 s of simulated time."""
 
 
+BESIDE_M = 50.0
+"""The fast-lane vehicles whose speeds say how fast the lane moves beside a vehicle
+(``zipper_m``)."""
+SLOWER_BY_MPS = 2.0
+"""How much slower than the vehicle's own lane the fast lane must move for it to keep its
+lane (``zipper_m``)."""
+
+
 class Outcome(StrEnum):
     COMPLETED = "completed"
     FAILED = "failed"
@@ -175,6 +183,9 @@ class Maneuvers:
             if obstacle is None or (held and bridge.co.bridge.one_maneuver_per_vehicle):
                 tracked.waiting = Waiting.NO_U if obstacle is None else Waiting.U_HELD
                 continue
+            if self._fast_lane_slower(tracked, obstacle):
+                tracked.waiting = Waiting.FAST_LANE_SLOWER
+                continue
             window = self._window(tracked, obstacle)
             if window is None:  # a vehicle in range is in another maneuver: wait
                 tracked.waiting = Waiting.WINDOW_HELD
@@ -201,6 +212,28 @@ class Maneuvers:
             behind_car = leader is not None and not rules.lane_end_behind_leader
             obstacle = None if behind_car else bridge.lane_end(tracked)
         return obstacle
+
+    def _fast_lane_slower(self, tracked: Tracked, obstacle: Tracked) -> bool:
+        """(``zipper_m``) The fast lane beside it (within ``BESIDE_M``) moves more than
+        ``SLOWER_BY_MPS`` slower than its own lane (U, or itself behind the lane end) and
+        the lane end is farther than ``zipper_m``: a merge now would stop it in a lane that
+        still moves."""
+        bridge = self.bridge
+        zipper, drop = bridge.co.bridge.zipper_m, bridge.co.road.lane_drop_m
+        s, u = tracked.seen, obstacle.seen
+        if zipper is None or drop is None or s is None or u is None:
+            return False
+        if drop - bridge.co.road.origin_m - s.x_m <= zipper:
+            return False
+        own = s.speed_mps if obstacle.virtual else u.speed_mps
+        beside = [
+            t.seen.speed_mps
+            for t in bridge.vehicles.values()
+            if t.seen is not None
+            and t.seen.lane == FAST_LANE
+            and abs(t.seen.x_m - s.x_m) <= BESIDE_M
+        ]
+        return bool(beside) and sum(beside) / len(beside) < own - SLOWER_BY_MPS
 
     def _window(self, cav: Tracked, obstacle: Tracked) -> list[Tracked] | None:
         """The fast-lane vehicles in (the widened) range, None when one is busy."""

@@ -225,6 +225,12 @@ class Bridge(_Strict):
     within ``human_request_m`` of the lane end asks, through its own app, for a lane change
     with itself as C (the SP's traffic mode only; docs/sumo.md)."""
     human_request_m: float = Field(default=300.0, gt=0)
+    zipper_m: float | None = Field(default=None, gt=0)
+    """Merge as a zipper in a queue: farther than this from the lane end, a vehicle that
+    may ask does not while the fast lane beside it moves slower than its own lane (than
+    U, a truck, or than itself behind the lane end), since the merge would stop it there
+    with the slow lane behind it still moving; it asks once the fast lane is as fast, or
+    within this distance of the lane end (None: it asks regardless)."""
     keep_distance: bool = False
     """A vehicle under a reference keeps the SP's safe distance d(v) to the vehicle SUMO
     has ahead of it in its lane, where that one is nearer than the predecessor the
@@ -264,6 +270,8 @@ class TrafficBridge(_Strict):
     into the fast lane by then)."""
     keep_distance: bool = True
     """Every vehicle under a reference keeps d(v) to what is really ahead of it."""
+    zipper_m: float | None = Field(default=300.0, gt=0)
+    """Into a slower fast lane only within 300 m of the lane end (as the advised humans)."""
 
 
 class VehicleType(_Strict):
