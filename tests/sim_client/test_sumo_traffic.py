@@ -229,3 +229,32 @@ def test_an_advised_driver_at_the_lane_end_gives_up_and_lc2013_takes_it_in(
     assert given_up.cause == "lane_end_reached"
     assert _last_lane(run.log.trajectories, "D") == 1
     assert run.summary["collisions"] == 0 and run.summary["ledger_verified"] is True
+
+
+def _crawling(vid: str, x_m: float) -> Placed:
+    return Placed.model_validate(
+        {"id": vid, "kind": "HDV", "lane": 1, "x_m": x_m, "speed_mps": 5.0}
+        | {"proclivity": 0.5, "desired_speed_mps": 5.0}
+    )
+
+
+@pytest.mark.slow
+@needs_sumo
+def test_far_from_the_lane_end_a_cav_keeps_its_lane_beside_a_slower_fast_lane(
+    service: Service, tmp_path: Path
+) -> None:
+    """C behind a truck at 22 m/s, the fast lane beside it a queue crawling at 5 m/s, the
+    lane end 1.2 km ahead: with ``zipper_m`` (the traffic mode's 300 m) C keeps its lane
+    (``fast_lane_slower``) where a merge would stop it; without it C asks at once."""
+    queue = [_crawling(f"q{j}", 130.0 + 12.0 * j) for j in range(12)]
+    co = _road([_u("U", 240.0), _cav("C", 240.0 - _safe_distance(U_SPEED)), *queue], 2.0)
+    co = co.model_copy(update={"road": co.road.model_copy(update={"lane_drop_m": 1400.0})})
+    _, ccc = load_co_scenario("paper")
+    (run,) = run_modes(co, ccc, tmp_path / "zipper", [RunMode.SP_TRAFFIC], service)
+    assert run.log.maneuvers == []
+
+    traffic = co.bridge.traffic.model_copy(update={"zipper_m": None})
+    eager = co.model_copy(update={"bridge": co.bridge.model_copy(update={"traffic": traffic})})
+    (asked,) = run_modes(eager, ccc, tmp_path / "eager", [RunMode.SP_TRAFFIC], service)
+    assert [m.cav for m in asked.log.maneuvers][:1] == ["C"]
+    assert asked.summary["collisions"] == 0
