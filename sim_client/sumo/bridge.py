@@ -26,7 +26,13 @@ import numpy as np
 from planner.compliance import ControllerMode
 from planner.merging import PlannerMode
 from planner.record import TickRecord
-from planner.vehicles import LateralTrajectory, Trajectory, VehicleState, cruise
+from planner.vehicles import (
+    LateralTrajectory,
+    LongitudinalTrajectory,
+    Trajectory,
+    VehicleState,
+    cruise,
+)
 from sim.drivers import (
     DriverModel,
     DriverPolicy,
@@ -65,6 +71,8 @@ from wire.schemas import ReportCreate
 LEADER_LOOKAHEAD_M = 200.0
 """How far ahead a vehicle under a reference looks for the vehicle it keeps d(v) to
 (``keep_distance``): beyond a 6-s horizon at the speed limit."""
+LEADER_ACCEL_HOLD_S = 3.0
+"""How long that vehicle is taken to keep its acceleration (``keep_distance``)."""
 
 
 @dataclass
@@ -475,10 +483,11 @@ class Bridge:
     def _nearer_leader(
         self, vehicle_id: str, predecessor: Trajectory | None, time_s: float
     ) -> Trajectory | None:
-        """The vehicle SUMO has ahead of ``vehicle_id`` in its lane, at its speed, when it
-        is nearer than ``predecessor`` (C's lateral move stays the predecessor). The SP's
-        d(v) is between the front bumpers of cars: a longer leader stands back by the
-        difference."""
+        """The vehicle SUMO has ahead of ``vehicle_id`` in its lane, as it goes (its
+        acceleration held for at most ``LEADER_ACCEL_HOLD_S``, within [0, its desired
+        speed], then its speed), when it is nearer than ``predecessor`` (C's lateral move
+        stays the predecessor). The SP's d(v) is between the front bumpers of cars: a
+        longer leader stands back by the difference."""
         if isinstance(predecessor, LateralTrajectory):
             return predecessor
         found = self.traffic.leader(vehicle_id, LEADER_LOOKAHEAD_M)
@@ -488,7 +497,8 @@ class Bridge:
         x = leader.seen.x_m - (leader.length_m - self.co.types.car.length_m)
         if predecessor is not None and predecessor.at(time_s)[0] <= x:
             return predecessor
-        return cruise(time_s, x, leader.seen.speed_mps)
+        top = leader.spec.desired_speed_mps or self.co.road.speed_limit_mps
+        return _going_on(time_s, x, leader.seen.speed_mps, leader.seen.accel_mps2, top)
 
     def take(self, vehicle_id: str) -> None:
         """A vehicle under a reference: its speed is the bridge's."""
@@ -534,6 +544,21 @@ class Bridge:
             elif tracked.spec.kind == "HDV" and self.maneuvers is not None:
                 tracked.released = True  # the advised driver gives up and forces its way in
                 self.maneuvers.give_up(vid)
+
+
+def _going_on(time_s: float, x_m: float, v_mps: float, a_mps2: float, top_mps: float) -> Trajectory:
+    """A vehicle keeping its acceleration until it stands, reaches ``top_mps`` or
+    ``LEADER_ACCEL_HOLD_S`` has passed, then its speed."""
+    if a_mps2 > 0:
+        hold = (top_mps - v_mps) / a_mps2
+    elif a_mps2 < 0:
+        hold = v_mps / -a_mps2
+    else:
+        hold = 0.0
+    hold = min(hold, LEADER_ACCEL_HOLD_S)
+    if hold <= 1e-6:
+        return cruise(time_s, x_m, v_mps)
+    return LongitudinalTrajectory(time_s, hold, x_m, v_mps, np.array([a_mps2]))
 
 
 def _event_loop() -> asyncio.AbstractEventLoop:
