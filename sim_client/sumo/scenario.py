@@ -268,10 +268,11 @@ class TrafficBridge(_Strict):
     human_request_m: float = Field(default=300.0, gt=0)
     """A human driver asks this far before the lane end (those that LC2013 has not taken
     into the fast lane by then)."""
-    keep_distance: bool = True
-    """Every vehicle under a reference keeps d(v) to what is really ahead of it."""
-    zipper_m: float | None = Field(default=300.0, gt=0)
-    """Into a slower fast lane only within 300 m of the lane end (as the advised humans)."""
+    keep_distance: bool = False
+    """Off: measured on the congested cell it cut the conflicts of SP-driven followers
+    and cost the lane drop discharge (docs/journal/2026-12-25-traffic-conflicts.md)."""
+    zipper_m: float | None = Field(default=None, gt=0)
+    """Off: measured on the congested cell, no gain (the same journal)."""
 
 
 class VehicleType(_Strict):

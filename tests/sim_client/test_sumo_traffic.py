@@ -244,11 +244,17 @@ def test_far_from_the_lane_end_a_cav_keeps_its_lane_beside_a_slower_fast_lane(
     service: Service, tmp_path: Path
 ) -> None:
     """C behind a truck at 22 m/s, the fast lane beside it a queue crawling at 5 m/s, the
-    lane end 1.2 km ahead: with ``zipper_m`` (the traffic mode's 300 m) C keeps its lane
+    lane end 1.2 km ahead: with ``zipper_m`` = 300 m C keeps its lane
     (``fast_lane_slower``) where a merge would stop it; without it C asks at once."""
     queue = [_crawling(f"q{j}", 130.0 + 12.0 * j) for j in range(12)]
     co = _road([_u("U", 240.0), _cav("C", 240.0 - _safe_distance(U_SPEED)), *queue], 2.0)
-    co = co.model_copy(update={"road": co.road.model_copy(update={"lane_drop_m": 1400.0})})
+    zipper = co.bridge.traffic.model_copy(update={"zipper_m": 300.0})
+    co = co.model_copy(
+        update={
+            "road": co.road.model_copy(update={"lane_drop_m": 1400.0}),
+            "bridge": co.bridge.model_copy(update={"traffic": zipper}),
+        }
+    )
     _, ccc = load_co_scenario("paper")
     (run,) = run_modes(co, ccc, tmp_path / "zipper", [RunMode.SP_TRAFFIC], service)
     assert run.log.maneuvers == []
