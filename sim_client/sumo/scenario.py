@@ -225,6 +225,19 @@ class Bridge(_Strict):
     within ``human_request_m`` of the lane end asks, through its own app, for a lane change
     with itself as C (the SP's traffic mode only; docs/sumo.md)."""
     human_request_m: float = Field(default=300.0, gt=0)
+    zipper_m: float | None = Field(default=None, gt=0)
+    """Merge as a zipper in a queue: farther than this from the lane end, a vehicle that
+    may ask does not while the fast lane beside it moves slower than its own lane (than
+    U, a truck, or than itself behind the lane end), since the merge would stop it there
+    with the slow lane behind it still moving; it asks once the fast lane is as fast, or
+    within this distance of the lane end (None: it asks regardless)."""
+    keep_distance: bool = False
+    """A vehicle under a reference keeps the SP's safe distance d(v) to the vehicle SUMO
+    has ahead of it in its lane, where that one is nearer than the predecessor the
+    maneuver plans it behind (a vehicle ahead of the SP's window, a truck the planner does
+    not plan for, the car ahead of a C whose U is the lane end): a human driver answers
+    eq. 19 behind it, a CAV follows its reference where the reference keeps that distance
+    (``sim.drivers.FollowReferenceSafely``)."""
     traffic: TrafficBridge = Field(default_factory=lambda: TrafficBridge())
     """What the bridge does differently for the SP's traffic mode (``sp_traffic``)."""
 
@@ -255,6 +268,11 @@ class TrafficBridge(_Strict):
     human_request_m: float = Field(default=300.0, gt=0)
     """A human driver asks this far before the lane end (those that LC2013 has not taken
     into the fast lane by then)."""
+    keep_distance: bool = False
+    """Off: measured on the congested cell it cut the conflicts of SP-driven followers
+    and cost the lane drop discharge (docs/journal/2026-12-25-traffic-conflicts.md)."""
+    zipper_m: float | None = Field(default=None, gt=0)
+    """Off: measured on the congested cell, no gain (the same journal)."""
 
 
 class VehicleType(_Strict):
