@@ -6,6 +6,7 @@ The migrations are the ``migrations`` package, shipped with the project (so an i
 
 from __future__ import annotations
 
+import functools
 from importlib import resources
 from pathlib import Path
 
@@ -30,8 +31,15 @@ def upgrade_to_head(url: str) -> None:
     command.upgrade(alembic_config(url), "head")
 
 
+@functools.cache
+def _head() -> str | None:
+    return ScriptDirectory.from_config(alembic_config("")).get_current_head()
+
+
 def head_revision(url: str) -> str | None:
-    return ScriptDirectory.from_config(alembic_config(url)).get_current_head()
+    """The revision the shipped migrations end at (read once a process: they are the
+    package's files)."""
+    return _head()
 
 
 def current_revision(engine: Engine) -> str | None:

@@ -29,7 +29,9 @@ def migrated_template() -> Path:
 
 def make_settings(db: Path, **changes: object) -> Settings:
     """Settings for a service on the SQLite file ``db`` (a copy of a migrated template
-    when it does not exist yet, so that a test does not pay for every migration)."""
+    when it does not exist yet, so that a test does not pay for every migration, nor for
+    Alembic's look at the head on each start), or on the ``database_url`` given (migrated
+    on start)."""
     if not db.exists():
         db.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(migrated_template(), db)
@@ -39,6 +41,7 @@ def make_settings(db: Path, **changes: object) -> Settings:
         operator_token="operator-secret-for-the-tests-0123456789",
         auditor_token="auditor-secret-for-the-tests-01234567890",
         warm_up_on_start=False,
+        migrate_on_start="database_url" in changes,  # the template is at head already
     )
     values.update(changes)
     return Settings(**values)  # type: ignore[arg-type]

@@ -84,7 +84,7 @@ def _world(url: str, tmp_path: Path) -> World:
     upgrade_to_head(url)
     engine = make_engine(url)
     clock = FakeClock(ITS_EPOCH_UNIX_S + ROAD_START_S)
-    settings = make_settings(tmp_path / "unused.sqlite3").model_copy(update={"database_url": url})
+    settings = make_settings(tmp_path / "unused.sqlite3", database_url=url)
     ledger = Ledger(engine, clock=clock)
     ledger.setup()
     registry = Registry(engine, clock)

@@ -235,8 +235,7 @@ def world(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[World]:
     with fresh_database(request.param, tmp_path) as url:
         upgrade_to_head(url)
         engine = make_engine(url)
-        settings = make_settings(tmp_path / "unused.sqlite3")
-        settings = settings.model_copy(update={"database_url": url})
+        settings = make_settings(tmp_path / "unused.sqlite3", database_url=url)
         world = World(engine, settings)
         credentials = world.sp.credentials
         credentials.register(Station("C", "CAV", desired_speed_mps=30.0), 3600.0)

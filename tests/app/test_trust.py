@@ -543,8 +543,9 @@ def test_a_held_lock_is_a_503_in_bounded_time_and_readiness_says_no_more(
     from tests.databases import postgres_schema
 
     with postgres_schema() as url:
-        settings = make_settings(tmp_path / "unused.sqlite3", db_lock_timeout_ms=100)
-        settings = settings.model_copy(update={"database_url": url})
+        settings = make_settings(
+            tmp_path / "unused.sqlite3", db_lock_timeout_ms=100, database_url=url
+        )
         with TestClient(create_app(settings), raise_server_exceptions=False) as api:
             token = register(api, "h1")
             blocker = create_engine(url)
