@@ -10,6 +10,7 @@ from sim_client.sdk.core import Call
 from wire.config import ConfigRead, ConfigUpdate
 from wire.learning import DriverEvidencePage, DriverModelPage, DriverModelRead
 from wire.live import LiveManeuverPage, LiveVehiclePage, ManeuverState, MoneyRead
+from wire.regions import RegionCostRead, RegionRead
 from wire.relay import RelayAck, RelayBatch, SignedReport
 from wire.schemas import (
     AccountEntryRead,
@@ -310,6 +311,15 @@ def ticks(maneuver_id: str, after_k: int = -1, limit: int = 500) -> Call[Page[Ti
         after_k=after_k,
         limit=limit,
     )
+
+
+def regions() -> Call[Page[RegionRead]]:
+    return _get("/regions", Page[RegionRead], "listing the regions of road")
+
+
+def region_costs(region_id: str, after: int = 0, limit: int = 100) -> Call[Page[RegionCostRead]]:
+    what = f"reading the C(k) of region {region_id}"
+    return _get(f"/regions/{region_id}/costs", Page[RegionCostRead], what, after=after, limit=limit)
 
 
 def live_vehicles(after: str | None = None, limit: int = 100) -> Call[LiveVehiclePage]:

@@ -33,6 +33,7 @@ from wire.live import (
     ManeuverState,
     MoneyRead,
 )
+from wire.regions import RegionCostRead, RegionRead
 from wire.schemas import (
     AccountEntryRead,
     AssessmentRead,
@@ -128,6 +129,24 @@ class AuditorClient:
         after: int | None = -1
         while after is not None:
             page = self.ticks(maneuver_id, after)
+            yield from page.items
+            after = page.next_after
+
+    def regions(self) -> list[RegionRead]:
+        """The regions of road, the default one first, each with C after its last closed
+        instant."""
+        return self.session.run(calls.regions()).items
+
+    def region_costs(
+        self, region_id: str, after: int = 0, limit: int = 100
+    ) -> Page[RegionCostRead]:
+        return self.session.run(calls.region_costs(region_id, after, limit))
+
+    def all_region_costs(self, region_id: str) -> Iterator[RegionCostRead]:
+        """Every closed instant of the region, oldest first, page after page."""
+        after: int | None = 0
+        while after is not None:
+            page = self.region_costs(region_id, after)
             yield from page.items
             after = page.next_after
 

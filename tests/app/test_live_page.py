@@ -147,3 +147,82 @@ def test_the_replay_slider_lands_on_the_tick_it_names(tmp_path: Path) -> None:
         assert browser.find_element("id", "when").text.endswith(f"k = {in_force['k'] + 1}")
         browser.save_screenshot(str(tmp_path / "replay.png"))
         assert console_errors(browser) == []
+
+
+ROADS = {"1": 0.0, "2": 5000.0}
+"""Two copies of the road 5 km apart, one in each region."""
+B_SPEED = {"1": 28.0, "2": 22.0}
+"""B2 drives otherwise than B1: the two regions' C move differently."""
+
+
+def _drive_two_regions(url: str, op: OperatorClient) -> None:
+    """On each road C behind U with B beside them, B on a trip of its own; each C asks
+    with its drivers on their trips (a maneuver that reads its region's C), then both
+    roads report at t_k and both Cs ask for tick k."""
+    op.set_config(
+        {
+            "regions": {
+                "regions": [
+                    {"region_id": "west", "x_start_m": -2500.0, "x_end_m": 2500.0},
+                    {"region_id": "east", "x_start_m": 2500.0},
+                ],
+                "contiguous": ["main"],
+            }
+        }
+    )
+    clients: dict[str, VehicleClient] = {}
+    for road in ROADS:
+        for vid, kind in ((f"C{road}", "CAV"), (f"U{road}", "obstacle"), (f"B{road}", "HDV")):
+            credential = op.register(vid, kind, proclivity=0.3).credential  # type: ignore[arg-type]
+            clients[vid] = VehicleClient(url, vid, credential)
+        op.top_up(f"B{road}", 100, transfer_id=f"top-up-B{road}")
+        op.open_period(f"trip-B{road}", {f"B{road}": 20})
+    try:
+        for k in range(TICKS):
+            t = round(k * DELTA, 9)
+            for road, x in ROADS.items():
+                clients[f"B{road}"].report(
+                    state_report(t, x - 50 + B_SPEED[road] * t, 4.0, 0.0, B_SPEED[road])
+                )
+                clients[f"C{road}"].report(state_report(t, x + 25.0 * t, 0.0, 0.0, 25.0))
+                clients[f"U{road}"].report(state_report(t, x + 40 + 25.0 * t, 0.0, 0.0, 25.0))
+            for road in ROADS:
+                if k == 0:
+                    clients[f"C{road}"].request_lane_change(
+                        f"m{road}", f"U{road}", driver_trips=True
+                    )
+                clients[f"C{road}"].tick(f"m{road}", t)
+    finally:
+        for client in clients.values():
+            client.close()
+
+
+def test_the_live_page_draws_the_c_of_every_region_as_the_ticks_read_it(tmp_path: Path) -> None:
+    no_observers = {"CCC_CORROBORATE_REQUESTS": "false"}  # no other CAV sees C on these roads
+    with (
+        embedded_server(environment=no_observers) as server,
+        OperatorClient(server.url, server.operator_token) as op,
+        chromium() as browser,
+    ):
+        browser.get(f"{server.url}/live")
+        browser.find_element("id", "token").send_keys(server.auditor_token)
+        browser.find_element("css selector", "#signin-form button").click()
+        until(browser, "return document.getElementById('status').textContent === 'live'")
+        _drive_two_regions(server.url, op)
+        lengths = "Object.values(window.liveView.regions()).map(r => r.t.length).join()"
+        until(browser, f"return {lengths} === '{TICKS},{TICKS}'")
+        regions: dict[str, Any] = browser.execute_script("return window.liveView.regions()")
+        with AuditorClient(server.url, server.auditor_token) as auditor:
+            records = {road: [t.record for t in auditor.all_ticks(f"m{road}")] for road in ROADS}
+            rows = {r: list(auditor.all_region_costs(r)) for r in ("west", "east")}
+        assert sorted(regions) == ["east", "west"]
+        for road, region in (("1", "west"), ("2", "east")):
+            assert {r.region_id for r in records[road]} == {region}
+            in_force = [r.costs_in_force.global_cost for r in records[road]]
+            assert regions[region]["C"] == in_force  # the C each tick read, instant by instant
+            assert regions[region]["t"] == pytest.approx([k * DELTA for k in range(TICKS)])
+            # each closed instant's C(k + 1) is what the next tick read
+            assert [row.cost_after for row in rows[region]] == in_force[1 : len(rows[region]) + 1]
+        assert regions["west"]["C"] != regions["east"]["C"]  # moved each by its own drivers
+        browser.save_screenshot(str(tmp_path / "regions.png"))
+        assert console_errors(browser) == []

@@ -3,9 +3,9 @@
 // in a URL), or a finished run's frames (mode "replay", served by `ccc view`).
 // window.liveView exposes what is drawn, for tests and the benchmark.
 
-import { RoadModel, seriesOf } from "./model.js";
+import { RoadModel, regionSeriesOf, seriesOf } from "./model.js";
 import { RoadView } from "./road.js";
-import { paintSeries } from "./series.js";
+import { paintRegions, paintSeries } from "./series.js";
 import { ROLE_COLOURS, probabilityColour } from "./palette.js";
 import { Replay } from "./replay.js";
 
@@ -45,6 +45,7 @@ function paint() {
     showHealth();
     const m = model.maneuvers.get(chosen);
     paintSeries($("series"), m ? seriesOf(m.ticks) : null, m ? agentsOf(m) : []);
+    paintRegions($("regions"), regionSeriesOf(model.regions));
     showGo(m);
   }
 }
@@ -316,6 +317,7 @@ window.liveView = {
   chosen: () => chosen,
   choose,
   series: () => { const m = model.maneuvers.get(chosen); return m ? seriesOf(m.ticks) : null; },
+  regions: () => regionSeriesOf(model.regions),
   replay: () => (replay ? replay.state() : null),
   seek: (index) => replay && replay.seek(index),
 };

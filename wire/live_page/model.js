@@ -15,6 +15,7 @@ export class RoadModel {
     this.time_s = 0;
     this.version = 0; // bumped on every change: the painter redraws what changed
     this.lastTick = null; // {maneuver_id, k, received_ms}
+    this.regions = new Map(); // region id -> Map(t_k -> C(k) in force), from the ticks
   }
 
   apply(frame, received_ms = performance.now()) {
@@ -66,6 +67,17 @@ export class RoadModel {
     }
     this.time_s = Math.max(this.time_s, frame.record.time_s);
     this.lastTick = { maneuver_id: frame.maneuver_id, k: frame.record.k, received_ms };
+    this.applyRegion(frame.record);
+  }
+
+  // A tick of a maneuver that reads its region's C: the region's C(k) at t_k (every
+  // maneuver ticked there at t_k reads the same one).
+  applyRegion(record) {
+    if (!record.region_id) return;
+    let series = this.regions.get(record.region_id);
+    if (!series) this.regions.set(record.region_id, (series = new Map()));
+    series.set(record.time_s, record.costs_in_force.global_cost);
+    if (series.size > MAX_TICKS) series.delete(series.keys().next().value);
   }
 
   // A maneuver as the maneuvers' list has it (its ticks are read or streamed apart).
@@ -165,6 +177,19 @@ export function seriesOf(ticks) {
       (out.c[v] ||= []).length = i;
       out.c[v][i] = c;
     }
+  }
+  return out;
+}
+
+// C(k) of every region over time, the road's clock from the first instant shown: each
+// region's {t, C} in time order.
+export function regionSeriesOf(regions) {
+  let t0 = Infinity;
+  for (const series of regions.values()) for (const t of series.keys()) t0 = Math.min(t0, t);
+  const out = {};
+  for (const id of [...regions.keys()].sort()) {
+    const points = [...regions.get(id).entries()].sort((a, b) => a[0] - b[0]);
+    out[id] = { t: points.map(([t]) => t - t0), C: points.map(([, c]) => c) };
   }
   return out;
 }

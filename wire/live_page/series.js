@@ -63,6 +63,46 @@ export function paintSeries(canvas, series, agents) {
   ctx.fillText(`t - t0 [s], 0 … ${tMax.toFixed(1)}`, 44, h - 1);
 }
 
+// C(k) of every region of road over time, a line a region (the SP's global cost where
+// it is one: docs/service.md, "Regions of road").
+export function paintRegions(canvas, regions) {
+  const ratio = window.devicePixelRatio || 1;
+  const w = canvas.clientWidth;
+  const h = canvas.clientHeight;
+  canvas.width = Math.round(w * ratio);
+  canvas.height = Math.round(h * ratio);
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
+  ctx.fillStyle = "#111418";
+  ctx.fillRect(0, 0, w, h);
+  ctx.font = "12px system-ui";
+  const names = Object.keys(regions);
+  if (!names.length) {
+    ctx.fillStyle = "#9aa3ad";
+    ctx.fillText("no maneuver reads a region's C yet", 10, 20);
+    return;
+  }
+  const top = 16;
+  const bottom = h - 16;
+  const tMax = Math.max(...names.map((n) => regions[n].t[regions[n].t.length - 1]), 1);
+  const values = names.flatMap((n) => regions[n].C).filter(Number.isFinite);
+  let [lo, hi] = [Math.min(0, ...values), Math.max(...values, 1e-9)];
+  if (hi - lo < 1e-9) hi = lo + 1;
+  const px = (t) => 40 + (t / tMax) * (w - 50);
+  const py = (v) => bottom - ((v - lo) / (hi - lo)) * (bottom - top);
+  ctx.strokeStyle = "#39414b";
+  ctx.strokeRect(40, top, w - 50, bottom - top);
+  ctx.fillStyle = "#e8eaed";
+  ctx.fillText("C(k) per region", 44, top - 2);
+  ctx.fillStyle = "#9aa3ad";
+  ctx.fillText(formatTick(hi), 2, top + 10);
+  ctx.fillText(formatTick(lo), 2, bottom);
+  names.forEach((name, i) => line(ctx, regions[name].t, regions[name].C, px, py, seriesColour(i)));
+  legend(ctx, names, names, w - 10, top - 2);
+  ctx.fillStyle = "#9aa3ad";
+  ctx.fillText(`t [s], 0 … ${tMax.toFixed(1)}`, 44, h - 1);
+}
+
 // The agents' names, right-aligned above the c_i panel, in order; those with no room left
 // beside the panel's title are left out.
 function legend(ctx, names, agents, right, y) {
