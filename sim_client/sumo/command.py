@@ -186,10 +186,20 @@ def _play(
 
         if not needs_sp:
             return run_modes(co, ccc, folder, chosen, None, api, progress)
-        if server is None:
-            console.progress("starting an embedded service (SQLite)")
-        with co_service(ccc, folder, server, tokens, view) as service:
-            return run_modes(co, ccc, folder, chosen, service, api, progress)
+        if server is not None:
+            with co_service(ccc, folder, server, tokens, view) as service:
+                return run_modes(co, ccc, folder, chosen, service, api, progress)
+        # embedded: each SP mode on a service of its own, so that no mode's run starts
+        # from the C(k) another mode's run left in a region (as the matrix's tasks do)
+        runs = []
+        for mode in chosen:
+            if mode.controller_mode is None:
+                runs += run_modes(co, ccc, folder, [mode], None, api, progress)
+                continue
+            console.progress(f"starting an embedded service (SQLite) for {mode.value}")
+            with co_service(ccc, folder, None, None, view) as service:
+                runs += run_modes(co, ccc, folder, [mode], service, api, progress)
+        return runs
 
 
 def _loud_failures(runs: list[Any]) -> None:

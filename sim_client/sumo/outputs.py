@@ -132,6 +132,11 @@ def write_outputs(co: CoScenario, runs: list[ModeRun], folder: Path, about: dict
         causes_figure(co, runs, folder / "causes.png")
     if any(r.log.forfeited for r in runs):
         forfeited(runs, folder / "forfeited_tokens.png")
+    if any(r.regions for r in runs):
+        for r in runs:
+            if r.regions:
+                regions_csv(r, folder / r.mode.value / "regions.csv")
+        regions_figure(runs, folder / "regions.png")
 
 
 def sumo_money(run: ModeRun) -> MoneyRead:
@@ -323,6 +328,38 @@ def forfeited(runs: list[ModeRun], path: Path) -> None:
     ax.boxplot([g[2] for g in groups], tick_labels=[f"{g[0]}\n{g[1]}" for g in groups])
     ax.set_ylabel("tokens forfeited per toll")
     ax.set_title("Forfeited tokens by driver class")
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def regions_csv(run: ModeRun, path: Path) -> None:
+    """Each region's C(k) instant by instant: C in force at t_k, C after it, the agents
+    that moved it (``agent:M`` each)."""
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["region_id", "time_s", "cost_before", "cost_after", "movers"])
+        for region_id, rows in run.regions.items():
+            for row in rows:
+                movers = " ".join(f"{m.agent_id}:{m.compliance:.4f}" for m in row.movers)
+                writer.writerow(
+                    [region_id, f"{row.time_s:.3f}", row.cost_before, row.cost_after, movers]
+                )
+
+
+def regions_figure(runs: list[ModeRun], path: Path) -> None:
+    """C(k) per region over the run, a panel per SP mode, a line per region."""
+    shown = [r for r in runs if r.regions]
+    fig, axes = plt.subplots(len(shown), 1, figsize=(9, 2.6 * len(shown)), squeeze=False)
+    for ax, r in zip(axes[:, 0], shown, strict=True):
+        for region_id, rows in r.regions.items():
+            times, costs = [row.time_s for row in rows], [row.cost_before for row in rows]
+            ax.plot(times, costs, lw=1, label=region_id)
+        ax.set_title(TITLES.get(r.mode.value, r.mode.value), fontsize=9)
+        ax.set_ylabel("C(k)")
+        ax.legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle("The global cost C(k) per region of road")
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)

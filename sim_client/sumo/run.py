@@ -21,7 +21,7 @@ import json
 import secrets
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,7 @@ from sim_client.sumo.metrics import RunLog
 from sim_client.sumo.network import demand_specs, placed_specs, sumo_command, write_files
 from sim_client.sumo.scenario import CoScenario, for_traffic
 from sim_client.sumo.traffic import Traffic
+from wire.regions import RegionCostRead
 
 EMBEDDED_SETTINGS = {
     # the co-simulation reports faster than real time: the per-vehicle stream limit of a
@@ -103,6 +104,9 @@ class ModeRun:
     log: RunLog
     clock: Any
     summary: dict[str, Any]
+    regions: dict[str, list[RegionCostRead]] = field(default_factory=dict)
+    """Each region's closed instants in this run (an SP mode's), the run's time on
+    ``time_s`` (the SP's clock less the run's offset)."""
 
 
 def run_modes(
@@ -153,11 +157,44 @@ def run_modes(
         log.read_statistics(target / "statistics.xml")
         summary = log.summary(co.sumo.duration_s)
         summary.update(energy_summary(read_trips(target / "tripinfo.xml")))
+        regions = region_costs(service, offset_s, co.sumo.duration_s) if uses_sp else {}
+        summary["regions"] = {r: region_summary(rows) for r, rows in regions.items()}
         (target / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        runs.append(ModeRun(mode, log, bridge.clock, summary))
+        runs.append(ModeRun(mode, log, bridge.clock, summary, regions))
         if uses_sp:
             offset_s += co.sumo.duration_s + RUN_GAP_S
     return runs
+
+
+def region_costs(
+    service: Service | None, offset_s: float, duration_s: float
+) -> dict[str, list[RegionCostRead]]:
+    """Each region's instants closed within the run (``[offset_s, offset_s +
+    duration_s]`` on the SP's clock), their times the run's."""
+    if service is None:
+        return {}
+    found = {}
+    for region in service.auditor.regions():
+        rows = [
+            row.model_copy(update={"time_s": round(row.time_s - offset_s, 6)})
+            for row in service.auditor.all_region_costs(region.region_id)
+            if offset_s <= row.time_s <= offset_s + duration_s
+        ]
+        if rows:
+            found[region.region_id] = rows
+    return found
+
+
+def region_summary(rows: list[RegionCostRead]) -> dict[str, Any]:
+    """A region's C(k) over a run: instants closed, C at the first and after the last,
+    its largest, and how many agents moved it at an instant on average."""
+    return {
+        "instants": len(rows),
+        "cost_first": rows[0].cost_before,
+        "cost_last": rows[-1].cost_after,
+        "cost_max": max(max(r.cost_before, r.cost_after) for r in rows),
+        "movers_mean": sum(len(r.movers) for r in rows) / len(rows),
+    }
 
 
 def _per_mode(

@@ -226,7 +226,7 @@ def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Pat
             "--duration",
             "60",
             "--modes",
-            "sp,lc2013",
+            "sp,sp_traffic,lc2013",
             "--out",
             str(out),
         ],
@@ -234,12 +234,24 @@ def test_the_highway_runs_from_the_command_line_without_collisions(tmp_path: Pat
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
     sp, alone = summary["modes"]["sp"], summary["modes"]["lc2013"]
+    _, ccc = load_co_scenario("highway")
+    initial = ccc.compliance.global_cost_initial
+    for mode in ("sp", "sp_traffic"):  # C(k) per region: each SP mode from the initial C
+        with (out / mode / "regions.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        assert rows and {r["region_id"] for r in rows} == {"default"}
+        assert float(rows[0]["cost_before"]) == initial  # no other mode's C carried in
+        for before, after in zip(rows, rows[1:], strict=False):
+            assert float(after["cost_before"]) == float(before["cost_after"])
+        assert summary["modes"][mode]["regions"]["default"]["instants"] == len(rows)
+    assert "regions" not in alone or alone["regions"] == {}
     assert sp["collisions"] == 0 and sp["ledger_verified"] is True
     assert sum(sp["maneuvers"].values()) >= 1
     assert sp["reports"] > 0 and alone["reports"] == 0
     for name in (
         "table.md",
         "over_time.png",
+        "regions.png",
         "sp/trajectories.csv",
         "sp/time_space.png",
         "sp/maneuvers.csv",
