@@ -63,9 +63,9 @@ import websockets
 from sqlalchemy import create_engine, text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.append(str(Path(__file__).resolve().parent))
 
-from realtime import (  # noqa: E402
+from paper_roads import (  # noqa: E402
     DELTA_S,
     GRACE_S,
     TOLL,
@@ -73,12 +73,10 @@ from realtime import (  # noqa: E402
     Player,
     Reported,
     Road,
-    fresh_schema,
-    histogram,
-    percentile,
-    quantile,
     setup_road,
 )
+from readings import histogram, percentile, quantile  # noqa: E402
+from realtime import fresh_schema  # noqa: E402
 
 from app.cluster import Replicas  # noqa: E402
 from db.replicas import libpq_url  # noqa: E402

@@ -42,9 +42,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
-import re
 import sys
 import time
 import uuid
@@ -53,246 +51,51 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import websockets
 from sqlalchemy import create_engine, text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.append(str(Path(__file__).resolve().parent))
 
-from sim.scenario import load_scenario  # noqa: E402
+from paper_roads import (  # noqa: E402
+    DELTA_S,
+    SPACING_M,
+    TOP_UP,
+    Player,
+    Reported,
+    Road,
+    setup_road,
+)
+from readings import (  # noqa: E402
+    cores,
+    counter,
+    cpu_s,
+    histogram,
+    percentile,
+    postgres_pids,
+    quantile,
+)
+from road_regions import (  # noqa: E402
+    closed_instants,
+    compare,
+    declared_regions,
+    describe_group,
+    movers_by_region,
+    parse_regions,
+    region_figures,
+    region_id,
+    region_of_road,
+)
+
 from sim_client.embedded import embedded_server  # noqa: E402
 from wire.clock import road_time_s  # noqa: E402
 
-DELTA_S = 0.1
-SPACING_M = 5000.0
-TOLL = 20
-TOP_UP = 100
-GRACE_S = 0.05
 START_ATTEMPTS = 5
 """How often C asks for its lane change while the SP has not heard a vehicle at t_0 yet."""
 POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-
-
-def histogram(metrics: str, name: str, labels: str = "") -> dict[float, float]:
-    """Cumulative bucket counts of a Prometheus histogram (``labels``: 'clock="wall",')."""
-    found: dict[float, float] = {}
-    pattern = rf'^{name}_bucket\{{{labels}le="([^"]+)"\}} ([0-9.e+-]+)$'
-    for match in re.finditer(pattern, metrics, re.M):
-        bound = math.inf if match.group(1) == "+Inf" else float(match.group(1))
-        found[bound] = float(match.group(2))
-    return found
-
-
-def counter(metrics: str, name: str) -> float:
-    match = re.search(rf"^{name} ([0-9.e+-]+)$", metrics, re.M)
-    return float(match.group(1)) if match else 0.0
-
-
-def quantile(before: dict[float, float], after: dict[float, float], q: float) -> float | None:
-    """The q-quantile of what the histogram counted between two readings, interpolated
-    linearly within its bucket (bucket resolution: 1, 2.5, 5, 10, 25, 50, 100 ms ...)."""
-    bounds = sorted(after)
-    counts = [after[b] - before.get(b, 0.0) for b in bounds]
-    total = counts[-1] if counts else 0.0
-    if total <= 0:
-        return None
-    rank, lower, below = q * total, 0.0, 0.0
-    for bound, cumulative in zip(bounds, counts, strict=True):
-        if cumulative >= rank:
-            if math.isinf(bound):
-                return lower
-            inside = cumulative - below
-            return lower + (bound - lower) * ((rank - below) / inside if inside else 1.0)
-        lower, below = bound, cumulative
-    return lower
-
-
-def cpu_s(pids: list[int]) -> float | None:
-    """CPU seconds (user + system) the processes have used (Linux's /proc; None elsewhere)."""
-    if not Path("/proc/self/stat").exists():
-        return None
-    total = 0.0
-    for pid in pids:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue  # gone meanwhile (a backend that ended)
-        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return total
-
-
-def _cores(before: float | None, after: float | None, elapsed_s: float) -> float | None:
-    return None if before is None or after is None else round((after - before) / elapsed_s, 3)
-
-
-def postgres_pids() -> list[int]:
-    """The local PostgreSQL server's processes (its backends among them), by name."""
-    found = []
-    for comm in Path("/proc").glob("[0-9]*/comm"):
-        try:
-            if comm.read_text().strip() == "postgres":
-                found.append(int(comm.parent.name))
-        except OSError:
-            continue
-    return found
-
-
-def percentile(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
-
-
-class Road:
-    """One copy of the paper's road: its vehicles, their credentials and states."""
-
-    def __init__(self, index: int, tag: str, advance_s: float = 0.0) -> None:
-        self.index, self.tag = index, tag
-        paper = load_scenario()
-        self.kinds = {self.vid(v.id): v.kind for v in paper.vehicles}
-        self.states = {
-            self.vid(v.id): [
-                v.x_m + v.speed_mps * advance_s + index * SPACING_M,
-                v.y_m,
-                v.speed_mps,
-            ]
-            for v in paper.vehicles
-        }
-        self.cav = self.vid(paper.merging.id)
-        self.obstacle = self.vid(paper.obstacle.id)
-        self.humans = [self.vid(v.id) for v in paper.fast_lane if v.kind == "HDV"]
-        self.priors = {
-            self.vid(v.id): (v.proclivity, v.desired_speed_mps or v.speed_mps)
-            for v in paper.vehicles
-        }
-        self.credentials: dict[str, str] = {}
-
-    def vid(self, name: str) -> str:
-        return f"{self.tag}r{self.index}-{name}"
-
-    @property
-    def maneuver(self) -> str:
-        return f"{self.tag}m{self.index}"
-
-    def report(self, vid: str, t: float) -> str:
-        x0, y, v = self.states[vid]
-        return json.dumps(
-            {
-                "type": "report",
-                "report": {
-                    "generation_time_s": t,
-                    "position": {"x_m": x0 + v * (t - self.t0), "y_m": y},
-                    "heading_rad": 0.0,
-                    "speed_mps": v,
-                },
-            }
-        )
-
-    t0 = 0.0
-
-
-async def setup_road(http: httpx.AsyncClient, road: Road, operator: dict[str, str]) -> None:
-    for vid, kind in road.kinds.items():
-        q, desired = road.priors[vid]
-        body = {"station_id": vid, "station_type": kind}
-        if kind != "obstacle":
-            body |= {"proclivity": q, "desired_speed_mps": desired}
-        r = await http.post("/v1/vehicles", json=body, headers=operator)
-        r.raise_for_status()
-        road.credentials[vid] = r.json()["credential"]
-    for h in road.humans:
-        r = await http.post(
-            f"/v1/wallets/{h}/top-ups",
-            json={"transfer_id": f"{h}-topup", "amount_tokens": TOP_UP},
-            headers=operator,
-        )
-        r.raise_for_status()
-    r = await http.post(
-        "/v1/periods",
-        json={
-            "period_id": road.maneuver,
-            "cav_id": road.cav,
-            "tolls_tokens": {h: TOLL for h in road.humans},
-        },
-        headers=operator,
-    )
-    r.raise_for_status()
-
-
-class Reported:
-    """Set once every vehicle of a road has sent a report."""
-
-    def __init__(self, count: int) -> None:
-        self.count, self.seen, self.event = count, set[str](), asyncio.Event()
-
-    def add(self, vid: str) -> None:
-        self.seen.add(vid)
-        if len(self.seen) == self.count:
-            self.event.set()
-
-
-class Player:
-    """Every vehicle's stream: a report at each grid instant, pushed frames read."""
-
-    def __init__(self, url: str, roads: list[Road]) -> None:
-        self.url, self.roads = url.replace("http://", "ws://"), roads
-        self.receipts_ms: list[float] = []
-        self.lateral_after_period_ms: list[float] = []
-        """Per lateral_go advice C read in the window: its receipt after t_k + Delta + grace."""
-        self.cav_after_period_ms: dict[tuple[str, int], float] = {}
-        """The same for every advice C read in the window, by (maneuver, k)."""
-        self.lateral_ticks: list[tuple[str, int]] = []
-        self.errors: list[str] = []
-        self.acks = 0
-        self.running = True
-        self.measuring = False
-
-    async def vehicle(self, road: Road, vid: str, reported: Reported) -> None:
-        headers = {"Authorization": f"Bearer {road.credentials[vid]}"}
-        try:
-            async with websockets.connect(
-                f"{self.url}/v1/vehicles/{vid}/stream",
-                additional_headers=headers,
-                open_timeout=60,
-                max_queue=None,
-            ) as ws:
-                reader = asyncio.get_running_loop().create_task(self.read(ws, vid == road.cav))
-                t = math.floor(road_time_s() / DELTA_S) * DELTA_S
-                while self.running:
-                    t += DELTA_S
-                    await asyncio.sleep(max(0.0, t - road_time_s()))
-                    await ws.send(road.report(vid, t))
-                    reported.add(vid)
-                reader.cancel()
-        except Exception as exc:  # noqa: BLE001 - counted, the level goes on
-            if self.running:
-                self.errors.append(f"{vid}: {exc!r}"[:200])
-
-    async def read(self, ws: Any, cav: bool) -> None:
-        async for raw in ws:
-            now = road_time_s()
-            if '"pushed":true' not in raw:
-                self.acks += 1
-                continue
-            if self.measuring and raw.startswith('{"maneuver_id"') and '"type":"advice"' in raw:
-                frame = json.loads(raw)
-                self.receipts_ms.append(1000 * (now - frame["time_s"]))
-                if cav:
-                    key = (frame["maneuver_id"], frame["k"])
-                    after_ms = 1000 * (now - frame["time_s"] - DELTA_S - GRACE_S)
-                    self.cav_after_period_ms[key] = after_ms
-                    if frame.get("lateral_go"):
-                        self.lateral_after_period_ms.append(after_ms)
-                        self.lateral_ticks.append(key)
-
-    def lateral_late_alone(self) -> int:
-        """The lateral ticks C read late although it read the tick before on time: the
-        only ones a lateral tick's own work can have made late (a late tick before it
-        starts the chain, which the next tick follows at once)."""
-        late = self.cav_after_period_ms
-        return sum(
-            late[(m, k)] > 0 and late.get((m, k - 1), math.inf) <= 0 for m, k in self.lateral_ticks
-        )
+UNCORROBORATED = {"CCC_CORROBORATE_REQUESTS": "false"}
+"""With regions: a maneuver in a period opened for no CAV starts only where another
+observer corroborates C at t_0 (docs/security.md, "Who may charge"); this process's
+vehicles send no observations, so the check, made at the request alone, is off."""
 
 
 async def level(
@@ -304,7 +107,11 @@ async def level(
     maneuver_time_s: float | None = None,
     server_pid: int = 0,
     advance_s: float = 0.0,
+    regions: int | None = None,
 ) -> dict[str, Any]:
+    """One level: ``count`` roads, their maneuvers measured for ``duration_s``; with
+    ``regions``, that many regions declared over the roads (``road_regions``) and every
+    period opened for no CAV, so that each maneuver reads its region's C."""
     operator = {"Authorization": f"Bearer {tokens[0]}"}
     auditor = {"Authorization": f"Bearer {tokens[1]}"}
     tag = uuid.uuid4().hex[:4]
@@ -315,15 +122,16 @@ async def level(
 
         async def one(road: Road) -> None:
             async with gate:
-                await setup_road(http, road, operator)
+                await setup_road(http, road, operator, own_period=regions is None)
 
         await asyncio.gather(*(one(r) for r in roads))
+        config: dict[str, Any] = {}
         if maneuver_time_s is not None:
-            r = await http.put(
-                "/v1/config",
-                json={"maneuver": {"maneuver_time_max_s": maneuver_time_s}},
-                headers=operator,
-            )
+            config["maneuver"] = {"maneuver_time_max_s": maneuver_time_s}
+        if regions is not None:
+            config["regions"] = declared_regions(count, regions, SPACING_M)
+        if config:
+            r = await http.put("/v1/config", json=config, headers=operator)
             r.raise_for_status()
         player = Player(url, roads)
         now = road_time_s()
@@ -360,6 +168,7 @@ async def level(
 
         await asyncio.gather(*(start(r) for r in roads))
         await asyncio.sleep(settle_s)  # the first ticks' planning left out, when asked
+        rows_before = await closed_instants(http, auditor)
         before = (await http.get("/metrics")).text
         cpu_before, wall_before = os.times(), time.monotonic()
         server_before, pg_pids = cpu_s([server_pid]), postgres_pids()
@@ -370,6 +179,7 @@ async def level(
         after = (await http.get("/metrics")).text
         cpu_after, wall_after = os.times(), time.monotonic()
         server_after, pg_after = cpu_s([server_pid]), cpu_s(pg_pids)
+        rows_after = await closed_instants(http, auditor)
         player.running = False
         await asyncio.gather(*tasks, return_exceptions=True)
         created_or_lost = 0
@@ -387,6 +197,14 @@ async def level(
                 held += wallet["available_tokens"]
             created_or_lost += abs(TOP_UP * len(road.humans) - held)
         verified = (await http.get("/v1/ledger/verify", headers=auditor)).json()
+        movers = await movers_by_region(http, auditor, rows_before)
+    expected = {
+        road.maneuver: None
+        if regions is None
+        else region_id(region_of_road(road.index, count, regions))
+        for road in roads
+    }
+    by_region = region_figures(expected, player.regions_seen, rows_before, rows_after, movers)
     lateness = (
         histogram(before, "sp_tick_lateness_seconds"),
         histogram(after, "sp_tick_lateness_seconds"),
@@ -434,10 +252,10 @@ async def level(
         "tokens_created_or_lost": created_or_lost,
         "errors": player.errors[:10],
         "error_count": len(player.errors),
-        "service_cpu_cores": _cores(server_before, server_after, elapsed),
-        "postgres_cpu_cores": _cores(pg_before, pg_after, elapsed),
+        "service_cpu_cores": cores(server_before, server_after, elapsed),
+        "postgres_cpu_cores": cores(pg_before, pg_after, elapsed),
         "service_cores_per_maneuver": _per_maneuver(
-            _cores(server_before, server_after, elapsed), count
+            cores(server_before, server_after, elapsed), count
         ),
         "load_generator_cpu_share": round(
             (cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system)
@@ -445,6 +263,8 @@ async def level(
             3,
         ),
         "duration_s": round(elapsed, 1),
+        "regions": regions,
+        **by_region,
     }
 
 
@@ -480,7 +300,7 @@ def fresh_schema(stack: ExitStack) -> str:
     return f"{POSTGRES}?options=-csearch_path%3D{schema}"
 
 
-def main() -> int:
+def arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="levels 10,30 for 6 s each")
     parser.add_argument("--levels", default=None, help="comma-separated maneuver counts")
@@ -518,65 +338,109 @@ def main() -> int:
         action="store_true",
         help="run every level even after one not held (to compare two builds level by level)",
     )
+    parser.add_argument(
+        "--regions",
+        default=None,
+        help="N regions of road declared over each level's roads, in blocks (road i of R in"
+        " region i*N//R; 1: one region holding every road), every period opened for no CAV so"
+        " that each maneuver reads its region's C; a list (1,4) runs each level once per N,"
+        " alternating, every level whatever it held. Default: none declared, each maneuver in"
+        " a period opened for its C (its own C)",
+    )
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="run the levels (and regions) this many times"
+    )
     parser.add_argument("--json", type=Path, required=True)
-    args = parser.parse_args()
-    levels = [int(x) for x in (args.levels or ("10,30" if args.quick else "10,30,100")).split(",")]
+    return parser.parse_args(argv)
+
+
+def serve_level(
+    args: argparse.Namespace, count: int, regions: int | None, duration: float, t_max: float
+) -> dict[str, Any]:
+    """One level on a fresh service process (and a fresh schema on the local PostgreSQL)."""
+    with ExitStack() as stack:
+        url = None
+        if args.database_url == "postgresql":
+            url = fresh_schema(stack)
+        elif args.database_url != "sqlite":
+            url = args.database_url
+        server = stack.enter_context(
+            embedded_server(
+                database_url=url,
+                environment={
+                    "CCC_DB_POOL_SIZE": "40",
+                    "CCC_WS_MESSAGES_PER_S": "100",
+                    "CCC_FIRST_REPORT_WINDOW_S": "600",
+                }
+                | ({} if regions is None else UNCORROBORATED),
+            )
+        )
+        row = asyncio.run(
+            level(
+                server.url,
+                (server.operator_token, server.auditor_token),
+                count,
+                duration,
+                args.settle,
+                t_max,
+                server.pid,
+                args.advance_s,
+                regions,
+            )
+        )
+    row["held"] = held(row)
+    return row
+
+
+def describe(row: dict[str, Any]) -> str:
+    regions = "" if row["regions"] is None else f"{row['regions']} region(s) "
+    return (
+        f"{row['maneuvers']:>4} maneuvers {regions}{row['vehicles']:>5} vehicles "
+        f"{row['ticks_per_s']:>7.1f} ticks/s  tick p50 {row['tick_ms_p50']} ms  "
+        f"lateness p50 {row['tick_lateness_ms_p50']} "
+        f"p99 {row['tick_lateness_ms_p99']} ms  delivery p99 {row['delivery_ms_p99']} ms  "
+        f"receipt p99 {row['receipt_ms_p99']} ms  overruns {row['overruns']}  "
+        f"lateral starts {row['lateral_starts']} (late {row['lateral_ticks_late']}, "
+        f"of them after an on-time tick {row['lateral_ticks_late_after_an_on_time_tick']}, "
+        f"solve p99 {row['lateral_solve_ms_p99']} ms)  "
+        f"lost {row['lost_vehicles']}  errors {row['error_count']}  "
+        f"ledger {'verified' if row['ledger_verified'] else 'NOT verified'}  "
+        f"tokens created/lost {row['tokens_created_or_lost']}  "
+        f"load generator {100 * row['load_generator_cpu_share']:.0f}% of the CPU  "
+        f"service {row['service_cpu_cores']} cores "
+        f"({row['service_cores_per_maneuver']} a maneuver), "
+        f"PostgreSQL {row['postgres_cpu_cores']}  "
+        f"region rows {row['region_rows']} (mismatched maneuvers "
+        f"{len(row['region_mismatches'])}, strays {len(row['region_strays'])})  "
+        f"{'held' if row['held'] else 'NOT held'}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = arguments(argv)
+    try:
+        levels = [
+            int(x) for x in (args.levels or ("10,30" if args.quick else "10,30,100")).split(",")
+        ]
+        counts = parse_regions(args.regions, levels)
+        if args.repeat < 1:
+            raise ValueError(f"--repeat must be at least 1 (got {args.repeat})")
+    except ValueError as exc:
+        print(f"realtime: {exc}", file=sys.stderr)
+        return 1
     duration = args.duration or (6.0 if args.quick else 10.0)
     maneuver_time_s = args.maneuver_time_s or args.settle + duration + 10.0
+    ladder = counts == [None] and args.repeat == 1 and not args.every_level
     rows = []
-    for count in levels:
-        with ExitStack() as stack:
-            url = None
-            if args.database_url == "postgresql":
-                url = fresh_schema(stack)
-            elif args.database_url != "sqlite":
-                url = args.database_url
-            server = stack.enter_context(
-                embedded_server(
-                    database_url=url,
-                    environment={
-                        "CCC_DB_POOL_SIZE": "40",
-                        "CCC_WS_MESSAGES_PER_S": "100",
-                        "CCC_FIRST_REPORT_WINDOW_S": "600",
-                    },
-                )
-            )
-            row = asyncio.run(
-                level(
-                    server.url,
-                    (server.operator_token, server.auditor_token),
-                    count,
-                    duration,
-                    args.settle,
-                    maneuver_time_s,
-                    server.pid,
-                    args.advance_s,
-                )
-            )
-        row["held"] = held(row)
-        rows.append(row)
-        print(
-            f"{row['maneuvers']:>4} maneuvers {row['vehicles']:>5} vehicles "
-            f"{row['ticks_per_s']:>7.1f} ticks/s  tick p50 {row['tick_ms_p50']} ms  "
-            f"lateness p50 {row['tick_lateness_ms_p50']} "
-            f"p99 {row['tick_lateness_ms_p99']} ms  delivery p99 {row['delivery_ms_p99']} ms  "
-            f"receipt p99 {row['receipt_ms_p99']} ms  overruns {row['overruns']}  "
-            f"lateral starts {row['lateral_starts']} (late {row['lateral_ticks_late']}, "
-            f"of them after an on-time tick {row['lateral_ticks_late_after_an_on_time_tick']}, "
-            f"solve p99 {row['lateral_solve_ms_p99']} ms)  "
-            f"lost {row['lost_vehicles']}  errors {row['error_count']}  "
-            f"ledger {'verified' if row['ledger_verified'] else 'NOT verified'}  "
-            f"tokens created/lost {row['tokens_created_or_lost']}  "
-            f"load generator {100 * row['load_generator_cpu_share']:.0f}% of the CPU  "
-            f"service {row['service_cpu_cores']} cores "
-            f"({row['service_cores_per_maneuver']} a maneuver), "
-            f"PostgreSQL {row['postgres_cpu_cores']}  "
-            f"{'held' if row['held'] else 'NOT held'}",
-            flush=True,
-        )
-        if not row["held"] and count != levels[-1] and not args.every_level:
-            print("  (not held: the higher levels are not tried)")
-            break
+    for _ in range(args.repeat):
+        for count in levels:
+            for regions in counts:
+                row = serve_level(args, count, regions, duration, maneuver_time_s)
+                rows.append(row)
+                print(describe(row), flush=True)
+            if ladder and not rows[-1]["held"] and count != levels[-1]:
+                print("  (not held: the higher levels are not tried)")
+                break
     best = max((r["maneuvers"] for r in rows if r["held"]), default=0)
     result = {
         "database": args.database_url if "://" not in args.database_url else "url",
@@ -586,8 +450,14 @@ def main() -> int:
         "settle_s": args.settle,
         "advance_s": args.advance_s,
         "maneuver_time_s": maneuver_time_s,
+        "regions": counts,
+        "repeat": args.repeat,
         "note": "one service process; the load generator runs on the same two cores",
     }
+    if counts != [None]:
+        result["comparison"] = compare(rows)
+        for group in result["comparison"]:
+            print(describe_group(group))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2))
     print(f"highest level held (lateness p99 < {1000 * DELTA_S / 2:.0f} ms, no overrun): {best}")
