@@ -1,7 +1,8 @@
 """Many maneuvers on the SP's own clock: a ladder of concurrent wall-mode maneuvers on one
 service process.
 
-    python bench/realtime.py [--quick] [--levels 10,30,100] [--database-url URL] --json FILE
+    python bench/realtime.py [--quick] [--levels 10,30,100] [--database-url URL]
+        [--regions N[,N...]] [--repeat R] --json FILE
 
 For each level N, a fresh service (uvicorn, one process, in a subprocess; PostgreSQL in a
 fresh schema by default, or SQLite with ``--database-url sqlite``) gets N copies of the
@@ -26,6 +27,16 @@ under Delta/2 and no overrun. The load generator shares the two cores with the s
 (said in the output). ``--maneuver-time-s`` sets T for every maneuver; by default it lies
 past the measured window, so every maneuver ticks through all of it (a steady load; with
 the paper's T = 4 s they would fail mid-window, their vehicles ignoring the advice).
+
+``--regions N`` declares N regions of road over each level's roads, in blocks
+(``road_regions``: road i of R in region i*N//R; N = 1: one region holding every road) and
+opens every period for no CAV, so that each maneuver reads and moves its region's C
+(docs/service.md, "Regions of road"); each level then also reports ``region_rows`` (the
+rows each region appended in the window: one a Delta when its instants all close),
+``region_mismatches`` (maneuvers whose advice named another region than their road's) and
+``region_strays`` (movers of a region's rows that are not its maneuvers). ``--regions
+1,4`` runs each level once per N, alternating (``--repeat`` R times), and adds
+``comparison``: each (level, N)'s medians over its runs.
 
 At constant speeds C's lateral move would start about 23 s after t_0; ``--advance-s 20``
 starts every road 20 s further along, so that every C solves its lateral OCP (eq. 21) in
@@ -171,6 +182,7 @@ async def level(
         rows_before = await closed_instants(http, auditor)
         before = (await http.get("/metrics")).text
         cpu_before, wall_before = os.times(), time.monotonic()
+        load_before = os.getloadavg()[0]
         server_before, pg_pids = cpu_s([server_pid]), postgres_pids()
         pg_before = cpu_s(pg_pids)
         player.measuring = True
@@ -178,6 +190,7 @@ async def level(
         player.measuring = False
         after = (await http.get("/metrics")).text
         cpu_after, wall_after = os.times(), time.monotonic()
+        load_after = os.getloadavg()[0]
         server_after, pg_after = cpu_s([server_pid]), cpu_s(pg_pids)
         rows_after = await closed_instants(http, auditor)
         player.running = False
@@ -263,6 +276,7 @@ async def level(
             3,
         ),
         "duration_s": round(elapsed, 1),
+        "load_average_1m": [round(load_before, 2), round(load_after, 2)],
         "regions": regions,
         **by_region,
     }
@@ -410,6 +424,7 @@ def describe(row: dict[str, Any]) -> str:
         f"service {row['service_cpu_cores']} cores "
         f"({row['service_cores_per_maneuver']} a maneuver), "
         f"PostgreSQL {row['postgres_cpu_cores']}  "
+        f"load {row['load_average_1m']}  "
         f"region rows {row['region_rows']} (mismatched maneuvers "
         f"{len(row['region_mismatches'])}, strays {len(row['region_strays'])})  "
         f"{'held' if row['held'] else 'NOT held'}"

@@ -12,6 +12,7 @@ all on one contiguous road: every road's vehicles lie inside their region's stre
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import httpx
@@ -134,11 +135,17 @@ def compare(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "regions": regions,
                 "runs": len(runs),
                 "tick_lateness_ms_p50_median": _median(runs, "tick_lateness_ms_p50"),
+                "tick_lateness_ms_p50_interval": median_interval(runs, "tick_lateness_ms_p50"),
                 "tick_lateness_ms_p99_median": _median(runs, "tick_lateness_ms_p99"),
+                "tick_lateness_ms_p99_interval": median_interval(runs, "tick_lateness_ms_p99"),
                 "tick_lateness_ms_p99_runs": [r["tick_lateness_ms_p99"] for r in runs],
                 "overruns": sum(r["overruns"] for r in runs),
+                "runs_with_overruns": sum(r["overruns"] > 0 for r in runs),
                 "lost_vehicles": sum(r["lost_vehicles"] for r in runs),
                 "service_cores_per_maneuver_median": _median(runs, "service_cores_per_maneuver"),
+                "service_cores_per_maneuver_interval": median_interval(
+                    runs, "service_cores_per_maneuver"
+                ),
                 "region_rows_fewest": min(declared, default=None),
                 "region_rows_per_s_fewest": _rounded(
                     min(
@@ -162,20 +169,42 @@ def _rounded(value: float | None) -> float | None:
     return None if value is None else round(value, 2)
 
 
+def median_interval(runs: list[dict[str, Any]], key: str) -> dict[str, Any] | None:
+    """A distribution-free interval for the median over the runs: the j-th smallest and
+    j-th largest value, j the largest whose coverage (a binomial(n, 1/2) sum) is at least
+    95 % (with fewer than 6 runs none reaches it: then the smallest and largest, with the
+    coverage they have)."""
+    values = sorted(r[key] for r in runs if r[key] is not None)
+    n = len(values)
+    if n == 0:
+        return None
+    j, coverage = 1, 1.0 - 2 * 0.5**n
+    while j + 1 <= n // 2:
+        wider = 1.0 - 2 * sum(math.comb(n, i) for i in range(j + 1)) * 0.5**n
+        if wider < 0.95:
+            break
+        j, coverage = j + 1, wider
+    return {"low": values[j - 1], "high": values[n - j], "coverage": round(coverage, 3)}
+
+
 def _median(runs: list[dict[str, Any]], key: str) -> float | None:
     values = sorted(r[key] for r in runs if r[key] is not None)
     if not values:
         return None
     middle = len(values) // 2
-    return values[middle] if len(values) % 2 else (values[middle - 1] + values[middle]) / 2
+    return round(
+        values[middle] if len(values) % 2 else (values[middle - 1] + values[middle]) / 2, 4
+    )
 
 
 def describe_group(group: dict[str, Any]) -> str:
     return (
         f"{group['maneuvers']:>4} maneuvers, {group['regions']} region(s), {group['runs']} run(s):"
         f" lateness p50 {group['tick_lateness_ms_p50_median']} ms, p99"
-        f" {group['tick_lateness_ms_p99_median']} ms (runs {group['tick_lateness_ms_p99_runs']}),"
-        f" overruns {group['overruns']}, lost {group['lost_vehicles']}, service cores a maneuver"
+        f" {group['tick_lateness_ms_p99_median']} ms {group['tick_lateness_ms_p99_interval']}"
+        f" (runs {group['tick_lateness_ms_p99_runs']}), overruns {group['overruns']}"
+        f" (in {group['runs_with_overruns']} run(s)), lost {group['lost_vehicles']}, service"
+        " cores a maneuver"
         f" {group['service_cores_per_maneuver_median']}, fewest rows a region appended"
         f" {group['region_rows_fewest']} ({group['region_rows_per_s_fewest']} a second),"
         f" mismatched maneuvers {group['region_mismatches']}, strays {group['region_strays']}"
