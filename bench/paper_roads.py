@@ -129,6 +129,8 @@ class Player:
         self.lateral_ticks: list[tuple[str, int]] = []
         self.regions_seen: dict[str, set[str | None]] = {}
         """Per maneuver, the regions its advice read in the window named."""
+        self.ended: dict[str, str] = {}
+        """The maneuvers an ``ended`` frame said ended early, with its reason."""
         self.errors: list[str] = []
         self.acks = 0
         self.running = True
@@ -161,6 +163,9 @@ class Player:
             if '"pushed":true' not in raw:
                 self.acks += 1
                 continue
+            if '"type":"ended"' in raw:
+                frame = json.loads(raw)
+                self.ended[frame["maneuver_id"]] = frame.get("reason", "")
             if self.measuring and raw.startswith('{"maneuver_id"') and '"type":"advice"' in raw:
                 frame = json.loads(raw)
                 self.receipts_ms.append(1000 * (now - frame["time_s"]))

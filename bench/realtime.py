@@ -217,7 +217,9 @@ async def level(
         else region_id(region_of_road(road.index, count, regions))
         for road in roads
     }
-    by_region = region_figures(expected, player.regions_seen, rows_before, rows_after, movers)
+    by_region = region_figures(
+        expected, player.regions_seen, player.ended, rows_before, rows_after, movers
+    )
     lateness = (
         histogram(before, "sp_tick_lateness_seconds"),
         histogram(after, "sp_tick_lateness_seconds"),

@@ -78,21 +78,27 @@ async def movers_by_region(
 def region_figures(
     expected: dict[str, str],
     seen: dict[str, set[str | None]],
+    ended: dict[str, str],
     before: dict[str, int],
     after: dict[str, int],
     movers: dict[str, set[str]],
 ) -> dict[str, Any]:
     """A level's region figures: the rows each region appended in the window, the
-    maneuvers whose advice named another region than their road's (``expected``:
-    maneuver -> region, None without regions), and the movers of a region's rows that are
-    not its maneuvers."""
+    maneuvers whose advice in the window named another region than their road's, or none
+    (``expected``: maneuver -> region, None without regions; each with the regions it
+    named and why it ended, if it did), and the movers of a region's rows that are not
+    its maneuvers."""
     strays = {
         rid: sorted(m for m in found if expected.get(m) != rid) for rid, found in movers.items()
     }
     return {
         "region_rows": {rid: after[rid] - before.get(rid, 0) for rid in after},
         "region_maneuvers_moving": {rid: len(found) for rid, found in movers.items()},
-        "region_mismatches": sorted(m for m, rid in expected.items() if seen.get(m) != {rid}),
+        "region_mismatches": {
+            m: {"named": sorted(map(str, seen.get(m, set()))), "ended": ended.get(m)}
+            for m, rid in sorted(expected.items())
+            if seen.get(m) != {rid}
+        },
         "region_strays": {rid: names[:5] for rid, names in strays.items() if names},
     }
 

@@ -98,12 +98,16 @@ def test_the_figures_name_a_maneuver_on_the_wrong_region(realtime: ModuleType) -
     figures = rr.region_figures(
         {"m0": "rg0", "m1": "rg1", "m2": "rg1"},
         {"m0": {"rg0"}, "m1": {"rg0"}, "m2": {"rg1", None}},
+        {"m2": "lost: no report from v for over 0.3 s"},
         {"default": 0, "rg0": 5, "rg1": 7},
         {"default": 0, "rg0": 105, "rg1": 90},
         {"default": set(), "rg0": {"m0", "m1"}, "rg1": {"m2"}},
     )
     assert figures["region_rows"] == {"default": 0, "rg0": 100, "rg1": 83}
-    assert figures["region_mismatches"] == ["m1", "m2"]
+    assert figures["region_mismatches"] == {
+        "m1": {"named": ["rg0"], "ended": None},
+        "m2": {"named": ["None", "rg1"], "ended": "lost: no report from v for over 0.3 s"},
+    }
     assert figures["region_strays"] == {"rg0": ["m1"]}
     assert figures["region_maneuvers_moving"] == {"default": 0, "rg0": 2, "rg1": 1}
 
@@ -121,7 +125,7 @@ def test_a_tiny_run_moves_each_region_by_its_own_maneuvers(
     rows = json.loads(out.read_text())["levels"]
     assert [r["regions"] for r in rows] == [1, 2]
     for row in rows:
-        assert row["error_count"] == 0 and row["region_mismatches"] == []
+        assert row["error_count"] == 0 and row["region_mismatches"] == {}
         assert row["region_strays"] == {} and row["region_rows"]["default"] == 0
         declared = {rid: n for rid, n in row["region_rows"].items() if rid != DEFAULT_REGION}
         assert len(declared) == row["regions"]
@@ -130,7 +134,7 @@ def test_a_tiny_run_moves_each_region_by_its_own_maneuvers(
     assert realtime.main(argv) == 0
     alone = json.loads(out.read_text())["levels"][0]
     assert alone["regions"] is None and alone["region_rows"] == {"default": 0}
-    assert alone["region_mismatches"] == [] and alone["error_count"] == 0
+    assert alone["region_mismatches"] == {} and alone["error_count"] == 0
 
 
 @pytest.mark.parametrize(
