@@ -33,10 +33,11 @@ the paper's T = 4 s they would fail mid-window, their vehicles ignoring the advi
 opens every period for no CAV, so that each maneuver reads and moves its region's C
 (docs/service.md, "Regions of road"); each level then also reports ``region_rows`` (the
 rows each region appended in the window: one a Delta when its instants all close),
-``region_mismatches`` (maneuvers whose advice named another region than their road's) and
-``region_strays`` (movers of a region's rows that are not its maneuvers). ``--regions
-1,4`` runs each level once per N, alternating (``--repeat`` R times), and adds
-``comparison``: each (level, N)'s medians over its runs.
+``region_mismatches`` (maneuvers whose advice named another region than their road's, or
+none: what they named and why they ended), ``region_maneuvers_moving`` (how many
+maneuvers moved each region's rows) and ``region_strays`` (movers of a region's rows
+that are not its maneuvers). ``--regions 1,4`` runs each level once per N, alternating
+(``--repeat`` R times), and adds ``comparison``: each (level, N)'s medians over its runs.
 
 At constant speeds C's lateral move would start about 23 s after t_0; ``--advance-s 20``
 starts every road 20 s further along, so that every C solves its lateral OCP (eq. 21) in
