@@ -10,7 +10,8 @@ const PANELS = [
   { key: "P", label: "P_i(k)", range: [0, 1] },
 ];
 
-export function paintSeries(canvas, series, agents) {
+// The canvas at the screen's pixel ratio, cleared: its context and size in CSS pixels.
+function cleared(canvas) {
   const ratio = window.devicePixelRatio || 1;
   const w = canvas.clientWidth;
   const h = canvas.clientHeight;
@@ -21,6 +22,11 @@ export function paintSeries(canvas, series, agents) {
   ctx.fillStyle = "#111418";
   ctx.fillRect(0, 0, w, h);
   ctx.font = "12px system-ui";
+  return { ctx, w, h };
+}
+
+export function paintSeries(canvas, series, agents) {
+  const { ctx, w, h } = cleared(canvas);
   if (!series || !series.t.length) {
     ctx.fillStyle = "#9aa3ad";
     ctx.fillText("no tick of this maneuver yet", 10, 20);
@@ -66,16 +72,7 @@ export function paintSeries(canvas, series, agents) {
 // C(k) of every region of road over time, a line a region (the SP's global cost where
 // it is one: docs/service.md, "Regions of road").
 export function paintRegions(canvas, regions) {
-  const ratio = window.devicePixelRatio || 1;
-  const w = canvas.clientWidth;
-  const h = canvas.clientHeight;
-  canvas.width = Math.round(w * ratio);
-  canvas.height = Math.round(h * ratio);
-  const ctx = canvas.getContext("2d");
-  ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
-  ctx.fillStyle = "#111418";
-  ctx.fillRect(0, 0, w, h);
-  ctx.font = "12px system-ui";
+  const { ctx, w, h } = cleared(canvas);
   const names = Object.keys(regions);
   if (!names.length) {
     ctx.fillStyle = "#9aa3ad";
