@@ -54,7 +54,7 @@ from planner.record import (
     numbering_of_pair,
 )
 from planner.response import LearnedResponses
-from planner.traffic import plan_for_traffic
+from planner.traffic import eq20_over_move, plan_for_traffic
 from planner.vehicles import (
     FAST_LANE,
     LongitudinalTrajectory,
@@ -117,15 +117,17 @@ def eq20_blocker(
     obstacle_id: str,
     pair: PairOption,
     safety_distance: Callable[[float], float],
+    front_back_m: float = 0.0,
 ) -> Blocker | None:
     """The term of eq. 20 that does not hold at this instant (None: C is longitudinally
-    safe); the virtual vehicles 0 and M+1 are always far enough."""
+    safe); the virtual vehicles 0 and M+1 are always far enough. C keeps d(v_C) to i's
+    reported position less ``front_back_m`` (a truck's length beyond a car's)."""
     d = safety_distance
     c, u = states[cav_id], states[obstacle_id]
     d_c = d(c.speed_mps) - SAFE_GAP_TOL_M
     if u.x_m - c.x_m < d_c:
         return Blocker.EQ20_U
-    if pair.front_id is not None and states[pair.front_id].x_m - c.x_m < d_c:
+    if pair.front_id is not None and states[pair.front_id].x_m - front_back_m - c.x_m < d_c:
         return Blocker.EQ20_FRONT
     if pair.rear_id is not None:
         rear = states[pair.rear_id]
@@ -195,7 +197,11 @@ class LaneChangeProcess:
         """Step 4: a fast-lane vehicle that came into S(t) is planned for from this tick
         on, and measured (M_i, c_i from their initial values, or from ``carried``: the
         c_i and M̄_i its driver's trip left) unless ``measured`` is False."""
-        if vehicle.vehicle_id in self.info or vehicle.kind is VehicleKind.OBSTACLE:
+        if vehicle.vehicle_id in self.info:
+            return
+        if vehicle.kind is VehicleKind.OBSTACLE:
+            if self._traffic:  # planned around (predicted), never measured
+                self.info[vehicle.vehicle_id] = vehicle
             return
         self.info[vehicle.vehicle_id] = vehicle
         if vehicle.measured:
@@ -296,10 +302,12 @@ class LaneChangeProcess:
         # process tries again at t_{k+1} (docs/planner.md)
         blocker = plan.blocker
         if chosen is not None:
-            blocker = eq20_blocker(states, self.cav_id, self.obstacle_id, chosen, d)
+            i = None if chosen.front_id is None else self._plan_vehicle(chosen.front_id, states)
+            back = 0.0 if i is None else i.extra_length_m  # (i a truck: its rear)
+            blocker = eq20_blocker(states, self.cav_id, self.obstacle_id, chosen, d, back)
         if chosen is not None and blocker is None:
-            lateral_go = self._start_lateral(time_s, states, notes, solve_ms)
-            blocker = None if lateral_go else Blocker.LATERAL_INFEASIBLE
+            blocker = self._start_lateral(time_s, states, notes, solve_ms, chosen)
+            lateral_go = blocker is None
         if not lateral_go and time_s - self.start_s >= self._deadline_s() - 1e-9:
             # eq. 13c: the longitudinal maneuver must end (t^l) by t_0 + T
             self.phase = Phase.FAILED
@@ -336,19 +344,30 @@ class LaneChangeProcess:
         lane_y = 0.0 if vid == self.cav_id else self.params.lane_width_m
         return 0.0 if reference is None else state_error(state, reference, lane_y, time_s)
 
+    @property
+    def _traffic(self) -> bool:
+        return self.params.planner.mode is PlannerMode.TRAFFIC
+
     def _fast_lane(self, states: Mapping[str, VehicleState]) -> list[PlanVehicle]:
+        """The fast lane as planned: in the traffic mode its obstacles (trucks) too,
+        predicted and given no reference; the paper's fast lane has none."""
         lane = self.params.lane_width_m
         return [
             self._plan_vehicle(vid, states)
             for vid, info in self.info.items()
-            if info.kind is not VehicleKind.OBSTACLE
-            and vid != self.cav_id
+            if (info.kind is not VehicleKind.OBSTACLE or self._traffic)
+            and vid not in (self.cav_id, self.obstacle_id)
             and lane_index(states[vid].y_m, lane) == FAST_LANE
         ]
 
     def _plan_vehicle(self, vid: str, states: Mapping[str, VehicleState]) -> PlanVehicle:
         info, state = self.info[vid], states[vid]
-        return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
+        extra = 0.0
+        if info.kind is VehicleKind.OBSTACLE and vid != self.obstacle_id and self._traffic:
+            extra = self.params.planner.traffic.obstacle_extra_length_m
+        return PlanVehicle(
+            vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps, extra
+        )
 
     def _plan(
         self, time_s: float, states: Mapping[str, VehicleState], costs: CostsRecord
@@ -447,8 +466,10 @@ class LaneChangeProcess:
         if self.pair is not None and self.pair.rear_id is not None and self.lateral is not None:
             assert self.lateral.trajectory is not None
             inserted[self.pair.rear_id] = self.lateral.trajectory
-        references, _ = self.planner.plan_lane_keeping(time_s, self._fast_lane(states), inserted)
-        self.references = references
+        fast_lane = self._fast_lane(states)
+        references, _ = self.planner.plan_lane_keeping(time_s, fast_lane, inserted)
+        unplanned = {v.vehicle_id for v in fast_lane if not v.planned}
+        self.references = {v: r for v, r in references.items() if v not in unplanned}
 
     def _lateral_done(self, time_s: float) -> bool:
         traj = self.lateral.trajectory if self.lateral else None
@@ -465,7 +486,10 @@ class LaneChangeProcess:
         states: Mapping[str, VehicleState],
         notes: list[str],
         solve_ms: dict[str, list[float]],
-    ) -> bool:
+        pair: PairOption,
+    ) -> Blocker | None:
+        """C's lateral OCP (eq. 21) and, in the traffic mode, eq. 20 over its move; the
+        move starts unless one blocks it (returned)."""
         c = states[self.cav_id]
         result = self.lateral_ocp.solve(
             time_s,
@@ -478,11 +502,23 @@ class LaneChangeProcess:
         solve_ms.setdefault(OcpKind.LATERAL.value, []).append(1000 * result.solve_time_s)
         if not result.feasible:
             notes.append(f"lateral OCP {result.status}: waiting")
-            return False
+            return Blocker.LATERAL_INFEASIBLE
+        if self._traffic:
+            assert result.trajectory is not None
+            i, rear = (
+                None if v is None else self._plan_vehicle(v, states)
+                for v in (pair.front_id, pair.rear_id)
+            )
+            plan = None if i is None else self.references.get(i.vehicle_id)
+            d = self.params.planner.safety.distance_m
+            blocker = eq20_over_move(result.trajectory, i, plan, rear, d)
+            if blocker is not None:
+                notes.append(f"eq. 20 would not hold over C's lateral move ({blocker}): waiting")
+                return blocker
         self.lateral = result
         self.lateral_start_s = time_s
         self.phase = Phase.LATERAL
-        return True
+        return None
 
     def _assessment(self, compliance: ComplianceState, costs: CostsRecord) -> AssessmentRecord:
         """The loop after this tick; planning with what was learned, each modelled

@@ -26,6 +26,20 @@ class PlanVehicle:
     x_m: float
     speed_mps: float
     desired_speed_mps: float
+    extra_length_m: float = 0.0
+    """How much longer than a car it is (an obstacle planned around in the traffic mode):
+    a vehicle behind it keeps d(v) to ``x_m`` less this."""
+
+    @property
+    def planned(self) -> bool:
+        """Whether the SP plans it (gives it a reference): not an obstacle, which the
+        traffic mode only predicts, at its speed."""
+        return self.kind is not VehicleKind.OBSTACLE
+
+    @property
+    def rear_x_m(self) -> float:
+        """Where a vehicle behind it keeps d(v) to."""
+        return self.x_m - self.extra_length_m
 
 
 @dataclass(frozen=True)

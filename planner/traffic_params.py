@@ -32,12 +32,18 @@ class TrafficParams:
     """How much a gap may be widened by the pair: each of i and i+1 by 0.5 a H^2 over H."""
     gap_margin_m: float = 2.0
     """C lines up this far inside eq. 20's safe distances (to U, i and i+1)."""
+    obstacle_extra_length_m: float = 7.0
+    """How much longer than a car a fast-lane obstacle (a truck) is: d(v) is between the
+    front bumpers of cars, so a vehicle behind one keeps d(v) to its front less this."""
 
     def __post_init__(self) -> None:
         if not (self.horizon_max_s > 0 and self.horizons >= 1 and self.deadline_s > 0):
             raise ValueError("the traffic mode needs positive horizons and deadline")
-        if self.cooperation_accel_mps2 < 0 or self.gap_margin_m < 0:
-            raise ValueError("cooperation_accel_mps2 and gap_margin_m must not be negative")
+        if min(self.cooperation_accel_mps2, self.gap_margin_m, self.obstacle_extra_length_m) < 0:
+            raise ValueError(
+                "cooperation_accel_mps2, gap_margin_m and obstacle_extra_length_m must not "
+                "be negative"
+            )
 
 
 SPEED_FLOOR_MIN_MPS = 0.01

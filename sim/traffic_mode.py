@@ -23,6 +23,9 @@ class Traffic(BaseModel):
     """How much the pair may widen a gap: each end by 0.5 a H^2 over a horizon H."""
     gap_margin_m: float = Field(default=2.0, ge=0, le=20.0)
     """C lines up this far inside eq. 20's safe distances (to U, i and i+1)."""
+    obstacle_extra_length_m: float = Field(default=7.0, ge=0, le=30.0)
+    """How much longer than a car a fast-lane obstacle is (SUMO's truck 12 m, its car 5 m):
+    a vehicle behind it keeps d(v) to its front less this."""
     speed_min_mps: float = Field(default=1.0, gt=0)
     """v_min of eq. 10 in the traffic mode: a queue moves slower than the paper's 15 m/s."""
 
@@ -33,4 +36,5 @@ class Traffic(BaseModel):
             self.deadline_s,
             self.cooperation_accel_mps2,
             self.gap_margin_m,
+            self.obstacle_extra_length_m,
         )

@@ -9,7 +9,7 @@ from app.sp.parameters import ManeuverSetup
 from app.sp.trips import find_trips
 from ledger.service import Ledger
 from planner.maneuver import VehicleInfo
-from planner.merging import candidate_set
+from planner.merging import PlannerMode, candidate_set
 from planner.snapshot import vehicles_of
 from planner.vehicles import FAST_LANE, VehicleKind, lane_index
 from registry import ManeuverRecord, Registry, StateReport
@@ -29,7 +29,10 @@ class Change:
 
 
 ROAD_USERS = ("CAV", "HDV")
-"""Who may join S(t): neither an obstacle (U) nor a roadside unit."""
+"""Who may join S(t) in the paper's mode: neither an obstacle (U) nor a roadside unit."""
+TRAFFIC_ROAD_USERS = (*ROAD_USERS, "obstacle")
+"""In the traffic mode an obstacle in the fast lane (a truck that merged) joins too: the
+planner plans around it (predicted, given no reference, never measured)."""
 
 
 def infos_of(
@@ -82,7 +85,8 @@ def reform(
     """Step 4: S(t_k) from every vehicle in range. A fast-lane vehicle heard within
     Delta/2 of t_k inside [x_C - L_r, x_U + L_f] that takes no part yet joins (a human
     driver without a toll in the maneuver's period, or in another maneuver's S(t), is
-    planned around, not measured); a participant heard there outside the window, or out
+    planned around, not measured; in the traffic mode an obstacle too, predicted); a
+    participant heard there outside the window, or out
     of the fast lane, leaves. C and U take part to the end; S(t_0) is the request's."""
     current = list(maneuver.participants)
     if maneuver.next_k == 0:
@@ -103,8 +107,8 @@ def reform(
     left = [v for v in current if v in fresh and v not in window and v not in ends]
     entering = sorted(window - set(current))
     records = registry.vehicles.many(entering) if entering else {}
-    road_users = [v for v in entering if v in records and records[v].station_type in ROAD_USERS]
-    entering = road_users
+    users = TRAFFIC_ROAD_USERS if setup.params.planner.mode is PlannerMode.TRAFFIC else ROAD_USERS
+    entering = [v for v in entering if v in records and records[v].station_type in users]
     drivers = [v for v in entering if records[v].station_type == "HDV"]
     busy = registry.maneuvers.elsewhere(drivers, maneuver.maneuver_id)
     covered = _covered(ledger, registry, maneuver, [v for v in drivers if v not in busy])
@@ -122,6 +126,8 @@ def reform(
             info = replace(info, measured=False)
             where = _where_assessed(maneuver)
             notes.append(f"{info.vehicle_id} came into S(t) {where}: planned around, not measured")
+        elif info.kind is VehicleKind.OBSTACLE:
+            notes.append(f"{info.vehicle_id} came into S(t): planned around, predicted")
         else:
             notes.append(f"{info.vehicle_id} came into S(t): planned for from this tick")
         joined.append(info)
