@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
@@ -258,3 +259,43 @@ def test_an_intruder_without_a_toll_in_the_period_is_planned_around_not_refused(
                 ]["notes"]
             )
         )
+
+
+@pytest.mark.parametrize("mode", ["paper", "traffic"])
+def test_a_truck_that_merged_joins_s_t_in_the_traffic_mode_only(tmp_path: Path, mode: str) -> None:
+    """A truck (station type obstacle) that comes into the fast lane of the window after
+    t_0: in the traffic mode it joins S(t), planned around (predicted: no reference, not
+    measured); the paper's S(t) takes road users only, as before."""
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        tokens = {
+            "C": register(client, "C", "CAV", desired_speed_mps=30.0),
+            "U": register(client, "U", "obstacle"),
+            "h1": register(client, "h1", proclivity=0.5),
+            "T": register(client, "T", "obstacle"),
+        }
+        config = {"maneuver": {"planner_mode": mode}}
+        assert client.put("/v1/config", json=config, headers=OPERATOR).status_code == 200
+        road = {"C": (30.0, 0.0, 23.0), "U": (80.0, 0.0, 22.0), "h1": (20.0, 4.0, 26.0)}
+        report_all = _reporter(client, tokens, road)
+        report_all(1.0)
+        body = {"maneuver_id": "m1", "obstacle_id": "U"}
+        r = client.post("/v1/maneuvers", json=body, headers=tokens["C"])
+        assert r.status_code == 201 and r.json()["participants"] == ["C", "U", "h1"], r.text
+        records = []
+        for k in range(3):
+            if k == 1:  # the truck has merged into the fast lane, 20 m ahead of C
+                road["T"] = (50.0 - 20.0 * 0.1, 4.0, 20.0)
+            report_all(1.0 + k * DELTA)
+            tick = {"time_s": 1.0 + k * DELTA}
+            r = client.post("/v1/maneuvers/m1/ticks", json=tick, headers=tokens["C"])
+            assert r.status_code == 200, r.text
+            records.append(r.json()["record"])
+        participants = client.get("/v1/maneuvers/m1", headers=OPERATOR).json()["participants"]
+        notes = " ".join(records[1]["notes"])
+        assert all("T" not in rec["references"] for rec in records)
+        assert all("T" not in rec["assessment"]["agents"] for rec in records)
+        if mode == "traffic":
+            assert "T came into S(t): planned around, predicted" in notes
+            assert participants == ["C", "U", "h1", "T"]
+        else:
+            assert "T came into S(t)" not in notes and participants == ["C", "U", "h1"]

@@ -109,7 +109,8 @@ def test_a_truck_is_predicted_behind_and_never_asked_to_open_a_gap(traffic: Scen
     behind = PlanVehicle("h", HDV, 80.0, SPEED, SPEED)
     plan = plan_for_traffic(MergePlanner(params), 0.0, cav, obstacle, [truck, behind])
     assert "T" not in plan.references and "h" in plan.references
-    assert all(o.front is None and o.rear is None for o in plan.options if "T" in (o.front_id, o.rear_id))
+    with_truck = [o for o in plan.options if "T" in (o.front_id, o.rear_id)]
+    assert with_truck and all(o.front is None and o.rear is None for o in with_truck)
     x_h, v_h, _ = plan.references["h"].at(6.0)
     x_t = truck.rear_x_m + truck.speed_mps * 6.0
     assert x_t - x_h >= params.safety.distance_m(v_h) - 1e-6
