@@ -269,8 +269,10 @@ class TrafficBridge(_Strict):
     """A human driver asks this far before the lane end (those that LC2013 has not taken
     into the fast lane by then)."""
     keep_distance: bool = False
-    """Off: measured on the congested cell it cut the conflicts of SP-driven followers
-    and cost the lane drop discharge (docs/journal/2026-12-25-traffic-conflicts.md)."""
+    """Off: on the congested cell it cut the conflicts of SP-driven followers and cost the
+    lane drop discharge (docs/journal/2026-12-25-traffic-conflicts.md); with the fast
+    lane's trucks planned around, 1,900 veh/h against 1,987 without it, no gain
+    (docs/journal/2026-12-25-traffic-trucks.md)."""
     zipper_m: float | None = Field(default=None, gt=0)
     """Off: measured on the congested cell, no gain (the same journal)."""
 
