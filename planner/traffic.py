@@ -31,6 +31,11 @@ least cost wins (ties as in the paper), and eq. 20 decides at t_k, as in the pap
 C starts its lateral move. Every QP is a :class:`~planner.problems.FixedHorizonProblem`
 (C's is a ``FRONT`` problem whose predecessor is U, capped at t_k + H by the position of
 i), so the fast solvers and the IPOPT reference solve it alike.
+
+An obstacle of the fast lane (a truck that merged) is in S(t) as any vehicle, but the SP
+does not plan it: it is predicted at its speed from its rear (``PlanVehicle.rear_x_m``),
+gets no reference, and a pair with it never opens its gap. C's go then needs eq. 20 over
+its whole lateral move (:func:`eq20_over_move`), not at t_k only.
 """
 
 from __future__ import annotations

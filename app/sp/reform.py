@@ -86,8 +86,8 @@ def reform(
     Delta/2 of t_k inside [x_C - L_r, x_U + L_f] that takes no part yet joins (a human
     driver without a toll in the maneuver's period, or in another maneuver's S(t), is
     planned around, not measured; in the traffic mode an obstacle too, predicted); a
-    participant heard there outside the window, or out
-    of the fast lane, leaves. C and U take part to the end; S(t_0) is the request's."""
+    participant heard there outside the window, or out of the fast lane, leaves. C and U
+    take part to the end; S(t_0) is the request's."""
     current = list(maneuver.participants)
     if maneuver.next_k == 0:
         return Change(current, notes=unmeasured_at_t0(registry, maneuver))
