@@ -20,7 +20,7 @@ keeping for the fast lane with C inserted ahead of i*+1. The maneuver time is t_
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
@@ -34,10 +34,11 @@ from planner.compliance import (
     ComplianceState,
     ControllerMode,
 )
+from planner.eq20 import eq20_blocker, eq20_over_move, nearest_beside
 from planner.forecast import MergeForecaster
 from planner.lateral_fast import build_lateral_solver
 from planner.measurement import Source
-from planner.merging import SAFE_GAP_TOL_M, MergePlanner, PlannerMode, PlannerParams
+from planner.merging import MergePlanner, PlannerMode, PlannerParams
 from planner.options import Chooser, PairOption, PlanVehicle, TickPlan, argmin
 from planner.problems import LateralResult, LateralSolver, OcpKind
 from planner.record import (
@@ -54,7 +55,7 @@ from planner.record import (
     numbering_of_pair,
 )
 from planner.response import LearnedResponses
-from planner.traffic import eq20_over_move, plan_for_traffic
+from planner.traffic import plan_for_traffic
 from planner.vehicles import (
     FAST_LANE,
     LongitudinalTrajectory,
@@ -109,42 +110,6 @@ def state_error(
     dx, dy = state.x_m - x_ref, state.y_m - lane_y_m
     dv = state.speed_mps - v_ref
     return math.sqrt(dx * dx + dy * dy + state.heading_rad**2 + dv * dv)
-
-
-def eq20_blocker(
-    states: Mapping[str, VehicleState],
-    cav_id: str,
-    obstacle_id: str,
-    pair: PairOption,
-    safety_distance: Callable[[float], float],
-    front_back_m: float = 0.0,
-) -> Blocker | None:
-    """The term of eq. 20 that does not hold at this instant (None: C is longitudinally
-    safe); the virtual vehicles 0 and M+1 are always far enough. C keeps d(v_C) to i's
-    reported position less ``front_back_m`` (a truck's length beyond a car's)."""
-    d = safety_distance
-    c, u = states[cav_id], states[obstacle_id]
-    d_c = d(c.speed_mps) - SAFE_GAP_TOL_M
-    if u.x_m - c.x_m < d_c:
-        return Blocker.EQ20_U
-    if pair.front_id is not None and states[pair.front_id].x_m - front_back_m - c.x_m < d_c:
-        return Blocker.EQ20_FRONT
-    if pair.rear_id is not None:
-        rear = states[pair.rear_id]
-        if c.x_m - rear.x_m < d(rear.speed_mps) - SAFE_GAP_TOL_M:
-            return Blocker.EQ20_REAR
-    return None
-
-
-def longitudinally_safe(
-    states: Mapping[str, VehicleState],
-    cav_id: str,
-    obstacle_id: str,
-    pair: PairOption,
-    safety_distance: Callable[[float], float],
-) -> bool:
-    """Eq. 20 at one instant."""
-    return eq20_blocker(states, cav_id, obstacle_id, pair, safety_distance) is None
 
 
 class LaneChangeProcess:
@@ -302,9 +267,7 @@ class LaneChangeProcess:
         # process tries again at t_{k+1} (docs/planner.md)
         blocker = plan.blocker
         if chosen is not None:
-            i = None if chosen.front_id is None else self._plan_vehicle(chosen.front_id, states)
-            back = 0.0 if i is None else i.extra_length_m  # (i a truck: its rear)
-            blocker = eq20_blocker(states, self.cav_id, self.obstacle_id, chosen, d, back)
+            blocker = eq20_blocker(states, self.cav_id, self.obstacle_id, chosen, d)
         if chosen is not None and blocker is None:
             blocker = self._start_lateral(time_s, states, notes, solve_ms, chosen)
             lateral_go = blocker is None
@@ -349,16 +312,36 @@ class LaneChangeProcess:
         return self.params.planner.mode is PlannerMode.TRAFFIC
 
     def _fast_lane(self, states: Mapping[str, VehicleState]) -> list[PlanVehicle]:
-        """The fast lane as planned: in the traffic mode its obstacles (trucks) too,
-        predicted and given no reference; the paper's fast lane has none."""
+        """The fast lane as planned: no obstacle (a truck is planned for by nobody; the
+        traffic mode keeps C's move clear of it, ``_beside``)."""
         lane = self.params.lane_width_m
         return [
             self._plan_vehicle(vid, states)
             for vid, info in self.info.items()
-            if (info.kind is not VehicleKind.OBSTACLE or self._traffic)
+            if info.kind is not VehicleKind.OBSTACLE
             and vid not in (self.cav_id, self.obstacle_id)
             and lane_index(states[vid].y_m, lane) == FAST_LANE
         ]
+
+    def _beside(
+        self, states: Mapping[str, VehicleState], pair: PairOption
+    ) -> tuple[PlanVehicle | None, PlanVehicle | None]:
+        """What C moves in between at its go: the nearer of the pair's i and the nearest
+        fast-lane obstacle (a truck) ahead of C, and likewise behind it (the traffic mode
+        plans no truck; it only keeps C's move clear of them)."""
+        c_x, lane = states[self.cav_id].x_m, self.params.lane_width_m
+        trucks = [
+            self._plan_vehicle(vid, states)
+            for vid, info in self.info.items()
+            if info.kind is VehicleKind.OBSTACLE
+            and vid != self.obstacle_id
+            and lane_index(states[vid].y_m, lane) == FAST_LANE
+        ]
+        i, rear = (
+            None if v is None else self._plan_vehicle(v, states)
+            for v in (pair.front_id, pair.rear_id)
+        )
+        return nearest_beside(c_x, i, rear, trucks)
 
     def _plan_vehicle(self, vid: str, states: Mapping[str, VehicleState]) -> PlanVehicle:
         info, state = self.info[vid], states[vid]
@@ -466,10 +449,8 @@ class LaneChangeProcess:
         if self.pair is not None and self.pair.rear_id is not None and self.lateral is not None:
             assert self.lateral.trajectory is not None
             inserted[self.pair.rear_id] = self.lateral.trajectory
-        fast_lane = self._fast_lane(states)
-        references, _ = self.planner.plan_lane_keeping(time_s, fast_lane, inserted)
-        unplanned = {v.vehicle_id for v in fast_lane if not v.planned}
-        self.references = {v: r for v, r in references.items() if v not in unplanned}
+        references, _ = self.planner.plan_lane_keeping(time_s, self._fast_lane(states), inserted)
+        self.references = references
 
     def _lateral_done(self, time_s: float) -> bool:
         traj = self.lateral.trajectory if self.lateral else None
@@ -505,10 +486,7 @@ class LaneChangeProcess:
             return Blocker.LATERAL_INFEASIBLE
         if self._traffic:
             assert result.trajectory is not None
-            i, rear = (
-                None if v is None else self._plan_vehicle(v, states)
-                for v in (pair.front_id, pair.rear_id)
-            )
+            i, rear = self._beside(states, pair)
             plan = None if i is None else self.references.get(i.vehicle_id)
             d = self.params.planner.safety.distance_m
             blocker = eq20_over_move(result.trajectory, i, plan, rear, d)

@@ -295,9 +295,7 @@ class MergePlanner:
         first_predecessor: Trajectory | None = None,
         inserted: Mapping[str, Trajectory] | None = None,
     ) -> dict[str, LongitudinalTrajectory]:
-        """Lane-keeping references front to back, each behind its predecessor's plan; an
-        obstacle (planned around in the traffic mode) is predicted at its speed instead,
-        from where a vehicle behind it keeps d(v) to (no reference of the SP's).
+        """Lane-keeping references front to back, each behind its predecessor's plan.
 
         ``inserted`` = {vehicle id: trajectory} puts another vehicle (C, entering the lane)
         directly ahead of that vehicle.
@@ -307,10 +305,6 @@ class MergePlanner:
         for vehicle in ordered:
             if inserted and vehicle.vehicle_id in inserted:
                 predecessor = inserted[vehicle.vehicle_id]
-            if not vehicle.planned:  # an obstacle (the traffic mode): predicted, its rear
-                predecessor = cruise(grid[0], vehicle.rear_x_m, vehicle.speed_mps)
-                references[vehicle.vehicle_id] = predecessor
-                continue
             result = self.vehicle_ocp.solve(
                 self.problem(OcpKind.KEEP_LANE, vehicle, grid, predecessor)
             )

@@ -32,17 +32,18 @@ C starts its lateral move. Every QP is a :class:`~planner.problems.FixedHorizonP
 (C's is a ``FRONT`` problem whose predecessor is U, capped at t_k + H by the position of
 i), so the fast solvers and the IPOPT reference solve it alike.
 
-An obstacle of the fast lane (a truck that merged) is in S(t) as any vehicle, but the SP
-does not plan it: it is predicted at its speed from its rear (``PlanVehicle.rear_x_m``),
-gets no reference, and a pair with it never opens its gap. C's go then needs eq. 20 over
-its whole lateral move (:func:`eq20_over_move`), not at t_k only.
+An obstacle of the fast lane (a truck that merged) is in S(t) but in no plan: no
+reference, no pair, no measure. C's go needs eq. 20 over its whole lateral move
+(:func:`eq20_over_move`), not at t_k only, against what it moves in between: the nearer
+of i and a truck ahead (the truck predicted at its speed from its rear,
+``PlanVehicle.rear_x_m``), and a truck behind it nearer than i+1.
 """
 
 from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 from planner.merging import (
@@ -63,7 +64,6 @@ from planner.problems import (
 from planner.record import Blocker
 from planner.traffic_params import speed_floor_mps
 from planner.vehicles import (
-    LateralTrajectory,
     LongitudinalTrajectory,
     Trajectory,
     VehicleKind,
@@ -103,7 +103,6 @@ def plan_for_traffic(
     ordered = sorted(fast_lane, key=lambda v: (-v.x_m, v.vehicle_id))
     candidates = candidate_set(fast_lane, cav.x_m, obstacle.x_m, p.sensor_rear_m, p.sensor_front_m)
     by_id = {v.vehicle_id: v for v in fast_lane}
-    unplanned = {v.vehicle_id for v in fast_lane if not v.planned}
     n = p.settings.intervals
     long_horizon = max(p.traffic.horizon_max_s, p.keep_lane_horizon_s)
     keep = planner.keep_lane_chain(ordered, (time_s, long_horizon / n, n), times)
@@ -118,7 +117,7 @@ def plan_for_traffic(
         for index in range(len(members) + 1)
     ]
     chosen = choose(options)
-    references = {v: plan for v, plan in keep.items() if v not in unplanned}
+    references: dict[str, LongitudinalTrajectory] = dict(keep)
     notes: list[str] = []
     blocker = None
     if chosen is None or chosen.cav is None:
@@ -133,7 +132,6 @@ def plan_for_traffic(
             planner.apply_pair(
                 chosen, ordered, references, (time_s, traj.step_s, traj.intervals), times
             )
-            references = {v: plan for v, plan in references.items() if v not in unplanned}
     assert cav_result.trajectory is not None
     references[cav.vehicle_id] = cav_result.trajectory
     return TickPlan(
@@ -147,36 +145,6 @@ def plan_for_traffic(
         notes,
         blocker,
     )
-
-
-def eq20_over_move(
-    lateral: LateralTrajectory,
-    front: PlanVehicle | None,
-    front_plan: Trajectory | None,
-    rear: PlanVehicle | None,
-    safety_distance: Callable[[float], float],
-) -> Blocker | None:
-    """Eq. 20 over C's lateral move, at its nodes (the traffic mode's go; the paper checks
-    t_k only): C, at the move's constant speed, keeps d(v_C) behind i on ``front_plan``
-    (its reference this tick; an obstacle, which has none, predicted at its speed from
-    its rear), and an obstacle as i+1 (which does not re-plan for C; a planned i+1 does)
-    keeps its own d(v) behind C, predicted at its speed. None: it holds throughout."""
-    start = lateral.start_s
-    ahead: Trajectory | None = None
-    if front is not None:
-        ahead = front_plan if front.planned else None
-        ahead = ahead or cruise(start, front.rear_x_m, front.speed_mps)
-    behind = None if rear is None or rear.planned else cruise(start, rear.x_m, rear.speed_mps)
-    d_c = safety_distance(lateral.speed_mps) - SAFE_GAP_TOL_M
-    for j in range(lateral.steer_rad.shape[0] + 1):
-        t, x_c = start + j * lateral.step_s, float(lateral.states[j][0])
-        if ahead is not None and ahead.at(t)[0] - x_c < d_c:
-            return Blocker.EQ20_FRONT
-        if behind is not None:
-            x_rear, v_rear, _ = behind.at(t)
-            if x_c - x_rear < safety_distance(v_rear) - SAFE_GAP_TOL_M:
-                return Blocker.EQ20_REAR
-    return None
 
 
 def _blocker(distance_m: float, cav: PlanVehicle, obstacle: PlanVehicle) -> Blocker:
@@ -243,8 +211,6 @@ class _Aligner:
         margin = 0.5 * p.traffic.cooperation_accel_mps2 * horizon * horizon
         if margin <= 0 or (front is None and rear is None):
             return None
-        if any(v is not None and not v.planned for v in (front, rear)):
-            return None  # an obstacle is not the SP's to ask: C lines up with it alone
         cav_result = self._cav(grid, front, rear, margin)
         if cav_result.trajectory is None:
             return None
@@ -264,7 +230,6 @@ class _Aligner:
         predecessor[-1] -= inside
         if rear is not None:
             x_rear, v_rear, _ = self.keep[rear.vehicle_id].at(end)
-            x_rear += rear.extra_length_m  # (an obstacle's plan is its rear's)
             kind, merge_x = OcpKind.FRONT, x_rear - margin
             merge_gap = float(p.safety.distance_m(v_rear)) + inside
             target = v_rear

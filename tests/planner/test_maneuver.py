@@ -6,8 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from planner.eq20 import longitudinally_safe
 from planner.lateral import LateralOcp
-from planner.maneuver import LaneChangeProcess, longitudinally_safe, state_error
+from planner.maneuver import LaneChangeProcess, state_error
 from planner.merging import MergePlanner
 from planner.options import PairOption, TickPlan
 from planner.problems import LateralResult, SolveStatus

@@ -1,17 +1,14 @@
-"""The traffic mode plans around the fast lane's obstacles (trucks): predicted at their
-speed from their rear, given no reference, never asked to open a gap; C's lateral go
-holds eq. 20 against a truck in the gap, over C's whole move. The paper's mode leaves
-them out, as before."""
+"""The traffic mode keeps C's move clear of the fast lane's obstacles (trucks): in S(t)
+but in no plan (no reference, no pair, no measure), predicted at their speed from their
+rear, C's lateral go holds eq. 20 against a truck in the gap over C's whole move. The
+paper's mode leaves them out, as before."""
 
 from dataclasses import replace
 
 import pytest
 
 from planner.maneuver import LaneChangeProcess, VehicleInfo
-from planner.merging import MergePlanner
-from planner.options import PlanVehicle
 from planner.record import Blocker, TickRecord
-from planner.traffic import plan_for_traffic
 from planner.vehicles import VehicleKind, VehicleState
 from sim.scenario import Scenario
 
@@ -60,12 +57,13 @@ def test_c_gets_its_go_beside_an_empty_gap(traffic: Scenario) -> None:
 
 def test_c_is_not_given_its_go_with_a_truck_in_the_gap(traffic: Scenario) -> None:
     """A truck 15 m ahead of C in the gap (its rear 3 m ahead of C's front): eq. 20
-    holds against the pair (i, i+1), and the planner sees the truck between them: C
-    waits behind it, the truck is given no reference and measured in no assessment."""
+    holds against the pair (i, i+1), but C's move would not be clear of the truck between
+    them: C waits, the truck is given no reference and measured in no assessment."""
     record = _first_tick(traffic, _road(115.0))
     assert not record.lateral_go
     assert record.blocker is Blocker.EQ20_FRONT
-    assert record.pair is not None and record.pair.front_id == "T"
+    assert record.pair is not None and record.pair.front_id == "i"
+    assert any("over C's lateral move" in n for n in record.notes)
     assert "T" not in record.references and "i" in record.references
     assert record.assessment is not None and "T" not in record.assessment.agents
 
@@ -83,7 +81,6 @@ def test_c_is_not_given_its_go_towards_a_slower_truck_it_would_drive_into(
     for road in (slow, level):  # U beside the truck, as slow: C cannot get ahead of it
         road["U"] = replace(road["T"], x_m=x_truck + 5.0, y_m=0.0)
     waits = _first_tick(traffic, slow)
-    assert waits.pair is not None and waits.pair.front_id == "T"
     assert not waits.lateral_go and waits.blocker is Blocker.EQ20_FRONT
     assert any("over C's lateral move" in n for n in waits.notes)
     assert _first_tick(traffic, level).lateral_go
@@ -95,25 +92,3 @@ def test_the_paper_mode_leaves_the_truck_out_as_before(paper: Scenario) -> None:
     with_truck, without = (_first_tick(paper, _road(x)) for x in (115.0, None))
     assert with_truck.pair == without.pair and with_truck.lateral_go == without.lateral_go
     assert with_truck.references == without.references and "T" not in with_truck.references
-
-
-def test_a_truck_is_predicted_behind_and_never_asked_to_open_a_gap(traffic: Scenario) -> None:
-    """plan_for_traffic with a truck in the fast lane: the car behind it plans behind its
-    rear (d(v) to its front less its extra length), no pair with the truck cooperates,
-    and it has no reference."""
-    params = traffic.planner_params()
-    extra = params.traffic.obstacle_extra_length_m
-    cav = PlanVehicle("C", CAV, 100.0, SPEED, 30.0)
-    obstacle = PlanVehicle("U", OBSTACLE, 130.0, SPEED, SPEED)
-    truck = PlanVehicle("T", OBSTACLE, 112.0, 15.0, 15.0, extra)
-    behind = PlanVehicle("h", HDV, 80.0, SPEED, SPEED)
-    plan = plan_for_traffic(MergePlanner(params), 0.0, cav, obstacle, [truck, behind])
-    assert "T" not in plan.references and "h" in plan.references
-    with_truck = [o for o in plan.options if "T" in (o.front_id, o.rear_id)]
-    assert with_truck and all(o.front is None and o.rear is None for o in with_truck)
-    x_h, v_h, _ = plan.references["h"].at(6.0)
-    x_t = truck.rear_x_m + truck.speed_mps * 6.0
-    assert x_t - x_h >= params.safety.distance_m(v_h) - 1e-6
-    moved = replace(truck, extra_length_m=0.0)  # as a car-length vehicle, h keeps closer
-    closer = plan_for_traffic(MergePlanner(params), 0.0, cav, obstacle, [moved, behind])
-    assert closer.references["h"].at(6.0)[0] > x_h
