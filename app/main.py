@@ -147,21 +147,17 @@ def replica_name(settings: Settings) -> str:
 def _report_writer(
     settings: Settings, registry: Registry, metrics: Metrics, timing: Timing
 ) -> ReportWriter:
-    on_loop: LoopWrites | SqliteLoopWrites | None = None
-    if settings.report_writes == "loop":
-        postgres = registry.engine.dialect.name == "postgresql"
-        on_loop = (
-            LoopWrites(registry.reports)
-            if postgres
-            else SqliteLoopWrites(registry.reports, metrics.report_batches_handed_over.inc)
-        )
+    records = (
+        LoopWrites(registry.reports)
+        if registry.engine.dialect.name == "postgresql"
+        else SqliteLoopWrites(registry.reports, metrics.report_batches_handed_over.inc)
+    )
     return ReportWriter(
-        registry.reports.record,
+        records,
         max_wait_s=settings.report_batch_wait_s,
         retry_after_s=settings.report_retry_after_s,
         queue_delay_max_s=settings.report_queue_delay_s,
         shed_interval_s=settings.report_shed_interval_s,
-        on_loop=on_loop,
         on_refused=lambda reason, count: metrics.reports.labels(f"refused_{reason}").inc(count),
         on_batch=lambda count, seconds: metrics.report_batches.observe(seconds),
         timing=timing,

@@ -3,10 +3,11 @@ what the service cannot store in time.
 
 At 10 Hz per vehicle, a transaction per report spends its time committing. The writer
 queues the reports of all connections and writes them in batches (at most
-``MAX_BATCH_REPORTS`` reports, gathered for ``max_wait_s``), in a worker thread or, on
-PostgreSQL, on the event loop itself (``registry.reports.loop_writes``); every caller is
-answered only after its batch is committed, so an acknowledged report is stored (on
-PostgreSQL, see ``registry.reports.service`` for what a database crash can still lose).
+``MAX_BATCH_REPORTS`` reports, gathered for ``max_wait_s``: ``app.batching``) through
+the one write interface both databases implement, ``Records`` (on the event loop with a
+connection of its own: ``registry.reports.loop_writes``); every caller is answered only
+after its batch is committed, so an acknowledged report is stored (see
+``registry.reports.service`` for what a database crash can still lose).
 
 Back-pressure: a report is refused at once (``Overloaded``: 503 with Retry-After over
 REST, ``slow_down`` on the stream), never queued behind more than it can wait for, when
@@ -26,27 +27,22 @@ bounded instead of letting every answer grow late together.
 
 from __future__ import annotations
 
-import asyncio
 import math
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
-from fastapi.concurrency import run_in_threadpool
-
+from app.batching import Batcher
 from app.errors import Overloaded
 from app.supervisor import Loops
-from app.threads import Inflight
 from app.timing import SYSTEM, Timing
 from registry import MAX_BATCH_REPORTS, Outcome, StateReport
 from wire.clock import road_time_s
 
-Write = Callable[[Sequence[StateReport]], list[Outcome]]
 
-
-class LoopWrite(Protocol):
-    """A batch written on the event loop (``registry.reports.loop_writes.LoopWrites``)."""
+class Records(Protocol):
+    """The one write of a batch, as both databases do it
+    (``registry.reports.loop_writes``: ``LoopWrites``, ``SqliteLoopWrites``)."""
 
     async def record(self, reports: Sequence[StateReport]) -> list[Outcome]: ...
 
@@ -68,38 +64,29 @@ LATE_PROBES = 3
 class ReportWriter:
     def __init__(
         self,
-        write: Write,
+        records: Records,
         max_wait_s: float = MAX_WAIT_S,
         max_queued: int = MAX_QUEUED,
         retry_after_s: float = 1.0,
         queue_delay_max_s: float = 0.02,
         loop_lag_max_s: float = 0.02,
         shed_interval_s: float = 0.03,
-        on_loop: LoopWrite | None = None,
         on_refused: Callable[[str, int], None] | None = None,
         on_batch: Callable[[int, float], None] | None = None,
         timing: Timing = SYSTEM,
     ) -> None:
-        self.timing = timing
-        self.write, self.max_wait_s, self.retry_after_s = write, max_wait_s, retry_after_s
-        self.on_loop = on_loop
-        """When given, the batches are written on the event loop, not in a worker thread."""
+        self.records, self.timing, self.retry_after_s = records, timing, retry_after_s
         self.max_queued, self.queue_delay_max_s = max_queued, queue_delay_max_s
         self.loop_lag_max_s, self.shed_interval_s = loop_lag_max_s, shed_interval_s
         self.on_refused = on_refused
-        self.on_batch = on_batch
-        """Told each batch written: its reports and its seconds (the service's metrics)."""
         """Told each refusal's reason (``busy``: the loop ran late; ``queue``: too many
         waiting) and its count of reports (the service's metrics)."""
-        self._waiting: deque[tuple[list[StateReport], asyncio.Future[list[Outcome]], float]]
-        self._waiting = deque()
-        """Each waiting request: its reports, its answer, when it arrived (wall time)."""
-        self._writing_since: float | None = None
-        """When the oldest request of the batch being written arrived."""
-        self._queued = 0
-        self._wake: asyncio.Event | None = None
+        self.on_batch = on_batch
+        """Told each batch written: its reports and its seconds (the service's metrics)."""
         self.loops = Loops("report writer")
-        self._threads = Inflight()
+        self.batches: Batcher[StateReport, Outcome] = Batcher(
+            self._write, max_wait_s, MAX_BATCH_REPORTS, self.loops, timing
+        )
         self._above_since: float | None = None
         """Since when the oldest report not yet stored has waited too long, if it has."""
         self.shedding = False
@@ -117,15 +104,18 @@ class ReportWriter:
         instead of declaring it lost for the service's own lag)."""
 
     def start(self) -> None:
-        self._wake = asyncio.Event()
-        self.loops.spawn(self._run())
         self.loops.spawn(self._probe())
 
     async def stop(self) -> None:
         await self.loops.cancel()
-        await self._threads.drain()  # a batch under way is written with its connection
-        if self.on_loop is not None:
-            await self.on_loop.close()
+        await self.records.close()  # a batch under way is written with its connection
+
+    async def _write(self, batch: list[StateReport]) -> list[Outcome]:
+        started = time.perf_counter()
+        outcomes = await self.records.record(batch)
+        if self.on_batch is not None:
+            self.on_batch(len(batch), time.perf_counter() - started)
+        return outcomes
 
     def _shed(self, now: float) -> bool:
         """Whether to refuse this arrival: CoDel's control law (Nichols and Jacobson,
@@ -135,7 +125,7 @@ class ReportWriter:
         while the queue stands, none once it is back under the target. Each refused
         vehicle waits its Retry-After, so a few refusals drain a queue that a burst left,
         and a lasting overload meets refusals often enough to shed it."""
-        oldest = self._oldest_arrival()
+        oldest = self.batches.oldest()
         if oldest is None or now - oldest <= self.queue_delay_max_s:
             self._above_since, self.shedding = None, False
             return False
@@ -159,7 +149,7 @@ class ReportWriter:
         """Raise ``Overloaded`` when ``count`` more reports cannot be stored in time."""
         if self._late_probes >= LATE_PROBES:
             kind, reason = "busy", "the service is busy"
-        elif self._queued + count > self.max_queued or self._shed(self.timing.now()):
+        elif self.batches.queued + count > self.max_queued or self._shed(self.timing.now()):
             kind, reason = "queue", "too many reports waiting to be stored"
         else:
             return
@@ -172,20 +162,12 @@ class ReportWriter:
         """Store the reports; what became of each (stored, stale, implausible). A vehicle
         is heard by a report stored or ignored, and by one refused for overload (the
         service's lag is not its silence); not by one refused as implausible."""
-        writing = self.loops.first()
-        if writing is None or writing.done() or self._wake is None:
-            outcomes = await run_in_threadpool(self.write, reports)
-        else:
-            try:
-                self.admit(len(reports))
-            except Overloaded:
-                self._hear(reports)
-                raise
-            future: asyncio.Future[list[Outcome]] = asyncio.get_running_loop().create_future()
-            self._waiting.append((reports, future, self.timing.now()))
-            self._queued += len(reports)
-            self._wake.set()
-            outcomes = await future
+        try:
+            self.admit(len(reports))
+        except Overloaded:
+            self._hear(reports)
+            raise
+        outcomes = await self.batches.submit(reports)
         self._hear(
             [r for r, o in zip(reports, outcomes, strict=True) if o is not Outcome.IMPLAUSIBLE]
         )
@@ -198,50 +180,6 @@ class ReportWriter:
             if report.generation_time_s > self.heard.get(report.vehicle_id, -math.inf):
                 self.heard[report.vehicle_id] = report.generation_time_s
 
-    def _take(self) -> list[tuple[list[StateReport], asyncio.Future[list[Outcome]]]]:
-        """The next batch: the waiting requests in order, up to ``MAX_BATCH_REPORTS``
-        reports (a request is never split)."""
-        reports, future, self._writing_since = self._waiting.popleft()
-        items = [(reports, future)]
-        size = len(reports)
-        while self._waiting and size + len(self._waiting[0][0]) <= MAX_BATCH_REPORTS:
-            reports, future, _ = self._waiting.popleft()
-            items.append((reports, future))
-            size += len(reports)
-        self._queued -= size
-        return items
-
-    async def _run(self) -> None:
-        assert self._wake is not None
-        while True:
-            if not self._waiting:
-                self._wake.clear()
-                await self._wake.wait()
-                await self.timing.sleep(self.max_wait_s)  # let the reports arriving together join
-            items = self._take()
-            batch = [report for reports, _ in items for report in reports]
-            started = time.perf_counter()
-            try:
-                if self.on_loop is not None:
-                    stored = await self.on_loop.record(batch)
-                else:
-                    stored = await self._threads.run(self.write, batch)
-            except Exception as exc:  # noqa: BLE001 - every waiting caller gets the error
-                for _, future in items:
-                    if not future.done():
-                        future.set_exception(exc)
-                continue
-            finally:
-                self._writing_since = None
-            elapsed = time.perf_counter() - started
-            if self.on_batch is not None:
-                self.on_batch(len(batch), elapsed)
-            offset = 0
-            for reports, future in items:
-                if not future.done():
-                    future.set_result(stored[offset : offset + len(reports)])
-                offset += len(reports)
-
     def listened_s(self) -> float:
         """The road time up to which this process has heard its vehicles: what arrived
         before it was read and stored, or refused. The event loop's reading stops at the
@@ -251,20 +189,8 @@ class ReportWriter:
         at = self._listened_at
         if at is None:
             return math.inf
-        oldest = self._oldest_arrival()
+        oldest = self.batches.oldest()
         return road_time_s(at if oldest is None else min(at, oldest))
-
-    def _oldest_arrival(self) -> float | None:
-        """When the oldest report not yet stored arrived (in the batch being written or
-        waiting), None when none is."""
-        writing = self._writing_since
-        try:
-            waiting: float | None = self._waiting[0][2]
-        except IndexError:  # empty, or read from a tick's thread while the loop takes it
-            waiting = None
-        if writing is None or waiting is None:
-            return waiting if writing is None else writing
-        return min(writing, waiting)
 
     async def _probe(self) -> None:
         timing = self.timing

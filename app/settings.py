@@ -63,10 +63,6 @@ class Settings(BaseSettings):
     fast_reports: bool = True
     """REST state reports that are nothing unusual answered by ``app.api.fast_reports``
     (the same answers as the route's, with less of the event loop)."""
-    report_writes: Literal["loop", "thread"] = "loop"
-    """Where the report writer's batches talk to the database: on the event loop with a
-    connection of its own (``loop``; on SQLite a batch goes to a worker thread when another
-    writer holds the database), or in a worker thread (``thread``)."""
     migrate_on_start: bool = True
     """Upgrade the database to the newest migration at start."""
     warm_up_on_start: bool = True

@@ -34,15 +34,16 @@ class Loops:
         return task
 
     def _ended(self, task: asyncio.Task[None]) -> None:
+        """A task that failed is kept (``failures``); one that ended otherwise is let go
+        (a batcher's worker ends whenever nothing waits)."""
         if not task.cancelled() and task.exception() is not None:
             log.error("%s ended with an error", task.get_name(), exc_info=task.exception())
+        elif task in self._tasks:
+            self._tasks.remove(task)
 
     @property
     def running(self) -> bool:
         return any(not task.done() for task in self._tasks)
-
-    def first(self) -> asyncio.Task[None] | None:
-        return self._tasks[0] if self._tasks else None
 
     def failures(self) -> list[BaseException]:
         return [

@@ -7,7 +7,6 @@ request, and a report passes through several.
 
 from __future__ import annotations
 
-import asyncio
 import weakref
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -15,6 +14,7 @@ from typing import Annotated, Any
 from fastapi import Depends, Header, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
+from app.batching import Batcher
 from app.errors import Forbidden, Unauthorized
 from app.limits import Holds
 from app.metrics import Metrics
@@ -23,53 +23,28 @@ from app.reports import ReportWriter
 from app.security import same_secret
 from app.settings import Settings
 from app.sp import SocialPlanner
+from app.supervisor import Loops
 from app.timing import Timing
 from registry import ID_REGEX, VehicleRecord
 from wire.service import ErrorRead
 
 
-async def planner_of(request: Request) -> SocialPlanner:
-    sp: SocialPlanner = request.app.state.planner
-    return sp
+def _state(name: str) -> Any:
+    """The dependency on one of the service's parts (``app.state.<name>``)."""
+
+    async def part(request: Request) -> Any:
+        return getattr(request.app.state, name)
+
+    return Depends(part)
 
 
-async def settings_of(request: Request) -> Settings:
-    settings: Settings = request.app.state.settings
-    return settings
-
-
-async def metrics_of(request: Request) -> Metrics:
-    metrics: Metrics = request.app.state.metrics
-    return metrics
-
-
-async def writer_of(request: Request) -> ReportWriter:
-    writer: ReportWriter = request.app.state.report_writer
-    return writer
-
-
-async def hub_of(request: Request) -> Hub:
-    hub: Hub = request.app.state.hub
-    return hub
-
-
-async def timing_of(request: Request) -> Timing:
-    timing: Timing = request.app.state.timing
-    return timing
-
-
-async def waits_of(request: Request) -> Holds:
-    waits: Holds = request.app.state.waits
-    return waits
-
-
-PlannerDep = Annotated[SocialPlanner, Depends(planner_of)]
-HubDep = Annotated[Hub, Depends(hub_of)]
-WaitsDep = Annotated[Holds, Depends(waits_of)]
-TimingDep = Annotated[Timing, Depends(timing_of)]
-SettingsDep = Annotated[Settings, Depends(settings_of)]
-MetricsDep = Annotated[Metrics, Depends(metrics_of)]
-WriterDep = Annotated[ReportWriter, Depends(writer_of)]
+PlannerDep = Annotated[SocialPlanner, _state("planner")]
+HubDep = Annotated[Hub, _state("hub")]
+WaitsDep = Annotated[Holds, _state("waits")]
+TimingDep = Annotated[Timing, _state("timing")]
+SettingsDep = Annotated[Settings, _state("settings")]
+MetricsDep = Annotated[Metrics, _state("metrics")]
+WriterDep = Annotated[ReportWriter, _state("report_writer")]
 
 
 def bearer(authorization: str | None) -> str:
@@ -100,54 +75,30 @@ def staff_role(token: str, settings: Settings) -> str | None:
 
 class Lookups:
     """Credential lookups that miss the cache, gathered for ``LOOKUP_WAIT_S`` and made in
-    one database read in one worker thread: a process's streams re-check their credentials
-    every few seconds, and a thread trip and a read each would cost more than the reports."""
+    one database read in one worker thread (``app.batching``): a process's streams
+    re-check their credentials every few seconds, and a thread trip and a read each would
+    cost more than the reports."""
 
     def __init__(self, sp: SocialPlanner) -> None:
         self.sp = sp
-        self._waiting: dict[str, list[asyncio.Future[VehicleRecord | None]]] = {}
-        self._flush: asyncio.TimerHandle | None = None
+        self.batches: Batcher[str, VehicleRecord | None] = Batcher(
+            self._read, LOOKUP_WAIT_S, MAX_LOOKUPS, Loops("credential lookups")
+        )
 
     async def lookup(self, token: str) -> VehicleRecord | None:
-        loop = asyncio.get_running_loop()
-        future: asyncio.Future[VehicleRecord | None] = loop.create_future()
-        self._waiting.setdefault(token, []).append(future)
-        if len(self._waiting) >= MAX_LOOKUPS:
-            self._start()
-        elif self._flush is None:
-            self._flush = loop.call_later(LOOKUP_WAIT_S, self._start)
-        return await future
+        return (await self.batches.submit([token]))[0]
 
-    def _start(self) -> None:
-        if self._flush is not None:
-            self._flush.cancel()
-            self._flush = None
-        waiting, self._waiting = self._waiting, {}
-        if waiting:
-            task = asyncio.get_running_loop().create_task(self._run(waiting))
-            _RUNNING.add(task)
-            task.add_done_callback(_RUNNING.discard)
-
-    async def _run(self, waiting: dict[str, list[asyncio.Future[VehicleRecord | None]]]) -> None:
-        try:
-            found = await run_in_threadpool(self.sp.credentials.authenticate_many, list(waiting))
-        except Exception as exc:  # noqa: BLE001 - every waiting caller gets the error
-            for futures in waiting.values():
-                for future in futures:
-                    if not future.done():
-                        future.set_exception(exc)
-            return
-        for futures, vehicle in zip(waiting.values(), found, strict=True):
-            for future in futures:
-                if not future.done():
-                    future.set_result(vehicle)
+    async def _read(self, tokens: list[str]) -> list[VehicleRecord | None]:
+        distinct = list(dict.fromkeys(tokens))
+        found = await run_in_threadpool(self.sp.credentials.authenticate_many, distinct)
+        by_token = dict(zip(distinct, found, strict=True))
+        return [by_token[token] for token in tokens]
 
 
 LOOKUP_WAIT_S = 0.002
 MAX_LOOKUPS = 2_000
-"""Distinct credentials in one lookup, at most."""
+"""Credentials in one lookup, at most."""
 _LOOKUPS: weakref.WeakKeyDictionary[SocialPlanner, Lookups] = weakref.WeakKeyDictionary()
-_RUNNING: set[asyncio.Task[None]] = set()
 
 
 async def authenticate(sp: SocialPlanner, token: str) -> VehicleRecord | None:

@@ -8,7 +8,7 @@ itself (docs/service.md, "State reports near the stack's limit"). The fast path 
 request only when its credential is a vehicle's (the same cached lookup as the route's),
 the path names that vehicle and the body validates as one report or a batch (the route's
 own models, in one ``validate_json``); it then does what the route does
-(``store_reports``) and answers as the route would: the same acknowledgement, the same
+(``app.intake.store_reports``) and answers as the route would: the same acknowledgement, the same
 422 and 503 bodies and headers. Anything else (no or a foreign credential, a staff token,
 a body not declared JSON, not JSON or that does not validate, one too large) goes on to
 the route itself with the body it sent, so every refusal keeps the route's exact answer.
@@ -38,8 +38,8 @@ from typing import Any
 from pydantic import TypeAdapter, ValidationError
 
 from app.api.deps import authenticate, bearer
-from app.api.vehicle import store_reports
 from app.errors import Unauthorized, error_response
+from app.intake import store_reports
 from app.logs import request_id_of, with_request_id
 from registry import ID_REGEX, VehicleRecord
 from wire.schemas import ReportBatch, ReportCreate

@@ -19,13 +19,13 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app.api.deps import ERRORS, CurrentVehicle, MetricsDep, PlannerDep, WriterDep
-from app.api.vehicle import state_report
-from app.errors import Forbidden, status_of
+from app.errors import Forbidden
+from app.intake import Item, Refusal, take
 from app.metrics import Metrics
 from app.reports import ReportWriter
 from app.sp import SocialPlanner
 from app.sp.credentials import Signer
-from registry import Outcome, StateReport
+from registry import Outcome
 from wire.relay import RelayAck, RelayBatch, RelayRefusal, SignedReport
 from wire.schemas import ReportCreate
 from wire.signing import mac_valid
@@ -43,67 +43,35 @@ async def _signers(sp: SocialPlanner, items: list[SignedReport]) -> dict[str, Si
     return await run_in_threadpool(sp.credentials.signers, ids)
 
 
-def _checked(item: SignedReport, signer: Signer | None) -> StateReport | tuple[int, str]:
-    """The report, or why its vehicle's own call would not have it."""
+def _checked(item: SignedReport, signer: Signer | None) -> Item:
+    """The vehicle's report, or why its MAC or its text does not make it one."""
     if signer is None:
-        return 401, "unknown vehicle, expired credential or no report key"
+        return Refusal(401, "unknown vehicle, expired credential or no report key")
     if not mac_valid(signer.report_key, item.station_id, item.report, item.mac):
-        return 403, "the MAC is not the vehicle's: the report was altered or forged"
+        return Refusal(403, "the MAC is not the vehicle's: the report was altered or forged")
     try:
-        return state_report(signer.vehicle, ReportCreate.model_validate_json(item.report))
+        return signer.vehicle, ReportCreate.model_validate_json(item.report)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(part) for part in first["loc"]) or "report"
-        return 422, f"report.{where}: {first['msg']}"
-    except Exception as exc:  # noqa: BLE001 - an input the vehicle's call refuses
-        status = status_of(exc)
-        if status >= 500:
-            raise
-        return status, str(exc)
+        return Refusal(422, f"report.{where}: {first['msg']}")
 
 
 async def relay_reports(
     sp: SocialPlanner, writer: ReportWriter, metrics: Metrics, items: list[SignedReport]
 ) -> RelayAck:
-    """Check each report as its vehicle's own would be, store the plausible ones in one
-    write (``Overloaded`` when the writer cannot take them: nothing is stored)."""
-    refused: list[RelayRefusal] = []
-    reports: list[StateReport] = []
-    places: list[int] = []
+    """Check each report's MAC; the intake does the rest, in one write (``Overloaded``
+    when the writer cannot take them: nothing is stored)."""
     signers = await _signers(sp, items)
-    for index, item in enumerate(items):
-        checked = _checked(item, signers.get(item.station_id))
-        if isinstance(checked, StateReport):
-            reports.append(checked)
-            places.append(index)
-            continue
-        status, detail = checked
-        refused.append(
-            RelayRefusal(index=index, station_id=item.station_id, status=status, detail=detail)
-        )
-    outcomes = await writer.submit(reports) if reports else []
-    implausible = 0
-    for index, report, outcome in zip(places, reports, outcomes, strict=True):
-        if outcome is Outcome.IMPLAUSIBLE:
-            implausible += 1
-            detail = (
-                f"generation_time_s: {report.generation_time_s} is too far ahead of the "
-                "vehicle's clock"
-            )
-            refused.append(
-                RelayRefusal(index=index, station_id=report.vehicle_id, status=422, detail=detail)
-            )
-    refused.sort(key=lambda r: r.index)
-    ack = RelayAck(
-        stored=outcomes.count(Outcome.STORED),
-        ignored=outcomes.count(Outcome.STALE),
-        refused=refused,
-    )
-    metrics.reports.labels("stored").inc(ack.stored)
-    metrics.reports.labels("ignored").inc(ack.ignored)
-    metrics.reports.labels("implausible").inc(implausible)  # as on the vehicles' own route
-    metrics.reports.labels("refused").inc(len(refused) - implausible)
-    return ack
+    checked = [_checked(item, signers.get(item.station_id)) for item in items]
+    results = await take(writer, metrics, checked)
+    refused = [
+        RelayRefusal(index=i, station_id=items[i].station_id, status=r.status, detail=r.detail)
+        for i, r in enumerate(results)
+        if isinstance(r, Refusal)
+    ]
+    stored, ignored = results.count(Outcome.STORED), results.count(Outcome.STALE)
+    return RelayAck(stored=stored, ignored=ignored, refused=refused)
 
 
 @router.post("/relay/reports", operation_id="relay_reports")

@@ -24,8 +24,9 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from app.api.deps import authenticate, credential_of
-from app.api.vehicle import run_tick, store_reports
+from app.api.vehicle import run_tick
 from app.errors import Conflict, Forbidden, Overloaded, Unauthorized, status_of
+from app.intake import store_reports
 from app.limits import PerVehicle
 from app.metrics import Metrics
 from app.push import Hub, Subscription, advice_read, pushed_advice
@@ -115,20 +116,14 @@ async def _answer(
     vehicle: VehicleRecord,
     message: Any,
 ) -> dict[str, Any] | str:
-    if isinstance(message, WsReport):
-        try:
-            return await _report(writer, metrics, vehicle, message)
-        except Exception as exc:  # noqa: BLE001 - mapped like HTTP errors, never a crash
-            return _error_answer(exc, vehicle)
-    if not isinstance(message, dict) or message.get("type") not in ("report", "tick", "advice"):
-        return error_frame(422, 'a message is an object with a "type": report, tick or advice')
     try:
-        if message["type"] == "report":
-            body = WsReport.model_validate(message)
-            ack = await store_reports(writer, metrics, vehicle, [body.report])
-            answer = {"type": "ack", **ack.model_dump()}
-        else:
-            answer = await run_in_threadpool(_sync_message, sp, metrics, vehicle, message)
+        if isinstance(message, dict) and message.get("type") == "report":
+            message = WsReport.model_validate(message)  # a report that is not one: its 422
+        if isinstance(message, WsReport):
+            return await _report(writer, metrics, vehicle, message)
+        if not isinstance(message, dict) or message.get("type") not in ("tick", "advice"):
+            return error_frame(422, 'a message is an object with a "type": report, tick or advice')
+        answer = await run_in_threadpool(_sync_message, sp, metrics, vehicle, message)
     except Exception as exc:  # noqa: BLE001 - mapped like HTTP errors, never a crash
         return _error_answer(exc, vehicle)
     metrics.websocket_messages.labels("ok").inc()

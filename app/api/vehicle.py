@@ -23,14 +23,13 @@ from app.api.deps import (
     WriterDep,
     own,
 )
+from app.intake import store_reports
 from app.metrics import Metrics
 from app.push import Hub, advice_read
-from app.reports import ReportWriter
 from app.sp import SocialPlanner
 from app.timing import Timing
-from ledger.errors import InvalidInput
 from planner.record import TickRecord
-from registry import Observation, Outcome, StateReport, VehicleRecord
+from registry import VehicleRecord
 from wire.schemas import (
     AdviceRead,
     ManeuverCreate,
@@ -45,61 +44,6 @@ from wire.schemas import (
 )
 
 router = APIRouter(prefix="/v1", responses=ERRORS, tags=["vehicle"])
-
-
-def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
-    """The report as stored. A CAV or a roadside unit may report what it observes; a
-    roadside unit stands where it was registered, whatever its report says."""
-    if report.observations and vehicle.station_type not in ("CAV", "RSU"):
-        raise InvalidInput("only a CAV or a roadside unit reports what it observes")
-    x, y = report.position.x_m, report.position.y_m
-    if vehicle.station_type == "RSU":
-        x, y = vehicle.position_x_m or 0.0, vehicle.position_y_m or 0.0
-    observations = tuple(
-        Observation(
-            o.station_id,
-            o.position.x_m,
-            o.position.y_m,
-            o.speed_mps,
-            o.position_sigma_m,
-            o.speed_sigma_mps,
-        )
-        for o in report.observations
-        if o.station_id != vehicle.vehicle_id
-    )
-    return StateReport(
-        vehicle.vehicle_id,
-        report.generation_time_s,
-        x,
-        y,
-        report.heading_rad,
-        0.0 if vehicle.station_type == "RSU" else report.speed_mps,
-        report.acceleration_mps2,
-        observations,
-    )
-
-
-async def store_reports(
-    writer: ReportWriter,
-    metrics: Metrics,
-    vehicle: VehicleRecord,
-    reports: list[ReportCreate],
-) -> ReportAck:
-    """Queue the reports for the next batch write; answered once it is committed. A report
-    too far ahead of the vehicle's clock is refused (422) and the plausible ones of the
-    same request are stored."""
-    outcomes = await writer.submit([state_report(vehicle, r) for r in reports])
-    ack = ReportAck(stored=outcomes.count(Outcome.STORED), ignored=outcomes.count(Outcome.STALE))
-    metrics.reports.labels("stored").inc(ack.stored)
-    metrics.reports.labels("ignored").inc(ack.ignored)
-    refused = [r for r, o in zip(reports, outcomes, strict=True) if o is Outcome.IMPLAUSIBLE]
-    if refused:
-        metrics.reports.labels("implausible").inc(len(refused))
-        raise InvalidInput(
-            f"generation_time_s: {refused[0].generation_time_s} is too far ahead of the "
-            f"vehicle's clock ({len(refused)} report(s) refused, {ack.stored} stored)"
-        )
-    return ack
 
 
 def run_tick(

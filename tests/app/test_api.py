@@ -1,5 +1,6 @@
 """The API's contract: health, bad input, stale reports, the stream, metrics, configuration."""
 
+import asyncio
 from pathlib import Path
 
 import pytest
@@ -245,26 +246,23 @@ def test_the_metrics_time_the_collector_and_count_refusals_by_reason(
 
 
 def test_on_sqlite_the_reports_are_written_on_the_event_loop(tmp_path: Path) -> None:
-    """The default writes the batches on the loop on SQLite too; ``thread`` keeps them in a
-    worker thread. Either way a report is stored and acknowledged."""
+    """The batches are written on the loop on SQLite too (the one write interface, a
+    connection of the writer's own); a report is stored and acknowledged."""
     from registry.reports.loop_writes import SqliteLoopWrites
 
-    for mode, kind in (("loop", SqliteLoopWrites), ("thread", type(None))):
-        settings = make_settings(tmp_path / f"{mode}.sqlite3", report_writes=mode)
-        with TestClient(create_app(settings)) as client:
-            token = register(client, "h1")
-            writer = client.app.state.report_writer  # type: ignore[attr-defined]
-            assert isinstance(writer.on_loop, kind)
-            with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
-                ws.send_json({"type": "report", "report": report(0.1)})
-                assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
-            latest = client.app.state.planner.registry.reports.latest(["h1"])  # type: ignore[attr-defined]
-            assert latest["h1"].generation_time_s == 0.1
-            if mode == "loop":  # a batch handed to a thread (SQLite's lock held) is counted
-                handed = "sp_report_batches_handed_over_total 0.0"
-                assert handed in client.get("/metrics").text
-                writer.on_loop.on_handed_over()
-                assert handed.replace("0.0", "1.0") in client.get("/metrics").text
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
+        token = register(client, "h1")
+        writer = client.app.state.report_writer  # type: ignore[attr-defined]
+        assert isinstance(writer.records, SqliteLoopWrites)
+        with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
+            ws.send_json({"type": "report", "report": report(0.1)})
+            assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}
+        latest = client.app.state.planner.registry.reports.latest(["h1"])  # type: ignore[attr-defined]
+        assert latest["h1"].generation_time_s == 0.1
+        handed = "sp_report_batches_handed_over_total 0.0"  # a batch handed to a thread
+        assert handed in client.get("/metrics").text  # (SQLite's lock held) is counted
+        writer.records.on_handed_over()
+        assert handed.replace("0.0", "1.0") in client.get("/metrics").text
 
 
 def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path) -> None:
@@ -273,19 +271,17 @@ def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path
     request is answered only after them."""
     import threading
 
-    # The batches in a worker thread (``report_writes = thread``), where a test can hold one.
-    settings = make_settings(tmp_path / "sp.sqlite3", report_writes="thread")
-    with TestClient(create_app(settings)) as client:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
         token = register(client, "h1")
         writer = client.app.state.report_writer  # type: ignore[attr-defined]
-        store, gate, entered = writer.write, threading.Event(), threading.Event()
+        store, gate, entered = writer.records.record, threading.Event(), threading.Event()
 
-        def slow(reports: object) -> object:
+        async def slow(reports: object) -> object:  # the batch held until the gate opens
             entered.set()
-            gate.wait(10.0)
-            return store(reports)
+            await asyncio.to_thread(gate.wait, 10.0)
+            return await store(reports)
 
-        writer.write = slow
+        writer.records.record = slow
         with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
             ws.send_json({"type": "report", "report": report(0.1)})
             assert entered.wait(10.0)  # the first batch is being written
@@ -293,10 +289,10 @@ def test_a_stream_reads_on_while_its_reports_wait_for_their_batch(tmp_path: Path
                 ws.send_json({"type": "report", "report": report(t)})
             ws.send_json({"type": "advice", "maneuver_id": "nope"})
             for _ in range(100):  # the stream read the three while the batch waited
-                if writer._queued == 3:
+                if writer.batches.queued == 3:
                     break
                 threading.Event().wait(0.02)
-            assert writer._queued == 3
+            assert writer.batches.queued == 3
             gate.set()
             answers = [ws.receive_json() for _ in range(5)]
         assert answers[:4] == [{"type": "ack", "stored": 1, "ignored": 0}] * 3 + [
@@ -313,19 +309,18 @@ def test_a_streams_report_is_answered_by_its_batch_in_order_whatever_became_of_i
     acks around them keep their order."""
     from db.errors import Unavailable
 
-    settings = make_settings(tmp_path / "sp.sqlite3", report_writes="thread")
-    with TestClient(create_app(settings)) as client:
+    with TestClient(create_app(make_settings(tmp_path / "sp.sqlite3"))) as client:
         token = register(client, "h1")
         writer = client.app.state.report_writer  # type: ignore[attr-defined]
-        store, failures = writer.write, []
+        store, failures = writer.records.record, []
 
-        def flaky(reports: list[object]) -> object:
+        async def flaky(reports: list[object]) -> object:
             if failures:
                 failures.pop()
                 raise Unavailable("database unavailable: the connection was lost")
-            return store(reports)
+            return await store(reports)
 
-        writer.write = flaky
+        writer.records.record = flaky
         with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
             ws.send_json({"type": "report", "report": report(0.1)})
             assert ws.receive_json() == {"type": "ack", "stored": 1, "ignored": 0}

@@ -26,6 +26,19 @@ from wire.clock import road_time_s
 ONE = [StateReport("h1", 0.0, 0.0, 4.0, 0.0, 25.0)]
 
 
+class InThread:
+    """``Records`` over a test's write function, run in a worker thread."""
+
+    def __init__(self, write: Any) -> None:
+        self.write = write
+
+    async def record(self, reports: Sequence[StateReport]) -> Any:
+        return await asyncio.to_thread(self.write, list(reports))
+
+    async def close(self) -> None:
+        pass
+
+
 def _blocked_write() -> tuple[threading.Event, threading.Event, Any]:
     """(entered, gate, write): the write says it has begun and waits for the gate."""
     entered, gate = threading.Event(), threading.Event()
@@ -46,7 +59,11 @@ def test_the_report_queue_is_bounded() -> None:
 
     async def scenario() -> None:
         writer = ReportWriter(
-            blocked_write, max_wait_s=0.0, max_queued=2, retry_after_s=3.0, timing=clock.timing()
+            InThread(blocked_write),
+            max_wait_s=0.0,
+            max_queued=2,
+            retry_after_s=3.0,
+            timing=clock.timing(),
         )
         writer.start()
         first = asyncio.ensure_future(writer.submit(ONE))
@@ -74,7 +91,7 @@ def test_reports_arriving_together_are_written_as_one_batch() -> None:
         return [Outcome.STORED] * len(reports)
 
     async def scenario() -> None:
-        writer = ReportWriter(write, max_wait_s=0.002, timing=clock.timing())
+        writer = ReportWriter(InThread(write), max_wait_s=0.002, timing=clock.timing())
         writer.start()
         together = [asyncio.ensure_future(writer.submit(ONE)) for _ in range(3)]
         await clock.advance(0.0015)
@@ -99,7 +116,7 @@ def test_a_standing_queue_refuses_reports_and_a_burst_does_not() -> None:
 
     async def scenario() -> None:
         writer = ReportWriter(
-            blocked_write,
+            InThread(blocked_write),
             max_wait_s=0.0,
             queue_delay_max_s=0.02,
             shed_interval_s=0.1,
@@ -132,15 +149,17 @@ def test_a_queue_that_keeps_standing_meets_refusals_more_and_more_often() -> Non
     before, so each 100 ms of a standing queue refuses more arrivals than the last;
     back under the target, none."""
     writer = ReportWriter(
-        lambda reports: [True] * len(reports), queue_delay_max_s=0.02, shed_interval_s=0.03
+        InThread(lambda reports: [True] * len(reports)),
+        queue_delay_max_s=0.02,
+        shed_interval_s=0.03,
     )
-    writer._writing_since = 0.0  # a batch under way since t = 0 that never ends
+    writer.batches.calling_since = 0.0  # a batch under way since t = 0 that never ends
     arrivals = [i * 0.001 for i in range(1, 601)]  # one a millisecond for 0.6 s
     refused = [t for t in arrivals if writer._shed(t)]
     assert refused and refused[0] == pytest.approx(0.05, abs=0.0015)  # 20 + 30 ms
     windows = [sum(a <= t < a + 0.1 for t in refused) for a in (0.1, 0.3, 0.5)]
     assert windows[0] < windows[1] < windows[2]
-    writer._writing_since = None  # stored: nothing waits
+    writer.batches.calling_since = None  # stored: nothing waits
     assert not writer._shed(0.7) and not writer.shedding
 
 
@@ -151,7 +170,7 @@ def test_a_late_event_loop_refuses_reports_until_it_catches_up() -> None:
 
     async def scenario() -> None:
         writer = ReportWriter(
-            lambda reports: [True] * len(reports),
+            InThread(lambda reports: [True] * len(reports)),
             max_wait_s=0.0,
             loop_lag_max_s=0.005,
             timing=clock.timing(),
@@ -186,7 +205,7 @@ def test_a_vehicle_is_heard_by_its_reports_but_not_by_an_implausible_one() -> No
         ]
 
     async def scenario() -> None:
-        writer = ReportWriter(write, max_wait_s=0.0, timing=VirtualTime().timing())
+        writer = ReportWriter(InThread(write), max_wait_s=0.0, timing=VirtualTime().timing())
         writer.start()
         await writer.submit(
             [
@@ -214,7 +233,9 @@ def test_a_stalled_event_loop_holds_back_how_far_the_service_has_listened() -> N
     clock = VirtualTime()
 
     async def scenario() -> None:
-        writer = ReportWriter(lambda reports: [], loop_lag_max_s=0.02, timing=clock.timing())
+        writer = ReportWriter(
+            InThread(lambda reports: []), loop_lag_max_s=0.02, timing=clock.timing()
+        )
         assert writer.listened_s() == math.inf  # no bound before the first probes
         writer.start()
         await clock.advance(0.1)
@@ -235,7 +256,7 @@ def test_a_report_waiting_to_be_stored_holds_back_how_far_the_service_has_listen
     clock = VirtualTime()
 
     async def scenario() -> None:
-        writer = ReportWriter(blocked_write, max_wait_s=0.0, timing=clock.timing())
+        writer = ReportWriter(InThread(blocked_write), max_wait_s=0.0, timing=clock.timing())
         writer.start()
         await clock.advance(0.05)
         sent = road_time_s(clock.now)
@@ -259,6 +280,6 @@ def test_the_service_gathers_its_batches_as_configured(tmp_path: Path) -> None:
         create_app(make_settings(tmp_path / "sp.sqlite3", report_batch_wait_s=0))
     ) as api:
         writer: ReportWriter = api.app.state.report_writer  # type: ignore[attr-defined]
-        assert writer.max_wait_s == 0
+        assert writer.batches.max_wait_s == 0
     with pytest.raises(ValidationError, match="report_batch_wait_s"):
         make_settings(tmp_path / "sp.sqlite3", report_batch_wait_s=0.5)
