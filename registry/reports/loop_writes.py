@@ -1,15 +1,15 @@
-"""The report batches written on the event loop instead of in a worker thread: on
-PostgreSQL with a connection of psycopg's own (``psycopg.AsyncConnection``, ``LoopWrites``),
-on SQLite with a connection of the driver's own, in place (``SqliteLoopWrites``).
-
-Same statements, outcomes and rows as ``ReportStore.record`` (its ``sort_out`` and
-``writes``; the tests run both on one sequence and compare). Why: the writer's thread
-waited for the interpreter lock at each of a batch's round trips while the event loop
-held it, up to the 5 ms switch interval each time, so a batch of 30 reports took 10-20 ms
-under load where it takes 2-3 ms alone (measured at 300-450 vehicles). On the loop a
-round trip is a wait the loop spends serving the streams. On SQLite the same wait came at
-every row (the driver lets the lock go at each step of a statement): with one busy thread
-beside it, a batch of 300 took seconds where it takes 7 ms alone (measured).
+"""The report writer's one write interface (``app.reports.Records``), on the event loop: on
+PostgreSQL with a connection of psycopg's own (``psycopg.AsyncConnection``,
+``LoopWrites``), on SQLite with a connection of the driver's own, in place
+(``SqliteLoopWrites``). The statements are ``ReportStore.steps``, as the thread's
+``record`` runs them (the tests run both on one sequence and compare). Why not in a
+worker thread: the thread waited for the interpreter lock at each of a batch's round
+trips while the event loop held it, up to the 5 ms switch interval each time, so a batch
+of 30 reports took 10-20 ms under load where it takes 2-3 ms alone (measured at 300-450
+vehicles). On the loop a round trip is a wait the loop spends serving the streams. On
+SQLite the same wait came at every row (the driver lets the lock go at each step of a
+statement): with one busy thread beside it, a batch of 300 took seconds where it takes 7
+ms alone (measured).
 
 Failures as the thread's path maps them: a write the database refuses is
 ``ConstraintViolation``; a lost connection, a deadlock or a serialization failure is
@@ -31,15 +31,7 @@ from db import transactions
 from db.engine import connect_async
 from db.errors import ConstraintViolation, Unavailable
 from registry.reports.records import Outcome, StateReport
-from registry.reports.service import (
-    ASYNC_COMMIT,
-    PG_STORED,
-    ReportStore,
-    Stored,
-    pg_statements,
-    road_clock_parameters,
-    writes,
-)
+from registry.reports.service import ASYNC_COMMIT, MANY, READ, ReportStore, run
 
 
 class LoopWrites:
@@ -76,27 +68,19 @@ class LoopWrites:
     async def _attempt(self, reports: Sequence[StateReport]) -> list[Outcome]:
         if self._connection is None:
             self._connection = await connect_async(self.store.engine)
-        store = self.store
         async with self._connection.transaction(), self._connection.cursor() as cursor:
             await cursor.execute(ASYNC_COMMIT)
-            now_s = store.now_s()
-            ids = sorted({r.vehicle_id for r in reports})
-            await cursor.execute(PG_STORED, (ids,))
-            stored = {v: Stored(t, us / 1e6, mark) for v, t, us, mark in await cursor.fetchall()}
-            statements = pg_statements()
-            road_s = None
-            if store.bounds is not None and any(v not in stored for v in ids):
-                parameters = road_clock_parameters(store.bounds, now_s)
-                await cursor.execute(statements.road_clock, parameters)
-                found = await cursor.fetchone()
-                road_s = None if found is None or found[0] is None else float(found[0])
-            before = {v: s.time_s for v, s in stored.items()}
-            outcomes, latest, history = store.sort_out(lambda: road_s, reports, stored, now_s)
-            for sql, params in writes(statements, latest, history, stored, before, now_s):
-                if isinstance(params, list):
-                    await cursor.executemany(sql, params)
-                else:
-                    await cursor.execute(sql, params)
+            steps, rows = self.store.steps(reports, postgres=True), None
+            try:
+                while True:
+                    sql, parameters, kind = steps.send(rows)
+                    if kind == MANY:
+                        await cursor.executemany(sql, parameters)
+                    else:
+                        await cursor.execute(sql, parameters)
+                    rows = await cursor.fetchall() if kind == READ else None
+            except StopIteration as done:
+                outcomes: list[Outcome] = done.value
         return outcomes
 
     async def close(self) -> None:
@@ -208,9 +192,8 @@ class SqliteLoopWrites:
         connection = self._connect()
         connection.execute("BEGIN IMMEDIATE")  # busy at once when another writer holds it
         try:
-            outcomes = self.store.record_with(
-                connection.execute, connection.executemany, reports, postgres=False
-            )
+            steps = self.store.steps(reports, postgres=False)
+            outcomes = run(steps, connection.execute, connection.executemany)
             connection.execute("COMMIT")
         except BaseException:
             self._roll_back()

@@ -30,7 +30,7 @@ import functools
 import math
 import time
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,10 +73,6 @@ def _second(vehicle_id: str, time_s: float) -> int:
     return math.floor(time_s + (zlib.crc32(vehicle_id.encode()) % 1000) / 1000)
 
 
-Execute = Callable[[str, Any], Any]
-"""A driver's ``execute(sql, parameters)`` (SQLAlchemy's ``exec_driver_sql`` or a DB-API
-connection's): its result iterates over rows and has ``fetchone``."""
-
 STORED_COLUMNS = (
     "SELECT vehicle_id, generation_time_s, received_at_us, history_at_s FROM sp_reports"
 )
@@ -88,31 +84,32 @@ def _sqlite_stored(count: int) -> str:
     return f"{STORED_COLUMNS} WHERE vehicle_id IN ({', '.join('?' * count)})"
 
 
-def _stored(execute: Execute, vehicle_ids: list[str], postgres: bool) -> dict[str, Stored]:
-    """Each listed vehicle's latest stored report time, when it arrived, its history mark."""
-    if postgres:  # one array parameter, not a list of them
-        rows = [execute(PG_STORED, (vehicle_ids,))]
-    else:
-        chunks = (vehicle_ids[i : i + _IN_CHUNK] for i in range(0, len(vehicle_ids), _IN_CHUNK))
-        rows = [execute(_sqlite_stored(len(chunk)), tuple(chunk)) for chunk in chunks]
-    return {v: Stored(t, us / 1e6, mark) for found in rows for v, t, us, mark in found}
+READ, ONE, MANY = "read", "one", "many"
+Steps = Generator[tuple[str, Any, str], list[Any] | None, list[Outcome]]
+"""A batch's statements as a driver runs them: each (sql, parameters, ``READ`` whose
+rows are sent back, ``ONE`` or ``MANY`` for ``executemany``); the outcomes at the end."""
+
+
+def run(
+    steps: Steps, execute: Callable[[str, Any], Any], executemany: Callable[[str, Any], Any]
+) -> list[Outcome]:
+    """``steps`` on a driver's ``execute`` (its result iterates over rows) and
+    ``executemany``: SQLAlchemy's ``exec_driver_sql`` or a DB-API connection's."""
+    rows: list[Any] | None = None
+    try:
+        while True:
+            sql, parameters, kind = steps.send(rows)
+            found = (executemany if kind == MANY else execute)(sql, parameters)
+            rows = list(found) if kind == READ else None
+    except StopIteration as done:
+        outcomes: list[Outcome] = done.value
+        return outcomes
 
 
 def road_clock_parameters(bounds: ClockBounds, now_s: float) -> tuple[float, float, int]:
     """``Statements.road_clock``'s parameters: the highest clock rate, now and the start of
     the first-report window (µs)."""
     return bounds.rate_max, now_s * 1e6, int((now_s - bounds.first_window_s) * 1e6)
-
-
-def _road_clock_s(
-    execute: Execute, statements: Statements, bounds: ClockBounds | None, now_s: float
-) -> float | None:
-    """The road's clock now: the newest report received within the first-report window,
-    carried to now at the highest clock rate (None when nobody reported lately)."""
-    if bounds is None:
-        return None
-    value = execute(statements.road_clock, road_clock_parameters(bounds, now_s)).fetchone()[0]
-    return None if value is None else float(value)
 
 
 class ReportStore:
@@ -133,34 +130,41 @@ class ReportStore:
 
     def record(self, reports: Sequence[StateReport]) -> list[Outcome]:
         """Store each report unless it is stale or implausible; one outcome per report
-        (``registry.reports.loop_writes`` does the same on the event loop)."""
+        (``registry.reports.loop_writes`` runs the same ``steps`` on the event loop)."""
 
         def write(conn: Connection) -> list[Outcome]:
             postgres = conn.dialect.name == "postgresql"
             if postgres:
                 conn.exec_driver_sql(ASYNC_COMMIT)
-            return self.record_with(conn.exec_driver_sql, conn.exec_driver_sql, reports, postgres)
+            return run(self.steps(reports, postgres), conn.exec_driver_sql, conn.exec_driver_sql)
 
         return transactions.write(self.engine, write)
 
-    def record_with(
-        self,
-        execute: Execute,
-        executemany: Execute,
-        reports: Sequence[StateReport],
-        postgres: bool,
-    ) -> list[Outcome]:
-        """``record``'s work in the caller's transaction, through a driver's ``execute``
-        and ``executemany`` (the thread's SQLAlchemy connection, or the SQLite writer's own
-        connection on the event loop)."""
+    def steps(self, reports: Sequence[StateReport], postgres: bool) -> Steps:
+        """``record``'s work in the caller's transaction: each vehicle's stored report
+        time, when it arrived and its history mark; the road's clock when a vehicle
+        reports first (the newest report received within the first-report window,
+        carried to now at the highest clock rate); the rows written."""
         now_s = self._clock()
-        stored = _stored(execute, sorted({r.vehicle_id for r in reports}), postgres)
-        before = {v: s.time_s for v, s in stored.items()}
+        ids = sorted({r.vehicle_id for r in reports})
         statements = pg_statements() if postgres else sqlite_statements()
-        road_s = functools.partial(_road_clock_s, execute, statements, self.bounds, now_s)
-        outcomes, latest, history = self.sort_out(road_s, reports, stored, now_s)
+        rows: list[Any] = []
+        if postgres:  # one array parameter, not a list of them
+            rows = (yield PG_STORED, (ids,), READ) or []
+        else:
+            for i in range(0, len(ids), _IN_CHUNK):
+                chunk = tuple(ids[i : i + _IN_CHUNK])
+                rows += (yield _sqlite_stored(len(chunk)), chunk, READ) or []
+        stored = {v: Stored(t, us / 1e6, mark) for v, t, us, mark in rows}
+        road_s = None
+        if self.bounds is not None and any(v not in stored for v in ids):
+            parameters = road_clock_parameters(self.bounds, now_s)
+            found = (yield statements.road_clock, parameters, READ) or [(None,)]
+            road_s = None if found[0][0] is None else float(found[0][0])
+        before = {v: s.time_s for v, s in stored.items()}
+        outcomes, latest, history = self.sort_out(lambda: road_s, reports, stored, now_s)
         for sql, params in writes(statements, latest, history, stored, before, now_s):
-            (executemany if isinstance(params, list) else execute)(sql, params)
+            yield sql, params, MANY if isinstance(params, list) else ONE
         return outcomes
 
     def sort_out(
@@ -344,7 +348,7 @@ class Statements:
     prune_history: str
     prune_observations: str
     road_clock: str
-    """``_road_clock_s``: max(t + rate (now - received) / 1e6) over the window's reports."""
+    """The road's clock: max(t + rate (now - received) / 1e6) over the window's reports."""
     columns: bool
     """Whether an INSERT takes its rows as column arrays (else one row at a time)."""
 
