@@ -46,7 +46,7 @@ class Batcher(Generic[T, R]):
         self._waiting.append((items, future, self.timing.now()))
         self.queued += len(items)
         if self._worker is None or self._worker.done():
-            self._worker = self.loops.spawn(self._work())
+            self._worker = self.loops.spawn(self._work(), transient=True)
         return await future
 
     def oldest(self) -> float | None:

@@ -26,24 +26,27 @@ class Loops:
         self.part = part
         self._tasks: list[asyncio.Task[None]] = []
 
-    def spawn(self, loop: Coroutine[Any, Any, None]) -> asyncio.Task[None]:
+    def spawn(self, loop: Coroutine[Any, Any, None], transient: bool = False) -> asyncio.Task[None]:
+        """``transient``: let go once it ended without an error (a batcher's worker, which
+        ends whenever nothing waits); a task that failed is always kept (``failures``)."""
         name = f"{self.part}: {getattr(loop, '__name__', 'loop')}"
         task = asyncio.get_running_loop().create_task(loop, name=name)
-        task.add_done_callback(self._ended)
+        task.add_done_callback(lambda done: self._ended(done, transient))
         self._tasks.append(task)
         return task
 
-    def _ended(self, task: asyncio.Task[None]) -> None:
-        """A task that failed is kept (``failures``); one that ended otherwise is let go
-        (a batcher's worker ends whenever nothing waits)."""
+    def _ended(self, task: asyncio.Task[None], transient: bool) -> None:
         if not task.cancelled() and task.exception() is not None:
             log.error("%s ended with an error", task.get_name(), exc_info=task.exception())
-        elif task in self._tasks:
+        elif transient and task in self._tasks:
             self._tasks.remove(task)
 
     @property
     def running(self) -> bool:
         return any(not task.done() for task in self._tasks)
+
+    def first(self) -> asyncio.Task[None] | None:
+        return self._tasks[0] if self._tasks else None
 
     def failures(self) -> list[BaseException]:
         return [
