@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from app.metrics import Metrics
 from app.reports import ReportWriter
 from ledger.errors import InvalidInput
+from planner.stations import OBSERVERS, StationType
 from registry import Observation, Outcome, StateReport, VehicleRecord
 from wire.schemas import ReportAck, ReportCreate
 
@@ -33,10 +34,11 @@ Result = Outcome | Refusal
 def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
     """The report as stored. A CAV or a roadside unit may report what it observes; a
     roadside unit stands where it was registered, whatever its report says."""
-    if report.observations and vehicle.station_type not in ("CAV", "RSU"):
+    roadside = vehicle.station_type == StationType.RSU
+    if report.observations and vehicle.station_type not in OBSERVERS:
         raise InvalidInput("only a CAV or a roadside unit reports what it observes")
     x, y = report.position.x_m, report.position.y_m
-    if vehicle.station_type == "RSU":
+    if roadside:
         x, y = vehicle.position_x_m or 0.0, vehicle.position_y_m or 0.0
     observations = tuple(
         Observation(
@@ -56,7 +58,7 @@ def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
         x,
         y,
         report.heading_rad,
-        0.0 if vehicle.station_type == "RSU" else report.speed_mps,
+        0.0 if roadside else report.speed_mps,
         report.acceleration_mps2,
         observations,
     )

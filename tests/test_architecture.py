@@ -29,7 +29,7 @@ MAY_IMPORT = {
     "sim": {"planner"},
     "db": set(),
     "ledger": {"db"},
-    "registry": {"db"},
+    "registry": {"db", "planner"},
     "wire": {"planner"},
     "app": {"wire", "registry", "ledger", "planner", "sim"},
     "sim_client": {"wire", "sim", "planner"},

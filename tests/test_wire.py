@@ -25,11 +25,11 @@ def test_an_account_is_a_system_account_or_a_wallet_of_a_valid_id() -> None:
         assert not re.fullmatch(limits.ACCOUNT_REGEX, code), code
 
 
-def test_the_wire_takes_only_the_tick_record_from_the_planner() -> None:
+def test_the_wire_takes_only_the_tick_record_and_the_station_types_from_the_planner() -> None:
     planner = {
         module
         for path in modules("wire")
         for module, _ in imports(path)
         if module.split(".")[0] == "planner"
     }
-    assert planner == {"planner.record"}
+    assert planner == {"planner.record", "planner.stations"}

@@ -10,7 +10,7 @@ defined once and published as it is), so the OpenAPI document names every proper
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Generic, Literal, Self, TypeVar
+from typing import Annotated, Generic, Literal, Self, TypeVar, get_args
 
 from pydantic import BaseModel, Field, StringConstraints, model_validator
 
@@ -29,7 +29,9 @@ from wire.limits import (
 
 ID = Field(pattern=ID_REGEX)
 StationType = Literal["CAV", "HDV", "obstacle", "RSU"]
-assert set(STATION_TYPES) == {"CAV", "HDV", "obstacle", "RSU"}
+"""``planner.stations.StationType`` as the contract's JSON spells it (a client passes the
+strings)."""
+assert set(STATION_TYPES) == set(get_args(StationType))
 T = TypeVar("T")
 
 

@@ -25,6 +25,7 @@ from app.metrics import Metrics
 from app.reports import ReportWriter
 from app.sp import SocialPlanner
 from app.sp.credentials import Signer
+from planner.stations import StationType
 from registry import Outcome
 from wire.relay import RelayAck, RelayBatch, RelayRefusal, SignedReport
 from wire.schemas import ReportCreate
@@ -86,6 +87,6 @@ async def relay(
     MAC (a roadside unit's batch: the credential of a station of type RSU). Answered once
     the batch is committed; 503 with Retry-After when the service cannot take it (nothing
     stored)."""
-    if station.station_type != "RSU":
+    if station.station_type != StationType.RSU:
         raise Forbidden("only a roadside unit (a station of type RSU) relays reports")
     return await relay_reports(sp, writer, metrics, body.reports)

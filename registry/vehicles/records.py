@@ -4,18 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-STATION_TYPES = ("CAV", "HDV", "obstacle", "RSU")
-"""CAV, HDV, obstacle (a slow vehicle, U), RSU (a roadside unit: fixed, it relays the
-reports of the vehicles in its range and reports what its sensors see of them)."""
-OBSERVERS = ("CAV", "RSU")
-"""The station types whose observations of others the SP weighs."""
+from planner.stations import StationType
+
+STATION_TYPES = tuple(t.value for t in StationType)
 
 
 @dataclass(frozen=True)
 class VehicleRecord:
     vehicle_id: str
-    station_type: str
-    """One of ``STATION_TYPES``."""
+    station_type: StationType
     desired_speed_mps: float | None
     """None: the speed at a maneuver's t_0."""
     proclivity: float

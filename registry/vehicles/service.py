@@ -15,8 +15,9 @@ from sqlalchemy import Connection, Engine, insert, select, update
 from db import transactions
 from db.errors import AlreadyExists, InvalidInput, NotFound
 from db.ids import check_id
+from planner.stations import OBSERVERS, StationType
 from registry.vehicles.models import VehicleRow
-from registry.vehicles.records import OBSERVERS, STATION_TYPES, VehicleRecord
+from registry.vehicles.records import STATION_TYPES, VehicleRecord
 
 MAX_PAGE_SIZE = 1_000
 
@@ -24,7 +25,7 @@ MAX_PAGE_SIZE = 1_000
 def _record(row: Any) -> VehicleRecord:
     return VehicleRecord(
         row.vehicle_id,
-        row.station_type,
+        StationType(row.station_type),
         row.desired_speed_mps,
         row.proclivity,
         row.credential_expires_at_us,
@@ -58,7 +59,7 @@ class Station:
             if self.station_type not in OBSERVERS:
                 raise InvalidInput("only a CAV or a roadside unit belongs to a fleet")
         placed = (self.position_x_m, self.position_y_m, self.sensor_range_m)
-        if self.station_type == "RSU":
+        if self.station_type == StationType.RSU:
             if any(v is None or not math.isfinite(v) for v in placed):
                 raise InvalidInput("a roadside unit is registered with its place and range")
             assert self.sensor_range_m is not None
