@@ -40,14 +40,14 @@ class Batcher(Generic[T, R]):
         """When the oldest request of the call under way arrived."""
         self._worker: asyncio.Task[None] | None = None
 
-    async def submit(self, items: list[T]) -> list[R]:
+    def submit(self, items: list[T]) -> asyncio.Future[list[R]]:
         """One result per item, once the call that took them is done (or its error)."""
         future: asyncio.Future[list[R]] = asyncio.get_running_loop().create_future()
         self._waiting.append((items, future, self.timing.now()))
         self.queued += len(items)
         if self._worker is None or self._worker.done():
             self._worker = self.loops.spawn(self._work(), transient=True)
-        return await future
+        return future
 
     def oldest(self) -> float | None:
         """When the oldest request not yet answered arrived (in the call under way or

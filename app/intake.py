@@ -29,6 +29,7 @@ class Refusal:
 
 Item = tuple[VehicleRecord, ReportCreate] | Refusal  # or refused by its transport already
 Result = Outcome | Refusal
+Checked = StateReport | Refusal
 
 
 def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
@@ -64,7 +65,7 @@ def state_report(vehicle: VehicleRecord, report: ReportCreate) -> StateReport:
     )
 
 
-def _checked(item: Item) -> StateReport | Refusal:
+def _checked(item: Item) -> Checked:
     if isinstance(item, Refusal):
         return item
     try:
@@ -73,45 +74,50 @@ def _checked(item: Item) -> StateReport | Refusal:
         return Refusal(422, str(exc))
 
 
-async def take(
-    writer: ReportWriter, metrics: Metrics, items: Sequence[Item], whole: bool = False
-) -> list[Result]:
-    """What became of each item: a station's rule broken is refused before anything is
-    stored (``whole``, one vehicle's call: all of it, ``InvalidInput``), a report too far
-    ahead of its vehicle's clock by the writer, the others stored (``Overloaded`` past
-    capacity: none)."""
+def _checked_all(items: Sequence[Item], whole: bool) -> tuple[Sequence[Checked], list[StateReport]]:
+    """Each item built and ruled on, and the reports for the writer (one list when none
+    was refused: a waiting call holds few objects, the collector's work)."""
     checked = [_checked(item) for item in items]
     reports = [c for c in checked if isinstance(c, StateReport)]
-    if whole and len(reports) < len(checked):
+    if len(reports) == len(checked):
+        return reports, reports
+    if whole:
         raise InvalidInput(next(c.detail for c in checked if isinstance(c, Refusal)))
-    outcomes = iter(await writer.submit(reports) if reports else [])
-    results: list[Result] = []
+    return checked, reports
+
+
+def _results(metrics: Metrics, checked: Sequence[Checked], outcomes: list[Outcome]) -> list[Result]:
+    given, results = iter(outcomes), list[Result]()
     for found in checked:
-        outcome = next(outcomes) if isinstance(found, StateReport) else found
-        if isinstance(found, StateReport) and outcome is Outcome.IMPLAUSIBLE:
-            outcome = Refusal(422, implausible(found.generation_time_s))
-            metrics.reports.labels("implausible").inc()
-        elif isinstance(found, Refusal):
+        if isinstance(found, Refusal):
             metrics.reports.labels("refused").inc()
-        results.append(outcome)
+            results.append(found)
+        elif (outcome := next(given)) is Outcome.IMPLAUSIBLE:
+            metrics.reports.labels("implausible").inc()
+            t = found.generation_time_s
+            results.append(
+                Refusal(422, f"generation_time_s: {t} is too far ahead of the vehicle's clock")
+            )
+        else:
+            results.append(outcome)
     metrics.reports.labels("stored").inc(results.count(Outcome.STORED))
     metrics.reports.labels("ignored").inc(results.count(Outcome.STALE))
     return results
 
 
-def implausible(generation_time_s: float) -> str:
-    return f"generation_time_s: {generation_time_s} is too far ahead of the vehicle's clock"
+async def take(writer: ReportWriter, metrics: Metrics, items: Sequence[Item]) -> list[Result]:
+    """What became of each item (``Overloaded`` past capacity: nothing stored)."""
+    checked, reports = _checked_all(items, whole=False)
+    return _results(metrics, checked, await writer.submit(reports) if reports else [])
 
 
 async def store_reports(
-    writer: ReportWriter,
-    metrics: Metrics,
-    vehicle: VehicleRecord,
-    reports: list[ReportCreate],
+    writer: ReportWriter, metrics: Metrics, vehicle: VehicleRecord, reports: list[ReportCreate]
 ) -> ReportAck:
-    """A vehicle's own call (REST, the fast path, the stream): its ack once its batch is
-    committed, else 422 naming the first refusal (the plausible reports stored)."""
-    results = await take(writer, metrics, [(vehicle, r) for r in reports], whole=True)
+    """A vehicle's own call (REST, the fast path, the stream), refused whole when a report
+    breaks a station's rule: its ack, else 422 naming the first refusal."""
+    checked, states = _checked_all([(vehicle, r) for r in reports], whole=True)
+    results = _results(metrics, checked, await writer.submit(states))
     ack = ReportAck(stored=results.count(Outcome.STORED), ignored=results.count(Outcome.STALE))
     refused = [r for r in results if isinstance(r, Refusal)]
     if refused:

@@ -3,13 +3,9 @@ PostgreSQL with a connection of psycopg's own (``psycopg.AsyncConnection``,
 ``LoopWrites``), on SQLite with a connection of the driver's own, in place
 (``SqliteLoopWrites``). The statements are ``ReportStore.steps``, as the thread's
 ``record`` runs them (the tests run both on one sequence and compare). Why not in a
-worker thread: the thread waited for the interpreter lock at each of a batch's round
-trips while the event loop held it, up to the 5 ms switch interval each time, so a batch
-of 30 reports took 10-20 ms under load where it takes 2-3 ms alone (measured at 300-450
-vehicles). On the loop a round trip is a wait the loop spends serving the streams. On
-SQLite the same wait came at every row (the driver lets the lock go at each step of a
-statement): with one busy thread beside it, a batch of 300 took seconds where it takes 7
-ms alone (measured).
+worker thread: it waited for the interpreter lock at each of a batch's round trips (on
+SQLite at each row) while the loop held it, and a batch took many times what it takes
+alone (docs/journal/2026-12-17-service-load.md).
 
 Failures as the thread's path maps them: a write the database refuses is
 ``ConstraintViolation``; a lost connection, a deadlock or a serialization failure is
