@@ -85,9 +85,6 @@ class Lookups:
             self._read, LOOKUP_WAIT_S, MAX_LOOKUPS, Loops("credential lookups")
         )
 
-    async def lookup(self, token: str) -> VehicleRecord | None:
-        return (await self.batches.submit([token]))[0]
-
     async def _read(self, tokens: list[str]) -> list[VehicleRecord | None]:
         distinct = list(dict.fromkeys(tokens))
         found = await run_in_threadpool(self.sp.credentials.authenticate_many, distinct)
@@ -110,7 +107,7 @@ async def authenticate(sp: SocialPlanner, token: str) -> VehicleRecord | None:
     lookups = _LOOKUPS.get(sp)
     if lookups is None:
         lookups = _LOOKUPS[sp] = Lookups(sp)
-    return await lookups.lookup(token)
+    return (await lookups.batches.submit([token]))[0]
 
 
 async def current_vehicle(
