@@ -200,7 +200,7 @@ async def _start(
     runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)
     app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock, runtime)
     await _agree(agreed, metrics)  # opens the lease session: after what may refuse to start
-    app.state.head_revision = head_revision(settings.database_url)
+    app.state.head_revision = head_revision()
     app.state.housekeeping = chores = Housekeeping(
         sp, settings, metrics, warm_up=settings.warm_up_on_start, timing=timing
     )

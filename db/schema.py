@@ -32,14 +32,10 @@ def upgrade_to_head(url: str) -> None:
 
 
 @functools.cache
-def _head() -> str | None:
-    return ScriptDirectory.from_config(alembic_config("")).get_current_head()
-
-
-def head_revision(url: str) -> str | None:
+def head_revision() -> str | None:
     """The revision the shipped migrations end at (read once a process: they are the
     package's files)."""
-    return _head()
+    return ScriptDirectory.from_config(alembic_config("")).get_current_head()
 
 
 def current_revision(engine: Engine) -> str | None:

@@ -28,7 +28,7 @@ from app.sp.measure import Measurement, Measurer
 from app.sp.observers import VerdictBook
 from app.sp.parameters import ManeuverSetup, Parameters
 from app.sp.reform import Change, infos_of, reform
-from app.sp.regional import Measured, Opening, RegionalCosts, measured_in, reads_region, region_at
+from app.sp.regional import Measured, Opening, RegionalCosts, measured_in, reads_region
 from app.sp.trips import Carried, by_period, periods_of
 from app.sp.wall import MAX_TICK_ATTEMPTS, Instant, Lost, Scheduled, WallTicks
 from ledger.errors import (
@@ -179,7 +179,7 @@ class Maneuvers:
         )
         self._carry_over(process, period_id, continue_from_period, trips)
         region_cost = reads_region(mode.value, driver_trips, own_period)
-        region_id = self._region(process, config, at_t0, maneuver_id, region_cost)
+        region_id = self._region(process, setup, config, at_t0, maneuver_id, region_cost)
         created = self.registry.maneuvers.create(
             maneuver_id,
             cav_id,
@@ -205,13 +205,14 @@ class Maneuvers:
     def _region(
         self,
         process: LaneChangeProcess,
+        setup: ManeuverSetup,
         config: dict[str, Any],
         at_t0: Measurement,
         maneuver_id: str,
         region_cost: bool,
     ) -> str:
         """The region C is in at t_0; with ``region_cost``, C at t_0 is that region's."""
-        region_id = region_at(config, at_t0.states.get(process.cav_id))
+        region_id = setup.regions.at(at_t0.states.get(process.cav_id))
         if region_cost:
             opened = self.regional.open([region_id], process.start_s, config, maneuver_id)
             process.compliance.impose_global_cost(opened[region_id].cost)
@@ -451,7 +452,7 @@ class Maneuvers:
                 notes=[*record.notes, *notes],
                 region_id=None if region is None else region.region_id,
             )
-        by_region = measured_in(maneuver, process, record, states)
+        by_region = measured_in(setup.regions, process, record, states)
         return Planned(
             maneuver, process, record, time_s, change, measured.verdicts, by_region, region
         )

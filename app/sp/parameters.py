@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
-from app.sp.regional import regions_of
+from app.sp.regional import RoadRegions, road_regions
 from ledger.errors import InvalidInput
 from ledger.rules import ChargeRule
 from planner.compliance import ControllerMode
@@ -42,6 +42,8 @@ class ManeuverSetup:
     lateral: LateralSolver
     learning: Learning
     """What the SP learns of its drivers and how it plans with it (off: the paper)."""
+    regions: RoadRegions
+    """The regions of road its C(k) is read in and its agents move."""
 
 
 class Parameters:
@@ -69,7 +71,7 @@ class Parameters:
         self.scenario_with(config)
         self.charge_rule(config)
         try:
-            regions_of(config)
+            road_regions(config)
         except RegionError as exc:
             raise InvalidInput(f"regions: {exc}") from None
         return self.registry.config.set(config)
@@ -108,4 +110,5 @@ class Parameters:
                 params.planner.solver,
             ),
             scenario.learning,
+            road_regions(config),
         )

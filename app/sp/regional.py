@@ -23,11 +23,9 @@ drivers), or a stepped one charging nobody, keeps its own, as before.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
 from typing import Any
 
 from planner.maneuver import LaneChangeProcess
@@ -42,28 +40,33 @@ Measured = dict[str, dict[str, float]]
 """What one tick measured of the agents eq. 1 averages, by the region each is in."""
 
 
-@lru_cache(maxsize=64)
-def _parsed(values_json: str) -> tuple[Regions, str]:
-    """The regions of a configuration's ``regions`` section, checked (``RegionError``)."""
-    values = RegionsConfig.model_validate(json.loads(values_json))
-    regions = [
-        Region(r.region_id, r.road, r.x_start_m, math.inf if r.x_end_m is None else r.x_end_m)
-        for r in values.regions
-    ]
-    return Regions(regions, values.contiguous), values.road
-
-
-_NONE = Regions()
-"""No region declared: every position in the default one."""
-
-
-def regions_of(config: Mapping[str, Any]) -> tuple[Regions, str]:
+@dataclass(frozen=True)
+class RoadRegions:
     """The regions of a configuration and the road its reports are on (none declared:
-    everything is in the default region)."""
+    every position in the default region)."""
+
+    regions: Regions = field(default_factory=Regions)
+    road: str = "main"
+
+    def at(self, state: VehicleState | None) -> str:
+        """The region a vehicle's state is in (the default one where it is unknown)."""
+        if state is None:
+            return DEFAULT_REGION
+        return self.regions.locate(self.road, state.x_m)
+
+
+def road_regions(config: Mapping[str, Any]) -> RoadRegions:
+    """The regions of a configuration's ``regions`` section, checked (``RegionError``);
+    parsed once per configuration, with its maneuver setup (``app.sp.parameters``)."""
     values = config.get("regions")
     if not values:
-        return _NONE, "main"
-    return _parsed(json.dumps(values, sort_keys=True))
+        return RoadRegions()
+    checked = RegionsConfig.model_validate(values)
+    regions = [
+        Region(r.region_id, r.road, r.x_start_m, math.inf if r.x_end_m is None else r.x_end_m)
+        for r in checked.regions
+    ]
+    return RoadRegions(Regions(regions, checked.contiguous), checked.road)
 
 
 def reads_region(clock: str, driver_trips: bool, own_period: bool) -> bool:
@@ -74,14 +77,6 @@ def reads_region(clock: str, driver_trips: bool, own_period: bool) -> bool:
     if driver_trips:
         return True
     return clock == ClockMode.WALL.value and not own_period
-
-
-def region_at(config: Mapping[str, Any], state: VehicleState | None) -> str:
-    """The region a vehicle's state is in (the default one where it is unknown)."""
-    if state is None:
-        return DEFAULT_REGION
-    regions, road = regions_of(config)
-    return regions.locate(road, state.x_m)
 
 
 @dataclass(frozen=True)
@@ -107,7 +102,7 @@ class Opening:
 
 
 def measured_in(
-    maneuver: ManeuverRecord,
+    regions: RoadRegions,
     process: LaneChangeProcess,
     record: TickRecord,
     states: Mapping[str, VehicleState],
@@ -116,12 +111,9 @@ def measured_in(
     state is in at t_k (a vehicle that crossed into another region moves that one's C)."""
     if record.assessment is None:
         return {}  # ended: nothing measured at this tick
-    regions, road = regions_of(maneuver.config)
     found: Measured = {}
     for agent, m in process.compliance.averaged().items():
-        state = states.get(agent)
-        region = DEFAULT_REGION if state is None else regions.locate(road, state.x_m)
-        found.setdefault(region, {})[agent] = m
+        found.setdefault(regions.at(states.get(agent)), {})[agent] = m
     return found
 
 

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 
 from app.errors import Conflict, Forbidden
 from app.sp.parameters import Parameters
-from app.sp.regional import regions_of
 from ledger.errors import NotFound
 from ledger.schemas import (
     AccountEntryRecord,
@@ -138,7 +137,7 @@ class Views:
 
     def regions(self) -> list[RegionView]:
         """The default region and the operator's regions now, each with its last C."""
-        declared, _ = regions_of(self.parameters.current()[1])
+        declared = self.parameters.setup(self.parameters.current()[1]).regions.regions
         latest = self.registry.regions.latest(declared.ids())
         found = [RegionView(DEFAULT_REGION, None, None, None, latest.get(DEFAULT_REGION))]
         for r in declared.regions:
@@ -149,7 +148,7 @@ class Views:
     def region_costs(self, region_id: str, after: int, limit: int) -> RecordPage[RegionCost]:
         """A region's closed instants after row ``after`` (a region neither declared now
         nor with any history is unknown)."""
-        declared, _ = regions_of(self.parameters.current()[1])
+        declared = self.parameters.setup(self.parameters.current()[1]).regions.regions
         items = self.registry.regions.page(region_id, after, limit)
         if region_id not in declared.ids() and not items and after == 0:
             raise NotFound(f"unknown region {region_id!r}")

@@ -84,6 +84,11 @@ class Instant:
         """The entries to plan (the others are replayed, lost or failed already)."""
         return [e for e in self.entries if e.outcome is None]
 
+    def to_save(self) -> list[Entry]:
+        """The entries planned and not failed: what the instant's regions move by and its
+        write carries."""
+        return [e for e in self.entries if e.planned is not None and e.outcome is None]
+
     def plan(self, entry: Entry) -> None:
         """Decide one tick (nothing written); a failure is its outcome."""
         assert entry.maneuver is not None and entry.read is not None
@@ -135,7 +140,7 @@ class Instant:
         """Each region measured in at t_k moved once by every tick planned (eq. 1 over
         all of them), each record given its region's C(k+1): the rows, as the part the
         instant's save carries (None: no maneuver here reads a region)."""
-        planned = [e for e in self.entries if e.planned is not None and e.outcome is None]
+        planned = self.to_save()
         if not self.regions or not planned:
             return None
         ticks = [(_planned(e).maneuver, _planned(e).measured) for e in planned]
@@ -254,7 +259,7 @@ class WallTicks:
         """Every tick planned saved in one write (``registry``'s ``save_ticks``, carrying
         ``closing``: the regions' rows), each whole or absent, then told
         (``Maneuvers.after_save``); each entry's outcome."""
-        planned = [e for e in instant.entries if e.planned is not None and e.outcome is None]
+        planned = instant.to_save()
         saves = [self.maneuvers.tick_save(_planned(e)) for e in planned]
         try:
             found = self.maneuvers.registry.maneuvers.save_ticks

@@ -12,7 +12,7 @@ from types import ModuleType
 
 import pytest
 
-from app.sp.regional import regions_of
+from app.sp.regional import road_regions
 from planner.regions import DEFAULT_REGION
 from wire.config import ConfigUpdate
 
@@ -65,7 +65,8 @@ def test_the_declared_regions_split_the_roads_in_even_blocks(
     rr = sys.modules["road_regions"]
     body = rr.declared_regions(roads, regions, realtime.SPACING_M)
     config = ConfigUpdate.model_validate({"regions": body}).model_dump(exclude_none=True)
-    declared, road = regions_of(config)  # the SP's parser: no overlap, no gap on "main"
+    parsed = road_regions(config)
+    declared, road = parsed.regions, parsed.road  # the SP's parser: no overlap, no gap on "main"
     assert road == "main" and declared.contiguous == {"main"}
     assert declared.ids() == [DEFAULT_REGION, *(f"rg{j}" for j in range(regions))]
     held: dict[str, list[int]] = {}
