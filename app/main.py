@@ -168,11 +168,12 @@ def _report_writer(
     )
 
 
-def _add_state(app: FastAPI, settings: Settings) -> Metrics:
-    """What the routes share: settings, metrics, the streams, the push and the waits."""
+def _add_state(app: FastAPI, settings: Settings, timing: Timing) -> Metrics:
+    """What the routes share: settings, metrics, the streams (their message budgets on
+    ``timing``), the push and the waits."""
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
-    app.state.streams = Streams(settings)
+    app.state.streams = Streams(settings, clock=timing.monotonic)
     app.state.waits = Holds(settings.max_waits_per_vehicle, settings.max_waits, "waiting requests")
     app.state.supervisor = Supervisor()
     return metrics
@@ -259,7 +260,7 @@ def create_app(
         redoc_url=None,
         description=DESCRIPTION,
     )
-    metrics = _add_state(app, settings)
+    metrics = _add_state(app, settings, timing)
     for router in ROUTERS:
         app.include_router(router)
     if settings.fast_reports:  # in front of everything (app.api.fast_reports)

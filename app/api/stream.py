@@ -16,7 +16,8 @@ import asyncio
 import functools
 import json
 import logging
-from collections.abc import Coroutine
+import time
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -219,11 +220,13 @@ class Streams:
     """The open streams of this process, per vehicle, and each vehicle's message budget
     (shared by all its streams)."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self.open: dict[str, int] = {}
         self.count = 0
-        self.budget = PerVehicle(settings.ws_messages_per_s, settings.ws_burst, "messages")
+        self.budget = PerVehicle(
+            settings.ws_messages_per_s, settings.ws_burst, "messages", clock=clock
+        )
 
     def admit(self, vehicle_id: str) -> bool:
         if self.open.get(vehicle_id, 0) >= self.settings.max_streams_per_vehicle:

@@ -10,6 +10,7 @@ from app.limits import TokenBucket
 from app.main import create_app
 from tests.app.conftest import AUDITOR, OPERATOR, make_settings, register, report
 from tests.databases import FakeClock
+from tests.virtual_time import VirtualTime
 
 
 def test_health_and_readiness(client: TestClient) -> None:
@@ -118,8 +119,13 @@ def test_configuration_is_validated_and_versioned(client: TestClient) -> None:
 
 
 def test_stream_reports_and_rate_limit(tmp_path: Path) -> None:
-    settings = make_settings(tmp_path / "sp.sqlite3", ws_messages_per_s=1.0, ws_burst=3.0)
-    with TestClient(create_app(settings)) as client:
+    """The budget is on the service's clock, which stands still here: three messages in
+    its burst, the fourth refused however long the test takes."""
+    settings = make_settings(
+        tmp_path / "sp.sqlite3", ws_messages_per_s=1.0, ws_burst=3.0, report_batch_wait_s=0.0
+    )
+    clock = VirtualTime(1_800_000_000.0)
+    with TestClient(create_app(settings, clock=clock.timing())) as client:
         token = register(client, "h1")
         with client.websocket_connect("/v1/vehicles/h1/stream", headers=token) as ws:
             ws.send_json({"type": "report", "report": report(0.1)})
