@@ -164,11 +164,12 @@ def _report_writer(
     )
 
 
-def _add_state(app: FastAPI, settings: Settings) -> Metrics:
-    """What the routes share: settings, metrics, the streams, the push and the waits."""
+def _add_state(app: FastAPI, settings: Settings, timing: Timing) -> Metrics:
+    """What the routes share: settings, metrics, the streams (their message budgets on
+    ``timing``), the push and the waits."""
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
-    app.state.streams = Streams(settings)
+    app.state.streams = Streams(settings, clock=timing.monotonic)
     app.state.waits = Holds(settings.max_waits_per_vehicle, settings.max_waits, "waiting requests")
     app.state.supervisor = Supervisor()
     return metrics
@@ -196,7 +197,7 @@ async def _start(
     runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)
     app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock, runtime)
     await _agree(agreed, metrics)  # opens the lease session: after what may refuse to start
-    app.state.head_revision = head_revision(settings.database_url)
+    app.state.head_revision = head_revision()
     app.state.housekeeping = chores = Housekeeping(
         sp, settings, metrics, warm_up=settings.warm_up_on_start, timing=timing
     )
@@ -255,7 +256,7 @@ def create_app(
         redoc_url=None,
         description=DESCRIPTION,
     )
-    metrics = _add_state(app, settings)
+    metrics = _add_state(app, settings, timing)
     for router in ROUTERS:
         app.include_router(router)
     if settings.fast_reports:  # in front of everything (app.api.fast_reports)
