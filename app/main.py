@@ -147,32 +147,29 @@ def replica_name(settings: Settings) -> str:
 def _report_writer(
     settings: Settings, registry: Registry, metrics: Metrics, timing: Timing
 ) -> ReportWriter:
-    on_loop: LoopWrites | SqliteLoopWrites | None = None
-    if settings.report_writes == "loop":
-        postgres = registry.engine.dialect.name == "postgresql"
-        on_loop = (
-            LoopWrites(registry.reports)
-            if postgres
-            else SqliteLoopWrites(registry.reports, metrics.report_batches_handed_over.inc)
-        )
+    records = (
+        LoopWrites(registry.reports)
+        if registry.engine.dialect.name == "postgresql"
+        else SqliteLoopWrites(registry.reports, metrics.report_batches_handed_over.inc)
+    )
     return ReportWriter(
-        registry.reports.record,
+        records,
         max_wait_s=settings.report_batch_wait_s,
         retry_after_s=settings.report_retry_after_s,
         queue_delay_max_s=settings.report_queue_delay_s,
         shed_interval_s=settings.report_shed_interval_s,
-        on_loop=on_loop,
         on_refused=lambda reason, count: metrics.reports.labels(f"refused_{reason}").inc(count),
         on_batch=lambda count, seconds: metrics.report_batches.observe(seconds),
         timing=timing,
     )
 
 
-def _add_state(app: FastAPI, settings: Settings) -> Metrics:
-    """What the routes share: settings, metrics, the streams, the push and the waits."""
+def _add_state(app: FastAPI, settings: Settings, timing: Timing) -> Metrics:
+    """What the routes share: settings, metrics, the streams (their message budgets on
+    ``timing``), the push and the waits."""
     app.state.settings = settings
     app.state.metrics = metrics = Metrics()
-    app.state.streams = Streams(settings)
+    app.state.streams = Streams(settings, clock=timing.monotonic)
     app.state.waits = Holds(settings.max_waits_per_vehicle, settings.max_waits, "waiting requests")
     app.state.supervisor = Supervisor()
     return metrics
@@ -200,7 +197,7 @@ async def _start(
     runtime = Runtime(writer.heard, writer.listened_s, agreed, listeners)
     app.state.planner = sp = SocialPlanner(ledger, registry, scenario, settings, clock, runtime)
     await _agree(agreed, metrics)  # opens the lease session: after what may refuse to start
-    app.state.head_revision = head_revision(settings.database_url)
+    app.state.head_revision = head_revision()
     app.state.housekeeping = chores = Housekeeping(
         sp, settings, metrics, warm_up=settings.warm_up_on_start, timing=timing
     )
@@ -259,7 +256,7 @@ def create_app(
         redoc_url=None,
         description=DESCRIPTION,
     )
-    metrics = _add_state(app, settings)
+    metrics = _add_state(app, settings, timing)
     for router in ROUTERS:
         app.include_router(router)
     if settings.fast_reports:  # in front of everything (app.api.fast_reports)
