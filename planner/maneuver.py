@@ -20,7 +20,7 @@ keeping for the fast lane with C inserted ahead of i*+1. The maneuver time is t_
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
@@ -34,10 +34,11 @@ from planner.compliance import (
     ComplianceState,
     ControllerMode,
 )
+from planner.eq20 import eq20_blocker, eq20_over_move, nearest_beside
 from planner.forecast import MergeForecaster
 from planner.lateral_fast import build_lateral_solver
 from planner.measurement import Source
-from planner.merging import SAFE_GAP_TOL_M, MergePlanner, PlannerMode, PlannerParams
+from planner.merging import MergePlanner, PlannerMode, PlannerParams
 from planner.options import Chooser, PairOption, PlanVehicle, TickPlan, argmin
 from planner.problems import LateralResult, LateralSolver, OcpKind
 from planner.record import (
@@ -111,40 +112,6 @@ def state_error(
     return math.sqrt(dx * dx + dy * dy + state.heading_rad**2 + dv * dv)
 
 
-def eq20_blocker(
-    states: Mapping[str, VehicleState],
-    cav_id: str,
-    obstacle_id: str,
-    pair: PairOption,
-    safety_distance: Callable[[float], float],
-) -> Blocker | None:
-    """The term of eq. 20 that does not hold at this instant (None: C is longitudinally
-    safe); the virtual vehicles 0 and M+1 are always far enough."""
-    d = safety_distance
-    c, u = states[cav_id], states[obstacle_id]
-    d_c = d(c.speed_mps) - SAFE_GAP_TOL_M
-    if u.x_m - c.x_m < d_c:
-        return Blocker.EQ20_U
-    if pair.front_id is not None and states[pair.front_id].x_m - c.x_m < d_c:
-        return Blocker.EQ20_FRONT
-    if pair.rear_id is not None:
-        rear = states[pair.rear_id]
-        if c.x_m - rear.x_m < d(rear.speed_mps) - SAFE_GAP_TOL_M:
-            return Blocker.EQ20_REAR
-    return None
-
-
-def longitudinally_safe(
-    states: Mapping[str, VehicleState],
-    cav_id: str,
-    obstacle_id: str,
-    pair: PairOption,
-    safety_distance: Callable[[float], float],
-) -> bool:
-    """Eq. 20 at one instant."""
-    return eq20_blocker(states, cav_id, obstacle_id, pair, safety_distance) is None
-
-
 class LaneChangeProcess:
     """The SP's side of one lane change by CAV ``cav_id`` behind the slow vehicle."""
 
@@ -195,7 +162,11 @@ class LaneChangeProcess:
         """Step 4: a fast-lane vehicle that came into S(t) is planned for from this tick
         on, and measured (M_i, c_i from their initial values, or from ``carried``: the
         c_i and M̄_i its driver's trip left) unless ``measured`` is False."""
-        if vehicle.vehicle_id in self.info or vehicle.kind is VehicleKind.OBSTACLE:
+        if vehicle.vehicle_id in self.info:
+            return
+        if vehicle.kind is VehicleKind.OBSTACLE:
+            if self._traffic:  # planned around (predicted), never measured
+                self.info[vehicle.vehicle_id] = vehicle
             return
         self.info[vehicle.vehicle_id] = vehicle
         if vehicle.measured:
@@ -298,8 +269,8 @@ class LaneChangeProcess:
         if chosen is not None:
             blocker = eq20_blocker(states, self.cav_id, self.obstacle_id, chosen, d)
         if chosen is not None and blocker is None:
-            lateral_go = self._start_lateral(time_s, states, notes, solve_ms)
-            blocker = None if lateral_go else Blocker.LATERAL_INFEASIBLE
+            blocker = self._start_lateral(time_s, states, notes, solve_ms, chosen)
+            lateral_go = blocker is None
         if not lateral_go and time_s - self.start_s >= self._deadline_s() - 1e-9:
             # eq. 13c: the longitudinal maneuver must end (t^l) by t_0 + T
             self.phase = Phase.FAILED
@@ -336,19 +307,50 @@ class LaneChangeProcess:
         lane_y = 0.0 if vid == self.cav_id else self.params.lane_width_m
         return 0.0 if reference is None else state_error(state, reference, lane_y, time_s)
 
+    @property
+    def _traffic(self) -> bool:
+        return self.params.planner.mode is PlannerMode.TRAFFIC
+
     def _fast_lane(self, states: Mapping[str, VehicleState]) -> list[PlanVehicle]:
+        """The fast lane as planned: no obstacle (a truck is planned for by nobody; the
+        traffic mode keeps C's move clear of it, ``_beside``)."""
         lane = self.params.lane_width_m
         return [
             self._plan_vehicle(vid, states)
             for vid, info in self.info.items()
             if info.kind is not VehicleKind.OBSTACLE
-            and vid != self.cav_id
+            and vid not in (self.cav_id, self.obstacle_id)
             and lane_index(states[vid].y_m, lane) == FAST_LANE
         ]
 
+    def _beside(
+        self, states: Mapping[str, VehicleState], pair: PairOption
+    ) -> tuple[PlanVehicle | None, PlanVehicle | None]:
+        """What C moves in between at its go: the nearer of the pair's i and the nearest
+        fast-lane obstacle (a truck) ahead of C, and likewise behind it (the traffic mode
+        plans no truck; it only keeps C's move clear of them)."""
+        c_x, lane = states[self.cav_id].x_m, self.params.lane_width_m
+        trucks = [
+            self._plan_vehicle(vid, states)
+            for vid, info in self.info.items()
+            if info.kind is VehicleKind.OBSTACLE
+            and vid != self.obstacle_id
+            and lane_index(states[vid].y_m, lane) == FAST_LANE
+        ]
+        i, rear = (
+            None if v is None else self._plan_vehicle(v, states)
+            for v in (pair.front_id, pair.rear_id)
+        )
+        return nearest_beside(c_x, i, rear, trucks)
+
     def _plan_vehicle(self, vid: str, states: Mapping[str, VehicleState]) -> PlanVehicle:
         info, state = self.info[vid], states[vid]
-        return PlanVehicle(vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps)
+        extra = 0.0
+        if info.kind is VehicleKind.OBSTACLE and vid != self.obstacle_id and self._traffic:
+            extra = self.params.planner.traffic.obstacle_extra_length_m
+        return PlanVehicle(
+            vid, info.kind, state.x_m, state.speed_mps, info.desired_speed_mps, extra
+        )
 
     def _plan(
         self, time_s: float, states: Mapping[str, VehicleState], costs: CostsRecord
@@ -465,7 +467,10 @@ class LaneChangeProcess:
         states: Mapping[str, VehicleState],
         notes: list[str],
         solve_ms: dict[str, list[float]],
-    ) -> bool:
+        pair: PairOption,
+    ) -> Blocker | None:
+        """C's lateral OCP (eq. 21) and, in the traffic mode, eq. 20 over its move; the
+        move starts unless one blocks it (returned)."""
         c = states[self.cav_id]
         result = self.lateral_ocp.solve(
             time_s,
@@ -478,11 +483,20 @@ class LaneChangeProcess:
         solve_ms.setdefault(OcpKind.LATERAL.value, []).append(1000 * result.solve_time_s)
         if not result.feasible:
             notes.append(f"lateral OCP {result.status}: waiting")
-            return False
+            return Blocker.LATERAL_INFEASIBLE
+        if self._traffic:
+            assert result.trajectory is not None
+            i, rear = self._beside(states, pair)
+            plan = None if i is None else self.references.get(i.vehicle_id)
+            d = self.params.planner.safety.distance_m
+            blocker = eq20_over_move(result.trajectory, i, plan, rear, d)
+            if blocker is not None:
+                notes.append(f"eq. 20 would not hold over C's lateral move ({blocker}): waiting")
+                return blocker
         self.lateral = result
         self.lateral_start_s = time_s
         self.phase = Phase.LATERAL
-        return True
+        return None
 
     def _assessment(self, compliance: ComplianceState, costs: CostsRecord) -> AssessmentRecord:
         """The loop after this tick; planning with what was learned, each modelled

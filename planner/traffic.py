@@ -31,6 +31,12 @@ least cost wins (ties as in the paper), and eq. 20 decides at t_k, as in the pap
 C starts its lateral move. Every QP is a :class:`~planner.problems.FixedHorizonProblem`
 (C's is a ``FRONT`` problem whose predecessor is U, capped at t_k + H by the position of
 i), so the fast solvers and the IPOPT reference solve it alike.
+
+An obstacle of the fast lane (a truck that merged) is in S(t) but in no plan: no
+reference, no pair, no measure. C's go needs eq. 20 over its whole lateral move
+(:func:`eq20_over_move`), not at t_k only, against what it moves in between: the nearer
+of i and a truck ahead (the truck predicted at its speed from its rear,
+``PlanVehicle.rear_x_m``), and a truck behind it nearer than i+1.
 """
 
 from __future__ import annotations
@@ -57,7 +63,12 @@ from planner.problems import (
 )
 from planner.record import Blocker
 from planner.traffic_params import speed_floor_mps
-from planner.vehicles import LongitudinalTrajectory, Trajectory, VehicleKind, cruise
+from planner.vehicles import (
+    LongitudinalTrajectory,
+    Trajectory,
+    VehicleKind,
+    cruise,
+)
 
 Grid = tuple[float, float, int]
 
